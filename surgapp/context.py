@@ -1,0 +1,79 @@
+"""What the core hands a plugin's ``run``: registry, devices, recorder, progress, cancellation, RNG."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from surgapp.errors import Cancelled
+
+if TYPE_CHECKING:
+    from surgapp.frames import FrameRegistry
+    from surgapp.recording import Recorder
+    from surgapp.visuals import VisualSink
+
+
+class Progress(Protocol):
+    """Progress reporting: the CLI draws a rich bar, the GUI a progress bar, tests count calls."""
+
+    def total(self, n: int) -> None: ...
+    def advance(self, k: int = 1) -> None: ...
+    def message(self, text: str) -> None: ...
+
+
+class NullProgress:
+    """A Progress that reports nowhere (batch use from Python, tests)."""
+
+    def total(self, n: int) -> None:
+        pass
+
+    def advance(self, k: int = 1) -> None:
+        pass
+
+    def message(self, text: str) -> None:
+        pass
+
+
+@dataclass
+class RunContext:
+    """Everything a plugin may use while it runs.  Built by the session runner, never by plugins.
+
+    ``world`` is the shared simulation (a ``surgapp.sim.SimWorld``) when the session has simulated
+    devices, else None.  Plugins use it only to stage reproduction experiments (switch a dataset's
+    lighting or target); their measurement logic uses devices and the registry alone.
+    """
+
+    frames: "FrameRegistry"
+    devices: Mapping[str, Any]
+    recorder: "Recorder"
+    artifacts: Path
+    seed: int
+    rng: np.random.Generator
+    log: logging.Logger
+    progress: Progress = field(default_factory=NullProgress)
+    cancel_check: Callable[[], bool] = lambda: False
+    visuals: "VisualSink | None" = None
+    world: Any = None
+    session: Mapping[str, Any] = field(default_factory=dict)
+
+    def cancelled(self) -> bool:
+        """True once the user asked to stop."""
+        return bool(self.cancel_check())
+
+    def check_cancelled(self) -> None:
+        """Raise Cancelled if the user asked to stop; call it between units of work."""
+        if self.cancel_check():
+            raise Cancelled("run cancelled by the user")
+
+    def device(self, role: str) -> Any:
+        """The opened device for ``role``; a clear error when the session configured none."""
+        try:
+            return self.devices[role]
+        except KeyError:
+            from surgapp.errors import ConfigError
+            raise ConfigError(f"this run needs a [devices.{role}] table in the session file; "
+                              f"configured roles: {', '.join(self.devices) or 'none'}") from None

@@ -1,0 +1,129 @@
+"""Plugin visuals as plain data: what a plugin wants drawn, with no Qt and no VTK.
+
+The GUI and the offscreen renderer (``surgapp.render``) draw the same ``Scene`` with the same code.
+Positions are metres in the named registry frame; 2D overlays are pixels on a camera's image.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A mesh attached to a registry frame: a file (OBJ/STL/PLY) or a primitive."""
+
+    key: str
+    frame: str
+    path: str | None = None
+    primitive: str | None = None  # "sphere" | "cylinder" | "box" | "cone" | "plane" | "axes"
+    size: tuple[float, ...] = (0.01,)  # radius / (radius, height) / (x, y, z), metres
+    T_frame_mesh: tuple[tuple[float, ...], ...] | None = None  # 4x4 offset, identity when None
+    color: tuple[float, float, float] = (0.8, 0.8, 0.8)
+    opacity: float = 1.0
+    texture: str | None = None
+
+
+@dataclass(frozen=True)
+class Polyline:
+    """A 3D polyline (N x 3 points, metres) in a registry frame."""
+
+    key: str
+    frame: str
+    points: tuple[tuple[float, float, float], ...]
+    color: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    width: float = 2.0
+
+
+@dataclass(frozen=True)
+class Points:
+    """3D points (metres) in a registry frame."""
+
+    key: str
+    frame: str
+    points: tuple[tuple[float, float, float], ...]
+    color: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    radius: float = 0.002
+
+
+@dataclass(frozen=True)
+class Text:
+    """A screen-space text line (top-left origin, pixels) on the AR view."""
+
+    key: str
+    text: str
+    position: tuple[int, int] = (10, 10)
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    size: int = 18
+
+
+@dataclass(frozen=True)
+class Overlay2D:
+    """2D marks drawn on a camera's image: points, polylines (pixels), optional label."""
+
+    key: str
+    camera: str
+    points: tuple[tuple[float, float], ...] = ()
+    lines: tuple[tuple[tuple[float, float], ...], ...] = ()
+    color: tuple[int, int, int] = (0, 255, 0)  # BGR
+    label: str = ""
+
+
+Item = Mesh | Polyline | Points | Text | Overlay2D
+
+
+@dataclass
+class Scene:
+    """A snapshot of everything to draw, keyed by ``item.key``."""
+
+    items: dict[str, Item] = field(default_factory=dict)
+    camera_frame: str | None = None  # the frame whose image and intrinsics drive the AR view
+
+
+class VisualSink:
+    """Where a plugin publishes its visuals; the GUI subscribes, the offscreen renderer reads snapshots."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._scene = Scene()
+        self._subscribers: list[Callable[[Scene], None]] = []
+
+    def put(self, *items: Item) -> None:
+        """Add or replace items by key."""
+        with self._lock:
+            for item in items:
+                self._scene.items[item.key] = item
+        self._notify()
+
+    def remove(self, key: str) -> None:
+        with self._lock:
+            self._scene.items.pop(key, None)
+        self._notify()
+
+    def set_camera(self, frame: str) -> None:
+        with self._lock:
+            self._scene.camera_frame = frame
+        self._notify()
+
+    def snapshot(self) -> Scene:
+        with self._lock:
+            return Scene(dict(self._scene.items), self._scene.camera_frame)
+
+    def subscribe(self, fn: Callable[[Scene], None]) -> Callable[[], None]:
+        """Call ``fn(scene)`` on every change; returns an unsubscribe function."""
+        self._subscribers.append(fn)
+        return lambda: self._subscribers.remove(fn)
+
+    def _notify(self) -> None:
+        snap = self.snapshot()
+        for fn in list(self._subscribers):
+            fn(snap)
+
+
+def as_points(arr: np.ndarray) -> tuple:
+    """An (N, k) array as the nested tuples the frozen items hold."""
+    return tuple(tuple(float(v) for v in row) for row in np.asarray(arr, dtype=float))
