@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -82,6 +82,7 @@ class Scene:
 
     items: dict[str, Item] = field(default_factory=dict)
     camera_frame: str | None = None  # the frame whose image and intrinsics drive the AR view
+    background: Any = None  # the newest surgapp.devices.CameraFrame shown behind the AR view
 
 
 class VisualSink:
@@ -109,9 +110,16 @@ class VisualSink:
             self._scene.camera_frame = frame
         self._notify()
 
+    def show_frame(self, frame: Any) -> None:
+        """Set the camera image (a CameraFrame) the AR view draws behind the scene."""
+        with self._lock:
+            self._scene.background = frame
+            self._scene.camera_frame = frame.frame
+        self._notify()
+
     def snapshot(self) -> Scene:
         with self._lock:
-            return Scene(dict(self._scene.items), self._scene.camera_frame)
+            return Scene(dict(self._scene.items), self._scene.camera_frame, self._scene.background)
 
     def subscribe(self, fn: Callable[[Scene], None]) -> Callable[[], None]:
         """Call ``fn(scene)`` on every change; returns an unsubscribe function."""
