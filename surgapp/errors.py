@@ -27,3 +27,7 @@ class PluginError(SurgappError):
 
 class Cancelled(SurgappError):
     """The run was cancelled by the user (Stop button or Ctrl-C)."""
+
+
+class EndOfStream(DeviceError):
+    """A recorded source (video file, playback folder) has no more data: a normal end of run for batch plugins."""

@@ -1,0 +1,219 @@
+"""Record any camera or tracker stream to a folder that the ``playback`` backends read back unchanged.
+
+Camera recording (folder)::
+
+    camera.json    {"format": "surgapp-camera-recording", "version": 1, "frame", "calibration", "source"}
+    images/000000.png ...   lossless PNG, one per grabbed frame
+    stamps.csv     index,stamp,file
+
+Tracker recording (folder)::
+
+    tracker.json   {"format": "surgapp-tracker-recording", "version": 1, "frame", "tools", "units": "m"}
+    poses.csv      stamp,tool,visible,quality,r00,r01,r02,tx,r10,r11,r12,ty,r20,r21,r22,tz  (metres)
+
+While recording, rows go to ``<name>.csv.partial`` (flushed per row); ``close`` renames it to ``<name>.csv``
+atomically, so a crashed recording is never mistaken for a complete one.  A session turns recording on
+with ``record = "DIR"`` in any camera/tracker table; an existing non-empty DIR is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from surgapp.devices.base import Camera, CameraFrame, Tracker, TrackerSample
+from surgapp.errors import ConfigError, DeviceError
+from surgapp.fileio import atomic_write_bytes, atomic_write_json
+
+CAMERA_FORMAT = "surgapp-camera-recording"
+TRACKER_FORMAT = "surgapp-tracker-recording"
+FORMAT_VERSION = 1
+POSE_COLUMNS = ("r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz")
+TRACKER_HEADER = ("stamp", "tool", "visible", "quality") + POSE_COLUMNS
+CAMERA_HEADER = ("index", "stamp", "file")
+
+
+def prepare_dir(path: str | Path, what: str) -> Path:
+    """Create the recording folder; refuse one that already holds files (recordings are never overwritten)."""
+    path = Path(path).expanduser()
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise ConfigError(f"record = {str(path)!r}: the {what} recording folder already exists and is not empty; "
+                          f"choose a new folder (recordings are never overwritten)")
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+class _CsvLog:
+    """Rows appended to ``name.partial`` and flushed each time; ``close`` publishes ``name`` atomically."""
+
+    def __init__(self, path: Path, header: Sequence[str]) -> None:
+        self.path = path
+        self.partial = path.with_name(path.name + ".partial")
+        self._fh = open(self.partial, "x", newline="", encoding="utf-8")
+        self._w = csv.writer(self._fh)
+        self._w.writerow(header)
+
+    def row(self, values: Sequence[Any]) -> None:
+        self._w.writerow(values)
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh.closed:
+            return
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        os.replace(self.partial, self.path)
+
+
+class CameraRecording:
+    """Writes frames to a camera recording folder (see the module docstring)."""
+
+    def __init__(self, path: str | Path, *, frame: str, calibration: dict | None, source: str = "") -> None:
+        self.dir = prepare_dir(path, "camera")
+        (self.dir / "images").mkdir()
+        atomic_write_json(self.dir / "camera.json", {"format": CAMERA_FORMAT, "version": FORMAT_VERSION,
+                                                     "frame": frame, "calibration": calibration, "source": source})
+        self._log = _CsvLog(self.dir / "stamps.csv", CAMERA_HEADER)
+        self._n = 0
+
+    def write(self, frame: CameraFrame) -> None:
+        import cv2
+        ok, png = cv2.imencode(".png", frame.image)
+        if not ok:
+            raise DeviceError(f"could not encode frame {frame.index} as PNG for the recording in {self.dir}")
+        name = f"images/{self._n:06d}.png"
+        atomic_write_bytes(self.dir / name, png.tobytes())
+        self._log.row((frame.index, repr(float(frame.stamp)), name))
+        self._n += 1
+
+    def close(self) -> None:
+        self._log.close()
+
+
+class TrackerRecording:
+    """Writes tracker samples to a tracker recording folder (see the module docstring)."""
+
+    def __init__(self, path: str | Path, *, frame: str, tools: Sequence[str], source: str = "") -> None:
+        self.dir = prepare_dir(path, "tracker")
+        atomic_write_json(self.dir / "tracker.json", {"format": TRACKER_FORMAT, "version": FORMAT_VERSION,
+                                                      "frame": frame, "tools": list(tools), "units": "m",
+                                                      "source": source})
+        self._log = _CsvLog(self.dir / "poses.csv", TRACKER_HEADER)
+
+    def write(self, sample: TrackerSample) -> None:
+        stamp = repr(float(sample.stamp))
+        for name, tool in sample.tools.items():
+            if tool.visible:
+                pose = [repr(float(v)) for v in np.asarray(tool.T_tracker_tool, dtype=float)[:3, :4].reshape(-1)]
+                self._log.row((stamp, name, 1, repr(float(tool.quality)), *pose))
+            else:
+                self._log.row((stamp, name, 0, repr(float(tool.quality)), *([""] * 12)))
+
+    def close(self) -> None:
+        self._log.close()
+
+
+class RecordingCamera(Camera):
+    """A camera that saves every frame it hands out; everything else is the wrapped camera's."""
+
+    def __init__(self, inner: Camera, path: str | Path) -> None:
+        super().__init__(inner.role)
+        self.inner = inner
+        self.backend = inner.backend
+        self.path = Path(path)
+        self._rec: CameraRecording | None = None
+
+    frame = property(lambda self: self.inner.frame)
+    K = property(lambda self: self.inner.K)
+    dist = property(lambda self: self.inner.dist)
+    size = property(lambda self: self.inner.size)
+
+    def open(self) -> "RecordingCamera":
+        self.inner.open()
+        calib = getattr(self.inner, "calibration", None)
+        calib_dict = calib.to_dict() if calib is not None else {
+            "camera_matrix": np.asarray(self.inner.K).tolist(),
+            "distortion_coefficients": np.asarray(self.inner.dist).reshape(-1).tolist(),
+            "image_width": int(self.inner.size[0]), "image_height": int(self.inner.size[1])}
+        self._rec = CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict,
+                                    source=self.inner.backend)
+        return self
+
+    def grab(self, timeout: float = 5.0) -> CameraFrame:
+        frame = self.inner.grab(timeout)
+        if self._rec is None:
+            raise DeviceError(f"devices.{self.role}: grab() before open()")
+        self._rec.write(frame)
+        return frame
+
+    def close(self) -> None:
+        if self._rec is not None:
+            self._rec.close()
+        self.inner.close()
+
+
+class RecordingTracker(Tracker):
+    """A tracker that saves every sample it hands out; everything else is the wrapped tracker's."""
+
+    def __init__(self, inner: Tracker, path: str | Path) -> None:
+        super().__init__(inner.role)
+        self.inner = inner
+        self.backend = inner.backend
+        self.path = Path(path)
+        self._rec: TrackerRecording | None = None
+
+    frame = property(lambda self: self.inner.frame)
+    tools = property(lambda self: self.inner.tools)
+
+    def open(self) -> "RecordingTracker":
+        self.inner.open()
+        self._rec = TrackerRecording(self.path, frame=self.inner.frame, tools=self.inner.tools,
+                                     source=self.inner.backend)
+        return self
+
+    def read(self, timeout: float = 1.0) -> TrackerSample:
+        sample = self.inner.read(timeout)
+        if self._rec is None:
+            raise DeviceError(f"devices.{self.role}: read() before open()")
+        self._rec.write(sample)
+        return sample
+
+    def close(self) -> None:
+        if self._rec is not None:
+            self._rec.close()
+        self.inner.close()
+
+
+def with_recording(device: Any, record: str | None) -> Any:
+    """``device`` wrapped so it records to ``record`` (a folder), or unchanged when ``record`` is empty.
+
+    Any camera/tracker factory (real or simulated) can call this with its ``record`` parameter.
+    """
+    if not record:
+        return device
+    if isinstance(device, Camera):
+        return RecordingCamera(device, record)
+    if isinstance(device, Tracker):
+        return RecordingTracker(device, record)
+    raise ConfigError(f"devices.{device.role}.record: only cameras and trackers can be recorded")
+
+
+def read_json_header(path: Path, expected_format: str) -> dict:
+    """The recording's JSON header, checked for format and version; DeviceError when unreadable."""
+    try:
+        head = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DeviceError(f"{path} is not a readable recording header: {exc}") from None
+    if not isinstance(head, dict) or head.get("format") != expected_format:
+        raise DeviceError(f"{path}: not a {expected_format} header (format = {head.get('format')!r})"
+                          if isinstance(head, dict) else f"{path}: not a {expected_format} header")
+    if head.get("version") != FORMAT_VERSION:
+        raise DeviceError(f"{path}: recording format version {head.get('version')!r}, this surgapp reads "
+                          f"version {FORMAT_VERSION}")
+    return head
