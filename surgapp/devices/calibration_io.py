@@ -123,7 +123,7 @@ def load_calibration(path: str | Path) -> CameraCalibration:
     else:
         raise CalibrationError(f"calibration file {path}: unknown format {suffix!r}; use one of "
                                f"{', '.join(JSON_SUFFIXES + STORAGE_SUFFIXES)}")
-    return _from_fields(fields, str(path))
+    return calibration_from_dict(fields, str(path))
 
 
 def save_calibration(path: str | Path, calib: CameraCalibration, *, overwrite: bool = False) -> Path:
@@ -194,7 +194,8 @@ def _first(data: dict, keys: tuple[str, ...], what: str, where: str) -> Any:
     raise CalibrationError(f"calibration file {where}: no {what} (expected one of the keys {', '.join(keys)})")
 
 
-def _from_fields(data: dict, where: str) -> CameraCalibration:
+def calibration_from_dict(data: dict, where: str = "calibration") -> CameraCalibration:
+    """A calibration from the fields a calibration file holds (``CameraCalibration.to_dict`` output accepted)."""
     try:
         K = np.asarray(_first(data, _K_KEYS, "camera matrix", where), dtype=np.float64)
         dist = np.asarray(_first(data, _DIST_KEYS, "distortion coefficients", where), dtype=np.float64).reshape(-1)
