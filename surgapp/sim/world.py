@@ -1,0 +1,696 @@
+"""The session's pybullet world: bodies, lights, scripted motions, ground truth, and pinhole rendering.
+
+One ``SimWorld`` owns one pybullet DIRECT client, so several worlds in a process do not interfere.
+It is kinematic: bodies move only by scripted motions, ``set_body_pose`` or the robots' joint
+resets (``physics = true`` in ``[sim]`` adds gravity and ``stepSimulation``).  Every ``step``
+publishes each body's ground-truth ``T_world_<name>`` into the registry.
+
+Session-file ``[sim]`` table (lengths m, angles deg)::
+
+    [sim]
+    renderer = "auto"            # "auto" (EGL where it loads, else TinyRenderer), "egl", "tiny"
+    background = [0.35, 0.32, 0.30]   # RGB 0..1 behind everything (both renderers draw the same)
+    shading = "ambient"          # "ambient" (EGL acne-free, lights in image space) or "directional"
+    [[sim.bodies]]
+    name = "target"; kind = "target"; image = "skimage:ihc"; size = 0.12
+    xyz = [0, 0, 0]; rpy = [0, 0, 0]
+    motion = {kind = "sine", axis = [1, 0, 0], amplitude = 0.02, frequency = 0.5}
+    [[sim.bodies]]
+    name = "box"; kind = "primitive"; shape = "box"; size = [0.1, 0.1, 0.02]; colour = [0.8, 0.2, 0.2]
+    [[sim.bodies]]
+    name = "table"; kind = "urdf"; path = "table/table.urdf"      # pybullet_data-relative allowed
+    [[sim.bodies]]
+    name = "bone"; kind = "mesh"; path = "glenoid.obj"; texture = "skimage:brick"; scale = 0.001
+    [[sim.lights]]               # or a single [sim.light]
+    direction = [0.3, -0.5, 1]; colour = [1, 1, 1]; intensity = 1.0
+    flicker = {amplitude = 0.2, frequency = 1.0}      # per-frame intensity change (optional)
+
+Targets (``kind = "target"``): a planar textured quad (see ``surgapp.sim.textures`` for image
+sources and the target frame: origin at the image centre, x right, y up, z out of the face).
+Size it by ``size`` (image width, m, or [width, height]), ``marker_size`` (ArUco: the black
+square's side) or ``square_size`` (ChArUco / chessboard square).  It is drawn from the front only.
+
+EGL pitfall handled here: destroying one client's EGL context kills every other client's, so
+closed worlds return their client (reset) to a per-process pool instead of disconnecting.
+"""
+
+from __future__ import annotations
+
+import atexit
+import pkgutil
+import shutil
+import tempfile
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import pybullet as p
+import pybullet_data
+from scipy.spatial.transform import Rotation
+
+from surgapp.clock import SimClock
+from surgapp.errors import ConfigError
+from surgapp.plugin import nearest
+from surgapp.sim import projection
+from surgapp.sim.motion import apply_motions, parse_motion
+from surgapp.sim.textures import Texture, make_texture
+
+_WORLD_KEYS = {"renderer", "background", "shading", "physics", "gravity", "bodies", "lights", "light", "near", "far"}
+_BODY_COMMON = {"name", "kind", "xyz", "rpy", "motion", "collision"}
+_BODY_KEYS = {
+    "urdf": _BODY_COMMON | {"path", "scale", "fixed"},
+    "primitive": _BODY_COMMON | {"shape", "size", "colour", "mass"},
+    "mesh": _BODY_COMMON | {"path", "scale", "texture", "colour"},
+    "target": _BODY_COMMON | {"image", "size", "marker_size", "square_size"},
+}
+_SHAPES = ("box", "sphere", "cylinder", "capsule", "plane")
+_LIGHT_KEYS = {"direction", "colour", "intensity", "ambient", "diffuse", "specular", "flicker"}
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+def pose_T(xyz=(0.0, 0.0, 0.0), rpy_deg=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 from a position (m) and extrinsic roll/pitch/yaw about x, y, z (degrees) - the file-edge form."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
+    T[:3, 3] = xyz
+    return T
+
+
+def _pq(T: np.ndarray) -> tuple[list[float], list[float]]:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError(f"expected a 4x4 pose, got shape {T.shape}")
+    return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
+
+
+def _T(pos, quat) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(quat).as_matrix()
+    T[:3, 3] = pos
+    return T
+
+
+def _vec(value, n: int, where: str, *, positive: bool = False) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: expected {n} numbers, got {value!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)) or (positive and np.any(v <= 0)):
+        raise ConfigError(f"{where}: expected {n} {'positive ' if positive else ''}numbers, got {value!r}")
+    return v
+
+
+def _check_keys(table: dict, valid: set[str], where: str) -> None:
+    for k in table:
+        if k not in valid:
+            raise ConfigError(f"{where}.{k}: unknown key{nearest(k, sorted(valid))}; valid: {', '.join(sorted(valid))}")
+
+
+# ---------------------------------------------------------------------------------------------- client pool
+
+_EGL_FILE: str | None = None
+_POOL: dict[bool, list[int]] = {True: [], False: []}
+_POOL_LOCK = threading.Lock()
+
+
+def _egl_path() -> str | None:
+    loader = pkgutil.get_loader("eglRenderer")
+    return loader.get_filename() if loader is not None else None
+
+
+def _acquire_client(want_egl: bool | None) -> tuple[int, bool]:
+    """A fresh DIRECT client: (client id, EGL loaded).  ``want_egl`` None = EGL if it loads."""
+    with _POOL_LOCK:
+        for egl in ([want_egl] if want_egl is not None else [True, False]):
+            if _POOL[egl]:
+                return _POOL[egl].pop(), egl
+        client = p.connect(p.DIRECT)
+        if want_egl is False:
+            return client, False
+        path = _egl_path()
+        plugin = p.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client) if path else -1
+        if plugin < 0 and want_egl:
+            p.disconnect(client)
+            raise ConfigError("sim.renderer = 'egl': pybullet's EGL renderer plugin does not load here; "
+                              "use renderer = 'auto' or 'tiny'")
+        return client, plugin >= 0
+
+
+def _release_client(client: int, egl: bool) -> None:
+    p.resetSimulation(physicsClientId=client)
+    with _POOL_LOCK:
+        _POOL[egl].append(client)
+
+
+@atexit.register
+def _drop_pool() -> None:  # leave EGL clients to process teardown: disconnecting them can crash
+    with _POOL_LOCK:
+        for client in _POOL[False]:
+            try:
+                p.disconnect(client)
+            except p.error:
+                pass
+        _POOL[False].clear()
+
+
+# ---------------------------------------------------------------------------------------------- data
+
+@dataclass
+class Body:
+    name: str
+    id: int
+    kind: str
+    T0: np.ndarray
+    motions: list = field(default_factory=list)
+    texture: Texture | None = None
+    size_m: tuple[float, float] | None = None  # targets: (width, height)
+
+
+@dataclass
+class Light:
+    """A directional light.  TinyRenderer shades with the first light; colour x intensity is an image gain."""
+
+    direction: np.ndarray = field(default_factory=lambda: np.array([0.3, -0.5, 1.0]))
+    colour: np.ndarray = field(default_factory=lambda: np.ones(3))
+    intensity: float = 1.0
+    ambient: float = 0.6
+    diffuse: float = 0.35
+    specular: float = 0.05
+    flicker_amplitude: float = 0.0
+    flicker_frequency: float = 0.0
+
+    def gain(self, t: float) -> np.ndarray:
+        f = 1.0 + self.flicker_amplitude * np.sin(2 * np.pi * self.flicker_frequency * t)
+        return self.colour * self.intensity * f
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """One render: BGR uint8 image, metric depth (m, along the camera z axis), body-id segmentation."""
+
+    bgr: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray  # int32 body ids, -1 = background
+
+
+# ---------------------------------------------------------------------------------------------- world
+
+class SimWorld:
+    """One seeded pybullet world.  ``client`` is its pybullet client id (pass as ``physicsClientId``)."""
+
+    def __init__(self, *, seed: int = 0, frames: Any = None, clock: SimClock | None = None,
+                 renderer: str = "auto", background=(0.35, 0.32, 0.30), shading: str = "ambient",
+                 physics: bool = False, gravity=(0.0, 0.0, -9.81), near: float = 0.01, far: float = 10.0) -> None:
+        if renderer not in ("auto", "egl", "tiny"):
+            raise ConfigError(f"sim.renderer: unknown renderer {renderer!r}{nearest(renderer, ['auto', 'egl', 'tiny'])}; "
+                              "valid: auto, egl, tiny")
+        if shading not in ("ambient", "directional"):
+            raise ConfigError(f"sim.shading: unknown {shading!r}{nearest(shading, ['ambient', 'directional'])}; "
+                              "valid: ambient, directional")
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
+        self.frames = frames
+        self.clock = clock if clock is not None else SimClock()
+        self.client, self.egl = _acquire_client({"auto": None, "egl": True, "tiny": False}[renderer])
+        self.renderer = "egl" if self.egl else "tiny"
+        self.background = np.clip(np.asarray(background, dtype=float), 0, 1)
+        self.shading = shading
+        self.physics = bool(physics)
+        self.near, self.far = float(near), float(far)
+        self.lights: list[Light] = [Light()]
+        self._bodies: dict[str, Body] = {}
+        self._by_id: dict[int, str] = {}
+        self._tmp = Path(tempfile.mkdtemp(prefix="surgapp-sim-"))
+        self._closed = False
+        self._lock = threading.RLock()
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
+        p.setGravity(*(gravity if physics else (0, 0, 0)), physicsClientId=self.client)
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def empty(cls, seed: int = 0, **kw) -> "SimWorld":
+        """An empty world with its own SimClock and no registry (for tests)."""
+        return cls(seed=seed, **kw)
+
+    @classmethod
+    def from_config(cls, table: dict | None, *, seed: int = 0, frames: Any = None,
+                    clock: SimClock | None = None) -> "SimWorld":
+        """Build the world from a session's ``[sim]`` table (None = empty world); ConfigError naming the key."""
+        table = dict(table or {})
+        _check_keys(table, _WORLD_KEYS, "sim")
+        kw: dict[str, Any] = {}
+        for k in ("renderer", "shading"):
+            if k in table:
+                kw[k] = str(table[k])
+        if "background" in table:
+            kw["background"] = _vec(table["background"], 3, "sim.background")
+        if "physics" in table:
+            kw["physics"] = bool(table["physics"])
+        if "gravity" in table:
+            kw["gravity"] = tuple(_vec(table["gravity"], 3, "sim.gravity"))
+        for k in ("near", "far"):
+            if k in table:
+                kw[k] = float(table[k])
+        world = cls(seed=seed, frames=frames, clock=clock, **kw)
+        try:
+            lights = table.get("lights", [])
+            if "light" in table:
+                lights = [table["light"]] + list(lights)
+            if lights:
+                if not isinstance(lights, list):
+                    raise ConfigError("sim.lights: expected an array of tables ([[sim.lights]])")
+                world.lights = [_parse_light(l, f"sim.lights[{i}]") for i, l in enumerate(lights)]
+            bodies = table.get("bodies", [])
+            if not isinstance(bodies, list):
+                raise ConfigError("sim.bodies: expected an array of tables ([[sim.bodies]])")
+            for i, b in enumerate(bodies):
+                world._add_from_table(b, f"sim.bodies[{i}]")
+            world.publish()
+        except Exception:
+            world.close()
+            raise
+        return world
+
+    def _add_from_table(self, b: Any, where: str) -> None:
+        if not isinstance(b, dict):
+            raise ConfigError(f"{where}: expected a table with name, kind, ...")
+        kind = b.get("kind")
+        if kind not in _BODY_KEYS:
+            raise ConfigError(f"{where}.kind: unknown body kind {kind!r}{nearest(str(kind), list(_BODY_KEYS))}; "
+                              f"valid: {', '.join(_BODY_KEYS)}")
+        _check_keys(b, _BODY_KEYS[kind], where)
+        name = b.get("name")
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"{where}.name: every body needs a name (its registry frame)")
+        T = pose_T(_vec(b.get("xyz", [0, 0, 0]), 3, f"{where}.xyz"), _vec(b.get("rpy", [0, 0, 0]), 3, f"{where}.rpy"))
+        motions = parse_motion(b.get("motion"), f"{where}.motion")
+        args = {k: v for k, v in b.items() if k not in ("name", "kind", "xyz", "rpy", "motion")}
+        try:
+            self.add_body(kind, name, T, motion=motions, where=where, **args)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: {e}") from None
+
+    def add_body(self, kind: str, name: str, T_world_body: np.ndarray | None = None, *,
+                 motion: Any = None, where: str | None = None, **kw) -> int:
+        """Add a body of ``kind`` (urdf, primitive, mesh, target) with the ``[[sim.bodies]]`` keys; its id."""
+        where = where or f"body {name!r}"
+        T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=float)
+        motions = motion if isinstance(motion, list) and all(callable(m) for m in motion) else \
+            parse_motion(motion, f"{where}.motion")
+        if kind == "urdf":
+            if "path" not in kw:
+                raise ConfigError(f"{where}.path: a urdf body needs a path")
+            return self.load_urdf(kw["path"], T, name, motion=motions, useFixedBase=bool(kw.get("fixed", True)),
+                                  globalScaling=float(kw.get("scale", 1.0)))
+        if kind == "primitive":
+            return self.add_primitive(name, kw.get("shape", "box"), kw.get("size", 0.05), T,
+                                      colour=kw.get("colour", (0.7, 0.7, 0.7)), mass=float(kw.get("mass", 0.0)),
+                                      collision=bool(kw.get("collision", True)), motion=motions, where=where)
+        if kind == "mesh":
+            if "path" not in kw:
+                raise ConfigError(f"{where}.path: a mesh body needs a path to an OBJ file")
+            return self.add_mesh(name, kw["path"], T, scale=kw.get("scale", 1.0), texture=kw.get("texture"),
+                                 colour=kw.get("colour", (1, 1, 1)), collision=bool(kw.get("collision", True)),
+                                 motion=motions, where=where)
+        if kind == "target":
+            if "image" not in kw:
+                raise ConfigError(f"{where}.image: a target needs an image source (path, 'skimage:ihc', "
+                                  "'aruco:DICT_4X4_50:0', 'charuco:7x5:DICT_4X4_50', 'chessboard:9x6')")
+            tex = make_texture(kw["image"])
+            width = target_width(tex, size=kw.get("size"), marker_size=kw.get("marker_size"),
+                                 square_size=kw.get("square_size"), where=where)
+            return self.add_textured_plane(tex, width, T, name, collision=bool(kw.get("collision", True)),
+                                           motion=motions)
+        raise ConfigError(f"{where}.kind: unknown body kind {kind!r}{nearest(kind, list(_BODY_KEYS))}")
+
+    def _register(self, name: str, body_id: int, kind: str, T: np.ndarray, motions: list, **extra) -> int:
+        if name in self._bodies:
+            p.removeBody(body_id, physicsClientId=self.client)
+            raise ConfigError(f"body name {name!r} is used twice; every body needs a unique name")
+        self._bodies[name] = Body(name, body_id, kind, np.array(T, dtype=float), list(motions), **extra)
+        self._by_id[body_id] = name
+        if motions:
+            self.set_body_pose(name, apply_motions(motions, self.clock(), self._bodies[name].T0), _keep_T0=True)
+        return body_id
+
+    def _check_name(self, name: str) -> None:
+        if not isinstance(name, str) or not name or name == "world":
+            raise ConfigError(f"body name {name!r}: give a non-empty name other than 'world'")
+        if name in self._bodies:
+            raise ConfigError(f"body name {name!r} is used twice; every body needs a unique name")
+
+    def load_urdf(self, path: str, T_world_base: np.ndarray | None = None, name: str | None = None,
+                  *, motion: list | None = None, **kw) -> int:
+        """Load a URDF (absolute, or relative to pybullet_data) at ``T_world_base``; its body id.
+
+        Extra keywords go to ``p.loadURDF`` (``useFixedBase`` defaults to True, ``flags``, ``globalScaling``).
+        """
+        name = name or Path(path).stem
+        self._check_name(name)
+        T = np.eye(4) if T_world_base is None else np.asarray(T_world_base, dtype=float)
+        full = Path(path) if Path(path).is_absolute() else Path(pybullet_data.getDataPath()) / path
+        if not Path(path).is_file() and not full.is_file():
+            raise ConfigError(f"urdf {path!r}: file not found (absolute, relative to the working directory, "
+                              f"or relative to pybullet_data at {pybullet_data.getDataPath()})")
+        pos, quat = _pq(T)
+        kw.setdefault("useFixedBase", True)
+        try:
+            body = p.loadURDF(str(path if Path(path).is_file() else full), pos, quat,
+                              physicsClientId=self.client, **kw)
+        except p.error as e:
+            raise ConfigError(f"urdf {path!r}: pybullet cannot load it ({e})") from None
+        return self._register(name, body, "urdf", T, motion or [])
+
+    def add_primitive(self, name: str, shape: str, size: Any, T_world_body: np.ndarray | None = None, *,
+                      colour=(0.7, 0.7, 0.7), mass: float = 0.0, collision: bool = True,
+                      motion: list | None = None, where: str | None = None) -> int:
+        """A box (size = [x, y, z] full extents), sphere (size = diameter), cylinder/capsule
+        (size = [diameter, length]) or plane (size = [x, y], a 1 mm thick box whose top face is z = 0)."""
+        where = where or f"body {name!r}"
+        self._check_name(name)
+        if shape not in _SHAPES:
+            raise ConfigError(f"{where}.shape: unknown shape {shape!r}{nearest(str(shape), list(_SHAPES))}; "
+                              f"valid: {', '.join(_SHAPES)}")
+        rgba = list(_colour(colour, f"{where}.colour"))
+        c = self.client
+        vis_frame = [0.0, 0.0, 0.0]
+        if shape in ("box", "plane"):
+            n = 3 if shape == "box" else 2
+            ext = _vec([size] * n if np.isscalar(size) else size, n, f"{where}.size", positive=True)
+            if shape == "plane":
+                ext, vis_frame = np.array([ext[0], ext[1], 0.001]), [0.0, 0.0, -0.0005]
+            geo = dict(shapeType=p.GEOM_BOX, halfExtents=(ext / 2).tolist())
+        elif shape == "sphere":
+            d = float(size if np.isscalar(size) else _vec(size, 1, f"{where}.size", positive=True)[0])
+            if d <= 0:
+                raise ConfigError(f"{where}.size: a sphere's diameter must be positive, got {size!r}")
+            geo = dict(shapeType=p.GEOM_SPHERE, radius=d / 2)
+        else:
+            d, length = _vec(size, 2, f"{where}.size", positive=True)
+            geo = dict(shapeType=p.GEOM_CYLINDER if shape == "cylinder" else p.GEOM_CAPSULE, radius=d / 2)
+        vis_kw = dict(geo, length=float(length)) if shape in ("cylinder", "capsule") else geo
+        col_kw = dict(geo, height=float(length)) if shape in ("cylinder", "capsule") else geo
+        vis = p.createVisualShape(rgbaColor=rgba, specularColor=[0, 0, 0], visualFramePosition=vis_frame,
+                                  physicsClientId=c, **vis_kw)
+        col = p.createCollisionShape(collisionFramePosition=vis_frame, physicsClientId=c, **col_kw) if collision else -1
+        pos, quat = _pq(np.eye(4) if T_world_body is None else T_world_body)
+        body = p.createMultiBody(mass, col, vis, pos, quat, physicsClientId=c)
+        return self._register(name, body, "primitive", np.eye(4) if T_world_body is None else T_world_body,
+                              motion or [])
+
+    def add_mesh(self, name: str, path: str, T_world_body: np.ndarray | None = None, *, scale: Any = 1.0,
+                 texture: Any = None, colour=(1, 1, 1), collision: bool = True, motion: list | None = None,
+                 where: str | None = None) -> int:
+        """An OBJ mesh (with UVs for a texture; ``texture`` is any texture source), scaled per axis."""
+        where = where or f"body {name!r}"
+        self._check_name(name)
+        if not Path(path).is_file():
+            raise ConfigError(f"{where}.path: mesh file {path!r} not found")
+        if Path(path).suffix.lower() != ".obj":
+            raise ConfigError(f"{where}.path: only OBJ meshes are supported (EGL crashes on others), got {path!r}")
+        s = _vec([scale] * 3 if np.isscalar(scale) else scale, 3, f"{where}.scale", positive=True).tolist()
+        c = self.client
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(path), meshScale=s, rgbaColor=list(_colour(colour, where)),
+                                  specularColor=[0, 0, 0], physicsClientId=c)
+        col = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=s, physicsClientId=c) if collision else -1
+        T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=float)
+        pos, quat = _pq(T)
+        body = p.createMultiBody(0, col, vis, pos, quat, physicsClientId=c)
+        tex = None
+        if texture is not None:
+            tex = make_texture(texture)
+            self._apply_texture(body, tex, name)
+        return self._register(name, body, "mesh", T, motion or [], texture=tex)
+
+    def _apply_texture(self, body: int, tex: Texture, name: str) -> None:
+        png = self._tmp / f"{name}.png"
+        cv2.imwrite(str(png), cv2.cvtColor(tex.image, cv2.COLOR_RGB2BGR))
+        tid = p.loadTexture(str(png), physicsClientId=self.client)
+        p.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=self.client)
+
+    def add_textured_plane(self, image: Any, size_m: float | tuple[float, float], T_world_target: np.ndarray | None,
+                           name: str, *, collision: bool = True, motion: list | None = None) -> int:
+        """A planar target showing ``image`` (a Texture, an RGB array or a texture source string).
+
+        ``size_m``: the image width (m), or (width, height).  The quad is an OBJ file (EGL cannot
+        draw procedural meshes); its face is z = 0 of the target frame, facing +z.
+        """
+        self._check_name(name)
+        tex = image if isinstance(image, Texture) else make_texture(image)
+        w_px, h_px = tex.size_px
+        if np.isscalar(size_m):
+            w, h = float(size_m), float(size_m) * h_px / w_px
+        else:
+            w, h = (float(v) for v in size_m)
+        if not (w > 0 and h > 0):
+            raise ConfigError(f"target {name!r}: size must be positive, got {size_m!r}")
+        obj = self._tmp / f"{name}.obj"
+        # v = 0 is the texture's bottom row; counter-clockwise seen from +z (front face).
+        obj.write_text(
+            f"v {-w/2:.9f} {-h/2:.9f} 0\nv {w/2:.9f} {-h/2:.9f} 0\nv {w/2:.9f} {h/2:.9f} 0\nv {-w/2:.9f} {h/2:.9f} 0\n"
+            "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\nf 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
+        c = self.client
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(obj), meshScale=[1, 1, 1], specularColor=[0, 0, 0],
+                                  physicsClientId=c)
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[w / 2, h / 2, 0.0005],
+                                     collisionFramePosition=[0, 0, -0.0005], physicsClientId=c) if collision else -1
+        T = np.eye(4) if T_world_target is None else np.asarray(T_world_target, dtype=float)
+        pos, quat = _pq(T)
+        body = p.createMultiBody(0, col, vis, pos, quat, physicsClientId=c)
+        self._apply_texture(body, tex, name)
+        return self._register(name, body, "target", T, motion or [], texture=tex, size_m=(w, h))
+
+    # ------------------------------------------------------------------ poses and time
+
+    def bodies(self) -> list[str]:
+        return list(self._bodies)
+
+    def body(self, name: str) -> Body:
+        """The Body record (id, kind, texture, size) of ``name``; ConfigError with the nearest name."""
+        try:
+            return self._bodies[name]
+        except KeyError:
+            raise ConfigError(f"no body {name!r} in the sim world{nearest(name, list(self._bodies))}; "
+                              f"bodies: {', '.join(self._bodies) or 'none'}") from None
+
+    def body_id(self, name: str) -> int:
+        return self.body(name).id
+
+    def body_name(self, body_id: int) -> str | None:
+        return self._by_id.get(int(body_id))
+
+    def body_pose(self, name: str) -> np.ndarray:
+        """Ground truth ``T_world_<name>`` (the body's base frame) now."""
+        pos, quat = p.getBasePositionAndOrientation(self.body(name).id, physicsClientId=self.client)
+        return _T(pos, quat)
+
+    def set_body_pose(self, name: str, T_world_body: np.ndarray, *, _keep_T0: bool = False) -> None:
+        """Teleport a body; a body with a scripted motion keeps moving from here at the next ``step``."""
+        b = self.body(name)
+        pos, quat = _pq(T_world_body)
+        p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
+        if not _keep_T0:
+            b.T0 = np.array(T_world_body, dtype=float)
+            if b.motions:  # restart the motion about the new pose at the current time
+                b.motions = list(b.motions)
+
+    def step(self, dt: float = 0.0) -> float:
+        """Advance the clock by ``dt`` (s), move scripted bodies, step physics if enabled, publish poses."""
+        with self._lock:
+            t = self.clock.advance(dt) if dt > 0 else self.clock()
+            self._apply_motions(t)
+            if self.physics and dt > 0:
+                p.setTimeStep(dt, physicsClientId=self.client)
+                p.stepSimulation(physicsClientId=self.client)
+            self.publish(t)
+            return t
+
+    def _apply_motions(self, t: float) -> None:
+        for b in self._bodies.values():
+            if b.motions:
+                pos, quat = _pq(apply_motions(b.motions, t, b.T0))
+                p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
+
+    def sync(self) -> None:
+        """Bring scripted bodies to the clock's current time (devices call this before observing)."""
+        with self._lock:
+            self._apply_motions(self.clock())
+
+    def publish(self, stamp: float | None = None) -> None:
+        """Write every body's ground truth ``T_world_<name>`` into the registry (if the world has one)."""
+        if self.frames is None:
+            return
+        stamp = self.clock() if stamp is None else stamp
+        for name in self._bodies:
+            self.frames.set("world", name, self.body_pose(name), stamp=stamp, source="sim")
+
+    # ------------------------------------------------------------------ queries
+
+    def ray_test(self, a, b, *, ignore: tuple[str, ...] | set[str] = ()) -> str | None:
+        """Name of the first body hit on the segment a -> b (world, m), skipping ``ignore``; None if clear.
+
+        Unnamed bodies (no registry name) count as hits too and are reported as ``"body<id>"``.
+        """
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        start = a
+        for _ in range(16):
+            hit = p.rayTest(start.tolist(), b.tolist(), physicsClientId=self.client)[0]
+            body, frac, pos = hit[0], hit[2], np.asarray(hit[3])
+            if body < 0:
+                return None
+            name = self._by_id.get(body, f"body{body}")
+            if name not in ignore:
+                return name
+            seg = b - start
+            start = pos + seg / max(np.linalg.norm(seg), 1e-12) * 1e-5
+            if np.dot(b - start, seg) <= 0:
+                return None
+        return None
+
+    # ------------------------------------------------------------------ lighting and rendering
+
+    def set_light(self, index: int = 0, **changes) -> None:
+        """Change a light between frames (direction, colour, intensity, ambient, diffuse, specular)."""
+        light = self.lights[index]
+        for k, v in changes.items():
+            if k in ("direction", "colour"):
+                v = np.asarray(v, dtype=float)
+            if not hasattr(light, k):
+                raise ConfigError(f"light.{k}: unknown{nearest(k, sorted(_LIGHT_KEYS))}")
+            setattr(light, k, v)
+
+    def render_full(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
+                    renderer: str = "auto") -> Rendered:
+        """Render exactly the pinhole ``K`` at ``size`` = (width, height) from the OpenCV-convention
+        camera pose ``T_world_cam``: BGR image, metric depth and segmentation (body ids)."""
+        if renderer not in ("auto", self.renderer):
+            raise ConfigError(f"render(renderer={renderer!r}): this world renders with {self.renderer!r} "
+                              f"(the EGL plugin replaces TinyRenderer on its client); create a world with "
+                              f"renderer = {renderer!r} instead")
+        width, height = int(size[0]), int(size[1])
+        if width <= 0 or height <= 0:
+            raise ConfigError(f"render size must be positive (width, height), got {size!r}")
+        P = projection.projection_matrix(K, width, height, self.near, self.far,
+                                         projection.RENDERER_OFFSETS[self.renderer])
+        V = projection.view_matrix(T_world_cam)
+        t = self.clock()
+        light = self.lights[0]
+        kw: dict[str, Any] = {}
+        if self.renderer == "tiny":
+            kw = dict(lightDirection=(light.direction / np.linalg.norm(light.direction)).tolist(),
+                      lightColor=[1.0, 1.0, 1.0], lightAmbientCoeff=float(light.ambient),
+                      lightDiffuseCoeff=float(light.diffuse), lightSpecularCoeff=float(light.specular),
+                      shadow=0, renderer=p.ER_TINY_RENDERER)
+        else:
+            direction = light.direction if self.shading == "directional" else np.array([0.0, 0.0, -1.0])
+            kw = dict(lightDirection=(direction / np.linalg.norm(direction)).tolist(), shadow=0,
+                      renderer=p.ER_BULLET_HARDWARE_OPENGL)
+        with self._lock:
+            _, _, rgba, depth, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
+                                                      physicsClientId=self.client, **kw)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        seg = np.asarray(seg, dtype=np.int32).reshape(height, width)
+        gain = sum(l.gain(t) for l in self.lights)
+        if self.renderer == "egl" and self.shading == "ambient":
+            gain = gain * _EGL_AMBIENT_GAIN
+        bgr = cv2.convertScaleAbs(rgb[:, :, ::-1], alpha=1.0) if np.allclose(gain, 1) else \
+            cv2.multiply(rgb[:, :, ::-1], np.append(gain[::-1], 0).tolist(), dtype=cv2.CV_8U)
+        background = seg < 0
+        bgr[background] = (self.background[::-1] * 255).round().astype(np.uint8)
+        depth = projection.linear_depth(np.asarray(depth, dtype=np.float32).reshape(height, width), self.near, self.far)
+        depth[background] = np.inf
+        return Rendered(np.ascontiguousarray(bgr), depth, seg)
+
+    def render(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
+               renderer: str = "auto") -> np.ndarray:
+        """The BGR uint8 image of :meth:`render_full` (what a camera sees)."""
+        return self.render_full(T_world_cam, K, size, renderer=renderer).bgr
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def close(self) -> None:
+        """Release the pybullet client (back to the pool) and the temporary texture files.  Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        _release_client(self.client, self.egl)
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self) -> "SimWorld":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+#: EGL lit from below (ambient only) draws white at ~130/255; this gain brings it near TinyRenderer's level.
+_EGL_AMBIENT_GAIN = 1.8
+
+
+def _colour(value, where: str) -> tuple[float, float, float, float]:
+    v = np.asarray(value, dtype=float).ravel()
+    if v.size not in (3, 4) or np.any(v < 0) or np.any(v > 1):
+        raise ConfigError(f"{where}: colour must be [r, g, b] or [r, g, b, a] in 0..1, got {value!r}")
+    return tuple(np.append(v, 1.0)[:4]) if v.size == 3 else tuple(v)
+
+
+def _parse_light(l: Any, where: str) -> Light:
+    if not isinstance(l, dict):
+        raise ConfigError(f"{where}: expected a table with direction, colour, intensity")
+    _check_keys(l, _LIGHT_KEYS, where)
+    light = Light()
+    if "direction" in l:
+        light.direction = _vec(l["direction"], 3, f"{where}.direction")
+        if np.linalg.norm(light.direction) == 0:
+            raise ConfigError(f"{where}.direction: must be non-zero")
+    if "colour" in l:
+        light.colour = _vec(l["colour"], 3, f"{where}.colour")
+    for k in ("intensity", "ambient", "diffuse", "specular"):
+        if k in l:
+            try:
+                setattr(light, k, float(l[k]))
+            except (TypeError, ValueError):
+                raise ConfigError(f"{where}.{k}: expected a number, got {l[k]!r}") from None
+    if "flicker" in l:
+        f = l["flicker"]
+        if not isinstance(f, dict):
+            raise ConfigError(f"{where}.flicker: expected {{amplitude = 0.2, frequency = 1.0}}")
+        _check_keys(f, {"amplitude", "frequency"}, f"{where}.flicker")
+        light.flicker_amplitude = float(f.get("amplitude", 0.0))
+        light.flicker_frequency = float(f.get("frequency", 1.0))
+    return light
+
+
+def target_width(tex: Texture, *, size: Any = None, marker_size: Any = None, square_size: Any = None,
+                 where: str = "target") -> float | tuple[float, float]:
+    """The physical width (or (w, h)) of a target from exactly one of size / marker_size / square_size."""
+    given = [k for k, v in (("size", size), ("marker_size", marker_size), ("square_size", square_size)) if v is not None]
+    if len(given) != 1:
+        raise ConfigError(f"{where}: give exactly one of size (image width, m), marker_size (ArUco) or "
+                          f"square_size (ChArUco/chessboard); got {', '.join(given) or 'none'}")
+    if size is not None:
+        if np.isscalar(size):
+            if float(size) <= 0:
+                raise ConfigError(f"{where}.size: must be positive, got {size!r}")
+            return float(size)
+        w, h = _vec(size, 2, f"{where}.size", positive=True)
+        return float(w), float(h)
+    value = float(marker_size if marker_size is not None else square_size)
+    key = given[0]
+    if value <= 0:
+        raise ConfigError(f"{where}.{key}: must be positive, got {value!r}")
+    if (key == "marker_size") != (tex.kind == "aruco") or (key == "square_size" and tex.kind not in ("charuco", "chessboard")):
+        raise ConfigError(f"{where}.{key}: does not apply to a {tex.kind} image; use "
+                          f"{'marker_size' if tex.kind == 'aruco' else 'square_size' if tex.kind != 'image' else 'size'}")
+    return value * tex.image.shape[1] / tex.unit_px
