@@ -1,42 +1,327 @@
 """The session's rerun recording (rerun-sdk 0.41): the API plugins log through.
 
-CONTRACT (implemented by the core-runtime work): every method below exists with this signature.
 ``rec`` is the underlying ``rr.RecordingStream`` for anything the helpers do not cover.
 Entities are plugin-chosen paths such as ``"glenoid/camera"``; the registry mirror lives under
 ``"world/..."`` following the frame tree.  Timelines: ``frame`` (sequence) and ``time`` (duration s).
+
+Rerun keeps the current time per thread, so the Recorder holds the run's current ``frame`` and
+``time`` itself and applies them before every log call: a device thread logging an image lands on the
+same timeline position as the plugin thread that called ``set_frame``.
 """
 
 from __future__ import annotations
 
+import threading
+import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
+import rerun as rr
+
+_LEVELS = {"TRACE", "DEBUG", "INFO", "WARN", "WARNING", "ERROR", "CRITICAL"}
 
 
 class Recorder:
+    """One rerun recording per run, saved to ``recording.rrd`` as it is logged (a crash leaves a readable file)."""
+
     def __init__(self, path: Path | None, application_id: str = "surgapp", recording_id: str | None = None) -> None:
         """Open a recording saved to ``path`` (.rrd), or an in-memory one that is discarded when None."""
-        raise NotImplementedError
+        self.path = Path(path) if path is not None else None
+        self.recording_id = recording_id or str(uuid.uuid4())
+        self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id,
+                                      default_enabled=self.path is not None)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(self.path)  # before any log call, so everything logged reaches the file
+        self._lock = threading.RLock()
+        self._frame: int | None = None
+        self._time: float | None = None
+        self._pinholes: dict[str, tuple] = {}
+        self._mirrors: list[_Mirror] = []
+        self._closed = False
 
-    rec: Any  # rr.RecordingStream
+    @property
+    def enabled(self) -> bool:
+        """False for a discarded (path None) or closed recording: helpers then skip their conversions."""
+        return self.path is not None and not self._closed
 
-    def set_frame(self, index: int) -> None: ...
-    def set_time(self, seconds: float) -> None: ...
+    # ---- time -------------------------------------------------------------------------------
+    def set_frame(self, index: int) -> None:
+        """Set the ``frame`` timeline (a sequence number) for everything logged from now on, on any thread."""
+        with self._lock:
+            self._frame = int(index)
+            self.rec.set_time("frame", sequence=self._frame)
+
+    def set_time(self, seconds: float) -> None:
+        """Set the ``time`` timeline (seconds on the session clock) for everything logged from now on."""
+        seconds = float(seconds)
+        if not np.isfinite(seconds):
+            raise ValueError(f"recording time must be finite, got {seconds}")
+        with self._lock:
+            self._time = seconds
+            self.rec.set_time("time", duration=seconds)
+
+    @property
+    def frame(self) -> int | None:
+        return self._frame
+
+    @property
+    def time(self) -> float | None:
+        return self._time
+
+    def _apply_time(self, *, frame: int | None = None, time: float | None = None) -> None:
+        frame = self._frame if frame is None else frame
+        time = self._time if time is None else time
+        if frame is not None:
+            self.rec.set_time("frame", sequence=frame)
+        if time is not None:
+            self.rec.set_time("time", duration=time)
+
+    def _log(self, entity: str, archetype: Any, *, static: bool = False) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if not static:
+                self._apply_time()
+            self.rec.log(entity, archetype, static=static)
+
+    # ---- images and 2D ----------------------------------------------------------------------
     def log_image(self, entity: str, image_bgr: np.ndarray, *, K: np.ndarray | None = None,
-                  compress: bool = True) -> None:
-        """Camera image (BGR uint8); with K also a Pinhole (RDF) at ``entity``."""
+                  compress: bool = True, jpeg_quality: int = 90) -> None:
+        """Camera image (BGR uint8); with K also a Pinhole (RDF) at ``entity``.
+
+        Compressed as JPEG by OpenCV (which takes BGR natively); overlays go to children of ``entity``.
+        """
+        img = np.asarray(image_bgr)
+        if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3)):
+            raise ValueError(f"log_image({entity!r}): expected a BGR uint8 image (H, W, 3) or gray (H, W), "
+                             f"got dtype {img.dtype} shape {img.shape}")
+        if not self.enabled:
+            return
+        h, w = img.shape[:2]
+        if K is not None:
+            self._log_pinhole(entity, np.asarray(K, dtype=float), w, h)
+        if compress:
+            import cv2
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            if not ok:
+                raise ValueError(f"log_image({entity!r}): JPEG encoding failed")
+            arch: Any = rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+        elif img.ndim == 2 or img.shape[2] == 1:
+            arch = rr.Image(img.reshape(h, w), color_model="L")
+        else:
+            arch = rr.Image(img, color_model="BGR")
+        self._log(entity, arch)
+
+    def _log_pinhole(self, entity: str, K: np.ndarray, w: int, h: int) -> None:
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise ValueError(f"log_image({entity!r}): K must be a finite 3x3 matrix, got shape {K.shape}")
+        key = (tuple(K.ravel()), w, h)
+        with self._lock:
+            if self._pinholes.get(entity) == key:
+                return  # unchanged intrinsics: the latest Pinhole still applies at every later time
+            self._pinholes[entity] = key
+            self._log(entity, rr.Pinhole(image_from_camera=K, width=w, height=h,
+                                         camera_xyz=rr.ViewCoordinates.RDF))
+
     def log_points2d(self, entity: str, points: np.ndarray, *, colors: Any = None, radii: float | None = None,
-                     labels: Any = None) -> None: ...
-    def log_lines2d(self, entity: str, strips: list[np.ndarray], *, colors: Any = None) -> None: ...
-    def log_points3d(self, entity: str, points: np.ndarray, *, colors: Any = None, radii: float | None = None) -> None: ...
-    def log_lines3d(self, entity: str, strips: list[np.ndarray], *, colors: Any = None) -> None: ...
-    def log_transform(self, entity: str, T: np.ndarray) -> None:
+                     labels: Any = None) -> None:
+        """Pixel positions (N, 2) drawn over the camera image of the parent entity."""
+        pts = _array(points, 2, entity)
+        if self.enabled:
+            self._log(entity, rr.Points2D(pts, colors=colors, radii=radii, labels=labels))
+
+    def log_lines2d(self, entity: str, strips: list[np.ndarray], *, colors: Any = None) -> None:
+        """Pixel polylines, each (N, 2)."""
+        arr = [_array(s, 2, entity) for s in strips]
+        if self.enabled:
+            self._log(entity, rr.LineStrips2D(arr, colors=colors))
+
+    # ---- 3D -----------------------------------------------------------------------------------
+    def log_points3d(self, entity: str, points: np.ndarray, *, colors: Any = None, radii: float | None = None) -> None:
+        """Points (N, 3) in metres in the entity's space."""
+        pts = _array(points, 3, entity)
+        if self.enabled:
+            self._log(entity, rr.Points3D(pts, colors=colors, radii=radii))
+
+    def log_lines3d(self, entity: str, strips: list[np.ndarray], *, colors: Any = None) -> None:
+        """3D polylines, each (N, 3), metres."""
+        arr = [_array(s, 3, entity) for s in strips]
+        if self.enabled:
+            self._log(entity, rr.LineStrips3D(arr, colors=colors))
+
+    def log_transform(self, entity: str, T: np.ndarray, *, static: bool = False) -> None:
         """A 4x4 pose of ``entity`` relative to its parent entity (metres)."""
-    def log_scalar(self, entity: str, value: float) -> None: ...
-    def log_text(self, entity: str, text: str, level: str = "INFO") -> None: ...
-    def mirror(self, frames: Any, root: str = "world") -> None:
-        """Subscribe to a FrameRegistry and log every edge change as Transform3D under ``root``."""
-    def send_blueprint(self, blueprint: Any) -> None: ...
-    def flush(self) -> None: ...
-    def close(self) -> None: ...
+        arch = _transform(T, entity)
+        if self.enabled:
+            self._log(entity, arch, static=static)
+
+    # ---- series and events --------------------------------------------------------------------
+    def log_scalar(self, entity: str, value: float) -> None:
+        """One sample of a time series (shown in a TimeSeriesView)."""
+        if self.enabled:
+            self._log(entity, rr.Scalars(float(value)))
+
+    def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
+        """A text event (TextLog) such as "pose rejected: reprojection 4.1 px"."""
+        level = level.upper()
+        if level not in _LEVELS:
+            raise ValueError(f"log_text: level {level!r} is not one of {', '.join(sorted(_LEVELS))}")
+        if self.enabled:
+            self._log(entity, rr.TextLog(str(text), level="WARN" if level == "WARNING" else level))
+
+    # ---- the frame registry ---------------------------------------------------------------------
+    def mirror(self, frames: Any, root: str = "world", *, axis_length: float = 0.05) -> Callable[[], None]:
+        """Subscribe to a FrameRegistry and log every edge change as Transform3D under ``root``.
+
+        Entity paths follow the frame tree (``world/base/ee/camera``); static edges are logged static.
+        Dynamic edges are logged at their stamp on the ``time`` timeline.  Returns an unsubscribe function.
+        """
+        m = _Mirror(self, frames, root, axis_length)
+        with self._lock:
+            self._mirrors.append(m)
+        m.start()
+        return m.stop
+
+    def frame_entity(self, frame: str, root: str | None = None) -> str:
+        """The mirror's entity path of a registry frame (log a camera image under it to see it in 3D)."""
+        for m in self._mirrors:
+            if root is None or m.root == root:
+                return m.entity(frame)
+        raise ValueError(f"frame_entity({frame!r}): no frame registry is mirrored"
+                         + (f" under {root!r}" if root else ""))
+
+    # ---- layout and lifetime --------------------------------------------------------------------
+    def send_blueprint(self, blueprint: Any) -> None:
+        """Ship a default layout (a ``rerun.blueprint.Blueprint``) with the recording; None does nothing."""
+        if blueprint is not None and self.enabled:
+            with self._lock:
+                self.rec.send_blueprint(blueprint)
+
+    def flush(self) -> None:
+        """Push everything logged so far to the file."""
+        with self._lock:
+            if not self._closed:
+                self.rec.flush()
+
+    def close(self) -> None:
+        """Stop mirroring, flush and finish the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            for m in self._mirrors:
+                m.stop()
+            self._mirrors.clear()
+            try:
+                self.rec.flush()
+            finally:
+                self.rec.disconnect()
+                self._closed = True
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class _Mirror:
+    """Keeps rerun entity paths in step with a FrameRegistry's tree, re-logging a subtree when it gets a parent."""
+
+    def __init__(self, recorder: Recorder, frames: Any, root: str, axis_length: float) -> None:
+        self.recorder = recorder
+        self.frames = frames
+        self.root = root.strip("/") or "world"
+        self.axis_length = float(axis_length)
+        self.parent: dict[str, str] = {}
+        self.latest: dict[str, tuple[np.ndarray, bool, float | None]] = {}  # child -> (T_parent_child, static, stamp)
+        self.logged_at: dict[str, str] = {}  # frame -> entity it was last logged at
+        self._unsubscribe: Callable[[], None] | None = None
+
+    def start(self) -> None:
+        self._unsubscribe = self.frames.subscribe(self._on_change)
+        for e in self.frames.edges():
+            try:
+                T = self.frames.lookup(e.parent, e.child)
+            except Exception:  # an edge with no sample yet
+                continue
+            self._on_change(e, T)
+
+    def stop(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
+
+    def entity(self, frame: str) -> str:
+        chain = [frame]
+        while chain[-1] in self.parent and len(chain) <= len(self.parent) + 1:
+            chain.append(self.parent[chain[-1]])
+        chain.reverse()
+        if chain and chain[0] == self.root:
+            chain = chain[1:]
+        return "/".join([self.root] + [rr.escape_entity_path_part(f) for f in chain])
+
+    def _on_change(self, edge: Any, T: np.ndarray) -> None:
+        rec = self.recorder
+        with rec._lock:
+            if rec._closed:
+                return
+            child, parent = edge.child, edge.parent
+            reparented = self.parent.get(child) != parent
+            self.parent[child] = parent
+            self.latest[child] = (np.array(T, dtype=float), bool(edge.static), edge.stamp)
+            if reparented:
+                self._relog_subtree(child)
+            else:
+                self._log_edge(child)
+
+    def _relog_subtree(self, top: str) -> None:
+        todo = [top]
+        while todo:
+            f = todo.pop()
+            old = self.logged_at.get(f)
+            if old is not None and old != self.entity(f):
+                self.recorder.rec.log(old, rr.Clear(recursive=False), static=True)
+            self._log_edge(f)
+            todo.extend(c for c, p in self.parent.items() if p == f)
+
+    def _log_edge(self, child: str) -> None:
+        rec = self.recorder
+        T, static, stamp = self.latest[child]
+        path = self.entity(child)
+        arch = _transform(T, path)
+        if path not in self.logged_at.values():
+            rec.rec.log(path, rr.TransformAxes3D(self.axis_length), static=True)
+        self.logged_at[child] = path
+        if static:
+            rec.rec.log(path, arch, static=True)
+            return
+        rec._apply_time(time=stamp)
+        rec.rec.log(path, arch)
+        if stamp is not None and rec._time is not None:
+            rec.rec.set_time("time", duration=rec._time)  # leave this thread's time as the plugin set it
+
+
+def _array(points: Any, dim: int, entity: str) -> np.ndarray:
+    arr = np.asarray(points, dtype=np.float32)
+    if arr.size == 0:
+        return arr.reshape(0, dim)
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise ValueError(f"{entity!r}: expected an (N, {dim}) array, got shape {arr.shape}")
+    return arr
+
+
+def _transform(T: Any, entity: str) -> rr.Transform3D:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{entity!r}: expected a finite 4x4 transform, got shape {T.shape}")
+    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
+
+
+def default_blueprint(plugin: Any) -> Any:
+    """The blueprint a plugin ships (``Plugin.blueprint()``), or None for rerun's own layout."""
+    try:
+        return plugin.blueprint()
+    except NotImplementedError:
+        return None

@@ -1,0 +1,238 @@
+"""The ``surgapp`` command: run sessions, list runs and plugins, review recordings, start the GUI.
+
+Exit codes: 0 completed, 1 failed, 2 bad input (one line on stderr, no traceback), 130 cancelled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from surgapp import __version__
+from surgapp.errors import Cancelled, ConfigError
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
+_STATUS_EXIT = {"completed": EXIT_OK, "failed": EXIT_FAILED, "cancelled": EXIT_CANCELLED}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits 2 with a one-line message (its default is 2 too, but with the usage block)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_BAD_INPUT, f"surgapp: {message} (see `{self.prog} --help`)\n")
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="surgapp", description="Vision-guided surgical robotics research platform.")
+    p.add_argument("--version", action="version", version=_version_text())
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run a session (sessions/NAME.toml or a path) and record it")
+    r.add_argument("session", metavar="NAME|PATH")
+    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a session value with a TOML value: seed=7, params.detector='\"kaze\"'")
+    r.add_argument("--out", type=Path, default=None, metavar="DIR", help="run folder (new or empty)")
+    r.add_argument("--quiet", "-q", action="store_true", help="no progress bar, only the final line")
+    r.add_argument("--check", action="store_true", help="validate the session and print it resolved; do not run")
+
+    ls = sub.add_parser("runs", help="list recorded runs (name, time, status, headline metrics)")
+    ls.add_argument("dir", nargs="?", type=Path, default=None, metavar="DIR")
+
+    rv = sub.add_parser("review", help="open a run's recording in the rerun viewer")
+    rv.add_argument("run", metavar="RUN", help="a run folder, a recording.rrd, or a session name (its newest run)")
+    rv.add_argument("--web", action="store_true", help="serve rerun's web viewer on 127.0.0.1 instead")
+    rv.add_argument("--port", type=int, default=9090, help="web viewer port (with --web)")
+
+    sub.add_parser("plugins", help="list installed plugins, their device roles, and load errors")
+
+    g = sub.add_parser("gui", help="start the desktop application", add_help=False)
+    g.add_argument("rest", nargs=argparse.REMAINDER)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    args = _build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "runs":
+            return cmd_runs(args)
+        if args.command == "review":
+            return cmd_review(args)
+        if args.command == "plugins":
+            return cmd_plugins()
+        if args.command == "gui":
+            return cmd_gui(args.rest)
+        _build_parser().print_help()
+        return EXIT_BAD_INPUT
+    except ConfigError as exc:
+        print(f"surgapp: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (KeyboardInterrupt, Cancelled):
+        print("surgapp: cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
+
+
+# ---- run ------------------------------------------------------------------------------------------
+def cmd_run(args: argparse.Namespace) -> int:
+    from surgapp.discovery import discover
+    from surgapp.session import load_session, run_session
+    catalog = discover()
+    cfg = load_session(args.session, args.overrides, catalog=catalog)
+    if args.check:
+        import tomli_w
+        sys.stdout.write(tomli_w.dumps(cfg.to_dict()))
+        return EXIT_OK
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not _has_display():
+        logging.getLogger("surgapp").info("no display: rendering offscreen")
+    previous = signal.signal(signal.SIGTERM, _raise_cancelled)
+    try:
+        if not args.quiet and sys.stderr.isatty():
+            from surgapp.progress import RichProgress
+            with RichProgress(cfg.name) as bar:
+                outcome = run_session(cfg, out=args.out, progress=bar, catalog=catalog)
+        else:
+            outcome = run_session(cfg, out=args.out, catalog=catalog)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    _print_outcome(outcome, quiet=args.quiet)
+    if outcome.status == "failed" and outcome.error_kind == "config":
+        return EXIT_BAD_INPUT
+    return _STATUS_EXIT.get(outcome.status, EXIT_FAILED)
+
+
+def _raise_cancelled(signum: int, frame: object) -> None:
+    raise Cancelled(f"run stopped by signal {signal.Signals(signum).name}")
+
+
+def _print_outcome(outcome: object, *, quiet: bool) -> None:
+    status, run_dir, error = outcome.status, outcome.run_dir, outcome.error  # type: ignore[attr-defined]
+    metrics = outcome.metrics  # type: ignore[attr-defined]
+    if status == "completed":
+        print(f"completed: {run_dir}" + (f"  {_format_metrics(metrics)}" if metrics else ""))
+    else:
+        print(f"surgapp: {status}: {error or ''} (run folder: {run_dir})".replace(":  (", ": ("), file=sys.stderr)
+
+
+def _format_metrics(metrics: dict, limit: int = 6) -> str:
+    items = []
+    for k, v in list(metrics.items())[:limit]:
+        items.append(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}")
+    more = len(metrics) - limit
+    return " ".join(items) + (f" (+{more} more)" if more > 0 else "")
+
+
+# ---- runs -----------------------------------------------------------------------------------------
+def _default_roots() -> list[Path]:
+    from surgapp.session.config import REPO_SESSIONS
+    roots: list[Path] = []
+    for d in (Path.cwd() / "sessions", REPO_SESSIONS):
+        if d.is_dir() and d.resolve() not in [r.resolve() for r in roots]:
+            roots.append(d)
+    return roots
+
+
+def cmd_runs(args: argparse.Namespace) -> int:
+    from surgapp.runs import find_runs
+    if args.dir is not None and not args.dir.is_dir():
+        raise ConfigError(f"{args.dir}: no such folder")
+    roots = [args.dir] if args.dir is not None else _default_roots()
+    runs = [r for root in roots for r in find_runs(root)]
+    if not runs:
+        print(f"no runs in {', '.join(map(str, roots)) or 'sessions/'}; start one with `surgapp run NAME`")
+        return EXIT_OK
+    rows = [(r.name, r.start.replace("T", " ")[:19], r.status, _format_metrics(r.metrics, 4)
+             if r.status == "completed" else (r.error or "")[:60], str(r.path)) for r in runs]
+    header = ("NAME", "TIME (UTC)", "STATUS", "METRICS / ERROR", "FOLDER")
+    widths = [max(len(str(row[i])) for row in rows + [header]) for i in range(4)]
+    for row in [header] + rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(row[:4], widths)) + "  " + row[4])
+    return EXIT_OK
+
+
+# ---- review ---------------------------------------------------------------------------------------
+def _has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _rerun_command() -> list[str]:
+    exe = shutil.which("rerun")
+    return [exe] if exe else [sys.executable, "-m", "rerun"]
+
+
+def cmd_review(args: argparse.Namespace) -> int:
+    from surgapp.runs import resolve_run
+    rrd = resolve_run(args.run, _default_roots()).resolve()
+    if args.web:
+        cmd = _rerun_command() + ["--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(args.port),
+                                  str(rrd)]
+        print(f"serving {rrd} at http://127.0.0.1:{args.port} (Ctrl-C to stop)", file=sys.stderr)
+        return subprocess.call(cmd)
+    if not _has_display():
+        print(f"surgapp: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the rerun viewer cannot open.\n"
+              f"  recording: {rrd}\n"
+              f"  - copy it to a machine with a screen and rerun-sdk 0.41, then run: rerun {rrd.name}\n"
+              f"  - or serve the web viewer here: surgapp review {args.run} --web  (then open "
+              f"http://127.0.0.1:9090; from another machine: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 "
+              f"this-host)", file=sys.stderr)
+        return EXIT_FAILED
+    subprocess.Popen(_rerun_command() + [str(rrd)], start_new_session=True)
+    print(f"opening {rrd} in the rerun viewer")
+    return EXIT_OK
+
+
+# ---- plugins --------------------------------------------------------------------------------------
+def cmd_plugins() -> int:
+    from surgapp.discovery import discover
+    catalog = discover()
+    if not catalog.plugins and not catalog.errors:
+        print("no plugins installed (entry-point group surgapp.plugins)")
+    for name, cls in sorted(catalog.plugins.items()):
+        roles = ", ".join(f"{r.role} ({r.kind}{', optional' if r.optional else ''})" for r in cls.devices) or "none"
+        print(f"{name}: {cls.title or cls.__name__}")
+        if cls.description:
+            print(f"    {cls.description.strip().splitlines()[0]}")
+        print(f"    devices: {roles}; params: {', '.join(p.name for p in cls.params) or 'none'}")
+    if catalog.errors:
+        print("failed to load:")
+        for name, reason in sorted(catalog.errors.items()):
+            print(f"  {name}: {reason}")
+    return EXIT_OK
+
+
+# ---- gui ------------------------------------------------------------------------------------------
+def cmd_gui(rest: list[str]) -> int:
+    try:
+        import PySide6  # noqa: F401
+    except ImportError:
+        print("surgapp: the GUI needs PySide6: pip install PySide6-Essentials", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        app = importlib.import_module("surgapp.gui.app")
+    except ImportError as exc:
+        print(f"surgapp: the GUI is not available in this installation ({exc})", file=sys.stderr)
+        return EXIT_FAILED
+    return int(app.main(list(rest)) or 0)
+
+
+def _version_text() -> str:
+    import importlib.metadata as md
+    try:
+        rerun = md.version("rerun-sdk")
+    except md.PackageNotFoundError:
+        rerun = "not installed"
+    return f"surgapp {__version__} (rerun-sdk {rerun}, Python {sys.version.split()[0]})"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

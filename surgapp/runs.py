@@ -1,0 +1,97 @@
+"""Listing recorded runs: every folder below a directory that holds a ``run.json``."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """One run folder as ``surgapp runs`` shows it."""
+
+    path: Path
+    name: str
+    plugin: str
+    start: str
+    status: str
+    metrics: dict = field(default_factory=dict)
+    error: str | None = None
+
+    @property
+    def recording(self) -> Path:
+        return self.path / "recording.rrd"
+
+
+def read_run(run_dir: Path) -> RunInfo:
+    """The run in ``run_dir``; an unreadable run.json is listed as status "unreadable" rather than hidden."""
+    run_dir = Path(run_dir)
+    try:
+        info = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
+        if not isinstance(info, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        return RunInfo(run_dir, run_dir.parent.name, "?", "", "unreadable", {}, f"run.json: {exc}")
+    status = str(info.get("status", "?"))
+    if status == "running" and _process_gone(info.get("host", {})):
+        status = "interrupted"  # the process that wrote it is gone without finishing (killed, power loss)
+    return RunInfo(run_dir, str(info.get("name", run_dir.parent.name)), str(info.get("plugin", "?")),
+                   str(info.get("start", "")), status, dict(info.get("metrics") or {}), info.get("error"))
+
+
+def _process_gone(host: dict) -> bool:
+    pid = host.get("pid")
+    if not isinstance(pid, int) or host.get("node") != platform.node():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def find_runs(root: Path, max_depth: int = 4) -> list[RunInfo]:
+    """Runs at or below ``root`` (a sessions folder, one session's folder or a run folder), oldest first."""
+    root = Path(root)
+    found: list[RunInfo] = []
+    if (root / "run.json").is_file():
+        return [read_run(root)]
+    base_depth = len(root.parts)
+    for dirpath, dirnames, filenames in os.walk(root):
+        depth = len(Path(dirpath).parts) - base_depth
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "artifacts")
+        if "run.json" in filenames:
+            found.append(read_run(Path(dirpath)))
+            dirnames[:] = []
+        elif depth >= max_depth:
+            dirnames[:] = []
+    return sorted(found, key=lambda r: (r.start, str(r.path)))
+
+
+def resolve_run(arg: str | Path, roots: list[Path]) -> Path:
+    """A run folder or .rrd from a path, or a run folder name looked up below ``roots``."""
+    from surgapp.errors import ConfigError
+    p = Path(arg).expanduser()
+    if p.is_file() and p.suffix == ".rrd":
+        return p
+    if p.is_dir():
+        if (p / "recording.rrd").is_file():
+            return p / "recording.rrd"
+        runs = find_runs(p)
+        if runs:
+            rec = runs[-1].recording  # a session's folder: its newest run
+            if rec.is_file():
+                return rec
+        raise ConfigError(f"{p}: no recording.rrd in this folder or its runs")
+    for root in roots:
+        for run in reversed(find_runs(root)) if root.is_dir() else []:
+            if run.path.name == str(arg) or run.name == str(arg):
+                if run.recording.is_file():
+                    return run.recording
+    raise ConfigError(f"{arg}: not a run folder, a .rrd file, a run name or a session name with runs "
+                      f"(see `surgapp runs`)")

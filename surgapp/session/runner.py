@@ -1,0 +1,326 @@
+"""Running a session end to end: a run folder, a recording, the plugin, and an honest run.json.
+
+The run folder holds ``run.json`` (written with status "running" at the start and atomically rewritten
+at the end), ``recording.rrd`` (saved as it is logged, so a crash still leaves a readable file),
+``results.json`` (when the plugin returned), ``run.log`` and ``artifacts/`` (plots, CSV, report).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import importlib
+import importlib.metadata as md
+import logging
+import os
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from surgapp.errors import Cancelled, ConfigError
+from surgapp.fileio import atomic_write_json
+from surgapp.session.config import SessionConfig
+
+if TYPE_CHECKING:
+    from surgapp.context import Progress, RunContext
+    from surgapp.discovery import Catalog
+    from surgapp.visuals import VisualSink
+
+COMPLETED, FAILED, CANCELLED, RUNNING = "completed", "failed", "cancelled", "running"
+_VERSIONED = ("surgapp", "numpy", "scipy", "opencv-contrib-python-headless", "rerun-sdk", "pybullet", "vtk",
+              "scikit-learn", "PySide6-Essentials")
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How a run ended.  ``error_kind`` is "config" when bad input surfaced during the run (CLI exit 2)."""
+
+    status: str
+    run_dir: Path
+    results: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+    error: str | None = None
+    error_kind: str | None = None
+
+
+class SessionClock:
+    """The host's monotonic clock, in seconds since the run started (the registry and device stamps)."""
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return time.monotonic() - self._t0
+
+
+def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progress | None" = None,
+                cancel_check: Callable[[], bool] | None = None, visuals: "VisualSink | None" = None,
+                catalog: "Catalog | None" = None,
+                on_context: Callable[["RunContext"], None] | None = None) -> RunOutcome:
+    """Run ``cfg``'s plugin once, recording everything; never raises for what happens inside the run.
+
+    ConfigError is raised only for problems found before the run folder exists (unknown plugin, a
+    required device role missing, ``out`` not empty).  ``on_context`` sees the RunContext before the
+    plugin runs (the GUI uses it to show the registry and devices live).
+    """
+    from surgapp.discovery import discover
+    plugin = (catalog or discover()).get(cfg.plugin)()
+    _check_roles(cfg, plugin)
+    run_dir = make_run_dir(cfg, out)
+    return _Run(cfg, plugin, run_dir, progress, cancel_check, visuals, on_context).execute()
+
+
+def _check_roles(cfg: SessionConfig, plugin: Any) -> None:
+    from surgapp.devices.factory import backend_names
+    for role in plugin.devices:
+        if not role.optional and role.role not in cfg.devices:
+            raise ConfigError(f"{cfg.path or cfg.name}: devices.{role.role}: missing; plugin {plugin.name!r} needs a "
+                              f"{role.kind}: add a [devices.{role.role}] table with backend = one of "
+                              f"{', '.join(backend_names(role.kind))}")
+
+
+def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
+    """``out`` (new or empty), else ``<sessions dir>/<name>/<UTC timestamp>/``; never reuses a run folder."""
+    if out is not None:
+        out = Path(out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise ConfigError(f"--out {out}: already exists and is not an empty folder; a run never overwrites "
+                              f"another, choose a new folder")
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    base = (cfg.path.parent if cfg.path is not None else Path.cwd() / "sessions") / cfg.name
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    for n in range(1, 1000):
+        candidate = base / (stamp if n == 1 else f"{stamp}-{n}")
+        try:
+            candidate.mkdir(parents=True, exist_ok=False)
+            return candidate
+        except FileExistsError:
+            continue
+    raise ConfigError(f"{base}: cannot find a free run folder name for {stamp}")
+
+
+class _Run:
+    """One run's lifetime; ``execute`` always leaves run.json final and the recording closed."""
+
+    def __init__(self, cfg: SessionConfig, plugin: Any, run_dir: Path, progress: Any, cancel_check: Any,
+                 visuals: Any, on_context: Any) -> None:
+        from surgapp.context import NullProgress
+        from surgapp.visuals import VisualSink
+        self.cfg, self.plugin, self.run_dir = cfg, plugin, run_dir
+        self.progress = progress or NullProgress()
+        self.cancel_check = cancel_check or (lambda: False)
+        self.visuals = visuals if visuals is not None else VisualSink()
+        self.on_context = on_context
+        self.info: dict = {}
+        self.log = logging.getLogger(f"surgapp.run.{cfg.name}")
+
+    def execute(self) -> RunOutcome:
+        from surgapp.recording import Recorder
+        cfg = self.cfg
+        (self.run_dir / "artifacts").mkdir(exist_ok=True)
+        handler = self._attach_log_file()
+        self._write_start()
+        recorder = Recorder(self.run_dir / "recording.rrd", application_id=_app_id(cfg.plugin),
+                            recording_id=self.info["run_id"])
+        status, error, kind, tb = FAILED, None, None, None
+        results: dict = {}
+        metrics: dict = {}
+        try:
+            recorder.rec.send_recording_name(f"{cfg.name} {self.info['start']}")
+            results, metrics = self._run_plugin(recorder)
+            status = COMPLETED
+        except (Cancelled, KeyboardInterrupt) as exc:
+            status, error = CANCELLED, str(exc) or "run cancelled by the user (Ctrl-C)"
+        except ConfigError as exc:
+            status, error, kind = FAILED, str(exc), "config"
+        except Exception as exc:  # noqa: BLE001 - any plugin fault ends the run as failed, recorded
+            status, error, tb = FAILED, f"{type(exc).__name__}: {exc}", traceback.format_exc()
+        finally:
+            status, error = self._finish(recorder, status, error, kind, tb, results, metrics, handler)
+        return RunOutcome(status, self.run_dir, results if status == COMPLETED else {}, metrics, error,
+                          kind if status == FAILED else None)
+
+    # ---- the run itself --------------------------------------------------------------------------------
+    def _run_plugin(self, recorder: Any) -> tuple[dict, dict]:
+        from surgapp.clock import SimClock
+        from surgapp.context import RunContext
+        from surgapp.devices.factory import DeviceEnv, open_device
+        from surgapp.frames import FrameRegistry
+        cfg = self.cfg
+        clock: Callable[[], float] = SimClock() if cfg.sim is not None else SessionClock()
+        frames = FrameRegistry(clock=clock)
+        recorder.mirror(frames, "world")
+        recorder.send_blueprint(self.plugin.blueprint())
+        recorder.log_text("session", f"run {cfg.name} of plugin {cfg.plugin} started (seed {cfg.seed})")
+
+        def world_factory() -> Any:
+            from surgapp.sim.world import SimWorld
+            return SimWorld.from_config(cfg.sim, seed=cfg.seed, frames=frames, clock=clock)
+
+        env = DeviceEnv(frames=frames, clock=clock, seed=cfg.seed, allow_motion=cfg.allow_motion,
+                        world_factory=world_factory if cfg.sim is not None else None)
+        with contextlib.ExitStack() as stack:
+            ar_writer = self._ar_writer(frames)
+            if ar_writer is not None:
+                stack.callback(ar_writer.close)
+            devices: dict[str, Any] = {}
+            for role in self.plugin.devices:
+                if role.role in cfg.devices:
+                    device = open_device(role.role, role.kind, cfg.devices[role.role], env)
+                    devices[role.role] = stack.enter_context(device)
+                    self.log.info("opened %s device %r (%s)", role.kind, role.role,
+                                  cfg.devices[role.role].get("backend"))
+            world = env.world() if cfg.sim is not None else None
+            ctx = RunContext(frames=frames, devices=devices, recorder=recorder, artifacts=self.run_dir / "artifacts",
+                             seed=cfg.seed, rng=np.random.default_rng(cfg.seed), log=self.log,
+                             progress=self.progress, cancel_check=self.cancel_check, visuals=self.visuals,
+                             world=world, session=cfg.to_dict())
+            if self.on_context is not None:
+                self.on_context(ctx)
+            ctx.check_cancelled()
+            returned = self.plugin.run(ctx, dict(cfg.params))
+        return _unpack_results(returned, cfg.plugin)
+
+    def _ar_writer(self, frames: Any) -> Any:
+        out = self.cfg.output
+        if not out.get("ar_frames"):
+            return None
+        try:
+            module = importlib.import_module("surgapp.render.offscreen")
+            cls = module.ARFrameWriter
+        except (ImportError, AttributeError) as exc:
+            self.log.warning("output.ar_frames is set but the offscreen AR renderer is unavailable (%s); "
+                             "no AR frames are written", exc)
+            return None
+        kwargs = {"every": out["ar_every"]} if "ar_every" in out else {}
+        writer = cls(self.run_dir / "artifacts" / "ar_frames", frames, **kwargs)
+        writer.attach(self.visuals)
+        return writer
+
+    # ---- bookkeeping -------------------------------------------------------------------------------------
+    def _attach_log_file(self) -> logging.Handler:
+        handler = logging.FileHandler(self.run_dir / "run.log", encoding="utf-8")
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self.log.addHandler(handler)
+        if self.log.level == logging.NOTSET or self.log.level > logging.INFO:
+            self.log.setLevel(logging.INFO)
+        return handler
+
+    def _write_start(self) -> None:
+        cfg = self.cfg
+        start = _utc_now()
+        self.info = {
+            "run_id": f"{cfg.name}-{start.replace(':', '').replace('-', '')}",
+            "name": cfg.name,
+            "plugin": cfg.plugin,
+            "plugin_title": getattr(self.plugin, "title", ""),
+            "status": RUNNING,
+            "seed": cfg.seed,
+            "start": start,
+            "end": None,
+            "duration_s": None,
+            "error": None,
+            "metrics": {},
+            "session_file": str(cfg.path) if cfg.path else None,
+            "overrides": list(cfg.overrides),
+            "config": cfg.to_dict(),
+            "versions": package_versions(),
+            "git_commit": git_commit(),
+            "host": {"python": platform.python_version(), "platform": platform.platform(),
+                     "node": platform.node(), "pid": os.getpid(), "argv": sys.argv},
+        }
+        self._t0 = time.monotonic()
+        atomic_write_json(self.run_dir / "run.json", self.info)
+
+    def _finish(self, recorder: Any, status: str, error: str | None, kind: str | None, tb: str | None,
+                results: dict, metrics: dict, handler: logging.Handler) -> tuple[str, str | None]:
+        """Write results, close the recording and rewrite run.json; a failure here turns the run failed."""
+        try:
+            if status == COMPLETED:
+                atomic_write_json(self.run_dir / "results.json",
+                                  {"plugin": self.cfg.plugin, "metrics": metrics, "data": results})
+        except Exception as exc:  # noqa: BLE001 - e.g. results that are not JSON
+            status, error, tb = FAILED, f"cannot write results.json: {type(exc).__name__}: {exc}", traceback.format_exc()
+        with contextlib.suppress(Exception):
+            recorder.log_text("session", f"run {status}" + (f": {error}" if error else ""),
+                              level="INFO" if status == COMPLETED else "ERROR" if status == FAILED else "WARN")
+        try:
+            recorder.close()
+        except Exception as exc:  # noqa: BLE001
+            self.log.error("closing the recording failed: %s", exc)
+        if status == COMPLETED:
+            self.log.info("run completed: %s", metrics)
+        elif status == CANCELLED:
+            self.log.warning("run cancelled")
+        else:
+            self.log.error("run failed: %s%s", error, f"\n{tb}" if tb else "")
+        self.info.update(status=status, end=_utc_now(), duration_s=round(time.monotonic() - self._t0, 3),
+                         error=error, error_kind=kind, metrics=_jsonable(metrics))
+        if tb:
+            self.info["traceback"] = tb
+        atomic_write_json(self.run_dir / "run.json", self.info, overwrite=True, backup=False)
+        self.log.removeHandler(handler)
+        handler.close()
+        return status, error
+
+
+def _unpack_results(returned: Any, plugin: str) -> tuple[dict, dict]:
+    from surgapp.plugin import Results
+    if isinstance(returned, Results):
+        return dict(returned.data), dict(returned.metrics)
+    if isinstance(returned, dict):
+        return dict(returned), {}
+    raise TypeError(f"plugin {plugin!r} returned {type(returned).__name__}; run() must return surgapp.plugin.Results")
+
+
+def _jsonable(metrics: dict) -> dict:
+    out = {}
+    for k, v in metrics.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        out[str(k)] = v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
+    return out
+
+
+def _utc_now() -> str:
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def package_versions() -> dict[str, str | None]:
+    """Installed versions of the packages a result depends on (None when not installed)."""
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_commit(repo: Path = REPO) -> dict | None:
+    """The repository's commit and whether the tree had changes, or None outside a git checkout."""
+    if not (repo / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip() != ""
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": head, "dirty": dirty}
+
+
+def _app_id(plugin: str) -> str:
+    """rerun's application id for a plugin's runs (rerun accepts letters, digits, '_' and '-')."""
+    import re
+    return "surgapp-" + re.sub(r"[^A-Za-z0-9_-]", "_", plugin)

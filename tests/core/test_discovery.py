@@ -1,0 +1,59 @@
+"""Plugin discovery through real entry points: good plugins load, broken ones are reported by name and reason."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+from surgapp_testplugin.distinfo import make_dist  # noqa: E402
+
+from surgapp.discovery import Catalog, discover  # noqa: E402
+from surgapp.errors import ConfigError  # noqa: E402
+
+
+@pytest.fixture
+def entry_points(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(make_dist(tmp_path)))
+    return tmp_path
+
+
+def test_good_plugin_loads_and_broken_ones_are_reported(entry_points):
+    catalog = discover()
+    from surgapp_testplugin.plugin import ProbePlugin
+    assert catalog.plugins["probe"] is ProbePlugin
+    assert "ImportError" in catalog.errors["broken_import"] and "broken on purpose" in catalog.errors["broken_import"]
+    assert "not a subclass of surgapp.plugin.Plugin" in catalog.errors["not_a_plugin"]
+    assert "ModuleNotFoundError" in catalog.errors["missing_module"]
+    for name in ("broken_import", "not_a_plugin", "missing_module"):
+        assert name not in catalog.plugins
+
+
+def test_name_mismatch_and_missing_run_are_refused(tmp_path, monkeypatch):
+    mod = tmp_path / "mods"
+    mod.mkdir()
+    (mod / "odd_plugins.py").write_text(
+        "from surgapp.plugin import Plugin\n"
+        "class Named(Plugin):\n    name = 'other'\n    def run(self, ctx, config): pass\n"
+        "class NoRun(Plugin):\n    name = 'norun'\n")
+    make_dist(tmp_path / "d", {"named": "odd_plugins:Named", "norun": "odd_plugins:NoRun"}, name="odd")
+    monkeypatch.syspath_prepend(str(mod))
+    monkeypatch.syspath_prepend(str(tmp_path / "d"))
+    catalog = discover()
+    assert "registered as 'named'" in catalog.errors["named"]
+    assert "does not implement run" in catalog.errors["norun"]
+
+
+def test_catalog_get_lists_available_and_explains_failures(entry_points):
+    catalog = discover()
+    with pytest.raises(ConfigError, match=r"unknown plugin 'prob'.*did you mean 'probe'.*available plugins: .*probe"):
+        catalog.get("prob")
+    with pytest.raises(ConfigError, match=r"plugin 'broken_import' failed to load: .*broken on purpose"):
+        catalog.get("broken_import")
+
+
+def test_without_the_fixture_the_probe_is_absent():
+    assert "probe" not in discover().plugins
+    assert Catalog.of().plugins == {}
