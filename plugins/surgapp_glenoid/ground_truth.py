@@ -1,0 +1,109 @@
+"""Ground-truth target pose from an ArUco grid board placed under the target (paper 001, IV-A).
+
+The board frame is OpenCV's GridBoard frame: origin at the first marker's top-left corner, x to the
+right, y down, z into the board (the same axes as the target frame, see target_model.py).
+``T_board_target`` places the target on the board, so T_cam_target = T_cam_board T_board_target.
+The board pose is solved with planar PnP (IPPE) on every detected marker corner, refined with
+Levenberg-Marquardt; its RMS reprojection residual is returned as a quality figure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgapp.errors import SurgappError
+from surgapp.geometry import make_T, validate_T
+
+
+class GroundTruthError(SurgappError):
+    """The grid cannot give a pose for this image (not seen, too few markers)."""
+
+
+@dataclass(frozen=True, eq=False)
+class GridPose:
+    T_cam_target: np.ndarray
+    T_cam_board: np.ndarray
+    n_markers: int
+    residual_px: float          # RMS reprojection error of the marker corners
+    ids: tuple[int, ...]
+
+
+class GridGroundTruth:
+    """An ArUco GridBoard of ``markers_x`` x ``markers_y`` markers of side ``marker_len_m``, ``sep_m`` apart."""
+
+    def __init__(self, dictionary: int | str = "DICT_4X4_50", markers_x: int = 5, markers_y: int = 5,
+                 marker_len_m: float = 0.03, sep_m: float = 0.01, T_board_target: np.ndarray | None = None, *,
+                 min_markers: int = 2) -> None:
+        if isinstance(dictionary, str):
+            if not hasattr(cv2.aruco, dictionary):
+                raise GroundTruthError(f"unknown ArUco dictionary {dictionary!r}; use e.g. 'DICT_4X4_50'")
+            dictionary = getattr(cv2.aruco, dictionary)
+        if markers_x < 1 or markers_y < 1 or not (marker_len_m > 0 and sep_m >= 0):
+            raise GroundTruthError("the grid needs >= 1 marker each way, a positive marker size and sep >= 0")
+        self.dictionary = cv2.aruco.getPredefinedDictionary(int(dictionary))
+        self.board = cv2.aruco.GridBoard((int(markers_x), int(markers_y)), float(marker_len_m), float(sep_m),
+                                         self.dictionary)
+        self.markers_x, self.markers_y = int(markers_x), int(markers_y)
+        self.marker_len_m, self.sep_m = float(marker_len_m), float(sep_m)
+        self.T_board_target = np.eye(4) if T_board_target is None else validate_T(T_board_target, "T_board_target")
+        self.min_markers = int(min_markers)
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._detector = cv2.aruco.ArucoDetector(self.dictionary, params)
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        """(width, height) of the marker area in metres."""
+        return (self.markers_x * self.marker_len_m + (self.markers_x - 1) * self.sep_m,
+                self.markers_y * self.marker_len_m + (self.markers_y - 1) * self.sep_m)
+
+    @staticmethod
+    def centred_target(board_size_m: tuple[float, float], target_size_m: tuple[float, float],
+                       lift_m: float = 0.0) -> np.ndarray:
+        """T_board_target of a target lying centred on the board, ``lift_m`` above it (towards the camera)."""
+        t = [(board_size_m[0] - target_size_m[0]) / 2, (board_size_m[1] - target_size_m[1]) / 2, -lift_m]
+        return make_T(np.eye(3), t)
+
+    def generate_image(self, px_per_m: float, margin_m: float = 0.0) -> np.ndarray:
+        """Grey uint8 print of the board.  Pixel (u, v) covers board point
+        ((u + 0.5) / px_per_m - margin_m, (v + 0.5) / px_per_m - margin_m, 0) at its centre, so the
+        image spans [-margin_m, width + margin_m] x [-margin_m, height + margin_m] on the board."""
+        w, h = self.size_m
+        margin_px = int(round(margin_m * px_per_m))
+        size = (int(round(w * px_per_m)) + 2 * margin_px, int(round(h * px_per_m)) + 2 * margin_px)
+        if min(size) < 8 * max(self.markers_x, self.markers_y):
+            raise GroundTruthError(f"{px_per_m} px/m gives a {size} px board image, too small to draw the markers")
+        return self.board.generateImage(size, marginSize=margin_px, borderBits=1)
+
+    def detect(self, image: np.ndarray) -> tuple[tuple, np.ndarray | None]:
+        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        return corners, ids
+
+    def estimate(self, image: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> GridPose:
+        """T_cam_target from the markers seen in ``image``; GroundTruthError when too few are seen."""
+        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+        dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+        corners, ids = self.detect(image)
+        n = 0 if ids is None else len(ids)
+        if n < self.min_markers:
+            raise GroundTruthError(f"ArUco grid not seen: found {n} of its markers, need >= {self.min_markers}; "
+                                   "check the board is in view, lit and in focus")
+        obj, img = self.board.matchImagePoints(corners, ids)
+        obj, img = obj.reshape(-1, 3).astype(np.float64), img.reshape(-1, 2).astype(np.float64)
+        if len(obj) < 4 * self.min_markers:
+            raise GroundTruthError(f"only {len(obj) // 4} detected markers belong to this grid, "
+                                   f"need >= {self.min_markers}; is it the right dictionary/board?")
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            raise GroundTruthError("PnP on the ArUco grid corners failed")
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+        projected, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        residual = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - img) ** 2, axis=1))))
+        T_cam_board = make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
+        return GridPose(T_cam_target=T_cam_board @ self.T_board_target, T_cam_board=T_cam_board,
+                        n_markers=len(obj) // 4, residual_px=residual,
+                        ids=tuple(int(i) for i in np.asarray(ids).ravel()))
