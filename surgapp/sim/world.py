@@ -80,6 +80,23 @@ def pose_T(xyz=(0.0, 0.0, 0.0), rpy_deg=(0.0, 0.0, 0.0)) -> np.ndarray:
     return T
 
 
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``T_world_cam`` (OpenCV convention: z forward, x right, y down) of a camera at ``eye`` looking at ``target``."""
+    eye, target, up = (np.asarray(v, dtype=float) for v in (eye, target, up))
+    z = target - eye
+    if np.linalg.norm(z) == 0:
+        raise ValueError("look_at: eye and target coincide")
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along up: pick any perpendicular
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = eye
+    return T
+
+
 def _pq(T: np.ndarray) -> tuple[list[float], list[float]]:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
@@ -565,7 +582,7 @@ class SimWorld:
             setattr(light, k, v)
 
     def render_full(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
-                    renderer: str = "auto") -> Rendered:
+                    renderer: str = "auto", near: float | None = None, far: float | None = None) -> Rendered:
         """Render exactly the pinhole ``K`` at ``size`` = (width, height) from the OpenCV-convention
         camera pose ``T_world_cam``: BGR image, metric depth and segmentation (body ids)."""
         if renderer not in ("auto", self.renderer):
@@ -575,7 +592,9 @@ class SimWorld:
         width, height = int(size[0]), int(size[1])
         if width <= 0 or height <= 0:
             raise ConfigError(f"render size must be positive (width, height), got {size!r}")
-        P = projection.projection_matrix(K, width, height, self.near, self.far,
+        near = self.near if near is None else float(near)
+        far = self.far if far is None else float(far)
+        P = projection.projection_matrix(K, width, height, near, far,
                                          projection.RENDERER_OFFSETS[self.renderer])
         V = projection.view_matrix(T_world_cam)
         t = self.clock()
@@ -598,18 +617,19 @@ class SimWorld:
         gain = sum(l.gain(t) for l in self.lights)
         if self.renderer == "egl" and self.shading == "ambient":
             gain = gain * _EGL_AMBIENT_GAIN
-        bgr = cv2.convertScaleAbs(rgb[:, :, ::-1], alpha=1.0) if np.allclose(gain, 1) else \
-            cv2.multiply(rgb[:, :, ::-1], np.append(gain[::-1], 0).tolist(), dtype=cv2.CV_8U)
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+        if not np.allclose(gain, 1):
+            bgr = cv2.transform(bgr, np.diag(np.asarray(gain, dtype=np.float32)[::-1]))  # saturating per-channel gain
         background = seg < 0
         bgr[background] = (self.background[::-1] * 255).round().astype(np.uint8)
-        depth = projection.linear_depth(np.asarray(depth, dtype=np.float32).reshape(height, width), self.near, self.far)
+        depth = projection.linear_depth(np.asarray(depth, dtype=np.float32).reshape(height, width), near, far)
         depth[background] = np.inf
-        return Rendered(np.ascontiguousarray(bgr), depth, seg)
+        return Rendered(bgr, depth, seg)
 
     def render(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
-               renderer: str = "auto") -> np.ndarray:
+               renderer: str = "auto", near: float | None = None, far: float | None = None) -> np.ndarray:
         """The BGR uint8 image of :meth:`render_full` (what a camera sees)."""
-        return self.render_full(T_world_cam, K, size, renderer=renderer).bgr
+        return self.render_full(T_world_cam, K, size, renderer=renderer, near=near, far=far).bgr
 
     # ------------------------------------------------------------------ lifecycle
 

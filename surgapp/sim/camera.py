@@ -1,0 +1,231 @@
+"""The simulated camera backend (``backend = "sim"``): renders the session's SimWorld through exactly
+the pinhole K, applies true lens distortion and sensor effects, and reports a *calibrated* K/dist.
+
+Session file::
+
+    [devices.camera]
+    backend = "sim"
+    model = "pinhole"            # or "endoscope": 800x600, 30 fps, barrel distortion, narrow depth of field
+    width = 640; height = 480
+    fx = 615; fy = 600; cx = 322.5; cy = 236.0     # or K = [[...], [...], [...]]; default 60 deg fov, centred
+    dist = [-0.12, 0.05, 0.0, 0.0, 0.0]            # TRUE lens distortion applied to the image (OpenCV order)
+    mount = "world"              # any registry frame: "world", a robot link, a body
+    xyz = [0, -0.4, 0.3]; rpy = [-120, 0, 0]       # camera (OpenCV axes: z forward, y down) on its mount
+    look_at = [0, 0, 0]          # instead of rpy: aim the camera (mount "world" frame coordinates)
+    frame = "camera"             # registry frame of the camera (default: the role name)
+    fps = 30
+    noise_sigma = 2.0            # grey levels
+    exposure = 1.0               # gain applied to the image; exposure_jitter = relative sd per frame
+    vignetting = 0.0             # 0..1 corner darkening
+    motion_blur = 0.0; motion_blur_angle = 0.0     # px, deg
+    focus_distance = 0.5; depth_of_field = 0.0; defocus_sigma = 0.0   # m, m, px (0 = all sharp)
+    calibration = "simulated"    # "truth", "simulated" (noisy ChArUco calibration), or {K = ..., dist = ...}
+    calibration_views = 15; calibration_noise = 0.2                   # views, px per axis
+
+``grab()`` renders from the registry pose ``T_world_<frame>`` at the current clock, degrades the
+image, then steps the world by 1/fps (clock, scripted motions, ground truth).  The camera's mount
+edge ``T_<mount>_<frame>`` is published as static when the camera opens.
+"""
+
+from __future__ import annotations
+
+import zlib
+from typing import Any
+
+import numpy as np
+
+from surgapp.devices.base import Camera, CameraFrame
+from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.errors import ConfigError, DeviceError
+from surgapp.sim import degrade
+from surgapp.sim.calibration import Calibration, simulate_calibration
+from surgapp.sim.world import SimWorld, look_at, pose_T
+
+_PARAMS: dict[str, Any] = {
+    "model": str, "width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float,
+    "K": list, "dist": list, "mount": str, "xyz": list, "rpy": list, "look_at": list, "frame": str,
+    "fps": float, "noise_sigma": float, "exposure": float, "exposure_jitter": float, "vignetting": float,
+    "motion_blur": float, "motion_blur_angle": float, "focus_distance": float, "depth_of_field": float,
+    "defocus_sigma": float, "calibration": (str, dict), "calibration_views": int, "calibration_noise": float,
+    "near": float, "far": float,
+}
+
+#: Model presets (values a session's keys override).
+PRESETS: dict[str, dict[str, Any]] = {
+    "pinhole": {"width": 640, "height": 480, "fps": 30.0},
+    # A rigid HD-ish laparoscope: ~80 deg horizontal fov, strong barrel distortion, tip light falloff,
+    # sharp only 3-7 cm from the tip.
+    "endoscope": {"width": 800, "height": 600, "fps": 30.0, "fx": 477.0, "fy": 477.0,
+                  "dist": [-0.28, 0.08, 0.0, 0.0, 0.0], "noise_sigma": 2.0, "vignetting": 0.35,
+                  "focus_distance": 0.05, "depth_of_field": 0.04, "defocus_sigma": 3.0, "near": 0.003,
+                  "far": 2.0},
+}
+
+
+def _K_from(params: dict, role: str) -> np.ndarray:
+    w, h = params["width"], params["height"]
+    if "K" in params:
+        K = np.asarray(params["K"], dtype=float)
+        if K.shape != (3, 3):
+            raise ConfigError(f"devices.{role}.K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+        return K
+    f_default = w / (2 * np.tan(np.radians(30)))
+    fx = float(params.get("fx", f_default))
+    fy = float(params.get("fy", fx))
+    return np.array([[fx, 0, float(params.get("cx", (w - 1) / 2))],
+                     [0, fy, float(params.get("cy", (h - 1) / 2))],
+                     [0, 0, 1.0]])
+
+
+def _num_list(value: Any, n: int | None, key: str, role: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise ConfigError(f"devices.{role}.{key}: expected numbers, got {value!r}") from None
+    if (n is not None and v.size != n) or not np.all(np.isfinite(v)):
+        raise ConfigError(f"devices.{role}.{key}: expected {n} numbers, got {value!r}")
+    return v
+
+
+class SimCamera(Camera):
+    """A camera rendered from a SimWorld.  ``K``/``dist`` are what the pipeline should use (see ``calibration``);
+    ``K_true``/``dist_true`` are what the renderer applies (simulation truth, for tests and evaluation)."""
+
+    backend = "sim"
+
+    def __init__(self, role: str, world: SimWorld, frames: Any, *, K_true: np.ndarray, dist_true: np.ndarray,
+                 size: tuple[int, int], frame: str, mount: str = "world", T_mount_cam: np.ndarray | None = None,
+                 fps: float = 30.0, seed: int = 0, noise_sigma: float = 0.0, exposure: float = 1.0,
+                 exposure_jitter: float = 0.0, vignetting: float = 0.0, motion_blur: float = 0.0,
+                 motion_blur_angle: float = 0.0, focus_distance: float = 0.5, depth_of_field: float = 0.0,
+                 defocus_sigma: float = 0.0, calibration: str | dict = "truth", calibration_views: int = 15,
+                 calibration_noise: float = 0.2, near: float | None = None, far: float | None = None,
+                 model: str = "pinhole") -> None:
+        super().__init__(role)
+        if fps <= 0:
+            raise ConfigError(f"devices.{role}.fps: must be positive, got {fps}")
+        self.world, self.frames = world, frames
+        self.K_true = np.asarray(K_true, dtype=float)
+        self.dist_true = np.asarray(dist_true, dtype=float).ravel()
+        self.size = (int(size[0]), int(size[1]))
+        self.frame, self.mount = frame, mount
+        self.T_mount_cam = np.eye(4) if T_mount_cam is None else np.asarray(T_mount_cam, dtype=float)
+        self.fps, self.model = float(fps), model
+        self.noise_sigma, self.exposure, self.exposure_jitter = noise_sigma, exposure, exposure_jitter
+        self.motion_blur, self.motion_blur_angle = motion_blur, motion_blur_angle
+        self.focus_distance, self.depth_of_field, self.defocus_sigma = focus_distance, depth_of_field, defocus_sigma
+        self.near, self.far = near, far
+        self.seed = int(seed)
+        self._rng = np.random.default_rng([self.seed, zlib.crc32(role.encode())])
+        self._index = 0
+        self._remap = degrade.DistortionRemap.build(self.K_true, self.dist_true, self.size) \
+            if np.any(self.dist_true != 0) else None
+        self._vignette = degrade.vignetting_map(self.size, self.K_true, vignetting) if vignetting > 0 else None
+        self.calibration: Calibration | None = None
+        self.K, self.dist = self._calibrate(calibration, calibration_views, calibration_noise, role)
+
+    def _calibrate(self, calibration: str | dict, views: int, noise: float, role: str) -> tuple[np.ndarray, np.ndarray]:
+        if calibration == "truth":
+            return self.K_true.copy(), self.dist_true.copy()
+        if calibration == "simulated":
+            self.calibration = simulate_calibration(self.K_true, self.dist_true, self.size,
+                                                    seed=self._rng.integers(2**31), views=views,
+                                                    corner_noise_px=noise)
+            return self.calibration.K, self.calibration.dist
+        if isinstance(calibration, dict):
+            unknown = set(calibration) - {"K", "dist"}
+            if unknown or "K" not in calibration:
+                raise ConfigError(f"devices.{role}.calibration: an explicit calibration is {{K = [[...]], dist = [...]}}")
+            K = _num_list(calibration["K"], 9, "calibration.K", role).reshape(3, 3)
+            dist = _num_list(calibration.get("dist", [0, 0, 0, 0, 0]), None, "calibration.dist", role)
+            return K, dist
+        raise ConfigError(f"devices.{role}.calibration: expected 'truth', 'simulated' or {{K = ..., dist = ...}}, "
+                          f"got {calibration!r}")
+
+    # ------------------------------------------------------------------ Device
+
+    def open(self) -> "SimCamera":
+        if self.frames is not None:
+            self.frames.set(self.mount, self.frame, self.T_mount_cam, static=True, source=f"sim camera {self.role}")
+        return self
+
+    def pose(self) -> np.ndarray:
+        """``T_world_<frame>`` now, from the registry (the camera may ride on a robot link)."""
+        if self.frames is None:
+            return self.T_mount_cam if self.mount == "world" else _no_registry(self.role)
+        try:
+            return self.frames.lookup("world", self.frame)
+        except Exception as e:
+            raise DeviceError(f"camera {self.role!r}: its pose T_world_{self.frame} is not in the registry ({e}); "
+                              f"is its mount {self.mount!r} published (a robot opened, a body named so)?") from None
+
+    def render_clean(self, T_world_cam: np.ndarray | None = None) -> np.ndarray:
+        """The distorted image before sensor effects (noise, blur, exposure), at the current clock."""
+        T = self.pose() if T_world_cam is None else T_world_cam
+        if self._remap is None:
+            r = self.world.render_full(T, self.K_true, self.size, near=self.near, far=self.far)
+            return r.bgr, r.depth
+        r = self.world.render_full(T, self._remap.K_render, self._remap.render_size, near=self.near, far=self.far)
+        depth = np.where(np.isfinite(r.depth), r.depth, 1e6).astype(np.float32)
+        return self._remap.apply(r.bgr), self._remap.apply(depth)
+
+    def grab(self, timeout: float = 5.0) -> CameraFrame:
+        """Render the frame at the current clock, degrade it, then step the world by 1/fps."""
+        t = self.world.clock()
+        self.world.sync()
+        self.world.publish(t)
+        img, depth = self.render_clean()
+        if self.defocus_sigma > 0 and self.depth_of_field > 0:
+            img = degrade.defocus(img, depth, self.focus_distance, self.depth_of_field, self.defocus_sigma)
+        img = degrade.motion_blur(img, self.motion_blur, self.motion_blur_angle)
+        gain = self.exposure * (1 + self.exposure_jitter * self._rng.standard_normal()) if self.exposure_jitter \
+            else self.exposure
+        img = degrade.photometric(img, max(gain, 0.0), self.noise_sigma, self._rng, self._vignette)
+        frame = CameraFrame(img, t, self.K.copy(), self.dist.copy(), self.frame, self._index)
+        self._index += 1
+        self.world.step(1.0 / self.fps)
+        return frame
+
+
+def _no_registry(role: str):
+    raise DeviceError(f"camera {role!r}: mounted on a registry frame but no registry was given")
+
+
+def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
+    """Factory for ``backend = "sim"`` cameras (see the module docstring for the parameters)."""
+    check_params(role, params, _PARAMS)
+    model = params.get("model", "pinhole")
+    if model not in PRESETS:
+        from surgapp.plugin import nearest
+        raise ConfigError(f"devices.{role}.model: unknown camera model {model!r}{nearest(model, list(PRESETS))}; "
+                          f"valid: {', '.join(PRESETS)}")
+    p = {**PRESETS[model], **params}
+    w, h = int(p["width"]), int(p["height"])
+    if w < 16 or h < 16:
+        raise ConfigError(f"devices.{role}.width/height: at least 16x16 px, got {w}x{h}")
+    p["width"], p["height"] = w, h
+    K = _K_from(p, role)
+    dist = _num_list(p.get("dist", [0, 0, 0, 0, 0]), None, "dist", role)
+    if dist.size not in (4, 5, 8, 12, 14):
+        raise ConfigError(f"devices.{role}.dist: OpenCV takes 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+    xyz = _num_list(p.get("xyz", [0, 0, 0]), 3, "xyz", role)
+    if "look_at" in p:
+        if "rpy" in p:
+            raise ConfigError(f"devices.{role}: give rpy or look_at, not both")
+        T_mount_cam = look_at(xyz, _num_list(p["look_at"], 3, "look_at", role))
+    else:
+        T_mount_cam = pose_T(xyz, _num_list(p.get("rpy", [0, 0, 0]), 3, "rpy", role))
+    try:
+        return SimCamera(
+            role, env.world(), env.frames, K_true=K, dist_true=dist, size=(w, h), frame=p.get("frame", role),
+            mount=p.get("mount", "world"), T_mount_cam=T_mount_cam, fps=float(p["fps"]), seed=env.seed,
+            noise_sigma=float(p.get("noise_sigma", 0.0)), exposure=float(p.get("exposure", 1.0)),
+            exposure_jitter=float(p.get("exposure_jitter", 0.0)), vignetting=float(p.get("vignetting", 0.0)),
+            motion_blur=float(p.get("motion_blur", 0.0)), motion_blur_angle=float(p.get("motion_blur_angle", 0.0)),
+            focus_distance=float(p.get("focus_distance", 0.5)), depth_of_field=float(p.get("depth_of_field", 0.0)),
+            defocus_sigma=float(p.get("defocus_sigma", 0.0)), calibration=p.get("calibration", "truth"),
+            calibration_views=int(p.get("calibration_views", 15)),
+            calibration_noise=float(p.get("calibration_noise", 0.2)), near=p.get("near"), far=p.get("far"),
+            model=model)
+    except ValueError as e:
+        raise ConfigError(f"devices.{role}: {e}") from None
