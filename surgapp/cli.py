@@ -92,7 +92,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         import tomli_w
         sys.stdout.write(tomli_w.dumps(cfg.to_dict()))
         return EXIT_OK
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _console_logging()
     if not _has_display():
         logging.getLogger("surgapp").info("no display: rendering offscreen")
     previous = signal.signal(signal.SIGTERM, _raise_cancelled)
@@ -109,6 +109,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     if outcome.status == "failed" and outcome.error_kind == "config":
         return EXIT_BAD_INPUT
     return _STATUS_EXIT.get(outcome.status, EXIT_FAILED)
+
+
+def _console_logging() -> None:
+    """Plugin warnings and errors on stderr; INFO/DEBUG go only to the run's run.log."""
+    handler = logging.StreamHandler()
+    handler.setLevel(logging.WARNING)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(handler)
 
 
 def _raise_cancelled(signum: int, frame: object) -> None:

@@ -177,7 +177,7 @@ class _Run:
                 if role.role in cfg.devices:
                     device = open_device(role.role, role.kind, cfg.devices[role.role], env)
                     devices[role.role] = stack.enter_context(device)
-                    self.log.info("opened %s device %r (%s)", role.kind, role.role,
+                    self.log.debug("opened %s device %r (%s)", role.kind, role.role,
                                   cfg.devices[role.role].get("backend"))
             world = env.world() if cfg.sim is not None else None
             ctx = RunContext(frames=frames, devices=devices, recorder=recorder, artifacts=self.run_dir / "artifacts",
@@ -211,8 +211,8 @@ class _Run:
         handler = logging.FileHandler(self.run_dir / "run.log", encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         self.log.addHandler(handler)
-        if self.log.level == logging.NOTSET or self.log.level > logging.INFO:
-            self.log.setLevel(logging.INFO)
+        handler.setLevel(logging.DEBUG)
+        self.log.setLevel(logging.DEBUG)
         return handler
 
     def _write_start(self) -> None:
@@ -257,12 +257,10 @@ class _Run:
             recorder.close()
         except Exception as exc:  # noqa: BLE001
             self.log.error("closing the recording failed: %s", exc)
-        if status == COMPLETED:
-            self.log.info("run completed: %s", metrics)
-        elif status == CANCELLED:
-            self.log.warning("run cancelled")
-        else:
-            self.log.error("run failed: %s%s", error, f"\n{tb}" if tb else "")
+        # INFO: the caller reports the outcome itself; the traceback goes to run.log and run.json only
+        self.log.info("run %s%s", status, f": {error}" if error else f": {metrics}")
+        if tb:
+            self.log.debug("traceback:\n%s", tb)
         self.info.update(status=status, end=_utc_now(), duration_s=round(time.monotonic() - self._t0, 3),
                          error=error, error_kind=kind, metrics=_jsonable(metrics))
         if tb:

@@ -1,0 +1,177 @@
+"""The ``surgapp`` command in subprocesses: exit codes, run folders, Ctrl-C, listing and review."""
+
+import io
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
+from surgapp_testplugin.sessions import cli_env, run_cli, surgapp_cmd, write_session  # noqa: E402
+
+from surgapp import cli  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    return cli_env(tmp_path_factory.mktemp("dist"))
+
+
+@pytest.fixture
+def sess(tmp_path):
+    return write_session(tmp_path / "sessions")
+
+
+def wait_for(path: Path, timeout: float = 30.0) -> None:
+    end = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > end:
+            raise AssertionError(f"{path} did not appear within {timeout} s")
+        time.sleep(0.05)
+
+
+def test_run_completes_and_records(tmp_path, env, sess):
+    out = tmp_path / "run1"
+    p = run_cli(["run", str(sess), "--quiet", "--out", str(out), "--set", "params.frames=6"], env, tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.startswith(f"completed: {out}") and "sum=45" in p.stdout
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "completed" and info["metrics"] == {"sum": 45.0, "frames": 6}
+    values = component(read_rrd(out / "recording.rrd")["/probe/value"], "Scalars:scalars")
+    assert [v[0] for v in values] == [3.0 * i for i in range(6)]
+
+
+def test_run_by_name_goes_to_the_default_folder(tmp_path, env, sess):
+    p = run_cli(["run", "probe-test", "-q"], env, tmp_path)
+    assert p.returncode == 0, p.stderr
+    runs = list((tmp_path / "sessions" / "probe-test").iterdir())
+    assert len(runs) == 1 and (runs[0] / "recording.rrd").is_file()
+    listed = run_cli(["runs"], env, tmp_path)
+    assert listed.returncode == 0
+    line = [ln for ln in listed.stdout.splitlines() if str(runs[0]) in ln][0]
+    assert line.startswith("probe-test") and "completed" in line and "sum=18" in line
+
+
+def test_plugin_exception_exits_1_without_traceback(tmp_path, env, sess):
+    out = tmp_path / "r"
+    p = run_cli(["run", str(sess), "-q", "--out", str(out), "--set", "params.fail_at=1"], env, tmp_path)
+    assert p.returncode == 1
+    assert p.stderr.strip() == f"surgapp: failed: RuntimeError: probe failed at frame 1 on purpose (run folder: {out})"
+    assert json.loads((out / "run.json").read_text())["status"] == "failed"
+    assert len(component(read_rrd(out / "recording.rrd")["/probe/value"], "Scalars:scalars")) == 1
+
+
+def test_bad_input_exits_2(tmp_path, env, sess):
+    p = run_cli(["run", str(sess), "-q", "--set", "params.framez=3"], env, tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.count("\n") == 1 and "params.framez (from --set): unknown parameter" in p.stderr
+    p = run_cli(["run", str(sess), "-q", "--out", str(tmp_path / "x"), "--set", "params.bad_input_at=0"], env, tmp_path)
+    assert p.returncode == 2 and "[devices.tracker]" in p.stderr
+    p = run_cli(["run", "no-such-session"], env, tmp_path)
+    assert p.returncode == 2 and "no session named 'no-such-session'" in p.stderr
+    p = run_cli(["run"], env, tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_sigint_cancels_exit_130_and_the_recording_opens(tmp_path, env, sess):
+    out = tmp_path / "r"
+    proc = subprocess.Popen(surgapp_cmd("run", str(sess), "-q", "--out", str(out), "--set", "params.frames=10",
+                                        "--set", "params.hang_at=3"),
+                            env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(out / "artifacts" / "hanging")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "cancelled" in err
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "cancelled" and info["end"] is not None
+    values = component(read_rrd(out / "recording.rrd")["/probe/value"], "Scalars:scalars")
+    assert [v[0] for v in values] == [0.0, 3.0, 6.0]
+
+
+def test_killed_run_leaves_a_readable_recording_and_lists_as_interrupted(tmp_path, env, sess):
+    out = tmp_path / "sessions" / "probe-test" / "killed"
+    proc = subprocess.Popen(surgapp_cmd("run", str(sess), "-q", "--out", str(out), "--set", "params.hang_at=2"),
+                            env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(out / "artifacts" / "hanging")
+        time.sleep(1.0)  # let rerun's batcher write what was logged
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    assert json.loads((out / "run.json").read_text())["status"] == "running"
+    # no footer (the writer never finished): rerun's viewer and RrdReader.stream() still read it whole
+    with pytest.warns(Warning, match="no footer"):
+        values = component(read_rrd(out / "recording.rrd", footer=False)["/probe/value"], "Scalars:scalars")
+    assert [v[0] for v in values] == [0.0, 3.0]
+    listed = run_cli(["runs", str(tmp_path / "sessions")], env, tmp_path)
+    assert "interrupted" in listed.stdout
+
+
+def test_plugins_lists_plugins_and_load_errors(tmp_path, env):
+    p = run_cli(["plugins"], env, tmp_path)
+    assert p.returncode == 0
+    assert "probe: Probe (test plugin)" in p.stdout
+    assert "devices: camera (camera), tracker (tracker, optional)" in p.stdout
+    errors = p.stdout.split("failed to load:")[1]
+    assert "broken_import: cannot import surgapp_testplugin.broken:Plugin: ImportError" in errors
+    assert "not_a_plugin:" in errors and "missing_module:" in errors
+
+
+def test_review_without_display_explains_how_to_view(tmp_path, env, sess):
+    out = tmp_path / "r"
+    assert run_cli(["run", str(sess), "-q", "--out", str(out)], env, tmp_path).returncode == 0
+    p = run_cli(["review", str(out)], env, tmp_path)
+    assert p.returncode == 1
+    assert "no display" in p.stderr and str((out / "recording.rrd").resolve()) in p.stderr and "--web" in p.stderr
+    p = run_cli(["review", str(tmp_path / "nothing")], env, tmp_path)
+    assert p.returncode == 2 and "not a run folder" in p.stderr
+
+
+def test_version_and_console_script(tmp_path):
+    exe = shutil.which("surgapp")
+    cmd = [exe] if exe else surgapp_cmd()
+    p = subprocess.run(cmd + ["--version"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and p.stdout.startswith("surgapp 0.") and "rerun-sdk 0.41" in p.stdout
+
+
+def test_gui_delegates_to_the_gui_app(monkeypatch):
+    seen = []
+    module = types.ModuleType("surgapp.gui.app")
+    module.main = lambda argv: seen.append(argv) or 0
+    monkeypatch.setitem(sys.modules, "surgapp.gui.app", module)
+    assert cli.main(["gui", "markers-sim", "--set", "seed=2"]) == 0
+    assert seen == [["markers-sim", "--set", "seed=2"]]
+
+
+def test_gui_without_pyside_says_what_to_install(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "PySide6", None)
+    assert cli.main(["gui"]) == 1
+    assert "pip install PySide6-Essentials" in capsys.readouterr().err
+
+
+def test_rich_progress_draws_counts():
+    from rich.console import Console
+
+    from surgapp.progress import RichProgress
+    buf = io.StringIO()
+    with RichProgress("probe", console=Console(file=buf, force_terminal=True, width=120)) as bar:
+        bar.total(4)
+        for _ in range(4):
+            bar.advance()
+        bar.message("done detecting")
+    text = buf.getvalue()
+    assert "4/4" in text and "done detecting" in text and "probe" in text
