@@ -1,0 +1,150 @@
+"""The Recorder: registry mirror following the frame tree, timelines across threads, input checks."""
+
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+sys.path.insert(0, str(FIXTURES))
+
+from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
+
+from surgapp.clock import SimClock  # noqa: E402
+from surgapp.frames import FrameRegistry  # noqa: E402
+from surgapp.recording import Recorder  # noqa: E402
+
+
+def T(x=0.0, y=0.0, z=0.0):
+    M = np.eye(4)
+    M[:3, 3] = (x, y, z)
+    return M
+
+
+def translations(rows):
+    return [r["Transform3D:translation"][0] for r in rows if r.get("Transform3D:translation")]
+
+
+def test_mirror_follows_the_tree_and_relogs_a_subtree_given_a_parent(tmp_path):
+    clock = SimClock()
+    frames = FrameRegistry(clock=clock)
+    frames.set("camera", "marker", T(0, 0, 0.5), stamp=0.0)  # logged before the mirror starts
+    path = tmp_path / "r.rrd"
+    rec = Recorder(path)
+    rec.mirror(frames)
+    assert rec.frame_entity("marker") == "world/camera/marker"
+    frames.set("world", "base", T(1, 0, 0), static=True)
+    frames.set("base", "camera", T(0, 2, 0), stamp=0.0)  # camera's subtree moves under world/base
+    assert rec.frame_entity("marker") == "world/base/camera/marker"
+    rec.set_frame(7)
+    frames.set("camera", "marker", T(0, 0, 0.6), stamp=0.25)
+    rec.close()
+    rows = read_rrd(path)
+    assert translations(rows["/world/base"]) == [[1.0, 0.0, 0.0]]
+    assert all(r["static"] for r in rows["/world/base"])
+    assert translations(rows["/world/base/camera"]) == [[0.0, 2.0, 0.0]]
+    moved = [r for r in rows["/world/base/camera/marker"] if r.get("Transform3D:translation")]
+    # rerun stores float32: about 1e-7 m at a metre
+    assert np.allclose([r["Transform3D:translation"][0] for r in moved], [[0, 0, 0.5], [0, 0, 0.6]], atol=1e-6)
+    assert moved[-1]["frame"] == 7 and moved[-1]["time"] == pytest.approx(0.25)
+    assert translations(rows["/world/camera/marker"]) == [[0.0, 0.0, 0.5]]  # the old path, cleared afterwards
+    assert any("Clear:is_recursive" in k for r in rows["/world/camera/marker"] for k in r)
+
+
+def test_mirror_of_a_registry_whose_root_is_world_does_not_repeat_it(tmp_path):
+    frames = FrameRegistry()
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.mirror(frames, root="world")
+    frames.set("world", "tracker", T(0, 0, 1), static=True)
+    frames.set("tracker", "tool pen/1", T(0.1, 0, 0))
+    assert rec.frame_entity("tool pen/1") == "world/tracker/tool\\ pen\\/1"
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    assert np.allclose(translations(rows["/world/tracker/tool\\ pen\\/1"]), [[0.1, 0.0, 0.0]], atol=1e-7)
+
+
+def test_mirror_does_not_disturb_the_plugin_time(tmp_path):
+    frames = FrameRegistry(clock=SimClock())
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.mirror(frames)
+    rec.set_frame(3)
+    rec.set_time(10.0)
+    frames.set("world", "a", T(1), stamp=99.0)
+    rec.rec.log("raw", __import__("rerun").Scalars(1.0))  # the raw stream keeps the plugin's time
+    rec.log_scalar("helper", 2.0)
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    assert rows["/raw"][0]["time"] == pytest.approx(10.0) and rows["/helper"][0]["time"] == pytest.approx(10.0)
+    assert [r["time"] for r in rows["/world/a"] if r.get("Transform3D:translation")] == [pytest.approx(99.0)]
+
+
+def test_threads_log_on_the_run_timeline(tmp_path):
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.set_frame(5)
+    rec.set_time(1.5)
+    errors = []
+
+    def worker(k):
+        try:
+            for i in range(50):
+                rec.log_scalar(f"t{k}", float(i))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rec.close()
+    assert not errors
+    rows = read_rrd(tmp_path / "r.rrd")
+    for k in range(4):
+        assert sorted(v[0] for v in component(rows[f"/t{k}"], "Scalars:scalars")) == [float(i) for i in range(50)]
+        assert {r["frame"] for r in rows[f"/t{k}"]} == {5}
+        assert {r["time"] for r in rows[f"/t{k}"]} == {1.5}
+
+
+def test_helpers_log_what_they_are_given(tmp_path):
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.set_frame(0)
+    rec.log_points3d("p3", np.array([[0, 0, 1], [1, 2, 3]]), colors=[255, 0, 0], radii=0.01)
+    rec.log_lines3d("l3", [np.array([[0, 0, 0], [1, 1, 1]])])
+    rec.log_lines2d("cam/l2", [np.array([[1, 2], [3, 4], [5, 6]])])
+    rec.log_transform("obj", T(0, 0, 3))
+    rec.log_text("ev", "pose rejected", level="warning")
+    gray = np.full((10, 12), 128, np.uint8)
+    rec.log_image("gray", gray, compress=False)
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    assert component(rows["/p3"], "Points3D:positions")[0] == [[0, 0, 1], [1, 2, 3]]
+    assert component(rows["/l3"], "LineStrips3D:strips")[0] == [[[0, 0, 0], [1, 1, 1]]]
+    assert component(rows["/cam/l2"], "LineStrips2D:strips")[0] == [[[1, 2], [3, 4], [5, 6]]]
+    assert translations(rows["/obj"]) == [[0.0, 0.0, 3.0]]
+    assert component(rows["/ev"], "TextLog:level")[0] == ["WARN"]
+    buf = component(rows["/gray"], "Image:buffer")[0][0]
+    assert len(buf) == 120 and set(buf) == {128}
+
+
+def test_bad_inputs_raise_and_closed_or_discarded_recorders_are_quiet(tmp_path):
+    rec = Recorder(tmp_path / "r.rrd")
+    with pytest.raises(ValueError, match="BGR uint8"):
+        rec.log_image("img", np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        rec.log_points2d("p", np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite 4x4"):
+        rec.log_transform("t", np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="level"):
+        rec.log_text("t", "x", level="LOUD")
+    with pytest.raises(ValueError, match="finite"):
+        rec.set_time(float("inf"))
+    rec.close()
+    rec.close()  # idempotent
+    rec.log_scalar("after", 1.0)  # ignored once closed
+    assert "/after" not in read_rrd(tmp_path / "r.rrd")
+    mem = Recorder(None)
+    assert not mem.enabled
+    mem.log_image("img", np.zeros((4, 4, 3), np.uint8), K=np.eye(3))
+    mem.close()
