@@ -238,6 +238,9 @@ def resolve_calibration(role: str, path: str | None, approximate: bool, size: tu
     if path:
         return load_calibration(path).scaled_to(size)
     if embedded is not None:
+        if embedded.approximate:
+            log.warning("devices.%s: the recording's intrinsics are APPROXIMATE (guessed from the image size); "
+                        "poses and sizes are not metric", role)
         return embedded.scaled_to(size)
     if approximate:
         calib = approximate_calibration(size)

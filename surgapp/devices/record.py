@@ -136,8 +136,9 @@ class RecordingCamera(Camera):
 
     def open(self) -> "RecordingCamera":
         self.inner.open()
+        from surgapp.devices.calibration_io import CameraCalibration
         calib = getattr(self.inner, "calibration", None)
-        calib_dict = calib.to_dict() if calib is not None else {
+        calib_dict = calib.to_dict() if isinstance(calib, CameraCalibration) else {
             "camera_matrix": np.asarray(self.inner.K).tolist(),
             "distortion_coefficients": np.asarray(self.inner.dist).reshape(-1).tolist(),
             "image_width": int(self.inner.size[0]), "image_height": int(self.inner.size[1])}
