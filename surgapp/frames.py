@@ -6,7 +6,7 @@ static (calibrations, never stale, stamps ignored) or dynamic (a bounded, time-s
 
 Speed, by design: the edge chain between two frames is cached until the tree changes; the composed latest
 transform is cached per (target, source) and dropped only when an edge on its chain changes; stamped
-lookups bisect each edge's stamp list and slerp all bracketing quaternion pairs in one vectorised numpy call.
+lookups bisect each edge's stamp list and slerp its two bracketing quaternions on Python floats.
 
 Thread safety: one re-entrant lock guards all state; stored arrays are never mutated after insertion, so
 interpolation runs outside the lock; subscribers are called outside it, in the thread that called ``set``.
@@ -30,10 +30,9 @@ from types import MappingProxyType
 from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from surgapp.fileio import atomic_write_text
-from surgapp.geometry import FrameError, invert, slerp_quat, validate_T
+from surgapp.geometry import FrameError, invert, quat_from_R, validate_T
 
 __all__ = ["FrameRegistry", "EdgeInfo", "FrameError", "NoPathError", "ExtrapolationError",
            "StaleTransformError", "FrameFileError", "FILE_FORMAT"]
@@ -85,10 +84,11 @@ class _Edge:
         self.source = ""
         self.meta: Mapping[str, Any] = MappingProxyType({})
         self.created = 0.0          # wall-clock time of the last set (for saved calibrations)
-        self.T = self.T_inv = _IDENTITY
+        self.T = _IDENTITY
+        self.T_inv: np.ndarray | None = _IDENTITY   # computed on first use by an inverted chain step
         self.stamp = -math.inf
         self.stamps: list[float] = []    # dynamic: sorted; live window is stamps[lo:]
-        self.samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (T, quat xyzw, t)
+        self.samples: list[tuple[np.ndarray, tuple, tuple]] = []  # (T, quat xyzw, translation)
         self.lo = 0
 
     @property
@@ -100,6 +100,11 @@ class _Edge:
 
     def label(self) -> str:
         return f"{self.parent} -> {self.child}"
+
+    def inverse(self) -> np.ndarray:
+        if self.T_inv is None:
+            self.T_inv = _readonly(invert(self.T))
+        return self.T_inv
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -147,7 +152,8 @@ class FrameRegistry:
         self._parent: dict[str, str] = {}
         self._edges: dict[tuple[str, str], _Edge] = {}
         self._chains: dict[tuple[str, str], tuple[tuple[tuple[_Edge, bool], ...], tuple[str, ...]]] = {}
-        self._latest: dict[tuple[str, str], tuple[np.ndarray, float, _Edge | None]] = {}
+        # (target, source) -> (T, oldest dynamic stamp, its edge), or None once an edge of its chain changed
+        self._latest: dict[tuple[str, str], tuple[np.ndarray, float, _Edge | None] | None] = {}
         self._deps: dict[tuple[str, str], set[tuple[str, str]]] = {}
         self._subs: list[tuple[Callable, Callable | None]] = []
 
@@ -168,7 +174,7 @@ class FrameRegistry:
     # -------------------------------------------------------------------------------------------- write
 
     def set(self, parent: str, child: str, T, *, stamp: float | None = None, static: bool = False,
-            source: str = "", meta: Mapping[str, Any] | None = None) -> EdgeInfo:
+            source: str = "", meta: Mapping[str, Any] | None = None) -> None:
         """Store ``T_parent_child``.  Frames appear on first mention.
 
         A frame gets at most one parent and loops are refused (``FrameError`` naming both paths);
@@ -177,18 +183,17 @@ class FrameRegistry:
         is inserted in time order.  ``stamp`` defaults to ``clock()``; static edges ignore it for lookups.
         ``meta`` (JSON-able: residual/RMS, method...) is kept with the edge and saved with static edges.
         """
-        info, Tro = self._set_locked([(parent, child, T)], stamp, static, source, meta)[0]
-        self._notify(info, Tro)
-        return info
+        for info, Tro in self._set_locked([(parent, child, T)], stamp, static, source, meta):
+            if info is not None:
+                self._notify(info, Tro)
 
     def set_many(self, edges: Iterable[tuple[str, str, Any]], *, stamp: float | None = None,
                  static: bool = False, source: str = "", meta: Mapping[str, Any] | None = None
-                 ) -> list[EdgeInfo]:
+                 ) -> None:
         """Set several edges ``(parent, child, T)`` at one stamp atomically: readers see all or none."""
-        done = self._set_locked(list(edges), stamp, static, source, meta)
-        for info, Tro in done:
-            self._notify(info, Tro)
-        return [info for info, _ in done]
+        for info, Tro in self._set_locked(list(edges), stamp, static, source, meta):
+            if info is not None:
+                self._notify(info, Tro)
 
     def _set_locked(self, items: list, stamp, static: bool, source: str, meta) -> list:
         static = bool(static)
@@ -205,6 +210,9 @@ class FrameRegistry:
         with self._lock:
             s = self.now() if stamp is None else _check_stamp(stamp)
             self._check_topology([(p, c) for p, c, _ in checked], static)
+            if not static:
+                for parent, child, _ in checked:
+                    self._check_in_window(self._edges.get((parent, child)), s)
             for parent, child, Tv in checked:
                 edge = self._edges.get((parent, child))
                 if edge is None:
@@ -218,13 +226,13 @@ class FrameRegistry:
                     self._store_static(edge, Tv, s)
                 else:
                     self._store_sample(edge, Tv, s)
-                out.append((edge.info(), Tv))
+                out.append((edge.info() if self._subs else None, Tv))   # infos only when someone listens
         return out
 
     def _check_topology(self, pairs: list[tuple[str, str]], static: bool) -> None:
         """Refuse, before any change, edges that change an edge's kind, give a frame a second parent or
         close a loop — checked in order, as if the earlier ones of the batch were already added."""
-        parents = dict(self._parent)
+        parents = None                                  # copied only if the batch adds an edge
         for parent, child in pairs:
             edge = self._edges.get((parent, child))
             if edge is not None:
@@ -233,6 +241,8 @@ class FrameRegistry:
                     raise FrameError(f"edge {parent} -> {child} is {kind}; it cannot be set as "
                                      f"{'static' if static else 'dynamic'}: remove({parent!r}, {child!r}) first")
                 continue
+            if parents is None:
+                parents = dict(self._parent)
             old = parents.get(child)
             if old == parent:
                 continue
@@ -262,22 +272,16 @@ class FrameRegistry:
         return edge
 
     def _store_static(self, edge: _Edge, T: np.ndarray, stamp: float) -> None:
-        edge.T, edge.T_inv, edge.stamp = T, _readonly(invert(T)), stamp
+        edge.T, edge.T_inv, edge.stamp = T, None, stamp
         self._invalidate(edge.key)
 
     def _store_sample(self, edge: _Edge, T: np.ndarray, stamp: float) -> None:
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        sample = (T, _readonly(q), _readonly(T[:3, 3].copy()))
+        sample = (T, quat_from_R(T), tuple(T[:3, 3].tolist()))
         stamps, samples = edge.stamps, edge.samples
         if not stamps or stamp > stamps[-1]:
             stamps.append(stamp)
             samples.append(sample)
         else:
-            if stamp < stamps[-1] - self._history:
-                raise FrameError(
-                    f"sample of {edge.label()} at t={stamp:.6f} is older than the edge's history window "
-                    f"({self._history:g} s before its newest sample at t={stamps[-1]:.6f}); it cannot be "
-                    f"stored — check the source's clock or raise FrameRegistry(history=...)")
             i = bisect.bisect_left(stamps, stamp, edge.lo)
             if i < len(stamps) and stamps[i] == stamp:
                 samples[i] = sample
@@ -286,9 +290,16 @@ class FrameRegistry:
                 samples.insert(i, sample)
             if i != len(stamps) - 1:
                 return                               # older sample: the latest transform is unchanged
-        edge.T, edge.T_inv, edge.stamp = T, _readonly(invert(T)), stamp
+        edge.T, edge.T_inv, edge.stamp = T, None, stamp
         self._prune(edge)
         self._invalidate(edge.key)
+
+    def _check_in_window(self, edge: _Edge | None, stamp: float) -> None:
+        if edge is not None and edge.stamps and stamp < edge.stamps[-1] - self._history:
+            raise FrameError(
+                f"sample of {edge.label()} at t={stamp:.6f} is older than the edge's history window "
+                f"({self._history:g} s before its newest sample at t={edge.stamps[-1]:.6f}); it cannot be "
+                f"stored — check the source's clock or raise FrameRegistry(history=...)")
 
     def _prune(self, edge: _Edge) -> None:
         cutoff = edge.stamps[-1] - self._history
@@ -321,10 +332,11 @@ class FrameRegistry:
         self._deps.clear()
 
     def _invalidate(self, key: tuple[str, str]) -> None:
-        dep = self._deps.pop(key, None)
+        dep = self._deps.get(key)
         if dep:
+            latest = self._latest
             for pair in dep:
-                self._latest.pop(pair, None)
+                latest[pair] = None
 
     # --------------------------------------------------------------------------------------------- read
 
@@ -342,7 +354,7 @@ class FrameRegistry:
             with self._lock:
                 hit = self._latest.get((target, source))
                 if hit is None:
-                    hit = self._compose_latest(target, source)
+                    hit = self._compose_latest(target, source, (target, source) not in self._latest)
             T, oldest, oldest_edge = hit
             if max_age is not None and oldest_edge is not None:
                 age = self.now() - oldest
@@ -475,21 +487,23 @@ class FrameRegistry:
         shown = ", ".join(members[:8]) + (", ..." if len(members) > 8 else "")
         return f"{len(members)} frame{'s' if len(members) != 1 else ''}: {shown}"
 
-    def _compose_latest(self, target: str, source: str):
+    def _compose_latest(self, target: str, source: str, first_time: bool):
         steps, _ = self._chain(target, source)
-        T = _IDENTITY
+        T = None
         oldest, oldest_edge = math.inf, None
         for edge, inv in steps:
-            M = edge.T_inv if inv else edge.T
-            T = M if T is _IDENTITY else T @ M
+            M = edge.inverse() if inv else edge.T
+            T = M if T is None else T.dot(M)         # ndarray.dot: the cheapest 4x4 product call
             if not edge.static and edge.stamp < oldest:
                 oldest, oldest_edge = edge.stamp, edge
-        if T is not _IDENTITY and len(steps) > 1:
-            T.flags.writeable = False
+        if T is None:
+            T = _IDENTITY
         hit = (T, oldest, oldest_edge)
-        self._latest[(target, source)] = hit
-        for edge, _ in steps:
-            self._deps.setdefault(edge.key, set()).add((target, source))
+        key = (target, source)
+        self._latest[key] = hit
+        if first_time:
+            for edge, _ in steps:
+                self._deps.setdefault(edge.key, set()).add(key)
         return hit
 
     def _stale(self, target: str, source: str, edge: _Edge, age: float, max_age: float
@@ -500,13 +514,13 @@ class FrameRegistry:
             f"tracking")
 
     def _lookup_at(self, target: str, source: str, stamp: float, max_age: float | None) -> np.ndarray:
-        mats: list[np.ndarray | None] = []
-        pending = []                                 # (index, inverted, T0/q0, q1, t0, t1, alpha)
+        mats: list[np.ndarray] = []
+        pending = []                                 # (inverted, q0, q1, t0, t1, alpha): computed unlocked
         with self._lock:
             steps, _ = self._chain(target, source)
-            for k, (edge, inv) in enumerate(steps):
+            for edge, inv in steps:
                 if edge.static:
-                    mats.append(edge.T_inv if inv else edge.T)
+                    mats.append(edge.inverse() if inv else edge.T)
                     continue
                 stamps, lo, n = edge.stamps, edge.lo, len(edge.stamps)
                 i = bisect.bisect_left(stamps, stamp, lo)
@@ -520,19 +534,19 @@ class FrameRegistry:
                     s0, s1 = stamps[i - 1], stamps[i]
                     age = min(stamp - s0, s1 - stamp)
                     a, b = edge.samples[i - 1], edge.samples[i]
-                    pending.append((k, inv, a[1], b[1], a[2], b[2], (stamp - s0) / (s1 - s0)))
-                    mats.append(None)
+                    pending.append((len(mats), inv, a[1], b[1], a[2], b[2], (stamp - s0) / (s1 - s0)))
+                    mats.append(_IDENTITY)
                 if max_age is not None and age > max_age:
                     raise StaleTransformError(
                         f"lookup {target} <- {source} at t={stamp:.6f}: edge {edge.label()} has no sample "
                         f"within max_age={max_age:g} s of the stamp (nearest is {age:.3f} s away)")
-        if pending:
-            _fill_interpolated(mats, pending)
+        for k, inv, q0, q1, t0, t1, alpha in pending:
+            mats[k] = _interp_T(q0, q1, t0, t1, alpha, inv)
         if not mats:
             return np.eye(4)
         T = mats[0]
         for M in mats[1:]:
-            T = T @ M
+            T = T.dot(M)
         return T.copy() if T is mats[0] else T
 
     def _extrapolation(self, target: str, source: str, edge: _Edge, stamp: float) -> ExtrapolationError:
@@ -625,21 +639,39 @@ def _root_path(parents: Mapping[str, str], frame: str) -> list[str]:
     return up
 
 
-def _fill_interpolated(mats: list, pending: list) -> None:
-    """Slerp/lerp all bracketing pairs of a stamped lookup at once and put the 4x4s into ``mats``."""
-    q = slerp_quat(np.array([p[2] for p in pending]), np.array([p[3] for p in pending]),
-                   np.array([p[6] for p in pending]))
-    a = np.array([p[6] for p in pending])[:, None]
-    t = (1.0 - a) * np.array([p[4] for p in pending]) + a * np.array([p[5] for p in pending])
-    Ms = np.zeros((len(pending), 4, 4))
-    Ms[:, :3, :3] = Rotation.from_quat(q).as_matrix()
-    Ms[:, :3, 3] = t
-    Ms[:, 3, 3] = 1.0
-    inv = np.array([p[1] for p in pending])
-    if inv.any():
-        Ms[inv] = invert(Ms[inv])
-    for (k, *_), M in zip(pending, Ms):
-        mats[k] = M
+def _interp_T(q0: tuple, q1: tuple, t0: tuple, t1: tuple, a: float, inverse: bool) -> np.ndarray:
+    """4x4 at fraction ``a`` between two samples: shortest-arc quaternion slerp, linear translation.
+
+    Hand-rolled on Python floats: scipy's ``Slerp`` must be rebuilt per sample pair (~100 us) and numpy's
+    per-call overhead on 4-vectors exceeds the arithmetic.  ``inverse`` returns the inverted transform.
+    """
+    x0, y0, z0, w0 = q0
+    x1, y1, z1, w1 = q1
+    d = x0 * x1 + y0 * y1 + z0 * z1 + w0 * w1
+    if d < 0.0:
+        x1, y1, z1, w1, d = -x1, -y1, -z1, -w1, -d
+    if d > 0.9999999:                                # sin(theta) ~ 0: lerp is exact to 1e-14
+        k0, k1 = 1.0 - a, a
+    else:
+        th = math.acos(d)
+        s = math.sin(th)
+        k0, k1 = math.sin((1.0 - a) * th) / s, math.sin(a * th) / s
+    x, y, z, w = k0 * x0 + k1 * x1, k0 * y0 + k1 * y1, k0 * z0 + k1 * z1, k0 * w0 + k1 * w1
+    n = 2.0 / (x * x + y * y + z * z + w * w)
+    xx, yy, zz, xy, xz, yz = x * x * n, y * y * n, z * z * n, x * y * n, x * z * n, y * z * n
+    wx, wy, wz = w * x * n, w * y * n, w * z * n
+    r00, r01, r02 = 1.0 - yy - zz, xy - wz, xz + wy
+    r10, r11, r12 = xy + wz, 1.0 - xx - zz, yz - wx
+    r20, r21, r22 = xz - wy, yz + wx, 1.0 - xx - yy
+    b = 1.0 - a
+    tx, ty, tz = b * t0[0] + a * t1[0], b * t0[1] + a * t1[1], b * t0[2] + a * t1[2]
+    if inverse:
+        flat = (r00, r10, r20, -(r00 * tx + r10 * ty + r20 * tz),
+                r01, r11, r21, -(r01 * tx + r11 * ty + r21 * tz),
+                r02, r12, r22, -(r02 * tx + r12 * ty + r22 * tz), 0.0, 0.0, 0.0, 1.0)
+    else:
+        flat = (r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz, 0.0, 0.0, 0.0, 1.0)
+    return np.fromiter(flat, np.float64, 16).reshape(4, 4)
 
 
 def _json_value(o: Any) -> Any:

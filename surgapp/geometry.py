@@ -22,7 +22,7 @@ __all__ = [
     "FrameError", "Alignment", "make_T", "invert", "compose", "T_from_rvec_tvec", "rvec_tvec_from_T",
     "rotation_error_deg", "translation_error", "umeyama", "umeyama_fit", "mean_rotation", "mean_T",
     "interpolate", "validate_T", "validate_R", "orthonormalize", "T_from_quat_t", "quat_t_from_T",
-    "slerp_quat", "apply",
+    "slerp_quat", "apply", "quat_from_R", "R_from_quat",
 ]
 
 ORTHO_TOL = 1e-5
@@ -59,19 +59,26 @@ def validate_T(T, name: str = "T", *, tol: float = ORTHO_TOL) -> np.ndarray:
     """Return ``T`` as a float64 4x4 copy, or raise :class:`FrameError` saying what is wrong and how to fix it.
 
     Checks: shape 4x4, all entries finite, bottom row ``[0, 0, 0, 1]``, rotation block orthonormal within
-    ``tol`` and with determinant +1 (no reflection, no scale).
+    ``tol`` and with determinant +1 (no reflection, no scale).  Runs on Python floats: it is on every
+    ``FrameRegistry.set`` and numpy's per-call overhead would dominate a 4x4.
     """
     T = _as_float_array(T, name)
     if T.shape != (4, 4):
         raise FrameError(f"{name} must be a 4x4 homogeneous transform, got shape {T.shape}; "
                          f"build one with geometry.make_T(R, t)")
-    if not np.isfinite(T).all():
+    (a, b, c, x), (d, e, f, y), (g, h, i, z), bottom = T.tolist()
+    if not all(map(math.isfinite, (a, b, c, x, d, e, f, y, g, h, i, z, *bottom))):
         raise FrameError(f"{name} contains NaN or infinite values; a pose source lost tracking or "
                          f"divided by zero — skip the sample instead of storing it")
-    if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > tol:
-        raise FrameError(f"{name} bottom row is {T[3].tolist()}, expected [0, 0, 0, 1]: "
+    if max(abs(bottom[0]), abs(bottom[1]), abs(bottom[2]), abs(bottom[3] - 1.0)) > tol:
+        raise FrameError(f"{name} bottom row is {bottom}, expected [0, 0, 0, 1]: "
                          f"not a homogeneous rigid transform (a projection or a transposed matrix?)")
-    _check_rotation(T[:3, :3], name, tol)
+    err = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+              abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    if err > tol:
+        _check_rotation(T[:3, :3], name, tol)          # raises with the full message
+    if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:
+        _check_rotation(T[:3, :3], name, tol)
     return T
 
 
@@ -278,6 +285,50 @@ def mean_T(Ts: Iterable, weights: Sequence[float] | None = None) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ interpolation
+
+def quat_from_R(R) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` of one rotation matrix (Shepperd's method on Python floats).
+
+    Hand-written because ``Rotation.from_matrix`` costs ~40 us per call in scipy 1.17 and the registry
+    converts every dynamic sample; :func:`quat_t_from_T` is the scipy-based general version.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, dtype=np.float64)[:3, :3].tolist()
+    tr = a + e + i
+    if tr >= a and tr >= e and tr >= i:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        q = ((h - f) / s, (c - g) / s, (d - b) / s, 0.25 * s)
+    elif a >= e and a >= i:
+        s = 2.0 * math.sqrt(max(1.0 + a - e - i, 0.0))
+        q = (0.25 * s, (b + d) / s, (c + g) / s, (h - f) / s)
+    elif e >= i:
+        s = 2.0 * math.sqrt(max(1.0 + e - a - i, 0.0))
+        q = ((b + d) / s, 0.25 * s, (f + h) / s, (c - g) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + i - a - e, 0.0))
+        q = ((c + g) / s, (f + h) / s, 0.25 * s, (d - b) / s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
+
+
+def R_from_quat(q) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of unit quaternions (..., 4) ``(x, y, z, w)``, vectorised numpy
+    (scipy's ``Rotation.from_quat(...).as_matrix()`` has ~20 us fixed overhead per call)."""
+    q = np.asarray(q, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (yy + zz)
+    R[..., 0, 1] = 2 * (xy - wz)
+    R[..., 0, 2] = 2 * (xz + wy)
+    R[..., 1, 0] = 2 * (xy + wz)
+    R[..., 1, 1] = 1 - 2 * (xx + zz)
+    R[..., 1, 2] = 2 * (yz - wx)
+    R[..., 2, 0] = 2 * (xz - wy)
+    R[..., 2, 1] = 2 * (yz + wx)
+    R[..., 2, 2] = 1 - 2 * (xx + yy)
+    return R
+
 
 def slerp_quat(q0, q1, alpha) -> np.ndarray:
     """Vectorised shortest-arc slerp of scalar-last unit quaternions (..., 4) at fractions ``alpha`` (...)."""
