@@ -1,0 +1,343 @@
+"""Simulated da Vinci PSM (backend ``sim-psm``): a DH-table arm with a nominal and a true model.
+
+The arm is the dVRK PSM (:func:`surgapp.sim.dh.psm_nominal_table`, modified DH, base frame at the
+remote centre of motion): outer yaw, outer pitch, insertion, tool roll, wrist pitch, wrist yaw, plus
+the jaw (7 joints in ``joint_names``; the jaw is not part of the DH chain).
+
+Two models, used explicitly (``model="nominal" | "true"`` or any DHTable):
+
+* ``nominal`` is what the robot *believes*: ``fk()``, ``ik()``, ``move_to_pose`` and the reported
+  link frames ``<prefix><link>`` (e.g. ``psm_tool_tip``) use it, like the real dVRK controller.
+* ``true`` (nominal + offsets of the size paper 004 Table I measured, seeded, configurable) is what
+  pybullet renders and what the tracker sees: the ground-truth frames ``<prefix>true_<link>`` and the
+  tool-tip marker mount ``<prefix>tip_marker`` (on ``<prefix>true_tool_tip``) hang off it.
+
+All frames are published under the base frame ``<prefix>base``; ``T_world_<prefix>base`` is static.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.safety import MotionGuard, WorkspaceBox
+from surgapp.errors import ConfigError, MotionRefused
+from surgapp.sim.dh import (DH_FIELDS, OFFSET_PRESETS, PSM_JAW_LIMITS, PSM_L_RCC, PSM_TOOL_LENGTH, DHTable,
+                            psm_nominal_table, psm_true_offsets, psm_urdf)
+from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SimRobot, T_from_param, axis_angle, body_indices,
+                                    pose_error, projected_lm)
+
+JAW = "jaw"
+HOME_Q = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+JAW_MAX_VELOCITY = math.radians(180)
+
+
+def _jaw_blades(T_tip: np.ndarray, jaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two blade frames, each opened by jaw/2 about the tip's x axis (in opposite senses)."""
+    out = []
+    for sign in (1.0, -1.0):
+        M = np.eye(4)
+        M[:3, :3] = axis_angle(np.array([sign, 0.0, 0.0]), jaw / 2)
+        out.append(T_tip @ M)
+    return out[0], out[1]
+
+
+class PsmKinematics:
+    """FK and IK of a PSM for a nominal and a true DH table (no world needed)."""
+
+    def __init__(self, nominal: DHTable | None = None, true: DHTable | None = None, *, seed: int = 0,
+                 restarts: int = 6) -> None:
+        self.nominal = nominal or psm_nominal_table()
+        self.true = true or self.nominal
+        if self.true.n != self.nominal.n:
+            raise ValueError("the nominal and true PSM tables must have the same joints")
+        self.restarts = int(restarts)
+        self._rng = np.random.default_rng(seed)
+
+    @property
+    def dh_names(self) -> list[str]:
+        return self.nominal.names
+
+    def table(self, model: str | DHTable = "nominal") -> DHTable:
+        if isinstance(model, DHTable):
+            return model
+        if model == "nominal":
+            return self.nominal
+        if model == "true":
+            return self.true
+        raise ValueError(f"unknown PSM model {model!r}; use 'nominal', 'true' or a DHTable")
+
+    def frames(self, q: Sequence[float], model: str | DHTable = "nominal") -> dict[str, np.ndarray]:
+        """T_base_<link> (unprefixed link names: DH joints, ``tool_tip``, ``jaw_left``/``jaw_right``).
+
+        ``q`` has the 6 DH joints, optionally followed by the jaw angle (rad).
+        """
+        q = np.asarray(q, dtype=float).reshape(-1)
+        table = self.table(model)
+        Ts = table.frames(q[:table.n])
+        out = dict(zip(table.names + ["tool_tip"], Ts))
+        jaw = float(q[table.n]) if q.size > table.n else 0.0
+        out["jaw_left"], out["jaw_right"] = _jaw_blades(Ts[-1], jaw)
+        return out
+
+    def fk(self, q: Sequence[float], model: str | DHTable = "nominal") -> np.ndarray:
+        """T_base_tooltip."""
+        return self.table(model).fk(np.asarray(q, float).reshape(-1)[:self.nominal.n])
+
+    @staticmethod
+    def fk_jacobian(table: DHTable, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T_base_tip, 6 x n Jacobian): joint i moves about/along z of DH frame i (modified DH)."""
+        Ts = table.frames(q)
+        tip = Ts[-1]
+        J = np.zeros((6, table.n))
+        for i, (joint, F) in enumerate(zip(table.joints, Ts[:-1])):
+            z = F[:3, 2]
+            if joint.kind == "prismatic":
+                J[:3, i] = z
+            else:
+                J[:3, i] = np.cross(z, tip[:3, 3] - F[:3, 3])
+                J[3:, i] = z
+        return tip, J
+
+    def rcm_guess(self, T_base_tip: np.ndarray) -> np.ndarray:
+        """Outer yaw, pitch and insertion from the tip position (RCM geometry of the nominal arm).
+
+        The shaft direction is u = (sin q1 cos q2, -sin q2, -cos q1 cos q2); the wrist point (pitch
+        axis) lies q3 - (l_RCC - tool length) along it, about one pitch-to-yaw length behind the tip.
+        """
+        a6 = self.nominal.joints[-1].a
+        p_w = T_base_tip[:3, 3] - a6 * T_base_tip[:3, 2]
+        r = float(np.linalg.norm(p_w))
+        u = p_w / r if r > 1e-9 else np.array([0.0, 0.0, -1.0])
+        q2 = -math.asin(float(np.clip(u[1], -1.0, 1.0)))
+        q1 = math.atan2(u[0], -u[2])
+        q3 = r + (PSM_L_RCC - PSM_TOOL_LENGTH) if u[2] <= 0 or r < 0.02 else -(r - (PSM_L_RCC - PSM_TOOL_LENGTH))
+        return np.array([q1, q2, q3])
+
+    def ik(self, T_base_tip: np.ndarray, model: str | DHTable = "nominal", *,
+           q_seed: Sequence[float] | None = None) -> np.ndarray:
+        """The 6 DH joints putting the tool tip at the target under ``model``; MotionRefused if none.
+
+        Numeric (projected Levenberg-Marquardt within the limits) from an RCM-geometry first guess,
+        the seed and a few seeded restarts; verified by FK against 1 mm / 0.5 deg.
+        """
+        T = np.asarray(T_base_tip, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise MotionRefused(f"PSM IK: the target must be a finite 4x4 pose, got shape {np.shape(T)}")
+        table = self.table(model)
+        limits = table.limits
+        guess = self.rcm_guess(T)
+        why = self._outer_reasons(guess, limits, table)
+        lo, hi = limits[:, 0], limits[:, 1]
+        seeds = []
+        if q_seed is not None:
+            seeds.append(np.concatenate([guess, np.asarray(q_seed, float)[3:6]]))
+            seeds.append(np.asarray(q_seed, float)[:6])
+        for roll in (0.0, math.pi / 2, -math.pi / 2, math.pi):
+            seeds.append(np.concatenate([guess, [roll, 0.0, 0.0]]))
+        seeds += [np.concatenate([guess, self._rng.uniform(lo[3:], hi[3:])]) for _ in range(self.restarts)]
+        best, best_err = None, (math.inf, math.inf)
+        for seed in seeds:
+            q = projected_lm(lambda x: self.fk_jacobian(table, x), T, np.clip(seed, lo, hi), limits)
+            err = pose_error(table.fk(q), T)
+            if err[0] / POS_TOL + err[1] / ROT_TOL_DEG < best_err[0] / POS_TOL + best_err[1] / ROT_TOL_DEG:
+                best, best_err = q, err
+            if best_err[0] <= POS_TOL and best_err[1] <= ROT_TOL_DEG:
+                return best
+        p = T[:3, 3]
+        raise MotionRefused(f"PSM IK ({'custom' if isinstance(model, DHTable) else model} model): no solution "
+                            f"within the joint limits for the tool tip at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m: "
+                            f"best residual {best_err[0] * 1000:.2f} mm / {best_err[1]:.2f} deg after {len(seeds)} "
+                            f"starts (tolerance {POS_TOL * 1000:.0f} mm / {ROT_TOL_DEG} deg)"
+                            + (f"; {why}" if why else ""))
+
+    @staticmethod
+    def _outer_reasons(guess: np.ndarray, limits: np.ndarray, table: DHTable) -> str:
+        """Which of yaw / pitch / insertion the target's position alone needs beyond its limits."""
+        out = []
+        for i in range(3):
+            lo, hi = limits[i]
+            if not lo - 1e-6 <= guess[i] <= hi + 1e-6:
+                kind = table.joints[i].kind
+                fmt = (lambda v: f"{v * 1000:.1f} mm") if kind == "prismatic" else (lambda v: f"{math.degrees(v):.1f} deg")
+                out.append(f"the position needs {table.joints[i].name} = {fmt(guess[i])}, outside [{fmt(lo)}, {fmt(hi)}]")
+        return "; ".join(out)
+
+
+class SimPsm(SimRobot):
+    """The PSM in the session's pybullet world (see the module docstring)."""
+
+    backend = "sim-psm"
+
+    def __init__(self, role: str, *, world: Any, frames: Any, clock: Any, prefix: str = "psm_",
+                 nominal: DHTable | None = None, true: DHTable | None = None,
+                 T_world_base: np.ndarray | None = None, T_tip_marker: np.ndarray | None = None,
+                 marker_frame: str | None = None, workspace: WorkspaceBox | None = None,
+                 max_age: float | None = 0.5, home_q: Sequence[float] = HOME_Q, seed: int = 0,
+                 control_dt: float = 0.02) -> None:
+        self.kin = PsmKinematics(nominal, true, seed=seed)
+        self.prefix = prefix
+        self.base_frame = f"{prefix}base"
+        self.joint_names = [f"{prefix}{n}" for n in self.kin.dh_names] + [f"{prefix}{JAW}"]
+        limits = np.vstack([self.kin.nominal.limits, [PSM_JAW_LIMITS]])
+        self.joint_limits = limits
+        self.tool_link = f"{prefix}tool_tip"
+        self.marker_frame = marker_frame or f"{prefix}tip_marker"
+        self.T_tip_marker = np.eye(4) if T_tip_marker is None else np.asarray(T_tip_marker, float)
+        vmax = np.array([j.max_velocity for j in self.kin.nominal.joints] + [JAW_MAX_VELOCITY])
+        kinds = [j.kind for j in self.kin.nominal.joints] + ["revolute"]
+        guard = MotionGuard(role, self.joint_names, limits, vmax, kinds, workspace=workspace, max_age=max_age,
+                            requires_permission=False, allow_motion=True, frames=frames, clock=clock)
+        home = np.asarray(home_q, float)
+        super().__init__(role, world=world, frames=frames, clock=clock, guard=guard, home_q=home,
+                         T_world_base=np.eye(4) if T_world_base is None else T_world_base, control_dt=control_dt)
+        guard.check_joints(home, "home pose")
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self._world_index: dict[str, int] = {}
+
+    @property
+    def nominal(self) -> DHTable:
+        return self.kin.nominal
+
+    @property
+    def true(self) -> DHTable:
+        return self.kin.true
+
+    def _load(self) -> int:
+        text, _, _ = psm_urdf(self.kin.true, self.prefix)  # the world renders the TRUE arm
+        self._tmp = tempfile.TemporaryDirectory(prefix="surgapp-psm-")
+        path = Path(self._tmp.name) / f"{self.prefix.rstrip('_') or 'psm'}.urdf"
+        path.write_text(text)  # a scratch file pybullet reads once, deleted on close
+        body = self.world.load_urdf(str(path), self.T_world_base, self.prefix.rstrip("_") or "psm")
+        self._world_index, _ = body_indices(self.world.client, body)
+        return body
+
+    def close(self) -> None:
+        super().close()
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def _static_mounts(self):
+        return [(f"{self.prefix}true_tool_tip", self.marker_frame, self.T_tip_marker)]
+
+    def _world_joint_targets(self, q: np.ndarray) -> Mapping[int, float]:
+        p = self.prefix
+        targets = {self._world_index[f"{p}{n}_joint"]: float(v) for n, v in zip(self.kin.dh_names, q[:6])}
+        for blade in ("jaw_left", "jaw_right"):
+            targets[self._world_index[f"{p}{blade}_joint"]] = float(q[6]) / 2
+        return targets
+
+    def fk(self, q: np.ndarray | None = None, model: str | DHTable = "nominal") -> dict[str, np.ndarray]:
+        """T_<base>_<link> keyed by the *reported* frame names (``<prefix><link>``) for either model.
+
+        ``model="nominal"`` (default) is the robot's own estimate; ``model="true"`` is the ground
+        truth (published as ``<prefix>true_<link>``), same keys so the two compare directly.
+        """
+        q = self.joint_positions() if q is None else np.asarray(q, float)
+        return {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, model).items()}
+
+    def tool_positions(self, Q: np.ndarray, link: str | None = None) -> np.ndarray:
+        return np.array([self.kin.fk(q)[:3, 3] for q in np.atleast_2d(Q)])
+
+    def _published_poses(self, q: np.ndarray) -> Mapping[str, np.ndarray]:
+        out = {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, "nominal").items()}
+        out.update({f"{self.prefix}true_{k}": T for k, T in self.kin.frames(q, "true").items()})
+        return out
+
+    def ik(self, T_base_target: np.ndarray, link: str | None = None,
+           model: str | DHTable = "nominal") -> np.ndarray:
+        """All 7 joints (jaw kept) putting the tool tip at the target under ``model`` (default nominal)."""
+        if link not in (None, self.tool_link, "tool_tip"):
+            raise MotionRefused(f"PSM IK positions the tool tip only ({self.tool_link}), not {link!r}")
+        q_now = self.joint_positions()
+        q = self.kin.ik(T_base_target, model, q_seed=q_now)
+        return np.concatenate([q, q_now[6:]])
+
+    def move_jaw(self, angle: float, *, speed: float = 0.5, timeout: float = 10.0) -> None:
+        """Open/close the jaw (rad) keeping the other joints."""
+        q = self.joint_positions()
+        q[6] = float(angle)
+        self.move_joints(q, speed=speed, timeout=timeout)
+
+
+PARAMS: dict[str, type] = {
+    "prefix": str, "base_pose": list, "dh_offsets": dict, "offsets": str, "offset_scale": float,
+    "marker_offset": list, "marker_frame": str, "workspace": list, "max_age": float, "home": list,
+    "control_dt": float, "allow_motion": bool,
+}
+
+
+def _explicit_offsets(value: dict, role: str) -> dict[int, dict[str, float]]:
+    out: dict[int, dict[str, float]] = {}
+    for key, row in value.items():
+        try:
+            j = int(key)
+        except ValueError:
+            raise ConfigError(f"devices.{role}.dh_offsets: keys are joint numbers 1..6, got {key!r}") from None
+        if not 1 <= j <= 6 or not isinstance(row, dict):
+            raise ConfigError(f"devices.{role}.dh_offsets.{key}: expected a table {{alpha, a, theta, d}} for joint 1..6")
+        bad = set(row) - set(DH_FIELDS)
+        if bad:
+            raise ConfigError(f"devices.{role}.dh_offsets.{key}: unknown field(s) {sorted(bad)}; valid: {', '.join(DH_FIELDS)}")
+        out[j] = {f: float(v) for f, v in row.items()}
+    return out
+
+
+def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
+    """Factory for ``backend = "sim-psm"``.
+
+    Parameters: ``prefix`` (default "psm_"), ``base_pose`` (T_world_base), ``offsets`` (true-table preset:
+    paper | random | none, default paper; seeded by the session seed), ``offset_scale``, ``dh_offsets``
+    (explicit ``{"2": {alpha=, a=, theta=, d=}}`` in m/rad, replacing the preset for those joints),
+    ``marker_offset`` (T_tip_marker: [x, y, z(, rx, ry, rz)]), ``marker_frame``, ``workspace`` (box in the
+    base frame, m), ``max_age`` (s), ``home`` (7 joints), ``control_dt`` (s).
+    """
+    check_params(role, params, PARAMS)
+    preset = params.get("offsets", "paper")
+    if preset not in OFFSET_PRESETS:
+        raise ConfigError(f"devices.{role}.offsets: unknown preset {preset!r}; valid: {', '.join(OFFSET_PRESETS)}")
+    offsets = psm_true_offsets(preset, seed=env.seed, scale=params.get("offset_scale", 1.0))
+    offsets.update(_explicit_offsets(params.get("dh_offsets", {}), role))
+    nominal = psm_nominal_table()
+    home = params.get("home", list(HOME_Q))
+    if len(home) != 7:
+        raise ConfigError(f"devices.{role}.home: expected 7 joint values (6 arm joints + jaw), got {len(home)}")
+    workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else \
+        WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05))
+    return SimPsm(
+        role, world=env.world(), frames=env.frames, clock=env.clock, prefix=params.get("prefix", "psm_"),
+        nominal=nominal, true=nominal.with_offsets(offsets),
+        T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
+        T_tip_marker=T_from_param(params["marker_offset"], f"devices.{role}.marker_offset")
+        if "marker_offset" in params else None,
+        marker_frame=params.get("marker_frame"), workspace=workspace, max_age=params.get("max_age", 0.5),
+        home_q=home, seed=env.seed, control_dt=params.get("control_dt", 0.02))
+
+
+def ik_time(n: int = 50, seed: int = 0) -> dict[str, float]:
+    """Time PSM IK (nominal model) on ``n`` reachable targets: mean/median ms, success rate, worst residual."""
+    kin = PsmKinematics(seed=seed)
+    rng = np.random.default_rng(seed)
+    lim = kin.nominal.limits
+    times, worst_mm, worst_deg, ok = [], 0.0, 0.0, 0
+    for _ in range(n):
+        q_true = rng.uniform(lim[:, 0], lim[:, 1])
+        T = kin.fk(q_true)
+        t0 = time.perf_counter()
+        try:
+            q = kin.ik(T)
+            ok += 1
+            mm, deg = pose_error(kin.fk(q), T)
+            worst_mm, worst_deg = max(worst_mm, mm * 1000), max(worst_deg, deg)
+        except MotionRefused:
+            pass
+        times.append(time.perf_counter() - t0)
+    return {"mean_ms": 1000 * float(np.mean(times)), "median_ms": 1000 * float(np.median(times)),
+            "success": ok / max(n, 1), "worst_mm": worst_mm, "worst_deg": worst_deg, "n": n}
