@@ -29,10 +29,12 @@ from surgapp.fileio import atomic_write_bytes
 
 from .features import canonical_detector, detect, make_detector
 
-#: Fewest model features accepted.  PnP-RANSAC needs >= 6 correspondences for an over-determined,
+#: Fewest distinct model feature locations accepted.  PnP-RANSAC needs >= 6 correspondences for an over-determined,
 #: checkable pose; in the frames we saw 10-40% of the model match, so fewer than 20 model features
 #: leaves most views below that.
 MIN_MODEL_FEATURES = 20
+#: Descriptors closer than this on the target count as one location for that minimum.
+DISTINCT_RESOLUTION_M = 0.001
 MODEL_FORMAT = "surgapp.glenoid.target_model"
 MODEL_VERSION = 1
 
@@ -150,18 +152,29 @@ def build_target_model(image_bgr: np.ndarray | str | os.PathLike, width_m: float
         # pixel centres of the scaled image map back through the image corners, not the origin
         kps.append((pts + 0.5) / scale - 0.5)
         descs.append(descriptors)
-    n = sum(len(k) for k in kps)
-    if n < min_features:
-        raise TargetModelError(
-            f"the target image{' ' + source if source else ''} gave only {n} {name} features, "
-            f"{min_features} are needed for pose estimation; use a more textured or larger image")
-    keypoints_px = np.concatenate(kps)
+    keypoints_px = np.concatenate(kps) if kps else np.empty((0, 2))
+    n = len(keypoints_px)
     s = width_m / width_px
     points_m = np.column_stack([(keypoints_px + 0.5) * s, np.zeros(n)])
+    n_distinct = distinct_locations(points_m)
+    if n_distinct < min_features:
+        raise TargetModelError(
+            f"the target image{' ' + source if source else ''} gave only {n_distinct} distinct {name} feature "
+            f"locations ({n} descriptors), {min_features} are needed for pose estimation; use a more "
+            "textured or larger image")
     return TargetModel(detector=name, keypoints_px=keypoints_px, points_m=points_m,
                        descriptors=np.ascontiguousarray(np.concatenate(descs)),
                        image_size=(width_px, height_px), width_m=float(width_m),
                        scales=tuple(float(x) for x in scales), source=source)
+
+
+def distinct_locations(points_m: np.ndarray, resolution_m: float = DISTINCT_RESOLUTION_M) -> int:
+    """Number of distinct feature locations: SIFT gives one blob several orientations and the
+    multi-scale model repeats it, so descriptors overstate what PnP can use.  Points are binned on a
+    ``resolution_m`` grid in the target plane."""
+    if len(points_m) == 0:
+        return 0
+    return len(np.unique(np.floor(np.asarray(points_m)[:, :2] / resolution_m).astype(np.int64), axis=0))
 
 
 def _scale_budgets(scales: tuple[float, ...], max_features: int) -> list[int]:
