@@ -350,6 +350,8 @@ class FrameRegistry:
         lookups the age is ``clock() - newest stamp``, for stamped ones the distance from the stamp to the
         edge's nearest sample.  Frames in different trees raise ``NoPathError``.
         """
+        if max_age is not None and not max_age >= 0:
+            raise FrameError(f"max_age must be a non-negative number of seconds, got {max_age!r}")
         if stamp is None:
             with self._lock:
                 hit = self._latest.get((target, source))

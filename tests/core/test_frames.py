@@ -286,3 +286,56 @@ def test_subscriptions(reg):
     unsub()
     reg.set("a", "b", rz(0.3))
     assert len(seen) == 1
+
+
+def test_latest_is_exactly_what_was_set(reg):
+    T = g.make_T(Rotation.from_rotvec([0.3, -1.2, 2.9]), [0.1, -0.2, 0.3])
+    reg.set("a", "b", T, stamp=1.0)
+    reg.set("a", "b", rz(0.1), stamp=0.5)                 # older sample does not change the latest
+    np.testing.assert_array_equal(reg.lookup("a", "b"), T)
+    np.testing.assert_array_equal(reg.lookup("a", "b", stamp=1.0), T)
+
+
+def test_interpolation_near_half_turn_takes_short_arc(reg):
+    reg.set("a", "b", rz(np.radians(175)), stamp=0.0)
+    reg.set("a", "b", rz(np.radians(-175)), stamp=1.0)    # 10 degrees apart across +-180
+    assert g.rotation_error_deg(reg.lookup("a", "b", stamp=0.5), rz(np.pi)) < 1e-9
+    assert g.rotation_error_deg(reg.lookup("a", "b", stamp=0.25), rz(np.radians(177.5))) < 1e-9
+
+
+def test_set_many_is_all_or_nothing(reg):
+    reg.set("a", "b", rz(0.1), stamp=100.0)
+    with pytest.raises(FrameError, match="T_b_c"):
+        reg.set_many([("a", "b", rz(0.2)), ("b", "c", np.diag([1.0, 1, -1, 1]))], stamp=101.0)
+    with pytest.raises(FrameError, match="older than the edge's history"):
+        reg.set_many([("x", "y", rz(0.2)), ("a", "b", rz(0.2))], stamp=50.0)
+    assert [(e.parent, e.child) for e in reg.edges()] == [("a", "b")]
+    np.testing.assert_allclose(reg.lookup("a", "b"), rz(0.1))
+
+
+def test_bad_max_age_and_stamp_arguments(reg):
+    reg.set("a", "b", np.eye(4))
+    with pytest.raises(FrameError, match="max_age"):
+        reg.lookup("a", "b", max_age=-1.0)
+    with pytest.raises(FrameError, match="max_age"):
+        reg.lookup("a", "b", max_age=float("nan"))
+    with pytest.raises(FrameError, match="stamp"):
+        reg.lookup("a", "b", stamp="now")
+
+
+def test_default_clock_is_monotonic():
+    import time
+    reg = FrameRegistry()
+    before = time.monotonic()
+    reg.set("a", "b", np.eye(4))
+    assert before <= reg.edges()[0].stamp <= time.monotonic()
+    reg.lookup("a", "b", max_age=5.0)
+
+
+def test_roots_and_parents(reg):
+    reg.set("world", "base", np.eye(4))
+    reg.set("base", "ee", np.eye(4))
+    assert reg.parent("ee") == "base" and reg.parent("world") is None
+    assert reg.root("ee") == "world"
+    with pytest.raises(NoPathError, match="unknown frame"):
+        reg.parent("nope")

@@ -244,3 +244,15 @@ def test_prop_interpolation_endpoints_midpoint_and_geodesic(A, B, a):
 def test_prop_rvec_round_trip(A):
     r, t = g.rvec_tvec_from_T(A)
     np.testing.assert_allclose(g.T_from_rvec_tvec(r, t), A, atol=1e-9)
+
+
+def test_quat_from_R_all_branches_against_scipy():
+    # half turns about each axis and a diagonal exercise every branch of Shepperd's method
+    rots = Rotation.from_rotvec(np.pi * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0] / np.sqrt(2),
+                                                  [0, 0, 0], [0.1, 0.2, 0.3]]))
+    rots = Rotation.concatenate([rots, Rotation.random(200, random_state=np.random.default_rng(9))])
+    for R in rots:
+        q = np.array(g.quat_from_R(R.as_matrix()))
+        np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R.as_matrix(), atol=1e-12)
+        assert abs(np.linalg.norm(q) - 1) < 1e-14
+    np.testing.assert_allclose(g.R_from_quat(rots.as_quat()), rots.as_matrix(), atol=1e-12)
