@@ -70,14 +70,14 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     return w * (angle / (2.0 * math.sin(angle)))
 
 
-def projected_lm(fk_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], T: np.ndarray, q0: np.ndarray, limits: np.ndarray, *,
-                 iterations: int = 100) -> np.ndarray:
+def projected_lm(fk_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], T: np.ndarray,
+                 q0: np.ndarray, limits: np.ndarray, *, iterations: int = 100) -> np.ndarray:
     """Damped least squares on [position error (m), ROT_WEIGHT x rotation vector] with clipping to limits.
 
     ``fk_jacobian(q)`` returns (T_base_link, 6 x n geometric Jacobian [linear; angular]).  For the
     Panda, pybullet's null-space IK alone met 1 mm / 0.5 deg on under 15 % of random targets here, so
-    it is only the first guess and this does the work.  Hand-written because scipy's bounded ``least_squares`` spent ~0.6 ms of
-    wrapper overhead per Jacobian call here, 10x the kinematics themselves.
+    it is only the first guess and this does the work.  Hand-written because scipy's bounded
+    ``least_squares`` spent ~0.6 ms of wrapper overhead per Jacobian call here, 10x the kinematics.
     """
     lo, hi = limits[:, 0], limits[:, 1]
     R_t_T = T[:3, :3].T
@@ -403,8 +403,8 @@ class SimRobot(Robot):
 
     def _publish(self, q: np.ndarray) -> float:
         stamp = float(self.clock())
-        for child, T in self._published_poses(q).items():
-            self.frames.set(self.base_frame, child, T, stamp=stamp, source=self.role)
+        edges = [(self.base_frame, child, T) for child, T in self._published_poses(q).items()]
+        self.frames.set_many(edges, stamp=stamp, source=self.role)  # readers see one consistent arm state
         return stamp
 
     def publish(self) -> float:
