@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Sequence
 
 from surgapp import __version__
-from surgapp.errors import Cancelled, ConfigError
+from surgapp.errors import Cancelled, ConfigError, SurgappError
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
 _STATUS_EXIT = {"completed": EXIT_OK, "failed": EXIT_FAILED, "cancelled": EXIT_CANCELLED}
@@ -80,6 +80,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, Cancelled):
         print("surgapp: cancelled", file=sys.stderr)
         return EXIT_CANCELLED
+    except SurgappError as exc:  # a device or plugin failure outside a run (e.g. opening the viewer)
+        print(f"surgapp: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 # ---- run ------------------------------------------------------------------------------------------

@@ -240,7 +240,10 @@ class _Mirror:
         self._unsubscribe: Callable[[], None] | None = None
 
     def start(self) -> None:
-        self._unsubscribe = self.frames.subscribe(self._on_change)
+        try:
+            self._unsubscribe = self.frames.subscribe(self._on_change, on_remove=self._on_remove)
+        except TypeError:  # a registry without removal notifications
+            self._unsubscribe = self.frames.subscribe(self._on_change)
         for e in self.frames.edges():
             try:
                 T = self.frames.lookup(e.parent, e.child)
@@ -276,14 +279,31 @@ class _Mirror:
             else:
                 self._log_edge(child)
 
+    def _on_remove(self, edge: Any) -> None:
+        """An edge was removed: clear the child's entity from now on; its subtree moves up with it."""
+        rec = self.recorder
+        with rec._lock:
+            if rec._closed or self.parent.get(edge.child) != edge.parent:
+                return
+            path = self.entity(edge.child)
+            rec._apply_time()
+            rec.rec.log(path, rr.Clear(recursive=True))
+            del self.parent[edge.child]
+            self.latest.pop(edge.child, None)
+            self.logged_at.pop(edge.child, None)
+            for c in [c for c, p in self.parent.items() if p == edge.child]:
+                self._relog_subtree(c)
+
     def _relog_subtree(self, top: str) -> None:
         todo = [top]
         while todo:
             f = todo.pop()
             old = self.logged_at.get(f)
             if old is not None and old != self.entity(f):
-                self.recorder.rec.log(old, rr.Clear(recursive=False), static=True)
-            self._log_edge(f)
+                self.recorder._apply_time()
+                self.recorder.rec.log(old, rr.Clear(recursive=False))
+            if f in self.latest:
+                self._log_edge(f)
             todo.extend(c for c, p in self.parent.items() if p == f)
 
     def _log_edge(self, child: str) -> None:

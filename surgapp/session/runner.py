@@ -74,8 +74,64 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     from surgapp.discovery import discover
     plugin = (catalog or discover()).get(cfg.plugin)()
     _check_roles(cfg, plugin)
-    run_dir = make_run_dir(cfg, out)
-    return _Run(cfg, plugin, run_dir, progress, cancel_check, visuals, on_context).execute()
+    check_out(out)
+    setup = _Setup(cfg, plugin)
+    try:
+        setup.create_devices()
+    except ConfigError as exc:
+        setup.close()
+        where = cfg.path or cfg.name
+        raise (exc if str(exc).startswith(f"{where}: ") else ConfigError(f"{where}: {exc}")) from None
+    except Exception as exc:  # noqa: BLE001 - a backend that cannot even be created: recorded as a failed run
+        setup.error = exc
+    try:
+        run_dir = make_run_dir(cfg, out)
+    except BaseException:
+        setup.close()
+        raise
+    return _Run(cfg, plugin, setup, run_dir, progress, cancel_check, visuals, on_context).execute()
+
+
+class _Setup:
+    """The session clock, registry, device environment and the (not yet opened) devices of one run.
+
+    Built before the run folder exists, so a bad backend parameter or a bad [sim] table is reported as bad
+    input without leaving a failed run behind.
+    """
+
+    def __init__(self, cfg: SessionConfig, plugin: Any) -> None:
+        from surgapp.clock import SimClock
+        from surgapp.devices.factory import DeviceEnv
+        from surgapp.frames import FrameRegistry
+        self.cfg, self.plugin = cfg, plugin
+        self.clock: Callable[[], float] = SimClock() if cfg.sim is not None else SessionClock()
+        self.frames = FrameRegistry(clock=self.clock)
+        self.env = DeviceEnv(frames=self.frames, clock=self.clock, seed=cfg.seed, allow_motion=cfg.allow_motion,
+                             world_factory=self._make_world if cfg.sim is not None else None)
+        self.devices: dict[str, Any] = {}
+        self.error: BaseException | None = None
+
+    def _make_world(self) -> Any:
+        from surgapp.sim.world import SimWorld
+        return SimWorld.from_config(self.cfg.sim, seed=self.cfg.seed, frames=self.frames, clock=self.clock)
+
+    def create_devices(self) -> None:
+        from surgapp.devices.factory import open_device
+        for role in self.plugin.devices:
+            if role.role in self.cfg.devices:
+                self.devices[role.role] = open_device(role.role, role.kind, self.cfg.devices[role.role], self.env)
+        if self.cfg.sim is not None:
+            self.env.world()
+
+    @property
+    def world(self) -> Any:
+        return self.env._world
+
+    def close(self) -> None:
+        """Release the simulation (devices are closed by the run's ExitStack)."""
+        world, self.env._world = self.env._world, None
+        if world is not None and hasattr(world, "close"):
+            world.close()
 
 
 def _check_roles(cfg: SessionConfig, plugin: Any) -> None:
@@ -87,13 +143,21 @@ def _check_roles(cfg: SessionConfig, plugin: Any) -> None:
                               f"{', '.join(backend_names(role.kind))}")
 
 
+def check_out(out: Path | None) -> None:
+    """``--out`` must be a new or an empty folder: a run never overwrites another."""
+    if out is None:
+        return
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError(f"--out {out}: already exists and is not an empty folder; a run never overwrites "
+                          f"another, choose a new folder")
+
+
 def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
     """``out`` (new or empty), else ``<sessions dir>/<name>/<UTC timestamp>/``; never reuses a run folder."""
     if out is not None:
+        check_out(out)
         out = Path(out)
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise ConfigError(f"--out {out}: already exists and is not an empty folder; a run never overwrites "
-                              f"another, choose a new folder")
         out.mkdir(parents=True, exist_ok=True)
         return out
     base = (cfg.path.parent if cfg.path is not None else Path.cwd() / "sessions") / cfg.name
@@ -111,11 +175,11 @@ def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
 class _Run:
     """One run's lifetime; ``execute`` always leaves run.json final and the recording closed."""
 
-    def __init__(self, cfg: SessionConfig, plugin: Any, run_dir: Path, progress: Any, cancel_check: Any,
-                 visuals: Any, on_context: Any) -> None:
+    def __init__(self, cfg: SessionConfig, plugin: Any, setup: _Setup, run_dir: Path, progress: Any,
+                 cancel_check: Any, visuals: Any, on_context: Any) -> None:
         from surgapp.context import NullProgress
         from surgapp.visuals import VisualSink
-        self.cfg, self.plugin, self.run_dir = cfg, plugin, run_dir
+        self.cfg, self.plugin, self.setup, self.run_dir = cfg, plugin, setup, run_dir
         self.progress = progress or NullProgress()
         self.cancel_check = cancel_check or (lambda: False)
         self.visuals = visuals if visuals is not None else VisualSink()
@@ -151,39 +215,26 @@ class _Run:
 
     # ---- the run itself --------------------------------------------------------------------------------
     def _run_plugin(self, recorder: Any) -> tuple[dict, dict]:
-        from surgapp.clock import SimClock
         from surgapp.context import RunContext
-        from surgapp.devices.factory import DeviceEnv, open_device
-        from surgapp.frames import FrameRegistry
-        cfg = self.cfg
-        clock: Callable[[], float] = SimClock() if cfg.sim is not None else SessionClock()
-        frames = FrameRegistry(clock=clock)
-        recorder.mirror(frames, "world")
+        cfg, setup = self.cfg, self.setup
+        recorder.mirror(setup.frames, "world")
         recorder.send_blueprint(self.plugin.blueprint())
         recorder.log_text("session", f"run {cfg.name} of plugin {cfg.plugin} started (seed {cfg.seed})")
-
-        def world_factory() -> Any:
-            from surgapp.sim.world import SimWorld
-            return SimWorld.from_config(cfg.sim, seed=cfg.seed, frames=frames, clock=clock)
-
-        env = DeviceEnv(frames=frames, clock=clock, seed=cfg.seed, allow_motion=cfg.allow_motion,
-                        world_factory=world_factory if cfg.sim is not None else None)
+        if setup.error is not None:
+            raise setup.error
         with contextlib.ExitStack() as stack:
-            ar_writer = self._ar_writer(frames)
+            stack.callback(setup.close)
+            ar_writer = self._ar_writer(setup.frames)
             if ar_writer is not None:
                 stack.callback(ar_writer.close)
             devices: dict[str, Any] = {}
-            for role in self.plugin.devices:
-                if role.role in cfg.devices:
-                    device = open_device(role.role, role.kind, cfg.devices[role.role], env)
-                    devices[role.role] = stack.enter_context(device)
-                    self.log.debug("opened %s device %r (%s)", role.kind, role.role,
-                                  cfg.devices[role.role].get("backend"))
-            world = env.world() if cfg.sim is not None else None
-            ctx = RunContext(frames=frames, devices=devices, recorder=recorder, artifacts=self.run_dir / "artifacts",
-                             seed=cfg.seed, rng=np.random.default_rng(cfg.seed), log=self.log,
-                             progress=self.progress, cancel_check=self.cancel_check, visuals=self.visuals,
-                             world=world, session=cfg.to_dict())
+            for role, device in setup.devices.items():
+                devices[role] = stack.enter_context(device)
+                self.log.debug("opened device %r (%s)", role, cfg.devices[role].get("backend"))
+            ctx = RunContext(frames=setup.frames, devices=devices, recorder=recorder,
+                             artifacts=self.run_dir / "artifacts", seed=cfg.seed, rng=np.random.default_rng(cfg.seed),
+                             log=self.log, progress=self.progress, cancel_check=self.cancel_check,
+                             visuals=self.visuals, world=setup.world, session=cfg.to_dict())
             if self.on_context is not None:
                 self.on_context(ctx)
             ctx.check_cancelled()

@@ -148,3 +148,24 @@ def test_bad_inputs_raise_and_closed_or_discarded_recorders_are_quiet(tmp_path):
     assert not mem.enabled
     mem.log_image("img", np.zeros((4, 4, 3), np.uint8), K=np.eye(3))
     mem.close()
+
+
+def test_removed_edge_is_cleared_and_a_new_parent_takes_the_subtree(tmp_path):
+    frames = FrameRegistry(clock=SimClock())
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.mirror(frames)
+    frames.set("world", "a", T(1), static=True)
+    frames.set("world", "b", T(0, 1), static=True)
+    frames.set("a", "tool", T(0, 0, 1), stamp=0.0)
+    frames.set("tool", "tip", T(0, 0, 0.1), static=True)
+    rec.set_frame(1)
+    frames.remove("a", "tool")
+    assert rec.frame_entity("tip") == "world/tool/tip"
+    frames.set("b", "tool", T(0, 0, 2), stamp=1.0)
+    assert rec.frame_entity("tip") == "world/b/tool/tip"
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    cleared = [r for r in rows["/world/a/tool"] if r.get("Clear:is_recursive")]
+    assert len(cleared) == 1 and cleared[0]["frame"] == 1
+    assert np.allclose(translations(rows["/world/b/tool"]), [[0, 0, 2]])
+    assert np.allclose(translations(rows["/world/b/tool/tip"]), [[0, 0, 0.1]], atol=1e-7)

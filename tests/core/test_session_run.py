@@ -151,10 +151,19 @@ def test_bad_input_found_during_the_run_is_marked_config(tmp_path):
     assert "[devices.tracker]" in out.error
 
 
-def test_backend_parameter_errors_are_config_errors(tmp_path):
-    out = run_session(session(tmp_path, ["devices.camera.fxx=3.0"]), catalog=CATALOG)
-    assert out.status == "failed" and out.error_kind == "config"
-    assert "devices.camera.fxx: unknown parameter (did you mean 'fx'?)" in out.error
+def test_backend_parameter_errors_are_bad_input_before_any_run_folder(tmp_path):
+    cfg = session(tmp_path, ["devices.camera.fxx=3.0"])
+    with pytest.raises(ConfigError) as info:
+        run_session(cfg, catalog=CATALOG)
+    assert str(info.value) == (f"{cfg.path}: devices.camera.fxx: unknown parameter (did you mean 'fx'?); "
+                               f"valid: fx, height, unplugged, width")
+    assert not (tmp_path / "sessions" / "probe-test").exists()
+
+
+def test_a_backend_that_cannot_be_created_is_a_failed_run(tmp_path):
+    out = run_session(session(tmp_path, ["devices.camera.unplugged=true"]), catalog=CATALOG)
+    assert out.status == "failed" and out.error == "DeviceError: camera 'camera': no such device (unplugged = true)"
+    assert json.loads((out.run_dir / "run.json").read_text())["status"] == "failed"
 
 
 def test_run_folders_are_never_reused(tmp_path):
