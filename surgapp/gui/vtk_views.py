@@ -1,0 +1,174 @@
+"""The two VTK views of the main window: the AR camera view and the 3D world view.
+
+Both are QVTKRenderWindowInteractor widgets drawn on the GUI thread only, by ``refresh`` calls
+from the window's 30 Hz timer; the drawing itself is ``surgapp.render`` (shared with offscreen).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import vtkmodules.qt
+
+vtkmodules.qt.PyQtImpl = "PySide6"
+# The OpenGL backend must be registered before the widget creates its render window (else a crash).
+import vtkmodules.vtkInteractionStyle  # noqa: E402,F401
+import vtkmodules.vtkRenderingFreeType  # noqa: E402,F401
+import vtkmodules.vtkRenderingOpenGL2  # noqa: E402,F401
+from PySide6.QtGui import QImage, QPainter, QPixmap  # noqa: E402
+from PySide6.QtWidgets import QWidget  # noqa: E402
+from vtkmodules.qt.QVTKRenderWindowInteractor import QVTKRenderWindowInteractor  # noqa: E402
+from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera, vtkInteractorStyleUser  # noqa: E402
+from vtkmodules.vtkRenderingAnnotation import vtkAxesActor  # noqa: E402
+from vtkmodules.vtkInteractionWidgets import vtkOrientationMarkerWidget  # noqa: E402
+from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer  # noqa: E402
+
+from surgapp.render.ar_view import BACKDROP, ARRenderer  # noqa: E402
+from surgapp.render.offscreen import read_pixels  # noqa: E402
+from surgapp.render.scene import FramesLayer, PoseCache, SceneLayer, choose_root, frustum_polydata, vtk_matrix  # noqa: E402
+from surgapp.visuals import Scene  # noqa: E402
+
+
+class VTKView(QVTKRenderWindowInteractor):
+    """A VTK widget that renders only when asked and can give its pixels for screenshots."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setMinimumSize(160, 120)
+        # no MSAA: 4x multisampling costs ~5x per frame on software GL (Mesa llvmpipe, CI machines)
+        self.GetRenderWindow().SetMultiSamples(0)
+        self._initialized = False
+
+    def ensure_initialized(self) -> None:
+        if not self._initialized and self.isVisible():
+            self.Initialize()
+            self._initialized = True
+
+    def render_now(self) -> None:
+        self.ensure_initialized()
+        if self._initialized:
+            self.GetRenderWindow().Render()
+
+    def rgb(self) -> np.ndarray:
+        """The view's current pixels (RGB, row 0 at the top); renders first."""
+        self.render_now()
+        return read_pixels(self.GetRenderWindow())
+
+
+class ARView(VTKView):
+    """The camera image with the scene drawn through the camera's calibrated intrinsics and pose."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.ar = ARRenderer(self.GetRenderWindow())
+        self.GetRenderWindow().GetInteractor().SetInteractorStyle(vtkInteractorStyleUser())  # the camera is fixed
+
+    def refresh(self, scene: Scene, frames: Any) -> None:
+        self.ensure_initialized()
+        if not self._initialized:
+            return
+        self.ar.update(scene, frames, tuple(self.GetRenderWindow().GetSize()))
+        self.GetRenderWindow().Render()
+
+
+class WorldView(VTKView):
+    """The registry's frames as axes (tree edges dashed), the scene's meshes, and the AR camera's frustum."""
+
+    def __init__(self, parent: QWidget | None = None, axis_length: float = 0.05) -> None:
+        super().__init__(parent)
+        self.renderer = vtkRenderer()
+        self.renderer.SetBackground(*BACKDROP)
+        self.renderer.SetBackground2(0.16, 0.18, 0.21)
+        self.renderer.GradientBackgroundOn()
+        self.GetRenderWindow().AddRenderer(self.renderer)
+        self.GetRenderWindow().GetInteractor().SetInteractorStyle(vtkInteractorStyleTrackballCamera())
+        self.frames_layer = FramesLayer(self.renderer, axis_length=axis_length)
+        self.scene_layer = SceneLayer(self.renderer)
+        self._frustum = vtkActor()
+        self._frustum.SetMapper(vtkPolyDataMapper())
+        self._frustum.GetProperty().SetColor(1.0, 0.78, 0.25)
+        self._frustum.GetProperty().SetLineWidth(2.0)
+        self._frustum.GetProperty().LightingOff()
+        self._frustum.VisibilityOff()
+        self.renderer.AddActor(self._frustum)
+        self._frustum_key: tuple | None = None
+        self.root: str | None = None
+        self._framed = False
+        self._marker: vtkOrientationMarkerWidget | None = None
+
+    def ensure_initialized(self) -> None:
+        super().ensure_initialized()
+        if self._initialized and self._marker is None:
+            axes = vtkAxesActor()
+            axes.SetShaftTypeToCylinder()
+            self._marker = vtkOrientationMarkerWidget()
+            self._marker.SetOrientationMarker(axes)
+            self._marker.SetInteractor(self.GetRenderWindow().GetInteractor())
+            self._marker.SetViewport(0.0, 0.0, 0.16, 0.22)
+            self._marker.EnabledOn()
+            self._marker.InteractiveOff()
+
+    def refresh(self, scene: Scene, frames: Any) -> None:
+        self.ensure_initialized()
+        if not self._initialized:
+            return
+        root = choose_root(frames)
+        if root != self.root:
+            self.root, self._framed = root, False
+        if root is not None:
+            poses = PoseCache(frames, root)
+            self.frames_layer.update(poses, frames.edges())
+            self.scene_layer.update(scene, poses)
+            self._place_frustum(scene, poses)
+            if not self._framed and self.frames_layer.placed:
+                self.reset_camera()
+                self._framed = True
+        self.GetRenderWindow().Render()
+
+    def _place_frustum(self, scene: Scene, poses: PoseCache) -> None:
+        bg = scene.background
+        T = poses.get(scene.camera_frame) if scene.camera_frame else None
+        if bg is None or T is None:
+            self._frustum.VisibilityOff()
+            return
+        h, w = bg.image.shape[:2]
+        K = np.asarray(bg.K, float)
+        key = (K.tobytes(), w, h)
+        if key != self._frustum_key:
+            depth = 2.0 * self.frames_layer.axis_length
+            self._frustum.GetMapper().SetInputData(frustum_polydata(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, depth))
+            self._frustum_key = key
+        self._frustum.SetUserMatrix(vtk_matrix(T))
+        self._frustum.VisibilityOn()
+
+    def reset_camera(self) -> None:
+        """Look at everything from an oblique viewpoint above (z up)."""
+        cam = self.renderer.GetActiveCamera()
+        self.renderer.ResetCamera()
+        fp = np.array(cam.GetFocalPoint())
+        dist = max(cam.GetDistance(), 0.3)
+        cam.SetPosition(*(fp + dist * np.array([1.2, -1.4, 1.0]) / np.linalg.norm([1.2, -1.4, 1.0])))
+        cam.SetViewUp(0, 0, 1)
+        self.renderer.ResetCamera()
+        self.renderer.ResetCameraClippingRange()
+
+
+def composite_grab(window: QWidget, views: list[VTKView]) -> QPixmap:
+    """The whole window as a pixmap, with the VTK views' GL pixels painted in (``grab`` leaves them black)."""
+    pix = window.grab()
+    ratio = pix.devicePixelRatio() or 1.0
+    painter = QPainter(pix)
+    try:
+        for view in views:
+            if not view.isVisible():
+                continue
+            rgb = np.ascontiguousarray(view.rgb())
+            h, w = rgb.shape[:2]
+            img = QImage(rgb.data, w, h, 3 * w, QImage.Format.Format_RGB888).copy()
+            top_left = view.mapTo(window, view.rect().topLeft())
+            painter.drawImage(int(top_left.x()), int(top_left.y()),
+                              img.scaled(int(view.width()), int(view.height())) if ratio == 1.0 else img)
+    finally:
+        painter.end()
+    return pix
