@@ -42,11 +42,19 @@ class BoardPose:
     marker_ids: np.ndarray  # ids of the board's markers seen
 
 
-def make_detector(dictionary: cv2.aruco.Dictionary, refine: str = "subpix") -> cv2.aruco.ArucoDetector:
-    """An ArucoDetector with corner refinement ``none`` | ``subpix`` | ``contour``."""
+REFINEMENTS = ("edges", "subpix", "contour", "none")
+
+
+def make_detector(dictionary: cv2.aruco.Dictionary, refine: str = "edges") -> cv2.aruco.ArucoDetector:
+    """An ArucoDetector with OpenCV's corner refinement for ``subpix`` | ``contour`` | ``none``.
+
+    ``edges`` starts from ``subpix``; ``detect`` then re-fits each corner from the marker's edges
+    (:func:`refine_corners_on_edges`).
+    """
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = {"none": cv2.aruco.CORNER_REFINE_NONE,
                                      "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+                                     "edges": cv2.aruco.CORNER_REFINE_SUBPIX,
                                      "contour": cv2.aruco.CORNER_REFINE_CONTOUR}[refine]
     return cv2.aruco.ArucoDetector(dictionary, params)
 
@@ -57,11 +65,89 @@ def marker_object_points(length: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]], dtype=np.float64)
 
 
-def detect(detector: cv2.aruco.ArucoDetector, gray: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, list]:
-    """Marker corners (list of 4x2 float arrays), ids (N,) int, and rejected candidates."""
+def detect(detector: cv2.aruco.ArucoDetector, gray: np.ndarray, *, edges: bool = False, K: np.ndarray | None = None,
+           dist: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray, list]:
+    """Marker corners (list of 4x2 float arrays), ids (N,) int, and rejected candidates.
+
+    With ``edges`` each marker's corners are re-fitted from its four edges (``K``/``dist`` let the fit
+    straighten lens distortion first).
+    """
     corners, ids, rejected = detector.detectMarkers(gray)
     ids = np.zeros(0, dtype=np.int32) if ids is None else ids.reshape(-1).astype(np.int32)
-    return [c.reshape(4, 2).astype(np.float64) for c in corners], ids, list(rejected)
+    out = [c.reshape(4, 2).astype(np.float64) for c in corners]
+    if edges:
+        out = [refine_corners_on_edges(gray, c, K, dist) for c in out]
+    return out, ids, list(rejected)
+
+
+def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
+                            dist: np.ndarray | None = None) -> np.ndarray:
+    """A marker's 4 corners as the intersections of lines fitted to sub-pixel points on its 4 edges.
+
+    Written here because OpenCV's refinements are biased on a marker's L-shaped corners (measured on
+    exactly rendered images: ``cornerSubPix`` ~0.2 px inward, ``CORNER_REFINE_CONTOUR`` ~0.7 px), which
+    costs about 1 degree at 0.3 m.  Each edge point is where the intensity profile across the edge crosses
+    halfway between the black inside and the white outside, which an area-sampled step edge puts on the
+    edge itself.  Returns the input corners when an edge has too little contrast to fit.
+    """
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    img = gray.astype(np.float32)
+    lines = []
+    for k in range(4):
+        pts = _edge_points(img, c[k], c[(k + 1) % 4], centre=c.mean(axis=0))
+        if len(pts) < 4:
+            return c
+        if K is not None and dist is not None and np.any(np.asarray(dist) != 0):
+            pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+        vx, vy, x0, y0 = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
+        lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
+    out = np.empty((4, 2))
+    for k in range(4):  # corner k is where edge k-1 (into it) meets edge k (out of it)
+        (p, u), (q, v) = lines[k - 1], lines[k]
+        A = np.column_stack([u, -v])
+        if abs(np.linalg.det(A)) < 1e-6:
+            return c
+        s = np.linalg.solve(A, q - p)[0]
+        out[k] = p + s * u
+    if K is not None and dist is not None and np.any(np.asarray(dist) != 0):
+        normalised = cv2.undistortPoints(out.reshape(-1, 1, 2), K, None).reshape(-1, 2)
+        pts3 = np.column_stack([normalised, np.ones(4)])
+        out = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    if np.max(np.linalg.norm(out - c, axis=1)) > 3.0:
+        return c  # a fit that moved a corner this far went wrong (occlusion, blur): keep OpenCV's
+    return out
+
+
+def _edge_points(img: np.ndarray, a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Sub-pixel points on the edge a -> b (dark inside toward ``centre``, bright outside)."""
+    d = b - a
+    length = float(np.linalg.norm(d))
+    if length < 8:
+        return np.zeros((0, 2))
+    d /= length
+    n = np.array([-d[1], d[0]])
+    if np.dot(centre - a, n) > 0:
+        n = -n  # n points outward, to the white side
+    half = float(np.clip(0.08 * length, 2.0, 5.0))
+    offsets = np.arange(-half, half + 1e-9, 0.25, dtype=np.float64)
+    ts = np.linspace(0.12, 0.88, int(np.clip(length / 2, 6, 60)))
+    base = a[None, :] + ts[:, None] * (b - a)[None, :]
+    samples = base[:, None, :] + offsets[None, :, None] * n[None, None, :]
+    prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    q = max(2, len(offsets) // 5)
+    lo, hi = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    points = []
+    for row, base_pt, dark, bright in zip(prof, base, lo, hi):
+        if bright - dark < 20:
+            continue
+        above = np.flatnonzero(row >= (dark + bright) / 2)
+        if not len(above) or above[0] == 0:
+            continue
+        j = above[0]
+        frac = ((dark + bright) / 2 - row[j - 1]) / (row[j] - row[j - 1])
+        points.append(base_pt + (offsets[j - 1] + frac * 0.25) * n)
+    return np.asarray(points).reshape(-1, 2)
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,

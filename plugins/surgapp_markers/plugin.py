@@ -82,7 +82,8 @@ class MarkersPlugin(Plugin):
         Param("ids", list, [], "only these single-marker ids (empty: every id not on a board)"),
         Param("boards", list, [], "boards: tables with name, kind (grid | charuco), cols, rows and lengths (m)"),
         Param("max_frames", int, 300, "stop after this many frames (0: until the stream ends)", min=0),
-        Param("refine", str, "subpix", "corner refinement", choices=("none", "subpix", "contour")),
+        Param("refine", str, "edges", "corner refinement: edges (line fits to the marker's edges, the most "
+              "accurate), or OpenCV's subpix / contour / none", choices=detection.REFINEMENTS),
         Param("ambiguity_threshold", float, 0.6, "flag a marker pose as ambiguous when the two IPPE solutions' "
               "reprojection errors are closer than this ratio", min=0.0, max=1.0),
         Param("draw_axes", bool, True, "draw each pose's axes on the recorded image"),
@@ -144,7 +145,8 @@ class MarkersPlugin(Plugin):
                 ctx.log.info("markers: %s", end)
                 break
             gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
-            corners, ids, rejected = detection.detect(detector, gray)
+            corners, ids, rejected = detection.detect(detector, gray, edges=config["refine"] == "edges",
+                                                      K=frame.K, dist=frame.dist)
             singles = [i for i, mid in enumerate(ids) if (mid in wanted if wanted else mid not in board_ids)]
             markers = [p for i in singles
                        if (p := detection.marker_pose(ids[i], corners[i], length, frame.K, frame.dist)) is not None]
