@@ -132,7 +132,7 @@ class MotionGuard:
         dist = np.array([self.workspace.distance_outside(p) for p in points])
         worst = int(np.argmax(dist))
         if dist[worst] > 1e-9:
-            p = points[worst]
+            p = np.round(points[worst], 4) + 0.0  # no '-0.0000' in messages
             where = "the target" if worst == len(points) - 1 else f"path sample {worst + 1}/{len(points)}"
             raise MotionRefused(f"robot {self.role!r}: the {what} would leave the workspace box at {where}: "
                                 f"({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m is {dist[worst] * 1000:.1f} mm outside "
