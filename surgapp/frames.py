@@ -10,6 +10,15 @@ lookups bisect each edge's stamp list and slerp its two bracketing quaternions o
 
 Thread safety: one re-entrant lock guards all state; stored arrays are never mutated after insertion, so
 interpolation runs outside the lock; subscribers are called outside it, in the thread that called ``set``.
+
+API: FrameRegistry(history=10.0, clock=time.monotonic)
+  .set(parent, child, T, *, stamp=None, static=False, source="", meta=None); .set_many([(p, c, T)], ...)
+  .lookup(target, source, *, stamp=None, max_age=None) -> 4x4 float64 (a fresh read-only copy)
+  .can_lookup(...) -> bool; .frames(); .edges() -> [EdgeInfo]; .path(target, source); .parent(f); .root(f)
+  .remove(parent, child); .history_of(parent, child); .format_tree()
+  .subscribe(fn(EdgeInfo, T), *, on_remove=None) -> unsubscribe
+  .save(path, *, overwrite=False, note=""); FrameRegistry.load(path); .load_static(path, replace=False)
+Errors: FrameError (a ValueError) > NoPathError, ExtrapolationError, StaleTransformError, FrameFileError.
 """
 
 from __future__ import annotations
@@ -414,6 +423,29 @@ class FrameRegistry:
                 return np.array([edge.stamp]), edge.T[None].copy()
             return (np.array(edge.stamps[edge.lo:]),
                     np.array([s[0] for s in edge.samples[edge.lo:]]).reshape(-1, 4, 4))
+
+    def format_tree(self) -> str:
+        """The forest as indented text (kind, source and age of each edge) for logs and error reports."""
+        with self._lock:
+            now = self.now()
+            children: dict[str, list[_Edge]] = {}
+            for e in self._edges.values():
+                children.setdefault(e.parent, []).append(e)
+            lines: list[str] = []
+
+            def walk(frame: str, depth: int) -> None:
+                for e in children.get(frame, []):
+                    what = "static" if e.static else (f"dynamic, {len(e.stamps) - e.lo} samples, "
+                                                      f"{now - e.stamp:.3f} s old")
+                    src = f", {e.source}" if e.source else ""
+                    lines.append(f"{'  ' * depth}{e.child}  ({what}{src})")
+                    walk(e.child, depth + 1)
+
+            for f in self._frames:
+                if f not in self._parent:
+                    lines.append(f)
+                    walk(f, 1)
+            return "\n".join(lines)
 
     # -------------------------------------------------------------------------------------- subscribers
 

@@ -339,3 +339,12 @@ def test_roots_and_parents(reg):
     assert reg.root("ee") == "world"
     with pytest.raises(NoPathError, match="unknown frame"):
         reg.parent("nope")
+
+
+def test_format_tree(reg, clock):
+    reg.set("world", "base", np.eye(4), static=True, source="calib")
+    reg.set("base", "ee", np.eye(4), stamp=99.0, source="robot")
+    reg.set("cam", "marker", np.eye(4))
+    assert reg.format_tree().splitlines() == [
+        "world", "  base  (static, calib)", "    ee  (dynamic, 1 samples, 1.000 s old, robot)",
+        "cam", "  marker  (dynamic, 1 samples, 0.000 s old)"]
