@@ -214,6 +214,51 @@ class MotionGuard:
         self.check_timeout(duration, timeout)
         if path_points is not None and self.workspace is not None:
             alphas = np.linspace(0.0, 1.0, max(2, samples))[1:]
-            Q = np.asarray(q_from, float)[None, :] + alphas[:, None] * (np.asarray(q_to, float) - np.asarray(q_from, float))[None, :]
+            q0, q1 = np.asarray(q_from, float), np.asarray(q_to, float)
+            Q = q0[None, :] + alphas[:, None] * (q1 - q0)[None, :]
             self.check_workspace(path_points(Q))
         return duration
+
+
+class GuardedMotion:
+    """Pose-level motions every robot backend shares, on top of its ``ik`` and ``move_joints``.
+
+    Mixed into the sim and real robots; needs ``guard``, ``frames``, ``base_frame``, ``tool_link``,
+    ``ik``, ``move_joints``, ``tool_positions`` and ``_require_open``.
+    """
+
+    guard: MotionGuard
+    frames: Any
+    base_frame: str
+    tool_link: str
+
+    def move_to_pose(self, T_base_target: np.ndarray, *, link: str | None = None, speed: float = 0.5,
+                     timeout: float = 30.0, depends_on: Iterable[Any] = (), stamp: float | None = None) -> np.ndarray:
+        """IK then move_joints; the age check runs before IK.  Returns the joints reached."""
+        self._require_open()  # type: ignore[attr-defined]
+        self.guard.check_fresh(depends_on, stamp)
+        q = self.ik(T_base_target, link)
+        self.move_joints(q, speed=speed, timeout=timeout, depends_on=depends_on, stamp=stamp)
+        return q
+
+    def move_to_frame(self, target_frame: str, *, link: str | None = None, T_target_tool: np.ndarray | None = None,
+                      speed: float = 0.5, timeout: float = 30.0) -> np.ndarray:
+        """Put ``link`` at a registry frame (times ``T_target_tool``), refusing stale poses of it."""
+        self._require_open()  # type: ignore[attr-defined]
+        self.guard.check_fresh([(self.base_frame, target_frame)])
+        T = self.frames.lookup(self.base_frame, target_frame)
+        if T_target_tool is not None:
+            T = T @ np.asarray(T_target_tool, dtype=float)
+        return self.move_to_pose(T, link=link, speed=speed, timeout=timeout,
+                                 depends_on=[(self.base_frame, target_frame)])
+
+    def reachable(self, T_base_target: np.ndarray, link: str | None = None) -> bool:
+        """IK succeeds within limits and the target lies in the workspace box."""
+        try:
+            q = self.ik(T_base_target, link)
+            self.guard.check_joints(q)
+            self.guard.check_workspace(self.tool_positions(q[None, :], link))
+            return True
+        except MotionRefused:
+            return False
+

@@ -151,7 +151,8 @@ class PsmKinematics:
             if best_err[0] <= POS_TOL and best_err[1] <= ROT_TOL_DEG:
                 return best
         p = T[:3, 3]
-        raise MotionRefused(f"PSM IK ({'custom' if isinstance(model, DHTable) else model} model): no solution "
+        label = "nominal" if table is self.nominal else "true" if table is self.true else "custom"
+        raise MotionRefused(f"PSM IK ({label} model): no solution "
                             f"within the joint limits for the tool tip at ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f}) m: "
                             f"best residual {best_err[0] * 1000:.2f} mm / {best_err[1]:.2f} deg after {len(seeds)} "
                             f"starts (tolerance {POS_TOL * 1000:.0f} mm / {ROT_TOL_DEG} deg)"
@@ -200,6 +201,20 @@ class SimPsm(SimRobot):
         guard.check_joints(home, "home pose")
         self._tmp: tempfile.TemporaryDirectory | None = None
         self._world_index: dict[str, int] = {}
+        self.model: DHTable = self.kin.nominal  # what the controller believes (see set_model)
+
+    def set_model(self, model: str | DHTable) -> None:
+        """The kinematic model the robot *believes* from now on ("nominal", "true" or an identified DHTable).
+
+        It drives ``fk()``'s default, ``ik()``/``move_to_pose`` and the reported ``<prefix><link>``
+        frames, like loading a calibrated kinematics file into the dVRK; the world stays the true arm.
+        """
+        table = self.kin.table(model)
+        if table.n != self.kin.nominal.n:
+            raise ConfigError(f"robot {self.role!r}: a PSM model needs {self.kin.nominal.n} DH joints, got {table.n}")
+        self.model = table
+        if self._opened:
+            self.publish()
 
     @property
     def nominal(self) -> DHTable:
@@ -234,30 +249,31 @@ class SimPsm(SimRobot):
             targets[self._world_index[f"{p}{blade}_joint"]] = float(q[6]) / 2
         return targets
 
-    def fk(self, q: np.ndarray | None = None, model: str | DHTable = "nominal") -> dict[str, np.ndarray]:
-        """T_<base>_<link> keyed by the *reported* frame names (``<prefix><link>``) for either model.
+    def fk(self, q: np.ndarray | None = None, model: str | DHTable | None = None) -> dict[str, np.ndarray]:
+        """T_<base>_<link> keyed by the *reported* frame names (``<prefix><link>``) for any model.
 
-        ``model="nominal"`` (default) is the robot's own estimate; ``model="true"`` is the ground
-        truth (published as ``<prefix>true_<link>``), same keys so the two compare directly.
+        Default: the robot's own model (nominal unless ``set_model`` changed it), its estimate;
+        ``model="true"`` is the ground truth (published as ``<prefix>true_<link>``), same keys so the
+        two compare directly.
         """
         q = self.joint_positions() if q is None else np.asarray(q, float)
-        return {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, model).items()}
+        return {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, model or self.model).items()}
 
     def tool_positions(self, Q: np.ndarray, link: str | None = None) -> np.ndarray:
-        return np.array([self.kin.fk(q)[:3, 3] for q in np.atleast_2d(Q)])
+        return np.array([self.kin.fk(q, self.model)[:3, 3] for q in np.atleast_2d(Q)])
 
     def _published_poses(self, q: np.ndarray) -> Mapping[str, np.ndarray]:
-        out = {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, "nominal").items()}
+        out = {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, self.model).items()}
         out.update({f"{self.prefix}true_{k}": T for k, T in self.kin.frames(q, "true").items()})
         return out
 
     def ik(self, T_base_target: np.ndarray, link: str | None = None,
-           model: str | DHTable = "nominal") -> np.ndarray:
-        """All 7 joints (jaw kept) putting the tool tip at the target under ``model`` (default nominal)."""
+           model: str | DHTable | None = None) -> np.ndarray:
+        """All 7 joints (jaw kept) putting the tool tip at the target under ``model`` (default: the robot's)."""
         if link not in (None, self.tool_link, "tool_tip"):
             raise MotionRefused(f"PSM IK positions the tool tip only ({self.tool_link}), not {link!r}")
         q_now = self.joint_positions()
-        q = self.kin.ik(T_base_target, model, q_seed=q_now)
+        q = self.kin.ik(T_base_target, model or self.model, q_seed=q_now)
         return np.concatenate([q, q_now[6:]])
 
     def move_jaw(self, angle: float, *, speed: float = 0.5, timeout: float = 10.0) -> None:

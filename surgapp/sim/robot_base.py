@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from surgapp.devices.base import Robot
-from surgapp.devices.safety import MotionGuard, MotionStopped
+from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped
 from surgapp.errors import DeviceError, MotionRefused
 
 
@@ -321,7 +321,7 @@ def body_indices(client: int, body: int) -> tuple[dict[str, int], dict[str, int]
     return joints, links
 
 
-class SimRobot(Robot):
+class SimRobot(GuardedMotion, Robot):
     """Base of the simulated arms: the kinematic motion loop, safety gate and registry publishing.
 
     Subclasses set ``joint_names``, ``joint_limits``, ``tool_link``, ``base_frame`` and implement
@@ -440,36 +440,6 @@ class SimRobot(Robot):
                 self._q = qk.copy()
                 self._apply(qk)
                 self._publish(qk)
-
-    def move_to_pose(self, T_base_target: np.ndarray, *, link: str | None = None, speed: float = 0.5,
-                     timeout: float = 30.0, depends_on: Iterable[Any] = (), stamp: float | None = None) -> np.ndarray:
-        """IK then move_joints; the age check runs before IK.  Returns the joints reached."""
-        self._require_open()
-        self.guard.check_fresh(depends_on, stamp)
-        q = self.ik(T_base_target, link)
-        self.move_joints(q, speed=speed, timeout=timeout, depends_on=depends_on, stamp=stamp)
-        return q
-
-    def move_to_frame(self, target_frame: str, *, link: str | None = None, T_target_tool: np.ndarray | None = None,
-                      speed: float = 0.5, timeout: float = 30.0) -> np.ndarray:
-        """Put ``link`` at a registry frame (times ``T_target_tool``), refusing stale poses of it."""
-        self._require_open()
-        self.guard.check_fresh([(self.base_frame, target_frame)])
-        T = self.frames.lookup(self.base_frame, target_frame)
-        if T_target_tool is not None:
-            T = T @ np.asarray(T_target_tool, dtype=float)
-        return self.move_to_pose(T, link=link, speed=speed, timeout=timeout,
-                                 depends_on=[(self.base_frame, target_frame)])
-
-    def reachable(self, T_base_target: np.ndarray, link: str | None = None) -> bool:
-        """IK succeeds within limits and the target lies in the workspace box."""
-        try:
-            q = self.ik(T_base_target, link)
-            self.guard.check_joints(q)
-            self.guard.check_workspace(self.tool_positions(q[None, :], link))
-            return True
-        except MotionRefused:
-            return False
 
     def home(self, *, speed: float = 0.5, timeout: float = 30.0) -> None:
         self.move_joints(self.home_q, speed=speed, timeout=timeout)

@@ -258,6 +258,13 @@ def test_psm_move_to_pose_uses_the_nominal_model(env):
         mm, deg = pose_err(env.frames.lookup("psm_base", "psm_true_tool_tip"), T)
         assert mm < 1e-3 and deg < 0.5
         assert q.shape == (7,)
+        # an identified model loaded into the controller: move_to_pose and the reported frames follow it
+        psm.set_model(psm.true)
+        T2 = psm.kin.fk([-0.1, 0.15, 0.12, -0.3, 0.1, 0.2], "true")
+        psm.move_to_pose(T2)
+        for frame in ("psm_true_tool_tip", "psm_tool_tip"):
+            mm, deg = pose_err(env.frames.lookup("psm_base", frame), T2)
+            assert mm < 1e-3 and deg < 0.5
 
 
 def test_psm_refusals(env):
