@@ -2,8 +2,10 @@
 
 Convention: ``T_a_b`` is a 4x4 homogeneous float64 matrix mapping coordinates in frame b into frame a,
 so ``T_a_c = compose(T_a_b, T_b_c)``.  SI units (metres, radians).  Rotations go through
-``scipy.spatial.transform.Rotation``; the only hand-written numerics are the closed-form rigid inverse and
-a vectorised quaternion slerp (scipy's ``Slerp`` must be rebuilt per key pair, far too slow per lookup).
+``scipy.spatial.transform.Rotation``.  Hand-written, each for a stated reason: the closed-form rigid inverse
+(exact), a vectorised quaternion slerp (scipy's ``Slerp`` is rebuilt per key pair), and the per-sample
+hot path of the frame registry — validation, matrix->quaternion and quaternion->matrix on Python floats or
+plain numpy, because scipy's ``Rotation`` constructors cost ~20-40 us per call.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from surgapp import geometry as g
 from surgapp.frames import FrameRegistry
 
-PROPS = settings(derandomize=True, max_examples=40, deadline=None)
+PROPS = settings(derandomize=True, database=None, max_examples=40, deadline=None)
 
 quats = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
     lambda q: np.linalg.norm(q) > 0.1)

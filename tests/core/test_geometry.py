@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from surgapp import geometry as g
 from surgapp.geometry import FrameError
 
-PROPS = settings(derandomize=True, max_examples=60, deadline=None)
+PROPS = settings(derandomize=True, database=None, max_examples=60, deadline=None)
 
 
 def rot_z(a):
