@@ -75,7 +75,7 @@ def bench_latest(repeats: int, rng) -> dict[str, tuple[float, float]]:
         "latest lookup, 5-edge chain, after an update": (
             median_us(lambda: reg.lookup(NAMES[0], NAMES[-1]), repeats, update_ours),
             median_us(lambda: tm.get_transform(NAMES[-1], NAMES[0]), repeats, update_theirs)),
-        "set one edge (dynamic, validated)": (
+        "set one edge (ours validates it; no target)": (
             median_us(update_ours, repeats), median_us(update_theirs, repeats)),
     }
     reg.set(mid_p, mid_c, updates[5])
