@@ -91,10 +91,13 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     edge itself.  Returns the input corners when an edge has too little contrast to fit.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    img = gray.astype(np.float32)
+    x0, y0 = np.maximum(np.floor(c.min(axis=0)).astype(int) - 8, 0)
+    x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 9
+    origin = np.array([x0, y0], dtype=np.float64)
+    img = gray[y0:y1, x0:x1].astype(np.float32)  # only the marker's neighbourhood
     lines = []
     for k in range(4):
-        pts = _edge_points(img, c[k], c[(k + 1) % 4], centre=c.mean(axis=0))
+        pts = _edge_points(img, c[k] - origin, c[(k + 1) % 4] - origin, centre=c.mean(axis=0) - origin) + origin
         if len(pts) < 4:
             return c
         if K is not None and dist is not None and np.any(np.asarray(dist) != 0):
@@ -136,18 +139,17 @@ def _edge_points(img: np.ndarray, a: np.ndarray, b: np.ndarray, centre: np.ndarr
     prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     q = max(2, len(offsets) // 5)
-    lo, hi = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
-    points = []
-    for row, base_pt, dark, bright in zip(prof, base, lo, hi):
-        if bright - dark < 20:
-            continue
-        above = np.flatnonzero(row >= (dark + bright) / 2)
-        if not len(above) or above[0] == 0:
-            continue
-        j = above[0]
-        frac = ((dark + bright) / 2 - row[j - 1]) / (row[j] - row[j - 1])
-        points.append(base_pt + (offsets[j - 1] + frac * 0.25) * n)
-    return np.asarray(points).reshape(-1, 2)
+    dark, bright = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    mid = ((dark + bright) / 2)[:, None]
+    above = prof >= mid
+    j = np.argmax(above, axis=1)  # first sample on the bright side
+    ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
+    rows = np.flatnonzero(ok)
+    j = j[rows]
+    before, after = prof[rows, j - 1], prof[rows, j]
+    frac = (mid[rows, 0] - before) / np.maximum(after - before, 1e-6)
+    s = offsets[j - 1] + frac * 0.25
+    return base[rows] + s[:, None] * n[None, :]
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,

@@ -39,12 +39,13 @@ def test_ippe_square_on_warped_image_matches_truth(synth, dictionary, seed):
     assert pose.reprojection_px < 0.5
 
 
-def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto"):
+def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto",
+               light_intensity=1.0):
     from surgapp.sim.camera import open_sim_camera
     from surgapp.sim.world import SimWorld
     clock = SimClock()
     frames = FrameRegistry(clock=clock)
-    table = {"background": [0.4, 0.4, 0.4], "renderer": renderer,
+    table = {"background": [0.4, 0.4, 0.4], "renderer": renderer, "lights": [{"intensity": light_intensity}],
              "bodies": [{"name": "tag", "kind": "target", "image": image,
                          ("square_size" if image.startswith("charuco") else "marker_size"): marker_size}]}
     world = SimWorld.from_config(table, seed=0, frames=frames, clock=clock)
@@ -58,13 +59,14 @@ K_SIM = np.array([[615.0, 0.0, 330.2], [0.0, 603.5, 231.8], [0.0, 0.0, 1.0]])  #
 
 
 EGL_SATURATES = pytest.mark.xfail(strict=True, reason=(
-    "surgapp.sim.world's EGL ambient gain (1.8) clips the target's white to 255, which moves every black/white "
-    "edge ~0.3 px into the black: markers look 0.5% small, 1.1-1.9 mm too far at 0.3 m. With the gain at 1.0 "
-    "(test below) EGL is exact. Remove this marker when the sim stops saturating."))
+    "surgapp.sim.world's EGL ambient gain (1.8) at the default light clips the target's white to 255, which "
+    "moves every black/white edge ~0.3 px into the black: markers look 0.5% small, 1.1-1.9 mm too far at "
+    "0.3 m. With the light at intensity 0.5 (test above) EGL is exact. Remove this marker when the sim stops "
+    "saturating."))
 
 
-def _check_sim_marker(synth, seeds, renderer):
-    world, frames, cam = _sim_world(L, K_SIM, renderer=renderer)
+def _check_sim_marker(synth, seeds, renderer, light_intensity=1.0):
+    world, frames, cam = _sim_world(L, K_SIM, renderer=renderer, light_intensity=light_intensity)
     try:
         for seed in seeds:
             T_true = synth.pose(np.random.default_rng(seed), distance=0.3)
@@ -87,12 +89,11 @@ def test_ippe_square_on_simulated_render_matches_truth_tiny(synth):
     _check_sim_marker(synth, SIM_SEEDS, "tiny")
 
 
-def test_ippe_square_on_simulated_render_matches_truth_egl_unsaturated(synth, monkeypatch):
+def test_ippe_square_on_simulated_render_matches_truth_egl_unsaturated(synth):
     import surgapp.sim.world as sim_world
     if sim_world._egl_path() is None:
         pytest.skip("pybullet's EGL plugin does not load here")
-    monkeypatch.setattr(sim_world, "_EGL_AMBIENT_GAIN", 1.0)
-    _check_sim_marker(synth, SIM_SEEDS, "egl")
+    _check_sim_marker(synth, SIM_SEEDS, "egl", light_intensity=0.5)
 
 
 @EGL_SATURATES
@@ -106,7 +107,7 @@ def test_ippe_square_on_simulated_render_matches_truth_egl_default(synth):
 def test_charuco_board_pose_on_simulated_render_matches_truth(synth):
     """The board frame (OpenCV: top-left, y down, z in) maps to the target frame by T_centred_board."""
     spec = BoardSpec("b", "charuco", cols=5, rows=4, marker_length=0.7 * 0.025, square_length=0.025)
-    world, frames, cam = _sim_world(0.025, K_SIM, image="charuco:5x4:DICT_4X4_50", renderer="tiny")
+    world, frames, cam = _sim_world(0.025, K_SIM, image="charuco:5x4:DICT_4X4_50", light_intensity=0.5)
     try:
         d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
         board = spec.make(d)
