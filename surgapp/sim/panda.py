@@ -238,7 +238,7 @@ class SimPanda(SimRobot):
 
     def tool_positions(self, Q: np.ndarray, link: str | None = None) -> np.ndarray:
         urdf_link = self._link_of[self._resolve(link) if link else self.tool_link]
-        return np.array([self.kin.fk(q)[urdf_link][:3, 3] for q in np.atleast_2d(Q)])
+        return np.array([self.kin.link_pose(q, urdf_link)[:3, 3] for q in np.atleast_2d(Q)])
 
     def _published_poses(self, q: np.ndarray) -> Mapping[str, np.ndarray]:
         poses = self.fk(q)

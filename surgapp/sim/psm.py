@@ -115,10 +115,24 @@ class PsmKinematics:
         p_w = T_base_tip[:3, 3] - a6 * T_base_tip[:3, 2]
         r = float(np.linalg.norm(p_w))
         u = p_w / r if r > 1e-9 else np.array([0.0, 0.0, -1.0])
-        q2 = -math.asin(float(np.clip(u[1], -1.0, 1.0)))
-        q1 = math.atan2(u[0], -u[2])
-        q3 = r + (PSM_L_RCC - PSM_TOOL_LENGTH) if u[2] <= 0 or r < 0.02 else -(r - (PSM_L_RCC - PSM_TOOL_LENGTH))
-        return np.array([q1, q2, q3])
+        offset = PSM_L_RCC - PSM_TOOL_LENGTH
+        # the wrist is below the RCM (along -z) for insertions beyond l_RCC - tool length
+        q3 = r + offset if u[2] <= 0 else offset - r
+        if u[2] > 0:
+            u = -u
+        return np.array([*self._yaw_pitch(u), q3])
+
+    @staticmethod
+    def _yaw_pitch(u: np.ndarray) -> tuple[float, float]:
+        """Outer yaw and pitch that point the shaft along the unit vector u."""
+        return math.atan2(u[0], -u[2]), -math.asin(float(np.clip(u[1], -1.0, 1.0)))
+
+    def axis_guess(self, T_base_tip: np.ndarray) -> np.ndarray:
+        """A second guess for a straight wrist: the shaft along the tip's z axis (robust near the RCM)."""
+        u = T_base_tip[:3, 2] if T_base_tip[2, 2] <= 0 else -T_base_tip[:3, 2]
+        a6 = self.nominal.joints[-1].a
+        q3 = float(T_base_tip[:3, 3] @ u) - a6 + (PSM_L_RCC - PSM_TOOL_LENGTH)
+        return np.array([*self._yaw_pitch(u), q3])
 
     def ik(self, T_base_tip: np.ndarray, model: str | DHTable = "nominal", *,
            q_seed: Sequence[float] | None = None) -> np.ndarray:
@@ -133,7 +147,9 @@ class PsmKinematics:
         table = self.table(model)
         limits = table.limits
         guess = self.rcm_guess(T)
-        why = self._outer_reasons(guess, limits, table)
+        # the position alone pins yaw/pitch/insertion only once the wrist is clear of the RCM
+        far = np.linalg.norm(T[:3, 3]) > 0.03
+        why = self._outer_reasons(guess, limits, table) if far else ""
         lo, hi = limits[:, 0], limits[:, 1]
         seeds = []
         if q_seed is not None:
@@ -141,7 +157,9 @@ class PsmKinematics:
             seeds.append(np.asarray(q_seed, float)[:6])
         for roll in (0.0, math.pi / 2, -math.pi / 2, math.pi):
             seeds.append(np.concatenate([guess, [roll, 0.0, 0.0]]))
+        seeds.append(np.concatenate([self.axis_guess(T), [0.0, 0.0, 0.0]]))
         seeds += [np.concatenate([guess, self._rng.uniform(lo[3:], hi[3:])]) for _ in range(self.restarts)]
+        seeds += [self._rng.uniform(lo, hi) for _ in range(self.restarts)]
         best, best_err = None, (math.inf, math.inf)
         for seed in seeds:
             q = projected_lm(lambda x: self.fk_jacobian(table, x), T, np.clip(seed, lo, hi), limits)

@@ -9,6 +9,7 @@ safety checks (joint limits, workspace box along the whole path, timeout, pose a
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import xml.etree.ElementTree as ET
@@ -395,11 +396,13 @@ class SimRobot(GuardedMotion, Robot):
 
         client = self.world.client
         targets = self._world_joint_targets(q)
-        for index, value in targets.items():
-            p.resetJointState(self.body, index, float(value), 0.0, physicsClientId=client)
-        p.setJointMotorControlArray(self.body, list(targets), p.POSITION_CONTROL,
-                                    targetPositions=[float(v) for v in targets.values()],
-                                    forces=[1e4] * len(targets), physicsClientId=client)
+        # pybullet clients are not thread-safe: share the world's lock when it has one
+        with getattr(self.world, "_lock", None) or contextlib.nullcontext():
+            for index, value in targets.items():
+                p.resetJointState(self.body, index, float(value), 0.0, physicsClientId=client)
+            p.setJointMotorControlArray(self.body, list(targets), p.POSITION_CONTROL,
+                                        targetPositions=[float(v) for v in targets.values()],
+                                        forces=[1e4] * len(targets), physicsClientId=client)
 
     def _publish(self, q: np.ndarray) -> float:
         stamp = float(self.clock())
