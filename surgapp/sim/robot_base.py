@@ -371,12 +371,27 @@ class SimRobot(GuardedMotion, Robot):
             if not self._opened:
                 self.body = self._load()
                 self._opened = True
-                self.frames.set("world", self.base_frame, self.T_world_base, static=True, source=self.role)
+                self._publish_base()
                 for parent, child, T in self._static_mounts():
                     self.frames.set(parent, child, T, static=True, source=self.role)
                 self._apply(self._q)
                 self._publish(self._q)
         return self
+
+    def _publish_base(self) -> None:
+        """Hang the base frame under the world body's frame (static), so ``T_world_<base>`` follows the
+        body and the registry path from any link to ``world`` passes through the body (the tracker's
+        occlusion test uses that to ignore a tool's own robot).  Without a body frame: under ``world``.
+        """
+        name = self.world.body_name(self.body) if hasattr(self.world, "body_name") else None
+        if name and hasattr(self.world, "body_pose"):
+            # the body frame pybullet reports may sit at the base link's centre of mass, not its URDF origin
+            T_body_base = np.linalg.inv(self.world.body_pose(name)) @ self.T_world_base
+            self.frames.set(name, self.base_frame, T_body_base, static=True, source=self.role)
+            if hasattr(self.world, "publish"):
+                self.world.publish()
+        else:
+            self.frames.set("world", self.base_frame, self.T_world_base, static=True, source=self.role)
 
     def close(self) -> None:
         self._opened = False

@@ -228,6 +228,18 @@ def test_psm_ik_round_trip(model):
     assert solved == 40
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_psm_ik_over_the_whole_joint_range(seed):
+    """Every target made by FK of a joint sample in the limits (insertion near 0 included) is solved."""
+    kin = PsmKinematics(seed=seed)
+    rng = np.random.default_rng(100 + seed)
+    lim = kin.nominal.limits
+    for q in rng.uniform(lim[:, 0], lim[:, 1], size=(60, 6)):
+        T = kin.fk(q)
+        mm, deg = pose_err(kin.fk(kin.ik(T)), T)
+        assert mm < 1e-3 and deg < 0.5
+
+
 def test_panda_ik_round_trip_respects_limits():
     kin = PandaKinematics(seed=2)
     rng = np.random.default_rng(17)

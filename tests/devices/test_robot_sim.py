@@ -72,7 +72,11 @@ def test_panda_publishes_every_link_matching_pybullet(env):
                 np.testing.assert_allclose(T_world, link_state(arm, link), atol=1e-6)
             edge = {(e.parent, e.child): e for e in env.frames.edges()}[("panda_link0", "panda_hand")]
             assert edge.stamp == now and not edge.static
-        assert {(e.parent, e.child): e for e in env.frames.edges()}[("world", "panda_link0")].static
+        # the base hangs (static) under the world body "panda"; world -> base is the configured base pose
+        assert {(e.parent, e.child): e for e in env.frames.edges()}[("panda", "panda_link0")].static
+        assert env.frames.path("world", "panda_link0") == ["world", "panda", "panda_link0"]
+        from surgapp.sim.robot_base import T_from_param
+        np.testing.assert_allclose(env.frames.lookup("world", "panda_link0"), T_from_param(BASE, "base"), atol=1e-9)
         np.testing.assert_allclose(arm.joint_positions(), q)
         client = arm.world.client
         got = [p.getJointState(arm.body, i, physicsClientId=client)[0] for i in range(7)]
