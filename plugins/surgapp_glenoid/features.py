@@ -15,7 +15,9 @@ def make_detector(name: str, *, max_features: int = 2000) -> cv2.Feature2D:
     AKAZE have no cap of their own, so callers keep the strongest responses (see ``strongest``)."""
     key = name.upper()
     if key == "SIFT":
-        return cv2.SIFT_create(nfeatures=int(max_features))
+        # precise upscale: without it OpenCV's doubled first octave shifts every keypoint by +0.25 px,
+        # which does not cancel between a model detected at another scale and the frame
+        return cv2.SIFT_create(nfeatures=int(max_features), enable_precise_upscale=True)
     if key == "ORB":
         return cv2.ORB_create(nfeatures=int(max_features))
     if key == "KAZE":

@@ -8,8 +8,8 @@ Geometry convention (the renderer and the ground truth use the same one):
   centres) lies at p_M = ((u + 0.5) s, (v + 0.5) s, 0) with s = width_m / image width in pixels.
   ArUco GridBoard uses the same axes (origin at the first marker's top-left corner, y down).
 
-The model is multi-scale: features are also detected on down-scaled copies of the reference so that
-the coarse structure a distant camera sees is represented.  Near-duplicate descriptors of one point
+The model is multi-scale: features are detected on copies of the reference down-scaled to the sizes
+at which the camera sees the target, so the structure a frame resolves is represented.  Near-duplicate descriptors of one point
 result, which the pipeline's ratio test handles (second neighbour taken >= 3 mm away).
 """
 
@@ -33,6 +33,9 @@ from .features import canonical_detector, detect, make_detector
 #: checkable pose; in the frames we saw 10-40% of the model match, so fewer than 20 model features
 #: leaves most views below that.
 MIN_MODEL_FEATURES = 20
+#: Widths (px) at which the camera sees the target: a 12 cm target at 0.35-0.6 m with fx ~ 615 px
+#: spans ~120-210 px; the model is detected on copies of the reference this wide.
+VIEW_WIDTHS_PX = (256.0, 180.0, 128.0)
 #: Descriptors closer than this on the target count as one location for that minimum.
 DISTINCT_RESOLUTION_M = 0.001
 MODEL_FORMAT = "surgapp.glenoid.target_model"
@@ -125,12 +128,17 @@ def load_target_image(path: str | os.PathLike) -> np.ndarray:
 
 
 def build_target_model(image_bgr: np.ndarray | str | os.PathLike, width_m: float, detector: str = "SIFT", *,
-                       max_features: int = 4000, scales: tuple[float, ...] = (1.0, 0.5, 0.25),
+                       max_features: int = 3000, scales: tuple[float, ...] | None = None,
+                       view_widths_px: tuple[float, ...] = VIEW_WIDTHS_PX,
                        min_features: int = MIN_MODEL_FEATURES) -> TargetModel:
-    """Detect features on the reference image (and down-scaled copies) and map them to p_M.
+    """Detect features on down-scaled copies of the reference image and map them to p_M.
 
-    ``max_features`` is shared between the scales in proportion to each scale's area (at least 1/8
-    of it each).  Fewer than ``min_features`` features in total raises :class:`TargetModelError`.
+    The copies are ``view_widths_px`` wide (never up-sampled): the sizes at which the camera sees the
+    target, so the model holds the structure visible at working distance rather than fine detail
+    no frame resolves (and matching stays fast).  ``scales`` (fractions of the reference width)
+    overrides that.  ``max_features`` is shared between the scales in proportion to each scale's
+    area (at least 1/8 of it each).  Fewer than ``min_features`` distinct feature locations raises
+    :class:`TargetModelError`.
     """
     source = ""
     if not isinstance(image_bgr, np.ndarray):
@@ -141,6 +149,8 @@ def build_target_model(image_bgr: np.ndarray | str | os.PathLike, width_m: float
     if not (width_m > 0 and np.isfinite(width_m)):
         raise TargetModelError(f"target width must be a positive number of metres, got {width_m!r}")
     height_px, width_px = gray.shape
+    if scales is None:
+        scales = tuple(dict.fromkeys(min(1.0, round(w / width_px, 4)) for w in view_widths_px))
     budgets = _scale_budgets(scales, max_features)
     kps, descs = [], []
     for scale, budget in zip(scales, budgets):
