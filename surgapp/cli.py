@@ -60,7 +60,10 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
-    args = _build_parser().parse_args(argv)
+    try:
+        args = _build_parser().parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error (already printed)
+        return exc.code if isinstance(exc.code, int) else EXIT_OK
     try:
         if args.command == "run":
             return cmd_run(args)
@@ -89,8 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from surgapp.discovery import discover
     from surgapp.session import load_session, run_session
-    catalog = discover()
-    cfg = load_session(args.session, args.overrides, catalog=catalog)
+    cfg = load_session(args.session, args.overrides)
+    catalog = discover(only=[cfg.plugin])
     if args.check:
         import tomli_w
         sys.stdout.write(tomli_w.dumps(cfg.to_dict()))
@@ -98,6 +101,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     _console_logging()
     if not _has_display():
         logging.getLogger("surgapp").info("no display: rendering offscreen")
+    # Ctrl-C / SIGINT cancels even when the shell started us with SIGINT ignored (`surgapp run ... &`)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.signal(signal.SIGTERM, _raise_cancelled)
     try:
         if not args.quiet and sys.stderr.isatty():
@@ -108,6 +113,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             outcome = run_session(cfg, out=args.out, catalog=catalog)
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     _print_outcome(outcome, quiet=args.quiet)
     if outcome.status == "failed" and outcome.error_kind == "config":
         return EXIT_BAD_INPUT

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.metadata as md
 from dataclasses import dataclass, field
+from typing import Iterable
 
 from surgapp.errors import ConfigError
 from surgapp.plugin import ENTRY_POINT_GROUP, Plugin, nearest
@@ -19,15 +20,18 @@ class Catalog:
 
     plugins: dict[str, type[Plugin]] = field(default_factory=dict)
     errors: dict[str, str] = field(default_factory=dict)
+    #: every registered name, loaded or not (``discover(only=...)`` loads a subset)
+    registered: tuple[str, ...] = ()
 
     def get(self, name: str) -> type[Plugin]:
         """The plugin class for ``name``; ConfigError listing the available ones (and why ``name`` failed)."""
         if name in self.plugins:
             return self.plugins[name]
-        available = ", ".join(sorted(self.plugins)) or "none"
+        known = sorted(set(self.plugins) | set(self.registered) - set(self.errors))
+        available = ", ".join(known) or "none"
         if name in self.errors:
             raise ConfigError(f"plugin {name!r} failed to load: {self.errors[name]}; available plugins: {available}")
-        raise ConfigError(f"unknown plugin {name!r}{nearest(name, list(self.plugins))}; available plugins: {available}")
+        raise ConfigError(f"unknown plugin {name!r}{nearest(name, known)}; available plugins: {available}")
 
     @classmethod
     def of(cls, *plugin_classes: type[Plugin]) -> "Catalog":
@@ -35,12 +39,19 @@ class Catalog:
         return cls({p.name: p for p in plugin_classes}, {})
 
 
-def discover(group: str = ENTRY_POINT_GROUP) -> Catalog:
-    """Load every entry point of ``group``; never raises for a broken plugin."""
+def discover(group: str = ENTRY_POINT_GROUP, *, only: Iterable[str] | None = None) -> Catalog:
+    """Load every entry point of ``group`` (or just those named in ``only``); never raises for a broken plugin.
+
+    ``only`` keeps ``surgapp run`` from importing every installed plugin to start one.
+    """
     plugins: dict[str, type[Plugin]] = {}
     errors: dict[str, str] = {}
     seen: dict[str, str] = {}
-    for ep in sorted(md.entry_points(group=group), key=lambda e: e.name):
+    wanted = None if only is None else set(only)
+    eps = sorted(md.entry_points(group=group), key=lambda e: e.name)
+    for ep in eps:
+        if wanted is not None and ep.name not in wanted:
+            continue
         if ep.name in seen:
             if seen[ep.name] != ep.value:
                 errors[ep.name] = f"registered twice ({seen[ep.name]} and {ep.value}); uninstall one of them"
@@ -57,7 +68,7 @@ def discover(group: str = ENTRY_POINT_GROUP) -> Catalog:
             errors[ep.name] = f"{ep.value}: {reason}"
         else:
             plugins[ep.name] = obj
-    return Catalog(plugins, errors)
+    return Catalog(plugins, errors, tuple(sorted({ep.name for ep in eps})))
 
 
 def _check(name: str, obj: object) -> str:

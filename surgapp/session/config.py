@@ -253,7 +253,7 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
 
     if catalog is None:
         from surgapp.discovery import discover
-        catalog = discover()
+        catalog = discover(only=[doc["plugin"]])
     try:
         plugin = catalog.get(doc["plugin"])()
     except ConfigError as exc:

@@ -72,7 +72,7 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     plugin runs (the GUI uses it to show the registry and devices live).
     """
     from surgapp.discovery import discover
-    plugin = (catalog or discover()).get(cfg.plugin)()
+    plugin = (catalog or discover(only=[cfg.plugin])).get(cfg.plugin)()
     _check_roles(cfg, plugin)
     check_out(out)
     setup = _Setup(cfg, plugin)

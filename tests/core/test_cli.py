@@ -76,20 +76,29 @@ def test_bad_input_exits_2(tmp_path, env, sess):
     assert p.stderr.count("\n") == 1 and "params.framez (from --set): unknown parameter" in p.stderr
     p = run_cli(["run", str(sess), "-q", "--out", str(tmp_path / "x"), "--set", "params.bad_input_at=0"], env, tmp_path)
     assert p.returncode == 2 and "[devices.tracker]" in p.stderr
-    p = run_cli(["run", "no-such-session"], env, tmp_path)
-    assert p.returncode == 2 and "no session named 'no-such-session'" in p.stderr
-    p = run_cli(["run"], env, tmp_path)
-    assert p.returncode == 2 and "Traceback" not in p.stderr
 
 
-def test_sigint_cancels_exit_130_and_the_recording_opens(tmp_path, env, sess):
+
+def test_bad_arguments_exit_2_in_process(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "no-such-session"]) == 2
+    assert "no session named 'no-such-session'" in capsys.readouterr().err
+    assert cli.main(["run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the following arguments are required: NAME|PATH" in err
+    assert cli.main(["runs", str(tmp_path / "none")]) == 2
+    assert cli.main([]) == 2
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_cancels_exit_130_and_the_recording_opens(tmp_path, env, sess, sig):
     out = tmp_path / "r"
     proc = subprocess.Popen(surgapp_cmd("run", str(sess), "-q", "--out", str(out), "--set", "params.frames=10",
                                         "--set", "params.hang_at=3"),
                             env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for(out / "artifacts" / "hanging")
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
@@ -175,3 +184,20 @@ def test_rich_progress_draws_counts():
         bar.message("done detecting")
     text = buf.getvalue()
     assert "4/4" in text and "done detecting" in text and "probe" in text
+
+
+def test_review_with_a_display_spawns_the_viewer(tmp_path, env, sess, monkeypatch, capsys):
+    out = tmp_path / "r"
+    assert run_cli(["run", str(sess), "-q", "--out", str(out)], env, tmp_path).returncode == 0
+    spawned = []
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(cli.subprocess, "Popen", lambda cmd, **kw: spawned.append(cmd))
+    monkeypatch.setattr(cli.subprocess, "call", lambda cmd, **kw: spawned.append(cmd) or 0)
+    assert cli.main(["review", str(out)]) == 0
+    assert spawned[-1][-1] == str((out / "recording.rrd").resolve()) and "rerun" in " ".join(spawned[-1][:-1])
+    assert cli.main(["review", str(out / "recording.rrd"), "--web", "--port", "9123"]) == 0
+    assert spawned[-1][-6:] == ["--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", "9123",
+                                str((out / "recording.rrd").resolve())]
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["review", "probe-test"]) == 2  # a session name with no runs below ./sessions
+    assert "not a run folder" in capsys.readouterr().err

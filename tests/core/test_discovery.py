@@ -57,3 +57,12 @@ def test_catalog_get_lists_available_and_explains_failures(entry_points):
 def test_without_the_fixture_the_probe_is_absent():
     assert "probe" not in discover().plugins
     assert Catalog.of().plugins == {}
+
+
+def test_only_loads_the_named_plugins_but_knows_the_others(entry_points):
+    catalog = discover(only=["probe"])
+    assert list(catalog.plugins) == ["probe"] and catalog.errors == {}
+    assert {"probe", "broken_import", "not_a_plugin", "missing_module"} <= set(catalog.registered)
+    with pytest.raises(ConfigError, match=r"unknown plugin 'missing_modul'.*did you mean 'missing_module'"):
+        catalog.get("missing_modul")
+    assert "broken_import" in discover(only=["broken_import"]).errors
