@@ -290,7 +290,8 @@ class Franka(RealRobot):
         self.joint_limits = self.kin.limits.copy()
         self.tool_link = prefix + tool_link if prefix + tool_link in self._link_of else tool_link
         if self.tool_link not in self._link_of:
-            raise ConfigError(f"devices.{role}.tool_link: unknown link {tool_link!r}; links: {', '.join(self._link_of)}")
+            raise ConfigError(f"devices.{role}.tool_link: unknown link {tool_link!r}; "
+                              f"links: {', '.join(self._link_of)}")
         guard = MotionGuard(role, self.joint_names, self.kin.limits, self.kin.max_velocity, ["revolute"] * 7,
                             workspace=workspace, max_age=max_age, allow_motion=allow_motion,
                             requires_permission=True, frames=frames, clock=clock)

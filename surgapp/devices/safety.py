@@ -41,7 +41,8 @@ class WorkspaceBox:
 
     def __post_init__(self) -> None:
         if len(self.lower) != 3 or len(self.upper) != 3 or not all(a < b for a, b in zip(self.lower, self.upper)):
-            raise ConfigError(f"workspace box: need lower < upper on x, y and z (metres), got {self.lower} .. {self.upper}")
+            raise ConfigError(f"workspace box: need lower < upper on x, y and z (metres), "
+                              f"got {self.lower} .. {self.upper}")
 
     @classmethod
     def from_param(cls, value: Any, role: str) -> "WorkspaceBox":
@@ -171,7 +172,8 @@ class MotionGuard:
                 self._check_lookup(str(dep[0]), str(dep[1]))
             elif hasattr(dep, "stamp"):
                 if not getattr(dep, "static", False):
-                    self._check_age(now, float(dep.stamp), f"edge {getattr(dep, 'parent', '?')} -> {getattr(dep, 'child', '?')}")
+                    what = f"edge {getattr(dep, 'parent', '?')} -> {getattr(dep, 'child', '?')}"
+                    self._check_age(now, float(dep.stamp), what)
             else:
                 raise TypeError(f"depends_on entries are (target, source) pairs or registry EdgeInfo, got {dep!r}")
 

@@ -101,7 +101,8 @@ class DHTable:
                 raise ValueError(f"DH offset for joint {j}: joints are numbered 1..{self.n}")
             unknown = set(delta) - set(DH_FIELDS)
             if unknown:
-                raise ValueError(f"DH offset for joint {j}: unknown field(s) {sorted(unknown)}; valid: {', '.join(DH_FIELDS)}")
+                raise ValueError(f"DH offset for joint {j}: unknown field(s) {sorted(unknown)}; "
+                                 f"valid: {', '.join(DH_FIELDS)}")
             row = joints[int(j) - 1]
             joints[int(j) - 1] = replace(row, **{f: getattr(row, f) + float(v) for f, v in delta.items()})
         return replace(self, joints=tuple(joints))
@@ -263,7 +264,8 @@ def psm_urdf(table: DHTable, prefix: str = "psm_", *, shaft_radius: float = 0.00
         # Only the shaft collides (occludes tracker rays); the small wrist parts would hide a tip marker.
         visual = _cylinder_between(np.zeros(3), nxt, radius, material, collide=i + 1 <= 3)
         parts.append(f'<link name="{link}">{_INERTIAL}{visual}</link>')
-        limit = f'<limit lower="{joint.lower:.12g}" upper="{joint.upper:.12g}" effort="100" velocity="{joint.max_velocity:.6g}"/>'
+        limit = (f'<limit lower="{joint.lower:.12g}" upper="{joint.upper:.12g}" effort="100" '
+                 f'velocity="{joint.max_velocity:.6g}"/>')
         parts.append(f'<joint name="{link}_joint" type="{joint.kind}">{_origin(joint.fixed_part())}'
                      f'<parent link="{parent}"/><child link="{link}"/><axis xyz="0 0 1"/>{limit}</joint>')
         joint_names.append(f"{link}_joint")

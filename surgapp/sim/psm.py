@@ -184,8 +184,10 @@ class PsmKinematics:
             lo, hi = limits[i]
             if not lo - 1e-6 <= guess[i] <= hi + 1e-6:
                 kind = table.joints[i].kind
-                fmt = (lambda v: f"{v * 1000:.1f} mm") if kind == "prismatic" else (lambda v: f"{math.degrees(v):.1f} deg")
-                out.append(f"the position needs {table.joints[i].name} = {fmt(guess[i])}, outside [{fmt(lo)}, {fmt(hi)}]")
+                def fmt(v: float) -> str:
+                    return f"{v * 1000:.1f} mm" if kind == "prismatic" else f"{math.degrees(v):.1f} deg"
+                out.append(f"the position needs {table.joints[i].name} = {fmt(guess[i])}, "
+                           f"outside [{fmt(lo)}, {fmt(hi)}]")
         return "; ".join(out)
 
 
@@ -316,10 +318,12 @@ def _explicit_offsets(value: dict, role: str) -> dict[int, dict[str, float]]:
         except ValueError:
             raise ConfigError(f"devices.{role}.dh_offsets: keys are joint numbers 1..6, got {key!r}") from None
         if not 1 <= j <= 6 or not isinstance(row, dict):
-            raise ConfigError(f"devices.{role}.dh_offsets.{key}: expected a table {{alpha, a, theta, d}} for joint 1..6")
+            raise ConfigError(f"devices.{role}.dh_offsets.{key}: expected a table {{alpha, a, theta, d}} "
+                              f"for joint 1..6")
         bad = set(row) - set(DH_FIELDS)
         if bad:
-            raise ConfigError(f"devices.{role}.dh_offsets.{key}: unknown field(s) {sorted(bad)}; valid: {', '.join(DH_FIELDS)}")
+            raise ConfigError(f"devices.{role}.dh_offsets.{key}: unknown field(s) {sorted(bad)}; "
+                              f"valid: {', '.join(DH_FIELDS)}")
         out[j] = {f: float(v) for f, v in row.items()}
     return out
 

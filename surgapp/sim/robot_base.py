@@ -20,7 +20,7 @@ import numpy as np
 
 from surgapp.devices.base import Robot
 from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped
-from surgapp.errors import DeviceError, MotionRefused
+from surgapp.errors import DeviceError
 
 
 # --- small rigid-transform helpers (kept local: used in tight IK loops) -------------------------

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from surgapp.errors import MotionRefused
 from surgapp.sim.dh import PAPER_004_OFFSETS, psm_nominal_table, psm_true_offsets, psm_urdf
-from surgapp.sim.panda import ARM_JOINTS, PandaKinematics
+from surgapp.sim.panda import PandaKinematics
 from surgapp.sim.psm import PsmKinematics
 
 # --- an independent dVRK PSM model (dvrk.md table, modified DH as four elementary motions) -----------
