@@ -25,9 +25,17 @@ _LEVELS = {"TRACE", "DEBUG", "INFO", "WARN", "WARNING", "ERROR", "CRITICAL"}
 class Recorder:
     """One rerun recording per run, saved to ``recording.rrd`` as it is logged (a crash leaves a readable file)."""
 
-    def __init__(self, path: Path | None, application_id: str = "surgapp", recording_id: str | None = None) -> None:
-        """Open a recording saved to ``path`` (.rrd), or an in-memory one that is discarded when None."""
+    def __init__(self, path: Path | None, application_id: str = "surgapp", recording_id: str | None = None,
+                 *, overwrite: bool = False) -> None:
+        """Open a recording saved to ``path`` (.rrd), or an in-memory one that is discarded when None.
+
+        An existing file is refused (FileExistsRefused) unless ``overwrite``.
+        """
         self.path = Path(path) if path is not None else None
+        if self.path is not None and self.path.exists() and not overwrite:
+            from surgapp.fileio import FileExistsRefused
+            raise FileExistsRefused(f"{self.path} already exists; a recording is never replaced silently "
+                                    f"(pass overwrite=True or choose another path)")
         self.recording_id = recording_id or str(uuid.uuid4())
         self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id,
                                       default_enabled=self.path is not None)

@@ -218,7 +218,11 @@ class _Run:
         from surgapp.context import RunContext
         cfg, setup = self.cfg, self.setup
         recorder.mirror(setup.frames, "world")
-        recorder.send_blueprint(self.plugin.blueprint())
+        try:
+            recorder.send_blueprint(self.plugin.blueprint())
+        except Exception as exc:  # noqa: BLE001 - a bad layout must not cost the run; rerun then lays it out
+            self.log.warning("plugin %r: its blueprint could not be sent (%s: %s); using rerun's default layout",
+                             cfg.plugin, type(exc).__name__, exc)
         recorder.log_text("session", f"run {cfg.name} of plugin {cfg.plugin} started (seed {cfg.seed})")
         if setup.error is not None:
             raise setup.error

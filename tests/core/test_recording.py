@@ -169,3 +169,12 @@ def test_removed_edge_is_cleared_and_a_new_parent_takes_the_subtree(tmp_path):
     assert len(cleared) == 1 and cleared[0]["frame"] == 1
     assert np.allclose(translations(rows["/world/b/tool"]), [[0, 0, 2]])
     assert np.allclose(translations(rows["/world/b/tool/tip"]), [[0, 0, 0.1]], atol=1e-7)
+
+
+def test_an_existing_recording_is_never_replaced_silently(tmp_path):
+    from surgapp.fileio import FileExistsRefused
+    path = tmp_path / "r.rrd"
+    Recorder(path).close()
+    with pytest.raises(FileExistsRefused, match="never replaced silently"):
+        Recorder(path)
+    Recorder(path, overwrite=True).close()
