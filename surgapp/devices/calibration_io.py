@@ -164,9 +164,9 @@ def _read_storage(path: Path) -> dict:
     import cv2
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"calibration file {path} is not a readable OpenCV YAML/XML file: "
-                               f"{str(exc).strip().splitlines()[-1]}") from None
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser raises SystemError wrapping cv2.error
+        detail = str(exc.__cause__ or exc).strip().splitlines()[-1]
+        raise CalibrationError(f"calibration file {path} is not a readable OpenCV YAML/XML file: {detail}") from None
     try:
         if not fs.isOpened():
             raise CalibrationError(f"calibration file {path} could not be opened by cv2.FileStorage")

@@ -40,7 +40,7 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     cam = PlaybackCamera(role, params["path"], env, stamps=params.get("stamps"), fps=params.get("fps", 30.0),
                          calibration=params.get("calibration"),
                          approximate_intrinsics=params.get("approximate_intrinsics", False),
-                         frame=params.get("frame", role), restamp=params.get("restamp", False))
+                         frame=params.get("frame"), restamp=params.get("restamp", False))
     return with_recording(cam, params.get("record"))
 
 
