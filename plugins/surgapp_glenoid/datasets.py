@@ -1,0 +1,166 @@
+"""The simulated data-collection conditions A-E (paper 001, IV-A/B): target photo, lighting, obscuration.
+
+The paper's five runs varied the surgical target photo, the examination lamp's position and the
+semi-opaque plastic laid over the target.  Here each dataset fixes:
+
+- the target photo (four distinct photographs that ship with scikit-image, or a user's image file),
+  optionally contrast-enhanced (CLAHE, as a surgeon's camera pipeline would) and its printed width;
+- the examination lamp: its position relative to the target (the specular highlight on the wet target
+  moves with the camera, at the mirror point of the lamp) and its glare strength and size; the
+  renderer's light direction; exposure gain;
+- obscuration: a plastic sheet (haze alpha over a fraction of the target), fluid-like patches, and a
+  surgical instrument crossing the view in some frames;
+- per-frame camera effects: defocus and motion blur, sensor noise, JPEG compression.
+
+E is the hardest.  The conditions were chosen to make the *baseline* (unfiltered) errors about as
+large as the paper's Table I baseline, never from the filtered results, and every value is written
+to results.json.  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
+change any field (names are checked).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+from surgapp.errors import ConfigError
+from surgapp.plugin import nearest
+
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One data-collection condition.  Ranges are (low, high), drawn uniformly per frame."""
+
+    name: str
+    target: str                                    # texture source: "skimage:ihc" or an image path
+    description: str = ""
+    enhance: str = "none"                          # "none" | "clahe"
+    width_m: float = 0.15                          # printed target width
+    # lighting
+    light_direction: tuple[float, float, float] = (0.0, 0.0, -1.0)  # renderer light (towards the scene)
+    lamp_position_m: tuple[float, float, float] = (0.25, 0.15, 0.7)  # lamp, approach frame (target centre, z up)
+    glare_strength: float = 0.0                    # 0..1.5 peak added brightness of the specular highlight
+    glare_radius_m: float = 0.02                   # highlight size on the target
+    glare_spots: tuple[int, int] = (0, 0)          # extra small wet-surface reflections per frame
+    gain: Range = (1.0, 1.0)                       # exposure gain per frame
+    # obscuration
+    haze_alpha: float = 0.0                        # plastic sheet opacity (0 = none)
+    haze_coverage: float = 0.0                     # fraction of the target under the sheet
+    haze_blur_px: float = 0.0                      # diffusion of what is seen through the sheet
+    fluid_patches: int = 0                         # fluid-like patches on the target
+    fluid_alpha: float = 0.0
+    occluder_probability: float = 0.0              # an instrument crosses the view in this share of frames
+    # camera
+    blur_sigma_px: Range = (0.0, 0.0)              # defocus
+    motion_blur_px: Range = (0.0, 0.0)             # length of linear motion blur (robot settling)
+    noise_sigma: Range = (0.0, 0.0)                # sensor noise, grey levels
+    jpeg_quality: tuple[int, int] = (100, 100)     # 100 = no compression
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").isalnum():
+            raise ConfigError(f"dataset name {self.name!r} must be a short alphanumeric label like 'A'")
+        if self.enhance not in ("none", "clahe"):
+            raise ConfigError(f"dataset {self.name}: enhance must be 'none' or 'clahe', got {self.enhance!r}")
+        if not 0.02 <= self.width_m <= 1.0:
+            raise ConfigError(f"dataset {self.name}: width_m {self.width_m} outside 0.02-1.0 m")
+        for f in ("haze_alpha", "haze_coverage", "fluid_alpha", "occluder_probability"):
+            if not 0.0 <= getattr(self, f) <= 1.0:
+                raise ConfigError(f"dataset {self.name}: {f} must be in [0, 1], got {getattr(self, f)}")
+        for f in ("gain", "blur_sigma_px", "motion_blur_px", "noise_sigma", "jpeg_quality", "glare_spots"):
+            lo, hi = getattr(self, f)
+            if lo > hi or lo < 0:
+                raise ConfigError(f"dataset {self.name}: {f} must be (low, high) with 0 <= low <= high, got {(lo, hi)}")
+        if not 1 <= self.jpeg_quality[0] <= 100 or self.jpeg_quality[1] > 100:
+            raise ConfigError(f"dataset {self.name}: jpeg_quality must be within 1-100")
+        if self.glare_strength < 0 or self.glare_radius_m <= 0:
+            raise ConfigError(f"dataset {self.name}: glare_strength must be >= 0 and glare_radius_m > 0")
+
+    def with_changes(self, changes: Mapping[str, Any]) -> "Dataset":
+        """A copy with fields replaced; an unknown field names the nearest valid one."""
+        valid = [f.name for f in fields(self)]
+        conv: dict[str, Any] = {}
+        for key, value in changes.items():
+            if key not in valid:
+                raise ConfigError(f"dataset {self.name}: unknown field {key!r}{nearest(key, valid)}; "
+                                  f"valid: {', '.join(valid)}")
+            conv[key] = tuple(value) if isinstance(value, list) else value
+        try:
+            return replace(self, **conv)
+        except TypeError as exc:
+            raise ConfigError(f"dataset {self.name}: {exc}") from None
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @property
+    def is_file_target(self) -> bool:
+        return ":" not in self.target or Path(self.target).exists()
+
+
+#: The built-in conditions, easiest first.  E combines every degradation at its strongest.
+DATASETS: dict[str, Dataset] = {d.name: d for d in (
+    Dataset("A", "skimage:ihc", "immunohistochemistry tissue photo, lamp well off axis, mild glare, light haze",
+            light_direction=(0.3, 0.2, -1.0), lamp_position_m=(0.45, 0.30, 0.60), glare_strength=0.6,
+            glare_radius_m=0.02, glare_spots=(0, 1), gain=(0.85, 1.15),
+            haze_alpha=0.35, haze_coverage=0.3, haze_blur_px=1.0, fluid_patches=1, fluid_alpha=0.3,
+            occluder_probability=0.1, blur_sigma_px=(0.5, 1.0), motion_blur_px=(0.0, 2.0),
+            noise_sigma=(2.0, 4.0), jpeg_quality=(80, 95)),
+    Dataset("B", "skimage:retina", "fundus photo (CLAHE-enhanced), lamp closer to the axis, sheet over a third",
+            enhance="clahe", light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
+            glare_strength=0.8, glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.75, 1.2),
+            haze_alpha=0.45, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            occluder_probability=0.2, blur_sigma_px=(0.6, 1.1), motion_blur_px=(0.0, 3.0),
+            noise_sigma=(2.0, 5.0), jpeg_quality=(75, 92)),
+    Dataset("C", "skimage:gravel", "gravel photo (bone-like grain), lamp near the axis, harsh glare",
+            light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70), glare_strength=1.0,
+            glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.3),
+            haze_alpha=0.5, haze_coverage=0.4, haze_blur_px=2.0, fluid_patches=2, fluid_alpha=0.45,
+            occluder_probability=0.3, blur_sigma_px=(0.8, 1.2), motion_blur_px=(0.0, 3.5),
+            noise_sigma=(3.0, 5.0), jpeg_quality=(70, 90)),
+    Dataset("D", "skimage:chelsea", "fur photo, low exposure, thick sheet over half the target",
+            light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=1.0,
+            glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.45, 1.1),
+            haze_alpha=0.6, haze_coverage=0.5, haze_blur_px=2.5, fluid_patches=3, fluid_alpha=0.5,
+            occluder_probability=0.4, blur_sigma_px=(0.9, 1.3), motion_blur_px=(0.0, 4.0),
+            noise_sigma=(3.0, 6.0), jpeg_quality=(65, 85)),
+    Dataset("E", "skimage:retina", "fundus photo, lamp on the axis (glare on the target from above), "
+            "heavy sheet over 60%, fluid, instrument in half the frames",
+            enhance="clahe", light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.0, 0.0, 0.65),
+            glare_strength=1.4, glare_radius_m=0.04, glare_spots=(2, 4), gain=(0.4, 1.4),
+            haze_alpha=0.75, haze_coverage=0.6, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.6,
+            occluder_probability=0.5, blur_sigma_px=(1.0, 1.4), motion_blur_px=(0.0, 5.0),
+            noise_sigma=(4.0, 6.0), jpeg_quality=(65, 80)),
+)}
+
+
+def resolve_datasets(names: list[str], overrides: Mapping[str, Mapping[str, Any]] | None = None,
+                     user_target: str = "") -> list[Dataset]:
+    """The named datasets with per-dataset overrides; "U" is dataset A's conditions on ``user_target``."""
+    table = dict(DATASETS)
+    if user_target:
+        path = Path(user_target).expanduser()
+        if not path.is_file():
+            raise ConfigError(f"params.user_target: image file {path} does not exist; give the path of a "
+                              f"photo of the target (PNG/JPEG)")
+        table["U"] = DATASETS["A"].with_changes({"name": "U", "target": str(path),
+                                                 "description": f"user image {path.name}, dataset A conditions"})
+    if not names:
+        raise ConfigError("params.datasets: list at least one dataset, e.g. [\"A\"]")
+    out = []
+    for n in names:
+        if n not in table:
+            hint = " (set params.user_target to use dataset U)" if n == "U" else nearest(n, list(table))
+            raise ConfigError(f"params.datasets: unknown dataset {n!r}{hint}; valid: {', '.join(sorted(table))}")
+        out.append(table[n])
+    for n, changes in (overrides or {}).items():
+        if n not in table:
+            raise ConfigError(f"params.dataset_overrides.{n}: no such dataset{nearest(n, list(table))}")
+        if not isinstance(changes, Mapping):
+            raise ConfigError(f"params.dataset_overrides.{n}: expected a table of field = value")
+        out = [d.with_changes(changes) if d.name == n else d for d in out]
+    if len({d.name for d in out}) != len(out):
+        raise ConfigError(f"params.datasets: a dataset is listed twice: {names}")
+    return out

@@ -1,0 +1,389 @@
+"""The glenoid plugin (paper 001): pose-quality prediction and active approach navigation, in simulation.
+
+``run`` stages the paper's protocol in the session's simulated world: the Panda with its wrist camera
+samples the workspace grid for every dataset (conditions A-E), every frame goes through every pose
+pipeline configuration, an RBF SVM trained on 20% of one configuration's poses predicts pose quality
+everywhere, the consensus R drives navigation trials, and Tables I-III, Fig. 4 and the summary are
+written to results.json, CSV/markdown and PNG.  The rerun recording holds the camera images with
+keypoints, inliers and the re-projected target outline, estimated vs true poses, factors,
+predictions and R, the navigation paths and the failure events.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from surgapp.errors import ConfigError
+from surgapp.plugin import DeviceRole, Param, Plugin, Results
+from surgapp.sweep import EXECUTORS, SweepConfig
+
+from . import metrics, report
+from .datasets import DATASETS, resolve_datasets
+from .experiment import ErrorSources, camera_model
+from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
+from .pipeline import CONFIGURATIONS
+from .protocol import NavSpec, Protocol, Rig, table3_from_trials
+from .records import to_arrays, write_csv
+from .workspace import GridSpec, approach_frame
+
+DEFAULT_DIRECTIONS = [[0.0, 0.0], [10.0, 10.0], [10.0, -10.0], [-10.0, 10.0], [-10.0, -10.0]]
+
+
+class GlenoidPlugin(Plugin):
+    name = "glenoid"
+    title = "Glenoid pose quality"
+    description = ("Feature-based glenoid pose estimation that predicts its own accuracy (RBF SVM on RANSAC "
+                   "factors, consensus R) and steers the robot's approach; paper 001 reproduced in simulation")
+    panel = "surgapp_glenoid.panel:GlenoidPanel"
+    devices = (DeviceRole("camera", "camera", help="the wrist camera (sim: mounted on the Panda's wrist-camera frame)"),
+               DeviceRole("robot", "robot", help="the arm carrying the camera (sim-panda)"))
+    params = (
+        Param("datasets", list, ["A"], "conditions to sample (A-E, U = params.user_target)",
+              choices=tuple(DATASETS) + ("U",)),
+        Param("configurations", list, ["SIFT-EPnP"], "pose pipeline configurations (detector-PnP)",
+              choices=CONFIGURATIONS + ("AKAZE-EPnP", "AKAZE-SQPnP", "ORB-EPnP", "ORB-SQPnP")),
+        Param("user_target", str, "", "an image file used as target of dataset U (A's conditions)"),
+        Param("dataset_overrides", dict, {}, "per-dataset field changes, e.g. {E = {haze_alpha = 0.6}}"),
+        Param("target_body", str, "glenoid_target", "the [[sim.bodies]] target whose pose places the dataset targets"),
+        Param("layer_first_m", float, 0.35, "nearest sampling layer", min=0.1, max=1.5, unit="m"),
+        Param("layer_last_m", float, 0.60, "farthest sampling layer", min=0.1, max=1.5, unit="m"),
+        Param("layer_spacing_m", float, 0.05, "distance between layers", min=0.005, max=1.0, unit="m"),
+        Param("grid", int, 7, "positions per side of each layer", min=1, max=15),
+        Param("step_deg", float, 5.0, "view-angle change between neighbouring positions", min=0.5, max=20, unit="deg"),
+        Param("frames_per_position", int, 20, "frames captured at each position", min=1, max=200),
+        Param("train_dataset", str, "A", "dataset whose poses train the SVM"),
+        Param("train_configuration", str, "SIFT-EPnP", "configuration whose poses train the SVM"),
+        Param("train_fraction", float, 0.2, "stratified share of that cell used for training", min=0.01, max=0.9),
+        Param("svm_model", str, "", "load this SVM model file (JSON) instead of training"),
+        Param("ransac_reproj_px", float, 6.0, "PnP-RANSAC inlier threshold (also f3's clip)", min=0.5, max=50, unit="px"),
+        Param("calibration", str, "simulated", "K/dist the pipeline uses", choices=("simulated", "exact")),
+        Param("lens_distortion", bool, True, "the camera really distorts (the calibration's residual remains)"),
+        Param("ground_truth", str, "grid", "ground truth through the ArUco grid or the simulator",
+              choices=("grid", "truth")),
+        Param("target_sag_mm", float, 1.5, "bend of the printed target (0 = flat)", min=0.0, max=20.0, unit="mm"),
+        Param("motion_blur", bool, True, "apply the datasets' motion blur"),
+        Param("nav_datasets", list, ["A"], "one navigation trial per listed dataset"),
+        Param("nav_configuration", str, "SIFT-EPnP", "configuration used while navigating"),
+        Param("nav_directions", list, DEFAULT_DIRECTIONS, "approach directions [theta, phi] (deg); first = start set"),
+        Param("nav_start_m", float, 0.60, "starting distance", min=0.1, max=1.5, unit="m"),
+        Param("nav_goal_m", float, 0.35, "final distance", min=0.1, max=1.5, unit="m"),
+        Param("nav_step_m", float, 0.05, "re-evaluate every", min=0.005, max=1.0, unit="m"),
+        Param("nav_threshold", float, 0.9, "acceptable predicted R", min=0.01, max=1.0),
+        Param("nav_frames", int, 20, "frames per navigation stop", min=1, max=200),
+        Param("nav_resample_frames", int, 20, "frames per position when re-sampling the paths (Table III)",
+              min=1, max=200),
+        Param("executor", str, "process", "sweep executor", choices=EXECUTORS),
+        Param("workers", int, 2, "sweep workers", min=1, max=256),
+        Param("scheduler", str, "", "Dask scheduler address (tcp://host:port); empty = a local loopback cluster"),
+        Param("batch_positions", int, 7, "positions per unit of work", min=1, max=1000),
+        Param("record_images", int, 1, "frames per position logged to the recording (first configuration)",
+              min=0, max=200),
+    )
+
+    # ------------------------------------------------------------------------------------------ run
+    def run(self, ctx: Any, config: dict) -> Results:
+        if ctx.world is None:
+            raise ConfigError("the glenoid reproduction renders its datasets in the simulated world: the session "
+                              "needs a [sim] table, a sim camera and a sim-panda robot")
+        camera, robot = ctx.device("camera"), ctx.device("robot")
+        protocol = self._protocol(ctx, config, camera, robot)
+        rec = _Recording(ctx, protocol)
+        protocol.on_batch, protocol.on_stop = rec.batch, rec.stop
+        ctx.log.info("target models: %s", protocol.check_targets())
+
+        views, batches = protocol.sample_workspace()
+        ctx.check_cancelled()
+        records = [r for b in batches for r in b.records]
+        details = [d for b in batches for d in b.details]
+        infos = [v for b in batches for v in b.views]
+        raw, std, train_idx, train_info = protocol.train(records)
+        recs_raw = protocol.predict(records, raw, train_idx)
+        recs_std = protocol.predict(records, std, train_idx)
+        rec.predictions(recs_raw)
+
+        arr = to_arrays(recs_raw)
+        arr_std = to_arrays(recs_std)
+        t1, t2 = metrics.table1(arr), metrics.table2(arr, seed=ctx.seed)
+        t1s, t2s = metrics.table1(arr_std), metrics.table2(arr_std, seed=ctx.seed)
+        pos = metrics.positions(arr)
+
+        trials, resampled = [], {}
+        for i, name in enumerate(protocol.nav.datasets):
+            ds = next(d for d in protocol.datasets if d.name == name)
+            ctx.progress.message(f"navigation trial {i} on dataset {name}")
+            trial, _ = protocol.run_trial(ds, raw, i)
+            tj = {"trial": i, "dataset": name, **trial.to_json()}
+            trials.append(tj)
+            rec.trial(tj)
+            resampled[i] = protocol.predict(protocol.resample_paths(ds, i), raw, np.empty(0, int))
+        t3 = table3_from_trials(trials, resampled) if trials else {"note": "no navigation trials configured"}
+        summary = metrics.summary(t1, t2, t3 if t3.get("selected") else None)
+        summary["failure_flag_trials"] = [t["trial"] for t in trials if t["outcome"] == FAILURE_FLAGGED]
+
+        results = {
+            "table1": t1, "table2": t2, "table3": t3, "navigation": trials, "summary": summary,
+            "ablation_standardized": {"table1": t1s, "table2": t2s, "summary": metrics.summary(t1s, t2s)},
+            "training": train_info,
+            "conditions": {"datasets": [d.to_json() for d in protocol.datasets],
+                           "error_sources": asdict(protocol.errors), "camera": protocol.camera.to_json(),
+                           "grid": asdict(protocol.grid) | {"positions": len(views)},
+                           "reachable_positions": sum(v.T_world_cam is not None for v in views),
+                           "unreachable": [{"position": v.key, "reason": v.reason} for v in views
+                                           if v.T_world_cam is None]},
+            "ground_truth": _gt_summary(infos, details),
+            "analysis": _analysis(arr),
+            "positions": pos,
+            "timings": protocol.timings | {"render_s": sum(b.render_s for b in batches),
+                                           "pipeline_s": sum(b.pipeline_s for b in batches),
+                                           "frames": len(records) // max(1, len(protocol.configurations))},
+        }
+        results = _clean(results)
+        self._artifacts(ctx, results, recs_raw, protocol, trials)
+        raw.save(ctx.artifacts / "svm_model.json")
+        m = {k: v for k, v in summary.items() if isinstance(v, float)}
+        m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
+        return Results(results, _clean(m))
+
+    def _protocol(self, ctx: Any, config: dict, camera: Any, robot: Any) -> Protocol:
+        for key in ("datasets", "configurations", "nav_datasets"):
+            if not all(isinstance(v, str) for v in config[key]):
+                raise ConfigError(f"params.{key}: expected a list of names, got {config[key]!r}")
+        datasets = resolve_datasets(list(config["datasets"]), config["dataset_overrides"], config["user_target"])
+        errors = ErrorSources(config["calibration"], config["lens_distortion"], config["ground_truth"],
+                              config["target_sag_mm"], config["motion_blur"])
+        K_true = np.asarray(getattr(camera, "K_true", camera.K), float)
+        dist_true = np.asarray(getattr(camera, "dist_true", camera.dist), float)
+        cal = getattr(camera, "calibration", None)
+        calibrated = (np.asarray(camera.K, float), np.asarray(camera.dist, float), float(cal.rms_px)) if cal else None
+        cam = camera_model(tuple(camera.size), K_true, dist_true, errors, ctx.seed, calibrated)
+        grid = GridSpec(GridSpec.layers(config["layer_first_m"], config["layer_last_m"], config["layer_spacing_m"]),
+                        config["grid"], config["step_deg"], config["frames_per_position"])
+        target = config["target_body"]
+        try:
+            T_world_target = ctx.frames.lookup("world", target)
+            T_world_base = ctx.frames.lookup("world", robot.base_frame)
+            cam_frame = getattr(camera, "frame", None) or getattr(robot, "camera_frame")
+            T_tool_cam = ctx.frames.lookup(robot.tool_link, cam_frame)
+        except Exception as exc:
+            raise ConfigError(f"glenoid: cannot place the target or camera from the registry ({exc}); the session "
+                              f"needs a [[sim.bodies]] target named {target!r} (params.target_body) and a camera "
+                              f"mounted on the robot's wrist-camera frame") from None
+        T_base_target = np.linalg.inv(T_world_base) @ T_world_target
+        rig = Rig(robot, T_world_base, T_tool_cam, T_world_target, approach_frame(T_base_target))
+        dirs = config["nav_directions"]
+        if not dirs or not all(isinstance(d, list) and len(d) == 2 for d in dirs):
+            raise ConfigError(f"params.nav_directions: expected a list of [theta, phi] pairs (deg), got {dirs!r}")
+        nav = NavSpec(tuple(config["nav_datasets"]), config["nav_configuration"],
+                      tuple((float(a), float(b)) for a, b in dirs),
+                      tuple(reversed(GridSpec.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
+                      config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"])
+        sweep = SweepConfig(config["executor"], config["workers"], config["scheduler"] or None)
+        return Protocol(datasets=datasets, configurations=list(config["configurations"]), grid=grid, camera=cam,
+                        errors=errors, sim_json=json.dumps(ctx.session.get("sim") or {}), target_body=target,
+                        rig=rig, seed=ctx.seed, train_dataset=config["train_dataset"],
+                        train_configuration=config["train_configuration"], train_fraction=config["train_fraction"],
+                        nav=nav, sweep=sweep, batch_positions=config["batch_positions"],
+                        keep_images=config["record_images"], ransac_px=config["ransac_reproj_px"],
+                        svm_model=config["svm_model"], log=ctx.log, progress=ctx.progress, cancel=ctx.cancelled)
+
+    def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict]) -> None:
+        out = Path(ctx.artifacts)
+        write_csv(out / "frames.csv", records)
+        report.rows_csv(out / "table1.csv", results["table1"])
+        report.rows_csv(out / "table2.csv", results["table2"])
+        report.rows_csv(out / "positions.csv", results["positions"])
+        report.rows_csv(out / "navigation.csv", [{"trial": t["trial"], "dataset": t["dataset"], **s}
+                                                 for t in results["navigation"] for s in t["R_at_stops"]])
+        report.rows_csv(out / "table3.csv", [{"path": k, **{kk: vv for kk, vv in v.items() if kk != "trials"}}
+                                             for k, v in results["table3"].items()
+                                             if k in ("selected", "rejected") and v])
+        from surgapp.fileio import atomic_write_text
+        atomic_write_text(out / "report.md", report.markdown_report(results))
+        angles = list(protocol.grid.angles())
+        for ds in protocol.datasets:
+            for conf in protocol.configurations:
+                report.heatmaps(out / f"fig4_{ds.name}_{conf}.png", results["positions"], conf, ds.name,
+                                protocol.grid.distances, protocol.grid.grid, angles)
+        for t in trials:
+            report.navigation_plot(out / f"navigation_trial{t['trial']}_{t['dataset']}.png", t,
+                                   protocol.nav.directions, protocol.nav.distances, protocol.nav.threshold)
+
+    def blueprint(self) -> Any:
+        import rerun.blueprint as rrb
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(rrb.Spatial2DView(origin="glenoid/camera", name="wrist camera"),
+                             rrb.TextLogView(origin="glenoid/events", name="events")),
+                rrb.Vertical(rrb.Spatial3DView(origin="/", name="robot, target, poses"),
+                             rrb.TimeSeriesView(origin="glenoid/scalars", name="factors, decision, R")),
+            ), collapse_panels=True)
+
+
+class _Recording:
+    """What the plugin logs to rerun (and shows in the GUI) while the protocol runs."""
+
+    def __init__(self, ctx: Any, protocol: Protocol) -> None:
+        self.ctx, self.p, self.r = ctx, protocol, ctx.recorder
+        self.frame = 0
+        self.K = np.array(protocol.camera.K_est)
+        self.dist = np.array(protocol.camera.dist_est)
+        self.outline = None
+
+    def _outline_px(self, ds, T_cam_model) -> np.ndarray:
+        from .experiment import target_model_for
+        det = self.p.configurations[0].split("-")[0]
+        corners = target_model_for(ds, det).outline_m()
+        loop = np.vstack([corners, corners[:1]])
+        uv, _ = cv2.projectPoints(loop, cv2.Rodrigues(T_cam_model[:3, :3])[0], T_cam_model[:3, 3], self.K, self.dist)
+        return uv.reshape(-1, 2)
+
+    def batch(self, res: Any, ds: Any) -> None:
+        """Camera images with keypoints, inliers and the re-projected outline; estimated vs true pose in 3D."""
+        conf0 = self.p.configurations[0]
+        details = {(d.layer, d.row, d.col, d.frame, d.configuration): d for d in res.details}
+        for v in res.views:
+            for f, jpg in enumerate(v.images):
+                self.r.set_frame(self.frame)
+                self.frame += 1
+                img = cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_COLOR)
+                self.r.log_image("glenoid/camera", img, K=self.K)
+                for (ff, conf, kps, inl) in v.keypoints:
+                    if ff != f or conf != conf0:
+                        continue
+                    self.r.log_points2d("glenoid/camera/keypoints", kps, colors=[120, 120, 255], radii=1.0)
+                    self.r.log_points2d("glenoid/camera/inliers", inl, colors=[0, 255, 0], radii=2.0)
+                d = details.get((v.layer, v.row, v.col, f, conf0))
+                if v.T_world_cam is not None:
+                    self.r.log_transform("glenoid/3d/camera", np.array(v.T_world_cam))
+                    self.r.log_transform("glenoid/3d/camera/target_true", np.array(v.T_cam_target_true))
+                if d is not None and d.T_cam_target_est is not None:
+                    T = np.array(d.T_cam_target_est)
+                    self.r.log_lines2d("glenoid/camera/outline", [self._outline_px(ds, T)], colors=[255, 200, 0])
+                    self.r.log_transform("glenoid/3d/camera/target_est", T)
+                self.r.log_text("glenoid/events", f"{ds.name} {v.layer}/{v.row}/{v.col}: "
+                                + (d.reason or "pose") if d else f"{ds.name} {v.layer}/{v.row}/{v.col}: no detail")
+            if not v.reachable:
+                self.r.log_text("glenoid/events", f"{ds.name} position L{v.layer}-r{v.row}-c{v.col} unreachable: "
+                                f"{v.reason}", level="WARN")
+
+    def predictions(self, records: list) -> None:
+        """Factors, SVM decision and the consensus R per position as time series (sequence = record order)."""
+        import rerun as rr
+        by_cell: dict[tuple, list] = {}
+        for r in records:
+            if r.reachable:
+                by_cell.setdefault((r.dataset, r.configuration), []).append(r)
+        for (ds, conf), rs in by_cell.items():
+            ok = [r for r in rs if r.ok]
+            if not ok:
+                continue
+            idx = np.arange(len(ok))
+            base = f"glenoid/scalars/{ds}/{conf}"
+            for name in ("f1", "f2", "f3", "decision", "predicted", "err_rot_deg", "err_trans_mm"):
+                vals = np.array([float(getattr(r, name)) for r in ok])
+                self.r.rec.send_columns(f"{base}/{name}", indexes=[rr.TimeColumn("pose", sequence=idx)],
+                                        columns=rr.Scalars.columns(scalars=vals))
+        pos = metrics.positions(to_arrays(records))
+        for i, p in enumerate(pos):
+            if p["defined"]:
+                self.r.set_frame(i)
+                self.r.log_scalar(f"glenoid/scalars/R/{p['dataset']}/{p['configuration']}", p["R"])
+                self.r.log_scalar(f"glenoid/scalars/R_gt/{p['dataset']}/{p['configuration']}", p["R_gt"])
+
+    def stop(self, dataset: str, trial: int, where: Any, ev: Any, T_world_cam: np.ndarray | None) -> None:
+        """A navigation stop: R against the threshold, the image, the path so far; the GUI's live view."""
+        from surgapp.visuals import Text
+        d, s, res = where
+        self.r.set_frame(self.frame)
+        self.frame += 1
+        thr = self.p.nav.threshold
+        R = ev.R
+        txt = "R undefined (no pose)" if R is None else f"R = {R:.2f}"
+        if not ev.reachable:
+            txt = f"unreachable: {res}"
+        self.r.log_text("glenoid/events", f"trial {trial} ({dataset}) direction {d} at "
+                        f"{self.p.nav.distances[s]:.2f} m: {txt} (threshold {thr})",
+                        level="INFO" if ev.passes(thr) else "WARN")
+        if R is not None:
+            self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/R", R)
+            self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/threshold", thr)
+        if T_world_cam is not None:
+            self.r.log_points3d(f"glenoid/3d/nav/trial{trial}/stops", T_world_cam[None, :3, 3],
+                                colors=[0, 200, 0] if ev.passes(thr) else [230, 60, 0], radii=0.006)
+        if hasattr(res, "views") and res.views and res.views[0].images:
+            img = cv2.imdecode(np.frombuffer(res.views[0].images[0], np.uint8), cv2.IMREAD_COLOR)
+            self.r.log_image("glenoid/camera", img, K=self.K)
+        if self.ctx.visuals is not None:
+            self.ctx.visuals.put(Text("glenoid.R", f"{txt}  threshold {thr:.2f}", (10, 10),
+                                      (0.3, 1.0, 0.3) if ev.passes(thr) else (1.0, 0.6, 0.2)),
+                                 Text("glenoid.state", f"navigating (trial {trial}, dataset {dataset})", (10, 34)))
+
+    def trial(self, t: dict) -> None:
+        from surgapp.visuals import Text
+        pts = []
+        for p in t["path"]:
+            from .workspace import T_A_cam
+            T = self.p.rig.T_world_target @ T_A_cam(p["theta_deg"], p["phi_deg"], p["distance_m"])
+            pts.append(T[:3, 3])
+        if pts:
+            self.r.log_lines3d(f"glenoid/3d/nav/trial{t['trial']}/path", [np.array(pts)], colors=[0, 255, 0])
+        if t["outcome"] == FAILURE_FLAGGED:
+            self.r.log_text("glenoid/events", f"trial {t['trial']} ({t['dataset']}): {t['message']}", level="ERROR")
+            state = f"HAND OVER TO THE SURGEON — {FAILURE_MESSAGE}"
+        else:
+            self.r.log_text("glenoid/events", f"trial {t['trial']} ({t['dataset']}): {t['message']}")
+            state = f"target reached (trial {t['trial']})"
+        if self.ctx.visuals is not None:
+            self.ctx.visuals.put(Text("glenoid.state", state, (10, 34),
+                                      (1.0, 0.2, 0.2) if t["outcome"] == FAILURE_FLAGGED else (0.3, 1.0, 0.3)))
+
+
+def _gt_summary(infos: list, details: list) -> dict:
+    """How far the ArUco-grid ground truth is from the simulator's, and the pipeline's errors against both."""
+    rot = np.array([v.gt_err_rot_deg for v in infos if v.reachable], float)
+    tr = np.array([v.gt_err_trans_mm for v in infos if v.reachable], float)
+    srcs: dict[str, int] = {}
+    for v in infos:
+        if v.reachable:
+            srcs[v.gt_source] = srcs.get(v.gt_source, 0) + 1
+    er = np.array([d.err_rot_deg_truth for d in details], float)
+    et = np.array([d.err_trans_mm_truth for d in details], float)
+    med = lambda x: float(np.nanmedian(x)) if np.isfinite(x).any() else math.nan  # noqa: E731
+    return {"positions": int(len(rot)), "sources": srcs, "median_rot_deg": med(rot), "median_trans_mm": med(tr),
+            "p90_rot_deg": float(np.nanpercentile(rot, 90)) if np.isfinite(rot).any() else math.nan,
+            "p90_trans_mm": float(np.nanpercentile(tr, 90)) if np.isfinite(tr).any() else math.nan,
+            "pipeline_vs_simulator_median_rot_deg": med(er), "pipeline_vs_simulator_median_trans_mm": med(et)}
+
+
+def _analysis(arr: dict) -> dict:
+    out: dict = {"factor_auc": {}, "error_quantiles": {}, "pose_rate": {}}
+    for conf, ds in metrics.cells(arr):
+        m = (arr["configuration"] == conf) & (arr["dataset"] == ds)
+        key = f"{conf}/{ds}"
+        out["factor_auc"][key] = metrics.factor_auc(arr, m)
+        out["error_quantiles"][key] = metrics.error_quantiles(arr, m)
+        att = m & arr["reachable"]
+        out["pose_rate"][key] = float((att & arr["ok"]).sum() / max(1, att.sum()))
+    return out
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe: NaN/inf -> None, numpy scalars -> Python, tuples -> lists."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _clean(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj

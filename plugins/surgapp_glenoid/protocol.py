@@ -1,0 +1,288 @@
+"""The paper's protocol end to end: workspace sampling, SVM training, tables, navigation trials.
+
+``plugin.GlenoidPlugin.run`` resolves the configuration into a :class:`Protocol` and calls
+:meth:`Protocol.run`.  The heavy part (rendering and estimating every frame) goes through the core
+sweep runner in units of one dataset x a batch of positions; navigation drives the robot in this
+process, evaluating each stop with the same unit function.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from surgapp.errors import ConfigError, MotionRefused
+from surgapp.geometry import compose, invert
+from surgapp.sweep import SweepConfig, SweepRunner, Unit, unit_seed
+
+from . import metrics
+from .consensus import consensus_ratio
+from .datasets import Dataset
+from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, GridSpec, SceneSpec, View, as_tuple,
+                         sample_batch, target_model_for)
+from .navigation import Evaluation, FAILURE_FLAGGED, Trial, navigate
+from .quality import QualityPredictor, stratified_training_split
+from .records import FrameRecord, to_arrays
+from .workspace import GridSpec as Grid, Position, T_A_cam, approach_frame, plan_reach, positions
+
+
+@dataclass(frozen=True)
+class NavSpec:
+    """Navigation trials: datasets, directions (theta, phi deg), stops, threshold, frames."""
+
+    datasets: tuple[str, ...]
+    configuration: str
+    directions: tuple[tuple[float, float], ...]
+    distances: tuple[float, ...]
+    threshold: float
+    frames: int
+    resample_frames: int
+
+
+@dataclass
+class Rig:
+    """The devices and frames the protocol moves and observes."""
+
+    robot: Any
+    T_world_base: np.ndarray
+    T_tool_cam: np.ndarray
+    T_world_target: np.ndarray     # sim target frame (centre, z out)
+    T_base_A: np.ndarray           # approach frame in the robot base
+
+
+class Protocol:
+    def __init__(self, *, datasets: list[Dataset], configurations: list[str], grid: Grid, camera: CameraModel,
+                 errors: ErrorSources, sim_json: str, target_body: str, rig: Rig, seed: int,
+                 train_dataset: str, train_configuration: str, train_fraction: float, nav: NavSpec,
+                 sweep: SweepConfig, batch_positions: int, keep_images: int, ransac_px: float,
+                 svm_model: str = "", log: Any = None, progress: Any = None, cancel: Callable[[], bool] = lambda: False,
+                 on_batch: Callable[[BatchResult, Dataset], None] | None = None,
+                 on_stop: Callable[[str, int, Any, Evaluation, np.ndarray | None], None] | None = None) -> None:
+        self.datasets, self.configurations, self.grid = datasets, configurations, grid
+        self.camera, self.errors, self.sim_json, self.target_body = camera, errors, sim_json, target_body
+        self.rig, self.seed = rig, seed
+        self.train_dataset, self.train_configuration, self.train_fraction = train_dataset, train_configuration, train_fraction
+        self.nav, self.sweep, self.batch_positions, self.keep_images = nav, sweep, batch_positions, keep_images
+        self.ransac_px, self.svm_model = ransac_px, svm_model
+        self.log, self.progress, self.cancel = log, progress, cancel
+        self.on_batch, self.on_stop = on_batch, on_stop
+        self.timings: dict[str, float] = {}
+        by_name = {d.name: d for d in datasets}
+        if train_dataset not in by_name:
+            raise ConfigError(f"params.train_dataset: {train_dataset!r} is not among params.datasets "
+                              f"{[d.name for d in datasets]}")
+        if train_configuration not in configurations:
+            raise ConfigError(f"params.train_configuration: {train_configuration!r} is not among "
+                              f"params.configurations {configurations}")
+        for n in nav.datasets:
+            if n not in by_name:
+                raise ConfigError(f"params.nav_datasets: {n!r} is not among params.datasets {list(by_name)}")
+        if nav.datasets and nav.configuration not in configurations:
+            raise ConfigError(f"params.nav_configuration: {nav.configuration!r} is not among params.configurations")
+
+    # ------------------------------------------------------------------ pieces
+    def scene(self, ds: Dataset) -> SceneSpec:
+        return SceneSpec(self.sim_json, self.target_body, as_tuple(self.rig.T_world_target), ds, GridSpec(),
+                         layout_seed=int(unit_seed(self.seed, f"layout/{ds.name}").generate_state(1)[0]),
+                         target_sag_mm=self.errors.target_sag_mm)
+
+    def check_targets(self) -> dict:
+        """Build every target model up front: a missing or too plain image fails here, clearly."""
+        out = {}
+        for ds in self.datasets:
+            for conf in self.configurations:
+                det = conf.split("-")[0]
+                out[f"{ds.name}/{det}"] = target_model_for(ds, det).n_features
+        return out
+
+    def reach(self, items: list[Position]) -> list[View]:
+        """Camera views for sampling positions: IK through the robot; unreachable ones kept with the reason."""
+        reach = plan_reach(self.rig.robot, self.rig.T_base_A, self.rig.T_tool_cam, items)
+        views = []
+        for pos, r in zip(items, reach):
+            T = None if not r.reachable else as_tuple(compose(self.rig.T_world_base, np.array(r.T_base_cam)))
+            views.append(View(pos.layer, pos.row, pos.col, T, r.reason))
+        return views
+
+    def run_units(self, specs: list[tuple[str, BatchSpec]]) -> list[BatchResult]:
+        def tick(key: str) -> None:
+            if self.progress is not None:
+                self.progress.advance(1)
+        runner = SweepRunner(self.sweep, progress=tick, cancel_check=self.cancel)
+        out = runner.run(sample_batch, [Unit(k, s) for k, s in specs], self.seed)
+        self.timings["sweep_wall_s"] = self.timings.get("sweep_wall_s", 0.0) + runner.wall_s
+        return out
+
+    def batch(self, ds: Dataset, views: Sequence[View], frames: int, configurations: Sequence[str],
+              keep: int) -> BatchSpec:
+        return BatchSpec(self.scene(ds), self.camera, self.errors, tuple(configurations), tuple(views), frames,
+                         keep, self.ransac_px)
+
+    # ------------------------------------------------------------------ the protocol
+    def sample_workspace(self) -> tuple[list[View], list[BatchResult]]:
+        items = positions(self.grid)
+        t0 = time.perf_counter()
+        views = self.reach(items)
+        self.timings["reach_s"] = time.perf_counter() - t0
+        specs = []
+        for ds in self.datasets:
+            for i in range(0, len(views), self.batch_positions):
+                chunk = views[i:i + self.batch_positions]
+                specs.append((f"sample/{ds.name}/{i // self.batch_positions:04d}",
+                              self.batch(ds, chunk, self.grid.frames_per_position, self.configurations,
+                                         self.keep_images)))
+        if self.progress is not None:
+            self.progress.total(len(specs))
+            self.progress.message(f"sampling {len(views)} positions x {len(self.datasets)} datasets")
+        results = self.run_units(specs)
+        if self.on_batch is not None:
+            for (key, spec), res in zip(specs, results):
+                self.on_batch(res, spec.scene.dataset)
+        return views, results
+
+    def train(self, records: list[FrameRecord]) -> tuple[QualityPredictor, QualityPredictor, np.ndarray, dict]:
+        """Fit the paper's SVM (raw factors) and the standardised ablation on one configuration's 20%."""
+        arr = to_arrays(records)
+        cell = (arr["dataset"] == self.train_dataset) & (arr["configuration"] == self.train_configuration) & arr["ok"]
+        idx = np.flatnonzero(cell)
+        y = arr["accurate"][idx].astype(int)
+        if self.svm_model:
+            from .factors import FACTOR_NAMES
+            raw = QualityPredictor.load(self.svm_model, feature_names=FACTOR_NAMES, f3_clip_px=self.ransac_px)
+            train_idx = np.empty(0, int)
+        else:
+            counts = {"accurate": int(y.sum()), "inaccurate": int(len(y) - y.sum())}
+            if min(counts.values()) < 2:
+                raise ConfigError(
+                    f"cannot train the quality SVM on {self.train_dataset}/{self.train_configuration}: its returned "
+                    f"poses are {counts}; it needs both classes. Choose another params.train_dataset / "
+                    f"train_configuration or more positions/frames")
+            tr, _ = stratified_training_split(y, self.train_fraction, seed=self.seed)
+            train_idx = idx[tr]
+            X = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])[train_idx]
+            raw = QualityPredictor(C=1.0, standardize=False, f3_clip_px=self.ransac_px).fit(X, arr["accurate"][train_idx])
+        Xall = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])
+        std = QualityPredictor(C=1.0, standardize=True, f3_clip_px=self.ransac_px)
+        std.fit(Xall[train_idx] if len(train_idx) else raw._X, arr["accurate"][train_idx] if len(train_idx) else raw._y)
+        info = {"dataset": self.train_dataset, "configuration": self.train_configuration,
+                "fraction": self.train_fraction, "n_train": int(len(train_idx)) if len(train_idx) else len(raw._y),
+                "n_cell_poses": int(len(idx)), "accurate_share": float(y.mean()) if len(y) else math.nan,
+                "loaded_from": self.svm_model or None}
+        return raw, std, train_idx, info
+
+    @staticmethod
+    def predict(records: list[FrameRecord], model: QualityPredictor, train_idx: np.ndarray) -> list[FrameRecord]:
+        """Records with SVM labels and decisions on every returned pose (training rows flagged)."""
+        ok = [i for i, r in enumerate(records) if r.ok]
+        out = list(records)
+        train = set(int(i) for i in train_idx)
+        if ok:
+            X = np.array([[records[i].f1, records[i].f2, records[i].f3] for i in ok])
+            labels, dec = model.predict_with_decision(X)
+            for j, i in enumerate(ok):
+                out[i] = replace(records[i], predicted=int(labels[j]), decision=float(dec[j]), in_training=i in train)
+        return out
+
+    # ------------------------------------------------------------------ navigation
+    def nav_view(self, direction: tuple[float, float], distance: float) -> tuple[View, np.ndarray | None, str]:
+        """Move the robot to look at the target from ``direction`` at ``distance``; the view it reached."""
+        T_base_cam = compose(self.rig.T_base_A, T_A_cam(direction[0], direction[1], distance))
+        T_base_tool = compose(T_base_cam, invert(self.rig.T_tool_cam))
+        try:
+            q = self.rig.robot.move_to_pose(T_base_tool)
+        except MotionRefused as exc:
+            return View(-1, 0, 0, None, str(exc)), None, str(exc)
+        T_reached = compose(self.rig.T_world_base, self.rig.robot.fk(q)[self.rig.robot.tool_link], self.rig.T_tool_cam)
+        return View(-1, 0, 0, as_tuple(T_reached)), np.asarray(q), ""
+
+    def run_trial(self, ds: Dataset, model: QualityPredictor, trial_index: int) -> tuple[Trial, list[FrameRecord]]:
+        nav = self.nav
+        recs_all: list[FrameRecord] = []
+
+        def evaluate(d: int, s: int) -> Evaluation:
+            self._check_cancel()
+            view, q, why = self.nav_view(nav.directions[d], nav.distances[s])
+            if view.T_world_cam is None:
+                ev = Evaluation(None, math.nan, 0, 0, reachable=False)
+                if self.on_stop:
+                    self.on_stop(ds.name, trial_index, (d, s, why), ev, None)
+                return ev
+            view = replace(view, layer=100 + s, row=d, col=0)
+            spec = self.batch(ds, [view], nav.frames, [nav.configuration], keep=1)
+            res = sample_batch(spec, unit_seed(self.seed, f"nav/{trial_index}/{ds.name}/{d}/{s}"))
+            recs = self.predict(list(res.records), model, np.empty(0, int))
+            recs_all.extend(recs)
+            labels = [r.predicted if r.ok else -1 for r in recs]
+            c = consensus_ratio(labels, [r.reachable for r in recs], [r.decision for r in recs])
+            ev = Evaluation(c.R if c.defined else None, c.mean_decision, c.n_f, c.n_poses)
+            if self.on_stop:
+                self.on_stop(ds.name, trial_index, (d, s, res), ev, np.array(view.T_world_cam))
+            return ev
+
+        trial = navigate(nav.directions, nav.distances, nav.threshold, evaluate)
+        return trial, recs_all
+
+    def resample_paths(self, ds: Dataset, trial_index: int) -> list[FrameRecord]:
+        """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep."""
+        nav = self.nav
+        items = []
+        for d, (th, ph) in enumerate(nav.directions):
+            for s, dist in enumerate(nav.distances):
+                items.append(Position(200 + s, d, 0, dist, th, ph, as_tuple(T_A_cam(th, ph, dist))))
+        views = self.reach(items)
+        specs = [(f"resample/{trial_index}/{ds.name}/{d}", self.batch(ds, [v for v in views if v.row == d],
+                                                                       nav.resample_frames, [nav.configuration], 0))
+                 for d in range(len(nav.directions))]
+        out = []
+        for res in self.run_units(specs):
+            out.extend(res.records)
+        return out
+
+    def _check_cancel(self) -> None:
+        if self.cancel():
+            from surgapp.errors import Cancelled
+            raise Cancelled("run cancelled by the user")
+
+
+def table3_from_trials(trials: list[dict], resampled: dict[int, list[FrameRecord]]) -> dict:
+    """Selected vs rejected paths over the trials that reached the target and had a rejected path with poses
+    (the paper excluded trials without either).  Selected = the positions the robot traversed."""
+    sel_recs: list[FrameRecord] = []
+    rej_recs: list[FrameRecord] = []
+    covered, excluded = [], []
+    for i, t in enumerate(trials):
+        recs = resampled.get(i, [])
+        if t["outcome"] != "reached":
+            excluded.append({"trial": i, "why": "failure flagged: no selected path to the target"})
+            continue
+        path = {(p["direction"], s) for s, p in enumerate(t["path"])}
+        rejected = set(t["rejected_directions"])
+        sel = [r for r in recs if (r.row, r.layer - 200) in path]
+        rej = [r for r in recs if r.row in rejected]
+        if not rejected:
+            excluded.append({"trial": i, "why": "no rejected path"})
+            continue
+        if not any(r.ok for r in rej):
+            excluded.append({"trial": i, "why": "no poses along the rejected paths"})
+            continue
+        sel_recs += sel
+        rej_recs += rej
+        covered.append(i)
+    if not covered:
+        return {"selected": None, "rejected": None, "trials": [], "excluded": excluded,
+                "note": "no trial qualifies for Table III"}
+    arr = to_arrays(sel_recs + rej_recs)
+    n = len(sel_recs)
+    mask_sel = np.zeros(len(arr["ok"]), bool)
+    mask_sel[:n] = True
+    t3 = metrics.table3(arr, mask_sel, ~mask_sel)
+    t3["selected"]["trials"] = covered
+    t3["rejected"]["trials"] = covered
+    t3["trials"] = covered
+    t3["excluded"] = excluded
+    return t3

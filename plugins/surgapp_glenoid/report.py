@@ -1,0 +1,177 @@
+"""Run artifacts: CSV and markdown tables, Fig. 4 heatmaps (predicted R beside R_gt per layer), path plots.
+
+matplotlib with the Agg backend (no display needed).  Every file goes through surgapp.fileio (atomic,
+never silently overwritten).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from surgapp.fileio import atomic_write_bytes, atomic_write_text
+
+PAPER_TARGETS = {
+    "table1_mean_rot_reduction": (0.25, 0.268), "table1_mean_trans_reduction": (0.25, 0.259),
+    "table2_mean_precision_gain": (0.30, 0.326), "table3_rot_reduction": (0.90, 0.961),
+    "table3_trans_reduction": (0.90, 0.967),
+}
+
+
+def _fmt(v: Any, nd: int = 2) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return "—" if math.isnan(v) else f"{v:.{nd}f}"
+    return str(v)
+
+
+def rows_csv(path: Path, rows: Sequence[dict]) -> Path:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    return atomic_write_text(path, buf.getvalue())
+
+
+def markdown_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]], nd: int = 2) -> str:
+    head = "| " + " | ".join(t for _, t in columns) + " |\n|" + "---|" * len(columns) + "\n"
+    return head + "".join("| " + " | ".join(_fmt(r.get(k), nd) for k, _ in columns) + " |\n" for r in rows)
+
+
+T1_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("median_rot_deg_baseline", "E_r base (deg)"),
+           ("median_rot_deg_filtered", "E_r ours (deg)"), ("median_trans_mm_baseline", "E_t base (mm)"),
+           ("median_trans_mm_filtered", "E_t ours (mm)"), ("n_baseline", "poses"), ("n_filtered", "kept")]
+T2_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("matched_recall", "Matched recall"),
+           ("precision_wrg", "Precision WRG"), ("precision_ours", "Precision ours"), ("prevalence", "Accurate share"),
+           ("n", "n")]
+
+
+def markdown_report(results: dict) -> str:
+    """The run's report: conditions, Tables I-III, summary against the paper, analysis."""
+    out = ["# Glenoid pose-quality prediction (paper 001) — simulated reproduction\n"]
+    out.append("## Conditions\n")
+    out.append(f"Error sources: `{results['conditions']['error_sources']}`  \n")
+    cam = results["conditions"]["camera"]
+    out.append(f"Camera: {cam['size']}, calibration RMS {cam['calibration_rms_px']:.3f} px, focal error "
+               f"{cam['focal_error_pct']:.2f}%, principal point error {cam['principal_point_error_px']:.2f} px  \n")
+    out.append(f"Ground truth (ArUco grid vs simulator): median {_fmt(results['ground_truth'].get('median_rot_deg'))} deg / "
+               f"{_fmt(results['ground_truth'].get('median_trans_mm'))} mm over {results['ground_truth'].get('positions')} positions  \n")
+    out.append("\n| Dataset | Target | Description |\n|---|---|---|\n")
+    for d in results["conditions"]["datasets"]:
+        out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
+    out.append("\n## Table I — median error, baseline vs filtered (paper's SVM: raw factors)\n\n")
+    out.append(markdown_table(results["table1"], T1_COLS))
+    out.append("\n## Table II — precision at matched recall vs the Weighted Random Guesser\n\n")
+    out.append(markdown_table(results["table2"], T2_COLS))
+    t3 = results.get("table3") or {}
+    out.append("\n## Table III — selected vs rejected approach paths\n\n")
+    if t3.get("selected"):
+        rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
+        out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
+                                         ("median_trans_mm", "E_t (mm)"), ("within_tolerance_pct", "within tol. (%)"),
+                                         ("n_poses", "poses")]))
+        rd = t3["relative_difference"]
+        out.append(f"\nRelative difference: rotation {_fmt(rd['rot'])}, translation {_fmt(rd['trans'])}, "
+                   f"within tolerance {_fmt(rd['within_tolerance'])} (fractions); trials {t3.get('trials')}\n")
+    else:
+        out.append(f"{t3.get('note', 'no navigation trials')}; excluded: {t3.get('excluded')}\n")
+    out.append("\n## Navigation trials\n\n| Trial | Dataset | Outcome | Path (direction@m: R) |\n|---|---|---|---|\n")
+    for i, t in enumerate(results.get("navigation", [])):
+        path = ", ".join(f"{p['direction']}@{p['distance_m']:.2f}: {_fmt(p['R'])}" for p in t["path"]) or "—"
+        out.append(f"| {i} | {t['dataset']} | {t['outcome']} | {path} |\n")
+    out.append("\n## Summary against the paper's targets\n\n| Quantity | Ours | Target | Paper |\n|---|---|---|---|\n")
+    for k, v in results["summary"].items():
+        tgt, paper = PAPER_TARGETS.get(k, (None, None))
+        out.append(f"| {k} | {_fmt(v, 3)} | {'>= ' + _fmt(tgt) if tgt is not None else ''} | {_fmt(paper, 3)} |\n")
+    abl = results.get("ablation_standardized", {}).get("summary")
+    if abl:
+        out.append("\n### Ablation: standardised factors\n\n")
+        out.append("".join(f"- {k}: {_fmt(v, 3)}\n" for k, v in abl.items()))
+    an = results.get("analysis", {})
+    if an:
+        out.append("\n## Analysis: per-factor ROC AUC for 'accurate' (0.5 = no information)\n\n")
+        for cell, auc in an.get("factor_auc", {}).items():
+            out.append(f"- {cell}: " + ", ".join(f"{k} {_fmt(v, 3)}" for k, v in auc.items()) + "\n")
+    return "".join(out)
+
+
+def heatmaps(path: Path, position_rows: Sequence[dict], configuration: str, dataset: str, layers: Sequence[float],
+             grid: int, angles: Sequence[float]) -> Path:
+    """Fig. 4: per layer, predicted R beside R_gt; white = no pose at all, hatched grey = unreachable."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for r in position_rows if r["configuration"] == configuration and r["dataset"] == dataset
+            and r["layer"] < len(layers)]
+    fig, axes = plt.subplots(2, len(layers), figsize=(2.3 * len(layers) + 1, 5), squeeze=False)
+    cmap = matplotlib.colormaps["viridis"].copy()
+    cmap.set_bad("white")
+    im = None
+    for li, d in enumerate(layers):
+        for k, (key, title) in enumerate((("R", "predicted R"), ("R_gt", "R_gt"))):
+            M = np.full((grid, grid), np.nan)
+            unreachable = np.zeros((grid, grid), bool)
+            for r in rows:
+                if r["layer"] == li:
+                    if not r["reachable"]:
+                        unreachable[r["row"], r["col"]] = True
+                    elif r["defined"]:
+                        M[r["row"], r["col"]] = r[key]
+            ax = axes[k, li]
+            im = ax.imshow(np.ma.masked_invalid(M), vmin=0, vmax=1, cmap=cmap, origin="lower",
+                           extent=(angles[0] - 2.5, angles[-1] + 2.5, angles[0] - 2.5, angles[-1] + 2.5))
+            for (i, j) in zip(*np.nonzero(unreachable)):
+                ax.add_patch(plt.Rectangle((angles[j] - 2.5, angles[i] - 2.5), 5, 5, facecolor="0.6",
+                                           hatch="//", edgecolor="0.3"))
+            ax.set_title(f"{title}\n{d:.2f} m", fontsize=8)
+            ax.set_xlabel("phi (deg)", fontsize=7)
+            ax.set_ylabel("theta (deg)", fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(f"{configuration} — dataset {dataset}: white = no pose, hatched = unreachable", fontsize=9)
+    fig.colorbar(im, ax=axes, shrink=0.6)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, float]], distances: Sequence[float],
+                    threshold: float) -> Path:
+    """R at every evaluated stop (direction x distance) with the path the robot took, one panel per trial."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    M = np.full((len(directions), len(distances)), np.nan)
+    for s in trial["R_at_stops"]:
+        M[s["direction"], s["stop"]] = np.nan if s["R"] is None else s["R"]
+    cmap = matplotlib.colormaps["RdYlGn"].copy()
+    cmap.set_bad("0.85")
+    ax.imshow(M, vmin=0, vmax=1, cmap=cmap, aspect="auto")
+    for s in trial["R_at_stops"]:
+        txt = "—" if s["R"] is None else f"{s['R']:.2f}"
+        ax.text(s["stop"], s["direction"], txt, ha="center", va="center", fontsize=7)
+    if trial["path"]:
+        ys = [p["direction"] for p in trial["path"]]
+        ax.plot(range(len(ys)), ys, "k-o", lw=2, ms=4, label="path taken")
+        ax.legend(fontsize=7, loc="upper right")
+    ax.set_xticks(range(len(distances)), [f"{d:.2f}" for d in distances], fontsize=7)
+    ax.set_yticks(range(len(directions)), [f"{i}: ({t:g},{p:g})" for i, (t, p) in enumerate(directions)], fontsize=7)
+    ax.set_xlabel("distance to target (m)")
+    ax.set_ylabel("direction (theta, phi deg)")
+    ax.set_title(f"dataset {trial['dataset']}: {trial['outcome']} (threshold R = {threshold})", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
