@@ -96,7 +96,9 @@ class RealRobot(GuardedMotion, Robot):
 
     def publish(self) -> float:
         """Read the joints and publish every link pose under the base frame, stamped now."""
-        q = self.joint_positions()
+        return self._publish_joints(self.joint_positions())
+
+    def _publish_joints(self, q: np.ndarray) -> float:
         stamp = float(self.clock())
         self.frames.set_many([(self.base_frame, c, T) for c, T in self._published_poses(q).items()],
                              stamp=stamp, source=self.role)
@@ -233,7 +235,10 @@ class DvrkPsm(RealRobot):
             self.publish()
 
     def fk(self, q: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        q = self.joint_positions() if q is None else np.asarray(q, float)
+        if q is None:  # the current joints, published with the current stamp
+            q = self.joint_positions()
+            self._publish_joints(q)
+        q = np.asarray(q, float)
         return {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, self.model).items()}
 
     def ik(self, T_base_target: np.ndarray, link: str | None = None) -> np.ndarray:
@@ -325,7 +330,10 @@ class Franka(RealRobot):
             stop()
 
     def fk(self, q: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        q = self.joint_positions() if q is None else np.asarray(q, float)
+        if q is None:  # the current joints, published with the current stamp
+            q = self.joint_positions()
+            self._publish_joints(q)
+        q = np.asarray(q, float)
         return {self._frame_of[k]: T for k, T in self.kin.fk(q).items()}
 
     def ik(self, T_base_target: np.ndarray, link: str | None = None) -> np.ndarray:

@@ -232,8 +232,13 @@ class SimPanda(SimRobot):
         return {self._world_index[n]: v for n, v in m.items()}
 
     def fk(self, q: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """T_<base>_<link> for every link (frame names), at ``q`` or the current joints."""
-        q = self.joint_positions() if q is None else np.asarray(q, float)
+        """T_<base>_<link> for every link (frame names) at ``q``; with q None, the current joints, and
+        those poses are (re)published in the registry with the current stamp."""
+        if q is None:
+            q = self.joint_positions()
+            if self._opened:
+                self._publish(q)
+        q = np.asarray(q, float)
         return {self._frame_of[k]: T for k, T in self.kin.fk(q).items()}
 
     def tool_positions(self, Q: np.ndarray, link: str | None = None) -> np.ndarray:

@@ -274,9 +274,13 @@ class SimPsm(SimRobot):
 
         Default: the robot's own model (nominal unless ``set_model`` changed it), its estimate;
         ``model="true"`` is the ground truth (published as ``<prefix>true_<link>``), same keys so the
-        two compare directly.
+        two compare directly.  With q None: the current joints, and the poses are (re)published.
         """
-        q = self.joint_positions() if q is None else np.asarray(q, float)
+        if q is None:
+            q = self.joint_positions()
+            if self._opened:
+                self._publish(q)
+        q = np.asarray(q, float)
         return {f"{self.prefix}{k}": T for k, T in self.kin.frames(q, model or self.model).items()}
 
     def tool_positions(self, Q: np.ndarray, link: str | None = None) -> np.ndarray:

@@ -286,3 +286,43 @@ def test_psm_refusals(env):
         np.testing.assert_array_equal(psm.joint_positions(), q0)
         psm.move_jaw(math.radians(40))
         assert psm.joint_positions()[6] == pytest.approx(math.radians(40))
+
+
+def test_a_sim_camera_rides_on_the_wrist_mount(env):
+    """End to end: the camera mounted on panda_wrist_camera sees a sphere where the arm's TRUE pose
+    (pybullet link state of the hand, times the mount offset) says it should be."""
+    import cv2
+
+    with open_panda(env) as arm:
+        q = arm.joint_positions()
+        q[0] += 0.4
+        q[5] -= 0.3
+        arm.move_joints(q)
+        cam = open_device("camera", "camera", {"backend": "sim", "mount": "panda_wrist_camera", "width": 320,
+                                               "height": 240, "calibration": "truth", "noise_sigma": 0.0}, env)
+        with cam:
+            T_world_cam = link_state(arm, "panda_hand") @ env.frames.lookup("panda_hand", "panda_wrist_camera")
+            np.testing.assert_allclose(cam.pose(), T_world_cam, atol=1e-6)
+            p_cam = np.array([0.02, -0.015, 0.35])
+            centre = T_world_cam[:3, :3] @ p_cam + T_world_cam[:3, 3]
+            T_sphere = np.eye(4)
+            T_sphere[:3, 3] = centre
+            arm.world.add_primitive("ball", "sphere", 0.02, T_sphere, colour=(1.0, 0.0, 0.0))
+            frame = cam.grab()
+            img = frame.image.astype(int)
+            red = (img[:, :, 2] > 150) & (img[:, :, 1] < 80) & (img[:, :, 0] < 80)
+            assert red.sum() > 50
+            ys, xs = np.nonzero(red)
+            uv, _ = cv2.projectPoints(p_cam[None], np.zeros(3), np.zeros(3), frame.K, frame.dist)
+            assert np.hypot(xs.mean() - uv[0, 0, 0], ys.mean() - uv[0, 0, 1]) < 1.0
+
+
+def test_fk_of_the_current_state_republishes_it(env):
+    with open_psm(env) as psm:
+        env.clock.advance(0.7)
+        poses = psm.fk()
+        edge = {(e.parent, e.child): e for e in env.frames.edges()}[("psm_base", "psm_tool_tip")]
+        assert edge.stamp == env.clock()
+        np.testing.assert_allclose(env.frames.lookup("psm_base", "psm_tool_tip"), poses["psm_tool_tip"])
+        other = psm.fk(np.array([0.1, 0.1, 0.1, 0, 0, 0, 0]))  # a hypothetical q is not published
+        assert not np.allclose(other["psm_tool_tip"], env.frames.lookup("psm_base", "psm_tool_tip"))
