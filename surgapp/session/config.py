@@ -267,6 +267,8 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
         msg = str(exc)
         key, _, rest = msg.partition(": ")
         raise (where(key, rest) if key.startswith("params.") else where("params", msg)) from None
+    except (ValueError, TypeError, KeyError) as exc:  # a plugin validator that raised the wrong type
+        raise where("params", f"plugin {plugin.name!r} rejected the parameters: {type(exc).__name__}: {exc}") from None
     return SessionConfig(name=doc["name"], plugin=doc["plugin"], seed=doc["seed"],
                          description=doc.get("description", ""), devices=devices, sim=doc.get("sim"),
                          params=params, output=output, path=path, allow_motion=doc.get("allow_motion", False),

@@ -232,6 +232,8 @@ class _Run:
             if ar_writer is not None:
                 stack.callback(ar_writer.close)
             devices: dict[str, Any] = {}
+            if setup.devices:
+                self.progress.message("opening devices")
             for role, device in setup.devices.items():
                 devices[role] = stack.enter_context(device)
                 self.log.debug("opened device %r (%s)", role, cfg.devices[role].get("backend"))
@@ -242,6 +244,7 @@ class _Run:
             if self.on_context is not None:
                 self.on_context(ctx)
             ctx.check_cancelled()
+            self.progress.message("running")
             returned = self.plugin.run(ctx, dict(cfg.params))
         return _unpack_results(returned, cfg.plugin)
 
@@ -287,7 +290,7 @@ class _Run:
             "metrics": {},
             "session_file": str(cfg.path) if cfg.path else None,
             "overrides": list(cfg.overrides),
-            "config": cfg.to_dict(),
+            "config": _plain(cfg.to_dict()),
             "versions": package_versions(),
             "git_commit": git_commit(),
             "host": {"python": platform.python_version(), "platform": platform.platform(),
@@ -333,6 +336,20 @@ def _unpack_results(returned: Any, plugin: str) -> tuple[dict, dict]:
     if isinstance(returned, dict):
         return dict(returned), {}
     raise TypeError(f"plugin {plugin!r} returned {type(returned).__name__}; run() must return surgapp.plugin.Results")
+
+
+def _plain(obj: Any) -> Any:
+    """JSON-ready copy: TOML dates and other non-JSON values become strings."""
+    import json
+
+    from surgapp.fileio import _json_default
+
+    def default(o: Any) -> Any:
+        try:
+            return _json_default(o)
+        except TypeError:
+            return str(o)
+    return json.loads(json.dumps(obj, default=default))
 
 
 def _jsonable(metrics: dict) -> dict:

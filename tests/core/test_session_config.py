@@ -153,3 +153,14 @@ def test_check_prints_resolved_session(tmp_path, monkeypatch, capsys):
     assert cli.main(["run", str(path), "--check", "--set", "seed=11"]) == 0
     resolved = tomllib.loads(capsys.readouterr().out)
     assert resolved["seed"] == 11 and resolved["params"]["detector"] == "orb"
+
+
+def test_a_plugin_validator_raising_value_error_is_still_one_config_error(tmp_path):
+    class Picky(ProbePlugin):
+        def validate(self, params):
+            raise ValueError("gain and step disagree")
+
+    path = write_session(tmp_path)
+    with pytest.raises(ConfigError, match=r"probe-test.toml: params \(line 10\): plugin 'probe' rejected the "
+                                          r"parameters: ValueError: gain and step disagree"):
+        load_session(path, catalog=Catalog({"probe": Picky}))

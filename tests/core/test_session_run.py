@@ -54,6 +54,7 @@ def test_completed_run_writes_everything_the_plugin_promised(tmp_path):
     assert out.run_dir.parent == tmp_path / "sessions" / "probe-test"
     assert out.metrics == {"sum": gain * n * (n - 1) / 2, "frames": n}
     assert progress.totals == [n] and progress.advanced == n
+    assert progress.messages == ["opening devices", "running"]
     assert fakecam.EVENTS == [("camera", "open"), ("camera", "close")]
 
     info = json.loads((out.run_dir / "run.json").read_text())
@@ -196,11 +197,14 @@ def test_sim_table_uses_a_sim_clock_and_the_world_factory(tmp_path, monkeypatch)
     monkeypatch.setitem(sys.modules, "surgapp.sim.world", module)
     from surgapp.clock import SimClock
     from surgapp_testplugin.sessions import VALID
-    cfg = session(tmp_path, text=VALID + '\n[sim]\nbodies = ["plane"]\n')
+    cfg = session(tmp_path, text=VALID + '\n[sim]\nbodies = ["plane"]\nwhen = 1979-05-27\n')
     out = run_session(cfg, catalog=CATALOG)
     assert out.status == "completed", out.error
     assert out.results["world"] == "FakeWorld" and out.results["clock"] == "SimClock"
-    assert seen["table"] == {"bodies": ["plane"]} and seen["seed"] == 3 and isinstance(seen["clock"], SimClock)
+    assert seen["table"]["bodies"] == ["plane"] and seen["seed"] == 3 and isinstance(seen["clock"], SimClock)
+    assert seen["frames"] is not None
+    info = json.loads((out.run_dir / "run.json").read_text())
+    assert info["config"]["sim"] == {"bodies": ["plane"], "when": "1979-05-27"}  # TOML dates as text
 
 
 def test_ar_frames_writer_is_attached_and_closed(tmp_path, monkeypatch):
