@@ -134,7 +134,8 @@ class MarkersPlugin(Plugin):
         approximate = bool(getattr(getattr(camera, "calibration", None), "approximate", False))
         if approximate:
             ctx.log.warning("markers: the camera's intrinsics are approximate; poses and sizes are not metric")
-        ctx.progress.total(config["max_frames"])
+        if config["max_frames"]:
+            ctx.progress.total(config["max_frames"])
 
         n = seen = 0
         while config["max_frames"] == 0 or n < config["max_frames"]:
