@@ -117,11 +117,11 @@ class _Setup:
 
     def create_devices(self) -> None:
         from surgapp.devices.factory import open_device
+        if self.cfg.sim is not None:
+            self.env.world()  # first: a bad [sim] table is reported before any device parameter
         for role in self.plugin.devices:
             if role.role in self.cfg.devices:
                 self.devices[role.role] = open_device(role.role, role.kind, self.cfg.devices[role.role], self.env)
-        if self.cfg.sim is not None:
-            self.env.world()
 
     @property
     def world(self) -> Any:
@@ -192,9 +192,15 @@ class _Run:
         cfg = self.cfg
         (self.run_dir / "artifacts").mkdir(exist_ok=True)
         handler = self._attach_log_file()
-        self._write_start()
-        recorder = Recorder(self.run_dir / "recording.rrd", application_id=_app_id(cfg.plugin),
-                            recording_id=self.info["run_id"])
+        try:
+            self._write_start()
+            recorder = Recorder(self.run_dir / "recording.rrd", application_id=_app_id(cfg.plugin),
+                                recording_id=self.info["run_id"])
+        except BaseException:  # e.g. a full disk: nothing ran, release what the setup holds
+            self.setup.close()
+            self.log.removeHandler(handler)
+            handler.close()
+            raise
         status, error, kind, tb = FAILED, None, None, None
         results: dict = {}
         metrics: dict = {}
@@ -224,10 +230,10 @@ class _Run:
             self.log.warning("plugin %r: its blueprint could not be sent (%s: %s); using rerun's default layout",
                              cfg.plugin, type(exc).__name__, exc)
         recorder.log_text("session", f"run {cfg.name} of plugin {cfg.plugin} started (seed {cfg.seed})")
-        if setup.error is not None:
-            raise setup.error
         with contextlib.ExitStack() as stack:
             stack.callback(setup.close)
+            if setup.error is not None:
+                raise setup.error
             ar_writer = self._ar_writer(setup.frames)
             if ar_writer is not None:
                 stack.callback(ar_writer.close)

@@ -189,6 +189,9 @@ def test_sim_table_uses_a_sim_clock_and_the_world_factory(tmp_path, monkeypatch)
             seen.update(table=table, seed=seed, frames=frames, clock=clock)
             return cls()
 
+        def close(self):
+            seen["closed"] = seen.get("closed", 0) + 1
+
         def __repr__(self):
             return "FakeWorld"
 
@@ -202,7 +205,11 @@ def test_sim_table_uses_a_sim_clock_and_the_world_factory(tmp_path, monkeypatch)
     assert out.status == "completed", out.error
     assert out.results["world"] == "FakeWorld" and out.results["clock"] == "SimClock"
     assert seen["table"]["bodies"] == ["plane"] and seen["seed"] == 3 and isinstance(seen["clock"], SimClock)
-    assert seen["frames"] is not None
+    assert seen["frames"] is not None and seen["closed"] == 1
+    seen.clear()
+    failed = run_session(session(tmp_path, ["devices.camera.unplugged=true"],
+                                 text=VALID + '\n[sim]\nbodies = ["plane"]\n'), catalog=CATALOG)
+    assert failed.status == "failed" and seen["closed"] == 1  # the world is released on every path
     info = json.loads((out.run_dir / "run.json").read_text())
     assert info["config"]["sim"] == {"bodies": ["plane"], "when": "1979-05-27"}  # TOML dates as text
 
