@@ -92,8 +92,9 @@ def projected_lm(fk_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     r, J = evaluate(q)
     cost, lam = float(r @ r), 1e-4
     eye = np.eye(q.size)
+    stalled = 0
     for _ in range(iterations):
-        if cost < (0.01 * POS_TOL) ** 2:
+        if cost < (0.01 * POS_TOL) ** 2 or stalled >= 4:  # converged, or stuck in a local minimum
             break
         A = J.T @ J
         step = -np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * eye), J.T @ r)
@@ -101,6 +102,7 @@ def projected_lm(fk_jacobian: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
         r_new, J_new = evaluate(q_new)
         cost_new = float(r_new @ r_new)
         if cost_new < cost:
+            stalled = stalled + 1 if cost - cost_new < 1e-3 * cost else 0
             q, r, J, cost, lam = q_new, r_new, J_new, cost_new, max(lam / 3.0, 1e-9)
         else:
             lam *= 5.0
@@ -299,12 +301,15 @@ class SerialPath:
             if M is not None:
                 T = T @ M
         J = np.zeros((6, self.n))
-        for col, kind, a, o in axes:
-            if kind == "prismatic":
-                J[:3, col] = a
-            else:
-                J[:3, col] = np.cross(a, T[:3, 3] - o)
-                J[3:, col] = a
+        if axes:
+            cols = np.array([c for c, _, _, _ in axes])
+            A = np.array([a for _, _, a, _ in axes])
+            O = np.array([o for _, _, _, o in axes])
+            revolute = np.array([k != "prismatic" for _, k, _, _ in axes])
+            lever = T[:3, 3] - O
+            linear = np.where(revolute[:, None], np.cross(A, lever), A)  # one vectorised cross product
+            J[:3, cols] = linear.T
+            J[3:, cols] = (A * revolute[:, None]).T
         return T, J
 
 
