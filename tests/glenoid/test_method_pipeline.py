@@ -112,3 +112,17 @@ def test_config_names_and_errors(models):
         PoseConfig("SIFT", "DLT")
     with pytest.raises(ConfigError, match="built with SIFT"):
         PosePipeline(models["SIFT"], PoseConfig("KAZE"))
+
+
+def test_deterministic_and_same_after_model_file_round_trip(models, synth, ihc_bgr, tmp_path):
+    """Same image, same result (sweeps must not depend on the executor); a saved model behaves the same."""
+    from surgapp_glenoid.target_model import TargetModel
+    T = synth.look_at(0.5, -8, 12, synth.centre)
+    image = synth.render(ihc_bgr, synth.width_m, T)
+    cfg = PoseConfig("SIFT", "EPnP")
+    first = PosePipeline(models["SIFT"], cfg).estimate(image, synth.K)
+    loaded = TargetModel.load(models["SIFT"].save(tmp_path / "m.npz"))
+    again = PosePipeline(loaded, cfg).estimate(image, synth.K)
+    np.testing.assert_array_equal(first.T_cam_target, again.T_cam_target)
+    np.testing.assert_array_equal(first.inliers, again.inliers)
+    np.testing.assert_array_equal(first.factors, again.factors)
