@@ -235,3 +235,45 @@ def draw(image: np.ndarray, corners: list[np.ndarray], ids: np.ndarray, K: np.nd
         rvec, _ = cv2.Rodrigues(T[:3, :3])
         cv2.drawFrameAxes(out, K, dist, rvec, T[:3, 3].reshape(3, 1), length, 2)
     return out
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Everything found in one image: raw markers (corners, ids, rejected) and the solved poses."""
+
+    corners: list
+    ids: np.ndarray
+    rejected: list
+    markers: list  # MarkerPose of the single markers
+    boards: list  # BoardPose of the boards seen
+
+    def poses(self) -> list[tuple[str, np.ndarray]]:
+        """``(frame name, T_camera_frame)`` for every solved pose: ``marker_<id>``, ``board_<name>``."""
+        return [(f"marker_{p.id}", p.T) for p in self.markers] + [(f"board_{b.name}", b.T) for b in self.boards]
+
+
+class FrameDetector:
+    """Single markers and boards in one image, with their poses.
+
+    Single markers are the detected ids in ``ids`` (when given) or every id that belongs to no board.
+    """
+
+    def __init__(self, dictionary: cv2.aruco.Dictionary, marker_length: float, specs: tuple = (), *,
+                 refine: str = "edges", ids: tuple[int, ...] = ()) -> None:
+        self.marker_length = marker_length
+        self.edges = refine == "edges"
+        self.detector = make_detector(dictionary, refine)
+        self.boards = [(spec.name, spec.make(dictionary)) for spec in specs]
+        self.charuco = {spec.name: cv2.aruco.CharucoDetector(board)
+                        for spec, (_, board) in zip(specs, self.boards) if spec.kind == "charuco"}
+        self.board_ids = set(int(i) for spec in specs for i in spec.ids)
+        self.ids = set(ids)
+
+    def __call__(self, image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> Detections:
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+        corners, ids, rejected = detect(self.detector, gray, edges=self.edges, K=K, dist=dist)
+        singles = [i for i, mid in enumerate(ids) if (mid in self.ids if self.ids else mid not in self.board_ids)]
+        markers = [p for i in singles if (p := marker_pose(ids[i], corners[i], self.marker_length, K, dist))]
+        boards = [p for name, board in self.boards
+                  if (p := board_pose(name, board, corners, ids, K, dist, gray, self.charuco.get(name)))]
+        return Detections(corners, ids, rejected, markers, boards)

@@ -209,3 +209,34 @@ def test_visuals_for_the_ar_view(tmp_path):
 def test_bad_params_name_the_problem(params, message):
     with pytest.raises(ConfigError, match=message):
         MarkersPlugin().validate(params)
+
+
+def test_grid_board_with_explicit_truth_frame(tmp_path):
+    """A printed grid board (an image file on a simulated target) and ``truth`` naming its frame."""
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    board = cv2.aruco.GridBoard((3, 2), 0.03, 0.01, d, np.arange(10, 16))
+    px_per_m, margin = 4000, 40
+    image = board.generateImage((440 + 2 * margin, 280 + 2 * margin), marginSize=margin)
+    cv2.imwrite(str(tmp_path / "grid.png"), image)
+    doc = {
+        "name": "grid", "plugin": "markers", "seed": 3,
+        "devices": {"camera": {"backend": "sim", "width": 640, "height": 480, "fx": 600.0, "fy": 600.0,
+                               "xyz": [0.0, -0.08, 0.3], "look_at": [0.0, 0.0, 0.0], "calibration": "truth"}},
+        "sim": {"lights": [{"intensity": 0.5}],
+                "bodies": [{"name": "gridboard", "kind": "target", "image": str(tmp_path / "grid.png"),
+                            "size": image.shape[1] / px_per_m, "xyz": [0.0, 0.0, 0.02],
+                            "motion": {"kind": "rotate", "axis": [1, 0, 0], "amplitude": 20, "frequency": 0.5}}]},
+        "params": {"max_frames": 5, "truth": {"board_grid": "gridboard"},
+                   "boards": [{"name": "grid", "kind": "grid", "cols": 3, "rows": 2, "marker_length_m": 0.03,
+                               "separation_m": 0.01, "first_id": 10}]},
+    }
+    (tmp_path / "grid.toml").write_text(tomli_w.dumps(doc))
+    outcome = run_session(load_session(tmp_path / "grid.toml"), out=tmp_path / "run")
+    assert outcome.status == "completed", outcome.error
+    r = outcome.results
+    assert r["markers"] == {}  # every id seen belongs to the board
+    grid = r["boards"]["board_grid"]
+    assert grid["detections"] == 5 and grid["pose_error"]["frames"] == 5
+    assert grid["pose_error"]["translation_mm"]["max"] < 1.0
+    assert grid["pose_error"]["rotation_deg"]["max"] < 0.3
+    assert grid["apparent_marker_size_mm"] == pytest.approx(30.0, rel=0.01)
