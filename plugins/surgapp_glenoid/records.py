@@ -24,7 +24,7 @@ import csv
 import io
 import math
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -56,9 +56,17 @@ class FrameRecord:
     decision: float = NAN
     in_training: bool = False
 
+    def __post_init__(self) -> None:
+        # numpy scalars (np.float64, np.bool_) become plain Python values, so files and JSON stay clean
+        for name, kind in _COERCE:
+            value = getattr(self, name)
+            if type(value) is not kind:
+                object.__setattr__(self, name, kind(value))
+
 
 COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(FrameRecord))
 _TYPES = {f.name: f.type for f in fields(FrameRecord)}
+_COERCE = tuple((name, {"str": str, "int": int, "bool": bool, "float": float}[t]) for name, t in _TYPES.items())
 _DTYPES = {"str": object, "int": np.int64, "bool": bool, "float": np.float64}
 
 
@@ -68,7 +76,7 @@ def write_csv(path: str | os.PathLike, records: Iterable[FrameRecord], *, overwr
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(COLUMNS)
     for rec in records:
-        writer.writerow([_format(v) for v in asdict(rec).values()])
+        writer.writerow([_format(getattr(rec, name)) for name in COLUMNS])
     return atomic_write_text(path, buf.getvalue(), overwrite=overwrite)
 
 

@@ -58,3 +58,11 @@ def test_bad_files(tmp_path):
     path.write_text(path.read_text().replace(",120.0,", ",lots,"))
     with pytest.raises(ConfigError, match=r"v.csv:2: column 'f1'"):
         read_csv(path)
+
+
+def test_numpy_scalars_are_stored_as_python_values(tmp_path):
+    r = FrameRecord("A", "SIFT-EPnP", np.int64(1), 2, 3, 4, np.bool_(True), np.bool_(True), np.float64(10.0),
+                    np.float32(2.5), 0.5, 1.0, 2.0, np.bool_(True), np.int64(1), np.float64(0.25))
+    assert type(r.layer) is int and type(r.ok) is bool and type(r.f1) is float and type(r.decision) is float
+    back, = read_csv(write_csv(tmp_path / "np.csv", [r]))
+    assert _same(r, back)
