@@ -55,6 +55,7 @@ class MarkersPlugin(Plugin):
               "\"charuco\"}; found automatically in a simulation"),
     )
     devices = (DeviceRole("camera", "camera", help="any camera: sim, opencv, playback, igtl"),)
+    panel = "surgapp_markers.panel:create"
 
     def validate(self, params: Any) -> dict:
         config = super().validate(params)
