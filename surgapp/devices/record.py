@@ -142,8 +142,12 @@ class RecordingCamera(Camera):
             "camera_matrix": np.asarray(self.inner.K).tolist(),
             "distortion_coefficients": np.asarray(self.inner.dist).reshape(-1).tolist(),
             "image_width": int(self.inner.size[0]), "image_height": int(self.inner.size[1])}
-        self._rec = CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict,
-                                    source=self.inner.backend)
+        try:
+            self._rec = CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict,
+                                        source=self.inner.backend)
+        except BaseException:
+            self.inner.close()
+            raise
         return self
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
@@ -174,8 +178,12 @@ class RecordingTracker(Tracker):
 
     def open(self) -> "RecordingTracker":
         self.inner.open()
-        self._rec = TrackerRecording(self.path, frame=self.inner.frame, tools=self.inner.tools,
-                                     source=self.inner.backend)
+        try:
+            self._rec = TrackerRecording(self.path, frame=self.inner.frame, tools=self.inner.tools,
+                                         source=self.inner.backend)
+        except BaseException:
+            self.inner.close()
+            raise
         return self
 
     def read(self, timeout: float = 1.0) -> TrackerSample:

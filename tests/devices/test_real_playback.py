@@ -263,3 +263,28 @@ def test_bad_tracker_json_and_units(tmp_path):
         open_device("tr", "tracker", {"backend": "playback", "path": str(tmp_path / "t.json")}, _env()).open()
     with pytest.raises(ConfigError, match="'m', 'mm'"):
         open_device("tr", "tracker", {"backend": "playback", "path": "x.csv", "units": "cm"}, _env())
+
+
+def test_restamp_uses_the_session_clock(image_folder):
+    folder, _ = image_folder
+    clock = SimClock(100.0)
+    env = DeviceEnv(frames=None, clock=clock)
+    with _camera({"path": str(folder), "approximate_intrinsics": True, "restamp": True}, env) as cam:
+        a = cam.grab()
+        clock.advance(0.5)
+        b = cam.grab()
+    assert (a.stamp, b.stamp) == (100.0, 100.5)
+
+
+def test_failed_recording_releases_the_device(tmp_path):
+    class Probe(_ListTracker):
+        closed = False
+
+        def close(self):
+            Probe.closed = True
+
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "x").write_text("x")
+    with pytest.raises(ConfigError, match="not empty"):
+        with_recording(Probe([]), str(tmp_path / "busy")).open()
+    assert Probe.closed
