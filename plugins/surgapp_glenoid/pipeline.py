@@ -3,6 +3,11 @@
 One frame in, one :class:`PoseEstimate` out, with everything the quality factors and the recording
 need (matches, inliers, reprojection errors, keypoints) and per-stage timings.  A frame without a
 usable pose gives ``ok=False`` and a reason, never an exception.
+
+Known behaviour kept on purpose (the paper used OpenCV's EPnP): on exactly planar model points
+OpenCV's EPnP refit on all RANSAC inliers returns, for roughly a quarter of clean views, a correct
+rotation with a translation tens to hundreds of mm off (opencv/opencv#22351).  Such poses pass the
+sanity checks but their inlier reprojection error (f3) saturates, which is what the SVM learns.
 """
 
 from __future__ import annotations
