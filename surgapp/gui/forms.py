@@ -7,6 +7,7 @@ shown right under the field; the Run button stays disabled while any field is in
 from __future__ import annotations
 
 import importlib
+import re
 import tomllib
 from functools import lru_cache
 from typing import Any
@@ -19,8 +20,17 @@ from surgapp.errors import ConfigError
 from surgapp.plugin import DeviceRole, Param
 
 
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
 def toml_value(value: Any) -> str:
-    """``value`` as a TOML literal for a ``--set key=VALUE`` override."""
+    """``value`` as an inline TOML literal (``--set key=VALUE``); tables and arrays of tables stay inline."""
+    if isinstance(value, dict):
+        items = ", ".join(f"{k if _BARE_KEY.match(str(k)) else toml_value(str(k))} = {toml_value(v)}"
+                          for k, v in value.items())
+        return "{ " + items + " }" if items else "{}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
     return tomli_w.dumps({"v": value}).split("=", 1)[1].strip()
 
 

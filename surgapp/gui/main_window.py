@@ -100,6 +100,7 @@ class MainWindow(QMainWindow):
         self.plugin_panel: Any = None
         self._plugin_dock: QDockWidget | None = None
         self._dirty = True
+        self._closed = False
         self._tick = 0
         self._frame_times: list[float] = []
         self._unsubs: list[Any] = [self.sink.subscribe(self._mark_dirty)]
@@ -115,6 +116,7 @@ class MainWindow(QMainWindow):
         self.timer.timeout.connect(self._on_tick)
         self.timer.start()
         self.resize(1600, 1000)
+        self._update_run_enabled()
 
     # ------------------------------------------------------------------------------------------ layout
     def _build_views(self) -> None:
@@ -330,7 +332,13 @@ class MainWindow(QMainWindow):
                 self.plugin_list.blockSignals(True)
                 self.plugin_list.setCurrentRow(i)
                 self.plugin_list.blockSignals(False)
-        self._build_forms(cls, cfg.params, cfg.devices)
+        try:
+            self._build_forms(cls, cfg.params, cfg.devices)
+        except Exception as exc:  # noqa: BLE001 - an unexpected parameter shape must not close the window
+            log.exception("cannot build the parameter form of %s", cfg.plugin)
+            self.session_info.setText(f"<span style='color:#ff6b6b'>cannot show the parameters of {cfg.plugin}: "
+                                      f"{type(exc).__name__}: {exc}</span>")
+            return False
         desc = cfg.description or cls.description or ""
         self.session_info.setText(f"<b>{cfg.name}</b> · plugin <b>{cfg.plugin}</b> · seed {cfg.seed}"
                                   + (f"<br>{desc.strip()}" if desc else ""))
@@ -445,6 +453,8 @@ class MainWindow(QMainWindow):
         self._dirty = True
 
     def _on_finished(self, outcome: Any) -> None:
+        if self._closed:
+            return
         worker, self.worker = self.worker, None
         if worker is not None:
             worker.join(5.0)
@@ -469,6 +479,8 @@ class MainWindow(QMainWindow):
         self.run_finished.emit(outcome)
 
     def _on_crashed(self, message: str, tb: str) -> None:
+        if self._closed:
+            return
         self.worker = None
         if tb:
             log.error("run could not start: %s\n%s", message, tb)
@@ -504,7 +516,7 @@ class MainWindow(QMainWindow):
                     self.status_label.setText(msg)
 
     def _refresh_views(self, force: bool = False) -> None:
-        if not (self._dirty or force):
+        if self._closed or not (self._dirty or force):
             return
         self._dirty = False
         scene = self.sink.snapshot()
@@ -598,6 +610,9 @@ class MainWindow(QMainWindow):
         return atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False)
 
     def closeEvent(self, event: Any) -> None:
+        if self._closed:
+            return super().closeEvent(event)
+        self._closed = True
         if self.worker is not None:
             self.worker.cancel()
             self.worker.join(10.0)

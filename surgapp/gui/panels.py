@@ -130,7 +130,7 @@ class MetricsTable(QTableWidget):
 def _figure_canvas(parent: QWidget | None = None):
     from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg, NavigationToolbar2QT
     from matplotlib.figure import Figure
-    fig = Figure(figsize=(5, 3), facecolor="#1b1f24", layout="constrained")
+    fig = Figure(figsize=(5, 3), facecolor="#1b1f24")
     canvas = FigureCanvasQTAgg(fig)
     box = QWidget(parent)
     lay = QVBoxLayout(box)
@@ -196,7 +196,7 @@ class ResultsPanel(QWidget):
     def _add_image(self, png: Path) -> None:
         import matplotlib.image as mpimg
         box, fig, canvas = _figure_canvas(self)
-        ax = fig.add_subplot()
+        ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
         ax.imshow(mpimg.imread(str(png)))
         ax.set_axis_off()
         canvas.draw_idle()
@@ -205,7 +205,7 @@ class ResultsPanel(QWidget):
 
     def _add_series(self, series: dict[str, np.ndarray]) -> None:
         box, fig, canvas = _figure_canvas(self)
-        ax = fig.add_subplot()
+        ax = fig.add_axes((0.07, 0.12, 0.91, 0.84))
         ax.set_facecolor("#14171b")
         for k, v in series.items():
             ax.plot(v, label=k, lw=1.4)

@@ -148,10 +148,10 @@ def primitive_polydata(kind: str, size: tuple[float, ...]) -> vtkPolyData:
 
 def _rotated_y_to_z(src) -> vtkPolyData:
     from vtkmodules.vtkCommonTransforms import vtkTransform
-    from vtkmodules.vtkFiltersGeneral import vtkTransformPolyDataFilter
+    from vtkmodules.vtkFiltersGeneral import vtkTransformFilter
     t = vtkTransform()
     t.RotateX(90.0)
-    f = vtkTransformPolyDataFilter()
+    f = vtkTransformFilter()
     f.SetTransform(t)
     f.SetInputConnection(src.GetOutputPort())
     f.Update()

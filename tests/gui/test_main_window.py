@@ -1,0 +1,154 @@
+"""The main window: plugins listed, field errors, a run to completion, Stop, errors as dialogs, settings."""
+
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+from PySide6.QtCore import Qt
+
+pytestmark = pytest.mark.gui
+
+
+def test_window_lists_plugins_and_sessions(window) -> None:
+    assert window.plugin_names() == ["tiny"]
+    sessions = [window.session_combo.itemText(i) for i in range(window.session_combo.count())]
+    assert "tiny-sim  (tiny)" in sessions and "tiny-long  (tiny)" in sessions
+    assert not window.act_run.isEnabled()  # nothing loaded yet
+
+
+def test_bad_parameter_shows_its_error_at_the_field(window, qtbot) -> None:
+    assert window.load_session("tiny-sim")
+    assert window.act_run.isEnabled()
+    field = window.params_form.fields["frames"]
+    assert field.editor.text() == "12"  # the session's value, not the default
+    field.editor.setText("abc")
+    assert field.error.isVisible() and "expected an integer" in field.error.text()
+    assert not window.act_run.isEnabled()
+    field.editor.setText("0")
+    assert field.error.isVisible() and "below the minimum 1" in field.error.text()
+    delay = window.params_form.fields["delay"]
+    qtbot.keyClicks(delay.editor, "9")  # 0.01 -> 0.019 is fine, then make it too large
+    assert not delay.error.isVisible()
+    delay.editor.setText("7.5")
+    assert "above the maximum 5.0" in delay.error.text()
+    field.editor.setText("3")
+    delay.editor.setText("0")
+    assert not field.error.isVisible() and not delay.error.isVisible()
+    assert window.act_run.isEnabled()
+    assert window.current_overrides() == ["params.frames=3", "params.delay=0.0"]
+
+
+def test_short_run_completes_and_screenshot_is_not_blank(window, qtbot, tmp_path) -> None:
+    assert window.load_session("tiny-sim")
+    with qtbot.waitSignal(window.run_finished, timeout=120_000) as sig:
+        assert window.start_run()
+        assert window.worker is not None and not window.act_run.isEnabled() and window.act_stop.isEnabled()
+    outcome = sig.args[0]
+    assert outcome.status == "completed", outcome.error
+    info = json.loads((outcome.run_dir / "run.json").read_text())
+    assert info["status"] == "completed" and info["metrics"]["frames"] == 12
+    assert window.results_panel.metrics.rowCount() == 2
+    tabs = [window.results_panel.tabs.tabText(i) for i in range(window.results_panel.tabs.count())]
+    assert "trajectory" in tabs and "series" in tabs  # the artifact PNG and the x series, in matplotlib
+    assert {"world", "camera", "table", "tool"} <= set(window.frames_panel._items)
+    assert window.runs_panel.count() >= 1
+    assert window.act_run.isEnabled() and not window.act_stop.isEnabled()
+
+    shot = window.screenshot(tmp_path / "shot.png")
+    img = cv2.imread(str(shot))
+    assert img.shape[:2] == (window.height(), window.width())
+    assert img.std() > 20  # not a blank window
+    # the AR view shows the camera image (the plugin's 60 / 150 grey checkerboard), not GL black
+    view = window.ar_view
+    tl = view.mapTo(window, view.rect().topLeft())
+    ar = img[tl.y(): tl.y() + view.height(), tl.x(): tl.x() + view.width()]
+    grey = ar[(np.abs(ar.astype(int) - ar[..., :1]).max(axis=2) < 3)][:, 0]
+    assert np.mean(np.abs(grey - 60) < 4) > 0.05 and np.mean(np.abs(grey - 150) < 4) > 0.05
+    # and the world view is drawn (gradient background, not black)
+    wv = window.world_view
+    tl = wv.mapTo(window, wv.rect().topLeft())
+    assert img[tl.y() + 5: tl.y() + wv.height() - 5, tl.x() + 5: tl.x() + wv.width() - 5].mean() > 15
+
+
+def test_stop_cancels_and_the_run_is_recorded_cancelled(window, qtbot) -> None:
+    assert window.load_session("tiny-long")
+    window.activateWindow()
+    qtbot.waitUntil(window.isActiveWindow, timeout=5000)
+    with qtbot.waitSignal(window.run_finished, timeout=60_000) as sig:
+        window.start_run()
+        qtbot.waitUntil(lambda: window.worker is not None and window.worker.progress.state()[1] >= 3, timeout=60_000)
+        qtbot.keyClick(window, Qt.Key.Key_Escape)  # the Stop shortcut
+    outcome = sig.args[0]
+    assert outcome.status == "cancelled"
+    assert json.loads((outcome.run_dir / "run.json").read_text())["status"] == "cancelled"
+    assert window.error_dialog is None  # cancelling is not an error
+
+
+def test_failure_is_a_dialog_with_the_message_and_the_traceback_goes_to_the_log(window, qtbot) -> None:
+    assert window.load_session("tiny-sim")
+    window.params_form.fields["fail"].editor.setChecked(True)
+    with qtbot.waitSignal(window.run_finished, timeout=120_000) as sig:
+        window.start_run()
+    assert sig.args[0].status == "failed"
+    dialog = window.error_dialog
+    assert dialog is not None and dialog.isVisible()
+    assert "failed on purpose" in dialog.text() and "Traceback" not in dialog.text()
+    window.log_panel.pull()
+    assert "Traceback" in window.log_panel.text()
+
+
+def test_settings_remember_the_last_session(qtbot, catalog, session_dir, settings) -> None:
+    from surgapp.gui.main_window import MainWindow
+    a = MainWindow(catalog=catalog, settings=settings, session_dirs_=[session_dir])
+    qtbot.addWidget(a)
+    a.load_session("tiny-long")
+    a.save_settings()
+    b = MainWindow(catalog=catalog, settings=settings, session_dirs_=[session_dir])
+    qtbot.addWidget(b)
+    b.restore_settings()
+    assert b.cfg is not None and b.cfg.name == "tiny-long"
+
+
+def test_plugin_panel_is_docked_and_gets_results(qtbot, tmp_path, monkeypatch, session_dir, settings) -> None:
+    (tmp_path / "tiny_panel.py").write_text(textwrap.dedent("""
+        from PySide6.QtWidgets import QLabel
+        class Panel(QLabel):
+            def __init__(self, parent):
+                super().__init__("tiny panel", parent)
+                self.results = None
+                self.scenes = 0
+            def update_results(self, results):
+                self.results = results
+            def update_scene(self, scene):
+                self.scenes += 1
+        def make(parent):
+            return Panel(parent)
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from surgapp.discovery import Catalog
+    from surgapp.gui.main_window import MainWindow
+    base = _catalog_plugin()
+
+    class Paneled(base):
+        panel = "tiny_panel:make"
+
+    win = MainWindow(catalog=Catalog.of(Paneled), settings=settings, session_dirs_=[session_dir])
+    qtbot.addWidget(win)
+    win.show()
+    assert win.load_session("tiny-sim")
+    assert win.plugin_panel is not None and win.plugin_panel.text() == "tiny panel"
+    with qtbot.waitSignal(win.run_finished, timeout=120_000):
+        win.start_run()
+    assert win.plugin_panel.results["x"] and win.plugin_panel.scenes > 0
+
+
+def _catalog_plugin():
+    for name, mod in list(sys.modules.items()):
+        if hasattr(mod, "TinyPlugin") and hasattr(mod, "SESSION"):
+            return mod.TinyPlugin
+    raise RuntimeError("the tests/gui conftest is not loaded")
