@@ -245,6 +245,7 @@ class _Mirror:
         self.parent: dict[str, str] = {}
         self.latest: dict[str, tuple[np.ndarray, bool, float | None]] = {}  # child -> (T_parent_child, static, stamp)
         self.logged_at: dict[str, str] = {}  # frame -> entity it was last logged at
+        self._paths: dict[str, str] = {}  # frame -> entity path, dropped whenever the tree changes
         self._unsubscribe: Callable[[], None] | None = None
 
     def start(self) -> None:
@@ -265,6 +266,12 @@ class _Mirror:
             self._unsubscribe = None
 
     def entity(self, frame: str) -> str:
+        path = self._paths.get(frame)
+        if path is None:
+            path = self._paths[frame] = self._entity(frame)
+        return path
+
+    def _entity(self, frame: str) -> str:
         chain = [frame]
         while chain[-1] in self.parent and len(chain) <= len(self.parent) + 1:
             chain.append(self.parent[chain[-1]])
@@ -280,6 +287,8 @@ class _Mirror:
                 return
             child, parent = edge.child, edge.parent
             reparented = self.parent.get(child) != parent
+            if reparented:
+                self._paths.clear()
             self.parent[child] = parent
             self.latest[child] = (np.array(T, dtype=float), bool(edge.static), edge.stamp)
             if reparented:
@@ -297,6 +306,7 @@ class _Mirror:
             rec._apply_time()
             rec.rec.log(path, rr.Clear(recursive=True))
             del self.parent[edge.child]
+            self._paths.clear()
             self.latest.pop(edge.child, None)
             self.logged_at.pop(edge.child, None)
             for c in [c for c, p in self.parent.items() if p == edge.child]:
@@ -318,16 +328,16 @@ class _Mirror:
         rec = self.recorder
         T, static, stamp = self.latest[child]
         path = self.entity(child)
-        arch = _transform(T, path)
-        if path not in self.logged_at.values():
+        arch = rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])  # the registry validated T
+        if self.logged_at.get(child) != path:
             rec.rec.log(path, rr.TransformAxes3D(self.axis_length), static=True)
-        self.logged_at[child] = path
+            self.logged_at[child] = path
         if static:
             rec.rec.log(path, arch, static=True)
             return
         rec._apply_time(time=stamp)
         rec.rec.log(path, arch)
-        if stamp is not None and rec._time is not None:
+        if stamp is not None and rec._time is not None and stamp != rec._time:
             rec.rec.set_time("time", duration=rec._time)  # leave this thread's time as the plugin set it
 
 
