@@ -60,6 +60,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["gui"]:  # everything after `gui` is the GUI's own command line, --help included
+        return cmd_gui(argv[1:])
     try:
         args = _build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error (already printed)

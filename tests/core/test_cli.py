@@ -173,7 +173,8 @@ def test_gui_delegates_to_the_gui_app(monkeypatch):
     module.main = lambda argv: seen.append(argv) or 0
     monkeypatch.setitem(sys.modules, "surgapp.gui.app", module)
     assert cli.main(["gui", "markers-sim", "--set", "seed=2"]) == 0
-    assert seen == [["markers-sim", "--set", "seed=2"]]
+    assert cli.main(["gui", "--help"]) == 0
+    assert seen == [["markers-sim", "--set", "seed=2"], ["--help"]]
 
 
 def test_gui_without_pyside_says_what_to_install(monkeypatch, capsys):
