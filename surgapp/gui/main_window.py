@@ -35,6 +35,7 @@ log = logging.getLogger("surgapp.gui")
 REFRESH_HZ = 30
 WORLD_EVERY = 3  # the 3D world view redraws at 10 Hz (software GL on a CI machine is slow)
 PANELS_EVERY = 6  # frames tree and progress text at 5 Hz
+RENDER_DUTY = 0.35  # while a run is going, drawing may take at most this share of the GUI thread's time
 
 
 def session_dirs() -> list[Path]:
@@ -101,6 +102,7 @@ class MainWindow(QMainWindow):
         self._plugin_dock: QDockWidget | None = None
         self._dirty = True
         self._closed = False
+        self._next_render = 0.0
         self._tick = 0
         self._frame_times: list[float] = []
         self._unsubs: list[Any] = [self.sink.subscribe(self._mark_dirty)]
@@ -167,6 +169,7 @@ class MainWindow(QMainWindow):
         QVBoxLayout(self.params_box).setContentsMargins(2, 8, 2, 2)
         self.params_scroll = QScrollArea()
         self.params_scroll.setWidgetResizable(True)
+        self.params_scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         self.params_box.layout().addWidget(self.params_scroll)
         self.devices_box = QGroupBox("Devices")
         QVBoxLayout(self.devices_box).setContentsMargins(2, 8, 2, 2)
@@ -176,7 +179,7 @@ class MainWindow(QMainWindow):
         ll.addWidget(gs)
         ll.addWidget(self.params_box, 1)
         ll.addWidget(self.devices_box)
-        left.setMinimumWidth(300)
+        left.setMinimumWidth(340)
         self.dock_session = self._dock("Session", left, Qt.DockWidgetArea.LeftDockWidgetArea, "dockSession")
 
         # right: world view above the frame tree
@@ -197,9 +200,10 @@ class MainWindow(QMainWindow):
         self.splitDockWidget(self.dock_results, self.dock_log, Qt.Orientation.Horizontal)
         self.tabifyDockWidget(self.dock_log, self.dock_runs)
         self.dock_log.raise_()
-        self.resizeDocks([self.dock_session, self.dock_world], [330, 420], Qt.Orientation.Horizontal)
+        self.resizeDocks([self.dock_session, self.dock_world], [360, 440], Qt.Orientation.Horizontal)
         self.resizeDocks([self.dock_world, self.dock_frames], [430, 330], Qt.Orientation.Vertical)
-        self.resizeDocks([self.dock_results], [250], Qt.Orientation.Vertical)
+        self.resizeDocks([self.dock_results], [260], Qt.Orientation.Vertical)
+        self.resizeDocks([self.dock_results, self.dock_log], [900, 700], Qt.Orientation.Horizontal)
         self.runs_panel.refresh(self.session_dirs)
 
     def _build_actions(self) -> None:
@@ -518,9 +522,11 @@ class MainWindow(QMainWindow):
     def _refresh_views(self, force: bool = False) -> None:
         if self._closed or not (self._dirty or force):
             return
+        t0 = time.perf_counter()
+        if not force and t0 < self._next_render:
+            return  # software GL is slow: back off so the run (same process, same GIL) keeps its pace
         self._dirty = False
         scene = self.sink.snapshot()
-        t0 = time.perf_counter()
         self.ar_view.refresh(scene, self.frames)
         if force or self._tick % WORLD_EVERY == 0:
             self.world_view.refresh(scene, self.frames)
@@ -528,7 +534,10 @@ class MainWindow(QMainWindow):
             self._dirty = True  # the world view still owes this state
         if force and self.frames is not None:
             self.frames_panel.refresh(self.frames)
-        self._note_frame(time.perf_counter() - t0, scene)
+        dt = time.perf_counter() - t0
+        if self.worker is not None:
+            self._next_render = t0 + dt / RENDER_DUTY
+        self._note_frame(dt, scene)
         if self.plugin_panel is not None and hasattr(self.plugin_panel, "update_scene"):
             try:
                 self.plugin_panel.update_scene(scene)
@@ -607,7 +616,8 @@ class MainWindow(QMainWindow):
         buf = QBuffer()
         buf.open(QIODevice.OpenModeFlag.WriteOnly)
         pix.save(buf, "PNG")
-        return atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False)
+        from surgapp.render.offscreen import public_file
+        return public_file(atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False))
 
     def closeEvent(self, event: Any) -> None:
         if self._closed:

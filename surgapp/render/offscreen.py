@@ -42,6 +42,20 @@ def offscreen_window(size: tuple[int, int]):
     return rw
 
 
+def write_png(path: Path, rgb: np.ndarray, *, overwrite: bool = False) -> Path:
+    """An RGB image as a PNG, atomically, readable like any file the user makes (mkstemp leaves 0600)."""
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
+    if not ok:
+        raise ValueError(f"cannot encode {path} as PNG")
+    return public_file(atomic_write_bytes(path, png.tobytes(), overwrite=overwrite, backup=False))
+
+
+def public_file(path: Path) -> Path:
+    """Make a written image world-readable, 0644 (temp-file writes are owner-only; reading the umask races)."""
+    os.chmod(path, 0o644)
+    return path
+
+
 def read_pixels(render_window) -> np.ndarray:
     """The window's back buffer as an RGB (H, W, 3) uint8 array, row 0 at the top."""
     w, h = render_window.GetSize()
@@ -154,10 +168,8 @@ class ARFrameWriter:
     def _write(self, rgb: np.ndarray, bg: Any) -> None:
         index = int(getattr(bg, "index", len(self.written)))
         path = self.out_dir / f"ar_{index:06d}.png"
-        ok, png = cv2.imencode(".png", rgb[:, :, ::-1])
         try:
-            atomic_write_bytes(path, png.tobytes())
-            self.written.append(path)
+            self.written.append(write_png(path, rgb))
         except Exception as exc:  # a refused overwrite or a full disk must not stop the run
             self.errors.append(str(exc))
             log.warning("AR frame not saved: %s", exc)

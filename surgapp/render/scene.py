@@ -405,7 +405,7 @@ class FramesLayer:
                 lab = vtkBillboardTextActor3D()
                 lab.SetInput(name)
                 tp = lab.GetTextProperty()
-                tp.SetFontSize(13)
+                tp.SetFontSize(11)
                 tp.SetColor(0.85, 0.9, 0.95)
                 tp.SetJustificationToLeft()
                 lab.SetDisplayOffset(6, 4)
