@@ -191,8 +191,11 @@ def _rerun_command() -> list[str]:
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from surgapp.runs import resolve_run
+    from surgapp.runs import recording_finished, resolve_run
     rrd = resolve_run(args.run, _default_roots()).resolve()
+    if not recording_finished(rrd):
+        print(f"note: {rrd} was not closed by its run (the process was killed); it opens with a whole-file "
+              f"scan, and `rerun rrd migrate {rrd}` adds the missing index (keeping a .backup.rrd)", file=sys.stderr)
     if args.web:
         cmd = _rerun_command() + ["--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(args.port),
                                   str(rrd)]

@@ -95,3 +95,17 @@ def resolve_run(arg: str | Path, roots: list[Path]) -> Path:
                     return run.recording
     raise ConfigError(f"{arg}: not a run folder, a .rrd file, a run name or a session name with runs "
                       f"(see `surgapp runs`)")
+
+
+def recording_finished(path: Path) -> bool:
+    """True when the .rrd has rerun's footer (its writer closed it); a killed run's file has none.
+
+    Such a file still opens (rerun scans it whole); ``rerun rrd migrate FILE`` adds the index.
+    """
+    import warnings
+
+    import rerun as rr
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rr.chunk.RrdReader(str(path))
+    return not any("footer" in str(w.message) for w in caught)
