@@ -153,7 +153,7 @@ class _FakeCapture:
             time.sleep(0.002)
             return True, np.full((H, W, 3), self.n % 255, np.uint8)
         if self.stall:
-            self.released.wait(5.0)
+            self.released.wait(0.8)
         return False, None
 
     def release(self):

@@ -39,13 +39,12 @@ def test_ippe_square_on_warped_image_matches_truth(synth, dictionary, seed):
     assert pose.reprojection_px < 0.5
 
 
-def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto",
-               light_intensity=1.0):
+def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto"):
     from surgapp.sim.camera import open_sim_camera
     from surgapp.sim.world import SimWorld
     clock = SimClock()
     frames = FrameRegistry(clock=clock)
-    table = {"background": [0.4, 0.4, 0.4], "renderer": renderer, "lights": [{"intensity": light_intensity}],
+    table = {"background": [0.4, 0.4, 0.4], "renderer": renderer,
              "bodies": [{"name": "tag", "kind": "target", "image": image,
                          ("square_size" if image.startswith("charuco") else "marker_size"): marker_size}]}
     world = SimWorld.from_config(table, seed=0, frames=frames, clock=clock)
@@ -58,15 +57,8 @@ def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:
 K_SIM = np.array([[615.0, 0.0, 330.2], [0.0, 603.5, 231.8], [0.0, 0.0, 1.0]])  # off-centre, fx != fy
 
 
-EGL_SATURATES = pytest.mark.xfail(strict=True, reason=(
-    "surgapp.sim.world's EGL ambient gain (1.8) at the default light clips the target's white to 255, which "
-    "moves every black/white edge ~0.3 px into the black: markers look 0.5% small, 1.1-1.9 mm too far at "
-    "0.3 m. With the light at intensity 0.5 (test above) EGL is exact. Remove this marker when the sim stops "
-    "saturating."))
-
-
-def _check_sim_marker(synth, seeds, renderer, light_intensity=1.0):
-    world, frames, cam = _sim_world(L, K_SIM, renderer=renderer, light_intensity=light_intensity)
+def _check_sim_marker(synth, seeds, renderer):
+    world, frames, cam = _sim_world(L, K_SIM, renderer=renderer)
     try:
         for seed in seeds:
             T_true = synth.pose(np.random.default_rng(seed), distance=0.3)
@@ -85,29 +77,23 @@ SIM_SEEDS = (10, 11, 12, 13, 14, 15)
 
 
 def test_ippe_square_on_simulated_render_matches_truth_tiny(synth):
-    """The issue's check: a marker placed by the simulation at 0.3 m, rendered with an off-centre K, no noise."""
+    """The issue's check: a marker placed by the simulation at 0.3 m, rendered with an off-centre K, no noise.
+
+    Edges must not be clipped to white: a saturated ramp moves a black/white edge ~0.3 px into the black
+    (seen with an earlier EGL gain: markers 0.5 % small, 1.1-1.9 mm too far at 0.3 m).
+    """
     _check_sim_marker(synth, SIM_SEEDS, "tiny")
 
 
-def test_ippe_square_on_simulated_render_matches_truth_egl_unsaturated(synth):
-    import surgapp.sim.world as sim_world
-    if sim_world._egl_path() is None:
-        pytest.skip("pybullet's EGL plugin does not load here")
-    _check_sim_marker(synth, SIM_SEEDS, "egl", light_intensity=0.5)
-
-
-@EGL_SATURATES
-def test_ippe_square_on_simulated_render_matches_truth_egl_default(synth):
-    import surgapp.sim.world as sim_world
-    if sim_world._egl_path() is None:
-        pytest.skip("pybullet's EGL plugin does not load here")
-    _check_sim_marker(synth, SIM_SEEDS, "egl")
+def test_ippe_square_on_simulated_render_matches_truth(synth):
+    """The same with the world's default renderer (EGL where its plugin loads)."""
+    _check_sim_marker(synth, SIM_SEEDS, "auto")
 
 
 def test_charuco_board_pose_on_simulated_render_matches_truth(synth):
     """The board frame (OpenCV: top-left, y down, z in) maps to the target frame by T_centred_board."""
     spec = BoardSpec("b", "charuco", cols=5, rows=4, marker_length=0.7 * 0.025, square_length=0.025)
-    world, frames, cam = _sim_world(0.025, K_SIM, image="charuco:5x4:DICT_4X4_50", light_intensity=0.5)
+    world, frames, cam = _sim_world(0.025, K_SIM, image="charuco:5x4:DICT_4X4_50")
     try:
         d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
         board = spec.make(d)
@@ -179,3 +165,25 @@ def test_planar_ambiguity_is_reported(synth, dictionary):
     vague = _solve_single(image, synth.K, 3, length=0.02)
     assert vague.ambiguity > 0.3  # the two solutions explain the image about equally well
     assert rotation_error_deg(vague.T, vague.T_alternative) > 2.0
+
+
+def test_frame_detector_picks_single_markers_and_board_markers_apart(synth, dictionary):
+    """ids = (...) selects single markers; without it, ids that belong to a board are not single markers."""
+    tex7, ratio = synth.marker_texture(dictionary, 7)
+    tex9, _ = synth.marker_texture(dictionary, 9)
+    T7, T9 = np.eye(4), np.eye(4)
+    T7[:3, :3] = T9[:3, :3] = cv2.Rodrigues(np.array([np.pi, 0.0, 0.0]))[0]
+    T7[:3, 3], T9[:3, 3] = [-0.05, 0.0, 0.3], [0.05, 0.0, 0.3]
+    a = synth.warp_planar(tex7, L * ratio, T7, synth.K)
+    b = synth.warp_planar(tex9, L * ratio, T9, synth.K)
+    image = np.where(b != 110, b, a).astype(np.uint8)
+    only7 = detection.FrameDetector(dictionary, L, ids=(7,))(image, synth.K, np.zeros(5))
+    assert sorted(only7.ids.tolist()) == [7, 9] and [p.id for p in only7.markers] == [7]
+    grid = BoardSpec("g", "grid", cols=2, rows=2, marker_length=L, separation=0.01, first_id=8)  # ids 8..11
+    with_board = detection.FrameDetector(dictionary, L, (grid,))(image, synth.K, np.zeros(5))
+    assert [p.id for p in with_board.markers] == [7]
+    assert dict(with_board.poses()).keys() == {"marker_7"}  # one board marker: 4 < 6 points, no pose
+    both = detection.FrameDetector(dictionary, L)(image, synth.K, np.zeros(5))
+    poses = dict(both.poses())
+    assert poses.keys() == {"marker_7", "marker_9"}
+    assert 1000 * translation_error(poses["marker_9"], T9) < 1.0
