@@ -151,7 +151,10 @@ def parse_override(item: str) -> tuple[tuple[str, ...], Any]:
     try:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError as exc:
-        if _BARE_WORD.match(value) and value.lower() not in ("true", "false", "inf", "nan"):
+        if value.lower() in ("true", "false"):
+            raise ConfigError(f"--set {item!r}: TOML booleans are lowercase: {key}={value.lower()} "
+                              f"(or {key}='\"{value}\"' for the text)") from None
+        if _BARE_WORD.match(value) and value.lower() not in ("inf", "nan"):
             parsed = value
         else:
             msg = str(exc).split(" (at line")[0]

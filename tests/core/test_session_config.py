@@ -83,6 +83,8 @@ def test_overrides_apply_and_are_validated(tmp_path):
     ("a..b=1", r"not a valid dotted key"),
     ("=3", r"not a valid dotted key"),
     ("seed.x=1", r"seed is an integer in the session, not a table"),
+    ("allow_motion=True", r"TOML booleans are lowercase: allow_motion=true"),
+    ("params.gain=1,5", r"is not valid TOML"),
 ])
 def test_malformed_set_is_one_clear_error(tmp_path, item, pattern):
     with pytest.raises(ConfigError, match=pattern):
