@@ -25,9 +25,13 @@ from typing import Sequence
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM, is_accurate, pose_errors  # noqa: F401 (re-export)
+from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM, is_accurate, pose_errors
 from .consensus import consensus_ratio
 from .factors import FACTOR_NAMES
+
+__all__ = ["ACCURATE_ROT_DEG", "ACCURATE_TRANS_MM", "cells", "error_quantiles", "factor_auc", "is_accurate",
+           "path_summary", "pose_errors", "positions", "precision_recall", "select", "summary", "table1",
+           "table2", "table3", "wrg_matched"]
 
 Arrays = dict[str, np.ndarray]
 FACTOR_COLUMNS = ("f1", "f2", "f3")
