@@ -16,6 +16,7 @@ Link frame names are the URDF link names with ``panda_`` replaced by the ``prefi
 from __future__ import annotations
 
 import math
+import threading
 import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -45,6 +46,27 @@ def panda_urdf_path() -> Path:
     return path
 
 
+_SHADOW: dict[str, tuple[int, int]] = {}
+#: Guards the shared shadow body: pybullet's IK reads the body's joint state, so one solve at a time.
+_SHADOW_LOCK = threading.RLock()
+
+
+def _shadow_panda(urdf_path: Path) -> tuple[int, int]:
+    """(client, body) of the process's one private DIRECT client holding a Panda for pybullet's IK.
+
+    Shared and never disconnected: connecting and disconnecting clients per robot recycles client
+    ids, which upsets the SimWorld's pooled (EGL) clients; one idle DIRECT client costs nothing.
+    """
+    import pybullet as p
+
+    with _SHADOW_LOCK:
+        key = str(urdf_path)
+        if key not in _SHADOW or not p.isConnected(_SHADOW[key][0]):
+            client = p.connect(p.DIRECT)
+            _SHADOW[key] = (client, p.loadURDF(key, useFixedBase=True, physicsClientId=client))
+        return _SHADOW[key]
+
+
 class PandaKinematics:
     """FK and IK of the Panda arm in its base frame (``panda_link0``), independent of any world."""
 
@@ -58,8 +80,7 @@ class PandaKinematics:
         self.finger_opening = float(finger_opening)
         self.restarts = int(restarts)
         self._rng = np.random.default_rng(seed)
-        self._client = p.connect(p.DIRECT)
-        self._body = p.loadURDF(str(self.urdf_path), useFixedBase=True, physicsClientId=self._client)
+        self._client, self._body = _shadow_panda(self.urdf_path)
         self._joint_index, self._link_index = body_indices(self._client, self._body)
         self._arm = [self._joint_index[n] for n in ARM_JOINTS]
         # pybullet's IK works on every movable joint (arm + fingers) in index order.
@@ -73,17 +94,7 @@ class PandaKinematics:
         self._paths: dict[str, SerialPath] = {}
 
     def close(self) -> None:
-        import pybullet as p
-
-        if self._client is not None and p.isConnected(self._client):
-            p.disconnect(self._client)
-        self._client = None
-
-    def __del__(self) -> None:  # the private client is a C resource
-        try:
-            self.close()
-        except Exception:
-            pass
+        """Nothing to release: the shadow client is shared by the process (see ``_shadow_panda``)."""
 
     @property
     def links(self) -> list[str]:
@@ -134,11 +145,12 @@ class PandaKinematics:
         best, best_err = None, (math.inf, math.inf)
         for seed in seeds:
             seed = np.clip(seed, self.limits[:, 0], self.limits[:, 1])
-            self._set_shadow(seed)
-            sol = p.calculateInverseKinematics(
-                self._body, self._link_index[link], pos, orn, lowerLimits=self._lower, upperLimits=self._upper,
-                jointRanges=self._ranges, restPoses=self._full(seed), maxNumIterations=100,
-                residualThreshold=1e-6, physicsClientId=self._client)
+            with _SHADOW_LOCK:
+                self._set_shadow(seed)
+                sol = p.calculateInverseKinematics(
+                    self._body, self._link_index[link], pos, orn, lowerLimits=self._lower,
+                    upperLimits=self._upper, jointRanges=self._ranges, restPoses=self._full(seed),
+                    maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self._client)
             for start in (np.array(sol[:7]), seed):  # pybullet's guess first, then the raw seed
                 q = self._refine(T, link, start)
                 err = pose_error(self.link_pose(q, link), T)

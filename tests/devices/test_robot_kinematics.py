@@ -155,11 +155,16 @@ def _link_states(client, body, q_by_joint_index):
     return out
 
 
+@pytest.fixture(scope="module")
+def shared_client():
+    # one client for the module, never disconnected: recycled client ids upset the SimWorld's EGL pool
+    return p.connect(p.DIRECT)
+
+
 @pytest.fixture
-def client():
-    c = p.connect(p.DIRECT)
-    yield c
-    p.disconnect(c)
+def client(shared_client):
+    p.resetSimulation(physicsClientId=shared_client)
+    return shared_client
 
 
 @pytest.mark.parametrize("model", ["nominal", "true"])
