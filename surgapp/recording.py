@@ -302,9 +302,8 @@ class _Mirror:
         with rec._lock:
             if rec._closed or self.parent.get(edge.child) != edge.parent:
                 return
-            path = self.entity(edge.child)
-            rec._apply_time()
-            rec.rec.log(path, rr.Clear(recursive=True))
+            latest = self.latest.get(edge.child)
+            self._clear(self.entity(edge.child), static=bool(latest and latest[1]))
             del self.parent[edge.child]
             self._paths.clear()
             self.latest.pop(edge.child, None)
@@ -318,11 +317,19 @@ class _Mirror:
             f = todo.pop()
             old = self.logged_at.get(f)
             if old is not None and old != self.entity(f):
-                self.recorder._apply_time()
-                self.recorder.rec.log(old, rr.Clear(recursive=False))
+                self._clear(old, static=bool(f in self.latest and self.latest[f][1]))
             if f in self.latest:
                 self._log_edge(f)
             todo.extend(c for c, p in self.parent.items() if p == f)
+
+    def _clear(self, path: str, *, static: bool) -> None:
+        """Hide an entity the tree no longer uses: from now on, or for good when its data was static
+        (a timed Clear cannot hide static data in rerun)."""
+        if static:
+            self.recorder.rec.log(path, rr.Clear(recursive=False), static=True)
+        else:
+            self.recorder._apply_time()
+            self.recorder.rec.log(path, rr.Clear(recursive=False))
 
     def _log_edge(self, child: str) -> None:
         rec = self.recorder

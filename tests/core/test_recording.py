@@ -178,3 +178,16 @@ def test_an_existing_recording_is_never_replaced_silently(tmp_path):
     with pytest.raises(FileExistsRefused, match="never replaced silently"):
         Recorder(path)
     Recorder(path, overwrite=True).close()
+
+
+def test_a_static_edge_moved_by_a_new_parent_is_cleared_statically_at_its_old_path(tmp_path):
+    frames = FrameRegistry(clock=SimClock())
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.mirror(frames)
+    frames.set("cam", "marker", T(0, 0, 0.5), static=True)
+    frames.set("base", "cam", T(0, 0, 1), static=True)  # cam's tree now hangs under base
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    assert np.allclose(translations(rows["/world/base/cam/marker"]), [[0, 0, 0.5]])
+    # a timed Clear cannot hide static data in rerun: the old path gets a static one
+    assert any(r["static"] and r.get("Clear:is_recursive") == [False] for r in rows["/world/cam/marker"])
