@@ -275,7 +275,7 @@ class SimPanda(SimRobot):
 PARAMS: dict[str, type] = {
     "prefix": str, "base_pose": list, "tool_link": str, "camera_link": str, "camera_offset": list,
     "camera_frame": str, "workspace": list, "max_age": float, "home": list, "ik_restarts": int,
-    "control_dt": float, "allow_motion": bool,
+    "control_dt": float, "realtime": float, "allow_motion": bool,
 }
 
 
@@ -285,7 +285,8 @@ def open_sim_panda(role: str, params: dict, env: DeviceEnv) -> SimPanda:
     Parameters: ``prefix`` (frame-name prefix, default "panda_"), ``base_pose`` (T_world_base: 4x4 or
     [x, y, z(, rx, ry, rz)]), ``tool_link`` (default "hand"), ``camera_link``/``camera_offset``/
     ``camera_frame`` (the wrist-camera mount), ``workspace`` ([[xmin, ymin, zmin], [xmax, ymax, zmax]] m
-    in the base frame), ``max_age`` (s), ``home`` (7 joints, rad), ``ik_restarts``, ``control_dt`` (s).
+    in the base frame), ``max_age`` (s), ``home`` (7 joints, rad), ``ik_restarts``, ``control_dt`` (s),
+    ``realtime`` (0 = as fast as possible, 1.0 = motions also take their duration in wall time).
     """
     check_params(role, params, PARAMS)
     home = params.get("home", list(HOME_Q))
@@ -293,7 +294,8 @@ def open_sim_panda(role: str, params: dict, env: DeviceEnv) -> SimPanda:
         raise ConfigError(f"devices.{role}.home: expected 7 joint values (rad), got {len(home)}")
     workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else \
         WorkspaceBox((-0.9, -0.9, -0.05), (0.9, 0.9, 1.25))
-    return SimPanda(
+    realtime = _realtime(params, role)
+    robot = SimPanda(
         role, world=env.world(), frames=env.frames, clock=env.clock, prefix=params.get("prefix", "panda_"),
         T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
         tool_link=params.get("tool_link", "hand"), camera_link=params.get("camera_link", "hand"),
@@ -301,6 +303,16 @@ def open_sim_panda(role: str, params: dict, env: DeviceEnv) -> SimPanda:
         if "camera_offset" in params else None,
         camera_frame=params.get("camera_frame"), workspace=workspace, max_age=params.get("max_age", 0.5),
         home_q=home, seed=env.seed, restarts=params.get("ik_restarts", 8), control_dt=params.get("control_dt", 0.02))
+    robot.realtime = realtime
+    return robot
+
+
+def _realtime(params: dict, role: str) -> float:
+    value = float(params.get("realtime", 0.0))
+    if value < 0:
+        raise ConfigError(f"devices.{role}.realtime: 0 (as fast as possible) or a positive speed-up factor "
+                          f"(1.0 = real time), got {value}")
+    return value
 
 
 def ik_time(n: int = 50, seed: int = 0, link: str = "panda_hand") -> dict[str, float]:

@@ -310,7 +310,7 @@ class SimPsm(SimRobot):
 PARAMS: dict[str, type] = {
     "prefix": str, "base_pose": list, "dh_offsets": dict, "offsets": str, "offset_scale": float,
     "marker_offset": list, "marker_frame": str, "workspace": list, "max_age": float, "home": list,
-    "control_dt": float, "allow_motion": bool,
+    "control_dt": float, "realtime": float, "allow_motion": bool,
 }
 
 
@@ -339,7 +339,7 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
     paper | random | none, default paper; seeded by the session seed), ``offset_scale``, ``dh_offsets``
     (explicit ``{"2": {alpha=, a=, theta=, d=}}`` in m/rad, replacing the preset for those joints),
     ``marker_offset`` (T_tip_marker: [x, y, z(, rx, ry, rz)]), ``marker_frame``, ``workspace`` (box in the
-    base frame, m), ``max_age`` (s), ``home`` (7 joints), ``control_dt`` (s).
+    base frame, m), ``max_age`` (s), ``home`` (7 joints), ``control_dt`` (s), ``realtime`` (wall-time pacing).
     """
     check_params(role, params, PARAMS)
     preset = params.get("offsets", "paper")
@@ -353,7 +353,10 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
         raise ConfigError(f"devices.{role}.home: expected 7 joint values (6 arm joints + jaw), got {len(home)}")
     workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else \
         WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05))
-    return SimPsm(
+    from surgapp.sim.panda import _realtime
+
+    realtime = _realtime(params, role)
+    robot = SimPsm(
         role, world=env.world(), frames=env.frames, clock=env.clock, prefix=params.get("prefix", "psm_"),
         nominal=nominal, true=nominal.with_offsets(offsets),
         T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
@@ -361,6 +364,8 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
         if "marker_offset" in params else None,
         marker_frame=params.get("marker_frame"), workspace=workspace, max_age=params.get("max_age", 0.5),
         home_q=home, seed=env.seed, control_dt=params.get("control_dt", 0.02))
+    robot.realtime = realtime
+    return robot
 
 
 def ik_time(n: int = 50, seed: int = 0) -> dict[str, float]:

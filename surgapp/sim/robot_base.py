@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -345,6 +346,9 @@ class SimRobot(GuardedMotion, Robot):
         self.home_q = np.asarray(home_q, dtype=float)
         self.T_world_base = np.asarray(T_world_base, dtype=float)
         self.control_dt = float(control_dt)
+        #: 0: motions run as fast as the host can (sim time still advances by the motion time);
+        #: r > 0: each control tick also sleeps dt / r of wall time (1.0 = watch it move at real speed).
+        self.realtime = 0.0
         self._q = self.home_q.copy()
         self._stop = threading.Event()
         self._lock = threading.RLock()
@@ -407,8 +411,7 @@ class SimRobot(GuardedMotion, Robot):
 
     # --- state ------------------------------------------------------------------------------------
     def joint_positions(self) -> np.ndarray:
-        with self._lock:
-            return self._q.copy()
+        return self._q.copy()  # lock-free: _q is replaced whole, never mutated in place
 
     def _apply(self, q: np.ndarray) -> None:
         """Set the joints in the shared world and hold them there against gravity."""
@@ -460,6 +463,8 @@ class SimRobot(GuardedMotion, Robot):
                 qk = q if k == steps else q0 + (k / steps) * (q - q0)
                 if duration > 0:
                     self.world.step(duration / steps)
+                    if self.realtime > 0:
+                        time.sleep(duration / steps / self.realtime)
                 self._q = qk.copy()
                 self._apply(qk)
                 self._publish(qk)

@@ -326,3 +326,22 @@ def test_fk_of_the_current_state_republishes_it(env):
         np.testing.assert_allclose(env.frames.lookup("psm_base", "psm_tool_tip"), poses["psm_tool_tip"])
         other = psm.fk(np.array([0.1, 0.1, 0.1, 0, 0, 0, 0]))  # a hypothetical q is not published
         assert not np.allclose(other["psm_tool_tip"], env.frames.lookup("psm_base", "psm_tool_tip"))
+
+
+def test_stop_from_another_thread_during_a_real_time_motion(env):
+    import threading
+    import time
+
+    with open_panda(env, realtime=1.0) as arm:
+        q0 = arm.joint_positions()
+        target = q0.copy()
+        target[0] += 1.0  # 0.92 s at speed 0.5
+        threading.Timer(0.25, arm.stop).start()
+        t0 = time.monotonic()
+        with pytest.raises(MotionStopped):
+            arm.move_joints(target, speed=0.5)
+        assert time.monotonic() - t0 < 0.8
+        q = arm.joint_positions()
+        assert q0[0] + 0.05 < q[0] < target[0] - 0.05
+    with pytest.raises(ConfigError, match="realtime"):
+        open_panda(env, realtime=-1.0)
