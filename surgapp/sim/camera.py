@@ -159,13 +159,14 @@ class SimCamera(Camera):
             raise DeviceError(f"camera {self.role!r}: its pose T_world_{self.frame} is not in the registry ({e}); "
                               f"is its mount {self.mount!r} published (a robot opened, a body named so)?") from None
 
-    def render_clean(self, T_world_cam: np.ndarray | None = None) -> np.ndarray:
-        """The distorted image before sensor effects (noise, blur, exposure), at the current clock."""
+    def render_clean(self, T_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The (distorted) image and depth before sensor effects (noise, blur, exposure) at the current clock."""
         T = self.pose() if T_world_cam is None else T_world_cam
         if self._remap is None:
-            r = self.world.render_full(T, self.K_true, self.size, near=self.near, far=self.far)
+            r = self.world.render_full(T, self.K_true, self.size, near=self.near, far=self.far, segmentation=False)
             return r.bgr, r.depth
-        r = self.world.render_full(T, self._remap.K_render, self._remap.render_size, near=self.near, far=self.far)
+        r = self.world.render_full(T, self._remap.K_render, self._remap.render_size, near=self.near, far=self.far,
+                                   segmentation=False)
         depth = np.where(np.isfinite(r.depth), r.depth, 1e6).astype(np.float32)
         return self._remap.apply(r.bgr), self._remap.apply(depth)
 

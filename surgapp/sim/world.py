@@ -10,7 +10,8 @@ Session-file ``[sim]`` table (lengths m, angles deg)::
     [sim]
     renderer = "auto"            # "auto" (EGL where it loads, else TinyRenderer), "egl", "tiny"
     background = [0.35, 0.32, 0.30]   # RGB 0..1 behind everything (both renderers draw the same)
-    shading = "ambient"          # "ambient" (EGL acne-free, lights in image space) or "directional"
+    shading = "ambient"          # "ambient": flat albedo (TinyRenderer) / lit from behind the target (EGL),
+                                 # lights act in image space; "directional": the renderer shades with light 0
     [[sim.bodies]]
     name = "target"; kind = "target"; image = "skimage:ihc"; size = 0.12
     xyz = [0, 0, 0]; rpy = [0, 0, 0]
@@ -36,7 +37,6 @@ closed worlds return their client (reset) to a per-process pool instead of disco
 
 from __future__ import annotations
 
-import atexit
 import pkgutil
 import shutil
 import tempfile
@@ -54,7 +54,7 @@ from scipy.spatial.transform import Rotation
 from surgapp.clock import SimClock
 from surgapp.errors import ConfigError
 from surgapp.plugin import nearest
-from surgapp.sim import projection
+from surgapp.sim import meshes, projection
 from surgapp.sim.motion import apply_motions, parse_motion
 from surgapp.sim.textures import Texture, make_texture
 
@@ -130,7 +130,7 @@ def _check_keys(table: dict, valid: set[str], where: str) -> None:
 # ---------------------------------------------------------------------------------------------- client pool
 
 _EGL_FILE: str | None = None
-_POOL: dict[bool, list[int]] = {True: [], False: []}
+_POOL: dict[bool, list[int]] = {True: [], False: []}  # only EGL clients are pooled
 _POOL_LOCK = threading.Lock()
 
 
@@ -158,20 +158,20 @@ def _acquire_client(want_egl: bool | None) -> tuple[int, bool]:
 
 
 def _release_client(client: int, egl: bool) -> None:
+    """Make a closed world's client reusable (EGL) or disconnect it (TinyRenderer).
+
+    EGL clients are expensive (~280 MB and ~2 s each here) and disconnecting one breaks every other
+    EGL client in the process, so they are reset and pooled.  After ``resetSimulation`` the plugin
+    maps ``loadTexture`` ids to stale images, so textures are only ever given through OBJ materials
+    (``map_Kd`` in a uniquely named .mtl), never ``loadTexture``.  Parking bodies instead of a reset
+    was tried: body ids then differ between concurrent clients and the plugin draws wrong shapes.
+    """
+    if not egl:
+        p.disconnect(client)
+        return
     p.resetSimulation(physicsClientId=client)
     with _POOL_LOCK:
         _POOL[egl].append(client)
-
-
-@atexit.register
-def _drop_pool() -> None:  # leave EGL clients to process teardown: disconnecting them can crash
-    with _POOL_LOCK:
-        for client in _POOL[False]:
-            try:
-                p.disconnect(client)
-            except p.error:
-                pass
-        _POOL[False].clear()
 
 
 # ---------------------------------------------------------------------------------------------- data
@@ -211,7 +211,7 @@ class Rendered:
 
     bgr: np.ndarray
     depth: np.ndarray
-    segmentation: np.ndarray  # int32 body ids, -1 = background
+    segmentation: np.ndarray | None  # int32 body ids, -1 = background (None when not asked for)
 
 
 # ---------------------------------------------------------------------------------------------- world
@@ -393,32 +393,39 @@ class SimWorld:
         if shape not in _SHAPES:
             raise ConfigError(f"{where}.shape: unknown shape {shape!r}{nearest(str(shape), list(_SHAPES))}; "
                               f"valid: {', '.join(_SHAPES)}")
-        rgba = list(_colour(colour, f"{where}.colour"))
+        rgba = _colour(colour, f"{where}.colour")
         c = self.client
-        vis_frame = [0.0, 0.0, 0.0]
+        col_frame = [0.0, 0.0, 0.0]
         if shape in ("box", "plane"):
             n = 3 if shape == "box" else 2
             ext = _vec([size] * n if np.isscalar(size) else size, n, f"{where}.size", positive=True)
             if shape == "plane":
-                ext, vis_frame = np.array([ext[0], ext[1], 0.001]), [0.0, 0.0, -0.0005]
-            geo = dict(shapeType=p.GEOM_BOX, halfExtents=(ext / 2).tolist())
+                mesh = meshes.quad(ext[0], ext[1])
+                ext, col_frame = np.array([ext[0], ext[1], 0.001]), [0.0, 0.0, -0.0005]
+            else:
+                mesh = meshes.box(ext)
+            col_kw = dict(shapeType=p.GEOM_BOX, halfExtents=(ext / 2).tolist())
         elif shape == "sphere":
             d = float(size if np.isscalar(size) else _vec(size, 1, f"{where}.size", positive=True)[0])
             if d <= 0:
                 raise ConfigError(f"{where}.size: a sphere's diameter must be positive, got {size!r}")
-            geo = dict(shapeType=p.GEOM_SPHERE, radius=d / 2)
+            mesh = meshes.sphere(d / 2)
+            col_kw = dict(shapeType=p.GEOM_SPHERE, radius=d / 2)
         else:
             d, length = _vec(size, 2, f"{where}.size", positive=True)
-            geo = dict(shapeType=p.GEOM_CYLINDER if shape == "cylinder" else p.GEOM_CAPSULE, radius=d / 2)
-        vis_kw = dict(geo, length=float(length)) if shape in ("cylinder", "capsule") else geo
-        col_kw = dict(geo, height=float(length)) if shape in ("cylinder", "capsule") else geo
-        vis = p.createVisualShape(rgbaColor=rgba, specularColor=[0, 0, 0], visualFramePosition=vis_frame,
-                                  physicsClientId=c, **vis_kw)
-        col = p.createCollisionShape(collisionFramePosition=vis_frame, physicsClientId=c, **col_kw) if collision else -1
-        pos, quat = _pq(np.eye(4) if T_world_body is None else T_world_body)
+            mesh = meshes.cylinder(d / 2, length) if shape == "cylinder" else meshes.capsule(d / 2, length)
+            col_kw = dict(shapeType=p.GEOM_CYLINDER if shape == "cylinder" else p.GEOM_CAPSULE, radius=d / 2,
+                          height=float(length))
+        colour_img = np.full((4, 4, 3), np.round(np.asarray(rgba[:3]) * 255), dtype=np.uint8)
+        obj = meshes.write_obj(self._tmp / f"{name}.obj", mesh,
+                               self._write_material(name, make_texture(colour_img)))
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(obj), meshScale=[1, 1, 1], specularColor=[0, 0, 0],
+                                  physicsClientId=c)
+        col = p.createCollisionShape(collisionFramePosition=col_frame, physicsClientId=c, **col_kw) if collision else -1
+        T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=float)
+        pos, quat = _pq(T)
         body = p.createMultiBody(mass, col, vis, pos, quat, physicsClientId=c)
-        return self._register(name, body, "primitive", np.eye(4) if T_world_body is None else T_world_body,
-                              motion or [])
+        return self._register(name, body, "primitive", T, motion or [])
 
     def add_mesh(self, name: str, path: str, T_world_body: np.ndarray | None = None, *, scale: Any = 1.0,
                  texture: Any = None, colour=(1, 1, 1), collision: bool = True, motion: list | None = None,
@@ -432,23 +439,31 @@ class SimWorld:
             raise ConfigError(f"{where}.path: only OBJ meshes are supported (EGL crashes on others), got {path!r}")
         s = _vec([scale] * 3 if np.isscalar(scale) else scale, 3, f"{where}.scale", positive=True).tolist()
         c = self.client
-        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(path), meshScale=s, rgbaColor=list(_colour(colour, where)),
+        tex = make_texture(texture) if texture is not None else None
+        vis_path = self._textured_obj_copy(path, name, tex) if tex is not None else Path(path)
+        vis = p.createVisualShape(p.GEOM_MESH, fileName=str(vis_path), meshScale=s, rgbaColor=list(_colour(colour, where)),
                                   specularColor=[0, 0, 0], physicsClientId=c)
         col = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), meshScale=s, physicsClientId=c) if collision else -1
         T = np.eye(4) if T_world_body is None else np.asarray(T_world_body, dtype=float)
         pos, quat = _pq(T)
         body = p.createMultiBody(0, col, vis, pos, quat, physicsClientId=c)
-        tex = None
-        if texture is not None:
-            tex = make_texture(texture)
-            self._apply_texture(body, tex, name)
         return self._register(name, body, "mesh", T, motion or [], texture=tex)
 
-    def _apply_texture(self, body: int, tex: Texture, name: str) -> None:
+    def _write_material(self, name: str, tex: Texture) -> str:
+        """A uniquely named PNG + .mtl (material ``surgapp``) in this world's folder; the .mtl file name."""
         png = self._tmp / f"{name}.png"
         cv2.imwrite(str(png), cv2.cvtColor(tex.image, cv2.COLOR_RGB2BGR))
-        tid = p.loadTexture(str(png), physicsClientId=self.client)
-        p.changeVisualShape(body, -1, textureUniqueId=tid, rgbaColor=[1, 1, 1, 1], physicsClientId=self.client)
+        mtl = self._tmp / f"{name}.mtl"
+        mtl.write_text(f"newmtl surgapp\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {png.name}\n")
+        return mtl.name
+
+    def _textured_obj_copy(self, path: str, name: str, tex: Texture) -> Path:
+        """A copy of a user's OBJ that uses our texture material (its own materials are dropped)."""
+        lines = [ln for ln in Path(path).read_text(errors="replace").splitlines()
+                 if not ln.startswith(("mtllib", "usemtl"))]
+        out = self._tmp / f"{name}.obj"
+        out.write_text(f"mtllib {self._write_material(name, tex)}\nusemtl surgapp\n" + "\n".join(lines) + "\n")
+        return out
 
     def add_textured_plane(self, image: Any, size_m: float | tuple[float, float], T_world_target: np.ndarray | None,
                            name: str, *, collision: bool = True, motion: list | None = None) -> int:
@@ -466,11 +481,7 @@ class SimWorld:
             w, h = (float(v) for v in size_m)
         if not (w > 0 and h > 0):
             raise ConfigError(f"target {name!r}: size must be positive, got {size_m!r}")
-        obj = self._tmp / f"{name}.obj"
-        # v = 0 is the texture's bottom row; counter-clockwise seen from +z (front face).
-        obj.write_text(
-            f"v {-w/2:.9f} {-h/2:.9f} 0\nv {w/2:.9f} {-h/2:.9f} 0\nv {w/2:.9f} {h/2:.9f} 0\nv {-w/2:.9f} {h/2:.9f} 0\n"
-            "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\nvn 0 0 1\nf 1/1/1 2/2/1 3/3/1\nf 1/1/1 3/3/1 4/4/1\n")
+        obj = meshes.write_obj(self._tmp / f"{name}.obj", meshes.quad(w, h), self._write_material(name, tex))
         c = self.client
         vis = p.createVisualShape(p.GEOM_MESH, fileName=str(obj), meshScale=[1, 1, 1], specularColor=[0, 0, 0],
                                   physicsClientId=c)
@@ -479,7 +490,6 @@ class SimWorld:
         T = np.eye(4) if T_world_target is None else np.asarray(T_world_target, dtype=float)
         pos, quat = _pq(T)
         body = p.createMultiBody(0, col, vis, pos, quat, physicsClientId=c)
-        self._apply_texture(body, tex, name)
         return self._register(name, body, "target", T, motion or [], texture=tex, size_m=(w, h))
 
     # ------------------------------------------------------------------ poses and time
@@ -553,20 +563,17 @@ class SimWorld:
 
         Unnamed bodies (no registry name) count as hits too and are reported as ``"body<id>"``.
         """
-        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-        start = a
-        for _ in range(16):
-            hit = p.rayTest(start.tolist(), b.tolist(), physicsClientId=self.client)[0]
-            body, frac, pos = hit[0], hit[2], np.asarray(hit[3])
+        a, b = [float(v) for v in np.asarray(a, dtype=float)], [float(v) for v in np.asarray(b, dtype=float)]
+        hits = []
+        for n in range(64):  # reportHitNumber = n returns the n-th of all hits (unordered)
+            body, _, frac = p.rayTestBatch([a], [b], reportHitNumber=n, physicsClientId=self.client)[0][:3]
             if body < 0:
-                return None
+                break
+            hits.append((frac, body))
+        for _, body in sorted(hits):
             name = self._by_id.get(body, f"body{body}")
             if name not in ignore:
                 return name
-            seg = b - start
-            start = pos + seg / max(np.linalg.norm(seg), 1e-12) * 1e-5
-            if np.dot(b - start, seg) <= 0:
-                return None
         return None
 
     # ------------------------------------------------------------------ lighting and rendering
@@ -581,10 +588,31 @@ class SimWorld:
                 raise ConfigError(f"light.{k}: unknown{nearest(k, sorted(_LIGHT_KEYS))}")
             setattr(light, k, v)
 
+    def _egl_light(self, T_world_cam: np.ndarray) -> list[float]:
+        """EGL's light in "ambient" shading: from behind the planar target nearest the optical axis, else
+        from below.  EGL ignores light coefficients and draws shadow acne and shading steps on surfaces lit
+        at an angle; an OBJ surface lit from behind gets ambient light only and renders flat."""
+        c, z = T_world_cam[:3, 3], T_world_cam[:3, 2]
+        best, direction = np.inf, np.array([0.0, 0.0, -1.0])
+        for b in self._bodies.values():
+            if b.kind != "target":
+                continue
+            T = self.body_pose(b.name)
+            v = T[:3, 3] - c
+            depth = float(v @ z)
+            if depth <= 0:
+                continue
+            off_axis = np.linalg.norm(v - depth * z) / depth
+            if off_axis < best:
+                best, direction = off_axis, -T[:3, 2]
+        return (direction / np.linalg.norm(direction)).tolist()
+
     def render_full(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
-                    renderer: str = "auto", near: float | None = None, far: float | None = None) -> Rendered:
+                    renderer: str = "auto", near: float | None = None, far: float | None = None,
+                    segmentation: bool = True) -> Rendered:
         """Render exactly the pinhole ``K`` at ``size`` = (width, height) from the OpenCV-convention
-        camera pose ``T_world_cam``: BGR image, metric depth and segmentation (body ids)."""
+        camera pose ``T_world_cam``: BGR image, metric depth (inf = nothing) and, when asked,
+        segmentation (body ids, -1 = background; costs a second pass on EGL)."""
         if renderer not in ("auto", self.renderer):
             raise ConfigError(f"render(renderer={renderer!r}): this world renders with {self.renderer!r} "
                               f"(the EGL plugin replaces TinyRenderer on its client); create a world with "
@@ -592,44 +620,46 @@ class SimWorld:
         width, height = int(size[0]), int(size[1])
         if width <= 0 or height <= 0:
             raise ConfigError(f"render size must be positive (width, height), got {size!r}")
+        T_world_cam = np.asarray(T_world_cam, dtype=float)
         near = self.near if near is None else float(near)
         far = self.far if far is None else float(far)
-        P = projection.projection_matrix(K, width, height, near, far,
-                                         projection.RENDERER_OFFSETS[self.renderer])
+        P = projection.projection_matrix(K, width, height, near, far, projection.RENDERER_OFFSETS[self.renderer])
         V = projection.view_matrix(T_world_cam)
-        t = self.clock()
         light = self.lights[0]
-        kw: dict[str, Any] = {}
+        flags = 0 if segmentation else p.ER_NO_SEGMENTATION_MASK
         if self.renderer == "tiny":
+            flat = self.shading == "ambient"
             kw = dict(lightDirection=(light.direction / np.linalg.norm(light.direction)).tolist(),
-                      lightColor=[1.0, 1.0, 1.0], lightAmbientCoeff=float(light.ambient),
-                      lightDiffuseCoeff=float(light.diffuse), lightSpecularCoeff=float(light.specular),
+                      lightColor=[1.0, 1.0, 1.0], lightAmbientCoeff=1.0 if flat else float(light.ambient),
+                      lightDiffuseCoeff=0.0 if flat else float(light.diffuse),
+                      lightSpecularCoeff=0.0 if flat else float(light.specular),
                       shadow=0, renderer=p.ER_TINY_RENDERER)
         else:
-            direction = light.direction if self.shading == "directional" else np.array([0.0, 0.0, -1.0])
-            kw = dict(lightDirection=(direction / np.linalg.norm(direction)).tolist(), shadow=0,
-                      renderer=p.ER_BULLET_HARDWARE_OPENGL)
+            direction = (light.direction / np.linalg.norm(light.direction)).tolist() \
+                if self.shading == "directional" else self._egl_light(T_world_cam)
+            kw = dict(lightDirection=direction, renderer=p.ER_BULLET_HARDWARE_OPENGL)
         with self._lock:
             _, _, rgba, depth, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
-                                                      physicsClientId=self.client, **kw)
+                                                      flags=flags, physicsClientId=self.client, **kw)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
-        seg = np.asarray(seg, dtype=np.int32).reshape(height, width)
-        gain = sum(l.gain(t) for l in self.lights)
+        zbuf = np.asarray(depth, dtype=np.float32).reshape(height, width)
+        background = zbuf >= 1.0
+        gain = sum(l.gain(self.clock()) for l in self.lights)
         if self.renderer == "egl" and self.shading == "ambient":
             gain = gain * _EGL_AMBIENT_GAIN
         bgr = np.ascontiguousarray(rgb[:, :, ::-1])
         if not np.allclose(gain, 1):
             bgr = cv2.transform(bgr, np.diag(np.asarray(gain, dtype=np.float32)[::-1]))  # saturating per-channel gain
-        background = seg < 0
         bgr[background] = (self.background[::-1] * 255).round().astype(np.uint8)
-        depth = projection.linear_depth(np.asarray(depth, dtype=np.float32).reshape(height, width), near, far)
-        depth[background] = np.inf
-        return Rendered(bgr, depth, seg)
+        depth_m = projection.linear_depth(zbuf, near, far)
+        depth_m[background] = np.inf
+        seg_ids = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
+        return Rendered(bgr, depth_m, seg_ids)
 
     def render(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
                renderer: str = "auto", near: float | None = None, far: float | None = None) -> np.ndarray:
-        """The BGR uint8 image of :meth:`render_full` (what a camera sees)."""
-        return self.render_full(T_world_cam, K, size, renderer=renderer, near=near, far=far).bgr
+        """The BGR uint8 image a camera sees (no segmentation pass)."""
+        return self.render_full(T_world_cam, K, size, renderer=renderer, near=near, far=far, segmentation=False).bgr
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -654,8 +684,9 @@ class SimWorld:
             pass
 
 
-#: EGL lit from below (ambient only) draws white at ~130/255; this gain brings it near TinyRenderer's level.
-_EGL_AMBIENT_GAIN = 1.8
+#: EGL lit from behind (ambient only) draws white at 130-180/255 (a faint view-dependent term); 1.4 brightens
+#: it without clipping.
+_EGL_AMBIENT_GAIN = 1.4
 
 
 def _colour(value, where: str) -> tuple[float, float, float, float]:
