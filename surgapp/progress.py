@@ -22,8 +22,9 @@ class RichProgress:
         self._lock = threading.Lock()
 
     def total(self, n: int) -> None:
+        """Start a phase of ``n`` units (the count restarts at 0, as in the GUI's bar)."""
         with self._lock:
-            self._bar.update(self._task, total=max(0, int(n)))
+            self._bar.reset(self._task, total=max(0, int(n)))
 
     def advance(self, k: int = 1) -> None:
         with self._lock:

@@ -196,8 +196,13 @@ def test_rich_progress_draws_counts():
         for _ in range(4):
             bar.advance()
         bar.message("done detecting")
+        bar._bar.refresh()
+        bar.total(2)  # a second phase restarts the count
+        bar.advance()
+        bar._bar.refresh()
     text = buf.getvalue()
     assert "4/4" in text and "done detecting" in text and "probe" in text
+    assert "1/2" in text
 
 
 def test_review_with_a_display_spawns_the_viewer(tmp_path, env, sess, monkeypatch, capsys):
