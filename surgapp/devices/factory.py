@@ -2,7 +2,7 @@
 
 Backends are named ``"module:callable"`` so nothing heavy is imported until a session uses it.
 A factory is called as ``factory(role, params, env)`` where ``params`` is the table without
-``backend``; it raises ConfigError for a bad parameter (listing valid ones) and DeviceError when the
+``backend`` (and without ``record``, which ``open_device`` handles for every camera/tracker backend); it raises ConfigError for a bad parameter (listing valid ones) and DeviceError when the
 device cannot be opened.
 """
 
@@ -74,9 +74,17 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
     if target is None:
         raise ConfigError(f"devices.{role}.backend: unknown {kind} backend {name!r}{nearest(name, backend_names(kind))}; "
                           f"valid: {', '.join(backend_names(kind))}")
+    # ``record = "DIR"`` works for every camera/tracker backend: the stream is saved in the playback format.
+    record = params.pop("record", None) if kind in ("camera", "tracker") else None
+    if record is not None and not isinstance(record, str):
+        raise ConfigError(f"devices.{role}.record: expected a folder path (string), got {record!r}")
     module, attr = target.split(":")
     factory = getattr(importlib.import_module(module), attr)
-    return factory(role, params, env)
+    device = factory(role, params, env)
+    if record:
+        from surgapp.devices.record import with_recording
+        device = with_recording(device, record)
+    return device
 
 
 def check_params(role: str, params: dict, valid: dict[str, type]) -> dict:

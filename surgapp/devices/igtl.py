@@ -21,7 +21,6 @@ from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, Track
 from surgapp.devices.calibration_io import CameraCalibration, resolve_calibration
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.playback import publish_tracker_sample
-from surgapp.devices.record import with_recording
 from surgapp.errors import ConfigError, DeviceError
 
 log = logging.getLogger(__name__)
@@ -30,10 +29,9 @@ DEFAULT_PORT = 18944
 MM_PER_M = 1000.0
 
 TRACKER_PARAMS: dict[str, Any] = {"host": str, "port": int, "tools": object, "frame": str, "units": str,
-                                  "visible_timeout": float, "connect_timeout": float, "record": str}
+                                  "visible_timeout": float, "connect_timeout": float}
 CAMERA_PARAMS: dict[str, Any] = {"host": str, "port": int, "device_name": str, "frame": str, "calibration": str,
-                                 "approximate_intrinsics": bool, "flip_vertical": bool, "connect_timeout": float,
-                                 "record": str}
+                                 "approximate_intrinsics": bool, "flip_vertical": bool, "connect_timeout": float}
 
 
 def open_igtl_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
@@ -58,7 +56,7 @@ def open_igtl_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
                           port=params.get("port", DEFAULT_PORT), frame=params.get("frame", role), units=units,
                           visible_timeout=params.get("visible_timeout", 0.5),
                           connect_timeout=params.get("connect_timeout", 5.0))
-    return with_recording(tracker, params.get("record"))
+    return tracker
 
 
 def open_igtl_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
@@ -70,7 +68,7 @@ def open_igtl_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
                      approximate_intrinsics=params.get("approximate_intrinsics", False),
                      flip_vertical=params.get("flip_vertical", False),
                      connect_timeout=params.get("connect_timeout", 5.0))
-    return with_recording(cam, params.get("record"))
+    return cam
 
 
 def _connect(role: str, host: str, port: int, timeout: float) -> Any:

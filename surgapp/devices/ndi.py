@@ -23,12 +23,11 @@ import numpy as np
 from surgapp.devices.base import ToolSample, Tracker, TrackerSample
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.playback import publish_tracker_sample
-from surgapp.devices.record import with_recording
 from surgapp.errors import ConfigError, DeviceError
 
 TRACKER_TYPES = ("polaris", "vega", "aurora", "dummy")
 PARAMS: dict[str, Any] = {"tracker_type": str, "tools": dict, "serial_port": str, "ip_address": str, "port": int,
-                          "frame": str, "record": str}
+                          "frame": str}
 MM_PER_M = 1000.0
 INSTALL_HINT = "NDI trackers need scikit-surgerynditracker: pip install surgapp[ndi]"
 
@@ -59,7 +58,7 @@ def open_ndi_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     tracker = NDITrackerDevice(role, env, kind, {k: str(Path(v).expanduser()) for k, v in tools.items()},
                                serial_port=params.get("serial_port"), ip_address=params.get("ip_address"),
                                port=params.get("port"), frame=params.get("frame", role))
-    return with_recording(tracker, params.get("record"))
+    return tracker
 
 
 class NDITrackerDevice(Tracker):

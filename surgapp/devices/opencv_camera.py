@@ -19,14 +19,13 @@ import numpy as np
 from surgapp.devices.base import Camera, CameraFrame
 from surgapp.devices.calibration_io import CameraCalibration, resolve_calibration
 from surgapp.devices.factory import DeviceEnv, check_params
-from surgapp.devices.record import with_recording
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 
 log = logging.getLogger(__name__)
 
 PARAMS: dict[str, Any] = {"source": object, "width": int, "height": int, "fps": float, "fourcc": str,
                           "api": str, "calibration": str, "approximate_intrinsics": bool, "frame": str,
-                          "latest": bool, "record": str}
+                          "latest": bool}
 APIS = {"any": "CAP_ANY", "v4l2": "CAP_V4L2", "ffmpeg": "CAP_FFMPEG", "gstreamer": "CAP_GSTREAMER",
         "dshow": "CAP_DSHOW", "msmf": "CAP_MSMF", "avfoundation": "CAP_AVFOUNDATION"}
 
@@ -51,7 +50,7 @@ def open_opencv_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
                        fps=params.get("fps"), fourcc=fourcc, api=api, calibration=params.get("calibration"),
                        approximate_intrinsics=params.get("approximate_intrinsics", False),
                        frame=params.get("frame", role), latest=params.get("latest"))
-    return with_recording(cam, params.get("record"))
+    return cam
 
 
 def _is_file_source(source: int | str) -> bool:

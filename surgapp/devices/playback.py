@@ -20,16 +20,14 @@ import numpy as np
 from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, TrackerSample
 from surgapp.devices.calibration_io import CameraCalibration, calibration_from_dict, resolve_calibration
 from surgapp.devices.factory import DeviceEnv, check_params
-from surgapp.devices.record import (CAMERA_FORMAT, POSE_COLUMNS, TRACKER_FORMAT, read_json_header,
-                                    with_recording)
+from surgapp.devices.record import CAMERA_FORMAT, POSE_COLUMNS, TRACKER_FORMAT, read_json_header
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 CAMERA_PARAMS: dict[str, Any] = {"path": str, "stamps": str, "fps": float, "calibration": str,
-                                 "approximate_intrinsics": bool, "frame": str, "restamp": bool, "record": str}
-TRACKER_PARAMS: dict[str, Any] = {"path": str, "frame": str, "tools": list, "units": str, "restamp": bool,
-                                  "record": str}
+                                 "approximate_intrinsics": bool, "frame": str, "restamp": bool}
+TRACKER_PARAMS: dict[str, Any] = {"path": str, "frame": str, "tools": list, "units": str, "restamp": bool}
 
 
 def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
@@ -41,7 +39,7 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
                          calibration=params.get("calibration"),
                          approximate_intrinsics=params.get("approximate_intrinsics", False),
                          frame=params.get("frame"), restamp=params.get("restamp", False))
-    return with_recording(cam, params.get("record"))
+    return cam
 
 
 def open_playback_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
@@ -54,7 +52,7 @@ def open_playback_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
         raise ConfigError(f"devices.{role}.units: {units!r} is not one of 'm', 'mm'")
     tracker = PlaybackTracker(role, params["path"], env, frame=params.get("frame"), tools=params.get("tools"),
                               units=units, restamp=params.get("restamp", False))
-    return with_recording(tracker, params.get("record"))
+    return tracker
 
 
 # ----------------------------------------------------------------------------------------------- camera

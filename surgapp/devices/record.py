@@ -13,7 +13,8 @@ Tracker recording (folder)::
 
 While recording, rows go to ``<name>.csv.partial`` (flushed per row); ``close`` renames it to ``<name>.csv``
 atomically, so a crashed recording is never mistaken for a complete one.  A session turns recording on
-with ``record = "DIR"`` in any camera/tracker table; an existing non-empty DIR is refused.
+with ``record = "DIR"`` in any camera/tracker table (``surgapp.devices.factory.open_device`` wraps every
+backend with :func:`with_recording`); an existing non-empty DIR is refused.
 """
 
 from __future__ import annotations
@@ -202,7 +203,7 @@ class RecordingTracker(Tracker):
 def with_recording(device: Any, record: str | None) -> Any:
     """``device`` wrapped so it records to ``record`` (a folder), or unchanged when ``record`` is empty.
 
-    Any camera/tracker factory (real or simulated) can call this with its ``record`` parameter.
+    ``open_device`` calls this for the ``record`` key of every camera/tracker table.
     """
     if not record:
         return device

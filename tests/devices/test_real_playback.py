@@ -288,3 +288,27 @@ def test_failed_recording_releases_the_device(tmp_path):
     with pytest.raises(ConfigError, match="not empty"):
         with_recording(Probe([]), str(tmp_path / "busy")).open()
     assert Probe.closed
+
+
+def test_record_works_for_the_simulated_camera_too(tmp_path):
+    """``record`` is handled by open_device, so every backend has it (here the sim camera)."""
+    from surgapp.sim.world import SimWorld
+    clock = SimClock()
+    frames = FrameRegistry(clock=clock)
+    world = SimWorld.from_config({"bodies": [{"name": "tag", "kind": "target", "image": "aruco:DICT_4X4_50:1",
+                                              "marker_size": 0.05, "xyz": [0, 0, 0.3], "rpy": [180, 0, 0]}]},
+                                 frames=frames, clock=clock)
+    env = DeviceEnv(frames=frames, clock=clock, world_factory=lambda: world)
+    try:
+        params = {"backend": "sim", "width": 160, "height": 120, "calibration": "truth", "record": str(tmp_path / "r")}
+        with open_device("camera", "camera", params, env) as cam:
+            live = [cam.grab() for _ in range(3)]
+    finally:
+        world.close()
+    with _camera({"path": str(tmp_path / "r")}) as cam:
+        back = _drain_camera(cam)
+        np.testing.assert_array_equal(cam.K, live[0].K)
+    assert [f.stamp for f in back] == [f.stamp for f in live]
+    assert all(np.array_equal(a.image, b.image) for a, b in zip(live, back))
+    with pytest.raises(ConfigError, match="expected a folder path"):
+        open_device("camera", "camera", {"backend": "playback", "path": "x", "record": 3}, env)
