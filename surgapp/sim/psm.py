@@ -10,7 +10,9 @@ Two models, used explicitly (``model="nominal" | "true"`` or any DHTable):
   link frames ``<prefix><link>`` (e.g. ``psm_tool_tip``) use it, like the real dVRK controller.
 * ``true`` (nominal + offsets of the size paper 004 Table I measured, seeded, configurable) is what
   pybullet renders and what the tracker sees: the ground-truth frames ``<prefix>true_<link>`` and the
-  tool-tip marker mount ``<prefix>tip_marker`` (on ``<prefix>true_tool_tip``) hang off it.
+  tool-tip marker mount ``<prefix>tip_marker`` (on ``<prefix>true_tool_tip``) hang off it.  A second
+  marker, ``<prefix>base_marker``, is fixed to the base (paper 004's base marker).  Point the tracker
+  at these marker frames, never at ``<prefix>tool_tip`` (that is the robot's nominal belief).
 
 All frames are published under the base frame ``<prefix>base``; ``T_world_<prefix>base`` is static.
 """
@@ -36,6 +38,8 @@ from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SimRobot, T_from_param
 JAW = "jaw"
 HOME_Q = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 JAW_MAX_VELOCITY = math.radians(180)
+#: T_base_basemarker default: 8 cm / 5 cm / 12 cm from the RCM, tilted (x, y, z, rotation vector rad).
+DEFAULT_BASE_MARKER = (0.08, 0.05, 0.12, 0.3, -0.2, 0.1)
 
 
 def _jaw_blades(T_tip: np.ndarray, jaw: float) -> tuple[np.ndarray, np.ndarray]:
@@ -199,7 +203,8 @@ class SimPsm(SimRobot):
     def __init__(self, role: str, *, world: Any, frames: Any, clock: Any, prefix: str = "psm_",
                  nominal: DHTable | None = None, true: DHTable | None = None,
                  T_world_base: np.ndarray | None = None, T_tip_marker: np.ndarray | None = None,
-                 marker_frame: str | None = None, workspace: WorkspaceBox | None = None,
+                 marker_frame: str | None = None, T_base_marker: np.ndarray | None = None,
+                 workspace: WorkspaceBox | None = None,
                  max_age: float | None = 0.5, home_q: Sequence[float] = HOME_Q, seed: int = 0,
                  control_dt: float = 0.02) -> None:
         self.kin = PsmKinematics(nominal, true, seed=seed)
@@ -211,6 +216,10 @@ class SimPsm(SimRobot):
         self.tool_link = f"{prefix}tool_tip"
         self.marker_frame = marker_frame or f"{prefix}tip_marker"
         self.T_tip_marker = np.eye(4) if T_tip_marker is None else np.asarray(T_tip_marker, float)
+        # paper 004's second marker, fixed to the arm's base at an offset the calibration must find
+        self.base_marker_frame = f"{prefix}base_marker"
+        self.T_base_marker = T_from_param(DEFAULT_BASE_MARKER, "base_marker_offset") if T_base_marker is None \
+            else np.asarray(T_base_marker, float)
         vmax = np.array([j.max_velocity for j in self.kin.nominal.joints] + [JAW_MAX_VELOCITY])
         kinds = [j.kind for j in self.kin.nominal.joints] + ["revolute"]
         guard = MotionGuard(role, self.joint_names, limits, vmax, kinds, workspace=workspace, max_age=max_age,
@@ -260,7 +269,8 @@ class SimPsm(SimRobot):
             self._tmp = None
 
     def _static_mounts(self):
-        return [(f"{self.prefix}true_tool_tip", self.marker_frame, self.T_tip_marker)]
+        return [(f"{self.prefix}true_tool_tip", self.marker_frame, self.T_tip_marker),
+                (self.base_frame, self.base_marker_frame, self.T_base_marker)]
 
     def _world_joint_targets(self, q: np.ndarray) -> Mapping[int, float]:
         p = self.prefix
@@ -309,7 +319,8 @@ class SimPsm(SimRobot):
 
 PARAMS: dict[str, type] = {
     "prefix": str, "base_pose": list, "dh_offsets": dict, "offsets": str, "offset_scale": float,
-    "marker_offset": list, "marker_frame": str, "workspace": list, "max_age": float, "home": list,
+    "marker_offset": list, "marker_frame": str, "base_marker_offset": list, "workspace": list, "max_age": float,
+    "home": list,
     "control_dt": float, "realtime": float, "allow_motion": bool,
 }
 
@@ -338,7 +349,8 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
     Parameters: ``prefix`` (default "psm_"), ``base_pose`` (T_world_base), ``offsets`` (true-table preset:
     paper | random | none, default paper; seeded by the session seed), ``offset_scale``, ``dh_offsets``
     (explicit ``{"2": {alpha=, a=, theta=, d=}}`` in m/rad, replacing the preset for those joints),
-    ``marker_offset`` (T_tip_marker: [x, y, z(, rx, ry, rz)]), ``marker_frame``, ``workspace`` (box in the
+    ``marker_offset`` (T_tip_marker: [x, y, z(, rx, ry, rz)]), ``marker_frame``, ``base_marker_offset``
+    (T_base_basemarker, the marker fixed to the arm's base, frame ``<prefix>base_marker``), ``workspace`` (box in the
     base frame, m), ``max_age`` (s), ``home`` (7 joints), ``control_dt`` (s), ``realtime`` (wall-time pacing).
     """
     check_params(role, params, PARAMS)
@@ -362,7 +374,10 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
         T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
         T_tip_marker=T_from_param(params["marker_offset"], f"devices.{role}.marker_offset")
         if "marker_offset" in params else None,
-        marker_frame=params.get("marker_frame"), workspace=workspace, max_age=params.get("max_age", 0.5),
+        marker_frame=params.get("marker_frame"),
+        T_base_marker=T_from_param(params["base_marker_offset"], f"devices.{role}.base_marker_offset")
+        if "base_marker_offset" in params else None,
+        workspace=workspace, max_age=params.get("max_age", 0.5),
         home_q=home, seed=env.seed, control_dt=params.get("control_dt", 0.02))
     robot.realtime = realtime
     return robot

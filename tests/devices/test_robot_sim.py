@@ -228,8 +228,12 @@ def test_psm_world_renders_the_true_arm_and_reports_the_nominal_one(env):
                 np.testing.assert_allclose(env.frames.lookup("world", f"psm_true_{link}"), truth, atol=1e-6)
                 T_base = env.frames.lookup("world", "psm_base")
                 np.testing.assert_allclose(T_base @ psm.fk(model="true")[f"psm_{link}"], truth, atol=1e-6)
-            # the tracker's marker hangs off the true tip
+            # the tracker's markers: one on the true tip, one fixed to the base
             np.testing.assert_allclose(env.frames.lookup("psm_true_tool_tip", "psm_tip_marker")[:3, 3], [0, 0.02, 0])
+            tip = link_state(psm, "psm_tool_tip")  # pybullet's tip of the rendered (true) arm
+            np.testing.assert_allclose(env.frames.lookup("world", "psm_tip_marker")[:3, 3],
+                                       tip[:3, 3] + 0.02 * tip[:3, 1], atol=1e-6)
+            np.testing.assert_allclose(env.frames.lookup("psm_base", "psm_base_marker")[:3, 3], [0.08, 0.05, 0.12])
             nominal = env.frames.lookup("psm_base", "psm_tool_tip")
             np.testing.assert_allclose(nominal, psm.kin.fk(q[:6], "nominal"), atol=1e-12)
             assert np.linalg.norm(nominal[:3, 3] - psm.fk(model="true")["psm_tool_tip"][:3, 3]) > 1e-3
