@@ -257,16 +257,14 @@ class SimPsm(SimRobot):
         text, _, _ = psm_urdf(self.kin.true, self.prefix)  # the world renders the TRUE arm
         self._tmp = tempfile.TemporaryDirectory(prefix="surgapp-psm-")
         path = Path(self._tmp.name) / f"{self.prefix.rstrip('_') or 'psm'}.urdf"
-        path.write_text(text)  # a scratch file pybullet reads once, deleted on close
-        body = self.world.load_urdf(str(path), self.T_world_base, self.prefix.rstrip("_") or "psm")
-        self._world_index, _ = body_indices(self.world.client, body)
-        return body
-
-    def close(self) -> None:
-        super().close()
-        if self._tmp is not None:
+        path.write_text(text)  # a scratch file pybullet reads once (primitives only, no meshes)
+        try:
+            body = self.world.load_urdf(str(path), self.T_world_base, self.prefix.rstrip("_") or "psm")
+        finally:
             self._tmp.cleanup()
             self._tmp = None
+        self._world_index, _ = body_indices(self.world.client, body)
+        return body
 
     def _static_mounts(self):
         return [(f"{self.prefix}true_tool_tip", self.marker_frame, self.T_tip_marker),

@@ -378,9 +378,10 @@ class SimRobot(GuardedMotion, Robot):
     def open(self) -> "SimRobot":
         with self._lock:
             if not self._opened:
-                self.body = self._load()
+                if self.body is None:  # the world keeps the body across close/open
+                    self.body = self._load()
+                    self._publish_base()
                 self._opened = True
-                self._publish_base()
                 for parent, child, T in self._static_mounts():
                     self.frames.set(parent, child, T, static=True, source=self.role)
                 self._apply(self._q)

@@ -349,3 +349,16 @@ def test_stop_from_another_thread_during_a_real_time_motion(env):
         assert q0[0] + 0.05 < q[0] < target[0] - 0.05
     with pytest.raises(ConfigError, match="realtime"):
         open_panda(env, realtime=-1.0)
+
+
+def test_close_and_reopen_keeps_the_arm(env):
+    arm = open_panda(env)
+    with arm:
+        q = arm.joint_positions()
+        q[1] += 0.2
+        arm.move_joints(q)
+    with pytest.raises(DeviceError, match="not open"):
+        arm.move_joints(q)
+    with arm:  # the same body, where it was left
+        np.testing.assert_allclose(arm.joint_positions(), q)
+        np.testing.assert_allclose(env.frames.lookup("world", "panda_link2"), link_state(arm, "panda_link2"), atol=1e-6)
