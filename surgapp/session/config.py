@@ -107,7 +107,7 @@ def read_text(path: Path) -> str:
         raise ConfigError(f"{path}: is a binary file (NUL byte at offset {nul}); "
                           f"expected a TOML text file with name, plugin and seed")
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # tolerate the byte-order mark some Windows editors write
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
         raise ConfigError(f"{path}: line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x}); "

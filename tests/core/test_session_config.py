@@ -127,6 +127,12 @@ def test_bad_session_is_one_clear_error(tmp_path, text, pattern):
     assert re.search(pattern, message), message
 
 
+def test_a_byte_order_mark_is_tolerated(tmp_path):
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf" + VALID.encode())
+    assert load(path).name == "probe-test"
+
+
 def test_binary_and_non_utf8_files(tmp_path):
     path = tmp_path / "bin.toml"
     path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")
