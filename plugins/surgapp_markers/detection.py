@@ -267,12 +267,17 @@ class FrameDetector:
         self.charuco = {spec.name: cv2.aruco.CharucoDetector(board)
                         for spec, (_, board) in zip(specs, self.boards) if spec.kind == "charuco"}
         self.board_ids = set(int(i) for spec in specs for i in spec.ids)
+        # ChArUco poses come from the chessboard corners, so only these markers' own corners matter.
+        self.grid_ids = set(int(i) for spec in specs if spec.kind == "grid" for i in spec.ids)
         self.ids = set(ids)
 
     def __call__(self, image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> Detections:
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-        corners, ids, rejected = detect(self.detector, gray, edges=self.edges, K=K, dist=dist)
+        corners, ids, rejected = detect(self.detector, gray)
         singles = [i for i, mid in enumerate(ids) if (mid in self.ids if self.ids else mid not in self.board_ids)]
+        if self.edges:
+            for i in set(singles) | {i for i, mid in enumerate(ids) if mid in self.grid_ids}:
+                corners[i] = refine_corners_on_edges(gray, corners[i], K, dist)
         markers = [p for i in singles if (p := marker_pose(ids[i], corners[i], self.marker_length, K, dist))]
         boards = [p for name, board in self.boards
                   if (p := board_pose(name, board, corners, ids, K, dist, gray, self.charuco.get(name)))]
