@@ -154,13 +154,18 @@ def check_out(out: Path | None) -> None:
 
 
 def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
-    """``out`` (new or empty), else ``<sessions dir>/<name>/<UTC timestamp>/``; never reuses a run folder."""
+    """``out`` (new or empty), else ``sessions/<name>/<UTC timestamp>/``; never reuses a run folder.
+
+    ``sessions/`` is the folder the session file is in when that is a ``sessions`` folder (the repository's,
+    or ./sessions), else ./sessions, so ``surgapp runs`` finds every run.
+    """
     if out is not None:
         check_out(out)
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         return out
-    base = (cfg.path.parent if cfg.path is not None else Path.cwd() / "sessions") / cfg.name
+    beside_file = cfg.path is not None and cfg.path.parent.name == "sessions"
+    base = (cfg.path.parent if beside_file else Path.cwd() / "sessions") / cfg.name
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     for n in range(1, 1000):
         candidate = base / (stamp if n == 1 else f"{stamp}-{n}")

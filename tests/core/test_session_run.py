@@ -261,3 +261,10 @@ def test_missing_required_role_is_a_config_error_before_any_folder(tmp_path):
     with pytest.raises(ConfigError, match=r"devices.camera: missing; plugin 'probe' needs a camera"):
         run_session(cfg, catalog=CATALOG)
     assert not (tmp_path / "sessions" / "probe-test").exists()
+
+
+def test_a_session_file_outside_a_sessions_folder_runs_into_cwd_sessions(tmp_path, monkeypatch):
+    path = write_session(tmp_path / "elsewhere")
+    monkeypatch.chdir(tmp_path)
+    out = run_session(load_session(path, catalog=CATALOG), catalog=CATALOG)
+    assert out.run_dir.parent == tmp_path / "sessions" / "probe-test"
