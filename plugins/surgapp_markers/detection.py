@@ -4,6 +4,7 @@ Single markers are solved with SOLVEPNP_IPPE_SQUARE through ``solvePnPGeneric``,
 solutions of the planar ambiguity with their reprojection errors: a marker seen nearly front-on at a
 distance has two poses that explain the image almost equally well (the ratio of the errors near 1).
 Boards are solved from all their points (``matchImagePoints`` + ``solvePnP``), which removes that ambiguity.
+``FrameDetector`` does all of it for one image; it is what the plugin calls per frame.
 """
 
 from __future__ import annotations

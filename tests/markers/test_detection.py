@@ -16,12 +16,12 @@ from surgapp_markers.boards import BoardSpec
 L = 0.05  # marker side (m)
 
 
-def _solve_single(image, K, marker_id, length=L, refine="edges"):
+def _solve_single(image, K, marker_id, length=L, refine="edges", dist=np.zeros(5)):
     det = detection.make_detector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), refine)
     corners, ids, _ = detection.detect(det, cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), edges=refine == "edges",
-                                       K=K, dist=np.zeros(5))
+                                       K=K, dist=dist)
     assert ids.tolist() == [marker_id], f"expected only marker {marker_id}, detected {ids.tolist()}"
-    pose = detection.marker_pose(ids[0], corners[0], length, K, np.zeros(5))
+    pose = detection.marker_pose(ids[0], corners[0], length, K, dist)
     assert pose is not None
     return pose
 
@@ -39,7 +39,8 @@ def test_ippe_square_on_warped_image_matches_truth(synth, dictionary, seed):
     assert pose.reprojection_px < 0.5
 
 
-def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto"):
+def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:DICT_4X4_50:5", renderer="auto",
+               dist=(0.0, 0.0, 0.0, 0.0, 0.0)):
     from surgapp.sim.camera import open_sim_camera
     from surgapp.sim.world import SimWorld
     clock = SimClock()
@@ -50,7 +51,8 @@ def _sim_world(marker_size: float, K: np.ndarray, size=(640, 480), image="aruco:
     world = SimWorld.from_config(table, seed=0, frames=frames, clock=clock)
     env = DeviceEnv(frames=frames, clock=clock, world_factory=lambda: world)
     cam = open_sim_camera("camera", {"width": size[0], "height": size[1], "K": K.tolist(), "xyz": [0, 0, 0],
-                                     "rpy": [0, 0, 0], "calibration": "truth", "noise_sigma": 0.0}, env)
+                                     "rpy": [0, 0, 0], "calibration": "truth", "noise_sigma": 0.0,
+                                     "dist": list(dist)}, env)
     return world, frames, cam.open()
 
 
@@ -88,6 +90,30 @@ def test_ippe_square_on_simulated_render_matches_truth_tiny(synth):
 def test_ippe_square_on_simulated_render_matches_truth(synth):
     """The same with the world's default renderer (EGL where its plugin loads)."""
     _check_sim_marker(synth, SIM_SEEDS, "auto")
+
+
+def test_marker_pose_through_real_lens_distortion(synth):
+    """The sim applies true barrel distortion to the image; edges are straightened before the line fits."""
+    dist = np.array([-0.25, 0.08, 0.0005, -0.0008, 0.0])
+    world, frames, cam = _sim_world(L, K_SIM, dist=dist)
+    try:
+        for seed in (30, 31, 32):
+            T_true = synth.pose(np.random.default_rng(seed), distance=0.3)
+            T_true[:2, 3] = [0.07, -0.05]  # off axis, where the distortion is strong
+            world.set_body_pose("tag", T_true)
+            frame = cam.grab()
+            np.testing.assert_allclose(frame.dist, dist)
+            pose = _solve_single(frame.image, frame.K, 5, dist=frame.dist)
+            rvec, _ = cv2.Rodrigues(T_true[:3, :3])
+            true_px, _ = cv2.projectPoints(detection.marker_object_points(L), rvec, T_true[:3, 3], frame.K, dist)
+            assert np.linalg.norm(pose.corners - true_px.reshape(4, 2), axis=1).mean() < 0.1, f"seed {seed}"
+            assert 1000 * translation_error(pose.T, T_true) < 1.0, f"seed {seed}"
+            # The resampled (distorted) image costs a few hundredths of a pixel, which a single 5 cm
+            # marker's tilt amplifies: 1 degree here, against 0.5 without distortion.
+            assert rotation_error_deg(pose.T, T_true) < 1.0, f"seed {seed}"
+    finally:
+        cam.close()
+        world.close()
 
 
 def test_charuco_board_pose_on_simulated_render_matches_truth(synth):
