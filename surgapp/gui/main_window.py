@@ -66,6 +66,11 @@ def rerun_command() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "rerun"]
 
 
+def launch_detached(cmd: list[str]) -> None:
+    """Start a program (the rerun viewer) that outlives this window."""
+    subprocess.Popen(cmd, start_new_session=True)
+
+
 class MainWindow(QMainWindow):
     """The application window.  ``catalog`` and ``settings`` are injectable for tests."""
 
@@ -571,7 +576,7 @@ class MainWindow(QMainWindow):
             self.show_error("No recording", f"{rrd} does not exist")
             return
         try:
-            subprocess.Popen(rerun_command() + [str(rrd)], start_new_session=True)
+            launch_detached(rerun_command() + [str(rrd)])
         except OSError as exc:
             self.show_error("Cannot start rerun", f"{exc}; install rerun-sdk 0.41 (pip install 'rerun-sdk==0.41.*')")
             return

@@ -199,7 +199,7 @@ class ResultsPanel(QWidget):
         ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
         ax.imshow(mpimg.imread(str(png)))
         ax.set_axis_off()
-        canvas.draw_idle()
+        canvas.draw()
         self.figures.append(fig)
         self.tabs.addTab(box, png.stem)
 
@@ -214,7 +214,7 @@ class ResultsPanel(QWidget):
         for s in ax.spines.values():
             s.set_color("#3b4252")
         ax.grid(alpha=0.2)
-        canvas.draw_idle()
+        canvas.draw()
         self.figures.append(fig)
         self.tabs.addTab(box, "series")
 

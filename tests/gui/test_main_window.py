@@ -152,3 +152,40 @@ def _catalog_plugin():
         if hasattr(mod, "TinyPlugin") and hasattr(mod, "SESSION"):
             return mod.TinyPlugin
     raise RuntimeError("the tests/gui conftest is not loaded")
+
+
+def test_frames_panel_shows_source_and_age_and_marks_stale_edges(qtbot) -> None:
+    from surgapp.frames import FrameRegistry
+    from surgapp.gui.panels import FramesPanel
+    now = {"t": 10.0}
+    reg = FrameRegistry(clock=lambda: now["t"])
+    reg.set("world", "camera", np.eye(4), static=True, source="calibration")
+    reg.set("world", "tracker", np.eye(4), source="ndi", stamp=9.9)
+    reg.set("tracker", "tool", np.eye(4), source="ndi", stamp=7.0)
+    panel = FramesPanel(stale_after=1.0)
+    qtbot.addWidget(panel)
+    panel.refresh(reg)
+    items = panel._items
+    assert items["tool"].parent() is items["tracker"] and items["tracker"].parent() is items["world"]
+    assert items["tool"].text(1) == "ndi" and items["tool"].text(2) == "3.0 s"
+    assert items["tracker"].text(2) == "100 ms" and items["camera"].text(2) == "static"
+    assert panel.stale == {"tool"}
+    now["t"] = 12.0
+    panel.refresh(reg)
+    assert panel.stale == {"tool", "tracker"}
+
+
+def test_open_in_rerun_launches_the_viewer_on_the_run_recording(window, qtbot, monkeypatch) -> None:
+    import surgapp.gui.main_window as mw
+    launched = []
+    monkeypatch.setattr(mw, "launch_detached", launched.append)
+    window.open_in_rerun()
+    assert not launched and "run a session" in window.last_error  # nothing to open yet
+    window.error_dialog.close()
+    assert window.load_session("tiny-sim")
+    window.activateWindow()
+    qtbot.waitUntil(window.isActiveWindow, timeout=5000)
+    with qtbot.waitSignal(window.run_finished, timeout=120_000) as sig:
+        qtbot.keyClick(window, Qt.Key.Key_R, Qt.KeyboardModifier.ControlModifier)  # the Run shortcut
+    window.open_in_rerun()
+    assert launched and launched[0][-1] == str(sig.args[0].run_dir / "recording.rrd")
