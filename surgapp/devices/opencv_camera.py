@@ -135,8 +135,8 @@ class OpenCVCamera(Camera):
     # --- frames
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
-        if self._cap is None and self._newest is None:
-            raise DeviceError(f"devices.{self.role}: grab() before open()")
+        if self._cap is None:
+            raise DeviceError(f"devices.{self.role}: grab() before open() or after close()")
         if self.latest:
             image, stamp, index = self._wait_newest(timeout)
         else:
@@ -204,8 +204,8 @@ class OpenCVCamera(Camera):
 
     def _wait_newest(self, timeout: float) -> tuple[np.ndarray, float, int]:
         with self._cond:
-            ready = self._cond.wait_for(lambda: self._stop or self._ended or self._failure is not None or
-                                        (self._newest is not None and self._newest[2] > self._returned), timeout)
+            self._cond.wait_for(lambda: self._stop or self._ended or self._failure is not None or
+                                (self._newest is not None and self._newest[2] > self._returned), timeout)
             if self._newest is not None and self._newest[2] > self._returned:
                 return self._newest
             if self._ended:
@@ -215,7 +215,6 @@ class OpenCVCamera(Camera):
                                   f"check the cable and that no other program uses the camera")
             if self._stop:
                 raise DeviceError(f"devices.{self.role}: the camera was closed")
-            assert not ready
             raise DeviceError(f"devices.{self.role}: {self.source} delivered no new frame within {timeout:g} s "
                               f"(unplugged, or stalled?)")
 
