@@ -192,6 +192,18 @@ class Recorder:
         m.start()
         return m.stop
 
+    def mirror_visuals(self, sink: Any, root: str = "world") -> Callable[[], None]:
+        """Record what a plugin draws through a VisualSink: 3D points, polylines and meshes under the entity of
+        the registry frame they are attached to (``<frame entity>/visuals/<key>``); changed items only.
+
+        Screen-space text, 2D overlays and cones (rerun has no cone) are not mirrored; plugins log 2D marks on
+        their camera entity.
+        """
+        mirror = _VisualMirror(self, root)
+        unsubscribe = sink.subscribe(mirror.on_scene)
+        mirror.on_scene(sink.snapshot())
+        return unsubscribe
+
     def frame_entity(self, frame: str, root: str | None = None) -> str:
         """The mirror's entity path of a registry frame (log a camera image under it to see it in 3D)."""
         for m in self._mirrors:
@@ -346,6 +358,81 @@ class _Mirror:
         rec.rec.log(path, arch)
         if stamp is not None and rec._time is not None and stamp != rec._time:
             rec.rec.set_time("time", duration=rec._time)  # leave this thread's time as the plugin set it
+
+
+class _VisualMirror:
+    """Logs VisualSink items that changed since the last scene (by identity: items are frozen values)."""
+
+    def __init__(self, recorder: Recorder, root: str) -> None:
+        self.recorder, self.root = recorder, root
+        self.logged: dict[str, tuple[Any, str]] = {}  # key -> (item, entity)
+
+    def entity(self, item: Any) -> str:
+        try:
+            base = self.recorder.frame_entity(item.frame, self.root)
+        except ValueError:
+            base = f"{self.root}/{rr.escape_entity_path_part(item.frame)}"
+        return f"{base}/visuals/{rr.escape_entity_path_part(item.key)}"
+
+    def on_scene(self, scene: Any) -> None:
+        rec = self.recorder
+        if not rec.enabled:
+            return
+        items = {k: v for k, v in scene.items.items() if hasattr(v, "frame")}
+        with rec._lock:
+            for key in [k for k in self.logged if k not in items]:
+                rec._apply_time()
+                rec.rec.log(self.logged.pop(key)[1], rr.Clear(recursive=True))
+            for key, item in items.items():
+                prev = self.logged.get(key)
+                if prev is not None and prev[0] is item:
+                    continue
+                path = self.entity(item)
+                if prev is not None and prev[1] != path:
+                    rec._apply_time()
+                    rec.rec.log(prev[1], rr.Clear(recursive=True))
+                archetypes = _visual_archetypes(item)
+                if archetypes:
+                    rec._apply_time()
+                    for arch in archetypes:
+                        rec.rec.log(path, arch)
+                self.logged[key] = (item, path)
+
+
+def _visual_archetypes(item: Any) -> list:
+    """rerun archetypes drawing one surgapp.visuals item (metres, in its frame), or [] for what has no 3D form."""
+    from surgapp.visuals import Mesh, Points, Polyline
+    if isinstance(item, Points):
+        return [rr.Points3D(np.asarray(item.points, np.float32).reshape(-1, 3), colors=[item.color],
+                            radii=item.radius)]
+    if isinstance(item, Polyline):
+        return [rr.LineStrips3D([np.asarray(item.points, np.float32).reshape(-1, 3)], colors=[item.color])]
+    if not isinstance(item, Mesh):
+        return []
+    offset = np.eye(4) if item.T_frame_mesh is None else np.asarray(item.T_frame_mesh, dtype=float)
+    out: list = [rr.Transform3D(translation=offset[:3, 3], mat3x3=offset[:3, :3])]
+    size = tuple(float(v) for v in item.size)
+    colour = [(*item.color, item.opacity)]
+    if item.path is not None:
+        if Path(item.path).suffix.lower() not in (".obj", ".stl", ".glb", ".gltf"):
+            return []  # rerun loads only these mesh formats
+        out.append(rr.Asset3D(path=item.path))
+    elif item.primitive == "sphere":
+        out.append(rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=colour, fill_mode="solid"))
+    elif item.primitive == "box":
+        half = [v / 2 for v in ((size + size[-1:] * 3)[:3] if len(size) < 3 else size[:3])]
+        out.append(rr.Boxes3D(half_sizes=[half], colors=colour, fill_mode="solid"))
+    elif item.primitive == "cylinder":  # along +z, centred, as surgapp.render draws it
+        radius, height = size[0], (size[1] if len(size) > 1 else 4 * size[0])
+        out.append(rr.Cylinders3D(lengths=[height], radii=[radius], colors=colour, fill_mode="solid"))
+    elif item.primitive == "axes":
+        out.append(rr.TransformAxes3D(size[0]))
+    elif item.primitive == "plane":
+        w, h = (size[0], size[0]) if len(size) == 1 else size[:2]
+        out.append(rr.Boxes3D(half_sizes=[[w / 2, h / 2, 0.0]], colors=colour, fill_mode="solid"))
+    else:
+        return []  # cones (rerun has no cone primitive) and unknown primitives are left to the AR view
+    return out
 
 
 def _array(points: Any, dim: int, entity: str) -> np.ndarray:

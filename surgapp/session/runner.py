@@ -229,6 +229,7 @@ class _Run:
         from surgapp.context import RunContext
         cfg, setup = self.cfg, self.setup
         recorder.mirror(setup.frames, "world")
+        recorder.mirror_visuals(self.visuals, "world")
         try:
             recorder.send_blueprint(self.plugin.blueprint())
         except Exception as exc:  # noqa: BLE001 - a bad layout must not cost the run; rerun then lays it out

@@ -191,3 +191,37 @@ def test_a_static_edge_moved_by_a_new_parent_is_cleared_statically_at_its_old_pa
     assert np.allclose(translations(rows["/world/base/cam/marker"]), [[0, 0, 0.5]])
     # a timed Clear cannot hide static data in rerun: the old path gets a static one
     assert any(r["static"] and r.get("Clear:is_recursive") == [False] for r in rows["/world/cam/marker"])
+
+
+def test_visuals_are_recorded_under_their_frame_changed_items_only(tmp_path):
+    from surgapp.visuals import Mesh, Points, Polyline, Text, VisualSink, as_points
+    frames = FrameRegistry(clock=SimClock())
+    sink = VisualSink()
+    rec = Recorder(tmp_path / "r.rrd")
+    rec.mirror(frames)
+    rec.mirror_visuals(sink)
+    frames.set("world", "pen", T(0, 0, 1), static=True)
+    rec.set_frame(0)
+    tip = Points("tip", "pen", as_points([[0, 0, 0.1]]), color=(1.0, 0.0, 0.0), radius=0.003)
+    path = Polyline("path", "world", as_points([[0, 0, 0], [0, 0, 1]]))
+    offset = T(0, 0, 0.05)
+    shaft = Mesh("shaft", "pen", primitive="cylinder", size=(0.004, 0.12),
+                 T_frame_mesh=tuple(map(tuple, offset)))
+    sink.put(tip, path, shaft, Text("hud", "hello"))
+    rec.set_frame(1)
+    sink.put(tip)  # unchanged: not logged again
+    sink.put(Points("tip", "pen", as_points([[0, 0, 0.2]])))
+    rec.set_frame(2)
+    sink.remove("path")
+    rec.close()
+    rows = read_rrd(tmp_path / "r.rrd")
+    tips = [r for r in rows["/world/pen/visuals/tip"] if r.get("Points3D:positions")]
+    assert [r["frame"] for r in tips] == [0, 1]
+    assert np.allclose([r["Points3D:positions"][0] for r in tips], [[0, 0, 0.1], [0, 0, 0.2]], atol=1e-7)
+    assert component(rows["/world/visuals/path"], "LineStrips3D:strips")[0] == [[[0, 0, 0], [0, 0, 1]]]
+    assert [r["frame"] for r in rows["/world/visuals/path"] if r.get("Clear:is_recursive")] == [2]
+    shaft_rows = rows["/world/pen/visuals/shaft"]
+    assert np.allclose(translations(shaft_rows), [[0, 0, 0.05]])
+    assert component(shaft_rows, "Cylinders3D:lengths")[0] == pytest.approx([0.12])
+    assert component(shaft_rows, "Cylinders3D:radii")[0] == pytest.approx([0.004])
+    assert not any("hud" in entity for entity in rows)
