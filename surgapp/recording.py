@@ -450,10 +450,3 @@ def _transform(T: Any, entity: str) -> rr.Transform3D:
         raise ValueError(f"{entity!r}: expected a finite 4x4 transform, got shape {T.shape}")
     return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
 
-
-def default_blueprint(plugin: Any) -> Any:
-    """The blueprint a plugin ships (``Plugin.blueprint()``), or None for rerun's own layout."""
-    try:
-        return plugin.blueprint()
-    except NotImplementedError:
-        return None
