@@ -76,19 +76,3 @@ def letterbox(window_size: tuple[int, int], image_size: tuple[int, int]) -> tupl
     vw, vh = iw * k / ww, ih * k / wh
     x0, y0 = (1.0 - vw) / 2.0, (1.0 - vh) / 2.0
     return (x0, y0, x0 + vw, y0 + vh)
-
-
-def fit_image_camera(camera, image_size: tuple[int, int], viewport_px: tuple[int, int]) -> None:
-    """A parallel camera that shows an image actor (pixel spacing 1, origin 0) exactly filling a viewport.
-
-    The viewport must have the image's aspect (see :func:`letterbox`).
-    """
-    iw, ih = image_size
-    cx, cy = (iw - 1) / 2.0, (ih - 1) / 2.0
-    camera.ParallelProjectionOn()
-    camera.SetFocalPoint(cx, cy, 0.0)
-    camera.SetPosition(cx, cy, 1000.0)
-    camera.SetViewUp(0.0, 1.0, 0.0)
-    camera.SetParallelScale(ih / 2.0)
-    camera.SetWindowCenter(0.0, 0.0)
-    camera.SetClippingRange(1.0, 2000.0)

@@ -1,7 +1,7 @@
 """The AR camera view in any vtkRenderWindow: camera image behind, the scene through the calibrated camera.
 
 Three renderers share the window: a dark fill (layer 0), the camera image letterboxed to keep its
-aspect (layer 0, drawn over the fill), and the scene (layer 1) with the same viewport and a
+aspect (layer 0, drawn over the fill, as that renderer's textured background), and the scene (layer 1) with the same viewport and a
 vtkCamera set from the image's intrinsics and the camera's registry pose.  The Qt widget and the
 offscreen renderer both drive this class, so the GUI and batch artifacts look the same.
 """
@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 from vtkmodules.util.numpy_support import numpy_to_vtk
 from vtkmodules.vtkCommonDataModel import vtkImageData
-from vtkmodules.vtkRenderingCore import vtkActor, vtkImageActor, vtkPolyDataMapper, vtkRenderer, vtkTextActor
+from vtkmodules.vtkRenderingCore import vtkRenderer, vtkTextActor, vtkTexture
 
-from surgapp.render.ar_camera import Intrinsics, fit_image_camera, set_camera
+from surgapp.render.ar_camera import Intrinsics, set_camera
 from surgapp.render.scene import PoseCache, SceneLayer
 from surgapp.visuals import Overlay2D, Scene
 
@@ -109,12 +109,13 @@ class ARRenderer:
         for r in (self.fill, self.image_renderer, self.scene_renderer):
             render_window.AddRenderer(r)
         self._image = vtkImageData()
-        self._image_actor = vtkImageActor()
-        self._image_actor.GetMapper().SetInputData(self._image)
-        self._image_actor.InterpolateOn()
-        self._image_actor.GetMapper().BorderOn()  # show the outer half pixels too (pixel edges at -0.5, w-0.5)
-        self._image_actor.VisibilityOff()
-        self.image_renderer.AddActor(self._image_actor)
+        # The image is the image renderer's textured background: it fills the letterboxed viewport
+        # exactly (pixel edges on the viewport's edges) and is cheaper on software GL than an image actor.
+        self._texture = vtkTexture()
+        self._texture.InterpolateOn()
+        self._texture.SetInputData(self._image)
+        self.image_renderer.SetBackgroundTexture(self._texture)
+        self.image_renderer.TexturedBackgroundOff()
         self._placeholder = vtkTextActor()
         self._placeholder.SetInput(placeholder)
         self._placeholder.GetTextProperty().SetFontSize(20)
@@ -127,7 +128,6 @@ class ARRenderer:
         self.layer = SceneLayer(self.scene_renderer, texts=True)
         self.intrinsics = DEFAULT_INTRINSICS
         self._last_background: Any = None
-        self._frustum: vtkActor | None = None
         self.camera_pose_known = False
 
     def update(self, scene: Scene, frames: Any, window_size: tuple[int, int] | None = None) -> None:
@@ -140,14 +140,13 @@ class ARRenderer:
             if bg is not self._last_background:
                 bgr_to_vtk_image(compose_background(bg, scene), self._image)
                 self._last_background = bg
-            self._image_actor.VisibilityOn()
+            self.image_renderer.TexturedBackgroundOn()
             self._placeholder.VisibilityOff()
         intr = self.intrinsics
         x0, y0, vw, vh = viewport_pixels(size, (intr.width, intr.height))
         vp = (x0 / size[0], y0 / size[1], (x0 + vw) / size[0], (y0 + vh) / size[1])
         self.image_renderer.SetViewport(*vp)
         self.scene_renderer.SetViewport(*vp)
-        fit_image_camera(self.image_renderer.GetActiveCamera(), (intr.width, intr.height), (vw, vh))
         camera_frame = scene.camera_frame or (bg.frame if bg is not None else None)
         stamp = getattr(bg, "stamp", None)
         # Actors are placed in the camera frame, so the VTK camera sits at the origin.
