@@ -159,16 +159,21 @@ class SimCamera(Camera):
             raise DeviceError(f"camera {self.role!r}: its pose T_world_{self.frame} is not in the registry ({e}); "
                               f"is its mount {self.mount!r} published (a robot opened, a body named so)?") from None
 
-    def render_clean(self, T_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """The (distorted) image and depth before sensor effects (noise, blur, exposure) at the current clock."""
+    @property
+    def _needs_depth(self) -> bool:
+        return self.defocus_sigma > 0 and self.depth_of_field > 0
+
+    def render_clean(self, T_world_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The (distorted) image and its depth (m; None unless defocus needs it) before sensor effects
+        (noise, blur, exposure) at the current clock."""
         T = self.pose() if T_world_cam is None else T_world_cam
+        K, size = (self.K_true, self.size) if self._remap is None else (self._remap.K_render, self._remap.render_size)
+        r = self.world.render_full(T, K, size, near=self.near, far=self.far, segmentation=False,
+                                   depth=self._needs_depth)
         if self._remap is None:
-            r = self.world.render_full(T, self.K_true, self.size, near=self.near, far=self.far, segmentation=False)
             return r.bgr, r.depth
-        r = self.world.render_full(T, self._remap.K_render, self._remap.render_size, near=self.near, far=self.far,
-                                   segmentation=False)
-        depth = np.where(np.isfinite(r.depth), r.depth, 1e6).astype(np.float32)
-        return self._remap.apply(r.bgr), self._remap.apply(depth)
+        depth = None if r.depth is None else self._remap.apply(np.minimum(r.depth, 1e6).astype(np.float32))
+        return self._remap.apply(r.bgr), depth
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
         """Render the frame at the current clock, degrade it, then step the world by 1/fps."""
@@ -176,7 +181,7 @@ class SimCamera(Camera):
         self.world.sync()
         self.world.publish(t)
         img, depth = self.render_clean()
-        if self.defocus_sigma > 0 and self.depth_of_field > 0:
+        if self._needs_depth:
             img = degrade.defocus(img, depth, self.focus_distance, self.depth_of_field, self.defocus_sigma)
         img = degrade.motion_blur(img, self.motion_blur, self.motion_blur_angle)
         gain = self.exposure * (1 + self.exposure_jitter * self._rng.standard_normal()) if self.exposure_jitter \

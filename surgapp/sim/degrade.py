@@ -110,7 +110,11 @@ def vignetting_map(size: tuple[int, int], K: np.ndarray, strength: float) -> np.
 
 def photometric(img: np.ndarray, gain: float, noise_sigma: float, rng: np.random.Generator,
                 vignette: np.ndarray | None = None) -> np.ndarray:
-    """Exposure gain, vignetting and additive Gaussian sensor noise (sigma in grey levels), clipped to uint8."""
+    """Exposure gain, vignetting and additive Gaussian sensor noise (sigma in grey levels), clipped to uint8.
+
+    The noise comes from OpenCV's (thread-local) RNG seeded from ``rng`` each frame: deterministic per
+    seed and ~5x faster than numpy's normal generator at 1280x720.
+    """
     if gain == 1.0 and noise_sigma <= 0 and vignette is None:
         return img
     f = img.astype(np.float32)
@@ -119,5 +123,8 @@ def photometric(img: np.ndarray, gain: float, noise_sigma: float, rng: np.random
     elif gain != 1.0:
         f *= np.float32(gain)
     if noise_sigma > 0:
-        f += rng.standard_normal(f.shape, dtype=np.float32) * np.float32(noise_sigma)
+        noise = np.empty((f.shape[0], f.size // f.shape[0]), np.float32)  # one channel: randn's scalars apply
+        cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
+        cv2.randn(noise, 0.0, float(noise_sigma))
+        f += noise.reshape(f.shape)
     return cv2.convertScaleAbs(cv2.max(f, 0.0))  # rounds and saturates to [0, 255]

@@ -210,7 +210,7 @@ class Rendered:
     """One render: BGR uint8 image, metric depth (m, along the camera z axis), body-id segmentation."""
 
     bgr: np.ndarray
-    depth: np.ndarray
+    depth: np.ndarray | None  # None when not asked for
     segmentation: np.ndarray | None  # int32 body ids, -1 = background (None when not asked for)
 
 
@@ -609,9 +609,9 @@ class SimWorld:
 
     def render_full(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
                     renderer: str = "auto", near: float | None = None, far: float | None = None,
-                    segmentation: bool = True) -> Rendered:
+                    segmentation: bool = True, depth: bool = True) -> Rendered:
         """Render exactly the pinhole ``K`` at ``size`` = (width, height) from the OpenCV-convention
-        camera pose ``T_world_cam``: BGR image, metric depth (inf = nothing) and, when asked,
+        camera pose ``T_world_cam``: BGR image and, when asked, metric depth (inf = nothing) and
         segmentation (body ids, -1 = background; costs a second pass on EGL)."""
         if renderer not in ("auto", self.renderer):
             raise ConfigError(f"render(renderer={renderer!r}): this world renders with {self.renderer!r} "
@@ -639,10 +639,10 @@ class SimWorld:
                 if self.shading == "directional" else self._egl_light(T_world_cam)
             kw = dict(lightDirection=direction, renderer=p.ER_BULLET_HARDWARE_OPENGL)
         with self._lock:
-            _, _, rgba, depth, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
+            _, _, rgba, zbuffer, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
                                                       flags=flags, physicsClientId=self.client, **kw)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
-        zbuf = np.asarray(depth, dtype=np.float32).reshape(height, width)
+        zbuf = np.asarray(zbuffer, dtype=np.float32).reshape(height, width)
         background = zbuf >= 1.0
         gain = sum(l.gain(self.clock()) for l in self.lights)
         if self.renderer == "egl" and self.shading == "ambient":
@@ -651,15 +651,18 @@ class SimWorld:
         if not np.allclose(gain, 1):
             bgr = cv2.transform(bgr, np.diag(np.asarray(gain, dtype=np.float32)[::-1]))  # saturating per-channel gain
         bgr[background] = (self.background[::-1] * 255).round().astype(np.uint8)
-        depth_m = projection.linear_depth(zbuf, near, far)
-        depth_m[background] = np.inf
+        depth_m = None
+        if depth:
+            depth_m = projection.linear_depth(zbuf, near, far)
+            depth_m[background] = np.inf
         seg_ids = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
         return Rendered(bgr, depth_m, seg_ids)
 
     def render(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
                renderer: str = "auto", near: float | None = None, far: float | None = None) -> np.ndarray:
         """The BGR uint8 image a camera sees (no segmentation pass)."""
-        return self.render_full(T_world_cam, K, size, renderer=renderer, near=near, far=far, segmentation=False).bgr
+        return self.render_full(T_world_cam, K, size, renderer=renderer, near=near, far=far, segmentation=False,
+                                depth=False).bgr
 
     # ------------------------------------------------------------------ lifecycle
 
