@@ -218,7 +218,7 @@ class _Run:
         except ConfigError as exc:
             status, error, kind = FAILED, str(exc), "config"
         except Exception as exc:  # noqa: BLE001 - any plugin fault ends the run as failed, recorded
-            status, error, tb = FAILED, f"{type(exc).__name__}: {exc}", traceback.format_exc()
+            status, error, tb = FAILED, _headline(f"{type(exc).__name__}: {exc}"), traceback.format_exc()
         finally:
             status, error = self._finish(recorder, status, error, kind, tb, results, metrics, handler)
         return RunOutcome(status, self.run_dir, results if status == COMPLETED else {}, metrics, error,
@@ -339,6 +339,13 @@ class _Run:
         self.log.removeHandler(handler)
         handler.close()
         return status, error
+
+
+def _headline(message: str) -> str:
+    """The error message without a traceback some exceptions carry inside it (a worker's, say);
+    the full text stays in run.json's ``traceback``."""
+    head = message.split("Traceback (most recent call last)", 1)[0].strip()
+    return head or message.strip()
 
 
 def _unpack_results(returned: Any, plugin: str) -> tuple[dict, dict]:

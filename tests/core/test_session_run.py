@@ -268,3 +268,15 @@ def test_a_session_file_outside_a_sessions_folder_runs_into_cwd_sessions(tmp_pat
     monkeypatch.chdir(tmp_path)
     out = run_session(load_session(path, catalog=CATALOG), catalog=CATALOG)
     assert out.run_dir.parent == tmp_path / "sessions" / "probe-test"
+
+
+def test_a_traceback_inside_an_error_message_goes_to_run_json_only(tmp_path):
+    class Relay(ProbePlugin):
+        def run(self, ctx, config):
+            raise RuntimeError("worker 3 failed: ZeroDivisionError\nTraceback (most recent call last):\n  File \"w.py\"")
+
+    catalog = Catalog({"probe": Relay})
+    out = run_session(load_session(write_session(tmp_path / "sessions"), catalog=catalog), catalog=catalog)
+    assert out.status == "failed" and out.error == "RuntimeError: worker 3 failed: ZeroDivisionError"
+    info = json.loads((out.run_dir / "run.json").read_text())
+    assert info["error"] == out.error and 'File "w.py"' in info["traceback"]
