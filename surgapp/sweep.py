@@ -20,6 +20,7 @@ import time
 import traceback
 import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -130,7 +131,14 @@ class SweepRunner:
                     self._check_cancel()
                     finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                     for fut in finished:
-                        self._finish(out, fut.result())
+                        try:
+                            item = fut.result()
+                        except BrokenProcessPool as exc:
+                            raise SweepError(f"a sweep worker process died ({exc}); if this runs from a script, "
+                                             "guard its entry point with `if __name__ == \"__main__\":` (spawned "
+                                             "workers re-import it), else check memory and the unit's native "
+                                             "code") from None
+                        self._finish(out, item)
             except BaseException:
                 for fut in pending:
                     fut.cancel()

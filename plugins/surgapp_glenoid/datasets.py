@@ -3,7 +3,8 @@
 The paper's five runs varied the surgical target photo, the examination lamp's position and the
 semi-opaque plastic laid over the target.  Here each dataset fixes:
 
-- the target photo (four distinct photographs that ship with scikit-image, or a user's image file),
+- the target photo (four distinct photographs that ship with scikit-image: ihc, gravel, retina,
+  chelsea; or a user's image file),
   optionally contrast-enhanced (CLAHE, as a surgeon's camera pipeline would) and its printed width;
 - the examination lamp: its position relative to the target (the specular highlight on the wet target
   moves with the camera, at the mirror point of the lamp) and its glare strength and size; the
@@ -38,7 +39,7 @@ class Dataset:
     target: str                                    # texture source: "skimage:ihc" or an image path
     description: str = ""
     enhance: str = "none"                          # "none" | "clahe"
-    width_m: float = 0.15                          # printed target width
+    width_m: float = 0.20                          # printed target width (m)
     # lighting
     light_direction: tuple[float, float, float] = (0.0, 0.0, -1.0)  # renderer light (towards the scene)
     lamp_position_m: tuple[float, float, float] = (0.25, 0.15, 0.7)  # lamp, approach frame (target centre, z up)
@@ -108,31 +109,31 @@ DATASETS: dict[str, Dataset] = {d.name: d for d in (
             haze_alpha=0.35, haze_coverage=0.3, haze_blur_px=1.0, fluid_patches=1, fluid_alpha=0.3,
             occluder_probability=0.1, blur_sigma_px=(0.5, 1.0), motion_blur_px=(0.0, 2.0),
             noise_sigma=(2.0, 4.0), jpeg_quality=(80, 95)),
-    Dataset("B", "skimage:retina", "fundus photo (CLAHE-enhanced), lamp closer to the axis, sheet over a third",
-            enhance="clahe", light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
+    Dataset("B", "skimage:gravel", "gravel photo (bone-like grain), lamp nearer the axis, sheet over a third",
+            light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
             glare_strength=0.8, glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.75, 1.2),
             haze_alpha=0.45, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
             occluder_probability=0.2, blur_sigma_px=(0.6, 1.1), motion_blur_px=(0.0, 3.0),
             noise_sigma=(2.0, 5.0), jpeg_quality=(75, 92)),
-    Dataset("C", "skimage:gravel", "gravel photo (bone-like grain), lamp near the axis, harsh glare",
-            light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70), glare_strength=1.0,
-            glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.3),
-            haze_alpha=0.5, haze_coverage=0.4, haze_blur_px=2.0, fluid_patches=2, fluid_alpha=0.45,
-            occluder_probability=0.3, blur_sigma_px=(0.8, 1.2), motion_blur_px=(0.0, 3.5),
-            noise_sigma=(3.0, 5.0), jpeg_quality=(70, 90)),
-    Dataset("D", "skimage:chelsea", "fur photo, low exposure, thick sheet over half the target",
-            light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=1.0,
-            glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.45, 1.1),
-            haze_alpha=0.6, haze_coverage=0.5, haze_blur_px=2.5, fluid_patches=3, fluid_alpha=0.5,
-            occluder_probability=0.4, blur_sigma_px=(0.9, 1.3), motion_blur_px=(0.0, 4.0),
+    Dataset("C", "skimage:retina", "fundus photo (CLAHE-enhanced: vessels on a plain background), mild glare",
+            enhance="clahe", light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70),
+            glare_strength=0.7, glare_radius_m=0.02, glare_spots=(0, 2), gain=(0.8, 1.15),
+            haze_alpha=0.35, haze_coverage=0.3, haze_blur_px=1.0, fluid_patches=1, fluid_alpha=0.3,
+            occluder_probability=0.15, blur_sigma_px=(0.5, 1.0), motion_blur_px=(0.0, 2.0),
+            noise_sigma=(2.0, 4.0), jpeg_quality=(80, 95)),
+    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side, sheet and fluid, instrument in a fifth of frames",
+            light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=0.8,
+            glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.7, 1.2),
+            haze_alpha=0.4, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            occluder_probability=0.2, blur_sigma_px=(0.6, 1.0), motion_blur_px=(0.0, 2.5),
+            noise_sigma=(2.0, 4.5), jpeg_quality=(75, 90)),
+    Dataset("E", "skimage:ihc", "tissue photo under the lamp (glare on the target), thick sheet over half, "
+            "fluid, instrument in 45% of frames, strong blur and noise",
+            light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.05, 0.05, 0.65),
+            glare_strength=1.0, glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.5, 1.3),
+            haze_alpha=0.5, haze_coverage=0.5, haze_blur_px=2.5, fluid_patches=3, fluid_alpha=0.5,
+            occluder_probability=0.45, blur_sigma_px=(0.9, 1.3), motion_blur_px=(0.0, 4.5),
             noise_sigma=(3.0, 6.0), jpeg_quality=(65, 85)),
-    Dataset("E", "skimage:retina", "fundus photo, lamp on the axis (glare on the target from above), "
-            "heavy sheet over 60%, fluid, instrument in half the frames",
-            enhance="clahe", light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.0, 0.0, 0.65),
-            glare_strength=1.4, glare_radius_m=0.04, glare_spots=(2, 4), gain=(0.4, 1.4),
-            haze_alpha=0.75, haze_coverage=0.6, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.6,
-            occluder_probability=0.5, blur_sigma_px=(1.0, 1.4), motion_blur_px=(0.0, 5.0),
-            noise_sigma=(4.0, 6.0), jpeg_quality=(65, 80)),
 )}
 
 

@@ -117,10 +117,10 @@ def camera_model(size: tuple[int, int], K_true: np.ndarray, dist_true: np.ndarra
 class GridSpec:
     """The ArUco grid board the target lies on (ground truth)."""
 
-    dictionary: str = "DICT_4X4_50"
-    markers_x: int = 7
-    markers_y: int = 7
-    marker_len_m: float = 0.025
+    dictionary: str = "DICT_4X4_100"  # 64 markers
+    markers_x: int = 8
+    markers_y: int = 8
+    marker_len_m: float = 0.028
     sep_m: float = 0.008
     lift_m: float = 0.0005  # the target print's thickness above the board
 

@@ -72,6 +72,10 @@ class Protocol:
         self.log, self.progress, self.cancel = log, progress, cancel
         self.on_batch, self.on_stop = on_batch, on_stop
         self.timings: dict[str, float] = {}
+        self.loaded_model: QualityPredictor | None = None
+        if svm_model:  # fail before hours of sampling, not after
+            from .factors import FACTOR_NAMES
+            self.loaded_model = QualityPredictor.load(svm_model, feature_names=FACTOR_NAMES, f3_clip_px=ransac_px)
         by_name = {d.name: d for d in datasets}
         if train_dataset not in by_name:
             raise ConfigError(f"params.train_dataset: {train_dataset!r} is not among params.datasets "
@@ -151,9 +155,8 @@ class Protocol:
         cell = (arr["dataset"] == self.train_dataset) & (arr["configuration"] == self.train_configuration) & arr["ok"]
         idx = np.flatnonzero(cell)
         y = arr["accurate"][idx].astype(int)
-        if self.svm_model:
-            from .factors import FACTOR_NAMES
-            raw = QualityPredictor.load(self.svm_model, feature_names=FACTOR_NAMES, f3_clip_px=self.ransac_px)
+        if self.loaded_model is not None:
+            raw = self.loaded_model
             train_idx = np.empty(0, int)
         else:
             counts = {"accurate": int(y.sum()), "inaccurate": int(len(y) - y.sum())}

@@ -1,0 +1,125 @@
+"""Dataset configuration errors and bad input: clear messages naming the problem, nothing skipped."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from surgapp.errors import ConfigError
+from surgapp.sweep import unit_seed
+from surgapp_glenoid.datasets import DATASETS, Dataset, resolve_datasets
+from surgapp_glenoid.experiment import (BatchSpec, ErrorSources, SceneSpec, View, as_tuple, camera_model,
+                                        sample_batch, target_model_for)
+from surgapp_glenoid.quality import QualityModelError, QualityPredictor
+from surgapp_glenoid.target_model import TargetModelError
+from surgapp_glenoid.workspace import T_A_cam
+
+
+def test_builtin_datasets_use_four_distinct_photos_and_get_harder():
+    assert list(DATASETS) == ["A", "B", "C", "D", "E"]
+    assert len({d.target for d in DATASETS.values()}) >= 4
+    e, a = DATASETS["E"], DATASETS["A"]
+    assert e.haze_alpha > a.haze_alpha and e.occluder_probability > a.occluder_probability
+    assert e.blur_sigma_px[1] > a.blur_sigma_px[1] and e.glare_strength > a.glare_strength
+
+
+def test_unknown_dataset_names_the_nearest():
+    with pytest.raises(ConfigError, match=r"unknown dataset 'a'.*valid: A, B, C, D, E"):
+        resolve_datasets(["a"])
+    with pytest.raises(ConfigError, match="user_target"):
+        resolve_datasets(["U"])
+    with pytest.raises(ConfigError, match="at least one"):
+        resolve_datasets([])
+
+
+def test_overrides_are_checked_by_field_name_and_range():
+    d = resolve_datasets(["B"], {"B": {"haze_alpha": 0.1}})[0]
+    assert d.haze_alpha == 0.1 and d.target == DATASETS["B"].target
+    with pytest.raises(ConfigError, match=r"unknown field .haze_alpa.*did you mean 'haze_alpha'"):
+        resolve_datasets(["B"], {"B": {"haze_alpa": 0.1}})
+    with pytest.raises(ConfigError, match="haze_alpha must be in"):
+        resolve_datasets(["B"], {"B": {"haze_alpha": 1.5}})
+    with pytest.raises(ConfigError, match="low <= high"):
+        Dataset("Z", "skimage:ihc", gain=(1.2, 0.8))
+    with pytest.raises(ConfigError, match="no such dataset"):
+        resolve_datasets(["A"], {"Q": {"haze_alpha": 0.1}})
+
+
+def test_user_target_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        resolve_datasets(["U"], user_target=str(tmp_path / "nope.png"))
+
+
+def test_unreadable_and_featureless_target_images(tmp_path):
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"not an image")
+    ds = resolve_datasets(["U"], user_target=str(bad))[0]
+    with pytest.raises(TargetModelError, match="cannot read"):
+        target_model_for(ds, "SIFT")
+    plain = tmp_path / "plain.png"
+    cv2.imwrite(str(plain), np.full((200, 200, 3), 128, np.uint8))
+    ds = resolve_datasets(["U"], user_target=str(plain))[0]
+    with pytest.raises(TargetModelError, match=r"gave only 0 distinct SIFT feature.*20 are needed"):
+        target_model_for(ds, "SIFT")
+
+
+def test_svm_model_from_another_feature_layout(tmp_path):
+    rng = np.random.default_rng(0)
+    X, y = rng.normal(size=(40, 2)), np.r_[np.zeros(20), np.ones(20)].astype(int)
+    path = tmp_path / "svm.json"
+    QualityPredictor(feature_names=("f1_inliers", "f3_reproj_px")).fit(X, y).save(path)
+    from surgapp_glenoid.factors import FACTOR_NAMES
+    with pytest.raises(QualityModelError, match="trained on features"):
+        QualityPredictor.load(path, feature_names=FACTOR_NAMES)
+
+
+SIM = {"renderer": "auto", "bodies": []}
+
+
+def _clean(name: str = "A") -> Dataset:
+    return DATASETS[name].with_changes(dict(glare_strength=0.0, glare_spots=(0, 0), gain=(1, 1), haze_alpha=0.0,
+                                            haze_coverage=0.0, fluid_patches=0, occluder_probability=0.0,
+                                            blur_sigma_px=(0, 0), motion_blur_px=(0, 0), noise_sigma=(0, 0),
+                                            jpeg_quality=(100, 100)))
+
+
+def _spec(ds, errors, views, frames=1, configs=("SIFT-SQPnP",)):
+    K = np.array([[615.0, 0, 322.5], [0, 613.0, 236.8], [0, 0, 1]])
+    cam = camera_model((640, 480), K, [-0.1, 0.05, 0, 0, 0], errors, seed=3)
+    T_wt = np.eye(4)
+    T_wt[:3, 3] = [0.5, 0.0, 0.0]
+    scene = SceneSpec(json.dumps(SIM), "glenoid_target", as_tuple(T_wt), ds, target_sag_mm=errors.target_sag_mm)
+    return BatchSpec(scene, cam, errors, configs,
+                     tuple(View(0, i, 0, None if T is None else as_tuple(T_wt @ T)) for i, T in enumerate(views)),
+                     frames)
+
+
+def test_clean_render_with_every_error_source_off_matches_simulation_truth():
+    """The whole chain (world, target frame conventions, K -> render, pipeline) against the simulator's pose."""
+    errors = ErrorSources(calibration="exact", lens_distortion=False, ground_truth="truth", target_sag_mm=0.0,
+                          motion_blur=False)
+    views = [T_A_cam(0, 0, 0.4), T_A_cam(10, -5, 0.5), None]
+    res = sample_batch(_spec(_clean(), errors, views), unit_seed(1, "clean"))
+    ok = [r for r in res.records if r.ok]
+    assert len(ok) == 2
+    for r, d in zip(res.records, res.details):
+        assert r.err_rot_deg < 0.5 and r.err_trans_mm < 1.0  # vs the simulator (ground_truth = truth)
+        assert d.err_trans_mm_truth == pytest.approx(r.err_trans_mm)
+    unreachable = [r for r in res.records if not r.reachable]
+    assert len(unreachable) == 1 and not unreachable[0].ok and res.views[2].reason == "unreachable" and not res.views[2].reachable
+    for v in res.views[:2]:  # the ArUco grid agrees with the simulator when the calibration is exact
+        assert v.gt_err_trans_mm < 0.8 and v.gt_err_rot_deg < 0.3
+
+
+def test_units_are_deterministic_per_seed():
+    errors = ErrorSources()
+    spec = _spec(DATASETS["C"], errors, [T_A_cam(5, 5, 0.45)], frames=2)
+    a = sample_batch(spec, unit_seed(4, "u"))
+    b = sample_batch(spec, unit_seed(4, "u"))
+    c = sample_batch(spec, unit_seed(5, "u"))
+    assert a.records == b.records
+    assert a.views[0].images == b.views[0].images
+    assert a.records != c.records or a.views[0].images != c.views[0].images

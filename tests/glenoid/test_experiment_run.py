@@ -1,0 +1,134 @@
+"""A tiny glenoid run end to end through the session runner: results.json keys, artifacts, the recording
+read back, consistency of the tables with the frame records, and bad input failing fast and clearly."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from surgapp.session.config import load_session
+from surgapp.session.runner import run_session
+from surgapp_glenoid.navigation import FAILURE_FLAGGED, REACHED
+from surgapp_glenoid.records import read_csv
+
+SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
+TINY = ["params.datasets=[\"D\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"D\"",
+        "params.train_configuration=\"SIFT-EPnP\"", "params.layer_first_m=0.40", "params.layer_last_m=0.55",
+        "params.layer_spacing_m=0.15", "params.grid=3", "params.frames_per_position=2",
+        "params.nav_datasets=[\"D\"]", "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
+        "params.nav_start_m=0.55", "params.nav_goal_m=0.45", "params.nav_frames=2", "params.nav_resample_frames=1",
+        "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5"]
+
+
+def _entities(path: Path) -> dict[str, set[str]]:
+    """Entity path -> component columns present in the recording."""
+    out: dict[str, set[str]] = {}
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+        out.setdefault(str(chunk.entity_path), set()).update(chunk.to_record_batch().schema.names)
+    return out
+
+
+def _texts(path: Path) -> list[tuple[str, str]]:
+    rows = []
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+        if str(chunk.entity_path) != "/glenoid/events":
+            continue
+        b = chunk.to_record_batch()
+        if "TextLog:text" in b.schema.names:
+            texts = b.column("TextLog:text").to_pylist()
+            levels = b.column("TextLog:level").to_pylist() if "TextLog:level" in b.schema.names else [None] * len(texts)
+            rows += [(str(t[0] if isinstance(t, list) else t), str(l[0] if isinstance(l, list) else l))
+                     for t, l in zip(texts, levels) if t is not None]
+    return rows
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("glenoid") / "run"
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY), out=out)
+    return outcome, out
+
+
+@pytest.mark.slow
+def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
+    outcome, out = tiny_run
+    assert outcome.status == "completed", outcome.error
+    doc = json.loads((out / "results.json").read_text())
+    data = doc["data"]
+    for key in ("table1", "table2", "table3", "navigation", "summary"):
+        assert key in data
+    recs = read_csv(out / "artifacts" / "frames.csv")
+    assert len(recs) == 2 * 9 * 2  # layers x positions x frames, unreachable ones included
+    held_out = [r for r in recs if r.ok and not r.in_training]
+    row = data["table1"][0]
+    assert (row["configuration"], row["dataset"]) == ("SIFT-EPnP", "D")
+    assert row["n_baseline"] == len(held_out)
+    assert row["median_rot_deg_baseline"] == pytest.approx(float(np.median([r.err_rot_deg for r in held_out])))
+    kept = [r for r in held_out if r.predicted == 1]
+    assert row["n_filtered"] == len(kept)
+    assert set(data["table2"][0]) >= {"configuration", "dataset", "matched_recall", "precision_wrg", "precision_ours"}
+    assert set(data["summary"]) >= {"table1_mean_rot_reduction", "table1_mean_trans_reduction",
+                                    "table2_mean_precision_gain"}
+    # Conditions and error sources are reported; the ArUco grid ground truth is checked against the simulator.
+    cond = data["conditions"]
+    assert cond["datasets"][0]["name"] == "D" and cond["error_sources"]["ground_truth"] == "grid"
+    assert cond["reachable_positions"] + len(cond["unreachable"]) == 18
+    gt = data["ground_truth"]
+    assert gt["median_trans_mm"] < 3.0 and gt["median_rot_deg"] < 1.0
+    for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_D_SIFT-EPnP.png",
+                 "navigation_trial0_D.png", "svm_model.json"):
+        assert (out / "artifacts" / name).is_file(), name
+
+
+@pytest.mark.slow
+def test_tiny_run_navigation_follows_its_R_values(tiny_run):
+    outcome, _ = tiny_run
+    nav = outcome.results["navigation"]
+    assert len(nav) == 1
+    t = nav[0]
+    assert t["outcome"] in (REACHED, FAILURE_FLAGGED)
+    starts = {s["direction"]: s["R"] for s in t["R_at_stops"] if s["stop"] == 0}
+    assert set(starts) == {0, 1}
+    for p in t["path"]:
+        assert p["R"] is not None and p["R"] >= 0.5  # every traversed stop passed the threshold
+    if t["outcome"] == REACHED:
+        assert len(t["path"]) == 3 and t["path"][-1]["distance_m"] == pytest.approx(0.45)
+    else:
+        assert "user intervention needed" in t["message"]
+
+
+@pytest.mark.slow
+def test_tiny_run_recording_holds_images_overlays_poses_scalars_and_events(tiny_run):
+    _, out = tiny_run
+    ents = _entities(out / "recording.rrd")
+    assert any("EncodedImage:blob" in c for e, c in ents.items() if e == "/glenoid/camera")
+    assert "/glenoid/camera/keypoints" in ents and "/glenoid/camera/inliers" in ents
+    assert "/glenoid/3d/camera/target_true" in ents
+    assert any(e.startswith("/glenoid/scalars/SIFT") or "/glenoid/scalars/D/" in e for e in ents)
+    assert any(e.startswith("/glenoid/scalars/R/") for e in ents)
+    assert any(e.startswith("/glenoid/scalars/nav/") for e in ents)
+    texts = _texts(out / "recording.rrd")
+    assert any("trial 0" in t for t, _ in texts)
+
+
+def test_svm_model_of_another_layout_fails_before_sampling(tmp_path):
+    bad = tmp_path / "svm.json"
+    bad.write_text(json.dumps({"format": "surgapp.glenoid.quality_predictor", "version": 1,
+                               "feature_names": ["f1_inliers"], "C": 1.0}))
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY + [f"params.svm_model=\"{bad}\""]),
+                          out=tmp_path / "run")
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert "trained on features" in outcome.error
+    assert not (tmp_path / "run" / "artifacts" / "frames.csv").exists()
+
+
+def test_missing_user_target_image_is_a_config_error(tmp_path):
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml",
+                                       TINY + ["params.datasets=[\"U\"]", f"params.user_target=\"{tmp_path}/x.png\""]),
+                          out=tmp_path / "run")
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert "x.png" in outcome.error and "does not exist" in outcome.error
