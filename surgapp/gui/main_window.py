@@ -108,6 +108,7 @@ class MainWindow(QMainWindow):
         self._dirty = True
         self._closed = False
         self._next_render = 0.0
+        self.renders = 0  # AR view redraws since the window opened
         self._tick = 0
         self._frame_times: list[float] = []
         self._unsubs: list[Any] = [self.sink.subscribe(self._mark_dirty)]
@@ -550,6 +551,7 @@ class MainWindow(QMainWindow):
                 log.exception("plugin panel update_scene failed")
 
     def _note_frame(self, dt: float, scene: Scene) -> None:
+        self.renders += 1
         now = time.monotonic()
         self._frame_times = [t for t in self._frame_times if now - t < 1.0] + [now]
         bg = scene.background

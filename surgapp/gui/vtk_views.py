@@ -94,7 +94,8 @@ class WorldView(VTKView):
         self.renderer.AddActor(self._frustum)
         self._frustum_key: tuple | None = None
         self.root: str | None = None
-        self._framed = False
+        self._framed = 0  # frames placed when the camera was last fitted (re-fitted as more appear)
+        self._user_moved = False
         self._marker: vtkOrientationMarkerWidget | None = None
 
     def ensure_initialized(self) -> None:
@@ -115,15 +116,16 @@ class WorldView(VTKView):
             return
         root = choose_root(frames)
         if root != self.root:
-            self.root, self._framed = root, False
+            self.root, self._framed, self._user_moved = root, 0, False
         if root is not None:
             poses = PoseCache(frames, root)
             self.frames_layer.update(poses, frames.edges())
             self.scene_layer.update(scene, poses)
             self._place_frustum(scene, poses)
-            if not self._framed and self.frames_layer.placed:
+            n = len(self.frames_layer.placed)
+            if n > self._framed and not self._user_moved:
                 self.reset_camera()
-                self._framed = True
+                self._framed = n
         self.GetRenderWindow().Render()
 
     def _place_frustum(self, scene: Scene, poses: PoseCache) -> None:
@@ -141,6 +143,14 @@ class WorldView(VTKView):
             self._frustum_key = key
         self._frustum.SetUserMatrix(vtk_matrix(T))
         self._frustum.VisibilityOn()
+
+    def mousePressEvent(self, ev: Any) -> None:
+        self._user_moved = True
+        super().mousePressEvent(ev)
+
+    def wheelEvent(self, ev: Any) -> None:
+        self._user_moved = True
+        super().wheelEvent(ev)
 
     def reset_camera(self) -> None:
         """Look at everything from an oblique viewpoint above (z up)."""

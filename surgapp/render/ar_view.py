@@ -8,6 +8,7 @@ offscreen renderer both drive this class, so the GUI and batch artifacts look th
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import cv2
@@ -39,10 +40,19 @@ def compose_background(frame: Any, scene: Scene, undistort: bool = True) -> np.n
         img = img.copy()
         for ov in overlays:
             draw_overlay(img, ov)
-    dist = np.asarray(getattr(frame, "dist", None) if getattr(frame, "dist", None) is not None else [], float).ravel()
+    dist = getattr(frame, "dist", None)
+    dist = np.zeros(0) if dist is None else np.asarray(dist, float).ravel()
     if undistort and dist.size and np.any(dist != 0):
-        img = cv2.undistort(img, np.asarray(frame.K, float), dist)
+        mx, my = _undistort_maps(np.asarray(frame.K, float).tobytes(), dist.tobytes(), img.shape[1], img.shape[0])
+        img = cv2.remap(img, mx, my, cv2.INTER_LINEAR)
     return img
+
+
+@functools.lru_cache(maxsize=8)
+def _undistort_maps(K: bytes, dist: bytes, w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Remap tables from the distorted image to the pinhole image with the same K (cached per camera)."""
+    Km = np.frombuffer(K, float).reshape(3, 3)
+    return cv2.initUndistortRectifyMap(Km, np.frombuffer(dist, float), None, Km, (w, h), cv2.CV_16SC2)
 
 
 def draw_overlay(img: np.ndarray, ov: Overlay2D) -> None:

@@ -132,3 +132,23 @@ def test_item_in_unconnected_frame_is_hidden_not_fatal() -> None:
     scene = Scene({"m": Mesh("m", "elsewhere", primitive="sphere", size=(0.05,))}, "cam", black_frame(K))
     rgb = render_ar(scene, reg)
     assert rgb.max() == 0
+
+
+def test_distorted_image_is_undistorted_so_the_overlay_meets_the_image_point() -> None:
+    """A dot drawn where OpenCV projects a 3D point WITH distortion ends up under the rendered point."""
+    K, _ = camera(5)
+    dist = np.array([-0.28, 0.09, 0.001, -0.0015, 0.0])
+    P_cam = np.array([[-0.13, 0.085, 0.45]])  # far off-axis: several px of distortion here
+    uv_d = cv2.projectPoints(P_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, dist)[0].ravel()
+    uv_p = cv2.projectPoints(P_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.zeros(5))[0].ravel()
+    assert np.linalg.norm(uv_d - uv_p) > 5
+    img = np.zeros((H, W, 3), np.uint8)
+    cv2.circle(img, tuple(int(round(v * 16)) for v in uv_d), 5 * 16, (0, 255, 0), -1, cv2.LINE_AA, 4)
+    frame = CameraFrame(img, 0.0, K, dist, "cam")
+    rgb = render_ar(Scene({}, "cam", frame), None)
+    dot = blob_centroid(rgb[:, :, 1] > 100)
+    assert np.linalg.norm(dot - uv_p) < 1.0, (dot, uv_p, uv_d)
+    scene = Scene({"p": Points("p", "cam", (tuple(P_cam[0]),), color=(1, 0, 0), radius=0.002)}, "cam", frame)
+    rgb = render_ar(scene, None)
+    sphere = blob_centroid((rgb[:, :, 0] > 150) & (rgb[:, :, 1] < 100))
+    assert np.linalg.norm(sphere - dot) < 1.0
