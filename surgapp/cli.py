@@ -6,6 +6,7 @@ Exit codes: 0 completed, 1 failed, 2 bad input (one line on stderr, no traceback
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import os
@@ -14,7 +15,7 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from surgapp import __version__
 from surgapp.errors import Cancelled, ConfigError, SurgappError
@@ -108,19 +109,67 @@ def cmd_run(args: argparse.Namespace) -> int:
     previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     previous = signal.signal(signal.SIGTERM, _raise_cancelled)
     try:
-        if not args.quiet and sys.stderr.isatty():
-            from surgapp.progress import RichProgress
-            with RichProgress(cfg.name) as bar:
-                outcome = run_session(cfg, out=args.out, progress=bar, catalog=catalog)
-        else:
-            outcome = run_session(cfg, out=args.out, catalog=catalog)
+        with _NativeStdout() as native:
+            if not args.quiet and sys.stderr.isatty():
+                from surgapp.progress import RichProgress
+                with RichProgress(cfg.name) as bar:
+                    outcome = run_session(cfg, out=args.out, progress=bar, catalog=catalog)
+            else:
+                outcome = run_session(cfg, out=args.out, catalog=catalog)
     finally:
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
+    native.save(outcome.run_dir / "console.log")
     _print_outcome(outcome, quiet=args.quiet)
     if outcome.status == "failed" and outcome.error_kind == "config":
         return EXIT_BAD_INPUT
     return _STATUS_EXIT.get(outcome.status, EXIT_FAILED)
+
+
+class _NativeStdout:
+    """Keeps what C libraries print on stdout during a run (pybullet's and EGL's banners) off the terminal;
+    ``save`` puts it in the run folder's console.log.  A no-op when stdout is not file descriptor 1."""
+
+    def __init__(self) -> None:
+        self._saved: int | None = None
+        self._tmp: Any = None
+
+    def __enter__(self) -> "_NativeStdout":
+        try:
+            if sys.stdout.fileno() != 1:
+                return self
+        except (AttributeError, OSError, ValueError):
+            return self
+        import tempfile
+        sys.stdout.flush()
+        self._tmp = tempfile.TemporaryFile()
+        self._saved = os.dup(1)
+        os.dup2(self._tmp.fileno(), 1)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._saved is None:
+            return
+        sys.stdout.flush()
+        try:
+            import ctypes
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers still hold what pybullet printed
+        except (OSError, AttributeError):
+            pass
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        self._saved = None
+
+    def save(self, path: Path) -> None:
+        if self._tmp is None:
+            return
+        self._tmp.seek(0)
+        data = self._tmp.read()
+        self._tmp.close()
+        self._tmp = None
+        if data and path.parent.is_dir():
+            with contextlib.suppress(OSError):
+                path.write_bytes(data)
 
 
 def _console_logging() -> None:
