@@ -140,15 +140,22 @@ def _figure_canvas(parent: QWidget | None = None):
     return box, fig, canvas
 
 
-def numeric_series(data: dict, min_len: int = 2, limit: int = 6) -> dict[str, np.ndarray]:
-    """Top-level results that are 1D numeric lists (plotted as series)."""
-    out = {}
-    for k, v in data.items():
-        if isinstance(v, (list, tuple)) and len(v) >= min_len and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-            out[str(k)] = np.asarray(v, float)
-        if len(out) >= limit:
-            break
+def numeric_series(data: dict, min_len: int = 2, limit: int = 6, depth: int = 3) -> dict[str, np.ndarray]:
+    """1D numeric lists in the results (nested tables searched, keys dotted), plotted as series."""
+    out: dict[str, np.ndarray] = {}
+
+    def walk(d: dict, prefix: str, level: int) -> None:
+        for k, v in d.items():
+            if len(out) >= limit:
+                return
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and level < depth:
+                walk(v, key + ".", level + 1)
+            elif isinstance(v, (list, tuple)) and len(v) >= min_len and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                out[key] = np.asarray(v, float)
+
+    walk(data, "", 1)
     return out
 
 

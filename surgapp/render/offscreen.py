@@ -25,15 +25,19 @@ log = logging.getLogger(__name__)
 
 
 def offscreen_window(size: tuple[int, int]):
-    """A hidden render window: EGL without a display (no X warning), the platform's otherwise."""
-    if not os.environ.get("DISPLAY"):
+    """A hidden render window.
+
+    EGL (no X at all) without a display, and off the main thread: Xlib is not thread-safe, and in the
+    GUI process the main thread's Qt owns the X connection.  The platform's default window otherwise.
+    """
+    rw = None
+    if not os.environ.get("DISPLAY") or threading.current_thread() is not threading.main_thread():
         try:
             from vtkmodules.vtkRenderingOpenGL2 import vtkEGLRenderWindow
             rw = vtkEGLRenderWindow()
         except ImportError:  # a VTK build without EGL
-            from vtkmodules.vtkRenderingCore import vtkRenderWindow
-            rw = vtkRenderWindow()
-    else:
+            rw = None
+    if rw is None:
         from vtkmodules.vtkRenderingCore import vtkRenderWindow
         rw = vtkRenderWindow()
     rw.SetOffScreenRendering(1)

@@ -105,6 +105,8 @@ def session_dir(tmp_path: Path) -> Path:
     d = tmp_path / "sessions"
     d.mkdir()
     (d / "tiny-sim.toml").write_text(SESSION.format(frames=12, delay=0.01))
+    (d / "tiny-ar.toml").write_text(SESSION.format(frames=12, delay=0.0).replace("tiny-sim", "tiny-ar")
+                                    + "\n[output]\nar_frames = true\nar_every = 4\n")
     (d / "tiny-long.toml").write_text(SESSION.format(frames=100000, delay=0.02).replace("tiny-sim", "tiny-long"))
     return d
 

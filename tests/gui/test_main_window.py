@@ -75,6 +75,19 @@ def test_short_run_completes_and_screenshot_is_not_blank(window, qtbot, tmp_path
     assert img[tl.y() + 5: tl.y() + wv.height() - 5, tl.x() + 5: tl.x() + wv.width() - 5].mean() > 15
 
 
+def test_ar_frames_are_written_offscreen_during_a_gui_run(window, qtbot) -> None:
+    """output.ar_frames renders on the writer's thread (EGL) while the window renders on the GUI thread."""
+    assert window.load_session("tiny-ar")
+    with qtbot.waitSignal(window.run_finished, timeout=120_000) as sig:
+        window.start_run()
+    outcome = sig.args[0]
+    assert outcome.status == "completed", outcome.error
+    pngs = sorted(p.name for p in (outcome.run_dir / "artifacts" / "ar_frames").glob("*.png"))
+    assert pngs == ["ar_000000.png", "ar_000004.png", "ar_000008.png"]
+    img = cv2.imread(str(outcome.run_dir / "artifacts" / "ar_frames" / "ar_000004.png"))
+    assert img.shape == (480, 640, 3) and img.std() > 20
+
+
 def test_stop_cancels_and_the_run_is_recorded_cancelled(window, qtbot) -> None:
     assert window.load_session("tiny-long")
     window.activateWindow()

@@ -71,3 +71,14 @@ def test_render_without_display_uses_egl() -> None:
     assert out.returncode == 0, out.stderr
     name, mean = out.stdout.split()
     assert name == "vtkEGLRenderWindow" and int(mean) == 200
+
+
+def test_writer_thread_renders_with_egl() -> None:
+    """The writer renders off the main thread, so it must not use X (Xlib is not thread-safe)."""
+    import threading
+    from surgapp.render.offscreen import offscreen_window
+    names = []
+    t = threading.Thread(target=lambda: names.append(offscreen_window((8, 8)).GetClassName()))
+    t.start()
+    t.join()
+    assert names == ["vtkEGLRenderWindow"]
