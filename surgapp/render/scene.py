@@ -396,22 +396,33 @@ class FramesLayer:
             self._update_labels(placed)
 
     def _update_labels(self, placed: dict[str, np.ndarray]) -> None:
-        for name in list(self._labels):
-            if name not in placed:
-                self.renderer.RemoveViewProp(self._labels.pop(name))
+        """One label per spot: frames closer than a fifth of an axis share it ("tag23 · marker_23")."""
+        groups: list[tuple[np.ndarray, list[str]]] = []
         for name, T in list(placed.items())[: self.max_labels]:
-            lab = self._labels.get(name)
+            p = T[:3, 3]
+            for q, names in groups:
+                if np.linalg.norm(p - q) < 0.2 * self.axis_length:
+                    names.append(name)
+                    break
+            else:
+                groups.append((p, [name]))
+        wanted = {" · ".join(names): p for p, names in groups}
+        for text in list(self._labels):
+            if text not in wanted:
+                self.renderer.RemoveViewProp(self._labels.pop(text))
+        for text, p in wanted.items():
+            lab = self._labels.get(text)
             if lab is None:
                 lab = vtkBillboardTextActor3D()
-                lab.SetInput(name)
+                lab.SetInput(text)
                 tp = lab.GetTextProperty()
                 tp.SetFontSize(11)
                 tp.SetColor(0.85, 0.9, 0.95)
                 tp.SetJustificationToLeft()
                 lab.SetDisplayOffset(6, 4)
                 self.renderer.AddActor(lab)
-                self._labels[name] = lab
-            lab.SetPosition(*T[:3, 3])
+                self._labels[text] = lab
+            lab.SetPosition(*p)
 
 
 def frustum_polydata(fx: float, fy: float, cx: float, cy: float, w: int, h: int, depth: float) -> vtkPolyData:
