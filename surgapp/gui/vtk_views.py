@@ -117,11 +117,11 @@ class WorldView(VTKView):
         root = choose_root(frames)
         if root != self.root:
             self.root, self._framed, self._user_moved = root, 0, False
+        poses = PoseCache(frames, root or "__none__")
+        self.frames_layer.update(poses, frames.edges() if root is not None else [])
+        self.scene_layer.update(scene, poses)
+        self._place_frustum(scene, poses)
         if root is not None:
-            poses = PoseCache(frames, root)
-            self.frames_layer.update(poses, frames.edges())
-            self.scene_layer.update(scene, poses)
-            self._place_frustum(scene, poses)
             n = len(self.frames_layer.placed)
             if n > self._framed and not self._user_moved:
                 self.reset_camera()

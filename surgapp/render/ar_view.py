@@ -152,6 +152,10 @@ class ARRenderer:
                 self._last_background = bg
             self.image_renderer.TexturedBackgroundOn()
             self._placeholder.VisibilityOff()
+        else:  # a new run that has not shown an image yet
+            self.image_renderer.TexturedBackgroundOff()
+            self._placeholder.VisibilityOn()
+            self._last_background = None
         intr = self.intrinsics
         x0, y0, vw, vh = viewport_pixels(size, (intr.width, intr.height))
         vp = (x0 / size[0], y0 / size[1], (x0 + vw) / size[0], (y0 + vh) / size[1])
