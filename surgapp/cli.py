@@ -106,8 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not _has_display():
         logging.getLogger("surgapp").info("no display: rendering offscreen")
     # Ctrl-C / SIGINT cancels even when the shell started us with SIGINT ignored (`surgapp run ... &`)
-    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
-    previous = signal.signal(signal.SIGTERM, _raise_cancelled)
+    handlers = _install_signals()
     try:
         with _NativeStdout() as native:
             if not args.quiet and sys.stderr.isatty():
@@ -117,8 +116,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             else:
                 outcome = run_session(cfg, out=args.out, catalog=catalog)
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        signal.signal(signal.SIGINT, previous_int)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     native.save(outcome.run_dir / "console.log")
     _print_outcome(outcome, quiet=args.quiet)
     if outcome.status == "failed" and outcome.error_kind == "config":
@@ -172,12 +171,26 @@ class _NativeStdout:
                 path.write_bytes(data)
 
 
+def _install_signals() -> dict:
+    """SIGINT raises KeyboardInterrupt and SIGTERM Cancelled (both end the run as cancelled); returns the
+    previous handlers.  Signals can only be set from the main thread: elsewhere nothing changes."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
+            signal.SIGTERM: signal.signal(signal.SIGTERM, _raise_cancelled)}
+
+
 def _console_logging() -> None:
     """Plugin warnings and errors on stderr; INFO/DEBUG go only to the run's run.log."""
+    root = logging.getLogger()
+    if any(getattr(h, "_surgapp_console", False) for h in root.handlers):
+        return
     handler = logging.StreamHandler()
+    handler._surgapp_console = True  # type: ignore[attr-defined]
     handler.setLevel(logging.WARNING)
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
-    logging.getLogger().addHandler(handler)
+    root.addHandler(handler)
 
 
 def _raise_cancelled(signum: int, frame: object) -> None:
