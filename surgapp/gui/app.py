@@ -16,7 +16,7 @@ from typing import Sequence
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
 STATUS_EXIT = {"completed": EXIT_OK, "failed": EXIT_FAILED, "cancelled": EXIT_CANCELLED}
 
-NO_DISPLAY = """surgapp gui: no display (DISPLAY and WAYLAND_DISPLAY are unset), so the window cannot open.
+NO_DISPLAY = """surgapp gui: no display (DISPLAY and WAYLAND_DISPLAY are unset{platform}), so the window cannot open.
   - on a machine without a screen, run it under a virtual X server:
         xvfb-run -a -s "-screen 0 1600x1000x24" surgapp gui {args}
     (Debian/Ubuntu: sudo apt-get install xvfb xauth libxcb-cursor0 libxkbcommon-x11-0 libxcb-icccm4
@@ -25,8 +25,16 @@ NO_DISPLAY = """surgapp gui: no display (DISPLAY and WAYLAND_DISPLAY are unset),
   - for batch work without any window: surgapp run SESSION (AR frames via [output] ar_frames = true)"""
 
 
+#: Qt platforms that have no OpenGL surface for VTK's views (VTK then fails to create shaders).
+NO_GL_PLATFORMS = ("offscreen", "minimal", "vnc")
+
+
 def has_display() -> bool:
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("QT_QPA_PLATFORM"))
+    """A screen Qt + VTK can draw on: X11, Wayland, or an explicitly chosen GL-capable Qt platform."""
+    if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):
+        return True
+    platform = os.environ.get("QT_QPA_PLATFORM", "").split(":")[0].strip().lower()
+    return bool(platform) and platform not in NO_GL_PLATFORMS
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -55,7 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"surgapp gui: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if not has_display():
-        print(NO_DISPLAY.format(args=" ".join(argv) or "[SESSION]"), file=sys.stderr)
+        qpa = os.environ.get("QT_QPA_PLATFORM")
+        note = f"; QT_QPA_PLATFORM={qpa} gives VTK no OpenGL surface" if qpa else ""
+        print(NO_DISPLAY.format(args=" ".join(argv) or "[SESSION]", platform=note), file=sys.stderr)
         return EXIT_BAD_INPUT
     return _run_app(args)
 

@@ -234,7 +234,14 @@ class MainWindow(QMainWindow):
         self.act_rerun.triggered.connect(self.open_in_rerun)
         self.act_reset_view = QAction("Reset 3D view", self)
         self.act_reset_view.triggered.connect(self.world_view.reset_camera)
-        for a in (self.act_open, self.act_run, self.act_stop, self.act_rerun, self.act_reset_view):
+        self.act_reset_params = QAction("Session values", self)
+        self.act_reset_params.setToolTip("Reset the parameter form and devices to the session file's values")
+        self.act_reset_params.triggered.connect(lambda: self.session_path and self.load_session(self.session_path))
+        self.act_shot = QAction("Screenshot…", self)
+        self.act_shot.setShortcut(QKeySequence("Ctrl+Shift+S"))
+        self.act_shot.triggered.connect(self._save_screenshot_dialog)
+        for a in (self.act_open, self.act_run, self.act_stop, self.act_rerun, self.act_reset_params,
+                  self.act_reset_view, self.act_shot):
             tb.addAction(a)
             self.addAction(a)
         tb.widgetForAction(self.act_run).setObjectName("runButton")
@@ -625,6 +632,13 @@ class MainWindow(QMainWindow):
         pix.save(buf, "PNG")
         from surgapp.render.offscreen import public_file
         return public_file(atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False))
+
+    def _save_screenshot_dialog(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(self, "Save a screenshot", str(Path.cwd() / "surgapp.png"),
+                                              "PNG images (*.png)")  # the dialog confirms replacing a file
+        if path:
+            saved = self.screenshot(Path(path))  # PNG whatever the name: the dialog confirmed this exact path
+            self.status_label.setText(f"screenshot saved: {saved}")
 
     def closeEvent(self, event: Any) -> None:
         if self._closed:

@@ -37,3 +37,10 @@ def test_screenshot_argument_problems_are_bad_input(tmp_path, capsys) -> None:
     assert existing.read_bytes() == b"x"
     assert main(["--run"]) == 2
     assert main(["s", "--size", "10x10"]) == 2
+
+
+def test_qt_offscreen_platform_is_not_a_display_for_vtk() -> None:
+    env = dict(NO_DISPLAY_ENV, QT_QPA_PLATFORM="offscreen")
+    out = subprocess.run([sys.executable, "-c", "import sys; from surgapp.gui.app import main; sys.exit(main([]))"],
+                         env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "QT_QPA_PLATFORM=offscreen" in out.stderr and "xvfb-run" in out.stderr
