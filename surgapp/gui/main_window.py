@@ -145,8 +145,8 @@ class MainWindow(QMainWindow):
         d = QDockWidget(title, self)
         d.setObjectName(name)
         d.setWidget(widget)
-        d.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable | QDockWidget.DockWidgetFeature.DockWidgetFloatable
-                      | QDockWidget.DockWidgetFeature.DockWidgetClosable)
+        f = QDockWidget.DockWidgetFeature
+        d.setFeatures(f.DockWidgetMovable | f.DockWidgetFloatable | f.DockWidgetClosable)
         self.addDockWidget(area, d)
         return d
 
@@ -573,7 +573,8 @@ class MainWindow(QMainWindow):
     # ------------------------------------------------------------------------------------------ rerun
     def open_in_rerun(self) -> None:
         run = self.runs_panel.selected_run() if self.runs_panel.hasFocus() else None
-        run_dir = Path(run.path) if run is not None else (Path(self.last_outcome.run_dir) if self.last_outcome else None)
+        run_dir = Path(run.path) if run is not None else \
+            (Path(self.last_outcome.run_dir) if self.last_outcome else None)
         if run_dir is None:
             run = self.runs_panel.selected_run()
             run_dir = Path(run.path) if run is not None else None

@@ -26,7 +26,8 @@ from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer
 
 from surgapp.render.ar_view import BACKDROP, ARRenderer  # noqa: E402
 from surgapp.render.offscreen import read_pixels  # noqa: E402
-from surgapp.render.scene import FramesLayer, PoseCache, SceneLayer, choose_root, frustum_polydata, vtk_matrix  # noqa: E402
+from surgapp.render.scene import (FramesLayer, PoseCache, SceneLayer, choose_root,  # noqa: E402
+                                  frustum_polydata, vtk_matrix)
 from surgapp.visuals import Scene  # noqa: E402
 
 

@@ -1,8 +1,9 @@
 """The AR camera view in any vtkRenderWindow: camera image behind, the scene through the calibrated camera.
 
 Three renderers share the window: a dark fill (layer 0), the camera image letterboxed to keep its
-aspect (layer 0, drawn over the fill, as that renderer's textured background), and the scene (layer 1) with the same viewport and a
-vtkCamera set from the image's intrinsics and the camera's registry pose.  The Qt widget and the
+aspect (layer 0, drawn over the fill, as that renderer's textured background), and the scene
+(layer 1) with the same viewport and a vtkCamera set from the image's intrinsics and the camera's
+registry pose.  The Qt widget and the
 offscreen renderer both drive this class, so the GUI and batch artifacts look the same.
 """
 

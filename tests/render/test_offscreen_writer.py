@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from surgapp.devices.base import CameraFrame
-from surgapp.fileio import FileExistsRefused
 from surgapp.frames import FrameRegistry
 from surgapp.render.offscreen import ARFrameWriter
 from surgapp.visuals import Points, VisualSink
