@@ -61,7 +61,7 @@ class ErrorSources:
     calibration: str = "simulated"   # "simulated" | "exact"
     lens_distortion: bool = True
     ground_truth: str = "grid"       # "grid" | "truth"
-    target_sag_mm: float = 1.5
+    target_sag_mm: float = 1.0
     motion_blur: bool = True
 
     def __post_init__(self) -> None:

@@ -67,7 +67,7 @@ class GlenoidPlugin(Plugin):
         Param("lens_distortion", bool, True, "the camera really distorts (the calibration's residual remains)"),
         Param("ground_truth", str, "grid", "ground truth through the ArUco grid or the simulator",
               choices=("grid", "truth")),
-        Param("target_sag_mm", float, 1.5, "bend of the printed target (0 = flat)", min=0.0, max=20.0, unit="mm"),
+        Param("target_sag_mm", float, 1.0, "bend of the printed target (0 = flat)", min=0.0, max=20.0, unit="mm"),
         Param("motion_blur", bool, True, "apply the datasets' motion blur"),
         Param("nav_datasets", list, ["A"], "one navigation trial per listed dataset"),
         Param("nav_configuration", str, "SIFT-EPnP", "configuration used while navigating"),
