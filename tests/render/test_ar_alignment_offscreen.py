@@ -10,7 +10,7 @@ from surgapp.devices.base import CameraFrame
 from surgapp.frames import FrameRegistry
 from surgapp.geometry import make_T
 from surgapp.render.offscreen import OffscreenAR, render_ar
-from surgapp.visuals import Mesh, Overlay2D, Points, Scene
+from surgapp.visuals import Mesh, Overlay2D, Points, Scene, Text
 from scipy.spatial.transform import Rotation
 
 W, H = 640, 480
@@ -152,3 +152,24 @@ def test_distorted_image_is_undistorted_so_the_overlay_meets_the_image_point() -
     rgb = render_ar(scene, None)
     sphere = blob_centroid((rgb[:, :, 0] > 150) & (rgb[:, :, 1] < 100))
     assert np.linalg.norm(sphere - dot) < 1.0
+
+
+def test_textured_plane_mesh_and_text_are_drawn(tmp_path) -> None:
+    K, _ = camera(6)
+    tex = np.zeros((8, 8, 3), np.uint8)
+    tex[:, :4] = (0, 0, 255)  # left half red, right half blue (BGR)
+    tex[:, 4:] = (255, 0, 0)
+    cv2.imwrite(str(tmp_path / "tex.png"), tex)
+    T = ((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0.5), (0, 0, 0, 1))
+    scene = Scene({"plane": Mesh("plane", "cam", primitive="plane", size=(0.2, 0.2), T_frame_mesh=T,
+                                 color=(1, 1, 1), texture=str(tmp_path / "tex.png")),
+                   "hud": Text("hud", "HUD", position=(10, 10), color=(0.0, 1.0, 0.0), size=24)}, "cam",
+                  black_frame(K))
+    rgb = render_ar(scene, None)
+    u0, v0 = K[0, 2], K[1, 2]  # the plane's centre projects on the principal point
+    left, right = rgb[int(v0), int(u0) - 40], rgb[int(v0), int(u0) + 40]
+    assert left[0] > 100 and left[2] < 60, left  # red on the left of the texture (x grows to the right)
+    assert right[2] > 100 and right[0] < 60, right
+    hud = rgb[10:40, 10:70]
+    ink = hud[hud[:, :, 1] > 150].astype(float)
+    assert len(ink) > 30 and ink[:, 1].mean() > ink[:, 0].mean() + 80  # green text at the top left
