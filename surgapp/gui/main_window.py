@@ -109,6 +109,7 @@ class MainWindow(QMainWindow):
         self._closed = False
         self._next_render = 0.0
         self.renders = 0  # AR view redraws since the window opened
+        self._tick_errors: set[str] = set()
         self._tick = 0
         self._frame_times: list[float] = []
         self._unsubs: list[Any] = [self.sink.subscribe(self._mark_dirty)]
@@ -518,6 +519,15 @@ class MainWindow(QMainWindow):
 
     # ---------------------------------------------------------------------------------------- refresh
     def _on_tick(self) -> None:
+        try:
+            self._tick_once()
+        except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the window goes on
+            key = f"{type(exc).__name__}: {exc}"
+            if key not in self._tick_errors:
+                self._tick_errors.add(key)
+                log.exception("view refresh failed")
+
+    def _tick_once(self) -> None:
         self._tick += 1
         self._refresh_views()
         if self._tick % PANELS_EVERY == 0:
