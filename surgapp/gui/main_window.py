@@ -641,8 +641,7 @@ class MainWindow(QMainWindow):
         buf = QBuffer()
         buf.open(QIODevice.OpenModeFlag.WriteOnly)
         pix.save(buf, "PNG")
-        from surgapp.render.offscreen import public_file
-        return public_file(atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False))
+        return atomic_write_bytes(path, bytes(buf.data()), overwrite=True, backup=False)
 
     def _save_screenshot_dialog(self) -> None:
         path, _ = QFileDialog.getSaveFileName(self, "Save a screenshot", str(Path.cwd() / "surgapp.png"),

@@ -47,17 +47,11 @@ def offscreen_window(size: tuple[int, int]):
 
 
 def write_png(path: Path, rgb: np.ndarray, *, overwrite: bool = False) -> Path:
-    """An RGB image as a PNG, atomically, readable like any file the user makes (mkstemp leaves 0600)."""
+    """An RGB image as a PNG, written atomically."""
     ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
     if not ok:
         raise ValueError(f"cannot encode {path} as PNG")
-    return public_file(atomic_write_bytes(path, png.tobytes(), overwrite=overwrite, backup=False))
-
-
-def public_file(path: Path) -> Path:
-    """Make a written image world-readable, 0644 (temp-file writes are owner-only; reading the umask races)."""
-    os.chmod(path, 0o644)
-    return path
+    return atomic_write_bytes(path, png.tobytes(), overwrite=overwrite, backup=False)
 
 
 def read_pixels(render_window) -> np.ndarray:
