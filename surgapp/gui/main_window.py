@@ -552,7 +552,7 @@ class MainWindow(QMainWindow):
         scene = self.sink.snapshot()
         self.ar_view.refresh(scene, self.frames)
         if force or self._tick % WORLD_EVERY == 0:
-            self.world_view.refresh(scene, self.frames)
+            self.world_view.refresh(scene, self.frames, self.ar_view.ar.picture)
         else:
             self._dirty = True  # the world view still owes this state
         if force and self.frames is not None:

@@ -22,12 +22,12 @@ from vtkmodules.qt.QVTKRenderWindowInteractor import QVTKRenderWindowInteractor 
 from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera, vtkInteractorStyleUser  # noqa: E402
 from vtkmodules.vtkRenderingAnnotation import vtkAxesActor  # noqa: E402
 from vtkmodules.vtkInteractionWidgets import vtkOrientationMarkerWidget  # noqa: E402
-from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer  # noqa: E402
+from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer, vtkTexture  # noqa: E402
 
 from surgapp.render.ar_view import BACKDROP, ARRenderer  # noqa: E402
 from surgapp.render.offscreen import read_pixels  # noqa: E402
 from surgapp.render.scene import (FramesLayer, PoseCache, SceneLayer, choose_root,  # noqa: E402
-                                  frustum_polydata, vtk_matrix)
+                                  frustum_polydata, image_plane_polydata, vtk_matrix)
 from surgapp.visuals import Scene  # noqa: E402
 
 
@@ -94,6 +94,15 @@ class WorldView(VTKView):
         self._frustum.VisibilityOff()
         self.renderer.AddActor(self._frustum)
         self._frustum_key: tuple | None = None
+        # the camera's current image on the frustum's far plane, as in a 3D scene of a calibrated camera
+        self._picture = vtkActor()
+        self._picture.SetMapper(vtkPolyDataMapper())
+        self._picture.GetProperty().LightingOff()
+        self._picture.VisibilityOff()
+        self._picture_texture = vtkTexture()
+        self._picture_texture.InterpolateOn()
+        self._picture.SetTexture(self._picture_texture)
+        self.renderer.AddActor(self._picture)
         self.root: str | None = None
         self._framed = 0  # frames placed when the camera was last fitted (re-fitted as more appear)
         self._user_moved = False
@@ -111,10 +120,13 @@ class WorldView(VTKView):
             self._marker.EnabledOn()
             self._marker.InteractiveOff()
 
-    def refresh(self, scene: Scene, frames: Any) -> None:
+    def refresh(self, scene: Scene, frames: Any, picture: Any = None) -> None:
+        """Redraw; ``picture`` is the AR view's current camera image (vtkImageData) for the frustum."""
         self.ensure_initialized()
         if not self._initialized:
             return
+        if picture is not None and self._picture_texture.GetInput() is not picture:
+            self._picture_texture.SetInputData(picture)
         root = choose_root(frames)
         if root != self.root:
             self.root, self._framed, self._user_moved = root, 0, False
@@ -134,16 +146,21 @@ class WorldView(VTKView):
         T = poses.get(scene.camera_frame) if scene.camera_frame else None
         if bg is None or T is None:
             self._frustum.VisibilityOff()
+            self._picture.VisibilityOff()
             return
         h, w = bg.image.shape[:2]
         K = np.asarray(bg.K, float)
         key = (K.tobytes(), w, h)
         if key != self._frustum_key:
             depth = 2.0 * self.frames_layer.axis_length
-            self._frustum.GetMapper().SetInputData(frustum_polydata(K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, depth))
+            intr = (K[0, 0], K[1, 1], K[0, 2], K[1, 2], w, h, depth)
+            self._frustum.GetMapper().SetInputData(frustum_polydata(*intr))
+            self._picture.GetMapper().SetInputData(image_plane_polydata(*intr))
             self._frustum_key = key
         self._frustum.SetUserMatrix(vtk_matrix(T))
         self._frustum.VisibilityOn()
+        self._picture.SetUserMatrix(vtk_matrix(T))
+        self._picture.SetVisibility(self._picture_texture.GetInput() is not None)
 
     def mousePressEvent(self, ev: Any) -> None:
         self._user_moved = True

@@ -170,6 +170,11 @@ class ARRenderer:
         self.camera_pose_known = camera_frame is not None
         self.layer.update(scene, poses, viewport_height=vh)
 
+    @property
+    def picture(self) -> vtkImageData | None:
+        """The camera image being shown (overlays drawn, undistorted), or None before the first one."""
+        return self._image if self._last_background is not None else None
+
     def viewport(self) -> tuple[int, int, int, int]:
         """The image's pixel rectangle (x0, y0 from the bottom, w, h) in the window at its current size."""
         return viewport_pixels(tuple(self.window.GetSize()), (self.intrinsics.width, self.intrinsics.height))

@@ -432,3 +432,16 @@ def frustum_polydata(fx: float, fy: float, cx: float, cy: float, w: int, h: int,
     starts = np.vstack([np.zeros((4, 3)), corners])
     ends = np.vstack([corners, np.roll(corners, -1, axis=0)])
     return segments_polydata(starts, ends)
+
+
+def image_plane_polydata(fx: float, fy: float, cx: float, cy: float, w: int, h: int, depth: float) -> vtkPolyData:
+    """The image rectangle at ``depth`` in the camera frame, texture coordinates matching
+    ``bgr_to_vtk_image`` (t = 0 at the picture's bottom row)."""
+    def corner(u: float, v: float) -> tuple[float, float, float]:
+        return ((u - cx) / fx * depth, (v - cy) / fy * depth, depth)
+    src = vtkPlaneSource()
+    src.SetOrigin(*corner(-0.5, h - 0.5))
+    src.SetPoint1(*corner(w - 0.5, h - 0.5))
+    src.SetPoint2(*corner(-0.5, -0.5))
+    src.Update()
+    return src.GetOutput()
