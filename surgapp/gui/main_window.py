@@ -262,6 +262,8 @@ class MainWindow(QMainWindow):
         self.progress_bar.setRange(0, 1)
         self.progress_bar.setValue(0)
         self.fps_label = QLabel("")
+        self.fps_label.setMinimumWidth(150)
+        self.fps_label.setToolTip("AR view redraws in the last second, and the last redraw's cost")
         sb.addWidget(self.status_label, 1)
         sb.addPermanentWidget(self.fps_label)
         sb.addPermanentWidget(self.progress_bar)
