@@ -202,3 +202,27 @@ def test_open_in_rerun_launches_the_viewer_on_the_run_recording(window, qtbot, m
         qtbot.keyClick(window, Qt.Key.Key_R, Qt.KeyboardModifier.ControlModifier)  # the Run shortcut
     window.open_in_rerun()
     assert launched and launched[0][-1] == str(sig.args[0].run_dir / "recording.rrd")
+
+
+def test_device_backend_choice_per_role_becomes_a_whole_table_override(qtbot) -> None:
+    from surgapp.devices.factory import BACKENDS
+    from surgapp.gui.forms import DevicesForm
+    from surgapp.plugin import DeviceRole
+    roles = (DeviceRole("camera", "camera"), DeviceRole("tracker", "tracker", optional=True))
+    form = DevicesForm(roles, {"camera": {"backend": "sim", "width": 640}})
+    qtbot.addWidget(form)
+    cam = form.combos["camera"]
+    assert [cam.itemData(i) for i in range(cam.count())] == sorted(BACKENDS["camera"])
+    assert cam.currentData() == "sim" and form.overrides() == []
+    assert form.combos["tracker"].currentData() is None  # optional role, not configured
+    cam.setCurrentIndex(cam.findData("playback"))
+    assert form.overrides() == ['devices.camera={ backend = "playback" }']
+    from surgapp.session.config import parse_override
+    assert parse_override(form.overrides()[0]) == (("devices", "camera"), {"backend": "playback"})
+
+
+def test_choosing_a_plugin_picks_its_session(window) -> None:
+    window.plugin_list.setCurrentRow(0)
+    assert window.cfg is not None and window.cfg.plugin == "tiny"
+    assert set(window.params_form.fields) == {"frames", "delay", "mode", "fail"}
+    assert window.params_form.fields["mode"].editor.currentData() == "circle"
