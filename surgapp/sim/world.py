@@ -8,7 +8,7 @@ publishes each body's ground-truth ``T_world_<name>`` into the registry.
 Session-file ``[sim]`` table (lengths m, angles deg)::
 
     [sim]
-    renderer = "auto"            # "auto" (EGL where it loads, else TinyRenderer), "egl", "tiny"
+    renderer = "auto"            # "auto" (EGL where it loads and is free, else TinyRenderer), "egl", "tiny"
     background = [0.35, 0.32, 0.30]   # RGB 0..1 behind everything (both renderers draw the same)
     shading = "ambient"          # "ambient": flat albedo (TinyRenderer) / lit from behind the target (EGL),
                                  # lights act in image space; "directional": the renderer shades with light 0
@@ -31,8 +31,9 @@ sources and the target frame: origin at the image centre, x right, y up, z out o
 Size it by ``size`` (image width, m, or [width, height]), ``marker_size`` (ArUco: the black
 square's side) or ``square_size`` (ChArUco / chessboard square).  It is drawn from the front only.
 
-EGL pitfall handled here: destroying one client's EGL context kills every other client's, so
-closed worlds return their client (reset) to a per-process pool instead of disconnecting.
+EGL pitfalls handled here (see the comment above ``_take_egl``): the process has one EGL client, held
+by one open world at a time; a world opened meanwhile renders with TinyRenderer under ``"auto"``.
+Closed worlds' clients are reset and reused, never disconnected.
 """
 
 from __future__ import annotations
@@ -129,9 +130,21 @@ def _check_keys(table: dict, valid: set[str], where: str) -> None:
 
 # ---------------------------------------------------------------------------------------------- client pool
 
-_EGL_FILE: str | None = None
-_POOL: dict[bool, list[int]] = {True: [], False: []}  # only EGL clients are pooled
+# pybullet's EGL plugin is fragile with several clients in one process (measured here, pybullet 3.2.7):
+# textures given through OBJ materials are process-global, so a second EGL client's texture replaces the
+# first's; disconnecting one EGL client breaks the others; after resetSimulation, loadTexture ids map to
+# stale images.  Each EGL client also costs ~280 MB and ~2 s.  So the process has at most ONE EGL client,
+# used by one open world at a time (a world opened while it is busy renders with TinyRenderer under
+# "auto"; "egl" is refused with the reason).  Closed worlds' clients are reset and pooled, never
+# disconnected (recycled client ids upset EGL); the EGL client must pass a probe render before reuse;
+# textures go through uniquely named OBJ materials, never loadTexture.
+_EGL_LOADS: bool | None = None
+_EGL_FREE: list[int] = []  # the EGL client when no world holds it
+_EGL_BUSY = False
+_TINY_POOL: list[int] = []
+_RETIRED: list[int] = []
 _POOL_LOCK = threading.Lock()
+_PROBE_DIR: Path | None = None
 
 
 def _egl_path() -> str | None:
@@ -139,39 +152,75 @@ def _egl_path() -> str | None:
     return loader.get_filename() if loader is not None else None
 
 
+def _probe_ok(client: int) -> bool:
+    """Does this (reset) EGL client still draw a freshly textured OBJ quad?  Leaves the client reset."""
+    global _PROBE_DIR
+    if _PROBE_DIR is None:
+        _PROBE_DIR = Path(tempfile.mkdtemp(prefix="surgapp-sim-probe-"))
+    n = len(list(_PROBE_DIR.iterdir()))
+    png, mtl, obj = (_PROBE_DIR / f"probe{n}.{ext}" for ext in ("png", "mtl", "obj"))
+    cv2.imwrite(str(png), np.full((4, 4, 3), (0, 0, 255), np.uint8))
+    mtl.write_text(f"newmtl surgapp\nKd 1 1 1\nmap_Kd {png.name}\n")
+    meshes.write_obj(obj, meshes.quad(1.0, 1.0), mtl.name)
+    vis = p.createVisualShape(p.GEOM_MESH, fileName=str(obj), physicsClientId=client)
+    p.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=client)
+    K = np.array([[8.0, 0, 7.5], [0, 8.0, 7.5], [0, 0, 1]])
+    V = projection.view_matrix(look_at([0.0, 0.0, 1.0], [0.0, 0.0, 0.0]))
+    P = projection.projection_matrix(K, 16, 16)
+    _, _, rgba, _, seg = p.getCameraImage(16, 16, projection.to_gl(V), projection.to_gl(P),
+                                          renderer=p.ER_BULLET_HARDWARE_OPENGL, physicsClientId=client)
+    rgb = np.asarray(rgba, np.uint8).reshape(16, 16, 4)[:, :, :3].astype(int)
+    p.resetSimulation(physicsClientId=client)
+    centre = rgb[6:10, 6:10]
+    return bool((np.asarray(seg).reshape(16, 16)[6:10, 6:10] == 0).all() and (centre[..., 0] > centre[..., 1] + 40).all())
+
+
+def _take_egl() -> int | None:
+    """The EGL client if free (created on first use, probed on reuse), else None.  Caller holds _POOL_LOCK."""
+    global _EGL_LOADS, _EGL_BUSY
+    if _EGL_BUSY or _EGL_LOADS is False:
+        return None
+    while _EGL_FREE:
+        client = _EGL_FREE.pop()
+        if _probe_ok(client):
+            _EGL_BUSY = True
+            return client
+        _RETIRED.append(client)  # broken: never used again (disconnecting it could break EGL)
+    client = _TINY_POOL.pop() if _TINY_POOL else p.connect(p.DIRECT)
+    path = _egl_path()
+    if path is None or p.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client) < 0:
+        _EGL_LOADS = False
+        _TINY_POOL.append(client)
+        return None
+    _EGL_LOADS, _EGL_BUSY = True, True
+    return client
+
+
 def _acquire_client(want_egl: bool | None) -> tuple[int, bool]:
-    """A fresh DIRECT client: (client id, EGL loaded).  ``want_egl`` None = EGL if it loads."""
+    """A clean DIRECT client: (client id, EGL loaded).  ``want_egl`` None = EGL if it loads and is free."""
     with _POOL_LOCK:
-        for egl in ([want_egl] if want_egl is not None else [True, False]):
-            if _POOL[egl]:
-                return _POOL[egl].pop(), egl
-        client = p.connect(p.DIRECT)
-        if want_egl is False:
-            return client, False
-        path = _egl_path()
-        plugin = p.loadPlugin(path, "_eglRendererPlugin", physicsClientId=client) if path else -1
-        if plugin < 0 and want_egl:
-            p.disconnect(client)
-            raise ConfigError("sim.renderer = 'egl': pybullet's EGL renderer plugin does not load here; "
-                              "use renderer = 'auto' or 'tiny'")
-        return client, plugin >= 0
+        if want_egl is not False:
+            client = _take_egl()
+            if client is not None:
+                return client, True
+            if want_egl:
+                why = ("pybullet's EGL renderer plugin does not load here" if _EGL_LOADS is False else
+                       "another open SimWorld in this process holds the EGL renderer (pybullet's EGL plugin "
+                       "mixes up textures between clients); close it first")
+                raise ConfigError(f"sim.renderer = 'egl': {why}; or use renderer = 'auto' or 'tiny'")
+        return (_TINY_POOL.pop() if _TINY_POOL else p.connect(p.DIRECT)), False
 
 
 def _release_client(client: int, egl: bool) -> None:
-    """Make a closed world's client reusable (EGL) or disconnect it (TinyRenderer).
-
-    EGL clients are expensive (~280 MB and ~2 s each here) and disconnecting one breaks every other
-    EGL client in the process, so they are reset and pooled.  After ``resetSimulation`` the plugin
-    maps ``loadTexture`` ids to stale images, so textures are only ever given through OBJ materials
-    (``map_Kd`` in a uniquely named .mtl), never ``loadTexture``.  Parking bodies instead of a reset
-    was tried: body ids then differ between concurrent clients and the plugin draws wrong shapes.
-    """
-    if not egl:
-        p.disconnect(client)
-        return
+    """Reset a closed world's client and pool it for the next world."""
+    global _EGL_BUSY
     p.resetSimulation(physicsClientId=client)
     with _POOL_LOCK:
-        _POOL[egl].append(client)
+        if egl:
+            _EGL_FREE.append(client)
+            _EGL_BUSY = False
+        else:
+            _TINY_POOL.append(client)
 
 
 # ---------------------------------------------------------------------------------------------- data

@@ -84,18 +84,32 @@ def _scene(w: SimWorld) -> None:
 
 def test_worlds_are_isolated_and_deterministic():
     T = look_at([0.05, -0.2, 0.4], [0, 0, 0])
-    a, b, empty = SimWorld.empty(seed=1), SimWorld.empty(seed=1), SimWorld.empty(seed=1)
+    first = SimWorld.empty(seed=1)  # holds the process's one EGL client when EGL loads
+    a, b, empty = (SimWorld.empty(seed=1, renderer="tiny") for _ in range(3))
     try:
-        _scene(a)
-        img_a = a.render(T, K, (320, 240))
+        for w in (first, a):
+            _scene(w)
+        img_first, img_a = first.render(T, K, (320, 240)), a.render(T, K, (320, 240))
         _scene(b)
         assert np.array_equal(img_a, b.render(T, K, (320, 240)))
         blank = empty.render(T, K, (320, 240))
-        assert np.all(blank == blank[0, 0])  # nothing of a or b leaks into the empty world
-        b.close()  # closing one world must not break another's renderer
+        assert np.all(blank == blank[0, 0])  # nothing of the other worlds leaks into the empty one
+        b.close()  # closing one world must not disturb another's renderer
         assert np.array_equal(img_a, a.render(T, K, (320, 240)))
+        assert np.array_equal(img_first, first.render(T, K, (320, 240)))
+        if first.renderer == "egl":
+            with SimWorld.empty() as second:  # EGL is held: "auto" falls back to TinyRenderer
+                assert second.renderer == "tiny"
+            with pytest.raises(ConfigError, match="another open SimWorld"):
+                SimWorld.empty(renderer="egl")
+        renderer = first.renderer
+        first.close()
+        with SimWorld.empty(seed=1) as again:  # the reused (reset) client renders the same scene the same
+            assert again.renderer == renderer
+            _scene(again)
+            assert np.array_equal(img_first, again.render(T, K, (320, 240)))
     finally:
-        for w in (a, b, empty):
+        for w in (first, a, b, empty):
             w.close()
 
 
@@ -141,16 +155,18 @@ def test_no_shadow_stripes_on_flat_planes(renderer):
             _check_flat(w, renderer, "floor", eye, [0, 0, 0.05])
 
 
-def test_a_new_world_never_shows_a_closed_worlds_bodies():
-    """Regression: EGL keeps per-body visuals across resetSimulation/removeBody and ids are reused."""
+@pytest.mark.parametrize("renderer", ["auto", "tiny"])
+def test_a_new_world_never_shows_a_closed_worlds_bodies(renderer):
+    """Regression: EGL kept stale textures/visuals across resetSimulation of a reused client."""
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
                                   cv2.aruco.DetectorParameters())
     T = look_at([0.05, -0.1, 0.3], [0, 0, 0])
     for marker_id in (3, 4):
-        with SimWorld.empty() as old:
+        with SimWorld.empty(renderer=renderer) as old:
             old.add_textured_plane("chessboard:9x7", 0.22, pose_T([0, 0, 0]), "board")
+            old.add_primitive("ball", "sphere", 0.02)
             old.render(T, K, (64, 48))
-        with SimWorld.empty() as w:
+        with SimWorld.empty(renderer=renderer) as w:
             w.add_body("target", "m", pose_T([0, 0.01, 0], [20, 10, 30]), image=f"aruco:DICT_4X4_50:{marker_id}",
                        marker_size=0.05)
             r = w.render_full(T, K, (640, 480))
