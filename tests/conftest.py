@@ -12,5 +12,5 @@ def pytest_collection_modifyitems(config, items):
         return
     skip = pytest.mark.skip(reason="needs a display: run the suite with `bash scripts/test.sh` (uses xvfb-run)")
     for item in items:
-        if "gui" in item.keywords:
+        if item.get_closest_marker("gui") is not None:
             item.add_marker(skip)
