@@ -21,7 +21,7 @@ Session-file ``[sim]`` table (lengths m, angles deg)::
     [[sim.bodies]]
     name = "table"; kind = "urdf"; path = "table/table.urdf"      # pybullet_data-relative allowed
     [[sim.bodies]]
-    name = "bone"; kind = "mesh"; path = "glenoid.obj"; texture = "skimage:brick"; scale = 0.001
+    name = "bone"; kind = "mesh"; path = "glenoid.obj"; texture = "skimage:brick"; scale = 0.001   # "obj" = "mesh"
     [[sim.lights]]               # or a single [sim.light]
     direction = [0.3, -0.5, 1]; colour = [1, 1, 1]; intensity = 1.0
     flicker = {amplitude = 0.2, frequency = 1.0}      # per-frame intensity change (optional)
@@ -38,6 +38,7 @@ Closed worlds' clients are reset and reused, never disconnected.
 
 from __future__ import annotations
 
+import logging
 import pkgutil
 import shutil
 import tempfile
@@ -203,6 +204,10 @@ def _acquire_client(want_egl: bool | None) -> tuple[int, bool]:
             client = _take_egl()
             if client is not None:
                 return client, True
+            if want_egl is None and _EGL_LOADS:
+                logging.getLogger(__name__).warning(
+                    "another open SimWorld holds the EGL renderer: this world renders with TinyRenderer "
+                    "(slower; ~0.3 px instead of ~0.07 px corner accuracy); close idle worlds to avoid this")
             if want_egl:
                 why = ("pybullet's EGL renderer plugin does not load here" if _EGL_LOADS is False else
                        "another open SimWorld in this process holds the EGL renderer (pybullet's EGL plugin "
@@ -346,6 +351,7 @@ class SimWorld:
         if not isinstance(b, dict):
             raise ConfigError(f"{where}: expected a table with name, kind, ...")
         kind = b.get("kind")
+        kind = "mesh" if kind == "obj" else kind
         if kind not in _BODY_KEYS:
             raise ConfigError(f"{where}.kind: unknown body kind {kind!r}{nearest(str(kind), list(_BODY_KEYS))}; "
                               f"valid: {', '.join(_BODY_KEYS)}")

@@ -173,3 +173,26 @@ def test_a_new_world_never_shows_a_closed_worlds_bodies(renderer):
             assert set(np.unique(r.segmentation)) == {-1, w.body_id("m")}
             ids = det.detectMarkers(cv2.cvtColor(r.bgr, cv2.COLOR_BGR2GRAY))[1]
             assert ids is not None and ids.ravel().tolist() == [marker_id]
+
+
+def test_user_obj_mesh_takes_a_uv_texture(tmp_path):
+    from surgapp.sim import meshes
+    obj = meshes.write_obj(tmp_path / "card.obj", meshes.quad(0.22, 0.22 * 9 / 11))  # chessboard:9x7 aspect
+    table = {"bodies": [{"name": "card", "kind": "obj", "path": str(obj), "texture": "chessboard:9x7",
+                         "rpy": [10, -5, 0]}]}
+    with SimWorld.from_config(table, seed=0) as w:
+        img = w.render(pose_T([0.0, 0.0, 0.4], [180, 0, 0]), K, (640, 480))
+        ok, corners = cv2.findChessboardCorners(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), (8, 6))
+        assert ok and len(corners) == 48
+
+
+def test_light_flicker_changes_brightness_per_frame():
+    table = {"background": [0, 0, 0], "light": {"intensity": 0.8, "flicker": {"amplitude": 0.25, "frequency": 1.0}},
+             "bodies": [{"name": "card", "kind": "target", "image": "skimage:ihc", "size": 0.3}]}
+    with SimWorld.from_config(table, seed=0) as w:
+        T = pose_T([0.0, 0.0, 0.4], [180, 0, 0])
+        dim = w.render(T, K, (320, 240)).astype(float)
+        w.step(0.25)  # sin peak: intensity x 1.25
+        bright = w.render(T, K, (320, 240)).astype(float)
+        lit = (dim > 10) & (bright < 250)
+        assert np.median(bright[lit] / dim[lit]) == pytest.approx(1.25, abs=0.03)
