@@ -184,10 +184,6 @@ def test_endoscope_preset_and_depth_of_field():
         f = cam.grab()
         clean, _ = cam.render_clean(env.frames.lookup("world", "endo"))
 
-        def sharpness(img, body):
-            r = world.render_full(env.frames.lookup("world", "endo"), cam.K_true, cam.size)
-            return img, r
-
         # compare blur on each target's pixels: in focus (5 cm) nearly untouched, 15 cm strongly blurred
         u_near = cv2.projectPoints(np.zeros((1, 3)), np.zeros(3), np.array([-0.017, 0, 0.05]), cam.K_true,
                                    cam.dist_true)[0].ravel()
@@ -199,8 +195,8 @@ def test_endoscope_preset_and_depth_of_field():
             patch = cv2.cvtColor(img[y - 40:y + 40, x - 40:x + 40], cv2.COLOR_BGR2GRAY)
             return cv2.Laplacian(patch, cv2.CV_64F).var()
 
-        vig = 1.0  # vignetting scales contrast equally in both images below; compare ratios
-        assert lap(f.image, u_near) / lap(clean, u_near) > 0.3 * vig
+        # ratios against the same render without sensor effects (vignetting only scales contrast a little)
+        assert lap(f.image, u_near) / lap(clean, u_near) > 0.7
         assert lap(f.image, u_far) / lap(clean, u_far) < 0.1
 
 
