@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import importlib.util
 import logging
 import os
 import shutil
@@ -297,9 +298,7 @@ def cmd_plugins() -> int:
 
 # ---- gui ------------------------------------------------------------------------------------------
 def cmd_gui(rest: list[str]) -> int:
-    try:
-        import PySide6  # noqa: F401
-    except ImportError:
+    if importlib.util.find_spec("PySide6") is None:  # only surgapp.gui imports Qt
         print("surgapp: the GUI needs PySide6: pip install PySide6-Essentials", file=sys.stderr)
         return EXIT_FAILED
     try:
