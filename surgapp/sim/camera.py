@@ -179,7 +179,7 @@ class SimCamera(Camera):
         """Render the frame at the current clock, degrade it, then step the world by 1/fps."""
         t = self.world.clock()
         self.world.sync()
-        self.world.publish(t)
+        self.world.publish(t, force=False)
         img, depth = self.render_clean()
         if self._needs_depth:
             img = degrade.defocus(img, depth, self.focus_distance, self.depth_of_field, self.defocus_sigma)

@@ -297,6 +297,8 @@ class SimWorld:
         self._by_id: dict[int, str] = {}
         self._tmp = Path(tempfile.mkdtemp(prefix="surgapp-sim-"))
         self._closed = False
+        self._published: tuple | None = None
+        self._moves = 0  # counts set_body_pose calls (ground truth changed outside step)
         self._lock = threading.RLock()
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
         p.setGravity(*(gravity if physics else (0, 0, 0)), physicsClientId=self.client)
@@ -576,6 +578,7 @@ class SimWorld:
         b = self.body(name)
         pos, quat = _pq(T_world_body)
         p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
+        self._moves += 1
         if not _keep_T0:
             b.T0 = np.array(T_world_body, dtype=float)
             if b.motions:  # restart the motion about the new pose at the current time
@@ -603,13 +606,18 @@ class SimWorld:
         with self._lock:
             self._apply_motions(self.clock())
 
-    def publish(self, stamp: float | None = None) -> None:
-        """Write every body's ground truth ``T_world_<name>`` into the registry (if the world has one)."""
+    def publish(self, stamp: float | None = None, *, force: bool = True) -> None:
+        """Write every body's ground truth ``T_world_<name>`` into the registry (if the world has one).
+
+        ``force=False`` skips it when this stamp was already published and no body was added or moved."""
         if self.frames is None:
             return
         stamp = self.clock() if stamp is None else stamp
+        if not force and self._published == (stamp, len(self._bodies), self._moves):
+            return
         for name in self._bodies:
             self.frames.set("world", name, self.body_pose(name), stamp=stamp, source="sim")
+        self._published = (stamp, len(self._bodies), self._moves)
 
     # ------------------------------------------------------------------ queries
 
