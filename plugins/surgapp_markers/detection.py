@@ -247,6 +247,7 @@ class Detections:
     rejected: list
     markers: list  # MarkerPose of the single markers
     boards: list  # BoardPose of the boards seen
+    refined: frozenset = frozenset()  # indices into ``corners`` already re-fitted on the marker's edges
 
     def poses(self) -> list[tuple[str, np.ndarray]]:
         """``(frame name, T_camera_frame)`` for every solved pose: ``marker_<id>``, ``board_<name>``."""
@@ -276,10 +277,12 @@ class FrameDetector:
         gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
         corners, ids, rejected = detect(self.detector, gray)
         singles = [i for i, mid in enumerate(ids) if (mid in self.ids if self.ids else mid not in self.board_ids)]
+        refined: set[int] = set()
         if self.edges:
-            for i in set(singles) | {i for i, mid in enumerate(ids) if mid in self.grid_ids}:
+            refined = set(singles) | {i for i, mid in enumerate(ids) if mid in self.grid_ids}
+            for i in refined:
                 corners[i] = refine_corners_on_edges(gray, corners[i], K, dist)
         markers = [p for i in singles if (p := marker_pose(ids[i], corners[i], self.marker_length, K, dist))]
         boards = [p for name, board in self.boards
                   if (p := board_pose(name, board, corners, ids, K, dist, gray, self.charuco.get(name)))]
-        return Detections(corners, ids, rejected, markers, boards)
+        return Detections(corners, ids, rejected, markers, boards, frozenset(refined))

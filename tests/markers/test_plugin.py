@@ -77,9 +77,10 @@ def test_markers_sim_detects_everything_and_matches_truth(sim_run):
 
 def test_markers_sim_print_scale_of_coplanar_marker(sim_run):
     r = sim_run[0].results
-    assert r["markers"]["marker_31"]["apparent_marker_size_mm"] == pytest.approx(40.0, rel=0.01)
-    # The board's own markers, measured on its plane, match the board definition.
-    assert r["boards"]["board_calib"]["apparent_marker_size_mm"] == pytest.approx(17.5, rel=0.02)
+    assert r["markers"]["marker_31"]["apparent_marker_size_mm"] == pytest.approx(40.0, rel=0.005)
+    # The board's own markers, measured on its plane, match the board definition (OpenCV's unrefined
+    # ChArUco marker corners read them ~1 % small: the check would blame a correct print).
+    assert r["boards"]["board_calib"]["apparent_marker_size_mm"] == pytest.approx(17.5, rel=0.005)
     assert "apparent_marker_size_mm" not in r["markers"]["marker_23"]  # not declared coplanar: not measured
 
 
@@ -238,4 +239,4 @@ def test_grid_board_with_explicit_truth_frame(tmp_path):
     assert grid["detections"] == 5 and grid["pose_error"]["frames"] == 5
     assert grid["pose_error"]["translation_mm"]["max"] < 1.0
     assert grid["pose_error"]["rotation_deg"]["max"] < 0.3
-    assert grid["apparent_marker_size_mm"] == pytest.approx(30.0, rel=0.01)
+    assert grid["apparent_marker_size_mm"] == pytest.approx(30.0, rel=0.005)
