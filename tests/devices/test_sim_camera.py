@@ -212,3 +212,27 @@ def test_bad_camera_params_raise_config_error(params, key):
     world, env = _session(None)
     with world, pytest.raises(ConfigError, match=key):
         open_device("cam", "camera", {"backend": "sim", **params}, env)
+
+
+def test_camera_on_the_panda_wrist_sees_a_marker_where_the_robot_says():
+    """Mounted on a robot link: the render uses the registry pose (FK), so a marker's projected centre
+    through T_world_cam = T_world_base @ fk @ T_link_camera lands where it is drawn."""
+    pytest.importorskip("surgapp.sim.panda")
+    table = {"bodies": [{"name": "m", "kind": "target", "image": "aruco:DICT_4X4_50:3", "marker_size": 0.06,
+                         "xyz": [0.5, 0.0, 0.0]}]}
+    world, env = _session(table)
+    with world, open_device("arm", "robot", {"backend": "sim-panda"}, env) as arm, \
+            open_device("cam", "camera", {"backend": "sim", "mount": "panda_wrist_camera", "width": 640,
+                                          "height": 480}, env) as cam:
+        T = arm.fk()["panda_hand"].copy()
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # hand z (the camera's viewing axis) pointing down
+        T[:3, 3] = [0.45, 0.0, 0.35]
+        arm.move_to_pose(T)
+        f = cam.grab()
+        T_world_cam = env.frames.lookup("world", "cam")
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50),
+                                      cv2.aruco.DetectorParameters())
+        corners, ids, _ = det.detectMarkers(cv2.cvtColor(f.image, cv2.COLOR_BGR2GRAY))
+        assert ids is not None and ids.ravel().tolist() == [3]
+        expected = _project([[0.5, 0.0, 0.0]], T_world_cam, cam.K_true)[0]
+        assert np.linalg.norm(corners[0].reshape(4, 2).mean(axis=0) - expected) < 1.0
