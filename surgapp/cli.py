@@ -127,28 +127,43 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 class _NativeStdout:
-    """Keeps what C libraries print on stdout during a run (pybullet's and EGL's banners) off the terminal;
-    ``save`` puts it in the run folder's console.log.  A no-op when stdout is not file descriptor 1."""
+    """Keeps what C libraries print during a run (pybullet's and EGL's banners, on file descriptors 1 and 2)
+    off the terminal; ``save`` puts it in the run folder's console.log.  Python's ``sys.stderr`` (the progress
+    bar, warnings, errors) is pointed at a copy of the terminal's stderr meanwhile, so it still shows.
+    A no-op when stdout/stderr are not file descriptors 1 and 2."""
 
     def __init__(self) -> None:
-        self._saved: int | None = None
+        self._saved: dict[int, int] = {}
         self._tmp: Any = None
+        self._stderr: Any = None
+        self._py_stderr: Any = None
+        self._handlers: list[logging.StreamHandler] = []
 
     def __enter__(self) -> "_NativeStdout":
         try:
-            if sys.stdout.fileno() != 1:
+            if sys.stdout.fileno() != 1 or sys.stderr.fileno() != 2:
                 return self
         except (AttributeError, OSError, ValueError):
             return self
         import tempfile
         sys.stdout.flush()
+        sys.stderr.flush()
         self._tmp = tempfile.TemporaryFile()
-        self._saved = os.dup(1)
-        os.dup2(self._tmp.fileno(), 1)
+        self._saved = {fd: os.dup(fd) for fd in (1, 2)}
+        self._py_stderr = sys.stderr
+        self._stderr = open(os.dup(self._saved[2]), "w", buffering=1, encoding=sys.stderr.encoding,
+                            errors="backslashreplace")
+        sys.stderr = self._stderr
+        for h in logging.getLogger().handlers:  # e.g. the console handler made on the old sys.stderr
+            if isinstance(h, logging.StreamHandler) and h.stream is self._py_stderr:
+                h.setStream(self._stderr)
+                self._handlers.append(h)
+        for fd in (1, 2):
+            os.dup2(self._tmp.fileno(), fd)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self._saved is None:
+        if not self._saved:
             return
         sys.stdout.flush()
         try:
@@ -156,9 +171,15 @@ class _NativeStdout:
             ctypes.CDLL(None).fflush(None)  # C stdio buffers still hold what pybullet printed
         except (OSError, AttributeError):
             pass
-        os.dup2(self._saved, 1)
-        os.close(self._saved)
-        self._saved = None
+        for fd, saved in self._saved.items():
+            os.dup2(saved, fd)
+            os.close(saved)
+        self._saved = {}
+        for h in self._handlers:
+            h.setStream(self._py_stderr)
+        self._handlers = []
+        sys.stderr = self._py_stderr
+        self._stderr.close()
 
     def save(self, path: Path) -> None:
         if self._tmp is None:

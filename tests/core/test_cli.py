@@ -55,7 +55,8 @@ def test_run_completes_and_records(tmp_path, env, sess):
     assert p.returncode == 0, p.stderr
     assert p.stdout.startswith(f"completed: {out}") and "sum=45" in p.stdout
     assert "native library banner" not in p.stdout  # kept off the terminal, in the run folder
-    assert (out / "console.log").read_text() == "native library banner\n"
+    assert "native stderr banner" not in p.stderr
+    assert (out / "console.log").read_text() == "native library banner\nnative stderr banner\n"
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "completed" and info["metrics"] == {"sum": 45.0, "frames": 6}
     values = component(read_rrd(out / "recording.rrd")["/probe/value"], "Scalars:scalars")
