@@ -20,12 +20,15 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool 
     """Write ``data`` to ``path`` via a temp file + rename.
 
     An existing file is refused unless ``overwrite``; then the old one is kept as ``<name>.bak``
-    when ``backup``.  A crash mid-write leaves the old file intact.
+    when ``backup``.  A crash mid-write leaves the old file intact, and readers never see the path
+    missing or half written.  Without ``overwrite`` the final step is a hard link, which fails if
+    another writer created the file in the meantime, so nothing is ever replaced by a race.
     """
     path = Path(path)
+    if path.is_dir():
+        raise FileExistsRefused(f"{path} is a folder; give a file name inside it")
     if path.exists() and not overwrite:
-        raise FileExistsRefused(f"{path} already exists; pass overwrite=True (the old file is kept as "
-                                f"{path.name}.bak) or choose another name")
+        raise FileExistsRefused(_exists_message(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -34,13 +37,46 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool 
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        if path.exists() and backup:
-            os.replace(path, path.with_name(path.name + ".bak"))
-        os.replace(tmp, path)
+        if overwrite:
+            if path.exists() and backup:
+                _backup(path)
+            os.replace(tmp, path)
+        else:
+            _publish_new(Path(tmp), path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _exists_message(path: Path) -> str:
+    return (f"{path} already exists; pass overwrite=True (the old file is kept as {path.name}.bak) "
+            f"or choose another name")
+
+
+def _backup(path: Path) -> None:
+    """Keep the current ``path`` as ``<name>.bak`` while ``path`` itself stays in place (a hard link)."""
+    bak = path.with_name(path.name + ".bak")
+    bak.unlink(missing_ok=True)
+    try:
+        os.link(path, bak)
+    except OSError:  # no hard links on this file system: copy it
+        import shutil
+        shutil.copy2(path, bak)
+
+
+def _publish_new(tmp: Path, path: Path) -> None:
+    """Move ``tmp`` to ``path`` only if ``path`` still does not exist."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise FileExistsRefused(_exists_message(path)) from None
+    except OSError:  # no hard links on this file system: best effort
+        if path.exists():
+            raise FileExistsRefused(_exists_message(path)) from None
+        os.replace(tmp, path)
+        return
+    tmp.unlink()
 
 
 def _umask() -> int:
