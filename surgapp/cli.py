@@ -189,8 +189,9 @@ class _NativeStdout:
         self._tmp.close()
         self._tmp = None
         if data and path.parent.is_dir():
-            with contextlib.suppress(OSError):
-                path.write_bytes(data)
+            from surgapp.fileio import FileExistsRefused, atomic_write_bytes
+            with contextlib.suppress(OSError, FileExistsRefused):  # a plugin's own console.log is kept
+                atomic_write_bytes(path, data)
 
 
 def _install_signals() -> dict:
