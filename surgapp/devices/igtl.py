@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import socket
 import threading
 import time
 from typing import Any, Iterable, Sequence
@@ -22,6 +23,7 @@ from surgapp.devices.calibration_io import CameraCalibration, resolve_calibratio
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.playback import publish_tracker_sample
 from surgapp.errors import ConfigError, DeviceError
+from surgapp.frames import FrameError
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +87,30 @@ def _connect(role: str, host: str, port: int, timeout: float) -> Any:
     return client
 
 
+def _peer_closed(client: Any) -> bool:
+    """True when the server closed the client's socket.
+
+    pyigtl 0.3's client never notices (its reader treats an empty recv as "no message"), so peek at
+    the socket without consuming anything its reader thread would read.
+    """
+    sock = getattr(client, "socket", None)
+    if sock is None:
+        return not client.is_connected()
+    try:
+        return sock.recv(1, socket.MSG_PEEK | getattr(socket, "MSG_DONTWAIT", 0)) == b""
+    except (BlockingIOError, InterruptedError, socket.timeout):
+        return False  # open, nothing pending
+    except OSError:
+        return True
+
+
 class IGTLTracker(Tracker):
-    """TRANSFORM messages as tracker samples; a tool is visible while its messages keep arriving."""
+    """TRANSFORM messages as tracker samples; a tool is visible while its messages keep arriving.
+
+    ``read`` returns when a message arrives; when every tool has gone out of view (the server stops
+    sending them) it returns a sample with all of them "not visible" after ``visible_timeout``.  It
+    raises DeviceError when none of the named tools has ever arrived or the server closed the connection.
+    """
 
     backend = "igtl"
 
@@ -117,11 +141,18 @@ class IGTLTracker(Tracker):
     def read(self, timeout: float = 1.0) -> TrackerSample:
         if self._client is None:
             raise DeviceError(f"devices.{self.role}: read() before open()")
-        deadline = time.monotonic() + timeout
+        start = time.monotonic()
+        deadline, hidden_after = start + timeout, start + min(timeout, self._visible_timeout)
         while True:
             if self._take_messages():
                 break
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > hidden_after and _peer_closed(self._client):
+                raise DeviceError(f"devices.{self.role}: the OpenIGTLink server at {self._host}:{self._port} "
+                                  f"closed the connection (PLUS Server / 3D Slicer stopped?)")
+            if self._latest and now > hidden_after:
+                break  # tools seen before, none in view now (PLUS stops sending them): "not visible"
+            if now > deadline:
                 state = "connected" if self._client.is_connected() else "disconnected"
                 raise DeviceError(f"devices.{self.role}: no TRANSFORM message for "
                                   f"{', '.join(self._device_to_tool)} from {self._host}:{self._port} within "
@@ -281,7 +312,7 @@ class IGTLStreamer:
         for target, source, device in self.transforms:
             try:
                 T = np.array(self.frames.lookup(target, source, stamp=stamp, max_age=self.max_age), dtype=float)
-            except Exception as exc:  # the registry's FrameError family: not available yet
+            except FrameError as exc:  # not in the registry yet, or stale: skipped, never sent old
                 log.debug("IGTLStreamer: %s <- %s not sent: %s", target, source, exc)
                 continue
             T[:3, 3] *= MM_PER_M

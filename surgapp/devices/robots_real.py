@@ -15,6 +15,7 @@ the session's top level).  A missing stack is a DeviceError naming what to insta
 from __future__ import annotations
 
 import importlib
+import logging
 import threading
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
@@ -24,6 +25,8 @@ from surgapp.devices.base import Robot
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped, WorkspaceBox
 from surgapp.errors import ConfigError, DeviceError, MotionRefused
+
+log = logging.getLogger(__name__)
 
 #: How close (rad or m) the arm must end to the commanded joints for a move to count as done.
 ARRIVAL_TOL = 2e-3
@@ -251,8 +254,8 @@ class DvrkPsm(RealRobot):
         if self._ral is not None and hasattr(self._ral, "shutdown"):
             try:
                 self._ral.shutdown()
-            except Exception:
-                pass
+            except Exception as err:  # closing must not raise over the error that ended the session
+                log.warning("robot %r: ROS 2 shutdown failed: %s", self.role, err)
         self._opened = False
 
 

@@ -143,3 +143,42 @@ def test_connect_failure_and_bad_params():
         open_device("t", "tracker", {"backend": "igtl", "tools": ["A"], "prot": 1}, env)
     with pytest.raises(ConfigError, match="each transform is"):
         IGTLStreamer(FrameRegistry(), [("a", "b")], port=_free_port())
+
+
+def test_round_trip_streamer_to_tracker_backend():
+    """Our two ends against each other: registry -> IGTLStreamer (server) -> TRANSFORM messages in mm ->
+    the igtl tracker backend (client) -> another registry, in metres, equal to what was sent.  A transform
+    that goes stale on the sending side stops being sent, so the receiver reports it "not visible"; a
+    server that goes away is a clear error."""
+    clock = SimClock(5.0)
+    sender = FrameRegistry(clock=clock)
+    rng = np.random.default_rng(12)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = rng.uniform(-0.2, 0.2, 3)
+    sender.set("polaris", "stylus", T, stamp=5.0)
+    port = _free_port()
+    received = FrameRegistry()
+    env = DeviceEnv(frames=received, clock=time.monotonic)
+    streamer = IGTLStreamer(sender, [("polaris", "stylus", "StylusToTracker")], port=port, max_age=0.5)
+    tracker = open_device("tracker", "tracker", {"backend": "igtl", "port": port, "frame": "slicer",
+                                                 "tools": {"pen": "StylusToTracker"}, "visible_timeout": 0.2}, env)
+    try:
+        with tracker:
+            _wait(streamer.connected)
+            assert streamer.send() == 1
+            sample = tracker.read(timeout=2.0)
+            np.testing.assert_allclose(sample.tools["pen"].T_tracker_tool, T, atol=1e-6)  # float32 on the wire
+            np.testing.assert_allclose(received.lookup("slicer", "pen"), T, atol=1e-6)
+            clock.advance(1.0)  # the sender's stylus pose is now 1 s old, beyond max_age
+            assert streamer.send() == 0
+            time.sleep(0.25)
+            t0 = time.monotonic()
+            sample = tracker.read(timeout=2.0)  # out of view is a sample, not an error
+            assert not sample.tools["pen"].visible
+            assert time.monotonic() - t0 < 1.0  # returned after visible_timeout, not the read timeout
+            streamer.close()
+            with pytest.raises(DeviceError, match="closed the connection"):
+                tracker.read(timeout=2.0)
+    finally:
+        streamer.close()
