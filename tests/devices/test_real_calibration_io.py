@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from surgapp.devices.calibration_io import (CalibrationError, CameraCalibration, approximate_calibration,
-                                            load_calibration, resolve_calibration, save_calibration)
+from surgapp.devices.calibration_io import (CalibrationError, CameraCalibration, load_calibration,
+                                            resolve_calibration, save_calibration)
 from surgapp.fileio import FileExistsRefused
 
 
@@ -105,4 +105,6 @@ def test_resolve_without_calibration_needs_explicit_approximation(caplog):
         resolve_calibration("cam", None, False, (640, 480))
     c = resolve_calibration("cam", None, True, (640, 480))
     assert c.approximate and "APPROXIMATE" in caplog.text
-    assert c.K[0, 2] == pytest.approx(319.5) and c.K[0, 0] == pytest.approx(approximate_calibration((640, 480)).K[0, 0])
+    # 60 degree horizontal field: f = (640 / 2) / tan(30 deg), square pixels, centred, no distortion
+    assert c.K[0, 0] == pytest.approx(320.0 / np.tan(np.radians(30.0))) == c.K[1, 1]
+    assert (c.K[0, 2], c.K[1, 2]) == pytest.approx((319.5, 239.5)) and not np.any(c.dist)
