@@ -38,6 +38,7 @@ Closed worlds' clients are reset and reused, never disconnected.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import pkgutil
 import shutil
@@ -146,6 +147,7 @@ _TINY_POOL: list[int] = []
 _RETIRED: list[int] = []
 _POOL_LOCK = threading.Lock()
 _PROBE_DIR: Path | None = None
+_PROBE_COUNT = itertools.count()
 
 
 def _egl_path() -> str | None:
@@ -158,7 +160,7 @@ def _probe_ok(client: int) -> bool:
     global _PROBE_DIR
     if _PROBE_DIR is None:
         _PROBE_DIR = Path(tempfile.mkdtemp(prefix="surgapp-sim-probe-"))
-    n = len(list(_PROBE_DIR.iterdir()))
+    n = next(_PROBE_COUNT)  # unique names: the plugin may cache files by name
     png, mtl, obj = (_PROBE_DIR / f"probe{n}.{ext}" for ext in ("png", "mtl", "obj"))
     cv2.imwrite(str(png), np.full((4, 4, 3), (0, 0, 255), np.uint8))
     mtl.write_text(f"newmtl surgapp\nKd 1 1 1\nmap_Kd {png.name}\n")
@@ -172,6 +174,8 @@ def _probe_ok(client: int) -> bool:
                                           renderer=p.ER_BULLET_HARDWARE_OPENGL, physicsClientId=client)
     rgb = np.asarray(rgba, np.uint8).reshape(16, 16, 4)[:, :, :3].astype(int)
     p.resetSimulation(physicsClientId=client)
+    for f in (png, mtl, obj):
+        f.unlink(missing_ok=True)
     centre = rgb[6:10, 6:10]
     return bool((np.asarray(seg).reshape(16, 16)[6:10, 6:10] == 0).all() and (centre[..., 0] > centre[..., 1] + 40).all())
 
