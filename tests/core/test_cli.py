@@ -15,20 +15,12 @@ import pytest
 FIXTURES = Path(__file__).parent / "fixtures"
 sys.path.insert(0, str(FIXTURES))
 
-from surgapp_testplugin.plugin import FAKE_CAMERA, unregister_fake_camera  # noqa: E402
+from surgapp_testplugin.testing import _fake_camera_backend  # noqa: E402,F401 (autouse fixture)
 from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
 from surgapp_testplugin.sessions import cli_env, run_cli, surgapp_cmd, write_session  # noqa: E402
 
 from surgapp import cli  # noqa: E402
 
-unregister_fake_camera()
-
-
-@pytest.fixture(autouse=True)
-def _fake_camera_backend(monkeypatch):
-    """The test-only camera backend exists only while this module's tests run."""
-    from surgapp.devices.factory import BACKENDS
-    monkeypatch.setitem(BACKENDS["camera"], "test-fake", FAKE_CAMERA)
 
 
 @pytest.fixture(scope="module")

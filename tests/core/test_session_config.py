@@ -9,7 +9,8 @@ FIXTURES = Path(__file__).parent / "fixtures"
 sys.path.insert(0, str(FIXTURES))
 
 from surgapp_testplugin.distinfo import make_dist  # noqa: E402
-from surgapp_testplugin.plugin import FAKE_CAMERA, ProbePlugin, unregister_fake_camera  # noqa: E402
+from surgapp_testplugin.plugin import ProbePlugin  # noqa: E402
+from surgapp_testplugin.testing import _fake_camera_backend  # noqa: E402,F401 (autouse fixture)
 from surgapp_testplugin.sessions import VALID, write_session  # noqa: E402
 
 from surgapp import cli  # noqa: E402
@@ -19,14 +20,6 @@ from surgapp.session import load_session, parse_override  # noqa: E402
 
 CATALOG = Catalog.of(ProbePlugin)
 
-unregister_fake_camera()
-
-
-@pytest.fixture(autouse=True)
-def _fake_camera_backend(monkeypatch):
-    """The test-only camera backend exists only while this module's tests run."""
-    from surgapp.devices.factory import BACKENDS
-    monkeypatch.setitem(BACKENDS["camera"], "test-fake", FAKE_CAMERA)
 
 
 def load(path, overrides=()):
