@@ -154,16 +154,12 @@ class RealRobot(GuardedMotion, Robot):
             self._halt()
 
 
-def _common(role: str, params: dict, env: DeviceEnv) -> dict:
-    allowed = bool(params.get("allow_motion", False) or env.allow_motion)
-    workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else None
-    return {"allow_motion": allowed, "workspace": workspace, "max_age": params.get("max_age", 0.5)}
+def _settings(role: str, params: dict, env: DeviceEnv, default_workspace: WorkspaceBox) -> Any:
+    """The parameters every robot backend shares (surgapp.sim.robot_base.arm_settings), motion permission
+    from the table or the session."""
+    from surgapp.sim.robot_base import arm_settings
 
-
-def _base_pose(params: dict, role: str) -> np.ndarray | None:
-    from surgapp.sim.robot_base import T_from_param
-
-    return T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None
+    return arm_settings(role, params, default_workspace=default_workspace, n_home=7, env_allow_motion=env.allow_motion)
 
 
 # --- dVRK PSM over CRTK / ROS 2 ----------------------------------------------------------------------
@@ -267,13 +263,12 @@ def open_dvrk_psm(role: str, params: dict, env: DeviceEnv) -> DvrkPsm:
     """Factory for ``backend = "dvrk"``: ``arm`` (ROS namespace, default "PSM1"), ``allow_motion``,
     ``workspace``, ``max_age``, ``prefix``, ``base_pose``, ``node``, ``connect_timeout`` (s)."""
     check_params(role, params, DVRK_PARAMS)
-    common = _common(role, params, env)
-    if common["workspace"] is None:  # the simulated PSM's default box around the RCM
-        common["workspace"] = WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05))
+    # default: the simulated PSM's box around the RCM
+    arm = _settings(role, params, env, WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05)))
     return DvrkPsm(role, arm=params.get("arm", "PSM1"), frames=env.frames, clock=env.clock,
-                   prefix=params.get("prefix", "psm_"), T_world_base=_base_pose(params, role),
-                   node=params.get("node", "surgapp"), connect_timeout=params.get("connect_timeout", 5.0),
-                   **common)
+                   prefix=params.get("prefix", "psm_"), node=params.get("node", "surgapp"),
+                   connect_timeout=params.get("connect_timeout", 5.0), allow_motion=arm.allow_motion,
+                   workspace=arm.workspace, max_age=arm.max_age, T_world_base=arm.T_world_base)
 
 
 # --- Franka through franky -------------------------------------------------------------------------
@@ -360,12 +355,8 @@ def open_franka(role: str, params: dict, env: DeviceEnv) -> Franka:
     check_params(role, params, FRANKA_PARAMS)
     if "host" not in params:
         raise ConfigError(f"devices.{role}.host: the Franka's FCI address is required, e.g. host = \"172.16.0.2\"")
-    home = params.get("home")
-    if home is not None and len(home) != 7:
-        raise ConfigError(f"devices.{role}.home: expected 7 joint values (rad), got {len(home)}")
-    common = _common(role, params, env)
-    if common["workspace"] is None:  # the simulated Panda's default box
-        common["workspace"] = WorkspaceBox((-0.9, -0.9, -0.05), (0.9, 0.9, 1.25))
+    # default: the simulated Panda's box
+    arm = _settings(role, params, env, WorkspaceBox((-0.9, -0.9, -0.05), (0.9, 0.9, 1.25)))
     return Franka(role, host=params["host"], frames=env.frames, clock=env.clock, prefix=params.get("prefix", "panda_"),
-                  T_world_base=_base_pose(params, role), tool_link=params.get("tool_link", "hand"),
-                  home_q=home, **common)
+                  tool_link=params.get("tool_link", "hand"), home_q=arm.home, allow_motion=arm.allow_motion,
+                  workspace=arm.workspace, max_age=arm.max_age, T_world_base=arm.T_world_base)

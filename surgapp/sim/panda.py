@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -26,8 +25,8 @@ import numpy as np
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.safety import MotionGuard, WorkspaceBox
 from surgapp.errors import ConfigError, DeviceError, MotionRefused
-from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SerialPath, SimRobot, T_from_param, UrdfChain, body_indices,
-                                    pose_error, projected_lm)
+from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SerialPath, SimRobot, T_from_param, UrdfChain, arm_settings,
+                                    body_indices, pose_error, projected_lm, time_ik)
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
@@ -289,30 +288,18 @@ def open_sim_panda(role: str, params: dict, env: DeviceEnv) -> SimPanda:
     ``realtime`` (0 = as fast as possible, 1.0 = motions also take their duration in wall time).
     """
     check_params(role, params, PARAMS)
-    home = params.get("home", list(HOME_Q))
-    if len(home) != 7:
-        raise ConfigError(f"devices.{role}.home: expected 7 joint values (rad), got {len(home)}")
-    workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else \
-        WorkspaceBox((-0.9, -0.9, -0.05), (0.9, 0.9, 1.25))
-    realtime = _realtime(params, role)
+    arm = arm_settings(role, params, default_workspace=WorkspaceBox((-0.9, -0.9, -0.05), (0.9, 0.9, 1.25)), n_home=7)
     robot = SimPanda(
         role, world=env.world(), frames=env.frames, clock=env.clock, prefix=params.get("prefix", "panda_"),
-        T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
-        tool_link=params.get("tool_link", "hand"), camera_link=params.get("camera_link", "hand"),
+        T_world_base=arm.T_world_base, tool_link=params.get("tool_link", "hand"),
+        camera_link=params.get("camera_link", "hand"),
         T_link_camera=T_from_param(params["camera_offset"], f"devices.{role}.camera_offset")
         if "camera_offset" in params else None,
-        camera_frame=params.get("camera_frame"), workspace=workspace, max_age=params.get("max_age", 0.5),
-        home_q=home, seed=env.seed, restarts=params.get("ik_restarts", 8), control_dt=params.get("control_dt", 0.02))
-    robot.realtime = realtime
+        camera_frame=params.get("camera_frame"), workspace=arm.workspace, max_age=arm.max_age,
+        home_q=arm.home or HOME_Q, seed=env.seed, restarts=params.get("ik_restarts", 8),
+        control_dt=params.get("control_dt", 0.02))
+    robot.realtime = arm.realtime
     return robot
-
-
-def _realtime(params: dict, role: str) -> float:
-    value = float(params.get("realtime", 0.0))
-    if value < 0:
-        raise ConfigError(f"devices.{role}.realtime: 0 (as fast as possible) or a positive speed-up factor "
-                          f"(1.0 = real time), got {value}")
-    return value
 
 
 def ik_time(n: int = 50, seed: int = 0, link: str = "panda_hand") -> dict[str, float]:
@@ -321,22 +308,4 @@ def ik_time(n: int = 50, seed: int = 0, link: str = "panda_hand") -> dict[str, f
     Returns mean and median ms per solve, the success rate and the worst residual (mm, deg).
     """
     kin = PandaKinematics(seed=seed)
-    rng = np.random.default_rng(seed)
-    times, worst_mm, worst_deg, ok = [], 0.0, 0.0, 0
-    try:
-        for _ in range(n):
-            q_true = rng.uniform(kin.limits[:, 0], kin.limits[:, 1])
-            T = kin.fk(q_true)[link]
-            t0 = time.perf_counter()
-            try:
-                q = kin.ik(T, link)
-                ok += 1
-                mm, deg = pose_error(kin.fk(q)[link], T)
-                worst_mm, worst_deg = max(worst_mm, mm * 1000), max(worst_deg, deg)
-            except MotionRefused:
-                pass
-            times.append(time.perf_counter() - t0)
-    finally:
-        kin.close()
-    return {"mean_ms": 1000 * float(np.mean(times)), "median_ms": 1000 * float(np.median(times)),
-            "success": ok / max(n, 1), "worst_mm": worst_mm, "worst_deg": worst_deg, "n": n}
+    return time_ik(kin.limits, lambda q: kin.link_pose(q, link), lambda T: kin.ik(T, link), n, seed)

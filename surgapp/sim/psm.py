@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -32,8 +31,8 @@ from surgapp.devices.safety import MotionGuard, WorkspaceBox
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.sim.dh import (DH_FIELDS, OFFSET_PRESETS, PSM_JAW_LIMITS, PSM_L_RCC, PSM_TOOL_LENGTH, DHTable,
                             psm_nominal_table, psm_true_offsets, psm_urdf)
-from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SimRobot, T_from_param, axis_angle, body_indices,
-                                    pose_error, projected_lm)
+from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SimRobot, T_from_param, arm_settings, axis_angle,
+                                    body_indices, pose_error, projected_lm, time_ik)
 
 JAW = "jaw"
 HOME_Q = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -358,46 +357,23 @@ def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
     offsets = psm_true_offsets(preset, seed=env.seed, scale=params.get("offset_scale", 1.0))
     offsets.update(_explicit_offsets(params.get("dh_offsets", {}), role))
     nominal = psm_nominal_table()
-    home = params.get("home", list(HOME_Q))
-    if len(home) != 7:
-        raise ConfigError(f"devices.{role}.home: expected 7 joint values (6 arm joints + jaw), got {len(home)}")
-    workspace = WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else \
-        WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05))
-    from surgapp.sim.panda import _realtime
-
-    realtime = _realtime(params, role)
+    arm = arm_settings(role, params, default_workspace=WorkspaceBox((-0.25, -0.25, -0.30), (0.25, 0.25, 0.05)),
+                       n_home=7)
     robot = SimPsm(
         role, world=env.world(), frames=env.frames, clock=env.clock, prefix=params.get("prefix", "psm_"),
-        nominal=nominal, true=nominal.with_offsets(offsets),
-        T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
+        nominal=nominal, true=nominal.with_offsets(offsets), T_world_base=arm.T_world_base,
         T_tip_marker=T_from_param(params["marker_offset"], f"devices.{role}.marker_offset")
         if "marker_offset" in params else None,
         marker_frame=params.get("marker_frame"),
         T_base_marker=T_from_param(params["base_marker_offset"], f"devices.{role}.base_marker_offset")
         if "base_marker_offset" in params else None,
-        workspace=workspace, max_age=params.get("max_age", 0.5),
-        home_q=home, seed=env.seed, control_dt=params.get("control_dt", 0.02))
-    robot.realtime = realtime
+        workspace=arm.workspace, max_age=arm.max_age, home_q=arm.home or HOME_Q, seed=env.seed,
+        control_dt=params.get("control_dt", 0.02))
+    robot.realtime = arm.realtime
     return robot
 
 
 def ik_time(n: int = 50, seed: int = 0) -> dict[str, float]:
     """Time PSM IK (nominal model) on ``n`` reachable targets: mean/median ms, success rate, worst residual."""
     kin = PsmKinematics(seed=seed)
-    rng = np.random.default_rng(seed)
-    lim = kin.nominal.limits
-    times, worst_mm, worst_deg, ok = [], 0.0, 0.0, 0
-    for _ in range(n):
-        q_true = rng.uniform(lim[:, 0], lim[:, 1])
-        T = kin.fk(q_true)
-        t0 = time.perf_counter()
-        try:
-            q = kin.ik(T)
-            ok += 1
-            mm, deg = pose_error(kin.fk(q), T)
-            worst_mm, worst_deg = max(worst_mm, mm * 1000), max(worst_deg, deg)
-        except MotionRefused:
-            pass
-        times.append(time.perf_counter() - t0)
-    return {"mean_ms": 1000 * float(np.mean(times)), "median_ms": 1000 * float(np.median(times)),
-            "success": ok / max(n, 1), "worst_mm": worst_mm, "worst_deg": worst_deg, "n": n}
+    return time_ik(kin.nominal.limits, kin.fk, kin.ik, n, seed)

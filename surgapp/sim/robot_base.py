@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from surgapp.devices.base import Robot
-from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped
+from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped, WorkspaceBox
 from surgapp.errors import DeviceError
 
 
@@ -129,6 +129,68 @@ def T_from_param(value: Any, what: str) -> np.ndarray:
         return T
     raise ConfigError(f"{what}: expected a 4x4 matrix, [x, y, z] or [x, y, z, rx, ry, rz] (metres, rotation vector "
                       f"in radians), got {value!r}")
+
+
+@dataclass(frozen=True)
+class ArmSettings:
+    """What every robot backend (simulated or real) reads from its ``[devices.<role>]`` table alike."""
+
+    workspace: WorkspaceBox
+    max_age: float
+    allow_motion: bool  # the table's ``allow_motion`` or the session's top-level switch
+    T_world_base: np.ndarray | None  # ``base_pose``; None when not given
+    home: tuple[float, ...] | None  # ``home``; None when not given
+    realtime: float  # sim pacing: 0 = as fast as possible, r > 0 = r x real time
+
+
+def arm_settings(role: str, params: Mapping[str, Any], *, default_workspace: WorkspaceBox, n_home: int,
+                 env_allow_motion: bool = False) -> ArmSettings:
+    """The shared robot parameters checked once: ``workspace``, ``max_age``, ``allow_motion``, ``base_pose``,
+    ``home`` (``n_home`` values) and ``realtime``; ConfigError naming the parameter and the fix."""
+    from surgapp.errors import ConfigError
+
+    home = params.get("home")
+    if home is not None and len(home) != n_home:
+        raise ConfigError(f"devices.{role}.home: expected {n_home} joint values (rad, or m for a prismatic "
+                          f"joint), got {len(home)}")
+    max_age = float(params.get("max_age", 0.5))
+    if not max_age > 0:
+        raise ConfigError(f"devices.{role}.max_age: the oldest pose (s) a motion may be computed from must be "
+                          f"positive, got {max_age}")
+    realtime = float(params.get("realtime", 0.0))
+    if realtime < 0:
+        raise ConfigError(f"devices.{role}.realtime: 0 (as fast as possible) or a positive speed-up factor "
+                          f"(1.0 = real time), got {realtime}")
+    return ArmSettings(
+        workspace=WorkspaceBox.from_param(params["workspace"], role) if "workspace" in params else default_workspace,
+        max_age=max_age, allow_motion=bool(params.get("allow_motion", False) or env_allow_motion),
+        T_world_base=T_from_param(params["base_pose"], f"devices.{role}.base_pose") if "base_pose" in params else None,
+        home=None if home is None else tuple(float(v) for v in home), realtime=realtime)
+
+
+def time_ik(limits: np.ndarray, fk: Callable[[np.ndarray], np.ndarray], ik: Callable[[np.ndarray], np.ndarray],
+            n: int = 50, seed: int = 0) -> dict[str, float]:
+    """Time ``ik`` on ``n`` reachable targets (``fk`` of seeded random joints within ``limits``): for bench/.
+
+    Returns mean and median ms per solve, the success rate and the worst verified residual (mm, deg).
+    """
+    from surgapp.errors import MotionRefused
+
+    rng = np.random.default_rng(seed)
+    times, worst_mm, worst_deg, ok = [], 0.0, 0.0, 0
+    for _ in range(n):
+        T = fk(rng.uniform(limits[:, 0], limits[:, 1]))
+        t0 = time.perf_counter()
+        try:
+            q = ik(T)
+            ok += 1
+            mm, deg = pose_error(fk(q), T)
+            worst_mm, worst_deg = max(worst_mm, mm * 1000), max(worst_deg, deg)
+        except MotionRefused:
+            pass
+        times.append(time.perf_counter() - t0)
+    return {"mean_ms": 1000 * float(np.mean(times)), "median_ms": 1000 * float(np.median(times)),
+            "success": ok / max(n, 1), "worst_mm": worst_mm, "worst_deg": worst_deg, "n": n}
 
 
 # --- URDF chain forward kinematics ----------------------------------------------------------------

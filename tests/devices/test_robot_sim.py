@@ -203,6 +203,8 @@ def test_panda_bad_parameters_name_the_fix(env):
         open_device("arm", "robot", {"backend": "sim-panda", "home": [0, 0]}, env)
     with pytest.raises(ConfigError, match="workspace"):
         open_device("arm", "robot", {"backend": "sim-panda", "workspace": [[1, 1, 1], [0, 0, 0]]}, env)
+    with pytest.raises(ConfigError, match="max_age: .* must be positive"):
+        open_device("arm", "robot", {"backend": "sim-psm", "max_age": 0.0}, env)
     arm = open_device("arm", "robot", {"backend": "sim-panda"}, env)
     with pytest.raises(DeviceError, match="not open"):
         arm.move_joints(arm.home_q)
