@@ -60,7 +60,7 @@ def discover(group: str = ENTRY_POINT_GROUP, *, only: Iterable[str] | None = Non
         seen[ep.name] = ep.value
         try:
             obj = ep.load()
-        except Exception as exc:  # noqa: BLE001 - any import-time failure is reported, not raised
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - any import-time failure (even sys.exit) is reported
             errors[ep.name] = f"cannot import {ep.value}: {type(exc).__name__}: {exc}"
             continue
         reason = _check(ep.name, obj)

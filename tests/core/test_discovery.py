@@ -46,6 +46,17 @@ def test_name_mismatch_and_missing_run_are_refused(tmp_path, monkeypatch):
     assert "does not implement run" in catalog.errors["norun"]
 
 
+def test_plugin_that_exits_at_import_is_reported_not_fatal(tmp_path, monkeypatch):
+    mod = tmp_path / "mods"
+    mod.mkdir()
+    (mod / "exiting_plugin.py").write_text("import sys\nsys.exit('no licence server')\n")
+    make_dist(tmp_path / "d", {"exiting": "exiting_plugin:Plugin"}, name="exiting")
+    monkeypatch.syspath_prepend(str(mod))
+    monkeypatch.syspath_prepend(str(tmp_path / "d"))
+    catalog = discover()
+    assert "SystemExit: no licence server" in catalog.errors["exiting"] and "exiting" not in catalog.plugins
+
+
 def test_catalog_get_lists_available_and_explains_failures(entry_points):
     catalog = discover()
     with pytest.raises(ConfigError, match=r"unknown plugin 'prob'.*did you mean 'probe'.*available plugins: .*probe"):
