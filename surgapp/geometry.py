@@ -28,6 +28,7 @@ __all__ = [
 ]
 
 ORTHO_TOL = 1e-5
+_METRIC_TOL = 1e-3  # looser than validate_T: estimates (float32 PnP, averaged rotations) are still rotations
 """Largest accepted ``max|R^T R - I|``: float32 sources (trackers, OpenIGTLink) stay near 1e-7."""
 
 
@@ -189,19 +190,29 @@ def quat_t_from_T(T) -> tuple[np.ndarray, np.ndarray]:
 
 # ------------------------------------------------------------------------------------------------- errors
 
-def _rot_block(M) -> np.ndarray:
+def _rot_block(M, name: str = "R", *, check: bool = True) -> np.ndarray:
+    """The rotation block of 3x3 rotations or 4x4 transforms (batches too); FrameError for anything that is
+    not a rotation, so an error metric is never computed from garbage."""
     M = np.asarray(M, dtype=np.float64)
     if M.shape[-2:] == (4, 4):
-        return M[..., :3, :3]
-    if M.shape[-2:] != (3, 3):
+        M = M[..., :3, :3]
+    elif M.shape[-2:] != (3, 3):
         raise FrameError(f"expected a 3x3 rotation or a 4x4 transform, got shape {M.shape}")
+    if not check:
+        return M
+    if not np.isfinite(M).all():
+        raise FrameError(f"{name} contains NaN or infinite values")
+    err = np.abs(np.swapaxes(M, -1, -2) @ M - np.eye(3)).max(initial=0.0)
+    if err > _METRIC_TOL or (M.size and np.linalg.det(M).min() < 0):
+        raise FrameError(f"{name} is not a rotation (max |R^T R - I| = {err:.3g}, or a reflection); "
+                         f"pass rotation matrices or rigid 4x4 transforms")
     return M
 
 
 def rotation_error_deg(R, R_gt):
     """Angle (degrees) of ``R^T R_gt`` as in the papers: ``arccos((tr(R^T R_gt) - 1) / 2)``, argument clipped
     to [-1, 1].  Accepts 3x3 rotations or 4x4 transforms, and batches (..., 3, 3) giving an array."""
-    A, B = _rot_block(R), _rot_block(R_gt)
+    A, B = _rot_block(R, "R"), _rot_block(R_gt, "R_gt")
     tr = np.einsum("...ij,...ij->...", A, B)  # tr(A^T B) without forming the product
     ang = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
     return float(ang) if np.ndim(ang) == 0 else ang
@@ -266,7 +277,7 @@ def mean_rotation(Rs, weights: Sequence[float] | None = None) -> np.ndarray:
     if isinstance(Rs, Rotation):
         rot = Rs
     else:
-        M = _rot_block(_as_float_array(Rs, "Rs"))
+        M = _rot_block(_as_float_array(Rs, "Rs"), check=False)  # checked one by one below
         if M.ndim != 3 or len(M) == 0:
             raise FrameError(f"mean_rotation needs a non-empty stack (N, 3, 3), got shape {M.shape}")
         for i, R in enumerate(M):

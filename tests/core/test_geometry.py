@@ -256,3 +256,11 @@ def test_quat_from_R_all_branches_against_scipy():
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R.as_matrix(), atol=1e-12)
         assert abs(np.linalg.norm(q) - 1) < 1e-14
     np.testing.assert_allclose(g.R_from_quat(rots.as_quat()), rots.as_matrix(), atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [np.ones((3, 3)), np.diag([1.0, 1.0, -1.0]), np.full((3, 3), np.nan), 2 * np.eye(3)])
+def test_rotation_error_refuses_what_is_not_a_rotation(bad):
+    with pytest.raises(FrameError, match="not a rotation|NaN"):
+        g.rotation_error_deg(bad, np.eye(3))
+    with pytest.raises(FrameError):
+        g.rotation_error_deg(np.eye(4), np.stack([np.eye(3), bad]))
