@@ -120,84 +120,83 @@ class TrackerRecording:
         self._log.close()
 
 
-class RecordingCamera(Camera):
-    """A camera that saves every frame it hands out; everything else is the wrapped camera's."""
+class _Recorded:
+    """What the recording wrappers share: open the inner device, then the recording (releasing the
+    device if the folder is refused); save each item handed out; close both."""
 
-    def __init__(self, inner: Camera, path: str | Path) -> None:
-        super().__init__(inner.role)
+    inner: Any
+    _rec: Any
+
+    def _wrap(self, inner: Any, path: str | Path) -> None:
         self.inner = inner
         self.backend = inner.backend
         self.path = Path(path)
-        self._rec: CameraRecording | None = None
+        self._rec = None
+
+    def _new_recording(self) -> Any:
+        raise NotImplementedError
+
+    def open(self) -> Any:
+        self.inner.open()
+        try:
+            self._rec = self._new_recording()
+        except BaseException:
+            self.inner.close()
+            raise
+        return self
+
+    def _save(self, item: Any) -> Any:
+        if self._rec is None:
+            raise DeviceError(f"devices.{self.inner.role}: grab()/read() before open()")
+        self._rec.write(item)
+        return item
+
+    def close(self) -> None:
+        if self._rec is not None:
+            self._rec.close()
+        self.inner.close()
+
+
+class RecordingCamera(_Recorded, Camera):
+    """A camera that saves every frame it hands out; everything else is the wrapped camera's."""
+
+    def __init__(self, inner: Camera, path: str | Path) -> None:
+        Camera.__init__(self, inner.role)
+        self._wrap(inner, path)
 
     frame = property(lambda self: self.inner.frame)
     K = property(lambda self: self.inner.K)
     dist = property(lambda self: self.inner.dist)
     size = property(lambda self: self.inner.size)
 
-    def open(self) -> "RecordingCamera":
-        self.inner.open()
+    def _new_recording(self) -> CameraRecording:
         from surgapp.devices.calibration_io import CameraCalibration
         calib = getattr(self.inner, "calibration", None)
         calib_dict = calib.to_dict() if isinstance(calib, CameraCalibration) else {
             "camera_matrix": np.asarray(self.inner.K).tolist(),
             "distortion_coefficients": np.asarray(self.inner.dist).reshape(-1).tolist(),
             "image_width": int(self.inner.size[0]), "image_height": int(self.inner.size[1])}
-        try:
-            self._rec = CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict,
-                                        source=self.inner.backend)
-        except BaseException:
-            self.inner.close()
-            raise
-        return self
+        return CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict, source=self.inner.backend)
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
-        frame = self.inner.grab(timeout)
-        if self._rec is None:
-            raise DeviceError(f"devices.{self.role}: grab() before open()")
-        self._rec.write(frame)
-        return frame
-
-    def close(self) -> None:
-        if self._rec is not None:
-            self._rec.close()
-        self.inner.close()
+        return self._save(self.inner.grab(timeout))
 
 
-class RecordingTracker(Tracker):
+class RecordingTracker(_Recorded, Tracker):
     """A tracker that saves every sample it hands out; everything else is the wrapped tracker's."""
 
     def __init__(self, inner: Tracker, path: str | Path) -> None:
-        super().__init__(inner.role)
-        self.inner = inner
-        self.backend = inner.backend
-        self.path = Path(path)
-        self._rec: TrackerRecording | None = None
+        Tracker.__init__(self, inner.role)
+        self._wrap(inner, path)
 
     frame = property(lambda self: self.inner.frame)
     tools = property(lambda self: self.inner.tools)
 
-    def open(self) -> "RecordingTracker":
-        self.inner.open()
-        try:
-            self._rec = TrackerRecording(self.path, frame=self.inner.frame, tools=self.inner.tools,
-                                         source=self.inner.backend)
-        except BaseException:
-            self.inner.close()
-            raise
-        return self
+    def _new_recording(self) -> TrackerRecording:
+        return TrackerRecording(self.path, frame=self.inner.frame, tools=self.inner.tools, source=self.inner.backend)
 
     def read(self, timeout: float = 1.0) -> TrackerSample:
-        sample = self.inner.read(timeout)
-        if self._rec is None:
-            raise DeviceError(f"devices.{self.role}: read() before open()")
-        self._rec.write(sample)
-        return sample
-
-    def close(self) -> None:
-        if self._rec is not None:
-            self._rec.close()
-        self.inner.close()
+        return self._save(self.inner.read(timeout))
 
 
 def with_recording(device: Any, record: str | None) -> Any:
