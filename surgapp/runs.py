@@ -36,10 +36,14 @@ def read_run(run_dir: Path) -> RunInfo:
     except (OSError, ValueError) as exc:
         return RunInfo(run_dir, run_dir.parent.name, "?", "", "unreadable", {}, f"run.json: {exc}")
     status = str(info.get("status", "?"))
-    if status == "running" and _process_gone(info.get("host", {})):
+    host = info.get("host")
+    if status == "running" and isinstance(host, dict) and _process_gone(host):
         status = "interrupted"  # the process that wrote it is gone without finishing (killed, power loss)
+    metrics, error = info.get("metrics"), info.get("error")
+    if metrics is not None and not isinstance(metrics, dict):  # a hand-edited or foreign run.json
+        metrics, error = {}, f"run.json: metrics is {type(metrics).__name__}, expected an object"
     return RunInfo(run_dir, str(info.get("name", run_dir.parent.name)), str(info.get("plugin", "?")),
-                   str(info.get("start", "")), status, dict(info.get("metrics") or {}), info.get("error"))
+                   str(info.get("start", "")), status, dict(metrics or {}), None if error is None else str(error))
 
 
 def _process_gone(host: dict) -> bool:

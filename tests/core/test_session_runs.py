@@ -39,6 +39,17 @@ def test_running_status_of_a_dead_process_reads_as_interrupted(tmp_path):
     assert read_run(alive).status == "running"
 
 
+def test_wrongly_shaped_run_json_is_listed_not_a_crash(tmp_path):
+    write_run(tmp_path / "m" / "1", name="m", status="completed", metrics=[1, 2], host="laptop")
+    write_run(tmp_path / "n" / "1", name="n", status="running", host=["x"], error={"kind": "io"})
+    (tmp_path / "o" / "1").mkdir(parents=True)
+    (tmp_path / "o" / "1" / "run.json").write_bytes(bytes(range(128, 256)))
+    runs = {r.name: r for r in find_runs(tmp_path)}
+    assert runs["m"].metrics == {} and "metrics is list" in runs["m"].error
+    assert runs["n"].status == "running" and runs["n"].error == "{'kind': 'io'}"
+    assert runs["o"].status == "unreadable" and "utf-8" in runs["o"].error
+
+
 def test_resolve_run_by_folder_file_or_name(tmp_path):
     a = write_run(tmp_path / "sessions" / "demo" / "20260101T000000Z", name="demo", start="1", status="completed")
     b = write_run(tmp_path / "sessions" / "demo" / "20260102T000000Z", name="demo", start="2", status="completed")
