@@ -53,6 +53,19 @@ def open_opencv_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     return cam
 
 
+def _quiet_capture(src: int | str, api: int) -> Any:
+    """cv2.VideoCapture without OpenCV's own WARN lines on stderr: a source that cannot open gets our
+    one-line DeviceError instead of backend chatter (V4L2 / FFMPEG) above it."""
+    import cv2
+
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(src, api)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
 def _is_file_source(source: int | str) -> bool:
     return isinstance(source, str) and "://" not in source and not source.isdigit()
 
@@ -94,7 +107,7 @@ class OpenCVCamera(Camera):
         if self._is_file and not Path(self.source).expanduser().is_file():
             raise DeviceError(f"devices.{self.role}.source: video file {self.source} does not exist")
         src = str(Path(self.source).expanduser()) if self._is_file else self.source
-        self._cap = cv2.VideoCapture(src, getattr(cv2, APIS[self._api]))
+        self._cap = _quiet_capture(src, getattr(cv2, APIS[self._api]))
         if not self._cap.isOpened():
             what = f"camera {src}" if isinstance(src, int) else f"{src}"
             hint = ("no such device, or another program is using it (on Linux list devices with "
