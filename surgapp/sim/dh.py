@@ -167,9 +167,9 @@ PAPER_004_OFFSETS: dict[int, dict[str, float]] = {
     2: {"alpha": 0.0062, "a": 0.00574, "theta": 0.022, "d": -0.00297},
     3: {"alpha": 0.010, "a": 0.00112, "d": -0.00741},
 }
-#: Size (1 sigma, rad) of the wrist offsets the "paper" preset adds: without them no method shows
-#: the paper's 3.2 degree rotation error (dvrk.md).
-WRIST_OFFSET_SIGMA = 0.03
+#: Size (rad) of the wrist theta offsets the presets add (alpha: a third of it): without them no
+#: method shows the paper's 3.2 degree rotation error (dvrk.md).
+WRIST_OFFSET = 0.03
 
 OFFSET_PRESETS = ("paper", "random", "none")
 
@@ -177,24 +177,29 @@ OFFSET_PRESETS = ("paper", "random", "none")
 def psm_true_offsets(preset: str = "paper", *, seed: int = 0, scale: float = 1.0) -> dict[int, dict[str, float]]:
     """The offsets the simulated PSM's *true* table carries over the nominal one.
 
-    ``paper``: paper 004's joint 2-3 values exactly, plus seeded wrist theta/alpha offsets of
-    ~0.03 rad on joints 4-6.  ``random``: every joint 2-3 value redrawn with the paper's magnitude
-    times U(0.5, 1.5) and a random sign, wrist as for ``paper``.  ``none``: true == nominal.
-    ``scale`` multiplies everything (0 turns the offsets off).
+    ``paper``: paper 004's joint 2-3 values exactly, plus seeded wrist offsets on joints 4-6: theta
+    of WRIST_OFFSET, alpha (joints 5-6) of a third of it, each times U(0.5, 1.5) with a random sign, so
+    every seed gets offsets of that size (a normal draw can come out near zero and hide the error the
+    paper saw).  ``random``: every joint 2-3 value redrawn the same way around the paper's magnitude,
+    wrist as for ``paper``.  ``none``: true == nominal.  ``scale`` multiplies everything (0 turns the
+    offsets off).
     """
     if preset not in OFFSET_PRESETS:
         raise ValueError(f"unknown DH offset preset {preset!r}; valid: {', '.join(OFFSET_PRESETS)}")
     if preset == "none":
         return {}
     rng = np.random.default_rng(seed)
+
+    def around(size: float) -> float:
+        return float(size * rng.uniform(0.5, 1.5) * rng.choice([-1.0, 1.0]))
+
     out = {j: dict(v) for j, v in PAPER_004_OFFSETS.items()}
     if preset == "random":
-        out = {j: {f: v * rng.uniform(0.5, 1.5) * rng.choice([-1.0, 1.0]) for f, v in row.items()}
-               for j, row in out.items()}
+        out = {j: {f: around(v) for f, v in row.items()} for j, row in out.items()}
     for j in (4, 5, 6):
-        out[j] = {"theta": float(rng.normal(0.0, WRIST_OFFSET_SIGMA))}
+        out[j] = {"theta": around(WRIST_OFFSET)}
         if j > 4:
-            out[j]["alpha"] = float(rng.normal(0.0, WRIST_OFFSET_SIGMA / 3))
+            out[j]["alpha"] = around(WRIST_OFFSET / 3)
     return {j: {f: float(v) * scale for f, v in row.items()} for j, row in out.items()}
 
 

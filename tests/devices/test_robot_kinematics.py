@@ -109,8 +109,11 @@ def test_true_table_carries_exactly_the_configured_offsets():
         for field, value in PAPER_004_OFFSETS[j].items():
             assert diff[j][field] == pytest.approx(value, abs=1e-15)
     assert set(diff) == {2, 3, 4, 5, 6}
-    for j in (4, 5, 6):  # seeded wrist offsets of the advertised size (~0.03 rad)
-        assert 0 < abs(diff[j]["theta"]) < 0.15
+    for seed in range(20):  # every seed: wrist offsets of the advertised size (0.03 rad, alpha 0.01 rad)
+        wrist = psm_true_offsets("paper", seed=seed)
+        for j in (4, 5, 6):
+            assert 0.015 <= abs(wrist[j]["theta"]) <= 0.045, (seed, j)
+            assert j == 4 or 0.005 <= abs(wrist[j]["alpha"]) <= 0.015, (seed, j)
     # seeded: the same seed gives the same table, another seed another wrist
     assert psm_true_offsets("paper", seed=7) == offsets
     assert psm_true_offsets("paper", seed=8)[4] != offsets[4]
