@@ -133,13 +133,14 @@ def test_an_insertion_offset_shifts_the_tip_along_the_shaft_by_that_amount():
 
 
 def test_paper_offsets_give_millimetre_scale_tip_errors():
-    """Paper 004 saw ~14 mm with nominal DH; our offsets should produce errors of that order."""
+    """dvrk.md's simulation of paper 004 saw 14 mm RMS tip error with the nominal DH table over the
+    inserted workspace; the paper's offsets placed in our table must give that, not merely "some mm"."""
     nominal = psm_nominal_table()
     kin = PsmKinematics(nominal, nominal.with_offsets(psm_true_offsets("paper", seed=0)))
     q = random_psm_q(np.random.default_rng(0), 200)
     q[:, 2] = np.random.default_rng(1).uniform(0.08, 0.22, size=200)
     errs = [np.linalg.norm(kin.fk(x, "true")[:3, 3] - kin.fk(x, "nominal")[:3, 3]) for x in q]
-    assert 0.002 < float(np.sqrt(np.mean(np.square(errs)))) < 0.03
+    assert 0.011 < float(np.sqrt(np.mean(np.square(errs)))) < 0.018
 
 
 # --- pybullet agrees with our FK -------------------------------------------------------------------
