@@ -157,7 +157,11 @@ class _View:
                            color=(0.1, 0.8, 0.3), opacity=0.35)]
         items += [Mesh(key=f"markers/board_{b.name}", frame=f"board_{b.name}", primitive="axes",
                        size=(2 * self.length,)) for b in found.boards]
-        items += [Overlay2D(key="markers/outlines", camera=frame.frame, label=f"{len(found.ids)} markers",
+        # Each single marker's id at its first corner (an overlay's label sits at its first point; one
+        # label for all outlines would look like the first marker's).
+        items += [Overlay2D(key=f"markers/marker_{p.id}/id", camera=frame.frame, label=str(p.id),
+                            lines=(as_points(p.corners[:1].repeat(2, axis=0)),)) for p in found.markers]
+        items += [Overlay2D(key="markers/outlines", camera=frame.frame,
                             lines=tuple(as_points(np.vstack([c, c[:1]])) for c in found.corners)),
                   Text(key="markers/status", text=f"frame {frame.index}: {len(found.markers)} markers, "
                                                   f"{len(found.boards)} boards")]
