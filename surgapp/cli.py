@@ -62,6 +62,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    argv_from_process = argv is None
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["gui"]:  # everything after `gui` is the GUI's own command line, --help included
         return cmd_gui(argv[1:])
@@ -71,7 +72,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return exc.code if isinstance(exc.code, int) else EXIT_OK
     try:
         if args.command == "run":
-            return cmd_run(args)
+            try:
+                return cmd_run(args)
+            finally:
+                if argv_from_process:
+                    _quiet_native_exit()
         if args.command == "runs":
             return cmd_runs(args)
         if args.command == "review":
@@ -192,6 +197,16 @@ class _NativeStdout:
             from surgapp.fileio import FileExistsRefused, atomic_write_bytes
             with contextlib.suppress(OSError, FileExistsRefused):  # a plugin's own console.log is kept
                 atomic_write_bytes(path, data)
+
+
+def _quiet_native_exit() -> None:
+    """Send file descriptor 1 to /dev/null once the run's last line is out: pybullet's EGL client prints
+    "Destroy EGL OpenGL window." when the interpreter exits, after everything surgapp has to say."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        sys.stdout.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
+        os.close(devnull)
 
 
 def _install_signals() -> dict:

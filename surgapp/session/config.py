@@ -207,6 +207,22 @@ class _Where:
         return ConfigError(f"{prefix}{key}{origin}: {msg}")
 
 
+def error_at(cfg: SessionConfig, message: str) -> ConfigError:
+    """A problem found after loading (a device backend's or the [sim] table's ``"devices.camera.fps: ..."``)
+    as the same 'file: key (line N, or from --set): ...' message that load_session gives."""
+    key, sep, rest = message.partition(": ")
+    if not (sep and re.fullmatch(r"[A-Za-z0-9_\-.\[\]]+", key)):
+        return ConfigError(f"{cfg.path or cfg.name}: {message}")
+    text = ""
+    if cfg.path is not None:
+        try:
+            text = cfg.path.read_text(encoding="utf-8-sig")
+        except (OSError, UnicodeDecodeError):
+            pass
+    set_keys = {o.split("=", 1)[0].strip() for o in cfg.overrides}
+    return _Where(cfg.path, text, set_keys)(key, rest)
+
+
 def _line_of(text: str, dotted: str) -> int | None:
     """Best-effort line number of a key in TOML text (a header ``[a.b]`` or ``key =`` inside its table)."""
     parts = dotted.split(".")

@@ -26,7 +26,7 @@ import numpy as np
 
 from surgapp.errors import Cancelled, ConfigError
 from surgapp.fileio import atomic_write_json
-from surgapp.session.config import SessionConfig
+from surgapp.session.config import SessionConfig, error_at
 
 if TYPE_CHECKING:
     from surgapp.context import Progress, RunContext
@@ -81,7 +81,7 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     except ConfigError as exc:
         setup.close()
         where = cfg.path or cfg.name
-        raise (exc if str(exc).startswith(f"{where}: ") else ConfigError(f"{where}: {exc}")) from None
+        raise (exc if str(exc).startswith(f"{where}: ") else error_at(cfg, str(exc))) from None
     except Exception as exc:  # noqa: BLE001 - a backend that cannot even be created: recorded as a failed run
         setup.error = exc
     try:

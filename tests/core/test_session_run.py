@@ -16,7 +16,7 @@ from surgapp_testplugin import fakecam  # noqa: E402
 from surgapp_testplugin.plugin import ProbePlugin  # noqa: E402
 from surgapp_testplugin.testing import _fake_camera_backend  # noqa: E402,F401 (autouse fixture)
 from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
-from surgapp_testplugin.sessions import write_session  # noqa: E402
+from surgapp_testplugin.sessions import VALID, write_session  # noqa: E402
 
 from surgapp.discovery import Catalog  # noqa: E402
 from surgapp.errors import ConfigError  # noqa: E402
@@ -158,9 +158,12 @@ def test_backend_parameter_errors_are_bad_input_before_any_run_folder(tmp_path):
     cfg = session(tmp_path, ["devices.camera.fxx=3.0"])
     with pytest.raises(ConfigError) as info:
         run_session(cfg, catalog=CATALOG)
-    assert str(info.value) == (f"{cfg.path}: devices.camera.fxx: unknown parameter (did you mean 'fx'?); "
-                               f"valid: fx, height, unplugged, width")
+    assert str(info.value) == (f"{cfg.path}: devices.camera.fxx (from --set): unknown parameter (did you mean "
+                               f"'fx'?); valid: fx, height, unplugged, width")
     assert not (tmp_path / "sessions" / "probe-test").exists()
+    path = write_session(tmp_path / "other", VALID.replace("width = 64", "width = 64\nfxx = 3.0"))
+    with pytest.raises(ConfigError, match=r"devices\.camera\.fxx \(line 9\): unknown parameter"):
+        run_session(load_session(path, catalog=CATALOG), catalog=CATALOG)
 
 
 def test_a_backend_that_cannot_be_created_is_a_failed_run(tmp_path):
