@@ -35,6 +35,9 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     check_params(role, params, CAMERA_PARAMS)
     if "path" not in params:
         raise ConfigError(f"devices.{role}.path: missing; set it to a recording folder, an image folder or a video file")
+    if params.get("fps", 30.0) <= 0:
+        raise ConfigError(f"devices.{role}.fps: the frame rate that stamps frames without recorded stamps must be "
+                          f"positive, got {params['fps']!r}")
     cam = PlaybackCamera(role, params["path"], env, stamps=params.get("stamps"), fps=params.get("fps", 30.0),
                          calibration=params.get("calibration"),
                          approximate_intrinsics=params.get("approximate_intrinsics", False),

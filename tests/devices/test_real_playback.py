@@ -126,6 +126,13 @@ def test_corrupt_image_and_bad_stamp_files(tmp_path, image_folder):
         _camera({"path": str(folder), "stamps": str(tmp_path / "nan.csv"), "approximate_intrinsics": True}).open()
 
 
+@pytest.mark.parametrize("fps", [0, -5.0])
+def test_a_frame_rate_that_is_not_positive_is_refused(image_folder, fps):
+    folder, _ = image_folder
+    with pytest.raises(ConfigError, match="fps: .* must be positive"):
+        _camera({"path": str(folder), "fps": fps, "approximate_intrinsics": True})
+
+
 def test_video_shorter_than_its_stamps_is_reported_as_truncated(tmp_path):
     path = tmp_path / "v.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30, (W, H))
