@@ -119,8 +119,9 @@ def _run_app(args: argparse.Namespace) -> int:
     code = {"value": EXIT_OK}
 
     def finished(outcome: object) -> None:
-        if outcome is None:
+        if outcome is None:  # the run could not start (a bad [sim] table or device parameter)
             code["value"] = EXIT_BAD_INPUT
+            print(f"surgapp gui: run could not start: {win.last_error}", file=sys.stderr)
         else:
             status = getattr(outcome, "status", "failed")
             code["value"] = EXIT_BAD_INPUT if getattr(outcome, "error_kind", None) == "config" else \

@@ -506,6 +506,7 @@ class MainWindow(QMainWindow):
             log.error("run could not start: %s\n%s", message, tb)
         self.progress_bar.setRange(0, 1)
         self.status_label.setText("run could not start")
+        self.results_panel.summary.setText("run could not start")
         self.show_error("Run could not start", message)
         self._update_run_enabled()
         self.run_finished.emit(None)

@@ -35,3 +35,15 @@ def test_gui_bad_session_is_bad_input(tmp_path) -> None:
                           str(tmp_path / "s.png")], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "no session named 'no-such-session'" in out.stderr
     assert "Traceback" not in out.stderr and not (tmp_path / "s.png").exists()
+
+
+def test_gui_run_that_cannot_start_says_why_and_is_bad_input(tmp_path) -> None:
+    session = tmp_path / "bad-sim.toml"
+    session.write_text('name = "bad-sim"\nplugin = "markers"\nseed = 1\n[devices.camera]\nbackend = "sim"\n'
+                       '[[sim.bodies]]\nname = "t"\nkind = "targett"\n')
+    out = subprocess.run([sys.executable, "-m", "surgapp.cli", "gui", str(session), "--run", "--screenshot",
+                          str(tmp_path / "s.png"), "--out", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert "run could not start" in out.stderr and "sim.bodies[0].kind: unknown body kind 'targett'" in out.stderr
+    assert "Traceback" not in out.stderr and not (tmp_path / "run").exists()
