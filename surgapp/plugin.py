@@ -43,6 +43,8 @@ class Param:
         if self.type is not bool and isinstance(value, bool) or not isinstance(value, self.type):
             raise ConfigError(f"{key}: expected {_TYPE_NAMES.get(self.type, self.type.__name__)}, "
                               f"got {value!r} ({type(value).__name__})")
+        if isinstance(value, float) and value != value:  # NaN passes every min/max comparison
+            raise ConfigError(f"{key}: expected a number, got nan")
         if self.choices is not None:
             items = value if isinstance(value, list) else [value]
             for item in items:
