@@ -49,6 +49,8 @@ def main() -> None:
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for _ in range(8)]
+    print("AR view render + read-back, median per frame (ours: full surgapp scene; anchor: a bare VTK frame "
+          "with the same textured background, same run)")
     print(f"{'size':>10} {'ours ms/frame':>14} {'anchor ms/frame':>16} {'ours fps':>9}")
     for size in ((640, 480), (1280, 720)):
         reg = FrameRegistry()
