@@ -219,6 +219,9 @@ class _Run:
             status, error, kind = FAILED, str(exc), "config"
         except Exception as exc:  # noqa: BLE001 - any plugin fault ends the run as failed, recorded
             status, error, tb = FAILED, _headline(f"{type(exc).__name__}: {exc}"), traceback.format_exc()
+        except SystemExit as exc:  # a plugin (or a library it calls) must not end the process mid-run
+            status, error, tb = (FAILED, f"plugin {cfg.plugin!r} called sys.exit({exc.code!r}); raise an error "
+                                 f"instead", traceback.format_exc())
         finally:
             status, error = self._finish(recorder, status, error, kind, tb, results, metrics, handler)
         return RunOutcome(status, self.run_dir, results if status == COMPLETED else {}, metrics, error,

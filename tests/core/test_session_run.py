@@ -126,6 +126,17 @@ def test_plugin_exception_fails_the_run_and_keeps_a_readable_recording(tmp_path)
     assert "probe failed at frame 2" in (out.run_dir / "run.log").read_text()
 
 
+def test_plugin_calling_sys_exit_is_a_failed_run_not_the_end_of_the_process(tmp_path, monkeypatch):
+    def exiting_run(self, ctx, config):
+        raise SystemExit(3)
+    monkeypatch.setattr(ProbePlugin, "run", exiting_run)
+    out = run_session(session(tmp_path), catalog=CATALOG)
+    assert out.status == "failed" and out.error == "plugin 'probe' called sys.exit(3); raise an error instead"
+    info = json.loads((out.run_dir / "run.json").read_text())
+    assert info["status"] == "failed" and info["error"] == out.error and "SystemExit" in info["traceback"]
+    assert "failed" in component(read_rrd(out.run_dir / "recording.rrd")["/session"], "TextLog:text")[-1][0]
+
+
 def test_cancel_check_cancels_and_keeps_a_readable_recording(tmp_path):
     calls = {"n": 0}
 
