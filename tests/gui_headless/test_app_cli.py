@@ -36,7 +36,9 @@ def test_screenshot_argument_problems_are_bad_input(tmp_path, capsys) -> None:
     assert "already exists; pass --overwrite" in capsys.readouterr().err
     assert existing.read_bytes() == b"x"
     assert main(["--run"]) == 2
+    assert "--run needs a SESSION" in capsys.readouterr().err
     assert main(["s", "--size", "10x10"]) == 2
+    assert "--size '10x10': expected WIDTHxHEIGHT of at least 400x300" in capsys.readouterr().err
 
 
 def test_qt_offscreen_platform_is_not_a_display_for_vtk() -> None:
