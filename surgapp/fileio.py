@@ -6,7 +6,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 from surgapp.errors import SurgappError
 
@@ -91,10 +91,11 @@ def atomic_write_text(path: str | os.PathLike, text: str, **kw: Any) -> Path:
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, **kw: Any) -> Path:
     """JSON with numpy values converted, indented for people to read."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n", **kw)
+    return atomic_write_text(path, json.dumps(obj, indent=2, default=json_default) + "\n", **kw)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for what surgapp writes: numpy arrays and scalars, paths, read-only mappings."""
     import numpy as np
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -102,4 +103,6 @@ def _json_default(o: Any) -> Any:
         return o.item()
     if isinstance(o, Path):
         return str(o)
+    if isinstance(o, Mapping):
+        return dict(o)
     raise TypeError(f"cannot write {type(o).__name__} as JSON")

@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from surgapp.fileio import atomic_write_text
+from surgapp.fileio import atomic_write_text, json_default
 from surgapp.geometry import FrameError, invert, quat_from_R, validate_T
 
 __all__ = ["FrameRegistry", "EdgeInfo", "FrameError", "NoPathError", "ExtrapolationError",
@@ -616,7 +616,7 @@ class FrameRegistry:
                            "T": e.T.tolist()} for e in static],
             }
         try:
-            text = json.dumps(doc, indent=2, default=_json_value)
+            text = json.dumps(doc, indent=2, default=json_default)
         except (TypeError, ValueError) as exc:
             raise FrameError(f"cannot save frames to {path}: an edge's meta is not JSON-serialisable ({exc}); "
                              f"keep meta to numbers, strings, lists and dicts") from None
@@ -708,14 +708,6 @@ def _interp_T(q0: tuple, q1: tuple, t0: tuple, t1: tuple, a: float, inverse: boo
     return np.fromiter(flat, np.float64, 16).reshape(4, 4)
 
 
-def _json_value(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Mapping):
-        return dict(o)
-    raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
 
 
 _NUMBER_ROW = re.compile(r"\[\s*(-?[0-9][-+0-9.eE]*(?:,\s*-?[0-9][-+0-9.eE]*)*)\s*\]")

@@ -364,11 +364,11 @@ def _plain(obj: Any) -> Any:
     """JSON-ready copy: TOML dates and other non-JSON values become strings."""
     import json
 
-    from surgapp.fileio import _json_default
+    from surgapp.fileio import json_default
 
     def default(o: Any) -> Any:
         try:
-            return _json_default(o)
+            return json_default(o)
         except TypeError:
             return str(o)
     return json.loads(json.dumps(obj, default=default))
