@@ -63,6 +63,10 @@ def find_session(name_or_path: str | Path, *, search: Iterable[Path] | None = No
     if looks_like_path:
         if p.is_file():
             return p
+        if p.suffix == ".toml" and len(p.parts) == 1:  # `surgapp run markers-sim.toml` from anywhere
+            for d in _search_dirs(search):
+                if (d / p).is_file():
+                    return d / p
         raise ConfigError(f"{p}: no such session file" + (" (it is a directory)" if p.is_dir() else ""))
     dirs = _search_dirs(search)
     for d in dirs:

@@ -42,6 +42,9 @@ def test_name_resolves_in_cwd_sessions(tmp_path, monkeypatch):
     assert load("probe-test").path.resolve() == (tmp_path / "sessions" / "probe-test.toml").resolve()
     with pytest.raises(ConfigError, match=r"no session named 'probe-tst'.*did you mean 'probe-test'"):
         load("probe-tst")
+    assert load("probe-test.toml").path.resolve() == (tmp_path / "sessions" / "probe-test.toml").resolve()
+    with pytest.raises(ConfigError, match=r"probe-tst.toml: no such session file"):
+        load("probe-tst.toml")
 
 
 @pytest.mark.parametrize("item, expected", [
