@@ -12,6 +12,7 @@ import datetime as dt
 import importlib
 import importlib.metadata as md
 import logging
+import math
 import os
 import platform
 import subprocess
@@ -20,7 +21,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import numpy as np
 
@@ -320,7 +321,7 @@ class _Run:
         try:
             if status == COMPLETED:
                 atomic_write_json(self.run_dir / "results.json",
-                                  {"plugin": self.cfg.plugin, "metrics": metrics, "data": results})
+                                  {"plugin": self.cfg.plugin, "metrics": _jsonable(metrics), "data": results})
         except Exception as exc:  # noqa: BLE001 - e.g. results that are not JSON
             status, error, tb = FAILED, f"cannot write results.json: {type(exc).__name__}: {exc}", traceback.format_exc()
         with contextlib.suppress(Exception):
@@ -354,6 +355,10 @@ def _headline(message: str) -> str:
 def _unpack_results(returned: Any, plugin: str) -> tuple[dict, dict]:
     from surgapp.plugin import Results
     if isinstance(returned, Results):
+        if not isinstance(returned.metrics, Mapping) or not isinstance(returned.data, Mapping):
+            raise TypeError(f"plugin {plugin!r} returned Results with metrics of type "
+                            f"{type(returned.metrics).__name__} and data of type {type(returned.data).__name__}; "
+                            f"both must be dicts")
         return dict(returned.data), dict(returned.metrics)
     if isinstance(returned, dict):
         return dict(returned), {}
@@ -375,10 +380,13 @@ def _plain(obj: Any) -> Any:
 
 
 def _jsonable(metrics: dict) -> dict:
+    """Headline metrics as strict JSON values: a NaN or infinite metric (undefined) is written as null."""
     out = {}
     for k, v in metrics.items():
         if isinstance(v, np.generic):
             v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None
         out[str(k)] = v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
     return out
 

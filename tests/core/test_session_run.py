@@ -137,6 +137,20 @@ def test_plugin_calling_sys_exit_is_a_failed_run_not_the_end_of_the_process(tmp_
     assert "failed" in component(read_rrd(out.run_dir / "recording.rrd")["/session"], "TextLog:text")[-1][0]
 
 
+def test_undefined_metrics_are_strict_json_null_and_bad_results_a_clear_failure(tmp_path, monkeypatch):
+    from surgapp.plugin import Results
+    monkeypatch.setattr(ProbePlugin, "run", lambda self, ctx, config: Results(metrics={"rms": float("nan"),
+                                                                                      "n": np.int64(3)}))
+    out = run_session(session(tmp_path), catalog=CATALOG)
+    assert out.status == "completed"
+    for name in ("run.json", "results.json"):
+        doc = json.loads((out.run_dir / name).read_text(), parse_constant=lambda c: pytest.fail(f"{name}: {c}"))
+        assert doc["metrics"] == {"rms": None, "n": 3}
+    monkeypatch.setattr(ProbePlugin, "run", lambda self, ctx, config: Results(metrics=[("rms", 1.0)]))
+    out = run_session(session(tmp_path), catalog=CATALOG)
+    assert out.status == "failed" and "metrics of type list" in out.error and "must be dicts" in out.error
+
+
 def test_cancel_check_cancels_and_keeps_a_readable_recording(tmp_path):
     calls = {"n": 0}
 
