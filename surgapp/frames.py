@@ -157,6 +157,7 @@ class FrameRegistry:
         self._history = history
         self._clock = clock
         self._lock = threading.RLock()
+        self._sub_errors: set[tuple[int, str]] = set()
         self._frames: dict[str, None] = {}              # insertion-ordered set
         self._parent: dict[str, str] = {}
         self._edges: dict[tuple[str, str], _Edge] = {}
@@ -472,12 +473,14 @@ class FrameRegistry:
         for fn, _ in subs:
             self._call(fn, info, T)
 
-    @staticmethod
-    def _call(fn: Callable, *args: Any) -> None:
+    def _call(self, fn: Callable, *args: Any) -> None:
         try:
             fn(*args)
-        except Exception:                            # a broken GUI/recorder hook must not kill a device
-            log.exception("frame registry subscriber %r failed", fn)
+        except Exception as exc:                     # a broken GUI/recorder hook must not kill a device
+            key = (id(fn), type(exc).__name__)       # once per hook and kind: a 1 kHz tracker must not flood the log
+            if key not in self._sub_errors:
+                self._sub_errors.add(key)
+                log.exception("frame registry subscriber %r failed (reported once)", fn)
 
     # --------------------------------------------------------------------------------------- internals
 

@@ -268,7 +268,7 @@ def test_history_must_be_positive():
         FrameRegistry(history=0)
 
 
-def test_subscriptions(reg):
+def test_subscriptions(reg, caplog):
     seen, removed = [], []
     unsub = reg.subscribe(lambda info, T: seen.append((info, T)), on_remove=removed.append)
     reg.subscribe(lambda info, T: 1 / 0)                 # a broken subscriber is logged, not raised
@@ -279,11 +279,15 @@ def test_subscriptions(reg):
     np.testing.assert_allclose(T, rz(0.3))
     with pytest.raises(ValueError):
         T[0, 0] = 2.0
+    reg.set("a", "b", rz(0.4), source="x", stamp=2.0)
+    assert len(seen) == 2
+    failures = [r for r in caplog.records if "subscriber" in r.getMessage()]
+    assert len(failures) == 1 and "ZeroDivisionError" in (failures[0].exc_text or "")  # logged once, not per set
     reg.remove("a", "b")
     assert removed[0].child == "b"
     unsub()
     reg.set("a", "b", rz(0.3))
-    assert len(seen) == 1
+    assert len(seen) == 2
 
 
 def test_latest_is_exactly_what_was_set(reg):
