@@ -163,7 +163,11 @@ def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
     if out is not None:
         check_out(out)
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {out}: cannot create the run folder ({exc.strerror or exc}); "
+                              f"choose a folder you can write") from None
         return out
     beside_file = cfg.path is not None and cfg.path.parent.name == "sessions"
     base = (cfg.path.parent if beside_file else Path.cwd() / "sessions") / cfg.name
@@ -175,6 +179,9 @@ def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
             return candidate
         except FileExistsError:
             continue
+        except OSError as exc:
+            raise ConfigError(f"{candidate}: cannot create the run folder ({exc.strerror or exc}); "
+                              f"pass --out DIR with a folder you can write") from None
     raise ConfigError(f"{base}: cannot find a free run folder name for {stamp}")
 
 

@@ -208,6 +208,9 @@ def test_run_folders_are_never_reused(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     assert run_session(cfg, out=empty, catalog=CATALOG).run_dir == empty
+    (tmp_path / "a-file").write_text("x")
+    with pytest.raises(ConfigError, match=r"--out .*a-file/run: cannot create the run folder \(Not a directory\)"):
+        run_session(cfg, out=tmp_path / "a-file" / "run", catalog=CATALOG)
 
 
 def test_sim_table_uses_a_sim_clock_and_the_world_factory(tmp_path, monkeypatch):
