@@ -105,11 +105,18 @@ def recording_finished(path: Path) -> bool:
     """True when the .rrd has rerun's footer (its writer closed it); a killed run's file has none.
 
     Such a file still opens (rerun scans it whole); ``rerun rrd migrate FILE`` adds the index.
+    ConfigError when the file is not a recording at all (empty, truncated in its header, another format).
     """
     import warnings
 
     import rerun as rr
+
+    from surgapp.errors import ConfigError
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rr.chunk.RrdReader(str(path))
+        try:
+            rr.chunk.RrdReader(str(path))
+        except (RuntimeError, OSError, ValueError) as exc:
+            reason = str(exc).split(": ", 1)[-1] if str(exc).startswith("Failed to read RRD file") else str(exc)
+            raise ConfigError(f"{path}: not a readable rerun recording ({reason})") from None
     return not any("footer" in str(w.message) for w in caught)

@@ -59,3 +59,18 @@ def test_resolve_run_by_folder_file_or_name(tmp_path):
     assert resolve_run("demo", roots) == b / "recording.rrd"  # a session name: its newest run
     assert resolve_run("20260101T000000Z", roots) == a / "recording.rrd"
     assert resolve_run(str(tmp_path / "sessions" / "demo"), roots) == b / "recording.rrd"
+
+
+def test_a_file_that_is_not_a_recording_is_bad_input(tmp_path, capsys):
+    import pytest
+
+    from surgapp import cli
+    from surgapp.errors import ConfigError
+    from surgapp.runs import recording_finished
+    bad = tmp_path / "recording.rrd"
+    bad.write_bytes(b"not a rerun file at all" * 10)
+    with pytest.raises(ConfigError, match=r"recording.rrd: not a readable rerun recording \(Not an RRD file"):
+        recording_finished(bad)
+    assert cli.main(["review", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a readable rerun recording" in err
