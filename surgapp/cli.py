@@ -265,7 +265,8 @@ def _default_roots() -> list[Path]:
 def cmd_runs(args: argparse.Namespace) -> int:
     from surgapp.runs import find_runs
     if args.dir is not None and not args.dir.is_dir():
-        raise ConfigError(f"{args.dir}: no such folder")
+        raise ConfigError(f"{args.dir}: " + ("is a file; give the folder that holds runs" if args.dir.exists()
+                                             else "no such folder"))
     roots = [args.dir] if args.dir is not None else _default_roots()
     runs = [r for root in roots for r in find_runs(root)]
     if not runs:
