@@ -37,6 +37,9 @@ def open_opencv_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     if isinstance(source, bool) or not isinstance(source, (int, str)) or source == "":
         raise ConfigError(f"devices.{role}.source: expected a device index (0, 1, ...), a video file path or a "
                           f"stream URL, got {source!r}")
+    if isinstance(source, int) and source < 0:  # OpenCV 5.1 crashes the process on index -1 without a camera
+        raise ConfigError(f"devices.{role}.source: a device index is 0, 1, ...; got {source} (list devices with "
+                          f"`v4l2-ctl --list-devices` on Linux)")
     api = params.get("api", "any")
     if api not in APIS:
         raise ConfigError(f"devices.{role}.api: {api!r} is not one of {', '.join(APIS)}")

@@ -124,6 +124,7 @@ def test_truncated_video_reads_what_is_there_then_ends(video, tmp_path, calibrat
 @pytest.mark.parametrize("params, message", [
     ({"sourse": 0}, "did you mean 'source'"),
     ({"source": 1.5}, "device index"),
+    ({"source": -1}, "a device index is 0, 1"),  # VideoCapture(-1) segfaults in OpenCV 5.1 without a camera
     ({"width": -640}, "must be positive"),
     ({"api": "directshow"}, "is not one of"),
     ({"fourcc": "MJPEG"}, "four characters"),
