@@ -118,8 +118,17 @@ def T_from_param(value: Any, what: str) -> np.ndarray:
 
     from surgapp.errors import ConfigError
 
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{what}: every value must be a finite number, got {value!r}")
     if arr.shape == (4, 4):
+        R = arr[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or np.any(arr[3] != [0, 0, 0, 1]):
+            raise ConfigError(f"{what}: a 4x4 pose needs a rotation matrix in its upper-left 3x3 and a last row "
+                              f"of [0, 0, 0, 1], got {value!r}")
         return arr.copy()
     if arr.shape in ((3,), (6,)):
         T = np.eye(4)
@@ -150,9 +159,10 @@ def arm_settings(role: str, params: Mapping[str, Any], *, default_workspace: Wor
     from surgapp.errors import ConfigError
 
     home = params.get("home")
-    if home is not None and len(home) != n_home:
+    if home is not None and (len(home) != n_home or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in home)):
         raise ConfigError(f"devices.{role}.home: expected {n_home} joint values (rad, or m for a prismatic "
-                          f"joint), got {len(home)}")
+                          f"joint), got {home!r}")
     max_age = float(params.get("max_age", 0.5))
     if not max_age > 0:
         raise ConfigError(f"devices.{role}.max_age: the oldest pose (s) a motion may be computed from must be "

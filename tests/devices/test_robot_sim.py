@@ -203,6 +203,11 @@ def test_panda_bad_parameters_name_the_fix(env):
         open_device("arm", "robot", {"backend": "sim-panda", "home": [0, 0]}, env)
     with pytest.raises(ConfigError, match="workspace"):
         open_device("arm", "robot", {"backend": "sim-panda", "workspace": [[1, 1, 1], [0, 0, 0]]}, env)
+    for bad in ([[1, 2, 3], [0, 0]], ["a", "b", "c"], [float("nan")] * 3, (2 * np.eye(4)).tolist()):
+        with pytest.raises(ConfigError, match="base_pose"):
+            open_device("arm", "robot", {"backend": "sim-panda", "base_pose": bad}, env)
+    with pytest.raises(ConfigError, match="home: expected 7"):
+        open_device("arm", "robot", {"backend": "sim-panda", "home": ["a"] * 7}, env)
     with pytest.raises(ConfigError, match="max_age: .* must be positive"):
         open_device("arm", "robot", {"backend": "sim-psm", "max_age": 0.0}, env)
     arm = open_device("arm", "robot", {"backend": "sim-panda"}, env)
