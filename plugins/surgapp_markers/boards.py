@@ -13,6 +13,7 @@ board.  Marker ids run row by row from ``first_id``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,7 +107,7 @@ def parse_boards(value: Any, dictionary: cv2.aruco.Dictionary | None = None) -> 
             marker_length=_length(table, "marker_length_m", where),
             square_length=_length(table, "square_length_m", where) if kind == "charuco" else 0.0,
             separation=_length(table, "separation_m", where, allow_zero=True) if kind == "grid" else 0.0,
-            first_id=_int(table, "first_id", where, 0, default=0), legacy=bool(table.get("legacy", False)))
+            first_id=_int(table, "first_id", where, 0, default=0), legacy=_bool(table, "legacy", where))
         if kind == "charuco" and not spec.marker_length < spec.square_length:
             raise ConfigError(f"{where}: marker_length_m ({spec.marker_length}) must be smaller than "
                               f"square_length_m ({spec.square_length})")
@@ -133,9 +134,17 @@ def _int(table: dict, key: str, where: str, minimum: int, default: int | None = 
     return value
 
 
+def _bool(table: dict, key: str, where: str) -> bool:
+    value = table.get(key, False)
+    if not isinstance(value, bool):
+        raise ConfigError(f"{where}.{key}: expected true or false, got {value!r}")
+    return value
+
+
 def _length(table: dict, key: str, where: str, allow_zero: bool = False) -> float:
     value = table.get(key)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0 or (value == 0 and not allow_zero):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 or \
+            (value == 0 and not allow_zero):
         raise ConfigError(f"{where}.{key}: expected a length in metres > 0, got {value!r}")
     if value > 2.0:
         raise ConfigError(f"{where}.{key}: {value} m is larger than any printable board; lengths are in metres")
