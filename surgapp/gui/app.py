@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -139,6 +140,13 @@ def _run_app(args: argparse.Namespace) -> int:
         app.quit()
 
     win.run_finished.connect(finished)
+
+    def interrupted(signum: int, frame: object) -> None:  # Ctrl-C in the terminal: stop the run, close
+        code["value"] = EXIT_CANCELLED
+        print("surgapp gui: interrupted; stopping the run and closing", file=sys.stderr)
+        QTimer.singleShot(0, lambda: (win.close(), app.quit()))
+
+    previous = signal.signal(signal.SIGINT, interrupted)  # Qt's loop would otherwise swallow it in a slot
     win.show()
     if args.run:
         def start() -> None:
@@ -148,5 +156,8 @@ def _run_app(args: argparse.Namespace) -> int:
                 win.close()
                 app.quit()
         QTimer.singleShot(200, start)
-    app.exec()
+    try:
+        app.exec()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     return code["value"]

@@ -47,3 +47,25 @@ def test_gui_run_that_cannot_start_says_why_and_is_bad_input(tmp_path) -> None:
     assert out.returncode == 2, out.stderr[-3000:]
     assert "run could not start" in out.stderr and "sim.bodies[0].kind: unknown body kind 'targett'" in out.stderr
     assert "Traceback" not in out.stderr and not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_in_the_terminal_stops_the_run_and_closes(tmp_path) -> None:
+    import signal
+    import time
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "surgapp.cli", "gui", "markers-sim", "--run", "--set",
+                          "params.max_frames=100000", "--out", str(run)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.monotonic() + 90
+        while not (run / "recording.rrd").exists() and time.monotonic() < end and p.poll() is None:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-3000:]
+    assert "interrupted; stopping the run" in err and "Traceback" not in err
+    assert json.loads((run / "run.json").read_text())["status"] == "cancelled"
