@@ -9,6 +9,7 @@ device cannot be opened.
 from __future__ import annotations
 
 import importlib
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -99,4 +100,6 @@ def check_params(role: str, params: dict, valid: dict[str, type]) -> dict:
             ok = True
         if not ok:
             raise ConfigError(f"devices.{role}.{key}: expected {getattr(expected, '__name__', expected)}, got {value!r}")
+        if expected is float and not math.isfinite(value):  # TOML has nan and inf literals
+            raise ConfigError(f"devices.{role}.{key}: expected a finite number, got {value!r}")
     return params

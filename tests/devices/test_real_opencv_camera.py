@@ -129,6 +129,7 @@ def test_truncated_video_reads_what_is_there_then_ends(video, tmp_path, calibrat
     ({"api": "directshow"}, "is not one of"),
     ({"fourcc": "MJPEG"}, "four characters"),
     ({"latest": "yes"}, "expected bool"),
+    ({"fps": float("nan")}, "expected a finite number"),
 ])
 def test_bad_parameters(params, message):
     with pytest.raises(ConfigError, match=message):
