@@ -165,7 +165,12 @@ def _settings(role: str, params: dict, env: DeviceEnv, default_workspace: Worksp
 # --- dVRK PSM over CRTK / ROS 2 ----------------------------------------------------------------------
 
 class DvrkPsm(RealRobot):
-    """A dVRK PSM: joints via ``measured_jp``/``move_jp``, jaw via ``jaw``; our DH model for fk/ik/safety."""
+    """A dVRK PSM: joints via ``measured_jp``/``move_jp``, jaw via ``jaw``; our DH model for fk/ik/safety.
+
+    ``speed`` is not passed on: CRTK's ``move_jp`` runs the dVRK's own joint trajectory limits.  The guard
+    still refuses a move whose time at ``speed`` exceeds the timeout, and a move that has not finished
+    within the timeout is halted and reported.
+    """
 
     backend = "dvrk"
 
