@@ -22,6 +22,7 @@ import numpy as np
 from surgapp.devices.base import Robot
 from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped, WorkspaceBox
 from surgapp.errors import DeviceError
+from surgapp.geometry import rotation_error_deg, translation_error
 
 
 # --- small rigid-transform helpers (kept local: used in tight IK loops) -------------------------
@@ -46,11 +47,9 @@ def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
 
 
 def pose_error(T: np.ndarray, T_target: np.ndarray) -> tuple[float, float]:
-    """(position error in m, rotation error in deg) between two poses."""
-    dp = float(np.linalg.norm(T[:3, 3] - T_target[:3, 3]))
-    R = T_target[:3, :3].T @ T[:3, :3]
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    return dp, math.degrees(math.acos(cos))
+    """(position error in m, rotation error in deg) between two poses (a target that is not a rigid
+    transform is a FrameError naming it)."""
+    return translation_error(T, T_target), rotation_error_deg(T, T_target)
 
 
 #: IK acceptance: the verified residual must be within these (spec: 1 mm / 0.5 deg).
