@@ -226,7 +226,7 @@ class GuardedMotion:
     """Pose-level motions every robot backend shares, on top of its ``ik`` and ``move_joints``.
 
     Mixed into the sim and real robots; needs ``guard``, ``frames``, ``base_frame``, ``tool_link``,
-    ``ik``, ``move_joints``, ``tool_positions`` and ``_require_open``.
+    ``ik``, ``move_joints``, ``tool_positions``, ``publish`` and ``_require_open``.
     """
 
     guard: MotionGuard
@@ -238,6 +238,9 @@ class GuardedMotion:
                      timeout: float = 30.0, depends_on: Iterable[Any] = (), stamp: float | None = None) -> np.ndarray:
         """IK then move_joints; the age check runs before IK.  Returns the joints reached."""
         self._require_open()  # type: ignore[attr-defined]
+        depends_on = list(depends_on)
+        if depends_on:
+            self.publish()  # type: ignore[attr-defined]  # our own link poses are known now, never stale
         self.guard.check_fresh(depends_on, stamp)
         q = self.ik(T_base_target, link)
         self.move_joints(q, speed=speed, timeout=timeout, depends_on=depends_on, stamp=stamp)
@@ -245,8 +248,13 @@ class GuardedMotion:
 
     def move_to_frame(self, target_frame: str, *, link: str | None = None, T_target_tool: np.ndarray | None = None,
                       speed: float = 0.5, timeout: float = 30.0) -> np.ndarray:
-        """Put ``link`` at a registry frame (times ``T_target_tool``), refusing stale poses of it."""
+        """Put ``link`` at a registry frame (times ``T_target_tool``), refusing stale poses of it.
+
+        The arm's own link poses are republished first: a target seen by a camera on the wrist hangs
+        under the arm's links, which are known now even when the arm has not moved for a while.
+        """
         self._require_open()  # type: ignore[attr-defined]
+        self.publish()  # type: ignore[attr-defined]
         self.guard.check_fresh([(self.base_frame, target_frame)])
         T = self.frames.lookup(self.base_frame, target_frame)
         if T_target_tool is not None:

@@ -169,6 +169,23 @@ def test_panda_refuses_targets_computed_from_stale_poses(env):
         assert mm < 1e-3
 
 
+def test_a_fresh_target_seen_by_the_wrist_camera_is_not_refused_for_the_arm_standing_still(env):
+    """The target hangs under the arm's own links (hand -> wrist camera -> needle); the arm has not moved for
+    a second, but its joint state is known now, so only the detection's age counts."""
+    with open_panda(env, max_age=0.2) as arm:
+        arm.world.step(1.0)  # time passes (camera frames), the arm holds still
+        T_cam_needle = np.eye(4)
+        T_cam_needle[:3, 3] = [0.0, 0.02, 0.12]
+        env.frames.set("panda_wrist_camera", "needle", T_cam_needle, stamp=env.clock(), source="test")
+        T_base_needle = env.frames.lookup("panda_link0", "needle")
+        arm.move_to_frame("needle")
+        mm, _ = pose_err(arm.fk()["panda_hand"], T_base_needle)
+        assert mm < 1e-3
+        arm.world.step(0.5)  # now the detection itself is stale
+        with pytest.raises(StalePoseRefused, match="needle"):
+            arm.move_to_frame("needle")
+
+
 def test_stop_interrupts_a_motion_and_reports_it(env):
     with open_panda(env) as arm:
         q0 = arm.joint_positions()
