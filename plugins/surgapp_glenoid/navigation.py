@@ -75,9 +75,17 @@ class Trial:
 
     @property
     def rejected_directions(self) -> list[int]:
-        """Directions passed over at the start (the paper's rejected paths)."""
+        """Directions ranked below the selected one at the start (every path not taken), best first."""
         chosen = self.selected_direction
         return [d for d in self.start_ranking if d != chosen]
+
+    @property
+    def rejected_at_start(self) -> list[int]:
+        """Starting directions the system rejected outright: R below the threshold, undefined or unreachable
+        at the first distance (the paper's "initial path directly rejected", Sec. V-D), best first."""
+        chosen = self.selected_direction
+        failed = {s.direction for s in self.stops if s.purpose == "start" and not s.passed}
+        return [d for d in self.start_ranking if d != chosen and d in failed]
 
     def to_json(self) -> dict:
         evals = {(s.direction, s.stop): s for s in self.stops}
@@ -89,7 +97,8 @@ class Trial:
         return {"threshold": self.threshold, "start_ranking": start, "path": path,
                 "R_at_stops": [{**asdict(s), "decision_mean": _num(s.decision_mean)} for s in self.stops],
                 "outcome": self.outcome, "message": self.message,
-                "selected_direction": self.selected_direction, "rejected_directions": self.rejected_directions}
+                "selected_direction": self.selected_direction, "rejected_directions": self.rejected_directions,
+                "rejected_at_start": self.rejected_at_start}
 
 
 def rank(evaluations: Sequence[Evaluation]) -> list[int]:

@@ -252,40 +252,66 @@ class Protocol:
             raise Cancelled("run cancelled by the user")
 
 
+#: How Table III picks a trial's rejected paths.  "rejected_at_start" (the paper's reading, Sec. V-D): the
+#: starting directions the system rejected on initial sampling, i.e. whose R at the first distance was below
+#: the threshold (or undefined / unreachable) -- the only reading under which a five-start trial can have "no
+#: initial path directly rejected" (the paper's Trial 3).  "lower_ranked": every starting direction ranked
+#: below the selected one, reported beside it as a variant.
+TABLE3_RULES = ("rejected_at_start", "lower_ranked")
+
+
 def table3_from_trials(trials: list[dict], resampled: dict[int, list[FrameRecord]]) -> dict:
-    """Selected vs rejected paths over the trials that reached the target and had a rejected path with poses
-    (the paper excluded trials without either).  Selected = the positions the robot traversed."""
+    """Table III under the paper's rule, with the "lower_ranked" variant under ``variant_lower_ranked``."""
+    out = table3_for_rule(trials, resampled, "rejected_at_start")
+    out["variant_lower_ranked"] = table3_for_rule(trials, resampled, "lower_ranked")
+    return out
+
+
+def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]], rule: str) -> dict:
+    """Selected vs rejected paths (paper 001, Table III) from the trials and their re-sampled paths.
+
+    Selected: the positions the robot traversed (direction, stop), a flagged trial's partial path included.
+    Rejected: the rejected directions (see :data:`TABLE3_RULES`) re-sampled at the same distances as the
+    selected path, minus any position the selected path itself went through (a later switch onto a direction
+    rejected at the start).  Excluded, as in the paper: trials with no selected path (flagged at the start),
+    with no rejected path (its Trial 3), or whose rejected paths gave no pose (its Trial 2)."""
+    if rule not in TABLE3_RULES:
+        raise ConfigError(f"Table III rule {rule!r} must be one of {TABLE3_RULES}")
     sel_recs: list[FrameRecord] = []
     rej_recs: list[FrameRecord] = []
-    covered, excluded = [], []
+    covered, excluded, per_trial = [], [], []
     for i, t in enumerate(trials):
         recs = resampled.get(i, [])
-        if t["outcome"] != "reached":
-            excluded.append({"trial": i, "why": "failure flagged: no selected path to the target"})
-            continue
         path = {(p["direction"], s) for s, p in enumerate(t["path"])}
-        rejected = set(t["rejected_directions"])
-        sel = [r for r in recs if (r.row, r.layer - 200) in path]
-        rej = [r for r in recs if r.row in rejected]
-        if not rejected:
-            excluded.append({"trial": i, "why": "no rejected path"})
+        if not path:
+            excluded.append({"trial": i, "why": "no selected path: failure flagged at the starting distance"})
             continue
+        rejected = set(t.get(rule, [])) if rule == "rejected_at_start" else set(t["rejected_directions"])
+        if not rejected:
+            excluded.append({"trial": i, "why": "no initial path was rejected (paper: Trial 3)"})
+            continue
+        stops = {s for _, s in path}
+        sel = [r for r in recs if (r.row, r.layer - 200) in path]
+        rej = [r for r in recs if r.row in rejected and r.layer - 200 in stops and (r.row, r.layer - 200) not in path]
         if not any(r.ok for r in rej):
-            excluded.append({"trial": i, "why": "no poses along the rejected paths"})
+            excluded.append({"trial": i, "why": "no pose along the rejected paths (paper: Trial 2)"})
             continue
         sel_recs += sel
         rej_recs += rej
         covered.append(i)
+        per_trial.append({"trial": i, "rejected_directions": sorted(rejected), "stops": sorted(stops),
+                          **_paths_summary(sel, rej)})
     if not covered:
-        return {"selected": None, "rejected": None, "trials": [], "excluded": excluded,
-                "note": "no trial qualifies for Table III"}
-    arr = to_arrays(sel_recs + rej_recs)
-    n = len(sel_recs)
-    mask_sel = np.zeros(len(arr["ok"]), bool)
-    mask_sel[:n] = True
-    t3 = metrics.table3(arr, mask_sel, ~mask_sel)
+        return {"rule": rule, "selected": None, "rejected": None, "trials": [], "excluded": excluded,
+                "per_trial": [], "note": "no trial qualifies for Table III"}
+    t3 = _paths_summary(sel_recs, rej_recs)
     t3["selected"]["trials"] = covered
     t3["rejected"]["trials"] = covered
-    t3["trials"] = covered
-    t3["excluded"] = excluded
-    return t3
+    return {"rule": rule, **t3, "trials": covered, "excluded": excluded, "per_trial": per_trial}
+
+
+def _paths_summary(sel: list[FrameRecord], rej: list[FrameRecord]) -> dict:
+    arr = to_arrays(sel + rej)
+    mask_sel = np.zeros(len(arr["ok"]), bool)
+    mask_sel[:len(sel)] = True
+    return metrics.table3(arr, mask_sel, ~mask_sel)

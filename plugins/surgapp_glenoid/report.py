@@ -54,6 +54,31 @@ T2_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("matched
            ("n", "n")]
 
 
+def _table3_md(t3: dict) -> str:
+    out = []
+    if t3.get("rule"):
+        out.append(f"Rejected paths: `{t3['rule']}`, re-sampled at the selected path's distances.  \n")
+    if t3.get("selected"):
+        rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
+        out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
+                                         ("median_trans_mm", "E_t (mm)"), ("within_tolerance_pct", "within tol. (%)"),
+                                         ("n_frames", "frames"), ("n_poses", "poses")]))
+        rd = t3["relative_difference"]
+        out.append(f"\nRelative difference: rotation {_fmt(rd['rot'])}, translation {_fmt(rd['trans'])}, "
+                   f"within tolerance {_fmt(rd['within_tolerance'])} (fractions); trials {t3.get('trials')}\n")
+        for pt in t3.get("per_trial", []):
+            se, rj = pt["selected"], pt["rejected"]
+            out.append(f"- trial {pt['trial']}: selected {_fmt(se['median_rot_deg'])} deg / "
+                       f"{_fmt(se['median_trans_mm'])} mm ({_fmt(se['within_tolerance_pct'], 1)}% in tol.) vs rejected "
+                       f"{pt['rejected_directions']} {_fmt(rj['median_rot_deg'])} deg / {_fmt(rj['median_trans_mm'])} mm "
+                       f"({_fmt(rj['within_tolerance_pct'], 1)}%, {rj['n_poses']}/{rj['n_frames']} frames with a pose)\n")
+    else:
+        out.append(f"{t3.get('note', 'no navigation trials')}\n")
+    for e in t3.get("excluded", []):
+        out.append(f"- excluded trial {e['trial']}: {e['why']}\n")
+    return "".join(out)
+
+
 def markdown_report(results: dict) -> str:
     """The run's report: conditions, Tables I-III, summary against the paper, analysis."""
     out = ["# Glenoid pose-quality prediction (paper 001) — simulated reproduction\n"]
@@ -73,16 +98,10 @@ def markdown_report(results: dict) -> str:
     out.append(markdown_table(results["table2"], T2_COLS))
     t3 = results.get("table3") or {}
     out.append("\n## Table III — selected vs rejected approach paths\n\n")
-    if t3.get("selected"):
-        rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
-        out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
-                                         ("median_trans_mm", "E_t (mm)"), ("within_tolerance_pct", "within tol. (%)"),
-                                         ("n_poses", "poses")]))
-        rd = t3["relative_difference"]
-        out.append(f"\nRelative difference: rotation {_fmt(rd['rot'])}, translation {_fmt(rd['trans'])}, "
-                   f"within tolerance {_fmt(rd['within_tolerance'])} (fractions); trials {t3.get('trials')}\n")
-    else:
-        out.append(f"{t3.get('note', 'no navigation trials')}; excluded: {t3.get('excluded')}\n")
+    out.append(_table3_md(t3))
+    if t3.get("variant_lower_ranked") is not None:
+        out.append("\n### Variant: every starting direction ranked below the selected one counts as rejected\n\n")
+        out.append(_table3_md(t3["variant_lower_ranked"]))
     out.append("\n## Navigation trials\n\n| Trial | Dataset | Outcome | Path (direction@m: R) |\n|---|---|---|---|\n")
     for i, t in enumerate(results.get("navigation", [])):
         path = ", ".join(f"{p['direction']}@{p['distance_m']:.2f}: {_fmt(p['R'])}" for p in t["path"]) or "—"

@@ -30,6 +30,8 @@ def test_straight_approach_along_the_best_start():
     assert t.path == [(1, s) for s in range(6)]
     assert calls == [(d, 0) for d in range(5)] + [(1, s) for s in range(1, 6)]
     assert t.rejected_directions == [0, 3, 2, 4]
+    assert t.rejected_at_start == [2, 4]  # only the starts below R = 0.9 were rejected outright
+    assert t.to_json()["rejected_at_start"] == [2, 4]
 
 
 def test_ties_broken_by_mean_decision_function():

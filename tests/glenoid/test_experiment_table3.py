@@ -1,5 +1,6 @@
 """Table III from navigation trials: selected = positions traversed, rejected = the paths passed over at the
-start; trials that flagged failure, had no rejected path or no poses on it are excluded (as in the paper)."""
+start (R below the threshold, the paper's reading) at the same distances; trials with no selected path, no
+rejected path or no poses on it are excluded (as in the paper)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from surgapp_glenoid.protocol import table3_from_trials
+from surgapp.errors import ConfigError
+from surgapp_glenoid.protocol import table3_for_rule, table3_from_trials
 from surgapp_glenoid.records import FrameRecord
 
 
@@ -19,26 +21,51 @@ def _rec(d: int, s: int, rot: float, trans: float, ok: bool = True) -> FrameReco
 
 
 def test_selected_and_rejected_paths_closed_form():
-    # trial 0: started on direction 1, switched to 2 at stop 2; direction 0 rejected at the start
-    trial0 = {"outcome": "reached", "rejected_directions": [0, 2],
+    # trial 0: started on 1 (R 1.0); 2 passed too (R 0.95, not rejected); 0 was rejected (R 0.2).
+    # It switched to 2 at stop 2.  Rejected = direction 0 at the stops the selected path covers.
+    trial0 = {"outcome": "reached", "rejected_directions": [2, 0], "rejected_at_start": [0],
               "path": [{"direction": 1}, {"direction": 1}, {"direction": 2}]}
     recs0 = ([_rec(1, s, 1.0 + s, 1.0 + s) for s in range(3)] + [_rec(2, s, 2.0, 2.0) for s in range(3)]
-             + [_rec(0, s, 20.0, 40.0) for s in range(3)])
-    failed = {"outcome": "failure_flagged", "rejected_directions": [0], "path": [{"direction": 1}]}
-    no_poses = {"outcome": "reached", "rejected_directions": [0], "path": [{"direction": 1}]}
+             + [_rec(0, s, 20.0 + s, 40.0) for s in range(3)])
+    flagged_at_start = {"outcome": "failure_flagged", "rejected_directions": [0], "rejected_at_start": [0],
+                        "path": []}
+    no_poses = {"outcome": "reached", "rejected_directions": [0], "rejected_at_start": [0],
+                "path": [{"direction": 1}]}
     recs2 = [_rec(1, 0, 1.0, 1.0), _rec(0, 0, 0, 0, ok=False)]
-    t3 = table3_from_trials([trial0, failed, no_poses], {0: recs0, 1: [], 2: recs2})
-    assert t3["trials"] == [0]
-    assert [e["trial"] for e in t3["excluded"]] == [1, 2]
-    # selected: (1,0) (1,1) (2,2) -> rot 1, 2, 2 ; rejected: directions 0 and 2 at every stop
+    none_rejected = {"outcome": "reached", "rejected_directions": [0], "rejected_at_start": [],
+                     "path": [{"direction": 1}]}
+    # flagged at stop 2: the traversed part (stops 0, 1) against the rejected direction at those stops only
+    flagged_midway = {"outcome": "failure_flagged", "rejected_directions": [0], "rejected_at_start": [0],
+                      "path": [{"direction": 1}, {"direction": 1}]}
+    recs4 = [_rec(1, s, 3.0, 3.0) for s in range(3)] + [_rec(0, s, 30.0 * (s + 1), 50.0) for s in range(3)]
+    t3 = table3_from_trials([trial0, flagged_at_start, no_poses, none_rejected, flagged_midway],
+                            {0: recs0, 1: [], 2: recs2, 3: [_rec(1, 0, 1, 1), _rec(0, 0, 1, 1)], 4: recs4})
+    assert t3["rule"] == "rejected_at_start"
+    assert t3["trials"] == [0, 4]
+    why = {e["trial"]: e["why"] for e in t3["excluded"]}
+    assert sorted(why) == [1, 2, 3]
+    assert "starting distance" in why[1] and "Trial 2" in why[2] and "Trial 3" in why[3]
+    # selected: trial 0 (1,0) (1,1) (2,2) -> rot 1, 2, 2; trial 4 (1,0) (1,1) -> 3, 3
     assert t3["selected"]["median_rot_deg"] == pytest.approx(2.0)
+    assert t3["selected"]["n_frames"] == 5
     assert t3["selected"]["within_tolerance_pct"] == pytest.approx(100.0)
-    rej_rot = [2.0, 2.0, 2.0, 20.0, 20.0, 20.0]
-    assert t3["rejected"]["median_rot_deg"] == pytest.approx(float(np.median(rej_rot)))
-    assert t3["rejected"]["within_tolerance_pct"] == pytest.approx(50.0)
-    assert t3["relative_difference"]["within_tolerance"] == pytest.approx(1.0)
+    # rejected: trial 0 direction 0 at stops 0-2 (20, 21, 22); trial 4 direction 0 at stops 0-1 (30, 60)
+    assert t3["rejected"]["n_frames"] == 5
+    assert t3["rejected"]["median_rot_deg"] == pytest.approx(22.0)
+    assert t3["rejected"]["within_tolerance_pct"] == pytest.approx(0.0)
+    assert t3["relative_difference"]["rot"] == pytest.approx((22.0 - 2.0) / 22.0)
+    assert [p["trial"] for p in t3["per_trial"]] == [0, 4]
+    # the variant counts every lower-ranked start; a position on the selected path is never 'rejected'
+    var = t3["variant_lower_ranked"]
+    assert var["rule"] == "lower_ranked" and var["trials"] == [0, 3, 4]
+    # trial 0: direction 2 at stops 0, 1 (stop 2 is on the selected path) + direction 0 at 0-2; trial 3: (0, 0)
+    assert var["rejected"]["n_frames"] == 2 + 3 + 1 + 2
+    assert var["rejected"]["within_tolerance_pct"] == pytest.approx(100.0 * 3 / 8)
 
 
 def test_no_qualifying_trial_is_said_so():
-    t3 = table3_from_trials([{"outcome": "failure_flagged", "rejected_directions": [], "path": []}], {0: []})
+    t3 = table3_from_trials([{"outcome": "failure_flagged", "rejected_directions": [], "rejected_at_start": [],
+                              "path": []}], {0: []})
     assert t3["selected"] is None and "no trial" in t3["note"]
+    with pytest.raises(ConfigError, match="rule"):
+        table3_for_rule([], {}, "best")
