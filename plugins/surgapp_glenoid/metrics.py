@@ -130,9 +130,14 @@ def _cell_seed(seed: int, configuration: str, dataset: str) -> int:
     return (int(seed) * 1_000_003 + zlib.crc32(f"{configuration}|{dataset}".encode())) % (2 ** 32)
 
 
-def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repeats: int = 20) -> list[dict]:
+def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repeats: int = 100) -> list[dict]:
     """Rows: configuration, dataset, matched_recall (ours), precision_wrg, precision_ours, plus
-    recall_wrg (as achieved by the sweep), p_wrg, prevalence, n."""
+    recall_wrg (as achieved by the sweep), p_wrg, positive_rate_ours, prevalence, n and ``undefined``.
+
+    Counted: held-out returned poses (the SVM's training frames are left out; unreachable positions and
+    frames without a pose have no label to predict).  A cell is ``undefined`` (NaN precisions, left out
+    of the summary's mean and listed there) when it has no accurate pose (recall 0/0) or our SVM accepts
+    none of its poses (precision 0/0: the WRG matched to recall 0 accepts none either)."""
     rows = []
     evaluated = _evaluated(arrays, exclude_training) & (arrays["predicted"] >= 0)
     for conf, ds in cells(arrays):
@@ -141,10 +146,16 @@ def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repe
         ours = arrays["predicted"][m] == 1
         precision_ours, recall_ours = precision_recall(y, ours)
         wrg = wrg_matched(y, recall_ours, seed=_cell_seed(seed, conf, ds), repeats=repeats)
+        undefined = ("no held-out pose" if not len(y) else "no accurate pose (recall undefined)" if not y.any()
+                     else "the SVM accepts no pose (precision undefined)" if not ours.any() else "")
+        if undefined:
+            precision_ours = wrg["precision_wrg"] = math.nan
         rows.append({"configuration": conf, "dataset": ds, "matched_recall": recall_ours,
                      "precision_wrg": wrg["precision_wrg"], "precision_ours": precision_ours,
                      "recall_wrg": wrg["recall_wrg"], "p_wrg": wrg["p"],
-                     "prevalence": float(y.mean()) if len(y) else math.nan, "n": int(m.sum())})
+                     "positive_rate_ours": float(ours.mean()) if len(y) else math.nan,
+                     "prevalence": float(y.mean()) if len(y) else math.nan, "n": int(m.sum()),
+                     "undefined": undefined})
     return rows
 
 
@@ -221,14 +232,21 @@ def _mean(values: Sequence[float]) -> float:
 def summary(table1_rows: Sequence[dict], table2_rows: Sequence[dict], table3_result: dict | None = None) -> dict:
     """Mean relative reductions (Table I), mean relative precision gain (Table II) and the Table III
     relative differences, all as fractions (the paper: 0.268, 0.259, 0.326, 0.961, 0.967, 1.49)."""
+    t1_rot = [_reduction(r["median_rot_deg_baseline"], r["median_rot_deg_filtered"]) for r in table1_rows]
+    t1_trans = [_reduction(r["median_trans_mm_baseline"], r["median_trans_mm_filtered"]) for r in table1_rows]
+    gains = [_gain(r["precision_ours"], r["precision_wrg"]) for r in table2_rows]
     out = {
-        "table1_mean_rot_reduction": _mean([_reduction(r["median_rot_deg_baseline"], r["median_rot_deg_filtered"])
-                                            for r in table1_rows]),
-        "table1_mean_trans_reduction": _mean([_reduction(r["median_trans_mm_baseline"],
-                                                         r["median_trans_mm_filtered"]) for r in table1_rows]),
-        "table2_mean_precision_gain": _mean([_gain(r["precision_ours"], r["precision_wrg"]) for r in table2_rows]),
+        "table1_mean_rot_reduction": _mean(t1_rot),
+        "table1_mean_trans_reduction": _mean(t1_trans),
+        "table2_mean_precision_gain": _mean(gains),
         "table2_cells_ours_better": _mean([float(r["precision_ours"] > r["precision_wrg"]) for r in table2_rows
                                            if math.isfinite(r["precision_ours"]) and math.isfinite(r["precision_wrg"])]),
+        # how many cells each mean covers: a cell without a filtered value / defined precision is left out
+        "table1_cells_counted": int(sum(math.isfinite(x) for x in t1_rot)),
+        "table2_cells_counted": int(sum(math.isfinite(x) for x in gains)),
+        "cells_total": len(table1_rows),
+        "table2_cells_undefined": [f"{r.get('configuration')}/{r.get('dataset')}: {r.get('undefined') or 'undefined'}"
+                                   for r, g in zip(table2_rows, gains) if not math.isfinite(g)],
     }
     if table3_result is not None:
         rd = table3_result["relative_difference"]

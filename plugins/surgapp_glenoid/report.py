@@ -51,7 +51,8 @@ T1_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("median_
            ("median_trans_mm_filtered", "E_t ours (mm)"), ("n_baseline", "poses"), ("n_filtered", "kept")]
 T2_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("matched_recall", "Matched recall"),
            ("precision_wrg", "Precision WRG"), ("precision_ours", "Precision ours"), ("prevalence", "Accurate share"),
-           ("n", "n")]
+           ("positive_rate_ours", "Accepted share (ours)"), ("p_wrg", "WRG p"), ("n", "held-out poses"),
+           ("undefined", "undefined because")]
 
 
 def _table3_md(t3: dict) -> str:
@@ -108,6 +109,9 @@ def markdown_report(results: dict) -> str:
         out.append(f"| {i} | {t['dataset']} | {t['outcome']} | {path} |\n")
     out.append("\n## Summary against the paper's targets\n\n| Quantity | Ours | Target | Paper |\n|---|---|---|---|\n")
     for k, v in results["summary"].items():
+        if isinstance(v, list):
+            out.append(f"| {k} | {'; '.join(map(str, v)) or '—'} | | |\n")
+            continue
         tgt, paper = PAPER_TARGETS.get(k, (None, None))
         out.append(f"| {k} | {_fmt(v, 3)} | {'>= ' + _fmt(tgt) if tgt is not None else ''} | {_fmt(paper, 3)} |\n")
     abl = results.get("ablation_standardized", {}).get("summary")

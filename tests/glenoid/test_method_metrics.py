@@ -1,6 +1,7 @@
 """Paper metrics on constructed frame records with hand-computed answers."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -50,8 +51,24 @@ def test_table2_precision_and_matched_wrg():
     assert row["p_wrg"] == pytest.approx(row["matched_recall"], abs=0.02)   # recall of a coin of bias p is p
     assert row["precision_wrg"] == pytest.approx(accurate.mean(), abs=0.02)  # ... and its precision the prevalence
     assert row["precision_ours"] > row["precision_wrg"]
+    assert row["positive_rate_ours"] == pytest.approx(predicted.mean()) and row["undefined"] == ""
     again, = metrics.table2(to_arrays(rows), seed=3)
     assert again == row
+
+
+def test_table2_counts_held_out_poses_only_and_says_when_a_cell_is_undefined():
+    accurate = np.r_[np.ones(60, bool), np.zeros(40, bool)]
+    rows = [rec(frame=i, rot=1.0 if a else 30.0, pred=int(a)) for i, a in enumerate(accurate)]
+    # the training split (here: every inaccurate pose and 10 accurate ones) and pose-less frames are not counted
+    rows = [replace(r, in_training=(i >= 60 or i < 10)) for i, r in enumerate(rows)] + [rec(frame=200, ok=False)]
+    row, = metrics.table2(to_arrays(rows))
+    assert row["n"] == 50 and row["prevalence"] == 1.0 and row["precision_ours"] == 1.0
+    # a cell where the SVM accepts nothing: both precisions undefined, and the summary lists it
+    rows = [rec(frame=i, rot=1.0 if a else 30.0, pred=0) for i, a in enumerate(accurate)]
+    row, = metrics.table2(to_arrays(rows))
+    assert math.isnan(row["precision_ours"]) and math.isnan(row["precision_wrg"]) and "accepts no pose" in row["undefined"]
+    s = metrics.summary([], [row])
+    assert s["table2_cells_counted"] == 0 and "accepts no pose" in s["table2_cells_undefined"][0]
 
 
 def test_wrg_edge_cases():
@@ -99,6 +116,7 @@ def test_table3_and_summary():
     assert s["table1_mean_trans_reduction"] == pytest.approx(0.5)    # the undefined row is left out
     assert s["table2_mean_precision_gain"] == pytest.approx(0.25)
     assert s["table2_cells_ours_better"] == 0.5
+    assert s["table1_cells_counted"] == 2 and s["table2_cells_counted"] == 2 and s["table2_cells_undefined"] == []
     assert s["table3_rot_reduction"] == t3["relative_difference"]["rot"]
 
 
