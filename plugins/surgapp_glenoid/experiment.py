@@ -23,9 +23,13 @@ Error sources, each switchable (:class:`ErrorSources`) and reported:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
+import multiprocessing
+import os
+import shutil
 import tempfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -303,6 +307,11 @@ class SceneWorld:
             self._remaps[key] = DistortionRemap.build(K, d, camera.size) if np.any(d != 0) else None
         return self._remaps[key]
 
+    def close(self) -> None:
+        """Release the pybullet world (and with it the process's EGL renderer) and the temporary files."""
+        self.world.close()
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
 
 def _curved_target_obj(path: Path, w: float, h: float, sag: float, n: int = 16) -> Path:
     """An OBJ of the target bent about its vertical axis: z = sag (1 - (2x / w)^2), edges on z = 0.
@@ -327,10 +336,50 @@ def _curved_target_obj(path: Path, w: float, h: float, sag: float, n: int = 16) 
 
 
 def scene_world(scene: SceneSpec) -> SceneWorld:
+    """The process's world for ``scene``, built on first use and cached (see :func:`keep_worlds`)."""
     key = scene.cache_key
     if key not in _WORLDS:
         _WORLDS[key] = SceneWorld(scene)
     return _WORLDS[key]
+
+
+def close_worlds() -> None:
+    """Close every cached world of this process (they are rebuilt on demand)."""
+    while _WORLDS:
+        _WORLDS.popitem()[1].close()
+
+
+_KEEP_DEPTH = 0
+
+
+@contextlib.contextmanager
+def keep_worlds():
+    """Keep cached worlds open across units run in this process until the block ends, then close them.
+
+    pybullet's EGL renderer serves one open world per process (surgapp/sim/world.py), so in the main
+    process a unit closes its world when it ends unless it runs inside this block: a caller running
+    many units here (a navigation trial) wraps them in it to build the world once.  Sweep worker
+    processes keep their worlds for their whole life (they run nothing else)."""
+    global _KEEP_DEPTH
+    _KEEP_DEPTH += 1
+    try:
+        yield
+    finally:
+        _KEEP_DEPTH -= 1
+        if _KEEP_DEPTH == 0 and not _in_worker_process():
+            close_worlds()
+
+
+def _in_worker_process() -> bool:
+    return multiprocessing.parent_process() is not None
+
+
+def _configure_worker() -> None:
+    """One core per sweep worker: OpenCV and Mesa's llvmpipe (the EGL renderer) single-threaded, so
+    two workers on two cores do not oversubscribe them (the sweep's parallelism is across units)."""
+    if _in_worker_process() and cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
+        os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
 # ---------------------------------------------------------------------------------------------- the unit
@@ -350,8 +399,29 @@ def render_frame(sw: SceneWorld, spec: BatchSpec, T_world_cam: np.ndarray, rng: 
     return camera_effects(img, cam_ds, rng)
 
 
+def _estimate_all(pipelines: dict[str, PosePipeline], img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> dict:
+    """Every configuration's estimate of ``img``; detection + matching run once per detector
+    (configurations differing only in PnP share them; the results equal separate ``estimate`` calls)."""
+    shared: dict[tuple, Any] = {}
+    out = {}
+    for name, pl in pipelines.items():
+        key = pl.feature_key
+        if key not in shared:
+            shared[key] = pl.features(img)
+        out[name] = pl.estimate_from(shared[key], K, dist)
+    return out
+
+
 def sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
     """Render and evaluate every view of the unit (the sweep's unit function; see the module docstring)."""
+    import time
+
+    _configure_worker()
+    with keep_worlds():
+        return _sample_batch(spec, seed)
+
+
+def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
     import time
 
     sw = scene_world(spec.scene)
@@ -392,7 +462,7 @@ def sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
                 except GroundTruthError:
                     pass
             t2 = time.perf_counter()
-            estimates.append({name: pl.estimate(img, K_est, dist_est) for name, pl in pipelines.items()})
+            estimates.append(_estimate_all(pipelines, img, K_est, dist_est))
             t_pipe += time.perf_counter() - t2
         T_cam_model_grid = None
         gt_err = (NAN, NAN)

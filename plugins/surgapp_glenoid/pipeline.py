@@ -24,7 +24,7 @@ from .factors import factors_from_inliers
 from .features import DETECTORS, canonical_detector, detect, make_detector, matcher_norm
 from .target_model import TargetModel, _to_gray
 
-__all__ = ["CONFIGURATIONS", "PNP_METHODS", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector"]
+__all__ = ["CONFIGURATIONS", "PNP_METHODS", "FrameMatches", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector"]
 
 PNP_METHODS = {"EPnP": cv2.SOLVEPNP_EPNP, "SQPnP": cv2.SOLVEPNP_SQPNP}
 #: The paper's four configurations (its "SQnP" is OpenCV's SQPnP).
@@ -42,7 +42,7 @@ class PoseConfig:
     confidence: float = 0.99
     max_features: int = 2000          # keypoints kept per frame
     min_separation_m: float = 0.003   # ratio test's second neighbour must lie this far from the first
-    knn: int = 8                      # neighbours searched for that second neighbour
+    knn: int = 8                      # binary descriptors: neighbours searched for that second one
     min_matches: int = 6              # fewer: RANSAC is not attempted
     min_inliers: int = 6              # fewer: the pose is rejected as not over-determined
     min_distance_m: float = 0.05      # sanity range of the camera-target distance
@@ -75,6 +75,15 @@ class PoseConfig:
             raise ConfigError(f"configuration {name!r} should look like 'SIFT-EPnP' (detector-PnP), "
                               f"detectors {', '.join(DETECTORS)}, PnP {', '.join(PNP_METHODS)}")
         return cls(detector=detector, pnp=pnp, **overrides)
+
+
+@dataclass(frozen=True, eq=False)
+class FrameMatches:
+    """One image's keypoints and ratio-test matches against the model (see PosePipeline.features)."""
+    keypoints_px: np.ndarray         # (K, 2) every detected keypoint, px
+    image_pts: np.ndarray            # (M, 2) matched keypoints, px
+    model_pts: np.ndarray            # (M, 3) their p_M, metres
+    timings: dict[str, float]        # seconds: detect, match
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,31 +126,51 @@ class PosePipeline:
         self.model = model
         self.cfg = cfg
         self._detector = make_detector(cfg.detector, max_features=cfg.max_features)
+        self._binary = matcher_norm(cfg.detector) == cv2.NORM_HAMMING
         self._matcher = cv2.BFMatcher(matcher_norm(cfg.detector))
-        self._model_desc = np.ascontiguousarray(model.descriptors)
+        self._near = _near_pairs(np.asarray(model.points_m), cfg.min_separation_m)
+        if self._binary:
+            self._model_desc = np.ascontiguousarray(model.descriptors)
+        else:
+            self._model_desc = np.ascontiguousarray(model.descriptors, dtype=np.float32)
+            self._model_sq = np.einsum("ij,ij->i", self._model_desc, self._model_desc)
+
+    @property
+    def feature_key(self) -> tuple:
+        """Pipelines with equal keys find the same matches on an image (they differ only after matching)."""
+        cfg = self.cfg
+        return (id(self.model), cfg.detector, cfg.max_features, cfg.ratio, cfg.min_separation_m, cfg.knn)
 
     def estimate(self, image_bgr: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> PoseEstimate:
+        return self.estimate_from(self.features(image_bgr), K, dist)
+
+    def features(self, image_bgr: np.ndarray) -> FrameMatches:
+        """Detection, description and ratio-test matching of one image: the part configurations with
+        the same detector (and ``feature_key``) share, so an experiment computes it once per image."""
+        t0 = time.perf_counter()
+        keypoints, descriptors = detect(self._detector, _to_gray(image_bgr), self.cfg.max_features)
+        kp_px = (cv2.KeyPoint_convert(keypoints).astype(float).reshape(-1, 2) if len(keypoints)
+                 else np.empty((0, 2)))
+        t1 = time.perf_counter()
+        query_idx, model_idx = self._match(descriptors)
+        t2 = time.perf_counter()
+        return FrameMatches(kp_px, kp_px[query_idx], np.asarray(self.model.points_m)[model_idx],
+                            {"detect": t1 - t0, "match": t2 - t1})
+
+    def estimate_from(self, matches: FrameMatches, K: np.ndarray, dist: np.ndarray | None = None) -> PoseEstimate:
+        """PnP-RANSAC, sanity checks and factors on matches from :meth:`features` (of any pipeline
+        with the same ``feature_key``)."""
         cfg = self.cfg
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
         dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
-        timings: dict[str, float] = {}
-
-        t0 = time.perf_counter()
-        keypoints, descriptors = detect(self._detector, _to_gray(image_bgr), cfg.max_features)
-        kp_px = np.array([kp.pt for kp in keypoints], dtype=float).reshape(-1, 2)
-        t1 = time.perf_counter()
-        timings["detect"] = t1 - t0
-        query_idx, model_idx = self._match(descriptors)
-        image_pts = kp_px[query_idx]
-        model_pts = np.asarray(self.model.points_m)[model_idx]
-        t2 = time.perf_counter()
-        timings["match"] = t2 - t1
-
-        base = dict(n_keypoints=len(kp_px), n_matches=len(image_pts), image_pts=image_pts,
-                    model_pts=model_pts, keypoints_px=kp_px)
+        timings = dict(matches.timings)
+        image_pts, model_pts = matches.image_pts, matches.model_pts
+        base = dict(n_keypoints=len(matches.keypoints_px), n_matches=len(image_pts), image_pts=image_pts,
+                    model_pts=model_pts, keypoints_px=matches.keypoints_px)
         if len(image_pts) < cfg.min_matches:
             timings["ransac"] = timings["factors"] = 0.0
             return _failed(f"only {len(image_pts)} matches, need >= {cfg.min_matches}", timings, **base)
+        t2 = time.perf_counter()
         T, inliers, reason = self._ransac(image_pts, model_pts, K, dist)
         t3 = time.perf_counter()
         timings["ransac"] = t3 - t2
@@ -159,28 +188,48 @@ class PosePipeline:
         """Ratio test whose second neighbour is the nearest descriptor of a *different* target point.
 
         A multi-scale model holds near-identical descriptors of one physical point; comparing with
-        them would reject the best matches, so candidates closer than ``min_separation_m`` to the
-        first neighbour's p_M are skipped.  When all ``knn`` candidates are that close the test is
-        run against the last one, which bounds the true second distance from below (conservative).
+        them would reject the best matches, so model descriptors closer than ``min_separation_m`` to
+        the first neighbour's p_M are skipped.  Float descriptors (SIFT, KAZE): an exact search over
+        the whole model, distances by one matrix product (BLAS; ~15x faster than OpenCV's BFMatcher
+        here).  Binary descriptors: BFMatcher Hamming ``knn`` neighbours; when all of them are that
+        close the test is run against the last one, which bounds the true second distance from below.
         """
         empty = np.empty(0, dtype=int)
         if descriptors is None or len(descriptors) == 0:
             return empty, empty
+        if self._binary:
+            idx, d1, d2 = self._knn_second(descriptors)
+        else:
+            idx, d1, d2 = self._exact_second(descriptors)
+        keep = d1 < self.cfg.ratio * d2
+        return np.flatnonzero(keep), idx[keep]
+
+    def _exact_second(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        q = np.asarray(descriptors, dtype=np.float32)
+        m = self._model_desc
+        d2 = (np.einsum("ij,ij->i", q, q)[:, None] + self._model_sq[None, :]) - 2.0 * (q @ m.T)
+        first = np.argmin(d2, axis=1)
+        d2[self._near[first]] = np.inf
+        second = np.argmin(d2, axis=1)
+        lone = ~np.isfinite(d2[np.arange(len(q)), second])   # every model point lies near the first
+        # exact distances of the two chosen candidates (the product form loses digits to cancellation)
+        q64 = q.astype(np.float64)
+        dist1 = np.linalg.norm(q64 - m[first], axis=1)
+        dist2 = np.where(lone, np.inf, np.linalg.norm(q64 - m[second], axis=1))
+        return first, dist1, dist2
+
+    def _knn_second(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         k = self.cfg.knn
         knn = self._matcher.knnMatch(descriptors, self._model_desc, k=k)
         idx = np.zeros((len(knn), k), dtype=np.int64)
         dist = np.full((len(knn), k), np.inf)
         for i, row in enumerate(knn):
-            for j, m in enumerate(row):
-                idx[i, j] = m.trainIdx
-                dist[i, j] = m.distance
-        pts = np.asarray(self.model.points_m)
-        far = np.linalg.norm(pts[idx] - pts[idx[:, :1]], axis=2) >= self.cfg.min_separation_m
+            idx[i, :len(row)] = [m.trainIdx for m in row]
+            dist[i, :len(row)] = [m.distance for m in row]
+        far = ~self._near[idx[:, :1], idx]
         far[:, -1] = True  # fall back to the last candidate
         second = np.argmax(far[:, 1:], axis=1) + 1
-        d2 = dist[np.arange(len(dist)), second]
-        keep = dist[:, 0] < self.cfg.ratio * d2
-        return np.flatnonzero(keep), idx[keep, 0]
+        return idx[:, 0], dist[:, 0], dist[np.arange(len(dist)), second]
 
     def _ransac(self, image_pts, model_pts, K, dist) -> tuple[np.ndarray, np.ndarray, str]:
         cfg = self.cfg
@@ -218,6 +267,20 @@ class PosePipeline:
         if camera_in_target[2] >= 0:
             return "target seen from behind (flipped planar solution)"
         return ""
+
+
+def _near_pairs(points_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N, N) bool: model points closer than ``radius_m`` to each other, each to itself included
+    (the ratio test's excluded second neighbours)."""
+    from scipy.spatial import cKDTree
+    n = len(points_m)
+    near = np.eye(n, dtype=bool)
+    if radius_m > 0 and n:
+        pairs = cKDTree(points_m[:, :2]).query_pairs(radius_m, output_type="ndarray")
+        d = np.linalg.norm(points_m[pairs[:, 0], :2] - points_m[pairs[:, 1], :2], axis=1)
+        pairs = pairs[d < radius_m]
+        near[pairs[:, 0], pairs[:, 1]] = near[pairs[:, 1], pairs[:, 0]] = True
+    return near
 
 
 def _reprojection_errors(T, model_pts, image_pts, K, dist) -> np.ndarray:

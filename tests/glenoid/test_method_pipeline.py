@@ -126,3 +126,46 @@ def test_deterministic_and_same_after_model_file_round_trip(models, synth, ihc_b
     np.testing.assert_array_equal(first.T_cam_target, again.T_cam_target)
     np.testing.assert_array_equal(first.inliers, again.inliers)
     np.testing.assert_array_equal(first.factors, again.factors)
+
+
+def test_exact_separation_ratio_test_matches_opencv_brute_force_oracle(models, synth, ihc_bgr):
+    """The matrix-product matcher gives what OpenCV's BFMatcher over the whole model gives when the
+    second neighbour is the nearest descriptor of a model point >= min_separation_m from the first."""
+    import cv2
+    pipe = PosePipeline(models["SIFT"], PoseConfig("SIFT", "SQPnP"))
+    image = synth.render(ihc_bgr, synth.width_m, synth.look_at(0.45, 12, -8, synth.centre))
+    _, desc = cv2.SIFT_create(nfeatures=2000, enable_precise_upscale=True).detectAndCompute(
+        cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), None)
+    model = models["SIFT"]
+    rows = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc, np.ascontiguousarray(model.descriptors), k=model.n_features)
+    want_q, want_m = [], []
+    for i, row in enumerate(rows):
+        first = row[0]
+        p1 = model.points_m[first.trainIdx]
+        second = next(m for m in row[1:] if np.linalg.norm(model.points_m[m.trainIdx] - p1) >= 0.003)
+        if first.distance < 0.75 * second.distance:
+            want_q.append(i)
+            want_m.append(first.trainIdx)
+    got_q, got_m = pipe._match(desc)
+    assert len(want_q) > 50
+    # float ties / last-digit differences may flip a match sitting exactly at the ratio
+    assert len(set(zip(got_q, got_m)) ^ set(zip(want_q, want_m))) <= 2
+
+
+@pytest.mark.parametrize("detector", ["SIFT", "ORB"])
+def test_shared_features_give_the_same_estimates_as_separate_runs(detector, models, synth, ihc_bgr):
+    """EPnP and SQPnP configurations of one detector share detection + matching (experiment units
+    compute them once per image): each estimate equals the configuration's own estimate()."""
+    image = synth.render(ihc_bgr, synth.width_m, synth.look_at(0.42, -9, 11, synth.centre))
+    epnp = PosePipeline(models[detector], PoseConfig(detector, "EPnP"))
+    sqpnp = PosePipeline(models[detector], PoseConfig(detector, "SQPnP"))
+    assert epnp.feature_key == sqpnp.feature_key
+    shared = epnp.features(image)
+    for pipe in (epnp, sqpnp):
+        alone, from_shared = pipe.estimate(image, synth.K), pipe.estimate_from(shared, synth.K)
+        assert alone.ok and from_shared.ok
+        np.testing.assert_array_equal(alone.T_cam_target, from_shared.T_cam_target)
+        np.testing.assert_array_equal(alone.inliers, from_shared.inliers)
+        np.testing.assert_array_equal(alone.image_pts, from_shared.image_pts)
+        np.testing.assert_array_equal(alone.factors, from_shared.factors)
+    assert PosePipeline(models[detector], PoseConfig(detector, "EPnP", ratio=0.7)).feature_key != epnp.feature_key
