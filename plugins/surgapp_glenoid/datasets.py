@@ -13,6 +13,14 @@ semi-opaque plastic laid over the target.  Here each dataset fixes:
   surgical instrument crossing the view in some frames;
 - per-frame camera effects: defocus and motion blur, sensor noise, JPEG compression.
 
+Direction dependence (what makes some approach paths worse than others, as in the paper's trials): the
+lamp's highlight sits where the lamp's mirror image meets the target plane, so it covers the target's
+centre only for cameras near the lamp's mirror direction (``Dataset.with_lamp_mirroring`` puts the lamp
+so that a chosen approach direction sees it centred along its whole approach; navigation trials use this
+through ``params.nav_glare_direction``); the sheet and fluid are fixed on the target plane, so they cover
+the same share of the target from every direction (measured: within +-3 percentage points over
++-10 deg), and blur, noise, JPEG and the instrument are per frame, independent of direction.
+
 E is the hardest.  The conditions were chosen to make the *baseline* (unfiltered) errors about as
 large as the paper's Table I baseline, never from the filtered results, and every value is written
 to results.json.  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
@@ -95,6 +103,17 @@ class Dataset:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+    def with_lamp_mirroring(self, theta_deg: float, phi_deg: float) -> "Dataset":
+        """A copy with the lamp moved (at its own distance from the target) to the mirror image, through the
+        target's normal, of the approach direction (theta, phi): a camera approaching the target along that
+        direction then sees the lamp's specular highlight at the target's centre at every distance, while
+        the other directions see it displaced toward or off the target's edge (direction-dependent glare)."""
+        from .workspace import T_A_cam  # the approach directions' convention
+        distance = float(sum(c * c for c in self.lamp_position_m) ** 0.5)
+        lamp = T_A_cam(-theta_deg, -phi_deg, distance)[:3, 3]
+        return replace(self, lamp_position_m=tuple(float(c) for c in lamp),
+                       description=f"{self.description}; lamp mirrored onto approach ({theta_deg:g}, {phi_deg:g}) deg")
 
     @property
     def is_file_target(self) -> bool:

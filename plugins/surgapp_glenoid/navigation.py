@@ -68,6 +68,7 @@ class Trial:
     path: list[tuple[int, int]] = field(default_factory=list)  # (direction, stop) traversed, in order
     outcome: str = ""
     message: str = ""
+    conditions: dict = field(default_factory=dict)  # what the trial ran under (e.g. where the lamp stood)
 
     @property
     def selected_direction(self) -> int | None:
@@ -98,7 +99,7 @@ class Trial:
                 "R_at_stops": [{**asdict(s), "decision_mean": _num(s.decision_mean)} for s in self.stops],
                 "outcome": self.outcome, "message": self.message,
                 "selected_direction": self.selected_direction, "rejected_directions": self.rejected_directions,
-                "rejected_at_start": self.rejected_at_start}
+                "rejected_at_start": self.rejected_at_start, "conditions": self.conditions}
 
 
 def rank(evaluations: Sequence[Evaluation]) -> list[int]:

@@ -76,6 +76,8 @@ class GlenoidPlugin(Plugin):
         Param("nav_goal_m", float, 0.35, "final distance", min=0.1, max=1.5, unit="m"),
         Param("nav_step_m", float, 0.05, "re-evaluate every", min=0.005, max=1.0, unit="m"),
         Param("nav_threshold", float, 0.9, "acceptable predicted R", min=0.01, max=1.0),
+        Param("nav_glare_direction", list, [], "per trial: index of the approach direction the lamp's mirror "
+              "image falls on (its highlight centred on the target along that approach), -1 = the dataset's lamp"),
         Param("nav_frames", int, 20, "frames per navigation stop", min=1, max=200),
         Param("nav_resample_frames", int, 20, "frames per position when re-sampling the paths (Table III)",
               min=1, max=200),
@@ -183,7 +185,8 @@ class GlenoidPlugin(Plugin):
         nav = NavSpec(tuple(config["nav_datasets"]), config["nav_configuration"],
                       tuple((float(a), float(b)) for a, b in dirs),
                       tuple(reversed(GridSpec.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
-                      config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"])
+                      config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"],
+                      _int_list(config["nav_glare_direction"], "nav_glare_direction"))
         sweep = SweepConfig(config["executor"], config["workers"], config["scheduler"] or None)
         return Protocol(datasets=datasets, configurations=list(config["configurations"]), grid=grid, camera=cam,
                         errors=errors, sim_json=json.dumps(ctx.session.get("sim") or {}), target_body=target,
@@ -372,6 +375,12 @@ def _analysis(arr: dict) -> dict:
         att = m & arr["reachable"]
         out["pose_rate"][key] = float((att & arr["ok"]).sum() / max(1, att.sum()))
     return out
+
+
+def _int_list(values: list, name: str) -> tuple[int, ...]:
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise ConfigError(f"params.{name}: expected a list of integers, got {values!r}")
+    return tuple(values)
 
 
 def _clean(obj: Any) -> Any:

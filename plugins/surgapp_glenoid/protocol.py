@@ -42,6 +42,12 @@ class NavSpec:
     threshold: float
     frames: int
     resample_frames: int
+    glare_direction: tuple[int, ...] = ()   # per trial: direction whose mirror the lamp stands at (-1: dataset's)
+
+    def trial_dataset(self, ds: Dataset, trial_index: int) -> Dataset:
+        """The dataset a trial runs under: its own, or with the lamp mirrored onto one approach direction."""
+        k = self.glare_direction[trial_index] if trial_index < len(self.glare_direction) else -1
+        return ds if k < 0 else ds.with_lamp_mirroring(*self.directions[k])
 
 
 @dataclass
@@ -86,6 +92,13 @@ class Protocol:
         for n in nav.datasets:
             if n not in by_name:
                 raise ConfigError(f"params.nav_datasets: {n!r} is not among params.datasets {list(by_name)}")
+        if nav.glare_direction and len(nav.glare_direction) != len(nav.datasets):
+            raise ConfigError(f"params.nav_glare_direction: give one entry per navigation trial "
+                              f"({len(nav.datasets)}), got {list(nav.glare_direction)}")
+        for k in nav.glare_direction:
+            if not -1 <= k < len(nav.directions):
+                raise ConfigError(f"params.nav_glare_direction: {k} is not an index into params.nav_directions "
+                                  f"(0-{len(nav.directions) - 1}) or -1 (the dataset's own lamp)")
         if nav.datasets and nav.configuration not in configurations:
             raise ConfigError(f"params.nav_configuration: {nav.configuration!r} is not among params.configurations")
 
@@ -205,6 +218,7 @@ class Protocol:
 
     def run_trial(self, ds: Dataset, model: QualityPredictor, trial_index: int) -> tuple[Trial, list[FrameRecord]]:
         nav = self.nav
+        ds = nav.trial_dataset(ds, trial_index)
         recs_all: list[FrameRecord] = []
 
         def evaluate(d: int, s: int) -> Evaluation:
@@ -228,11 +242,15 @@ class Protocol:
             return ev
 
         trial = navigate(nav.directions, nav.distances, nav.threshold, evaluate)
+        k = nav.glare_direction[trial_index] if trial_index < len(nav.glare_direction) else -1
+        trial.conditions = {"dataset": ds.name, "lamp_position_m": list(ds.lamp_position_m),
+                            "glare_mirror_direction": k}
         return trial, recs_all
 
     def resample_paths(self, ds: Dataset, trial_index: int) -> list[FrameRecord]:
         """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep."""
         nav = self.nav
+        ds = nav.trial_dataset(ds, trial_index)
         items = []
         for d, (th, ph) in enumerate(nav.directions):
             for s, dist in enumerate(nav.distances):

@@ -123,3 +123,20 @@ def test_units_are_deterministic_per_seed():
     assert a.records == b.records
     assert a.views[0].images == b.views[0].images
     assert a.records != c.records or a.views[0].images != c.views[0].images
+
+
+def test_lamp_mirrored_onto_one_approach_glares_that_approach_only():
+    """The highlight sits at the lamp's mirror point: centred for the chosen direction at every distance,
+    off centre for the others (independent geometry: reflect the camera through the target plane)."""
+    from surgapp_glenoid.effects import lamp_mirror_point
+    ds = DATASETS["C"].with_lamp_mirroring(10.0, -10.0)
+    lamp = np.asarray(ds.lamp_position_m)
+    assert np.linalg.norm(lamp) == pytest.approx(np.linalg.norm(DATASETS["C"].lamp_position_m))
+    for d in (0.60, 0.45, 0.35):
+        cam = T_A_cam(10.0, -10.0, d)[:3, 3]
+        assert np.linalg.norm(lamp_mirror_point(lamp, cam)) < 1e-9
+        # angle of incidence equals angle of reflection at the target centre: lamp and camera mirror each other
+        assert np.allclose(lamp / np.linalg.norm(lamp), cam * [-1, -1, 1] / np.linalg.norm(cam))
+        for other in ((0.0, 0.0), (-10.0, 10.0)):
+            off = np.linalg.norm(lamp_mirror_point(lamp, T_A_cam(*other, d)[:3, 3]))
+            assert off > 0.04  # metres: the highlight has moved toward the target's edge

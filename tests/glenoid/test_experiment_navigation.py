@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from surgapp.errors import ConfigError
@@ -91,3 +92,17 @@ def test_bad_navigation_config():
         navigate([(0, 0)], [0.35, 0.6], 0.9, ev)
     with pytest.raises(ConfigError, match="threshold"):
         navigate([(0, 0)], [0.6], 1.5, ev)
+
+
+def test_trial_dataset_moves_the_lamp_onto_the_chosen_approach():
+    from surgapp_glenoid.datasets import DATASETS
+    from surgapp_glenoid.effects import lamp_mirror_point
+    from surgapp_glenoid.protocol import NavSpec
+    from surgapp_glenoid.workspace import T_A_cam
+    nav = NavSpec(("C", "E"), "SIFT-EPnP", tuple(DIRS), tuple(DISTS), 0.9, 4, 2, glare_direction=(2, -1))
+    moved = nav.trial_dataset(DATASETS["C"], 0)
+    cam = T_A_cam(*DIRS[2], 0.45)[:3, 3]
+    assert np.linalg.norm(lamp_mirror_point(np.array(moved.lamp_position_m), cam)) < 1e-9
+    assert nav.trial_dataset(DATASETS["E"], 1) == DATASETS["E"]        # -1: the dataset's own lamp
+    assert NavSpec(("C",), "SIFT-EPnP", tuple(DIRS), tuple(DISTS), 0.9, 4, 2).trial_dataset(DATASETS["C"], 0) \
+        == DATASETS["C"]
