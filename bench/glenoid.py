@@ -119,8 +119,16 @@ def bench_cell(quick: bool) -> dict:
     runner = SweepRunner(SweepConfig("process", 2))
     runner.run(sample_batch, units, 7)
     n = len(views) * frames
-    return {"frames_run": n, "wall_s": runner.wall_s, "extrapolated": quick,
-            "full_protocol_cell_s": runner.wall_s * full_frames / n}
+    startup = 0.0
+    if quick:
+        # a run's fixed cost (pool spawn, imports, world + model per worker) must not be scaled up with
+        # the frames: measure it with one 1-frame unit per worker, extrapolate only the rest
+        tiny = [Unit(f"start/{i}", BatchSpec(scene, cam, errors, ("SIFT-EPnP",), (views[i],), 1)) for i in range(2)]
+        start = SweepRunner(SweepConfig("process", 2))
+        start.run(sample_batch, tiny, 7)
+        startup = min(start.wall_s, runner.wall_s)
+    return {"frames_run": n, "wall_s": runner.wall_s, "extrapolated": quick, "startup_s": startup,
+            "full_protocol_cell_s": startup + (runner.wall_s - startup) * full_frames / n}
 
 
 def bench_dask(quick: bool) -> dict:
@@ -162,7 +170,8 @@ def main() -> None:
     c = bench_cell(args.quick)
     label = "one dataset x configuration, 294 x 20 frames (min)" + (" [extrapolated]" if c["extrapolated"] else "")
     print(f"{label:58s} {c['full_protocol_cell_s'] / 60:12.1f} {'<= 10 target':>22s}")
-    print(f"{'  measured: frames, wall (s) on 2 process workers':58s} {c['frames_run']:6d} {c['wall_s']:5.1f}")
+    print(f"{'  measured: frames, wall (s) on 2 process workers, startup (s)':58s} {c['frames_run']:6d} "
+          f"{c['wall_s']:5.1f} {c['startup_s']:5.1f}")
     d = bench_dask(args.quick)
     print(f"{'Dask speed-up 1 -> 2 workers (loopback LocalCluster)':58s} {d['speedup']:11.2f}x "
           f"{'>= 1.8 target, 2.0 ideal':>22s}")

@@ -375,10 +375,13 @@ def _in_worker_process() -> bool:
 
 
 def _configure_worker() -> None:
-    """One core per sweep worker: OpenCV and Mesa's llvmpipe (the EGL renderer) single-threaded, so
-    two workers on two cores do not oversubscribe them (the sweep's parallelism is across units)."""
+    """One core per sweep worker: OpenCV, BLAS (the matcher) and Mesa's llvmpipe (the EGL renderer)
+    single-threaded, so two workers on two cores do not oversubscribe them (the sweep's parallelism
+    is across units)."""
     if _in_worker_process() and cv2.getNumThreads() != 1:
+        from threadpoolctl import threadpool_limits
         cv2.setNumThreads(1)
+        threadpool_limits(1)
         os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
