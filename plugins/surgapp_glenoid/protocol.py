@@ -282,6 +282,25 @@ def table3_from_trials(trials: list[dict], resampled: dict[int, list[FrameRecord
     """Table III under the paper's rule, with the "lower_ranked" variant under ``variant_lower_ranked``."""
     out = table3_for_rule(trials, resampled, "rejected_at_start")
     out["variant_lower_ranked"] = table3_for_rule(trials, resampled, "lower_ranked")
+    out["directions"] = directions_by_trial(trials, resampled)
+    return out
+
+
+def directions_by_trial(trials: list[dict], resampled: dict[int, list[FrameRecord]]) -> list[dict]:
+    """Each trial's re-sampled paths, direction by direction over every distance: R at the start, median
+    errors, share within tolerance and share of frames with a pose (how direction-dependent the trial was)."""
+    out = []
+    for i, t in enumerate(trials):
+        recs = resampled.get(i, [])
+        start_R = {e["direction"]: e["R"] for e in t.get("start_ranking", [])}
+        rows = []
+        for d in sorted({r.row for r in recs}):
+            arr = to_arrays([r for r in recs if r.row == d])
+            summ = metrics.path_summary(arr, np.ones(len(arr["ok"]), bool))
+            rows.append({"direction": d, "R_start": start_R.get(d), **summ,
+                         "pose_rate": summ["n_poses"] / summ["n_frames"] if summ["n_frames"] else math.nan,
+                         "selected": d == t.get("selected_direction")})
+        out.append({"trial": i, "dataset": t.get("dataset"), "outcome": t.get("outcome"), "paths": rows})
     return out
 
 

@@ -103,6 +103,13 @@ def markdown_report(results: dict) -> str:
     if t3.get("variant_lower_ranked") is not None:
         out.append("\n### Variant: every starting direction ranked below the selected one counts as rejected\n\n")
         out.append(_table3_md(t3["variant_lower_ranked"]))
+    if t3.get("directions"):
+        out.append("\n### Re-sampled paths by direction (every distance)\n\n")
+        rows = [{"trial": t["trial"], "dataset": t["dataset"], **p} for t in t3["directions"] for p in t["paths"]]
+        out.append(markdown_table(rows, [("trial", "Trial"), ("dataset", "Dataset"), ("direction", "Direction"),
+                                         ("selected", "selected"), ("R_start", "R at start"),
+                                         ("median_rot_deg", "E_r (deg)"), ("median_trans_mm", "E_t (mm)"),
+                                         ("within_tolerance_pct", "within tol. (%)"), ("pose_rate", "pose rate")]))
     out.append("\n## Navigation trials\n\n| Trial | Dataset | Outcome | Path (direction@m: R) |\n|---|---|---|---|\n")
     for i, t in enumerate(results.get("navigation", [])):
         path = ", ".join(f"{p['direction']}@{p['distance_m']:.2f}: {_fmt(p['R'])}" for p in t["path"]) or "—"

@@ -69,3 +69,14 @@ def test_no_qualifying_trial_is_said_so():
     assert t3["selected"] is None and "no trial" in t3["note"]
     with pytest.raises(ConfigError, match="rule"):
         table3_for_rule([], {}, "best")
+
+
+def test_directions_by_trial_summarises_every_resampled_path():
+    trial = {"outcome": "reached", "dataset": "A", "selected_direction": 1, "rejected_directions": [0],
+             "rejected_at_start": [0], "path": [{"direction": 1}, {"direction": 1}],
+             "start_ranking": [{"direction": 1, "R": 1.0}, {"direction": 0, "R": 0.25}]}
+    recs = [_rec(1, s, 1.0, 1.0) for s in range(2)] + [_rec(0, 0, 20.0, 40.0), _rec(0, 1, 0, 0, ok=False)]
+    rows = table3_from_trials([trial], {0: recs})["directions"][0]["paths"]
+    assert [r["direction"] for r in rows] == [0, 1]
+    assert rows[0]["R_start"] == 0.25 and rows[0]["pose_rate"] == 0.5 and rows[0]["median_rot_deg"] == 20.0
+    assert rows[1]["selected"] and rows[1]["within_tolerance_pct"] == 100.0
