@@ -132,7 +132,12 @@ def _cell_seed(seed: int, configuration: str, dataset: str) -> int:
 
 def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repeats: int = 100) -> list[dict]:
     """Rows: configuration, dataset, matched_recall (ours), precision_wrg, precision_ours, plus
-    recall_wrg (as achieved by the sweep), p_wrg, positive_rate_ours, prevalence, n and ``undefined``.
+    recall_wrg (as achieved by the sweep), p_wrg, positive_rate_ours, prevalence, gain_ceiling, n and
+    ``undefined``.  The WRG's labels are independent of the pose, so its expected precision is the
+    prevalence whatever its rate p; the sweep sets p so that its recall equals ours (the paper's
+    "equalize the recall scores").  The paper also says the WRG predicts "at the same rate as our
+    system": for a pose-independent guesser both cannot hold at once (its recall is p), so p and our
+    accepted share are both reported.
 
     Counted: held-out returned poses (the SVM's training frames are left out; unreachable positions and
     frames without a pose have no label to predict).  A cell is ``undefined`` (NaN precisions, left out
@@ -155,6 +160,8 @@ def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repe
                      "recall_wrg": wrg["recall_wrg"], "p_wrg": wrg["p"],
                      "positive_rate_ours": float(ours.mean()) if len(y) else math.nan,
                      "prevalence": float(y.mean()) if len(y) else math.nan, "n": int(m.sum()),
+                     # a perfect predictor's gain over the WRG (precision 1 vs ~ the prevalence): easy cells cap it
+                     "gain_ceiling": 1.0 / float(y.mean()) - 1.0 if len(y) and y.any() else math.nan,
                      "undefined": undefined})
     return rows
 
@@ -239,6 +246,8 @@ def summary(table1_rows: Sequence[dict], table2_rows: Sequence[dict], table3_res
         "table1_mean_rot_reduction": _mean(t1_rot),
         "table1_mean_trans_reduction": _mean(t1_trans),
         "table2_mean_precision_gain": _mean(gains),
+        "table2_mean_gain_ceiling": _mean([r.get("gain_ceiling", math.nan) for r, g in zip(table2_rows, gains)
+                                           if math.isfinite(g)]),
         "table2_cells_ours_better": _mean([float(r["precision_ours"] > r["precision_wrg"]) for r in table2_rows
                                            if math.isfinite(r["precision_ours"]) and math.isfinite(r["precision_wrg"])]),
         # how many cells each mean covers: a cell without a filtered value / defined precision is left out

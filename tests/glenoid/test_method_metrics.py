@@ -52,6 +52,7 @@ def test_table2_precision_and_matched_wrg():
     assert row["precision_wrg"] == pytest.approx(accurate.mean(), abs=0.02)  # ... and its precision the prevalence
     assert row["precision_ours"] > row["precision_wrg"]
     assert row["positive_rate_ours"] == pytest.approx(predicted.mean()) and row["undefined"] == ""
+    assert row["gain_ceiling"] == pytest.approx(1 / accurate.mean() - 1)
     again, = metrics.table2(to_arrays(rows), seed=3)
     assert again == row
 
