@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -176,7 +177,10 @@ def main() -> None:
     print(f"{'Dask speed-up 1 -> 2 workers (loopback LocalCluster)':58s} {d['speedup']:11.2f}x "
           f"{'>= 1.8 target, 2.0 ideal':>22s}")
     print(f"{'  wall 1 worker / 2 workers (s), units':58s} {d['wall_1_s']:6.1f} {d['wall_2_s']:5.1f} {d['units']:3d}")
-    print(json.dumps({"frame": f, "cell": c, "dask": d}))
+    load = os.getloadavg()
+    print(f"{'load average 1/5/15 min at the end (2 cores; > 2 means other work competed)':58s} "
+          f"{load[0]:5.2f} {load[1]:5.2f} {load[2]:5.2f}")
+    print(json.dumps({"frame": f, "cell": c, "dask": d, "loadavg": load}))
 
 
 if __name__ == "__main__":
