@@ -8,7 +8,9 @@
    + a 2-NN brute-force match, the least any SIFT pipeline spends.
 2. Wall time of one dataset x configuration of the full protocol (294 positions x 20 frames, with
    rendering) on the 2-worker process pool (target <= 10 min).  ``--quick`` runs a subset and
-   extrapolates linearly, and says so.
+   extrapolates linearly (the run's start-up measured apart, not scaled), and says so.  Also the same
+   per configuration when the four configurations run together, as in the protocol (one render per
+   frame, detection + matching once per detector), i.e. the protocol's wall time / 4.
 3. Speed-up of the same units from 1 to 2 Dask workers on a loopback LocalCluster (target >= 1.8x;
    ideal 2.0x), workers warmed up first (world and target model built) so the ratio is the sweep's.
 """
@@ -101,8 +103,12 @@ def bench_frame(quick: bool) -> dict:
             "model_features": model.n_features}
 
 
-def bench_cell(quick: bool) -> dict:
-    """One dataset x configuration of the full protocol (294 x 20 frames) on the 2-worker process pool."""
+def bench_cell(quick: bool, configurations: tuple[str, ...] = ("SIFT-EPnP",)) -> dict:
+    """One dataset x configuration of the full protocol (294 x 20 frames) on the 2-worker process pool.
+
+    With several ``configurations`` the units run them all on the same rendered images (as the
+    protocol does: one render per frame, detection + matching once per detector) and the wall time
+    is divided by their number: the cost per dataset x configuration inside the whole protocol."""
     from surgapp.sweep import SweepConfig, SweepRunner, Unit
     from surgapp_glenoid.experiment import sample_batch
 
@@ -115,7 +121,7 @@ def bench_cell(quick: bool) -> dict:
         from surgapp_glenoid.workspace import GridSpec, positions
         views = [View(p.layer, p.row, p.col, as_tuple(T_wt @ p.T())) for p in positions(GridSpec())]
         frames = 20
-    units = [Unit(f"cell/{i}", BatchSpec(scene, cam, errors, ("SIFT-EPnP",), tuple(views[i:i + 4]), frames))
+    units = [Unit(f"cell/{i}", BatchSpec(scene, cam, errors, tuple(configurations), tuple(views[i:i + 4]), frames))
              for i in range(0, len(views), 4)]
     runner = SweepRunner(SweepConfig("process", 2))
     runner.run(sample_batch, units, 7)
@@ -124,12 +130,14 @@ def bench_cell(quick: bool) -> dict:
     if quick:
         # a run's fixed cost (pool spawn, imports, world + model per worker) must not be scaled up with
         # the frames: measure it with one 1-frame unit per worker, extrapolate only the rest
-        tiny = [Unit(f"start/{i}", BatchSpec(scene, cam, errors, ("SIFT-EPnP",), (views[i],), 1)) for i in range(2)]
+        tiny = [Unit(f"start/{i}", BatchSpec(scene, cam, errors, tuple(configurations), (views[i],), 1))
+                for i in range(2)]
         start = SweepRunner(SweepConfig("process", 2))
         start.run(sample_batch, tiny, 7)
         startup = min(start.wall_s, runner.wall_s)
+    total = startup + (runner.wall_s - startup) * full_frames / n
     return {"frames_run": n, "wall_s": runner.wall_s, "extrapolated": quick, "startup_s": startup,
-            "full_protocol_cell_s": startup + (runner.wall_s - startup) * full_frames / n}
+            "configurations": list(configurations), "full_protocol_cell_s": total / len(configurations)}
 
 
 def bench_dask(quick: bool) -> dict:
@@ -173,6 +181,12 @@ def main() -> None:
     print(f"{label:58s} {c['full_protocol_cell_s'] / 60:12.1f} {'<= 10 target':>22s}")
     print(f"{'  measured: frames, wall (s) on 2 process workers, startup (s)':58s} {c['frames_run']:6d} "
           f"{c['wall_s']:5.1f} {c['startup_s']:5.1f}")
+    from surgapp_glenoid.pipeline import CONFIGURATIONS
+    c4 = bench_cell(args.quick, CONFIGURATIONS)
+    label = "  the same, per configuration of all 4 run together" + (" [extr.]" if c4["extrapolated"] else "")
+    print(f"{label:58s} {c4['full_protocol_cell_s'] / 60:12.1f} {'(shared render/detect)':>22s}")
+    print(f"{'  measured: frames, wall (s), startup (s)':58s} {c4['frames_run']:6d} "
+          f"{c4['wall_s']:5.1f} {c4['startup_s']:5.1f}")
     d = bench_dask(args.quick)
     print(f"{'Dask speed-up 1 -> 2 workers (loopback LocalCluster)':58s} {d['speedup']:11.2f}x "
           f"{'>= 1.8 target, 2.0 ideal':>22s}")
@@ -180,7 +194,7 @@ def main() -> None:
     load = os.getloadavg()
     print(f"{'load average 1/5/15 min at the end (2 cores; > 2 means other work competed)':58s} "
           f"{load[0]:5.2f} {load[1]:5.2f} {load[2]:5.2f}")
-    print(json.dumps({"frame": f, "cell": c, "dask": d, "loadavg": load}))
+    print(json.dumps({"frame": f, "cell": c, "cell_all_configurations": c4, "dask": d, "loadavg": load}))
 
 
 if __name__ == "__main__":
