@@ -13,6 +13,8 @@
    frame, detection + matching once per detector), i.e. the protocol's wall time / 4.
 3. Speed-up of the same units from 1 to 2 Dask workers on a loopback LocalCluster (target >= 1.8x;
    ideal 2.0x), workers warmed up first (world and target model built) so the ratio is the sweep's.
+   The wall-time ratio needs an otherwise idle machine; beside it, the workers' CPU seconds (all
+   threads) give the ratio such a machine would show, 2 * cpu(1 worker) / cpu(2 workers).
 """
 
 from __future__ import annotations
@@ -151,7 +153,7 @@ def bench_dask(quick: bool) -> dict:
     views = _views(T_wt, 8 if quick else 16, seed=3)
     units = [Unit(f"dask/{i}", BatchSpec(scene, cam, errors, ("SIFT-EPnP",), (v,), 3)) for i, v in enumerate(views)]
     warm = BatchSpec(scene, cam, errors, ("SIFT-EPnP",), (views[0],), 1)
-    out = {}
+    out, cpu = {}, {}
     for n in (1, 2):
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None, silence_logs=40) as cluster, Client(cluster) as client:
@@ -159,9 +161,22 @@ def bench_dask(quick: bool) -> dict:
             client.gather([client.submit(sample_batch, warm, unit_seed(0, f"warm{w}"), workers=[w], pure=False)
                            for w in workers])
             runner = SweepRunner(SweepConfig("dask", scheduler=cluster.scheduler_address))
+            before = client.run(_cpu_s)
             runner.run(sample_batch, units, 5)
+            after = client.run(_cpu_s)
             out[n] = runner.wall_s
-    return {"units": len(units), "wall_1_s": out[1], "wall_2_s": out[2], "speedup": out[1] / out[2]}
+            cpu[n] = sum(after[w] - before[w] for w in after)
+    # the workers' CPU seconds do not depend on what else runs on the machine: with as much work per
+    # unit on 2 workers as on 1, an otherwise idle 2-core machine gives 2 * cpu1 / cpu2
+    return {"units": len(units), "wall_1_s": out[1], "wall_2_s": out[2], "speedup": out[1] / out[2],
+            "cpu_1_s": cpu[1], "cpu_2_s": cpu[2], "cpu_implied_speedup": 2 * cpu[1] / cpu[2]}
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this (worker) process, all its threads (OpenCV, llvmpipe) included."""
+    import resource
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 def main() -> None:
@@ -191,6 +206,8 @@ def main() -> None:
     print(f"{'Dask speed-up 1 -> 2 workers (loopback LocalCluster)':58s} {d['speedup']:11.2f}x "
           f"{'>= 1.8 target, 2.0 ideal':>22s}")
     print(f"{'  wall 1 worker / 2 workers (s), units':58s} {d['wall_1_s']:6.1f} {d['wall_2_s']:5.1f} {d['units']:3d}")
+    print(f"{'  workers CPU s 1 / 2 workers; idle-machine speed-up 2*cpu1/cpu2':58s} {d['cpu_1_s']:6.1f} "
+          f"{d['cpu_2_s']:5.1f} {d['cpu_implied_speedup']:5.2f}x")
     load = os.getloadavg()
     print(f"{'load average 1/5/15 min at the end (2 cores; > 2 means other work competed)':58s} "
           f"{load[0]:5.2f} {load[1]:5.2f} {load[2]:5.2f}")
