@@ -1,6 +1,6 @@
 """Run every benchmark in turn, each printing ours beside its anchor measured in the same run.
 
-    python bench/run_all.py [--quick]
+    python bench/run_all.py
 
 Numbers depend on the machine's load: run on an otherwise idle machine to compare with the targets.
 """
@@ -17,9 +17,7 @@ BENCHES = [("frames.py", []), ("devices.py", []), ("render.py", []), ("markers.p
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="pass --quick where a benchmark has it (glenoid always)")
-    args = ap.parse_args()
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
     failed = []
     for script, extra in BENCHES:
         print(f"\n=== bench/{script} ===", flush=True)
