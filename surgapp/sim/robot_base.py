@@ -466,9 +466,8 @@ class SimRobot(GuardedMotion, Robot):
         """
         name = self.world.body_name(self.body) if hasattr(self.world, "body_name") else None
         if name and hasattr(self.world, "body_pose"):
-            # the body frame pybullet reports may sit at the base link's centre of mass, not its URDF origin
-            T_body_base = np.linalg.inv(self.world.body_pose(name)) @ self.T_world_base
-            self.frames.set(name, self.base_frame, T_body_base, static=True, source=self.role)
+            # the world body's frame is the URDF root-link origin, loaded at T_world_base: the base itself
+            self.frames.set(name, self.base_frame, np.eye(4), static=True, source=self.role)
             if hasattr(self.world, "publish"):
                 self.world.publish()
         else:

@@ -243,6 +243,9 @@ class Body:
     motions: list = field(default_factory=list)
     texture: Texture | None = None
     size_m: tuple[float, float] | None = None  # targets: (width, height)
+    # T_link_inertial: pybullet's base pose is the base link's inertial frame (centre of mass), not its
+    # URDF origin; this maps between them (identity for bodies built with createMultiBody here)
+    T_link_inertial: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 @dataclass
@@ -410,7 +413,9 @@ class SimWorld:
         if name in self._bodies:
             p.removeBody(body_id, physicsClientId=self.client)
             raise ConfigError(f"body name {name!r} is used twice; every body needs a unique name")
-        self._bodies[name] = Body(name, body_id, kind, np.array(T, dtype=float), list(motions), **extra)
+        d = p.getDynamicsInfo(body_id, -1, physicsClientId=self.client)
+        self._bodies[name] = Body(name, body_id, kind, np.array(T, dtype=float), list(motions), **extra,
+                                  T_link_inertial=_T(d[3], d[4]))
         self._by_id[body_id] = name
         if motions:
             self.set_body_pose(name, apply_motions(motions, self.clock(), self._bodies[name].T0), _keep_T0=True)
@@ -573,15 +578,23 @@ class SimWorld:
         return self._by_id.get(int(body_id))
 
     def body_pose(self, name: str) -> np.ndarray:
-        """Ground truth ``T_world_<name>`` (the body's base frame) now."""
-        pos, quat = p.getBasePositionAndOrientation(self.body(name).id, physicsClientId=self.client)
-        return _T(pos, quat)
+        """Ground truth ``T_world_<name>`` (the body's base frame: a URDF's root-link origin) now."""
+        b = self.body(name)
+        pos, quat = p.getBasePositionAndOrientation(b.id, physicsClientId=self.client)
+        return _T(pos, quat) @ np.linalg.inv(b.T_link_inertial)
+
+    def _reset_base(self, b: Body, T_world_body: np.ndarray) -> None:
+        """Place ``b``'s base frame at ``T_world_body`` (pybullet places the inertial frame: convert)."""
+        T = np.asarray(T_world_body, dtype=float)
+        if T.shape != (4, 4):
+            raise ValueError(f"body {b.name!r}: expected a 4x4 pose, got shape {T.shape}")
+        pos, quat = _pq(T @ b.T_link_inertial)
+        p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
 
     def set_body_pose(self, name: str, T_world_body: np.ndarray, *, _keep_T0: bool = False) -> None:
         """Teleport a body; a body with a scripted motion keeps moving from here at the next ``step``."""
         b = self.body(name)
-        pos, quat = _pq(T_world_body)
-        p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
+        self._reset_base(b, T_world_body)
         self._moves += 1
         if not _keep_T0:
             b.T0 = np.array(T_world_body, dtype=float)
@@ -602,8 +615,7 @@ class SimWorld:
     def _apply_motions(self, t: float) -> None:
         for b in self._bodies.values():
             if b.motions:
-                pos, quat = _pq(apply_motions(b.motions, t, b.T0))
-                p.resetBasePositionAndOrientation(b.id, pos, quat, physicsClientId=self.client)
+                self._reset_base(b, apply_motions(b.motions, t, b.T0))
 
     def sync(self) -> None:
         """Bring scripted bodies to the clock's current time (devices call this before observing)."""
