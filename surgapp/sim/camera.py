@@ -38,8 +38,9 @@ from surgapp.devices.base import Camera, CameraFrame
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.sim import degrade
+from surgapp.sim import params as V
 from surgapp.sim.calibration import Calibration, simulate_calibration
-from surgapp.sim.world import SimWorld, look_at, pose_T
+from surgapp.sim.world import SimWorld, mount_pose
 
 _PARAMS: dict[str, Any] = {
     "model": str, "width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float,
@@ -49,6 +50,10 @@ _PARAMS: dict[str, Any] = {
     "defocus_sigma": float, "calibration": (str, dict), "calibration_views": int, "calibration_noise": float,
     "near": float, "far": float,
 }
+
+_DIST_LENGTHS = (4, 5, 8, 12, 14)  # the coefficient counts OpenCV accepts
+_NONNEG = {"noise_sigma": 0.0, "exposure": 1.0, "exposure_jitter": 0.0, "motion_blur": 0.0, "depth_of_field": 0.0,
+           "defocus_sigma": 0.0, "calibration_noise": 0.2}
 
 #: Model presets (values a session's keys override).
 PRESETS: dict[str, dict[str, Any]] = {
@@ -62,29 +67,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _K_from(params: dict, role: str) -> np.ndarray:
-    w, h = params["width"], params["height"]
-    if "K" in params:
-        K = np.asarray(params["K"], dtype=float)
-        if K.shape != (3, 3):
-            raise ConfigError(f"devices.{role}.K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
-        return K
-    f_default = w / (2 * np.tan(np.radians(30)))
-    fx = float(params.get("fx", f_default))
-    fy = float(params.get("fy", fx))
-    return np.array([[fx, 0, float(params.get("cx", (w - 1) / 2))],
-                     [0, fy, float(params.get("cy", (h - 1) / 2))],
-                     [0, 0, 1.0]])
-
-
-def _num_list(value: Any, n: int | None, key: str, role: str) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=float).ravel()
-    except (TypeError, ValueError):
-        raise ConfigError(f"devices.{role}.{key}: expected numbers, got {value!r}") from None
-    if (n is not None and v.size != n) or not np.all(np.isfinite(v)):
-        raise ConfigError(f"devices.{role}.{key}: expected {n} numbers, got {value!r}")
-    return v
+def _K_from(p: dict, key: str) -> np.ndarray:
+    """K from ``K`` or fx/fy/cx/cy (default: 60 deg horizontal fov, principal point at the image centre)."""
+    w, h = p["width"], p["height"]
+    if "K" in p:
+        return V.camera_K(f"{key}.K", p["K"])
+    fx = V.number(f"{key}.fx", p.get("fx", w / (2 * np.tan(np.radians(30)))), lo=0, lo_open=True)
+    fy = V.number(f"{key}.fy", p.get("fy", fx), lo=0, lo_open=True)
+    cx = V.number(f"{key}.cx", p.get("cx", (w - 1) / 2))
+    cy = V.number(f"{key}.cy", p.get("cy", (h - 1) / 2))
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
 class SimCamera(Camera):
@@ -136,8 +128,9 @@ class SimCamera(Camera):
             unknown = set(calibration) - {"K", "dist"}
             if unknown or "K" not in calibration:
                 raise ConfigError(f"devices.{role}.calibration: an explicit calibration is {{K = [[...]], dist = [...]}}")
-            K = _num_list(calibration["K"], 9, "calibration.K", role).reshape(3, 3)
-            dist = _num_list(calibration.get("dist", [0, 0, 0, 0, 0]), None, "calibration.dist", role)
+            K = V.camera_K(f"devices.{role}.calibration.K", calibration["K"])
+            dist = V.vector(f"devices.{role}.calibration.dist", calibration.get("dist", [0, 0, 0, 0, 0]),
+                            _DIST_LENGTHS)
             return K, dist
         raise ConfigError(f"devices.{role}.calibration: expected 'truth', 'simulated' or {{K = ..., dist = ...}}, "
                           f"got {calibration!r}")
@@ -206,32 +199,30 @@ def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
         raise ConfigError(f"devices.{role}.model: unknown camera model {model!r}{nearest(model, list(PRESETS))}; "
                           f"valid: {', '.join(PRESETS)}")
     p = {**PRESETS[model], **params}
-    w, h = int(p["width"]), int(p["height"])
-    if w < 16 or h < 16:
-        raise ConfigError(f"devices.{role}.width/height: at least 16x16 px, got {w}x{h}")
+    key = f"devices.{role}"
+    w = V.number(f"{key}.width", p["width"], lo=16, integer=True)
+    h = V.number(f"{key}.height", p["height"], lo=16, integer=True)
     p["width"], p["height"] = w, h
-    K = _K_from(p, role)
-    dist = _num_list(p.get("dist", [0, 0, 0, 0, 0]), None, "dist", role)
-    if dist.size not in (4, 5, 8, 12, 14):
-        raise ConfigError(f"devices.{role}.dist: OpenCV takes 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
-    xyz = _num_list(p.get("xyz", [0, 0, 0]), 3, "xyz", role)
-    if "look_at" in p:
-        if "rpy" in p:
-            raise ConfigError(f"devices.{role}: give rpy or look_at, not both")
-        T_mount_cam = look_at(xyz, _num_list(p["look_at"], 3, "look_at", role))
-    else:
-        T_mount_cam = pose_T(xyz, _num_list(p.get("rpy", [0, 0, 0]), 3, "rpy", role))
+    K = _K_from(p, key)
+    dist = V.vector(f"{key}.dist", p.get("dist", [0, 0, 0, 0, 0]), _DIST_LENGTHS)
+    T_mount_cam = mount_pose(p, key)
+    frame, mount = V.name(f"{key}.frame", p.get("frame", role)), V.name(f"{key}.mount", p.get("mount", "world"))
+    num = {k: V.number(f"{key}.{k}", p.get(k, default), lo=0) for k, default in _NONNEG.items()}
+    num["vignetting"] = V.number(f"{key}.vignetting", p.get("vignetting", 0.0), lo=0, hi=1)
+    num["motion_blur_angle"] = V.number(f"{key}.motion_blur_angle", p.get("motion_blur_angle", 0.0))
+    for k, default in (("fps", 30.0), ("focus_distance", 0.5)):
+        num[k] = V.number(f"{key}.{k}", p.get(k, default), lo=0, lo_open=True)
+    views = V.number(f"{key}.calibration_views", p.get("calibration_views", 15), lo=3, integer=True)
+    near = None if "near" not in p else V.number(f"{key}.near", p["near"], lo=0, lo_open=True)
+    far = None if "far" not in p else V.number(f"{key}.far", p["far"], lo=0 if near is None else near, lo_open=True)
     try:
         return SimCamera(
-            role, env.world(), env.frames, K_true=K, dist_true=dist, size=(w, h), frame=p.get("frame", role),
-            mount=p.get("mount", "world"), T_mount_cam=T_mount_cam, fps=float(p["fps"]), seed=env.seed,
-            noise_sigma=float(p.get("noise_sigma", 0.0)), exposure=float(p.get("exposure", 1.0)),
-            exposure_jitter=float(p.get("exposure_jitter", 0.0)), vignetting=float(p.get("vignetting", 0.0)),
-            motion_blur=float(p.get("motion_blur", 0.0)), motion_blur_angle=float(p.get("motion_blur_angle", 0.0)),
-            focus_distance=float(p.get("focus_distance", 0.5)), depth_of_field=float(p.get("depth_of_field", 0.0)),
-            defocus_sigma=float(p.get("defocus_sigma", 0.0)), calibration=p.get("calibration", "truth"),
-            calibration_views=int(p.get("calibration_views", 15)),
-            calibration_noise=float(p.get("calibration_noise", 0.2)), near=p.get("near"), far=p.get("far"),
-            model=model)
+            role, env.world(), env.frames, K_true=K, dist_true=dist, size=(w, h), frame=frame, mount=mount,
+            T_mount_cam=T_mount_cam, fps=num["fps"], seed=env.seed, noise_sigma=num["noise_sigma"],
+            exposure=num["exposure"], exposure_jitter=num["exposure_jitter"], vignetting=num["vignetting"],
+            motion_blur=num["motion_blur"], motion_blur_angle=num["motion_blur_angle"],
+            focus_distance=num["focus_distance"], depth_of_field=num["depth_of_field"],
+            defocus_sigma=num["defocus_sigma"], calibration=p.get("calibration", "truth"),
+            calibration_views=views, calibration_noise=num["calibration_noise"], near=near, far=far, model=model)
     except ValueError as e:
         raise ConfigError(f"devices.{role}: {e}") from None

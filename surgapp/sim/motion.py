@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from surgapp.errors import ConfigError
+from surgapp.sim.params import boolean, matrix, number, vector
 from surgapp.plugin import nearest
 
 _KEYS = {
@@ -94,8 +95,8 @@ class Path:
 
 
 def _axis(spec: dict, where: str) -> np.ndarray:
-    a = np.asarray(spec.get("axis", [1, 0, 0]), dtype=float)
-    if a.shape != (3,) or np.linalg.norm(a) == 0:
+    a = vector(f"{where}.axis", spec.get("axis", [1, 0, 0]), 3)
+    if np.linalg.norm(a) == 0:
         raise ConfigError(f"{where}.axis: expected a non-zero [x, y, z], got {spec.get('axis')!r}")
     return a / np.linalg.norm(a)
 
@@ -118,33 +119,29 @@ def parse_motion(spec: Any, where: str) -> list:
             if k not in _KEYS[kind]:
                 raise ConfigError(f"{w}.{k}: unknown key for a {kind!r} motion{nearest(k, sorted(_KEYS[kind]))}; "
                                   f"valid: {', '.join(sorted(_KEYS[kind]))}")
-        try:
-            if kind == "sine":
-                out.append(Sine(_axis(s, w), float(s.get("amplitude", 0.01)), float(s.get("frequency", 0.5)),
-                                np.radians(float(s.get("phase", 0.0)))))
-            elif kind == "rotate":
-                out.append(Rotate(_axis(s, w), np.radians(float(s.get("amplitude", 10.0))),
-                                  float(s.get("frequency", 0.5)), np.radians(float(s.get("phase", 0.0)))))
-            elif kind == "spin":
-                out.append(Spin(_axis(s, w), np.radians(float(s.get("speed", 30.0)))))
-            else:
-                out.append(_path(s, w))
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"{w}: bad {kind!r} motion: {e}") from None
+        def num(k: str, default: float, **bounds) -> float:
+            return number(f"{w}.{k}", s.get(k, default), **bounds)
+        if kind == "sine":
+            out.append(Sine(_axis(s, w), num("amplitude", 0.01), num("frequency", 0.5, lo=0),
+                            np.radians(num("phase", 0.0))))
+        elif kind == "rotate":
+            out.append(Rotate(_axis(s, w), np.radians(num("amplitude", 10.0)), num("frequency", 0.5, lo=0),
+                              np.radians(num("phase", 0.0))))
+        elif kind == "spin":
+            out.append(Spin(_axis(s, w), np.radians(num("speed", 30.0))))
+        else:
+            out.append(_path(s, w))
     return out
 
 
 def _path(s: dict, w: str) -> Path:
-    times = np.asarray(s.get("times", []), dtype=float)
-    xyz = np.asarray(s.get("xyz", []), dtype=float)
-    if times.ndim != 1 or len(times) < 2 or np.any(np.diff(times) <= 0):
-        raise ConfigError(f"{w}.times: need at least two strictly increasing times (s)")
-    if xyz.shape != (len(times), 3):
-        raise ConfigError(f"{w}.xyz: need one [x, y, z] (m) per time, got shape {xyz.shape}")
-    rpy = np.asarray(s.get("rpy", np.zeros((len(times), 3))), dtype=float)
-    if rpy.shape != (len(times), 3):
-        raise ConfigError(f"{w}.rpy: need one [roll, pitch, yaw] (deg) per time, got shape {rpy.shape}")
-    return Path(times, xyz, Rotation.from_euler("xyz", rpy, degrees=True), bool(s.get("loop", False)))
+    times = vector(f"{w}.times", s.get("times", []), None)
+    if len(times) < 2 or np.any(np.diff(times) <= 0):
+        raise ConfigError(f"{w}.times: need at least two strictly increasing times (s), got {s.get('times')!r}")
+    n = len(times)
+    xyz = matrix(f"{w}.xyz", s.get("xyz", []), n, 3)  # one [x, y, z] (m) per time
+    rpy = matrix(f"{w}.rpy", s.get("rpy", [[0.0] * 3] * n), n, 3)  # one [roll, pitch, yaw] (deg) per time
+    return Path(times, xyz, Rotation.from_euler("xyz", rpy, degrees=True), boolean(f"{w}.loop", s.get("loop", False)))
 
 
 def apply_motions(motions: list, t: float, T0: np.ndarray) -> np.ndarray:

@@ -39,7 +39,8 @@ from surgapp.devices.base import ToolSample, Tracker, TrackerSample
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.plugin import nearest
-from surgapp.sim.world import SimWorld, look_at, pose_T
+from surgapp.sim import params as V
+from surgapp.sim.world import SimWorld, mount_pose
 
 _PARAMS: dict[str, Any] = {
     "frame": str, "mount": str, "xyz": list, "rpy": list, "look_at": list, "tools": (dict, list), "rate": float,
@@ -54,6 +55,8 @@ class WorkingVolume:
     """Where the tracker can measure, in its own frame: a viewing pyramid (frustum) or an axis-aligned box."""
 
     def __init__(self, spec: dict | None, where: str = "volume") -> None:
+        if spec is not None and not isinstance(spec, dict):
+            raise ConfigError(f"{where}: expected a table like {{kind = \"pyramid\", near = 0.95, far = 2.4}}, got {spec!r}")
         spec = dict(POLARIS_VOLUME if spec is None else spec)
         self.kind = spec.pop("kind", "pyramid")
         keys = {"pyramid": {"near", "far", "far_width", "far_height"}, "box": {"min", "max"}, "none": set()}
@@ -66,18 +69,18 @@ class WorkingVolume:
                                   f"{nearest(k, sorted(keys[self.kind]))}; valid: {', '.join(sorted(keys[self.kind]))}")
         if self.kind == "pyramid":
             v = {**POLARIS_VOLUME, **spec}
-            self.near, self.far = float(v["near"]), float(v["far"])
-            if not 0 <= self.near < self.far:
-                raise ConfigError(f"{where}: need 0 <= near < far, got near={self.near}, far={self.far}")
-            self.tan_x = float(v["far_width"]) / 2 / self.far
-            self.tan_y = float(v["far_height"]) / 2 / self.far
+            self.near = V.number(f"{where}.near", v["near"], lo=0)
+            self.far = V.number(f"{where}.far", v["far"], lo=self.near, lo_open=True)
+            self.tan_x = V.number(f"{where}.far_width", v["far_width"], lo=0, lo_open=True) / 2 / self.far
+            self.tan_y = V.number(f"{where}.far_height", v["far_height"], lo=0, lo_open=True) / 2 / self.far
         elif self.kind == "box":
             if "min" not in spec or "max" not in spec:
                 raise ConfigError(f"{where}: a box volume needs min = [x, y, z] and max = [x, y, z] (m)")
-            self.lo = np.asarray(spec["min"], dtype=float)
-            self.hi = np.asarray(spec["max"], dtype=float)
-            if self.lo.shape != (3,) or self.hi.shape != (3,) or np.any(self.lo >= self.hi):
-                raise ConfigError(f"{where}: box min/max must be [x, y, z] with min < max")
+            self.lo = V.vector(f"{where}.min", spec["min"], 3)
+            self.hi = V.vector(f"{where}.max", spec["max"], 3)
+            if np.any(self.lo >= self.hi):
+                raise ConfigError(f"{where}.max: box min/max must be [x, y, z] with min < max, got "
+                                  f"min={spec['min']!r}, max={spec['max']!r}")
 
     def contains(self, p: np.ndarray) -> bool:
         """Is the point ``p`` (tracker frame, m) inside?"""
@@ -208,20 +211,23 @@ def open_sim_tracker(role: str, params: dict, env: DeviceEnv) -> SimTracker:
         tools = {f"{t}_tracked": t for t in tools}
     elif not all(isinstance(v, str) for v in tools.values()):
         raise ConfigError(f"devices.{role}.tools: map each tool name to a registry frame name")
-    xyz = np.asarray(params.get("xyz", [0, 0, 0]), dtype=float)
-    if "look_at" in params:
-        if "rpy" in params:
-            raise ConfigError(f"devices.{role}: give rpy or look_at, not both")
-        T = look_at(xyz, np.asarray(params["look_at"], dtype=float))
-    else:
-        T = pose_T(xyz, np.asarray(params.get("rpy", [0, 0, 0]), dtype=float))
+    key = f"devices.{role}"
+    if any(not (isinstance(k, str) and k.strip()) for k in tools) or \
+            any(not (isinstance(v, str) and v.strip()) for v in tools.values()):
+        raise ConfigError(f"{key}.tools: tool names and registry frames must be non-empty names, got {tools!r}")
+    T = mount_pose(params, key)
+    frame, mount = V.name(f"{key}.frame", params.get("frame", role)), V.name(f"{key}.mount", params.get("mount", "world"))
+    rate = V.number(f"{key}.rate", params.get("rate", 20.0), lo=0, lo_open=True)
+    noise_rms = V.number(f"{key}.noise_rms", params.get("noise_rms", 0.00025), lo=0)
+    marker_radius = V.number(f"{key}.marker_radius", params.get("marker_radius", 0.05), lo=0, lo_open=True)
+    dropout = V.number(f"{key}.dropout", params.get("dropout", 0.0), lo=0, hi=1, hi_open=True)
+    occlusion = V.boolean(f"{key}.occlusion", params.get("occlusion", True))
+    ignore = V.names(f"{key}.ignore", params.get("ignore", []))
     orient = params.get("orientation_noise_deg")
+    if orient is not None:
+        orient = V.number(f"{key}.orientation_noise_deg", orient, lo=0)
     return SimTracker(
-        role, env.world(), env.frames, frame=params.get("frame", role), tools=tools,
-        mount=params.get("mount", "world"), T_mount_tracker=T, rate=float(params.get("rate", 20.0)),
-        noise_rms=float(params.get("noise_rms", 0.00025)),
-        orientation_noise_rad=None if orient is None else math.radians(float(orient)),
-        marker_radius=float(params.get("marker_radius", 0.05)),
-        volume=WorkingVolume(params.get("volume"), f"devices.{role}.volume"),
-        dropout=float(params.get("dropout", 0.0)), occlusion=bool(params.get("occlusion", True)),
-        ignore=tuple(params.get("ignore", ())), seed=env.seed)
+        role, env.world(), env.frames, frame=frame, tools=tools, mount=mount, T_mount_tracker=T, rate=rate,
+        noise_rms=noise_rms, orientation_noise_rad=None if orient is None else math.radians(orient),
+        marker_radius=marker_radius, volume=WorkingVolume(params.get("volume"), f"{key}.volume"),
+        dropout=dropout, occlusion=occlusion, ignore=ignore, seed=env.seed)

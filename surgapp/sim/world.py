@@ -46,7 +46,7 @@ import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -59,6 +59,7 @@ from surgapp.errors import ConfigError
 from surgapp.plugin import nearest
 from surgapp.sim import meshes, projection
 from surgapp.sim.motion import apply_motions, parse_motion
+from surgapp.sim.params import boolean, number, vector
 from surgapp.sim.textures import Texture, make_texture
 
 _WORLD_KEYS = {"renderer", "background", "shading", "physics", "gravity", "bodies", "lights", "light", "near", "far"}
@@ -100,6 +101,19 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     return T
 
 
+def mount_pose(p: dict, key: str) -> np.ndarray:
+    """``T_<mount>_<frame>`` from ``xyz`` and ``rpy`` (deg) or ``look_at`` (shared by the sim camera and tracker)."""
+    xyz = vector(f"{key}.xyz", p.get("xyz", [0, 0, 0]), 3)
+    if "look_at" in p:
+        if "rpy" in p:
+            raise ConfigError(f"{key}: give rpy or look_at, not both")
+        target = vector(f"{key}.look_at", p["look_at"], 3)
+        if np.allclose(target, xyz):
+            raise ConfigError(f"{key}.look_at: the point looked at must differ from xyz, got {p['look_at']!r}")
+        return look_at(xyz, target)
+    return pose_T(xyz, vector(f"{key}.rpy", p.get("rpy", [0, 0, 0]), 3))
+
+
 def _pq(T: np.ndarray) -> tuple[list[float], list[float]]:
     T = np.asarray(T, dtype=float)
     if T.shape != (4, 4):
@@ -115,13 +129,7 @@ def _T(pos, quat) -> np.ndarray:
 
 
 def _vec(value, n: int, where: str, *, positive: bool = False) -> np.ndarray:
-    try:
-        v = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: expected {n} numbers, got {value!r}") from None
-    if v.shape != (n,) or not np.all(np.isfinite(v)) or (positive and np.any(v <= 0)):
-        raise ConfigError(f"{where}: expected {n} {'positive ' if positive else ''}numbers, got {value!r}")
-    return v
+    return vector(where, value, n, positive=positive)
 
 
 def _check_keys(table: dict, valid: set[str], where: str) -> None:
@@ -326,16 +334,17 @@ class SimWorld:
         kw: dict[str, Any] = {}
         for k in ("renderer", "shading"):
             if k in table:
-                kw[k] = str(table[k])
+                if not isinstance(table[k], str):
+                    raise ConfigError(f"sim.{k}: expected a name like \"auto\", got {table[k]!r}")
+                kw[k] = table[k]
         if "background" in table:
-            kw["background"] = _vec(table["background"], 3, "sim.background")
+            kw["background"] = vector("sim.background", table["background"], 3, lo=0, hi=1)
         if "physics" in table:
-            kw["physics"] = bool(table["physics"])
+            kw["physics"] = boolean("sim.physics", table["physics"])
         if "gravity" in table:
             kw["gravity"] = tuple(_vec(table["gravity"], 3, "sim.gravity"))
-        for k in ("near", "far"):
-            if k in table:
-                kw[k] = float(table[k])
+        kw["near"] = number("sim.near", table.get("near", 0.01), lo=0, lo_open=True)
+        kw["far"] = number("sim.far", table.get("far", 10.0), lo=kw["near"], lo_open=True)
         world = cls(seed=seed, frames=frames, clock=clock, **kw)
         try:
             lights = table.get("lights", [])
@@ -371,6 +380,16 @@ class SimWorld:
         T = pose_T(_vec(b.get("xyz", [0, 0, 0]), 3, f"{where}.xyz"), _vec(b.get("rpy", [0, 0, 0]), 3, f"{where}.rpy"))
         motions = parse_motion(b.get("motion"), f"{where}.motion")
         args = {k: v for k, v in b.items() if k not in ("name", "kind", "xyz", "rpy", "motion")}
+        for k in ("collision", "fixed"):
+            if k in args:
+                args[k] = boolean(f"{where}.{k}", args[k])
+        if "mass" in args:
+            args["mass"] = number(f"{where}.mass", args["mass"], lo=0)
+        if "scale" in args and kind == "urdf":
+            args["scale"] = number(f"{where}.scale", args["scale"], lo=0, lo_open=True)
+        for k in ("path", "shape"):
+            if k in args and not isinstance(args[k], str):
+                raise ConfigError(f"{where}.{k}: expected a string, got {args[k]!r}")
         try:
             self.add_body(kind, name, T, motion=motions, where=where, **args)
         except (TypeError, ValueError) as e:
@@ -464,7 +483,7 @@ class SimWorld:
         col_frame = [0.0, 0.0, 0.0]
         if shape in ("box", "plane"):
             n = 3 if shape == "box" else 2
-            ext = _vec([size] * n if np.isscalar(size) else size, n, f"{where}.size", positive=True)
+            ext = _size(size, n, f"{where}.size")
             if shape == "plane":
                 mesh = meshes.quad(ext[0], ext[1])
                 ext, col_frame = np.array([ext[0], ext[1], 0.001]), [0.0, 0.0, -0.0005]
@@ -472,9 +491,7 @@ class SimWorld:
                 mesh = meshes.box(ext)
             col_kw = dict(shapeType=p.GEOM_BOX, halfExtents=(ext / 2).tolist())
         elif shape == "sphere":
-            d = float(size if np.isscalar(size) else _vec(size, 1, f"{where}.size", positive=True)[0])
-            if d <= 0:
-                raise ConfigError(f"{where}.size: a sphere's diameter must be positive, got {size!r}")
+            d = float(_size(size, 1, f"{where}.size")[0])  # the diameter
             mesh = meshes.sphere(d / 2)
             col_kw = dict(shapeType=p.GEOM_SPHERE, radius=d / 2)
         else:
@@ -503,7 +520,7 @@ class SimWorld:
             raise ConfigError(f"{where}.path: mesh file {path!r} not found")
         if Path(path).suffix.lower() != ".obj":
             raise ConfigError(f"{where}.path: only OBJ meshes are supported (EGL crashes on others), got {path!r}")
-        s = _vec([scale] * 3 if np.isscalar(scale) else scale, 3, f"{where}.scale", positive=True).tolist()
+        s = _size(scale, 3, f"{where}.scale").tolist()
         c = self.client
         tex = make_texture(texture) if texture is not None else None
         vis_path = self._textured_obj_copy(path, name, tex) if tex is not None else Path(path)
@@ -772,10 +789,16 @@ _EGL_AMBIENT_GAIN = 1.4
 
 
 def _colour(value, where: str) -> tuple[float, float, float, float]:
-    v = np.asarray(value, dtype=float).ravel()
-    if v.size not in (3, 4) or np.any(v < 0) or np.any(v > 1):
-        raise ConfigError(f"{where}: colour must be [r, g, b] or [r, g, b, a] in 0..1, got {value!r}")
+    """[r, g, b] or [r, g, b, a] in 0..1."""
+    v = vector(where, value, (3, 4), lo=0, hi=1)
     return tuple(np.append(v, 1.0)[:4]) if v.size == 3 else tuple(v)
+
+
+def _size(value, n: int, where: str) -> np.ndarray:
+    """A positive number (the same on every axis) or a list of ``n`` positive numbers."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return vector(where, value, n, positive=True)
+    return np.full(n, number(where, value, lo=0, lo_open=True))
 
 
 def _parse_light(l: Any, where: str) -> Light:
@@ -788,20 +811,17 @@ def _parse_light(l: Any, where: str) -> Light:
         if np.linalg.norm(light.direction) == 0:
             raise ConfigError(f"{where}.direction: must be non-zero")
     if "colour" in l:
-        light.colour = _vec(l["colour"], 3, f"{where}.colour")
+        light.colour = vector(f"{where}.colour", l["colour"], 3, nonneg=True)
     for k in ("intensity", "ambient", "diffuse", "specular"):
         if k in l:
-            try:
-                setattr(light, k, float(l[k]))
-            except (TypeError, ValueError):
-                raise ConfigError(f"{where}.{k}: expected a number, got {l[k]!r}") from None
+            setattr(light, k, number(f"{where}.{k}", l[k], lo=0))
     if "flicker" in l:
         f = l["flicker"]
         if not isinstance(f, dict):
             raise ConfigError(f"{where}.flicker: expected {{amplitude = 0.2, frequency = 1.0}}")
         _check_keys(f, {"amplitude", "frequency"}, f"{where}.flicker")
-        light.flicker_amplitude = float(f.get("amplitude", 0.0))
-        light.flicker_frequency = float(f.get("frequency", 1.0))
+        light.flicker_amplitude = number(f"{where}.flicker.amplitude", f.get("amplitude", 0.0), lo=0)
+        light.flicker_frequency = number(f"{where}.flicker.frequency", f.get("frequency", 1.0), lo=0)
     return light
 
 
@@ -813,16 +833,12 @@ def target_width(tex: Texture, *, size: Any = None, marker_size: Any = None, squ
         raise ConfigError(f"{where}: give exactly one of size (image width, m), marker_size (ArUco) or "
                           f"square_size (ChArUco/chessboard); got {', '.join(given) or 'none'}")
     if size is not None:
-        if np.isscalar(size):
-            if float(size) <= 0:
-                raise ConfigError(f"{where}.size: must be positive, got {size!r}")
-            return float(size)
+        if not isinstance(size, (list, tuple, np.ndarray)):
+            return number(f"{where}.size", size, lo=0, lo_open=True)
         w, h = _vec(size, 2, f"{where}.size", positive=True)
         return float(w), float(h)
-    value = float(marker_size if marker_size is not None else square_size)
     key = given[0]
-    if value <= 0:
-        raise ConfigError(f"{where}.{key}: must be positive, got {value!r}")
+    value = number(f"{where}.{key}", marker_size if marker_size is not None else square_size, lo=0, lo_open=True)
     if (key == "marker_size") != (tex.kind == "aruco") or (key == "square_size" and tex.kind not in ("charuco", "chessboard")):
         raise ConfigError(f"{where}.{key}: does not apply to a {tex.kind} image; use "
                           f"{'marker_size' if tex.kind == 'aruco' else 'square_size' if tex.kind != 'image' else 'size'}")
