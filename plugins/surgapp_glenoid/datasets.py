@@ -18,8 +18,10 @@ lamp's highlight sits where the lamp's mirror image meets the target plane, so i
 centre only for cameras near the lamp's mirror direction (``Dataset.with_lamp_mirroring`` puts the lamp
 so that a chosen approach direction sees it centred along its whole approach; navigation trials use this
 through ``params.nav_glare_direction``); the sheet and fluid are fixed on the target plane, so they cover
-the same share of the target from every direction (measured: within +-3 percentage points over
-+-10 deg), and blur, noise, JPEG and the instrument are per frame, independent of direction.
+the same share of the target from every direction (measured: within +-4 percentage points over
++-10 deg), and blur, noise, JPEG and the instrument are per frame, independent of direction.  Measured in
+a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
+approach returned a pose in 4% of frames against 88-100% for the other four.
 
 E is the hardest.  The conditions were chosen to make the *baseline* (unfiltered) errors about as
 large as the paper's Table I baseline, never from the filtered results, and every value is written
