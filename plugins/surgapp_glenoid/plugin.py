@@ -26,7 +26,7 @@ from surgapp.sweep import EXECUTORS, SweepConfig
 
 from . import metrics, report
 from .datasets import DATASETS, resolve_datasets
-from .experiment import ErrorSources, camera_model
+from .experiment import ErrorSources, camera_model, keep_worlds
 from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
 from .pipeline import CONFIGURATIONS
 from .protocol import NavSpec, Protocol, Rig, table3_from_trials
@@ -120,11 +120,12 @@ class GlenoidPlugin(Plugin):
         for i, name in enumerate(protocol.nav.datasets):
             ds = next(d for d in protocol.datasets if d.name == name)
             ctx.progress.message(f"navigation trial {i} on dataset {name}")
-            trial, _ = protocol.run_trial(ds, raw, i)
-            tj = {"trial": i, "dataset": name, **trial.to_json()}
-            trials.append(tj)
-            rec.trial(tj)
-            resampled[i] = protocol.predict(protocol.resample_paths(ds, i), raw, np.empty(0, int))
+            with keep_worlds():  # one world per trial, not one per stop (the trial's units run here)
+                trial, _ = protocol.run_trial(ds, raw, i)
+                tj = {"trial": i, "dataset": name, **trial.to_json()}
+                trials.append(tj)
+                rec.trial(tj)
+                resampled[i] = protocol.predict(protocol.resample_paths(ds, i), raw, np.empty(0, int))
         t3 = table3_from_trials(trials, resampled) if trials else {"note": "no navigation trials configured"}
         summary = metrics.summary(t1, t2, t3 if t3.get("selected") else None)
         summary["failure_flag_trials"] = [t["trial"] for t in trials if t["outcome"] == FAILURE_FLAGGED]
