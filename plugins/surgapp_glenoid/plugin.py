@@ -26,7 +26,7 @@ from surgapp.sweep import EXECUTORS, SweepConfig
 
 from . import metrics, report
 from .datasets import DATASETS, resolve_datasets
-from .experiment import ErrorSources, camera_model, keep_worlds
+from .experiment import ErrorSources, camera_model
 from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
 from .pipeline import CONFIGURATIONS
 from .protocol import NavSpec, Protocol, Rig, table3_from_trials
@@ -120,7 +120,7 @@ class GlenoidPlugin(Plugin):
         for i, name in enumerate(protocol.nav.datasets):
             ds = next(d for d in protocol.datasets if d.name == name)
             ctx.progress.message(f"navigation trial {i} on dataset {name}")
-            with keep_worlds():  # one world per trial, not one per stop (the trial's units run here)
+            with protocol.navigation_worker():  # stops rendered like the sampling, one world per trial
                 trial, _ = protocol.run_trial(ds, raw, i)
                 tj = {"trial": i, "dataset": name, **trial.to_json()}
                 trials.append(tj)
@@ -315,9 +315,9 @@ class _Recording:
         self.r.log_text("glenoid/events", f"trial {trial} ({dataset}) direction {d} at "
                         f"{self.p.nav.distances[s]:.2f} m: {txt} (threshold {thr})",
                         level="INFO" if ev.passes(thr) else "WARN")
-        if R is not None:
-            self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/R", R)
-            self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/threshold", thr)
+        # an undefined R (no pose at this stop) is logged as NaN: a visible gap in the plot, not a missing stop
+        self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/R", math.nan if R is None else R)
+        self.r.log_scalar(f"glenoid/scalars/nav/trial{trial}/threshold", thr)
         if T_world_cam is not None:
             self.r.log_points3d(f"glenoid/3d/nav/trial{trial}/stops", T_world_cam[None, :3, 3],
                                 colors=[0, 200, 0] if ev.passes(thr) else [230, 60, 0], radii=0.006)

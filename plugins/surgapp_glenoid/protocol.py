@@ -8,9 +8,12 @@ process, evaluating each stop with the same unit function.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Sequence
 
@@ -24,7 +27,7 @@ from . import metrics
 from .consensus import consensus_ratio
 from .datasets import Dataset
 from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, GridSpec, SceneSpec, View, as_tuple,
-                         sample_batch, target_model_for)
+                         sample_batch, target_model_for, keep_worlds)
 from .navigation import Evaluation, FAILURE_FLAGGED, Trial, navigate
 from .quality import QualityPredictor, stratified_training_split
 from .records import FrameRecord, to_arrays
@@ -231,7 +234,7 @@ class Protocol:
                 return ev
             view = replace(view, layer=100 + s, row=d, col=0)
             spec = self.batch(ds, [view], nav.frames, [nav.configuration], keep=1)
-            res = sample_batch(spec, unit_seed(self.seed, f"nav/{trial_index}/{ds.name}/{d}/{s}"))
+            res = self._run_stop(spec, unit_seed(self.seed, f"nav/{trial_index}/{ds.name}/{d}/{s}"))
             recs = self.predict(list(res.records), model, np.empty(0, int))
             recs_all.extend(recs)
             labels = [r.predicted if r.ok else -1 for r in recs]
@@ -246,6 +249,32 @@ class Protocol:
         trial.conditions = {"dataset": ds.name, "lamp_position_m": list(ds.lamp_position_m),
                             "glare_mirror_direction": k}
         return trial, recs_all
+
+    @contextlib.contextmanager
+    def navigation_worker(self):
+        """Run navigation stops in one persistent worker process while the block lasts.
+
+        The session's own SimWorld holds the process's single EGL client, so a stop rendered here would
+        fall back to TinyRenderer while the workspace sampling (in sweep workers) used EGL; a worker
+        process renders the stops like the sampling and keeps its world across stops.  Serial sweeps
+        (tests, debugging) stay in this process."""
+        if self.sweep.executor == "serial":
+            with keep_worlds():
+                yield
+            return
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+            self._nav_pool = pool
+            try:
+                yield
+            finally:
+                self._nav_pool = None
+
+    def _run_stop(self, spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
+        pool = getattr(self, "_nav_pool", None)
+        if pool is None:
+            return sample_batch(spec, seed)
+        return pool.submit(sample_batch, spec, seed).result()
 
     def resample_paths(self, ds: Dataset, trial_index: int) -> list[FrameRecord]:
         """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep."""
