@@ -23,9 +23,17 @@ the same share of the target from every direction (measured: within +-4 percenta
 a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
 approach returned a pose in 4% of frames against 88-100% for the other four.
 
-E is the hardest.  The conditions were chosen to make the *baseline* (unfiltered) errors about as
-large as the paper's Table I baseline, never from the filtered results, and every value is written
-to results.json.  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
+A is the easiest and E the hardest.  The conditions were chosen to make the *baseline* (unfiltered)
+errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking only at
+the baseline medians and the pose-return rate, never at the filtered results; every value is written
+to results.json.  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources on,
+session glenoid-paper, seed 2026), SIFT-EPnP median E_r / E_t and share of frames returning a pose:
+A 1.5 deg / 2.0 mm / 99%, B 1.4 / 1.9 / 95%, C 1.9 / 4.4 / 78%, D 4.0 / 7.4 / 92%, E 12.9 / 8.2 / 16%
+(SIFT-SQPnP: A 0.8 / 1.7, B 1.1 / 1.5, C 1.7 / 3.4, D 2.2 / 5.3, E 3.4 / 4.1).  The earlier, milder
+conditions gave 0.3-1.6 deg / 0.7-3.4 mm.  B's gravel photo carries the most texture, so it takes
+stronger obscuration than A for a similar difficulty; the retina (C) and fur (D) photos carry the
+least, so milder conditions already make them harder.  E returns a pose in few frames: its median
+rests on few poses (about 24 of 150 in that run).  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
 change any field (names are checked).
 """
 
@@ -122,39 +130,45 @@ class Dataset:
         return ":" not in self.target or Path(self.target).exists()
 
 
-#: The built-in conditions, easiest first.  E combines every degradation at its strongest.
+#: The built-in conditions, easiest (A) to hardest (E) by their measured *baseline* errors (see the
+#: module docstring).  B's gravel photo carries the most texture, so it takes stronger obscuration than A
+#: for a similar difficulty; C's and D's photos carry the least, so they need less to be harder.
 DATASETS: dict[str, Dataset] = {d.name: d for d in (
-    Dataset("A", "skimage:ihc", "immunohistochemistry tissue photo, lamp well off axis, mild glare, light haze",
-            light_direction=(0.3, 0.2, -1.0), lamp_position_m=(0.45, 0.30, 0.60), glare_strength=0.6,
-            glare_radius_m=0.02, glare_spots=(0, 1), gain=(0.85, 1.15),
-            haze_alpha=0.35, haze_coverage=0.3, haze_blur_px=1.0, fluid_patches=1, fluid_alpha=0.3,
-            occluder_probability=0.1, blur_sigma_px=(0.5, 1.0), motion_blur_px=(0.0, 2.0),
-            noise_sigma=(2.0, 4.0), jpeg_quality=(80, 95)),
-    Dataset("B", "skimage:gravel", "gravel photo (bone-like grain), lamp nearer the axis, sheet over a third",
-            light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
-            glare_strength=0.8, glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.75, 1.2),
-            haze_alpha=0.45, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
-            occluder_probability=0.2, blur_sigma_px=(0.6, 1.1), motion_blur_px=(0.0, 3.0),
+    Dataset("A", "skimage:ihc", "immunohistochemistry tissue photo, lamp well off axis, moderate glare, "
+            "sheet (alpha 0.5) over 35%, settling blur up to 4 px",
+            light_direction=(0.3, 0.2, -1.0), lamp_position_m=(0.45, 0.30, 0.60), glare_strength=0.8,
+            glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.8, 1.2),
+            haze_alpha=0.5, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            occluder_probability=0.15, blur_sigma_px=(0.7, 1.2), motion_blur_px=(0.0, 4.0),
             noise_sigma=(2.0, 5.0), jpeg_quality=(75, 92)),
-    Dataset("C", "skimage:retina", "fundus photo (CLAHE-enhanced: vessels on a plain background), mild glare",
+    Dataset("B", "skimage:gravel", "gravel photo (bone-like grain, richest texture), lamp nearer the axis, "
+            "sheet (alpha 0.65) over half, fluid, instrument in 30% of frames, settling blur up to 6 px",
+            light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
+            glare_strength=1.1, glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.35),
+            haze_alpha=0.65, haze_coverage=0.5, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
+            occluder_probability=0.3, blur_sigma_px=(0.9, 1.5), motion_blur_px=(0.0, 6.0),
+            noise_sigma=(3.0, 6.5), jpeg_quality=(70, 90)),
+    Dataset("C", "skimage:retina", "fundus photo (CLAHE-enhanced: vessels on a plain background), glare, "
+            "sheet (alpha 0.48) over 40%, fluid, settling blur up to 4 px",
             enhance="clahe", light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70),
-            glare_strength=0.7, glare_radius_m=0.02, glare_spots=(0, 2), gain=(0.8, 1.15),
-            haze_alpha=0.35, haze_coverage=0.3, haze_blur_px=1.0, fluid_patches=1, fluid_alpha=0.3,
-            occluder_probability=0.15, blur_sigma_px=(0.5, 1.0), motion_blur_px=(0.0, 2.0),
-            noise_sigma=(2.0, 4.0), jpeg_quality=(80, 95)),
-    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side, sheet and fluid, instrument in a fifth of frames",
-            light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=0.8,
-            glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.7, 1.2),
-            haze_alpha=0.4, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
-            occluder_probability=0.2, blur_sigma_px=(0.6, 1.0), motion_blur_px=(0.0, 2.5),
-            noise_sigma=(2.0, 4.5), jpeg_quality=(75, 90)),
-    Dataset("E", "skimage:ihc", "tissue photo under the lamp (glare on the target), thick sheet over half, "
-            "fluid, instrument in 45% of frames, strong blur and noise",
+            glare_strength=0.85, glare_radius_m=0.025, glare_spots=(0, 3), gain=(0.7, 1.22),
+            haze_alpha=0.48, haze_coverage=0.4, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            occluder_probability=0.22, blur_sigma_px=(0.65, 1.2), motion_blur_px=(0.0, 4.0),
+            noise_sigma=(2.5, 5.0), jpeg_quality=(75, 92)),
+    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side (strong glare), sheet (alpha 0.58) over 47%, "
+            "fluid, instrument in 30% of frames, settling blur up to 5 px",
+            light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=1.05,
+            glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.3),
+            haze_alpha=0.58, haze_coverage=0.47, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
+            occluder_probability=0.3, blur_sigma_px=(0.8, 1.3), motion_blur_px=(0.0, 5.0),
+            noise_sigma=(2.5, 6.0), jpeg_quality=(70, 89)),
+    Dataset("E", "skimage:ihc", "tissue photo under the lamp (saturating glare on the target), thick sheet "
+            "(alpha 0.8) over 65%, fluid, instrument in half the frames, settling blur up to 8 px, strong noise",
             light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.05, 0.05, 0.65),
-            glare_strength=1.0, glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.5, 1.3),
-            haze_alpha=0.5, haze_coverage=0.5, haze_blur_px=2.5, fluid_patches=3, fluid_alpha=0.5,
-            occluder_probability=0.45, blur_sigma_px=(0.9, 1.3), motion_blur_px=(0.0, 4.5),
-            noise_sigma=(3.0, 6.0), jpeg_quality=(65, 85)),
+            glare_strength=1.5, glare_radius_m=0.045, glare_spots=(2, 4), gain=(0.4, 1.5),
+            haze_alpha=0.8, haze_coverage=0.65, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.7,
+            occluder_probability=0.5, blur_sigma_px=(1.0, 1.8), motion_blur_px=(0.0, 8.0),
+            noise_sigma=(4.0, 8.0), jpeg_quality=(60, 85)),
 )}
 
 

@@ -16,10 +16,10 @@ from surgapp_glenoid.navigation import FAILURE_FLAGGED, REACHED
 from surgapp_glenoid.records import read_csv
 
 SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
-TINY = ["params.datasets=[\"D\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"D\"",
+TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"A\"",
         "params.train_configuration=\"SIFT-EPnP\"", "params.layer_first_m=0.40", "params.layer_last_m=0.55",
         "params.layer_spacing_m=0.15", "params.grid=3", "params.frames_per_position=2",
-        "params.nav_datasets=[\"D\"]", "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
+        "params.nav_datasets=[\"A\"]", "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
         "params.nav_start_m=0.55", "params.nav_goal_m=0.45", "params.nav_frames=2", "params.nav_resample_frames=1",
         "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5"]
 
@@ -65,7 +65,7 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
     assert len(recs) == 2 * 9 * 2  # layers x positions x frames, unreachable ones included
     held_out = [r for r in recs if r.ok and not r.in_training]
     row = data["table1"][0]
-    assert (row["configuration"], row["dataset"]) == ("SIFT-EPnP", "D")
+    assert (row["configuration"], row["dataset"]) == ("SIFT-EPnP", "A")
     assert row["n_baseline"] == len(held_out)
     assert row["median_rot_deg_baseline"] == pytest.approx(float(np.median([r.err_rot_deg for r in held_out])))
     kept = [r for r in held_out if r.predicted == 1]
@@ -75,12 +75,12 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
                                     "table2_mean_precision_gain"}
     # Conditions and error sources are reported; the ArUco grid ground truth is checked against the simulator.
     cond = data["conditions"]
-    assert cond["datasets"][0]["name"] == "D" and cond["error_sources"]["ground_truth"] == "grid"
+    assert cond["datasets"][0]["name"] == "A" and cond["error_sources"]["ground_truth"] == "grid"
     assert cond["reachable_positions"] + len(cond["unreachable"]) == 18
     gt = data["ground_truth"]
     assert gt["median_trans_mm"] < 3.0 and gt["median_rot_deg"] < 1.0
-    for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_D_SIFT-EPnP.png",
-                 "navigation_trial0_D.png", "svm_model.json"):
+    for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_A_SIFT-EPnP.png",
+                 "navigation_trial0_A.png", "svm_model.json"):
         assert (out / "artifacts" / name).is_file(), name
 
 
@@ -108,7 +108,7 @@ def test_tiny_run_recording_holds_images_overlays_poses_scalars_and_events(tiny_
     assert any("EncodedImage:blob" in c for e, c in ents.items() if e == "/glenoid/camera")
     assert "/glenoid/camera/keypoints" in ents and "/glenoid/camera/inliers" in ents
     assert "/glenoid/3d/camera/target_true" in ents
-    assert any(e.startswith("/glenoid/scalars/SIFT") or "/glenoid/scalars/D/" in e for e in ents)
+    assert any(e.startswith("/glenoid/scalars/SIFT") or "/glenoid/scalars/A/" in e for e in ents)
     assert any(e.startswith("/glenoid/scalars/R/") for e in ents)
     assert any(e.startswith("/glenoid/scalars/nav/") for e in ents)
     texts = _texts(out / "recording.rrd")
