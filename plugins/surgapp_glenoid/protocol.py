@@ -78,6 +78,7 @@ class Protocol:
         self.train_dataset, self.train_configuration, self.train_fraction = train_dataset, train_configuration, train_fraction
         self.nav, self.sweep, self.batch_positions, self.keep_images = nav, sweep, batch_positions, keep_images
         self.ransac_px, self.svm_model = ransac_px, svm_model
+        self._nav_pool: ProcessPoolExecutor | None = None  # set while navigation_worker() is open
         self.log, self.progress, self.cancel = log, progress, cancel
         self.on_batch, self.on_stop = on_batch, on_stop
         self.timings: dict[str, float] = {}
@@ -271,10 +272,9 @@ class Protocol:
                 self._nav_pool = None
 
     def _run_stop(self, spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
-        pool = getattr(self, "_nav_pool", None)
-        if pool is None:
+        if self._nav_pool is None:
             return sample_batch(spec, seed)
-        return pool.submit(sample_batch, spec, seed).result()
+        return self._nav_pool.submit(sample_batch, spec, seed).result()
 
     def resample_paths(self, ds: Dataset, trial_index: int) -> list[FrameRecord]:
         """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep."""
