@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -90,8 +91,25 @@ def atomic_write_text(path: str | os.PathLike, text: str, **kw: Any) -> Path:
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any, **kw: Any) -> Path:
-    """JSON with numpy values converted, indented for people to read."""
-    return atomic_write_text(path, json.dumps(obj, indent=2, default=json_default) + "\n", **kw)
+    """Strict JSON (any reader parses it) with numpy values converted, indented for people to read;
+    NaN and infinities, which JSON cannot hold, are written as null (undefined)."""
+    return atomic_write_text(path, strict_json_dumps(obj) + "\n", **kw)
+
+
+def strict_json_dumps(obj: Any, *, indent: int | None = 2) -> str:
+    """``json.dumps`` that never writes the non-standard ``NaN``/``Infinity`` tokens: they become null."""
+    plain = json.loads(json.dumps(obj, default=json_default))
+    return json.dumps(_finite_or_null(plain), indent=indent, allow_nan=False)
+
+
+def _finite_or_null(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_or_null(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_finite_or_null(v) for v in o]
+    return o
 
 
 def json_default(o: Any) -> Any:

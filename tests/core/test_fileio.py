@@ -50,6 +50,18 @@ def test_numpy_values_become_json(tmp_path):
     assert p.read_text() == '{\n  "a": [\n    0,\n    1,\n    2\n  ],\n  "b": 0.5\n}\n'
 
 
+def test_undefined_values_are_written_as_strict_json_null(tmp_path):
+    import json
+
+    np = pytest.importorskip("numpy")
+    p = atomic_write_json(tmp_path / "r.json", {"R": float("nan"), "rows": [{"e": np.float64(np.inf)}, 1.5],
+                                                "arr": np.array([1.0, np.nan])})
+    text = p.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    strict = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON token {c}"))
+    assert strict == {"R": None, "rows": [{"e": None}, 1.5], "arr": [1.0, None]}
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
