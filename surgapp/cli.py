@@ -119,6 +119,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                 from surgapp.progress import RichProgress
                 with RichProgress(cfg.name) as bar:
                     outcome = run_session(cfg, out=args.out, progress=bar, catalog=catalog)
+            elif not args.quiet:  # no terminal (nohup, CI): progress as plain lines, at most one a minute
+                from surgapp.progress_text import TextProgress
+                lines = TextProgress(lambda line: print(f"surgapp: {line}", file=sys.stderr, flush=True))
+                outcome = run_session(cfg, out=args.out, progress=lines, catalog=catalog)
             else:
                 outcome = run_session(cfg, out=args.out, catalog=catalog)
     finally:

@@ -192,13 +192,15 @@ class _Run:
                  cancel_check: Any, visuals: Any, on_context: Any) -> None:
         from surgapp.context import NullProgress
         from surgapp.visuals import VisualSink
+        from surgapp.progress_text import TextProgress
         self.cfg, self.plugin, self.setup, self.run_dir = cfg, plugin, setup, run_dir
-        self.progress = progress or NullProgress()
         self.cancel_check = cancel_check or (lambda: False)
         self.visuals = visuals if visuals is not None else VisualSink()
         self.on_context = on_context
         self.info: dict = {}
         self.log = logging.getLogger(f"surgapp.run.{cfg.name}")
+        # run.log follows the progress whatever shows it, so a long batch run can be watched with tail -f
+        self.progress = TextProgress(lambda line: self.log.info("progress: %s", line), progress or NullProgress())
 
     def execute(self) -> RunOutcome:
         from surgapp.recording import Recorder
