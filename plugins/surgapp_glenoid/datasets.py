@@ -125,6 +125,15 @@ class Dataset:
         return replace(self, lamp_position_m=tuple(float(c) for c in lamp),
                        description=f"{self.description}; lamp mirrored onto approach ({theta_deg:g}, {phi_deg:g}) deg")
 
+    def lighting_only(self) -> "Dataset":
+        """The target photo and lighting of this dataset without its plastic sheet, fluid, instrument and
+        settling blur: the conditions of the paper's navigation trials, which changed "the localization
+        target and lighting conditions" between trials and stopped the robot at each re-evaluation."""
+        return replace(self, haze_alpha=0.0, haze_coverage=0.0, haze_blur_px=0.0, fluid_patches=0, fluid_alpha=0.0,
+                       occluder_probability=0.0, motion_blur_px=(0.0, 0.0),
+                       description=f"{self.description}; target and lighting only (no sheet, fluid, instrument "
+                                   f"or settling blur)")
+
     @property
     def is_file_target(self) -> bool:
         return ":" not in self.target or Path(self.target).exists()

@@ -78,6 +78,8 @@ class GlenoidPlugin(Plugin):
         Param("nav_threshold", float, 0.9, "acceptable predicted R", min=0.01, max=1.0),
         Param("nav_glare_direction", list, [], "per trial: index of the approach direction the lamp's mirror "
               "image falls on (its highlight centred on the target along that approach), -1 = the dataset's lamp"),
+        Param("nav_conditions", list, [], "per trial: 'dataset' = all of its dataset's conditions, 'lighting' = "
+              "its target photo and lamp only (no sheet, fluid, instrument, settling blur); empty = all 'dataset'"),
         Param("nav_frames", int, 20, "frames per navigation stop", min=1, max=200),
         Param("nav_resample_frames", int, 20, "frames per position when re-sampling the paths (Table III)",
               min=1, max=200),
@@ -119,6 +121,7 @@ class GlenoidPlugin(Plugin):
         trials, resampled = [], {}
         for i, name in enumerate(protocol.nav.datasets):
             ds = next(d for d in protocol.datasets if d.name == name)
+            ctx.progress.total(0)  # stops are not counted: the robot decides how many it makes
             ctx.progress.message(f"navigation trial {i} on dataset {name}")
             with protocol.navigation_worker():  # stops rendered like the sampling, one world per trial
                 trial, _ = protocol.run_trial(ds, raw, i)
@@ -187,7 +190,8 @@ class GlenoidPlugin(Plugin):
                       tuple((float(a), float(b)) for a, b in dirs),
                       tuple(reversed(GridSpec.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
                       config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"],
-                      _int_list(config["nav_glare_direction"], "nav_glare_direction"))
+                      _int_list(config["nav_glare_direction"], "nav_glare_direction"),
+                      _str_list(config["nav_conditions"], "nav_conditions"))
         sweep = SweepConfig(config["executor"], config["workers"], config["scheduler"] or None)
         return Protocol(datasets=datasets, configurations=list(config["configurations"]), grid=grid, camera=cam,
                         errors=errors, sim_json=json.dumps(ctx.session.get("sim") or {}), target_body=target,
@@ -381,6 +385,12 @@ def _analysis(arr: dict) -> dict:
 def _int_list(values: list, name: str) -> tuple[int, ...]:
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
         raise ConfigError(f"params.{name}: expected a list of integers, got {values!r}")
+    return tuple(values)
+
+
+def _str_list(values: list, name: str) -> tuple[str, ...]:
+    if not all(isinstance(v, str) for v in values):
+        raise ConfigError(f"params.{name}: expected a list of names, got {values!r}")
     return tuple(values)
 
 

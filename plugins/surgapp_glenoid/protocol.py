@@ -34,6 +34,11 @@ from .records import FrameRecord, to_arrays
 from .workspace import GridSpec as Grid, Position, T_A_cam, approach_frame, plan_reach, positions
 
 
+#: What a navigation trial runs under: "dataset" = every condition of its dataset; "lighting" = the dataset's
+#: target photo and lamp only (Dataset.lighting_only), as the paper's trials changed target and lighting.
+NAV_CONDITIONS = ("dataset", "lighting")
+
+
 @dataclass(frozen=True)
 class NavSpec:
     """Navigation trials: datasets, directions (theta, phi deg), stops, threshold, frames."""
@@ -46,11 +51,18 @@ class NavSpec:
     frames: int
     resample_frames: int
     glare_direction: tuple[int, ...] = ()   # per trial: direction whose mirror the lamp stands at (-1: dataset's)
+    conditions: tuple[str, ...] = ()        # per trial: NAV_CONDITIONS entry (default "dataset")
 
     def trial_dataset(self, ds: Dataset, trial_index: int) -> Dataset:
-        """The dataset a trial runs under: its own, or with the lamp mirrored onto one approach direction."""
+        """The conditions a trial runs under: its dataset's, with the lamp optionally mirrored onto one
+        approach direction and the obscuration optionally taken away."""
         k = self.glare_direction[trial_index] if trial_index < len(self.glare_direction) else -1
-        return ds if k < 0 else ds.with_lamp_mirroring(*self.directions[k])
+        if k >= 0:
+            ds = ds.with_lamp_mirroring(*self.directions[k])
+        return ds if self.trial_conditions(trial_index) == "dataset" else ds.lighting_only()
+
+    def trial_conditions(self, trial_index: int) -> str:
+        return self.conditions[trial_index] if trial_index < len(self.conditions) else "dataset"
 
 
 @dataclass
@@ -99,6 +111,13 @@ class Protocol:
         if nav.glare_direction and len(nav.glare_direction) != len(nav.datasets):
             raise ConfigError(f"params.nav_glare_direction: give one entry per navigation trial "
                               f"({len(nav.datasets)}), got {list(nav.glare_direction)}")
+        if nav.conditions and len(nav.conditions) != len(nav.datasets):
+            raise ConfigError(f"params.nav_conditions: give one entry per navigation trial "
+                              f"({len(nav.datasets)}), got {list(nav.conditions)}")
+        for c in nav.conditions:
+            if c not in NAV_CONDITIONS:
+                raise ConfigError(f"params.nav_conditions: {c!r} is not one of {', '.join(NAV_CONDITIONS)} "
+                                  f"(dataset = all of the dataset's conditions, lighting = its target and lamp only)")
         for k in nav.glare_direction:
             if not -1 <= k < len(nav.directions):
                 raise ConfigError(f"params.nav_glare_direction: {k} is not an index into params.nav_directions "
@@ -248,7 +267,8 @@ class Protocol:
         trial = navigate(nav.directions, nav.distances, nav.threshold, evaluate)
         k = nav.glare_direction[trial_index] if trial_index < len(nav.glare_direction) else -1
         trial.conditions = {"dataset": ds.name, "lamp_position_m": list(ds.lamp_position_m),
-                            "glare_mirror_direction": k}
+                            "glare_mirror_direction": k, "conditions": nav.trial_conditions(trial_index),
+                            "configuration": nav.configuration, "description": ds.description}
         return trial, recs_all
 
     @contextlib.contextmanager
@@ -288,6 +308,9 @@ class Protocol:
         specs = [(f"resample/{trial_index}/{ds.name}/{d}", self.batch(ds, [v for v in views if v.row == d],
                                                                        nav.resample_frames, [nav.configuration], 0))
                  for d in range(len(nav.directions))]
+        if self.progress is not None:
+            self.progress.total(len(specs))
+            self.progress.message(f"re-sampling the {len(specs)} paths of trial {trial_index} ({ds.name})")
         out = []
         for res in self.run_units(specs):
             out.extend(res.records)

@@ -106,3 +106,17 @@ def test_trial_dataset_moves_the_lamp_onto_the_chosen_approach():
     assert nav.trial_dataset(DATASETS["E"], 1) == DATASETS["E"]        # -1: the dataset's own lamp
     assert NavSpec(("C",), "SIFT-EPnP", tuple(DIRS), tuple(DISTS), 0.9, 4, 2).trial_dataset(DATASETS["C"], 0) \
         == DATASETS["C"]
+
+
+def test_lighting_only_trials_keep_target_and_lamp_but_drop_obscuration_and_settling_blur():
+    from surgapp_glenoid.datasets import DATASETS
+    from surgapp_glenoid.protocol import NavSpec
+    nav = NavSpec(("D", "E"), "SIFT-SQPnP", tuple(DIRS), tuple(DISTS), 0.9, 4, 2, glare_direction=(1, -1),
+                  conditions=("lighting", "dataset"))
+    lit = nav.trial_dataset(DATASETS["D"], 0)
+    assert (lit.haze_alpha, lit.fluid_patches, lit.occluder_probability, lit.motion_blur_px) == (0.0, 0, 0.0, (0.0, 0.0))
+    assert lit.target == DATASETS["D"].target and lit.glare_strength == DATASETS["D"].glare_strength
+    assert lit.lamp_position_m == DATASETS["D"].with_lamp_mirroring(*DIRS[1]).lamp_position_m
+    assert lit.noise_sigma == DATASETS["D"].noise_sigma and lit.jpeg_quality == DATASETS["D"].jpeg_quality
+    assert nav.trial_dataset(DATASETS["E"], 1) == DATASETS["E"]
+

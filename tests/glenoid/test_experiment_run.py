@@ -132,3 +132,13 @@ def test_missing_user_target_image_is_a_config_error(tmp_path):
                           out=tmp_path / "run")
     assert outcome.status == "failed" and outcome.error_kind == "config"
     assert "x.png" in outcome.error and "does not exist" in outcome.error
+
+
+@pytest.mark.parametrize("conditions, message", [("[\"lighting\", \"dataset\"]", "one entry per navigation trial"),
+                                                 ("[\"clean\"]", "'clean' is not one of dataset, lighting")])
+def test_bad_navigation_conditions_fail_before_sampling(tmp_path, conditions, message):
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY + [f"params.nav_conditions={conditions}"]),
+                          out=tmp_path / "run")
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert message in outcome.error
+    assert not (tmp_path / "run" / "artifacts" / "frames.csv").exists()
