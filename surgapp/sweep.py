@@ -82,9 +82,13 @@ class SweepRunner:
 
     def __init__(self, config: SweepConfig | None = None, *,
                  progress: Callable[[str], None] | None = None,
-                 cancel_check: Callable[[], bool] = lambda: False) -> None:
+                 cancel_check: Callable[[], bool] = lambda: False,
+                 on_result: Callable[[str, Any], None] | None = None) -> None:
+        """``on_result(key, value)`` is called in this process as each unit finishes (completion order), so a
+        long sweep can record its results as they arrive instead of only at the end."""
         self.config = config or SweepConfig()
         self.progress = progress or (lambda key: None)
+        self.on_result = on_result
         self.cancel_check = cancel_check
         self.wall_s = 0.0
 
@@ -108,6 +112,8 @@ class SweepRunner:
         if error is not None:
             raise SweepError(f"sweep unit {key!r} failed: {error}")
         out[key] = value
+        if self.on_result is not None:
+            self.on_result(key, value)
         self.progress(key)
 
     def _check_cancel(self) -> None:

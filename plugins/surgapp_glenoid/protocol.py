@@ -149,11 +149,25 @@ class Protocol:
             views.append(View(pos.layer, pos.row, pos.col, T, r.reason))
         return views
 
-    def run_units(self, specs: list[tuple[str, BatchSpec]]) -> list[BatchResult]:
+    def run_units(self, specs: list[tuple[str, BatchSpec]],
+                  on_result: Callable[[int, BatchResult], None] | None = None) -> list[BatchResult]:
+        """Run the units through the sweep; ``on_result(i, result)`` sees them in unit order as soon as each
+        one and all before it are done (so the recording grows during an hours-long sweep and is the same
+        whichever executor ran it)."""
         def tick(key: str) -> None:
             if self.progress is not None:
                 self.progress.advance(1)
-        runner = SweepRunner(self.sweep, progress=tick, cancel_check=self.cancel)
+        index = {k: i for i, (k, _) in enumerate(specs)}
+        arrived: dict[int, BatchResult] = {}
+        released = [0]
+
+        def release(key: str, value: BatchResult) -> None:
+            arrived[index[key]] = value
+            while released[0] in arrived:
+                on_result(released[0], arrived.pop(released[0]))
+                released[0] += 1
+        runner = SweepRunner(self.sweep, progress=tick, cancel_check=self.cancel,
+                             on_result=release if on_result is not None else None)
         out = runner.run(sample_batch, [Unit(k, s) for k, s in specs], self.seed)
         self.timings["sweep_wall_s"] = self.timings.get("sweep_wall_s", 0.0) + runner.wall_s
         return out
@@ -179,10 +193,9 @@ class Protocol:
         if self.progress is not None:
             self.progress.total(len(specs))
             self.progress.message(f"sampling {len(views)} positions x {len(self.datasets)} datasets")
-        results = self.run_units(specs)
-        if self.on_batch is not None:
-            for (key, spec), res in zip(specs, results):
-                self.on_batch(res, spec.scene.dataset)
+        def record(i: int, res: BatchResult) -> None:
+            self.on_batch(res, specs[i][1].scene.dataset)
+        results = self.run_units(specs, record if self.on_batch is not None else None)
         return views, results
 
     def train(self, records: list[FrameRecord]) -> tuple[QualityPredictor, QualityPredictor, np.ndarray, dict]:

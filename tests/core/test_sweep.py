@@ -35,6 +35,19 @@ def test_process_pool_matches_serial():
     assert out == _expected(11)
 
 
+def test_results_are_handed_over_as_each_unit_finishes():
+    seen: list[tuple[str, dict]] = []
+    progressed: list[str] = []
+
+    def on_result(key, value):
+        assert key not in progressed          # delivered before the unit counts as progress
+        seen.append((key, value))
+    out = SweepRunner(SweepConfig("process", workers=2), progress=progressed.append,
+                      on_result=on_result).run(monte_carlo_unit, UNITS, 11)
+    assert sorted(seen, key=lambda kv: kv[0]) == list(zip([u.key for u in UNITS], _expected(11)))
+    assert out == _expected(11)
+
+
 def test_dask_two_worker_loopback_cluster_matches_serial():
     out = SweepRunner(SweepConfig("dask", workers=2)).run(monte_carlo_unit, UNITS, 11)
     assert out == _expected(11)
