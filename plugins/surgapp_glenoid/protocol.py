@@ -362,7 +362,14 @@ def directions_by_trial(trials: list[dict], resampled: dict[int, list[FrameRecor
         for d in sorted({r.row for r in recs}):
             arr = to_arrays([r for r in recs if r.row == d])
             summ = metrics.path_summary(arr, np.ones(len(arr["ok"]), bool))
-            rows.append({"direction": d, "R_start": start_R.get(d), **summ,
+            start = [r for r in recs if r.row == d and r.layer == 200 and r.reachable]
+            n = len(start)
+            # R_gt (accurate / attempted) and the re-sampled predicted R at the start: whether a rejection
+            # came from the pipeline (low R_gt) or from the predictor (R_gt high, predicted R low)
+            rows.append({"direction": d, "R_start": start_R.get(d),
+                         "R_gt_start": sum(bool(r.ok and r.accurate) for r in start) / n if n else None,
+                         "R_pred_start_resampled": sum(bool(r.ok and r.predicted == 1) for r in start) / n if n else None,
+                         **summ,
                          "pose_rate": summ["n_poses"] / summ["n_frames"] if summ["n_frames"] else math.nan,
                          "selected": d == t.get("selected_direction")})
         out.append({"trial": i, "dataset": t.get("dataset"), "outcome": t.get("outcome"), "paths": rows})

@@ -108,6 +108,8 @@ def markdown_report(results: dict) -> str:
         rows = [{"trial": t["trial"], "dataset": t["dataset"], **p} for t in t3["directions"] for p in t["paths"]]
         out.append(markdown_table(rows, [("trial", "Trial"), ("dataset", "Dataset"), ("direction", "Direction"),
                                          ("selected", "selected"), ("R_start", "R at start"),
+                                         ("R_gt_start", "R_gt at start (re-sampled)"),
+                                         ("R_pred_start_resampled", "R at start (re-sampled)"),
                                          ("median_rot_deg", "E_r (deg)"), ("median_trans_mm", "E_t (mm)"),
                                          ("within_tolerance_pct", "within tol. (%)"), ("pose_rate", "pose rate")]))
     out.append("\n## Navigation trials\n\n| Trial | Dataset | Outcome | Path (direction@m: R) |\n|---|---|---|---|\n")

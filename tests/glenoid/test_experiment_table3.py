@@ -80,3 +80,15 @@ def test_directions_by_trial_summarises_every_resampled_path():
     assert [r["direction"] for r in rows] == [0, 1]
     assert rows[0]["R_start"] == 0.25 and rows[0]["pose_rate"] == 0.5 and rows[0]["median_rot_deg"] == 20.0
     assert rows[1]["selected"] and rows[1]["within_tolerance_pct"] == 100.0
+
+
+def test_paths_report_ground_truth_and_predicted_R_at_the_start():
+    from dataclasses import replace
+    trial = {"outcome": "failure_flagged", "dataset": "A", "selected_direction": None, "rejected_directions": [],
+             "rejected_at_start": [0], "path": [], "start_ranking": [{"direction": 0, "R": 0.0}]}
+    # direction 0 at the start: 4 frames, 3 accurate poses of which the predictor accepted 1, and a frame
+    # without a pose: R_gt = 3/4, predicted R = 1/4 -- the rejection came from the predictor
+    start = [replace(_rec(0, 0, 1.0, 1.0), predicted=p) for p in (1, 0, 0)] + [_rec(0, 0, 0, 0, ok=False)]
+    later = [replace(_rec(0, 1, 30.0, 50.0), predicted=1)]
+    row = table3_from_trials([trial], {0: start + later})["directions"][0]["paths"][0]
+    assert row["R_gt_start"] == pytest.approx(0.75) and row["R_pred_start_resampled"] == pytest.approx(0.25)
