@@ -23,6 +23,12 @@ the same share of the target from every direction (measured: within +-4 percenta
 a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
 approach returned a pose in 4% of frames against 88-100% for the other four.
 
+Navigation trials (paper IV-D: "the localization target and lighting conditions were changed between
+each trial") can run under a dataset's target photo and lamp only, ``Dataset.lighting_only``: no sheet,
+fluid, instrument or settling blur (``params.nav_conditions``).  Measured at the 0.6 m starting distance,
+3 x 3 positions x 6-12 frames: dataset A is 43 % accurate under all its conditions, 87 % without the
+obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
+
 A is the easiest and E the hardest.  The conditions were chosen to make the *baseline* (unfiltered)
 errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking only at
 the baseline medians and the pose-return rate, never at the filtered results; every value is written
