@@ -55,7 +55,7 @@ class NavSpec:
 
     def trial_dataset(self, ds: Dataset, trial_index: int) -> Dataset:
         """The conditions a trial runs under: its dataset's, with the lamp optionally mirrored onto one
-        approach direction and the obscuration optionally taken away."""
+        approach direction, optionally reduced to its target and lighting (``Dataset.lighting_only``)."""
         k = self.glare_direction[trial_index] if trial_index < len(self.glare_direction) else -1
         if k >= 0:
             ds = ds.with_lamp_mirroring(*self.directions[k])
@@ -159,13 +159,14 @@ class Protocol:
                 self.progress.advance(1)
         index = {k: i for i, (k, _) in enumerate(specs)}
         arrived: dict[int, BatchResult] = {}
-        released = [0]
+        next_out = 0
 
         def release(key: str, value: BatchResult) -> None:
+            nonlocal next_out
             arrived[index[key]] = value
-            while released[0] in arrived:
-                on_result(released[0], arrived.pop(released[0]))
-                released[0] += 1
+            while next_out in arrived:
+                on_result(next_out, arrived.pop(next_out))
+                next_out += 1
         runner = SweepRunner(self.sweep, progress=tick, cancel_check=self.cancel,
                              on_result=release if on_result is not None else None)
         out = runner.run(sample_batch, [Unit(k, s) for k, s in specs], self.seed)
