@@ -146,8 +146,7 @@ class SweepRunner:
                                              "code") from None
                         self._finish(out, item)
             except BaseException:
-                for fut in pending:
-                    fut.cancel()
+                _stop_now(pool, pending)
                 raise
         return out
 
@@ -180,6 +179,20 @@ class SweepRunner:
         return out
 
 
+def _stop_now(pool: ProcessPoolExecutor, pending: set) -> None:
+    """Cancel a process pool's queued units and end the running ones, so Ctrl-C returns within a second
+    instead of after every unit already handed to a worker (minutes for a batch of rendered frames)."""
+    for fut in pending:
+        fut.cancel()
+    workers = list(getattr(pool, "_processes", {}).values())  # no public API to end running work
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in workers:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in workers:
+        proc.join(timeout=5)
+
+
 def run_units(fn: Callable, units: Sequence[Unit], session_seed: int, config: SweepConfig | None = None,
               **kw: Any) -> list[Any]:
     """One-call form of ``SweepRunner(config, **kw).run(fn, units, session_seed)``."""
@@ -192,6 +205,8 @@ def monte_carlo_unit(spec: dict, seed: np.random.SeedSequence) -> dict:
     n = int(spec.get("n", 10_000))
     if spec.get("fail"):
         raise ValueError(f"unit asked to fail (spec {spec})")
+    for _ in range(int(spec.get("busy_repeats", 0))):  # a long-running unit, for the cancellation test
+        rng.standard_normal((n, 3))
     x = rng.standard_normal((n, 3))
     return {"mean": x.mean(axis=0).tolist(), "hits": int((np.linalg.norm(x, axis=1) < 1.0).sum()),
             "first": float(x[0, 0])}

@@ -76,3 +76,19 @@ def test_bad_config_and_duplicate_keys():
         SweepConfig("process", scheduler="tcp://127.0.0.1:8786")
     with pytest.raises(ConfigError, match="unique"):
         SweepRunner(SweepConfig("serial")).run(monte_carlo_unit, [UNITS[0], UNITS[0]], 1)
+
+
+def test_cancel_ends_running_units_at_once():
+    import time
+
+    from surgapp.errors import Cancelled
+    long_units = [Unit(f"long-{i}", {"n": 200_000, "busy_repeats": 3000}) for i in range(4)]  # ~30 s each
+    t0 = time.monotonic()
+    calls = []
+
+    def cancel() -> bool:
+        calls.append(time.monotonic())
+        return time.monotonic() - t0 > 1.5
+    with pytest.raises(Cancelled):
+        SweepRunner(SweepConfig("process", workers=2), cancel_check=cancel).run(monte_carlo_unit, long_units, 3)
+    assert time.monotonic() - t0 < 12.0   # not after the ~30 s the running units would take
