@@ -158,7 +158,7 @@ class GlenoidPlugin(Plugin):
         return Results(results, _clean(m))
 
     def _protocol(self, ctx: Any, config: dict, camera: Any, robot: Any) -> Protocol:
-        for key in ("datasets", "configurations", "nav_datasets"):
+        for key in ("datasets", "configurations", "nav_datasets", "nav_conditions"):
             if not all(isinstance(v, str) for v in config[key]):
                 raise ConfigError(f"params.{key}: expected a list of names, got {config[key]!r}")
         datasets = resolve_datasets(list(config["datasets"]), config["dataset_overrides"], config["user_target"])
@@ -191,7 +191,7 @@ class GlenoidPlugin(Plugin):
                       tuple(reversed(GridSpec.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
                       config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"],
                       _int_list(config["nav_glare_direction"], "nav_glare_direction"),
-                      _str_list(config["nav_conditions"], "nav_conditions"))
+                      tuple(config["nav_conditions"]))
         sweep = SweepConfig(config["executor"], config["workers"], config["scheduler"] or None)
         return Protocol(datasets=datasets, configurations=list(config["configurations"]), grid=grid, camera=cam,
                         errors=errors, sim_json=json.dumps(ctx.session.get("sim") or {}), target_body=target,
@@ -385,12 +385,6 @@ def _analysis(arr: dict) -> dict:
 def _int_list(values: list, name: str) -> tuple[int, ...]:
     if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
         raise ConfigError(f"params.{name}: expected a list of integers, got {values!r}")
-    return tuple(values)
-
-
-def _str_list(values: list, name: str) -> tuple[str, ...]:
-    if not all(isinstance(v, str) for v in values):
-        raise ConfigError(f"params.{name}: expected a list of names, got {values!r}")
     return tuple(values)
 
 
