@@ -11,6 +11,8 @@ semi-opaque plastic laid over the target.  Here each dataset fixes:
   renderer's light direction; exposure gain;
 - obscuration: a plastic sheet (haze alpha over a fraction of the target), fluid-like patches, and a
   surgical instrument crossing the view in some frames;
+- the wound's edge: retracted tissue standing above the target on one side, beyond a straight edge
+  (its height, the edge's offset from the target centre and the side it lies on);
 - per-frame camera effects: defocus and motion blur, sensor noise, JPEG compression.
 
 Direction dependence (what makes some approach paths worse than others, as in the paper's trials): the
@@ -19,7 +21,11 @@ centre only for cameras near the lamp's mirror direction (``Dataset.with_lamp_mi
 so that a chosen approach direction sees it centred along its whole approach; navigation trials use this
 through ``params.nav_glare_direction``); the sheet and fluid are fixed on the target plane, so they cover
 the same share of the target from every direction (measured: within +-4 percentage points over
-+-10 deg), and blur, noise, JPEG and the instrument are per frame, independent of direction.  Measured in
++-10 deg), and blur, noise, JPEG and the instrument are per frame, independent of direction.  The wound's
+edge stands above the target, so parallax makes it hide more of the target the more the camera leans
+over the tissue and the closer it comes: from that side only a narrow strip of target stays in view, whose
+keypoints lie near one line (the pose is poorly conditioned about it: what factor f2 measures), while from
+the other side most of the target is seen.  Measured in
 a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
 approach returned a pose in 4% of frames against 88-100% for the other four.
 
@@ -29,17 +35,18 @@ fluid, instrument or settling blur (``params.nav_conditions``).  Measured at the
 3 x 3 positions x 6-12 frames: dataset A is 43 % accurate under all its conditions, 87 % without the
 obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
 
-A is the easiest and E the hardest.  The conditions were chosen to make the *baseline* (unfiltered)
-errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking only at
-the baseline medians and the pose-return rate, never at the filtered results; every value is written
-to results.json.  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources on,
-session glenoid-paper, seed 2026), SIFT-EPnP median E_r / E_t and share of frames returning a pose:
-A 1.5 deg / 2.0 mm / 99%, B 1.4 / 1.9 / 95%, C 1.9 / 4.4 / 78%, D 4.0 / 7.4 / 92%, E 12.9 / 8.2 / 16%
-(SIFT-SQPnP: A 0.8 / 1.7, B 1.1 / 1.5, C 1.7 / 3.4, D 2.2 / 5.3, E 3.4 / 4.1).  The earlier, milder
-conditions gave 0.3-1.6 deg / 0.7-3.4 mm.  B's gravel photo carries the most texture, so it takes
-stronger obscuration than A for a similar difficulty; the retina (C) and fur (D) photos carry the
-least, so milder conditions already make them harder.  E returns a pose in few frames: its median
-rests on few poses (about 24 of 150 in that run).  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
+E is the hardest; A and B are the easiest.  The conditions were chosen to make the *baseline*
+(unfiltered) errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking
+only at the baseline medians and the pose-return rate, never at the filtered results; every value is
+written to results.json.  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources
+on, session glenoid-paper, seed 2026), SIFT-EPnP median E_r / E_t and share of frames returning a pose:
+A 3.1 deg / 1.8 mm / 67%, B 2.0 / 4.0 / 95%, C 3.6 / 7.9 / 51%, D 3.8 / 5.9 / 59%, E 13.6 / 19.5 / 12%
+(SIFT-SQPnP: A 1.9 / 1.8, B 1.7 / 3.7, C 2.1 / 3.4, D 2.2 / 3.9, E 3.5 / 4.5).  Adding the wound edge at the
+sheets' earlier coverage (35-65 %) made the baseline too hard (SIFT-EPnP C 7.7 deg / 16.5 mm, D 11.4 / 17.4,
+E 31 / 58), so the sheets now cover 15-45 %.  B's gravel photo carries the most texture, so it takes
+stronger obscuration than A for a similar difficulty; the retina (C) and fur (D) photos carry the least,
+so milder conditions already make them harder.  E returns a pose in few frames: its median rests on few
+poses (about 18 of 150 in that run).  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
 change any field (names are checked).
 """
 
@@ -78,6 +85,10 @@ class Dataset:
     fluid_patches: int = 0                         # fluid-like patches on the target
     fluid_alpha: float = 0.0
     occluder_probability: float = 0.0              # an instrument crosses the view in this share of frames
+    # the wound's edge: retracted tissue standing above the target on one side (fixed anatomy)
+    wound_edge_height_m: float = 0.0               # height of the tissue margin above the target plane (0 = none)
+    wound_edge_offset_m: float = 0.0               # its edge's signed distance from the target centre, along azimuth
+    wound_edge_azimuth_deg: float = 0.0            # approach-frame direction (from +x toward +y) the tissue lies in
     # camera
     blur_sigma_px: Range = (0.0, 0.0)              # defocus
     motion_blur_px: Range = (0.0, 0.0)             # length of linear motion blur (robot settling)
@@ -102,6 +113,12 @@ class Dataset:
             raise ConfigError(f"dataset {self.name}: jpeg_quality must be within 1-100")
         if self.glare_strength < 0 or self.glare_radius_m <= 0:
             raise ConfigError(f"dataset {self.name}: glare_strength must be >= 0 and glare_radius_m > 0")
+        if not 0.0 <= self.wound_edge_height_m <= 0.3:
+            raise ConfigError(f"dataset {self.name}: wound_edge_height_m must be within 0-0.3 m (0 = no wound edge), "
+                              f"got {self.wound_edge_height_m}")
+        if abs(self.wound_edge_offset_m) > self.width_m:
+            raise ConfigError(f"dataset {self.name}: wound_edge_offset_m {self.wound_edge_offset_m} m lies beyond the "
+                              f"target (|offset| must be <= its width, {self.width_m} m)")
 
     def with_changes(self, changes: Mapping[str, Any]) -> "Dataset":
         """A copy with fields replaced; an unknown field names the nearest valid one."""
@@ -134,7 +151,8 @@ class Dataset:
     def lighting_only(self) -> "Dataset":
         """The target photo and lighting of this dataset without its plastic sheet, fluid, instrument and
         settling blur: the conditions of the paper's navigation trials, which changed "the localization
-        target and lighting conditions" between trials and stopped the robot at each re-evaluation."""
+        target and lighting conditions" between trials and stopped the robot at each re-evaluation.  The
+        wound's edge stays: it is the anatomy around the target, not an obscuration laid over it."""
         return replace(self, haze_alpha=0.0, haze_coverage=0.0, haze_blur_px=0.0, fluid_patches=0, fluid_alpha=0.0,
                        occluder_probability=0.0, motion_blur_px=(0.0, 0.0),
                        description=f"{self.description}; target and lighting only (no sheet, fluid, instrument "
@@ -145,45 +163,59 @@ class Dataset:
         return ":" not in self.target or Path(self.target).exists()
 
 
+#: The wound's margin of every built-in dataset: retracted tissue 0.18 m above the target whose edge lies straight
+#: above the target's centre line (seen from straight above it hides half the target; each dataset's azimuth
+#: puts it on another side).  Chosen from the geometry alone: from the 14-deg-oblique starting directions on
+#: the tissue's side the visible strip of target narrows from ~54 mm at 0.6 m to ~32 mm at 0.35 m, from those
+#: on the other side it widens to ~150-170 mm.
+WOUND_HEIGHT_M = 0.18
+
 #: The built-in conditions, easiest (A) to hardest (E) by their measured *baseline* errors (see the
 #: module docstring).  B's gravel photo carries the most texture, so it takes stronger obscuration than A
 #: for a similar difficulty; C's and D's photos carry the least, so they need less to be harder.
 DATASETS: dict[str, Dataset] = {d.name: d for d in (
     Dataset("A", "skimage:ihc", "immunohistochemistry tissue photo, lamp well off axis, moderate glare, "
-            "sheet (alpha 0.5) over 35%, settling blur up to 4 px",
+            "sheet (alpha 0.5) over 15%, settling blur up to 4 px, wound edge on the +x side",
             light_direction=(0.3, 0.2, -1.0), lamp_position_m=(0.45, 0.30, 0.60), glare_strength=0.8,
             glare_radius_m=0.025, glare_spots=(0, 2), gain=(0.8, 1.2),
-            haze_alpha=0.5, haze_coverage=0.35, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            haze_alpha=0.5, haze_coverage=0.15, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
             occluder_probability=0.15, blur_sigma_px=(0.7, 1.2), motion_blur_px=(0.0, 4.0),
-            noise_sigma=(2.0, 5.0), jpeg_quality=(75, 92)),
+            noise_sigma=(2.0, 5.0), jpeg_quality=(75, 92),
+            wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=0.0),
     Dataset("B", "skimage:gravel", "gravel photo (bone-like grain, richest texture), lamp nearer the axis, "
-            "sheet (alpha 0.65) over half, fluid, instrument in 30% of frames, settling blur up to 6 px",
+            "sheet (alpha 0.65) over 25%, fluid, instrument in 30% of frames, settling blur up to 6 px, "
+            "wound edge on the +y side",
             light_direction=(-0.2, 0.3, -1.0), lamp_position_m=(-0.20, 0.15, 0.65),
             glare_strength=1.1, glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.35),
-            haze_alpha=0.65, haze_coverage=0.5, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
+            haze_alpha=0.65, haze_coverage=0.25, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
             occluder_probability=0.3, blur_sigma_px=(0.9, 1.5), motion_blur_px=(0.0, 6.0),
-            noise_sigma=(3.0, 6.5), jpeg_quality=(70, 90)),
+            noise_sigma=(3.0, 6.5), jpeg_quality=(70, 90),
+            wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=90.0),
     Dataset("C", "skimage:retina", "fundus photo (CLAHE-enhanced: vessels on a plain background), glare, "
-            "sheet (alpha 0.48) over 40%, fluid, settling blur up to 4 px",
+            "sheet (alpha 0.48) over 20%, fluid, settling blur up to 4 px, wound edge on the -x side",
             enhance="clahe", light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70),
             glare_strength=0.85, glare_radius_m=0.025, glare_spots=(0, 3), gain=(0.7, 1.22),
-            haze_alpha=0.48, haze_coverage=0.4, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
+            haze_alpha=0.48, haze_coverage=0.2, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
             occluder_probability=0.22, blur_sigma_px=(0.65, 1.2), motion_blur_px=(0.0, 4.0),
-            noise_sigma=(2.5, 5.0), jpeg_quality=(75, 92)),
-    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side (strong glare), sheet (alpha 0.58) over 47%, "
-            "fluid, instrument in 30% of frames, settling blur up to 5 px",
+            noise_sigma=(2.5, 5.0), jpeg_quality=(75, 92),
+            wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=180.0),
+    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side (strong glare), sheet (alpha 0.58) over 25%, "
+            "fluid, instrument in 30% of frames, settling blur up to 5 px, wound edge on the -y side",
             light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=1.05,
             glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.3),
-            haze_alpha=0.58, haze_coverage=0.47, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
+            haze_alpha=0.58, haze_coverage=0.25, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
             occluder_probability=0.3, blur_sigma_px=(0.8, 1.3), motion_blur_px=(0.0, 5.0),
-            noise_sigma=(2.5, 6.0), jpeg_quality=(70, 89)),
+            noise_sigma=(2.5, 6.0), jpeg_quality=(70, 89),
+            wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=270.0),
     Dataset("E", "skimage:ihc", "tissue photo under the lamp (saturating glare on the target), thick sheet "
-            "(alpha 0.8) over 65%, fluid, instrument in half the frames, settling blur up to 8 px, strong noise",
+            "(alpha 0.8) over 45%, fluid, instrument in half the frames, settling blur up to 8 px, strong noise, "
+            "wound edge on the +x+y side",
             light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.05, 0.05, 0.65),
             glare_strength=1.5, glare_radius_m=0.045, glare_spots=(2, 4), gain=(0.4, 1.5),
-            haze_alpha=0.8, haze_coverage=0.65, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.7,
+            haze_alpha=0.8, haze_coverage=0.45, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.7,
             occluder_probability=0.5, blur_sigma_px=(1.0, 1.8), motion_blur_px=(0.0, 8.0),
-            noise_sigma=(4.0, 8.0), jpeg_quality=(60, 85)),
+            noise_sigma=(4.0, 8.0), jpeg_quality=(60, 85),
+            wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=45.0),
 )}
 
 

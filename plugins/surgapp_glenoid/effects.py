@@ -55,10 +55,12 @@ def make_layout(ds: Dataset, height_m: float, rng: np.random.Generator) -> Layou
     return Layout(sheet=sheet, sheet_tint=float(rng.uniform(200, 235)), fluid=tuple(fluid))
 
 
-def _plane_coords(K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(H, W, 2) approach-frame (x, y) of the point on the target plane z = 0 seen by each pixel."""
+def _plane_coords(K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int], z: float = 0.0) -> np.ndarray:
+    """(H, W, 2) approach-frame (x, y) of the point on the plane at height ``z`` (0: the target plane) seen by
+    each pixel; NaN where the pixel's ray meets that plane behind the camera."""
     W, Hh = size
-    H = K @ np.column_stack([T_cam_A[:3, 0], T_cam_A[:3, 1], T_cam_A[:3, 3]])  # plane -> image homography
+    origin = T_cam_A[:3, 2] * z + T_cam_A[:3, 3]
+    H = K @ np.column_stack([T_cam_A[:3, 0], T_cam_A[:3, 1], origin])  # plane -> image homography
     Hinv = np.linalg.inv(H)
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(Hh, dtype=np.float64))
     pts = np.stack([u, v, np.ones_like(u)], -1) @ Hinv.T
@@ -121,9 +123,45 @@ def scene_effects(image: np.ndarray, ds: Dataset, layout: Layout, K: np.ndarray,
     if ds.glare_strength > 0:
         g = np.clip(_glare(ds, K, T_cam_A, (W, H), rng), 0, 255).astype(np.uint8)
         img = cv2.add(img, cv2.merge([g, g, g]))
+    if ds.wound_edge_height_m > 0:
+        img = _wound_edge(img, ds, K, T_cam_A)
     if ds.occluder_probability > 0 and rng.random() < ds.occluder_probability:
         img = _instrument(img, rng)
     return img
+
+
+def wound_edge_mask(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int],
+                    step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) coverage in [0, 1] of the wound's edge and (H, W) depth of each covered pixel into the tissue (m).
+
+    The tissue is the half-plane beyond the edge line at the margin's height; a pixel is covered when its ray
+    crosses that plane inside the half-plane before reaching the target, so how much of the target the edge
+    hides depends on the camera's direction (parallax) and grows as the camera comes closer."""
+    W, H = size
+    Ks = K.copy()
+    Ks[:2] /= step
+    Ks[:2, 2] = (K[:2, 2] + 0.5) / step - 0.5
+    small = (-(-W // step), -(-H // step))
+    xy = _plane_coords(Ks, T_cam_A, small, z=ds.wound_edge_height_m)
+    az = np.deg2rad(ds.wound_edge_azimuth_deg)
+    depth = np.nan_to_num(xy[..., 0] * np.cos(az) + xy[..., 1] * np.sin(az) - ds.wound_edge_offset_m, nan=-1.0)
+    cover = (depth > 0).astype(np.float32)
+    return (cv2.resize(cover, (W, H), interpolation=cv2.INTER_LINEAR),
+            cv2.resize(depth.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR))
+
+
+def _wound_edge(img: np.ndarray, ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray) -> np.ndarray:
+    """Retracted tissue over the image where :func:`wound_edge_mask` covers it: smooth wet-tissue colour,
+    darker toward its rim (the wound wall), without texture that could match the target's features."""
+    H, W = img.shape[:2]
+    cover, depth = wound_edge_mask(ds, K, T_cam_A, (W, H))
+    if not cover.any():
+        return img
+    shade = 0.55 + 0.45 * np.clip(depth / 0.015, 0.0, 1.0)  # shadowed wall at the rim
+    tissue = np.stack([95.0 * shade, 100.0 * shade, 170.0 * shade], -1).astype(np.float32)  # BGR, pink-red
+    alpha = cv2.GaussianBlur(cover, (0, 0), 1.0)[..., None]
+    out = img.astype(np.float32) * (1.0 - alpha) + tissue * alpha
+    return np.clip(out, 0, 255).astype(np.uint8)
 
 
 def _glare(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int],

@@ -140,3 +140,62 @@ def test_lamp_mirrored_onto_one_approach_glares_that_approach_only():
         for other in ((0.0, 0.0), (-10.0, 10.0)):
             off = np.linalg.norm(lamp_mirror_point(lamp, T_A_cam(*other, d)[:3, 3]))
             assert off > 0.04  # metres: the highlight has moved toward the target's edge
+
+
+@pytest.mark.parametrize("direction,distance", [((0.0, 0.0), 0.6), ((10.0, 10.0), 0.6), ((10.0, 10.0), 0.35),
+                                                ((-10.0, -10.0), 0.45)])
+def test_wound_edge_hides_the_target_beyond_its_parallax_line(direction, distance):
+    """Closed form: a target point p (z = 0) is hidden when the ray from the camera c to p crosses the
+    margin's plane z = H beyond the edge, i.e. when n.p > (e - H n.c / c_z) / (1 - H / c_z)."""
+    from surgapp_glenoid.effects import wound_edge_mask
+    H, e, az = 0.18, 0.01, 30.0
+    ds = DATASETS["A"].with_changes(dict(wound_edge_height_m=H, wound_edge_offset_m=e, wound_edge_azimuth_deg=az))
+    K = np.array([[615.0, 0, 322.5], [0, 613.0, 236.8], [0, 0, 1]])
+    T_A_c = T_A_cam(*direction, distance)
+    T_c_A = np.linalg.inv(T_A_c)
+    cover, _ = wound_edge_mask(ds, K, T_c_A, (640, 480))
+    n = np.array([np.cos(np.deg2rad(az)), np.sin(np.deg2rad(az))])
+    c = T_A_c[:3, 3]
+    bound = (e - H * (n @ c[:2]) / c[2]) / (1 - H / c[2])
+    along = np.array([-n[1], n[0]])
+    checked = 0
+    for s in np.linspace(-0.05, 0.05, 5):
+        for side, want in ((-0.01, 0.0), (0.01, 1.0)):
+            p = (bound + side) * n + s * along
+            cam = T_c_A[:3, :3] @ np.append(p, 0.0) + T_c_A[:3, 3]
+            u, v = (K @ cam)[:2] / cam[2]
+            if 2 <= u < 638 and 2 <= v < 478:
+                assert cover[int(round(v)), int(round(u))] == pytest.approx(want, abs=0.05)
+                checked += 1
+    assert checked >= 4
+
+
+def test_wound_edge_is_kept_by_lighting_only_and_checked():
+    ds = DATASETS["B"]
+    assert ds.wound_edge_height_m > 0
+    assert ds.lighting_only().wound_edge_height_m == ds.wound_edge_height_m  # fixed anatomy, not obscuration
+    with pytest.raises(ConfigError, match="wound_edge_height_m"):
+        ds.with_changes({"wound_edge_height_m": 0.5})
+    with pytest.raises(ConfigError, match="wound_edge_offset_m"):
+        ds.with_changes({"wound_edge_offset_m": 0.5})
+
+
+def test_wound_edge_makes_the_tissue_side_approach_see_less_target():
+    """Parallax: the oblique approach on the tissue's side has most of the target hidden, the opposite one
+    little of it, and from straight above the edge (offset 0) hides half of it."""
+    from surgapp_glenoid.effects import wound_edge_mask
+    ds = _clean().with_changes(dict(wound_edge_height_m=0.18, wound_edge_offset_m=0.0, wound_edge_azimuth_deg=0.0))
+    K = np.array([[615.0, 0, 322.5], [0, 613.0, 236.8], [0, 0, 1]])
+    w = ds.width_m / 2
+    grid = np.stack(np.meshgrid(np.linspace(-w, w, 41), np.linspace(-w, w, 41)), -1).reshape(-1, 2)
+
+    def hidden_share(direction):
+        T_c_A = np.linalg.inv(T_A_cam(*direction, 0.5))
+        cover, _ = wound_edge_mask(ds, K, T_c_A, (640, 480))
+        cam = grid @ T_c_A[:3, :2].T + T_c_A[:3, 3]
+        uv = np.round((cam @ K.T)[:, :2] / cam[:, 2:3]).astype(int)
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+        return float(np.mean(cover[uv[inside, 1], uv[inside, 0]] > 0.5))
+
+    assert hidden_share((0.0, 0.0)) == pytest.approx(0.5, abs=0.05)
+    assert hidden_share((0.0, 10.0)) > 0.7 > 0.3 > hidden_share((0.0, -10.0))  # phi > 0 puts the camera at +x

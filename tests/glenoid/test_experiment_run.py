@@ -18,7 +18,7 @@ from surgapp_glenoid.records import read_csv
 SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
 TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"A\"",
         "params.train_configuration=\"SIFT-EPnP\"", "params.layer_first_m=0.40", "params.layer_last_m=0.55",
-        "params.layer_spacing_m=0.15", "params.grid=3", "params.frames_per_position=2",
+        "params.layer_spacing_m=0.15", "params.grid=3", "params.frames_per_position=4",
         "params.nav_datasets=[\"A\"]", "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
         "params.nav_start_m=0.55", "params.nav_goal_m=0.45", "params.nav_frames=2", "params.nav_resample_frames=1",
         "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5"]
@@ -62,7 +62,7 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
     for key in ("table1", "table2", "table3", "navigation", "summary"):
         assert key in data
     recs = read_csv(out / "artifacts" / "frames.csv")
-    assert len(recs) == 2 * 9 * 2  # layers x positions x frames, unreachable ones included
+    assert len(recs) == 2 * 9 * 4  # layers x positions x frames, unreachable ones included
     held_out = [r for r in recs if r.ok and not r.in_training]
     row = data["table1"][0]
     assert (row["configuration"], row["dataset"]) == ("SIFT-EPnP", "A")
