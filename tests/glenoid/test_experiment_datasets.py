@@ -199,3 +199,15 @@ def test_wound_edge_makes_the_tissue_side_approach_see_less_target():
 
     assert hidden_share((0.0, 0.0)) == pytest.approx(0.5, abs=0.05)
     assert hidden_share((0.0, 10.0)) > 0.7 > 0.3 > hidden_share((0.0, -10.0))  # phi > 0 puts the camera at +x
+
+
+def test_wound_edge_leaves_a_narrow_strip_of_inliers_from_the_tissue_side():
+    """Through the whole render + pipeline: from the approach leaning over the tissue the inliers lie in a
+    narrow strip (small f2, fewer of them) while the opposite approach sees most of the target."""
+    errors = ErrorSources(calibration="exact", lens_distortion=False, ground_truth="truth", target_sag_mm=0.0,
+                          motion_blur=False)
+    ds = _clean().with_changes(dict(wound_edge_height_m=0.18, wound_edge_offset_m=0.0, wound_edge_azimuth_deg=0.0))
+    res = sample_batch(_spec(ds, errors, [T_A_cam(0.0, 10.0, 0.45), T_A_cam(0.0, -10.0, 0.45)]), unit_seed(2, "w"))
+    over, clear = res.records
+    assert clear.ok and clear.accurate and over.ok
+    assert over.f1 < 0.5 * clear.f1 and over.f2 < 0.5 * clear.f2  # measured: 76 vs 345 inliers, f2 10 vs 39 mm
