@@ -150,6 +150,19 @@ def wound_edge_mask(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple
             cv2.resize(depth.astype(np.float32), (W, H), interpolation=cv2.INTER_LINEAR))
 
 
+def wound_edge_outline(ds: Dataset, reach_m: float = 0.15) -> np.ndarray:
+    """(5, 3) closed outline, in the approach frame, of the tissue beyond the wound's edge: the edge line
+    across the target and ``reach_m`` of tissue behind it (for the 3D view; the tissue itself is unbounded)."""
+    az = np.deg2rad(ds.wound_edge_azimuth_deg)
+    n, along = np.array([np.cos(az), np.sin(az)]), np.array([-np.sin(az), np.cos(az)])
+    half = 0.75 * ds.width_m
+    e = ds.wound_edge_offset_m
+    corners = [e * n - half * along, e * n + half * along, (e + reach_m) * n + half * along,
+               (e + reach_m) * n - half * along]
+    xy = np.array(corners + corners[:1])
+    return np.column_stack([xy, np.full(len(xy), ds.wound_edge_height_m)])
+
+
 def _wound_edge(img: np.ndarray, ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray) -> np.ndarray:
     """Retracted tissue over the image where :func:`wound_edge_mask` covers it: smooth wet-tissue colour,
     darker toward its rim (the wound wall), without texture that could match the target's features."""

@@ -243,6 +243,16 @@ class _Recording:
         self.K = np.array(protocol.camera.K_est)
         self.dist = np.array(protocol.camera.dist_est)
         self.outline = None
+        self._wound_edges()
+
+    def _wound_edges(self) -> None:
+        """Each dataset's wound edge in the 3D view, where it stands above the target."""
+        from .effects import wound_edge_outline
+        T = self.p.rig.T_world_target
+        for ds in self.p.datasets:
+            if ds.wound_edge_height_m > 0:
+                pts = wound_edge_outline(ds) @ T[:3, :3].T + T[:3, 3]
+                self.r.log_lines3d(f"glenoid/3d/scene/{ds.name}/wound_edge", [pts], colors=[200, 90, 90])
 
     def _outline_px(self, ds, T_cam_model) -> np.ndarray:
         from .experiment import target_model_for

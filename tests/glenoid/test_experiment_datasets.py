@@ -211,3 +211,12 @@ def test_wound_edge_leaves_a_narrow_strip_of_inliers_from_the_tissue_side():
     over, clear = res.records
     assert clear.ok and clear.accurate and over.ok
     assert over.f1 < 0.5 * clear.f1 and over.f2 < 0.5 * clear.f2  # measured: 76 vs 345 inliers, f2 10 vs 39 mm
+
+
+def test_wound_edge_outline_lies_on_the_edge_line_at_its_height():
+    from surgapp_glenoid.effects import wound_edge_outline
+    ds = DATASETS["A"].with_changes(dict(wound_edge_offset_m=0.02, wound_edge_azimuth_deg=90.0))
+    pts = wound_edge_outline(ds, reach_m=0.1)
+    assert np.allclose(pts[:, 2], ds.wound_edge_height_m)
+    assert np.allclose(pts[:2, 1], 0.02) and np.allclose(pts[2:4, 1], 0.12)  # azimuth 90 deg: the tissue lies at +y
+    assert np.allclose(pts[0], pts[-1])

@@ -108,6 +108,7 @@ def test_tiny_run_recording_holds_images_overlays_poses_scalars_and_events(tiny_
     assert any("EncodedImage:blob" in c for e, c in ents.items() if e == "/glenoid/camera")
     assert "/glenoid/camera/keypoints" in ents and "/glenoid/camera/inliers" in ents
     assert "/glenoid/3d/camera/target_true" in ents
+    assert "/glenoid/3d/scene/A/wound_edge" in ents
     assert any(e.startswith("/glenoid/scalars/SIFT") or "/glenoid/scalars/A/" in e for e in ents)
     assert any(e.startswith("/glenoid/scalars/R/") for e in ents)
     assert any(e.startswith("/glenoid/scalars/nav/") for e in ents)
