@@ -4,7 +4,10 @@ Why image space: pybullet's EGL renderer honours only the light direction (no sp
 transparency; see notes/glenoid-sim.md), so the examination lamp's highlight, the semi-opaque plastic
 sheet and the fluid are drawn here, placed by the true camera pose so they stay fixed on the target
 while the camera moves.  The highlight sits at the lamp's mirror point on the target plane: it moves
-across the target with the camera, which is what makes some workspace positions bad.
+across the target with the camera, which is what makes some workspace positions bad.  The wound's edge,
+tissue standing above the target on one side, hides by parallax a part of the target that depends on the
+camera's direction and distance; it is drawn here too, not as a pybullet body, because the sheet and
+glare drawn here lie beneath it.
 
 Scene effects act on the ideal (undistorted) render; camera effects (exposure gain, defocus, motion
 blur, noise, JPEG) act afterwards, in the order a real camera applies them.
@@ -80,6 +83,14 @@ def _project_polygon(poly_xy: np.ndarray, K: np.ndarray, T_cam_A: np.ndarray) ->
     return (uv[:, :2] / uv[:, 2:3]).astype(np.float32)
 
 
+def _downscaled(K: np.ndarray, size: tuple[int, int], step: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """K and image size for evaluating a smooth effect every ``step`` pixels (pixel centres kept aligned)."""
+    Ks = K.copy()
+    Ks[:2] /= step
+    Ks[:2, 2] = (K[:2, 2] + 0.5) / step - 0.5
+    return Ks, (-(-size[0] // step), -(-size[1] // step))
+
+
 def lamp_mirror_point(lamp: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """Where the lamp's specular reflection on the plane z = 0 reaches the camera (approach frame)."""
     mirrored = np.array([camera[0], camera[1], -camera[2]])
@@ -138,10 +149,7 @@ def wound_edge_mask(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple
     crosses that plane inside the half-plane before reaching the target, so how much of the target the edge
     hides depends on the camera's direction (parallax) and grows as the camera comes closer."""
     W, H = size
-    Ks = K.copy()
-    Ks[:2] /= step
-    Ks[:2, 2] = (K[:2, 2] + 0.5) / step - 0.5
-    small = (-(-W // step), -(-H // step))
+    Ks, small = _downscaled(K, size, step)
     xy = _plane_coords(Ks, T_cam_A, small, z=ds.wound_edge_height_m)
     az = np.deg2rad(ds.wound_edge_azimuth_deg)
     depth = np.nan_to_num(xy[..., 0] * np.cos(az) + xy[..., 1] * np.sin(az) - ds.wound_edge_offset_m, nan=-1.0)
@@ -182,10 +190,7 @@ def _glare(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int
     """(H, W) added brightness of the lamp's highlight and wet-surface spots, evaluated every ``step``
     pixels (the highlight is smooth) and interpolated up."""
     W, H = size
-    Ks = K.copy()
-    Ks[:2] /= step
-    Ks[:2, 2] = (K[:2, 2] + 0.5) / step - 0.5
-    small = (-(-W // step), -(-H // step))
+    Ks, small = _downscaled(K, size, step)
     xy = _plane_coords(Ks, T_cam_A, small).astype(np.float32)
     cam = -T_cam_A[:3, :3].T @ T_cam_A[:3, 3]
     centre = lamp_mirror_point(np.asarray(ds.lamp_position_m, float), cam)
