@@ -143,3 +143,14 @@ def test_bad_navigation_conditions_fail_before_sampling(tmp_path, conditions, me
     assert outcome.status == "failed" and outcome.error_kind == "config"
     assert message in outcome.error
     assert not (tmp_path / "run" / "artifacts" / "frames.csv").exists()
+
+
+def test_paper_session_runs_the_full_protocol_with_five_navigation_trials():
+    """The shipped full-protocol session keeps the paper's design: every dataset and configuration, the
+    6 x 7 x 7 grid at 20 frames, and five trials, the last on E under all of its conditions."""
+    params = load_session(SESSIONS / "glenoid-paper.toml").params
+    assert params["datasets"] == ["A", "B", "C", "D", "E"] and len(params["configurations"]) == 4
+    assert (params["grid"], params["frames_per_position"], params["layer_first_m"], params["layer_last_m"]) == (7, 20, 0.35, 0.60)
+    assert params["nav_datasets"] == ["A", "B", "C", "D", "E"]
+    assert len(params["nav_conditions"]) == len(params["nav_glare_direction"]) == 5
+    assert params["nav_conditions"][-1] == "dataset" and params["nav_configuration"] == params["train_configuration"]
