@@ -25,13 +25,13 @@ the same share of the target from every direction (measured: within +-4 percenta
 edge stands above the target, so parallax makes it hide more of the target the more the camera leans
 over the tissue and the closer it comes: from that side only a narrow strip of target stays in view, whose
 keypoints lie near one line (the pose is poorly conditioned about it: what factor f2 measures), while from
-the other side most of the target is seen.  Measured in
+the other side most of the target is seen.  Measured before the wound edge, in
 a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
 approach returned a pose in 4% of frames against 88-100% for the other four.
 
 Navigation trials (paper IV-D: "the localization target and lighting conditions were changed between
 each trial") can run under a dataset's target photo and lamp only, ``Dataset.lighting_only``: no sheet,
-fluid, instrument or settling blur (``params.nav_conditions``).  Measured at the 0.6 m starting distance,
+fluid, instrument or settling blur (``params.nav_conditions``).  Measured before the wound edge, at the 0.6 m starting distance,
 3 x 3 positions x 6-12 frames: dataset A is 43 % accurate under all its conditions, 87 % without the
 obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
 
@@ -170,7 +170,7 @@ class Dataset:
 #: on the other side it widens to ~150-170 mm.
 WOUND_HEIGHT_M = 0.18
 
-#: The built-in conditions, easiest (A) to hardest (E) by their measured *baseline* errors (see the
+#: The built-in conditions, A and B the easiest, E the hardest by their measured *baseline* errors (see the
 #: module docstring).  B's gravel photo carries the most texture, so it takes stronger obscuration than A
 #: for a similar difficulty; C's and D's photos carry the least, so they need less to be harder.
 DATASETS: dict[str, Dataset] = {d.name: d for d in (
