@@ -178,11 +178,15 @@ def _wound_edge(img: np.ndarray, ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray
     cover, depth = wound_edge_mask(ds, K, T_cam_A, (W, H))
     if not cover.any():
         return img
+    alpha = cv2.GaussianBlur(cover, (0, 0), 1.0)
+    x, y, w, h = cv2.boundingRect((alpha > 0).astype(np.uint8))  # blend only where the tissue reaches
+    alpha, depth = alpha[y:y + h, x:x + w, None], depth[y:y + h, x:x + w]
     shade = 0.55 + 0.45 * np.clip(depth / 0.015, 0.0, 1.0)  # shadowed wall at the rim
     tissue = np.stack([95.0 * shade, 100.0 * shade, 170.0 * shade], -1).astype(np.float32)  # BGR, pink-red
-    alpha = cv2.GaussianBlur(cover, (0, 0), 1.0)[..., None]
-    out = img.astype(np.float32) * (1.0 - alpha) + tissue * alpha
-    return np.clip(out, 0, 255).astype(np.uint8)
+    out = img.copy()
+    out[y:y + h, x:x + w] = np.clip(img[y:y + h, x:x + w].astype(np.float32) * (1.0 - alpha) + tissue * alpha,
+                                    0, 255).astype(np.uint8)
+    return out
 
 
 def _glare(ds: Dataset, K: np.ndarray, T_cam_A: np.ndarray, size: tuple[int, int],
