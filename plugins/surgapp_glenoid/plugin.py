@@ -30,6 +30,7 @@ from .experiment import ErrorSources, camera_model
 from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
 from .pipeline import CONFIGURATIONS
 from .protocol import NavSpec, Protocol, Rig, table3_from_trials
+from .recorded_sampling import load_recorded_sampling
 from .records import to_arrays, write_csv
 from .workspace import GridSpec, approach_frame
 
@@ -58,10 +59,13 @@ class GlenoidPlugin(Plugin):
         Param("grid", int, 7, "positions per side of each layer", min=1, max=15),
         Param("step_deg", float, 5.0, "view-angle change between neighbouring positions", min=0.5, max=20, unit="deg"),
         Param("frames_per_position", int, 20, "frames captured at each position", min=1, max=200),
-        Param("train_dataset", str, "A", "dataset whose poses train the SVM"),
+        Param("train_dataset", str, "A", "dataset whose poses train the SVM, or 'all' (every dataset of "
+              "train_configuration)"),
         Param("train_configuration", str, "SIFT-EPnP", "configuration whose poses train the SVM"),
         Param("train_fraction", float, 0.2, "stratified share of that cell used for training", min=0.01, max=0.9),
         Param("svm_model", str, "", "load this SVM model file (JSON) instead of training"),
+        Param("workspace_from", str, "", "reuse the workspace sampling of this earlier run directory (same "
+              "conditions and seed) instead of sampling again; training, tables and navigation run afresh"),
         Param("ransac_reproj_px", float, 6.0, "PnP-RANSAC inlier threshold (also f3's clip)", min=0.5, max=50, unit="px"),
         Param("calibration", str, "simulated", "K/dist the pipeline uses", choices=("simulated", "exact")),
         Param("lens_distortion", bool, True, "the camera really distorts (the calibration's residual remains)"),
@@ -102,11 +106,29 @@ class GlenoidPlugin(Plugin):
         protocol.on_batch, protocol.on_stop = rec.batch, rec.stop
         ctx.log.info("target models: %s", protocol.check_targets())
 
-        views, batches = protocol.sample_workspace()
+        if config["workspace_from"]:
+            sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
+                                              ctx.session.get("sim") or {}, protocol.configurations)
+            ctx.log.info("workspace sampling reused from %s (%d frame records)", sampling.source, len(sampling.records))
+            rec.r.log_text("glenoid/events", f"workspace sampling reused from run {sampling.run_id} "
+                           f"({sampling.source}); its images are in that run's recording")
+            records = list(sampling.records)
+            sampled = {"conditions": {**sampling.conditions, "workspace_from": sampling.source},
+                       "ground_truth": sampling.ground_truth,
+                       "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
+        else:
+            views, batches = protocol.sample_workspace()
+            records = [r for b in batches for r in b.records]
+            infos = [v for b in batches for v in b.views]
+            sampled = {"conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
+                                      "reachable_positions": sum(v.T_world_cam is not None for v in views),
+                                      "unreachable": [{"position": v.key, "reason": v.reason} for v in views
+                                                      if v.T_world_cam is None]},
+                       "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
+                       "timings": {"render_s": sum(b.render_s for b in batches),
+                                   "pipeline_s": sum(b.pipeline_s for b in batches),
+                                   "frames": len(records) // max(1, len(protocol.configurations))}}
         ctx.check_cancelled()
-        records = [r for b in batches for r in b.records]
-        details = [d for b in batches for d in b.details]
-        infos = [v for b in batches for v in b.views]
         raw, std, train_idx, train_info = protocol.train(records)
         recs_raw = protocol.predict(records, raw, train_idx)
         recs_std = protocol.predict(records, std, train_idx)
@@ -137,18 +159,11 @@ class GlenoidPlugin(Plugin):
             "table1": t1, "table2": t2, "table3": t3, "navigation": trials, "summary": summary,
             "ablation_standardized": {"table1": t1s, "table2": t2s, "summary": metrics.summary(t1s, t2s)},
             "training": train_info,
-            "conditions": {"datasets": [d.to_json() for d in protocol.datasets],
-                           "error_sources": asdict(protocol.errors), "camera": protocol.camera.to_json(),
-                           "grid": asdict(protocol.grid) | {"positions": len(views)},
-                           "reachable_positions": sum(v.T_world_cam is not None for v in views),
-                           "unreachable": [{"position": v.key, "reason": v.reason} for v in views
-                                           if v.T_world_cam is None]},
-            "ground_truth": _gt_summary(infos, details),
+            "conditions": sampled["conditions"],
+            "ground_truth": sampled["ground_truth"],
             "analysis": _analysis(arr),
             "positions": pos,
-            "timings": protocol.timings | {"render_s": sum(b.render_s for b in batches),
-                                           "pipeline_s": sum(b.pipeline_s for b in batches),
-                                           "frames": len(records) // max(1, len(protocol.configurations))},
+            "timings": protocol.timings | sampled["timings"],
         }
         results = _clean(results)
         self._artifacts(ctx, results, recs_raw, protocol, trials)
@@ -361,6 +376,12 @@ class _Recording:
         if self.ctx.visuals is not None:
             self.ctx.visuals.put(Text("glenoid.state", state, (10, 34),
                                       (1.0, 0.2, 0.2) if t["outcome"] == FAILURE_FLAGGED else (0.3, 1.0, 0.3)))
+
+
+def _sampling_conditions(protocol: Protocol) -> dict:
+    """What the workspace sampling ran under (results.json "conditions"; a reused sampling must match it)."""
+    return {"datasets": [d.to_json() for d in protocol.datasets], "error_sources": asdict(protocol.errors),
+            "camera": protocol.camera.to_json(), "grid": asdict(protocol.grid)}
 
 
 def _gt_summary(infos: list, details: list) -> dict:

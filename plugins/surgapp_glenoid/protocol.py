@@ -39,6 +39,12 @@ from .workspace import GridSpec as Grid, Position, T_A_cam, approach_frame, plan
 NAV_CONDITIONS = ("dataset", "lighting")
 
 
+#: ``params.train_dataset`` value that trains on every dataset of the training configuration: the reading of
+#: "20% of the labelled data of one experimental configuration" (IV-C) where, as everywhere in the paper,
+#: "configuration" is the pipeline configuration (its Table I column), whose data spans all datasets.
+TRAIN_ALL = "all"
+
+
 @dataclass(frozen=True)
 class NavSpec:
     """Navigation trials: datasets, directions (theta, phi deg), stops, threshold, frames."""
@@ -99,9 +105,9 @@ class Protocol:
             from .factors import FACTOR_NAMES
             self.loaded_model = QualityPredictor.load(svm_model, feature_names=FACTOR_NAMES, f3_clip_px=ransac_px)
         by_name = {d.name: d for d in datasets}
-        if train_dataset not in by_name:
-            raise ConfigError(f"params.train_dataset: {train_dataset!r} is not among params.datasets "
-                              f"{[d.name for d in datasets]}")
+        if train_dataset != TRAIN_ALL and train_dataset not in by_name:
+            raise ConfigError(f"params.train_dataset: {train_dataset!r} is neither {TRAIN_ALL!r} nor among "
+                              f"params.datasets {[d.name for d in datasets]}")
         if train_configuration not in configurations:
             raise ConfigError(f"params.train_configuration: {train_configuration!r} is not among "
                               f"params.configurations {configurations}")
@@ -202,8 +208,7 @@ class Protocol:
     def train(self, records: list[FrameRecord]) -> tuple[QualityPredictor, QualityPredictor, np.ndarray, dict]:
         """Fit the paper's SVM (raw factors) and the standardised ablation on one configuration's 20%."""
         arr = to_arrays(records)
-        cell = (arr["dataset"] == self.train_dataset) & (arr["configuration"] == self.train_configuration) & arr["ok"]
-        idx = np.flatnonzero(cell)
+        idx = training_cell(arr, self.train_dataset, self.train_configuration)
         y = arr["accurate"][idx].astype(int)
         if self.loaded_model is not None:
             raw = self.loaded_model
@@ -342,6 +347,15 @@ class Protocol:
 #: initial path directly rejected" (the paper's Trial 3).  "lower_ranked": every starting direction ranked
 #: below the selected one, reported beside it as a variant.
 TABLE3_RULES = ("rejected_at_start", "lower_ranked")
+
+
+def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:
+    """Indices of the returned poses the SVM's training split is drawn from: one configuration's, of one
+    dataset or of every dataset (:data:`TRAIN_ALL`)."""
+    cell = (arr["configuration"] == configuration) & arr["ok"]
+    if dataset != TRAIN_ALL:
+        cell &= arr["dataset"] == dataset
+    return np.flatnonzero(cell)
 
 
 def table3_from_trials(trials: list[dict], resampled: dict[int, list[FrameRecord]]) -> dict:

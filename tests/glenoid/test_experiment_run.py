@@ -1,5 +1,6 @@
 """A tiny glenoid run end to end through the session runner: results.json keys, artifacts, the recording
-read back, consistency of the tables with the frame records, and bad input failing fast and clearly."""
+read back, consistency of the tables with the frame records, and bad input failing fast and clearly; reusing the
+run's sampling reproduces its tables."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import rerun as rr
 from surgapp.session.config import load_session
 from surgapp.session.runner import run_session
 from surgapp_glenoid.navigation import FAILURE_FLAGGED, REACHED
-from surgapp_glenoid.records import read_csv
+from surgapp_glenoid.protocol import TRAIN_ALL, training_cell
+from surgapp_glenoid.records import FrameRecord, read_csv, to_arrays
 
 SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
 TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"A\"",
@@ -154,3 +156,61 @@ def test_paper_session_runs_the_full_protocol_with_five_navigation_trials():
     assert params["nav_datasets"] == ["A", "B", "C", "D", "E"]
     assert len(params["nav_conditions"]) == len(params["nav_glare_direction"]) == 5
     assert params["nav_conditions"][-1] == "dataset" and params["nav_configuration"] == params["train_configuration"]
+
+
+# ---- reusing a run's workspace sampling (params.workspace_from), training on every dataset
+
+NO_NAV = ["params.nav_datasets=[]", "params.nav_glare_direction=[]", "params.nav_conditions=[]"]
+
+
+
+def _run(tmp_path: Path, overrides: list[str]):
+    out = tmp_path / "reuse"
+    return run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY + overrides), out=out), out
+
+
+@pytest.mark.slow
+def test_reused_sampling_reproduces_the_tables_and_records(tiny_run, tmp_path):
+    _, src = tiny_run
+    outcome, out = _run(tmp_path, [f'params.workspace_from="{src}"'] + NO_NAV)
+    assert outcome.status == "completed", outcome.error
+    a = json.loads((src / "results.json").read_text())["data"]
+    b = json.loads((out / "results.json").read_text())["data"]
+    assert b["table1"] == a["table1"] and b["table2"] == a["table2"] and b["positions"] == a["positions"]
+    assert b["training"]["n_train"] == a["training"]["n_train"] > 0
+    assert b["conditions"]["workspace_from"] == str(src) and b["timings"]["workspace_from"] == str(src)
+    assert "render_s" not in b["timings"] and b["ground_truth"] == a["ground_truth"]
+    assert (out / "artifacts" / "frames.csv").read_text() == (src / "artifacts" / "frames.csv").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("override, what", [("params.frames_per_position=2", "grid"),
+                                            ("params.dataset_overrides={A={haze_alpha=0.1}}", "datasets"),
+                                            ("params.ground_truth=\"truth\"", "error_sources")])
+def test_sampling_under_other_conditions_is_refused_naming_them(tiny_run, tmp_path, override, what):
+    _, src = tiny_run
+    outcome, out = _run(tmp_path, [f'params.workspace_from="{src}"', override] + NO_NAV)
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert f"({what} differ" in outcome.error and "sample afresh" in outcome.error
+    assert not (out / "artifacts" / "frames.csv").exists()
+
+
+def test_a_missing_run_directory_is_a_config_error(tmp_path):
+    outcome, _ = _run(tmp_path, [f'params.workspace_from="{tmp_path}/nowhere"'] + NO_NAV)
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert "nowhere/run.json does not exist" in outcome.error and "completed glenoid run" in outcome.error
+
+
+def test_the_all_training_cell_spans_every_dataset_of_one_configuration():
+    def rec(ds: str, conf: str, ok: bool) -> FrameRecord:
+        nan = float("nan")
+        return FrameRecord(ds, conf, 0, 0, 0, 0, True, ok, 50.0 if ok else nan, 1.0 if ok else nan,
+                           1.0 if ok else nan, 1.0 if ok else nan, 1.0 if ok else nan, ok)
+    recs = [rec(d, c, ok) for d in "ABC" for c in ("SIFT-EPnP", "KAZE-EPnP") for ok in (True, False, True)]
+    arr = to_arrays(recs)
+    every = training_cell(arr, TRAIN_ALL, "SIFT-EPnP")
+    one = training_cell(arr, "B", "SIFT-EPnP")
+    assert [(recs[i].dataset, recs[i].configuration, recs[i].ok) for i in every] == \
+        [(d, "SIFT-EPnP", True) for d in "ABC" for _ in range(2)]
+    assert set(one) < set(every) and {recs[i].dataset for i in one} == {"B"}
+    assert np.all(arr["ok"][every])
