@@ -61,8 +61,12 @@ def _evaluated(arrays: Arrays, exclude_training: bool) -> np.ndarray:
 
 
 def _median(x: np.ndarray) -> float:
+    return _quantile(x, 50)
+
+
+def _quantile(x: np.ndarray, q: float) -> float:
     x = x[np.isfinite(x)]
-    return float(np.median(x)) if len(x) else math.nan
+    return float(np.percentile(x, q)) if len(x) else math.nan
 
 
 # ------------------------------------------------------------------------------------------ Table I
@@ -204,10 +208,13 @@ def path_summary(arrays: Arrays, mask: np.ndarray) -> dict:
     m = np.asarray(mask, bool) & arrays["reachable"]
     poses = m & arrays["ok"]
     n_poses = int(poses.sum())
-    return {"median_rot_deg": _median(arrays["err_rot_deg"][poses]),
-            "median_trans_mm": _median(arrays["err_trans_mm"][poses]),
+    rot, trans = arrays["err_rot_deg"][poses], arrays["err_trans_mm"][poses]
+    return {"median_rot_deg": _median(rot), "median_trans_mm": _median(trans),
             "within_tolerance_pct": 100.0 * float(arrays["accurate"][poses].mean()) if n_poses else math.nan,
-            "n_frames": int(m.sum()), "n_poses": n_poses}
+            "n_frames": int(m.sum()), "n_poses": n_poses,
+            # the spread beside the medians: a median near the tolerance hides how far the tail reaches
+            **{f"p{q}_rot_deg": _quantile(rot, q) for q in (25, 75, 90)},
+            **{f"p{q}_trans_mm": _quantile(trans, q) for q in (25, 75, 90)}}
 
 
 def table3(arrays: Arrays, selected: np.ndarray, rejected: np.ndarray) -> dict:

@@ -25,11 +25,12 @@ from surgapp.plugin import DeviceRole, Param, Plugin, Results
 from surgapp.sweep import EXECUTORS, SweepConfig
 
 from . import metrics, report
+from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM
 from .datasets import DATASETS, resolve_datasets
 from .experiment import ErrorSources, camera_model
 from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
 from .pipeline import CONFIGURATIONS
-from .protocol import NavSpec, Protocol, Rig, table3_from_trials
+from .protocol import NavSpec, Protocol, Rig, table3_from_trials, table3_poses
 from .recorded_sampling import load_recorded_sampling
 from .records import to_arrays, write_csv
 from .workspace import GridSpec, approach_frame
@@ -166,7 +167,7 @@ class GlenoidPlugin(Plugin):
             "timings": protocol.timings | sampled["timings"],
         }
         results = _clean(results)
-        self._artifacts(ctx, results, recs_raw, protocol, trials)
+        self._artifacts(ctx, results, recs_raw, protocol, trials, resampled)
         raw.save(ctx.artifacts / "svm_model.json")
         m = {k: v for k, v in summary.items() if isinstance(v, float)}
         m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
@@ -216,8 +217,18 @@ class GlenoidPlugin(Plugin):
                         keep_images=config["record_images"], ransac_px=config["ransac_reproj_px"],
                         svm_model=config["svm_model"], log=ctx.log, progress=ctx.progress, cancel=ctx.cancelled)
 
-    def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict]) -> None:
+    def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict],
+                   resampled: dict[int, list]) -> None:
         out = Path(ctx.artifacts)
+        if trials:
+            rows = table3_poses(trials, resampled, protocol.nav.distances)
+            report.rows_csv(out / "table3_poses.csv", rows)
+            errs = {role: {k: np.array([r[col] for r in rows if r["table3"] == role and r["ok"]], float)
+                           for k, col in (("rot", "err_rot_deg"), ("trans", "err_trans_mm"))}
+                    for role in ("selected", "rejected")}
+            if any(len(e["rot"]) for e in errs.values()):
+                report.table3_error_plot(out / "table3_errors.png", errs["selected"], errs["rejected"],
+                                         (ACCURATE_ROT_DEG, ACCURATE_TRANS_MM))
         write_csv(out / "frames.csv", records)
         report.rows_csv(out / "table1.csv", results["table1"])
         report.rows_csv(out / "table2.csv", results["table2"])

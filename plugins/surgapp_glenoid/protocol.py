@@ -405,26 +405,15 @@ def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]],
     rej_recs: list[FrameRecord] = []
     covered, excluded, per_trial = [], [], []
     for i, t in enumerate(trials):
-        recs = resampled.get(i, [])
-        path = {(p["direction"], s) for s, p in enumerate(t["path"])}
-        if not path:
-            excluded.append({"trial": i, "why": "no selected path: failure flagged at the starting distance"})
-            continue
-        rejected = set(t.get(rule, [])) if rule == "rejected_at_start" else set(t["rejected_directions"])
-        if not rejected:
-            excluded.append({"trial": i, "why": "no initial path was rejected (paper: Trial 3)"})
-            continue
-        stops = {s for _, s in path}
-        sel = [r for r in recs if (r.row, r.layer - 200) in path]
-        rej = [r for r in recs if r.row in rejected and r.layer - 200 in stops and (r.row, r.layer - 200) not in path]
-        if not any(r.ok for r in rej):
-            excluded.append({"trial": i, "why": "no pose along the rejected paths (paper: Trial 2)"})
+        sel, rej, why = split_paths(t, resampled.get(i, []), rule)
+        if why:
+            excluded.append({"trial": i, "why": why})
             continue
         sel_recs += sel
         rej_recs += rej
         covered.append(i)
-        per_trial.append({"trial": i, "rejected_directions": sorted(rejected), "stops": sorted(stops),
-                          **_paths_summary(sel, rej)})
+        per_trial.append({"trial": i, "rejected_directions": sorted(_rejected(t, rule)),
+                          "stops": sorted({p[1] for p in _path(t)}), **_paths_summary(sel, rej)})
     if not covered:
         return {"rule": rule, "selected": None, "rejected": None, "trials": [], "excluded": excluded,
                 "per_trial": [], "note": "no trial qualifies for Table III"}
@@ -432,6 +421,48 @@ def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]],
     t3["selected"]["trials"] = covered
     t3["rejected"]["trials"] = covered
     return {"rule": rule, **t3, "trials": covered, "excluded": excluded, "per_trial": per_trial}
+
+
+def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], distances: Sequence[float]) -> list[dict]:
+    """Every re-sampled frame of every trial, one row each, with the Table III population it falls in under the
+    paper's rule ("selected", "rejected", or "none": another direction, or a trial Table III excludes)."""
+    rows = []
+    for i, t in enumerate(trials):
+        recs = resampled.get(i, [])
+        sel, rej, _ = split_paths(t, recs, "rejected_at_start")
+        role = {id(r): "selected" for r in sel} | {id(r): "rejected" for r in rej}
+        for r in recs:
+            stop = r.layer - 200
+            rows.append({"trial": i, "dataset": t.get("dataset"), "direction": r.row, "stop": stop,
+                         "distance_m": distances[stop], "frame": r.frame, "reachable": r.reachable, "ok": r.ok,
+                         "err_rot_deg": r.err_rot_deg, "err_trans_mm": r.err_trans_mm, "accurate": r.accurate,
+                         "predicted": r.predicted, "decision": r.decision, "table3": role.get(id(r), "none")})
+    return rows
+
+
+def split_paths(trial: dict, recs: list[FrameRecord], rule: str) -> tuple[list[FrameRecord], list[FrameRecord], str]:
+    """A trial's re-sampled frames on its selected path and on its rejected paths (:func:`table3_for_rule`),
+    or why the trial is excluded from Table III (empty lists and the reason)."""
+    path = _path(trial)
+    if not path:
+        return [], [], "no selected path: failure flagged at the starting distance"
+    rejected = _rejected(trial, rule)
+    if not rejected:
+        return [], [], "no initial path was rejected (paper: Trial 3)"
+    stops = {s for _, s in path}
+    sel = [r for r in recs if (r.row, r.layer - 200) in path]
+    rej = [r for r in recs if r.row in rejected and r.layer - 200 in stops and (r.row, r.layer - 200) not in path]
+    if not any(r.ok for r in rej):
+        return [], [], "no pose along the rejected paths (paper: Trial 2)"
+    return sel, rej, ""
+
+
+def _rejected(trial: dict, rule: str) -> set[int]:
+    return set(trial.get(rule, [])) if rule == "rejected_at_start" else set(trial["rejected_directions"])
+
+
+def _path(trial: dict) -> set[tuple[int, int]]:
+    return {(p["direction"], s) for s, p in enumerate(trial["path"])}
 
 
 def _paths_summary(sel: list[FrameRecord], rej: list[FrameRecord]) -> dict:

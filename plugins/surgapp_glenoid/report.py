@@ -63,7 +63,11 @@ def _table3_md(t3: dict) -> str:
         rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
         out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
                                          ("median_trans_mm", "E_t (mm)"), ("within_tolerance_pct", "within tol. (%)"),
+                                         ("p75_rot_deg", "E_r p75"), ("p90_rot_deg", "E_r p90"),
+                                         ("p75_trans_mm", "E_t p75"), ("p90_trans_mm", "E_t p90"),
                                          ("n_frames", "frames"), ("n_poses", "poses")]))
+        out.append("\nEvery re-sampled frame and the population it counts in: `table3_poses.csv`; the error "
+                   "distributions: `table3_errors.png`.\n")
         rd = t3["relative_difference"]
         out.append(f"\nRelative difference: rotation {_fmt(rd['rot'])}, translation {_fmt(rd['trans'])}, "
                    f"within tolerance {_fmt(rd['within_tolerance'])} (fractions); trials {t3.get('trials')}\n")
@@ -146,7 +150,7 @@ def heatmaps(path: Path, position_rows: Sequence[dict], configuration: str, data
             and r["layer"] < len(layers)]
     fig, axes = plt.subplots(2, len(layers), figsize=(2.3 * len(layers) + 1, 5), squeeze=False)
     cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("white")
+    cmap = cmap.with_extremes(bad="white")
     im = None
     for li, d in enumerate(layers):
         for k, (key, title) in enumerate((("R", "predicted R"), ("R_gt", "R_gt"))):
@@ -188,7 +192,7 @@ def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, f
     for s in trial["R_at_stops"]:
         M[s["direction"], s["stop"]] = np.nan if s["R"] is None else s["R"]
     cmap = matplotlib.colormaps["RdYlGn"].copy()
-    cmap.set_bad("0.85")
+    cmap = cmap.with_extremes(bad="0.85")
     ax.imshow(M, vmin=0, vmax=1, cmap=cmap, aspect="auto")
     for s in trial["R_at_stops"]:
         txt = "—" if s["R"] is None else f"{s['R']:.2f}"
@@ -202,6 +206,36 @@ def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, f
     ax.set_xlabel("distance to target (m)")
     ax.set_ylabel("direction (theta, phi deg)")
     ax.set_title(f"dataset {trial['dataset']}: {trial['outcome']} (threshold R = {threshold})", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def table3_error_plot(path: Path, selected: dict[str, np.ndarray], rejected: dict[str, np.ndarray],
+                      tolerance: tuple[float, float]) -> Path:
+    """Empirical CDFs of the rotation and translation errors of the poses on the selected and on the rejected
+    paths (Table III's two populations), the tolerance marked: where each median sits and how far the
+    rejected paths' tail reaches, which the medians alone do not say."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.4))
+    for ax, key, unit, tol in zip(axes, ("rot", "trans"), ("deg", "mm"), tolerance):
+        for name, errs, colour in (("selected", selected[key], "tab:green"), ("rejected", rejected[key], "tab:red")):
+            x = np.sort(np.asarray(errs, float)[np.isfinite(errs)])
+            if len(x):
+                ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", color=colour,
+                        label=f"{name} (n = {len(x)}, median {np.median(x):.2f})")
+        ax.axvline(tol, color="k", ls="--", lw=1, label=f"tolerance {tol:g} {unit}")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{'rotation' if key == 'rot' else 'translation'} error ({unit})")
+        ax.set_ylabel("share of poses")
+        ax.set_ylim(0, 1.02)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Table III: pose errors along the selected and the rejected paths", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

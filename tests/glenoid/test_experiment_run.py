@@ -82,7 +82,7 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
     gt = data["ground_truth"]
     assert gt["median_trans_mm"] < 3.0 and gt["median_rot_deg"] < 1.0
     for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_A_SIFT-EPnP.png",
-                 "navigation_trial0_A.png", "svm_model.json"):
+                 "navigation_trial0_A.png", "svm_model.json", "table3_poses.csv"):
         assert (out / "artifacts" / name).is_file(), name
 
 

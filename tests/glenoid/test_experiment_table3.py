@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from surgapp.errors import ConfigError
-from surgapp_glenoid.protocol import table3_for_rule, table3_from_trials
+from surgapp_glenoid.protocol import table3_for_rule, table3_from_trials, table3_poses
 from surgapp_glenoid.records import FrameRecord
 
 
@@ -92,3 +92,40 @@ def test_paths_report_ground_truth_and_predicted_R_at_the_start():
     later = [replace(_rec(0, 1, 30.0, 50.0), predicted=1)]
     row = table3_from_trials([trial], {0: start + later})["directions"][0]["paths"][0]
     assert row["R_gt_start"] == pytest.approx(0.75) and row["R_pred_start_resampled"] == pytest.approx(0.25)
+
+
+def test_table3_poses_label_every_resampled_frame_with_its_population():
+    # started on 1, switched to 2 at stop 1; 0 rejected at the start; 2 passed at the start (not rejected)
+    trial = {"outcome": "reached", "dataset": "B", "rejected_directions": [2, 0], "rejected_at_start": [0],
+             "path": [{"direction": 1}, {"direction": 2}]}
+    excluded = {"outcome": "failure_flagged", "dataset": "E", "rejected_directions": [0], "rejected_at_start": [0],
+                "path": []}
+    recs = [_rec(d, s, 1.0 + d, 2.0 + s) for d in range(3) for s in range(2)]
+    rows = table3_poses([trial, excluded], {0: recs, 1: [_rec(0, 0, 30.0, 60.0)]}, (0.6, 0.55))
+    roles = {(r["trial"], r["direction"], r["stop"]): r["table3"] for r in rows}
+    assert roles == {(0, 0, 0): "rejected", (0, 0, 1): "rejected", (0, 1, 0): "selected", (0, 1, 1): "none",
+                     (0, 2, 0): "none", (0, 2, 1): "selected", (1, 0, 0): "none"}
+    assert [r["distance_m"] for r in rows if r["trial"] == 0 and r["direction"] == 0] == [0.6, 0.55]
+    t3 = table3_from_trials([trial, excluded], {0: recs, 1: []})
+    picked = [r for r in rows if r["table3"] == "rejected"]
+    assert t3["rejected"]["n_frames"] == len(picked)
+    assert t3["rejected"]["median_trans_mm"] == pytest.approx(float(np.median([r["err_trans_mm"] for r in picked])))
+
+
+def test_path_summaries_give_the_error_spread_beside_the_median():
+    recs = [_rec(0, 0, float(r), float(r) / 2) for r in range(1, 11)]  # rot 1..10, trans 0.5..5
+    trial = {"outcome": "reached", "dataset": "A", "selected_direction": 0, "rejected_directions": [],
+             "rejected_at_start": [], "path": [{"direction": 0}], "start_ranking": [{"direction": 0, "R": 1.0}]}
+    row = table3_from_trials([trial], {0: recs})["directions"][0]["paths"][0]
+    assert row["p25_rot_deg"] == pytest.approx(np.percentile(np.arange(1, 11), 25))
+    assert row["p90_trans_mm"] == pytest.approx(np.percentile(np.arange(1, 11) / 2, 90))
+    assert row["p75_rot_deg"] > row["median_rot_deg"] > row["p25_rot_deg"]
+
+
+def test_table3_error_plot_writes_a_png(tmp_path):
+    from surgapp_glenoid.report import table3_error_plot
+    rng = np.random.default_rng(0)
+    sel = {"rot": rng.gamma(2, 0.2, 50), "trans": rng.gamma(2, 0.3, 50)}
+    rej = {"rot": rng.gamma(2, 2.0, 80), "trans": np.append(rng.gamma(2, 3.0, 79), np.nan)}
+    path = table3_error_plot(tmp_path / "t3.png", sel, rej, (10.0, 4.0))
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
