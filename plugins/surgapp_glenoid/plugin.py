@@ -107,28 +107,7 @@ class GlenoidPlugin(Plugin):
         protocol.on_batch, protocol.on_stop = rec.batch, rec.stop
         ctx.log.info("target models: %s", protocol.check_targets())
 
-        if config["workspace_from"]:
-            sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
-                                              ctx.session.get("sim") or {}, protocol.configurations)
-            ctx.log.info("workspace sampling reused from %s (%d frame records)", sampling.source, len(sampling.records))
-            rec.r.log_text("glenoid/events", f"workspace sampling reused from run {sampling.run_id} "
-                           f"({sampling.source}); its images are in that run's recording")
-            records = list(sampling.records)
-            sampled = {"conditions": {**sampling.conditions, "workspace_from": sampling.source},
-                       "ground_truth": sampling.ground_truth,
-                       "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
-        else:
-            views, batches = protocol.sample_workspace()
-            records = [r for b in batches for r in b.records]
-            infos = [v for b in batches for v in b.views]
-            sampled = {"conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
-                                      "reachable_positions": sum(v.T_world_cam is not None for v in views),
-                                      "unreachable": [{"position": v.key, "reason": v.reason} for v in views
-                                                      if v.T_world_cam is None]},
-                       "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
-                       "timings": {"render_s": sum(b.render_s for b in batches),
-                                   "pipeline_s": sum(b.pipeline_s for b in batches),
-                                   "frames": len(records) // max(1, len(protocol.configurations))}}
+        records, sampled = self._workspace(ctx, config, protocol, rec)
         ctx.check_cancelled()
         raw, std, train_idx, train_info = protocol.train(records)
         recs_raw = protocol.predict(records, raw, train_idx)
@@ -172,6 +151,33 @@ class GlenoidPlugin(Plugin):
         m = {k: v for k, v in summary.items() if isinstance(v, float)}
         m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
         return Results(results, _clean(m))
+
+    def _workspace(self, ctx: Any, config: dict, protocol: Protocol, rec: RunRecording) -> tuple[list, dict]:
+        """The workspace sampling's frame records and what results.json says about it: sampled now, or
+        reused from an earlier run (``params.workspace_from``)."""
+        if config["workspace_from"]:
+            sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
+                                              ctx.session.get("sim") or {}, protocol.configurations)
+            ctx.log.info("workspace sampling reused from %s (%d frame records)", sampling.source, len(sampling.records))
+            rec.r.log_text("glenoid/events", f"workspace sampling reused from run {sampling.run_id} "
+                           f"({sampling.source}); its images are in that run's recording")
+            records = list(sampling.records)
+            sampled = {"conditions": {**sampling.conditions, "workspace_from": sampling.source},
+                       "ground_truth": sampling.ground_truth,
+                       "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
+        else:
+            views, batches = protocol.sample_workspace()
+            records = [r for b in batches for r in b.records]
+            infos = [v for b in batches for v in b.views]
+            sampled = {"conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
+                                      "reachable_positions": sum(v.T_world_cam is not None for v in views),
+                                      "unreachable": [{"position": v.key, "reason": v.reason} for v in views
+                                                      if v.T_world_cam is None]},
+                       "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
+                       "timings": {"render_s": sum(b.render_s for b in batches),
+                                   "pipeline_s": sum(b.pipeline_s for b in batches),
+                                   "frames": len(records) // max(1, len(protocol.configurations))}}
+        return records, sampled
 
     def _protocol(self, ctx: Any, config: dict, camera: Any, robot: Any) -> Protocol:
         for key in ("datasets", "configurations", "nav_datasets", "nav_conditions"):
