@@ -149,8 +149,7 @@ def heatmaps(path: Path, position_rows: Sequence[dict], configuration: str, data
     rows = [r for r in position_rows if r["configuration"] == configuration and r["dataset"] == dataset
             and r["layer"] < len(layers)]
     fig, axes = plt.subplots(2, len(layers), figsize=(2.3 * len(layers) + 1, 5), squeeze=False)
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap = cmap.with_extremes(bad="white")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="white")
     im = None
     for li, d in enumerate(layers):
         for k, (key, title) in enumerate((("R", "predicted R"), ("R_gt", "R_gt"))):
@@ -191,8 +190,7 @@ def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, f
     M = np.full((len(directions), len(distances)), np.nan)
     for s in trial["R_at_stops"]:
         M[s["direction"], s["stop"]] = np.nan if s["R"] is None else s["R"]
-    cmap = matplotlib.colormaps["RdYlGn"].copy()
-    cmap = cmap.with_extremes(bad="0.85")
+    cmap = matplotlib.colormaps["RdYlGn"].with_extremes(bad="0.85")
     ax.imshow(M, vmin=0, vmax=1, cmap=cmap, aspect="auto")
     for s in trial["R_at_stops"]:
         txt = "—" if s["R"] is None else f"{s['R']:.2f}"
