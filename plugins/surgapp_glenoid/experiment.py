@@ -336,9 +336,14 @@ def _curved_target_obj(path: Path, w: float, h: float, sag: float, n: int = 16) 
 
 
 def scene_world(scene: SceneSpec) -> SceneWorld:
-    """The process's world for ``scene``, built on first use and cached (see :func:`keep_worlds`)."""
+    """The process's world for ``scene``, built on first use and cached (see :func:`keep_worlds`).
+
+    One world at a time: the process's single EGL client stays with the first open world, so a second
+    one would render with TinyRenderer -- a sweep worker moving on to the next dataset closes the last
+    dataset's world first, and every dataset renders the same way whichever worker ran it."""
     key = scene.cache_key
     if key not in _WORLDS:
+        close_worlds()
         _WORLDS[key] = SceneWorld(scene)
     return _WORLDS[key]
 
@@ -359,7 +364,7 @@ def keep_worlds():
     pybullet's EGL renderer serves one open world per process (surgapp/sim/world.py), so in the main
     process a unit closes its world when it ends unless it runs inside this block: a caller running
     many units here (a navigation trial) wraps them in it to build the world once.  Sweep worker
-    processes keep their worlds for their whole life (they run nothing else)."""
+    processes keep their world until a unit needs another (see :func:`scene_world`)."""
     global _KEEP_DEPTH
     _KEEP_DEPTH += 1
     try:
