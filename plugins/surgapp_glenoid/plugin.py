@@ -153,31 +153,48 @@ class GlenoidPlugin(Plugin):
         return Results(results, _clean(m))
 
     def _workspace(self, ctx: Any, config: dict, protocol: Protocol, rec: RunRecording) -> tuple[list, dict]:
-        """The workspace sampling's frame records and what results.json says about it: sampled now, or
-        reused from an earlier run (``params.workspace_from``)."""
-        if config["workspace_from"]:
-            sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
-                                              ctx.session.get("sim") or {}, protocol.configurations)
-            ctx.log.info("workspace sampling reused from %s (%d frame records)", sampling.source, len(sampling.records))
-            rec.r.log_text("glenoid/events", f"workspace sampling reused from run {sampling.run_id} "
-                           f"({sampling.source}); its images are in that run's recording")
-            records = list(sampling.records)
-            sampled = {"conditions": {**sampling.conditions, "workspace_from": sampling.source},
-                       "ground_truth": sampling.ground_truth,
-                       "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
-        else:
-            views, batches = protocol.sample_workspace()
-            records = [r for b in batches for r in b.records]
-            infos = [v for b in batches for v in b.views]
-            sampled = {"conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
-                                      "reachable_positions": sum(v.T_world_cam is not None for v in views),
-                                      "unreachable": [{"position": v.key, "reason": v.reason} for v in views
-                                                      if v.T_world_cam is None]},
-                       "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
-                       "timings": {"render_s": sum(b.render_s for b in batches),
-                                   "pipeline_s": sum(b.pipeline_s for b in batches),
-                                   "frames": len(records) // max(1, len(protocol.configurations))}}
+        """The workspace sampling's frame records and what results.json says about it: sampled now, reused
+        from an earlier run (``params.workspace_from``), or reused for the datasets defined as there and
+        sampled now for the others."""
+        if not config["workspace_from"]:
+            return self._sample(protocol, protocol.datasets)
+        sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
+                                          ctx.session.get("sim") or {}, protocol.configurations)
+        to_sample = [d for d in protocol.datasets if d.name not in sampling.datasets]
+        ctx.log.info("workspace sampling of %s reused from %s (%d frame records)%s", ", ".join(sampling.datasets),
+                     sampling.source, len(sampling.records),
+                     f"; sampling {', '.join(d.name for d in to_sample)} afresh" if to_sample else "")
+        rec.r.log_text("glenoid/events", f"workspace sampling of {', '.join(sampling.datasets)} reused from run "
+                       f"{sampling.run_id} ({sampling.source}); its images are in that run's recording")
+        reused = {"workspace_from": sampling.source, "reused_datasets": list(sampling.datasets)}
+        if not to_sample:
+            return list(sampling.records), {
+                "conditions": {**sampling.conditions, "datasets": _sampling_conditions(protocol)["datasets"], **reused},
+                "ground_truth": sampling.ground_truth,
+                "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
+        fresh, sampled = self._sample(protocol, to_sample)
+        by_dataset = {d: [r for r in sampling.records if r.dataset == d] for d in sampling.datasets}
+        by_dataset |= {d.name: [r for r in fresh if r.dataset == d.name] for d in to_sample}
+        records = [r for d in protocol.datasets for r in by_dataset[d.name]]  # the order a full sampling has
+        sampled["conditions"] |= {**reused, "sampled_datasets": [d.name for d in to_sample]}
+        sampled["ground_truth"] |= {"datasets": [d.name for d in to_sample],
+                                    "reused": {"datasets": list(sampling.datasets), **sampling.ground_truth}}
+        sampled["timings"] |= {"workspace_from": sampling.source, "source_timings": sampling.timings}
         return records, sampled
+
+    def _sample(self, protocol: Protocol, datasets: list) -> tuple[list, dict]:
+        """Sample the workspace of ``datasets`` now: their frame records and what results.json says of it."""
+        views, batches = protocol.sample_workspace(datasets)
+        records = [r for b in batches for r in b.records]
+        infos = [v for b in batches for v in b.views]
+        return records, {
+            "conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
+                           "reachable_positions": sum(v.T_world_cam is not None for v in views),
+                           "unreachable": [{"position": v.key, "reason": v.reason} for v in views
+                                           if v.T_world_cam is None]},
+            "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
+            "timings": {"render_s": sum(b.render_s for b in batches), "pipeline_s": sum(b.pipeline_s for b in batches),
+                        "frames": len(records) // max(1, len(protocol.configurations))}}
 
     def _protocol(self, ctx: Any, config: dict, camera: Any, robot: Any) -> Protocol:
         for key in ("datasets", "configurations", "nav_datasets", "nav_conditions"):

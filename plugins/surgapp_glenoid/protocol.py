@@ -185,13 +185,16 @@ class Protocol:
                          keep, self.ransac_px)
 
     # ------------------------------------------------------------------ the protocol
-    def sample_workspace(self) -> tuple[list[View], list[BatchResult]]:
+    def sample_workspace(self, datasets: Sequence[Dataset] | None = None) -> tuple[list[View], list[BatchResult]]:
+        """Every grid position of every dataset (or of ``datasets`` only: units are seeded by their key, so a
+        dataset's frames are the same whichever others were sampled with it)."""
+        datasets = self.datasets if datasets is None else list(datasets)
         items = positions(self.grid)
         t0 = time.perf_counter()
         views = self.reach(items)
         self.timings["reach_s"] = time.perf_counter() - t0
         specs = []
-        for ds in self.datasets:
+        for ds in datasets:
             for i in range(0, len(views), self.batch_positions):
                 chunk = views[i:i + self.batch_positions]
                 specs.append((f"sample/{ds.name}/{i // self.batch_positions:04d}",
@@ -199,7 +202,7 @@ class Protocol:
                                          self.keep_images)))
         if self.progress is not None:
             self.progress.total(len(specs))
-            self.progress.message(f"sampling {len(views)} positions x {len(self.datasets)} datasets")
+            self.progress.message(f"sampling {len(views)} positions x {len(datasets)} datasets")
         def record(i: int, res: BatchResult) -> None:
             self.on_batch(res, specs[i][1].scene.dataset)
         results = self.run_units(specs, record if self.on_batch is not None else None)
@@ -348,7 +351,6 @@ class Protocol:
 #: below the selected one, reported beside it as a variant.
 TABLE3_RULES = ("rejected_at_start", "lower_ranked")
 
-
 def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:
     """Indices of the returned poses the SVM's training split is drawn from: one configuration's, of one
     dataset or of every dataset (:data:`TRAIN_ALL`)."""
@@ -359,9 +361,11 @@ def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) 
 
 
 def table3_from_trials(trials: list[dict], resampled: dict[int, list[FrameRecord]]) -> dict:
-    """Table III under the paper's rule, with the "lower_ranked" variant under ``variant_lower_ranked``."""
+    """Table III under the paper's rule, with two variants beside it: ``variant_paired_trials`` (only trials
+    that have a selected path) and ``variant_lower_ranked`` (every start ranked below the selected one)."""
     out = table3_for_rule(trials, resampled, "rejected_at_start")
-    out["variant_lower_ranked"] = table3_for_rule(trials, resampled, "lower_ranked")
+    out["variant_paired_trials"] = table3_for_rule(trials, resampled, "rejected_at_start", with_flagged=False)
+    out["variant_lower_ranked"] = table3_for_rule(trials, resampled, "lower_ranked", with_flagged=False)
     out["directions"] = directions_by_trial(trials, resampled)
     return out
 
@@ -391,36 +395,42 @@ def directions_by_trial(trials: list[dict], resampled: dict[int, list[FrameRecor
     return out
 
 
-def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]], rule: str) -> dict:
+def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]], rule: str, *,
+                    with_flagged: bool = True) -> dict:
     """Selected vs rejected paths (paper 001, Table III) from the trials and their re-sampled paths.
 
     Selected: the positions the robot traversed (direction, stop), a flagged trial's partial path included.
     Rejected: the rejected directions (see :data:`TABLE3_RULES`) re-sampled at the same distances as the
     selected path, minus any position the selected path itself went through (a later switch onto a direction
-    rejected at the start).  Excluded, as in the paper: trials with no selected path (flagged at the start),
-    with no rejected path (its Trial 3), or whose rejected paths gave no pose (its Trial 2)."""
+    rejected at the start).  A trial flagged at the starting distance has no selected path; its rejected
+    paths count at every distance (``with_flagged``, the paper's exclusions: it names only trials with no
+    rejected path, its Trial 3, and with no pose along them, its Trial 2, and keeps Trial 5, which flagged)
+    or the trial is excluded (``with_flagged=False``, the paired-trials variant)."""
     if rule not in TABLE3_RULES:
         raise ConfigError(f"Table III rule {rule!r} must be one of {TABLE3_RULES}")
     sel_recs: list[FrameRecord] = []
     rej_recs: list[FrameRecord] = []
-    covered, excluded, per_trial = [], [], []
+    with_selected, covered, excluded, per_trial = [], [], [], []
     for i, t in enumerate(trials):
-        sel, rej, why = split_paths(t, resampled.get(i, []), rule)
+        sel, rej, why = split_paths(t, resampled.get(i, []), rule, with_flagged=with_flagged)
         if why:
             excluded.append({"trial": i, "why": why})
             continue
         sel_recs += sel
         rej_recs += rej
         covered.append(i)
+        if _path(t):
+            with_selected.append(i)
         per_trial.append({"trial": i, "rejected_directions": sorted(_rejected(t, rule)),
                           "stops": sorted({p[1] for p in _path(t)}), **_paths_summary(sel, rej)})
-    if not covered:
-        return {"rule": rule, "selected": None, "rejected": None, "trials": [], "excluded": excluded,
-                "per_trial": [], "note": "no trial qualifies for Table III"}
+    if not with_selected:
+        return {"rule": rule, "with_flagged": with_flagged, "selected": None, "rejected": None, "trials": [],
+                "excluded": excluded, "per_trial": [], "note": "no trial qualifies for Table III"}
     t3 = _paths_summary(sel_recs, rej_recs)
-    t3["selected"]["trials"] = covered
+    t3["selected"]["trials"] = with_selected
     t3["rejected"]["trials"] = covered
-    return {"rule": rule, **t3, "trials": covered, "excluded": excluded, "per_trial": per_trial}
+    return {"rule": rule, "with_flagged": with_flagged, **t3, "trials": covered, "excluded": excluded,
+            "per_trial": per_trial}
 
 
 def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], distances: Sequence[float]) -> list[dict]:
@@ -429,7 +439,7 @@ def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], di
     rows = []
     for i, t in enumerate(trials):
         recs = resampled.get(i, [])
-        sel, rej, _ = split_paths(t, recs, "rejected_at_start")
+        sel, rej, _ = split_paths(t, recs, "rejected_at_start", with_flagged=True)
         role = {id(r): "selected" for r in sel} | {id(r): "rejected" for r in rej}
         for r in recs:
             stop = r.layer - 200
@@ -440,17 +450,18 @@ def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], di
     return rows
 
 
-def split_paths(trial: dict, recs: list[FrameRecord], rule: str) -> tuple[list[FrameRecord], list[FrameRecord], str]:
+def split_paths(trial: dict, recs: list[FrameRecord], rule: str, *,
+                with_flagged: bool) -> tuple[list[FrameRecord], list[FrameRecord], str]:
     """A trial's re-sampled frames on its selected path and on its rejected paths (:func:`table3_for_rule`),
     or why the trial is excluded from Table III (empty lists and the reason)."""
     path = _path(trial)
-    if not path:
+    if not path and not with_flagged:
         return [], [], "no selected path: failure flagged at the starting distance"
     rejected = _rejected(trial, rule)
     if not rejected:
         return [], [], "no initial path was rejected (paper: Trial 3)"
-    stops = {s for _, s in path}
     sel = [r for r in recs if (r.row, r.layer - 200) in path]
+    stops = {s for _, s in path} if path else {r.layer - 200 for r in recs}
     rej = [r for r in recs if r.row in rejected and r.layer - 200 in stops and (r.row, r.layer - 200) not in path]
     if not any(r.ok for r in rej):
         return [], [], "no pose along the rejected paths (paper: Trial 2)"

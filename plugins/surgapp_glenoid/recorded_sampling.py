@@ -3,9 +3,11 @@
 The full protocol's sampling (5 datasets x 294 positions x 20 frames) takes hours on two cores, while
 training, the tables and the navigation trials take minutes.  ``params.workspace_from`` points at the run
 directory of an earlier completed run; its ``artifacts/frames.csv`` replaces the sampling, after checking
-that it was sampled under exactly the conditions this run describes (datasets, error sources, camera and
-its simulated calibration, grid, scene, configurations) -- otherwise the tables would silently mix
-conditions.  Predictions in the file are dropped: this run trains and predicts afresh.
+that it was sampled under exactly the conditions this run describes (error sources, camera and its simulated
+calibration, grid, scene, configurations) -- otherwise the tables would silently mix conditions.  Datasets
+are compared one by one: those defined exactly as in the earlier run are reused, the others (changed or
+new) are sampled afresh, which gives the same frames as sampling everything (units are seeded by their key).
+Predictions in the file are dropped: this run trains and predicts afresh.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from surgapp.errors import ConfigError
 
 from .records import NAN, FrameRecord, read_csv
 
-#: What must be equal between the earlier run and this one (keys of results.json "conditions").
-COMPARED = ("datasets", "error_sources", "camera", "grid")
+#: What must be equal between the earlier run and this one (keys of results.json "conditions"); datasets are
+#: compared one by one (see the module docstring).
+COMPARED = ("error_sources", "camera", "grid")
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,7 @@ class RecordedSampling:
 
     source: str
     run_id: str
+    datasets: tuple[str, ...]            # the datasets reused (defined as in this run); records hold only these
     records: tuple[FrameRecord, ...]
     conditions: dict
     ground_truth: dict
@@ -55,6 +59,10 @@ def load_recorded_sampling(run_dir: str | Path, expected: dict[str, Any], sim: d
     differ = [k for k in COMPARED if (source_grid if k == "grid" else cond.get(k)) != expected.get(k)]
     if (run.get("config") or {}).get("sim") != sim:
         differ.append("sim (the session's [sim] table)")
+    source_ds = {d.get("name"): d for d in cond.get("datasets") or []}
+    same = tuple(d["name"] for d in expected["datasets"] if source_ds.get(d["name"]) == d)
+    if not same:
+        differ.append("datasets")
     if differ:
         raise ConfigError(f"params.workspace_from: {run_dir} was sampled under other conditions ({', '.join(differ)} "
                           f"differ from this run's); reuse it only with the same session settings and seed, or "
@@ -64,8 +72,12 @@ def load_recorded_sampling(run_dir: str | Path, expected: dict[str, Any], sim: d
     if found != sorted(configurations):
         raise ConfigError(f"params.workspace_from: {frames} holds configurations {found}, this run asks for "
                           f"{sorted(configurations)}; set params.configurations to match")
-    cleared = tuple(replace(r, predicted=-1, decision=NAN, in_training=False) for r in records)
-    return RecordedSampling(str(run_dir), str(run.get("run_id", "")), cleared, cond,
+    cleared = tuple(replace(r, predicted=-1, decision=NAN, in_training=False) for r in records if r.dataset in same)
+    missing = [d for d in same if not any(r.dataset == d for r in cleared)]
+    if missing:
+        raise ConfigError(f"params.workspace_from: {frames} holds no frames of dataset(s) {missing} although "
+                          f"{results_json} lists them; the run's artifacts are incomplete, sample afresh")
+    return RecordedSampling(str(run_dir), str(run.get("run_id", "")), same, cleared, cond,
                             data.get("ground_truth") or {}, data.get("timings") or {})
 
 

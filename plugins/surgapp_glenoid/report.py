@@ -58,7 +58,9 @@ T2_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("matched
 def _table3_md(t3: dict) -> str:
     out = []
     if t3.get("rule"):
-        out.append(f"Rejected paths: `{t3['rule']}`, re-sampled at the selected path's distances.  \n")
+        flagged = (", a trial flagged at the start at every distance" if t3.get("with_flagged")
+                   else "; trials flagged at the start excluded")
+        out.append(f"Rejected paths: `{t3['rule']}`, re-sampled at the selected path's distances{flagged}.  \n")
     if t3.get("selected"):
         rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
         out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
@@ -92,8 +94,17 @@ def markdown_report(results: dict) -> str:
     cam = results["conditions"]["camera"]
     out.append(f"Camera: {cam['size']}, calibration RMS {cam['calibration_rms_px']:.3f} px, focal error "
                f"{cam['focal_error_pct']:.2f}%, principal point error {cam['principal_point_error_px']:.2f} px  \n")
-    out.append(f"Ground truth (ArUco grid vs simulator): median {_fmt(results['ground_truth'].get('median_rot_deg'))} deg / "
-               f"{_fmt(results['ground_truth'].get('median_trans_mm'))} mm over {results['ground_truth'].get('positions')} positions  \n")
+    gt = results["ground_truth"]
+    out.append(f"Ground truth (ArUco grid vs simulator): median {_fmt(gt.get('median_rot_deg'))} deg / "
+               f"{_fmt(gt.get('median_trans_mm'))} mm over {gt.get('positions')} positions")
+    if isinstance(gt.get("reused"), dict):
+        ru = gt["reused"]
+        out.append(f" of {', '.join(gt.get('datasets', []))} (sampled in this run); {_fmt(ru.get('median_rot_deg'))} deg / "
+                   f"{_fmt(ru.get('median_trans_mm'))} mm over {ru.get('positions')} positions in the reused run")
+    out.append("  \n")
+    if results["conditions"].get("workspace_from"):
+        out.append(f"Workspace sampling of {', '.join(results['conditions'].get('reused_datasets', []))} reused from "
+                   f"`{results['conditions']['workspace_from']}`  \n")
     out.append("\n| Dataset | Target | Description |\n|---|---|---|\n")
     for d in results["conditions"]["datasets"]:
         out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
@@ -104,6 +115,9 @@ def markdown_report(results: dict) -> str:
     t3 = results.get("table3") or {}
     out.append("\n## Table III — selected vs rejected approach paths\n\n")
     out.append(_table3_md(t3))
+    if t3.get("variant_paired_trials") is not None:
+        out.append("\n### Variant: only trials that have a selected path\n\n")
+        out.append(_table3_md(t3["variant_paired_trials"]))
     if t3.get("variant_lower_ranked") is not None:
         out.append("\n### Variant: every starting direction ranked below the selected one counts as rejected\n\n")
         out.append(_table3_md(t3["variant_lower_ranked"]))

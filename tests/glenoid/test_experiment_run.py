@@ -195,6 +195,28 @@ def test_sampling_under_other_conditions_is_refused_naming_them(tiny_run, tmp_pa
     assert not (out / "artifacts" / "frames.csv").exists()
 
 
+@pytest.mark.slow
+def test_datasets_defined_as_before_are_reused_and_the_others_sampled(tiny_run, tmp_path):
+    """Reuse A from the tiny run, sample B now: the same frames and tables as sampling both afresh."""
+    _, src = tiny_run
+    both = ['params.datasets=["B", "A"]'] + NO_NAV
+    outcome, out = _run(tmp_path, [f'params.workspace_from="{src}"'] + both)
+    assert outcome.status == "completed", outcome.error
+    fresh = tmp_path / "fresh"
+    assert run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY + both), out=fresh).status == "completed"
+    got = (out / "artifacts" / "frames.csv").read_text()
+    assert got == (fresh / "artifacts" / "frames.csv").read_text()
+    def sampled_part(text: str, dataset: str) -> list[str]:  # predicted, decision, in_training come from training
+        return [line.rsplit(",", 3)[0] for line in text.splitlines()[1:] if line.startswith(dataset + ",")]
+    src_a = sampled_part((src / "artifacts" / "frames.csv").read_text(), "A")
+    assert src_a and sampled_part(got, "A") == src_a and sampled_part(got, "B")
+    b, f = (json.loads((d / "results.json").read_text())["data"] for d in (out, fresh))
+    assert b["table1"] == f["table1"] and b["table2"] == f["table2"]
+    assert b["conditions"]["reused_datasets"] == ["A"] and b["conditions"]["sampled_datasets"] == ["B"]
+    assert b["ground_truth"]["datasets"] == ["B"] and b["ground_truth"]["reused"]["datasets"] == ["A"]
+    assert "render_s" in b["timings"] and b["timings"]["workspace_from"] == str(src)
+
+
 def test_a_missing_run_directory_is_a_config_error(tmp_path):
     outcome, _ = _run(tmp_path, [f'params.workspace_from="{tmp_path}/nowhere"'] + NO_NAV)
     assert outcome.status == "failed" and outcome.error_kind == "config"

@@ -1,6 +1,7 @@
 """Table III from navigation trials: selected = positions traversed, rejected = the paths passed over at the
-start (R below the threshold, the paper's reading) at the same distances; trials with no selected path, no
-rejected path or no poses on it are excluded (as in the paper)."""
+start (R below the threshold, the paper's reading) at the same distances, or at every distance for a trial
+flagged at the start; trials with no rejected path or no poses on it are excluded (as in the paper), and the
+paired-trials variant also excludes trials with no selected path."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ def test_selected_and_rejected_paths_closed_form():
              + [_rec(0, s, 20.0 + s, 40.0) for s in range(3)])
     flagged_at_start = {"outcome": "failure_flagged", "rejected_directions": [0], "rejected_at_start": [0],
                         "path": []}
+    recs1 = [_rec(0, s, 40.0 + s, 50.0) for s in range(3)] + [_rec(1, 0, 1.0, 1.0)]
     no_poses = {"outcome": "reached", "rejected_directions": [0], "rejected_at_start": [0],
                 "path": [{"direction": 1}]}
     recs2 = [_rec(1, 0, 1.0, 1.0), _rec(0, 0, 0, 0, ok=False)]
@@ -39,28 +41,45 @@ def test_selected_and_rejected_paths_closed_form():
                       "path": [{"direction": 1}, {"direction": 1}]}
     recs4 = [_rec(1, s, 3.0, 3.0) for s in range(3)] + [_rec(0, s, 30.0 * (s + 1), 50.0) for s in range(3)]
     t3 = table3_from_trials([trial0, flagged_at_start, no_poses, none_rejected, flagged_midway],
-                            {0: recs0, 1: [], 2: recs2, 3: [_rec(1, 0, 1, 1), _rec(0, 0, 1, 1)], 4: recs4})
-    assert t3["rule"] == "rejected_at_start"
-    assert t3["trials"] == [0, 4]
+                            {0: recs0, 1: recs1, 2: recs2, 3: [_rec(1, 0, 1, 1), _rec(0, 0, 1, 1)], 4: recs4})
+    assert t3["rule"] == "rejected_at_start" and t3["with_flagged"]
+    assert t3["trials"] == [0, 1, 4]
+    assert t3["selected"]["trials"] == [0, 4] and t3["rejected"]["trials"] == [0, 1, 4]
     why = {e["trial"]: e["why"] for e in t3["excluded"]}
-    assert sorted(why) == [1, 2, 3]
-    assert "starting distance" in why[1] and "Trial 2" in why[2] and "Trial 3" in why[3]
+    assert sorted(why) == [2, 3]
+    assert "Trial 2" in why[2] and "Trial 3" in why[3]
     # selected: trial 0 (1,0) (1,1) (2,2) -> rot 1, 2, 2; trial 4 (1,0) (1,1) -> 3, 3
     assert t3["selected"]["median_rot_deg"] == pytest.approx(2.0)
     assert t3["selected"]["n_frames"] == 5
     assert t3["selected"]["within_tolerance_pct"] == pytest.approx(100.0)
-    # rejected: trial 0 direction 0 at stops 0-2 (20, 21, 22); trial 4 direction 0 at stops 0-1 (30, 60)
-    assert t3["rejected"]["n_frames"] == 5
-    assert t3["rejected"]["median_rot_deg"] == pytest.approx(22.0)
+    # rejected: trial 0 direction 0 at stops 0-2 (20, 21, 22); trial 1 direction 0 at every stop (40, 41, 42,
+    # direction 1 was not rejected); trial 4 direction 0 at stops 0-1 (30, 60)
+    assert t3["rejected"]["n_frames"] == 8
+    assert t3["rejected"]["median_rot_deg"] == pytest.approx(np.median([20, 21, 22, 40, 41, 42, 30, 60]))
     assert t3["rejected"]["within_tolerance_pct"] == pytest.approx(0.0)
-    assert t3["relative_difference"]["rot"] == pytest.approx((22.0 - 2.0) / 22.0)
-    assert [p["trial"] for p in t3["per_trial"]] == [0, 4]
+    assert t3["relative_difference"]["rot"] == pytest.approx(1 - 2.0 / np.median([20, 21, 22, 40, 41, 42, 30, 60]))
+    assert [p["trial"] for p in t3["per_trial"]] == [0, 1, 4]
+    # paired trials only: the trial flagged at the start is excluded, saying why
+    paired = t3["variant_paired_trials"]
+    assert paired["trials"] == [0, 4] and not paired["with_flagged"]
+    assert "starting distance" in {e["trial"]: e["why"] for e in paired["excluded"]}[1]
+    # rejected: trial 0 direction 0 at stops 0-2 (20, 21, 22); trial 4 direction 0 at stops 0-1 (30, 60)
+    assert paired["rejected"]["n_frames"] == 5
+    assert paired["rejected"]["median_rot_deg"] == pytest.approx(22.0)
+    assert paired["relative_difference"]["rot"] == pytest.approx((22.0 - 2.0) / 22.0)
     # the variant counts every lower-ranked start; a position on the selected path is never 'rejected'
     var = t3["variant_lower_ranked"]
     assert var["rule"] == "lower_ranked" and var["trials"] == [0, 3, 4]
     # trial 0: direction 2 at stops 0, 1 (stop 2 is on the selected path) + direction 0 at 0-2; trial 3: (0, 0)
     assert var["rejected"]["n_frames"] == 2 + 3 + 1 + 2
     assert var["rejected"]["within_tolerance_pct"] == pytest.approx(100.0 * 3 / 8)
+
+
+def test_only_flagged_trials_give_no_table():
+    # rejected paths but no trial with a selected path: nothing to compare them with
+    flagged = {"outcome": "failure_flagged", "rejected_directions": [0], "rejected_at_start": [0], "path": []}
+    t3 = table3_from_trials([flagged], {0: [_rec(0, 0, 30.0, 60.0)]})
+    assert t3["selected"] is None and "no trial" in t3["note"]
 
 
 def test_no_qualifying_trial_is_said_so():
@@ -98,17 +117,20 @@ def test_table3_poses_label_every_resampled_frame_with_its_population():
     # started on 1, switched to 2 at stop 1; 0 rejected at the start; 2 passed at the start (not rejected)
     trial = {"outcome": "reached", "dataset": "B", "rejected_directions": [2, 0], "rejected_at_start": [0],
              "path": [{"direction": 1}, {"direction": 2}]}
-    excluded = {"outcome": "failure_flagged", "dataset": "E", "rejected_directions": [0], "rejected_at_start": [0],
-                "path": []}
+    flagged = {"outcome": "failure_flagged", "dataset": "E", "rejected_directions": [0], "rejected_at_start": [0],
+               "path": []}
+    no_pose = {"outcome": "failure_flagged", "dataset": "D", "rejected_directions": [0], "rejected_at_start": [0],
+               "path": []}
     recs = [_rec(d, s, 1.0 + d, 2.0 + s) for d in range(3) for s in range(2)]
-    rows = table3_poses([trial, excluded], {0: recs, 1: [_rec(0, 0, 30.0, 60.0)]}, (0.6, 0.55))
+    resampled = {0: recs, 1: [_rec(0, 0, 30.0, 60.0)], 2: [_rec(0, 0, 0, 0, ok=False)]}
+    rows = table3_poses([trial, flagged, no_pose], resampled, (0.6, 0.55))
     roles = {(r["trial"], r["direction"], r["stop"]): r["table3"] for r in rows}
     assert roles == {(0, 0, 0): "rejected", (0, 0, 1): "rejected", (0, 1, 0): "selected", (0, 1, 1): "none",
-                     (0, 2, 0): "none", (0, 2, 1): "selected", (1, 0, 0): "none"}
+                     (0, 2, 0): "none", (0, 2, 1): "selected", (1, 0, 0): "rejected", (2, 0, 0): "none"}
     assert [r["distance_m"] for r in rows if r["trial"] == 0 and r["direction"] == 0] == [0.6, 0.55]
-    t3 = table3_from_trials([trial, excluded], {0: recs, 1: []})
+    t3 = table3_from_trials([trial, flagged, no_pose], resampled)
     picked = [r for r in rows if r["table3"] == "rejected"]
-    assert t3["rejected"]["n_frames"] == len(picked)
+    assert t3["rejected"]["n_frames"] == len(picked) == 3
     assert t3["rejected"]["median_trans_mm"] == pytest.approx(float(np.median([r["err_trans_mm"] for r in picked])))
 
 
