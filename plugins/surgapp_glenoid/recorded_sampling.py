@@ -4,9 +4,10 @@ The full protocol's sampling (5 datasets x 294 positions x 20 frames) takes hour
 training, the tables and the navigation trials take minutes.  ``params.workspace_from`` points at the run
 directory of an earlier completed run; its ``artifacts/frames.csv`` replaces the sampling, after checking
 that it was sampled under exactly the conditions this run describes (error sources, camera and its simulated
-calibration, grid, scene, configurations) -- otherwise the tables would silently mix conditions.  Datasets
-are compared one by one: those defined exactly as in the earlier run are reused, the others (changed or
-new) are sampled afresh, which gives the same frames as sampling everything (units are seeded by their key).
+calibration, grid, scene; this run's configurations among its) -- otherwise the tables would silently mix
+conditions.  Datasets are compared one by one: those defined exactly as in the earlier run are reused, the
+others (changed or new) are sampled afresh, which gives the same frames as sampling everything (units are
+seeded by their key).
 Predictions in the file are dropped: this run trains and predicts afresh.
 """
 
@@ -68,11 +69,12 @@ def load_recorded_sampling(run_dir: str | Path, expected: dict[str, Any], sim: d
                           f"differ from this run's); reuse it only with the same session settings and seed, or "
                           f"leave workspace_from empty to sample afresh")
     records = read_csv(frames)
-    found = sorted({r.configuration for r in records})
-    if found != sorted(configurations):
-        raise ConfigError(f"params.workspace_from: {frames} holds configurations {found}, this run asks for "
-                          f"{sorted(configurations)}; set params.configurations to match")
-    cleared = tuple(replace(r, predicted=-1, decision=NAN, in_training=False) for r in records if r.dataset in same)
+    found = {r.configuration for r in records}
+    if not set(configurations) <= found:
+        raise ConfigError(f"params.workspace_from: {frames} holds configurations {sorted(found)}, this run asks for "
+                          f"{sorted(configurations)}; set params.configurations to these or a subset of them")
+    cleared = tuple(replace(r, predicted=-1, decision=NAN, in_training=False) for r in records
+                    if r.dataset in same and r.configuration in configurations)
     missing = [d for d in same if not any(r.dataset == d for r in cleared)]
     if missing:
         raise ConfigError(f"params.workspace_from: {frames} holds no frames of dataset(s) {missing} although "
