@@ -221,6 +221,7 @@ class BatchResult:
     views: tuple[ViewInfo, ...]
     render_s: float = 0.0
     pipeline_s: float = 0.0
+    renderer: str = ""        # the world's renderer ("egl" | "tiny"): every unit of a run should share one
 
 
 # ---------------------------------------------------------------------------------------------- worker state
@@ -503,4 +504,4 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
                                  est.inlier_image_pts.astype(np.float32) if est.ok else np.zeros((0, 2), np.float32)))
         infos.append(ViewInfo(view.layer, view.row, view.col, True, "", source, len(grid_poses), gt_err[0], gt_err[1],
                               as_tuple(T_true), view.T_world_cam, tuple(images), tuple(kept)))
-    return BatchResult(tuple(records), tuple(details), tuple(infos), t_render, t_pipe)
+    return BatchResult(tuple(records), tuple(details), tuple(infos), t_render, t_pipe, sw.world.renderer)

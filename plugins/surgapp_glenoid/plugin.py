@@ -67,6 +67,8 @@ class GlenoidPlugin(Plugin):
         Param("svm_model", str, "", "load this SVM model file (JSON) instead of training"),
         Param("workspace_from", str, "", "reuse the workspace sampling of this earlier run directory (same "
               "conditions and seed) instead of sampling again; training, tables and navigation run afresh"),
+        Param("workspace_resample", list, [], "datasets to sample afresh although workspace_from has them "
+              "(e.g. after a renderer fix)"),
         Param("ransac_reproj_px", float, 6.0, "PnP-RANSAC inlier threshold (also f3's clip)", min=0.5, max=50, unit="px"),
         Param("calibration", str, "simulated", "K/dist the pipeline uses", choices=("simulated", "exact")),
         Param("lens_distortion", bool, True, "the camera really distorts (the calibration's residual remains)"),
@@ -153,33 +155,57 @@ class GlenoidPlugin(Plugin):
         return Results(results, _clean(m))
 
     def _workspace(self, ctx: Any, config: dict, protocol: Protocol, rec: RunRecording) -> tuple[list, dict]:
-        """The workspace sampling's frame records and what results.json says about it: sampled now, reused
-        from an earlier run (``params.workspace_from``), or reused for the datasets defined as there and
-        sampled now for the others."""
-        if not config["workspace_from"]:
-            return self._sample(protocol, protocol.datasets)
+        """The workspace sampling's frame records and what results.json says about it: sampled now, or
+        reused from an earlier run (``params.workspace_from``) and sampled now for the datasets it lacks."""
+        if config["workspace_from"]:
+            records, sampled = self._reuse(ctx, config, protocol, rec)
+        else:
+            records, sampled = self._sample(protocol, protocol.datasets)
+        renderers = sampled["conditions"].get("renderers") or {}
+        if len({r for rs in renderers.values() for r in rs}) > 1:
+            msg = (f"the datasets were rendered differently ({renderers}): their tables are not comparable; "
+                   f"resample the odd ones (params.workspace_resample) or sample afresh")
+            ctx.log.warning(msg)
+            rec.r.log_text("glenoid/events", msg, level="WARN")
+        return records, sampled
+
+    def _reuse(self, ctx: Any, config: dict, protocol: Protocol, rec: RunRecording) -> tuple[list, dict]:
+        """The earlier run's frame records of the datasets defined as here (less ``workspace_resample``),
+        with the other datasets sampled now, in the order a full sampling gives."""
+        names = [d.name for d in protocol.datasets]
+        resample = list(config["workspace_resample"])
+        if not set(resample) <= set(names):
+            raise ConfigError(f"params.workspace_resample: {sorted(set(resample) - set(names))} are not among "
+                              f"params.datasets {names}")
         sampling = load_recorded_sampling(config["workspace_from"], _clean(_sampling_conditions(protocol)),
                                           ctx.session.get("sim") or {}, protocol.configurations)
-        to_sample = [d for d in protocol.datasets if d.name not in sampling.datasets]
-        ctx.log.info("workspace sampling of %s reused from %s (%d frame records)%s", ", ".join(sampling.datasets),
+        keep = [n for n in sampling.datasets if n not in resample]
+        if not keep:
+            raise ConfigError(f"params.workspace_resample lists every dataset workspace_from could reuse "
+                              f"({list(sampling.datasets)}); leave workspace_from empty to sample afresh")
+        sampling = sampling.only(keep)
+        to_sample = [d for d in protocol.datasets if d.name not in keep]
+        ctx.log.info("workspace sampling of %s reused from %s (%d frame records)%s", ", ".join(keep),
                      sampling.source, len(sampling.records),
                      f"; sampling {', '.join(d.name for d in to_sample)} afresh" if to_sample else "")
-        rec.r.log_text("glenoid/events", f"workspace sampling of {', '.join(sampling.datasets)} reused from run "
+        rec.r.log_text("glenoid/events", f"workspace sampling of {', '.join(keep)} reused from run "
                        f"{sampling.run_id} ({sampling.source}); its images are in that run's recording")
-        reused = {"workspace_from": sampling.source, "reused_datasets": list(sampling.datasets)}
+        reused = {"workspace_from": sampling.source, "reused_datasets": keep,
+                  "renderers": {k: v for k, v in (sampling.conditions.get("renderers") or {}).items() if k in keep}}
+        timings = {"workspace_from": sampling.source, "source_timings": sampling.timings}
         if not to_sample:
             return list(sampling.records), {
                 "conditions": {**sampling.conditions, "datasets": _sampling_conditions(protocol)["datasets"], **reused},
-                "ground_truth": sampling.ground_truth,
-                "timings": {"workspace_from": sampling.source, "source_timings": sampling.timings}}
+                "ground_truth": sampling.ground_truth, "timings": timings}
         fresh, sampled = self._sample(protocol, to_sample)
-        by_dataset = {d: [r for r in sampling.records if r.dataset == d] for d in sampling.datasets}
+        by_dataset = {n: [r for r in sampling.records if r.dataset == n] for n in keep}
         by_dataset |= {d.name: [r for r in fresh if r.dataset == d.name] for d in to_sample}
-        records = [r for d in protocol.datasets for r in by_dataset[d.name]]  # the order a full sampling has
-        sampled["conditions"] |= {**reused, "sampled_datasets": [d.name for d in to_sample]}
+        records = [r for n in names for r in by_dataset[n]]
+        sampled["conditions"] |= {**reused, "sampled_datasets": [d.name for d in to_sample],
+                                  "renderers": reused["renderers"] | sampled["conditions"]["renderers"]}
         sampled["ground_truth"] |= {"datasets": [d.name for d in to_sample],
-                                    "reused": {"datasets": list(sampling.datasets), **sampling.ground_truth}}
-        sampled["timings"] |= {"workspace_from": sampling.source, "source_timings": sampling.timings}
+                                    "reused": {"datasets": keep, **sampling.ground_truth}}
+        sampled["timings"] |= timings
         return records, sampled
 
     def _sample(self, protocol: Protocol, datasets: list) -> tuple[list, dict]:
@@ -191,13 +217,14 @@ class GlenoidPlugin(Plugin):
             "conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
                            "reachable_positions": sum(v.T_world_cam is not None for v in views),
                            "unreachable": [{"position": v.key, "reason": v.reason} for v in views
-                                           if v.T_world_cam is None]},
+                                           if v.T_world_cam is None],
+                           "renderers": _renderers(batches)},
             "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
             "timings": {"render_s": sum(b.render_s for b in batches), "pipeline_s": sum(b.pipeline_s for b in batches),
                         "frames": len(records) // max(1, len(protocol.configurations))}}
 
     def _protocol(self, ctx: Any, config: dict, camera: Any, robot: Any) -> Protocol:
-        for key in ("datasets", "configurations", "nav_datasets", "nav_conditions"):
+        for key in ("datasets", "configurations", "nav_datasets", "nav_conditions", "workspace_resample"):
             if not all(isinstance(v, str) for v in config[key]):
                 raise ConfigError(f"params.{key}: expected a list of names, got {config[key]!r}")
         datasets = resolve_datasets(list(config["datasets"]), config["dataset_overrides"], config["user_target"])
@@ -287,6 +314,15 @@ def _sampling_conditions(protocol: Protocol) -> dict:
     """What the workspace sampling ran under (results.json "conditions"; a reused sampling must match it)."""
     return {"datasets": [d.to_json() for d in protocol.datasets], "error_sources": asdict(protocol.errors),
             "camera": protocol.camera.to_json(), "grid": asdict(protocol.grid)}
+
+
+def _renderers(batches: list) -> dict[str, list[str]]:
+    """Dataset -> the renderers its units used (one each when the sampling rendered consistently)."""
+    out: dict[str, set[str]] = {}
+    for b in batches:
+        if b.records:
+            out.setdefault(b.records[0].dataset, set()).add(b.renderer)
+    return {k: sorted(v) for k, v in out.items()}
 
 
 def _gt_summary(infos: list, details: list) -> dict:

@@ -39,6 +39,11 @@ class RecordedSampling:
     ground_truth: dict
     timings: dict
 
+    def only(self, datasets: list[str]) -> "RecordedSampling":
+        """The same sampling restricted to ``datasets`` (a subset of :attr:`datasets`)."""
+        return replace(self, datasets=tuple(d for d in self.datasets if d in datasets),
+                       records=tuple(r for r in self.records if r.dataset in datasets))
+
 
 def load_recorded_sampling(run_dir: str | Path, expected: dict[str, Any], sim: dict,
                            configurations: list[str]) -> RecordedSampling:

@@ -215,6 +215,27 @@ def test_datasets_defined_as_before_are_reused_and_the_others_sampled(tiny_run, 
     assert b["conditions"]["reused_datasets"] == ["A"] and b["conditions"]["sampled_datasets"] == ["B"]
     assert b["ground_truth"]["datasets"] == ["B"] and b["ground_truth"]["reused"]["datasets"] == ["A"]
     assert "render_s" in b["timings"] and b["timings"]["workspace_from"] == str(src)
+    # every dataset rendered by one and the same renderer, whichever worker and run it came from
+    assert sorted(b["conditions"]["renderers"]) == ["A", "B"]
+    assert len({r for rs in b["conditions"]["renderers"].values() for r in rs}) == 1
+    # sampling A again (workspace_resample) from that mixed run, reusing its B: the same frames again
+    again = tmp_path / "again"
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml", TINY + both + [
+        f'params.workspace_from="{out}"', 'params.workspace_resample=["A"]']), out=again)
+    assert outcome.status == "completed", outcome.error
+    c = json.loads((again / "results.json").read_text())["data"]
+    assert c["conditions"]["reused_datasets"] == ["B"] and c["conditions"]["sampled_datasets"] == ["A"]
+    assert (again / "artifacts" / "frames.csv").read_text() == got
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("resample, message", [('["A"]', "lists every dataset workspace_from could reuse"),
+                                               ('["Z"]', "['Z'] are not among params.datasets")])
+def test_bad_resample_lists_are_config_errors(tiny_run, tmp_path, resample, message):
+    _, src = tiny_run
+    outcome, out = _run(tmp_path, [f'params.workspace_from="{src}"', f"params.workspace_resample={resample}"] + NO_NAV)
+    assert outcome.status == "failed" and outcome.error_kind == "config" and message in outcome.error
+    assert not (out / "artifacts" / "frames.csv").exists()
 
 
 def test_a_missing_run_directory_is_a_config_error(tmp_path):
