@@ -162,7 +162,7 @@ class GlenoidPlugin(Plugin):
         else:
             records, sampled = self._sample(protocol, protocol.datasets)
         renderers = sampled["conditions"].get("renderers") or {}
-        if len({r for rs in renderers.values() for r in rs}) > 1:
+        if len({r for rs in renderers.values() for r in rs} - {UNRECORDED}) > 1:
             msg = (f"the datasets were rendered differently ({renderers}): their tables are not comparable; "
                    f"resample the odd ones (params.workspace_resample) or sample afresh")
             ctx.log.warning(msg)
@@ -191,7 +191,7 @@ class GlenoidPlugin(Plugin):
         rec.r.log_text("glenoid/events", f"workspace sampling of {', '.join(keep)} reused from run "
                        f"{sampling.run_id} ({sampling.source}); its images are in that run's recording")
         reused = {"workspace_from": sampling.source, "reused_datasets": keep,
-                  "renderers": {k: v for k, v in (sampling.conditions.get("renderers") or {}).items() if k in keep}}
+                  "renderers": {k: (sampling.conditions.get("renderers") or {}).get(k, [UNRECORDED]) for k in keep}}
         timings = {"workspace_from": sampling.source, "source_timings": sampling.timings}
         if not to_sample:
             return list(sampling.records), {
@@ -314,6 +314,10 @@ def _sampling_conditions(protocol: Protocol) -> dict:
     """What the workspace sampling ran under (results.json "conditions"; a reused sampling must match it)."""
     return {"datasets": [d.to_json() for d in protocol.datasets], "error_sources": asdict(protocol.errors),
             "camera": protocol.camera.to_json(), "grid": asdict(protocol.grid)}
+
+
+#: A reused dataset's renderer when the earlier run predates the record.
+UNRECORDED = "not recorded"
 
 
 def _renderers(batches: list) -> dict[str, list[str]]:
