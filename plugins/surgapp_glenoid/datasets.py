@@ -38,7 +38,9 @@ obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
 E is the hardest; A and B are the easiest.  The conditions were chosen to make the *baseline*
 (unfiltered) errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking
 only at the baseline medians and the pose-return rate, never at the filtered results; every value is
-written to results.json.  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources
+written to results.json.  The values below were measured while a sweep worker rendered every dataset after
+its first with TinyRenderer (fixed since; under EGL, in the 20-frame run, KAZE on C and E and SIFT-EPnP on E
+are above the paper's range: README).  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources
 on, session glenoid-paper, seed 2026), SIFT-EPnP median E_r / E_t and share of frames returning a pose:
 A 3.1 deg / 1.8 mm / 67%, B 2.0 / 4.0 / 95%, C 3.6 / 7.9 / 51%, D 3.8 / 5.9 / 59%, E 13.6 / 19.5 / 12%
 (SIFT-SQPnP: A 1.9 / 1.8, B 1.7 / 3.7, C 2.1 / 3.4, D 2.2 / 3.9, E 3.5 / 4.5).  Adding the wound edge at the
