@@ -238,6 +238,16 @@ def test_bad_resample_lists_are_config_errors(tiny_run, tmp_path, resample, mess
     assert not (out / "artifacts" / "frames.csv").exists()
 
 
+@pytest.mark.slow
+def test_a_configuration_the_earlier_run_lacks_is_refused(tiny_run, tmp_path):
+    _, src = tiny_run
+    outcome, out = _run(tmp_path, [f'params.workspace_from="{src}"', 'params.configurations=["SIFT-EPnP", "SIFT-SQPnP"]']
+                        + NO_NAV)
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert "holds configurations ['SIFT-EPnP']" in outcome.error and "a subset of them" in outcome.error
+    assert not (out / "artifacts" / "frames.csv").exists()
+
+
 def test_a_missing_run_directory_is_a_config_error(tmp_path):
     outcome, _ = _run(tmp_path, [f'params.workspace_from="{tmp_path}/nowhere"'] + NO_NAV)
     assert outcome.status == "failed" and outcome.error_kind == "config"
