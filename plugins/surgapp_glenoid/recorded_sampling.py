@@ -7,8 +7,7 @@ that it was sampled under exactly the conditions this run describes (error sourc
 calibration, grid, scene; this run's configurations among its) -- otherwise the tables would silently mix
 conditions.  Datasets are compared one by one: those defined exactly as in the earlier run are reused, the
 others (changed or new) are sampled afresh, which gives the same frames as sampling everything (units are
-seeded by their key).
-Predictions in the file are dropped: this run trains and predicts afresh.
+seeded by their key).  Predictions in the file are dropped: this run trains and predicts afresh.
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ def _table3_md(t3: dict) -> str:
     if t3.get("rule"):
         flagged = (", a trial flagged at the start at every distance" if t3.get("with_flagged")
                    else "; trials flagged at the start excluded")
-        out.append(f"Rejected paths: `{t3['rule']}`, re-sampled at the selected path's distances{flagged}.  \n")
+        out.append(f"Rejected paths: `{t3['rule']}`, re-sampled at the selected path's distances{flagged}.\n\n")
     if t3.get("selected"):
         rows = [{"path": "selected", **t3["selected"]}, {"path": "rejected", **t3["rejected"]}]
         out.append(markdown_table(rows, [("path", "Path"), ("median_rot_deg", "E_r (deg)"),
