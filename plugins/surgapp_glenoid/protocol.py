@@ -351,6 +351,7 @@ class Protocol:
 #: below the selected one, reported beside it as a variant.
 TABLE3_RULES = ("rejected_at_start", "lower_ranked")
 
+
 def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:
     """Indices of the returned poses the SVM's training split is drawn from: one configuration's, of one
     dataset or of every dataset (:data:`TRAIN_ALL`)."""
@@ -419,10 +420,11 @@ def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]],
         sel_recs += sel
         rej_recs += rej
         covered.append(i)
-        if _path(t):
+        path = _path(t)
+        if path:
             with_selected.append(i)
         per_trial.append({"trial": i, "rejected_directions": sorted(_rejected(t, rule)),
-                          "stops": sorted({p[1] for p in _path(t)}), **_paths_summary(sel, rej)})
+                          "stops": sorted({p[1] for p in path}), **_paths_summary(sel, rej)})
     if not with_selected:
         return {"rule": rule, "with_flagged": with_flagged, "selected": None, "rejected": None, "trials": [],
                 "excluded": excluded, "per_trial": [], "note": "no trial qualifies for Table III"}
