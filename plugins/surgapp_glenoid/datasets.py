@@ -193,30 +193,30 @@ DATASETS: dict[str, Dataset] = {d.name: d for d in (
             occluder_probability=0.3, blur_sigma_px=(0.9, 1.5), motion_blur_px=(0.0, 6.0),
             noise_sigma=(3.0, 6.5), jpeg_quality=(70, 90),
             wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=90.0),
-    Dataset("C", "skimage:retina", "fundus photo (CLAHE-enhanced: vessels on a plain background), glare, "
+    Dataset("C", "skimage:grass", "grass photo (fibrous, like muscle and tendon), glare, "
             "sheet (alpha 0.48) over 20%, fluid, settling blur up to 4 px, wound edge on the -x side",
-            enhance="clahe", light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70),
+            light_direction=(0.0, -0.3, -1.0), lamp_position_m=(0.10, -0.10, 0.70),
             glare_strength=0.85, glare_radius_m=0.025, glare_spots=(0, 3), gain=(0.7, 1.22),
             haze_alpha=0.48, haze_coverage=0.2, haze_blur_px=1.5, fluid_patches=2, fluid_alpha=0.4,
             occluder_probability=0.22, blur_sigma_px=(0.65, 1.2), motion_blur_px=(0.0, 4.0),
             noise_sigma=(2.5, 5.0), jpeg_quality=(75, 92),
             wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=180.0),
-    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side (strong glare), sheet (alpha 0.58) over 25%, "
-            "fluid, instrument in 30% of frames, settling blur up to 5 px, wound edge on the -y side",
+    Dataset("D", "skimage:chelsea", "fur photo, lamp from the side (strong glare), sheet (alpha 0.5) over 20%, "
+            "fluid, instrument in 25% of frames, settling blur up to 4 px, wound edge on the -y side",
             light_direction=(0.4, 0.0, -1.0), lamp_position_m=(0.0, 0.25, 0.60), glare_strength=1.05,
             glare_radius_m=0.03, glare_spots=(1, 3), gain=(0.6, 1.3),
-            haze_alpha=0.58, haze_coverage=0.25, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
-            occluder_probability=0.3, blur_sigma_px=(0.8, 1.3), motion_blur_px=(0.0, 5.0),
-            noise_sigma=(2.5, 6.0), jpeg_quality=(70, 89),
+            haze_alpha=0.5, haze_coverage=0.2, haze_blur_px=2.0, fluid_patches=3, fluid_alpha=0.5,
+            occluder_probability=0.25, blur_sigma_px=(0.7, 1.1), motion_blur_px=(0.0, 4.0),
+            noise_sigma=(2.0, 5.0), jpeg_quality=(70, 89),
             wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=270.0),
     Dataset("E", "skimage:ihc", "tissue photo under the lamp (saturating glare on the target), thick sheet "
-            "(alpha 0.8) over 45%, fluid, instrument in half the frames, settling blur up to 8 px, strong noise, "
+            "(alpha 0.6) over 35%, fluid, instrument in 40% of frames, settling blur up to 6 px, strong noise, "
             "wound edge on the +x+y side",
             light_direction=(0.0, 0.0, -1.0), lamp_position_m=(0.05, 0.05, 0.65),
-            glare_strength=1.5, glare_radius_m=0.045, glare_spots=(2, 4), gain=(0.4, 1.5),
-            haze_alpha=0.8, haze_coverage=0.45, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.7,
-            occluder_probability=0.5, blur_sigma_px=(1.0, 1.8), motion_blur_px=(0.0, 8.0),
-            noise_sigma=(4.0, 8.0), jpeg_quality=(60, 85),
+            glare_strength=1.3, glare_radius_m=0.035, glare_spots=(2, 4), gain=(0.4, 1.5),
+            haze_alpha=0.6, haze_coverage=0.35, haze_blur_px=3.0, fluid_patches=4, fluid_alpha=0.6,
+            occluder_probability=0.4, blur_sigma_px=(0.8, 1.2), motion_blur_px=(0.0, 6.0),
+            noise_sigma=(3.0, 5.5), jpeg_quality=(65, 88),
             wound_edge_height_m=WOUND_HEIGHT_M, wound_edge_azimuth_deg=45.0),
 )}
 

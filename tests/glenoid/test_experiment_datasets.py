@@ -23,7 +23,7 @@ def test_builtin_datasets_use_four_distinct_photos_and_get_harder():
     assert len({d.target for d in DATASETS.values()}) >= 4
     e, a = DATASETS["E"], DATASETS["A"]
     assert e.haze_alpha > a.haze_alpha and e.occluder_probability > a.occluder_probability
-    assert e.blur_sigma_px[1] > a.blur_sigma_px[1] and e.glare_strength > a.glare_strength
+    assert e.motion_blur_px[1] > a.motion_blur_px[1] and e.glare_strength > a.glare_strength
 
 
 def test_unknown_dataset_names_the_nearest():
