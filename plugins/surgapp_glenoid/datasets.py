@@ -3,7 +3,7 @@
 The paper's five runs varied the surgical target photo, the examination lamp's position and the
 semi-opaque plastic laid over the target.  Here each dataset fixes:
 
-- the target photo (four distinct photographs that ship with scikit-image: ihc, gravel, retina,
+- the target photo (four distinct photographs that ship with scikit-image: ihc, gravel, grass,
   chelsea; or a user's image file),
   optionally contrast-enhanced (CLAHE, as a surgeon's camera pipeline would) and its printed width;
 - the examination lamp: its position relative to the target (the specular highlight on the wet target
@@ -38,17 +38,20 @@ obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
 E is the hardest; A and B are the easiest.  The conditions were chosen to make the *baseline*
 (unfiltered) errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking
 only at the baseline medians and the pose-return rate, never at the filtered results; every value is
-written to results.json.  The values below were measured while a sweep worker rendered every dataset after
-its first with TinyRenderer (fixed since; under EGL, in the 20-frame run, KAZE on C and E and SIFT-EPnP on E
-are above the paper's range: README).  Measured (reduced grid: 3 layers x 5 x 5 positions x 2 frames, all error sources
-on, session glenoid-paper, seed 2026), SIFT-EPnP median E_r / E_t and share of frames returning a pose:
-A 3.1 deg / 1.8 mm / 67%, B 2.0 / 4.0 / 95%, C 3.6 / 7.9 / 51%, D 3.8 / 5.9 / 59%, E 13.6 / 19.5 / 12%
-(SIFT-SQPnP: A 1.9 / 1.8, B 1.7 / 3.7, C 2.1 / 3.4, D 2.2 / 3.9, E 3.5 / 4.5).  Adding the wound edge at the
-sheets' earlier coverage (35-65 %) made the baseline too hard (SIFT-EPnP C 7.7 deg / 16.5 mm, D 11.4 / 17.4,
-E 31 / 58), so the sheets now cover 15-45 %.  B's gravel photo carries the most texture, so it takes
-stronger obscuration than A for a similar difficulty; the retina (C) and fur (D) photos carry the least,
-so milder conditions already make them harder.  E returns a pose in few frames: its median rests on few
-poses (about 18 of 150 in that run).  ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
+written to results.json.  A and B date from before a renderer fault was fixed (a sweep worker rendered
+every dataset after its first with TinyRenderer); under EGL, in the 20-frame run, they stayed within the
+paper's range (SIFT 1.2-1.8 deg / 1.9-3.8 mm, KAZE 1.7-3.8 / 2.9-5.6).  C, D and E were chosen again under
+EGL (reduced grid: 3 layers x 5 x 5 positions x 3 frames, all error sources on, session glenoid-paper, seed
+2026).  C was the retina photo: KAZE returned a pose in 2 % of its frames under C's conditions and in 8 %
+with every degradation off (at a 250 px target width KAZE finds 28 keypoints on it, 102 after CLAHE,
+against 217 on ihc and 419 on grass), so C now uses the grass photo under the same conditions; D and E
+were too hard (KAZE-EPnP D 11.8 deg / 11.9 mm, E no pose; SIFT-EPnP E 3.9 / 3.7 on 5 poses of 225), so
+their sheets, blur, noise and instrument were lightened.  Measured, median E_r / E_t (share of frames with a
+pose): C SIFT-EPnP 1.3 deg / 3.2 mm (88 %), SIFT-SQPnP 0.8 / 1.6, KAZE-EPnP 3.6 / 5.4 (32 %), KAZE-SQPnP
+1.3 / 3.3; D 3.6 / 6.0 (52 %), 2.3 / 3.9, 9.0 / 10.3 (32 %), 4.3 / 6.0; E 6.4 / 8.0 (29 %), 2.3 / 3.1,
+10.4 / 20.0 (6 %), 4.0 / 3.4.  B's gravel photo carries the most texture, so it takes stronger obscuration
+than A for a similar difficulty.  E returns a pose in few frames: its medians rest on few poses.
+``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
 change any field (names are checked).
 """
 
@@ -174,7 +177,7 @@ WOUND_HEIGHT_M = 0.18
 
 #: The built-in conditions, A and B the easiest, E the hardest by their measured *baseline* errors (see the
 #: module docstring).  B's gravel photo carries the most texture, so it takes stronger obscuration than A
-#: for a similar difficulty; C's and D's photos carry the least, so they need less to be harder.
+#: for a similar difficulty; D's fur photo carries the least, so milder conditions already make it harder.
 DATASETS: dict[str, Dataset] = {d.name: d for d in (
     Dataset("A", "skimage:ihc", "immunohistochemistry tissue photo, lamp well off axis, moderate glare, "
             "sheet (alpha 0.5) over 15%, settling blur up to 4 px, wound edge on the +x side",
