@@ -208,7 +208,7 @@ def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, f
     ax.imshow(M, vmin=0, vmax=1, cmap=cmap, aspect="auto")
     for s in trial["R_at_stops"]:
         txt = "—" if s["R"] is None else f"{s['R']:.2f}"
-        ax.text(s["stop"], s["direction"], txt, ha="center", va="center", fontsize=7)
+        ax.text(s["stop"], s["direction"] - 0.22, txt, ha="center", va="center", fontsize=7)  # above the path line
     if trial["path"]:
         ys = [p["direction"] for p in trial["path"]]
         ax.plot(range(len(ys)), ys, "k-o", lw=2, ms=4, label="path taken")
