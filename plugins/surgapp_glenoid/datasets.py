@@ -43,7 +43,7 @@ every dataset after its first with TinyRenderer); under EGL, in the 20-frame run
 paper's range (SIFT 1.2-1.8 deg / 1.9-3.8 mm, KAZE 1.7-3.8 / 2.9-5.6).  C, D and E were chosen again under
 EGL (reduced grid: 3 layers x 5 x 5 positions x 3 frames, all error sources on, session glenoid-paper, seed
 2026).  C was the retina photo: KAZE returned a pose in 2 % of its frames under C's conditions and in 8 %
-with every degradation off (at a 250 px target width KAZE finds 28 keypoints on it, 102 after CLAHE,
+with sheet, fluid, glare, instrument and settling blur off (light noise and defocus left; at a 250 px target width KAZE finds 28 keypoints on it, 102 after CLAHE,
 against 217 on ihc and 419 on grass), so C now uses the grass photo under the same conditions; D and E
 were too hard (KAZE-EPnP D 11.8 deg / 11.9 mm, E no pose; SIFT-EPnP E 3.9 / 3.7 on 5 poses of 225), so
 their sheets, blur, noise and instrument were lightened.  Measured, median E_r / E_t (share of frames with a
