@@ -44,6 +44,10 @@ NAV_CONDITIONS = ("dataset", "lighting")
 #: "configuration" is the pipeline configuration (its Table I column), whose data spans all datasets.
 TRAIN_ALL = "all"
 
+#: Layer index of a re-sampled path's first stop: stop s of a trial's path is recorded as layer PATH_LAYER + s,
+#: apart from the workspace grid's layers (0, 1, ...).
+PATH_LAYER = 200
+
 
 @dataclass(frozen=True)
 class NavSpec:
@@ -325,7 +329,7 @@ class Protocol:
         items = []
         for d, (th, ph) in enumerate(nav.directions):
             for s, dist in enumerate(nav.distances):
-                items.append(Position(200 + s, d, 0, dist, th, ph, as_tuple(T_A_cam(th, ph, dist))))
+                items.append(Position(PATH_LAYER + s, d, 0, dist, th, ph, as_tuple(T_A_cam(th, ph, dist))))
         views = self.reach(items)
         specs = [(f"resample/{trial_index}/{ds.name}/{d}", self.batch(ds, [v for v in views if v.row == d],
                                                                        nav.resample_frames, [nav.configuration], 0))
@@ -382,7 +386,7 @@ def directions_by_trial(trials: list[dict], resampled: dict[int, list[FrameRecor
         for d in sorted({r.row for r in recs}):
             arr = to_arrays([r for r in recs if r.row == d])
             summ = metrics.path_summary(arr, np.ones(len(arr["ok"]), bool))
-            start = [r for r in recs if r.row == d and r.layer == 200 and r.reachable]
+            start = [r for r in recs if r.row == d and r.layer == PATH_LAYER and r.reachable]
             n = len(start)
             # R_gt (accurate / attempted) and the re-sampled predicted R at the start: whether a rejection
             # came from the pipeline (low R_gt) or from the predictor (R_gt high, predicted R low)
@@ -444,7 +448,7 @@ def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], di
         sel, rej, _ = split_paths(t, recs, "rejected_at_start", with_flagged=True)
         role = {id(r): "selected" for r in sel} | {id(r): "rejected" for r in rej}
         for r in recs:
-            stop = r.layer - 200
+            stop = r.layer - PATH_LAYER
             rows.append({"trial": i, "dataset": t.get("dataset"), "direction": r.row, "stop": stop,
                          "distance_m": distances[stop], "frame": r.frame, "reachable": r.reachable, "ok": r.ok,
                          "err_rot_deg": r.err_rot_deg, "err_trans_mm": r.err_trans_mm, "accurate": r.accurate,
@@ -462,9 +466,10 @@ def split_paths(trial: dict, recs: list[FrameRecord], rule: str, *,
     rejected = _rejected(trial, rule)
     if not rejected:
         return [], [], "no initial path was rejected (paper: Trial 3)"
-    sel = [r for r in recs if (r.row, r.layer - 200) in path]
-    stops = {s for _, s in path} if path else {r.layer - 200 for r in recs}
-    rej = [r for r in recs if r.row in rejected and r.layer - 200 in stops and (r.row, r.layer - 200) not in path]
+    sel = [r for r in recs if (r.row, r.layer - PATH_LAYER) in path]
+    stops = {s for _, s in path} if path else {r.layer - PATH_LAYER for r in recs}
+    rej = [r for r in recs
+           if r.row in rejected and r.layer - PATH_LAYER in stops and (r.row, r.layer - PATH_LAYER) not in path]
     if not any(r.ok for r in rej):
         return [], [], "no pose along the rejected paths (paper: Trial 2)"
     return sel, rej, ""
