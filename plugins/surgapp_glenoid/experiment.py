@@ -42,6 +42,7 @@ from surgapp.errors import ConfigError
 from surgapp.geometry import compose, invert, make_T, mean_T
 
 from .accuracy import is_accurate, pose_errors
+from .correspondences import CorrespondenceTruth, correspondence_truth
 from .datasets import Dataset
 from .effects import Layout, camera_effects, make_layout, scene_effects
 from .ground_truth import GridGroundTruth, GroundTruthError
@@ -193,6 +194,7 @@ class FrameDetail:
     reason: str
     T_cam_target_est: Mat | None
     seconds: float
+    truth: CorrespondenceTruth | None = None   # were the matches and inliers true? (correspondences.py)
 
 
 @dataclass(frozen=True)
@@ -434,7 +436,7 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
     import time
 
     sw = scene_world(spec.scene)
-    _, _, K_est, dist_est = spec.camera.arrays()
+    K_true, dist_true, K_est, dist_est = spec.camera.arrays()
     pipelines = {}
     for name in spec.configurations:
         cfg = PoseConfig.from_name(name, ransac_reproj_px=spec.ransac_reproj_px)
@@ -498,7 +500,8 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
                                            f1, f2, f3, er, et, bool(est.ok and is_accurate(et, er))))
                 details.append(FrameDetail(view.layer, view.row, view.col, f, name, er_t, et_t, est.n_keypoints,
                                            est.n_matches, est.reason, as_tuple(est.T_cam_target) if est.ok else None,
-                                           float(sum(est.timings.values()))))
+                                           float(sum(est.timings.values())),
+                                           correspondence_truth(est, T_true, K_true, dist_true, K_est, dist_est)))
                 if f < spec.keep_images:
                     kept.append((f, name, est.keypoints_px.astype(np.float32),
                                  est.inlier_image_pts.astype(np.float32) if est.ok else np.zeros((0, 2), np.float32)))

@@ -25,6 +25,7 @@ from surgapp.sweep import EXECUTORS, SweepConfig
 
 from . import metrics, report
 from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM
+from .correspondences import diagnose
 from .datasets import DATASETS, resolve_datasets
 from .experiment import ErrorSources, camera_model
 from .navigation import FAILURE_FLAGGED
@@ -122,7 +123,7 @@ class GlenoidPlugin(Plugin):
         t1s, t2s = metrics.table1(arr_std), metrics.table2(arr_std, seed=ctx.seed)
         pos = metrics.positions(arr)
 
-        trials, resampled = [], {}
+        trials, resampled, resampled_details = [], {}, {}
         for i, name in enumerate(protocol.nav.datasets):
             ds = next(d for d in protocol.datasets if d.name == name)
             ctx.progress.total(0)  # stops are not counted: the robot decides how many it makes
@@ -132,8 +133,12 @@ class GlenoidPlugin(Plugin):
                 tj = {"trial": i, "dataset": name, **trial.to_json()}
                 trials.append(tj)
                 rec.trial(tj)
-                resampled[i] = protocol.predict(protocol.resample_paths(ds, i), raw, np.empty(0, int))
+                recs_i, resampled_details[i] = protocol.resample_paths(ds, i)
+                resampled[i] = protocol.predict(recs_i, raw, np.empty(0, int))
         t3 = table3_from_trials(trials, resampled) if trials else {"note": "no navigation trials configured"}
+        t3_rows = table3_poses(trials, resampled, protocol.nav.distances, resampled_details) if trials else []
+        if t3.get("selected") or t3.get("rejected"):
+            t3["diagnosis"] = diagnose(t3_rows)
         summary = metrics.summary(t1, t2, t3 if t3.get("selected") else None)
         summary["failure_flag_trials"] = [t["trial"] for t in trials if t["outcome"] == FAILURE_FLAGGED]
 
@@ -148,7 +153,7 @@ class GlenoidPlugin(Plugin):
             "timings": protocol.timings | sampled["timings"],
         }
         results = _clean(results)
-        self._artifacts(ctx, results, recs_raw, protocol, trials, resampled)
+        self._artifacts(ctx, results, recs_raw, protocol, trials, t3_rows)
         raw.save(ctx.artifacts / "svm_model.json")
         m = {k: v for k, v in summary.items() if isinstance(v, float)}
         m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
@@ -268,10 +273,9 @@ class GlenoidPlugin(Plugin):
                         svm_model=config["svm_model"], log=ctx.log, progress=ctx.progress, cancel=ctx.cancelled)
 
     def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict],
-                   resampled: dict[int, list]) -> None:
+                   rows: list[dict]) -> None:
         out = Path(ctx.artifacts)
         if trials:
-            rows = table3_poses(trials, resampled, protocol.nav.distances)
             report.rows_csv(out / "table3_poses.csv", rows)
             errs = {role: {k: np.array([r[col] for r in rows if r["table3"] == role and r["ok"]], float)
                            for k, col in (("rot", "err_rot_deg"), ("trans", "err_trans_mm"))}

@@ -14,7 +14,7 @@ import math
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -25,9 +25,10 @@ from surgapp.sweep import SweepConfig, SweepRunner, Unit, unit_seed
 
 from . import metrics
 from .consensus import consensus_ratio
+from .correspondences import CorrespondenceTruth
 from .datasets import Dataset
-from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, GridSpec, SceneSpec, View, as_tuple,
-                         sample_batch, target_model_for, keep_worlds)
+from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, FrameDetail, GridSpec, SceneSpec, View,
+                         as_tuple, sample_batch, target_model_for, keep_worlds)
 from .navigation import Evaluation, FAILURE_FLAGGED, Trial, navigate
 from .quality import QualityPredictor, stratified_training_split
 from .records import FrameRecord, to_arrays
@@ -322,8 +323,9 @@ class Protocol:
             return sample_batch(spec, seed)
         return self._nav_pool.submit(sample_batch, spec, seed).result()
 
-    def resample_paths(self, ds: Dataset, trial_index: int) -> list[FrameRecord]:
-        """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep."""
+    def resample_paths(self, ds: Dataset, trial_index: int) -> tuple[list[FrameRecord], list[FrameDetail]]:
+        """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep: the frames'
+        records and their details (the simulator's view of each pose's correspondences included)."""
         nav = self.nav
         ds = nav.trial_dataset(ds, trial_index)
         items = []
@@ -337,10 +339,11 @@ class Protocol:
         if self.progress is not None:
             self.progress.total(len(specs))
             self.progress.message(f"re-sampling the {len(specs)} paths of trial {trial_index} ({ds.name})")
-        out = []
+        records, details = [], []
         for res in self.run_units(specs):
-            out.extend(res.records)
-        return out
+            records.extend(res.records)
+            details.extend(res.details)
+        return records, details
 
     def _check_cancel(self) -> None:
         if self.cancel():
@@ -439,21 +442,31 @@ def table3_for_rule(trials: list[dict], resampled: dict[int, list[FrameRecord]],
             "per_trial": per_trial}
 
 
-def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], distances: Sequence[float]) -> list[dict]:
+def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], distances: Sequence[float],
+                 details: dict[int, list[FrameDetail]] | None = None) -> list[dict]:
     """Every re-sampled frame of every trial, one row each, with the Table III population it falls in under the
-    paper's rule ("selected", "rejected", or "none": another direction, or a trial Table III excludes)."""
+    paper's rule ("selected", "rejected", or "none": another direction, or a trial Table III excludes) and,
+    given the frames' ``details``, the simulator's verdict on its correspondences (correspondences.py)."""
     rows = []
     for i, t in enumerate(trials):
         recs = resampled.get(i, [])
         sel, rej, _ = split_paths(t, recs, "rejected_at_start", with_flagged=True)
         role = {id(r): "selected" for r in sel} | {id(r): "rejected" for r in rej}
+        truth = {(d.layer, d.row, d.col, d.frame, d.configuration): d.truth for d in (details or {}).get(i, [])}
         for r in recs:
             stop = r.layer - PATH_LAYER
-            rows.append({"trial": i, "dataset": t.get("dataset"), "direction": r.row, "stop": stop,
-                         "distance_m": distances[stop], "frame": r.frame, "reachable": r.reachable, "ok": r.ok,
-                         "err_rot_deg": r.err_rot_deg, "err_trans_mm": r.err_trans_mm, "accurate": r.accurate,
-                         "predicted": r.predicted, "decision": r.decision, "table3": role.get(id(r), "none")})
+            row = {"trial": i, "dataset": t.get("dataset"), "direction": r.row, "stop": stop,
+                   "distance_m": distances[stop], "frame": r.frame, "reachable": r.reachable, "ok": r.ok,
+                   "err_rot_deg": r.err_rot_deg, "err_trans_mm": r.err_trans_mm, "accurate": r.accurate,
+                   "predicted": r.predicted, "decision": r.decision, "table3": role.get(id(r), "none")}
+            if details is not None:
+                tr = truth.get((r.layer, r.row, r.col, r.frame, r.configuration))
+                row |= asdict(tr) if tr is not None else dict.fromkeys(_TRUTH_COLUMNS, math.nan)
+            rows.append(row)
     return rows
+
+
+_TRUTH_COLUMNS = tuple(f.name for f in fields(CorrespondenceTruth))
 
 
 def split_paths(trial: dict, recs: list[FrameRecord], rule: str, *,

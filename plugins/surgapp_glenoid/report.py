@@ -79,10 +79,34 @@ def _table3_md(t3: dict) -> str:
                        f"{_fmt(se['median_trans_mm'])} mm ({_fmt(se['within_tolerance_pct'], 1)}% in tol.) vs rejected "
                        f"{pt['rejected_directions']} {_fmt(rj['median_rot_deg'])} deg / {_fmt(rj['median_trans_mm'])} mm "
                        f"({_fmt(rj['within_tolerance_pct'], 1)}%, {rj['n_poses']}/{rj['n_frames']} frames with a pose)\n")
+        if t3.get("diagnosis"):
+            out.append(_diagnosis_md(t3["diagnosis"]))
     else:
         out.append(f"{t3.get('note', 'no navigation trials')}\n")
     for e in t3.get("excluded", []):
         out.append(f"- excluded trial {e['trial']}: {e['why']}\n")
+    return "".join(out)
+
+
+def _diagnosis_md(dg: dict) -> str:
+    """Why the paths' poses are wrong, from the simulator's truth (correspondences.diagnose)."""
+    rows = [{"path": role, **dg[role]} for role in ("selected", "rejected") if dg.get(role)]
+    out = [f"\nWhy poses are wrong (simulation truth: a match is true within {_fmt(dg['true_match_px'], 1)} px of "
+           f"its true projection; gross = E_r > {_fmt(dg['gross']['rot_deg'], 0)} deg or E_t > "
+           f"{_fmt(dg['gross']['trans_mm'], 0)} mm; oracle = SQPnP on the true matches alone):\n\n"]
+    out.append(markdown_table(rows, [("path", "Path"), ("poses", "poses"), ("median_inliers", "inliers (median)"),
+                                     ("all_inliers_true_pct", "all inliers true (%)"),
+                                     ("majority_wrong_inliers_pct", "false consensus (%)"),
+                                     ("gross_pct", "gross (%)"), ("gross_all_inliers_true_pct", "gross, all true (%)"),
+                                     ("gross_median_inliers", "gross: inliers"),
+                                     ("oracle_median_rot_deg", "oracle E_r"), ("oracle_median_trans_mm", "oracle E_t")],
+                              nd=1))
+    for role in ("selected", "rejected"):
+        if dg.get(role):
+            parts = [f"{b['inliers']}: {b['poses']} poses {_fmt(b['median_rot_deg'])} deg / "
+                     f"{_fmt(b['median_trans_mm'])} mm, {_fmt(b['within_tolerance_pct'], 0)}% in tol."
+                     for b in dg[role]["by_inliers"]]
+            out.append(f"- {role} by inlier count: " + "; ".join(parts) + "\n")
     return "".join(out)
 
 

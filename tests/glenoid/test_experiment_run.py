@@ -104,6 +104,23 @@ def test_tiny_run_navigation_follows_its_R_values(tiny_run):
 
 
 @pytest.mark.slow
+def test_tiny_run_scores_the_resampled_poses_correspondences_against_the_simulator(tiny_run):
+    """Each re-sampled pose says how many of its inliers were true matches; accurate poses rest on true ones."""
+    import csv
+    _, out = tiny_run
+    rows = [r for r in csv.DictReader((out / "artifacts" / "table3_poses.csv").open()) if r["ok"] == "True"]
+    assert rows
+    inl = np.array([float(r["n_inliers"]) for r in rows])
+    true_inl = np.array([float(r["n_true_inliers"]) for r in rows])
+    true_matches = np.array([float(r["n_true_matches"]) for r in rows])
+    assert np.all(inl >= 6) and np.all(true_inl <= inl) and np.all(true_inl <= true_matches)
+    good = np.array([float(r["err_rot_deg"]) < 1.0 and float(r["err_trans_mm"]) < 2.0 for r in rows])
+    assert good.any() and np.mean(true_inl[good] / inl[good]) > 0.9
+    oracle = np.array([float(r["oracle_trans_mm"]) for r in rows])
+    assert np.nanmedian(oracle) < 4.0  # refit on true matches only: within the accuracy tolerance
+
+
+@pytest.mark.slow
 def test_tiny_run_recording_holds_images_overlays_poses_scalars_and_events(tiny_run):
     _, out = tiny_run
     ents = _entities(out / "recording.rrd")
