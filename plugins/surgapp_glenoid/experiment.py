@@ -176,6 +176,7 @@ class BatchSpec:
     frames: int
     keep_images: int = 0        # frames per view returned as JPEG for the recording
     ransac_reproj_px: float = 6.0
+    score_correspondences: bool = False  # details carry each pose's CorrespondenceTruth (Table III's diagnosis)
 
 
 @dataclass(frozen=True)
@@ -501,7 +502,8 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
                 details.append(FrameDetail(view.layer, view.row, view.col, f, name, er_t, et_t, est.n_keypoints,
                                            est.n_matches, est.reason, as_tuple(est.T_cam_target) if est.ok else None,
                                            float(sum(est.timings.values())),
-                                           correspondence_truth(est, T_true, K_true, dist_true, K_est, dist_est)))
+                                           correspondence_truth(est, T_true, K_true, dist_true, K_est, dist_est)
+                                           if spec.score_correspondences else None))
                 if f < spec.keep_images:
                     kept.append((f, name, est.keypoints_px.astype(np.float32),
                                  est.inlier_image_pts.astype(np.float32) if est.ok else np.zeros((0, 2), np.float32)))

@@ -185,9 +185,9 @@ class Protocol:
         return out
 
     def batch(self, ds: Dataset, views: Sequence[View], frames: int, configurations: Sequence[str],
-              keep: int) -> BatchSpec:
+              keep: int, *, score_correspondences: bool = False) -> BatchSpec:
         return BatchSpec(self.scene(ds), self.camera, self.errors, tuple(configurations), tuple(views), frames,
-                         keep, self.ransac_px)
+                         keep, self.ransac_px, score_correspondences)
 
     # ------------------------------------------------------------------ the protocol
     def sample_workspace(self, datasets: Sequence[Dataset] | None = None) -> tuple[list[View], list[BatchResult]]:
@@ -333,8 +333,9 @@ class Protocol:
             for s, dist in enumerate(nav.distances):
                 items.append(Position(PATH_LAYER + s, d, 0, dist, th, ph, as_tuple(T_A_cam(th, ph, dist))))
         views = self.reach(items)
-        specs = [(f"resample/{trial_index}/{ds.name}/{d}", self.batch(ds, [v for v in views if v.row == d],
-                                                                       nav.resample_frames, [nav.configuration], 0))
+        specs = [(f"resample/{trial_index}/{ds.name}/{d}",
+                  self.batch(ds, [v for v in views if v.row == d], nav.resample_frames, [nav.configuration], 0,
+                             score_correspondences=True))
                  for d in range(len(nav.directions))]
         if self.progress is not None:
             self.progress.total(len(specs))
