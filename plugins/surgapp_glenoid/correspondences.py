@@ -16,8 +16,10 @@ from typing import Iterable, Mapping
 import cv2
 import numpy as np
 
+from surgapp.geometry import make_T
+
 from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM, pose_errors
-from .pipeline import PoseEstimate
+from .pipeline import PoseEstimate, reprojection_errors
 
 __all__ = ["TRUE_MATCH_PX", "GROSS_ROT_DEG", "GROSS_TRANS_MM", "CorrespondenceTruth", "correspondence_truth",
            "diagnose"]
@@ -49,18 +51,14 @@ def correspondence_truth(est: PoseEstimate, T_cam_model_true: np.ndarray, K_true
     true = np.zeros(n, bool)
     if n:
         T = np.asarray(T_cam_model_true, float)
-        proj, _ = cv2.projectPoints(est.model_pts.astype(np.float64), cv2.Rodrigues(T[:3, :3])[0], T[:3, 3],
-                                    np.asarray(K_true, float), np.asarray(dist_true, float))
-        true = np.linalg.norm(proj.reshape(-1, 2) - est.image_pts, axis=1) < TRUE_MATCH_PX
+        true = reprojection_errors(T, est.model_pts, est.image_pts, np.asarray(K_true, float),
+                                    np.asarray(dist_true, float)) < TRUE_MATCH_PX
     oracle = (math.nan, math.nan)
     if true.sum() >= _MIN_ORACLE_MATCHES:
         ok, rvec, tvec = cv2.solvePnP(est.model_pts[true].astype(np.float64), est.image_pts[true].astype(np.float64),
                                       np.asarray(K_est, float), np.asarray(dist_est, float), flags=cv2.SOLVEPNP_SQPNP)
         if ok:
-            T_fit = np.eye(4)
-            T_fit[:3, :3] = cv2.Rodrigues(rvec)[0]
-            T_fit[:3, 3] = tvec.ravel()
-            oracle = pose_errors(T_fit, T_cam_model_true)
+            oracle = pose_errors(make_T(cv2.Rodrigues(rvec)[0], tvec.ravel()), T_cam_model_true)
     inliers = est.inliers if est.ok else np.empty(0, int)
     return CorrespondenceTruth(n, int(true.sum()), len(inliers), int(true[inliers].sum()),
                                float(oracle[0]), float(oracle[1]))

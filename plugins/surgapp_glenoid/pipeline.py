@@ -24,7 +24,8 @@ from .factors import factors_from_inliers
 from .features import DETECTORS, canonical_detector, detect, make_detector, matcher_norm
 from .target_model import TargetModel, _to_gray
 
-__all__ = ["CONFIGURATIONS", "PNP_METHODS", "FrameMatches", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector"]
+__all__ = ["CONFIGURATIONS", "PNP_METHODS", "FrameMatches", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector",
+           "reprojection_errors"]
 
 PNP_METHODS = {"EPnP": cv2.SOLVEPNP_EPNP, "SQPnP": cv2.SOLVEPNP_SQPNP}
 #: The paper's four configurations (its "SQnP" is OpenCV's SQPnP).
@@ -178,7 +179,7 @@ class PosePipeline:
             timings["factors"] = 0.0
             return _failed(reason, timings, **base)
 
-        errors = _reprojection_errors(T, model_pts[inliers], image_pts[inliers], K, dist)
+        errors = reprojection_errors(T, model_pts[inliers], image_pts[inliers], K, dist)
         factors = factors_from_inliers(model_pts[inliers], errors, cfg.ransac_reproj_px)
         timings["factors"] = time.perf_counter() - t3
         return PoseEstimate(ok=True, reason="", T_cam_target=T, inliers=inliers, reproj_errors_px=errors,
@@ -283,7 +284,9 @@ def _near_pairs(points_m: np.ndarray, radius_m: float) -> np.ndarray:
     return near
 
 
-def _reprojection_errors(T, model_pts, image_pts, K, dist) -> np.ndarray:
+def reprojection_errors(T: np.ndarray, model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray,
+                        dist: np.ndarray) -> np.ndarray:
+    """Pixel distance of each image point from its model point projected with pose T (T_cam_target) and the lens."""
     rvec = cv2.Rodrigues(T[:3, :3])[0]
     projected, _ = cv2.projectPoints(model_pts.astype(np.float64), rvec, T[:3, 3].astype(np.float64), K, dist)
     return np.linalg.norm(projected.reshape(-1, 2) - image_pts, axis=1)
