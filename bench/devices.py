@@ -21,7 +21,7 @@ import time
 import numpy as np
 import pybullet as p
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv
 from surgapp.errors import ConfigError
 from surgapp.frames import FrameRegistry

@@ -111,7 +111,7 @@ def bench_cell(quick: bool, configurations: tuple[str, ...] = ("SIFT-EPnP",)) ->
     With several ``configurations`` the units run them all on the same rendered images (as the
     protocol does: one render per frame, detection + matching once per detector) and the wall time
     is divided by their number: the cost per dataset x configuration inside the whole protocol."""
-    from surgapp.sweep import SweepConfig, SweepRunner, Unit
+    from surgapp.session.sweep import SweepConfig, SweepRunner, Unit
     from surgapp_glenoid.experiment import sample_batch
 
     scene, cam, errors, T_wt, BatchSpec, _ = _setup()
@@ -146,7 +146,7 @@ def bench_dask(quick: bool) -> dict:
     """The same units on a 1-worker and a 2-worker loopback LocalCluster, each warmed up first."""
     from distributed import Client, LocalCluster
 
-    from surgapp.sweep import SweepConfig, SweepRunner, Unit, unit_seed
+    from surgapp.session.sweep import SweepConfig, SweepRunner, Unit, unit_seed
     from surgapp_glenoid.experiment import sample_batch
 
     scene, cam, errors, T_wt, BatchSpec, _ = _setup()

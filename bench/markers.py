@@ -21,8 +21,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from surgapp.geometry import T_from_rvec_tvec, rotation_error_deg, translation_error
-from surgapp_markers import detection
-from surgapp_markers.boards import BoardSpec
+from surgapp.vision import detection
+from surgapp.vision.boards import BoardSpec
 
 L = 0.04
 D = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)

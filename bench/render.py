@@ -22,7 +22,7 @@ from surgapp.devices.base import CameraFrame
 from surgapp.frames import FrameRegistry
 from surgapp.render.ar_view import bgr_to_vtk_image
 from surgapp.render.offscreen import OffscreenAR, offscreen_window, read_pixels
-from surgapp.visuals import Mesh, Overlay2D, Points, Polyline, Scene, Text
+from surgapp.plugin.visuals import Mesh, Overlay2D, Points, Polyline, Scene, Text
 
 K = np.array([[610.0, 0, 330.0], [0, 640.0, 230.0], [0, 0, 1]])
 

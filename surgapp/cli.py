@@ -100,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 # ---- run ------------------------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
-    from surgapp.discovery import discover
+    from surgapp.plugin.discovery import discover
     from surgapp.session import load_session, run_session
     cfg = load_session(args.session, args.overrides)
     catalog = discover(only=[cfg.plugin])
@@ -116,11 +116,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         with _NativeStdout() as native:
             if not args.quiet and sys.stderr.isatty():
-                from surgapp.progress import RichProgress
+                from surgapp.session.progress import RichProgress
                 with RichProgress(cfg.name) as bar:
                     outcome = run_session(cfg, out=args.out, progress=bar, catalog=catalog)
             elif not args.quiet:  # no terminal (nohup, CI): progress as plain lines, at most one a minute
-                from surgapp.progress_text import TextProgress
+                from surgapp.session.progress_text import TextProgress
                 lines = TextProgress(lambda line: print(f"surgapp: {line}", file=sys.stderr, flush=True))
                 outcome = run_session(cfg, out=args.out, progress=lines, catalog=catalog)
             else:
@@ -198,7 +198,7 @@ class _NativeStdout:
         self._tmp.close()
         self._tmp = None
         if data and path.parent.is_dir():
-            from surgapp.fileio import FileExistsRefused, atomic_write_bytes
+            from surgapp.results.fileio import FileExistsRefused, atomic_write_bytes
             with contextlib.suppress(OSError, FileExistsRefused):  # a plugin's own console.log is kept
                 atomic_write_bytes(path, data)
 
@@ -267,7 +267,7 @@ def _default_roots() -> list[Path]:
 
 
 def cmd_runs(args: argparse.Namespace) -> int:
-    from surgapp.runs import find_runs
+    from surgapp.session.runs import find_runs
     if args.dir is not None and not args.dir.is_dir():
         raise ConfigError(f"{args.dir}: " + ("is a file; give the folder that holds runs" if args.dir.exists()
                                              else "no such folder"))
@@ -296,7 +296,7 @@ def _rerun_command() -> list[str]:
 
 
 def cmd_review(args: argparse.Namespace) -> int:
-    from surgapp.runs import recording_finished, resolve_run
+    from surgapp.session.runs import recording_finished, resolve_run
     rrd = resolve_run(args.run, _default_roots()).resolve()
     if not recording_finished(rrd):
         print(f"note: {rrd} was not closed by its run (the process was killed); it opens with a whole-file "
@@ -321,7 +321,7 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 # ---- plugins --------------------------------------------------------------------------------------
 def cmd_plugins() -> int:
-    from surgapp.discovery import discover
+    from surgapp.plugin.discovery import discover
     catalog = discover()
     if not catalog.plugins and not catalog.errors:
         print("no plugins installed (entry-point group surgapp.plugins)")

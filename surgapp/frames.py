@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from surgapp.fileio import atomic_write_text, json_default
+from surgapp.results.fileio import atomic_write_text, json_default
 from surgapp.geometry import FrameError, invert, quat_from_R, validate_T
 
 __all__ = ["FrameRegistry", "EdgeInfo", "FrameError", "NoPathError", "ExtrapolationError",
@@ -602,7 +602,7 @@ class FrameRegistry:
     def save(self, path: str | os.PathLike, *, overwrite: bool = False, note: str = "") -> Path:
         """Write the static edges (calibrations) to readable JSON, atomically.
 
-        An existing file is refused (``surgapp.fileio.FileExistsRefused``) unless ``overwrite``; then the
+        An existing file is refused (``surgapp.results.fileio.FileExistsRefused``) unless ``overwrite``; then the
         previous file is kept as ``<name>.bak``.  Each edge keeps its source, creation time and ``meta``
         (put a residual/RMS there), and the file gets a free-text ``note``.
         """

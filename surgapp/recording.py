@@ -33,7 +33,7 @@ class Recorder:
         """
         self.path = Path(path) if path is not None else None
         if self.path is not None and self.path.exists() and not overwrite:
-            from surgapp.fileio import FileExistsRefused
+            from surgapp.results.fileio import FileExistsRefused
             raise FileExistsRefused(f"{self.path} already exists; a recording is never replaced silently "
                                     f"(pass overwrite=True or choose another path)")
         self.recording_id = recording_id or str(uuid.uuid4())
@@ -400,8 +400,8 @@ class _VisualMirror:
 
 
 def _visual_archetypes(item: Any) -> list:
-    """rerun archetypes drawing one surgapp.visuals item (metres, in its frame), or [] for what has no 3D form."""
-    from surgapp.visuals import Mesh, Points, Polyline
+    """rerun archetypes drawing one surgapp.plugin.visuals item (metres, in its frame), or [] for what has no 3D form."""
+    from surgapp.plugin.visuals import Mesh, Points, Polyline
     if isinstance(item, Points):
         return [rr.Points3D(np.asarray(item.points, np.float32).reshape(-1, 3), colors=[item.color],
                             radii=item.radius)]

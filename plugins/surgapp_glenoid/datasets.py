@@ -62,7 +62,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 Range = tuple[float, float]
 

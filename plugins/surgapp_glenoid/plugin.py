@@ -21,7 +21,7 @@ import numpy as np
 
 from surgapp.errors import ConfigError
 from surgapp.plugin import DeviceRole, Param, Plugin, Results
-from surgapp.sweep import EXECUTORS, SweepConfig
+from surgapp.session.sweep import EXECUTORS, SweepConfig
 
 from . import metrics, report
 from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM
@@ -292,7 +292,7 @@ class GlenoidPlugin(Plugin):
         report.rows_csv(out / "table3.csv", [{"path": k, **{kk: vv for kk, vv in v.items() if kk != "trials"}}
                                              for k, v in results["table3"].items()
                                              if k in ("selected", "rejected") and v])
-        from surgapp.fileio import atomic_write_text
+        from surgapp.results.fileio import atomic_write_text
         atomic_write_text(out / "report.md", report.markdown_report(results))
         angles = list(protocol.grid.angles())
         for ds in protocol.datasets:

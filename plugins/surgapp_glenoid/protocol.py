@@ -21,7 +21,7 @@ import numpy as np
 
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.geometry import compose, invert
-from surgapp.sweep import SweepConfig, SweepRunner, Unit, unit_seed
+from surgapp.session.sweep import SweepConfig, SweepRunner, Unit, unit_seed
 
 from . import metrics
 from .consensus import consensus_ratio

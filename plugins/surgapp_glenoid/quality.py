@@ -23,7 +23,7 @@ from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC
 
 from surgapp.errors import ConfigError
-from surgapp.fileio import atomic_write_json
+from surgapp.results.fileio import atomic_write_json
 
 from .factors import FACTOR_NAMES
 

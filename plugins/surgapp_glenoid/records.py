@@ -31,7 +31,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from surgapp.errors import ConfigError
-from surgapp.fileio import atomic_write_text
+from surgapp.results.fileio import atomic_write_text
 
 NAN = math.nan
 

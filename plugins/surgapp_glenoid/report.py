@@ -1,6 +1,6 @@
 """Run artifacts: CSV and markdown tables, Fig. 4 heatmaps (predicted R beside R_gt per layer), path plots.
 
-matplotlib with the Agg backend (no display needed).  Every file goes through surgapp.fileio (atomic,
+matplotlib with the Agg backend (no display needed).  Every file goes through surgapp.results.fileio (atomic,
 never silently overwritten).
 """
 
@@ -14,7 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from surgapp.fileio import atomic_write_bytes, atomic_write_text
+from surgapp.results.fileio import atomic_write_bytes, atomic_write_text
 
 PAPER_TARGETS = {
     "table1_mean_rot_reduction": (0.25, 0.268), "table1_mean_trans_reduction": (0.25, 0.259),

@@ -102,7 +102,7 @@ class RunRecording:
 
     def stop(self, dataset: str, trial: int, where: Any, ev: Any, T_world_cam: np.ndarray | None) -> None:
         """A navigation stop: R against the threshold, the image, the path so far; the GUI's live view."""
-        from surgapp.visuals import Text
+        from surgapp.plugin.visuals import Text
         d, s, res = where
         self.r.set_frame(self.frame)
         self.frame += 1
@@ -129,7 +129,7 @@ class RunRecording:
                                  Text("glenoid.state", f"navigating (trial {trial}, dataset {dataset})", (10, 34)))
 
     def trial(self, t: dict) -> None:
-        from surgapp.visuals import Text
+        from surgapp.plugin.visuals import Text
         pts = []
         for p in t["path"]:
             from .workspace import T_A_cam

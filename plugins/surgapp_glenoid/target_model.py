@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError
-from surgapp.fileio import atomic_write_bytes
+from surgapp.results.fileio import atomic_write_bytes
 
 from .features import canonical_detector, detect, make_detector
 

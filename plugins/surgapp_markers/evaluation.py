@@ -11,8 +11,8 @@ import numpy as np
 
 from surgapp.frames import FrameError
 from surgapp.geometry import rotation_error_deg, translation_error
-from surgapp_markers import detection
-from surgapp_markers.boards import BoardSpec
+from surgapp.vision import detection
+from surgapp.vision.boards import BoardSpec
 
 COPLANAR_DEG = 5.0  # a coplanar_ids marker is measured on a board's plane only when this parallel to it
 

@@ -21,9 +21,9 @@ import numpy as np
 
 from surgapp.errors import ConfigError, EndOfStream
 from surgapp.plugin import DeviceRole, Param, Plugin, Results
-from surgapp.visuals import Mesh, Overlay2D, Text, as_points
-from surgapp_markers import detection
-from surgapp_markers.boards import parse_boards
+from surgapp.plugin.visuals import Mesh, Overlay2D, Text, as_points
+from surgapp.vision import detection
+from surgapp.vision.boards import parse_boards
 from surgapp_markers.evaluation import Evaluation, truth_frames
 
 DICTIONARIES = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_")))

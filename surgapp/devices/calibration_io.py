@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from surgapp.errors import ConfigError
-from surgapp.fileio import atomic_write_json, atomic_write_text
+from surgapp.results.fileio import atomic_write_json, atomic_write_text
 
 log = logging.getLogger(__name__)
 

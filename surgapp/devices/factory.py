@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 #: kind -> backend name -> "module:callable".  Extended by the modules that implement backends.
 BACKENDS: dict[str, dict[str, str]] = {

@@ -29,7 +29,7 @@ import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame, Tracker, TrackerSample
 from surgapp.errors import ConfigError, DeviceError
-from surgapp.fileio import atomic_write_bytes, atomic_write_json
+from surgapp.results.fileio import atomic_write_bytes, atomic_write_json
 
 CAMERA_FORMAT = "surgapp-camera-recording"
 TRACKER_FORMAT = "surgapp-tracker-recording"

@@ -177,7 +177,7 @@ class DvrkPsm(RealRobot):
     def __init__(self, role: str, *, arm: str, frames: Any, clock: Callable[[], float], allow_motion: bool,
                  workspace: WorkspaceBox | None, max_age: float | None, prefix: str = "psm_",
                  T_world_base: np.ndarray | None = None, node: str = "surgapp", connect_timeout: float = 5.0) -> None:
-        from surgapp.sim.dh import PSM_JAW_LIMITS
+        from surgapp.kinematics.dh import PSM_JAW_LIMITS
         from surgapp.sim.psm import JAW_MAX_VELOCITY, PsmKinematics
 
         self.kin = PsmKinematics()

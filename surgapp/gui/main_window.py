@@ -28,7 +28,7 @@ from surgapp.gui.forms import DevicesForm, ParamsForm
 from surgapp.gui.panels import FramesPanel, LogPanel, QueueLogHandler, ResultsPanel, RunsPanel
 from surgapp.gui.vtk_views import ARView, WorldView, composite_grab
 from surgapp.gui.worker import RunWorker
-from surgapp.visuals import Scene, VisualSink
+from surgapp.plugin.visuals import Scene, VisualSink
 
 log = logging.getLogger("surgapp.gui")
 
@@ -80,7 +80,7 @@ class MainWindow(QMainWindow):
                  session_dirs_: list[Path] | None = None, run_out: Path | None = None,
                  interactive: bool = True) -> None:
         super().__init__()
-        from surgapp.discovery import discover
+        from surgapp.plugin.discovery import discover
         self.catalog = catalog if catalog is not None else discover()
         self.settings = settings if settings is not None else QSettings("surgapp", "surgapp")
         self.session_dirs = session_dirs_ if session_dirs_ is not None else session_dirs()
@@ -637,7 +637,7 @@ class MainWindow(QMainWindow):
 
     def screenshot(self, path: Path) -> Path:
         """Save the whole window (VTK views included) as a PNG."""
-        from surgapp.fileio import atomic_write_bytes
+        from surgapp.results.fileio import atomic_write_bytes
         from PySide6.QtCore import QBuffer, QIODevice
         self._refresh_views(force=True)
         pix = composite_grab(self, [self.ar_view, self.world_view])

@@ -285,7 +285,7 @@ class RunsPanel(QListWidget):
         self.itemActivated.connect(lambda it: self.run_activated.emit(it.data(Qt.ItemDataRole.UserRole)))
 
     def refresh(self, roots: list[Path]) -> None:
-        from surgapp.runs import find_runs
+        from surgapp.session.runs import find_runs
         runs = []
         seen = set()
         for root in roots:

@@ -28,7 +28,7 @@ from surgapp.render.ar_view import BACKDROP, ARRenderer  # noqa: E402
 from surgapp.render.offscreen import read_pixels  # noqa: E402
 from surgapp.render.scene import (FramesLayer, PoseCache, SceneLayer, choose_root,  # noqa: E402
                                   frustum_polydata, image_plane_polydata, vtk_matrix)
-from surgapp.visuals import Scene  # noqa: E402
+from surgapp.plugin.visuals import Scene  # noqa: E402
 
 
 class VTKView(QVTKRenderWindowInteractor):

@@ -15,7 +15,7 @@ from PySide6.QtCore import QObject, Signal
 
 
 class GuiProgress:
-    """A thread-safe Progress (surgapp.context.Progress) the GUI polls."""
+    """A thread-safe Progress (surgapp.plugin.context.Progress) the GUI polls."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -49,7 +49,7 @@ class RunWorker(QObject):
 
     def __init__(self, cfg: Any, *, catalog: Any = None, visuals: Any = None, out: Any = None) -> None:
         super().__init__()
-        from surgapp.visuals import VisualSink
+        from surgapp.plugin.visuals import VisualSink
         self.cfg = cfg
         self.catalog = catalog
         self.visuals = visuals if visuals is not None else VisualSink()

@@ -20,7 +20,7 @@ from vtkmodules.vtkRenderingCore import vtkRenderer, vtkTextActor, vtkTexture
 
 from surgapp.render.ar_camera import Intrinsics, set_camera
 from surgapp.render.scene import PoseCache, SceneLayer
-from surgapp.visuals import Overlay2D, Scene
+from surgapp.plugin.visuals import Overlay2D, Scene
 
 BACKDROP = (0.075, 0.085, 0.10)
 DEFAULT_INTRINSICS = Intrinsics(800.0, 800.0, 639.5, 359.5, 1280, 720)

@@ -17,9 +17,9 @@ import numpy as np
 from vtkmodules.util.numpy_support import vtk_to_numpy
 from vtkmodules.vtkCommonCore import vtkUnsignedCharArray
 
-from surgapp.fileio import atomic_write_bytes
+from surgapp.results.fileio import atomic_write_bytes
 from surgapp.render.ar_view import ARRenderer
-from surgapp.visuals import Scene, VisualSink
+from surgapp.plugin.visuals import Scene, VisualSink
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""VTK actors from a ``surgapp.visuals.Scene`` placed by the frame registry (no Qt).
+"""VTK actors from a ``surgapp.plugin.visuals.Scene`` placed by the frame registry (no Qt).
 
 One ``SceneLayer`` per renderer keeps an actor per scene item, rebuilt only when the item's data
 changes; every update re-places the actors from fresh registry lookups.  The GUI's AR and 3D views
@@ -23,7 +23,7 @@ from vtkmodules.vtkFiltersSources import (vtkConeSource, vtkCubeSource, vtkCylin
 from vtkmodules.vtkRenderingCore import (vtkActor, vtkBillboardTextActor3D, vtkGlyph3DMapper, vtkPolyDataMapper,
                                          vtkTextActor)
 
-from surgapp.visuals import Mesh, Points, Polyline, Scene, Text
+from surgapp.plugin.visuals import Mesh, Points, Polyline, Scene, Text
 
 log = logging.getLogger(__name__)
 

@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 if TYPE_CHECKING:
-    from surgapp.discovery import Catalog
+    from surgapp.plugin.discovery import Catalog
 
 REPO_SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
 
@@ -275,7 +275,7 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
         raise where("seed", f"expected a non-negative integer, got {doc['seed']}")
 
     if catalog is None:
-        from surgapp.discovery import discover
+        from surgapp.plugin.discovery import discover
         catalog = discover(only=[doc["plugin"]])
     try:
         plugin = catalog.get(doc["plugin"])()

@@ -26,13 +26,13 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 import numpy as np
 
 from surgapp.errors import Cancelled, ConfigError
-from surgapp.fileio import atomic_write_json
+from surgapp.results.fileio import atomic_write_json
 from surgapp.session.config import SessionConfig, error_at
 
 if TYPE_CHECKING:
-    from surgapp.context import Progress, RunContext
-    from surgapp.discovery import Catalog
-    from surgapp.visuals import VisualSink
+    from surgapp.plugin.context import Progress, RunContext
+    from surgapp.plugin.discovery import Catalog
+    from surgapp.plugin.visuals import VisualSink
 
 COMPLETED, FAILED, CANCELLED, RUNNING = "completed", "failed", "cancelled", "running"
 _VERSIONED = ("surgapp", "numpy", "scipy", "opencv-contrib-python-headless", "rerun-sdk", "pybullet", "vtk",
@@ -52,16 +52,6 @@ class RunOutcome:
     error_kind: str | None = None
 
 
-class SessionClock:
-    """The host's monotonic clock, in seconds since the run started (the registry and device stamps)."""
-
-    def __init__(self) -> None:
-        self._t0 = time.monotonic()
-
-    def __call__(self) -> float:
-        return time.monotonic() - self._t0
-
-
 def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progress | None" = None,
                 cancel_check: Callable[[], bool] | None = None, visuals: "VisualSink | None" = None,
                 catalog: "Catalog | None" = None,
@@ -72,7 +62,7 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     required device role missing, ``out`` not empty).  ``on_context`` sees the RunContext before the
     plugin runs (the GUI uses it to show the registry and devices live).
     """
-    from surgapp.discovery import discover
+    from surgapp.plugin.discovery import discover
     plugin = (catalog or discover(only=[cfg.plugin])).get(cfg.plugin)()
     _check_roles(cfg, plugin)
     check_out(out)
@@ -101,7 +91,7 @@ class _Setup:
     """
 
     def __init__(self, cfg: SessionConfig, plugin: Any) -> None:
-        from surgapp.clock import SimClock
+        from surgapp.session.clock import SessionClock, SimClock
         from surgapp.devices.factory import DeviceEnv
         from surgapp.frames import FrameRegistry
         self.cfg, self.plugin = cfg, plugin
@@ -190,9 +180,9 @@ class _Run:
 
     def __init__(self, cfg: SessionConfig, plugin: Any, setup: _Setup, run_dir: Path, progress: Any,
                  cancel_check: Any, visuals: Any, on_context: Any) -> None:
-        from surgapp.context import NullProgress
-        from surgapp.visuals import VisualSink
-        from surgapp.progress_text import TextProgress
+        from surgapp.plugin.context import NullProgress
+        from surgapp.plugin.visuals import VisualSink
+        from surgapp.session.progress_text import TextProgress
         self.cfg, self.plugin, self.setup, self.run_dir = cfg, plugin, setup, run_dir
         self.cancel_check = cancel_check or (lambda: False)
         self.visuals = visuals if visuals is not None else VisualSink()
@@ -239,7 +229,7 @@ class _Run:
 
     # ---- the run itself --------------------------------------------------------------------------------
     def _run_plugin(self, recorder: Any) -> tuple[dict, dict]:
-        from surgapp.context import RunContext
+        from surgapp.plugin.context import RunContext
         cfg, setup = self.cfg, self.setup
         recorder.mirror(setup.frames, "world")
         recorder.mirror_visuals(self.visuals, "world")
@@ -378,7 +368,7 @@ def _plain(obj: Any) -> Any:
     """JSON-ready copy: TOML dates and other non-JSON values become strings."""
     import json
 
-    from surgapp.fileio import json_default
+    from surgapp.results.fileio import json_default
 
     def default(o: Any) -> Any:
         try:

@@ -195,7 +195,7 @@ def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
     check_params(role, params, _PARAMS)
     model = params.get("model", "pinhole")
     if model not in PRESETS:
-        from surgapp.plugin import nearest
+        from surgapp.validation import nearest
         raise ConfigError(f"devices.{role}.model: unknown camera model {model!r}{nearest(model, list(PRESETS))}; "
                           f"valid: {', '.join(PRESETS)}")
     p = {**PRESETS[model], **params}

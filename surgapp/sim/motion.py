@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from surgapp.errors import ConfigError
 from surgapp.sim.params import boolean, matrix, number, vector
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 _KEYS = {
     "sine": {"kind", "axis", "amplitude", "frequency", "phase"},

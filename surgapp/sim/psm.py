@@ -1,6 +1,6 @@
 """Simulated da Vinci PSM (backend ``sim-psm``): a DH-table arm with a nominal and a true model.
 
-The arm is the dVRK PSM (:func:`surgapp.sim.dh.psm_nominal_table`, modified DH, base frame at the
+The arm is the dVRK PSM (:func:`surgapp.kinematics.dh.psm_nominal_table`, modified DH, base frame at the
 remote centre of motion): outer yaw, outer pitch, insertion, tool roll, wrist pitch, wrist yaw, plus
 the jaw (7 joints in ``joint_names``; the jaw is not part of the DH chain).
 
@@ -29,7 +29,7 @@ import numpy as np
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.safety import MotionGuard, WorkspaceBox
 from surgapp.errors import ConfigError, MotionRefused
-from surgapp.sim.dh import (DH_FIELDS, OFFSET_PRESETS, PSM_JAW_LIMITS, PSM_L_RCC, PSM_TOOL_LENGTH, DHTable,
+from surgapp.kinematics.dh import (DH_FIELDS, OFFSET_PRESETS, PSM_JAW_LIMITS, PSM_L_RCC, PSM_TOOL_LENGTH, DHTable,
                             psm_nominal_table, psm_true_offsets, psm_urdf)
 from surgapp.sim.robot_base import (POS_TOL, ROT_TOL_DEG, SimRobot, T_from_param, arm_settings, axis_angle,
                                     body_indices, pose_error, projected_lm, time_ik)

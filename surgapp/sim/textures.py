@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 _MARKER_PX = 400  # marker side in the generated image
 _SQUARE_PX = 100  # ChArUco / chessboard square side

@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 from surgapp.devices.base import ToolSample, Tracker, TrackerSample
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 from surgapp.sim import params as V
 from surgapp.sim.world import SimWorld, mount_pose
 

@@ -54,9 +54,9 @@ import pybullet as p
 import pybullet_data
 from scipy.spatial.transform import Rotation
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 from surgapp.sim import meshes, projection
 from surgapp.sim.motion import apply_motions, parse_motion
 from surgapp.sim.params import boolean, number, vector

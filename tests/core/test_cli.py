@@ -184,7 +184,7 @@ def test_gui_without_pyside_says_what_to_install(monkeypatch, capsys):
 def test_rich_progress_draws_counts():
     from rich.console import Console
 
-    from surgapp.progress import RichProgress
+    from surgapp.session.progress import RichProgress
     buf = io.StringIO()
     with RichProgress("probe", console=Console(file=buf, force_terminal=True, width=120)) as bar:
         bar.total(4)

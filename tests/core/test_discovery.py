@@ -10,7 +10,7 @@ sys.path.insert(0, str(FIXTURES))
 
 from surgapp_testplugin.distinfo import make_dist  # noqa: E402
 
-from surgapp.discovery import Catalog, discover  # noqa: E402
+from surgapp.plugin.discovery import Catalog, discover  # noqa: E402
 from surgapp.errors import ConfigError  # noqa: E402
 
 

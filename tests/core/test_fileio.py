@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from surgapp.fileio import FileExistsRefused, atomic_write_bytes, atomic_write_json, atomic_write_text
+from surgapp.results.fileio import FileExistsRefused, atomic_write_bytes, atomic_write_json, atomic_write_text
 
 
 def test_new_file_is_written_with_ordinary_permissions(tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgapp import geometry as g
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.frames import (EdgeInfo, ExtrapolationError, FrameError, FrameRegistry, NoPathError,
                             StaleTransformError)
 

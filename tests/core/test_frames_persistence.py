@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgapp import geometry as g
-from surgapp.fileio import FileExistsRefused
+from surgapp.results.fileio import FileExistsRefused
 from surgapp.frames import FrameError, FrameFileError, FrameRegistry
 
 

@@ -1,6 +1,6 @@
 """Text progress lines for runs without a terminal: phase start, message changes, rate limit, ETA, forwarding."""
 
-from surgapp.progress_text import TextProgress
+from surgapp.session.progress_text import TextProgress
 
 
 class _Clock:

@@ -12,7 +12,7 @@ sys.path.insert(0, str(FIXTURES))
 
 from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
 
-from surgapp.clock import SimClock  # noqa: E402
+from surgapp.session.clock import SimClock  # noqa: E402
 from surgapp.frames import FrameRegistry  # noqa: E402
 from surgapp.recording import Recorder  # noqa: E402
 
@@ -172,7 +172,7 @@ def test_removed_edge_is_cleared_and_a_new_parent_takes_the_subtree(tmp_path):
 
 
 def test_an_existing_recording_is_never_replaced_silently(tmp_path):
-    from surgapp.fileio import FileExistsRefused
+    from surgapp.results.fileio import FileExistsRefused
     path = tmp_path / "r.rrd"
     Recorder(path).close()
     with pytest.raises(FileExistsRefused, match="never replaced silently"):
@@ -194,7 +194,7 @@ def test_a_static_edge_moved_by_a_new_parent_is_cleared_statically_at_its_old_pa
 
 
 def test_visuals_are_recorded_under_their_frame_changed_items_only(tmp_path):
-    from surgapp.visuals import Mesh, Points, Polyline, Text, VisualSink, as_points
+    from surgapp.plugin.visuals import Mesh, Points, Polyline, Text, VisualSink, as_points
     frames = FrameRegistry(clock=SimClock())
     sink = VisualSink()
     rec = Recorder(tmp_path / "r.rrd")

@@ -14,7 +14,7 @@ from surgapp_testplugin.testing import _fake_camera_backend  # noqa: E402,F401 (
 from surgapp_testplugin.sessions import VALID, write_session  # noqa: E402
 
 from surgapp import cli  # noqa: E402
-from surgapp.discovery import Catalog  # noqa: E402
+from surgapp.plugin.discovery import Catalog  # noqa: E402
 from surgapp.errors import ConfigError  # noqa: E402
 from surgapp.session import load_session, parse_override  # noqa: E402
 

@@ -18,7 +18,7 @@ from surgapp_testplugin.testing import _fake_camera_backend  # noqa: E402,F401 (
 from surgapp_testplugin.rrd import component, read_rrd  # noqa: E402
 from surgapp_testplugin.sessions import VALID, write_session  # noqa: E402
 
-from surgapp.discovery import Catalog  # noqa: E402
+from surgapp.plugin.discovery import Catalog  # noqa: E402
 from surgapp.errors import ConfigError  # noqa: E402
 from surgapp.session import load_session, run_session  # noqa: E402
 
@@ -231,7 +231,7 @@ def test_sim_table_uses_a_sim_clock_and_the_world_factory(tmp_path, monkeypatch)
     module = types.ModuleType("surgapp.sim.world")
     module.SimWorld = FakeWorld
     monkeypatch.setitem(sys.modules, "surgapp.sim.world", module)
-    from surgapp.clock import SimClock
+    from surgapp.session.clock import SimClock
     from surgapp_testplugin.sessions import VALID
     cfg = session(tmp_path, text=VALID + '\n[sim]\nbodies = ["plane"]\nwhen = 1979-05-27\n')
     out = run_session(cfg, catalog=CATALOG)

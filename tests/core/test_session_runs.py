@@ -2,7 +2,7 @@
 
 import json
 
-from surgapp.runs import find_runs, read_run, resolve_run
+from surgapp.session.runs import find_runs, read_run, resolve_run
 
 
 def write_run(folder, **info):
@@ -66,7 +66,7 @@ def test_a_file_that_is_not_a_recording_is_bad_input(tmp_path, capsys):
 
     from surgapp import cli
     from surgapp.errors import ConfigError
-    from surgapp.runs import recording_finished
+    from surgapp.session.runs import recording_finished
     bad = tmp_path / "recording.rrd"
     bad.write_bytes(b"not a rerun file at all" * 10)
     with pytest.raises(ConfigError, match=r"recording.rrd: not a readable rerun recording \(Not an RRD file"):

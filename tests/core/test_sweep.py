@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from surgapp.errors import ConfigError
-from surgapp.sweep import SweepConfig, SweepError, SweepRunner, Unit, monte_carlo_unit, unit_seed
+from surgapp.session.sweep import SweepConfig, SweepError, SweepRunner, Unit, monte_carlo_unit, unit_seed
 
 UNITS = [Unit(f"cell-{i:02d}", {"n": 2000 + 10 * i}) for i in range(6)]
 

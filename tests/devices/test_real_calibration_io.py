@@ -10,7 +10,7 @@ import pytest
 
 from surgapp.devices.calibration_io import (CalibrationError, CameraCalibration, load_calibration,
                                             resolve_calibration, save_calibration)
-from surgapp.fileio import FileExistsRefused
+from surgapp.results.fileio import FileExistsRefused
 
 
 @pytest.fixture

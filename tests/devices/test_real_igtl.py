@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 pyigtl = pytest.importorskip("pyigtl")
 
-from surgapp.clock import SimClock  # noqa: E402
+from surgapp.session.clock import SimClock  # noqa: E402
 from surgapp.devices.factory import DeviceEnv, open_device  # noqa: E402
 from surgapp.devices.igtl import IGTLStreamer  # noqa: E402
 from surgapp.errors import ConfigError, DeviceError  # noqa: E402

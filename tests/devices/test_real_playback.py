@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.base import ToolSample, Tracker, TrackerSample
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.devices.record import with_recording

@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgapp.errors import MotionRefused
-from surgapp.sim.dh import PAPER_004_OFFSETS, psm_nominal_table, psm_true_offsets, psm_urdf
+from surgapp.kinematics.dh import PAPER_004_OFFSETS, psm_nominal_table, psm_true_offsets, psm_urdf
 from surgapp.sim.panda import PandaKinematics
 from surgapp.sim.psm import PsmKinematics
 

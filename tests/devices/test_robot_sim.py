@@ -12,12 +12,12 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.devices.safety import MotionStopped, StalePoseRefused
 from surgapp.errors import ConfigError, DeviceError, MotionRefused
 from surgapp.frames import FrameRegistry
-from surgapp.sim.dh import PAPER_004_OFFSETS
+from surgapp.kinematics.dh import PAPER_004_OFFSETS
 from surgapp.sim.world import SimWorld
 
 

@@ -15,7 +15,7 @@ import types
 import numpy as np
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.devices.safety import MotionGuard, StalePoseRefused, WorkspaceBox
 from surgapp.errors import ConfigError, DeviceError, MotionRefused

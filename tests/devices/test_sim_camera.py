@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.errors import ConfigError
 from surgapp.frames import FrameRegistry

@@ -11,7 +11,7 @@ import re
 
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.errors import ConfigError
 from surgapp.frames import FrameRegistry

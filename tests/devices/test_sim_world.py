@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.errors import ConfigError
 from surgapp.frames import FrameRegistry
 from surgapp.sim.world import SimWorld, look_at, pose_T

@@ -8,7 +8,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.frames import FrameRegistry
 from surgapp.sim.world import SimWorld, pose_T
 

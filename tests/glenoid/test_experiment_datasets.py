@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from surgapp.errors import ConfigError
-from surgapp.sweep import unit_seed
+from surgapp.session.sweep import unit_seed
 from surgapp_glenoid.datasets import DATASETS, Dataset, resolve_datasets
 from surgapp_glenoid.experiment import (BatchSpec, ErrorSources, SceneSpec, View, as_tuple, camera_model,
                                         sample_batch, target_model_for)

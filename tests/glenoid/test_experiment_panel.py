@@ -8,7 +8,7 @@ pytestmark = pytest.mark.gui
 
 
 def test_panel_live_R_and_handover(qtbot):
-    from surgapp.visuals import VisualSink, Text
+    from surgapp.plugin.visuals import VisualSink, Text
     from surgapp_glenoid.panel import HANDOVER, GlenoidPanel
 
     panel = GlenoidPanel()

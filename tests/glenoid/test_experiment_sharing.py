@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from surgapp.sweep import unit_seed
+from surgapp.session.sweep import unit_seed
 from surgapp_glenoid import experiment
 from surgapp_glenoid.datasets import DATASETS
 from surgapp_glenoid.experiment import ErrorSources, keep_worlds, sample_batch

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from surgapp.devices.base import CameraFrame
-from surgapp.discovery import Catalog
+from surgapp.plugin.discovery import Catalog
 from surgapp.plugin import Param, Plugin, Results
-from surgapp.visuals import Mesh, Overlay2D, Points, Polyline, Text
+from surgapp.plugin.visuals import Mesh, Overlay2D, Points, Polyline, Text
 
 W, H = 640, 480
 K = np.array([[610.0, 0.0, 355.0], [0.0, 660.0, 215.0], [0.0, 0.0, 1.0]])  # off-centre, fx != fy

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from surgapp.devices.base import CameraFrame
 from surgapp.frames import FrameRegistry
-from surgapp.visuals import Points, Scene
+from surgapp.plugin.visuals import Points, Scene
 
 pytestmark = pytest.mark.gui
 

@@ -143,7 +143,7 @@ def test_plugin_panel_is_docked_and_gets_results(qtbot, tmp_path, monkeypatch, s
             return Panel(parent)
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
-    from surgapp.discovery import Catalog
+    from surgapp.plugin.discovery import Catalog
     from surgapp.gui.main_window import MainWindow
     base = _catalog_plugin()
 

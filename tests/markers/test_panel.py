@@ -10,7 +10,7 @@ pytestmark = pytest.mark.gui
 
 
 def test_panel_shows_results_and_status(qtbot):
-    from surgapp.visuals import Scene, Text
+    from surgapp.plugin.visuals import Scene, Text
     from surgapp_markers.plugin import MarkersPlugin
     module, attr = MarkersPlugin.panel.split(":")
     panel = getattr(importlib.import_module(module), attr)(None)

@@ -129,7 +129,7 @@ def test_mis_printed_marker_reads_its_real_scale(tmp_path):
 
 def _record_sim_frames(tmp_path: Path, n: int) -> Path:
     """n frames of the markers-sim camera saved in the playback format (surgapp.devices.record)."""
-    from surgapp.clock import SimClock
+    from surgapp.session.clock import SimClock
     from surgapp.devices.factory import DeviceEnv, open_device
     from surgapp.devices.record import with_recording
     from surgapp.frames import FrameRegistry
@@ -179,7 +179,7 @@ def test_cancel_stops_the_run(tmp_path):
 
 
 def test_visuals_for_the_ar_view(tmp_path):
-    from surgapp.visuals import VisualSink
+    from surgapp.plugin.visuals import VisualSink
     sink = VisualSink()
     cfg = load_session(SESSIONS / "markers-sim.toml", ["params.max_frames=2"])
     assert run_session(cfg, out=tmp_path / "run", visuals=sink).status == "completed"

@@ -10,7 +10,7 @@ from surgapp.devices.base import CameraFrame
 from surgapp.frames import FrameRegistry
 from surgapp.geometry import make_T
 from surgapp.render.offscreen import OffscreenAR, render_ar
-from surgapp.visuals import Mesh, Overlay2D, Points, Scene, Text
+from surgapp.plugin.visuals import Mesh, Overlay2D, Points, Scene, Text
 from scipy.spatial.transform import Rotation
 
 W, H = 640, 480

@@ -13,7 +13,7 @@ import pytest
 from surgapp.devices.base import CameraFrame
 from surgapp.frames import FrameRegistry
 from surgapp.render.offscreen import ARFrameWriter
-from surgapp.visuals import Points, VisualSink
+from surgapp.plugin.visuals import Points, VisualSink
 
 K = np.array([[400.0, 0, 150.0], [0, 440.0, 110.0], [0, 0, 1]])
 
@@ -60,7 +60,7 @@ def test_render_without_display_uses_egl() -> None:
     code = ("import numpy as np\n"
             "from surgapp.render.offscreen import render_ar, OffscreenAR\n"
             "from surgapp.devices.base import CameraFrame\n"
-            "from surgapp.visuals import Scene\n"
+            "from surgapp.plugin.visuals import Scene\n"
             "K = np.array([[300., 0, 80], [0, 300., 60], [0, 0, 1]])\n"
             "img = np.full((120, 160, 3), 200, np.uint8)\n"
             "rgb = render_ar(Scene({}, 'cam', CameraFrame(img, 0., K, np.zeros(5), 'cam')), None)\n"

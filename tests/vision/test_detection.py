@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
-from surgapp.clock import SimClock
+from surgapp.session.clock import SimClock
 from surgapp.devices.factory import DeviceEnv
 from surgapp.frames import FrameRegistry
 from surgapp.geometry import rotation_error_deg, translation_error
-from surgapp_markers import detection
-from surgapp_markers.boards import BoardSpec
+from surgapp.vision import detection
+from surgapp.vision.boards import BoardSpec
 
 L = 0.05  # marker side (m)
 

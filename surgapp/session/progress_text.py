@@ -12,7 +12,7 @@ import threading
 import time
 from typing import Callable
 
-from surgapp.context import NullProgress, Progress
+from surgapp.plugin.context import NullProgress, Progress
 
 
 class TextProgress:

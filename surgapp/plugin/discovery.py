@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 from typing import Iterable
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import ENTRY_POINT_GROUP, Plugin, nearest
+from surgapp.plugin.contract import ENTRY_POINT_GROUP, Plugin
+from surgapp.validation import nearest
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from surgapp.errors import Cancelled
 if TYPE_CHECKING:
     from surgapp.frames import FrameRegistry
     from surgapp.recording import Recorder
-    from surgapp.visuals import VisualSink
+    from surgapp.plugin.visuals import VisualSink
 
 
 class Progress(Protocol):

@@ -7,14 +7,14 @@ the GUI ever imports it.
 
 from __future__ import annotations
 
-import difflib
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Mapping
 
 from surgapp.errors import ConfigError
+from surgapp.validation import nearest
 
 if TYPE_CHECKING:
-    from surgapp.context import RunContext
+    from surgapp.plugin.context import RunContext
 
 ENTRY_POINT_GROUP = "surgapp.plugins"
 
@@ -73,12 +73,6 @@ class Results:
 
     data: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
-
-
-def nearest(name: str, valid: list[str]) -> str:
-    """A ' (did you mean X?)' hint for an unknown key, or '' when nothing is close."""
-    close = difflib.get_close_matches(name, valid, n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 class Plugin:

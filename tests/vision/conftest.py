@@ -1,4 +1,4 @@
-"""Fixtures for the markers tests: an independent planar renderer (cv2.warpPerspective) and a sim scene."""
+"""Synthetic marker images for the vision tests: a texture warped into a pinhole camera at a known pose."""
 
 from __future__ import annotations
 

@@ -25,6 +25,16 @@ class SimClock:
             return self._t
 
 
+class SessionClock:
+    """The host's monotonic clock, in seconds since the run started (the registry and device stamps)."""
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return time.monotonic() - self._t0
+
+
 def host_clock() -> float:
     """The host's monotonic clock (s), the default for real devices."""
     return time.monotonic()

@@ -1,4 +1,4 @@
-"""A rich progress bar implementing ``surgapp.context.Progress`` for ``surgapp run`` in a terminal."""
+"""A rich progress bar implementing ``surgapp.plugin.context.Progress`` for ``surgapp run`` in a terminal."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Board definitions for the markers plugin: ArUco grids and ChArUco boards, parsed from ``[params]``.
+"""Board definitions (ArUco grids and ChArUco boards), parsed from a session's tables; shared by every plugin.
 
 A session lists boards as tables::
 
@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError
-from surgapp.plugin import nearest
+from surgapp.validation import nearest
 
 KINDS = ("grid", "charuco")
 _KEYS = {

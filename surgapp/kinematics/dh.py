@@ -147,7 +147,7 @@ PSM_JAW_LIMITS = (math.radians(-20.0), math.radians(80.0))
 
 
 def psm_nominal_table() -> DHTable:
-    """The standard dVRK PSM (modified DH, base at the RCM), see /work/shared/notes/dvrk.md."""
+    """The standard dVRK PSM (modified DH, base at the RCM), as in the dVRK's own kinematics files."""
     pi2, deg = math.pi / 2, math.radians
     joints = (
         DHJoint("outer_yaw", "revolute", pi2, 0.0, pi2, 0.0, deg(-91), deg(91), deg(90)),

@@ -1,0 +1,1 @@
+"""Robot kinematics that real and simulated robots share: DH tables, forward and inverse kinematics, fits."""
