@@ -30,7 +30,6 @@ import math
 import multiprocessing
 import os
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -40,6 +39,7 @@ import numpy as np
 
 from surgapp.errors import ConfigError
 from surgapp.geometry import compose, invert, make_T, mean_T
+from surgapp.session.workers import make_temp_dir
 
 from .accuracy import is_accurate, pose_errors
 from .correspondences import CorrespondenceTruth, correspondence_truth
@@ -293,7 +293,7 @@ class SceneWorld:
         self.world.add_textured_plane(board_img, (bw + 2 * margin, bh + 2 * margin), T_world_boardplane,
                                       "aruco_grid", collision=False)
         self.T_world_board = compose(T_world_boardplane, T_simtarget_model(bw, bh))
-        self._tmp = Path(tempfile.mkdtemp(prefix="surgapp-glenoid-"))
+        self._tmp = make_temp_dir("glenoid")
         if scene.target_sag_mm > 0:
             obj = _curved_target_obj(self._tmp / "target.obj", self.width_m, self.height_m, scene.target_sag_mm / 1000)
             self.world.add_mesh("glenoid_target", str(obj), T_world_target, texture=rgb, collision=False)

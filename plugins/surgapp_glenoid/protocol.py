@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields, replace
@@ -22,6 +21,7 @@ import numpy as np
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.geometry import compose, invert
 from surgapp.session.sweep import SweepConfig, SweepRunner, Unit, unit_seed
+from surgapp.session.workers import process_pool
 
 from . import metrics
 from .consensus import consensus_ratio
@@ -310,8 +310,7 @@ class Protocol:
             with keep_worlds():
                 yield
             return
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        with process_pool(1) as pool:
             self._nav_pool = pool
             try:
                 yield

@@ -63,6 +63,8 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     plugin runs (the GUI uses it to show the registry and devices live).
     """
     from surgapp.plugin.discovery import discover
+    from surgapp.session.workers import remove_orphaned_temp_dirs
+    remove_orphaned_temp_dirs()  # what an earlier run killed with SIGKILL could not remove itself
     plugin = (catalog or discover(only=[cfg.plugin])).get(cfg.plugin)()
     _check_roles(cfg, plugin)
     check_out(out)
@@ -80,7 +82,10 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     except BaseException:
         setup.close()
         raise
-    return _Run(cfg, plugin, setup, run_dir, progress, cancel_check, visuals, on_context).execute()
+    try:
+        return _Run(cfg, plugin, setup, run_dir, progress, cancel_check, visuals, on_context).execute()
+    finally:
+        remove_orphaned_temp_dirs()  # the folders of workers a cancelled run terminated
 
 
 class _Setup:

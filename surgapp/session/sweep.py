@@ -15,7 +15,6 @@ given by ``scheduler="tcp://host:port"``).
 from __future__ import annotations
 
 import hashlib
-import multiprocessing
 import time
 import traceback
 import uuid
@@ -27,6 +26,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from surgapp.errors import Cancelled, ConfigError, SurgappError
+from surgapp.session.workers import process_pool
 
 EXECUTORS = ("serial", "process", "dask")
 
@@ -129,8 +129,7 @@ class SweepRunner:
 
     def _process(self, fn: Callable, jobs: list) -> dict:
         out: dict = {}
-        ctx = multiprocessing.get_context("spawn")  # fork is unsafe beside rerun/Qt/pybullet threads
-        with ProcessPoolExecutor(max_workers=min(self.config.workers, max(1, len(jobs))), mp_context=ctx) as pool:
+        with process_pool(min(self.config.workers, max(1, len(jobs)))) as pool:
             pending = {pool.submit(_call, fn, spec, seed, key) for key, spec, seed in jobs}
             try:
                 while pending:

@@ -42,7 +42,6 @@ import itertools
 import logging
 import pkgutil
 import shutil
-import tempfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ import pybullet_data
 from scipy.spatial.transform import Rotation
 
 from surgapp.session.clock import SimClock
+from surgapp.session.workers import make_temp_dir
 from surgapp.errors import ConfigError
 from surgapp.validation import nearest
 from surgapp.sim import meshes, projection
@@ -167,7 +167,7 @@ def _probe_ok(client: int) -> bool:
     """Does this (reset) EGL client still draw a freshly textured OBJ quad?  Leaves the client reset."""
     global _PROBE_DIR
     if _PROBE_DIR is None:
-        _PROBE_DIR = Path(tempfile.mkdtemp(prefix="surgapp-sim-probe-"))
+        _PROBE_DIR = make_temp_dir("sim-probe")
     n = next(_PROBE_COUNT)  # unique names: the plugin may cache files by name
     png, mtl, obj = (_PROBE_DIR / f"probe{n}.{ext}" for ext in ("png", "mtl", "obj"))
     cv2.imwrite(str(png), np.full((4, 4, 3), (0, 0, 255), np.uint8))
@@ -310,7 +310,7 @@ class SimWorld:
         self.lights: list[Light] = [Light()]
         self._bodies: dict[str, Body] = {}
         self._by_id: dict[int, str] = {}
-        self._tmp = Path(tempfile.mkdtemp(prefix="surgapp-sim-"))
+        self._tmp = make_temp_dir("sim")
         self._closed = False
         self._published: tuple | None = None
         self._moves = 0  # counts set_body_pose calls (ground truth changed outside step)
