@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from surgapp.devices.arm_settings import arm_settings
 from surgapp.devices.base import Robot
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped, WorkspaceBox
@@ -155,10 +156,8 @@ class RealRobot(GuardedMotion, Robot):
 
 
 def _settings(role: str, params: dict, env: DeviceEnv, default_workspace: WorkspaceBox) -> Any:
-    """The parameters every robot backend shares (surgapp.sim.robot_base.arm_settings), motion permission
+    """The parameters every robot backend shares (surgapp.devices.arm_settings), motion permission
     from the table or the session."""
-    from surgapp.sim.robot_base import arm_settings
-
     return arm_settings(role, params, default_workspace=default_workspace, n_home=7, env_allow_motion=env.allow_motion)
 
 
@@ -177,8 +176,8 @@ class DvrkPsm(RealRobot):
     def __init__(self, role: str, *, arm: str, frames: Any, clock: Callable[[], float], allow_motion: bool,
                  workspace: WorkspaceBox | None, max_age: float | None, prefix: str = "psm_",
                  T_world_base: np.ndarray | None = None, node: str = "surgapp", connect_timeout: float = 5.0) -> None:
-        from surgapp.kinematics.dh import PSM_JAW_LIMITS
-        from surgapp.sim.psm import JAW_MAX_VELOCITY, PsmKinematics
+        from surgapp.kinematics.dh import JAW_MAX_VELOCITY, PSM_JAW_LIMITS
+        from surgapp.kinematics.psm import PsmKinematics
 
         self.kin = PsmKinematics()
         self.model = self.kin.nominal
@@ -287,7 +286,7 @@ class Franka(RealRobot):
                  workspace: WorkspaceBox | None, max_age: float | None, prefix: str = "panda_",
                  T_world_base: np.ndarray | None = None, tool_link: str = "hand",
                  home_q: Sequence[float] | None = None) -> None:
-        from surgapp.sim.panda import ARM_JOINTS, HOME_Q, PandaKinematics
+        from surgapp.kinematics.panda import ARM_JOINTS, HOME_Q, PandaKinematics
 
         self.kin = PandaKinematics()
         self.host, self.prefix = host, prefix

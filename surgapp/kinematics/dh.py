@@ -144,6 +144,7 @@ PSM_TOOL_LENGTH = 0.4162
 PSM_PITCH_TO_YAW = 0.0091
 PSM_TIP_ROTATION = ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (-1.0, 0.0, 0.0))
 PSM_JAW_LIMITS = (math.radians(-20.0), math.radians(80.0))
+JAW_MAX_VELOCITY = math.radians(180)
 
 
 def psm_nominal_table() -> DHTable:

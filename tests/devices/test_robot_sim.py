@@ -75,7 +75,7 @@ def test_panda_publishes_every_link_matching_pybullet(env):
         # the base hangs (static) under the world body "panda"; world -> base is the configured base pose
         assert {(e.parent, e.child): e for e in env.frames.edges()}[("panda", "panda_link0")].static
         assert env.frames.path("world", "panda_link0") == ["world", "panda", "panda_link0"]
-        from surgapp.sim.robot_base import T_from_param
+        from surgapp.devices.arm_settings import T_from_param
         np.testing.assert_allclose(env.frames.lookup("world", "panda_link0"), T_from_param(BASE, "base"), atol=1e-9)
         np.testing.assert_allclose(arm.joint_positions(), q)
         client = arm.world.client

@@ -13,8 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from surgapp.errors import MotionRefused
 from surgapp.kinematics.dh import PAPER_004_OFFSETS, psm_nominal_table, psm_true_offsets, psm_urdf
-from surgapp.sim.panda import PandaKinematics
-from surgapp.sim.psm import PsmKinematics
+from surgapp.kinematics.panda import PandaKinematics
+from surgapp.kinematics.psm import PsmKinematics
 
 # --- an independent dVRK PSM model (dvrk.md table, modified DH as four elementary motions) -----------
 
