@@ -40,8 +40,9 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from surgapp.results.fileio import atomic_write_text, json_default
+from surgapp.results.fileio import atomic_write_text, strict_json_dumps
 from surgapp.geometry import FrameError, invert, quat_from_R, validate_T
+from surgapp.validation import json_loads
 
 __all__ = ["FrameRegistry", "EdgeInfo", "FrameError", "NoPathError", "ExtrapolationError",
            "StaleTransformError", "FrameFileError", "FILE_FORMAT"]
@@ -619,7 +620,7 @@ class FrameRegistry:
                            "T": e.T.tolist()} for e in static],
             }
         try:
-            text = json.dumps(doc, indent=2, default=json_default)
+            text = strict_json_dumps(doc)  # NaN in an edge's meta becomes null: the file stays JSON
         except (TypeError, ValueError) as exc:
             raise FrameError(f"cannot save frames to {path}: an edge's meta is not JSON-serialisable ({exc}); "
                              f"keep meta to numbers, strings, lists and dicts") from None
@@ -739,9 +740,11 @@ def _read_frames_file(path: Path) -> list:
     except UnicodeDecodeError:
         raise bad("not UTF-8 text (a binary file?); expected a JSON frames file") from None
     try:
-        doc = json.loads(text)
+        doc = json_loads(text)
     except json.JSONDecodeError as exc:
         raise bad(f"not valid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+    except ValueError as exc:
+        raise bad(f"not valid JSON: {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != FILE_FORMAT:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise bad(f"not a surgapp frames file (expected \"format\": \"{FILE_FORMAT}\", got {got!r})")

@@ -103,12 +103,12 @@ class QualityPredictor:
     def load(cls, path: str | os.PathLike, *, feature_names: Sequence[str] = FACTOR_NAMES,
              f3_clip_px: float | None = None) -> "QualityPredictor":
         """Load and refit; refuse a file whose feature layout or f3 clipping differs from the caller's."""
-        import json
+        from surgapp.validation import json_loads
         path = Path(path)
         if not path.is_file():
             raise QualityModelError(f"SVM model file {path} does not exist; train one first")
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
+            doc = json_loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError) as exc:
             raise QualityModelError(f"{path} is not a JSON SVM model file ({exc})") from None
         if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT or doc.get("version") != MODEL_VERSION:

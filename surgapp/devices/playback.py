@@ -11,7 +11,6 @@ Every frame is delivered once, in order; after the last one ``grab``/``read`` ra
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -22,6 +21,7 @@ from surgapp.devices.calibration_io import CameraCalibration, calibration_from_d
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.record import CAMERA_FORMAT, POSE_COLUMNS, TRACKER_FORMAT, read_json_header
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
+from surgapp.validation import json_loads
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -35,6 +35,9 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     check_params(role, params, CAMERA_PARAMS)
     if "path" not in params:
         raise ConfigError(f"devices.{role}.path: missing; set it to a recording folder, an image folder or a video file")
+    _check_exists(role, "path", params["path"], "a recording folder, an image folder or a video file")
+    if params.get("stamps"):
+        _check_exists(role, "stamps", params["stamps"], "a CSV or JSON file of frame stamps")
     if params.get("fps", 30.0) <= 0:
         raise ConfigError(f"devices.{role}.fps: the frame rate that stamps frames without recorded stamps must be "
                           f"positive, got {params['fps']!r}")
@@ -53,9 +56,18 @@ def open_playback_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     units = params.get("units", "m")
     if units not in ("m", "mm"):
         raise ConfigError(f"devices.{role}.units: {units!r} is not one of 'm', 'mm'")
+    _check_exists(role, "path", params["path"], "a tracker recording folder, CSV or JSON file")
     tracker = PlaybackTracker(role, params["path"], env, frame=params.get("frame"), tools=params.get("tools"),
                               units=units, restamp=params.get("restamp", False))
     return tracker
+
+
+def _check_exists(role: str, key: str, value: Any, what: str) -> None:
+    """Bad input, found before the run starts: the session names a file that is not there."""
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"devices.{role}.{key}: expected the path of {what}, got {value!r}")
+    if not Path(value).expanduser().exists():
+        raise ConfigError(f"devices.{role}.{key}: {value} does not exist; expected {what}")
 
 
 # ----------------------------------------------------------------------------------------------- camera
@@ -291,8 +303,8 @@ def read_stamps(path: Path) -> list[float]:
         raise DeviceError(f"stamps file {path} does not exist")
     if path.suffix.lower() == ".json":
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            data = json_loads(path.read_text(encoding="utf-8"))
+        except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
             raise DeviceError(f"stamps file {path} is not valid JSON: {exc}") from None
         values = data.get("stamps") if isinstance(data, dict) else data
         if not isinstance(values, list):
@@ -353,8 +365,8 @@ def _samples_from_csv(path: Path, units: str) -> tuple[list[TrackerSample], list
 
 def _samples_from_json(path: Path, units: str) -> tuple[list[TrackerSample], list[str], dict]:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = json_loads(path.read_text(encoding="utf-8"))
+    except ValueError as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise DeviceError(f"tracker file {path} is not valid JSON: {exc}") from None
     if not isinstance(data, dict) or not isinstance(data.get("samples"), list):
         raise DeviceError(f"tracker file {path}: expected {{\"samples\": [{{\"stamp\": s, \"tools\": {{...}}}}]}}")

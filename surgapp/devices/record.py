@@ -20,7 +20,6 @@ backend with :func:`with_recording`); an existing non-empty DIR is refused.
 from __future__ import annotations
 
 import csv
-import json
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -29,6 +28,7 @@ import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame, Tracker, TrackerSample
 from surgapp.errors import ConfigError, DeviceError
+from surgapp.validation import json_loads
 from surgapp.results.fileio import atomic_write_bytes, atomic_write_json
 
 CAMERA_FORMAT = "surgapp-camera-recording"
@@ -216,8 +216,8 @@ def with_recording(device: Any, record: str | None) -> Any:
 def read_json_header(path: Path, expected_format: str) -> dict:
     """The recording's JSON header, checked for format and version; DeviceError when unreadable."""
     try:
-        head = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        head = json_loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
         raise DeviceError(f"{path} is not a readable recording header: {exc}") from None
     if not isinstance(head, dict) or head.get("format") != expected_format:
         raise DeviceError(f"{path}: not a {expected_format} header (format = {head.get('format')!r})"

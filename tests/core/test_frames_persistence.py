@@ -130,3 +130,24 @@ def test_unserialisable_meta_is_a_clear_error(tmp_path):
     with pytest.raises(FrameError, match="meta is not JSON"):
         reg.save(tmp_path / "x.json")
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"format": ' * 200_000 + '1' + '}' * 200_000, "nested too deeply"),
+    ('[' * 200_000 + ']' * 200_000, "nested too deeply"),
+    ('{"format": NaN}', "NaN is not a JSON number"),
+])
+def test_hostile_frames_files_are_one_line_errors(tmp_path, text, message):
+    path = tmp_path / "calib.json"
+    path.write_text(text)
+    with pytest.raises(FrameFileError, match=message):
+        FrameRegistry.load(path)
+
+
+def test_nan_in_saved_meta_is_written_as_null(tmp_path):
+    reg = FrameRegistry()
+    reg.set("world", "camera", np.eye(4), static=True, meta={"rms_px": float("nan"), "ok": 1.5})
+    path = reg.save(tmp_path / "calib.json")
+    doc = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c} in the file"))
+    assert doc["edges"][0]["meta"] == {"rms_px": None, "ok": 1.5}
+    assert FrameRegistry.load(path).lookup("world", "camera").shape == (4, 4)

@@ -319,3 +319,10 @@ def test_record_works_for_the_simulated_camera_too(tmp_path):
     assert all(np.array_equal(a.image, b.image) for a, b in zip(live, back))
     with pytest.raises(ConfigError, match="expected a folder path"):
         open_device("camera", "camera", {"backend": "playback", "path": "x", "record": 3}, env)
+
+
+@pytest.mark.parametrize("kind", ["camera", "tracker"])
+def test_missing_playback_path_is_bad_input_before_the_run(tmp_path, kind):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(ConfigError, match=rf"devices\.dev\.path: .*nowhere does not exist; expected"):
+        open_device("dev", kind, {"backend": "playback", "path": str(missing)}, _env())
