@@ -57,7 +57,7 @@ from surgapp.session.clock import SimClock
 from surgapp.session.workers import make_temp_dir
 from surgapp.errors import ConfigError
 from surgapp.validation import nearest
-from surgapp.sim import meshes, projection
+from surgapp.sim import meshes, needle, pen, projection
 from surgapp.sim.motion import apply_motions, parse_motion
 from surgapp.sim.params import boolean, number, vector
 from surgapp.sim.textures import Texture, make_texture
@@ -69,6 +69,8 @@ _BODY_KEYS = {
     "primitive": _BODY_COMMON | {"shape", "size", "colour", "mass"},
     "mesh": _BODY_COMMON | {"path", "scale", "texture", "colour"},
     "target": _BODY_COMMON | {"image", "size", "marker_size", "square_size"},
+    "pen": _BODY_COMMON | pen.PEN_KEYS,  # a DodecaPen (surgapp.sim.pen)
+    **{kind: _BODY_COMMON | keys for kind, keys in needle.BODY_KEYS.items()},  # needle, organ (sim/needle.py)
 }
 _SHAPES = ("box", "sphere", "cylinder", "capsule", "plane")
 _LIGHT_KEYS = {"direction", "colour", "intensity", "ambient", "diffuse", "specular", "flicker"}
@@ -254,6 +256,7 @@ class Body:
     # T_link_inertial: pybullet's base pose is the base link's inertial frame (centre of mass), not its
     # URDF origin; this maps between them (identity for bodies built with createMultiBody here)
     T_link_inertial: np.ndarray = field(default_factory=lambda: np.eye(4))
+    meta: dict = field(default_factory=dict)  # kind-specific truth (a pen's PenGeometry)
 
 
 @dataclass
@@ -426,6 +429,10 @@ class SimWorld:
                                  square_size=kw.get("square_size"), where=where)
             return self.add_textured_plane(tex, width, T, name, collision=bool(kw.get("collision", True)),
                                            motion=motions)
+        if kind == "pen":
+            return pen.add_pen(self, name, T, motions, where, **kw)
+        if kind in needle.BODY_KEYS:
+            return needle.add_body(self, kind, name, T, motions, where, **kw)
         raise ConfigError(f"{where}.kind: unknown body kind {kind!r}{nearest(kind, list(_BODY_KEYS))}")
 
     def _register(self, name: str, body_id: int, kind: str, T: np.ndarray, motions: list, **extra) -> int:
@@ -735,10 +742,13 @@ class SimWorld:
                 if self.shading == "directional" else self._egl_light(T_world_cam)
             kw = dict(lightDirection=direction, renderer=p.ER_BULLET_HARDWARE_OPENGL)
         with self._lock:
-            _, _, rgba, zbuffer, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
-                                                      flags=flags, physicsClientId=self.client, **kw)
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
-        zbuf = np.asarray(zbuffer, dtype=np.float32).reshape(height, width)
+            if self.renderer == "egl" and (width > _EGL_WINDOW[0] or height > _EGL_WINDOW[1]):
+                rgb, zbuf, seg = self._render_tiles(K, width, height, V, near, far, flags, kw)
+            else:
+                _, _, rgba, zbuffer, seg = p.getCameraImage(width, height, projection.to_gl(V), projection.to_gl(P),
+                                                          flags=flags, physicsClientId=self.client, **kw)
+                rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+                zbuf = np.asarray(zbuffer, dtype=np.float32).reshape(height, width)
         background = zbuf >= 1.0
         gain = sum(l.gain(self.clock()) for l in self.lights)
         if self.renderer == "egl" and self.shading == "ambient":
@@ -753,6 +763,33 @@ class SimWorld:
             depth_m[background] = np.inf
         seg_ids = np.asarray(seg, dtype=np.int32).reshape(height, width) if segmentation else None
         return Rendered(bgr, depth_m, seg_ids)
+
+    def _render_tiles(self, K: np.ndarray, width: int, height: int, V: np.ndarray, near: float, far: float,
+                      flags: int, kw: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render in tiles no larger than the EGL plugin's window: a larger image is drawn at the window's size
+        and resampled (measured at 1280x720: corners off by 0.2-0.5 px in x, varying across the image)."""
+        rgb = np.empty((height, width, 3), np.uint8)
+        zbuf = np.empty((height, width), np.float32)
+        seg = np.empty((height, width), np.int32)
+        tw, th = _EGL_WINDOW
+        nx, ny = -(-width // tw), -(-height // th)
+        xs = np.linspace(0, width, nx + 1).round().astype(int) // 4 * 4
+        ys = np.linspace(0, height, ny + 1).round().astype(int) // 4 * 4
+        xs[-1], ys[-1] = width, height
+        for x0, x1 in zip(xs[:-1], xs[1:]):
+            for y0, y1 in zip(ys[:-1], ys[1:]):
+                Kt = np.array(K, dtype=float)
+                Kt[0, 2] -= x0
+                Kt[1, 2] -= y0
+                Pt = projection.projection_matrix(Kt, x1 - x0, y1 - y0, near, far, projection.RENDERER_OFFSETS["egl"])
+                _, _, rgba, zb, sg = p.getCameraImage(int(x1 - x0), int(y1 - y0), projection.to_gl(V),
+                                                      projection.to_gl(Pt), flags=flags, physicsClientId=self.client,
+                                                      **kw)
+                rgb[y0:y1, x0:x1] = np.asarray(rgba, dtype=np.uint8).reshape(y1 - y0, x1 - x0, 4)[:, :, :3]
+                zbuf[y0:y1, x0:x1] = np.asarray(zb, dtype=np.float32).reshape(y1 - y0, x1 - x0)
+                if not flags & p.ER_NO_SEGMENTATION_MASK:
+                    seg[y0:y1, x0:x1] = np.asarray(sg, dtype=np.int32).reshape(y1 - y0, x1 - x0)
+        return rgb, zbuf, seg
 
     def render(self, T_world_cam: np.ndarray, K: np.ndarray, size: tuple[int, int], *,
                renderer: str = "auto", near: float | None = None, far: float | None = None) -> np.ndarray:
@@ -786,6 +823,9 @@ class SimWorld:
 #: EGL lit from behind (ambient only) draws white at 130-180/255 (a faint view-dependent term); 1.4 brightens
 #: it without clipping.
 _EGL_AMBIENT_GAIN = 1.4
+
+#: pybullet's EGL plugin renders into a 1024x768 window; larger images are rendered in tiles of at most this.
+_EGL_WINDOW = (1024, 768)
 
 
 def _colour(value, where: str) -> tuple[float, float, float, float]:
