@@ -19,6 +19,8 @@ from typing import Any, Callable
 import numpy as np
 import rerun as rr
 
+from surgapp.session.diskspace import SpaceGuard
+
 _LEVELS = {"TRACE", "DEBUG", "INFO", "WARN", "WARNING", "ERROR", "CRITICAL"}
 
 
@@ -48,6 +50,8 @@ class Recorder:
         self._pinholes: dict[str, tuple] = {}
         self._mirrors: list[_Mirror] = []
         self._closed = False
+        # rerun's file writer dies silently on a full disk: stop the run before that (DiskFullError)
+        self._space = SpaceGuard(self.path) if self.path is not None else None
 
     @property
     def enabled(self) -> bool:
@@ -86,10 +90,12 @@ class Recorder:
         if time is not None:
             self.rec.set_time("time", duration=time)
 
-    def _log(self, entity: str, archetype: Any, *, static: bool = False) -> None:
+    def _log(self, entity: str, archetype: Any, *, static: bool = False, nbytes: int = 512) -> None:
         with self._lock:
             if self._closed:
                 return
+            if self._space is not None:
+                self._space.account(nbytes)
             if not static:
                 self._apply_time()
             self.rec.log(entity, archetype, static=static)
@@ -116,11 +122,12 @@ class Recorder:
             if not ok:
                 raise ValueError(f"log_image({entity!r}): JPEG encoding failed")
             arch: Any = rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+            nbytes = buf.size
         elif img.ndim == 2 or img.shape[2] == 1:
-            arch = rr.Image(img.reshape(h, w), color_model="L")
+            arch, nbytes = rr.Image(img.reshape(h, w), color_model="L"), img.nbytes
         else:
-            arch = rr.Image(img, color_model="BGR")
-        self._log(entity, arch)
+            arch, nbytes = rr.Image(img, color_model="BGR"), img.nbytes
+        self._log(entity, arch, nbytes=nbytes)
 
     def _log_pinhole(self, entity: str, K: np.ndarray, w: int, h: int) -> None:
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
@@ -170,6 +177,34 @@ class Recorder:
         """One sample of a time series (shown in a TimeSeriesView)."""
         if self.enabled:
             self._log(entity, rr.Scalars(float(value)))
+
+    def log_series(self, entity: str, timeline: str, times: Any, **columns: Any) -> None:
+        """Many samples at once: each keyword is a column of scalars logged at ``entity/<name>`` against the
+        ``times`` of ``timeline`` (one rerun ``send_columns`` per column, not one log call per sample).
+
+        ``timeline`` "frame" takes integer sequence numbers, "time" seconds; another name is a sequence when
+        ``times`` are integers and a duration (seconds) otherwise.  Every column has ``len(times)`` values;
+        NaN marks a missing sample.
+        """
+        t = np.asarray(times)
+        if t.ndim != 1:
+            raise ValueError(f"log_series({entity!r}): times must be one-dimensional, got shape {t.shape}")
+        if not columns:
+            raise ValueError(f"log_series({entity!r}): give at least one column, e.g. error_px=values")
+        values = {name: np.asarray(v, dtype=float) for name, v in columns.items()}
+        for name, v in values.items():
+            if v.shape != t.shape:
+                raise ValueError(f"log_series({entity!r}): column {name!r} has shape {v.shape}, "
+                                 f"times have {t.shape}")
+        index = _time_column(timeline, t, entity)
+        if not self.enabled:
+            return
+        with self._lock:
+            if self._closed:
+                return
+            for name, v in values.items():
+                self.rec.send_columns(f"{entity}/{rr.escape_entity_path_part(name)}", indexes=[index],
+                                      columns=rr.Scalars.columns(scalars=v))
 
     def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
         """A text event (TextLog) such as "pose rejected: reprojection 4.1 px"."""
@@ -433,6 +468,18 @@ def _visual_archetypes(item: Any) -> list:
     else:
         return []  # cones (rerun has no cone primitive) and unknown primitives are left to the AR view
     return out
+
+
+def _time_column(timeline: str, t: np.ndarray, entity: str) -> rr.TimeColumn:
+    integral = t.dtype.kind in "iu" or (t.dtype.kind == "f" and t.size and np.all(np.mod(t, 1) == 0))
+    if timeline == "frame" or (timeline != "time" and t.dtype.kind in "iu"):
+        if not integral:
+            raise ValueError(f"log_series({entity!r}): timeline {timeline!r} is a sequence; times must be "
+                             f"integers")
+        return rr.TimeColumn(timeline, sequence=t.astype(np.int64))
+    if t.dtype.kind not in "iuf" or not np.all(np.isfinite(t)):
+        raise ValueError(f"log_series({entity!r}): times on {timeline!r} must be finite seconds")
+    return rr.TimeColumn(timeline, duration=t.astype(float))
 
 
 def _array(points: Any, dim: int, entity: str) -> np.ndarray:

@@ -6,15 +6,15 @@ never silently overwritten).
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from surgapp.results.fileio import atomic_write_bytes, atomic_write_text
+from surgapp.results import tables
+from surgapp.results.figures import savefig_atomic
+from surgapp.results.fileio import atomic_write_text
 
 PAPER_TARGETS = {
     "table1_mean_rot_reduction": (0.25, 0.268), "table1_mean_trans_reduction": (0.25, 0.259),
@@ -32,18 +32,11 @@ def _fmt(v: Any, nd: int = 2) -> str:
 
 
 def rows_csv(path: Path, rows: Sequence[dict]) -> Path:
-    buf = io.StringIO()
-    if rows:
-        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if v is None else v) for k, v in r.items()})
-    return atomic_write_text(path, buf.getvalue())
+    return atomic_write_text(path, tables.csv_text(rows))
 
 
 def markdown_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]], nd: int = 2) -> str:
-    head = "| " + " | ".join(t for _, t in columns) + " |\n|" + "---|" * len(columns) + "\n"
-    return head + "".join("| " + " | ".join(_fmt(r.get(k), nd) for k, _ in columns) + " |\n" for r in rows)
+    return tables.markdown_table(rows, columns, nd)
 
 
 T1_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("median_rot_deg_baseline", "E_r base (deg)"),
@@ -211,10 +204,7 @@ def heatmaps(path: Path, position_rows: Sequence[dict], configuration: str, data
             ax.tick_params(labelsize=6)
     fig.suptitle(f"{configuration} — dataset {dataset}: white = no pose, hatched = unreachable", fontsize=9)
     fig.colorbar(im, ax=axes, shrink=0.6)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return savefig_atomic(fig, path)
 
 
 def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, float]], distances: Sequence[float],
@@ -243,10 +233,7 @@ def navigation_plot(path: Path, trial: dict, directions: Sequence[tuple[float, f
     ax.set_ylabel("direction (theta, phi deg)")
     ax.set_title(f"dataset {trial['dataset']}: {trial['outcome']} (threshold R = {threshold})", fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return savefig_atomic(fig, path)
 
 
 def table3_error_plot(path: Path, selected: dict[str, np.ndarray], rejected: dict[str, np.ndarray],
@@ -273,7 +260,4 @@ def table3_error_plot(path: Path, selected: dict[str, np.ndarray], rejected: dic
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle("Table III: pose errors along the selected and the rejected paths", fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+    return savefig_atomic(fig, path)

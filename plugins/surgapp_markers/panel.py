@@ -26,9 +26,15 @@ class MarkersPanel(QWidget):
         layout.addWidget(self.table)
 
     def update_scene(self, scene: Any) -> None:
-        item = scene.items.get("markers/status")
-        if item is not None:
-            self.status.setText(item.text)
+        """Live: the plugin's ``markers/status`` Status (typed fields, nothing parsed)."""
+        status = scene.items.get("markers/status")
+        if status is None:
+            return
+        f = status.fields
+        error = f.get("reprojection_px")
+        self.status.setText(f"frame {f['frame']}: {f['markers']} markers, {f['boards']} boards"
+                            + (f", {error:.2f} px" if isinstance(error, float) and error == error else ""))
+        self.status.setStyleSheet("" if status.level == "ok" else "color: #d9822b;")
 
     def update_results(self, results: dict) -> None:
         rows = {**results.get("markers", {}), **results.get("boards", {})}

@@ -14,19 +14,24 @@ This is the smallest complete plugin and the template the others follow:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cv2
-import numpy as np
-
-from surgapp.errors import ConfigError, EndOfStream
+from surgapp.errors import ConfigError
 from surgapp.plugin import DeviceRole, Param, Plugin, Results
-from surgapp.plugin.visuals import Mesh, Overlay2D, Text, as_points
-from surgapp.vision import detection
-from surgapp.vision.boards import parse_boards
-from surgapp_markers.evaluation import Evaluation, truth_frames
 
-DICTIONARIES = tuple(sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_")))
+if TYPE_CHECKING:  # imported in run(): listing plugins must not load OpenCV (see surgapp.plugin.contract)
+    import cv2
+
+    from surgapp.vision import detection
+
+#: OpenCV's predefined ArUco dictionaries (cv2.aruco.DICT_*), named here so the module needs no OpenCV.
+DICTIONARIES = tuple(sorted(
+    [f"DICT_{n}X{n}_{k}" for n in (4, 5, 6, 7) for k in (50, 100, 250, 1000)]
+    + ["DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_16H5", "DICT_APRILTAG_25h9", "DICT_APRILTAG_25H9",
+       "DICT_APRILTAG_36h10", "DICT_APRILTAG_36H10", "DICT_APRILTAG_36h11", "DICT_APRILTAG_36H11",
+       "DICT_ARUCO_MIP_36h12", "DICT_ARUCO_MIP_36H12"]))
+#: surgapp.vision.detection.REFINEMENTS, for the same reason
+REFINEMENTS = ("edges", "subpix", "contour", "none")
 
 
 class MarkersPlugin(Plugin):
@@ -38,11 +43,12 @@ class MarkersPlugin(Plugin):
         Param("dictionary", str, "DICT_4X4_50", "ArUco dictionary of the printed markers", choices=DICTIONARIES),
         Param("marker_length_m", float, 0.05, "side of the black square of a single marker", min=1e-4, max=2.0,
               unit="m"),
-        Param("ids", list, [], "only these single-marker ids (empty: every id not on a board)"),
-        Param("boards", list, [], "boards: tables with name, kind (grid | charuco), cols, rows and lengths (m)"),
+        Param("ids", list, [], "only these single-marker ids (empty: every id not on a board)", item=int, min=0),
+        Param("boards", list, [], "boards: tables with name, kind (grid | charuco), cols, rows and lengths (m)",
+              item=dict),
         Param("max_frames", int, 300, "stop after this many frames (0: until the stream ends)", min=0),
         Param("refine", str, "edges", "corner refinement: edges (line fits to the marker's edges, the most "
-              "accurate), or OpenCV's subpix / contour / none", choices=detection.REFINEMENTS),
+              "accurate), or OpenCV's subpix / contour / none", choices=REFINEMENTS),
         Param("ambiguity_threshold", float, 0.6, "count a marker pose as ambiguous when the two IPPE solutions' "
               "reprojection errors are closer than this ratio", min=0.0, max=1.0),
         Param("draw_axes", bool, True, "draw each pose's axes on the recorded image"),
@@ -50,7 +56,7 @@ class MarkersPlugin(Plugin):
         Param("axis_length_m", float, 0.0, "length of drawn axes (0: half the marker length)", min=0.0, unit="m"),
         Param("record_every", int, 1, "log every n-th annotated image to the recording", min=1),
         Param("coplanar_ids", list, [], "single markers that lie in a board's plane (taped onto the board): "
-              "each is measured on that plane to check its printed size against marker_length_m"),
+              "each is measured on that plane to check its printed size against marker_length_m", item=int, min=0),
         Param("truth", dict, {}, "ground-truth frames for evaluation: {marker_3 = \"tag3\", board_calib = "
               "\"charuco\"}; found automatically in a simulation"),
     )
@@ -58,11 +64,9 @@ class MarkersPlugin(Plugin):
     panel = "surgapp_markers.panel:create"
 
     def validate(self, params: Any) -> dict:
+        from surgapp.vision.boards import parse_boards
         config = super().validate(params)
         parse_boards(config["boards"], _dictionary(config))
-        for key in ("ids", "coplanar_ids"):
-            if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in config[key]):
-                raise ConfigError(f"params.{key}: expected marker ids (integers >= 0), got {config[key]!r}")
         if not all(isinstance(v, str) for v in config["truth"].values()):
             raise ConfigError("params.truth: expected a table of frame names, e.g. {marker_3 = \"tag3\"}")
         return config
@@ -74,7 +78,10 @@ class MarkersPlugin(Plugin):
                                             rrb.TimeSeriesView(origin="markers/stats", name="errors")))
 
     def run(self, ctx: Any, config: dict) -> Results:
-        config = self.validate(config)
+        from surgapp.vision import detection
+        from surgapp.vision.boards import parse_boards
+        from surgapp_markers.evaluation import Evaluation, truth_frames
+
         camera = ctx.device("camera")
         specs = parse_boards(config["boards"], _dictionary(config))
         detect = detection.FrameDetector(_dictionary(config), config["marker_length_m"], specs,
@@ -86,27 +93,18 @@ class MarkersPlugin(Plugin):
         approximate = bool(getattr(getattr(camera, "calibration", None), "approximate", False))
         if approximate:
             ctx.log.warning("markers: the camera's intrinsics are approximate; poses and sizes are not metric")
-        if config["max_frames"]:
-            ctx.progress.total(config["max_frames"])
 
         n = seen = 0
-        while config["max_frames"] == 0 or n < config["max_frames"]:
-            ctx.check_cancelled()
-            try:
-                frame = camera.grab()
-            except EndOfStream as end:
-                ctx.log.info("markers: %s", end)
-                break
+        for frame in ctx.frames_of("camera", config["max_frames"]):
             found = detect(frame.image, frame.K, frame.dist)
             for child, T in found.poses():
                 ctx.frames.set(frame.frame, child, T, stamp=frame.stamp, source="markers")
             evaluation.add(frame, found)
             if n % config["record_every"] == 0:
                 view.record(n, frame, found)
-            view.show(frame, found)
             seen += bool(found.markers or found.boards)
             n += 1
-            ctx.progress.advance()
+            view.show(frame, found, seen)
 
         markers, boards, metrics = evaluation.summary(config["marker_length_m"])
         data = {"frames": n, "frames_with_detections": seen, "camera": getattr(camera, "frame", ""),
@@ -115,7 +113,8 @@ class MarkersPlugin(Plugin):
         return Results(data=data, metrics={"frames": n, **metrics})
 
 
-def _dictionary(config: dict) -> cv2.aruco.Dictionary:
+def _dictionary(config: dict) -> "cv2.aruco.Dictionary":
+    import cv2
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config["dictionary"]))
 
 
@@ -127,9 +126,11 @@ class _View:
         self.length = config["marker_length_m"]
         self.axis = config["axis_length_m"] or self.length / 2
         self.draw_axes, self.draw_rejected = config["draw_axes"], config["draw_rejected"]
-        self._shown: set[str] = set()
 
-    def record(self, n: int, frame: Any, found: detection.Detections) -> None:
+    def record(self, n: int, frame: Any, found: "detection.Detections") -> None:
+        import numpy as np
+
+        from surgapp.vision import detection
         axes = [(p.T, self.axis) for p in found.markers] + [(b.T, 2 * self.axis) for b in found.boards]
         image = detection.draw(frame.image, found.corners, found.ids, frame.K, frame.dist,
                                axes if self.draw_axes else [], found.rejected if self.draw_rejected else None)
@@ -145,11 +146,15 @@ class _View:
         if errors:
             rec.log_scalar("markers/stats/reprojection_px", float(np.mean(errors)))
 
-    def show(self, frame: Any, found: detection.Detections) -> None:
-        """Axes and a translucent face on each marker, axes on each board; what is no longer seen goes away."""
+    def show(self, frame: Any, found: "detection.Detections", seen: int) -> None:
+        """Axes and a translucent face on each marker, axes on each board, and the run's state as a Status;
+        what is no longer seen goes away."""
         if self.sink is None:
             return
-        items = []
+        import numpy as np
+
+        from surgapp.plugin.visuals import Mesh, Overlay2D, Status, Text, as_points
+        items: list = []
         for p in found.markers:
             key, child = f"markers/marker_{p.id}", f"marker_{p.id}"
             items += [Mesh(key=key, frame=child, primitive="axes", size=(self.length,)),
@@ -161,13 +166,16 @@ class _View:
         # label for all outlines would look like the first marker's).
         items += [Overlay2D(key=f"markers/marker_{p.id}/id", camera=frame.frame, label=str(p.id),
                             lines=(as_points(p.corners[:1].repeat(2, axis=0)),)) for p in found.markers]
+        errors = [p.reprojection_px for p in found.markers] + [b.reprojection_px for b in found.boards]
+        status = Status(key="markers/status", title="markers",
+                        fields={"frame": int(frame.index), "markers": len(found.markers), "boards": len(found.boards),
+                                "frames_with_detections": int(seen),
+                                "reprojection_px": float(np.mean(errors)) if errors else float("nan")},
+                        level="ok" if found.markers or found.boards else "warn")
         items += [Overlay2D(key="markers/outlines", camera=frame.frame,
                             lines=tuple(as_points(np.vstack([c, c[:1]])) for c in found.corners)),
-                  Text(key="markers/status", text=f"frame {frame.index}: {len(found.markers)} markers, "
-                                                  f"{len(found.boards)} boards")]
-        keys = {item.key for item in items}
-        for gone in self._shown - keys:
-            self.sink.remove(gone)
-        self._shown = keys
-        self.sink.put(*items)
+                  Text(key="markers/text", text=f"frame {frame.index}: {len(found.markers)} markers, "
+                                                f"{len(found.boards)} boards"),
+                  status]
+        self.sink.replace("markers/", items)
         self.sink.show_frame(frame)

@@ -5,5 +5,6 @@ The contract's names are re-exported here, so a plugin writes ``from surgapp.plu
 """
 
 from surgapp.plugin.contract import ENTRY_POINT_GROUP, DeviceRole, Param, Plugin, Results
+from surgapp.plugin.visuals import Status
 
-__all__ = ["ENTRY_POINT_GROUP", "DeviceRole", "Param", "Plugin", "Results"]
+__all__ = ["ENTRY_POINT_GROUP", "DeviceRole", "Param", "Plugin", "Results", "Status"]

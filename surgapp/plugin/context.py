@@ -5,13 +5,14 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Protocol
 
 import numpy as np
 
-from surgapp.errors import Cancelled
+from surgapp.errors import Cancelled, EndOfStream
 
 if TYPE_CHECKING:
+    from surgapp.devices.base import CameraFrame
     from surgapp.frames import FrameRegistry
     from surgapp.recording import Recorder
     from surgapp.plugin.visuals import VisualSink
@@ -77,3 +78,26 @@ class RunContext:
             from surgapp.errors import ConfigError
             raise ConfigError(f"this run needs a [devices.{role}] table in the session file; "
                               f"configured roles: {', '.join(self.devices) or 'none'}") from None
+
+    def frames_of(self, role: str = "camera", max_frames: int | None = None) -> Iterator["CameraFrame"]:
+        """The camera loop every camera plugin needs: frames of the device ``role`` until ``max_frames``
+        (None or 0: until the stream ends), checking cancellation before each grab and advancing progress
+        after each frame the caller handled.
+
+        A recorded source's EndOfStream ends the iteration (logged, not raised); Cancelled is raised as by
+        ``check_cancelled``.  With ``max_frames`` the progress total is set to it.
+        """
+        camera = self.device(role)
+        if max_frames:
+            self.progress.total(int(max_frames))
+        n = 0
+        while not max_frames or n < max_frames:
+            self.check_cancelled()
+            try:
+                frame = camera.grab()
+            except EndOfStream as end:
+                self.log.info("%s: end of stream after %d frames: %s", role, n, end)
+                return
+            yield frame
+            n += 1
+            self.progress.advance()

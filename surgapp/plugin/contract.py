@@ -3,10 +3,28 @@
 A plugin is a class registered under the entry-point group ``surgapp.plugins``.  Its logic
 runs headless (``run``); a Qt panel, if any, is named by import path in ``panel`` so only
 the GUI ever imports it.
+
+The module holding the class must be light: at its top only the standard library,
+``surgapp.plugin`` and ``surgapp.errors``; numpy, OpenCV and the plugin's algorithm modules are
+imported inside ``run`` (and ``validate``/``blueprint`` when they need them).  Listing plugins then
+reads the class attributes without importing any algorithm stack.
+
+What the core calls, in order: ``validate(params)`` once, when the session is loaded (its result is
+the ``config`` that ``run`` gets: defaults filled, every value of its declared type);
+``run(ctx, config)`` with a ``surgapp.plugin.context.RunContext``; ``blueprint()`` for the recording.
+
+Panel hooks.  ``panel = "module:factory"``: the GUI calls ``factory(main_window) -> QWidget`` when the
+plugin is selected, then, if the widget has them:
+
+- ``update_scene(scene)`` on each view refresh, with the run's ``surgapp.plugin.visuals.Scene``; typed
+  state is in its ``Status`` items (``scene.items[key].fields["R"]``), never text to parse;
+- ``update_results(results)`` when a run ends (or a past run is shown), with ``results.json``'s ``data``
+  dict; metrics are numbers (``results["metrics"]`` when the plugin put them there).
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Mapping
 
@@ -24,7 +42,12 @@ _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "tru
 
 @dataclass(frozen=True)
 class Param:
-    """One configuration parameter of a plugin, with its default and its validation."""
+    """One configuration parameter of a plugin, with its default and its validation.
+
+    A list parameter may type its elements: ``Param("xs", list, [], item=float, min_len=1, max_len=8)``;
+    then ``choices``, ``min`` and ``max`` apply to each element.  ``item=dict`` is a list of tables (a TOML
+    array of tables), whose contents the plugin's ``validate`` checks further.
+    """
 
     name: str
     type: type
@@ -34,27 +57,57 @@ class Param:
     min: float | None = None
     max: float | None = None
     unit: str = ""
+    item: type | None = None
+    min_len: int | None = None
+    max_len: int | None = None
+
+    def __post_init__(self) -> None:
+        if (self.item is not None or self.min_len is not None or self.max_len is not None) and self.type is not list:
+            raise TypeError(f"Param {self.name!r}: item, min_len and max_len are for list parameters")
+        if self.item is not None and self.item not in _TYPE_NAMES:
+            raise TypeError(f"Param {self.name!r}: item must be one of int, float, str, bool, list, dict")
 
     def validate(self, value: Any, where: str = "params") -> Any:
         """Return ``value`` converted to this parameter's type, or raise ConfigError saying what was expected."""
         key = f"{where}.{self.name}"
-        if self.type is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if self.type is not bool and isinstance(value, bool) or not isinstance(value, self.type):
-            raise ConfigError(f"{key}: expected {_TYPE_NAMES.get(self.type, self.type.__name__)}, "
-                              f"got {value!r} ({type(value).__name__})")
-        if isinstance(value, float) and value != value:  # NaN passes every min/max comparison
-            raise ConfigError(f"{key}: expected a number, got nan")
-        if self.choices is not None:
-            items = value if isinstance(value, list) else [value]
-            for item in items:
-                if item not in self.choices:
-                    raise ConfigError(f"{key}: {item!r} is not one of {', '.join(map(repr, self.choices))}")
+        value = _typed(value, self.type, key)
+        if self.type is list:
+            if self.min_len is not None and len(value) < self.min_len:
+                raise ConfigError(f"{key}: expected at least {self.min_len} element{'s' * (self.min_len != 1)}, "
+                                  f"got {len(value)}")
+            if self.max_len is not None and len(value) > self.max_len:
+                raise ConfigError(f"{key}: expected at most {self.max_len} element{'s' * (self.max_len != 1)}, "
+                                  f"got {len(value)}")
+            items = [_typed(v, self.item, f"{key}[{i}]") if self.item is not None else v for i, v in enumerate(value)]
+            for i, v in enumerate(items):
+                self._check_bounds(v, f"{key}[{i}]")
+            return items
+        self._check_bounds(value, key)
+        return value
+
+    def _check_bounds(self, value: Any, key: str) -> None:
+        if self.choices is not None and value not in self.choices:
+            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(map(repr, self.choices))}")
+        if self.min is None and self.max is None:
+            return
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r} ({type(value).__name__})")
         if self.min is not None and value < self.min:
             raise ConfigError(f"{key}: {value!r} is below the minimum {self.min}")
         if self.max is not None and value > self.max:
             raise ConfigError(f"{key}: {value!r} is above the maximum {self.max}")
-        return value
+
+
+def _typed(value: Any, expected: type, key: str) -> Any:
+    """``value`` as ``expected`` (an int is a float; a bool is no number), or ConfigError naming ``key``."""
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if expected is not bool and isinstance(value, bool) or not isinstance(value, expected):
+        raise ConfigError(f"{key}: expected {_TYPE_NAMES.get(expected, expected.__name__)}, "
+                          f"got {value!r} ({type(value).__name__})")
+    if isinstance(value, float) and value != value:  # NaN passes every min/max comparison
+        raise ConfigError(f"{key}: expected a number, got nan")
+    return value
 
 
 @dataclass(frozen=True)
@@ -88,7 +141,7 @@ class Plugin:
 
     def defaults(self) -> dict:
         """The default configuration (the ``[params]`` a session gets when it sets none)."""
-        return {p.name: p.default for p in self.params}
+        return {p.name: copy.deepcopy(p.default) for p in self.params}
 
     def validate(self, params: Mapping[str, Any]) -> dict:
         """Defaults overlaid with ``params``, each checked; unknown keys name the nearest valid one."""

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Mapping
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,35 @@ class Overlay2D:
     label: str = ""
 
 
-Item = Mesh | Polyline | Points | Text | Overlay2D
+@dataclass(frozen=True)
+class Status:
+    """Typed state a plugin shows in its panel (and the GUI's status area): named numbers, words and flags.
+
+    Panels read ``fields`` by name instead of parsing a Text item; ``level`` says how the state should look.
+    Renderers draw nothing for it (it has no frame), the recording does not mirror it.
+    """
+
+    key: str
+    title: str = ""
+    fields: Mapping[str, float | int | str | bool] = field(default_factory=dict)
+    level: str = "ok"  # "ok" | "warn" | "error"
+
+    def __post_init__(self) -> None:
+        if self.level not in STATUS_LEVELS:
+            raise ValueError(f"Status {self.key!r}: level {self.level!r} is not one of {', '.join(STATUS_LEVELS)}")
+        for name, value in self.fields.items():
+            if not isinstance(name, str) or not isinstance(value, (int, float, str, bool)):
+                raise ValueError(f"Status {self.key!r}: field {name!r} = {value!r}; fields map names to "
+                                 f"numbers, strings or true/false")
+        object.__setattr__(self, "fields", dict(self.fields))  # a copy: the caller's dict may change
+
+    def __hash__(self) -> int:  # a dict field is not hashable itself
+        return hash((self.key, self.title, tuple(self.fields.items()), self.level))
+
+
+STATUS_LEVELS = ("ok", "warn", "error")
+
+Item = Mesh | Polyline | Points | Text | Overlay2D | Status
 
 
 @dataclass
@@ -105,6 +134,21 @@ class VisualSink:
             self._scene.items.pop(key, None)
         self._notify()
 
+    def replace(self, prefix: str, items: Iterable[Item]) -> None:
+        """Make ``items`` the whole content under ``prefix``: put them, and remove every other item whose key
+        starts with ``prefix`` (what a plugin no longer sees goes away).  One change notification."""
+        items = list(items)
+        outside = [it.key for it in items if not it.key.startswith(prefix)]
+        if outside:
+            raise ValueError(f"VisualSink.replace({prefix!r}): item key {outside[0]!r} is not under the prefix")
+        keep = {it.key for it in items}
+        with self._lock:
+            for key in [k for k in self._scene.items if k.startswith(prefix) and k not in keep]:
+                del self._scene.items[key]
+            for item in items:
+                self._scene.items[item.key] = item
+        self._notify()
+
     def set_camera(self, frame: str) -> None:
         with self._lock:
             self._scene.camera_frame = frame
@@ -132,6 +176,7 @@ class VisualSink:
             fn(snap)
 
 
-def as_points(arr: np.ndarray) -> tuple:
+def as_points(arr: "np.ndarray") -> tuple:
     """An (N, k) array as the nested tuples the frozen items hold."""
+    import numpy as np  # here, so a plugin module importing visuals stays light
     return tuple(tuple(float(v) for v in row) for row in np.asarray(arr, dtype=float))

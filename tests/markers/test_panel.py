@@ -10,7 +10,7 @@ pytestmark = pytest.mark.gui
 
 
 def test_panel_shows_results_and_status(qtbot):
-    from surgapp.plugin.visuals import Scene, Text
+    from surgapp.plugin.visuals import Scene, Status
     from surgapp_markers.plugin import MarkersPlugin
     module, attr = MarkersPlugin.panel.split(":")
     panel = getattr(importlib.import_module(module), attr)(None)
@@ -29,5 +29,7 @@ def test_panel_shows_results_and_status(qtbot):
         ["marker_3", "11", "0.041", "1.23", "0.25", "36.04 / 40.00"]
     assert table.item(1, 0).text() == "board_calib" and table.item(1, 3).text() == ""
     assert "APPROXIMATE" in panel.status.text() and "12 frames" in panel.status.text()
-    panel.update_scene(Scene(items={"markers/status": Text(key="markers/status", text="frame 4: 3 markers")}))
-    assert panel.status.text() == "frame 4: 3 markers"
+    status = Status("markers/status", "markers", {"frame": 4, "markers": 3, "boards": 1, "frames_with_detections": 5,
+                                                  "reprojection_px": 0.123})
+    panel.update_scene(Scene(items={"markers/status": status}))
+    assert panel.status.text() == "frame 4: 3 markers, 1 boards, 0.12 px"

@@ -244,3 +244,19 @@ def test_grid_board_with_explicit_truth_frame(tmp_path):
     assert grid["pose_error"]["translation_mm"]["max"] < 1.0
     assert grid["pose_error"]["rotation_deg"]["max"] < 0.3
     assert grid["apparent_marker_size_mm"] == pytest.approx(30.0, rel=0.005)
+
+
+def test_the_plugin_module_is_light_and_its_names_match_opencv():
+    """`surgapp plugins` imports plugin.py only: it must not load OpenCV or numpy, and the dictionary and
+    refinement names it declares without them must be OpenCV's and the detector's."""
+    import subprocess
+    import sys
+
+    from surgapp.vision import detection
+    from surgapp_markers.plugin import DICTIONARIES, REFINEMENTS
+    assert set(DICTIONARIES) == {n for n in dir(cv2.aruco) if n.startswith("DICT_")}
+    assert REFINEMENTS == detection.REFINEMENTS
+    code = ("import sys, surgapp_markers.plugin; "
+            "print(sorted(m for m in ('cv2', 'numpy', 'scipy', 'rerun') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
