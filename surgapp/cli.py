@@ -53,7 +53,9 @@ def _build_parser() -> argparse.ArgumentParser:
     rv.add_argument("--web", action="store_true", help="serve rerun's web viewer on 127.0.0.1 instead")
     rv.add_argument("--port", type=int, default=9090, help="web viewer port (with --web)")
 
-    sub.add_parser("plugins", help="list installed plugins, their device roles, and load errors")
+    pl = sub.add_parser("plugins", help="list installed plugins, their device roles, and load errors")
+    pl.add_argument("--check", action="store_true",
+                    help="also import what each plugin's run() needs (slower), to find broken installs")
 
     g = sub.add_parser("gui", help="start the desktop application", add_help=False)
     g.add_argument("rest", nargs=argparse.REMAINDER)
@@ -82,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "review":
             return cmd_review(args)
         if args.command == "plugins":
-            return cmd_plugins()
+            return cmd_plugins(check=args.check)
         if args.command == "gui":
             return cmd_gui(args.rest)
         _build_parser().print_help()
@@ -320,21 +322,27 @@ def cmd_review(args: argparse.Namespace) -> int:
 
 
 # ---- plugins --------------------------------------------------------------------------------------
-def cmd_plugins() -> int:
-    from surgapp.plugin.discovery import discover
-    catalog = discover()
+def cmd_plugins(*, check: bool = False) -> int:
+    from surgapp.plugin.discovery import SLOW_IMPORT_S, discover
+    catalog = discover(check="import" if check else "spec")
     if not catalog.plugins and not catalog.errors:
         print("no plugins installed (entry-point group surgapp.plugins)")
     for name, cls in sorted(catalog.plugins.items()):
         roles = ", ".join(f"{r.role} ({r.kind}{', optional' if r.optional else ''})" for r in cls.devices) or "none"
-        print(f"{name}: {cls.title or cls.__name__}")
+        print(f"{name}: {cls.title or cls.__name__}" + ("  [BROKEN]" if name in catalog.broken else ""))
         if cls.description:
             print(f"    {cls.description.strip().splitlines()[0]}")
         print(f"    devices: {roles}; params: {', '.join(p.name for p in cls.params) or 'none'}")
+        if name in catalog.broken:
+            print(f"    broken: {catalog.broken[name]}")
     if catalog.errors:
         print("failed to load:")
         for name, reason in sorted(catalog.errors.items()):
             print(f"  {name}: {reason}")
+    slow = {n: t for n, t in catalog.load_s.items() if t > SLOW_IMPORT_S and n in catalog.plugins}
+    for name, seconds in sorted(slow.items()):
+        print(f"note: {name}'s plugin module took {seconds:.1f} s to import; import its algorithm inside run() "
+              f"so listing plugins stays fast", file=sys.stderr)
     return EXIT_OK
 
 

@@ -62,6 +62,7 @@ class MarkersPlugin(Plugin):
     )
     devices = (DeviceRole("camera", "camera", help="any camera: sim, opencv, playback, igtl"),)
     panel = "surgapp_markers.panel:create"
+    requires = ("numpy", "cv2", "surgapp.vision.detection", "surgapp_markers.evaluation")
 
     def validate(self, params: Any) -> dict:
         from surgapp.vision.boards import parse_boards

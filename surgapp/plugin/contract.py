@@ -138,6 +138,10 @@ class Plugin:
     devices: ClassVar[tuple[DeviceRole, ...]] = ()
     #: "module:attribute" of a Qt panel factory, imported only by the GUI.
     panel: ClassVar[str | None] = None
+    #: modules ``run`` imports (its algorithm, the libraries it needs): listing plugins checks that they are
+    #: installed without importing them, ``surgapp plugins --check`` imports them; a failure marks the plugin
+    #: broken, with the reason, instead of hiding it.
+    requires: ClassVar[tuple[str, ...]] = ()
 
     def defaults(self) -> dict:
         """The default configuration (the ``[params]`` a session gets when it sets none)."""

@@ -17,6 +17,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ import numpy as np
 from surgapp.errors import Cancelled, ConfigError
 from surgapp.results.fileio import atomic_write_json
 from surgapp.session.config import SessionConfig, error_at
+from surgapp.session.diskspace import DiskFullError
 
 if TYPE_CHECKING:
     from surgapp.plugin.context import Progress, RunContext
@@ -147,6 +149,19 @@ def check_out(out: Path | None) -> None:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ConfigError(f"--out {out}: already exists and is not an empty folder; a run never overwrites "
                           f"another, choose a new folder")
+    if out.is_dir():
+        _check_writable(out, "--out")
+
+
+def _check_writable(folder: Path, what: str) -> None:
+    """Bad input, found before the run: a folder we cannot create files in (permissions, read-only mount).
+    Tried for real: mode bits say nothing to root or on read-only filesystems."""
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{what} {folder}: cannot write into this folder ({exc.strerror or exc}); "
+                          f"choose a folder you can write") from None
 
 
 def make_run_dir(cfg: SessionConfig, out: Path | None) -> Path:
@@ -214,6 +229,7 @@ class _Run:
         status, error, kind, tb = FAILED, None, None, None
         results: dict = {}
         metrics: dict = {}
+        crash = _CrashLog(self.run_dir / CRASH_LOG)
         try:
             recorder.rec.send_recording_name(f"{cfg.name} {self.info['start']}")
             results, metrics = self._run_plugin(recorder)
@@ -222,12 +238,17 @@ class _Run:
             status, error = CANCELLED, str(exc) or "run cancelled by the user (Ctrl-C)"
         except ConfigError as exc:
             status, error, kind = FAILED, str(exc), "config"
+        except ImportError as exc:  # what run() imports is missing or broken: say so, not just the exception
+            status, tb = FAILED, traceback.format_exc()
+            error = (f"plugin {cfg.plugin!r} is broken: {type(exc).__name__}: {exc} (`surgapp plugins --check` "
+                     f"lists what each plugin needs)")
         except Exception as exc:  # noqa: BLE001 - any plugin fault ends the run as failed, recorded
             status, error, tb = FAILED, _headline(f"{type(exc).__name__}: {exc}"), traceback.format_exc()
         except SystemExit as exc:  # a plugin (or a library it calls) must not end the process mid-run
             status, error, tb = (FAILED, f"plugin {cfg.plugin!r} called sys.exit({exc.code!r}); raise an error "
                                  f"instead", traceback.format_exc())
         finally:
+            crash.close()
             status, error = self._finish(recorder, status, error, kind, tb, results, metrics, handler)
         return RunOutcome(status, self.run_dir, results if status == COMPLETED else {}, metrics, error,
                           kind if status == FAILED else None)
@@ -343,10 +364,45 @@ class _Run:
                          error=error, error_kind=kind, metrics=_jsonable(metrics))
         if tb:
             self.info["traceback"] = tb
-        atomic_write_json(self.run_dir / "run.json", self.info, overwrite=True, backup=False)
+        try:
+            atomic_write_json(self.run_dir / "run.json", self.info, overwrite=True, backup=False)
+        except DiskFullError as exc:  # run.json stays "running"; `surgapp runs` says the disk was full
+            print(f"surgapp: {exc}", file=sys.stderr)
         self.log.removeHandler(handler)
         handler.close()
         return status, error
+
+
+CRASH_LOG = "crash.log"
+
+
+class _CrashLog:
+    """Python's fault handler writes a crashing run's traceback (SIGSEGV, SIGABRT in native code) into the run
+    folder, where ``surgapp runs`` finds it and marks the run crashed; removed again when the run ends."""
+
+    def __init__(self, path: Path) -> None:
+        import faulthandler
+        self.path = path
+        self._was_enabled = faulthandler.is_enabled()
+        try:
+            self._file: Any = open(path, "w", encoding="utf-8")
+            faulthandler.enable(self._file)
+        except OSError:
+            self._file = None
+
+    def close(self) -> None:
+        import faulthandler
+        if self._file is None:
+            return
+        if self._was_enabled:
+            faulthandler.enable(sys.__stderr__)
+        else:
+            faulthandler.disable()
+        self._file.close()
+        self._file = None
+        with contextlib.suppress(OSError):
+            if self.path.stat().st_size == 0:
+                self.path.unlink()
 
 
 def _headline(message: str) -> str:

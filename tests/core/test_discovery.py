@@ -77,3 +77,30 @@ def test_only_loads_the_named_plugins_but_knows_the_others(entry_points):
     with pytest.raises(ConfigError, match=r"unknown plugin 'missing_modul'.*did you mean 'missing_module'"):
         catalog.get("missing_modul")
     assert "broken_import" in discover(only=["broken_import"]).errors
+
+
+def test_a_plugin_whose_run_needs_a_missing_or_broken_module_is_listed_and_marked_broken(tmp_path, monkeypatch):
+    make_dist(tmp_path, {"needs_missing": "surgapp_testplugin.needy:NeedsMissing",
+                         "needs_broken": "surgapp_testplugin.needy:NeedsBroken"}, name="needy")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    catalog = discover()
+    assert set(catalog.plugins) >= {"needs_missing", "needs_broken"}  # still shown, with their params
+    assert "surgapp_testplugin_no_such_library, which is not installed" in catalog.broken["needs_missing"]
+    # the spec check imports nothing, so the broken module is not found out until it is imported
+    assert "needs_broken" not in catalog.broken and "surgapp_testplugin.broken" not in sys.modules
+    checked = discover(check="import")
+    assert "fails to import: ImportError: this module is broken on purpose" in checked.broken["needs_broken"]
+    with pytest.raises(ConfigError, match=r"plugin 'needs_missing' is broken: its run\(\) needs "
+                                          r"surgapp_testplugin_no_such_library"):
+        catalog.get("needs_missing")
+    assert catalog.load_s["needs_missing"] < 5.0
+
+
+def test_plugins_command_shows_a_broken_plugin_with_its_reason(tmp_path, monkeypatch, capsys):
+    from surgapp.cli import main
+    make_dist(tmp_path, {"needs_broken": "surgapp_testplugin.needy:NeedsBroken"}, name="needy")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert main(["plugins", "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "needs_broken: Needs a module that fails to import  [BROKEN]" in out
+    assert "broken: its run() needs surgapp_testplugin.broken, which fails to import" in out

@@ -304,3 +304,13 @@ def test_a_traceback_inside_an_error_message_goes_to_run_json_only(tmp_path):
     assert out.status == "failed" and out.error == "RuntimeError: worker 3 failed: ZeroDivisionError"
     info = json.loads((out.run_dir / "run.json").read_text())
     assert info["error"] == out.error and 'File "w.py"' in info["traceback"]
+
+
+def test_a_plugin_whose_run_cannot_import_its_algorithm_fails_saying_it_is_broken(tmp_path):
+    from surgapp_testplugin.needy import NeedsMissing
+    text = VALID.replace('plugin = "probe"', 'plugin = "needs_missing"').replace("frames = 4\ngain = 3.0\n", "n = 2\n")
+    cfg = load_session(write_session(tmp_path / "sessions", text), catalog=Catalog.of(NeedsMissing))
+    outcome = run_session(cfg, out=tmp_path / "run", catalog=Catalog.of(NeedsMissing))
+    assert outcome.status == "failed" and outcome.error.startswith(
+        "plugin 'needs_missing' is broken: ModuleNotFoundError: No module named 'surgapp_testplugin_no_such_library'")
+    assert json.loads((outcome.run_dir / "run.json").read_text())["traceback"]
