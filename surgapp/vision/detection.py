@@ -4,17 +4,22 @@ Single markers are solved with SOLVEPNP_IPPE_SQUARE through ``solvePnPGeneric``,
 solutions of the planar ambiguity with their reprojection errors: a marker seen nearly front-on at a
 distance has two poses that explain the image almost equally well (the ratio of the errors near 1).
 Boards are solved from all their points (``matchImagePoints`` + ``solvePnP``), which removes that ambiguity.
-``FrameDetector`` does all of it for one image; it is what the plugin calls per frame.
+``FrameDetector`` does all of it for one image; it is what the markers plugin calls per frame.
+
+``detect_board`` finds any one board of ``surgapp.vision.boards`` (chessboard, ChArUco, circle grid, ArUco
+grid or single marker) and returns its points with their ids: what calibration and pose code consume.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
 
 from surgapp.geometry import T_from_rvec_tvec
+from surgapp.vision.boards import BoardSpec
 
 MIN_BOARD_POINTS = 6
 
@@ -286,3 +291,152 @@ class FrameDetector:
         boards = [p for name, board in self.boards
                   if (p := board_pose(name, board, corners, ids, K, dist, gray, self.charuco.get(name)))]
         return Detections(corners, ids, rejected, markers, boards, frozenset(refined))
+
+
+# ------------------------------------------------------------------------------------------ any one board
+
+@dataclass(frozen=True)
+class BoardObservation:
+    """The points of one board found in one image: ``object_points`` (N, 3, board frame, m), ``image_points``
+    (N, 2, px), ``ids`` (N,) indices into ``spec.object_points()``, and the ArUco markers seen (when the board
+    has any).  ``found`` is False when nothing of the board was seen (N = 0)."""
+
+    object_points: np.ndarray
+    image_points: np.ndarray
+    ids: np.ndarray
+    marker_corners: tuple = ()
+    marker_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+
+    @property
+    def found(self) -> bool:
+        return len(self.ids) > 0
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def detect_board(gray: np.ndarray, spec: BoardSpec, calibration: Any = None, *, refine: str = "edges",
+                 dictionary: cv2.aruco.Dictionary | str | None = None) -> BoardObservation:
+    """The points of ``spec`` in a grey (or BGR) image; an observation with 0 points when it is not there.
+
+    Chessboards: ``findChessboardCornersSB``, falling back to ``findChessboardCorners`` + ``cornerSubPix``;
+    ChArUco: ``CharucoDetector`` (given the calibration, it interpolates corners through the lens model);
+    circle grids: ``findCirclesGrid`` (asymmetric); grids and single markers: ``ArucoDetector`` with
+    ``refine`` (``edges``: each marker's corners re-fitted on its edges, see ``refine_corners_on_edges``)
+    and ``matchImagePoints``.  ``calibration`` is a ``CameraCalibration`` (or None).
+    """
+    gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY) if gray.ndim == 3 else gray
+    if spec.kind == "chessboard":
+        return _chessboard(gray, spec)
+    if spec.kind == "circles":
+        return _circles(gray, spec)
+    K, dist = _intrinsics(calibration)
+    board = spec.cv_board(dictionary)
+    if spec.kind == "charuco":
+        return _charuco(gray, spec, board, K, dist)
+    detector = make_detector(spec.cv_dictionary(dictionary), refine)
+    corners, ids, _ = detect(detector, gray, edges=refine == "edges", K=K, dist=dist)
+    mine = np.isin(ids, spec.ids)
+    corners = tuple(c for c, m in zip(corners, mine) if m)
+    ids = ids[mine]
+    if not len(ids):
+        return _nothing()
+    order = np.argsort(ids, kind="stable")
+    if len(np.unique(ids)) != len(ids):  # the same id twice: a mirror or a second print; keep neither
+        keep = [i for i in order if np.sum(ids == ids[i]) == 1]
+        order = np.asarray(keep, dtype=np.intp)
+        if not len(order):
+            return _nothing()
+    corners, ids = tuple(corners[i] for i in order), ids[order]
+    pids = ((ids - spec.first_id)[:, None] * 4 + np.arange(4)[None, :]).reshape(-1)
+    img = np.concatenate(corners).reshape(-1, 2)
+    return BoardObservation(spec.object_points()[pids], img, pids.astype(np.int32), corners, ids)
+
+
+def _nothing(marker_corners: tuple = (), marker_ids: np.ndarray | None = None) -> BoardObservation:
+    return BoardObservation(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, dtype=np.int32), marker_corners,
+                            np.zeros(0, dtype=np.int32) if marker_ids is None else marker_ids)
+
+
+def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """K and dist of a pinhole calibration; (None, None) without one or for a fisheye lens (OpenCV's
+    ArUco code knows only the pinhole model)."""
+    if calibration is None or getattr(calibration, "model", "") == "fisheye":
+        return None, None
+    return np.asarray(calibration.K, dtype=np.float64), np.asarray(calibration.dist, dtype=np.float64)
+
+
+def _chessboard(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:
+    size = (spec.cols, spec.rows)
+    ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
+                                             cv2.CALIB_CB_EXHAUSTIVE)
+    if not ok:
+        ok, corners = cv2.findChessboardCorners(gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH |
+                                                cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if not ok:
+            return _nothing()
+        corners = cv2.cornerSubPix(gray, corners.astype(np.float32), _subpix_window(corners.reshape(-1, 2), size),
+                                   (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001))
+    img = _black_square_first(gray, corners.reshape(-1, 2).astype(np.float64), size)
+    ids = np.arange(len(img), dtype=np.int32)
+    return BoardObservation(spec.object_points(), img, ids)
+
+
+def _black_square_first(gray: np.ndarray, corners: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Corners in the board's order: corner 0 next to the black outer corner square (as ``render`` draws it).
+
+    OpenCV returns a chessboard's corners from either end (the two detectors even disagree); when the
+    outer squares at the two ends differ in colour (cols + rows odd) that tells which end is which, and
+    the order is reversed when needed.  A board that looks the same turned by 180 degrees keeps OpenCV's.
+    """
+    grid = corners.reshape(size[1], size[0], 2)
+
+    def outer_square(c: np.ndarray, along: np.ndarray, down: np.ndarray) -> float:
+        p = c - 0.5 * along - 0.5 * down  # the centre of the square diagonally outside corner c
+        x, y = int(round(p[0])), int(round(p[1]))
+        if not (0 <= x < gray.shape[1] and 0 <= y < gray.shape[0]):
+            return float("nan")
+        return float(gray[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].mean())
+
+    first = outer_square(grid[0, 0], grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0])
+    last = outer_square(grid[-1, -1], grid[-1, -2] - grid[-1, -1], grid[-2, -1] - grid[-1, -1])
+    if (size[0] + size[1]) % 2 == 1 and first > last + 30:  # 30 grey levels: clearly white vs black
+        return corners[::-1].copy()
+    return corners
+
+
+def _subpix_window(corners: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
+    """cornerSubPix's half window: under half the smallest corner spacing (a larger one pulls in the
+    neighbouring corner), at most OpenCV's usual 11x11 window's 5."""
+    grid = corners.reshape(size[1], size[0], 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(initial=np.inf),
+                  np.linalg.norm(np.diff(grid, axis=0), axis=2).min(initial=np.inf))
+    half = int(np.clip(spacing * 0.4, 2, 5))
+    return half, half
+
+
+def _charuco(gray: np.ndarray, spec: BoardSpec, board: cv2.aruco.CharucoBoard, K: np.ndarray | None,
+             dist: np.ndarray | None) -> BoardObservation:
+    params = cv2.aruco.CharucoParameters()
+    if K is not None:
+        params.cameraMatrix, params.distCoeffs = K, dist
+    detector = cv2.aruco.CharucoDetector(board, params)
+    cc, ci, mc, mi = detector.detectBoard(gray)
+    markers = tuple(c.reshape(4, 2).astype(np.float64) for c in (mc or ()))
+    marker_ids = np.zeros(0, dtype=np.int32) if mi is None else mi.reshape(-1).astype(np.int32)
+    if ci is None or not len(ci):
+        return _nothing(markers, marker_ids)
+    ids = ci.reshape(-1).astype(np.int32)
+    img = cc.reshape(-1, 2).astype(np.float64)
+    return BoardObservation(spec.object_points()[ids], img, ids, markers, marker_ids)
+
+
+def _circles(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:
+    params = cv2.SimpleBlobDetector_Params()
+    params.minArea, params.maxArea = 10.0, float(gray.shape[0] * gray.shape[1]) / 4  # the default caps at 5000 px
+    ok, centres = cv2.findCirclesGrid(gray, (spec.cols, spec.rows), flags=cv2.CALIB_CB_ASYMMETRIC_GRID,
+                                      blobDetector=cv2.SimpleBlobDetector_create(params))
+    if not ok:
+        return _nothing()
+    img = centres.reshape(-1, 2).astype(np.float64)
+    return BoardObservation(spec.object_points(), img, np.arange(len(img), dtype=np.int32))

@@ -1,0 +1,127 @@
+"""Board specs and detect_board: every kind rendered by ``spec.render``, warped into a pinhole camera at a
+known pose (a homography, no OpenCV pose code), detected, and compared with the true projections."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from surgapp.errors import ConfigError
+from surgapp.vision.boards import BoardSpec, parse_board, parse_boards
+from surgapp.vision.calibration import CameraCalibration
+from surgapp.vision.detection import detect_board
+from surgapp.vision.errors import pose_error
+from surgapp.vision.pnp import solve_pnp
+
+TABLES = {
+    "chessboard": {"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 0.012},
+    "charuco": {"kind": "charuco", "cols": 7, "rows": 5, "square_length_m": 0.015, "marker_length_m": 0.011,
+                "dictionary": "DICT_4X4_50"},
+    "charuco_legacy": {"kind": "charuco", "cols": 7, "rows": 6, "square_length_m": 0.014, "marker_length_m": 0.01,
+                       "dictionary": "DICT_5X5_100", "legacy": True},
+    "circles": {"kind": "circles", "cols": 4, "rows": 11, "square_length_m": 0.006, "marker_length_m": 0.004},
+    "grid": {"kind": "grid", "cols": 4, "rows": 3, "marker_length_m": 0.02, "separation_m": 0.005,
+             "dictionary": "DICT_4X4_50", "first_id": 10},
+    "aruco": {"kind": "aruco", "marker_length_m": 0.04, "first_id": 3, "dictionary": "DICT_4X4_50"},
+}
+#: Corner accuracy of each detector on these exact renders (px, max over the points).
+TOLERANCE_PX = {"chessboard": 0.25, "charuco": 0.25, "charuco_legacy": 0.25, "circles": 0.15, "grid": 0.2,
+                "aruco": 0.15}
+PX_PER_M = 4000.0
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("name", list(TABLES))
+def test_detect_rendered_board_at_known_pose(synth, name, seed):
+    spec = parse_board(TABLES[name], name)
+    texture = spec.render(PX_PER_M)
+    rng = np.random.default_rng(seed)
+    T_cam_plane = synth.pose(rng, distance=0.3)
+    image = synth.warp_planar(texture, texture.shape[1] / PX_PER_M, T_cam_plane, synth.K)
+    calib = CameraCalibration(synth.K, np.zeros(5), synth.size)
+    found = detect_board(image, spec, calib)
+    assert found.found
+    expected_n = {"charuco": 24, "charuco_legacy": 30, "grid": 48, "aruco": 4}.get(name, len(spec.object_points()))
+    assert len(found) == expected_n
+    assert np.array_equal(found.object_points, spec.object_points()[found.ids])
+    T_cam_board = T_cam_plane @ spec.T_centred_board()
+    truth = cv2.projectPoints(found.object_points, cv2.Rodrigues(T_cam_board[:3, :3])[0], T_cam_board[:3, 3],
+                              synth.K, None)[0].reshape(-1, 2)
+    err = np.linalg.norm(found.image_points - truth, axis=1)
+    assert err.max() < TOLERANCE_PX[name], f"{name}: max corner error {err.max():.3f} px"
+    pose = solve_pnp(found.object_points, found.image_points, synth.K, None, method="ippe")
+    assert pose_error(pose.T, T_cam_board).translation_mm < 1.0
+
+
+@pytest.mark.parametrize("name", list(TABLES))
+def test_nothing_found_is_an_empty_observation(name):
+    spec = parse_board(TABLES[name], name)
+    blank = np.full((480, 640), 128, np.uint8)
+    found = detect_board(blank, spec)
+    assert not found.found and found.object_points.shape == (0, 3) and found.image_points.shape == (0, 2)
+
+
+def test_object_points_match_opencvs_boards():
+    for name in ("charuco", "charuco_legacy", "grid", "aruco"):
+        spec = parse_board(TABLES[name], name)
+        board = spec.cv_board()
+        cv_points = np.asarray(board.getChessboardCorners() if spec.kind == "charuco" else board.getObjPoints())
+        assert np.allclose(spec.object_points(), cv_points.reshape(-1, 3), atol=1e-7), name
+    # The asymmetric circle grid of OpenCV's calibration sample: ((2 j + i % 2) s, i s).
+    spec = parse_board(TABLES["circles"], "circles")
+    s, r = spec.square_length, spec.marker_length / 2
+    ref = [((2 * j + i % 2) * s + r, i * s + r, 0.0) for i in range(spec.rows) for j in range(spec.cols)]
+    assert np.allclose(spec.object_points(), ref)
+
+
+def test_render_scale_and_margin():
+    spec = parse_board(TABLES["chessboard"], "c")
+    img = spec.render(PX_PER_M)
+    w, h = spec.extent
+    assert img.shape == (round(h * PX_PER_M) + 2 * 48, round(w * PX_PER_M) + 2 * 48)
+    assert img[48 + 5, 48 + 5] == 0 and img[2, 2] == 255  # black top-left square, white quiet zone
+    with pytest.raises(ValueError, match="whole pixels"):
+        parse_board(TABLES["charuco"], "c").render(1234.5)
+
+
+def test_parse_board_refuses_bad_tables():
+    cases = [
+        ({"kind": "chesboard", "cols": 9, "rows": 6, "square_length_m": 0.02}, "chessboard"),
+        ({"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 25}, "square_length_m"),
+        ({"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": float("inf")}, "square_length_m"),
+        ({"kind": "chessboard", "cols": 9, "rows": 6}, "square_length_m"),
+        ({"kind": "chessboard", "cols": 10 ** 8, "rows": 6, "square_length_m": 0.001}, "cols"),
+        ({"kind": "charuco", "cols": 5, "rows": 7, "square_length_m": 0.02, "marker_length_m": 0.03}, "smaller"),
+        ({"kind": "charuco", "cols": 5, "rows": 7, "square_length_m": 0.04, "marker_length_m": 0.02,
+          "dictionary": "DICT_6X6_25O"}, "DICT_6X6_250"),
+        ({"kind": "charuco", "cols": 12, "rows": 12, "square_length_m": 0.01, "marker_length_m": 0.007,
+          "dictionary": "DICT_4X4_50"}, "ids"),
+        ({"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 0.02, "legacy": True}, "legacy"),
+        ({"kind": "grid", "cols": 2, "rows": 2, "marker_length_m": 0.02, "separation_m": -1}, "separation_m"),
+    ]
+    for table, needle in cases:
+        with pytest.raises(ConfigError, match=needle):
+            parse_board(table, "params.board")
+
+
+def test_parse_boards_for_the_markers_plugin(dictionary):
+    specs = parse_boards([{"name": "a", "kind": "grid", "cols": 2, "rows": 2, "marker_length_m": 0.02,
+                           "separation_m": 0.005},
+                          {"name": "b", "kind": "charuco", "cols": 4, "rows": 3, "square_length_m": 0.02,
+                           "marker_length_m": 0.014, "first_id": 4}], dictionary)
+    assert [s.name for s in specs] == ["a", "b"] and specs[1].ids.tolist() == list(range(4, 10))
+    with pytest.raises(ConfigError, match="share marker ids"):
+        parse_boards([{"name": "a", "kind": "grid", "cols": 2, "rows": 2, "marker_length_m": 0.02,
+                       "separation_m": 0.005},
+                      {"name": "b", "kind": "grid", "cols": 2, "rows": 2, "marker_length_m": 0.02,
+                       "separation_m": 0.005}], dictionary)
+    with pytest.raises(ConfigError, match="kind"):
+        parse_boards([{"name": "c", "kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 0.02}])
+
+
+def test_table_round_trip():
+    for name, table in TABLES.items():
+        spec = parse_board(table, name)
+        assert parse_board(spec.to_table(), name) == spec
+    assert isinstance(spec, BoardSpec)
