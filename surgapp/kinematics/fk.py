@@ -251,3 +251,34 @@ def body_indices(client: int, body: int) -> tuple[dict[str, int], dict[str, int]
         links[info[12].decode()] = i
     return joints, links
 
+
+
+def dh_fk_batch(alpha: np.ndarray, a: np.ndarray, theta: np.ndarray, d: np.ndarray, prismatic: np.ndarray,
+                Q: np.ndarray, T_last_tip: np.ndarray) -> np.ndarray:
+    """T_base_tip (N, 4, 4) of a modified-DH chain for N joint vectors Q (N, n) in one vectorised pass.
+
+    The parameters are plain arrays (n,) so an identification can vary them without building tables;
+    ``prismatic`` (bool, n) says which joints add q to d instead of theta.  Equal to ``DHTable.fk`` row by row.
+    """
+    Q = np.atleast_2d(np.asarray(Q, float))
+    N = len(Q)
+    T = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+    for i in range(len(alpha)):
+        th = theta[i] + np.where(prismatic[i], 0.0, Q[:, i])
+        dd = d[i] + np.where(prismatic[i], Q[:, i], 0.0)
+        ca, sa = math.cos(alpha[i]), math.sin(alpha[i])
+        ct, st = np.cos(th), np.sin(th)
+        M = np.zeros((N, 4, 4))
+        M[:, 0, 0], M[:, 0, 1], M[:, 0, 3] = ct, -st, a[i]
+        M[:, 1, 0], M[:, 1, 1], M[:, 1, 2], M[:, 1, 3] = st * ca, ct * ca, -sa, -sa * dd
+        M[:, 2, 0], M[:, 2, 1], M[:, 2, 2], M[:, 2, 3] = st * sa, ct * sa, ca, ca * dd
+        M[:, 3, 3] = 1.0
+        T = T @ M
+    return T @ T_last_tip
+
+
+def dh_arrays(table: DHTable) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(alpha, a, theta, d, prismatic) of a table, for :func:`dh_fk_batch`."""
+    rows = table.joints
+    return (np.array([j.alpha for j in rows]), np.array([j.a for j in rows]), np.array([j.theta for j in rows]),
+            np.array([j.d for j in rows]), np.array([j.kind == "prismatic" for j in rows]))

@@ -297,3 +297,17 @@ def test_panda_unreachable_targets_say_why():
             kin.ik(high, "panda_hand")
     finally:
         kin.close()
+
+
+def test_batched_dh_fk_equals_the_table_fk_row_by_row():
+    from surgapp.kinematics.fk import dh_arrays, dh_fk_batch
+
+    table = psm_nominal_table().with_offsets(psm_true_offsets("random", seed=3))
+    Q = random_psm_q(np.random.default_rng(4), 50)
+    batch = dh_fk_batch(*dh_arrays(table), Q, table.T_last_tip)
+    for q, T in zip(Q, batch):
+        np.testing.assert_allclose(T, table.fk(q), atol=1e-12)
+    # and the nominal batch matches the independent model written out above
+    nominal = psm_nominal_table()
+    for q, T in zip(Q, dh_fk_batch(*dh_arrays(nominal), Q, nominal.T_last_tip)):
+        np.testing.assert_allclose(T, dvrk_frames(q)[-1], atol=1e-12)
