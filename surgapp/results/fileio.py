@@ -44,8 +44,11 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, overwrite: bool 
             os.replace(tmp, path)
         else:
             _publish_new(Path(tmp), path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        from surgapp.session.diskspace import DiskFullError, disk_full_message, is_disk_full
+        if is_disk_full(exc):
+            raise DiskFullError(disk_full_message(path, len(data))) from None
         raise
     return path
 

@@ -269,7 +269,7 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
             raise where(key, f"missing; a session needs {', '.join(_REQUIRED)} (e.g. {key} = {example})")
     for key, value in doc.items():
         _check_type(where, key, value, _TOP_KEYS[key])
-    if not _NAME_RE.match(doc["name"]):
+    if not _NAME_RE.fullmatch(doc["name"]):  # fullmatch: "$" would let a trailing newline through
         raise where("name", f"{doc['name']!r} cannot name a run folder; use letters, digits, '_', '-' or '.'")
     if doc["seed"] < 0:
         raise where("seed", f"expected a non-negative integer, got {doc['seed']}")
@@ -299,7 +299,7 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
 
 
 def _validate_devices(where: _Where, devices: dict, plugin: Any) -> dict[str, dict]:
-    from surgapp.devices.factory import BACKENDS, backend_names
+    from surgapp.devices.factory import backend_names
     roles = {r.role: r for r in plugin.devices}
     for role, table in devices.items():
         key = f"devices.{role}"
@@ -313,7 +313,7 @@ def _validate_devices(where: _Where, devices: dict, plugin: Any) -> dict[str, di
             raise where(key + ".backend", f"missing; valid {kind} backends: {', '.join(valid)}")
         backend = table["backend"]
         _check_type(where, key + ".backend", backend, str)
-        if backend not in BACKENDS.get(kind, {}):
+        if backend not in valid:
             raise where(key + ".backend", f"unknown {kind} backend {backend!r}{nearest(backend, valid)}; "
                                           f"valid: {', '.join(valid)}")
     for role in roles.values():

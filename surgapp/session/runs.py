@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,12 +39,47 @@ def read_run(run_dir: Path) -> RunInfo:
     status = str(info.get("status", "?"))
     host = info.get("host")
     if status == "running" and isinstance(host, dict) and _process_gone(host):
-        status = "interrupted"  # the process that wrote it is gone without finishing (killed, power loss)
+        info = _mark_dead_run(run_dir, info)  # the process is gone without finishing: say how, once, on disk
+    if status != "running" and info.get("error_kind") in DEAD_KINDS:
+        status = str(info["error_kind"])
+    elif status == "running" and info.get("status") == "failed":
+        status = str(info.get("error_kind", "interrupted"))
     metrics, error = info.get("metrics"), info.get("error")
     if metrics is not None and not isinstance(metrics, dict):  # a hand-edited or foreign run.json
         metrics, error = {}, f"run.json: metrics is {type(metrics).__name__}, expected an object"
     return RunInfo(run_dir, str(info.get("name", run_dir.parent.name)), str(info.get("plugin", "?")),
                    str(info.get("start", "")), status, dict(metrics or {}), None if error is None else str(error))
+
+
+DEAD_KINDS = ("interrupted", "crashed")
+
+
+def _mark_dead_run(run_dir: Path, info: dict) -> dict:
+    """run.json of a run whose process died: status failed, ``error_kind`` crashed (the fault handler left a
+    traceback in crash.log) or interrupted (killed, power loss, a full disk), written back when possible so
+    every later reader sees it."""
+    crash = run_dir / "crash.log"
+    try:
+        fault = crash.read_text(encoding="utf-8", errors="replace").strip()
+    except OSError:
+        fault = ""
+    if fault:
+        kind, error = "crashed", f"the run's process crashed: {fault.splitlines()[0]} (traceback in {crash.name})"
+    else:
+        kind, error = "interrupted", "the run's process ended without finishing (killed or the machine stopped)"
+        try:
+            free = shutil.disk_usage(run_dir).free
+        except OSError:
+            free = None
+        if free is not None and free < (1 << 20):
+            error += f"; the disk holding it has only {free // 1024} KiB free, which may be why"
+    marked = dict(info, status="failed", error=error, error_kind=kind)
+    try:
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(run_dir / "run.json", marked, overwrite=True, backup=False)
+    except Exception:  # noqa: BLE001 - a read-only or full disk: still listed correctly, just not persisted
+        pass
+    return marked
 
 
 def _process_gone(host: dict) -> bool:
