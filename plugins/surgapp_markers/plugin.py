@@ -53,7 +53,8 @@ class MarkersPlugin(Plugin):
               "reprojection errors are closer than this ratio", min=0.0, max=1.0),
         Param("draw_axes", bool, True, "draw each pose's axes on the recorded image"),
         Param("draw_rejected", bool, False, "draw rejected marker candidates in red"),
-        Param("axis_length_m", float, 0.0, "length of drawn axes (0: half the marker length)", min=0.0, unit="m"),
+        Param("axis_length_m", float, 0.0, "length of drawn axes (0: half the marker length)", min=0.0, max=2.0,
+              unit="m"),
         Param("record_every", int, 1, "log every n-th annotated image to the recording", min=1),
         Param("coplanar_ids", list, [], "single markers that lie in a board's plane (taped onto the board): "
               "each is measured on that plane to check its printed size against marker_length_m", item=int, min=0),

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame
-from surgapp.devices.calibration_io import CameraCalibration, resolve_calibration
+from surgapp.devices.calibration_io import resolve_calibration
+from surgapp.vision.calibration import CameraCalibration
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 
@@ -46,9 +47,9 @@ def open_opencv_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     fourcc = params.get("fourcc")
     if fourcc is not None and len(fourcc) != 4:
         raise ConfigError(f"devices.{role}.fourcc: expected four characters such as \"MJPG\", got {fourcc!r}")
-    for key in ("width", "height", "fps"):
-        if key in params and params[key] <= 0:
-            raise ConfigError(f"devices.{role}.{key}: must be positive, got {params[key]!r}")
+    for key, hi in (("width", 16384), ("height", 16384), ("fps", 1000.0)):  # past any camera OpenCV drives
+        if key in params and not 0 < params[key] <= hi:
+            raise ConfigError(f"devices.{role}.{key}: must be in (0, {hi}], got {params[key]!r}")
     cam = OpenCVCamera(role, source, env, width=params.get("width"), height=params.get("height"),
                        fps=params.get("fps"), fourcc=fourcc, api=api, calibration=params.get("calibration"),
                        approximate_intrinsics=params.get("approximate_intrinsics", False),

@@ -25,6 +25,7 @@ plugin is selected, then, if the widget has them:
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, Mapping
 
@@ -105,8 +106,8 @@ def _typed(value: Any, expected: type, key: str) -> Any:
     if expected is not bool and isinstance(value, bool) or not isinstance(value, expected):
         raise ConfigError(f"{key}: expected {_TYPE_NAMES.get(expected, expected.__name__)}, "
                           f"got {value!r} ({type(value).__name__})")
-    if isinstance(value, float) and value != value:  # NaN passes every min/max comparison
-        raise ConfigError(f"{key}: expected a number, got nan")
+    if isinstance(value, float) and not math.isfinite(value):  # NaN passes every min/max comparison
+        raise ConfigError(f"{key}: expected a finite number, got {value}")
     return value
 
 

@@ -127,3 +127,19 @@ def test_crashed_run_is_marked_failed_by_the_next_reader(tmp_path, env, sess):
     info = json.loads((out / "run.json").read_text())
     assert info["status"] == "failed" and info["error_kind"] == "crashed"
     assert info["error"].startswith("the run's process crashed: Fatal Python error: Segmentation fault")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("devices.camera.width=12000", "devices.camera.width (from --set): expected a finite integer in [16, 4096]"),
+    ("devices.camera.calibration_views=100000000", "calibration_views (from --set): expected a finite integer in [3, 500]"),
+    ("params.axis_length_m=inf", "params.axis_length_m (from --set): expected a finite number, got inf"),
+    ("params.marker_length_m=nan", "params.marker_length_m (from --set): expected a finite number, got nan"),
+])
+def test_sizes_counts_and_lengths_have_ranges(tmp_path, override, message):
+    from surgapp_testplugin.sessions import surgapp_cmd
+    out = tmp_path / "r"
+    p = subprocess.run(surgapp_cmd("run", "markers-sim", "-q", "--out", str(out), "--set", override),
+                       capture_output=True, text=True, timeout=120, cwd=Path(__file__).parents[2])
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+    assert not out.exists()  # refused before anything was written

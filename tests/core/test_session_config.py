@@ -98,7 +98,7 @@ BAD = [
     (VALID.replace('frames = 4', 'framez = 4'), r"params.framez \(line 11\): unknown parameter.*did you mean 'frames'"),
     (VALID.replace('frames = 4', 'frames = "4"'), r"params.frames \(line 11\): expected an integer"),
     (VALID.replace('frames = 4', 'frames = 0'), r"params.frames.*below the minimum"),
-    (VALID.replace('gain = 3.0', 'gain = nan'), r"params.gain \(line 12\): expected a number, got nan"),
+    (VALID.replace('gain = 3.0', 'gain = nan'), r"params.gain \(line 12\): expected a finite number, got nan"),
     (VALID.replace('[devices.camera]', '[devices.camra]'), r"devices.camra \(line 6\): .*no device role 'camra'.*did you mean 'camera'"),
     (VALID.replace('backend = "test-fake"', 'backend = "opencvv"'), r"devices.camera.backend \(line 7\): unknown camera backend 'opencvv'.*did you mean 'opencv'.*valid: .*sim"),
     (VALID.replace('backend = "test-fake"\n', ''), r"devices.camera.backend: missing; valid camera backends:"),

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from surgapp.devices.calibration_io import CameraCalibration, save_calibration
+from surgapp.vision.calibration import CameraCalibration, save_calibration
 from surgapp.devices.factory import DeviceEnv, open_device
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 
@@ -125,7 +125,8 @@ def test_truncated_video_reads_what_is_there_then_ends(video, tmp_path, calibrat
     ({"sourse": 0}, "did you mean 'source'"),
     ({"source": 1.5}, "device index"),
     ({"source": -1}, "a device index is 0, 1"),  # VideoCapture(-1) segfaults in OpenCV 5.1 without a camera
-    ({"width": -640}, "must be positive"),
+    ({"width": -640}, r"width: must be in \(0, 16384\]"),
+    ({"height": 100000}, r"height: must be in \(0, 16384\], got 100000"),
     ({"api": "directshow"}, "is not one of"),
     ({"fourcc": "MJPEG"}, "four characters"),
     ({"latest": "yes"}, "expected bool"),
