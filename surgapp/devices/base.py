@@ -8,9 +8,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from surgapp.vision.calibration import CameraCalibration
 
 
 class Device(ABC):
@@ -48,13 +51,19 @@ class CameraFrame:
 
 
 class Camera(Device):
-    """A calibrated camera.  Its pose, when known (robot-mounted, simulated), is in the registry under ``frame``."""
+    """A calibrated camera.  Its pose, when known (robot-mounted, simulated), is in the registry under ``frame``.
+
+    ``calibration`` is what the pipeline should use (a measured calibration, or the simulation's simulated
+    one, never its truth unless the session asks); ``K``, ``dist`` and ``size`` are its values.  Real
+    backends set it when they open (they learn the image size then).
+    """
 
     kind = "camera"
 
     frame: str
-    K: np.ndarray  # 3x3, pixels: the intrinsics the *pipeline* should use (a calibration, not sim truth)
-    dist: np.ndarray  # OpenCV order (k1, k2, p1, p2[, k3...])
+    calibration: "CameraCalibration"
+    K: np.ndarray  # 3x3, pixels: calibration.K
+    dist: np.ndarray  # OpenCV order (k1, k2, p1, p2[, k3...]); calibration.dist
     size: tuple[int, int]  # (width, height)
 
     @abstractmethod

@@ -19,7 +19,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, TrackerSample
-from surgapp.devices.calibration_io import CameraCalibration, resolve_calibration
+from surgapp.devices.calibration_io import resolve_calibration
+from surgapp.vision.calibration import CameraCalibration
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.playback import publish_tracker_sample
 from surgapp.errors import ConfigError, DeviceError

@@ -17,7 +17,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, TrackerSample
-from surgapp.devices.calibration_io import CameraCalibration, calibration_from_dict, resolve_calibration
+from surgapp.devices.calibration_io import resolve_calibration
+from surgapp.vision.calibration import CameraCalibration, calibration_from_dict
 from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.devices.record import CAMERA_FORMAT, POSE_COLUMNS, TRACKER_FORMAT, read_json_header
 from surgapp.errors import ConfigError, DeviceError, EndOfStream

@@ -168,14 +168,10 @@ class RecordingCamera(_Recorded, Camera):
     K = property(lambda self: self.inner.K)
     dist = property(lambda self: self.inner.dist)
     size = property(lambda self: self.inner.size)
+    calibration = property(lambda self: self.inner.calibration)
 
     def _new_recording(self) -> CameraRecording:
-        from surgapp.devices.calibration_io import CameraCalibration
-        calib = getattr(self.inner, "calibration", None)
-        calib_dict = calib.to_dict() if isinstance(calib, CameraCalibration) else {
-            "camera_matrix": np.asarray(self.inner.K).tolist(),
-            "distortion_coefficients": np.asarray(self.inner.dist).reshape(-1).tolist(),
-            "image_width": int(self.inner.size[0]), "image_height": int(self.inner.size[1])}
+        calib_dict = self.inner.calibration.to_dict()
         return CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict, source=self.inner.backend)
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:

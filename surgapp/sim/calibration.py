@@ -4,41 +4,35 @@ A real calibration never returns the true intrinsics: corner detection carries ~
 and a dozen views constrain the model imperfectly.  We reproduce that error source faithfully and
 cheaply: the board's inner corners are projected with the *true* model (``cv2.projectPoints``
 with the true K and distortion) from random board poses, Gaussian noise is added to each corner,
-and ``cv2.calibrateCamera`` estimates K and dist exactly as a user's calibration would.
+and ``cv2.calibrateCameraExtended`` estimates K and dist exactly as a user's calibration would.
 (Rendering and detecting each view would add nothing but time: detection noise is modelled here.)
+The result is a ``surgapp.vision.calibration.CameraCalibration`` like any measured one.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-
-@dataclass(frozen=True)
-class Calibration:
-    """An estimated camera model and how it was obtained."""
-
-    K: np.ndarray
-    dist: np.ndarray
-    rms_px: float  # calibrateCamera's RMS reprojection error
-    views: int
-    corner_noise_px: float
-    seed: int
+from surgapp.vision.boards import BoardSpec
+from surgapp.vision.calibration import CameraCalibration
 
 
 def board_corners(cols: int = 10, rows: int = 7, square_m: float = 0.02) -> np.ndarray:
-    """Inner corners (N, 3) of a cols x rows ChArUco/chessboard, centred, z = 0 (m)."""
-    i, j = np.meshgrid(np.arange(1, cols), np.arange(1, rows))
-    pts = np.stack([i.ravel() * square_m, j.ravel() * square_m, np.zeros(i.size)], axis=1)
-    return (pts - pts.mean(axis=0)).astype(np.float64)
+    """Inner corners (N, 3) of a cols x rows (squares) ChArUco board, centred on the board, z = 0 (m)."""
+    pts = _board(cols, rows, square_m).object_points()
+    return pts - pts.mean(axis=0)
+
+
+def _board(cols: int, rows: int, square_m: float) -> BoardSpec:
+    return BoardSpec(name="simulated", kind="charuco", cols=cols, rows=rows, square_length=square_m,
+                     marker_length=0.7 * square_m, dictionary="DICT_6X6_250")
 
 
 def simulate_calibration(K_true: np.ndarray, dist_true: np.ndarray, size: tuple[int, int], *, seed: int,
                          views: int = 15, corner_noise_px: float = 0.2, cols: int = 10, rows: int = 7,
-                         square_m: float | None = None) -> Calibration:
+                         square_m: float | None = None) -> CameraCalibration:
     """Calibrate from ``views`` random views of a board under the true model, with corner noise (px, per axis).
 
     Board size defaults to about 60% of the image width at 0.3-0.6 of its "fill" distance, tilted up to
@@ -75,5 +69,11 @@ def simulate_calibration(K_true: np.ndarray, dist_true: np.ndarray, size: tuple[
         objs.append(obj[inside].astype(np.float32))
         imgs.append(noisy.astype(np.float32).reshape(-1, 1, 2))
     flags = cv2.CALIB_RATIONAL_MODEL if dist_true.size > 5 else 0
-    rms, K, dist, _, _ = cv2.calibrateCamera(objs, imgs, (w, h), None, None, flags=flags)
-    return Calibration(K, dist.ravel(), float(rms), views, float(corner_noise_px), int(seed))
+    rms, K, dist, _, _, std_in, _, per_view = cv2.calibrateCameraExtended(objs, imgs, (w, h), None, None,
+                                                                           flags=flags)
+    std = std_in.ravel()
+    return CameraCalibration(
+        K, dist.ravel(), (int(w), int(h)), rms_px=float(rms), per_view_rms_px=tuple(per_view.ravel().tolist()),
+        std_intrinsics={"fx": float(std[0]), "fy": float(std[1]), "cx": float(std[2]), "cy": float(std[3])},
+        board=_board(cols, rows, square).to_table(), source="simulated",
+        meta={"views": int(views), "corner_noise_px": float(corner_noise_px), "seed": int(seed)})

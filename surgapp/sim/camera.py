@@ -29,6 +29,7 @@ edge ``T_<mount>_<frame>`` is published as static when the camera opens.
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from typing import Any
 
@@ -39,7 +40,8 @@ from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.sim import degrade
 from surgapp.sim import params as V
-from surgapp.sim.calibration import Calibration, simulate_calibration
+from surgapp.sim.calibration import simulate_calibration
+from surgapp.vision.calibration import MAX_DIST_COEFF, CalibrationError, CameraCalibration
 from surgapp.sim.world import SimWorld, mount_pose
 
 _PARAMS: dict[str, Any] = {
@@ -56,6 +58,7 @@ _NONNEG = {"noise_sigma": 0.0, "exposure": 1.0, "exposure_jitter": 0.0, "motion_
            "defocus_sigma": 0.0, "calibration_noise": 0.2}
 
 #: Model presets (values a session's keys override).
+MAX_SIDE_PX = 4096
 PRESETS: dict[str, dict[str, Any]] = {
     "pinhole": {"width": 640, "height": 480, "fps": 30.0},
     # A rigid HD-ish laparoscope: ~80 deg horizontal fov, strong barrel distortion, tip light falloff,
@@ -113,17 +116,19 @@ class SimCamera(Camera):
         self._remap = degrade.DistortionRemap.build(self.K_true, self.dist_true, self.size) \
             if np.any(self.dist_true != 0) else None
         self._vignette = degrade.vignetting_map(self.size, self.K_true, vignetting) if vignetting > 0 else None
-        self.calibration: Calibration | None = None
-        self.K, self.dist = self._calibrate(calibration, calibration_views, calibration_noise, role)
+        self.calibration: CameraCalibration = self._calibrate(calibration, calibration_views, calibration_noise, role)
+        self.K, self.dist = self.calibration.K, self.calibration.dist
 
-    def _calibrate(self, calibration: str | dict, views: int, noise: float, role: str) -> tuple[np.ndarray, np.ndarray]:
+    def _calibrate(self, calibration: str | dict, views: int, noise: float, role: str) -> CameraCalibration:
+        """What the pipeline is given: the truth, a simulated (noisy) calibration, or the session's own K/dist."""
+        device = f"sim:{role}"
         if calibration == "truth":
-            return self.K_true.copy(), self.dist_true.copy()
+            return CameraCalibration(self.K_true.copy(), self.dist_true.copy(), self.size,
+                                     source=f"devices.{role} (simulation truth)", device=device)
         if calibration == "simulated":
-            self.calibration = simulate_calibration(self.K_true, self.dist_true, self.size,
-                                                    seed=self._rng.integers(2**31), views=views,
-                                                    corner_noise_px=noise)
-            return self.calibration.K, self.calibration.dist
+            simulated = simulate_calibration(self.K_true, self.dist_true, self.size, seed=self._rng.integers(2**31),
+                                             views=views, corner_noise_px=noise)
+            return dataclasses.replace(simulated, device=device)
         if isinstance(calibration, dict):
             unknown = set(calibration) - {"K", "dist"}
             if unknown or "K" not in calibration:
@@ -131,7 +136,10 @@ class SimCamera(Camera):
             K = V.camera_K(f"devices.{role}.calibration.K", calibration["K"])
             dist = V.vector(f"devices.{role}.calibration.dist", calibration.get("dist", [0, 0, 0, 0, 0]),
                             _DIST_LENGTHS)
-            return K, dist
+            try:
+                return CameraCalibration(K, dist, self.size, source=f"devices.{role}.calibration", device=device)
+            except CalibrationError as e:
+                raise ConfigError(str(e)) from None
         raise ConfigError(f"devices.{role}.calibration: expected 'truth', 'simulated' or {{K = ..., dist = ...}}, "
                           f"got {calibration!r}")
 
@@ -186,6 +194,14 @@ class SimCamera(Camera):
         return frame
 
 
+def _check_lens(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], key: str) -> None:
+    """The true lens must be one a calibration file could hold (the same ranges, named by the session's key)."""
+    try:
+        CameraCalibration(K, dist, size, source=f"{key}.K")
+    except CalibrationError as e:
+        raise ConfigError(str(e)) from None
+
+
 def _no_registry(role: str):
     raise DeviceError(f"camera {role!r}: mounted on a registry frame but no registry was given")
 
@@ -200,19 +216,24 @@ def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
                           f"valid: {', '.join(PRESETS)}")
     p = {**PRESETS[model], **params}
     key = f"devices.{role}"
-    w = V.number(f"{key}.width", p["width"], lo=16, integer=True)
-    h = V.number(f"{key}.height", p["height"], lo=16, integer=True)
+    # 4096 px a side (16 MP, 64 MB a rendered RGBA frame) is past any surgical camera we simulate
+    w = V.number(f"{key}.width", p["width"], lo=16, hi=MAX_SIDE_PX, integer=True)
+    h = V.number(f"{key}.height", p["height"], lo=16, hi=MAX_SIDE_PX, integer=True)
     p["width"], p["height"] = w, h
     K = _K_from(p, key)
-    dist = V.vector(f"{key}.dist", p.get("dist", [0, 0, 0, 0, 0]), _DIST_LENGTHS)
+    dist = V.vector(f"{key}.dist", p.get("dist", [0, 0, 0, 0, 0]), _DIST_LENGTHS, lo=-MAX_DIST_COEFF,
+                    hi=MAX_DIST_COEFF)
+    _check_lens(K, dist, (w, h), key)
     T_mount_cam = mount_pose(p, key)
     frame, mount = V.name(f"{key}.frame", p.get("frame", role)), V.name(f"{key}.mount", p.get("mount", "world"))
     num = {k: V.number(f"{key}.{k}", p.get(k, default), lo=0) for k, default in _NONNEG.items()}
+    num["calibration_noise"] = V.number(f"{key}.calibration_noise", num["calibration_noise"], lo=0, hi=10)
     num["vignetting"] = V.number(f"{key}.vignetting", p.get("vignetting", 0.0), lo=0, hi=1)
     num["motion_blur_angle"] = V.number(f"{key}.motion_blur_angle", p.get("motion_blur_angle", 0.0))
     for k, default in (("fps", 30.0), ("focus_distance", 0.5)):
         num[k] = V.number(f"{key}.{k}", p.get(k, default), lo=0, lo_open=True)
-    views = V.number(f"{key}.calibration_views", p.get("calibration_views", 15), lo=3, integer=True)
+    # A real calibration uses 10-50 views; more only costs time (calibrateCamera is O(views)).
+    views = V.number(f"{key}.calibration_views", p.get("calibration_views", 15), lo=3, hi=500, integer=True)
     near = None if "near" not in p else V.number(f"{key}.near", p["near"], lo=0, lo_open=True)
     far = None if "far" not in p else V.number(f"{key}.far", p["far"], lo=0 if near is None else near, lo_open=True)
     try:

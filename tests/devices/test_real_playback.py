@@ -67,7 +67,7 @@ def test_image_folder_with_json_stamps(tmp_path, image_folder):
 def test_camera_record_then_playback_round_trip(tmp_path, image_folder):
     """Anything recorded with ``record = DIR`` plays back bit-identically with its stamps and intrinsics."""
     folder, images = image_folder
-    from surgapp.devices.calibration_io import CameraCalibration, save_calibration
+    from surgapp.vision.calibration import CameraCalibration, save_calibration
     K = np.array([[90.0, 0, 47.3], [0, 91.0, 31.9], [0, 0, 1]])
     calib = save_calibration(tmp_path / "c.json", CameraCalibration(K, [0.01, -0.02, 0, 0, 0.003], (W, H)))
     rec_dir = tmp_path / "rec"

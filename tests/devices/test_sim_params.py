@@ -19,6 +19,7 @@ from surgapp.sim.world import SimWorld
 
 NAN, INF = math.nan, math.inf
 K_GOOD = [[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]
+K_SMALL = [[62.0, 0.0, 32.0], [0.0, 62.0, 24.0], [0.0, 0.0, 1.0]]  # a calibration of the 64x48 camera
 
 BAD_VEC3 = [[1, 2], [1, 2, 3, 4], [], [[1, 2, 3]], [1, [2], 3], [[1, 2], [3]], "abc", "1 2 3", ["1", "2", "3"],
             [1, NAN, 3], [1, 2, INF], [True, False, True], 5, {"x": 1}]
@@ -57,19 +58,21 @@ CAMERA_BAD = {
     "K": [[[600, 0, 320], [0, 600, 240]], [[600, 0, 320], [0, 600], [0, 0, 1]], [600, 0, 320, 0, 600, 240, 0, 0, 1],
           [[[600], 0, 320], [0, 600, 240], [0, 0, 1]], [["600", 0, 320], [0, 600, 240], [0, 0, 1]],
           [[NAN, 0, 320], [0, 600, 240], [0, 0, 1]], [[600, 0, INF], [0, 600, 240], [0, 0, 1]],
-          [[-600, 0, 320], [0, 600, 240], [0, 0, 1]], [[600, 0, 320], [0, 600, 240], [0, 0, 2]], "K", [], 600],
+          [[-600, 0, 320], [0, 600, 240], [0, 0, 1]], [[600, 0, 320], [0, 600, 240], [0, 0, 2]], "K", [], 600,
+          [[60, 0, -5000], [0, 60, 24], [0, 0, 1]]],
     "dist": [[0.1, 0.2, 0.3], [], [[0.1, 0.2, 0, 0, 0]], [[0.1], [0.2], 0, 0, 0], ["0.1", 0, 0, 0, 0],
-             [NAN, 0, 0, 0, 0], [INF, 0, 0, 0], "none", 0.1],
+             [NAN, 0, 0, 0, 0], [INF, 0, 0, 0], "none", 0.1, [1e308, 0, 0, 0, 0]],
     "mount": BAD_NAME, "frame": BAD_NAME,
     "xyz": BAD_VEC3, "rpy": BAD_VEC3, "look_at": BAD_VEC3 + [[0.0, -0.4, 0.3]],  # the last: looks at its own eye
     "fps": BAD_POSITIVE, "focus_distance": BAD_POSITIVE,
     "noise_sigma": BAD_NONNEG, "exposure": BAD_NONNEG, "exposure_jitter": BAD_NONNEG, "motion_blur": BAD_NONNEG,
     "depth_of_field": BAD_NONNEG, "defocus_sigma": BAD_NONNEG, "calibration_noise": BAD_NONNEG,
     "vignetting": [-0.1, 1.5, NAN, "0.5", [0.5]], "motion_blur_angle": BAD_NUMBER,
-    "calibration_views": [0, 2, -15, 15.5, NAN, "15", [15]],
+    "calibration_views": [0, 2, -15, 15.5, NAN, "15", [15], 10 ** 8],
     "calibration": ["simulate", "", 5, ["truth"], {"dist": [0, 0, 0, 0, 0]}, {"K": K_GOOD, "distortion": []},
                     {"K": [[600, 0, 320], [0, 600]]}, {"K": "K"}, {"K": K_GOOD, "dist": ["a", 0, 0, 0, 0]},
-                    {"K": K_GOOD, "dist": [[0, 0], 0, 0, 0]}],
+                    {"K": K_GOOD, "dist": [[0, 0], 0, 0, 0]}, {"K": K_GOOD},  # K_GOOD: cx far outside 64x48
+                    {"K": K_SMALL, "dist": [1e308, 0, 0, 0, 0]}],
     "near": BAD_POSITIVE, "far": BAD_POSITIVE + [0.001],  # the last: not beyond near = 0.01
     "model": ["pinhol", "", 5, ["pinhole"]],
 }
@@ -91,15 +94,15 @@ def test_camera_opens_with_every_parameter_good():
             "mount": "world", "frame": "eye", "rpy": [-120, 0, 0], "fps": 15, "focus_distance": 0.4,
             "noise_sigma": 1, "exposure": 1.1, "exposure_jitter": 0.01, "motion_blur": 0, "depth_of_field": 0,
             "defocus_sigma": 0, "calibration_noise": 0.2, "vignetting": 0.2, "motion_blur_angle": 10,
-            "calibration_views": 15, "calibration": {"K": K_GOOD, "dist": [0, 0, 0, 0]}, "near": 0.01, "far": 3,
+            "calibration_views": 15, "calibration": {"K": K_SMALL, "dist": [0, 0, 0, 0]}, "near": 0.01, "far": 3,
             "model": "pinhole"}
     world, env = _session()
     with world, open_device("cam", "camera", good, env) as cam:
-        assert cam.size == (64, 48) and cam.K_true[0, 0] == 60.0 and cam.K[0, 0] == 600.0
+        assert cam.size == (64, 48) and cam.K_true[0, 0] == 60.0 and cam.K[0, 0] == 62.0
         assert cam.grab().image.shape == (48, 64, 3)
     world, env = _session()
-    with world, open_device("cam", "camera", {**CAMERA_BASE, "K": K_GOOD, "look_at": [0, 0, 0]}, env) as cam:
-        assert cam.K_true[0, 2] == 319.5
+    with world, open_device("cam", "camera", {**CAMERA_BASE, "K": K_SMALL, "look_at": [0, 0, 0]}, env) as cam:
+        assert cam.K_true[0, 2] == 32.0
 
 
 # ------------------------------------------------------------------------------------------ tracker

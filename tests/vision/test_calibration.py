@@ -182,3 +182,32 @@ def test_unreadable_files(tmp_path):
             load_calibration(tmp_path / name)
     with pytest.raises(CalibrationError, match="image width"):
         calibration_from_dict({"camera_matrix": K.tolist(), "distortion_coefficients": [0] * 5}, "x.json")
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("bad.json", "{not json", "not valid JSON"),
+    ("list.json", "[1, 2, 3]", "expected a JSON object"),
+    ("nok.json", json.dumps({"distortion_coefficients": [0, 0, 0, 0, 0], "image_width": 640,
+                             "image_height": 480}), "no camera matrix"),
+    ("badk.json", json.dumps({"camera_matrix": [[1, 2], [3, 4]], "distortion_coefficients": [0] * 5,
+                              "image_width": 640, "image_height": 480}), "3x3"),
+    ("negf.json", json.dumps({"camera_matrix": [[-600, 0, 320], [0, 600, 240], [0, 0, 1]],
+                              "distortion_coefficients": [0] * 5, "image_width": 640, "image_height": 480}),
+     "fx = -600"),
+    ("dist3.json", json.dumps({"camera_matrix": [[600, 0, 320], [0, 600, 240], [0, 0, 1]],
+                               "distortion_coefficients": [0, 0, 0], "image_width": 640, "image_height": 480}),
+     "4 or 5 coefficients"),
+    ("text.json", json.dumps({"camera_matrix": "eye", "distortion_coefficients": [0] * 5, "image_width": 640,
+                              "image_height": 480}), "camera_matrix"),
+    ("size.json", json.dumps({"camera_matrix": [[600, 0, 320], [0, 600, 240], [0, 0, 1]],
+                              "distortion_coefficients": [0] * 5, "image_width": 640.5, "image_height": 480}),
+     "whole number"),
+    ("garbage.yaml", "%YAML:1.0\n---\ncamera_matrix: [unclosed\n", "YAML/XML|could not be opened|no camera"),
+    ("empty.yaml", "%YAML:1.0\n---\nfoo: 1\n", "no camera matrix"),
+    ("cam.txt", "whatever", "unknown format"),
+])
+def test_bad_files_say_what_is_wrong(tmp_path, name, content, message):
+    path = tmp_path / name
+    path.write_text(content)
+    with pytest.raises(CalibrationError, match=message):
+        load_calibration(path)
