@@ -238,7 +238,8 @@ class GlenoidPlugin(Plugin):
         K_true = np.asarray(getattr(camera, "K_true", camera.K), float)
         dist_true = np.asarray(getattr(camera, "dist_true", camera.dist), float)
         cal = getattr(camera, "calibration", None)
-        calibrated = (np.asarray(camera.K, float), np.asarray(camera.dist, float), float(cal.rms_px)) if cal else None
+        calibrated = (np.asarray(camera.K, float), np.asarray(camera.dist, float), float(cal.rms_px)) \
+            if cal is not None and cal.rms_px is not None else None  # a "truth" calibration has no RMS
         cam = camera_model(tuple(camera.size), K_true, dist_true, errors, ctx.seed, calibrated)
         grid = GridSpec(GridSpec.layers(config["layer_first_m"], config["layer_last_m"], config["layer_spacing_m"]),
                         config["grid"], config["step_deg"], config["frames_per_position"])
