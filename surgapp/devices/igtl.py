@@ -75,8 +75,8 @@ def open_igtl_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
 
 
 def _connect(role: str, host: str, port: int, timeout: float) -> Any:
-    import pyigtl
-    client = pyigtl.OpenIGTLinkClient(host=host, port=port)
+    from surgapp.devices.igtl_guard import guarded_client
+    client = guarded_client(host, port)
     deadline = time.monotonic() + timeout
     while not client.is_connected():
         if time.monotonic() > deadline:
@@ -86,6 +86,24 @@ def _connect(role: str, host: str, port: int, timeout: float) -> Any:
                               f"that port, or fix host/port")
         time.sleep(0.005)
     return client
+
+
+def _garbage(role: str, host: str, port: int, client: Any) -> str:
+    """'' or the sentence a device error ends with when the peer sent data that is not OpenIGTLink."""
+    n = getattr(client, "malformed", 0)
+    if not n:
+        return ""
+    return (f"; the peer sent invalid data: {n} malformed message{'s' if n != 1 else ''} from {host}:{port} "
+            f"(first: {client.first_problem}); is that port an OpenIGTLink server?")
+
+
+def _close_client(role: str, host: str, port: int, client: Any) -> None:
+    """Stop the client; say once how many malformed messages it refused."""
+    client.stop()
+    n = getattr(client, "malformed", 0)
+    if n:
+        log.warning("devices.%s: %d malformed message%s from %s:%d (first: %s)", role, n, "s" if n != 1 else "",
+                    host, port, client.first_problem)
 
 
 def _peer_closed(client: Any) -> bool:
@@ -136,7 +154,7 @@ class IGTLTracker(Tracker):
 
     def close(self) -> None:
         if self._client is not None:
-            self._client.stop()
+            _close_client(self.role, self._host, self._port, self._client)
             self._client = None
 
     def read(self, timeout: float = 1.0) -> TrackerSample:
@@ -150,14 +168,16 @@ class IGTLTracker(Tracker):
             now = time.monotonic()
             if now > hidden_after and _peer_closed(self._client):
                 raise DeviceError(f"devices.{self.role}: the OpenIGTLink server at {self._host}:{self._port} "
-                                  f"closed the connection (PLUS Server / 3D Slicer stopped?)")
+                                  f"closed the connection (PLUS Server / 3D Slicer stopped?)"
+                                  f"{_garbage(self.role, self._host, self._port, self._client)}")
             if self._latest and now > hidden_after:
                 break  # tools seen before, none in view now (PLUS stops sending them): "not visible"
             if now > deadline:
                 state = "connected" if self._client.is_connected() else "disconnected"
                 raise DeviceError(f"devices.{self.role}: no TRANSFORM message for "
                                   f"{', '.join(self._device_to_tool)} from {self._host}:{self._port} within "
-                                  f"{timeout:g} s ({state}); check the device names the server sends")
+                                  f"{timeout:g} s ({state}){_garbage(self.role, self._host, self._port, self._client)}"
+                                  f"; check the device names the server sends")
             time.sleep(0.002)
         now = float(self.env.clock())
         tools = {}
@@ -224,7 +244,7 @@ class IGTLCamera(Camera):
 
     def close(self) -> None:
         if self._client is not None:
-            self._client.stop()
+            _close_client(self.role, self._host, self._port, self._client)
             self._client = None
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
@@ -246,7 +266,8 @@ class IGTLCamera(Camera):
         msg = self._client.wait_for_message(self.device_name, timeout=timeout)
         if msg is None:
             raise DeviceError(f"devices.{self.role}: no IMAGE message {self.device_name!r} from "
-                              f"{self._host}:{self._port} within {timeout:g} s")
+                              f"{self._host}:{self._port} within {timeout:g} s"
+                              f"{_garbage(self.role, self._host, self._port, self._client)}")
         if msg.message_type != "IMAGE":
             raise DeviceError(f"devices.{self.role}: {self.device_name!r} is a {msg.message_type} message, "
                               f"not an IMAGE")
