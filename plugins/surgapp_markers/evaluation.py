@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 
 from surgapp.frames import FrameError
-from surgapp.geometry import rotation_error_deg, translation_error
 from surgapp.vision import detection
 from surgapp.vision.boards import BoardSpec
+from surgapp.vision.errors import pose_error
 
 COPLANAR_DEG = 5.0  # a coplanar_ids marker is measured on a board's plane only when this parallel to it
 
@@ -72,8 +72,9 @@ class Evaluation:
             self._measure_sizes(frame, found, b)
         for key, T in found.poses():
             if key in self.truth and (T_true := self._true_pose(frame, self.truth[key])) is not None:
-                self.tracks[key].translation_mm.append(1000.0 * translation_error(T, T_true))
-                self.tracks[key].rotation_deg.append(rotation_error_deg(T, T_true))
+                error = pose_error(T, T_true)
+                self.tracks[key].translation_mm.append(error.translation_mm)
+                self.tracks[key].rotation_deg.append(error.rotation_deg)
 
     def _track(self, key: str) -> Track:
         t = self.tracks.setdefault(key, Track())

@@ -1,7 +1,7 @@
 """ArUco marker and board detection and pose estimation (OpenCV 5), free of any plugin or device state.
 
-Single markers are solved with SOLVEPNP_IPPE_SQUARE through ``solvePnPGeneric``, which returns both
-solutions of the planar ambiguity with their reprojection errors: a marker seen nearly front-on at a
+Single markers are solved with SOLVEPNP_IPPE_SQUARE (``surgapp.vision.pnp.solve_pnp_both``), which returns
+both solutions of the planar ambiguity with their reprojection errors: a marker seen nearly front-on at a
 distance has two poses that explain the image almost equally well (the ratio of the errors near 1).
 Boards are solved from all their points (``matchImagePoints`` + ``solvePnP``), which removes that ambiguity.
 ``FrameDetector`` does all of it for one image; it is what the markers plugin calls per frame.
@@ -18,8 +18,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from surgapp.geometry import T_from_rvec_tvec
 from surgapp.vision.boards import BoardSpec
+from surgapp.vision.pnp import PnPError, solve_pnp, solve_pnp_both
 
 MIN_BOARD_POINTS = 6
 
@@ -31,7 +31,7 @@ class MarkerPose:
     id: int
     corners: np.ndarray
     T: np.ndarray
-    reprojection_px: float  # RMS over the 4 corners, best solution
+    reprojection_px: float  # RMS over the 4 corners (per corner, as calibrateCamera's), best solution
     ambiguity: float  # best / second-best reprojection error, in [0, 1]; near 1 = ambiguous
     T_alternative: np.ndarray | None  # the other IPPE solution
 
@@ -160,21 +160,15 @@ def _edge_points(img: np.ndarray, a: np.ndarray, b: np.ndarray, centre: np.ndarr
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,
                 dist: np.ndarray) -> MarkerPose | None:
-    """``T_camera_marker`` by IPPE_SQUARE with the ambiguity ratio; None when OpenCV finds no solution."""
-    obj = marker_object_points(length)
-    n, rvecs, tvecs, errors = cv2.solvePnPGeneric(obj, corners.reshape(4, 1, 2), K, dist,
-                                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    if n < 1:
+    """``T_camera_marker`` by IPPE_SQUARE with the ambiguity ratio; None when there is no solution in front."""
+    try:
+        both = solve_pnp_both(marker_object_points(length), corners.reshape(4, 2), K, dist, method="ippe_square")
+    except PnPError:
         return None
-    errors = np.asarray(errors, dtype=float).reshape(-1)
-    order = np.argsort(errors)
-    best = order[0]
-    T = T_from_rvec_tvec(rvecs[best], tvecs[best])
-    if T[2, 3] <= 0:
-        return None  # behind the camera: not a physical solution
-    alt = T_from_rvec_tvec(rvecs[order[1]], tvecs[order[1]]) if n > 1 else None
-    ambiguity = float(errors[best] / errors[order[1]]) if n > 1 and errors[order[1]] > 0 else 0.0
-    return MarkerPose(int(marker_id), corners, T, float(errors[best]), ambiguity, alt)
+    best = both[0]
+    alt = both[1] if len(both) > 1 else None
+    ambiguity = float(best.rms_px / alt.rms_px) if alt is not None and alt.rms_px > 0 else 0.0
+    return MarkerPose(int(marker_id), corners, best.T, best.rms_px, ambiguity, None if alt is None else alt.T)
 
 
 def board_pose(name: str, board: cv2.aruco.Board, corners: list[np.ndarray], ids: np.ndarray, K: np.ndarray,
@@ -200,16 +194,11 @@ def board_pose(name: str, board: cv2.aruco.Board, corners: list[np.ndarray], ids
         return None
     obj = obj.reshape(-1, 3).astype(np.float64)
     img = img.reshape(-1, 2).astype(np.float64)
-    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
+    try:
+        pose = solve_pnp(obj, img, K, dist, method="ippe")
+    except PnPError:
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
-    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
-    T = T_from_rvec_tvec(rvec, tvec)
-    if T[2, 3] <= 0:
-        return None
-    return BoardPose(name, T, obj, img, rms, ids[mine].copy())
+    return BoardPose(name, pose.T, obj, img, pose.rms_px, ids[mine].copy())
 
 
 def side_lengths_on_plane(corners: np.ndarray, T_camera_plane: np.ndarray, K: np.ndarray,
