@@ -15,6 +15,7 @@ Session file::
     volume = {kind = "pyramid", near = 0.95, far = 2.4, far_width = 1.566, far_height = 1.312}
     # or {kind = "box", min = [...], max = [...]} in the tracker frame; or {kind = "none"}
     dropout = 0.01               # probability per tool per sample of a missed sample
+    distortion = {magnitude = 0.0002, wavelength = 0.6}   # fixed position-dependent error (sim/tracker_distortion.py)
     occlusion = true             # line of sight by SimWorld.ray_test
     ignore = ["panda"]           # bodies that never occlude (the tool's own body is always ignored)
 
@@ -40,12 +41,13 @@ from surgapp.devices.factory import DeviceEnv, check_params
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.validation import nearest
 from surgapp.sim import params as V
+from surgapp.sim.tracker_distortion import TrackerDistortion
 from surgapp.sim.world import SimWorld, mount_pose
 
 _PARAMS: dict[str, Any] = {
     "frame": str, "mount": str, "xyz": list, "rpy": list, "look_at": list, "tools": (dict, list), "rate": float,
     "noise_rms": float, "marker_radius": float, "orientation_noise_deg": float, "volume": dict,
-    "dropout": float, "occlusion": bool, "ignore": list,
+    "dropout": float, "occlusion": bool, "ignore": list, "distortion": dict,
 }
 
 POLARIS_VOLUME = {"kind": "pyramid", "near": 0.95, "far": 2.4, "far_width": 1.566, "far_height": 1.312}
@@ -101,8 +103,9 @@ class SimTracker(Tracker):
                  mount: str = "world", T_mount_tracker: np.ndarray | None = None, rate: float = 20.0,
                  noise_rms: float = 0.00025, orientation_noise_rad: float | None = None, marker_radius: float = 0.05,
                  volume: WorkingVolume | None = None, dropout: float = 0.0, occlusion: bool = True,
-                 ignore: tuple[str, ...] = (), seed: int = 0) -> None:
+                 ignore: tuple[str, ...] = (), seed: int = 0, distortion: TrackerDistortion | None = None) -> None:
         super().__init__(role)
+        self.distortion = distortion
         if rate <= 0:
             raise ConfigError(f"devices.{role}.rate: must be positive (Hz), got {rate}")
         if noise_rms < 0 or not 0 <= dropout < 1 or marker_radius <= 0:
@@ -193,7 +196,7 @@ class SimTracker(Tracker):
                     (self.dropout > 0 and self._rng.random() < self.dropout):
                 tools[name] = ToolSample(None)
                 continue
-            T_meas, err = self._noisy(T_true)
+            T_meas, err = self._noisy(self.distortion.apply(T_true) if self.distortion else T_true)
             self.frames.set(self.frame, name, T_meas, stamp=t, source=f"sim tracker {self.role}")
             tools[name] = ToolSample(T_meas, quality=err)
         return TrackerSample(t, tools)
@@ -230,4 +233,5 @@ def open_sim_tracker(role: str, params: dict, env: DeviceEnv) -> SimTracker:
         role, env.world(), env.frames, frame=frame, tools=tools, mount=mount, T_mount_tracker=T, rate=rate,
         noise_rms=noise_rms, orientation_noise_rad=None if orient is None else math.radians(orient),
         marker_radius=marker_radius, volume=WorkingVolume(params.get("volume"), f"{key}.volume"),
-        dropout=dropout, occlusion=occlusion, ignore=ignore, seed=env.seed)
+        dropout=dropout, occlusion=occlusion, ignore=ignore, seed=env.seed,
+        distortion=TrackerDistortion.from_param(params.get("distortion"), f"{key}.distortion", env.seed))

@@ -57,7 +57,7 @@ from surgapp.session.clock import SimClock
 from surgapp.session.workers import make_temp_dir
 from surgapp.errors import ConfigError
 from surgapp.validation import nearest
-from surgapp.sim import meshes, needle, pen, projection
+from surgapp.sim import meshes, needle, pen, projection, tracked
 from surgapp.sim.motion import apply_motions, parse_motion
 from surgapp.sim.params import boolean, number, vector
 from surgapp.sim.textures import Texture, make_texture
@@ -71,6 +71,7 @@ _BODY_KEYS = {
     "target": _BODY_COMMON | {"image", "size", "marker_size", "square_size"},
     "pen": _BODY_COMMON | pen.PEN_KEYS,  # a DodecaPen (surgapp.sim.pen)
     **{kind: _BODY_COMMON | keys for kind, keys in needle.BODY_KEYS.items()},  # needle, organ (sim/needle.py)
+    **{kind: _BODY_COMMON | keys for kind, keys in tracked.BODY_KEYS.items()},  # tracked_board, holder (sim/tracked.py)
 }
 _SHAPES = ("box", "sphere", "cylinder", "capsule", "plane")
 _LIGHT_KEYS = {"direction", "colour", "intensity", "ambient", "diffuse", "specular", "flicker"}
@@ -433,6 +434,8 @@ class SimWorld:
             return pen.add_pen(self, name, T, motions, where, **kw)
         if kind in needle.BODY_KEYS:
             return needle.add_body(self, kind, name, T, motions, where, **kw)
+        if kind in tracked.BODY_KEYS:
+            return tracked.add_body(self, kind, name, T, motions, where, **kw)
         raise ConfigError(f"{where}.kind: unknown body kind {kind!r}{nearest(kind, list(_BODY_KEYS))}")
 
     def _register(self, name: str, body_id: int, kind: str, T: np.ndarray, motions: list, **extra) -> int:
