@@ -9,7 +9,8 @@ A source string names the image:
   white margin of half a square;
 - ``"chessboard:COLSxROWS"`` - a chessboard of COLS x ROWS squares with a white margin of one square.
 
-Every texture knows its *content unit* in pixels (the marker side, the square side, or the image
+Generated boards are ``surgapp.vision.boards.BoardSpec`` renders (the spec in ``meta["board"]``, its points'
+pixels in ``meta["corners_px"]``).  Every texture knows its *content unit* in pixels (the marker side, the square side, or the image
 width) so a target can be sized by what a user measures on the print.  Widths and heights are
 multiples of 4 (pybullet's EGL renderer shears rows that are not a multiple of 4 bytes).
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from surgapp.errors import ConfigError
 from surgapp.validation import nearest
+from surgapp.vision.boards import MAX_COUNT, BoardSpec, aruco_dictionary
 
 _MARKER_PX = 400  # marker side in the generated image
 _SQUARE_PX = 100  # ChArUco / chessboard square side
@@ -60,14 +62,6 @@ class Texture:
         return np.column_stack([x, y, np.zeros(len(uv))])
 
 
-def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
-    """``cv2.aruco.getPredefinedDictionary`` by name (``DICT_4X4_50``); ConfigError with the nearest name."""
-    names = [n for n in dir(cv2.aruco) if n.startswith("DICT_")]
-    if name not in names:
-        raise ConfigError(f"unknown ArUco dictionary {name!r}{nearest(name, names)}")
-    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
-
-
 def _multiple_of_4(img: np.ndarray) -> np.ndarray:
     h, w = img.shape[:2]
     w4, h4 = max(4, round(w / 4) * 4), max(4, round(h / 4) * 4)
@@ -94,14 +88,10 @@ def _aruco(spec: str) -> Texture:
     n = d.bytesList.shape[0]
     if not 0 <= marker_id < n:
         raise ConfigError(f"texture {spec!r}: id {marker_id} outside 0..{n - 1} of {parts[1]}")
-    marker = cv2.aruco.generateImageMarker(d, marker_id, _MARKER_PX)
-    m = _MARKER_PX // 4
-    img = cv2.copyMakeBorder(marker, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
-    # Corners in OpenCV order (TL, TR, BR, BL) as pixel coordinates (edges at -0.5 offsets).
-    c0, c1 = m - 0.5, m + _MARKER_PX - 0.5
-    corners = np.array([[c0, c0], [c1, c0], [c1, c1], [c0, c1]])
-    return Texture(_rgb(img), float(_MARKER_PX), "aruco",
-                   {"dictionary": parts[1], "id": marker_id, "corners_px": corners})
+    # In board units of one marker side; a margin of a quarter of it.
+    board = BoardSpec(name="texture", kind="aruco", cols=1, rows=1, marker_length=1.0, first_id=marker_id,
+                      dictionary=parts[1])
+    return _board_texture(board, _MARKER_PX, 0.25, "aruco", {"dictionary": parts[1], "id": marker_id})
 
 
 def _grid(spec: str, kind: str) -> tuple[int, int, list[str]]:
@@ -112,6 +102,8 @@ def _grid(spec: str, kind: str) -> tuple[int, int, list[str]]:
         raise ConfigError(f"texture {spec!r}: expected '{kind}:COLSxROWS...', e.g. '{kind}:7x5'") from None
     if cols < 2 or rows < 2:
         raise ConfigError(f"texture {spec!r}: a {kind} needs at least 2x2 squares")
+    if cols > MAX_COUNT or rows > MAX_COUNT:
+        raise ConfigError(f"texture {spec!r}: at most {MAX_COUNT} squares a side")
     return cols, rows, parts[2:]
 
 
@@ -119,30 +111,36 @@ def _charuco(spec: str) -> Texture:
     cols, rows, rest = _grid(spec, "charuco")
     if not rest:
         raise ConfigError(f"texture {spec!r}: expected 'charuco:COLSxROWS:DICT_NAME[:MARKER_RATIO]'")
-    d = aruco_dictionary(rest[0])
-    ratio = float(rest[1]) if len(rest) > 1 else 0.7
+    aruco_dictionary(rest[0])
+    try:
+        ratio = float(rest[1]) if len(rest) > 1 else 0.7
+    except ValueError:
+        raise ConfigError(f"texture {spec!r}: marker ratio must be a number in (0.1, 1)") from None
     if not 0.1 < ratio < 1.0:
         raise ConfigError(f"texture {spec!r}: marker ratio must be in (0.1, 1), got {ratio}")
-    board = cv2.aruco.CharucoBoard((cols, rows), 1.0, ratio, d)
-    m = _SQUARE_PX // 2
-    w, h = cols * _SQUARE_PX + 2 * m, rows * _SQUARE_PX + 2 * m
-    img = board.generateImage((w, h), marginSize=m, borderBits=1)
-    return Texture(_rgb(img), float(_SQUARE_PX), "charuco",
-                   {"dictionary": rest[0], "cols": cols, "rows": rows, "marker_ratio": ratio,
-                    "margin_px": m})
+    board = BoardSpec(name="texture", kind="charuco", cols=cols, rows=rows, square_length=1.0, marker_length=ratio,
+                      dictionary=rest[0])
+    if board.ids[-1] >= aruco_dictionary(rest[0]).bytesList.shape[0]:
+        raise ConfigError(f"texture {spec!r}: a {cols}x{rows} board needs {board.n_markers} markers, more than "
+                          f"{rest[0]} has")
+    return _board_texture(board, _SQUARE_PX, 0.5, "charuco",
+                          {"dictionary": rest[0], "cols": cols, "rows": rows, "marker_ratio": ratio,
+                           "margin_px": _SQUARE_PX // 2})
 
 
 def _chessboard(spec: str) -> Texture:
     cols, rows, _ = _grid(spec, "chessboard")
-    s = _SQUARE_PX
-    ij = (np.indices((rows * s, cols * s)) // s).sum(axis=0) % 2
-    board = np.where(ij == 0, 0, 255).astype(np.uint8)
-    img = cv2.copyMakeBorder(board, s, s, s, s, cv2.BORDER_CONSTANT, value=255)
-    # Inner corners, row by row, as pixel coordinates.
-    u = s + np.arange(1, cols) * s - 0.5
-    v = s + np.arange(1, rows) * s - 0.5
-    corners = np.array([[x, y] for y in v for x in u])
-    return Texture(_rgb(img), float(s), "chessboard", {"cols": cols, "rows": rows, "corners_px": corners})
+    # COLS x ROWS squares: (COLS - 1) x (ROWS - 1) inner corners, the board spec's count.
+    board = BoardSpec(name="texture", kind="chessboard", cols=cols - 1, rows=rows - 1, square_length=1.0)
+    return _board_texture(board, _SQUARE_PX, 1.0, "chessboard", {"cols": cols, "rows": rows})
+
+
+def _board_texture(board: BoardSpec, unit_px: int, margin: float, kind: str, meta: dict) -> Texture:
+    """A board rendered at ``unit_px`` per board unit (marker or square side); ``corners_px`` are its
+    detectable points in pixel coordinates (``BoardSpec.object_points`` order); ``board`` its table."""
+    img = board.render(float(unit_px), margin_m=margin)
+    corners = board.object_points()[:, :2] * unit_px + margin * unit_px - 0.5
+    return Texture(_rgb(img), float(unit_px), kind, {**meta, "corners_px": corners, "board": board.to_table()})
 
 
 def _skimage(spec: str) -> Texture:
