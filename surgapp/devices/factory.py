@@ -1,42 +1,103 @@
 """Opening devices from a session's ``[devices.<role>]`` tables by backend name.
 
-Backends are named ``"module:callable"`` so nothing heavy is imported until a session uses it.
-A factory is called as ``factory(role, params, env)`` where ``params`` is the table without
-``backend`` (and without ``record``, which ``open_device`` handles for every camera/tracker backend); it raises ConfigError for a bad parameter (listing valid ones) and DeviceError when the
-device cannot be opened.
+Backends register like plugins, through entry points: the group ``surgapp.devices`` maps
+``"<kind>.<backend>"`` (kind camera, tracker or robot) to ``"module:callable"``, e.g. in a lab's own
+``pyproject.toml``::
+
+    [project.entry-points."surgapp.devices"]
+    "camera.mylab-usb3" = "mylab_devices.camera:open_camera"
+
+surgapp's own backends are registered the same way in its ``pyproject.toml``.  Nothing is imported until
+a session uses a backend.  ``BACKENDS[kind]`` is the merged table (name -> "module:callable") and also
+takes in-process registrations (tests, embedding: ``BACKENDS["camera"]["fake"] = "mod:fn"``).
+
+A factory is called as ``factory(role, params, env)`` where ``params`` is the table without ``backend``
+(and without ``record``, which ``open_device`` handles for every camera/tracker backend); it raises
+ConfigError for a bad parameter (listing valid ones) and DeviceError when the device cannot be opened.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.metadata as md
 import math
+import sys
+from collections.abc import MutableMapping
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from surgapp.errors import ConfigError
 from surgapp.validation import nearest
 
-#: kind -> backend name -> "module:callable".  Extended by the modules that implement backends.
-BACKENDS: dict[str, dict[str, str]] = {
-    "camera": {
-        "sim": "surgapp.sim.camera:open_sim_camera",
-        "opencv": "surgapp.devices.opencv_camera:open_opencv_camera",
-        "playback": "surgapp.devices.playback:open_playback_camera",
-        "igtl": "surgapp.devices.igtl:open_igtl_camera",
-    },
-    "tracker": {
-        "sim": "surgapp.sim.tracker:open_sim_tracker",
-        "playback": "surgapp.devices.playback:open_playback_tracker",
-        "igtl": "surgapp.devices.igtl:open_igtl_tracker",
-        "ndi": "surgapp.devices.ndi:open_ndi_tracker",
-    },
-    "robot": {
-        "sim-panda": "surgapp.sim.panda:open_sim_panda",
-        "sim-psm": "surgapp.sim.psm:open_sim_psm",
-        "dvrk": "surgapp.devices.robots_real:open_dvrk_psm",
-        "franka": "surgapp.devices.robots_real:open_franka",
-    },
-}
+DEVICE_GROUP = "surgapp.devices"
+KINDS = ("camera", "tracker", "robot")
+
+
+class BackendTable(MutableMapping):
+    """One kind's backends, name -> "module:callable": the installed entry points, then in-process additions."""
+
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self._local: dict[str, str] = {}
+
+    def _merged(self) -> dict[str, str]:
+        merged = dict(_installed()[0].get(self.kind, {}))
+        merged.update(self._local)
+        return merged
+
+    def __getitem__(self, name: str) -> str:
+        return self._merged()[name]
+
+    def __setitem__(self, name: str, target: str) -> None:
+        if not isinstance(target, str) or target.count(":") != 1:
+            raise ValueError(f"backend {self.kind}.{name}: expected 'module:callable', got {target!r}")
+        self._local[name] = target
+
+    def __delitem__(self, name: str) -> None:
+        del self._local[name]  # an installed backend is removed by uninstalling its package
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(sorted(self._merged()))
+
+    def __len__(self) -> int:
+        return len(self._merged())
+
+    def __repr__(self) -> str:
+        return f"BackendTable({self.kind!r}, {self._merged()!r})"
+
+
+#: kind -> its BackendTable
+BACKENDS: dict[str, BackendTable] = {kind: BackendTable(kind) for kind in KINDS}
+
+_CACHE: dict[tuple, tuple[dict[str, dict[str, str]], dict[str, str]]] = {}
+
+
+def _installed() -> tuple[dict[str, dict[str, str]], dict[str, str]]:
+    """The entry points of ``surgapp.devices`` as kind -> name -> target, and problems by entry-point name
+    (malformed or registered twice); read once per ``sys.path``."""
+    key = tuple(sys.path)
+    if key not in _CACHE:
+        tables: dict[str, dict[str, str]] = {kind: {} for kind in KINDS}
+        problems: dict[str, str] = {}
+        for ep in md.entry_points(group=DEVICE_GROUP):
+            kind, dot, name = ep.name.partition(".")
+            if not dot or kind not in KINDS or not name:
+                problems[ep.name] = (f"entry point {ep.name!r} = {ep.value!r} in group {DEVICE_GROUP}: name it "
+                                     f"'<kind>.<backend>' with kind one of {', '.join(KINDS)}")
+                continue
+            previous = tables[kind].get(name)
+            if previous is not None and previous != ep.value:
+                both = " and ".join(sorted((previous, ep.value)))
+                problems[ep.name] = f"registered twice ({both}); uninstall one of them"
+            tables[kind][name] = ep.value
+        _CACHE.clear()
+        _CACHE[key] = (tables, problems)
+    return _CACHE[key]
+
+
+def backend_problems() -> dict[str, str]:
+    """Installed device entry points that are malformed or registered twice, with the reason."""
+    return dict(_installed()[1])
 
 
 @dataclass
@@ -60,7 +121,8 @@ class DeviceEnv:
 
 
 def backend_names(kind: str) -> list[str]:
-    return sorted(BACKENDS.get(kind, {}))
+    """The backend names of a device kind, sorted ([] for an unknown kind)."""
+    return sorted(BACKENDS[kind]) if kind in BACKENDS else []
 
 
 def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
@@ -71,6 +133,9 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
     name = params.pop("backend", None)
     if not isinstance(name, str):
         raise ConfigError(f"devices.{role}.backend: missing; valid {kind} backends: {', '.join(backend_names(kind))}")
+    problem = backend_problems().get(f"{kind}.{name}")
+    if problem:
+        raise ConfigError(f"devices.{role}.backend: {kind} backend {name!r} is {problem}")
     target = BACKENDS[kind].get(name)
     if target is None:
         raise ConfigError(f"devices.{role}.backend: unknown {kind} backend {name!r}{nearest(name, backend_names(kind))}; "
