@@ -44,6 +44,7 @@ from surgapp.session.workers import make_temp_dir
 from .accuracy import is_accurate, pose_errors
 from .correspondences import CorrespondenceTruth, correspondence_truth
 from .datasets import Dataset
+from . import live_preview
 from .effects import Layout, camera_effects, make_layout, scene_effects
 from .ground_truth import GridGroundTruth, GroundTruthError
 from .pipeline import PoseConfig, PosePipeline
@@ -476,6 +477,7 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
             t2 = time.perf_counter()
             estimates.append(_estimate_all(pipelines, img, K_est, dist_est))
             t_pipe += time.perf_counter() - t2
+            live_preview.offer(img, K_est, dist_est, estimates[-1], f"{ds} {view.layer}-{view.row}-{view.col} #{f}")
         T_cam_model_grid = None
         gt_err = (NAN, NAN)
         if grid_poses:

@@ -6,6 +6,9 @@ folder of images (sorted by name), or a video file; stamps come from the recordi
 recording folder, a poses CSV in the recording's columns, or a JSON file
 ``{"frame", "tools", "units", "samples": [{"stamp", "tools": {name: {"T": 4x4, "quality"} | null}}]}``.
 Every frame is delivered once, in order; after the last one ``grab``/``read`` raise EndOfStream.
+With ``realtime = true`` a camera plays at its recorded pace instead, as a live camera would: ``grab``
+waits for the next frame's time, skips (image folders and recordings) the frames whose time passed
+while nobody grabbed, and stamps each frame with the session clock when it is delivered.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from surgapp.validation import json_loads
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 CAMERA_PARAMS: dict[str, Any] = {"path": str, "stamps": str, "fps": float, "calibration": str,
-                                 "approximate_intrinsics": bool, "frame": str, "restamp": bool}
+                                 "approximate_intrinsics": bool, "frame": str, "restamp": bool, "realtime": bool}
 TRACKER_PARAMS: dict[str, Any] = {"path": str, "frame": str, "tools": list, "units": str, "restamp": bool}
 
 
@@ -45,7 +48,8 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     cam = PlaybackCamera(role, params["path"], env, stamps=params.get("stamps"), fps=params.get("fps", 30.0),
                          calibration=params.get("calibration"),
                          approximate_intrinsics=params.get("approximate_intrinsics", False),
-                         frame=params.get("frame"), restamp=params.get("restamp", False))
+                         frame=params.get("frame"), restamp=params.get("restamp", False),
+                         realtime=params.get("realtime", False))
     return cam
 
 
@@ -81,10 +85,13 @@ class PlaybackCamera(Camera):
 
     def __init__(self, role: str, path: str | Path, env: DeviceEnv, *, stamps: str | None = None,
                  fps: float = 30.0, calibration: str | None = None, approximate_intrinsics: bool = False,
-                 frame: str | None = None, restamp: bool = False) -> None:
+                 frame: str | None = None, restamp: bool = False, realtime: bool = False) -> None:
         super().__init__(role)
         self.path = Path(path).expanduser()
         self.env = env
+        self._realtime = realtime
+        self._t_start: float | None = None  # host time of frame 0 when playing in real time
+        self.skipped = 0  # frames skipped in real time because their time had passed
         self._stamps_path = stamps
         self._fps = float(fps)
         self._calibration_path = calibration
@@ -131,13 +138,17 @@ class PlaybackCamera(Camera):
         i = self._next
         if self._first is None:
             raise DeviceError(f"devices.{self.role}: grab() before open()")
+        if self._realtime:
+            i = self._skip_late(i)
         if self._at_end(i):
             raise EndOfStream(f"devices.{self.role}: end of stream after {i} frames of {self.path}")
         image = self._first if i == 0 else self._load(i)
+        if self._realtime:
+            self._wait_until_due(i)
         if image.shape[:2] != (self.size[1], self.size[0]):
             raise DeviceError(f"devices.{self.role}: frame {i} of {self.path} is {image.shape[1]}x{image.shape[0]}, "
                               f"the stream started at {self.size[0]}x{self.size[1]}")
-        self._next += 1
+        self._next = i + 1
         return CameraFrame(image=image, stamp=self._stamp(i), K=self.K, dist=self.dist, frame=self.frame, index=i)
 
     # --- sources
@@ -197,8 +208,33 @@ class PlaybackCamera(Camera):
             return i >= len(self._files)
         return self._stamps is not None and i >= len(self._stamps)
 
+    def _recorded_offset(self, i: int) -> float:
+        """Seconds from frame 0 to frame ``i`` in the recording."""
+        if self._stamps is not None:
+            return self._stamps[i] - self._stamps[0]
+        return i / self._fps
+
+    def _skip_late(self, i: int) -> int:
+        """The newest frame whose time has come (a live camera keeps only the newest image)."""
+        import time
+        if self._t_start is None or self._files is None:
+            return i
+        now = time.monotonic()
+        while not self._at_end(i + 1) and self._t_start + self._recorded_offset(i + 1) <= now:
+            i += 1
+            self.skipped += 1
+        return i
+
+    def _wait_until_due(self, i: int) -> None:
+        import time
+        if self._t_start is None:
+            self._t_start = time.monotonic() - self._recorded_offset(i)
+        delay = self._t_start + self._recorded_offset(i) - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
     def _stamp(self, i: int) -> float:
-        if self._restamp:
+        if self._restamp or self._realtime:
             return float(self.env.clock())
         if self._stamps is not None:
             return self._stamps[i]

@@ -1,8 +1,9 @@
 """The surgapp main window: AR camera view in the centre, session and parameters on the left, the world
 view and frame tree on the right, results / log / recent runs below, run control in the toolbar.
 
-Runs execute on a worker thread (``surgapp.gui.worker``); a 30 Hz QTimer pulls the newest VisualSink
-snapshot and registry state and redraws, so nothing is ever rendered from the worker thread.
+Runs execute on a worker thread (``surgapp.gui.worker``).  The AR view takes the newest VisualSink
+snapshot as the plugin publishes it and prepares it on its own thread (``surgapp.gui.ar_view``); a
+30 Hz QTimer redraws the 3D world view and the panels when the registry or the scene changed.
 """
 
 from __future__ import annotations
@@ -26,16 +27,17 @@ from PySide6.QtWidgets import (QComboBox, QDockWidget, QFileDialog, QGroupBox, Q
 from surgapp.errors import ConfigError
 from surgapp.gui.forms import DevicesForm, ParamsForm
 from surgapp.gui.panels import FramesPanel, LogPanel, QueueLogHandler, ResultsPanel, RunsPanel
-from surgapp.gui.vtk_views import ARView, WorldView, composite_grab
+from surgapp.gui.ar_view import ARView
+from surgapp.gui.vtk_views import WorldView, composite_grab
 from surgapp.gui.worker import RunWorker
 from surgapp.plugin.visuals import Scene, VisualSink
 
 log = logging.getLogger("surgapp.gui")
 
 REFRESH_HZ = 30
-WORLD_EVERY = 3  # the 3D world view redraws at 10 Hz (software GL on a CI machine is slow)
+WORLD_EVERY = 3  # the 3D world view redraws at most at 10 Hz (software GL on a CI machine is slow)
 PANELS_EVERY = 6  # frames tree and progress text at 5 Hz
-RENDER_DUTY = 0.35  # while a run is going, drawing may take at most this share of the GUI thread's time
+RENDER_DUTY = 0.25  # while a run is going, the world view may take at most this share of the GUI thread
 
 
 def session_dirs() -> list[Path]:
@@ -108,13 +110,11 @@ class MainWindow(QMainWindow):
         self._dirty = True
         self._closed = False
         self._next_render = 0.0
-        self.renders = 0  # AR view redraws since the window opened
+        self.renders = 0  # world view redraws since the window opened
         self._tick_errors: set[str] = set()
         self._tick = 0
-        self._frame_times: list[float] = []
-        self._unsubs: list[Any] = [self.sink.subscribe(self._mark_dirty)]
-
         self._build_views()
+        self._unsubs: list[Any] = self._subscribe_views()
         self._build_actions()
         self._build_docks()
         self._build_status()
@@ -263,7 +263,8 @@ class MainWindow(QMainWindow):
         self.progress_bar.setValue(0)
         self.fps_label = QLabel("")
         self.fps_label.setMinimumWidth(150)
-        self.fps_label.setToolTip("AR view redraws in the last second, and the last redraw's cost")
+        self.fps_label.setToolTip("camera images the AR view showed in the last second, and how old they were "
+                                  "when painted (camera stamp to paint, median)")
         sb.addWidget(self.status_label, 1)
         sb.addPermanentWidget(self.fps_label)
         sb.addPermanentWidget(self.progress_bar)
@@ -458,11 +459,22 @@ class MainWindow(QMainWindow):
         for u in self._unsubs:
             u()
         self.sink = VisualSink()  # a fresh scene for each run
-        self._unsubs = [self.sink.subscribe(self._mark_dirty)]
+        self._unsubs = self._subscribe_views()
         self.frames = None
         self.results_panel.clear()
         self.results_panel.summary.setText("running …")
         self._dirty = True
+
+    def _subscribe_views(self) -> list[Any]:
+        """The AR view follows the sink as the plugin publishes (on the plugin's thread: it only takes the
+        newest scene); everything else redraws from the timer when marked dirty."""
+        self.ar_view.offer(self.sink.snapshot(), self.frames)
+        return [self.sink.subscribe(self._mark_dirty), self.sink.subscribe(self._offer_ar)]
+
+    def _offer_ar(self, scene: Scene) -> None:
+        worker = self.worker
+        frames = worker.frames if worker is not None and worker.frames is not None else self.frames
+        self.ar_view.offer(scene, frames)
 
     def _on_context(self, ctx: Any) -> None:
         self.frames = ctx.frames
@@ -546,34 +558,34 @@ class MainWindow(QMainWindow):
                     self.status_label.setText(msg)
 
     def _refresh_views(self, force: bool = False) -> None:
+        if self._tick % PANELS_EVERY == 0 or force:
+            self._note_frame(self.sink.snapshot())
         if self._closed or not (self._dirty or force):
             return
         t0 = time.perf_counter()
-        if not force and t0 < self._next_render:
-            return  # software GL is slow: back off so the run (same process, same GIL) keeps its pace
+        if not force and (t0 < self._next_render or self._tick % WORLD_EVERY):
+            return  # software GL is slow: back off so the AR view and the run keep their pace
         self._dirty = False
         scene = self.sink.snapshot()
-        self.ar_view.refresh(scene, self.frames)
-        if force or self._tick % WORLD_EVERY == 0:
-            self.world_view.refresh(scene, self.frames, self.ar_view.ar.picture)
-        else:
-            self._dirty = True  # the world view still owes this state
+        if force:
+            self._offer_ar(scene)
+        if self.world_view.isVisible():
+            small = self.ar_view.picture_small
+            self.world_view.refresh(scene, self.frames, small[0] if small is not None else None)
+            self.renders += 1
         if force and self.frames is not None:
             self.frames_panel.refresh(self.frames)
         dt = time.perf_counter() - t0
         if self.worker is not None:
             self._next_render = t0 + dt / RENDER_DUTY
-        self._note_frame(dt, scene)
         if self.plugin_panel is not None and hasattr(self.plugin_panel, "update_scene"):
             try:
                 self.plugin_panel.update_scene(scene)
             except Exception:  # noqa: BLE001
                 log.exception("plugin panel update_scene failed")
 
-    def _note_frame(self, dt: float, scene: Scene) -> None:
-        self.renders += 1
-        now = time.monotonic()
-        self._frame_times = [t for t in self._frame_times if now - t < 1.0] + [now]
+    def _note_frame(self, scene: Scene) -> None:
+        """The AR title (camera, size, intrinsics, frame) and the status bar's view rate and latency."""
         bg = scene.background
         if bg is not None:
             h, w = bg.image.shape[:2]
@@ -581,7 +593,10 @@ class MainWindow(QMainWindow):
             self.ar_title.setText(f"AR camera — {scene.camera_frame or bg.frame} · {w}×{h} · "
                                   f"fx {K[0][0]:.1f} fy {K[1][1]:.1f} cx {K[0][2]:.1f} cy {K[1][2]:.1f} · "
                                   f"frame {bg.index}")
-        self.fps_label.setText(f"view {len(self._frame_times)} Hz · {dt * 1000:.0f} ms")
+        painted = [p for p in self.ar_view.painted if time.monotonic() - p.at <= 1.0]
+        ages = sorted(p.latency_s for p in painted if p.latency_s is not None)
+        self.fps_label.setText(f"view {len(painted)} Hz" + (f" · {ages[len(ages) // 2] * 1000:.0f} ms behind"
+                                                               if ages else ""))
 
     # ------------------------------------------------------------------------------------------ rerun
     def open_in_rerun(self) -> None:
@@ -640,7 +655,10 @@ class MainWindow(QMainWindow):
         from surgapp.results.fileio import atomic_write_bytes
         from PySide6.QtCore import QBuffer, QIODevice
         self._refresh_views(force=True)
-        pix = composite_grab(self, [self.ar_view, self.world_view])
+        self.ar_view.wait_idle(5.0)
+        from PySide6.QtWidgets import QApplication
+        QApplication.processEvents()
+        pix = composite_grab(self, [self.world_view])
         buf = QBuffer()
         buf.open(QIODevice.OpenModeFlag.WriteOnly)
         pix.save(buf, "PNG")
@@ -666,6 +684,6 @@ class MainWindow(QMainWindow):
         for u in self._unsubs:
             u()
         logging.getLogger().removeHandler(self.log_handler)
-        for v in (self.ar_view, self.world_view):
-            v.GetRenderWindow().Finalize()
+        self.ar_view.shutdown()
+        self.world_view.GetRenderWindow().Finalize()
         super().closeEvent(event)

@@ -1,7 +1,7 @@
-"""The two VTK views of the main window: the AR camera view and the 3D world view.
+"""The 3D world view of the main window (the AR camera view is ``surgapp.gui.ar_view``).
 
-Both are QVTKRenderWindowInteractor widgets drawn on the GUI thread only, by ``refresh`` calls
-from the window's 30 Hz timer; the drawing itself is ``surgapp.render`` (shared with offscreen).
+A QVTKRenderWindowInteractor drawn on the GUI thread only, by ``refresh`` calls from the window's
+timer when the registry or the scene changed; the drawing itself is ``surgapp.render``.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ import vtkmodules.vtkRenderingOpenGL2  # noqa: E402,F401
 from PySide6.QtGui import QImage, QPainter, QPixmap  # noqa: E402
 from PySide6.QtWidgets import QWidget  # noqa: E402
 from vtkmodules.qt.QVTKRenderWindowInteractor import QVTKRenderWindowInteractor  # noqa: E402
-from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera, vtkInteractorStyleUser  # noqa: E402
+from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera  # noqa: E402
 from vtkmodules.vtkRenderingAnnotation import vtkAxesActor  # noqa: E402
 from vtkmodules.vtkInteractionWidgets import vtkOrientationMarkerWidget  # noqa: E402
+from vtkmodules.vtkCommonDataModel import vtkImageData  # noqa: E402
 from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer, vtkTexture  # noqa: E402
 
-from surgapp.render.ar_view import BACKDROP, ARRenderer  # noqa: E402
+from surgapp.render.ar_view import BACKDROP, bgr_to_vtk_image  # noqa: E402
 from surgapp.render.offscreen import read_pixels  # noqa: E402
 from surgapp.render.scene import (FramesLayer, PoseCache, SceneLayer, choose_root,  # noqa: E402
                                   frustum_polydata, image_plane_polydata, vtk_matrix)
@@ -57,22 +58,6 @@ class VTKView(QVTKRenderWindowInteractor):
         return read_pixels(self.GetRenderWindow())
 
 
-class ARView(VTKView):
-    """The camera image with the scene drawn through the camera's calibrated intrinsics and pose."""
-
-    def __init__(self, parent: QWidget | None = None) -> None:
-        super().__init__(parent)
-        self.ar = ARRenderer(self.GetRenderWindow())
-        self.GetRenderWindow().GetInteractor().SetInteractorStyle(vtkInteractorStyleUser())  # the camera is fixed
-
-    def refresh(self, scene: Scene, frames: Any) -> None:
-        self.ensure_initialized()
-        if not self._initialized:
-            return
-        self.ar.update(scene, frames, tuple(self.GetRenderWindow().GetSize()))
-        self.GetRenderWindow().Render()
-
-
 class WorldView(VTKView):
     """The registry's frames as axes (tree edges dashed), the scene's meshes, and the AR camera's frustum."""
 
@@ -102,6 +87,7 @@ class WorldView(VTKView):
         self._picture_texture = vtkTexture()
         self._picture_texture.InterpolateOn()
         self._picture.SetTexture(self._picture_texture)
+        self._picture_source: np.ndarray | None = None
         self.renderer.AddActor(self._picture)
         self.root: str | None = None
         self._framed = 0  # frames placed when the camera was last fitted (re-fitted as more appear)
@@ -120,13 +106,14 @@ class WorldView(VTKView):
             self._marker.EnabledOn()
             self._marker.InteractiveOff()
 
-    def refresh(self, scene: Scene, frames: Any, picture: Any = None) -> None:
-        """Redraw; ``picture`` is the AR view's current camera image (vtkImageData) for the frustum."""
+    def refresh(self, scene: Scene, frames: Any, picture: np.ndarray | None = None) -> None:
+        """Redraw; ``picture`` is the AR view's current camera image, small (BGR), for the frustum."""
         self.ensure_initialized()
         if not self._initialized:
             return
-        if picture is not None and self._picture_texture.GetInput() is not picture:
-            self._picture_texture.SetInputData(picture)
+        if picture is not None and picture is not self._picture_source:
+            self._picture_source = picture
+            self._picture_texture.SetInputData(bgr_to_vtk_image(picture, vtkImageData()))
         root = choose_root(frames)
         if root != self.root:
             self.root, self._framed, self._user_moved = root, 0, False

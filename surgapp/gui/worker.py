@@ -1,8 +1,9 @@
 """Running a session off the GUI thread.
 
 The run executes on a plain worker thread.  It never touches a widget: progress, the registry and the
-visual sink are shared data that the window's 30 Hz timer reads, and the end of the run reaches the
-GUI thread as a queued Qt signal.
+visual sink are shared data that the window reads, and the end of the run reaches the GUI thread as a
+queued Qt signal.  Frames rendered in the run's worker processes reach the sink through a
+``surgapp.session.preview.PreviewServer``.
 """
 
 from __future__ import annotations
@@ -77,12 +78,19 @@ class RunWorker(QObject):
         self.frames = ctx.frames
         self.context_ready.emit(ctx)
 
+    def _now(self) -> float:
+        """The run's registry clock (the stamps the AR view measures its latency against)."""
+        return self.frames.now() if self.frames is not None else 0.0
+
     def _run(self) -> None:
+        from surgapp.session.preview import PreviewServer
         from surgapp.session.runner import run_session
         try:
-            outcome = run_session(self.cfg, out=self.out, progress=self.progress,
-                                  cancel_check=self.cancel_event.is_set, visuals=self.visuals,
-                                  catalog=self.catalog, on_context=self._on_context)
+            # worker processes the plugin spawns send a few frames a second to the AR view
+            with PreviewServer(self.visuals, clock=self._now):
+                outcome = run_session(self.cfg, out=self.out, progress=self.progress,
+                                      cancel_check=self.cancel_event.is_set, visuals=self.visuals,
+                                      catalog=self.catalog, on_context=self._on_context)
         except Exception as exc:  # noqa: BLE001 - ConfigError before the run folder exists, or a runner bug
             from surgapp.errors import SurgappError
             tb = "" if isinstance(exc, SurgappError) else traceback.format_exc()

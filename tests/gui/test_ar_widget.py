@@ -1,4 +1,5 @@
-"""The AR view inside the Qt window projects like cv2.projectPoints (off-centre principal point, fx != fy)."""
+"""The AR view inside the Qt window projects like cv2.projectPoints (off-centre principal point, fx != fy),
+drops stale frames instead of queueing them, and renders the VTK overlay only when the scene changed."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ W, H = 640, 480
 
 @pytest.mark.parametrize("widget_size", [(640, 480), (900, 560)])  # exact, and letterboxed + scaled
 def test_points_in_the_widget_land_on_projectpoints(qtbot, widget_size) -> None:
-    from surgapp.gui.vtk_views import ARView
+    from surgapp.gui.ar_view import ARView
     rng = np.random.default_rng(11)
     K = np.array([[575.0, 0, 371.0], [0, 640.0, 203.0], [0, 0, 1]])
     T_wc = np.eye(4)
@@ -31,7 +32,7 @@ def test_points_in_the_widget_land_on_projectpoints(qtbot, widget_size) -> None:
     view.resize(*widget_size)
     view.show()
     qtbot.waitExposed(view)
-    assert tuple(view.GetRenderWindow().GetSize()) == widget_size
+    assert (view.width(), view.height()) == widget_size
     frame = CameraFrame(np.zeros((H, W, 3), np.uint8), 0.0, K, np.zeros(5), "cam")
     T_cw = np.linalg.inv(T_wc)
     rvec, _ = cv2.Rodrigues(T_cw[:3, :3])
@@ -41,15 +42,78 @@ def test_points_in_the_widget_land_on_projectpoints(qtbot, widget_size) -> None:
         P_cam = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
         P = T_wc[:3, :3] @ P_cam + T_wc[:3, 3]
         expected = cv2.projectPoints(P.reshape(1, 1, 3), rvec, T_cw[:3, 3], K, np.zeros(5))[0].ravel()
-        view.refresh(Scene({"p": Points("p", "world", (tuple(P),), color=(1, 1, 1), radius=0.002)}, "cam", frame),
-                     reg)
+        view.offer(Scene({"p": Points("p", "world", (tuple(P),), color=(1, 1, 1), radius=0.002)}, "cam", frame),
+                   reg)
         rgb = view.rgb()
         ys, xs = np.nonzero(rgb[:, :, 0] > 128)
         assert len(xs), "the point was not drawn"
-        x0, y0_bottom, vw, vh = view.ar.viewport()
-        top = rgb.shape[0] - (y0_bottom + vh)
-        # window pixel centres -> image pixel coordinates (OpenCV: pixel centres at integers)
-        k = vw / W
-        got = np.array([(xs.mean() + 0.5 - x0) / k - 0.5, (ys.mean() + 0.5 - top) / (vh / H) - 0.5])
+        vp = view.viewport
+        # widget pixel centres -> image pixel coordinates (OpenCV: pixel centres at integers)
+        got = np.array([(xs.mean() + 0.5 - vp.x0) / (vp.width / W) - 0.5,
+                        (ys.mean() + 0.5 - vp.y0) / (vp.height / H) - 0.5])
         errors.append(np.linalg.norm(got - expected))
     assert max(errors) < 1.0, errors
+
+
+def test_latest_slot_keeps_only_the_newest_item() -> None:
+    import threading
+    from surgapp.gui.latest import LatestSlot
+    slot = LatestSlot()
+    for i in range(5):
+        slot.put(i)
+    assert slot.take(0.1) == 4 and slot.dropped == 4
+    assert slot.take(0.01) is None  # nothing new
+    got = []
+    t = threading.Thread(target=lambda: got.append(slot.take(2.0)))
+    t.start()
+    slot.put("late")
+    t.join(2.0)
+    assert got == ["late"]
+
+
+def _frame(i: int):
+    img = np.full((H, W, 3), 40 + i, np.uint8)
+    K = np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]])
+    return CameraFrame(img, 0.01 * i, K, np.zeros(5), "cam", index=i)
+
+
+def test_a_burst_of_frames_is_dropped_down_to_the_newest(qtbot) -> None:
+    """While the preparer is busy, 40 frames offered at once are not queued: the view shows the last one
+    soon after, having prepared only a few."""
+    from surgapp.gui.ar_view import ARView
+    view = ARView()
+    qtbot.addWidget(view)
+    view.resize(640, 480)
+    view.show()
+    qtbot.waitExposed(view)
+    reg = FrameRegistry(clock=lambda: 1.0)
+    for i in range(40):
+        view.offer(Scene({}, "cam", _frame(i)), reg)
+    qtbot.waitUntil(lambda: bool(view.painted) and view.painted[-1].index == 39, timeout=10_000)
+    assert view.slot.dropped >= 30
+    assert len(view.prepare_s) <= 10  # each prepared frame was the newest at the time
+    assert view.painted[-1].latency_s == pytest.approx(1.0 - 0.39)  # registry clock minus the image's stamp
+    assert view.rgb()[240, 320].tolist() == [79, 79, 79]  # frame 39's grey (40 + 39)
+
+
+def test_the_overlay_is_rendered_again_only_when_the_scene_changed(qtbot) -> None:
+    from surgapp.gui.ar_view import ARView
+    view = ARView()
+    qtbot.addWidget(view)
+    view.resize(640, 480)
+    view.show()
+    qtbot.waitExposed(view)
+    reg = FrameRegistry(clock=lambda: 0.0)
+    reg.set("cam", "tool", np.eye(4), static=True)
+    items = {"p": Points("p", "tool", ((0.0, 0.0, 0.4),), color=(1, 1, 1), radius=0.01)}
+    for i in range(6):  # new camera images, the same scene and poses
+        view.offer(Scene(dict(items), "cam", _frame(i)), reg)
+        assert view.wait_idle()
+    assert view._overlay.renders == 1
+    items["p"] = Points("p", "tool", ((0.02, 0.0, 0.4),), color=(1, 1, 1), radius=0.01)
+    view.offer(Scene(dict(items), "cam", _frame(7)), reg)
+    assert view.wait_idle()
+    assert view._overlay.renders == 2
+    rgb = view.rgb()
+    ys, xs = np.nonzero(rgb[:, :, 0] > 200)
+    assert abs(xs.mean() + 0.5 - (view.viewport.x0 + (320.0 + 600.0 * 0.02 / 0.4 + 0.5) * view.viewport.width / W)) < 1.5

@@ -1,0 +1,217 @@
+"""Benchmark the live AR view: displayed rate and capture-to-display latency in the real GUI.
+
+    python bench/gui.py [--json PATH] [--frames N] [--recordings DIR]
+
+For 1280x720 and 640x480: records markers-sim at that size once (``record = "DIR"`` on its camera;
+reused from ``--recordings`` when there), then plays the recording back in real time at 30 fps
+(``backend = "playback"``, ``realtime = true``: frames whose time passed are skipped, as a live camera
+drops them) with the markers plugin running on it, in the main window (under Xvfb when there is no
+display: the script re-runs itself under ``xvfb-run``).  It prints, beside the camera's rate (the anchor,
+measured in the same run from the frames the camera delivered), the frames per second the AR view
+painted a new camera image and the median / p95 latency from the camera's stamp to the paint that showed
+it, and where the time goes (the AR view's preparation thread, its paint, the world view's redraw on the
+GUI thread).  Responsiveness: a 20 Hz timer's lateness and a posted event's time to be handled, on the
+GUI thread during the run.  ``--json PATH`` writes the same figures.
+
+Targets (issue 18): >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, input events
+handled within 50 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SIZES = {"1280x720": dict(width=1280, height=720, fx=1100.0, fy=1092.0, cx=645.0, cy=355.0),
+         "640x480": dict(width=640, height=480, fx=620.0, fy=615.0, cx=324.5, cy=236.5)}
+WARMUP_S = 1.0  # the first second (VTK and EGL start-up) is not counted
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    ap.add_argument("--frames", type=int, default=240, help="frames per recording (30 fps: 8 s)")
+    ap.add_argument("--recordings", type=Path, help="keep the recordings here and reuse them next time")
+    ap.add_argument("--sizes", default="1280x720,640x480")
+    ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one size in this process
+    args = ap.parse_args()
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        if not shutil.which("xvfb-run"):
+            print("bench/gui.py needs a display or xvfb-run (apt-get install xvfb xauth)", file=sys.stderr)
+            return 2
+        return subprocess.call(["xvfb-run", "-a", "-s", "-screen 0 1600x1000x24", sys.executable, *sys.argv])
+    if args.one:
+        return measure_one(args.one, Path(args.recordings), args.json)
+    work = Path(tempfile.mkdtemp(prefix="surgapp-bench-gui-"))
+    recordings = args.recordings or work / "recordings"
+    results: dict[str, dict] = {}
+    try:
+        for size in args.sizes.split(","):
+            rec = recordings / f"markers-sim-{size}"
+            if not (rec / "stamps.csv").exists():
+                record(size, rec, args.frames, work)
+            out = work / f"{size}.json"
+            # one process per size: each starts its window, VTK and EGL afresh as a user's would
+            subprocess.run([sys.executable, __file__, "--one", size, "--recordings", str(recordings),
+                            "--json", str(out)], check=True)
+            results[size] = json.loads(out.read_text())
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    report(results)
+    if args.json:
+        sys.path.insert(0, str(REPO))
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, results, overwrite=True)
+    return 0
+
+
+def record(size: str, rec: Path, frames: int, work: Path) -> None:
+    """markers-sim at ``size``, its camera recorded to ``rec``."""
+    sets = [f"devices.camera.{k}={v}" for k, v in SIZES[size].items()]
+    cmd = [sys.executable, "-m", "surgapp.cli", "run", "markers-sim", "--quiet", "--out", str(work / f"rec-run-{size}"),
+           "--set", f"params.max_frames={frames}", "--set", f'devices.camera.record="{rec}"']
+    for s in sets:
+        cmd += ["--set", s]
+    print(f"recording markers-sim at {size} ({frames} frames) ...", flush=True)
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+
+
+def playback_session(size: str, rec: Path, path: Path) -> Path:
+    """The markers-sim session with its camera replaced by the recording played in real time."""
+    text = (REPO / "sessions" / "markers-sim.toml").read_text(encoding="utf-8")
+    params = text[text.index("[params]"):].replace("max_frames = 60", "max_frames = 0")
+    path.write_text(f'name = "bench-gui-{size}"\nplugin = "markers"\nseed = 7\n\n[devices.camera]\n'
+                    f'backend = "playback"\npath = "{rec}"\nrealtime = true\n\n{params}', encoding="utf-8")
+    return path
+
+
+def measure_one(size: str, recordings: Path, out: Path) -> int:
+    """Run the playback session in the main window and write this size's figures to ``out``."""
+    from PySide6.QtCore import QCoreApplication, QEvent, QTimer
+    from PySide6.QtWidgets import QApplication
+
+    from surgapp.gui.main_window import MainWindow
+    from surgapp.gui.theme import apply_dark_theme
+
+    work = Path(tempfile.mkdtemp(prefix="surgapp-bench-gui-one-"))
+    session = playback_session(size, recordings / f"markers-sim-{size}", work / "session.toml")
+    app = QApplication.instance() or QApplication(["surgapp-bench"])
+    apply_dark_theme(app)
+    win = MainWindow(interactive=False, run_out=work / "run", session_dirs_=[work])
+    win.resize(1600, 1000)
+    win.show()
+    if not win.load_session(session):
+        print(f"bench/gui.py: cannot load {session}: {win.session_info.text()}", file=sys.stderr)
+        return 1
+    painted, shown, timer_late, event_s = [], [], [], []
+    win.ar_view.paint_listeners.append(painted.append)
+
+    def on_scene(scene) -> None:  # the frames the camera delivered (the plugin shows each one it grabs)
+        bg = scene.background
+        if bg is not None and (not shown or shown[-1][1] != bg.index):
+            shown.append((time.monotonic(), bg.index))
+
+    probe = {"next": None}
+
+    def tick() -> None:
+        now = time.monotonic()
+        if probe["next"] is not None:
+            timer_late.append(now - probe["next"])
+        probe["next"] = now + 0.05
+        posted = time.monotonic()
+        QTimer.singleShot(0, lambda: event_s.append(time.monotonic() - posted))
+        QCoreApplication.postEvent(win, QEvent(QEvent.Type.User))
+
+    timer = QTimer()
+    timer.setInterval(50)
+    timer.timeout.connect(tick)
+    outcome = {}
+
+    def finished(o) -> None:
+        outcome["o"] = o
+        timer.stop()
+        QTimer.singleShot(200, app.quit)
+
+    def start() -> None:
+        if not win.start_run():
+            print(f"bench/gui.py: run did not start: {win.last_error}", file=sys.stderr)
+            app.quit()
+            return
+        win.sink.subscribe(on_scene)
+        outcome["worker"] = win.worker
+        timer.start()
+
+    win.run_finished.connect(finished)
+    QTimer.singleShot(300, start)
+    app.exec()
+    o = outcome.get("o")
+    if o is None or o.status != "completed":
+        print(f"bench/gui.py: the {size} run did not complete: {getattr(o, 'error', None)}", file=sys.stderr)
+        return 1
+    figures = summarise(painted, shown, timer_late, event_s, win)
+    camera = outcome["worker"].ctx.devices["camera"]
+    stamps = camera._stamps or []
+    figures["recorded_fps"] = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else float("nan")
+    figures["skipped_by_camera"] = camera.skipped
+    win.close()
+    from surgapp.results.fileio import atomic_write_json
+    atomic_write_json(out, figures, overwrite=True)
+    shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+def summarise(painted: list, shown: list, timer_late: list, event_s: list, win) -> dict:
+    """The figures of one run, over the time after the warm-up second."""
+    t0 = (shown[0][0] if shown else 0.0) + WARMUP_S
+    t1 = shown[-1][0] if shown else 0.0
+    cam = [t for t, _ in shown if t >= t0]
+    disp = [p for p in painted if t0 <= p.at <= t1 + 0.2]
+    span = max(1e-9, t1 - t0)
+    lat = sorted(p.latency_s * 1000 for p in disp if p.latency_s is not None)
+
+    def q(v: list, f: float) -> float:
+        return float(v[min(len(v) - 1, int(round(f * (len(v) - 1))))]) if v else float("nan")
+
+    view = win.ar_view
+    return {
+        "camera_fps": len(cam) / span,
+        "displayed_fps": len(disp) / span,
+        "latency_ms_median": q(lat, 0.5),
+        "latency_ms_p95": q(lat, 0.95),
+        "frames_delivered": len(shown),
+        "frames_displayed": len(painted),
+        "dropped_by_view": view.slot.dropped,
+        "prepare_ms_median": 1000 * statistics.median(view.prepare_s) if view.prepare_s else float("nan"),
+        "paint_ms_median": 1000 * statistics.median(view.paint_s) if view.paint_s else float("nan"),
+        "overlay_renders": view._overlay.renders,
+        "timer_late_ms_p95": q(sorted(x * 1000 for x in timer_late), 0.95),
+        "event_ms_max": max(event_s) * 1000 if event_s else float("nan"),
+        "event_ms_p95": q(sorted(x * 1000 for x in event_s), 0.95),
+    }
+
+
+def report(results: dict[str, dict]) -> None:
+    print(f"uptime: {os.popen('uptime').read().strip()}")
+    print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; frames whose "
+          "time passed while the plugin was busy are skipped, as a live camera drops them)")
+    print(f"{'size':>9} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
+          f"{'prepare':>8} {'paint':>6} {'overlay renders':>15} {'event p95/max':>14}")
+    for size, r in results.items():
+        print(f"{size:>9} {r['camera_fps']:10.1f} {r['displayed_fps']:13.1f} {r['latency_ms_median']:12.1f} ms "
+              f"{r['latency_ms_p95']:4.0f} ms {r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms "
+              f"{r['overlay_renders']:15d} {r['event_ms_p95']:5.1f}/{r['event_ms_max']:.0f} ms")
+    print("targets: >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, events <= 50 ms")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,32 @@
+"""What the GUI's AR view shows while the workspace sampling renders in worker processes.
+
+Every few frames (``surgapp.session.preview.due``) a worker sends the rendered frame with the first
+configuration's keypoints and RANSAC inliers and a line naming the view; batch runs send nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from surgapp.session import preview
+
+CAMERA = "sampling"
+MAX_POINTS = 400  # keypoints drawn per frame (a KAZE frame can hold thousands)
+
+
+def offer(img: np.ndarray, K: np.ndarray, dist: np.ndarray, estimates: dict[str, Any], title: str) -> None:
+    """Send this frame to the live view if one is due (cheap no-op otherwise)."""
+    if not preview.due():
+        return
+    from surgapp.plugin.visuals import Overlay2D, Text, as_points
+    name, est = next(iter(estimates.items()))
+    found = f"pose from {est.n_inliers} inliers" if est.ok else (est.reason or "no pose")
+    items = [Text("glenoid/sampling", f"{title} · {name}: {est.n_keypoints} keypoints, {found}", (10, 10)),
+             Overlay2D("glenoid/keypoints", CAMERA, points=as_points(np.asarray(est.keypoints_px)[:MAX_POINTS]),
+                       color=(120, 170, 120))]
+    if est.ok:
+        items.append(Overlay2D("glenoid/inliers", CAMERA, points=as_points(est.inlier_image_pts[:MAX_POINTS]),
+                               color=(0, 255, 0)))
+    preview.send(img, K, dist, CAMERA, items)

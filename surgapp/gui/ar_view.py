@@ -1,0 +1,265 @@
+"""The AR camera view: the camera picture drawn with Qt, the VTK scene overlay composited over it.
+
+Why not one VTK widget: on software GL (Mesa llvmpipe, the CI and lab machines without a GPU) uploading
+a 1280x720 texture and redrawing the whole window on the GUI thread cost more than a frame period, and
+frames queued behind each other.  Here
+
+- the run's VisualSink notifies ``offer`` (on the plugin's thread); the newest scene waits in a
+  ``LatestSlot``, so stale frames are dropped, never queued;
+- a preparer thread turns it into what is shown: the picture at the viewport's size
+  (``surgapp.render.overlay.display_picture``, cv2 without the GIL) and the 3D overlay
+  (``OverlayRenderer``: EGL offscreen, re-rendered only when items or poses changed);
+- the GUI thread only paints two images and the text lines with QPainter, when the preparer signals.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from PySide6.QtCore import QPoint, QRect, Qt, Signal
+from PySide6.QtGui import QColor, QFont, QImage, QPainter
+from PySide6.QtWidgets import QWidget
+
+from surgapp.gui.latest import Closed, LatestSlot
+from surgapp.plugin.visuals import Scene, Text
+from surgapp.render.ar_view import BACKDROP
+from surgapp.render.overlay import OverlayRenderer, Viewport, display_intrinsics, display_picture
+
+log = logging.getLogger(__name__)
+
+PICTURE_PREVIEW_WIDTH = 320  # the camera picture the 3D world view shows on the frustum's far plane
+
+
+@dataclass
+class Prepared:
+    """One frame ready to paint; the arrays stay referenced while Qt images point into them."""
+
+    viewport: Viewport
+    picture: QImage | None
+    overlay: QImage | None
+    texts: tuple[Text, ...]
+    index: int | None
+    stamp: float | None
+    camera: str | None
+    frames: Any
+    small: np.ndarray | None  # a small BGR copy of the picture for the world view
+    prepared_at: float = field(default_factory=time.monotonic)
+    _keep: tuple = ()
+
+
+@dataclass(frozen=True)
+class Painted:
+    """A paint that showed a new camera image: when (monotonic s), which frame, and its age then."""
+
+    at: float
+    index: int | None
+    stamp: float | None
+    latency_s: float | None  # registry clock at the paint minus the image's stamp
+
+
+class ARView(QWidget):
+    """The calibrated AR camera view; thread-safe ``offer(scene, frames)``, paints on the GUI thread."""
+
+    prepared = Signal()
+
+    def __init__(self, parent: QWidget | None = None, placeholder: str = "waiting for the camera ...") -> None:
+        super().__init__(parent)
+        self.setMinimumSize(160, 120)
+        self.setAttribute(Qt.WidgetAttribute.WA_OpaquePaintEvent)
+        self.placeholder = placeholder
+        self.slot: LatestSlot[tuple[Scene, Any]] = LatestSlot()
+        self._size = (max(1, self.width()), max(1, self.height()))
+        self._current: Prepared | None = None
+        self._newest: Prepared | None = None
+        self._lock = threading.Lock()
+        self._last_painted_image: tuple | None = None
+        self._last_offer: tuple[Scene, Any] | None = None
+        self.painted: collections.deque[Painted] = collections.deque(maxlen=2000)
+        self.paint_listeners: list[Any] = []  # fn(Painted) on the GUI thread (benchmarks)
+        self.prepare_s: collections.deque[float] = collections.deque(maxlen=120)
+        self.paint_s: collections.deque[float] = collections.deque(maxlen=120)
+        self.errors: list[str] = []
+        self.prepared.connect(self.update, Qt.ConnectionType.QueuedConnection)
+        self._overlay = OverlayRenderer()
+        self._thread = threading.Thread(target=self._prepare_loop, name="surgapp-ar-view", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------------------- any thread
+    def offer(self, scene: Scene, frames: Any = None) -> None:
+        """Show this scene next (replacing one not yet prepared); safe from any thread."""
+        self._last_offer = (scene, frames)
+        self.slot.put((scene, frames))
+
+    def wait_idle(self, timeout: float = 5.0) -> bool:
+        """Wait until the newest offered scene is prepared (tests, screenshots)."""
+        return self.slot.wait_idle(timeout)
+
+    @property
+    def viewport(self) -> Viewport | None:
+        """Where the current picture is painted (top-left origin), or None before the first one."""
+        cur = self._current or self._newest
+        return cur.viewport if cur is not None else None
+
+    @property
+    def picture_small(self) -> tuple[np.ndarray, Any] | None:
+        """(small BGR picture, its prepared frame) for the world view's frustum, or None."""
+        cur = self._newest
+        return (cur.small, cur) if cur is not None and cur.small is not None else None
+
+    @property
+    def camera_pose_known(self) -> bool:
+        cur = self._newest
+        return cur is not None and cur.camera is not None
+
+    def shutdown(self) -> None:
+        """Stop the preparer thread (the window closes)."""
+        self.slot.close()
+        self._thread.join(5.0)
+
+    # --------------------------------------------------------------------------- preparer thread
+    def _prepare_loop(self) -> None:
+        last_bg: Any = None
+        last_vp: Viewport | None = None
+        last_overlays: tuple = ()
+        picture: tuple[QImage, np.ndarray] | None = None
+        small: np.ndarray | None = None
+        try:
+            while True:
+                try:
+                    got = self.slot.take(timeout=1.0)
+                except Closed:
+                    return
+                if got is None:
+                    continue
+                scene, frames = got
+                t0 = time.perf_counter()
+                try:
+                    bg = scene.background
+                    if bg is None:
+                        self._publish(Prepared(Viewport.fit(self._size, self._size), None, None,
+                                               _texts(scene), None, None, scene.camera_frame, frames, None))
+                        last_bg = None
+                        continue
+                    h, w = bg.image.shape[:2]
+                    vp = Viewport.fit(self._size, (w, h))
+                    overlays = _overlay_keys(scene, bg)
+                    if bg is not last_bg or vp != last_vp or overlays != last_overlays:
+                        arr = display_picture(bg, scene, vp)
+                        picture = (QImage(arr.data, vp.width, vp.height, arr.strides[0], QImage.Format.Format_BGR888),
+                                   arr)
+                        small = _small(arr)
+                        last_bg, last_vp, last_overlays = bg, vp, overlays
+                    intr = display_intrinsics(bg, vp)
+                    rgba = self._overlay.render(scene, frames, intr, getattr(bg, "stamp", None))
+                    over = None if rgba is None else QImage(rgba.data, rgba.shape[1], rgba.shape[0], rgba.strides[0],
+                                                            QImage.Format.Format_RGBA8888_Premultiplied)
+                    self._publish(Prepared(vp, picture[0], over, _texts(scene), getattr(bg, "index", None),
+                                           getattr(bg, "stamp", None), scene.camera_frame or bg.frame, frames,
+                                           small, _keep=(picture[1], rgba)))
+                except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the view goes on
+                    text = f"{type(exc).__name__}: {exc}"
+                    if text not in self.errors:
+                        self.errors.append(text)
+                        log.exception("AR view: preparing a frame failed")
+                finally:
+                    self.prepare_s.append(time.perf_counter() - t0)
+        finally:
+            self._overlay.close()
+
+    def _publish(self, prepared: Prepared) -> None:
+        with self._lock:
+            self._newest = prepared
+        self.prepared.emit()
+
+    # --------------------------------------------------------------------------------- GUI thread
+    def resizeEvent(self, ev: Any) -> None:
+        self._size = (max(1, self.width()), max(1, self.height()))
+        if self._last_offer is not None:
+            self.slot.put(self._last_offer)  # prepare the last scene again at the new size
+        super().resizeEvent(ev)
+
+    def paintEvent(self, ev: Any) -> None:
+        t0 = time.perf_counter()
+        with self._lock:
+            cur = self._current = self._newest or self._current
+        painter = QPainter(self)
+        try:
+            painter.fillRect(self.rect(), QColor.fromRgbF(*BACKDROP))
+            if cur is None or cur.picture is None:
+                painter.setPen(QColor(140, 153, 166))
+                f = QFont(painter.font())
+                f.setPixelSize(20)
+                painter.setFont(f)
+                painter.drawText(self.rect(), Qt.AlignmentFlag.AlignCenter, self.placeholder)
+                if cur is not None:
+                    _paint_texts(painter, cur.texts, QPoint(0, 0))
+                return
+            vp = cur.viewport
+            target = QRect(vp.x0, vp.y0, vp.width, vp.height)
+            painter.drawImage(target, cur.picture)
+            if cur.overlay is not None:
+                painter.drawImage(target, cur.overlay)
+            _paint_texts(painter, cur.texts, QPoint(vp.x0, vp.y0))
+        finally:
+            painter.end()
+        self.paint_s.append(time.perf_counter() - t0)
+        if cur is not None and cur.index is not None and (cur.index, cur.stamp) != self._last_painted_image:
+            self._last_painted_image = (cur.index, cur.stamp)
+            now = cur.frames.now() if cur.frames is not None and cur.stamp is not None else None
+            p = Painted(time.monotonic(), cur.index, cur.stamp, None if now is None else now - cur.stamp)
+            self.painted.append(p)
+            for fn in list(self.paint_listeners):
+                fn(p)
+
+    def rgb(self) -> np.ndarray:
+        """The widget's pixels as painted (RGB, row 0 at the top), after the newest scene is prepared."""
+        self.wait_idle()
+        from PySide6.QtWidgets import QApplication
+        QApplication.processEvents()
+        img = self.grab().toImage().convertToFormat(QImage.Format.Format_RGB888)
+        w, h = img.width(), img.height()
+        arr = np.frombuffer(img.constBits(), np.uint8, count=img.bytesPerLine() * h).reshape(h, img.bytesPerLine())
+        return arr[:, : 3 * w].reshape(h, w, 3).copy()
+
+    def rate_hz(self, window_s: float = 1.0) -> float:
+        """New camera images painted per second over the last ``window_s`` seconds."""
+        now = time.monotonic()
+        return sum(1 for p in self.painted if now - p.at <= window_s) / window_s
+
+
+def _texts(scene: Scene) -> tuple[Text, ...]:
+    return tuple(it for _, it in sorted(scene.items.items()) if isinstance(it, Text))
+
+
+def _overlay_keys(scene: Scene, bg: Any) -> tuple:
+    from surgapp.plugin.visuals import Overlay2D
+    return tuple(it for _, it in sorted(scene.items.items())
+                 if isinstance(it, Overlay2D) and it.camera in (bg.frame, scene.camera_frame))
+
+
+def _small(img: np.ndarray) -> np.ndarray:
+    import cv2
+    h, w = img.shape[:2]
+    if w <= PICTURE_PREVIEW_WIDTH:
+        return img.copy()
+    return cv2.resize(img, (PICTURE_PREVIEW_WIDTH, max(1, round(h * PICTURE_PREVIEW_WIDTH / w))),
+                      interpolation=cv2.INTER_AREA)
+
+
+def _paint_texts(painter: QPainter, texts: tuple[Text, ...], origin: QPoint) -> None:
+    for t in texts:
+        f = QFont("Arial")
+        f.setPixelSize(max(6, int(t.size)))
+        painter.setFont(f)
+        y = origin.y() + t.position[1] + painter.fontMetrics().ascent()
+        x = origin.x() + t.position[0]
+        painter.setPen(QColor(0, 0, 0, 200))
+        painter.drawText(x + 1, y + 1, t.text)
+        painter.setPen(QColor.fromRgbF(*(min(1.0, max(0.0, c)) for c in t.color)))
+        painter.drawText(x, y, t.text)
