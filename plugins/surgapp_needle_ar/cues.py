@@ -1,0 +1,91 @@
+"""Augmented cues (paper 003, "Augmented visualization", Fig. 8): the semi-transparent square of the needle's
+plane reprojected over the video, the fitted ellipse, the pose's axes, the cut line of the navigation aid,
+and a degenerate state (the plane nearly edge-on) shown as such.
+
+``annotate`` draws them on the image recorded each frame (with the segmentation mask tinted); ``visuals``
+gives the same as surgapp visuals for the GUI's AR view.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from surgapp.plugin.visuals import Overlay2D, Polyline, Status, as_points
+from surgapp.vision.circle_pose import CirclePose, plane_basis
+from surgapp_needle_ar.ellipse import Lens
+
+#: the plane counts as edge-on when its normal is more than this from the line of sight
+DEGENERATE_DEG = 80.0
+_COLOURS = {"paper": (0, 200, 255), "ours": (255, 160, 0)}  # BGR
+
+
+def plane_square(pose: CirclePose, ref: np.ndarray | None = None) -> np.ndarray:
+    """The square enclosing the needle's circle in its plane: 4 corners (camera frame, m)."""
+    u, v = plane_basis(pose.normal, ref)
+    r = pose.radius
+    return np.array([pose.center + r * (su * u + sv * v) for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+
+
+def degenerate(pose: CirclePose) -> bool:
+    """Is the needle's plane nearly edge-on to the camera?"""
+    view = pose.center / np.linalg.norm(pose.center)
+    return math.degrees(math.acos(min(1.0, abs(float(view @ pose.normal))))) > DEGENERATE_DEG
+
+
+def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line_cam: np.ndarray | None = None,
+             text: str = "") -> np.ndarray:
+    """The recorded frame: mask tinted, each method's ellipse, the primary method's plane and axes, the cut line."""
+    out = image.copy()
+    for method, r in results.items():
+        colour = _COLOURS.get(method, (255, 255, 255))
+        x0, y0, x1, y1 = r.window
+        cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), colour, 1)
+        if method == primary and r.segmentation.found:
+            m = r.segmentation.mask > 0
+            roi = out[y0:y1, x0:x1]
+            roi[m] = (0.5 * roi[m] + 0.5 * np.array([255, 0, 255])).astype(np.uint8)
+        if r.fit is not None:
+            pts = lens.distort_px(r.fit.ellipse.points(72))
+            cv2.polylines(out, [np.round(pts).astype(np.int32)], True, colour, 1, cv2.LINE_AA)
+    r = results[primary]
+    if r.pose is not None:
+        sq = lens.project(plane_square(r.pose))
+        layer = out.copy()
+        edge_on = degenerate(r.pose)
+        cv2.fillPoly(layer, [np.round(sq).astype(np.int32)], (0, 0, 255) if edge_on else (255, 255, 0), cv2.LINE_AA)
+        cv2.addWeighted(layer, 0.3, out, 0.7, 0, dst=out)
+        cv2.polylines(out, [np.round(sq).astype(np.int32)], True, (255, 255, 0), 1, cv2.LINE_AA)
+        u, v = plane_basis(r.pose.normal)
+        axes = lens.project(np.array([r.pose.center, r.pose.center + 0.006 * u, r.pose.center + 0.006 * v,
+                                      r.pose.center + 0.006 * r.pose.normal]))
+        for k, c in zip((1, 2, 3), ((0, 0, 255), (0, 255, 0), (255, 0, 0))):
+            cv2.line(out, tuple(np.round(axes[0]).astype(int)), tuple(np.round(axes[k]).astype(int)), c, 2,
+                     cv2.LINE_AA)
+        if edge_on:
+            cv2.putText(out, "DEGENERATE: plane edge-on", (10, 50), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
+    if line_cam is not None and len(line_cam) >= 2:
+        cv2.polylines(out, [np.round(lens.project(line_cam)).astype(np.int32)], False, (0, 255, 255), 2,
+                      cv2.LINE_AA)
+    if text:
+        cv2.putText(out, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+    return out
+
+
+def visuals(camera_frame: str, needle_frame: str, lens: Lens, result, line_cam: np.ndarray | None,
+            status: dict, level: str) -> list:
+    """The AR view's items: the plane square and cut line (3D, camera frame), the ellipse (2D), a Status."""
+    items: list = [Status("needle_ar/status", "needle", status, level)]
+    if result.pose is not None:
+        sq = plane_square(result.pose)
+        items.append(Polyline("needle_ar/plane", camera_frame, as_points(np.vstack([sq, sq[:1]])),
+                              color=(0.0, 1.0, 1.0)))
+    if result.fit is not None:
+        items.append(Overlay2D("needle_ar/ellipse", camera_frame,
+                               lines=(as_points(lens.distort_px(result.fit.ellipse.points(48))),),
+                               color=(255, 160, 0)))
+    if line_cam is not None and len(line_cam) >= 2:
+        items.append(Polyline("needle_ar/cut", camera_frame, as_points(line_cam), color=(1.0, 1.0, 0.0)))
+    return items

@@ -1,0 +1,206 @@
+"""Which of the two circle poses is the needle (paper 003, "Needle tracking" and Fig. 5-7).
+
+``paper``: the centre whose projection is nearest the ellipse centre; the normal from Zhang's planar
+homography between five points of the needle model (tail, tip, centre and two virtual points on the arc)
+and the image, falling back to the normal that continues the prior motion when the homography's scale
+factors differ by more than ``lambda_ratio`` (lambda1 > 10 lambda2 or the reverse).
+
+``ours``: the candidate that best explains the image -- its back-projected arc must not be longer than the
+needle's arc (the angle between the seen ends), the wire's apparent width along the arc must fall off with
+the candidate's depth as 1/Z -- accumulated over frames with temporal continuity of the normal
+(``ImageScore``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis, project_center
+from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point
+
+
+@dataclass(frozen=True)
+class NeedleGeometry:
+    """The needle model (m, rad)."""
+
+    radius: float
+    wire: float
+    arc: float
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The chosen pose, how it was chosen ("homography", "motion", "image", "first") and the evidence."""
+
+    pose: CirclePose
+    index: int
+    reason: str
+    lambdas: tuple[float, float] = (math.nan, math.nan)
+    costs: tuple[float, float] = (math.nan, math.nan)
+
+
+# ---------------------------------------------------------------------------------------------- paper
+
+def choose_paper(fit: ArcFit, poses: tuple[CirclePose, CirclePose], K: np.ndarray, needle: NeedleGeometry,
+                 history: list[np.ndarray], *, lambda_ratio: float = 10.0) -> Choice:
+    """The paper's choice: the centre by reprojection distance, the normal by the homography's lambda test."""
+    d = [np.linalg.norm(project_center(p, K) - fit.ellipse.center) for p in poses]
+    centre = poses[int(np.argmin(d))]
+    n_h, lambdas = homography_normal(fit, centre, K, needle)
+    reliable = n_h is not None and not (lambdas[0] > lambda_ratio * lambdas[1] or lambdas[1] > lambda_ratio * lambdas[0])
+    if reliable:
+        j, reason = int(np.argmin([normal_angle(p.normal, n_h) for p in poses])), "homography"
+    elif len(history) >= 1:
+        j, reason = _most_consistent(poses, history), "motion"
+    else:
+        j, reason = 0, "first"
+    return Choice(CirclePose(centre.center, poses[j].normal, centre.radius), j, reason, lambdas)
+
+
+def homography_normal(fit: ArcFit, centre: CirclePose, K: np.ndarray, needle: NeedleGeometry
+                      ) -> tuple[np.ndarray | None, tuple[float, float]]:
+    """The plane normal from the model-to-image homography (Zhang): r3 = r1 x r2 with r_i = lambda_i K^-1 h_i;
+    also the two scale factors lambda_i = 1 / |K^-1 h_i|."""
+    e = fit.ellipse
+    psi_ends = ellipse_angles(e, fit.ends)[0]
+    start = psi_ends[0]
+    span = (psi_ends[1] - psi_ends[0]) % (2 * math.pi)
+    virtual = ellipse_point(e, start + span * np.array([1 / 3, 2 / 3]))
+    image = np.vstack([fit.ends[0], fit.ends[1], project_center(centre, K), virtual])
+    a = needle.arc
+    phi = np.array([-a / 2, a / 2, math.nan, -a / 2 + a / 3, -a / 2 + 2 * a / 3])
+    model = np.column_stack([np.cos(phi), np.sin(phi)]) * needle.radius
+    model[2] = 0.0
+    H, _ = cv2.findHomography(model, image, 0)
+    if H is None or not np.all(np.isfinite(H)):
+        return None, (math.nan, math.nan)
+    M = np.linalg.inv(K) @ H
+    l1, l2 = 1.0 / np.linalg.norm(M[:, 0]), 1.0 / np.linalg.norm(M[:, 1])
+    n = np.cross(M[:, 0] * l1, M[:, 1] * l2)
+    return n / np.linalg.norm(n), (float(l1), float(l2))
+
+
+def _most_consistent(poses: tuple[CirclePose, CirclePose], history: list[np.ndarray]) -> int:
+    """The candidate nearest the normal predicted by continuing the last rotation of the normal."""
+    n1 = history[-1]
+    pred = n1
+    if len(history) >= 2:
+        n0 = history[-2] if history[-2] @ n1 >= 0 else -history[-2]
+        axis = np.cross(n0, n1)
+        s = np.linalg.norm(axis)
+        if s > 1e-9:
+            ang = math.atan2(s, n0 @ n1)
+            k = axis / s
+            pred = n1 * math.cos(ang) + np.cross(k, n1) * math.sin(ang) + k * (k @ n1) * (1 - math.cos(ang))
+    return int(np.argmin([normal_angle(p.normal, pred) for p in poses]))
+
+
+# ---------------------------------------------------------------------------------------------- ours
+
+class ImageScore:
+    """Ours: both candidates' image costs accumulated over frames along the cheapest path of candidate
+    choices (an online Viterbi over the two hypotheses), a change of normal between frames costing
+    (angle / ``turn_deg``)^2.  Evidence builds up over frames, so a frame with weak cues keeps the track and
+    a wrong early choice is overturned once the image disagrees long enough."""
+
+    def __init__(self, *, turn_deg: float = 8.0, memory: float = 0.85, max_gap: int = 15) -> None:
+        self.turn = math.radians(turn_deg)
+        self.memory, self.max_gap = memory, max_gap
+        self.reset()
+
+    def reset(self) -> None:
+        self._normals: list[np.ndarray] | None = None
+        self._costs = np.zeros(2)
+        self._gap = 0
+
+    def miss(self) -> None:
+        """A frame without a pose: the path's evidence ages; after ``max_gap`` frames it is forgotten."""
+        self._gap += 1
+        if self._gap > self.max_gap:
+            self.reset()
+
+    def choose(self, fit: ArcFit, poses: tuple[CirclePose, CirclePose], K: np.ndarray,
+               needle: NeedleGeometry, project=None) -> Choice:
+        image = np.array([image_cost(fit, p, K, needle, project) for p in poses])
+        total = image.copy()
+        if self._normals is not None:
+            sigma = self.turn * (1 + self._gap)
+            for k, p in enumerate(poses):
+                total[k] += min(self.memory * self._costs[j] + (normal_angle(n, p.normal) / sigma) ** 2
+                                for j, n in enumerate(self._normals))
+        self._normals, self._costs, self._gap = [p.normal for p in poses], total - total.min(), 0
+        j = int(np.argmin(total))
+        return Choice(poses[j], j, "image", costs=(float(total[0]), float(total[1])))
+
+
+def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None) -> float:
+    """How badly a candidate explains the image: its arc longer than the needle's, and the wire's widths not
+    following its projected diameter along the arc (through the lens model ``project`` when given)."""
+    X = backproject(fit.points, pose, K)
+    return _span_cost(X, pose, needle) + _width_cost(fit.widths, predicted_widths(X, pose, needle, K, project))
+
+
+def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
+                     ) -> np.ndarray:
+    """The wire's apparent width (px) at points X of the candidate's circle: the image of its diameter across
+    the line of sight and the wire's tangent."""
+    d = X - pose.center
+    tangent = np.cross(pose.normal, d)
+    across = np.cross(tangent, X)
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    a, b = X + 0.5 * needle.wire * across, X - 0.5 * needle.wire * across
+    if project is None:
+        pa, pb = a @ K.T, b @ K.T
+        pa, pb = pa[:, :2] / pa[:, 2:], pb[:, :2] / pb[:, 2:]
+    else:
+        pa, pb = project(a), project(b)
+    return np.linalg.norm(pa - pb, axis=1)
+
+
+def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3) where the rays of undistorted pixels meet the candidate's plane."""
+    rays = np.column_stack([points_px, np.ones(len(points_px))]) @ np.linalg.inv(K).T
+    t = (pose.normal @ pose.center) / (rays @ pose.normal)
+    return rays * t[:, None]
+
+
+def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
+    """Angles (rad) of points about the circle's centre in its plane, unwrapped in the points' order."""
+    u, v = plane_basis(pose.normal)
+    d = X - pose.center
+    return np.unwrap(np.arctan2(d @ v, d @ u))
+
+
+def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
+    ang = arc_angles(X[_arc_order(X, pose)], pose)
+    span = float(ang.max() - ang.min())
+    over = max(0.0, span - needle.arc) / math.radians(10.0)
+    return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
+
+
+def _arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:
+    """Order the points along the arc (by angle, starting after the largest gap)."""
+    u, v = plane_basis(pose.normal)
+    d = X - pose.center
+    a = np.sort(np.arctan2(d @ v, d @ u))
+    order = np.argsort(np.arctan2(d @ v, d @ u))
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))
+    g = int(np.argmax(gaps))
+    return np.roll(order, -(g + 1))
+
+
+def _width_cost(widths: np.ndarray, predicted: np.ndarray) -> float:
+    """How well the measured widths follow the predicted ones up to a scale (threshold and blur widen the
+    mask): n/2 log(rss / n) over the best 80 % of the bins, so the candidates compare scale-free and a bin
+    cut by a highlight, the gripper or an arc end does not decide."""
+    keep = widths > 0.7 * np.median(widths) if len(widths) else widths > 0
+    w, p = widths[keep], predicted[keep]
+    if len(w) < 6:
+        return 0.0
+    s = float(w @ p / (p @ p))
+    r2 = np.sort((w - s * p) ** 2)[: max(5, int(0.8 * len(w)))]
+    return 0.5 * len(r2) * math.log(max(float(r2.sum()), 1e-9) / len(r2))

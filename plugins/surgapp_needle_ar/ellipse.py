@@ -1,0 +1,136 @@
+"""The needle's image ellipse (paper 003, "Needle tracking"): undistort the segmented pixels, fit
+Fitzgibbon's direct ellipse ("paper"), or fit it to the wire's centre line ("ours").
+
+Why the centre line: the mask of a 1 mm wire is a band 5-15 px wide; a least-squares conic through all of its
+pixels is pulled off the wire's axis (an algebraic fit weighs the outer edge more), which biases a, b and so
+the depth.  Binning the band along the arc and taking each bin's centroid gives points on the axis
+(the mid-points between the two edges); the ellipse through them is unbiased, and the bins' widths (pixels
+per unit arc length) measure the wire's apparent thickness, a depth cue the disambiguation uses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from surgapp.vision.circle_pose import Ellipse, fit_ellipse
+
+
+class Lens:
+    """A camera's lens model for this plugin: distorted pixels <-> undistorted pinhole pixels of the same K."""
+
+    def __init__(self, calibration) -> None:
+        self.calibration = calibration
+        self.K = np.asarray(calibration.K, dtype=float)
+
+    def undistort(self, px: np.ndarray) -> np.ndarray:
+        """Undistorted pixels (N, 2) of distorted pixels (the fixed-point inversion, ``cv2.undistortPoints``)."""
+        if len(px) == 0:
+            return np.zeros((0, 2))
+        xy = self.calibration.undistort_points(px)
+        return xy @ self.K[:2, :2].T + self.K[:2, 2]
+
+    def project(self, points_camera: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) of camera-frame points (N, 3)."""
+        return self.calibration.project(points_camera)
+
+    def distort_px(self, undistorted_px: np.ndarray) -> np.ndarray:
+        """Distorted pixels of undistorted ones (through their rays at unit depth)."""
+        pts = np.asarray(undistorted_px, dtype=float).reshape(-1, 2)
+        xy = (pts - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
+        return self.project(np.column_stack([xy, np.ones(len(xy))]))
+
+
+@dataclass(frozen=True)
+class ArcFit:
+    """An ellipse (undistorted px) and what the fit saw of the arc: the points it was fitted to, per-bin wire
+    widths (px; empty for the paper's fit), the arc's two end points (undistorted px) and its angular span."""
+
+    ellipse: Ellipse
+    points: np.ndarray
+    widths: np.ndarray
+    ends: np.ndarray
+    span_rad: float
+
+
+def fit_paper(pixels_undist: np.ndarray) -> ArcFit:
+    """The paper's fit: ``cv2.fitEllipseDirect`` to every segmented (undistorted) pixel."""
+    e = fit_ellipse(pixels_undist)
+    ends, span = arc_ends(e, pixels_undist)
+    return ArcFit(e, pixels_undist, np.zeros(0), ends, span)
+
+
+def fit_centre_line(pixels_undist: np.ndarray, pixels_raw: np.ndarray | None = None, *, bin_px: float = 4.0,
+                    iterations: int = 2, min_per_bin: int = 6) -> ArcFit:
+    """Ours: the ellipse through the wire's centre line (bin centroids along the arc), refitted ``iterations``
+    times from the paper's fit; ValueError when too few bins remain.  The widths are measured on the raw
+    (distorted) pixels when given: the lens stretches the image unevenly, so widths are compared with the
+    lens model's prediction, not in undistorted pixels."""
+    e = fit_ellipse(pixels_undist)
+    points, widths = pixels_undist, np.zeros(0)
+    for _ in range(iterations):
+        points, widths = centre_line(e, pixels_undist, bin_px=bin_px, min_per_bin=min_per_bin, raw=pixels_raw)
+        if len(points) < 6:
+            raise ValueError(f"the wire's centre line has {len(points)} bins; at least 6 are needed")
+        e = fit_ellipse(points)
+    ends, span = arc_ends(e, points)
+    return ArcFit(e, points, widths, ends, span)
+
+
+def ellipse_angles(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's eccentric anomaly on ``e`` (rad) and normalised radius (1 on the ellipse)."""
+    t = math.radians(e.theta_deg)
+    d = np.asarray(pts, dtype=float) - e.center
+    u = (d[:, 0] * math.cos(t) + d[:, 1] * math.sin(t)) / e.a
+    v = (-d[:, 0] * math.sin(t) + d[:, 1] * math.cos(t)) / e.b
+    return np.arctan2(v, u), np.hypot(u, v)
+
+
+def ellipse_point(e: Ellipse, psi: np.ndarray) -> np.ndarray:
+    """Points (N, 2) of ``e`` at eccentric anomalies ``psi``."""
+    t = math.radians(e.theta_deg)
+    x, y = e.a * np.cos(psi), e.b * np.sin(psi)
+    return np.column_stack([e.cx + x * math.cos(t) - y * math.sin(t), e.cy + x * math.sin(t) + y * math.cos(t)])
+
+
+def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6,
+                raw: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids of the band's pixels in bins ``bin_px`` long along ``e`` (points on the wire's axis) and each
+    bin's width (pixel count / bin length along the arc; with ``raw``, the same pixels' distorted positions,
+    the length is measured between the raw centroids of neighbouring bins)."""
+    psi, _ = ellipse_angles(e, pts)
+    n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
+    k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
+    counts = np.bincount(k, minlength=n_bins)
+    sx = np.bincount(k, weights=pts[:, 0], minlength=n_bins)
+    sy = np.bincount(k, weights=pts[:, 1], minlength=n_bins)
+    ok = counts >= min_per_bin
+    centres = np.column_stack([sx[ok] / counts[ok], sy[ok] / counts[ok]])
+    mid = (np.nonzero(ok)[0] + 0.5) / n_bins * 2 * math.pi - math.pi
+    # arc length of a bin: |dP/dpsi| dpsi
+    speed = np.hypot(e.a * np.sin(mid), e.b * np.cos(mid))
+    widths = counts[ok] / (speed * 2 * math.pi / n_bins)
+    if raw is not None:
+        rx = np.bincount(k, weights=raw[:, 0], minlength=n_bins)[ok] / counts[ok]
+        ry = np.bincount(k, weights=raw[:, 1], minlength=n_bins)[ok] / counts[ok]
+        raw_c = np.column_stack([rx, ry])
+        # each bin's length in raw pixels: the undistorted length scaled by the local raw/undistorted ratio
+        if len(centres) >= 2:
+            d_u = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+            d_r = np.linalg.norm(np.diff(raw_c, axis=0), axis=1)
+            ratio = np.divide(d_r, d_u, out=np.ones_like(d_u), where=d_u > 1e-9)
+            local = np.concatenate([ratio[:1], (ratio[:-1] + ratio[1:]) / 2, ratio[-1:]]) if len(ratio) > 1 \
+                else np.repeat(ratio, 2)
+            widths = counts[ok] / (speed * 2 * math.pi / n_bins * local)
+    return centres, widths
+
+
+def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
+    """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
+    psi = np.sort(ellipse_angles(e, pts)[0])
+    gaps = np.diff(np.concatenate([psi, psi[:1] + 2 * math.pi]))
+    g = int(np.argmax(gaps))
+    start, end = psi[(g + 1) % len(psi)], psi[g]
+    return ellipse_point(e, np.array([start, end])), float(2 * math.pi - gaps[g])

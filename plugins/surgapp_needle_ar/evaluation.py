@@ -1,0 +1,72 @@
+"""Grading against the simulator's truth: per-frame errors of each method, the tracking shares per sequence
+(the paper's tracked / discarded / initialisation / not visible) and the accuracy summary.
+
+Truth per frame is the sim's ``NeedleTruth`` (pose in the camera frame and the visible share of the wire's
+centre line).  A normal's error is the angle between plane normals as lines; a normal more than 20 degrees
+off is *wrong* (the ambiguity picked the other solution or the fit failed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from surgapp.results.stats import describe
+from surgapp.vision.circle_pose import normal_angle
+from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED
+
+WRONG_NORMAL_DEG = 20.0
+VISIBLE_SHARE = 0.3  # a frame counts as "needle visible" with at least this share of the arc seen
+
+
+@dataclass
+class Evaluation:
+    """Collects one row per frame and method."""
+
+    rows: list[dict] = field(default_factory=list)
+
+    def add(self, *, sequence: str, frame: int, stamp: float, method: str, result, truth=None) -> dict:
+        row = {"sequence": sequence, "frame": frame, "stamp": stamp, "method": method, "state": result.state,
+               "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
+               "reason": result.choice.reason if result.choice is not None else ""}
+        if truth is not None:
+            row["visible"] = truth.visible_fraction
+            if result.pose is not None:
+                row["center_mm"] = 1e3 * float(np.linalg.norm(result.pose.center - truth.T_cam_needle[:3, 3]))
+                row["normal_deg"] = math.degrees(normal_angle(result.pose.normal, truth.T_cam_needle[:3, 2]))
+        self.rows.append(row)
+        return row
+
+    def of(self, method: str, sequence: str | None = None) -> list[dict]:
+        return [r for r in self.rows if r["method"] == method and (sequence is None or r["sequence"] == sequence)]
+
+    def tracking(self, method: str, sequence: str) -> dict:
+        """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen."""
+        rows = self.of(method, sequence)
+        n = max(len(rows), 1)
+        count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}
+        visible = [r for r in rows if r["visible"] >= VISIBLE_SHARE]
+        out = {"frames": len(rows), "tracked_pct": 100 * count[TRACKED] / n,
+               "discarded_pct": 100 * count[DISCARDED] / n, "init_pct": 100 * count[INIT] / n,
+               "not_visible_pct": 100 * count[LOST] / n,
+               "truth_visible_frames": len(visible),
+               "tracked_visible_pct": 100 * sum(r["state"] in (TRACKED, INIT) for r in visible) / len(visible)
+               if visible else math.nan,
+               "truth_not_visible_pct": 100 * sum(r["visible"] < VISIBLE_SHARE for r in rows) / n
+               if rows and not math.isnan(rows[0]["visible"]) else math.nan}
+        return out
+
+    def accuracy(self, method: str, sequence: str | None = None) -> dict:
+        """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share."""
+        rows = [r for r in self.of(method, sequence) if not math.isnan(r["center_mm"])]
+        c = describe([r["center_mm"] for r in rows])
+        a = describe([r["normal_deg"] for r in rows])
+        wrong = [r["normal_deg"] > WRONG_NORMAL_DEG for r in rows]
+        return {"frames": len(rows), "median_center_mm": c["median"], "p90_center_mm": c["p90"],
+                "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
+                "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan}
+
+    def timing(self, method: str) -> float:
+        return describe([r["ms"] for r in self.of(method)])["median"]

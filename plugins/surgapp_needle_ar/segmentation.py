@@ -1,0 +1,132 @@
+"""Colour segmentation of the green needle (paper 003, "Needle tracking"): textbook HSI thresholds, then
+connected components with the small ones dropped in the same pass.
+
+HSI (Gonzalez & Woods): I = (R+G+B)/3, S = 1 - min(R,G,B)/I, H = arccos(((R-G)+(R-B)) / (2 sqrt((R-G)^2 +
+(R-B)(G-B)))), H = 360 - H when B > G.  A hue in [65, 160] deg needs G > R and G >= B (H = 60 at R = G > B,
+and B > G gives H >= 180), so the arccos is evaluated only on those pixels: the exact model at a fraction
+of the cost.  OpenCV has HSV/HLS but not this HSI, hence the few lines here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgapp.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The paper's constants: hue range (deg), minimum saturation and intensity (0..1), minimum component area."""
+
+    h_min: float = 65.0
+    h_max: float = 160.0
+    s_min: float = 0.15
+    i_min: float = 0.06
+    min_area_px: int = 100
+
+    def check(self, where: str = "params") -> "Thresholds":
+        """ConfigError naming the key when a value is outside its range."""
+        for key, lo, hi in (("h_min", 0, 360), ("h_max", 0, 360), ("s_min", 0, 1), ("i_min", 0, 1)):
+            v = getattr(self, key)
+            if not lo <= v <= hi:
+                raise ConfigError(f"{where}.{key}: {v!r} is outside [{lo}, {hi}] (hue in degrees 0-360; "
+                                  f"saturation and intensity 0-1)")
+        if self.h_min >= self.h_max:
+            raise ConfigError(f"{where}.h_min: the hue range [{self.h_min}, {self.h_max}] is empty; "
+                              f"give h_min < h_max")
+        if self.min_area_px < 1:
+            raise ConfigError(f"{where}.min_area_px: expected a positive area, got {self.min_area_px}")
+        return self
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The kept components inside ``window`` = (x0, y0, x1, y1): their pixels (N, 2) as (x, y) in full-image
+    coordinates, the number of components kept and dropped, and the mask of the window."""
+
+    window: tuple[int, int, int, int]
+    pixels: np.ndarray
+    kept: int
+    dropped: int
+    mask: np.ndarray
+
+    @property
+    def found(self) -> bool:
+        return self.kept > 0
+
+
+def hsi(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hue (deg), saturation and intensity (0..1) of every pixel (float32 arrays): the reference form."""
+    b, g, r = (c.astype(np.float32) / 255.0 for c in cv2.split(bgr))
+    i = (r + g + b) / 3.0
+    mn = np.minimum(np.minimum(r, g), b)
+    s = np.where(i > 0, 1.0 - mn / np.maximum(i, 1e-12), 0.0)
+    return _hue(r, g, b), s.astype(np.float32), i
+
+
+def _hue(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
+    num = 0.5 * ((r - g) + (r - b))
+    den = np.sqrt((r - g) ** 2 + (r - b) * (g - b))
+    theta = np.degrees(np.arccos(np.clip(num / np.maximum(den, 1e-12), -1.0, 1.0)))
+    return np.where(b > g, 360.0 - theta, theta).astype(np.float32)
+
+
+def green_mask(bgr: np.ndarray, th: Thresholds) -> np.ndarray:
+    """uint8 mask (255 = needle colour) by the HSI thresholds."""
+    b, g, r = cv2.split(bgr)
+    mask = np.zeros(bgr.shape[:2], np.uint8)
+    cand = (g > r) & (g >= b) if th.h_max <= 180 and th.h_min >= 60 else np.ones(bgr.shape[:2], bool)
+    ys, xs = np.nonzero(cand)
+    if len(xs) == 0:
+        return mask
+    rr = r[ys, xs].astype(np.float32) / 255.0
+    gg = g[ys, xs].astype(np.float32) / 255.0
+    bb = b[ys, xs].astype(np.float32) / 255.0
+    i = (rr + gg + bb) / 3.0
+    s = 1.0 - np.minimum(np.minimum(rr, gg), bb) / np.maximum(i, 1e-12)
+    h = _hue(rr, gg, bb)
+    keep = (h >= th.h_min) & (h <= th.h_max) & (s >= th.s_min) & (i >= th.i_min)
+    mask[ys[keep], xs[keep]] = 255
+    return mask
+
+
+def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] | None = None) -> Segmentation:
+    """Green pixels of the components of at least ``th.min_area_px`` inside ``window`` (full image if None)."""
+    h, w = bgr.shape[:2]
+    x0, y0, x1, y1 = (0, 0, w, h) if window is None else clip_window(window, (w, h))
+    mask = green_mask(bgr[y0:y1, x0:x1], th)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px)[0] + 1
+    if len(big) < n - 1:
+        keep = np.zeros(n, bool)
+        keep[big] = True
+        mask = np.where(keep[labels], 255, 0).astype(np.uint8)
+    ys, xs = np.nonzero(mask)
+    pixels = np.column_stack([xs + x0, ys + y0]).astype(np.float64)
+    return Segmentation((x0, y0, x1, y1), pixels, int(len(big)), int(n - 1 - len(big)), mask)
+
+
+def clip_window(window: tuple[float, float, float, float], size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A window (x0, y0, x1, y1) rounded outward and clipped to the image (w, h)."""
+    w, h = size
+    x0, y0, x1, y1 = window
+    x0, y0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
+    x1, y1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
+    return x0, y0, max(x0, x1), max(y0, y1)
+
+
+def centre_window(size: tuple[int, int], side_px: int) -> tuple[int, int, int, int]:
+    """The start-up search area: a ``side_px`` square in the image centre."""
+    w, h = size
+    return clip_window((w / 2 - side_px / 2, h / 2 - side_px / 2, w / 2 + side_px / 2, h / 2 + side_px / 2), size)
+
+
+def hue_histogram(bgr: np.ndarray, window: tuple[int, int, int, int], bins: int = 36) -> np.ndarray:
+    """Counts of the HSI hue (deg, ``bins`` bins over 0-360) of the window's pixels with S >= 0.05: what a
+    user checks when no green is found (is the white balance off?)."""
+    x0, y0, x1, y1 = window
+    h, s, _ = hsi(bgr[y0:y1, x0:x1])
+    return np.histogram(h[s >= 0.05], bins=bins, range=(0.0, 360.0))[0]

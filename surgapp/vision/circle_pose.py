@@ -1,0 +1,147 @@
+"""The 3D pose of a circle of known radius from its image ellipse: the closed form with both solutions.
+
+A circle's perspective image is an ellipse; the ellipse and the camera centre span an oblique cone, and
+exactly two planes cut that cone in a circle (Safaee-Rad et al. 1992; Shiu & Ahmad).  Each gives one
+centre and one normal; both project to the same ellipse, so the image alone cannot tell them apart.
+
+Written by hand because no maintained library exposes the cone decomposition (OpenCV, scikit-image and
+scikit-surgery fit ellipses but stop there).  The ellipse must be in *undistorted* pixels (``K`` maps
+the normalised image to them): undistort the points first, then fit.
+
+Conventions: camera frame (OpenCV: z forward), metres.  A normal is a plane's line direction: its sign is
+arbitrary, ``normal_angle`` compares them as lines (0-90 degrees).  Each returned normal is chosen to
+point toward the camera (``n . C < 0``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """An image ellipse: centre (px), semi-axes a >= b (px), tilt of the major axis from the x axis (deg)."""
+
+    cx: float
+    cy: float
+    a: float
+    b: float
+    theta_deg: float
+
+    @classmethod
+    def from_cv(cls, box: tuple) -> "Ellipse":
+        """From ``cv2.fitEllipse*``'s ``((cx, cy), (full_w, full_h), angle_deg)`` (full axes, any order)."""
+        (cx, cy), (w, h), angle = box
+        if w >= h:
+            return cls(float(cx), float(cy), float(w) / 2, float(h) / 2, float(angle) % 180.0)
+        return cls(float(cx), float(cy), float(h) / 2, float(w) / 2, (float(angle) + 90.0) % 180.0)
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.array([self.cx, self.cy])
+
+    def conic(self) -> np.ndarray:
+        """The symmetric 3x3 conic C with [x y 1] C [x y 1]^T = 0 on the ellipse (pixels)."""
+        t = math.radians(self.theta_deg)
+        c, s = math.cos(t), math.sin(t)
+        # q = R^T (p - centre): coordinates along the major and minor axes
+        A = np.array([[c, s, -(c * self.cx + s * self.cy)],
+                      [-s, c, -(-s * self.cx + c * self.cy)],
+                      [0.0, 0.0, 1.0]])
+        return A.T @ np.diag([1.0 / self.a ** 2, 1.0 / self.b ** 2, -1.0]) @ A
+
+    def points(self, n: int = 64) -> np.ndarray:
+        """``n`` points on the ellipse (px), (n, 2)."""
+        phi = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        t = math.radians(self.theta_deg)
+        R = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+        return (R @ np.vstack([self.a * np.cos(phi), self.b * np.sin(phi)])).T + self.center
+
+
+@dataclass(frozen=True)
+class CirclePose:
+    """A circle in the camera frame: centre (m), unit plane normal (toward the camera), radius (m)."""
+
+    center: np.ndarray
+    normal: np.ndarray
+    radius: float
+
+    def points(self, angles: np.ndarray, ref: np.ndarray | None = None) -> np.ndarray:
+        """Points on the circle at ``angles`` (rad) measured from ``ref`` (a direction in its plane)."""
+        u, v = plane_basis(self.normal, ref)
+        a = np.asarray(angles, dtype=float)[:, None]
+        return self.center + self.radius * (np.cos(a) * u + np.sin(a) * v)
+
+
+def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal (u, v) spanning the plane of ``normal``, u along ``ref`` projected into it (u x v = n)."""
+    n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    r = np.array([1.0, 0.0, 0.0]) if ref is None else np.asarray(ref, dtype=float)
+    u = r - (r @ n) * n
+    if np.linalg.norm(u) < 1e-9:
+        r = np.array([0.0, 1.0, 0.0])
+        u = r - (r @ n) * n
+    u /= np.linalg.norm(u)
+    return u, np.cross(n, u)
+
+
+def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) -> tuple[CirclePose, CirclePose]:
+    """Both circles of ``radius`` (m) whose image under the pinhole ``K`` is ``ellipse`` (an Ellipse or a
+    3x3 pixel conic).  ValueError when the conic is not a real ellipse in front of the camera."""
+    if radius <= 0:
+        raise ValueError(f"circle radius must be positive, got {radius}")
+    C = ellipse.conic() if isinstance(ellipse, Ellipse) else np.asarray(ellipse, dtype=float)
+    K = np.asarray(K, dtype=float)
+    Q = K.T @ C @ K  # the cone X^T Q X = 0 in camera coordinates
+    Q = (Q + Q.T) / 2
+    w, V = np.linalg.eigh(Q)
+    if np.sum(w > 0) == 1:  # two positive, one negative eigenvalue: flip the sign so
+        w, V = -w[::-1], V[:, ::-1]
+    if not (w[0] < 0 < w[1] <= w[2]):
+        raise ValueError("the conic is not an ellipse seen by this camera (cone eigenvalues have one sign)")
+    l3, l2, l1 = w  # l1 >= l2 > 0 > l3
+    e3, e2, e1 = V[:, 0], V[:, 1], V[:, 2]
+    g1 = math.sqrt(max(l1 - l2, 0.0) / (l1 - l3))
+    g3 = math.sqrt((l2 - l3) / (l1 - l3))
+    Qinv = np.linalg.inv(Q)
+    out = []
+    for s in (1.0, -1.0):
+        n = s * g1 * e1 + g3 * e3
+        n /= np.linalg.norm(n)
+        c = Qinv @ n / (n @ Qinv @ n)  # the section's centre at unit plane distance (n . c = 1)
+        scale = radius / math.sqrt(max(-(c @ Q @ c) / l2, 1e-300))
+        c = c * scale
+        if c[2] < 0:
+            c = -c
+        if n @ c > 0:
+            n = -n
+        out.append(CirclePose(c, n, float(radius)))
+    return out[0], out[1]
+
+
+def fit_ellipse(points_px: np.ndarray) -> Ellipse:
+    """Fitzgibbon's direct least-squares ellipse (``cv2.fitEllipseDirect``) of (N >= 5, 2) points."""
+    pts = np.asarray(points_px, dtype=np.float32).reshape(-1, 2)
+    if len(pts) < 5:
+        raise ValueError(f"an ellipse fit needs at least 5 points, got {len(pts)}")
+    e = Ellipse.from_cv(cv2.fitEllipseDirect(pts))
+    if not (np.isfinite([e.cx, e.cy, e.a, e.b]).all() and e.b > 0):
+        raise ValueError("the points do not determine an ellipse")
+    return e
+
+
+def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
+    """Angle between two plane normals as lines (rad, 0..pi/2)."""
+    a = np.asarray(n1, dtype=float) / np.linalg.norm(n1)
+    b = np.asarray(n2, dtype=float) / np.linalg.norm(n2)
+    return float(math.atan2(np.linalg.norm(np.cross(a, b)), abs(a @ b)))
+
+
+def project_center(pose: CirclePose, K: np.ndarray) -> np.ndarray:
+    """The pinhole image (px) of the circle's centre."""
+    x = np.asarray(K, dtype=float) @ pose.center
+    return x[:2] / x[2]
