@@ -92,7 +92,7 @@ class MarkersPlugin(Plugin):
         evaluation = Evaluation(ctx.frames, truth, specs, ambiguity_threshold=config["ambiguity_threshold"],
                                 coplanar_ids=set(config["coplanar_ids"]), log=ctx.log)
         view = _View(ctx, config)
-        approximate = bool(getattr(getattr(camera, "calibration", None), "approximate", False))
+        approximate = bool(camera.calibration.approximate)
         if approximate:
             ctx.log.warning("markers: the camera's intrinsics are approximate; poses and sizes are not metric")
 
@@ -116,8 +116,8 @@ class MarkersPlugin(Plugin):
 
 
 def _dictionary(config: dict) -> "cv2.aruco.Dictionary":
-    import cv2
-    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config["dictionary"]))
+    from surgapp.vision.boards import aruco_dictionary
+    return aruco_dictionary(config["dictionary"])
 
 
 class _View:
