@@ -72,11 +72,35 @@ def fit_centre_line(pixels_undist: np.ndarray, pixels_raw: np.ndarray | None = N
     points, widths = pixels_undist, np.zeros(0)
     for _ in range(iterations):
         points, widths = centre_line(e, pixels_undist, bin_px=bin_px, min_per_bin=min_per_bin, raw=pixels_raw)
-        if len(points) < 6:
-            raise ValueError(f"the wire's centre line has {len(points)} bins; at least 6 are needed")
-        e = fit_ellipse(points)
-    ends, span = arc_ends(e, points)
+        if len(points) < 8:
+            raise ValueError(f"the wire's centre line has {len(points)} bins; at least 8 are needed")
+        ends, span = arc_ends(e, points)
+        inner = _inner(e, points)  # the bins at the wire's ends hold its end caps: off the axis
+        e = fit_ellipse(points[inner])
+        keep = inner & (_residuals(e, points) < 3.0 * max(np.median(_residuals(e, points[inner])), 0.05))
+        e = fit_ellipse(points[keep])
     return ArcFit(e, points, widths, ends, span)
+
+
+def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
+    """All but the ``drop`` points nearest each end of the arc (by position along the ellipse)."""
+    psi = ellipse_angles(e, points)[0]
+    order = np.argsort(psi)
+    a = psi[order]
+    gaps = np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))
+    along = np.roll(order, -(int(np.argmax(gaps)) + 1))
+    keep = np.ones(len(points), bool)
+    keep[along[:drop]] = keep[along[-drop:]] = False
+    return keep
+
+
+def _residuals(e: Ellipse, points: np.ndarray) -> np.ndarray:
+    """Sampson distances (px) of points to the ellipse."""
+    C = e.conic()
+    h = np.column_stack([points, np.ones(len(points))])
+    q = np.einsum("ij,jk,ik->i", h, C, h)
+    g = 2 * (h @ C[:, :2])
+    return np.abs(q) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)
 
 
 def ellipse_angles(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

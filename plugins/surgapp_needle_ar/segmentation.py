@@ -93,13 +93,19 @@ def green_mask(bgr: np.ndarray, th: Thresholds) -> np.ndarray:
     return mask
 
 
-def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] | None = None) -> Segmentation:
-    """Green pixels of the components of at least ``th.min_area_px`` inside ``window`` (full image if None)."""
+def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] | None = None, *,
+            touching: tuple[int, int, int, int] | None = None) -> Segmentation:
+    """Green pixels of the components of at least ``th.min_area_px`` inside ``window`` (full image if None);
+    with ``touching``, only the components with a pixel in that box (the start-up area a needle passes)."""
     h, w = bgr.shape[:2]
     x0, y0, x1, y1 = (0, 0, w, h) if window is None else clip_window(window, (w, h))
     mask = green_mask(bgr[y0:y1, x0:x1], th)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px)[0] + 1
+    if touching is not None and len(big):
+        tx0, ty0, tx1, ty1 = touching
+        sub = labels[max(ty0 - y0, 0):max(ty1 - y0, 0), max(tx0 - x0, 0):max(tx1 - x0, 0)]
+        big = np.intersect1d(big, np.unique(sub))
     if len(big) < n - 1:
         keep = np.zeros(n, bool)
         keep[big] = True

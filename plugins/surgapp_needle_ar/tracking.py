@@ -73,6 +73,10 @@ class NeedleTracker:
         seg = segment(image, self.thresholds, win)
         t1 = time.perf_counter()
         steps = {"segment": (t1 - t0) * 1e3}
+        if seg.found and update and not self.window.initialised and window is None:
+            # found in the start-up area: the whole needle is the components passing through it
+            seg = segment(image, self.thresholds, touching=win)
+            win = (0, 0, *self.window.size)
         if not seg.found or len(seg.pixels) < 10:
             if update:
                 self.score.miss()
