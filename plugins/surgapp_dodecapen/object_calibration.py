@@ -32,6 +32,7 @@ from surgapp.sim.pen import square_corners
 from surgapp.vision.pnp import PnPError, solve_pnp, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel, validate
+from surgapp.vision.so3 import right_jacobian, skew
 
 #: candidates within this corner displacement (m) of a pair's medoid are averaged into its transform
 INLIER_DISTANCE = 0.002
@@ -259,7 +260,7 @@ class _Refinement:
         n = len(self.obs_m)
         Rm = Rotation.from_rotvec(xm[:, :3]).as_matrix() if nm else np.zeros((0, 3, 3))
         Rf = Rotation.from_rotvec(xf[:, :3]).as_matrix()
-        Jrm, Jrf = _right_jacobian(xm[:, :3]), _right_jacobian(xf[:, :3])
+        Jrm, Jrf = right_jacobian(xm[:, :3]), right_jacobian(xf[:, :3])
         moved = self.obs_slot >= 0
         s = np.where(moved, self.obs_slot, 0)
         S = np.broadcast_to(self.square, (n, 4, 3))
@@ -274,7 +275,7 @@ class _Refinement:
         dproj[..., 0, 2] = -self.f * C[..., 0] / z ** 2
         dproj[..., 1, 2] = -self.f * C[..., 1] / z ** 2
         # d C / d frame pose: rotation -R [P]x Jr, translation I / MM
-        dC_rf = -np.einsum("nij,nkjl,nlm->nkim", R, _skew(P), Jrf[self.obs_f])
+        dC_rf = -np.einsum("nij,nkjl,nlm->nkim", R, skew(P), Jrf[self.obs_f])
         blocks_f = np.concatenate([np.einsum("nkab,nkbc->nkac", dproj, dC_rf),
                                    dproj / MM], axis=3)  # (n, 4, 2, 6)
         rows = np.arange(8 * n).reshape(n, 4, 2)
@@ -286,7 +287,7 @@ class _Refinement:
         if nm and moved.any():
             o = np.flatnonzero(moved)
             RmRs = Rm[s[o]]
-            dP_rm = -np.einsum("nij,kjl,nlm->nkim", RmRs, _skew(self.square), Jrm[s[o]])  # (o, 4, 3, 3)
+            dP_rm = -np.einsum("nij,kjl,nlm->nkim", RmRs, skew(self.square), Jrm[s[o]])  # (o, 4, 3, 3)
             dC_rm = np.einsum("nij,nkjl->nkil", R[o], dP_rm)
             dC_tm = np.broadcast_to(R[o][:, None] / MM, (len(o), 4, 3, 3))
             blocks_m = np.concatenate([np.einsum("nkab,nkbc->nkac", dproj[o], dC_rm),
@@ -320,26 +321,6 @@ class _Refinement:
     def rms(self) -> float:
         r = self.residuals(self.x).reshape(-1, 2)
         return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1)))) if len(r) else float("nan")
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """[v]x for a stack of vectors (..., 3) -> (..., 3, 3)."""
-    out = np.zeros(v.shape + (3,))
-    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
-    return out
-
-
-def _right_jacobian(r: np.ndarray) -> np.ndarray:
-    """SO(3)'s right Jacobian of rotation vectors (n, 3) -> (n, 3, 3)."""
-    theta = np.linalg.norm(r, axis=1)[:, None, None]
-    K = _skew(r)
-    small = theta < 1e-6
-    t = np.where(small, 1.0, theta)
-    a = np.where(small, 0.5, (1 - np.cos(t)) / t ** 2)
-    b = np.where(small, 1 / 6, (t - np.sin(t)) / t ** 3)
-    return np.eye(3) - a * K + b * (K @ K)
 
 
 def _oblique_deg(T_camera_marker: np.ndarray) -> float:

@@ -54,7 +54,7 @@ class PenModel:
     def normals(self) -> np.ndarray:
         """(N, 3) outward marker normals (the side the printed face looks to)."""
         c = self.corners
-        n = np.cross(c[:, 1] - c[:, 0], c[:, 3] - c[:, 0])
+        n = np.cross(c[:, 3] - c[:, 0], c[:, 1] - c[:, 0])  # TL->BL x TL->TR: out of the printed face
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def with_tip(self, tip: np.ndarray, **meta: Any) -> "PenModel":

@@ -196,10 +196,8 @@ def atlas(layout: DodecahedronLayout, geometry: PenGeometry, marker_px: int = 30
         C = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]])
         M_idx = np.linalg.inv(C) @ M @ C
         sub = img[y0:y0 + tile, x0:x0 + tile]
-        warped = cv2.warpAffine(marker, M_idx[:2], (tile, tile), flags=cv2.INTER_AREA, borderValue=255)
-        mask = cv2.warpAffine(np.full_like(marker, 255), M_idx[:2], (tile, tile), flags=cv2.INTER_LINEAR,
-                              borderValue=0).astype(np.float32) / 255
-        sub[:] = np.round(warped * mask + sub * (1 - mask)).astype(np.uint8)
+        # The tile is white around the marker, so a white border value blends the edges linearly.
+        sub[:] = cv2.warpAffine(marker, M_idx[:2], (tile, tile), flags=cv2.INTER_LINEAR, borderValue=255)
     rgb = np.repeat(img[:, :, None], 3, axis=2)
     return Texture(rgb, float(marker_px), "pen", {"dictionary": geometry.dictionary, "ids": geometry.ids}), uv
 

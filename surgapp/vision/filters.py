@@ -1,0 +1,152 @@
+"""A pose Kalman filter on ``cv2.KalmanFilter``: translation and rotation vector with their velocities.
+
+The state is ``[t, r, dt/dt, dr/dt]`` (constant velocity, white-acceleration process noise) as in paper 002
+(eq. 3-8).  The rotation is filtered *relative to the last estimate*: ``R = R_anchor exp([r]x)``, and after
+each step the anchor absorbs ``r``.  So the filtered rotation vector stays small and never crosses the
++-180 deg wrap where an absolute rotation vector jumps (the lag the paper's Fig. 7 shows at +-200 deg).
+
+``step(T or None, stamp)`` is the whole loop: it predicts through dropouts for ``max_predict_s`` (status
+``"predicting"``), then holds the last pose with status ``"lost"`` until a measurement comes back, when it
+re-initialises (``"tracking"``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from surgapp.errors import ConfigError
+from surgapp.vision.so3 import right_jacobian
+
+STATUSES = ("tracking", "predicting", "lost", "waiting")
+
+
+@dataclass(frozen=True)
+class FilteredPose:
+    """The filter's output at one stamp.  ``T`` is None only before the first measurement."""
+
+    T: np.ndarray | None
+    status: str  # tracking | predicting | lost | waiting
+    since_measurement_s: float  # time since the last measurement (0 when this step had one)
+    velocity: np.ndarray  # (6,) translation (m/s) and rotation (rad/s, anchor frame)
+
+
+class PoseKalmanFilter:
+    """Constant-velocity Kalman filter of a 6-DOF pose (``T_a_b`` 4x4, metres)."""
+
+    def __init__(self, *, accel_sigma_m: float = 2.0, angular_accel_sigma_rad: float = 20.0,
+                 meas_sigma_m: float = 3e-4, meas_sigma_rad: float = 3e-3, max_predict_s: float = 0.3) -> None:
+        for name, v in (("accel_sigma_m", accel_sigma_m), ("angular_accel_sigma_rad", angular_accel_sigma_rad),
+                        ("meas_sigma_m", meas_sigma_m), ("meas_sigma_rad", meas_sigma_rad)):
+            if not (v > 0 and np.isfinite(v)):
+                raise ConfigError(f"PoseKalmanFilter.{name}: expected a positive number, got {v!r}")
+        if not max_predict_s >= 0:
+            raise ConfigError(f"PoseKalmanFilter.max_predict_s: expected >= 0 s, got {max_predict_s!r}")
+        self.q = np.array([accel_sigma_m] * 3 + [angular_accel_sigma_rad] * 3)
+        self.r = np.array([meas_sigma_m] * 3 + [meas_sigma_rad] * 3)
+        self.max_predict_s = float(max_predict_s)
+        self.kf = cv2.KalmanFilter(12, 6, 0, cv2.CV_64F)
+        self.kf.measurementMatrix = np.hstack([np.eye(6), np.zeros((6, 6))])
+        self.anchor: np.ndarray | None = None  # rotation the state's r is relative to
+        self.stamp: float | None = None
+        self.last_measurement: float | None = None
+        self.T: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ the loop
+
+    def step(self, T_measured: np.ndarray | None, stamp: float,
+             measurement_covariance: np.ndarray | None = None) -> FilteredPose:
+        """Advance to ``stamp`` and fuse ``T_measured`` (None: no detection this frame).
+
+        ``measurement_covariance`` (6x6, rvec then tvec order as ``surgapp.vision.pnp.pose_covariance``)
+        replaces the configured measurement noise for this step."""
+        if T_measured is not None:
+            T_measured = np.asarray(T_measured, dtype=float)
+            if self.T is None or self.status_at(stamp) == "lost":
+                self.reset(T_measured, stamp)
+                return self._out("tracking", stamp)
+            self._predict(stamp)
+            self._correct(T_measured, measurement_covariance)
+            self.last_measurement = stamp
+            return self._out("tracking", stamp)
+        status = self.status_at(stamp)
+        if status == "predicting":
+            self._predict(stamp)
+        return self._out(status, stamp)
+
+    def status_at(self, stamp: float) -> str:
+        if self.T is None:
+            return "waiting"
+        return "predicting" if stamp - self.last_measurement <= self.max_predict_s + 1e-9 else "lost"
+
+    def reset(self, T: np.ndarray, stamp: float) -> None:
+        """Start from pose ``T`` at rest."""
+        self.anchor = T[:3, :3].copy()
+        state = np.zeros((12, 1))
+        state[:3, 0] = T[:3, 3]
+        self.kf.statePost = state
+        P = np.diag(np.concatenate([self.r ** 2, (10 * self.r) ** 2]))
+        self.kf.errorCovPost = P
+        self.stamp = self.last_measurement = float(stamp)
+        self.T = T.copy()
+
+    # ------------------------------------------------------------------ Kalman steps
+
+    def _predict(self, stamp: float) -> None:
+        dt = max(float(stamp) - self.stamp, 0.0)
+        A = np.eye(12)
+        A[:6, 6:] = dt * np.eye(6)
+        self.kf.transitionMatrix = A
+        q2 = self.q ** 2
+        Q = np.zeros((12, 12))
+        Q[:6, :6] = np.diag(q2 * dt ** 4 / 4)
+        Q[:6, 6:] = Q[6:, :6] = np.diag(q2 * dt ** 3 / 2)
+        Q[6:, 6:] = np.diag(q2 * dt ** 2)
+        self.kf.processNoiseCov = Q + 1e-15 * np.eye(12)
+        self.kf.predict()
+        # predict() leaves statePost alone; make the prediction the current estimate (dropouts chain)
+        self.kf.statePost = self.kf.statePre.copy()
+        self.kf.errorCovPost = self.kf.errorCovPre.copy()
+        self.stamp = float(stamp)
+        self._reanchor()
+
+    def _correct(self, T: np.ndarray, covariance: np.ndarray | None) -> None:
+        z = np.zeros((6, 1))
+        z[:3, 0] = T[:3, 3]
+        z[3:, 0] = Rotation.from_matrix(self.anchor.T @ T[:3, :3]).as_rotvec()
+        if covariance is not None:
+            C = np.asarray(covariance, dtype=float)
+            R = np.zeros((6, 6))
+            R[:3, :3], R[3:, 3:] = C[3:, 3:], C[:3, :3]
+            R[:3, 3:], R[3:, :3] = C[3:, :3], C[:3, 3:]
+            # rvec errors -> rotation errors about the camera axes (left Jacobian) -> about the anchor's axes
+            Ra = np.eye(6)
+            rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+            Ra[3:, 3:] = self.anchor.T @ right_jacobian(rvec).T
+            R = Ra @ R @ Ra.T
+        else:
+            R = np.diag(self.r ** 2)
+        self.kf.measurementNoiseCov = R + 1e-15 * np.eye(6)
+        self.kf.statePre = self.kf.statePost.copy()
+        self.kf.errorCovPre = self.kf.errorCovPost.copy()
+        self.kf.correct(z)
+        self._reanchor()
+
+    def _reanchor(self) -> None:
+        """Fold the state's rotation into the anchor so that the filtered rotation vector stays near zero."""
+        s = self.kf.statePost.copy()
+        self.anchor = self.anchor @ Rotation.from_rotvec(s[3:6, 0]).as_matrix()
+        s[3:6, 0] = 0.0
+        self.kf.statePost = s
+        T = np.eye(4)
+        T[:3, :3] = self.anchor
+        T[:3, 3] = s[:3, 0]
+        self.T = T
+
+    def _out(self, status: str, stamp: float) -> FilteredPose:
+        since = 0.0 if self.last_measurement is None else max(float(stamp) - self.last_measurement, 0.0)
+        velocity = self.kf.statePost[6:, 0].copy() if self.T is not None else np.zeros(6)
+        return FilteredPose(None if self.T is None else self.T.copy(), status, since, velocity)
