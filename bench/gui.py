@@ -114,12 +114,16 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
         print(f"bench/gui.py: cannot load {session}: {win.session_info.text()}", file=sys.stderr)
         return 1
     painted, shown, timer_late, event_s = [], [], [], []
+    plugin_s: dict[int, tuple[float, float]] = {}
     win.ar_view.paint_listeners.append(painted.append)
 
     def on_scene(scene) -> None:  # the frames the camera delivered (the plugin shows each one it grabs)
         bg = scene.background
         if bg is not None and (not shown or shown[-1][1] != bg.index):
             shown.append((time.monotonic(), bg.index))
+            frames = win.worker.frames if win.worker is not None else None
+            if frames is not None:  # camera stamp to the plugin's show_frame: the plugin's own share
+                plugin_s[bg.index] = (frames.now() - bg.stamp, time.monotonic())
 
     probe = {"next": None}
 
@@ -158,7 +162,7 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     if o is None or o.status != "completed":
         print(f"bench/gui.py: the {size} run did not complete: {getattr(o, 'error', None)}", file=sys.stderr)
         return 1
-    figures = summarise(painted, shown, timer_late, event_s, win)
+    figures = summarise(painted, shown, timer_late, event_s, win, plugin_s)
     camera = outcome["worker"].ctx.devices["camera"]
     stamps = camera._stamps or []
     figures["recorded_fps"] = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else float("nan")
@@ -170,7 +174,7 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     return 0
 
 
-def summarise(painted: list, shown: list, timer_late: list, event_s: list, win) -> dict:
+def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, plugin_s: dict) -> dict:
     """The figures of one run, over the time after the warm-up second."""
     t0 = (shown[0][0] if shown else 0.0) + WARMUP_S
     t1 = shown[-1][0] if shown else 0.0
@@ -178,6 +182,8 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win) 
     disp = [p for p in painted if t0 <= p.at <= t1 + 0.2]
     span = max(1e-9, t1 - t0)
     lat = sorted(p.latency_s * 1000 for p in disp if p.latency_s is not None)
+    plugin = sorted(plugin_s[p.index][0] * 1000 for p in disp if p.index in plugin_s)
+    view_ms = sorted((p.at - plugin_s[p.index][1]) * 1000 for p in disp if p.index in plugin_s)
 
     def q(v: list, f: float) -> float:
         return float(v[min(len(v) - 1, int(round(f * (len(v) - 1))))]) if v else float("nan")
@@ -188,6 +194,9 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win) 
         "displayed_fps": len(disp) / span,
         "latency_ms_median": q(lat, 0.5),
         "latency_ms_p95": q(lat, 0.95),
+        "plugin_ms_median": q(plugin, 0.5),  # camera stamp to the plugin's show_frame (detection, recording)
+        "view_ms_median": q(view_ms, 0.5),  # show_frame to the paint: the view's own share of the latency
+        "view_ms_p95": q(view_ms, 0.95),
         "frames_delivered": len(shown),
         "frames_displayed": len(painted),
         "dropped_by_view": view.slot.dropped,
@@ -205,11 +214,14 @@ def report(results: dict[str, dict]) -> None:
     print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; frames whose "
           "time passed while the plugin was busy are skipped, as a live camera drops them)")
     print(f"{'size':>9} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
-          f"{'prepare':>8} {'paint':>6} {'overlay renders':>15} {'event p95/max':>14}")
+          f"{'plugin':>7} {'view':>12} {'prepare':>8} {'paint':>6} {'overlay renders':>15} {'event p95/max':>14}")
     for size, r in results.items():
         print(f"{size:>9} {r['camera_fps']:10.1f} {r['displayed_fps']:13.1f} {r['latency_ms_median']:12.1f} ms "
-              f"{r['latency_ms_p95']:4.0f} ms {r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms "
+              f"{r['latency_ms_p95']:4.0f} ms {r['plugin_ms_median']:4.0f} ms {r['view_ms_median']:3.0f}/{r['view_ms_p95']:3.0f} ms "
+              f"{r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms "
               f"{r['overlay_renders']:15d} {r['event_ms_p95']:5.1f}/{r['event_ms_max']:.0f} ms")
+    print("latency = camera stamp to paint = plugin (stamp to its show_frame: detection, recording) + view "
+          "(show_frame to paint, median/p95)")
     print("targets: >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, events <= 50 ms")
 
 

@@ -113,6 +113,7 @@ class MainWindow(QMainWindow):
         self.renders = 0  # world view redraws since the window opened
         self._tick_errors: set[str] = set()
         self._tick = 0
+        self._texture_dir: Path | None = None  # the world view's target textures as PNG files
         self._build_views()
         self._unsubs: list[Any] = self._subscribe_views()
         self._build_actions()
@@ -459,6 +460,7 @@ class MainWindow(QMainWindow):
         for u in self._unsubs:
             u()
         self.sink = VisualSink()  # a fresh scene for each run
+        self.world_view.show_world([])
         self._unsubs = self._subscribe_views()
         self.frames = None
         self.results_panel.clear()
@@ -478,8 +480,17 @@ class MainWindow(QMainWindow):
 
     def _on_context(self, ctx: Any) -> None:
         self.frames = ctx.frames
+        self._show_world(ctx)
         self._unsubs.append(ctx.frames.subscribe(lambda *_: self._mark_dirty()))
         self._dirty = True
+
+    def _show_world(self, ctx: Any) -> None:
+        """The run's robots (URDF link meshes), targets (textured), primitives and camera frusta in the 3D view."""
+        import tempfile
+        from surgapp.render.world_items import world_items
+        if self._texture_dir is None:
+            self._texture_dir = Path(tempfile.mkdtemp(prefix="surgapp-gui-textures-"))
+        self.world_view.show_world(world_items(ctx.world, dict(ctx.devices), self._texture_dir))
 
     def _mark_dirty(self, *_: Any) -> None:
         self._dirty = True
@@ -686,4 +697,6 @@ class MainWindow(QMainWindow):
         logging.getLogger().removeHandler(self.log_handler)
         self.ar_view.shutdown()
         self.world_view.GetRenderWindow().Finalize()
+        if self._texture_dir is not None:
+            shutil.rmtree(self._texture_dir, ignore_errors=True)
         super().closeEvent(event)

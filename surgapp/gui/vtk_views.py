@@ -23,13 +23,14 @@ from vtkmodules.vtkInteractionStyle import vtkInteractorStyleTrackballCamera  # 
 from vtkmodules.vtkRenderingAnnotation import vtkAxesActor  # noqa: E402
 from vtkmodules.vtkInteractionWidgets import vtkOrientationMarkerWidget  # noqa: E402
 from vtkmodules.vtkCommonDataModel import vtkImageData  # noqa: E402
-from vtkmodules.vtkRenderingCore import vtkActor, vtkPolyDataMapper, vtkRenderer, vtkTexture  # noqa: E402
+from vtkmodules.vtkRenderingCore import (vtkActor, vtkBillboardTextActor3D, vtkPolyDataMapper, vtkRenderer,  # noqa: E402
+                                         vtkTexture)
 
 from surgapp.render.ar_view import BACKDROP, bgr_to_vtk_image  # noqa: E402
 from surgapp.render.offscreen import read_pixels  # noqa: E402
 from surgapp.render.scene import (FramesLayer, PoseCache, SceneLayer, choose_root,  # noqa: E402
-                                  frustum_polydata, image_plane_polydata, vtk_matrix)
-from surgapp.plugin.visuals import Scene  # noqa: E402
+                                  frustum_polydata, image_plane_polydata, polyline_polydata, vtk_matrix)
+from surgapp.plugin.visuals import Mesh, Scene  # noqa: E402
 
 
 class VTKView(QVTKRenderWindowInteractor):
@@ -59,7 +60,15 @@ class VTKView(QVTKRenderWindowInteractor):
 
 
 class WorldView(VTKView):
-    """The registry's frames as axes (tree edges dashed), the scene's meshes, and the AR camera's frustum."""
+    """The registry's frames as axes (tree edges dashed), the scene's meshes, the run's robots, targets
+    and cameras (``show_world``), the AR camera's frustum with its current picture and its path so far.
+
+    Only important frames are named (the root, the AR camera, frames a plugin draws axes at); the name
+    of any other frame appears when the pointer is over its origin.
+    """
+
+    TRAIL_POINTS = 3000
+    HOVER_PX = 14
 
     def __init__(self, parent: QWidget | None = None, axis_length: float = 0.05) -> None:
         super().__init__(parent)
@@ -71,6 +80,23 @@ class WorldView(VTKView):
         self.GetRenderWindow().GetInteractor().SetInteractorStyle(vtkInteractorStyleTrackballCamera())
         self.frames_layer = FramesLayer(self.renderer, axis_length=axis_length)
         self.scene_layer = SceneLayer(self.renderer)
+        self.world_layer = SceneLayer(self.renderer)  # robots, targets, cameras of the run (show_world)
+        self._world_scene = Scene()
+        self._trail: list[np.ndarray] = []
+        self._trail_actor = vtkActor()
+        self._trail_actor.SetMapper(vtkPolyDataMapper())
+        self._trail_actor.GetProperty().SetColor(1.0, 0.55, 0.2)
+        self._trail_actor.GetProperty().SetLineWidth(2.0)
+        self._trail_actor.GetProperty().LightingOff()
+        self.renderer.AddActor(self._trail_actor)
+        self._hover = vtkBillboardTextActor3D()
+        self._hover.GetTextProperty().SetFontSize(13)
+        self._hover.GetTextProperty().SetColor(1.0, 0.9, 0.5)
+        self._hover.SetDisplayOffset(8, 6)
+        self._hover.VisibilityOff()
+        self.renderer.AddActor(self._hover)
+        self.hovered: str | None = None
+        self.setMouseTracking(True)
         self._frustum = vtkActor()
         self._frustum.SetMapper(vtkPolyDataMapper())
         self._frustum.GetProperty().SetColor(1.0, 0.78, 0.25)
@@ -118,15 +144,63 @@ class WorldView(VTKView):
         if root != self.root:
             self.root, self._framed, self._user_moved = root, 0, False
         poses = PoseCache(frames, root or "__none__")
+        self.frames_layer.important = important_frames(scene, root)
         self.frames_layer.update(poses, frames.edges() if root is not None else [])
         self.scene_layer.update(scene, poses)
+        self.world_layer.update(self._world_scene, poses)
         self._place_frustum(scene, poses)
+        self._extend_trail(poses.get(scene.camera_frame) if scene.camera_frame else None)
         if root is not None:
             n = len(self.frames_layer.placed)
             if n > self._framed and not self._user_moved:
                 self.reset_camera()
                 self._framed = n
         self.GetRenderWindow().Render()
+
+    def show_world(self, items: list[Any]) -> None:
+        """Draw these items (``surgapp.render.world_items``) with the scene; placed by the registry."""
+        self._world_scene = Scene({it.key: it for it in items})
+        self._trail = []
+
+    def _extend_trail(self, T: np.ndarray | None) -> None:
+        """The AR camera's path: a point each time it moved more than 2 mm."""
+        if T is None:
+            return
+        p = T[:3, 3].copy()
+        if self._trail and np.linalg.norm(p - self._trail[-1]) < 0.002:
+            return
+        self._trail = (self._trail + [p])[-self.TRAIL_POINTS:]
+        if len(self._trail) >= 2:
+            self._trail_actor.GetMapper().SetInputData(polyline_polydata(np.array(self._trail)))
+
+    def mouseMoveEvent(self, ev: Any) -> None:
+        super().mouseMoveEvent(ev)
+        if ev.buttons():
+            return
+        pos = ev.position() if hasattr(ev, "position") else ev.pos()
+        name = self.frame_at(float(pos.x()), float(self.height() - pos.y()))
+        if name != self.hovered:
+            self.hovered = name
+            if name is None:
+                self._hover.VisibilityOff()
+            else:
+                self._hover.SetInput(name)
+                self._hover.SetPosition(*self.frames_layer.placed[name][:3, 3])
+                self._hover.VisibilityOn()
+            self.GetRenderWindow().Render()
+
+    def frame_at(self, x: float, y: float) -> str | None:
+        """The frame whose origin is drawn nearest the display point (x, y from the bottom), within HOVER_PX."""
+        best, best_d = None, float(self.HOVER_PX)
+        ratio = self.devicePixelRatioF() or 1.0
+        for name, T in self.frames_layer.placed.items():
+            self.renderer.SetWorldPoint(*T[:3, 3], 1.0)
+            self.renderer.WorldToDisplay()
+            dx, dy, _ = self.renderer.GetDisplayPoint()
+            d = float(np.hypot(dx / ratio - x, dy / ratio - y))
+            if d < best_d:
+                best, best_d = name, d
+        return best
 
     def _place_frustum(self, scene: Scene, poses: PoseCache) -> None:
         bg = scene.background
@@ -167,6 +241,13 @@ class WorldView(VTKView):
         cam.SetViewUp(0, 0, 1)
         self.renderer.ResetCamera()
         self.renderer.ResetCameraClippingRange()
+
+
+def important_frames(scene: Scene, root: str | None) -> set[str]:
+    """The frames the world view names: its root, the AR camera, and frames a plugin draws axes at."""
+    out = {f for f in (root, scene.camera_frame) if f}
+    out.update(it.frame for it in scene.items.values() if isinstance(it, Mesh) and it.primitive == "axes")
+    return out
 
 
 def composite_grab(window: QWidget, views: list[VTKView]) -> QPixmap:

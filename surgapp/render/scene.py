@@ -348,13 +348,15 @@ def choose_root(frames: Any) -> str | None:
 
 
 class FramesLayer:
-    """Every registry frame as a small RGB axes triad with its name, and the tree's edges as grey lines."""
+    """Every registry frame as a small RGB axes triad, the tree's edges as grey lines, and the names of
+    the ``important`` frames (all when None; the world view shows the others on hover)."""
 
     def __init__(self, renderer, axis_length: float = 0.05, labels: bool = True, max_labels: int = 80) -> None:
         self.renderer = renderer
         self.axis_length = axis_length
         self.labels = labels
         self.max_labels = max_labels
+        self.important: set[str] | None = None  # label only these frames (None: every frame)
         self._axes = vtkActor()
         self._axes.SetMapper(vtkPolyDataMapper())
         self._axes.GetMapper().SetScalarModeToUseCellData()
@@ -398,7 +400,8 @@ class FramesLayer:
     def _update_labels(self, placed: dict[str, np.ndarray]) -> None:
         """One label per spot: frames closer than a fifth of an axis share it ("tag23 · marker_23")."""
         groups: list[tuple[np.ndarray, list[str]]] = []
-        for name, T in list(placed.items())[: self.max_labels]:
+        shown = [(n, T) for n, T in placed.items() if self.important is None or n in self.important]
+        for name, T in shown[: self.max_labels]:
             p = T[:3, 3]
             for q, names in groups:
                 if np.linalg.norm(p - q) < 0.2 * self.axis_length:

@@ -130,10 +130,11 @@ def due() -> bool:
 
 
 def send(image: np.ndarray, K: np.ndarray, dist: np.ndarray | None, frame: str, items: Sequence[Any] = (),
-         index: int = 0) -> bool:
+         index: int | None = None) -> bool:
     """Send one frame (BGR uint8) with its Overlay2D / Text items; False when not sent.
 
-    Never raises: a preview that cannot be delivered (the run's window closed) turns itself off."""
+    ``index`` defaults to the number of frames this process sent before.  Never raises: a preview that
+    cannot be delivered (the run's window closed) turns itself off."""
     cfg = _config()
     if cfg is None or _state["broken"]:
         return False
@@ -142,7 +143,8 @@ def send(image: np.ndarray, K: np.ndarray, dist: np.ndarray | None, frame: str, 
     img = np.ascontiguousarray(image, dtype=np.uint8)
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
-    head = {"token": token, "frame": frame, "index": int(index), "shape": list(img.shape),
+    head = {"token": token, "frame": frame, "index": int(_state["sent"] if index is None else index),
+            "shape": list(img.shape),
             "K": np.asarray(K, float).reshape(-1).tolist(),
             "dist": [] if dist is None else np.asarray(dist, float).reshape(-1).tolist(),
             "items": [_item_dict(it) for it in items]}
