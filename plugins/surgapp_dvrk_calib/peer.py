@@ -35,8 +35,15 @@ def _ts(T: np.ndarray) -> list[np.ndarray]:
     return [np.ascontiguousarray(t.reshape(3, 1)) for t in T[:, :3, 3]]
 
 
-def base_in_tracker(Q: np.ndarray, T_N_Mt: np.ndarray, nominal: DHTable) -> dict[str, np.ndarray]:
-    """g_NP per OpenCV method from joint samples Q (n, 6) and the tracker's Mt poses (n, 4, 4)."""
+def base_in_tracker(Q: np.ndarray, T_N_Mt: np.ndarray, nominal: DHTable, *, max_samples: int = 60) -> dict[str, np.ndarray]:
+    """g_NP per OpenCV method from joint samples Q (n, 6) and the tracker's Mt poses (n, 4, 4).
+
+    OpenCV's AX = XB solvers use every pair of poses (their time grows with n squared: 205 samples took
+    3-9 s per method here), so at most ``max_samples`` evenly spaced samples of the sweeps are used.
+    """
+    if len(Q) > max_samples:
+        pick = np.round(np.linspace(0, len(Q) - 1, max_samples)).astype(int)
+        Q, T_N_Mt = Q[pick], T_N_Mt[pick]
     FK = np.array([nominal.fk(q) for q in Q])  # T_P_tip
     inv_FK = np.array([invert(T) for T in FK])  # T_tip_P: eye-to-hand passes these as "gripper2base"
     out = {}

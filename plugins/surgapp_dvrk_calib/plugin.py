@@ -56,6 +56,7 @@ class DvrkCalibPlugin(Plugin):
         Param("update_configurations", int, 5, "passive-joint configurations for the online update test", min=0),
         Param("update_sets", int, 5, "board poses reached per update configuration", min=1),
         Param("peer", bool, True, "run OpenCV's hand-eye with the nominal kinematics on the same data"),
+        Param("peer_samples", int, 60, "sweep samples the hand-eye peer uses (its solvers grow with n squared)", min=3),
         Param("truth_tip", str, "psm_true_tool_tip", "simulation: registry frame of the true tool tip"),
         Param("truth_poi_grid", str, "poi_board_grid", "simulation: registry frame of the true validation board"),
         Param("staging", dict, STAGING, "simulation: the world bodies the staging moves"),

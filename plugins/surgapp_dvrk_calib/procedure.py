@@ -104,7 +104,7 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         t0 = time.perf_counter()
         Q = np.array([s.q for s in sweep])
         M = np.array([s.T_N_Mt for s in sweep])
-        for name, T_N_P in peer.base_in_tracker(Q, M, _nominal(robot)).items():
+        for name, T_N_P in peer.base_in_tracker(Q, M, _nominal(robot), max_samples=config["peer_samples"]).items():
             peers[name] = invert(T_N_P) @ snap.T_N_Mc @ s1.T_Mc_C  # g_PN g_NMc g_McC
         timer("peer_calibration", t0)
 
@@ -188,6 +188,7 @@ def _board_poses(ctx: Any, staging: Any, view: BoardView, calib: Any, n: int, at
             raise PluginError(f"validation: the camera found the validation board in only {got} of {tries - 1} "
                               f"placements; check its table (params.poi_board) and that it lies in view")
         staging.place_poi_board()
+        ctx.device("psm").home()  # the shaft out of the camera's view of the board
         found = view(camera.grab(), calib)
         if isinstance(found, BoardPose):
             got += 1

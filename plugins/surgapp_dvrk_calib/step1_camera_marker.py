@@ -2,11 +2,11 @@
 
 Each sample pairs the board pose seen by the camera (corners -> PnP -> g_CD) with the tracker's reading
 of the board and camera markers (g_MdMc, eq. 1).  Eq. 4 gives one g_McC per sample; eq. 5 combines them
-by minimising, over g_McC, the sum of per-sample errors of g_x = g_McC inv(g_DC) inv(g_MdD) g_MdMc
-(identity when everything agrees): translation |p_x| plus alpha times the rotation angle.  SciPy's
-``least_squares`` with a soft-L1 loss stands in for the paper's fmincon on the unsquared sum (the same
-robustness to a bad sample, a smooth problem); samples whose error is far above the rest are reported
-as outliers and left out of a second pass.
+by minimising, over g_McC, the per-sample errors of g_x = g_McC inv(g_DC) inv(g_MdD) g_MdMc (identity
+when everything agrees): translation p_x and alpha times the rotation.  SciPy's ``least_squares`` (squared
+errors) stands in for the paper's fmincon on the unsquared sum: the unsquared (robust) forms were biased
+on synthetic data here.  Robustness comes from the outlier test instead: samples whose eq. 5 error is far
+above the rest (median + k MAD) are reported and left out of a second pass.
 
 ``collect`` gathers the samples from the devices while the board moves (a scripted motion in the
 simulation, a person's hand on the real setup): every dropped sample is counted with its reason.
@@ -102,11 +102,13 @@ def _optimise(start: np.ndarray, samples: list[BoardSample], T_Md_D: np.ndarray,
 
     def fun(x: np.ndarray) -> np.ndarray:
         G = pose(x) @ B
-        rot = Rotation.from_matrix(G[:, :3, :3]).as_rotvec()
+        R = G[:, :3, :3]  # near identity: its rotation vector is the antisymmetric part
+        rot = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
         return np.concatenate([G[:, :3, 3], alpha * rot], axis=1).ravel()
 
-    # f_scale: residuals below ~0.5 mm count quadratically, larger ones linearly (the paper's |.|)
-    res = least_squares(fun, np.zeros(6), loss="soft_l1", f_scale=5e-4, x_scale=np.array([1e-2] * 3 + [1e-3] * 3))
+    # Plain least squares: a robust loss (soft-L1, Huber: closer to the paper's unsquared sum) biased g_McC by
+    # ~0.3 mm / 0.06 deg on synthetic data here, against 0.05 mm / 0.01 deg; outliers go by the MAD test instead.
+    res = least_squares(fun, np.zeros(6), method="lm", x_scale=np.array([1e-2] * 3 + [1e-3] * 3))
     return pose(res.x)
 
 
