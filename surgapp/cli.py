@@ -59,6 +59,10 @@ def _build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("gui", help="start the desktop application", add_help=False)
     g.add_argument("rest", nargs=argparse.REMAINDER)
+
+    t = sub.add_parser("target", help="write a printable calibration target at exact scale (PDF, PNG, SVG)",
+                       add_help=False)
+    t.add_argument("rest", nargs=argparse.REMAINDER)
     return p
 
 
@@ -68,6 +72,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["gui"]:  # everything after `gui` is the GUI's own command line, --help included
         return cmd_gui(argv[1:])
+    if argv[:1] == ["target"]:  # the kinds and their options are the target registry's (surgapp.vision.targets)
+        from surgapp.vision.targets import target_command
+        try:
+            return target_command(argv[1:])
+        except ConfigError as exc:
+            print(f"surgapp: error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     try:
         args = _build_parser().parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a usage error (already printed)
