@@ -4,52 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from surgapp.errors import PluginError
 from surgapp.kinematics.dh import psm_nominal_table, psm_true_offsets
 from surgapp.vision.errors import pose_error
 from surgapp_dvrk_calib import peer, step1_camera_marker as s1, step2_kinematics as s2, step3_update as s3
 from surgapp_dvrk_calib.frames import eq1, eq3, eq4
-
-def pose(rotvec, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
-
-
-def noisy(rng, T, sigma_m=0.00025, sigma_rad=0.005) -> np.ndarray:
-    """A Polaris-like reading: 3D RMS sigma_m in position, sigma_rad in orientation."""
-    out = T.copy()
-    out[:3, 3] += rng.normal(0, sigma_m / np.sqrt(3), 3)
-    out[:3, :3] = Rotation.from_rotvec(rng.normal(0, sigma_rad / np.sqrt(3), 3)).as_matrix() @ T[:3, :3]
-    return out
+from surgapp_dvrk_calib.synthetic import PAPER_G_MDD, board_samples, noisy, pose, sweep_samples
 
 
 @pytest.fixture
 def arm():
+    """A PSM with paper-sized offsets (wrist included) seen by a tracker 1.4 m away."""
     nominal = psm_nominal_table()
     return {"nominal": nominal, "true": nominal.with_offsets(psm_true_offsets("paper", seed=3)),
             "T_N_P": pose([0.4, -0.3, 2.0], [0.1, -0.2, 1.4]), "T_tip_Mt": pose([0.2, 0.0, 0.1], [0.0, 0.02, 0.03]),
             "T_P_Mp": pose([0.3, -0.2, 0.1], [0.08, 0.05, 0.12])}
-
-PAPER_G_MDD = np.array([[0, 0, -1, 0], [-1, 0, 0, -0.08], [0, 1, 0, 0], [0, 0, 0, 1.0]])
-
-
-def _board_samples(rng, T_Mc_C, n, outliers=0):
-    """Board poses in view of the camera; camera PnP noise 0.1 mm / 0.05 deg, tracker Polaris-like."""
-    T_N_Mc = pose([0.1, 2.5, 0.2], [0.2, 0.1, 1.3])
-    out = []
-    for i in range(n):
-        T_C_D = pose(rng.normal(0, 0.3, 3) + [np.pi, 0, 0], [rng.normal(0, 0.02), rng.normal(0, 0.02), 0.12])
-        T_N_Md = T_N_Mc @ T_Mc_C @ T_C_D @ np.linalg.inv(PAPER_G_MDD)
-        T_D_C = np.linalg.inv(noisy(rng, T_C_D, 1e-4, np.radians(0.05)))
-        if i < outliers:  # a corner mix-up: the pose 2 cm off
-            T_D_C = T_D_C @ pose([0, 0, 0], [0.02, 0, 0])
-        T_Md_Mc = eq1(noisy(rng, T_N_Md), noisy(rng, T_N_Mc))
-        out.append(s1.BoardSample(T_D_C, T_Md_Mc, float(i), 0.2, 20))
-    return out
 
 
 def test_equations_agree_with_their_definitions():
@@ -78,7 +48,7 @@ def test_registry_lookup_is_eq3():
 def test_step1_recovers_the_camera_marker_and_reports_outliers(seed):
     rng = np.random.default_rng(seed)
     T_Mc_C = pose([0.2, -0.1, 0.3], [0.0, 0.04, 0.25])
-    samples = _board_samples(rng, T_Mc_C, 300, outliers=5)
+    samples = board_samples(rng, T_Mc_C, 300, outliers=5)
     r = s1.solve(samples, PAPER_G_MDD)
     e = pose_error(r.T_Mc_C, T_Mc_C)
     assert e.translation_mm < 0.3 and e.rotation_deg < 0.05, e
@@ -90,14 +60,11 @@ def test_step1_recovers_the_camera_marker_and_reports_outliers(seed):
 def test_step1_too_few_samples_names_the_count_and_the_motion():
     rng = np.random.default_rng(2)
     with pytest.raises(PluginError, match=r"4 usable board samples, at least 10 needed; move the board"):
-        s1.solve(_board_samples(rng, np.eye(4), 4), PAPER_G_MDD, dropped={"ambiguous pose": 3})
+        s1.solve(board_samples(rng, np.eye(4), 4), PAPER_G_MDD, dropped={"ambiguous pose": 3})
 
 
 def _sweep(arm, rng, *, drop=()):
-    stops = s2.plan_sweeps(np.vstack([arm["nominal"].limits, [[-0.3, 1.4]]]), seed=0)
-    T_N_Mp = arm["T_N_P"] @ arm["T_P_Mp"]
-    return [s2.SweepSample(st.sweep, st.q[:6], noisy(rng, arm["T_N_P"] @ arm["true"].fk(st.q[:6]) @ arm["T_tip_Mt"]),
-                           noisy(rng, T_N_Mp)) for st in stops if st.sweep not in drop]
+    return sweep_samples(rng, arm["true"], arm["T_N_P"], arm["T_tip_Mt"], arm["T_P_Mp"], drop=drop)
 
 
 def test_step2_identifies_base_and_kinematics(arm):
