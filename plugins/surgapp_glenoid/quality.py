@@ -89,14 +89,17 @@ class QualityPredictor:
         d = self.decision_function(X)
         return (d > 0).astype(int), d
 
-    def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False, provenance: dict | None = None) -> Path:
+        """The model as JSON (its training rows, refitted on load); ``provenance`` (where the training data came
+        from: session, seed, commit, training summary) is stored beside it and read back by :func:`provenance`."""
         model = self._fitted_model()
         probes = self._probe_points()
         doc = {"format": MODEL_FORMAT, "version": MODEL_VERSION, "kernel": "rbf", "C": self.C,
                "gamma": self.gamma, "standardize": self.standardize, "feature_names": list(self.feature_names),
                "f3_clip_px": self.f3_clip_px, "sklearn_version": sklearn.__version__,
                "train_X": self._X.tolist(), "train_y": self._y.tolist(),
-               "probe_X": probes.tolist(), "probe_decision": model.decision_function(probes).tolist()}
+               "probe_X": probes.tolist(), "probe_decision": model.decision_function(probes).tolist(),
+               "provenance": provenance or {}}
         return atomic_write_json(path, doc, overwrite=overwrite)
 
     @classmethod
@@ -127,9 +130,9 @@ class QualityPredictor:
             pred.fit(np.asarray(doc["train_X"], dtype=float), np.asarray(doc["train_y"], dtype=int))
             probes = np.asarray(doc["probe_X"], dtype=float)
             expected = np.asarray(doc["probe_decision"], dtype=float)
+            got = pred.decision_function(probes)  # probes of the wrong width are malformed, not a crash
         except (KeyError, TypeError, ValueError) as exc:
             raise QualityModelError(f"{path} is a malformed SVM model file ({exc})") from None
-        got = pred.decision_function(probes)
         if got.shape != expected.shape or not np.allclose(got, expected, rtol=1e-6, atol=1e-6):
             raise QualityModelError(
                 f"refitting {path} does not reproduce its decision function (saved with scikit-learn "
@@ -158,6 +161,16 @@ class QualityPredictor:
         idx = np.unique(np.linspace(0, len(self._X) - 1, _N_PROBES).round().astype(int))
         rows = self._X[idx]
         return np.vstack([rows, 0.5 * (rows[:-1] + rows[1:])])
+
+
+def provenance(path: str | os.PathLike) -> dict:
+    """The ``provenance`` a model file was saved with ({} for files saved without one)."""
+    from surgapp.validation import json_loads
+    try:
+        doc = json_loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise QualityModelError(f"{path} is not a JSON SVM model file ({exc})") from None
+    return doc.get("provenance") or {} if isinstance(doc, dict) else {}
 
 
 def stratified_training_split(y: np.ndarray, fraction: float = 0.2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -92,6 +92,14 @@ def test_tampered_or_bad_files_are_refused(tmp_path):
     (tmp_path / "other.json").write_text('{"format": "something else"}')
     with pytest.raises(QualityModelError, match="not a version-1"):
         QualityPredictor.load(tmp_path / "other.json")
+    narrow = dict(json.loads(path.read_text()))
+    narrow["probe_X"] = [row[:2] for row in narrow["probe_X"]]
+    (tmp_path / "narrow.json").write_text(json.dumps(narrow))
+    with pytest.raises(QualityModelError, match="malformed SVM model file .*3 columns"):
+        QualityPredictor.load(tmp_path / "narrow.json")
+    (tmp_path / "nan.json").write_text(path.read_text().replace("[", "[NaN, ", 1))
+    with pytest.raises(QualityModelError, match="NaN is not a JSON number"):
+        QualityPredictor.load(tmp_path / "nan.json")
 
 
 def test_bad_training_and_prediction_input():
