@@ -23,6 +23,12 @@ from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis, pr
 from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point
 
 
+
+
+
+
+
+
 @dataclass(frozen=True)
 class NeedleGeometry:
     """The needle model (m, rad)."""
@@ -176,6 +182,8 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
 
 
 def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
+    """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
+    long (the tissue, the gripper or the image border may hide its ends)."""
     ang = arc_angles(X[_arc_order(X, pose)], pose)
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)

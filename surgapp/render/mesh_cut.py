@@ -99,7 +99,6 @@ class MeshCutter:
         self._cells.BuildLocator()
         b = np.array(polydata.GetBounds())
         self.diagonal = float(np.linalg.norm(b[1::2] - b[::2]))
-        self._hits = vtk.vtkPoints()
 
     @property
     def faces(self) -> int:
@@ -125,13 +124,16 @@ class MeshCutter:
         ``tolerance`` m of the surface they lie on are not their own occluders)."""
         eye = np.asarray(eye, dtype=float)
         ends = np.asarray(segments, dtype=float).reshape(-1, 3)
-        seen = np.empty(len(ends), bool)
-        for k, q in enumerate(ends):
-            d = q - eye
-            length = np.linalg.norm(d)
-            stop = eye + d * max(0.0, 1.0 - tolerance / max(length, 1e-12))
-            seen[k] = self._obb.IntersectWithLine(eye.tolist(), stop.tolist(), self._hits, None) == 0
-        return seen.reshape(-1, 2).all(axis=1)
+        if len(ends) == 0:
+            return np.zeros(0, bool)
+        # neighbouring segments share their end points: cast one ray per distinct point
+        points, inverse = np.unique(np.round(ends / 1e-9).astype(np.int64), axis=0, return_inverse=True)
+        d = points * 1e-9 - eye
+        length = np.linalg.norm(d, axis=1)
+        stops = eye + d * np.maximum(0.0, 1.0 - tolerance / np.maximum(length, 1e-12))[:, None]
+        e = eye.tolist()
+        seen = np.array([self._obb.IntersectWithLine(e, q, None, None) == 0 for q in stops.tolist()])
+        return seen[inverse.ravel()].reshape(-1, 2).all(axis=1)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (m) of each point (N, 3) to the nearest face."""
