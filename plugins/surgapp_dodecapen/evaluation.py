@@ -108,25 +108,35 @@ def summary(rows: list[dict], captures: list[Capture]) -> dict:
 
 
 def tip_uncertainty(captures: list[Capture]) -> dict:
-    """How well each pose's tip covariance predicts its true tip error: the share of per-axis errors within
-    one sigma (68 % if the covariance is right) and of 3D errors inside the 1-sigma ellipsoid."""
-    axis, ellipsoid, errors, sigmas = [], [], [], []
-    for c in captures:
-        for tip in c.tips:
-            if tip is None or tip[1] is None:
-                continue
-            est, C, true = tip
-            e = est - true
-            axis += list(np.abs(e) <= np.sqrt(np.diag(C)))
-            ellipsoid.append(float(e @ np.linalg.solve(C, e)) <= CHI2_3_1SIGMA)
-            errors.append(np.linalg.norm(e))
-            sigmas.append(np.sqrt(np.trace(C) / 3))
-    if not errors:
-        return {"frames": 0}
-    return {"frames": len(errors), "within_1_sigma_pct": round(100 * float(np.mean(axis)), 1),
-            "within_1_sigma_ellipsoid_pct": round(100 * float(np.mean(ellipsoid)), 1),
-            "mean_error_mm": round(1e3 * float(np.mean(errors)), 4),
-            "mean_sigma_mm": round(1e3 * float(np.mean(sigmas)), 4)}
+    """How well each pose's tip covariance predicts its tip error: the share of per-axis errors within one
+    sigma (68 % if the covariance is right) and of 3D errors inside the 1-sigma ellipsoid.
+
+    The covariance models corner noise only, so it is checked on the errors after each capture's alignment
+    (which removes what is constant over a capture: the camera calibration's and the tip calibration's
+    errors) and reported against the raw errors too."""
+    out: dict = {}
+    for name, aligned in (("", True), ("raw_", False)):
+        axis, ellipsoid, errors, sigmas = [], [], [], []
+        for c in captures:
+            pairs = [(e, t) for e, t in zip(c.estimates, c.truths) if e is not None]
+            A = align(pairs) if aligned and len(pairs) >= 2 else np.eye(4)
+            for tip in c.tips:
+                if tip is None or tip[1] is None:
+                    continue
+                est, C, true = tip
+                e = A[:3, :3] @ est + A[:3, 3] - true
+                C = A[:3, :3] @ C @ A[:3, :3].T
+                axis += list(np.abs(e) <= np.sqrt(np.diag(C)))
+                ellipsoid.append(float(e @ np.linalg.solve(C, e)) <= CHI2_3_1SIGMA)
+                errors.append(np.linalg.norm(e))
+                sigmas.append(np.sqrt(np.trace(C) / 3))
+        if not errors:
+            return {"frames": 0}
+        out.update({"frames": len(errors), f"{name}within_1_sigma_pct": round(100 * float(np.mean(axis)), 1),
+                    f"{name}within_1_sigma_ellipsoid_pct": round(100 * float(np.mean(ellipsoid)), 1),
+                    f"{name}mean_error_mm": round(1e3 * float(np.mean(errors)), 4)})
+        out["mean_sigma_mm"] = round(1e3 * float(np.mean(sigmas)), 4)
+    return out
 
 
 def _stat(values: np.ndarray, fn, scale: float) -> float | None:

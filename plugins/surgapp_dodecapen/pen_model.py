@@ -45,6 +45,9 @@ class PenModel:
     source: str = ""
     meta: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "corners", np.ascontiguousarray(self.corners, dtype=np.float64))
+
     def marker_corners(self, marker_id: int) -> np.ndarray:
         return self.corners[self.ids.index(int(marker_id))]
 

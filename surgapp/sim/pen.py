@@ -151,7 +151,7 @@ def pen_geometry(layout: DodecahedronLayout, ids: tuple[int, ...], marker_size: 
         Ts.append(layout.T_body_face[face] @ d)
     Ts = np.array(Ts)
     sq = np.column_stack([square_corners(marker_size), np.ones(4)])
-    corners = np.einsum("nij,kj->nki", Ts, sq)[..., :3]
+    corners = np.ascontiguousarray(np.einsum("nij,kj->nki", Ts, sq)[..., :3])
     tip = np.array([0.0, 0.0, -(layout.inradius + pen_length)])
     return PenGeometry(tuple(int(i) for i in ids), corners, tip, float(marker_size), dictionary,
                        tuple(range(len(ids))), Ts)
@@ -326,3 +326,51 @@ def views_facing(T_world_cam: np.ndarray, distance: float) -> np.ndarray:
     """A point ``distance`` (m) in front of the camera on its optical axis (where trials hold the pen)."""
     return T_world_cam[:3, 3] + distance * T_world_cam[:3, 2]
 
+
+
+@dataclass(frozen=True)
+class TurningMotion:
+    """The object-calibration video: the pen spun about its own axis while tilted from ``tilt_range`` (deg)
+    about the world axis ``tilt_axis``, so that every marker face passes the camera beside its neighbours.
+    Starts at ``t0`` (s); ``T0``'s origin is where the pen is held."""
+
+    spin_rate: float = 240.0  # deg/s about the pen's axis
+    tilt_range: tuple[float, float] = (-25.0, 105.0)
+    tilt_period: float = 3.0  # s
+    tilt_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    t0: float = 0.0
+
+    def __call__(self, t: float, T0: np.ndarray) -> np.ndarray:
+        t = t - self.t0
+        lo, hi = np.radians(self.tilt_range)
+        tilt = lo + (hi - lo) * (0.5 - 0.5 * np.cos(2 * np.pi * t / self.tilt_period))
+        R = Rotation.from_rotvec(np.asarray(self.tilt_axis) * tilt).as_matrix() @ \
+            Rotation.from_rotvec([0, 0, np.radians(self.spin_rate) * t]).as_matrix()
+        T = np.array(T0, dtype=float)
+        T[:3, :3] = R @ T0[:3, :3]
+        return T
+
+
+@dataclass(frozen=True)
+class PivotMotion:
+    """The pivot-calibration motion: the pen turned about its tip, held at ``T0``'s tip position, its axis on
+    a cone of ``tilt`` (deg) about ``T0``'s pen axis, with a slow roll so that the faces change."""
+
+    tip: tuple[float, float, float]  # the tip in the body frame (m)
+    tilt: float = 25.0
+    period: float = 2.0  # s per turn of the cone
+    roll_rate: float = 40.0  # deg/s
+    t0: float = 0.0
+
+    def __call__(self, t: float, T0: np.ndarray) -> np.ndarray:
+        t = t - self.t0
+        tip = np.asarray(self.tip, dtype=float)
+        pivot = T0[:3, :3] @ tip + T0[:3, 3]
+        phi = 2 * np.pi * t / self.period
+        axis = np.array([np.cos(phi), np.sin(phi), 0.0])
+        R = T0[:3, :3] @ Rotation.from_rotvec(axis * np.radians(self.tilt)).as_matrix() @ \
+            Rotation.from_rotvec([0, 0, np.radians(self.roll_rate) * t]).as_matrix()
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = pivot - R @ tip
+        return T
