@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from surgapp.errors import PluginError
-from surgapp.geometry import mean_T
 
 from surgapp_dvrk_calib import frames as F
 
@@ -46,7 +45,18 @@ def snapshot(tracker: Any, n_frames: int, *, max_attempts: int | None = None) ->
     if not mc:
         raise PluginError(f"step 3: the tracker saw the camera marker Mc and the base marker Mp together in none of "
                           f"{dropped} readings; turn the tracker so both are in view")
-    return Snapshot(mean_T(np.array(mc)), mean_T(np.array(mp)), len(mc), dropped, stamp)
+    return Snapshot(mean_pose(np.array(mc)), mean_pose(np.array(mp)), len(mc), dropped, stamp)
+
+
+def mean_pose(Ts: np.ndarray) -> np.ndarray:
+    """Mean of nearby poses (N, 4, 4): mean position, chordal mean rotation (the sum of the rotation matrices
+    projected onto SO(3) by one SVD).  Written here because ``geometry.mean_T`` validates every matrix in
+    Python (~1 ms per 100 here) and step 3 must stay under a millisecond."""
+    U, _, Vt = np.linalg.svd(Ts[:, :3, :3].sum(axis=0))
+    out = np.eye(4)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out[:3, 3] = Ts[:, :3, 3].mean(axis=0)
+    return out
 
 
 def update(frames: Any, tracker: Any, n_frames: int) -> tuple[np.ndarray, Snapshot]:
