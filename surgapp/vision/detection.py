@@ -310,19 +310,23 @@ def detect_board(gray: np.ndarray, spec: BoardSpec, calibration: Any = None, *, 
 
     Chessboards: ``findChessboardCornersSB``, falling back to ``findChessboardCorners`` + ``cornerSubPix``;
     ChArUco: ``CharucoDetector`` (given the calibration, it interpolates corners through the lens model);
-    circle grids: ``findCirclesGrid`` (asymmetric); grids and single markers: ``ArucoDetector`` with
-    ``refine`` (``edges``: each marker's corners re-fitted on its edges, see ``refine_corners_on_edges``)
-    and ``matchImagePoints``.  ``calibration`` is a ``CameraCalibration`` (or None).
+    circle grids: ``findCirclesGrid`` (asymmetric); grids and single markers: ``ArucoDetector`` and
+    ``matchImagePoints``.  ``refine = "edges"`` (the default) then re-fits every chessboard / ChArUco corner
+    on the square edges through it (``refine_saddles_on_edges``: ~0.03 px on exact renders against OpenCV's
+    ~0.07) and every marker corner on the marker's edges (``refine_corners_on_edges``); ``"none"`` keeps
+    OpenCV's corners (the markers' own ``subpix`` / ``contour`` refinements are ``make_detector``'s).
+    ``calibration`` is a ``CameraCalibration`` (or None: distorted lines are then fitted as they are, over
+    two squares only).
     """
     gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY) if gray.ndim == 3 else gray
     if spec.kind == "chessboard":
-        return _chessboard(gray, spec)
+        return _chessboard(gray, spec, refine)
     if spec.kind == "circles":
         return _circles(gray, spec)
     K, dist = _intrinsics(calibration)
     board = spec.cv_board(dictionary)
     if spec.kind == "charuco":
-        return _charuco(gray, spec, board, K, dist)
+        return _charuco(gray, spec, board, K, dist, refine)
     detector = make_detector(spec.cv_dictionary(dictionary), refine)
     corners, ids, _ = detect(detector, gray, edges=refine == "edges", K=K, dist=dist)
     mine = np.isin(ids, spec.ids)
@@ -355,7 +359,7 @@ def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]
     return np.asarray(calibration.K, dtype=np.float64), np.asarray(calibration.dist, dtype=np.float64)
 
 
-def _chessboard(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:
+def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges") -> BoardObservation:
     size = (spec.cols, spec.rows)
     ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
                                              cv2.CALIB_CB_EXHAUSTIVE)
@@ -368,6 +372,8 @@ def _chessboard(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:
                                    (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001))
     img = _black_square_first(gray, corners.reshape(-1, 2).astype(np.float64), size)
     ids = np.arange(len(img), dtype=np.int32)
+    if refine == "edges":
+        img = refine_saddles_on_edges(gray, img, ids, spec)
     return BoardObservation(spec.object_points(), img, ids)
 
 
@@ -405,7 +411,7 @@ def _subpix_window(corners: np.ndarray, size: tuple[int, int]) -> tuple[int, int
 
 
 def _charuco(gray: np.ndarray, spec: BoardSpec, board: cv2.aruco.CharucoBoard, K: np.ndarray | None,
-             dist: np.ndarray | None) -> BoardObservation:
+             dist: np.ndarray | None, refine: str) -> BoardObservation:
     params = cv2.aruco.CharucoParameters()
     if K is not None:
         params.cameraMatrix, params.distCoeffs = K, dist
@@ -417,7 +423,118 @@ def _charuco(gray: np.ndarray, spec: BoardSpec, board: cv2.aruco.CharucoBoard, K
         return _nothing(markers, marker_ids)
     ids = ci.reshape(-1).astype(np.int32)
     img = cc.reshape(-1, 2).astype(np.float64)
+    if refine == "edges":
+        img = refine_saddles_on_edges(gray, img, ids, spec, K, dist)
     return BoardObservation(spec.object_points()[ids], img, ids, markers, marker_ids)
+
+
+def refine_saddles_on_edges(gray: np.ndarray, corners: np.ndarray, ids: np.ndarray, spec: BoardSpec,
+                            K: np.ndarray | None = None, dist: np.ndarray | None = None) -> np.ndarray:
+    """Chessboard / ChArUco inner corners as the intersection of the two grid lines through each, each line
+    fitted to sub-pixel points on the square edges on both sides of the corner.
+
+    Written here because OpenCV's saddle-point refinement (``cornerSubPix``, which the ChArUco detector
+    uses) fits the gradient field of the whole window and lands ~0.05-0.1 px off on a rendered board;
+    an edge's half-level crossing is unbiased for an area-sampled step, and the two lines pass through the
+    corner.  Points on an edge are sampled only within the white margin around a ChArUco marker so the
+    marker's own edges stay out.  ``K``/``dist`` straighten lens distortion before the line fits.  A corner
+    whose neighbours along a grid line are not detected, or whose fit moves it over 1.5 px, is kept.
+    """
+    cols = spec.cols - 1 if spec.kind == "charuco" else spec.cols
+    at = {int(i): k for k, i in enumerate(ids)}
+    margin = 0.5 * (spec.square_length - spec.marker_length) / spec.square_length if spec.kind == "charuco" else 0.5
+    undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
+    img = gray.astype(np.float32)
+    out = corners.copy()
+    for k, pid in enumerate(ids):
+        r, c = divmod(int(pid), cols)
+        nbrs = {step: [at[q] for q in (pid - step, pid + step) if q in at and
+                       (q // cols == r if step == 1 else q % cols == c)] for step in (1, cols)}
+        near = [np.linalg.norm(corners[n] - corners[k]) for ns in nbrs.values() for n in ns]
+        if not near:
+            continue
+        half = min(0.6 * margin * min(near), 4.0)  # inside the white border, blur included
+        lines = []
+        for step in (1, cols):  # along the row, along the column: the edges up to two corners either side
+            pts = [_edge_crossings(img, corners[a], corners[b], half) for a, b in _segments(at, pid, step, cols)]
+            pts = np.concatenate(pts) if pts else np.zeros((0, 2))
+            if len(pts) < 6:
+                break
+            if undistort:
+                pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+            # Huber with OpenCV's own scale (C = 1.345): least squares but for stray points (a tiny C
+            # would make it an L1 fit, which the samples' sub-pixel ripple tilts).
+            vx, vy, x0, y0 = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.001, 0.001).ravel()
+            lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
+        if len(lines) < 2:
+            continue
+        (p, u), (q, v) = lines
+        A = np.column_stack([u, -v])
+        if abs(np.linalg.det(A)) < 0.2:  # the two lines nearly parallel: a grazing view
+            continue
+        x = p + np.linalg.solve(A, q - p)[0] * u
+        if undistort:
+            normalised = cv2.undistortPoints(x.reshape(1, 1, 2), K, None).reshape(1, 2)
+            x = cv2.projectPoints(np.array([[*normalised[0], 1.0]]), np.zeros(3), np.zeros(3), K, dist)[0].reshape(2)
+        if np.linalg.norm(x - corners[k]) <= 1.5:
+            out[k] = x
+    return out
+
+
+def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]:
+    """Index pairs of detected, consecutive corners on ``pid``'s grid line: one edge either side, or two
+    on the one side a corner at the board's rim has (a short span keeps a distorted line nearly straight)."""
+    r, c = divmod(pid, cols)
+    sides = []
+    for sign in (-1, 1):
+        chain, here = [], pid
+        for _ in range(2):
+            nxt = here + sign * step
+            if nxt not in at or (nxt // cols != r if step == 1 else nxt % cols != c):
+                break
+            chain.append((at[here], at[nxt]))
+            here = nxt
+        sides.append(chain)
+    if sides[0] and sides[1]:
+        return [sides[0][0], sides[1][0]]
+    return sides[0] + sides[1]
+
+
+def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: float) -> np.ndarray:
+    """Sub-pixel points where the square edge from corner ``a`` toward corner ``b`` crosses half-level.
+
+    Samples across the edge reach ``half`` px each side (inside the white border a ChArUco square leaves
+    around its marker), from 20 % to 80 % of the way (away from both X-junctions).  Either side may be
+    the dark one: the polarity flips at every corner.
+    """
+    d = b - a
+    length = float(np.linalg.norm(d))
+    if length < 8 or half < 1.0:
+        return np.zeros((0, 2))
+    d /= length
+    n = np.array([-d[1], d[0]])
+    offsets = 0.25 * np.arange(-int(half / 0.25), int(half / 0.25) + 1, dtype=np.float64)  # symmetric: see flip
+    ts = np.linspace(0.2, 0.8, int(np.clip(length / 2, 4, 30)))
+    base = a[None, :] + ts[:, None] * (b - a)[None, :]
+    samples = base[:, None, :] + offsets[None, :, None] * n[None, None, :]
+    prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    q = max(2, len(offsets) // 5)
+    lo_side, hi_side = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    flip = lo_side > hi_side
+    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every row dark -> bright
+    dark, bright = np.minimum(lo_side, hi_side), np.maximum(lo_side, hi_side)
+    mid = ((dark + bright) / 2)[:, None]
+    above = prof >= mid
+    j = np.argmax(above, axis=1)
+    ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
+    rows = np.flatnonzero(ok)
+    j = j[rows]
+    before, after = prof[rows, j - 1], prof[rows, j]
+    frac = (mid[rows, 0] - before) / np.maximum(after - before, 1e-6)
+    s = offsets[j - 1] + frac * 0.25
+    s = np.where(flip[rows], -s, s)  # back to the unflipped offsets
+    return base[rows] + s[:, None] * n[None, :]
 
 
 def _circles(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:

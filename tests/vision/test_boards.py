@@ -125,3 +125,70 @@ def test_table_round_trip():
         spec = parse_board(table, name)
         assert parse_board(spec.to_table(), name) == spec
     assert isinstance(spec, BoardSpec)
+
+
+@pytest.mark.parametrize("name", ["charuco", "chessboard"])
+def test_edge_refined_saddles_beat_opencvs(synth, name):
+    """Chessboard corners re-fitted on the square edges: ~0.03 px on exact renders, well under OpenCV's own
+    (cornerSubPix inside the ChArUco detector, findChessboardCornersSB), also with sensor noise."""
+    spec = parse_board(TABLES[name], name)
+    texture = spec.render(PX_PER_M)
+    errors = {"edges": [], "none": []}
+    for seed in range(6):
+        rng = np.random.default_rng(100 + seed)
+        T_cam_board = (T := synth.pose(rng, distance=0.3)) @ spec.T_centred_board()
+        image = synth.warp_planar(texture, texture.shape[1] / PX_PER_M, T, synth.K)
+        image = np.clip(image + rng.normal(scale=2.0, size=image.shape), 0, 255).astype(np.uint8)
+        for refine in errors:
+            found = detect_board(image, spec, refine=refine)
+            truth = cv2.projectPoints(found.object_points, cv2.Rodrigues(T_cam_board[:3, :3])[0], T_cam_board[:3, 3],
+                                      synth.K, None)[0].reshape(-1, 2)
+            errors[refine].extend(np.linalg.norm(found.image_points - truth, axis=1))
+    edges, plain = np.mean(errors["edges"]), np.mean(errors["none"])
+    assert edges < 0.04 and edges < 0.6 * plain, (edges, plain)
+    assert np.percentile(errors["edges"], 90) < 0.08
+
+
+def test_edge_refined_charuco_through_lens_distortion(synth):
+    """A ChArUco board the simulation renders through true barrel distortion, off axis: with the calibration
+    the lines are straightened first; corners within 0.06 px of the true projections on average."""
+    dist = np.array([-0.25, 0.08, 0.0005, -0.0008, 0.0])
+    spec = parse_board({"kind": "charuco", "cols": 7, "rows": 5, "square_length_m": 0.02, "marker_length_m": 0.014,
+                        "dictionary": "DICT_4X4_50"}, "b")
+    world, cam = _sim_board_camera("charuco:7x5:DICT_4X4_50", 0.02, dist)
+    errors = {"edges": [], "none": []}
+    try:
+        for seed in range(4):
+            T = synth.pose(np.random.default_rng(seed), distance=0.35)
+            T[:2, 3] += [0.03, -0.02]
+            world.set_body_pose("tag", T)
+            frame = cam.grab()
+            T_cam_board = T @ spec.T_centred_board()
+            for refine in errors:
+                found = detect_board(frame.image, spec, cam.calibration, refine=refine)
+                truth = cv2.projectPoints(found.object_points, cv2.Rodrigues(T_cam_board[:3, :3])[0],
+                                          T_cam_board[:3, 3], cam.K_true, cam.dist_true)[0].reshape(-1, 2)
+                errors[refine].extend(np.linalg.norm(found.image_points - truth, axis=1))
+    finally:
+        cam.close()
+        world.close()
+    assert np.mean(errors["edges"]) < 0.06 and np.mean(errors["edges"]) < 0.75 * np.mean(errors["none"])
+
+
+def _sim_board_camera(image: str, square: float, dist: np.ndarray):
+    """A pybullet world holding one board target, seen by a sim camera at the origin (OpenCV axes)."""
+    from surgapp.devices.factory import DeviceEnv
+    from surgapp.frames import FrameRegistry
+    from surgapp.session.clock import SimClock
+    from surgapp.sim.camera import open_sim_camera
+    from surgapp.sim.world import SimWorld
+
+    clock = SimClock()
+    frames = FrameRegistry(clock=clock)
+    world = SimWorld.from_config({"background": [0.4, 0.4, 0.4], "bodies": [
+        {"name": "tag", "kind": "target", "image": image, "square_size": square}]}, seed=0, frames=frames, clock=clock)
+    env = DeviceEnv(frames=frames, clock=clock, world_factory=lambda: world)
+    K = [[615.0, 0.0, 330.2], [0.0, 603.5, 231.8], [0.0, 0.0, 1.0]]
+    cam = open_sim_camera("camera", {"width": 640, "height": 480, "K": K, "xyz": [0, 0, 0], "rpy": [0, 0, 0],
+                                     "calibration": "truth", "noise_sigma": 0.0, "dist": list(dist)}, env)
+    return world, cam.open()
