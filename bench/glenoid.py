@@ -52,8 +52,8 @@ def _setup(dataset: str = "A", configurations=("SIFT-EPnP",)):
 
 def _views(T_wt, n: int, seed: int = 0):
     from surgapp_glenoid.experiment import View, as_tuple
-    from surgapp_glenoid.workspace import GridSpec, positions
-    pos = positions(GridSpec())
+    from surgapp_glenoid.workspace import SamplingGrid, positions
+    pos = positions(SamplingGrid())
     rng = np.random.default_rng(seed)
     return [View(p.layer, p.row, p.col, as_tuple(T_wt @ p.T())) for p in (pos[i] for i in rng.choice(len(pos), n, replace=False))]
 
@@ -120,8 +120,8 @@ def bench_cell(quick: bool, configurations: tuple[str, ...] = ("SIFT-EPnP",)) ->
         views, frames = _views(T_wt, 8, seed=2), 5
     else:
         from surgapp_glenoid.experiment import View, as_tuple
-        from surgapp_glenoid.workspace import GridSpec, positions
-        views = [View(p.layer, p.row, p.col, as_tuple(T_wt @ p.T())) for p in positions(GridSpec())]
+        from surgapp_glenoid.workspace import SamplingGrid, positions
+        views = [View(p.layer, p.row, p.col, as_tuple(T_wt @ p.T())) for p in positions(SamplingGrid())]
         frames = 20
     units = [Unit(f"cell/{i}", BatchSpec(scene, cam, errors, tuple(configurations), tuple(views[i:i + 4]), frames))
              for i in range(0, len(views), 4)]

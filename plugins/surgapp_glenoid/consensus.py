@@ -5,7 +5,8 @@ estimation was *attempted* -- every frame captured at the position, whether or n
 returned a pose (a frame without a pose counts against R, as it should: it did not localise).
 A position where no frame gave a pose at all has R undefined (NaN, ``defined=False``); it is
 reported as such (the paper's white squares in Fig. 4) and treated as failing by navigation.
-Positions are ranked by R, ties by the mean SVM decision function over the returned poses.
+Navigation ranks positions by R, ties by the mean SVM decision function over the returned poses
+(navigation.py).
 """
 
 from __future__ import annotations
@@ -62,15 +63,3 @@ def consensus_ratio(predicted_labels: Sequence[int], attempted: Sequence[bool] |
     R = n_a / n_f if n_poses else math.nan
     return ConsensusResult(R=R, n_a=n_a, n_f=n_f, n_poses=n_poses, mean_decision=mean_decision)
 
-
-def rank_positions(results: Sequence[ConsensusResult]) -> list[int]:
-    """Indices of ``results`` best first: higher R, then higher mean decision; undefined R last.
-
-    Remaining ties keep the input order (stable sort), so the ranking is deterministic."""
-    def key(i: int) -> tuple[int, float, float]:
-        r = results[i]
-        if not r.defined:
-            return (1, 0.0, 0.0)
-        dec = r.mean_decision if math.isfinite(r.mean_decision) else -math.inf
-        return (0, -r.R, -dec)
-    return sorted(range(len(results)), key=key)

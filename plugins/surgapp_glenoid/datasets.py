@@ -25,32 +25,16 @@ the same share of the target from every direction (measured: within +-4 percenta
 edge stands above the target, so parallax makes it hide more of the target the more the camera leans
 over the tissue and the closer it comes: from that side only a narrow strip of target stays in view, whose
 keypoints lie near one line (the pose is poorly conditioned about it: what factor f2 measures), while from
-the other side most of the target is seen.  Measured before the wound edge, in
-a reduced paper run (SIFT-EPnP, 4 frames per re-sampled stop): with D's lamp mirrored onto approach 2 that
-approach returned a pose in 4% of frames against 88-100% for the other four.
+the other side most of the target is seen.
 
 Navigation trials (paper IV-D: "the localization target and lighting conditions were changed between
 each trial") can run under a dataset's target photo and lamp only, ``Dataset.lighting_only``: no sheet,
-fluid, instrument or settling blur (``params.nav_conditions``).  Measured before the wound edge, at the 0.6 m starting distance,
-3 x 3 positions x 6-12 frames: dataset A is 43 % accurate under all its conditions, 87 % without the
-obscuration and 96 % (EPnP) / 99 % (SQPnP) without the settling blur as well.
+fluid, instrument or settling blur (``params.nav_conditions``).
 
 E is the hardest; A and B are the easiest.  The conditions were chosen to make the *baseline*
 (unfiltered) errors span the paper's Table I baseline (median E_r about 1-12 deg, E_t 1-10 mm), looking
-only at the baseline medians and the pose-return rate, never at the filtered results; every value is
-written to results.json.  A and B date from before a renderer fault was fixed (a sweep worker rendered
-every dataset after its first with TinyRenderer); under EGL, in the 20-frame run, they stayed within the
-paper's range (SIFT 1.2-1.8 deg / 1.9-3.8 mm, KAZE 1.7-3.8 / 2.9-5.6).  C, D and E were chosen again under
-EGL (reduced grid: 3 layers x 5 x 5 positions x 3 frames, all error sources on, session glenoid-paper, seed
-2026).  C was the retina photo: KAZE returned a pose in 2 % of its frames under C's conditions and in 8 %
-with sheet, fluid, glare, instrument and settling blur off (light noise and defocus left; at a 250 px target width KAZE finds 28 keypoints on it, 102 after CLAHE,
-against 217 on ihc and 419 on grass), so C now uses the grass photo under the same conditions; D and E
-were too hard (KAZE-EPnP D 11.8 deg / 11.9 mm, E no pose; SIFT-EPnP E 3.9 / 3.7 on 5 poses of 225), so
-their sheets, blur, noise and instrument were lightened.  Measured, median E_r / E_t (share of frames with a
-pose): C SIFT-EPnP 1.3 deg / 3.2 mm (88 %), SIFT-SQPnP 0.8 / 1.6, KAZE-EPnP 3.6 / 5.4 (32 %), KAZE-SQPnP
-1.3 / 3.3; D 3.6 / 6.0 (52 %), 2.3 / 3.9, 9.0 / 10.3 (32 %), 4.3 / 6.0; E 6.4 / 8.0 (29 %), 2.3 / 3.1,
-10.4 / 20.0 (6 %), 4.0 / 3.4.  B's gravel photo carries the most texture, so it takes stronger obscuration
-than A for a similar difficulty.  E returns a pose in few frames: its medians rest on few poses.
+only at the baseline medians and the pose-return rate, never at the filtered results; how each was
+chosen, with the probes' numbers, is in this plugin's README.md ("How the datasets were chosen").
 ``Dataset.with_changes`` and the session's ``[params.dataset_overrides.X]`` tables
 change any field (names are checked).
 """

@@ -15,8 +15,10 @@ Error sources, each switchable (:class:`ErrorSources`) and reported:
   lens_distortion the camera really distorts (radial + tangential), so what the calibration
                   misses remains as residual distortion;
   ground_truth    "grid": T_cam_target measured through the ArUco grid under the target with the
-                  calibrated K (mean over the frames at a position), "truth": the simulator's pose;
-                  both errors are kept in the details, and the grid-vs-truth gap is reported;
+                  calibrated K: the board registered to the world once per dataset from many views
+                  (ground_truth.register_board, :func:`register_unit`), seen from each camera pose the
+                  robot reports; "truth": the simulator's pose; both errors are kept in the details, and
+                  the grid-vs-truth gap is reported (with what a single view's grid would have given);
   target_sag_mm   the printed target bends (cylindrical sag), while the model assumes it flat;
   motion_blur     the dataset's motion blur (robot settling) is applied.
 """
@@ -46,7 +48,7 @@ from .correspondences import CorrespondenceTruth, correspondence_truth
 from .datasets import Dataset
 from . import live_preview
 from .effects import Layout, camera_effects, make_layout, scene_effects
-from .ground_truth import GridGroundTruth, GroundTruthError
+from .ground_truth import GridGroundTruth, GroundTruthError, Sighting, register_board
 from .pipeline import PoseConfig, PosePipeline
 from .records import NAN, FrameRecord
 from .target_model import TargetModel, TargetModelError, build_target_model
@@ -120,7 +122,7 @@ def camera_model(size: tuple[int, int], K_true: np.ndarray, dist_true: np.ndarra
 
 
 @dataclass(frozen=True)
-class GridSpec:
+class GroundTruthBoard:
     """The ArUco grid board the target lies on (ground truth)."""
 
     dictionary: str = "DICT_4X4_100"  # 64 markers
@@ -139,14 +141,14 @@ class SceneSpec:
     target_body: str
     T_world_target: Mat       # sim target frame (image centre, z out of the face)
     dataset: Dataset
-    grid: GridSpec = GridSpec()
+    board: GroundTruthBoard = GroundTruthBoard()
     layout_seed: int = 0
     target_sag_mm: float = 0.0
 
     @property
     def cache_key(self) -> str:
         return hashlib.sha256(json.dumps([self.sim, self.target_body, self.T_world_target, asdict(self.dataset),
-                                          asdict(self.grid), self.layout_seed, self.target_sag_mm],
+                                          asdict(self.board), self.layout_seed, self.target_sag_mm],
                                          sort_keys=True).encode()).hexdigest()
 
 
@@ -178,6 +180,7 @@ class BatchSpec:
     keep_images: int = 0        # frames per view returned as JPEG for the recording
     ransac_reproj_px: float = 6.0
     score_correspondences: bool = False  # details carry each pose's CorrespondenceTruth (Table III's diagnosis)
+    T_world_board: Mat | None = None     # the grid's registered pose (ground truth); None: each view's own grid
 
 
 @dataclass(frozen=True)
@@ -216,6 +219,8 @@ class ViewInfo:
     T_world_cam: Mat | None
     images: tuple[bytes, ...] = ()  # JPEG of the first ``keep_images`` frames
     keypoints: tuple = ()           # per kept frame and configuration: (config, keypoints, inliers, outline)
+    view_grid_err_rot_deg: float = NAN    # what this view's own grid (mean over its frames) would have given
+    view_grid_err_trans_mm: float = NAN
 
 
 @dataclass(frozen=True)
@@ -281,7 +286,7 @@ class SceneWorld:
         T_world_target = np.array(scene.T_world_target)
         self.T_world_target = T_world_target
         self.T_world_model = compose(T_world_target, T_simtarget_model(self.width_m, self.height_m))
-        g = scene.grid
+        g = scene.board
         self.grid = GridGroundTruth(g.dictionary, g.markers_x, g.markers_y, g.marker_len_m, g.sep_m)
         bw, bh = self.grid.size_m
         if bw < self.width_m + 2 * g.marker_len_m or bh < self.height_m + 2 * g.marker_len_m:
@@ -427,8 +432,6 @@ def _estimate_all(pipelines: dict[str, PosePipeline], img: np.ndarray, K: np.nda
 
 def sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
     """Render and evaluate every view of the unit (the sweep's unit function; see the module docstring)."""
-    import time
-
     _configure_worker()
     with keep_worlds():
         return _sample_batch(spec, seed)
@@ -477,14 +480,18 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
             t2 = time.perf_counter()
             estimates.append(_estimate_all(pipelines, img, K_est, dist_est))
             t_pipe += time.perf_counter() - t2
-            live_preview.offer(img, K_est, dist_est, estimates[-1], f"{ds} {view.layer}-{view.row}-{view.col} #{f}")
+            live_preview.offer(img, K_est, dist_est, estimates[-1], f"{ds} {view.layer}-{view.row}-{view.col} #{f}",
+                               T_world_cam)
+        T_board_model = compose(invert(sw.T_world_board), sw.T_world_model)  # the print's place on the board
+        view_err = pose_errors(compose(mean_T(grid_poses), T_board_model), T_true) if grid_poses else (NAN, NAN)
         T_cam_model_grid = None
         gt_err = (NAN, NAN)
-        if grid_poses:
-            T_cam_board = mean_T(grid_poses)
-            T_board_model = compose(invert(sw.T_world_board), sw.T_world_model)
-            T_cam_model_grid = compose(T_cam_board, T_board_model)
+        if spec.T_world_board is not None:
+            T_cam_model_grid = compose(invert(T_world_cam), np.array(spec.T_world_board), T_board_model)
             gt_err = pose_errors(T_cam_model_grid, T_true)
+        elif grid_poses:
+            T_cam_model_grid = compose(mean_T(grid_poses), T_board_model)
+            gt_err = view_err
         if spec.errors.ground_truth == "grid" and T_cam_model_grid is not None:
             T_gt, source = T_cam_model_grid, "grid"
         else:
@@ -510,5 +517,46 @@ def _sample_batch(spec: BatchSpec, seed: np.random.SeedSequence) -> BatchResult:
                     kept.append((f, name, est.keypoints_px.astype(np.float32),
                                  est.inlier_image_pts.astype(np.float32) if est.ok else np.zeros((0, 2), np.float32)))
         infos.append(ViewInfo(view.layer, view.row, view.col, True, "", source, len(grid_poses), gt_err[0], gt_err[1],
-                              as_tuple(T_true), view.T_world_cam, tuple(images), tuple(kept)))
+                              as_tuple(T_true), view.T_world_cam, tuple(images), tuple(kept), *view_err))
     return BatchResult(tuple(records), tuple(details), tuple(infos), t_render, t_pipe, sw.world.renderer)
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """A dataset's board registration (:func:`register_unit`) and its error against the simulator's board."""
+
+    T_world_board: Mat
+    n_views: int
+    n_frames: int
+    n_points: int
+    rms_px: float
+    err_rot_deg: float
+    err_trans_mm: float
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if k != "T_world_board"}
+
+
+def register_unit(spec: BatchSpec, seed: np.random.SeedSequence) -> RegistrationResult:
+    """Register the grid board to the world from ``spec.views`` x ``spec.frames`` frames rendered under the
+    dataset's conditions, with the pipeline's calibration (the sweep's unit function for registrations)."""
+    _configure_worker()
+    with keep_worlds():
+        sw = scene_world(spec.scene)
+        _, _, K_est, dist_est = spec.camera.arrays()
+        sightings = []
+        rngs = [np.random.default_rng(s) for s in seed.spawn(len(spec.views))]
+        for view, rng in zip(spec.views, rngs):
+            if view.T_world_cam is None:
+                continue
+            T_world_cam = np.array(view.T_world_cam)
+            for _ in range(spec.frames):
+                try:
+                    obj, img, _ = sw.grid.sighting(render_frame(sw, spec, T_world_cam, rng))
+                except GroundTruthError:
+                    continue
+                sightings.append(Sighting(T_world_cam, obj, img))
+        reg = register_board(sightings, K_est, dist_est, n_views=sum(v.T_world_cam is not None for v in spec.views))
+        err = pose_errors(reg.T_world_board, sw.T_world_board)
+        return RegistrationResult(as_tuple(reg.T_world_board), reg.n_views, reg.n_frames, reg.n_points, reg.rms_px,
+                                  *err)

@@ -17,21 +17,9 @@ f3  mean inlier reprojection error in pixels (eq. 3), clipped at the RANSAC repr
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
-if TYPE_CHECKING:
-    from .pipeline import PoseEstimate
-
 FACTOR_NAMES: tuple[str, ...] = ("f1_inliers", "f2_spread_mm", "f3_reproj_px")
-
-
-def compute_factors(estimate: "PoseEstimate", ransac_reproj_px: float) -> np.ndarray:
-    """[f1, f2, f3] of a recovered pose; a frame without a pose has no factors (ValueError)."""
-    if not estimate.ok:
-        raise ValueError(f"quality factors need a recovered pose; this frame has none ({estimate.reason})")
-    return factors_from_inliers(estimate.inlier_model_pts, estimate.reproj_errors_px, ransac_reproj_px)
 
 
 def factors_from_inliers(inlier_points_m: np.ndarray, reproj_errors_px: np.ndarray,

@@ -3,19 +3,28 @@
 The board frame is OpenCV's GridBoard frame: origin at the first marker's top-left corner, x to the
 right, y down, z into the board (the same axes as the target frame, see target_model.py).
 ``T_board_target`` places the target on the board, so T_cam_target = T_cam_board T_board_target.
-The board pose is solved with planar PnP (IPPE) on every detected marker corner, refined with
-Levenberg-Marquardt; its RMS reprojection residual is returned as a quality figure.
+The board pose is solved with planar PnP (IPPE, surgapp.vision.pnp) on every detected marker corner,
+refined with Levenberg-Marquardt; its RMS reprojection residual is returned as a quality figure.
+
+One view's grid pose is only as good as the part of the board it sees: where the wound's edge and the
+target leave a narrow strip of markers (2-3 markers along one side) it was off by 2-30 deg / 10-90 mm.
+The board does not move while a dataset is collected, so :func:`register_board` fits its pose in the
+world once from many views (the robot's camera poses known), minimising every sighted corner's
+reprojection error at once; every position's ground truth is then that pose seen from the camera pose
+the robot reports (what a lab does after registering a fixed target to the robot).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from surgapp.errors import SurgappError
-from surgapp.geometry import make_T, validate_T
+from surgapp.geometry import compose, invert, make_T, rvec_tvec_from_T, T_from_rvec_tvec, validate_T
 
 
 class GroundTruthError(SurgappError):
@@ -83,10 +92,9 @@ class GridGroundTruth:
         corners, ids, _ = self._detector.detectMarkers(gray)
         return corners, ids
 
-    def estimate(self, image: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> GridPose:
-        """T_cam_target from the markers seen in ``image``; GroundTruthError when too few are seen."""
-        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    def sighting(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(object points (N, 3) in the board frame, image points (N, 2), marker ids) of the grid's markers
+        seen in ``image``; GroundTruthError when fewer than ``min_markers`` are seen."""
         corners, ids = self.detect(image)
         n = 0 if ids is None else len(ids)
         if n < self.min_markers:
@@ -97,13 +105,75 @@ class GridGroundTruth:
         if len(obj) < 4 * self.min_markers:
             raise GroundTruthError(f"only {len(obj) // 4} detected markers belong to this grid, "
                                    f"need >= {self.min_markers}; is it the right dictionary/board?")
-        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
-            raise GroundTruthError("PnP on the ArUco grid corners failed")
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
-        projected, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
-        residual = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - img) ** 2, axis=1))))
-        T_cam_board = make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
-        return GridPose(T_cam_target=T_cam_board @ self.T_board_target, T_cam_board=T_cam_board,
-                        n_markers=len(obj) // 4, residual_px=residual,
-                        ids=tuple(int(i) for i in np.asarray(ids).ravel()))
+        return obj, img, np.asarray(ids).ravel()
+
+    def estimate(self, image: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> GridPose:
+        """T_cam_target from the markers seen in ``image``; GroundTruthError when too few are seen."""
+        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+        dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+        obj, img, ids = self.sighting(image)
+        pnp = _board_pnp(obj, img, K, dist)
+        return GridPose(T_cam_target=pnp.T @ self.T_board_target, T_cam_board=pnp.T, n_markers=len(obj) // 4,
+                        residual_px=pnp.rms_px, ids=tuple(int(i) for i in ids))
+
+
+def _board_pnp(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray):
+    """Planar PnP (IPPE) refined with Levenberg-Marquardt on every corner; GroundTruthError when it fails."""
+    from surgapp.vision.pnp import PnPError, solve_pnp
+    try:
+        return solve_pnp(obj, img, K, dist, method="ippe", refine=True)
+    except PnPError as exc:
+        raise GroundTruthError(f"PnP on the ArUco grid corners failed: {exc}") from None
+
+
+@dataclass(frozen=True, eq=False)
+class Sighting:
+    """The grid corners one frame saw, and the camera pose (robot FK) it was taken from."""
+
+    T_world_cam: np.ndarray
+    object_points: np.ndarray    # (N, 3) board frame
+    image_points: np.ndarray     # (N, 2)
+
+
+@dataclass(frozen=True, eq=False)
+class BoardRegistration:
+    """The board's pose in the world fitted to every sighting at once (:func:`register_board`)."""
+
+    T_world_board: np.ndarray
+    n_views: int
+    n_frames: int
+    n_points: int
+    rms_px: float               # RMS reprojection error of every corner under the fitted pose
+
+    def T_cam_board(self, T_world_cam: np.ndarray) -> np.ndarray:
+        return compose(invert(np.asarray(T_world_cam, float)), self.T_world_board)
+
+
+def register_board(sightings: Sequence[Sighting], K: np.ndarray, dist: np.ndarray | None, *,
+                   n_views: int = 0, loss_scale_px: float = 1.0) -> BoardRegistration:
+    """T_world_board minimising the reprojection error of every sighted corner, with the cameras where the robot
+    put them: a 6-parameter bundle with known cameras, which no OpenCV call solves (solvePnP takes one view).
+    Started from the sighting with the most corners; a soft-L1 loss keeps a mis-detected corner from pulling it."""
+    sightings = [s for s in sightings if len(s.object_points) >= 8]
+    if not sightings:
+        raise GroundTruthError("the ArUco grid was not seen (>= 2 markers) in any registration view; "
+                               "check that the board sticks out around the target and is in view")
+    K = np.asarray(K, float).reshape(3, 3)
+    dist = np.zeros(5) if dist is None else np.asarray(dist, float).ravel()
+    best = max(sightings, key=lambda s: len(s.object_points))
+    T0 = compose(best.T_world_cam, _board_pnp(best.object_points, best.image_points, K, dist).T)
+    T_cams = [invert(s.T_world_cam) for s in sightings]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        T = compose(T0, T_from_rvec_tvec(x[:3], x[3:]))
+        out = []
+        for s, T_cam_world in zip(sightings, T_cams):
+            r, t = rvec_tvec_from_T(compose(T_cam_world, T))
+            proj, _ = cv2.projectPoints(s.object_points, r, t, K, dist)
+            out.append((proj.reshape(-1, 2) - s.image_points).ravel())
+        return np.concatenate(out)
+
+    fit = least_squares(residuals, np.zeros(6), loss="soft_l1", f_scale=loss_scale_px, x_scale=np.r_[[1e-2] * 3, [1e-3] * 3])
+    T = compose(T0, T_from_rvec_tvec(fit.x[:3], fit.x[3:]))
+    res = residuals(fit.x).reshape(-1, 2)
+    return BoardRegistration(T, int(n_views), len(sightings), len(res), float(np.sqrt(np.mean(np.sum(res ** 2, 1)))))

@@ -34,7 +34,7 @@ from .protocol import NavSpec, Protocol, Rig, table3_from_trials, table3_poses
 from .recorded_sampling import load_recorded_sampling
 from .records import to_arrays, write_csv
 from .run_recording import RunRecording
-from .workspace import GridSpec, approach_frame
+from .workspace import SamplingGrid, approach_frame
 
 DEFAULT_DIRECTIONS = [[0.0, 0.0], [10.0, 10.0], [10.0, -10.0], [-10.0, 10.0], [-10.0, -10.0]]
 
@@ -77,7 +77,7 @@ class GlenoidPlugin(Plugin):
               choices=("grid", "truth")),
         Param("target_sag_mm", float, 1.0, "bend of the printed target (0 = flat)", min=0.0, max=20.0, unit="mm"),
         Param("motion_blur", bool, True, "apply the datasets' motion blur"),
-        Param("nav_datasets", list, ["A"], "one navigation trial per listed dataset"),
+        Param("nav_datasets", list, ["A"], "one navigation trial per listed dataset (sampled or not)"),
         Param("nav_configuration", str, "SIFT-EPnP", "configuration used while navigating"),
         Param("nav_directions", list, DEFAULT_DIRECTIONS, "approach directions [theta, phi] (deg); first = start set"),
         Param("nav_start_m", float, 0.60, "starting distance", min=0.1, max=1.5, unit="m"),
@@ -125,7 +125,7 @@ class GlenoidPlugin(Plugin):
 
         trials, resampled, resampled_details = [], {}, {}
         for i, name in enumerate(protocol.nav.datasets):
-            ds = next(d for d in protocol.datasets if d.name == name)
+            ds = protocol.dataset(name)
             ctx.progress.total(0)  # stops are not counted: the robot decides how many it makes
             ctx.progress.message(f"navigation trial {i} on dataset {name}")
             with protocol.navigation_worker():  # stops rendered like the sampling, one world per trial
@@ -148,13 +148,18 @@ class GlenoidPlugin(Plugin):
             "training": train_info,
             "conditions": sampled["conditions"],
             "ground_truth": sampled["ground_truth"],
+            "features": sampled.get("features", {}),
             "analysis": _analysis(arr),
             "positions": pos,
             "timings": protocol.timings | sampled["timings"],
         }
         results = _clean(results)
+        for w in results["ground_truth"].get("warnings", []):
+            ctx.log.warning(w)
+            rec.r.log_text("glenoid/events", w, level="WARN")
         self._artifacts(ctx, results, recs_raw, protocol, trials, t3_rows)
-        raw.save(ctx.artifacts / "svm_model.json")
+        raw.save(ctx.artifacts / "svm_model.json", provenance={"session": ctx.session.get("name"), "seed": ctx.seed,
+                                                                "training": results["training"]})
         m = {k: v for k, v in summary.items() if isinstance(v, float)}
         m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
         return Results(results, _clean(m))
@@ -217,14 +222,14 @@ class GlenoidPlugin(Plugin):
         """Sample the workspace of ``datasets`` now: their frame records and what results.json says of it."""
         views, batches = protocol.sample_workspace(datasets)
         records = [r for b in batches for r in b.records]
-        infos = [v for b in batches for v in b.views]
         return records, {
             "conditions": {**_sampling_conditions(protocol), "grid": asdict(protocol.grid) | {"positions": len(views)},
                            "reachable_positions": sum(v.T_world_cam is not None for v in views),
                            "unreachable": [{"position": v.key, "reason": v.reason} for v in views
                                            if v.T_world_cam is None],
                            "renderers": _renderers(batches)},
-            "ground_truth": _gt_summary(infos, [d for b in batches for d in b.details]),
+            "ground_truth": _gt_summary(*_by_dataset(batches), protocol.registrations),
+            "features": _features(batches),
             "timings": {"render_s": sum(b.render_s for b in batches), "pipeline_s": sum(b.pipeline_s for b in batches),
                         "frames": len(records) // max(1, len(protocol.configurations))}}
 
@@ -233,15 +238,17 @@ class GlenoidPlugin(Plugin):
             if not all(isinstance(v, str) for v in config[key]):
                 raise ConfigError(f"params.{key}: expected a list of names, got {config[key]!r}")
         datasets = resolve_datasets(list(config["datasets"]), config["dataset_overrides"], config["user_target"])
+        nav_only = [n for n in dict.fromkeys(config["nav_datasets"]) if n not in config["datasets"]]
+        nav_only = resolve_datasets(nav_only, config["dataset_overrides"], config["user_target"]) if nav_only else []
         errors = ErrorSources(config["calibration"], config["lens_distortion"], config["ground_truth"],
                               config["target_sag_mm"], config["motion_blur"])
         K_true = np.asarray(getattr(camera, "K_true", camera.K), float)
         dist_true = np.asarray(getattr(camera, "dist_true", camera.dist), float)
-        cal = getattr(camera, "calibration", None)
-        calibrated = (np.asarray(camera.K, float), np.asarray(camera.dist, float), float(cal.rms_px)) \
-            if cal is not None and cal.rms_px is not None else None  # a "truth" calibration has no RMS
+        cal = camera.calibration  # the one CameraCalibration every camera backend carries
+        calibrated = (np.asarray(cal.K, float), np.asarray(cal.dist, float), float(cal.rms_px)) \
+            if cal.rms_px is not None else None  # a "truth" calibration has no RMS
         cam = camera_model(tuple(camera.size), K_true, dist_true, errors, ctx.seed, calibrated)
-        grid = GridSpec(GridSpec.layers(config["layer_first_m"], config["layer_last_m"], config["layer_spacing_m"]),
+        grid = SamplingGrid(SamplingGrid.layers(config["layer_first_m"], config["layer_last_m"], config["layer_spacing_m"]),
                         config["grid"], config["step_deg"], config["frames_per_position"])
         target = config["target_body"]
         try:
@@ -260,7 +267,7 @@ class GlenoidPlugin(Plugin):
             raise ConfigError(f"params.nav_directions: expected a list of [theta, phi] pairs (deg), got {dirs!r}")
         nav = NavSpec(tuple(config["nav_datasets"]), config["nav_configuration"],
                       tuple((float(a), float(b)) for a, b in dirs),
-                      tuple(reversed(GridSpec.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
+                      tuple(reversed(SamplingGrid.layers(config["nav_goal_m"], config["nav_start_m"], config["nav_step_m"]))),
                       config["nav_threshold"], config["nav_frames"], config["nav_resample_frames"],
                       _int_list(config["nav_glare_direction"], "nav_glare_direction"),
                       tuple(config["nav_conditions"]))
@@ -271,7 +278,8 @@ class GlenoidPlugin(Plugin):
                         train_configuration=config["train_configuration"], train_fraction=config["train_fraction"],
                         nav=nav, sweep=sweep, batch_positions=config["batch_positions"],
                         keep_images=config["record_images"], ransac_px=config["ransac_reproj_px"],
-                        svm_model=config["svm_model"], log=ctx.log, progress=ctx.progress, cancel=ctx.cancelled)
+                        svm_model=config["svm_model"], nav_only=nav_only, log=ctx.log, progress=ctx.progress,
+                        cancel=ctx.cancelled)
 
     def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict],
                    rows: list[dict]) -> None:
@@ -317,12 +325,40 @@ class GlenoidPlugin(Plugin):
 
 def _sampling_conditions(protocol: Protocol) -> dict:
     """What the workspace sampling ran under (results.json "conditions"; a reused sampling must match it)."""
-    return {"datasets": [d.to_json() for d in protocol.datasets], "error_sources": asdict(protocol.errors),
+    # "ground_truth_registered": the grid board is registered once per dataset (ground_truth.register_board);
+    # samplings made before graded each view by its own grid and are not reused
+    return {"datasets": [d.to_json() for d in protocol.datasets],
+            "error_sources": asdict(protocol.errors) | {"ground_truth_registered": protocol.errors.ground_truth == "grid"},
             "camera": protocol.camera.to_json(), "grid": asdict(protocol.grid)}
 
 
 #: A reused dataset's renderer when the earlier run predates the record.
 UNRECORDED = "not recorded"
+
+
+def _by_dataset(batches: list) -> tuple[dict, dict]:
+    """The batches' view infos and frame details, by dataset."""
+    infos: dict[str, list] = {}
+    details: dict[str, list] = {}
+    for b in batches:
+        if b.records:
+            infos.setdefault(b.records[0].dataset, []).extend(b.views)
+            details.setdefault(b.records[0].dataset, []).extend(b.details)
+    return infos, details
+
+
+def _features(batches: list) -> dict[str, dict]:
+    """Per configuration/dataset: median keypoints and matches per frame (reachable frames)."""
+    out: dict[str, dict[str, list]] = {}
+    for b in batches:
+        if not b.records:
+            continue
+        for d in b.details:
+            cell = out.setdefault(f"{d.configuration}/{b.records[0].dataset}", {"k": [], "m": []})
+            cell["k"].append(d.n_keypoints)
+            cell["m"].append(d.n_matches)
+    return {k: {"median_keypoints": float(np.median(v["k"])), "median_matches": float(np.median(v["m"]))}
+            for k, v in out.items() if v["k"]}
 
 
 def _renderers(batches: list) -> dict[str, list[str]]:
@@ -334,21 +370,66 @@ def _renderers(batches: list) -> dict[str, list[str]]:
     return {k: sorted(v) for k, v in out.items()}
 
 
-def _gt_summary(infos: list, details: list) -> dict:
-    """How far the ArUco-grid ground truth is from the simulator's, and the pipeline's errors against both."""
+#: What the ground truth must reach against the simulator to grade the pipeline (per dataset): medians and p90.
+GT_LIMITS = {"median_rot_deg": 0.5, "median_trans_mm": 1.0, "p90_trans_mm": 2.0}
+
+
+def _gt_summary(infos: list, details: list, registrations: dict | None = None,
+                datasets: list[str] | None = None) -> dict:
+    """How far the ground truth is from the simulator's, overall and per dataset (``infos``/``details`` are
+    given per dataset as dicts, or flat for one), with what each view's own grid would have given, the board
+    registrations, and a warning per dataset whose ground truth misses :data:`GT_LIMITS`."""
+    if not isinstance(infos, dict):
+        infos, details = {"": infos}, {"": details}
+    flat_i = [v for vs in infos.values() for v in vs]
+    flat_d = [d for ds in details.values() for d in ds]
+    out = _gt_figures(flat_i, flat_d)
+    per = {name: _gt_figures(infos[name], details.get(name, [])) | (
+        {"registration": registrations[name].to_json()} if registrations and name in registrations else {})
+        for name in infos if name}
+    if per:
+        out["per_dataset"] = per
+    out["limits"] = dict(GT_LIMITS)
+    out["warnings"] = [w for name, f in (per or {"all": out}).items() if (w := _gt_warning(name, f))]
+    return out
+
+
+def _gt_figures(infos: list, details: list) -> dict:
     rot = np.array([v.gt_err_rot_deg for v in infos if v.reachable], float)
     tr = np.array([v.gt_err_trans_mm for v in infos if v.reachable], float)
+    vrot = np.array([getattr(v, "view_grid_err_rot_deg", math.nan) for v in infos if v.reachable], float)
+    vtr = np.array([getattr(v, "view_grid_err_trans_mm", math.nan) for v in infos if v.reachable], float)
     srcs: dict[str, int] = {}
     for v in infos:
         if v.reachable:
             srcs[v.gt_source] = srcs.get(v.gt_source, 0) + 1
     er = np.array([d.err_rot_deg_truth for d in details], float)
     et = np.array([d.err_trans_mm_truth for d in details], float)
-    med = lambda x: float(np.nanmedian(x)) if np.isfinite(x).any() else math.nan  # noqa: E731
-    return {"positions": int(len(rot)), "sources": srcs, "median_rot_deg": med(rot), "median_trans_mm": med(tr),
-            "p90_rot_deg": float(np.nanpercentile(rot, 90)) if np.isfinite(rot).any() else math.nan,
-            "p90_trans_mm": float(np.nanpercentile(tr, 90)) if np.isfinite(tr).any() else math.nan,
-            "pipeline_vs_simulator_median_rot_deg": med(er), "pipeline_vs_simulator_median_trans_mm": med(et)}
+    return {"positions": int(len(rot)), "sources": srcs, "median_rot_deg": _med(rot), "median_trans_mm": _med(tr),
+            "p90_rot_deg": _p90(rot), "p90_trans_mm": _p90(tr),
+            "single_view_grid": {"positions_seen": int(np.isfinite(vrot).sum()), "median_rot_deg": _med(vrot),
+                                 "median_trans_mm": _med(vtr), "p90_rot_deg": _p90(vrot), "p90_trans_mm": _p90(vtr)},
+            "pipeline_vs_simulator_median_rot_deg": _med(er), "pipeline_vs_simulator_median_trans_mm": _med(et)}
+
+
+def _gt_warning(name: str, f: dict) -> str:
+    """A one-line warning when a dataset's ground truth is worse than :data:`GT_LIMITS` (empty when it is not)."""
+    if not f.get("positions") or set(f.get("sources", {})) <= {"truth"}:
+        return ""
+    bad = [f"{k} {f.get(k) if f.get(k) is None else round(f[k], 2)} > {lim}" for k, lim in GT_LIMITS.items()
+           if f.get(k) is None or not f[k] <= lim]
+    if not bad:
+        return ""
+    return (f"ground truth of dataset {name} is off the simulator by more than the grid may be "
+            f"({', '.join(bad)}): its accurate/inaccurate labels and tables are graded against a faulty reference")
+
+
+def _med(x: np.ndarray) -> float:
+    return float(np.nanmedian(x)) if np.isfinite(x).any() else math.nan
+
+
+def _p90(x: np.ndarray) -> float:
+    return float(np.nanpercentile(x, 90)) if np.isfinite(x).any() else math.nan
 
 
 def _analysis(arr: dict) -> dict:

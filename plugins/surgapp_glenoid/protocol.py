@@ -14,6 +14,7 @@ import math
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -27,12 +28,13 @@ from . import metrics
 from .consensus import consensus_ratio
 from .correspondences import CorrespondenceTruth
 from .datasets import Dataset
-from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, FrameDetail, GridSpec, SceneSpec, View,
-                         as_tuple, sample_batch, target_model_for, keep_worlds)
+from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, FrameDetail, GroundTruthBoard,
+                         RegistrationResult, SceneSpec, View, as_tuple, register_unit, sample_batch, target_model_for,
+                         keep_worlds)
 from .navigation import Evaluation, FAILURE_FLAGGED, Trial, navigate
 from .quality import QualityPredictor, stratified_training_split
 from .records import FrameRecord, to_arrays
-from .workspace import GridSpec as Grid, Position, T_A_cam, approach_frame, plan_reach, positions
+from .workspace import SamplingGrid, Position, T_A_cam, approach_frame, plan_reach, positions
 
 
 #: What a navigation trial runs under: "dataset" = every condition of its dataset; "lighting" = the dataset's
@@ -48,6 +50,16 @@ TRAIN_ALL = "all"
 #: Layer index of a re-sampled path's first stop: stop s of a trial's path is recorded as layer PATH_LAYER + s,
 #: apart from the workspace grid's layers (0, 1, ...).
 PATH_LAYER = 200
+
+#: The trained quality model shipped with the plugin (scripts/glenoid_ship_model.py makes it from a seeded run):
+#: it predicts when a run has too few poses of either class to train its own (fewer than MIN_TRAIN_PER_CLASS of
+#: each in the training split).
+SHIPPED_MODEL = Path(__file__).with_name("svm_model.json")
+MIN_TRAIN_PER_CLASS = 3
+
+#: Frames per registration view; the views are the nearest and farthest layers' corner, edge-middle and centre
+#: positions (up to 18), so the board is seen from every side the wound's edge leaves open.
+REGISTRATION_FRAMES = 1
 
 
 @dataclass(frozen=True)
@@ -88,14 +100,15 @@ class Rig:
 
 
 class Protocol:
-    def __init__(self, *, datasets: list[Dataset], configurations: list[str], grid: Grid, camera: CameraModel,
+    def __init__(self, *, datasets: list[Dataset], configurations: list[str], grid: SamplingGrid, camera: CameraModel,
                  errors: ErrorSources, sim_json: str, target_body: str, rig: Rig, seed: int,
                  train_dataset: str, train_configuration: str, train_fraction: float, nav: NavSpec,
                  sweep: SweepConfig, batch_positions: int, keep_images: int, ransac_px: float,
-                 svm_model: str = "", log: Any = None, progress: Any = None, cancel: Callable[[], bool] = lambda: False,
+                 svm_model: str = "", nav_only: Sequence[Dataset] = (), log: Any = None, progress: Any = None, cancel: Callable[[], bool] = lambda: False,
                  on_batch: Callable[[BatchResult, Dataset], None] | None = None,
                  on_stop: Callable[[str, int, Any, Evaluation, np.ndarray | None], None] | None = None) -> None:
         self.datasets, self.configurations, self.grid = datasets, configurations, grid
+        self.nav_only = list(nav_only)  # navigated but not sampled (e.g. a hopeless trial's conditions)
         self.camera, self.errors, self.sim_json, self.target_body = camera, errors, sim_json, target_body
         self.rig, self.seed = rig, seed
         self.train_dataset, self.train_configuration, self.train_fraction = train_dataset, train_configuration, train_fraction
@@ -105,6 +118,7 @@ class Protocol:
         self.log, self.progress, self.cancel = log, progress, cancel
         self.on_batch, self.on_stop = on_batch, on_stop
         self.timings: dict[str, float] = {}
+        self.registrations: dict[str, RegistrationResult] = {}  # dataset name -> its board's registration
         self.loaded_model: QualityPredictor | None = None
         if svm_model:  # fail before hours of sampling, not after
             from .factors import FACTOR_NAMES
@@ -117,8 +131,8 @@ class Protocol:
             raise ConfigError(f"params.train_configuration: {train_configuration!r} is not among "
                               f"params.configurations {configurations}")
         for n in nav.datasets:
-            if n not in by_name:
-                raise ConfigError(f"params.nav_datasets: {n!r} is not among params.datasets {list(by_name)}")
+            if n not in by_name and n not in {d.name for d in self.nav_only}:
+                raise ConfigError(f"params.nav_datasets: {n!r} is not a known dataset ({list(by_name)})")
         if nav.glare_direction and len(nav.glare_direction) != len(nav.datasets):
             raise ConfigError(f"params.nav_glare_direction: give one entry per navigation trial "
                               f"({len(nav.datasets)}), got {list(nav.glare_direction)}")
@@ -138,14 +152,18 @@ class Protocol:
 
     # ------------------------------------------------------------------ pieces
     def scene(self, ds: Dataset) -> SceneSpec:
-        return SceneSpec(self.sim_json, self.target_body, as_tuple(self.rig.T_world_target), ds, GridSpec(),
+        return SceneSpec(self.sim_json, self.target_body, as_tuple(self.rig.T_world_target), ds, GroundTruthBoard(),
                          layout_seed=int(unit_seed(self.seed, f"layout/{ds.name}").generate_state(1)[0]),
                          target_sag_mm=self.errors.target_sag_mm)
+
+    def dataset(self, name: str) -> Dataset:
+        """A sampled or navigation-only dataset by name."""
+        return next(d for d in self.datasets + self.nav_only if d.name == name)
 
     def check_targets(self) -> dict:
         """Build every target model up front: a missing or too plain image fails here, clearly."""
         out = {}
-        for ds in self.datasets:
+        for ds in self.datasets + self.nav_only:
             for conf in self.configurations:
                 det = conf.split("-")[0]
                 out[f"{ds.name}/{det}"] = target_model_for(ds, det).n_features
@@ -161,7 +179,7 @@ class Protocol:
         return views
 
     def run_units(self, specs: list[tuple[str, BatchSpec]],
-                  on_result: Callable[[int, BatchResult], None] | None = None) -> list[BatchResult]:
+                  on_result: Callable[[int, BatchResult], None] | None = None, fn: Callable = sample_batch) -> list:
         """Run the units through the sweep; ``on_result(i, result)`` sees them in unit order as soon as each
         one and all before it are done (so the recording grows during an hours-long sweep and is the same
         whichever executor ran it)."""
@@ -180,14 +198,34 @@ class Protocol:
                 next_out += 1
         runner = SweepRunner(self.sweep, progress=tick, cancel_check=self.cancel,
                              on_result=release if on_result is not None else None)
-        out = runner.run(sample_batch, [Unit(k, s) for k, s in specs], self.seed)
+        out = runner.run(fn, [Unit(k, s) for k, s in specs], self.seed)
         self.timings["sweep_wall_s"] = self.timings.get("sweep_wall_s", 0.0) + runner.wall_s
         return out
 
     def batch(self, ds: Dataset, views: Sequence[View], frames: int, configurations: Sequence[str],
               keep: int, *, score_correspondences: bool = False) -> BatchSpec:
+        """A unit of ``views`` of ``ds``; its ground truth is the dataset's registered board (see
+        :meth:`register`), looked up by name: a trial's conditions keep the dataset's board."""
+        reg = self.registrations.get(ds.name)
         return BatchSpec(self.scene(ds), self.camera, self.errors, tuple(configurations), tuple(views), frames,
-                         keep, self.ransac_px, score_correspondences)
+                         keep, self.ransac_px, score_correspondences, reg.T_world_board if reg else None)
+
+    def register(self, datasets: Sequence[Dataset]) -> None:
+        """Register each dataset's grid board to the world (its ground truth) unless done: one unit per dataset,
+        the board seen from :func:`registration_positions` under the dataset's conditions."""
+        todo = [ds for ds in datasets if ds.name not in self.registrations]
+        if not todo or self.errors.ground_truth != "grid":
+            return
+        views = self.reach(registration_positions(self.grid))
+        specs = [(f"register/{ds.name}", BatchSpec(self.scene(ds), self.camera, self.errors, (), tuple(views),
+                                                   REGISTRATION_FRAMES, 0, self.ransac_px)) for ds in todo]
+        if self.progress is not None:
+            self.progress.total(len(specs))
+            self.progress.message(f"registering the ArUco grid of {', '.join(d.name for d in todo)}")
+        t0 = time.perf_counter()
+        for ds, reg in zip(todo, self.run_units(specs, fn=register_unit)):
+            self.registrations[ds.name] = reg
+        self.timings["registration_s"] = self.timings.get("registration_s", 0.0) + time.perf_counter() - t0
 
     # ------------------------------------------------------------------ the protocol
     def sample_workspace(self, datasets: Sequence[Dataset] | None = None) -> tuple[list[View], list[BatchResult]]:
@@ -198,6 +236,7 @@ class Protocol:
         t0 = time.perf_counter()
         views = self.reach(items)
         self.timings["reach_s"] = time.perf_counter() - t0
+        self.register(datasets)
         specs = []
         for ds in datasets:
             for i in range(0, len(views), self.batch_positions):
@@ -218,16 +257,20 @@ class Protocol:
         arr = to_arrays(records)
         idx = training_cell(arr, self.train_dataset, self.train_configuration)
         y = arr["accurate"][idx].astype(int)
+        counts = {"accurate": int(y.sum()), "inaccurate": int(len(y) - y.sum())}
+        fallback = ""
+        if self.loaded_model is None and min(counts.values()) * self.train_fraction < MIN_TRAIN_PER_CLASS:
+            fallback = (f"too few poses of both classes to train on {self.train_dataset}/{self.train_configuration} "
+                        f"({counts['accurate']} accurate, {counts['inaccurate']} inaccurate; the {self.train_fraction:g} "
+                        f"split needs >= {MIN_TRAIN_PER_CLASS} of each): the shipped model {SHIPPED_MODEL.name} "
+                        f"predicts instead")
+            self.loaded_model = self._shipped_model()
+            if self.log is not None:
+                self.log.warning(fallback)
         if self.loaded_model is not None:
             raw = self.loaded_model
             train_idx = np.empty(0, int)
         else:
-            counts = {"accurate": int(y.sum()), "inaccurate": int(len(y) - y.sum())}
-            if min(counts.values()) < 2:
-                raise ConfigError(
-                    f"cannot train the quality SVM on {self.train_dataset}/{self.train_configuration}: its returned "
-                    f"poses are {counts}; it needs both classes. Choose another params.train_dataset / "
-                    f"train_configuration or more positions/frames")
             tr, _ = stratified_training_split(y, self.train_fraction, seed=self.seed)
             train_idx = idx[tr]
             X = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])[train_idx]
@@ -238,8 +281,21 @@ class Protocol:
         info = {"dataset": self.train_dataset, "configuration": self.train_configuration,
                 "fraction": self.train_fraction, "n_train": int(len(train_idx)) if len(train_idx) else len(raw._y),
                 "n_cell_poses": int(len(idx)), "accurate_share": float(y.mean()) if len(y) else math.nan,
-                "loaded_from": self.svm_model or None}
+                "loaded_from": self.svm_model or (str(SHIPPED_MODEL) if fallback else None),
+                "fallback": fallback or None}
+        if self.loaded_model is not None:
+            from .quality import provenance
+            info["model_provenance"] = provenance(self.svm_model or SHIPPED_MODEL)
         return raw, std, train_idx, info
+
+    def _shipped_model(self) -> QualityPredictor:
+        from .factors import FACTOR_NAMES
+        from .quality import QualityModelError
+        try:
+            return QualityPredictor.load(SHIPPED_MODEL, feature_names=FACTOR_NAMES, f3_clip_px=self.ransac_px)
+        except QualityModelError as exc:
+            raise ConfigError(f"too few poses to train the quality SVM, and the shipped model cannot stand in: {exc}; "
+                              f"set params.svm_model to a model trained with these settings") from None
 
     @staticmethod
     def predict(records: list[FrameRecord], model: QualityPredictor, train_idx: np.ndarray) -> list[FrameRecord]:
@@ -268,6 +324,7 @@ class Protocol:
 
     def run_trial(self, ds: Dataset, model: QualityPredictor, trial_index: int) -> tuple[Trial, list[FrameRecord]]:
         nav = self.nav
+        self.register([ds])
         ds = nav.trial_dataset(ds, trial_index)
         recs_all: list[FrameRecord] = []
 
@@ -326,6 +383,7 @@ class Protocol:
         """Re-sample every direction's whole path after a trial (paper IV-D), through the sweep: the frames'
         records and their details (the simulator's view of each pose's correspondences included)."""
         nav = self.nav
+        self.register([ds])
         ds = nav.trial_dataset(ds, trial_index)
         items = []
         for d, (th, ph) in enumerate(nav.directions):
@@ -357,6 +415,13 @@ class Protocol:
 #: initial path directly rejected" (the paper's Trial 3).  "lower_ranked": every starting direction ranked
 #: below the selected one, reported beside it as a variant.
 TABLE3_RULES = ("rejected_at_start", "lower_ranked")
+
+
+def registration_positions(grid: SamplingGrid) -> list[Position]:
+    """The registration views: corners, edge middles and centre of the nearest and farthest layers."""
+    keep = {0, (grid.grid - 1) // 2, grid.grid - 1}
+    layers = {0, len(grid.distances) - 1}
+    return [p for p in positions(grid) if p.layer in layers and p.row in keep and p.col in keep]
 
 
 def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:

@@ -103,17 +103,56 @@ def _diagnosis_md(dg: dict) -> str:
     return "".join(out)
 
 
+def _training_md(results: dict) -> str:
+    """Where the quality model came from (trained here, loaded, or the shipped fallback) and how often each
+    cell returned a pose, with the keypoints found per frame (what a feature-poor target shows)."""
+    tr = results.get("training") or {}
+    out = ["\n## Quality model and poses\n\n"]
+    if tr.get("fallback"):
+        out.append(f"**{tr['fallback']}.**  \n")
+    if tr.get("loaded_from"):
+        prov = tr.get("model_provenance") or {}
+        out.append(f"Model loaded from `{tr['loaded_from']}`" + (
+            f" (trained in session {prov.get('session')}, seed {prov.get('seed')}, commit {prov.get('git_commit')}, "
+            f"{(prov.get('training') or {}).get('n_train')} poses)" if prov else "") + "  \n")
+    else:
+        out.append(f"Model trained on {tr.get('n_train')} poses of {tr.get('dataset')}/{tr.get('configuration')} "
+                   f"({_fmt(100 * tr['accurate_share'] if tr.get('accurate_share') is not None else None, 0)} % "
+                   f"accurate)  \n")
+    rates = (results.get("analysis") or {}).get("pose_rate") or {}
+    feats = results.get("features") or {}
+    rows = [{"cell": k, "pose_rate": v, **feats.get(k, {})} for k, v in rates.items()]
+    if rows:
+        out.append("\n" + markdown_table(rows, [("cell", "Configuration/dataset"), ("pose_rate", "frames with a pose"),
+                                                ("median_keypoints", "keypoints per frame (median)"),
+                                                ("median_matches", "matches per frame (median)")]))
+    for r in rows:
+        if not r["pose_rate"]:
+            out.append(f"\n{r['cell']} returned no pose in any frame (median {_fmt(r.get('median_keypoints'), 0)} "
+                       f"keypoints per frame): the target gives too few features for a pose under these conditions; "
+                       f"its Table I/II cells are undefined.\n")
+    return "".join(out)
+
+
 def markdown_report(results: dict) -> str:
     """The run's report: conditions, Tables I-III, summary against the paper, analysis."""
     out = ["# Glenoid pose-quality prediction (paper 001) — simulated reproduction\n"]
-    out.append("## Conditions\n")
+    for w in results.get("ground_truth", {}).get("warnings", []):
+        out.append(f"\n> **Warning:** {w}\n")
+    out.append("\n## Conditions\n")
     out.append(f"Error sources: `{results['conditions']['error_sources']}`  \n")
     cam = results["conditions"]["camera"]
     out.append(f"Camera: {cam['size']}, calibration RMS {cam['calibration_rms_px']:.3f} px, focal error "
                f"{cam['focal_error_pct']:.2f}%, principal point error {cam['principal_point_error_px']:.2f} px  \n")
     gt = results["ground_truth"]
     out.append(f"Ground truth (ArUco grid vs simulator): median {_fmt(gt.get('median_rot_deg'))} deg / "
-               f"{_fmt(gt.get('median_trans_mm'))} mm over {gt.get('positions')} positions")
+               f"{_fmt(gt.get('median_trans_mm'))} mm, p90 {_fmt(gt.get('p90_rot_deg'))} deg / "
+               f"{_fmt(gt.get('p90_trans_mm'))} mm over {gt.get('positions')} positions")
+    sv = gt.get("single_view_grid") or {}
+    if sv.get("positions_seen"):
+        out.append(f" (each view's own grid would have given median {_fmt(sv.get('median_rot_deg'))} deg / "
+                   f"{_fmt(sv.get('median_trans_mm'))} mm, p90 {_fmt(sv.get('p90_rot_deg'))} / "
+                   f"{_fmt(sv.get('p90_trans_mm'))})")
     if isinstance(gt.get("reused"), dict):
         ru = gt["reused"]
         out.append(f" of {', '.join(gt.get('datasets', []))} (sampled in this run); {_fmt(ru.get('median_rot_deg'))} deg / "
@@ -125,6 +164,7 @@ def markdown_report(results: dict) -> str:
     out.append("\n| Dataset | Target | Description |\n|---|---|---|\n")
     for d in results["conditions"]["datasets"]:
         out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
+    out.append(_training_md(results))
     out.append("\n## Table I — median error, baseline vs filtered (paper's SVM: raw factors)\n\n")
     out.append(markdown_table(results["table1"], T1_COLS))
     out.append("\n## Table II — precision at matched recall vs the Weighted Random Guesser\n\n")

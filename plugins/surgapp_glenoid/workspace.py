@@ -26,7 +26,7 @@ R_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
-class GridSpec:
+class SamplingGrid:
     """The sampling grid: layer distances (m), positions per side, angle step (deg), frames per position."""
 
     distances: tuple[float, ...] = (0.35, 0.40, 0.45, 0.50, 0.55, 0.60)
@@ -88,7 +88,7 @@ def T_A_cam(theta_deg: float, phi_deg: float, distance: float) -> np.ndarray:
     return make_T(R @ R_DOWN, R @ np.array([0.0, 0.0, distance]))
 
 
-def positions(spec: GridSpec) -> list[Position]:
+def positions(spec: SamplingGrid) -> list[Position]:
     """Every position of the grid, layer by layer, row (theta) by column (phi)."""
     out = []
     angles = spec.angles()

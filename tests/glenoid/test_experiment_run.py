@@ -21,7 +21,8 @@ SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
 TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "params.train_dataset=\"A\"",
         "params.train_configuration=\"SIFT-EPnP\"", "params.layer_first_m=0.40", "params.layer_last_m=0.55",
         "params.layer_spacing_m=0.15", "params.grid=3", "params.frames_per_position=4",
-        "params.nav_datasets=[\"A\"]", "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
+        "params.nav_datasets=[\"A\"]", "params.nav_glare_direction=[0]", "params.nav_conditions=[\"lighting\"]",
+        "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
         "params.nav_start_m=0.55", "params.nav_goal_m=0.45", "params.nav_frames=2", "params.nav_resample_frames=1",
         "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5"]
 
@@ -79,8 +80,13 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
     cond = data["conditions"]
     assert cond["datasets"][0]["name"] == "A" and cond["error_sources"]["ground_truth"] == "grid"
     assert cond["reachable_positions"] + len(cond["unreachable"]) == 18
+    # The board registered from many views is within the limits a ground truth must meet (simulator as oracle);
+    # the run says so per dataset and warns of nothing.
     gt = data["ground_truth"]
-    assert gt["median_trans_mm"] < 3.0 and gt["median_rot_deg"] < 1.0
+    a = gt["per_dataset"]["A"]
+    assert a["sources"] == {"grid": a["positions"]} and a["registration"]["n_frames"] >= 6
+    assert a["median_rot_deg"] <= 0.5 and a["median_trans_mm"] <= 1.0 and a["p90_trans_mm"] <= 2.0
+    assert gt["warnings"] == [] and "Warning" not in (out / "artifacts" / "report.md").read_text()
     for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_A_SIFT-EPnP.png",
                  "navigation_trial0_A.png", "svm_model.json", "table3_poses.csv"):
         assert (out / "artifacts" / name).is_file(), name
@@ -284,3 +290,27 @@ def test_the_all_training_cell_spans_every_dataset_of_one_configuration():
         [(d, "SIFT-EPnP", True) for d in "ABC" for _ in range(2)]
     assert set(one) < set(every) and {recs[i].dataset for i in one} == {"B"}
     assert np.all(arr["ok"][every])
+
+
+@pytest.mark.slow
+def test_a_feature_poor_user_target_completes_with_the_shipped_model_and_says_so(tmp_path):
+    """A photo with a few small dots: the target model builds, but the frames give (almost) no pose, so the run
+    cannot train its SVM; it predicts with the shipped model, completes, and the report says why and how often
+    a pose came back."""
+    import cv2
+    rng = np.random.default_rng(4)
+    photo = np.full((512, 512, 3), 170, np.uint8)
+    for x, y in rng.integers(20, 492, (40, 2)):
+        cv2.circle(photo, (int(x), int(y)), 4, (60, 60, 60), -1)
+    cv2.imwrite(str(tmp_path / "photo.png"), photo)
+    over = [o for o in TINY if not o.startswith(("params.datasets", "params.train_dataset", "params.nav_datasets"))]
+    over += ["params.datasets=[\"U\"]", "params.train_dataset=\"U\"", "params.nav_datasets=[\"U\"]",
+             f"params.user_target=\"{tmp_path / 'photo.png'}\""]
+    outcome = run_session(load_session(SESSIONS / "glenoid-sim.toml", over), out=tmp_path / "run")
+    assert outcome.status == "completed", outcome.error
+    data = json.loads((tmp_path / "run" / "results.json").read_text())["data"]
+    assert data["training"]["fallback"].startswith("too few poses of both classes")
+    assert data["training"]["model_provenance"]["session"] == "glenoid-sim"
+    report = (tmp_path / "run" / "artifacts" / "report.md").read_text()
+    assert "the shipped model svm_model.json predicts instead" in report and "keypoints per frame" in report
+    assert data["features"]["SIFT-EPnP/U"]["median_keypoints"] >= 0

@@ -9,12 +9,12 @@ import pytest
 
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.geometry import make_T, rotation_error_deg
-from surgapp_glenoid.workspace import GridSpec, approach_frame, plan_reach, positions
+from surgapp_glenoid.workspace import SamplingGrid, approach_frame, plan_reach, positions
 
 
 def test_paper_grid_counts_and_layers():
-    spec = GridSpec()
-    assert spec.distances == GridSpec.layers(0.35, 0.60, 0.05)
+    spec = SamplingGrid()
+    assert spec.distances == SamplingGrid.layers(0.35, 0.60, 0.05)
     pos = positions(spec)
     assert len(pos) == 6 * 7 * 7 == 294
     assert len({p.key for p in pos}) == 294
@@ -22,7 +22,7 @@ def test_paper_grid_counts_and_layers():
 
 
 def test_every_camera_is_on_its_sphere_and_looks_at_the_target():
-    for p in positions(GridSpec()):
+    for p in positions(SamplingGrid()):
         T = p.T()
         assert np.linalg.norm(T[:3, 3]) == pytest.approx(p.distance, abs=1e-12)
         z_cam = T[:3, 2]  # optical axis
@@ -31,7 +31,7 @@ def test_every_camera_is_on_its_sphere_and_looks_at_the_target():
 
 
 def test_centre_position_looks_straight_down_and_neighbours_are_5_degrees_apart():
-    spec = GridSpec()
+    spec = SamplingGrid()
     pos = {(p.layer, p.row, p.col): p for p in positions(spec)}
     centre = pos[(5, 3, 3)].T()
     assert np.allclose(centre[:3, 3], [0, 0, 0.60])
@@ -45,7 +45,7 @@ def test_centre_position_looks_straight_down_and_neighbours_are_5_degrees_apart(
 
 
 def test_theta_is_about_base_x_and_phi_about_base_y():
-    pos = {(p.row, p.col): p for p in positions(GridSpec(distances=(0.5,)))}
+    pos = {(p.row, p.col): p for p in positions(SamplingGrid(distances=(0.5,)))}
     # theta = +15 deg (row 6, col 3) rotates the position about x: y = -d sin(theta), z = d cos(theta)
     t = pos[(6, 3)].T()[:3, 3]
     assert np.allclose(t, [0, -0.5 * np.sin(np.radians(15)), 0.5 * np.cos(np.radians(15))])
@@ -63,13 +63,13 @@ def test_approach_frame_is_at_target_centre_with_base_axes():
 
 def test_bad_grid_specs():
     with pytest.raises(ConfigError, match="distances"):
-        GridSpec(distances=())
+        SamplingGrid(distances=())
     with pytest.raises(ConfigError, match="grid"):
-        GridSpec(grid=0)
+        SamplingGrid(grid=0)
     with pytest.raises(ConfigError, match="frames per position"):
-        GridSpec(frames_per_position=0)
+        SamplingGrid(frames_per_position=0)
     with pytest.raises(ConfigError, match="80 deg"):
-        GridSpec(grid=41, step_deg=5)
+        SamplingGrid(grid=41, step_deg=5)
 
 
 class _ToyRobot:
@@ -94,7 +94,7 @@ class _ToyRobot:
 
 def test_plan_reach_keeps_unreachable_positions_with_the_reason():
     T_tool_cam = make_T(np.eye(3), [0, 0, 0.1])
-    items = positions(GridSpec(distances=(0.35, 0.60), grid=3))
+    items = positions(SamplingGrid(distances=(0.35, 0.60), grid=3))
     T_base_A = make_T(np.eye(3), [0.5, 0.0, 0.0])
     reach = plan_reach(_ToyRobot(radius=0.8), T_base_A, T_tool_cam, items)
     assert [r.key for r in reach] == [p.key for p in items]

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from surgapp_glenoid.consensus import ConsensusResult, consensus_ratio, rank_positions
+from surgapp_glenoid.consensus import consensus_ratio
 
 
 def test_ratio_counts_every_attempted_frame():
@@ -33,10 +33,3 @@ def test_mean_decision_only_over_returned_poses():
     res = consensus_ratio([1, 0, -1], decision=[2.0, -1.0, 99.0])
     assert res.mean_decision == 0.5
 
-
-def test_ranking_by_R_then_decision_undefined_last():
-    def c(R, dec, defined=True):
-        return ConsensusResult(R=R if defined else math.nan, n_a=0, n_f=20, n_poses=int(defined), mean_decision=dec)
-    results = [c(0.8, 0.1), c(0.0, 0.0, defined=False), c(0.9, -0.5), c(0.8, 0.7), c(0.0, -2.0), c(0.8, 0.7)]
-    assert rank_positions(results) == [2, 3, 5, 0, 4, 1]   # equal R and decision keep input order
-    assert rank_positions([]) == []

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from surgapp_glenoid.factors import FACTOR_NAMES, compute_factors, factors_from_inliers, line_spread
+from surgapp_glenoid.factors import FACTOR_NAMES, factors_from_inliers, line_spread
 
 
 def _rotate(points, deg, shift=(0.0, 0.0)):
@@ -58,13 +58,3 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="reprojection errors"):
         factors_from_inliers(np.zeros((3, 3)), np.zeros(2), 6.0)
 
-
-def test_compute_factors_needs_a_pose(models, synth, ihc_bgr):
-    from surgapp_glenoid.pipeline import PoseConfig, PosePipeline
-    pipe = PosePipeline(models["SIFT"], PoseConfig("SIFT", "SQPnP"))
-    T = synth.look_at(0.4, 10, 10, synth.centre)
-    est = pipe.estimate(synth.render(ihc_bgr, synth.width_m, T), synth.K)
-    np.testing.assert_allclose(compute_factors(est, 6.0), est.factors)
-    blank = pipe.estimate(np.zeros((480, 640, 3), np.uint8), synth.K)
-    with pytest.raises(ValueError, match="recovered pose"):
-        compute_factors(blank, 6.0)

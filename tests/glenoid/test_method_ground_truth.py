@@ -6,7 +6,8 @@ import pytest
 
 from surgapp.geometry import make_T
 from surgapp_glenoid.accuracy import pose_errors
-from surgapp_glenoid.ground_truth import GridGroundTruth, GroundTruthError
+from surgapp.geometry import compose, invert
+from surgapp_glenoid.ground_truth import GridGroundTruth, GroundTruthError, Sighting, register_board
 
 PX_PER_M = 4000.0
 MARGIN_M = 0.01
@@ -66,3 +67,49 @@ def test_bad_grid_arguments():
         GridGroundTruth().generate_image(10.0)
     with pytest.raises(ValueError):
         GridGroundTruth(T_board_target=make_T(2 * np.eye(3), [0, 0, 0]))
+
+
+def _strip_view(grid, synth, T_cam_board, rng, side):
+    """The board rendered, then all but its first marker row (``side`` "row") or column ("col") hidden (the
+    wound's edge and the target leaving one strip of markers), with sensor noise."""
+    image = _render_board(grid, T_cam_board, synth)
+    e = grid.marker_len_m + grid.sep_m / 2
+    corners = np.array([[-0.05, e, 0], [1, e, 0], [1, 1, 0], [-0.05, 1, 0]])  # board plane beyond the first row
+    if side == "col":
+        corners = corners[:, [1, 0, 2]]
+    cam = corners @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]
+    uv = cam @ synth.K.T
+    cv2.fillConvexPoly(image, np.round(uv[:, :2] / uv[:, 2:]).astype(np.int32), 120)
+    image = np.clip(image + rng.normal(0, 3.0, image.shape), 0, 255).astype(np.uint8)
+    return image
+
+
+def test_registration_from_many_strips_beats_one_strip_and_meets_the_ground_truth_limits(grid, synth):
+    """Seen as one strip of markers per view, a single view's grid pose is off by about a millimetre and a degree
+    at the target; the board registered from such views of two strips (the cameras' poses known, as the robot
+    reports them) is within 0.5 mm / 0.2 deg: closed-form renders, the pose they were rendered from as oracle."""
+    rng = np.random.default_rng(3)
+    w, h = grid.size_m
+    T_world_board = make_T(cv2.Rodrigues(np.array([0.05, -0.03, 0.4]))[0], [0.5, 0.02, 0.01])
+    sightings, single = [], []
+    for distance, tilt, yaw, side in [(0.35, -10, -10, "row"), (0.35, 10, 0, "col"), (0.45, 0, 10, "row"),
+                                      (0.6, -10, 10, "col"), (0.6, 5, -10, "row"), (0.45, 10, 10, "col")]:
+        T_cam_board = synth.look_at(distance, tilt, yaw, (w / 2, h / 2, 0.0))
+        image = _strip_view(grid, synth, T_cam_board, rng, side)
+        obj, img, ids = grid.sighting(image)
+        assert set(int(i) for i in ids) <= set(range(5) if side == "row" else range(0, 25, 5))  # one strip seen
+        T_world_cam = compose(T_world_board, invert(T_cam_board))
+        sightings.append(Sighting(T_world_cam, obj, img))
+        single.append(pose_errors(grid.estimate(image, synth.K, None).T_cam_target, T_cam_board @ grid.T_board_target))
+    reg = register_board(sightings, synth.K, None, n_views=len(sightings))
+    rot, trans = pose_errors(reg.T_world_board, T_world_board)
+    assert rot < 0.2 and trans < 0.5 and reg.rms_px < 1.0 and reg.n_frames == 6
+    T_cam_target = compose(invert(sightings[0].T_world_cam), reg.T_world_board, grid.T_board_target)
+    T_true = compose(invert(sightings[0].T_world_cam), T_world_board, grid.T_board_target)
+    assert pose_errors(T_cam_target, T_true)[1] < 0.5
+    assert max(t for _, t in single) > 3 * trans  # one strip alone is measurably worse
+
+
+def test_registration_without_any_sighting_is_a_clear_error(synth):
+    with pytest.raises(GroundTruthError, match="not seen .* in any registration view"):
+        register_board([], synth.K, None)
