@@ -159,12 +159,13 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
     across = np.cross(tangent, X)
     across /= np.linalg.norm(across, axis=1, keepdims=True)
     a, b = X + 0.5 * needle.wire * across, X - 0.5 * needle.wire * across
+    ab = np.vstack([a, b])
     if project is None:
-        pa, pb = a @ K.T, b @ K.T
-        pa, pb = pa[:, :2] / pa[:, 2:], pb[:, :2] / pb[:, 2:]
+        p = ab @ K.T
+        p = p[:, :2] / p[:, 2:]
     else:
-        pa, pb = project(a), project(b)
-    return np.linalg.norm(pa - pb, axis=1)
+        p = project(ab)
+    return np.linalg.norm(p[: len(X)] - p[len(X):], axis=1)
 
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:

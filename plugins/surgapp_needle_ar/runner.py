@@ -97,6 +97,9 @@ def run(ctx: Any, config: dict) -> Results:
     world_rows: list[dict] = []
     seq_index, n, ever_found = -1, 0, False
     tracker_dev = ctx.devices.get("tracker") if hybrid is not None else None
+    fps = float(getattr(camera, "fps", 0) or 0)
+    if not config["max_frames"] and fps and math.isfinite(sequences[-1].end_s):
+        ctx.progress.total(int(round(sequences[-1].end_s * fps)))
 
     for frame in ctx.frames_of("camera", config["max_frames"] or None):
         if tracker_dev is not None:
