@@ -16,8 +16,9 @@ CAMERA = "sampling"
 MAX_POINTS = 400  # keypoints drawn per frame (a KAZE frame can hold thousands)
 
 
-def offer(img: np.ndarray, K: np.ndarray, dist: np.ndarray, estimates: dict[str, Any], title: str) -> None:
-    """Send this frame to the live view if one is due (cheap no-op otherwise)."""
+def offer(img: np.ndarray, K: np.ndarray, dist: np.ndarray, estimates: dict[str, Any], title: str,
+          T_world_cam: np.ndarray | None = None) -> None:
+    """Send this frame (and where the camera was) to the live view if one is due (cheap no-op otherwise)."""
     if not preview.due():
         return
     from surgapp.plugin.visuals import Overlay2D, Text, as_points
@@ -29,4 +30,4 @@ def offer(img: np.ndarray, K: np.ndarray, dist: np.ndarray, estimates: dict[str,
     if est.ok:
         items.append(Overlay2D("glenoid/inliers", CAMERA, points=as_points(est.inlier_image_pts[:MAX_POINTS]),
                                color=(0, 255, 0)))
-    preview.send(img, K, dist, CAMERA, items)
+    preview.send(img, K, dist, CAMERA, items, T_world_camera=T_world_cam)

@@ -10,7 +10,9 @@ second (the AR view keeps only the newest anyway).  Without a server (batch runs
 
 The server shows each frame in the run's sink under the camera name ``preview/<frame>`` (its items
 keyed ``preview/...``), so 3D items placed by the main process's registry never attach to a worker's
-camera.  Messages are a JSON header and the raw BGR bytes (no pickle).
+camera.  A frame sent with its camera pose ``T_world_camera`` also adds, in the ``world`` frame, that
+camera's frustum and the path of the poses sent so far (the 3D view shows where the workers look).
+Messages are a JSON header and the raw BGR bytes (no pickle).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ class PreviewServer:
         self.token = secrets.token_hex(16)
         self.received = 0
         self._keys: set[str] = set()
+        self._path: list[tuple[float, float, float]] = []
         self._lock = threading.Lock()
         self._server: socketserver.ThreadingTCPServer | None = None
         self._previous_env: str | None = None
@@ -94,6 +97,8 @@ class PreviewServer:
         frame = CameraFrame(image=image, stamp=float(self.clock()), K=np.asarray(head["K"], float).reshape(3, 3),
                             dist=np.asarray(head.get("dist", []), float), frame=camera, index=int(head.get("index", 0)))
         items = [_item(d, camera) for d in head.get("items", [])]
+        if head.get("T_world_camera") is not None:
+            items += self._camera_items(np.asarray(head["T_world_camera"], float).reshape(4, 4), frame)
         with self._lock:
             self.received += 1
             keys = {it.key for it in items}
@@ -103,6 +108,25 @@ class PreviewServer:
             if items:
                 self.sink.put(*items)
             self.sink.show_frame(frame)
+
+
+    def _camera_items(self, T: np.ndarray, frame: Any) -> list:
+        """The sending camera's frustum and the path of the poses sent so far, in the world frame."""
+        from surgapp.plugin.visuals import Polyline
+        h, w = frame.image.shape[:2]
+        K, depth = frame.K, 0.06
+        c = [T[:3, :3] @ np.array([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth])
+             + T[:3, 3] for u, v in ((0, 0), (w, 0), (w, h), (0, h))]
+        o = T[:3, 3]
+        pts = (o, c[0], c[1], o, c[2], c[3], o, c[0], c[3], c[2], c[1])
+        with self._lock:
+            self._path = (self._path + [tuple(map(float, o))])[-2000:]
+            path = tuple(self._path)
+        out = [Polyline(PREFIX + "frustum", "world", tuple(tuple(map(float, p)) for p in pts), color=(1.0, 0.78, 0.25),
+                        width=1.5)]
+        if len(path) >= 2:
+            out.append(Polyline(PREFIX + "path", "world", path, color=(0.3, 0.8, 1.0), width=1.5))
+        return out
 
 
 # ------------------------------------------------------------------------------------------ worker side
@@ -130,7 +154,7 @@ def due() -> bool:
 
 
 def send(image: np.ndarray, K: np.ndarray, dist: np.ndarray | None, frame: str, items: Sequence[Any] = (),
-         index: int | None = None) -> bool:
+         index: int | None = None, T_world_camera: np.ndarray | None = None) -> bool:
     """Send one frame (BGR uint8) with its Overlay2D / Text items; False when not sent.
 
     ``index`` defaults to the number of frames this process sent before.  Never raises: a preview that
@@ -147,7 +171,8 @@ def send(image: np.ndarray, K: np.ndarray, dist: np.ndarray | None, frame: str, 
             "shape": list(img.shape),
             "K": np.asarray(K, float).reshape(-1).tolist(),
             "dist": [] if dist is None else np.asarray(dist, float).reshape(-1).tolist(),
-            "items": [_item_dict(it) for it in items]}
+            "items": [_item_dict(it) for it in items],
+            "T_world_camera": None if T_world_camera is None else np.asarray(T_world_camera, float).reshape(-1).tolist()}
     data = json.dumps(head).encode("utf-8")
     try:
         if _state["sock"] is None:

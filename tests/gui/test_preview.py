@@ -19,7 +19,9 @@ def _worker_sends(n: int) -> int:
         if preview.due():
             img = np.full((48, 64, 3), 10 * (sent + 1), np.uint8)
             items = [Overlay2D("marks", "cam", points=((5.0, 6.0),), label=f"f{sent}"), Text("line", f"frame {sent}")]
-            sent += preview.send(img, np.eye(3), np.zeros(5), "cam", items, index=sent)
+            T = np.eye(4)
+            T[:3, 3] = [0.1 * sent, 0.0, 0.5]
+            sent += preview.send(img, np.eye(3), np.zeros(5), "cam", items, index=sent, T_world_camera=T)
         time.sleep(0.005)
     return sent
 
@@ -41,6 +43,9 @@ def test_a_spawned_worker_frames_reach_the_sink_under_the_preview_camera() -> No
     marks = scene.items["preview/marks"]
     assert marks.camera == "preview/cam" and marks.points == ((5.0, 6.0),) and marks.label == "f2"
     assert scene.items["preview/line"].text == "frame 2"
+    assert scene.items["preview/path"].frame == "world"
+    assert np.allclose(scene.items["preview/path"].points, [(0.0, 0.0, 0.5), (0.1, 0.0, 0.5), (0.2, 0.0, 0.5)])
+    assert np.allclose(scene.items["preview/frustum"].points[0], (0.2, 0.0, 0.5))  # its apex: the last camera
     assert preview.ENV not in __import__("os").environ  # the server's address is gone with it
 
 
