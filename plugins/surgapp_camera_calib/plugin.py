@@ -63,8 +63,11 @@ class CameraCalibPlugin(Plugin):
               "start pose)", min=0.0, unit="m"),
         Param("board_frame", str, "", "hand-eye (simulation): the sim body carrying the board, for the truth and "
               "the pose plan (default: the first charuco/chessboard target)"),
-        Param("hand_eye_method", str, "park", "hand-eye: the method whose result is saved",
-              choices=("tsai", "park", "horaud", "andreff", "daniilidis", "shah", "li")),
+        Param("hand_eye_method", str, "reprojection", "hand-eye: the method whose result is saved (reprojection: "
+              "every corner's re-projection error minimised through the robot poses, from Shah's solution)",
+              choices=("reprojection", "tsai", "park", "horaud", "andreff", "daniilidis", "shah", "li")),
+        Param("refine_intrinsics", bool, True, "hand-eye, reprojection method: re-estimate fx and fy with the mount "
+              "(the robot's known motions fix the scale; principal point and distortion kept)"),
         Param("tracker_tool", str, "", "hand-eye with a tracker instead of a robot: the tracked tool on the camera"),
         Param("frames_file", str, "", "hand-eye / stereo: also save the registry calibration here"),
     )

@@ -18,7 +18,7 @@ measures both and ``spread_warning`` says so with the numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import cv2
@@ -45,10 +45,13 @@ class HandEyeSolution:
     ``T_other`` (T_base_board or T_hand_board), and the AX = XB residual RMS over all pose pairs."""
 
     method: str
-    T: np.ndarray
+    T: np.ndarray | None  # None when OpenCV failed on these poses (``failure`` says why)
     T_other: np.ndarray | None
     residual_rotation_deg: float
     residual_translation_m: float
+    failure: str = ""
+    reprojection_rms_px: float | None = None  # the reprojection refinement's RMS over every corner
+    meta: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -65,9 +68,10 @@ class PoseSpread:
 
 
 def solve_hand_eye(T_base_hand: Sequence[np.ndarray], T_camera_board: Sequence[np.ndarray], *,
-                   setup: str = "eye_in_hand") -> dict[str, HandEyeSolution]:
-    """Every method's solution, by name (HAND_EYE_METHODS then ROBOT_WORLD_METHODS); ConfigError when the poses
-    cannot be solved (too few, or OpenCV refuses them)."""
+                   setup: str = "eye_in_hand", methods: Sequence[str] | None = None) -> dict[str, HandEyeSolution]:
+    """Each method's solution by name (all of HAND_EYE_METHODS and ROBOT_WORLD_METHODS unless ``methods``); a method
+    OpenCV fails on comes back with ``T`` None and the reason; ConfigError when there are too few poses or every
+    method failed."""
     if setup not in SETUPS:
         raise ConfigError(f"hand-eye setup {setup!r} is not one of {', '.join(SETUPS)}")
     A = [np.asarray(T, dtype=np.float64) for T in T_base_hand]
@@ -79,27 +83,94 @@ def solve_hand_eye(T_base_hand: Sequence[np.ndarray], T_camera_board: Sequence[n
     hands = A if setup == "eye_in_hand" else [invert(T) for T in A]  # OpenCV's eye-to-hand trick
     R_h, t_h = [T[:3, :3] for T in hands], [T[:3, 3].reshape(3, 1) for T in hands]
     R_c, t_c = [T[:3, :3] for T in B], [T[:3, 3].reshape(3, 1) for T in B]
+    wanted = list(methods) if methods is not None else [*HAND_EYE_METHODS, *ROBOT_WORLD_METHODS]
     out: dict[str, HandEyeSolution] = {}
-    for name, flag in HAND_EYE_METHODS.items():
-        try:
-            R, t = cv2.calibrateHandEye(R_h, t_h, R_c, t_c, method=flag)
-        except cv2.error as exc:
-            raise ConfigError(f"cv2.calibrateHandEye ({name}) refused the {len(A)} poses: "
-                              f"{str(exc).strip().splitlines()[-1][:120]}") from None
-        X = _T(R, t)
-        out[name] = HandEyeSolution(name, X, None, *residuals(A, B, X, setup))
     inv_h = [invert(T) for T in hands]  # robot-world wants base -> gripper
-    for name, flag in ROBOT_WORLD_METHODS.items():
+    for name in wanted:
         try:
-            R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(
-                R_c, t_c, [T[:3, :3] for T in inv_h], [T[:3, 3].reshape(3, 1) for T in inv_h], method=flag)
+            if name in HAND_EYE_METHODS:
+                R, t = cv2.calibrateHandEye(R_h, t_h, R_c, t_c, method=HAND_EYE_METHODS[name])
+                X, other = _T(R, t), None
+            else:
+                R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(
+                    R_c, t_c, [T[:3, :3] for T in inv_h], [T[:3, 3].reshape(3, 1) for T in inv_h],
+                    method=ROBOT_WORLD_METHODS[name])
+                X = invert(_T(R_gc, t_gc))  # T_gripper_camera
+                other = invert(_T(R_bw, t_bw))  # base2world is T_board_base (world = the board)
         except cv2.error as exc:
-            raise ConfigError(f"cv2.calibrateRobotWorldHandEye ({name}) refused the {len(A)} poses: "
-                              f"{str(exc).strip().splitlines()[-1][:120]}") from None
-        X = invert(_T(R_gc, t_gc))  # T_gripper_camera
-        Z = _T(R_bw, t_bw)  # base (of the hand poses given) -> world (the board): T_board_base
-        out[name] = HandEyeSolution(name, X, invert(Z), *residuals(A, B, X, setup))
+            out[name] = HandEyeSolution(name, None, None, float("nan"), float("nan"),
+                                        str(exc).strip().splitlines()[-1][:160])
+            continue
+        if not np.all(np.isfinite(X)):
+            out[name] = HandEyeSolution(name, None, None, float("nan"), float("nan"), "non-finite solution")
+            continue
+        out[name] = HandEyeSolution(name, X, other, *residuals(A, B, X, setup))
+    if all(s.T is None for s in out.values()):
+        raise ConfigError(f"hand-eye: every method failed on these {len(A)} poses ({out[wanted[0]].failure}); "
+                          f"rotate the hand about at least two axes between poses")
     return out
+
+
+def refine_reprojection(T_base_hand: Sequence[np.ndarray], object_points: Sequence[np.ndarray],
+                        image_points: Sequence[np.ndarray], K: np.ndarray, dist: np.ndarray, X0: np.ndarray,
+                        other0: np.ndarray, *, setup: str = "eye_in_hand",
+                        T_camera_board: Sequence[np.ndarray] | None = None,
+                        refine_intrinsics: bool = False) -> HandEyeSolution:
+    """The mount and the board pose that minimise the re-projection error of every board corner in every view.
+
+    Written here because OpenCV's hand-eye methods fit pose residuals (AX = XB), where each board pose's
+    orientation error (a small board at arm's length: ~0.1 deg) becomes millimetres of relative translation;
+    fitting the corners themselves through the robot's poses (as Strobl & Hirzinger 2006 do) averages those out.
+    ``X0`` / ``other0``: a starting solution (a robot-world method's ``T`` and ``T_other``); the AX = XB residuals
+    are computed against the measured ``T_camera_board`` when given (else NaN).  With ``refine_intrinsics``
+    fx and fy are estimated too (principal point and distortion kept: the principal point trades off against
+    the mount's rotation in this fit): the robot's known motions fix the scale a board-only
+    calibration leaves to the focal length; the refined K is in ``meta["K"]``.  Eye-in-hand:
+    T_camera_board_i = (T_base_hand_i X)^-1 T_base_board; eye-to-hand: X^-1 T_base_hand_i T_hand_board.
+    """
+    from scipy.optimize import least_squares
+
+    hands = [np.asarray(T, dtype=np.float64) for T in T_base_hand]
+    objs = [np.asarray(o, dtype=np.float64).reshape(-1, 3) for o in object_points]
+    imgs = [np.asarray(i, dtype=np.float64).reshape(-1, 2) for i in image_points]
+
+    K0 = np.asarray(K, dtype=np.float64)
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:6]),
+                _T(Rotation.from_rotvec(x[6:9]).as_matrix(), x[9:12]))
+
+    def intrinsics(x: np.ndarray) -> np.ndarray:
+        if not refine_intrinsics:
+            return K0
+        Kx = K0.copy()
+        Kx[0, 0], Kx[1, 1] = x[12:14]
+        return Kx
+
+    def camera_board(X: np.ndarray, Z: np.ndarray, H: np.ndarray) -> np.ndarray:
+        return invert(H @ X) @ Z if setup == "eye_in_hand" else invert(X) @ H @ Z
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        X, Z = unpack(x)
+        Kx = intrinsics(x)
+        out = []
+        for H, o, i in zip(hands, objs, imgs):
+            T = camera_board(X, Z, H)
+            rvec, _ = cv2.Rodrigues(T[:3, :3])
+            out.append((cv2.projectPoints(o, rvec, T[:3, 3], Kx, dist)[0].reshape(-1, 2) - i).ravel())
+        return np.concatenate(out)
+
+    x0 = np.concatenate([Rotation.from_matrix(X0[:3, :3]).as_rotvec(), X0[:3, 3],
+                         Rotation.from_matrix(other0[:3, :3]).as_rotvec(), other0[:3, 3]])
+    if refine_intrinsics:
+        x0 = np.concatenate([x0, [K0[0, 0], K0[1, 1]]])
+    sol = least_squares(fun, x0, method="lm", x_scale="jac")
+    X, Z = unpack(sol.x)
+    rms = float(np.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 2) ** 2, axis=1))))
+    rot, trans = (float("nan"), float("nan")) if T_camera_board is None else \
+        residuals(hands, list(T_camera_board), X, setup)
+    meta = {"K": intrinsics(sol.x).tolist()} if refine_intrinsics else {}
+    return HandEyeSolution("reprojection", X, Z, rot, trans, reprojection_rms_px=rms, meta=meta)
 
 
 def residuals(T_base_hand: Sequence[np.ndarray], T_camera_board: Sequence[np.ndarray], X: np.ndarray,

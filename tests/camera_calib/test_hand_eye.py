@@ -80,3 +80,39 @@ def test_single_axis_or_small_rotations_are_degenerate():
 def test_too_few_poses_is_bad_input():
     with pytest.raises(ConfigError, match="at least 3"):
         solve_hand_eye([np.eye(4)] * 2, [np.eye(4)] * 2)
+
+
+def test_reprojection_refinement_beats_pose_residual_methods_and_recovers_the_focal():
+    import cv2
+    from surgapp.vision.hand_eye import refine_reprojection
+
+    rng = np.random.default_rng(11)
+    K = np.array([[600.0, 0, 320.0], [0, 598.0, 240.0], [0, 0, 1]])
+    X = _T([0.02, -0.03, 0.05], [0.05, 0.0, 0.04])  # T_hand_camera
+    i, j = np.meshgrid(np.arange(6), np.arange(4))
+    obj = np.stack([i.ravel() * 0.03, j.ravel() * 0.03, np.zeros(i.size)], axis=1)
+    T_base_board = _T([np.pi, 0, 0], [0.4, -0.07, 0.0])
+    hands, imgs, boards = [], [], []
+    while len(hands) < 12:
+        H = _T(np.array([np.pi, 0, 0]) + rng.normal(size=3) * 0.25, [0.45, 0.0, rng.uniform(0.35, 0.5)])
+        T_cb = invert(H @ X) @ T_base_board
+        if T_cb[2, 3] <= 0:
+            continue
+        p = cv2.projectPoints(obj, cv2.Rodrigues(T_cb[:3, :3])[0], T_cb[:3, 3], K, None)[0].reshape(-1, 2)
+        p = p + rng.normal(scale=0.1, size=p.shape)
+        sol = cv2.solvePnP(obj, p, K, None, flags=cv2.SOLVEPNP_IPPE)
+        hands.append(H), imgs.append(p)
+        boards.append(_T(sol[1].ravel(), sol[2].ravel()))
+    sols = solve_hand_eye(hands, boards)
+    start = sols["shah"]
+    K_wrong = K.copy()
+    K_wrong[0, 0] *= 1.003  # a 0.3 % focal error in the camera's calibration
+    K_wrong[1, 1] *= 1.003
+    fixed = refine_reprojection(hands, [obj] * 12, imgs, K, np.zeros(5), start.T, start.T_other,
+                                T_camera_board=boards)
+    assert pose_error(fixed.T, X).translation_mm < pose_error(start.T, X).translation_mm
+    assert pose_error(fixed.T, X).translation_mm < 0.3 and 0.05 < fixed.reprojection_rms_px < 0.2
+    refit = refine_reprojection(hands, [obj] * 12, imgs, K_wrong, np.zeros(5), start.T, start.T_other,
+                                refine_intrinsics=True)
+    assert abs(refit.meta["K"][0][0] / K[0, 0] - 1) < 0.001
+    assert pose_error(refit.T, X).translation_mm < 0.3
