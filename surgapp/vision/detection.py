@@ -312,7 +312,7 @@ def detect_board(gray: np.ndarray, spec: BoardSpec, calibration: Any = None, *, 
     ChArUco: ``CharucoDetector`` (given the calibration, it interpolates corners through the lens model);
     circle grids: ``findCirclesGrid`` (asymmetric); grids and single markers: ``ArucoDetector`` and
     ``matchImagePoints``.  ``refine = "edges"`` (the default) then re-fits every chessboard / ChArUco corner
-    on the square edges through it (``refine_saddles_on_edges``: ~0.03 px on exact renders against OpenCV's
+    on the square edges through it (``refine_saddles_on_edges``: ~0.015 px on exact renders against OpenCV's
     ~0.07) and every marker corner on the marker's edges (``refine_corners_on_edges``); ``"none"`` keeps
     OpenCV's corners (the markers' own ``subpix`` / ``contour`` refinements are ``make_detector``'s).
     ``calibration`` is a ``CameraCalibration`` (or None: distorted lines are then fitted as they are, over
@@ -434,51 +434,51 @@ def refine_saddles_on_edges(gray: np.ndarray, corners: np.ndarray, ids: np.ndarr
     fitted to sub-pixel points on the square edges on both sides of the corner.
 
     Written here because OpenCV's saddle-point refinement (``cornerSubPix``, which the ChArUco detector
-    uses) fits the gradient field of the whole window and lands ~0.05-0.1 px off on a rendered board;
-    an edge's half-level crossing is unbiased for an area-sampled step, and the two lines pass through the
-    corner.  Points on an edge are sampled only within the white margin around a ChArUco marker so the
-    marker's own edges stay out.  ``K``/``dist`` straighten lens distortion before the line fits.  A corner
-    whose neighbours along a grid line are not detected, or whose fit moves it over 1.5 px, is kept.
+    uses; ``findChessboardCornersSB``'s own) lands ~0.05-0.1 px off on an exactly rendered board, while an
+    edge's half-level crossing is unbiased for an area-sampled step and the two lines pass through the
+    corner.  Edges are sampled only inside the white border around a ChArUco marker, over one square each
+    side of the corner (two on the one side a rim corner has) so that a distorted line is nearly straight;
+    ``K``/``dist`` straighten it first when given.  A corner lacking a line, or whose fit moves it more
+    than 1.5 px, is kept as it was.  Vectorised over all corners (one ``cv2.remap`` for every sample).
     """
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    n = len(corners)
     cols = spec.cols - 1 if spec.kind == "charuco" else spec.cols
     at = {int(i): k for k, i in enumerate(ids)}
-    margin = 0.5 * (spec.square_length - spec.marker_length) / spec.square_length if spec.kind == "charuco" else 0.5
-    undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
-    img = gray.astype(np.float32)
-    out = corners.copy()
+    seg_a, seg_b, group = [], [], []
     for k, pid in enumerate(ids):
-        r, c = divmod(int(pid), cols)
-        nbrs = {step: [at[q] for q in (pid - step, pid + step) if q in at and
-                       (q // cols == r if step == 1 else q % cols == c)] for step in (1, cols)}
-        near = [np.linalg.norm(corners[n] - corners[k]) for ns in nbrs.values() for n in ns]
-        if not near:
-            continue
-        half = min(0.6 * margin * min(near), 4.0)  # inside the white border, blur included
-        lines = []
-        for step in (1, cols):  # along the row, along the column: the edges up to two corners either side
-            pts = [_edge_crossings(img, corners[a], corners[b], half) for a, b in _segments(at, pid, step, cols)]
-            pts = np.concatenate(pts) if pts else np.zeros((0, 2))
-            if len(pts) < 6:
-                break
-            if undistort:
-                pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-            # Huber with OpenCV's own scale (C = 1.345): least squares but for stray points (a tiny C
-            # would make it an L1 fit, which the samples' sub-pixel ripple tilts).
-            vx, vy, x0, y0 = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.001, 0.001).ravel()
-            lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
-        if len(lines) < 2:
-            continue
-        (p, u), (q, v) = lines
-        A = np.column_stack([u, -v])
-        if abs(np.linalg.det(A)) < 0.2:  # the two lines nearly parallel: a grazing view
-            continue
-        x = p + np.linalg.solve(A, q - p)[0] * u
-        if undistort:
-            normalised = cv2.undistortPoints(x.reshape(1, 1, 2), K, None).reshape(1, 2)
-            x = cv2.projectPoints(np.array([[*normalised[0], 1.0]]), np.zeros(3), np.zeros(3), K, dist)[0].reshape(2)
-        if np.linalg.norm(x - corners[k]) <= 1.5:
-            out[k] = x
-    return out
+        for d, step in enumerate((1, cols)):  # along the row, along the column
+            for i, j in _segments(at, int(pid), step, cols):
+                seg_a.append(i)
+                seg_b.append(j)
+                group.append(2 * k + d)
+    if not seg_a:
+        return corners.copy()
+    seg_a, seg_b, group = np.array(seg_a), np.array(seg_b), np.array(group)
+    lengths = np.linalg.norm(corners[seg_b] - corners[seg_a], axis=1)
+    shortest = np.full(n, np.inf)
+    np.minimum.at(shortest, group // 2, lengths)
+    margin = 0.5 * (spec.square_length - spec.marker_length) / spec.square_length if spec.kind == "charuco" else 0.5
+    half = np.minimum(0.6 * margin * shortest[group // 2], 4.0)  # across an edge, inside the white border
+    pts, ok = _edge_crossings(gray.astype(np.float32), corners[seg_a], corners[seg_b], half)
+    ok &= ((lengths >= 8) & (half >= 1.0))[:, None]
+    P = pts[ok]
+    g = np.repeat(group, ok.shape[1])[ok.ravel()]
+    undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
+    if undistort and len(P):
+        P = cv2.undistortPoints(P.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    centre, direction, count = _fit_lines(P, g, 2 * n)
+    p, u, q, v = centre[0::2], direction[0::2], centre[1::2], direction[1::2]
+    det = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    usable = (count[0::2] >= 6) & (count[1::2] >= 6) & (np.abs(det) >= 0.2)  # not nearly parallel (grazing)
+    w = q - p
+    x = p + ((w[:, 0] * v[:, 1] - w[:, 1] * v[:, 0]) / np.where(usable, det, 1.0))[:, None] * u
+    if undistort and usable.any():
+        normalised = cv2.undistortPoints(x.reshape(-1, 1, 2), K, None).reshape(-1, 2)
+        x = cv2.projectPoints(np.column_stack([normalised, np.ones(n)]), np.zeros(3), np.zeros(3), K, dist)[0] \
+            .reshape(-1, 2)
+    usable &= np.linalg.norm(x - corners, axis=1) <= 1.5
+    return np.where(usable[:, None], x, corners)
 
 
 def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]:
@@ -500,41 +500,62 @@ def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]
     return sides[0] + sides[1]
 
 
-def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: float) -> np.ndarray:
-    """Sub-pixel points where the square edge from corner ``a`` toward corner ``b`` crosses half-level.
+def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndarray,
+                    n_along: int = 16, n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
+    """Where each square edge a[i] -> b[i] crosses half-level: points (S, n_along, 2) and which are valid.
 
-    Samples across the edge reach ``half`` px each side (inside the white border a ChArUco square leaves
-    around its marker), from 20 % to 80 % of the way (away from both X-junctions).  Either side may be
-    the dark one: the polarity flips at every corner.
+    Samples run from 20 % to 80 % of the way (away from both X-junctions) and ``half[i]`` px across each
+    side.  Either side may be the dark one (the polarity flips at every corner); an edge needs 20 grey
+    levels of contrast.
     """
     d = b - a
-    length = float(np.linalg.norm(d))
-    if length < 8 or half < 1.0:
-        return np.zeros((0, 2))
-    d /= length
-    n = np.array([-d[1], d[0]])
-    offsets = 0.25 * np.arange(-int(half / 0.25), int(half / 0.25) + 1, dtype=np.float64)  # symmetric: see flip
-    ts = np.linspace(0.2, 0.8, int(np.clip(length / 2, 4, 30)))
-    base = a[None, :] + ts[:, None] * (b - a)[None, :]
-    samples = base[:, None, :] + offsets[None, :, None] * n[None, None, :]
-    prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    q = max(2, len(offsets) // 5)
-    lo_side, hi_side = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
-    flip = lo_side > hi_side
-    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every row dark -> bright
-    dark, bright = np.minimum(lo_side, hi_side), np.maximum(lo_side, hi_side)
-    mid = ((dark + bright) / 2)[:, None]
-    above = prof >= mid
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    normal = np.column_stack([-d[:, 1], d[:, 0]]) / length[:, None]
+    ts = np.linspace(0.2, 0.8, n_along)
+    across = np.linspace(-1.0, 1.0, n_across)  # symmetric, so reversing a profile mirrors the offsets
+    offsets = half[:, None] * across[None, :]  # (S, O)
+    base = a[:, None, :] + ts[None, :, None] * d[:, None, :]  # (S, T, 2)
+    samples = base[:, :, None, :] + offsets[:, None, :, None] * normal[:, None, None, :]  # (S, T, O, 2)
+    S = len(a)
+    prof = cv2.remap(img, samples[..., 0].reshape(S * n_along, n_across).astype(np.float32),
+                     samples[..., 1].reshape(S * n_along, n_across).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    q = max(2, n_across // 5)
+    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    flip = left > right
+    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every profile dark -> bright
+    dark, bright = np.minimum(left, right), np.maximum(left, right)
+    mid = (dark + bright) / 2
+    above = prof >= mid[:, None]
     j = np.argmax(above, axis=1)
     ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
-    rows = np.flatnonzero(ok)
-    j = j[rows]
+    j = np.maximum(j, 1)
+    rows = np.arange(len(prof))
     before, after = prof[rows, j - 1], prof[rows, j]
-    frac = (mid[rows, 0] - before) / np.maximum(after - before, 1e-6)
-    s = offsets[j - 1] + frac * 0.25
-    s = np.where(flip[rows], -s, s)  # back to the unflipped offsets
-    return base[rows] + s[:, None] * n[None, :]
+    frac = (mid - before) / np.maximum(after - before, 1e-6)
+    s = (across[j - 1] + frac * (across[1] - across[0])) * np.repeat(half, n_along)
+    s = np.where(flip, -s, s)  # back to the unflipped side
+    pts = base.reshape(-1, 2) + s[:, None] * np.repeat(normal, n_along, axis=0)
+    return pts.reshape(S, n_along, 2), ok.reshape(S, n_along)
+
+
+def _fit_lines(P: np.ndarray, group: np.ndarray, n_groups: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Total-least-squares lines through the points of each group (centre, unit direction, point count),
+    refitted once without points more than max(0.5 px, 4 RMS) off the first fit (occlusion, a stray edge)."""
+    keep = np.ones(len(P), dtype=bool)
+    for _ in range(2):
+        count = np.bincount(group[keep], minlength=n_groups).astype(np.float64)
+        safe = np.maximum(count, 1.0)
+        centre = np.column_stack([np.bincount(group[keep], P[keep, i], n_groups) for i in (0, 1)]) / safe[:, None]
+        r = P - centre[group]
+        sxx, syy, sxy = (np.bincount(group[keep], w, n_groups) for w in
+                         (r[keep, 0] ** 2, r[keep, 1] ** 2, r[keep, 0] * r[keep, 1]))
+        angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+        direction = np.column_stack([np.cos(angle), np.sin(angle)])
+        off = r[:, 0] * -direction[group, 1] + r[:, 1] * direction[group, 0]
+        rms = np.sqrt(np.bincount(group[keep], off[keep] ** 2, n_groups) / safe)
+        keep = np.abs(off) <= np.maximum(0.5, 4 * rms[group])
+    return centre, direction, count
 
 
 def _circles(gray: np.ndarray, spec: BoardSpec) -> BoardObservation:

@@ -129,7 +129,7 @@ def test_table_round_trip():
 
 @pytest.mark.parametrize("name", ["charuco", "chessboard"])
 def test_edge_refined_saddles_beat_opencvs(synth, name):
-    """Chessboard corners re-fitted on the square edges: ~0.03 px on exact renders, well under OpenCV's own
+    """Chessboard corners re-fitted on the square edges: ~0.015 px on exact renders, a quarter of OpenCV's own
     (cornerSubPix inside the ChArUco detector, findChessboardCornersSB), also with sensor noise."""
     spec = parse_board(TABLES[name], name)
     texture = spec.render(PX_PER_M)
@@ -145,8 +145,8 @@ def test_edge_refined_saddles_beat_opencvs(synth, name):
                                       synth.K, None)[0].reshape(-1, 2)
             errors[refine].extend(np.linalg.norm(found.image_points - truth, axis=1))
     edges, plain = np.mean(errors["edges"]), np.mean(errors["none"])
-    assert edges < 0.04 and edges < 0.6 * plain, (edges, plain)
-    assert np.percentile(errors["edges"], 90) < 0.08
+    assert edges < 0.03 and edges < 0.4 * plain, (edges, plain)
+    assert np.percentile(errors["edges"], 90) < 0.06
 
 
 def test_edge_refined_charuco_through_lens_distortion(synth):
