@@ -97,19 +97,15 @@ def dodecahedron_layout(edge: float) -> DodecahedronLayout:
 def _face_frame(c: np.ndarray, n: np.ndarray, x0: np.ndarray, y0: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """The face frame whose x axis puts a centred square's corners as far inside the pentagon as possible."""
     p2 = np.column_stack([(poly - c) @ x0, (poly - c) @ y0])
-    edges = [(p2[k], p2[(k + 1) % 5]) for k in range(5)]
-
-    def clearance(phi: float) -> float:
-        corners = np.array([[np.cos(phi + a), np.sin(phi + a)] for a in np.radians([45, 135, 225, 315])])
-        best = np.inf
-        for a, b in edges:
-            t = b - a
-            nrm = np.array([t[1], -t[0]]) / np.linalg.norm(t)  # outward for counter-clockwise vertices
-            best = min(best, float(np.min((a - corners) @ nrm / 1.0)))
-        return best
-
+    a, b = p2, np.roll(p2, -1, axis=0)
+    t = b - a
+    nrm = np.column_stack([t[:, 1], -t[:, 0]]) / np.linalg.norm(t, axis=1, keepdims=True)  # outward (ccw)
     phis = np.radians(np.arange(0, 90, 0.25))
-    phi = float(phis[np.argmax([clearance(f) for f in phis])])
+    ang = phis[:, None] + np.radians([45, 135, 225, 315])[None, :]
+    corners = np.stack([np.cos(ang), np.sin(ang)], axis=2)  # (phi, 4, 2) unit square corners
+    # distance inside each edge line of every corner; the best phi keeps the worst corner farthest inside
+    inside = np.einsum("ej,ej->e", a, nrm)[None, None, :] - np.einsum("pkj,ej->pke", corners, nrm)
+    phi = float(phis[np.argmax(inside.min(axis=(1, 2)))])
     x = np.cos(phi) * x0 + np.sin(phi) * y0
     T = np.eye(4)
     T[:3, :3] = np.column_stack([x, np.cross(n, x), n])
