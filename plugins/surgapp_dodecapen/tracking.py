@@ -36,6 +36,9 @@ class TrackerSettings:
     max_flip_deg: float = 30.0  # single marker: a pose this far from the previous one is a flip
     sigma_px: float | None = None  # corner noise for the covariance (None: from the residuals)
     min_sigma_px: float = 0.05  # floor of the residual-based sigma (few points underestimate it)
+    # a search region larger than this is halved for detection (edges still fit at full size); measured on
+    # rendered frames at 0.15 m halving cost 0.03 mm / 0.05 deg, so only very close pens are halved
+    detect_max_px: int = 720
 
 
 @dataclass(frozen=True)
@@ -72,7 +75,8 @@ class PenTracker:
         self.model, self.settings = model, settings
         self.K, self.dist = np.asarray(K, dtype=float), np.asarray(dist, dtype=float).ravel()
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, model.dictionary))
-        self.detector = make_detector(d, settings.refine)
+        # With edge refinement OpenCV's own corner refinement is wasted work: the edges start from the contour.
+        self.detector = make_detector(d, "none" if settings.refine == "edges" else settings.refine)
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
@@ -119,9 +123,13 @@ class PenTracker:
         x0, y0, x1, y1 = roi if roi is not None else (0, 0, image.shape[1], image.shape[0])
         crop = image[y0:y1, x0:x1]
         gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-        found, found_ids, _ = self.detector.detectMarkers(gray)
+        scale = 2 if roi is not None and max(gray.shape) > self.settings.detect_max_px else 1
+        small = cv2.resize(gray, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA) if scale > 1 else gray
+        found, found_ids, _ = self.detector.detectMarkers(small)
         if found_ids is None:
             return [], []
+        if scale > 1:  # back to full-size pixel coordinates (pixel centres: x_full = 2 x_half + 0.5)
+            found = [c * scale + (scale - 1) / 2 for c in found]
         K = self.K.copy()
         K[0, 2] -= x0
         K[1, 2] -= y0
