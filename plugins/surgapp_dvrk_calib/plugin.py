@@ -36,6 +36,10 @@ class DvrkCalibPlugin(Plugin):
         Param("board_marker_offset", list, PAPER_G_MDD, "g_MdD, the board's machined marker-to-grid transform "
               "(4x4, m; paper eq. 2)"),
         Param("tip_marker_offset", list, DEFAULT_TIP_MARKER, "g_tipMt, the tooltip adapter's marker offset (4x4, m)"),
+        Param("calibration_file", str, "", "a saved calibration (steps 1-2) to use instead of running them; "
+              "refused when made for another robot_id or tool"),
+        Param("robot_id", str, "sim-psm", "the PSM's id (serial) written into and checked against calibration files"),
+        Param("tool", str, "large_needle_driver", "the instrument on the PSM (its kinematics are calibrated with it)"),
         Param("step1_samples", int, 500, "board samples for step 1 (the paper's 500)", min=10),
         Param("alpha_m_per_rad", float, 0.01, "eq. 5's rotation weight alpha (m per rad)", min=0.0),
         Param("sweep_insertion_m", float, 0.15, "insertion during the J1/J2/J6 sweeps", min=0.03, max=0.24, unit="m"),

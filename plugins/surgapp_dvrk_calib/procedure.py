@@ -19,6 +19,7 @@ from surgapp.kinematics.psm import PsmKinematics
 from surgapp.vision.boards import parse_board
 from surgapp.vision.errors import pose_error
 
+from surgapp_dvrk_calib import calibration_file
 from surgapp_dvrk_calib import frames as F
 from surgapp_dvrk_calib import peer, step1_camera_marker, step2_kinematics, step3_update
 from surgapp_dvrk_calib.board_view import BoardPose, BoardView
@@ -48,47 +49,27 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
     staging = _staging(ctx, config)
     truth = _truth(ctx, camera, tracker, robot)
 
-    # --- step 1 ---------------------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    ctx.progress.message("step 1: board seen by the camera and the tracker")
-    view = BoardView(parse_board({"name": "calib", **config["board"]}, "params.board"))
-    samples, dropped = step1_camera_marker.collect(ctx, lambda fr: _board(view, fr, calib), config["step1_samples"])
-    t_collect = time.perf_counter()
-    s1 = step1_camera_marker.solve(samples, T_Md_D, alpha=config["alpha_m_per_rad"], dropped=dropped)
-    timer("step1_solve", t_collect)
-    timer("step1", t0)
-    F.set_camera_marker(ctx.frames, s1.T_Mc_C)
-    step1 = s1.summary()
-    if truth.get("T_Mc_C") is not None:
-        step1["g_McC_error"] = _err(s1.T_Mc_C, truth["T_Mc_C"])
-        step1["closed_form_g_McC_error"] = _err(s1.closed_form_T_Mc_C, truth["T_Mc_C"])
-    ctx.log.info("step 1: %d samples, %d outliers, residual %.3f mm / %.3f deg", s1.samples, len(s1.outliers),
-                 s1.translation_rms_mm, s1.rotation_rms_deg)
-    staging.end_board_motion()
-
-    # --- step 2 ---------------------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    ctx.progress.message("step 2: joint sweeps with the tooltip marker")
-    stops = step2_kinematics.plan_sweeps(robot.joint_limits, insertion=config["sweep_insertion_m"],
-                                         insertions=tuple(config["sphere_insertions_m"]),
-                                         arc_points=config["arc_points"], wrist_grid=config["wrist_grid"],
-                                         random_poses=config["random_poses"], seed=ctx.seed)
-    sweep, dropped2 = step2_kinematics.collect(ctx, stops, frames_per_stop=config["frames_per_stop"])
-    robot.home()
-    t_fit = time.perf_counter()
-    s2 = step2_kinematics.identify(sweep, _nominal(robot), T_tip_Mt, dropped=dropped2)
-    timer("step2_identify", t_fit)
-    timer("step2", t0)
-    F.set_base_marker(ctx.frames, s2.T_Mp_P)
-    robot.set_model(s2.table)
-    step2 = s2.summary()
-    if truth.get("T_N_P") is not None:
-        step2["g_NP_error"] = _err(s2.T_N_P, truth["T_N_P"])
-        step2["g_NP_geometric_error"] = _err(s2.T_N_P_geometric, truth["T_N_P"])
-    dh = _dh_table(_nominal(robot), truth.get("true_table"), s2.table)
+    results: dict[str, Any] = {}
+    if config["calibration_file"]:
+        saved = calibration_file.load(config["calibration_file"], robot_id=config["robot_id"], tool=config["tool"],
+                                      like=_nominal(robot))
+        T_Mc_C, T_Mp_P, table, sweep = saved["T_Mc_C"], saved["T_Mp_P"], saved["table"], None
+        results["loaded_calibration"] = str(config["calibration_file"])
+        staging.end_board_motion()
+    else:
+        T_Mc_C, T_Mp_P, table, sweep = _offline_steps(ctx, config, robot, staging, truth, calib, T_Md_D, T_tip_Mt,
+                                                      timer, results)
+        calibration_file.save(ctx.artifacts / "dvrk_calibration.json", robot_id=config["robot_id"],
+                              tool=config["tool"], T_Mc_C=T_Mc_C, T_Mp_P=T_Mp_P, table=table, camera=camera.frame,
+                              note=f"session {ctx.session.get('name', '')}, seed {ctx.seed}")
+    F.set_camera_marker(ctx.frames, T_Mc_C)
+    F.set_base_marker(ctx.frames, T_Mp_P)
+    robot.set_model(table)
+    results["dh_identified"] = _dh_table(_nominal(robot), truth.get("true_table"), table)
     if truth.get("true_table") is not None:
-        dh["fk_error_vs_true"] = _fk_error(s2.table, truth["true_table"], robot.joint_limits, ctx.seed)
-        dh["nominal_fk_error_vs_true"] = _fk_error(_nominal(robot), truth["true_table"], robot.joint_limits, ctx.seed)
+        results["dh_identified"]["fk_error_vs_true"] = _fk_error(table, truth["true_table"], robot.joint_limits, ctx.seed)
+        results["dh_identified"]["nominal_fk_error_vs_true"] = _fk_error(_nominal(robot), truth["true_table"],
+                                                                         robot.joint_limits, ctx.seed)
 
     # --- step 3 ---------------------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -98,20 +79,20 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
     if truth.get("T_P_C") is not None:
         hand_eye["g_PC_error"] = _err(T_P_C, truth["T_P_C"]())
 
-    results: dict[str, Any] = {"step1": step1, "step2": step2, "dh_identified": dh, "hand_eye": hand_eye}
+    results["hand_eye"] = hand_eye
     peers = {}
-    if config["peer"]:
+    if config["peer"] and sweep is not None:
         t0 = time.perf_counter()
         Q = np.array([s.q for s in sweep])
         M = np.array([s.T_N_Mt for s in sweep])
         for name, T_N_P in peer.base_in_tracker(Q, M, _nominal(robot), max_samples=config["peer_samples"]).items():
-            peers[name] = invert(T_N_P) @ snap.T_N_Mc @ s1.T_Mc_C  # g_PN g_NMc g_McC
+            peers[name] = invert(T_N_P) @ snap.T_N_Mc @ T_Mc_C  # g_PN g_NMc g_McC
         timer("peer_calibration", t0)
 
     # --- validation -------------------------------------------------------------------------------------
     if config["validate"]:
         t0 = time.perf_counter()
-        kin = PsmKinematics(s2.table)
+        kin = PsmKinematics(table)
         nominal_kin = PsmKinematics(_nominal(robot))
         val = Validator(robot, kin, Truth(config["truth_tip"], config["truth_poi_grid"]), staging)
         poi = BoardView(parse_board({"name": "poi", **config["poi_board"]}, "params.poi_board"))
@@ -121,7 +102,7 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         rng = np.random.default_rng(ctx.seed + 17)
         ctx.progress.message("validation: reaching and rotation")
         for k, board in enumerate(_board_poses(ctx, staging, poi, calib, config["board_poses"])):
-            robot.set_model(s2.table)
+            robot.set_model(table)
             reaches += val.reach(k, board, T_P_C, config["points_per_pose"])
             angles = [a for a in config["angles_deg"] for _ in range(per_pose)]
             turns += val.turn(k, board, T_P_C, angles, lambda n: int(rng.integers(n)))
@@ -130,7 +111,7 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
             for name, T in peers.items():
                 peer_reaches[name] += pv.reach(k, board, T, config["points_per_pose"])
                 peer_turns[name] += pv.turn(k, board, T, list(config["angles_deg"]), lambda n: int(rng.integers(n)))
-        robot.set_model(s2.table)
+        robot.set_model(table)
         timer("validation", t0)
         results["reaching"] = reaching_summary(reaches)
         results["rotation"] = rotation_summary(_trim(turns, config))
@@ -164,6 +145,47 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         "update_rms_mm": results.get("update", {}).get("rms_mm"),
         "peer_ratio": results.get("peer_ratio")}.items() if v is not None}
     return results, metrics
+
+
+def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict, calib: Any, T_Md_D: np.ndarray,
+                   T_tip_Mt: np.ndarray, timer: Timer, results: dict) -> tuple:
+    """Steps 1 and 2 (the offline part): g_McC, g_MpP, the identified table and the sweep samples."""
+    # --- step 1: the camera's marker
+    t0 = time.perf_counter()
+    ctx.progress.message("step 1: board seen by the camera and the tracker")
+    view = BoardView(parse_board({"name": "calib", **config["board"]}, "params.board"))
+    samples, dropped = step1_camera_marker.collect(ctx, lambda fr: _board(view, fr, calib), config["step1_samples"])
+    t_collect = time.perf_counter()
+    s1 = step1_camera_marker.solve(samples, T_Md_D, alpha=config["alpha_m_per_rad"], dropped=dropped)
+    timer("step1_solve", t_collect)
+    timer("step1", t0)
+    step1 = s1.summary()
+    if truth.get("T_Mc_C") is not None:
+        step1["g_McC_error"] = _err(s1.T_Mc_C, truth["T_Mc_C"])
+        step1["closed_form_g_McC_error"] = _err(s1.closed_form_T_Mc_C, truth["T_Mc_C"])
+    ctx.log.info("step 1: %d samples, %d outliers, residual %.3f mm / %.3f deg", s1.samples, len(s1.outliers),
+                 s1.translation_rms_mm, s1.rotation_rms_deg)
+    staging.end_board_motion()
+
+    # --- step 2: the PSM's base and kinematics
+    t0 = time.perf_counter()
+    ctx.progress.message("step 2: joint sweeps with the tooltip marker")
+    stops = step2_kinematics.plan_sweeps(robot.joint_limits, insertion=config["sweep_insertion_m"],
+                                         insertions=tuple(config["sphere_insertions_m"]),
+                                         arc_points=config["arc_points"], wrist_grid=config["wrist_grid"],
+                                         random_poses=config["random_poses"], seed=ctx.seed)
+    sweep, dropped2 = step2_kinematics.collect(ctx, stops, frames_per_stop=config["frames_per_stop"])
+    robot.home()
+    t_fit = time.perf_counter()
+    s2 = step2_kinematics.identify(sweep, _nominal(robot), T_tip_Mt, dropped=dropped2)
+    timer("step2_identify", t_fit)
+    timer("step2", t0)
+    step2 = s2.summary()
+    if truth.get("T_N_P") is not None:
+        step2["g_NP_error"] = _err(s2.T_N_P, truth["T_N_P"])
+        step2["g_NP_geometric_error"] = _err(s2.T_N_P_geometric, truth["T_N_P"])
+    results["step1"], results["step2"] = step1, step2
+    return s1.T_Mc_C, s2.T_Mp_P, s2.table, sweep
 
 
 # --- helpers ----------------------------------------------------------------------------------------------
