@@ -70,6 +70,20 @@ def test_ransac_rejects_outliers():
     assert pose_error(r.T, T).translation_m < 1e-3 < pose_error(with_outliers.T, T).translation_m
 
 
+@pytest.mark.parametrize("method", ["sqpnp", "ippe", "epnp", "iterative"])
+def test_ransac_on_a_planar_target(method):
+    """A board (planar) with 25 % gross outliers: every true point kept whatever the final solver
+    (OpenCV's RANSAC with SQPnP's or EPnP's own minimal samples keeps a handful)."""
+    rng = np.random.default_rng(0)
+    obj = np.column_stack([rng.uniform(-0.1, 0.1, (60, 2)), np.zeros(60)])
+    T = _pose(rng, 0.4)
+    img = _project(obj, T, dist=None) + rng.normal(scale=0.3, size=(60, 2))
+    img[:15] += rng.uniform(20, 60, (15, 2))
+    r = solve_pnp(obj, img, K, None, method=method, ransac=True, ransac_threshold_px=2.0)
+    assert r.inliers.tolist() == list(range(15, 60))
+    assert pose_error(r.T, T).translation_mm < 1.0 and pose_error(r.T, T).rotation_deg < 0.2
+
+
 def test_fisheye_pose_from_fisheye_projections():
     """Projections by cv2.fisheye.projectPoints (the oracle model) give back the pose."""
     D = np.array([0.05, -0.02, 0.004, -0.001])
