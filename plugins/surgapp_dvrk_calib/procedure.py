@@ -113,6 +113,12 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
                 peer_turns[name] += pv.turn(k, board, T, list(config["angles_deg"]), lambda n: int(rng.integers(n)))
         robot.set_model(table)
         timer("validation", t0)
+        if reaches:
+            ctx.recorder.log_series("dvrk_calib/reaching", "point", np.arange(len(reaches)),
+                                    error_mm=[r.error_mm for r in reaches])
+        if turns:
+            ctx.recorder.log_series("dvrk_calib/rotation", "trial", np.arange(len(turns)),
+                                    error_deg=[t.error_deg for t in turns])
         results["reaching"] = reaching_summary(reaches)
         results["rotation"] = rotation_summary(_trim(turns, config))
         results["refused_targets"] = val.refused
@@ -165,6 +171,10 @@ def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict
         step1["closed_form_g_McC_error"] = _err(s1.closed_form_T_Mc_C, truth["T_Mc_C"])
     ctx.log.info("step 1: %d samples, %d outliers, residual %.3f mm / %.3f deg", s1.samples, len(s1.outliers),
                  s1.translation_rms_mm, s1.rotation_rms_deg)
+    p_x, r_x = step1_camera_marker.residuals(s1.T_Mc_C, samples, T_Md_D)
+    ctx.recorder.log_series("dvrk_calib/step1", "sample", np.arange(len(samples)),
+                            translation_mm=1000 * np.linalg.norm(p_x, axis=1),
+                            rotation_deg=np.degrees(np.linalg.norm(r_x, axis=1)))
     staging.end_board_motion()
 
     # --- step 2: the PSM's base and kinematics
@@ -178,6 +188,7 @@ def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict
     robot.home()
     t_fit = time.perf_counter()
     s2 = step2_kinematics.identify(sweep, _nominal(robot), T_tip_Mt, dropped=dropped2)
+    ctx.recorder.log_points3d("dvrk_calib/step2/Mt_in_N", np.array([s.T_N_Mt[:3, 3] for s in sweep]))
     timer("step2_identify", t_fit)
     timer("step2", t0)
     step2 = s2.summary()
