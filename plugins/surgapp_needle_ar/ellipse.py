@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgapp.vision.circle_pose import Ellipse, fit_ellipse
+from surgapp.vision.circle_pose import Ellipse, conic_distances, fit_ellipse
 
 
 class Lens:
@@ -96,11 +96,7 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
 
 def _residuals(e: Ellipse, points: np.ndarray) -> np.ndarray:
     """Sampson distances (px) of points to the ellipse."""
-    C = e.conic()
-    h = np.column_stack([points, np.ones(len(points))])
-    q = np.einsum("ij,jk,ik->i", h, C, h)
-    g = 2 * (h @ C[:, :2])
-    return np.abs(q) / np.maximum(np.linalg.norm(g, axis=1), 1e-12)
+    return np.abs(conic_distances(e.conic(), points))
 
 
 def ellipse_angles(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

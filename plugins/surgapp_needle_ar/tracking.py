@@ -5,6 +5,7 @@ the disambiguation and the search policy; everything else is shared.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -14,10 +15,13 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
+from surgapp_needle_ar.refine import refine
 from surgapp_needle_ar.segmentation import Segmentation, Thresholds, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
 
 METHODS = ("paper", "ours")
+PRIOR_FRAMES = 3  # ours refines with the last pose as prior when it is at most this many frames old
+SHORT_ARC = math.radians(30.0)  # ... and the arc seen is this much shorter than the needle's
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,8 @@ class NeedleTracker:
                                     lost_window="full" if ours else "grow")
         self.history: list[np.ndarray] = []  # normals of valid frames (for the motion fallback)
         self.score = dis.ImageScore()
+        self._last: CirclePose | None = None  # the last valid pose (ours: the prior of the refinement)
+        self._last_age = 0
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -63,6 +69,7 @@ class NeedleTracker:
         self.window._window = None
         self.history.clear()
         self.score.reset()
+        self._last = None
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
                 update: bool = True) -> FrameResult:
@@ -80,6 +87,7 @@ class NeedleTracker:
         if not seg.found or len(seg.pixels) < 10:
             if update:
                 self.score.miss()
+                self._last_age += 1
             state = self.window.not_found() if update else LOST
             return self._result(state, None, None, None, None, seg, win, t0, steps)
         try:
@@ -92,6 +100,9 @@ class NeedleTracker:
             return self._result(state, None, None, None, None, seg, win, t0, steps)
         steps["ellipse"] = (t2 - t1) * 1e3
         choice = self._choose(fit, poses)
+        if self.method == "ours" and self._last is not None and self._last_age <= PRIOR_FRAMES and \
+                fit.span_rad < self.needle.arc - SHORT_ARC:
+            choice = dataclasses.replace(choice, pose=refine(choice.pose, fit.points, self.lens.K, prior=self._last))
         t3 = time.perf_counter()
         steps["pose"] = (t3 - t2) * 1e3
         if not update:
@@ -102,6 +113,9 @@ class NeedleTracker:
         state = self.window.check(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         if state in (INIT, TRACKED):
             self.history = (self.history + [choice.pose.normal])[-3:]
+            self._last, self._last_age = choice.pose, 0
+        else:
+            self._last_age += 1
         return self._result(state, choice.pose, poses, choice, fit, seg, win, t0, steps)
 
     def _choose(self, fit: ArcFit, poses: tuple[CirclePose, CirclePose]) -> dis.Choice:

@@ -141,6 +141,22 @@ def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
     return float(math.atan2(np.linalg.norm(np.cross(a, b)), abs(a @ b)))
 
 
+def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
+    """The image conic (pinhole px) of a circle: H^-T diag(1, 1, -1) H^-1 with H = K [r u, r v, C]."""
+    u, v = plane_basis(pose.normal)
+    H = np.asarray(K, dtype=float) @ np.column_stack([pose.radius * u, pose.radius * v, pose.center])
+    Hi = np.linalg.inv(H)
+    return Hi.T @ np.diag([1.0, 1.0, -1.0]) @ Hi
+
+
+def conic_distances(C: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Signed Sampson distances (px) of points (N, 2) to the conic C: the first-order geometric distance."""
+    h = np.column_stack([points, np.ones(len(points))])
+    q = np.einsum("ij,jk,ik->i", h, C, h)
+    g = 2 * (h @ C[:, :2])
+    return q / np.maximum(np.linalg.norm(g, axis=1), 1e-12)
+
+
 def project_center(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """The pinhole image (px) of the circle's centre."""
     x = np.asarray(K, dtype=float) @ pose.center

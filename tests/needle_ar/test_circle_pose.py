@@ -57,3 +57,15 @@ def test_bad_input():
         circle_poses(np.eye(3), K, 0.0085)
     with pytest.raises(ValueError):
         fit_ellipse(np.zeros((3, 2)))
+
+
+def test_circle_conic_and_distances():
+    from surgapp.vision.circle_pose import circle_conic, conic_distances
+    pose = CirclePose(np.array([0.002, -0.001, 0.05]), np.array([0.2, -0.3, -0.93]) / np.linalg.norm([0.2, -0.3, -0.93]),
+                      0.0085)
+    on = _project(pose.points(np.linspace(0, 2 * np.pi, 40)))
+    C = circle_conic(pose, K)
+    assert np.abs(conic_distances(C, on)).max() < 1e-6
+    e = fit_ellipse(on)
+    off = on + 0.5 * (on - e.center) / np.linalg.norm(on - e.center, axis=1, keepdims=True)  # 0.5 px outward
+    assert np.abs(conic_distances(C, off)) == pytest.approx(0.5, abs=0.02)

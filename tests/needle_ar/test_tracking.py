@@ -43,3 +43,25 @@ def test_ours_is_accurate_and_beats_the_paper():
         assert n_ours < 2.0 and c_ours < c_paper
         ours.append(c_ours)
     assert np.median(ours) < 0.35 and max(ours) < 0.8
+
+
+def test_refinement_keeps_a_short_arc_near_the_track():
+    """A 100-degree arc with 0.3 px noise: the closed form drifts; refined with the last pose as prior (1 mm,
+    3 degrees off the truth) the normal comes back near the truth, and the points still fit."""
+    from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, conic_distances, fit_ellipse
+    from surgapp_needle_ar.refine import refine
+    from scipy.spatial.transform import Rotation
+    T = needle_pose(np.array([0.003, -0.002, 0.05]), 45, 30)
+    truth = CirclePose(T[:3, 3], -T[:3, 2], 0.0085)
+    rng = np.random.default_rng(4)
+    P = truth.points(np.radians(np.linspace(0, 100, 40)))
+    px = P @ K.T
+    px = px[:, :2] / px[:, 2:] + rng.normal(scale=0.3, size=(40, 2))
+    poses = circle_poses(fit_ellipse(px), K, 0.0085)
+    start = min(poses, key=lambda p: normal_angle(p.normal, truth.normal))
+    prior = CirclePose(truth.center + [0.001, 0.0, 0.0],
+                       Rotation.from_euler("x", 3, degrees=True).apply(truth.normal), 0.0085)
+    out = refine(start, px, K, prior=prior)
+    assert math.degrees(normal_angle(out.normal, truth.normal)) < 4.0
+    assert np.linalg.norm(out.center - truth.center) < 0.0015
+    assert np.sqrt(np.mean(conic_distances(circle_conic(out, K), px) ** 2)) < 0.6

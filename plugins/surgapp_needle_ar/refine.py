@@ -1,0 +1,55 @@
+"""Ours: the chosen circle refined against the wire's centre line with a motion prior.
+
+An ellipse from a short arc (the needle half in the tissue, cut by the image border) is ill-conditioned: its
+closed-form circles can be many degrees off although the points fit.  Refining the circle itself (centre
+and normal, radius known) on the centre-line points' Sampson distances, with a Gaussian prior on the change
+from the last tracked pose, keeps such frames near the track while a well-seen arc is decided by its points.
+scipy's ``least_squares`` does the work on the core's circle conic and Sampson distances.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances, plane_basis
+
+
+def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior: CirclePose | None = None,
+           sigma_px: float = 0.3, sigma_m: float = 0.002, sigma_rad: float = math.radians(8.0)) -> CirclePose:
+    """The circle minimising the points' Sampson distances (/ ``sigma_px``) plus, with a ``prior``, its change
+    in centre (/ ``sigma_m``) and normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when
+    the solver fails."""
+    n0 = pose.normal
+    u0, v0 = plane_basis(n0)
+    if prior is not None:
+        pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
+
+    def unpack(x: np.ndarray) -> CirclePose:
+        n = Rotation.from_rotvec(x[3] * u0 + x[4] * v0).apply(n0)
+        return CirclePose(x[:3], n, pose.radius)
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        p = unpack(x)
+        if p.center[2] <= 1e-4:
+            return np.full(len(points) + (5 if prior is not None else 0), 1e3)
+        r = conic_distances(circle_conic(p, K), points) / sigma_px
+        if prior is None:
+            return r
+        ang = np.cross(pn, p.normal)  # small-angle change of the normal
+        return np.concatenate([r, (p.center - prior.center) / sigma_m, ang[:2] / sigma_rad])
+
+    x0 = np.concatenate([pose.center, [0.0, 0.0]])
+    try:
+        sol = least_squares(residuals, x0, method="lm", x_scale=[1e-3, 1e-3, 1e-3, 0.05, 0.05], max_nfev=30)
+    except (ValueError, np.linalg.LinAlgError):
+        return pose
+    if not sol.success and sol.status <= 0:
+        return pose
+    out = unpack(sol.x)
+    if out.normal @ out.center > 0:
+        out = CirclePose(out.center, -out.normal, out.radius)
+    return out
