@@ -1,9 +1,9 @@
 """Board views from a camera stream: detect the board per frame and keep the views worth calibrating from.
 
 Live (``selection = "live"``): a view is kept when the board is still and adds coverage
-(``surgapp.vision.coverage.ViewSelector``); the per-frame decision runs on a half-size copy of large frames
-(the board's corners are re-detected at full size only for the frames kept), which is what keeps a 1280x720
-stream at frame rate.  Batch (``"all"``): every frame with a usable board is a view.  The rough board pose
+(``surgapp.vision.coverage.ViewSelector``); the per-frame decision runs on OpenCV's unrefined corners, on a
+half-size copy of large frames (the board's corners are re-detected at full size, edge-refined, only for the
+frames kept), which is what keeps a 1280x720 stream near frame rate.  Batch (``"all"``): every frame with a usable board is a view.  The rough board pose
 the selector needs comes from a 60-degree approximate K, so no earlier calibration decides what is taken.
 """
 
@@ -75,14 +75,14 @@ class Capture:
             return None
         scale = 0.5 if size[0] > PREVIEW_MAX_WIDTH else 1.0
         small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        obs = detect_board(small, self.spec)
+        obs = detect_board(small, self.spec, refine="none")  # OpenCV's corners are enough to decide
         self._count(obs)
         T = self._pose(obs, scale) if self._usable(obs) else None
         pts = obs.image_points / scale
         decision = self.selector.offer(obs.ids, pts, T) if T is not None else \
             self.selector.offer(np.zeros(0), np.zeros((0, 2)), None)
         if decision.taken:
-            full = obs if scale == 1.0 else detect_board(gray, self.spec)
+            full = detect_board(gray, self.spec)  # full size, corners refined
             if self._usable(full):
                 self._append(frame, full)
         return decision

@@ -27,7 +27,7 @@ MIN_VIEW_POINTS = 8
 #: Views tilted less than this (deg) leave the focal length and the board distance confounded.
 FRONTO_PARALLEL_DEG = 12.0
 
-_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
+_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, float(np.finfo(float).eps))  # OpenCV's own
 
 
 @dataclass(frozen=True)

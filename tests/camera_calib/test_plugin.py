@@ -69,6 +69,7 @@ def photos(tmp_path_factory):
     return make_photos(tmp_path_factory.mktemp("photos"), 12, seed=3)
 
 
+@pytest.mark.slow
 def test_folder_calibration_matches_the_camera_and_writes_loadable_files(tmp_path, photos, run):
     save = tmp_path / "cam.yaml"
     p = run(tmp_path, photos, f"params.save_to={json.dumps(str(save))}")
@@ -96,6 +97,7 @@ def test_folder_calibration_matches_the_camera_and_writes_loadable_files(tmp_pat
     assert (tmp_path / "cam.yaml.bak").read_text() == before
 
 
+@pytest.mark.slow
 def test_bad_input_exits_2_with_one_line(tmp_path, photos, run):
     cases = {}
     empty = tmp_path / "empty"

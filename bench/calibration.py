@@ -1,0 +1,160 @@
+"""Benchmark camera_calib's calibration beside a plain OpenCV loop on the same images, in the same run.
+
+    python bench/calibration.py [--repeats N] [--json PATH]
+
+1. Calibrating 25 views at 640x480 (a 9 x 6 chessboard warped through a known K with lens distortion):
+   ours = ``surgapp.vision.detection.detect_board`` per image + ``surgapp.vision.calibrate.calibrate_views``
+   (calibrateCameraExtended, outlier check, std devs); anchor = OpenCV's reference pipeline
+   (findChessboardCorners + cornerSubPix 11x11 + calibrateCamera).  Target: no slower than 1.2x.  Both
+   results' focal / principal-point errors are printed too.
+2. Live view selection at 1280x720 on one core (cv2.setNumThreads(1)): ours = the plugin's ``Capture.add``
+   on a ChArUco board moving and pausing (half-size pre-screen, full-size detection for taken views);
+   anchor = a bare ``CharucoDetector.detectBoard`` at full size.  Target: >= 25 frames/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from surgapp.vision.boards import parse_board
+from surgapp.vision.calibrate import calibrate_views
+from surgapp.vision.detection import detect_board
+
+K = np.array([[600.0, 0, 320.5], [0, 598.0, 240.2], [0, 0, 1]])
+DIST = np.array([-0.15, 0.06, 0.0005, -0.0003, 0.0])
+CHESS = {"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 0.025}
+CHARUCO = {"kind": "charuco", "cols": 10, "rows": 7, "square_length_m": 0.03, "marker_length_m": 0.021,
+           "dictionary": "DICT_4X4_50"}
+
+
+def render(spec, T: np.ndarray, K: np.ndarray, size: tuple[int, int], dist: np.ndarray, rng, n: int = 2) -> np.ndarray:
+    """The board seen from ``T`` (T_camera_board) through K and ``dist``: an exact pinhole warp at n x, area-averaged,
+    then distorted by remapping, plus noise (sigma 1.5 grey levels)."""
+    px_per_m = 4000.0
+    tex = spec.render(px_per_m)
+    m = (tex.shape[1] - spec.extent[0] * px_per_m) / 2
+    A = np.array([[1 / px_per_m, 0, (0.5 - m) / px_per_m], [0, 1 / px_per_m, (0.5 - m) / px_per_m], [0, 0, 1]])
+    Kh = np.diag([n, n, 1.0]) @ K
+    Kh[:2, 2] += (n - 1) / 2
+    H = Kh @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ A
+    hi = cv2.warpPerspective(tex, H, (size[0] * n, size[1] * n), flags=cv2.INTER_LINEAR, borderValue=140)
+    ideal = cv2.resize(hi, size, interpolation=cv2.INTER_AREA)
+    u, v = np.meshgrid(np.arange(size[0], dtype=np.float32), np.arange(size[1], dtype=np.float32))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    norm = cv2.undistortPoints(pts, K, dist).reshape(-1, 2)
+    mx = (K[0, 0] * norm[:, 0] + K[0, 2]).reshape(size[1], size[0]).astype(np.float32)
+    my = (K[1, 1] * norm[:, 1] + K[1, 2]).reshape(size[1], size[0]).astype(np.float32)
+    img = cv2.remap(ideal, mx, my, cv2.INTER_LINEAR, borderValue=140)
+    return np.clip(img + rng.normal(scale=1.5, size=img.shape), 0, 255).astype(np.uint8)
+
+
+def pose(rng, spec, tilt_deg: float = 35.0, z=(0.35, 0.55)) -> np.ndarray:
+    R = Rotation.from_euler("xyz", [*rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-20, 20)],
+                            degrees=True).as_matrix()
+    c = np.array([spec.extent[0] / 2, spec.extent[1] / 2, 0])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), rng.uniform(*z)]) - R @ c
+    return T
+
+
+def reference_pipeline(images: list[np.ndarray], spec) -> tuple[np.ndarray, float, int]:
+    """OpenCV's own calibration sample, step by step."""
+    objp = np.zeros((spec.cols * spec.rows, 3), np.float32)
+    objp[:, :2] = np.mgrid[0:spec.cols, 0:spec.rows].T.reshape(-1, 2) * spec.square_length
+    objs, imgs = [], []
+    for g in images:
+        ok, corners = cv2.findChessboardCorners(g, (spec.cols, spec.rows), None)
+        if ok:
+            corners = cv2.cornerSubPix(g, corners, (11, 11), (-1, -1),
+                                       (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001))
+            objs.append(objp)
+            imgs.append(corners)
+    rms, Kr, _, _, _ = cv2.calibrateCamera(objs, imgs, images[0].shape[::-1], None, None)
+    return Kr, rms, len(objs)
+
+
+def ours(images: list[np.ndarray], spec) -> tuple[np.ndarray, float, int]:
+    obs = [detect_board(g, spec) for g in images]
+    obs = [o for o in obs if o.found]
+    out = calibrate_views([o.object_points for o in obs], [o.image_points for o in obs], images[0].shape[::-1])
+    return out.final.K, out.final.rms_px, len(out.final.views)
+
+
+def errors(Kx: np.ndarray) -> str:
+    return (f"focal {100 * max(abs(Kx[0, 0] / K[0, 0] - 1), abs(Kx[1, 1] / K[1, 1] - 1)):.3f} %, "
+            f"pp {np.hypot(*(Kx[:2, 2] - K[:2, 2])):.2f} px")
+
+
+def bench_calibration(repeats: int) -> dict:
+    rng = np.random.default_rng(0)
+    spec = parse_board(CHESS, "bench")
+    images = [render(spec, pose(rng, spec), K, (640, 480), DIST, rng) for _ in range(25)]
+    t_ours, t_ref = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        K_o, rms_o, n_o = ours(images, spec)
+        t_ours.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        K_r, rms_r, n_r = reference_pipeline(images, spec)
+        t_ref.append(time.perf_counter() - t0)
+    o, r = statistics.median(t_ours), statistics.median(t_ref)
+    print(f"calibrate 25 views 640x480: ours {o * 1e3:.0f} ms ({n_o} views, RMS {rms_o:.3f} px, {errors(K_o)})  "
+          f"anchor OpenCV reference {r * 1e3:.0f} ms ({n_r} views, RMS {rms_r:.3f} px, {errors(K_r)})  "
+          f"ratio {o / r:.2f}x (target <= 1.2x)")
+    return {"calibrate_ms": 1e3 * o, "reference_ms": 1e3 * r, "ratio": o / r, "ours_rms_px": rms_o,
+            "reference_rms_px": rms_r, "ours_views": n_o, "reference_views": n_r}
+
+
+def bench_selection(frames: int) -> dict:
+    from surgapp_camera_calib.capture import Capture
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(1)
+    spec = parse_board(CHARUCO, "bench")
+    size = (1280, 720)
+    Kw = np.array([[1000.0, 0, 639.5], [0, 1000.0, 359.5], [0, 0, 1]])
+    stream = []
+    for _ in range(frames // 6):  # each pose held 4 frames, then 2 moving frames
+        T0, T1 = pose(rng, spec, 30.0, (0.5, 0.8)), pose(rng, spec, 30.0, (0.5, 0.8))
+        still = render(spec, T0, Kw, size, np.zeros(5), rng)
+        stream += [still] * 4 + [render(spec, T1, Kw, size, np.zeros(5), rng)] * 2
+    cap = Capture(spec, "live")
+    t0 = time.perf_counter()
+    for i, g in enumerate(stream):
+        cap.add(SimpleNamespace(image=g, index=i, stamp=i / 30))
+    ours_s = (time.perf_counter() - t0) / len(stream)
+    detector = cv2.aruco.CharucoDetector(spec.cv_board())
+    t0 = time.perf_counter()
+    for g in stream:
+        detector.detectBoard(g)
+    bare = (time.perf_counter() - t0) / len(stream)
+    print(f"live view selection 1280x720, one core: ours {1 / ours_s:.1f} frames/s ({len(cap.views)} views of "
+          f"{len(stream) // 6} poses)  anchor bare CharucoDetector {1 / bare:.1f} frames/s  (target >= 25)")
+    return {"selection_fps": 1 / ours_s, "bare_detector_fps": 1 / bare, "views": len(cap.views),
+            "poses": len(stream) // 6}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=120)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    print(f"load: {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores")
+    out = {"load_1min": os.getloadavg()[0], **bench_calibration(args.repeats), **bench_selection(args.frames)}
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
