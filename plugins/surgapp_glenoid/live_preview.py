@@ -13,6 +13,7 @@ import numpy as np
 from surgapp.session import preview
 
 CAMERA = "sampling"
+TEXT_AT = (10, 60)  # below the plugin's own R and state lines (10, 10) and (10, 34)
 MAX_POINTS = 400  # keypoints drawn per frame (a KAZE frame can hold thousands)
 
 
@@ -24,7 +25,7 @@ def offer(img: np.ndarray, K: np.ndarray, dist: np.ndarray, estimates: dict[str,
     from surgapp.plugin.visuals import Overlay2D, Text, as_points
     name, est = next(iter(estimates.items()))
     found = f"pose from {est.n_inliers} inliers" if est.ok else (est.reason or "no pose")
-    items = [Text("glenoid/sampling", f"{title} · {name}: {est.n_keypoints} keypoints, {found}", (10, 10)),
+    items = [Text("glenoid/sampling", f"{title} · {name}: {est.n_keypoints} keypoints, {found}", TEXT_AT, size=15),
              Overlay2D("glenoid/keypoints", CAMERA, points=as_points(np.asarray(est.keypoints_px)[:MAX_POINTS]),
                        color=(120, 170, 120))]
     if est.ok:
