@@ -92,70 +92,43 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
 
     Written here because OpenCV's refinements are biased on a marker's L-shaped corners (measured on
     exactly rendered images: ``cornerSubPix`` ~0.2 px inward, ``CORNER_REFINE_CONTOUR`` ~0.7 px), which
-    costs about 1 degree at 0.3 m.  Each edge point is where the intensity profile across the edge crosses
-    halfway between the black inside and the white outside, which an area-sampled step edge puts on the
-    edge itself.  Returns the input corners when an edge has too little contrast to fit.
+    costs about 1 degree at 0.3 m.  Edge points are half-level crossings (``_edge_crossings``), the lines
+    total least squares (``_fit_lines``), as for chessboard corners.  Returns the input corners when an
+    edge has too little contrast to fit.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    ends = np.roll(c, -1, axis=0)  # edge k runs from corner k to corner k + 1
+    lengths = np.linalg.norm(ends - c, axis=1)
+    if lengths.min() < 8:
+        return c
+    half = np.clip(0.08 * lengths, 2.0, 5.0)
     x0, y0 = np.maximum(np.floor(c.min(axis=0)).astype(int) - 8, 0)
     x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 9
     origin = np.array([x0, y0], dtype=np.float64)
     img = gray[y0:y1, x0:x1].astype(np.float32)  # only the marker's neighbourhood
-    lines = []
-    for k in range(4):
-        pts = _edge_points(img, c[k] - origin, c[(k + 1) % 4] - origin, centre=c.mean(axis=0) - origin) + origin
-        if len(pts) < 4:
-            return c
-        if K is not None and dist is not None and np.any(np.asarray(dist) != 0):
-            pts = cv2.undistortPoints(pts.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-        vx, vy, x0, y0 = cv2.fitLine(pts.astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel()
-        lines.append((np.array([x0, y0], dtype=np.float64), np.array([vx, vy], dtype=np.float64)))
-    out = np.empty((4, 2))
-    for k in range(4):  # corner k is where edge k-1 (into it) meets edge k (out of it)
-        (p, u), (q, v) = lines[k - 1], lines[k]
-        A = np.column_stack([u, -v])
-        if abs(np.linalg.det(A)) < 1e-6:
-            return c
-        s = np.linalg.solve(A, q - p)[0]
-        out[k] = p + s * u
-    if K is not None and dist is not None and np.any(np.asarray(dist) != 0):
+    pts, ok = _edge_crossings(img, c - origin, ends - origin, half, along=(0.12, 0.88),
+                              n_along=int(np.clip(lengths.max() / 2, 6, 60)))
+    if np.any(ok.sum(axis=1) < 4):
+        return c
+    P, g = pts[ok] + origin, np.repeat(np.arange(4), ok.shape[1])[ok.ravel()]
+    undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
+    if undistort:
+        P = cv2.undistortPoints(P.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    centre, direction, _ = _fit_lines(P, g, 4)
+    # Corner k is where edge k - 1 (into it) meets edge k (out of it).
+    p, u, q, v = np.roll(centre, 1, axis=0), np.roll(direction, 1, axis=0), centre, direction
+    det = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    if np.min(np.abs(det)) < 1e-6:
+        return c
+    w = q - p
+    out = p + ((w[:, 0] * v[:, 1] - w[:, 1] * v[:, 0]) / det)[:, None] * u
+    if undistort:
         normalised = cv2.undistortPoints(out.reshape(-1, 1, 2), K, None).reshape(-1, 2)
-        pts3 = np.column_stack([normalised, np.ones(4)])
-        out = cv2.projectPoints(pts3, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+        out = cv2.projectPoints(np.column_stack([normalised, np.ones(4)]), np.zeros(3), np.zeros(3), K, dist)[0] \
+            .reshape(-1, 2)
     if np.max(np.linalg.norm(out - c, axis=1)) > 3.0:
         return c  # a fit that moved a corner this far went wrong (occlusion, blur): keep OpenCV's
     return out
-
-
-def _edge_points(img: np.ndarray, a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Sub-pixel points on the edge a -> b (dark inside toward ``centre``, bright outside)."""
-    d = b - a
-    length = float(np.linalg.norm(d))
-    if length < 8:
-        return np.zeros((0, 2))
-    d /= length
-    n = np.array([-d[1], d[0]])
-    if np.dot(centre - a, n) > 0:
-        n = -n  # n points outward, to the white side
-    half = float(np.clip(0.08 * length, 2.0, 5.0))
-    offsets = np.arange(-half, half + 1e-9, 0.25, dtype=np.float64)
-    ts = np.linspace(0.12, 0.88, int(np.clip(length / 2, 6, 60)))
-    base = a[None, :] + ts[:, None] * (b - a)[None, :]
-    samples = base[:, None, :] + offsets[None, :, None] * n[None, None, :]
-    prof = cv2.remap(img, samples[..., 0].astype(np.float32), samples[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    q = max(2, len(offsets) // 5)
-    dark, bright = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
-    mid = ((dark + bright) / 2)[:, None]
-    above = prof >= mid
-    j = np.argmax(above, axis=1)  # first sample on the bright side
-    ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
-    rows = np.flatnonzero(ok)
-    j = j[rows]
-    before, after = prof[rows, j - 1], prof[rows, j]
-    frac = (mid[rows, 0] - before) / np.maximum(after - before, 1e-6)
-    s = offsets[j - 1] + frac * 0.25
-    return base[rows] + s[:, None] * n[None, :]
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,
@@ -501,17 +474,19 @@ def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]
 
 
 def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndarray,
-                    n_along: int = 16, n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
-    """Where each square edge a[i] -> b[i] crosses half-level: points (S, n_along, 2) and which are valid.
+                    along: tuple[float, float] = (0.2, 0.8), n_along: int = 16,
+                    n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
+    """Where each edge a[i] -> b[i] crosses half-level: points (S, n_along, 2) and which are valid.
 
-    Samples run from 20 % to 80 % of the way (away from both X-junctions) and ``half[i]`` px across each
-    side.  Either side may be the dark one (the polarity flips at every corner); an edge needs 20 grey
-    levels of contrast.
+    Each point is where the intensity profile across the edge crosses halfway between its dark and its
+    bright side, which an area-sampled step edge puts on the edge itself.  Samples run over the ``along``
+    fraction of the way (away from the corners) and ``half[i]`` px across each side.  Either side may be
+    the dark one (a chessboard's polarity flips at every corner); an edge needs 20 grey levels of contrast.
     """
     d = b - a
     length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
     normal = np.column_stack([-d[:, 1], d[:, 0]]) / length[:, None]
-    ts = np.linspace(0.2, 0.8, n_along)
+    ts = np.linspace(along[0], along[1], n_along)
     across = np.linspace(-1.0, 1.0, n_across)  # symmetric, so reversing a profile mirrors the offsets
     offsets = half[:, None] * across[None, :]  # (S, O)
     base = a[:, None, :] + ts[None, :, None] * d[:, None, :]  # (S, T, 2)
