@@ -80,7 +80,7 @@ class ManualStaging:
                               f"step, or leave the validation out (params.validate = false)")
 
     def end_board_motion(self) -> None:
-        self._ask("take the calibration board out of the camera's view")
+        """Nothing to wait for: the board may stay (step 2 and 3 do not use the camera)."""
 
     def place_poi_board(self, **_: Any) -> None:
         self._ask("place the validation board in a new pose under the endoscope")

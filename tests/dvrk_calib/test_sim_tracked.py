@@ -80,3 +80,19 @@ def test_distortion_is_fixed_smooth_and_of_the_configured_size():
     out = d.apply(T)
     np.testing.assert_allclose(out[:3, 3] - P[1], d.displacement(P[1]), atol=1e-15)
     assert 0 < pose_error(out, T).rotation_deg < 0.5
+
+
+def test_tracker_distortion_parameter_is_checked_and_applied():
+    world, frames, env = _world([{"name": "probe", "kind": "primitive", "shape": "sphere", "size": 0.02,
+                                  "xyz": [0.1, 0.0, 0.0], "collision": False}])
+    base = {"backend": "sim", "frame": "N", "xyz": [0.0, -1.5, 0.3], "look_at": [0, 0, 0], "tools": {"p": "probe"},
+            "noise_rms": 0.0}
+    with world:
+        with pytest.raises(ConfigError, match=r"devices.tracker.distortion: expected \{magnitude"):
+            open_device("tracker", "tracker", {**base, "distortion": {"size": 1}}, env)
+        with open_device("tracker", "tracker", {**base, "distortion": {"magnitude": 0.0003, "wavelength": 0.5}},
+                         env) as trk:
+            T_true = frames.lookup("N", "probe")
+            a, b = trk.read().tools["p"].T_tracker_tool, trk.read().tools["p"].T_tracker_tool
+            np.testing.assert_allclose(a, b, atol=1e-12)  # fixed: no noise, the same error every time
+            np.testing.assert_allclose(a[:3, 3] - T_true[:3, 3], trk.distortion.displacement(T_true[:3, 3]), atol=1e-12)
