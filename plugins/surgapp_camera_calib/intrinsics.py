@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from surgapp.errors import ConfigError, DeviceError
+from surgapp.errors import Cancelled, ConfigError, DeviceError
 from surgapp.plugin import Results
 from surgapp.results.fileio import FileExistsRefused
 from surgapp.vision.boards import parse_board
@@ -35,6 +35,10 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
         for frame, decision in frames_until(ctx.frames_of(role, config["max_frames"] or None), capture,
                                             config["max_views"]):
             view.frame_status(frame, decision, len(capture.views), capture.selector.coverage)
+    except (Cancelled, KeyboardInterrupt):  # a live capture ends when the user stops it: calibrate what we have
+        if len(capture.views) < config["min_views"]:
+            raise
+        ctx.log.info("camera_calib: capture stopped by the user after %d views; calibrating", len(capture.views))
     except DeviceError as exc:
         if _backend(ctx.session, role) == "playback":  # a corrupt or odd-sized file the user gave: bad input
             raise ConfigError(f"{exc}; a calibration needs readable images of one size (remove or fix that "
