@@ -62,7 +62,7 @@ def run_experiments(ctx: Any, camera: Any, lens: Any, needle: Any, th: Any, conf
     angular = _angular(measure)
     tables = {"table1_relative": positioning["table1"], "table3_absolute_registered": positioning["table3"],
               "table4_axes_registered": positioning["table4"], "table_absolute_truth": positioning["truth"],
-              "table2_angular": angular["table2"]}
+              "table2_angular": angular["table2"], "positioning_points": positioning["points"]}
     return {"positioning": positioning["summary"], "angular": angular["summary"], "tables": tables}
 
 
@@ -95,7 +95,7 @@ def _positioning(measure) -> dict:
                 if got[m] is not None:
                     X[m].append((i, j, c + s))
                     Y[m].append(got[m][0])
-    t1, t3, t4, tt, summary = [], [], [], [], {}
+    t1, t3, t4, tt, summary, points = [], [], [], [], {}, []
     for m in METHODS:
         if not X[m]:
             continue
@@ -115,9 +115,11 @@ def _positioning(measure) -> dict:
         for k, ax in enumerate("xyz"):
             t4.append({"method": m, "axis": ax, **_stats(np.abs(dev[:, k]))})
         tt.append({"method": m, **_stats(truth)})
+        points += [{"method": m, "position": i, "shift": j, "x_mm": 1e3 * x[0], "y_mm": 1e3 * x[1], "z_mm": 1e3 * x[2],
+                    "error_mm": e, "relative_mm": r} for (i, j, x), e, r in zip(X[m], truth, rel)]
         summary[m] = {"points": int(len(Xa)), "relative_mean_mm": float(rel.mean()), "relative_max_mm": float(rel.max()),
                       "registered_mean_mm": float(absd.mean()), "truth_median_mm": float(np.median(truth))}
-    return {"table1": t1, "table3": t3, "table4": t4, "truth": tt, "summary": summary}
+    return {"table1": t1, "table3": t3, "table4": t4, "truth": tt, "summary": summary, "points": points}
 
 
 def _angular(measure) -> dict:

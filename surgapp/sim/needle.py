@@ -385,9 +385,9 @@ class Script:
 
 
 def _free(t: float, p: np.ndarray) -> np.ndarray:
-    """Smooth free-hand motion about the anchor: +-38 mm sideways (out of view at the extremes), +-12 mm in
+    """Smooth free-hand motion about the anchor: +-52 mm sideways (out of view at the extremes), +-11 mm in
     depth, the plane tilted 0-65 degrees about a turning axis, spinning about its normal."""
-    x = 0.022 * math.sin(2 * math.pi * 0.11 * t + p[0]) + 0.016 * math.sin(2 * math.pi * 0.23 * t + p[1])
+    x = 0.034 * math.sin(2 * math.pi * 0.11 * t + p[0]) + 0.018 * math.sin(2 * math.pi * 0.23 * t + p[1])
     y = 0.012 * math.sin(2 * math.pi * 0.17 * t + p[2]) + 0.006 * math.sin(2 * math.pi * 0.31 * t + p[3])
     z = 0.011 * math.sin(2 * math.pi * 0.13 * t + p[4])
     tilt = math.radians(32.0 + 33.0 * math.sin(2 * math.pi * 0.09 * t + p[5]))
