@@ -78,7 +78,7 @@ class CameraCalibPlugin(Plugin):
         DeviceRole("left", "camera", optional=True, help="stereo: left camera"),
         DeviceRole("right", "camera", optional=True, help="stereo: right camera"),
     )
-    panel = None  # a thin panel is not written yet
+    panel = "surgapp_camera_calib.panel:create"
     requires = ("numpy", "cv2", "scipy", "surgapp.vision.calibrate", "surgapp.vision.hand_eye",
                 "surgapp_camera_calib.intrinsics")
 
