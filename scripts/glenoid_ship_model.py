@@ -26,7 +26,7 @@ SHIPPED = ROOT / "plugins" / "surgapp_glenoid" / "svm_model.json"
 def provenance_of(run_dir: Path) -> dict:
     """Where the run's model came from, read from its run.json and results.json."""
     run = json.loads((run_dir / "run.json").read_text(encoding="utf-8"))
-    results = json.loads((run_dir / "results.json").read_text(encoding="utf-8"))
+    results = json.loads((run_dir / "results.json").read_text(encoding="utf-8")).get("data") or {}
     if run.get("plugin") != "glenoid" or run.get("status") != "completed":
         raise ConfigError(f"{run_dir}: a {run.get('plugin')!r} run with status {run.get('status')!r}; "
                           f"ship a model from a completed glenoid run")

@@ -150,30 +150,51 @@ class BoardRegistration:
 
 
 def register_board(sightings: Sequence[Sighting], K: np.ndarray, dist: np.ndarray | None, *,
-                   n_views: int = 0, loss_scale_px: float = 1.0) -> BoardRegistration:
+                   n_views: int = 0, outlier_px: float = 3.0) -> BoardRegistration:
     """T_world_board minimising the reprojection error of every sighted corner, with the cameras where the robot
     put them: a 6-parameter bundle with known cameras, which no OpenCV call solves (solvePnP takes one view).
-    Started from the sighting with the most corners; a soft-L1 loss keeps a mis-detected corner from pulling it."""
+
+    Started from the single-view pose (one per sighting) that reprojects best into all the others (a view of a
+    narrow strip, a flipped planar solution or a false marker gives a poor start); corners farther than
+    ``outlier_px`` from the first fit (mis-detected or mis-identified markers) are dropped before the last."""
     sightings = [s for s in sightings if len(s.object_points) >= 8]
     if not sightings:
         raise GroundTruthError("the ArUco grid was not seen (>= 2 markers) in any registration view; "
                                "check that the board sticks out around the target and is in view")
     K = np.asarray(K, float).reshape(3, 3)
     dist = np.zeros(5) if dist is None else np.asarray(dist, float).ravel()
-    best = max(sightings, key=lambda s: len(s.object_points))
-    T0 = compose(best.T_world_cam, _board_pnp(best.object_points, best.image_points, K, dist).T)
     T_cams = [invert(s.T_world_cam) for s in sightings]
 
-    def residuals(x: np.ndarray) -> np.ndarray:
-        T = compose(T0, T_from_rvec_tvec(x[:3], x[3:]))
+    def residuals(T: np.ndarray, keep: list[np.ndarray] | None = None) -> np.ndarray:
         out = []
-        for s, T_cam_world in zip(sightings, T_cams):
+        for i, (s, T_cam_world) in enumerate(zip(sightings, T_cams)):
             r, t = rvec_tvec_from_T(compose(T_cam_world, T))
             proj, _ = cv2.projectPoints(s.object_points, r, t, K, dist)
-            out.append((proj.reshape(-1, 2) - s.image_points).ravel())
+            res = (proj.reshape(-1, 2) - s.image_points)
+            out.append((res if keep is None else res[keep[i]]).ravel())
         return np.concatenate(out)
 
-    fit = least_squares(residuals, np.zeros(6), loss="soft_l1", f_scale=loss_scale_px, x_scale=np.r_[[1e-2] * 3, [1e-3] * 3])
-    T = compose(T0, T_from_rvec_tvec(fit.x[:3], fit.x[3:]))
-    res = residuals(fit.x).reshape(-1, 2)
+    starts = []
+    for s in sightings:
+        try:
+            starts.append(compose(s.T_world_cam, _board_pnp(s.object_points, s.image_points, K, dist).T))
+        except GroundTruthError:
+            continue
+    if not starts:
+        raise GroundTruthError("PnP failed on every registration view's grid corners")
+    T0 = min(starts, key=lambda T: float(np.median(np.linalg.norm(residuals(T).reshape(-1, 2), axis=1))))
+
+    def fit(T_start: np.ndarray, keep: list[np.ndarray] | None, loss: str, scale: float) -> np.ndarray:
+        sol = least_squares(lambda x: residuals(compose(T_start, T_from_rvec_tvec(x[:3], x[3:])), keep),
+                            np.zeros(6), loss=loss, f_scale=scale, x_scale=np.r_[[1e-2] * 3, [1e-3] * 3])
+        return compose(T_start, T_from_rvec_tvec(sol.x[:3], sol.x[3:]))
+
+    T1 = fit(T0, None, "soft_l1", 2.0)
+    keep = []
+    for s, T_cam_world in zip(sightings, T_cams):
+        r, t = rvec_tvec_from_T(compose(T_cam_world, T1))
+        proj, _ = cv2.projectPoints(s.object_points, r, t, K, dist)
+        keep.append(np.linalg.norm(proj.reshape(-1, 2) - s.image_points, axis=1) < outlier_px)
+    T = fit(T1, keep, "linear", 1.0)
+    res = residuals(T, keep).reshape(-1, 2)
     return BoardRegistration(T, int(n_views), len(sightings), len(res), float(np.sqrt(np.mean(np.sum(res ** 2, 1)))))

@@ -57,9 +57,12 @@ PATH_LAYER = 200
 SHIPPED_MODEL = Path(__file__).with_name("svm_model.json")
 MIN_TRAIN_PER_CLASS = 3
 
-#: Frames per registration view; the views are the nearest and farthest layers' corner, edge-middle and centre
-#: positions (up to 18), so the board is seen from every side the wound's edge leaves open.
-REGISTRATION_FRAMES = 1
+#: Frames per registration view.  The views are the nearest layer's corner, edge-middle and centre positions
+#: (9), so the board is seen from every side the wound's edge leaves open, from as close as the workspace
+#: goes: the calibration's principal-point and focal errors turn into a board position error that grows
+#: with the distance (measured in glenoid-sim's scene: 1.0 mm from the 0.35 and 0.6 m layers together, 0.1 mm
+#: with the exact calibration).
+REGISTRATION_FRAMES = 2
 
 
 @dataclass(frozen=True)
@@ -217,8 +220,11 @@ class Protocol:
         if not todo or self.errors.ground_truth != "grid":
             return
         views = self.reach(registration_positions(self.grid))
-        specs = [(f"register/{ds.name}", BatchSpec(self.scene(ds), self.camera, self.errors, (), tuple(views),
-                                                   REGISTRATION_FRAMES, 0, self.ransac_px)) for ds in todo]
+        # registered as a lab would before laying the sheet, with the robot settled: the dataset's target, lamp
+        # and wound edge (Dataset.lighting_only); the sheet, fluid, instrument and settling blur hide the markers
+        specs = [(f"register/{ds.name}", BatchSpec(self.scene(ds.lighting_only()), self.camera, self.errors, (),
+                                                   tuple(views), REGISTRATION_FRAMES, 0, self.ransac_px))
+                 for ds in todo]
         if self.progress is not None:
             self.progress.total(len(specs))
             self.progress.message(f"registering the ArUco grid of {', '.join(d.name for d in todo)}")
@@ -418,10 +424,9 @@ TABLE3_RULES = ("rejected_at_start", "lower_ranked")
 
 
 def registration_positions(grid: SamplingGrid) -> list[Position]:
-    """The registration views: corners, edge middles and centre of the nearest and farthest layers."""
+    """The registration views: corners, edge middles and centre of the nearest layer."""
     keep = {0, (grid.grid - 1) // 2, grid.grid - 1}
-    layers = {0, len(grid.distances) - 1}
-    return [p for p in positions(grid) if p.layer in layers and p.row in keep and p.col in keep]
+    return [p for p in positions(grid) if p.layer == 0 and p.row in keep and p.col in keep]
 
 
 def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:
