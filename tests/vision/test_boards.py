@@ -192,3 +192,38 @@ def _sim_board_camera(image: str, square: float, dist: np.ndarray):
     cam = open_sim_camera("camera", {"width": 640, "height": 480, "K": K, "xyz": [0, 0, 0], "rpy": [0, 0, 0],
                                      "calibration": "truth", "noise_sigma": 0.0, "dist": list(dist)}, env)
     return world, cam.open()
+
+
+@pytest.mark.parametrize("condition", ["tilt60", "blur", "uneven_light", "far"])
+@pytest.mark.parametrize("name", ["charuco", "chessboard"])
+def test_edge_refinement_holds_up_on_harder_images(synth, name, condition):
+    """What real photos have and exact renders lack: a board at 60 degrees, defocus blur, light falling
+    off across the image, small squares at 0.6 m.  The refined corners are no worse than OpenCV's."""
+    from scipy.spatial.transform import Rotation
+
+    spec = parse_board(TABLES[name], name)
+    texture = spec.render(PX_PER_M)
+    errors = {"edges": [], "none": []}
+    for seed in range(4):
+        rng = np.random.default_rng(200 + seed)
+        axis = np.array([*rng.normal(size=2), 0.0])
+        tilt = np.radians(60 if condition == "tilt60" else 30)
+        T = np.eye(4)
+        T[:3, :3] = (Rotation.from_rotvec(tilt * axis / np.linalg.norm(axis)) *
+                     Rotation.from_euler("x", 180, degrees=True)).as_matrix()
+        T[:3, 3] = [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.6 if condition == "far" else 0.3]
+        image = synth.warp_planar(texture, texture.shape[1] / PX_PER_M, T, synth.K).astype(np.float64)
+        if condition == "blur":
+            image = cv2.GaussianBlur(image, (0, 0), 1.5)
+        if condition == "uneven_light":
+            image *= np.linspace(0.35, 1.0, image.shape[1])[None, :, None]
+        image = np.clip(image + rng.normal(scale=2.0, size=image.shape), 0, 255).astype(np.uint8)
+        T_cam_board = T @ spec.T_centred_board()
+        for refine in errors:
+            found = detect_board(image, spec, refine=refine)
+            if found.found:
+                truth = cv2.projectPoints(found.object_points, cv2.Rodrigues(T_cam_board[:3, :3])[0],
+                                          T_cam_board[:3, 3], synth.K, None)[0].reshape(-1, 2)
+                errors[refine].extend(np.linalg.norm(found.image_points - truth, axis=1))
+    assert len(errors["edges"]) == len(errors["none"]) > 0
+    assert np.mean(errors["edges"]) <= np.mean(errors["none"]) + 1e-9, errors
