@@ -5,10 +5,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # Debian packages: a virtual X server and the xcb libraries Qt's xcb platform plugin needs
-# (Qt + VTK cannot render with QT_QPA_PLATFORM=offscreen), plus Mesa for EGL/GL.
+# (Qt + VTK cannot render with QT_QPA_PLATFORM=offscreen), plus Mesa for EGL/GL, and chromium, in which
+# the `surgapp review --web` test opens the printed URL as a person would.
 DEB_PACKAGES="xvfb xauth libxcb-icccm4 libxcb-keysyms1 libxcb-cursor0 libxcb-image0 libxcb-render-util0
   libxkbcommon-x11-0 libxcb-xinerama0 libxcb-shape0 libxcb-randr0 libxcb-xfixes0 libxcb-shm0 libxcb-sync1
-  libxcb-xkb1 libegl1 libgl1 libglx-mesa0 libgl1-mesa-dri"
+  libxcb-xkb1 libegl1 libgl1 libglx-mesa0 libgl1-mesa-dri chromium"
 missing=""
 for p in $DEB_PACKAGES; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing="$missing $p"

@@ -11,9 +11,7 @@ import importlib
 import importlib.util
 import logging
 import os
-import shutil
 import signal
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -52,6 +50,7 @@ def _build_parser() -> argparse.ArgumentParser:
     rv.add_argument("run", metavar="RUN", help="a run folder, a recording.rrd, or a session name (its newest run)")
     rv.add_argument("--web", action="store_true", help="serve rerun's web viewer on 127.0.0.1 instead")
     rv.add_argument("--port", type=int, default=9090, help="web viewer port (with --web)")
+    rv.add_argument("--grpc-port", type=int, default=9876, help="port serving the recording to the page (with --web)")
 
     pl = sub.add_parser("plugins", help="list installed plugins, their device roles, and load errors")
     pl.add_argument("--check", action="store_true",
@@ -303,31 +302,24 @@ def _has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def _rerun_command() -> list[str]:
-    exe = shutil.which("rerun")
-    return [exe] if exe else [sys.executable, "-m", "rerun"]
-
-
 def cmd_review(args: argparse.Namespace) -> int:
     from surgapp.session.runs import recording_finished, resolve_run
     rrd = resolve_run(args.run, _default_roots()).resolve()
     if not recording_finished(rrd):
         print(f"note: {rrd} was not closed by its run (the process was killed); it opens with a whole-file "
               f"scan, and `rerun rrd migrate {rrd}` adds the missing index (keeping a .backup.rrd)", file=sys.stderr)
+    from surgapp import review
     if args.web:
-        cmd = _rerun_command() + ["--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", str(args.port),
-                                  str(rrd)]
-        print(f"serving {rrd} at http://127.0.0.1:{args.port} (Ctrl-C to stop)", file=sys.stderr)
-        return subprocess.call(cmd)
+        return review.serve_web(rrd, web_port=args.port, grpc_port=args.grpc_port)
     if not _has_display():
         print(f"surgapp: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the rerun viewer cannot open.\n"
               f"  recording: {rrd}\n"
               f"  - copy it to a machine with a screen and rerun-sdk 0.41, then run: rerun {rrd.name}\n"
-              f"  - or serve the web viewer here: surgapp review {args.run} --web  (then open "
-              f"http://127.0.0.1:9090; from another machine: ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 "
-              f"this-host)", file=sys.stderr)
+              f"  - or serve the web viewer here: surgapp review {args.run} --web  (then open the URL it prints, "
+              f"{review.web_viewer_url()}; from another machine first: ssh -L 9090:127.0.0.1:9090 "
+              f"-L 9876:127.0.0.1:9876 this-host)", file=sys.stderr)
         return EXIT_FAILED
-    subprocess.Popen(_rerun_command() + [str(rrd)], start_new_session=True)
+    review.open_viewer(rrd)
     print(f"opening {rrd} in the rerun viewer")
     return EXIT_OK
 

@@ -203,15 +203,20 @@ def test_rich_progress_draws_counts():
 def test_review_with_a_display_spawns_the_viewer(tmp_path, env, sess, monkeypatch, capsys):
     out = tmp_path / "r"
     assert run_cli(["run", str(sess), "-q", "--out", str(out)], env, tmp_path).returncode == 0
+    from surgapp import review
     spawned = []
     monkeypatch.setenv("DISPLAY", ":99")
-    monkeypatch.setattr(cli.subprocess, "Popen", lambda cmd, **kw: spawned.append(cmd))
-    monkeypatch.setattr(cli.subprocess, "call", lambda cmd, **kw: spawned.append(cmd) or 0)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
+    monkeypatch.delenv("SURGAPP_RERUN_ANALYTICS", raising=False)
+    review.rerun_env()  # rerun writes its analytics file now, before Popen is replaced
+    monkeypatch.setattr(review.subprocess, "Popen", lambda cmd, **kw: spawned.append((cmd, kw)))
     assert cli.main(["review", str(out)]) == 0
-    assert spawned[-1][-1] == str((out / "recording.rrd").resolve()) and "rerun" in " ".join(spawned[-1][:-1])
-    assert cli.main(["review", str(out / "recording.rrd"), "--web", "--port", "9123"]) == 0
-    assert spawned[-1][-6:] == ["--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port", "9123",
-                                str((out / "recording.rrd").resolve())]
+    cmd, kw = spawned[-1]
+    assert cmd[-1] == str((out / "recording.rrd").resolve()) and "rerun" in " ".join(cmd[:-1])
+    # the viewer gets a config folder of surgapp's own, in which rerun wrote analytics off
+    home = Path(kw["env"]["XDG_CONFIG_HOME"])
+    assert home == tmp_path / "config" / "surgapp" / "rerun"
+    assert json.loads((home / "rerun" / "analytics.json").read_text())["analytics_enabled"] is False
     monkeypatch.chdir(tmp_path)
     assert cli.main(["review", "probe-test"]) == 2  # a session name with no runs below ./sessions
     assert "not a run folder" in capsys.readouterr().err
