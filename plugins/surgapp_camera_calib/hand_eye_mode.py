@@ -28,12 +28,12 @@ from scipy.spatial.transform import Rotation
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.geometry import invert
 from surgapp.plugin import Results
-from surgapp.results.fileio import FileExistsRefused
 from surgapp.vision.boards import parse_board
 from surgapp.vision.detection import detect_board
 from surgapp.vision.errors import pose_error
 from surgapp.vision.hand_eye import pose_spread, refine_reprojection, solve_hand_eye, spread_warning
 from surgapp.vision.pnp import PnPError, solve_pnp
+from surgapp_camera_calib.outputs import write_edge
 
 SPIN_DEG = 20.0
 DISTANCE_FACTORS = (1.0, 0.85, 1.15, 0.9, 1.1)  # of the start's distance to the board centre
@@ -207,20 +207,12 @@ def _sim_truth(ctx: Any, parent: str, child: str, setup: str) -> np.ndarray | No
 
 def save_mount(ctx: Any, parent: str, child: str, solution: Any, config: dict, poses: int) -> list:
     """The mount as a registry calibration file: artifacts/hand_eye.json and ``params.frames_file``."""
-    from surgapp.frames import FrameRegistry
-    reg = FrameRegistry()
     meta = {"method": f"cv2 {solution.method}", "poses": poses, "setup": config["setup"],
             "residual_rotation_deg": solution.residual_rotation_deg,
             "residual_translation_mm": 1e3 * solution.residual_translation_m}
-    reg.set(parent, child, solution.T, static=True, source="camera_calib hand-eye", meta=meta)
-    note = f"hand-eye calibration ({config['setup']}, {poses} poses, {solution.method})"
-    files = [reg.save(ctx.artifacts / "hand_eye.json", note=note)]
-    if config["frames_file"]:
-        try:
-            files.append(reg.save(config["frames_file"], overwrite=config["overwrite"], note=note))
-        except FileExistsRefused as exc:
-            raise ConfigError(f"params.frames_file: {exc}; set params.overwrite = true to replace it") from None
-    return files
+    return write_edge(ctx, parent, child, solution.T, source="camera_calib hand-eye", meta=meta, config=config,
+                      note=f"hand-eye calibration ({config['setup']}, {poses} poses, {solution.method})",
+                      name="hand_eye.json")
 
 
 class _Station:

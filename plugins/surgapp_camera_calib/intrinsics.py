@@ -16,11 +16,11 @@ import numpy as np
 
 from surgapp.errors import Cancelled, ConfigError, DeviceError
 from surgapp.plugin import Results
-from surgapp.results.fileio import FileExistsRefused
 from surgapp.vision.boards import parse_board
 from surgapp.vision.calibrate import CalibrationOutcome, calibrate_views, reprojections
-from surgapp.vision.calibration import CameraCalibration, save_calibration
+from surgapp.vision.calibration import CameraCalibration
 from surgapp_camera_calib.capture import Capture, View, frames_until, nothing_found_message
+from surgapp_camera_calib.outputs import write_calibration
 from surgapp_camera_calib.recording import CalibView, coverage_image
 
 
@@ -52,7 +52,7 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
                    for pos, k in enumerate(outcome.final.views)]
     view.calibrated(views, outcome, reprojected, coverage_image(outcome.size, views, outcome.final.views))
     calib = to_calibration(outcome, spec.to_table(), device=_device_name(ctx.session, role, camera))
-    files = write_outputs(calib, ctx.artifacts, config["save_to"], config["overwrite"])
+    files = write_calibration(calib, ctx.artifacts, config["save_to"], config["overwrite"])
     data = results_data(outcome, views, calib, capture)
     truth = sim_truth(camera, outcome)
     if truth is not None:
@@ -112,18 +112,6 @@ def to_calibration(outcome: CalibrationOutcome, board: dict, *, device: str) -> 
 
 def _method(model: str) -> str:
     return "cv2.fisheye.calibrate" if model == "fisheye" else "cv2.calibrateCameraExtended"
-
-
-def write_outputs(calib: CameraCalibration, artifacts: Path, save_to: str, overwrite: bool) -> list[Path]:
-    """artifacts/calibration.json + .yaml, and ``save_to`` (refused when it exists, unless ``overwrite``)."""
-    files = [save_calibration(Path(artifacts) / "calibration.json", calib),
-             save_calibration(Path(artifacts) / "calibration.yaml", calib)]
-    if save_to:
-        try:
-            files.append(save_calibration(save_to, calib, overwrite=overwrite))
-        except FileExistsRefused as exc:  # created while we calibrated: the check at validation passed
-            raise ConfigError(f"params.save_to: {exc}; set params.overwrite = true to replace it") from None
-    return files
 
 
 def results_data(outcome: CalibrationOutcome, views: list[View], calib: CameraCalibration,

@@ -13,21 +13,21 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError, EndOfStream
 from surgapp.plugin import Results
-from surgapp.results.fileio import FileExistsRefused, atomic_write_json
+from surgapp.results.fileio import atomic_write_json
 from surgapp.vision.boards import parse_board
 from surgapp.vision.calibrate import calibrate_views, usable_view
-from surgapp.vision.calibration import approximate_calibration, save_calibration
+from surgapp.vision.calibration import approximate_calibration
 from surgapp.vision.coverage import ViewSelector
 from surgapp.vision.detection import detect_board
 from surgapp.vision.errors import pose_error
 from surgapp.vision.pnp import PnPError, solve_pnp
 from surgapp.vision.stereo import common_points, stereo_calibrate
 from surgapp_camera_calib.intrinsics import resolve_selection, sim_truth, to_calibration
+from surgapp_camera_calib.outputs import write_calibration, write_edge
 
 
 def run_stereo(ctx: Any, config: dict) -> Results:
@@ -51,7 +51,7 @@ def run_stereo(ctx: Any, config: dict) -> Results:
     used = sorted(set(outcomes["left"].final.views) & set(outcomes["right"].final.views))
     obj, pl, pr = [], [], []
     for k in used:
-        (o_l, i_l, ids_l), (o_r, i_r, ids_r) = pairs[k][0], pairs[k][1]
+        (_, i_l, ids_l), (_, i_r, ids_r) = pairs[k][0], pairs[k][1]
         o, a, b = common_points(ids_l, i_l, ids_r, i_r, spec.object_points())
         if usable_view(o):
             obj.append(o), pl.append(a), pr.append(b)
@@ -61,8 +61,7 @@ def run_stereo(ctx: Any, config: dict) -> Results:
               for side in ("left", "right")}
     files = []
     for side, calib in calibs.items():
-        files += [save_calibration(ctx.artifacts / f"calibration_{side}.json", calib),
-                  save_calibration(ctx.artifacts / f"calibration_{side}.yaml", calib)]
+        files += write_calibration(calib, ctx.artifacts, "", False, stem=f"calibration_{side}")
     doc = {"left": calibs["left"].to_dict(), "right": calibs["right"].to_dict(), **pair.to_dict(),
            "frames": {"left": left.frame, "right": right.frame}}
     files.append(atomic_write_json(ctx.artifacts / "stereo.json", doc))
@@ -147,18 +146,9 @@ def _record(ctx: Any, k: int, fl: Any, fr: Any, obs: dict, images: bool) -> None
 
 
 def _save_frames(ctx: Any, left: str, right: str, pair: Any, config: dict) -> list[Path]:
-    from surgapp.frames import FrameRegistry
-    reg = FrameRegistry()
-    reg.set(left, right, pair.T_left_right, static=True, source="camera_calib stereo",
-            meta={"baseline_m": pair.baseline_m, "rms_px": pair.rms_px, "views": pair.views})
-    note = f"stereo calibration ({pair.views} views, cv2.stereoCalibrate)"
-    files = [reg.save(ctx.artifacts / "stereo_frames.json", note=note)]
-    if config["frames_file"]:
-        try:
-            files.append(reg.save(config["frames_file"], overwrite=config["overwrite"], note=note))
-        except FileExistsRefused as exc:
-            raise ConfigError(f"params.frames_file: {exc}; set params.overwrite = true to replace it") from None
-    return files
+    return write_edge(ctx, left, right, pair.T_left_right, source="camera_calib stereo", config=config,
+                      meta={"baseline_m": pair.baseline_m, "rms_px": pair.rms_px, "views": pair.views},
+                      note=f"stereo calibration ({pair.views} views, cv2.stereoCalibrate)", name="stereo_frames.json")
 
 
 def _truth(ctx: Any, left: Any, right: Any, outcomes: dict, pair: Any) -> dict | None:
