@@ -17,9 +17,9 @@ NEEDLE = NeedleGeometry(0.0085, 0.001, math.pi)
 LENS = Lens(CameraCalibration(K=K, dist=DIST, size=SIZE))
 
 
-def _errors(method, T, seed):
+def _errors(method, T, image):
     tracker = NeedleTracker(method, LENS, SIZE, NEEDLE, Thresholds())
-    r = tracker.process(draw(T, seed=seed), window=(0, 0, *SIZE), update=False)
+    r = tracker.process(image, window=(0, 0, *SIZE), update=False)
     assert r.pose is not None
     best = min(normal_angle(p.normal, T[:3, 2]) for p in r.candidates)
     return (1e3 * np.linalg.norm(r.pose.center - T[:3, 3]), math.degrees(normal_angle(r.pose.normal, T[:3, 2])),
@@ -37,8 +37,9 @@ def test_ours_is_accurate_and_beats_the_paper():
     ours = []
     for seed, centre, tilt, axis, spin in CASES:
         T = needle_pose(np.array(centre), tilt, axis, spin)
-        c_ours, n_ours, best = _errors("ours", T, seed)
-        c_paper, _, _ = _errors("paper", T, seed)
+        image = draw(T, seed=seed)
+        c_ours, n_ours, best = _errors("ours", T, image)
+        c_paper, _, _ = _errors("paper", T, image)
         assert best < 1.5  # one candidate has the normal
         assert n_ours < 2.0 and c_ours < c_paper
         ours.append(c_ours)
