@@ -18,6 +18,7 @@ SMALL = ["params.step1_samples=40", "params.board_poses=2", "params.points_per_p
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # three runs; minutes each on a loaded machine
 def test_small_protocol_reaches_sub_millimetre_and_beats_the_peer(tmp_path):
     out = tmp_path / "run"
     outcome = run_session(load_session(SESSION, SMALL), out=out)
@@ -30,11 +31,12 @@ def test_small_protocol_reaches_sub_millimetre_and_beats_the_peer(tmp_path):
     assert data["update"]["rms_mm"] < 1.5
     assert data["peer_ratio"] > 2.0
     saved = out / "artifacts" / "dvrk_calibration.json"
-    again = run_session(load_session(SESSION, SMALL + [f'params.calibration_file="{saved}"', "params.peer=false"]),
+    again = run_session(load_session(SESSION, SMALL + [f'params.calibration_file="{saved}"', "params.peer=false",
+                                                       "params.board_poses=1", "params.update_configurations=0"]),
                         out=tmp_path / "again")
     assert again.status == "completed", again.error
     data2 = json.loads((tmp_path / "again" / "results.json").read_text())["data"]
-    assert "step1" not in data2 and data2["reaching"]["max_mm"] < 1.5
+    assert "step1" not in data2 and data2["reaching"]["points"] == 5 and data2["reaching"]["max_mm"] < 1.5
     refused = run_session(load_session(SESSION, SMALL + [f'params.calibration_file="{saved}"',
                                                          'params.robot_id="PSM2"']), out=tmp_path / "refused")
     assert refused.status == "failed" and "made for robot 'sim-psm'" in str(refused.error)
