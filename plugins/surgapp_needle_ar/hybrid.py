@@ -81,13 +81,15 @@ def hand_eye(frames, *, tool: str, camera_frame: str, observed: str | None, path
     hand-eye mode writes one) holding an edge between the tool and the camera, or -- in a simulation -- the
     camera's mount on the tracked body (exact).  Returns it and where it came from."""
     if path:
+        from pathlib import Path
+
         from surgapp.frames import FrameRegistry
+        if not Path(path).is_file():
+            raise ConfigError(f"params.hand_eye: {path!r} not found (run camera_calib's hand-eye mode and save "
+                              f"its frames file)")
         try:
             saved = FrameRegistry.load(path)
             return saved.lookup(tool, camera_frame), f"file {path}"
-        except FileNotFoundError:
-            raise ConfigError(f"params.hand_eye: {path!r} not found (run camera_calib's hand-eye mode and save "
-                              f"its frames file)") from None
         except FrameError as e:
             raise ConfigError(f"params.hand_eye: {path!r} has no transform between {tool!r} and "
                               f"{camera_frame!r} ({e})") from None

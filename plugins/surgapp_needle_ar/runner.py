@@ -188,7 +188,7 @@ def _hybrid(ctx: Any, camera: Any, config: dict) -> tuple[HybridTracking | None,
         raise ConfigError(f"params.tracker_tool: {tool!r} is not a tool of the tracker; its tools: "
                           f"{', '.join(getattr(tracker, 'tools', [])) or 'none'}")
     observed = getattr(tracker, "tool_frames", {}).get(tool)
-    T, source = hand_eye(ctx.frames, tool=observed or tool, camera_frame=camera.frame, observed=observed,
+    T, source = hand_eye(ctx.frames, tool=tool, camera_frame=camera.frame, observed=observed,
                          path=config["hand_eye"])
     return HybridTracking(ctx.frames, tracker_frame=tracker.frame, tool=tool, camera_frame=camera.frame,
                           T_tool_camera=T, max_age_s=config["max_age_s"]), source

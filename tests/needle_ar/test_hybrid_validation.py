@@ -49,3 +49,22 @@ def test_window_validation_rules():
     assert v.not_found() == LOST and v.window() == (300, 184, 580, 444)  # grows while lost
     v.check(np.array([432, 312, 130, 52]), np.array([432, 312]), box)  # third discard: start again
     assert not v.initialised
+
+
+def test_hand_eye_from_a_frames_file_and_from_the_sim_mount(tmp_path):
+    from surgapp.errors import ConfigError
+    from surgapp_needle_ar.hybrid import hand_eye
+    T = pose_T([0.0, 0.07, -0.18], [10, 5, 0])
+    saved = FrameRegistry()
+    saved.set("scope", "camera", T, static=True)
+    path = saved.save(tmp_path / "hand_eye.json")
+    got, source = hand_eye(FrameRegistry(), tool="scope", camera_frame="camera", observed=None, path=str(path))
+    assert np.allclose(got, T) and "file" in source
+    sim = FrameRegistry()
+    sim.set("endoscope", "camera", T, static=True)
+    got, source = hand_eye(sim, tool="scope", camera_frame="camera", observed="endoscope")
+    assert np.allclose(got, T) and "simulation" in source
+    with pytest.raises(ConfigError, match="hand_eye"):
+        hand_eye(FrameRegistry(), tool="scope", camera_frame="camera", observed=None)
+    with pytest.raises(ConfigError, match="not found"):
+        hand_eye(FrameRegistry(), tool="scope", camera_frame="camera", observed=None, path=str(tmp_path / "x.json"))
