@@ -278,10 +278,12 @@ class BoardObservation:
 
 
 def detect_board(gray: np.ndarray, spec: BoardSpec, calibration: Any = None, *, refine: str = "edges",
-                 dictionary: cv2.aruco.Dictionary | str | None = None) -> BoardObservation:
+                 dictionary: cv2.aruco.Dictionary | str | None = None, fast: bool = False) -> BoardObservation:
     """The points of ``spec`` in a grey (or BGR) image; an observation with 0 points when it is not there.
 
-    Chessboards: ``findChessboardCornersSB``, falling back to ``findChessboardCorners`` + ``cornerSubPix``;
+    Chessboards: ``findChessboardCorners`` + ``cornerSubPix``, falling back to ``findChessboardCornersSB``
+    (slow: ~50x at 1280x720) unless ``fast`` (a live preview; ``fast`` also quick-rejects an image without a
+    board, ``CALIB_CB_FAST_CHECK``);
     ChArUco: ``CharucoDetector`` (given the calibration, it interpolates corners through the lens model);
     circle grids: ``findCirclesGrid`` (asymmetric); grids and single markers: ``ArucoDetector`` and
     ``matchImagePoints``.  ``refine = "edges"`` (the default) then re-fits every chessboard / ChArUco corner
@@ -293,7 +295,7 @@ def detect_board(gray: np.ndarray, spec: BoardSpec, calibration: Any = None, *, 
     """
     gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY) if gray.ndim == 3 else gray
     if spec.kind == "chessboard":
-        return _chessboard(gray, spec, refine)
+        return _chessboard(gray, spec, refine, fast)
     if spec.kind == "circles":
         return _circles(gray, spec)
     K, dist = _intrinsics(calibration)
@@ -332,17 +334,21 @@ def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]
     return np.asarray(calibration.K, dtype=np.float64), np.asarray(calibration.dist, dtype=np.float64)
 
 
-def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges") -> BoardObservation:
+def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges", fast: bool = False) -> BoardObservation:
+    """OpenCV's classic detector + ``cornerSubPix`` first (~13 ms at 1280x720 here), the sector-based
+    ``findChessboardCornersSB`` (50x slower, finds more boards in hard images) only when it fails and not
+    ``fast``; then the corners in the board's order and, with ``refine = "edges"``, re-fitted on the edges."""
     size = (spec.cols, spec.rows)
-    ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
-                                             cv2.CALIB_CB_EXHAUSTIVE)
-    if not ok:
-        ok, corners = cv2.findChessboardCorners(gray, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH |
-                                                cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if not ok:
-            return _nothing()
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_FAST_CHECK if fast else 0)
+    ok, corners = cv2.findChessboardCorners(gray, size, flags=flags)
+    if ok:
         corners = cv2.cornerSubPix(gray, corners.astype(np.float32), _subpix_window(corners.reshape(-1, 2), size),
                                    (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001))
+    elif not fast:
+        ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
+                                                  cv2.CALIB_CB_EXHAUSTIVE)
+    if not ok:
+        return _nothing()
     img = _black_square_first(gray, corners.reshape(-1, 2).astype(np.float64), size)
     ids = np.arange(len(img), dtype=np.int32)
     if refine == "edges":

@@ -227,3 +227,13 @@ def test_edge_refinement_holds_up_on_harder_images(synth, name, condition):
                 errors[refine].extend(np.linalg.norm(found.image_points - truth, axis=1))
     assert len(errors["edges"]) == len(errors["none"]) > 0
     assert np.mean(errors["edges"]) <= np.mean(errors["none"]) + 1e-9, errors
+
+
+def test_fast_chessboard_detection(synth):
+    """``fast`` (live previews): the classic detector alone with its quick rejection; same corners."""
+    spec = parse_board(TABLES["chessboard"], "chessboard")
+    texture = spec.render(PX_PER_M)
+    image = synth.warp_planar(texture, texture.shape[1] / PX_PER_M, synth.pose(np.random.default_rng(9)), synth.K)
+    fast, full = detect_board(image, spec, fast=True), detect_board(image, spec)
+    assert fast.found and np.array_equal(fast.image_points, full.image_points)
+    assert not detect_board(np.full((480, 640), 128, np.uint8), spec, fast=True).found
