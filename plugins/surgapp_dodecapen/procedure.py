@@ -185,7 +185,7 @@ class Procedure:
         streamer = self._streamer()
         T_body_model = evaluation.truth_offset(model, self.truth.corners)[0] if self.truth is not None else None
         captures: list[evaluation.Capture] = []
-        counts = {"frames": 0, "raw": 0, "filtered": 0, "lost": 0, "longest_bridge": 0, "reasons": {}}
+        counts = {"frames": 0, "hidden": 0, "raw": 0, "filtered": 0, "lost": 0, "longest_bridge": 0, "reasons": {}}
         self._gap = 0
         try:
             for capture, frames in self._trials():
@@ -215,7 +215,9 @@ class Procedure:
             if streamer is not None:
                 streamer.close()
         n = max(counts["frames"], 1)
-        self.filter_summary = {"frames": counts["frames"], "raw_tracked_pct": round(100 * counts["raw"] / n, 2),
+        visible = max(counts["frames"] - counts["hidden"], 1)
+        self.filter_summary = {"frames": counts["frames"], "dropout_frames": counts["hidden"],
+                               "raw_tracked_pct": round(100 * counts["raw"] / visible, 2),  # of frames showing the pen
                                "filtered_tracked_pct": round(100 * counts["filtered"] / n, 2),
                                "lost_frames": counts["lost"],
                                "longest_bridged_gap_frames": counts["longest_bridge"],
@@ -242,6 +244,7 @@ class Procedure:
         while n is None or count < n:
             self.ctx.check_cancelled()
             hidden = 0 <= count - start < dropout
+            self.hidden = hidden
             if hidden:
                 self._hide_pen(True)
             try:
@@ -314,10 +317,11 @@ class Procedure:
 
     def _count(self, counts: dict, track: Track, out: Any) -> None:
         counts["frames"] += 1
+        counts["hidden"] += getattr(self, "hidden", False)
         counts["raw"] += track.found
         counts["filtered"] += out.status in ("tracking", "predicting")
         counts["lost"] += out.status == "lost"
-        if not track.found:
+        if not track.found and not getattr(self, "hidden", False):
             reason = track.reason.split(";")[0].split(" (")[0]
             counts["reasons"][reason] = counts["reasons"].get(reason, 0) + 1
         self._gap = 0 if track.found else self._gap + 1
