@@ -43,6 +43,7 @@ def main() -> int:
     ap.add_argument("--recordings", type=Path, help="keep the recordings here and reuse them next time")
     ap.add_argument("--sizes", default="1280x720,640x480")
     ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one size in this process
+    ap.add_argument("--stages-of", help=argparse.SUPPRESS)  # internal: the per-stage costs of one size
     args = ap.parse_args()
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         if not shutil.which("xvfb-run"):
@@ -51,6 +52,8 @@ def main() -> int:
         return subprocess.call(["xvfb-run", "-a", "-s", "-screen 0 1600x1000x24", sys.executable, *sys.argv])
     if args.one:
         return measure_one(args.one, Path(args.recordings), args.json)
+    if args.stages_of:
+        return stage_costs(args.stages_of, Path(args.recordings), args.json)
     work = Path(tempfile.mkdtemp(prefix="surgapp-bench-gui-"))
     recordings = args.recordings or work / "recordings"
     results: dict[str, dict] = {}
@@ -64,6 +67,9 @@ def main() -> int:
             subprocess.run([sys.executable, __file__, "--one", size, "--recordings", str(recordings),
                             "--json", str(out)], check=True)
             results[size] = json.loads(out.read_text())
+            subprocess.run([sys.executable, __file__, "--stages-of", size, "--recordings", str(recordings),
+                            "--json", str(out)], check=True)
+            results[size]["stages_cpu_ms"] = json.loads(out.read_text())
     finally:
         shutil.rmtree(work, ignore_errors=True)
     report(results)
@@ -209,6 +215,98 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, 
     }
 
 
+STAGE_FRAMES = 40
+VIEW_SIZE = (900, 560)  # about the AR view's size in a 1600x1000 window
+
+
+def stage_costs(size: str, recordings: Path, out: Path) -> int:
+    """CPU time (all threads of the process, so machine load inflates it less than wall time) per displayed
+    frame of each stage, for the VTK-only view this replaced (everything on the GUI thread: overlays drawn
+    and undistorted at full size, the image converted to vtkImageData, uploaded as a texture and the
+    window rendered) and for this one (picture at the view's size, the overlay rendered offscreen, both
+    painted with QPainter).  Every frame moves the scene, so the overlay is rendered each time (its worst
+    case; in a still scene it is reused)."""
+    import numpy as np
+    from PySide6.QtGui import QGuiApplication, QImage, QPainter
+    from surgapp.devices.factory import DeviceEnv
+    from surgapp.devices.playback import open_playback_camera
+    from surgapp.frames import FrameRegistry
+    from surgapp.plugin.visuals import Mesh, Overlay2D, Scene
+    from surgapp.render.ar_view import ARRenderer, bgr_to_vtk_image, compose_background
+    from surgapp.render.offscreen import offscreen_window
+    from surgapp.render.overlay import OverlayRenderer, Viewport, display_intrinsics, display_picture
+
+    app = QGuiApplication.instance() or QGuiApplication(["bench"])  # noqa: F841 (QPainter needs it)
+    reg = FrameRegistry(clock=lambda: 0.0)
+    cam = open_playback_camera("camera", {"path": str(recordings / f"markers-sim-{size}")},
+                               DeviceEnv(frames=reg, clock=lambda: 0.0)).open()
+    frames = [cam.grab() for _ in range(STAGE_FRAMES)]
+
+    def scene(i: int):
+        items = {}
+        for k in range(3):
+            T = np.eye(4)
+            T[:3, 3] = [0.04 * (k - 1) + 0.002 * np.sin(i / 5), 0.01 * np.cos(i / 7), 0.3]
+            reg.set(frames[i].frame, f"marker_{k}", T, static=True)
+            items[f"m{k}"] = Mesh(f"m{k}", f"marker_{k}", primitive="axes", size=(0.04,))
+            items[f"m{k}/face"] = Mesh(f"m{k}/face", f"marker_{k}", primitive="box", size=(0.04, 0.04, 5e-4),
+                                       color=(0.1, 0.8, 0.3), opacity=0.35)
+        items["ov"] = Overlay2D("ov", frames[i].frame, lines=(((100.0 + i, 100.0), (300.0, 200.0), (200.0, 300.0)),))
+        return Scene(items, frames[i].frame, frames[i])
+
+    def cpu(fn) -> float:
+        t = time.process_time()
+        fn()
+        return (time.process_time() - t) * 1000
+
+    old: dict[str, list[float]] = {"overlays + undistort (full size)": [], "to vtkImageData": [],
+                                   "VTK texture upload + render": []}
+    window = offscreen_window(VIEW_SIZE)
+    ar = ARRenderer(window)
+    image = ar._image
+    for i in range(STAGE_FRAMES):
+        sc = scene(i)
+        composed = {}
+        old["overlays + undistort (full size)"].append(cpu(lambda: composed.setdefault("img",
+                                                                                     compose_background(sc.background, sc))))
+        old["to vtkImageData"].append(cpu(lambda: bgr_to_vtk_image(composed["img"], image)))
+        ar._last_background = sc.background  # the image is set: update() only places the camera and actors
+
+        def render_old() -> None:
+            ar.update(sc, reg, VIEW_SIZE)
+            window.Render()
+        old["VTK texture upload + render"].append(cpu(render_old))
+    window.Finalize()
+    new: dict[str, list[float]] = {"picture at view size (preparer)": [], "overlay render + read (preparer)": [],
+                                   "QPainter paint (GUI thread)": []}
+    overlay = OverlayRenderer()
+    target = QImage(VIEW_SIZE[0], VIEW_SIZE[1], QImage.Format.Format_RGB32)
+    for i in range(STAGE_FRAMES):
+        sc = scene(i)
+        h, w = sc.background.image.shape[:2]
+        vp = Viewport.fit(VIEW_SIZE, (w, h))
+        got = {}
+        new["picture at view size (preparer)"].append(cpu(lambda: got.setdefault("pic", display_picture(sc.background, sc, vp))))
+        new["overlay render + read (preparer)"].append(cpu(lambda: got.setdefault(
+            "rgba", overlay.render(sc, reg, display_intrinsics(sc.background, vp), sc.background.stamp))))
+
+        def paint() -> None:
+            pic, rgba = got["pic"], got["rgba"]
+            qp = QImage(pic.data, vp.width, vp.height, pic.strides[0], QImage.Format.Format_BGR888)
+            qo = QImage(rgba.data, rgba.shape[1], rgba.shape[0], rgba.strides[0], QImage.Format.Format_RGBA8888_Premultiplied)
+            painter = QPainter(target)
+            painter.drawImage(vp.x0, vp.y0, qp)
+            painter.drawImage(vp.x0, vp.y0, qo)
+            painter.end()
+        new["QPainter paint (GUI thread)"].append(cpu(paint))
+    overlay.close()
+    med = {"old": {k: statistics.median(v[2:]) for k, v in old.items()},
+           "new": {k: statistics.median(v[2:]) for k, v in new.items()}}
+    from surgapp.results.fileio import atomic_write_json
+    atomic_write_json(out, med, overwrite=True)
+    return 0
+
+
 def report(results: dict[str, dict]) -> None:
     print(f"uptime: {os.popen('uptime').read().strip()}")
     print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; frames whose "
@@ -222,6 +320,14 @@ def report(results: dict[str, dict]) -> None:
               f"{r['overlay_renders']:15d} {r['event_ms_p95']:5.1f}/{r['event_ms_max']:.0f} ms")
     print("latency = camera stamp to paint = plugin (stamp to its show_frame: detection, recording) + view "
           "(show_frame to paint, median/p95)")
+    for size, r in results.items():
+        st = r.get("stages_cpu_ms", {})
+        for design, label in (("old", "before (one VTK widget, all on the GUI thread)"),
+                              ("new", "now (Qt picture + cached VTK overlay, preparer thread)")):
+            parts = st.get(design, {})
+            total = sum(parts.values())
+            print(f"{size} CPU ms per frame, {label}: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
+                  + f"; total {total:.1f}")
     print("targets: >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, events <= 50 ms")
 
 

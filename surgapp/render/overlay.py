@@ -15,6 +15,7 @@ batch AR frames project the same way (within 1 px of ``cv2.projectPoints``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,13 +60,31 @@ def display_intrinsics(frame: Any, viewport: Viewport) -> Intrinsics:
 
 
 def display_picture(frame: Any, scene: Scene, viewport: Viewport) -> np.ndarray:
-    """The camera image as shown: overlays drawn, undistorted, resized to the viewport (BGR uint8, contiguous)."""
-    img = compose_background(frame, scene)
+    """The camera image as shown: overlays drawn, undistorted, resized to the viewport (BGR uint8, contiguous).
+
+    Undistortion and resizing are one remap straight from the view's pixels into the raw image (through
+    the display intrinsics), so a 1280x720 frame shown at 860x484 costs a remap of the smaller size."""
+    img = compose_background(frame, scene, undistort=False)
     h, w = img.shape[:2]
-    if (w, h) != viewport.size:
-        shrink = viewport.width < w
-        img = cv2.resize(img, viewport.size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    dist = np.asarray(getattr(frame, "dist", None) if getattr(frame, "dist", None) is not None else [], float).ravel()
+    if dist.size and np.any(dist != 0):
+        intr = display_intrinsics(frame, viewport)
+        mx, my = _display_maps(np.asarray(frame.K, float).tobytes(), dist.tobytes(), (intr.fx, intr.fy, intr.cx, intr.cy),
+                               viewport.size)
+        img = cv2.remap(img, mx, my, cv2.INTER_LINEAR)
+    elif (w, h) != viewport.size:
+        img = cv2.resize(img, viewport.size, interpolation=cv2.INTER_LINEAR)
     return np.ascontiguousarray(img)
+
+
+@functools.lru_cache(maxsize=8)
+def _display_maps(K: bytes, dist: bytes, display: tuple[float, float, float, float],
+                  size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Remap tables from the view's pixels (pinhole, display intrinsics) into the raw distorted image."""
+    fx, fy, cx, cy = display
+    K_display = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return cv2.initUndistortRectifyMap(np.frombuffer(K, float).reshape(3, 3), np.frombuffer(dist, float), None,
+                                       K_display, size, cv2.CV_16SC2)
 
 
 def scene_key(scene: Scene, poses: PoseCache, intr: Intrinsics) -> tuple:
