@@ -20,11 +20,20 @@ class BoardPose:
     rms_px: float
     ids: np.ndarray  # corner ids (indices into spec.object_points())
     object_points: np.ndarray
+    image_points: np.ndarray | None = None
+    points_C: np.ndarray | None = None  # the corners triangulated in C (stereo), else None: T_C_D @ object points
+
+    def corner_C(self, i: int) -> np.ndarray:
+        """Corner i in the camera frame C: triangulated (stereo) or from the board pose (mono PnP)."""
+        if self.points_C is not None:
+            return self.points_C[i]
+        return (self.T_C_D @ np.append(self.object_points[i], 1.0))[:3]
 
 
 class BoardView:
     def __init__(self, spec: Any, *, min_corners: int = 8, max_rms_px: float = 2.0, ambiguity_ratio: float = 0.8) -> None:
         self.spec, self.min_corners, self.max_rms_px, self.ambiguity_ratio = spec, min_corners, max_rms_px, ambiguity_ratio
+        self.stereo: tuple | None = None  # (right camera's calibration, StereoCalibration) when deprojecting binocularly
 
     def __call__(self, frame: Any, calibration: Any) -> BoardPose | str:
         obs = detect_board(frame.image, self.spec, calibration)
@@ -40,4 +49,4 @@ class BoardView:
             return "no PnP pose"
         if pose.rms_px > self.max_rms_px:
             return f"reprojection above {self.max_rms_px} px"
-        return BoardPose(pose.T, pose.rms_px, obs.ids, obs.object_points)
+        return BoardPose(pose.T, pose.rms_px, obs.ids, obs.object_points, obs.image_points)

@@ -59,6 +59,9 @@ class DvrkCalibPlugin(Plugin):
               min_len=1, min=10.0, max=90.0),
         Param("update_configurations", int, 5, "passive-joint configurations for the online update test", min=0),
         Param("update_sets", int, 5, "board poses reached per update configuration", min=1),
+        Param("stereo", bool, False, "deproject the validation corners binocularly (a camera_right device, "
+              "calibrated as a pair on stereo_views static board poses) instead of by mono PnP"),
+        Param("stereo_views", int, 8, "static board poses for the stereo calibration", min=3),
         Param("peer", bool, True, "run OpenCV's hand-eye with the nominal kinematics on the same data"),
         Param("peer_samples", int, 60, "sweep samples the hand-eye peer uses (its solvers grow with n squared)", min=3),
         Param("truth_tip", str, "psm_true_tool_tip", "simulation: registry frame of the true tool tip"),
@@ -67,7 +70,8 @@ class DvrkCalibPlugin(Plugin):
     )
     devices = (DeviceRole("camera", "camera", help="the endoscope (sim, opencv, ...)"),
                DeviceRole("tracker", "tracker", help="tools named Mc, Mp, Md, Mt (the paper's markers)"),
-               DeviceRole("psm", "robot", help="sim-psm or dvrk"))
+               DeviceRole("psm", "robot", help="sim-psm or dvrk"),
+               DeviceRole("camera_right", "camera", optional=True, help="the endoscope's right channel (stereo)"))
     panel = "surgapp_dvrk_calib.panel:create"
     requires = ("scipy", "cv2", "surgapp_dvrk_calib.procedure")
 

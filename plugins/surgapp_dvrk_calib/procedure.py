@@ -17,11 +17,12 @@ from surgapp.errors import ConfigError, PluginError
 from surgapp.geometry import invert
 from surgapp.kinematics.psm import PsmKinematics
 from surgapp.vision.boards import parse_board
+from surgapp.vision.detection import detect_board
 from surgapp.vision.errors import pose_error
 
 from surgapp_dvrk_calib import calibration_file
 from surgapp_dvrk_calib import frames as F
-from surgapp_dvrk_calib import peer, step1_camera_marker, step2_kinematics, step3_update
+from surgapp_dvrk_calib import peer, step1_camera_marker, step2_kinematics, step3_update, stereo_view
 from surgapp_dvrk_calib.board_view import BoardPose, BoardView
 from surgapp_dvrk_calib.staging import ManualStaging, SimStaging
 from surgapp_dvrk_calib.validation import Truth, Validator, reaching_summary, rotation_summary
@@ -96,6 +97,10 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         nominal_kin = PsmKinematics(_nominal(robot))
         val = Validator(robot, kin, Truth(config["truth_tip"], config["truth_poi_grid"]), staging)
         poi = BoardView(parse_board({"name": "poi", **config["poi_board"]}, "params.poi_board"))
+        if config["stereo"]:
+            poi.stereo = _stereo_pair(ctx, staging, poi, calib, config["stereo_views"])
+            results["stereo"] = {"baseline_mm": 1000 * poi.stereo[1].baseline_m, "rms_px": poi.stereo[1].rms_px,
+                                 "views": poi.stereo[1].views}
         reaches, turns, peer_reaches, peer_turns = [], [], {k: [] for k in peers}, {k: [] for k in peers}
         per_pose = max(1, math.ceil(config["rotation_trials"] * len(config["angles_deg"]) / config["board_poses"]
                                     / len(config["angles_deg"])))
@@ -133,11 +138,10 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         if config["update_configurations"]:
             t0 = time.perf_counter()
             ctx.progress.message("online update after passive-joint moves")
-            upd, snaps = [], []
+            upd = []
             for c in range(config["update_configurations"]):
                 staging.move_passive_joints()
-                T_P_C, snap = step3_update.update(ctx.frames, tracker, config["snapshot_frames"])
-                snaps.append(snap.frames)
+                T_P_C, _ = step3_update.update(ctx.frames, tracker, config["snapshot_frames"])
                 for k, board in enumerate(_board_poses(ctx, staging, poi, calib, config["update_sets"])):
                     upd += val.reach(100 * (c + 1) + k, board, T_P_C, config["points_per_pose"])
             timer("update_validation", t0)
@@ -222,10 +226,33 @@ def _board_poses(ctx: Any, staging: Any, view: BoardView, calib: Any, n: int, at
                               f"placements; check its table (params.poi_board) and that it lies in view")
         staging.place_poi_board()
         ctx.device("psm").home()  # the shaft out of the camera's view of the board
-        found = view(camera.grab(), calib)
+        frame = camera.grab()
+        found = view(frame, calib)
+        if isinstance(found, BoardPose) and view.stereo is not None:
+            found = _binocular(view, found, calib, ctx.device("camera_right").grab(), *view.stereo)
         if isinstance(found, BoardPose):
             got += 1
             yield found
+
+
+def _stereo_pair(ctx: Any, staging: Any, view: BoardView, calib: Any, n: int) -> tuple:
+    """(right camera's calibration, the pair's StereoCalibration) from ``n`` static placements of the board."""
+    right = ctx.device("camera_right")
+    views = []
+    for _ in range(n):
+        staging.place_poi_board()
+        views.append((ctx.device("camera").grab(), right.grab()))  # the board is still: the same scene twice
+    return right.calibration, stereo_view.calibrate_pair(views, view.spec, calib, right.calibration)
+
+
+def _binocular(view: BoardView, left: BoardPose, calib_l: Any, frame_r: Any, calib_r: Any, pair: Any) -> BoardPose | str:
+    """The left detection's corners triangulated with the right image's (only the corners both found)."""
+    obs = detect_board(frame_r.image, view.spec, calib_r)
+    ids, points = stereo_view.triangulate(left.ids, left.image_points, obs.ids, obs.image_points,
+                                          calib_l, calib_r, pair)
+    if len(ids) < view.min_corners:
+        return "too few corners in both images"
+    return BoardPose(left.T_C_D, left.rms_px, ids, view.spec.object_points()[ids], None, points)
 
 
 def _trim(turns: list, config: dict) -> list:

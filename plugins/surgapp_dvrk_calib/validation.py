@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from surgapp.errors import MotionRefused
+from surgapp.kinematics.fits import fit_plane
 from surgapp.kinematics.psm import PsmKinematics
 
 from surgapp_dvrk_calib.board_view import BoardPose
@@ -104,7 +105,7 @@ class Validator:
         out = []
         for i in pick_points(board.ids, n_points):
             obj = board.object_points[i]
-            p_P = (T_P_C @ board.T_C_D @ np.append(obj, 1.0))[:3]
+            p_P = (T_P_C @ np.append(board.corner_C(i), 1.0))[:3]
             if not self._go(straight_target(self.kin, p_P)):
                 continue
             tip = self.staging.truth(self.truth.tip)[:3, 3]
@@ -116,12 +117,13 @@ class Validator:
     def turn(self, k: int, board: BoardPose, T_P_C: np.ndarray, angles: list[float],
              pick: Callable[[int], int]) -> list[Turn]:
         """One trial per angle at a corner ``pick`` chooses (an index into the board's detected corners)."""
-        T_P_D = T_P_C @ board.T_C_D
-        n_out = -T_P_D[:3, 2]  # the board frame's z points into the board, away from the camera
+        n_out = -(T_P_C @ board.T_C_D)[:3, 2]  # the board frame's z points into the board, away from the camera
+        if board.points_C is not None:  # stereo: the plane through the triangulated corners
+            n = fit_plane(board.points_C).normal
+            n_out = T_P_C[:3, :3] @ (n if n @ board.points_C.mean(axis=0) < 0 else -n)
         out = []
         for angle in angles:
-            obj = board.object_points[pick(len(board.ids))]
-            p_P = (T_P_D @ np.append(obj, 1.0))[:3]
+            p_P = (T_P_C @ np.append(board.corner_C(pick(len(board.ids))), 1.0))[:3]
             if not self._go(angled_target(p_P, n_out, angle)):
                 continue
             z = self.staging.truth(self.truth.tip)[:3, 2]
