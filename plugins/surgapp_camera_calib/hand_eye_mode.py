@@ -39,33 +39,19 @@ SPIN_DEG = 20.0
 DISTANCE_FACTORS = (1.0, 0.85, 1.15, 0.9, 1.1)  # of the start's distance to the board centre
 GOLDEN_DEG = 137.508
 MIN_BOARD_POINTS = 12
+TOOL_STILL_MM, TOOL_STILL_DEG = 2.0, 1.5  # a Polaris-class tracker's sample-to-sample noise is ~0.4 mm / 0.4 deg
 
 
 def run_hand_eye(ctx: Any, config: dict) -> Results:
     """See the module docstring."""
-    robot, camera = ctx.device("robot"), ctx.device("camera")
     spec = parse_board(config["board"], "params.board")
-    station = _Station(ctx, robot, camera, spec, config["record_images"], _board_body(ctx, config["board_frame"]))
-    first = station.measure(0)
-    if first is None:
-        raise ConfigError("hand-eye: the board is not in view at the robot's start pose; move the robot so the "
-                          "camera sees the whole board, then run again")
-    hands, boards = [first[0]], [first[1]]
     setup = config["setup"]
-    spread = np.radians(config["rotation_spread_deg"])
-    standoff = config["standoff_m"] or float(np.linalg.norm(first[1][:3, 3]))
-    skipped = {"unreachable": 0, "board_not_seen": 0}
-    for T in probe_poses(hands[0], standoff, spread / 3, setup):
-        _visit(station, T, hands, boards, skipped)
-    if len(hands) < 3:
-        raise ConfigError(f"hand-eye: the board was seen at only {len(hands)} of the probe poses; start closer "
-                          f"to the board's centre or lower params.rotation_spread_deg")
-    X0 = solve_hand_eye(hands, boards, setup=setup, methods=["park"])["park"].T
-    for T in planned_poses(hands[0], boards[0], X0, spec, config["poses"] - len(hands), spread, setup):
-        if len(hands) >= config["poses"]:
-            break
-        _visit(station, T, hands, boards, skipped)
-        ctx.check_cancelled()
+    if config["tracker_tool"]:
+        station, hands, boards, skipped, (parent, child), truth_parent = _tracked_stations(ctx, config, spec)
+    else:
+        station, hands, boards, skipped = _robot_stations(ctx, config, spec)
+        parent, child = _edge(ctx.device("robot"), ctx.device("camera"), spec, setup)
+        truth_parent = parent
     spread_info = pose_spread(hands)
     warnings = [w for w in [spread_warning(spread_info)] if w]
     for w in warnings:
@@ -81,8 +67,7 @@ def run_hand_eye(ctx: Any, config: dict) -> Results:
     if chosen.T is None:
         raise ConfigError(f"params.hand_eye_method: {chosen.method} failed on these poses ({chosen.failure}); "
                           f"choose another method")
-    parent, child = _edge(robot, camera, spec, setup)
-    truth = _sim_truth(ctx, parent, child, setup)
+    truth = _sim_truth(ctx, truth_parent, child, setup)
     methods = {}
     for name, s in solutions.items():
         if s.T is None:
@@ -114,6 +99,92 @@ def run_hand_eye(ctx: Any, config: dict) -> Results:
         metrics.update(error_translation_mm=methods[chosen.method]["error_translation_mm"],
                        error_rotation_deg=methods[chosen.method]["error_rotation_deg"])
     return Results(data=data, metrics=metrics)
+
+
+def _robot_stations(ctx: Any, config: dict, spec: Any) -> tuple:
+    """The planned robot pose set (module docstring): (station, T_base_hand list, T_camera_board list, skipped)."""
+    robot, camera = ctx.device("robot"), ctx.device("camera")
+    station = _Station(ctx, robot, camera, spec, config["record_images"], _board_body(ctx, config["board_frame"]))
+    first = station.measure(0)
+    if first is None:
+        raise ConfigError("hand-eye: the board is not in view at the robot's start pose; move the robot so the "
+                          "camera sees the whole board, then run again")
+    hands, boards = [first[0]], [first[1]]
+    setup = config["setup"]
+    spread = np.radians(config["rotation_spread_deg"])
+    standoff = config["standoff_m"] or float(np.linalg.norm(first[1][:3, 3]))
+    skipped = {"unreachable": 0, "board_not_seen": 0}
+    for T in probe_poses(hands[0], standoff, spread / 3, setup):
+        _visit(station, T, hands, boards, skipped)
+    if len(hands) < 3:
+        raise ConfigError(f"hand-eye: the board was seen at only {len(hands)} of the probe poses; start closer "
+                          f"to the board's centre or lower params.rotation_spread_deg")
+    X0 = solve_hand_eye(hands, boards, setup=setup, methods=["park"])["park"].T
+    for T in planned_poses(hands[0], boards[0], X0, spec, config["poses"] - len(hands), spread, setup):
+        if len(hands) >= config["poses"]:
+            break
+        _visit(station, T, hands, boards, skipped)
+        ctx.check_cancelled()
+    return station, hands, boards, skipped
+
+
+def _tracked_stations(ctx: Any, config: dict, spec: Any) -> tuple:
+    """A camera carrying a tracked tool, moved by hand: a station whenever the board is still in the image,
+    the tool is tracked, and the tool's orientation differs by 5+ deg from every station's.  Returns (station,
+    T_tracker_tool list, T_camera_board list, skipped, (tool, camera) edge, the tool's registry frame)."""
+    if config["setup"] != "eye_in_hand":
+        raise ConfigError("params.setup: with a tracker the camera carries the tracked tool (eye_in_hand)")
+    tracker, camera = ctx.device("tracker"), ctx.device("camera")
+    tool = config["tracker_tool"]
+    station = _Station(ctx, None, camera, spec, config["record_images"], _board_body(ctx, config["board_frame"]))
+    hands: list = []
+    boards: list = []
+    skipped = {"tool_not_tracked": 0, "board_not_seen": 0}
+    previous, previous_tool = None, None
+    for frame in ctx.frames_of("camera", config["max_frames"] or None):
+        sample = tracker.read().tools.get(tool)
+        if sample is None or not sample.visible:
+            skipped["tool_not_tracked"] += 1
+            previous = previous_tool = None
+            continue
+        obs = detect_board(frame.image, spec, station.calibration)
+        # still in the image and in the tracker (the sample may come a moment after the frame)
+        still = previous is not None and _still(previous, obs, config["still_px"]) and \
+            _tool_still(previous_tool, sample.T_tracker_tool)
+        previous, previous_tool = obs, sample.T_tracker_tool
+        if not still or any(_angle_deg(sample.T_tracker_tool, H) < 5.0 for H in hands):
+            continue
+        m = station.measure_frame(frame, obs, sample.T_tracker_tool, len(hands))
+        if m is None:
+            skipped["board_not_seen"] += 1
+            continue
+        hands.append(m[0])
+        boards.append(m[1])
+        if len(hands) >= config["poses"]:
+            break
+    if len(hands) < 3:
+        raise ConfigError(f"hand-eye: only {len(hands)} stations with the board still in view and the tool "
+                          f"{tool!r} tracked; hold the camera still in more orientations")
+    table = (ctx.session or {}).get("devices", {}).get("tracker", {}).get("tools", {})
+    truth_parent = table.get(tool, tool) if isinstance(table, dict) else tool
+    return station, hands, boards, skipped, (tool, camera.frame), truth_parent
+
+
+def _still(a: Any, b: Any, still_px: float) -> bool:
+    common, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    if len(common) < max(4, len(b.ids) // 2):
+        return False
+    return float(np.max(np.linalg.norm(a.image_points[ia] - b.image_points[ib], axis=1))) < still_px
+
+
+def _tool_still(A: np.ndarray | None, B: np.ndarray) -> bool:
+    """Two tracker samples of a still tool: within TOOL_STILL_MM / TOOL_STILL_DEG (a few times the noise)."""
+    return A is not None and float(np.linalg.norm(A[:3, 3] - B[:3, 3])) < TOOL_STILL_MM * 1e-3 and \
+        _angle_deg(A, B) < TOOL_STILL_DEG
+
+
+def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).magnitude()))
 
 
 def _visit(station: "_Station", T_base_hand: np.ndarray, hands: list, boards: list, skipped: dict) -> None:
@@ -236,12 +307,19 @@ class _Station:
             self.ctx.log.info("camera_calib: pose skipped: %s", exc)
             return False
 
+    @property
+    def calibration(self) -> Any:
+        return self.camera.calibration
+
     def measure(self, n: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(T_base_hand, T_camera_board) at the current pose, or None when the board is not seen well."""
+        """(T_base_hand, T_camera_board) at the robot's current pose, or None when the board is not seen well."""
         frame = self.camera.grab()
         T_base_hand = self.robot.fk()[self.robot.tool_link]
-        calib = getattr(self.camera, "calibration", None)
-        obs = detect_board(frame.image, self.spec, calib)
+        return self.measure_frame(frame, detect_board(frame.image, self.spec, self.calibration), T_base_hand, n)
+
+    def measure_frame(self, frame: Any, obs: Any, T_base_hand: np.ndarray, n: int) -> tuple | None:
+        """(T_base_hand, T_camera_board) from a frame's board detection, or None when too little of it is seen."""
+        calib = self.calibration
         if len(obs) < MIN_BOARD_POINTS:
             return None
         try:

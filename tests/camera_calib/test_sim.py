@@ -46,3 +46,12 @@ def test_hand_eye_sim_meets_the_mount_target(tmp_path):
     from surgapp.frames import FrameRegistry
     reg = FrameRegistry.load(run / "artifacts" / "hand_eye.json")
     assert np.allclose(reg.lookup("panda_hand", "camera"), data["T"]["T_panda_hand_camera"])
+
+
+def test_hand_eye_with_a_tracker_finds_the_marker_to_camera_mount(tmp_path):
+    data, run = _run("hand-eye-tracker-sim", tmp_path)
+    park = data["methods"]["park"]
+    assert data["poses"] == 18 and data["truth"]["board_pose_error"]["rotation_deg_max"] < 0.3
+    # bounded by the tracker's 0.25 mm / 0.29 deg noise, not by the method
+    assert park["error_translation_mm"] < 2.0 and park["error_rotation_deg"] < 0.4
+    assert "T_camtool_camera" in data["T"]
