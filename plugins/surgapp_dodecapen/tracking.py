@@ -39,6 +39,9 @@ class TrackerSettings:
     # a search region larger than this is halved for detection (edges still fit at full size); measured on
     # rendered frames at 0.15 m halving cost 0.03 mm / 0.05 deg, so only very close pens are halved
     detect_max_px: int = 720
+    # adaptive-threshold windows (px) of the detector: OpenCV's default 3..23 in steps of 10 thresholds the
+    # image three times; two windows find the pen's markers at 0.15-0.5 m as well
+    threshold_windows: tuple[int, int] = (5, 15)
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,11 @@ class PenTracker:
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, model.dictionary))
         # With edge refinement OpenCV's own corner refinement is wasted work: the edges start from the contour.
         self.detector = make_detector(d, "none" if settings.refine == "edges" else settings.refine)
+        params = self.detector.getDetectorParameters()
+        lo, hi = settings.threshold_windows
+        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = lo, hi
+        params.adaptiveThreshWinSizeStep = max(hi - lo, 1)
+        self.detector.setDetectorParameters(params)
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
