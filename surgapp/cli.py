@@ -32,7 +32,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="surgapp", description="Vision-guided surgical robotics research platform.")
-    p.add_argument("--version", action="version", version=_version_text())
+    p.add_argument("--version", action=_VersionAction)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     r = sub.add_parser("run", help="run a session (sessions/NAME.toml or a path) and record it")
@@ -360,6 +360,17 @@ def cmd_gui(rest: list[str]) -> int:
         print(f"surgapp: the GUI is not available in this installation ({exc})", file=sys.stderr)
         return EXIT_FAILED
     return int(app.main(list(rest)) or 0)
+
+
+class _VersionAction(argparse.Action):
+    """--version, with the versions looked up only when asked (reading package metadata is slow)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kw: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="show the versions and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: Any) -> None:
+        print(_version_text())
+        parser.exit(0)
 
 
 def _version_text() -> str:

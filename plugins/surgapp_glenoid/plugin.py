@@ -17,24 +17,37 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from surgapp.errors import ConfigError
 from surgapp.plugin import DeviceRole, Param, Plugin, Results
-from surgapp.session.sweep import EXECUTORS, SweepConfig
 
-from . import metrics, report
-from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM
-from .correspondences import diagnose
-from .datasets import DATASETS, resolve_datasets
-from .experiment import ErrorSources, camera_model
-from .navigation import FAILURE_FLAGGED
-from .pipeline import CONFIGURATIONS
-from .protocol import NavSpec, Protocol, Rig, table3_from_trials, table3_poses
-from .recorded_sampling import load_recorded_sampling
-from .records import to_arrays, write_csv
-from .run_recording import RunRecording
-from .workspace import SamplingGrid, approach_frame
+from .datasets import DATASETS, resolve_datasets  # light: the conditions as plain values
+
+#: surgapp_glenoid.pipeline.CONFIGURATIONS and surgapp.session.sweep.EXECUTORS, named here so that listing
+#: plugins imports neither OpenCV nor numpy (tests/glenoid/test_plugin_light.py checks they match)
+CONFIGURATIONS = ("KAZE-EPnP", "KAZE-SQPnP", "SIFT-EPnP", "SIFT-SQPnP")
+EXECUTORS = ("serial", "process", "dask")
+
+
+def _load_algorithm() -> None:
+    """Import the method (numpy, OpenCV, scikit-learn behind it) into this module's namespace when a run
+    needs it: the entry-point module itself stays light (see surgapp.plugin.contract)."""
+    global np, SweepConfig, metrics, report, ACCURATE_ROT_DEG, ACCURATE_TRANS_MM, diagnose, ErrorSources
+    global camera_model, FAILURE_FLAGGED, NavSpec, Protocol, Rig, table3_from_trials, table3_poses
+    global load_recorded_sampling, to_arrays, write_csv, RunRecording, SamplingGrid, approach_frame
+    import numpy as np
+
+    from surgapp.session.sweep import SweepConfig
+
+    from . import metrics, report
+    from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM
+    from .correspondences import diagnose
+    from .experiment import ErrorSources, camera_model
+    from .navigation import FAILURE_FLAGGED
+    from .protocol import NavSpec, Protocol, Rig, table3_from_trials, table3_poses
+    from .recorded_sampling import load_recorded_sampling
+    from .records import to_arrays, write_csv
+    from .run_recording import RunRecording
+    from .workspace import SamplingGrid, approach_frame
 
 DEFAULT_DIRECTIONS = [[0.0, 0.0], [10.0, 10.0], [10.0, -10.0], [-10.0, 10.0], [-10.0, -10.0]]
 
@@ -45,6 +58,7 @@ class GlenoidPlugin(Plugin):
     description = ("Feature-based glenoid pose estimation that predicts its own accuracy (RBF SVM on RANSAC "
                    "factors, consensus R) and steers the robot's approach; paper 001 reproduced in simulation")
     panel = "surgapp_glenoid.panel:GlenoidPanel"
+    requires = ("numpy", "cv2", "scipy", "sklearn", "surgapp_glenoid.protocol")
     devices = (DeviceRole("camera", "camera", help="the wrist camera (sim: mounted on the Panda's wrist-camera frame)"),
                DeviceRole("robot", "robot", help="the arm carrying the camera (sim-panda)"))
     params = (
@@ -101,6 +115,7 @@ class GlenoidPlugin(Plugin):
 
     # ------------------------------------------------------------------------------------------ run
     def run(self, ctx: Any, config: dict) -> Results:
+        _load_algorithm()
         if ctx.world is None:
             raise ConfigError("the glenoid reproduction renders its datasets in the simulated world: the session "
                               "needs a [sim] table, a sim camera and a sim-panda robot")
@@ -379,6 +394,7 @@ def _gt_summary(infos: list, details: list, registrations: dict | None = None,
     """How far the ground truth is from the simulator's, overall and per dataset (``infos``/``details`` are
     given per dataset as dicts, or flat for one), with what each view's own grid would have given, the board
     registrations, and a warning per dataset whose ground truth misses :data:`GT_LIMITS`."""
+    _load_algorithm()
     if not isinstance(infos, dict):
         infos, details = {"": infos}, {"": details}
     flat_i = [v for vs in infos.values() for v in vs]
