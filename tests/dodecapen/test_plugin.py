@@ -47,3 +47,56 @@ def test_a_camera_without_calibration_names_camera_calib():
         Procedure(_Ctx(_Camera(_Calib())), DodecapenPlugin().validate({}))
     with pytest.raises(ConfigError, match="camera_calib"):
         Procedure(_Ctx(_Camera(None)), DodecapenPlugin().validate({}))
+
+
+class _Stream:
+    """A camera that delivers ``n`` blank frames (no pen in view), then ends like a video file."""
+
+    backend = "playback"
+
+    def __init__(self, frame, n, size=(320, 240)):
+        from surgapp.vision.calibration import CameraCalibration
+        self.frame, self.n, self.size = frame, n, size
+        self.K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+        self.dist = np.zeros(5)
+        self.calibration = CameraCalibration(self.K, self.dist, size)
+        self.i = 0
+
+    def grab(self, timeout=5.0):
+        from surgapp.devices.base import CameraFrame
+        from surgapp.errors import EndOfStream
+        if self.i >= self.n:
+            raise EndOfStream(f"{self.frame}: end of video")
+        self.i += 1
+        return CameraFrame(np.full((self.size[1], self.size[0], 3), 128, np.uint8), self.i / 30, self.K, self.dist,
+                           self.frame, self.i)
+
+
+class _Recorder:
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+def test_pen_never_seen_and_scope_ending_first_do_not_crash(tmp_path, caplog):
+    import logging
+
+    from surgapp.frames import FrameRegistry
+    from surgapp_dodecapen.procedure import Procedure
+
+    class Ctx(_Ctx):
+        def __init__(self):
+            self.devices = {"camera": _Stream("camera", 8), "scope": _Stream("scope", 2)}
+            self.world, self.visuals, self.seed = None, None, 0
+            self.frames, self.recorder, self.artifacts = FrameRegistry(), _Recorder(), tmp_path
+            self.log = logging.getLogger("dodecapen-test")
+
+        def check_cancelled(self):
+            pass
+
+    config = DodecapenPlugin().validate({"model": "nominal", "pivot": False, "scope_every": 1})
+    with caplog.at_level(logging.INFO):
+        results = Procedure(Ctx(), config).run()
+    s = results.data["summary"]
+    assert s["frames"] == 8 and s["raw_tracked_pct"] == 0 and s["filtered_tracked_pct"] == 0
+    assert "scope video ended" in caplog.text
+    assert (tmp_path / "pen_model.json").is_file()
