@@ -1,0 +1,28 @@
+"""The dodecapen panel (GUI only): it follows the plugin's typed Status and shows the run's headline."""
+
+from __future__ import annotations
+
+import importlib
+
+import pytest
+
+pytestmark = pytest.mark.gui
+
+
+def test_panel_shows_state_and_results(qtbot):
+    from surgapp.plugin.visuals import Scene, Status
+    from surgapp_dodecapen.plugin import DodecapenPlugin
+    module, attr = DodecapenPlugin.panel.split(":")
+    panel = getattr(importlib.import_module(module), attr)(None)
+    qtbot.addWidget(panel)
+    state = Status(key="dodecapen/state", title="DodecaPen", level="warn",
+                   fields={"status": "predicting", "markers": 0, "tip_sigma_mm": 0.25, "tracking_ms": 2.0,
+                           "lost": False})
+    panel.update_scene(Scene(items={"dodecapen/state": state}))
+    assert "predicting" in panel.status.text() and "0.25" in panel.status.text()
+    lost = Status(key="dodecapen/state", level="error", fields={**state.fields, "lost": True})
+    panel.update_scene(Scene(items={"dodecapen/state": lost}))
+    assert panel.status.text() == "PEN LOST"
+    panel.update_results({"summary": {"mean_trans_mm": 0.14, "mean_rot_deg": 0.13, "filtered_tracked_pct": 100.0},
+                          "tip": {"pivot_rms_mm": 0.2}})
+    assert "0.14 mm" in panel.summary.text() and "pivot RMS 0.2 mm" in panel.summary.text()
