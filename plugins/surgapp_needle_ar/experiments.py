@@ -1,7 +1,7 @@
 """The paper's accuracy experiments staged in the simulation (paper 003, "Results", Tables I-IV), plus the
 absolute errors against the simulator's truth that the paper could not measure.
 
-- Positioning: 15 positions X_i,0 over the working volume (5 across x 3 depths, 35-65 mm), the needle's
+- Positioning: 15 positions X_i,0 over the working volume (5 across x 3 depths, 35-55 mm), the needle's
   orientation constant; around each, 8 shifts of 0.1 mm (a ring in the x-z plane, the table's two axes).
   Table I: |d_X - d_Y| of the distances to the reference X_0,0 / Y_0,0.  Table III / IV: distances and per-axis
   deviations after a rigid registration of the estimates Y onto the table positions X (Umeyama).
@@ -67,9 +67,10 @@ def run_experiments(ctx: Any, camera: Any, lens: Any, needle: Any, th: Any, conf
 
 
 def _positions() -> list[np.ndarray]:
-    """15 centres (camera frame, m): 5 across the view x 3 depths."""
+    """15 centres (camera frame, m): 5 across the view x 3 depths, in front of the simulated tissue (about
+    63 mm from the endoscope: farther positions would put the needle inside it)."""
     out = []
-    for z in (0.035, 0.05, 0.065):
+    for z in (0.035, 0.045, 0.055):
         half = 0.45 * z * 0.8  # within the image
         for x in np.linspace(-half, half, 5):
             out.append(np.array([x, 0.0, z]))

@@ -22,6 +22,7 @@ from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowT
 METHODS = ("paper", "ours")
 PRIOR_FRAMES = 3  # ours refines with the last pose as prior when it is at most this many frames old
 SHORT_ARC = math.radians(30.0)  # ... and the arc seen is this much shorter than the needle's
+MIN_SPAN = math.radians(100.0)  # ours reports no pose from a shorter arc (its ellipse is ill-conditioned)
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,14 @@ class NeedleTracker:
             state = DISCARDED if self.window.initialised else INIT
             return self._result(state, None, None, None, None, seg, win, t0, steps)
         steps["ellipse"] = (t2 - t1) * 1e3
+        if self.method == "ours" and fit.span_rad < MIN_SPAN:
+            # too little of the arc for a well-conditioned ellipse (the view's border or the tissue hides it):
+            # no pose rather than a wrong one
+            if update:
+                self.score.miss()
+                self._last_age += 1
+            return self._result(DISCARDED if self.window.initialised else INIT, None, poses, None, fit, seg, win,
+                                t0, steps)
         choice = self._choose(fit, poses)
         if self.method == "ours" and self._last is not None and self._last_age <= PRIOR_FRAMES and \
                 fit.span_rad < self.needle.arc - SHORT_ARC:
