@@ -273,10 +273,11 @@ class MainWindow(QMainWindow):
     # ---------------------------------------------------------------------------------- plugins/sessions
     def _populate_plugins(self) -> None:
         self.plugin_list.clear()
+        broken = getattr(self.catalog, "broken", {})
         for name, cls in sorted(self.catalog.plugins.items()):
-            item = QListWidgetItem(f"{cls.title or name}  ·  {name}")
+            item = QListWidgetItem(f"{cls.title or name}  ·  {name}" + ("  (broken)" if name in broken else ""))
             item.setData(Qt.ItemDataRole.UserRole, name)
-            item.setToolTip((cls.description or "").strip())
+            item.setToolTip(f"broken: {broken[name]}" if name in broken else (cls.description or "").strip())
             self.plugin_list.addItem(item)
         for name, reason in sorted(self.catalog.errors.items()):
             item = QListWidgetItem(f"{name}  (failed to load)")
