@@ -1,7 +1,7 @@
 """Image-space camera effects on rendered frames, all with OpenCV (vectorised, ~ms per frame).
 
-Why image space: pybullet's EGL renderer ignores light colour and coefficients and a plane under a
-directional light is lit uniformly in both renderers (see /work/shared/notes/glenoid-sim.md), so
+Why image space: pybullet's EGL renderer ignores light colour and coefficients, and a plane under a
+directional light is lit uniformly in both of pybullet's renderers (EGL and TinyRenderer), so
 exposure, vignetting, blur, noise and lens distortion are applied to the rendered pixels here.
 """
 
