@@ -43,3 +43,28 @@ def test_gluing_errors_are_seeded_and_bad_keys_refused():
         SimWorld.from_config({"renderer": "tiny", "bodies": [{"name": "p", "kind": "pen", "marker_size": 0.03}]})
     with pytest.raises(ConfigError, match="not in DICT_4X4_50"):
         SimWorld.from_config({"renderer": "tiny", "bodies": [{"name": "p", "kind": "pen", "ids": [0, 99]}]})
+
+
+def test_egl_images_wider_than_its_window_render_exactly():
+    """1280x720 (the pen camera's size) is wider than pybullet's 1024x768 EGL window: rendered in tiles, a
+    marker's corners land where K projects them (resampled, they were 0.2-0.5 px off in x)."""
+    W, H = 1280, 720
+    Kw = np.array([[1000.0, 0, (W - 1) / 2], [0, 1000.0, (H - 1) / 2], [0, 0, 1]])
+    table = {"renderer": "auto", "bodies": [{"name": "t", "kind": "target", "image": "aruco:DICT_4X4_50:3",
+                                             "marker_size": 0.02}]}
+    with SimWorld.from_config(table, seed=1) as w:
+        if w.renderer != "egl":
+            pytest.skip("EGL is not available (or held by another world) here")
+        det = make_detector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), "edges")
+        T_world_cam = look_at([0, 0, 0.3], [0, 0, 0], up=(0, 1, 0))
+        for x in (-0.1, 0.0, 0.07):
+            T = np.eye(4)
+            T[0, 3] = x
+            w.set_body_pose("t", T)
+            gray = cv2.cvtColor(w.render(T_world_cam, Kw, (W, H)), cv2.COLOR_BGR2GRAY)
+            corners, _, _ = detect(det, gray, edges=True)
+            h = 0.01
+            P = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]]) + [x, 0, 0]
+            T_cam_world = np.linalg.inv(T_world_cam)
+            px = (P @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]) @ Kw.T
+            assert np.abs(corners[0] - px[:, :2] / px[:, 2:]).max() < 0.15
