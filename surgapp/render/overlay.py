@@ -140,6 +140,9 @@ class OverlayRenderer:
             self.renderer = vtkRenderer()
             self.renderer.SetBackground(0.0, 0.0, 0.0)
             self.renderer.SetBackgroundAlpha(0.0)
+            # order-independent transparency costs 3-4x per frame on software GL; the overlay's few
+            # translucent faces (marker faces, planes) blend in draw order instead
+            self.renderer.UseOITOff()
             self.window.AddRenderer(self.renderer)
             self.layer = SceneLayer(self.renderer)
         elif tuple(self.window.GetSize()) != tuple(size):
