@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHES = [("frames.py", []), ("devices.py", []), ("render.py", []), ("markers.py", []), ("glenoid.py", ["--quick"])]
+BENCHES = [("frames.py", []), ("devices.py", []), ("render.py", []), ("markers.py", []), ("glenoid.py", ["--quick"]), ("gui.py", [])]
 
 
 def main() -> int:
