@@ -84,8 +84,8 @@ def reference_pipeline(images: list[np.ndarray], spec) -> tuple[np.ndarray, floa
     return Kr, rms, len(objs)
 
 
-def ours(images: list[np.ndarray], spec) -> tuple[np.ndarray, float, int]:
-    obs = [detect_board(g, spec) for g in images]
+def ours(images: list[np.ndarray], spec, refine: str = "edges") -> tuple[np.ndarray, float, int]:
+    obs = [detect_board(g, spec, refine=refine) for g in images]
     obs = [o for o in obs if o.found]
     out = calibrate_views([o.object_points for o in obs], [o.image_points for o in obs], images[0].shape[::-1])
     return out.final.K, out.final.rms_px, len(out.final.views)
@@ -100,19 +100,24 @@ def bench_calibration(repeats: int) -> dict:
     rng = np.random.default_rng(0)
     spec = parse_board(CHESS, "bench")
     images = [render(spec, pose(rng, spec), K, (640, 480), DIST, rng) for _ in range(25)]
-    t_ours, t_ref = [], []
+    t_ours, t_none, t_ref = [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
         K_o, rms_o, n_o = ours(images, spec)
         t_ours.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
+        K_n, rms_n, n_n = ours(images, spec, "none")
+        t_none.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
         K_r, rms_r, n_r = reference_pipeline(images, spec)
         t_ref.append(time.perf_counter() - t0)
-    o, r = statistics.median(t_ours), statistics.median(t_ref)
-    print(f"calibrate 25 views 640x480: ours {o * 1e3:.0f} ms ({n_o} views, RMS {rms_o:.3f} px, {errors(K_o)})  "
+    o, n, r = statistics.median(t_ours), statistics.median(t_none), statistics.median(t_ref)
+    print(f"calibrate 25 views 640x480: ours (refine edges, the default) {o * 1e3:.0f} ms ({n_o} views, RMS "
+          f"{rms_o:.3f} px, {errors(K_o)}), ours (refine none) {n * 1e3:.0f} ms (RMS {rms_n:.3f} px, {errors(K_n)})  "
           f"anchor OpenCV reference {r * 1e3:.0f} ms ({n_r} views, RMS {rms_r:.3f} px, {errors(K_r)})  "
-          f"ratio {o / r:.2f}x (target <= 1.2x)")
-    return {"calibrate_ms": 1e3 * o, "reference_ms": 1e3 * r, "ratio": o / r, "ours_rms_px": rms_o,
+          f"ratio {o / r:.2f}x / {n / r:.2f}x (target <= 1.2x)")
+    return {"calibrate_ms": 1e3 * o, "calibrate_refine_none_ms": 1e3 * n, "reference_ms": 1e3 * r,
+            "ratio": o / r, "ratio_refine_none": n / r, "ours_rms_px": rms_o, "ours_refine_none_rms_px": rms_n,
             "reference_rms_px": rms_r, "ours_views": n_o, "reference_views": n_r}
 
 

@@ -2,8 +2,8 @@
 
 Live (``selection = "live"``): a view is kept when the board is still and adds coverage
 (``surgapp.vision.coverage.ViewSelector``); the per-frame decision runs on OpenCV's unrefined corners, on a
-half-size copy of large frames (the board's corners are re-detected at full size, edge-refined, only for the
-frames kept), which is what keeps a 1280x720 stream near frame rate.  Batch (``"all"``): every frame with a usable board is a view.  The rough board pose
+half-size copy of large frames (the board's corners are re-detected at full size, with ``refine``, only for
+the frames kept), which is what keeps a 1280x720 stream near frame rate.  Batch (``"all"``): every frame with a usable board is a view.  The rough board pose
 the selector needs comes from a 60-degree approximate K, so no earlier calibration decides what is taken.
 """
 
@@ -52,8 +52,8 @@ class Capture:
     """Feed frames with ``add``; ``views`` holds what was kept, ``selector`` the coverage."""
 
     def __init__(self, spec: BoardSpec, selection: str, *, still_px: float = 1.0, min_new_cells: int = 2,
-                 on_view: Any = None) -> None:
-        self.spec, self.selection = spec, selection
+                 on_view: Any = None, refine: str = "none") -> None:
+        self.spec, self.selection, self.refine = spec, selection, refine
         self.still_px, self.min_new_cells = still_px, min_new_cells
         self.on_view = on_view
         self.views: list[View] = []
@@ -68,7 +68,7 @@ class Capture:
         self._check_size(size, frame.index)
         self.stats.frames += 1
         if self.selection == "all":
-            obs = detect_board(gray, self.spec)
+            obs = detect_board(gray, self.spec, refine=self.refine)
             self._count(obs)
             if self._usable(obs):
                 self._keep(frame, obs, self._pose(obs, 1.0))
@@ -82,7 +82,7 @@ class Capture:
         decision = self.selector.offer(obs.ids, pts, T) if T is not None else \
             self.selector.offer(np.zeros(0), np.zeros((0, 2)), None)
         if decision.taken:
-            full = detect_board(gray, self.spec)  # full size, corners refined
+            full = detect_board(gray, self.spec, refine=self.refine)  # full size
             if self._usable(full):
                 self._append(frame, full)
         return decision

@@ -30,7 +30,8 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
     spec = parse_board(config["board"], "params.board")
     view = CalibView(ctx, getattr(camera, "frame", role) or role, config["record_images"])
     capture = Capture(spec, resolve_selection(config["selection"], ctx.session, role),
-                      still_px=config["still_px"], min_new_cells=config["min_new_cells"], on_view=view.view_taken)
+                      still_px=config["still_px"], min_new_cells=config["min_new_cells"], on_view=view.view_taken,
+                      refine=config["refine"])
     try:
         for frame, decision in frames_until(ctx.frames_of(role, config["max_frames"] or None), capture,
                                             config["max_views"]):

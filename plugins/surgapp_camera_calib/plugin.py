@@ -47,6 +47,9 @@ class CameraCalibPlugin(Plugin):
               "this since the previous frame", min=0.01, unit="px"),
         Param("min_new_cells", int, 2, "live selection: a view must reach this many new cells of an 8 x 6 grid "
               "over the image (or a new tilt / distance bin)", min=0),
+        Param("refine", str, "none", "corner refinement of the views calibrated from: none (OpenCV's corners, "
+              "as its own calibration sample has them) or edges (each corner re-fitted on the square edges through "
+              "it: on exact renders 0.07 % truer focal, 2.4x the calibration time)", choices=("none", "edges")),
         Param("min_views", int, 6, "fewest usable views to calibrate from", min=4),
         Param("reject_factor", float, 3.0, "a view whose RMS is above this x the median (and 0.2 px above it) "
               "is an outlier: removed and the calibration repeated", min=1.0),

@@ -174,8 +174,8 @@ class PlaybackCamera(Camera):
             folder = self.path / "images" if (self.path / "images").is_dir() else self.path
             self._files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self._files:
-            raise DeviceError(f"devices.{self.role}.path: {self.path} holds no images "
-                              f"({', '.join(IMAGE_SUFFIXES)})")
+            raise ConfigError(f"devices.{self.role}.path: {self.path} holds no images "
+                              f"({', '.join(IMAGE_SUFFIXES)}); point it at the folder with the images")
         return embedded
 
     def _open_video(self) -> None:

@@ -117,13 +117,13 @@ def test_bad_input_exits_2_with_one_line(tmp_path, photos, run):
     cases["few"] = (few, [], "only 4 usable board views")
     cases["sizes"] = (sizes, [], "320x240")
     cases["corrupt"] = (corrupt, [], "view01.png")
+    cases["empty"] = (empty, [], "holds no images")
     for name, (folder, sets, expected) in cases.items():
         p = run(tmp_path, folder, *sets, out=f"run_{name}")
         assert p.returncode == 2, (name, p.stderr)
         lines = [line for line in p.stderr.strip().splitlines() if line.strip()]
         assert len(lines) == 1 and expected in lines[0], (name, p.stderr)
-    p = run(tmp_path, empty, out="empty")
-    assert p.returncode != 0 and "holds no images" in p.stderr  # exit 1 until playback raises ConfigError
+
 
 
 def test_fronto_parallel_views_warn_about_the_focal_length(tmp_path, run):
