@@ -80,7 +80,7 @@ class Procedure:
     def _check_calibration(self) -> None:
         calib = getattr(self.camera, "calibration", None)
         if calib is None or getattr(calib, "approximate", False):
-            raise ConfigError(f"devices.camera: the pen camera has no calibration (approximate intrinsics); "
+            raise ConfigError("devices.camera: the pen camera has no calibration (approximate intrinsics); "
                               "calibrate it with the camera_calib plugin (surgapp run camera_calib ...) and give "
                               "devices.camera.calibration = \"PATH\"")
 

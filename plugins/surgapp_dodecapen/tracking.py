@@ -13,7 +13,7 @@ propagated to the tip: the pen says when it is not to be trusted.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
