@@ -108,7 +108,7 @@ def _capture(ctx: Any, left: Any, right: Any, spec: Any, selection: str, config:
             selectors = {"left": ViewSelector(size, still_px=config["still_px"], min_new_cells=config["min_new_cells"]),
                          "right": ViewSelector(size, still_px=config["still_px"],
                                                min_new_cells=config["min_new_cells"])}
-        obs = {side: detect_board(f.image, spec) for side, f in (("left", fl), ("right", fr))}
+        obs = {side: detect_board(f.image, spec, refine=config["refine"]) for side, f in (("left", fl), ("right", fr))}
         ok = all(o.found and usable_view(o.object_points) for o in obs.values())
         if selection == "all":
             take = ok
