@@ -293,6 +293,7 @@ def test_the_all_training_cell_spans_every_dataset_of_one_configuration():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # a full tiny run with navigation: minutes on a loaded 2-core machine
 def test_a_feature_poor_user_target_completes_with_the_shipped_model_and_says_so(tmp_path):
     """A photo with a few small dots: the target model builds, but the frames give (almost) no pose, so the run
     cannot train its SVM; it predicts with the shipped model, completes, and the report says why and how often
