@@ -40,6 +40,8 @@ class NeedleARPlugin(Plugin):
         Param("max_change", float, 0.3, "largest relative change of x0, y0, a, b between frames", min=0.0),
         Param("lambda_ratio", float, 10.0, "homography scale-factor ratio above which its normal is not trusted",
               min=1.0),
+        Param("working_range_mm", list, [15.0, 120.0], "ours: depths (min, max) of the needle's centre a pose may "
+              "have (outside: discarded)", item=float, min_len=2, max_len=2),
         Param("max_frames", int, 0, "stop after this many frames (0: until the stream or the sequences end)", min=0),
         Param("sequences", list, [], "named stretches of the stream: [{name, start_s, end_s}]", item=dict),
         Param("no_green_frames", int, 90, "fail, with the hue histogram recorded, when no green was found in "
@@ -76,6 +78,10 @@ class NeedleARPlugin(Plugin):
             if not 0.0 <= config[key] <= hi:
                 raise ConfigError(f"params.{key}: {config[key]!r} is outside [0, {hi:g}] (hue in degrees 0-360, "
                                   f"saturation and intensity 0-1)")
+        lo, hi = config["working_range_mm"]
+        if not 0 < lo < hi:
+            raise ConfigError(f"params.working_range_mm: expected [min, max] with 0 < min < max (mm), got "
+                              f"{config['working_range_mm']!r}")
         if config["h_min"] >= config["h_max"]:
             raise ConfigError(f"params.h_min: the hue range [{config['h_min']}, {config['h_max']}] is empty; "
                               f"give h_min < h_max")

@@ -85,7 +85,8 @@ def run(ctx: Any, config: dict) -> Results:
     size = tuple(int(v) for v in lens.calibration.size)
     trackers = {m: NeedleTracker(m, lens, size, needle, th, search_px=config["search_px"],
                                  margin_px=config["margin_px"], max_change=config["max_change"],
-                                 lambda_ratio=config["lambda_ratio"]) for m in METHODS}
+                                 lambda_ratio=config["lambda_ratio"],
+                                 depth_range=tuple(v / 1000.0 for v in config["working_range_mm"])) for m in METHODS}
     primary = config["method"]
     truth = SimTruth.create(ctx.world, camera, config)
     hybrid, hand_eye_source = _hybrid(ctx, camera, config)

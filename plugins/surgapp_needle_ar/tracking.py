@@ -50,11 +50,13 @@ class NeedleTracker:
 
     def __init__(self, method: str, lens: Lens, size: tuple[int, int], needle: dis.NeedleGeometry,
                  thresholds: Thresholds, *, search_px: int = 200, margin_px: float = 50.0, max_change: float = 0.3,
-                 lambda_ratio: float = 10.0, reinit_after: int = 10) -> None:
+                 lambda_ratio: float = 10.0, reinit_after: int = 10,
+                 depth_range: tuple[float, float] = (0.015, 0.12)) -> None:
         if method not in METHODS:
             raise ValueError(f"method {method!r}: expected one of {METHODS}")
         self.method, self.lens, self.needle, self.thresholds = method, lens, needle, thresholds
         self.lambda_ratio = lambda_ratio
+        self.depth_range = depth_range  # ours: m, the circle's centre depth a pose may have
         ours = method == "ours"
         self.window = WindowTracker(size, search_px=10 ** 6 if ours else search_px, margin_px=margin_px,
                                     max_change=max_change, reinit_after=3 if ours else reinit_after,
@@ -109,6 +111,13 @@ class NeedleTracker:
             return self._result(DISCARDED if self.window.initialised else INIT, None, poses, None, fit, seg, win,
                                 t0, steps)
         choice = self._choose(fit, poses)
+        if self.method == "ours" and not self.depth_range[0] <= choice.pose.center[2] <= self.depth_range[1]:
+            # a circle outside the working range: the ellipse of a short or cut arc went wrong
+            if update:
+                self.score.miss()
+                self._last_age += 1
+            return self._result(DISCARDED if self.window.initialised else INIT, None, poses, choice, fit, seg, win,
+                                t0, steps)
         if self.method == "ours" and self._last is not None and self._last_age <= PRIOR_FRAMES and \
                 fit.span_rad < self.needle.arc - SHORT_ARC:
             choice = dataclasses.replace(choice, pose=refine(choice.pose, fit.points, self.lens.K, prior=self._last))
