@@ -61,6 +61,8 @@ def stereo_calibrate(object_points: Sequence[np.ndarray], left_points: Sequence[
     l = [np.asarray(p, dtype=np.float32).reshape(-1, 1, 2) for p in left_points]
     r = [np.asarray(p, dtype=np.float32).reshape(-1, 1, 2) for p in right_points]
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-9)
+    # OpenCV writes into the intrinsics it is given even when they are fixed; a CameraCalibration's are read-only
+    K_l, dist_l, K_r, dist_r = (np.array(a, dtype=np.float64) for a in (K_l, dist_l, K_r, dist_r))
     try:
         rms, _, _, _, _, R, T, E, F = cv2.stereoCalibrate(o, l, r, K_l, dist_l, K_r, dist_r, tuple(size),
                                                           flags=cv2.CALIB_FIX_INTRINSIC, criteria=criteria)

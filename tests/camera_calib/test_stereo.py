@@ -54,3 +54,18 @@ def test_common_points_and_too_few_views():
     assert o.tolist() == obj[[3, 5]].tolist() and a.shape == b.shape == (2, 2)
     with pytest.raises(ConfigError, match="at least 3"):
         stereo_calibrate([obj] * 2, [np.ones((10, 2))] * 2, [np.ones((10, 2))] * 2, K_L, D_L, K_R, D_R, (640, 480))
+
+
+def test_read_only_intrinsics_from_a_calibration_are_accepted():
+    """A CameraCalibration's K and dist are read-only arrays; OpenCV writes into what it is given."""
+    rng = np.random.default_rng(1)
+    T = np.eye(4)
+    T[:3, 3] = [0.05, 0.0, 0.0]
+    objs, ls, rs = _rig_views(rng, T)
+    frozen = []
+    for a in (K_L, D_L, K_R, D_R):
+        a = np.array(a, dtype=np.float64)
+        a.setflags(write=False)
+        frozen.append(a)
+    pair = stereo_calibrate(objs, ls, rs, *frozen, (640, 480))
+    assert abs(pair.baseline_m - 0.05) < 2e-4
