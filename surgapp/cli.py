@@ -226,8 +226,8 @@ def _quiet_native_exit() -> None:
 
 
 def _install_signals() -> dict:
-    """SIGINT raises KeyboardInterrupt and SIGTERM Cancelled (both end the run as cancelled); returns the
-    previous handlers.  Signals can only be set from the main thread: elsewhere nothing changes."""
+    """SIGINT raises KeyboardInterrupt and SIGTERM StopSignal, itself a KeyboardInterrupt (both end the run as
+    cancelled); returns the previous handlers.  Signals can only be set from the main thread: elsewhere nothing changes."""
     import threading
     if threading.current_thread() is not threading.main_thread():
         return {}
@@ -248,7 +248,8 @@ def _console_logging() -> None:
 
 
 def _raise_cancelled(signum: int, frame: object) -> None:
-    raise Cancelled(f"run stopped by signal {signal.Signals(signum).name}")
+    from surgapp.errors import StopSignal
+    raise StopSignal(f"run stopped by signal {signal.Signals(signum).name}")
 
 
 def _print_outcome(outcome: object, *, quiet: bool) -> None:

@@ -29,5 +29,10 @@ class Cancelled(SurgappError):
     """The run was cancelled by the user (Stop button or Ctrl-C)."""
 
 
+class StopSignal(KeyboardInterrupt):
+    """SIGTERM asked the run to stop.  Raised like Ctrl-C's KeyboardInterrupt (a BaseException), so a plugin's
+    ``except Exception`` around a step cannot swallow it and the run ends as cancelled at once."""
+
+
 class EndOfStream(DeviceError):
     """A recorded source (video file, playback folder) has no more data: a normal end of run for batch plugins."""

@@ -95,11 +95,13 @@ def test_bad_arguments_exit_2_in_process(tmp_path, monkeypatch, capsys):
     assert cli.main([]) == 2
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_cancels_exit_130_and_the_recording_opens(tmp_path, env, sess, sig):
+@pytest.mark.parametrize("sig, swallow", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGTERM, True)])
+def test_signal_cancels_exit_130_and_the_recording_opens(tmp_path, env, sess, sig, swallow):
+    """Also when the plugin wraps its work in ``except Exception``: SIGTERM is raised as a KeyboardInterrupt."""
     out = tmp_path / "r"
     proc = subprocess.Popen(surgapp_cmd("run", str(sess), "-q", "--out", str(out), "--set", "params.frames=10",
-                                        "--set", "params.hang_at=3"),
+                                        "--set", "params.hang_at=3",
+                                        "--set", f"params.swallow_errors={str(swallow).lower()}"),
                             env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         wait_for(out / "artifacts" / "hanging")
