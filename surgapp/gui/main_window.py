@@ -12,7 +12,6 @@ import importlib
 import logging
 import shutil
 import subprocess
-import sys
 import time
 import tomllib
 from pathlib import Path
@@ -31,6 +30,7 @@ from surgapp.gui.ar_view import ARView
 from surgapp.gui.vtk_views import WorldView, composite_grab
 from surgapp.gui.worker import RunWorker
 from surgapp.plugin.visuals import Scene, VisualSink
+from surgapp.telemetry import rerun_command
 
 log = logging.getLogger("surgapp.gui")
 
@@ -63,14 +63,11 @@ def list_sessions(dirs: list[Path]) -> list[tuple[Path, str]]:
     return out
 
 
-def rerun_command() -> list[str]:
-    exe = shutil.which("rerun")
-    return [exe] if exe else [sys.executable, "-m", "rerun"]
-
-
 def launch_detached(cmd: list[str]) -> None:
-    """Start a program (the rerun viewer) that outlives this window."""
-    subprocess.Popen(cmd, start_new_session=True)
+    """Start a program (the rerun viewer) that outlives this window, with rerun's analytics off unless the
+    user opted in (``surgapp.telemetry``)."""
+    from surgapp.telemetry import rerun_env
+    subprocess.Popen(cmd, env=rerun_env(), start_new_session=True)
 
 
 class MainWindow(QMainWindow):

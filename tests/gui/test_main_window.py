@@ -226,3 +226,18 @@ def test_choosing_a_plugin_picks_its_session(window) -> None:
     assert window.cfg is not None and window.cfg.plugin == "tiny"
     assert set(window.params_form.fields) == {"frames", "delay", "mode", "fail"}
     assert window.params_form.fields["mode"].editor.currentData() == "circle"
+
+
+def test_the_launched_viewer_has_analytics_off(monkeypatch, tmp_path) -> None:
+    import types
+
+    import surgapp.gui.main_window as mw
+    from surgapp import telemetry
+    calls = []
+    monkeypatch.setattr(mw, "subprocess", types.SimpleNamespace(Popen=lambda cmd, **kw: calls.append((cmd, kw))))
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path))
+    monkeypatch.delenv(telemetry.OPT_IN_ENV, raising=False)
+    mw.launch_detached(["rerun", "x.rrd"])
+    (cmd, kw), = calls
+    assert cmd == ["rerun", "x.rrd"] and kw["start_new_session"]
+    assert kw["env"]["XDG_CONFIG_HOME"] == str(telemetry.config_home({"XDG_CONFIG_HOME": str(tmp_path)}))
