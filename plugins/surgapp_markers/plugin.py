@@ -102,11 +102,11 @@ class MarkersPlugin(Plugin):
             for child, T in found.poses():
                 ctx.frames.set(frame.frame, child, T, stamp=frame.stamp, source="markers")
             evaluation.add(frame, found)
+            seen += bool(found.markers or found.boards)
+            view.show(frame, found, seen)  # before recording: the live view should not wait for the JPEG
             if n % config["record_every"] == 0:
                 view.record(n, frame, found)
-            seen += bool(found.markers or found.boards)
             n += 1
-            view.show(frame, found, seen)
 
         markers, boards, metrics = evaluation.summary(config["marker_length_m"])
         data = {"frames": n, "frames_with_detections": seen, "camera": getattr(camera, "frame", ""),
