@@ -14,6 +14,7 @@ viewer and gRPC ports (no usage reports, no web fonts), unless the user opted in
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import signal
@@ -50,7 +51,9 @@ def serve_web(rrd: Path, *, web_port: int = 9090, grpc_port: int = 9876, ready_t
     cmd = rerun_command() + ["--web-viewer", "--bind", HOST, "--web-viewer-port", str(upstream),
                              "--port", str(grpc_port), str(rrd)]
     env = rerun_env()
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # its own process group: the `rerun` wrapper starts the viewer binary as a child, and both must stop with us
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     tail: list[str] = []
     threading.Thread(target=_keep_tail, args=(proc, tail), daemon=True).start()
     previous = _stop_on_sigterm()
@@ -69,14 +72,27 @@ def serve_web(rrd: Path, *, web_port: int = 9090, grpc_port: int = 9876, ready_t
         if page is not None:
             page.shutdown()
             page.server_close()
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        _stop_group(proc)
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+
+
+def _stop_group(proc: subprocess.Popen) -> None:
+    """End the viewer's whole process group (the wrapper and the binary it started), politely first."""
+    for sig, wait_s in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+        try:
+            os.killpg(proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            break
+        try:
+            proc.wait(wait_s)
+        except subprocess.TimeoutExpired:
+            continue
+        try:  # the wrapper is gone; make sure nothing of its group is left behind
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        break
 
 
 def open_viewer(rrd: Path) -> None:

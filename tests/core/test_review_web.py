@@ -10,6 +10,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -95,5 +96,17 @@ def test_the_printed_url_loads_the_recording_in_a_browser(tmp_path):
             browser.close()
         review.send_signal(signal.SIGTERM)  # stops the review and, through it, rerun's servers
         assert review.wait(30) == 0
-    with socket.socket() as s:  # rerun's web server is gone with it
-        s.bind(("127.0.0.1", web))
+    # nothing listens on either port any more: rerun's web server is gone with the review, and so is the viewer
+    # binary the `rerun` wrapper started (it used to be left running, reparented to init).  SO_REUSEADDR lets
+    # the probe bind past the browser's connections in TIME_WAIT, never past a listening socket.
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            for port in (web, grpc):
+                with socket.socket() as s:
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    s.bind(("127.0.0.1", port))
+            break
+        except OSError:
+            assert time.monotonic() < deadline, f"port {port} is still served after the review ended"
+            time.sleep(0.2)
