@@ -12,7 +12,6 @@ import datetime as dt
 import importlib
 import importlib.metadata as md
 import logging
-import math
 import os
 import platform
 import subprocess
@@ -440,13 +439,11 @@ def _plain(obj: Any) -> Any:
 
 
 def _jsonable(metrics: dict) -> dict:
-    """Headline metrics as strict JSON values: a NaN or infinite metric (undefined) is written as null."""
+    """Headline metrics as scalars (anything else as its text); the JSON writer turns NaN and inf into null."""
     out = {}
     for k, v in metrics.items():
         if isinstance(v, np.generic):
             v = v.item()
-        if isinstance(v, float) and not math.isfinite(v):
-            v = None
         out[str(k)] = v if isinstance(v, (int, float, str, bool, type(None))) else str(v)
     return out
 
