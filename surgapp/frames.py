@@ -722,6 +722,12 @@ def _compact_number_rows(text: str) -> str:
     return _NUMBER_ROW.sub(lambda m: "[" + ", ".join(s.strip() for s in m.group(1).split(",")) + "]", text)
 
 
+def read_frames_file(path: str | os.PathLike) -> list[tuple[str, str, np.ndarray]]:
+    """The static edges ``(parent, child, T_parent_child)`` a frames file holds, validated (``FrameFileError``
+    naming the file and the problem): a session checks its ``[registry] load`` files with it before a run."""
+    return [(p, c, T) for p, c, T, *_ in _read_frames_file(Path(path))]
+
+
 def _read_frames_file(path: Path) -> list:
     """Parse and validate a frames file into ``(parent, child, T, source, meta, created)`` tuples."""
     def bad(problem: str) -> FrameFileError:

@@ -267,10 +267,15 @@ def _board_body(ctx: Any, name: str) -> str | None:
 
 
 def _sim_truth(ctx: Any, parent: str, child: str, setup: str) -> np.ndarray | None:
-    """The simulator's true mount (the registry holds it only because the simulator mounted the camera)."""
+    """The simulator's true mount: the simulated camera's true pose (the registry's camera edge may be a
+    calibration the session loaded) in the parent frame the simulator publishes."""
     if ctx.world is None:
         return None
+    from surgapp.sim.camera import SimCamera
+    camera = ctx.devices.get("camera")
     try:
+        if isinstance(camera, SimCamera):
+            return invert(ctx.frames.lookup("world", parent)) @ camera.pose()
         return ctx.frames.lookup(parent, child)
     except Exception:  # noqa: BLE001 - no such path in this registry: no truth to report
         return None

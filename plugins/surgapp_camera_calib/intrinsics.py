@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -22,6 +22,7 @@ from surgapp.vision.calibration import CameraCalibration
 from surgapp_camera_calib.capture import Capture, View, frames_until, nothing_found_message
 from surgapp_camera_calib.outputs import write_calibration
 from surgapp_camera_calib.recording import CalibView, coverage_image
+from surgapp_camera_calib.review import write_views
 
 
 def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
@@ -54,7 +55,10 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
     view.calibrated(views, outcome, reprojected, coverage_image(outcome.size, views, outcome.final.views))
     calib = to_calibration(outcome, spec.to_table(), device=_device_name(ctx.session, role, camera))
     files = write_calibration(calib, ctx.artifacts, config["save_to"], config["overwrite"])
-    data = results_data(outcome, views, calib, capture)
+    summary = capture_summary(capture)
+    data = results_data(outcome, views, calib, summary)
+    data["views_file"] = str(write_views(ctx.artifacts, views, outcome.size, spec.to_table(), calib.device, config,
+                                         summary))
     truth = sim_truth(camera, outcome)
     if truth is not None:
         data["truth"] = truth
@@ -70,12 +74,17 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
 
 
 def resolve_selection(selection: str, session: Any, role: str) -> str:
-    """``auto``: every usable view (``all``) for a folder of images, ``live`` selection for any stream."""
-    if selection != "auto":
+    """``auto``: every usable view (``all``) for a folder of images, ``live`` selection for any stream (a video,
+    a camera, a surgapp recording).  A folder of photos gets ``all`` under ``live`` too: each photo is a still
+    view of its own, and stillness cannot be judged between two unrelated photos (so a live session switched
+    to an image folder just works)."""
+    if selection == "all":
         return selection
     table = (session or {}).get("devices", {}).get(role, {})
     path = table.get("path")
-    return "all" if table.get("backend") == "playback" and path and Path(path).expanduser().is_dir() else "live"
+    folder = table.get("backend") == "playback" and path and Path(path).expanduser().is_dir() \
+        and not (Path(path).expanduser() / "camera.json").exists()
+    return "all" if folder else "live"
 
 
 def calibrate_capture(capture: Capture, config: dict) -> CalibrationOutcome:
@@ -115,9 +124,16 @@ def _method(model: str) -> str:
     return "cv2.fisheye.calibrate" if model == "fisheye" else "cv2.calibrateCameraExtended"
 
 
+def capture_summary(capture: Capture) -> dict:
+    """What the capture saw, for results.json (and views.json, so a re-calibration reports the same)."""
+    return {"frames": capture.stats.frames, "frames_with_board": capture.stats.frames_with_board,
+            "coverage_pct": 100.0 * capture.selector.coverage if capture.selector else 0.0}
+
+
 def results_data(outcome: CalibrationOutcome, views: list[View], calib: CameraCalibration,
-                 capture: Capture) -> dict:
-    """results.json: the fields the issue fixes, then both passes and every view."""
+                 summary: dict, dropped: Sequence[int] = ()) -> dict:
+    """results.json: the fields the issue fixes, then both passes and every view (``dropped``: views the user
+    dropped after the run, see ``review.py``)."""
     final, first = outcome.final, outcome.passes[0]
     used = {k: pos for pos, k in enumerate(final.views)}
     first_rms = dict(zip(first.views, first.per_view_rms_px))
@@ -134,9 +150,9 @@ def results_data(outcome: CalibrationOutcome, views: list[View], calib: CameraCa
         "views": [{"frame": v.frame_index, "corners": int(len(v.ids)), "first_pass_rms_px": first_rms.get(k),
                    "rms_px": final.per_view_rms_px[used[k]] if k in used else None,
                    "tilt_deg": float(final.tilts_deg[used[k]]) if k in used else None,
-                   "used": k in used} for k, v in enumerate(views)],
-        "frames": capture.stats.frames, "frames_with_board": capture.stats.frames_with_board,
-        "coverage_pct": 100.0 * capture.selector.coverage if capture.selector else 0.0,
+                   "used": k in used, "dropped": k in dropped} for k, v in enumerate(views)],
+        "views_dropped": list(dropped),
+        **summary,
     }
 
 

@@ -3,14 +3,18 @@ K with its standard deviations and the per-view errors of the calibration.
 
 The GUI calls ``create(main_window)``, ``update_scene(scene)`` on each view refresh (the plugin's typed
 ``camera_calib/capture`` and ``camera_calib/result`` Status items) and ``update_results(results)`` when a run
-ends (results.json's data).  Dropping a view and re-calibrating is not offered yet.
+ends (results.json's data).  "Drop selected views" re-calibrates without the selected rows' views
+(``review.recalibrate``: the logic is headless; this panel only passes the rows and shows what comes back).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from PySide6.QtWidgets import QHeaderView, QLabel, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget
+from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton, QTableWidget,
+                               QTableWidgetItem, QVBoxLayout, QWidget)
+
+from surgapp.errors import ConfigError
 
 COLUMNS = ("frame", "corners", "tilt deg", "RMS px (first pass)", "RMS px (final)", "used")
 
@@ -24,9 +28,22 @@ class CameraCalibPanel(QWidget):
         self.table.setHorizontalHeaderLabels(COLUMNS)
         self.table.horizontalHeader().setSectionResizeMode(QHeaderView.ResizeMode.ResizeToContents)
         self.table.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.table.setSelectionBehavior(QAbstractItemView.SelectionBehavior.SelectRows)
+        self.drop_button = QPushButton("Drop selected views and re-calibrate")
+        self.drop_button.setEnabled(False)
+        self.drop_button.clicked.connect(self.drop_selected)
+        self.edit_status = QLabel("")
+        self.edit_status.setWordWrap(True)
+        self.views_file: str | None = None
+        self.dropped: set[int] = set()
+        buttons = QHBoxLayout()
+        buttons.addWidget(self.drop_button)
+        buttons.addStretch(1)
         layout = QVBoxLayout(self)
         for w in (self.capture, self.intrinsics, self.table):
             layout.addWidget(w)
+        layout.addLayout(buttons)
+        layout.addWidget(self.edit_status)
 
     def update_scene(self, scene: Any) -> None:
         """Live: views taken, coverage of the image area, whether the board is still, the last decision."""
@@ -43,9 +60,28 @@ class CameraCalibPanel(QWidget):
                                                      f["rms_px"], f["views"], f["rejected"]))
             self.intrinsics.setStyleSheet("" if result.level == "ok" else "color: #d9822b;")
 
+    def drop_selected(self) -> None:
+        """Re-calibrate without the selected views (and those dropped before); show the new result."""
+        rows = {i.row() for i in self.table.selectionModel().selectedRows()}
+        if not rows or self.views_file is None:
+            return
+        from surgapp_camera_calib.review import recalibrate
+        try:
+            results = recalibrate(self.views_file, self.dropped | rows)
+        except ConfigError as exc:
+            self.edit_status.setText(f"not dropped: {exc}")
+            return
+        self.update_results(results)
+        self.edit_status.setText(f"dropped views {', '.join(str(k) for k in results['views_dropped'])}; saved "
+                                 f"{results['files'][0]}")
+
     def update_results(self, results: dict) -> None:
         if "K" not in results:
             return
+        self.views_file = results.get("views_file")
+        self.dropped = set(results.get("views_dropped", []))
+        self.drop_button.setEnabled(self.views_file is not None)
+        self.edit_status.setText("")
         K = results["K"]
         fields = {"fx": K[0][0], "fy": K[1][1], "cx": K[0][2], "cy": K[1][2]}
         self.intrinsics.setText(_intrinsics_text(fields, results.get("std_intrinsics") or {}, results["rms_px"],
@@ -55,7 +91,7 @@ class CameraCalibPanel(QWidget):
         self.table.setRowCount(len(views))
         for r, v in enumerate(views):
             cells = (str(v["frame"]), str(v["corners"]), _fmt(v.get("tilt_deg"), 1), _fmt(v.get("first_pass_rms_px"), 3),
-                     _fmt(v.get("rms_px"), 3), "yes" if v["used"] else "rejected")
+                     _fmt(v.get("rms_px"), 3), "yes" if v["used"] else "dropped" if v.get("dropped") else "rejected")
             for c, text in enumerate(cells):
                 self.table.setItem(r, c, QTableWidgetItem(text))
         self.capture.setText(f"{results.get('frames', 0)} frames, board in {results.get('frames_with_board', 0)}, "

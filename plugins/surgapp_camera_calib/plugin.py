@@ -75,11 +75,12 @@ class CameraCalibPlugin(Plugin):
         Param("frames_file", str, "", "hand-eye / stereo: also save the registry calibration here"),
     )
     devices = (
-        DeviceRole("camera", "camera", optional=True, help="the camera to calibrate (intrinsics, hand-eye)"),
+        DeviceRole("camera", "camera", optional=True, help="the camera to calibrate (intrinsics, hand-eye)",
+                   needs_calibration=False),
         DeviceRole("robot", "robot", optional=True, help="hand-eye: the robot carrying the camera or the board"),
         DeviceRole("tracker", "tracker", optional=True, help="hand-eye: a tracker seeing a tool on the camera"),
-        DeviceRole("left", "camera", optional=True, help="stereo: left camera"),
-        DeviceRole("right", "camera", optional=True, help="stereo: right camera"),
+        DeviceRole("left", "camera", optional=True, help="stereo: left camera", needs_calibration=False),
+        DeviceRole("right", "camera", optional=True, help="stereo: right camera", needs_calibration=False),
     )
     panel = "surgapp_camera_calib.panel:create"
     requires = ("numpy", "cv2", "scipy", "surgapp.vision.calibrate", "surgapp.vision.hand_eye",

@@ -22,7 +22,7 @@ import importlib
 import importlib.metadata as md
 import math
 import sys
-from collections.abc import MutableMapping
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
@@ -109,6 +109,9 @@ class DeviceEnv:
     seed: int = 0
     allow_motion: bool = False
     world_factory: Callable[[], Any] | None = None
+    #: camera roles the plugin calibrates itself (``DeviceRole(needs_calibration=False)``): a camera without a
+    #: calibration file opens with an approximate K instead of refusing
+    calibrates: frozenset[str] = frozenset()
     _world: Any = field(default=None, repr=False)
 
     def world(self) -> Any:
@@ -146,11 +149,35 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
         raise ConfigError(f"devices.{role}.record: expected a folder path (string), got {record!r}")
     module, attr = target.split(":")
     factory = getattr(importlib.import_module(module), attr)
+    if role in env.calibrates and "calibration" not in params and "approximate_intrinsics" in getattr(factory, "params", ()):
+        params["approximate_intrinsics"] = True  # what this run calibrates has no calibration yet
     device = factory(role, params, env)
     if record:
         from surgapp.devices.record import with_recording
         device = with_recording(device, record)
     return device
+
+
+def takes(valid: Mapping[str, Any]) -> Callable[[Callable], Callable]:
+    """Declare the parameters a backend factory accepts (``backend_params`` reads them: a session whose
+    ``--set devices.ROLE.backend`` switches backends drops the file's keys the new backend does not take)."""
+    def mark(factory: Callable) -> Callable:
+        factory.params = frozenset(valid)
+        return factory
+    return mark
+
+
+def backend_params(kind: str, name: str) -> frozenset[str] | None:
+    """The parameter names backend ``name`` of ``kind`` takes (``record`` included for cameras and trackers);
+    None when the backend is unknown or does not declare them with ``takes``."""
+    target = BACKENDS[kind].get(name) if kind in BACKENDS else None
+    if target is None:
+        return None
+    module, attr = target.split(":")
+    keys = getattr(getattr(importlib.import_module(module), attr, None), "params", None)
+    if keys is None:
+        return None
+    return frozenset(keys) | ({"record"} if kind in ("camera", "tracker") else frozenset())
 
 
 def check_params(role: str, params: dict, valid: dict[str, type]) -> dict:

@@ -19,7 +19,7 @@ import numpy as np
 from surgapp.devices.base import Camera, CameraFrame
 from surgapp.devices.calibration_io import resolve_calibration
 from surgapp.vision.calibration import CameraCalibration
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 
 log = logging.getLogger(__name__)
@@ -31,6 +31,7 @@ APIS = {"any": "CAP_ANY", "v4l2": "CAP_V4L2", "ffmpeg": "CAP_FFMPEG", "gstreamer
         "dshow": "CAP_DSHOW", "msmf": "CAP_MSMF", "avfoundation": "CAP_AVFOUNDATION"}
 
 
+@takes(PARAMS)
 def open_opencv_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     """Factory for ``backend = "opencv"``: ``source`` is a device index (default 0), a video file or a URL."""
     check_params(role, params, PARAMS)

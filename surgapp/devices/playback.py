@@ -22,7 +22,7 @@ import numpy as np
 from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, TrackerSample
 from surgapp.devices.calibration_io import resolve_calibration
 from surgapp.vision.calibration import CameraCalibration, calibration_from_dict
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.record import CAMERA_FORMAT, POSE_COLUMNS, TRACKER_FORMAT, read_json_header
 from surgapp.errors import ConfigError, DeviceError, EndOfStream
 from surgapp.validation import json_loads
@@ -34,6 +34,7 @@ CAMERA_PARAMS: dict[str, Any] = {"path": str, "stamps": str, "fps": float, "cali
 TRACKER_PARAMS: dict[str, Any] = {"path": str, "frame": str, "tools": list, "units": str, "restamp": bool}
 
 
+@takes(CAMERA_PARAMS)
 def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     """Factory for ``backend = "playback"`` cameras (see the module docstring for ``path``)."""
     check_params(role, params, CAMERA_PARAMS)
@@ -53,6 +54,7 @@ def open_playback_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     return cam
 
 
+@takes(TRACKER_PARAMS)
 def open_playback_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     """Factory for ``backend = "playback"`` trackers (see the module docstring for ``path``)."""
     check_params(role, params, TRACKER_PARAMS)
@@ -90,6 +92,7 @@ class PlaybackCamera(Camera):
         self.path = Path(path).expanduser()
         self.env = env
         self._realtime = realtime
+        self.live = realtime
         self._t_start: float | None = None  # host time of frame 0 when playing in real time
         self.skipped = 0  # frames skipped in real time because their time had passed
         self._stamps_path = stamps

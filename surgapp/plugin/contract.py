@@ -119,6 +119,8 @@ class DeviceRole:
     kind: str  # "camera" | "tracker" | "robot"
     optional: bool = False
     help: str = ""
+    #: False for a camera the plugin calibrates itself: opened with an approximate K when it has no calibration
+    needs_calibration: bool = True
 
 
 @dataclass

@@ -21,9 +21,10 @@ if TYPE_CHECKING:
 REPO_SESSIONS = Path(__file__).resolve().parents[2] / "sessions"
 
 _TOP_KEYS: dict[str, type] = {"name": str, "plugin": str, "seed": int, "description": str, "devices": dict,
-                              "sim": dict, "params": dict, "output": dict, "allow_motion": bool}
+                              "sim": dict, "params": dict, "output": dict, "allow_motion": bool, "registry": dict}
 _REQUIRED = ("name", "plugin", "seed")
 _OUTPUT_KEYS: dict[str, type] = {"ar_frames": bool, "ar_every": int}
+_REGISTRY_KEYS: dict[str, type] = {"load": list}
 _TYPE_NAMES = {str: "a string", int: "an integer", bool: "true or false", dict: "a table", float: "a number"}
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 _BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_.:/+-]*$")
@@ -44,12 +45,16 @@ class SessionConfig:
     path: Path | None = None
     allow_motion: bool = False
     overrides: tuple[str, ...] = ()
+    registry: dict = field(default_factory=dict)  # {"load": [frames files]}: calibrations loaded before the run
+    notes: tuple[str, ...] = ()  # what loading changed, e.g. keys dropped when --set switched a backend
 
     def to_dict(self) -> dict:
         """The resolved configuration as plain data (run.json, the GUI's editor)."""
         d = {"name": self.name, "plugin": self.plugin, "seed": self.seed, "description": self.description,
              "devices": self.devices, "params": self.params, "output": self.output,
              "allow_motion": self.allow_motion}
+        if self.registry:
+            d["registry"] = self.registry
         if self.sim is not None:
             d["sim"] = self.sim
         return d
@@ -96,8 +101,19 @@ def load_session(name_or_path: str | Path, overrides: Iterable[str] = (), *, cat
     text = read_text(path)
     doc = parse_toml(text, str(path))
     overrides = tuple(overrides)
+    before = _backends(doc)
     set_keys = apply_overrides(doc, overrides)
-    return validate(doc, path=path, text=text, catalog=catalog, set_keys=set_keys, overrides=overrides)
+    switched = {role for role, backend in _backends(doc).items()
+                if f"devices.{role}.backend" in set_keys and before.get(role, backend) != backend}
+    return validate(doc, path=path, text=text, catalog=catalog, set_keys=set_keys, overrides=overrides,
+                    switched=switched)
+
+
+def _backends(doc: dict) -> dict[str, Any]:
+    devices = doc.get("devices")
+    if not isinstance(devices, dict):
+        return {}
+    return {role: t.get("backend") for role, t in devices.items() if isinstance(t, dict)}
 
 
 def read_text(path: Path) -> str:
@@ -256,8 +272,12 @@ def _check_type(where: _Where, key: str, value: Any, expected: type) -> None:
 
 
 def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "Catalog | None" = None,
-             set_keys: set[str] | None = None, overrides: tuple[str, ...] = ()) -> SessionConfig:
-    """Check a parsed session against the schema and its plugin; returns the resolved SessionConfig."""
+             set_keys: set[str] | None = None, overrides: tuple[str, ...] = (),
+             switched: set[str] = frozenset()) -> SessionConfig:
+    """Check a parsed session against the schema and its plugin; returns the resolved SessionConfig.
+
+    ``switched``: the device roles whose backend ``--set`` changed; the file's keys for the old backend that
+    the new one does not take are dropped (said in ``notes``), so switching the backend is enough."""
     where = _Where(path, text, set_keys or set())
     for key in doc:
         if key not in _TOP_KEYS:
@@ -282,8 +302,10 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
     except ConfigError as exc:
         raise where("plugin", str(exc)) from None
 
-    devices = _validate_devices(where, doc.get("devices", {}), plugin)
+    notes: list[str] = []
+    devices = _validate_devices(where, doc.get("devices", {}), plugin, switched, notes)
     output = _validate_output(where, doc.get("output", {}))
+    registry = _validate_registry(where, doc.get("registry", {}), path)
     try:
         params = plugin.validate(doc.get("params", {}))
     except ConfigError as exc:
@@ -295,10 +317,11 @@ def validate(doc: dict, *, path: Path | None = None, text: str = "", catalog: "C
     return SessionConfig(name=doc["name"], plugin=doc["plugin"], seed=doc["seed"],
                          description=doc.get("description", ""), devices=devices, sim=doc.get("sim"),
                          params=params, output=output, path=path, allow_motion=doc.get("allow_motion", False),
-                         overrides=overrides)
+                         overrides=overrides, registry=registry, notes=tuple(notes))
 
 
-def _validate_devices(where: _Where, devices: dict, plugin: Any) -> dict[str, dict]:
+def _validate_devices(where: _Where, devices: dict, plugin: Any, switched: set[str] = frozenset(),
+                      notes: list[str] | None = None) -> dict[str, dict]:
     from surgapp.devices.factory import backend_names
     roles = {r.role: r for r in plugin.devices}
     for role, table in devices.items():
@@ -316,6 +339,8 @@ def _validate_devices(where: _Where, devices: dict, plugin: Any) -> dict[str, di
         if backend not in valid:
             raise where(key + ".backend", f"unknown {kind} backend {backend!r}{nearest(backend, valid)}; "
                                           f"valid: {', '.join(valid)}")
+        if role in switched:
+            devices[role] = _drop_foreign_keys(where, role, kind, table, notes if notes is not None else [])
     for role in roles.values():
         if not role.optional and role.role not in devices:
             from surgapp.devices.factory import backend_names as names
@@ -323,6 +348,47 @@ def _validate_devices(where: _Where, devices: dict, plugin: Any) -> dict[str, di
                         f"missing; plugin {plugin.name!r} needs a {role.kind} here: add a [devices.{role.role}] "
                         f"table with backend = one of {', '.join(names(role.kind))}")
     return {role: dict(table) for role, table in devices.items()}
+
+
+def _drop_foreign_keys(where: _Where, role: str, kind: str, table: dict, notes: list[str]) -> dict:
+    """The table without the session file's keys that the backend --set switched to does not take (keys given
+    with --set are kept: the backend then names a wrong one)."""
+    from surgapp.devices.factory import backend_params
+    backend = table["backend"]
+    takes = backend_params(kind, backend)
+    if takes is None:
+        return table
+    foreign = [k for k in table if k != "backend" and k not in takes and f"devices.{role}.{k}" not in where.set_keys]
+    if foreign:
+        notes.append(f"devices.{role}: --set backend = {backend!r}; the session file's {', '.join(foreign)} "
+                     f"{'is' if len(foreign) == 1 else 'are'} not {backend} parameters and {'was' if len(foreign) == 1 else 'were'} dropped")
+    return {k: v for k, v in table.items() if k not in foreign}
+
+
+def _validate_registry(where: _Where, registry: dict, path: Path | None) -> dict:
+    """``[registry] load = ["calib.json", ...]``: frames files (``FrameRegistry.save``, e.g. a hand-eye result)
+    loaded into the run's registry before the plugin runs.  Each is read and checked here; relative paths are
+    taken from the working directory, then from the session file's folder."""
+    from surgapp.frames import FrameFileError, read_frames_file
+    for key, value in registry.items():
+        if key not in _REGISTRY_KEYS:
+            raise where(f"registry.{key}", f"unknown key{nearest(key, list(_REGISTRY_KEYS))}; "
+                                           f"valid: {', '.join(_REGISTRY_KEYS)}")
+        _check_type(where, f"registry.{key}", value, _REGISTRY_KEYS[key])
+    files = []
+    for i, item in enumerate(registry.get("load", [])):
+        if not isinstance(item, str) or not item.strip():
+            raise where("registry.load", f"item {i}: expected the path of a frames file (JSON written by "
+                                         f"registry.save), got {item!r}")
+        p = Path(item).expanduser()
+        if not p.is_absolute() and not p.exists() and path is not None and (path.parent / p).exists():
+            p = path.parent / p
+        try:
+            read_frames_file(p)
+        except FrameFileError as exc:
+            raise where("registry.load", f"item {i}: {exc}") from None
+        files.append(str(p.resolve()))
+    return {"load": files} if files else {}
 
 
 def _validate_output(where: _Where, output: dict) -> dict:

@@ -103,8 +103,10 @@ class _Setup:
         self.cfg, self.plugin = cfg, plugin
         self.clock: Callable[[], float] = SimClock() if cfg.sim is not None else SessionClock()
         self.frames = FrameRegistry(clock=self.clock)
+        self.loaded = load_registry_files(cfg, self.frames)
         self.env = DeviceEnv(frames=self.frames, clock=self.clock, seed=cfg.seed, allow_motion=cfg.allow_motion,
-                             world_factory=self._make_world if cfg.sim is not None else None)
+                             world_factory=self._make_world if cfg.sim is not None else None,
+                             calibrates=frozenset(r.role for r in plugin.devices if not r.needs_calibration))
         self.devices: dict[str, Any] = {}
         self.error: BaseException | None = None
 
@@ -129,6 +131,21 @@ class _Setup:
         world, self.env._world = self.env._world, None
         if world is not None and hasattr(world, "close"):
             world.close()
+
+
+def load_registry_files(cfg: SessionConfig, frames: Any) -> list[str]:
+    """Put the static edges of ``[registry] load`` (calibrations saved with ``registry.save``) into the run's
+    registry before any device opens; a device that publishes one of these frames itself (a simulated camera's
+    true mount) then leaves the loaded calibration in place.  Returns one line per edge for the log."""
+    from surgapp.frames import FrameError
+    lines = []
+    for path in cfg.registry.get("load", []):
+        try:
+            infos = frames.load_static(path)
+        except FrameError as exc:
+            raise error_at(cfg, f"registry.load: {exc}") from None
+        lines += [f"registry.load: T_{i.parent}_{i.child} from {path} ({i.source or 'no source'})" for i in infos]
+    return lines
 
 
 def _check_roles(cfg: SessionConfig, plugin: Any) -> None:
@@ -264,6 +281,12 @@ class _Run:
             self.log.warning("plugin %r: its blueprint could not be sent (%s: %s); using rerun's default layout",
                              cfg.plugin, type(exc).__name__, exc)
         recorder.log_text("session", f"run {cfg.name} of plugin {cfg.plugin} started (seed {cfg.seed})")
+        for line in cfg.notes:
+            self.log.warning("%s", line)
+            recorder.log_text("session", line, level="WARN")
+        for line in setup.loaded:
+            self.log.info("%s", line)
+            recorder.log_text("session", line)
         with contextlib.ExitStack() as stack:
             stack.callback(setup.close)
             if setup.error is not None:
@@ -331,6 +354,7 @@ class _Run:
             "session_file": str(cfg.path) if cfg.path else None,
             "overrides": list(cfg.overrides),
             "config": _plain(cfg.to_dict()),
+            "notes": [*self.cfg.notes, *self.setup.loaded],
             "versions": package_versions(),
             "git_commit": git_commit(),
             "host": {"python": platform.python_version(), "platform": platform.platform(),

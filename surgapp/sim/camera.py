@@ -24,7 +24,9 @@ Session file::
 
 ``grab()`` renders from the registry pose ``T_world_<frame>`` at the current clock, degrades the
 image, then steps the world by 1/fps (clock, scripted motions, ground truth).  The camera's mount
-edge ``T_<mount>_<frame>`` is published as static when the camera opens.
+edge ``T_<mount>_<frame>`` is published as static when the camera opens, unless the registry already gives
+``<frame>`` a parent (a calibration the session loaded with ``[registry] load``): the registry then holds
+that estimate while the camera keeps rendering from its true mount.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from surgapp.devices.base import Camera, CameraFrame
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.sim import degrade
 from surgapp.sim import params as V
@@ -146,16 +148,18 @@ class SimCamera(Camera):
     # ------------------------------------------------------------------ Device
 
     def open(self) -> "SimCamera":
-        if self.frames is not None:
+        loaded = self.frames is not None and self.frame in self.frames.frames() and self.frames.parent(self.frame)
+        if self.frames is not None and not loaded:
             self.frames.set(self.mount, self.frame, self.T_mount_cam, static=True, source=f"sim camera {self.role}")
         return self
 
     def pose(self) -> np.ndarray:
-        """``T_world_<frame>`` now, from the registry (the camera may ride on a robot link)."""
+        """The true ``T_world_<frame>`` now: the mount's registry pose (it may ride on a robot link) and the
+        true mount offset (the registry's own ``<frame>`` edge may be a loaded calibration)."""
         if self.frames is None:
             return self.T_mount_cam if self.mount == "world" else _no_registry(self.role)
         try:
-            return self.frames.lookup("world", self.frame)
+            return self.T_mount_cam if self.mount == "world" else self.frames.lookup("world", self.mount) @ self.T_mount_cam
         except Exception as e:
             raise DeviceError(f"camera {self.role!r}: its pose T_world_{self.frame} is not in the registry ({e}); "
                               f"is its mount {self.mount!r} published (a robot opened, a body named so)?") from None
@@ -206,6 +210,7 @@ def _no_registry(role: str):
     raise DeviceError(f"camera {role!r}: mounted on a registry frame but no registry was given")
 
 
+@takes(_PARAMS)
 def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
     """Factory for ``backend = "sim"`` cameras (see the module docstring for the parameters)."""
     check_params(role, params, _PARAMS)

@@ -31,3 +31,41 @@ def test_panel_follows_the_capture_and_shows_the_result(qtbot):
     assert "2 views (1 rejected)" in panel.intrinsics.text()
     assert panel.table.rowCount() == 2
     assert [panel.table.item(1, c).text() for c in range(6)] == ["6", "50", "", "0.900", "", "rejected"]
+
+
+def test_the_panel_drops_the_selected_view_and_shows_the_repeated_calibration(qtbot, tmp_path):
+    import numpy as np
+    from surgapp_camera_calib.capture import View
+    from surgapp_camera_calib.review import recalibrate, write_views
+    from surgapp_camera_calib.plugin import CameraCalibPlugin
+    import cv2
+    K = np.array([[605.0, 0, 321.0], [0, 603.5, 238.4], [0, 0, 1]])
+    rng = np.random.default_rng(2)
+    i, j = np.meshgrid(np.arange(9), np.arange(6))
+    obj = np.stack([i.ravel() * 0.025, j.ravel() * 0.025, np.zeros(54)], axis=1)
+    views = []
+    for n in range(8):
+        rvec = np.radians([rng.uniform(-30, 30), rng.uniform(-30, 30), 0])
+        t = np.array([-0.1, -0.06, rng.uniform(0.4, 0.5)])
+        img = cv2.projectPoints(obj, rvec, t, K, None)[0].reshape(-1, 2) + rng.normal(scale=0.1, size=(54, 2))
+        views.append(View(n, n / 30, obj, img, np.arange(54)))
+    path = write_views(tmp_path, views, (640, 480), {"kind": "chessboard", "cols": 9, "rows": 6,
+                                                      "square_length_m": 0.025}, "test",
+                       {"model": "pinhole", "reject_factor": 3.0, "min_views": 6}, {"frames": 8})
+    module, attr = CameraCalibPlugin.panel.split(":")
+    panel = getattr(importlib.import_module(module), attr)(None)
+    qtbot.addWidget(panel)
+    panel.update_results(recalibrate(path, []))  # as the GUI hands it results.json's data at the end of a run
+    assert panel.drop_button.isEnabled() and panel.table.rowCount() == 8
+    before = panel.intrinsics.text()
+    panel.table.selectRow(3)
+    panel.drop_button.click()
+    assert panel.table.item(3, 5).text() == "dropped" and "over 7 views" in panel.intrinsics.text()
+    assert panel.intrinsics.text() != before and (tmp_path / "calibration-edited.json").exists()
+    assert "dropped views 3" in panel.edit_status.text()
+    panel.table.selectRow(5)
+    panel.drop_button.click()  # the second drop keeps the first
+    assert [panel.table.item(r, 5).text() for r in (3, 5)] == ["dropped", "dropped"]
+    panel.table.selectRow(0)
+    panel.drop_button.click()  # a third would leave 5 views: refused, the table unchanged
+    assert panel.edit_status.text().startswith("not dropped: ") and panel.table.item(0, 5).text() == "yes"

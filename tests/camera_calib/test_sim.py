@@ -37,7 +37,7 @@ def test_camera_calib_sim_meets_the_truth_targets_and_its_file_loads_on_another_
     assert np.allclose(cam.calibration.K, data["K"]) and np.allclose(cam.calibration.dist, data["dist"])
 
 
-def test_hand_eye_sim_meets_the_mount_target(tmp_path):
+def test_hand_eye_sim_meets_the_mount_target_and_a_later_session_loads_it(tmp_path, probe):
     data, run = _run("hand-eye-sim", tmp_path)
     best = data["methods"][data["method"]]
     assert data["poses"] == 15 and not data["warnings"]
@@ -46,6 +46,12 @@ def test_hand_eye_sim_meets_the_mount_target(tmp_path):
     from surgapp.frames import FrameRegistry
     reg = FrameRegistry.load(run / "artifacts" / "hand_eye.json")
     assert np.allclose(reg.lookup("panda_hand", "camera"), data["T"]["T_panda_hand_camera"])
+    # a later session loads the saved mount: its plugin sees the calibrated value, not the simulator's truth
+    saved = json.dumps(str(run / "artifacts" / "hand_eye.json"))
+    later, _ = probe.run(tmp_path / "later", probe.write_session(tmp_path, f"[registry]\nload = [{saved}]"))
+    truth = np.array(data["truth"]["T_panda_hand_camera"])
+    assert np.allclose(later["registry"], data["T"]["T_panda_hand_camera"]) and np.allclose(later["true"], truth)
+    assert not np.allclose(later["registry"], truth, atol=1e-6)
 
 
 def test_hand_eye_with_a_tracker_finds_the_marker_to_camera_mount(tmp_path):
