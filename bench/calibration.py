@@ -10,6 +10,9 @@
 2. Live view selection at 1280x720 on one core (cv2.setNumThreads(1)): ours = the plugin's ``Capture.add``
    on a ChArUco board moving and pausing (half-size pre-screen, full-size detection for taken views);
    anchor = a bare ``CharucoDetector.detectBoard`` at full size.  Target: >= 25 frames/s.
+
+Both are timed in wall-clock time and in this thread's CPU time (``time.thread_time``): on a loaded machine the
+wall time measures the machine, the CPU time the code (single-threaded here, so it is the one-core rate).
 """
 
 from __future__ import annotations
@@ -100,24 +103,27 @@ def bench_calibration(repeats: int) -> dict:
     rng = np.random.default_rng(0)
     spec = parse_board(CHESS, "bench")
     images = [render(spec, pose(rng, spec), K, (640, 480), DIST, rng) for _ in range(25)]
-    t_ours, t_none, t_ref = [], [], []
+    t_ours, t_none, t_ref = [], [], []  # (wall, CPU) seconds
+
+    def timed(into: list, fn, *args):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn(*args)
+        into.append((time.perf_counter() - t0, time.process_time() - c0))
+        return out
+
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        K_o, rms_o, n_o = ours(images, spec)
-        t_ours.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        K_n, rms_n, n_n = ours(images, spec, "none")
-        t_none.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        K_r, rms_r, n_r = reference_pipeline(images, spec)
-        t_ref.append(time.perf_counter() - t0)
-    o, n, r = statistics.median(t_ours), statistics.median(t_none), statistics.median(t_ref)
-    print(f"calibrate 25 views 640x480: ours (refine edges, the default) {o * 1e3:.0f} ms ({n_o} views, RMS "
-          f"{rms_o:.3f} px, {errors(K_o)}), ours (refine none) {n * 1e3:.0f} ms (RMS {rms_n:.3f} px, {errors(K_n)})  "
-          f"anchor OpenCV reference {r * 1e3:.0f} ms ({n_r} views, RMS {rms_r:.3f} px, {errors(K_r)})  "
-          f"ratio {o / r:.2f}x / {n / r:.2f}x (target <= 1.2x)")
+        K_o, rms_o, n_o = timed(t_ours, ours, images, spec, "edges")
+        K_n, rms_n, n_n = timed(t_none, ours, images, spec, "none")
+        K_r, rms_r, n_r = timed(t_ref, reference_pipeline, images, spec)
+    (o, oc), (n, nc), (r, rc) = ([statistics.median(x[k] for x in t) for k in (0, 1)] for t in (t_ours, t_none, t_ref))
+    print(f"calibrate 25 views 640x480: ours (refine edges) {o * 1e3:.0f} ms ({n_o} views, RMS "
+          f"{rms_o:.3f} px, {errors(K_o)}), ours (refine none, the default) {n * 1e3:.0f} ms (RMS {rms_n:.3f} px, "
+          f"{errors(K_n)})  anchor OpenCV reference {r * 1e3:.0f} ms ({n_r} views, RMS {rms_r:.3f} px, "
+          f"{errors(K_r)})  ratio {o / r:.2f}x / {n / r:.2f}x wall, {oc / rc:.2f}x / {nc / rc:.2f}x CPU time "
+          f"(target <= 1.2x)")
     return {"calibrate_ms": 1e3 * o, "calibrate_refine_none_ms": 1e3 * n, "reference_ms": 1e3 * r,
-            "ratio": o / r, "ratio_refine_none": n / r, "ours_rms_px": rms_o, "ours_refine_none_rms_px": rms_n,
+            "ratio": o / r, "ratio_refine_none": n / r, "cpu_ratio": oc / rc, "cpu_ratio_refine_none": nc / rc,
+            "ours_rms_px": rms_o, "ours_refine_none_rms_px": rms_n,
             "reference_rms_px": rms_r, "ours_views": n_o, "reference_views": n_r}
 
 
@@ -134,19 +140,20 @@ def bench_selection(frames: int) -> dict:
         still = render(spec, T0, Kw, size, np.zeros(5), rng)
         stream += [still] * 4 + [render(spec, T1, Kw, size, np.zeros(5), rng)] * 2
     cap = Capture(spec, "live")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     for i, g in enumerate(stream):
         cap.add(SimpleNamespace(image=g, index=i, stamp=i / 30))
-    ours_s = (time.perf_counter() - t0) / len(stream)
+    ours_s, ours_cpu = (time.perf_counter() - t0) / len(stream), (time.thread_time() - c0) / len(stream)
     detector = cv2.aruco.CharucoDetector(spec.cv_board())
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     for g in stream:
         detector.detectBoard(g)
-    bare = (time.perf_counter() - t0) / len(stream)
-    print(f"live view selection 1280x720, one core: ours {1 / ours_s:.1f} frames/s ({len(cap.views)} views of "
-          f"{len(stream) // 6} poses)  anchor bare CharucoDetector {1 / bare:.1f} frames/s  (target >= 25)")
-    return {"selection_fps": 1 / ours_s, "bare_detector_fps": 1 / bare, "views": len(cap.views),
-            "poses": len(stream) // 6}
+    bare, bare_cpu = (time.perf_counter() - t0) / len(stream), (time.thread_time() - c0) / len(stream)
+    print(f"live view selection 1280x720, one core: ours {1 / ours_s:.1f} frames/s wall, {1 / ours_cpu:.1f} by CPU "
+          f"time ({len(cap.views)} views of {len(stream) // 6} poses)  anchor bare CharucoDetector {1 / bare:.1f} "
+          f"frames/s wall, {1 / bare_cpu:.1f} by CPU time  (target >= 25)")
+    return {"selection_fps": 1 / ours_s, "selection_cpu_fps": 1 / ours_cpu, "bare_detector_fps": 1 / bare,
+            "bare_detector_cpu_fps": 1 / bare_cpu, "views": len(cap.views), "poses": len(stream) // 6}
 
 
 def main() -> None:
