@@ -22,6 +22,9 @@ from surgapp.errors import ConfigError
 FAILURE_MESSAGE = "localization failure — user intervention needed"
 REACHED = "reached"
 FAILURE_FLAGGED = "failure_flagged"
+#: The typed navigation state (surgapp.plugin.Status) the run publishes for panels: fields R (NaN when
+#: undefined), R_defined, threshold, passes, state, handover, trial, dataset (and message at a trial's end).
+STATUS_KEY = "glenoid/status"
 
 
 @dataclass(frozen=True)

@@ -1,21 +1,23 @@
 """The glenoid plugin's Qt panel (imported by the GUI only): live R against the threshold, and a clear
 "hand over to the surgeon" state when navigation flags a localization failure.
 
-The plugin publishes two Text items on the run's VisualSink: ``glenoid.R`` ("R = 0.93  threshold 0.90")
-and ``glenoid.state`` (navigating / target reached / HAND OVER TO THE SURGEON ...).  After the run the
-panel shows the summary numbers from results.json.
+The plugin publishes a typed ``surgapp.plugin.Status`` on the run's VisualSink under
+``navigation.STATUS_KEY`` (fields R, R_defined, threshold, passes, state, handover, trial, dataset); the
+panel reads its fields, never the text drawn on the camera view.  After the run it shows the summary
+numbers from results.json.
 """
 
 from __future__ import annotations
 
-import re
+import math
 from typing import Any
 
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QFormLayout, QLabel, QProgressBar, QVBoxLayout, QWidget
 
+from .navigation import STATUS_KEY
+
 HANDOVER = "HAND OVER TO THE SURGEON"
-_R_RE = re.compile(r"R = ([0-9.]+)\s+threshold ([0-9.]+)")
 
 
 class GlenoidPanel(QWidget):
@@ -39,22 +41,24 @@ class GlenoidPanel(QWidget):
         self.handover = False
 
     def update_scene(self, scene: Any) -> None:
-        """Live: the plugin's ``glenoid.R`` and ``glenoid.state`` Text items."""
-        items = getattr(scene, "items", {})
-        r_item, s_item = items.get("glenoid.R"), items.get("glenoid.state")
-        if r_item is not None:
-            self.R_label.setText(r_item.text)
-            m = _R_RE.search(r_item.text)
-            if m:
-                R, thr = float(m.group(1)), float(m.group(2))
-                self.R_bar.setValue(int(round(100 * R)))
-                colour = "#3c9d4f" if R >= thr else "#d9822b"
-                self.R_bar.setStyleSheet(f"QProgressBar::chunk {{ background: {colour}; }}")
-        if s_item is not None:
-            self.set_state(s_item.text)
+        """Live: the plugin's navigation Status (``STATUS_KEY``)."""
+        status = getattr(scene, "items", {}).get(STATUS_KEY)
+        if status is None or not hasattr(status, "fields"):
+            return
+        f = status.fields
+        R, thr = float(f.get("R", math.nan)), float(f.get("threshold", math.nan))
+        if f.get("R_defined", math.isfinite(R)) and math.isfinite(R):
+            self.R_label.setText(f"R = {R:.2f}  threshold {thr:.2f}")
+            self.R_bar.setValue(int(round(100 * R)))
+            colour = "#3c9d4f" if f.get("passes", R >= thr) else "#d9822b"
+            self.R_bar.setStyleSheet(f"QProgressBar::chunk {{ background: {colour}; }}")
+        else:
+            self.R_label.setText(f"R undefined (no pose)  threshold {thr:.2f}")
+            self.R_bar.setValue(0)
+        self.set_state(str(f.get("state", "")), handover=bool(f.get("handover", False)))
 
-    def set_state(self, text: str) -> None:
-        self.handover = text.startswith(HANDOVER)
+    def set_state(self, text: str, *, handover: bool | None = None) -> None:
+        self.handover = text.startswith(HANDOVER) if handover is None else handover
         self.state.setText(text)
         style = "background: #b3261e; color: white; font-weight: bold;" if self.handover else \
             "background: #2e3440; color: #d8dee9;"
@@ -70,6 +74,6 @@ class GlenoidPanel(QWidget):
         failed = [t for t in results.get("navigation", []) if t.get("outcome") == "failure_flagged"]
         if failed:
             self.set_state(f"{HANDOVER} — trial {failed[-1]['trial']} ({failed[-1]['dataset']}): "
-                           f"{failed[-1]['message']}")
+                           f"{failed[-1]['message']}", handover=True)
         elif results.get("navigation"):
-            self.set_state("every navigation trial reached the target")
+            self.set_state("every navigation trial reached the target", handover=False)

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from . import metrics
-from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE
+from .navigation import FAILURE_FLAGGED, FAILURE_MESSAGE, STATUS_KEY
 from .protocol import Protocol
 from .records import to_arrays
 
@@ -102,7 +102,7 @@ class RunRecording:
 
     def stop(self, dataset: str, trial: int, where: Any, ev: Any, T_world_cam: np.ndarray | None) -> None:
         """A navigation stop: R against the threshold, the image, the path so far; the GUI's live view."""
-        from surgapp.plugin.visuals import Text
+        from surgapp.plugin.visuals import Status, Text
         d, s, res = where
         self.r.set_frame(self.frame)
         self.frame += 1
@@ -124,12 +124,18 @@ class RunRecording:
             img = cv2.imdecode(np.frombuffer(res.views[0].images[0], np.uint8), cv2.IMREAD_COLOR)
             self.r.log_image("glenoid/camera", img, K=self.K)
         if self.ctx.visuals is not None:
+            state = f"navigating (trial {trial}, dataset {dataset})"
             self.ctx.visuals.put(Text("glenoid.R", f"{txt}  threshold {thr:.2f}", (10, 10),
                                       (0.3, 1.0, 0.3) if ev.passes(thr) else (1.0, 0.6, 0.2)),
-                                 Text("glenoid.state", f"navigating (trial {trial}, dataset {dataset})", (10, 34)))
+                                 Text("glenoid.state", state, (10, 34)),
+                                 Status(STATUS_KEY, "navigation", {
+                                     "R": math.nan if R is None else float(R), "R_defined": R is not None,
+                                     "threshold": float(thr), "passes": bool(ev.passes(thr)), "state": state,
+                                     "handover": False, "trial": int(trial), "dataset": str(dataset)},
+                                     level="ok" if ev.passes(thr) else "warn"))
 
     def trial(self, t: dict) -> None:
-        from surgapp.plugin.visuals import Text
+        from surgapp.plugin.visuals import Status, Text
         pts = []
         for p in t["path"]:
             from .workspace import T_A_cam
@@ -144,5 +150,12 @@ class RunRecording:
             self.r.log_text("glenoid/events", f"trial {t['trial']} ({t['dataset']}): {t['message']}")
             state = f"target reached (trial {t['trial']})"
         if self.ctx.visuals is not None:
-            self.ctx.visuals.put(Text("glenoid.state", state, (10, 34),
-                                      (1.0, 0.2, 0.2) if t["outcome"] == FAILURE_FLAGGED else (0.3, 1.0, 0.3)))
+            failed = t["outcome"] == FAILURE_FLAGGED
+            last = t["path"][-1]["R"] if t["path"] else None
+            self.ctx.visuals.put(Text("glenoid.state", state, (10, 34), (1.0, 0.2, 0.2) if failed else (0.3, 1.0, 0.3)),
+                                 Status(STATUS_KEY, "navigation", {
+                                     "R": math.nan if last is None else float(last), "R_defined": last is not None,
+                                     "threshold": float(self.p.nav.threshold), "passes": not failed, "state": state,
+                                     "handover": failed, "trial": int(t["trial"]), "dataset": str(t["dataset"]),
+                                     "message": str(t["message"])},
+                                     level="error" if failed else "ok"))
