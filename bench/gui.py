@@ -123,17 +123,27 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     plugin_s: dict[int, tuple[float, float]] = {}
     win.ar_view.paint_listeners.append(painted.append)
 
-    def on_scene(scene) -> None:  # the frames the camera delivered (the plugin shows each one it grabs)
-        bg = scene.background
+    def on_scene(scene) -> None:
+        """The frames the camera delivered to the view (a live camera's reader shows every one; otherwise
+        the plugin shows each frame it grabs) and when the plugin showed the frame its overlays belong to."""
+        bg, of = scene.background, scene.overlay_frame
+        worker = win.worker
+        frames = worker.frames if worker is not None else None
         if bg is not None and (not shown or shown[-1][1] != bg.index):
             shown.append((time.monotonic(), bg.index))
-            frames = win.worker.frames if win.worker is not None else None
-            if frames is not None:  # camera stamp to the plugin's show_frame: the plugin's own share
+            live = worker is not None and worker.ctx is not None and \
+                getattr(worker.ctx.devices.get("camera"), "live", False)
+            if frames is not None and not live:  # camera stamp to the plugin's show_frame
                 plugin_s[bg.index] = (frames.now() - bg.stamp, time.monotonic())
+        if of is not None and of.index not in plugin_s and frames is not None:
+            plugin_s[of.index] = (frames.now() - of.stamp, time.monotonic())
 
     probe = {"next": None}
 
     def tick() -> None:
+        if "start" in cpu:
+            cpu["last"].update(thread_cpu())  # threads that end before the run does keep their last figure
+            cpu["t_last"] = time.monotonic()
         now = time.monotonic()
         if probe["next"] is not None:
             timer_late.append(now - probe["next"])
@@ -147,7 +157,12 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     timer.timeout.connect(tick)
     outcome = {}
 
+    cpu: dict = {}
+
     def finished(o) -> None:
+        if "start" in cpu:
+            cpu["last"].update(thread_cpu())
+            cpu["t_last"] = time.monotonic()
         outcome["o"] = o
         timer.stop()
         QTimer.singleShot(200, app.quit)
@@ -159,6 +174,8 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
             return
         win.sink.subscribe(on_scene)
         outcome["worker"] = win.worker
+        QTimer.singleShot(int(1000 * WARMUP_S), lambda: cpu.update(start=thread_cpu(), last=thread_cpu(),
+                                                                   t=time.monotonic(), t_last=time.monotonic()))
         timer.start()
 
     win.run_finished.connect(finished)
@@ -169,10 +186,13 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
         print(f"bench/gui.py: the {size} run did not complete: {getattr(o, 'error', None)}", file=sys.stderr)
         return 1
     figures = summarise(painted, shown, timer_late, event_s, win, plugin_s)
+    figures["cpu_percent_of_a_core"] = cpu_share(cpu)
+    figures["cpu_ms_per_frame"] = cpu_per_frame(cpu, painted, shown, plugin_s)
     camera = outcome["worker"].ctx.devices["camera"]
     stamps = camera._stamps or []
     figures["recorded_fps"] = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else float("nan")
-    figures["skipped_by_camera"] = camera.skipped
+    figures["skipped_by_camera"] = camera.skipped  # frames whose time passed before anyone grabbed them
+    figures["live_reader"] = bool(getattr(camera, "live", False))
     win.close()
     from surgapp.results.fileio import atomic_write_json
     atomic_write_json(out, figures, overwrite=True)
@@ -188,8 +208,12 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, 
     disp = [p for p in painted if t0 <= p.at <= t1 + 0.2]
     span = max(1e-9, t1 - t0)
     lat = sorted(p.latency_s * 1000 for p in disp if p.latency_s is not None)
-    plugin = sorted(plugin_s[p.index][0] * 1000 for p in disp if p.index in plugin_s)
-    view_ms = sorted((p.at - plugin_s[p.index][1]) * 1000 for p in disp if p.index in plugin_s)
+    # the plugin's share: camera stamp to its show_frame, for the frames whose overlays were painted
+    overlay_frames = sorted({p.overlay_index for p in disp if p.overlay_index is not None})
+    plugin = sorted(plugin_s[i][0] * 1000 for i in overlay_frames if i in plugin_s)
+    offered = {i: t for t, i in shown}
+    view_ms = sorted((p.at - offered[p.index]) * 1000 for p in disp if p.index in offered)
+    overlay_age = sorted(p.overlay_age_s * 1000 for p in disp if p.overlay_age_s is not None)
 
     def q(v: list, f: float) -> float:
         return float(v[min(len(v) - 1, int(round(f * (len(v) - 1))))]) if v else float("nan")
@@ -200,9 +224,14 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, 
         "displayed_fps": len(disp) / span,
         "latency_ms_median": q(lat, 0.5),
         "latency_ms_p95": q(lat, 0.95),
-        "plugin_ms_median": q(plugin, 0.5),  # camera stamp to the plugin's show_frame (detection, recording)
-        "view_ms_median": q(view_ms, 0.5),  # show_frame to the paint: the view's own share of the latency
+        "plugin_ms_median": q(plugin, 0.5),  # camera stamp to the plugin's show_frame (grab, detection)
+        "view_ms_median": q(view_ms, 0.5),  # the view got the frame -> the paint: its own share of the latency
         "view_ms_p95": q(view_ms, 0.95),
+        # overlays: new plugin results painted per second, and their age at the paint (camera stamp of the
+        # frame they were computed on to the paint); equal to the picture's when the plugin showed each frame
+        "overlay_fps": len(overlay_frames) / span,
+        "overlay_age_ms_median": q(overlay_age, 0.5),
+        "overlay_age_ms_p95": q(overlay_age, 0.95),
         "frames_delivered": len(shown),
         "frames_displayed": len(painted),
         "dropped_by_view": view.slot.dropped,
@@ -213,6 +242,73 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, 
         "event_ms_max": max(event_s) * 1000 if event_s else float("nan"),
         "event_ms_p95": q(sorted(x * 1000 for x in event_s), 0.95),
     }
+
+
+def thread_cpu() -> dict:
+    """CPU seconds so far of each of this process's threads and of the X server: {id: (role, s)}."""
+    import threading
+    roles = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+    main = threading.main_thread().native_id
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        tid, secs = int(task.name), (int(fields[11]) + int(fields[12])) / tick
+        name = roles.get(tid, "")
+        role = ("GUI thread" if tid == main else "camera reader" if name.startswith("surgapp-camera") else
+                "view preparer" if name == "surgapp-ar-view" else "plugin" if name.startswith("surgapp-run") else
+                "other threads (OpenCV pool, llvmpipe, rerun, Qt)")
+        out[tid] = (role, secs)
+    out["X"] = ("X server", _xserver_cpu(tick))
+    return out
+
+
+def _xserver_cpu(tick: int) -> float:
+    """CPU seconds of the Xvfb serving this DISPLAY (0 when it is not ours to read)."""
+    display = os.environ.get("DISPLAY", "")
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+            if not cmd or not cmd[0].endswith(b"Xvfb") or display.encode() not in cmd:
+                continue
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / tick
+        except OSError:
+            continue
+    return 0.0
+
+
+def cpu_share(cpu: dict) -> dict:
+    """CPU used by each role from the end of the warm-up to the end of the run, in % of one core (this
+    machine has 2: 200 % is all of it)."""
+    if "start" not in cpu:
+        return {}
+    span = max(1e-9, cpu["t_last"] - cpu["t"])
+    out: dict[str, float] = {}
+    for key, (role, secs) in cpu["last"].items():
+        out[role] = out.get(role, 0.0) + 100 * (secs - cpu["start"].get(key, (role, 0.0))[1]) / span
+    return out
+
+
+def cpu_per_frame(cpu: dict, painted: list, shown: list, plugin_s: dict) -> dict:
+    """CPU ms per frame each role handled in the measured span: the camera reader per camera frame, the
+    view (preparer, GUI thread, X server) per painted frame, the plugin per frame it showed."""
+    if "start" not in cpu:
+        return {}
+    t0, t1 = cpu["t"], cpu["t_last"]
+    span = max(1e-9, t1 - t0)
+    share = cpu_share(cpu)
+    n_cam = sum(1 for t, _ in shown if t0 <= t <= t1)
+    n_view = sum(1 for p in painted if t0 <= p.at <= t1)
+    n_plugin = sum(1 for _, t in plugin_s.values() if t0 <= t <= t1)
+    per = {"camera reader": n_cam, "view preparer": n_view, "GUI thread": n_view, "X server": n_view,
+           "plugin": n_plugin}
+    return {role: 10 * share.get(role, 0.0) * span / max(1, n) for role, n in per.items()}
 
 
 STAGE_FRAMES = 40
@@ -312,14 +408,28 @@ def report(results: dict[str, dict]) -> None:
     print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; frames whose "
           "time passed while the plugin was busy are skipped, as a live camera drops them)")
     print(f"{'size':>9} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
-          f"{'plugin':>7} {'view':>12} {'prepare':>8} {'paint':>6} {'overlay renders':>15} {'event p95/max':>14}")
+          f"{'view':>12} {'prepare':>8} {'paint':>6} {'overlay fps':>11} {'overlay age':>12} {'plugin':>7} "
+          f"{'overlay renders':>15} {'event p95/max':>14}")
     for size, r in results.items():
         print(f"{size:>9} {r['camera_fps']:10.1f} {r['displayed_fps']:13.1f} {r['latency_ms_median']:12.1f} ms "
-              f"{r['latency_ms_p95']:4.0f} ms {r['plugin_ms_median']:4.0f} ms {r['view_ms_median']:3.0f}/{r['view_ms_p95']:3.0f} ms "
-              f"{r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms "
+              f"{r['latency_ms_p95']:4.0f} ms {r['view_ms_median']:3.0f}/{r['view_ms_p95']:3.0f} ms "
+              f"{r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms {r['overlay_fps']:11.1f} "
+              f"{r['overlay_age_ms_median']:4.0f}/{r['overlay_age_ms_p95']:3.0f} ms {r['plugin_ms_median']:4.0f} ms "
               f"{r['overlay_renders']:15d} {r['event_ms_p95']:5.1f}/{r['event_ms_max']:.0f} ms")
-    print("latency = camera stamp to paint = plugin (stamp to its show_frame: detection, recording) + view "
-          "(show_frame to paint, median/p95)")
+    print("latency = camera stamp to the paint of that frame; view = the view got the frame -> paint (median/p95)")
+    print("overlay fps / age: new plugin results painted per second and their age at the paint (camera stamp of "
+          "the frame they were computed on -> paint); plugin = that stamp -> the plugin's show_frame.  A live "
+          "camera is read on its own thread: each picture is painted with the overlays of the newest frame the "
+          "plugin finished")
+    for size, r in results.items():
+        per = r.get("cpu_percent_of_a_core", {})
+        if per:
+            print(f"{size} CPU in the live run, % of one core: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
+                  + f"; total {sum(per.values()):.0f} of 200")
+            fr = r.get("cpu_ms_per_frame", {})
+            view = sum(fr.get(k, 0.0) for k in ("camera reader", "view preparer", "GUI thread", "X server"))
+            print(f"{size} CPU ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in fr.items())
+                  + f"; the view's chain {view:.1f} ms = {3 * view:.0f} % of a core at 30 fps")
     for size, r in results.items():
         st = r.get("stages_cpu_ms", {})
         for design, label in (("old", "before (one VTK widget, all on the GUI thread)"),

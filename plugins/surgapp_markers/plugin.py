@@ -128,6 +128,7 @@ class _View:
         self.length = config["marker_length_m"]
         self.axis = config["axis_length_m"] or self.length / 2
         self.draw_axes, self.draw_rejected = config["draw_axes"], config["draw_rejected"]
+        self._shown: dict = {}  # key -> the item last shown: an unchanged item is handed on as the same object
 
     def record(self, n: int, frame: Any, found: "detection.Detections") -> None:
         import numpy as np
@@ -179,5 +180,13 @@ class _View:
                   Text(key="markers/text", text=f"frame {frame.index}: {len(found.markers)} markers, "
                                                 f"{len(found.boards)} boards"),
                   status]
-        self.sink.replace("markers/", items)
-        self.sink.show_frame(frame)
+        self.sink.replace("markers/", [self._same(it) for it in items], frame=frame)
+
+    def _same(self, item: Any) -> Any:
+        """``item``, or the equal one shown before: the recording's mirror of the visuals logs only items
+        that are new objects, so a marker's axes are logged once, not every frame."""
+        prev = self._shown.get(item.key)
+        if prev == item:
+            return prev
+        self._shown[item.key] = item
+        return item

@@ -65,6 +65,10 @@ class Camera(Device):
     K: np.ndarray  # 3x3, pixels: calibration.K
     dist: np.ndarray  # OpenCV order (k1, k2, p1, p2[, k3...]); calibration.dist
     size: tuple[int, int]  # (width, height)
+    #: frames arrive at the device's own pace whether or not anyone grabs (a webcam, a stream, a playback in
+    #: real time): a reader thread may grab continuously and a slow consumer take the newest frame
+    #: (surgapp.devices.live).  False for sources that make a frame when asked (simulation, batch playback).
+    live: bool = False
 
     @abstractmethod
     def grab(self, timeout: float = 5.0) -> CameraFrame:

@@ -169,6 +169,7 @@ class RecordingCamera(_Recorded, Camera):
     dist = property(lambda self: self.inner.dist)
     size = property(lambda self: self.inner.size)
     calibration = property(lambda self: self.inner.calibration)
+    live = property(lambda self: self.inner.live)
 
     def _new_recording(self) -> CameraRecording:
         calib_dict = self.inner.calibration.to_dict()

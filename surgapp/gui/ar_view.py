@@ -48,19 +48,24 @@ class Prepared:
     stamp: float | None
     camera: str | None
     frames: Any
-    small: np.ndarray | None  # a small BGR copy of the picture for the world view
+    small: np.ndarray | None  # the picture (BGR, view size) the world view's small copy is made from, on demand
+    overlay_index: int | None = None  # the camera frame the overlays were computed on (a live camera's
+    overlay_stamp: float | None = None  # picture is newer: Scene.overlay_frame); else the picture's own
     prepared_at: float = field(default_factory=time.monotonic)
     _keep: tuple = ()
 
 
 @dataclass(frozen=True)
 class Painted:
-    """A paint that showed a new camera image: when (monotonic s), which frame, and its age then."""
+    """A paint that showed a new camera image: when (monotonic s), which frame, and its age then; which
+    frame the overlays over it were computed on (the same one unless the camera is shown live)."""
 
     at: float
     index: int | None
     stamp: float | None
     latency_s: float | None  # registry clock at the paint minus the image's stamp
+    overlay_index: int | None = None
+    overlay_age_s: float | None = None  # registry clock at the paint minus the overlay frame's stamp
 
 
 class ARView(QWidget):
@@ -110,7 +115,11 @@ class ARView(QWidget):
     def picture_small(self) -> tuple[np.ndarray, Any] | None:
         """(small BGR picture, its prepared frame) for the world view's frustum, or None."""
         cur = self._newest
-        return (cur.small, cur) if cur is not None and cur.small is not None else None
+        if cur is None or cur.small is None:
+            return None
+        if cur.small.shape[1] > PICTURE_PREVIEW_WIDTH:  # made when the world view asks (a few Hz), not per frame
+            cur.small = _small(cur.small)
+        return cur.small, cur
 
     @property
     def camera_pose_known(self) -> bool:
@@ -128,7 +137,6 @@ class ARView(QWidget):
         last_vp: Viewport | None = None
         last_overlays: tuple = ()
         picture: tuple[QImage, np.ndarray] | None = None
-        small: np.ndarray | None = None
         try:
             while True:
                 try:
@@ -153,15 +161,17 @@ class ARView(QWidget):
                         arr = display_picture(bg, scene, vp)
                         picture = (QImage(arr.data, vp.width, vp.height, arr.strides[0], QImage.Format.Format_BGR888),
                                    arr)
-                        small = _small(arr)
                         last_bg, last_vp, last_overlays = bg, vp, overlays
                     intr = display_intrinsics(bg, vp)
-                    rgba = self._overlay.render(scene, frames, intr, getattr(bg, "stamp", None))
+                    of = scene.overlay_frame if scene.overlay_frame is not None else bg
+                    # poses at the stamp the plugin computed them on (a live picture is newer than that)
+                    rgba = self._overlay.render(scene, frames, intr, getattr(of, "stamp", None))
                     over = None if rgba is None else QImage(rgba.data, rgba.shape[1], rgba.shape[0], rgba.strides[0],
                                                             QImage.Format.Format_RGBA8888_Premultiplied)
                     self._publish(Prepared(vp, picture[0], over, _texts(scene), getattr(bg, "index", None),
                                            getattr(bg, "stamp", None), scene.camera_frame or bg.frame, frames,
-                                           small, _keep=(picture[1], rgba)))
+                                           picture[1], getattr(of, "index", None), getattr(of, "stamp", None),
+                                           _keep=(picture[1], rgba)))
                 except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the view goes on
                     text = f"{type(exc).__name__}: {exc}"
                     if text not in self.errors:
@@ -212,7 +222,9 @@ class ARView(QWidget):
         if cur is not None and cur.index is not None and (cur.index, cur.stamp) != self._last_painted_image:
             self._last_painted_image = (cur.index, cur.stamp)
             now = cur.frames.now() if cur.frames is not None and cur.stamp is not None else None
-            p = Painted(time.monotonic(), cur.index, cur.stamp, None if now is None else now - cur.stamp)
+            age = None if now is None or cur.overlay_stamp is None else now - cur.overlay_stamp
+            p = Painted(time.monotonic(), cur.index, cur.stamp, None if now is None else now - cur.stamp,
+                        cur.overlay_index, age)
             self.painted.append(p)
             for fn in list(self.paint_listeners):
                 fn(p)

@@ -8,11 +8,16 @@ queued Qt signal.  Frames rendered in the run's worker processes reach the sink 
 
 from __future__ import annotations
 
+import sys
 import threading
 import traceback
 from typing import Any
 
 from PySide6.QtCore import QObject, Signal
+
+#: seconds a thread holds the GIL before handing it to a waiting one (Python's default is 5 ms): the
+#: view's threads take it a dozen times a frame from a plugin that computes in Python
+SWITCH_INTERVAL_S = 0.001
 
 
 class GuiProgress:
@@ -62,6 +67,7 @@ class RunWorker(QObject):
         self._thread = threading.Thread(target=self._run, name=f"surgapp-run-{cfg.name}", daemon=True)
 
     def start(self) -> None:
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._thread.start()
 
     def cancel(self) -> None:

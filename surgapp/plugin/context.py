@@ -86,18 +86,33 @@ class RunContext:
 
         A recorded source's EndOfStream ends the iteration (logged, not raised); Cancelled is raised as by
         ``check_cancelled``.  With ``max_frames`` the progress total is set to it.
+
+        A live camera (``Camera.live``) in a run with a view (``visuals``) is read on its own thread
+        (``surgapp.devices.live.CameraReader``): every frame goes to the view as it arrives
+        (``VisualSink.show_live``), the loop gets the newest frame it has not had yet.
         """
         camera = self.device(role)
         if max_frames:
             self.progress.total(int(max_frames))
+        reader = None
+        if self.visuals is not None and getattr(camera, "live", False):
+            from surgapp.devices.live import CameraReader
+            reader = CameraReader(camera, self.visuals.show_live).start()
+        source = reader or camera
         n = 0
-        while not max_frames or n < max_frames:
-            self.check_cancelled()
-            try:
-                frame = camera.grab()
-            except EndOfStream as end:
-                self.log.info("%s: end of stream after %d frames: %s", role, n, end)
-                return
-            yield frame
-            n += 1
-            self.progress.advance()
+        try:
+            while not max_frames or n < max_frames:
+                self.check_cancelled()
+                try:
+                    frame = source.grab()
+                except EndOfStream as end:
+                    self.log.info("%s: end of stream after %d frames: %s", role, n, end)
+                    return
+                yield frame
+                n += 1
+                self.progress.advance()
+        finally:
+            if reader is not None:
+                reader.close()
+                self.log.info("%s: %d frames shown live, %d of them not handed to the plugin", role,
+                              reader.delivered, reader.skipped)

@@ -112,6 +112,9 @@ class Scene:
     items: dict[str, Item] = field(default_factory=dict)
     camera_frame: str | None = None  # the frame whose image and intrinsics drive the AR view
     background: Any = None  # the newest surgapp.devices.CameraFrame shown behind the AR view
+    # the CameraFrame the plugin computed the items on, when a live camera's newer image is the background
+    # (VisualSink.show_live); None: the items belong to the background itself
+    overlay_frame: Any = None
 
 
 class VisualSink:
@@ -121,6 +124,7 @@ class VisualSink:
         self._lock = threading.Lock()
         self._scene = Scene()
         self._subscribers: list[Callable[[Scene], None]] = []
+        self._live: set[str] = set()  # cameras whose images come through show_live
 
     def put(self, *items: Item) -> None:
         """Add or replace items by key."""
@@ -134,9 +138,11 @@ class VisualSink:
             self._scene.items.pop(key, None)
         self._notify()
 
-    def replace(self, prefix: str, items: Iterable[Item]) -> None:
+    def replace(self, prefix: str, items: Iterable[Item], *, frame: Any = None) -> None:
         """Make ``items`` the whole content under ``prefix``: put them, and remove every other item whose key
-        starts with ``prefix`` (what a plugin no longer sees goes away).  One change notification."""
+        starts with ``prefix`` (what a plugin no longer sees goes away).  ``frame``: the CameraFrame they
+        were computed on, shown with them as ``show_frame`` does (no view ever sees the items with another
+        frame's picture or stamp).  One change notification."""
         items = list(items)
         outside = [it.key for it in items if not it.key.startswith(prefix)]
         if outside:
@@ -147,6 +153,8 @@ class VisualSink:
                 del self._scene.items[key]
             for item in items:
                 self._scene.items[item.key] = item
+            if frame is not None:
+                self._set_frame(frame)
         self._notify()
 
     def set_camera(self, frame: str) -> None:
@@ -155,15 +163,33 @@ class VisualSink:
         self._notify()
 
     def show_frame(self, frame: Any) -> None:
-        """Set the camera image (a CameraFrame) the AR view draws behind the scene."""
+        """Set the camera image (a CameraFrame) the AR view draws behind the scene: the plugin's items are
+        what it computed on this frame.  For a camera shown live (``show_live``) the newer live image stays
+        the background and this frame is recorded as the one the items belong to (``overlay_frame``)."""
         with self._lock:
+            self._set_frame(frame)
+        self._notify()
+
+    def _set_frame(self, frame: Any) -> None:
+        if frame.frame in self._live:
+            self._scene.overlay_frame = frame
+        else:
+            self._scene.background = frame
+        self._scene.camera_frame = frame.frame
+
+    def show_live(self, frame: Any) -> None:
+        """A live camera's newest image (called at the camera's rate by its reader, not by the plugin):
+        the background from now on, with the items of the last frame the plugin showed over it."""
+        with self._lock:
+            self._live.add(frame.frame)
             self._scene.background = frame
             self._scene.camera_frame = frame.frame
         self._notify()
 
     def snapshot(self) -> Scene:
         with self._lock:
-            return Scene(dict(self._scene.items), self._scene.camera_frame, self._scene.background)
+            return Scene(dict(self._scene.items), self._scene.camera_frame, self._scene.background,
+                         self._scene.overlay_frame)
 
     def subscribe(self, fn: Callable[[Scene], None]) -> Callable[[], None]:
         """Call ``fn(scene)`` on every change; returns an unsubscribe function."""
