@@ -21,7 +21,7 @@ DEFAULT_POI_BOARD = {"kind": "charuco", "cols": 6, "rows": 5, "square_length_m":
                      "dictionary": "DICT_5X5_50"}
 DEFAULT_TIP_MARKER = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.03], [0.0, 0.0, 1.0, -0.03], [0.0, 0.0, 0.0, 1.0]]
 STAGING = {"poi_board": "poi_board", "calib_board": "calib_board", "camera_holder": "endoscope_holder",
-           "robot_body": "psm"}
+           "robot_body": "psm", "needle": "needle"}
 
 
 class DvrkCalibPlugin(Plugin):
@@ -59,6 +59,16 @@ class DvrkCalibPlugin(Plugin):
               min_len=1, min=10.0, max=90.0),
         Param("update_configurations", int, 5, "passive-joint configurations for the online update test", min=0),
         Param("update_sets", int, 5, "board poses reached per update configuration", min=1),
+        Param("grasp_trials", int, 20, "needle grasps before any passive-joint move (the paper's 20; 0: none)", min=0),
+        Param("grasps_per_update", int, 5, "needle grasps after each passive-joint configuration (the paper's 5)",
+              min=0),
+        Param("needle_radius_m", float, 0.0085, "the needle's radius (its circle: what the image is fitted with)",
+              min=0.001, unit="m"),
+        Param("needle_wire_m", float, 0.001, "the needle's wire diameter", min=0.0001, unit="m"),
+        Param("needle_arc_deg", float, 180.0, "the needle's arc (how much of its circle the wire covers)",
+              min=30.0, max=360.0),
+        Param("grasp_backgrounds", list, ["bg_white", "bg_photo", "bg_pad"], "simulation: the world bodies the "
+              "needle is laid on in turn (the paper's white surface, printout of a procedure, pad)", item=str),
         Param("stereo", bool, False, "deproject the validation corners binocularly (a camera_right device, "
               "calibrated as a pair on stereo_views static board poses) instead of by mono PnP"),
         Param("stereo_views", int, 8, "static board poses for the stereo calibration", min=3),

@@ -16,13 +16,15 @@ import numpy as np
 from surgapp.errors import ConfigError, PluginError
 from surgapp.geometry import invert
 from surgapp.kinematics.psm import PsmKinematics
+from surgapp.results.tables import write_table
 from surgapp.vision.boards import parse_board
 from surgapp.vision.detection import detect_board
 from surgapp.vision.errors import pose_error
 
 from surgapp_dvrk_calib import calibration_file
 from surgapp_dvrk_calib import frames as F
-from surgapp_dvrk_calib import peer, step1_camera_marker, step2_kinematics, step3_update, stereo_view
+from surgapp_dvrk_calib import grasp, peer, step1_camera_marker, step2_kinematics, step3_update, stereo_view
+from surgapp_dvrk_calib.grasp import Grasper
 from surgapp_dvrk_calib.board_view import BoardPose, BoardView
 from surgapp_dvrk_calib.staging import ManualStaging, SimStaging
 from surgapp_dvrk_calib.validation import Truth, Validator, reaching_summary, rotation_summary
@@ -118,6 +120,21 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
                 peer_turns[name] += pv.turn(k, board, T, list(config["angles_deg"]), lambda n: int(rng.integers(n)))
         robot.set_model(table)
         timer("validation", t0)
+        grasp_rows: list = []
+        right = None
+        if staging.has_needle() and "camera_right" in ctx.devices and (config["grasp_trials"] or
+                                                                          config["grasps_per_update"]):
+            pair = poi.stereo or _stereo_pair(ctx, staging, poi, calib, config["stereo_views"])
+            right = (ctx.device("camera_right"), pair[0], pair[1].T_left_right)
+            results["grasp_stereo"] = {"baseline_mm": 1000 * pair[1].baseline_m, "rms_px": pair[1].rms_px}
+        grasper = Grasper(robot, camera, calib, ctx.frames, staging, radius=config["needle_radius_m"],
+                          arc=math.radians(config["needle_arc_deg"]), wire=config["needle_wire_m"], right=right)
+        if staging.has_needle() and config["grasp_trials"]:
+            t0 = time.perf_counter()
+            ctx.progress.message("needle grasps")
+            grasp_rows += [grasper.trial(k) for k in range(config["grasp_trials"])]
+            staging.park_needle()
+            timer("grasps", t0)
         if reaches:
             ctx.recorder.log_series("dvrk_calib/reaching", "point", np.arange(len(reaches)),
                                     error_mm=[r.error_mm for r in reaches])
@@ -138,21 +155,30 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
         if config["update_configurations"]:
             t0 = time.perf_counter()
             ctx.progress.message("online update after passive-joint moves")
-            upd = []
+            upd, after = [], []
             for c in range(config["update_configurations"]):
                 staging.move_passive_joints()
                 T_P_C, _ = step3_update.update(ctx.frames, tracker, config["snapshot_frames"])
                 for k, board in enumerate(_board_poses(ctx, staging, poi, calib, config["update_sets"])):
                     upd += val.reach(100 * (c + 1) + k, board, T_P_C, config["points_per_pose"])
+                if staging.has_needle():
+                    after += [grasper.trial(100 * (c + 1) + k) for k in range(config["grasps_per_update"])]
+                    staging.park_needle()
             timer("update_validation", t0)
             results["update"] = {**reaching_summary(upd), "configurations": config["update_configurations"]}
-    results["grasps"] = {"status": "not run: the needle grasp trials are not implemented yet"}
+        else:
+            after = []
+        results["grasps"] = _grasp_results(ctx, grasp_rows, after, staging)
+    else:
+        results["grasps"] = {"status": "not run: params.validate = false"}
     results["timing"] = timer.seconds
     metrics = {k: v for k, v in {
         "reaching_rms_mm": results.get("reaching", {}).get("rms_mm"),
         "reaching_max_mm": results.get("reaching", {}).get("max_mm"),
         "rotation_mean_deg": results.get("rotation", {}).get("mean_deg"),
         "update_rms_mm": results.get("update", {}).get("rms_mm"),
+        "grasps": results["grasps"].get("success"),
+        "grasps_after_update": results["grasps"].get("after_update", {}).get("success"),
         "peer_ratio": results.get("peer_ratio")}.items() if v is not None}
     return results, metrics
 
@@ -204,6 +230,19 @@ def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict
 
 
 # --- helpers ----------------------------------------------------------------------------------------------
+
+def _grasp_results(ctx: Any, before: list, after: list, staging: Any) -> dict:
+    """results.json `grasps`: before any passive-joint move, and `after_update`; every trial in a table."""
+    if not staging.has_needle():
+        return {"status": "not run: the world has no needle with collision = true (params.staging.needle)"}
+    out = {**grasp.summary(before), "after_update": grasp.summary(after)}
+    rows = before + after
+    if rows:
+        write_table([r.row() for r in rows], ctx.artifacts / "grasps")
+        ctx.recorder.log_series("dvrk_calib/grasps", "trial", np.arange(len(rows)),
+                                success=[float(r.success) for r in rows])
+    return out
+
 
 def _nominal(robot: Any) -> Any:
     return robot.nominal if hasattr(robot, "nominal") else robot.kin.nominal
@@ -269,9 +308,11 @@ def _staging(ctx: Any, config: dict) -> Any:
     if ctx.world is None:
         return ManualStaging()
     names = config["staging"]
+    needle = names["needle"] if names["needle"] in ctx.world.bodies() else None
     return SimStaging(ctx.world, ctx.frames, np.random.default_rng(ctx.seed + 5), poi_board=names["poi_board"],
                       calib_board=names["calib_board"], camera_holder=names["camera_holder"],
-                      robot_body=names["robot_body"], camera_frame=ctx.device("camera").frame)
+                      robot_body=names["robot_body"], camera_frame=ctx.device("camera").frame, needle=needle,
+                      backgrounds=tuple(config["grasp_backgrounds"]) if needle else ())
 
 
 def _truth(ctx: Any, camera: Any, tracker: Any, robot: Any) -> dict:

@@ -145,6 +145,8 @@ PSM_PITCH_TO_YAW = 0.0091
 PSM_TIP_ROTATION = ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (-1.0, 0.0, 0.0))
 PSM_JAW_LIMITS = (math.radians(-20.0), math.radians(80.0))
 JAW_MAX_VELOCITY = math.radians(180)
+#: The blades (large needle driver size, m): length from the jaw pivot (the tool tip), width, thickness.
+JAW_LENGTH, JAW_WIDTH, JAW_THICKNESS = 0.010, 0.0024, 0.0012
 
 
 def psm_nominal_table() -> DHTable:
@@ -244,13 +246,15 @@ _MATERIALS = ('<material name="psm_grey"><color rgba="0.72 0.72 0.75 1"/></mater
               '<material name="psm_rcm"><color rgba="0.9 0.2 0.2 1"/></material>')
 
 
-def psm_urdf(table: DHTable, prefix: str = "psm_", *, shaft_radius: float = 0.0042) -> tuple[str, list[str], list[str]]:
+def psm_urdf(table: DHTable, prefix: str = "psm_", *, shaft_radius: float = 0.0042,
+             jaw_collision: bool = True) -> tuple[str, list[str], list[str]]:
     """URDF text for a PSM built from ``table`` (the table pybullet should render: the *true* one).
 
     Link frames are exactly the DH frames: each joint's <origin> is its transform at q = 0 and its
     axis is the child's z (modified DH moves about / along the child frame's z).  Returns the text,
     the link names in pybullet's link-index order (links 0..n-1 are the DH frames 1..n, then the
-    tool tip, then the two jaw blades) and the URDF joint names in the same order.
+    tool tip, then the two jaw blades) and the URDF joint names in the same order.  The shaft and, with
+    ``jaw_collision``, the blades collide (a grasp is the blades' contacts with the grasped body).
     """
     links = [f"{prefix}{j.name}" for j in table.joints]
     tip, jaw_a, jaw_b = f"{prefix}tool_tip", f"{prefix}jaw_left", f"{prefix}jaw_right"
@@ -282,10 +286,16 @@ def psm_urdf(table: DHTable, prefix: str = "psm_", *, shaft_radius: float = 0.00
     joint_names.append(f"{tip}_joint")
     # Two jaw blades opening symmetrically about the tip's x axis; pybullet has no mimic joints, so
     # the robot sets the second blade to the negated half angle itself.
+    # Each blade also collides as a box on its own side of the closing plane (the grasp trials' contacts):
+    # opening turns blade a's far end toward -y, so it is the -y half; closed, the two meet at y = 0.
     lo, hi = PSM_JAW_LIMITS
     for blade, sign in ((jaw_a, 1.0), (jaw_b, -1.0)):
-        vis = _cylinder_between(np.zeros(3), np.array([0.0, 0.0, 0.010]), 0.0012, "psm_dark", collide=False)
-        parts.append(f'<link name="{blade}">{_INERTIAL}{vis}</link>')
+        vis = _cylinder_between(np.zeros(3), np.array([0.0, 0.0, JAW_LENGTH]), 0.0012, "psm_dark", collide=False)
+        box = np.eye(4)
+        box[:3, 3] = (0.0, -sign * JAW_THICKNESS / 2, JAW_LENGTH / 2)
+        col = (f'<collision>{_origin(box)}<geometry><box size="{JAW_WIDTH:.6g} {JAW_THICKNESS:.6g} '
+               f'{JAW_LENGTH:.6g}"/></geometry></collision>') if jaw_collision else ""
+        parts.append(f'<link name="{blade}">{_INERTIAL}{vis}{col}</link>')
         parts.append(f'<joint name="{blade}_joint" type="revolute"><origin xyz="0 0 0" rpy="0 0 0"/>'
                      f'<parent link="{tip}"/><child link="{blade}"/><axis xyz="{sign:g} 0 0"/>'
                      f'<limit lower="{lo / 2:.12g}" upper="{hi / 2:.12g}" effort="10" velocity="3"/></joint>')

@@ -7,6 +7,7 @@ Session file (lengths m, angles deg)::
     name = "needle"; kind = "needle"
     radius = 0.0085; wire = 0.001; arc = 180        # a circular arc of wire
     colour = [0.16, 0.62, 0.24]; gripper = true; highlights = 6   # white specular flecks on the wire
+    collision = true                                # the wire collides (body <name>_wire: capsules)
     xyz = [...]; rpy = [...]                        # the anchor the first script segment moves about
     script = [{kind = "free", duration = 12},
               {kind = "suturing", duration = 8, xyz = [0, 0, 0.003], rpy = [60, 0, 20]}]
@@ -38,7 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError
-from surgapp.sim import meshes
+from surgapp.sim import meshes, wire_collision
 from surgapp.sim.params import boolean, number, vector
 
 BODY_KEYS = {
@@ -163,6 +164,8 @@ def _add_needle(world: Any, name: str, T: np.ndarray, motions: list, where: str,
         grey = np.full((4, 4, 3), np.round(np.asarray(GRIPPER_GREY) * 255), np.uint8)
         world.add_mesh(f"{name}_gripper", str(gobj), T, texture=grey, collision=False, motion=list(motions),
                        where=where)
+    if boolean(f"{where}.collision", collision):  # the wire itself collides (a robot's grasp): body <name>_wire
+        wire_collision.add_wire_body(world, f"{name}_wire", model.centre_line(wire_collision.MAX_SEGMENTS + 1), d / 2, T, list(motions))
     _NEEDLES.setdefault(world, {})[name] = model
     return body
 
@@ -185,7 +188,7 @@ def hold(world: Any, name: str, T_world_needle: np.ndarray) -> None:
     """Stop the needle's (and its gripper's) scripted motion and place it at ``T_world_needle`` (for staged
     experiments: a positioning table)."""
     needle_model(world, name)
-    for body in (name, f"{name}_gripper"):
+    for body in (name, f"{name}_gripper", f"{name}_wire"):
         if body in world.bodies():
             world.body(body).motions = []
             world.set_body_pose(body, T_world_needle)

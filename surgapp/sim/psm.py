@@ -19,6 +19,7 @@ All frames are published under the base frame ``<prefix>base``; ``T_world_<prefi
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -154,6 +155,24 @@ class SimPsm(SimRobot):
         q_now = self.joint_positions()
         q = self.kin.ik(T_base_target, model or self.model, q_seed=q_now)
         return np.concatenate([q, q_now[6:]])
+
+    def jaw_contacts(self, body: str) -> dict[str, list[tuple[np.ndarray, np.ndarray, float]]]:
+        """Simulator truth: each blade's contact points with the world body ``body`` now, as (point on the
+        body, unit normal from the body toward the blade, penetration depth >= 0 m) in world coordinates
+        (pybullet's narrow phase on the collision shapes).  For grading grasps, never for control."""
+        import pybullet as p
+
+        self._require_open()
+        other, client = self.world.body_id(body), self.world.client
+        out: dict[str, list[tuple[np.ndarray, np.ndarray, float]]] = {}
+        with getattr(self.world, "_lock", None) or contextlib.nullcontext():
+            p.performCollisionDetection(physicsClientId=client)
+            for blade in ("jaw_left", "jaw_right"):
+                link = self._world_index[f"{self.prefix}{blade}_joint"]  # a joint index is its child link's
+                pts = p.getContactPoints(self.body, other, linkIndexA=link, physicsClientId=client)
+                # contact normal is from B (the body) to A (the blade)
+                out[blade] = [(np.array(c[6]), np.array(c[7]), -float(c[8])) for c in pts if c[8] <= 0.0]
+        return out
 
     def move_jaw(self, angle: float, *, speed: float = 0.5, timeout: float = 10.0) -> None:
         """Open/close the jaw (rad) keeping the other joints."""
