@@ -4,14 +4,17 @@
 
 For 1280x720 and 640x480: records markers-sim at that size once (``record = "DIR"`` on its camera;
 reused from ``--recordings`` when there), then plays the recording back in real time at 30 fps
-(``backend = "playback"``, ``realtime = true``: frames whose time passed are skipped, as a live camera
-drops them) with the markers plugin running on it, in the main window (under Xvfb when there is no
-display: the script re-runs itself under ``xvfb-run``).  It prints, beside the camera's rate (the anchor,
-measured in the same run from the frames the camera delivered), the frames per second the AR view
-painted a new camera image and the median / p95 latency from the camera's stamp to the paint that showed
-it, and where the time goes (the AR view's preparation thread, its paint, the world view's redraw on the
-GUI thread).  Responsiveness: a 20 Hz timer's lateness and a posted event's time to be handled, on the
-GUI thread during the run.  ``--json PATH`` writes the same figures.
+(``backend = "playback"``, ``realtime = true``: a live camera, read on its own thread while the run has a
+view, see ``surgapp.devices.live``) with the markers plugin running on it, in the main window (under Xvfb
+when there is no display: the script re-runs itself under ``xvfb-run``).  It prints, beside the camera's
+rate (the anchor, measured in the same run from the frames the camera delivered), the frames per second
+the AR view painted a new camera image and the median / p95 latency from the camera's stamp to the paint
+that showed it; the overlays' own rate and age (each picture is painted with the overlays of the newest
+frame the plugin finished: their age is that frame's stamp to the paint); where the time goes (the AR
+view's preparation thread, its paint, the world view's redraws on the GUI thread, and the CPU each thread
+used, in % of a core and in ms per frame it handled: what must fit in this machine's 2 cores).
+Responsiveness: a 20 Hz timer's lateness and a posted event's time to be handled, on the GUI thread
+during the run.  ``--json PATH`` writes the same figures.
 
 Targets (issue 18): >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, input events
 handled within 50 ms.
@@ -122,6 +125,16 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     painted, shown, timer_late, event_s = [], [], [], []
     plugin_s: dict[int, tuple[float, float]] = {}
     win.ar_view.paint_listeners.append(painted.append)
+    world_s: list[tuple[float, float]] = []  # the 3D world view's redraws on the GUI thread: (wall, CPU) s
+    world_refresh = win.world_view.refresh
+
+    def timed_world_refresh(*a, **k):
+        t, c = time.perf_counter(), time.thread_time()
+        try:
+            return world_refresh(*a, **k)
+        finally:
+            world_s.append((time.perf_counter() - t, time.thread_time() - c))
+    win.world_view.refresh = timed_world_refresh
 
     def on_scene(scene) -> None:
         """The frames the camera delivered to the view (a live camera's reader shows every one; otherwise
@@ -187,6 +200,9 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
         return 1
     figures = summarise(painted, shown, timer_late, event_s, win, plugin_s)
     figures["cpu_percent_of_a_core"] = cpu_share(cpu)
+    figures["world_view_redraws"] = len(world_s)
+    figures["world_view_ms_median"] = 1000 * statistics.median(w for w, _ in world_s) if world_s else float("nan")
+    figures["world_view_cpu_ms_median"] = 1000 * statistics.median(c for _, c in world_s) if world_s else float("nan")
     figures["cpu_ms_per_frame"] = cpu_per_frame(cpu, painted, shown, plugin_s)
     camera = outcome["worker"].ctx.devices["camera"]
     stamps = camera._stamps or []

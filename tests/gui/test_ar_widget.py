@@ -117,3 +117,29 @@ def test_the_overlay_is_rendered_again_only_when_the_scene_changed(qtbot) -> Non
     rgb = view.rgb()
     ys, xs = np.nonzero(rgb[:, :, 0] > 200)
     assert abs(xs.mean() + 0.5 - (view.viewport.x0 + (320.0 + 600.0 * 0.02 / 0.4 + 0.5) * view.viewport.width / W)) < 1.5
+
+
+def test_a_live_picture_is_painted_with_the_overlays_of_the_frame_they_were_computed_on(qtbot) -> None:
+    """A live camera's newer picture behind overlays of an older frame: the 3D items are placed by their
+    poses at THAT frame's stamp (not the newest ones), and the paint says which frame they belong to."""
+    from surgapp.gui.ar_view import ARView
+    view = ARView()
+    qtbot.addWidget(view)
+    view.resize(640, 480)
+    view.show()
+    qtbot.waitExposed(view)
+    reg = FrameRegistry(clock=lambda: 1.0)
+    for i, x in ((3, 0.0), (9, 0.05)):  # the tool moved between frame 3 (computed) and frame 9 (shown)
+        T = np.eye(4)
+        T[:3, 3] = [x, 0.0, 0.4]
+        reg.set("cam", "tool", T, stamp=0.01 * i)
+    items = {"p": Points("p", "tool", ((0.0, 0.0, 0.0),), color=(1, 1, 1), radius=0.01)}
+    view.offer(Scene(dict(items), "cam", _frame(9), overlay_frame=_frame(3)), reg)
+    qtbot.waitUntil(lambda: bool(view.painted) and view.painted[-1].index == 9, timeout=10_000)
+    p = view.painted[-1]
+    assert (p.index, p.overlay_index) == (9, 3)
+    assert p.latency_s == pytest.approx(1.0 - 0.09) and p.overlay_age_s == pytest.approx(1.0 - 0.03)
+    rgb = view.rgb()
+    ys, xs = np.nonzero(rgb[:, :, 0] > 200)
+    centre = view.viewport.x0 + (320.0 + 0.5) * view.viewport.width / W  # x = 0 at frame 3's stamp
+    assert abs(xs.mean() + 0.5 - centre) < 1.5
