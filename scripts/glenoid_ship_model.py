@@ -33,11 +33,25 @@ def provenance_of(run_dir: Path) -> dict:
     training = results.get("training") or {}
     if training.get("loaded_from"):
         raise ConfigError(f"{run_dir}: that run loaded its model ({training['loaded_from']}) instead of training one")
-    return {"session": run.get("name"), "session_file": run.get("session_file"), "run_id": run.get("run_id"),
+    return {"session": run.get("name"), "session_file": repo_relative(run.get("session_file")), "run_id": run.get("run_id"),
             "seed": run.get("seed"), "git_commit": run.get("git_commit"), "overrides": run.get("overrides"),
             "training": training, "datasets": [d.get("name") for d in results.get("conditions", {}).get("datasets", [])],
             "ground_truth": {k: (results.get("ground_truth") or {}).get(k)
                              for k in ("median_rot_deg", "median_trans_mm", "p90_trans_mm")}}
+
+
+def repo_relative(path: str | None) -> str | None:
+    """A session file's path relative to the repository (the shipped file must not name this machine's
+    folders); a file outside the repository keeps only its name."""
+    if not path:
+        return path
+    p = Path(path)
+    if not p.is_absolute():
+        return p.as_posix()
+    try:
+        return p.resolve().relative_to(ROOT).as_posix()
+    except ValueError:
+        return p.name
 
 
 def main(argv: list[str] | None = None) -> int:
