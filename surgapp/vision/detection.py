@@ -381,11 +381,12 @@ def _black_square_first(gray: np.ndarray, corners: np.ndarray, size: tuple[int, 
 
 def _subpix_window(corners: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
     """cornerSubPix's half window: under half the smallest corner spacing (a larger one pulls in the
-    neighbouring corner), at most OpenCV's usual 11x11 window's 5."""
+    neighbouring corner: OpenCV's sample's fixed 11 collapses corners of a board tilted ~70 deg), at most
+    that 11 (a 23 x 23 window) where the squares are large, which averages the most noise."""
     grid = corners.reshape(size[1], size[0], 2)
     spacing = min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(initial=np.inf),
                   np.linalg.norm(np.diff(grid, axis=0), axis=2).min(initial=np.inf))
-    half = int(np.clip(spacing * 0.4, 2, 5))
+    half = int(np.clip(spacing * 0.4, 2, 11))
     return half, half
 
 
