@@ -13,13 +13,12 @@ import math
 from dataclasses import dataclass
 from typing import Iterable, Mapping
 
-import cv2
 import numpy as np
 
-from surgapp.geometry import make_T
+from surgapp.vision.pnp import PnPError, reprojection_errors, solve_pnp
 
 from .accuracy import ACCURATE_ROT_DEG, ACCURATE_TRANS_MM, pose_errors
-from .pipeline import PoseEstimate, reprojection_errors
+from .pipeline import PoseEstimate
 
 __all__ = ["TRUE_MATCH_PX", "GROSS_ROT_DEG", "GROSS_TRANS_MM", "CorrespondenceTruth", "correspondence_truth",
            "diagnose"]
@@ -51,14 +50,16 @@ def correspondence_truth(est: PoseEstimate, T_cam_model_true: np.ndarray, K_true
     true = np.zeros(n, bool)
     if n:
         T = np.asarray(T_cam_model_true, float)
-        true = reprojection_errors(T, est.model_pts, est.image_pts, np.asarray(K_true, float),
-                                    np.asarray(dist_true, float)) < TRUE_MATCH_PX
+        true = reprojection_errors(est.model_pts, est.image_pts, T, np.asarray(K_true, float),
+                                   np.asarray(dist_true, float)) < TRUE_MATCH_PX
     oracle = (math.nan, math.nan)
     if true.sum() >= _MIN_ORACLE_MATCHES:
-        ok, rvec, tvec = cv2.solvePnP(est.model_pts[true].astype(np.float64), est.image_pts[true].astype(np.float64),
-                                      np.asarray(K_est, float), np.asarray(dist_est, float), flags=cv2.SOLVEPNP_SQPNP)
-        if ok:
-            oracle = pose_errors(make_T(cv2.Rodrigues(rvec)[0], tvec.ravel()), T_cam_model_true)
+        try:
+            fit = solve_pnp(est.model_pts[true], est.image_pts[true], np.asarray(K_est, float),
+                            np.asarray(dist_est, float), method="sqpnp", refine=False)
+            oracle = pose_errors(fit.T, T_cam_model_true)
+        except PnPError:
+            pass
     inliers = est.inliers if est.ok else np.empty(0, int)
     return CorrespondenceTruth(n, int(true.sum()), len(inliers), int(true[inliers].sum()),
                                float(oracle[0]), float(oracle[1]))

@@ -24,7 +24,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from surgapp.errors import SurgappError
-from surgapp.geometry import compose, invert, make_T, rvec_tvec_from_T, T_from_rvec_tvec, validate_T
+from surgapp.geometry import compose, invert, make_T, T_from_rvec_tvec, validate_T
+from surgapp.vision.pnp import project, reprojection_errors
 
 
 class GroundTruthError(SurgappError):
@@ -168,9 +169,7 @@ def register_board(sightings: Sequence[Sighting], K: np.ndarray, dist: np.ndarra
     def residuals(T: np.ndarray, keep: list[np.ndarray] | None = None) -> np.ndarray:
         out = []
         for i, (s, T_cam_world) in enumerate(zip(sightings, T_cams)):
-            r, t = rvec_tvec_from_T(compose(T_cam_world, T))
-            proj, _ = cv2.projectPoints(s.object_points, r, t, K, dist)
-            res = (proj.reshape(-1, 2) - s.image_points)
+            res = project(s.object_points, compose(T_cam_world, T), K, dist) - s.image_points
             out.append((res if keep is None else res[keep[i]]).ravel())
         return np.concatenate(out)
 
@@ -192,9 +191,8 @@ def register_board(sightings: Sequence[Sighting], K: np.ndarray, dist: np.ndarra
     T1 = fit(T0, None, "soft_l1", 2.0)
     keep = []
     for s, T_cam_world in zip(sightings, T_cams):
-        r, t = rvec_tvec_from_T(compose(T_cam_world, T1))
-        proj, _ = cv2.projectPoints(s.object_points, r, t, K, dist)
-        keep.append(np.linalg.norm(proj.reshape(-1, 2) - s.image_points, axis=1) < outlier_px)
+        keep.append(reprojection_errors(s.object_points, s.image_points, compose(T_cam_world, T1), K, dist)
+                    < outlier_px)
     T = fit(T1, keep, "linear", 1.0)
     res = residuals(T, keep).reshape(-1, 2)
     return BoardRegistration(T, int(n_views), len(sightings), len(res), float(np.sqrt(np.mean(np.sum(res ** 2, 1)))))

@@ -19,13 +19,14 @@ import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError
+from surgapp.geometry import T_from_rvec_tvec
+from surgapp.vision.pnp import reprojection_errors
 
 from .factors import factors_from_inliers
 from .features import DETECTORS, canonical_detector, detect, make_detector, matcher_norm
 from .target_model import TargetModel, _to_gray
 
-__all__ = ["CONFIGURATIONS", "PNP_METHODS", "FrameMatches", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector",
-           "reprojection_errors"]
+__all__ = ["CONFIGURATIONS", "PNP_METHODS", "FrameMatches", "PoseConfig", "PoseEstimate", "PosePipeline", "make_detector"]
 
 PNP_METHODS = {"EPnP": cv2.SOLVEPNP_EPNP, "SQPnP": cv2.SOLVEPNP_SQPNP}
 #: The paper's four configurations (its "SQnP" is OpenCV's SQPnP).
@@ -179,7 +180,7 @@ class PosePipeline:
             timings["factors"] = 0.0
             return _failed(reason, timings, **base)
 
-        errors = reprojection_errors(T, model_pts[inliers], image_pts[inliers], K, dist)
+        errors = reprojection_errors(model_pts[inliers], image_pts[inliers], T, K, dist)
         factors = factors_from_inliers(model_pts[inliers], errors, cfg.ransac_reproj_px)
         timings["factors"] = time.perf_counter() - t3
         return PoseEstimate(ok=True, reason="", T_cam_target=T, inliers=inliers, reproj_errors_px=errors,
@@ -233,6 +234,8 @@ class PosePipeline:
         return idx[:, 0], dist[:, 0], dist[np.arange(len(dist)), second]
 
     def _ransac(self, image_pts, model_pts, K, dist) -> tuple[np.ndarray, np.ndarray, str]:
+        # cv2.solvePnPRansac with the paper's solver in the minimal samples and the refit, and no LM polish:
+        # surgapp.vision.pnp.solve_pnp samples with AP3P and refines, a different estimator than the paper's
         cfg = self.cfg
         try:
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
@@ -244,9 +247,7 @@ class PosePipeline:
         inliers = np.empty(0, int) if inliers is None else inliers.ravel().astype(int)
         if not ok:
             return np.full((4, 4), np.nan), inliers, "PnP-RANSAC found no pose"
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T[:3, 3] = tvec.ravel()
+        T = T_from_rvec_tvec(rvec, tvec)
         reason = self._sanity(T, len(inliers))
         return (np.full((4, 4), np.nan) if reason else T), inliers, reason
 
@@ -282,14 +283,6 @@ def _near_pairs(points_m: np.ndarray, radius_m: float) -> np.ndarray:
         pairs = pairs[d < radius_m]
         near[pairs[:, 0], pairs[:, 1]] = near[pairs[:, 1], pairs[:, 0]] = True
     return near
-
-
-def reprojection_errors(T: np.ndarray, model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray,
-                        dist: np.ndarray) -> np.ndarray:
-    """Pixel distance of each image point from its model point projected with pose T (T_cam_target) and the lens."""
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
-    projected, _ = cv2.projectPoints(model_pts.astype(np.float64), rvec, T[:3, 3].astype(np.float64), K, dist)
-    return np.linalg.norm(projected.reshape(-1, 2) - image_pts, axis=1)
 
 
 def _failed(reason: str, timings: dict[str, float], **base) -> PoseEstimate:

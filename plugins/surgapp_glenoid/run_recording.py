@@ -44,8 +44,8 @@ class RunRecording:
         det = self.p.configurations[0].split("-")[0]
         corners = target_model_for(ds, det).outline_m()
         loop = np.vstack([corners, corners[:1]])
-        uv, _ = cv2.projectPoints(loop, cv2.Rodrigues(T_cam_model[:3, :3])[0], T_cam_model[:3, 3], self.K, self.dist)
-        return uv.reshape(-1, 2)
+        from surgapp.vision.pnp import project
+        return project(loop, T_cam_model, self.K, self.dist)
 
     def batch(self, res: Any, ds: Any) -> None:
         """Camera images with keypoints, inliers and the re-projected outline; estimated vs true pose in 3D."""
