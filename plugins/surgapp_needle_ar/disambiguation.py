@@ -5,10 +5,10 @@ homography between five points of the needle model (tail, tip, centre and two vi
 and the image, falling back to the normal that continues the prior motion when the homography's scale
 factors differ by more than ``lambda_ratio`` (lambda1 > 10 lambda2 or the reverse).
 
-``ours``: the candidate that best explains the image -- its back-projected arc must not be longer than the
-needle's arc (the angle between the seen ends), the wire's apparent width along the arc must fall off with
-the candidate's depth as 1/Z -- accumulated over frames with temporal continuity of the normal
-(``ImageScore``).
+``ours``: how badly each candidate explains the image (``image_cost``) -- its back-projected arc must not be
+longer than the needle's arc (the angle between the seen ends), the wire's apparent width along the arc must
+fall off with the candidate's depth as 1/Z; ``continuity.TwoHypotheses`` accumulates these costs over frames
+along both readings of the ambiguity.
 """
 
 from __future__ import annotations
@@ -22,11 +22,10 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis, project_center
 from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point
 
-
-
-
-
-
+#: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
+#: over dark background than over the bright organ); measured on two seeds' frames, each cue alone picks the
+#: right candidate in 88-99 % (span) / 86-100 % (width) of the frames, this weight 95 %.
+WIDTH_WEIGHT = 0.2
 
 
 @dataclass(frozen=True)
@@ -107,47 +106,12 @@ def _most_consistent(poses: tuple[CirclePose, CirclePose], history: list[np.ndar
 
 # ---------------------------------------------------------------------------------------------- ours
 
-class ImageScore:
-    """Ours: both candidates' image costs accumulated over frames along the cheapest path of candidate
-    choices (an online Viterbi over the two hypotheses), a change of normal between frames costing
-    (angle / ``turn_deg``)^2.  Evidence builds up over frames, so a frame with weak cues keeps the track and
-    a wrong early choice is overturned once the image disagrees long enough."""
-
-    def __init__(self, *, turn_deg: float = 8.0, memory: float = 0.85, max_gap: int = 15) -> None:
-        self.turn = math.radians(turn_deg)
-        self.memory, self.max_gap = memory, max_gap
-        self.reset()
-
-    def reset(self) -> None:
-        self._normals: list[np.ndarray] | None = None
-        self._costs = np.zeros(2)
-        self._gap = 0
-
-    def miss(self) -> None:
-        """A frame without a pose: the path's evidence ages; after ``max_gap`` frames it is forgotten."""
-        self._gap += 1
-        if self._gap > self.max_gap:
-            self.reset()
-
-    def choose(self, fit: ArcFit, poses: tuple[CirclePose, CirclePose], K: np.ndarray,
-               needle: NeedleGeometry, project=None) -> Choice:
-        image = np.array([image_cost(fit, p, K, needle, project) for p in poses])
-        total = image.copy()
-        if self._normals is not None:
-            sigma = self.turn * (1 + self._gap)
-            for k, p in enumerate(poses):
-                total[k] += min(self.memory * self._costs[j] + (normal_angle(n, p.normal) / sigma) ** 2
-                                for j, n in enumerate(self._normals))
-        self._normals, self._costs, self._gap = [p.normal for p in poses], total - total.min(), 0
-        j = int(np.argmin(total))
-        return Choice(poses[j], j, "image", costs=(float(total[0]), float(total[1])))
-
-
 def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None) -> float:
     """How badly a candidate explains the image: its arc longer than the needle's, and the wire's widths not
     following its projected diameter along the arc (through the lens model ``project`` when given)."""
     X = backproject(fit.points, pose, K)
-    return _span_cost(X, pose, needle) + _width_cost(fit.widths, predicted_widths(X, pose, needle, K, project))
+    return _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths,
+                                                                    predicted_widths(X, pose, needle, K, project))
 
 
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None

@@ -69,23 +69,30 @@ def fit_paper(pixels_undist: np.ndarray) -> ArcFit:
     return ArcFit(e, pixels_undist, np.zeros(0), ends, span)
 
 
-def fit_centre_line(pixels_undist: np.ndarray, pixels_raw: np.ndarray | None = None, *, bin_px: float = 4.0,
-                    iterations: int = 2, min_per_bin: int = 6) -> ArcFit:
-    """Ours: the ellipse through the wire's centre line (bin centroids along the arc), refitted ``iterations``
-    times from the paper's fit; ValueError when too few bins remain.  The widths are measured on the raw
-    (distorted) pixels when given: the lens stretches the image unevenly, so widths are compared with the
-    lens model's prediction, not in undistorted pixels."""
-    e = fit_ellipse(pixels_undist)
-    points, widths = pixels_undist, np.zeros(0)
-    for _ in range(iterations):
-        points, widths = centre_line(e, pixels_undist, bin_px=bin_px, min_per_bin=min_per_bin, raw=pixels_raw)
-        if len(points) < 8:
-            raise ValueError(f"the wire's centre line has {len(points)} bins; at least 8 are needed")
-        ends, span = arc_ends(e, points)
+def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, iterations: int = 2,
+                    min_per_bin: int = 6) -> ArcFit:
+    """Ours: the ellipse (undistorted px) through the wire's centre line, ValueError when too few bins remain.
+
+    The band is binned along the arc in the raw (distorted) image, around an ellipse fitted to the raw
+    pixels and then to the raw centroids (``iterations`` times); only the bins' centroids are undistorted
+    (within a 4 px bin the lens is affine to far below a pixel, so this is the centroid of the undistorted
+    pixels, at a fiftieth of the undistortion work).  The widths are measured in raw pixels too, where the
+    lens model predicts them."""
+    raw_e = fit_ellipse(pixels_raw)
+    for k in range(iterations):
+        raw_c, widths = centre_line(raw_e, pixels_raw, bin_px=bin_px, min_per_bin=min_per_bin)
+        if len(raw_c) < 8:
+            raise ValueError(f"the wire's centre line has {len(raw_c)} bins; at least 8 are needed")
+        points = lens.undistort(raw_c)
+        e = fit_ellipse(points)
         inner = _inner(e, points)  # the bins at the wire's ends hold its end caps: off the axis
         e = fit_ellipse(points[inner])
-        keep = inner & (_residuals(e, points) < 3.0 * max(np.median(_residuals(e, points[inner])), 0.05))
+        res = _residuals(e, points)
+        keep = inner & (res < 3.0 * max(np.median(res[inner]), 0.05))
         e = fit_ellipse(points[keep])
+        if k + 1 < iterations:
+            raw_e = fit_ellipse(raw_c[keep])
+    ends, span = arc_ends(e, points)
     return ArcFit(e, points, widths, ends, span)
 
 
@@ -122,11 +129,10 @@ def ellipse_point(e: Ellipse, psi: np.ndarray) -> np.ndarray:
     return np.column_stack([e.cx + x * math.cos(t) - y * math.sin(t), e.cy + x * math.sin(t) + y * math.cos(t)])
 
 
-def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6,
-                raw: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Centroids of the band's pixels in bins ``bin_px`` long along ``e`` (points on the wire's axis) and each
-    bin's width (pixel count / bin length along the arc; with ``raw``, the same pixels' distorted positions,
-    the length is measured between the raw centroids of neighbouring bins)."""
+    bin's width (pixel count / bin length along the arc), in the pixels' own coordinates."""
     psi, _ = ellipse_angles(e, pts)
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
     k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
@@ -136,22 +142,8 @@ def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin
     ok = counts >= min_per_bin
     centres = np.column_stack([sx[ok] / counts[ok], sy[ok] / counts[ok]])
     mid = (np.nonzero(ok)[0] + 0.5) / n_bins * 2 * math.pi - math.pi
-    # arc length of a bin: |dP/dpsi| dpsi
-    speed = np.hypot(e.a * np.sin(mid), e.b * np.cos(mid))
-    widths = counts[ok] / (speed * 2 * math.pi / n_bins)
-    if raw is not None:
-        rx = np.bincount(k, weights=raw[:, 0], minlength=n_bins)[ok] / counts[ok]
-        ry = np.bincount(k, weights=raw[:, 1], minlength=n_bins)[ok] / counts[ok]
-        raw_c = np.column_stack([rx, ry])
-        # each bin's length in raw pixels: the undistorted length scaled by the local raw/undistorted ratio
-        if len(centres) >= 2:
-            d_u = np.linalg.norm(np.diff(centres, axis=0), axis=1)
-            d_r = np.linalg.norm(np.diff(raw_c, axis=0), axis=1)
-            ratio = np.divide(d_r, d_u, out=np.ones_like(d_u), where=d_u > 1e-9)
-            local = np.concatenate([ratio[:1], (ratio[:-1] + ratio[1:]) / 2, ratio[-1:]]) if len(ratio) > 1 \
-                else np.repeat(ratio, 2)
-            widths = counts[ok] / (speed * 2 * math.pi / n_bins * local)
-    return centres, widths
+    speed = np.hypot(e.a * np.sin(mid), e.b * np.cos(mid))  # arc length of a bin: |dP/dpsi| dpsi
+    return centres, counts[ok] / (speed * 2 * math.pi / n_bins)
 
 
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:

@@ -97,4 +97,4 @@ class NeedleARPlugin(Plugin):
 
     def run(self, ctx: Any, config: dict) -> Results:
         from surgapp_needle_ar.runner import run
-        return run(ctx, self.validate(config))
+        return run(ctx, config)  # validated once by the session loader (contract v2)

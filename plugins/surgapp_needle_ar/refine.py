@@ -18,11 +18,13 @@ from scipy.spatial.transform import Rotation
 from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances, plane_basis
 
 
-def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior: CirclePose | None = None,
+def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
            sigma_px: float = 0.3, sigma_m: float = 0.002, sigma_rad: float = math.radians(8.0)) -> CirclePose:
-    """The circle minimising the points' Sampson distances (/ ``sigma_px``) plus, with a ``prior``, its change
-    in centre (/ ``sigma_m``) and normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when
-    the solver fails."""
+    """The circle minimising the points' Sampson distances (/ ``sigma_px``) plus, with a ``prior`` (a
+    CirclePose, or a continuity Prediction carrying its own sigmas), its change in centre (/ ``sigma_m``) and
+    normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when the solver fails."""
+    if prior is not None and hasattr(prior, "sigma_m"):
+        prior, sigma_m, sigma_rad = prior.pose, prior.sigma_m, prior.sigma_rad
     n0 = pose.normal
     u0, v0 = plane_basis(n0)
     if prior is not None:
@@ -35,12 +37,12 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior: Circle
     def residuals(x: np.ndarray) -> np.ndarray:
         p = unpack(x)
         if p.center[2] <= 1e-4:
-            return np.full(len(points) + (5 if prior is not None else 0), 1e3)
+            return np.full(len(points) + (6 if prior is not None else 0), 1e3)
         r = conic_distances(circle_conic(p, K), points) / sigma_px
         if prior is None:
             return r
         ang = np.cross(pn, p.normal)  # small-angle change of the normal
-        return np.concatenate([r, (p.center - prior.center) / sigma_m, ang[:2] / sigma_rad])
+        return np.concatenate([r, (p.center - prior.center) / sigma_m, ang / sigma_rad])
 
     x0 = np.concatenate([pose.center, [0.0, 0.0]])
     try:
@@ -53,3 +55,8 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior: Circle
     if out.normal @ out.center > 0:
         out = CirclePose(out.center, -out.normal, out.radius)
     return out
+
+
+def fit_rms(pose: CirclePose, points: np.ndarray, K: np.ndarray) -> float:
+    """RMS Sampson distance (px) of points (undistorted px) to the circle's image."""
+    return float(np.sqrt(np.mean(conic_distances(circle_conic(pose, K), points) ** 2)))

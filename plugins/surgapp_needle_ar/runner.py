@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from surgapp.errors import ConfigError, PluginError
+from surgapp.errors import ConfigError
 from surgapp.plugin import Results
 from surgapp.results.stats import describe
 from surgapp.vision.calibration import CameraCalibration
@@ -125,7 +125,7 @@ def run(ctx: Any, config: dict) -> Results:
             evaluation.add(sequence=seq, frame=frame.index, stamp=frame.stamp, method=m, result=r, truth=gt)
         ever_found = ever_found or any(r.segmentation.found for r in results.values())
         if not ever_found and n + 1 >= config["no_green_frames"]:
-            _no_green(ctx, frame, trackers[primary].window.window(), n + 1)
+            _no_green(ctx, frame, trackers[primary].window.window(), n + 1, config)
         r = results[primary]
         T_cam_needle = _publish(ctx, frame, results, lens, primary)
         world = hybrid.update(frame.stamp, T_cam_needle) if hybrid is not None else None
@@ -208,19 +208,21 @@ def _mesh_aid(ctx: Any, config: dict):
     return MeshAid(source, scale=config["mesh_scale"]), source
 
 
-def _no_green(ctx: Any, frame: Any, window: tuple, frames: int) -> None:
-    """No green component in ``frames`` frames: the hue histogram of the search area into the recording, and
-    a failure that says what to check."""
+def _no_green(ctx: Any, frame: Any, window: tuple, frames: int, config: dict) -> None:
+    """No green component in ``frames`` frames: the hue histogram of the search area into the recording, then
+    bad input (exit 2): the video does not show the needle's colour, which the user fixes (white balance, the
+    hue range), not a fault of the run."""
     import rerun as rr
     hist = hue_histogram(frame.image, window)
     if ctx.recorder.enabled:
         ctx.recorder.rec.log("needle_ar/hue_histogram", rr.BarChart(hist.astype(np.float64)))
-    peak = 10 * int(np.argmax(hist)) + 5 if hist.sum() else None
-    raise PluginError(f"needle_ar: no green component in {frames} frames (search area hue histogram in the "
-                      f"recording at needle_ar/hue_histogram, peak near {peak} deg; needle hue range "
-                      f"{ctx.session.get('params', {}).get('h_min', 65)}-"
-                      f"{ctx.session.get('params', {}).get('h_max', 160)} deg): check the camera's white "
-                      f"balance, the needle colour, or widen params.h_min/h_max")
+        ctx.recorder.log_text("needle_ar/events", f"no green component in {frames} frames; hue histogram "
+                              f"(10 deg bins, S >= 0.05) of the search area {window}: {hist.tolist()}", "ERROR")
+    peak = f"peak near {10 * int(np.argmax(hist)) + 5} deg" if hist.sum() else "no saturated pixel"
+    raise ConfigError(f"devices.camera: no green component in the first {frames} frames (params.no_green_frames; "
+                      f"search area hue histogram at needle_ar/hue_histogram in the recording, {peak}; needle hue "
+                      f"range params.h_min-h_max {config['h_min']:g}-{config['h_max']:g} deg): check the camera's "
+                      f"white balance and the needle colour, or widen params.h_min/h_max")
 
 
 # ---------------------------------------------------------------------------------------------- per frame

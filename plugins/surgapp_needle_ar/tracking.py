@@ -15,14 +15,19 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
-from surgapp_needle_ar.refine import refine
+from surgapp_needle_ar.continuity import TwoHypotheses
+from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Segmentation, Thresholds, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
 
 METHODS = ("paper", "ours")
-PRIOR_FRAMES = 3  # ours refines with the last pose as prior when it is at most this many frames old
-SHORT_ARC = math.radians(30.0)  # ... and the arc seen is this much shorter than the needle's
-MIN_SPAN = math.radians(100.0)  # ours reports no pose from a shorter arc (its ellipse is ill-conditioned)
+SHORT_ARC = math.radians(30.0)  # ours: an arc this much shorter than the needle's is posed from the track
+MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no pose at all
+GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
+REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track restarts from the image
+MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
+BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
+MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is posed from the track
 
 
 @dataclass(frozen=True)
@@ -51,7 +56,7 @@ class NeedleTracker:
     def __init__(self, method: str, lens: Lens, size: tuple[int, int], needle: dis.NeedleGeometry,
                  thresholds: Thresholds, *, search_px: int = 200, margin_px: float = 50.0, max_change: float = 0.3,
                  lambda_ratio: float = 10.0, reinit_after: int = 10,
-                 depth_range: tuple[float, float] = (0.015, 0.12)) -> None:
+                 depth_range: tuple[float, float] = (0.015, 0.12), fps: float = 30.0) -> None:
         if method not in METHODS:
             raise ValueError(f"method {method!r}: expected one of {METHODS}")
         self.method, self.lens, self.needle, self.thresholds = method, lens, needle, thresholds
@@ -62,65 +67,56 @@ class NeedleTracker:
                                     max_change=max_change, reinit_after=3 if ours else reinit_after,
                                     lost_window="full" if ours else "grow")
         self.history: list[np.ndarray] = []  # normals of valid frames (for the motion fallback)
-        self.score = dis.ImageScore()
-        self._last: CirclePose | None = None  # the last valid pose (ours: the prior of the refinement)
-        self._last_age = 0
+        self._last: CirclePose | None = None  # the last valid pose
+        self.hypotheses = TwoHypotheses()  # ours: both readings of the ambiguity, tracked
+        self.fps = fps
+        self._frames = 0
+        self._rejects = 0
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
         self.window.reset()
         self.window._window = None
         self.history.clear()
-        self.score.reset()
+        self.hypotheses.reset()
         self._last = None
+        self._rejects = 0
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
-                update: bool = True) -> FrameResult:
-        """Track in one BGR frame.  ``window`` overrides the search window (full-frame timing runs pass the
-        whole image and ``update=False`` so the track is not changed)."""
+                update: bool = True, stamp: float | None = None) -> FrameResult:
+        """Track in one BGR frame taken at ``stamp`` (s; default: the frame count at ``fps``).  ``window``
+        overrides the search window (full-frame timing runs pass the whole image and ``update=False`` so the
+        track is not changed)."""
         t0 = time.perf_counter()
+        if stamp is None:
+            stamp = self._frames / self.fps
+        if update:
+            self._frames += 1
         win = self.window.window() if window is None else window
         seg = segment(image, self.thresholds, win)
         t1 = time.perf_counter()
         steps = {"segment": (t1 - t0) * 1e3}
-        if seg.found and update and not self.window.initialised and window is None:
+        if seg.found and update and not self.window.initialised and window is None and self.method == "paper":
             # found in the start-up area: the whole needle is the components passing through it
             seg = segment(image, self.thresholds, touching=win)
             win = (0, 0, *self.window.size)
         if not seg.found or len(seg.pixels) < 10:
             if update:
-                self.score.miss()
-                self._last_age += 1
+                self._miss(stamp)
             state = self.window.not_found() if update else LOST
             return self._result(state, None, None, None, None, seg, win, t0, steps)
+        if self.method == "ours":
+            return self._ours(seg, win, t0, t1, steps, update, stamp)
         try:
             und = self.lens.undistort(seg.pixels)
-            fit = fit_centre_line(und, seg.pixels) if self.method == "ours" else fit_paper(und)
+            fit = fit_paper(und)
             t2 = time.perf_counter()
             poses = circle_poses(fit.ellipse, self.lens.K, self.needle.radius)
         except ValueError:
             state = DISCARDED if self.window.initialised else INIT
             return self._result(state, None, None, None, None, seg, win, t0, steps)
         steps["ellipse"] = (t2 - t1) * 1e3
-        if self.method == "ours" and fit.span_rad < MIN_SPAN:
-            # too little of the arc for a well-conditioned ellipse (the view's border or the tissue hides it):
-            # no pose rather than a wrong one
-            if update:
-                self.score.miss()
-                self._last_age += 1
-            return self._result(DISCARDED if self.window.initialised else INIT, None, poses, None, fit, seg, win,
-                                t0, steps)
-        choice = self._choose(fit, poses)
-        if self.method == "ours" and not self.depth_range[0] <= choice.pose.center[2] <= self.depth_range[1]:
-            # a circle outside the working range: the ellipse of a short or cut arc went wrong
-            if update:
-                self.score.miss()
-                self._last_age += 1
-            return self._result(DISCARDED if self.window.initialised else INIT, None, poses, choice, fit, seg, win,
-                                t0, steps)
-        if self.method == "ours" and self._last is not None and self._last_age <= PRIOR_FRAMES and \
-                fit.span_rad < self.needle.arc - SHORT_ARC:
-            choice = dataclasses.replace(choice, pose=refine(choice.pose, fit.points, self.lens.K, prior=self._last))
+        choice = dis.choose_paper(fit, poses, self.lens.K, self.needle, self.history, lambda_ratio=self.lambda_ratio)
         t3 = time.perf_counter()
         steps["pose"] = (t3 - t2) * 1e3
         if not update:
@@ -131,16 +127,98 @@ class NeedleTracker:
         state = self.window.check(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         if state in (INIT, TRACKED):
             self.history = (self.history + [choice.pose.normal])[-3:]
-            self._last, self._last_age = choice.pose, 0
-        else:
-            self._last_age += 1
         return self._result(state, choice.pose, poses, choice, fit, seg, win, t0, steps)
 
-    def _choose(self, fit: ArcFit, poses: tuple[CirclePose, CirclePose]) -> dis.Choice:
-        if self.method == "paper":
-            return dis.choose_paper(fit, poses, self.lens.K, self.needle, self.history,
-                                    lambda_ratio=self.lambda_ratio)
-        return self.score.choose(fit, poses, self.lens.K, self.needle, self.lens.project)
+    def _ours(self, seg: Segmentation, win, t0: float, t1: float, steps: dict, update: bool,
+              stamp: float) -> FrameResult:
+        """Ours: the centre-line ellipse; both circles followed as two hypotheses (``TwoHypotheses``), the
+        needle being the one whose candidates explained the images better; a cut arc refined with the
+        prediction as prior, a short one posed from the prediction refined on its points; validated against
+        the prediction (not by the ellipse's 30 % rule)."""
+        hyp = self.hypotheses
+        pred = hyp.predict(stamp)
+        try:
+            fit = fit_centre_line(self.lens, seg.pixels)
+            t2 = time.perf_counter()
+            poses = circle_poses(fit.ellipse, self.lens.K, self.needle.radius)
+        except ValueError:
+            fit, poses, t2 = None, None, time.perf_counter()
+        steps["ellipse"] = (t2 - t1) * 1e3
+        if fit is None or (poses is None and pred is None) or (not self._whole(fit, seg) and pred is None) or \
+                fit.span_rad < MIN_SHORT_SPAN:
+            # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
+            return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps)
+        assignment, image = None, None
+        whole = self._whole(fit, seg)
+        if poses is not None and whole:
+            image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project) for p in poses])
+            assignment = hyp.assign(poses, stamp)
+            if assignment is None:
+                j, reason, evidence = int(np.argmin(image)), "image", image
+            else:
+                ev = hyp.memory * hyp.evidence + image[list(assignment)]
+                active = [k for k in (0, 1) if hyp.tracks[k].active]
+                h = min(active, key=lambda k: ev[k])
+                pred = hyp.tracks[h].predict(stamp)
+                j, reason = assignment[h], "continuity"
+                evidence = ev if assignment == (0, 1) else ev[::-1]
+            choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
+            pose = choice.pose  # a whole arc's closed form: measured, a Sampson refit moves it off by 0.1-0.7 mm
+        else:
+            # a cut arc: the closed form is ill-conditioned (10-30 deg off at 100-150 deg of arc); start from
+            # its candidate nearest the prediction (or the prediction itself) and refine on the points with the
+            # prediction as prior
+            start = dataclasses.replace(pred.pose, radius=self.needle.radius)
+            if poses is not None:
+                start = min(poses + (start,), key=pred.cost)
+            pose = refine(start, fit.points, self.lens.K, prior=pred)
+            choice = dis.Choice(pose, -1, "prediction")
+        choice = dataclasses.replace(choice, pose=pose)
+        t3 = time.perf_counter()
+        steps["pose"] = (t3 - t2) * 1e3
+        if not update:
+            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps)
+        in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
+        fits = fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
+        restart = self._rejects >= REINIT_AFTER and image is not None
+        near = pred is None or pred.cost(pose) < GATE or restart
+        if not (in_range and fits and near):
+            return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps)
+        self._rejects = 0
+        if image is None:
+            hyp.hold(pose, stamp)
+        else:
+            hyp.update(poses, image, stamp, assignment, restart=restart)
+        e = fit.ellipse
+        centre_px = self.lens.distort_px(e.center[None])[0]
+        box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
+        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
+        self._last = pose
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps)
+
+    def _whole(self, fit: ArcFit | None, seg: Segmentation) -> bool:
+        """Is the arc seen well enough for the closed form?  Not when cut (10-30 deg off at 100-150 deg of
+        arc; the image border cuts it when the wire touches it), nor when the ellipse is nearly a line (the
+        plane edge-on) or its arc longer than the needle's (then the fit went wrong)."""
+        if fit is None:
+            return False
+        e = fit.ellipse
+        (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
+        w, h = self.window.size
+        inside = x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX
+        return (inside and self.needle.arc - SHORT_ARC <= fit.span_rad <= self.needle.arc + SHORT_ARC
+                and e.b >= MIN_AXIS_RATIO * e.a)
+
+    def _miss(self, stamp: float) -> None:
+        self.hypotheses.expire(stamp)
+
+    def _reject(self, stamp, update, poses, choice, fit, seg, win, t0, steps) -> FrameResult:
+        if not update:
+            return self._result(DISCARDED, None, poses, choice, fit, seg, win, t0, steps)
+        self._miss(stamp)
+        self._rejects += 1
+        state = self.window.reject()
+        return self._result(state, None, poses, choice, fit, seg, win, t0, steps)
 
     def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps) -> FrameResult:
         return FrameResult(state, pose if state in (INIT, TRACKED) else None, poses, choice, fit, seg, win,

@@ -74,6 +74,21 @@ class WindowTracker:
             self.reset()
         return DISCARDED
 
+    def follow(self, params: np.ndarray, centre_px: np.ndarray, box: tuple[float, float, float, float]) -> str:
+        """Ours: the pose was validated elsewhere (against the track's prediction); move the window and the
+        reference to this ellipse.  Returns ``init`` for the first one, else ``tracked``."""
+        state = TRACKED if self.initialised else INIT
+        self._accept(params, centre_px, box)
+        return state
+
+    def reject(self) -> str:
+        """Ours: a discarded pose (counted toward re-initialisation like a failed check)."""
+        was = self.initialised
+        self._discards += 1
+        if self._discards >= self.reinit_after:
+            self.reset()
+        return DISCARDED if was else INIT
+
     def reset(self) -> None:
         """Back to start-up: the next ellipse found is taken as the new reference."""
         self._ref, self._box, self._discards = None, None, 0

@@ -1,0 +1,188 @@
+"""Ours: temporal continuity of the needle's pose through the core's pose Kalman filter.
+
+The filter (``surgapp.vision.filters.PoseKalmanFilter``, constant velocity on translation and rotation)
+follows the chosen circle poses; before each frame it predicts where the needle is, and the disambiguation
+charges each candidate for its distance from that prediction, in units of how uncertain the prediction is
+(it grows with the time since the last accepted pose).  A circle pose has no in-plane angle, so each
+measurement's rotation is the previous filtered rotation turned by the smallest rotation that takes its z
+axis to the new normal: the in-plane angle stays continuous and the filter sees only the normal's motion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
+from surgapp.vision.filters import PoseKalmanFilter
+
+WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """The predicted circle (centre m, normal toward the camera) and its 1-sigma uncertainty (m, rad)."""
+
+    pose: CirclePose
+    sigma_m: float
+    sigma_rad: float
+    age_s: float  # time since the last accepted pose
+
+    def cost(self, pose: CirclePose) -> float:
+        """Squared normalised distance of a candidate from the prediction (centre and normal)."""
+        dc = float(np.linalg.norm(pose.center - self.pose.center)) / self.sigma_m
+        dn = normal_angle(pose.normal, self.pose.normal) / self.sigma_rad
+        return dc * dc + dn * dn
+
+
+class PoseTrack:
+    """The filtered needle pose over frames: ``predict(stamp)`` before a frame, ``accept(pose, stamp)`` after
+    a valid one.  Forgets the track ``max_age_s`` after the last accepted pose, or ``coast_s`` after the last
+    strong one."""
+
+    def __init__(self, *, meas_sigma_m: float = 4e-4, meas_sigma_rad: float = math.radians(2.0),
+                 accel_sigma_m: float = 0.5, angular_accel_sigma_rad: float = 8.0, max_age_s: float = 0.5,
+                 coast_s: float = 2.0) -> None:
+        self._args = dict(meas_sigma_m=meas_sigma_m, meas_sigma_rad=meas_sigma_rad, accel_sigma_m=accel_sigma_m,
+                          angular_accel_sigma_rad=angular_accel_sigma_rad, max_predict_s=max_age_s)
+        self.meas_sigma_m, self.meas_sigma_rad = meas_sigma_m, meas_sigma_rad
+        self.accel_m, self.accel_rad = accel_sigma_m, angular_accel_sigma_rad
+        self.max_age_s = max_age_s
+        self.coast_s = coast_s  # ... and it ends this long after the last strong (whole-arc) pose
+        self.reset()
+
+    def reset(self) -> None:
+        self.kf = PoseKalmanFilter(**self._args)
+        self._out = None  # the last FilteredPose
+        self._stamp: float | None = None
+        self._strong = -math.inf  # the stamp of the last pose from a whole arc
+        self.accepted = 0  # poses accepted since the reset
+
+    @property
+    def active(self) -> bool:
+        return self._out is not None
+
+    def predict(self, stamp: float) -> Prediction | None:
+        """Where the needle should be at ``stamp`` (None without a recent track); the state is not changed."""
+        if self._out is None or self._stamp is None:
+            return None
+        dt = float(stamp) - self._stamp
+        if dt > self.max_age_s or dt < 0 or float(stamp) - self._strong > self.coast_s:
+            return None
+        v = self._out.velocity
+        T = self._out.T
+        c = T[:3, 3] + v[:3] * dt
+        n = (T[:3, :3] @ Rotation.from_rotvec(v[3:] * dt).as_matrix())[:, 2]
+        if n @ c > 0:
+            n = -n
+        # measurement noise plus the white-acceleration growth over dt (a constant-velocity model's sigma)
+        young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
+        s_m = young * math.hypot(self.meas_sigma_m, 0.5 * self.accel_m * dt * dt + 0.02 * dt)
+        s_r = young * math.hypot(self.meas_sigma_rad, 0.5 * self.accel_rad * dt * dt + 0.5 * dt)
+        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt)
+
+    def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False) -> None:
+        """Fuse an accepted circle pose; a ``weak`` one (from a short arc, leaning on the prediction itself)
+        with ``WEAK`` times the measurement noise, so that it cannot drag the track along."""
+        R = self._rotation(pose.normal)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, pose.center
+        cov = None
+        if weak:
+            cov = np.diag([(WEAK * self.meas_sigma_rad) ** 2] * 3 + [(WEAK * self.meas_sigma_m) ** 2] * 3)
+        else:
+            self._strong = float(stamp)
+        self._out = self.kf.step(T, float(stamp), cov)
+        self._stamp = float(stamp)
+        self.accepted += 1
+
+    def expire(self, stamp: float) -> None:
+        """A frame without a pose: the track ends once the last pose is ``max_age_s`` old."""
+        if self._stamp is not None and (float(stamp) - self._stamp > self.max_age_s
+                                        or float(stamp) - self._strong > self.coast_s):
+            self.reset()
+
+    def _rotation(self, normal: np.ndarray) -> np.ndarray:
+        """A rotation whose z axis is ``normal``, continuing the previous filtered rotation's in-plane angle."""
+        n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+        if self._out is None:
+            u, v = plane_basis(n)
+            return np.column_stack([u, v, n])
+        R0 = self._out.T[:3, :3]
+        z0 = R0[:, 2]
+        if z0 @ n < 0:  # a normal is a line: follow the sign the filter has (it flips when the plane is edge-on)
+            n = -n
+        axis = np.cross(z0, n)
+        s = np.linalg.norm(axis)
+        if s < 1e-12:
+            return R0.copy()
+        return Rotation.from_rotvec(axis / s * math.atan2(s, float(z0 @ n))).as_matrix() @ R0
+
+
+class TwoHypotheses:
+    """Ours: both readings of the ambiguity followed over time, each by its own ``PoseTrack``.
+
+    Every frame the two candidate circles are assigned to the two tracks by the cheaper pairing (each track
+    takes the candidate nearest its prediction, and the two never take the same one, so the ambiguity stays
+    represented through a face-on pass, where the candidates cross).  Each track accumulates the image cost of
+    the candidates it took (decaying by ``memory`` per frame); the track with the lower sum is the needle.  A
+    wrong first reading is so overturned once the image keeps disagreeing, and a single frame with a
+    misleading cue does not flip the answer."""
+
+    def __init__(self, *, memory: float = 0.9, **track_args) -> None:
+        self.memory = memory
+        self.tracks = (PoseTrack(**track_args), PoseTrack(**track_args))
+        self.evidence = np.zeros(2)
+
+    def reset(self) -> None:
+        for t in self.tracks:
+            t.reset()
+        self.evidence = np.zeros(2)
+
+    @property
+    def best(self) -> int:
+        """The track that is the needle (the lower accumulated image cost among the active ones)."""
+        active = [k for k in (0, 1) if self.tracks[k].active]
+        return min(active, key=lambda k: self.evidence[k]) if active else 0
+
+    def predict(self, stamp: float) -> Prediction | None:
+        """The best track's prediction (None without a track)."""
+        return self.tracks[self.best].predict(stamp)
+
+    def assign(self, poses: tuple[CirclePose, CirclePose], stamp: float) -> tuple[int, int] | None:
+        """Which candidate each track takes (candidate index per track); None when no track is active."""
+        preds = [t.predict(stamp) for t in self.tracks]
+        if preds[0] is None and preds[1] is None:
+            return None
+
+        def c(k: int, j: int) -> float:
+            return preds[k].cost(poses[j]) if preds[k] is not None else 0.0
+        return (0, 1) if c(0, 0) + c(1, 1) <= c(0, 1) + c(1, 0) else (1, 0)
+
+    def update(self, poses: tuple[CirclePose, CirclePose], image_costs: np.ndarray, stamp: float,
+               assignment: tuple[int, int] | None, *, restart: bool = False) -> None:
+        """Fuse this frame's two candidates (``assignment`` from ``assign``, None: start both tracks).
+        ``restart``: the tracks had lost the needle (its poses were discarded); each starts again from its
+        candidate, keeping the image evidence gathered so far."""
+        if assignment is None:
+            self.reset()
+            assignment = (0, 1)
+        for k, j in enumerate(assignment):
+            if restart:
+                self.tracks[k].reset()
+            elif not self.tracks[k].active:  # a track that coasted out while the other held: restart, neutral
+                self.tracks[k].reset()
+                self.evidence[k] = self.evidence[1 - k]
+            self.tracks[k].accept(poses[j], stamp)
+        self.evidence = self.memory * self.evidence + np.asarray(image_costs, dtype=float)[list(assignment)]
+
+    def hold(self, pose: CirclePose, stamp: float) -> None:
+        """A short arc: only the best track is fed (a weak measurement); the other coasts."""
+        self.tracks[self.best].accept(pose, stamp, weak=True)
+
+    def expire(self, stamp: float) -> None:
+        for t in self.tracks:
+            t.expire(stamp)
