@@ -87,5 +87,6 @@ class DodecapenPlugin(Plugin):
                          rrb.TimeSeriesView(origin="dodecapen/stats", name="timings and errors"))))
 
     def run(self, ctx: Any, config: dict) -> Results:
+        """Runs the procedure on ``config`` as the session loader validated it (contract v2: validated once)."""
         from surgapp_dodecapen.procedure import Procedure
-        return Procedure(ctx, self.validate(config)).run()
+        return Procedure(ctx, config).run()

@@ -19,11 +19,10 @@ import cv2
 import numpy as np
 
 from surgapp.geometry import invert
-from surgapp.vision.detection import make_detector, refine_corners_on_edges
-from surgapp.vision.pnp import PnPError, PnPResult, pose_covariance, reprojection_errors, solve_pnp, solve_pnp_both
+from surgapp.vision.detection import make_detector, refine_markers_on_edges
+from surgapp.vision.pnp import PnPError, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
-from surgapp.vision.so3 import right_jacobian, skew
 
 
 @dataclass(frozen=True)
@@ -36,12 +35,14 @@ class TrackerSettings:
     max_flip_deg: float = 30.0  # single marker: a pose this far from the previous one is a flip
     sigma_px: float | None = None  # corner noise for the covariance (None: from the residuals)
     min_sigma_px: float = 0.05  # floor of the residual-based sigma (few points underestimate it)
-    # a search region larger than this is halved for detection (edges still fit at full size); measured on
-    # rendered frames at 0.15 m halving cost 0.03 mm / 0.05 deg, so only very close pens are halved
-    detect_max_px: int = 720
-    # adaptive-threshold windows (px) of the detector: OpenCV's default 3..23 in steps of 10 thresholds the
-    # image three times; two windows find the pen's markers at 0.15-0.5 m as well
+    # detection on a shrunk search region (the edges are fitted at full size)
+    detect_marker_px: int = 30  # the search region is shrunk for detection while markers stay this wide
+    edge_samples: int = 16  # points fitted on each marker edge (at most; one every 2 px)
+    # adaptive-threshold windows (px) of the full-frame detector: OpenCV's default 3..23 in steps of 10
+    # thresholds the image three times; two windows find the pen's markers at 0.15-0.5 m as well
     threshold_windows: tuple[int, int] = (5, 15)
+    # the search region's one window: markers there are 30-60 px wide (shrunk when larger), cells 5-10 px
+    roi_threshold_window: int = 7
 
 
 @dataclass(frozen=True)
@@ -79,12 +80,9 @@ class PenTracker:
         self.K, self.dist = np.asarray(K, dtype=float), np.asarray(dist, dtype=float).ravel()
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, model.dictionary))
         # With edge refinement OpenCV's own corner refinement is wasted work: the edges start from the contour.
-        self.detector = make_detector(d, "none" if settings.refine == "edges" else settings.refine)
-        params = self.detector.getDetectorParameters()
-        lo, hi = settings.threshold_windows
-        params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = lo, hi
-        params.adaptiveThreshWinSizeStep = max(hi - lo, 1)
-        self.detector.setDetectorParameters(params)
+        refine = "none" if settings.refine == "edges" else settings.refine
+        self.full_detector = _detector(d, refine, *settings.threshold_windows)
+        self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window)
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
@@ -102,12 +100,14 @@ class PenTracker:
         t0 = time.perf_counter()
         prior = self.previous if prior is None else prior
         roi = self._roi(prior, image.shape[1], image.shape[0]) if self.settings.roi and prior is not None else None
-        ids, corners = self._detect(image, roi)
+        scale = self._decimation(prior) if roi is not None else 1
+        ids, corners, gray, origin = self._detect(image, roi, scale)
         fallback = False
         if roi is not None and not ids:
-            ids, corners = self._detect(image, None)
+            ids, corners, gray, origin = self._detect(image, None, 1)
             fallback = True
-        track = self._pose(ids, corners, prior, roi, fallback)
+        refine = self._edge_refiner(gray, origin, 3.0 * scale) if self.settings.refine == "edges" and ids else None
+        track = self._pose(ids, corners, prior, roi, fallback, refine)
         self.previous = track.T if track.found else None
         return _with_ms(track, 1000 * (time.perf_counter() - t0))
 
@@ -127,62 +127,91 @@ class PenTracker:
             return None
         return int(x0), int(y0), int(x1), int(y1)
 
-    def _detect(self, image: np.ndarray, roi: tuple[int, int, int, int] | None) -> tuple[list[int], list[np.ndarray]]:
+    def _decimation(self, T: np.ndarray) -> int:
+        """The integer factor the search region is shrunk by for detection: markers stay at least
+        ``detect_marker_px`` wide (the corners are then fitted on the edges at full size)."""
+        side_px = self.K[0, 0] * self.model.marker_size / max(float(T[2, 3]), 1e-3)
+        return int(np.clip(side_px // self.settings.detect_marker_px, 1, 2))
+
+    def _detect(self, image: np.ndarray, roi: tuple[int, int, int, int] | None,
+                scale: int) -> tuple[list[int], list[np.ndarray], np.ndarray, np.ndarray]:
+        """The model's markers found in the region (full frame when None) on its grey image shrunk ``scale``
+        times: ids, their OpenCV corners in full-size pixels (not yet refined), the full-size grey region
+        and its origin (x0, y0) in the image."""
         x0, y0, x1, y1 = roi if roi is not None else (0, 0, image.shape[1], image.shape[0])
         crop = image[y0:y1, x0:x1]
         gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-        scale = 2 if roi is not None and max(gray.shape) > self.settings.detect_max_px else 1
-        small = cv2.resize(gray, None, fx=1 / scale, fy=1 / scale, interpolation=cv2.INTER_AREA) if scale > 1 else gray
-        found, found_ids, _ = self.detector.detectMarkers(small)
+        small = gray if scale == 1 else \
+            cv2.resize(gray, (gray.shape[1] // scale, gray.shape[0] // scale), interpolation=cv2.INTER_AREA)
+        found, found_ids, _ = (self.full_detector if roi is None else self.roi_detector).detectMarkers(small)
+        origin = np.array([x0, y0], dtype=np.float64)
         if found_ids is None:
-            return [], []
-        if scale > 1:  # back to full-size pixel coordinates (pixel centres: x_full = 2 x_half + 0.5)
-            found = [c * scale + (scale - 1) / 2 for c in found]
-        K = self.K.copy()
-        K[0, 2] -= x0
-        K[1, 2] -= y0
+            return [], [], gray, origin
         ids, corners = [], []
+        shift = origin + (scale - 1) / 2  # pixel centres: x_full = scale x_small + (scale - 1) / 2
         for c, m in zip(found, found_ids.reshape(-1)):
-            if int(m) not in self.index:
-                continue
-            c = c.reshape(4, 2).astype(np.float64)
-            if self.settings.refine == "edges":
-                c = refine_corners_on_edges(gray, c, K, self.dist)
-            ids.append(int(m))
-            corners.append(c + [x0, y0])
-        return ids, corners
+            if int(m) in self.index:
+                ids.append(int(m))
+                corners.append(c.reshape(4, 2).astype(np.float64) * scale + shift)
+        return ids, corners, gray, origin
+
+    def _edge_refiner(self, gray: np.ndarray, origin: np.ndarray, max_move_px: float):
+        """A function refining (M, 4, 2) image corners on their edges in the grey region at ``origin``
+        (a fit moving a corner more than ``max_move_px`` is refused: OpenCV's corners are kept)."""
+        K = self.K.copy()
+        K[:2, 2] -= origin
+        return lambda m: refine_markers_on_edges(gray, m - origin, K, self.dist, max_samples=self.settings.edge_samples,
+                                                 max_move_px=max_move_px) + origin
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
-              roi: tuple | None, fallback: bool) -> Track:
-        c = np.array(corners).reshape(-1, 4, 2)
+              roi: tuple | None, fallback: bool, refine=None) -> Track:
+        """The pose from detected markers: a first SQPnP on OpenCV's corners decides which markers to keep
+        (not too oblique), only those are refined (``refine``: (M, 4, 2) -> (M, 4, 2), None: as given), then
+        SQPnP again and Levenberg-Marquardt on the refined corners."""
+        c = np.array(corners, dtype=np.float64).reshape(-1, 4, 2)
 
         def lost(reason: str) -> Track:
             return Track(None, None, None, None, (), tuple(ids), c, float("nan"), 0.0, roi, fallback, reason)
 
         if not ids:
             return lost("no marker of the pen detected")
-        use = list(range(len(ids)))
         if len(ids) == 1:
+            if refine is not None:
+                c = refine(c)
             T, reason = self._single(ids[0], c[0], prior)
             if T is None:
                 return lost(reason)
-            obj, img = self.model.corners[self.index[ids[0]]], c[0]
-            return self._finish(T, [ids[0]], obj, img, c, ids, roi, fallback)
-        obj = self.model.corners[[self.index[m] for m in ids]].reshape(-1, 3)
-        try:
-            T = solve_pnp(obj, c.reshape(-1, 2), self.K, self.dist, method="sqpnp").T
-        except PnPError as e:
-            return lost(str(e))
-        oblique = np.array([self._oblique_deg(T, m) for m in ids])
+            return self._finish(T, [ids[0]], self.model.corners[self.index[ids[0]]], c[0], c, ids, roi, fallback)
+        rows = [self.index[m] for m in ids]
+        use = list(range(len(ids)))
+        if prior is not None:  # which markers are too oblique: from the previous pose, else from OpenCV's corners
+            R, t = prior[:3, :3], prior[:3, 3]
+        else:
+            try:
+                rvec, tvec = _sqpnp(self.model.corners[rows].reshape(-1, 3), c.reshape(-1, 2), self.K, self.dist)
+            except PnPError as e:
+                return lost(str(e))
+            R, t = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        n = self.normals[rows] @ R.T
+        p = self.centres[rows] @ R.T + t
+        oblique = np.degrees(np.arccos(np.clip(-np.sum(n * p, axis=1) / np.linalg.norm(p, axis=1), -1, 1)))
         keep = [k for k in use if oblique[k] <= self.settings.max_oblique_deg]
         if 2 <= len(keep) < len(ids):
             use = keep
-            obj = self.model.corners[[self.index[ids[k]] for k in use]].reshape(-1, 3)
-            try:
-                T = solve_pnp(obj, c[use].reshape(-1, 2), self.K, self.dist, method="sqpnp").T
-            except PnPError as e:
-                return lost(str(e))
-        return self._finish(T, [ids[k] for k in use], obj, c[use].reshape(-1, 2), c, ids, roi, fallback)
+        if refine is not None:
+            c[use] = refine(c[use])
+        obj = self.model.corners[[rows[k] for k in use]].reshape(-1, 3)
+        img = c[use].reshape(-1, 2)
+        try:
+            rvec, tvec = _sqpnp(obj, img, self.K, self.dist)
+            rvec, tvec = cv2.solvePnPRefineLM(obj, img, self.K, self.dist, rvec, tvec, _LM_STOP)
+        except (PnPError, cv2.error) as e:
+            return lost(f"PnP failed: {e}")
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        if np.any((obj @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
+            return lost("PnP: the solution puts the pen behind the camera")
+        return self._finish(T, [ids[k] for k in use], obj, img, c, ids, roi, fallback)
 
     def _single(self, m: int, corners: np.ndarray, prior: np.ndarray | None) -> tuple[np.ndarray | None, str]:
         """T_camera_pen from one marker: both IPPE solutions; the ambiguous one decided by the previous pose."""
@@ -204,39 +233,71 @@ class PenTracker:
 
     def _finish(self, T: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray, c: np.ndarray,
                 ids: list[int], roi: tuple | None, fallback: bool) -> Track:
-        obj, img = np.asarray(obj).reshape(-1, 3), np.asarray(img).reshape(-1, 2)
-        errors = reprojection_errors(obj, img, T, self.K, self.dist)
-        rms = float(np.sqrt(np.mean(errors ** 2)))
-        result = PnPResult(T, np.arange(len(obj)), errors, rms)
+        """The track with its covariance: ``sigma^2 (J^T J)^-1`` from cv2.projectPoints' Jacobian at the pose
+        (as ``pose_covariance``, one projection for residuals and Jacobian), sigma from the residuals."""
+        obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
+        rvec = cv2.Rodrigues(T[:3, :3])[0]
+        proj, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, T[:3, 3].copy(), self.K, self.dist)
+        r = proj.reshape(-1, 2) - img
+        rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
         cov = tip = tip_cov = None
-        try:
+        if len(obj) >= 4:
             sigma = self.settings.sigma_px
             if sigma is None:
-                dof = max(2 * len(obj) - 6, 1)
-                sigma = max(float(np.sqrt(np.sum(errors ** 2) / dof)), self.settings.min_sigma_px)
-            cov = pose_covariance(result, obj, img, self.K, self.dist, sigma_px=sigma)
-        except PnPError:
-            cov = None
+                sigma = max(float(np.sqrt(np.sum(r ** 2) / max(2 * len(obj) - 6, 1))), self.settings.min_sigma_px)
+            JtJ = J[:, :6].T @ J[:, :6]
+            try:
+                cov = sigma ** 2 * np.linalg.inv(JtJ)
+            except np.linalg.LinAlgError:
+                cov = None
+            if cov is not None and not (np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0)):
+                cov = None  # the points do not constrain all six parameters
         if self.model.tip is not None:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]
             if cov is not None:
                 tip_cov = tip_covariance(T, self.model.tip, cov)
         return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback)
 
-    def _oblique_deg(self, T: np.ndarray, m: int) -> float:
-        k = self.index[m]
-        n = T[:3, :3] @ self.normals[k]
-        p = T[:3, :3] @ self.centres[k] + T[:3, 3]
-        return float(np.degrees(np.arccos(np.clip(-n @ p / np.linalg.norm(p), -1, 1))))
-
 
 def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Covariance (3x3) of ``R tip + t`` from the pose covariance (rvec, tvec), first order.
 
-    d(R(r) p)/dr = -R [p]x Jr(r), with Jr SO(3)'s right Jacobian of the rotation vector r."""
-    rvec = cv2.Rodrigues(T[:3, :3])[0].ravel()
-    J = np.hstack([-T[:3, :3] @ skew(tip) @ right_jacobian(rvec), np.eye(3)])
+    d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major), which equals
+    -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
+    _, dR = cv2.Rodrigues(cv2.Rodrigues(T[:3, :3])[0])
+    J = np.empty((3, 6))
+    J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(tip, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
+    J[:, 3:] = np.eye(3)
     return J @ cov @ J.T
+
+
+#: Levenberg-Marquardt stops when a step changes the pose by less than 1e-6 (rad, m): OpenCV's default
+#: (FLT_EPSILON) runs all 20 iterations, 8x the time, for the same pose to 1e-8.
+_LM_STOP = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 1e-6)
+
+
+def _detector(dictionary: cv2.aruco.Dictionary, refine: str, lo: int, hi: int) -> cv2.aruco.ArucoDetector:
+    """The core's detector with adaptive-threshold windows lo..hi (px; one pass when equal)."""
+    detector = make_detector(dictionary, refine)
+    params = detector.getDetectorParameters()
+    params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = lo, hi
+    params.adaptiveThreshWinSizeStep = max(hi - lo, 1)
+    detector.setDetectorParameters(params)
+    return detector
+
+
+def _sqpnp(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's SQPnP called directly: per frame the core's general ``solve_pnp`` (checks, conversions, errors)
+    costs about a millisecond, a third of the tracking budget."""
+    if len(obj) < 3:
+        raise PnPError(f"PnP needs at least 3 points, got {len(obj)}")
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error as e:
+        raise PnPError(f"PnP failed: {str(e).strip().splitlines()[-1]}") from None
+    if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        raise PnPError(f"PnP found no pose from {len(obj)} points")
+    return rvec, tvec
 
 
 def _angle_deg(A: np.ndarray, B: np.ndarray) -> float:

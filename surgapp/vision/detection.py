@@ -94,41 +94,99 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     exactly rendered images: ``cornerSubPix`` ~0.2 px inward, ``CORNER_REFINE_CONTOUR`` ~0.7 px), which
     costs about 1 degree at 0.3 m.  Edge points are half-level crossings (``_edge_crossings``), the lines
     total least squares (``_fit_lines``), as for chessboard corners.  Returns the input corners when an
-    edge has too little contrast to fit.
+    edge has too little contrast to fit.  ``refine_markers_on_edges`` does many markers in one pass.
     """
-    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    ends = np.roll(c, -1, axis=0)  # edge k runs from corner k to corner k + 1
-    lengths = np.linalg.norm(ends - c, axis=1)
-    if lengths.min() < 8:
-        return c
-    half = np.clip(0.08 * lengths, 2.0, 5.0)
-    x0, y0 = np.maximum(np.floor(c.min(axis=0)).astype(int) - 8, 0)
-    x1, y1 = np.ceil(c.max(axis=0)).astype(int) + 9
-    origin = np.array([x0, y0], dtype=np.float64)
-    img = gray[y0:y1, x0:x1].astype(np.float32)  # only the marker's neighbourhood
-    pts, ok = _edge_crossings(img, c - origin, ends - origin, half, along=(0.12, 0.88),
-                              n_along=int(np.clip(lengths.max() / 2, 6, 60)))
-    if np.any(ok.sum(axis=1) < 4):
-        return c
-    P, g = pts[ok] + origin, np.repeat(np.arange(4), ok.shape[1])[ok.ravel()]
+    return refine_markers_on_edges(gray, np.asarray(corners, dtype=np.float64).reshape(1, 4, 2), K, dist)[0]
+
+
+def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
+                            dist: np.ndarray | None = None, *, max_samples: int = 60,
+                            max_move_px: float = 3.0) -> np.ndarray:
+    """``refine_corners_on_edges`` for M markers at once (corners (M, 4, 2) -> (M, 4, 2)), vectorised over
+    all their edges (one image sampling, one line fit with every edge's points in one row, which keeps the
+    per-frame cost of a tracker low); ``max_samples`` caps the points per edge (about one every 2 px of the
+    longest edge).  A marker whose edges cannot be fitted, or whose fit moves a corner more than
+    ``max_move_px``, keeps its input corners."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    M = len(c)
+    if M == 0:
+        return c.copy()
+    flat = c.reshape(-1, 2)
+    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
+    img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10].astype(np.float32)  # only the markers' neighbourhood
+    nxt, prv = [1, 2, 3, 0], [3, 0, 1, 2]
+    d = (c[:, nxt] - c).reshape(-1, 2)  # edge k runs from corner k to corner k + 1
+    lengths = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    n_along = min(max(int(lengths.max() / 2), 6), max(max_samples, 6))
+    P, ok = _crossings_along(img, flat - [x0, y0], d, lengths, n_along)
+    P += [x0, y0]
     undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
     if undistort:
-        P = cv2.undistortPoints(P.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-    centre, direction, _ = _fit_lines(P, g, 4)
+        P = cv2.undistortPoints(P.reshape(-1, 1, 2), K, dist, P=K).reshape(P.shape)
+    centre, direction = _fit_rows(P, ok)
+    centre, direction = centre.reshape(M, 4, 2), direction.reshape(M, 4, 2)
     # Corner k is where edge k - 1 (into it) meets edge k (out of it).
-    p, u, q, v = np.roll(centre, 1, axis=0), np.roll(direction, 1, axis=0), centre, direction
-    det = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
-    if np.min(np.abs(det)) < 1e-6:
-        return c
+    p, u, q, v = centre[:, prv], direction[:, prv], centre, direction
+    det = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    parallel = np.abs(det) < 1e-6
     w = q - p
-    out = p + ((w[:, 0] * v[:, 1] - w[:, 1] * v[:, 0]) / det)[:, None] * u
+    out = p + ((w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]) / np.where(parallel, 1.0, det))[..., None] * u
     if undistort:
         normalised = cv2.undistortPoints(out.reshape(-1, 1, 2), K, None).reshape(-1, 2)
-        out = cv2.projectPoints(np.column_stack([normalised, np.ones(4)]), np.zeros(3), np.zeros(3), K, dist)[0] \
-            .reshape(-1, 2)
-    if np.max(np.linalg.norm(out - c, axis=1)) > 3.0:
-        return c  # a fit that moved a corner this far went wrong (occlusion, blur): keep OpenCV's
-    return out
+        out = cv2.projectPoints(np.column_stack([normalised, np.ones(len(normalised))]), np.zeros(3), np.zeros(3),
+                                K, dist)[0].reshape(M, 4, 2)
+    bad = (lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel
+    good = ~bad.any(axis=1) & (np.abs(out - c).max(axis=(1, 2)) <= max_move_px)  # a far move: occlusion, blur
+    return np.where(good[:, None, None], out, c)
+
+
+def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
+                     n_along: int, n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
+    """``_edge_crossings`` for edges a -> a + d of one polarity-free kind, ``n_along`` points each over 12-88 %
+    of the way and 0.08 x the length (2-5 px) across each side: points (S, n_along, 2) and which are valid."""
+    S = len(a)
+    normal = np.column_stack([-d[:, 1], d[:, 0]]) / np.maximum(lengths, 1e-9)[:, None]
+    half = np.clip(0.08 * lengths, 2.0, 5.0)
+    base = a[:, None, :] + np.linspace(0.12, 0.88, n_along)[None, :, None] * d[:, None, :]  # (S, T, 2)
+    across = np.linspace(-1.0, 1.0, n_across)
+    step = (half[:, None] * across) [:, None, :, None] * normal[:, None, None, :]  # (S, 1, O, 2)
+    xy = (base[:, :, None, :] + step).astype(np.float32).reshape(S * n_along, n_across, 2)
+    prof = cv2.remap(img, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    q = max(2, n_across // 5)
+    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    flip = left > right
+    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every profile dark -> bright
+    dark, bright = np.minimum(left, right), np.maximum(left, right)
+    mid = (dark + bright) / 2
+    above = prof >= mid[:, None]
+    j = np.maximum(np.argmax(above, axis=1), 1)
+    rows = np.arange(len(prof))
+    before, after = prof[rows, j - 1], prof[rows, j]
+    ok = (bright - dark >= 20) & above[rows, j] & ~above[rows, j - 1]
+    frac = (mid - before) / np.maximum(after - before, 1e-6)
+    s = (across[j - 1] + frac * (across[1] - across[0])) * np.repeat(half, n_along)
+    s = np.where(flip, -s, s)  # back to the unflipped side
+    pts = base + s.reshape(S, n_along, 1) * normal[:, None, :]
+    return pts, ok.reshape(S, n_along)
+
+
+def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A total-least-squares line through each row's valid points (P (S, T, 2), ok (S, T)): centre and unit
+    direction, refitted once without points more than max(0.5 px, 4 RMS) off the first fit."""
+    w = ok.astype(np.float64)
+    for _ in range(2):
+        n = np.maximum(w.sum(axis=1), 1.0)
+        centre = np.einsum("st,stk->sk", w, P) / n[:, None]
+        r = P - centre[:, None, :]
+        sxx, syy, sxy = (np.einsum("st,st->s", w, r[..., 0] * r[..., 0]), np.einsum("st,st->s", w, r[..., 1] ** 2),
+                         np.einsum("st,st->s", w, r[..., 0] * r[..., 1]))
+        angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+        direction = np.column_stack([np.cos(angle), np.sin(angle)])
+        off = r[..., 1] * direction[:, None, 0] - r[..., 0] * direction[:, None, 1]
+        rms = np.sqrt(np.einsum("st,st->s", w, off * off) / n)
+        w = (ok & (np.abs(off) <= np.maximum(0.5, 4 * rms)[:, None])).astype(np.float64)
+    return centre, direction
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,
