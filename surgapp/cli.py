@@ -307,8 +307,8 @@ def cmd_review(args: argparse.Namespace) -> int:
     from surgapp.session.runs import recording_finished, resolve_run
     rrd = resolve_run(args.run, _default_roots()).resolve()
     if not recording_finished(rrd):
-        print(f"note: {rrd} was not closed by its run (the process was killed); it opens with a whole-file "
-              f"scan, and `rerun rrd migrate {rrd}` adds the missing index (keeping a .backup.rrd)", file=sys.stderr)
+        print(f"note: {rrd} was not closed by its run (the run is still going, or its process was killed); it "
+              f"holds what was logged until then", file=sys.stderr)
     from surgapp import review
     if args.web:
         return review.serve_web(rrd, web_port=args.port, grpc_port=args.grpc_port)

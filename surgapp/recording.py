@@ -7,17 +7,41 @@ Entities are plugin-chosen paths such as ``"glenoid/camera"``; the registry mirr
 Rerun keeps the current time per thread, so the Recorder holds the run's current ``frame`` and
 ``time`` itself and applies them before every log call: a device thread logging an image lands on the
 same timeline position as the plugin thread that called ``set_frame``.
+
+The file is streamed without rerun's footer (the manifest of every chunk at the end of an .rrd): the file
+sink keeps that manifest in memory for the recording's whole life, which grew a live markers-sim run by
+~60 MiB per 1,000 frames (rerun-sdk 0.41, ``write_footer`` in its FileSink docs).  Without it memory stays
+flat; the viewer and ``rr.chunk.RrdReader(path).stream()`` read the file whole, and ``rerun rrd migrate FILE``
+adds the index afterwards for random access.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import uuid
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-import rerun as rr
+
+
+def _import_rerun() -> Any:
+    """rerun, imported with its warning that a file has no footer (our choice, above) kept out of every run's
+    output.  rerun reads RUST_LOG once, when first imported; a RUST_LOG the user set wins, and child processes
+    (the viewer) do not inherit ours."""
+    user = os.environ.get("RUST_LOG")
+    if user is None:
+        os.environ["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
+    try:
+        import rerun
+    finally:
+        if user is None:
+            os.environ.pop("RUST_LOG", None)
+    return rerun
+
+
+rr = _import_rerun()
 
 from surgapp.session.diskspace import SpaceGuard
 
@@ -43,7 +67,8 @@ class Recorder:
                                       default_enabled=self.path is not None)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(self.path)  # before any log call, so everything logged reaches the file
+            # before any log call, so everything logged reaches the file; no footer: memory stays flat (above)
+            self.rec.save(self.path, write_footer=False)
         self._lock = threading.RLock()
         self._frame: int | None = None
         self._time: float | None = None
@@ -334,6 +359,9 @@ class _Mirror:
                 return
             child, parent = edge.child, edge.parent
             reparented = self.parent.get(child) != parent
+            prev = self.latest.get(child)
+            if not reparented and prev is not None and prev[1] == bool(edge.static) and np.array_equal(prev[0], T):
+                return  # unchanged (a sim world republishes every body each step): rerun's latest-at shows it
             if reparented:
                 self._paths.clear()
             self.parent[child] = parent

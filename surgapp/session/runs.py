@@ -138,9 +138,10 @@ def resolve_run(arg: str | Path, roots: list[Path]) -> Path:
 
 
 def recording_finished(path: Path) -> bool:
-    """True when the .rrd has rerun's footer (its writer closed it); a killed run's file has none.
+    """False when the run that wrote ``path`` did not close it: its run.json says the run is still going, was
+    killed or crashed.  The file alone cannot say: recordings are streamed without rerun's footer
+    (surgapp.recording), so a .rrd outside a run folder counts as finished.
 
-    Such a file still opens (rerun scans it whole); ``rerun rrd migrate FILE`` adds the index.
     ConfigError when the file is not a recording at all (empty, truncated in its header, another format).
     """
     import warnings
@@ -148,11 +149,14 @@ def recording_finished(path: Path) -> bool:
     import rerun as rr
 
     from surgapp.errors import ConfigError
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    path = Path(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer": every surgapp recording, see above
         try:
             rr.chunk.RrdReader(str(path))
         except (RuntimeError, OSError, ValueError) as exc:
             reason = str(exc).split(": ", 1)[-1] if str(exc).startswith("Failed to read RRD file") else str(exc)
             raise ConfigError(f"{path}: not a readable rerun recording ({reason})") from None
-    return not any("footer" in str(w.message) for w in caught)
+    if not (path.parent / "run.json").is_file():
+        return True
+    return read_run(path.parent).status not in ("running", *DEAD_KINDS)

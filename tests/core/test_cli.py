@@ -129,14 +129,13 @@ def test_killed_run_leaves_a_readable_recording_and_lists_as_interrupted(tmp_pat
     finally:
         proc.kill()
     assert json.loads((out / "run.json").read_text())["status"] == "running"
-    # no footer (the writer never finished): rerun's viewer and RrdReader.stream() still read it whole
-    with pytest.warns(Warning, match="no footer"):
-        values = component(read_rrd(out / "recording.rrd", footer=False)["/probe/value"], "Scalars:scalars")
+    # rerun's viewer and RrdReader.stream() read what was written up to the kill
+    values = component(read_rrd(out / "recording.rrd")["/probe/value"], "Scalars:scalars")
     assert [v[0] for v in values] == [0.0, 3.0]
     listed = run_cli(["runs", str(tmp_path / "sessions")], env, tmp_path)
     assert "interrupted" in listed.stdout
     review = run_cli(["review", str(out)], env, tmp_path)
-    assert "was not closed by its run" in review.stderr and "rerun rrd migrate" in review.stderr
+    assert "was not closed by its run" in review.stderr
 
 
 def test_plugins_lists_plugins_and_load_errors(tmp_path, env):
@@ -155,7 +154,7 @@ def test_review_without_display_explains_how_to_view(tmp_path, env, sess):
     p = run_cli(["review", str(out)], env, tmp_path)
     assert p.returncode == 1
     assert "no display" in p.stderr and str((out / "recording.rrd").resolve()) in p.stderr and "--web" in p.stderr
-    assert "not closed" not in p.stderr  # a finished run's recording has its footer
+    assert "not closed" not in p.stderr  # its run.json says the run finished
     p = run_cli(["review", str(tmp_path / "nothing")], env, tmp_path)
     assert p.returncode == 2 and "not a run folder" in p.stderr
 

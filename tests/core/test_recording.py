@@ -225,3 +225,22 @@ def test_visuals_are_recorded_under_their_frame_changed_items_only(tmp_path):
     assert component(shaft_rows, "Cylinders3D:lengths")[0] == pytest.approx([0.12])
     assert component(shaft_rows, "Cylinders3D:radii")[0] == pytest.approx([0.004])
     assert not any("hud" in entity for entity in rows)
+
+
+def test_the_file_is_streamed_without_a_footer_and_rerun_says_nothing_about_it(tmp_path):
+    """rerun's footer keeps a manifest of every chunk in memory until the file closes (~60 MiB per 1,000
+    frames of markers-sim; bench/soak.py measures it): recordings go without it, quietly, and read whole."""
+    import subprocess
+
+    import rerun_bindings
+    path = tmp_path / "r.rrd"
+    code = ("import sys; from surgapp.recording import Recorder\n"
+            "rec = Recorder(sys.argv[1])\n"
+            "for i in range(50):\n"
+            "    rec.set_frame(i); rec.log_scalar('probe/value', float(i))\n"
+            "rec.close()\n")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "RUST_LOG"}
+    p = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    assert not rerun_bindings.check_for_rrd_footer(str(path))
+    assert [v[0] for v in component(read_rrd(path)["/probe/value"], "Scalars:scalars")] == [float(i) for i in range(50)]

@@ -30,14 +30,14 @@ TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "par
 def _entities(path: Path) -> dict[str, set[str]]:
     """Entity path -> component columns present in the recording."""
     out: dict[str, set[str]] = {}
-    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
         out.setdefault(str(chunk.entity_path), set()).update(chunk.to_record_batch().schema.names)
     return out
 
 
 def _texts(path: Path) -> list[tuple[str, str]]:
     rows = []
-    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
         if str(chunk.entity_path) != "/glenoid/events":
             continue
         b = chunk.to_record_batch()

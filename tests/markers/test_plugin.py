@@ -25,7 +25,7 @@ MARKERS = ("marker_23", "marker_27", "marker_31")
 def _image_rows(path: Path, entity: str) -> list[bytes]:
     """The encoded images logged at ``entity``, in frame order (rerun-sdk 0.41 RrdReader)."""
     rows = []
-    for chunk in rr.chunk.RrdReader(str(path)).store().stream().to_chunks():
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
         if chunk.entity_path != entity:
             continue
         batch = chunk.to_record_batch()
