@@ -89,26 +89,32 @@ class Evaluation:
         smaller marker nearer the camera makes the same image.
         """
         K, dist = frame.K, frame.dist
-        gray = None  # converted once, only if some corners still need the edge fit
-
-        def measured(i: int) -> np.ndarray:
-            # Detection fits corners on the edges only where a pose uses them (not a ChArUco board's
-            # markers); OpenCV's own corners sit ~0.2 px inside a marker and read a correct print ~1 % small.
-            nonlocal gray
-            if i in found.refined:
-                return found.corners[i]
-            if gray is None:
-                gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
-            return detection.refine_corners_on_edges(gray, found.corners[i], K, dist)
-
         own = np.flatnonzero(np.isin(found.ids, self.specs[board.name].ids))
-        sides = [detection.side_lengths_on_plane(measured(i), board.T, K, dist).mean() for i in own]
-        self.tracks[f"board_{board.name}"].apparent_size_mm.extend(1000.0 * np.asarray(sides))
         index = {int(mid): i for i, mid in enumerate(found.ids)}
-        for p in found.markers:
-            if p.id in self.coplanar_ids and _angle_deg(p.T[:3, 2], -board.T[:3, 2]) < COPLANAR_DEG:
-                side = detection.side_lengths_on_plane(measured(index[p.id]), board.T, K, dist).mean()
-                self.tracks[f"marker_{p.id}"].apparent_size_mm.append(1000.0 * side)
+        coplanar = [p for p in found.markers
+                    if p.id in self.coplanar_ids and _angle_deg(p.T[:3, 2], -board.T[:3, 2]) < COPLANAR_DEG]
+        corners = self._edge_fitted(frame, found, [*own, *(index[p.id] for p in coplanar)])
+        sides = [detection.side_lengths_on_plane(corners[i], board.T, K, dist).mean() for i in own]
+        self.tracks[f"board_{board.name}"].apparent_size_mm.extend(1000.0 * np.asarray(sides))
+        for p in coplanar:
+            side = detection.side_lengths_on_plane(corners[index[p.id]], board.T, K, dist).mean()
+            self.tracks[f"marker_{p.id}"].apparent_size_mm.append(1000.0 * side)
+
+    @staticmethod
+    def _edge_fitted(frame: Any, found: "detection.Detections", wanted: list) -> dict:
+        """Corners of the markers ``wanted`` (indices into ``found.corners``) fitted on their edges.
+
+        Detection fits corners on the edges only where a pose uses them (not a ChArUco board's markers);
+        OpenCV's own corners sit ~0.2 px inside a marker and read a correct print ~1 % small.  The others are
+        fitted here, all in one pass."""
+        todo = sorted({int(i) for i in wanted} - set(found.refined))
+        out = {int(i): found.corners[i] for i in wanted if i in found.refined}
+        if todo:
+            gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY) if frame.image.ndim == 3 else frame.image
+            fitted = detection.refine_markers_on_edges(gray, np.stack([found.corners[i] for i in todo]),
+                                                       frame.K, frame.dist)
+            out.update(zip(todo, fitted))
+        return out
 
     def _true_pose(self, frame: Any, truth: Truth) -> np.ndarray | None:
         """Ground-truth ``T_camera_ours`` at the frame's stamp, or None when the registry cannot say."""
