@@ -24,6 +24,7 @@ from surgapp.vision.errors import pose_error
 from surgapp_dvrk_calib import calibration_file
 from surgapp_dvrk_calib import frames as F
 from surgapp_dvrk_calib import grasp, peer, step1_camera_marker, step2_kinematics, step3_update, stereo_view
+from surgapp_dvrk_calib.confirm import confirmer_for
 from surgapp_dvrk_calib.grasp import Grasper
 from surgapp_dvrk_calib.board_view import BoardPose, BoardView
 from surgapp_dvrk_calib.staging import ManualStaging, SimStaging
@@ -214,7 +215,10 @@ def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict
                                          insertions=tuple(config["sphere_insertions_m"]),
                                          arc_points=config["arc_points"], wrist_grid=config["wrist_grid"],
                                          random_poses=config["random_poses"], seed=ctx.seed)
-    sweep, dropped2 = step2_kinematics.collect(ctx, stops, frames_per_stop=config["frames_per_stop"])
+    confirm = confirmer_for(ctx, robot)
+    sweep, dropped2 = step2_kinematics.collect(ctx, stops, frames_per_stop=config["frames_per_stop"], confirm=confirm)
+    if confirm is not None:
+        step2_kinematics.ask_before_moving(robot, "home", [robot.home_q], confirm)
     robot.home()
     t_fit = time.perf_counter()
     s2 = step2_kinematics.identify(sweep, _nominal(robot), T_tip_Mt, dropped=dropped2)

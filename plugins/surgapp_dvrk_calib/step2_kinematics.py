@@ -139,11 +139,14 @@ def plan_sweeps(limits: np.ndarray, *, insertion: float = 0.15, insertions: tupl
 
 
 def collect(ctx: Any, stops: list[Stop], *, robot_role: str = "psm", tracker_role: str = "tracker",
-            frames_per_stop: int = 1, max_drop_fraction: float = 0.3, speed: float = 0.5) -> tuple[list[SweepSample], dict]:
+            frames_per_stop: int = 1, max_drop_fraction: float = 0.3, speed: float = 0.5,
+            confirm: Any = None) -> tuple[list[SweepSample], dict]:
     """Move through the stops; at each, read the tracker ``frames_per_stop`` times and keep Mt (and Mp).
 
     A reading without Mt is dropped and counted per sweep; when a sweep loses more than
     ``max_drop_fraction`` of its readings it stops with a PluginError naming the sweep and the reason.
+    ``confirm`` (``confirm.SweepRequest -> bool``, None: nothing to ask) is asked before each sweep moves;
+    a refusal stops the run there.
     """
     robot, tracker = ctx.device(robot_role), ctx.device(tracker_role)
     out: list[SweepSample] = []
@@ -152,8 +155,10 @@ def collect(ctx: Any, stops: list[Stop], *, robot_role: str = "psm", tracker_rol
     for s in stops:
         per_sweep[s.sweep] = per_sweep.get(s.sweep, 0) + frames_per_stop
     ctx.progress.total(len(stops))
-    for stop in stops:
+    for i, stop in enumerate(stops):
         ctx.check_cancelled()
+        if confirm is not None and (i == 0 or stops[i - 1].sweep != stop.sweep):
+            ask_before_moving(robot, stop.sweep, [s.q for s in _run_of(stops, i)], confirm)
         robot.move_joints(stop.q, speed=speed)
         q = np.asarray(robot.joint_positions(), float)[:6]
         for _ in range(frames_per_stop):
@@ -172,6 +177,25 @@ def collect(ctx: Any, stops: list[Stop], *, robot_role: str = "psm", tracker_rol
                                    np.asarray(mp.T_tracker_tool, float) if mp is not None and mp.visible else None))
         ctx.progress.advance()
     return out, dropped
+
+
+def _run_of(stops: list[Stop], i: int) -> list[Stop]:
+    """The consecutive stops of the sweep starting at ``i``."""
+    j = i
+    while j < len(stops) and stops[j].sweep == stops[i].sweep:
+        j += 1
+    return stops[i:j]
+
+
+def ask_before_moving(robot: Any, name: str, qs: list, confirm: Any) -> None:
+    """Show the motion (each moving joint's range from the arm's joints now) and stop unless confirmed."""
+    from surgapp_dvrk_calib.confirm import sweep_request
+
+    kinds = list(getattr(getattr(robot, "guard", None), "kinds", ["revolute"] * len(robot.joint_names)))
+    request = sweep_request(name, qs, robot.joint_positions(), list(robot.joint_names), kinds)
+    if not confirm(request):
+        raise PluginError(f"step 2: {request.describe()} was not confirmed by the operator; the arm did not "
+                          f"move for it (run again and confirm, or leave step 2 to a saved params.calibration_file)")
 
 
 # --- identification -----------------------------------------------------------------------------------
