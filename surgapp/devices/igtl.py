@@ -21,7 +21,7 @@ import numpy as np
 from surgapp.devices.base import Camera, CameraFrame, ToolSample, Tracker, TrackerSample
 from surgapp.devices.calibration_io import resolve_calibration
 from surgapp.vision.calibration import CameraCalibration
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.playback import publish_tracker_sample
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.frames import FrameError
@@ -37,6 +37,7 @@ CAMERA_PARAMS: dict[str, Any] = {"host": str, "port": int, "device_name": str, "
                                  "approximate_intrinsics": bool, "flip_vertical": bool, "connect_timeout": float}
 
 
+@takes(TRACKER_PARAMS)
 def open_igtl_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     """Factory for ``backend = "igtl"`` trackers.
 
@@ -62,6 +63,7 @@ def open_igtl_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     return tracker
 
 
+@takes(CAMERA_PARAMS)
 def open_igtl_camera(role: str, params: dict, env: DeviceEnv) -> Camera:
     """Factory for ``backend = "igtl"`` cameras: IMAGE messages named ``device_name`` (default "Image")."""
     check_params(role, params, CAMERA_PARAMS)

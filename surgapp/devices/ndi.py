@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from surgapp.devices.base import ToolSample, Tracker, TrackerSample
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.playback import publish_tracker_sample
 from surgapp.errors import ConfigError, DeviceError
 
@@ -40,6 +40,7 @@ def _ndi_tracker_class() -> Any:
     return NDITracker
 
 
+@takes(PARAMS)
 def open_ndi_tracker(role: str, params: dict, env: DeviceEnv) -> Tracker:
     """Factory for ``backend = "ndi"`` (see the module docstring)."""
     check_params(role, params, PARAMS)

@@ -23,7 +23,7 @@ import numpy as np
 
 from surgapp.devices.arm_settings import arm_settings
 from surgapp.devices.base import Robot
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.safety import GuardedMotion, MotionGuard, MotionStopped, WorkspaceBox
 from surgapp.errors import ConfigError, DeviceError, MotionRefused
 
@@ -263,6 +263,7 @@ DVRK_PARAMS: dict[str, type] = {"arm": str, "allow_motion": bool, "workspace": l
                                 "prefix": str, "base_pose": list, "node": str, "connect_timeout": float}
 
 
+@takes(DVRK_PARAMS)
 def open_dvrk_psm(role: str, params: dict, env: DeviceEnv) -> DvrkPsm:
     """Factory for ``backend = "dvrk"``: ``arm`` (ROS namespace, default "PSM1"), ``allow_motion``,
     ``workspace``, ``max_age``, ``prefix``, ``base_pose``, ``node``, ``connect_timeout`` (s)."""
@@ -353,6 +354,7 @@ FRANKA_PARAMS: dict[str, type] = {"host": str, "allow_motion": bool, "workspace"
                                   "prefix": str, "base_pose": list, "tool_link": str, "home": list}
 
 
+@takes(FRANKA_PARAMS)
 def open_franka(role: str, params: dict, env: DeviceEnv) -> Franka:
     """Factory for ``backend = "franka"``: ``host`` (FCI address, required), ``allow_motion``, ``workspace``,
     ``max_age``, ``prefix``, ``base_pose``, ``tool_link``, ``home`` (7 joints)."""

@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from surgapp.devices.arm_settings import T_from_param, arm_settings
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.safety import MotionGuard, WorkspaceBox
 from surgapp.errors import ConfigError
 from surgapp.kinematics.fk import body_indices
@@ -117,6 +117,7 @@ PARAMS: dict[str, type] = {
 }
 
 
+@takes(PARAMS)
 def open_sim_panda(role: str, params: dict, env: DeviceEnv) -> SimPanda:
     """Factory for ``backend = "sim-panda"``.
 

@@ -27,7 +27,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from surgapp.devices.arm_settings import T_from_param, arm_settings
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.devices.safety import MotionGuard, WorkspaceBox
 from surgapp.errors import ConfigError, MotionRefused
 from surgapp.kinematics.dh import (DH_FIELDS, JAW_MAX_VELOCITY, OFFSET_PRESETS, PSM_JAW_LIMITS, DHTable,
@@ -207,6 +207,7 @@ def _explicit_offsets(value: dict, role: str) -> dict[int, dict[str, float]]:
     return out
 
 
+@takes(PARAMS)
 def open_sim_psm(role: str, params: dict, env: DeviceEnv) -> SimPsm:
     """Factory for ``backend = "sim-psm"``.
 

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from surgapp.devices.base import ToolSample, Tracker, TrackerSample
-from surgapp.devices.factory import DeviceEnv, check_params
+from surgapp.devices.factory import DeviceEnv, check_params, takes
 from surgapp.errors import ConfigError, DeviceError
 from surgapp.validation import nearest
 from surgapp.sim import params as V
@@ -202,6 +202,7 @@ class SimTracker(Tracker):
         return TrackerSample(t, tools)
 
 
+@takes(_PARAMS)
 def open_sim_tracker(role: str, params: dict, env: DeviceEnv) -> SimTracker:
     """Factory for ``backend = "sim"`` trackers (see the module docstring for the parameters)."""
     check_params(role, params, _PARAMS)
