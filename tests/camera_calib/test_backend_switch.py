@@ -128,3 +128,12 @@ def test_without_a_switch_a_foreign_key_is_still_refused(tmp_path, folder):
                        f"cols = 9, rows = 6, square_length_m = 0.025}}\n")
     with pytest.raises(ConfigError, match=r"devices\.camera\.width \(line 7\): unknown parameter"):
         run_session(load_session(str(session)), out=tmp_path / "run")
+
+
+def test_surgapps_own_backends_declare_their_parameters():
+    """So a --set backend switch can drop the keys the new backend does not take (outside backends may not)."""
+    from surgapp.devices.factory import BACKENDS, KINDS, backend_params
+    for kind in KINDS:
+        for name in BACKENDS[kind]:
+            if BACKENDS[kind][name].startswith("surgapp."):
+                assert backend_params(kind, name), f"{kind}.{name} does not declare its parameters with takes()"
