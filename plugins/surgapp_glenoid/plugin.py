@@ -340,10 +340,13 @@ class GlenoidPlugin(Plugin):
 
 def _sampling_conditions(protocol: Protocol) -> dict:
     """What the workspace sampling ran under (results.json "conditions"; a reused sampling must match it)."""
-    # "ground_truth_registered": the grid board is registered once per dataset (ground_truth.register_board);
-    # samplings made before graded each view by its own grid and are not reused
+    # "ground_truth_registered": the grid board is registered once per dataset (ground_truth.register_board) from
+    # views at two camera rolls (protocol.REGISTRATION_ROLLS_DEG); samplings made before (each view graded by its
+    # own grid, or a registration from unrolled views, ~1 mm off) are not reused
+    from .protocol import REGISTRATION_ROLLS_DEG
+    registered = {"rolls_deg": list(REGISTRATION_ROLLS_DEG)} if protocol.errors.ground_truth == "grid" else False
     return {"datasets": [d.to_json() for d in protocol.datasets],
-            "error_sources": asdict(protocol.errors) | {"ground_truth_registered": protocol.errors.ground_truth == "grid"},
+            "error_sources": asdict(protocol.errors) | {"ground_truth_registered": registered},
             "camera": protocol.camera.to_json(), "grid": asdict(protocol.grid)}
 
 

@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError, MotionRefused
-from surgapp.geometry import compose, invert
+from surgapp.geometry import compose, invert, make_T
 from surgapp.session.sweep import SweepConfig, SweepRunner, Unit, unit_seed
 from surgapp.session.workers import process_pool
 
@@ -59,10 +60,15 @@ MIN_TRAIN_PER_CLASS = 3
 
 #: Frames per registration view.  The views are the nearest layer's corner, edge-middle and centre positions
 #: (9), so the board is seen from every side the wound's edge leaves open, from as close as the workspace
-#: goes: the calibration's principal-point and focal errors turn into a board position error that grows
-#: with the distance (measured in glenoid-sim's scene: 1.0 mm from the 0.35 and 0.6 m layers together, 0.1 mm
-#: with the exact calibration).
-REGISTRATION_FRAMES = 2
+#: goes, each twice: with the camera as the sampling holds it and rolled half a turn about its optical axis
+#: (:data:`REGISTRATION_ROLLS_DEG`).  The calibration's principal-point error tilts every view's line of
+#: sight the same way in the camera's frame, so views that all hold the camera the same way shift the fitted
+#: board by its distance times that angle (measured: 0.97 mm in glenoid-sim's scene, 1.15 mm in a 0.4 m
+#: test layer; 0.1 mm with the exact calibration); the rolled views tilt it the opposite way in the world
+#: and the fit cancels it.
+REGISTRATION_FRAMES = 1
+#: Camera rolls (deg, about its optical axis) of each registration position; see :data:`REGISTRATION_FRAMES`.
+REGISTRATION_ROLLS_DEG = (0.0, 180.0)
 
 
 @dataclass(frozen=True)
@@ -424,9 +430,17 @@ TABLE3_RULES = ("rejected_at_start", "lower_ranked")
 
 
 def registration_positions(grid: SamplingGrid) -> list[Position]:
-    """The registration views: corners, edge middles and centre of the nearest layer."""
+    """The registration views: corners, edge middles and centre of the nearest layer, each with the camera at
+    every roll of :data:`REGISTRATION_ROLLS_DEG` (the same viewpoint; ``col`` numbers the views apart)."""
     keep = {0, (grid.grid - 1) // 2, grid.grid - 1}
-    return [p for p in positions(grid) if p.layer == 0 and p.row in keep and p.col in keep]
+    out = []
+    for p in positions(grid):
+        if p.layer != 0 or p.row not in keep or p.col not in keep:
+            continue
+        for k, roll in enumerate(REGISTRATION_ROLLS_DEG):
+            T = compose(p.T(), make_T(Rotation.from_euler("z", roll, degrees=True).as_matrix(), np.zeros(3)))
+            out.append(replace(p, col=p.col + k * grid.grid, T_A_cam=as_tuple(T)))
+    return out
 
 
 def training_cell(arr: dict[str, np.ndarray], dataset: str, configuration: str) -> np.ndarray:

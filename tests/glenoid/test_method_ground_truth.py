@@ -113,3 +113,35 @@ def test_registration_from_many_strips_beats_one_strip_and_meets_the_ground_trut
 def test_registration_without_any_sighting_is_a_clear_error(synth):
     with pytest.raises(GroundTruthError, match="not seen .* in any registration view"):
         register_board([], synth.K, None)
+
+
+def _registration_error(grid, synth, K_pipeline, rolls_deg):
+    """The board registered from the 9 views of a 3 x 3 layer 0.4 m away (+-5 deg, as the tiny run's), each at
+    every roll in ``rolls_deg``, rendered with the true K and fitted with ``K_pipeline``: its error (deg, mm)."""
+    from scipy.spatial.transform import Rotation
+    w, h = grid.size_m
+    T_world_board = make_T(np.eye(3), [0.5, 0.0, 0.0])
+    sightings = []
+    for tilt in (-5, 0, 5):
+        for yaw in (-5, 0, 5):
+            for roll in rolls_deg:
+                R_roll = make_T(Rotation.from_euler("z", roll, degrees=True).as_matrix(), np.zeros(3))
+                T_cam_board = compose(invert(R_roll), synth.look_at(0.4, tilt, yaw, (w / 2, h / 2, 0.0)))
+                obj, img, _ = grid.sighting(_render_board(grid, T_cam_board, synth))
+                sightings.append(Sighting(compose(T_world_board, invert(T_cam_board)), obj, img))
+    reg = register_board(sightings, K_pipeline, None, n_views=len(sightings))
+    return pose_errors(reg.T_world_board, T_world_board)
+
+
+def test_registration_at_two_camera_rolls_cancels_the_calibrations_principal_point_error(grid, synth):
+    """A calibration whose principal point is 1.8 px off tilts every view's line of sight the same way in the
+    camera: views that all hold the camera the same way shift the fitted board by ~distance x angle (1.2 mm at
+    0.4 m); the product's rolled views (protocol.REGISTRATION_ROLLS_DEG) tilt it the opposite way and cancel it."""
+    from surgapp_glenoid.protocol import REGISTRATION_ROLLS_DEG
+    K_pipeline = synth.K.copy()
+    K_pipeline[0, 2] += 1.5
+    K_pipeline[1, 2] -= 1.0
+    _, unrolled = _registration_error(grid, synth, K_pipeline, (0.0,))
+    _, rolled = _registration_error(grid, synth, K_pipeline, REGISTRATION_ROLLS_DEG)
+    assert unrolled > 0.8  # ~0.4 m x 1.8 px / 615 px
+    assert rolled < 0.3 and rolled < unrolled / 4
