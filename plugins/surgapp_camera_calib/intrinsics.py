@@ -96,10 +96,13 @@ def calibrate_capture(capture: Capture, config: dict) -> CalibrationOutcome:
         if capture.stats.frames_with_board == 0:
             raise ConfigError(nothing_found_message(capture.spec, capture.stats))
     if len(views) < config["min_views"]:
+        cut = config["max_frames"] and capture.stats.frames >= config["max_frames"]
         raise ConfigError(f"only {len(views)} usable board view{'s' if len(views) != 1 else ''} in "
                           f"{capture.stats.frames} frames (the board was seen in {capture.stats.frames_with_board}); "
-                          f"at least {config['min_views']} are needed: show the board in more poses (tilted, near "
-                          f"and far, across the image) or lower params.min_views")
+                          f"at least {config['min_views']} are needed: "
+                          + (f"params.max_frames = {config['max_frames']} stopped the capture, set it to 0 to use "
+                             f"the whole stream" if cut else "show the board in more poses (tilted, near and far, "
+                                                             "across the image) or lower params.min_views"))
     return calibrate_views([v.object_points for v in views], [v.image_points for v in views], capture.stats.size,
                            model=config["model"], reject_factor=config["reject_factor"],
                            min_views=config["min_views"])

@@ -137,3 +137,12 @@ def test_surgapps_own_backends_declare_their_parameters():
         for name in BACKENDS[kind]:
             if BACKENDS[kind][name].startswith("surgapp."):
                 assert backend_params(kind, name), f"{kind}.{name} does not declare its parameters with takes()"
+
+
+def test_a_frame_limit_that_cut_the_video_short_is_named(tmp_path):
+    video = make_video(tmp_path / "board.mp4", poses=8, seed=23)
+    overrides = ["devices.camera.backend=\"playback\"", f"devices.camera.path={json.dumps(str(video))}", BOARD_SET,
+                 "params.max_frames=12"]
+    outcome = run_session(load_session(str(REPO / "sessions" / "camera-calib-sim.toml"), overrides), out=tmp_path / "r")
+    assert outcome.status == "failed" and outcome.error_kind == "config"
+    assert "params.max_frames = 12 stopped the capture, set it to 0" in outcome.error
