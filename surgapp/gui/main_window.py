@@ -604,8 +604,14 @@ class MainWindow(QMainWindow):
                                   f"frame {bg.index}")
         painted = [p for p in self.ar_view.painted if time.monotonic() - p.at <= 1.0]
         ages = sorted(p.latency_s for p in painted if p.latency_s is not None)
-        self.fps_label.setText(f"view {len(painted)} Hz" + (f" · {ages[len(ages) // 2] * 1000:.0f} ms behind"
-                                                               if ages else ""))
+        text = f"view {len(painted)} Hz" + (f" · {ages[len(ages) // 2] * 1000:.0f} ms behind" if ages else "")
+        # a live camera's pictures come faster than the plugin's overlays: say how often and how old those are
+        overlaid = [p for p in painted if p.overlay_index is not None and p.overlay_index != p.index]
+        if overlaid:
+            old = sorted(p.overlay_age_s for p in overlaid if p.overlay_age_s is not None)
+            text += f" · overlays {len({p.overlay_index for p in painted})} Hz" + \
+                (f", {old[len(old) // 2] * 1000:.0f} ms old" if old else "")
+        self.fps_label.setText(text)
 
     # ------------------------------------------------------------------------------------------ rerun
     def open_in_rerun(self) -> None:
