@@ -153,7 +153,7 @@ def _refine(T0: np.ndarray, views: list[_View], radius: float, arc: float, wire:
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
 
-    end = wire / (2 * radius)  # thinning stops half a wire width short of each flat end
+    end = wire / radius  # the thinned, centroided skeleton stops about a wire width short of each flat end
     phi = np.linspace(-arc / 2 + end, arc / 2 - end, 60)
     model = np.column_stack([radius * np.cos(phi), radius * np.sin(phi), np.zeros_like(phi)])
     r0 = Rotation.from_matrix(T0[:3, :3]).as_rotvec()

@@ -103,4 +103,4 @@ def test_needle_found_on_the_stereo_endoscope_lies_on_the_true_wire():
             T_true = frames.lookup(cams[0].frame, "needle", stamp=left.stamp)
             line = (T_true[:3, :3] @ model.centre_line(721).T).T + T_true[:3, 3]
             errors.append(1000 * np.min(np.linalg.norm(line - seen.grasp_C, axis=1)))
-    assert max(errors) < 2.5 and np.mean(errors) < 1.5, errors
+    assert max(errors) < 2.0 and np.mean(errors) < 1.0, errors
