@@ -154,7 +154,10 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     probe = {"next": None}
 
     def tick() -> None:
-        if "start" in cpu:
+        if "start" not in cpu and shown and time.monotonic() >= shown[0][0] + WARMUP_S:
+            now = time.monotonic()  # the span the rates are measured over: from a second after the first frame
+            cpu.update(start=thread_cpu(), last=thread_cpu(), t=now, t_last=now)
+        elif "start" in cpu:
             cpu["last"].update(thread_cpu())  # threads that end before the run does keep their last figure
             cpu["t_last"] = time.monotonic()
         now = time.monotonic()
@@ -187,8 +190,6 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
             return
         win.sink.subscribe(on_scene)
         outcome["worker"] = win.worker
-        QTimer.singleShot(int(1000 * WARMUP_S), lambda: cpu.update(start=thread_cpu(), last=thread_cpu(),
-                                                                   t=time.monotonic(), t_last=time.monotonic()))
         timer.start()
 
     win.run_finished.connect(finished)
@@ -313,7 +314,8 @@ def cpu_share(cpu: dict) -> dict:
 
 def cpu_per_frame(cpu: dict, painted: list, shown: list, plugin_s: dict) -> dict:
     """CPU ms per frame each role handled in the measured span: the camera reader per camera frame, the
-    view (preparer, GUI thread, X server) per painted frame, the plugin per frame it showed."""
+    view's preparer per painted frame, the plugin per frame it showed.  (The GUI thread's work is mostly
+    per second, not per frame: its paint is ``paint_ms_median``, the world view's redraws are counted.)"""
     if "start" not in cpu:
         return {}
     t0, t1 = cpu["t"], cpu["t_last"]
@@ -322,8 +324,7 @@ def cpu_per_frame(cpu: dict, painted: list, shown: list, plugin_s: dict) -> dict
     n_cam = sum(1 for t, _ in shown if t0 <= t <= t1)
     n_view = sum(1 for p in painted if t0 <= p.at <= t1)
     n_plugin = sum(1 for _, t in plugin_s.values() if t0 <= t <= t1)
-    per = {"camera reader": n_cam, "view preparer": n_view, "GUI thread": n_view, "X server": n_view,
-           "plugin": n_plugin}
+    per = {"camera reader": n_cam, "view preparer": n_view, "plugin": n_plugin}
     return {role: 10 * share.get(role, 0.0) * span / max(1, n) for role, n in per.items()}
 
 
@@ -421,8 +422,8 @@ def stage_costs(size: str, recordings: Path, out: Path) -> int:
 
 def report(results: dict[str, dict]) -> None:
     print(f"uptime: {os.popen('uptime').read().strip()}")
-    print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; frames whose "
-          "time passed while the plugin was busy are skipped, as a live camera drops them)")
+    print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; read on its own "
+          "thread, it skips only frames whose time passed while it was still decoding the one before)")
     print(f"{'size':>9} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
           f"{'view':>12} {'prepare':>8} {'paint':>6} {'overlay fps':>11} {'overlay age':>12} {'plugin':>7} "
           f"{'overlay renders':>15} {'event p95/max':>14}")
@@ -443,9 +444,9 @@ def report(results: dict[str, dict]) -> None:
             print(f"{size} CPU in the live run, % of one core: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
                   + f"; total {sum(per.values()):.0f} of 200")
             fr = r.get("cpu_ms_per_frame", {})
-            view = sum(fr.get(k, 0.0) for k in ("camera reader", "view preparer", "GUI thread", "X server"))
             print(f"{size} CPU ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in fr.items())
-                  + f"; the view's chain {view:.1f} ms = {3 * view:.0f} % of a core at 30 fps")
+                  + f"; GUI thread: paint {r['paint_ms_median']:.1f} ms wall per frame, "
+                  f"{r['world_view_redraws']} world view redraws at {r['world_view_cpu_ms_median']:.1f} ms CPU")
     for size, r in results.items():
         st = r.get("stages_cpu_ms", {})
         for design, label in (("old", "before (one VTK widget, all on the GUI thread)"),
