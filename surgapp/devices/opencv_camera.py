@@ -94,6 +94,7 @@ class OpenCVCamera(Camera):
         self._approximate = approximate_intrinsics
         self._is_file = _is_file_source(self.source)
         self.latest = (not self._is_file) if latest is None else latest
+        self.live = self.latest  # a device or stream: a view may show every frame (surgapp.devices.live)
         self.calibration: CameraCalibration | None = None
         self._cap: Any = None
         self._thread: threading.Thread | None = None
