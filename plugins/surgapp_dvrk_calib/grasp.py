@@ -44,19 +44,28 @@ class GraspTrial:
                                                "aim_error_mm")}
 
 
+#: approach tilts (about the wire's tangent) tried in turn when the wrist cannot point straight into the plane
+TILTS_DEG = (0.0, 25.0, -25.0, 45.0, -45.0)
+
+
 def grasp_poses(T_P_needle: np.ndarray, radius: float) -> list[np.ndarray]:
-    """Tool-tip (jaw pivot) poses grasping the wire at the needle frame's +x point: the jaw's z into the
-    needle's plane (against its normal, which faces the camera), closing (tip y) along the radius, the wire
-    along tip x; the two rolls 180 degrees apart."""
+    """Tool-tip (jaw pivot) poses grasping the wire at the needle frame's +x point, the wire along tip x
+    (across the jaws) at ``GRASP_DEPTH`` along tip z: first with z into the needle's plane (against its
+    normal, which faces the camera) and the jaws closing (tip y) along the radius, then tilted about the wire
+    by ``TILTS_DEG``; each in the two rolls 180 degrees apart."""
     x_n, z_n = T_P_needle[:3, 0], T_P_needle[:3, 2]
     p = T_P_needle[:3, 3] + radius * x_n
     out = []
-    for sign in (1.0, -1.0):
-        z, y = -z_n, sign * x_n
-        T = np.eye(4)
-        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
-        T[:3, 3] = p - GRASP_DEPTH * z
-        out.append(T)
+    for tilt in np.radians(TILTS_DEG):
+        for sign in (1.0, -1.0):
+            z0, y0 = -z_n, sign * x_n
+            x = np.cross(y0, z0)
+            y = math.cos(tilt) * y0 + math.sin(tilt) * z0  # turned about x: the wire stays across the jaws
+            z = np.cross(x, y)
+            T = np.eye(4)
+            T[:3, :3] = np.column_stack([x, y, z])
+            T[:3, 3] = p - GRASP_DEPTH * z
+            out.append(T)
     return out
 
 
