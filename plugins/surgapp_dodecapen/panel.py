@@ -2,13 +2,22 @@
 
 The GUI calls ``create(main_window)``, ``update_scene(scene)`` on each view refresh and ``update_results``
 when a run ends.  It reads the plugin's typed ``dodecapen/state`` Status by field name (nothing parsed).
+The jaws button (key ``J`` anywhere in the window) opens and closes the virtual instrument's jaws in the
+running session (``controls.JAW_KEY``).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+from PySide6.QtCore import Qt
+from PySide6.QtGui import QKeySequence, QShortcut
+from PySide6.QtWidgets import QLabel, QPushButton, QVBoxLayout, QWidget
+
+from surgapp_dodecapen.controls import JAW_KEY
+
+#: the key that opens / closes the jaws
+JAW_SHORTCUT = "J"
 
 
 class DodecapenPanel(QWidget):
@@ -16,8 +25,16 @@ class DodecapenPanel(QWidget):
         super().__init__(parent)
         self.status = QLabel("no run yet")
         self.summary = QLabel("")
+        self.jaws = QPushButton(f"jaws open ({JAW_SHORTCUT})")
+        self.jaws.setCheckable(True)
+        self.jaws.setChecked(JAW_KEY.is_open())
+        self.jaws.toggled.connect(JAW_KEY.set)
+        self.shortcut = QShortcut(QKeySequence(JAW_SHORTCUT), parent if parent is not None else self)
+        self.shortcut.setContext(Qt.ShortcutContext.ApplicationShortcut)
+        self.shortcut.activated.connect(self.jaws.toggle)
         layout = QVBoxLayout(self)
         layout.addWidget(self.status)
+        layout.addWidget(self.jaws)
         layout.addWidget(self.summary)
 
     def update_scene(self, scene: Any) -> None:

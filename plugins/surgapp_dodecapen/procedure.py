@@ -18,10 +18,11 @@ import numpy as np
 from surgapp.errors import ConfigError, EndOfStream
 from surgapp.plugin import Results
 from surgapp.plugin.visuals import Status, Text
-from surgapp.vision.detection import make_detector, refine_corners_on_edges
+from surgapp.vision.detection import debias_marker_corners, make_detector, marker_bits, refine_markers_on_edges
 from surgapp.vision.filters import PoseKalmanFilter
 
 from surgapp_dodecapen import evaluation
+from surgapp_dodecapen.controls import JAW_KEY
 from surgapp_dodecapen.instrument import (InstrumentMapping, InstrumentSettings, draw_tool, tool_visuals)
 from surgapp_dodecapen.object_calibration import View, calibrate, corner_errors
 from surgapp_dodecapen.pen_model import PenModel, load_model, nominal_model, save_model
@@ -103,7 +104,8 @@ class Procedure:
         if c["model"] != "calibrate":
             return load_model(c["model"])
         self._stage("turning", CALIB_DISTANCE_M)
-        detector = make_detector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, c["dictionary"])), c["refine"])
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, c["dictionary"]))
+        detector = make_detector(dictionary, c["refine"])
         views = []
         for frame in self._frames(c["calibration_frames"]):
             gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
@@ -111,8 +113,13 @@ class Procedure:
             if ids is None:
                 continue
             cs = [c4.reshape(4, 2).astype(np.float64) for c4 in corners]
-            if c["refine"] == "edges":
-                cs = [refine_corners_on_edges(gray, c4, frame.K, frame.dist) for c4 in cs]
+            if c["refine"] == "edges":  # as tracking does: fitted on the edges, the edge shift corrected
+                refined = refine_markers_on_edges(gray, np.array(cs), frame.K, frame.dist)
+                known = [k for k, m in enumerate(ids.reshape(-1)) if int(m) < len(dictionary.bytesList)]
+                if known:
+                    bits = np.array([marker_bits(dictionary, int(ids.reshape(-1)[k])) for k in known])
+                    refined[known] = debias_marker_corners(gray, refined[known], bits)[0]
+                cs = list(refined)
             views.append(View(tuple(int(i) for i in ids.reshape(-1)), np.array(cs)))
             self._record_image("dodecapen/camera", frame, cs, ids.reshape(-1), None, None)
         cal = calibrate(views, self.K, self.dist, c["marker_size_m"], c["dictionary"],
@@ -200,6 +207,7 @@ class Procedure:
                     state = None
                     if out.T is not None:
                         tip = model.tip if model.tip is not None else np.zeros(3)
+                        mapping.jaw_key = JAW_KEY.is_open()  # the panel's key (GUI runs)
                         state = mapping.update(out.T, tip)
                         self.ctx.frames.set(self.config["incision_frame"], "instrument", state.T_world_instrument,
                                             stamp=frame.stamp, source="dodecapen")
@@ -412,7 +420,8 @@ class Procedure:
                                                         f"tip +-{sigma:.2f} mm")))
         items.append(Status(key="dodecapen/state", title="DodecaPen",
                             fields={"status": out.status, "markers": len(track.ids), "tip_sigma_mm": sigma,
-                                    "tracking_ms": track.ms, "lost": lost},
+                                    "tracking_ms": track.ms, "lost": lost,
+                                    "jaw_deg": state.jaw_deg if state is not None else 0.0},
                             level="error" if lost else "warn" if out.status == "predicting" else "ok"))
         sink.replace("dodecapen/", items)
         sink.show_frame(self.scope_frame_img if self.scope_frame_img is not None else frame)

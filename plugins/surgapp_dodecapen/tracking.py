@@ -1,12 +1,15 @@
 """Pen tracking (paper 002, III-C): markers -> correspondences on the model -> one pose with its uncertainty.
 
-Per frame: ArUco detection in a region of interest around the previous projection of the model (full-frame
-fallback when the pen is not found there), each marker's corners re-fitted on its edges (the core's
-``refine_corners_on_edges``: OpenCV's SUBPIX corners are biased ~0.2 px on rendered markers), every corner
-matched to the model, ``solve_pnp`` (SQPnP start, LM refinement) with markers seen nearly edge-on dropped,
-and with a single marker both IPPE solutions checked against the previous pose (a flip is rejected).
+Per frame: ArUco detection in a region of interest around the previous projection of the model, shrunk
+while its markers stay >= 30 px wide (full-frame fallback when the pen is not found there); markers seen
+nearly edge-on dropped (judged from the previous pose); the kept markers' corners re-fitted on their edges
+in one pass (the core's ``refine_markers_on_edges``: OpenCV's corners are biased ~0.2 px on rendered
+markers) and corrected for the edge shift measured on their own black borders (``debias_marker_corners``:
+a non-linear intensity response shrinks every black square by ~0.1 px, 0.8 mm of depth at 0.5 m); every
+corner matched to the model; SQPnP start and Levenberg-Marquardt refinement; with a single marker both
+IPPE solutions checked against the previous pose (a flip is rejected).
 
-Beyond the paper, each pose carries its covariance from the refinement's Jacobian (``pose_covariance``),
+Beyond the paper, each pose carries its covariance from the refinement's Jacobian (as ``pose_covariance``),
 propagated to the tip: the pen says when it is not to be trusted.
 """
 
@@ -19,7 +22,7 @@ import cv2
 import numpy as np
 
 from surgapp.geometry import invert
-from surgapp.vision.detection import make_detector, refine_markers_on_edges
+from surgapp.vision.detection import debias_marker_corners, make_detector, marker_bits, refine_markers_on_edges
 from surgapp.vision.pnp import PnPError, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
@@ -43,6 +46,7 @@ class TrackerSettings:
     threshold_windows: tuple[int, int] = (5, 15)
     # the search region's one window: markers there are 30-60 px wide (shrunk when larger), cells 5-10 px
     roi_threshold_window: int = 7
+    debias: bool = True  # correct the edge shift measured on each marker's border (``debias_marker_corners``)
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,7 @@ class PenTracker:
         refine = "none" if settings.refine == "edges" else settings.refine
         self.full_detector = _detector(d, refine, *settings.threshold_windows)
         self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window)
+        self.bits = {m: marker_bits(d, m) for m in model.ids}
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
@@ -156,18 +161,25 @@ class PenTracker:
         return ids, corners, gray, origin
 
     def _edge_refiner(self, gray: np.ndarray, origin: np.ndarray, max_move_px: float):
-        """A function refining (M, 4, 2) image corners on their edges in the grey region at ``origin``
-        (a fit moving a corner more than ``max_move_px`` is refused: OpenCV's corners are kept)."""
+        """A function refining (M, 4, 2) image corners of markers ``ids`` on their edges in the grey region at
+        ``origin`` (a fit moving a corner more than ``max_move_px`` is refused: OpenCV's corners are kept),
+        then correcting the edge shift measured on their borders (``debias_marker_corners``)."""
         K = self.K.copy()
         K[:2, 2] -= origin
-        return lambda m: refine_markers_on_edges(gray, m - origin, K, self.dist, max_samples=self.settings.edge_samples,
-                                                 max_move_px=max_move_px) + origin
+
+        def refine(corners: np.ndarray, ids: list[int]) -> np.ndarray:
+            c = refine_markers_on_edges(gray, corners - origin, K, self.dist, max_samples=self.settings.edge_samples,
+                                        max_move_px=max_move_px)
+            if self.settings.debias:
+                c, _ = debias_marker_corners(gray, c, np.array([self.bits[m] for m in ids]))
+            return c + origin
+        return refine
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
               roi: tuple | None, fallback: bool, refine=None) -> Track:
-        """The pose from detected markers: a first SQPnP on OpenCV's corners decides which markers to keep
-        (not too oblique), only those are refined (``refine``: (M, 4, 2) -> (M, 4, 2), None: as given), then
-        SQPnP again and Levenberg-Marquardt on the refined corners."""
+        """The pose from detected markers: the previous pose (or a first SQPnP on OpenCV's corners) decides
+        which markers to keep (not too oblique), only those are refined (``refine(corners (M, 4, 2), ids)``;
+        None: as given), then SQPnP and Levenberg-Marquardt on the refined corners."""
         c = np.array(corners, dtype=np.float64).reshape(-1, 4, 2)
 
         def lost(reason: str) -> Track:
@@ -177,7 +189,7 @@ class PenTracker:
             return lost("no marker of the pen detected")
         if len(ids) == 1:
             if refine is not None:
-                c = refine(c)
+                c = refine(c, ids)
             T, reason = self._single(ids[0], c[0], prior)
             if T is None:
                 return lost(reason)
@@ -199,7 +211,7 @@ class PenTracker:
         if 2 <= len(keep) < len(ids):
             use = keep
         if refine is not None:
-            c[use] = refine(c[use])
+            c[use] = refine(c[use], [ids[k] for k in use])
         obj = self.model.corners[[rows[k] for k in use]].reshape(-1, 3)
         img = c[use].reshape(-1, 2)
         try:

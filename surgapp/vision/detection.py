@@ -12,6 +12,8 @@ grid or single marker) and returns its points with their ids: what calibration a
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -139,6 +141,93 @@ def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     bad = (lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel
     good = ~bad.any(axis=1) & (np.abs(out - c).max(axis=(1, 2)) <= max_move_px)  # a far move: occlusion, blur
     return np.where(good[:, None, None], out, c)
+
+
+def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
+    """The (n, n) bits of a marker in its own orientation (row 0 at its top edge; 1 = white)."""
+    # the byte list is (bytes, 4 rotations); OpenCV reads it as one row of 4-channel bytes
+    return cv2.aruco.Dictionary.getBitsFromByteList(dictionary.bytesList[marker_id][None], dictionary.markerSize)
+
+
+def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,
+                          min_sites: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Corners corrected for the imaging's edge shift, measured on each marker's own black border.
+
+    A monotonic but non-linear intensity response (a camera's gamma, a renderer's filtering) or a symmetric
+    ink spread moves every half-level edge towards its dark (or bright) side by the same ``delta`` px: the
+    outer square of a black-bordered marker shrinks (grows) by ``delta`` on each side, which alone biases
+    its pose's depth by ``delta`` / (half its width) — 0.1 px is 0.8 mm at 0.5 m for a 20 mm marker.
+    Where a white bit touches the border, the border's inner edge moves the opposite way, so the border,
+    one cell wide by design, is measured ``2 delta`` too thin; against the cell predicted from the (shifted)
+    outer corners it is (5/3) ``delta`` off, which gives ``delta``.  Each edge line is then moved out by
+    ``delta``.  ``corners`` (M, 4, 2) in the markers' own orientation, ``bits`` (M, n, n) (``marker_bits``);
+    returns the corrected corners and ``delta`` (M,) px, each marker's mean over its sites (NaN where fewer
+    than ``min_sites`` sites measured: those markers take the others' mean, or stay as they are).
+    Hand-written: OpenCV's refinements assume a linear response and have no such correction.
+    """
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    bits = np.asarray(bits).reshape(len(c), bits.shape[-2], bits.shape[-1])
+    M, n = len(c), bits.shape[-1]
+    if M == 0:
+        return c.copy(), np.zeros(0)
+    side = n + 2.0
+    per_marker = [_border_sites(bits[m].tobytes(), n) for m in range(M)]
+    if not any(len(p) for p in per_marker):
+        return c.copy(), np.full(M, np.nan)
+    S = np.concatenate([np.column_stack([np.full(len(p), m), p]) for m, p in enumerate(per_marker) if len(p)])
+    mk = S[:, 0].astype(int)
+    edge = np.linspace(-0.2, 0.2, 17)  # cells across each edge: the outer edge at 0, the inner one at 1
+    t = np.concatenate([[-0.45, -0.35, -0.25, 1.25, 1.35, 1.45], [0.35, 0.45, 0.55, 0.65], edge, 1 + edge])
+    u = S[:, 1, None] + S[:, 3, None] * t
+    v = S[:, 2, None] + S[:, 4, None] * t
+    src = np.array([[0, 0], [side, 0], [side, side], [0, side]], dtype=np.float32)
+    h = np.array([cv2.getPerspectiveTransform(src, c[m].astype(np.float32)) for m in range(M)]).reshape(M, 9)[mk]
+    w = h[:, 6:7] * u + h[:, 7:8] * v + h[:, 8:9]
+    xy = np.empty(u.shape + (2,), np.float32)  # (S, T, 2) image px
+    xy[..., 0] = (h[:, 0:1] * u + h[:, 1:2] * v + h[:, 2:3]) / w
+    xy[..., 1] = (h[:, 3:4] * u + h[:, 4:5] * v + h[:, 5:6]) / w
+    prof = cv2.remap(gray, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    white, black = prof[:, :6].mean(axis=1), prof[:, 6:10].mean(axis=1)
+    mid = (white + black) / 2
+    outer, inner = prof[:, 10:27], prof[:, 27:]
+    rows = np.arange(len(S))
+    i_out = np.maximum(np.argmax(outer < mid[:, None], axis=1), 1)  # white -> black
+    i_in = np.maximum(np.argmax(inner >= mid[:, None], axis=1), 1)  # black -> white
+    o0, o1, n0, n1 = outer[rows, i_out - 1], outer[rows, i_out], inner[rows, i_in - 1], inner[rows, i_in]
+    ok = (white - black >= 20) & (o0 >= mid) & (o1 < mid) & (n0 < mid) & (n1 >= mid)
+    step = edge[1] - edge[0]
+    t_out = edge[i_out - 1] + (o0 - mid) / np.maximum(o0 - o1, 1e-6) * step
+    t_in = 1 + edge[i_in - 1] + (mid - n0) / np.maximum(n1 - n0, 1e-6) * step
+    cell_px = np.linalg.norm(xy[:, 1] - xy[:, 0], axis=1) / (t[1] - t[0])
+    delta_site = -0.6 * (t_in - t_out - 1.0) * cell_px
+    count = np.bincount(mk[ok], minlength=M)
+    delta = np.bincount(mk[ok], delta_site[ok], minlength=M) / np.maximum(count, 1)
+    delta[count < min_sites] = np.nan
+    fill = float(np.mean(delta[count >= min_sites])) if np.any(count >= min_sites) else 0.0
+    shift = np.where(count >= min_sites, delta, fill)
+    # move each edge out by shift: corner k (edges k-1 and k, outward unit normals a, b) moves by
+    # shift (a + b) / (1 + a.b)
+    e = c[:, [1, 2, 3, 0]] - c
+    nrm = np.stack([e[..., 1], -e[..., 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
+    inward = np.sign(np.sum(nrm * (c.mean(axis=1, keepdims=True) - c), axis=-1, keepdims=True))
+    nrm = -nrm * inward  # outward
+    a, b = nrm[:, [3, 0, 1, 2]], nrm
+    move = (a + b) / (1 + np.sum(a * b, axis=-1, keepdims=True))
+    return c + shift[:, None, None] * move, delta
+
+
+@functools.lru_cache(maxsize=4096)
+def _border_sites(bits: bytes, n: int) -> np.ndarray:
+    """Sites (u, v, du, dv) in cells on a marker's inner border edge next to its white bits, (du, dv) inward
+    across the border, three per bit (30, 50, 70 % along it, away from the bits' corners)."""
+    b = np.frombuffer(bits, dtype=np.uint8).reshape(n, n)
+    side, sites = n + 2.0, []
+    for a in (0.3, 0.5, 0.7):
+        sites += [(1 + j + a, 0.0, 0.0, 1.0) for j in np.flatnonzero(b[0])]
+        sites += [(1 + j + a, side, 0.0, -1.0) for j in np.flatnonzero(b[n - 1])]
+        sites += [(0.0, 1 + i + a, 1.0, 0.0) for i in np.flatnonzero(b[:, 0])]
+        sites += [(side, 1 + i + a, -1.0, 0.0) for i in np.flatnonzero(b[:, n - 1])]
+    return np.array(sites, dtype=np.float64).reshape(-1, 4)
 
 
 def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
