@@ -149,7 +149,8 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
         raise ConfigError(f"devices.{role}.record: expected a folder path (string), got {record!r}")
     module, attr = target.split(":")
     factory = getattr(importlib.import_module(module), attr)
-    if role in env.calibrates and "calibration" not in params and "approximate_intrinsics" in getattr(factory, "params", ()):
+    takes_approximate = "approximate_intrinsics" in getattr(factory, "params", ())
+    if role in env.calibrates and "calibration" not in params and takes_approximate:
         params["approximate_intrinsics"] = True  # what this run calibrates has no calibration yet
     device = factory(role, params, env)
     if record:

@@ -360,8 +360,9 @@ def _drop_foreign_keys(where: _Where, role: str, kind: str, table: dict, notes: 
         return table
     foreign = [k for k in table if k != "backend" and k not in takes and f"devices.{role}.{k}" not in where.set_keys]
     if foreign:
+        one = len(foreign) == 1
         notes.append(f"devices.{role}: --set backend = {backend!r}; the session file's {', '.join(foreign)} "
-                     f"{'is' if len(foreign) == 1 else 'are'} not {backend} parameters and {'was' if len(foreign) == 1 else 'were'} dropped")
+                     f"{'is' if one else 'are'} not {backend} parameters and {'was' if one else 'were'} dropped")
     return {k: v for k, v in table.items() if k not in foreign}
 
 
