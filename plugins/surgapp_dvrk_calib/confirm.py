@@ -113,11 +113,16 @@ CHANNEL = PanelChannel()
 
 def confirmer_for(ctx: Any, robot: Any, role: str = "psm") -> Callable[[SweepRequest], bool] | None:
     """None for an arm that needs no permission (a simulation); the panel's channel when the run has a view
-    (the GUI) and the arm may move; else the batch confirmer."""
+    (the GUI) and the arm may move; else the batch confirmer.  A real arm without ``allow_motion``: a
+    PluginError now, naming the switch (step 2 could not run anyway)."""
     guard = getattr(robot, "guard", None)
     if guard is None or not getattr(guard, "requires_permission", False):
         return None
-    batch = BatchConfirmer(getattr(guard, "allow_motion", False), role)
+    if not getattr(guard, "allow_motion", False):
+        raise PluginError(f"step 2 sweeps the real arm, and [devices.{role}] does not allow motion: set "
+                          f"allow_motion = true (or --set devices.{role}.allow_motion=true) once the workspace is "
+                          f"clear, or give a saved params.calibration_file to skip steps 1-2")
+    batch = BatchConfirmer(True, role)
     if getattr(ctx, "visuals", None) is None:
         return batch
 

@@ -187,6 +187,7 @@ def run(ctx: Any, config: dict) -> tuple[dict, dict]:
 def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict, calib: Any, T_Md_D: np.ndarray,
                    T_tip_Mt: np.ndarray, timer: Timer, results: dict) -> tuple:
     """Steps 1 and 2 (the offline part): g_McC, g_MpP, the identified table and the sweep samples."""
+    confirm = confirmer_for(ctx, robot)  # a real arm that may not move stops here, before step 1's handwork
     # --- step 1: the camera's marker
     t0 = time.perf_counter()
     ctx.progress.message("step 1: board seen by the camera and the tracker")
@@ -215,7 +216,6 @@ def _offline_steps(ctx: Any, config: dict, robot: Any, staging: Any, truth: dict
                                          insertions=tuple(config["sphere_insertions_m"]),
                                          arc_points=config["arc_points"], wrist_grid=config["wrist_grid"],
                                          random_poses=config["random_poses"], seed=ctx.seed)
-    confirm = confirmer_for(ctx, robot)
     sweep, dropped2 = step2_kinematics.collect(ctx, stops, frames_per_stop=config["frames_per_stop"], confirm=confirm)
     if confirm is not None:
         step2_kinematics.ask_before_moving(robot, "home", [robot.home_q], confirm)

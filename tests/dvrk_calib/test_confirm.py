@@ -120,3 +120,30 @@ def test_panel_shows_the_sweep_and_confirms_it(qtbot):
     assert got == [True]
     panel.poll()
     assert panel.confirm_button.isHidden()
+
+
+class _Guard:
+    def __init__(self, allow):
+        self.requires_permission, self.allow_motion = True, allow
+
+
+def test_confirmer_for_a_real_arm_batch_gui_and_sim():
+    real_off, real_on = type("R", (), {"guard": _Guard(False)})(), type("R", (), {"guard": _Guard(True)})()
+    sim = type("S", (), {"guard": type("G", (), {"requires_permission": False})()})()
+    batch_ctx = type("Ctx", (), {"visuals": None, "cancelled": lambda self: False})()
+    assert C.confirmer_for(batch_ctx, sim) is None
+    with pytest.raises(PluginError, match="allow_motion = true"):
+        C.confirmer_for(batch_ctx, real_off)  # before step 1: nothing could move anyway
+    assert isinstance(C.confirmer_for(batch_ctx, real_on), C.BatchConfirmer)
+    gui_ctx = type("Ctx", (), {"visuals": object(), "cancelled": lambda self: False})()
+    ask = C.confirmer_for(gui_ctx, real_on)
+    got = []
+    t = threading.Thread(target=lambda: got.append(ask(_request())))
+    t.start()
+    for _ in range(200):
+        if C.CHANNEL.pending is not None:
+            break
+        time.sleep(0.01)
+    C.CHANNEL.answer(False)  # the operator refuses
+    t.join(2)
+    assert got == [False]
