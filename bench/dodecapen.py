@@ -7,8 +7,9 @@ Renders 1280x720 frames of the simulated pen (22 mm dodecahedron, 20 mm DICT_4X4
 them with one thread (``cv2.setNumThreads(1)``) three ways, all given the pen's true marker layout and
 the true intrinsics (so only tracking differs):
 
-- ours: ``surgapp_dodecapen.tracking.PenTracker`` (region of interest, corners fitted on the marker edges,
-  SQPnP + LM, oblique markers dropped, single-marker flip rejection);
+- ours: ``surgapp_dodecapen.tracking.PenTracker`` (region of interest shrunk for detection, corners fitted on
+  the marker edges and corrected for the edge shift measured on the markers' borders, SQPnP + LM, oblique
+  markers dropped, single-marker flip rejection);
 - opencv: what a user writes first: ``ArucoDetector`` with default parameters, ``Board.matchImagePoints``
   and ``solvePnP`` (its default iterative method) on every detected corner;
 - sksurgery: scikit-surgeryarucotracker's ``ArUcoTracker`` with the pen as a rigid body.  It calls
@@ -16,9 +17,11 @@ the true intrinsics (so only tracking differs):
   ``imshowtk``: the shims below restore them for this benchmark only (install it with
   ``pip install --no-deps scikit-surgeryarucotracker``, the ``bench`` extra).
 
-Prints each method's median time per frame, mean translation / rotation error against the simulator's truth
+Prints each method's median time per frame (wall, and the thread's CPU time: under load the wall time
+mostly measures the other processes), mean translation / rotation error against the simulator's truth
 and the share of frames tracked, with ours' ratios to the others; ``--json PATH`` writes
-``{"ours": {"ms_median", "trans_mm_mean", "rot_deg_mean", "tracked_pct"}, "opencv": {...}, "sksurgery": {...}}``.
+``{"ours": {"ms_median", "cpu_ms_median", "trans_mm_mean", "rot_deg_mean", "tracked_pct"}, "opencv": {...},
+"sksurgery": {...}}``.
 """
 
 from __future__ import annotations
@@ -186,20 +189,24 @@ class SkSurgery:
 # ---------------------------------------------------------------------------------------------- run
 
 def measure(method, frames: list) -> dict:
-    times, trans, rot, tracked, last = [], [], [], 0, None
+    """Wall time per frame (the figure the targets name) and the thread's CPU time (what a loaded machine
+    distorts least), errors against the truth, frames tracked."""
+    times, cpu, trans, rot, tracked, last = [], [], [], [], 0, None
     for capture, _, img, T_true in frames:
         if capture != last:
             method.reset()
             last = capture
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         T = method(img)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         if T is not None:
             e = pose_error(T, T_true)
             tracked += 1
             trans.append(e.translation_mm)
             rot.append(e.rotation_deg)
     return {"ms_median": round(1000 * float(np.median(times)), 3),
+            "cpu_ms_median": round(1000 * float(np.median(cpu)), 3),
             "trans_mm_mean": round(float(np.mean(trans)), 4) if trans else None,
             "rot_deg_mean": round(float(np.mean(rot)), 4) if rot else None,
             "tracked_pct": round(100 * tracked / len(frames), 2)}
@@ -224,14 +231,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"sksurgery: not installed ({e}); pip install --no-deps scikit-surgeryarucotracker")
         for m in methods:
             results[m.name] = measure(m, frames)
-    print(f"{'method':<10} {'ms/frame':>9} {'trans mm':>9} {'rot deg':>8} {'tracked %':>9}")
+    print(f"load average after: {os.getloadavg()}")
+    print(f"{'method':<10} {'ms/frame':>9} {'cpu ms':>7} {'trans mm':>9} {'rot deg':>8} {'tracked %':>9}")
     for name, r in results.items():
-        print(f"{name:<10} {r['ms_median']:>9.2f} {r['trans_mm_mean'] or float('nan'):>9.3f} "
+        print(f"{name:<10} {r['ms_median']:>9.2f} {r['cpu_ms_median']:>7.2f} {r['trans_mm_mean'] or float('nan'):>9.3f} "
               f"{r['rot_deg_mean'] or float('nan'):>8.3f} {r['tracked_pct']:>9.1f}")
     ours = results["ours"]
     for name, r in results.items():
         if name != "ours" and r["trans_mm_mean"] and ours["trans_mm_mean"]:
-            print(f"ours vs {name}: {r['ms_median'] / ours['ms_median']:.1f}x faster, "
+            print(f"ours vs {name}: {r['ms_median'] / ours['ms_median']:.1f}x faster "
+                  f"({r['cpu_ms_median'] / ours['cpu_ms_median']:.1f}x in CPU time), "
                   f"{r['trans_mm_mean'] / ours['trans_mm_mean']:.1f}x lower translation error, "
                   f"{r['rot_deg_mean'] / ours['rot_deg_mean']:.1f}x lower rotation error")
     print("targets: ours <= 2.5 ms median, <= 0.2 mm / 0.2 deg; vs sksurgery >= 5x faster, >= 10x / 2.5x lower")

@@ -44,7 +44,7 @@ class DodecapenPlugin(Plugin):
         Param("max_frames", int, 0, "live tracking: stop after this many frames (0: until the stream ends)", min=0),
         Param("roi", bool, True, "search near the previous projection (full-frame fallback)"),
         Param("refine", str, "edges", "corner refinement", choices=REFINEMENTS),
-        Param("max_oblique_deg", float, 70.0, "drop markers seen more edge-on than this (others remaining)",
+        Param("max_oblique_deg", float, 65.0, "drop markers seen more edge-on than this (others remaining)",
               min=10.0, max=90.0, unit="deg"),
         Param("max_predict_s", float, 0.3, "the filter predicts through dropouts this long, then the pen is lost",
               min=0.0, unit="s"),

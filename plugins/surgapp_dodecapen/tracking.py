@@ -33,7 +33,10 @@ class TrackerSettings:
     roi: bool = True
     roi_margin: float = 0.35  # of the projected model's size, on each side
     refine: str = "edges"  # edges | subpix | contour | none
-    max_oblique_deg: float = 70.0  # markers seen more edge-on than this are dropped when others remain
+    # markers seen more edge-on than this are dropped when others remain: their corners are the noisiest
+    # (65 against 70 deg: 0.152 / 0.171 against 0.152 / 0.201 mm / deg on bench seed 0, 0.159 / 0.165 against
+    # 0.190 / 0.201 on seed 1)
+    max_oblique_deg: float = 65.0
     ambiguity_ratio: float = 0.6  # single marker: IPPE solutions closer than this ratio of errors are ambiguous
     max_flip_deg: float = 30.0  # single marker: a pose this far from the previous one is a flip
     sigma_px: float | None = None  # corner noise for the covariance (None: from the residuals)
