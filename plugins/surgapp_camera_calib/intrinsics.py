@@ -36,7 +36,8 @@ def run_intrinsics(ctx: Any, config: dict, role: str = "camera") -> Results:
     try:
         for frame, decision in frames_until(ctx.frames_of(role, config["max_frames"] or None), capture,
                                             config["max_views"]):
-            view.frame_status(frame, decision, len(capture.views), capture.selector.coverage)
+            view.frame_status(frame, decision, len(capture.views), capture.selector.coverage,
+                              capture.selector.covered)
     except (Cancelled, KeyboardInterrupt):  # a live capture ends when the user stops it: calibrate what we have
         if len(capture.views) < config["min_views"]:
             raise

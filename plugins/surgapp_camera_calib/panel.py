@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from PySide6.QtGui import QFontDatabase
 from PySide6.QtWidgets import (QAbstractItemView, QHBoxLayout, QHeaderView, QLabel, QPushButton, QTableWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
@@ -23,6 +24,8 @@ class CameraCalibPanel(QWidget):
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         self.capture = QLabel("no run yet")
+        self.coverage = QLabel("")  # the image area as the selector's grid: a cell is dark until a view covers it
+        self.coverage.setFont(QFontDatabase.systemFont(QFontDatabase.SystemFont.FixedFont))
         self.intrinsics = QLabel("")
         self.table = QTableWidget(0, len(COLUMNS))
         self.table.setHorizontalHeaderLabels(COLUMNS)
@@ -40,7 +43,7 @@ class CameraCalibPanel(QWidget):
         buttons.addWidget(self.drop_button)
         buttons.addStretch(1)
         layout = QVBoxLayout(self)
-        for w in (self.capture, self.intrinsics, self.table):
+        for w in (self.capture, self.coverage, self.intrinsics, self.table):
             layout.addWidget(w)
         layout.addLayout(buttons)
         layout.addWidget(self.edit_status)
@@ -53,6 +56,8 @@ class CameraCalibPanel(QWidget):
             still = "" if "still" not in f else (" board still" if f["still"] else " board moving")
             self.capture.setText(f"frame {f['frame']}: {f['views']} views, {f['coverage_pct']:.0f} % of the image "
                                  f"covered;{still} ({f.get('decision', '')})")
+            if "cells" in f:
+                self.coverage.setText(coverage_map(f["cells"]))
         result = scene.items.get("camera_calib/result")
         if result is not None:
             f = result.fields
@@ -96,6 +101,12 @@ class CameraCalibPanel(QWidget):
                 self.table.setItem(r, c, QTableWidgetItem(text))
         self.capture.setText(f"{results.get('frames', 0)} frames, board in {results.get('frames_with_board', 0)}, "
                              f"{len(views)} views, {results.get('coverage_pct', 0):.0f} % of the image covered")
+
+
+def coverage_map(cells: str) -> str:
+    """The selector's grid as text: one character per image cell, darker the fewer views reached it."""
+    shades = " ░▒▓█"
+    return "\n".join("".join(shades[min(int(c), 4)] * 2 for c in row) for row in cells.split("/"))
 
 
 def _intrinsics_text(f: dict, std: dict, rms: float, views: int, rejected: int) -> str:

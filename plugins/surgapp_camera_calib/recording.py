@@ -36,10 +36,15 @@ class CalibView:
         rec.log_points2d(f"{base}/corners", view.image_points, colors=[(0, 200, 0)], radii=1.5)
         rec.log_text("calib/log", f"view {n} taken at frame {frame.index}: {len(view.ids)} corners")
 
-    def frame_status(self, frame: Any, decision: Any, views: int, coverage: float) -> None:
+    def frame_status(self, frame: Any, decision: Any, views: int, coverage: float,
+                     covered: np.ndarray | None = None) -> None:
+        """The live Status; ``covered``: the selector's (rows, cols) count of kept views per image cell, sent as
+        ``cells`` (rows of digits 0-9 joined by "/") for the panel's coverage map."""
         if self.sink is None:
             return
         fields = {"frame": int(frame.index), "views": int(views), "coverage_pct": round(100 * coverage, 1)}
+        if covered is not None:
+            fields["cells"] = "/".join("".join(str(min(int(c), 9)) for c in row) for row in covered)
         if decision is not None:
             fields.update(still=bool(decision.still), decision=decision.reason)
         self.sink.put(Status("camera_calib/capture", "capture", fields))

@@ -146,3 +146,19 @@ def test_a_frame_limit_that_cut_the_video_short_is_named(tmp_path):
     outcome = run_session(load_session(str(REPO / "sessions" / "camera-calib-sim.toml"), overrides), out=tmp_path / "r")
     assert outcome.status == "failed" and outcome.error_kind == "config"
     assert "params.max_frames = 12 stopped the capture, set it to 0" in outcome.error
+
+
+def test_the_live_status_carries_the_coverage_grid(tmp_path):
+    from surgapp.plugin.visuals import VisualSink
+    video = make_video(tmp_path / "board.mp4", poses=8, seed=24)
+    sink = VisualSink()
+    overrides = ["devices.camera.backend=\"playback\"", f"devices.camera.path={json.dumps(str(video))}", BOARD_SET,
+                 "params.save_to=\"\""]
+    outcome = run_session(load_session(str(REPO / "sessions" / "camera-calib-webcam.toml"), overrides),
+                          out=tmp_path / "run", visuals=sink)
+    assert outcome.status == "completed", outcome.error
+    status = sink.snapshot().items["camera_calib/capture"]
+    rows = status.fields["cells"].split("/")
+    assert len(rows) == 6 and all(len(r) == 8 for r in rows)  # the selector's 8 x 6 grid
+    covered = sum(c != "0" for r in rows for c in r)
+    assert abs(100 * covered / 48 - status.fields["coverage_pct"]) < 0.2

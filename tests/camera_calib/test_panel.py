@@ -16,9 +16,10 @@ def test_panel_follows_the_capture_and_shows_the_result(qtbot):
     panel = getattr(importlib.import_module(module), attr)(None)
     qtbot.addWidget(panel)
     live = Status("camera_calib/capture", "capture", {"frame": 12, "views": 3, "coverage_pct": 41.7, "still": True,
-                                                      "decision": "taken"})
+                                                      "decision": "taken", "cells": "0120/0009"})
     panel.update_scene(Scene(items={"camera_calib/capture": live}))
     assert panel.capture.text() == "frame 12: 3 views, 42 % of the image covered; board still (taken)"
+    assert panel.coverage.text() == "  ░░▒▒  \n      ██"  # one character pair per cell, by views covering it
     results = {"K": [[615.1, 0, 322.4], [0, 613.2, 236.5], [0, 0, 1]], "rms_px": 0.0431, "views_used": 2,
                "views_rejected": 1, "std_intrinsics": {"fx": 0.16, "fy": 0.158, "cx": 0.17, "cy": 0.19},
                "warnings": [], "frames": 150, "frames_with_board": 140, "coverage_pct": 83.3,
