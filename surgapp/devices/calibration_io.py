@@ -31,8 +31,9 @@ def resolve_calibration(role: str, path: str | None, approximate: bool, size: tu
     if approximate:
         calib = approximate_calibration(size)
         log.warning("devices.%s: no calibration file; using an APPROXIMATE K from the image size %dx%d "
-                    "(60 deg field of view, no distortion). Poses and sizes will be wrong by the focal-length "
-                    "error: calibrate the camera for metric results.", role, *size)
+                    "(60 deg field of view, no distortion): poses and sizes are not metric until the camera is "
+                    "calibrated (`surgapp run camera-calib-webcam`, or camera_calib on photos or a video).",
+                    role, *size)
         return calib
     raise CalibrationError(f"devices.{role}: no camera calibration. Set calibration = \"path/to/camera.json\" "
                            f"(JSON or OpenCV YAML with camera_matrix, distortion_coefficients, image_width, "
