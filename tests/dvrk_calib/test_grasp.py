@@ -24,10 +24,10 @@ SESSION = Path(__file__).resolve().parents[2] / "sessions" / "dvrk-calib-sim.tom
 NEEDLE = {"name": "needle", "kind": "needle", "gripper": False, "collision": True, "xyz": [0.0, 0.0, -5.0]}
 
 
-def _env(bodies, seed=0):
+def _env(bodies, seed=0, renderer="tiny"):
     clock = SimClock()
     frames = FrameRegistry(clock=clock)
-    world = SimWorld.from_config({"bodies": bodies, "renderer": "tiny"}, seed=seed, frames=frames, clock=clock)
+    world = SimWorld.from_config({"bodies": bodies, "renderer": renderer}, seed=seed, frames=frames, clock=clock)
     return world, frames, DeviceEnv(frames=frames, clock=clock, seed=seed, world_factory=lambda: world)
 
 
@@ -86,7 +86,7 @@ def test_grasp_pose_puts_the_wire_across_the_jaws_at_the_grasp_depth():
 
 def test_needle_found_on_the_stereo_endoscope_lies_on_the_true_wire():
     cfg = tomllib.loads(SESSION.read_text())
-    world, frames, env = _env([b for b in cfg["sim"]["bodies"]], seed=3)
+    world, frames, env = _env([b for b in cfg["sim"]["bodies"]], seed=3, renderer="auto")
     cams = [open_device(role, "camera", {**cfg["devices"][role], "calibration": "truth"}, env)
             for role in ("camera", "camera_right")]
     staging = SimStaging(world, frames, np.random.default_rng(3), poi_board="poi_board", calib_board="calib_board",
