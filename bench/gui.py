@@ -23,6 +23,7 @@ handled within 50 ms.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shutil
@@ -157,7 +158,7 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
         if "start" not in cpu and shown and time.monotonic() >= shown[0][0] + WARMUP_S:
             now = time.monotonic()  # the span the rates are measured over: from a second after the first frame
             cpu.update(start=thread_cpu(), last=thread_cpu(), t=now, t_last=now)
-        elif "start" in cpu:
+        elif "start" in cpu and time.monotonic() - cpu["t_last"] >= CPU_SAMPLE_S:
             cpu["last"].update(thread_cpu())  # threads that end before the run does keep their last figure
             cpu["t_last"] = time.monotonic()
         now = time.monotonic()
@@ -226,7 +227,8 @@ def summarise(painted: list, shown: list, timer_late: list, event_s: list, win, 
     span = max(1e-9, t1 - t0)
     lat = sorted(p.latency_s * 1000 for p in disp if p.latency_s is not None)
     # the plugin's share: camera stamp to its show_frame, for the frames whose overlays were painted
-    overlay_frames = sorted({p.overlay_index for p in disp if p.overlay_index is not None})
+    overlay_frames = sorted({p.overlay_index for p in win.ar_view.overlays_painted
+                             if t0 <= p.at <= t1 + 0.2 and p.overlay_index is not None})
     plugin = sorted(plugin_s[i][0] * 1000 for i in overlay_frames if i in plugin_s)
     offered = {i: t for t, i in shown}
     view_ms = sorted((p.at - offered[p.index]) * 1000 for p in disp if p.index in offered)
@@ -283,21 +285,31 @@ def thread_cpu() -> dict:
     return out
 
 
+CPU_SAMPLE_S = 0.5  # thread CPU sampled this often on the GUI thread (reading /proc costs it ~1 ms)
+
+
 def _xserver_cpu(tick: int) -> float:
     """CPU seconds of the Xvfb serving this DISPLAY (0 when it is not ours to read)."""
-    display = os.environ.get("DISPLAY", "")
+    try:
+        fields = (Path("/proc") / str(_xserver_pid()) / "stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / tick
+    except (OSError, ValueError):
+        return 0.0
+
+
+@functools.lru_cache(maxsize=1)
+def _xserver_pid() -> int:
+    display = os.environ.get("DISPLAY", "").encode()
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
             cmd = (proc / "cmdline").read_bytes().split(b"\0")
-            if not cmd or not cmd[0].endswith(b"Xvfb") or display.encode() not in cmd:
-                continue
-            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / tick
         except OSError:
             continue
-    return 0.0
+        if cmd and cmd[0].endswith(b"Xvfb") and display in cmd:
+            return int(proc.name)
+    return 0
 
 
 def cpu_share(cpu: dict) -> dict:

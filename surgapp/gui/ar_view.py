@@ -6,15 +6,22 @@ frames queued behind each other.  Here
 
 - the run's VisualSink notifies ``offer`` (on the plugin's thread); the newest scene waits in a
   ``LatestSlot``, so stale frames are dropped, never queued;
-- a preparer thread turns it into what is shown: the picture at the viewport's size
-  (``surgapp.render.overlay.display_picture``, cv2 without the GIL) and the 3D overlay
-  (``OverlayRenderer``: EGL offscreen, re-rendered only when items or poses changed);
-- the GUI thread only paints two images and the text lines with QPainter, when the preparer signals.
+- a preparer thread turns it into the picture at the viewport's size
+  (``surgapp.render.overlay.display_picture``, cv2 without the GIL) and publishes it at once with the
+  newest 3D overlay there is;
+- an overlay thread renders the 3D overlay (``OverlayRenderer``: EGL offscreen, again only when items or
+  their poses changed, at the stamp of the frame the plugin computed them on) and publishes it over the
+  newest picture: a camera image never waits for a VTK render;
+- the GUI thread only paints two images and the text lines with QPainter, when either thread signals.
+
+A live camera's pictures (``Scene.overlay_frame``, see ``surgapp.devices.live``) come faster than the
+plugin's overlays: each paint records which frame's overlay it drew (``Painted.overlay_index``).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -51,8 +58,20 @@ class Prepared:
     small: np.ndarray | None  # the picture (BGR, view size) the world view's small copy is made from, on demand
     overlay_index: int | None = None  # the camera frame the overlays were computed on (a live camera's
     overlay_stamp: float | None = None  # picture is newer: Scene.overlay_frame); else the picture's own
+    intr: Any = None  # the display intrinsics the picture was prepared for (an overlay must match them)
     prepared_at: float = field(default_factory=time.monotonic)
     _keep: tuple = ()
+
+
+@dataclass(frozen=True)
+class _Overlay:
+    """A rendered 3D overlay: for which display intrinsics, its pixels, and the frame it belongs to."""
+
+    intr: Any
+    rgba: np.ndarray | None
+    image: QImage | None
+    index: int | None
+    stamp: float | None
 
 
 @dataclass(frozen=True)
@@ -84,16 +103,23 @@ class ARView(QWidget):
         self._newest: Prepared | None = None
         self._lock = threading.Lock()
         self._last_painted_image: tuple | None = None
+        self._last_painted_overlay: tuple | None = None
         self._last_offer: tuple[Scene, Any] | None = None
         self.painted: collections.deque[Painted] = collections.deque(maxlen=2000)
         self.paint_listeners: list[Any] = []  # fn(Painted) on the GUI thread (benchmarks)
+        # paints that showed a new overlay (with a new picture or over the one already there)
+        self.overlays_painted: collections.deque[Painted] = collections.deque(maxlen=2000)
         self.prepare_s: collections.deque[float] = collections.deque(maxlen=120)
         self.paint_s: collections.deque[float] = collections.deque(maxlen=120)
         self.errors: list[str] = []
         self.prepared.connect(self.update, Qt.ConnectionType.QueuedConnection)
         self._overlay = OverlayRenderer()
+        self.overlay_slot: LatestSlot[tuple] = LatestSlot()
+        self._overlay_latest: _Overlay | None = None  # the newest rendered overlay (overlay thread)
         self._thread = threading.Thread(target=self._prepare_loop, name="surgapp-ar-view", daemon=True)
+        self._overlay_thread = threading.Thread(target=self._overlay_loop, name="surgapp-ar-overlay", daemon=True)
         self._thread.start()
+        self._overlay_thread.start()
 
     # ------------------------------------------------------------------------------- any thread
     def offer(self, scene: Scene, frames: Any = None) -> None:
@@ -102,8 +128,8 @@ class ARView(QWidget):
         self.slot.put((scene, frames))
 
     def wait_idle(self, timeout: float = 5.0) -> bool:
-        """Wait until the newest offered scene is prepared (tests, screenshots)."""
-        return self.slot.wait_idle(timeout)
+        """Wait until the newest offered scene is prepared, its overlay included (tests, screenshots)."""
+        return self.slot.wait_idle(timeout) and self.overlay_slot.wait_idle(timeout)
 
     @property
     def viewport(self) -> Viewport | None:
@@ -127,9 +153,11 @@ class ARView(QWidget):
         return cur is not None and cur.camera is not None
 
     def shutdown(self) -> None:
-        """Stop the preparer thread (the window closes)."""
+        """Stop the preparer and overlay threads (the window closes)."""
         self.slot.close()
         self._thread.join(5.0)
+        self.overlay_slot.close()
+        self._overlay_thread.join(5.0)
 
     # --------------------------------------------------------------------------- preparer thread
     def _prepare_loop(self) -> None:
@@ -137,50 +165,94 @@ class ARView(QWidget):
         last_vp: Viewport | None = None
         last_overlays: tuple = ()
         picture: tuple[QImage, np.ndarray] | None = None
+        while True:
+            try:
+                got = self.slot.take(timeout=1.0)
+            except Closed:
+                return
+            if got is None:
+                continue
+            scene, frames = got
+            t0 = time.perf_counter()
+            try:
+                bg = scene.background
+                if bg is None:
+                    self._publish(Prepared(Viewport.fit(self._size, self._size), None, None,
+                                           _texts(scene), None, None, scene.camera_frame, frames, None))
+                    last_bg = None
+                    continue
+                h, w = bg.image.shape[:2]
+                vp = Viewport.fit(self._size, (w, h))
+                overlays = _overlay_keys(scene, bg)
+                if bg is not last_bg or vp != last_vp or overlays != last_overlays:
+                    arr = display_picture(bg, scene, vp)
+                    picture = (QImage(arr.data, vp.width, vp.height, arr.strides[0], QImage.Format.Format_BGR888),
+                               arr)
+                    last_bg, last_vp, last_overlays = bg, vp, overlays
+                intr = display_intrinsics(bg, vp)
+                of = scene.overlay_frame if scene.overlay_frame is not None else bg
+                self.overlay_slot.put((scene, frames, intr, of))
+                with self._lock:
+                    ov = self._overlay_latest
+                    if ov is not None and ov.intr != intr:
+                        ov = None  # rendered for another viewport: the next one comes
+                    self._newest = Prepared(vp, picture[0], None if ov is None else ov.image, _texts(scene),
+                                            getattr(bg, "index", None), getattr(bg, "stamp", None),
+                                            scene.camera_frame or bg.frame, frames, picture[1],
+                                            None if ov is None else ov.index, None if ov is None else ov.stamp,
+                                            intr, _keep=(picture[1], None if ov is None else ov.rgba))
+                self.prepared.emit()
+            except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the view goes on
+                text = f"{type(exc).__name__}: {exc}"
+                if text not in self.errors:
+                    self.errors.append(text)
+                    log.exception("AR view: preparing a frame failed")
+            finally:
+                self.prepare_s.append(time.perf_counter() - t0)
+
+    # ---------------------------------------------------------------------------- overlay thread
+    def _overlay_loop(self) -> None:
         try:
             while True:
                 try:
-                    got = self.slot.take(timeout=1.0)
+                    got = self.overlay_slot.take(timeout=1.0)
                 except Closed:
                     return
                 if got is None:
                     continue
-                scene, frames = got
-                t0 = time.perf_counter()
+                scene, frames, intr, of = got
                 try:
-                    bg = scene.background
-                    if bg is None:
-                        self._publish(Prepared(Viewport.fit(self._size, self._size), None, None,
-                                               _texts(scene), None, None, scene.camera_frame, frames, None))
-                        last_bg = None
-                        continue
-                    h, w = bg.image.shape[:2]
-                    vp = Viewport.fit(self._size, (w, h))
-                    overlays = _overlay_keys(scene, bg)
-                    if bg is not last_bg or vp != last_vp or overlays != last_overlays:
-                        arr = display_picture(bg, scene, vp)
-                        picture = (QImage(arr.data, vp.width, vp.height, arr.strides[0], QImage.Format.Format_BGR888),
-                                   arr)
-                        last_bg, last_vp, last_overlays = bg, vp, overlays
-                    intr = display_intrinsics(bg, vp)
-                    of = scene.overlay_frame if scene.overlay_frame is not None else bg
+                    before = self._overlay.renders
                     # poses at the stamp the plugin computed them on (a live picture is newer than that)
                     rgba = self._overlay.render(scene, frames, intr, getattr(of, "stamp", None))
-                    over = None if rgba is None else QImage(rgba.data, rgba.shape[1], rgba.shape[0], rgba.strides[0],
-                                                            QImage.Format.Format_RGBA8888_Premultiplied)
-                    self._publish(Prepared(vp, picture[0], over, _texts(scene), getattr(bg, "index", None),
-                                           getattr(bg, "stamp", None), scene.camera_frame or bg.frame, frames,
-                                           picture[1], getattr(of, "index", None), getattr(of, "stamp", None),
-                                           _keep=(picture[1], rgba)))
+                    latest = self._overlay_latest
+                    if latest is not None and latest.rgba is rgba and latest.intr == intr:
+                        if latest.index != getattr(of, "index", None) and self._overlay.renders == before:
+                            # the same pixels belong to a newer frame too (nothing moved): say so
+                            self._set_overlay(_Overlay(intr, rgba, latest.image, getattr(of, "index", None),
+                                                       getattr(of, "stamp", None)))
+                        continue
+                    image = None if rgba is None else QImage(rgba.data, rgba.shape[1], rgba.shape[0],
+                                                             rgba.strides[0], QImage.Format.Format_RGBA8888_Premultiplied)
+                    self._set_overlay(_Overlay(intr, rgba, image, getattr(of, "index", None), getattr(of, "stamp", None)))
                 except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the view goes on
                     text = f"{type(exc).__name__}: {exc}"
                     if text not in self.errors:
                         self.errors.append(text)
-                        log.exception("AR view: preparing a frame failed")
-                finally:
-                    self.prepare_s.append(time.perf_counter() - t0)
+                        log.exception("AR view: rendering the overlay failed")
         finally:
             self._overlay.close()
+
+    def _set_overlay(self, ov: "_Overlay") -> None:
+        """The newest overlay, and the newest picture with it (painted at the next paint)."""
+        with self._lock:
+            self._overlay_latest = ov
+            cur = self._newest
+            if cur is None or cur.picture is None or cur.intr != ov.intr:
+                return
+            self._newest = dataclasses.replace(cur, overlay=ov.image, overlay_index=ov.index,
+                                               overlay_stamp=ov.stamp, _keep=(cur._keep[0], ov.rgba))
+        self.prepared.emit()
 
     def _publish(self, prepared: Prepared) -> None:
         with self._lock:
@@ -219,12 +291,21 @@ class ARView(QWidget):
         finally:
             painter.end()
         self.paint_s.append(time.perf_counter() - t0)
-        if cur is not None and cur.index is not None and (cur.index, cur.stamp) != self._last_painted_image:
+        if cur is None or cur.index is None:
+            return
+        new_picture = (cur.index, cur.stamp) != self._last_painted_image
+        new_overlay = cur.overlay_index is not None and (cur.overlay_index, cur.overlay_stamp) != self._last_painted_overlay
+        if not (new_picture or new_overlay):
+            return
+        now = cur.frames.now() if cur.frames is not None and cur.stamp is not None else None
+        age = None if now is None or cur.overlay_stamp is None else now - cur.overlay_stamp
+        p = Painted(time.monotonic(), cur.index, cur.stamp, None if now is None else now - cur.stamp,
+                    cur.overlay_index, age)
+        if new_overlay:
+            self._last_painted_overlay = (cur.overlay_index, cur.overlay_stamp)
+            self.overlays_painted.append(p)
+        if new_picture:
             self._last_painted_image = (cur.index, cur.stamp)
-            now = cur.frames.now() if cur.frames is not None and cur.stamp is not None else None
-            age = None if now is None or cur.overlay_stamp is None else now - cur.overlay_stamp
-            p = Painted(time.monotonic(), cur.index, cur.stamp, None if now is None else now - cur.stamp,
-                        cur.overlay_index, age)
             self.painted.append(p)
             for fn in list(self.paint_listeners):
                 fn(p)

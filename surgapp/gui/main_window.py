@@ -38,6 +38,11 @@ REFRESH_HZ = 30
 WORLD_EVERY = 3  # the 3D world view redraws at most at 10 Hz (software GL on a CI machine is slow)
 PANELS_EVERY = 6  # frames tree and progress text at 5 Hz
 RENDER_DUTY = 0.25  # while a run is going, the world view may take at most this share of the GUI thread
+# While camera images stream (one painted this recently, s), the world view redraws right after an AR paint
+# and at most STREAM_WORLD_HZ: its redraw blocks the GUI thread (20-40 ms on software GL, textured targets
+# half of it), so each one can cost the AR view a camera frame.
+STREAMING_S = 0.25
+STREAM_WORLD_HZ = 2.0
 
 
 def session_dirs() -> list[Path]:
@@ -135,6 +140,8 @@ class MainWindow(QMainWindow):
         self.ar_title.setObjectName("viewTitle")
         self.ar_view = ARView(centre)
         self.ar_view.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
+        self.ar_view.paint_listeners.append(
+            lambda _: QTimer.singleShot(0, lambda: self._refresh_views(after_paint=True)))
         lay.addWidget(self.ar_title)
         lay.addWidget(self.ar_view, 1)
         self.setCentralWidget(centre)
@@ -566,13 +573,15 @@ class MainWindow(QMainWindow):
                 if msg:
                     self.status_label.setText(msg)
 
-    def _refresh_views(self, force: bool = False) -> None:
-        if self._tick % PANELS_EVERY == 0 or force:
+    def _refresh_views(self, force: bool = False, after_paint: bool = False) -> None:
+        if (self._tick % PANELS_EVERY == 0 and not after_paint) or force:
             self._note_frame(self.sink.snapshot())
         if self._closed or not (self._dirty or force):
             return
         t0 = time.perf_counter()
-        if not force and (t0 < self._next_render or self._tick % WORLD_EVERY):
+        streaming = bool(self.ar_view.painted) and time.monotonic() - self.ar_view.painted[-1].at < STREAMING_S
+        if not force and (t0 < self._next_render or (streaming and not after_paint) or
+                          (not streaming and self._tick % WORLD_EVERY)):
             return  # software GL is slow: back off so the AR view and the run keep their pace
         self._dirty = False
         scene = self.sink.snapshot()
@@ -586,7 +595,8 @@ class MainWindow(QMainWindow):
             self.frames_panel.refresh(self.frames)
         dt = time.perf_counter() - t0
         if self.worker is not None:
-            self._next_render = t0 + dt / RENDER_DUTY
+            self._next_render = t0 + max(dt / RENDER_DUTY, 1.0 / STREAM_WORLD_HZ if streaming and not force
+                                         else WORLD_EVERY / REFRESH_HZ)
         if self.plugin_panel is not None and hasattr(self.plugin_panel, "update_scene"):
             try:
                 self.plugin_panel.update_scene(scene)

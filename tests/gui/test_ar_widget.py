@@ -135,9 +135,11 @@ def test_a_live_picture_is_painted_with_the_overlays_of_the_frame_they_were_comp
         reg.set("cam", "tool", T, stamp=0.01 * i)
     items = {"p": Points("p", "tool", ((0.0, 0.0, 0.0),), color=(1, 1, 1), radius=0.01)}
     view.offer(Scene(dict(items), "cam", _frame(9), overlay_frame=_frame(3)), reg)
-    qtbot.waitUntil(lambda: bool(view.painted) and view.painted[-1].index == 9, timeout=10_000)
-    p = view.painted[-1]
-    assert (p.index, p.overlay_index) == (9, 3)
+    # the picture is painted at once, its overlay when rendered (on another thread): then with frame 3's
+    qtbot.waitUntil(lambda: bool(view.overlays_painted) and view.overlays_painted[-1].overlay_index == 3,
+                    timeout=10_000)
+    p = view.overlays_painted[-1]
+    assert (p.index, p.overlay_index) == (9, 3) and view.painted[-1].index == 9
     assert p.latency_s == pytest.approx(1.0 - 0.09) and p.overlay_age_s == pytest.approx(1.0 - 0.03)
     rgb = view.rgb()
     ys, xs = np.nonzero(rgb[:, :, 0] > 200)
