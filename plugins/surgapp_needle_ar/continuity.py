@@ -20,6 +20,7 @@ from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
 from surgapp.vision.filters import PoseKalmanFilter
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
+CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertainty is capped at these
 
 
 @dataclass(frozen=True)
@@ -31,11 +32,15 @@ class Prediction:
     sigma_rad: float
     age_s: float  # time since the last accepted pose
 
-    def cost(self, pose: CirclePose) -> float:
-        """Squared normalised distance of a candidate from the prediction (centre and normal)."""
-        dc = float(np.linalg.norm(pose.center - self.pose.center)) / self.sigma_m
+    def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
+        """Squared normalised distance of a candidate from the prediction (centre and normal); the centre's
+        offset across the line of sight counts ``1 / lateral`` as much."""
+        d = pose.center - self.pose.center
+        ray = self.pose.center / np.linalg.norm(self.pose.center)
+        along = float(d @ ray)
+        across = float(np.linalg.norm(d - along * ray)) / lateral
         dn = normal_angle(pose.normal, self.pose.normal) / self.sigma_rad
-        return dc * dc + dn * dn
+        return (along * along + across * across) / self.sigma_m ** 2 + dn * dn
 
 
 class PoseTrack:
@@ -44,8 +49,8 @@ class PoseTrack:
     strong one."""
 
     def __init__(self, *, meas_sigma_m: float = 4e-4, meas_sigma_rad: float = math.radians(2.0),
-                 accel_sigma_m: float = 0.5, angular_accel_sigma_rad: float = 8.0, max_age_s: float = 0.5,
-                 coast_s: float = 2.0) -> None:
+                 accel_sigma_m: float = 0.5, angular_accel_sigma_rad: float = 8.0, max_age_s: float = 3.0,
+                 coast_s: float = 3.0) -> None:
         self._args = dict(meas_sigma_m=meas_sigma_m, meas_sigma_rad=meas_sigma_rad, accel_sigma_m=accel_sigma_m,
                           angular_accel_sigma_rad=angular_accel_sigma_rad, max_predict_s=max_age_s)
         self.meas_sigma_m, self.meas_sigma_rad = meas_sigma_m, meas_sigma_rad
@@ -65,14 +70,16 @@ class PoseTrack:
     def active(self) -> bool:
         return self._out is not None
 
-    def predict(self, stamp: float) -> Prediction | None:
-        """Where the needle should be at ``stamp`` (None without a recent track); the state is not changed."""
+    def predict(self, stamp: float, *, moving: bool = True) -> Prediction | None:
+        """Where the needle should be at ``stamp`` (None without a recent track); the state is not changed.
+        ``moving=False``: where it was last seen (no extrapolation; for coasting through cut arcs, where a
+        velocity from the arc's last, shrinking, whole views carried the prior away: measured 12 mm in 1 s)."""
         if self._out is None or self._stamp is None:
             return None
         dt = float(stamp) - self._stamp
         if dt > self.max_age_s or dt < 0 or float(stamp) - self._strong > self.coast_s:
             return None
-        v = self._out.velocity
+        v = self._out.velocity if moving else np.zeros(6)
         T = self._out.T
         c = T[:3, 3] + v[:3] * dt
         n = (T[:3, :3] @ Rotation.from_rotvec(v[3:] * dt).as_matrix())[:, 2]
@@ -80,8 +87,8 @@ class PoseTrack:
             n = -n
         # measurement noise plus the white-acceleration growth over dt (a constant-velocity model's sigma)
         young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
-        s_m = young * math.hypot(self.meas_sigma_m, 0.5 * self.accel_m * dt * dt + 0.02 * dt)
-        s_r = young * math.hypot(self.meas_sigma_rad, 0.5 * self.accel_rad * dt * dt + 0.5 * dt)
+        s_m = young * math.hypot(self.meas_sigma_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
+        s_r = young * math.hypot(self.meas_sigma_rad, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
         return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt)
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False) -> None:
@@ -148,9 +155,9 @@ class TwoHypotheses:
         active = [k for k in (0, 1) if self.tracks[k].active]
         return min(active, key=lambda k: self.evidence[k]) if active else 0
 
-    def predict(self, stamp: float) -> Prediction | None:
+    def predict(self, stamp: float, *, moving: bool = True) -> Prediction | None:
         """The best track's prediction (None without a track)."""
-        return self.tracks[self.best].predict(stamp)
+        return self.tracks[self.best].predict(stamp, moving=moving)
 
     def assign(self, poses: tuple[CirclePose, CirclePose], stamp: float) -> tuple[int, int] | None:
         """Which candidate each track takes (candidate index per track); None when no track is active."""
@@ -180,8 +187,8 @@ class TwoHypotheses:
         self.evidence = self.memory * self.evidence + np.asarray(image_costs, dtype=float)[list(assignment)]
 
     def hold(self, pose: CirclePose, stamp: float) -> None:
-        """A short arc: only the best track is fed (a weak measurement); the other coasts."""
-        self.tracks[self.best].accept(pose, stamp, weak=True)
+        """A cut arc: its pose leans on the prediction, so neither track is fed (fed back, the short arcs'
+        poses drifted along the family of circles that fit them: measured 5-19 mm); both coast."""
 
     def expire(self, stamp: float) -> None:
         for t in self.tracks:

@@ -30,7 +30,8 @@ class Evaluation:
     def add(self, *, sequence: str, frame: int, stamp: float, method: str, result, truth=None) -> dict:
         row = {"sequence": sequence, "frame": frame, "stamp": stamp, "method": method, "state": result.state,
                "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
-               "reason": result.choice.reason if result.choice is not None else ""}
+               "reason": result.choice.reason if result.choice is not None else "", "has_pose": result.pose is not None,
+               "note": getattr(result, "note", "")}
         if truth is not None:
             row["visible"] = truth.visible_fraction
             if result.pose is not None:
@@ -43,7 +44,8 @@ class Evaluation:
         return [r for r in self.rows if r["method"] == method and (sequence is None or r["sequence"] == sequence)]
 
     def tracking(self, method: str, sequence: str) -> dict:
-        """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen."""
+        """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen (a
+        pose reported: tracked, or the first pose of a track; a frame still searching does not count)."""
         rows = self.of(method, sequence)
         n = max(len(rows), 1)
         count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}
@@ -52,10 +54,11 @@ class Evaluation:
                "discarded_pct": 100 * count[DISCARDED] / n, "init_pct": 100 * count[INIT] / n,
                "not_visible_pct": 100 * count[LOST] / n,
                "truth_visible_frames": len(visible),
-               "tracked_visible_pct": 100 * sum(r["state"] in (TRACKED, INIT) for r in visible) / len(visible)
+               "tracked_visible_pct": 100 * sum(r["has_pose"] for r in visible) / len(visible)
                if visible else math.nan,
                "truth_not_visible_pct": 100 * sum(r["visible"] < VISIBLE_SHARE for r in rows) / n
-               if rows and not math.isnan(rows[0]["visible"]) else math.nan}
+               if rows and not math.isnan(rows[0]["visible"]) else math.nan,
+               "lost_visible_by_note": lost_by_note(visible)}
         return out
 
     def accuracy(self, method: str, sequence: str | None = None) -> dict:
@@ -70,3 +73,14 @@ class Evaluation:
 
     def timing(self, method: str) -> float:
         return describe([r["ms"] for r in self.of(method)])["median"]
+
+
+def lost_by_note(rows: list[dict]) -> dict[str, int]:
+    """Frames without a pose among ``rows``, counted by why (the tracker's note: cut by the border, edge-on,
+    gate, off the circle, no track, ...)."""
+    out: dict[str, int] = {}
+    for r in rows:
+        if not r["has_pose"]:
+            key = r.get("note") or r["state"]
+            out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))

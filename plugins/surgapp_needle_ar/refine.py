@@ -19,16 +19,20 @@ from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances
 
 
 def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
-           sigma_px: float = 0.3, sigma_m: float = 0.002, sigma_rad: float = math.radians(8.0)) -> CirclePose:
+           sigma_px: float = 0.3, sigma_m: float = 0.002, sigma_rad: float = math.radians(8.0),
+           lateral: float = 1.0) -> CirclePose:
     """The circle minimising the points' Sampson distances (/ ``sigma_px``) plus, with a ``prior`` (a
-    CirclePose, or a continuity Prediction carrying its own sigmas), its change in centre (/ ``sigma_m``) and
-    normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when the solver fails."""
+    CirclePose, or a continuity Prediction carrying its own sigmas), its change in centre (/ ``sigma_m``;
+    across the line of sight / ``lateral * sigma_m``: a short arc fixes where the needle is in the image well,
+    its depth and tilt badly) and normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when
+    the solver fails."""
     if prior is not None and hasattr(prior, "sigma_m"):
         prior, sigma_m, sigma_rad = prior.pose, prior.sigma_m, prior.sigma_rad
     n0 = pose.normal
     u0, v0 = plane_basis(n0)
     if prior is not None:
         pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
+        ray = prior.center / np.linalg.norm(prior.center)
 
     def unpack(x: np.ndarray) -> CirclePose:
         n = Rotation.from_rotvec(x[3] * u0 + x[4] * v0).apply(n0)
@@ -42,7 +46,10 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
         if prior is None:
             return r
         ang = np.cross(pn, p.normal)  # small-angle change of the normal
-        return np.concatenate([r, (p.center - prior.center) / sigma_m, ang / sigma_rad])
+        d = p.center - prior.center
+        along = d @ ray
+        dc = np.concatenate([[along], (d - along * ray)[:2] / lateral]) / sigma_m
+        return np.concatenate([r, dc, ang / sigma_rad])
 
     x0 = np.concatenate([pose.center, [0.0, 0.0]])
     try:

@@ -116,9 +116,9 @@ def run(ctx: Any, config: dict) -> Results:
                 t.reset()
             log.event(f"sequence {sequences[k].name} starts at {frame.stamp:.2f} s")
         seq = sequences[k].name
-        results = {m: t.process(frame.image) for m, t in trackers.items()}
+        results = {m: t.process(frame.image, stamp=frame.stamp) for m, t in trackers.items()}
         if n % config["full_frame_every"] == 0:
-            full = trackers[primary].process(frame.image, window=(0, 0, *size), update=False)
+            full = trackers[primary].process(frame.image, window=(0, 0, *size), update=False, stamp=frame.stamp)
             full_ms.append(full.ms)
         gt = truth.at(frame) if truth is not None else None
         for m, r in results.items():

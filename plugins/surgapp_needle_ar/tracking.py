@@ -27,6 +27,7 @@ GATE = 25.0  # ours: a pose farther from the prediction (squared normalised dist
 REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track restarts from the image
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
+LATERAL = 10.0  # ours: a cut arc's prior holds the centre across the line of sight this much more loosely
 MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is posed from the track
 
 
@@ -44,6 +45,7 @@ class FrameResult:
     window: tuple[int, int, int, int]
     ms: float
     ms_steps: dict = field(default_factory=dict)
+    note: str = ""  # ours: why no pose, or why the pose leans on the track (cut / edge-on / gate / fit / ...)
 
     @property
     def valid(self) -> bool:
@@ -104,7 +106,7 @@ class NeedleTracker:
             if update:
                 self._miss(stamp)
             state = self.window.not_found() if update else LOST
-            return self._result(state, None, None, None, None, seg, win, t0, steps)
+            return self._result(state, None, None, None, None, seg, win, t0, steps, "no green")
         if self.method == "ours":
             return self._ours(seg, win, t0, t1, steps, update, stamp)
         try:
@@ -144,13 +146,15 @@ class NeedleTracker:
         except ValueError:
             fit, poses, t2 = None, None, time.perf_counter()
         steps["ellipse"] = (t2 - t1) * 1e3
-        if fit is None or (poses is None and pred is None) or (not self._whole(fit, seg) and pred is None) or \
+        cut = self._cut(fit, seg)
+        if fit is None or (poses is None and pred is None) or (cut and pred is None) or \
                 fit.span_rad < MIN_SHORT_SPAN:
             # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
-            return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps)
+            note = "no ellipse" if fit is None else "arc < 35 deg" if fit.span_rad < MIN_SHORT_SPAN else \
+                f"{cut or 'no circle'}, no track"
+            return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
         assignment, image = None, None
-        whole = self._whole(fit, seg)
-        if poses is not None and whole:
+        if poses is not None and not cut:
             image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project) for p in poses])
             assignment = hyp.assign(poses, stamp)
             if assignment is None:
@@ -168,10 +172,12 @@ class NeedleTracker:
             # a cut arc: the closed form is ill-conditioned (10-30 deg off at 100-150 deg of arc); start from
             # its candidate nearest the prediction (or the prediction itself) and refine on the points with the
             # prediction as prior
+            pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
-            if poses is not None:
-                start = min(poses + (start,), key=pred.cost)
-            pose = refine(start, fit.points, self.lens.K, prior=pred)
+            if poses is not None:  # where the image puts it, at the predicted depth and tilt
+                c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
+                start = dataclasses.replace(start, center=c)
+            pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
             choice = dis.Choice(pose, -1, "prediction")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
@@ -181,9 +187,11 @@ class NeedleTracker:
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         fits = fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
         restart = self._rejects >= REINIT_AFTER and image is not None
-        near = pred is None or pred.cost(pose) < GATE or restart
+        # a cut arc's pose is the held prediction refined on the image: it may move across the line of sight
+        near = pred is None or pred.cost(pose, 1.0 if image is not None else LATERAL) < GATE or restart
         if not (in_range and fits and near):
-            return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps)
+            note = "outside the working range" if not in_range else "off the circle" if not fits else "gate"
+            return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
         if image is None:
             hyp.hold(pose, stamp)
@@ -194,35 +202,41 @@ class NeedleTracker:
         box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         self._last = pose
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, cut)
 
-    def _whole(self, fit: ArcFit | None, seg: Segmentation) -> bool:
-        """Is the arc seen well enough for the closed form?  Not when cut (10-30 deg off at 100-150 deg of
-        arc; the image border cuts it when the wire touches it), nor when the ellipse is nearly a line (the
-        plane edge-on) or its arc longer than the needle's (then the fit went wrong)."""
+    def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
+        """Why the arc is not seen well enough for the closed form ("" when it is): cut by the image border
+        (the wire touches it) or shorter than the needle (10-30 deg off at 100-150 deg of arc), the ellipse
+        nearly a line (the plane edge-on), or its arc longer than the needle's (the fit went wrong)."""
         if fit is None:
-            return False
+            return "no ellipse"
         e = fit.ellipse
         (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
         w, h = self.window.size
-        inside = x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX
-        return (inside and self.needle.arc - SHORT_ARC <= fit.span_rad <= self.needle.arc + SHORT_ARC
-                and e.b >= MIN_AXIS_RATIO * e.a)
+        if not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX):
+            return "cut by the border"
+        if e.b < MIN_AXIS_RATIO * e.a:
+            return "edge-on"
+        if fit.span_rad < self.needle.arc - SHORT_ARC:
+            return "cut arc"
+        if fit.span_rad > self.needle.arc + SHORT_ARC:
+            return "arc too long"
+        return ""
 
     def _miss(self, stamp: float) -> None:
         self.hypotheses.expire(stamp)
 
-    def _reject(self, stamp, update, poses, choice, fit, seg, win, t0, steps) -> FrameResult:
+    def _reject(self, stamp, update, poses, choice, fit, seg, win, t0, steps, note="") -> FrameResult:
         if not update:
-            return self._result(DISCARDED, None, poses, choice, fit, seg, win, t0, steps)
+            return self._result(DISCARDED, None, poses, choice, fit, seg, win, t0, steps, note)
         self._miss(stamp)
         self._rejects += 1
         state = self.window.reject()
-        return self._result(state, None, poses, choice, fit, seg, win, t0, steps)
+        return self._result(state, None, poses, choice, fit, seg, win, t0, steps, note)
 
-    def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps) -> FrameResult:
+    def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="") -> FrameResult:
         return FrameResult(state, pose if state in (INIT, TRACKED) else None, poses, choice, fit, seg, win,
-                           (time.perf_counter() - t0) * 1e3, steps)
+                           (time.perf_counter() - t0) * 1e3, steps, note)
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:
