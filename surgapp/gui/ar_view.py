@@ -11,7 +11,8 @@ frames queued behind each other.  Here
   newest 3D overlay there is;
 - an overlay thread renders the 3D overlay (``OverlayRenderer``: EGL offscreen, again only when items or
   their poses changed, at the stamp of the frame the plugin computed them on) and publishes it over the
-  newest picture: a camera image never waits for a VTK render;
+  newest picture: a live camera's image never waits for a VTK render (a picture the plugin showed itself
+  waits for its own overlay, so the two are painted together);
 - the GUI thread only paints two images and the text lines with QPainter, when either thread signals.
 
 A live camera's pictures (``Scene.overlay_frame``, see ``surgapp.devices.live``) come faster than the
@@ -192,6 +193,10 @@ class ARView(QWidget):
                 intr = display_intrinsics(bg, vp)
                 of = scene.overlay_frame if scene.overlay_frame is not None else bg
                 self.overlay_slot.put((scene, frames, intr, of))
+                if scene.overlay_frame is None:
+                    # the items belong to this very picture (the plugin showed it): paint them together;
+                    # only a live camera's newer pictures go ahead of their overlay
+                    self.overlay_slot.wait_idle(1.0)
                 with self._lock:
                     ov = self._overlay_latest
                     if ov is not None and ov.intr != intr:
