@@ -23,6 +23,7 @@ from surgapp.errors import DeviceError
 log = logging.getLogger(__name__)
 
 CONSUMER_NICE = 5  # added to the consumer thread's nice value once the reader runs (CFS: ~1/3 of the weight)
+_yielded = threading.local()  # a consumer thread lowers its priority once, however many readers it starts
 
 
 class CameraReader:
@@ -50,7 +51,8 @@ class CameraReader:
         """Start reading; with ``yield_cpu`` the calling (consumer's) thread lowers its priority after
         the reader's thread started at the caller's old one (a thread inherits its creator's nice value)."""
         self._thread.start()
-        if yield_cpu:
+        if yield_cpu and not getattr(_yielded, "done", False):
+            _yielded.done = True
             _lower_priority(CONSUMER_NICE)
         return self
 
