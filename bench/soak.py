@@ -1,13 +1,22 @@
 """Soak benchmark: run a live session for N minutes (or frames), sample the process's RSS, and print the memory
 growth per 1,000 frames and per hour at 30 Hz beside the frame rate reached.
 
-    python bench/soak.py [--session markers-sim] [--minutes 10] [--frames N] [--no-record] [--json PATH]
+    python bench/soak.py [--session markers-sim] [--minutes 10] [--frames N] [--warmup 600] [--no-images]
+                         [--only ours|anchor] [--set KEY=VALUE ...] [--json PATH]
 
-The session runs in this process exactly as ``surgapp run`` runs it (recording, registry, visuals); the
-first 10 % of the frames are warm-up (caches, JIT-compiled shaders, rerun's first batches) and not counted.
-Target: <= 50 MiB per hour at 30 Hz.  The anchor is the same session with its images not logged
-(``params.record_every`` set past the run's length; poses, scalars and events are still recorded), so a
-growth that only the first has comes from logging images.
+The session runs in this process exactly as ``surgapp run`` runs it (recording, registry, visuals).  The
+first ``--warmup`` frames (default 600) are not counted: the registry keeps 10 s of samples per dynamic edge
+and compacts its lists at twice that, so at 30 Hz of session time its memory only reaches its steady saw-tooth
+after ~600 frames (caches, shaders and rerun's first batches settle sooner).  The growth is the least-squares
+slope of RSS over the frames after that.  Target: <= 50 MiB per hour at 30 Hz
+(0.46 MiB per 1,000 frames).
+
+The anchor is the same session recorded with rerun's default file sink, which writes a footer: a manifest of
+every chunk that the sink keeps in memory until the file closes.  That manifest was the growth issue 20 §4
+found (markers-sim +58 MiB per 1,000 frames with no image logged, +81 with images; the recorder, the
+registry, detection, the simulated camera and the visuals measured flat once it was gone), so surgapp's
+recorder streams without it (surgapp/recording.py).  ``--no-images`` runs both with no image logged
+(``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
 """
 
 from __future__ import annotations
@@ -15,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -53,27 +63,41 @@ def _rss_mib() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def soak(session: str, frames: int, minutes: float, record: bool) -> dict:
-    """Run ``session`` for ``frames`` (0: as many as fit in ``minutes``); return the figures."""
+def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, sets: list[str],
+         warmup: int = 600) -> dict:
+    """Run ``session`` for ``frames`` (0: as many as fit in ``minutes``); return the figures.  ``footer``: record
+    as rerun's default file sink does (the anchor), not as surgapp's recorder does."""
+    import rerun as rr
+
     from surgapp.session import load_session, run_session
     n = frames if frames > 0 else 10**7
-    overrides = [f"params.max_frames={n}"] + ([] if record else [f"params.record_every={10**9}"])
+    overrides = [f"params.max_frames={n}", *sets] + ([] if images else [f"params.record_every={10**9}"])
     cfg = load_session(session, overrides)
     counter = _Counter()
     deadline = time.monotonic() + minutes * 60 if frames <= 0 else float("inf")
     out = Path(tempfile.mkdtemp(prefix="surgapp-soak-")) / "run"
-    outcome = run_session(cfg, out=out, progress=counter, cancel_check=lambda: time.monotonic() > deadline)
+    save = rr.RecordingStream.save
+    if footer:
+        rr.RecordingStream.save = lambda self, path, *a, write_footer=True, **k: save(self, path, *a, **k)
+    try:
+        outcome = run_session(cfg, out=out, progress=counter, cancel_check=lambda: time.monotonic() > deadline)
+    finally:
+        rr.RecordingStream.save = save
+        shutil.rmtree(out.parent, ignore_errors=True)
     s = np.array(counter.samples)
     if len(s) < 8:
         raise SystemExit(f"only {counter.frames} frames ran ({outcome.status}: {outcome.error}); run longer")
-    warm = s[s[:, 0] >= 0.1 * s[-1, 0]]
+    warm = s[s[:, 0] >= warmup]
+    if len(warm) < 8:
+        raise SystemExit(f"only {counter.frames} frames ran, {warmup} of them warm-up; run longer")
     slope_per_frame = np.polyfit(warm[:, 0], warm[:, 2], 1)[0]  # MiB per frame, least squares over the run
     fps = (warm[-1, 0] - warm[0, 0]) / max(warm[-1, 1] - warm[0, 1], 1e-9)
-    return {"session": session, "record": record, "frames": int(counter.frames), "fps": float(fps),
+    return {"session": session, "images_logged": images, "rerun_footer": footer, "frames": int(counter.frames),
+            "fps": float(fps),
             "rss_start_mib": float(warm[0, 2]), "rss_end_mib": float(s[-1, 2]),
             "growth_mib_per_1000_frames": float(slope_per_frame * 1000),
             "growth_mib_per_hour_at_30hz": float(slope_per_frame * 30 * 3600),
-            "status": outcome.status, "run_dir": str(outcome.run_dir)}
+            "status": outcome.status}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,16 +105,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--session", default="markers-sim")
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--frames", type=int, default=0, help="run this many frames instead of --minutes")
-    ap.add_argument("--no-record", action="store_true", help="measure the anchor only: images not logged")
+    ap.add_argument("--warmup", type=int, default=600, help="frames not counted at the start (default 600)")
+    ap.add_argument("--no-images", action="store_true", help="log no camera image (poses, scalars, visuals only)")
+    ap.add_argument("--only", choices=("ours", "anchor"), help="run one of the two (e.g. each in its own process)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a session override as for `surgapp run --set` (e.g. a longer needle-sim sequence)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
+    images = not args.no_images
     rows = {}
-    for record in ([False] if args.no_record else [True, False]):
-        rows["ours" if record else "no_images"] = r = soak(args.session, args.frames, args.minutes, record)
-        print(f"{'images logged' if record else 'no images':>13}: {r['frames']} frames at {r['fps']:.1f} fps, "
+    for footer in {"ours": [False], "anchor": [True]}.get(args.only, [False, True]):
+        rows["anchor_rerun_footer" if footer else "ours"] = r = soak(args.session, args.frames, args.minutes,
+                                                                     images, footer, args.set, args.warmup)
+        what = "rerun default (footer)" if footer else "ours (no footer)"
+        print(f"{what:>22}, {'images logged' if images else 'no images'}: {r['frames']} frames at {r['fps']:.1f} fps, "
               f"RSS {r['rss_start_mib']:.0f} -> {r['rss_end_mib']:.0f} MiB: "
-              f"{r['growth_mib_per_1000_frames']:+.1f} MiB / 1000 frames = "
-              f"{r['growth_mib_per_hour_at_30hz']:+.0f} MiB / hour at 30 Hz (target <= {TARGET_MIB_PER_HOUR:.0f})",
+              f"{r['growth_mib_per_1000_frames']:+.2f} MiB / 1000 frames = "
+              f"{r['growth_mib_per_hour_at_30hz']:+.0f} MiB / hour at 30 Hz (target <= {TARGET_MIB_PER_HOUR:.0f}: "
+              f"{'met' if r['growth_mib_per_hour_at_30hz'] <= TARGET_MIB_PER_HOUR else 'not met'})",
               flush=True)
     print(f"load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:

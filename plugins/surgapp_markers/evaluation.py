@@ -3,6 +3,7 @@ truth (when the registry has it) and marker sizes measured on a board's plane.""
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,19 +27,37 @@ class Truth:
 
 
 @dataclass
+class RunningMean:
+    """Count and sum of a series of which only the mean is reported: constant memory however long the run."""
+
+    n: int = 0
+    total: float = 0.0
+
+    def add(self, values: Any) -> None:
+        v = np.asarray(values, dtype=float).ravel()
+        self.n += v.size
+        self.total += float(v.sum())
+
+    @property
+    def mean(self) -> float | None:
+        return self.total / self.n if self.n else None
+
+
+@dataclass
 class Track:
-    """Running statistics of one marker or board over the run."""
+    """Running statistics of one marker or board over the run.  Pose errors are kept whole for their median,
+    as 8-byte floats (an hour at 30 Hz is ~1 MiB per track); the rest as running means."""
 
     detections: int = 0
-    reprojection_px: list = field(default_factory=list)
+    reprojection_px: RunningMean = field(default_factory=RunningMean)
     ambiguous: int = 0
-    translation_mm: list = field(default_factory=list)
-    rotation_deg: list = field(default_factory=list)
-    apparent_size_mm: list = field(default_factory=list)
+    translation_mm: array = field(default_factory=lambda: array("d"))
+    rotation_deg: array = field(default_factory=lambda: array("d"))
+    apparent_size_mm: RunningMean = field(default_factory=RunningMean)
 
     def summary(self, configured_size_mm: float) -> dict:
         out: dict[str, Any] = {"detections": self.detections,
-                               "mean_reprojection_px": mean(self.reprojection_px),
+                               "mean_reprojection_px": self.reprojection_px.mean,
                                "configured_marker_size_mm": configured_size_mm}
         if self.ambiguous:
             out["ambiguous_frames"] = self.ambiguous
@@ -46,9 +65,9 @@ class Track:
             out["pose_error"] = {"frames": len(self.translation_mm),
                                  "translation_mm": describe(self.translation_mm),
                                  "rotation_deg": describe(self.rotation_deg)}
-        if self.apparent_size_mm:
-            out["apparent_marker_size_mm"] = mean(self.apparent_size_mm)
-            out["apparent_over_configured"] = mean(self.apparent_size_mm) / configured_size_mm
+        if self.apparent_size_mm.n:
+            out["apparent_marker_size_mm"] = self.apparent_size_mm.mean
+            out["apparent_over_configured"] = self.apparent_size_mm.mean / configured_size_mm
         return out
 
 
@@ -64,11 +83,11 @@ class Evaluation:
     def add(self, frame: Any, found: "detection.Detections") -> None:
         for p in found.markers:
             t = self._track(f"marker_{p.id}")
-            t.reprojection_px.append(p.reprojection_px)
+            t.reprojection_px.add(p.reprojection_px)
             t.ambiguous += p.ambiguity > self.ambiguity_threshold
         for b in found.boards:
             t = self._track(f"board_{b.name}")
-            t.reprojection_px.append(b.reprojection_px)
+            t.reprojection_px.add(b.reprojection_px)
             self._measure_sizes(frame, found, b)
         for key, T in found.poses():
             if key in self.truth and (T_true := self._true_pose(frame, self.truth[key])) is not None:
@@ -95,10 +114,10 @@ class Evaluation:
                     if p.id in self.coplanar_ids and _angle_deg(p.T[:3, 2], -board.T[:3, 2]) < COPLANAR_DEG]
         corners = self._edge_fitted(frame, found, [*own, *(index[p.id] for p in coplanar)])
         sides = [detection.side_lengths_on_plane(corners[i], board.T, K, dist).mean() for i in own]
-        self.tracks[f"board_{board.name}"].apparent_size_mm.extend(1000.0 * np.asarray(sides))
+        self.tracks[f"board_{board.name}"].apparent_size_mm.add(1000.0 * np.asarray(sides))
         for p in coplanar:
             side = detection.side_lengths_on_plane(corners[index[p.id]], board.T, K, dist).mean()
-            self.tracks[f"marker_{p.id}"].apparent_size_mm.append(1000.0 * side)
+            self.tracks[f"marker_{p.id}"].apparent_size_mm.add(1000.0 * side)
 
     @staticmethod
     def _edge_fitted(frame: Any, found: "detection.Detections", wanted: list) -> dict:
@@ -134,8 +153,8 @@ class Evaluation:
         t_err = [e for t in self.tracks.values() for e in t.translation_mm]
         r_err = [e for t in self.tracks.values() for e in t.rotation_deg]
         metrics: dict[str, Any] = {"detections": sum(t.detections for t in self.tracks.values()),
-                                   "mean_reprojection_px": mean([e for t in self.tracks.values()
-                                                                 for e in t.reprojection_px])}
+                                   "mean_reprojection_px": _pooled_mean([t.reprojection_px
+                                                                         for t in self.tracks.values()])}
         if t_err:
             metrics["median_translation_error_mm"] = float(np.median(t_err))
             metrics["median_rotation_error_deg"] = float(np.median(r_err))
@@ -173,8 +192,9 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def mean(values: list) -> float | None:
-    return float(np.mean(values)) if len(values) else None
+def _pooled_mean(series: list[RunningMean]) -> float | None:
+    n = sum(m.n for m in series)
+    return sum(m.total for m in series) / n if n else None
 
 
 def describe(values: list) -> dict:
