@@ -24,7 +24,10 @@ TINY = ["params.datasets=[\"A\"]", "params.configurations=[\"SIFT-EPnP\"]", "par
         "params.nav_datasets=[\"A\"]", "params.nav_glare_direction=[0]", "params.nav_conditions=[\"lighting\"]",
         "params.nav_directions=[[0.0, 0.0], [5.0, -5.0]]",
         "params.nav_start_m=0.55", "params.nav_goal_m=0.45", "params.nav_frames=2", "params.nav_resample_frames=1",
-        "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5"]
+        "params.executor=\"process\"", "params.batch_positions=9", "params.nav_threshold=0.5",
+        # the 640 x 480 preset (glenoid-sim's 960 x 720 would double the run's time)
+        "devices.camera.width=640", "devices.camera.height=480", "devices.camera.fx=615.0",
+        "devices.camera.fy=613.0", "devices.camera.cx=322.5", "devices.camera.cy=236.8"]
 
 
 def _entities(path: Path) -> dict[str, set[str]]:
@@ -96,13 +99,16 @@ def _within_limits(ds: dict) -> bool:
     return ds["median_rot_deg"] <= 0.5 and ds["median_trans_mm"] <= 1.0 and ds["p90_trans_mm"] <= 2.0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 19 §1 not met everywhere: in this tiny run dataset A's registered "
-                   "grid is 1.15 mm off the simulator (limit 1.0 mm), the share of the simulated camera "
-                   "calibration's error")
+@pytest.mark.slow
 def test_tiny_run_ground_truth_is_within_the_limits(tiny_run):
+    """The registered grid (views at two camera rolls, protocol.REGISTRATION_ROLLS_DEG) is within the limits a
+    ground truth must meet; registered from unrolled views it was 1.15 mm off here (the calibration's
+    principal-point error times the 0.4 m distance)."""
     _, out = tiny_run
-    a = json.loads((out / "results.json").read_text())["data"]["ground_truth"]["per_dataset"]["A"]
+    gt = json.loads((out / "results.json").read_text())["data"]["ground_truth"]
+    a = gt["per_dataset"]["A"]
     assert _within_limits(a), a
+    assert a["registration"]["n_views"] == 18 and not gt["warnings"]
 
 
 @pytest.mark.slow
