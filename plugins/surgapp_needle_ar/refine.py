@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
-from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances, plane_basis
+from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances, cross3, plane_basis
 
 
 def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
@@ -35,7 +35,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
         ray = prior.center / np.linalg.norm(prior.center)
 
     def unpack(x: np.ndarray) -> CirclePose:
-        n = Rotation.from_rotvec(x[3] * u0 + x[4] * v0).apply(n0)
+        n = cv2.Rodrigues(x[3] * u0 + x[4] * v0)[0] @ n0
         return CirclePose(x[:3], n, pose.radius)
 
     def residuals(x: np.ndarray) -> np.ndarray:
@@ -45,7 +45,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
         r = conic_distances(circle_conic(p, K), points) / sigma_px
         if prior is None:
             return r
-        ang = np.cross(pn, p.normal)  # small-angle change of the normal
+        ang = cross3(pn, p.normal)  # small-angle change of the normal
         d = p.center - prior.center
         along = d @ ray
         dc = np.concatenate([[along], (d - along * ray)[:2] / lateral]) / sigma_m

@@ -19,6 +19,7 @@ Session file::
     vignetting = 0.0             # 0..1 corner darkening
     motion_blur = 0.0; motion_blur_angle = 0.0     # px, deg
     focus_distance = 0.5; depth_of_field = 0.0; defocus_sigma = 0.0   # m, m, px (0 = all sharp)
+    render_fit = false           # an ideal view <= 10 % larger than the EGL window drawn scaled to fit it (2x faster)
     calibration = "simulated"    # "truth", "simulated" (noisy ChArUco calibration), or {K = ..., dist = ...}
     calibration_views = 15; calibration_noise = 0.2                   # views, px per axis
 
@@ -44,7 +45,7 @@ from surgapp.sim import degrade
 from surgapp.sim import params as V
 from surgapp.sim.calibration import simulate_calibration
 from surgapp.vision.calibration import MAX_DIST_COEFF, CalibrationError, CameraCalibration
-from surgapp.sim.world import SimWorld, mount_pose
+from surgapp.sim.world import _EGL_WINDOW, SimWorld, mount_pose
 
 _PARAMS: dict[str, Any] = {
     "model": str, "width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float,
@@ -52,7 +53,7 @@ _PARAMS: dict[str, Any] = {
     "fps": float, "noise_sigma": float, "exposure": float, "exposure_jitter": float, "vignetting": float,
     "motion_blur": float, "motion_blur_angle": float, "focus_distance": float, "depth_of_field": float,
     "defocus_sigma": float, "calibration": (str, dict), "calibration_views": int, "calibration_noise": float,
-    "near": float, "far": float,
+    "near": float, "far": float, "render_fit": bool,
 }
 
 _DIST_LENGTHS = (4, 5, 8, 12, 14)  # the coefficient counts OpenCV accepts
@@ -97,7 +98,7 @@ class SimCamera(Camera):
                  motion_blur_angle: float = 0.0, focus_distance: float = 0.5, depth_of_field: float = 0.0,
                  defocus_sigma: float = 0.0, calibration: str | dict = "truth", calibration_views: int = 15,
                  calibration_noise: float = 0.2, near: float | None = None, far: float | None = None,
-                 model: str = "pinhole") -> None:
+                 model: str = "pinhole", render_fit: bool = False) -> None:
         super().__init__(role)
         if fps <= 0:
             raise ConfigError(f"devices.{role}.fps: must be positive, got {fps}")
@@ -115,7 +116,9 @@ class SimCamera(Camera):
         self.seed = int(seed)
         self._rng = np.random.default_rng([self.seed, zlib.crc32(role.encode())])
         self._index = 0
-        self._remap = degrade.DistortionRemap.build(self.K_true, self.dist_true, self.size) \
+        # render_fit: an ideal view just larger than the EGL window drawn scaled to fit it (one pass, not 4 tiles)
+        fit = _EGL_WINDOW if render_fit and world.renderer == "egl" else None
+        self._remap = degrade.DistortionRemap.build(self.K_true, self.dist_true, self.size, fit=fit) \
             if np.any(self.dist_true != 0) else None
         self._vignette = degrade.vignetting_map(self.size, self.K_true, vignetting) if vignetting > 0 else None
         self.calibration: CameraCalibration = self._calibrate(calibration, calibration_views, calibration_noise, role)
@@ -249,6 +252,7 @@ def open_sim_camera(role: str, params: dict, env: DeviceEnv) -> SimCamera:
             motion_blur=num["motion_blur"], motion_blur_angle=num["motion_blur_angle"],
             focus_distance=num["focus_distance"], depth_of_field=num["depth_of_field"],
             defocus_sigma=num["defocus_sigma"], calibration=p.get("calibration", "truth"),
-            calibration_views=views, calibration_noise=num["calibration_noise"], near=near, far=far, model=model)
+            calibration_views=views, calibration_noise=num["calibration_noise"], near=near, far=far, model=model,
+            render_fit=V.boolean(f"{key}.render_fit", p.get("render_fit", False)))
     except ValueError as e:
         raise ConfigError(f"devices.{role}: {e}") from None

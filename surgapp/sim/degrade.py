@@ -33,7 +33,11 @@ class DistortionRemap:
     map2: np.ndarray
 
     @classmethod
-    def build(cls, K: np.ndarray, dist: np.ndarray, size: tuple[int, int], margin_px: int = 2) -> "DistortionRemap":
+    def build(cls, K: np.ndarray, dist: np.ndarray, size: tuple[int, int], margin_px: int = 2,
+              fit: tuple[int, int] | None = None) -> "DistortionRemap":
+        """``fit``: a render up to 10 % larger than this (w, h) is drawn scaled down to fit it (one pass of a
+        renderer whose window is that size instead of four tiles; the ideal image is then up to 10 % coarser
+        before the remap)."""
         K = np.asarray(K, dtype=np.float64)
         dist = np.asarray(dist, dtype=np.float64).ravel()
         w, h = size
@@ -51,10 +55,15 @@ class DistortionRemap:
         if rw > 4 * w or rh > 4 * h:
             raise ValueError(f"lens distortion {dist.tolist()} needs a {rw}x{rh} render for a {w}x{h} image; "
                              "the distortion is too strong (or wrong sign) for this model")
+        scale = 1.0
+        if fit is not None and (rw > fit[0] or rh > fit[1]) and min(fit[0] / rw, fit[1] / rh) >= 0.9:
+            scale = min((fit[0] - 1) / (rw - 1), (fit[1] - 1) / (rh - 1))
+            rw, rh = min(int(np.ceil((rw - 1) * scale)) + 1, fit[0]), min(int(np.ceil((rh - 1) * scale)) + 1, fit[1])
         K_render = K.copy()
-        K_render[0, 2], K_render[1, 2] = -lo[0], -lo[1]
-        mx = (x - lo[0]).reshape(h, w).astype(np.float32)
-        my = (y - lo[1]).reshape(h, w).astype(np.float32)
+        K_render[:2] *= scale
+        K_render[0, 2], K_render[1, 2] = -lo[0] * scale, -lo[1] * scale
+        mx = ((x - lo[0]) * scale).reshape(h, w).astype(np.float32)
+        my = ((y - lo[1]) * scale).reshape(h, w).astype(np.float32)
         map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         return cls(K, dist, (w, h), K_render, (rw, rh), map1, map2)
 

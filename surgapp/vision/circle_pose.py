@@ -86,7 +86,12 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
         r = np.array([0.0, 1.0, 0.0])
         u = r - (r @ n) * n
     u /= np.linalg.norm(u)
-    return u, np.cross(n, u)
+    return u, cross3(n, u)
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The cross product of two 3-vectors (``np.cross`` costs ~15 us of axis handling for one pair)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) -> tuple[CirclePose, CirclePose]:
@@ -138,7 +143,7 @@ def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
     """Angle between two plane normals as lines (rad, 0..pi/2)."""
     a = np.asarray(n1, dtype=float) / np.linalg.norm(n1)
     b = np.asarray(n2, dtype=float) / np.linalg.norm(n2)
-    return float(math.atan2(np.linalg.norm(np.cross(a, b)), abs(a @ b)))
+    return float(math.atan2(np.linalg.norm(cross3(a, b)), abs(a @ b)))
 
 
 def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:

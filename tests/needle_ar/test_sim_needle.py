@@ -55,3 +55,4 @@ def test_bad_needle_parameters():
     with pytest.raises(ConfigError, match="script"):
         SimWorld.from_config({"renderer": "tiny", "bodies": [{"name": "n", "kind": "needle",
                                                               "script": [{"kind": "dance", "duration": 1}]}]})
+
