@@ -171,10 +171,9 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     if M == 0:
         return c.copy(), np.zeros(0)
     side = n + 2.0
-    per_marker = [_border_sites(bits[m].tobytes(), n) for m in range(M)]
-    if not any(len(p) for p in per_marker):
+    S = _border_sites(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+    if not len(S):
         return c.copy(), np.full(M, np.nan)
-    S = np.concatenate([np.column_stack([np.full(len(p), m), p]) for m, p in enumerate(per_marker) if len(p)])
     mk = S[:, 0].astype(int)
     edge = np.linspace(-0.2, 0.2, 17)  # cells across each edge: the outer edge at 0, the inner one at 1
     t = np.concatenate([[-0.45, -0.35, -0.25, 1.25, 1.35, 1.45], [0.35, 0.45, 0.55, 0.65], edge, 1 + edge])
@@ -217,17 +216,17 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
 
 
 @functools.lru_cache(maxsize=4096)
-def _border_sites(bits: bytes, n: int) -> np.ndarray:
-    """Sites (u, v, du, dv) in cells on a marker's inner border edge next to its white bits, (du, dv) inward
-    across the border, three per bit (30, 50, 70 % along it, away from the bits' corners)."""
-    b = np.frombuffer(bits, dtype=np.uint8).reshape(n, n)
+def _border_sites(bits: bytes, M: int, n: int) -> np.ndarray:
+    """Sites (marker, u, v, du, dv) in cells on each marker's inner border edge next to its white bits,
+    (du, dv) inward across the border, three per bit (30, 50, 70 % along it, away from the bits' corners)."""
     side, sites = n + 2.0, []
-    for a in (0.3, 0.5, 0.7):
-        sites += [(1 + j + a, 0.0, 0.0, 1.0) for j in np.flatnonzero(b[0])]
-        sites += [(1 + j + a, side, 0.0, -1.0) for j in np.flatnonzero(b[n - 1])]
-        sites += [(0.0, 1 + i + a, 1.0, 0.0) for i in np.flatnonzero(b[:, 0])]
-        sites += [(side, 1 + i + a, -1.0, 0.0) for i in np.flatnonzero(b[:, n - 1])]
-    return np.array(sites, dtype=np.float64).reshape(-1, 4)
+    for m, b in enumerate(np.frombuffer(bits, dtype=np.uint8).reshape(M, n, n)):
+        for a in (0.3, 0.5, 0.7):
+            sites += [(m, 1 + j + a, 0.0, 0.0, 1.0) for j in np.flatnonzero(b[0])]
+            sites += [(m, 1 + j + a, side, 0.0, -1.0) for j in np.flatnonzero(b[n - 1])]
+            sites += [(m, 0.0, 1 + i + a, 1.0, 0.0) for i in np.flatnonzero(b[:, 0])]
+            sites += [(m, side, 1 + i + a, -1.0, 0.0) for i in np.flatnonzero(b[:, n - 1])]
+    return np.array(sites, dtype=np.float64).reshape(-1, 5)
 
 
 def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
