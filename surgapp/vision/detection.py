@@ -150,7 +150,7 @@ def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
 
 
 def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,
-                          min_sites: int = 3) -> tuple[np.ndarray, np.ndarray]:
+                          min_sites: int = 3, max_delta_px: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
     """Corners corrected for the imaging's edge shift, measured on each marker's own black border.
 
     A monotonic but non-linear intensity response (a camera's gamma, a renderer's filtering) or a symmetric
@@ -161,8 +161,9 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     one cell wide by design, is measured ``2 delta`` too thin; against the cell predicted from the (shifted)
     outer corners it is (5/3) ``delta`` off, which gives ``delta``.  Each edge line is then moved out by
     ``delta``.  ``corners`` (M, 4, 2) in the markers' own orientation, ``bits`` (M, n, n) (``marker_bits``);
-    returns the corrected corners and ``delta`` (M,) px, each marker's mean over its sites (NaN where fewer
-    than ``min_sites`` sites measured: those markers take the others' mean, or stay as they are).
+    returns the corrected corners and ``delta`` (M,) px, each marker's mean over its sites (sites beyond
+    ``max_delta_px`` are not counted; NaN where fewer than ``min_sites`` sites remain: those markers take the
+    others' mean, or stay as they are).
     Hand-written: OpenCV's refinements assume a linear response and have no such correction.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
@@ -199,6 +200,7 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     t_in = 1 + edge[i_in - 1] + (mid - n0) / np.maximum(n1 - n0, 1e-6) * step
     cell_px = np.linalg.norm(xy[:, 1] - xy[:, 0], axis=1) / (t[1] - t[0])
     delta_site = -0.6 * (t_in - t_out - 1.0) * cell_px
+    ok &= np.abs(delta_site) <= max_delta_px  # a border this far off: occluded, clipped or blurred away
     count = np.bincount(mk[ok], minlength=M)
     delta = np.bincount(mk[ok], delta_site[ok], minlength=M) / np.maximum(count, 1)
     delta[count < min_sites] = np.nan
