@@ -5,7 +5,7 @@
 One thread (``cv2.setNumThreads(1)``), 800 x 600 frames rendered by the needle-sim session's world (the sim
 endoscope, the needle over the organ), every 4th frame of the free-motion sequence.  Per method: the median
 time per frame with the search window (tracking state carried frame to frame) and on the full frame (no
-window).  Anchor, in the same run: what a user writes first with OpenCV alone on the full frame (HSV
+window), wall clock and the thread's CPU time (what a loaded machine still measures).  Anchor, in the same run: what a user writes first with OpenCV alone on the full frame (HSV
 ``inRange``, ``connectedComponentsWithStats``, ``fitEllipseDirect`` on every green pixel).  The navigation aid:
 ``vtkCutter`` plane cut + the ``vtkOBBTree`` visibility filter on a 1,000-face organ mesh (the paper's
 500-1000), anchor the cut alone.  Targets (issue 16): <= 4 ms with the window, <= 15 ms full frame, <= 5 ms
@@ -30,7 +30,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def frames(n: int, step: int = 4):
+STEP = 4  # every 4th frame of the sequence
+
+
+def frames(n: int, step: int = STEP):
     """``n`` rendered frames of needle-sim and the camera's calibration (one world, then closed)."""
     from surgapp.devices.factory import DeviceEnv, open_device
     from surgapp.frames import FrameRegistry
@@ -60,21 +63,23 @@ def time_tracking(method: str, images, lens, repeats: int) -> tuple[float, float
     from surgapp_needle_ar.segmentation import Thresholds
     from surgapp_needle_ar.tracking import NeedleTracker
 
-    needle = NeedleGeometry(0.0085, 0.001, math.pi)
+    needle = NeedleGeometry(0.0085, 0.001, math.pi, grasp=1 / 3)  # the plugin's defaults
     size = (images[0].shape[1], images[0].shape[0])
-    windowed, full = [], []
+    windowed, full, windowed_cpu, full_cpu = [], [], [], []
     for _ in range(repeats):
-        tracker = NeedleTracker(method, lens, size, needle, Thresholds())
+        tracker = NeedleTracker(method, lens, size, needle, Thresholds(), fps=30.0 / STEP)
         for img in images:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             tracker.process(img)
             windowed.append(time.perf_counter() - t0)
+            windowed_cpu.append(time.thread_time() - c0)
         fresh = NeedleTracker(method, lens, size, needle, Thresholds())
         for img in images:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             fresh.process(img, window=(0, 0, *size), update=False)
             full.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(windowed), 1e3 * statistics.median(full)
+            full_cpu.append(time.thread_time() - c0)
+    return tuple(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu))
 
 
 def time_anchor(images, repeats: int) -> float:
@@ -135,9 +140,10 @@ def main() -> None:
     out = {"load_average": load, "frames": len(images), "size": [images[0].shape[1], images[0].shape[0]]}
     print(f"needle_ar, {len(images)} frames 800x600, one thread, load average {load:.2f}")
     for method in ("paper", "ours"):
-        w, f = time_tracking(method, images, lens, args.repeats)
-        out[method] = {"ms_window": w, "ms_full": f}
-        print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15)")
+        w, f, wc, fc = time_tracking(method, images, lens, args.repeats)
+        out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc}
+        print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15); "
+              f"thread CPU {wc:.2f} / {fc:.2f} ms")
     a = time_anchor(images, args.repeats)
     out["anchor_opencv_full_ms"] = a
     print(f"  anchor (OpenCV HSV + components + fitEllipseDirect, full frame): {a:6.2f} ms")

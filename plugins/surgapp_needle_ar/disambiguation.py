@@ -30,11 +30,14 @@ WIDTH_WEIGHT = 0.2
 
 @dataclass(frozen=True)
 class NeedleGeometry:
-    """The needle model (m, rad)."""
+    """The needle model (m, rad); ``grasp``: where the gripper holds it, as a fraction of the arc from the
+    tail (0: no gripper cue); ``ring``: a coloured ring's place, the same way (0: none)."""
 
     radius: float
     wire: float
     arc: float
+    grasp: float = 0.0
+    ring: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -106,12 +109,16 @@ def _most_consistent(poses: tuple[CirclePose, CirclePose], history: list[np.ndar
 
 # ---------------------------------------------------------------------------------------------- ours
 
-def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None) -> float:
-    """How badly a candidate explains the image: its arc longer than the needle's, and the wire's widths not
-    following its projected diameter along the arc (through the lens model ``project`` when given)."""
+def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None, *,
+               extra: tuple[tuple[np.ndarray, float], ...] = ()) -> float:
+    """How badly a candidate explains the image: its arc longer than the needle's, the wire's widths not
+    following its projected diameter along the arc (through the lens model ``project`` when given), and the
+    ``extra`` points seen ((undistorted px, fraction of the arc from the tail): the gripper's grasp, a ring)
+    away from where the candidate puts them."""
     X = backproject(fit.points, pose, K)
-    return _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths,
+    cost = _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths,
                                                                     predicted_widths(X, pose, needle, K, project))
+    return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
 
 
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
@@ -177,3 +184,40 @@ def _width_cost(widths: np.ndarray, predicted: np.ndarray) -> float:
     s = float(w @ p / (p @ p))
     r2 = np.sort((w - s * p) ** 2)[: max(5, int(0.8 * len(w)))]
     return 0.5 * len(r2) * math.log(max(float(r2.sum()), 1e-9) / len(r2))
+
+
+# ---------------------------------------------------------------------------------------------- extra points
+
+def grasp_gap(fit: ArcFit, min_gap_px: float = 12.0) -> np.ndarray | None:
+    """The gripper's grasp point (undistorted px) when seen: the middle of the widest gap *inside* the seen
+    arc (between centre-line points, the ends' gap excluded) when it is at least ``min_gap_px`` long (the
+    jaws hide ~2.6 mm of wire, the bins are 4 px); None otherwise."""
+    e = fit.ellipse
+    psi = np.sort(ellipse_angles(e, fit.points)[0])
+    if len(psi) < 8:
+        return None
+    gaps = np.diff(np.concatenate([psi, psi[:1] + 2 * math.pi]))
+    ends = int(np.argmax(gaps))
+    gaps[ends] = 0.0
+    g = int(np.argmax(gaps))
+    mid = psi[g] + gaps[g] / 2
+    a = ellipse_point(e, np.array([psi[g], psi[g] + gaps[g]]))
+    if np.linalg.norm(a[1] - a[0]) < min_gap_px:
+        return None
+    return ellipse_point(e, np.array([mid]))[0]
+
+
+def extra_point_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, point_px: np.ndarray,
+                     fraction: float, sigma_deg: float = 8.0) -> float:
+    """How badly a candidate places a known point of the needle (at ``fraction`` of the arc from the tail:
+    the gripper's grasp at 1/3, a coloured ring) seen at ``point_px`` (undistorted): the angles from it to
+    the seen arc's two ends must be ``fraction`` and ``1 - fraction`` of the needle's arc (either end may be
+    the tail).  Meaningful when both ends are the needle's (a whole arc)."""
+    X = backproject(np.vstack([fit.ends, point_px[None]]), pose, K)
+    u, v = plane_basis(pose.normal)
+    d = X - pose.center
+    ang = np.arctan2(d @ v, d @ u)
+    to_end = np.abs((ang[:2] - ang[2] + math.pi) % (2 * math.pi) - math.pi)
+    want = np.array([fraction, 1.0 - fraction]) * needle.arc
+    miss = min(np.sum((to_end - want) ** 2), np.sum((to_end - want[::-1]) ** 2))
+    return float(miss / math.radians(sigma_deg) ** 2)

@@ -42,6 +42,13 @@ class NeedleARPlugin(Plugin):
               min=1.0),
         Param("working_range_mm", list, [15.0, 120.0], "ours: depths (min, max) of the needle's centre a pose may "
               "have (outside: discarded)", item=float, min_len=2, max_len=2),
+        Param("grasp_fraction", float, 1 / 3, "ours: where the gripper holds the needle, as a fraction of the arc "
+              "from the tail (the paper's fixed grasp at one third; its jaws' gap in the wire is an extra point); "
+              "0: no gripper cue", min=0.0, max=1.0),
+        Param("ring_fraction", float, 0.0, "ours: a coloured ring on the needle at this fraction of the arc from "
+              "the tail (an extra point); 0: no ring", min=0.0, max=1.0),
+        Param("ring_hue", list, [200.0, 260.0], "ours: the ring's HSI hue range (deg)", item=float, min_len=2,
+              max_len=2),
         Param("max_frames", int, 0, "stop after this many frames (0: until the stream or the sequences end)", min=0),
         Param("sequences", list, [], "named stretches of the stream: [{name, start_s, end_s}]", item=dict),
         Param("no_green_frames", int, 90, "fail, with the hue histogram recorded, when no green was found in "
@@ -78,6 +85,9 @@ class NeedleARPlugin(Plugin):
             if not 0.0 <= config[key] <= hi:
                 raise ConfigError(f"params.{key}: {config[key]!r} is outside [0, {hi:g}] (hue in degrees 0-360, "
                                   f"saturation and intensity 0-1)")
+        if not 0 <= config["ring_hue"][0] < config["ring_hue"][1] <= 360:
+            raise ConfigError(f"params.ring_hue: expected [min, max] with 0 <= min < max <= 360 (deg), got "
+                              f"{config['ring_hue']!r}")
         lo, hi = config["working_range_mm"]
         if not 0 < lo < hi:
             raise ConfigError(f"params.working_range_mm: expected [min, max] with 0 < min < max (mm), got "

@@ -42,7 +42,8 @@ class Sequence:
 
 
 def needle_geometry(config: dict) -> NeedleGeometry:
-    return NeedleGeometry(config["radius_mm"] / 1000.0, config["wire_mm"] / 1000.0, math.radians(config["arc_deg"]))
+    return NeedleGeometry(config["radius_mm"] / 1000.0, config["wire_mm"] / 1000.0, math.radians(config["arc_deg"]),
+                          grasp=config["grasp_fraction"], ring=config["ring_fraction"])
 
 
 def thresholds(config: dict) -> Thresholds:
@@ -86,7 +87,9 @@ def run(ctx: Any, config: dict) -> Results:
     trackers = {m: NeedleTracker(m, lens, size, needle, th, search_px=config["search_px"],
                                  margin_px=config["margin_px"], max_change=config["max_change"],
                                  lambda_ratio=config["lambda_ratio"],
-                                 depth_range=tuple(v / 1000.0 for v in config["working_range_mm"])) for m in METHODS}
+                                 depth_range=tuple(v / 1000.0 for v in config["working_range_mm"]),
+                                 fps=float(getattr(camera, "fps", 0) or 30.0),
+                                 ring_hue=tuple(config["ring_hue"])) for m in METHODS}
     primary = config["method"]
     truth = SimTruth.create(ctx.world, camera, config)
     hybrid, hand_eye_source = _hybrid(ctx, camera, config)

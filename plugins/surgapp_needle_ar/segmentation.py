@@ -136,3 +136,23 @@ def hue_histogram(bgr: np.ndarray, window: tuple[int, int, int, int], bins: int 
     x0, y0, x1, y1 = window
     h, s, _ = hsi(bgr[y0:y1, x0:x1])
     return np.histogram(h[s >= 0.05], bins=bins, range=(0.0, 360.0))[0]
+
+
+def ring_point(bgr: np.ndarray, seg: Segmentation, hue: tuple[float, float], lens, *, margin_px: int = 12,
+               min_px: int = 8) -> np.ndarray | None:
+    """The centroid (undistorted px) of a coloured ring on the needle: the largest component of pixels with an
+    HSI hue in ``hue`` (deg), S >= 0.3 and I >= 0.06 within ``margin_px`` of the needle's pixel box; None when
+    fewer than ``min_px`` such pixels are seen."""
+    h, w = bgr.shape[:2]
+    (x0, y0), (x1, y1) = seg.pixels.min(axis=0).astype(int), seg.pixels.max(axis=0).astype(int)
+    x0, y0 = max(x0 - margin_px, 0), max(y0 - margin_px, 0)
+    x1, y1 = min(x1 + margin_px + 1, w), min(y1 + margin_px + 1, h)
+    hh, ss, ii = hsi(bgr[y0:y1, x0:x1])
+    mask = ((hh >= hue[0]) & (hh <= hue[1]) & (ss >= 0.3) & (ii >= 0.06)).astype(np.uint8)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n < 2:
+        return None
+    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[k, cv2.CC_STAT_AREA] < min_px:
+        return None
+    return lens.undistort(np.array([[cents[k][0] + x0, cents[k][1] + y0]]))[0]

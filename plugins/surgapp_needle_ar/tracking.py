@@ -17,7 +17,7 @@ from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.continuity import TwoHypotheses
 from surgapp_needle_ar.refine import fit_rms, refine
-from surgapp_needle_ar.segmentation import Segmentation, Thresholds, segment
+from surgapp_needle_ar.segmentation import Segmentation, Thresholds, ring_point, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
 
 METHODS = ("paper", "ours")
@@ -58,7 +58,8 @@ class NeedleTracker:
     def __init__(self, method: str, lens: Lens, size: tuple[int, int], needle: dis.NeedleGeometry,
                  thresholds: Thresholds, *, search_px: int = 200, margin_px: float = 50.0, max_change: float = 0.3,
                  lambda_ratio: float = 10.0, reinit_after: int = 10,
-                 depth_range: tuple[float, float] = (0.015, 0.12), fps: float = 30.0) -> None:
+                 depth_range: tuple[float, float] = (0.015, 0.12), fps: float = 30.0,
+                 ring_hue: tuple[float, float] | None = (200.0, 260.0)) -> None:
         if method not in METHODS:
             raise ValueError(f"method {method!r}: expected one of {METHODS}")
         self.method, self.lens, self.needle, self.thresholds = method, lens, needle, thresholds
@@ -72,6 +73,8 @@ class NeedleTracker:
         self._last: CirclePose | None = None  # the last valid pose
         self.hypotheses = TwoHypotheses()  # ours: both readings of the ambiguity, tracked
         self.fps = fps
+        self.ring_hue = ring_hue  # ours: the HSI hue range (deg) of a coloured ring on the needle
+        self.image: np.ndarray | None = None  # the frame being processed (the ring is looked for in it)
         self._frames = 0
         self._rejects = 0
 
@@ -108,6 +111,7 @@ class NeedleTracker:
             state = self.window.not_found() if update else LOST
             return self._result(state, None, None, None, None, seg, win, t0, steps, "no green")
         if self.method == "ours":
+            self.image = image
             return self._ours(seg, win, t0, t1, steps, update, stamp)
         try:
             und = self.lens.undistort(seg.pixels)
@@ -155,7 +159,9 @@ class NeedleTracker:
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
         assignment, image = None, None
         if poses is not None and not cut:
-            image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project) for p in poses])
+            extra = self._extra_points(fit, seg)
+            image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
+                              for p in poses])
             assignment = hyp.assign(poses, stamp)
             if assignment is None:
                 j, reason, evidence = int(np.argmin(image)), "image", image
@@ -203,6 +209,20 @@ class NeedleTracker:
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         self._last = pose
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, cut)
+
+    def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
+        """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
+        the wire) and a coloured ring, each with its fraction of the arc from the tail."""
+        out = []
+        if self.needle.grasp > 0:
+            g = dis.grasp_gap(fit)
+            if g is not None:
+                out.append((g, self.needle.grasp))
+        if self.needle.ring > 0 and self.ring_hue is not None:
+            r = ring_point(self.image, seg, self.ring_hue, self.lens)
+            if r is not None:
+                out.append((r, self.needle.ring))
+        return tuple(out)
 
     def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
         """Why the arc is not seen well enough for the closed form ("" when it is): cut by the image border

@@ -7,6 +7,7 @@ Session file (lengths m, angles deg)::
     name = "needle"; kind = "needle"
     radius = 0.0085; wire = 0.001; arc = 180        # a circular arc of wire
     colour = [0.16, 0.62, 0.24]; gripper = true; highlights = 6   # white specular flecks on the wire
+    ring = 0.5; ring_colour = [0.15, 0.3, 0.85]    # optional: a 1.2 mm coloured ring at this fraction of the arc
     collision = true                                # the wire collides (body <name>_wire: capsules)
     xyz = [...]; rpy = [...]                        # the anchor the first script segment moves about
     script = [{kind = "free", duration = 12},
@@ -43,7 +44,7 @@ from surgapp.sim import meshes, wire_collision
 from surgapp.sim.params import boolean, number, vector
 
 BODY_KEYS = {
-    "needle": {"radius", "wire", "arc", "colour", "gripper", "highlights", "script"},
+    "needle": {"radius", "wire", "arc", "colour", "gripper", "highlights", "script", "ring", "ring_colour"},
     "organ": {"size", "relief", "grid", "highlights"},
 }
 _SCRIPT_KEYS = {"free": {"kind", "duration", "xyz", "rpy", "speed"},
@@ -143,7 +144,8 @@ def add_body(world: Any, kind: str, name: str, T: np.ndarray, motions: list, whe
 
 def _add_needle(world: Any, name: str, T: np.ndarray, motions: list, where: str, *, radius: Any = 0.0085,
                 wire: Any = 0.001, arc: Any = 180.0, colour: Any = (0.16, 0.62, 0.24), gripper: Any = True,
-                highlights: Any = 0, script: Any = None, collision: Any = False) -> int:
+                highlights: Any = 0, script: Any = None, collision: Any = False, ring: Any = 0.0,
+                ring_colour: Any = (0.15, 0.3, 0.85)) -> int:
     r = number(f"{where}.radius", radius, lo=0, lo_open=True)
     d = number(f"{where}.wire", wire, lo=0, lo_open=True)
     if d >= r:
@@ -152,12 +154,15 @@ def _add_needle(world: Any, name: str, T: np.ndarray, motions: list, where: str,
     rgb = vector(f"{where}.colour", colour, 3, lo=0, hi=1)
     n_high = number(f"{where}.highlights", highlights, lo=0, integer=True)
     with_gripper = boolean(f"{where}.gripper", gripper)
+    ring_at = number(f"{where}.ring", ring, lo=0, hi=1)
+    ring_rgb = vector(f"{where}.ring_colour", ring_colour, 3, lo=0, hi=1)
     if script is not None:
         motions = [parse_script(script, f"{where}.script", T, seed=world.seed)] + list(motions)
     model = NeedleModel(r, d, arc_rad, gripper_boxes(r, d, arc_rad) if with_gripper else ())
     folder = Path(world._tmp)
     obj = meshes.write_obj(folder / f"{name}_src.obj", wire_mesh(r, d, arc_rad))
-    body = world.add_mesh(name, str(obj), T, texture=_wire_texture(rgb, n_high, world.rng), collision=False,
+    body = world.add_mesh(name, str(obj), T, texture=_wire_texture(rgb, n_high, world.rng, ring=ring_at,
+                                                                   ring_rgb=ring_rgb, ring_u=1.2e-3 / (r * arc_rad)), collision=False,
                           motion=motions, where=where)
     if with_gripper:
         gobj = meshes.write_obj(folder / f"{name}_gripper_src.obj", _boxes_mesh(model.gripper_boxes))
@@ -302,14 +307,19 @@ def height_field_mesh(heights: np.ndarray, size: tuple[float, float]) -> meshes.
 
 # ---------------------------------------------------------------------------------------------- textures
 
-def _wire_texture(rgb: np.ndarray, n_high: int, rng: np.random.Generator) -> np.ndarray:
-    """A matt green wire (a little shading noise) with ``n_high`` white flecks (specular highlights)."""
+def _wire_texture(rgb: np.ndarray, n_high: int, rng: np.random.Generator, *, ring: float = 0.0,
+                  ring_rgb=(0.15, 0.3, 0.85), ring_u: float = 0.005) -> np.ndarray:
+    """A matt green wire (a little shading noise) with ``n_high`` white flecks (specular highlights) and, when
+    ``ring`` > 0, a coloured ring ``ring_u`` (texture u, 0..1 tail to tip) wide at u = ``ring``."""
     img = np.empty((16, 256, 3), np.float32)
     img[:] = np.asarray(rgb, np.float32) * 255
     img *= rng.uniform(0.9, 1.05, size=(16, 256, 1)).astype(np.float32)
     for _ in range(n_high):
         u = int(rng.integers(10, 246))
         cv2.rectangle(img, (u, 2), (u + int(rng.integers(2, 6)), 7), (245, 250, 245), -1)
+    if ring > 0:
+        a, b = int(round((ring - ring_u / 2) * 255)), int(round((ring + ring_u / 2) * 255))
+        img[:, max(a, 0):min(b, 255) + 1] = np.asarray(ring_rgb, np.float32) * 255
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
