@@ -50,3 +50,18 @@ def test_cli_exit_2_on_bad_radius(tmp_path):
                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
     assert out.returncode == 2
     assert "params.radius_mm" in (out.stderr + out.stdout)
+
+
+@pytest.mark.slow
+def test_no_green_is_bad_input_with_the_histogram_recorded(tmp_path):
+    """No needle colour in the first frames (here: a hue range nothing in the scene has): exit 2 (bad input),
+    the message suggests the white balance, the run's recording is kept."""
+    from surgapp.session.config import load_session
+    from surgapp.session.runner import run_session
+    cfg = load_session("needle-sim", ["params.h_min=300.0", "params.h_max=310.0", "params.no_green_frames=3",
+                                      "params.max_frames=5", "params.experiments=false", "params.mesh=''",
+                                      "params.tracker_tool=''"])
+    out = run_session(cfg, out=tmp_path / "run")
+    assert out.status == "failed" and out.error_kind == "config"
+    assert "no green component in the first 3 frames" in out.error and "white balance" in out.error
+    assert (out.run_dir / "recording.rrd").stat().st_size > 0
