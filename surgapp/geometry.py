@@ -170,7 +170,8 @@ def T_from_rvec_tvec(rvec, tvec) -> np.ndarray:
 def rvec_tvec_from_T(T) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV ``(rvec, tvec)``, each shape (3,) float64 (OpenCV functions accept that shape)."""
     T = validate_T(T)
-    return Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3].copy()
+    # validate_T checked the block is a rotation, so SciPy's re-orthonormalisation (5x the cost) is skipped
+    return Rotation.from_matrix(T[:3, :3], assume_valid=True).as_rotvec(), T[:3, 3].copy()
 
 
 def T_from_quat_t(q, t) -> np.ndarray:
