@@ -7,7 +7,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from surgapp.vision.circle_pose import CirclePose, normal_angle
-from surgapp_needle_ar.continuity import PoseTrack
+from surgapp_needle_ar.continuity import PoseTrack, TwoHypotheses
 
 
 def _pose(t: float) -> CirclePose:
@@ -17,10 +17,22 @@ def _pose(t: float) -> CirclePose:
     return CirclePose(np.array([0.02 * t, 0.0, 0.045]), n, 0.0085)
 
 
-def test_prediction_follows_constant_motion():
-    track = PoseTrack()
-    for k in range(10):
+def _track(frames: int, **kw) -> PoseTrack:
+    """A track fed the true poses of the first ``frames`` frames at 30 fps."""
+    track = PoseTrack(**kw)
+    for k in range(frames):
         track.accept(_pose(k / 30), k / 30)
+    return track
+
+
+def _mirrored(p: CirclePose) -> CirclePose:
+    """The other circle of the same image, near enough: the normal reflected about the line of sight."""
+    los = p.center / np.linalg.norm(p.center)
+    return CirclePose(p.center, 2 * (p.normal @ los) * los - p.normal, p.radius)
+
+
+def test_prediction_follows_constant_motion():
+    track = _track(10)
     pred = track.predict(10 / 30)
     truth = _pose(10 / 30)
     assert np.linalg.norm(pred.pose.center - truth.center) < 3e-4
@@ -31,9 +43,7 @@ def test_prediction_follows_constant_motion():
 
 
 def test_prediction_grows_uncertain_and_expires():
-    track = PoseTrack(max_age_s=0.3)
-    for k in range(5):
-        track.accept(_pose(k / 30), k / 30)
+    track = _track(5, max_age_s=0.3)
     near, far = track.predict(5 / 30), track.predict(12 / 30)
     assert far.sigma_m > near.sigma_m and far.sigma_rad > near.sigma_rad
     assert track.predict(1.0) is None
@@ -43,12 +53,27 @@ def test_prediction_grows_uncertain_and_expires():
 
 def test_the_other_circle_costs_more():
     """The mirrored candidate (normal reflected about the line of sight) is far outside the prediction's gate."""
-    track = PoseTrack()
-    for k in range(6):
-        track.accept(_pose(k / 30), k / 30)
-    pred = track.predict(6 / 30)
+    pred = _track(6).predict(6 / 30)
     truth = _pose(6 / 30)
-    los = truth.center / np.linalg.norm(truth.center)
-    mirrored = CirclePose(truth.center, 2 * (truth.normal @ los) * los - truth.normal, truth.radius)
+    mirrored = _mirrored(truth)
     assert math.degrees(normal_angle(mirrored.normal, truth.normal)) > 20
     assert pred.cost(truth) < 2.0 < 25.0 < pred.cost(mirrored)
+
+
+def test_two_hypotheses_overturn_a_wrong_first_reading():
+    """The image favours the wrong circle in the first 3 frames, then the right one: the accumulated evidence
+    hands the answer to the true track, which kept following the truth (candidates come in either order)."""
+    hyp = TwoHypotheses()
+    picks = []
+    for k in range(20):
+        t = k / 30
+        true, other = _pose(t), _mirrored(_pose(t))
+        poses = (true, other) if k % 2 else (other, true)
+        right = 0 if k % 2 else 1
+        image = np.zeros(2)
+        image[right if k < 3 else 1 - right] = 4.0
+        assignment = hyp.assign(poses, t)
+        hyp.update(poses, image, t, assignment)
+        best = hyp.best
+        picks.append(poses[(assignment or (0, 1))[best]] is true)
+    assert not picks[0] and all(picks[-10:])
