@@ -5,8 +5,9 @@ sweep's name, its stops and each joint's range, already clipped to the safety li
 
 * ``BatchConfirmer``: batch mode has no one to ask; the session's ``allow_motion = true`` is the consent and
   it confirms nothing else (without it every sweep is refused, naming the switch);
-* ``PanelChannel`` (the GUI): the request waits in ``CHANNEL`` until the plugin's panel, which shows the
-  joint ranges with Confirm / Refuse buttons, answers; the run's cancellation ends the wait;
+* ``PanelChannel`` (the GUI): while the plugin's panel is open (it attaches to ``CHANNEL``) the request waits
+  there until the panel, which shows the joint ranges with Confirm / Refuse buttons, answers; the run's
+  cancellation ends the wait;
 * a simulated arm needs no confirmation (``confirmer_for`` returns None).
 
 Refused: the run stops before that sweep moves anything, with the reason.
@@ -79,6 +80,20 @@ class PanelChannel:
         self._answered = threading.Event()
         self._pending: SweepRequest | None = None
         self._answer = False
+        self._listeners = 0
+
+    @property
+    def listening(self) -> bool:
+        """True while a panel is open to answer (the GUI); batch runs have none."""
+        return self._listeners > 0
+
+    def attach(self) -> None:
+        with self._lock:
+            self._listeners += 1
+
+    def detach(self) -> None:
+        with self._lock:
+            self._listeners = max(0, self._listeners - 1)
 
     @property
     def pending(self) -> SweepRequest | None:
@@ -112,9 +127,9 @@ CHANNEL = PanelChannel()
 
 
 def confirmer_for(ctx: Any, robot: Any, role: str = "psm") -> Callable[[SweepRequest], bool] | None:
-    """None for an arm that needs no permission (a simulation); the panel's channel when the run has a view
-    (the GUI) and the arm may move; else the batch confirmer.  A real arm without ``allow_motion``: a
-    PluginError now, naming the switch (step 2 could not run anyway)."""
+    """None for an arm that needs no permission (a simulation); the panel's channel when a panel is open to
+    answer (the GUI; every run has a visual sink, so that is what tells them apart); else the batch confirmer.
+    A real arm without ``allow_motion``: a PluginError now, naming the switch (step 2 could not run anyway)."""
     guard = getattr(robot, "guard", None)
     if guard is None or not getattr(guard, "requires_permission", False):
         return None
@@ -123,10 +138,9 @@ def confirmer_for(ctx: Any, robot: Any, role: str = "psm") -> Callable[[SweepReq
                           f"allow_motion = true (or --set devices.{role}.allow_motion=true) once the workspace is "
                           f"clear, or give a saved params.calibration_file to skip steps 1-2")
     batch = BatchConfirmer(True, role)
-    if getattr(ctx, "visuals", None) is None:
+    if not CHANNEL.listening:
         return batch
 
     def ask(request: SweepRequest) -> bool:
-        batch(request)  # the switch first: without allow_motion nothing is even asked
         return CHANNEL.ask(request, ctx.cancelled)
     return ask

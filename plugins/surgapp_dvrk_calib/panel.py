@@ -15,6 +15,8 @@ class DvrkCalibPanel(QWidget):
     def __init__(self, parent: QWidget | None = None, channel: PanelChannel = CHANNEL) -> None:
         super().__init__(parent)
         self.channel = channel
+        channel.attach()  # an operator is here to answer: real sweeps wait for this panel
+        self.destroyed.connect(lambda *_: channel.detach())
         self.status = QLabel("no run yet")
         self.status.setWordWrap(True)
         self.request_label = QLabel("")

@@ -108,6 +108,7 @@ def test_panel_shows_the_sweep_and_confirms_it(qtbot):
     ch = C.PanelChannel()
     panel = DvrkCalibPanel(channel=ch)
     qtbot.addWidget(panel)
+    assert ch.listening
     got = []
     t = threading.Thread(target=lambda: got.append(ch.ask(_request())))
     t.start()
@@ -134,9 +135,14 @@ def test_confirmer_for_a_real_arm_batch_gui_and_sim():
     assert C.confirmer_for(batch_ctx, sim) is None
     with pytest.raises(PluginError, match="allow_motion = true"):
         C.confirmer_for(batch_ctx, real_off)  # before step 1: nothing could move anyway
-    assert isinstance(C.confirmer_for(batch_ctx, real_on), C.BatchConfirmer)
+    assert isinstance(C.confirmer_for(batch_ctx, real_on), C.BatchConfirmer)  # no panel listening
     gui_ctx = type("Ctx", (), {"visuals": object(), "cancelled": lambda self: False})()
-    ask = C.confirmer_for(gui_ctx, real_on)
+    C.CHANNEL.attach()  # what the GUI's panel does
+    try:
+        ask = C.confirmer_for(gui_ctx, real_on)
+    finally:
+        C.CHANNEL.detach()
+    assert not isinstance(ask, C.BatchConfirmer)
     got = []
     t = threading.Thread(target=lambda: got.append(ask(_request())))
     t.start()
