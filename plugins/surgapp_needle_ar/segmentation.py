@@ -78,10 +78,14 @@ def green_mask(bgr: np.ndarray, th: Thresholds) -> np.ndarray:
     """uint8 mask (255 = needle colour) by the HSI thresholds."""
     b, g, r = cv2.split(bgr)
     mask = np.zeros(bgr.shape[:2], np.uint8)
-    cand = (g > r) & (g >= b) if th.h_max <= 180 and th.h_min >= 60 else np.ones(bgr.shape[:2], bool)
-    ys, xs = np.nonzero(cand)
-    if len(xs) == 0:
-        return mask
+    if th.h_max <= 180 and th.h_min >= 60:
+        cand = cv2.findNonZero(cv2.bitwise_and(cv2.compare(g, r, cv2.CMP_GT), cv2.compare(g, b, cv2.CMP_GE)))
+        if cand is None:
+            return mask
+        cand = cand.reshape(-1, 2)
+        xs, ys = cand[:, 0], cand[:, 1]
+    else:
+        ys, xs = np.nonzero(np.ones(bgr.shape[:2], bool))
     rr = r[ys, xs].astype(np.float32) / 255.0
     gg = g[ys, xs].astype(np.float32) / 255.0
     bb = b[ys, xs].astype(np.float32) / 255.0
@@ -98,8 +102,16 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
     """Green pixels of the components of at least ``th.min_area_px`` inside ``window`` (full image if None);
     with ``touching``, only the components with a pixel in that box (the start-up area a needle passes)."""
     h, w = bgr.shape[:2]
-    x0, y0, x1, y1 = (0, 0, w, h) if window is None else clip_window(window, (w, h))
-    mask = green_mask(bgr[y0:y1, x0:x1], th)
+    window = (0, 0, w, h) if window is None else clip_window(window, (w, h))
+    x0, y0, x1, y1 = window
+    full = green_mask(bgr[y0:y1, x0:x1], th)
+    # the components are labelled inside the green pixels' bounding box only (a needle is a small part of a
+    # frame; labelling and listing the whole window cost ~6 ms of an 800x600 frame)
+    bx, by, bw, bh = cv2.boundingRect(full)
+    if bw == 0 or bh == 0:
+        return Segmentation(window, np.zeros((0, 2)), 0, 0, full)
+    mask = full[by:by + bh, bx:bx + bw]
+    x0, y0 = x0 + bx, y0 + by
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px)[0] + 1
     if touching is not None and len(big):
@@ -110,9 +122,12 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
         keep = np.zeros(n, bool)
         keep[big] = True
         mask = np.where(keep[labels], 255, 0).astype(np.uint8)
-    ys, xs = np.nonzero(mask)
-    pixels = np.column_stack([xs + x0, ys + y0]).astype(np.float64)
-    return Segmentation((x0, y0, x1, y1), pixels, int(len(big)), int(n - 1 - len(big)), mask)
+    found = cv2.findNonZero(mask)
+    pixels = np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(np.float64) + (x0, y0)
+    if len(big) < n - 1:
+        full = np.zeros_like(full)
+        full[by:by + bh, bx:bx + bw] = mask
+    return Segmentation(window, pixels, int(len(big)), int(n - 1 - len(big)), full)
 
 
 def clip_window(window: tuple[float, float, float, float], size: tuple[int, int]) -> tuple[int, int, int, int]:
