@@ -53,7 +53,8 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
 
     x0 = np.concatenate([pose.center, [0.0, 0.0]])
     try:
-        sol = least_squares(residuals, x0, method="lm", x_scale=[1e-3, 1e-3, 1e-3, 0.05, 0.05], max_nfev=30)
+        sol = least_squares(residuals, x0, method="lm", x_scale=[1e-3, 1e-3, 1e-3, 0.05, 0.05], max_nfev=30,
+                            ftol=1e-5, xtol=1e-5)  # ~1e-5 of a pose: far below its noise, a third of the work
     except (ValueError, np.linalg.LinAlgError):
         return pose
     if not sol.success and sol.status <= 0:
