@@ -46,13 +46,25 @@ class GraspTrial:
 
 #: approach tilts (about the wire's tangent) tried in turn when the wrist cannot point straight into the plane
 TILTS_DEG = (0.0, 25.0, -25.0, 45.0, -45.0)
+#: then grasp points moved along the wire (the sighting's point keeps 30 degrees from the wire's ends)
+SHIFTS_DEG = (0.0, 20.0, -20.0)
 
 
 def grasp_poses(T_P_needle: np.ndarray, radius: float) -> list[np.ndarray]:
     """Tool-tip (jaw pivot) poses grasping the wire at the needle frame's +x point, the wire along tip x
     (across the jaws) at ``GRASP_DEPTH`` along tip z: first with z into the needle's plane (against its
     normal, which faces the camera) and the jaws closing (tip y) along the radius, then tilted about the wire
-    by ``TILTS_DEG``; each in the two rolls 180 degrees apart."""
+    by ``TILTS_DEG``; each in the two rolls 180 degrees apart; then the same at the points ``SHIFTS_DEG``
+    along the wire."""
+    out = []
+    for shift in np.radians(SHIFTS_DEG):
+        Rz = np.eye(4)
+        Rz[:2, :2] = [[math.cos(shift), -math.sin(shift)], [math.sin(shift), math.cos(shift)]]
+        out += _poses_at(T_P_needle @ Rz, radius)
+    return out
+
+
+def _poses_at(T_P_needle: np.ndarray, radius: float) -> list[np.ndarray]:
     x_n, z_n = T_P_needle[:3, 0], T_P_needle[:3, 2]
     p = T_P_needle[:3, 3] + radius * x_n
     out = []
@@ -88,11 +100,12 @@ class Grasper:
             return GraspTrial(k, background, False, f"not found: {seen}")
         needle_sighting.publish(self.frames, seen, frame.stamp)
         T_P_needle = self.frames.lookup(F.P, needle_sighting.NEEDLE)
-        aim = self.staging.aim_error_mm(self.robot.base_frame, (T_P_needle @ [seen.radius, 0.0, 0.0, 1.0])[:3])
         plan = self._plan(T_P_needle)
         if isinstance(plan, str):
+            aim = self.staging.aim_error_mm(self.robot.base_frame, (T_P_needle @ [seen.radius, 0.0, 0.0, 1.0])[:3])
             return GraspTrial(k, background, False, f"refused: {plan}", seen.ambiguity_mm, aim)
-        q_above, q_grasp = plan
+        q_above, q_grasp, T = plan
+        aim = self.staging.aim_error_mm(self.robot.base_frame, T[:3, 3] + GRASP_DEPTH * T[:3, 2])
         try:
             self.robot.move_joints(q_above, speed=self.speed)
             self.robot.move_joints(q_grasp, speed=self.speed)
@@ -108,8 +121,9 @@ class Grasper:
             self.robot.home(speed=self.speed)
         return GraspTrial(k, background, outcome == "grasped", outcome, seen.ambiguity_mm, aim)
 
-    def _plan(self, T_P_needle: np.ndarray) -> tuple[np.ndarray, np.ndarray] | str:
-        """Joint targets above the grasp and at it (jaws open), for the first roll IK reaches; else why not."""
+    def _plan(self, T_P_needle: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | str:
+        """Joint targets above the grasp and at it (jaws open) and the grasp pose, for the first of
+        ``grasp_poses`` IK reaches; else why not."""
         why = ""
         for T in grasp_poses(T_P_needle, self.radius):
             above = T.copy()
@@ -121,7 +135,7 @@ class Grasper:
                 why = str(err)
                 continue
             q_above[6] = q_grasp[6] = JAW_OPEN
-            return q_above, q_grasp
+            return q_above, q_grasp, T
         return why
 
 

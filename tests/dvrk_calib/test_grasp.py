@@ -73,14 +73,17 @@ def test_grasp_pose_puts_the_wire_across_the_jaws_at_the_grasp_depth():
     T_needle[:3, :3] = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     T_needle[:3, 3] = [0.01, 0.02, -0.12]
     poses = grasp.grasp_poses(T_needle, 0.0085)
-    assert len(poses) == 2 * len(grasp.TILTS_DEG)
+    per_point = 2 * len(grasp.TILTS_DEG)
+    assert len(poses) == per_point * len(grasp.SHIFTS_DEG)
     for k, T in enumerate(poses):
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
-        wire = T_needle[:3, 3] + 0.0085 * T_needle[:3, 0]
-        local = np.linalg.solve(T, np.append(wire, 1.0))[:3]
+        phi = np.radians(grasp.SHIFTS_DEG[k // per_point])  # the point on the wire, its tangent there
+        radial = np.cos(phi) * T_needle[:3, 0] + np.sin(phi) * T_needle[:3, 1]
+        tangent = -np.sin(phi) * T_needle[:3, 0] + np.cos(phi) * T_needle[:3, 1]
+        local = np.linalg.solve(T, np.append(T_needle[:3, 3] + 0.0085 * radial, 1.0))[:3]
         np.testing.assert_allclose(local, [0.0, 0.0, grasp.GRASP_DEPTH], atol=1e-12)
-        assert abs(T[:3, 0] @ T_needle[:3, 1]) == pytest.approx(1.0)   # the wire's tangent along tip x
-        tilt = grasp.TILTS_DEG[k // 2]                                  # the jaws come down onto its plane
+        assert abs(T[:3, 0] @ tangent) == pytest.approx(1.0)           # the wire's tangent along tip x
+        tilt = grasp.TILTS_DEG[(k % per_point) // 2]                    # the jaws come down onto its plane
         assert T[:3, 2] @ T_needle[:3, 2] == pytest.approx(-np.cos(np.radians(tilt)))
 
 
