@@ -64,8 +64,10 @@ def run_session(cfg: SessionConfig, *, out: Path | None = None, progress: "Progr
     plugin runs (the GUI uses it to show the registry and devices live).
     """
     from surgapp.plugin.discovery import discover
+    from surgapp.session.heap import hold_mmap_threshold
     from surgapp.session.workers import remove_orphaned_temp_dirs
     remove_orphaned_temp_dirs()  # what an earlier run killed with SIGKILL could not remove itself
+    hold_mmap_threshold()  # a long live run's frame buffers go back to the system (no heap creep)
     plugin = (catalog or discover(only=[cfg.plugin])).get(cfg.plugin)()
     _check_roles(cfg, plugin)
     check_out(out)
