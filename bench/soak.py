@@ -7,16 +7,21 @@ growth per 1,000 frames and per hour at 30 Hz beside the frame rate reached.
 The session runs in this process exactly as ``surgapp run`` runs it (recording, registry, visuals).  The
 first ``--warmup`` frames (default 600) are not counted: the registry keeps 10 s of samples per dynamic edge
 and compacts its lists at twice that, so at 30 Hz of session time its memory only reaches its steady saw-tooth
-after ~600 frames (caches, shaders and rerun's first batches settle sooner).  The growth is the least-squares
-slope of RSS over the frames after that.  Target: <= 50 MiB per hour at 30 Hz
+after ~600 frames (caches, shaders and rerun's first batches settle sooner).  The growth is the Theil-Sen
+slope of RSS over the frames after that (robust to samples taken while a frame's buffers were in flight).  Target: <= 50 MiB per hour at 30 Hz
 (0.46 MiB per 1,000 frames).
 
 The anchor is the same session recorded with rerun's default file sink, which writes a footer: a manifest of
-every chunk that the sink keeps in memory until the file closes.  That manifest was the growth issue 20 §4
-found (markers-sim +58 MiB per 1,000 frames with no image logged, +81 with images; the recorder, the
-registry, detection, the simulated camera and the visuals measured flat once it was gone), so surgapp's
-recorder streams without it (surgapp/recording.py).  ``--no-images`` runs both with no image logged
-(``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
+every chunk that the sink keeps in memory until the file closes.  That manifest was most of the growth issue
+20 §4 found (markers-sim +58 MiB per 1,000 frames with no image logged, +81 with images), so surgapp's
+recorder streams without it (surgapp/recording.py).  What was left came with logging the annotated images:
+glibc's malloc raised its mmap threshold and served frame-sized buffers from a fragmenting heap (probes over
+1,300 frames: +4.7 MiB per 1,000 frames with images, +0.1 with everything but the image log, +0.6 with the
+threshold held), so a run holds the threshold (surgapp/session/heap.py).  The markers evaluation's per-frame
+Python floats (~0.6 MiB per 1,000 frames) became running means.  Measured 2026-12-17, load ~6,
+``--frames 1800``: ours +1.1 MiB per 1,000 frames at 10.6 fps (target not met), the anchor +18.0 at 12.2 fps
+(the footer grows per chunk, i.e. per flush tick: per frame it is smaller at a higher frame rate).  ``--no-images`` runs both with no image
+logged (``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
 """
 
 from __future__ import annotations
@@ -68,6 +73,7 @@ def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, 
     """Run ``session`` for ``frames`` (0: as many as fit in ``minutes``); return the figures.  ``footer``: record
     as rerun's default file sink does (the anchor), not as surgapp's recorder does."""
     import rerun as rr
+    from scipy.stats import theilslopes
 
     from surgapp.session import load_session, run_session
     n = frames if frames > 0 else 10**7
@@ -90,7 +96,9 @@ def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, 
     warm = s[s[:, 0] >= warmup]
     if len(warm) < 8:
         raise SystemExit(f"only {counter.frames} frames ran, {warmup} of them warm-up; run longer")
-    slope_per_frame = np.polyfit(warm[:, 0], warm[:, 2], 1)[0]  # MiB per frame, least squares over the run
+    # MiB per frame: Theil-Sen (median of pairwise slopes), which a sample taken while a frame's buffers were in
+    # flight (a transient +5 MiB) does not tilt as it tilts least squares
+    slope_per_frame = float(theilslopes(warm[:, 2], warm[:, 0])[0])
     fps = (warm[-1, 0] - warm[0, 0]) / max(warm[-1, 1] - warm[0, 1], 1e-9)
     return {"session": session, "images_logged": images, "rerun_footer": footer, "frames": int(counter.frames),
             "fps": float(fps),
