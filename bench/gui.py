@@ -85,10 +85,12 @@ def main() -> int:
 
 
 def record(size: str, rec: Path, frames: int, work: Path) -> None:
-    """markers-sim at ``size``, its camera recorded to ``rec``."""
+    """markers-sim at ``size``, its camera recorded to ``rec`` uncompressed, as a 30 fps camera is recorded
+    (a 1280x720 PNG takes ~25 ms of a core to decode: the playback, not the view, would set the rate)."""
     sets = [f"devices.camera.{k}={v}" for k, v in SIZES[size].items()]
     cmd = [sys.executable, "-m", "surgapp.cli", "run", "markers-sim", "--quiet", "--out", str(work / f"rec-run-{size}"),
-           "--set", f"params.max_frames={frames}", "--set", f'devices.camera.record="{rec}"']
+           "--set", f"params.max_frames={frames}", "--set", f'devices.camera.record="{rec}"',
+           "--set", 'devices.camera.record_format="bmp"']
     for s in sets:
         cmd += ["--set", s]
     print(f"recording markers-sim at {size} ({frames} frames) ...", flush=True)

@@ -147,6 +147,10 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
     record = params.pop("record", None) if kind in ("camera", "tracker") else None
     if record is not None and not isinstance(record, str):
         raise ConfigError(f"devices.{role}.record: expected a folder path (string), got {record!r}")
+    record_format = params.pop("record_format", "png") if kind == "camera" else "png"
+    if record_format not in ("png", "bmp"):
+        raise ConfigError(f"devices.{role}.record_format: expected \"png\" (compressed) or \"bmp\" "
+                          f"(uncompressed, for high frame rates), got {record_format!r}")
     module, attr = target.split(":")
     factory = getattr(importlib.import_module(module), attr)
     takes_approximate = "approximate_intrinsics" in getattr(factory, "params", ())
@@ -155,7 +159,7 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
     device = factory(role, params, env)
     if record:
         from surgapp.devices.record import with_recording
-        device = with_recording(device, record)
+        device = with_recording(device, record, record_format)
     return device
 
 
@@ -169,7 +173,8 @@ def takes(valid: Mapping[str, Any]) -> Callable[[Callable], Callable]:
 
 
 def backend_params(kind: str, name: str) -> frozenset[str] | None:
-    """The parameter names backend ``name`` of ``kind`` takes (``record`` included for cameras and trackers);
+    """The parameter names backend ``name`` of ``kind`` takes (``record`` included for cameras and trackers,
+    ``record_format`` for cameras);
     None when the backend is unknown or does not declare them with ``takes``."""
     target = BACKENDS[kind].get(name) if kind in BACKENDS else None
     if target is None:
@@ -178,7 +183,7 @@ def backend_params(kind: str, name: str) -> frozenset[str] | None:
     keys = getattr(getattr(importlib.import_module(module), attr, None), "params", None)
     if keys is None:
         return None
-    return frozenset(keys) | ({"record"} if kind in ("camera", "tracker") else frozenset())
+    return frozenset(keys) | {"camera": {"record", "record_format"}, "tracker": {"record"}}.get(kind, frozenset())
 
 
 def check_params(role: str, params: dict, valid: dict[str, type]) -> dict:

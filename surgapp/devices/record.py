@@ -3,7 +3,9 @@
 Camera recording (folder)::
 
     camera.json    {"format": "surgapp-camera-recording", "version": 1, "frame", "calibration", "source"}
-    images/000000.png ...   lossless PNG, one per grabbed frame
+    images/000000.png ...   lossless, one per grabbed frame: PNG, or uncompressed BMP with
+                            ``record_format = "bmp"`` (a 1280x720 PNG costs ~45 ms to encode and ~25 ms to
+                            decode on one core, too slow for 30 fps; a BMP ~1 ms, at 2.7 MB per frame)
     stamps.csv     index,stamp,file
 
 Tracker recording (folder)::
@@ -37,6 +39,7 @@ FORMAT_VERSION = 1
 POSE_COLUMNS = ("r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz")
 TRACKER_HEADER = ("stamp", "tool", "visible", "quality") + POSE_COLUMNS
 CAMERA_HEADER = ("index", "stamp", "file")
+IMAGE_FORMATS = ("png", "bmp")
 
 
 def prepare_dir(path: str | Path, what: str) -> Path:
@@ -75,7 +78,11 @@ class _CsvLog:
 class CameraRecording:
     """Writes frames to a camera recording folder (see the module docstring)."""
 
-    def __init__(self, path: str | Path, *, frame: str, calibration: dict | None, source: str = "") -> None:
+    def __init__(self, path: str | Path, *, frame: str, calibration: dict | None, source: str = "",
+                 image_format: str = "png") -> None:
+        if image_format not in IMAGE_FORMATS:
+            raise ConfigError(f"record_format = {image_format!r}: expected one of {', '.join(IMAGE_FORMATS)}")
+        self.image_format = image_format
         self.dir = prepare_dir(path, "camera")
         (self.dir / "images").mkdir()
         atomic_write_json(self.dir / "camera.json", {"format": CAMERA_FORMAT, "version": FORMAT_VERSION,
@@ -85,11 +92,12 @@ class CameraRecording:
 
     def write(self, frame: CameraFrame) -> None:
         import cv2
-        ok, png = cv2.imencode(".png", frame.image)
+        ok, data = cv2.imencode(f".{self.image_format}", frame.image)
         if not ok:
-            raise DeviceError(f"could not encode frame {frame.index} as PNG for the recording in {self.dir}")
-        name = f"images/{self._n:06d}.png"
-        atomic_write_bytes(self.dir / name, png.tobytes())
+            raise DeviceError(f"could not encode frame {frame.index} as {self.image_format.upper()} for the "
+                              f"recording in {self.dir}")
+        name = f"images/{self._n:06d}.{self.image_format}"
+        atomic_write_bytes(self.dir / name, data.tobytes())
         self._log.row((frame.index, repr(float(frame.stamp)), name))
         self._n += 1
 
@@ -160,8 +168,12 @@ class _Recorded:
 class RecordingCamera(_Recorded, Camera):
     """A camera that saves every frame it hands out; everything else is the wrapped camera's."""
 
-    def __init__(self, inner: Camera, path: str | Path) -> None:
+    def __init__(self, inner: Camera, path: str | Path, image_format: str = "png") -> None:
         Camera.__init__(self, inner.role)
+        if image_format not in IMAGE_FORMATS:
+            raise ConfigError(f"devices.{inner.role}.record_format: {image_format!r} is not a recording image "
+                              f"format; use one of {', '.join(IMAGE_FORMATS)}")
+        self.image_format = image_format
         self._wrap(inner, path)
 
     frame = property(lambda self: self.inner.frame)
@@ -173,7 +185,8 @@ class RecordingCamera(_Recorded, Camera):
 
     def _new_recording(self) -> CameraRecording:
         calib_dict = self.inner.calibration.to_dict()
-        return CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict, source=self.inner.backend)
+        return CameraRecording(self.path, frame=self.inner.frame, calibration=calib_dict, source=self.inner.backend,
+                               image_format=self.image_format)
 
     def grab(self, timeout: float = 5.0) -> CameraFrame:
         return self._save(self.inner.grab(timeout))
@@ -196,15 +209,15 @@ class RecordingTracker(_Recorded, Tracker):
         return self._save(self.inner.read(timeout))
 
 
-def with_recording(device: Any, record: str | None) -> Any:
+def with_recording(device: Any, record: str | None, image_format: str = "png") -> Any:
     """``device`` wrapped so it records to ``record`` (a folder), or unchanged when ``record`` is empty.
 
-    ``open_device`` calls this for the ``record`` key of every camera/tracker table.
+    ``open_device`` calls this for the ``record`` (and ``record_format``) keys of every camera/tracker table.
     """
     if not record:
         return device
     if isinstance(device, Camera):
-        return RecordingCamera(device, record)
+        return RecordingCamera(device, record, image_format)
     if isinstance(device, Tracker):
         return RecordingTracker(device, record)
     raise ConfigError(f"devices.{device.role}.record: only cameras and trackers can be recorded")

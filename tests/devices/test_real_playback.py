@@ -86,6 +86,22 @@ def test_camera_record_then_playback_round_trip(tmp_path, image_folder):
     assert [f.stamp for f in back] == pytest.approx([0.0, 0.04, 0.08, 0.12])
 
 
+def test_uncompressed_recording_plays_back_bit_identically(tmp_path, image_folder):
+    """``record_format = "bmp"`` (a 30 fps camera's recording: PNG is too slow to encode) round-trips exactly."""
+    folder, images = image_folder
+    rec_dir = tmp_path / "rec"
+    with _camera({"path": str(folder), "approximate_intrinsics": True, "record": str(rec_dir),
+                  "record_format": "bmp"}) as cam:
+        live = [cam.grab() for _ in range(3)]
+    assert sorted(p.suffix for p in (rec_dir / "images").iterdir()) == [".bmp"] * 3
+    with _camera({"path": str(rec_dir)}) as cam:
+        back = _drain_camera(cam)
+    assert len(back) == 3 and all(np.array_equal(a.image, b.image) for a, b in zip(live, back))
+    with pytest.raises(ConfigError, match=r"devices\.cam\.record_format: expected \"png\".*got 'jpg'"):
+        _camera({"path": str(folder), "approximate_intrinsics": True, "record": str(tmp_path / "r2"),
+                 "record_format": "jpg"})
+
+
 def test_record_refuses_a_non_empty_folder(tmp_path, image_folder):
     folder, _ = image_folder
     (tmp_path / "busy").mkdir()
