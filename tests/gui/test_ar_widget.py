@@ -3,6 +3,8 @@ drops stale frames instead of queueing them, and renders the VTK overlay only wh
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 import pytest
@@ -77,18 +79,31 @@ def _frame(i: int):
     return CameraFrame(img, 0.01 * i, K, np.zeros(5), "cam", index=i)
 
 
-def test_a_burst_of_frames_is_dropped_down_to_the_newest(qtbot) -> None:
+def test_a_burst_of_frames_is_dropped_down_to_the_newest(qtbot, monkeypatch) -> None:
     """While the preparer is busy, 40 frames offered at once are not queued: the view shows the last one
     soon after, having prepared only a few."""
+    import surgapp.gui.ar_view as ar_view
     from surgapp.gui.ar_view import ARView
+    busy, release = threading.Event(), threading.Event()
+    real_picture = ar_view.display_picture
+
+    def slow_picture(*args, **kw):  # the preparer stays busy with the first frame until the burst is offered
+        busy.set()
+        release.wait(10.0)
+        return real_picture(*args, **kw)
+
+    monkeypatch.setattr(ar_view, "display_picture", slow_picture)
     view = ARView()
     qtbot.addWidget(view)
     view.resize(640, 480)
     view.show()
     qtbot.waitExposed(view)
     reg = FrameRegistry(clock=lambda: 1.0)
-    for i in range(40):
+    view.offer(Scene({}, "cam", _frame(0)), reg)
+    assert busy.wait(10.0)
+    for i in range(1, 40):
         view.offer(Scene({}, "cam", _frame(i)), reg)
+    release.set()
     qtbot.waitUntil(lambda: bool(view.painted) and view.painted[-1].index == 39, timeout=10_000)
     assert view.slot.dropped >= 30
     assert len(view.prepare_s) <= 10  # each prepared frame was the newest at the time
