@@ -238,6 +238,7 @@ def test_sampling_under_other_conditions_is_refused_naming_them(tiny_run, tmp_pa
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # samples a dataset afresh (and may set up the tiny run): minutes on a loaded machine
 def test_datasets_defined_as_before_are_reused_and_the_others_sampled(tiny_run, tmp_path):
     """Reuse A from the tiny run, sample B now: the same frames and tables as sampling both afresh."""
     _, src = tiny_run
