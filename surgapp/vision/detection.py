@@ -243,13 +243,7 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     step = (half[:, None] * across) [:, None, :, None] * normal[:, None, None, :]  # (S, 1, O, 2)
     xy = (base[:, :, None, :] + step).astype(np.float32).reshape(S * n_along, n_across, 2)
     prof = cv2.remap(img, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    q = max(2, n_across // 5)
-    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
-    flip = left > right
-    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every profile dark -> bright
-    dark, bright = np.minimum(left, right), np.maximum(left, right)
-    mid = (dark + bright) / 2
-    above = prof >= mid[:, None]
+    prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
     j = np.maximum(np.argmax(above, axis=1), 1)
     rows = np.arange(len(prof))
     before, after = prof[rows, j - 1], prof[rows, j]
@@ -628,6 +622,18 @@ def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]
     return sides[0] + sides[1]
 
 
+def _dark_to_bright(prof: np.ndarray, n_across: int) -> tuple[np.ndarray, ...]:
+    """Edge profiles (one per row) turned to run dark -> bright: (profiles, which were flipped, dark and bright
+    levels from each end's fifth, their mid level, which samples are at or above it)."""
+    q = max(2, n_across // 5)
+    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    flip = left > right
+    prof = np.where(flip[:, None], prof[:, ::-1], prof)
+    dark, bright = np.minimum(left, right), np.maximum(left, right)
+    mid = (dark + bright) / 2
+    return prof, flip, dark, bright, mid, prof >= mid[:, None]
+
+
 def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndarray,
                     along: tuple[float, float] = (0.2, 0.8), n_along: int = 16,
                     n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
@@ -650,13 +656,7 @@ def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndar
     prof = cv2.remap(img, samples[..., 0].reshape(S * n_along, n_across).astype(np.float32),
                      samples[..., 1].reshape(S * n_along, n_across).astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    q = max(2, n_across // 5)
-    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
-    flip = left > right
-    prof = np.where(flip[:, None], prof[:, ::-1], prof)  # every profile dark -> bright
-    dark, bright = np.minimum(left, right), np.maximum(left, right)
-    mid = (dark + bright) / 2
-    above = prof >= mid[:, None]
+    prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
     j = np.argmax(above, axis=1)
     ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
     j = np.maximum(j, 1)
