@@ -49,6 +49,7 @@ class Procedure:
         self.scope = ctx.devices.get("scope")
         self.scope_frame_img = None
         self.scope_ended = False
+        self.scope_reader = None  # a live scope shown in the AR view (ctx.live_view) while tracking a stream
         self.K, self.dist = np.asarray(self.camera.K, float), np.asarray(self.camera.dist, float)
         self.truth = self._truth()
         self.frame_index = 0
@@ -190,6 +191,8 @@ class Procedure:
                                              roll_opens_jaws_deg=c["roll_opens_jaws_deg"])
         mapping = InstrumentMapping(self.instrument, R_map=self._R_map())
         streamer = self._streamer()
+        # a live scope (a second camera) is the AR view's picture at its own rate, the pen camera is read alone
+        self.scope_reader = self.ctx.live_view("scope") if self.scope is not None and self._streaming() else None
         T_body_model = evaluation.truth_offset(model, self.truth.corners)[0] if self.truth is not None else None
         captures: list[evaluation.Capture] = []
         counts = {"frames": 0, "hidden": 0, "raw": 0, "filtered": 0, "lost": 0, "longest_bridge": 0, "reasons": {}}
@@ -220,6 +223,8 @@ class Procedure:
                 if capture is not None:
                     captures.append(capture)
         finally:
+            if self.scope_reader is not None:
+                self.scope_reader.close()
             if streamer is not None:
                 streamer.close()
         n = max(counts["frames"], 1)
@@ -235,7 +240,7 @@ class Procedure:
     def _trials(self):
         """(capture or None, frame iterator) per trial: the simulation protocol, or one live stream."""
         c = self.config
-        if self.truth is None or self.ctx.world is None:
+        if self._streaming():
             yield None, self._frames(c["max_frames"] or None)
             return
         rng = np.random.default_rng([self.ctx.seed, 15])
@@ -245,8 +250,23 @@ class Procedure:
                 yield evaluation.Capture(d, k), self._frames(c["frames_per_capture"], dropout=c["dropout_frames"],
                                                               rng=rng)
 
+    def _streaming(self) -> bool:
+        """True for a stream the plugin only reads (a real, recorded or opencv camera); False when it stages
+        the simulation protocol (the simulator's pen moved, hidden and graded)."""
+        return self.truth is None or self.ctx.world is None
+
     def _frames(self, n: int | None, dropout: int = 0, rng: np.random.Generator | None = None):
-        """Up to ``n`` frames of the pen camera (simulation: the pen hidden for ``dropout`` frames once)."""
+        """Up to ``n`` frames of the pen camera (simulation: the pen hidden for ``dropout`` frames once).
+
+        A stream goes through the core's camera loop (``ctx.frames_of``): in a GUI run a live camera is read
+        on its own thread, every frame shown in the AR view, the newest handed here.  With a scope the scope
+        is the view's picture and the pen camera is not shown."""
+        if self._streaming():
+            self.hidden = False
+            for frame in self.ctx.frames_of("camera", n, show=self.scope is None):
+                self.frame_index += 1
+                yield frame
+            return
         start = int(rng.integers(1, max(2, (n or 2) - dropout))) if dropout and rng is not None else -1
         count = 0
         while n is None or count < n:
@@ -362,14 +382,15 @@ class Procedure:
                 for k, axis in enumerate("xyz"):
                     rec.log_scalar(f"dodecapen/stats/raw_t{axis}_mm", 1000 * track.T[k, 3])
                     rec.log_scalar(f"dodecapen/stats/raw_r{axis}_deg", float(np.degrees(rraw[k])))
+        lost = out.status in ("lost", "waiting")
+        self._scope_frame()
+        self._visuals(frame, track, out, state, lost, model)  # before the images: the view should not wait for JPEGs
         if self.frame_index % self.config["record_every"] == 0:
             self._record_image("dodecapen/camera", frame, list(track.corners), np.array(track.detected), track, model)
-        lost = out.status in ("lost", "waiting")
         if state is not None:
             rec.log_scalar("dodecapen/stats/instrument_depth_mm", 1000 * state.depth_m)
             rec.log_scalar("dodecapen/stats/instrument_roll_deg", state.roll_deg)
         self._scope(state, lost)
-        self._visuals(frame, track, out, state, lost)
 
     def _record_image(self, entity: str, frame: Any, corners: list, ids: np.ndarray, track: Track | None,
                       model: PenModel | None) -> None:
@@ -387,18 +408,28 @@ class Procedure:
         self.ctx.recorder.set_frame(self.frame_index)
         self.ctx.recorder.log_image(entity, img, K=frame.K)
 
+    def _scope_frame(self) -> None:
+        """Every scope_every frames: the next scope frame (a live scope's newest; the last one kept when the
+        scope video ends before the pen camera)."""
+        if self.scope is None or self.frame_index % self.config["scope_every"] or self.scope_ended:
+            return
+        reader = self.scope_reader
+        try:
+            if reader is None:
+                self.scope_frame_img = self.scope.grab()
+            else:
+                self.scope_frame_img = reader.latest() or self.scope_frame_img
+                if isinstance(reader.error, EndOfStream):
+                    raise reader.error
+        except EndOfStream:
+            self.scope_ended = True
+            self.ctx.log.warning("dodecapen: the scope video ended before the pen camera; the overlay keeps "
+                                 "its last frame")
+
     def _scope(self, state: Any, lost: bool) -> None:
-        """Every scope_every frames: the next scope frame with the tool drawn over it (the last one kept when
-        the scope video ends before the pen camera)."""
+        """Every scope_every frames: the scope frame with the tool drawn over it, to the recording."""
         if self.scope is None or self.frame_index % self.config["scope_every"]:
             return
-        if not self.scope_ended:
-            try:
-                self.scope_frame_img = self.scope.grab()
-            except EndOfStream:
-                self.scope_ended = True
-                self.ctx.log.warning("dodecapen: the scope video ended before the pen camera; the overlay keeps "
-                                     "its last frame")
         f = self.scope_frame_img
         if f is None or state is None:
             return
@@ -409,22 +440,51 @@ class Procedure:
         img = draw_tool(f.image, state, self.instrument, T_scope_parent, f.K, f.dist, lost=lost)
         self.ctx.recorder.log_image("dodecapen/scope", img, K=f.K)
 
-    def _visuals(self, frame: Any, track: Track, out: Any, state: Any, lost: bool) -> None:
+    def _visuals(self, frame: Any, track: Track, out: Any, state: Any, lost: bool, model: PenModel) -> None:
+        """The AR view's items, computed on ``frame``: the virtual instrument (drawn through the scope), the
+        pen model where the filter puts it (in the pen camera), the pen's state as Text and a typed Status."""
         sink = self.ctx.visuals
         if sink is None:
             return
         items = tool_visuals(state, self.instrument) if state is not None else []
+        if out.T is not None:
+            items += self._pen_items(model, predicting=out.status == "predicting")
         sigma = 1000 * track.tip_sigma_m if track.found else float("inf")
         items.append(Text(key="dodecapen/status", text=("PEN LOST" if lost else
                                                         f"pen {out.status}: {len(track.ids)} markers, "
                                                         f"tip +-{sigma:.2f} mm")))
         items.append(Status(key="dodecapen/state", title="DodecaPen",
-                            fields={"status": out.status, "markers": len(track.ids), "tip_sigma_mm": sigma,
-                                    "tracking_ms": track.ms, "lost": lost,
+                            fields={"frame": int(frame.index), "status": out.status, "markers": len(track.ids),
+                                    "tip_sigma_mm": sigma, "tracking_ms": track.ms, "lost": lost,
                                     "jaw_deg": state.jaw_deg if state is not None else 0.0},
                             level="error" if lost else "warn" if out.status == "predicting" else "ok"))
-        sink.replace("dodecapen/", items)
-        sink.show_frame(self.scope_frame_img if self.scope_frame_img is not None else frame)
+        if self.scope is None or self.scope_reader is not None:
+            # the pen camera's frame (its picture, or a live camera's newer one) or the live scope's picture
+            # carries these items; either way the view pairs them with this frame's stamp
+            sink.replace("dodecapen/", items, frame=frame)
+        else:  # a scope the plugin reads itself: its frame is the picture
+            sink.replace("dodecapen/", items)
+            sink.show_frame(self.scope_frame_img if self.scope_frame_img is not None else frame)
+
+    def _pen_items(self, model: PenModel, *, predicting: bool) -> list:
+        """The pen model in its registry frame ``dodecapen`` (the filtered pose): each marker's outline, the
+        tip and the line to it; the same objects every frame (only the pose moves)."""
+        cache = self.__dict__.setdefault("_pen_items_cache", {})
+        key = (id(model), predicting)
+        if key not in cache:
+            from surgapp.plugin.visuals import Points, Polyline, as_points
+            colour = (1.0, 0.55, 0.1) if predicting else (0.0, 0.78, 1.0)
+            items: list = [Polyline(key=f"dodecapen/pen/marker_{m}", frame="dodecapen",
+                                    points=as_points(np.vstack([model.corners[k], model.corners[k][:1]])),
+                                    color=colour, width=2.0) for k, m in enumerate(model.ids)]
+            if model.tip is not None:
+                centre = model.corners.reshape(-1, 3).mean(axis=0)
+                items += [Polyline(key="dodecapen/pen/shaft", frame="dodecapen", points=as_points([centre, model.tip]),
+                                   color=colour, width=3.0),
+                          Points(key="dodecapen/pen/tip", frame="dodecapen", points=as_points([model.tip]),
+                                 color=(1.0, 0.2, 0.2), radius=0.0015)]
+            cache[key] = items
+        return cache[key]
 
     def _R_map(self) -> np.ndarray:
         """Pen-camera axes -> incision-frame axes: the scope's orientation (pen right = screen right)."""

@@ -42,6 +42,7 @@ class CameraReader:
         self.skipped = 0
         self._cv = threading.Condition()
         self._newest: CameraFrame | None = None
+        self._last: CameraFrame | None = None  # the newest frame delivered, handed out or not (``latest``)
         self._error: BaseException | None = None
         self._stop = False
         self._callback_errors: set[str] = set()
@@ -70,6 +71,18 @@ class CameraReader:
                 raise self._error
             raise DeviceError(f"devices.{self.camera.role}: the camera reader was closed")
 
+    def latest(self) -> CameraFrame | None:
+        """The newest frame the camera delivered (handed out by ``grab`` or not), at once: None before the
+        first.  After the camera stopped it stays its last frame (``error`` says why it stopped)."""
+        with self._cv:
+            return self._last
+
+    @property
+    def error(self) -> BaseException | None:
+        """What stopped the camera (EndOfStream at the end of a recording), None while it delivers."""
+        with self._cv:
+            return self._error
+
     def close(self, timeout: float = 2.0) -> None:
         """Stop reading (the thread ends after the grab in progress)."""
         with self._cv:
@@ -96,7 +109,7 @@ class CameraReader:
             with self._cv:
                 if self._newest is not None:
                     self.skipped += 1
-                self._newest = frame
+                self._newest = self._last = frame
                 self._cv.notify_all()
 
     def _notify(self, frame: CameraFrame) -> None:

@@ -13,6 +13,7 @@ from surgapp.errors import Cancelled, EndOfStream
 
 if TYPE_CHECKING:
     from surgapp.devices.base import CameraFrame
+    from surgapp.devices.live import CameraReader
     from surgapp.frames import FrameRegistry
     from surgapp.recording import Recorder
     from surgapp.plugin.visuals import VisualSink
@@ -79,7 +80,8 @@ class RunContext:
             raise ConfigError(f"this run needs a [devices.{role}] table in the session file; "
                               f"configured roles: {', '.join(self.devices) or 'none'}") from None
 
-    def frames_of(self, role: str = "camera", max_frames: int | None = None) -> Iterator["CameraFrame"]:
+    def frames_of(self, role: str = "camera", max_frames: int | None = None, *,
+                  show: bool = True) -> Iterator["CameraFrame"]:
         """The camera loop every camera plugin needs: frames of the device ``role`` until ``max_frames``
         (None or 0: until the stream ends), checking cancellation before each grab and advancing progress
         after each frame the caller handled.
@@ -89,13 +91,15 @@ class RunContext:
 
         A live camera (``Camera.live``) in a run with a view (``visuals``) is read on its own thread
         (``surgapp.devices.live.CameraReader``): every frame goes to the view as it arrives
-        (``VisualSink.show_live``), the loop gets the newest frame it has not had yet.
+        (``VisualSink.show_live``), the loop gets the newest frame it has not had yet.  ``show=False``: the
+        view shows another camera (``live_view``, e.g. the scope a tracked tool is drawn over), this one is
+        read by the loop alone.
         """
         camera = self.device(role)
         if max_frames:
             self.progress.total(int(max_frames))
         reader = None
-        if self.visuals is not None and getattr(camera, "live", False):
+        if show and self.visuals is not None and getattr(camera, "live", False):
             from surgapp.devices.live import CameraReader
             reader = CameraReader(camera, self.visuals.show_live).start()
         source = reader or camera
@@ -116,3 +120,14 @@ class RunContext:
                 reader.close()
                 self.log.info("%s: %d frames shown live, %d of them not handed to the plugin", role,
                               reader.delivered, reader.skipped)
+
+    def live_view(self, role: str) -> "CameraReader | None":
+        """Show the live camera ``role`` in the view at its own rate while the plugin reads another one with
+        ``frames_of(..., show=False)`` (a tool tracked in one camera drawn over a second one's video): a
+        started ``CameraReader`` whose ``latest()`` is its newest frame; the caller closes it.  None when
+        the run has no view or the camera is not live (the plugin then shows that camera's frames itself)."""
+        camera = self.device(role)
+        if self.visuals is None or not getattr(camera, "live", False):
+            return None
+        from surgapp.devices.live import CameraReader
+        return CameraReader(camera, self.visuals.show_live).start(yield_cpu=False)

@@ -164,18 +164,21 @@ class VisualSink:
 
     def show_frame(self, frame: Any) -> None:
         """Set the camera image (a CameraFrame) the AR view draws behind the scene: the plugin's items are
-        what it computed on this frame.  For a camera shown live (``show_live``) the newer live image stays
+        what it computed on this frame.  While a camera is shown live (``show_live``) its newer image stays
         the background and this frame is recorded as the one the items belong to (``overlay_frame``)."""
         with self._lock:
             self._set_frame(frame)
         self._notify()
 
     def _set_frame(self, frame: Any) -> None:
-        if frame.frame in self._live:
+        bg = self._scene.background
+        if bg is not None and bg.frame in self._live:
+            # a live camera's newer image stays the picture and its camera the view's; the items were computed
+            # on ``frame``, of that camera or of another (a tool tracked in one camera over a scope's live video)
             self._scene.overlay_frame = frame
         else:
             self._scene.background = frame
-        self._scene.camera_frame = frame.frame
+            self._scene.camera_frame = frame.frame
 
     def show_live(self, frame: Any) -> None:
         """A live camera's newest image (called at the camera's rate by its reader, not by the plugin):

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgapp.frames import FrameRegistry
+from surgapp.plugin.context import RunContext
 from surgapp.vision.errors import pose_error
 from surgapp_dodecapen.pen_model import nominal_model
 from surgapp_dodecapen.plugin import DodecapenPlugin
@@ -67,23 +68,12 @@ class _PenCamera:
         return CameraFrame(render(self.model, T), self.i / 30, self.K, self.dist, self.frame, self.i)
 
 
-class _Ctx:
-    def __init__(self, camera, frames, tmp_path):
-        self.devices = {"camera": camera}
-        self.world, self.visuals, self.seed = None, None, 0
-        self.frames, self.artifacts = frames, tmp_path
-        self.log = logging.getLogger("dodecapen-igtl-test")
-
-        class _Recorder:
-            def __getattr__(self, name):
-                return lambda *a, **k: None
-        self.recorder = _Recorder()
-
-    def device(self, role):
-        return self.devices[role]
-
-    def check_cancelled(self):
-        pass
+def _ctx(camera, frames, tmp_path) -> RunContext:
+    class _Recorder:
+        def __getattr__(self, name):
+            return lambda *a, **k: None
+    return RunContext(frames=frames, devices={"camera": camera}, recorder=_Recorder(), artifacts=tmp_path, seed=0,
+                      rng=np.random.default_rng(0), log=logging.getLogger("dodecapen-igtl-test"))
 
 
 def test_instrument_pose_reaches_an_openigtlink_client(tmp_path):
@@ -93,7 +83,7 @@ def test_instrument_pose_reaches_an_openigtlink_client(tmp_path):
     frames = FrameRegistry()
     camera = _PenCamera(model, port, 6, frames)
     try:
-        results = Procedure(_Ctx(camera, frames, tmp_path), config).run()
+        results = Procedure(_ctx(camera, frames, tmp_path), config).run()
     finally:
         if camera.client is not None:
             camera.client.stop()

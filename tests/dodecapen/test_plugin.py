@@ -81,21 +81,15 @@ def test_pen_never_seen_and_scope_ending_first_do_not_crash(tmp_path, caplog):
     import logging
 
     from surgapp.frames import FrameRegistry
+    from surgapp.plugin.context import RunContext
     from surgapp_dodecapen.procedure import Procedure
 
-    class Ctx(_Ctx):
-        def __init__(self):
-            self.devices = {"camera": _Stream("camera", 8), "scope": _Stream("scope", 2)}
-            self.world, self.visuals, self.seed = None, None, 0
-            self.frames, self.recorder, self.artifacts = FrameRegistry(), _Recorder(), tmp_path
-            self.log = logging.getLogger("dodecapen-test")
-
-        def check_cancelled(self):
-            pass
-
+    ctx = RunContext(frames=FrameRegistry(), devices={"camera": _Stream("camera", 8), "scope": _Stream("scope", 2)},
+                     recorder=_Recorder(), artifacts=tmp_path, seed=0, rng=np.random.default_rng(0),
+                     log=logging.getLogger("dodecapen-test"))
     config = DodecapenPlugin().validate({"model": "nominal", "pivot": False, "scope_every": 1})
     with caplog.at_level(logging.INFO):
-        results = Procedure(Ctx(), config).run()
+        results = Procedure(ctx, config).run()
     s = results.data["summary"]
     assert s["frames"] == 8 and s["raw_tracked_pct"] == 0 and s["filtered_tracked_pct"] == 0
     assert "scope video ended" in caplog.text
