@@ -1,12 +1,17 @@
 """Benchmark the live AR view: displayed rate and capture-to-display latency in the real GUI.
 
-    python bench/gui.py [--json PATH] [--frames N] [--recordings DIR]
+    python bench/gui.py [--json PATH] [--frames N] [--recordings DIR] [--plugins markers,dodecapen]
 
-For 1280x720 and 640x480: records markers-sim at that size once (``record = "DIR"`` on its camera;
+markers, for 1280x720 and 640x480: records markers-sim at that size once (``record = "DIR"`` on its camera;
 reused from ``--recordings`` when there), then plays the recording back in real time at 30 fps
 (``backend = "playback"``, ``realtime = true``: a live camera, read on its own thread while the run has a
 view, see ``surgapp.devices.live``) with the markers plugin running on it, in the main window (under Xvfb
-when there is no display: the script re-runs itself under ``xvfb-run``).  It prints, beside the camera's
+when there is no display: the script re-runs itself under ``xvfb-run``).  dodecapen, at 1280x720: records
+dodecapen-sim's pen camera once (its turning and pivot videos, then 3 distances x 2 captures x 40 frames of
+hand motion, no dropouts: 375 frames), with the pen model that run calibrated (object + pivot calibration,
+``<recording>.pen_model.json``) and the camera's simulated calibration embedded in the recording; then plays
+it back the same way with dodecapen tracking on it (``model`` = that file, no pivot step, no scope: the AR
+view shows the pen camera with the pen model's outlines and tip).  It prints, beside the camera's
 rate (the anchor, measured in the same run from the frames the camera delivered), the frames per second
 the AR view painted a new camera image and the median / p95 latency from the camera's stamp to the paint
 that showed it; the overlays' own rate and age (each picture is painted with the overlays of the newest
@@ -17,7 +22,11 @@ Responsiveness: a 20 Hz timer's lateness and a posted event's time to be handled
 during the run.  ``--json PATH`` writes the same figures.
 
 Targets (issue 18): >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, input events
-handled within 50 ms.
+handled within 50 ms (for both plugins).
+
+``--json PATH``: the issue's form for markers, ``{"1280x720": {"camera_fps": .., "displayed_fps": ..,
+"latency_ms_median": .., "latency_ms_p95": .., ...}, "640x480": {...}}``, and dodecapen beside it under
+``"dodecapen/1280x720"`` (the same keys).
 """
 
 from __future__ import annotations
@@ -38,6 +47,10 @@ REPO = Path(__file__).resolve().parents[1]
 SIZES = {"1280x720": dict(width=1280, height=720, fx=1100.0, fy=1092.0, cx=645.0, cy=355.0),
          "640x480": dict(width=640, height=480, fx=620.0, fy=615.0, cx=324.5, cy=236.5)}
 WARMUP_S = 1.0  # the first second (VTK and EGL start-up) is not counted
+PLUGIN_SIZES = {"markers": None, "dodecapen": ("1280x720",)}  # None: --sizes; dodecapen-sim's camera is 1280x720
+# dodecapen-sim shortened for a recording: the turning (90) and pivot (45) videos, 3 x 2 captures of 40 frames
+DODECAPEN_RECORD = {"params.distances_m": "[0.2, 0.3, 0.4]", "params.captures": "2", "params.frames_per_capture": "40",
+                    "params.dropout_frames": "0"}
 
 
 def main() -> int:
@@ -45,8 +58,9 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="write the figures to this JSON file")
     ap.add_argument("--frames", type=int, default=240, help="frames per recording (30 fps: 8 s)")
     ap.add_argument("--recordings", type=Path, help="keep the recordings here and reuse them next time")
-    ap.add_argument("--sizes", default="1280x720,640x480")
-    ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one size in this process
+    ap.add_argument("--sizes", default="1280x720,640x480", help="markers' sizes")
+    ap.add_argument("--plugins", default="markers,dodecapen")
+    ap.add_argument("--one", help=argparse.SUPPRESS)  # internal: measure one PLUGIN/SIZE in this process
     ap.add_argument("--stages-of", help=argparse.SUPPRESS)  # internal: the per-stage costs of one size
     args = ap.parse_args()
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -61,19 +75,23 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="surgapp-bench-gui-"))
     recordings = args.recordings or work / "recordings"
     results: dict[str, dict] = {}
+    runs = [(plugin, size) for plugin in args.plugins.split(",")
+            for size in (PLUGIN_SIZES[plugin] or args.sizes.split(","))]
     try:
-        for size in args.sizes.split(","):
-            rec = recordings / f"markers-sim-{size}"
+        for plugin, size in runs:
+            rec = recordings / f"{plugin}-sim-{size}"
             if not (rec / "stamps.csv").exists():
-                record(size, rec, args.frames, work)
-            out = work / f"{size}.json"
-            # one process per size: each starts its window, VTK and EGL afresh as a user's would
-            subprocess.run([sys.executable, __file__, "--one", size, "--recordings", str(recordings),
+                RECORDERS[plugin](size, rec, args.frames, work)
+            key = size if plugin == "markers" else f"{plugin}/{size}"  # the issue's keys for markers
+            out = work / f"{plugin}-{size}.json"
+            # one process per run: each starts its window, VTK and EGL afresh as a user's would
+            subprocess.run([sys.executable, __file__, "--one", f"{plugin}/{size}", "--recordings", str(recordings),
                             "--json", str(out)], check=True)
-            results[size] = json.loads(out.read_text())
-            subprocess.run([sys.executable, __file__, "--stages-of", size, "--recordings", str(recordings),
-                            "--json", str(out)], check=True)
-            results[size]["stages_cpu_ms"] = json.loads(out.read_text())
+            results[key] = json.loads(out.read_text())
+            if plugin == "markers":  # the view's stages do not depend on the plugin
+                subprocess.run([sys.executable, __file__, "--stages-of", size, "--recordings", str(recordings),
+                                "--json", str(out)], check=True)
+                results[key]["stages_cpu_ms"] = json.loads(out.read_text())
     finally:
         shutil.rmtree(work, ignore_errors=True)
     report(results)
@@ -98,25 +116,55 @@ def record(size: str, rec: Path, frames: int, work: Path) -> None:
     subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
 
 
-def playback_session(size: str, rec: Path, path: Path) -> Path:
-    """The markers-sim session with its camera replaced by the recording played in real time."""
-    text = (REPO / "sessions" / "markers-sim.toml").read_text(encoding="utf-8")
-    params = text[text.index("[params]"):].replace("max_frames = 60", "max_frames = 0")
-    path.write_text(f'name = "bench-gui-{size}"\nplugin = "markers"\nseed = 7\n\n[devices.camera]\n'
-                    f'backend = "playback"\npath = "{rec}"\nrealtime = true\n\n{params}', encoding="utf-8")
+def record_dodecapen(size: str, rec: Path, frames: int, work: Path) -> None:
+    """dodecapen-sim (shortened: ``DODECAPEN_RECORD``) with its pen camera recorded to ``rec`` uncompressed and
+    the pen model it calibrated saved beside it (``frames`` is markers' only: the protocol sets the count)."""
+    model = pen_model_path(rec)
+    if model.exists():
+        model.unlink()  # the model of an unfinished earlier recording (save_model refuses to overwrite)
+    cmd = [sys.executable, "-m", "surgapp.cli", "run", "dodecapen-sim", "--quiet", "--out", str(work / "rec-run-dodecapen"),
+           "--set", f'devices.camera.record="{rec}"', "--set", 'devices.camera.record_format="bmp"',
+           "--set", f'params.save_model="{model}"']
+    for k, v in DODECAPEN_RECORD.items():
+        cmd += ["--set", f"{k}={v}"]
+    print(f"recording dodecapen-sim's pen camera at {size} ...", flush=True)
+    rec.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+
+
+def pen_model_path(rec: Path) -> Path:
+    return rec.with_name(rec.name + ".pen_model.json")
+
+
+RECORDERS = {"markers": record, "dodecapen": record_dodecapen}
+
+
+def playback_session(plugin: str, size: str, rec: Path, path: Path) -> Path:
+    """The plugin's sim session with its camera replaced by the recording played in real time."""
+    camera = f'[devices.camera]\nbackend = "playback"\npath = "{rec}"\nrealtime = true\n\n'
+    if plugin == "dodecapen":
+        params = (f'[params]\nmodel = "{pen_model_path(rec)}"\npivot = false\nmax_frames = 0\nrecord_every = 2\n')
+        seed = 15
+    else:
+        text = (REPO / "sessions" / "markers-sim.toml").read_text(encoding="utf-8")
+        params = text[text.index("[params]"):].replace("max_frames = 60", "max_frames = 0")
+        seed = 7
+    path.write_text(f'name = "bench-gui-{plugin}-{size}"\nplugin = "{plugin}"\nseed = {seed}\n\n{camera}{params}',
+                    encoding="utf-8")
     return path
 
 
-def measure_one(size: str, recordings: Path, out: Path) -> int:
-    """Run the playback session in the main window and write this size's figures to ``out``."""
+def measure_one(run: str, recordings: Path, out: Path) -> int:
+    """Run the playback session of ``run`` (PLUGIN/SIZE) in the main window and write its figures to ``out``."""
     from PySide6.QtCore import QCoreApplication, QEvent, QTimer
     from PySide6.QtWidgets import QApplication
 
     from surgapp.gui.main_window import MainWindow
     from surgapp.gui.theme import apply_dark_theme
 
+    plugin, size = run.split("/") if "/" in run else ("markers", run)
     work = Path(tempfile.mkdtemp(prefix="surgapp-bench-gui-one-"))
-    session = playback_session(size, recordings / f"markers-sim-{size}", work / "session.toml")
+    session = playback_session(plugin, size, recordings / f"{plugin}-sim-{size}", work / "session.toml")
     app = QApplication.instance() or QApplication(["surgapp-bench"])
     apply_dark_theme(app)
     win = MainWindow(interactive=False, run_out=work / "run", session_dirs_=[work])
@@ -200,7 +248,7 @@ def measure_one(size: str, recordings: Path, out: Path) -> int:
     app.exec()
     o = outcome.get("o")
     if o is None or o.status != "completed":
-        print(f"bench/gui.py: the {size} run did not complete: {getattr(o, 'error', None)}", file=sys.stderr)
+        print(f"bench/gui.py: the {run} run did not complete: {getattr(o, 'error', None)}", file=sys.stderr)
         return 1
     figures = summarise(painted, shown, timer_late, event_s, win, plugin_s)
     figures["cpu_percent_of_a_core"] = cpu_share(cpu)
@@ -438,11 +486,11 @@ def report(results: dict[str, dict]) -> None:
     print(f"uptime: {os.popen('uptime').read().strip()}")
     print("camera fps: frames the playback camera delivered per second (recorded at 30 fps; read on its own "
           "thread, it skips only frames whose time passed while it was still decoding the one before)")
-    print(f"{'size':>9} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
+    print(f"{'plugin size':>18} {'camera fps':>10} {'displayed fps':>13} {'latency median':>15} {'p95':>7} "
           f"{'view':>12} {'prepare':>8} {'paint':>6} {'overlay fps':>11} {'overlay age':>12} {'plugin':>7} "
           f"{'overlay renders':>15} {'event p95/max':>14}")
-    for size, r in results.items():
-        print(f"{size:>9} {r['camera_fps']:10.1f} {r['displayed_fps']:13.1f} {r['latency_ms_median']:12.1f} ms "
+    for key, r in results.items():
+        print(f"{_label(key):>18} {r['camera_fps']:10.1f} {r['displayed_fps']:13.1f} {r['latency_ms_median']:12.1f} ms "
               f"{r['latency_ms_p95']:4.0f} ms {r['view_ms_median']:3.0f}/{r['view_ms_p95']:3.0f} ms "
               f"{r['prepare_ms_median']:5.1f} ms {r['paint_ms_median']:3.1f} ms {r['overlay_fps']:11.1f} "
               f"{r['overlay_age_ms_median']:4.0f}/{r['overlay_age_ms_p95']:3.0f} ms {r['plugin_ms_median']:4.0f} ms "
@@ -452,7 +500,8 @@ def report(results: dict[str, dict]) -> None:
           "the frame they were computed on -> paint); plugin = that stamp -> the plugin's show_frame.  A live "
           "camera is read on its own thread: each picture is painted with the overlays of the newest frame the "
           "plugin finished")
-    for size, r in results.items():
+    for key, r in results.items():
+        size = _label(key)
         per = r.get("cpu_percent_of_a_core", {})
         if per:
             print(f"{size} CPU in the live run, % of one core: " + ", ".join(f"{k} {v:.0f}" for k, v in per.items())
@@ -461,8 +510,11 @@ def report(results: dict[str, dict]) -> None:
             print(f"{size} CPU ms per frame: " + ", ".join(f"{k} {v:.1f}" for k, v in fr.items())
                   + f"; GUI thread: paint {r['paint_ms_median']:.1f} ms wall per frame, "
                   f"{r['world_view_redraws']} world view redraws at {r['world_view_cpu_ms_median']:.1f} ms CPU")
-    for size, r in results.items():
+    for key, r in results.items():
+        size = _label(key)
         st = r.get("stages_cpu_ms", {})
+        if not st:
+            continue
         for design, label in (("old", "before (one VTK widget, all on the GUI thread)"),
                               ("new", "now (Qt picture + cached VTK overlay, preparer thread)")):
             parts = st.get(design, {})
@@ -470,6 +522,11 @@ def report(results: dict[str, dict]) -> None:
             print(f"{size} CPU ms per frame, {label}: " + ", ".join(f"{k} {v:.1f}" for k, v in parts.items())
                   + f"; total {total:.1f}")
     print("targets: >= 30 displayed fps at 1280x720, latency median <= 50 ms, p95 <= 100 ms, events <= 50 ms")
+
+
+def _label(key: str) -> str:
+    """A results key as the table names it: 'markers 1280x720', 'dodecapen 1280x720'."""
+    return key.replace("/", " ") if "/" in key else f"markers {key}"
 
 
 if __name__ == "__main__":
