@@ -2,17 +2,27 @@
 
     python bench/calibration.py [--repeats N] [--json PATH]
 
-1. Calibrating 25 views at 640x480 (a 9 x 6 chessboard warped through a known K with lens distortion):
-   ours = ``surgapp.vision.detection.detect_board`` per image + ``surgapp.vision.calibrate.calibrate_views``
-   (calibrateCameraExtended, outlier check, std devs); anchor = OpenCV's reference pipeline
-   (findChessboardCorners + cornerSubPix 11x11 + calibrateCamera).  Target: no slower than 1.2x.  Both
-   results' focal / principal-point errors are printed too.
+1. Calibrating 25 views at 640x480 (a 9 x 6 chessboard warped through a known K with lens distortion).
+   ours = what ``surgapp run camera-calib-images`` does with an image folder, minus file reading and recording:
+   the plugin's ``Capture`` in batch mode (``selection = "all"``, ``refine = "none"``, the defaults) per image,
+   then ``surgapp.vision.calibrate.calibrate_views`` (outlier-view check, std devs and per-view errors).
+   anchor = OpenCV's reference pipeline, its calibration sample step by step (findChessboardCorners +
+   cornerSubPix 11x11 + calibrateCamera).  Like with like: the same detector with the same flags
+   (findChessboardCorners, adaptive threshold + normalise, its defaults), the same cornerSubPix criteria
+   (30 iterations / 0.001 px) with a half window of at most the anchor's 11 (smaller only where the corners are
+   closer than 2.5 x 11 px, so this set runs 8-11), the same ``calibrateCamera`` flags (0: 5 coefficients) and
+   criteria; ours also computes the intrinsics' standard deviations and per-view errors, which the anchor does
+   not (``calibrate.intrinsic_std_devs``: calibrateCameraExtended's figures, without its SVD of the whole
+   JtJ), and would re-solve if a view were an outlier (none is here).  Both results' focal / principal-point
+   errors against the true K are printed.  Target: no slower than 1.2x.  ``refine = "edges"`` (our edge
+   refinement, off by default) is timed too, for information.
 2. Live view selection at 1280x720 on one core (cv2.setNumThreads(1)): ours = the plugin's ``Capture.add``
    on a ChArUco board moving and pausing (half-size pre-screen, full-size detection for taken views);
    anchor = a bare ``CharucoDetector.detectBoard`` at full size.  Target: >= 25 frames/s.
 
-Both are timed in wall-clock time and in this thread's CPU time (``time.thread_time``): on a loaded machine the
-wall time measures the machine, the CPU time the code (single-threaded here, so it is the one-core rate).
+Calibration is timed in wall-clock time and in process CPU time (``time.process_time``: all threads, OpenCV's
+included), each the median of ``--repeats`` runs, ours and the anchor interleaved; selection in wall-clock and
+this thread's CPU time.  On a loaded machine the wall time measures the machine, the CPU time the code.
 """
 
 from __future__ import annotations
@@ -31,7 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from surgapp.vision.boards import parse_board
 from surgapp.vision.calibrate import calibrate_views
-from surgapp.vision.detection import detect_board
+from surgapp_camera_calib.capture import Capture
 
 K = np.array([[600.0, 0, 320.5], [0, 598.0, 240.2], [0, 0, 1]])
 DIST = np.array([-0.15, 0.06, 0.0005, -0.0003, 0.0])
@@ -87,23 +97,33 @@ def reference_pipeline(images: list[np.ndarray], spec) -> tuple[np.ndarray, floa
     return Kr, rms, len(objs)
 
 
-def ours(images: list[np.ndarray], spec, refine: str = "edges") -> tuple[np.ndarray, float, int]:
-    obs = [detect_board(g, spec, refine=refine) for g in images]
-    obs = [o for o in obs if o.found]
-    out = calibrate_views([o.object_points for o in obs], [o.image_points for o in obs], images[0].shape[::-1])
+def ours(images: list[np.ndarray], spec, refine: str = "none") -> tuple[np.ndarray, float, int]:
+    """The plugin's batch path on the images (see the module docstring)."""
+    capture = Capture(spec, "all", refine=refine)
+    for i, g in enumerate(images):
+        capture.add(SimpleNamespace(image=g, index=i, stamp=float(i)))
+    views = capture.views
+    out = calibrate_views([v.object_points for v in views], [v.image_points for v in views], capture.stats.size)
     return out.final.K, out.final.rms_px, len(out.final.views)
 
 
+def focal_pct(Kx: np.ndarray) -> float:
+    return float(100 * max(abs(Kx[0, 0] / K[0, 0] - 1), abs(Kx[1, 1] / K[1, 1] - 1)))
+
+
+def pp_px(Kx: np.ndarray) -> float:
+    return float(np.hypot(*(Kx[:2, 2] - K[:2, 2])))
+
+
 def errors(Kx: np.ndarray) -> str:
-    return (f"focal {100 * max(abs(Kx[0, 0] / K[0, 0] - 1), abs(Kx[1, 1] / K[1, 1] - 1)):.3f} %, "
-            f"pp {np.hypot(*(Kx[:2, 2] - K[:2, 2])):.2f} px")
+    return f"focal {focal_pct(Kx):.3f} %, pp {pp_px(Kx):.2f} px"
 
 
 def bench_calibration(repeats: int) -> dict:
     rng = np.random.default_rng(0)
     spec = parse_board(CHESS, "bench")
     images = [render(spec, pose(rng, spec), K, (640, 480), DIST, rng) for _ in range(25)]
-    t_ours, t_none, t_ref = [], [], []  # (wall, CPU) seconds
+    t_ours, t_edges, t_ref = [], [], []  # (wall, CPU) seconds
 
     def timed(into: list, fn, *args):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -112,23 +132,27 @@ def bench_calibration(repeats: int) -> dict:
         return out
 
     for _ in range(repeats):
-        K_o, rms_o, n_o = timed(t_ours, ours, images, spec, "edges")
-        K_n, rms_n, n_n = timed(t_none, ours, images, spec, "none")
+        K_o, rms_o, n_o = timed(t_ours, ours, images, spec, "none")
         K_r, rms_r, n_r = timed(t_ref, reference_pipeline, images, spec)
-    (o, oc), (n, nc), (r, rc) = ([statistics.median(x[k] for x in t) for k in (0, 1)] for t in (t_ours, t_none, t_ref))
-    print(f"calibrate 25 views 640x480: ours (refine edges) {o * 1e3:.0f} ms ({n_o} views, RMS "
-          f"{rms_o:.3f} px, {errors(K_o)}), ours (refine none, the default) {n * 1e3:.0f} ms (RMS {rms_n:.3f} px, "
-          f"{errors(K_n)})  anchor OpenCV reference {r * 1e3:.0f} ms ({n_r} views, RMS {rms_r:.3f} px, "
-          f"{errors(K_r)})  ratio {o / r:.2f}x / {n / r:.2f}x wall, {oc / rc:.2f}x / {nc / rc:.2f}x CPU time "
+        K_e, rms_e, n_e = timed(t_edges, ours, images, spec, "edges")
+    (o, oc), (e, ec), (r, rc) = ([statistics.median(x[k] for x in t) for k in (0, 1)]
+                                 for t in (t_ours, t_edges, t_ref))
+    print(f"calibrate 25 views 640x480: ours {o * 1e3:.0f} ms wall, {oc * 1e3:.0f} ms CPU ({n_o} views, RMS "
+          f"{rms_o:.3f} px, {errors(K_o)})  anchor OpenCV reference {r * 1e3:.0f} ms wall, {rc * 1e3:.0f} ms CPU "
+          f"({n_r} views, RMS {rms_r:.3f} px, {errors(K_r)})  ratio {o / r:.2f}x wall, {oc / rc:.2f}x CPU "
           f"(target <= 1.2x)")
-    return {"calibrate_ms": 1e3 * o, "calibrate_refine_none_ms": 1e3 * n, "reference_ms": 1e3 * r,
-            "ratio": o / r, "ratio_refine_none": n / r, "cpu_ratio": oc / rc, "cpu_ratio_refine_none": nc / rc,
-            "ours_rms_px": rms_o, "ours_refine_none_rms_px": rms_n,
-            "reference_rms_px": rms_r, "ours_views": n_o, "reference_views": n_r}
+    print(f"  ours with refine = edges (not the default): {e * 1e3:.0f} ms wall, {ec * 1e3:.0f} ms CPU (RMS "
+          f"{rms_e:.3f} px, {errors(K_e)}), {e / r:.2f}x wall, {ec / rc:.2f}x CPU")
+    return {"calibrate_ms": 1e3 * o, "calibrate_cpu_ms": 1e3 * oc, "reference_ms": 1e3 * r,
+            "reference_cpu_ms": 1e3 * rc, "ratio": o / r, "cpu_ratio": oc / rc,
+            "calibrate_refine_edges_ms": 1e3 * e, "ratio_refine_edges": e / r, "cpu_ratio_refine_edges": ec / rc,
+            "ours_rms_px": rms_o, "ours_refine_edges_rms_px": rms_e, "reference_rms_px": rms_r,
+            "ours_focal_error_pct": focal_pct(K_o), "reference_focal_error_pct": focal_pct(K_r),
+            "ours_pp_error_px": pp_px(K_o), "reference_pp_error_px": pp_px(K_r),
+            "ours_views": n_o, "reference_views": n_r}
 
 
 def bench_selection(frames: int) -> dict:
-    from surgapp_camera_calib.capture import Capture
     cv2.setNumThreads(1)
     rng = np.random.default_rng(1)
     spec = parse_board(CHARUCO, "bench")
@@ -158,7 +182,7 @@ def bench_selection(frames: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()

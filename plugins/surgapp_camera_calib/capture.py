@@ -3,8 +3,9 @@
 Live (``selection = "live"``): a view is kept when the board is still and adds coverage
 (``surgapp.vision.coverage.ViewSelector``); the per-frame decision runs on OpenCV's unrefined corners, on a
 half-size copy of large frames (the board's corners are re-detected at full size, with ``refine``, only for
-the frames kept), which is what keeps a 1280x720 stream near frame rate.  Batch (``"all"``): every frame with a usable board is a view.  The rough board pose
-the selector needs comes from a 60-degree approximate K, so no earlier calibration decides what is taken.
+the frames kept), which is what keeps a 1280x720 stream near frame rate; the rough board pose the selector needs
+comes from a 60-degree approximate K, so no earlier calibration decides what is taken.  Batch (``"all"``):
+every frame with a usable board is a view (no pose needed; the coverage of the image area is still counted).
 """
 
 from __future__ import annotations
@@ -70,8 +71,9 @@ class Capture:
         if self.selection == "all":
             obs = detect_board(gray, self.spec, refine=self.refine)
             self._count(obs)
-            if self._usable(obs):
-                self._keep(frame, obs, self._pose(obs, 1.0))
+            if self._usable(obs):  # batch takes every usable view: only the covered image area is counted
+                self.selector.cover(obs.image_points)
+                self._append(frame, obs)
             return None
         scale = 0.5 if size[0] > PREVIEW_MAX_WIDTH else 1.0
         small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
@@ -113,11 +115,6 @@ class Capture:
             return solve_pnp(obs.object_points, obs.image_points, K, None, method="ippe", refine=False).T
         except PnPError:
             return None
-
-    def _keep(self, frame: Any, obs: BoardObservation, T: np.ndarray | None) -> None:
-        if T is not None:
-            self.selector.keep(obs.image_points, T)
-        self._append(frame, obs)
 
     def _append(self, frame: Any, obs: BoardObservation) -> None:
         view = View(int(frame.index), float(frame.stamp), obs.object_points.copy(), obs.image_points.copy(),

@@ -125,7 +125,8 @@ def to_calibration(outcome: CalibrationOutcome, board: dict, *, device: str) -> 
 
 
 def _method(model: str) -> str:
-    return "cv2.fisheye.calibrate" if model == "fisheye" else "cv2.calibrateCameraExtended"
+    return {"fisheye": "cv2.fisheye.calibrate", "rational": "cv2.calibrateCameraExtended"}.get(
+        model, "cv2.calibrateCamera + intrinsic_std_devs")
 
 
 def capture_summary(capture: Capture) -> dict:

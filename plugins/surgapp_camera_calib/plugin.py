@@ -4,8 +4,8 @@
 Modes (``params.mode``):
 
 - ``intrinsics`` (default): views of ``params.board`` from the ``camera`` role, taken automatically when the
-  board is still and adds coverage (live) or every usable one (an image folder); calibrateCameraExtended,
-  outlier views removed and the solve repeated; ``artifacts/calibration.json`` + ``.yaml`` and optionally
+  board is still and adds coverage (live) or every usable one (an image folder); calibrateCamera with the std devs
+  and per-view errors of calibrateCameraExtended (``surgapp.vision.calibrate``), outlier views removed and the solve repeated; ``artifacts/calibration.json`` + ``.yaml`` and optionally
   ``params.save_to`` (see ``intrinsics.py``);
 - ``hand_eye``: a robot (or a tracker) and a camera, N poses, all of OpenCV's hand-eye methods, the mount
   saved as a registry calibration file (``hand_eye_mode.py``);

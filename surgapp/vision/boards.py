@@ -23,6 +23,7 @@ marker, circle centres row by row.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -107,24 +108,9 @@ class BoardSpec:
         return self.square_length if self.kind in ("charuco", "chessboard", "circles") else self.marker_length
 
     def object_points(self) -> np.ndarray:
-        """Every detectable point (N, 3) in the board frame (m), in point-id order (module docstring)."""
-        k, s, L = self.kind, self.square_length, self.marker_length
-        if k in ("charuco", "chessboard"):
-            nc, nr = (self.cols - 1, self.rows - 1) if k == "charuco" else (self.cols, self.rows)
-            i, j = np.meshgrid(np.arange(1, nc + 1), np.arange(1, nr + 1))
-            return np.stack([i.ravel() * s, j.ravel() * s, np.zeros(i.size)], axis=1).astype(np.float64)
-        if k == "circles":
-            i, j = np.meshgrid(np.arange(self.rows), np.arange(self.cols), indexing="ij")
-            x = (2 * j + i % 2).ravel() * s + L / 2
-            y = i.ravel() * s + L / 2
-            return np.stack([x, y, np.zeros(x.size)], axis=1).astype(np.float64)
-        pitch = L + self.separation
-        cols = 1 if k == "aruco" else self.cols
-        n = self.n_markers
-        x0, y0 = (np.arange(n) % cols) * pitch, (np.arange(n) // cols) * pitch
-        quad = np.array([[0.0, 0.0], [L, 0.0], [L, L], [0.0, L]])
-        xy = np.stack([x0, y0], axis=1)[:, None, :] + quad[None, :, :]
-        return np.column_stack([xy.reshape(-1, 2), np.zeros(4 * n)]).astype(np.float64)
+        """Every detectable point (N, 3) in the board frame (m), in point-id order (module docstring); a fresh
+        copy each call of one array made per spec (every detected view needs it)."""
+        return _object_points(self).copy()
 
     def cv_dictionary(self, dictionary: cv2.aruco.Dictionary | str | None = None) -> cv2.aruco.Dictionary:
         """The board's ArUco dictionary (``dictionary`` when given, else the spec's own)."""
@@ -206,6 +192,27 @@ class BoardSpec:
         if self.kind == "charuco":
             out["legacy"] = self.legacy
         return out
+
+
+@functools.lru_cache(maxsize=64)
+def _object_points(spec: BoardSpec) -> np.ndarray:
+    k, s, L = spec.kind, spec.square_length, spec.marker_length
+    if k in ("charuco", "chessboard"):
+        nc, nr = (spec.cols - 1, spec.rows - 1) if k == "charuco" else (spec.cols, spec.rows)
+        i, j = np.meshgrid(np.arange(1, nc + 1), np.arange(1, nr + 1))
+        return np.stack([i.ravel() * s, j.ravel() * s, np.zeros(i.size)], axis=1).astype(np.float64)
+    if k == "circles":
+        i, j = np.meshgrid(np.arange(spec.rows), np.arange(spec.cols), indexing="ij")
+        x = (2 * j + i % 2).ravel() * s + L / 2
+        y = i.ravel() * s + L / 2
+        return np.stack([x, y, np.zeros(x.size)], axis=1).astype(np.float64)
+    pitch = L + spec.separation
+    cols = 1 if k == "aruco" else spec.cols
+    n = spec.n_markers
+    x0, y0 = (np.arange(n) % cols) * pitch, (np.arange(n) // cols) * pitch
+    quad = np.array([[0.0, 0.0], [L, 0.0], [L, L], [0.0, L]])
+    xy = np.stack([x0, y0], axis=1)[:, None, :] + quad[None, :, :]
+    return np.column_stack([xy.reshape(-1, 2), np.zeros(4 * n)]).astype(np.float64)
 
 
 def parse_board(table: dict, where: str, *, default_dictionary: str = DEFAULT_DICTIONARY,

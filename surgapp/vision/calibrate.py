@@ -1,7 +1,8 @@
 """Camera intrinsics from board views: OpenCV's calibration, outlier views removed and the solve repeated.
 
-``calibrate_views`` runs ``cv2.calibrateCameraExtended`` (pinhole with 5 coefficients, or the rational model
-with 8) or ``cv2.fisheye.calibrate`` on every view, drops the views whose RMS reprojection error is far above
+``calibrate_views`` runs ``cv2.calibrateCamera`` (pinhole with 5 coefficients; the intrinsics' standard
+deviations and per-view errors as ``calibrateCameraExtended`` gives them, from ``intrinsic_std_devs``),
+``cv2.calibrateCameraExtended`` (the rational model with 8) or ``cv2.fisheye.calibrate`` on every view, drops the views whose RMS reprojection error is far above
 the median (a blurred frame, a mis-detected corner) and solves again, until no view is an outlier.  Every
 pass is kept (``CalibrationOutcome.passes``) so a report can show what rejecting changed.  It also says when
 the views constrain the focal length poorly (all nearly fronto-parallel).  Inputs are plain arrays so any
@@ -15,9 +16,9 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError
-from surgapp.geometry import T_from_rvec_tvec
 
 MODELS = ("pinhole", "rational", "fisheye")
 #: Fewest views calibrated from: with fewer, 9+ unknowns rest on too few independent board poses.
@@ -45,7 +46,8 @@ class CalibrationPass:
     @property
     def tilts_deg(self) -> np.ndarray:
         """Angle between each view's board normal and the optical axis."""
-        return np.degrees([np.arccos(np.clip(abs(T[2, 2]), 0.0, 1.0)) for T in self.T_camera_board])
+        n_z = np.array([T[2, 2] for T in self.T_camera_board], dtype=np.float64)
+        return np.degrees(np.arccos(np.clip(np.abs(n_z), 0.0, 1.0)))
 
 
 @dataclass(frozen=True)
@@ -103,8 +105,9 @@ def usable_view(object_points: np.ndarray) -> bool:
     pts = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
     if len(pts) < MIN_VIEW_POINTS:
         return False
-    s = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
-    return bool(s[1] > 1e-3 * s[0])
+    d = pts - pts.mean(axis=0)
+    ev = np.linalg.eigvalsh(d.T @ d)  # the squared singular values of d, ascending
+    return bool(ev[1] > 1e-6 * ev[2])
 
 
 def outlier_views(per_view_rms: Sequence[float], factor: float, min_excess_px: float) -> list[int]:
@@ -130,38 +133,75 @@ def _solve(objs: list[np.ndarray], imgs: list[np.ndarray], views: list[int], siz
            model: str) -> CalibrationPass:
     o = [objs[k].astype(np.float32) for k in views]
     i = [imgs[k].astype(np.float32) for k in views]
+    size = (int(size[0]), int(size[1]))
     try:
         if model == "fisheye":
             return _solve_fisheye(o, i, views, size)
-        flags = cv2.CALIB_RATIONAL_MODEL if model == "rational" else 0
-        rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
-            o, i, tuple(int(v) for v in size), None, None, flags=flags, criteria=_CRITERIA)
+        if model == "pinhole":
+            rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(o, i, size, None, None, flags=0, criteria=_CRITERIA)
+            dist = np.asarray(dist, dtype=np.float64).ravel()[:5]
+            std, per_view = intrinsic_std_devs(o, i, K, dist, rvecs, tvecs)
+        else:
+            rms, K, dist, rvecs, tvecs, std, _, per_view = cv2.calibrateCameraExtended(
+                o, i, size, None, None, flags=cv2.CALIB_RATIONAL_MODEL, criteria=_CRITERIA)
+            dist = np.asarray(dist, dtype=np.float64).ravel()[:8]
     except cv2.error as exc:
         raise ConfigError(f"OpenCV could not calibrate from these {len(views)} views ({_cv_reason(exc)}); the "
                           f"views are degenerate: show the board tilted and at several distances") from None
-    std = np.asarray(std_in, dtype=np.float64).ravel()
-    n_dist = 8 if model == "rational" else 5
+    std = np.asarray(std, dtype=np.float64).ravel()
     std_intrinsics = {"fx": float(std[0]), "fy": float(std[1]), "cx": float(std[2]), "cy": float(std[3]),
-                      "dist": std[4:4 + n_dist].tolist()}
-    dist = np.asarray(dist, dtype=np.float64).ravel()[:n_dist]
+                      "dist": std[4:4 + len(dist)].tolist()}
     return CalibrationPass(np.asarray(K, dtype=np.float64), dist, float(rms), tuple(views),
-                           tuple(float(e) for e in np.asarray(per_view).ravel()),
-                           tuple(T_from_rvec_tvec(r, t) for r, t in zip(rvecs, tvecs)), std_intrinsics)
+                           tuple(float(e) for e in np.asarray(per_view).ravel()), _poses(rvecs, tvecs),
+                           std_intrinsics)
+
+
+def intrinsic_std_devs(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], K: np.ndarray, dist: np.ndarray,
+                       rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The standard deviations of (fx, fy, cx, cy, dist...) at a pinhole calibration's solution, and each view's
+    RMS reprojection error: what ``cv2.calibrateCameraExtended`` reports (equal to ~1e-6 relative).
+
+    Written here because calibrateCameraExtended gets the intrinsics' block of the covariance by an SVD of the
+    whole (4 + n_dist + 6 views)-square JtJ (~7 ms of 25 views, a quarter of the solve); the same block is the
+    inverse of the Schur complement of the views' 6 x 6 blocks, built from ``cv2.projectPoints``' Jacobians.
+    The residual variance is OpenCV's: squared errors over (2 x points - parameters).
+    """
+    n_in = 4 + len(dist)
+    JtJ, squared, counts = [], [], []
+    for o, i, r, t in zip(objs, imgs, rvecs, tvecs):
+        proj, J = cv2.projectPoints(o, r, t, K, dist)
+        e = (proj.reshape(-1, 2) - np.asarray(i, dtype=np.float64).reshape(-1, 2)).ravel()
+        J = J[:, :6 + n_in]  # columns: rvec, tvec, fx fy, cx cy, dist
+        JtJ.append(J.T @ J)
+        squared.append(e @ e)
+        counts.append(len(e) // 2)
+    JtJ, squared, counts = np.asarray(JtJ), np.asarray(squared), np.asarray(counts)
+    W = JtJ[:, :6, 6:]
+    schur = JtJ[:, 6:, 6:].sum(axis=0) - np.einsum("vji,vjk->ik", W, np.linalg.solve(JtJ[:, :6, :6], W))
+    sigma2 = squared.sum() / max(2 * counts.sum() - n_in - 6 * len(counts), 1)
+    cov = np.linalg.pinv(schur, hermitian=True)
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None) * sigma2), np.sqrt(squared / counts)
+
+
+def _poses(rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """Each view's 4x4 T_camera_board from OpenCV's rotation vectors and translations (one rotation call)."""
+    R = Rotation.from_rotvec(np.asarray(rvecs, dtype=np.float64).reshape(-1, 3)).as_matrix()
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, np.asarray(tvecs, dtype=np.float64).reshape(-1, 3)
+    return tuple(T)
 
 
 def _solve_fisheye(o: list[np.ndarray], i: list[np.ndarray], views: list[int], size: tuple[int, int]) -> CalibrationPass:
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     objs = [p.reshape(-1, 1, 3).astype(np.float64) for p in o]
     imgs = [p.reshape(-1, 1, 2).astype(np.float64) for p in i]
-    rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objs, imgs, tuple(int(v) for v in size), None, None,
-                                                    flags=flags, criteria=_CRITERIA)
+    rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(objs, imgs, size, None, None, flags=flags, criteria=_CRITERIA)
     per_view = []
     for obj, img, r, t in zip(objs, imgs, rvecs, tvecs):
         proj, _ = cv2.fisheye.projectPoints(obj, r, t, K, D)
         per_view.append(float(np.sqrt(np.mean(np.sum((proj - img).reshape(-1, 2) ** 2, axis=1)))))
     return CalibrationPass(np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64).ravel(), float(rms),
-                           tuple(views), tuple(per_view), tuple(T_from_rvec_tvec(r, t) for r, t in zip(rvecs, tvecs)),
-                           None)
+                           tuple(views), tuple(per_view), _poses(rvecs, tvecs), None)
 
 
 def _cv_reason(exc: cv2.error) -> str:

@@ -84,12 +84,16 @@ class ViewSelector:
         return ViewDecision(True, True, new_cells, new_bin, "taken")
 
     def keep(self, image_points: np.ndarray, T_camera_board: np.ndarray) -> None:
-        """Count a view as kept (``offer`` calls it; batch mode calls it for every usable view)."""
+        """Count a view as kept: its cells covered, its pose bin and pose remembered (``offer`` calls it)."""
         pts = np.asarray(image_points, dtype=np.float64).reshape(-1, 2)
-        self.covered += self.cells(pts)
+        self.cover(pts)
         self._bins.add(self.pose_bin(T_camera_board, self._region(pts)))
         self._kept.append((np.asarray(T_camera_board)[:3, :3].copy(), pts.mean(axis=0),
                            float(np.linalg.norm(np.asarray(T_camera_board)[:3, 3]))))
+
+    def cover(self, image_points: np.ndarray) -> None:
+        """Count the grid cells these points reach as covered (a view kept without pose-based selection)."""
+        self.covered += self.cells(image_points)
 
     def cells(self, image_points: np.ndarray) -> np.ndarray:
         """(rows, cols) 0/1 mask of the grid cells holding at least one of the points."""

@@ -476,6 +476,10 @@ def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]
     return np.asarray(calibration.K, dtype=np.float64), np.asarray(calibration.dist, dtype=np.float64)
 
 
+#: OpenCV's calibration sample's cornerSubPix criteria (30 iterations or 0.001 px), as the reference pipeline has.
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.001)
+
+
 def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges", fast: bool = False) -> BoardObservation:
     """OpenCV's classic detector + ``cornerSubPix`` first (~13 ms at 1280x720 here), the sector-based
     ``findChessboardCornersSB`` (50x slower, finds more boards in hard images) only when it fails and not
@@ -485,7 +489,7 @@ def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges", fast: 
     ok, corners = cv2.findChessboardCorners(gray, size, flags=flags)
     if ok:
         corners = cv2.cornerSubPix(gray, corners.astype(np.float32), _subpix_window(corners.reshape(-1, 2), size),
-                                   (-1, -1), (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.001))
+                                   (-1, -1), _SUBPIX_CRITERIA)
     elif not fast:
         ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
                                                   cv2.CALIB_CB_EXHAUSTIVE)
@@ -505,20 +509,23 @@ def _black_square_first(gray: np.ndarray, corners: np.ndarray, size: tuple[int, 
     outer squares at the two ends differ in colour (cols + rows odd) that tells which end is which, and
     the order is reversed when needed.  A board that looks the same turned by 180 degrees keeps OpenCV's.
     """
-    grid = corners.reshape(size[1], size[0], 2)
-
-    def outer_square(c: np.ndarray, along: np.ndarray, down: np.ndarray) -> float:
-        p = c - 0.5 * along - 0.5 * down  # the centre of the square diagonally outside corner c
-        x, y = int(round(p[0])), int(round(p[1]))
-        if not (0 <= x < gray.shape[1] and 0 <= y < gray.shape[0]):
-            return float("nan")
-        return float(gray[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].mean())
-
-    first = outer_square(grid[0, 0], grid[0, 1] - grid[0, 0], grid[1, 0] - grid[0, 0])
-    last = outer_square(grid[-1, -1], grid[-1, -2] - grid[-1, -1], grid[-2, -1] - grid[-1, -1])
+    c, cols = corners.reshape(-1, 2), size[0]
+    first = _outer_square_grey(gray, c[0], c[1], c[cols])
+    last = _outer_square_grey(gray, c[-1], c[-2], c[-1 - cols])
     if (size[0] + size[1]) % 2 == 1 and first > last + 30:  # 30 grey levels: clearly white vs black
         return corners[::-1].copy()
     return corners
+
+
+def _outer_square_grey(gray: np.ndarray, c: np.ndarray, along: np.ndarray, down: np.ndarray) -> float:
+    """Mean grey (3 x 3 px) at the centre of the square diagonally outside corner ``c``, whose neighbours along
+    its row and column are ``along`` and ``down``; NaN outside the image."""
+    x = int(round(2.0 * float(c[0]) - 0.5 * (float(along[0]) + float(down[0]))))
+    y = int(round(2.0 * float(c[1]) - 0.5 * (float(along[1]) + float(down[1]))))
+    if not (0 <= x < gray.shape[1] and 0 <= y < gray.shape[0]):
+        return float("nan")
+    patch = gray[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2]
+    return int(patch.sum()) / patch.size
 
 
 def _subpix_window(corners: np.ndarray, size: tuple[int, int]) -> tuple[int, int]:
@@ -526,9 +533,10 @@ def _subpix_window(corners: np.ndarray, size: tuple[int, int]) -> tuple[int, int
     neighbouring corner: OpenCV's sample's fixed 11 collapses corners of a board tilted ~70 deg), at most
     that 11 (a 23 x 23 window) where the squares are large, which averages the most noise."""
     grid = corners.reshape(size[1], size[0], 2)
-    spacing = min(np.linalg.norm(np.diff(grid, axis=1), axis=2).min(initial=np.inf),
-                  np.linalg.norm(np.diff(grid, axis=0), axis=2).min(initial=np.inf))
-    half = int(np.clip(spacing * 0.4, 2, 11))
+    along, down = grid[:, 1:] - grid[:, :-1], grid[1:] - grid[:-1]
+    spacing = float(np.sqrt(min((along * along).sum(axis=2).min(initial=np.inf),
+                                (down * down).sum(axis=2).min(initial=np.inf))))
+    half = int(min(max(spacing * 0.4, 2.0), 11.0))
     return half, half
 
 
