@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError
-from surgapp.vision.calibrate import calibrate_views, outlier_views, reprojections, usable_view
+from surgapp.vision.calibrate import calibrate_views, intrinsic_std_devs, outlier_views, reprojections, usable_view
 from surgapp.vision.coverage import ViewSelector
 
 K_TRUE = np.array([[610.0, 0, 318.2], [0, 607.5, 243.9], [0, 0, 1]])
@@ -62,6 +62,24 @@ def test_recovers_K_within_tolerance(model, dist, seed):
     # re-projections of a used view reproduce its image points to the noise level
     p = reprojections(out.final, model, objs[0], 0)
     assert np.sqrt(np.mean(np.sum((p - imgs[0]) ** 2, axis=1))) < 0.3
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_pinhole_std_devs_and_per_view_errors_are_calibrateCameraExtended_s(seed):
+    """calibrate_views' pinhole pass reports what OpenCV's calibrateCameraExtended reports (the oracle), also
+    with views of different point counts (a partial board)."""
+    rng = np.random.default_rng(seed)
+    objs, imgs = views(rng, 14, np.array([-0.2, 0.1, 0.001, -0.0005, 0.01]), noise=0.2)
+    objs[3], imgs[3] = objs[3][:30], imgs[3][:30]
+    o, i = [x.astype(np.float32) for x in objs], [x.astype(np.float32) for x in imgs]
+    rms, K, dist, rv, tv, std, _, per_view = cv2.calibrateCameraExtended(o, i, SIZE, None, None)
+    out = calibrate_views(objs, imgs, SIZE).final
+    assert np.allclose(out.K, K, rtol=1e-9) and out.rms_px == pytest.approx(rms, rel=1e-9)
+    ours = [out.std_intrinsics[k] for k in ("fx", "fy", "cx", "cy")] + out.std_intrinsics["dist"]
+    assert np.allclose(ours, std.ravel()[:9], rtol=1e-4)
+    assert np.allclose(out.per_view_rms_px, per_view.ravel(), rtol=1e-4)
+    s, e = intrinsic_std_devs(o, i, K, dist.ravel(), rv, tv)
+    assert np.allclose(s, std.ravel()[:9], rtol=1e-4) and np.allclose(e, per_view.ravel(), rtol=1e-4)
 
 
 def test_outlier_view_is_removed_and_both_passes_kept():
