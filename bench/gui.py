@@ -49,8 +49,10 @@ SIZES = {"1280x720": dict(width=1280, height=720, fx=1100.0, fy=1092.0, cx=645.0
 WARMUP_S = 1.0  # the first second (VTK and EGL start-up) is not counted
 PLUGIN_SIZES = {"markers": None, "dodecapen": ("1280x720",)}  # None: --sizes; dodecapen-sim's camera is 1280x720
 # dodecapen-sim shortened for a recording: the turning (90) and pivot (45) videos, 3 x 2 captures of 40 frames
+# (scope_every: never grab the simulated scope, whose every grab advances the shared sim clock by a frame and
+# leaves a 67 ms hole in the pen camera's 30 fps stream)
 DODECAPEN_RECORD = {"params.distances_m": "[0.2, 0.3, 0.4]", "params.captures": "2", "params.frames_per_capture": "40",
-                    "params.dropout_frames": "0"}
+                    "params.dropout_frames": "0", "params.scope_every": "1000000"}
 
 
 def main() -> int:
