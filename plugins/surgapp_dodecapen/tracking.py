@@ -49,6 +49,9 @@ class TrackerSettings:
     threshold_windows: tuple[int, int] = (5, 15)
     # the search region's one window: markers there are 30-60 px wide (shrunk when larger), cells 5-10 px
     roi_threshold_window: int = 7
+    # the search region's smallest marker outline, of its longer side: the region is ~4.5 marker widths (the pen
+    # and its margins), so a marker seen 70 deg oblique has ~0.6; smaller outlines are speckle, not markers
+    roi_min_perimeter_rate: float = 0.15
     debias: bool = True  # correct the edge shift measured on each marker's border (``debias_marker_corners``)
 
 
@@ -89,7 +92,8 @@ class PenTracker:
         # With edge refinement OpenCV's own corner refinement is wasted work: the edges start from the contour.
         refine = "none" if settings.refine == "edges" else settings.refine
         self.full_detector = _detector(d, refine, *settings.threshold_windows)
-        self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window)
+        self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window,
+                                      settings.roi_min_perimeter_rate)
         self.bits = {m: marker_bits(d, m) for m in model.ids}
         self.index = model.index()
         self.normals = model.normals()
@@ -142,25 +146,27 @@ class PenTracker:
         return int(np.clip(side_px // self.settings.detect_marker_px, 1, 2))
 
     def _detect(self, image: np.ndarray, roi: tuple[int, int, int, int] | None,
-                scale: int) -> tuple[list[int], list[np.ndarray], np.ndarray, np.ndarray]:
+                scale: int) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
         """The model's markers found in the region (full frame when None) on its grey image shrunk ``scale``
         times: ids, their OpenCV corners in full-size pixels (not yet refined), the full-size grey region
         and its origin (x0, y0) in the image."""
         x0, y0, x1, y1 = roi if roi is not None else (0, 0, image.shape[1], image.shape[0])
+        if scale > 1:  # a whole number of blocks: the shrunk pixels are exact block means
+            x1, y1 = x0 + (x1 - x0) // scale * scale, y0 + (y1 - y0) // scale * scale
         crop = image[y0:y1, x0:x1]
         gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
-        small = gray if scale == 1 else \
-            cv2.resize(gray, (gray.shape[1] // scale, gray.shape[0] // scale), interpolation=cv2.INTER_AREA)
+        # exactly 2x: bilinear samples at the 2x2 blocks' centres are their means, at a tenth of INTER_AREA's cost
+        small = gray if scale == 1 else cv2.resize(gray, (gray.shape[1] // scale, gray.shape[0] // scale),
+                                                   interpolation=cv2.INTER_LINEAR if scale == 2 else cv2.INTER_AREA)
         found, found_ids, _ = (self.full_detector if roi is None else self.roi_detector).detectMarkers(small)
         origin = np.array([x0, y0], dtype=np.float64)
         if found_ids is None:
-            return [], [], gray, origin
-        ids, corners = [], []
-        shift = origin + (scale - 1) / 2  # pixel centres: x_full = scale x_small + (scale - 1) / 2
-        for c, m in zip(found, found_ids.reshape(-1)):
-            if int(m) in self.index:
-                ids.append(int(m))
-                corners.append(c.reshape(4, 2).astype(np.float64) * scale + shift)
+            return [], np.zeros((0, 4, 2)), gray, origin
+        keep = [k for k, m in enumerate(found_ids.ravel().tolist()) if m in self.index]
+        ids = [int(found_ids.flat[k]) for k in keep]
+        # pixel centres: x_full = scale x_small + (scale - 1) / 2
+        corners = np.array([found[k] for k in keep], dtype=np.float64).reshape(-1, 4, 2) * scale \
+            + (origin + (scale - 1) / 2)
         return ids, corners, gray, origin
 
     def _edge_refiner(self, gray: np.ndarray, origin: np.ndarray, max_move_px: float):
@@ -196,7 +202,8 @@ class PenTracker:
             T, reason = self._single(ids[0], c[0], prior)
             if T is None:
                 return lost(reason)
-            return self._finish(T, [ids[0]], self.model.corners[self.index[ids[0]]], c[0], c, ids, roi, fallback)
+            return self._finish(T, cv2.Rodrigues(T[:3, :3])[0], [ids[0]], self.model.corners[self.index[ids[0]]],
+                                c[0], c, ids, roi, fallback)
         rows = [self.index[m] for m in ids]
         use = list(range(len(ids)))
         if prior is not None:  # which markers are too oblique: from the previous pose, else from OpenCV's corners
@@ -224,9 +231,9 @@ class PenTracker:
             return lost(f"PnP failed: {e}")
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-        if np.any((obj @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
+        if np.any(obj @ T[2, :3] + T[2, 3] <= 0):
             return lost("PnP: the solution puts the pen behind the camera")
-        return self._finish(T, [ids[k] for k in use], obj, img, c, ids, roi, fallback)
+        return self._finish(T, rvec, [ids[k] for k in use], obj, img, c, ids, roi, fallback)
 
     def _single(self, m: int, corners: np.ndarray, prior: np.ndarray | None) -> tuple[np.ndarray | None, str]:
         """T_camera_pen from one marker: both IPPE solutions; the ambiguous one decided by the previous pose."""
@@ -246,13 +253,12 @@ class PenTracker:
             return None, f"one marker ({m}) seen, its pose flips {angles[k]:.0f} deg from the previous one: rejected"
         return Ts[k], ""
 
-    def _finish(self, T: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray, c: np.ndarray,
-                ids: list[int], roi: tuple | None, fallback: bool) -> Track:
+    def _finish(self, T: np.ndarray, rvec: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray,
+                c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool) -> Track:
         """The track with its covariance: ``sigma^2 (J^T J)^-1`` from cv2.projectPoints' Jacobian at the pose
         (as ``pose_covariance``, one projection for residuals and Jacobian), sigma from the residuals."""
         obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
-        rvec = cv2.Rodrigues(T[:3, :3])[0]
-        proj, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, T[:3, 3].copy(), self.K, self.dist)
+        proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
         r = proj.reshape(-1, 2) - img
         rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
         cov = tip = tip_cov = None
@@ -270,16 +276,17 @@ class PenTracker:
         if self.model.tip is not None:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]
             if cov is not None:
-                tip_cov = tip_covariance(T, self.model.tip, cov)
+                tip_cov = tip_covariance(T, self.model.tip, cov, rvec=rvec)
         return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback)
 
 
-def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Covariance (3x3) of ``R tip + t`` from the pose covariance (rvec, tvec), first order.
+def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray, *, rvec: np.ndarray | None = None) -> np.ndarray:
+    """Covariance (3x3) of ``R tip + t`` from the pose covariance (rvec, tvec), first order; ``rvec`` is T's
+    rotation vector when the caller has it.
 
     d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major), which equals
     -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
-    _, dR = cv2.Rodrigues(cv2.Rodrigues(T[:3, :3])[0])
+    _, dR = cv2.Rodrigues(cv2.Rodrigues(T[:3, :3])[0] if rvec is None else np.asarray(rvec, dtype=np.float64))
     J = np.empty((3, 6))
     J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(tip, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
     J[:, 3:] = np.eye(3)
@@ -291,11 +298,15 @@ def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray) -> np.ndarra
 _LM_STOP = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 1e-6)
 
 
-def _detector(dictionary: cv2.aruco.Dictionary, refine: str, lo: int, hi: int) -> cv2.aruco.ArucoDetector:
-    """The core's detector with adaptive-threshold windows lo..hi (px; one pass when equal)."""
+def _detector(dictionary: cv2.aruco.Dictionary, refine: str, lo: int, hi: int,
+              min_perimeter_rate: float | None = None) -> cv2.aruco.ArucoDetector:
+    """The core's detector with adaptive-threshold windows lo..hi (px; one pass when equal) and, when given,
+    the smallest marker perimeter as a share of the image's longer side."""
     detector = make_detector(dictionary, refine)
     params = detector.getDetectorParameters()
     params.adaptiveThreshWinSizeMin, params.adaptiveThreshWinSizeMax = lo, hi
+    if min_perimeter_rate is not None:
+        params.minMarkerPerimeterRate = min_perimeter_rate
     params.adaptiveThreshWinSizeStep = max(hi - lo, 1)
     detector.setDetectorParameters(params)
     return detector

@@ -88,6 +88,19 @@ def detect(detector: cv2.aruco.ArucoDetector, gray: np.ndarray, *, edges: bool =
     return out, ids, list(rejected)
 
 
+_NEXT, _PREV = [1, 2, 3, 0], [3, 0, 1, 2]  # corner k's edge runs to corner k + 1; corner k - 1
+_ACROSS = np.linspace(-1.0, 1.0, 17)  # across-edge sample offsets (of the half width): symmetric, 17 samples
+# debias profile stations in cells along each site's inward line: white outside, black border, outer edge, inner edge
+_EDGE = np.linspace(-0.2, 0.2, 17)
+_T_PROFILE = np.concatenate([[-0.45, -0.35, -0.25, 1.25, 1.35, 1.45], [0.35, 0.45, 0.55, 0.65], _EDGE, 1 + _EDGE])
+
+
+@functools.lru_cache(maxsize=64)
+def _along(n: int) -> np.ndarray:
+    """``n`` stations over 12-88 % of an edge (clear of the corners)."""
+    return np.linspace(0.12, 0.88, n)
+
+
 def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
                             dist: np.ndarray | None = None) -> np.ndarray:
     """A marker's 4 corners as the intersections of lines fitted to sub-pixel points on its 4 edges.
@@ -113,33 +126,34 @@ def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     M = len(c)
     if M == 0:
         return c.copy()
-    flat = c.reshape(-1, 2)
-    lo, hi = flat.min(axis=0), flat.max(axis=0)
+    # points as complex x + iy: half the numpy calls for the same geometry (their overhead is the cost here)
+    z = c[..., 0] + 1j * c[..., 1]
+    lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
     x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
     img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10].astype(np.float32)  # only the markers' neighbourhood
-    nxt, prv = [1, 2, 3, 0], [3, 0, 1, 2]
-    d = (c[:, nxt] - c).reshape(-1, 2)  # edge k runs from corner k to corner k + 1
-    lengths = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    d = (z[:, _NEXT] - z).ravel()  # edge k runs from corner k to corner k + 1
+    lengths = np.abs(d)
     n_along = min(max(int(lengths.max() / 2), 6), max(max_samples, 6))
-    P, ok = _crossings_along(img, flat - [x0, y0], d, lengths, n_along)
-    P += [x0, y0]
+    P, ok = _crossings_along(img, z.ravel() - complex(x0, y0), d, lengths, n_along)
+    P += complex(x0, y0)
     undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
     if undistort:
-        P = cv2.undistortPoints(P.reshape(-1, 1, 2), K, dist, P=K).reshape(P.shape)
+        xy = cv2.undistortPoints(P.view(np.float64).reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+        P = (xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape)
     centre, direction = _fit_rows(P, ok)
-    centre, direction = centre.reshape(M, 4, 2), direction.reshape(M, 4, 2)
+    centre, direction = centre.reshape(M, 4), direction.reshape(M, 4)
     # Corner k is where edge k - 1 (into it) meets edge k (out of it).
-    p, u, q, v = centre[:, prv], direction[:, prv], centre, direction
-    det = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
+    det = (u.conjugate() * v).imag
     parallel = np.abs(det) < 1e-6
-    w = q - p
-    out = p + ((w[..., 0] * v[..., 1] - w[..., 1] * v[..., 0]) / np.where(parallel, 1.0, det))[..., None] * u
+    out = p + ((q - p).conjugate() * v).imag / np.where(parallel, 1.0, det) * u
+    out = np.stack([out.real, out.imag], axis=-1)
     if undistort:
         normalised = cv2.undistortPoints(out.reshape(-1, 1, 2), K, None).reshape(-1, 2)
         out = cv2.projectPoints(np.column_stack([normalised, np.ones(len(normalised))]), np.zeros(3), np.zeros(3),
                                 K, dist)[0].reshape(M, 4, 2)
     bad = (lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel
-    good = ~bad.any(axis=1) & (np.abs(out - c).max(axis=(1, 2)) <= max_move_px)  # a far move: occlusion, blur
+    good = ~bad.any(axis=1) & (np.abs(out - c).reshape(M, 8).max(axis=1) <= max_move_px)  # far: occlusion, blur
     return np.where(good[:, None, None], out, c)
 
 
@@ -167,108 +181,118 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     Hand-written: OpenCV's refinements assume a linear response and have no such correction.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
-    bits = np.asarray(bits).reshape(len(c), bits.shape[-2], bits.shape[-1])
+    bits = np.asarray(bits)
     M, n = len(c), bits.shape[-1]
+    bits = bits.reshape(M, n, n)
     if M == 0:
         return c.copy(), np.zeros(0)
     side = n + 2.0
-    S = _border_sites(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+    S, mk = _border_sites(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
     if not len(S):
         return c.copy(), np.full(M, np.nan)
-    mk = S[:, 0].astype(int)
-    edge = np.linspace(-0.2, 0.2, 17)  # cells across each edge: the outer edge at 0, the inner one at 1
-    t = np.concatenate([[-0.45, -0.35, -0.25, 1.25, 1.35, 1.45], [0.35, 0.45, 0.55, 0.65], edge, 1 + edge])
-    u = S[:, 1, None] + S[:, 3, None] * t
-    v = S[:, 2, None] + S[:, 4, None] * t
+    t = _T_PROFILE
+    u = S[:, 0, None] + S[:, 2, None] * t
+    v = S[:, 1, None] + S[:, 3, None] * t
     src = np.array([[0, 0], [side, 0], [side, side], [0, side]], dtype=np.float32)
-    h = np.array([cv2.getPerspectiveTransform(src, c[m].astype(np.float32)) for m in range(M)]).reshape(M, 9)[mk]
+    c32 = c.astype(np.float32)
+    h = np.array([cv2.getPerspectiveTransform(src, c32[m]) for m in range(M)]).reshape(M, 9)[mk]
     w = h[:, 6:7] * u + h[:, 7:8] * v + h[:, 8:9]
     xy = np.empty(u.shape + (2,), np.float32)  # (S, T, 2) image px
     xy[..., 0] = (h[:, 0:1] * u + h[:, 1:2] * v + h[:, 2:3]) / w
     xy[..., 1] = (h[:, 3:4] * u + h[:, 4:5] * v + h[:, 5:6]) / w
     prof = cv2.remap(gray, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    white, black = prof[:, :6].mean(axis=1), prof[:, 6:10].mean(axis=1)
+    white, black = np.add.reduce(prof[:, :6], axis=1) / 6, np.add.reduce(prof[:, 6:10], axis=1) / 4
     mid = (white + black) / 2
     outer, inner = prof[:, 10:27], prof[:, 27:]
     rows = np.arange(len(S))
-    i_out = np.maximum(np.argmax(outer < mid[:, None], axis=1), 1)  # white -> black
-    i_in = np.maximum(np.argmax(inner >= mid[:, None], axis=1), 1)  # black -> white
+    i_out = np.maximum((outer < mid[:, None]).argmax(axis=1), 1)  # white -> black
+    i_in = np.maximum((inner >= mid[:, None]).argmax(axis=1), 1)  # black -> white
     o0, o1, n0, n1 = outer[rows, i_out - 1], outer[rows, i_out], inner[rows, i_in - 1], inner[rows, i_in]
     ok = (white - black >= 20) & (o0 >= mid) & (o1 < mid) & (n0 < mid) & (n1 >= mid)
+    edge = _EDGE
     step = edge[1] - edge[0]
     t_out = edge[i_out - 1] + (o0 - mid) / np.maximum(o0 - o1, 1e-6) * step
     t_in = 1 + edge[i_in - 1] + (mid - n0) / np.maximum(n1 - n0, 1e-6) * step
-    cell_px = np.linalg.norm(xy[:, 1] - xy[:, 0], axis=1) / (t[1] - t[0])
+    dxy = xy[:, 1] - xy[:, 0]
+    cell_px = np.hypot(dxy[:, 0], dxy[:, 1]) / (t[1] - t[0])
     delta_site = -0.6 * (t_in - t_out - 1.0) * cell_px
     ok &= np.abs(delta_site) <= max_delta_px  # a border this far off: occluded, clipped or blurred away
     count = np.bincount(mk[ok], minlength=M)
     delta = np.bincount(mk[ok], delta_site[ok], minlength=M) / np.maximum(count, 1)
-    delta[count < min_sites] = np.nan
-    fill = float(np.mean(delta[count >= min_sites])) if np.any(count >= min_sites) else 0.0
-    shift = np.where(count >= min_sites, delta, fill)
+    enough = count >= min_sites
+    delta[~enough] = np.nan
+    fill = float(delta[enough].mean()) if enough.any() else 0.0
+    shift = np.where(enough, delta, fill)
     # move each edge out by shift: corner k (edges k-1 and k, outward unit normals a, b) moves by
-    # shift (a + b) / (1 + a.b)
-    e = c[:, [1, 2, 3, 0]] - c
-    nrm = np.stack([e[..., 1], -e[..., 0]], axis=-1) / np.linalg.norm(e, axis=-1, keepdims=True)
-    inward = np.sign(np.sum(nrm * (c.mean(axis=1, keepdims=True) - c), axis=-1, keepdims=True))
-    nrm = -nrm * inward  # outward
-    a, b = nrm[:, [3, 0, 1, 2]], nrm
-    move = (a + b) / (1 + np.sum(a * b, axis=-1, keepdims=True))
-    return c + shift[:, None, None] * move, delta
+    # shift (a + b) / (1 + a.b); points as complex x + iy
+    z = c[..., 0] + 1j * c[..., 1]
+    e = z[:, _NEXT] - z
+    nrm = -1j * e / np.abs(e)
+    nrm *= -np.sign(((z.mean(axis=1, keepdims=True) - z) * nrm.conjugate()).real)  # outward
+    a, b = nrm[:, _PREV], nrm
+    move = shift[:, None] * (a + b) / (1 + (a * b.conjugate()).real)
+    return c + np.stack([move.real, move.imag], axis=-1), delta
 
 
 @functools.lru_cache(maxsize=4096)
-def _border_sites(bits: bytes, M: int, n: int) -> np.ndarray:
-    """Sites (marker, u, v, du, dv) in cells on each marker's inner border edge next to its white bits,
-    (du, dv) inward across the border, three per bit (30, 50, 70 % along it, away from the bits' corners)."""
+def _border_sites(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sites (S, 4) of ``_marker_sites`` for a set of M markers' bits, and each site's marker (S,)."""
+    per = [_marker_sites(b, n) for b in (bits[k * n * n:(k + 1) * n * n] for k in range(M))]
+    return np.concatenate(per), np.repeat(np.arange(M), [len(p) for p in per])
+
+
+@functools.lru_cache(maxsize=1024)
+def _marker_sites(bits: bytes, n: int) -> np.ndarray:
+    """Sites (u, v, du, dv) in cells on one marker's inner border edge next to its white bits, (du, dv) inward
+    across the border, three per bit (30, 50, 70 % along it, away from the bits' corners)."""
     side, sites = n + 2.0, []
-    for m, b in enumerate(np.frombuffer(bits, dtype=np.uint8).reshape(M, n, n)):
-        for a in (0.3, 0.5, 0.7):
-            sites += [(m, 1 + j + a, 0.0, 0.0, 1.0) for j in np.flatnonzero(b[0])]
-            sites += [(m, 1 + j + a, side, 0.0, -1.0) for j in np.flatnonzero(b[n - 1])]
-            sites += [(m, 0.0, 1 + i + a, 1.0, 0.0) for i in np.flatnonzero(b[:, 0])]
-            sites += [(m, side, 1 + i + a, -1.0, 0.0) for i in np.flatnonzero(b[:, n - 1])]
-    return np.array(sites, dtype=np.float64).reshape(-1, 5)
+    b = np.frombuffer(bits, dtype=np.uint8).reshape(n, n)
+    for a in (0.3, 0.5, 0.7):
+        sites += [(1 + j + a, 0.0, 0.0, 1.0) for j in np.flatnonzero(b[0])]
+        sites += [(1 + j + a, side, 0.0, -1.0) for j in np.flatnonzero(b[n - 1])]
+        sites += [(0.0, 1 + i + a, 1.0, 0.0) for i in np.flatnonzero(b[:, 0])]
+        sites += [(side, 1 + i + a, -1.0, 0.0) for i in np.flatnonzero(b[:, n - 1])]
+    return np.array(sites, dtype=np.float64).reshape(-1, 4)
 
 
 def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
                      n_along: int, n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
-    """``_edge_crossings`` for edges a -> a + d of one polarity-free kind, ``n_along`` points each over 12-88 %
-    of the way and 0.08 x the length (2-5 px) across each side: points (S, n_along, 2) and which are valid."""
+    """``_edge_crossings`` for edges a -> a + d (complex x + iy, (S,)) of one polarity-free kind, ``n_along``
+    points each over 12-88 % of the way and 0.08 x the length (2-5 px) across each side: points (S, n_along)
+    complex and which are valid."""
     S = len(a)
-    normal = np.column_stack([-d[:, 1], d[:, 0]]) / np.maximum(lengths, 1e-9)[:, None]
+    normal = 1j * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees
     half = np.clip(0.08 * lengths, 2.0, 5.0)
-    base = a[:, None, :] + np.linspace(0.12, 0.88, n_along)[None, :, None] * d[:, None, :]  # (S, T, 2)
-    across = np.linspace(-1.0, 1.0, n_across)
-    step = (half[:, None] * across) [:, None, :, None] * normal[:, None, None, :]  # (S, 1, O, 2)
-    xy = (base[:, :, None, :] + step).astype(np.float32).reshape(S * n_along, n_across, 2)
-    prof = cv2.remap(img, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
+    base = a[:, None] + _along(n_along) * d[:, None]  # (S, T)
+    xy = (base[:, :, None] + np.multiply.outer(half * normal, across)[:, None, :]).reshape(S * n_along, n_across)
+    prof = cv2.remap(img, xy.view(np.float64).reshape(S * n_along, n_across, 2).astype(np.float32), None,
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
-    j = np.maximum(np.argmax(above, axis=1), 1)
+    j = np.maximum(above.argmax(axis=1), 1)
     rows = np.arange(len(prof))
     before, after = prof[rows, j - 1], prof[rows, j]
     ok = (bright - dark >= 20) & above[rows, j] & ~above[rows, j - 1]
     frac = (mid - before) / np.maximum(after - before, 1e-6)
     s = (across[j - 1] + frac * (across[1] - across[0])) * np.repeat(half, n_along)
-    s = np.where(flip, -s, s)  # back to the unflipped side
-    pts = base + s.reshape(S, n_along, 1) * normal[:, None, :]
+    s[flip] *= -1  # back to the unflipped side
+    pts = base + s.reshape(S, n_along) * normal[:, None]
     return pts, ok.reshape(S, n_along)
 
 
 def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A total-least-squares line through each row's valid points (P (S, T, 2), ok (S, T)): centre and unit
-    direction, refitted once without points more than max(0.5 px, 4 RMS) off the first fit."""
+    """A total-least-squares line through each row's valid points (P (S, T) complex x + iy, ok (S, T)): centre
+    and unit direction (complex), refitted once without points more than max(0.5 px, 4 RMS) off the first fit.
+    The direction is half the angle of the second moment sum w (p - c)^2 = (sxx - syy) + 2i sxy."""
     w = ok.astype(np.float64)
     for _ in range(2):
         n = np.maximum(w.sum(axis=1), 1.0)
-        centre = np.einsum("st,stk->sk", w, P) / n[:, None]
-        r = P - centre[:, None, :]
-        sxx, syy, sxy = (np.einsum("st,st->s", w, r[..., 0] * r[..., 0]), np.einsum("st,st->s", w, r[..., 1] ** 2),
-                         np.einsum("st,st->s", w, r[..., 0] * r[..., 1]))
-        angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-        direction = np.column_stack([np.cos(angle), np.sin(angle)])
-        off = r[..., 1] * direction[:, None, 0] - r[..., 0] * direction[:, None, 1]
-        rms = np.sqrt(np.einsum("st,st->s", w, off * off) / n)
+        centre = (w * P).sum(axis=1) / n
+        r = P - centre[:, None]
+        m2 = (w * r * r).sum(axis=1)  # (sxx - syy) + 2i sxy
+        direction = np.exp(0.5j * np.angle(m2))
+        off = (r * direction.conjugate()[:, None]).imag
+        rms = np.sqrt((w * off * off).sum(axis=1) / n)
         w = (ok & (np.abs(off) <= np.maximum(0.5, 4 * rms)[:, None])).astype(np.float64)
     return centre, direction
 
@@ -506,22 +530,23 @@ def _black_square_first(gray: np.ndarray, corners: np.ndarray, size: tuple[int, 
     """Corners in the board's order: corner 0 next to the black outer corner square (as ``render`` draws it).
 
     OpenCV returns a chessboard's corners from either end (the two detectors even disagree); when the
-    outer squares at the two ends differ in colour (cols + rows odd) that tells which end is which, and
-    the order is reversed when needed.  A board that looks the same turned by 180 degrees keeps OpenCV's.
+    corner squares at the two ends differ in colour (cols + rows odd) that tells which end is which, and
+    the order is reversed when needed.  Each corner square is read on its diagonal neighbour inside the grid
+    (the square between the first two corners of the first two rows: a checkerboard's diagonal neighbours share
+    their colour), which lies in the image whenever the corners do; the corner square itself may not (a board
+    at the image border).  A board that looks the same turned by 180 degrees keeps OpenCV's order.
     """
     c, cols = corners.reshape(-1, 2), size[0]
-    first = _outer_square_grey(gray, c[0], c[1], c[cols])
-    last = _outer_square_grey(gray, c[-1], c[-2], c[-1 - cols])
+    first = _grey_at(gray, (c[0] + c[1] + c[cols] + c[cols + 1]) / 4)
+    last = _grey_at(gray, (c[-1] + c[-2] + c[-1 - cols] + c[-2 - cols]) / 4)
     if (size[0] + size[1]) % 2 == 1 and first > last + 30:  # 30 grey levels: clearly white vs black
         return corners[::-1].copy()
     return corners
 
 
-def _outer_square_grey(gray: np.ndarray, c: np.ndarray, along: np.ndarray, down: np.ndarray) -> float:
-    """Mean grey (3 x 3 px) at the centre of the square diagonally outside corner ``c``, whose neighbours along
-    its row and column are ``along`` and ``down``; NaN outside the image."""
-    x = int(round(2.0 * float(c[0]) - 0.5 * (float(along[0]) + float(down[0]))))
-    y = int(round(2.0 * float(c[1]) - 0.5 * (float(along[1]) + float(down[1]))))
+def _grey_at(gray: np.ndarray, p: np.ndarray) -> float:
+    """Mean grey of the 3 x 3 pixels around ``p``; NaN outside the image."""
+    x, y = int(round(float(p[0]))), int(round(float(p[1])))
     if not (0 <= x < gray.shape[1] and 0 <= y < gray.shape[0]):
         return float("nan")
     patch = gray[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2]
@@ -634,7 +659,8 @@ def _dark_to_bright(prof: np.ndarray, n_across: int) -> tuple[np.ndarray, ...]:
     """Edge profiles (one per row) turned to run dark -> bright: (profiles, which were flipped, dark and bright
     levels from each end's fifth, their mid level, which samples are at or above it)."""
     q = max(2, n_across // 5)
-    left, right = prof[:, :q].mean(axis=1), prof[:, -q:].mean(axis=1)
+    left = np.add.reduce(prof[:, :q], axis=1) / q
+    right = np.add.reduce(prof[:, -q:], axis=1) / q
     flip = left > right
     prof = np.where(flip[:, None], prof[:, ::-1], prof)
     dark, bright = np.minimum(left, right), np.maximum(left, right)
