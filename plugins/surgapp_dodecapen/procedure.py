@@ -241,7 +241,7 @@ class Procedure:
         """(capture or None, frame iterator) per trial: the simulation protocol, or one live stream."""
         c = self.config
         if self._streaming():
-            yield None, self._frames(c["max_frames"] or None)
+            yield None, self._frames(c["max_frames"] or None, show=self.scope is None)
             return
         rng = np.random.default_rng([self.ctx.seed, 15])
         for d in c["distances_m"]:
@@ -255,15 +255,15 @@ class Procedure:
         the simulation protocol (the simulator's pen moved, hidden and graded)."""
         return self.truth is None or self.ctx.world is None
 
-    def _frames(self, n: int | None, dropout: int = 0, rng: np.random.Generator | None = None):
+    def _frames(self, n: int | None, dropout: int = 0, rng: np.random.Generator | None = None, *, show: bool = True):
         """Up to ``n`` frames of the pen camera (simulation: the pen hidden for ``dropout`` frames once).
 
         A stream goes through the core's camera loop (``ctx.frames_of``): in a GUI run a live camera is read
-        on its own thread, every frame shown in the AR view, the newest handed here.  With a scope the scope
-        is the view's picture and the pen camera is not shown."""
+        on its own thread, every frame shown in the AR view, the newest handed here.  ``show=False`` (tracking
+        with a scope): the scope is the view's picture, the pen camera is not shown."""
         if self._streaming():
             self.hidden = False
-            for frame in self.ctx.frames_of("camera", n, show=self.scope is None):
+            for frame in self.ctx.frames_of("camera", n, show=show):
                 self.frame_index += 1
                 yield frame
             return

@@ -99,9 +99,15 @@ class RunContext:
         if max_frames:
             self.progress.total(int(max_frames))
         reader = None
+        shown: set[str] = set()  # the frames (camera names) the reader showed live, ended with it
         if show and self.visuals is not None and getattr(camera, "live", False):
             from surgapp.devices.live import CameraReader
-            reader = CameraReader(camera, self.visuals.show_live).start()
+            sink = self.visuals
+
+            def show_live(frame: "CameraFrame") -> None:
+                shown.add(frame.frame)
+                sink.show_live(frame)
+            reader = CameraReader(camera, show_live).start()
         source = reader or camera
         n = 0
         try:
@@ -118,6 +124,8 @@ class RunContext:
         finally:
             if reader is not None:
                 reader.close()
+                for name in shown:
+                    self.visuals.end_live(name)
                 self.log.info("%s: %d frames shown live, %d of them not handed to the plugin", role,
                               reader.delivered, reader.skipped)
 
@@ -125,7 +133,8 @@ class RunContext:
         """Show the live camera ``role`` in the view at its own rate while the plugin reads another one with
         ``frames_of(..., show=False)`` (a tool tracked in one camera drawn over a second one's video): a
         started ``CameraReader`` whose ``latest()`` is its newest frame; the caller closes it.  None when
-        the run has no view or the camera is not live (the plugin then shows that camera's frames itself)."""
+        the run has no view or the camera is not live (the plugin then shows that camera's frames itself).
+        (Its frames stay the picture after it is closed, until another camera is shown live.)"""
         camera = self.device(role)
         if self.visuals is None or not getattr(camera, "live", False):
             return None

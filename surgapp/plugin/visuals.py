@@ -189,6 +189,12 @@ class VisualSink:
             self._scene.camera_frame = frame.frame
         self._notify()
 
+    def end_live(self, camera: str) -> None:
+        """The camera ``camera`` is no longer shown live (its reader stopped): the next frame a plugin shows
+        becomes the picture again, as before ``show_live``."""
+        with self._lock:
+            self._live.discard(camera)
+
     def snapshot(self) -> Scene:
         with self._lock:
             return Scene(dict(self._scene.items), self._scene.camera_frame, self._scene.background,

@@ -94,3 +94,28 @@ def test_without_a_view_or_for_a_camera_that_is_not_live_every_frame_goes_to_the
     got = [f.index for f in ctx.frames_of("camera", max_frames=3)]
     assert got == [0, 1, 2]  # no sink: no reader thread, the camera's own grab
     assert not any(t.name.startswith("surgapp-camera") for t in threading.enumerate())
+
+
+def test_once_the_live_loop_ends_a_frame_the_plugin_shows_is_the_picture_again(camera) -> None:
+    """A pen camera shown live while a plugin calibrates, then a scope video the plugin shows itself: the
+    scope must become the picture (not be taken for the overlays' frame of a camera no longer live)."""
+    from surgapp.devices.base import CameraFrame
+    sink = VisualSink()
+    ctx = RunContext(frames=FrameRegistry(), devices={"camera": camera}, recorder=None, artifacts=None, seed=0,
+                     rng=np.random.default_rng(0), log=__import__("logging").getLogger("test"), visuals=sink)
+    out = {}
+
+    def plugin() -> None:
+        for frame in ctx.frames_of("camera", max_frames=3):
+            sink.replace("p/", [Text("p/t", f"frame {frame.index}")], frame=frame)
+        out["during"] = sink.snapshot()
+        scope = CameraFrame(np.zeros((8, 8, 3), np.uint8), 1.0, camera.K, camera.dist, "scope", 0)
+        sink.replace("p/", [Text("p/t", "tool")])
+        sink.show_frame(scope)
+        out["after"] = sink.snapshot()
+
+    t = threading.Thread(target=plugin)
+    t.start()
+    t.join(10)
+    assert out["during"].background.frame == "camera" and out["during"].overlay_frame is not None
+    assert out["after"].background.frame == "scope" and out["after"].camera_frame == "scope"
