@@ -149,8 +149,12 @@ class PlaybackCamera(Camera):
         if self._realtime:
             self._wait_until_due(i)
         if image.shape[:2] != (self.size[1], self.size[0]):
-            raise DeviceError(f"devices.{self.role}: frame {i} of {self.path} is {image.shape[1]}x{image.shape[0]}, "
-                              f"the stream started at {self.size[0]}x{self.size[1]}")
+            turned = image.shape[:2] == tuple(self.size)
+            what = self._files[i] if self._files is not None else f"frame {i} of {self.path}"
+            raise DeviceError(f"devices.{self.role}: {what} is {image.shape[1]}x{image.shape[0]}, the stream started "
+                              f"at {self.size[0]}x{self.size[1]}"
+                              + (" (its pixels are turned by 90 degrees: rotate it back or leave it out)" if turned
+                                 else ""))
         self._next = i + 1
         return CameraFrame(image=image, stamp=self._stamp(i), K=self.K, dist=self.dist, frame=self.frame, index=i)
 
@@ -192,7 +196,9 @@ class PlaybackCamera(Camera):
         import cv2
         if self._files is not None:
             path = self._files[i]
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+            # The pixels as the sensor wrote them: an EXIF orientation tag (a phone turned upright) says only how
+            # to show a photo, and one calibration holds for one sensor grid.
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if path.is_file() else None
             if image is None:
                 raise DeviceError(f"devices.{self.role}: image {path} is missing or corrupt (cannot be decoded)")
             return image

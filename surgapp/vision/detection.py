@@ -500,6 +500,11 @@ def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]
     return np.asarray(calibration.K, dtype=np.float64), np.asarray(calibration.dist, dtype=np.float64)
 
 
+#: The largest bend of a grid line a real chessboard view shows: the second difference of three neighbouring
+#: corners over their spacing (perspective and lens: at most 0.19 measured at a 72 deg tilt).  A corner off the grid
+#: bends it more: a board cut by the image border that findChessboardCornersSB still returned with one corner on
+#: the border (0.54), two corners merged by too large a cornerSubPix window (~1).
+MAX_GRID_BEND = 0.35
 #: OpenCV's calibration sample's cornerSubPix criteria (30 iterations or 0.001 px), as the reference pipeline has.
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.001)
 
@@ -517,13 +522,27 @@ def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges", fast: 
     elif not fast:
         ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
                                                   cv2.CALIB_CB_EXHAUSTIVE)
-    if not ok:
+    if not ok or not _grid_is_regular(corners.reshape(-1, 2).astype(np.float64), size):
         return _nothing()
     img = _black_square_first(gray, corners.reshape(-1, 2).astype(np.float64), size)
     ids = np.arange(len(img), dtype=np.int32)
     if refine == "edges":
         img = refine_saddles_on_edges(gray, img, ids, spec)
     return BoardObservation(spec.object_points(), img, ids)
+
+
+def _grid_is_regular(corners: np.ndarray, size: tuple[int, int]) -> bool:
+    """Whether no grid line bends more than MAX_GRID_BEND at any corner (a view with a misplaced corner would
+    give a wrong correspondence; such a view is dropped whole, as OpenCV cannot say which corner is wrong)."""
+    grid = corners.reshape(size[1], size[0], 2)
+    for lines in (grid, grid.transpose(1, 0, 2)):
+        if lines.shape[1] < 3:
+            continue
+        bend = lines[:, :-2] - 2 * lines[:, 1:-1] + lines[:, 2:]
+        span = lines[:, 2:] - lines[:, :-2]
+        if np.any((bend * bend).sum(axis=2) > (MAX_GRID_BEND / 2) ** 2 * (span * span).sum(axis=2)):
+            return False
+    return True
 
 
 def _black_square_first(gray: np.ndarray, corners: np.ndarray, size: tuple[int, int]) -> np.ndarray:

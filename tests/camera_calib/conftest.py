@@ -113,7 +113,10 @@ class PhotoLike:
         T[:3, 3] = np.array([offset[0] * z, offset[1] * z, z]) - R @ np.array([*self.spec.extent, 0]) / 2
         return T
 
-    def photo(self, T: np.ndarray, rng: np.random.Generator, *, blur: float, motion: float = 0.0) -> np.ndarray:
+    def photo(self, T: np.ndarray, rng: np.random.Generator, *, blur: float, motion: float = 0.0,
+              gamma: float = 1.0, quality: int = 90) -> np.ndarray:
+        """One grey photo of the board at T; ``gamma`` > 1 encodes the linear light as a camera does
+        (255 (x / 255)^(1 / gamma)) after the sensor's noise, then JPEG at ``quality``."""
         w, h = self.SIZE
         rw, rh = self.ideal_size
         Kh = np.diag([2.0, 2.0, 1.0]) @ self.K_ideal
@@ -131,18 +134,30 @@ class PhotoLike:
         img = cv2.GaussianBlur(img * light * self.vignette, (0, 0), blur)
         img = degrade.motion_blur(img, motion, rng.uniform(0, 180))
         img = img + rng.normal(scale=2.0, size=img.shape) + rng.normal(scale=0.02, size=img.shape) * img
-        ok, buf = cv2.imencode(".jpg", np.clip(img, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90])
+        if gamma != 1.0:
+            img = 255.0 * (np.clip(img, 0, 255) / 255.0) ** (1.0 / gamma)
+        ok, buf = cv2.imencode(".jpg", np.clip(img, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
         return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
 
     def folder(self, folder: Path, seed: int, *, steep: int = 0, steep_deg: tuple = (62.0, 72.0),
                distance: tuple = (0.3, 0.5), max_tilt: float = 50.0) -> list[str]:
+        """25 photos into ``folder`` (view00.jpg ...); returns each photo's kind (``shoot``)."""
+        return [kind for kind, _ in self.shoot(folder, seed, steep=steep, steep_deg=steep_deg, distance=distance,
+                                               max_tilt=max_tilt)]
+
+    def shoot(self, folder: Path, seed: int, *, steep: int = 0, steep_deg: tuple = (62.0, 72.0),
+              distance: tuple = (0.3, 0.5), max_tilt: float = 50.0, gamma: float = 1.0, quality: int = 95,
+              turned: int = 0) -> list[tuple[str, np.ndarray]]:
         """25 photos into ``folder`` (view00.jpg ...): 20 - steep ordinary (tilt 10 to ``max_tilt`` deg at
-        ``distance`` m), 2 blurred (defocus + motion), 3 partly out of view, ``steep`` at ``steep_deg``; returns each
-        photo's kind."""
+        ``distance`` m), 2 blurred (defocus + motion), 3 partly out of view, ``steep`` at ``steep_deg``; each photo's
+        kind and true T_camera_board.  ``turned`` photos carry the EXIF orientation tag 6 (a phone held upright:
+        the pixels stay as the sensor wrote them, the tag says to show them turned), written through Pillow."""
         rng = np.random.default_rng(seed)
         kinds = ["ok"] * (20 - steep) + ["steep"] * steep + ["blur"] * 2 + ["partial"] * 3
         rng.shuffle(kinds)
+        tagged = set(rng.choice(len(kinds), size=turned, replace=False).tolist()) if turned else set()
         folder.mkdir(parents=True, exist_ok=True)
+        shots = []
         for k, kind in enumerate(kinds):
             z, off = rng.uniform(*distance), rng.uniform([-0.22, -0.15], [0.22, 0.15])
             tilt = rng.uniform(10, max_tilt)
@@ -153,9 +168,19 @@ class PhotoLike:
                 blur, motion = rng.uniform(1.0, 1.6), rng.uniform(3, 5)
             elif kind == "partial":
                 off = np.array([rng.choice([-1, 1]) * rng.uniform(0.5, 0.6), rng.uniform(-0.1, 0.1)])
-            cv2.imwrite(str(folder / f"view{k:02d}.jpg"), self.photo(self.pose(rng, tilt, z, off), rng, blur=blur,
-                                                                      motion=motion), [cv2.IMWRITE_JPEG_QUALITY, 95])
-        return kinds
+            T = self.pose(rng, tilt, z, off)
+            img = self.photo(T, rng, blur=blur, motion=motion, gamma=gamma)
+            path = folder / f"view{k:02d}.jpg"
+            if k in tagged:
+                from PIL import Image
+                picture = Image.fromarray(img)
+                exif = picture.getexif()
+                exif[0x0112] = 6  # Orientation: rotate 90 deg clockwise to show
+                picture.save(path, quality=quality, exif=exif.tobytes())
+            else:
+                cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            shots.append((kind, T))
+        return shots
 
 
 def reference_pipeline(files: list[Path], cols: int, rows: int, square: float) -> dict:
@@ -164,7 +189,7 @@ def reference_pipeline(files: list[Path], cols: int, rows: int, square: float) -
     objp[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square
     objs, imgs, found, size = [], [], [], None
     for f in files:
-        g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)  # the sensor's pixels
         size = g.shape[::-1]
         ok, corners = cv2.findChessboardCorners(g, (cols, rows), None)
         found.append(bool(ok))

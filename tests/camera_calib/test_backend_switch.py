@@ -162,3 +162,38 @@ def test_the_live_status_carries_the_coverage_grid(tmp_path):
     assert len(rows) == 6 and all(len(r) == 8 for r in rows)  # the selector's 8 x 6 grid
     covered = sum(c != "0" for r in rows for c in r)
     assert abs(100 * covered / 48 - status.fields["coverage_pct"]) < 0.2
+
+
+def test_photos_with_an_exif_orientation_tag_keep_the_sensors_pixels(tmp_path):
+    """A phone held upright writes the sensor's landscape pixels and an EXIF tag saying to show them turned; the
+    playback camera reads the pixels as written (one calibration holds for one sensor grid), so such photos
+    and untagged ones share one size.  A photo whose pixels really are turned is refused naming the file."""
+    from PIL import Image
+
+    from surgapp.devices.factory import DeviceEnv, open_device
+    from surgapp.errors import DeviceError
+    from surgapp.frames import FrameRegistry
+
+    rng = np.random.default_rng(3)
+    board = Chessboard()
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    images = [board.image(*board.pose(rng), rng) for _ in range(3)]
+    cv2.imwrite(str(photos / "a.jpg"), images[0], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    picture = Image.fromarray(images[1])
+    exif = picture.getexif()
+    exif[0x0112] = 6  # Orientation: turn 90 deg clockwise to show
+    picture.save(photos / "b.jpg", quality=95, exif=exif.tobytes())
+    assert cv2.imread(str(photos / "b.jpg")).shape[:2] == (640, 480)  # what an EXIF-honouring reader gives
+
+    def frames(folder):
+        env = DeviceEnv(frames=FrameRegistry(), clock=lambda: 0.0, calibrates=frozenset({"camera"}))
+        with open_device("camera", "camera", {"backend": "playback", "path": str(folder)}, env) as cam:
+            return [cam.grab() for _ in range(len(list(folder.iterdir())))]
+
+    shot = frames(photos)
+    assert [f.image.shape[:2] for f in shot] == [(480, 640), (480, 640)]
+    assert np.abs(cv2.cvtColor(shot[1].image, cv2.COLOR_BGR2GRAY).astype(float) - images[1]).mean() < 3
+    cv2.imwrite(str(photos / "c.jpg"), np.ascontiguousarray(np.rot90(images[2])))
+    with pytest.raises(DeviceError, match=r"c\.jpg is 480x640.*turned by 90 degrees"):
+        frames(photos)
