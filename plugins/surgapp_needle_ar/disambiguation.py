@@ -121,6 +121,16 @@ def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeome
     return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
 
 
+def width_scale(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None) -> float:
+    """The seen wire's width over the width a pose predicts for the wire (median over the bins; nan without
+    widths): near 1 for the right pose (0.75-1.25 on two seeds' sim frames: threshold and blur), off by the
+    depth ratio for a circle at the wrong depth (the ill-conditioned ellipses of short or cut arcs)."""
+    if len(fit.widths) < 6:
+        return math.nan
+    X = backproject(fit.points, pose, K)
+    return float(np.median(fit.widths) / np.median(predicted_widths(X, pose, needle, K, project)))
+
+
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
                      ) -> np.ndarray:
     """The wire's apparent width (px) at points X of the candidate's circle: the image of its diameter across

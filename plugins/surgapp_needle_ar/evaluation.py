@@ -31,7 +31,7 @@ class Evaluation:
         row = {"sequence": sequence, "frame": frame, "stamp": stamp, "method": method, "state": result.state,
                "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
                "reason": result.choice.reason if result.choice is not None else "", "has_pose": result.pose is not None,
-               "note": getattr(result, "note", "")}
+               "note": getattr(result, "note", ""), "predicted": bool(getattr(result, "predicted", False))}
         if truth is not None:
             row["visible"] = truth.visible_fraction
             if result.pose is not None:
@@ -45,7 +45,9 @@ class Evaluation:
 
     def tracking(self, method: str, sequence: str) -> dict:
         """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen (a
-        pose reported: tracked, or the first pose of a track; a frame still searching does not count)."""
+        pose reported: tracked, or the first pose of a track; a frame still searching does not count).  A pose
+        that leans on the track's prediction (a cut arc) is counted apart too: ``predicted_pct`` of all frames,
+        and ``measured_visible_pct``, tracked among the visible frames without those."""
         rows = self.of(method, sequence)
         n = max(len(rows), 1)
         count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}
@@ -56,23 +58,37 @@ class Evaluation:
                "truth_visible_frames": len(visible),
                "tracked_visible_pct": 100 * sum(r["has_pose"] for r in visible) / len(visible)
                if visible else math.nan,
+               "predicted_pct": 100 * sum(r["has_pose"] and r["predicted"] for r in rows) / n,
+               "measured_visible_pct": 100 * sum(r["has_pose"] and not r["predicted"] for r in visible) / len(visible)
+               if visible else math.nan,
                "truth_not_visible_pct": 100 * sum(r["visible"] < VISIBLE_SHARE for r in rows) / n
                if rows and not math.isnan(rows[0]["visible"]) else math.nan,
                "lost_visible_by_note": lost_by_note(visible)}
         return out
 
-    def accuracy(self, method: str, sequence: str | None = None) -> dict:
-        """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share."""
+    def accuracy(self, method: str, sequence: str | None = None, *, split: bool = True) -> dict:
+        """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share;
+        with ``split`` also the same over the ``measured`` poses and over those ``predicted`` (leaning on the
+        track's prediction) apart."""
         rows = [r for r in self.of(method, sequence) if not math.isnan(r["center_mm"])]
-        c = describe([r["center_mm"] for r in rows])
-        a = describe([r["normal_deg"] for r in rows])
-        wrong = [r["normal_deg"] > WRONG_NORMAL_DEG for r in rows]
-        return {"frames": len(rows), "median_center_mm": c["median"], "p90_center_mm": c["p90"],
-                "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
-                "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan}
+        out = _accuracy(rows)
+        if split:
+            out["measured"] = _accuracy([r for r in rows if not r["predicted"]])
+            out["predicted"] = _accuracy([r for r in rows if r["predicted"]])
+        return out
 
     def timing(self, method: str) -> float:
         return describe([r["ms"] for r in self.of(method)])["median"]
+
+
+def _accuracy(rows: list[dict]) -> dict:
+    """The accuracy summary of rows with a graded pose."""
+    c = describe([r["center_mm"] for r in rows])
+    a = describe([r["normal_deg"] for r in rows])
+    wrong = [r["normal_deg"] > WRONG_NORMAL_DEG for r in rows]
+    return {"frames": len(rows), "median_center_mm": c["median"], "p90_center_mm": c["p90"],
+            "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
+            "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan}
 
 
 def lost_by_note(rows: list[dict]) -> dict[str, int]:

@@ -29,8 +29,8 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     """The circle minimising the points' Sampson distances (/ ``sigma_px``) plus, with a ``prior`` (a
     CirclePose, or a continuity Prediction carrying its own sigmas), its change in centre (/ ``sigma_m``;
     across the line of sight / ``lateral * sigma_m``: a short arc fixes where the needle is in the image well,
-    its depth and tilt badly) and normal (/ ``sigma_rad``).  Starts from ``pose``; returns it unchanged when
-    no step lowers the cost."""
+    its depth and tilt badly) and normal (/ ``sigma_rad``).  Starts from ``pose``; returns that very object
+    when no step lowers the cost."""
     if prior is not None and hasattr(prior, "sigma_m"):
         prior, sigma_m, sigma_rad = prior.pose, prior.sigma_m, prior.sigma_rad
     pts = np.column_stack([np.asarray(points, dtype=float), np.ones(len(points))])
@@ -51,7 +51,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     cost = float(r @ r)
     if not np.isfinite(cost):
         return pose
-    lam = 1e-3
+    lam, moved = 1e-3, False
     for _ in range(iterations):
         J = (residuals(x[None] + np.diag(_STEP)) - r) / _STEP[:, None]  # (5, M): d r / d x_k
         A = J @ J.T
@@ -65,13 +65,15 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
             r_new = residuals((x + dx)[None])[0]
             c_new = float(r_new @ r_new)
             if np.isfinite(c_new) and c_new < cost:
-                x, r, lam, improved = x + dx, r_new, max(lam / 10, 1e-7), True
+                x, r, lam, improved, moved = x + dx, r_new, max(lam / 10, 1e-7), True, True
                 small = cost - c_new < 1e-4 * cost  # far below the points' noise
                 cost = c_new
                 break
             lam *= 10
         if not improved or small:
             break
+    if not moved:
+        return pose
     out = _unpack(x, n0, u0, v0, pose.radius)
     if out.normal @ out.center > 0:
         out = CirclePose(out.center, -out.normal, out.radius)

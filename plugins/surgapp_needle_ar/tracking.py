@@ -28,7 +28,9 @@ REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
 LATERAL = 10.0  # ours: a cut arc's prior holds the centre across the line of sight this much more loosely
-MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is posed from the track
+MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is not posed (see UNMEASURED)
+UNMEASURED = ("edge-on", "arc too long")  # ours: arcs whose centre line is not the wire's axis: no pose
+WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ class FrameResult:
     ms: float
     ms_steps: dict = field(default_factory=dict)
     note: str = ""  # ours: why no pose, or why the pose leans on the track (cut / edge-on / gate / fit / ...)
+    predicted: bool = False  # ours: the pose leans on the track's prediction (a cut arc refined with it as prior)
 
     @property
     def valid(self) -> bool:
@@ -180,11 +183,15 @@ class NeedleTracker:
             # prediction as prior
             pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
+            if cut in UNMEASURED:
+                # the centre line is not the wire's axis (a nearly edge-on needle's band wraps round on itself):
+                # refined on it the poses were 15-22 mm off, the track's constant-velocity prediction 11-34 mm
+                return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
             pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
-            choice = dis.Choice(pose, -1, "prediction")
+            choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
         steps["pose"] = (t3 - t2) * 1e3
@@ -192,11 +199,14 @@ class NeedleTracker:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps)
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         fits = fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
+        ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
+        wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
         restart = self._rejects >= REINIT_AFTER and image is not None
         # a cut arc's pose is the held prediction refined on the image: it may move across the line of sight
         near = pred is None or pred.cost(pose, 1.0 if image is not None else LATERAL) < GATE or restart
-        if not (in_range and fits and near):
-            note = "outside the working range" if not in_range else "off the circle" if not fits else "gate"
+        if not (in_range and fits and near and not wide):
+            note = "outside the working range" if not in_range else "off the circle" if not fits else \
+                "wire width off" if wide else "gate"
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
         if image is None:
@@ -208,7 +218,7 @@ class NeedleTracker:
         box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         self._last = pose
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, cut)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, cut, predicted=image is None)
 
     def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
         """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
@@ -225,20 +235,22 @@ class NeedleTracker:
         return tuple(out)
 
     def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
-        """Why the arc is not seen well enough for the closed form ("" when it is): cut by the image border
-        (the wire touches it) or shorter than the needle (10-30 deg off at 100-150 deg of arc), the ellipse
-        nearly a line (the plane edge-on), or its arc longer than the needle's (the fit went wrong)."""
+        """Why the arc is not seen well enough for the closed form ("" when it is): shorter than the needle by
+        more than ``SHORT_ARC`` (the closed form is 10-30 deg off at 100-150 deg of arc), because the image
+        border cuts it (the wire touches the border) or not, the ellipse nearly a line (the plane edge-on), or
+        its arc longer than the needle's (the fit went wrong).  An arc the border cuts by less is posed like a
+        whole one (measured: its closed form within 0.1-3 mm at 150-171 deg)."""
         if fit is None:
             return "no ellipse"
         e = fit.ellipse
         (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
         w, h = self.window.size
-        if not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX):
-            return "cut by the border"
+        border = not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX)
         if e.b < MIN_AXIS_RATIO * e.a:
             return "edge-on"
-        if fit.span_rad < self.needle.arc - SHORT_ARC:
-            return "cut arc"
+        if fit.span_rad < self.needle.arc - SHORT_ARC or (border and fit.span_rad > self.needle.arc):
+            # a border that cuts less leaves a well-posed arc; one showing more than the needle was misfitted
+            return "cut by the border" if border else "cut arc"
         if fit.span_rad > self.needle.arc + SHORT_ARC:
             return "arc too long"
         return ""
@@ -254,9 +266,11 @@ class NeedleTracker:
         state = self.window.reject()
         return self._result(state, None, poses, choice, fit, seg, win, t0, steps, note)
 
-    def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="") -> FrameResult:
-        return FrameResult(state, pose if state in (INIT, TRACKED) else None, poses, choice, fit, seg, win,
-                           (time.perf_counter() - t0) * 1e3, steps, note)
+    def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="", *,
+                predicted: bool = False) -> FrameResult:
+        valid = state in (INIT, TRACKED)
+        return FrameResult(state, pose if valid else None, poses, choice, fit, seg, win,
+                           (time.perf_counter() - t0) * 1e3, steps, note, predicted and valid and pose is not None)
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:
