@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from surgapp.geometry import invert
-from surgapp.vision.detection import debias_marker_corners, make_detector, marker_bits, refine_markers_on_edges
+from surgapp.vision.detection import (corner_line_jacobian, debias_marker_corners, make_detector, marker_bits,
+                                      refine_markers_on_edges)
 from surgapp.vision.pnp import PnPError, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
@@ -176,12 +177,13 @@ class PenTracker:
         K = self.K.copy()
         K[:2, 2] -= origin
 
-        def refine(corners: np.ndarray, ids: list[int]) -> np.ndarray:
-            c = refine_markers_on_edges(gray, corners - origin, K, self.dist, max_samples=self.settings.edge_samples,
-                                        max_move_px=max_move_px)
+        def refine(corners: np.ndarray, ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+            c, cov = refine_markers_on_edges(gray, corners - origin, K, self.dist,
+                                             max_samples=self.settings.edge_samples, max_move_px=max_move_px,
+                                             return_covariance=True)
             if self.settings.debias:
-                c, _ = debias_marker_corners(gray, c, np.array([self.bits[m] for m in ids]))
-            return c + origin
+                c, _, cov = debias_marker_corners(gray, c, np.array([self.bits[m] for m in ids]), covariance=cov)
+            return c + origin, cov
         return refine
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
@@ -197,13 +199,14 @@ class PenTracker:
         if not ids:
             return lost("no marker of the pen detected")
         if len(ids) == 1:
+            corner_cov = None
             if refine is not None:
-                c = refine(c, ids)
+                c, corner_cov = refine(c, ids)
             T, reason = self._single(ids[0], c[0], prior)
             if T is None:
                 return lost(reason)
             return self._finish(T, cv2.Rodrigues(T[:3, :3])[0], [ids[0]], self.model.corners[self.index[ids[0]]],
-                                c[0], c, ids, roi, fallback)
+                                c[0], c, ids, roi, fallback, corner_cov)
         rows = [self.index[m] for m in ids]
         use = list(range(len(ids)))
         if prior is not None:  # which markers are too oblique: from the previous pose, else from OpenCV's corners
@@ -220,8 +223,9 @@ class PenTracker:
         keep = [k for k in use if oblique[k] <= self.settings.max_oblique_deg]
         if 2 <= len(keep) < len(ids):
             use = keep
+        corner_cov = None
         if refine is not None:
-            c[use] = refine(c[use], [ids[k] for k in use])
+            c[use], corner_cov = refine(c[use], [ids[k] for k in use])
         obj = self.model.corners[[rows[k] for k in use]].reshape(-1, 3)
         img = c[use].reshape(-1, 2)
         try:
@@ -233,7 +237,7 @@ class PenTracker:
         T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
         if np.any(obj @ T[2, :3] + T[2, 3] <= 0):
             return lost("PnP: the solution puts the pen behind the camera")
-        return self._finish(T, rvec, [ids[k] for k in use], obj, img, c, ids, roi, fallback)
+        return self._finish(T, rvec, [ids[k] for k in use], obj, img, c, ids, roi, fallback, corner_cov)
 
     def _single(self, m: int, corners: np.ndarray, prior: np.ndarray | None) -> tuple[np.ndarray | None, str]:
         """T_camera_pen from one marker: both IPPE solutions; the ambiguous one decided by the previous pose."""
@@ -254,23 +258,34 @@ class PenTracker:
         return Ts[k], ""
 
     def _finish(self, T: np.ndarray, rvec: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray,
-                c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool) -> Track:
-        """The track with its covariance: ``sigma^2 (J^T J)^-1`` from cv2.projectPoints' Jacobian at the pose
-        (as ``pose_covariance``, one projection for residuals and Jacobian), sigma from the residuals."""
+                c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool,
+                corner_cov: np.ndarray | None = None) -> Track:
+        """The track with its covariance from cv2.projectPoints' Jacobian J at the pose (one projection for
+        residuals and Jacobian; A = (J^T J)^-1): with the refined corners' covariance ``corner_cov`` (per
+        marker 8 x 8) the model of ``_modelled_pose_covariance``; otherwise ``sigma^2 A`` with ``sigma_px``
+        or sigma from the residuals (``pose_covariance``'s model: independent corners)."""
         obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
         proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
         r = proj.reshape(-1, 2) - img
-        rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+        r2 = float(np.sum(r ** 2))
+        rms = float(np.sqrt(r2 / len(obj)))
         cov = tip = tip_cov = None
         if len(obj) >= 4:
-            sigma = self.settings.sigma_px
-            if sigma is None:
-                sigma = max(float(np.sqrt(np.sum(r ** 2) / max(2 * len(obj) - 6, 1))), self.settings.min_sigma_px)
-            JtJ = J[:, :6].T @ J[:, :6]
+            J6 = J[:, :6]
+            dof = max(2 * len(obj) - 6, 1)
             try:
-                cov = sigma ** 2 * np.linalg.inv(JtJ)
+                A = np.linalg.inv(J6.T @ J6)
             except np.linalg.LinAlgError:
+                A = None
+            if A is None:
                 cov = None
+            elif self.settings.sigma_px is None and corner_cov is not None:
+                cov = _modelled_pose_covariance(J6, A, r.ravel(), corner_cov, img)
+            else:
+                sigma = self.settings.sigma_px
+                if sigma is None:
+                    sigma = max(float(np.sqrt(r2 / dof)), self.settings.min_sigma_px)
+                cov = sigma ** 2 * A
             if cov is not None and not (np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0)):
                 cov = None  # the points do not constrain all six parameters
         if self.model.tip is not None:
@@ -291,6 +306,46 @@ def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray, *, rvec: np.
     J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(tip, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
     J[:, 3:] = np.eye(3)
     return J @ cov @ J.T
+
+
+def _modelled_pose_covariance(J: np.ndarray, A: np.ndarray, r: np.ndarray, corner_cov: np.ndarray,
+                              img: np.ndarray) -> np.ndarray:
+    """The least-squares pose's covariance A J^T S J A (rvec, tvec) for corner errors of covariance
+
+        S = S_fit + tau^2 L + s^2 I.
+
+    S_fit (block per marker): what the corner refinement measured, each edge line's offset and angle from
+    the scatter of its own points carried to the corners it passes through, and the edge-shift estimate's
+    spread.  The residuals r (2N) hold more than that (rendered or printed edges are not straight steps;
+    the model's own error after object calibration): two kinds, estimated on r each frame by their moments
+    (E[r.r] and E[r.L r], the residual projector P = I - J A J^T): errors shared along each edge line (tau^2
+    per px of line offset; L = G G^T with G ``corner_line_jacobian``, the structure that correlates a
+    marker's corners) and errors of single corners (s^2 per coordinate).  Where the two moments give one of
+    them negative, all of r's excess goes to the other.  Nothing is scaled to fit the true errors."""
+    M = len(corner_cov)
+    G = corner_line_jacobian(img.reshape(-1, 4, 2))
+    L = G @ G.transpose(0, 2, 1)  # (M, 8, 8) blocks: all products below stay per marker or 6 x 6
+    Jm, Jt = J.reshape(M, 8, 6), J.reshape(M, 8, 6).transpose(0, 2, 1)
+    rm = r.reshape(M, 8, 1)
+    JS, JL = (Jt @ corner_cov @ Jm).sum(axis=0), (Jt @ L @ Jm).sum(axis=0)
+    LS, LL = L @ corner_cov, L @ L
+    JLS, JLL = (Jt @ LS @ Jm).sum(axis=0), (Jt @ LL @ Jm).sum(axis=0)
+    AJS, AJL = A @ JS, A @ JL
+    tr_PS = np.trace(corner_cov, axis1=1, axis2=2).sum() - np.trace(AJS)
+    tr_PL = np.trace(L, axis1=1, axis2=2).sum() - np.trace(AJL)
+    # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L
+    tr_LPSP = np.trace(LS, axis1=1, axis2=2).sum() - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
+    tr_LPLP = np.trace(LL, axis1=1, axis2=2).sum() - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
+    excess = np.array([float(r @ r) - tr_PS, float((rm.transpose(0, 2, 1) @ L @ rm).sum()) - tr_LPSP])
+    moments = np.array([[tr_PL, len(r) - 6.0], [tr_LPLP, tr_PL]])
+    try:
+        tau2, s2 = np.linalg.solve(moments, excess)
+    except np.linalg.LinAlgError:
+        tau2, s2 = -1.0, -1.0
+    if tau2 < 0 or s2 < 0:
+        e = max(float(excess[0]), 0.0)
+        tau2, s2 = (e / moments[0, 0], 0.0) if tau2 >= 0 else (0.0, e / moments[0, 1])
+    return (AJS + tau2 * AJL) @ A + s2 * A
 
 
 #: Levenberg-Marquardt stops when a step changes the pose by less than 1e-6 (rad, m): OpenCV's default

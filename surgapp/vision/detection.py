@@ -116,12 +116,17 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
 
 def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
                             dist: np.ndarray | None = None, *, max_samples: int = 60,
-                            max_move_px: float = 3.0) -> np.ndarray:
+                            max_move_px: float = 3.0, return_covariance: bool = False):
     """``refine_corners_on_edges`` for M markers at once (corners (M, 4, 2) -> (M, 4, 2)), vectorised over
     all their edges (one image sampling, one line fit with every edge's points in one row, which keeps the
     per-frame cost of a tracker low); ``max_samples`` caps the points per edge (about one every 2 px of the
     longest edge).  A marker whose edges cannot be fitted, or whose fit moves a corner more than
-    ``max_move_px``, keeps its input corners."""
+    ``max_move_px``, keeps its input corners.
+
+    With ``return_covariance`` also each marker's corner covariance (M, 8, 8) px^2 (x0 y0 x1 y1 ...): every
+    line's offset and angle uncertainty from the scatter of its own edge points about it, carried to the two
+    corners it passes through, so the corners of a marker are correlated as their shared lines make them
+    (``_corner_covariance``).  Markers that keep their input corners get (0.5 px)^2 per coordinate."""
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     M = len(c)
     if M == 0:
@@ -140,21 +145,65 @@ def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     if undistort:
         xy = cv2.undistortPoints(P.view(np.float64).reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
         P = (xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape)
-    centre, direction = _fit_rows(P, ok)
+    centre, direction, stats = _fit_rows(P, ok)
     centre, direction = centre.reshape(M, 4), direction.reshape(M, 4)
     # Corner k is where edge k - 1 (into it) meets edge k (out of it).
     p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
     det = (u.conjugate() * v).imag
     parallel = np.abs(det) < 1e-6
-    out = p + ((q - p).conjugate() * v).imag / np.where(parallel, 1.0, det) * u
-    out = np.stack([out.real, out.imag], axis=-1)
+    zc = p + ((q - p).conjugate() * v).imag / np.where(parallel, 1.0, det) * u
+    out = np.stack([zc.real, zc.imag], axis=-1)
     if undistort:
         normalised = cv2.undistortPoints(out.reshape(-1, 1, 2), K, None).reshape(-1, 2)
         out = cv2.projectPoints(np.column_stack([normalised, np.ones(len(normalised))]), np.zeros(3), np.zeros(3),
                                 K, dist)[0].reshape(M, 4, 2)
     bad = (lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel
     good = ~bad.any(axis=1) & (np.abs(out - c).reshape(M, 8).max(axis=1) <= max_move_px)  # far: occlusion, blur
-    return np.where(good[:, None, None], out, c)
+    refined = np.where(good[:, None, None], out, c)
+    if not return_covariance:
+        return refined
+    cov = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))
+    return refined, np.where(good[:, None, None], cov, 0.25 * np.eye(8))
+
+
+def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
+    """(M, 8, 4): how each marker's corners (x0 y0 x1 y1 ...) move when one of its four edge lines (edge k from
+    corner k to k + 1) moves by 1 px along its normal (a shift shared by the edge's two corners: what makes a
+    marker's corners correlated when they are intersections of fitted lines)."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    z = c[..., 0] + 1j * c[..., 1]
+    e = z[:, _NEXT] - z
+    normal = 1j * e / np.maximum(np.abs(e), 1e-12)
+    nA, nB = normal[:, _PREV], normal
+    det = (nA.conjugate() * nB).imag
+    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+    G = np.zeros((len(c), 4, 4), dtype=np.complex128)
+    k = np.arange(4)
+    G[:, k, _PREV], G[:, k, k] = -1j * nB / det, 1j * nA / det
+    return np.stack([G.real, G.imag], axis=2).reshape(len(c), 8, 4)
+
+
+def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray, sigma2: np.ndarray,
+                       n: np.ndarray, ss: np.ndarray) -> np.ndarray:
+    """(M, 8, 8) covariance of corners ``zc`` (M, 4) complex, each the intersection of line k - 1 and line k
+    (centres, unit directions (M, 4) complex), from each line's point scatter ``sigma2`` (px^2), point count
+    ``n`` and sum of squared positions along it ``ss``: its offset varies by sigma2 / n, its angle about its
+    centre by sigma2 / ss (independent).  A line moved by e (along its normal) at a corner moves the corner by
+    e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle."""
+    M = len(zc)
+    nA, nB = 1j * direction[:, _PREV], 1j * direction  # normals of the lines into and out of each corner
+    det = (nA.conjugate() * nB).imag
+    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+    gA, gB = -1j * nB / det, 1j * nA / det
+    sA = ((zc - centre[:, _PREV]) * direction[:, _PREV].conjugate()).real
+    sB = ((zc - centre) * direction.conjugate()).real
+    G = np.zeros((M, 4, 8), dtype=np.complex128)  # corner k (x + iy) per line offset (0-3) and angle (4-7)
+    k = np.arange(4)
+    G[:, k, _PREV], G[:, k, 4 + np.array(_PREV)] = gA, gA * sA
+    G[:, k, k], G[:, k, 4 + k] = gB, gB * sB
+    Gr = np.stack([G.real, G.imag], axis=2).reshape(M, 8, 8)
+    var = np.concatenate([sigma2 / n, sigma2 / np.maximum(ss, 1e-9)], axis=1)
+    return Gr @ (var[:, :, None] * Gr.transpose(0, 2, 1))
 
 
 def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
@@ -164,7 +213,8 @@ def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
 
 
 def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,
-                          min_sites: int = 3, max_delta_px: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+                          min_sites: int = 3, max_delta_px: float = 0.6,
+                          covariance: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     """Corners corrected for the imaging's edge shift, measured on each marker's own black border.
 
     A monotonic but non-linear intensity response (a camera's gamma, a renderer's filtering) or a symmetric
@@ -177,7 +227,9 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     ``delta``.  ``corners`` (M, 4, 2) in the markers' own orientation, ``bits`` (M, n, n) (``marker_bits``);
     returns the corrected corners and ``delta`` (M,) px, each marker's mean over its sites (sites beyond
     ``max_delta_px`` are not counted; NaN where fewer than ``min_sites`` sites remain: those markers take the
-    others' mean, or stay as they are).
+    others' mean, or stay as they are).  With ``covariance`` (M, 8, 8) px^2 of the input corners, also the
+    corrected corners' covariance: plus each marker's shift variance (its sites' scatter / their number; the
+    others' mean for a marker taking their mean) along the direction the shift moves its 8 coordinates.
     Hand-written: OpenCV's refinements assume a linear response and have no such correction.
     """
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
@@ -185,11 +237,11 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     M, n = len(c), bits.shape[-1]
     bits = bits.reshape(M, n, n)
     if M == 0:
-        return c.copy(), np.zeros(0)
+        return (c.copy(), np.zeros(0)) + (() if covariance is None else (np.zeros((0, 8, 8)),))
     side = n + 2.0
     S, mk = _border_sites(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
     if not len(S):
-        return c.copy(), np.full(M, np.nan)
+        return (c.copy(), np.full(M, np.nan)) + (() if covariance is None else (np.asarray(covariance),))
     t = _T_PROFILE
     u = S[:, 0, None] + S[:, 2, None] * t
     v = S[:, 1, None] + S[:, 3, None] * t
@@ -230,8 +282,17 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     nrm = -1j * e / np.abs(e)
     nrm *= -np.sign(((z.mean(axis=1, keepdims=True) - z) * nrm.conjugate()).real)  # outward
     a, b = nrm[:, _PREV], nrm
-    move = shift[:, None] * (a + b) / (1 + (a * b.conjugate()).real)
-    return c + np.stack([move.real, move.imag], axis=-1), delta
+    unit = (a + b) / (1 + (a * b.conjugate()).real)  # corner moves per px of shift
+    move = shift[:, None] * unit
+    out = c + np.stack([move.real, move.imag], axis=-1)
+    if covariance is None:
+        return out, delta
+    d2 = np.bincount(mk[ok], delta_site[ok] ** 2, minlength=M)
+    var = np.where(enough, (d2 - count * np.nan_to_num(delta) ** 2) / np.maximum(count - 1, 1) / np.maximum(count, 1),
+                   0.0)
+    var = np.where(enough, var, float(var[enough].mean()) if enough.any() else 0.0)
+    g = np.stack([unit.real, unit.imag], axis=-1).reshape(M, 8)
+    return out, delta, np.asarray(covariance) + var[:, None, None] * g[:, :, None] * g[:, None, :]
 
 
 @functools.lru_cache(maxsize=4096)
@@ -280,21 +341,25 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     return pts, ok.reshape(S, n_along)
 
 
-def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
     """A total-least-squares line through each row's valid points (P (S, T) complex x + iy, ok (S, T)): centre
     and unit direction (complex), refitted once without points more than max(0.5 px, 4 RMS) off the first fit.
-    The direction is half the angle of the second moment sum w (p - c)^2 = (sxx - syy) + 2i sxy."""
-    w = ok.astype(np.float64)
+    The direction is half the angle of the second moment sum w (p - c)^2 = (sxx - syy) + 2i sxy.  Also the
+    final fit's statistics (each (S,)): residual variance (2 dof taken), points used, sum of their squared
+    positions along the line."""
+    keep = ok.astype(np.float64)
     for _ in range(2):
+        w = keep
         n = np.maximum(w.sum(axis=1), 1.0)
         centre = (w * P).sum(axis=1) / n
         r = P - centre[:, None]
         m2 = (w * r * r).sum(axis=1)  # (sxx - syy) + 2i sxy
         direction = np.exp(0.5j * np.angle(m2))
-        off = (r * direction.conjugate()[:, None]).imag
-        rms = np.sqrt((w * off * off).sum(axis=1) / n)
-        w = (ok & (np.abs(off) <= np.maximum(0.5, 4 * rms)[:, None])).astype(np.float64)
-    return centre, direction
+        rot = r * direction.conjugate()[:, None]  # along (real) and off (imaginary) the line
+        off = rot.imag
+        sum_off2 = (w * off * off).sum(axis=1)
+        keep = (ok & (np.abs(off) <= np.maximum(0.5, 4 * np.sqrt(sum_off2 / n))[:, None])).astype(np.float64)
+    return centre, direction, (sum_off2 / np.maximum(n - 2, 1.0), n, (w * rot.real ** 2).sum(axis=1))
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,
