@@ -42,6 +42,7 @@ from surgapp.render.overlay import OverlayRenderer, Viewport, display_intrinsics
 log = logging.getLogger(__name__)
 
 PICTURE_PREVIEW_WIDTH = 320  # the camera picture the 3D world view shows on the frustum's far plane
+OVERLAY_HISTORY = 4  # rendered overlays kept to pair with pictures that are older than the newest overlay
 
 
 @dataclass
@@ -117,6 +118,8 @@ class ARView(QWidget):
         self._overlay = OverlayRenderer()
         self.overlay_slot: LatestSlot[tuple] = LatestSlot()
         self._overlay_latest: _Overlay | None = None  # the newest rendered overlay (overlay thread)
+        # the last few rendered overlays: a picture gets the newest one not computed on a later frame than itself
+        self._overlays: collections.deque[_Overlay] = collections.deque(maxlen=OVERLAY_HISTORY)
         self._thread = threading.Thread(target=self._prepare_loop, name="surgapp-ar-view", daemon=True)
         self._overlay_thread = threading.Thread(target=self._overlay_loop, name="surgapp-ar-overlay", daemon=True)
         self._thread.start()
@@ -198,9 +201,7 @@ class ARView(QWidget):
                     # only a live camera's newer pictures go ahead of their overlay
                     self.overlay_slot.wait_idle(1.0)
                 with self._lock:
-                    ov = self._overlay_latest
-                    if ov is not None and ov.intr != intr:
-                        ov = None  # rendered for another viewport: the next one comes
+                    ov = self._overlay_for(intr, getattr(bg, "stamp", None))
                     self._newest = Prepared(vp, picture[0], None if ov is None else ov.image, _texts(scene),
                                             getattr(bg, "index", None), getattr(bg, "stamp", None),
                                             scene.camera_frame or bg.frame, frames, picture[1],
@@ -249,15 +250,30 @@ class ARView(QWidget):
             self._overlay.close()
 
     def _set_overlay(self, ov: "_Overlay") -> None:
-        """The newest overlay, and the newest picture with it (painted at the next paint)."""
+        """The newest overlay, and the newest picture with it (painted at the next paint) unless the overlay
+        was computed on a later frame than that picture (the picture of that frame is being prepared)."""
         with self._lock:
             self._overlay_latest = ov
+            self._overlays.append(ov)
             cur = self._newest
-            if cur is None or cur.picture is None or cur.intr != ov.intr:
+            if cur is None or cur.picture is None:
                 return
-            self._newest = dataclasses.replace(cur, overlay=ov.image, overlay_index=ov.index,
-                                               overlay_stamp=ov.stamp, _keep=(cur._keep[0], ov.rgba))
+            best = self._overlay_for(cur.intr, cur.stamp)
+            if best is None or (best.index, best.stamp) == (cur.overlay_index, cur.overlay_stamp):
+                return
+            self._newest = dataclasses.replace(cur, overlay=best.image, overlay_index=best.index,
+                                               overlay_stamp=best.stamp, _keep=(cur._keep[0], best.rgba))
         self.prepared.emit()
+
+    def _overlay_for(self, intr: Any, stamp: float | None) -> "_Overlay | None":
+        """The overlay to paint over a picture with these display intrinsics and stamp: the newest one rendered
+        for them whose frame is not later than the picture (a live camera's picture can lag the plugin's
+        result by a frame while it is prepared: its overlay would run ahead of the image).  None when there
+        is none (the picture is painted bare until one comes).  Called with the lock held."""
+        for ov in reversed(self._overlays):
+            if ov.intr == intr and (ov.stamp is None or stamp is None or ov.stamp <= stamp):
+                return ov
+        return None
 
     def _publish(self, prepared: Prepared) -> None:
         with self._lock:
