@@ -26,6 +26,8 @@ from .datasets import DATASETS, resolve_datasets  # light: the conditions as pla
 #: plugins imports neither OpenCV nor numpy (tests/glenoid/test_plugin_light.py checks they match)
 CONFIGURATIONS = ("KAZE-EPnP", "KAZE-SQPnP", "SIFT-EPnP", "SIFT-SQPnP")
 EXECUTORS = ("serial", "process", "dask")
+#: surgapp_glenoid.protocol.SVM_FACTORS (the predictor's factor scaling), named here for the same reason
+SVM_FACTORS = ("raw", "standardized")
 
 
 def _load_algorithm() -> None:
@@ -80,6 +82,9 @@ class GlenoidPlugin(Plugin):
         Param("train_configuration", str, "SIFT-EPnP", "configuration whose poses train the SVM"),
         Param("train_fraction", float, 0.2, "stratified share of that cell used for training", min=0.01, max=0.9),
         Param("svm_model", str, "", "load this SVM model file (JSON) instead of training"),
+        Param("svm_factors", str, "raw", "factor scaling of the SVM that filters and navigates: 'raw' = the paper's "
+              "(f3 clipped only), 'standardized' = every factor z-scored on the training rows; the other is reported "
+              "as the ablation", choices=SVM_FACTORS),
         Param("workspace_from", str, "", "reuse the workspace sampling of this earlier run directory (same "
               "conditions and seed) instead of sampling again; training, tables and navigation run afresh"),
         Param("workspace_resample", list, [], "datasets to sample afresh although workspace_from has them "
@@ -127,9 +132,9 @@ class GlenoidPlugin(Plugin):
 
         records, sampled = self._workspace(ctx, config, protocol, rec)
         ctx.check_cancelled()
-        raw, std, train_idx, train_info = protocol.train(records)
-        recs_raw = protocol.predict(records, raw, train_idx)
-        recs_std = protocol.predict(records, std, train_idx)
+        model, other, train_idx, train_info = protocol.train(records)  # the predictor and the other scaling
+        recs_raw = protocol.predict(records, model, train_idx)
+        recs_std = protocol.predict(records, other, train_idx)
         rec.predictions(recs_raw)
 
         arr = to_arrays(recs_raw)
@@ -138,18 +143,19 @@ class GlenoidPlugin(Plugin):
         t1s, t2s = metrics.table1(arr_std), metrics.table2(arr_std, seed=ctx.seed)
         pos = metrics.positions(arr)
 
-        trials, resampled, resampled_details = [], {}, {}
+        trials, resampled, resampled_details, stop_records = [], {}, {}, {}
         for i, name in enumerate(protocol.nav.datasets):
             ds = protocol.dataset(name)
             ctx.progress.total(0)  # stops are not counted: the robot decides how many it makes
             ctx.progress.message(f"navigation trial {i} on dataset {name}")
             with protocol.navigation_worker():  # stops rendered like the sampling, one world per trial
-                trial, _ = protocol.run_trial(ds, raw, i)
+                trial, recs_stops = protocol.run_trial(ds, model, i)
+                stop_records[i] = recs_stops
                 tj = {"trial": i, "dataset": name, **trial.to_json()}
                 trials.append(tj)
                 rec.trial(tj)
                 recs_i, resampled_details[i] = protocol.resample_paths(ds, i)
-                resampled[i] = protocol.predict(recs_i, raw, np.empty(0, int))
+                resampled[i] = protocol.predict(recs_i, model, np.empty(0, int))
         t3 = table3_from_trials(trials, resampled) if trials else {"note": "no navigation trials configured"}
         t3_rows = table3_poses(trials, resampled, protocol.nav.distances, resampled_details) if trials else []
         if t3.get("selected") or t3.get("rejected"):
@@ -159,7 +165,7 @@ class GlenoidPlugin(Plugin):
 
         results = {
             "table1": t1, "table2": t2, "table3": t3, "navigation": trials, "summary": summary,
-            "ablation_standardized": {"table1": t1s, "table2": t2s, "summary": metrics.summary(t1s, t2s)},
+            f"ablation_{other.variant}": {"table1": t1s, "table2": t2s, "summary": metrics.summary(t1s, t2s)},
             "training": train_info,
             "conditions": sampled["conditions"],
             "ground_truth": sampled["ground_truth"],
@@ -173,7 +179,9 @@ class GlenoidPlugin(Plugin):
             ctx.log.warning(w)
             rec.r.log_text("glenoid/events", w, level="WARN")
         self._artifacts(ctx, results, recs_raw, protocol, trials, t3_rows)
-        raw.save(ctx.artifacts / "svm_model.json", provenance={"session": ctx.session.get("name"), "seed": ctx.seed,
+        for i, recs_stops in stop_records.items():  # each frame the navigator judged: factors, label, truth
+            write_csv(ctx.artifacts / f"navigation_frames_trial{i}.csv", recs_stops)  # layer 100 + stop, row = direction
+        model.save(ctx.artifacts / "svm_model.json", provenance={"session": ctx.session.get("name"), "seed": ctx.seed,
                                                                 "training": results["training"]})
         m = {k: v for k, v in summary.items() if isinstance(v, float)}
         m["failure_flagged_trials"] = len(summary["failure_flag_trials"])
@@ -293,8 +301,8 @@ class GlenoidPlugin(Plugin):
                         train_configuration=config["train_configuration"], train_fraction=config["train_fraction"],
                         nav=nav, sweep=sweep, batch_positions=config["batch_positions"],
                         keep_images=config["record_images"], ransac_px=config["ransac_reproj_px"],
-                        svm_model=config["svm_model"], nav_only=nav_only, log=ctx.log, progress=ctx.progress,
-                        cancel=ctx.cancelled)
+                        svm_model=config["svm_model"], svm_factors=config["svm_factors"], nav_only=nav_only,
+                        log=ctx.log, progress=ctx.progress, cancel=ctx.cancelled)
 
     def _artifacts(self, ctx: Any, results: dict, records: list, protocol: Protocol, trials: list[dict],
                    rows: list[dict]) -> None:

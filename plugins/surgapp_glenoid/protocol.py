@@ -48,6 +48,13 @@ NAV_CONDITIONS = ("dataset", "lighting")
 #: "configuration" is the pipeline configuration (its Table I column), whose data spans all datasets.
 TRAIN_ALL = "all"
 
+#: ``params.svm_factors``: the factor scaling of the SVM that filters the tables and drives navigation.  "raw" is
+#: the paper's (III-D: only f3 is clipped); "standardized" z-scores every factor on the training rows first.  With
+#: raw factors scikit-learn's RBF width (gamma = "scale", from the pooled variance of all entries) is set by f1's
+#: spread (tens to hundreds of inliers) and f2 (mm) and f3 (px) hardly move the kernel, so the SVM is close to a
+#: cut on the inlier count, which changes several-fold from frame to frame at one position (lamp, gain, noise).
+SVM_FACTORS = ("raw", "standardized")
+
 #: Layer index of a re-sampled path's first stop: stop s of a trial's path is recorded as layer PATH_LAYER + s,
 #: apart from the workspace grid's layers (0, 1, ...).
 PATH_LAYER = 200
@@ -113,7 +120,8 @@ class Protocol:
                  errors: ErrorSources, sim_json: str, target_body: str, rig: Rig, seed: int,
                  train_dataset: str, train_configuration: str, train_fraction: float, nav: NavSpec,
                  sweep: SweepConfig, batch_positions: int, keep_images: int, ransac_px: float,
-                 svm_model: str = "", nav_only: Sequence[Dataset] = (), log: Any = None, progress: Any = None, cancel: Callable[[], bool] = lambda: False,
+                 svm_model: str = "", svm_factors: str = "raw", nav_only: Sequence[Dataset] = (), log: Any = None,
+                 progress: Any = None, cancel: Callable[[], bool] = lambda: False,
                  on_batch: Callable[[BatchResult, Dataset], None] | None = None,
                  on_stop: Callable[[str, int, Any, Evaluation, np.ndarray | None], None] | None = None) -> None:
         self.datasets, self.configurations, self.grid = datasets, configurations, grid
@@ -123,6 +131,9 @@ class Protocol:
         self.train_dataset, self.train_configuration, self.train_fraction = train_dataset, train_configuration, train_fraction
         self.nav, self.sweep, self.batch_positions, self.keep_images = nav, sweep, batch_positions, keep_images
         self.ransac_px, self.svm_model = ransac_px, svm_model
+        if svm_factors not in SVM_FACTORS:
+            raise ConfigError(f"params.svm_factors: {svm_factors!r} is not one of {', '.join(SVM_FACTORS)}")
+        self.svm_factors = svm_factors
         self._nav_pool: ProcessPoolExecutor | None = None  # set while navigation_worker() is open
         self.log, self.progress, self.cancel = log, progress, cancel
         self.on_batch, self.on_stop = on_batch, on_stop
@@ -265,7 +276,8 @@ class Protocol:
         return views, results
 
     def train(self, records: list[FrameRecord]) -> tuple[QualityPredictor, QualityPredictor, np.ndarray, dict]:
-        """Fit the paper's SVM (raw factors) and the standardised ablation on one configuration's 20%."""
+        """Fit the predictor (factors scaled as ``svm_factors`` says) and the other scaling as its ablation on one
+        configuration's 20%; a loaded model predicts as its file says, the ablation is refitted on its rows."""
         arr = to_arrays(records)
         idx = training_cell(arr, self.train_dataset, self.train_configuration)
         y = arr["accurate"][idx].astype(int)
@@ -280,25 +292,28 @@ class Protocol:
             if self.log is not None:
                 self.log.warning(fallback)
         if self.loaded_model is not None:
-            raw = self.loaded_model
+            model = self.loaded_model
             train_idx = np.empty(0, int)
         else:
             tr, _ = stratified_training_split(y, self.train_fraction, seed=self.seed)
             train_idx = idx[tr]
             X = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])[train_idx]
-            raw = QualityPredictor(C=1.0, standardize=False, f3_clip_px=self.ransac_px).fit(X, arr["accurate"][train_idx])
+            model = QualityPredictor(C=1.0, standardize=self.svm_factors == "standardized",
+                                     f3_clip_px=self.ransac_px).fit(X, arr["accurate"][train_idx])
         Xall = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])
-        std = QualityPredictor(C=1.0, standardize=True, f3_clip_px=self.ransac_px)
-        std.fit(Xall[train_idx] if len(train_idx) else raw._X, arr["accurate"][train_idx] if len(train_idx) else raw._y)
+        ablation = QualityPredictor(C=1.0, standardize=not model.standardize, f3_clip_px=self.ransac_px)
+        ablation.fit(Xall[train_idx] if len(train_idx) else model._X,
+                     arr["accurate"][train_idx] if len(train_idx) else model._y)
         info = {"dataset": self.train_dataset, "configuration": self.train_configuration,
-                "fraction": self.train_fraction, "n_train": int(len(train_idx)) if len(train_idx) else len(raw._y),
+                "fraction": self.train_fraction, "factors": model.variant,
+                "n_train": int(len(train_idx)) if len(train_idx) else len(model._y),
                 "n_cell_poses": int(len(idx)), "accurate_share": float(y.mean()) if len(y) else math.nan,
                 "loaded_from": self.svm_model or (str(SHIPPED_MODEL) if fallback else None),
                 "fallback": fallback or None}
         if self.loaded_model is not None:
             from .quality import provenance
             info["model_provenance"] = provenance(self.svm_model or SHIPPED_MODEL)
-        return raw, std, train_idx, info
+        return model, ablation, train_idx, info
 
     def _shipped_model(self) -> QualityPredictor:
         from .factors import FACTOR_NAMES
@@ -339,6 +354,7 @@ class Protocol:
         self.register([ds])
         ds = nav.trial_dataset(ds, trial_index)
         recs_all: list[FrameRecord] = []
+        renderers: set[str] = set()
 
         def evaluate(d: int, s: int) -> Evaluation:
             self._check_cancel()
@@ -351,6 +367,7 @@ class Protocol:
             view = replace(view, layer=100 + s, row=d, col=0)
             spec = self.batch(ds, [view], nav.frames, [nav.configuration], keep=1)
             res = self._run_stop(spec, unit_seed(self.seed, f"nav/{trial_index}/{ds.name}/{d}/{s}"))
+            renderers.add(res.renderer)
             recs = self.predict(list(res.records), model, np.empty(0, int))
             recs_all.extend(recs)
             labels = [r.predicted if r.ok else -1 for r in recs]
@@ -364,7 +381,8 @@ class Protocol:
         k = nav.glare_direction[trial_index] if trial_index < len(nav.glare_direction) else -1
         trial.conditions = {"dataset": ds.name, "lamp_position_m": list(ds.lamp_position_m),
                             "glare_mirror_direction": k, "conditions": nav.trial_conditions(trial_index),
-                            "configuration": nav.configuration, "description": ds.description}
+                            "configuration": nav.configuration, "description": ds.description,
+                            "renderers": sorted(renderers)}
         return trial, recs_all
 
     @contextlib.contextmanager
@@ -542,6 +560,7 @@ def table3_poses(trials: list[dict], resampled: dict[int, list[FrameRecord]], di
             row = {"trial": i, "dataset": t.get("dataset"), "direction": r.row, "stop": stop,
                    "distance_m": distances[stop], "frame": r.frame, "reachable": r.reachable, "ok": r.ok,
                    "err_rot_deg": r.err_rot_deg, "err_trans_mm": r.err_trans_mm, "accurate": r.accurate,
+                   "f1": r.f1, "f2": r.f2, "f3": r.f3,  # what the predictor saw
                    "predicted": r.predicted, "decision": r.decision, "table3": role.get(id(r), "none")}
             if details is not None:
                 tr = truth.get((r.layer, r.row, r.col, r.frame, r.configuration))

@@ -165,7 +165,9 @@ def markdown_report(results: dict) -> str:
     for d in results["conditions"]["datasets"]:
         out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
     out.append(_training_md(results))
-    out.append("\n## Table I — median error, baseline vs filtered (paper's SVM: raw factors)\n\n")
+    factors = results.get("training", {}).get("factors", "raw")
+    setting = "raw factors: the paper's setting" if factors == "raw" else f"{factors} factors"
+    out.append(f"\n## Table I — median error, baseline vs filtered (SVM on {setting})\n\n")
     out.append(markdown_table(results["table1"], T1_COLS))
     out.append("\n## Table II — precision at matched recall vs the Weighted Random Guesser\n\n")
     out.append(markdown_table(results["table2"], T2_COLS))
@@ -198,9 +200,10 @@ def markdown_report(results: dict) -> str:
             continue
         tgt, paper = PAPER_TARGETS.get(k, (None, None))
         out.append(f"| {k} | {_fmt(v, 3)} | {'>= ' + _fmt(tgt) if tgt is not None else ''} | {_fmt(paper, 3)} |\n")
-    abl = results.get("ablation_standardized", {}).get("summary")
+    other = "raw" if factors == "standardized" else "standardized"
+    abl = results.get(f"ablation_{other}", {}).get("summary")
     if abl:
-        out.append("\n### Ablation: standardised factors\n\n")
+        out.append(f"\n### Ablation: the SVM on {other} factors\n\n")
         out.append("".join(f"- {k}: {_fmt(v, 3)}\n" for k, v in abl.items()))
     an = results.get("analysis", {})
     if an:

@@ -91,7 +91,7 @@ def test_tiny_run_results_and_tables_match_the_frame_records(tiny_run):
     assert bool(gt["warnings"]) == (not _within_limits(a))
     assert ("Warning" in (out / "artifacts" / "report.md").read_text()) == (not _within_limits(a))
     for name in ("report.md", "table1.csv", "table2.csv", "positions.csv", "fig4_A_SIFT-EPnP.png",
-                 "navigation_trial0_A.png", "svm_model.json", "table3_poses.csv"):
+                 "navigation_trial0_A.png", "svm_model.json", "table3_poses.csv", "navigation_frames_trial0.csv"):
         assert (out / "artifacts" / name).is_file(), name
 
 
@@ -113,13 +113,20 @@ def test_tiny_run_ground_truth_is_within_the_limits(tiny_run):
 
 @pytest.mark.slow
 def test_tiny_run_navigation_follows_its_R_values(tiny_run):
-    outcome, _ = tiny_run
+    outcome, out = tiny_run
     nav = outcome.results["navigation"]
     assert len(nav) == 1
     t = nav[0]
     assert t["outcome"] in (REACHED, FAILURE_FLAGGED)
+    assert outcome.results["training"]["factors"] == "standardized"  # the session's svm_factors
     starts = {s["direction"]: s["R"] for s in t["R_at_stops"] if s["stop"] == 0}
     assert set(starts) == {0, 1}
+    # every stop's R is the share of its frames (navigation_frames_trial0.csv) the SVM predicted accurate
+    frames = to_arrays(read_csv(out / "artifacts" / "navigation_frames_trial0.csv"))
+    for s in t["R_at_stops"]:
+        m = (frames["layer"] == 100 + s["stop"]) & (frames["row"] == s["direction"]) & frames["reachable"]
+        if s["R"] is not None:
+            assert s["R"] == pytest.approx(np.mean(frames["predicted"][m] == 1))
     for p in t["path"]:
         assert p["R"] is not None and p["R"] >= 0.5  # every traversed stop passed the threshold
     if t["outcome"] == REACHED:

@@ -42,6 +42,28 @@ def test_standardized_variant_differs_and_works():
     assert np.mean(std.predict(X) == y) > 0.85
 
 
+def test_raw_factors_make_the_svm_an_inlier_cut_standardized_ones_see_the_spread():
+    """The case that decided glenoid-sim's svm_factors: accuracy set by the inliers' spread f2 (a narrow strip of
+    target gives a poorly conditioned pose) while the inlier count f1 varies several-fold from frame to frame and
+    only weakly goes with accuracy.  Unscaled, f1's range sets the RBF width and f2 hardly moves the kernel."""
+    rng = np.random.default_rng(3)
+    n = 600
+    y = (rng.random(n) < 0.5).astype(int)
+    f2 = np.where(y, rng.uniform(18, 36, n), rng.uniform(6, 14, n))       # wide spread vs a narrow strip (mm)
+    f1 = np.exp(rng.uniform(np.log(30), np.log(400), n)) * np.where(y, 1.0, 0.7)
+    f3 = rng.uniform(0.3, 1.0, n)
+    X = np.column_stack([f1, f2, f3])
+    tr, te = np.arange(0, n, 5), np.setdiff1d(np.arange(n), np.arange(0, n, 5))  # a 20 % training split
+    raw = QualityPredictor(f3_clip_px=6.0).fit(X[tr], y[tr])
+    std = QualityPredictor(standardize=True, f3_clip_px=6.0).fit(X[tr], y[tr])
+    accurate_few = te[(f1[te] < 80) & (y[te] == 1)]     # an accurate frame that happened to keep few inliers
+    strip_many = te[(f1[te] > 80) & (y[te] == 0)]       # a narrow strip with many inliers
+    assert np.mean(std.predict(X[te]) == y[te]) > 0.95
+    assert np.mean(raw.predict(X[te]) == y[te]) < 0.92
+    assert std.predict(X[accurate_few]).mean() > 0.95 and raw.predict(X[accurate_few]).mean() < 0.9
+    assert std.predict(X[strip_many]).mean() < 0.05 and raw.predict(X[strip_many]).mean() > 0.1
+
+
 def test_f3_is_clipped_before_the_svm():
     X, y = _factor_data()
     pred = QualityPredictor(f3_clip_px=6.0).fit(X, y)

@@ -14,6 +14,7 @@ def test_the_plugin_module_imports_no_algorithm_stack():
 
 def test_its_choice_lists_are_the_pipelines_and_the_sweeps():
     from surgapp.session.sweep import EXECUTORS
-    from surgapp_glenoid import pipeline, plugin
+    from surgapp_glenoid import pipeline, plugin, protocol
     assert plugin.CONFIGURATIONS == pipeline.CONFIGURATIONS and plugin.EXECUTORS == EXECUTORS
+    assert plugin.SVM_FACTORS == protocol.SVM_FACTORS
     assert plugin.GlenoidPlugin.requires and all(isinstance(m, str) for m in plugin.GlenoidPlugin.requires)
