@@ -21,8 +21,11 @@
    anchor = a bare ``CharucoDetector.detectBoard`` at full size.  Target: >= 25 frames/s.
 
 Calibration is timed in wall-clock time and in process CPU time (``time.process_time``: all threads, OpenCV's
-included), each the median of ``--repeats`` runs, ours and the anchor interleaved; selection in wall-clock and
-this thread's CPU time.  On a loaded machine the wall time measures the machine, the CPU time the code.
+included), each the median of ``--repeats`` runs (and the ratio of the fastest runs' CPU times), ours and the
+anchor interleaved; selection in wall-clock and this thread's CPU time.  On a loaded machine the wall time
+measures the machine and even the CPU time does not measure the code alone (the two cores share caches and
+execution units with the other processes): instruction counts do, e.g. ``valgrind --tool=callgrind`` on N runs
+of each minus a run without them (2026-12-17: ours 0.532e9 instructions per 25 views, the anchor 0.505e9: 1.05x).
 """
 
 from __future__ import annotations
@@ -137,14 +140,15 @@ def bench_calibration(repeats: int) -> dict:
         K_e, rms_e, n_e = timed(t_edges, ours, images, spec, "edges")
     (o, oc), (e, ec), (r, rc) = ([statistics.median(x[k] for x in t) for k in (0, 1)]
                                  for t in (t_ours, t_edges, t_ref))
+    least = min(x[1] for x in t_ours) / min(x[1] for x in t_ref)  # the least disturbed runs' CPU times
     print(f"calibrate 25 views 640x480: ours {o * 1e3:.0f} ms wall, {oc * 1e3:.0f} ms CPU ({n_o} views, RMS "
           f"{rms_o:.3f} px, {errors(K_o)})  anchor OpenCV reference {r * 1e3:.0f} ms wall, {rc * 1e3:.0f} ms CPU "
           f"({n_r} views, RMS {rms_r:.3f} px, {errors(K_r)})  ratio {o / r:.2f}x wall, {oc / rc:.2f}x CPU "
-          f"(target <= 1.2x)")
+          f"(medians; fastest runs {least:.2f}x CPU) (target <= 1.2x)")
     print(f"  ours with refine = edges (not the default): {e * 1e3:.0f} ms wall, {ec * 1e3:.0f} ms CPU (RMS "
           f"{rms_e:.3f} px, {errors(K_e)}), {e / r:.2f}x wall, {ec / rc:.2f}x CPU")
     return {"calibrate_ms": 1e3 * o, "calibrate_cpu_ms": 1e3 * oc, "reference_ms": 1e3 * r,
-            "reference_cpu_ms": 1e3 * rc, "ratio": o / r, "cpu_ratio": oc / rc,
+            "reference_cpu_ms": 1e3 * rc, "ratio": o / r, "cpu_ratio": oc / rc, "cpu_ratio_fastest": least,
             "calibrate_refine_edges_ms": 1e3 * e, "ratio_refine_edges": e / r, "cpu_ratio_refine_edges": ec / rc,
             "ours_rms_px": rms_o, "ours_refine_edges_rms_px": rms_e, "reference_rms_px": rms_r,
             "ours_focal_error_pct": focal_pct(K_o), "reference_focal_error_pct": focal_pct(K_r),
@@ -182,7 +186,7 @@ def bench_selection(frames: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--frames", type=int, default=120)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()

@@ -105,9 +105,12 @@ def usable_view(object_points: np.ndarray) -> bool:
     pts = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
     if len(pts) < MIN_VIEW_POINTS:
         return False
-    d = pts - pts.mean(axis=0)
-    ev = np.linalg.eigvalsh(d.T @ d)  # the squared singular values of d, ascending
-    return bool(ev[1] > 1e-6 * ev[2])
+    d = pts - pts.sum(axis=0) / len(pts)
+    (a, b, c), (_, e, f), (_, _, i) = (d.T @ d).tolist()
+    # the scatter matrix's 2x2 principal minors sum to l0 l1 + l0 l2 + l1 l2 (its eigenvalues l0 <= l1 <= l2):
+    # 0 for points on one line, and between l1 l2 and 3 l1 l2, so over its trace squared about l1 / l2
+    minors = a * e - b * b + a * i - c * c + e * i - f * f
+    return minors > 1e-6 * (a + e + i) ** 2
 
 
 def outlier_views(per_view_rms: Sequence[float], factor: float, min_excess_px: float) -> list[int]:

@@ -100,8 +100,8 @@ class ViewSelector:
         gx, gy = self.grid
         w, h = self.size
         pts = np.asarray(image_points, dtype=np.float64).reshape(-1, 2)
-        cx = np.clip((pts[:, 0] / w * gx).astype(int), 0, gx - 1)
-        cy = np.clip((pts[:, 1] / h * gy).astype(int), 0, gy - 1)
+        cx = np.minimum(np.maximum((pts[:, 0] * (gx / w)).astype(int), 0), gx - 1)
+        cy = np.minimum(np.maximum((pts[:, 1] * (gy / h)).astype(int), 0), gy - 1)
         mask = np.zeros((gy, gx), dtype=np.int32)
         mask[cy, cx] = 1
         return mask
