@@ -213,3 +213,26 @@ def test_frame_detector_picks_single_markers_and_board_markers_apart(synth, dict
     poses = dict(both.poses())
     assert poses.keys() == {"marker_7", "marker_9"}
     assert 1000 * translation_error(poses["marker_9"], T9) < 1.0
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 45.0, 72.0])
+def test_a_chessboard_grid_with_a_misplaced_or_merged_corner_is_no_view(tilt_deg):
+    """Real views (perspective to 72 deg, a wide lens's distortion) pass the grid check; one corner moved off the
+    grid by half a spacing, or merged into its neighbour, fails it (such a view would give a wrong correspondence)."""
+    from scipy.spatial.transform import Rotation
+    K = np.array([[540.0, 0, 320], [0, 540.0, 240], [0, 0, 1]])
+    dist = np.array([-0.3, 0.12, 0.0, 0.0, -0.02])
+    i, j = np.meshgrid(np.arange(1, 10), np.arange(1, 7))
+    obj = np.stack([i.ravel() * 0.025, j.ravel() * 0.025, np.zeros(54)], axis=1)
+    R = Rotation.from_euler("xz", [tilt_deg, 20], degrees=True).as_matrix()
+    t = np.array([0.02, -0.01, 0.35]) - R @ obj.mean(axis=0)
+    img = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
+    assert detection._grid_is_regular(img, (9, 6))
+    spacing = np.linalg.norm(img[1] - img[0])
+    for k in (0, 13, 53):
+        moved = img.copy()
+        moved[k] += 0.5 * spacing * np.array([0.6, 0.8])
+        assert not detection._grid_is_regular(moved, (9, 6)), k
+    merged = img.copy()
+    merged[22] = merged[23]
+    assert not detection._grid_is_regular(merged, (9, 6))
