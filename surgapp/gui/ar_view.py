@@ -61,6 +61,7 @@ class Prepared:
     overlay_index: int | None = None  # the camera frame the overlays were computed on (a live camera's
     overlay_stamp: float | None = None  # picture is newer: Scene.overlay_frame); else the picture's own
     intr: Any = None  # the display intrinsics the picture was prepared for (an overlay must match them)
+    marks: QImage | None = None  # the Overlay2D marks at the view's size (transparent around them)
     prepared_at: float = field(default_factory=time.monotonic)
     _keep: tuple = ()
 
@@ -167,8 +168,10 @@ class ARView(QWidget):
     def _prepare_loop(self) -> None:
         last_bg: Any = None
         last_vp: Viewport | None = None
-        last_overlays: tuple = ()
+        last_marks: tuple = ()
+        last_intr: Any = None
         picture: tuple[QImage, np.ndarray] | None = None
+        marks: tuple[QImage, np.ndarray] | None = None
         while True:
             try:
                 got = self.slot.take(timeout=1.0)
@@ -188,12 +191,19 @@ class ARView(QWidget):
                 h, w = bg.image.shape[:2]
                 vp = Viewport.fit(self._size, (w, h))
                 overlays = _overlay_keys(scene, bg)
-                if bg is not last_bg or vp != last_vp or overlays != last_overlays:
-                    arr = display_picture(bg, scene, vp)
+                intr = display_intrinsics(bg, vp)
+                if bg is not last_bg or vp != last_vp:
+                    # the bare picture: the 2D marks are a layer of their own, so a plugin's new marks (a live
+                    # camera: at the plugin's rate) do not prepare the same picture again
+                    arr = display_picture(bg, Scene(camera_frame=scene.camera_frame), vp)
                     picture = (QImage(arr.data, vp.width, vp.height, arr.strides[0], QImage.Format.Format_BGR888),
                                arr)
-                    last_bg, last_vp, last_overlays = bg, vp, overlays
-                intr = display_intrinsics(bg, vp)
+                if overlays != last_marks or intr != last_intr:
+                    rgba = _marks_layer(overlays, bg, intr, vp) if overlays else None
+                    marks = None if rgba is None else (
+                        QImage(rgba.data, vp.width, vp.height, rgba.strides[0],
+                               QImage.Format.Format_RGBA8888_Premultiplied), rgba)
+                last_bg, last_vp, last_marks, last_intr = bg, vp, overlays, intr
                 of = scene.overlay_frame if scene.overlay_frame is not None else bg
                 self.overlay_slot.put((scene, frames, intr, of))
                 if scene.overlay_frame is None:
@@ -206,7 +216,9 @@ class ARView(QWidget):
                                             getattr(bg, "index", None), getattr(bg, "stamp", None),
                                             scene.camera_frame or bg.frame, frames, picture[1],
                                             None if ov is None else ov.index, None if ov is None else ov.stamp,
-                                            intr, _keep=(picture[1], None if ov is None else ov.rgba))
+                                            intr, None if marks is None else marks[0],
+                                            _keep=(picture[1], None if ov is None else ov.rgba,
+                                                   None if marks is None else marks[1]))
                 self.prepared.emit()
             except Exception as exc:  # noqa: BLE001 - a drawing fault is logged once per kind, the view goes on
                 text = f"{type(exc).__name__}: {exc}"
@@ -262,7 +274,8 @@ class ARView(QWidget):
             if best is None or (best.index, best.stamp) == (cur.overlay_index, cur.overlay_stamp):
                 return
             self._newest = dataclasses.replace(cur, overlay=best.image, overlay_index=best.index,
-                                               overlay_stamp=best.stamp, _keep=(cur._keep[0], best.rgba))
+                                               overlay_stamp=best.stamp,
+                                               _keep=(cur._keep[0], best.rgba, *cur._keep[2:]))
         self.prepared.emit()
 
     def _overlay_for(self, intr: Any, stamp: float | None) -> "_Overlay | None":
@@ -308,6 +321,8 @@ class ARView(QWidget):
             painter.drawImage(target, cur.picture)
             if cur.overlay is not None:
                 painter.drawImage(target, cur.overlay)
+            if cur.marks is not None:
+                painter.drawImage(target, cur.marks)
             _paint_texts(painter, cur.texts, QPoint(vp.x0, vp.y0))
         finally:
             painter.end()
@@ -355,6 +370,32 @@ def _overlay_keys(scene: Scene, bg: Any) -> tuple:
     from surgapp.plugin.visuals import Overlay2D
     return tuple(it for _, it in sorted(scene.items.items())
                  if isinstance(it, Overlay2D) and it.camera in (bg.frame, scene.camera_frame))
+
+
+def _marks_layer(marks: tuple, frame: Any, intr: Any, vp: Viewport) -> np.ndarray:
+    """The Overlay2D ``marks`` (pixels of the raw, distorted image) drawn at the view's size on a transparent
+    layer (premultiplied RGBA): their points mapped through the same undistortion and scaling as the picture
+    (``display_picture``), so they land where the image's own pixels do."""
+    import cv2
+    from surgapp.render.ar_view import draw_overlay
+    K_display = np.array([[intr.fx, 0.0, intr.cx], [0.0, intr.fy, intr.cy], [0.0, 0.0, 1.0]])
+    K = np.asarray(frame.K, float)
+    dist = np.asarray(frame.dist if getattr(frame, "dist", None) is not None else np.zeros(5), float).ravel()
+
+    def to_view(points: Any) -> tuple:
+        px = np.asarray(points, float).reshape(-1, 1, 2)
+        if not len(px):
+            return ()
+        out = cv2.undistortPoints(px, K, dist, P=K_display).reshape(-1, 2)
+        return tuple(map(tuple, out.tolist()))
+
+    layer = np.zeros((vp.height, vp.width, 4), np.uint8)
+    for mark in marks:
+        b, g, r = (int(c) for c in mark.color)
+        draw_overlay(layer, dataclasses.replace(mark, points=to_view(mark.points),
+                                                lines=tuple(to_view(line) for line in mark.lines),
+                                                color=(r, g, b, 255)))
+    return layer
 
 
 def _small(img: np.ndarray) -> np.ndarray:

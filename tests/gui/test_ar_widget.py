@@ -160,3 +160,34 @@ def test_a_live_picture_is_painted_with_the_overlays_of_the_frame_they_were_comp
     ys, xs = np.nonzero(rgb[:, :, 0] > 200)
     centre = view.viewport.x0 + (320.0 + 0.5) * view.viewport.width / W  # x = 0 at frame 3's stamp
     assert abs(xs.mean() + 0.5 - centre) < 1.5
+
+
+def test_2d_marks_land_where_the_distorted_image_puts_them(qtbot) -> None:
+    """Overlay2D marks are pixels of the raw (distorted) image; the view draws them on a layer of their own at
+    its size, each point undistorted and scaled: they must land where the same marks drawn into the raw image
+    and resampled with it (``display_picture``, the oracle) land."""
+    from surgapp.gui.ar_view import ARView
+    from surgapp.plugin.visuals import Overlay2D
+    from surgapp.render.overlay import Viewport, display_picture
+    K = np.array([[900.0, 0, 655.0], [0, 905.0, 350.0], [0, 0, 1]])
+    dist = np.array([-0.28, 0.09, 0.001, -0.0005, 0.0])  # a wide lens: corners move by tens of pixels
+    image = np.full((720, 1280, 3), 60, np.uint8)
+    frame = CameraFrame(image, 0.0, K, dist, "cam")
+    view = ARView()
+    qtbot.addWidget(view)
+    view.resize(900, 560)
+    view.show()
+    qtbot.waitExposed(view)
+    for u, v in [(250.0, 150.0), (1010.0, 590.0), (640.0, 360.0), (400.0, 560.0)]:
+        mark = Overlay2D("m", "cam", points=((u, v),), color=(0, 255, 0))
+        scene = Scene({"m": mark}, "cam", frame)
+        view.offer(scene, FrameRegistry(clock=lambda: 0.0))
+        rgb = view.rgb()
+        vp = view.viewport
+        got = rgb[vp.y0:vp.y0 + vp.height, vp.x0:vp.x0 + vp.width, 1].astype(int) - \
+            rgb[vp.y0:vp.y0 + vp.height, vp.x0:vp.x0 + vp.width, 0]
+        oracle = display_picture(frame, scene, Viewport(0, 0, vp.width, vp.height))
+        want = oracle[:, :, 1].astype(int) - oracle[:, :, 2]
+        centre = [np.argwhere(m > 60).mean(axis=0) for m in (got, want)]
+        assert np.all(np.isfinite(centre)), (u, v)
+        assert np.linalg.norm(centre[0] - centre[1]) < 1.0, (u, v, centre)
