@@ -174,7 +174,7 @@ class Procedure:
             tip["error_mm"] = round(1000 * float(np.linalg.norm(result.tip - true_tip)), 4)
         self.results["tip"] = tip
         self.ctx.log.info("dodecapen: pivot calibration RMS %.3f mm from %d poses", result.rms_mm, result.poses)
-        return model.with_tip(result.tip, pivot_rms_mm=result.rms_mm)
+        return model.with_tip(result.tip, pivot_rms_mm=result.rms_mm, tip_covariance_m2=result.tip_covariance.tolist())
 
     # ------------------------------------------------------------------ tracking
 

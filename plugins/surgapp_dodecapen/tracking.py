@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from surgapp.errors import ConfigError
 from surgapp.geometry import invert
 from surgapp.vision.detection import (corner_line_jacobian, debias_marker_corners, make_detector, marker_bits,
                                       refine_markers_on_edges)
@@ -103,6 +104,8 @@ class PenTracker:
         # each marker's pose in the pen frame (for single-marker poses)
         self.T_pen_marker = {m: _marker_frame(c, model.marker_size) for m, c in zip(model.ids, model.corners)}
         self.previous: np.ndarray | None = None
+        # the tip's own uncertainty in the pen frame (pivot calibration's least squares), when the model has it
+        self.tip_cov_pen = _tip_covariance_of(model)
 
     def reset(self) -> None:
         self.previous = None
@@ -292,7 +295,24 @@ class PenTracker:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]
             if cov is not None:
                 tip_cov = tip_covariance(T, self.model.tip, cov, rvec=rvec)
+                if self.tip_cov_pen is not None:
+                    tip_cov = tip_cov + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T
         return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback)
+
+
+def _tip_covariance_of(model: PenModel) -> np.ndarray | None:
+    """The model's ``meta.tip_covariance_m2`` (3x3, pen frame; None when absent); ConfigError when malformed."""
+    value = model.meta.get("tip_covariance_m2")
+    if value is None:
+        return None
+    try:
+        C = np.asarray(value, dtype=np.float64).reshape(3, 3)
+    except (TypeError, ValueError):
+        C = None
+    if C is None or not np.all(np.isfinite(C)) or np.any(np.diag(C) < 0):
+        raise ConfigError(f"pen model ({model.source or 'file'}): meta.tip_covariance_m2 must be a 3x3 covariance "
+                          "in m^2 (pivot calibration writes it); remove the key to track without it")
+    return C
 
 
 def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray, *, rvec: np.ndarray | None = None) -> np.ndarray:

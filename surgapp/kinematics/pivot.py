@@ -17,13 +17,16 @@ from surgapp.errors import ConfigError
 
 @dataclass(frozen=True)
 class PivotResult:
-    """``tip`` in the tool frame and ``pivot`` in the reference frame (m); residual RMS (m) of |R p + t - q|."""
+    """``tip`` in the tool frame and ``pivot`` in the reference frame (m); residual RMS (m) of |R p + t - q|;
+    ``tip_covariance`` (3x3, m^2, tool frame) the least-squares ``s^2 (A^T A)^-1`` block of the tip, s^2 the
+    residuals' variance (3N - 6 degrees of freedom)."""
 
     tip: np.ndarray
     pivot: np.ndarray
     rms_m: float
     poses: int
     rotation_spread_deg: float  # largest angle between any pose's rotation and the mean: small = ill-posed
+    tip_covariance: np.ndarray
 
     @property
     def rms_mm(self) -> float:
@@ -51,7 +54,8 @@ def pivot_calibration(T_ref_tool: np.ndarray) -> PivotResult:
     tip, pivot = x[:3], x[3:]
     residual = R @ tip + t - pivot
     rms = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
-    return PivotResult(tip, pivot, rms, len(T), spread)
+    s2 = float(np.sum(residual ** 2)) / max(3 * len(T) - 6, 1)
+    return PivotResult(tip, pivot, rms, len(T), spread, s2 * np.linalg.inv(A.T @ A)[:3, :3])
 
 
 def _spread_deg(R: np.ndarray) -> float:

@@ -76,6 +76,16 @@ def test_pivot_calibration_recovers_tip_and_pivot_and_agrees_with_scikit_surgery
     assert np.isclose(result.rms_m, residual * np.sqrt(3), rtol=1e-6)  # theirs: RMS per axis
 
 
+def test_pivot_tip_covariance_matches_the_scatter_of_repeated_calibrations():
+    rng = np.random.default_rng(4)
+    tip, pivot = np.array([0.002, -0.01, -0.145]), np.array([0.05, 0.02, 0.3])
+    results = [pivot_calibration(_pivot_poses(rng, tip, pivot, noise=3e-4)) for _ in range(300)]
+    empirical = np.cov(np.array([r.tip for r in results]).T)
+    predicted = np.mean([r.tip_covariance for r in results], axis=0)
+    ratio = np.diag(predicted) / np.diag(empirical)
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+
+
 def test_pivot_without_rotation_is_refused():
     T = np.tile(np.eye(4), (10, 1, 1))
     with pytest.raises(ConfigError, match="turned only"):
