@@ -400,8 +400,8 @@ def stage_costs(size: str, recordings: Path, out: Path) -> int:
     """CPU time (all threads of the process, so machine load inflates it less than wall time) per displayed
     frame of each stage, for the VTK-only view this replaced (everything on the GUI thread: overlays drawn
     and undistorted at full size, the image converted to vtkImageData, uploaded as a texture and the
-    window rendered) and for this one (picture at the view's size, the overlay rendered offscreen, both
-    painted with QPainter).  Every frame moves the scene, so the overlay is rendered each time (its worst
+    window rendered) and for this one (picture at the view's size, the 2D marks on a layer of their own,
+    the overlay rendered offscreen, all painted with QPainter).  Every frame moves the scene, so the overlay is rendered each time (its worst
     case; in a still scene it is reused)."""
     import numpy as np
     from PySide6.QtGui import QGuiApplication, QImage, QPainter
@@ -454,8 +454,9 @@ def stage_costs(size: str, recordings: Path, out: Path) -> int:
             window.Render()
         old["VTK texture upload + render"].append(cpu(render_old))
     window.Finalize()
-    new: dict[str, list[float]] = {"picture at view size (preparer)": [], "overlay render + read (preparer)": [],
-                                   "QPainter paint (GUI thread)": []}
+    new: dict[str, list[float]] = {"picture at view size (preparer)": [], "2D marks layer (preparer)": [],
+                                   "overlay render + read (preparer)": [], "QPainter paint (GUI thread)": []}
+    from surgapp.gui.ar_view import _marks_layer
     overlay = OverlayRenderer()
     target = QImage(VIEW_SIZE[0], VIEW_SIZE[1], QImage.Format.Format_RGB32)
     for i in range(STAGE_FRAMES):
@@ -463,7 +464,11 @@ def stage_costs(size: str, recordings: Path, out: Path) -> int:
         h, w = sc.background.image.shape[:2]
         vp = Viewport.fit(VIEW_SIZE, (w, h))
         got = {}
-        new["picture at view size (preparer)"].append(cpu(lambda: got.setdefault("pic", display_picture(sc.background, sc, vp))))
+        bare = Scene({}, sc.camera_frame, sc.background)  # the view draws the 2D marks on a layer of their own
+        marks = tuple(it for it in sc.items.values() if isinstance(it, Overlay2D))
+        new["picture at view size (preparer)"].append(cpu(lambda: got.setdefault("pic", display_picture(sc.background, bare, vp))))
+        new["2D marks layer (preparer)"].append(cpu(lambda: got.setdefault(
+            "marks", _marks_layer(marks, sc.background, display_intrinsics(sc.background, vp), vp))))
         new["overlay render + read (preparer)"].append(cpu(lambda: got.setdefault(
             "rgba", overlay.render(sc, reg, display_intrinsics(sc.background, vp), sc.background.stamp))))
 
@@ -474,6 +479,9 @@ def stage_costs(size: str, recordings: Path, out: Path) -> int:
             painter = QPainter(target)
             painter.drawImage(vp.x0, vp.y0, qp)
             painter.drawImage(vp.x0, vp.y0, qo)
+            mk = got["marks"]
+            painter.drawImage(vp.x0, vp.y0, QImage(mk.data, mk.shape[1], mk.shape[0], mk.strides[0],
+                                                   QImage.Format.Format_RGBA8888_Premultiplied))
             painter.end()
         new["QPainter paint (GUI thread)"].append(cpu(paint))
     overlay.close()
