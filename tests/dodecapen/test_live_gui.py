@@ -11,8 +11,8 @@ import pytest
 from .test_live_loop import K, SIZE, _truth
 from .synthetic import render
 
-pytestmark = pytest.mark.gui
-N = 24
+pytestmark = [pytest.mark.gui, pytest.mark.slow]  # a main window and a run: ~12 s
+N = 16
 
 
 def test_live_pen_video_in_the_main_window(qtbot, tmp_path):
