@@ -24,6 +24,8 @@ from surgapp_dodecapen.pen_model import PenModel
 AXIS_POINTS_M = 0.05
 #: chi-square quantile of 3 degrees of freedom at 68.27 %: a 3D error inside the 1-sigma ellipsoid
 CHI2_3_1SIGMA = 3.5267
+#: the same at 95.45 % and 99.73 % (2 and 3 sigma)
+CHI2_3 = {1: CHI2_3_1SIGMA, 2: 8.0249, 3: 14.1563}
 
 
 def truth_offset(model: PenModel, true_corners: dict[int, np.ndarray]) -> tuple[np.ndarray, float]:
@@ -108,8 +110,9 @@ def summary(rows: list[dict], captures: list[Capture]) -> dict:
 
 
 def tip_uncertainty(captures: list[Capture]) -> dict:
-    """How well each pose's tip covariance predicts its tip error: the share of per-axis errors within one
-    sigma (68 % if the covariance is right) and of 3D errors inside the 1-sigma ellipsoid.
+    """How well each pose's tip covariance predicts its tip error: the share of per-axis errors within one,
+    two and three sigma (68.3 / 95.4 / 99.7 % if the covariance is right) and of 3D errors inside the 1-, 2-
+    and 3-sigma ellipsoids.
 
     The covariance models corner noise only, so it is checked on the errors after each capture's alignment
     (which removes what is constant over a capture: the camera calibration's and the tip calibration's
@@ -126,15 +129,18 @@ def tip_uncertainty(captures: list[Capture]) -> dict:
                 est, C, true = tip
                 e = A[:3, :3] @ est + A[:3, 3] - true
                 C = A[:3, :3] @ C @ A[:3, :3].T
-                axis += list(np.abs(e) <= np.sqrt(np.diag(C)))
-                ellipsoid.append(float(e @ np.linalg.solve(C, e)) <= CHI2_3_1SIGMA)
+                axis += list(np.abs(e) / np.sqrt(np.diag(C)))
+                ellipsoid.append(float(e @ np.linalg.solve(C, e)))
                 errors.append(np.linalg.norm(e))
                 sigmas.append(np.sqrt(np.trace(C) / 3))
         if not errors:
             return {"frames": 0}
-        out.update({"frames": len(errors), f"{name}within_1_sigma_pct": round(100 * float(np.mean(axis)), 1),
-                    f"{name}within_1_sigma_ellipsoid_pct": round(100 * float(np.mean(ellipsoid)), 1),
-                    f"{name}mean_error_mm": round(1e3 * float(np.mean(errors)), 4)})
+        axis, ellipsoid = np.array(axis), np.array(ellipsoid)
+        out["frames"] = len(errors)
+        for k in (1, 2, 3):
+            out[f"{name}within_{k}_sigma_pct"] = round(100 * float(np.mean(axis <= k)), 1)
+            out[f"{name}within_{k}_sigma_ellipsoid_pct"] = round(100 * float(np.mean(ellipsoid <= CHI2_3[k])), 1)
+        out[f"{name}mean_error_mm"] = round(1e3 * float(np.mean(errors)), 4)
         out["mean_sigma_mm"] = round(1e3 * float(np.mean(sigmas)), 4)
     return out
 
