@@ -25,7 +25,7 @@ included), each the median of ``--repeats`` runs (and the ratio of the fastest r
 anchor interleaved; selection in wall-clock and this thread's CPU time.  On a loaded machine the wall time
 measures the machine and even the CPU time does not measure the code alone (the two cores share caches and
 execution units with the other processes): instruction counts do, e.g. ``valgrind --tool=callgrind`` on N runs
-of each minus a run without them (2026-12-17: ours 0.532e9 instructions per 25 views, the anchor 0.505e9: 1.05x).
+of each minus a run without them (2026-12-17: ours 0.517e9 instructions per 25 views, the anchor 0.505e9: 1.02x).
 """
 
 from __future__ import annotations
