@@ -570,11 +570,6 @@ def _intrinsics(calibration: Any) -> tuple[np.ndarray | None, np.ndarray | None]
 #: bends it more: a board cut by the image border that findChessboardCornersSB still returned with one corner on
 #: the border (0.54), two corners merged by too large a cornerSubPix window (~1).
 MAX_GRID_BEND = 0.35
-#: The largest bend of a grid line a real chessboard view shows: the second difference of three neighbouring
-#: corners over their spacing (perspective and lens: at most 0.19 measured at a 72 deg tilt).  A corner off the grid
-#: bends it more: a board cut by the image border that findChessboardCornersSB still returned with one corner on
-#: the border (0.54), two corners merged by too large a cornerSubPix window (~1).
-MAX_GRID_BEND = 0.35
 #: OpenCV's calibration sample's cornerSubPix criteria (30 iterations or 0.001 px), as the reference pipeline has.
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.001)
 
