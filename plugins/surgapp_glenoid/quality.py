@@ -1,8 +1,11 @@
 """Pose-quality prediction model (paper 001, III-D, IV-C): an RBF SVM with C = 1 on [f1, f2, f3].
 
 The paper's setting is the raw factors with f3 clipped at the RANSAC threshold and scikit-learn's
-default ``gamma="scale"``.  ``standardize=True`` (z-scoring every factor first) is the ablation the
-issue asks for: unscaled, f1 (tens to hundreds) dominates the RBF distance.
+default ``gamma="scale"``.  ``standardize=True`` z-scores every factor on the training rows: unscaled, f1
+(tens to hundreds) dominates the RBF distance.  The standardized variant also clips each factor into the
+training rows' range before scaling: an RBF SVM's decision falls back to its intercept away from its
+training data, so a pose with more inliers or a wider spread than any training pose (at 0.35 m, up to 550
+inliers against a training split's 300) would be judged by the intercept alone.
 
 Model files are JSON, never pickle: they hold the training set, the hyper-parameters and the feature
 layout, and loading refits the SVM (libsvm without probability estimates is deterministic) and checks
@@ -52,6 +55,7 @@ class QualityPredictor:
         self._X: np.ndarray | None = None
         self._y: np.ndarray | None = None
         self._model = None
+        self._range: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def fitted(self) -> bool:
@@ -73,16 +77,17 @@ class QualityPredictor:
                               f"({len(y)} of them); the SVM needs examples of both classes")
         svc = SVC(kernel="rbf", C=self.C, gamma=self.gamma)
         self._model = make_pipeline(StandardScaler(), svc) if self.standardize else svc
+        self._range = (X.min(axis=0), X.max(axis=0)) if self.standardize else None
         self._model.fit(X, y.astype(int))
         self._X, self._y = X, y.astype(int)
         return self
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        return self._fitted_model().predict(self._prepare(X)).astype(int)
+        return self._fitted_model().predict(self._in_range(self._prepare(X))).astype(int)
 
     def decision_function(self, X: np.ndarray) -> np.ndarray:
         """Signed distance-like score, > 0 on the accurate side."""
-        return self._fitted_model().decision_function(self._prepare(X))
+        return self._fitted_model().decision_function(self._in_range(self._prepare(X)))
 
     def predict_with_decision(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(labels, decision) in one SVM evaluation; label = decision > 0, as SVC.predict for two classes."""
@@ -150,6 +155,10 @@ class QualityPredictor:
             j = self.feature_names.index(CLIPPED_FACTOR)
             X[:, j] = np.minimum(X[:, j], self.f3_clip_px)
         return X
+
+    def _in_range(self, X: np.ndarray) -> np.ndarray:
+        """The standardized variant's factors clipped into the training rows' range (see the module docstring)."""
+        return X if self._range is None else np.clip(X, *self._range)
 
     def _fitted_model(self):
         if self._model is None:

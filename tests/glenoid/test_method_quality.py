@@ -64,6 +64,20 @@ def test_raw_factors_make_the_svm_an_inlier_cut_standardized_ones_see_the_spread
     assert std.predict(X[strip_many]).mean() < 0.05 and raw.predict(X[strip_many]).mean() > 0.1
 
 
+def test_standardized_variant_judges_factors_beyond_the_training_range_as_its_edge():
+    """Far from its training rows an RBF SVM's decision is its intercept: a pose with more inliers than any training
+    pose must score as the most inliers seen, not as "no information" (the raw variant stays the paper's SVM)."""
+    X, y = _factor_data()
+    std = QualityPredictor(standardize=True, f3_clip_px=6.0).fit(X, y)
+    best = X[np.argmax(X[:, 0])].copy()
+    far = best.copy()
+    far[0] = 5 * best[0]
+    assert std.decision_function(far[None])[0] == pytest.approx(std.decision_function(best[None])[0])
+    assert std.predict(far[None])[0] == 1
+    svc = SVC(kernel="rbf", C=1.0, gamma="scale").fit(np.c_[(X - X.mean(0)) / X.std(0)], y)
+    assert svc.decision_function(((far - X.mean(0)) / X.std(0))[None])[0] == pytest.approx(svc.intercept_[0], abs=0.05)
+
+
 def test_f3_is_clipped_before_the_svm():
     X, y = _factor_data()
     pred = QualityPredictor(f3_clip_px=6.0).fit(X, y)
