@@ -587,6 +587,7 @@ def _chessboard(gray: np.ndarray, spec: BoardSpec, refine: str = "edges", fast: 
     elif not fast:
         ok, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE |
                                                   cv2.CALIB_CB_EXHAUSTIVE)
+        ok = ok and _squares_alternate(gray, corners.reshape(-1, 2).astype(np.float64), size)
     if not ok or not _grid_is_regular(corners.reshape(-1, 2).astype(np.float64), size):
         return _nothing()
     img = _black_square_first(gray, corners.reshape(-1, 2).astype(np.float64), size)
@@ -606,6 +607,31 @@ def _grid_is_regular(corners: np.ndarray, size: tuple[int, int]) -> bool:
         bend = lines[:, :-2] - 2 * lines[:, 1:-1] + lines[:, 2:]
         span = lines[:, 2:] - lines[:, :-2]
         if ((bend * bend).sum(axis=2) > (MAX_GRID_BEND / 2) ** 2 * (span * span).sum(axis=2)).any():
+            return False
+    return True
+
+
+def _squares_alternate(gray: np.ndarray, corners: np.ndarray, size: tuple[int, int], margin: float = 10.0) -> bool:
+    """Whether the (cols + 1) x (rows + 1) squares around the corners, the outer ring extrapolated, alternate dark
+    and bright wherever two neighbours are both in the image (each darker than its bright neighbours by ``margin``
+    grey levels).  ``findChessboardCornersSB`` returned boards partly out of view as a grid shifted by one row, its
+    last "corners" on the board's edge against the white margin: the squares beyond them are all white.  (The
+    classic detector builds its corners from pairs of dark quads, so only SB's result needs this.)"""
+    g = corners.reshape(size[1], size[0], 2)
+    g = np.concatenate([2 * g[:, :1] - g[:, 1:2], g, 2 * g[:, -1:] - g[:, -2:-1]], axis=1)
+    g = np.concatenate([2 * g[:1] - g[1:2], g, 2 * g[-1:] - g[-2:-1]], axis=0)
+    centres = (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:]) / 4
+    x, y = np.rint(centres[..., 0]).astype(int), np.rint(centres[..., 1]).astype(int)
+    inside = (x >= 1) & (x < gray.shape[1] - 1) & (y >= 1) & (y < gray.shape[0] - 1)
+    grey = np.full(x.shape, np.nan)
+    blurred = cv2.blur(gray, (3, 3))
+    grey[inside] = blurred[y[inside], x[inside]]
+    parity = (np.add.outer(np.arange(x.shape[0]), np.arange(x.shape[1])) % 2).astype(bool)
+    dark = parity if np.nanmean(grey[parity]) < np.nanmean(grey[~parity]) else ~parity
+    sign = np.where(dark, 1.0, -1.0)  # + where the square should be the darker one of a pair
+    for a, b, s in ((grey[:, :-1], grey[:, 1:], sign[:, :-1]), (grey[:-1], grey[1:], sign[:-1])):
+        both = ~(np.isnan(a) | np.isnan(b))
+        if np.any(s[both] * (b[both] - a[both]) < margin):
             return False
     return True
 
