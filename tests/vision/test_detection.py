@@ -236,3 +236,24 @@ def test_a_chessboard_grid_with_a_misplaced_or_merged_corner_is_no_view(tilt_deg
     merged = img.copy()
     merged[22] = merged[23]
     assert not detection._grid_is_regular(merged, (9, 6))
+
+
+def test_an_sb_grid_shifted_onto_the_boards_edge_is_no_view():
+    """The squares around a chessboard's true corners alternate; a grid shifted by one row, its last row on the
+    board's edge against the white margin (what findChessboardCornersSB returned for boards partly out of view),
+    does not."""
+    from surgapp.vision.boards import parse_board
+    spec = parse_board({"kind": "chessboard", "cols": 9, "rows": 6, "square_length_m": 0.025}, "b")
+    px_per_m = 4000.0
+    tex = spec.render(px_per_m)
+    m = (tex.shape[1] - spec.extent[0] * px_per_m) / 2
+    A = np.array([[1 / px_per_m, 0, (0.5 - m) / px_per_m], [0, 1 / px_per_m, (0.5 - m) / px_per_m], [0, 0, 1]])
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.3, -0.2, 0.1]))[0]
+    t = np.array([0.0, 0.0, 0.45]) - R @ np.array([*spec.extent, 0]) / 2
+    H = K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+    img = cv2.warpPerspective(tex, H, (640, 480), flags=cv2.INTER_LINEAR, borderValue=120)
+    true = cv2.projectPoints(spec.object_points(), cv2.Rodrigues(R)[0], t, K, None)[0].reshape(6, 9, 2)
+    assert detection._squares_alternate(img, true.reshape(-1, 2), (9, 6))
+    shifted = np.concatenate([true[1:], 2 * true[-1:] - true[-2:-1]])  # rows 2-6 and one on the board's edge
+    assert not detection._squares_alternate(img, shifted.reshape(-1, 2), (9, 6))
