@@ -21,7 +21,11 @@ from surgapp_needle_ar.segmentation import Segmentation, Thresholds, ring_point,
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
 
 METHODS = ("paper", "ours")
-SHORT_ARC = math.radians(30.0)  # ours: an arc this much shorter than the needle's is posed from the track
+SHORT_ARC = math.radians(20.0)  # ours: an arc this much shorter than the needle's is posed from the track
+# (the closed form: 10-30 deg off at 100-150 deg of arc, still 1.6-2.5 mm / 8-16 deg at 150-160 deg, which
+# the cut arcs that follow then inherited through the track: 30 deg gave 2.45 mm / 8 deg in needle-sim's
+# suturing, 20 deg 1.03 mm / 3.3 deg)
+LONG_ARC = math.radians(30.0)  # ours: an arc this much longer than the needle's was misfitted (end caps: <= 23)
 MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no pose at all
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track restarts from the image
@@ -236,10 +240,10 @@ class NeedleTracker:
 
     def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
         """Why the arc is not seen well enough for the closed form ("" when it is): shorter than the needle by
-        more than ``SHORT_ARC`` (the closed form is 10-30 deg off at 100-150 deg of arc), because the image
-        border cuts it (the wire touches the border) or not, the ellipse nearly a line (the plane edge-on), or
-        its arc longer than the needle's (the fit went wrong).  An arc the border cuts by less is posed like a
-        whole one (measured: its closed form within 0.1-3 mm at 150-171 deg)."""
+        more than ``SHORT_ARC``, because the image border cuts it (the wire touches the border) or not, the
+        ellipse nearly a line (the plane edge-on), or its arc longer than the needle's by more than
+        ``LONG_ARC`` (the fit went wrong).  An arc the border cuts by less is posed like a whole one
+        (measured: its closed form within 0.1-3 mm at 150-171 deg of arc)."""
         if fit is None:
             return "no ellipse"
         e = fit.ellipse
@@ -251,7 +255,7 @@ class NeedleTracker:
         if fit.span_rad < self.needle.arc - SHORT_ARC or (border and fit.span_rad > self.needle.arc):
             # a border that cuts less leaves a well-posed arc; one showing more than the needle was misfitted
             return "cut by the border" if border else "cut arc"
-        if fit.span_rad > self.needle.arc + SHORT_ARC:
+        if fit.span_rad > self.needle.arc + LONG_ARC:
             return "arc too long"
         return ""
 
