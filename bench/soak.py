@@ -69,7 +69,7 @@ def _rss_mib() -> float:
 
 
 def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, sets: list[str],
-         warmup: int = 600) -> dict:
+         warmup: int = 1000) -> dict:
     """Run ``session`` for ``frames`` (0: as many as fit in ``minutes``); return the figures.  ``footer``: record
     as rerun's default file sink does (the anchor), not as surgapp's recorder does."""
     import rerun as rr
@@ -99,12 +99,16 @@ def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, 
     # MiB per frame: Theil-Sen (median of pairwise slopes), which a sample taken while a frame's buffers were in
     # flight (a transient +5 MiB) does not tilt as it tilts least squares
     slope_per_frame = float(theilslopes(warm[:, 2], warm[:, 0])[0])
+    # the second half alone: a slope that only the first half carries is the warm-up's tail, not growth
+    late = warm[len(warm) // 2:]
+    late_per_frame = float(theilslopes(late[:, 2], late[:, 0])[0])
     fps = (warm[-1, 0] - warm[0, 0]) / max(warm[-1, 1] - warm[0, 1], 1e-9)
     return {"session": session, "images_logged": images, "rerun_footer": footer, "frames": int(counter.frames),
             "fps": float(fps),
             "rss_start_mib": float(warm[0, 2]), "rss_end_mib": float(s[-1, 2]),
             "growth_mib_per_1000_frames": float(slope_per_frame * 1000),
             "growth_mib_per_hour_at_30hz": float(slope_per_frame * 30 * 3600),
+            "growth_second_half_mib_per_1000_frames": float(late_per_frame * 1000),
             "status": outcome.status}
 
 
@@ -113,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--session", default="markers-sim")
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--frames", type=int, default=0, help="run this many frames instead of --minutes")
-    ap.add_argument("--warmup", type=int, default=600, help="frames not counted at the start (default 600)")
+    ap.add_argument("--warmup", type=int, default=1000, help="frames not counted at the start (default 1000)")
     ap.add_argument("--no-images", action="store_true", help="log no camera image (poses, scalars, visuals only)")
     ap.add_argument("--only", choices=("ours", "anchor"), help="run one of the two (e.g. each in its own process)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -128,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         what = "rerun default (footer)" if footer else "ours (no footer)"
         print(f"{what:>22}, {'images logged' if images else 'no images'}: {r['frames']} frames at {r['fps']:.1f} fps, "
               f"RSS {r['rss_start_mib']:.0f} -> {r['rss_end_mib']:.0f} MiB: "
-              f"{r['growth_mib_per_1000_frames']:+.2f} MiB / 1000 frames = "
+              f"{r['growth_mib_per_1000_frames']:+.2f} MiB / 1000 frames "
+              f"(second half {r['growth_second_half_mib_per_1000_frames']:+.2f}) = "
               f"{r['growth_mib_per_hour_at_30hz']:+.0f} MiB / hour at 30 Hz (target <= {TARGET_MIB_PER_HOUR:.0f}: "
               f"{'met' if r['growth_mib_per_hour_at_30hz'] <= TARGET_MIB_PER_HOUR else 'not met'})",
               flush=True)
