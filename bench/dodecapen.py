@@ -19,7 +19,8 @@ the true intrinsics (so only tracking differs):
 
 Prints each method's median time per frame (wall, and the thread's CPU time: under load the wall time
 mostly measures the other processes), mean translation / rotation error against the simulator's truth
-and the share of frames tracked, with ours' ratios to the others; ``--json PATH`` writes
+and the share of frames tracked, with ours' ratios to the others, and how well ours' per-pose tip
+covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``); ``--json PATH`` writes
 ``{"ours": {"ms_median", "cpu_ms_median", "trans_mm_mean", "rot_deg_mean", "tracked_pct"}, "opencv": {...},
 "sksurgery": {...}}``.
 """
@@ -87,12 +88,23 @@ class Ours:
 
     def __init__(self, model: PenModel) -> None:
         self.tracker = PenTracker(model, K, DIST)
+        self.model = model
+        self.last = None
 
     def reset(self) -> None:
         self.tracker.reset()
 
     def __call__(self, img: np.ndarray) -> np.ndarray | None:
-        return self.tracker(img).T
+        self.last = self.tracker(img)
+        return self.last.T
+
+    def tip_error_sigmas(self, T_true: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """The last pose's tip error per axis in its predicted sigmas, and its squared Mahalanobis length."""
+        t = self.last
+        if t is None or t.tip_covariance is None:
+            return None
+        e = t.tip - (T_true[:3, :3] @ self.model.tip + T_true[:3, 3])
+        return np.abs(e) / np.sqrt(np.diag(t.tip_covariance)), float(e @ np.linalg.solve(t.tip_covariance, e))
 
 
 class PlainOpenCV:
@@ -192,6 +204,7 @@ def measure(method, frames: list) -> dict:
     """Wall time per frame (the figure the targets name) and the thread's CPU time (what a loaded machine
     distorts least), errors against the truth, frames tracked."""
     times, cpu, trans, rot, tracked, last = [], [], [], [], 0, None
+    axis, ellipsoid = [], []
     for capture, _, img, T_true in frames:
         if capture != last:
             method.reset()
@@ -205,7 +218,17 @@ def measure(method, frames: list) -> dict:
             tracked += 1
             trans.append(e.translation_mm)
             rot.append(e.rotation_deg)
-    return {"ms_median": round(1000 * float(np.median(times)), 3),
+            sig = method.tip_error_sigmas(T_true) if hasattr(method, "tip_error_sigmas") else None
+            if sig is not None:
+                axis += list(sig[0])
+                ellipsoid.append(sig[1])
+    coverage = {}
+    if axis:  # how often the tip error is within k predicted sigma (normal: 68.3 / 95.4 / 99.7 %)
+        a, m = np.array(axis), np.array(ellipsoid)
+        coverage = {"tip_within_sigma_pct": [round(100 * float(np.mean(a <= k)), 1) for k in (1, 2, 3)],
+                    "tip_within_ellipsoid_pct": [round(100 * float(np.mean(m <= q)), 1)
+                                                 for q in (3.5267, 8.0249, 14.1563)]}
+    return coverage | {"ms_median": round(1000 * float(np.median(times)), 3),
             "cpu_ms_median": round(1000 * float(np.median(cpu)), 3),
             "trans_mm_mean": round(float(np.mean(trans)), 4) if trans else None,
             "rot_deg_mean": round(float(np.mean(rot)), 4) if rot else None,
@@ -244,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['trans_mm_mean'] / ours['trans_mm_mean']:.1f}x lower translation error, "
                   f"{r['rot_deg_mean'] / ours['rot_deg_mean']:.1f}x lower rotation error")
     print("targets: ours <= 2.5 ms median, <= 0.2 mm / 0.2 deg; vs sksurgery >= 5x faster, >= 10x / 2.5x lower")
+    if "tip_within_sigma_pct" in ours:
+        print(f"ours' tip covariance: per-axis tip errors within 1/2/3 sigma {ours['tip_within_sigma_pct']} %, "
+              f"in the 1/2/3-sigma ellipsoids {ours['tip_within_ellipsoid_pct']} % (normal: 68.3 / 95.4 / 99.7)")
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     return 0
