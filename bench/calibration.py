@@ -31,7 +31,6 @@ of each minus a run without them (2026-12-17: ours 0.517e9 instructions per 25 v
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import time
@@ -193,7 +192,8 @@ def main() -> None:
     print(f"load: {os.getloadavg()[0]:.2f} (1 min), {os.cpu_count()} cores")
     out = {"load_1min": os.getloadavg()[0], **bench_calibration(args.repeats), **bench_selection(args.frames)}
     if args.json:
-        args.json.write_text(json.dumps(out, indent=2))
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, out, overwrite=True)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ for cut + visibility.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import statistics
@@ -152,7 +151,8 @@ def main() -> None:
     print(f"  mesh aid: cut + visibility {both:.2f} ms (cut alone {cut:.2f} ms), {faces} faces, "
           f"{nseg:.0f} segments  (target 5)")
     if args.json:
-        args.json.write_text(json.dumps(out, indent=2))
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, out, overwrite=True)
 
 
 if __name__ == "__main__":

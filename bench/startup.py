@@ -127,7 +127,8 @@ def main() -> None:
     for name, seconds in sorted(results["plugin_module_import_s"].items()):
         print(f"  plugin module {name + ':':22} {seconds:8.3f} s")
     if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, results, overwrite=True)
 
 
 if __name__ == "__main__":

@@ -151,10 +151,12 @@ class PlaybackCamera(Camera):
         if image.shape[:2] != (self.size[1], self.size[0]):
             turned = image.shape[:2] == tuple(self.size)
             what = self._files[i] if self._files is not None else f"frame {i} of {self.path}"
-            raise DeviceError(f"devices.{self.role}: {what} is {image.shape[1]}x{image.shape[0]}, the stream started "
-                              f"at {self.size[0]}x{self.size[1]}"
-                              + (" (its pixels are turned by 90 degrees: rotate it back or leave it out)" if turned
-                                 else ""))
+            message = (f"{what} is {image.shape[1]}x{image.shape[0]}, the stream started at "
+                       f"{self.size[0]}x{self.size[1]}"
+                       + (" (its pixels are turned by 90 degrees: rotate it back or leave it out)" if turned else ""))
+            if self._files is not None:  # a photo in the user's folder: bad input, not a device fault
+                raise ConfigError(f"devices.{self.role}.path: {message}")
+            raise DeviceError(f"devices.{self.role}: {message}")
         self._next = i + 1
         return CameraFrame(image=image, stamp=self._stamp(i), K=self.K, dist=self.dist, frame=self.frame, index=i)
 

@@ -171,7 +171,6 @@ def test_photos_with_an_exif_orientation_tag_keep_the_sensors_pixels(tmp_path):
     from PIL import Image
 
     from surgapp.devices.factory import DeviceEnv, open_device
-    from surgapp.errors import DeviceError
     from surgapp.frames import FrameRegistry
 
     rng = np.random.default_rng(3)
@@ -195,5 +194,5 @@ def test_photos_with_an_exif_orientation_tag_keep_the_sensors_pixels(tmp_path):
     assert [f.image.shape[:2] for f in shot] == [(480, 640), (480, 640)]
     assert np.abs(cv2.cvtColor(shot[1].image, cv2.COLOR_BGR2GRAY).astype(float) - images[1]).mean() < 3
     cv2.imwrite(str(photos / "c.jpg"), np.ascontiguousarray(np.rot90(images[2])))
-    with pytest.raises(DeviceError, match=r"c\.jpg is 480x640.*turned by 90 degrees"):
+    with pytest.raises(ConfigError, match=r"devices\.camera\.path: .*c\.jpg is 480x640.*turned by 90 degrees"):
         frames(photos)
