@@ -324,7 +324,7 @@ def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray, *, rvec: np.
     _, dR = cv2.Rodrigues(cv2.Rodrigues(T[:3, :3])[0] if rvec is None else np.asarray(rvec, dtype=np.float64))
     J = np.empty((3, 6))
     J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(tip, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
-    J[:, 3:] = np.eye(3)
+    J[:, 3:] = _EYE3
     return J @ cov @ J.T
 
 
@@ -345,28 +345,29 @@ def _modelled_pose_covariance(J: np.ndarray, A: np.ndarray, r: np.ndarray, corne
     M = len(corner_cov)
     G = corner_line_jacobian(img.reshape(-1, 4, 2))
     L = G @ G.transpose(0, 2, 1)  # (M, 8, 8) blocks: all products below stay per marker or 6 x 6
-    Jm, Jt = J.reshape(M, 8, 6), J.reshape(M, 8, 6).transpose(0, 2, 1)
-    rm = r.reshape(M, 8, 1)
-    JS, JL = (Jt @ corner_cov @ Jm).sum(axis=0), (Jt @ L @ Jm).sum(axis=0)
-    LS, LL = L @ corner_cov, L @ L
-    JLS, JLL = (Jt @ LS @ Jm).sum(axis=0), (Jt @ LL @ Jm).sum(axis=0)
+    Jm = J.reshape(M, 8, 6)
+    X = np.stack([corner_cov, L, L @ corner_cov, L @ L])  # S, L, LS, LL: (4, M, 8, 8)
+    JS, JL, JLS, JLL = (Jm.transpose(0, 2, 1) @ X @ Jm).sum(axis=1)  # J^T X J, 6 x 6 each
+    trS, trL, trLS, trLL = np.trace(X, axis1=2, axis2=3).sum(axis=1)
     AJS, AJL = A @ JS, A @ JL
-    tr_PS = np.trace(corner_cov, axis1=1, axis2=2).sum() - np.trace(AJS)
-    tr_PL = np.trace(L, axis1=1, axis2=2).sum() - np.trace(AJL)
+    tr_PS, tr_PL = trS - np.trace(AJS), trL - np.trace(AJL)
     # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L
-    tr_LPSP = np.trace(LS, axis1=1, axis2=2).sum() - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
-    tr_LPLP = np.trace(LL, axis1=1, axis2=2).sum() - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
+    tr_LPSP = trLS - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
+    tr_LPLP = trLL - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
+    rm = r.reshape(M, 8, 1)
     excess = np.array([float(r @ r) - tr_PS, float((rm.transpose(0, 2, 1) @ L @ rm).sum()) - tr_LPSP])
     moments = np.array([[tr_PL, len(r) - 6.0], [tr_LPLP, tr_PL]])
-    try:
-        tau2, s2 = np.linalg.solve(moments, excess)
-    except np.linalg.LinAlgError:
-        tau2, s2 = -1.0, -1.0
+    (a, b), (c, d) = moments.tolist()
+    det = a * d - b * c  # 2 x 2 by Cramer's rule (numpy.linalg's per-call overhead is ~20 us)
+    tau2, s2 = ((d * excess[0] - b * excess[1]) / det, (a * excess[1] - c * excess[0]) / det) if det != 0 \
+        else (-1.0, -1.0)
     if tau2 < 0 or s2 < 0:
         e = max(float(excess[0]), 0.0)
         tau2, s2 = (e / moments[0, 0], 0.0) if tau2 >= 0 else (0.0, e / moments[0, 1])
     return (AJS + tau2 * AJL) @ A + s2 * A
 
+
+_EYE3 = np.eye(3)
 
 #: Levenberg-Marquardt stops when a step changes the pose by less than 1e-6 (rad, m): OpenCV's default
 #: (FLT_EPSILON) runs all 20 iterations, 8x the time, for the same pose to 1e-8.

@@ -88,7 +88,9 @@ def detect(detector: cv2.aruco.ArucoDetector, gray: np.ndarray, *, edges: bool =
     return out, ids, list(rejected)
 
 
-_NEXT, _PREV = [1, 2, 3, 0], [3, 0, 1, 2]  # corner k's edge runs to corner k + 1; corner k - 1
+# corner k's edge runs to corner k + 1; the edge into it from corner k - 1 (index arrays: a list is converted per use)
+_NEXT, _PREV = np.array([1, 2, 3, 0]), np.array([3, 0, 1, 2])
+_CORNERS = np.arange(4)
 _ACROSS = np.linspace(-1.0, 1.0, 17)  # across-edge sample offsets (of the half width): symmetric, 17 samples
 # debias profile stations in cells along each site's inward line: white outside, black border, outer edge, inner edge
 _EDGE = np.linspace(-0.2, 0.2, 17)
@@ -178,7 +180,7 @@ def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
     det = (nA.conjugate() * nB).imag
     det = np.where(np.abs(det) < 1e-6, 1e-6, det)
     G = np.zeros((len(c), 4, 4), dtype=np.complex128)
-    k = np.arange(4)
+    k = _CORNERS
     G[:, k, _PREV], G[:, k, k] = -1j * nB / det, 1j * nA / det
     return np.stack([G.real, G.imag], axis=2).reshape(len(c), 8, 4)
 
@@ -198,8 +200,8 @@ def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray
     sA = ((zc - centre[:, _PREV]) * direction[:, _PREV].conjugate()).real
     sB = ((zc - centre) * direction.conjugate()).real
     G = np.zeros((M, 4, 8), dtype=np.complex128)  # corner k (x + iy) per line offset (0-3) and angle (4-7)
-    k = np.arange(4)
-    G[:, k, _PREV], G[:, k, 4 + np.array(_PREV)] = gA, gA * sA
+    k = _CORNERS
+    G[:, k, _PREV], G[:, k, 4 + _PREV] = gA, gA * sA
     G[:, k, k], G[:, k, 4 + k] = gB, gB * sB
     Gr = np.stack([G.real, G.imag], axis=2).reshape(M, 8, 8)
     var = np.concatenate([sigma2 / n, sigma2 / np.maximum(ss, 1e-9)], axis=1)
