@@ -1,15 +1,18 @@
 """Soak benchmark: run a live session for N minutes (or frames), sample the process's RSS, and print the memory
 growth per 1,000 frames and per hour at 30 Hz beside the frame rate reached.
 
-    python bench/soak.py [--session markers-sim] [--minutes 10] [--frames N] [--warmup 600] [--no-images]
+    python bench/soak.py [--session markers-sim] [--minutes 10] [--frames N] [--warmup 1000] [--no-images]
                          [--only ours|anchor] [--set KEY=VALUE ...] [--json PATH]
 
 The session runs in this process exactly as ``surgapp run`` runs it (recording, registry, visuals).  The
-first ``--warmup`` frames (default 600) are not counted: the registry keeps 10 s of samples per dynamic edge
+first ``--warmup`` frames (default 1000) are not counted: the registry keeps 10 s of samples per dynamic edge
 and compacts its lists at twice that, so at 30 Hz of session time its memory only reaches its steady saw-tooth
 after ~600 frames (caches, shaders and rerun's first batches settle sooner).  The growth is the Theil-Sen
-slope of RSS over the frames after that (robust to samples taken while a frame's buffers were in flight).  Target: <= 50 MiB per hour at 30 Hz
-(0.46 MiB per 1,000 frames).
+slope of RSS over the frames after that (robust to samples taken while a frame's buffers were in flight),
+printed with the slope of the second half alone (a slope only the first half carries is the warm-up's tail)
+and split by who holds it: glibc malloc's blocks in use, glibc's free-but-held heap, and the rest (Python's
+object arenas, rerun's and pyarrow's mimalloc).  Target: <= 50 MiB per hour at 30 Hz (0.46 MiB per 1,000
+frames).
 
 The anchor is the same session recorded with rerun's default file sink, which writes a footer: a manifest of
 every chunk that the sink keeps in memory until the file closes.  That manifest was most of the growth issue
@@ -18,15 +21,24 @@ recorder streams without it (surgapp/recording.py).  What was left came with log
 glibc's malloc raised its mmap threshold and served frame-sized buffers from a fragmenting heap (probes over
 1,300 frames: +4.7 MiB per 1,000 frames with images, +0.1 with everything but the image log, +0.6 with the
 threshold held), so a run holds the threshold (surgapp/session/heap.py).  The markers evaluation's per-frame
-Python floats (~0.6 MiB per 1,000 frames) became running means.  Measured 2026-12-17, load ~6,
-``--frames 1800``: ours +1.1 MiB per 1,000 frames at 10.6 fps (target not met), the anchor +18.0 at 12.2 fps
-(the footer grows per chunk, i.e. per flush tick: per frame it is smaller at a higher frame rate).  ``--no-images`` runs both with no image
+Python floats (~0.6 MiB per 1,000 frames) became running means.  Then (2026-12-17, load ~6, ``--frames 1800``,
+warm-up 600): ours +1.1 MiB per 1,000 frames at 10.6 fps, the anchor +18.0 at 12.2 fps (the footer grows per
+chunk, i.e. per flush tick: per frame it is smaller at a higher frame rate).  Probes after that found no live
+holder left: Python's objects stay flat (tests/core/test_recording_bounded.py), glibc's blocks in use grow
++0.05 to +0.19, the session with its recording knocked out +0.2 to +0.3; what grows is allocators keeping freed
+pages, mostly outside glibc: rerun alone logging markers-sim's rows at 10 Hz grew +0.29 (second half +0.40)
+with mimalloc's default purge delay and -0.05 (0.00) with ``MIMALLOC_PURGE_DELAY=0``, its committed memory
+peaking at 14.5 MiB over 5,000 frames (a bound, not a rate).  Measured 2026-12-17 17:09, load 7-10 (other
+runs), ``--frames 2500 --only ours``: +0.72 MiB per 1,000 frames (second half +0.38) at 7.0 fps, of which glibc
+in use +0.05, glibc free but held +0.13, outside glibc +0.53: the target is not shown met; fits over 1,000-2,000
+frames scatter by about +-0.5 between runs, so the hour needs ``--minutes 60``.  ``--no-images`` runs both with no image
 logged (``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import shutil
@@ -46,7 +58,8 @@ class _Counter:
 
     def __init__(self) -> None:
         self.frames = 0
-        self.samples: list[tuple[int, float, float]] = []  # frame, seconds, RSS MiB
+        # frame, seconds, RSS MiB, glibc malloc in use MiB, glibc free (held, not returned) MiB
+        self.samples: list[tuple[int, float, float, float, float]] = []
         self._t0 = time.monotonic()
         self._lock = threading.Lock()
 
@@ -57,7 +70,7 @@ class _Counter:
         with self._lock:
             self.frames += k
             if self.frames % 25 == 0:
-                self.samples.append((self.frames, time.monotonic() - self._t0, _rss_mib()))
+                self.samples.append((self.frames, time.monotonic() - self._t0, _rss_mib(), *_glibc_mib()))
 
     def message(self, text: str) -> None:
         pass
@@ -68,13 +81,30 @@ def _rss_mib() -> float:
         return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                     "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def _glibc_mib() -> tuple[float, float]:
+    """glibc malloc's bytes in use (heap + mmap-ed blocks) and bytes free inside its heaps (MiB); NaN without
+    glibc.  RSS minus both is what other allocators hold: Python's object arenas, rerun's and pyarrow's mimalloc."""
+    try:
+        mallinfo2 = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return float("nan"), float("nan")
+    mallinfo2.restype = _MallInfo2
+    m = mallinfo2()
+    return (m.uordblks + m.hblkhd) / 2**20, m.fordblks / 2**20
+
+
 def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, sets: list[str],
          warmup: int = 1000) -> dict:
     """Run ``session`` for ``frames`` (0: as many as fit in ``minutes``); return the figures.  ``footer``: record
     as rerun's default file sink does (the anchor), not as surgapp's recorder does."""
-    import rerun as rr
     from scipy.stats import theilslopes
 
+    from surgapp.recording import rr  # rerun as surgapp imports it (its no-footer warning kept quiet)
     from surgapp.session import load_session, run_session
     n = frames if frames > 0 else 10**7
     overrides = [f"params.max_frames={n}", *sets] + ([] if images else [f"params.record_every={10**9}"])
@@ -103,12 +133,17 @@ def soak(session: str, frames: int, minutes: float, images: bool, footer: bool, 
     late = warm[len(warm) // 2:]
     late_per_frame = float(theilslopes(late[:, 2], late[:, 0])[0])
     fps = (warm[-1, 0] - warm[0, 0]) / max(warm[-1, 1] - warm[0, 1], 1e-9)
+    # where the growth is: glibc's live blocks, glibc's free-but-held heap (fragmentation), everything else
+    glibc_used, glibc_free = (float(theilslopes(warm[:, k], warm[:, 0])[0]) * 1000 for k in (3, 4))
+    other = slope_per_frame * 1000 - glibc_used - glibc_free
     return {"session": session, "images_logged": images, "rerun_footer": footer, "frames": int(counter.frames),
             "fps": float(fps),
             "rss_start_mib": float(warm[0, 2]), "rss_end_mib": float(s[-1, 2]),
             "growth_mib_per_1000_frames": float(slope_per_frame * 1000),
             "growth_mib_per_hour_at_30hz": float(slope_per_frame * 30 * 3600),
             "growth_second_half_mib_per_1000_frames": float(late_per_frame * 1000),
+            "growth_of_mib_per_1000_frames": {"glibc_in_use": glibc_used, "glibc_free_held": glibc_free,
+                                              "outside_glibc": other},
             "status": outcome.status}
 
 
@@ -137,6 +172,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['growth_mib_per_hour_at_30hz']:+.0f} MiB / hour at 30 Hz (target <= {TARGET_MIB_PER_HOUR:.0f}: "
               f"{'met' if r['growth_mib_per_hour_at_30hz'] <= TARGET_MIB_PER_HOUR else 'not met'})",
               flush=True)
+        parts = r["growth_of_mib_per_1000_frames"]
+        print(f"{'':>22}  of which glibc malloc in use {parts['glibc_in_use']:+.2f}, glibc free but held "
+              f"{parts['glibc_free_held']:+.2f}, outside glibc (Python arenas, rerun / pyarrow mimalloc) "
+              f"{parts['outside_glibc']:+.2f}", flush=True)
     print(f"load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
