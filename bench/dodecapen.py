@@ -28,7 +28,6 @@ covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -46,6 +45,7 @@ from surgapp.sim.pen import HandMotion  # noqa: E402
 from surgapp.sim.world import SimWorld, look_at  # noqa: E402
 from surgapp.vision.errors import pose_error  # noqa: E402
 from surgapp_dodecapen.pen_model import PenModel  # noqa: E402
+from surgapp_dodecapen.evaluation import CHI2_3  # noqa: E402
 from surgapp_dodecapen.tracking import PenTracker  # noqa: E402
 
 DISTANCES = (0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
@@ -227,7 +227,7 @@ def measure(method, frames: list) -> dict:
         a, m = np.array(axis), np.array(ellipsoid)
         coverage = {"tip_within_sigma_pct": [round(100 * float(np.mean(a <= k)), 1) for k in (1, 2, 3)],
                     "tip_within_ellipsoid_pct": [round(100 * float(np.mean(m <= q)), 1)
-                                                 for q in (3.5267, 8.0249, 14.1563)]}
+                                                 for q in CHI2_3.values()]}
     return coverage | {"ms_median": round(1000 * float(np.median(times)), 3),
             "cpu_ms_median": round(1000 * float(np.median(cpu)), 3),
             "trans_mm_mean": round(float(np.mean(trans)), 4) if trans else None,
@@ -271,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ours' tip covariance: per-axis tip errors within 1/2/3 sigma {ours['tip_within_sigma_pct']} %, "
               f"in the 1/2/3-sigma ellipsoids {ours['tip_within_ellipsoid_pct']} % (normal: 68.3 / 95.4 / 99.7)")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, results, overwrite=True)
     return 0
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import chi2
 
 from surgapp.geometry import umeyama, umeyama_fit
 from surgapp.vision.errors import pose_error
@@ -22,10 +23,10 @@ from surgapp.vision.errors import pose_error
 from surgapp_dodecapen.pen_model import PenModel
 
 AXIS_POINTS_M = 0.05
-#: chi-square quantile of 3 degrees of freedom at 68.27 %: a 3D error inside the 1-sigma ellipsoid
-CHI2_3_1SIGMA = 3.5267
-#: the same at 95.45 % and 99.73 % (2 and 3 sigma)
-CHI2_3 = {1: CHI2_3_1SIGMA, 2: 8.0249, 3: 14.1563}
+#: chi-square quantiles of 3 degrees of freedom at 68.27 / 95.45 / 99.73 % (1, 2, 3 sigma): a 3D error inside the
+#: k-sigma ellipsoid has a squared Mahalanobis distance below CHI2_3[k]
+CHI2_3 = {k: float(chi2.ppf(chi2.cdf(k * k, 1), 3)) for k in (1, 2, 3)}
+CHI2_3_1SIGMA = CHI2_3[1]
 
 
 def truth_offset(model: PenModel, true_corners: dict[int, np.ndarray]) -> tuple[np.ndarray, float]:

@@ -48,6 +48,7 @@ class Procedure:
         self._check_calibration()
         self.scope = ctx.devices.get("scope")
         self.scope_frame_img = None
+        self._pen_items_cache: dict[bool, tuple[PenModel, list]] = {}  # predicting -> (model, its items)
         self.scope_ended = False
         self.scope_reader = None  # a live scope shown in the AR view (ctx.live_view) while tracking a stream
         self.K, self.dist = np.asarray(self.camera.K, float), np.asarray(self.camera.dist, float)
@@ -469,9 +470,8 @@ class Procedure:
     def _pen_items(self, model: PenModel, *, predicting: bool) -> list:
         """The pen model in its registry frame ``dodecapen`` (the filtered pose): each marker's outline, the
         tip and the line to it; the same objects every frame (only the pose moves)."""
-        cache = self.__dict__.setdefault("_pen_items_cache", {})
-        key = (id(model), predicting)
-        if key not in cache:
+        cached = self._pen_items_cache.get(predicting)
+        if cached is None or cached[0] is not model:
             from surgapp.plugin.visuals import Points, Polyline, as_points
             colour = (1.0, 0.55, 0.1) if predicting else (0.0, 0.78, 1.0)
             items: list = [Polyline(key=f"dodecapen/pen/marker_{m}", frame="dodecapen",
@@ -483,8 +483,8 @@ class Procedure:
                                    color=colour, width=3.0),
                           Points(key="dodecapen/pen/tip", frame="dodecapen", points=as_points([model.tip]),
                                  color=(1.0, 0.2, 0.2), radius=0.0015)]
-            cache[key] = items
-        return cache[key]
+            self._pen_items_cache[predicting] = (model, items)
+        return self._pen_items_cache[predicting][1]
 
     def _R_map(self) -> np.ndarray:
         """Pen-camera axes -> incision-frame axes: the scope's orientation (pen right = screen right)."""
