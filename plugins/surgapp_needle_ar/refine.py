@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, circle_conic, conic_distances, cross3, plane_basis
+from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_conics, conic_distances, cross3, plane_basis
 
 _STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
 
@@ -33,7 +33,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     when no step lowers the cost."""
     if prior is not None and hasattr(prior, "sigma_m"):
         prior, sigma_m, sigma_rad = prior.pose, prior.sigma_m, prior.sigma_rad
-    pts = np.column_stack([np.asarray(points, dtype=float), np.ones(len(points))])
+    pts = np.asarray(points, dtype=float)
     K = np.asarray(K, dtype=float)
     n0 = pose.normal / np.linalg.norm(pose.normal)
     u0, v0 = plane_basis(n0)
@@ -99,17 +99,8 @@ def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0,
     centre (along the prior's line of sight, and across it / lateral) and normal terms."""
     C_ = X[:, :3]
     N = _normals(X, n0, u0, v0)
-    ref = np.where(np.abs(N[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    U = ref - np.sum(ref * N, axis=1, keepdims=True) * N
-    U /= np.linalg.norm(U, axis=1, keepdims=True)
-    V = _cross(N, U)
-    H = K @ np.stack([radius * U, radius * V, C_], axis=2)  # (B, 3, 3): K [r u, r v, c]
     with np.errstate(all="ignore"):
-        Hi = np.linalg.inv(H)
-        Cn = np.transpose(Hi, (0, 2, 1)) @ (np.array([1.0, 1.0, -1.0])[None, :, None] * Hi)
-        T = pts @ Cn  # (B, n, 3): h^T C for each point (C symmetric: its gradient is 2 (C h)[:2])
-        q = np.sum(T * pts, axis=2)
-        r = q / np.maximum(2 * np.hypot(T[:, :, 0], T[:, :, 1]), 1e-12) / sigma_px
+        r = conic_distances(circle_conics(C_, N, radius, K), pts) / sigma_px
     r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
     if terms is None:
         return r
@@ -117,14 +108,8 @@ def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0,
     d = C_ - pc
     along = d @ ray
     across = (d - along[:, None] * ray)[:, :2] / lateral
-    ang = _cross(np.broadcast_to(pn, N.shape), N)  # the normal's small-angle change
+    ang = cross3(pn, N)  # the normal's small-angle change
     return np.concatenate([r, along[:, None] / s_m, across / s_m, ang / s_rad], axis=1)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (B, 3) arrays (``np.cross``'s axis handling costs more than the arithmetic)."""
-    return np.column_stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]])
 
 
 def fit_rms(pose: CirclePose, points: np.ndarray, K: np.ndarray) -> float:

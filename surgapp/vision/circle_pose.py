@@ -90,8 +90,14 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The cross product of two 3-vectors (``np.cross`` costs ~15 us of axis handling for one pair)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    """Cross products of 3-vectors: one pair (3,), or row by row (B, 3) with either side broadcast
+    (``np.cross`` costs ~15 us of axis handling; one pair is fastest on scalars, rows on index arrays)."""
+    if np.ndim(a) == 1 and np.ndim(b) == 1:
+        return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) -> tuple[CirclePose, CirclePose]:
@@ -148,18 +154,30 @@ def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
 
 def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """The image conic (pinhole px) of a circle: H^-T diag(1, 1, -1) H^-1 with H = K [r u, r v, C]."""
-    u, v = plane_basis(pose.normal)
-    H = np.asarray(K, dtype=float) @ np.column_stack([pose.radius * u, pose.radius * v, pose.center])
+    n = np.asarray(pose.normal, dtype=float)
+    return circle_conics(np.asarray(pose.center, dtype=float)[None], (n / np.linalg.norm(n))[None], pose.radius, K)[0]
+
+
+def circle_conics(centers: np.ndarray, normals: np.ndarray, radius: float, K: np.ndarray) -> np.ndarray:
+    """The image conics (B, 3, 3) of B circles of one radius, centres and unit normals (B, 3):
+    ``circle_conic`` of each (a refinement's Jacobian columns are one call)."""
+    N = np.asarray(normals, dtype=float)
+    ref = np.where(np.abs(N[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    U = ref - np.sum(ref * N, axis=1, keepdims=True) * N
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    V = cross3(N, U)
+    H = np.asarray(K, dtype=float) @ np.stack([radius * U, radius * V, np.asarray(centers, dtype=float)], axis=2)
     Hi = np.linalg.inv(H)
-    return Hi.T @ np.diag([1.0, 1.0, -1.0]) @ Hi
+    return np.transpose(Hi, (0, 2, 1)) @ (np.array([1.0, 1.0, -1.0])[None, :, None] * Hi)
 
 
 def conic_distances(C: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Signed Sampson distances (px) of points (N, 2) to the conic C: the first-order geometric distance."""
+    """Signed Sampson distances (px) of points (N, 2) to the conic C (3, 3), the first-order geometric
+    distance: (N,); or to each of a batch of conics (B, 3, 3): (B, N)."""
     h = np.column_stack([points, np.ones(len(points))])
-    q = np.einsum("ij,jk,ik->i", h, C, h)
-    g = 2 * (h @ C[:, :2])
-    return q / np.maximum(np.linalg.norm(g, axis=1), 1e-12)
+    T = h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is 2 (C h)[:2])
+    q = np.sum(T * h, axis=-1)
+    return q / np.maximum(2 * np.hypot(T[..., 0], T[..., 1]), 1e-12)
 
 
 def project_center(pose: CirclePose, K: np.ndarray) -> np.ndarray:

@@ -96,3 +96,24 @@ def test_refine_reaches_least_squares_minimum(seed, with_prior):
     assert got_cost <= want_cost * (1 + 1e-6)
     assert np.linalg.norm(got.center - want.center) * 1e3 < 5e-3
     assert math.degrees(normal_angle(got.normal, want.normal)) < 5e-3
+
+
+def test_batched_conics_and_distances_match_one_circle_at_a_time():
+    """circle_conics / conic_distances on a batch (refine's Jacobian columns) give each circle's own conic
+    and distances, also for normals near the x axis (where the in-plane basis switches reference)."""
+    from surgapp.vision.circle_pose import circle_conics
+    rng = np.random.default_rng(11)
+    normals = np.array([_unit(v) for v in rng.normal(size=(6, 3))] + [_unit([0.95, 0.1, -0.3])])
+    centres = np.column_stack([rng.uniform(-0.01, 0.01, (7, 2)), rng.uniform(0.04, 0.09, 7)])
+    px = rng.uniform(0, 800, (25, 2))
+    batch = circle_conics(centres, normals, RADIUS, K)
+    dists = conic_distances(batch, px)
+    assert batch.shape == (7, 3, 3) and dists.shape == (7, 25)
+    for c, n, C, d in zip(centres, normals, batch, dists):
+        one = circle_conic(CirclePose(c, n, RADIUS), K)
+        np.testing.assert_allclose(C, one, rtol=1e-9, atol=1e-12 * np.abs(one).max())
+        np.testing.assert_allclose(d, conic_distances(one, px), rtol=1e-9, atol=1e-9)
+    # a point on each circle is on its conic (closed form)
+    on = np.array([CirclePose(c, n, RADIUS).points(np.array([0.7]))[0] for c, n in zip(centres, normals)]) @ K.T
+    on = on[:, :2] / on[:, 2:]
+    assert np.all(np.abs([conic_distances(C, p[None])[0] for C, p in zip(batch, on)]) < 1e-6)
