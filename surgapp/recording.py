@@ -26,18 +26,23 @@ from typing import Any, Callable
 import numpy as np
 
 
+#: set while rerun is first imported, unless the user set them: its no-footer warning kept out of every run's
+#: output (our choice, above); and its allocator (mimalloc, also pyarrow's) returning freed pages at once rather
+#: than after its purge delay, which over a live run kept RSS creeping (bench/soak.py: markers-sim +0.72 -> +0.33
+#: MiB per 1,000 frames, the part outside glibc +0.53 -> +0.17; ~0.4 ms more CPU per frame in rerun's threads)
+_RERUN_IMPORT_ENV = {"RUST_LOG": "warn,re_log_encoding::rrd::file_sink=error", "MIMALLOC_PURGE_DELAY": "0"}
+
+
 def _import_rerun() -> Any:
-    """rerun, imported with its warning that a file has no footer (our choice, above) kept out of every run's
-    output.  rerun reads RUST_LOG once, when first imported; a RUST_LOG the user set wins, and child processes
-    (the viewer) do not inherit ours."""
-    user = os.environ.get("RUST_LOG")
-    if user is None:
-        os.environ["RUST_LOG"] = "warn,re_log_encoding::rrd::file_sink=error"
+    """rerun, imported with ``_RERUN_IMPORT_ENV``.  rerun reads RUST_LOG and mimalloc its options once, when the
+    library loads; what the user set wins, and child processes (the viewer) do not inherit ours."""
+    ours = {k: v for k, v in _RERUN_IMPORT_ENV.items() if k not in os.environ}
+    os.environ.update(ours)
     try:
         import rerun
     finally:
-        if user is None:
-            os.environ.pop("RUST_LOG", None)
+        for k in ours:
+            os.environ.pop(k, None)
     return rerun
 
 
