@@ -28,10 +28,12 @@ holder left: Python's objects stay flat (tests/core/test_recording_bounded.py), 
 +0.05 to +0.19, the session with its recording knocked out +0.2 to +0.3; what grows is allocators keeping freed
 pages, mostly outside glibc: rerun alone logging markers-sim's rows at 10 Hz grew +0.29 (second half +0.40)
 with mimalloc's default purge delay and -0.05 (0.00) with ``MIMALLOC_PURGE_DELAY=0``, its committed memory
-peaking at 14.5 MiB over 5,000 frames (a bound, not a rate).  Measured 2026-12-17 17:09, load 7-10 (other
-runs), ``--frames 2500 --only ours``: +0.72 MiB per 1,000 frames (second half +0.38) at 7.0 fps, of which glibc
-in use +0.05, glibc free but held +0.13, outside glibc +0.53: the target is not shown met; fits over 1,000-2,000
-frames scatter by about +-0.5 between runs, so the hour needs ``--minutes 60``.  ``--no-images`` runs both with no image
+peaking at 14.5 MiB over 5,000 frames (a bound, not a rate).  So surgapp imports rerun with
+``MIMALLOC_PURGE_DELAY=0`` (surgapp/recording.py; ~0.4 ms more CPU per frame in rerun's threads).  Measured
+2026-12-17 17:09-17:26, load 6-10 (other runs), ``--frames 2500 --only ours``: before +0.72 MiB per 1,000 frames
+(second half +0.38) at 7.0 fps, of which glibc in use +0.05, glibc free but held +0.13, outside glibc +0.53;
+with the purge delay 0 +0.33 (second half +0.11) at 8.3 fps, outside glibc +0.17: the target met in that run,
+but fits over 1,500 frames scatter by about +-0.5 between runs, so an hour's figure needs ``--minutes 60``.  ``--no-images`` runs both with no image
 logged (``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
 """
 
