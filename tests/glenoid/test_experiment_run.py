@@ -118,7 +118,9 @@ def test_tiny_run_navigation_follows_its_R_values(tiny_run):
     assert len(nav) == 1
     t = nav[0]
     assert t["outcome"] in (REACHED, FAILURE_FLAGGED)
-    assert outcome.results["training"]["factors"] == "standardized"  # the session's svm_factors
+    training = outcome.results["training"]  # the session's svm_factors, or the loaded model file's scaling
+    loaded = json.loads(Path(training["loaded_from"]).read_text()) if training["loaded_from"] else None
+    assert training["factors"] == ("standardized" if loaded is None or loaded["standardize"] else "raw")
     starts = {s["direction"]: s["R"] for s in t["R_at_stops"] if s["stop"] == 0}
     assert set(starts) == {0, 1}
     # every stop's R is the share of its frames (navigation_frames_trial0.csv) the SVM predicted accurate
