@@ -32,8 +32,11 @@ peaking at 14.5 MiB over 5,000 frames (a bound, not a rate).  So surgapp imports
 ``MIMALLOC_PURGE_DELAY=0`` (surgapp/recording.py; ~0.4 ms more CPU per frame in rerun's threads).  Measured
 2026-12-17 17:09-17:26, load 6-10 (other runs), ``--frames 2500 --only ours``: before +0.72 MiB per 1,000 frames
 (second half +0.38) at 7.0 fps, of which glibc in use +0.05, glibc free but held +0.13, outside glibc +0.53;
-with the purge delay 0 +0.33 (second half +0.11) at 8.3 fps, outside glibc +0.17: the target met in that run,
-but fits over 1,500 frames scatter by about +-0.5 between runs, so an hour's figure needs ``--minutes 60``.  ``--no-images`` runs both with no image
+with the purge delay 0 +0.33 (second half +0.11) at 8.3 fps, outside glibc +0.17; rerun at load 2-5 +0.53
+(second half +0.53) at 12.3 fps, outside glibc +0.06 but glibc free but held +0.43 (JPEG-sized buffers under
+the 128 KiB threshold fragmenting the heap); with the threshold at 32 KiB (surgapp/session/heap.py) +0.16
+(second half +0.29) at 11.6 fps, glibc free -0.11: the target met in that run, one run each; fits over 1,500
+frames scatter by about +-0.3, so an hour's figure needs ``--minutes 60``.  ``--no-images`` runs both with no image
 logged (``params.record_every`` past the run's length: poses, scalars, visuals and events are still recorded).
 """
 
