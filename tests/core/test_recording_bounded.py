@@ -63,12 +63,15 @@ def test_a_long_frame_loop_keeps_bounded_python_state(tmp_path):
     with Recorder(tmp_path / "r.rrd") as rec:
         rec.mirror(frames)
         rec.mirror_visuals(sink)
-        _frame_loop(rec, frames, sink, clock, 3 * WINDOW, rng, image)  # history compacted, caches settled
+        _frame_loop(rec, frames, sink, clock, 8 * WINDOW, rng, image)  # history compacted, caches settled
         counts = []
-        for _ in range(4):
+        for _ in range(5):
             _frame_loop(rec, frames, sink, clock, WINDOW, rng, image)
             counts.append(_objects_after(rec))
-    # settled, the loop still adds 30-110 a window (rerun's log path, slowing); a holder of one object per frame
-    # (a float appended to a list, as the markers evaluation had) adds 130 a window on top, 390 over three
+    # the first count's own flush allocates once (~+100 by the second count), so the windows are counted from the
+    # second; rerun's log path then adds ~20-60 blocks a window at a slowing rate (measured +111 to +174 over
+    # three); a holder of one object per frame (a float appended to a list, as the markers evaluation had) adds
+    # 130 a window on top (measured +676 over three with one float a frame held in FrameRegistry.set)
+    counts = counts[1:]
     growth = max(counts) - counts[0]
     assert growth < 3 * WINDOW, f"Python objects after each {WINDOW}-frame window: {counts} (+{growth})"
