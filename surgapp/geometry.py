@@ -167,6 +167,20 @@ def T_from_rvec_tvec(rvec, tvec) -> np.ndarray:
     return T
 
 
+def Ts_from_rvecs_tvecs(rvecs, tvecs) -> np.ndarray:
+    """``T_from_rvec_tvec`` of N poses at once (N, 4, 4), e.g. a calibration's per-view extrinsics: one rotation
+    call for all of them (scipy's ``Rotation`` costs ~20-40 us per call, whatever its length)."""
+    r = _as_float_array(rvecs, "rvecs").reshape(-1, 3)
+    t = _as_float_array(tvecs, "tvecs").reshape(-1, 3)
+    if len(r) != len(t):
+        raise FrameError(f"{len(r)} rotation vectors but {len(t)} translations")
+    if not (np.isfinite(r).all() and np.isfinite(t).all()):
+        raise FrameError("rvecs/tvecs contain NaN or infinite values (a failed solve?)")
+    T = np.tile(np.eye(4), (len(r), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = Rotation.from_rotvec(r).as_matrix(), t
+    return T
+
+
 def rvec_tvec_from_T(T) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV ``(rvec, tvec)``, each shape (3,) float64 (OpenCV functions accept that shape)."""
     T = validate_T(T)

@@ -148,7 +148,8 @@ def open_device(role: str, kind: str, table: dict, env: DeviceEnv) -> Any:
     if record is not None and not isinstance(record, str):
         raise ConfigError(f"devices.{role}.record: expected a folder path (string), got {record!r}")
     record_format = params.pop("record_format", "png") if kind == "camera" else "png"
-    if record_format not in ("png", "bmp"):
+    from surgapp.devices.record import IMAGE_FORMATS
+    if record_format not in IMAGE_FORMATS:
         raise ConfigError(f"devices.{role}.record_format: expected \"png\" (compressed) or \"bmp\" "
                           f"(uncompressed, for high frame rates), got {record_format!r}")
     module, attr = target.split(":")

@@ -170,10 +170,7 @@ class RecordingCamera(_Recorded, Camera):
 
     def __init__(self, inner: Camera, path: str | Path, image_format: str = "png") -> None:
         Camera.__init__(self, inner.role)
-        if image_format not in IMAGE_FORMATS:
-            raise ConfigError(f"devices.{inner.role}.record_format: {image_format!r} is not a recording image "
-                              f"format; use one of {', '.join(IMAGE_FORMATS)}")
-        self.image_format = image_format
+        self.image_format = image_format  # checked by open_device (and by CameraRecording when it is made)
         self._wrap(inner, path)
 
     frame = property(lambda self: self.inner.frame)

@@ -16,9 +16,9 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError
+from surgapp.geometry import Ts_from_rvecs_tvecs
 
 MODELS = ("pinhole", "rational", "fisheye")
 #: Fewest views calibrated from: with fewer, 9+ unknowns rest on too few independent board poses.
@@ -155,7 +155,7 @@ def _solve(objs: list[np.ndarray], imgs: list[np.ndarray], views: list[int], siz
     std_intrinsics = {"fx": float(std[0]), "fy": float(std[1]), "cx": float(std[2]), "cy": float(std[3]),
                       "dist": std[4:4 + len(dist)].tolist()}
     return CalibrationPass(np.asarray(K, dtype=np.float64), dist, float(rms), tuple(views),
-                           tuple(float(e) for e in np.asarray(per_view).ravel()), _poses(rvecs, tvecs),
+                           tuple(float(e) for e in np.asarray(per_view).ravel()), tuple(Ts_from_rvecs_tvecs(rvecs, tvecs)),
                            std_intrinsics)
 
 
@@ -186,14 +186,6 @@ def intrinsic_std_devs(objs: Sequence[np.ndarray], imgs: Sequence[np.ndarray], K
     return np.sqrt(np.clip(np.diag(cov), 0.0, None) * sigma2), np.sqrt(squared / counts)
 
 
-def _poses(rvecs: Sequence[np.ndarray], tvecs: Sequence[np.ndarray]) -> tuple[np.ndarray, ...]:
-    """Each view's 4x4 T_camera_board from OpenCV's rotation vectors and translations (one rotation call)."""
-    R = Rotation.from_rotvec(np.asarray(rvecs, dtype=np.float64).reshape(-1, 3)).as_matrix()
-    T = np.tile(np.eye(4), (len(R), 1, 1))
-    T[:, :3, :3], T[:, :3, 3] = R, np.asarray(tvecs, dtype=np.float64).reshape(-1, 3)
-    return tuple(T)
-
-
 def _solve_fisheye(o: list[np.ndarray], i: list[np.ndarray], views: list[int], size: tuple[int, int]) -> CalibrationPass:
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     objs = [p.reshape(-1, 1, 3).astype(np.float64) for p in o]
@@ -204,7 +196,7 @@ def _solve_fisheye(o: list[np.ndarray], i: list[np.ndarray], views: list[int], s
         proj, _ = cv2.fisheye.projectPoints(obj, r, t, K, D)
         per_view.append(float(np.sqrt(np.mean(np.sum((proj - img).reshape(-1, 2) ** 2, axis=1)))))
     return CalibrationPass(np.asarray(K, dtype=np.float64), np.asarray(D, dtype=np.float64).ravel(), float(rms),
-                           tuple(views), tuple(per_view), _poses(rvecs, tvecs), None)
+                           tuple(views), tuple(per_view), tuple(Ts_from_rvecs_tvecs(rvecs, tvecs)), None)
 
 
 def _cv_reason(exc: cv2.error) -> str:

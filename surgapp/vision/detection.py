@@ -175,14 +175,20 @@ def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     z = c[..., 0] + 1j * c[..., 1]
     e = z[:, _NEXT] - z
-    normal = 1j * e / np.maximum(np.abs(e), 1e-12)
-    nA, nB = normal[:, _PREV], normal
-    det = (nA.conjugate() * nB).imag
-    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+    gA, gB = _line_gains(e / np.maximum(np.abs(e), 1e-12))
     G = np.zeros((len(c), 4, 4), dtype=np.complex128)
     k = _CORNERS
-    G[:, k, _PREV], G[:, k, k] = -1j * nB / det, 1j * nA / det
+    G[:, k, _PREV], G[:, k, k] = gA, gB
     return np.stack([G.real, G.imag], axis=2).reshape(len(c), 8, 4)
+
+
+def _line_gains(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """How corner k (x + iy), where line k - 1 meets line k (unit directions (M, 4) complex), moves per px the
+    line into it (gA) or out of it (gB) moves along its normal, the other line staying put."""
+    nA, nB = 1j * direction[:, _PREV], 1j * direction
+    det = (nA.conjugate() * nB).imag
+    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+    return -1j * nB / det, 1j * nA / det
 
 
 def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray, sigma2: np.ndarray,
@@ -193,10 +199,7 @@ def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray
     centre by sigma2 / ss (independent).  A line moved by e (along its normal) at a corner moves the corner by
     e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle."""
     M = len(zc)
-    nA, nB = 1j * direction[:, _PREV], 1j * direction  # normals of the lines into and out of each corner
-    det = (nA.conjugate() * nB).imag
-    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
-    gA, gB = -1j * nB / det, 1j * nA / det
+    gA, gB = _line_gains(direction)
     sA = ((zc - centre[:, _PREV]) * direction[:, _PREV].conjugate()).real
     sB = ((zc - centre) * direction.conjugate()).real
     G = np.zeros((M, 4, 8), dtype=np.complex128)  # corner k (x + iy) per line offset (0-3) and angle (4-7)

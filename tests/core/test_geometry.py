@@ -77,6 +77,22 @@ def test_rvec_bad_input():
         g.T_from_rvec_tvec([np.nan, 0, 0], [0, 0, 0])
 
 
+def test_many_rvecs_tvecs_at_once_against_opencv():
+    """OpenCV's per-view (rvec (3, 1), tvec (3, 1)) lists, as calibrateCamera returns them."""
+    rng = np.random.default_rng(6)
+    rvecs, tvecs = [rng.normal(size=(3, 1)) for _ in range(7)], [rng.normal(size=(3, 1)) for _ in range(7)]
+    T = g.Ts_from_rvecs_tvecs(rvecs, tvecs)
+    assert T.shape == (7, 4, 4)
+    for Tk, r, t in zip(T, rvecs, tvecs):
+        np.testing.assert_allclose(Tk[:3, :3], cv2.Rodrigues(r)[0], atol=1e-12)
+        np.testing.assert_allclose(Tk[:3, 3], t.ravel())
+        np.testing.assert_array_equal(Tk[3], [0, 0, 0, 1])
+    with pytest.raises(FrameError, match="2 rotation vectors but 1 translations"):
+        g.Ts_from_rvecs_tvecs(rvecs[:2], tvecs[:1])
+    with pytest.raises(FrameError, match="NaN"):
+        g.Ts_from_rvecs_tvecs([[np.nan, 0, 0]], [[0, 0, 0]])
+
+
 def test_rotation_error_closed_form():
     assert g.rotation_error_deg(rot_z(0.0), rot_z(math.radians(37))) == pytest.approx(37, abs=1e-9)
     assert g.rotation_error_deg(np.eye(3), rot_z(math.pi)) == pytest.approx(180, abs=1e-9)
