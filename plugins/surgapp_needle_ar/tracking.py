@@ -185,12 +185,12 @@ class NeedleTracker:
             # a cut arc: the closed form is ill-conditioned (10-30 deg off at 100-150 deg of arc); start from
             # its candidate nearest the prediction (or the prediction itself) and refine on the points with the
             # prediction as prior
-            pred = hyp.predict(stamp, moving=False)
-            start = dataclasses.replace(pred.pose, radius=self.needle.radius)
             if cut in UNMEASURED:
                 # the centre line is not the wire's axis (a nearly edge-on needle's band wraps round on itself):
                 # refined on it the poses were 15-22 mm off, the track's constant-velocity prediction 11-34 mm
                 return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+            pred = hyp.predict(stamp, moving=False)
+            start = dataclasses.replace(pred.pose, radius=self.needle.radius)
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
