@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from surgapp.errors import ConfigError
 from surgapp.vision.so3 import right_jacobian
@@ -116,7 +115,7 @@ class PoseKalmanFilter:
     def _correct(self, T: np.ndarray, covariance: np.ndarray | None) -> None:
         z = np.zeros((6, 1))
         z[:3, 0] = T[:3, 3]
-        z[3:, 0] = Rotation.from_matrix(self.anchor.T @ T[:3, :3]).as_rotvec()
+        z[3:, 0] = _rotvec(self.anchor.T @ T[:3, :3])
         if covariance is not None:
             C = np.asarray(covariance, dtype=float)
             R = np.zeros((6, 6))
@@ -124,7 +123,7 @@ class PoseKalmanFilter:
             R[:3, 3:], R[3:, :3] = C[3:, :3], C[:3, 3:]
             # rvec errors -> rotation errors about the camera axes (left Jacobian) -> about the anchor's axes
             Ra = np.eye(6)
-            rvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+            rvec = _rotvec(T[:3, :3])
             Ra[3:, 3:] = self.anchor.T @ right_jacobian(rvec).T
             R = Ra @ R @ Ra.T
         else:
@@ -138,7 +137,7 @@ class PoseKalmanFilter:
     def _reanchor(self) -> None:
         """Fold the state's rotation into the anchor so that the filtered rotation vector stays near zero."""
         s = self.kf.statePost.copy()
-        self.anchor = self.anchor @ Rotation.from_rotvec(s[3:6, 0]).as_matrix()
+        self.anchor = self.anchor @ cv2.Rodrigues(s[3:6, 0])[0]
         s[3:6, 0] = 0.0
         self.kf.statePost = s
         T = np.eye(4)
@@ -150,3 +149,9 @@ class PoseKalmanFilter:
         since = 0.0 if self.last_measurement is None else max(float(stamp) - self.last_measurement, 0.0)
         velocity = self.kf.statePost[6:, 0].copy() if self.T is not None else np.zeros(6)
         return FilteredPose(None if self.T is None else self.T.copy(), status, since, velocity)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (3,) of a rotation matrix (``cv2.Rodrigues``: ~10x cheaper per call than scipy's
+    ``Rotation``, which cost ~0.4 ms per step in the needle tracker's two filters)."""
+    return cv2.Rodrigues(np.ascontiguousarray(R, dtype=np.float64))[0][:, 0]
