@@ -74,12 +74,31 @@ def _hue(r: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(b > g, 360.0 - theta, theta).astype(np.float32)
 
 
-def green_mask(bgr: np.ndarray, th: Thresholds) -> np.ndarray:
+class Scratch:
+    """Reused uint8 planes for the colour test (one per tracker).  A frame's channel planes and comparison
+    masks are ~0.5 MB each at 800 x 600; allocated afresh every frame they cost more in page faults than the
+    work done in them (cv2.split of a full frame: 2.8 ms allocating, 0.06 ms into these planes)."""
+
+    def __init__(self) -> None:
+        self._planes = np.zeros((5, 0, 0), np.uint8)
+
+    def planes(self, shape: tuple[int, int]) -> list[np.ndarray]:
+        """Five (h, w) uint8 views (contents undefined), grown when a larger frame comes."""
+        h, w = shape
+        if self._planes.shape[1] < h or self._planes.shape[2] < w:
+            self._planes = np.empty((5, max(h, self._planes.shape[1]), max(w, self._planes.shape[2])), np.uint8)
+        return [self._planes[k, :h, :w] for k in range(5)]
+
+
+def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) -> np.ndarray:
     """uint8 mask (255 = needle colour) by the HSI thresholds."""
-    b, g, r = cv2.split(bgr)
+    b, g, r, c1, c2 = (scratch or Scratch()).planes(bgr.shape[:2])
+    cv2.split(bgr, [b, g, r])
     mask = np.zeros(bgr.shape[:2], np.uint8)
     if th.h_max <= 180 and th.h_min >= 60:
-        cand = cv2.findNonZero(cv2.bitwise_and(cv2.compare(g, r, cv2.CMP_GT), cv2.compare(g, b, cv2.CMP_GE)))
+        cv2.compare(g, r, cv2.CMP_GT, c1)
+        cv2.compare(g, b, cv2.CMP_GE, c2)
+        cand = cv2.findNonZero(cv2.bitwise_and(c1, c2, c1))
         if cand is None:
             return mask
         cand = cand.reshape(-1, 2)
@@ -98,13 +117,14 @@ def green_mask(bgr: np.ndarray, th: Thresholds) -> np.ndarray:
 
 
 def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] | None = None, *,
-            touching: tuple[int, int, int, int] | None = None) -> Segmentation:
+            touching: tuple[int, int, int, int] | None = None, scratch: Scratch | None = None) -> Segmentation:
     """Green pixels of the components of at least ``th.min_area_px`` inside ``window`` (full image if None);
-    with ``touching``, only the components with a pixel in that box (the start-up area a needle passes)."""
+    with ``touching``, only the components with a pixel in that box (the start-up area a needle passes).
+    ``scratch``: planes reused from frame to frame (see ``Scratch``)."""
     h, w = bgr.shape[:2]
     window = (0, 0, w, h) if window is None else clip_window(window, (w, h))
     x0, y0, x1, y1 = window
-    full = green_mask(bgr[y0:y1, x0:x1], th)
+    full = green_mask(bgr[y0:y1, x0:x1], th, scratch)
     # the components are labelled inside the green pixels' bounding box only (a needle is a small part of a
     # frame; labelling and listing the whole window cost ~6 ms of an 800x600 frame)
     bx, by, bw, bh = cv2.boundingRect(full)
