@@ -27,7 +27,7 @@ from .datasets import DATASETS, resolve_datasets  # light: the conditions as pla
 CONFIGURATIONS = ("KAZE-EPnP", "KAZE-SQPnP", "SIFT-EPnP", "SIFT-SQPnP")
 EXECUTORS = ("serial", "process", "dask")
 #: surgapp_glenoid.protocol.SVM_FACTORS (the predictor's factor scaling), named here for the same reason
-SVM_FACTORS = ("raw", "standardized")
+SVM_FACTORS = ("raw", "standardized", "relative")
 
 
 def _load_algorithm() -> None:
@@ -83,8 +83,10 @@ class GlenoidPlugin(Plugin):
         Param("train_fraction", float, 0.2, "stratified share of that cell used for training", min=0.01, max=0.9),
         Param("svm_model", str, "", "load this SVM model file (JSON) instead of training"),
         Param("svm_factors", str, "raw", "factor scaling of the SVM that filters and navigates: 'raw' = the paper's "
-              "(f3 clipped only), 'standardized' = every factor z-scored on the training rows; the other is reported "
-              "as the ablation", choices=SVM_FACTORS),
+              "(f3 clipped only), 'standardized' = every factor z-scored on the training rows and clipped into their "
+              "range, 'relative' = standardized with f1 as the share of the target model's features that are inliers "
+              "(carries to other targets); the raw one (or, for raw, the relative one) is reported as the ablation",
+              choices=SVM_FACTORS),
         Param("workspace_from", str, "", "reuse the workspace sampling of this earlier run directory (same "
               "conditions and seed) instead of sampling again; training, tables and navigation run afresh"),
         Param("workspace_resample", list, [], "datasets to sample afresh although workspace_from has them "

@@ -33,7 +33,7 @@ from .experiment import (BatchResult, BatchSpec, CameraModel, ErrorSources, Fram
                          RegistrationResult, SceneSpec, View, as_tuple, register_unit, sample_batch, target_model_for,
                          keep_worlds)
 from .navigation import Evaluation, FAILURE_FLAGGED, Trial, navigate
-from .quality import QualityPredictor, stratified_training_split
+from .quality import FACTOR_SCALINGS, QualityPredictor, stratified_training_split
 from .records import FrameRecord, to_arrays
 from .workspace import SamplingGrid, Position, T_A_cam, approach_frame, plan_reach, positions
 
@@ -48,12 +48,15 @@ NAV_CONDITIONS = ("dataset", "lighting")
 #: "configuration" is the pipeline configuration (its Table I column), whose data spans all datasets.
 TRAIN_ALL = "all"
 
-#: ``params.svm_factors``: the factor scaling of the SVM that filters the tables and drives navigation.  "raw" is
-#: the paper's (III-D: only f3 is clipped); "standardized" z-scores every factor on the training rows first.  With
+#: ``params.svm_factors``: the factor scaling of the SVM that filters the tables and drives navigation
+#: (quality.FACTOR_SCALINGS; the module docstring there says why).  "raw" is the paper's (III-D: only f3 is
+#: clipped); "standardized" z-scores every factor on the training rows (clipped into their range) first: with
 #: raw factors scikit-learn's RBF width (gamma = "scale", from the pooled variance of all entries) is set by f1's
 #: spread (tens to hundreds of inliers) and f2 (mm) and f3 (px) hardly move the kernel, so the SVM is close to a
-#: cut on the inlier count, which changes several-fold from frame to frame at one position (lamp, gain, noise).
-SVM_FACTORS = ("raw", "standardized")
+#: cut on the inlier count, which changes several-fold from frame to frame at one position (lamp, gain, noise);
+#: "relative" is standardized with f1 as the share of the target model's features that are inliers, so that a
+#: model trained on one target carries to a target with less (or more) texture.
+SVM_FACTORS = FACTOR_SCALINGS
 
 #: Layer index of a re-sampled path's first stop: stop s of a trial's path is recorded as layer PATH_LAYER + s,
 #: apart from the workspace grid's layers (0, 1, ...).
@@ -140,6 +143,7 @@ class Protocol:
         self.timings: dict[str, float] = {}
         self.registrations: dict[str, RegistrationResult] = {}  # dataset name -> its board's registration
         self.loaded_model: QualityPredictor | None = None
+        self._target_sizes: dict[str, int] = {}  # "dataset/detector" -> its target model's feature count
         if svm_model:  # fail before hours of sampling, not after
             from .factors import FACTOR_NAMES
             self.loaded_model = QualityPredictor.load(svm_model, feature_names=FACTOR_NAMES, f3_clip_px=ransac_px)
@@ -187,6 +191,7 @@ class Protocol:
             for conf in self.configurations:
                 det = conf.split("-")[0]
                 out[f"{ds.name}/{det}"] = target_model_for(ds, det).n_features
+        self._target_sizes.update(out)
         return out
 
     def reach(self, items: list[Position]) -> list[View]:
@@ -291,23 +296,29 @@ class Protocol:
             self.loaded_model = self._shipped_model()
             if self.log is not None:
                 self.log.warning(fallback)
+        Xall = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])
+        mf_all = self.model_features(records)
         if self.loaded_model is not None:
             model = self.loaded_model
             train_idx = np.empty(0, int)
+            X_tr, y_tr, mf_tr = model.training_rows()
         else:
             tr, _ = stratified_training_split(y, self.train_fraction, seed=self.seed)
             train_idx = idx[tr]
-            X = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])[train_idx]
-            model = QualityPredictor(C=1.0, standardize=self.svm_factors == "standardized",
-                                     f3_clip_px=self.ransac_px).fit(X, arr["accurate"][train_idx])
-        Xall = np.column_stack([arr["f1"], arr["f2"], arr["f3"]])
-        ablation = QualityPredictor(C=1.0, standardize=not model.standardize, f3_clip_px=self.ransac_px)
-        ablation.fit(Xall[train_idx] if len(train_idx) else model._X,
-                     arr["accurate"][train_idx] if len(train_idx) else model._y)
+            X_tr, y_tr, mf_tr = Xall[train_idx], arr["accurate"][train_idx], mf_all[train_idx]
+            model = QualityPredictor.with_scaling(self.svm_factors, C=1.0, f3_clip_px=self.ransac_px)
+            model.fit(X_tr, y_tr, mf_tr)
+        # the ablation: the paper's raw factors, or (when the predictor is raw) the relative ones
+        ablation = QualityPredictor.with_scaling("raw" if model.variant != "raw" else "relative", C=1.0,
+                                                 f3_clip_px=self.ransac_px)
+        if ablation.relative_f1 and mf_tr is None:  # a loaded raw model's rows do not say their target's size
+            ablation = QualityPredictor.with_scaling("standardized", C=1.0, f3_clip_px=self.ransac_px)
+        ablation.fit(X_tr, y_tr, mf_tr if ablation.relative_f1 else None)
         info = {"dataset": self.train_dataset, "configuration": self.train_configuration,
-                "fraction": self.train_fraction, "factors": model.variant,
-                "n_train": int(len(train_idx)) if len(train_idx) else len(model._y),
-                "n_cell_poses": int(len(idx)), "accurate_share": float(y.mean()) if len(y) else math.nan,
+                "fraction": self.train_fraction, "factors": model.variant, "range_clip": model.range_clip,
+                "n_train": int(len(y_tr)), "n_cell_poses": int(len(idx)),
+                "accurate_share": float(y.mean()) if len(y) else math.nan,
+                "target_model_features": dict(sorted(self._target_sizes.items())),
                 "loaded_from": self.svm_model or (str(SHIPPED_MODEL) if fallback else None),
                 "fallback": fallback or None}
         if self.loaded_model is not None:
@@ -324,17 +335,28 @@ class Protocol:
             raise ConfigError(f"too few poses to train the quality SVM, and the shipped model cannot stand in: {exc}; "
                               f"set params.svm_model to a model trained with these settings") from None
 
-    @staticmethod
-    def predict(records: list[FrameRecord], model: QualityPredictor, train_idx: np.ndarray) -> list[FrameRecord]:
+    def predict(self, records: list[FrameRecord], model: QualityPredictor, train_idx: np.ndarray) -> list[FrameRecord]:
         """Records with SVM labels and decisions on every returned pose (training rows flagged)."""
         ok = [i for i, r in enumerate(records) if r.ok]
         out = list(records)
         train = set(int(i) for i in train_idx)
         if ok:
             X = np.array([[records[i].f1, records[i].f2, records[i].f3] for i in ok])
-            labels, dec = model.predict_with_decision(X)
+            mf = self.model_features([records[i] for i in ok]) if model.relative_f1 else None
+            labels, dec = model.predict_with_decision(X, mf)
             for j, i in enumerate(ok):
                 out[i] = replace(records[i], predicted=int(labels[j]), decision=float(dec[j]), in_training=i in train)
+        return out
+
+    def model_features(self, records: Sequence[FrameRecord]) -> np.ndarray:
+        """Per record: the feature count of its dataset's target model for its configuration's detector (the
+        relative f1's divisor)."""
+        out = np.empty(len(records))
+        for i, r in enumerate(records):
+            key = f"{r.dataset}/{r.configuration.split('-')[0]}"
+            if key not in self._target_sizes:
+                self._target_sizes[key] = target_model_for(self.dataset(r.dataset), key.split("/")[1]).n_features
+            out[i] = self._target_sizes[key]
         return out
 
     # ------------------------------------------------------------------ navigation

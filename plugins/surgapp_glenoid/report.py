@@ -119,6 +119,11 @@ def _training_md(results: dict) -> str:
         out.append(f"Model trained on {tr.get('n_train')} poses of {tr.get('dataset')}/{tr.get('configuration')} "
                    f"({_fmt(100 * tr['accurate_share'] if tr.get('accurate_share') is not None else None, 0)} % "
                    f"accurate)  \n")
+    if tr.get("factors"):
+        sizes = ", ".join(f"{k} {v}" for k, v in (tr.get("target_model_features") or {}).items())
+        out.append(f"Factor scaling: {tr['factors']}" + (
+            f" (f1 divided by the target model's feature count: {sizes})" if tr["factors"] == "relative" else "")
+            + (", each factor clipped into the training rows' range" if tr.get("range_clip") else "") + "  \n")
     rates = (results.get("analysis") or {}).get("pose_rate") or {}
     feats = results.get("features") or {}
     rows = [{"cell": k, "pose_rate": v, **feats.get(k, {})} for k, v in rates.items()]
@@ -166,7 +171,9 @@ def markdown_report(results: dict) -> str:
         out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
     out.append(_training_md(results))
     factors = results.get("training", {}).get("factors", "raw")
-    setting = "raw factors: the paper's setting" if factors == "raw" else f"{factors} factors"
+    setting = {"raw": "raw factors: the paper's setting",
+               "relative": "relative factors: f1 as the share of the target model's features, z-scored"}.get(
+        factors, f"{factors} factors")
     out.append(f"\n## Table I — median error, baseline vs filtered (SVM on {setting})\n\n")
     out.append(markdown_table(results["table1"], T1_COLS))
     out.append("\n## Table II — precision at matched recall vs the Weighted Random Guesser\n\n")
@@ -200,7 +207,7 @@ def markdown_report(results: dict) -> str:
             continue
         tgt, paper = PAPER_TARGETS.get(k, (None, None))
         out.append(f"| {k} | {_fmt(v, 3)} | {'>= ' + _fmt(tgt) if tgt is not None else ''} | {_fmt(paper, 3)} |\n")
-    other = "raw" if factors == "standardized" else "standardized"
+    other = next((k.removeprefix("ablation_") for k in results if k.startswith("ablation_")), "")
     abl = results.get(f"ablation_{other}", {}).get("summary")
     if abl:
         out.append(f"\n### Ablation: the SVM on {other} factors\n\n")

@@ -5,6 +5,7 @@ run's sampling reproduces its tables."""
 from __future__ import annotations
 
 import json
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -120,7 +121,9 @@ def test_tiny_run_navigation_follows_its_R_values(tiny_run):
     assert t["outcome"] in (REACHED, FAILURE_FLAGGED)
     training = outcome.results["training"]  # the session's svm_factors, or the loaded model file's scaling
     loaded = json.loads(Path(training["loaded_from"]).read_text()) if training["loaded_from"] else None
-    assert training["factors"] == ("standardized" if loaded is None or loaded["standardize"] else "raw")
+    session = tomllib.loads((SESSIONS / "glenoid-sim.toml").read_text())["params"]["svm_factors"]
+    # a version-1 file (no "factors" key) is raw: version-1 standardized files are refused
+    assert training["factors"] == (loaded.get("factors", "raw") if loaded else session)
     starts = {s["direction"]: s["R"] for s in t["R_at_stops"] if s["stop"] == 0}
     assert set(starts) == {0, 1}
     # every stop's R is the share of its frames (navigation_frames_trial0.csv) the SVM predicted accurate

@@ -88,16 +88,77 @@ def test_f3_is_clipped_before_the_svm():
     np.testing.assert_allclose(pred.decision_function(far), pred.decision_function(at_clip))
 
 
-@pytest.mark.parametrize("standardize", [False, True])
-def test_json_round_trip_reproduces_decisions(tmp_path, standardize):
+@pytest.mark.parametrize("scaling", ["raw", "standardized", "relative"])
+def test_json_round_trip_reproduces_decisions_and_records_the_scaling(tmp_path, scaling):
     X, y = _factor_data()
-    pred = QualityPredictor(standardize=standardize, f3_clip_px=6.0).fit(X, y)
+    mf = np.where(np.arange(len(y)) % 2, 600.0, 2400.0)   # rows from two targets
+    pred = QualityPredictor.with_scaling(scaling, f3_clip_px=6.0).fit(X, y, mf if scaling == "relative" else None)
     path = pred.save(tmp_path / "svm.json")
-    text = path.read_text()
-    assert json.loads(text)["feature_names"] == list(FACTOR_NAMES)
+    doc = json.loads(path.read_text())
+    assert doc["feature_names"] == list(FACTOR_NAMES)
+    assert doc["factors"] == scaling and doc["range_clip"] == (scaling != "raw")
+    assert (doc["train_range"] is None) == (scaling == "raw") and doc["relative_f1"] == (scaling == "relative")
     back = QualityPredictor.load(path, f3_clip_px=6.0)
-    np.testing.assert_array_equal(back.decision_function(X), pred.decision_function(X))
-    assert back.standardize == standardize and back.C == 1.0
+    args = (X, mf) if scaling == "relative" else (X,)
+    np.testing.assert_array_equal(back.decision_function(*args), pred.decision_function(*args))
+    assert back.variant == scaling and back.range_clip == pred.range_clip and back.C == 1.0
+    far = X[np.argmax(X[:, 0])].copy()
+    far[0] *= 5   # beyond the training range: the clip must act on the loaded model exactly as trained
+    np.testing.assert_array_equal(back.decision_function(far[None], *args[1:2] and [2400.0]),
+                                  pred.decision_function(far[None], *args[1:2] and [2400.0]))
+
+
+def test_the_range_clip_is_applied_as_the_file_says(tmp_path):
+    """A standardized model saved without the clip is loaded without it, one with the clip with it; a file whose
+    recorded range was edited, or an old (version 1) standardized file that does not record the clip, is refused."""
+    X, y = _factor_data()
+    far = X[np.argmax(X[:, 0])].copy()
+    far[0] *= 5
+    unclipped = QualityPredictor(standardize=True, range_clip=False, f3_clip_px=6.0).fit(X, y)
+    clipped = QualityPredictor(standardize=True, f3_clip_px=6.0).fit(X, y)
+    assert unclipped.decision_function(far[None])[0] != pytest.approx(clipped.decision_function(far[None])[0])
+    for pred, name in ((unclipped, "u.json"), (clipped, "c.json")):
+        back = QualityPredictor.load(pred.save(tmp_path / name))
+        assert back.range_clip == pred.range_clip
+        assert back.decision_function(far[None])[0] == pytest.approx(pred.decision_function(far[None])[0])
+    doc = json.loads((tmp_path / "c.json").read_text())
+    doc["train_range"][1][0] *= 2
+    (tmp_path / "edited.json").write_text(json.dumps(doc))
+    with pytest.raises(QualityModelError, match="training range does not match"):
+        QualityPredictor.load(tmp_path / "edited.json")
+    doc = json.loads((tmp_path / "c.json").read_text())
+    doc["version"] = 1
+    (tmp_path / "v1.json").write_text(json.dumps(doc))
+    with pytest.raises(QualityModelError, match="version-1 model on standardized factors"):
+        QualityPredictor.load(tmp_path / "v1.json")
+
+
+def test_relative_f1_carries_a_model_to_a_target_with_less_texture():
+    """The case that decided the shipped model's factors: accuracy set by the spread f2 and by the share of the
+    target's features recovered; a target with a quarter of the texture gives a quarter of the inliers in the same
+    view.  Trained on the rich target, the count-based SVM calls the poor target's accurate poses inaccurate; the
+    relative f1 (inliers / target model features) judges both targets alike.  Closed-form data, no simulation."""
+    rng = np.random.default_rng(4)
+    n = 800
+    y = (rng.random(n) < 0.5).astype(int)
+    share = np.where(y, rng.uniform(0.04, 0.12, n), rng.uniform(0.005, 0.03, n))   # of the target's features
+    f2 = np.where(y, rng.uniform(12, 30, n), rng.uniform(6, 24, n))              # a weaker cue (mm)
+    f3 = rng.uniform(0.3, 1.0, n)
+    rich, poor = 2400.0, 600.0
+    X_rich = np.column_stack([share * rich, f2, f3])
+    X_poor = np.column_stack([share * poor, f2, f3])
+    tr = np.arange(0, n, 5)
+    counts = QualityPredictor(standardize=True, f3_clip_px=6.0).fit(X_rich[tr], y[tr])
+    relative = QualityPredictor.with_scaling("relative", f3_clip_px=6.0).fit(X_rich[tr], y[tr], rich)
+    te = np.setdiff1d(np.arange(n), tr)
+    # on the training target, the relative f1 is the count over a constant: z-scored, the same SVM
+    np.testing.assert_allclose(relative.decision_function(X_rich[te], rich), counts.decision_function(X_rich[te]))
+    accurate_poor = te[y[te] == 1]
+    assert counts.predict(X_poor[accurate_poor]).mean() < 0.5
+    assert relative.predict(X_poor[accurate_poor], poor).mean() > 0.9
+    assert np.mean(relative.predict(X_poor[te], poor) == y[te]) > 0.9 > np.mean(counts.predict(X_poor[te]) == y[te])
+    with pytest.raises(ConfigError, match="target model's size"):
+        relative.predict(X_poor[:3])
 
 
 def test_layout_and_clip_mismatch_are_refused(tmp_path):
@@ -126,7 +187,7 @@ def test_tampered_or_bad_files_are_refused(tmp_path):
     with pytest.raises(QualityModelError, match="not a JSON"):
         QualityPredictor.load(tmp_path / "junk.json")
     (tmp_path / "other.json").write_text('{"format": "something else"}')
-    with pytest.raises(QualityModelError, match="not a version-1"):
+    with pytest.raises(QualityModelError, match="not a version-2"):
         QualityPredictor.load(tmp_path / "other.json")
     narrow = dict(json.loads(path.read_text()))
     narrow["probe_X"] = [row[:2] for row in narrow["probe_X"]]
