@@ -16,16 +16,15 @@ propagated to the tip: the pen says when it is not to be trusted.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from surgapp.errors import ConfigError
 from surgapp.geometry import invert
-from surgapp.vision.detection import (corner_line_jacobian, debias_marker_corners, make_detector, marker_bits,
-                                      refine_markers_on_edges)
-from surgapp.vision.pnp import PnPError, solve_pnp_both
+from surgapp.vision.detection import MarkerFit, corner_line_jacobian, fit_markers, make_detector, marker_bits
+from surgapp.vision.pnp import PnPError, modelled_pose_covariance, point_covariance, refine_pose, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
 
@@ -55,6 +54,17 @@ class TrackerSettings:
     # and its margins), so a marker seen 70 deg oblique has ~0.6; smaller outlines are speckle, not markers
     roi_min_perimeter_rate: float = 0.15
     debias: bool = True  # correct the edge shift measured on each marker's border (``debias_marker_corners``)
+    # while tracking: no ArUco detection; the model's markers projected at the pose predicted from the last two
+    # (constant velocity) are fitted on their edges where they are, each checked by its bits, and the pose refined
+    # from the prediction; detection (region, then full frame) when fewer than ``predict_min_markers`` pass or the
+    # fit's RMS exceeds ``predict_max_rms_px``
+    predict: bool = True
+    predict_min_markers: int = 2
+    predict_max_rms_px: float = 0.5
+    predict_max_bit_errors: int = 1  # of a marker's (n + 2)^2 cells (border and bits) read on the wrong side
+    # while tracking, each marker's edge shift (a property of the imaging, not of the pose) and its bits are
+    # measured when it comes into view and then every ``remeasure_every`` frames; between, its last shift is used
+    remeasure_every: int = 4
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,7 @@ class Track:
     roi: tuple[int, int, int, int] | None  # x0, y0, x1, y1 of the search region (None: full frame)
     fallback: bool  # the region missed the pen and the full frame was searched
     reason: str = ""
+    predicted: bool = False  # no detection: the markers were fitted where the predicted pose projects them
 
     @property
     def found(self) -> bool:
@@ -90,6 +101,7 @@ class PenTracker:
     def __init__(self, model: PenModel, K: np.ndarray, dist: np.ndarray, settings: TrackerSettings = TrackerSettings()):
         self.model, self.settings = model, settings
         self.K, self.dist = np.asarray(K, dtype=float), np.asarray(dist, dtype=float).ravel()
+        self._dist_or_none = self.dist if np.any(self.dist != 0) else None  # the edge fit skips undistortion
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, model.dictionary))
         # With edge refinement OpenCV's own corner refinement is wasted work: the edges start from the contour.
         refine = "none" if settings.refine == "edges" else settings.refine
@@ -97,6 +109,8 @@ class PenTracker:
         self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window,
                                       settings.roi_min_perimeter_rate)
         self.bits = {m: marker_bits(d, m) for m in model.ids}
+        self._bits = np.array([self.bits[m] for m in model.ids])  # by model row
+        self._cos_oblique = float(np.cos(np.radians(settings.max_oblique_deg)))
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
@@ -104,16 +118,27 @@ class PenTracker:
         # each marker's pose in the pen frame (for single-marker poses)
         self.T_pen_marker = {m: _marker_frame(c, model.marker_size) for m, c in zip(model.ids, model.corners)}
         self.previous: np.ndarray | None = None
+        self.before: np.ndarray | None = None  # the pose one frame before ``previous`` (for the prediction)
+        # per model row: the last measured edge shift (px), its variance, and the frames since (None: unmeasured)
+        self._shift = np.zeros(len(model.ids))
+        self._shift_var = np.zeros(len(model.ids))
+        self._shift_age = np.full(len(model.ids), 1 << 30)
         # the tip's own uncertainty in the pen frame (pivot calibration's least squares), when the model has it
         self.tip_cov_pen = _tip_covariance_of(model)
 
     def reset(self) -> None:
-        self.previous = None
+        self.previous = self.before = None
+        self._shift_age[:] = 1 << 30
 
     def __call__(self, image: np.ndarray, prior: np.ndarray | None = None) -> Track:
         """Track in one image (BGR or gray).  ``prior`` (T_camera_pen, e.g. a filter's prediction) centres the
         search region; the previous pose is used when None."""
         t0 = time.perf_counter()
+        if self.settings.predict and (prior is not None or self.before is not None):
+            track = self._predicted(image, self._prediction() if prior is None else prior, prior is not None)
+            if track is not None:
+                self.before, self.previous = self.previous, track.T
+                return _with_ms(track, 1000 * (time.perf_counter() - t0))
         prior = self.previous if prior is None else prior
         roi = self._roi(prior, image.shape[1], image.shape[0]) if self.settings.roi and prior is not None else None
         scale = self._decimation(prior) if roi is not None else 1
@@ -124,10 +149,80 @@ class PenTracker:
             fallback = True
         refine = self._edge_refiner(gray, origin, 3.0 * scale) if self.settings.refine == "edges" and ids else None
         track = self._pose(ids, corners, prior, roi, fallback, refine)
-        self.previous = track.T if track.found else None
+        self.before, self.previous = (self.previous, track.T) if track.found else (None, None)
         return _with_ms(track, 1000 * (time.perf_counter() - t0))
 
     # ------------------------------------------------------------------ steps
+
+    def _prediction(self) -> np.ndarray:
+        """T_camera_pen one frame on at the last two poses' velocity (the previous pose when there is one)."""
+        if self.before is None:
+            return self.previous
+        T = np.empty((4, 4))
+        T[3] = _LAST_ROW
+        R1 = self.previous[:3, :3]
+        T[:3, :3] = R1 @ self.before[:3, :3].T @ R1
+        T[:3, 3] = 2 * self.previous[:3, 3] - self.before[:3, 3]
+        return T
+
+    def _predicted(self, image: np.ndarray, T: np.ndarray, given: bool = False) -> Track | None:
+        """The pose without detection: the markers facing the camera at pose ``T`` (within ``max_oblique_deg``)
+        projected, fitted on their edges there, kept when the fit holds and their bits read as the model's,
+        then Gauss-Newton from ``T``.  None (detect instead) when fewer than ``predict_min_markers`` pass or the
+        fit's RMS is above ``predict_max_rms_px``.  The bits are read when a marker's edge shift is due to be
+        measured again, and always for a ``given`` pose (the caller's: it may be anywhere); between, this
+        tracker's own predictions from poses that passed are checked by their edges and the fit's RMS."""
+        s = self.settings
+        R, t = T[:3, :3], T[:3, 3]
+        p = self.centres @ R.T + t
+        facing = -np.einsum("ij,ij->i", self.normals @ R.T, p) >= self._cos_oblique * np.sqrt(np.einsum("ij,ij->i", p, p))
+        rows = np.flatnonzero(facing)
+        if len(rows) < s.predict_min_markers or np.any(p[rows, 2] <= 0):
+            return None
+        rvec = cv2.Rodrigues(R)[0]
+        tvec = t.reshape(3, 1).copy()
+        c = cv2.projectPoints(self.model.corners[rows].reshape(-1, 3), rvec, tvec, self.K, self.dist)[0].reshape(-1, 4, 2)
+        h, w = image.shape[:2]
+        lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
+        if lo[0] < 8 or lo[1] < 8 or hi[0] > w - 9 or hi[1] > h - 9:
+            return None  # near the image's border: detection copes with markers cut off
+        x0, y0, x1, y1 = int(lo[0]) - 8, int(lo[1]) - 8, int(hi[0]) + 10, int(hi[1]) + 10
+        crop = image[y0:y1, x0:x1]
+        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+        origin = np.array([x0, y0], dtype=np.float64)
+        ids = [self.model.ids[k] for k in rows]
+        bits = self._bits_of(rows)
+        c0 = c - origin
+        K = self.K.copy()
+        K[:2, 2] -= origin
+        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any())
+        fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
+                          debias=s.debias, shift=None if remeasure else (self._shift[rows], self._shift_var[rows]))
+        good = fit.fitted
+        if remeasure:
+            good = good & (fit.bit_errors <= s.predict_max_bit_errors)
+            self._keep_shifts(rows, fit, good)
+        self._shift_age[rows] += 1
+        if good.sum() < s.predict_min_markers:
+            return None
+        fitted, cov, G = fit.corners, fit.covariance, fit.line_jacobian
+        if not good.all():
+            fitted, cov, G, rows = fitted[good], cov[good], G[good], rows[good]
+            ids = [m for m, g in zip(ids, good) if g]
+        img = (fitted + origin).reshape(-1, 2)
+        obj = self.model.corners[rows].reshape(-1, 3)
+        try:
+            rvec, tvec, r, J = refine_pose(obj, img, self.K, self.dist, rvec, tvec)
+        except PnPError:
+            return None
+        T = np.empty((4, 4))
+        T[3] = _LAST_ROW
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+        track = self._finish(T, rvec, ids, obj, img, img.reshape(-1, 4, 2), ids, None, False, cov, G, (r, J), True)
+        return track if track.rms_px <= s.predict_max_rms_px else None
+
+    def _bits_of(self, rows: np.ndarray) -> np.ndarray:
+        return self._bits[rows]
 
     def _roi(self, T: np.ndarray, w: int, h: int) -> tuple[int, int, int, int] | None:
         pts = self.model.corners.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
@@ -175,19 +270,26 @@ class PenTracker:
 
     def _edge_refiner(self, gray: np.ndarray, origin: np.ndarray, max_move_px: float):
         """A function refining (M, 4, 2) image corners of markers ``ids`` on their edges in the grey region at
-        ``origin`` (a fit moving a corner more than ``max_move_px`` is refused: OpenCV's corners are kept),
-        then correcting the edge shift measured on their borders (``debias_marker_corners``)."""
+        ``origin`` (a fit moving a corner more than ``max_move_px`` is refused: OpenCV's corners are kept) and
+        correcting the edge shift measured on their borders, in one pass (``fit_markers``; the shifts are kept
+        for the frames that follow)."""
         K = self.K.copy()
         K[:2, 2] -= origin
 
         def refine(corners: np.ndarray, ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
-            c, cov = refine_markers_on_edges(gray, corners - origin, K, self.dist,
-                                             max_samples=self.settings.edge_samples, max_move_px=max_move_px,
-                                             return_covariance=True)
-            if self.settings.debias:
-                c, _, cov = debias_marker_corners(gray, c, np.array([self.bits[m] for m in ids]), covariance=cov)
-            return c + origin, cov
+            rows = np.array([self.index[m] for m in ids])
+            fit = fit_markers(gray, corners - origin, self._bits[rows], K, self._dist_or_none,
+                              max_samples=self.settings.edge_samples, max_move_px=max_move_px,
+                              debias=self.settings.debias)
+            self._keep_shifts(rows, fit, fit.fitted)
+            return fit.corners + origin, fit.covariance
         return refine
+
+    def _keep_shifts(self, rows: np.ndarray, fit: MarkerFit, trusted: np.ndarray) -> None:
+        """Remember the edge shifts ``fit`` measured on the ``trusted`` markers of model rows ``rows``."""
+        measured = trusted & np.isfinite(fit.delta)
+        self._shift[rows[measured]], self._shift_var[rows[measured]] = fit.delta[measured], fit.delta_var[measured]
+        self._shift_age[rows[measured]] = 0
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
               roi: tuple | None, fallback: bool, refine=None) -> Track:
@@ -262,42 +364,43 @@ class PenTracker:
 
     def _finish(self, T: np.ndarray, rvec: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray,
                 c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool,
-                corner_cov: np.ndarray | None = None) -> Track:
-        """The track with its covariance from cv2.projectPoints' Jacobian J at the pose (one projection for
-        residuals and Jacobian; A = (J^T J)^-1): with the refined corners' covariance ``corner_cov`` (per
-        marker 8 x 8) the model of ``_modelled_pose_covariance``; otherwise ``sigma^2 A`` with ``sigma_px``
-        or sigma from the residuals (``pose_covariance``'s model: independent corners)."""
+                corner_cov: np.ndarray | None = None, G: np.ndarray | None = None,
+                rJ: tuple[np.ndarray, np.ndarray] | None = None, predicted: bool = False) -> Track:
+        """The track with its covariance from cv2.projectPoints' Jacobian J at the pose (``rJ``: residuals and
+        J when the refinement has them; A = (J^T J)^-1): with the refined corners' covariance ``corner_cov``
+        (per marker 8 x 8) ``modelled_pose_covariance`` (G: the corners' line Jacobian, from the corners when
+        None); otherwise ``sigma^2 A`` with ``sigma_px`` or sigma from the residuals (``pose_covariance``'s
+        model: independent corners)."""
         obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
-        proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
-        r = proj.reshape(-1, 2) - img
-        r2 = float(np.sum(r ** 2))
+        if rJ is None:
+            proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
+            r, J = proj.reshape(-1) - img.reshape(-1), J[:, :6]
+        else:
+            r, J = rJ
+        r2 = float(r @ r)
         rms = float(np.sqrt(r2 / len(obj)))
         cov = tip = tip_cov = None
         if len(obj) >= 4:
-            J6 = J[:, :6]
-            dof = max(2 * len(obj) - 6, 1)
-            try:
-                A = np.linalg.inv(J6.T @ J6)
-            except np.linalg.LinAlgError:
-                A = None
-            if A is None:
+            ok, A = cv2.invert(J.T @ J, flags=cv2.DECOMP_CHOLESKY)
+            if not ok:
                 cov = None
             elif self.settings.sigma_px is None and corner_cov is not None:
-                cov = _modelled_pose_covariance(J6, A, r.ravel(), corner_cov, img)
+                cov = modelled_pose_covariance(J, r, corner_cov,
+                                               corner_line_jacobian(img.reshape(-1, 4, 2)) if G is None else G, A)
             else:
                 sigma = self.settings.sigma_px
                 if sigma is None:
-                    sigma = max(float(np.sqrt(r2 / dof)), self.settings.min_sigma_px)
+                    sigma = max(float(np.sqrt(r2 / max(2 * len(obj) - 6, 1))), self.settings.min_sigma_px)
                 cov = sigma ** 2 * A
-            if cov is not None and not (np.all(np.isfinite(cov)) and np.all(np.diag(cov) > 0)):
+            if cov is not None and not (np.isfinite(cov).all() and (np.diagonal(cov) > 0).all()):
                 cov = None  # the points do not constrain all six parameters
         if self.model.tip is not None:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]
             if cov is not None:
-                tip_cov = tip_covariance(T, self.model.tip, cov, rvec=rvec)
+                tip_cov = point_covariance(rvec, self.model.tip, cov)
                 if self.tip_cov_pen is not None:
                     tip_cov = tip_cov + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T
-        return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback)
+        return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback, "", predicted)
 
 
 def _tip_covariance_of(model: PenModel) -> np.ndarray | None:
@@ -315,59 +418,7 @@ def _tip_covariance_of(model: PenModel) -> np.ndarray | None:
     return C
 
 
-def tip_covariance(T: np.ndarray, tip: np.ndarray, cov: np.ndarray, *, rvec: np.ndarray | None = None) -> np.ndarray:
-    """Covariance (3x3) of ``R tip + t`` from the pose covariance (rvec, tvec), first order; ``rvec`` is T's
-    rotation vector when the caller has it.
-
-    d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major), which equals
-    -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
-    _, dR = cv2.Rodrigues(cv2.Rodrigues(T[:3, :3])[0] if rvec is None else np.asarray(rvec, dtype=np.float64))
-    J = np.empty((3, 6))
-    J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(tip, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
-    J[:, 3:] = _EYE3
-    return J @ cov @ J.T
-
-
-def _modelled_pose_covariance(J: np.ndarray, A: np.ndarray, r: np.ndarray, corner_cov: np.ndarray,
-                              img: np.ndarray) -> np.ndarray:
-    """The least-squares pose's covariance A J^T S J A (rvec, tvec) for corner errors of covariance
-
-        S = S_fit + tau^2 L + s^2 I.
-
-    S_fit (block per marker): what the corner refinement measured, each edge line's offset and angle from
-    the scatter of its own points carried to the corners it passes through, and the edge-shift estimate's
-    spread.  The residuals r (2N) hold more than that (rendered or printed edges are not straight steps;
-    the model's own error after object calibration): two kinds, estimated on r each frame by their moments
-    (E[r.r] and E[r.L r], the residual projector P = I - J A J^T): errors shared along each edge line (tau^2
-    per px of line offset; L = G G^T with G ``corner_line_jacobian``, the structure that correlates a
-    marker's corners) and errors of single corners (s^2 per coordinate).  Where the two moments give one of
-    them negative, all of r's excess goes to the other.  Nothing is scaled to fit the true errors."""
-    M = len(corner_cov)
-    G = corner_line_jacobian(img.reshape(-1, 4, 2))
-    L = G @ G.transpose(0, 2, 1)  # (M, 8, 8) blocks: all products below stay per marker or 6 x 6
-    Jm = J.reshape(M, 8, 6)
-    X = np.stack([corner_cov, L, L @ corner_cov, L @ L])  # S, L, LS, LL: (4, M, 8, 8)
-    JS, JL, JLS, JLL = (Jm.transpose(0, 2, 1) @ X @ Jm).sum(axis=1)  # J^T X J, 6 x 6 each
-    trS, trL, trLS, trLL = np.trace(X, axis1=2, axis2=3).sum(axis=1)
-    AJS, AJL = A @ JS, A @ JL
-    tr_PS, tr_PL = trS - np.trace(AJS), trL - np.trace(AJL)
-    # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L
-    tr_LPSP = trLS - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
-    tr_LPLP = trLL - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
-    rm = r.reshape(M, 8, 1)
-    excess = np.array([float(r @ r) - tr_PS, float((rm.transpose(0, 2, 1) @ L @ rm).sum()) - tr_LPSP])
-    moments = np.array([[tr_PL, len(r) - 6.0], [tr_LPLP, tr_PL]])
-    (a, b), (c, d) = moments.tolist()
-    det = a * d - b * c  # 2 x 2 by Cramer's rule (numpy.linalg's per-call overhead is ~20 us)
-    tau2, s2 = ((d * excess[0] - b * excess[1]) / det, (a * excess[1] - c * excess[0]) / det) if det != 0 \
-        else (-1.0, -1.0)
-    if tau2 < 0 or s2 < 0:
-        e = max(float(excess[0]), 0.0)
-        tau2, s2 = (e / moments[0, 0], 0.0) if tau2 >= 0 else (0.0, e / moments[0, 1])
-    return (AJS + tau2 * AJL) @ A + s2 * A
-
-
-_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 #: Levenberg-Marquardt stops when a step changes the pose by less than 1e-6 (rad, m): OpenCV's default
 #: (FLT_EPSILON) runs all 20 iterations, 8x the time, for the same pose to 1e-8.
@@ -419,5 +470,4 @@ def _marker_frame(corners: np.ndarray, size: float) -> np.ndarray:
 
 
 def _with_ms(track: Track, ms: float) -> Track:
-    from dataclasses import replace
     return replace(track, ms=ms)

@@ -118,7 +118,7 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
 
 def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
                             dist: np.ndarray | None = None, *, max_samples: int = 60,
-                            max_move_px: float = 3.0, return_covariance: bool = False):
+                            max_move_px: float = 3.0, return_covariance: bool = False, return_fitted: bool = False):
     """``refine_corners_on_edges`` for M markers at once (corners (M, 4, 2) -> (M, 4, 2)), vectorised over
     all their edges (one image sampling, one line fit with every edge's points in one row, which keeps the
     per-frame cost of a tracker low); ``max_samples`` caps the points per edge (about one every 2 px of the
@@ -163,9 +163,10 @@ def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     good = ~bad.any(axis=1) & (np.abs(out - c).reshape(M, 8).max(axis=1) <= max_move_px)  # far: occlusion, blur
     refined = np.where(good[:, None, None], out, c)
     if not return_covariance:
-        return refined
+        return (refined, good) if return_fitted else refined
     cov = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))
-    return refined, np.where(good[:, None, None], cov, 0.25 * np.eye(8))
+    cov = np.where(good[:, None, None], cov, 0.25 * np.eye(8))
+    return (refined, cov, good) if return_fitted else (refined, cov)
 
 
 def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
@@ -192,14 +193,14 @@ def _line_gains(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray, sigma2: np.ndarray,
-                       n: np.ndarray, ss: np.ndarray) -> np.ndarray:
+                       n: np.ndarray, ss: np.ndarray, gains: tuple | None = None) -> np.ndarray:
     """(M, 8, 8) covariance of corners ``zc`` (M, 4) complex, each the intersection of line k - 1 and line k
     (centres, unit directions (M, 4) complex), from each line's point scatter ``sigma2`` (px^2), point count
     ``n`` and sum of squared positions along it ``ss``: its offset varies by sigma2 / n, its angle about its
     centre by sigma2 / ss (independent).  A line moved by e (along its normal) at a corner moves the corner by
     e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle."""
     M = len(zc)
-    gA, gB = _line_gains(direction)
+    gA, gB = _line_gains(direction) if gains is None else gains
     sA = ((zc - centre[:, _PREV]) * direction[:, _PREV].conjugate()).real
     sB = ((zc - centre) * direction.conjugate()).real
     G = np.zeros((M, 4, 8), dtype=np.complex128)  # corner k (x + iy) per line offset (0-3) and angle (4-7)
@@ -215,6 +216,133 @@ def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
     """The (n, n) bits of a marker in its own orientation (row 0 at its top edge; 1 = white)."""
     # the byte list is (bytes, 4 rotations); OpenCV reads it as one row of 4-channel bytes
     return cv2.aruco.Dictionary.getBitsFromByteList(dictionary.bytesList[marker_id][None], dictionary.markerSize)
+
+
+def marker_bit_errors(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    """How many of each marker's (n + 2)^2 cells (its black border and its n x n bits) read on the wrong side of
+    the level halfway between its white and black cells, sampled at the cell centres through the homography of
+    its corners (M, 4, 2) in its own orientation; ``bits`` (M, n, n) (``marker_bits``).  A marker with under 20
+    grey levels between its white and black cells counts every cell wrong.  What a tracker uses to check that a
+    marker is where, and which, it expects without running detection."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    M, n = len(c), np.asarray(bits).shape[-1]
+    if M == 0:
+        return np.zeros(0, dtype=np.int64)
+    inner, uv = _cell_grid(n)
+    z = c[..., 0] + 1j * c[..., 1]
+    values = _sample(gray, _through_quads(z, np.tile(uv[:, 0] / (n + 2), (M, 1)), np.tile(uv[:, 1] / (n + 2), (M, 1))))
+    return _bit_errors(values, np.asarray(bits).reshape(M, n * n), inner)
+
+
+def _bit_errors(values: np.ndarray, bits: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """``marker_bit_errors`` from the cells' grey values (M, (n + 2)^2) and the bits (M, n * n) of the inner
+    cells ``inner``."""
+    M, cells = values.shape
+    white = np.zeros((M, cells), dtype=bool)
+    white[:, inner] = bits.astype(bool)
+    w_level = (values * white).sum(axis=1) / np.maximum(white.sum(axis=1), 1)
+    b_level = (values * ~white).sum(axis=1) / np.maximum((~white).sum(axis=1), 1)
+    wrong = ((values >= ((w_level + b_level) / 2)[:, None]) != white).sum(axis=1)
+    return np.where(w_level - b_level >= 20, wrong, cells)
+
+
+@functools.lru_cache(maxsize=16)
+def _cell_grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The inner n x n cells' indices among a marker's (n + 2)^2 cells (row-major), and every cell's centre
+    ((n + 2)^2, 2) (u across, v down, in cells)."""
+    j, i = np.meshgrid(np.arange(n + 2), np.arange(n + 2))
+    inner = ((i >= 1) & (i <= n) & (j >= 1) & (j <= n)).ravel()
+    return np.flatnonzero(inner), np.stack([j.ravel() + 0.5, i.ravel() + 0.5], axis=-1)
+
+
+@dataclass(frozen=True)
+class MarkerFit:
+    """Markers' corners fitted on their edges in one image (``fit_markers``), each marker's row:
+    ``corners`` (M, 4, 2) px (the input corners where not ``fitted``), ``covariance`` (M, 8, 8) px^2 (x0 y0 x1 y1
+    ...), ``fitted`` (M,) whether the edges were found and moved no corner more than the limit, ``bit_errors``
+    (M,) cells read wrong (``marker_bit_errors``), ``delta`` (M,) the edge shift corrected, px (NaN: not
+    measured), ``delta_var`` (M,) its variance, ``line_jacobian`` (M, 8, 4) (``corner_line_jacobian`` of the
+    fitted lines).  ``bit_errors`` is None and ``delta`` the one given when the fit was told the shift."""
+
+    corners: np.ndarray
+    covariance: np.ndarray
+    fitted: np.ndarray
+    bit_errors: np.ndarray | None
+    delta: np.ndarray
+    delta_var: np.ndarray
+    line_jacobian: np.ndarray
+
+
+def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.ndarray | None = None,
+                dist: np.ndarray | None = None, *, max_samples: int = 16, max_move_px: float = 3.0,
+                debias: bool = True, shift: tuple[np.ndarray, np.ndarray] | None = None) -> MarkerFit:
+    """``refine_markers_on_edges`` (with covariance), ``marker_bit_errors`` and ``debias_marker_corners`` in one
+    pass for markers whose corners (M, 4, 2) are known to a pixel or two (a tracker's prediction, or detected
+    corners) and whose ids are known (``bits`` (M, n, n), ``marker_bits``): two image samplings in all (the
+    edges; then the border sites and the cells, through each marker's fitted corners), the results as
+    ``MarkerFit``.  Corners must be in the markers' own orientation (TL TR BR BL) as seen from the front, so the
+    bright side of every outer edge is known (outside).  Written for trackers: the separate functions cost
+    three times the numpy calls, which is what a frame's time goes to.  With ``shift`` (each marker's edge
+    shift (M,) px and its variance (M,), e.g. measured on an earlier frame: it is the imaging's, not the
+    pose's) the second sampling is skipped: no bits are read and that shift is applied."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    bits = np.asarray(bits)
+    M, n = len(c), bits.shape[-1]
+    if M == 0:
+        z0 = np.zeros(0)
+        return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)))
+    z = c[..., 0] + 1j * c[..., 1]
+    lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
+    x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
+    img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10].astype(np.float32)
+    o = complex(x0, y0)
+    d = (z[:, _NEXT] - z).ravel()
+    lengths = np.abs(d)
+    T = min(max(int(lengths.max() / 2), 6), max(max_samples, 6))
+    P, ok = _crossings_along(img, z.ravel() - o, d, lengths, T, dark_inside=True)
+    P += o
+    undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
+    if undistort:
+        xy = cv2.undistortPoints(P.view(np.float64).reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+        P = (xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape)
+    centre, direction, stats = _fit_rows(P, ok)
+    centre, direction = centre.reshape(M, 4), direction.reshape(M, 4)
+    p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
+    det = (u.conjugate() * v).imag
+    parallel = np.abs(det) < 1e-6
+    zc = p + ((q - p).conjugate() * v).imag / np.where(parallel, 1.0, det) * u
+    if undistort:
+        xy = np.stack([zc.real, zc.imag], axis=-1).reshape(-1, 1, 2)
+        nd = cv2.undistortPoints(xy, K, None).reshape(-1, 2)
+        xy = cv2.projectPoints(np.column_stack([nd, np.ones(len(nd))]), np.zeros(3), np.zeros(3), K, dist)[0]
+        zc_image = (xy[:, 0, 0] + 1j * xy[:, 0, 1]).reshape(M, 4)
+    else:
+        zc_image = zc
+    fitted = ~((lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel).any(axis=1) \
+        & (np.abs(zc_image - z).max(axis=1) <= max_move_px)
+    zf = np.where(fitted[:, None], zc_image, z)
+    gA, gB = _line_gains(direction)
+    cov = np.where(fitted[:, None, None], _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats),
+                                                             gains=(gA, gB)), 0.25 * np.eye(8))
+    G = np.zeros((M, 4, 4), dtype=np.complex128)
+    G[:, _CORNERS, _PREV], G[:, _CORNERS, _CORNERS] = gA, gB
+    G = np.stack([G.real, G.imag], axis=2).reshape(M, 8, 4)
+    if shift is not None:
+        delta, var = (np.asarray(x, dtype=np.float64) for x in shift)
+        bit_errors = None
+    else:  # the second sampling: each marker's border sites (edge shift) and cell centres (bits) at its corners
+        U, V, valid, inner = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+        zs = _through_quads(zf, U, V)
+        prof = _sample(gray, zs)
+        bit_errors = _bit_errors(prof[:, -(n + 2) ** 2:], bits.reshape(M, n * n), inner)
+        if not debias or not valid.any():
+            return MarkerFit(np.stack([zf.real, zf.imag], axis=-1), cov, fitted, bit_errors, np.full(M, np.nan),
+                             np.zeros(M), G)
+        delta, measured, var = _edge_shift(prof, zs, valid)
+    move, g = _shift_moves(zf, delta, front=True)
+    out = (zf + move).view(np.float64).reshape(M, 4, 2)
+    return MarkerFit(out, cov + var[:, None, None] * g[:, :, None] * g[:, None, :], fitted, bit_errors,
+                     delta if shift is not None else measured, var, G)
 
 
 def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,
@@ -243,25 +371,52 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     bits = bits.reshape(M, n, n)
     if M == 0:
         return (c.copy(), np.zeros(0)) + (() if covariance is None else (np.zeros((0, 8, 8)),))
-    side = n + 2.0
-    S, mk = _border_sites(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
-    if not len(S):
+    U, V, valid, _ = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+    if not valid.any():
         return (c.copy(), np.full(M, np.nan)) + (() if covariance is None else (np.asarray(covariance),))
-    t = _T_PROFILE
-    u = S[:, 0, None] + S[:, 2, None] * t
-    v = S[:, 1, None] + S[:, 3, None] * t
-    src = np.array([[0, 0], [side, 0], [side, side], [0, side]], dtype=np.float32)
-    c32 = c.astype(np.float32)
-    h = np.array([cv2.getPerspectiveTransform(src, c32[m]) for m in range(M)]).reshape(M, 9)[mk]
-    w = h[:, 6:7] * u + h[:, 7:8] * v + h[:, 8:9]
-    xy = np.empty(u.shape + (2,), np.float32)  # (S, T, 2) image px
-    xy[..., 0] = (h[:, 0:1] * u + h[:, 1:2] * v + h[:, 2:3]) / w
-    xy[..., 1] = (h[:, 3:4] * u + h[:, 4:5] * v + h[:, 5:6]) / w
-    prof = cv2.remap(gray, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    z = c[..., 0] + 1j * c[..., 1]
+    zs = _through_quads(z, U, V)
+    prof = _sample(gray, zs)
+    shift, delta, var = _edge_shift(prof, zs, valid, min_sites=min_sites, max_delta_px=max_delta_px)
+    move, g = _shift_moves(z, shift)
+    out = c + np.stack([move.real, move.imag], axis=-1)
+    if covariance is None:
+        return out, delta
+    return out, delta, np.asarray(covariance) + var[:, None, None] * g[:, :, None] * g[:, None, :]
+
+
+def _through_quads(z: np.ndarray, U: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Image points (M, P) complex of unit-square coordinates (U, V) (M, P) (0..1 across each marker, u right,
+    v down) through the homography of each marker's corners z (M, 4) complex (TL TR BR BL); the square-to-quad
+    map in closed form (Heckbert), for all markers at once."""
+    z0, z1, z2, z3 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
+    s, d1, d2 = z0 - z1 + z2 - z3, z1 - z2, z3 - z2
+    den = (d1.conjugate() * d2).imag
+    g, h = (s.conjugate() * d2).imag / den, (d1.conjugate() * s).imag / den
+    A, B = z1 - z0 + g * z1, z3 - z0 + h * z3
+    return (A[:, None] * U + B[:, None] * V + z0[:, None]) / (g[:, None] * U + h[:, None] * V + 1)
+
+
+def _sample(gray: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """Bilinear grey values (float64, zs.shape) at image points zs (complex), in one remap."""
+    xy = np.ascontiguousarray(zs).view(np.float64).astype(np.float32).reshape(1, -1, 2)
+    return cv2.remap(gray, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(zs.shape).astype(
+        np.float64)
+
+
+def _edge_shift(prof: np.ndarray, zs: np.ndarray, valid: np.ndarray, *, min_sites: int = 3,
+                max_delta_px: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``debias_marker_corners``' measurement from its stations (``_marker_stations``): grey values ``prof`` and
+    image points ``zs`` (M, P) of which the first Smax x len(_T_PROFILE) are the border sites' profiles
+    (``valid`` (M, Smax) the real ones): the shift applied per marker (M,) (the others' mean where a marker has
+    too few sites), the measured one (NaN there) and its variance."""
+    M, Smax = valid.shape
+    T = len(_T_PROFILE)
+    prof, zs = prof[:, :Smax * T].reshape(M * Smax, T), zs[:, :Smax * T].reshape(M * Smax, T)
     white, black = np.add.reduce(prof[:, :6], axis=1) / 6, np.add.reduce(prof[:, 6:10], axis=1) / 4
     mid = (white + black) / 2
     outer, inner = prof[:, 10:27], prof[:, 27:]
-    rows = np.arange(len(S))
+    rows = np.arange(len(prof))
     i_out = np.maximum((outer < mid[:, None]).argmax(axis=1), 1)  # white -> black
     i_in = np.maximum((inner >= mid[:, None]).argmax(axis=1), 1)  # black -> white
     o0, o1, n0, n1 = outer[rows, i_out - 1], outer[rows, i_out], inner[rows, i_in - 1], inner[rows, i_in]
@@ -270,41 +425,53 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     step = edge[1] - edge[0]
     t_out = edge[i_out - 1] + (o0 - mid) / np.maximum(o0 - o1, 1e-6) * step
     t_in = 1 + edge[i_in - 1] + (mid - n0) / np.maximum(n1 - n0, 1e-6) * step
-    dxy = xy[:, 1] - xy[:, 0]
-    cell_px = np.hypot(dxy[:, 0], dxy[:, 1]) / (t[1] - t[0])
-    delta_site = -0.6 * (t_in - t_out - 1.0) * cell_px
-    ok &= np.abs(delta_site) <= max_delta_px  # a border this far off: occluded, clipped or blurred away
-    count = np.bincount(mk[ok], minlength=M)
-    delta = np.bincount(mk[ok], delta_site[ok], minlength=M) / np.maximum(count, 1)
+    cell_px = np.abs(zs[:, 1] - zs[:, 0]) / (_T_PROFILE[1] - _T_PROFILE[0])
+    delta_site = (-0.6 * (t_in - t_out - 1.0) * cell_px).reshape(M, Smax)
+    ok = ok.reshape(M, Smax) & valid & (np.abs(delta_site) <= max_delta_px)  # far off: occluded, clipped, blurred
+    w = ok.astype(np.float64)
+    count = w.sum(axis=1)
+    delta_site = np.where(ok, delta_site, 0.0)
+    delta = delta_site.sum(axis=1) / np.maximum(count, 1)
     enough = count >= min_sites
-    delta[~enough] = np.nan
-    fill = float(delta[enough].mean()) if enough.any() else 0.0
-    shift = np.where(enough, delta, fill)
-    # move each edge out by shift: corner k (edges k-1 and k, outward unit normals a, b) moves by
-    # shift (a + b) / (1 + a.b); points as complex x + iy
-    z = c[..., 0] + 1j * c[..., 1]
+    some = enough.any()
+    shift = np.where(enough, delta, float(delta[enough].mean()) if some else 0.0)
+    var = ((delta_site - shift[:, None]) ** 2 * w).sum(axis=1) / np.maximum(count - 1, 1) / np.maximum(count, 1)
+    var = np.where(enough, var, float(var[enough].mean()) if some else 0.0)
+    return shift, np.where(enough, delta, np.nan), var
+
+
+def _shift_moves(z: np.ndarray, shift: np.ndarray, *, front: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """How the corners z (M, 4) complex move (M, 4) when each marker's edges move out by ``shift`` (M,) px, and
+    their move per px of shift (M, 8) (x0 y0 x1 y1 ...).  Corner k (edges k - 1 and k, outward unit normals
+    a, b) moves by shift (a + b) / (1 + a.b).  ``front``: the corners are known to run as a marker's own
+    seen from its front (outward is then to the left of each edge in image coordinates)."""
     e = z[:, _NEXT] - z
     nrm = -1j * e / np.abs(e)
-    nrm *= -np.sign(((z.mean(axis=1, keepdims=True) - z) * nrm.conjugate()).real)  # outward
+    if not front:
+        nrm *= -np.sign(((z.mean(axis=1, keepdims=True) - z) * nrm.conjugate()).real)  # outward
     a, b = nrm[:, _PREV], nrm
-    unit = (a + b) / (1 + (a * b.conjugate()).real)  # corner moves per px of shift
-    move = shift[:, None] * unit
-    out = c + np.stack([move.real, move.imag], axis=-1)
-    if covariance is None:
-        return out, delta
-    d2 = np.bincount(mk[ok], delta_site[ok] ** 2, minlength=M)
-    var = np.where(enough, (d2 - count * np.nan_to_num(delta) ** 2) / np.maximum(count - 1, 1) / np.maximum(count, 1),
-                   0.0)
-    var = np.where(enough, var, float(var[enough].mean()) if enough.any() else 0.0)
-    g = np.stack([unit.real, unit.imag], axis=-1).reshape(M, 8)
-    return out, delta, np.asarray(covariance) + var[:, None, None] * g[:, :, None] * g[:, None, :]
+    unit = (a + b) / (1 + (a * b.conjugate()).real)
+    return shift[:, None] * unit, unit.view(np.float64).reshape(len(z), 8)
 
 
 @functools.lru_cache(maxsize=4096)
-def _border_sites(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Sites (S, 4) of ``_marker_sites`` for a set of M markers' bits, and each site's marker (S,)."""
-    per = [_marker_sites(b, n) for b in (bits[k * n * n:(k + 1) * n * n] for k in range(M))]
-    return np.concatenate(per), np.repeat(np.arange(M), [len(p) for p in per])
+def _marker_stations(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where ``debias_marker_corners`` and ``fit_markers`` sample each of M markers (bits as bytes), in
+    unit-square coordinates U, V (M, P): per marker its border sites' profiles (``_marker_sites``; Smax sites x
+    len(_T_PROFILE) stations, markers with fewer padded by repeating their first site), then its (n + 2)^2 cell
+    centres (row-major, ``_cell_grid``); which site rows are real (M, Smax), and the inner cells' indices."""
+    per = [_marker_sites(bits[k * n * n:(k + 1) * n * n], n) for k in range(M)]
+    Smax = max(len(p) for p in per)
+    inner, uv = _cell_grid(n)
+    side = n + 2.0
+    U, V = np.zeros((M, Smax * len(_T_PROFILE) + len(uv))), np.zeros((M, Smax * len(_T_PROFILE) + len(uv)))
+    valid = np.zeros((M, Smax), dtype=bool)
+    for m, S in enumerate(per):
+        valid[m, :len(S)] = True
+        S = np.concatenate([S, np.repeat(S[:1] if len(S) else np.zeros((1, 4)), Smax - len(S), axis=0)])
+        U[m] = np.concatenate([(S[:, 0, None] + S[:, 2, None] * _T_PROFILE).ravel(), uv[:, 0]]) / side
+        V[m] = np.concatenate([(S[:, 1, None] + S[:, 3, None] * _T_PROFILE).ravel(), uv[:, 1]]) / side
+    return U, V, valid, inner
 
 
 @functools.lru_cache(maxsize=1024)
@@ -322,26 +489,34 @@ def _marker_sites(bits: bytes, n: int) -> np.ndarray:
 
 
 def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
-                     n_along: int, n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
-    """``_edge_crossings`` for edges a -> a + d (complex x + iy, (S,)) of one polarity-free kind, ``n_along``
-    points each over 12-88 % of the way and 0.08 x the length (2-5 px) across each side: points (S, n_along)
-    complex and which are valid."""
+                     n_along: int, n_across: int = 17, *, dark_inside: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``_edge_crossings`` for edges a -> a + d (complex x + iy, (S,)) of one polarity-free kind (or, with
+    ``dark_inside``, dark on the right of a -> a + d in image coordinates: a marker's outer edges in its own
+    corner order), ``n_along`` points each over 12-88 % of the way and 0.08 x the length (2-5 px) across each
+    side: points (S, n_along) complex and which are valid."""
     S = len(a)
-    normal = 1j * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees
+    normal = (-1j if dark_inside else 1j) * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees (outward)
     half = np.clip(0.08 * lengths, 2.0, 5.0)
     across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
     base = a[:, None] + _along(n_along) * d[:, None]  # (S, T)
-    xy = (base[:, :, None] + np.multiply.outer(half * normal, across)[:, None, :]).reshape(S * n_along, n_across)
-    prof = cv2.remap(img, xy.view(np.float64).reshape(S * n_along, n_across, 2).astype(np.float32), None,
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
+    xy = (base[:, :, None] + np.multiply.outer(half * normal, across)[:, None, :]).reshape(1, S * n_along * n_across)
+    prof = cv2.remap(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32), None,
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(S * n_along, n_across)
+    if dark_inside:  # dark -> bright already
+        q = max(2, n_across // 5)
+        dark, bright = np.add.reduce(prof[:, :q], axis=1) / q, np.add.reduce(prof[:, -q:], axis=1) / q
+        mid = (dark + bright) / 2
+        above, flip = prof >= mid[:, None], None
+    else:
+        prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
     j = np.maximum(above.argmax(axis=1), 1)
     rows = np.arange(len(prof))
     before, after = prof[rows, j - 1], prof[rows, j]
     ok = (bright - dark >= 20) & above[rows, j] & ~above[rows, j - 1]
     frac = (mid - before) / np.maximum(after - before, 1e-6)
     s = (across[j - 1] + frac * (across[1] - across[0])) * np.repeat(half, n_along)
-    s[flip] *= -1  # back to the unflipped side
+    if flip is not None:
+        s[flip] *= -1  # back to the unflipped side
     pts = base + s.reshape(S, n_along) * normal[:, None]
     return pts, ok.reshape(S, n_along)
 
@@ -353,7 +528,9 @@ def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, tu
     final fit's statistics (each (S,)): residual variance (2 dof taken), points used, sum of their squared
     positions along the line."""
     keep = ok.astype(np.float64)
-    for _ in range(2):
+    for k in range(2):
+        if k and np.array_equal(keep, w):
+            break  # no point dropped: the refit is the fit
         w = keep
         n = np.maximum(w.sum(axis=1), 1.0)
         centre = (w * P).sum(axis=1) / n

@@ -3,7 +3,10 @@
 ``solve_pnp`` returns ``T_camera_object`` with the inliers and per-point reprojection errors;
 ``solve_pnp_both`` returns both solutions of a planar target's ambiguity (IPPE); ``reprojection_errors``
 is the one reprojection-error function; ``pose_covariance`` the pose's 6x6 covariance from the LM
-Jacobian (``cv2.projectPoints``' own).
+Jacobian (``cv2.projectPoints``' own).  For trackers: ``refine_pose`` (Gauss-Newton from a close start,
+returning the Jacobian it ends on), ``modelled_pose_covariance`` (the pose's covariance for modelled corner
+errors of square markers: fitted edge lines, plus what the residuals hold beyond them) and
+``point_covariance`` (a point carried by the pose, e.g. a tool tip).
 
 Fisheye lenses (``fisheye=True``, 4 coefficients of ``cv2.fisheye``): the image points are undistorted
 into the pinhole image of the same K, solved there, then refined on the raw pixels with SciPy's
@@ -162,6 +165,89 @@ def pose_covariance(result: PnPResult, object_points: np.ndarray, image_points: 
     if np.linalg.cond(JtJ) > 1e15:
         raise PnPError("pose covariance: the points do not constrain all six pose parameters")
     return sigma_px ** 2 * np.linalg.inv(JtJ)
+
+
+def refine_pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, dist: np.ndarray,
+                rvec: np.ndarray, tvec: np.ndarray, *, iterations: int = 6,
+                tol: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton on the reprojection error from a pose within a pixel or so (a tracker's prediction):
+    rvec (3, 1), tvec (3, 1), residuals (2N,) projected - observed (px) and the Jacobian (2N, 6) (rvec, tvec),
+    both at the returned pose (to first order in the last step, which is below ``tol``: rad, m).  Hand-written rather than ``cv2.solvePnPRefineLM`` because the covariance
+    needs that Jacobian (LM would be followed by one more projection) and near the optimum Gauss-Newton's
+    2-3 steps are LM's without its damping.  Raises PnPError when a step is singular or diverges."""
+    obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
+    img = np.asarray(image_points, dtype=np.float64).reshape(-1)
+    x = np.concatenate([np.asarray(rvec, np.float64).ravel(), np.asarray(tvec, np.float64).ravel()])
+    for _ in range(iterations):
+        proj, J = cv2.projectPoints(obj, x[:3], x[3:], K, dist)
+        r, J = proj.reshape(-1) - img, J[:, :6]
+        ok, dx = cv2.solve(J.T @ J, J.T @ r[:, None], flags=cv2.DECOMP_CHOLESKY)
+        if not ok or not np.all(np.isfinite(dx)):
+            raise PnPError("pose refinement: the points do not constrain all six pose parameters")
+        dx = dx.ravel()
+        x -= dx
+        if abs(dx).max() < tol:  # converged (quadratically: the next step would be ~tol^2): r, J to first order
+            r = r - J @ dx
+            break
+    if not np.all(np.isfinite(x)) or x[5] <= 0:
+        raise PnPError("pose refinement diverged")
+    return x[:3].reshape(3, 1), x[3:].reshape(3, 1), r, J
+
+
+def modelled_pose_covariance(J: np.ndarray, residuals: np.ndarray, corner_covariance: np.ndarray,
+                             line_jacobian: np.ndarray, A: np.ndarray | None = None) -> np.ndarray:
+    """The least-squares pose's covariance A J^T S J A (rvec, tvec; A = (J^T J)^-1, J (2N, 6) the reprojection
+    Jacobian, N = 4M corners of M square markers, x0 y0 x1 y1 ... per marker) for corner errors of covariance
+
+        S = S_fit + tau^2 L + s^2 I.
+
+    S_fit (``corner_covariance``, (M, 8, 8)): what the corner refinement measured (each edge line's offset and
+    angle from the scatter of its own points, carried to the corners it passes through; the edge-shift
+    estimate's spread).  The residuals r hold more than that (edges that are not straight steps; a model's own
+    error after calibration): two kinds, estimated on r each frame by their moments (E[r.r] and E[r.L r], the
+    residual projector P = I - J A J^T): errors shared along each edge line (tau^2 per px of line offset;
+    L = G G^T with G ``line_jacobian`` (M, 8, 4), ``surgapp.vision.detection.corner_line_jacobian``: the
+    structure that correlates a marker's corners) and errors of single corners (s^2 per coordinate).  Where
+    the two moments give one of them negative, all of r's excess goes to the other.  Nothing is scaled to fit
+    true errors."""
+    M = len(corner_covariance)
+    if A is None:
+        A = cv2.invert(J.T @ J, flags=cv2.DECOMP_CHOLESKY)[1]
+    L = line_jacobian @ line_jacobian.transpose(0, 2, 1)  # (M, 8, 8) blocks: all products stay per marker or 6 x 6
+    Jm = J.reshape(M, 8, 6)
+    X = np.stack([corner_covariance, L, L @ corner_covariance, L @ L])  # S, L, LS, LL: (4, M, 8, 8)
+    JS, JL, JLS, JLL = (Jm.transpose(0, 2, 1) @ X @ Jm).sum(axis=1)  # J^T X J, 6 x 6 each
+    trS, trL, trLS, trLL = np.trace(X, axis1=2, axis2=3).sum(axis=1)
+    AJS, AJL = A @ JS, A @ JL
+    tr_PS, tr_PL = trS - np.trace(AJS), trL - np.trace(AJL)
+    # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L
+    tr_LPSP = trLS - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
+    tr_LPLP = trLL - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    rm = r.reshape(M, 8, 1)
+    e0, e1 = float(r @ r) - tr_PS, float((rm.transpose(0, 2, 1) @ L @ rm).sum()) - tr_LPSP
+    a, b, c, d = tr_PL, len(r) - 6.0, tr_LPLP, tr_PL
+    det = a * d - b * c  # 2 x 2 by Cramer's rule (numpy.linalg's per-call overhead is ~20 us)
+    tau2, s2 = ((d * e0 - b * e1) / det, (a * e1 - c * e0) / det) if det != 0 else (-1.0, -1.0)
+    if tau2 < 0 or s2 < 0:
+        e = max(e0, 0.0)
+        tau2, s2 = (e / a, 0.0) if tau2 >= 0 else (0.0, e / b)
+    return (AJS + tau2 * AJL) @ A + s2 * A
+
+
+def point_covariance(rvec: np.ndarray, point: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """Covariance (3x3) of ``R(rvec) point + t`` from the pose covariance (rvec, tvec; 6x6), first order.
+
+    d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major), which equals
+    -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
+    _, dR = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    J = np.empty((3, 6))
+    J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(point, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
+    J[:, 3:] = _EYE3
+    return J @ covariance @ J.T
+
+
+_EYE3 = np.eye(3)
 
 
 # ------------------------------------------------------------------------------------------------ helpers
