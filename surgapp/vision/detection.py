@@ -90,6 +90,7 @@ def detect(detector: cv2.aruco.ArucoDetector, gray: np.ndarray, *, edges: bool =
 
 # corner k's edge runs to corner k + 1; the edge into it from corner k - 1 (index arrays: a list is converted per use)
 _NEXT, _PREV = np.array([1, 2, 3, 0]), np.array([3, 0, 1, 2])
+_LOOSE = 0.25 * np.eye(8)  # the covariance (px^2) given to corners an edge fit left as they were
 _CORNERS = np.arange(4)
 _ACROSS = np.linspace(-1.0, 1.0, 17)  # across-edge sample offsets (of the half width): symmetric, 17 samples
 # debias profile stations in cells along each site's inward line: white outside, black border, outer edge, inner edge
@@ -164,8 +165,8 @@ def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
     refined = np.where(good[:, None, None], out, c)
     if not return_covariance:
         return (refined, good) if return_fitted else refined
-    cov = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))
-    cov = np.where(good[:, None, None], cov, 0.25 * np.eye(8))
+    cov = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))[0]
+    cov = np.where(good[:, None, None], cov, _LOOSE)
     return (refined, cov, good) if return_fitted else (refined, cov)
 
 
@@ -193,23 +194,26 @@ def _line_gains(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray, sigma2: np.ndarray,
-                       n: np.ndarray, ss: np.ndarray, gains: tuple | None = None) -> np.ndarray:
+                       n: np.ndarray, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(M, 8, 8) covariance of corners ``zc`` (M, 4) complex, each the intersection of line k - 1 and line k
     (centres, unit directions (M, 4) complex), from each line's point scatter ``sigma2`` (px^2), point count
     ``n`` and sum of squared positions along it ``ss``: its offset varies by sigma2 / n, its angle about its
     centre by sigma2 / ss (independent).  A line moved by e (along its normal) at a corner moves the corner by
-    e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle."""
+    e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle.
+    Also the corners' line Jacobian (M, 8, 4) (``corner_line_jacobian``, of these lines)."""
     M = len(zc)
-    gA, gB = _line_gains(direction) if gains is None else gains
-    sA = ((zc - centre[:, _PREV]) * direction[:, _PREV].conjugate()).real
-    sB = ((zc - centre) * direction.conjugate()).real
-    G = np.zeros((M, 4, 8), dtype=np.complex128)  # corner k (x + iy) per line offset (0-3) and angle (4-7)
+    gA, gB = _line_gains(direction)
+    dA = direction[:, _PREV]
+    # G[m, j, k]: corner k (x + iy) per line offset (j = 0-3) and angle (4-7); its float view is (M, 8, 8) with
+    # columns x0 y0 x1 y1 ...: the transposed Jacobian, no copy
+    G = np.zeros((M, 8, 4), dtype=np.complex128)
     k = _CORNERS
-    G[:, k, _PREV], G[:, k, 4 + _PREV] = gA, gA * sA
-    G[:, k, k], G[:, k, 4 + k] = gB, gB * sB
-    Gr = np.stack([G.real, G.imag], axis=2).reshape(M, 8, 8)
-    var = np.concatenate([sigma2 / n, sigma2 / np.maximum(ss, 1e-9)], axis=1)
-    return Gr @ (var[:, :, None] * Gr.transpose(0, 2, 1))
+    G[:, _PREV, k], G[:, 4 + _PREV, k] = gA, gA * ((zc - centre[:, _PREV]) * dA.conjugate()).real
+    G[:, k, k], G[:, 4 + k, k] = gB, gB * ((zc - centre) * direction.conjugate()).real
+    Gt = G.view(np.float64)  # (M, 8, 8): [line parameter, corner coordinate]
+    var = np.empty((M, 8))
+    var[:, :4], var[:, 4:] = sigma2 / n, sigma2 / np.maximum(ss, 1e-9)
+    return Gt.transpose(0, 2, 1) @ (var[:, :, None] * Gt), Gt[:, :4].transpose(0, 2, 1)
 
 
 def marker_bits(dictionary: cv2.aruco.Dictionary, marker_id: int) -> np.ndarray:
@@ -321,12 +325,8 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     fitted = ~((lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel).any(axis=1) \
         & (np.abs(zc_image - z).max(axis=1) <= max_move_px)
     zf = np.where(fitted[:, None], zc_image, z)
-    gA, gB = _line_gains(direction)
-    cov = np.where(fitted[:, None, None], _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats),
-                                                             gains=(gA, gB)), 0.25 * np.eye(8))
-    G = np.zeros((M, 4, 4), dtype=np.complex128)
-    G[:, _CORNERS, _PREV], G[:, _CORNERS, _CORNERS] = gA, gB
-    G = np.stack([G.real, G.imag], axis=2).reshape(M, 8, 4)
+    cov, G = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))
+    cov = np.where(fitted[:, None, None], cov, _LOOSE)
     if shift is not None:
         delta, var = (np.asarray(x, dtype=np.float64) for x in shift)
         bit_errors = None
@@ -460,18 +460,32 @@ def _marker_stations(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarra
     unit-square coordinates U, V (M, P): per marker its border sites' profiles (``_marker_sites``; Smax sites x
     len(_T_PROFILE) stations, markers with fewer padded by repeating their first site), then its (n + 2)^2 cell
     centres (row-major, ``_cell_grid``); which site rows are real (M, Smax), and the inner cells' indices."""
-    per = [_marker_sites(bits[k * n * n:(k + 1) * n * n], n) for k in range(M)]
-    Smax = max(len(p) for p in per)
+    per = [_one_marker_stations(bits[k * n * n:(k + 1) * n * n], n) for k in range(M)]
+    Smax = max(len(S) for S, _, _ in per)
     inner, uv = _cell_grid(n)
-    side = n + 2.0
-    U, V = np.zeros((M, Smax * len(_T_PROFILE) + len(uv))), np.zeros((M, Smax * len(_T_PROFILE) + len(uv)))
+    T, cells = len(_T_PROFILE), len(uv)
+    U, V = np.empty((M, Smax * T + cells)), np.empty((M, Smax * T + cells))
     valid = np.zeros((M, Smax), dtype=bool)
-    for m, S in enumerate(per):
+    for m, (S, u, v) in enumerate(per):
+        k = len(S) * T
         valid[m, :len(S)] = True
-        S = np.concatenate([S, np.repeat(S[:1] if len(S) else np.zeros((1, 4)), Smax - len(S), axis=0)])
-        U[m] = np.concatenate([(S[:, 0, None] + S[:, 2, None] * _T_PROFILE).ravel(), uv[:, 0]]) / side
-        V[m] = np.concatenate([(S[:, 1, None] + S[:, 3, None] * _T_PROFILE).ravel(), uv[:, 1]]) / side
+        U[m, :k], V[m, :k] = u[:k], v[:k]
+        fill_u, fill_v = (u[:T], v[:T]) if len(S) else (np.full(T, 0.5), np.full(T, 0.5))  # unused: not valid
+        U[m, k:Smax * T], V[m, k:Smax * T] = np.tile(fill_u, Smax - len(S)), np.tile(fill_v, Smax - len(S))
+        U[m, Smax * T:], V[m, Smax * T:] = u[k:], v[k:]
     return U, V, valid, inner
+
+
+@functools.lru_cache(maxsize=1024)
+def _one_marker_stations(bits: bytes, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One marker's sites (``_marker_sites``) and its stations u, v (unit square): the sites' profiles, then
+    its cell centres."""
+    S = _marker_sites(bits, n)
+    _, uv = _cell_grid(n)
+    side = n + 2.0
+    u = np.concatenate([(S[:, 0, None] + S[:, 2, None] * _T_PROFILE).ravel(), uv[:, 0]]) / side
+    v = np.concatenate([(S[:, 1, None] + S[:, 3, None] * _T_PROFILE).ravel(), uv[:, 1]]) / side
+    return S, u, v
 
 
 @functools.lru_cache(maxsize=1024)
@@ -493,32 +507,47 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     """``_edge_crossings`` for edges a -> a + d (complex x + iy, (S,)) of one polarity-free kind (or, with
     ``dark_inside``, dark on the right of a -> a + d in image coordinates: a marker's outer edges in its own
     corner order), ``n_along`` points each over 12-88 % of the way and 0.08 x the length (2-5 px) across each
-    side: points (S, n_along) complex and which are valid."""
+    side: points (S, n_along) complex and which are valid.  Row sums are matrix products (a third of the
+    time of numpy's reductions on these small arrays)."""
     S = len(a)
     normal = (-1j if dark_inside else 1j) * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees (outward)
-    half = np.clip(0.08 * lengths, 2.0, 5.0)
+    half = np.minimum(np.maximum(0.08 * lengths, 2.0), 5.0)
     across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
     base = a[:, None] + _along(n_along) * d[:, None]  # (S, T)
-    xy = (base[:, :, None] + np.multiply.outer(half * normal, across)[:, None, :]).reshape(1, S * n_along * n_across)
+    xy = base[:, :, None] + ((half * normal)[:, None] * across)[:, None, :]
     prof = cv2.remap(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32), None,
                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(S * n_along, n_across)
     if dark_inside:  # dark -> bright already
-        q = max(2, n_across // 5)
-        dark, bright = np.add.reduce(prof[:, :q], axis=1) / q, np.add.reduce(prof[:, -q:], axis=1) / q
-        mid = (dark + bright) / 2
-        above, flip = prof >= mid[:, None], None
+        dark, bright = (prof @ _end_weights(n_across)).T
+        flip = None
     else:
-        prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
-    j = np.maximum(above.argmax(axis=1), 1)
-    rows = np.arange(len(prof))
-    before, after = prof[rows, j - 1], prof[rows, j]
-    ok = (bright - dark >= 20) & above[rows, j] & ~above[rows, j - 1]
+        prof, flip, dark, bright = _dark_to_bright(prof, n_across)
+    mid = (dark + bright) / 2
+    j = np.maximum((prof >= mid[:, None]).argmax(axis=1), 1)  # the first sample at or above mid
+    at = _row_starts(len(prof), n_across) + j
+    flat = prof.ravel()
+    before, after = flat[at - 1], flat[at]
+    ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
     frac = (mid - before) / np.maximum(after - before, 1e-6)
-    s = (across[j - 1] + frac * (across[1] - across[0])) * np.repeat(half, n_along)
+    s = (across[0] + (j - 1 + frac) * (across[1] - across[0])) * np.repeat(half, n_along)
     if flip is not None:
         s[flip] *= -1  # back to the unflipped side
     pts = base + s.reshape(S, n_along) * normal[:, None]
     return pts, ok.reshape(S, n_along)
+
+
+@functools.lru_cache(maxsize=8)
+def _end_weights(n_across: int) -> np.ndarray:
+    """(n_across, 2): a profile's mean over its first and over its last fifth (at least 2 samples)."""
+    q = max(2, n_across // 5)
+    W = np.zeros((n_across, 2))
+    W[:q, 0], W[-q:, 1] = 1 / q, 1 / q
+    return W
+
+
+@functools.lru_cache(maxsize=64)
+def _row_starts(rows: int, width: int) -> np.ndarray:
+    return np.arange(rows) * width
 
 
 def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
@@ -528,20 +557,29 @@ def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, tu
     final fit's statistics (each (S,)): residual variance (2 dof taken), points used, sum of their squared
     positions along the line."""
     keep = ok.astype(np.float64)
+    ones, ones_c = _ones(P.shape[1])
     for k in range(2):
         if k and np.array_equal(keep, w):
             break  # no point dropped: the refit is the fit
         w = keep
-        n = np.maximum(w.sum(axis=1), 1.0)
-        centre = (w * P).sum(axis=1) / n
+        n = np.maximum(w @ ones, 1.0)
+        centre = ((w * P) @ ones_c) / n
         r = P - centre[:, None]
-        m2 = (w * r * r).sum(axis=1)  # (sxx - syy) + 2i sxy
+        m2 = ((w * r) * r) @ ones_c  # (sxx - syy) + 2i sxy
         direction = np.exp(0.5j * np.angle(m2))
         rot = r * direction.conjugate()[:, None]  # along (real) and off (imaginary) the line
         off = rot.imag
-        sum_off2 = (w * off * off).sum(axis=1)
+        sum_off2 = (w * off * off) @ ones
         keep = (ok & (np.abs(off) <= np.maximum(0.5, 4 * np.sqrt(sum_off2 / n))[:, None])).astype(np.float64)
-    return centre, direction, (sum_off2 / np.maximum(n - 2, 1.0), n, (w * rot.real ** 2).sum(axis=1))
+    along = rot.real
+    return centre, direction, (sum_off2 / np.maximum(n - 2, 1.0), n, (w * along * along) @ ones)
+
+
+@functools.lru_cache(maxsize=64)
+def _ones(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) real and complex ones: row sums of (S, n) arrays as matrix products (numpy's reductions cost ~3x
+    on arrays this small)."""
+    return np.ones(n), np.ones(n, dtype=np.complex128)
 
 
 def marker_pose(marker_id: int, corners: np.ndarray, length: float, K: np.ndarray,
@@ -949,15 +987,11 @@ def _segments(at: dict, pid: int, step: int, cols: int) -> list[tuple[int, int]]
 
 def _dark_to_bright(prof: np.ndarray, n_across: int) -> tuple[np.ndarray, ...]:
     """Edge profiles (one per row) turned to run dark -> bright: (profiles, which were flipped, dark and bright
-    levels from each end's fifth, their mid level, which samples are at or above it)."""
-    q = max(2, n_across // 5)
-    left = np.add.reduce(prof[:, :q], axis=1) / q
-    right = np.add.reduce(prof[:, -q:], axis=1) / q
+    levels from each end's fifth)."""
+    left, right = (prof @ _end_weights(n_across)).T
     flip = left > right
     prof = np.where(flip[:, None], prof[:, ::-1], prof)
-    dark, bright = np.minimum(left, right), np.maximum(left, right)
-    mid = (dark + bright) / 2
-    return prof, flip, dark, bright, mid, prof >= mid[:, None]
+    return prof, flip, np.minimum(left, right), np.maximum(left, right)
 
 
 def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndarray,
@@ -982,7 +1016,9 @@ def _edge_crossings(img: np.ndarray, a: np.ndarray, b: np.ndarray, half: np.ndar
     prof = cv2.remap(img, samples[..., 0].reshape(S * n_along, n_across).astype(np.float32),
                      samples[..., 1].reshape(S * n_along, n_across).astype(np.float32), cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    prof, flip, dark, bright, mid, above = _dark_to_bright(prof, n_across)
+    prof, flip, dark, bright = _dark_to_bright(prof, n_across)
+    mid = (dark + bright) / 2
+    above = prof >= mid[:, None]
     j = np.argmax(above, axis=1)
     ok = (bright - dark >= 20) & above.any(axis=1) & (j > 0)
     j = np.maximum(j, 1)
