@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import cv2
 
-from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
+from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
 from surgapp.vision.filters import PoseKalmanFilter
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
@@ -122,7 +122,7 @@ class PoseTrack:
         z0 = R0[:, 2]
         if z0 @ n < 0:  # a normal is a line: follow the sign the filter has (it flips when the plane is edge-on)
             n = -n
-        axis = np.cross(z0, n)
+        axis = cross3(z0, n)
         s = np.linalg.norm(axis)
         if s < 1e-12:
             return R0.copy()

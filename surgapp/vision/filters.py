@@ -21,6 +21,7 @@ from surgapp.errors import ConfigError
 from surgapp.vision.so3 import right_jacobian
 
 STATUSES = ("tracking", "predicting", "lost", "waiting")
+_POS, _VEL = np.arange(6), np.arange(6, 12)  # the state's pose and velocity entries (paired)
 
 
 @dataclass(frozen=True)
@@ -97,14 +98,12 @@ class PoseKalmanFilter:
     def _predict(self, stamp: float) -> None:
         dt = max(float(stamp) - self.stamp, 0.0)
         A = np.eye(12)
-        A[:6, 6:] = dt * np.eye(6)
+        A[_POS, _VEL] = dt
         self.kf.transitionMatrix = A
         q2 = self.q ** 2
-        Q = np.zeros((12, 12))
-        Q[:6, :6] = np.diag(q2 * dt ** 4 / 4)
-        Q[:6, 6:] = Q[6:, :6] = np.diag(q2 * dt ** 3 / 2)
-        Q[6:, 6:] = np.diag(q2 * dt ** 2)
-        self.kf.processNoiseCov = Q + 1e-15 * np.eye(12)
+        Q = np.diag(np.concatenate([q2 * dt ** 4 / 4, q2 * dt ** 2]) + 1e-15)
+        Q[_POS, _VEL] = Q[_VEL, _POS] = q2 * dt ** 3 / 2
+        self.kf.processNoiseCov = Q
         self.kf.predict()
         # predict() leaves statePost alone; make the prediction the current estimate (dropouts chain)
         self.kf.statePost = self.kf.statePre.copy()
