@@ -5,7 +5,9 @@
 
 Copies the run's trained SVM (``artifacts/svm_model.json``) to ``plugins/surgapp_glenoid/svm_model.json``
 with its provenance: session, seed, git commit, overrides and the training data summary (results.json
-"training").  The plugin predicts with it when a run has too few poses of both classes to train its own.
+"training").  The model file records its factor scaling (raw / standardized / relative f1 with the training
+rows' target model sizes) and whether and where it clips the factors into the training range, so a run that
+loads it applies it exactly as trained.  The plugin predicts with it when a run has too few poses of both classes to train its own.
 Refuses a run that did not complete or loaded its model instead of training one; never overwrites the
 shipped model without ``--overwrite``.
 """
@@ -71,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {args.out} from {args.run_dir} (session {prov['session']}, seed {prov['seed']}, commit "
-          f"{prov['git_commit']}, {prov['training'].get('n_train')} training poses)")
+          f"{prov['git_commit']}, {prov['training'].get('n_train')} training poses, {model.variant} factors"
+          f"{', clipped into the training range' if model.range_clip else ''})")
     return 0
 
 
