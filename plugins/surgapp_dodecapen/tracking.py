@@ -174,10 +174,10 @@ class PenTracker:
         tracker's own predictions from poses that passed are checked by their edges and the fit's RMS."""
         s = self.settings
         R, t = T[:3, :3], T[:3, 3]
-        p = self.centres @ R.T + t
-        facing = -np.einsum("ij,ij->i", self.normals @ R.T, p) >= self._cos_oblique * np.sqrt(np.einsum("ij,ij->i", p, p))
-        rows = np.flatnonzero(facing)
-        if len(rows) < s.predict_min_markers or np.any(p[rows, 2] <= 0):
+        v = -(t @ R) - self.centres  # from each marker's centre to the camera, in the pen frame
+        rows = np.flatnonzero(np.einsum("ij,ij->i", self.normals, v)
+                              >= self._cos_oblique * np.sqrt(np.einsum("ij,ij->i", v, v)))
+        if len(rows) < s.predict_min_markers or (self.centres[rows] @ R[2] + t[2] <= 0).any():
             return None
         rvec = cv2.Rodrigues(R)[0]
         tvec = t.reshape(3, 1).copy()
@@ -191,10 +191,12 @@ class PenTracker:
         gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
         origin = np.array([x0, y0], dtype=np.float64)
         ids = [self.model.ids[k] for k in rows]
-        bits = self._bits_of(rows)
+        bits = self._bits[rows]
         c0 = c - origin
-        K = self.K.copy()
-        K[:2, 2] -= origin
+        K = None
+        if self._dist_or_none is not None:  # the fit undistorts its edge points through K moved to the crop
+            K = self.K.copy()
+            K[:2, 2] -= origin
         remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any())
         fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
                           debias=s.debias, shift=None if remeasure else (self._shift[rows], self._shift_var[rows]))
@@ -221,8 +223,6 @@ class PenTracker:
         track = self._finish(T, rvec, ids, obj, img, img.reshape(-1, 4, 2), ids, None, False, cov, G, (r, J), True)
         return track if track.rms_px <= s.predict_max_rms_px else None
 
-    def _bits_of(self, rows: np.ndarray) -> np.ndarray:
-        return self._bits[rows]
 
     def _roi(self, T: np.ndarray, w: int, h: int) -> tuple[int, int, int, int] | None:
         pts = self.model.corners.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]

@@ -289,13 +289,13 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     three times the numpy calls, which is what a frame's time goes to.  With ``shift`` (each marker's edge
     shift (M,) px and its variance (M,), e.g. measured on an earlier frame: it is the imaging's, not the
     pose's) the second sampling is skipped: no bits are read and that shift is applied."""
-    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    c = np.ascontiguousarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     bits = np.asarray(bits)
     M, n = len(c), bits.shape[-1]
     if M == 0:
         z0 = np.zeros(0)
         return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)))
-    z = c[..., 0] + 1j * c[..., 1]
+    z = c.view(np.complex128).reshape(M, 4)
     lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
     x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
     img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10].astype(np.float32)
@@ -413,31 +413,34 @@ def _edge_shift(prof: np.ndarray, zs: np.ndarray, valid: np.ndarray, *, min_site
     M, Smax = valid.shape
     T = len(_T_PROFILE)
     prof, zs = prof[:, :Smax * T].reshape(M * Smax, T), zs[:, :Smax * T].reshape(M * Smax, T)
-    white, black = np.add.reduce(prof[:, :6], axis=1) / 6, np.add.reduce(prof[:, 6:10], axis=1) / 4
+    white, black = (prof[:, :10] @ _LEVEL_WEIGHTS).T
     mid = (white + black) / 2
-    outer, inner = prof[:, 10:27], prof[:, 27:]
-    rows = np.arange(len(prof))
-    i_out = np.maximum((outer < mid[:, None]).argmax(axis=1), 1)  # white -> black
-    i_in = np.maximum((inner >= mid[:, None]).argmax(axis=1), 1)  # black -> white
-    o0, o1, n0, n1 = outer[rows, i_out - 1], outer[rows, i_out], inner[rows, i_in - 1], inner[rows, i_in]
+    i_out = np.maximum((prof[:, 10:27] < mid[:, None]).argmax(axis=1), 1)  # white -> black
+    i_in = np.maximum((prof[:, 27:] >= mid[:, None]).argmax(axis=1), 1)  # black -> white
+    flat, at = prof.ravel(), _row_starts(len(prof), T)
+    o0, o1 = flat[at + (9 + i_out)], flat[at + (10 + i_out)]
+    n0, n1 = flat[at + (26 + i_in)], flat[at + (27 + i_in)]
     ok = (white - black >= 20) & (o0 >= mid) & (o1 < mid) & (n0 < mid) & (n1 >= mid)
-    edge = _EDGE
-    step = edge[1] - edge[0]
-    t_out = edge[i_out - 1] + (o0 - mid) / np.maximum(o0 - o1, 1e-6) * step
-    t_in = 1 + edge[i_in - 1] + (mid - n0) / np.maximum(n1 - n0, 1e-6) * step
+    step = _EDGE[1] - _EDGE[0]
+    # border thickness t_in - t_out (cells), each crossing interpolated between its two samples
+    thickness = 1 + (i_in - i_out + (mid - n0) / np.maximum(n1 - n0, 1e-6) - (o0 - mid) / np.maximum(o0 - o1, 1e-6)) * step
     cell_px = np.abs(zs[:, 1] - zs[:, 0]) / (_T_PROFILE[1] - _T_PROFILE[0])
-    delta_site = (-0.6 * (t_in - t_out - 1.0) * cell_px).reshape(M, Smax)
+    delta_site = (-0.6 * (thickness - 1.0) * cell_px).reshape(M, Smax)
     ok = ok.reshape(M, Smax) & valid & (np.abs(delta_site) <= max_delta_px)  # far off: occluded, clipped, blurred
     w = ok.astype(np.float64)
     count = w.sum(axis=1)
-    delta_site = np.where(ok, delta_site, 0.0)
-    delta = delta_site.sum(axis=1) / np.maximum(count, 1)
+    delta = (w * delta_site).sum(axis=1) / np.maximum(count, 1)
     enough = count >= min_sites
     some = enough.any()
     shift = np.where(enough, delta, float(delta[enough].mean()) if some else 0.0)
-    var = ((delta_site - shift[:, None]) ** 2 * w).sum(axis=1) / np.maximum(count - 1, 1) / np.maximum(count, 1)
+    var = (w * (delta_site - shift[:, None]) ** 2).sum(axis=1) / np.maximum(count - 1, 1) / np.maximum(count, 1)
     var = np.where(enough, var, float(var[enough].mean()) if some else 0.0)
     return shift, np.where(enough, delta, np.nan), var
+
+
+#: (10, 2): a border site's white level (mean of its first 6 stations) and black level (the next 4)
+_LEVEL_WEIGHTS = np.zeros((10, 2))
+_LEVEL_WEIGHTS[:6, 0], _LEVEL_WEIGHTS[6:, 1] = 1 / 6, 1 / 4
 
 
 def _shift_moves(z: np.ndarray, shift: np.ndarray, *, front: bool = False) -> tuple[np.ndarray, np.ndarray]:

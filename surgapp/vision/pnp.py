@@ -182,14 +182,14 @@ def refine_pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
         proj, J = cv2.projectPoints(obj, x[:3], x[3:], K, dist)
         r, J = proj.reshape(-1) - img, J[:, :6]
         ok, dx = cv2.solve(J.T @ J, J.T @ r[:, None], flags=cv2.DECOMP_CHOLESKY)
-        if not ok or not np.all(np.isfinite(dx)):
+        if not ok:
             raise PnPError("pose refinement: the points do not constrain all six pose parameters")
         dx = dx.ravel()
         x -= dx
         if abs(dx).max() < tol:  # converged (quadratically: the next step would be ~tol^2): r, J to first order
             r = r - J @ dx
             break
-    if not np.all(np.isfinite(x)) or x[5] <= 0:
+    if not np.isfinite(x).all() or x[5] <= 0:
         raise PnPError("pose refinement diverged")
     return x[:3].reshape(3, 1), x[3:].reshape(3, 1), r, J
 
