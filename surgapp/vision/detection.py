@@ -184,25 +184,28 @@ def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
     return np.stack([G.real, G.imag], axis=2).reshape(len(c), 8, 4)
 
 
-def _line_gains(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _line_gains(direction: np.ndarray, det: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """How corner k (x + iy), where line k - 1 meets line k (unit directions (M, 4) complex), moves per px the
-    line into it (gA) or out of it (gB) moves along its normal, the other line staying put."""
-    nA, nB = 1j * direction[:, _PREV], 1j * direction
-    det = (nA.conjugate() * nB).imag
+    line into it (gA) or out of it (gB) moves along its normal, the other line staying put; ``det`` the
+    lines' cross products Im(conj(d_(k-1)) d_k) when the caller has them."""
+    dA = direction[:, _PREV]
+    if det is None:
+        det = (dA.conjugate() * direction).imag
     det = np.where(np.abs(det) < 1e-6, 1e-6, det)
-    return -1j * nB / det, 1j * nA / det
+    return direction / det, -dA / det
 
 
 def _corner_covariance(zc: np.ndarray, centre: np.ndarray, direction: np.ndarray, sigma2: np.ndarray,
-                       n: np.ndarray, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                       n: np.ndarray, ss: np.ndarray, det: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(M, 8, 8) covariance of corners ``zc`` (M, 4) complex, each the intersection of line k - 1 and line k
     (centres, unit directions (M, 4) complex), from each line's point scatter ``sigma2`` (px^2), point count
     ``n`` and sum of squared positions along it ``ss``: its offset varies by sigma2 / n, its angle about its
     centre by sigma2 / ss (independent).  A line moved by e (along its normal) at a corner moves the corner by
     e g, g solving the other line's staying put; corner k = g_A e_(k-1) + g_B e_k, e = offset + s angle.
-    Also the corners' line Jacobian (M, 8, 4) (``corner_line_jacobian``, of these lines)."""
+    Also the corners' line Jacobian (M, 8, 4) (``corner_line_jacobian``, of these lines); ``det`` as for
+    ``_line_gains``."""
     M = len(zc)
-    gA, gB = _line_gains(direction)
+    gA, gB = _line_gains(direction, det)
     dA = direction[:, _PREV]
     # G[m, j, k]: corner k (x + iy) per line offset (j = 0-3) and angle (4-7); its float view is (M, 8, 8) with
     # columns x0 y0 x1 y1 ...: the transposed Jacobian, no copy
@@ -325,7 +328,7 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     fitted = ~((lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel).any(axis=1) \
         & (np.abs(zc_image - z).max(axis=1) <= max_move_px)
     zf = np.where(fitted[:, None], zc_image, z)
-    cov, G = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats))
+    cov, G = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats), det=det)
     cov = np.where(fitted[:, None, None], cov, _LOOSE)
     if shift is not None:
         delta, var = (np.asarray(x, dtype=np.float64) for x in shift)
