@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis, project_center
+from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
 from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
@@ -136,8 +136,8 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
     """The wire's apparent width (px) at points X of the candidate's circle: the image of its diameter across
     the line of sight and the wire's tangent."""
     d = X - pose.center
-    tangent = np.cross(pose.normal, d)
-    across = np.cross(tangent, X)
+    tangent = cross3(pose.normal, d)
+    across = cross3(tangent, X)
     across /= np.linalg.norm(across, axis=1, keepdims=True)
     a, b = X + 0.5 * needle.wire * across, X - 0.5 * needle.wire * across
     ab = np.vstack([a, b])
@@ -151,9 +151,20 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) where the rays of undistorted pixels meet the candidate's plane."""
-    rays = np.column_stack([points_px, np.ones(len(points_px))]) @ np.linalg.inv(K).T
+    rays = np.column_stack([points_px, np.ones(len(points_px))]) @ k_inverse(K).T
     t = (pose.normal @ pose.center) / (rays @ pose.normal)
     return rays * t[:, None]
+
+
+def k_inverse(K: np.ndarray) -> np.ndarray:
+    """The inverse of a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in closed form (``np.linalg.inv``
+    costs ~40 us a call, and the candidates' costs call it a dozen times a frame); any other 3x3 by inv."""
+    K = np.asarray(K, dtype=float)
+    if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        return np.linalg.inv(K)
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    return np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], [0.0, 1 / fy, -cy / fy],
+                     [0.0, 0.0, 1.0]])
 
 
 def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
@@ -166,13 +177,13 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
 def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
     long (the tissue, the gripper or the image border may hide its ends)."""
-    ang = arc_angles(X[_arc_order(X, pose)], pose)
+    ang = arc_angles(X[arc_order(X, pose)], pose)
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)
     return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
 
 
-def _arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:
+def arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:
     """Order the points along the arc (by angle, starting after the largest gap)."""
     u, v = plane_basis(pose.normal)
     d = X - pose.center

@@ -25,6 +25,7 @@ class Lens:
     def __init__(self, calibration) -> None:
         self.calibration = calibration
         self.K = np.asarray(calibration.K, dtype=float)
+        self._K2_inv = np.linalg.inv(self.K[:2, :2])
 
     def undistort(self, px: np.ndarray) -> np.ndarray:
         """Undistorted pixels (N, 2) of distorted pixels: the fixed-point inversion (``cv2.undistortPoints``),
@@ -46,7 +47,7 @@ class Lens:
     def distort_px(self, undistorted_px: np.ndarray) -> np.ndarray:
         """Distorted pixels of undistorted ones (through their rays at unit depth)."""
         pts = np.asarray(undistorted_px, dtype=float).reshape(-1, 2)
-        xy = (pts - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
+        xy = (pts - self.K[:2, 2]) @ self._K2_inv.T
         return self.project(np.column_stack([xy, np.ones(len(xy))]))
 
 

@@ -16,8 +16,9 @@ from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.continuity import TwoHypotheses
+from surgapp_needle_ar.edges import WireWidth, edge_pose
 from surgapp_needle_ar.refine import fit_rms, refine
-from surgapp_needle_ar.segmentation import Segmentation, Thresholds, ring_point, segment
+from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
 
 METHODS = ("paper", "ours")
@@ -28,12 +29,20 @@ SHORT_ARC = math.radians(20.0)  # ours: an arc this much shorter than the needle
 LONG_ARC = math.radians(30.0)  # ours: an arc this much longer than the needle's was misfitted (end caps: <= 23)
 MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no pose at all
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
+PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track restarts from the image
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
+EDGE_RMS_PX = 1.0  # ours: ... or, for a pose refined on the wire's edges, the edges on its outline (RMS, px)
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
 LATERAL = 10.0  # ours: a cut arc's prior holds the centre across the line of sight this much more loosely
 MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is not posed (see UNMEASURED)
 UNMEASURED = ("edge-on", "arc too long")  # ours: arcs whose centre line is not the wire's axis: no pose
+BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: the better circle's edge RMS,
+# and how much better than the other's it must be (seed 3's first frames: right 0.18-0.39 px, wrong 0.70-0.99)
+BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
+BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
+CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
+EDGE_ROUNDS_WHOLE = 2  # ours: a whole arc's edges measured twice around its closed form (4 px, then 2 px)
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
@@ -79,11 +88,15 @@ class NeedleTracker:
         self.history: list[np.ndarray] = []  # normals of valid frames (for the motion fallback)
         self._last: CirclePose | None = None  # the last valid pose
         self.hypotheses = TwoHypotheses()  # ours: both readings of the ambiguity, tracked
+        self.wire_width = WireWidth(needle.wire / 2)  # ours: the wire's tube radius as its edges show it
         self.fps = fps
         self.ring_hue = ring_hue  # ours: the HSI hue range (deg) of a coloured ring on the needle
         self.image: np.ndarray | None = None  # the frame being processed (the ring is looked for in it)
         self._frames = 0
         self._rejects = 0
+        self._scratch = Scratch()  # the colour test's planes, reused
+        self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
+        self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -93,6 +106,7 @@ class NeedleTracker:
         self.hypotheses.reset()
         self._last = None
         self._rejects = 0
+        self._confirm = []
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
                 update: bool = True, stamp: float | None = None) -> FrameResult:
@@ -105,12 +119,12 @@ class NeedleTracker:
         if update:
             self._frames += 1
         win = self.window.window() if window is None else window
-        seg = segment(image, self.thresholds, win)
+        seg = segment(image, self.thresholds, win, scratch=self._scratch)
         t1 = time.perf_counter()
         steps = {"segment": (t1 - t0) * 1e3}
         if seg.found and update and not self.window.initialised and window is None and self.method == "paper":
             # found in the start-up area: the whole needle is the components passing through it
-            seg = segment(image, self.thresholds, touching=win)
+            seg = segment(image, self.thresholds, touching=win, scratch=self._scratch)
             win = (0, 0, *self.window.size)
         if not seg.found or len(seg.pixels) < 10:
             if update:
@@ -150,6 +164,7 @@ class NeedleTracker:
         the prediction (not by the ellipse's 30 % rule)."""
         hyp = self.hypotheses
         pred = hyp.predict(stamp)
+        self._edge_rms = None  # set when the pose is refined on the wire's edges
         try:
             fit = fit_centre_line(self.lens, seg.pixels)
             t2 = time.perf_counter()
@@ -158,17 +173,32 @@ class NeedleTracker:
             fit, poses, t2 = None, None, time.perf_counter()
         steps["ellipse"] = (t2 - t1) * 1e3
         cut = self._cut(fit, seg)
+        edge_costs, note = None, cut
+        # an arc the border cuts, or any cut arc before there is a track: measured on its edges when they decide
+        # (a cut arc with a track leans on it: the tissue hides the wire's ends)
+        # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
+        border = cut == "cut by the border" or (not cut and fit is not None and self._touches_border(seg))
+        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
+            found = self._border_poses(fit, seg, poses, stamp, confirm=pred is None and update)
+            if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
+                poses, edge_costs = found
+                cut, note = "", f"{cut or 'cut by the border'}, on its edges"
+            elif pred is None and self._confirm:
+                note = f"{cut or 'cut by the border'}, confirming"
         if fit is None or (poses is None and pred is None) or (cut and pred is None) or \
                 fit.span_rad < MIN_SHORT_SPAN:
             # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
             note = "no ellipse" if fit is None else "arc < 35 deg" if fit.span_rad < MIN_SHORT_SPAN else \
-                f"{cut or 'no circle'}, no track"
+                note if note.endswith("confirming") else f"{cut or 'no circle'}, no track"
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
         assignment, image = None, None
         if poses is not None and not cut:
-            extra = self._extra_points(fit, seg)
-            image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
-                              for p in poses])
+            if edge_costs is not None:
+                image = edge_costs
+            else:
+                extra = self._extra_points(fit, seg)
+                image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
+                                  for p in poses])
             assignment = hyp.assign(poses, stamp)
             if assignment is None:
                 j, reason, evidence = int(np.argmin(image)), "image", image
@@ -180,7 +210,11 @@ class NeedleTracker:
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
-            pose = choice.pose  # a whole arc's closed form: measured, a Sampson refit moves it off by 0.1-0.7 mm
+            if edge_costs is None:  # a whole arc: its closed form refined on the wire's two edges, width free
+                pose = self._on_edges(choice.pose, fit, seg)
+                poses = tuple(pose if k == j else p for k, p in enumerate(poses))
+            else:
+                pose = choice.pose
         else:
             # a cut arc: the closed form is ill-conditioned (10-30 deg off at 100-150 deg of arc); start from
             # its candidate nearest the prediction (or the prediction itself) and refine on the points with the
@@ -195,6 +229,7 @@ class NeedleTracker:
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
             pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+            pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
             choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
@@ -202,12 +237,19 @@ class NeedleTracker:
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps)
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
-        fits = fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
+        # a pose refined on the wire's edges is judged by them (the centre line lies off a cut arc's axis: seed 3's
+        # frame 48, edge pose 3.4 mm off at 0.18 px on the edges, 6.1 px off the centre line)
+        fits = self._edge_rms <= EDGE_RMS_PX if self._edge_rms is not None else \
+            fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
         ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
         wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
         restart = self._rejects >= REINIT_AFTER and image is not None
         # a cut arc's pose is the held prediction refined on the image: it may move across the line of sight
-        near = pred is None or pred.cost(pose, 1.0 if image is not None else LATERAL) < GATE or restart
+        # ... and a pose that leans on the prediction must stay within 3 sigma of it: farther, the refinement slid
+        # along the short arc's family of circles (free motion: such poses were 5-19 mm / 12-47 deg off at gate
+        # costs 10-25; suturing's predicted poses all below 8)
+        near = pred is None or restart or pred.cost(pose, 1.0 if image is not None else LATERAL) < \
+            (GATE if image is not None else PREDICTED_GATE)
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
@@ -222,7 +264,61 @@ class NeedleTracker:
         box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         self._last = pose
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, cut, predicted=image is None)
+        self._confirm = []
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
+
+    def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
+                      *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray] | None:
+        """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
+        its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
+        the closed forms of these arcs were 5-130 mm off).  The pair, the better-fitting first, and image
+        costs favouring it, when the better one's edges fit within ``BORDER_RMS_PX`` and clearly better than
+        the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` consecutive frames
+        agree (within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one), so one misfit starts no track."""
+        fits = [edge_pose(self.image, seg.pixels, fit, p, self.lens, self.needle, rho=self.wire_width.value)
+                for p in poses]
+        rms = np.array([math.inf if f is None else f.rms_px for f in fits])
+        j = int(np.argmin(rms))
+        if fits[1 - j] is None:  # the other circle's edges were not found: only a tight fit decides alone
+            decided = rms[j] <= BORDER_ALONE_PX
+        else:  # clearly better than the other, or both refined to the same circle (the ambiguity gone)
+            same = np.linalg.norm(fits[0].pose.center - fits[1].pose.center) <= CONFIRM_MM / 2e3 and \
+                math.degrees(normal_angle(fits[0].pose.normal, fits[1].pose.normal)) <= CONFIRM_DEG / 2
+            decided = rms[j] <= BORDER_RMS_PX and (rms[j] <= BORDER_RATIO * rms[1 - j] or same)
+        if not decided:
+            if confirm:
+                self._confirm = []
+            return None
+        best = fits[j].pose
+        self._edge_rms = float(rms[j])
+        other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
+        pair, costs = (best, other), np.array([0.0, BORDER_COST])
+        if not confirm:
+            return pair, costs
+        if self._confirm:
+            last_stamp, last = self._confirm[-1]
+            if stamp - last_stamp > 2.5 / self.fps or np.linalg.norm(best.center - last.center) > CONFIRM_MM / 1e3 \
+                    or math.degrees(normal_angle(best.normal, last.normal)) > CONFIRM_DEG:
+                self._confirm = []
+        self._confirm.append((stamp, best))
+        return (pair, costs) if len(self._confirm) >= CONFIRM_FRAMES else None
+
+    def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0
+                  ) -> CirclePose:
+        """Ours: ``pose`` refined on the wire's two outline edges (``edges.edge_pose``): a whole arc's with the
+        width free (its ellipse fixes the depth; the width it shows is learned), a cut arc's with the track's
+        ``prior`` and that learned width (there the width is what fixes the depth the short arc leaves open);
+        ``pose`` itself when too few edges are found."""
+        whole = prior is None
+        ef = edge_pose(self.image, seg.pixels, fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
+                       free_width=whole, rho=None if whole else self.wire_width.value,
+                       rounds=EDGE_ROUNDS_WHOLE if whole else 3)
+        self._edge_rms = None if ef is None else ef.rms_px
+        if ef is None:
+            return pose
+        if whole:
+            self.wire_width.add(ef.rho)
+        return ef.pose
 
     def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
         """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
@@ -247,9 +343,7 @@ class NeedleTracker:
         if fit is None:
             return "no ellipse"
         e = fit.ellipse
-        (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
-        w, h = self.window.size
-        border = not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX)
+        border = self._touches_border(seg)
         if e.b < MIN_AXIS_RATIO * e.a:
             return "edge-on"
         if fit.span_rad < self.needle.arc - SHORT_ARC or (border and fit.span_rad > self.needle.arc):
@@ -258,6 +352,12 @@ class NeedleTracker:
         if fit.span_rad > self.needle.arc + LONG_ARC:
             return "arc too long"
         return ""
+
+    def _touches_border(self, seg: Segmentation) -> bool:
+        """The wire reaches the image border (within ``BORDER_PX``): the border cuts it."""
+        (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
+        w, h = self.window.size
+        return not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX)
 
     def _miss(self, stamp: float) -> None:
         self.hypotheses.expire(stamp)

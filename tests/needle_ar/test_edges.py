@@ -1,0 +1,137 @@
+"""The wire's edge fit (plugins/surgapp_needle_ar/edges.py) against an independent ground truth: images of a
+1 mm tube about a circle ray-cast here (sphere tracing the torus's distance function, 3x3 samples per
+pixel), not drawn with the plugin's outline model.  From a start 1 mm / 3 deg off, the fit must reach the true
+circle far closer than the start, and measure the tube's radius; the outline points must satisfy the
+grazing condition that defines them."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from surgapp.vision.calibration import CameraCalibration
+from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
+from surgapp_needle_ar.edges import WireWidth, edge_image, fit_edges, outline
+from surgapp_needle_ar.ellipse import Lens
+
+K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
+SIZE = (800, 600)
+LENS = Lens(CameraCalibration(K=K, dist=np.zeros(5), size=SIZE))
+RADIUS, RHO = 0.0085, 0.0005
+WIRE_BGR, TISSUE_BGR = np.array([60.0, 170.0, 40.0]), np.array([45.0, 50.0, 150.0])
+
+
+def _circle(seed: int) -> CirclePose:
+    rng = np.random.default_rng(seed)
+    centre = np.array([rng.uniform(-0.008, 0.008), rng.uniform(-0.006, 0.006), rng.uniform(0.04, 0.06)])
+    axis = np.array([*rng.normal(size=2), 0.0])
+    normal = Rotation.from_rotvec(math.radians(rng.uniform(15, 50)) * axis / np.linalg.norm(axis)).apply([0, 0, -1.0])
+    return CirclePose(centre, normal, RADIUS)
+
+
+def _raycast(pose: CirclePose, seed: int, ss: int = 3) -> np.ndarray:
+    """The BGR image of a tube of radius RHO about the whole circle (pinhole K), its coverage of each pixel
+    from ss x ss rays, over a plain tissue colour, with one grey level of seeded noise.  Rays are cast only
+    for pixels within 5 px of the wire (a band drawn along the projected circle)."""
+    u, v = plane_basis(pose.normal)
+    R = np.column_stack([u, v, pose.normal])  # needle frame -> camera
+    ring = pose.points(np.linspace(0, 2 * np.pi, 256, endpoint=False))
+    px = ring @ K.T
+    px = px[:, :2] / px[:, 2:]
+    band = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    wire_px = K[0, 0] * 2 * RHO / pose.center[2]
+    cv2.polylines(band, [np.round(px * 4).astype(np.int32)], True, 1, int(4 * (wire_px + 10)), shift=2)
+    ys, xs = np.nonzero(band)
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    X = (xs[:, None, None] + sub[None, None, :]) + 0 * sub[None, :, None]
+    Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
+    d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o = -pose.center @ R  # the camera centre in the needle frame
+    dn = d @ R
+    t = np.full(X.shape, np.linalg.norm(pose.center) - RADIUS - 2 * RHO)
+    for _ in range(50):  # sphere tracing the torus (sqrt(x^2 + y^2) - r)^2 + z^2 = rho^2
+        p = o + t[..., None] * dn
+        dist = np.hypot(np.hypot(p[..., 0], p[..., 1]) - RADIUS, p[..., 2]) - RHO
+        t = t + np.maximum(dist, 0.0)
+    cover = (dist < 1e-8).mean(axis=(1, 2))
+    img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
+    img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
+    img += np.random.default_rng(seed).normal(scale=1.0, size=img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _start(truth: CirclePose, seed: int, mm: float = 1.0, deg: float = 3.0) -> CirclePose:
+    rng = np.random.default_rng(seed + 100)
+    axis = np.cross(truth.normal, rng.normal(size=3))
+    turn = Rotation.from_rotvec(math.radians(deg) * axis / np.linalg.norm(axis))
+    off = rng.normal(size=3)
+    return CirclePose(truth.center + mm * 1e-3 * off / np.linalg.norm(off), turn.apply(truth.normal), RADIUS)
+
+
+def _errors(pose: CirclePose, truth: CirclePose) -> tuple[float, float]:
+    return 1e3 * float(np.linalg.norm(pose.center - truth.center)), math.degrees(normal_angle(pose.normal, truth.normal))
+
+
+def test_outline_points_graze_the_tube():
+    """Each outline point is rho from the circle's axis point, across its tangent, and its line of sight
+    touches the tube there (the ray is perpendicular to the tube's surface normal)."""
+    pose = _circle(1)
+    ang = np.linspace(0, 2 * np.pi, 25)
+    Q, P = outline(pose.center[None], pose.normal[None], RADIUS, RHO, ang, plane_basis(pose.normal)[0])
+    u, v = plane_basis(pose.normal)
+    tangent = -np.sin(ang)[:, None] * u + np.cos(ang)[:, None] * v
+    for side in (0, 1):
+        d = Q[0, side] - P[0]
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), RHO, rtol=1e-9)
+        np.testing.assert_allclose(np.sum(d * tangent, axis=1), 0.0, atol=1e-12)
+        np.testing.assert_allclose(np.sum(d * Q[0, side], axis=1) / (RHO * np.linalg.norm(Q[0, side], axis=1)), 0.0,
+                                   atol=1e-9)
+    assert np.all(np.linalg.norm(Q[0, 0] - Q[0, 1], axis=1) > 1.9 * RHO)  # the two sides, not one point twice
+
+
+@pytest.mark.parametrize("seed", [0, 3, 5])
+def test_a_whole_arc_fit_to_its_edges_reaches_the_raycast_truth(seed):
+    """160 degrees of a ray-cast tube: from 1 mm / 3 deg off, the fit with the width free lands within
+    0.35 mm / 1 deg (seeds 0-5 measured 0.02-0.28 mm, 0.08-0.64 deg) and measures the tube's radius within
+    3 %; the edges lie within 0.2 px RMS of the fitted outline."""
+    truth = _circle(seed)
+    image = _raycast(truth, seed)
+    ang = np.radians(np.linspace(10, 170, 40)) + seed
+    ef = fit_edges(edge_image(image), LENS, _start(truth, seed), RHO, ang, free_width=True)
+    mm, deg = _errors(ef.pose, truth)
+    assert mm < 0.35 and deg < 1.0, (mm, deg)
+    assert abs(ef.rho / RHO - 1) < 0.03
+    assert ef.rms_px < 0.2 and ef.kept >= 70
+
+
+def test_a_cut_arc_with_the_known_width_is_pulled_toward_the_truth():
+    """100 degrees of the tube, the width fixed at the truth's: from 1 mm / 3 deg off the fit ends closer in
+    centre and within 1.5 deg (seeds 0-5 measured 0.32-0.73 mm, 0.5-1.1 deg): the edges' separation fixes
+    part of what the short arc's centre line leaves open."""
+    seed = 4
+    truth = _circle(seed)
+    start = _start(truth, seed)
+    ang = np.radians(np.linspace(10, 110, 30)) + seed
+    ef = fit_edges(edge_image(_raycast(truth, seed)), LENS, start, RHO, ang)
+    mm, deg = _errors(ef.pose, truth)
+    assert mm < 0.8 * _errors(start, truth)[0] and deg < 1.5, (mm, deg)
+
+
+def test_wire_width_is_the_median_of_plausible_whole_arcs():
+    w = WireWidth(0.0005, keep=3)
+    assert w.value == 0.0005
+    for rho in (0.00052, 0.0002, 0.00051, 0.00053, 0.00054):  # 0.0002: a failed fit, ignored
+        w.add(rho)
+    assert w.value == pytest.approx(0.00053)
+
+
+def test_too_few_edges_is_a_value_error():
+    blank = SimpleNamespace(values=np.zeros((600, 800), np.float32), x0=0, y0=0)
+    with pytest.raises(ValueError, match="edge points"):
+        fit_edges(blank, LENS, _circle(0), RHO, np.linspace(0, 3, 30))
