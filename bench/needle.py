@@ -56,8 +56,9 @@ def frames(n: int, step: int = STEP):
         world.close()
 
 
-def time_tracking(method: str, images, lens, repeats: int) -> tuple[float, float]:
-    """Median ms per frame with the search window (in sequence) and on the full frame."""
+def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple[float, float]:
+    """Median ms per frame with the search window (in sequence) and on the full frame (wall clock, then the
+    thread's CPU time); ``steps`` collects the windowed frames' per-step wall times (ms) by step name."""
     from surgapp_needle_ar.disambiguation import NeedleGeometry
     from surgapp_needle_ar.segmentation import Thresholds
     from surgapp_needle_ar.tracking import NeedleTracker
@@ -69,9 +70,12 @@ def time_tracking(method: str, images, lens, repeats: int) -> tuple[float, float
         tracker = NeedleTracker(method, lens, size, needle, Thresholds(), fps=30.0 / STEP)
         for img in images:
             t0, c0 = time.perf_counter(), time.thread_time()
-            tracker.process(img)
+            r = tracker.process(img)
             windowed.append(time.perf_counter() - t0)
             windowed_cpu.append(time.thread_time() - c0)
+            if steps is not None:
+                for name, ms in r.ms_steps.items():
+                    steps.setdefault(name, []).append(ms)
         fresh = NeedleTracker(method, lens, size, needle, Thresholds())
         for img in images:
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -139,10 +143,14 @@ def main() -> None:
     out = {"load_average": load, "frames": len(images), "size": [images[0].shape[1], images[0].shape[0]]}
     print(f"needle_ar, {len(images)} frames 800x600, one thread, load average {load:.2f}")
     for method in ("paper", "ours"):
-        w, f, wc, fc = time_tracking(method, images, lens, args.repeats)
-        out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc}
+        steps: dict[str, list[float]] = {}
+        w, f, wc, fc = time_tracking(method, images, lens, args.repeats, steps)
+        out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc,
+                       "ms_steps_window_median": {k: statistics.median(v) for k, v in steps.items()}}
         print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15); "
               f"thread CPU {wc:.2f} / {fc:.2f} ms")
+        print("         steps with the window, median wall ms where run: " + ", ".join(
+            f"{k} {statistics.median(v):.2f} ({len(v)} frames)" for k, v in steps.items()))
     a = time_anchor(images, args.repeats)
     out["anchor_opencv_full_ms"] = a
     print(f"  anchor (OpenCV HSV + components + fitEllipseDirect, full frame): {a:6.2f} ms")
