@@ -58,3 +58,21 @@ def test_a_run_that_loaded_its_model_is_refused(tmp_path, capsys):
 def test_the_shipped_model_names_no_absolute_path():
     prov = json.loads((ROOT / "plugins" / "surgapp_glenoid" / "svm_model.json").read_text())["provenance"]
     assert not Path(prov["session_file"]).is_absolute() and (ROOT / prov["session_file"]).is_file()
+
+
+def test_the_shipped_model_records_its_scaling_and_judges_a_pose_by_its_share_of_the_target():
+    """The shipped model is applied exactly as trained (its file says relative f1, the range clip and the range),
+    and a pose on a target with a quarter of the texture (a quarter of the model features, a quarter of the
+    inliers) is judged as the same pose on the training target."""
+    from surgapp_glenoid.factors import FACTOR_NAMES
+    from surgapp_glenoid.quality import QualityPredictor
+    path = ROOT / "plugins" / "surgapp_glenoid" / "svm_model.json"
+    doc = json.loads(path.read_text())
+    assert doc["version"] == 2 and doc["factors"] == "relative" and doc["range_clip"] is True
+    assert doc["train_range"] is not None and len(doc["train_model_features"]) == len(doc["train_y"])
+    model = QualityPredictor.load(path, feature_names=FACTOR_NAMES, f3_clip_px=doc["f3_clip_px"])
+    X, y, mf = model.training_rows()
+    poor = X.copy()
+    poor[:, 0] /= 4.0
+    np.testing.assert_allclose(model.decision_function(poor, mf / 4.0), model.decision_function(X, mf))
+    assert np.mean(model.predict(X, mf) == y) > 0.7   # it learned something on its own rows
