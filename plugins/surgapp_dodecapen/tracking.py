@@ -65,6 +65,7 @@ class TrackerSettings:
     # while tracking, each marker's edge shift (a property of the imaging, not of the pose) and its bits are
     # measured when it comes into view and then every ``remeasure_every`` frames; between, its last shift is used
     remeasure_every: int = 4
+    remeasure_below_px: float = 0.0  # markers narrower than this (px) are measured again every frame
 
 
 @dataclass(frozen=True)
@@ -197,7 +198,8 @@ class PenTracker:
         if self._dist_or_none is not None:  # the fit undistorts its edge points through K moved to the crop
             K = self.K.copy()
             K[:2, 2] -= origin
-        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any())
+        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any()) \
+            or self.K[0, 0] * self.model.marker_size < s.remeasure_below_px * float(t[2])
         fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
                           debias=s.debias, shift=None if remeasure else (self._shift[rows], self._shift_var[rows]))
         good = fit.fitted

@@ -237,7 +237,8 @@ def marker_bit_errors(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray) -
         return np.zeros(0, dtype=np.int64)
     inner, uv = _cell_grid(n)
     z = c[..., 0] + 1j * c[..., 1]
-    values = _sample(gray, _through_quads(z, np.tile(uv[:, 0] / (n + 2), (M, 1)), np.tile(uv[:, 1] / (n + 2), (M, 1))))
+    UV1 = np.broadcast_to(np.vstack([uv.T / (n + 2), np.ones(len(uv))]), (M, 3, len(uv)))
+    values = _sample(gray, _through_quads(z, UV1))
     return _bit_errors(values, np.asarray(bits).reshape(M, n * n), inner)
 
 
@@ -334,14 +335,14 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         delta, var = (np.asarray(x, dtype=np.float64) for x in shift)
         bit_errors = None
     else:  # the second sampling: each marker's border sites (edge shift) and cell centres (bits) at its corners
-        U, V, valid, inner = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
-        zs = _through_quads(zf, U, V)
-        prof = _sample(gray, zs)
+        UV1, valid, inner = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+        xy = _through_quads(zf, UV1)
+        prof = _sample(gray, xy)
         bit_errors = _bit_errors(prof[:, -(n + 2) ** 2:], bits.reshape(M, n * n), inner)
         if not debias or not valid.any():
             return MarkerFit(np.stack([zf.real, zf.imag], axis=-1), cov, fitted, bit_errors, np.full(M, np.nan),
                              np.zeros(M), G)
-        delta, measured, var = _edge_shift(prof, zs, valid)
+        delta, measured, var = _edge_shift(prof, xy, valid)
     move, g = _shift_moves(zf, delta, front=True)
     out = (zf + move).view(np.float64).reshape(M, 4, 2)
     return MarkerFit(out, cov + var[:, None, None] * g[:, :, None] * g[:, None, :], fitted, bit_errors,
@@ -374,13 +375,13 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     bits = bits.reshape(M, n, n)
     if M == 0:
         return (c.copy(), np.zeros(0)) + (() if covariance is None else (np.zeros((0, 8, 8)),))
-    U, V, valid, _ = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+    UV1, valid, _ = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
     if not valid.any():
         return (c.copy(), np.full(M, np.nan)) + (() if covariance is None else (np.asarray(covariance),))
     z = c[..., 0] + 1j * c[..., 1]
-    zs = _through_quads(z, U, V)
-    prof = _sample(gray, zs)
-    shift, delta, var = _edge_shift(prof, zs, valid, min_sites=min_sites, max_delta_px=max_delta_px)
+    xy = _through_quads(z, UV1)
+    prof = _sample(gray, xy)
+    shift, delta, var = _edge_shift(prof, xy, valid, min_sites=min_sites, max_delta_px=max_delta_px)
     move, g = _shift_moves(z, shift)
     out = c + np.stack([move.real, move.imag], axis=-1)
     if covariance is None:
@@ -388,34 +389,36 @@ def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarra
     return out, delta, np.asarray(covariance) + var[:, None, None] * g[:, :, None] * g[:, None, :]
 
 
-def _through_quads(z: np.ndarray, U: np.ndarray, V: np.ndarray) -> np.ndarray:
-    """Image points (M, P) complex of unit-square coordinates (U, V) (M, P) (0..1 across each marker, u right,
-    v down) through the homography of each marker's corners z (M, 4) complex (TL TR BR BL); the square-to-quad
-    map in closed form (Heckbert), for all markers at once."""
+def _through_quads(z: np.ndarray, UV1: np.ndarray) -> np.ndarray:
+    """Image points (M, P, 2) float32 of homogeneous unit-square coordinates UV1 (M, 3, P) (u right, v down,
+    0..1 across each marker; third row ones) through the homography of each marker's corners z (M, 4)
+    complex (TL TR BR BL): the square-to-quad map in closed form (Heckbert), one product for all markers."""
     z0, z1, z2, z3 = z[:, 0], z[:, 1], z[:, 2], z[:, 3]
     s, d1, d2 = z0 - z1 + z2 - z3, z1 - z2, z3 - z2
     den = (d1.conjugate() * d2).imag
     g, h = (s.conjugate() * d2).imag / den, (d1.conjugate() * s).imag / den
     A, B = z1 - z0 + g * z1, z3 - z0 + h * z3
-    return (A[:, None] * U + B[:, None] * V + z0[:, None]) / (g[:, None] * U + h[:, None] * V + 1)
+    H = np.stack([A.real, B.real, z0.real, A.imag, B.imag, z0.imag, g, h, np.ones(len(z))], axis=-1)
+    X = H.reshape(-1, 3, 3) @ UV1
+    return (X[:, :2] / X[:, 2:]).transpose(0, 2, 1).astype(np.float32)
 
 
-def _sample(gray: np.ndarray, zs: np.ndarray) -> np.ndarray:
-    """Bilinear grey values (float64, zs.shape) at image points zs (complex), in one remap."""
-    xy = np.ascontiguousarray(zs).view(np.float64).astype(np.float32).reshape(1, -1, 2)
-    return cv2.remap(gray, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(zs.shape).astype(
-        np.float64)
+def _sample(gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear grey values (float64, xy.shape[:-1]) at image points xy (..., 2) float32, in one remap."""
+    return cv2.remap(gray, np.ascontiguousarray(xy).reshape(1, -1, 2), None, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(xy.shape[:-1]).astype(np.float64)
 
 
-def _edge_shift(prof: np.ndarray, zs: np.ndarray, valid: np.ndarray, *, min_sites: int = 3,
+def _edge_shift(prof: np.ndarray, xy: np.ndarray, valid: np.ndarray, *, min_sites: int = 3,
                 max_delta_px: float = 0.6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``debias_marker_corners``' measurement from its stations (``_marker_stations``): grey values ``prof`` and
-    image points ``zs`` (M, P) of which the first Smax x len(_T_PROFILE) are the border sites' profiles
+    """``debias_marker_corners``' measurement from its stations (``_marker_stations``): grey values ``prof`` (M, P)
+    and image points ``xy`` (M, P, 2) of which the first Smax x len(_T_PROFILE) are the border sites' profiles
     (``valid`` (M, Smax) the real ones): the shift applied per marker (M,) (the others' mean where a marker has
     too few sites), the measured one (NaN there) and its variance."""
     M, Smax = valid.shape
     T = len(_T_PROFILE)
-    prof, zs = prof[:, :Smax * T].reshape(M * Smax, T), zs[:, :Smax * T].reshape(M * Smax, T)
+    prof = prof[:, :Smax * T].reshape(M * Smax, T)
+    step_xy = xy[:, 1:Smax * T:T] - xy[:, 0:Smax * T:T]  # each site's first two stations (M, Smax, 2)
     white, black = (prof[:, :10] @ _LEVEL_WEIGHTS).T
     mid = (white + black) / 2
     i_out = np.maximum((prof[:, 10:27] < mid[:, None]).argmax(axis=1), 1)  # white -> black
@@ -427,7 +430,7 @@ def _edge_shift(prof: np.ndarray, zs: np.ndarray, valid: np.ndarray, *, min_site
     step = _EDGE[1] - _EDGE[0]
     # border thickness t_in - t_out (cells), each crossing interpolated between its two samples
     thickness = 1 + (i_in - i_out + (mid - n0) / np.maximum(n1 - n0, 1e-6) - (o0 - mid) / np.maximum(o0 - o1, 1e-6)) * step
-    cell_px = np.abs(zs[:, 1] - zs[:, 0]) / (_T_PROFILE[1] - _T_PROFILE[0])
+    cell_px = np.hypot(step_xy[..., 0], step_xy[..., 1]).ravel() / (_T_PROFILE[1] - _T_PROFILE[0])
     delta_site = (-0.6 * (thickness - 1.0) * cell_px).reshape(M, Smax)
     ok = ok.reshape(M, Smax) & valid & (np.abs(delta_site) <= max_delta_px)  # far off: occluded, clipped, blurred
     w = ok.astype(np.float64)
@@ -461,9 +464,9 @@ def _shift_moves(z: np.ndarray, shift: np.ndarray, *, front: bool = False) -> tu
 
 
 @functools.lru_cache(maxsize=4096)
-def _marker_stations(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _marker_stations(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where ``debias_marker_corners`` and ``fit_markers`` sample each of M markers (bits as bytes), in
-    unit-square coordinates U, V (M, P): per marker its border sites' profiles (``_marker_sites``; Smax sites x
+    homogeneous unit-square coordinates UV1 (M, 3, P) (u, v, 1): per marker its border sites' profiles (``_marker_sites``; Smax sites x
     len(_T_PROFILE) stations, markers with fewer padded by repeating their first site), then its (n + 2)^2 cell
     centres (row-major, ``_cell_grid``); which site rows are real (M, Smax), and the inner cells' indices."""
     per = [_one_marker_stations(bits[k * n * n:(k + 1) * n * n], n) for k in range(M)]
@@ -479,7 +482,7 @@ def _marker_stations(bits: bytes, M: int, n: int) -> tuple[np.ndarray, np.ndarra
         fill_u, fill_v = (u[:T], v[:T]) if len(S) else (np.full(T, 0.5), np.full(T, 0.5))  # unused: not valid
         U[m, k:Smax * T], V[m, k:Smax * T] = np.tile(fill_u, Smax - len(S)), np.tile(fill_v, Smax - len(S))
         U[m, Smax * T:], V[m, Smax * T:] = u[k:], v[k:]
-    return U, V, valid, inner
+    return np.stack([U, V, np.ones_like(U)], axis=1), valid, inner
 
 
 @functools.lru_cache(maxsize=1024)
