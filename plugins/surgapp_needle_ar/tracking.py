@@ -30,7 +30,7 @@ LONG_ARC = math.radians(30.0)  # ours: an arc this much longer than the needle's
 MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no pose at all
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
-REINIT_AFTER = 4  # ... unless this many were discarded in a row: then the track restarts from the image
+REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
 EDGE_RMS_PX = 1.0  # ours: ... or, for a pose refined on the wire's edges, the edges on its outline (RMS, px)
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
@@ -42,7 +42,7 @@ BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: 
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
 BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
-EDGE_ROUNDS_WHOLE = 2  # ours: a whole arc's edges measured twice around its closed form (4 px, then 2 px)
+EDGE_ROUNDS_WHOLE = int(__import__("os").environ.get("WR", "2"))  # TEMP
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
