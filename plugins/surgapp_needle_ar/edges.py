@@ -206,22 +206,29 @@ def _edge_px(C: np.ndarray, N: np.ndarray, radius: float, rho, ca: np.ndarray, s
     t = -s u + c v its tangent, t x P = -s (u x C) + c (v x C) - r n, P . t = -s (C . u) + c (C . v) and
     D^2 = |P|^2 - (P . t)^2, the outline point P + rho (-k e1 +/- sqrt(1 - k^2) e2) (k = rho / D) is
     alpha P + beta t + gamma (t x P): a (B, M) combination of six vectors per circle."""
-    U = ref[None, :] - np.sum(ref[None, :] * N, axis=1, keepdims=True) * N
-    U /= np.sqrt(np.sum(U * U, axis=1, keepdims=True))
+    U = ref - (N @ ref)[:, None] * N
+    U /= np.sqrt(np.einsum("ij,ij->i", U, U))[:, None]
     V = cross3(N, U)
-    cu, cv = np.sum(C * U, axis=1)[:, None], np.sum(C * V, axis=1)[:, None]
+    cu, cv = np.einsum("ij,ij->i", C, U)[:, None], np.einsum("ij,ij->i", C, V)[:, None]
     c, s = ca[None, :], sa[None, :]
     pt = c * cv - s * cu
-    D2 = np.sum(C * C, axis=1)[:, None] + 2 * radius * (c * cu + s * cv) + radius * radius - pt * pt
+    D2 = np.einsum("ij,ij->i", C, C)[:, None] + 2 * radius * (c * cu + s * cv) + radius * radius - pt * pt
     rho = np.reshape(rho, (-1, 1)) if np.ndim(rho) else rho
     k2 = rho * rho / D2
     alpha = 1.0 - k2
     beta = k2 * pt
     gamma = sign[None, :] * rho * np.sqrt(np.maximum(1.0 - k2, 0.0) / D2)
-    coef = np.stack([alpha, alpha * radius * c - beta * s, alpha * radius * s + beta * c, -gamma * s, gamma * c,
-                     -gamma * radius], axis=2)  # (B, M, 6)
-    basis = np.stack([C, U, V, cross3(U, C), cross3(V, C), N], axis=1) @ K.T  # (B, 6, 3), through K
-    h = coef @ basis
+    coef = np.empty(alpha.shape + (6,))  # (B, M, 6)
+    coef[..., 0] = alpha
+    coef[..., 1] = alpha * radius * c - beta * s
+    coef[..., 2] = alpha * radius * s + beta * c
+    coef[..., 3] = -gamma * s
+    coef[..., 4] = gamma * c
+    coef[..., 5] = -gamma * radius
+    basis = np.empty((len(C), 6, 3))  # (B, 6, 3), through K
+    basis[:, 0], basis[:, 1], basis[:, 2], basis[:, 5] = C, U, V, N
+    basis[:, 3], basis[:, 4] = cross3(U, C), cross3(V, C)
+    h = coef @ (basis @ K.T)
     return h[..., :2] / h[..., 2:3]
 
 
@@ -271,7 +278,8 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
             R = residuals(np.vstack([x + dx, x + dx + steps]))
             c_new = float(R[0] @ R[0])
             if np.isfinite(c_new) and c_new < cost:
-                small = cost - c_new < 1e-6 * cost
+                # converged: the cost hardly moves, or the step is below a micrometre / 2e-5 rad
+                small = cost - c_new < 1e-4 * cost or (np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:5]).max() < 2e-5)
                 x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
                 J = (R[1:] - r) / np.diag(steps)[:, None]
                 break

@@ -42,7 +42,8 @@ BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: 
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
 BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
-EDGE_ROUNDS_WHOLE = int(__import__("os").environ.get("WR", "2"))  # TEMP
+EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 4 px of its closed form (2 rounds: same poses)
+EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (6, 3, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
@@ -312,7 +313,7 @@ class NeedleTracker:
         whole = prior is None
         ef = edge_pose(self.image, seg.pixels, fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
-                       rounds=EDGE_ROUNDS_WHOLE if whole else 3)
+                       rounds=EDGE_ROUNDS_WHOLE if whole else EDGE_ROUNDS_CUT)
         self._edge_rms = None if ef is None else ef.rms_px
         if ef is None:
             return pose
