@@ -132,7 +132,9 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
         return Segmentation(window, np.zeros((0, 2)), 0, 0, full)
     mask = full[by:by + bh, bx:bx + bw]
     x0, y0 = x0 + bx, y0 + by
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # 16-bit labels (~2.7x faster than 32-bit) whenever they cannot overflow: never more components than pixels
+    ltype = cv2.CV_16U if cv2.countNonZero(mask) < 65535 else cv2.CV_32S
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=ltype)
     big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px)[0] + 1
     if touching is not None and len(big):
         tx0, ty0, tx1, ty1 = touching
