@@ -189,10 +189,10 @@ class _EdgeData:
     m: np.ndarray | None = None
 
     def with_normals(self, pose: CirclePose, rho: float, ref: np.ndarray, K: np.ndarray) -> "_EdgeData":
-        ca, sa = np.cos(self.angles), np.sin(self.angles)
-        a = _edge_px(pose.center[None], pose.normal[None], pose.radius, rho, ca, sa, self.sign, ref, K)
-        b = _edge_px(pose.center[None], pose.normal[None], pose.radius, rho, ca, sa, -self.sign, ref, K)
-        m = self.sign[:, None] * (a[0] - b[0])
+        ca, sa, n = np.cos(self.angles), np.sin(self.angles), len(self.angles)
+        q = _edge_px(pose.center[None], pose.normal[None], pose.radius, rho, np.tile(ca, 2), np.tile(sa, 2),
+                     np.concatenate([self.sign, -self.sign]), ref, K)[0]  # this side, then the other
+        m = self.sign[:, None] * (q[:n] - q[n:])
         return _EdgeData(self.E, self.sign, self.angles, m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12))
 
     def subset(self, keep: np.ndarray) -> "_EdgeData":
