@@ -6,6 +6,7 @@ grazing condition that defines them."""
 
 from __future__ import annotations
 
+import functools
 import math
 from types import SimpleNamespace
 
@@ -32,6 +33,14 @@ def _circle(seed: int) -> CirclePose:
     axis = np.array([*rng.normal(size=2), 0.0])
     normal = Rotation.from_rotvec(math.radians(rng.uniform(15, 50)) * axis / np.linalg.norm(axis)).apply([0, 0, -1.0])
     return CirclePose(centre, normal, RADIUS)
+
+
+@functools.lru_cache(maxsize=8)
+def _image(seed: int) -> np.ndarray:
+    """The ray-cast image of ``_circle(seed)`` (rendered once per seed; read-only)."""
+    image = _raycast(_circle(seed), seed)
+    image.flags.writeable = False
+    return image
 
 
 def _raycast(pose: CirclePose, seed: int, ss: int = 3) -> np.ndarray:
@@ -101,7 +110,7 @@ def test_a_whole_arc_fit_to_its_edges_reaches_the_raycast_truth(seed):
     0.35 mm / 1 deg (seeds 0-5 measured 0.02-0.28 mm, 0.08-0.64 deg) and measures the tube's radius within
     3 %; the edges lie within 0.2 px RMS of the fitted outline."""
     truth = _circle(seed)
-    image = _raycast(truth, seed)
+    image = _image(seed)
     ang = np.radians(np.linspace(10, 170, 40)) + seed
     ef = fit_edges(edge_image(image), LENS, _start(truth, seed), RHO, ang, free_width=True)
     mm, deg = _errors(ef.pose, truth)
@@ -118,7 +127,7 @@ def test_a_cut_arc_with_the_known_width_is_pulled_toward_the_truth():
     truth = _circle(seed)
     start = _start(truth, seed)
     ang = np.radians(np.linspace(10, 110, 30)) + seed
-    ef = fit_edges(edge_image(_raycast(truth, seed)), LENS, start, RHO, ang)
+    ef = fit_edges(edge_image(_image(seed)), LENS, start, RHO, ang)
     mm, deg = _errors(ef.pose, truth)
     assert mm < 0.8 * _errors(start, truth)[0] and deg < 1.5, (mm, deg)
 
@@ -135,3 +144,44 @@ def test_too_few_edges_is_a_value_error():
     blank = SimpleNamespace(values=np.zeros((600, 800), np.float32), x0=0, y0=0)
     with pytest.raises(ValueError, match="edge points"):
         fit_edges(blank, LENS, _circle(0), RHO, np.linspace(0, 3, 30))
+
+
+@pytest.mark.parametrize("free_width", [False, True])
+def test_the_levenberg_marquardt_reaches_scipys_minimum_of_the_same_offsets(free_width):
+    """The edge fit's hand-written Levenberg-Marquardt against scipy's least_squares (the oracle) minimising
+    the same objective -- the measured edge points' offsets along the outline's normals, the outline from
+    ``outline`` (checked above against the grazing condition) and a plain pinhole projection written here --
+    from the same start, on edges measured once in a ray-cast image."""
+    from scipy.optimize import least_squares
+    from surgapp_needle_ar.edges import _EdgeData, _lm, measure_edges
+
+    truth = _circle(1)
+    image = _image(1)
+    start = _start(truth, 1, mm=0.3, deg=1.0)
+    ang = np.radians(np.linspace(10, 160, 30)) + 1
+    ref = plane_basis(start.normal)[0]
+    edges = measure_edges(edge_image(image), LENS, start, RHO, ang, ref, search_px=6.0)
+    ok = np.isfinite(edges[..., 0])
+    side, k = np.nonzero(ok)
+    data = _EdgeData(edges[ok], 1.0 - 2.0 * side, ang[k]).with_normals(start, RHO, ref, K)
+    pose, _, rho = _lm(start, data, K, RHO, ref, 50, None, 0.5, 1.0, free_width)
+
+    n0 = start.normal
+    u0, v0 = plane_basis(n0)
+
+    def fun(x):
+        n = Rotation.from_rotvec(x[3] * v0 - x[4] * u0).apply(n0)
+        Q, _ = outline(x[None, :3], n[None], RADIUS, RHO * math.exp(x[5]) if free_width else RHO, ang, ref)
+        q = Q[0][side, k] @ K.T
+        return np.sum((data.E - q[:, :2] / q[:, 2:]) * data.m, axis=1)
+
+    x0 = np.concatenate([start.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
+    sol = least_squares(lambda x: fun(np.append(x, 0.0) if not free_width else x), x0, method="lm",
+                        x_scale=np.array([1e-3, 1e-3, 1e-3, 1e-2, 1e-2] + ([1e-2] if free_width else [])),
+                        xtol=1e-12, ftol=1e-12)
+    x = np.append(sol.x, 0.0) if not free_width else sol.x
+    oracle = CirclePose(x[:3], Rotation.from_rotvec(x[3] * v0 - x[4] * u0).apply(n0), RADIUS)
+    mm, deg = _errors(pose, oracle)
+    assert mm < 2e-3 and deg < 0.01, (mm, deg)
+    if free_width:
+        assert rho == pytest.approx(RHO * math.exp(x[5]), rel=1e-3)
