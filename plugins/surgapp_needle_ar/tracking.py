@@ -42,6 +42,8 @@ BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: 
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
 BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
+EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
+# arc is refined on its edges (see NeedleTracker._whole_on_edges)
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 4 px of its closed form (2 rounds: same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (6, 3, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
@@ -98,6 +100,7 @@ class NeedleTracker:
         self._scratch = Scratch()  # the colour test's planes, reused
         self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
+        self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -108,6 +111,7 @@ class NeedleTracker:
         self._last = None
         self._rejects = 0
         self._confirm = []
+        self._wholes = 0
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
                 update: bool = True, stamp: float | None = None) -> FrameResult:
@@ -211,7 +215,8 @@ class NeedleTracker:
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
-            if edge_costs is None:  # a whole arc: its closed form refined on the wire's two edges, width free
+            if edge_costs is None and self._whole_on_edges(fit, count=update):
+                # a whole arc: its closed form refined on the wire's two edges, width free
                 pose = self._on_edges(choice.pose, fit, seg)
                 poses = tuple(pose if k == j else p for k, p in enumerate(poses))
             else:
@@ -303,6 +308,18 @@ class NeedleTracker:
                 self._confirm = []
         self._confirm.append((stamp, best))
         return (pair, costs) if len(self._confirm) >= CONFIRM_FRAMES else None
+
+    def _whole_on_edges(self, fit: ArcFit, *, count: bool = True) -> bool:
+        """Ours: is this whole arc's closed form refined on its edges?  Where the closed form is weak: a small
+        ellipse (semi-major axis < ``EDGE_BELOW_PX``, the needle beyond ~50 mm: suturing's measured whole arcs at
+        58 mm 0.51 mm off without, 0.16 mm with) or an arc shorter than the needle's by ``EDGE_SHORT``; else the
+        first ``EDGE_LEARN`` whole arcs of a sequence and every ``EDGE_EVERY``-th, which learn the wire's seen
+        width for the cut arcs (learned from none, a cut arc at 45 mm was 1.8 mm off instead of < 1).  A large whole
+        arc's closed form was 0.17 mm / 0.75 deg off in free motion, and the edge fit costs ~4 ms a frame.
+        ``count``: this frame counts toward ``EDGE_EVERY`` (not a timing run's)."""
+        self._wholes += count
+        return fit.ellipse.a < EDGE_BELOW_PX or fit.span_rad < self.needle.arc - EDGE_SHORT or \
+            self._wholes <= EDGE_LEARN or self._wholes % EDGE_EVERY == 0
 
     def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0
                   ) -> CirclePose:
