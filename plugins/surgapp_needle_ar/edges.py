@@ -8,7 +8,12 @@ distance).  Each edge is measured at sub-pixel precision as the extremum of the 
 derivative along the predicted outline's normal (the half-way point of a blurred step for any symmetric
 blur, so defocus does not shift it); the pose is then the Gauss-Newton / Levenberg-Marquardt minimum of the
 edge points' distances to the predicted outline (their normal offsets), re-measured around the new
-prediction once it has moved.
+prediction once it has moved.  A whole arc is fitted with the tube's radius free (its ellipse fixes the
+depth; a bias of the edges' separation, from blur, shading or the renderer, would otherwise become a depth
+error: 2 % of the width is 1 mm at 50 mm) and the radius it shows is learned (``WireWidth``); a cut arc is
+fitted with that radius fixed, where the separation is what pins the family of circles a short arc leaves.
+Measured on needle-sim's suturing (58 mm, ~70 px radius): whole arcs 0.51 mm / 2.5 deg on the mask's centre
+line -> 0.16 mm / 1.0 deg on the edges; tested against ray-cast tube images (tests/needle_ar/test_edges.py).
 
 Written by hand because no library fits a projected tube outline: it is the moving-edges idea (measure along
 the normals of a predicted contour, fit the model) applied to this model's five degrees of freedom.
@@ -23,6 +28,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
+from surgapp_needle_ar.refine import fit_rms, turned_normals
 
 _STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
@@ -97,13 +103,8 @@ def outline(centers: np.ndarray, normals: np.ndarray, radius: float, rho, angles
     return Q, P
 
 
-def _pinhole(X: np.ndarray, K: np.ndarray) -> np.ndarray:
-    x = X @ K.T
-    return x[..., :2] / x[..., 2:3]
-
-
 def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
-                  search_px: float = 4.0, min_step: float = 6.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  search_px: float = 4.0, min_step: float = 6.0) -> np.ndarray:
     """The wire's edges seen near the pose's predicted outline at ``angles``: for each angle and side, the
     sub-pixel extremum of the greenness profile's derivative within ``search_px`` of the prediction along its
     normal (leaving the wire on the outward side, entering it on the other).  Returns distorted px (2, N, 2)
@@ -137,7 +138,7 @@ def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: 
     return out
 
 
-def fit_edges(image_green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, *,
+def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, *,
               rounds: int = 3, iterations: int = 4, search_px: float = 6.0, prior=None, sigma_px: float = 0.5,
               lateral: float = 1.0, free_width: bool = False, max_angles: int = 40) -> EdgeFit:
     """The circle (5 dof, radius known; with ``free_width`` also the tube's radius) whose tube outline best
@@ -155,7 +156,7 @@ def fit_edges(image_green: EdgeImage, lens, pose: CirclePose, rho: float, angles
     cur, rho_fit = pose, rho
     measured = kept = 0
     for k in range(rounds):
-        edges = measure_edges(image_green, lens, cur, rho_fit, angles, ref, search_px=max(search_px / 2 ** k, 2.0))
+        edges = measure_edges(green, lens, cur, rho_fit, angles, ref, search_px=max(search_px / 2 ** k, 2.0))
         ok = np.isfinite(edges[..., 0])
         measured = int(ok.sum())
         if measured < 10:
@@ -247,7 +248,7 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
 
     def residuals(X: np.ndarray) -> np.ndarray:
         C_ = X[:, :3]
-        N = _normals(X, n0, u0, v0)
+        N = turned_normals(X, n0, u0, v0)
         q = _edge_px(C_, N, pose.radius, rho * np.exp(X[:, 5]) if free_width else rho, ca, sa, data.sign, ref, K)
         r = np.sum((data.E[None] - q) * data.m[None], axis=2) / sigma_px
         r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
@@ -286,16 +287,9 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
             lam *= 10
         if not improved or small:
             break
-    N = _normals(x[None], n0, u0, v0)[0]
+    N = turned_normals(x[None], n0, u0, v0)[0]
     out = CirclePose(x[:3].copy(), N if N @ x[:3] < 0 else -N, pose.radius)
     return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho)
-
-
-def _normals(X: np.ndarray, n0: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> np.ndarray:
-    a, b = X[:, 3:4], X[:, 4:5]
-    t = np.sqrt(a * a + b * b)
-    s = np.where(t > 1e-12, np.sin(t) / np.maximum(t, 1e-12), 1.0)
-    return np.cos(t) * n0 + s * (b * u0 - a * v0)
 
 
 def edge_pose(image: np.ndarray, pixels: np.ndarray, fit, pose: CirclePose, lens, needle, *, prior=None,
@@ -304,7 +298,6 @@ def edge_pose(image: np.ndarray, pixels: np.ndarray, fit, pose: CirclePose, lens
     """``pose`` refined on the wire's edges where its centre line was seen (``fit.points`` back-projected on
     ``pose``, ``drop`` bins at each end left out: the end caps), measured in the frame's region around the
     segmented ``pixels``; None when too few edges are found (the caller keeps its pose)."""
-    from surgapp_needle_ar.refine import fit_rms
     angles, green = _where_seen(image, pixels, fit, pose, lens, drop)
     if angles is None:
         return None

@@ -80,7 +80,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     return out
 
 
-def _normals(X: np.ndarray, n0: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> np.ndarray:
+def turned_normals(X: np.ndarray, n0: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> np.ndarray:
     """Unit normals (B, 3): n0 turned by the rotation vector a u0 + b v0 (perpendicular to n0, so Rodrigues'
     formula reduces to cos(t) n0 + sin(t) / t (b u0 - a v0))."""
     a, b = X[:, 3:4], X[:, 4:5]
@@ -90,7 +90,7 @@ def _normals(X: np.ndarray, n0: np.ndarray, u0: np.ndarray, v0: np.ndarray) -> n
 
 
 def _unpack(x: np.ndarray, n0, u0, v0, radius: float) -> CirclePose:
-    return CirclePose(x[:3].copy(), _normals(x[None], n0, u0, v0)[0], radius)
+    return CirclePose(x[:3].copy(), turned_normals(x[None], n0, u0, v0)[0], radius)
 
 
 def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0, u0, v0, sigma_px: float,
@@ -98,7 +98,7 @@ def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0,
     """Sampson distances of the points to each parameter set's circle image (/ sigma_px), then the prior's
     centre (along the prior's line of sight, and across it / lateral) and normal terms."""
     C_ = X[:, :3]
-    N = _normals(X, n0, u0, v0)
+    N = turned_normals(X, n0, u0, v0)
     with np.errstate(all="ignore"):
         r = conic_distances(circle_conics(C_, N, radius, K), pts) / sigma_px
     r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
