@@ -66,6 +66,7 @@ class TrackerSettings:
     # measured when it comes into view and then every ``remeasure_every`` frames; between, its last shift is used
     remeasure_every: int = 4
     remeasure_below_px: float = 0.0  # markers narrower than this (px) are measured again every frame
+    refit_move_px: float = 0.75  # a predicted marker whose corners the fit moved further is fitted once more
 
 
 @dataclass(frozen=True)
@@ -200,8 +201,14 @@ class PenTracker:
             K[:2, 2] -= origin
         remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any()) \
             or self.K[0, 0] * self.model.marker_size < s.remeasure_below_px * float(t[2])
+        shift = None if remeasure else (self._shift[rows], self._shift_var[rows])
         fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
-                          debias=s.debias, shift=None if remeasure else (self._shift[rows], self._shift_var[rows]))
+                          debias=s.debias, shift=shift)
+        if (fit.fitted & (np.abs(fit.corners - c0).reshape(len(rows), 8).max(axis=1) > s.refit_move_px)).any():
+            # the prediction was off (a hand's tremor, a dropped frame): the edges sat off the middle of their
+            # sampling windows, whose ends then misread the grey levels; fitted again around the fitted corners
+            fit = fit_markers(gray, np.where(fit.fitted[:, None, None], fit.corners, c0), bits, K, self._dist_or_none,
+                              max_samples=s.edge_samples, max_move_px=3.0, debias=s.debias, shift=shift)
         good = fit.fitted
         if remeasure:
             good = good & (fit.bit_errors <= s.predict_max_bit_errors)
