@@ -189,8 +189,7 @@ class PenTracker:
         if lo[0] < 8 or lo[1] < 8 or hi[0] > w - 9 or hi[1] > h - 9:
             return None  # near the image's border: detection copes with markers cut off
         x0, y0, x1, y1 = int(lo[0]) - 8, int(lo[1]) - 8, int(hi[0]) + 10, int(hi[1]) + 10
-        crop = image[y0:y1, x0:x1]
-        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+        gray = image[y0:y1, x0:x1]  # grey or BGR: the fit converts only its samples
         origin = np.array([x0, y0], dtype=np.float64)
         ids = [self.model.ids[k] for k in rows]
         bits = self._bits[rows]
@@ -261,8 +260,7 @@ class PenTracker:
         x0, y0, x1, y1 = roi if roi is not None else (0, 0, image.shape[1], image.shape[0])
         if scale > 1:  # a whole number of blocks: the shrunk pixels are exact block means
             x1, y1 = x0 + (x1 - x0) // scale * scale, y0 + (y1 - y0) // scale * scale
-        crop = image[y0:y1, x0:x1]
-        gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+        gray = image[y0:y1, x0:x1]  # grey or BGR: the fit converts only its samples
         # exactly 2x: bilinear samples at the 2x2 blocks' centres are their means, at a tenth of INTER_AREA's cost
         small = gray if scale == 1 else cv2.resize(gray, (gray.shape[1] // scale, gray.shape[0] // scale),
                                                    interpolation=cv2.INTER_LINEAR if scale == 2 else cv2.INTER_AREA)

@@ -289,7 +289,8 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     corners) and whose ids are known (``bits`` (M, n, n), ``marker_bits``): two image samplings in all (the
     edges; then the border sites and the cells, through each marker's fitted corners), the results as
     ``MarkerFit``.  Corners must be in the markers' own orientation (TL TR BR BL) as seen from the front, so the
-    bright side of every outer edge is known (outside).  Written for trackers: the separate functions cost
+    bright side of every outer edge is known (outside).  ``gray`` may be the BGR frame (or a crop): only the
+    samples are converted to grey (``_remap_grey``).  Written for trackers: the separate functions cost
     three times the numpy calls, which is what a frame's time goes to.  With ``shift`` (each marker's edge
     shift (M,) px and its variance (M,), e.g. measured on an earlier frame: it is the imaging's, not the
     pose's) the second sampling is skipped: no bits are read and that shift is applied."""
@@ -302,7 +303,9 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     z = c.view(np.complex128).reshape(M, 4)
     lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
     x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
-    img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10].astype(np.float32)
+    img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10]
+    if img.ndim == 2:  # grey: sampled as float (a BGR image's samples are weighed to float by ``_remap_grey``)
+        img = img.astype(np.float32)
     o = complex(x0, y0)
     d = (z[:, _NEXT] - z).ravel()
     lengths = np.abs(d)
@@ -403,10 +406,22 @@ def _through_quads(z: np.ndarray, UV1: np.ndarray) -> np.ndarray:
     return (X[:, :2] / X[:, 2:]).transpose(0, 2, 1).astype(np.float32)
 
 
-def _sample(gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Bilinear grey values (float64, xy.shape[:-1]) at image points xy (..., 2) float32, in one remap."""
-    return cv2.remap(gray, np.ascontiguousarray(xy).reshape(1, -1, 2), None, cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).reshape(xy.shape[:-1]).astype(np.float64)
+def _sample(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear grey values (float64, xy.shape[:-1]) at image points xy (..., 2) float32, in one remap, from a
+    grey or a BGR image (``_remap_grey``)."""
+    return _remap_grey(image, np.ascontiguousarray(xy).reshape(1, -1, 2)).reshape(xy.shape[:-1]).astype(np.float64)
+
+
+def _remap_grey(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``cv2.remap`` (bilinear, border replicated) of a grey image at points xy (1, N, 2) float32: (N,) in the
+    image's type; of a BGR image its grey values as ``cv2.COLOR_BGR2GRAY`` weighs the channels (float64): a
+    tracker samples a few thousand points of the frame and need not convert the whole region to grey (0.1-0.3 ms
+    for a pen at 0.15 m)."""
+    out = cv2.remap(image, xy, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 3) @ _BGR_TO_GREY if image.ndim == 3 else out.reshape(-1)
+
+
+_BGR_TO_GREY = np.array([0.114, 0.587, 0.299])
 
 
 def _edge_shift(prof: np.ndarray, xy: np.ndarray, valid: np.ndarray, *, min_sites: int = 3,
@@ -524,8 +539,7 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
     base = a[:, None] + _along(n_along) * d[:, None]  # (S, T)
     xy = base[:, :, None] + ((half * normal)[:, None] * across)[:, None, :]
-    prof = cv2.remap(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32), None,
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(S * n_along, n_across)
+    prof = _remap_grey(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32)).reshape(S * n_along, n_across)
     if dark_inside:  # dark -> bright already
         dark, bright = (prof @ _end_weights(n_across)).T
         flip = None

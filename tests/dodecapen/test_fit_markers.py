@@ -61,3 +61,18 @@ def test_bits_tell_the_marker_from_another_and_from_a_misplaced_fit():
         np.array_equal(np.rot90(marker_bits(DICT, mid)), marker_bits(DICT, mid))
     far = c + 4 * np.abs(c[0, 1] - c[0, 0]).max() / 6  # displaced by ~2/3 of the marker
     assert marker_bit_errors(img, far, marker_bits(DICT, mid)[None])[0] >= 4
+
+
+def test_a_colour_frame_is_fitted_as_its_grey_image():
+    """Only the samples of a BGR frame are converted (COLOR_BGR2GRAY's weights): the same corners to the grey
+    image's rounding."""
+    import cv2
+    img, truth, mid, c = _detected(np.random.default_rng(13), 1.25)
+    bgr = cv2.merge([np.clip(img.astype(int) + 6, 0, 255).astype(np.uint8), img,
+                     np.clip(img.astype(int) - 6, 0, 255).astype(np.uint8)])  # a tint: grey differs from every channel
+    grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+    bits = marker_bits(DICT, mid)[None]
+    a, b = fit_markers(grey, c, bits), fit_markers(bgr, c, bits)
+    assert a.bit_errors[0] == b.bit_errors[0] == 0
+    np.testing.assert_allclose(b.corners, a.corners, atol=0.01)
+    assert abs(_radial(b.corners[0], truth)) < 0.03
