@@ -16,7 +16,7 @@ propagated to the tip: the pen says when it is not to be trusted.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -477,4 +477,7 @@ def _marker_frame(corners: np.ndarray, size: float) -> np.ndarray:
 
 
 def _with_ms(track: Track, ms: float) -> Track:
-    return replace(track, ms=ms)
+    """The track with its time: set in place (the frozen dataclass's own idiom, ``object.__setattr__``) before
+    anyone holds it; ``dataclasses.replace`` cost ~20 us a frame."""
+    object.__setattr__(track, "ms", ms)
+    return track

@@ -581,9 +581,10 @@ def _fit_rows(P: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, tu
     positions along the line."""
     keep = ok.astype(np.float64)
     ones, ones_c = _ones(P.shape[1])
+    total = keep.sum()
     for k in range(2):
-        if k and np.array_equal(keep, w):
-            break  # no point dropped: the refit is the fit
+        if k and keep.sum() == total:
+            break  # no point dropped (the second pass keeps a subset of the valid points): the refit is the fit
         w = keep
         n = np.maximum(w @ ones, 1.0)
         centre = ((w * P) @ ones_c) / n

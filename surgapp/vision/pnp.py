@@ -217,12 +217,12 @@ def modelled_pose_covariance(J: np.ndarray, residuals: np.ndarray, corner_covari
     Jm = J.reshape(M, 8, 6)
     X = np.stack([corner_covariance, L, L @ corner_covariance, L @ L])  # S, L, LS, LL: (4, M, 8, 8)
     JS, JL, JLS, JLL = (Jm.transpose(0, 2, 1) @ X @ Jm).sum(axis=1)  # J^T X J, 6 x 6 each
-    trS, trL, trLS, trLL = np.trace(X, axis1=2, axis2=3).sum(axis=1)
+    trS, trL, trLS, trLL = X.diagonal(axis1=2, axis2=3).sum(axis=(1, 2))
     AJS, AJL = A @ JS, A @ JL
-    tr_PS, tr_PL = trS - np.trace(AJS), trL - np.trace(AJL)
-    # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L
-    tr_LPSP = trLS - 2 * np.trace(A @ JLS) + np.trace(AJL @ AJS)
-    tr_LPLP = trLL - 2 * np.trace(A @ JLL) + np.trace(AJL @ AJL)
+    tr_PS, tr_PL = trS - AJS.trace(), trL - AJL.trace()
+    # tr(L P X P) = tr(L X) - 2 tr(A J^T L X J) + tr(A J^T L J A J^T X J), X = S or L; tr(B C) = sum(B * C^T)
+    tr_LPSP = trLS - 2 * (A * JLS.T).sum() + (AJL * AJS.T).sum()
+    tr_LPLP = trLL - 2 * (A * JLL.T).sum() + (AJL * AJL.T).sum()
     r = np.asarray(residuals, dtype=np.float64).ravel()
     rm = r.reshape(M, 8, 1)
     e0, e1 = float(r @ r) - tr_PS, float((rm.transpose(0, 2, 1) @ L @ rm).sum()) - tr_LPSP
