@@ -113,6 +113,7 @@ class PenTracker:
         self.bits = {m: marker_bits(d, m) for m in model.ids}
         self._bits = np.array([self.bits[m] for m in model.ids])  # by model row
         self._cos_oblique = float(np.cos(np.radians(settings.max_oblique_deg)))
+        self._radius = float(np.linalg.norm(model.corners.reshape(-1, 3), axis=1).max())  # of the markers, pen frame
         self.index = model.index()
         self.normals = model.normals()
         self.centres = model.corners.mean(axis=1)
@@ -176,19 +177,22 @@ class PenTracker:
         tracker's own predictions from poses that passed are checked by their edges and the fit's RMS."""
         s = self.settings
         R, t = T[:3, :3], T[:3, 3]
+        if t[2] <= self._radius:
+            return None  # the pen at the camera: markers may be behind it
         v = -(t @ R) - self.centres  # from each marker's centre to the camera, in the pen frame
         rows = np.flatnonzero(np.einsum("ij,ij->i", self.normals, v)
                               >= self._cos_oblique * np.sqrt(np.einsum("ij,ij->i", v, v)))
-        if len(rows) < s.predict_min_markers or (self.centres[rows] @ R[2] + t[2] <= 0).any():
+        if len(rows) < s.predict_min_markers:
             return None
         rvec = cv2.Rodrigues(R)[0]
         tvec = t.reshape(3, 1).copy()
-        c = cv2.projectPoints(self.model.corners[rows].reshape(-1, 3), rvec, tvec, self.K, self.dist)[0].reshape(-1, 4, 2)
+        obj = self.model.corners[rows].reshape(-1, 3)
+        c = cv2.projectPoints(obj, rvec, tvec, self.K, self.dist)[0].reshape(-1, 4, 2)
         h, w = image.shape[:2]
-        lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
-        if lo[0] < 8 or lo[1] < 8 or hi[0] > w - 9 or hi[1] > h - 9:
+        (lx, ly), (hx, hy) = c.reshape(-1, 2).min(axis=0).tolist(), c.reshape(-1, 2).max(axis=0).tolist()
+        if lx < 8 or ly < 8 or hx > w - 9 or hy > h - 9:
             return None  # near the image's border: detection copes with markers cut off
-        x0, y0, x1, y1 = int(lo[0]) - 8, int(lo[1]) - 8, int(hi[0]) + 10, int(hi[1]) + 10
+        x0, y0, x1, y1 = int(lx) - 8, int(ly) - 8, int(hx) + 10, int(hy) + 10
         gray = image[y0:y1, x0:x1]  # grey or BGR: the fit converts only its samples
         origin = np.array([x0, y0], dtype=np.float64)
         ids = [self.model.ids[k] for k in rows]
@@ -198,12 +202,12 @@ class PenTracker:
         if self._dist_or_none is not None:  # the fit undistorts its edge points through K moved to the crop
             K = self.K.copy()
             K[:2, 2] -= origin
-        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any()) \
-            or self.K[0, 0] * self.model.marker_size < s.remeasure_below_px * float(t[2])
+        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any()) or \
+            bool(s.remeasure_below_px) and self.K[0, 0] * self.model.marker_size < s.remeasure_below_px * float(t[2])
         shift = None if remeasure else (self._shift[rows], self._shift_var[rows])
         fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
                           debias=s.debias, shift=shift)
-        if (fit.fitted & (np.abs(fit.corners - c0).reshape(len(rows), 8).max(axis=1) > s.refit_move_px)).any():
+        if (fit.fitted & (fit.moved_px > s.refit_move_px)).any():
             # the prediction was off (a hand's tremor, a dropped frame): the edges sat off the middle of their
             # sampling windows, whose ends then misread the grey levels; fitted again around the fitted corners
             fit = fit_markers(gray, np.where(fit.fitted[:, None, None], fit.corners, c0), bits, K, self._dist_or_none,
@@ -213,22 +217,24 @@ class PenTracker:
             good = good & (fit.bit_errors <= s.predict_max_bit_errors)
             self._keep_shifts(rows, fit, good)
         self._shift_age[rows] += 1
-        if good.sum() < s.predict_min_markers:
+        n_good = int(good.sum())
+        if n_good < s.predict_min_markers:
             return None
         fitted, cov, G = fit.corners, fit.covariance, fit.line_jacobian
-        if not good.all():
+        if n_good < len(rows):
             fitted, cov, G, rows = fitted[good], cov[good], G[good], rows[good]
+            obj = obj.reshape(-1, 4, 3)[good].reshape(-1, 3)
             ids = [m for m, g in zip(ids, good) if g]
         img = (fitted + origin).reshape(-1, 2)
-        obj = self.model.corners[rows].reshape(-1, 3)
         try:
             rvec, tvec, r, J = refine_pose(obj, img, self.K, self.dist, rvec, tvec)
         except PnPError:
             return None
         T = np.empty((4, 4))
         T[3] = _LAST_ROW
-        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-        track = self._finish(T, rvec, ids, obj, img, img.reshape(-1, 4, 2), ids, None, False, cov, G, (r, J), True)
+        R, dR = cv2.Rodrigues(rvec)
+        T[:3, :3], T[:3, 3] = R, tvec.ravel()
+        track = self._finish(T, rvec, ids, obj, img, img.reshape(-1, 4, 2), ids, None, False, cov, G, (r, J), True, dR)
         return track if track.rms_px <= s.predict_max_rms_px else None
 
 
@@ -372,7 +378,8 @@ class PenTracker:
     def _finish(self, T: np.ndarray, rvec: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray,
                 c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool,
                 corner_cov: np.ndarray | None = None, G: np.ndarray | None = None,
-                rJ: tuple[np.ndarray, np.ndarray] | None = None, predicted: bool = False) -> Track:
+                rJ: tuple[np.ndarray, np.ndarray] | None = None, predicted: bool = False,
+                dR: np.ndarray | None = None) -> Track:
         """The track with its covariance from cv2.projectPoints' Jacobian J at the pose (``rJ``: residuals and
         J when the refinement has them; A = (J^T J)^-1): with the refined corners' covariance ``corner_cov``
         (per marker 8 x 8) ``modelled_pose_covariance`` (G: the corners' line Jacobian, from the corners when
@@ -404,7 +411,7 @@ class PenTracker:
         if self.model.tip is not None:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]
             if cov is not None:
-                tip_cov = point_covariance(rvec, self.model.tip, cov)
+                tip_cov = point_covariance(rvec, self.model.tip, cov, dR)
                 if self.tip_cov_pen is not None:
                     tip_cov = tip_cov + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T
         return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback, "", predicted)

@@ -279,6 +279,7 @@ class MarkerFit:
     delta: np.ndarray
     delta_var: np.ndarray
     line_jacobian: np.ndarray
+    moved_px: np.ndarray
 
 
 def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.ndarray | None = None,
@@ -299,7 +300,8 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     M, n = len(c), bits.shape[-1]
     if M == 0:
         z0 = np.zeros(0)
-        return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)))
+        return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)),
+                         z0)
     z = c.view(np.complex128).reshape(M, 4)
     lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
     x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
@@ -329,8 +331,9 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         zc_image = (xy[:, 0, 0] + 1j * xy[:, 0, 1]).reshape(M, 4)
     else:
         zc_image = zc
+    moved = np.abs(zc_image - z).max(axis=1)
     fitted = ~((lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel).any(axis=1) \
-        & (np.abs(zc_image - z).max(axis=1) <= max_move_px)
+        & (moved <= max_move_px)
     zf = np.where(fitted[:, None], zc_image, z)
     cov, G = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats), det=det)
     cov = np.where(fitted[:, None, None], cov, _LOOSE)
@@ -344,12 +347,12 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         bit_errors = _bit_errors(prof[:, -(n + 2) ** 2:], bits.reshape(M, n * n), inner)
         if not debias or not valid.any():
             return MarkerFit(np.stack([zf.real, zf.imag], axis=-1), cov, fitted, bit_errors, np.full(M, np.nan),
-                             np.zeros(M), G)
+                             np.zeros(M), G, moved)
         delta, measured, var = _edge_shift(prof, xy, valid)
     move, g = _shift_moves(zf, delta, front=True)
     out = (zf + move).view(np.float64).reshape(M, 4, 2)
     return MarkerFit(out, cov + var[:, None, None] * g[:, :, None] * g[:, None, :], fitted, bit_errors,
-                     delta if shift is not None else measured, var, G)
+                     delta if shift is not None else measured, var, G, moved)
 
 
 def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,

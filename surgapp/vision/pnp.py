@@ -235,12 +235,14 @@ def modelled_pose_covariance(J: np.ndarray, residuals: np.ndarray, corner_covari
     return (AJS + tau2 * AJL) @ A + s2 * A
 
 
-def point_covariance(rvec: np.ndarray, point: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+def point_covariance(rvec: np.ndarray, point: np.ndarray, covariance: np.ndarray,
+                     dR: np.ndarray | None = None) -> np.ndarray:
     """Covariance (3x3) of ``R(rvec) point + t`` from the pose covariance (rvec, tvec; 6x6), first order.
 
-    d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major), which equals
-    -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
-    _, dR = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    d(R(r) p)/dr from OpenCV's Rodrigues Jacobian dR/dr (3 x 9, row k = dR/dr_k row-major; ``dR`` when the caller
+    has it from its own ``cv2.Rodrigues(rvec)``), which equals -R [p]x Jr(r) with Jr SO(3)'s right Jacobian."""
+    if dR is None:
+        _, dR = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
     J = np.empty((3, 6))
     J[:, :3] = (dR.reshape(3, 3, 3) @ np.asarray(point, dtype=np.float64)).T  # [i, k] = sum_j dR_ij/dr_k p_j
     J[:, 3:] = _EYE3
