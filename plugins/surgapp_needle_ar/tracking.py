@@ -42,6 +42,7 @@ BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: 
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
 BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
+CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
 EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
 # arc is refined on its edges (see NeedleTracker._whole_on_edges)
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 4 px of its closed form (2 rounds: same poses)
@@ -234,8 +235,12 @@ class NeedleTracker:
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
-            pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
-            pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
+            # on the wire's edges straight from the start (refined on the centre line first, the start slid
+            # along its bias: offline seed 7's suturing predicted poses 0.56 mm / 2.5 deg, 0.35 / 1.05 without);
+            # the centre line with the prior when no edges are found
+            pose = self._on_edges(start, fit, seg, prior=pred, lateral=LATERAL)
+            if pose is start:
+                pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
             choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
@@ -279,8 +284,9 @@ class NeedleTracker:
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
         the closed forms of these arcs were 5-130 mm off).  The pair, the better-fitting first, and image
         costs favouring it, when the better one's edges fit within ``BORDER_RMS_PX`` and clearly better than
-        the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` consecutive frames
-        agree (within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one), so one misfit starts no track."""
+        the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` decided frames in a
+        row agree (each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one and ``CONFIRM_GAP`` frame
+        intervals; undecided frames between them are skipped), so one misfit starts no track."""
         fits = [edge_pose(self.image, seg.pixels, fit, p, self.lens, self.needle, rho=self.wire_width.value)
                 for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
@@ -291,9 +297,7 @@ class NeedleTracker:
             same = np.linalg.norm(fits[0].pose.center - fits[1].pose.center) <= CONFIRM_MM / 2e3 and \
                 math.degrees(normal_angle(fits[0].pose.normal, fits[1].pose.normal)) <= CONFIRM_DEG / 2
             decided = rms[j] <= BORDER_RMS_PX and (rms[j] <= BORDER_RATIO * rms[1 - j] or same)
-        if not decided:
-            if confirm:
-                self._confirm = []
+        if not decided:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
             return None
         best = fits[j].pose
         self._edge_rms = float(rms[j])
@@ -303,7 +307,7 @@ class NeedleTracker:
             return pair, costs
         if self._confirm:
             last_stamp, last = self._confirm[-1]
-            if stamp - last_stamp > 2.5 / self.fps or np.linalg.norm(best.center - last.center) > CONFIRM_MM / 1e3 \
+            if stamp - last_stamp > CONFIRM_GAP / self.fps or np.linalg.norm(best.center - last.center) > CONFIRM_MM / 1e3 \
                     or math.degrees(normal_angle(best.normal, last.normal)) > CONFIRM_DEG:
                 self._confirm = []
         self._confirm.append((stamp, best))

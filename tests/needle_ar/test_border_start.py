@@ -51,8 +51,8 @@ def test_a_border_cut_needle_is_posed_on_its_edges_after_consecutive_frames_agre
 
 
 def test_a_border_cut_needle_that_jumps_is_not_confirmed():
-    """The same needle jumping 6 mm between frames (what a wrong reading looks like): no pair of consecutive
-    frames agrees, so no track starts from them."""
-    centres = [(0.006 if k % 2 else 0.0, -0.028, 0.033) for k in range(5)]
+    """The same needle jumping 4 mm to and fro between frames (what wrong readings look like): no two decided
+    frames in a row agree, so no track starts from them."""
+    centres = [(0.004 if k % 2 else 0.0, -0.028, 0.033) for k in range(6)]
     out, _ = _run(centres)
     assert all(r.pose is None for r, _ in out), [r.note for r, _ in out]
