@@ -312,13 +312,14 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     d = (z[:, _NEXT] - z).ravel()
     lengths = np.abs(d)
     T = min(max(int(lengths.max() / 2), 6), max(max_samples, 6))
-    P, ok = _crossings_along(img, z.ravel() - o, d, lengths, T, dark_inside=True)
-    P += o
     undistort = K is not None and dist is not None and np.any(np.asarray(dist) != 0)
-    if undistort:
-        xy = cv2.undistortPoints(P.view(np.float64).reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-        P = (xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape)
-    centre, direction, stats = _fit_rows(P, ok)
+    if undistort:  # the crossings as points, straightened, and fitted in the image
+        P, ok = _crossings_along(img, z.ravel() - o, d, lengths, T, dark_inside=True)
+        xy = cv2.undistortPoints((P + o).view(np.float64).reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+        centre, direction, stats = _fit_rows((xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape), ok)
+    else:  # the crossings' offsets from the stations, fitted along each edge
+        v, ok = _crossings_along(img, z.ravel() - o, d, lengths, T, dark_inside=True, offsets=True)
+        centre, direction, stats = _fit_offsets(v, ok, z.ravel(), d, lengths, -1j * d / lengths)
     centre, direction = centre.reshape(M, 4), direction.reshape(M, 4)
     p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
     det = (u.conjugate() * v).imag
@@ -530,12 +531,14 @@ def _marker_sites(bits: bytes, n: int) -> np.ndarray:
 
 
 def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
-                     n_along: int, n_across: int = 17, *, dark_inside: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     n_along: int, n_across: int = 17, *, dark_inside: bool = False,
+                     offsets: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``_edge_crossings`` for edges a -> a + d (complex x + iy, (S,)) of one polarity-free kind (or, with
     ``dark_inside``, dark on the right of a -> a + d in image coordinates: a marker's outer edges in its own
     corner order), ``n_along`` points each over 12-88 % of the way and 0.08 x the length (2-5 px) across each
-    side: points (S, n_along) complex and which are valid.  Row sums are matrix products (a third of the
-    time of numpy's reductions on these small arrays)."""
+    side: points (S, n_along) complex (with ``offsets``: their offsets (S, n_along) px along the unit normal
+    ``(-1j if dark_inside else 1j) d / |d|`` from the stations) and which are valid.  Row sums are matrix
+    products (a third of the time of numpy's reductions on these small arrays)."""
     S = len(a)
     normal = (-1j if dark_inside else 1j) * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees (outward)
     half = np.minimum(np.maximum(0.08 * lengths, 2.0), 5.0)
@@ -558,8 +561,51 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     s = (across[0] + (j - 1 + frac) * (across[1] - across[0])) * np.repeat(half, n_along)
     if flip is not None:
         s[flip] *= -1  # back to the unflipped side
+    if offsets:
+        return s.reshape(S, n_along), ok.reshape(S, n_along)
     pts = base + s.reshape(S, n_along) * normal[:, None]
     return pts, ok.reshape(S, n_along)
+
+
+def _fit_offsets(v: np.ndarray, ok: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
+                 normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """``_fit_rows`` for crossings measured as offsets ``v`` (S, T) px along each edge's unit ``normal`` from
+    stations at ``_along(T)`` of a -> a + d (complex): the least-squares line v = v0 + b t in the edge's own
+    frame, refitted once without points more than max(0.5 px, 4 RMS) off.  The stations' positions along the
+    edge are exact, so the errors are all in v: ordinary least squares on six weighted sums (three matrix
+    products) is the right fit and needs a third of the array operations of a total-least-squares fit in the
+    image (the same line to (its slope)^2, ~1e-4 here).  Centre, unit direction and statistics as ``_fit_rows``."""
+    T = v.shape[1]
+    basis = _along_basis(T)  # (T, 3): 1, t, t^2
+    tt = basis[:, 1]
+    keep = ok.astype(np.float64)
+    total = keep.sum()
+    for k in range(2):
+        if k and keep.sum() == total:
+            break  # no point dropped: the refit is the fit
+        w = keep
+        S0, St, Stt = (w @ basis).T
+        wv = w * v
+        Sv, Stv = (wv @ basis[:, :2]).T
+        n = np.maximum(S0, 1.0)
+        tb, vb = St / n, Sv / n
+        Stt_c = np.maximum(Stt - St * tb, 1e-12)
+        b = (Stv - St * vb) / Stt_c  # px of offset per unit of t
+        ssr = np.maximum((wv * v) @ basis[:, 0] - Sv * vb - b * (Stv - St * vb), 0.0)
+        if k == 0:
+            off = v - (vb[:, None] + b[:, None] * (tt - tb[:, None]))
+            keep = (ok & (np.abs(off) <= np.maximum(0.5, 4 * np.sqrt(ssr / n))[:, None])).astype(np.float64)
+    unit = d / lengths
+    centre = a + tb * d + vb * normal
+    direction = unit + (b / lengths) * normal
+    direction /= np.abs(direction)
+    return centre, direction, (ssr / np.maximum(n - 2, 1.0), n, Stt_c * lengths ** 2)
+
+
+@functools.lru_cache(maxsize=64)
+def _along_basis(T: int) -> np.ndarray:
+    t = _along(T)
+    return np.column_stack([np.ones(T), t, t * t])
 
 
 @functools.lru_cache(maxsize=8)

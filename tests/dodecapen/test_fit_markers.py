@@ -31,7 +31,9 @@ def test_one_pass_fit_equals_the_separate_steps_and_removes_the_shift(gamma):
         assert fit.fitted.all() and fit.bit_errors[0] == 0
         np.testing.assert_allclose(fit.corners, fixed, atol=1e-5)
         np.testing.assert_allclose(fit.delta, delta, atol=1e-5)
-        np.testing.assert_allclose(fit.covariance, cov2, rtol=1e-3, atol=1e-8)
+        # the one pass fits each edge in its own frame (least squares in the offsets), the separate steps in the
+        # image (total least squares): the same lines to their slope squared, the scatter to ~1 %
+        np.testing.assert_allclose(fit.covariance, cov2, rtol=0.03, atol=1e-7)
         after.append(_radial(fit.corners[0], truth))
     assert abs(np.mean(after)) < 0.015
 
