@@ -235,12 +235,8 @@ class NeedleTracker:
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
-            # on the wire's edges straight from the start (refined on the centre line first, the start slid
-            # along its bias: offline seed 7's suturing predicted poses 0.56 mm / 2.5 deg, 0.35 / 1.05 without);
-            # the centre line with the prior when no edges are found
-            pose = self._on_edges(start, fit, seg, prior=pred, lateral=LATERAL)
-            if pose is start:
-                pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+            pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+            pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
             choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
