@@ -385,8 +385,8 @@ class PenTracker:
         (per marker 8 x 8) ``modelled_pose_covariance`` (G: the corners' line Jacobian, from the corners when
         None); otherwise ``sigma^2 A`` with ``sigma_px`` or sigma from the residuals (``pose_covariance``'s
         model: independent corners)."""
-        obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
         if rJ is None:
+            obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
             proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
             r, J = proj.reshape(-1) - img.reshape(-1), J[:, :6]
         else:
@@ -406,7 +406,7 @@ class PenTracker:
                 if sigma is None:
                     sigma = max(float(np.sqrt(r2 / max(2 * len(obj) - 6, 1))), self.settings.min_sigma_px)
                 cov = sigma ** 2 * A
-            if cov is not None and not (np.isfinite(cov).all() and (np.diagonal(cov) > 0).all()):
+            if cov is not None and not (np.isfinite(cov.sum()) and cov.diagonal().min() > 0):
                 cov = None  # the points do not constrain all six parameters
         if self.model.tip is not None:
             tip = T[:3, :3] @ self.model.tip + T[:3, 3]

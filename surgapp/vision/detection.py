@@ -187,11 +187,11 @@ def corner_line_jacobian(corners: np.ndarray) -> np.ndarray:
 def _line_gains(direction: np.ndarray, det: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """How corner k (x + iy), where line k - 1 meets line k (unit directions (M, 4) complex), moves per px the
     line into it (gA) or out of it (gB) moves along its normal, the other line staying put; ``det`` the
-    lines' cross products Im(conj(d_(k-1)) d_k) when the caller has them."""
+    lines' cross products Im(conj(d_(k-1)) d_k) when the caller has them (already kept off zero)."""
     dA = direction[:, _PREV]
     if det is None:
         det = (dA.conjugate() * direction).imag
-    det = np.where(np.abs(det) < 1e-6, 1e-6, det)
+        det = np.where(np.abs(det) < 1e-6, 1e-6, det)
     return direction / det, -dA / det
 
 
@@ -324,7 +324,8 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
     det = (u.conjugate() * v).imag
     parallel = np.abs(det) < 1e-6
-    zc = p + ((q - p).conjugate() * v).imag / np.where(parallel, 1.0, det) * u
+    det = np.where(parallel, 1e-6, det)
+    zc = p + ((q - p).conjugate() * v).imag / det * u
     if undistort:
         xy = np.stack([zc.real, zc.imag], axis=-1).reshape(-1, 1, 2)
         nd = cv2.undistortPoints(xy, K, None).reshape(-1, 2)
@@ -333,8 +334,7 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     else:
         zc_image = zc
     moved = np.abs(zc_image - z).max(axis=1)
-    fitted = ~((lengths.reshape(M, 4) < 8) | (ok.sum(axis=1).reshape(M, 4) < 4) | parallel).any(axis=1) \
-        & (moved <= max_move_px)
+    fitted = ~(((lengths < 8) | (stats[1] < 4)).reshape(M, 4) | parallel).any(axis=1) & (moved <= max_move_px)
     zf = np.where(fitted[:, None], zc_image, z)
     cov, G = _corner_covariance(zc, centre, direction, *(x.reshape(M, 4) for x in stats), det=det)
     cov = np.where(fitted[:, None, None], cov, _LOOSE)
