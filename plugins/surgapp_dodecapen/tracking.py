@@ -65,7 +65,6 @@ class TrackerSettings:
     # while tracking, each marker's edge shift (a property of the imaging, not of the pose) and its bits are
     # measured when it comes into view and then every ``remeasure_every`` frames; between, its last shift is used
     remeasure_every: int = 4
-    remeasure_below_px: float = 0.0  # markers narrower than this (px) are measured again every frame
     refit_move_px: float = 0.75  # a predicted marker whose corners the fit moved further is fitted once more
 
 
@@ -202,8 +201,7 @@ class PenTracker:
         if self._dist_or_none is not None:  # the fit undistorts its edge points through K moved to the crop
             K = self.K.copy()
             K[:2, 2] -= origin
-        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any()) or \
-            bool(s.remeasure_below_px) and self.K[0, 0] * self.model.marker_size < s.remeasure_below_px * float(t[2])
+        remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any())
         shift = None if remeasure else (self._shift[rows], self._shift_var[rows])
         fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
                           debias=s.debias, shift=shift)

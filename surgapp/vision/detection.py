@@ -119,7 +119,8 @@ def refine_corners_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray
 
 def refine_markers_on_edges(gray: np.ndarray, corners: np.ndarray, K: np.ndarray | None = None,
                             dist: np.ndarray | None = None, *, max_samples: int = 60,
-                            max_move_px: float = 3.0, return_covariance: bool = False, return_fitted: bool = False):
+                            max_move_px: float = 3.0, return_covariance: bool = False,
+                            return_fitted: bool = False) -> np.ndarray | tuple[np.ndarray, ...]:
     """``refine_corners_on_edges`` for M markers at once (corners (M, 4, 2) -> (M, 4, 2)), vectorised over
     all their edges (one image sampling, one line fit with every edge's points in one row, which keeps the
     per-frame cost of a tracker low); ``max_samples`` caps the points per edge (about one every 2 px of the
