@@ -304,9 +304,9 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)),
                          z0)
     z = c.view(np.complex128).reshape(M, 4)
-    lo, hi = c.reshape(-1, 2).min(axis=0), c.reshape(-1, 2).max(axis=0)
-    x0, y0 = max(int(lo[0]) - 8, 0), max(int(lo[1]) - 8, 0)
-    img = gray[y0:int(hi[1]) + 10, x0:int(hi[0]) + 10]
+    (lx, ly), (hx, hy) = c.reshape(-1, 2).min(axis=0).tolist(), c.reshape(-1, 2).max(axis=0).tolist()
+    x0, y0 = max(int(lx) - 8, 0), max(int(ly) - 8, 0)
+    img = gray[y0:int(hy) + 10, x0:int(hx) + 10]
     if img.ndim == 2:  # grey: sampled as float (a BGR image's samples are weighed to float by ``_remap_grey``)
         img = img.astype(np.float32)
     o = complex(x0, y0)
@@ -320,7 +320,7 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         centre, direction, stats = _fit_rows((xy[:, 0] + 1j * xy[:, 1]).reshape(P.shape), ok)
     else:  # the crossings' offsets from the stations, fitted along each edge
         v, ok = _crossings_along(img, z.ravel() - o, d, lengths, T, dark_inside=True, offsets=True)
-        centre, direction, stats = _fit_offsets(v, ok, z.ravel(), d, lengths, -1j * d / lengths)
+        centre, direction, stats = _fit_offsets(v, ok, z.ravel(), d, lengths, -1j * d / np.maximum(lengths, 1e-9))
     centre, direction = centre.reshape(M, 4), direction.reshape(M, 4)
     p, u, q, v = centre[:, _PREV], direction[:, _PREV], centre, direction
     det = (u.conjugate() * v).imag
@@ -559,12 +559,13 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     before, after = flat[at - 1], flat[at]
     ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
     frac = (mid - before) / np.maximum(after - before, 1e-6)
-    s = (across[0] + (j - 1 + frac) * (across[1] - across[0])) * np.repeat(half, n_along)
+    s = (across[0] + (j - 1 + frac) * (across[1] - across[0]))
     if flip is not None:
         s[flip] *= -1  # back to the unflipped side
+    s = s.reshape(S, n_along) * half[:, None]
     if offsets:
-        return s.reshape(S, n_along), ok.reshape(S, n_along)
-    pts = base + s.reshape(S, n_along) * normal[:, None]
+        return s, ok.reshape(S, n_along)
+    pts = base + s * normal[:, None]
     return pts, ok.reshape(S, n_along)
 
 
