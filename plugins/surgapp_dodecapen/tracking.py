@@ -214,7 +214,7 @@ class PenTracker:
         if remeasure:
             good = good & (fit.bit_errors <= s.predict_max_bit_errors)
             self._keep_shifts(rows, fit, good)
-        self._shift_age[rows] += 1
+        self._shift_age += 1  # every marker: one back in view after remeasure_every frames is read again
         n_good = int(good.sum())
         if n_good < s.predict_min_markers:
             return None

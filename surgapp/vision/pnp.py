@@ -172,7 +172,8 @@ def refine_pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
                 tol: float = 1e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Gauss-Newton on the reprojection error from a pose within a pixel or so (a tracker's prediction):
     rvec (3, 1), tvec (3, 1), residuals (2N,) projected - observed (px) and the Jacobian (2N, 6) (rvec, tvec),
-    both at the returned pose (to first order in the last step, which is below ``tol``: rad, m).  Hand-written rather than ``cv2.solvePnPRefineLM`` because the covariance
+    both at the returned pose (to first order in the last step when it is below ``tol`` (rad, m); projected
+    again there when the steps run out first).  Hand-written rather than ``cv2.solvePnPRefineLM`` because the covariance
     needs that Jacobian (LM would be followed by one more projection) and near the optimum Gauss-Newton's
     2-3 steps are LM's without its damping.  Raises PnPError when a step is singular or diverges."""
     obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
@@ -189,6 +190,11 @@ def refine_pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
         if abs(dx).max() < tol:  # converged (quadratically: the next step would be ~tol^2): r, J to first order
             r = r - J @ dx
             break
+    else:  # not converged in ``iterations`` steps: r and J are re-measured at the pose returned
+        if not np.isfinite(x).all():
+            raise PnPError("pose refinement diverged")
+        proj, J = cv2.projectPoints(obj, x[:3], x[3:], K, dist)
+        r, J = proj.reshape(-1) - img, J[:, :6]
     if not np.isfinite(x).all() or x[5] <= 0:
         raise PnPError("pose refinement diverged")
     return x[:3].reshape(3, 1), x[3:].reshape(3, 1), r, J

@@ -31,6 +31,17 @@ def test_refine_pose_matches_opencv_lm_and_returns_the_jacobian_at_its_pose():
     np.testing.assert_allclose(J, J_cv[:, :6], rtol=1e-4, atol=1e-3)
 
 
+def test_refine_pose_out_of_steps_reports_residuals_and_jacobian_at_the_pose_it_returns():
+    rng = np.random.default_rng(5)
+    obj = _points(rng)
+    rvec, tvec = np.array([0.2, 0.1, -0.3]), np.array([0.0, 0.01, 0.25])
+    img = cv2.projectPoints(obj, rvec, tvec, K, DIST)[0].reshape(-1, 2)
+    r, t, res, J = refine_pose(obj, img, K, DIST, rvec + 0.3, tvec + 0.03, iterations=2)  # far: 2 steps do not converge
+    proj, J_cv = cv2.projectPoints(obj, r, t, K, DIST)
+    np.testing.assert_allclose(res, proj.ravel() - img.ravel(), atol=1e-9)
+    np.testing.assert_allclose(J, J_cv[:, :6], atol=1e-9)
+
+
 def test_refine_pose_refuses_points_that_do_not_fix_the_pose():
     obj = np.zeros((6, 3))
     with pytest.raises(PnPError):
