@@ -10,6 +10,7 @@ of the cost.  OpenCV has HSV/HLS but not this HSI, hence the few lines here.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -56,6 +57,13 @@ class Segmentation:
     @property
     def found(self) -> bool:
         return self.kept > 0
+
+    @cached_property
+    def box(self) -> tuple[float, float, float, float]:
+        """The kept pixels' bounding box (x0, y0, x1, y1), both ends included (computed once: the tracker asks
+        for it three times a frame)."""
+        (x0, y0), (x1, y1) = self.pixels.min(axis=0), self.pixels.max(axis=0)
+        return float(x0), float(y0), float(x1), float(y1)
 
 
 def hsi(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

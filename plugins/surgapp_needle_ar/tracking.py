@@ -156,7 +156,7 @@ class NeedleTracker:
             return self._result(TRACKED, choice.pose, poses, choice, fit, seg, win, t0, steps)
         e = fit.ellipse
         centre_px = self.lens.distort_px(e.center[None])[0]
-        box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
+        box = seg.box
         state = self.window.check(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         if state in (INIT, TRACKED):
             self.history = (self.history + [choice.pose.normal])[-3:]
@@ -268,7 +268,7 @@ class NeedleTracker:
             hyp.update(poses, image, stamp, assignment, restart=restart)
         e = fit.ellipse
         centre_px = self.lens.distort_px(e.center[None])[0]
-        box = (*seg.pixels.min(axis=0), *seg.pixels.max(axis=0))
+        box = seg.box
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
         self._last = pose
         self._confirm = []
@@ -373,7 +373,7 @@ class NeedleTracker:
 
     def _touches_border(self, seg: Segmentation) -> bool:
         """The wire reaches the image border (within ``BORDER_PX``): the border cuts it."""
-        (x0, y0), (x1, y1) = seg.pixels.min(axis=0), seg.pixels.max(axis=0)
+        x0, y0, x1, y1 = seg.box
         w, h = self.window.size
         return not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX)
 
