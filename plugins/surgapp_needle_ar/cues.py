@@ -36,9 +36,9 @@ def degenerate(pose: CirclePose) -> bool:
 
 
 def unposed_edge_on(result) -> bool:
-    """A frame ours left without a pose because the plane is nearly edge-on (the tracker's note: "edge-on" or
-    "arc too long", where the wire's band wraps round the ellipse): the degenerate state, shown as such."""
-    return result.pose is None and result.note.startswith(("edge-on", "arc too long"))
+    """A frame ours left without a pose because the plane is nearly edge-on (an "edge-on" ellipse, or an "arc too
+    long", where the wire's band wraps round the ellipse): the degenerate state, shown as such."""
+    return result.pose is None and result.edge_on
 
 
 def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line_cam: np.ndarray | None = None,

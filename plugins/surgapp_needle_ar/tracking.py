@@ -45,8 +45,9 @@ CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: fra
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
 EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
 # arc is refined on its edges (see NeedleTracker._whole_on_edges)
-EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 4 px of its closed form (2 rounds: same poses)
-EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (6, 3, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
+EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
+# 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
+EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
@@ -66,6 +67,7 @@ class FrameResult:
     ms_steps: dict = field(default_factory=dict)
     note: str = ""  # ours: why no pose, or why the pose leans on the track (cut / edge-on / gate / fit / ...)
     predicted: bool = False  # ours: the pose leans on the track's prediction (a cut arc refined with it as prior)
+    edge_on: bool = False  # ours: left without a pose because the plane is nearly edge-on (the degenerate state)
 
     @property
     def valid(self) -> bool:
@@ -101,6 +103,8 @@ class NeedleTracker:
         self._scratch = Scratch()  # the colour test's planes, reused
         self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
+        self._edge_on = False  # ours: this frame's arc is one not posed (nearly edge-on)
+        self._border_rms = (math.inf, math.inf)  # ours: a border-cut arc's two circles' edge RMS (px), as paired
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
 
     def reset(self) -> None:
@@ -113,6 +117,7 @@ class NeedleTracker:
         self._rejects = 0
         self._confirm = []
         self._wholes = 0
+        self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
                 update: bool = True, stamp: float | None = None) -> FrameResult:
@@ -120,6 +125,7 @@ class NeedleTracker:
         overrides the search window (full-frame timing runs pass the whole image and ``update=False`` so the
         track is not changed)."""
         t0 = time.perf_counter()
+        self._edge_on = False  # set by ours when the arc is one it does not pose (UNMEASURED)
         if stamp is None:
             stamp = self._frames / self.fps
         if update:
@@ -179,6 +185,7 @@ class NeedleTracker:
             fit, poses, t2 = None, None, time.perf_counter()
         steps["ellipse"] = (t2 - t1) * 1e3
         cut = self._cut(fit, seg)
+        self._edge_on = cut in UNMEASURED
         edge_costs, note = None, cut
         # an arc the border cuts, or any cut arc before there is a track: measured on its edges when they decide
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
@@ -216,9 +223,12 @@ class NeedleTracker:
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
+            if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
+                rms_j = self._border_rms[j]
+                self._edge_rms = rms_j if math.isfinite(rms_j) else None
             if edge_costs is None and self._whole_on_edges(fit, count=update):
                 # a whole arc: its closed form refined on the wire's two edges, width free
-                pose = self._on_edges(choice.pose, fit, seg)
+                pose = self._on_edges(choice.pose, fit, seg, learn=update)
                 poses = tuple(pose if k == j else p for k, p in enumerate(poses))
             else:
                 pose = choice.pose
@@ -296,7 +306,7 @@ class NeedleTracker:
         if not decided:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
             return None
         best = fits[j].pose
-        self._edge_rms = float(rms[j])
+        self._border_rms = (float(rms[j]), float(rms[1 - j]))  # in the pair's order; inf: edges not found
         other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
         pair, costs = (best, other), np.array([0.0, BORDER_COST])
         if not confirm:
@@ -321,12 +331,13 @@ class NeedleTracker:
         return fit.ellipse.a < EDGE_BELOW_PX or fit.span_rad < self.needle.arc - EDGE_SHORT or \
             self._wholes <= EDGE_LEARN or self._wholes % EDGE_EVERY == 0
 
-    def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0
-                  ) -> CirclePose:
+    def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0,
+                  learn: bool = True) -> CirclePose:
         """Ours: ``pose`` refined on the wire's two outline edges (``edges.edge_pose``): a whole arc's with the
         width free (its ellipse fixes the depth; the width it shows is learned), a cut arc's with the track's
         ``prior`` and that learned width (there the width is what fixes the depth the short arc leaves open);
-        ``pose`` itself when too few edges are found."""
+        ``pose`` itself when too few edges are found.  ``learn``: a whole arc's width is learned (not a timing
+        run's, which would count the frame twice)."""
         whole = prior is None
         ef = edge_pose(self.image, seg.pixels, fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
@@ -334,7 +345,7 @@ class NeedleTracker:
         self._edge_rms = None if ef is None else ef.rms_px
         if ef is None:
             return pose
-        if whole:
+        if whole and learn:
             self.wire_width.add(ef.rho)
         return ef.pose
 
@@ -391,8 +402,10 @@ class NeedleTracker:
     def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="", *,
                 predicted: bool = False) -> FrameResult:
         valid = state in (INIT, TRACKED)
+        posed = valid and pose is not None
         return FrameResult(state, pose if valid else None, poses, choice, fit, seg, win,
-                           (time.perf_counter() - t0) * 1e3, steps, note, predicted and valid and pose is not None)
+                           (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed,
+                           self._edge_on and not posed)
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:
