@@ -28,9 +28,10 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
-from surgapp_needle_ar.refine import fit_rms, turned_normals
+from surgapp_needle_ar.refine import fit_rms, levenberg_marquardt, prior_residuals, prior_terms, turned_normals
 
 _STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
+_MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
 MAX_EDGE_RMS_PX = 1.0  # an edge fit whose edge points lie farther off (RMS) is not taken (right fits: 0.2-0.6)
 MAX_CENTRE_LINE_RISE_PX = 0.5  # ... nor one that moves the seen centre line's RMS up by more than this
@@ -240,11 +241,7 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     n0 = pose.normal / np.linalg.norm(pose.normal)
     u0, v0 = plane_basis(n0)
     ca, sa = np.cos(data.angles), np.sin(data.angles)
-    terms = None
-    if prior is not None:
-        pp = prior.pose
-        pn = pp.normal if pp.normal @ n0 >= 0 else -pp.normal
-        terms = (pp.center, pn, pp.center / np.linalg.norm(pp.center), prior.sigma_m, prior.sigma_rad, lateral)
+    terms = None if prior is None else prior_terms(prior.pose, n0, prior.sigma_m, prior.sigma_rad, lateral)
 
     def residuals(X: np.ndarray) -> np.ndarray:
         C_ = X[:, :3]
@@ -252,41 +249,12 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
         q = _edge_px(C_, N, pose.radius, rho * np.exp(X[:, 5]) if free_width else rho, ca, sa, data.sign, ref, K)
         r = np.sum((data.E[None] - q) * data.m[None], axis=2) / sigma_px
         r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
-        if terms is None:
-            return r
-        pc, pn, ray, s_m, s_rad, lat = terms
-        d = C_ - pc
-        along = d @ ray
-        across = (d - along[:, None] * ray)[:, :2] / lat
-        return np.concatenate([r, along[:, None] / s_m, across / s_m, cross3(pn, N) / s_rad], axis=1)
+        return r if terms is None else np.concatenate([r, prior_residuals(C_, N, terms)], axis=1)
 
-    x = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
-    steps = np.diag(np.append(_STEP, 1e-5) if free_width else _STEP)
-    # each evaluation batches a point with its finite-difference neighbours: an accepted step brings its
-    # Jacobian along (one call per iteration instead of two)
-    R = residuals(np.vstack([x, x + steps]))
-    r, J = R[0], (R[1:] - R[0]) / np.diag(steps)[:, None]
-    cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(iterations):
-        A, g = J @ J.T, J @ r
-        improved, small = False, False
-        for _ in range(6):
-            try:
-                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                break
-            R = residuals(np.vstack([x + dx, x + dx + steps]))
-            c_new = float(R[0] @ R[0])
-            if np.isfinite(c_new) and c_new < cost:
-                # converged: the cost hardly moves, or the step is below a micrometre / 2e-5 rad
-                small = cost - c_new < 1e-4 * cost or (np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:5]).max() < 2e-5)
-                x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
-                J = (R[1:] - r) / np.diag(steps)[:, None]
-                break
-            lam *= 10
-        if not improved or small:
-            break
+    x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
+    # converged also when the step is below a micrometre / 2e-5 rad
+    x, r, _ = levenberg_marquardt(residuals, x0, np.append(_STEP, 1e-5) if free_width else _STEP, iterations,
+                                  min_step=_MIN_STEP)
     N = turned_normals(x[None], n0, u0, v0)[0]
     out = CirclePose(x[:3].copy(), N if N @ x[:3] < 0 else -N, pose.radius)
     return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho)

@@ -37,41 +37,12 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     K = np.asarray(K, dtype=float)
     n0 = pose.normal / np.linalg.norm(pose.normal)
     u0, v0 = plane_basis(n0)
-    terms = None
-    if prior is not None:
-        pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
-        ray = prior.center / np.linalg.norm(prior.center)
-        terms = (prior.center, pn, ray, sigma_m, sigma_rad, lateral)
+    terms = None if prior is None else prior_terms(prior, n0, sigma_m, sigma_rad, lateral)
 
     def residuals(X: np.ndarray) -> np.ndarray:  # (B, 5) parameter sets -> (B, M) residuals
         return _residuals(X, pts, K, pose.radius, n0, u0, v0, sigma_px, terms)
 
-    x = np.concatenate([pose.center, [0.0, 0.0]])
-    r = residuals(x[None])[0]
-    cost = float(r @ r)
-    if not np.isfinite(cost):
-        return pose
-    lam, moved = 1e-3, False
-    for _ in range(iterations):
-        J = (residuals(x[None] + np.diag(_STEP)) - r) / _STEP[:, None]  # (5, M): d r / d x_k
-        A = J @ J.T
-        g = J @ r
-        improved = False
-        for _ in range(6):
-            try:
-                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            except np.linalg.LinAlgError:
-                return pose
-            r_new = residuals((x + dx)[None])[0]
-            c_new = float(r_new @ r_new)
-            if np.isfinite(c_new) and c_new < cost:
-                x, r, lam, improved, moved = x + dx, r_new, max(lam / 10, 1e-7), True, True
-                small = cost - c_new < 1e-4 * cost  # far below the points' noise
-                cost = c_new
-                break
-            lam *= 10
-        if not improved or small:
-            break
+    x, r, moved = levenberg_marquardt(residuals, np.concatenate([pose.center, [0.0, 0.0]]), _STEP, iterations)
     if not moved:
         return pose
     out = _unpack(x, n0, u0, v0, pose.radius)
@@ -102,14 +73,61 @@ def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0,
     with np.errstate(all="ignore"):
         r = conic_distances(circle_conics(C_, N, radius, K), pts) / sigma_px
     r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
-    if terms is None:
-        return r
+    return r if terms is None else np.concatenate([r, prior_residuals(C_, N, terms)], axis=1)
+
+
+def prior_terms(prior: CirclePose, n0: np.ndarray, sigma_m: float, sigma_rad: float, lateral: float) -> tuple:
+    """What ``prior_residuals`` needs of a prior pose: its centre, its normal on ``n0``'s side, its line of
+    sight and the sigmas."""
+    pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
+    return prior.center, pn, prior.center / np.linalg.norm(prior.center), sigma_m, sigma_rad, lateral
+
+
+def prior_residuals(C: np.ndarray, N: np.ndarray, terms: tuple) -> np.ndarray:
+    """(B, 6) prior residuals of centres C (B, 3) and normals N (B, 3): the centre's change along the prior's
+    line of sight (/ sigma_m), across it (/ lateral sigma_m) and the normal's small-angle change (/ sigma_rad)."""
     pc, pn, ray, s_m, s_rad, lateral = terms
-    d = C_ - pc
+    d = C - pc
     along = d @ ray
     across = (d - along[:, None] * ray)[:, :2] / lateral
-    ang = cross3(pn, N)  # the normal's small-angle change
-    return np.concatenate([r, along[:, None] / s_m, across / s_m, ang / s_rad], axis=1)
+    return np.concatenate([along[:, None] / s_m, across / s_m, cross3(pn, N) / s_rad], axis=1)
+
+
+def levenberg_marquardt(residuals, x: np.ndarray, steps: np.ndarray, iterations: int, *,
+                        min_step: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Minimise |residuals(x)|^2 from ``x``: ``residuals`` maps (B, P) parameter sets to (B, M) residuals, and
+    each evaluation batches a point with its forward-difference neighbours (``steps`` (P,)), so an accepted
+    step brings its Jacobian along.  Stops when the cost moves by < 1e-4 of itself, when an accepted step's
+    first len(``min_step``) components are each below ``min_step``, or after ``iterations``.  Returns x, its
+    residuals and whether any step was taken.  Hand-written (not scipy's ``least_squares``, the tests'
+    oracle): a few unknowns, and scipy's per-evaluation overhead was most of a tracked frame."""
+    D = np.diag(steps)
+    R = residuals(np.vstack([x, x + D]))
+    r, J = R[0], (R[1:] - R[0]) / steps[:, None]
+    cost = float(r @ r)
+    if not np.isfinite(cost):
+        return x, r, False
+    lam, moved = 1e-3, False
+    for _ in range(iterations):
+        A, g = J @ J.T, J @ r
+        improved, small = False, False
+        for _ in range(6):
+            try:
+                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            except np.linalg.LinAlgError:
+                return x, r, moved
+            R = residuals(np.vstack([x + dx, x + dx + D]))
+            c_new = float(R[0] @ R[0])
+            if np.isfinite(c_new) and c_new < cost:
+                small = cost - c_new < 1e-4 * cost or \
+                    (min_step is not None and bool((np.abs(dx[:len(min_step)]) < min_step).all()))
+                x, r, cost, lam, improved, moved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True, True
+                J = (R[1:] - r) / steps[:, None]
+                break
+            lam *= 10
+        if not improved or small:
+            break
+    return x, r, moved
 
 
 def fit_rms(pose: CirclePose, points: np.ndarray, K: np.ndarray) -> float:
