@@ -87,3 +87,35 @@ def test_markers_that_are_not_the_models_are_not_taken_for_it():
         track = tracker(render(other, poses[3]), prior=poses[3] if given else None)
         assert not track.found and not track.predicted
         assert tracker(render(model, poses[3]), prior=poses[3]).predicted  # the pen itself at that prior is
+
+
+def _distort(img: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """The pinhole render as a lens with ``dist`` sees it: each output pixel looks up where its undistorted ray
+    falls in the pinhole image."""
+    import cv2
+    h, w = img.shape[:2]
+    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), axis=-1)
+    und = cv2.undistortPoints(grid.reshape(-1, 1, 2), K, dist, P=K).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(img, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderValue=(215, 215, 215))
+
+
+def test_followed_pen_through_a_distorting_lens_stays_on_the_true_pose():
+    """The predicted fit moves K to the pen's crop and undistorts its edge points through it: with a barrel
+    lens, the followed frames' poses against the truth, and against detecting every frame."""
+    dist = np.array([-0.12, 0.06, 0.0008, -0.0005, 0.0])
+    model = _model()
+    fast = PenTracker(model, K, dist)
+    detecting = PenTracker(model, K, dist, TrackerSettings(predict=False))
+    predicted, errors = [], {"fast": [], "detecting": []}
+    for k, T in enumerate(_poses(10, 0.25, 5)):
+        T[:3, 3] += [0.07, 0.03, 0.0]  # off the axis, where the lens bends the markers' edges (~250 px out)
+        img = _distort(render(model, T), dist)
+        a, b = fast(img), detecting(img)
+        assert a.found and b.found
+        if k >= 2:
+            predicted.append(a.predicted)
+            errors["fast"].append(pose_error(a.T, T).translation_mm)
+            errors["detecting"].append(pose_error(b.T, T).translation_mm)
+    assert np.mean(predicted) >= 0.6, predicted
+    assert np.median(errors["fast"]) < 0.3, errors  # the lens ignored: 5-9 mm
+    assert np.mean(errors["fast"]) <= 1.3 * np.mean(errors["detecting"]) + 0.05, errors
