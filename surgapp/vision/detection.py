@@ -295,7 +295,10 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     samples are converted to grey (``_remap_grey``).  Written for trackers: the separate functions cost
     three times the numpy calls, which is what a frame's time goes to.  With ``shift`` (each marker's edge
     shift (M,) px and its variance (M,), e.g. measured on an earlier frame: it is the imaging's, not the
-    pose's) the second sampling is skipped: no bits are read and that shift is applied."""
+    pose's) the second sampling is skipped: no bits are read and that shift is applied.  With a lens (``dist``)
+    the lines are fitted on undistorted points, so the corner covariance and line Jacobian are in undistorted
+    pixels while the corners come back distorted: to first order the same where the lens's local scale is ~1
+    (a pose's covariance near the image's edge under strong distortion is off by that scale)."""
     c = np.ascontiguousarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     bits = np.asarray(bits)
     M, n = len(c), bits.shape[-1]
