@@ -192,7 +192,7 @@ class QualityPredictor:
             stored_range = doc.get("train_range")  # probes of the wrong width are malformed, not a crash
             same_range = (stored_range is None) == (pred._range is None) and (
                 stored_range is None or all(np.allclose(np.asarray(s, float), r) for s, r in zip(stored_range, pred._range)))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, ConfigError) as exc:
             raise QualityModelError(f"{path} is a malformed SVM model file ({exc})") from None
         if not same_range:
             raise QualityModelError(f"{path}: its recorded training range does not match its training rows; "
@@ -224,7 +224,8 @@ class QualityPredictor:
                               "give the target model's size (model_features) with the factors")
         mf = np.broadcast_to(np.asarray(model_features, dtype=float), (n,)).copy()
         if not np.all(np.isfinite(mf) & (mf > 0)):
-            raise ValueError("target model feature counts must be positive numbers")
+            raise ConfigError(f"target model feature counts must be positive numbers, got {mf.min()}: the target "
+                              f"photo gave no features; check the target image")
         return mf
 
     def _relative(self, X: np.ndarray, mf: np.ndarray | None) -> np.ndarray:

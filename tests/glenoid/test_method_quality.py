@@ -223,3 +223,17 @@ def test_stratified_split_keeps_class_ratio_and_is_seeded():
     assert not np.array_equal(train, other)
     with pytest.raises(ConfigError, match="class counts"):
         stratified_training_split(np.ones(10), 0.2, 0)
+
+
+def test_relative_model_without_target_sizes_is_refused_clearly(tmp_path):
+    """A relative model asked about a target of no features, or a relative file that lost its training rows'
+    target sizes: a one-line error (naming the file), not a traceback."""
+    X, y = _factor_data()
+    pred = QualityPredictor.with_scaling("relative", f3_clip_px=6.0).fit(X, y, np.full(len(y), 2400.0))
+    with pytest.raises(ConfigError, match="positive numbers"):
+        pred.decision_function(X[:3], 0.0)
+    doc = json.loads(pred.save(tmp_path / "svm.json").read_text())
+    del doc["train_model_features"]
+    (tmp_path / "lost.json").write_text(json.dumps(doc))
+    with pytest.raises(QualityModelError, match="lost.json is a malformed SVM model file"):
+        QualityPredictor.load(tmp_path / "lost.json", f3_clip_px=6.0)
