@@ -145,8 +145,9 @@ def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repe
 
     Counted: held-out returned poses (the SVM's training frames are left out; unreachable positions and
     frames without a pose have no label to predict).  A cell is ``undefined`` (NaN precisions, left out
-    of the summary's mean and listed there) when it has no accurate pose (recall 0/0) or our SVM accepts
-    none of its poses (precision 0/0: the WRG matched to recall 0 accepts none either)."""
+    of the summary's mean and listed there) when it has no accurate pose (recall 0/0), our SVM accepts
+    none of its poses (precision 0/0: the WRG matched to recall 0 accepts none either) or none of its
+    accurate ones (recall 0: the WRG matched to it again accepts none)."""
     rows = []
     evaluated = _evaluated(arrays, exclude_training) & (arrays["predicted"] >= 0)
     for conf, ds in cells(arrays):
@@ -156,7 +157,9 @@ def table2(arrays: Arrays, *, exclude_training: bool = True, seed: int = 0, repe
         precision_ours, recall_ours = precision_recall(y, ours)
         wrg = wrg_matched(y, recall_ours, seed=_cell_seed(seed, conf, ds), repeats=repeats)
         undefined = ("no held-out pose" if not len(y) else "no accurate pose (recall undefined)" if not y.any()
-                     else "the SVM accepts no pose (precision undefined)" if not ours.any() else "")
+                     else "the SVM accepts no pose (precision undefined)" if not ours.any()
+                     else f"the SVM accepts none of the {int(y.sum())} accurate pose(s): the WRG matched to recall 0 "
+                          f"accepts none (precision undefined)" if not (y & ours).any() else "")
         if undefined:
             precision_ours = wrg["precision_wrg"] = math.nan
         rows.append({"configuration": conf, "dataset": ds, "matched_recall": recall_ours,

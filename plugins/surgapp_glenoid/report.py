@@ -48,6 +48,19 @@ T2_COLS = [("configuration", "Configuration"), ("dataset", "Dataset"), ("matched
            ("undefined", "undefined because")]
 
 
+def _changed(d: dict) -> str:
+    """The fields a session changed from the shipped dataset of that name (its description names the shipped ones)."""
+    from .datasets import DATASETS
+    shipped = DATASETS.get(d["name"])
+    if shipped is None:
+        return ""
+    ref = shipped.to_json()
+    diff = [f"{k}={d[k]!r}" for k in d if k != "description" and k in ref
+            and (list(d[k]) if isinstance(d[k], (list, tuple)) else d[k])
+            != (list(ref[k]) if isinstance(ref[k], (list, tuple)) else ref[k])]
+    return f"; **changed by the session: {', '.join(diff)}**" if diff else ""
+
+
 def _table3_md(t3: dict) -> str:
     out = []
     if t3.get("rule"):
@@ -168,7 +181,7 @@ def markdown_report(results: dict) -> str:
                    f"`{results['conditions']['workspace_from']}`  \n")
     out.append("\n| Dataset | Target | Description |\n|---|---|---|\n")
     for d in results["conditions"]["datasets"]:
-        out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']} |\n")
+        out.append(f"| {d['name']} | {d['target']} ({d['enhance']}) | {d['description']}{_changed(d)} |\n")
     out.append(_training_md(results))
     factors = results.get("training", {}).get("factors", "raw")
     setting = {"raw": "raw factors: the paper's setting",

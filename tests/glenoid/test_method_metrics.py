@@ -70,6 +70,11 @@ def test_table2_counts_held_out_poses_only_and_says_when_a_cell_is_undefined():
     assert math.isnan(row["precision_ours"]) and math.isnan(row["precision_wrg"]) and "accepts no pose" in row["undefined"]
     s = metrics.summary([], [row])
     assert s["table2_cells_counted"] == 0 and "accepts no pose" in s["table2_cells_undefined"][0]
+    # one accurate pose among many, the SVM accepting inaccurate ones only (a target with too few features)
+    rows = [rec(frame=i, rot=1.0 if i == 0 else 30.0, pred=int(i % 10 == 5)) for i in range(100)]
+    row, = metrics.table2(to_arrays(rows))
+    assert row["matched_recall"] == 0.0 and math.isnan(row["precision_wrg"])
+    assert "none of the 1 accurate" in row["undefined"]
 
 
 def test_wrg_edge_cases():
@@ -133,3 +138,14 @@ def test_factor_auc():
     assert abs(auc["f2_spread_mm"] - 0.5) < 0.15
     q = metrics.error_quantiles(to_arrays(rows))
     assert q["err_rot_deg_baseline"][2] == 1.0 and len(q["err_trans_mm_filtered"]) == 5
+
+
+def test_report_names_the_fields_a_session_changed_in_a_dataset():
+    from surgapp_glenoid.datasets import DATASETS
+    from surgapp_glenoid.report import _changed
+    shipped = DATASETS["B"].to_json()
+    assert _changed(shipped) == ""
+    changed = DATASETS["B"].with_changes({"target": "skimage:coffee", "gain": [0.9, 1.1]}).to_json()
+    text = _changed(changed)
+    assert "target='skimage:coffee'" in text and "gain=" in text and "haze" not in text
+    assert _changed({**shipped, "name": "U"}) == ""  # a dataset the plugin does not ship: nothing to compare
