@@ -109,8 +109,7 @@ class PenTracker:
         self.full_detector = _detector(d, refine, *settings.threshold_windows)
         self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window,
                                       settings.roi_min_perimeter_rate)
-        self.bits = {m: marker_bits(d, m) for m in model.ids}
-        self._bits = np.array([self.bits[m] for m in model.ids])  # by model row
+        self._bits = np.array([marker_bits(d, m) for m in model.ids])  # by model row
         self._cos_oblique = float(np.cos(np.radians(settings.max_oblique_deg)))
         self._radius = float(np.linalg.norm(model.corners.reshape(-1, 3), axis=1).max())  # of the markers, pen frame
         self.index = model.index()

@@ -191,10 +191,9 @@ def refine_pose(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarr
             r = r - J @ dx
             break
     else:  # not converged in ``iterations`` steps: r and J are re-measured at the pose returned
-        if not np.isfinite(x).all():
-            raise PnPError("pose refinement diverged")
-        proj, J = cv2.projectPoints(obj, x[:3], x[3:], K, dist)
-        r, J = proj.reshape(-1) - img, J[:, :6]
+        if np.isfinite(x).all():
+            proj, J = cv2.projectPoints(obj, x[:3], x[3:], K, dist)
+            r, J = proj.reshape(-1) - img, J[:, :6]
     if not np.isfinite(x).all() or x[5] <= 0:
         raise PnPError("pose refinement diverged")
     return x[:3].reshape(3, 1), x[3:].reshape(3, 1), r, J
