@@ -35,12 +35,6 @@ def degenerate(pose: CirclePose) -> bool:
     return math.degrees(math.acos(min(1.0, abs(float(view @ pose.normal))))) > DEGENERATE_DEG
 
 
-def unposed_edge_on(result) -> bool:
-    """A frame ours left without a pose because the plane is nearly edge-on (an "edge-on" ellipse, or an "arc too
-    long", where the wire's band wraps round the ellipse): the degenerate state, shown as such."""
-    return result.pose is None and result.edge_on
-
-
 def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line_cam: np.ndarray | None = None,
              text: str = "") -> np.ndarray:
     """The recorded frame: mask tinted, each method's ellipse, the primary method's plane and axes, the cut line."""
@@ -72,7 +66,7 @@ def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line
                      cv2.LINE_AA)
         if edge_on:
             cv2.putText(out, "DEGENERATE: plane edge-on", (10, 50), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
-    elif unposed_edge_on(r):
+    elif r.edge_on:  # left unposed: nearly edge-on (FrameResult.edge_on)
         cv2.putText(out, "DEGENERATE: plane edge-on, not posed", (10, 50), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
                     (0, 0, 255), 2)
     if line_cam is not None and len(line_cam) >= 2:

@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
-from surgapp_needle_ar.refine import fit_rms, levenberg_marquardt, prior_residuals, prior_terms, turned_normals
+from surgapp_needle_ar.refine import (FD_STEP, fit_rms, levenberg_marquardt, prior_residuals, prior_terms,
+                                     turned_normals)
 
-_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
 MAX_EDGE_RMS_PX = 1.0  # an edge fit whose edge points lie farther off (RMS) is not taken (right fits: 0.2-0.6)
@@ -253,20 +253,27 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
 
     x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
     # converged also when the step is below a micrometre / 2e-5 rad
-    x, r, _ = levenberg_marquardt(residuals, x0, np.append(_STEP, 1e-5) if free_width else _STEP, iterations,
+    x, r, _ = levenberg_marquardt(residuals, x0, np.append(FD_STEP, 1e-5) if free_width else FD_STEP, iterations,
                                   min_step=_MIN_STEP)
     N = turned_normals(x[None], n0, u0, v0)[0]
     out = CirclePose(x[:3].copy(), N if N @ x[:3] < 0 else -N, pose.radius)
     return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho)
 
 
-def edge_pose(image: np.ndarray, pixels: np.ndarray, fit, pose: CirclePose, lens, needle, *, prior=None,
+def region_edge_image(image: np.ndarray, box: tuple[float, float, float, float], margin: int = 12) -> EdgeImage:
+    """The ``EdgeImage`` of the frame's region around the segmented pixels' bounding ``box`` (x0, y0, x1, y1,
+    ends included; ``Segmentation.box``): built once a frame for every pose refined on it."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    return edge_image(image, (x0 - margin, y0 - margin, x1 + margin + 1, y1 + margin + 1))
+
+
+def edge_pose(green: EdgeImage, fit, pose: CirclePose, lens, needle, *, prior=None,
               lateral: float = 1.0, drop: int = 2, free_width: bool = False, rho: float | None = None,
               rounds: int = 3) -> EdgeFit | None:
     """``pose`` refined on the wire's edges where its centre line was seen (``fit.points`` back-projected on
-    ``pose``, ``drop`` bins at each end left out: the end caps), measured in the frame's region around the
-    segmented ``pixels``; None when too few edges are found (the caller keeps its pose)."""
-    angles, green = _where_seen(image, pixels, fit, pose, lens, drop)
+    ``pose``, ``drop`` bins at each end left out: the end caps), measured in ``green`` (``region_edge_image``);
+    None when too few edges are found (the caller keeps its pose)."""
+    angles = _where_seen(fit, pose, lens, drop)
     if angles is None:
         return None
     try:
@@ -282,19 +289,15 @@ def edge_pose(image: np.ndarray, pixels: np.ndarray, fit, pose: CirclePose, lens
     return ef
 
 
-def _where_seen(image: np.ndarray, pixels: np.ndarray, fit, pose: CirclePose, lens, drop: int):
+def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     """The angles on ``pose`` (its ``plane_basis``) where ``fit``'s centre line saw the wire, ``drop`` bins at
-    each end left out (the end caps), and the edge image of the region around the segmented ``pixels``."""
+    each end left out (the end caps); None when fewer than 5 remain."""
     from surgapp_needle_ar.disambiguation import arc_order, backproject
     X = backproject(fit.points, pose, lens.K)
     u, v = plane_basis(pose.normal)
     d = X[arc_order(X, pose)] - pose.center
     angles = np.unwrap(np.arctan2(d @ v, d @ u))[drop:len(d) - drop]
-    if len(angles) < 5:
-        return None, None
-    margin = 12
-    (x0, y0), (x1, y1) = pixels.min(axis=0), pixels.max(axis=0)
-    return angles, edge_image(image, (int(x0) - margin, int(y0) - margin, int(x1) + margin + 1, int(y1) + margin + 1))
+    return angles if len(angles) >= 5 else None
 
 
 class WireWidth:

@@ -20,7 +20,7 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_conics, conic_distances, cross3, plane_basis
 
-_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
+FD_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
 
 
 def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
@@ -42,7 +42,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
     def residuals(X: np.ndarray) -> np.ndarray:  # (B, 5) parameter sets -> (B, M) residuals
         return _residuals(X, pts, K, pose.radius, n0, u0, v0, sigma_px, terms)
 
-    x, r, moved = levenberg_marquardt(residuals, np.concatenate([pose.center, [0.0, 0.0]]), _STEP, iterations)
+    x, r, moved = levenberg_marquardt(residuals, np.concatenate([pose.center, [0.0, 0.0]]), FD_STEP, iterations)
     if not moved:
         return pose
     out = _unpack(x, n0, u0, v0, pose.radius)

@@ -314,7 +314,7 @@ class _Log:
         rec.set_frame(n)
         rec.set_time(frame.stamp)
         states = " ".join(f"{m} {r.state}{' (predicted)' if r.predicted else ''}"
-                          f"{' (edge-on, not posed)' if cues.unposed_edge_on(r) else ''}" for m, r in results.items())
+                          f"{' (edge-on, not posed)' if r.edge_on else ''}" for m, r in results.items())
         rec.log_text("needle_ar/state", f"{seq}: {states}", "WARN" if results[self.primary].state == DISCARDED else "INFO")
         if world is not None and world.stale:
             rec.log_text("needle_ar/world", f"world pose stale: tracker sample {world.age_s * 1e3:.0f} ms old", "WARN")
@@ -326,7 +326,7 @@ class _Log:
             r = results[self.primary]
             level = "ok" if r.state in (TRACKED, INIT) else "warn"
             status = {"state": r.state, "predicted": bool(r.predicted), "ms": round(r.ms, 2),
-                      "degenerate": bool(r.pose is not None and cues.degenerate(r.pose) or cues.unposed_edge_on(r)),
+                      "degenerate": bool(r.pose is not None and cues.degenerate(r.pose) or r.edge_on),
                       "world_stale": bool(world is not None and world.stale)}
             self.sink.replace("needle_ar/", cues.visuals(frame.frame, f"needle_{self.primary}", lens, r, line_cam,
                                                         status, level))

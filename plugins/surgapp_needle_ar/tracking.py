@@ -16,7 +16,7 @@ from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.continuity import TwoHypotheses
-from surgapp_needle_ar.edges import WireWidth, edge_pose
+from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker
@@ -104,7 +104,7 @@ class NeedleTracker:
         self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
         self._edge_on = False  # ours: this frame's arc is one not posed (nearly edge-on)
-        self._border_rms = (math.inf, math.inf)  # ours: a border-cut arc's two circles' edge RMS (px), as paired
+        self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
 
     def reset(self) -> None:
@@ -126,6 +126,7 @@ class NeedleTracker:
         track is not changed)."""
         t0 = time.perf_counter()
         self._edge_on = False  # set by ours when the arc is one it does not pose (UNMEASURED)
+        self._green = None
         if stamp is None:
             stamp = self._frames / self.fps
         if update:
@@ -186,7 +187,7 @@ class NeedleTracker:
         steps["ellipse"] = (t2 - t1) * 1e3
         cut = self._cut(fit, seg)
         self._edge_on = cut in UNMEASURED
-        edge_costs, note = None, cut
+        edge_costs, border_rms, note = None, None, cut
         # an arc the border cuts, or any cut arc before there is a track: measured on its edges when they decide
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
@@ -194,7 +195,7 @@ class NeedleTracker:
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
             found = self._border_poses(fit, seg, poses, stamp, confirm=pred is None and update)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
-                poses, edge_costs = found
+                poses, edge_costs, border_rms = found
                 cut, note = "", f"{cut or 'cut by the border'}, on its edges"
             elif pred is None and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
@@ -224,7 +225,7 @@ class NeedleTracker:
                 evidence = ev if assignment == (0, 1) else ev[::-1]
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
             if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
-                rms_j = self._border_rms[j]
+                rms_j = border_rms[j]
                 self._edge_rms = rms_j if math.isfinite(rms_j) else None
             if edge_costs is None and self._whole_on_edges(fit, count=update):
                 # a whole arc: its closed form refined on the wire's two edges, width free
@@ -285,16 +286,16 @@ class NeedleTracker:
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
-                      *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray] | None:
+                      *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:
         """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
         the closed forms of these arcs were 5-130 mm off).  The pair, the better-fitting first, and image
-        costs favouring it, when the better one's edges fit within ``BORDER_RMS_PX`` and clearly better than
-        the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` decided frames in a
+        costs favouring it, and both circles' edge RMS (px; inf: edges not found), when the better one's edges
+        fit within ``BORDER_RMS_PX`` and clearly better than the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` decided frames in a
         row agree (each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one and ``CONFIRM_GAP`` frame
         intervals; undecided frames between them are skipped), so one misfit starts no track."""
-        fits = [edge_pose(self.image, seg.pixels, fit, p, self.lens, self.needle, rho=self.wire_width.value)
-                for p in poses]
+        green = self._edge_image(seg)
+        fits = [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value) for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
         j = int(np.argmin(rms))
         if fits[1 - j] is None:  # the other circle's edges were not found: only a tight fit decides alone
@@ -306,18 +307,23 @@ class NeedleTracker:
         if not decided:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
             return None
         best = fits[j].pose
-        self._border_rms = (float(rms[j]), float(rms[1 - j]))  # in the pair's order; inf: edges not found
         other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
-        pair, costs = (best, other), np.array([0.0, BORDER_COST])
+        pair, costs, pair_rms = (best, other), np.array([0.0, BORDER_COST]), (float(rms[j]), float(rms[1 - j]))
         if not confirm:
-            return pair, costs
+            return pair, costs, pair_rms
         if self._confirm:
             last_stamp, last = self._confirm[-1]
             if stamp - last_stamp > CONFIRM_GAP / self.fps or np.linalg.norm(best.center - last.center) > CONFIRM_MM / 1e3 \
                     or math.degrees(normal_angle(best.normal, last.normal)) > CONFIRM_DEG:
                 self._confirm = []
         self._confirm.append((stamp, best))
-        return (pair, costs) if len(self._confirm) >= CONFIRM_FRAMES else None
+        return (pair, costs, pair_rms) if len(self._confirm) >= CONFIRM_FRAMES else None
+
+    def _edge_image(self, seg: Segmentation) -> EdgeImage:
+        """This frame's edge image around the segmented wire, built once for every pose refined on it."""
+        if self._green is None:
+            self._green = region_edge_image(self.image, seg.box)
+        return self._green
 
     def _whole_on_edges(self, fit: ArcFit, *, count: bool = True) -> bool:
         """Ours: is this whole arc's closed form refined on its edges?  Where the closed form is weak: a small
@@ -339,7 +345,7 @@ class NeedleTracker:
         ``pose`` itself when too few edges are found.  ``learn``: a whole arc's width is learned (not a timing
         run's, which would count the frame twice)."""
         whole = prior is None
-        ef = edge_pose(self.image, seg.pixels, fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
+        ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
                        rounds=EDGE_ROUNDS_WHOLE if whole else EDGE_ROUNDS_CUT)
         self._edge_rms = None if ef is None else ef.rms_px

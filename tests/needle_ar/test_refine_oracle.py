@@ -100,7 +100,7 @@ def test_refine_reaches_least_squares_minimum(seed, with_prior):
 
 def test_batched_conics_and_distances_match_one_circle_at_a_time():
     """circle_conics / conic_distances on a batch (refine's Jacobian columns) give each circle's own conic
-    and distances, also for normals near the x axis (where the in-plane basis switches reference)."""
+    (written out in the test) and distances, also for normals near the x axis (where the in-plane basis switches reference)."""
     from surgapp.vision.circle_pose import circle_conics
     rng = np.random.default_rng(11)
     normals = np.array([_unit(v) for v in rng.normal(size=(6, 3))] + [_unit([0.95, 0.1, -0.3])])
@@ -110,7 +110,10 @@ def test_batched_conics_and_distances_match_one_circle_at_a_time():
     dists = conic_distances(batch, px)
     assert batch.shape == (7, 3, 3) and dists.shape == (7, 25)
     for c, n, C, d in zip(centres, normals, batch, dists):
-        one = circle_conic(CirclePose(c, n, RADIUS), K)
+        # the conic written out here: H^-T diag(1, 1, -1) H^-1, H = K [r u, r v, c] (any in-plane basis u, v)
+        u, v = plane_basis(n)
+        Hi = np.linalg.inv(K @ np.column_stack([RADIUS * u, RADIUS * v, c]))
+        one = Hi.T @ np.diag([1.0, 1.0, -1.0]) @ Hi
         np.testing.assert_allclose(C, one, rtol=1e-9, atol=1e-12 * np.abs(one).max())
         np.testing.assert_allclose(d, conic_distances(one, px), rtol=1e-9, atol=1e-9)
     # a point on each circle is on its conic (closed form)
