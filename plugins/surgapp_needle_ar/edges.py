@@ -27,11 +27,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
-from surgapp_needle_ar.refine import (FD_STEP, fit_rms, levenberg_marquardt, prior_residuals, prior_terms,
-                                     turned_normals)
+from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
+from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
 
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
+_GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
 MAX_EDGE_RMS_PX = 1.0  # an edge fit whose edge points lie farther off (RMS) is not taken (right fits: 0.2-0.6)
 MAX_CENTRE_LINE_RISE_PX = 0.5  # ... nor one that moves the seen centre line's RMS up by more than this
@@ -73,8 +73,9 @@ def edge_image(image: np.ndarray, box: tuple[int, int, int, int] | None = None, 
     h, w = image.shape[:2]
     x0, y0, x1, y1 = (0, 0, w, h) if box is None else box
     x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), w), min(int(y1), h)
-    b, g, r = cv2.split(image[y0:y1, x0:x1].astype(np.float32))
-    v = g - 0.5 * (r + b)
+    # one cv2.transform (channels B, G, R weighted -1/2, 1, -1/2; exact on 8-bit values): splitting the region
+    # and combining the planes in numpy cost ~9x as much (fresh allocations)
+    v = cv2.transform(image[y0:y1, x0:x1].astype(np.float32), _GREENNESS)
     if sigma > 0:
         v = cv2.GaussianBlur(v, (0, 0), sigma)
     return EdgeImage(v, x0, y0)
@@ -110,33 +111,44 @@ def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: 
     sub-pixel extremum of the greenness profile's derivative within ``search_px`` of the prediction along its
     normal (leaving the wire on the outward side, entering it on the other).  Returns distorted px (2, N, 2)
     (nan where no edge: the extremum at the search's end, or weaker than ``min_step`` grey levels per px)."""
+    return _measure(green, lens, pose, rho, angles, ref, search_px, min_step)[0]
+
+
+def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
+             search_px: float, min_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """``measure_edges`` and the predicted outline's unit normals in the pinhole image (N, 2), from side -1 to
+    side +1 (the direction each side's offset is measured along in the fit).  Both sides' profiles are one
+    ``cv2.remap``."""
     Q, _ = outline(pose.center[None], pose.normal[None], pose.radius, rho, angles, ref)
     n = len(angles)
-    q = lens.project(Q[0].reshape(-1, 3)).reshape(2, n, 2)
+    Q = Q[0].reshape(-1, 3)
+    q = lens.project(Q).reshape(2, n, 2)
     m = q[0] - q[1]
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-9)  # from side -1 to side +1
+    h = Q @ np.asarray(lens.K, dtype=float).T
+    mp = h[:n, :2] / h[:n, 2:] - h[n:, :2] / h[n:, 2:]
+    mp /= np.maximum(np.linalg.norm(mp, axis=1, keepdims=True), 1e-12)
     ts = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
-    out = np.full((2, n, 2), np.nan)
-    for side, sign in ((0, -1.0), (1, 1.0)):  # leaving the wire: greenness falls along +m on side +1
-        pts = q[side][:, None, :] + ts[None, :, None] * m[:, None, :]  # (n, T, 2)
-        prof = cv2.remap(green.values, (pts[..., 0] - green.x0).astype(np.float32),
-                         (pts[..., 1] - green.y0).astype(np.float32), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-        d = sign * np.diff(prof, axis=1) / SAMPLE_PX  # positive at the wanted edge
-        d = np.where(np.isfinite(d), d, -np.inf)
-        j = np.argmax(d, axis=1)
-        ok = (j > 0) & (j < d.shape[1] - 1)
-        jj = np.clip(j, 1, d.shape[1] - 2)
-        rows = np.arange(n)
-        y0, y1, y2 = d[rows, jj - 1], d[rows, jj], d[rows, jj + 1]
-        ok &= np.isfinite(y0) & np.isfinite(y2) & (y1 >= min_step)
-        with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
-            den = y0 - 2 * y1 + y2
-            off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
-        t_edge = ts[0] + (jj + 0.5 + np.clip(off, -0.5, 0.5)) * SAMPLE_PX
-        e = q[side] + t_edge[:, None] * m
-        out[side][ok] = e[ok]
-    return out
+    pts = q[:, :, None, :] + ts[None, None, :, None] * m[None, :, None, :]  # (2, n, T, 2)
+    prof = cv2.remap(green.values, (pts[..., 0].reshape(2 * n, -1) - green.x0).astype(np.float32),
+                     (pts[..., 1].reshape(2 * n, -1) - green.y0).astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    # leaving the wire: greenness falls along +m on side +1 (index 0), rises on side -1; positive at the edge
+    d = np.diff(prof, axis=1) * (np.repeat([-1.0 / SAMPLE_PX, 1.0 / SAMPLE_PX], n)[:, None])
+    d[~np.isfinite(d)] = -np.inf
+    j = np.argmax(d, axis=1)
+    ok = (j > 0) & (j < d.shape[1] - 1)
+    jj = np.clip(j, 1, d.shape[1] - 2)
+    rows = np.arange(2 * n)
+    y0, y1, y2 = d[rows, jj - 1], d[rows, jj], d[rows, jj + 1]
+    ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
+    with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
+        den = y0 - 2 * y1 + y2
+        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
+    t_edge = ts[0] + (jj + 0.5 + np.clip(off, -0.5, 0.5)) * SAMPLE_PX
+    out = q.reshape(2 * n, 2) + t_edge[:, None] * np.tile(m, (2, 1))
+    out[~ok] = np.nan
+    return out.reshape(2, n, 2), mp
 
 
 def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, *,
@@ -147,37 +159,32 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
     ``max_angles`` of them, evenly picked), starting from ``pose``: ``rounds`` of (measure the edges within
     ``search_px`` of the current prediction, halved each round down to 2 px; Levenberg-Marquardt on their
     offsets along the outline's normals), stopping early when a round moves the circle by less than 10 um,
-    and once more without the last round's outliers.  With a ``prior`` (a continuity Prediction) its centre (across the line of
-    sight / ``lateral``) and normal terms are added as in ``refine.refine``.  ValueError when fewer than 10
-    edge points are found."""
+    and going on without the last round's outliers (highlights, the gripper's edges).  With a ``prior`` (a
+    continuity Prediction) its centre (across the line of sight / ``lateral``) and normal terms are added as
+    in ``refine.refine``.  ValueError when fewer than 10 edge points are found."""
     K = np.asarray(lens.K, dtype=float)
     ref = plane_basis(pose.normal)[0]
     if len(angles) > max_angles:
         angles = angles[np.round(np.linspace(0, len(angles) - 1, max_angles)).astype(int)]
     cur, rho_fit = pose, rho
-    measured = kept = 0
     for k in range(rounds):
-        edges = measure_edges(green, lens, cur, rho_fit, angles, ref, search_px=max(search_px / 2 ** k, 2.0))
+        edges, m = _measure(green, lens, cur, rho_fit, angles, ref, max(search_px / 2 ** k, 2.0), 6.0)
         ok = np.isfinite(edges[..., 0])
         measured = int(ok.sum())
         if measured < 10:
             raise ValueError(f"only {measured} wire edge points found")
         side_idx, ang_idx = np.nonzero(ok)
-        data = _EdgeData(lens.undistort(edges[ok]), 1.0 - 2.0 * side_idx, angles[ang_idx])
-        data = data.with_normals(cur, rho_fit, ref, K)
-        prev = cur
-        its = iterations if k == rounds - 1 else max(iterations // 2, 1)  # the early rounds only re-centre
-        cur, res, rho_fit = _lm(cur, data, K, rho, ref, its, prior, sigma_px, lateral, free_width)
-        last = k == rounds - 1 or (k > 0 and np.linalg.norm(cur.center - prev.center) < 1e-5)
-        keep = np.abs(res) < max(3.0 * 1.4826 * np.median(np.abs(res)), 0.3)
-        kept = int(keep.sum())
-        if last:
-            if 10 <= kept < measured:  # once more without the outliers (highlights, the gripper's edges)
-                data = data.subset(keep)
-                cur, res, rho_fit = _lm(cur, data, K, rho, ref, iterations, prior, sigma_px, lateral, free_width)
+        data = _EdgeData(lens.undistort(edges[ok]), 1.0 - 2.0 * side_idx, angles[ang_idx], m[ang_idx])
+        final = k == rounds - 1
+        its = iterations if final else max(iterations // 2, 1)  # the early rounds only re-centre
+        # the last round, or one after the first that moved the circle < 10 um: its outliers left out, then done
+        cur, res, rho_fit, keep, done = _lm(cur, data, K, rho, ref, its, prior, sigma_px, lateral, free_width,
+                                            reject=final or k > 0, moved_below=math.inf if final else 1e-5)
+        if done:
             break
+    data, res = data.subset(keep), res[keep]
     return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.mean(res ** 2))), measured,
-                   kept, rho_fit)
+                   int(keep.sum()), rho_fit)
 
 
 @dataclass(frozen=True)
@@ -191,73 +198,156 @@ class _EdgeData:
     m: np.ndarray | None = None
 
     def with_normals(self, pose: CirclePose, rho: float, ref: np.ndarray, K: np.ndarray) -> "_EdgeData":
-        ca, sa, n = np.cos(self.angles), np.sin(self.angles), len(self.angles)
-        q = _edge_px(pose.center[None], pose.normal[None], pose.radius, rho, np.tile(ca, 2), np.tile(sa, 2),
-                     np.concatenate([self.sign, -self.sign]), ref, K)[0]  # this side, then the other
-        m = self.sign[:, None] * (q[:n] - q[n:])
+        n = len(self.angles)
+        frame = _CircleFrame(pose, ref, K)
+        q = frame.pixels(np.append(pose.center, [0.0, 0.0])[None], rho, np.tile(self.angles, 2), np.concatenate([self.sign, -self.sign]))[0]
+        m = self.sign[:, None] * (q[:n] - q[n:])  # this side's outline point minus the other side's
         return _EdgeData(self.E, self.sign, self.angles, m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12))
 
     def subset(self, keep: np.ndarray) -> "_EdgeData":
         return _EdgeData(self.E[keep], self.sign[keep], self.angles[keep], self.m[keep])
 
 
-def _edge_px(C: np.ndarray, N: np.ndarray, radius: float, rho, ca: np.ndarray, sa: np.ndarray, sign: np.ndarray,
-             ref: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """The pinhole image (B, M, 2) of the outline point on each measurement's side of B circles: ``outline``
-    for one side per point, written out for the fit's inner loop.  With P = C + r (c u + s v) on the circle and
-    t = -s u + c v its tangent, t x P = -s (u x C) + c (v x C) - r n, P . t = -s (C . u) + c (C . v) and
-    D^2 = |P|^2 - (P . t)^2, the outline point P + rho (-k e1 +/- sqrt(1 - k^2) e2) (k = rho / D) is
-    alpha P + beta t + gamma (t x P): a (B, M) combination of six vectors per circle."""
-    U = ref - (N @ ref)[:, None] * N
-    U /= np.sqrt(np.einsum("ij,ij->i", U, U))[:, None]
-    V = cross3(N, U)
-    cu, cv = np.einsum("ij,ij->i", C, U)[:, None], np.einsum("ij,ij->i", C, V)[:, None]
-    c, s = ca[None, :], sa[None, :]
-    pt = c * cv - s * cu
-    D2 = np.einsum("ij,ij->i", C, C)[:, None] + 2 * radius * (c * cu + s * cv) + radius * radius - pt * pt
-    rho = np.reshape(rho, (-1, 1)) if np.ndim(rho) else rho
-    k2 = rho * rho / D2
-    alpha = 1.0 - k2
-    beta = k2 * pt
-    gamma = sign[None, :] * rho * np.sqrt(np.maximum(1.0 - k2, 0.0) / D2)
-    coef = np.empty(alpha.shape + (6,))  # (B, M, 6)
-    coef[..., 0] = alpha
-    coef[..., 1] = alpha * radius * c - beta * s
-    coef[..., 2] = alpha * radius * s + beta * c
-    coef[..., 3] = -gamma * s
-    coef[..., 4] = gamma * c
-    coef[..., 5] = -gamma * radius
-    basis = np.empty((len(C), 6, 3))  # (B, 6, 3), through K
-    basis[:, 0], basis[:, 1], basis[:, 2], basis[:, 5] = C, U, V, N
-    basis[:, 3], basis[:, 4] = cross3(U, C), cross3(V, C)
-    h = coef @ (basis @ K.T)
-    return h[..., :2] / h[..., 2:3]
+class _CircleFrame:
+    """A circle pose's own frame (u along ``ref`` in its plane, v = n x u, n) and the pinhole image of its tube
+    outline for B small changes of the pose: centre (m) and the normal's rotation a u + b v (rad), the frame
+    turned with it (Rodrigues).  Written in the turned frame, the outline point on a measurement's side at
+    angle phi (P = C + r (c u + s v) on the circle, t = -s u + c v, D^2 = |P|^2 - (P . t)^2, k = rho / D) is
+    P + rho (-k e1 +/- sqrt(1 - k^2) e2) = alpha P + beta t + gamma (t x P), whose coordinates are scalars
+    of the centre's coordinates (cu, cv, cn): one evaluation is ~35 array operations on (B, M) arrays, so a
+    step and its finite-difference Jacobian are one batched call (what numpy's per-call overhead favours over
+    an analytic Jacobian, which would be ~3x the operations)."""
+
+    def __init__(self, pose: CirclePose, ref: np.ndarray, K: np.ndarray) -> None:
+        n0 = np.asarray(pose.normal, dtype=float)
+        n0 = n0 / math.sqrt(n0 @ n0)
+        u0 = ref - (ref @ n0) * n0
+        u0 /= math.sqrt(u0 @ u0)
+        self.W = np.column_stack([u0, cross3(n0, u0), n0])  # camera <- circle frame
+        self.KW = K @ self.W
+        self.radius = pose.radius
+
+    def turn(self, X: np.ndarray) -> np.ndarray:
+        """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n)."""
+        a, b = X[:, 3], X[:, 4]
+        t2 = a * a + b * b
+        t = np.sqrt(t2)
+        cs = np.cos(t)
+        sc = np.where(t > 1e-12, np.sin(t) / np.maximum(t, 1e-12), 1.0)
+        q = np.where(t > 1e-4, (1.0 - cs) / np.maximum(t2, 1e-30), 0.5 - t2 / 24.0)
+        R = np.empty((len(X), 3, 3))
+        R[:, 0, 0], R[:, 1, 0], R[:, 2, 0] = cs + q * a * a, q * a * b, -sc * b
+        R[:, 0, 1], R[:, 1, 1], R[:, 2, 1] = q * a * b, cs + q * b * b, sc * a
+        R[:, 0, 2], R[:, 1, 2], R[:, 2, 2] = sc * b, -sc * a, cs
+        return R
+
+    def normals(self, R: np.ndarray) -> np.ndarray:
+        """Camera-frame unit normals (B, 3) of turned frames."""
+        return R[:, :, 2] @ self.W.T
+
+    def homogeneous(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
+        """K times the outline points (B, M, 3) of the B changes ``X`` (frames ``R``), tube radius ``rho``
+        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1)."""
+        p = np.einsum("bji,bj->bi", R, X[:, :3] @ self.W)  # the centre in each turned frame
+        cu, cv, cn = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        r = self.radius
+        c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]
+        pt = c * cv - s * cu
+        cc = c * cu + s * cv
+        D2 = np.sum(p * p, axis=1)[:, None] + 2 * r * cc + r * r - pt * pt
+        k2 = rho * rho / D2
+        alpha = 1.0 - k2
+        beta = k2 * pt
+        gamma = sign[None, :] * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
+        h = np.stack([alpha * (cu + r * c) - beta * s + gamma * c * cn,
+                      alpha * (cv + r * s) + beta * c + gamma * s * cn,
+                      alpha * cn - gamma * (cc + r)], axis=2)
+        return h @ np.transpose(self.KW @ R, (0, 2, 1))
+
+    def pixels(self, X: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
+        """Pinhole pixels (B, M, 2) of the outline points of B changes ``X`` (see ``homogeneous``)."""
+        h = self.homogeneous(X, self.turn(X), rho, angles, sign)
+        return h[..., :2] / h[..., 2:3]
 
 
 def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.ndarray, iterations: int, prior,
-        sigma_px: float, lateral: float, free_width: bool = False):
+        sigma_px: float, lateral: float, free_width: bool = False, *, reject: bool = False,
+        moved_below: float = math.inf):
     """Levenberg-Marquardt over (centre, the normal's small rotation[, log of the tube radius's scale]) on the
-    edge points' offsets along the outline's normals; returns the pose, the offsets (px) and the radius."""
-    n0 = pose.normal / np.linalg.norm(pose.normal)
-    u0, v0 = plane_basis(n0)
-    ca, sa = np.cos(data.angles), np.sin(data.angles)
-    terms = None if prior is None else prior_terms(prior.pose, n0, prior.sigma_m, prior.sigma_rad, lateral)
+    edge points' offsets along the outline's normals; returns the pose, the offsets (px), the radius, which
+    points were kept and whether outliers were looked for (``reject``, once the centre moved less than
+    ``moved_below``: then the points beyond 3 robust sigmas and 0.3 px are left out and the fit goes on)."""
+    frame = _CircleFrame(pose, ref, K)
+    terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad,
+                                                   lateral)
+    mx, my = data.m[:, 0], data.m[:, 1]
+    Em = np.sum(data.E * data.m, axis=1)
+    angles, sign = data.angles, data.sign
+    inv_sigma = 1.0 / sigma_px
 
     def residuals(X: np.ndarray) -> np.ndarray:
-        C_ = X[:, :3]
-        N = turned_normals(X, n0, u0, v0)
-        q = _edge_px(C_, N, pose.radius, rho * np.exp(X[:, 5]) if free_width else rho, ca, sa, data.sign, ref, K)
-        r = np.sum((data.E[None] - q) * data.m[None], axis=2) / sigma_px
-        r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
-        return r if terms is None else np.concatenate([r, prior_residuals(C_, N, terms)], axis=1)
+        R = frame.turn(X)
+        h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
+        r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * inv_sigma
+        r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
+        return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
 
     x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
-    # converged also when the step is below a micrometre / 2e-5 rad
-    x, r, _ = levenberg_marquardt(residuals, x0, np.append(FD_STEP, 1e-5) if free_width else FD_STEP, iterations,
-                                  min_step=_MIN_STEP)
-    N = turned_normals(x[None], n0, u0, v0)[0]
+    x, r, keep, rejected = _least_squares(residuals, x0, np.append(FD_STEP, 1e-5) if free_width else FD_STEP,
+                                          iterations, len(data.E), 0.3 / sigma_px if reject else None, moved_below)
+    N = frame.normals(frame.turn(x[None]))[0]
     out = CirclePose(x[:3].copy(), N if N @ x[:3] < 0 else -N, pose.radius)
-    return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho)
+    return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho), keep, rejected
+
+
+def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int, n_data: int,
+                   reject: float | None, moved_below: float = math.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """``refine.levenberg_marquardt``'s loop (each evaluation a point with its forward-difference neighbours),
+    then, with ``reject`` (a px floor / sigma) and once the centre has moved less than ``moved_below`` (m) in
+    all, the data's outliers left out (rows beyond 3 robust sigmas and the floor get weight 0 when at least 10
+    rows remain) and up to ``iterations`` more steps from where it stands (its Jacobian is at hand: no restart).
+    A loop stops when an accepted step moves the centre < ``_MIN_STEP`` and the normal < its angle, when the
+    cost moves by < 1e-4 of itself, or after ``iterations``.  Returns x, its residuals, the data rows kept and
+    whether the outliers were looked for."""
+    D = np.diag(steps)
+    R = residuals(np.vstack([x, x + D]))
+    r, J = R[0], (R[1:] - R[0]) / steps[:, None]
+    w = np.ones(len(r))
+    cost = float(r @ r)
+    if not np.isfinite(cost):
+        return x, r, w[:n_data] > 0, False
+    x0, lam, rejected = x, 1e-3, False
+    while True:
+        for _ in range(iterations):
+            Jw = J * w
+            A, g = Jw @ J.T, Jw @ r
+            improved = small = False
+            for _ in range(6):
+                try:
+                    dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+                except np.linalg.LinAlgError:
+                    break
+                if -(2 * g @ dx + dx @ A @ dx) < 1e-4 * cost:  # the linear model's gain is below the stop: done
+                    break
+                R = residuals(np.vstack([x + dx, x + dx + D]))
+                c_new = float((R[0] * w) @ R[0])
+                if np.isfinite(c_new) and c_new < cost:
+                    small = cost - c_new < 1e-4 * cost or bool((np.abs(dx[:5]) < _MIN_STEP).all())
+                    x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
+                    J = (R[1:] - r) / steps[:, None]
+                    break
+                lam *= 10
+            if not improved or small:
+                break
+        if rejected or reject is None or np.linalg.norm(x[:3] - x0[:3]) >= moved_below:
+            return x, r, w[:n_data] > 0, rejected
+        rejected = True
+        a = np.abs(r[:n_data])
+        keep = a < max(3.0 * 1.4826 * float(np.median(a)), reject)
+        if not 10 <= keep.sum() < n_data:
+            return x, r, w[:n_data] > 0, rejected
+        w[:n_data] = keep
+        cost = float((r * w) @ r)
 
 
 def region_edge_image(image: np.ndarray, box: tuple[float, float, float, float], margin: int = 12) -> EdgeImage:
@@ -283,20 +373,30 @@ def edge_pose(green: EdgeImage, fit, pose: CirclePose, lens, needle, *, prior=No
         return None
     # a fit that ran off (onto other edges, the width trading against the tilt of a thin ellipse: seen 5-22 mm
     # off) leaves the edges or the seen centre line; such a fit is not taken
-    if ef.rms_px > MAX_EDGE_RMS_PX or fit_rms(ef.pose, fit.points, lens.K) > fit_rms(pose, fit.points, lens.K) + \
-            MAX_CENTRE_LINE_RISE_PX or (free_width and not 0.7 <= ef.rho / (needle.wire / 2) <= 1.4):
+    if ef.rms_px > MAX_EDGE_RMS_PX or (free_width and not 0.7 <= ef.rho / (needle.wire / 2) <= 1.4):
         return None
-    return ef
+    after, before = _centre_line_rms((ef.pose, pose), fit.points, lens.K)
+    return None if after > before + MAX_CENTRE_LINE_RISE_PX else ef
+
+
+def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """``refine.fit_rms`` of several poses (one batch of conics)."""
+    C = np.array([p.center for p in poses])
+    N = np.array([p.normal for p in poses])
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    d = conic_distances(circle_conics(C, N, poses[0].radius, K), points)
+    return np.sqrt(np.mean(d * d, axis=1))
 
 
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     """The angles on ``pose`` (its ``plane_basis``) where ``fit``'s centre line saw the wire, ``drop`` bins at
     each end left out (the end caps); None when fewer than 5 remain."""
-    from surgapp_needle_ar.disambiguation import arc_order, backproject
-    X = backproject(fit.points, pose, lens.K)
+    from surgapp_needle_ar.disambiguation import backproject
+    d = backproject(fit.points, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
-    d = X[arc_order(X, pose)] - pose.center
-    angles = np.unwrap(np.arctan2(d @ v, d @ u))[drop:len(d) - drop]
+    a = np.sort(np.arctan2(d @ v, d @ u))
+    g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))  # the arc starts after its largest gap
+    angles = np.unwrap(np.roll(a, -(g + 1)))[drop:len(a) - drop]
     return angles if len(angles) >= 5 else None
 
 

@@ -89,7 +89,7 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
         inner = _inner(e, points)  # the bins at the wire's ends hold its end caps: off the axis
         e = fit_ellipse(points[inner])
         res = _residuals(e, points)
-        keep = inner & (res < 3.0 * max(np.median(res[inner]), 0.05))
+        keep = inner & (res < 3.0 * max(_median(res[inner]), 0.05))
         e = fit_ellipse(points[keep])
         if k + 1 < iterations:
             raw_e = fit_ellipse(raw_c[keep])
@@ -99,14 +99,31 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
 
 def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     """All but the ``drop`` points nearest each end of the arc (by position along the ellipse)."""
-    psi = ellipse_angles(e, points)[0]
+    psi = _anomalies(e, points)
     order = np.argsort(psi)
     a = psi[order]
-    gaps = np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))
-    along = np.roll(order, -(int(np.argmax(gaps)) + 1))
-    keep = np.ones(len(points), bool)
-    keep[along[:drop]] = keep[along[-drop:]] = False
+    n = len(a)
+    g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))  # the arc starts after it
+    keep = np.ones(n, bool)
+    keep[order[(g + 1 + np.arange(-drop, drop)) % n]] = False  # the last ``drop`` and the first ``drop``
     return keep
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array (by partition: np.median's own overhead is most of its cost here)."""
+    n = len(x)
+    if n % 2:
+        return float(np.partition(x, n // 2)[n // 2])
+    p = np.partition(x, (n // 2 - 1, n // 2))
+    return float(0.5 * (p[n // 2 - 1] + p[n // 2]))
+
+
+def _anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+    """``ellipse_angles``' eccentric anomalies alone."""
+    t = math.radians(e.theta_deg)
+    c, s = math.cos(t), math.sin(t)
+    dx, dy = pts[:, 0] - e.cx, pts[:, 1] - e.cy
+    return np.arctan2((c * dy - s * dx) / e.b, (c * dx + s * dy) / e.a)
 
 
 def _residuals(e: Ellipse, points: np.ndarray) -> np.ndarray:
@@ -134,7 +151,7 @@ def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Centroids of the band's pixels in bins ``bin_px`` long along ``e`` (points on the wire's axis) and each
     bin's width (pixel count / bin length along the arc), in the pixels' own coordinates."""
-    psi, _ = ellipse_angles(e, pts)
+    psi = _anomalies(e, pts)
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
     k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
     counts = np.bincount(k, minlength=n_bins)

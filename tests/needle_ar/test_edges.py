@@ -164,7 +164,7 @@ def test_the_levenberg_marquardt_reaches_scipys_minimum_of_the_same_offsets(free
     ok = np.isfinite(edges[..., 0])
     side, k = np.nonzero(ok)
     data = _EdgeData(edges[ok], 1.0 - 2.0 * side, ang[k]).with_normals(start, RHO, ref, K)
-    pose, _, rho = _lm(start, data, K, RHO, ref, 50, None, 0.5, 1.0, free_width)
+    pose, _, rho, _, _ = _lm(start, data, K, RHO, ref, 50, None, 0.5, 1.0, free_width)
 
     n0 = start.normal
     u0, v0 = plane_basis(n0)
