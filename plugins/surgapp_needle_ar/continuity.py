@@ -18,6 +18,7 @@ import cv2
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
 from surgapp.vision.filters import PoseKalmanFilter
+from surgapp.vision.so3 import right_jacobian
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
 CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertainty is capped at these
@@ -65,6 +66,7 @@ class PoseTrack:
         self._stamp: float | None = None
         self._strong = -math.inf  # the stamp of the last pose from a whole arc
         self.accepted = 0  # poses accepted since the reset
+        self._sigmas = (self.meas_sigma_m, self.meas_sigma_rad)  # the last accepted pose's 1-sigma (m, rad)
 
     @property
     def active(self) -> bool:
@@ -87,21 +89,33 @@ class PoseTrack:
             n = -n
         # measurement noise plus the white-acceleration growth over dt (a constant-velocity model's sigma)
         young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
-        s_m = young * math.hypot(self.meas_sigma_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
-        s_r = young * math.hypot(self.meas_sigma_rad, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
+        m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
+        s_m = young * math.hypot(m_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
+        s_r = young * math.hypot(m_r, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
         return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt)
 
-    def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False) -> None:
+    def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
+               covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:
         """Fuse an accepted circle pose; a ``weak`` one (from a short arc, leaning on the prediction itself)
-        with ``WEAK`` times the measurement noise, so that it cannot drag the track along."""
+        with ``WEAK`` times the measurement noise, so that it cannot drag the track along; one with a
+        ``covariance`` (5x5: centre m, the normal's small rotation rad about ``plane_basis(normal)``'s u, v;
+        an edge-on needle's image-only one, ``edge_on``) with that noise, and the predictions after it as
+        uncertain as its ``posterior`` (the same 5x5 with the prior it was fitted with) at least."""
         R = self._rotation(pose.normal)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, pose.center
         cov = None
         if weak:
             cov = np.diag([(WEAK * self.meas_sigma_rad) ** 2] * 3 + [(WEAK * self.meas_sigma_m) ** 2] * 3)
+        elif covariance is not None:
+            cov = self._filter_covariance(pose, R, covariance)
+            self._strong = float(stamp)
+            P = covariance if posterior is None else posterior
+            self._sigmas = (max(self.meas_sigma_m, math.sqrt(max(np.linalg.eigvalsh(P[:3, :3])[-1], 0.0))),
+                            max(self.meas_sigma_rad, math.sqrt(max(np.linalg.eigvalsh(P[3:, 3:])[-1], 0.0))))
         else:
             self._strong = float(stamp)
+            self._sigmas = (self.meas_sigma_m, self.meas_sigma_rad)
         self._out = self.kf.step(T, float(stamp), cov)
         self._stamp = float(stamp)
         self.accepted += 1
@@ -111,6 +125,28 @@ class PoseTrack:
         if self._stamp is not None and (float(stamp) - self._stamp > self.max_age_s
                                         or float(stamp) - self._strong > self.coast_s):
             self.reset()
+
+    def _filter_covariance(self, pose: CirclePose, R: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """A circle pose's 5x5 covariance as the filter's 6x6 measurement noise (rvec, then tvec): the normal's
+        rotations about u, v in the camera frame, the in-plane angle (which a circle does not show: the
+        measurement continues the filter's) at the configured noise; then from rotations about the camera's
+        axes to the rotation vector's errors (the inverse of the left Jacobian the filter applies)."""
+        n = pose.normal / np.linalg.norm(pose.normal)
+        u, v = plane_basis(n)
+        B = np.column_stack([u, v, n])
+        rot = np.zeros((3, 3))
+        rot[:2, :2] = covariance[3:, 3:]
+        rot[2, 2] = self.meas_sigma_rad ** 2
+        cross = np.zeros((3, 3))
+        cross[:2] = covariance[3:, :3]
+        Jl_inv = np.linalg.inv(right_jacobian(cv2.Rodrigues(R)[0][:, 0]).T)
+        G = Jl_inv @ B
+        out = np.zeros((6, 6))
+        out[:3, :3] = G @ rot @ G.T
+        out[3:, 3:] = covariance[:3, :3]
+        out[:3, 3:] = G @ cross
+        out[3:, :3] = out[:3, 3:].T
+        return out
 
     def _rotation(self, normal: np.ndarray) -> np.ndarray:
         """A rotation whose z axis is ``normal``, continuing the previous filtered rotation's in-plane angle."""
@@ -189,6 +225,14 @@ class TwoHypotheses:
     def hold(self, pose: CirclePose, stamp: float) -> None:
         """A cut arc: its pose leans on the prediction, so neither track is fed (fed back, the short arcs'
         poses drifted along the family of circles that fit them: measured 5-19 mm); both coast."""
+
+    def measure(self, pose: CirclePose, stamp: float, covariance: np.ndarray, posterior: np.ndarray) -> None:
+        """A pose measured without the ambiguity (a nearly edge-on needle: both circles of the closed form
+        merge there) with its ``covariance`` and ``posterior`` (``PoseTrack.accept``): the needle's track fuses
+        it, the other coasts (reset to neutral evidence instead, seed 7 picked the wrong circle after an edge-on
+        pass: 18-26 deg off)."""
+        best = self.best
+        self.tracks[best].accept(pose, stamp, covariance=covariance, posterior=posterior)
 
     def expire(self, stamp: float) -> None:
         for t in self.tracks:

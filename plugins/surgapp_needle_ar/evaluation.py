@@ -31,7 +31,8 @@ class Evaluation:
         row = {"sequence": sequence, "frame": frame, "stamp": stamp, "method": method, "state": result.state,
                "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
                "reason": result.choice.reason if result.choice is not None else "", "has_pose": result.pose is not None,
-               "note": getattr(result, "note", ""), "predicted": bool(getattr(result, "predicted", False))}
+               "note": getattr(result, "note", ""), "predicted": bool(getattr(result, "predicted", False)),
+               "edge_on": bool(getattr(result, "edge_on", False))}
         if truth is not None:
             row["visible"] = truth.visible_fraction
             if result.pose is not None:
@@ -47,7 +48,9 @@ class Evaluation:
         """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen (a
         pose reported: tracked, or the first pose of a track; a frame still searching does not count).  A pose
         that leans on the track's prediction (a cut arc) is counted apart too: ``predicted_pct`` of all frames,
-        and ``measured_visible_pct``, tracked among the visible frames without those."""
+        and ``measured_visible_pct``, tracked among the visible frames without those.  A pose of a nearly
+        edge-on needle (``edge_on``: measured, with a larger uncertainty) is counted apart as well:
+        ``edge_on_pct`` of all frames, ``edge_on_visible_pct`` of the visible ones."""
         rows = self.of(method, sequence)
         n = max(len(rows), 1)
         count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}
@@ -61,6 +64,9 @@ class Evaluation:
                "predicted_pct": 100 * sum(r["has_pose"] and r["predicted"] for r in rows) / n,
                "measured_visible_pct": 100 * sum(r["has_pose"] and not r["predicted"] for r in visible) / len(visible)
                if visible else math.nan,
+               "edge_on_pct": 100 * sum(r["has_pose"] and r["edge_on"] for r in rows) / n,
+               "edge_on_visible_pct": 100 * sum(r["has_pose"] and r["edge_on"] for r in visible) / len(visible)
+               if visible else math.nan,
                "truth_not_visible_pct": 100 * sum(r["visible"] < VISIBLE_SHARE for r in rows) / n
                if rows and not math.isnan(rows[0]["visible"]) else math.nan,
                "lost_visible_by_note": lost_by_note(visible)}
@@ -68,13 +74,14 @@ class Evaluation:
 
     def accuracy(self, method: str, sequence: str | None = None, *, split: bool = True) -> dict:
         """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share;
-        with ``split`` also the same over the ``measured`` poses and over those ``predicted`` (leaning on the
-        track's prediction) apart."""
+        with ``split`` also the same over the ``measured`` poses, over those ``predicted`` (leaning on the
+        track's prediction) and over the ``edge_on`` ones apart."""
         rows = [r for r in self.of(method, sequence) if not math.isnan(r["center_mm"])]
         out = _accuracy(rows)
         if split:
             out["measured"] = _accuracy([r for r in rows if not r["predicted"]])
             out["predicted"] = _accuracy([r for r in rows if r["predicted"]])
+            out["edge_on"] = _accuracy([r for r in rows if r["edge_on"]])
         return out
 
     def timing(self, method: str) -> float:

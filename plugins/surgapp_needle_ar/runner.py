@@ -314,7 +314,8 @@ class _Log:
         rec.set_frame(n)
         rec.set_time(frame.stamp)
         states = " ".join(f"{m} {r.state}{' (predicted)' if r.predicted else ''}"
-                          f"{' (edge-on, not posed)' if r.edge_on else ''}" for m, r in results.items())
+                          f"{(' (edge-on)' if r.pose is not None else ' (edge-on, not posed)') if r.edge_on else ''}"
+                          for m, r in results.items())
         rec.log_text("needle_ar/state", f"{seq}: {states}", "WARN" if results[self.primary].state == DISCARDED else "INFO")
         if world is not None and world.stale:
             rec.log_text("needle_ar/world", f"world pose stale: tracker sample {world.age_s * 1e3:.0f} ms old", "WARN")

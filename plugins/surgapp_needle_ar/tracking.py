@@ -16,6 +16,7 @@ from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.continuity import TwoHypotheses
+from surgapp_needle_ar.edge_on import EdgeOnFit, edge_on_pose
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -36,7 +37,8 @@ EDGE_RMS_PX = 1.0  # ours: ... or, for a pose refined on the wire's edges, the e
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
 LATERAL = 10.0  # ours: a cut arc's prior holds the centre across the line of sight this much more loosely
 MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is not posed (see UNMEASURED)
-UNMEASURED = ("edge-on", "arc too long")  # ours: arcs whose centre line is not the wire's axis: no pose
+UNMEASURED = ("edge-on", "arc too long")  # ours: arcs whose centre line is not the wire's axis: posed from the
+# track on the wire's edges (``edge_on``) or not at all
 BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: the better circle's edge RMS,
 # and how much better than the other's it must be (seed 3's first frames: right 0.18-0.39 px, wrong 0.70-0.99)
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
@@ -67,7 +69,8 @@ class FrameResult:
     ms_steps: dict = field(default_factory=dict)
     note: str = ""  # ours: why no pose, or why the pose leans on the track (cut / edge-on / gate / fit / ...)
     predicted: bool = False  # ours: the pose leans on the track's prediction (a cut arc refined with it as prior)
-    edge_on: bool = False  # ours: left without a pose because the plane is nearly edge-on (the degenerate state)
+    edge_on: bool = False  # ours: the plane is nearly edge-on (the degenerate state): posed by ``edge_on`` or not
+    covariance: np.ndarray | None = None  # ours, an edge-on pose's 5x5 covariance (``edge_on.EdgeOnFit``)
 
     @property
     def valid(self) -> bool:
@@ -103,7 +106,7 @@ class NeedleTracker:
         self._scratch = Scratch()  # the colour test's planes, reused
         self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
-        self._edge_on = False  # ours: this frame's arc is one not posed (nearly edge-on)
+        self._edge_on = False  # ours: this frame's plane is nearly edge-on (UNMEASURED: posed by ``edge_on`` or not)
         self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
 
@@ -125,7 +128,7 @@ class NeedleTracker:
         overrides the search window (full-frame timing runs pass the whole image and ``update=False`` so the
         track is not changed)."""
         t0 = time.perf_counter()
-        self._edge_on = False  # set by ours when the arc is one it does not pose (UNMEASURED)
+        self._edge_on = False  # set by ours when the plane is nearly edge-on (UNMEASURED)
         self._green = None
         if stamp is None:
             stamp = self._frames / self.fps
@@ -238,9 +241,14 @@ class NeedleTracker:
             # its candidate nearest the prediction (or the prediction itself) and refine on the points with the
             # prediction as prior
             if cut in UNMEASURED:
-                # the centre line is not the wire's axis (a nearly edge-on needle's band wraps round on itself):
-                # refined on it the poses were 15-22 mm off, the track's constant-velocity prediction 11-34 mm
-                return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+                # the centre line is not the wire's axis (a nearly edge-on needle's band wraps round on itself:
+                # refined on it the poses were 15-22 mm off): the prediction refined on the wire's edges instead,
+                # a MAP fit whose weak directions the prior holds (``edge_on``)
+                eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
+                                  self.wire_width.value)
+                if eo is None:
+                    return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+                return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, cut)
             pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
@@ -284,6 +292,31 @@ class NeedleTracker:
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
+
+    def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
+                        t2: float, steps: dict, update: bool, stamp: float, cut: str) -> FrameResult:
+        """Ours, a nearly edge-on needle posed by ``edge_on.edge_on_pose``: kept when its centre lies in the
+        working range and within ``GATE`` of the prediction; the needle's track is fed it with its covariance
+        (the image's information only, so the prior is not counted twice)."""
+        pose = eo.pose
+        choice = dis.Choice(pose, -1, "edge-on")
+        steps["pose"] = (time.perf_counter() - t2) * 1e3
+        if not update:
+            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, f"{cut}, on its edges",
+                                covariance=eo.covariance)
+        in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
+        if not (in_range and pred.cost(pose) < GATE):
+            note = "outside the working range" if not in_range else "gate"
+            return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, f"{cut}, {note}")
+        self._rejects = 0
+        self.hypotheses.measure(pose, stamp, eo.image_covariance, eo.covariance)
+        e = fit.ellipse
+        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
+                                   seg.box)
+        self._last = pose
+        self._confirm = []
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, f"{cut}, on its edges",
+                            covariance=eo.covariance)
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
                       *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:
@@ -406,12 +439,12 @@ class NeedleTracker:
         return self._result(state, None, poses, choice, fit, seg, win, t0, steps, note)
 
     def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="", *,
-                predicted: bool = False) -> FrameResult:
+                predicted: bool = False, covariance: np.ndarray | None = None) -> FrameResult:
         valid = state in (INIT, TRACKED)
         posed = valid and pose is not None
         return FrameResult(state, pose if valid else None, poses, choice, fit, seg, win,
-                           (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed,
-                           self._edge_on and not posed)
+                           (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed, self._edge_on,
+                           covariance if posed else None)
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:

@@ -1,0 +1,172 @@
+"""The edge-on needle's pose (plugins/surgapp_needle_ar/edge_on.py) against an independent ground truth: a
+180-degree tube of radius 0.5 mm about a circle of 8.5 mm, ray-cast here (sphere tracing the arc's distance
+function, 3x3 rays per pixel), its plane turned 78 degrees from facing the camera (the image a thin band,
+axis ratio 0.2).  From a prediction 1.5 mm / 3 deg off, the MAP fit must find the normal (the plane through
+the camera and the band: well determined) within a fraction of a degree and the depth (weak: the wire's
+width) within its own stated sigma; the covariance must say that the depth is the weak direction.  The
+tracks' measurement noise built from that covariance must be what the pose filter reads back."""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from surgapp.vision.calibration import CameraCalibration
+from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
+from surgapp.vision.so3 import right_jacobian
+from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.continuity import Prediction, PoseTrack
+from surgapp_needle_ar.edge_on import edge_on_pose, unoccluded
+from surgapp_needle_ar.edges import region_edge_image
+from surgapp_needle_ar.ellipse import Lens
+from surgapp_needle_ar.segmentation import Thresholds, segment
+
+K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
+SIZE = (800, 600)
+LENS = Lens(CameraCalibration(K=K, dist=np.zeros(5), size=SIZE))
+RADIUS, RHO = 0.0085, 0.0005
+NEEDLE = dis.NeedleGeometry(RADIUS, 2 * RHO, math.pi)
+WIRE_BGR, TISSUE_BGR = np.array([60.0, 170.0, 40.0]), np.array([45.0, 50.0, 150.0])
+
+
+def _truth(tilt_deg: float = 78.0) -> np.ndarray:
+    """T_cam_needle: the needle's plane (its z the normal, the arc from +x through +y to -x) turned ``tilt_deg``
+    about the camera's x axis from facing it, 45 mm away."""
+    T = np.eye(4)
+    T[:3, :3] = (Rotation.from_euler("x", 180 - tilt_deg, degrees=True)).as_matrix()
+    T[:3, 3] = [0.002, 0.001, 0.045]
+    return T
+
+
+@functools.lru_cache(maxsize=2)
+def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
+    """The ray-cast BGR image of the arc at ``_truth(tilt_deg)`` (read-only): each pixel's coverage from
+    ss x ss rays over a plain tissue colour, one grey level of seeded noise; rays only near the arc."""
+    T = _truth(tilt_deg)
+    R, t = T[:3, :3], T[:3, 3]
+    phi = np.linspace(0, math.pi, 181)
+    arc = np.column_stack([RADIUS * np.cos(phi), RADIUS * np.sin(phi), 0 * phi]) @ R.T + t
+    px = arc @ K.T
+    px = px[:, :2] / px[:, 2:]
+    band = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    cv2.polylines(band, [np.round(px * 4).astype(np.int32)], False, 1, int(4 * (K[0, 0] * 2 * RHO / t[2] + 10)),
+                  shift=2)
+    ys, xs = np.nonzero(band)
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    X = (xs[:, None, None] + sub[None, None, :]) + 0 * sub[None, :, None]
+    Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
+    d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    o, dn = -t @ R, d @ R  # the camera centre and the rays in the needle frame
+    s = np.full(X.shape, np.linalg.norm(t) - RADIUS - 2 * RHO)
+    ends = np.array([[RADIUS, 0.0, 0.0], [-RADIUS, 0.0, 0.0]])
+    for _ in range(300):  # sphere tracing the distance to the arc (a torus between the ends, spheres beyond);
+        # grazing rays converge slowly: after 80 steps some still missed, the wire looked thinner (0.2-0.6 mm farther)
+        p = o + s[..., None] * dn
+        on_arc = np.arctan2(p[..., 1], p[..., 0]) >= 0
+        ring = np.hypot(np.hypot(p[..., 0], p[..., 1]) - RADIUS, p[..., 2])
+        cap = np.min(np.linalg.norm(p[..., None, :] - ends, axis=-1), axis=-1)
+        dist = np.where(on_arc, ring, cap) - RHO
+        s = s + np.maximum(dist, 0.0)
+    cover = (dist < 1e-8).mean(axis=(1, 2))
+    img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
+    img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
+    img += np.random.default_rng(5).normal(scale=1.0, size=img.shape)
+    out = np.clip(img, 0, 255).astype(np.uint8)
+    out.flags.writeable = False
+    return out
+
+
+def _prior(T: np.ndarray, mm: float, deg: float, seed: int) -> Prediction:
+    """A prediction of the truth ``mm`` / ``deg`` off in a seeded direction, 3 mm / 6 deg sigma."""
+    rng = np.random.default_rng(seed)
+    n = -T[:3, 2] if T[:3, 2] @ T[:3, 3] > 0 else T[:3, 2]
+    axis = np.cross(n, rng.normal(size=3))
+    n_off = Rotation.from_rotvec(math.radians(deg) * axis / np.linalg.norm(axis)).apply(n)
+    off = rng.normal(size=3)
+    c = T[:3, 3] + mm * 1e-3 * off / np.linalg.norm(off)
+    return Prediction(CirclePose(c, n_off, RADIUS), 0.003, math.radians(6.0), 1 / 30)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 4])
+def test_an_edge_on_needle_gets_its_normal_and_its_depth_within_the_stated_sigma(seed):
+    """Seeds 0-5 measured: normal 0.06-0.45 deg off (stated 0.16-0.49), depth -0.01 to +0.27 mm off (stated
+    0.13-0.95 mm: here the band's length fixes it too), across the line of sight < 0.13 mm; the prediction was
+    1.5 mm / 3 deg off (16 px in the image)."""
+    T = _truth()
+    image = _image()
+    seg = segment(image, Thresholds())
+    e = np.array([seg.box[2] - seg.box[0], seg.box[3] - seg.box[1]])
+    assert e.min() < 0.35 * e.max()  # the image is a thin band: nearly edge-on
+    prior = _prior(T, 1.5, 3.0, seed)
+    eo = edge_on_pose(region_edge_image(image, seg.box), seg.pixels, seg.box, LENS, NEEDLE, prior, RHO)
+    assert eo is not None
+    normal_err = normal_angle(eo.pose.normal, T[:3, 2])
+    assert math.degrees(normal_err) < 0.5 and normal_err < 3 * eo.sigma_normal_rad + math.radians(0.1), \
+        (math.degrees(normal_err), math.degrees(eo.sigma_normal_rad))
+    ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    d = eo.pose.center - T[:3, 3]
+    depth_err = float(d @ ray)
+    assert abs(depth_err) < 3 * eo.sigma_depth_m, (depth_err, eo.sigma_depth_m)
+    assert np.linalg.norm(d - depth_err * ray) < 0.5e-3
+    # the depth is the weak direction: its sigma is the centre's largest
+    w, V = np.linalg.eigh(eo.covariance[:3, :3])
+    assert abs(V[:, -1] @ ray) > 0.9 and eo.sigma_depth_m > 3 * math.sqrt(w[0])
+    # better than the prediction it started from
+    assert np.linalg.norm(d) < np.linalg.norm(prior.pose.center - T[:3, 3])
+
+
+def test_a_guess_is_refused_where_the_band_is_not_on_the_predicted_circle():
+    """A prediction 8 mm beside the band (its circle's image off the mask): no pose rather than the prior's."""
+    T = _truth()
+    image = _image()
+    seg = segment(image, Thresholds())
+    prior = _prior(T, 0.0, 0.0, 0)
+    far = Prediction(CirclePose(prior.pose.center + [0.0, 0.008, 0.0], prior.pose.normal, RADIUS), 0.003,
+                     math.radians(6.0), 1 / 30)
+    assert edge_on_pose(region_edge_image(image, seg.box), seg.pixels, seg.box, LENS, NEEDLE, far, RHO) is None
+
+
+def test_the_fold_hides_the_far_leg_behind_the_near_one():
+    """Seen exactly side-on (the plane through the camera centre), a half circle from its far point through
+    its side to its near point folds over itself in the image: its far leg's angles (and the turn's) are hidden
+    behind the near leg, the near leg's are not; the same half circle turned 60 degrees toward the camera hides
+    nothing."""
+    n = np.array([0.0, 1.0, 0.0])  # the plane x-z: it contains the camera centre
+    side = CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS)
+    u, v = plane_basis(n)
+    assert np.allclose(u, [1, 0, 0]) and np.allclose(v, [0, 0, -1])  # angle a: (r cos a, 0, 0.045 - r sin a)
+    ang = np.linspace(-math.pi / 2 + 0.1, math.pi / 2 - 0.1, 60)
+    hidden = ~unoccluded(ang, side, K, RHO)
+    # the far leg (a < 0: deeper) and the turn (the tube folds within a wire's width there), not the near leg
+    assert hidden[ang < -0.3].mean() > 0.8 and not hidden[ang > 0.5].any()
+    turned = CirclePose(side.center, Rotation.from_euler("x", 60, degrees=True).apply(n), RADIUS)
+    assert unoccluded(ang, turned, K, RHO).all()
+
+
+def test_a_circle_covariance_becomes_the_filters_measurement_noise():
+    """``PoseTrack``'s conversion of a circle pose's 5x5 covariance to the filter's rvec/tvec noise: read
+    back through the filter's own transform (rvec errors -> rotations about the anchor's axes) it is the
+    normal's covariance about the plane's u, v axes, the configured noise about the normal, and the centre's."""
+    track = PoseTrack()
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(5, 5))
+    C5 = A @ A.T * 1e-6
+    pose = CirclePose(np.array([0.01, -0.005, 0.05]), np.array([0.3, -0.2, -0.93]) / np.linalg.norm([0.3, -0.2, -0.93]),
+                      RADIUS)
+    R = track._rotation(pose.normal)
+    C6 = track._filter_covariance(pose, R, C5)
+    Ra = right_jacobian(cv2.Rodrigues(R)[0][:, 0]).T  # as PoseKalmanFilter._correct, about the camera's axes
+    rot_cam = Ra @ C6[:3, :3] @ Ra.T
+    u, v = plane_basis(pose.normal)
+    B = np.column_stack([u, v, pose.normal / np.linalg.norm(pose.normal)])
+    rot_plane = B.T @ rot_cam @ B
+    np.testing.assert_allclose(rot_plane[:2, :2], C5[3:, 3:], rtol=1e-9, atol=1e-15)
+    assert math.isclose(rot_plane[2, 2], track.meas_sigma_rad ** 2, rel_tol=1e-9)
+    np.testing.assert_allclose(C6[3:, 3:], C5[:3, :3])
+    np.testing.assert_allclose((B.T @ (Ra @ C6[:3, 3:]))[:2], C5[3:, :3], rtol=1e-9, atol=1e-15)
