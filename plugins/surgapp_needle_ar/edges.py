@@ -114,14 +114,36 @@ def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: 
     return _measure(green, lens, pose, rho, angles, ref, search_px, min_step)[0]
 
 
+def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``outline`` of one circle as (2N, 3) camera points, side +1 first: written in the circle's frame
+    (``_CircleFrame``'s alpha P + beta t +/- gamma (t x P)) on scalars, ~3x cheaper than the batched form."""
+    n0 = np.asarray(pose.normal, dtype=float)
+    n0 = n0 / math.sqrt(n0 @ n0)
+    u0 = ref - (ref @ n0) * n0
+    u0 = u0 / math.sqrt(u0 @ u0)
+    W = np.column_stack([u0, cross3(n0, u0), n0])
+    cu, cv, cn = (float(x) for x in pose.center @ W)
+    r = pose.radius
+    c, s = np.cos(angles), np.sin(angles)
+    pt = c * cv - s * cu
+    cc = c * cu + s * cv
+    D2 = (cu * cu + cv * cv + cn * cn + r * r) + 2 * r * cc - pt * pt
+    k2 = rho * rho / D2
+    alpha = 1.0 - k2
+    beta = k2 * pt
+    g = rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
+    base = np.column_stack([alpha * (cu + r * c) - beta * s, alpha * (cv + r * s) + beta * c, alpha * cn])
+    off = g[:, None] * np.column_stack([c * cn, s * cn, -(cc + r)])
+    return np.vstack([base + off, base - off]) @ W.T
+
+
 def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
              search_px: float, min_step: float) -> tuple[np.ndarray, np.ndarray]:
     """``measure_edges`` and the predicted outline's unit normals in the pinhole image (N, 2), from side -1 to
     side +1 (the direction each side's offset is measured along in the fit).  Both sides' profiles are one
     ``cv2.remap``."""
-    Q, _ = outline(pose.center[None], pose.normal[None], pose.radius, rho, angles, ref)
     n = len(angles)
-    Q = Q[0].reshape(-1, 3)
+    Q = _outline_one(pose, rho, angles, ref)
     q = lens.project(Q).reshape(2, n, 2)
     m = q[0] - q[1]
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-9)  # from side -1 to side +1

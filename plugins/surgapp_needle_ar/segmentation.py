@@ -9,6 +9,7 @@ of the cost.  OpenCV has HSV/HLS but not this HSI, hence the few lines here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -111,17 +112,33 @@ def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) 
             return mask
         cand = cand.reshape(-1, 2)
         xs, ys = cand[:, 0], cand[:, 1]
+        keep = _green_candidates(bgr[ys, xs], th)
     else:
         ys, xs = np.nonzero(np.ones(bgr.shape[:2], bool))
-    rr = r[ys, xs].astype(np.float32) / 255.0
-    gg = g[ys, xs].astype(np.float32) / 255.0
-    bb = b[ys, xs].astype(np.float32) / 255.0
-    i = (rr + gg + bb) / 3.0
-    s = 1.0 - np.minimum(np.minimum(rr, gg), bb) / np.maximum(i, 1e-12)
-    h = _hue(rr, gg, bb)
-    keep = (h >= th.h_min) & (h <= th.h_max) & (s >= th.s_min) & (i >= th.i_min)
+        rr = r[ys, xs].astype(np.float32) / 255.0
+        gg = g[ys, xs].astype(np.float32) / 255.0
+        bb = b[ys, xs].astype(np.float32) / 255.0
+        i = (rr + gg + bb) / 3.0
+        s = 1.0 - np.minimum(np.minimum(rr, gg), bb) / np.maximum(i, 1e-12)
+        h = _hue(rr, gg, bb)
+        keep = (h >= th.h_min) & (h <= th.h_max) & (s >= th.s_min) & (i >= th.i_min)
     mask[ys[keep], xs[keep]] = 255
     return mask
+
+
+def _green_candidates(px: np.ndarray, th: Thresholds) -> np.ndarray:
+    """The HSI test of pixels (N, 3) BGR with G > R and G >= B (so H = theta <= 180 deg), written without the
+    arccos: H in [h_min, h_max] is cos(h_max) <= num / den <= cos(h_min) (den > 0), S >= s_min is
+    min <= (1 - s_min) I and I >= i_min is R + G + B >= 3 i_min (all in 8-bit units); the same pixels as the
+    textbook form but for ties at a threshold (~2x faster on a needle's window)."""
+    v = px.astype(np.float32)
+    bb, gg, rr = v[:, 0], v[:, 1], v[:, 2]
+    rg, rb = rr - gg, rr - bb
+    num = 0.5 * (rg + rb)
+    den = np.maximum(np.sqrt(rg * rg + rb * (gg - bb)), 1e-12 * 255.0)
+    total = rr + gg + bb
+    return (num >= math.cos(math.radians(th.h_max)) * den) & (num <= math.cos(math.radians(th.h_min)) * den) & \
+        (np.minimum(rr, bb) <= (1.0 - th.s_min) * total / 3.0) & (total >= 3.0 * 255.0 * th.i_min)
 
 
 def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] | None = None, *,

@@ -50,6 +50,7 @@ class PoseKalmanFilter:
         self.max_predict_s = float(max_predict_s)
         self.kf = cv2.KalmanFilter(12, 6, 0, cv2.CV_64F)
         self.kf.measurementMatrix = np.hstack([np.eye(6), np.zeros((6, 6))])
+        self._dt: float | None = None  # the dt the transition and process noise matrices were set for
         self.anchor: np.ndarray | None = None  # rotation the state's r is relative to
         self.stamp: float | None = None
         self.last_measurement: float | None = None
@@ -97,13 +98,15 @@ class PoseKalmanFilter:
 
     def _predict(self, stamp: float) -> None:
         dt = max(float(stamp) - self.stamp, 0.0)
-        A = np.eye(12)
-        A[_POS, _VEL] = dt
-        self.kf.transitionMatrix = A
-        q2 = self.q ** 2
-        Q = np.diag(np.concatenate([q2 * dt ** 4 / 4, q2 * dt ** 2]) + 1e-15)
-        Q[_POS, _VEL] = Q[_VEL, _POS] = q2 * dt ** 3 / 2
-        self.kf.processNoiseCov = Q
+        if dt != self._dt:  # a steady frame rate repeats dt: the matrices are set once (a tracked frame's ~0.1 ms)
+            A = np.eye(12)
+            A[_POS, _VEL] = dt
+            self.kf.transitionMatrix = A
+            q2 = self.q ** 2
+            Q = np.diag(np.concatenate([q2 * dt ** 4 / 4, q2 * dt ** 2]) + 1e-15)
+            Q[_POS, _VEL] = Q[_VEL, _POS] = q2 * dt ** 3 / 2
+            self.kf.processNoiseCov = Q
+            self._dt = dt
         self.kf.predict()
         # predict() leaves statePost alone; make the prediction the current estimate (dropouts chain)
         self.kf.statePost = self.kf.statePre.copy()
