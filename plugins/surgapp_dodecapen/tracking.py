@@ -23,7 +23,9 @@ import numpy as np
 
 from surgapp.errors import ConfigError
 from surgapp.geometry import invert
-from surgapp.vision.detection import MarkerFit, corner_line_jacobian, fit_markers, make_detector, marker_bits
+from surgapp.vision.detection import (MarkerFit, corner_line_jacobian, fit_markers, make_detector, marker_bits,
+                                     measure_marker_borders)
+from surgapp.vision.edge_pose import fit_pose_on_edges, sample_edges
 from surgapp.vision.pnp import PnPError, modelled_pose_covariance, point_covariance, refine_pose, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
@@ -54,18 +56,24 @@ class TrackerSettings:
     # and its margins), so a marker seen 70 deg oblique has ~0.6; smaller outlines are speckle, not markers
     roi_min_perimeter_rate: float = 0.15
     debias: bool = True  # correct the edge shift measured on each marker's border (``debias_marker_corners``)
-    # while tracking: no ArUco detection; the model's markers projected at the pose predicted from the last two
-    # (constant velocity) are fitted on their edges where they are, each checked by its bits, and the pose refined
-    # from the prediction; detection (region, then full frame) when fewer than ``predict_min_markers`` pass or the
-    # fit's RMS exceeds ``predict_max_rms_px``
+    # while tracking: no ArUco detection; the pose predicted from the last two (constant velocity) is fitted straight
+    # on the edges of the model's markers facing the camera (``surgapp.vision.edge_pose``), their bits checked now
+    # and then; detection (region, then full frame) when fewer than ``predict_min_markers`` pass or the edge
+    # points' residual RMS exceeds max(predict_max_rms_px, predict_noise_ratio x their own noise): a wrong fit
+    # leaves the points far from the projected edges while each edge's points still lie on their own line, and
+    # the gate follows the imaging's noise (a real camera's edges are noisier than a simulator's)
     predict: bool = True
     predict_min_markers: int = 2
-    predict_max_rms_px: float = 0.5
+    predict_max_rms_px: float = 0.3
+    predict_noise_ratio: float = 3.0
     predict_max_bit_errors: int = 1  # of a marker's (n + 2)^2 cells (border and bits) read on the wrong side
     # while tracking, each marker's edge shift (a property of the imaging, not of the pose) and its bits are
     # measured when it comes into view and then every ``remeasure_every`` frames; between, its last shift is used
     remeasure_every: int = 4
-    refit_move_px: float = 0.75  # a predicted marker whose corners the fit moved further is fitted once more
+    # the per-edge error of the edge fit's covariance (an error shared by an edge's points: the imaging's and the
+    # model's, not the pose's) is pooled over the followed frames, each frame's weight decaying by this factor
+    line_error_decay: float = 0.9
+    refit_move_px: float = 0.75  # a prediction the edge fit moved further (px, at a station) is sampled again there
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,8 @@ class PenTracker:
         self._shift = np.zeros(len(model.ids))
         self._shift_var = np.zeros(len(model.ids))
         self._shift_age = np.full(len(model.ids), 1 << 30)
+        # the per-edge error's moment sums over the followed frames (decayed by ``line_error_decay`` a frame)
+        self._line = (0.0, 0.0)
         # the tip's own uncertainty in the pen frame (pivot calibration's least squares), when the model has it
         self.tip_cov_pen = _tip_covariance_of(model)
 
@@ -167,12 +177,15 @@ class PenTracker:
         return T
 
     def _predicted(self, image: np.ndarray, T: np.ndarray, given: bool = False) -> Track | None:
-        """The pose without detection: the markers facing the camera at pose ``T`` (within ``max_oblique_deg``)
-        projected, fitted on their edges there, kept when the fit holds and their bits read as the model's,
-        then Gauss-Newton from ``T``.  None (detect instead) when fewer than ``predict_min_markers`` pass or the
-        fit's RMS is above ``predict_max_rms_px``.  The bits are read when a marker's edge shift is due to be
-        measured again, and always for a ``given`` pose (the caller's: it may be anywhere); between, this
-        tracker's own predictions from poses that passed are checked by their edges and the fit's RMS."""
+        """The pose without detection: the markers facing the camera at pose ``T`` (within ``max_oblique_deg``),
+        their edges sampled where ``T`` projects them and the pose fitted straight on the edge points from ``T``
+        (``surgapp.vision.edge_pose``: one 6-dof Gauss-Newton over all their edges' points, each moved out by its
+        marker's edge shift), sampled again around the fit when the prediction was off by more than
+        ``refit_move_px``.  Markers' bits and edge shifts are read when due (``remeasure_every``, a marker coming
+        into view) and always for a ``given`` pose (the caller's: it may be anywhere), at the fitted corners; a
+        marker whose bits read wrong is left out and the pose fitted again on the same samples.  None (detect
+        instead) when fewer than ``predict_min_markers`` remain or the points' residual RMS exceeds
+        max(``predict_max_rms_px``, ``predict_noise_ratio`` x their own noise)."""
         s = self.settings
         R, t = T[:3, :3], T[:3, 3]
         if t[2] <= self._radius:
@@ -184,56 +197,66 @@ class PenTracker:
             return None
         rvec = cv2.Rodrigues(R)[0]
         tvec = t.reshape(3, 1).copy()
-        obj = self.model.corners[rows].reshape(-1, 3)
-        c = cv2.projectPoints(obj, rvec, tvec, self.K, self.dist)[0].reshape(-1, 4, 2)
         h, w = image.shape[:2]
-        (lx, ly), (hx, hy) = c.reshape(-1, 2).min(axis=0).tolist(), c.reshape(-1, 2).max(axis=0).tolist()
-        if lx < 8 or ly < 8 or hx > w - 9 or hy > h - 9:
-            return None  # near the image's border: detection copes with markers cut off
-        x0, y0, x1, y1 = int(lx) - 8, int(ly) - 8, int(hx) + 10, int(hy) + 10
-        gray = image[y0:y1, x0:x1]  # grey or BGR: the fit converts only its samples
-        origin = np.array([x0, y0], dtype=np.float64)
-        ids = [self.model.ids[k] for k in rows]
-        bits = self._bits[rows]
-        c0 = c - origin
-        K = None
-        if self._dist_or_none is not None:  # the fit undistorts its edge points through K moved to the crop
-            K = self.K.copy()
-            K[:2, 2] -= origin
         remeasure = given or not s.debias or bool((self._shift_age[rows] >= s.remeasure_every).any())
-        shift = None if remeasure else (self._shift[rows], self._shift_var[rows])
-        fit = fit_markers(gray, c0, bits, K, self._dist_or_none, max_samples=s.edge_samples, max_move_px=3.0,
-                          debias=s.debias, shift=shift)
-        if (fit.fitted & (fit.moved_px > s.refit_move_px)).any():
-            # the prediction was off (a hand's tremor, a dropped frame): the edges sat off the middle of their
-            # sampling windows, whose ends then misread the grey levels; fitted again around the fitted corners
-            fit = fit_markers(gray, np.where(fit.fitted[:, None, None], fit.corners, c0), bits, K, self._dist_or_none,
-                              max_samples=s.edge_samples, max_move_px=3.0, debias=s.debias, shift=shift)
-        good = fit.fitted
-        if remeasure:
-            good = good & (fit.bit_errors <= s.predict_max_bit_errors)
-            self._keep_shifts(rows, fit, good)
-        self._shift_age += 1  # every marker: one back in view after remeasure_every frames is read again
-        n_good = int(good.sum())
-        if n_good < s.predict_min_markers:
-            return None
-        fitted, cov, G = fit.corners, fit.covariance, fit.line_jacobian
-        if n_good < len(rows):
-            fitted, cov, G, rows = fitted[good], cov[good], G[good], rows[good]
-            obj = obj.reshape(-1, 4, 3)[good].reshape(-1, 3)
-            ids = [m for m, g in zip(ids, good) if g]
-        img = (fitted + origin).reshape(-1, 2)
+        shift = self._shift[rows] if s.debias else None
         try:
-            rvec, tvec, r, J = refine_pose(obj, img, self.K, self.dist, rvec, tvec)
+            samples = sample_edges(image, self.model.corners[rows], rvec, tvec, self.K, self._dist_or_none,
+                                   samples=s.edge_samples)
+            (lx, ly), (hx, hy) = samples.start.min(axis=0).tolist(), samples.start.max(axis=0).tolist()
+            if lx < 8 or ly < 8 or hx > w - 9 or hy > h - 9:
+                return None  # near the image's border: detection copes with markers cut off
+            fit = fit_pose_on_edges(samples, shift=shift)
+            if fit.moved_px > s.refit_move_px:
+                # the prediction was off (a hand's tremor, a dropped frame): the edges sat off the middle of their
+                # sampling windows, whose ends then misread the grey levels; sampled again around the fit
+                samples = sample_edges(image, self.model.corners[rows], fit.rvec, fit.tvec, self.K,
+                                       self._dist_or_none, samples=s.edge_samples)
+                fit = fit_pose_on_edges(samples, shift=shift)
+            if remeasure:
+                corners = fit.corners if self._dist_or_none is None else self._project(rows, fit)
+                bit_errors, delta, measured, var = measure_marker_borders(image, corners, self._bits[rows])
+                good = fit.used & (bit_errors <= s.predict_max_bit_errors)
+                self._keep_measured(rows, measured, var, good)
+                if s.debias or not good.all():
+                    fit = fit_pose_on_edges(samples, shift=self._shift[rows] if s.debias else None, keep=good)
         except PnPError:
             return None
+        self._shift_age += 1  # every marker: one back in view after remeasure_every frames is read again
+        if int(fit.used.sum()) < s.predict_min_markers:
+            return None
+        if fit.rms_px > max(s.predict_max_rms_px, s.predict_noise_ratio * fit.noise_px):
+            return None
+        used = rows[fit.used]
         T = np.empty((4, 4))
         T[3] = _LAST_ROW
-        R, dR = cv2.Rodrigues(rvec)
-        T[:3, :3], T[:3, 3] = R, tvec.ravel()
-        track = self._finish(T, rvec, ids, obj, img, img.reshape(-1, 4, 2), ids, None, False, cov, G, (r, J), True, dR)
-        return track if track.rms_px <= s.predict_max_rms_px else None
+        R, dR = cv2.Rodrigues(fit.rvec)
+        T[:3, :3], T[:3, 3] = R, fit.tvec.ravel()
+        model_error = fit.covariance(self._shift_var[rows] if s.debias else None, self._line)
+        d = s.line_error_decay
+        self._line = (d * self._line[0] + model_error.excess, d * self._line[1] + model_error.coefficient)
+        cov = model_error.covariance
+        corners = (fit.corners if self._dist_or_none is None else self._project(rows, fit))[fit.used]
+        ids = tuple(self.model.ids[k] for k in used)
+        tip = tip_cov = None
+        if self.model.tip is not None:
+            tip = R @ self.model.tip + T[:3, 3]
+            if cov is not None:
+                tip_cov = point_covariance(fit.rvec, self.model.tip, cov, dR)
+                if self.tip_cov_pen is not None:
+                    tip_cov = tip_cov + R @ self.tip_cov_pen @ R.T
+        return Track(T, cov, tip, tip_cov, ids, ids, corners, fit.rms_px, 0.0, None, False, "", True)
 
+    def _project(self, rows: np.ndarray, fit) -> np.ndarray:
+        """The corners (M, 4, 2) of model rows ``rows`` in the image (through the lens) at the fit's pose."""
+        return cv2.projectPoints(self.model.corners[rows].reshape(-1, 3), fit.rvec, fit.tvec, self.K,
+                                 self.dist)[0].reshape(-1, 4, 2)
+
+    def _keep_measured(self, rows: np.ndarray, delta: np.ndarray, var: np.ndarray, trusted: np.ndarray) -> None:
+        """Remember the edge shifts ``delta`` (NaN: not measured) of the ``trusted`` markers of model rows ``rows``."""
+        measured = trusted & np.isfinite(delta)
+        self._shift[rows[measured]], self._shift_var[rows[measured]] = delta[measured], var[measured]
+        self._shift_age[rows[measured]] = 0
 
     def _roi(self, T: np.ndarray, w: int, h: int) -> tuple[int, int, int, int] | None:
         pts = self.model.corners.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
@@ -297,9 +320,7 @@ class PenTracker:
 
     def _keep_shifts(self, rows: np.ndarray, fit: MarkerFit, trusted: np.ndarray) -> None:
         """Remember the edge shifts ``fit`` measured on the ``trusted`` markers of model rows ``rows``."""
-        measured = trusted & np.isfinite(fit.delta)
-        self._shift[rows[measured]], self._shift_var[rows[measured]] = fit.delta[measured], fit.delta_var[measured]
-        self._shift_age[rows[measured]] = 0
+        self._keep_measured(rows, fit.delta, fit.delta_var, trusted)
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
               roi: tuple | None, fallback: bool, refine=None) -> Track:

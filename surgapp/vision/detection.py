@@ -346,18 +346,43 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
         delta, var = (np.asarray(x, dtype=np.float64) for x in shift)
         bit_errors = None
     else:  # the second sampling: each marker's border sites (edge shift) and cell centres (bits) at its corners
-        UV1, valid, inner = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
-        xy = _through_quads(zf, UV1)
-        prof = _sample(gray, xy)
-        bit_errors = _bit_errors(prof[:, -(n + 2) ** 2:], bits.reshape(M, n * n), inner)
-        if not debias or not valid.any():
+        bit_errors, delta, measured, var = _borders(gray, zf, bits, debias)
+        if delta is None:
             return MarkerFit(np.stack([zf.real, zf.imag], axis=-1), cov, fitted, bit_errors, np.full(M, np.nan),
                              np.zeros(M), G, moved)
-        delta, measured, var = _edge_shift(prof, xy, valid)
     move, g = _shift_moves(zf, delta, front=True)
     out = (zf + move).view(np.float64).reshape(M, 4, 2)
     return MarkerFit(out, cov + var[:, None, None] * g[:, :, None] * g[:, None, :], fitted, bit_errors,
                      delta if shift is not None else measured, var, G, moved)
+
+
+def measure_marker_borders(gray: np.ndarray, corners: np.ndarray,
+                           bits: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``fit_markers``' second sampling on its own, at corners (M, 4, 2) already fitted (in the markers' own
+    orientation; ``bits`` (M, n, n)): each marker's cells read wrong (``marker_bit_errors``) and the edge shift
+    measured on its border (``debias_marker_corners``): the shift to apply (M,) px (the others' mean where a
+    marker has too few sites), the measured one (NaN there) and its variance.  What a tracker that fits a pose
+    straight on the edges (``surgapp.vision.edge_pose``) reads now and then to check the markers and to
+    correct their edges."""
+    c = np.ascontiguousarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    bit_errors, shift, measured, var = _borders(gray, c.view(np.complex128).reshape(-1, 4), np.asarray(bits), True)
+    if shift is None:
+        nan = np.full(len(c), np.nan)
+        return bit_errors, np.zeros(len(c)), nan, np.zeros(len(c))
+    return bit_errors, shift, measured, var
+
+
+def _borders(gray: np.ndarray, z: np.ndarray, bits: np.ndarray, debias: bool) -> tuple:
+    """Bit errors, and (shift, measured, variance) of the edge shift or three Nones (no sites, or not ``debias``),
+    of markers at corners z (M, 4) complex: one sampling of their border sites and cell centres."""
+    M, n = len(z), bits.shape[-1]
+    UV1, valid, inner = _marker_stations(np.ascontiguousarray(bits, dtype=np.uint8).tobytes(), M, n)
+    xy = _through_quads(z, UV1)
+    prof = _sample(gray, xy)
+    bit_errors = _bit_errors(prof[:, -(n + 2) ** 2:], bits.reshape(M, n * n), inner)
+    if not debias or not valid.any():
+        return bit_errors, None, None, None
+    return (bit_errors, *_edge_shift(prof, xy, valid))
 
 
 def debias_marker_corners(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, *,
@@ -546,15 +571,14 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     S = len(a)
     normal = (-1j if dark_inside else 1j) * d / np.maximum(lengths, 1e-9)  # d turned 90 degrees (outward)
     half = np.minimum(np.maximum(0.08 * lengths, 2.0), 5.0)
-    across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
     base = a[:, None] + _along(n_along) * d[:, None]  # (S, T)
+    if dark_inside:
+        s, ok = edge_offsets(img, base, normal[:, None], half, n_across)
+        return (s, ok) if offsets else (base + s * normal[:, None], ok)
+    across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
     xy = base[:, :, None] + ((half * normal)[:, None] * across)[:, None, :]
     prof = _remap_grey(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32)).reshape(S * n_along, n_across)
-    if dark_inside:  # dark -> bright already
-        dark, bright = (prof @ _end_weights(n_across)).T
-        flip = None
-    else:
-        prof, flip, dark, bright = _dark_to_bright(prof, n_across)
+    prof, flip, dark, bright = _dark_to_bright(prof, n_across)
     mid = (dark + bright) / 2
     j = np.maximum((prof >= mid[:, None]).argmax(axis=1), 1)  # the first sample at or above mid
     at = _row_starts(len(prof), n_across) + j
@@ -563,13 +587,35 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
     frac = (mid - before) / np.maximum(after - before, 1e-6)
     s = (across[0] + (j - 1 + frac) * (across[1] - across[0]))
-    if flip is not None:
-        s[flip] *= -1  # back to the unflipped side
+    s[flip] *= -1  # back to the unflipped side
     s = s.reshape(S, n_along) * half[:, None]
     if offsets:
         return s, ok.reshape(S, n_along)
     pts = base + s * normal[:, None]
     return pts, ok.reshape(S, n_along)
+
+
+def edge_offsets(img: np.ndarray, base: np.ndarray, normal: np.ndarray, half: np.ndarray,
+                 n_across: int = 17) -> tuple[np.ndarray, np.ndarray]:
+    """Where a dark-inside edge crosses the half level between its dark and bright sides, as offsets (S, T) px
+    along each station's unit ``normal`` (complex, (S, T) or (S, 1), pointing to the bright side) from the
+    stations ``base`` (S, T) complex x + iy, each sampled at ``n_across`` points over +-``half`` (S,) px; and
+    which are valid (contrast >= 20 grey levels, one crossing found).  ``img`` grey or BGR (``_remap_grey``).
+    One image sampling for all stations (the cost of a tracker's frame is its number of numpy calls)."""
+    S, T = base.shape
+    across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)
+    xy = base[:, :, None] + (half[:, None] * normal)[:, :, None] * across
+    prof = _remap_grey(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32)).reshape(S * T, n_across)
+    dark, bright = (prof @ _end_weights(n_across)).T
+    mid = (dark + bright) / 2
+    j = np.maximum((prof >= mid[:, None]).argmax(axis=1), 1)  # the first sample at or above mid
+    at = _row_starts(len(prof), n_across) + j
+    flat = prof.ravel()
+    before, after = flat[at - 1], flat[at]
+    ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
+    frac = (mid - before) / np.maximum(after - before, 1e-6)
+    s = (across[0] + (j - 1 + frac) * (across[1] - across[0])).reshape(S, T) * half[:, None]
+    return s, ok.reshape(S, T)
 
 
 def _fit_offsets(v: np.ndarray, ok: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,
