@@ -151,7 +151,7 @@ class Band:
         q = lens.project(pose.points(np.arange(0.0, 2 * math.pi, STEP)))
         shifts = np.arange(-reach_px, reach_px + 1e-9, step_px)
         S = np.stack(np.meshgrid(shifts, shifts), axis=-1).reshape(-1, 2)
-        on = np.array([(self.distance(q + s) <= ON_MASK_PX).sum() for s in S])
+        on = (self.distance((q[None] + S[:, None]).reshape(-1, 2)) <= ON_MASK_PX).reshape(len(S), -1).sum(axis=1)
         best = S[on == on.max()].mean(axis=0)
         if on.max() == 0 or not best.any():
             return pose

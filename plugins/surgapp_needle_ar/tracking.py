@@ -246,6 +246,10 @@ class NeedleTracker:
                 # a MAP fit whose weak directions the prior holds (``edge_on``)
                 eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                   self.wire_width.value)
+                if eo is None and pred.age_s > 1.5 / self.fps:  # coasting: the held pose too (a coasting track's
+                    pred = hyp.predict(stamp, moving=False)  # constant velocity ran away: seed 11, 5 mm a frame)
+                    eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
+                                      self.wire_width.value)
                 if eo is None:
                     return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
                 return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, cut)
