@@ -110,40 +110,59 @@ def summary(rows: list[dict], captures: list[Capture]) -> dict:
             "distances_m": [r["distance_m"] for r in rows]}
 
 
+@dataclass(frozen=True)
+class TipSample:
+    """One frame's tip: the estimate and its full covariance (the pose's plus the tip calibration's), the true
+    tip, the pose's share of the covariance and the model's tip at the true pose (m, m^2, camera frame)."""
+
+    estimate: np.ndarray
+    covariance: np.ndarray
+    true: np.ndarray
+    covariance_pose: np.ndarray | None = None
+    model_tip: np.ndarray | None = None
+
+
 def tip_uncertainty(captures: list[Capture]) -> dict:
     """How well each pose's tip covariance predicts its tip error: the share of per-axis errors within one,
     two and three sigma (68.3 / 95.4 / 99.7 % if the covariance is right) and of 3D errors inside the 1-, 2-
-    and 3-sigma ellipsoids.
+    and 3-sigma ellipsoids, graded two ways, each error against the covariance that models it:
 
-    The covariance models corner noise only, so it is checked on the errors after each capture's alignment
-    (which removes what is constant over a capture: the camera calibration's and the tip calibration's
-    errors) and reported against the raw errors too."""
+    - ``pose_aligned_*``: the tip error the pose alone makes (the estimate against the model's tip at the true
+      pose), after each capture's alignment (which removes what is constant over a capture: the camera
+      calibration's error), against the pose's covariance (the edge or corner model);
+    - ``full_unaligned_*``: the error against the true tip, unaligned, against the full covariance (the pose's
+      plus the tip calibration's: the pivot calibration's error turns with the pen, no alignment removes it).
+      What neither models (the camera calibration's and the object calibration's errors) shows here."""
     out: dict = {}
-    for name, aligned in (("", True), ("raw_", False)):
+    for name, aligned in (("pose_aligned_", True), ("full_unaligned_", False)):
         axis, ellipsoid, errors, sigmas = [], [], [], []
         for c in captures:
             pairs = [(e, t) for e, t in zip(c.estimates, c.truths) if e is not None]
             A = align(pairs) if aligned and len(pairs) >= 2 else np.eye(4)
             for tip in c.tips:
-                if tip is None or tip[1] is None:
+                if tip is None or tip.covariance is None:
                     continue
-                est, C, true = tip
-                e = A[:3, :3] @ est + A[:3, 3] - true
+                if aligned:
+                    if tip.covariance_pose is None or tip.model_tip is None:
+                        continue
+                    e, C = A[:3, :3] @ tip.estimate + A[:3, 3] - tip.model_tip, tip.covariance_pose
+                else:
+                    e, C = tip.estimate - tip.true, tip.covariance
                 C = A[:3, :3] @ C @ A[:3, :3].T
                 axis += list(np.abs(e) / np.sqrt(np.diag(C)))
                 ellipsoid.append(float(e @ np.linalg.solve(C, e)))
                 errors.append(np.linalg.norm(e))
                 sigmas.append(np.sqrt(np.trace(C) / 3))
         if not errors:
-            return {"frames": 0}
+            continue
         axis, ellipsoid = np.array(axis), np.array(ellipsoid)
-        out["frames"] = len(errors)
+        out[f"{name}frames"] = len(errors)
         for k in (1, 2, 3):
             out[f"{name}within_{k}_sigma_pct"] = round(100 * float(np.mean(axis <= k)), 1)
             out[f"{name}within_{k}_sigma_ellipsoid_pct"] = round(100 * float(np.mean(ellipsoid <= CHI2_3[k])), 1)
         out[f"{name}mean_error_mm"] = round(1e3 * float(np.mean(errors)), 4)
-        out["mean_sigma_mm"] = round(1e3 * float(np.mean(sigmas)), 4)
-    return out
+        out[f"{name}mean_sigma_mm"] = round(1e3 * float(np.mean(sigmas)), 4)
+    return out or {"frames": 0}
 
 
 def _stat(values: np.ndarray, fn, scale: float) -> float | None:

@@ -341,7 +341,8 @@ class Procedure:
         tip = None
         if track.found and model.tip is not None and track.tip_covariance is not None:
             true_tip = T_cam_body[:3, :3] @ self.truth.tip + T_cam_body[:3, 3]
-            tip = (track.tip, track.tip_covariance, true_tip)
+            model_tip = T_true[:3, :3] @ model.tip + T_true[:3, 3]  # the model's tip where the true pose puts it
+            tip = evaluation.TipSample(track.tip, track.tip_covariance, true_tip, track.tip_covariance_pose, model_tip)
         capture.add(track.T, T_true, track.ms, tip)
 
     def _count(self, counts: dict, track: Track, out: Any) -> None:

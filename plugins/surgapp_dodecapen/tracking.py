@@ -26,7 +26,7 @@ from surgapp.geometry import invert
 from surgapp.vision.detection import (MarkerFit, corner_line_jacobian, fit_markers, make_detector, marker_bits,
                                      measure_marker_borders)
 from surgapp.vision.edge_pose import fit_pose_on_edges, sample_edges
-from surgapp.vision.pnp import PnPError, modelled_pose_covariance, point_covariance, refine_pose, solve_pnp_both
+from surgapp.vision.pnp import PnPError, modelled_pose_covariance, point_covariance, solve_pnp_both
 
 from surgapp_dodecapen.pen_model import PenModel
 
@@ -92,7 +92,10 @@ class Track:
     roi: tuple[int, int, int, int] | None  # x0, y0, x1, y1 of the search region (None: full frame)
     fallback: bool  # the region missed the pen and the full frame was searched
     reason: str = ""
-    predicted: bool = False  # no detection: the markers were fitted where the predicted pose projects them
+    predicted: bool = False  # no detection: the pose was fitted on the edges where the predicted pose puts them
+    # the tip's covariance from the pose alone (``tip_covariance`` adds the tip calibration's own when the model
+    # carries it; equal otherwise)
+    tip_covariance_pose: np.ndarray | None = None
 
     @property
     def found(self) -> bool:
@@ -238,14 +241,21 @@ class PenTracker:
         cov = model_error.covariance
         corners = (fit.corners if self._dist_or_none is None else self._project(rows, fit))[fit.used]
         ids = tuple(self.model.ids[k] for k in used)
-        tip = tip_cov = None
-        if self.model.tip is not None:
-            tip = R @ self.model.tip + T[:3, 3]
-            if cov is not None:
-                tip_cov = point_covariance(fit.rvec, self.model.tip, cov, dR)
-                if self.tip_cov_pen is not None:
-                    tip_cov = tip_cov + R @ self.tip_cov_pen @ R.T
-        return Track(T, cov, tip, tip_cov, ids, ids, corners, fit.rms_px, 0.0, None, False, "", True)
+        tip, tip_cov, tip_cov_pose = self._tip(T, fit.rvec, cov, dR)
+        return Track(T, cov, tip, tip_cov, ids, ids, corners, fit.rms_px, 0.0, None, False, "", True, tip_cov_pose)
+
+    def _tip(self, T: np.ndarray, rvec: np.ndarray, cov: np.ndarray | None,
+             dR: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """The tip in the camera frame, its covariance (the pose's plus the tip calibration's) and the pose's share."""
+        if self.model.tip is None:
+            return None, None, None
+        tip = T[:3, :3] @ self.model.tip + T[:3, 3]
+        if cov is None:
+            return tip, None, None
+        pose = point_covariance(rvec, self.model.tip, cov, dR)
+        if self.tip_cov_pen is None:
+            return tip, pose, pose
+        return tip, pose + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T, pose
 
     def _project(self, rows: np.ndarray, fit) -> np.ndarray:
         """The corners (M, 4, 2) of model rows ``rows`` in the image (through the lens) at the fit's pose."""
@@ -395,30 +405,23 @@ class PenTracker:
 
     def _finish(self, T: np.ndarray, rvec: np.ndarray, used: list[int], obj: np.ndarray, img: np.ndarray,
                 c: np.ndarray, ids: list[int], roi: tuple | None, fallback: bool,
-                corner_cov: np.ndarray | None = None, G: np.ndarray | None = None,
-                rJ: tuple[np.ndarray, np.ndarray] | None = None, predicted: bool = False,
-                dR: np.ndarray | None = None) -> Track:
-        """The track with its covariance from cv2.projectPoints' Jacobian J at the pose (``rJ``: residuals and
-        J when the refinement has them; A = (J^T J)^-1): with the refined corners' covariance ``corner_cov``
-        (per marker 8 x 8) ``modelled_pose_covariance`` (G: the corners' line Jacobian, from the corners when
-        None); otherwise ``sigma^2 A`` with ``sigma_px`` or sigma from the residuals (``pose_covariance``'s
-        model: independent corners)."""
-        if rJ is None:
-            obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
-            proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
-            r, J = proj.reshape(-1) - img.reshape(-1), J[:, :6]
-        else:
-            r, J = rJ
+                corner_cov: np.ndarray | None = None) -> Track:
+        """The detected markers' track with its covariance from cv2.projectPoints' Jacobian J at the pose
+        (A = (J^T J)^-1): with the refined corners' covariance ``corner_cov`` (per marker 8 x 8)
+        ``modelled_pose_covariance``; otherwise ``sigma^2 A`` with ``sigma_px`` or sigma from the residuals
+        (``pose_covariance``'s model: independent corners)."""
+        obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
+        proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
+        r, J = proj.reshape(-1) - img.reshape(-1), J[:, :6]
         r2 = float(r @ r)
         rms = float(np.sqrt(r2 / len(obj)))
-        cov = tip = tip_cov = None
+        cov = None
         if len(obj) >= 4:
             ok, A = cv2.invert(J.T @ J, flags=cv2.DECOMP_CHOLESKY)
             if not ok:
                 cov = None
             elif self.settings.sigma_px is None and corner_cov is not None:
-                cov = modelled_pose_covariance(J, r, corner_cov,
-                                               corner_line_jacobian(img.reshape(-1, 4, 2)) if G is None else G, A)
+                cov = modelled_pose_covariance(J, r, corner_cov, corner_line_jacobian(img.reshape(-1, 4, 2)), A)
             else:
                 sigma = self.settings.sigma_px
                 if sigma is None:
@@ -426,13 +429,9 @@ class PenTracker:
                 cov = sigma ** 2 * A
             if cov is not None and not (np.isfinite(cov.sum()) and cov.diagonal().min() > 0):
                 cov = None  # the points do not constrain all six parameters
-        if self.model.tip is not None:
-            tip = T[:3, :3] @ self.model.tip + T[:3, 3]
-            if cov is not None:
-                tip_cov = point_covariance(rvec, self.model.tip, cov, dR)
-                if self.tip_cov_pen is not None:
-                    tip_cov = tip_cov + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T
-        return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback, "", predicted)
+        tip, tip_cov, tip_cov_pose = self._tip(T, rvec, cov, None)
+        return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback, "", False,
+                     tip_cov_pose)
 
 
 def _tip_covariance_of(model: PenModel) -> np.ndarray | None:

@@ -301,7 +301,7 @@ def fit_markers(gray: np.ndarray, corners: np.ndarray, bits: np.ndarray, K: np.n
     (a pose's covariance near the image's edge under strong distortion is off by that scale)."""
     c = np.ascontiguousarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     bits = np.asarray(bits)
-    M, n = len(c), bits.shape[-1]
+    M = len(c)
     if M == 0:
         z0 = np.zeros(0)
         return MarkerFit(c.copy(), np.zeros((0, 8, 8)), z0.astype(bool), z0.astype(np.int64), z0, z0, np.zeros((0, 8, 4)),
