@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point
+from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
 #: over dark background than over the bright organ); measured on two seeds' frames, each cue alone picks the
@@ -128,7 +128,7 @@ def width_scale(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeom
     if len(fit.widths) < 6:
         return math.nan
     X = backproject(fit.points, pose, K)
-    return float(np.median(fit.widths) / np.median(predicted_widths(X, pose, needle, K, project)))
+    return float(median(fit.widths) / median(predicted_widths(X, pose, needle, K, project)))
 
 
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
@@ -177,7 +177,7 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
 def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
     long (the tissue, the gripper or the image border may hide its ends)."""
-    ang = arc_angles(X[arc_order(X, pose)], pose)
+    ang = np.unwrap(_sorted_from_gap(_plane_angles(X, pose)))
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)
     return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
@@ -185,20 +185,34 @@ def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float
 
 def arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:
     """Order the points along the arc (by angle, starting after the largest gap)."""
+    a = _plane_angles(X, pose)
+    order = np.argsort(a)
+    return np.roll(order, -(_largest_gap(a[order]) + 1))
+
+
+def _plane_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
+    """Angles (rad) of points about the circle's centre in its ``plane_basis``."""
     u, v = plane_basis(pose.normal)
     d = X - pose.center
-    a = np.sort(np.arctan2(d @ v, d @ u))
-    order = np.argsort(np.arctan2(d @ v, d @ u))
-    gaps = np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))
-    g = int(np.argmax(gaps))
-    return np.roll(order, -(g + 1))
+    return np.arctan2(d @ v, d @ u)
+
+
+def _largest_gap(a: np.ndarray) -> int:
+    """Index of the largest (cyclic) gap after each of the sorted angles ``a``."""
+    return int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))
+
+
+def _sorted_from_gap(a: np.ndarray) -> np.ndarray:
+    """The angles sorted and rolled to start after their largest gap (``arc_order``'s order, one arctan2)."""
+    s = np.sort(a)
+    return np.roll(s, -(_largest_gap(s) + 1))
 
 
 def _width_cost(widths: np.ndarray, predicted: np.ndarray) -> float:
     """How well the measured widths follow the predicted ones up to a scale (threshold and blur widen the
     mask): n/2 log(rss / n) over the best 80 % of the bins, so the candidates compare scale-free and a bin
     cut by a highlight, the gripper or an arc end does not decide."""
-    keep = widths > 0.7 * np.median(widths) if len(widths) else widths > 0
+    keep = widths > 0.7 * median(widths) if len(widths) else widths > 0
     w, p = widths[keep], predicted[keep]
     if len(w) < 6:
         return 0.0

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
+from surgapp_needle_ar.ellipse import median
 from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
 
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
@@ -331,9 +332,10 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
     A loop stops when an accepted step moves the centre < ``_MIN_STEP`` and the normal < its angle, when the
     cost moves by < 1e-4 of itself, or after ``iterations``.  Returns x, its residuals, the data rows kept and
     whether the outliers were looked for."""
-    D = np.diag(steps)
-    R = residuals(np.vstack([x, x + D]))
-    r, J = R[0], (R[1:] - R[0]) / steps[:, None]
+    D = np.vstack([np.zeros(len(x)), np.diag(steps)])  # a point and its forward-difference neighbours
+    inv_steps = (1.0 / steps)[:, None]
+    R = residuals(x + D)
+    r, J = R[0], (R[1:] - R[0]) * inv_steps
     w = np.ones(len(r))
     cost = float(r @ r)
     if not np.isfinite(cost):
@@ -343,20 +345,21 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         for _ in range(iterations):
             Jw = J * w
             A, g = Jw @ J.T, Jw @ r
+            damp = np.diag(A) + 1e-12
             improved = small = False
             for _ in range(6):
                 try:
-                    dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+                    dx = -np.linalg.solve(A + np.diag(lam * damp), g)
                 except np.linalg.LinAlgError:
                     break
                 if -(2 * g @ dx + dx @ A @ dx) < 1e-4 * cost:  # the linear model's gain is below the stop: done
                     break
-                R = residuals(np.vstack([x + dx, x + dx + D]))
+                R = residuals(x + dx + D)
                 c_new = float((R[0] * w) @ R[0])
-                if np.isfinite(c_new) and c_new < cost:
+                if c_new < cost:  # (nan compares False)
                     small = cost - c_new < 1e-4 * cost or bool((np.abs(dx[:5]) < _MIN_STEP).all())
                     x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
-                    J = (R[1:] - r) / steps[:, None]
+                    J = (R[1:] - r) * inv_steps
                     break
                 lam *= 10
             if not improved or small:
@@ -365,7 +368,7 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
             return x, r, w[:n_data] > 0, rejected
         rejected = True
         a = np.abs(r[:n_data])
-        keep = a < max(3.0 * 1.4826 * float(np.median(a)), reject)
+        keep = a < max(3.0 * 1.4826 * median(a), reject)
         if not 10 <= keep.sum() < n_data:
             return x, r, w[:n_data] > 0, rejected
         w[:n_data] = keep

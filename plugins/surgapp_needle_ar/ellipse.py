@@ -78,7 +78,8 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
     pixels and then to the raw centroids (``iterations`` times); only the bins' centroids are undistorted
     (within a 4 px bin the lens is affine to far below a pixel, so this is the centroid of the undistorted
     pixels, at a fiftieth of the undistortion work).  The widths are measured in raw pixels too, where the
-    lens model predicts them."""
+    lens model predicts them.  (Binning around the last frame's centre line instead, one round a tracked
+    frame, was tried: seeds 3 / 7 / 11 suturing 0.27 / 0.30 / 0.18 -> 0.32 / 0.33 / 0.21 mm.)"""
     raw_e = fit_ellipse(pixels_raw)
     for k in range(iterations):
         raw_c, widths = centre_line(raw_e, pixels_raw, bin_px=bin_px, min_per_bin=min_per_bin)
@@ -89,10 +90,11 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
         inner = _inner(e, points)  # the bins at the wire's ends hold its end caps: off the axis
         e = fit_ellipse(points[inner])
         res = _residuals(e, points)
-        keep = inner & (res < 3.0 * max(_median(res[inner]), 0.05))
-        e = fit_ellipse(points[keep])
-        if k + 1 < iterations:
+        keep = inner & (res < 3.0 * max(median(res[inner]), 0.05))
+        if k + 1 < iterations:  # this round only gives the next one its binning reference
             raw_e = fit_ellipse(raw_c[keep])
+            continue
+        e = fit_ellipse(points[keep])
     ends, span = arc_ends(e, points)
     return ArcFit(e, points, widths, ends, span)
 
@@ -109,7 +111,7 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     return keep
 
 
-def _median(x: np.ndarray) -> float:
+def median(x: np.ndarray) -> float:
     """``np.median`` of a 1-D array (by partition: np.median's own overhead is most of its cost here)."""
     n = len(x)
     if n % 2:

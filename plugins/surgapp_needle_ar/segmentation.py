@@ -54,6 +54,7 @@ class Segmentation:
     kept: int
     dropped: int
     mask: np.ndarray
+    bounds: tuple[float, float, float, float] | None = None  # ``box`` when ``segment`` knows it already
 
     @property
     def found(self) -> bool:
@@ -63,6 +64,8 @@ class Segmentation:
     def box(self) -> tuple[float, float, float, float]:
         """The kept pixels' bounding box (x0, y0, x1, y1), both ends included (computed once: the tracker asks
         for it three times a frame)."""
+        if self.bounds is not None:
+            return self.bounds
         (x0, y0), (x1, y1) = self.pixels.min(axis=0), self.pixels.max(axis=0)
         return float(x0), float(y0), float(x1), float(y1)
 
@@ -166,15 +169,21 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
         sub = labels[max(ty0 - y0, 0):max(ty1 - y0, 0), max(tx0 - x0, 0):max(tx1 - x0, 0)]
         big = np.intersect1d(big, np.unique(sub))
     if len(big) < n - 1:
-        keep = np.zeros(n, bool)
-        keep[big] = True
-        mask = np.where(keep[labels], 255, 0).astype(np.uint8)
+        lut = np.zeros(max(n, 256), np.uint8)
+        lut[big] = 255
+        # the kept components' mask by a lookup table of the labels (a numpy fancy index cost ~10x as much)
+        mask = cv2.LUT(labels.astype(np.uint8), lut[:256]) if n <= 256 else lut[labels]
     found = cv2.findNonZero(mask)
-    pixels = np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(np.float64) + (x0, y0)
+    if found is None:
+        pixels, bounds = np.zeros((0, 2)), None
+    else:
+        pixels = found.reshape(-1, 2).astype(np.float64) + (x0, y0)
+        rx, ry, rw, rh = cv2.boundingRect(found)
+        bounds = (float(x0 + rx), float(y0 + ry), float(x0 + rx + rw - 1), float(y0 + ry + rh - 1))
     if len(big) < n - 1:
         full = np.zeros_like(full)
         full[by:by + bh, bx:bx + bw] = mask
-    return Segmentation(window, pixels, int(len(big)), int(n - 1 - len(big)), full)
+    return Segmentation(window, pixels, int(len(big)), int(n - 1 - len(big)), full, bounds)
 
 
 def clip_window(window: tuple[float, float, float, float], size: tuple[int, int]) -> tuple[int, int, int, int]:

@@ -185,3 +185,81 @@ def test_the_levenberg_marquardt_reaches_scipys_minimum_of_the_same_offsets(free
     assert mm < 2e-3 and deg < 0.01, (mm, deg)
     if free_width:
         assert rho == pytest.approx(RHO * math.exp(x[5]), rel=1e-3)
+
+
+def _oracle(ef, measured_at: CirclePose, rho: float, free_width: bool, prior=None, lateral: float = 1.0) -> tuple:
+    """scipy's least_squares on the objective ``fit_edges`` minimises, written out here from ``outline`` and a
+    plain pinhole: the kept edge points' offsets from their side's outline along its normal where they were
+    measured (at ``measured_at``, the last measurement's pose) / 0.5 px, and the prior's centre (along and
+    across the line of sight) and normal terms."""
+    from scipy.optimize import least_squares
+
+    n0 = measured_at.normal
+    u0, v0 = plane_basis(n0)
+    ref = plane_basis(n0)[0]
+    side = (ef.sides < 0).astype(int)  # outline's side index: +1 -> 0, -1 -> 1
+    rows = np.arange(len(side))
+
+    def image(c, n, r):
+        Q, _ = outline(c[None], n[None], RADIUS, r, ef.angles, ref)
+        q = Q[0] @ K.T
+        return q[..., :2] / q[..., 2:]
+
+    q = image(measured_at.center, n0, rho)
+    m = q[0] - q[1]
+    m /= np.linalg.norm(m, axis=1, keepdims=True)
+
+    def pose_of(x):
+        return x[:3], Rotation.from_rotvec(x[3] * u0 + x[4] * v0).apply(n0)
+
+    def fun(x):
+        c, n = pose_of(x)
+        q = image(c, n, rho * math.exp(x[5]))
+        r = np.sum((ef.points - q[side, rows]) * m, axis=1) / 0.5
+        if prior is None:
+            return r
+        p = prior.pose
+        d = c - p.center
+        ray = p.center / np.linalg.norm(p.center)
+        along = d @ ray
+        across = (d - along * ray)[:2] / lateral
+        pn = p.normal if p.normal @ n >= 0 else -p.normal
+        return np.concatenate([r, [along / prior.sigma_m], across / prior.sigma_m, np.cross(pn, n) / prior.sigma_rad])
+
+    x0 = np.concatenate([measured_at.center, [0.0, 0.0, 0.0]])
+    wrap = (lambda x: fun(x)) if free_width else (lambda x: fun(np.append(x, 0.0)))
+    sol = least_squares(wrap, x0 if free_width else x0[:5], method="lm",
+                        x_scale=np.array([1e-3] * 3 + [1e-2] * (3 if free_width else 2)), xtol=1e-14, ftol=1e-14)
+    x = sol.x if free_width else np.append(sol.x, 0.0)
+    c, n = pose_of(x)
+    return CirclePose(c, n, RADIUS), rho * math.exp(x[5])
+
+
+@pytest.mark.parametrize("case", ["whole arc, width free", "cut arc, width fixed, with a prior"])
+def test_the_fast_fit_stops_at_the_oracles_minimum(case):
+    """What the speed-ups could lose silently: ``fit_edges`` with the settings the tracker uses (a whole arc:
+    one measurement within 2 px, width free; a cut arc: three measurements from 8 px, the learned width fixed,
+    the track's prior) stops where scipy's least_squares finds the minimum of the same objective on the same
+    kept edge points -- within 3 um and 0.02 deg (the fit's own accuracy is ~100 um) -- and near the truth."""
+    seed = 1
+    truth = _circle(seed)
+    image = edge_image(_image(seed))
+    whole = case.startswith("whole")
+    if whole:
+        ang = np.radians(np.linspace(10, 170, 50)) + seed
+        start = _start(truth, seed, mm=0.1, deg=0.3)  # about a whole arc's closed form
+        ef = fit_edges(image, LENS, start, RHO, ang, rounds=1, search_px=2.0, free_width=True)
+        prior, measured_at = None, start
+    else:
+        ang = np.radians(np.linspace(10, 110, 30)) + seed
+        start = _start(truth, seed, mm=0.6, deg=2.0)
+        prior = SimpleNamespace(pose=_start(truth, seed + 7, mm=0.5, deg=2.0), sigma_m=0.002,
+                                sigma_rad=math.radians(8.0))
+        ef = fit_edges(image, LENS, start, RHO, ang, rounds=3, search_px=8.0, prior=prior, lateral=10.0)
+        measured_at = ef.pose  # the last round moved it by micrometres
+    oracle, rho = _oracle(ef, measured_at, RHO, whole, prior, lateral=1.0 if whole else 10.0)
+    mm, deg = _errors(ef.pose, oracle)
+    assert mm < 3e-3 and deg < 0.02, (mm, deg)
+    if whole:
+        assert ef.rho == pytest.approx(rho, rel=2e-3)
+    assert _errors(ef.pose, truth)[0] < (0.35 if whole else 0.8 * _errors(start, truth)[0])
