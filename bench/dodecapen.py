@@ -8,12 +8,13 @@ them with one thread (``cv2.setNumThreads(1)``) three ways, all given the pen's 
 the true intrinsics (so only tracking differs):
 
 - ours: ``surgapp_dodecapen.tracking.PenTracker``: while it follows the pen (from the third frame of a
-  capture) no ArUco detection: the model's markers facing the camera at the constant-velocity prediction
-  are fitted on their edges where it projects them, checked (edges found, RMS; bits and edge shift read again
-  every 4 frames and for a marker coming into view), Gauss-Newton from the prediction; otherwise, and when
-  that fails, detection in a region of interest shrunk for detection (full frame when it misses), corners
-  fitted on the marker edges and corrected for the edge shift measured on their borders, SQPnP + LM,
-  oblique markers dropped, single-marker flip rejection.  Each pose with its tip covariance;
+  capture) no ArUco detection: the pose predicted at constant velocity is fitted straight on the edge points
+  of the model's markers facing the camera, sampled where it projects them (``surgapp.vision.edge_pose``: one
+  6-dof Gauss-Newton; bits and edge shift read again every 4 frames and for a marker coming into view; the
+  points' residuals checked against their own noise); otherwise, and when that fails, detection in a region
+  of interest shrunk for detection (full frame when it misses), corners fitted on the marker edges and
+  corrected for the edge shift measured on their borders, SQPnP + LM, oblique markers dropped, single-marker
+  flip rejection.  Each pose with its tip covariance;
 - opencv: what a user writes first: ``ArucoDetector`` with default parameters, ``Board.matchImagePoints``
   and ``solvePnP`` (its default iterative method) on every detected corner;
 - sksurgery: scikit-surgeryarucotracker's ``ArUcoTracker`` with the pen as a rigid body.  It calls

@@ -1,16 +1,24 @@
 """Pen tracking (paper 002, III-C): markers -> correspondences on the model -> one pose with its uncertainty.
 
-Per frame: ArUco detection in a region of interest around the previous projection of the model, shrunk
-while its markers stay >= 30 px wide (full-frame fallback when the pen is not found there); markers seen
-nearly edge-on dropped (judged from the previous pose); the kept markers' corners re-fitted on their edges
-in one pass (the core's ``refine_markers_on_edges``: OpenCV's corners are biased ~0.2 px on rendered
-markers) and corrected for the edge shift measured on their own black borders (``debias_marker_corners``:
-a non-linear intensity response shrinks every black square by ~0.1 px, 0.8 mm of depth at 0.5 m); every
-corner matched to the model; SQPnP start and Levenberg-Marquardt refinement; with a single marker both
-IPPE solutions checked against the previous pose (a flip is rejected).
+While the pen is followed (from the third frame of a track): no detection.  The pose one frame on is predicted
+from the last two (constant velocity), and fitted straight on the edges of the model's markers facing the
+camera where that pose projects them (the core's ``surgapp.vision.edge_pose``: each edge sampled across at 16
+stations in one image sampling, every point moved out by its marker's edge shift, one 6-dof Gauss-Newton over
+all the points' distances to their projected edges); the markers' bits and edge shifts are read again every
+``remeasure_every`` frames and for a marker coming into view.  When that fails (too few markers, residuals
+beyond the points' own noise, a marker's bits wrong, the pen near the image's border), and on a track's first
+two frames: ArUco detection in a region of interest around the previous projection of the model, shrunk while
+its markers stay >= 30 px wide (full-frame fallback when the pen is not found there); markers seen nearly
+edge-on dropped (judged from the previous pose); the kept markers' corners re-fitted on their edges in one pass
+(``fit_markers``: OpenCV's corners are biased ~0.2 px on rendered markers) and corrected for the edge shift
+measured on their own black borders (a non-linear intensity response shrinks every black square by ~0.1 px,
+0.8 mm of depth at 0.5 m); every corner matched to the model; SQPnP start and Levenberg-Marquardt
+refinement; with a single marker both IPPE solutions checked against the previous pose (a flip is rejected).
 
-Beyond the paper, each pose carries its covariance from the refinement's Jacobian (as ``pose_covariance``),
-propagated to the tip: the pen says when it is not to be trusted.
+Beyond the paper, each pose carries its covariance (followed frames: the edge fit's error model, its
+per-edge error pooled over the frames; detected frames: the refined corners' covariance through the
+reprojection Jacobian, ``modelled_pose_covariance``), propagated to the tip: the pen says when it is not to
+be trusted.
 """
 
 from __future__ import annotations

@@ -579,14 +579,7 @@ def _crossings_along(img: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.
     xy = base[:, :, None] + ((half * normal)[:, None] * across)[:, None, :]
     prof = _remap_grey(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32)).reshape(S * n_along, n_across)
     prof, flip, dark, bright = _dark_to_bright(prof, n_across)
-    mid = (dark + bright) / 2
-    j = np.maximum((prof >= mid[:, None]).argmax(axis=1), 1)  # the first sample at or above mid
-    at = _row_starts(len(prof), n_across) + j
-    flat = prof.ravel()
-    before, after = flat[at - 1], flat[at]
-    ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
-    frac = (mid - before) / np.maximum(after - before, 1e-6)
-    s = (across[0] + (j - 1 + frac) * (across[1] - across[0]))
+    s, ok = _half_level(prof, dark, bright, across)
     s[flip] *= -1  # back to the unflipped side
     s = s.reshape(S, n_along) * half[:, None]
     if offsets:
@@ -607,15 +600,23 @@ def edge_offsets(img: np.ndarray, base: np.ndarray, normal: np.ndarray, half: np
     xy = base[:, :, None] + (half[:, None] * normal)[:, :, None] * across
     prof = _remap_grey(img, xy.view(np.float64).reshape(1, -1, 2).astype(np.float32)).reshape(S * T, n_across)
     dark, bright = (prof @ _end_weights(n_across)).T
+    s, ok = _half_level(prof, dark, bright, across)
+    return s.reshape(S, T) * half[:, None], ok.reshape(S, T)
+
+
+def _half_level(prof: np.ndarray, dark: np.ndarray, bright: np.ndarray,
+                across: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each dark-to-bright profile (rows of ``prof``, sampled at ``across``) first reaches the level
+    halfway between its ``dark`` and ``bright`` ends, interpolated between its two samples (in ``across``
+    units), and whether it is a crossing (contrast >= 20 grey levels, the samples on either side of it)."""
     mid = (dark + bright) / 2
     j = np.maximum((prof >= mid[:, None]).argmax(axis=1), 1)  # the first sample at or above mid
-    at = _row_starts(len(prof), n_across) + j
+    at = _row_starts(len(prof), prof.shape[1]) + j
     flat = prof.ravel()
     before, after = flat[at - 1], flat[at]
     ok = (bright - dark >= 20) & (after >= mid) & (before < mid)
     frac = (mid - before) / np.maximum(after - before, 1e-6)
-    s = (across[0] + (j - 1 + frac) * (across[1] - across[0])).reshape(S, T) * half[:, None]
-    return s, ok.reshape(S, T)
+    return across[0] + (j - 1 + frac) * (across[1] - across[0]), ok
 
 
 def _fit_offsets(v: np.ndarray, ok: np.ndarray, a: np.ndarray, d: np.ndarray, lengths: np.ndarray,

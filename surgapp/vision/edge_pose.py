@@ -82,7 +82,7 @@ class EdgePoseFit:
     corners: np.ndarray  # (M, 4, 2) px: the corners projected at the pose (to within its last, smallest step)
     _W: np.ndarray  # (S, T, 6) each point's Jacobian row at the pose
     _w: np.ndarray  # (S, T) 1 for points used
-    _r: np.ndarray  # (S, T) residuals at the pose (points' distances to their projected edges, outward), px
+    _r_sum: np.ndarray  # (S,) each edge's sum of residuals at the pose (points' distances to their edges), px
     _A: np.ndarray  # (W^T W)^-1
     _sigma2: np.ndarray  # (S,) each edge's point noise, px^2
     _n: np.ndarray  # (S,) points used per edge
@@ -95,7 +95,7 @@ class EdgePoseFit:
         tau^2 is estimated from this frame's residuals, and with ``line_prior`` (sums of earlier frames'
         ``excess`` and ``coefficient``, e.g. decayed by a tracker: tau^2 is the imaging's and the model's, not the
         pose's) from theirs too: one frame's few edges leave a handful of degrees of freedom for it."""
-        return _covariance(self._W, self._Ww, self._w, self._r, self._A, self._sigma2, self._n, self.used,
+        return _covariance(self._W, self._Ww, self._w, self._r_sum, self._A, self._sigma2, self._n, self.used,
                            shift_var, line_prior)
 
 
@@ -191,13 +191,13 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
     if not np.isfinite(x).all() or x[5] <= 0:
         raise PnPError("edge pose fit diverged")
     n_e = w @ _ones(T)
-    n_pts = float(n_e.sum())
+    n_pts = max(float(n_e.sum()), 1.0)
     wr = w * r
-    sigma2 = _edge_noise(wr, r, w, n_e, T)
+    sigma2, r_sum, r2 = _edge_noise(wr, r, w, n_e, T)
     moved = float(np.abs(P - P0).max() + np.abs(step).max())
-    return EdgePoseFit(x[:3].reshape(3, 1), x[3:].reshape(3, 1), used, float(np.sqrt((wr * r).sum() / max(n_pts, 1.0))),
-                       float(np.sqrt(sigma2 @ n_e / max(n_pts, 1.0))), moved, int(n_pts),
-                       P.reshape(-1, 4, 2), W, w, r, A, sigma2, n_e, Wwf)
+    return EdgePoseFit(x[:3].reshape(3, 1), x[3:].reshape(3, 1), used, float(np.sqrt(r2.sum() / n_pts)),
+                       float(np.sqrt(sigma2 @ n_e / n_pts)), moved, int(n_pts), P.reshape(-1, 4, 2), W, w, r_sum, A,
+                       sigma2, n_e, Wwf)
 
 
 def _linearised(q: np.ndarray, obj: np.ndarray, x: np.ndarray, K: np.ndarray,
@@ -250,49 +250,50 @@ def _moments(T: int) -> np.ndarray:
     return np.column_stack([B[:, 0] ** 2, B[:, 0] * B[:, 1], B[:, 1] ** 2])
 
 
-def _edge_noise(wr: np.ndarray, r: np.ndarray, w: np.ndarray, n_e: np.ndarray, T: int) -> np.ndarray:
+def _edge_noise(wr: np.ndarray, r: np.ndarray, w: np.ndarray, n_e: np.ndarray,
+                T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each edge's point noise (S,) px^2: the residuals' (S, T) scatter about their own best line along the edge
-    (2 dof taken), points weighted 0/1 by ``w`` (``wr`` = w r, ``n_e`` their count per edge)."""
+    (2 dof taken), points weighted 0/1 by ``w`` (``wr`` = w r, ``n_e`` their count per edge); also each edge's
+    residual sum and sum of squares."""
     M00, M01, M11 = (w @ _moments(T)).T
     m0, m1 = (wr @ _weights(T)).T
     fitted = (M11 * m0 * m0 - 2 * M01 * m0 * m1 + M00 * m1 * m1) / np.maximum(M00 * M11 - M01 * M01, 1e-12)
-    return np.maximum((wr * r) @ _ones(T) - fitted, 0.0) / np.maximum(n_e - 2, 1.0)
+    r2 = (wr * r) @ _ones(T)
+    return np.maximum(r2 - fitted, 0.0) / np.maximum(n_e - 2, 1.0), m0 + m1, r2
 
 
-def _covariance(W: np.ndarray, Ww: np.ndarray, w: np.ndarray, r: np.ndarray, A: np.ndarray, sigma2: np.ndarray,
-                n_e: np.ndarray, used: np.ndarray, shift_var: np.ndarray | None,
+def _covariance(W: np.ndarray, Ww: np.ndarray, w: np.ndarray, r_sum: np.ndarray, A: np.ndarray,
+                sigma2: np.ndarray, n_e: np.ndarray, used: np.ndarray, shift_var: np.ndarray | None,
                 line_prior: tuple[float, float] | None) -> EdgeCovariance:
     """A (W^T C W) A for the three error kinds' C (A = (W^T W)^-1); tau^2 from E[sum_e (sum_i r_i)^2 / n_e] =
     tr(E P C P) (E: each edge's mean projector, P = I - W A W^T) with the other two kinds known, pooled with
-    ``line_prior``.  Traces of products of symmetric 6 x 6 matrices as sums of their elementwise products."""
+    ``line_prior``; ``r_sum`` (S,) each edge's residual sum.  Traces of products of symmetric 6 x 6 matrices
+    as sums of their elementwise products."""
     S, T, _ = W.shape
-    n_safe = np.maximum(n_e, 1.0)
+    inv_n = 1 / np.maximum(n_e, 1.0)
     q = (w[:, None, :] @ W).reshape(S, 6)  # each edge's sum of rows
     Hn = (Ww * np.repeat(sigma2, T)[:, None]).T @ W.reshape(-1, 6)
-    qn = q / n_safe[:, None]
+    qn = q * inv_n[:, None]
     Qq, Qqn = q.T @ q, qn.T @ q
-    qA = q @ A
     AQqnA = A @ Qqn @ A
-    observed = float((((w * r) @ _ones(T)) ** 2) @ (1 / n_safe))
-    noise = float(sigma2 @ (n_e > 0) - 2 * (sigma2 @ ((qA * qn) @ _ONES6)) + (Hn * AQqnA).sum())
+    observed = float((r_sum * r_sum) @ inv_n)
+    noise = float(sigma2 @ (n_e > 0) - 2 * (((q @ A) * qn) @ _ONES6) @ sigma2 + (Hn * AQqnA).sum())
     coef = float(n_e.sum() - 2 * (A * Qq).sum() + (Qq * AQqnA).sum())
     C = Hn
     shift_part = 0.0
     if shift_var is not None:
         var = np.asarray(shift_var, dtype=np.float64) * used
-        Qm = q.reshape(-1, 4, 6).sum(axis=1)  # each marker's (M, 6)
-        Qd = (Qm * var[:, None]).T @ Qm
-        var_e = np.repeat(var, 4)
-        shift_part = float(var_e @ n_e - 2 * (((qA * np.repeat(Qm, 4, axis=0)) @ _ONES6) @ var_e)
-                           + (Qd * AQqnA).sum())
+        Qm = q.reshape(-1, 4, 6).sum(axis=1)  # each marker's (M, 6): its four edges move out together
+        Qmv = Qm * var[:, None]
+        Qd = Qmv.T @ Qm
+        # tr(E P C_d P) = sum_m var_m n_m - 2 sum_m var_m Q_m^T A Q_m + tr(A Q_d A Q_qn)
+        shift_part = float(var @ n_e.reshape(-1, 4).sum(axis=1) - 2 * (Qmv @ A * Qm).sum() + (Qd * AQqnA).sum())
         C = C + Qd
     excess = observed - noise - shift_part
     e_sum, c_sum = (excess, coef) if line_prior is None else (excess + line_prior[0], coef + line_prior[1])
     tau2 = max(e_sum / c_sum, 0.0) if c_sum > 0 else 0.0
     cov = A @ (C + tau2 * Qq) @ A
-    if not (np.isfinite(cov).all() and cov.diagonal().min() > 0):
-        cov = None
-    return EdgeCovariance(cov, tau2, excess, coef)
+    return EdgeCovariance(cov if cov.diagonal().min() > 0 else None, tau2, excess, coef)  # NaN fails too
 
 
 _ONES6 = np.ones(6)
