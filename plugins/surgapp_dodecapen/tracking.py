@@ -129,6 +129,7 @@ class PenTracker:
         self.roi_detector = _detector(d, refine, settings.roi_threshold_window, settings.roi_threshold_window,
                                       settings.roi_min_perimeter_rate)
         self._bits = np.array([marker_bits(d, m) for m in model.ids])  # by model row
+        self._ids = np.array(model.ids, dtype=int)
         self._cos_oblique = float(np.cos(np.radians(settings.max_oblique_deg)))
         self._radius = float(np.linalg.norm(model.corners.reshape(-1, 3), axis=1).max())  # of the markers, pen frame
         self.index = model.index()
@@ -248,7 +249,7 @@ class PenTracker:
         self._line = (d * self._line[0] + model_error.excess, d * self._line[1] + model_error.coefficient)
         cov = model_error.covariance
         corners = (fit.corners if self._dist_or_none is None else self._project(rows, fit))[fit.used]
-        ids = tuple(self.model.ids[k] for k in used)
+        ids = tuple(self._ids[used].tolist())
         tip, tip_cov, tip_cov_pose = self._tip(T, fit.rvec, cov, dR)
         return Track(T, cov, tip, tip_cov, ids, ids, corners, fit.rms_px, 0.0, None, False, "", True, tip_cov_pose)
 

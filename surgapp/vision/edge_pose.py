@@ -22,6 +22,7 @@ errors.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -186,15 +187,16 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
             e_rms = np.sqrt((w * r * r) @ _ones(T) / np.maximum(w @ _ones(T), 1.0))
             w = w * (np.abs(r) <= np.maximum(0.5, 4 * e_rms)[:, None])
         x -= dx
-        if np.abs(step).max() <= max_step_px:
+        last_step = float(np.abs(step).max())
+        if last_step <= max_step_px:
             break
-    if not np.isfinite(x).all() or x[5] <= 0:
+    if not (x[5] > 0 and math.isfinite(x @ x)):
         raise PnPError("edge pose fit diverged")
     n_e = w @ _ones(T)
     n_pts = max(float(n_e.sum()), 1.0)
     wr = w * r
     sigma2, r_sum, r2 = _edge_noise(wr, r, w, n_e, T)
-    moved = float(np.abs(P - P0).max() + np.abs(step).max())
+    moved = last_step if P is P0 else float(np.abs(P - P0).max()) + last_step
     return EdgePoseFit(x[:3].reshape(3, 1), x[3:].reshape(3, 1), used, float(np.sqrt(r2.sum() / n_pts)),
                        float(np.sqrt(sigma2 @ n_e / n_pts)), moved, int(n_pts), P.reshape(-1, 4, 2), W, w, r_sum, A,
                        sigma2, n_e, Wwf)
@@ -277,8 +279,8 @@ def _covariance(W: np.ndarray, Ww: np.ndarray, w: np.ndarray, r_sum: np.ndarray,
     Qq, Qqn = q.T @ q, qn.T @ q
     AQqnA = A @ Qqn @ A
     observed = float((r_sum * r_sum) @ inv_n)
-    noise = float(sigma2 @ (n_e > 0) - 2 * (((q @ A) * qn) @ _ONES6) @ sigma2 + (Hn * AQqnA).sum())
-    coef = float(n_e.sum() - 2 * (A * Qq).sum() + (Qq * AQqnA).sum())
+    noise = float(sigma2 @ (n_e > 0) - 2 * (((q @ A) * qn) @ _ONES6) @ sigma2 + np.vdot(Hn, AQqnA))
+    coef = float(n_e.sum() - 2 * np.vdot(A, Qq) + np.vdot(Qq, AQqnA))
     C = Hn
     shift_part = 0.0
     if shift_var is not None:
@@ -287,7 +289,7 @@ def _covariance(W: np.ndarray, Ww: np.ndarray, w: np.ndarray, r_sum: np.ndarray,
         Qmv = Qm * var[:, None]
         Qd = Qmv.T @ Qm
         # tr(E P C_d P) = sum_m var_m n_m - 2 sum_m var_m Q_m^T A Q_m + tr(A Q_d A Q_qn)
-        shift_part = float(var @ n_e.reshape(-1, 4).sum(axis=1) - 2 * (Qmv @ A * Qm).sum() + (Qd * AQqnA).sum())
+        shift_part = float(var @ n_e.reshape(-1, 4).sum(axis=1) - 2 * np.vdot(Qmv @ A, Qm) + np.vdot(Qd, AQqnA))
         C = C + Qd
     excess = observed - noise - shift_part
     e_sum, c_sum = (excess, coef) if line_prior is None else (excess + line_prior[0], coef + line_prior[1])
