@@ -4,12 +4,14 @@ function, 3x3 rays per pixel), its plane turned 78 degrees from facing the camer
 axis ratio 0.2).  From a prediction 1.5 mm / 3 deg off, the MAP fit must find the normal (the plane through
 the camera and the band: well determined) within a fraction of a degree and the depth (weak: the wire's
 width) within its own stated sigma; the covariance must say that the depth is the weak direction.  The
-tracks' measurement noise built from that covariance must be what the pose filter reads back."""
+tracks' measurement noise built from that covariance must be what the pose filter reads back; the tracker
+must pose a needle turning edge-on from its track and count those frames apart."""
 
 from __future__ import annotations
 
 import functools
 import math
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -24,7 +26,9 @@ from surgapp_needle_ar.continuity import Prediction, PoseTrack
 from surgapp_needle_ar.edge_on import edge_on_pose, unoccluded
 from surgapp_needle_ar.edges import region_edge_image
 from surgapp_needle_ar.ellipse import Lens
+from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.segmentation import Thresholds, segment
+from surgapp_needle_ar.tracking import NeedleTracker
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 SIZE = (800, 600)
@@ -43,7 +47,7 @@ def _truth(tilt_deg: float = 78.0) -> np.ndarray:
     return T
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=16)
 def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
     """The ray-cast BGR image of the arc at ``_truth(tilt_deg)`` (read-only): each pixel's coverage from
     ss x ss rays over a plain tissue colour, one grey level of seeded noise; rays only near the arc."""
@@ -54,7 +58,7 @@ def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
     px = arc @ K.T
     px = px[:, :2] / px[:, 2:]
     band = np.zeros((SIZE[1], SIZE[0]), np.uint8)
-    cv2.polylines(band, [np.round(px * 4).astype(np.int32)], False, 1, int(4 * (K[0, 0] * 2 * RHO / t[2] + 10)),
+    cv2.polylines(band, [np.round(px * 4).astype(np.int32)], False, 1, int(4 * (K[0, 0] * 2 * RHO / t[2] + 6)),
                   shift=2)
     ys, xs = np.nonzero(band)
     sub = (np.arange(ss) + 0.5) / ss - 0.5
@@ -62,18 +66,25 @@ def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
     Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
     d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o, dn = -t @ R, d @ R  # the camera centre and the rays in the needle frame
-    s = np.full(X.shape, np.linalg.norm(t) - RADIUS - 2 * RHO)
+    o, dn = -t @ R, d.reshape(-1, 3) @ R  # the camera centre and the rays in the needle frame
+    s = np.full(len(dn), np.linalg.norm(t) - RADIUS - 2 * RHO)
+    far = np.linalg.norm(t) + RADIUS + 2 * RHO
     ends = np.array([[RADIUS, 0.0, 0.0], [-RADIUS, 0.0, 0.0]])
+    hit = np.zeros(len(dn), bool)
+    live = np.arange(len(dn))
     for _ in range(300):  # sphere tracing the distance to the arc (a torus between the ends, spheres beyond);
         # grazing rays converge slowly: after 80 steps some still missed, the wire looked thinner (0.2-0.6 mm farther)
-        p = o + s[..., None] * dn
-        on_arc = np.arctan2(p[..., 1], p[..., 0]) >= 0
-        ring = np.hypot(np.hypot(p[..., 0], p[..., 1]) - RADIUS, p[..., 2])
-        cap = np.min(np.linalg.norm(p[..., None, :] - ends, axis=-1), axis=-1)
+        p = o + s[live, None] * dn[live]
+        on_arc = np.arctan2(p[:, 1], p[:, 0]) >= 0
+        ring = np.hypot(np.hypot(p[:, 0], p[:, 1]) - RADIUS, p[:, 2])
+        cap = np.min(np.linalg.norm(p[:, None, :] - ends, axis=-1), axis=-1)
         dist = np.where(on_arc, ring, cap) - RHO
-        s = s + np.maximum(dist, 0.0)
-    cover = (dist < 1e-8).mean(axis=(1, 2))
+        hit[live[dist < 1e-8]] = True
+        s[live] += np.maximum(dist, 0.0)
+        live = live[(dist >= 1e-8) & (s[live] < far)]
+        if not len(live):
+            break
+    cover = hit.reshape(X.shape).mean(axis=(1, 2))
     img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
     img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
     img += np.random.default_rng(5).normal(scale=1.0, size=img.shape)
@@ -119,6 +130,32 @@ def test_an_edge_on_needle_gets_its_normal_and_its_depth_within_the_stated_sigma
     assert abs(V[:, -1] @ ray) > 0.9 and eo.sigma_depth_m > 3 * math.sqrt(w[0])
     # better than the prediction it started from
     assert np.linalg.norm(d) < np.linalg.norm(prior.pose.center - T[:3, 3])
+
+
+def test_the_tracker_poses_the_needle_turning_edge_on_and_counts_it_apart():
+    """The needle turning from 60 to 86 deg away from facing the camera, 2 deg a frame: the whole arcs are
+    tracked, the last frames (axis ratio 0.13-0.12: the degenerate state) are posed by the edge-on fit from the
+    track, flagged ``edge_on`` with a covariance, within 1 mm / 0.5 deg of the truth (measured 0.58 and 0.15
+    mm, 0.26 and 0.03 deg; a track started at 50 or 56 deg: 0.25-0.72 mm), and counted apart by
+    ``Evaluation`` (edge_on_pct; accuracy.edge_on)."""
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+    ev = Evaluation()
+    results = []
+    for k, tilt in enumerate(range(60, 87, 2)):
+        T = _truth(float(tilt))
+        r = tracker.process(np.ascontiguousarray(_image(float(tilt))), stamp=k / 30)
+        ev.add(sequence="free", frame=k, stamp=k / 30, method="ours", result=r,
+               truth=SimpleNamespace(T_cam_needle=T, visible_fraction=1.0))
+        results.append((r, T))
+    assert all(r.pose is not None and not r.edge_on for r, _ in results[:5])
+    edge_on = [(r, T) for r, T in results if r.edge_on and r.pose is not None]
+    assert len(edge_on) >= 2
+    for r, T in edge_on:
+        assert r.covariance is not None and r.covariance.shape == (5, 5) and not r.predicted
+        assert np.linalg.norm(r.pose.center - T[:3, 3]) < 1e-3 and normal_angle(r.pose.normal, T[:3, 2]) < math.radians(0.5)
+    tk = ev.tracking("ours", "free")
+    assert math.isclose(tk["edge_on_pct"], 100 * len(edge_on) / len(results))
+    assert ev.accuracy("ours", "free")["edge_on"]["frames"] == len(edge_on)
 
 
 def test_a_guess_is_refused_where_the_band_is_not_on_the_predicted_circle():
