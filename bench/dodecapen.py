@@ -25,7 +25,8 @@ the true intrinsics (so only tracking differs):
 Prints each method's median time per frame (wall, and the thread's CPU time: under load the wall time
 mostly measures the other processes), mean translation / rotation error against the simulator's truth
 and the share of frames tracked, with ours' ratios to the others, and how well ours' per-pose tip
-covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``); ``--json PATH`` writes
+covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``) and which path each of
+ours' frames took with its CPU time (``paths``: followed without detection, region, fallback, full); ``--json PATH`` writes
 ``{"ours": {"ms_median", "cpu_ms_median", "trans_mm_mean", "rot_deg_mean", "tracked_pct"}, "opencv": {...},
 "sksurgery": {...}}``.
 """
@@ -209,7 +210,7 @@ def measure(method, frames: list) -> dict:
     """Wall time per frame (the figure the targets name) and the thread's CPU time (what a loaded machine
     distorts least), errors against the truth, frames tracked."""
     times, cpu, trans, rot, tracked, last = [], [], [], [], 0, None
-    axis, ellipsoid = [], []
+    axis, ellipsoid, paths = [], [], {}
     for capture, _, img, T_true in frames:
         if capture != last:
             method.reset()
@@ -218,6 +219,8 @@ def measure(method, frames: list) -> dict:
         T = method(img)
         times.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
+        if getattr(method, "last", None) is not None:  # ours: which path the frame took, and its CPU time
+            paths.setdefault(_path(method.last), []).append(cpu[-1])
         if T is not None:
             e = pose_error(T, T_true)
             tracked += 1
@@ -233,11 +236,24 @@ def measure(method, frames: list) -> dict:
         coverage = {"tip_within_sigma_pct": [round(100 * float(np.mean(a <= k)), 1) for k in (1, 2, 3)],
                     "tip_within_ellipsoid_pct": [round(100 * float(np.mean(m <= q)), 1)
                                                  for q in CHI2_3.values()]}
+    if paths:
+        coverage["paths"] = {k: {"frames": len(v), "cpu_ms_median": round(1000 * float(np.median(v)), 3)}
+                             for k, v in sorted(paths.items())}
     return coverage | {"ms_median": round(1000 * float(np.median(times)), 3),
             "cpu_ms_median": round(1000 * float(np.median(cpu)), 3),
             "trans_mm_mean": round(float(np.mean(trans)), 4) if trans else None,
             "rot_deg_mean": round(float(np.mean(rot)), 4) if rot else None,
             "tracked_pct": round(100 * tracked / len(frames), 2)}
+
+
+def _path(track) -> str:
+    """followed (no detection), region (detection around the last projection), fallback (the region missed: full
+    frame too), full (no previous pose), lost."""
+    if track.predicted:
+        return "followed"
+    if not track.found:
+        return "lost"
+    return "fallback" if track.fallback else ("full" if track.roi is None else "region")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['trans_mm_mean'] / ours['trans_mm_mean']:.1f}x lower translation error, "
                   f"{r['rot_deg_mean'] / ours['rot_deg_mean']:.1f}x lower rotation error")
     print("targets: ours <= 2.5 ms median, <= 0.2 mm / 0.2 deg; vs sksurgery >= 5x faster, >= 10x / 2.5x lower")
+    if "paths" in ours:
+        print("ours per path (frames, median thread CPU ms): " + ", ".join(
+            f"{k} {v['frames']} at {v['cpu_ms_median']:.2f}" for k, v in ours["paths"].items()))
     if "tip_within_sigma_pct" in ours:
         print(f"ours' tip covariance: per-axis tip errors within 1/2/3 sigma {ours['tip_within_sigma_pct']} %, "
               f"in the 1/2/3-sigma ellipsoids {ours['tip_within_ellipsoid_pct']} % (normal: 68.3 / 95.4 / 99.7)")
