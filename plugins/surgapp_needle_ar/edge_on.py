@@ -137,7 +137,7 @@ class Band:
     def distance(self, q: np.ndarray) -> np.ndarray:
         """The distance (px) from each image point (M, 2) to the mask (inf outside the map)."""
         finite = np.isfinite(q).all(axis=1)
-        q = np.where(finite[:, None], q, -1e6)
+        q = np.clip(np.where(finite[:, None], q, -1e6), -1e6, 1e6)  # behind the camera / far off: off the map
         ix, iy = np.round(q[:, 0]).astype(int) - self.x0, np.round(q[:, 1]).astype(int) - self.y0
         inside = finite & (ix >= 0) & (iy >= 0) & (ix < self.dist.shape[1]) & (iy < self.dist.shape[0])
         out = np.full(len(q), np.inf)
