@@ -185,7 +185,9 @@ class Procedure:
 
     def _track(self, model: PenModel) -> list[evaluation.Capture]:
         c = self.config
-        tracker = PenTracker(model, self.K, self.dist, self._tracker_settings())
+        std = getattr(getattr(self.camera, "calibration", None), "std_intrinsics", None)
+        tracker = PenTracker(model, self.K, self.dist, self._tracker_settings(),
+                             None if std is None else np.array([std["fx"], std["fy"], std["cx"], std["cy"]]))
         kf = PoseKalmanFilter(max_predict_s=c["max_predict_s"])
         self.instrument = InstrumentSettings(incision=tuple(c["incision"]), offset=tuple(c["tool_offset"]),
                                              scale=c["tool_scale"], shaft_length=c["shaft_length_m"],

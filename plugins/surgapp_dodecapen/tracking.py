@@ -118,8 +118,13 @@ class Track:
 class PenTracker:
     """Tracks one pen model in a stream of images from one calibrated camera."""
 
-    def __init__(self, model: PenModel, K: np.ndarray, dist: np.ndarray, settings: TrackerSettings = TrackerSettings()):
+    def __init__(self, model: PenModel, K: np.ndarray, dist: np.ndarray, settings: TrackerSettings = TrackerSettings(),
+                 intrinsics_std: np.ndarray | None = None):
+        """``intrinsics_std``: the calibration's standard deviations of fx, fy, cx, cy (px), carried into each
+        pose's tip covariance (``Track.tip_covariance``; ``Track.covariance`` and ``tip_covariance_pose`` are the
+        pose's alone: an error every frame of the camera shares)."""
         self.model, self.settings = model, settings
+        self._k_var = None if intrinsics_std is None else np.asarray(intrinsics_std, dtype=np.float64).ravel() ** 2
         self.K, self.dist = np.asarray(K, dtype=float), np.asarray(dist, dtype=float).ravel()
         self._dist_or_none = self.dist if np.any(self.dist != 0) else None  # the edge fit skips undistortion
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, model.dictionary))
@@ -250,21 +255,24 @@ class PenTracker:
         cov = model_error.covariance
         corners = (fit.corners if self._dist_or_none is None else self._project(rows, fit))[fit.used]
         ids = tuple(self._ids[used].tolist())
-        tip, tip_cov, tip_cov_pose = self._tip(T, fit.rvec, cov, dR)
+        cov_k = None if self._k_var is None or cov is None else fit.intrinsics_covariance(self._k_var)
+        tip, tip_cov, tip_cov_pose = self._tip(T, fit.rvec, cov, dR, cov_k)
         return Track(T, cov, tip, tip_cov, ids, ids, corners, fit.rms_px, 0.0, None, False, "", True, tip_cov_pose)
 
-    def _tip(self, T: np.ndarray, rvec: np.ndarray, cov: np.ndarray | None,
-             dR: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-        """The tip in the camera frame, its covariance (the pose's plus the tip calibration's) and the pose's share."""
+    def _tip(self, T: np.ndarray, rvec: np.ndarray, cov: np.ndarray | None, dR: np.ndarray | None,
+             cov_k: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """The tip in the camera frame, its covariance (the pose's, plus the intrinsics' ``cov_k`` and the tip
+        calibration's when known) and the pose's share."""
         if self.model.tip is None:
             return None, None, None
         tip = T[:3, :3] @ self.model.tip + T[:3, 3]
         if cov is None:
             return tip, None, None
         pose = point_covariance(rvec, self.model.tip, cov, dR)
-        if self.tip_cov_pen is None:
-            return tip, pose, pose
-        return tip, pose + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T, pose
+        full = pose if cov_k is None else pose + point_covariance(rvec, self.model.tip, cov_k, dR)
+        if self.tip_cov_pen is not None:
+            full = full + T[:3, :3] @ self.tip_cov_pen @ T[:3, :3].T
+        return tip, full, pose
 
     def _project(self, rows: np.ndarray, fit) -> np.ndarray:
         """The corners (M, 4, 2) of model rows ``rows`` in the image (through the lens) at the fit's pose."""
@@ -420,11 +428,11 @@ class PenTracker:
         ``modelled_pose_covariance``; otherwise ``sigma^2 A`` with ``sigma_px`` or sigma from the residuals
         (``pose_covariance``'s model: independent corners)."""
         obj, img = np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
-        proj, J = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
-        r, J = proj.reshape(-1) - img.reshape(-1), J[:, :6]
+        proj, J_all = cv2.projectPoints(obj, rvec, T[:3, 3].copy(), self.K, self.dist)
+        r, J = proj.reshape(-1) - img.reshape(-1), J_all[:, :6]
         r2 = float(r @ r)
         rms = float(np.sqrt(r2 / len(obj)))
-        cov = None
+        cov = cov_k = None
         if len(obj) >= 4:
             ok, A = cv2.invert(J.T @ J, flags=cv2.DECOMP_CHOLESKY)
             if not ok:
@@ -438,7 +446,10 @@ class PenTracker:
                 cov = sigma ** 2 * A
             if cov is not None and not (np.isfinite(cov.sum()) and cov.diagonal().min() > 0):
                 cov = None  # the points do not constrain all six parameters
-        tip, tip_cov, tip_cov_pose = self._tip(T, rvec, cov, None)
+            if cov is not None and self._k_var is not None:  # the pose's sensitivity to the intrinsics
+                B = A @ (J.T @ J_all[:, 6:10])
+                cov_k = (B * self._k_var) @ B.T
+        tip, tip_cov, tip_cov_pose = self._tip(T, rvec, cov, None, cov_k)
         return Track(T, cov, tip, tip_cov, tuple(used), tuple(ids), c, rms, 0.0, roi, fallback, "", False,
                      tip_cov_pose)
 

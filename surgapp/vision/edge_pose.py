@@ -88,6 +88,7 @@ class EdgePoseFit:
     _sigma2: np.ndarray  # (S,) each edge's point noise, px^2
     _n: np.ndarray  # (S,) points used per edge
     _Ww: np.ndarray  # (S T, 6) the rows of the points used (others 0)
+    _Jn: tuple  # the last evaluation's corner Jacobian (cv2.projectPoints) and edge normals
 
     def covariance(self, shift_var: np.ndarray | None = None,
                    line_prior: tuple[float, float] | None = None) -> EdgeCovariance:
@@ -98,6 +99,17 @@ class EdgePoseFit:
         pose's) from theirs too: one frame's few edges leave a handful of degrees of freedom for it."""
         return _covariance(self._W, self._Ww, self._w, self._r_sum, self._A, self._sigma2, self._n, self.used,
                            shift_var, line_prior)
+
+
+    def intrinsics_covariance(self, variance: np.ndarray) -> np.ndarray:
+        """The pose's 6x6 covariance from errors of the intrinsics fx, fy, cx, cy (``variance`` (4,) px^2, e.g. a
+        calibration's std_intrinsics squared; independent): the fit's sensitivity -A W^T W_k to them (W_k the
+        points' rows on cv2.projectPoints' intrinsics columns).  An error shared by every frame of a camera,
+        kept apart from ``covariance`` (a filter must not average it away)."""
+        J, n = self._Jn
+        S, T = self._w.shape
+        B = self._A @ (self._Ww.T @ _rows(J, n, _ends(S // 4), T, slice(6, 10)).reshape(-1, 4))
+        return (B * np.asarray(variance, dtype=np.float64)) @ B.T
 
 
 @dataclass(frozen=True)
@@ -141,7 +153,8 @@ def sample_edges(image: np.ndarray, corners: np.ndarray, rvec: np.ndarray, tvec:
     if lens:
         points = cv2.undistortPoints(points.reshape(-1, 1, 2), K, dist, P=K).reshape(4 * M, samples, 2)
     else:  # the fit's first linearisation is this projection's: the points' distances are the offsets
-        first = (v, _rows(J, normal.view(np.float64), ends, samples), P)
+        n = normal.view(np.float64)
+        first = (v, _rows(J, n, ends, samples), P, J, n)
     used = ((ok @ _ones(samples) >= min_points) & (length >= 8)).reshape(M, 4).all(axis=1)
     return EdgeSamples(x0, points, ok, used, obj, K, P, first)
 
@@ -168,7 +181,7 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
     x = sm.x0.copy()
     P0 = None
     for k in range(2):
-        r0, W, P = sm.first if k == 0 and sm.first is not None else _linearised(sm.points, sm.obj, x, sm.K, T)
+        r0, W, P, J, n = sm.first if k == 0 and sm.first is not None else _linearised(sm.points, sm.obj, x, sm.K, T)
         if shift_e is not None:
             r0 = r0 + shift_e
         P0 = P if P0 is None else P0
@@ -199,29 +212,30 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
     moved = last_step if P is P0 else float(np.abs(P - P0).max()) + last_step
     return EdgePoseFit(x[:3].reshape(3, 1), x[3:].reshape(3, 1), used, float(np.sqrt(r2.sum() / n_pts)),
                        float(np.sqrt(sigma2 @ n_e / n_pts)), moved, int(n_pts), P.reshape(-1, 4, 2), W, w, r_sum, A,
-                       sigma2, n_e, Wwf)
+                       sigma2, n_e, Wwf, (J, n))
 
 
-def _linearised(q: np.ndarray, obj: np.ndarray, x: np.ndarray, K: np.ndarray,
-                T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _linearised(q: np.ndarray, obj: np.ndarray, x: np.ndarray, K: np.ndarray, T: int) -> tuple:
     """Each point's signed distance (S, T) px to the line through its edge's projected corners at pose x
     (positive: outside the marker), its Jacobian row (S, T, 6) (the distance's derivative: minus the edge's
-    outward normal on (1 - s) dP_start/dx + s dP_end/dx, s where the point sits along the edge) and the
-    projected corners (4 M, 2)."""
+    outward normal on (1 - s) dP_start/dx + s dP_end/dx, s where the point sits along the edge), the
+    projected corners (4 M, 2), their cv2.projectPoints Jacobian and the edges' normals (S, 2)."""
     p, J = cv2.projectPoints(obj, x[:3], x[3:], K, None)
     P = p.reshape(-1, 2)
     ends = _ends(len(P) // 4)
     d = P[ends[:, 1]] - P
     n = d[:, ::-1] * _FLIP / np.sqrt((d * d) @ _ONES2)[:, None]  # outward: d turned -90 deg (y down)
     r = ((q - P[:, None, :]) * n[:, None, :]) @ _ONES2
-    return r, _rows(J, n, ends, T), P
+    return r, _rows(J, n, ends, T), P, J, n
 
 
-def _rows(J: np.ndarray, n: np.ndarray, ends: np.ndarray, T: int) -> np.ndarray:
-    """The points' Jacobian rows (S, T, 6) from cv2.projectPoints' Jacobian J (2 x 4 M, >= 6) of the corners and
-    the edges' outward unit normals n (S, 2): minus n^T ((1 - s) dP_start/dx + s dP_end/dx)."""
-    AB = n[:, None, None, :] @ J[:, :6].reshape(-1, 2, 6)[ends]  # (S, 2, 1, 6): n^T dP/dx at both ends
-    return _minus_weights(T) @ AB.reshape(-1, 2, 6)
+def _rows(J: np.ndarray, n: np.ndarray, ends: np.ndarray, T: int, cols: slice = slice(0, 6)) -> np.ndarray:
+    """The points' Jacobian rows (S, T, k) from cv2.projectPoints' Jacobian J (2 x 4 M, >= 6) of the corners and
+    the edges' outward unit normals n (S, 2): minus n^T ((1 - s) dP_start/dx + s dP_end/dx), x J's columns
+    ``cols`` (the pose's; 6:10 the intrinsics fx, fy, cx, cy)."""
+    k = cols.stop - cols.start
+    AB = n[:, None, None, :] @ J[:, cols].reshape(-1, 2, k)[ends]  # (S, 2, 1, k): n^T dP/dx at both ends
+    return _minus_weights(T) @ AB.reshape(-1, 2, k)
 
 
 @functools.lru_cache(maxsize=16)

@@ -113,3 +113,26 @@ def test_covariance_predicts_the_scatter_of_poses_fitted_to_its_own_error_model(
         assert abs(np.sqrt(np.mean(taus[20:])) - tau) < 0.02, (tau, np.sqrt(np.mean(taus[20:])))
         assert 5.0 < m2.mean() < 7.2, (sigma, tau, m2.mean())  # measured 6.0 and 6.5
         assert 0.58 < np.mean(m2 <= 7.04) < 0.76, (sigma, tau, np.mean(m2 <= 7.04))  # 68 and 63 %
+
+
+def test_intrinsics_covariance_predicts_the_poses_of_a_miscalibrated_camera():
+    """Exact edge points fitted through intrinsics drawn about the true ones with known standard deviations:
+    the poses' scatter against ``intrinsics_covariance`` of those deviations (depth and rotation chiefly)."""
+    import dataclasses
+    model = _model()
+    T = _pose(0.3, 2)
+    rows = _facing(model, T)
+    r_true, t_true = rvec_tvec_from_T(T)
+    std = np.array([1.5, 1.5, 2.0, 2.0])  # fx, fy, cx, cy (px)
+    rng = np.random.default_rng(11)
+    errors, predicted = [], []
+    for _ in range(300):
+        samples = _drawn_samples(model, rows, T, rng, 0.0, 0.0)
+        Kd = K.copy()
+        Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2] = K[0, 0] + rng.normal(0, std[0]), K[1, 1] + rng.normal(0, std[1]), \
+            K[0, 2] + rng.normal(0, std[2]), K[1, 2] + rng.normal(0, std[3])
+        fit = fit_pose_on_edges(dataclasses.replace(samples, K=Kd))
+        errors.append(np.concatenate([fit.rvec.ravel() - r_true, fit.tvec.ravel() - t_true]))
+        predicted.append(np.diag(fit.intrinsics_covariance(std ** 2)))
+    ratio = np.var(np.array(errors), axis=0) / np.mean(predicted, axis=0)
+    assert np.all((ratio > 0.75) & (ratio < 1.33)), ratio
