@@ -5,7 +5,8 @@
 One thread (``cv2.setNumThreads(1)``), 800 x 600 frames rendered by the needle-sim session's world (the sim
 endoscope, the needle over the organ), every 4th frame of the free-motion sequence.  Per method: the median
 time per frame with the search window (tracking state carried frame to frame) and on the full frame (no
-window), wall clock and the thread's CPU time (what a loaded machine still measures).  Anchor, in the same run: what a user writes first with OpenCV alone on the full frame (HSV
+window), wall clock, the thread's CPU time (what a loaded machine still measures) and each frame's best wall
+time over the repeats (the median of those: near the quiet machine's figure when others load it).  Anchor, in the same run: what a user writes first with OpenCV alone on the full frame (HSV
 ``inRange``, ``connectedComponentsWithStats``, ``fitEllipseDirect`` on every green pixel).  The navigation aid:
 ``vtkCutter`` plane cut + the ``vtkOBBTree`` visibility filter on a 1,000-face organ mesh (the paper's
 500-1000), anchor the cut alone.  Targets (issue 16): <= 4 ms with the window, <= 15 ms full frame, <= 5 ms
@@ -56,9 +57,10 @@ def frames(n: int, step: int = STEP):
         world.close()
 
 
-def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple[float, float]:
+def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple[float, ...]:
     """Median ms per frame with the search window (in sequence) and on the full frame (wall clock, then the
-    thread's CPU time); ``steps`` collects the windowed frames' per-step wall times (ms) by step name."""
+    thread's CPU time, then each frame's best wall time over the repeats: what a busy machine's quiet moments
+    show); ``steps`` collects the windowed frames' per-step wall times (ms) by step name."""
     from surgapp_needle_ar.disambiguation import NeedleGeometry
     from surgapp_needle_ar.segmentation import Thresholds
     from surgapp_needle_ar.tracking import NeedleTracker
@@ -82,7 +84,8 @@ def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = 
             fresh.process(img, window=(0, 0, *size), update=False)
             full.append(time.perf_counter() - t0)
             full_cpu.append(time.thread_time() - c0)
-    return tuple(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu))
+    best = [1e3 * statistics.median(np.min(np.reshape(v, (repeats, len(images))), axis=0)) for v in (windowed, full)]
+    return (*(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu)), *best)
 
 
 def time_anchor(images, repeats: int) -> float:
@@ -144,11 +147,12 @@ def main() -> None:
     print(f"needle_ar, {len(images)} frames 800x600, one thread, load average {load:.2f}")
     for method in ("paper", "ours"):
         steps: dict[str, list[float]] = {}
-        w, f, wc, fc = time_tracking(method, images, lens, args.repeats, steps)
+        w, f, wc, fc, wb, fb = time_tracking(method, images, lens, args.repeats, steps)
         out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc,
+                       "ms_window_best_of_repeats": wb, "ms_full_best_of_repeats": fb,
                        "ms_steps_window_median": {k: statistics.median(v) for k, v in steps.items()}}
         print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15); "
-              f"thread CPU {wc:.2f} / {fc:.2f} ms")
+              f"thread CPU {wc:.2f} / {fc:.2f} ms; each frame's best of the repeats {wb:.2f} / {fb:.2f} ms")
         print("         steps with the window, median wall ms where run: " + ", ".join(
             f"{k} {statistics.median(v):.2f} ({len(v)} frames)" for k, v in steps.items()))
     a = time_anchor(images, args.repeats)
