@@ -1,6 +1,6 @@
 """DodecaPen tracking: ours against plain OpenCV and scikit-surgeryarucotracker on the same rendered frames.
 
-    python bench/dodecapen.py [--frames 10] [--captures 2] [--json PATH] [--seed 0]
+    python bench/dodecapen.py [--frames 10] [--captures 2] [--json PATH] [--seed 0] [--repeat 1] [--interleave]
 
 Renders 1280x720 frames of the simulated pen (22 mm dodecahedron, 20 mm DICT_4X4_50 markers, sensor noise
 1.5 grey levels, 1 px motion blur) under scripted hand motions at 0.15, 0.20, ..., 0.50 m, then tracks
@@ -22,8 +22,10 @@ the true intrinsics (so only tracking differs):
   ``imshowtk``: the shims below restore them for this benchmark only (install it with
   ``pip install --no-deps scikit-surgeryarucotracker``, the ``bench`` extra).
 
-Prints each method's median time per frame (wall, and the thread's CPU time: under load the wall time
-mostly measures the other processes), mean translation / rotation error against the simulator's truth
+Each method runs through all the frames on its own; ``--interleave`` makes them take turns on each frame (their
+order rotating: the load of other processes falls on all alike, and each finds the CPU caches as the others
+left them); ``--repeat N`` passes over the frames N times and keeps each frame's least time.  Prints each method's median
+time per frame (wall, and the thread's CPU time: under load the wall time mostly measures the other processes), mean translation / rotation error against the simulator's truth
 and the share of frames tracked, with ours' ratios to the others, and how well ours' per-pose tip
 covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``) and which path each of
 ours' frames took with its CPU time (``paths``: followed without detection, region, fallback, full); ``--json PATH`` writes
@@ -206,44 +208,80 @@ class SkSurgery:
 
 # ---------------------------------------------------------------------------------------------- run
 
-def measure(method, frames: list) -> dict:
-    """Wall time per frame (the figure the targets name) and the thread's CPU time (what a loaded machine
-    distorts least), errors against the truth, frames tracked."""
-    times, cpu, trans, rot, tracked, last = [], [], [], [], 0, None
-    axis, ellipsoid, paths = [], [], {}
-    for capture, _, img, T_true in frames:
-        if capture != last:
-            method.reset()
-            last = capture
-        t0, c0 = time.perf_counter(), time.thread_time()
-        T = method(img)
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-        if getattr(method, "last", None) is not None:  # ours: which path the frame took, and its CPU time
-            paths.setdefault(_path(method.last), []).append(cpu[-1])
+class _Record:
+    """One method's figures over the frames: per frame the least wall and thread-CPU time over the passes, and
+    the first pass's errors, coverage and paths (the passes give the same poses: each capture starts afresh)."""
+
+    def __init__(self, n: int) -> None:
+        self.times, self.cpu = np.full(n, np.inf), np.full(n, np.inf)
+        self.trans, self.rot, self.tracked = [], [], 0
+        self.axis, self.ellipsoid, self.paths = [], [], {}
+
+    def add(self, method, k: int, first: bool, T, T_true, wall: float, cpu: float) -> None:
+        self.times[k], self.cpu[k] = min(self.times[k], wall), min(self.cpu[k], cpu)
+        if not first:
+            return
+        if getattr(method, "last", None) is not None:  # ours: which path the frame took
+            self.paths.setdefault(_path(method.last), []).append(k)
         if T is not None:
             e = pose_error(T, T_true)
-            tracked += 1
-            trans.append(e.translation_mm)
-            rot.append(e.rotation_deg)
+            self.tracked += 1
+            self.trans.append(e.translation_mm)
+            self.rot.append(e.rotation_deg)
             sig = method.tip_error_sigmas(T_true) if hasattr(method, "tip_error_sigmas") else None
             if sig is not None:
-                axis += list(sig[0])
-                ellipsoid.append(sig[1])
-    coverage = {}
-    if axis:  # how often the tip error is within k predicted sigma (normal: 68.3 / 95.4 / 99.7 %)
-        a, m = np.array(axis), np.array(ellipsoid)
-        coverage = {"tip_within_sigma_pct": [round(100 * float(np.mean(a <= k)), 1) for k in (1, 2, 3)],
-                    "tip_within_ellipsoid_pct": [round(100 * float(np.mean(m <= q)), 1)
-                                                 for q in CHI2_3.values()]}
-    if paths:
-        coverage["paths"] = {k: {"frames": len(v), "cpu_ms_median": round(1000 * float(np.median(v)), 3)}
-                             for k, v in sorted(paths.items())}
-    return coverage | {"ms_median": round(1000 * float(np.median(times)), 3),
-            "cpu_ms_median": round(1000 * float(np.median(cpu)), 3),
-            "trans_mm_mean": round(float(np.mean(trans)), 4) if trans else None,
-            "rot_deg_mean": round(float(np.mean(rot)), 4) if rot else None,
-            "tracked_pct": round(100 * tracked / len(frames), 2)}
+                self.axis += list(sig[0])
+                self.ellipsoid.append(sig[1])
+
+    def figures(self) -> dict:
+        out = {}
+        if self.axis:  # how often the tip error is within k predicted sigma (normal: 68.3 / 95.4 / 99.7 %)
+            a, m = np.array(self.axis), np.array(self.ellipsoid)
+            out = {"tip_within_sigma_pct": [round(100 * float(np.mean(a <= k)), 1) for k in (1, 2, 3)],
+                   "tip_within_ellipsoid_pct": [round(100 * float(np.mean(m <= q)), 1) for q in CHI2_3.values()]}
+        if self.paths:
+            out["paths"] = {k: {"frames": len(v), "cpu_ms_median": round(1000 * float(np.median(self.cpu[v])), 3)}
+                            for k, v in sorted(self.paths.items())}
+        return out | {"ms_median": round(1000 * float(np.median(self.times)), 3),
+                      "cpu_ms_median": round(1000 * float(np.median(self.cpu)), 3),
+                      "trans_mm_mean": round(float(np.mean(self.trans)), 4) if self.trans else None,
+                      "rot_deg_mean": round(float(np.mean(self.rot)), 4) if self.rot else None,
+                      "tracked_pct": round(100 * self.tracked / len(self.times), 2)}
+
+
+def measure(methods: list, frames: list, repeat: int = 1, interleave: bool = False) -> dict:
+    """Each method's wall time per frame (the figure the targets name) and thread CPU time (what a loaded
+    machine distorts least), errors against the truth, frames tracked.  Each method runs through all the frames
+    on its own (its working set stays in the CPU's caches from frame to frame, as in any one-method loop); with
+    ``interleave`` the methods take turns on each frame instead (their order rotating), so a burst of load falls
+    on all alike and each one finds the caches as the others left them (closer to a tracker inside an
+    application that does other work between frames).  With ``repeat`` > 1 all frames are passed again and
+    each frame's least time kept."""
+    records = {m.name: _Record(len(frames)) for m in methods}
+
+    def one(m, k: int, rep: int) -> None:
+        _, _, img, T_true = frames[k]
+        t0, c0 = time.perf_counter(), time.thread_time()
+        T = m(img)
+        records[m.name].add(m, k, rep == 0, T, T_true, time.perf_counter() - t0, time.thread_time() - c0)
+
+    def starts(k: int) -> bool:
+        return k == 0 or frames[k][0] != frames[k - 1][0]
+
+    for rep in range(repeat):
+        if interleave:
+            for k in range(len(frames)):
+                for m in methods[k % len(methods):] + methods[:k % len(methods)]:
+                    if starts(k):
+                        m.reset()
+                    one(m, k, rep)
+        else:
+            for m in methods:
+                for k in range(len(frames)):
+                    if starts(k):
+                        m.reset()
+                    one(m, k, rep)
+    return {name: r.figures() for name, r in records.items()}
 
 
 def _path(track) -> str:
@@ -262,19 +300,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--captures", type=int, default=2, help="captures per distance")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--repeat", type=int, default=1, help="passes over the frames; each frame's least time is kept")
+    ap.add_argument("--interleave", action="store_true",
+                    help="the methods take turns on each frame (cold caches) instead of each running alone")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     frames, model = render_frames(args.frames, args.captures, args.seed)
     print(f"{len(frames)} frames {SIZE[0]}x{SIZE[1]} at {DISTANCES[0]}-{DISTANCES[-1]} m; load {os.getloadavg()}")
-    results = {}
     with tempfile.TemporaryDirectory() as tmp:
         methods = [Ours(model), PlainOpenCV(model)]
         try:
             methods.append(SkSurgery(model, Path(tmp)))
         except ImportError as e:
             print(f"sksurgery: not installed ({e}); pip install --no-deps scikit-surgeryarucotracker")
-        for m in methods:
-            results[m.name] = measure(m, frames)
+        results = measure(methods, frames, args.repeat, args.interleave)
     print(f"load average after: {os.getloadavg()}")
     print(f"{'method':<10} {'ms/frame':>9} {'cpu ms':>7} {'trans mm':>9} {'rot deg':>8} {'tracked %':>9}")
     for name, r in results.items():
