@@ -328,7 +328,8 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
     """``refine.levenberg_marquardt``'s loop (each evaluation a point with its forward-difference neighbours),
     then, with ``reject`` (a px floor / sigma) and once the centre has moved less than ``moved_below`` (m) in
     all, the data's outliers left out (rows beyond 3 robust sigmas and the floor get weight 0 when at least 10
-    rows remain) and up to ``iterations`` more steps from where it stands (its Jacobian is at hand: no restart).
+    rows remain) and up to ``iterations`` more steps from where it stands (its Jacobian is at hand: no restart;
+    none when the outliers make < 5 % of the cost).
     A loop stops when an accepted step moves the centre < ``_MIN_STEP`` and the normal < its angle, when the
     cost moves by < 1e-4 of itself, or after ``iterations``.  Returns x, its residuals, the data rows kept and
     whether the outliers were looked for."""
@@ -371,6 +372,8 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         keep = a < max(3.0 * 1.4826 * median(a), reject)
         if not 10 <= keep.sum() < n_data:
             return x, r, w[:n_data] > 0, rejected
+        if float(a[~keep] @ a[~keep]) < 0.05 * cost:  # the outliers hardly pull: no further steps (seeds 3, 7, 11:
+            return x, r, keep, rejected  # every pose within 5 um of going on; ~1 evaluation fewer a whole arc)
         w[:n_data] = keep
         cost = float((r * w) @ r)
 
