@@ -6,8 +6,9 @@ One thread (``cv2.setNumThreads(1)``), 800 x 600 frames rendered by the needle-s
 endoscope, the needle over the organ), every 4th frame of the free-motion sequence.  Per method: the median
 time per frame with the search window (tracking state carried frame to frame) and on the full frame (no
 window), wall clock, the thread's CPU time (what a loaded machine still measures) and each frame's best wall
-time over the repeats (the median of those: near the quiet machine's figure when others load it).  Anchor, in the same run: what a user writes first with OpenCV alone on the full frame (HSV
-``inRange``, ``connectedComponentsWithStats``, ``fitEllipseDirect`` on every green pixel).  The navigation aid:
+time over the repeats (the median of those: near the quiet machine's figure when others load it).  Anchor,
+in the same run: what a user writes first with OpenCV alone on the full frame (HSV ``inRange``,
+``connectedComponentsWithStats``, ``fitEllipseDirect`` on every green pixel).  The navigation aid:
 ``vtkCutter`` plane cut + the ``vtkOBBTree`` visibility filter on a 1,000-face organ mesh (the paper's
 500-1000), anchor the cut alone.  Targets (issue 16): <= 4 ms with the window, <= 15 ms full frame, <= 5 ms
 for cut + visibility.

@@ -223,9 +223,11 @@ class _EdgeData:
     def with_normals(self, pose: CirclePose, rho: float, ref: np.ndarray, K: np.ndarray) -> "_EdgeData":
         n = len(self.angles)
         frame = _CircleFrame(pose, ref, K)
-        q = frame.pixels(np.append(pose.center, [0.0, 0.0])[None], rho, np.tile(self.angles, 2), np.concatenate([self.sign, -self.sign]))[0]
+        q = frame.pixels(np.append(pose.center, [0.0, 0.0])[None], rho, np.tile(self.angles, 2),
+                         np.concatenate([self.sign, -self.sign]))[0]
         m = self.sign[:, None] * (q[:n] - q[n:])  # this side's outline point minus the other side's
-        return _EdgeData(self.E, self.sign, self.angles, m / np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12))
+        m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-12)
+        return _EdgeData(self.E, self.sign, self.angles, m)
 
     def subset(self, keep: np.ndarray) -> "_EdgeData":
         return _EdgeData(self.E[keep], self.sign[keep], self.angles[keep], self.m[keep])
@@ -324,7 +326,8 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
 
 
 def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int, n_data: int,
-                   reject: float | None, moved_below: float = math.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+                   reject: float | None, moved_below: float = math.inf
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """``refine.levenberg_marquardt``'s loop (each evaluation a point with its forward-difference neighbours),
     then, with ``reject`` (a px floor / sigma) and once the centre has moved less than ``moved_below`` (m) in
     all, the data's outliers left out (rows beyond 3 robust sigmas and the floor get weight 0 when at least 10
