@@ -22,13 +22,14 @@ the true intrinsics (so only tracking differs):
   ``imshowtk``: the shims below restore them for this benchmark only (install it with
   ``pip install --no-deps scikit-surgeryarucotracker``, the ``bench`` extra).
 
-Each method runs through all the frames on its own; ``--interleave`` makes them take turns on each frame (their
-order rotating: the load of other processes falls on all alike, and each finds the CPU caches as the others
-left them); ``--repeat N`` passes over the frames N times and keeps each frame's least time.  Prints each method's median
-time per frame (wall, and the thread's CPU time: under load the wall time mostly measures the other processes), mean translation / rotation error against the simulator's truth
-and the share of frames tracked, with ours' ratios to the others, and how well ours' per-pose tip
-covariance predicts its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``) and which path each of
-ours' frames took with its CPU time (``paths``: followed without detection, region, fallback, full); ``--json PATH`` writes
+Each method runs through all the frames on its own; ``--interleave`` makes them take turns on each frame
+(their order rotating: the load of other processes falls on all alike, and each finds the CPU caches as the
+others left them); ``--repeat N`` passes over the frames N times and keeps each frame's least time.  Prints
+each method's median time per frame (wall, and the thread's CPU time: under load the wall time mostly
+measures the other processes), mean translation / rotation error against the simulator's truth and the
+share of frames tracked, with ours' ratios to the others, how well ours' per-pose tip covariance predicts
+its tip errors (shares within 1 / 2 / 3 sigma, ``tip_within_sigma_pct``) and which path each of ours' frames
+took with its CPU time (``paths``: followed without detection, region, fallback, full); ``--json PATH`` writes
 ``{"ours": {"ms_median", "cpu_ms_median", "trans_mm_mean", "rot_deg_mean", "tracked_pct"}, "opencv": {...},
 "sksurgery": {...}}``.
 """
