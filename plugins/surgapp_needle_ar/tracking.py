@@ -32,6 +32,9 @@ MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no p
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
+STALE_S = 0.5  # ours: a whole arc this long after the last pose restarts both tracks from the image's choice (its
+# cost, not continuity: needle-sim seed 11's run restarted on the wrong circle after 1 s of a folded needle, 25
+# frames 20-90 deg off, wrong normals 6.1 % of all poses -> 1.2 %; offline seeds 3 / 7 unchanged, seed 11 0 -> 2.1 %)
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
 EDGE_RMS_PX = 1.0  # ours: ... or, for a pose refined on the wire's edges, the edges on its outline (RMS, px)
 BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
@@ -217,6 +220,8 @@ class NeedleTracker:
                 image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
                                   for p in poses])
             assignment = hyp.assign(poses, stamp)
+            if assignment is not None and pred is not None and pred.age_s > STALE_S:
+                assignment = None  # the tracks are too old to decide the ambiguity: start again from the image
             if assignment is None:
                 j, reason, evidence = int(np.argmin(image)), "image", image
             else:
