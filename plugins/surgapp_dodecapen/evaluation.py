@@ -132,7 +132,7 @@ def tip_uncertainty(captures: list[Capture]) -> dict:
       calibration's error), against the pose's covariance (the edge or corner model);
     - ``full_unaligned_*``: the error against the true tip, unaligned, against the full covariance (the pose's
       plus the tip calibration's: the pivot calibration's error turns with the pen, no alignment removes it).
-      What neither models (the camera calibration's and the object calibration's errors) shows here."""
+      What neither models (the distortion coefficients' and the object calibration's errors) shows here."""
     out: dict = {}
     for name, aligned in (("pose_aligned_", True), ("full_unaligned_", False)):
         axis, ellipsoid, errors, sigmas = [], [], [], []

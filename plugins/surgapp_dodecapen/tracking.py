@@ -234,13 +234,13 @@ class PenTracker:
                 corners = fit.corners if self._dist_or_none is None else self._project(rows, fit)
                 bit_errors, delta, measured, var = measure_marker_borders(image, corners, self._bits[rows])
                 good = fit.used & (bit_errors <= s.predict_max_bit_errors)
-                self._keep_measured(rows, measured, var, good)
+                self._keep_measured(rows, delta, measured, var, good)
                 if s.debias or not good.all():
                     fit = fit_pose_on_edges(samples, shift=self._shift[rows] if s.debias else None, keep=good)
         except PnPError:
             return None
         self._shift_age += 1  # every marker: one back in view after remeasure_every frames is read again
-        if int(fit.used.sum()) < s.predict_min_markers:
+        if int(fit.used.sum()) < s.predict_min_markers or not fit.settled:
             return None
         if fit.rms_px > max(s.predict_max_rms_px, s.predict_noise_ratio * fit.noise_px):
             return None
@@ -253,7 +253,7 @@ class PenTracker:
         d = s.line_error_decay
         self._line = (d * self._line[0] + model_error.excess, d * self._line[1] + model_error.coefficient)
         cov = model_error.covariance
-        corners = (fit.corners if self._dist_or_none is None else self._project(rows, fit))[fit.used]
+        corners = self._project(rows[fit.used], fit)  # at the returned pose (fit.corners: before its last step)
         ids = tuple(self._ids[used].tolist())
         cov_k = None if self._k_var is None or cov is None else fit.intrinsics_covariance(self._k_var)
         tip, tip_cov, tip_cov_pose = self._tip(T, fit.rvec, cov, dR, cov_k)
@@ -279,11 +279,20 @@ class PenTracker:
         return cv2.projectPoints(self.model.corners[rows].reshape(-1, 3), fit.rvec, fit.tvec, self.K,
                                  self.dist)[0].reshape(-1, 4, 2)
 
-    def _keep_measured(self, rows: np.ndarray, delta: np.ndarray, var: np.ndarray, trusted: np.ndarray) -> None:
-        """Remember the edge shifts ``delta`` (NaN: not measured) of the ``trusted`` markers of model rows ``rows``."""
-        measured = trusted & np.isfinite(delta)
-        self._shift[rows[measured]], self._shift_var[rows[measured]] = delta[measured], var[measured]
-        self._shift_age[rows[measured]] = 0
+    def _keep_measured(self, rows: np.ndarray, delta: np.ndarray, measured: np.ndarray, var: np.ndarray,
+                       trusted: np.ndarray) -> None:
+        """Remember the edge shifts of the ``trusted`` markers of model rows ``rows``: each one's own where it was
+        ``measured`` (NaN: too few border sites), else the others' mean ``delta`` with its variance widened by
+        the spread of the measured shifts between markers (when two or more were measured; with none measured
+        the shifts stay as they were).  Every trusted marker is aged anew, so one that cannot be measured is
+        not read again every frame."""
+        own = trusted & np.isfinite(measured)
+        self._shift[rows[own]], self._shift_var[rows[own]] = measured[own], var[own]
+        other = trusted & ~own
+        if own.any() and other.any():
+            between = float(np.var(measured[own], ddof=1)) if own.sum() >= 2 else 0.0
+            self._shift[rows[other]], self._shift_var[rows[other]] = delta[other], var[other] + between
+        self._shift_age[rows[trusted]] = 0
 
     def _roi(self, T: np.ndarray, w: int, h: int) -> tuple[int, int, int, int] | None:
         pts = self.model.corners.reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
@@ -346,8 +355,11 @@ class PenTracker:
         return refine
 
     def _keep_shifts(self, rows: np.ndarray, fit: MarkerFit, trusted: np.ndarray) -> None:
-        """Remember the edge shifts ``fit`` measured on the ``trusted`` markers of model rows ``rows``."""
-        self._keep_measured(rows, fit.delta, fit.delta_var, trusted)
+        """Remember the edge shifts ``fit`` measured on the ``trusted`` markers of model rows ``rows`` (those it
+        could not measure took the others' mean, as ``fit_markers`` applied it)."""
+        own = np.isfinite(fit.delta)
+        applied = np.where(own, fit.delta, float(fit.delta[own].mean()) if own.any() else 0.0)
+        self._keep_measured(rows, applied, fit.delta, fit.delta_var, trusted)
 
     def _pose(self, ids: list[int], corners: list[np.ndarray], prior: np.ndarray | None,
               roi: tuple | None, fallback: bool, refine=None) -> Track:

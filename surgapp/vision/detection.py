@@ -593,7 +593,8 @@ def edge_offsets(img: np.ndarray, base: np.ndarray, normal: np.ndarray, half: np
     """Where a dark-inside edge crosses the half level between its dark and bright sides, as offsets (S, T) px
     along each station's unit ``normal`` (complex, (S, T) or (S, 1), pointing to the bright side) from the
     stations ``base`` (S, T) complex x + iy, each sampled at ``n_across`` points over +-``half`` (S,) px; and
-    which are valid (contrast >= 20 grey levels, one crossing found).  ``img`` grey or BGR (``_remap_grey``).
+    which are valid (contrast >= 20 grey levels and a first crossing of the half level found; a second crossing,
+    e.g. a speck beyond the edge, is not looked for).  ``img`` grey or BGR (``_remap_grey``).
     One image sampling for all stations (the cost of a tracker's frame is its number of numpy calls)."""
     S, T = base.shape
     across = _ACROSS if n_across == 17 else np.linspace(-1.0, 1.0, n_across)

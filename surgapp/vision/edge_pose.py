@@ -89,6 +89,9 @@ class EdgePoseFit:
     _n: np.ndarray  # (S,) points used per edge
     _Ww: np.ndarray  # (S T, 6) the rows of the points used (others 0)
     _Jn: tuple  # the last evaluation's corner Jacobian (cv2.projectPoints) and edge normals
+    #: False when the second linearisation's step still moved a point more than ``max_step_px``: the pose is
+    #: then not at the minimum, and rms_px / corners are a linear model's (sample again around it, or detect)
+    settled: bool = True
 
     def covariance(self, shift_var: np.ndarray | None = None,
                    line_prior: tuple[float, float] | None = None) -> EdgeCovariance:
@@ -169,7 +172,8 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
     it sits along the edge (the point-to-line distance's, to first order).  The model is evaluated again after
     the first step when that step moved a point more than ``max_step_px`` (what the linearisation then misses
     is of the step's second order); the residuals returned are the last evaluation's moved by the last step to
-    first order.  When a point is more than 0.5 px off, points further than max(0.5 px, 4 RMS) from their edge
+    first order (``settled`` False when that last step still moved a point more than ``max_step_px``: the
+    residuals are then no measure of the pose).  When a point is more than 0.5 px off, points further than max(0.5 px, 4 RMS) from their edge
     (a speck, a highlight) are dropped and the step taken again.  Cheap to call again on the same samples with
     another shift or subset (no image access).  Raises PnPError when the edges do not constrain all six
     parameters or the fit diverges."""
@@ -212,7 +216,7 @@ def fit_pose_on_edges(samples: EdgeSamples, *, shift: np.ndarray | None = None,
     moved = last_step if P is P0 else float(np.abs(P - P0).max()) + last_step
     return EdgePoseFit(x[:3].reshape(3, 1), x[3:].reshape(3, 1), used, float(np.sqrt(r2.sum() / n_pts)),
                        float(np.sqrt(sigma2 @ n_e / n_pts)), moved, int(n_pts), P.reshape(-1, 4, 2), W, w, r_sum, A,
-                       sigma2, n_e, Wwf, (J, n))
+                       sigma2, n_e, Wwf, (J, n), last_step <= max_step_px)
 
 
 def _linearised(q: np.ndarray, obj: np.ndarray, x: np.ndarray, K: np.ndarray, T: int) -> tuple:

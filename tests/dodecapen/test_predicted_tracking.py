@@ -100,7 +100,7 @@ def _distort(img: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 def test_followed_pen_through_a_distorting_lens_stays_on_the_true_pose():
-    """The predicted fit moves K to the pen's crop and undistorts its edge points through it: with a barrel
+    """The predicted fit undistorts its edge points through the camera's lens: with a barrel
     lens, the followed frames' poses against the truth, and against detecting every frame."""
     dist = np.array([-0.12, 0.06, 0.0008, -0.0005, 0.0])
     model = _model()
