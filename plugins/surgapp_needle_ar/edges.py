@@ -29,7 +29,7 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
 from surgapp_needle_ar.ellipse import median
-from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
+from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
 _GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
@@ -349,12 +349,11 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         for _ in range(iterations):
             Jw = J * w
             A, g = Jw @ J.T, Jw @ r
-            damp = np.diag(A) + 1e-12
+            damp = A.diagonal() + 1e-12
             improved = small = False
             for _ in range(6):
-                try:
-                    dx = -np.linalg.solve(A + np.diag(lam * damp), g)
-                except np.linalg.LinAlgError:
+                dx = damped_step(A, g, lam, damp)
+                if dx is None:
                     break
                 if -(2 * g @ dx + dx @ A @ dx) < 1e-4 * cost:  # the linear model's gain is below the stop: done
                     break

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_conics, conic_distances, cross3, plane_basis
@@ -112,9 +113,8 @@ def levenberg_marquardt(residuals, x: np.ndarray, steps: np.ndarray, iterations:
         A, g = J @ J.T, J @ r
         improved, small = False, False
         for _ in range(6):
-            try:
-                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
-            except np.linalg.LinAlgError:
+            dx = damped_step(A, g, lam, A.diagonal() + 1e-12)
+            if dx is None:
                 return x, r, moved
             R = residuals(np.vstack([x + dx, x + dx + D]))
             c_new = float(R[0] @ R[0])
@@ -128,6 +128,20 @@ def levenberg_marquardt(residuals, x: np.ndarray, steps: np.ndarray, iterations:
         if not improved or small:
             break
     return x, r, moved
+
+
+def damped_step(A: np.ndarray, g: np.ndarray, lam: float, damp: np.ndarray) -> np.ndarray | None:
+    """The Levenberg-Marquardt step -(A + lam diag(damp))^-1 g of a small normal-equation system, None when
+    it is singular: OpenCV's Cholesky (~5 us; numpy's ``linalg.solve`` costs ~20 us of call overhead on a
+    5x5 system, several times a fit), numpy's LU where the damped matrix is not positive definite."""
+    M = A + np.diag(lam * damp)
+    ok, dx = cv2.solve(M, g[:, None], flags=cv2.DECOMP_CHOLESKY)
+    if ok:
+        return -dx[:, 0]
+    try:
+        return -np.linalg.solve(M, g)
+    except np.linalg.LinAlgError:
+        return None
 
 
 def fit_rms(pose: CirclePose, points: np.ndarray, K: np.ndarray) -> float:
