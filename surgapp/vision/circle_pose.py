@@ -79,14 +79,21 @@ class CirclePose:
 
 def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Orthonormal (u, v) spanning the plane of ``normal``, u along ``ref`` projected into it (u x v = n)."""
-    n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    n = np.asarray(normal, dtype=float)
+    n = n / _norm(n)
     r = np.array([1.0, 0.0, 0.0]) if ref is None else np.asarray(ref, dtype=float)
     u = r - (r @ n) * n
-    if np.linalg.norm(u) < 1e-9:
+    if _norm(u) < 1e-9:
         r = np.array([0.0, 1.0, 0.0])
         u = r - (r @ n) * n
-    u /= np.linalg.norm(u)
+    u /= _norm(u)
     return u, cross3(n, u)
+
+
+def _norm(v: np.ndarray) -> float:
+    """The length of one float 3-vector: ``np.linalg.norm``'s own arithmetic (sqrt of the dot product, the
+    same bits) without its ~1.5 us of argument handling (called ~30 times a tracked frame)."""
+    return math.sqrt(v @ v)
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -122,7 +129,7 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
     out = []
     for s in (1.0, -1.0):
         n = s * g1 * e1 + g3 * e3
-        n /= np.linalg.norm(n)
+        n /= _norm(n)
         c = Qinv @ n / (n @ Qinv @ n)  # the section's centre at unit plane distance (n . c = 1)
         scale = radius / math.sqrt(max(-(c @ Q @ c) / l2, 1e-300))
         c = c * scale
@@ -147,15 +154,15 @@ def fit_ellipse(points_px: np.ndarray) -> Ellipse:
 
 def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
     """Angle between two plane normals as lines (rad, 0..pi/2)."""
-    a = np.asarray(n1, dtype=float) / np.linalg.norm(n1)
-    b = np.asarray(n2, dtype=float) / np.linalg.norm(n2)
-    return float(math.atan2(np.linalg.norm(cross3(a, b)), abs(a @ b)))
+    a, b = np.asarray(n1, dtype=float), np.asarray(n2, dtype=float)
+    a, b = a / _norm(a), b / _norm(b)
+    return float(math.atan2(_norm(cross3(a, b)), abs(a @ b)))
 
 
 def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """The image conic (pinhole px) of a circle: H^-T diag(1, 1, -1) H^-1 with H = K [r u, r v, C]."""
     n = np.asarray(pose.normal, dtype=float)
-    return circle_conics(np.asarray(pose.center, dtype=float)[None], (n / np.linalg.norm(n))[None], pose.radius, K)[0]
+    return circle_conics(np.asarray(pose.center, dtype=float)[None], (n / _norm(n))[None], pose.radius, K)[0]
 
 
 def circle_conics(centers: np.ndarray, normals: np.ndarray, radius: float, K: np.ndarray) -> np.ndarray:
