@@ -99,8 +99,10 @@ def _norm(v: np.ndarray) -> float:
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross products of 3-vectors: one pair (3,), or row by row (B, 3) with either side broadcast
     (``np.cross`` costs ~15 us of axis handling; one pair is fastest on scalars, rows on index arrays)."""
-    if np.ndim(a) == 1 and np.ndim(b) == 1:
-        return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    if np.ndim(a) == 1 and np.ndim(b) == 1:  # on Python scalars (the same IEEE products, ~2x faster)
+        a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
+        b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
 
 
