@@ -251,20 +251,21 @@ class _CircleFrame:
         self.W = np.column_stack([u0, cross3(n0, u0), n0])  # camera <- circle frame
         self.KW = K @ self.W
         self.radius = pose.radius
+        self._angles, self._trig = None, None
 
     def turn(self, X: np.ndarray) -> np.ndarray:
-        """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n)."""
-        a, b = X[:, 3], X[:, 4]
-        t2 = a * a + b * b
-        t = np.sqrt(t2)
-        cs = np.cos(t)
-        sc = np.where(t > 1e-12, np.sin(t) / np.maximum(t, 1e-12), 1.0)
-        q = np.where(t > 1e-4, (1.0 - cs) / np.maximum(t2, 1e-30), 0.5 - t2 / 24.0)
-        R = np.empty((len(X), 3, 3))
-        R[:, 0, 0], R[:, 1, 0], R[:, 2, 0] = cs + q * a * a, q * a * b, -sc * b
-        R[:, 0, 1], R[:, 1, 1], R[:, 2, 1] = q * a * b, cs + q * b * b, sc * a
-        R[:, 0, 2], R[:, 1, 2], R[:, 2, 2] = sc * b, -sc * a, cs
-        return R
+        """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n).  On Python scalars,
+        row by row (the same IEEE operations as numpy's on the rows: ~2x faster on a batch of 7)."""
+        rows = []
+        for a, b in X[:, 3:5].tolist():
+            t2 = a * a + b * b
+            t = math.sqrt(t2)
+            cs = math.cos(t)
+            sc = math.sin(t) / max(t, 1e-12) if t > 1e-12 else 1.0
+            q = (1.0 - cs) / max(t2, 1e-30) if t > 1e-4 else 0.5 - t2 / 24.0
+            qab = q * a * b
+            rows += (cs + q * a * a, qab, sc * b, qab, cs + q * b * b, -sc * a, -sc * b, sc * a, cs)
+        return np.array(rows).reshape(-1, 3, 3)
 
     def normals(self, R: np.ndarray) -> np.ndarray:
         """Camera-frame unit normals (B, 3) of turned frames."""
@@ -276,7 +277,10 @@ class _CircleFrame:
         p = np.einsum("bji,bj->bi", R, X[:, :3] @ self.W)  # the centre in each turned frame
         cu, cv, cn = p[:, 0:1], p[:, 1:2], p[:, 2:3]
         r = self.radius
-        c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]
+        if angles is not self._angles:  # a fit evaluates the same angles many times
+            c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]
+            self._angles, self._trig = angles, (c, s, r * c, r * s)
+        c, s, rc, rs = self._trig
         pt = c * cv - s * cu
         cc = c * cu + s * cv
         D2 = np.sum(p * p, axis=1)[:, None] + 2 * r * cc + r * r - pt * pt
@@ -284,8 +288,8 @@ class _CircleFrame:
         alpha = 1.0 - k2
         beta = k2 * pt
         gamma = sign[None, :] * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
-        h = np.stack([alpha * (cu + r * c) - beta * s + gamma * c * cn,
-                      alpha * (cv + r * s) + beta * c + gamma * s * cn,
+        h = np.stack([alpha * (cu + rc) - beta * s + gamma * c * cn,
+                      alpha * (cv + rs) + beta * c + gamma * s * cn,
                       alpha * cn - gamma * (cc + r)], axis=2)
         return h @ np.transpose(self.KW @ R, (0, 2, 1))
 
