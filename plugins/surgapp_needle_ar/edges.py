@@ -429,9 +429,25 @@ def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     d = backproject(fit.points, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
     a = np.sort(np.arctan2(d @ v, d @ u))
-    g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))  # the arc starts after its largest gap
-    angles = np.unwrap(np.roll(a, -(g + 1)))[drop:len(a) - drop]
+    g = int(np.argmax(np.append(a[1:], a[0] + 2 * math.pi) - a))  # the arc starts after its largest gap
+    angles = _unwrapped_from(a, g)[drop:len(a) - drop]
     return angles if len(angles) >= 5 else None
+
+
+def _unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
+    """``np.unwrap(np.roll(a, -(g + 1)))`` of sorted angles ``a`` (rad, in [-pi, pi]) whose largest gap follows
+    index ``g``: every other gap is below pi, so the only jump is where the roll wrapped, corrected by unwrap's
+    own arithmetic (the same values; np.unwrap's general machinery cost ~30 us a call)."""
+    out = np.concatenate([a[g + 1:], a[:g + 1]])
+    k = len(a) - g - 1  # the first angle after the wrap
+    if 0 < k < len(a):
+        dd = out[k] - out[k - 1]
+        if abs(dd) >= math.pi:
+            ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
+            if ddmod == -math.pi and dd > 0:
+                ddmod = math.pi
+            out[k:] += ddmod - dd
+    return out
 
 
 class WireWidth:
