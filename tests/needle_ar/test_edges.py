@@ -263,3 +263,21 @@ def test_the_fast_fit_stops_at_the_oracles_minimum(case):
     if whole:
         assert ef.rho == pytest.approx(rho, rel=2e-3)
     assert _errors(ef.pose, truth)[0] < (0.35 if whole else 0.8 * _errors(start, truth)[0])
+
+
+def test_the_seen_arcs_unwrap_matches_numpys():
+    """``edges._unwrapped_from`` (the seen angles unwrapped at their one jump) against ``np.unwrap`` of the
+    rolled angles, the oracle: the same values to the bit on random arcs of every span, wrapping across +-pi
+    or not, and on scattered angles."""
+    from surgapp_needle_ar.edges import _unwrapped_from
+
+    rng = np.random.default_rng(5)
+    for k in range(2000):
+        n = int(rng.integers(5, 120))
+        if k % 5 == 0:
+            a = np.sort(rng.uniform(-math.pi, math.pi, n))
+        else:
+            x = rng.uniform(-math.pi, math.pi) + rng.uniform(0.0, rng.uniform(0.3, 2 * math.pi - 0.05), n)
+            a = np.sort(np.arctan2(np.sin(x), np.cos(x)))
+        g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))
+        assert np.array_equal(_unwrapped_from(a, g), np.unwrap(np.roll(a, -(g + 1))))
