@@ -47,7 +47,7 @@ class Prediction:
 class PoseTrack:
     """The filtered needle pose over frames: ``predict(stamp)`` before a frame, ``accept(pose, stamp)`` after
     a valid one.  Forgets the track ``max_age_s`` after the last accepted pose, or ``coast_s`` after the last
-    strong one."""
+    strong one (a whole arc's: edge-on and weak poses lean on the prediction, so they cannot keep a track alive)."""
 
     def __init__(self, *, meas_sigma_m: float = 4e-4, meas_sigma_rad: float = math.radians(2.0),
                  accel_sigma_m: float = 0.5, angular_accel_sigma_rad: float = 8.0, max_age_s: float = 3.0,
@@ -99,17 +99,18 @@ class PoseTrack:
         """Fuse an accepted circle pose; a ``weak`` one (from a short arc, leaning on the prediction itself)
         with ``WEAK`` times the measurement noise, so that it cannot drag the track along; one with a
         ``covariance`` (5x5: centre m, the normal's small rotation rad about ``plane_basis(normal)``'s u, v;
-        an edge-on needle's image-only one, ``edge_on``) with that noise, and the predictions after it as
-        uncertain as its ``posterior`` (the same 5x5 with the prior it was fitted with) at least."""
+        an edge-on needle's image-only estimate and covariance, ``edge_on``) with that noise, and the
+        predictions after it as uncertain as its ``posterior`` (the same 5x5 with the prior it was fitted with)
+        at least.  Only a whole arc's pose (neither weak nor with a covariance) renews ``coast_s``."""
         R = self._rotation(pose.normal)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = R, pose.center
         cov = None
         if weak:
             cov = np.diag([(WEAK * self.meas_sigma_rad) ** 2] * 3 + [(WEAK * self.meas_sigma_m) ** 2] * 3)
+            self._sigmas = (self.meas_sigma_m, self.meas_sigma_rad)  # not an earlier edge-on pose's
         elif covariance is not None:
             cov = self._filter_covariance(pose, R, covariance)
-            self._strong = float(stamp)
             P = covariance if posterior is None else posterior
             self._sigmas = (max(self.meas_sigma_m, math.sqrt(max(np.linalg.eigvalsh(P[:3, :3])[-1], 0.0))),
                             max(self.meas_sigma_rad, math.sqrt(max(np.linalg.eigvalsh(P[3:, 3:])[-1], 0.0))))

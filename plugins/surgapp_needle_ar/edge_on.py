@@ -9,7 +9,9 @@ circle (5 dof, radius and tube radius known) is fitted to the wire's two outline
 from the track's constant-velocity prediction, with that prediction as a Gaussian prior: a MAP estimate in
 which the image decides the directions it observes and the prior the weak ones (a free fit without the prior
 found minima 4-15 mm apart at equal cost).  The covariance is the inverse Gauss-Newton information of the
-same cost (edge offsets over their RMS, plus the prior terms) at the minimum.
+same cost (edge offsets over the sigma the final pass weighed them with, plus the prior terms) at the minimum; the image's own
+information (the same without the prior) gives the image-only estimate and covariance a filter fuses (the
+prior is then not counted twice), and decides whether the image fixed the plane and the depth at all.
 
 Where the band is seen: the predicted circle sampled every 2 degrees, kept where its image lies near the
 mask, the longest run of such angles (the needle's arc; the circle's other half projects elsewhere while the
@@ -36,10 +38,14 @@ END_SAMPLES = 3  # samples left out at each end of the run (the end caps: 6 deg;
 MIN_RUN = math.radians(60.0)  # fewer degrees of the circle on the band: no edge-on pose
 GATE = 25.0  # ... and end within 5 sigma of the prediction (squared normalised distance, as the tracker's gate)
 MAX_EDGE_RMS_PX = 0.6  # the edges must lie this close to the fitted outline (RMS)
-MAX_SIGMA_NORMAL = math.radians(0.5)  # the fitted normal's stated 1-sigma must be below this (see edge_on_pose)
-SIGMA_FLOOR_PX = 0.3  # the edge offsets' sigma is their RMS, at least this (px)
+# the normal's image-only 1-sigma must be below this (see edge_on_pose); chosen on needle-sim seeds 3 / 7 / 11 only
+# (0.8-1.0 deg tried there), not checked on another renderer or real footage
+MAX_SIGMA_NORMAL = math.radians(0.5)
+SIGMA_PX = 0.5  # the edge offsets' sigma (px) in the first pass's cost; the second pass's (and the covariance's)
+SIGMA_FLOOR_PX = 0.3  # is the first pass's edge RMS, at least this (px)
 RHO_SIGMA = 0.03  # the tube radius's relative uncertainty (the learned width vs a side view's: shading at the
-# grazing limb; needle-sim's side views came out 1-3 % narrower, i.e. 1-2 mm farther, than whole arcs show)
+# grazing limb; set from needle-sim's side views only, which came out 1-3 % narrower, i.e. 1-2 mm farther, than
+# whole arcs show: this renderer's limb shading, not measured on real footage)
 LOOSE = np.array([0.05, 0.05, 0.05, 1.0, 1.0])  # an unobserved direction's sigma without a prior (m, rad)
 FD = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])  # the covariance's finite-difference steps (m, rad)
 
@@ -54,7 +60,20 @@ class EdgeOnFit:
     covariance: np.ndarray
     edges: EdgeFit
     span_rad: float
-    image_covariance: np.ndarray  # the same from the edges alone (no prior): what a filter fuses
+    image_covariance: np.ndarray  # the same from the edges alone (no prior; ``LOOSE`` where they say nothing)
+    image_pose: CirclePose  # the edges' own estimate (the MAP with the prior's pull taken out): what a filter fuses
+    depth_from_image: bool  # the image-only depth sigma is within the prediction's (else the depth is the prior's)
+
+    @property
+    def image_sigma_depth_m(self) -> float:
+        """1-sigma of the centre along its line of sight from the edges alone."""
+        ray = self.pose.center / np.linalg.norm(self.pose.center)
+        return float(math.sqrt(max(ray @ self.image_covariance[:3, :3] @ ray, 0.0)))
+
+    @property
+    def image_sigma_normal_rad(self) -> float:
+        """1-sigma of the normal's direction from the edges alone."""
+        return float(math.sqrt(max(np.trace(self.image_covariance[3:, 3:]), 0.0)))
 
     @property
     def sigma_depth_m(self) -> float:
@@ -78,28 +97,54 @@ def edge_on_pose(green: EdgeImage, pixels: np.ndarray, box, lens, needle, prior,
     on the wire's edges seen in ``green`` along the part of the predicted circle lying on the mask's
     ``pixels`` (raw px, (N, 2); ``box`` their bounding box), tube radius ``rho`` (m).  None when too little of
     the circle lies on the band, the edges are not found, fit worse than ``MAX_EDGE_RMS_PX``, end beyond
-    ``GATE`` of the prediction, or leave the normal's stated sigma above ``MAX_SIGMA_NORMAL``: where the
-    needle folds over itself (most edges hidden) the normal is the prior's and the pose a guess (needle-sim:
-    such fits 4-8 mm off at a stated 1.2-5.7 deg, the kept ones 1-2 mm off at 0.14-0.29 deg).  Starting the
+    ``GATE`` of the prediction, or leave the normal's image-only sigma above ``MAX_SIGMA_NORMAL`` (the image
+    did not fix the plane): where the needle folds over itself (most edges hidden) the normal is the prior's
+    and the pose a guess (needle-sim: such fits 4-8 mm off at a stated 1.2-5.7 deg).  ``depth_from_image``
+    is False when the edges' own depth sigma exceeds the prediction's (the depth is the prior's: a caller
+    reports such a pose as predicted, not measured).  Starting the
     fit also from the closed form's circles (the lower edge RMS winning) was tried: far-off circles fit the
     edges as well (the depth ambiguity), seed 7's edge-on poses went 4 -> 7 mm."""
     band = Band.of(pixels, box)
     start = band.align(CirclePose(prior.pose.center, prior.pose.normal, needle.radius), lens)
-    fit = None
+    fit, sigma = None, SIGMA_PX
     for search, rounds in ((8.0, 3), (4.0, 2)):  # edges searched within 8, 4, 2 px; then again from that fit
-        fit = _fit_from(green, band, lens, needle, prior, rho, start, search, rounds)
+        if fit is not None:
+            sigma = max(fit[0].rms_px, SIGMA_FLOOR_PX)  # the edges' own scatter, in the cost and its covariance
+        fit = _fit_from(green, band, lens, needle, prior, rho, start, search, rounds, sigma)
         if fit is None:
             return None
         start = fit[0].pose
     ef, ref, span = fit
-    out = EdgeOnFit(ef.pose, covariance(ef, lens.K, rho, ref, prior), ef, span, covariance(ef, lens.K, rho, ref))
-    return out if out.sigma_normal_rad <= MAX_SIGMA_NORMAL else None
+    post, image = covariance(ef, lens.K, rho, ref, prior, sigma), covariance(ef, lens.K, rho, ref, sigma_px=sigma)
+    pose_img = image_estimate(ef.pose, post, image, prior)
+    ray = ef.pose.center / np.linalg.norm(ef.pose.center)
+    depth_ok = math.sqrt(max(ray @ image[:3, :3] @ ray, 0.0)) <= prior.sigma_m
+    out = EdgeOnFit(ef.pose, post, ef, span, image, pose_img, bool(depth_ok))
+    return out if out.image_sigma_normal_rad <= MAX_SIGMA_NORMAL else None
+
+
+def image_estimate(pose: CirclePose, posterior: np.ndarray, image: np.ndarray, prior) -> CirclePose:
+    """The edges' own estimate behind the MAP ``pose``: with I_p the prior's information (the posterior's
+    minus the image's, in ``covariance``'s 5 parameters about the pose), x_img = x_map + C_img I_p (x_map -
+    x_pred); fused with ``image`` (C_img) by a filter whose prediction is ``prior`` it gives back the MAP
+    (linearised), so the prior is counted once."""
+    n0 = pose.normal / np.linalg.norm(pose.normal)
+    u0, v0 = plane_basis(n0)
+    info_prior = np.linalg.inv(posterior) - np.linalg.inv(image) + np.diag(1.0 / LOOSE ** 2)
+    pn = prior.pose.normal if prior.pose.normal @ n0 >= 0 else -prior.pose.normal
+    w = pn - (pn @ n0) * n0
+    t = math.atan2(float(np.linalg.norm(w)), float(pn @ n0))
+    w = w * (t / max(float(np.linalg.norm(w)), 1e-12))  # the rotation taking n0 to pn is a u0 + b v0 with
+    x_pred = np.concatenate([prior.pose.center - pose.center, [-(w @ v0), w @ u0]])  # b u0 - a v0 = w
+    dx = -image @ info_prior @ x_pred
+    return CirclePose(pose.center + dx[:3], turned_normals(dx[None], n0, u0, v0)[0], pose.radius)
 
 
 def _fit_from(green: EdgeImage, band: "Band", lens, needle, prior, rho: float, start: CirclePose,
-              search_px: float, rounds: int) -> tuple[EdgeFit, np.ndarray, float] | None:
+              search_px: float, rounds: int, sigma_px: float) -> tuple[EdgeFit, np.ndarray, float] | None:
     """One pass of ``edge_on_pose`` from ``start``: the edge fit (``rounds`` of edges searched within
-    ``search_px``, halved each round), the in-plane basis vector its angles use and the arc seen."""
+    ``search_px``, halved each round; the offsets' sigma ``sigma_px`` against the prior), the in-plane basis
+    vector its angles use and the arc seen."""
     angles = band.seen_angles(start, lens, needle.arc)
     if angles is None:
         return None
@@ -108,7 +153,8 @@ def _fit_from(green: EdgeImage, band: "Band", lens, needle, prior, rho: float, s
     if len(angles) < 10:
         return None
     try:
-        ef = fit_edges(green, lens, start, rho, angles, prior=prior, rounds=rounds, search_px=search_px)
+        ef = fit_edges(green, lens, start, rho, angles, prior=prior, rounds=rounds, search_px=search_px,
+                       sigma_px=sigma_px)
     except ValueError:
         return None
     if ef.rms_px > MAX_EDGE_RMS_PX or prior.cost(ef.pose) > GATE:
@@ -213,9 +259,10 @@ def unoccluded(angles: np.ndarray, pose: CirclePose, K: np.ndarray, rho: float) 
     return ~np.any(apart & nearer & (d < width[:, None] + 1.0), axis=1)
 
 
-def covariance(ef: EdgeFit, K: np.ndarray, rho: float, ref: np.ndarray, prior=None) -> np.ndarray:
+def covariance(ef: EdgeFit, K: np.ndarray, rho: float, ref: np.ndarray, prior=None,
+               sigma_px: float = SIGMA_PX) -> np.ndarray:
     """The pose's 5x5 covariance: the inverse of J^T J, J the Jacobian (forward differences about the fit)
-    of the edge points' offsets along the outline's normals over their RMS (at least ``SIGMA_FLOOR_PX``), of
+    of the edge points' offsets along the outline's normals over ``sigma_px`` (the fit's own weight), of
     the tube radius's prior (``RHO_SIGMA``; the radius is then marginalised out: its error becomes depth) and,
     with a ``prior`` (a continuity Prediction), of its terms (``refine.prior_residuals``); without one, the
     directions the edges leave open get a variance of ``LOOSE``^2 instead of none.  ``ref``: the in-plane
@@ -224,7 +271,7 @@ def covariance(ef: EdgeFit, K: np.ndarray, rho: float, ref: np.ndarray, prior=No
     u0, v0 = plane_basis(n0)
     sides = ef.sides
     m_hat = _offset_normals(ef.pose, rho, ef.angles, sides, ref, K)
-    sigma = max(ef.rms_px, SIGMA_FLOOR_PX)
+    sigma = sigma_px
     terms = None if prior is None else prior_terms(prior.pose, n0, prior.sigma_m, prior.sigma_rad, 1.0)
 
     def residuals(X: np.ndarray) -> np.ndarray:  # (B, 6): centre, the normal's turn, the tube radius's log-scale

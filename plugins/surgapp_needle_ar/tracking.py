@@ -305,27 +305,30 @@ class NeedleTracker:
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str) -> FrameResult:
         """Ours, a nearly edge-on needle posed by ``edge_on.edge_on_pose``: kept when its centre lies in the
-        working range and within ``GATE`` of the prediction; the needle's track is fed it with its covariance
-        (the image's information only, so the prior is not counted twice)."""
+        working range and within ``GATE`` of the prediction; reported as the MAP pose with its posterior
+        covariance, ``predicted`` when its depth is the prior's (``EdgeOnFit.depth_from_image`` False).  The
+        needle's track is fed the image-only estimate with the image-only covariance (``edge_on.image_estimate``:
+        the prior the MAP fit used is the track's own prediction, so it is not counted twice)."""
         pose = eo.pose
         choice = dis.Choice(pose, -1, "edge-on")
         steps["pose"] = (time.perf_counter() - t2) * 1e3
+        note = f"{cut}, on its edges" + ("" if eo.depth_from_image else ", depth from the track")
         if not update:
-            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, f"{cut}, on its edges",
-                                covariance=eo.covariance)
+            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
+                                predicted=not eo.depth_from_image, covariance=eo.covariance)
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         if not (in_range and pred.cost(pose) < GATE):
             note = "outside the working range" if not in_range else "gate"
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, f"{cut}, {note}")
         self._rejects = 0
-        self.hypotheses.measure(pose, stamp, eo.image_covariance, eo.covariance)
+        self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance, eo.covariance)
         e = fit.ellipse
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
                                    seg.box)
         self._last = pose
         self._confirm = []
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, f"{cut}, on its edges",
-                            covariance=eo.covariance)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
+                            predicted=not eo.depth_from_image, covariance=eo.covariance)
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
                       *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:
