@@ -105,7 +105,7 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     order = np.argsort(psi)
     a = psi[order]
     n = len(a)
-    g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))  # the arc starts after it
+    g = int(np.argmax(np.append(a[1:], a[0] + 2 * math.pi) - a))  # the arc starts after it
     keep = np.ones(n, bool)
     keep[order[(g + 1 + np.arange(-drop, drop)) % n]] = False  # the last ``drop`` and the first ``drop``
     return keep
@@ -169,7 +169,7 @@ def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
     """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
     psi = np.sort(ellipse_angles(e, pts)[0])
-    gaps = np.diff(np.concatenate([psi, psi[:1] + 2 * math.pi]))
+    gaps = np.append(psi[1:], psi[0] + 2 * math.pi) - psi  # (np.diff's values, without its call overhead)
     g = int(np.argmax(gaps))
     start, end = psi[(g + 1) % len(psi)], psi[g]
     return ellipse_point(e, np.array([start, end])), float(2 * math.pi - gaps[g])

@@ -149,7 +149,7 @@ def fit_ellipse(points_px: np.ndarray) -> Ellipse:
     if len(pts) < 5:
         raise ValueError(f"an ellipse fit needs at least 5 points, got {len(pts)}")
     e = Ellipse.from_cv(cv2.fitEllipseDirect(pts))
-    if not (np.isfinite([e.cx, e.cy, e.a, e.b]).all() and e.b > 0):
+    if not (math.isfinite(e.cx) and math.isfinite(e.cy) and math.isfinite(e.a) and math.isfinite(e.b) and e.b > 0):
         raise ValueError("the points do not determine an ellipse")
     return e
 
