@@ -47,10 +47,12 @@ class Evaluation:
     def tracking(self, method: str, sequence: str) -> dict:
         """The shares (%) of frames by state, and tracked among the frames where >= 30 % of the arc is seen (a
         pose reported: tracked, or the first pose of a track; a frame still searching does not count).  A pose
-        that leans on the track's prediction (a cut arc) is counted apart too: ``predicted_pct`` of all frames,
-        and ``measured_visible_pct``, tracked among the visible frames without those.  A pose of a nearly
-        edge-on needle (``edge_on``: measured, with a larger uncertainty) is counted apart as well:
-        ``edge_on_pct`` of all frames, ``edge_on_visible_pct`` of the visible ones."""
+        that leans on the track's prediction (a cut arc; an edge-on pose whose depth the image did not fix
+        better than the prediction, ``EdgeOnFit.depth_from_image``) is counted apart too: ``predicted_pct`` of
+        all frames, and ``measured_visible_pct``, tracked among the visible frames without those.  A pose of a
+        nearly edge-on needle (``edge_on``: its plane fixed by the image, with a larger uncertainty) is counted
+        apart as well, measured or predicted: ``edge_on_pct`` of all frames, ``edge_on_visible_pct`` of the
+        visible ones."""
         rows = self.of(method, sequence)
         n = max(len(rows), 1)
         count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}

@@ -38,20 +38,27 @@ NEEDLE = dis.NeedleGeometry(RADIUS, 2 * RHO, math.pi)
 WIRE_BGR, TISSUE_BGR = np.array([60.0, 170.0, 40.0]), np.array([45.0, 50.0, 150.0])
 
 
-def _truth(tilt_deg: float = 78.0) -> np.ndarray:
-    """T_cam_needle: the needle's plane (its z the normal, the arc from +x through +y to -x) turned ``tilt_deg``
-    about the camera's x axis from facing it, 45 mm away."""
+CENTER = (0.002, 0.001, 0.045)
+
+
+def _truth(tilt_deg: float = 78.0, spin_deg: float = 0.0, center: tuple = CENTER) -> np.ndarray:
+    """T_cam_needle: the needle's plane (its z the normal, the arc from +x through +y to -x; first turned
+    ``spin_deg`` about its own normal) turned ``tilt_deg`` about the camera's x axis from facing it, at
+    ``center`` (m; 45 mm away by default)."""
     T = np.eye(4)
-    T[:3, :3] = (Rotation.from_euler("x", 180 - tilt_deg, degrees=True)).as_matrix()
-    T[:3, 3] = [0.002, 0.001, 0.045]
+    T[:3, :3] = (Rotation.from_euler("x", 180 - tilt_deg, degrees=True)
+                 * Rotation.from_euler("z", spin_deg, degrees=True)).as_matrix()
+    T[:3, 3] = center
     return T
 
 
 @functools.lru_cache(maxsize=16)
-def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
-    """The ray-cast BGR image of the arc at ``_truth(tilt_deg)`` (read-only): each pixel's coverage from
-    ss x ss rays over a plain tissue colour, one grey level of seeded noise; rays only near the arc."""
-    T = _truth(tilt_deg)
+def _image(tilt_deg: float = 78.0, ss: int = 3, spin_deg: float = 0.0, center: tuple = CENTER,
+           noise_seed: int = 5) -> np.ndarray:
+    """The ray-cast BGR image of the arc at ``_truth(tilt_deg, spin_deg, center)`` (read-only): each pixel's
+    coverage from ss x ss rays over a plain tissue colour, one grey level of noise seeded ``noise_seed``; rays
+    only near the arc."""
+    T = _truth(tilt_deg, spin_deg, center)
     R, t = T[:3, :3], T[:3, 3]
     phi = np.linspace(0, math.pi, 181)
     arc = np.column_stack([RADIUS * np.cos(phi), RADIUS * np.sin(phi), 0 * phi]) @ R.T + t
@@ -87,7 +94,7 @@ def _image(tilt_deg: float = 78.0, ss: int = 3) -> np.ndarray:
     cover = hit.reshape(X.shape).mean(axis=(1, 2))
     img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
     img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
-    img += np.random.default_rng(5).normal(scale=1.0, size=img.shape)
+    img += np.random.default_rng(noise_seed).normal(scale=1.0, size=img.shape)
     out = np.clip(img, 0, 255).astype(np.uint8)
     out.flags.writeable = False
     return out
@@ -106,9 +113,10 @@ def _prior(T: np.ndarray, mm: float, deg: float, seed: int) -> Prediction:
 
 @pytest.mark.parametrize("seed", [0, 3, 4])
 def test_an_edge_on_needle_gets_its_normal_and_its_depth_within_the_stated_sigma(seed):
-    """Seeds 0-5 measured: normal 0.06-0.45 deg off (stated 0.16-0.49), depth -0.01 to +0.27 mm off (stated
-    0.13-0.95 mm: here the band's length fixes it too), across the line of sight < 0.13 mm; the prediction was
-    1.5 mm / 3 deg off (16 px in the image)."""
+    """Seeds 0-3 measured (the prior's start only: one image): normal 0.05-0.08 deg off (stated 0.18), depth
+    +0.10 to +0.13 mm off (stated 0.15 mm: here the band's length fixes it too), across the line of sight
+    < 0.02 mm; the prediction was 1.5 mm / 3 deg off (16 px in the image).  Other images:
+    ``test_over_tilts_poses_and_noise_the_errors_are_within_the_stated_sigma``."""
     T = _truth()
     image = _image()
     seg = segment(image, Thresholds())
@@ -130,6 +138,103 @@ def test_an_edge_on_needle_gets_its_normal_and_its_depth_within_the_stated_sigma
     assert abs(V[:, -1] @ ray) > 0.9 and eo.sigma_depth_m > 3 * math.sqrt(w[0])
     # better than the prediction it started from
     assert np.linalg.norm(d) < np.linalg.norm(prior.pose.center - T[:3, 3])
+
+
+# (tilt deg, spin about the normal deg, centre m, noise seed): other images than the one above
+CASES = [(74.0, -10.0, (0.003, 0.0, 0.038), 15), (76.0, 20.0, (-0.004, 0.003, 0.040), 11),
+         (83.0, 10.0, (0.0, 0.004, 0.048), 13), (78.0, 0.0, CENTER, 14)]
+
+
+def _edge_on(case, seed: int, mm: float = 1.5, deg: float = 3.0, sigma_m: float = 0.003):
+    tilt, spin, center, noise = case
+    T = _truth(tilt, spin, center)
+    image = _image(tilt, 3, spin, center, noise)
+    seg = segment(image, Thresholds())
+    prior = _prior(T, mm, deg, seed)
+    prior = Prediction(prior.pose, sigma_m, prior.sigma_rad, prior.age_s)
+    return T, edge_on_pose(region_edge_image(image, seg.box), seg.pixels, seg.box, LENS, NEEDLE, prior, RHO)
+
+
+def test_over_tilts_poses_and_noise_the_errors_are_within_the_stated_sigma():
+    """Four more images (tilts 74-83 deg, spun about the normal, 38-48 mm away, other noise), two prior starts
+    each: every error within 3 of its stated sigmas, and on average within 1 (measured: normal 0.01-0.12 deg
+    at a stated 0.16-0.20, depth -0.05 to +0.13 mm at 0.11-0.21: mean |error| / sigma 0.2 and 0.5).  The depth
+    is biased farther on most images (+0.05 to +0.13 mm), not centred on the truth."""
+    z_n, z_d = [], []
+    for case in CASES:
+        for seed in (0, 1):
+            T, eo = _edge_on(case, seed)
+            assert eo is not None and eo.depth_from_image, case
+            ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+            d = eo.pose.center - T[:3, 3]
+            z_n.append(normal_angle(eo.pose.normal, T[:3, 2]) / eo.sigma_normal_rad)
+            z_d.append(abs(float(d @ ray)) / eo.sigma_depth_m)
+            assert np.linalg.norm(d - (d @ ray) * ray) < 0.2e-3, case
+    assert max(z_n) < 3 and max(z_d) < 3, (z_n, z_d)
+    assert np.mean(z_n) < 1 and np.mean(z_d) < 1, (np.mean(z_n), np.mean(z_d))
+
+
+@pytest.mark.xfail(strict=True, reason="the covariance is overconfident here (review T2, not fixed): tilt 80 deg, "
+                   "52 mm away, spun -25 deg: depth 2.5 mm off at a stated 0.24 mm, normal 0.75 deg at 0.17")
+def test_an_image_where_the_stated_sigma_is_too_small():
+    T, eo = _edge_on((80.0, -25.0, (0.006, -0.002, 0.052), 12), 0)
+    ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    assert eo is None or abs(float((eo.pose.center - T[:3, 3]) @ ray)) < 3 * eo.sigma_depth_m
+
+
+def test_the_image_alone_decides_the_gate_and_whether_the_depth_is_measured():
+    """The image-only covariance does not depend on the prior (so a tight prior cannot pass the normal's gate
+    for the image), the posterior does; a prediction tighter in depth than the image (0.05 mm against the
+    image's ~0.15) makes the depth the prior's: ``depth_from_image`` False (a caller reports it predicted)."""
+    case = CASES[3]
+    _, loose = _edge_on(case, 0, 0.0, 0.0, sigma_m=0.003)
+    _, tight = _edge_on(case, 0, 0.0, 0.0, sigma_m=0.00005)
+    assert loose.depth_from_image and not tight.depth_from_image
+    assert math.isclose(loose.image_sigma_normal_rad, tight.image_sigma_normal_rad, rel_tol=0.05)
+    assert tight.sigma_depth_m < 0.6 * tight.image_sigma_depth_m  # the posterior carries the tight prior
+    assert tight.image_sigma_depth_m > 2 * 0.00005
+
+
+def test_the_image_only_estimate_fused_with_the_prediction_gives_back_the_map_pose():
+    """``image_estimate``: the image-only pose fused (information form, linear) with the prediction's terms
+    returns the MAP centre; it lies on the far side of the MAP from the prediction (the prior's pull out)."""
+    case = CASES[1]
+    T, eo = _edge_on(case, 0, 1.5, 3.0, sigma_m=0.001)
+    from surgapp_needle_ar.edge_on import LOOSE
+    I_img = np.linalg.inv(eo.image_covariance) - np.diag(1.0 / LOOSE ** 2)
+    I_pri = np.linalg.inv(eo.covariance) - I_img
+    # centres only (the normals are tied to the MAP's basis): the fused centre's offset from the MAP is ~0
+    dx_img = np.concatenate([eo.image_pose.center - eo.pose.center, np.zeros(2)])
+    n0 = eo.pose.normal
+    u0, v0 = plane_basis(n0)
+    pn = _prior(T, 1.5, 3.0, 0).pose
+    w = (pn.normal if pn.normal @ n0 >= 0 else -pn.normal)
+    w = w - (w @ n0) * n0
+    dx_pre = np.concatenate([pn.center - eo.pose.center, [-(w @ v0), w @ u0]])
+    a = eo.image_pose.normal - (eo.image_pose.normal @ n0) * n0
+    dx_img[3:] = [-(a @ v0), a @ u0]
+    fused = np.linalg.solve(I_img + I_pri, I_img @ dx_img + I_pri @ dx_pre)
+    assert np.linalg.norm(fused[:3]) < 0.05 * np.linalg.norm(dx_pre[:3]) + 1e-6, (fused, dx_pre)
+
+
+def test_an_edge_on_pose_does_not_keep_a_track_alive_and_a_weak_one_resets_its_sigmas():
+    """``PoseTrack``: after a whole arc, edge-on poses alone end the track ``coast_s`` later (they lean on the
+    prediction); a weak pose after an edge-on one predicts with the configured noise, not the edge-on's."""
+    track = PoseTrack(coast_s=0.5)
+    n = np.array([0.0, 0.0, -1.0])
+    track.accept(CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS), 0.0)
+    C = np.diag([1e-6, 1e-6, 4e-6, 1e-4, 1e-4])
+    alive = []
+    for k in range(1, 30):
+        track.accept(CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS), k / 30, covariance=C, posterior=C)
+        alive.append(track.predict((k + 1) / 30) is not None)
+    assert alive == [(k + 1) / 30 <= 0.5 + 1e-9 for k in range(1, 30)], alive
+    track = PoseTrack()
+    track.accept(CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS), 0.0)
+    track.accept(CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS), 1 / 30, covariance=C, posterior=C)
+    inflated = track.predict(2 / 30).sigma_m
+    track.accept(CirclePose(np.array([0.0, 0.0, 0.045]), n, RADIUS), 2 / 30, weak=True)
+    assert track.predict(3 / 30).sigma_m < 0.8 * inflated
 
 
 def test_the_tracker_poses_the_needle_turning_edge_on_and_counts_it_apart():
