@@ -114,10 +114,12 @@ def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) 
         if cand is None:
             return mask
         cand = cand.reshape(-1, 2)
-        xs, ys = cand[:, 0], cand[:, 1]
-        # the candidates' pixels by flat index of a contiguous copy (~3x faster than bgr[ys, xs] on a window view;
-        # int32 indices: frames up to 2^31 pixels)
-        keep = _green_candidates(np.ascontiguousarray(bgr).reshape(-1, 3).take(ys * bgr.shape[1] + xs, axis=0), th)
+        # the candidates by flat index (int32: frames up to 2^31 pixels), their pixels from a contiguous copy
+        # (~3x faster than bgr[ys, xs] on a window view)
+        idx = cand[:, 1] * bgr.shape[1] + cand[:, 0]
+        keep = _green_candidates(np.ascontiguousarray(bgr).reshape(-1, 3).take(idx, axis=0), th)
+        mask.reshape(-1)[idx[keep]] = 255
+        return mask
     else:
         ys, xs = np.nonzero(np.ones(bgr.shape[:2], bool))
         rr = r[ys, xs].astype(np.float32) / 255.0
@@ -127,7 +129,7 @@ def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) 
         s = 1.0 - np.minimum(np.minimum(rr, gg), bb) / np.maximum(i, 1e-12)
         h = _hue(rr, gg, bb)
         keep = (h >= th.h_min) & (h <= th.h_max) & (s >= th.s_min) & (i >= th.i_min)
-    mask[ys[keep], xs[keep]] = 255
+        mask[ys[keep], xs[keep]] = 255
     return mask
 
 
