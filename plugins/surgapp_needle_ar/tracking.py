@@ -251,8 +251,10 @@ class NeedleTracker:
                 # a MAP fit whose weak directions the prior holds (``edge_on``)
                 eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                   self.wire_width.value)
-                if eo is None and pred.age_s > 1.5 / self.fps:  # coasting: the held pose too (a coasting track's
-                    pred = hyp.predict(stamp, moving=False)  # constant velocity ran away: seed 11, 5 mm a frame)
+                # coasting: the held pose too (a coasting track's constant velocity ran away: 5 mm a frame; added
+                # for needle-sim seed 11's run, checked on seeds 3 / 7 only, not on other footage)
+                if eo is None and pred.age_s > 1.5 / self.fps:
+                    pred = hyp.predict(stamp, moving=False)
                     eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                       self.wire_width.value)
                 if eo is None:
