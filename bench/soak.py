@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import json
 import os
 import shutil
 import sys
@@ -183,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{parts['outside_glibc']:+.2f}", flush=True)
     print(f"load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        from surgapp.results.fileio import atomic_write_json
+        atomic_write_json(args.json, rows, overwrite=True)  # atomic; an earlier file is kept as .bak
     return 0
 
 

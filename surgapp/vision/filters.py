@@ -51,6 +51,7 @@ class PoseKalmanFilter:
         self.kf = cv2.KalmanFilter(12, 6, 0, cv2.CV_64F)
         self.kf.measurementMatrix = np.hstack([np.eye(6), np.zeros((6, 6))])
         self._dt: float | None = None  # the dt the transition and process noise matrices were set for
+        self._q_set: np.ndarray | None = None  # ... and the q (a caller may change q between frames)
         self.anchor: np.ndarray | None = None  # rotation the state's r is relative to
         self.stamp: float | None = None
         self.last_measurement: float | None = None
@@ -98,7 +99,9 @@ class PoseKalmanFilter:
 
     def _predict(self, stamp: float) -> None:
         dt = max(float(stamp) - self.stamp, 0.0)
-        if dt != self._dt:  # a steady frame rate repeats dt: the matrices are set once (a tracked frame's ~0.1 ms)
+        # a steady frame rate repeats dt (to rounding: stamps k / fps): the matrices are set once (~0.1 ms a frame)
+        if (self._dt is None or abs(dt - self._dt) > 1e-9 * max(dt, 1e-3)
+                or self._q_set is None or not np.array_equal(self._q_set, self.q)):
             A = np.eye(12)
             A[_POS, _VEL] = dt
             self.kf.transitionMatrix = A
@@ -106,7 +109,7 @@ class PoseKalmanFilter:
             Q = np.diag(np.concatenate([q2 * dt ** 4 / 4, q2 * dt ** 2]) + 1e-15)
             Q[_POS, _VEL] = Q[_VEL, _POS] = q2 * dt ** 3 / 2
             self.kf.processNoiseCov = Q
-            self._dt = dt
+            self._dt, self._q_set = dt, self.q.copy()
         self.kf.predict()
         # predict() leaves statePost alone; make the prediction the current estimate (dropouts chain)
         self.kf.statePost = self.kf.statePre.copy()

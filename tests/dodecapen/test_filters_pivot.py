@@ -90,3 +90,27 @@ def test_pivot_without_rotation_is_refused():
     T = np.tile(np.eye(4), (10, 1, 1))
     with pytest.raises(ConfigError, match="turned only"):
         pivot_calibration(T)
+
+
+def test_a_changed_process_noise_or_frame_interval_takes_effect_at_once():
+    """The transition and process-noise matrices are kept between frames of one interval: a filter whose q is
+    changed mid-run, over stamps k / 30 with a dropped frame, steps exactly as one built with that q from the
+    same state (the covariance after the change is the oracle's, not the old q's)."""
+    rng = np.random.default_rng(2)
+    poses = [_pose(k / 30) for k in range(30)]
+    noisy = []
+    for T in poses:
+        N = T.copy()
+        N[:3, 3] += rng.normal(0, 2e-4, 3)
+        noisy.append(N)
+    f = PoseKalmanFilter()
+    for k in range(10):
+        f.step(noisy[k], k / 30)
+    g = PoseKalmanFilter(accel_sigma_m=0.2, angular_accel_sigma_rad=2.0)
+    g.kf.statePost, g.kf.errorCovPost = f.kf.statePost.copy(), f.kf.errorCovPost.copy()
+    g.anchor, g.stamp, g.last_measurement, g.T = f.anchor.copy(), f.stamp, f.last_measurement, f.T.copy()
+    f.q = g.q.copy()
+    for k in (10, 11, 13, 14):  # frame 12 dropped: a second interval
+        a, b = f.step(noisy[k], k / 30), g.step(noisy[k], k / 30)
+        np.testing.assert_allclose(a.T, b.T, atol=1e-12)
+        np.testing.assert_allclose(f.kf.errorCovPost, g.kf.errorCovPost, rtol=1e-9, atol=1e-18)
