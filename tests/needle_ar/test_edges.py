@@ -282,3 +282,27 @@ def test_the_seen_arcs_unwrap_matches_numpys():
             a = np.sort(np.arctan2(np.sin(x), np.cos(x)))
         g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))
         assert np.array_equal(_unwrapped_from(a, g), np.unwrap(np.roll(a, -(g + 1))))
+
+
+def test_the_three_forms_of_the_tube_outline_agree():
+    """The outline written three times for speed (``outline`` batched, ``_outline_one`` on one circle's
+    scalars, ``_CircleFrame`` in the turned frame for the fit's steps) gives the same points: camera points to
+    1e-15 m, pixels to 1e-9 px, at random poses and for a turned frame (centre moved, normal rotated)."""
+    from surgapp_needle_ar.edges import _CircleFrame, _outline_one, outline
+    rng = np.random.default_rng(11)
+    K = np.array([[600.0, 0, 400], [0, 600, 300], [0, 0, 1]])
+    for _ in range(20):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        c = np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.07)])
+        pose, ref, rho = CirclePose(c, n, 0.0085), rng.normal(size=3), rng.uniform(0.0003, 0.0007)
+        angles = np.sort(rng.uniform(0, np.pi, 20))
+        Q, _ = outline(c[None], n[None], pose.radius, rho, angles, ref)
+        np.testing.assert_allclose(_outline_one(pose, rho, angles, ref), Q[0].reshape(-1, 3), rtol=0, atol=1e-15)
+        frame = _CircleFrame(pose, ref, K)
+        X = np.concatenate([c + rng.normal(0, 1e-3, 3), rng.normal(0, 0.05, 2)])[None]
+        turned = frame.W @ frame.turn(X)[0]  # camera <- the turned circle frame (u, v, n)
+        Q, _ = outline(X[:, :3], turned[:, 2][None], pose.radius, rho, angles, turned[:, 0])
+        h = Q[0].reshape(-1, 3) @ K.T
+        px = frame.pixels(X, rho, np.tile(angles, 2), np.repeat([1.0, -1.0], len(angles)))[0]
+        np.testing.assert_allclose(px, h[:, :2] / h[:, 2:], rtol=0, atol=1e-9)
