@@ -67,8 +67,7 @@ class EdgeOnFit:
     @property
     def image_sigma_depth_m(self) -> float:
         """1-sigma of the centre along its line of sight from the edges alone."""
-        ray = self.pose.center / np.linalg.norm(self.pose.center)
-        return float(math.sqrt(max(ray @ self.image_covariance[:3, :3] @ ray, 0.0)))
+        return depth_sigma(self.image_covariance, self.pose.center)
 
     @property
     def image_sigma_normal_rad(self) -> float:
@@ -78,8 +77,7 @@ class EdgeOnFit:
     @property
     def sigma_depth_m(self) -> float:
         """1-sigma of the centre along its line of sight."""
-        ray = self.pose.center / np.linalg.norm(self.pose.center)
-        return float(math.sqrt(max(ray @ self.covariance[:3, :3] @ ray, 0.0)))
+        return depth_sigma(self.covariance, self.pose.center)
 
     @property
     def sigma_center_m(self) -> float:
@@ -117,10 +115,15 @@ def edge_on_pose(green: EdgeImage, pixels: np.ndarray, box, lens, needle, prior,
     ef, ref, span = fit
     post, image = covariance(ef, lens.K, rho, ref, prior, sigma), covariance(ef, lens.K, rho, ref, sigma_px=sigma)
     pose_img = image_estimate(ef.pose, post, image, prior)
-    ray = ef.pose.center / np.linalg.norm(ef.pose.center)
-    depth_ok = math.sqrt(max(ray @ image[:3, :3] @ ray, 0.0)) <= prior.sigma_m
-    out = EdgeOnFit(ef.pose, post, ef, span, image, pose_img, bool(depth_ok))
+    depth_ok = depth_sigma(image, ef.pose.center) <= prior.sigma_m
+    out = EdgeOnFit(ef.pose, post, ef, span, image, pose_img, depth_ok)
     return out if out.image_sigma_normal_rad <= MAX_SIGMA_NORMAL else None
+
+
+def depth_sigma(covariance: np.ndarray, center: np.ndarray) -> float:
+    """1-sigma (m) of a circle's centre along its line of sight, from its 5x5 covariance."""
+    ray = center / np.linalg.norm(center)
+    return float(math.sqrt(max(ray @ covariance[:3, :3] @ ray, 0.0)))
 
 
 def image_estimate(pose: CirclePose, posterior: np.ndarray, image: np.ndarray, prior) -> CirclePose:
