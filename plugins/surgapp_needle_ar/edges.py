@@ -52,6 +52,10 @@ class EdgeFit:
     measured: int
     kept: int
     rho: float = math.nan  # the tube radius the outline was fitted with (m; fitted with ``free_width``)
+    # the pose the kept points were measured at (the offsets are along its outline's normals) and the in-plane
+    # direction the angles are measured from: what a check of the fit needs to write out the same objective
+    measured_at: CirclePose | None = None
+    ref: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -191,6 +195,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
         angles = angles[np.round(np.linspace(0, len(angles) - 1, max_angles)).astype(int)]
     cur, rho_fit = pose, rho
     for k in range(rounds):
+        at = cur
         edges, m = _measure(green, lens, cur, rho_fit, angles, ref, max(search_px / 2 ** k, 2.0), 6.0)
         ok = np.isfinite(edges[..., 0])
         measured = int(ok.sum())
@@ -207,7 +212,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
             break
     data, res = data.subset(keep), res[keep]
     return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.mean(res ** 2))), measured,
-                   int(keep.sum()), rho_fit)
+                   int(keep.sum()), rho_fit, at, ref)
 
 
 @dataclass(frozen=True)

@@ -196,7 +196,7 @@ def _oracle(ef, measured_at: CirclePose, rho: float, free_width: bool, prior=Non
 
     n0 = measured_at.normal
     u0, v0 = plane_basis(n0)
-    ref = plane_basis(n0)[0]
+    ref = ef.ref  # the fit's angles are measured from its start pose's in-plane direction
     side = (ef.sides < 0).astype(int)  # outline's side index: +1 -> 0, -1 -> 1
     rows = np.arange(len(side))
 
@@ -249,15 +249,15 @@ def test_the_fast_fit_stops_at_the_oracles_minimum(case):
         ang = np.radians(np.linspace(10, 170, 50)) + seed
         start = _start(truth, seed, mm=0.1, deg=0.3)  # about a whole arc's closed form
         ef = fit_edges(image, LENS, start, RHO, ang, rounds=1, search_px=2.0, free_width=True)
-        prior, measured_at = None, start
+        prior = None
     else:
         ang = np.radians(np.linspace(10, 110, 30)) + seed
         start = _start(truth, seed, mm=0.6, deg=2.0)
         prior = SimpleNamespace(pose=_start(truth, seed + 7, mm=0.5, deg=2.0), sigma_m=0.002,
                                 sigma_rad=math.radians(8.0))
         ef = fit_edges(image, LENS, start, RHO, ang, rounds=3, search_px=8.0, prior=prior, lateral=10.0)
-        measured_at = ef.pose  # the last round moved it by micrometres
-    oracle, rho = _oracle(ef, measured_at, RHO, whole, prior, lateral=1.0 if whole else 10.0)
+    assert ef.measured_at is not None and (not whole or ef.measured_at is start)
+    oracle, rho = _oracle(ef, ef.measured_at, RHO, whole, prior, lateral=1.0 if whole else 10.0)
     mm, deg = _errors(ef.pose, oracle)
     assert mm < 3e-3 and deg < 0.02, (mm, deg)
     if whole:
