@@ -52,3 +52,22 @@ def _lens_scale(Xc: np.ndarray) -> float:
     pin = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, None)[0].reshape(-1, 2)
     return float((np.linalg.norm(dist[1] - dist[0]) + np.linalg.norm(dist[2] - dist[0]))
                  / (np.linalg.norm(pin[1] - pin[0]) + np.linalg.norm(pin[2] - pin[0])))
+
+
+def sphere_trace(origin: np.ndarray, rays: np.ndarray, distance, start: np.ndarray, far: float,
+                 steps: int = 300, eps: float = 1e-8) -> np.ndarray:
+    """Which of the unit ``rays`` (N, 3) from ``origin`` hit the surface whose signed distance is
+    ``distance(points (M, 3)) -> (M,)``: sphere tracing from ``start`` (N,) along each ray, only the rays still
+    live each step, until every ray has hit (< ``eps``) or passed ``far``.  Grazing rays converge slowly (80
+    steps left some of a 1 mm wire's edge rays missing, the wire drawn thinner): run to convergence."""
+    s = np.array(start, dtype=np.float64)
+    hit = np.zeros(len(rays), bool)
+    live = np.arange(len(rays))
+    for _ in range(steps):
+        d = distance(origin + s[live, None] * rays[live])
+        hit[live[d < eps]] = True
+        s[live] += np.maximum(d, 0.0)
+        live = live[(d >= eps) & (s[live] < far)]
+        if not len(live):
+            break
+    return hit

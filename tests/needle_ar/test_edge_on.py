@@ -28,6 +28,7 @@ from surgapp_needle_ar.edges import region_edge_image
 from surgapp_needle_ar.ellipse import Lens
 from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.segmentation import Thresholds, segment
+from tests.needle_ar.synthetic import sphere_trace
 from surgapp_needle_ar.tracking import NeedleTracker
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
@@ -74,23 +75,15 @@ def _image(tilt_deg: float = 78.0, ss: int = 3, spin_deg: float = 0.0, center: t
     d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
     o, dn = -t @ R, d.reshape(-1, 3) @ R  # the camera centre and the rays in the needle frame
-    s = np.full(len(dn), np.linalg.norm(t) - RADIUS - 2 * RHO)
-    far = np.linalg.norm(t) + RADIUS + 2 * RHO
     ends = np.array([[RADIUS, 0.0, 0.0], [-RADIUS, 0.0, 0.0]])
-    hit = np.zeros(len(dn), bool)
-    live = np.arange(len(dn))
-    for _ in range(300):  # sphere tracing the distance to the arc (a torus between the ends, spheres beyond);
-        # grazing rays converge slowly: after 80 steps some still missed, the wire looked thinner (0.2-0.6 mm farther)
-        p = o + s[live, None] * dn[live]
-        on_arc = np.arctan2(p[:, 1], p[:, 0]) >= 0
+
+    def distance(p: np.ndarray) -> np.ndarray:  # to the arc: a torus between the ends, spheres beyond
         ring = np.hypot(np.hypot(p[:, 0], p[:, 1]) - RADIUS, p[:, 2])
         cap = np.min(np.linalg.norm(p[:, None, :] - ends, axis=-1), axis=-1)
-        dist = np.where(on_arc, ring, cap) - RHO
-        hit[live[dist < 1e-8]] = True
-        s[live] += np.maximum(dist, 0.0)
-        live = live[(dist >= 1e-8) & (s[live] < far)]
-        if not len(live):
-            break
+        return np.where(np.arctan2(p[:, 1], p[:, 0]) >= 0, ring, cap) - RHO
+
+    hit = sphere_trace(o, dn, distance, np.full(len(dn), np.linalg.norm(t) - RADIUS - 2 * RHO),
+                       np.linalg.norm(t) + RADIUS + 2 * RHO)
     cover = hit.reshape(X.shape).mean(axis=(1, 2))
     img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
     img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
