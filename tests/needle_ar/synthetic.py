@@ -71,3 +71,13 @@ def sphere_trace(origin: np.ndarray, rays: np.ndarray, distance, start: np.ndarr
         if not len(live):
             break
     return hit
+
+
+def pixel_rays(xs: np.ndarray, ys: np.ndarray, K: np.ndarray, ss: int) -> np.ndarray:
+    """Unit rays (len(xs) * ss * ss, 3) in the camera frame through an ss x ss grid of sub-pixel points of each
+    pixel (xs, ys) of a pinhole ``K``, pixel by pixel: a pixel's coverage is the mean of its ss * ss hits."""
+    sub = (np.arange(ss) + 0.5) / ss - 0.5
+    X = (xs[:, None, None] + sub[None, None, :]) + 0 * sub[None, :, None]
+    Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
+    d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)

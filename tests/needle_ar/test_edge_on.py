@@ -28,7 +28,7 @@ from surgapp_needle_ar.edges import region_edge_image
 from surgapp_needle_ar.ellipse import Lens
 from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.segmentation import Thresholds, segment
-from tests.needle_ar.synthetic import sphere_trace
+from tests.needle_ar.synthetic import pixel_rays, sphere_trace
 from surgapp_needle_ar.tracking import NeedleTracker
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
@@ -69,12 +69,7 @@ def _image(tilt_deg: float = 78.0, ss: int = 3, spin_deg: float = 0.0, center: t
     cv2.polylines(band, [np.round(px * 4).astype(np.int32)], False, 1, int(4 * (K[0, 0] * 2 * RHO / t[2] + 6)),
                   shift=2)
     ys, xs = np.nonzero(band)
-    sub = (np.arange(ss) + 0.5) / ss - 0.5
-    X = (xs[:, None, None] + sub[None, None, :]) + 0 * sub[None, :, None]
-    Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
-    d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    o, dn = -t @ R, d.reshape(-1, 3) @ R  # the camera centre and the rays in the needle frame
+    o, dn = -t @ R, pixel_rays(xs, ys, K, ss) @ R  # the camera centre and the rays in the needle frame
     ends = np.array([[RADIUS, 0.0, 0.0], [-RADIUS, 0.0, 0.0]])
 
     def distance(p: np.ndarray) -> np.ndarray:  # to the arc: a torus between the ends, spheres beyond
@@ -84,7 +79,7 @@ def _image(tilt_deg: float = 78.0, ss: int = 3, spin_deg: float = 0.0, center: t
 
     hit = sphere_trace(o, dn, distance, np.full(len(dn), np.linalg.norm(t) - RADIUS - 2 * RHO),
                        np.linalg.norm(t) + RADIUS + 2 * RHO)
-    cover = hit.reshape(X.shape).mean(axis=(1, 2))
+    cover = hit.reshape(len(xs), ss * ss).mean(axis=1)
     img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
     img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
     img += np.random.default_rng(noise_seed).normal(scale=1.0, size=img.shape)

@@ -19,7 +19,7 @@ from surgapp.vision.calibration import CameraCalibration
 from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
 from surgapp_needle_ar.edges import WireWidth, edge_image, fit_edges, outline
 from surgapp_needle_ar.ellipse import Lens
-from tests.needle_ar.synthetic import sphere_trace
+from tests.needle_ar.synthetic import pixel_rays, sphere_trace
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 SIZE = (800, 600)
@@ -57,20 +57,15 @@ def _raycast(pose: CirclePose, seed: int, ss: int = 3) -> np.ndarray:
     wire_px = K[0, 0] * 2 * RHO / pose.center[2]
     cv2.polylines(band, [np.round(px * 4).astype(np.int32)], True, 1, int(4 * (wire_px + 10)), shift=2)
     ys, xs = np.nonzero(band)
-    sub = (np.arange(ss) + 0.5) / ss - 0.5
-    X = (xs[:, None, None] + sub[None, None, :]) + 0 * sub[None, :, None]
-    Y = (ys[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
-    d = np.stack([(X - K[0, 2]) / K[0, 0], (Y - K[1, 2]) / K[1, 1], np.ones_like(X)], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
     o = -pose.center @ R  # the camera centre in the needle frame
-    rays = d.reshape(-1, 3) @ R
+    rays = pixel_rays(xs, ys, K, ss) @ R
 
     def distance(p: np.ndarray) -> np.ndarray:  # to the torus (sqrt(x^2 + y^2) - r)^2 + z^2 = rho^2
         return np.hypot(np.hypot(p[:, 0], p[:, 1]) - RADIUS, p[:, 2]) - RHO
 
     r0 = np.linalg.norm(pose.center)
     hit = sphere_trace(o, rays, distance, np.full(len(rays), r0 - RADIUS - 2 * RHO), r0 + RADIUS + 2 * RHO)
-    cover = hit.reshape(X.shape).mean(axis=(1, 2))
+    cover = hit.reshape(len(xs), ss * ss).mean(axis=1)
     img = np.tile(TISSUE_BGR, (SIZE[1], SIZE[0], 1))
     img[ys, xs] = cover[:, None] * WIRE_BGR + (1 - cover[:, None]) * TISSUE_BGR
     img += np.random.default_rng(seed).normal(scale=1.0, size=img.shape)
