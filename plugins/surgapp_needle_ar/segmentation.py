@@ -92,14 +92,16 @@ class Scratch:
     work done in them (cv2.split of a full frame: 2.8 ms allocating, 0.06 ms into these planes)."""
 
     def __init__(self) -> None:
-        self._planes = np.zeros((5, 0, 0), np.uint8)
+        self._planes = [np.zeros(0, np.uint8) for _ in range(5)]
 
     def planes(self, shape: tuple[int, int]) -> list[np.ndarray]:
-        """Five (h, w) uint8 views (contents undefined), grown when a larger frame comes."""
+        """Five contiguous (h, w) uint8 views (contents undefined), grown when a larger frame comes.  Each plane
+        its own flat buffer: ``cv2.split`` into views of one 2-D buffer wider than the window (the full frame's,
+        once a frame was searched whole) cost ~10x the split itself (~200 against 20 us on a tracked window)."""
         h, w = shape
-        if self._planes.shape[1] < h or self._planes.shape[2] < w:
-            self._planes = np.empty((5, max(h, self._planes.shape[1]), max(w, self._planes.shape[2])), np.uint8)
-        return [self._planes[k, :h, :w] for k in range(5)]
+        if len(self._planes[0]) < h * w:
+            self._planes = [np.empty(h * w, np.uint8) for _ in range(5)]
+        return [p[:h * w].reshape(h, w) for p in self._planes]
 
 
 def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) -> np.ndarray:
