@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point, median
+from surgapp_needle_ar.edges import _unwrapped_from
+from surgapp_needle_ar.ellipse import ArcFit, _anomalies, _largest_gap, ellipse_angles, ellipse_point, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
 #: over dark background than over the bright organ); measured on two seeds' frames, each cue alone picks the
@@ -115,9 +116,8 @@ def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeome
     following its projected diameter along the arc (through the lens model ``project`` when given), and the
     ``extra`` points seen ((undistorted px, fraction of the arc from the tail): the gripper's grasp, a ring)
     away from where the candidate puts them."""
-    X = backproject(fit.points, pose, K)
-    cost = _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths,
-                                                                    predicted_widths(X, pose, needle, K, project))
+    X, widths = _seen_geometry(fit, pose, K, needle, project)
+    cost = _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths, widths)
     return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
 
 
@@ -127,8 +127,25 @@ def width_scale(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeom
     depth ratio for a circle at the wrong depth (the ill-conditioned ellipses of short or cut arcs)."""
     if len(fit.widths) < 6:
         return math.nan
+    return float(median(fit.widths) / median(_seen_geometry(fit, pose, K, needle, project)[1]))
+
+
+_SEEN: list[tuple] = []  # ``_seen_geometry``'s last few answers with the objects they were computed for
+
+
+def _seen_geometry(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The centre line back-projected on a candidate and the wire widths it predicts there (``backproject``,
+    ``predicted_widths``), remembered for the last few (fit, pose) pairs by identity (the objects are held, so
+    an identity is not reused; all are frozen): a frame's chosen candidate is asked again by ``width_scale``."""
+    for f, p, k, nd, pr, X, w in _SEEN:
+        if f is fit and p is pose and k is K and nd is needle and pr == project:
+            return X, w
     X = backproject(fit.points, pose, K)
-    return float(median(fit.widths) / median(predicted_widths(X, pose, needle, K, project)))
+    w = predicted_widths(X, pose, needle, K, project)
+    _SEEN.insert(0, (fit, pose, K, needle, project, X, w))
+    del _SEEN[4:]
+    return X, w
 
 
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
@@ -138,20 +155,26 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
     d = X - pose.center
     tangent = cross3(pose.normal, d)
     across = cross3(tangent, X)
-    across /= np.linalg.norm(across, axis=1, keepdims=True)
-    a, b = X + 0.5 * needle.wire * across, X - 0.5 * needle.wire * across
-    ab = np.vstack([a, b])
+    across /= np.sqrt(np.sum(across * across, axis=1, keepdims=True))  # (np.linalg.norm's arithmetic)
+    half = 0.5 * needle.wire * across
+    n = len(X)
+    ab = np.empty((2 * n, 3))
+    np.add(X, half, out=ab[:n])
+    np.subtract(X, half, out=ab[n:])
     if project is None:
         p = ab @ K.T
         p = p[:, :2] / p[:, 2:]
     else:
         p = project(ab)
-    return np.linalg.norm(p[: len(X)] - p[len(X):], axis=1)
+    g = p[:n] - p[n:]
+    return np.sqrt(np.sum(g * g, axis=1))
 
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) where the rays of undistorted pixels meet the candidate's plane."""
-    rays = np.column_stack([points_px, np.ones(len(points_px))]) @ k_inverse(K).T
+    h = np.empty((len(points_px), 3))
+    h[:, :2], h[:, 2] = points_px, 1.0
+    rays = h @ k_inverse(K).T
     t = (pose.normal @ pose.center) / (rays @ pose.normal)
     return rays * t[:, None]
 
@@ -177,7 +200,9 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
 def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
     long (the tissue, the gripper or the image border may hide its ends)."""
-    ang = np.unwrap(_sorted_from_gap(_plane_angles(X, pose)))
+    a = np.sort(_plane_angles(X, pose))
+    # sorted from the largest gap and unwrapped (np.unwrap's values: ``edges._unwrapped_from``)
+    ang = _unwrapped_from(a, _largest_gap(a))
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)
     return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
@@ -195,17 +220,6 @@ def _plane_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
     u, v = plane_basis(pose.normal)
     d = X - pose.center
     return np.arctan2(d @ v, d @ u)
-
-
-def _largest_gap(a: np.ndarray) -> int:
-    """Index of the largest (cyclic) gap after each of the sorted angles ``a``."""
-    return int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))
-
-
-def _sorted_from_gap(a: np.ndarray) -> np.ndarray:
-    """The angles sorted and rolled to start after their largest gap (``arc_order``'s order, one arctan2)."""
-    s = np.sort(a)
-    return np.roll(s, -(_largest_gap(s) + 1))
 
 
 def _width_cost(widths: np.ndarray, predicted: np.ndarray) -> float:
@@ -228,18 +242,20 @@ def grasp_gap(fit: ArcFit, min_gap_px: float = 12.0) -> np.ndarray | None:
     arc (between centre-line points, the ends' gap excluded) when it is at least ``min_gap_px`` long (the
     jaws hide ~2.6 mm of wire, the bins are 4 px); None otherwise."""
     e = fit.ellipse
-    psi = np.sort(ellipse_angles(e, fit.points)[0])
+    psi = np.sort(_anomalies(e, fit.points))  # (``ellipse_angles``' anomalies)
     if len(psi) < 8:
         return None
-    gaps = np.diff(np.concatenate([psi, psi[:1] + 2 * math.pi]))
+    gaps = np.empty(len(psi))
+    np.subtract(psi[1:], psi[:-1], out=gaps[:-1])
+    gaps[-1] = psi[0] + 2 * math.pi - psi[-1]
     ends = int(np.argmax(gaps))
     gaps[ends] = 0.0
     g = int(np.argmax(gaps))
-    mid = psi[g] + gaps[g] / 2
-    a = ellipse_point(e, np.array([psi[g], psi[g] + gaps[g]]))
-    if np.linalg.norm(a[1] - a[0]) < min_gap_px:
+    p0, gap = float(psi[g]), float(gaps[g])
+    a = ellipse_point(e, np.array([p0, p0 + gap, p0 + gap / 2]))  # the gap's two ends and its middle
+    if math.hypot(*(a[1] - a[0]).tolist()) < min_gap_px:
         return None
-    return ellipse_point(e, np.array([mid]))[0]
+    return a[2]
 
 
 def extra_point_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, point_px: np.ndarray,
@@ -251,8 +267,9 @@ def extra_point_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: Needl
     X = backproject(np.vstack([fit.ends, point_px[None]]), pose, K)
     u, v = plane_basis(pose.normal)
     d = X - pose.center
-    ang = np.arctan2(d @ v, d @ u)
-    to_end = np.abs((ang[:2] - ang[2] + math.pi) % (2 * math.pi) - math.pi)
-    want = np.array([fraction, 1.0 - fraction]) * needle.arc
-    miss = min(np.sum((to_end - want) ** 2), np.sum((to_end - want[::-1]) ** 2))
+    a0, a1, a2 = np.arctan2(d @ v, d @ u).tolist()
+    # on Python floats (the same IEEE operations as numpy's on these three angles)
+    t0, t1 = (abs((a - a2 + math.pi) % (2 * math.pi) - math.pi) for a in (a0, a1))
+    w0, w1 = fraction * needle.arc, (1.0 - fraction) * needle.arc
+    miss = min((t0 - w0) * (t0 - w0) + (t1 - w1) * (t1 - w1), (t0 - w1) * (t0 - w1) + (t1 - w0) * (t1 - w0))
     return float(miss / math.radians(sigma_deg) ** 2)

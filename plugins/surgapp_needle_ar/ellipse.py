@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import Ellipse, conic_distances, fit_ellipse
+from surgapp.vision.circle_pose import Ellipse, fit_ellipse
 
 
 class Lens:
@@ -82,7 +82,8 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
     frame, was tried: seeds 3 / 7 / 11 suturing 0.27 / 0.30 / 0.18 -> 0.32 / 0.33 / 0.21 mm.)"""
     raw_e = fit_ellipse(pixels_raw)
     for k in range(iterations):
-        raw_c, widths = centre_line(raw_e, pixels_raw, bin_px=bin_px, min_per_bin=min_per_bin)
+        last = k + 1 == iterations  # the earlier rounds only bin for the next one: no widths
+        raw_c, widths = _centre_line(raw_e, pixels_raw, bin_px, min_per_bin, widths=last)
         if len(raw_c) < 8:
             raise ValueError(f"the wire's centre line has {len(raw_c)} bins; at least 8 are needed")
         points = lens.undistort(raw_c)
@@ -91,7 +92,7 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
         e = fit_ellipse(points[inner])
         res = _residuals(e, points)
         keep = inner & (res < 3.0 * max(median(res[inner]), 0.05))
-        if k + 1 < iterations:  # this round only gives the next one its binning reference
+        if not last:  # this round only gives the next one its binning reference
             raw_e = fit_ellipse(raw_c[keep])
             continue
         e = fit_ellipse(points[keep])
@@ -103,12 +104,21 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     """All but the ``drop`` points nearest each end of the arc (by position along the ellipse)."""
     psi = _anomalies(e, points)
     order = np.argsort(psi)
-    a = psi[order]
-    n = len(a)
-    g = int(np.argmax(np.append(a[1:], a[0] + 2 * math.pi) - a))  # the arc starts after it
+    n = len(order)
+    g = _largest_gap(psi[order])  # the arc starts after it
     keep = np.ones(n, bool)
-    keep[order[(g + 1 + np.arange(-drop, drop)) % n]] = False  # the last ``drop`` and the first ``drop``
+    keep[[order[(g + 1 + j) % n] for j in range(-drop, drop)]] = False  # the last ``drop`` and the first ``drop``
     return keep
+
+
+def _largest_gap(a: np.ndarray) -> int:
+    """The index of the largest cyclic gap after each of the sorted angles ``a`` (rad): the first maximum of
+    ``np.append(a[1:], a[0] + 2 pi) - a``, without building that array."""
+    if len(a) < 2:
+        return 0
+    gaps = a[1:] - a[:-1]
+    g = int(np.argmax(gaps))
+    return len(a) - 1 if float(a[0]) + 2 * math.pi - float(a[-1]) > gaps[g] else g
 
 
 def median(x: np.ndarray) -> float:
@@ -129,8 +139,16 @@ def _anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
 
 
 def _residuals(e: Ellipse, points: np.ndarray) -> np.ndarray:
-    """Sampson distances (px) of points to the ellipse."""
-    return np.abs(conic_distances(e.conic(), points))
+    """Sampson distances (px) of points to the ellipse: ``conic_distances(e.conic(), points)``'s first-order
+    geometric distance written in the ellipse's own axes (f = x^2 / a^2 + y^2 / b^2 - 1 over |grad f|; the
+    rotation keeps the gradient's length), the same to rounding at a third of the operations."""
+    t = math.radians(e.theta_deg)
+    c, s = math.cos(t), math.sin(t)
+    dx, dy = points[:, 0] - e.cx, points[:, 1] - e.cy
+    ia2, ib2 = 1.0 / (e.a * e.a), 1.0 / (e.b * e.b)
+    x, y = c * dx + s * dy, c * dy - s * dx
+    gx, gy = x * ia2, y * ib2
+    return np.abs(x * gx + y * gy - 1.0) / np.maximum(2.0 * np.sqrt(gx * gx + gy * gy), 1e-12)
 
 
 def ellipse_angles(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,13 +164,22 @@ def ellipse_point(e: Ellipse, psi: np.ndarray) -> np.ndarray:
     """Points (N, 2) of ``e`` at eccentric anomalies ``psi``."""
     t = math.radians(e.theta_deg)
     x, y = e.a * np.cos(psi), e.b * np.sin(psi)
-    return np.column_stack([e.cx + x * math.cos(t) - y * math.sin(t), e.cy + x * math.sin(t) + y * math.cos(t)])
+    out = np.empty((len(x), 2))
+    out[:, 0] = e.cx + x * math.cos(t) - y * math.sin(t)
+    out[:, 1] = e.cy + x * math.sin(t) + y * math.cos(t)
+    return out
 
 
 def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Centroids of the band's pixels in bins ``bin_px`` long along ``e`` (points on the wire's axis) and each
     bin's width (pixel count / bin length along the arc), in the pixels' own coordinates."""
+    return _centre_line(e, pts, bin_px, min_per_bin)
+
+
+def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *, widths: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+    """``centre_line``; the widths only when asked (None otherwise)."""
     psi = _anomalies(e, pts)
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
     k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
@@ -160,16 +187,22 @@ def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin
     sx = np.bincount(k, weights=pts[:, 0], minlength=n_bins)
     sy = np.bincount(k, weights=pts[:, 1], minlength=n_bins)
     ok = counts >= min_per_bin
-    centres = np.column_stack([sx[ok] / counts[ok], sy[ok] / counts[ok]])
+    c = counts[ok]
+    centres = np.empty((len(c), 2))
+    centres[:, 0] = sx[ok] / c
+    centres[:, 1] = sy[ok] / c
+    if not widths:
+        return centres, None
     mid = (np.nonzero(ok)[0] + 0.5) / n_bins * 2 * math.pi - math.pi
     speed = np.hypot(e.a * np.sin(mid), e.b * np.cos(mid))  # arc length of a bin: |dP/dpsi| dpsi
-    return centres, counts[ok] / (speed * 2 * math.pi / n_bins)
+    return centres, c / (speed * 2 * math.pi / n_bins)
 
 
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
     """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
-    psi = np.sort(ellipse_angles(e, pts)[0])
-    gaps = np.append(psi[1:], psi[0] + 2 * math.pi) - psi  # (np.diff's values, without its call overhead)
-    g = int(np.argmax(gaps))
-    start, end = psi[(g + 1) % len(psi)], psi[g]
-    return ellipse_point(e, np.array([start, end])), float(2 * math.pi - gaps[g])
+    psi = np.sort(_anomalies(e, pts))  # (``ellipse_angles``' anomalies, the same values, without the radii)
+    g = _largest_gap(psi)
+    n = len(psi)
+    start, end = float(psi[(g + 1) % n]), float(psi[g])
+    gap = (start + 2 * math.pi if g == n - 1 else start) - end
+    return ellipse_point(e, np.array([start, end])), float(2 * math.pi - gap)
