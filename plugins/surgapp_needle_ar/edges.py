@@ -126,9 +126,11 @@ def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarr
     n0 = n0 / math.sqrt(n0 @ n0)
     u0 = ref - (ref @ n0) * n0
     u0 = u0 / math.sqrt(u0 @ u0)
-    W = np.column_stack([u0, cross3(n0, u0), n0])
-    cu, cv, cn = (float(x) for x in pose.center @ W)
+    W = np.empty((3, 3))
+    W[:, 0], W[:, 1], W[:, 2] = u0, cross3(n0, u0), n0
+    cu, cv, cn = (pose.center @ W).tolist()
     r = pose.radius
+    n = len(angles)
     c, s = np.cos(angles), np.sin(angles)
     pt = c * cv - s * cu
     cc = c * cu + s * cv
@@ -137,9 +139,15 @@ def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarr
     alpha = 1.0 - k2
     beta = k2 * pt
     g = rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
-    base = np.column_stack([alpha * (cu + r * c) - beta * s, alpha * (cv + r * s) + beta * c, alpha * cn])
-    off = g[:, None] * np.column_stack([c * cn, s * cn, -(cc + r)])
-    return np.vstack([base + off, base - off]) @ W.T
+    base, off = np.empty((3, n)), np.empty((3, n))  # the coordinates as rows (no column_stack / vstack)
+    base[0] = alpha * (cu + r * c) - beta * s
+    base[1] = alpha * (cv + r * s) + beta * c
+    base[2] = alpha * cn
+    off[0], off[1], off[2] = c * cn, s * cn, -(cc + r)
+    off *= g
+    out = np.empty((2 * n, 3))
+    out[:n], out[n:] = (base + off).T, (base - off).T
+    return out @ W.T
 
 
 def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
@@ -149,31 +157,36 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     ``cv2.remap``."""
     n = len(angles)
     Q = _outline_one(pose, rho, angles, ref)
-    q = lens.project(Q).reshape(2, n, 2)
-    m = q[0] - q[1]
-    m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-9)  # from side -1 to side +1
+    q = lens.project(Q)  # (2n, 2): side +1, then side -1
+    m = q[:n] - q[n:]
+    m /= np.maximum(np.sqrt(np.sum(m * m, axis=1, keepdims=True)), 1e-9)  # from side -1 to side +1
     h = Q @ np.asarray(lens.K, dtype=float).T
     mp = h[:n, :2] / h[:n, 2:] - h[n:, :2] / h[n:, 2:]
-    mp /= np.maximum(np.linalg.norm(mp, axis=1, keepdims=True), 1e-12)
+    mp /= np.maximum(np.sqrt(np.sum(mp * mp, axis=1, keepdims=True)), 1e-12)
     ts = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
-    pts = q[:, :, None, :] + ts[None, None, :, None] * m[None, :, None, :]  # (2, n, T, 2)
-    prof = cv2.remap(green.values, (pts[..., 0].reshape(2 * n, -1) - green.x0).astype(np.float32),
-                     (pts[..., 1].reshape(2 * n, -1) - green.y0).astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    mm = np.concatenate([m, m])  # each row's normal (both sides along +m)
+    # the profiles' sample points (2n, T), both sides in one ``cv2.remap``
+    mx = (q[:, 0:1] + ts * mm[:, 0:1] - green.x0).astype(np.float32)
+    my = (q[:, 1:2] + ts * mm[:, 1:2] - green.y0).astype(np.float32)
+    prof = cv2.remap(green.values, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float("nan"))
     # leaving the wire: greenness falls along +m on side +1 (index 0), rises on side -1; positive at the edge
-    d = np.diff(prof, axis=1) * (np.repeat([-1.0 / SAMPLE_PX, 1.0 / SAMPLE_PX], n)[:, None])
-    d[~np.isfinite(d)] = -np.inf
+    d = (prof[:, 1:] - prof[:, :-1]).astype(np.float64)  # (float32 differences; the sub-pixel peak in float64)
+    d[:n] *= -1.0 / SAMPLE_PX
+    d[n:] *= 1.0 / SAMPLE_PX
+    d[np.isnan(d)] = -np.inf  # (a difference of finite samples is finite)
     j = np.argmax(d, axis=1)
-    ok = (j > 0) & (j < d.shape[1] - 1)
-    jj = np.clip(j, 1, d.shape[1] - 2)
+    last = d.shape[1] - 1
+    ok = (j > 0) & (j < last)
+    jj = np.minimum(np.maximum(j, 1), last - 1)
     rows = np.arange(2 * n)
     y0, y1, y2 = d[rows, jj - 1], d[rows, jj], d[rows, jj + 1]
     ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
     with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
         den = y0 - 2 * y1 + y2
         off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
-    t_edge = ts[0] + (jj + 0.5 + np.clip(off, -0.5, 0.5)) * SAMPLE_PX
-    out = q.reshape(2 * n, 2) + t_edge[:, None] * np.tile(m, (2, 1))
+    t_edge = ts[0] + (jj + 0.5 + np.minimum(np.maximum(off, -0.5), 0.5)) * SAMPLE_PX
+    out = q + t_edge[:, None] * mm
     out[~ok] = np.nan
     return out.reshape(2, n, 2), mp
 
@@ -253,7 +266,8 @@ class _CircleFrame:
         n0 = n0 / math.sqrt(n0 @ n0)
         u0 = ref - (ref @ n0) * n0
         u0 /= math.sqrt(u0 @ u0)
-        self.W = np.column_stack([u0, cross3(n0, u0), n0])  # camera <- circle frame
+        self.W = np.empty((3, 3))  # camera <- circle frame (columns u, v, n)
+        self.W[:, 0], self.W[:, 1], self.W[:, 2] = u0, cross3(n0, u0), n0
         self.KW = K @ self.W
         self.radius = pose.radius
         self._angles, self._trig = None, None
@@ -288,14 +302,15 @@ class _CircleFrame:
         c, s, rc, rs = self._trig
         pt = c * cv - s * cu
         cc = c * cu + s * cv
-        D2 = np.sum(p * p, axis=1)[:, None] + 2 * r * cc + r * r - pt * pt
+        D2 = np.sum(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
         k2 = rho * rho / D2
         alpha = 1.0 - k2
         beta = k2 * pt
         gamma = sign[None, :] * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
-        h = np.stack([alpha * (cu + rc) - beta * s + gamma * c * cn,
-                      alpha * (cv + rs) + beta * c + gamma * s * cn,
-                      alpha * cn - gamma * (cc + r)], axis=2)
+        h = np.empty(alpha.shape + (3,))
+        h[..., 0] = alpha * (cu + rc) - beta * s + gamma * c * cn
+        h[..., 1] = alpha * (cv + rs) + beta * c + gamma * s * cn
+        h[..., 2] = alpha * cn - gamma * (cc + r)
         return h @ np.transpose(self.KW @ R, (0, 2, 1))
 
     def pixels(self, X: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
@@ -314,16 +329,17 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     frame = _CircleFrame(pose, ref, K)
     terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad,
                                                    lateral)
-    mx, my = data.m[:, 0], data.m[:, 1]
-    Em = np.sum(data.E * data.m, axis=1)
+    m = data.m
+    Em = np.sum(data.E * m, axis=1)
     angles, sign = data.angles, data.sign
     inv_sigma = 1.0 / sigma_px
 
     def residuals(X: np.ndarray) -> np.ndarray:
         R = frame.turn(X)
         h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
-        r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * inv_sigma
-        r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
+        r = (Em - np.sum(h[..., :2] * m, axis=2) / h[..., 2]) * inv_sigma  # (hx mx + hy my) / hz
+        if not (X[:, 2].min() > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
+            r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
         return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
 
     x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
@@ -345,7 +361,8 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
     A loop stops when an accepted step moves the centre < ``_MIN_STEP`` and the normal < its angle, when the
     cost moves by < 1e-4 of itself, or after ``iterations``.  Returns x, its residuals, the data rows kept and
     whether the outliers were looked for."""
-    D = np.vstack([np.zeros(len(x)), np.diag(steps)])  # a point and its forward-difference neighbours
+    D = np.zeros((len(x) + 1, len(x)))  # a point and its forward-difference neighbours
+    D[1:] = np.diag(steps)
     inv_steps = (1.0 / steps)[:, None]
     R = residuals(x + D)
     r, J = R[0], (R[1:] - R[0]) * inv_steps

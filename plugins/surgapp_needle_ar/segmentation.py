@@ -107,6 +107,9 @@ class Scratch:
 def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) -> np.ndarray:
     """uint8 mask (255 = needle colour) by the HSI thresholds."""
     b, g, r, c1, c2 = (scratch or Scratch()).planes(bgr.shape[:2])
+    # a window cut from the frame is copied first: cv2.split of the strided view cost ~8x the split of the copy
+    # (~200 against ~25 us on a tracked window, the copy included)
+    bgr = np.ascontiguousarray(bgr)
     cv2.split(bgr, [b, g, r])
     mask = np.zeros(bgr.shape[:2], np.uint8)
     if th.h_max <= 180 and th.h_min >= 60:
@@ -116,10 +119,10 @@ def green_mask(bgr: np.ndarray, th: Thresholds, scratch: Scratch | None = None) 
         if cand is None:
             return mask
         cand = cand.reshape(-1, 2)
-        # the candidates by flat index (int32: frames up to 2^31 pixels), their pixels from a contiguous copy
+        # the candidates by flat index (int32: frames up to 2^31 pixels), their pixels from the contiguous copy
         # (~3x faster than bgr[ys, xs] on a window view)
         idx = cand[:, 1] * bgr.shape[1] + cand[:, 0]
-        keep = _green_candidates(np.ascontiguousarray(bgr).reshape(-1, 3).take(idx, axis=0), th)
+        keep = _green_candidates(bgr.reshape(-1, 3).take(idx, axis=0), th)
         mask.reshape(-1)[idx[keep]] = 255
         return mask
     else:
