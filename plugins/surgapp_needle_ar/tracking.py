@@ -15,6 +15,7 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
+from surgapp_needle_ar.band_pose import BandPose, band_pose
 from surgapp_needle_ar.continuity import TwoHypotheses
 from surgapp_needle_ar.edge_on import EdgeOnFit, edge_on_pose
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -53,6 +54,7 @@ EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5,
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
 # 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
+BAND_NEAR_S = 0.1  # ours: an edge-on band's pose this recent is one more start for the next (s)
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
@@ -112,6 +114,7 @@ class NeedleTracker:
         self._edge_on = False  # ours: this frame's plane is nearly edge-on (UNMEASURED: posed by ``edge_on`` or not)
         self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
+        self._band: tuple[float, BandPose] | None = None  # ours: the last edge-on band's image-only pose and stamp
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -123,6 +126,7 @@ class NeedleTracker:
         self._rejects = 0
         self._confirm = []
         self._wholes = 0
+        self._band = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
@@ -205,6 +209,8 @@ class NeedleTracker:
                 cut, note = "", f"{cut or 'cut by the border'}, on its edges"
             elif pred is None and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
+        if cut in UNMEASURED and pred is None:  # a nearly edge-on needle and no track: the band's own pose
+            return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
         if fit is None or (poses is None and pred is None) or (cut and pred is None) or \
                 fit.span_rad < MIN_SHORT_SPAN:
             # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
@@ -257,8 +263,8 @@ class NeedleTracker:
                     pred = hyp.predict(stamp, moving=False)
                     eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                       self.wire_width.value)
-                if eo is None:
-                    return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+                if eo is None:  # the edges did not fix it from the track: the band's own image-only pose
+                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
                 return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, cut)
             pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
@@ -331,6 +337,36 @@ class NeedleTracker:
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
                             predicted=not eo.depth_from_image, covariance=eo.covariance)
+
+    def _band_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
+                     update: bool, stamp: float, cut: str) -> FrameResult:
+        """Ours, a nearly edge-on needle the track could not pose (or no track): the band's image-only pose
+        (``band_pose``, from the mask's silhouette; the last band pose within ``BAND_NEAR_S`` one more start),
+        reported ``predicted`` (the mask's width fixes the depth only weakly) with its covariance.  It does not
+        feed the tracks (the frame counts as a discarded one for them: they coast and the next whole arc
+        restarts them from the image, as before such poses were made)."""
+        near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
+        # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
+        bp = None if self._touches_border(seg) else \
+            band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
+        steps["pose"] = (time.perf_counter() - t2) * 1e3
+        pose = None if bp is None else bp.pose
+        if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
+            return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+        choice = dis.Choice(pose, -1, "band")
+        note = f"{cut}, from the band"
+        if not update:
+            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=True,
+                                covariance=bp.covariance)
+        self._band = (stamp, bp)
+        self._miss(stamp)
+        self._rejects += 1
+        e = fit.ellipse
+        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
+                                   seg.box)
+        self._last = pose
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=True,
+                            covariance=bp.covariance)
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
                       *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:

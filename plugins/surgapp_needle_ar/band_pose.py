@@ -1,0 +1,351 @@
+"""Ours: an image-only pose of a needle seen nearly edge-on (its image a thin band), needing no track.
+
+The needle's plane nearly contains the camera centre, so its normal is, within the plane's remaining tilt,
+the normal of the plane through the camera centre and the band: the smallest singular vector of the mask
+pixels' unit rays (undistorted).  In that plane the arc (known radius and arc angle) has three unknowns: its
+centre (two) and its turn about the normal.  For each turn on a grid, the centre is the one whose arc spans
+the band's angular extent (its middle and its width).  Each circle's tube (the wire's learned radius, its
+width through the lens) is scored against the mask: the mask pixels it leaves out plus, at half weight, its
+area off the mask (the gripper may hide the wire); the best starts are refined (turn, centre, the two tilts,
+the centre's offset from the band plane) by a batched pattern search on that score.  What the image leaves
+open (a near leg against a far one, the tilt's sign, depth against turn) shows as other circles scoring
+nearly as well: the pose's covariance is the spread of every circle evaluated within ``MARGIN`` of the best,
+with a floor (``FLOOR``) and the mask width's own uncertainty along the line of sight (``DEPTH_REL``).  The mask's width is a weak depth cue (its threshold, the narrow depth of field), so
+such a pose is a start and a re-acquisition, reported as leaning on more than the image fixes
+(``predicted``), never as measured.
+
+Written by hand: no library fits a projected tube to a silhouette.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
+
+TURNS = np.radians(np.arange(0.0, 360.0, 10.0))  # the arc's turn about the normal, searched
+DEPTHS = np.arange(0.015, 0.1201, 0.001)  # m: the centre's depth along the band's middle ray, searched
+SAMPLES = 46  # points along the arc (4 deg apart for 180 deg)
+SS = 2  # the tube is drawn at this many sub-pixels a pixel
+CHUNKS = 6  # ... in this many pieces of one width
+EXTRA = 0.5  # the score's weight on the tube's area off the mask (a gripper may hide the wire) against its
+# leaving mask pixels out
+PROFILE_RAYS = 600  # at most this many of the mask's rays are used to fit the starts' tilts (evenly picked)
+MAX_TILT = math.radians(20.0)  # the tilts a start's profile fit may reach
+STARTS = 3  # this many of the best starts are refined
+ROUNDS = 10  # pattern-search rounds (each: every start's 12 neighbours, one batch)
+STEPS = np.array([math.radians(6.0), 1e-3, 2e-3, math.radians(1.0), math.radians(1.0), 2e-4])  # first steps
+MIN_STEPS = STEPS / 8
+MARGIN = 0.02  # circles scoring within this of the best (share of the mask) are as good: their spread is the
+# pose's uncertainty
+FLOOR = np.array([1e-3, 1e-3, 1e-3, math.radians(2.0), math.radians(2.0)])  # 1-sigma floors (m, rad)
+DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: the mask's width, which fixes the
+# depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
+MAX_SCORE = 0.35  # a best score above this (share of the mask unexplained) is no edge-on needle: no pose
+MAX_RATIO = 0.35  # the band's thickness over its length (the rays' 2nd and 3rd singular values) above: not a band
+MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
+
+
+@dataclass(frozen=True)
+class BandPose:
+    """The image-only pose of an edge-on needle, its 5x5 covariance (centre m, then the normal's small
+    rotation rad about ``plane_basis(normal)``'s u, v: ``edge_on.EdgeOnFit``'s convention), the arc's
+    middle direction (unit, camera frame: where in its plane the arc lies), its score (the share of the mask
+    it leaves unexplained) and how many circles scored within ``MARGIN`` of it."""
+
+    pose: CirclePose
+    covariance: np.ndarray
+    middle: np.ndarray
+    score: float
+    alike: int
+
+    @property
+    def sigma_m(self) -> float:
+        """The centre's largest 1-sigma (m)."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[:3, :3])[-1], 0.0)))
+
+    @property
+    def sigma_rad(self) -> float:
+        """The normal's largest 1-sigma (rad)."""
+        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[3:, 3:])[-1], 0.0)))
+
+
+def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose | None" = None
+              ) -> BandPose | None:
+    """The image-only pose of the edge-on needle whose mask is ``pixels`` (raw px (N, 2), within ``box``),
+    tube radius ``rho`` (m); ``near``: an earlier band pose, one more start.  None when the band is not thin
+    (``MAX_RATIO``) or no circle explains the mask within ``MAX_SCORE``."""
+    rays = _rays(lens, pixels)
+    _, s, Vt = np.linalg.svd(rays, full_matrices=False)
+    if s[2] > MAX_RATIO * s[1]:
+        return None
+    n = Vt[2]
+    mean = rays.mean(axis=0)
+    if n @ mean > 0:
+        n = -n
+    e_m = mean - (mean @ n) * n  # the band's middle ray, in the plane
+    e_m = e_m / np.linalg.norm(e_m)
+    frame = np.column_stack([cross3(e_m, n), e_m, n])  # camera <- band plane (x across, z the middle ray)
+    theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
+    lo, hi = np.percentile(theta, [0.5, 99.5])
+    sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame)
+    X = _starts(lo, hi, needle.radius, needle.arc)
+    if near is not None:
+        X = np.vstack([X, sil.params(near.pose, near.middle)]) if len(X) else sil.params(near.pose, near.middle)
+    if not len(X):
+        return None
+    X = _profile_fit(sil, X, theta, np.arcsin(np.clip(rays @ n, -1.0, 1.0)), rho)
+    scores = sil.score(X)
+    seen_X, seen_s = [X], [scores]
+    order = np.argsort(scores)[:STARTS]
+    X, scores = _search(sil, X[order], scores[order], seen_X, seen_s)
+    k = int(np.argmin(scores))
+    best = float(scores[k])
+    if not math.isfinite(best) or best > MAX_SCORE:
+        return None
+    # the band's thickness where it is thinnest against the pose's wire: a needle only partly seen (the gripper
+    # or the border hiding most of it) is short, fitted far off and thin (ratios 1.5-2.0 in needle-sim; right
+    # poses 0.85-1.26)
+    width = float(np.median(2 * sil.tube(sil.circles(X[k:k + 1])[0])[1]))
+    ratio = _thickness(theta, np.arcsin(np.clip(rays @ n, -1.0, 1.0)), float(lens.K[0, 0])) / width
+    if not 1 / MAX_WIDTH_RATIO <= ratio <= MAX_WIDTH_RATIO:
+        return None
+    probe = X[k:k + 1].copy()
+    probe[:, 3:5] *= -1  # the tilts' sign, which the band's profile may hardly show
+    seen_X.append(probe)
+    seen_s.append(sil.score(probe))
+    allX, alls = np.vstack(seen_X), np.concatenate(seen_s)
+    alike = allX[alls <= best + MARGIN]
+    P, C, N = sil.circles(np.vstack([X[k:k + 1], alike]))
+    pose = CirclePose(C[0], N[0], needle.radius)
+    middle = P[0, SAMPLES // 2] - C[0]
+    return BandPose(pose, _spread(C[0], N[0], C[1:], N[1:]), middle / np.linalg.norm(middle), best, len(alike))
+
+
+def _thickness(theta: np.ndarray, psi: np.ndarray, f: float, bin_px: float = 3.0) -> float:
+    """The band's thickness (px) where it is thinnest: the 25th percentile over bins of ``bin_px`` along it
+    (angle ``theta``) of the mask rays' spread across it (angle ``psi``), + 1 px (a pixel's own width)."""
+    b = np.floor((theta - theta.min()) * f / bin_px).astype(int)
+    order = np.argsort(b, kind="stable")
+    b, psi = b[order], psi[order]
+    starts = np.flatnonzero(np.r_[True, b[1:] != b[:-1]])
+    counts = np.diff(np.r_[starts, len(b)])
+    spread = (np.maximum.reduceat(psi, starts) - np.minimum.reduceat(psi, starts)) * f + 1.0
+    spread = spread[counts >= 3]
+    return float(np.percentile(spread, 25)) if len(spread) else math.nan
+
+
+def _rays(lens, pixels: np.ndarray) -> np.ndarray:
+    """Unit rays (N, 3) of raw pixels."""
+    und = lens.undistort(np.asarray(pixels, dtype=float))
+    K = lens.K
+    xy = np.column_stack([(und[:, 0] - K[0, 2]) / K[0, 0], (und[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(und))])
+    return xy / np.linalg.norm(xy, axis=1, keepdims=True)
+
+
+def _arc(turn, radius: float, arc: float) -> np.ndarray:
+    """In-plane points (..., SAMPLES, 2) of the arc about the origin, centred on angle ``turn``."""
+    phi = np.asarray(turn)[..., None] + arc * (np.linspace(0.0, 1.0, SAMPLES) - 0.5)
+    return radius * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+
+
+def _starts(lo: float, hi: float, radius: float, arc: float) -> np.ndarray:
+    """For each turn in ``TURNS``, the in-plane centre (x, z) whose arc spans the band's angles [lo, hi]
+    (middle and width), no tilt: the search's starts (B, 6) (turn, x, z, the two tilts, the offset)."""
+    P = _arc(TURNS, radius, arc)  # (T, S, 2)
+    mid, width = 0.5 * (lo + hi), hi - lo
+    z = np.broadcast_to(DEPTHS[None, :], (len(TURNS), len(DEPTHS)))
+    x = z * math.tan(mid)
+    for _ in range(4):  # the arc's middle onto the band's (shift across)
+        th = np.arctan2(x[..., None] + P[:, None, :, 0], z[..., None] + P[:, None, :, 1])
+        x = x + (mid - 0.5 * (th.max(axis=2) + th.min(axis=2))) * np.hypot(x, z)
+    th = np.arctan2(x[..., None] + P[:, None, :, 0], z[..., None] + P[:, None, :, 1])
+    w = th.max(axis=2) - th.min(axis=2)  # (T, D): falls with depth
+    out = []
+    for t in range(len(TURNS)):
+        k = np.nonzero((w[t, :-1] >= width) & (w[t, 1:] < width))[0]
+        if not len(k):
+            continue
+        k = int(k[0])
+        f = (w[t, k] - width) / max(w[t, k] - w[t, k + 1], 1e-12)
+        out.append([TURNS[t], x[t, k] + f * (x[t, k + 1] - x[t, k]), z[t, k] + f * (z[t, k + 1] - z[t, k]),
+                    0.0, 0.0, 0.0])
+    return np.array(out).reshape(-1, 6)
+
+
+def _profile_fit(sil: "_Silhouette", X: np.ndarray, theta: np.ndarray, psi: np.ndarray, rho: float,
+                 iterations: int = 4) -> np.ndarray:
+    """Each start's two tilts and offset (X[:, 3:6]) fitted to the band's profile across its plane: the
+    angle out of the band plane of each arc point against the mean of the mask rays' angles near it (within
+    a pixel along the band, within the wire's half width + 3 px across), Gauss-Newton with the targets
+    re-taken each iteration (a folded band's two legs each attract their own points).  The tilts shape what
+    the silhouette score sees (the band's hook and bow) but cost it a 6-dof search; here they are
+    near-linear in the profile."""
+    f = float(sil.lens.K[0, 0])
+    pick = np.round(np.linspace(0, len(theta) - 1, min(PROFILE_RAYS, len(theta)))).astype(int)
+    th_m, ps_m = theta[pick], psi[pick]
+    X = X.copy()
+    steps = np.array([1e-4, 1e-4, 1e-6])
+    for _ in range(iterations):
+        th, ps, dist = _profile(sil, X)
+        near_th = np.abs(th_m[None, None, :] - th[..., None]) < 1.0 / f
+        near_ps = np.abs(ps_m[None, None, :] - ps[..., None]) < (rho / dist + 3.0 / f)[..., None]
+        sel = near_th & near_ps
+        cnt = sel.sum(axis=2)
+        target = np.where(cnt > 0, (sel * ps_m[None, None, :]).sum(axis=2) / np.maximum(cnt, 1), ps)
+        w = (cnt > 0).astype(float)
+        r = (ps - target) * w  # (B, S)
+        J = np.empty(r.shape + (3,))
+        for i in range(3):
+            Y = X.copy()
+            Y[:, 3 + i] += steps[i]
+            J[..., i] = (_profile(sil, Y)[1] - ps) * w / steps[i]
+        A = np.einsum("bsi,bsj->bij", J, J) + 1e-12 * np.eye(3)
+        g = np.einsum("bsi,bs->bi", J, r)
+        X[:, 3:6] -= np.linalg.solve(A, g[..., None])[..., 0]
+        X[:, 3:5] = np.clip(X[:, 3:5], -MAX_TILT, MAX_TILT)
+    return X
+
+
+def _profile(sil: "_Silhouette", X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arc points' angles along (B, S) and out of (B, S) the band plane, and their distances (B, S)."""
+    P = sil.circles(X)[0]
+    e_d, e_m, n = sil.frame.T
+    dist = np.linalg.norm(P, axis=2)
+    return np.arctan2(P @ e_d, P @ e_m), np.arcsin(np.clip((P @ n) / dist, -1.0, 1.0)), dist
+
+
+def _search(sil: "_Silhouette", X: np.ndarray, scores: np.ndarray, seen_X: list, seen_s: list):
+    """A pattern search from each row of ``X``: each round every point's 12 neighbours (one step up and
+    down in each parameter) are scored in one batch; a point moves to its best neighbour when that is better,
+    else its steps halve (down to ``MIN_STEPS``).  Every evaluation is kept in ``seen_X`` / ``seen_s``."""
+    X, scores = X.copy(), scores.copy()
+    steps = np.tile(STEPS, (len(X), 1))
+    E = np.vstack([np.eye(6), -np.eye(6)])
+    for _ in range(ROUNDS):
+        live = np.nonzero((steps >= MIN_STEPS - 1e-15).all(axis=1))[0]
+        if not len(live):
+            break
+        Y = (X[live, None, :] + E[None] * steps[live, None, :]).reshape(-1, 6)
+        s = sil.score(Y).reshape(len(live), 12)
+        seen_X.append(Y)
+        seen_s.append(s.ravel())
+        j = np.argmin(s, axis=1)
+        for a, i in enumerate(live):
+            if s[a, j[a]] < scores[i]:
+                X[i], scores[i] = Y[a * 12 + j[a]], s[a, j[a]]
+            else:
+                steps[i] /= 2
+    return X, scores
+
+
+def _spread(c0: np.ndarray, n0: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """The 5x5 covariance of circles (C, N) as good as (c0, n0): their offsets' second moment about it
+    (centre, the normal's turn about ``plane_basis(n0)``'s u, v; a normal as a line) plus ``FLOOR``^2."""
+    u0, v0 = plane_basis(n0)
+    N = np.where((N @ n0)[:, None] >= 0, N, -N)
+    w = cross3(n0[None, :], N)  # the small rotation taking n0 to each normal: a u0 + b v0
+    D = np.column_stack([C - c0, w @ u0, w @ v0])
+    out = D.T @ D / max(len(D), 1) + np.diag(FLOOR ** 2)
+    out[:3, :3] += DEPTH_REL ** 2 * np.outer(c0, c0)  # (|c0| ray)(|c0| ray)^T
+    return out
+
+
+class _Silhouette:
+    """The mask over its box and the score of circles in the band plane ``frame`` against it."""
+
+    def __init__(self, pixels: np.ndarray, box, lens, rho: float, radius: float, arc: float, frame: np.ndarray,
+                 pad: int = 16) -> None:
+        x0, y0, x1, y1 = (int(v) for v in box)
+        self.x0, self.y0 = x0 - pad, y0 - pad
+        mask = np.zeros((y1 - y0 + 2 * pad + 1, x1 - x0 + 2 * pad + 1), np.float32)
+        p = np.asarray(pixels).astype(int)
+        mask[p[:, 1] - self.y0, p[:, 0] - self.x0] = 1.0
+        self.mask = mask
+        self.area = float((mask > 0).sum())
+        self.mask_ss = cv2.resize((mask > 0).astype(np.uint8) * 255, (mask.shape[1] * SS, mask.shape[0] * SS),
+                                  interpolation=cv2.INTER_NEAREST)
+        self.lens, self.rho, self.radius, self.arc, self.frame = lens, rho, radius, arc, frame
+
+    def circles(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The arcs' points (B, SAMPLES, 3), centres (B, 3) and normals (B, 3) of search points X (B, 6) =
+        (turn, x, z, tilt toward the middle ray, tilt across it, offset): the normal the band plane's turned by
+        the two tilts, the centre (x, z) in the band plane moved along its normal so that the arc's points lie
+        about it on average, and by the offset (m)."""
+        e_d, e_m, n = self.frame.T
+        turn, cx, cz, ta, tb, cy = X.T
+        N = n[None] + np.tan(ta)[:, None] * e_m[None] + np.tan(tb)[:, None] * e_d[None]
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+        u = e_d[None] - (N @ e_d)[:, None] * N
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        v = cross3(N, u)
+        v = np.where((v @ e_m)[:, None] >= 0, v, -v)
+        A = _arc(turn, self.radius, self.arc)  # (B, S, 2)
+        c = cx[:, None] * e_d[None] + cz[:, None] * e_m[None]
+        P = c[:, None, :] + A[..., 0:1] * u[:, None, :] + A[..., 1:2] * v[:, None, :]
+        shift = cy - np.mean(P @ n, axis=1)
+        return P + shift[:, None, None] * n, c + shift[:, None] * n, N
+
+    def params(self, pose: CirclePose, middle: np.ndarray) -> np.ndarray:
+        """The search point (1, 6) of a circle whose arc's middle lies along ``middle`` (the inverse of
+        ``circles``, to first order in the offset)."""
+        F = self.frame
+        m, c, nn = F.T @ middle, F.T @ pose.center, F.T @ pose.normal
+        if nn[2] < 0:
+            nn = -nn
+        x = np.array([[math.atan2(m[1], m[0]), c[0], c[1], math.atan2(nn[1], nn[2]), math.atan2(nn[0], nn[2]), 0.0]])
+        x[0, 5] = c[2] - float(F[:, 2] @ self.circles(x)[1][0])
+        return x
+
+    def tube(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The image (B, S, 2; raw px) of arcs' centre-line points P (B, S, 3) and the wire's half width there
+        (B, S; px): its diameter across its tangent and the line of sight, through the lens (the lens's local
+        scale is 0.8-1.0 over the sim's image: left out, the depth came out up to 10 mm farther at its edge)."""
+        B, S = P.shape[:2]
+        across = cross3(np.gradient(P, axis=1), P)
+        across *= self.rho / np.linalg.norm(across, axis=2, keepdims=True)
+        q3 = self.lens.project(np.concatenate([P, P + across, P - across], axis=1).reshape(-1, 3)).reshape(B, 3 * S, 2)
+        return q3[:, :S], 0.5 * np.linalg.norm(q3[:, S:2 * S] - q3[:, 2 * S:], axis=2)
+
+    def score(self, X: np.ndarray) -> np.ndarray:
+        """The score (B,) of search points X (B, 6): the share of the mask the circle's drawn tube leaves out
+        (drawn at ``SS`` sub-pixels a pixel: a smoother score than at one), plus ``EXTRA`` times the
+        tube's area off the mask (beyond the mask's box too) over the mask's area; inf for a circle reaching
+        behind the camera."""
+        P, _, _ = self.circles(X)
+        B, S = P.shape[:2]
+        bad = (P[..., 2] <= 1e-3).any(axis=1)
+        Q, H = self.tube(np.where(bad[:, None, None], np.array([0.0, 0.0, 1.0]), P))
+        Q = Q - [self.x0, self.y0]
+        seg = np.linalg.norm(np.diff(Q, axis=1), axis=2) * (H[:, 1:] + H[:, :-1])  # each segment's area (px)
+        h, w = self.mask.shape
+        out_of_box = (Q[..., 0] < 0) | (Q[..., 1] < 0) | (Q[..., 0] >= w) | (Q[..., 1] >= h)
+        out = np.full(B, math.inf)
+        canvas = np.zeros((h * SS, w * SS), np.uint8)
+        both = np.empty_like(canvas)
+        # the tube in CHUNKS pieces of one width each (a line a segment cost 4x as much; the width varies < 3 %
+        # a piece)
+        chunks = [np.arange(i, min(j + 1, S)) for i, j in zip(range(0, S, -(-S // CHUNKS)),
+                                                              range(-(-S // CHUNKS), S + -(-S // CHUNKS), -(-S // CHUNKS)))]
+        thick = np.maximum(1, np.round(2 * SS * np.column_stack([H[:, k].mean(axis=1) for k in chunks]))).astype(int)
+        caps = np.maximum(1, np.round(SS * H[:, [0, S - 1]])).astype(int)
+        PTS = np.round((Q + 0.5) * SS - 0.5).astype(np.int32)
+        for b in np.nonzero(~bad & (np.abs(Q) < 1e4).all(axis=(1, 2)))[0]:
+            canvas[:] = 0
+            pts = PTS[b]
+            for c, k in enumerate(chunks):
+                cv2.polylines(canvas, [pts[k]], False, 255, int(thick[b, c]), cv2.LINE_8)
+            for c, k in enumerate((0, S - 1)):
+                cv2.circle(canvas, (int(pts[k, 0]), int(pts[k, 1])), int(caps[b, c]), 255, -1)
+            cv2.bitwise_and(canvas, self.mask_ss, dst=both)
+            on = cv2.countNonZero(both) / SS ** 2  # the drawn tube's area on the mask (px)
+            extra = cv2.countNonZero(canvas) / SS ** 2 - on
+            o = out_of_box[b]
+            if o.any():  # drawn beyond the box: off the mask
+                extra += float(seg[b][o[1:] | o[:-1]].sum())
+            out[b] = ((self.area - on) + EXTRA * extra) / max(self.area, 1.0)
+        return out

@@ -1,0 +1,81 @@
+"""The edge-on band's image-only pose (plugins/surgapp_needle_ar/band_pose.py) against an independent ground
+truth: the ray-cast 180-degree tube of tests/needle_ar/test_edge_on.py (sphere tracing, 3x3 rays a pixel),
+its plane turned 86-90 degrees from facing the camera (the image a band, no ellipse to speak of).  With no
+track at all the band must give the normal (the plane through the camera and the band) within a few degrees
+and the centre within its stated covariance; the tracker, with no track, must report such frames as posed,
+edge-on, leaning on more than the image fixes (``predicted``), with that covariance."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from surgapp.vision.circle_pose import normal_angle, plane_basis
+from surgapp_needle_ar.band_pose import band_pose
+from surgapp_needle_ar.evaluation import Evaluation
+from surgapp_needle_ar.segmentation import Thresholds, segment
+from surgapp_needle_ar.tracking import NeedleTracker
+from tests.needle_ar.test_edge_on import LENS, NEEDLE, RHO, SIZE, _image, _truth
+
+# (tilt deg, spin about the normal deg, centre m, noise seed): edge-on within 4 degrees, turned in its plane
+CASES = [(88.0, 0.0, (0.002, 0.001, 0.045), 21), (86.0, 30.0, (-0.003, 0.002, 0.040), 22),
+         (90.0, -40.0, (0.004, -0.002, 0.050), 23)]
+
+
+def _errors(pose, covariance, T):
+    """The pose's centre error (m, 3), its 5-vector error in the covariance's parameters and the normal's error
+    (rad, as lines)."""
+    n0 = pose.normal / np.linalg.norm(pose.normal)
+    u, v = plane_basis(n0)
+    nt = T[:3, 2] if T[:3, 2] @ n0 >= 0 else -T[:3, 2]
+    w = np.cross(n0, nt)
+    d = pose.center - T[:3, 3]
+    return d, np.concatenate([d, [w @ u, w @ v]]), normal_angle(pose.normal, T[:3, 2])
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_band_is_posed_from_the_image_alone_within_its_stated_uncertainty(case):
+    """No prediction: the normal within 3 deg, the centre within 1 mm across the line of sight and 12 % of
+    the distance along it (measured: 0.07-4.1 mm at 40-50 mm), the error inside the stated covariance's 99 %
+    ellipsoid (5 dof: squared Mahalanobis distance < 15.1); the depth is the weakest direction stated."""
+    tilt, spin, center, noise = case
+    T = _truth(tilt, spin, center)
+    seg = segment(_image(tilt, 3, spin, center, noise), Thresholds())
+    bp = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO)
+    assert bp is not None
+    d, e5, dn = _errors(bp.pose, bp.covariance, T)
+    ray = bp.pose.center / np.linalg.norm(bp.pose.center)
+    assert math.degrees(dn) < 3.0, math.degrees(dn)
+    assert np.linalg.norm(d - (d @ ray) * ray) < 1e-3, d  # across the line of sight: the band fixes it
+    assert abs(d @ ray) < 0.12 * np.linalg.norm(T[:3, 3]), d  # along it: the mask's width, weakly
+    assert float(e5 @ np.linalg.solve(bp.covariance, e5)) < 15.1
+    w, V = np.linalg.eigh(bp.covariance[:3, :3])
+    assert abs(V[:, -1] @ ray) > 0.9
+
+
+def test_a_whole_ellipse_is_no_band():
+    """A needle 40 deg from facing the camera is an ellipse, not a band: no band pose."""
+    seg = segment(_image(40.0, 3), Thresholds())
+    assert band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO) is None
+
+
+def test_the_tracker_poses_an_edge_on_band_without_a_track_as_predicted():
+    """A fresh tracker (no track) on each edge-on frame: it is posed from the band, flagged edge-on and
+    predicted, with a 5x5 covariance; ``Evaluation`` counts them tracked among the visible frames but not
+    measured, and reports their accuracy apart (``edge_on``)."""
+    ev = Evaluation()
+    for k, (tilt, spin, center, noise) in enumerate(CASES[:2]):
+        T = _truth(tilt, spin, center)
+        tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())  # (its search window would cut the next)
+        r = tracker.process(np.ascontiguousarray(_image(tilt, 3, spin, center, noise)), stamp=float(k))
+        ev.add(sequence="free", frame=k, stamp=float(k), method="ours", result=r,
+               truth=SimpleNamespace(T_cam_needle=T, visible_fraction=1.0))
+        assert r.pose is not None and r.edge_on and r.predicted, r.note
+        assert r.covariance is not None and r.covariance.shape == (5, 5)
+        assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.12 * np.linalg.norm(T[:3, 3])
+    tk = ev.tracking("ours", "free")
+    assert tk["tracked_visible_pct"] == 100.0 and tk["measured_visible_pct"] == 0.0
+    assert ev.accuracy("ours", "free")["edge_on"]["frames"] == 2
