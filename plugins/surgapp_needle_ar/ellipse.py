@@ -47,8 +47,9 @@ class Lens:
     def distort_px(self, undistorted_px: np.ndarray) -> np.ndarray:
         """Distorted pixels of undistorted ones (through their rays at unit depth)."""
         pts = np.asarray(undistorted_px, dtype=float).reshape(-1, 2)
-        xy = (pts - self.K[:2, 2]) @ self._K2_inv.T
-        return self.project(np.column_stack([xy, np.ones(len(xy))]))
+        rays = np.ones((len(pts), 3))
+        rays[:, :2] = (pts - self.K[:2, 2]) @ self._K2_inv.T
+        return self.project(rays)
 
 
 @dataclass(frozen=True)

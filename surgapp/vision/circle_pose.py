@@ -78,16 +78,22 @@ class CirclePose:
 
 
 def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Orthonormal (u, v) spanning the plane of ``normal``, u along ``ref`` projected into it (u x v = n)."""
-    n = np.asarray(normal, dtype=float)
-    n = n / _norm(n)
-    r = np.array([1.0, 0.0, 0.0]) if ref is None else np.asarray(ref, dtype=float)
-    u = r - (r @ n) * n
-    if _norm(u) < 1e-9:
-        r = np.array([0.0, 1.0, 0.0])
-        u = r - (r @ n) * n
-    u /= _norm(u)
-    return u, cross3(n, u)
+    """Orthonormal (u, v) spanning the plane of ``normal``, u along ``ref`` projected into it (u x v = n).
+    On Python scalars: the same IEEE operations as the numpy form (3-vector dot products sum in order), at a
+    fifth of its per-call cost (the needle tracker asks several times a frame)."""
+    n0, n1, n2 = np.asarray(normal, dtype=float).tolist()
+    k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    n0, n1, n2 = n0 / k, n1 / k, n2 / k
+    r0, r1, r2 = (1.0, 0.0, 0.0) if ref is None else np.asarray(ref, dtype=float).tolist()
+    d = r0 * n0 + r1 * n1 + r2 * n2
+    u0, u1, u2 = r0 - d * n0, r1 - d * n1, r2 - d * n2
+    m = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    if m < 1e-9:
+        d = 0.0 * n0 + 1.0 * n1 + 0.0 * n2
+        u0, u1, u2 = 0.0 - d * n0, 1.0 - d * n1, 0.0 - d * n2
+        m = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / m, u1 / m, u2 / m
+    return np.array([u0, u1, u2]), np.array([n1 * u2 - n2 * u1, n2 * u0 - n0 * u2, n0 * u1 - n1 * u0])
 
 
 def _norm(v: np.ndarray) -> float:
@@ -119,11 +125,13 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
     Q = K.T @ C @ K  # the cone X^T Q X = 0 in camera coordinates
     Q = (Q + Q.T) / 2
     w, V = np.linalg.eigh(Q)
-    if np.sum(w > 0) == 1:  # two positive, one negative eigenvalue: flip the sign so
+    l3, l2, l1 = w.tolist()
+    if (l3 > 0) + (l2 > 0) + (l1 > 0) == 1:  # two positive, one negative eigenvalue: flip the sign so
         w, V = -w[::-1], V[:, ::-1]
-    if not (w[0] < 0 < w[1] <= w[2]):
+        l3, l2, l1 = w.tolist()
+    if not (l3 < 0 < l2 <= l1):
         raise ValueError("the conic is not an ellipse seen by this camera (cone eigenvalues have one sign)")
-    l3, l2, l1 = w  # l1 >= l2 > 0 > l3
+    # l1 >= l2 > 0 > l3
     e3, e2, e1 = V[:, 0], V[:, 1], V[:, 2]
     g1 = math.sqrt(max(l1 - l2, 0.0) / (l1 - l3))
     g3 = math.sqrt((l2 - l3) / (l1 - l3))
@@ -155,10 +163,13 @@ def fit_ellipse(points_px: np.ndarray) -> Ellipse:
 
 
 def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
-    """Angle between two plane normals as lines (rad, 0..pi/2)."""
-    a, b = np.asarray(n1, dtype=float), np.asarray(n2, dtype=float)
-    a, b = a / _norm(a), b / _norm(b)
-    return float(math.atan2(_norm(cross3(a, b)), abs(a @ b)))
+    """Angle between two plane normals as lines (rad, 0..pi/2) (on Python scalars, the numpy form's operations)."""
+    a0, a1, a2 = np.asarray(n1, dtype=float).tolist()
+    b0, b1, b2 = np.asarray(n2, dtype=float).tolist()
+    ka, kb = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    a0, a1, a2, b0, b1, b2 = a0 / ka, a1 / ka, a2 / ka, b0 / kb, b1 / kb, b2 / kb
+    c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    return float(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), abs(a0 * b0 + a1 * b1 + a2 * b2)))
 
 
 def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
