@@ -20,8 +20,8 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.edges import _unwrapped_from
-from surgapp_needle_ar.ellipse import ArcFit, _anomalies, _largest_gap, ellipse_angles, ellipse_point, median
+from surgapp_needle_ar.edges import unwrapped_from
+from surgapp_needle_ar.ellipse import ArcFit, eccentric_anomalies, ellipse_angles, ellipse_point, largest_gap, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
 #: over dark background than over the bright organ); measured on two seeds' frames, each cue alone picks the
@@ -155,7 +155,7 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
     d = X - pose.center
     tangent = cross3(pose.normal, d)
     across = cross3(tangent, X)
-    across /= np.sqrt(np.sum(across * across, axis=1, keepdims=True))  # (np.linalg.norm's arithmetic)
+    across /= np.sqrt(np.add.reduce(across * across, axis=1, keepdims=True))  # (np.linalg.norm's arithmetic)
     half = 0.5 * needle.wire * across
     n = len(X)
     ab = np.empty((2 * n, 3))
@@ -167,7 +167,7 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
     else:
         p = project(ab)
     g = p[:n] - p[n:]
-    return np.sqrt(np.sum(g * g, axis=1))
+    return np.sqrt(np.add.reduce(g * g, axis=1))
 
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
@@ -201,8 +201,8 @@ def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
     long (the tissue, the gripper or the image border may hide its ends)."""
     a = np.sort(_plane_angles(X, pose))
-    # sorted from the largest gap and unwrapped (np.unwrap's values: ``edges._unwrapped_from``)
-    ang = _unwrapped_from(a, _largest_gap(a))
+    # sorted from the largest gap and unwrapped (np.unwrap's values: ``edges.unwrapped_from``)
+    ang = unwrapped_from(a, largest_gap(a))
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)
     return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
@@ -212,7 +212,7 @@ def arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:
     """Order the points along the arc (by angle, starting after the largest gap)."""
     a = _plane_angles(X, pose)
     order = np.argsort(a)
-    return np.roll(order, -(_largest_gap(a[order]) + 1))
+    return np.roll(order, -(largest_gap(a[order]) + 1))
 
 
 def _plane_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
@@ -242,7 +242,7 @@ def grasp_gap(fit: ArcFit, min_gap_px: float = 12.0) -> np.ndarray | None:
     arc (between centre-line points, the ends' gap excluded) when it is at least ``min_gap_px`` long (the
     jaws hide ~2.6 mm of wire, the bins are 4 px); None otherwise."""
     e = fit.ellipse
-    psi = np.sort(_anomalies(e, fit.points))  # (``ellipse_angles``' anomalies)
+    psi = np.sort(eccentric_anomalies(e, fit.points))  # (``ellipse_angles``' anomalies)
     if len(psi) < 8:
         return None
     gaps = np.empty(len(psi))

@@ -21,14 +21,15 @@ the normals of a predicted contour, fit the model) applied to this model's five 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
-from surgapp_needle_ar.ellipse import median
+from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, norm3, plane_basis
+from surgapp_needle_ar.ellipse import largest_gap, median
 from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
@@ -93,13 +94,13 @@ def outline(centers: np.ndarray, normals: np.ndarray, radius: float, rho, angles
     ``rho`` (m) is one tube radius or one per circle (B,)."""
     C = np.asarray(centers, dtype=float)
     N = np.asarray(normals, dtype=float)
-    U = ref[None, :] - np.sum(ref[None, :] * N, axis=1, keepdims=True) * N
+    U = ref[None, :] - np.add.reduce(ref[None, :] * N, axis=1, keepdims=True) * N
     U /= np.linalg.norm(U, axis=1, keepdims=True)
     V = cross3(N, U)
     c, s = np.cos(angles)[None, :, None], np.sin(angles)[None, :, None]
     P = C[:, None, :] + radius * (c * U[:, None, :] + s * V[:, None, :])  # (B, N, 3)
     t = -s * U[:, None, :] + c * V[:, None, :]
-    w = P - np.sum(P * t, axis=2, keepdims=True) * t
+    w = P - np.add.reduce(P * t, axis=2, keepdims=True) * t
     D = np.linalg.norm(w, axis=2, keepdims=True)
     e1 = w / D
     e2 = cross3(t, e1)
@@ -159,10 +160,10 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     Q = _outline_one(pose, rho, angles, ref)
     q = lens.project(Q)  # (2n, 2): side +1, then side -1
     m = q[:n] - q[n:]
-    m /= np.maximum(np.sqrt(np.sum(m * m, axis=1, keepdims=True)), 1e-9)  # from side -1 to side +1
+    m /= np.maximum(np.sqrt(np.add.reduce(m * m, axis=1, keepdims=True)), 1e-9)  # from side -1 to side +1
     h = Q @ np.asarray(lens.K, dtype=float).T
     mp = h[:n, :2] / h[:n, 2:] - h[n:, :2] / h[n:, 2:]
-    mp /= np.maximum(np.sqrt(np.sum(mp * mp, axis=1, keepdims=True)), 1e-12)
+    mp /= np.maximum(np.sqrt(np.add.reduce(mp * mp, axis=1, keepdims=True)), 1e-12)
     ts = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
     mm = np.concatenate([m, m])  # each row's normal (both sides along +m)
     # the profiles' sample points (2n, T), both sides in one ``cv2.remap``
@@ -205,7 +206,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
     K = np.asarray(lens.K, dtype=float)
     ref = plane_basis(pose.normal)[0]
     if len(angles) > max_angles:
-        angles = angles[np.round(np.linspace(0, len(angles) - 1, max_angles)).astype(int)]
+        angles = angles[_evenly(len(angles), max_angles)]
     cur, rho_fit = pose, rho
     for k in range(rounds):
         at = cur
@@ -226,6 +227,14 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
     data, res = data.subset(keep), res[keep]
     return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.mean(res ** 2))), measured,
                    int(keep.sum()), rho_fit, at, ref)
+
+
+@functools.lru_cache(maxsize=256)
+def _evenly(n: int, k: int) -> np.ndarray:
+    """``k`` indices evenly spread over ``range(n)`` (the same picks every time a fit sees ``n`` angles)."""
+    out = np.round(np.linspace(0, n - 1, k)).astype(int)
+    out.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True)
@@ -302,7 +311,7 @@ class _CircleFrame:
         c, s, rc, rs = self._trig
         pt = c * cv - s * cu
         cc = c * cu + s * cv
-        D2 = np.sum(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
+        D2 = np.add.reduce(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
         k2 = rho * rho / D2
         alpha = 1.0 - k2
         beta = k2 * pt
@@ -330,15 +339,15 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad,
                                                    lateral)
     m = data.m
-    Em = np.sum(data.E * m, axis=1)
+    Em = np.add.reduce(data.E * m, axis=1)
     angles, sign = data.angles, data.sign
     inv_sigma = 1.0 / sigma_px
 
     def residuals(X: np.ndarray) -> np.ndarray:
         R = frame.turn(X)
         h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
-        r = (Em - np.sum(h[..., :2] * m, axis=2) / h[..., 2]) * inv_sigma  # (hx mx + hy my) / hz
-        if not (X[:, 2].min() > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
+        r = (Em - np.add.reduce(h[..., :2] * m, axis=2) / h[..., 2]) * inv_sigma  # (hx mx + hy my) / hz
+        if not (np.minimum.reduce(X[:, 2]) > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
             r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
         return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
 
@@ -393,7 +402,7 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
                 lam *= 10
             if not improved or small:
                 break
-        if rejected or reject is None or np.linalg.norm(x[:3] - x0[:3]) >= moved_below:
+        if rejected or reject is None or norm3(x[:3] - x0[:3]) >= moved_below:
             return x, r, w[:n_data] > 0, rejected
         rejected = True
         a = np.abs(r[:n_data])
@@ -439,7 +448,7 @@ def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.nd
     """``refine.fit_rms`` of several poses (one batch of conics)."""
     C = np.array([p.center for p in poses])
     N = np.array([p.normal for p in poses])
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    N /= np.sqrt(np.add.reduce(N * N, axis=1, keepdims=True))
     d = conic_distances(circle_conics(C, N, poses[0].radius, K), points)
     return np.sqrt(np.mean(d * d, axis=1))
 
@@ -451,12 +460,11 @@ def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     d = backproject(fit.points, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
     a = np.sort(np.arctan2(d @ v, d @ u))
-    g = int(np.argmax(np.append(a[1:], a[0] + 2 * math.pi) - a))  # the arc starts after its largest gap
-    angles = _unwrapped_from(a, g)[drop:len(a) - drop]
+    angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap
     return angles if len(angles) >= 5 else None
 
 
-def _unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
+def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
     """``np.unwrap(np.roll(a, -(g + 1)))`` of sorted angles ``a`` (rad, in [-pi, pi]) whose largest gap follows
     index ``g``: every other gap is below pi, so the only jump is where the roll wrapped, corrected by unwrap's
     own arithmetic (the same values; np.unwrap's general machinery cost ~30 us a call)."""

@@ -103,16 +103,16 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
 
 def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     """All but the ``drop`` points nearest each end of the arc (by position along the ellipse)."""
-    psi = _anomalies(e, points)
+    psi = eccentric_anomalies(e, points)
     order = np.argsort(psi)
     n = len(order)
-    g = _largest_gap(psi[order])  # the arc starts after it
+    g = largest_gap(psi[order])  # the arc starts after it
     keep = np.ones(n, bool)
     keep[[order[(g + 1 + j) % n] for j in range(-drop, drop)]] = False  # the last ``drop`` and the first ``drop``
     return keep
 
 
-def _largest_gap(a: np.ndarray) -> int:
+def largest_gap(a: np.ndarray) -> int:
     """The index of the largest cyclic gap after each of the sorted angles ``a`` (rad): the first maximum of
     ``np.append(a[1:], a[0] + 2 pi) - a``, without building that array."""
     if len(a) < 2:
@@ -131,7 +131,7 @@ def median(x: np.ndarray) -> float:
     return float(0.5 * (p[n // 2 - 1] + p[n // 2]))
 
 
-def _anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+def eccentric_anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
     """``ellipse_angles``' eccentric anomalies alone."""
     t = math.radians(e.theta_deg)
     c, s = math.cos(t), math.sin(t)
@@ -181,7 +181,7 @@ def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin
 def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *, widths: bool = True
                  ) -> tuple[np.ndarray, np.ndarray | None]:
     """``centre_line``; the widths only when asked (None otherwise)."""
-    psi = _anomalies(e, pts)
+    psi = eccentric_anomalies(e, pts)
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
     k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
     counts = np.bincount(k, minlength=n_bins)
@@ -201,8 +201,8 @@ def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *
 
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
     """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
-    psi = np.sort(_anomalies(e, pts))  # (``ellipse_angles``' anomalies, the same values, without the radii)
-    g = _largest_gap(psi)
+    psi = np.sort(eccentric_anomalies(e, pts))  # (``ellipse_angles``' anomalies, the same values, without the radii)
+    g = largest_gap(psi)
     n = len(psi)
     start, end = float(psi[(g + 1) % n]), float(psi[g])
     gap = (start + 2 * math.pi if g == n - 1 else start) - end

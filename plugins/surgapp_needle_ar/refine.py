@@ -19,7 +19,8 @@ import math
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_conics, conic_distances, cross3, plane_basis
+from surgapp.vision.circle_pose import (CirclePose, circle_conic, circle_conics, conic_distances, cross3, norm3,
+                                       plane_basis)
 
 FD_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])  # finite-difference steps: m (centre), rad (normal)
 
@@ -36,7 +37,7 @@ def refine(pose: CirclePose, points: np.ndarray, K: np.ndarray, *, prior=None,
         prior, sigma_m, sigma_rad = prior.pose, prior.sigma_m, prior.sigma_rad
     pts = np.asarray(points, dtype=float)
     K = np.asarray(K, dtype=float)
-    n0 = pose.normal / np.linalg.norm(pose.normal)
+    n0 = pose.normal / norm3(pose.normal)
     u0, v0 = plane_basis(n0)
     terms = None if prior is None else prior_terms(prior, n0, sigma_m, sigma_rad, lateral)
 
@@ -81,7 +82,7 @@ def prior_terms(prior: CirclePose, n0: np.ndarray, sigma_m: float, sigma_rad: fl
     """What ``prior_residuals`` needs of a prior pose: its centre, its normal on ``n0``'s side, its line of
     sight and the sigmas."""
     pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
-    return prior.center, pn, prior.center / np.linalg.norm(prior.center), sigma_m, sigma_rad, lateral
+    return prior.center, pn, prior.center / norm3(prior.center), sigma_m, sigma_rad, lateral
 
 
 def prior_residuals(C: np.ndarray, N: np.ndarray, terms: tuple) -> np.ndarray:

@@ -96,7 +96,7 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
     return np.array([u0, u1, u2]), np.array([n1 * u2 - n2 * u1, n2 * u0 - n0 * u2, n0 * u1 - n1 * u0])
 
 
-def _norm(v: np.ndarray) -> float:
+def norm3(v: np.ndarray) -> float:
     """The length of one float 3-vector: ``np.linalg.norm``'s own arithmetic (sqrt of the dot product, the
     same bits) without its ~1.5 us of argument handling (called ~30 times a tracked frame)."""
     return math.sqrt(v @ v)
@@ -139,7 +139,7 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
     out = []
     for s in (1.0, -1.0):
         n = s * g1 * e1 + g3 * e3
-        n /= _norm(n)
+        n /= norm3(n)
         c = Qinv @ n / (n @ Qinv @ n)  # the section's centre at unit plane distance (n . c = 1)
         scale = radius / math.sqrt(max(-(c @ Q @ c) / l2, 1e-300))
         c = c * scale
@@ -176,7 +176,7 @@ def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """The image conic (pinhole px) of a circle: H^-T diag(1, 1, -1) H^-1 with H = K [r u, r v, C]
     (``circle_conics``' arithmetic on one circle, without the batch's broadcasting: ~3x faster)."""
     n = np.asarray(pose.normal, dtype=float)
-    n = n / _norm(n)
+    n = n / norm3(n)
     ref = _X_AXIS if abs(n[0]) < 0.9 else _Y_AXIS
     u = ref - float(np.sum(ref * n)) * n
     u /= math.sqrt(float(np.sum(u * u)))
@@ -191,8 +191,8 @@ def circle_conics(centers: np.ndarray, normals: np.ndarray, radius: float, K: np
     ``circle_conic`` of each (a refinement's Jacobian columns are one call)."""
     N = np.asarray(normals, dtype=float)
     ref = np.where(np.abs(N[:, :1]) < 0.9, _X_AXIS, _Y_AXIS)
-    U = ref - np.sum(ref * N, axis=1, keepdims=True) * N
-    U /= np.sqrt(np.sum(U * U, axis=1, keepdims=True))
+    U = ref - np.add.reduce(ref * N, axis=1, keepdims=True) * N
+    U /= np.sqrt(np.add.reduce(U * U, axis=1, keepdims=True))
     M = np.empty((len(N), 3, 3))
     M[:, :, 0], M[:, :, 1], M[:, :, 2] = radius * U, radius * cross3(N, U), centers
     Hi = np.linalg.inv(np.asarray(K, dtype=float) @ M)
@@ -209,7 +209,7 @@ def conic_distances(C: np.ndarray, points: np.ndarray) -> np.ndarray:
     h = np.empty((len(pts), 3))
     h[:, :2], h[:, 2] = pts, 1.0
     T = h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is 2 (C h)[:2])
-    q = np.sum(T * h, axis=-1)
+    q = np.add.reduce(T * h, axis=-1)
     return q / np.maximum(2 * np.hypot(T[..., 0], T[..., 1]), 1e-12)
 
 

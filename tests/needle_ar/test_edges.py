@@ -266,11 +266,11 @@ def test_the_fast_fit_stops_at_the_oracles_minimum(case):
 
 
 def test_the_seen_arcs_unwrap_matches_numpys():
-    """``edges._unwrapped_from`` (the seen angles unwrapped at their one jump) against ``np.unwrap`` of the
+    """``edges.unwrapped_from`` (the seen angles unwrapped at their one jump) against ``np.unwrap`` of the
     rolled angles, the oracle: the same values to the bit on random arcs of every span, wrapping across +-pi
     or not, and on scattered angles (half of the arcs wrap: leaving out the correction, or shifting the other
     side of the jump, fails it)."""
-    from surgapp_needle_ar.edges import _unwrapped_from
+    from surgapp_needle_ar.edges import unwrapped_from
 
     rng = np.random.default_rng(5)
     for k in range(2000):
@@ -281,7 +281,7 @@ def test_the_seen_arcs_unwrap_matches_numpys():
             x = rng.uniform(-math.pi, math.pi) + rng.uniform(0.0, rng.uniform(0.3, 2 * math.pi - 0.05), n)
             a = np.sort(np.arctan2(np.sin(x), np.cos(x)))
         g = int(np.argmax(np.diff(np.concatenate([a, a[:1] + 2 * math.pi]))))
-        assert np.array_equal(_unwrapped_from(a, g), np.unwrap(np.roll(a, -(g + 1))))
+        assert np.array_equal(unwrapped_from(a, g), np.unwrap(np.roll(a, -(g + 1))))
 
 
 def test_the_three_forms_of_the_tube_outline_agree():
