@@ -72,7 +72,7 @@ def fit_paper(pixels_undist: np.ndarray) -> ArcFit:
 
 
 def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, iterations: int = 2,
-                    min_per_bin: int = 6) -> ArcFit:
+                    min_per_bin: int = 6, clip: tuple[int, int] | None = None) -> ArcFit:
     """Ours: the ellipse (undistorted px) through the wire's centre line, ValueError when too few bins remain.
 
     The band is binned along the arc in the raw (distorted) image, around an ellipse fitted to the raw
@@ -80,11 +80,14 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
     (within a 4 px bin the lens is affine to far below a pixel, so this is the centroid of the undistorted
     pixels, at a fiftieth of the undistortion work).  The widths are measured in raw pixels too, where the
     lens model predicts them.  (Binning around the last frame's centre line instead, one round a tracked
-    frame, was tried: seeds 3 / 7 / 11 suturing 0.27 / 0.30 / 0.18 -> 0.32 / 0.33 / 0.21 mm.)"""
+    frame, was tried: seeds 3 / 7 / 11 suturing 0.27 / 0.30 / 0.18 -> 0.32 / 0.33 / 0.21 mm.)  ``clip``: the
+    image size (w, h); bins holding a pixel within 1 px of its border are left out while 8 others remain (the
+    border cuts their band: their centroids lie 2-11 px off the wire's axis)."""
+    at_border = _at_border(pixels_raw, clip)
     raw_e = fit_ellipse(pixels_raw)
     for k in range(iterations):
         last = k + 1 == iterations  # the earlier rounds only bin for the next one: no widths
-        raw_c, widths = _centre_line(raw_e, pixels_raw, bin_px, min_per_bin, widths=last)
+        raw_c, widths = _centre_line(raw_e, pixels_raw, bin_px, min_per_bin, widths=last, at_border=at_border)
         if len(raw_c) < 8:
             raise ValueError(f"the wire's centre line has {len(raw_c)} bins; at least 8 are needed")
         points = lens.undistort(raw_c)
@@ -171,16 +174,27 @@ def ellipse_point(e: Ellipse, psi: np.ndarray) -> np.ndarray:
     return out
 
 
-def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6
-                ) -> tuple[np.ndarray, np.ndarray]:
+def centre_line(e: Ellipse, pts: np.ndarray, *, bin_px: float = 4.0, min_per_bin: int = 6,
+                clip: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Centroids of the band's pixels in bins ``bin_px`` long along ``e`` (points on the wire's axis) and each
-    bin's width (pixel count / bin length along the arc), in the pixels' own coordinates."""
-    return _centre_line(e, pts, bin_px, min_per_bin)
+    bin's width (pixel count / bin length along the arc), in the pixels' own coordinates; with ``clip`` (the
+    image size), the bins that hold a pixel within 1 px of the image border left out while 8 others remain."""
+    return _centre_line(e, pts, bin_px, min_per_bin, at_border=_at_border(pts, clip))
 
 
-def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *, widths: bool = True
-                 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """``centre_line``; the widths only when asked (None otherwise)."""
+def _at_border(pts: np.ndarray, clip: tuple[int, int] | None) -> np.ndarray | None:
+    """Which pixels lie within 1 px of the border of an image of size ``clip`` (w, h); None when none does."""
+    if clip is None:
+        return None
+    x, y = pts[:, 0], pts[:, 1]
+    at = (x <= 1) | (y <= 1) | (x >= clip[0] - 2) | (y >= clip[1] - 2)
+    return at if at.any() else None
+
+
+def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *, widths: bool = True,
+                 at_border: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """``centre_line``; the widths only when asked (None otherwise); ``at_border``: the pixels whose bins are
+    left out (``_at_border``)."""
     psi = eccentric_anomalies(e, pts)
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
     k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
@@ -188,6 +202,10 @@ def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *
     sx = np.bincount(k, weights=pts[:, 0], minlength=n_bins)
     sy = np.bincount(k, weights=pts[:, 1], minlength=n_bins)
     ok = counts >= min_per_bin
+    if at_border is not None:
+        clipped = np.bincount(k[at_border], minlength=n_bins) > 0
+        if np.count_nonzero(ok & ~clipped) >= 8:
+            ok &= ~clipped
     c = counts[ok]
     centres = np.empty((len(c), 2))
     centres[:, 0] = sx[ok] / c
