@@ -28,13 +28,13 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
 
 TURNS = np.radians(np.arange(0.0, 360.0, 10.0))  # the arc's turn about the normal, searched
-DEPTHS = np.arange(0.015, 0.1201, 0.001)  # m: the centre's depth along the band's middle ray, searched
+DEPTHS = np.arange(0.015, 0.1201, 0.002)  # m: the centre's depth along the band's middle ray, searched
 SAMPLES = 46  # points along the arc (4 deg apart for 180 deg)
 SS = 2  # the tube is drawn at this many sub-pixels a pixel
 CHUNKS = 6  # ... in this many pieces of one width
 EXTRA = 0.5  # the score's weight on the tube's area off the mask (a gripper may hide the wire) against its
 # leaving mask pixels out
-PROFILE_RAYS = 600  # at most this many of the mask's rays are used to fit the starts' tilts (evenly picked)
+PROFILE_BIN_PX = 2.0  # the band's profile across it is taken in bins this long along it
 MAX_TILT = math.radians(20.0)  # the tilts a start's profile fit may reach
 STARTS = 3  # this many of the best starts are refined
 ROUNDS = 10  # pattern-search rounds (each: every start's 12 neighbours, one batch)
@@ -42,7 +42,10 @@ STEPS = np.array([math.radians(6.0), 1e-3, 2e-3, math.radians(1.0), math.radians
 MIN_STEPS = STEPS / 8
 MARGIN = 0.02  # circles scoring within this of the best (share of the mask) are as good: their spread is the
 # pose's uncertainty
-FLOOR = np.array([1e-3, 1e-3, 1e-3, math.radians(2.0), math.radians(2.0)])  # 1-sigma floors (m, rad)
+TILT_BOUND = math.asin(0.15)  # the tilt from the band plane an edge-on needle may keep (tracking's axis ratio
+# below which an ellipse is edge-on): ~8.6 deg, uniform within it: sigma = bound / sqrt(3) (a fitted tilt is
+# not better: needle-sim's folded bands 4-10 deg off at fitted tilts of 1-3 deg)
+FLOOR = np.array([1e-3, 1e-3, 1e-3, TILT_BOUND / math.sqrt(3), TILT_BOUND / math.sqrt(3)])  # 1-sigma floors (m, rad)
 DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: the mask's width, which fixes the
 # depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
 MAX_SCORE = 0.35  # a best score above this (share of the mask unexplained) is no edge-on needle: no pose
@@ -62,6 +65,7 @@ class BandPose:
     middle: np.ndarray
     score: float
     alike: int
+    tilt_rad: float = 0.0  # the angle between the pose's plane and the band plane (through the camera centre)
 
     @property
     def sigma_m(self) -> float:
@@ -123,7 +127,8 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     P, C, N = sil.circles(np.vstack([X[k:k + 1], alike]))
     pose = CirclePose(C[0], N[0], needle.radius)
     middle = P[0, SAMPLES // 2] - C[0]
-    return BandPose(pose, _spread(C[0], N[0], C[1:], N[1:]), middle / np.linalg.norm(middle), best, len(alike))
+    tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
+    return BandPose(pose, _spread(C[0], N[0], C[1:], N[1:]), middle / np.linalg.norm(middle), best, len(alike), tilt)
 
 
 def _thickness(theta: np.ndarray, psi: np.ndarray, f: float, bin_px: float = 3.0) -> float:
@@ -180,23 +185,32 @@ def _starts(lo: float, hi: float, radius: float, arc: float) -> np.ndarray:
 def _profile_fit(sil: "_Silhouette", X: np.ndarray, theta: np.ndarray, psi: np.ndarray, rho: float,
                  iterations: int = 4) -> np.ndarray:
     """Each start's two tilts and offset (X[:, 3:6]) fitted to the band's profile across its plane: the
-    angle out of the band plane of each arc point against the mean of the mask rays' angles near it (within
-    a pixel along the band, within the wire's half width + 3 px across), Gauss-Newton with the targets
-    re-taken each iteration (a folded band's two legs each attract their own points).  The tilts shape what
-    the silhouette score sees (the band's hook and bow) but cost it a 6-dof search; here they are
+    angle out of the band plane of each arc point against the mean of the mask rays' angles near it (in its
+    ``PROFILE_BIN_PX`` bin along the band, within the wire's half width + 3 px across), Gauss-Newton with the
+    targets re-taken each iteration (a folded band's two legs each attract their own points).  The tilts shape
+    what the silhouette score sees (the band's hook and bow) but cost it a 6-dof search; here they are
     near-linear in the profile."""
     f = float(sil.lens.K[0, 0])
-    pick = np.round(np.linspace(0, len(theta) - 1, min(PROFILE_RAYS, len(theta)))).astype(int)
-    th_m, ps_m = theta[pick], psi[pick]
+    lo = float(theta.min())
+    b = np.floor((theta - lo) * f / PROFILE_BIN_PX).astype(int)
+    order = np.argsort(b, kind="stable")
+    b, ps_sorted = b[order], psi[order]
+    nb = int(b[-1]) + 1
+    first = np.searchsorted(b, np.arange(nb))
+    rank = np.arange(len(b)) - first[b]
+    table = np.full((nb, int(rank.max()) + 1), np.nan)  # each bin's rays' angles across the band
+    table[b, rank] = ps_sorted
     X = X.copy()
     steps = np.array([1e-4, 1e-4, 1e-6])
     for _ in range(iterations):
         th, ps, dist = _profile(sil, X)
-        near_th = np.abs(th_m[None, None, :] - th[..., None]) < 1.0 / f
-        near_ps = np.abs(ps_m[None, None, :] - ps[..., None]) < (rho / dist + 3.0 / f)[..., None]
-        sel = near_th & near_ps
+        k = np.floor((th - lo) * f / PROFILE_BIN_PX).astype(int)
+        inside = (k >= 0) & (k < nb)
+        vals = table[np.clip(k, 0, nb - 1)]  # (B, S, C)
+        with np.errstate(invalid="ignore"):
+            sel = (np.abs(vals - ps[..., None]) < (rho / dist + 3.0 / f)[..., None]) & inside[..., None]
         cnt = sel.sum(axis=2)
-        target = np.where(cnt > 0, (sel * ps_m[None, None, :]).sum(axis=2) / np.maximum(cnt, 1), ps)
+        target = np.where(cnt > 0, np.where(sel, vals, 0.0).sum(axis=2) / np.maximum(cnt, 1), ps)
         w = (cnt > 0).astype(float)
         r = (ps - target) * w  # (B, S)
         J = np.empty(r.shape + (3,))
