@@ -338,15 +338,15 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     frame = _CircleFrame(pose, ref, K)
     terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad,
                                                    lateral)
-    m = data.m
-    Em = np.add.reduce(data.E * m, axis=1)
+    mx, my = data.m[:, 0], data.m[:, 1]
+    Em = np.add.reduce(data.E * data.m, axis=1)
     angles, sign = data.angles, data.sign
     inv_sigma = 1.0 / sigma_px
 
     def residuals(X: np.ndarray) -> np.ndarray:
         R = frame.turn(X)
         h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
-        r = (Em - np.add.reduce(h[..., :2] * m, axis=2) / h[..., 2]) * inv_sigma  # (hx mx + hy my) / hz
+        r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * inv_sigma
         if not (np.minimum.reduce(X[:, 2]) > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
             r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
         return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
