@@ -296,6 +296,9 @@ class NeedleTracker:
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
+            if image is not None and update:  # a whole arc refused: if its image is an edge-on band, the band's pose
+                return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, "", refused=note,
+                                         refused_choice=choice)
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
         if image is None:
@@ -339,12 +342,15 @@ class NeedleTracker:
                             predicted=not eo.depth_from_image, covariance=eo.covariance)
 
     def _band_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
-                     update: bool, stamp: float, cut: str) -> FrameResult:
-        """Ours, a nearly edge-on needle the track could not pose (or no track): the band's image-only pose
-        (``band_pose``, from the mask's silhouette; the last band pose within ``BAND_NEAR_S`` one more start),
-        reported ``predicted`` (the mask's width fixes the depth only weakly) with its covariance.  It does not
-        feed the tracks (the frame counts as a discarded one for them: they coast and the next whole arc
-        restarts them from the image, as before such poses were made)."""
+                     update: bool, stamp: float, cut: str, refused: str = "",
+                     refused_choice: dis.Choice | None = None) -> FrameResult:
+        """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
+        (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette;
+        the last band pose within ``BAND_NEAR_S`` one more start), reported ``predicted`` (the mask's width fixes
+        the depth only weakly) and edge-on with its covariance.  It does not feed the tracks (the frame counts as
+        a discarded one for them: they coast and the next whole arc restarts them from the image, as before such
+        poses were made)."""
+        why = refused or cut
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
         # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
         bp = None if self._touches_border(seg) else \
@@ -352,9 +358,11 @@ class NeedleTracker:
         steps["pose"] = (time.perf_counter() - t2) * 1e3
         pose = None if bp is None else bp.pose
         if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
-            return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, f"{cut}, not posed")
+            return self._reject(stamp, update, poses, refused_choice, fit, seg, win, t0, steps,
+                                refused or f"{cut}, not posed")
+        self._edge_on = True
         choice = dis.Choice(pose, -1, "band")
-        note = f"{cut}, from the band"
+        note = f"{why}, from the band"
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=True,
                                 covariance=bp.covariance)
