@@ -40,8 +40,9 @@ STARTS = 3  # this many of the best starts are refined
 ROUNDS = 10  # pattern-search rounds (each: every start's 12 neighbours, one batch)
 STEPS = np.array([math.radians(6.0), 1e-3, 2e-3, math.radians(1.0), math.radians(1.0), 2e-4])  # first steps
 MIN_STEPS = STEPS / 8
-MARGIN = 0.02  # circles scoring within this of the best (share of the mask) are as good: their spread is the
-# pose's uncertainty
+MARGIN = 0.05  # circles scoring within this of the best (share of the mask) are as good: their spread is the
+# pose's uncertainty (0.02 / 0.05 / 0.1: 79 / 91 / 94 % of 34 needle-sim bands of seeds 3, 5, 7, 11 within their
+# stated 99 % ellipsoid, the centre's largest sigma 5.3 / 5.8 / 6.3 mm median)
 TILT_BOUND = math.asin(0.15)  # the tilt from the band plane an edge-on needle may keep (tracking's axis ratio
 # below which an ellipse is edge-on): ~8.6 deg, uniform within it: sigma = bound / sqrt(3) (a fitted tilt is
 # not better: needle-sim's folded bands 4-10 deg off at fitted tilts of 1-3 deg)
