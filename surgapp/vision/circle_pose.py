@@ -82,7 +82,7 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
     On Python scalars: the same IEEE operations as the numpy form (3-vector dot products sum in order), at a
     fifth of its per-call cost (the needle tracker asks several times a frame)."""
     n0, n1, n2 = np.asarray(normal, dtype=float).tolist()
-    k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2) or math.nan  # (a zero vector: nan, as numpy's 0 / 0)
     n0, n1, n2 = n0 / k, n1 / k, n2 / k
     r0, r1, r2 = (1.0, 0.0, 0.0) if ref is None else np.asarray(ref, dtype=float).tolist()
     d = r0 * n0 + r1 * n1 + r2 * n2
@@ -92,6 +92,7 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
         d = 0.0 * n0 + 1.0 * n1 + 0.0 * n2
         u0, u1, u2 = 0.0 - d * n0, 1.0 - d * n1, 0.0 - d * n2
         m = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    m = m or math.nan
     u0, u1, u2 = u0 / m, u1 / m, u2 / m
     return np.array([u0, u1, u2]), np.array([n1 * u2 - n2 * u1, n2 * u0 - n0 * u2, n0 * u1 - n1 * u0])
 
@@ -166,7 +167,8 @@ def normal_angle(n1: np.ndarray, n2: np.ndarray) -> float:
     """Angle between two plane normals as lines (rad, 0..pi/2) (on Python scalars, the numpy form's operations)."""
     a0, a1, a2 = np.asarray(n1, dtype=float).tolist()
     b0, b1, b2 = np.asarray(n2, dtype=float).tolist()
-    ka, kb = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    ka = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) or math.nan  # (a zero vector: nan, as numpy's 0 / 0)
+    kb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2) or math.nan
     a0, a1, a2, b0, b1, b2 = a0 / ka, a1 / ka, a2 / ka, b0 / kb, b1 / kb, b2 / kb
     c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     return float(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), abs(a0 * b0 + a1 * b1 + a2 * b2)))

@@ -1,0 +1,92 @@
+"""The forms written for speed against the plain numpy forms they replace (written out here): the same values to
+the bit where the speed-up claims it (3-vector work on Python scalars, the span's unwrap, the remembered candidate
+geometry), to rounding where it does not (the ellipse's Sampson distances in its own axes)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from surgapp.vision.circle_pose import CirclePose, Ellipse, conic_distances, normal_angle, plane_basis
+from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.ellipse import ArcFit, _residuals, largest_gap
+
+K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
+
+
+def _plane_basis_numpy(normal, ref=None):
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    r = np.array([1.0, 0.0, 0.0]) if ref is None else np.asarray(ref, dtype=float)
+    u = r - (r @ n) * n
+    if np.linalg.norm(u) < 1e-9:
+        r = np.array([0.0, 1.0, 0.0])
+        u = r - (r @ n) * n
+    u /= np.linalg.norm(u)
+    return u, np.cross(n, u)
+
+
+def _normal_angle_numpy(n1, n2):
+    a, b = np.asarray(n1, dtype=float), np.asarray(n2, dtype=float)
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return float(math.atan2(np.linalg.norm(np.cross(a, b)), abs(a @ b)))
+
+
+def test_plane_basis_and_normal_angle_on_scalars_are_numpys_to_the_bit():
+    rng = np.random.default_rng(3)
+    for k in range(5000):
+        n = rng.normal(size=3) * rng.uniform(0.01, 100.0)
+        if k % 500 == 0:
+            n = np.array([1.0, 1e-13, 0.0])  # u falls back to the y axis
+        ref = rng.normal(size=3) if k % 2 else None
+        for got, want in zip(plane_basis(n, ref), _plane_basis_numpy(n, ref)):
+            assert np.array_equal(got, want)
+        m = rng.normal(size=3)
+        assert normal_angle(n, m) == _normal_angle_numpy(n, m)
+    with np.errstate(all="ignore"):  # a zero normal: nan, as numpy's 0 / 0 gives (no exception)
+        assert np.isnan(plane_basis(np.zeros(3))[0]).all() and math.isnan(normal_angle(np.zeros(3), np.ones(3)))
+
+
+def test_the_ellipse_residuals_are_the_conics_sampson_distances():
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        e = Ellipse(rng.uniform(100, 700), rng.uniform(100, 500), rng.uniform(20, 200), 0.0, rng.uniform(0, 180))
+        e = Ellipse(e.cx, e.cy, e.a, e.a * rng.uniform(0.2, 1.0), e.theta_deg)
+        pts = e.points(60) + rng.normal(scale=2.0, size=(60, 2))
+        np.testing.assert_allclose(_residuals(e, pts), np.abs(conic_distances(e.conic(), pts)), rtol=1e-9,
+                                   atol=1e-12)
+
+
+def test_the_span_cost_and_the_remembered_geometry_are_the_plain_forms():
+    rng = np.random.default_rng(5)
+    needle = dis.NeedleGeometry(0.0085, 0.001, math.pi)
+    for k in range(300):
+        n = rng.normal(size=3)
+        n = -np.sign(n[2]) * n / np.linalg.norm(n) if n[2] != 0 else np.array([0.0, 0.0, -1.0])
+        pose = CirclePose(np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.08)]),
+                          n, 0.0085)
+        ang = rng.uniform(-math.pi, math.pi) + np.sort(rng.uniform(0, rng.uniform(0.5, 2 * math.pi), 40))
+        X = pose.points(ang)
+        # the span the plain way: sorted from the largest gap, rolled, np.unwrap
+        u, v = plane_basis(pose.normal)
+        d = X - pose.center
+        s = np.sort(np.arctan2(d @ v, d @ u))
+        g = int(np.argmax(np.diff(np.concatenate([s, s[:1] + 2 * math.pi]))))
+        assert g == largest_gap(s)
+        a = np.unwrap(np.roll(s, -(g + 1)))
+        span = float(a.max() - a.min())
+        over = max(0.0, span - needle.arc) / math.radians(10.0)
+        assert dis._span_cost(X, pose, needle) == over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
+    # the geometry remembered for a (fit, pose) pair is the one computed afresh, and another pose is not confused
+    px = X @ K.T
+    px = px[:, :2] / px[:, 2:]
+    fit = ArcFit(Ellipse(400, 300, 80, 60, 0), px, np.full(len(px), 7.0), px[[0, -1]], 3.0)
+    other = CirclePose(pose.center * 1.1, pose.normal, pose.radius)
+    first = dis.image_cost(fit, pose, K, needle)
+    assert dis.width_scale(fit, pose, K, needle) == pytest.approx(
+        7.0 / np.median(dis.predicted_widths(dis.backproject(px, pose, K), pose, needle, K)), rel=0, abs=0)
+    assert dis.width_scale(fit, other, K, needle) == float(
+        7.0 / np.median(dis.predicted_widths(dis.backproject(px, other, K), other, needle, K)))
+    assert dis.image_cost(fit, pose, K, needle) == first
