@@ -148,6 +148,15 @@ def _seen_geometry(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleG
     return X, w
 
 
+def seen_points(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> np.ndarray:
+    """``backproject(fit.points, pose, K)``, the one ``_seen_geometry`` remembered when there is one (the edge
+    refinement of the chosen candidate asks for it again)."""
+    for f, p, k, _, _, X, _ in _SEEN:
+        if f is fit and p is pose and k is K:
+            return X
+    return backproject(fit.points, pose, K)
+
+
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
                      ) -> np.ndarray:
     """The wire's apparent width (px) at points X of the candidate's circle: the image of its diameter across

@@ -456,8 +456,8 @@ def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.nd
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     """The angles on ``pose`` (its ``plane_basis``) where ``fit``'s centre line saw the wire, ``drop`` bins at
     each end left out (the end caps); None when fewer than 5 remain."""
-    from surgapp_needle_ar.disambiguation import backproject
-    d = backproject(fit.points, pose, lens.K) - pose.center
+    from surgapp_needle_ar.disambiguation import seen_points
+    d = seen_points(fit, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
     a = np.sort(np.arctan2(d @ v, d @ u))
     angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap

@@ -90,3 +90,5 @@ def test_the_span_cost_and_the_remembered_geometry_are_the_plain_forms():
     assert dis.width_scale(fit, other, K, needle) == float(
         7.0 / np.median(dis.predicted_widths(dis.backproject(px, other, K), other, needle, K)))
     assert dis.image_cost(fit, pose, K, needle) == first
+    for p in (pose, other, CirclePose(pose.center * 0.9, pose.normal, pose.radius)):  # remembered or not
+        assert np.array_equal(dis.seen_points(fit, p, K), dis.backproject(px, p, K))
