@@ -37,6 +37,8 @@ EXTRA = 0.5  # the score's weight on the tube's area off the mask (a gripper may
 PROFILE_BIN_PX = 2.0  # the band's profile across it is taken in bins this long along it
 MAX_TILT = math.radians(20.0)  # the tilts a start's profile fit may reach
 STARTS = 3  # this many of the best starts are refined
+FOLLOW_MAX = 8  # a band pose is followed this many frames at most, then searched in full again
+FOLLOW_ROUNDS = 4  # ... following the last frame's band pose (from half the first steps)
 ROUNDS = 10  # pattern-search rounds (each: every start's 12 neighbours, one batch)
 STEPS = np.array([math.radians(6.0), 1e-3, 2e-3, math.radians(1.0), math.radians(1.0), 2e-4])  # first steps
 MIN_STEPS = STEPS / 8
@@ -67,6 +69,8 @@ class BandPose:
     score: float
     alike: int
     tilt_rad: float = 0.0  # the angle between the pose's plane and the band plane (through the camera centre)
+    spread: np.ndarray | None = None  # the covariance's part from the circles scoring as well (no floors)
+    followed: int = 0  # frames followed since the last full search
 
     @property
     def sigma_m(self) -> float:
@@ -82,8 +86,11 @@ class BandPose:
 def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose | None" = None
               ) -> BandPose | None:
     """The image-only pose of the edge-on needle whose mask is ``pixels`` (raw px (N, 2), within ``box``),
-    tube radius ``rho`` (m); ``near``: an earlier band pose, one more start.  None when the band is not thin
-    (``MAX_RATIO``) or no circle explains the mask within ``MAX_SCORE``."""
+    tube radius ``rho`` (m).  ``near``: the last frame's band pose: followed (its pose refined by a short
+    search, ``FOLLOW_ROUNDS``, its circles' spread kept when larger than the short search's) while it still
+    scores within ``MARGIN`` of the last frame's and for ``FOLLOW_MAX`` frames, else the full search.  None when the band is not thin
+    (``MAX_RATIO``), no circle explains the mask within ``MAX_SCORE``, or the band is not as wide as the
+    pose's wire (``MAX_WIDTH_RATIO``)."""
     rays = _rays(lens, pixels)
     _, s, Vt = np.linalg.svd(rays, full_matrices=False)
     if s[2] > MAX_RATIO * s[1]:
@@ -96,40 +103,76 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     e_m = e_m / np.linalg.norm(e_m)
     frame = np.column_stack([cross3(e_m, n), e_m, n])  # camera <- band plane (x across, z the middle ray)
     theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
-    lo, hi = np.percentile(theta, [0.5, 99.5])
+    psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
     sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame)
-    X = _starts(lo, hi, needle.radius, needle.arc)
-    if near is not None:
-        X = np.vstack([X, sil.params(near.pose, near.middle)]) if len(X) else sil.params(near.pose, near.middle)
-    if not len(X):
+    found = None if near is None or near.followed >= FOLLOW_MAX else _follow(sil, near, theta, psi, rho)
+    if found is None:
+        found = _full(sil, theta, psi, rho)
+    if found is None:
         return None
-    X = _profile_fit(sil, X, theta, np.arcsin(np.clip(rays @ n, -1.0, 1.0)), rho)
-    scores = sil.score(X)
-    seen_X, seen_s = [X], [scores]
-    order = np.argsort(scores)[:STARTS]
-    X, scores = _search(sil, X[order], scores[order], seen_X, seen_s)
-    k = int(np.argmin(scores))
-    best = float(scores[k])
+    x, best, allX, alls, inherited = found
+    followed = near.followed + 1 if inherited is not None else 0
     if not math.isfinite(best) or best > MAX_SCORE:
         return None
     # the band's thickness where it is thinnest against the pose's wire: a needle only partly seen (the gripper
     # or the border hiding most of it) is short, fitted far off and thin (ratios 1.5-2.0 in needle-sim; right
     # poses 0.85-1.26)
-    width = float(np.median(2 * sil.tube(sil.circles(X[k:k + 1])[0])[1]))
-    ratio = _thickness(theta, np.arcsin(np.clip(rays @ n, -1.0, 1.0)), float(lens.K[0, 0])) / width
+    width = float(np.median(2 * sil.tube(sil.circles(x)[0])[1]))
+    ratio = _thickness(theta, psi, float(lens.K[0, 0])) / width
     if not 1 / MAX_WIDTH_RATIO <= ratio <= MAX_WIDTH_RATIO:
         return None
+    alike = allX[alls <= best + MARGIN]
+    P, C, N = sil.circles(np.vstack([x, alike]))
+    pose = CirclePose(C[0], N[0], needle.radius)
+    middle = P[0, SAMPLES // 2] - C[0]
+    spread = _spread(C[0], N[0], C[1:], N[1:])
+    if inherited is not None and np.trace(inherited) > np.trace(spread):
+        spread = inherited  # a short search sees only the minimum it followed; the full one saw the others
+    tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
+    return BandPose(pose, _covariance(pose.center, spread), middle / np.linalg.norm(middle), best, len(alike),
+                    tilt, spread, followed)
+
+
+def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float):
+    """The full search: the starts on the turn grid (tilts and offset fitted to the band's profile), the best
+    ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every evaluation and
+    its score, None) or None without a start."""
+    lo, hi = np.percentile(theta, [0.5, 99.5])
+    X = _starts(lo, hi, sil.radius, sil.arc)
+    if not len(X):
+        return None
+    X = _profile_fit(sil, X, theta, psi, rho)
+    scores = sil.score(X)
+    seen_X, seen_s = [X], [scores]
+    order = np.argsort(scores)[:STARTS]
+    X, scores = _search(sil, X[order], scores[order], seen_X, seen_s)
+    k = int(np.argmin(scores))
     probe = X[k:k + 1].copy()
     probe[:, 3:5] *= -1  # the tilts' sign, which the band's profile may hardly show
     seen_X.append(probe)
     seen_s.append(sil.score(probe))
-    allX, alls = np.vstack(seen_X), np.concatenate(seen_s)
-    alike = allX[alls <= best + MARGIN]
-    P, C, N = sil.circles(np.vstack([X[k:k + 1], alike]))
-    pose = CirclePose(C[0], N[0], needle.radius)
-    middle = P[0, SAMPLES // 2] - C[0]
-    tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
-    return BandPose(pose, _spread(C[0], N[0], C[1:], N[1:]), middle / np.linalg.norm(middle), best, len(alike), tilt)
+    return X[k:k + 1], float(scores[k]), np.vstack(seen_X), np.concatenate(seen_s), None
+
+
+def _follow(sil: "_Silhouette", near: BandPose, theta: np.ndarray, psi: np.ndarray, rho: float):
+    """The short search from the last frame's band pose (its turn, the centre re-placed on this band's
+    extent, tilts and offset fitted to this band's profile): ``_full``'s result with the last pose's circles'
+    spread, or None when the followed pose scores worse than ``MARGIN`` beyond the last one (the band changed:
+    the full search instead; a slow drift is caught by the full search every ``FOLLOW_MAX`` frames)."""
+    last = sil.params(near.pose, near.middle)[0]
+    lo, hi = np.percentile(theta, [0.5, 99.5])
+    X = _starts(lo, hi, sil.radius, sil.arc, last[0] + np.radians([-4.0, 0.0, 4.0]))  # its turn, on this band
+    if not len(X):
+        return None
+    X[:, 3:6] = last[3:6]
+    X = _profile_fit(sil, X, theta, psi, rho, iterations=2)
+    scores = sil.score(X)
+    seen_X, seen_s = [X], [scores]
+    k = int(np.argmin(scores))
+    X, scores = _search(sil, X[k:k + 1], scores[k:k + 1], seen_X, seen_s, STEPS / 2, FOLLOW_ROUNDS)
+    if not scores[0] <= near.score + MARGIN:
+        return None
+    return X[:1], float(scores[0]), np.vstack(seen_X), np.concatenate(seen_s), near.spread
 
 
 def _thickness(theta: np.ndarray, psi: np.ndarray, f: float, bin_px: float = 3.0) -> float:
@@ -159,9 +202,10 @@ def _arc(turn, radius: float, arc: float) -> np.ndarray:
     return radius * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
 
 
-def _starts(lo: float, hi: float, radius: float, arc: float) -> np.ndarray:
-    """For each turn in ``TURNS``, the in-plane centre (x, z) whose arc spans the band's angles [lo, hi]
+def _starts(lo: float, hi: float, radius: float, arc: float, turns: np.ndarray = TURNS) -> np.ndarray:
+    """For each of the ``turns``, the in-plane centre (x, z) whose arc spans the band's angles [lo, hi]
     (middle and width), no tilt: the search's starts (B, 6) (turn, x, z, the two tilts, the offset)."""
+    TURNS = np.asarray(turns, dtype=float)
     P = _arc(TURNS, radius, arc)  # (T, S, 2)
     mid, width = 0.5 * (lo + hi), hi - lo
     z = np.broadcast_to(DEPTHS[None, :], (len(TURNS), len(DEPTHS)))
@@ -234,14 +278,15 @@ def _profile(sil: "_Silhouette", X: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return np.arctan2(P @ e_d, P @ e_m), np.arcsin(np.clip((P @ n) / dist, -1.0, 1.0)), dist
 
 
-def _search(sil: "_Silhouette", X: np.ndarray, scores: np.ndarray, seen_X: list, seen_s: list):
+def _search(sil: "_Silhouette", X: np.ndarray, scores: np.ndarray, seen_X: list, seen_s: list,
+            first: np.ndarray = STEPS, rounds: int = ROUNDS):
     """A pattern search from each row of ``X``: each round every point's 12 neighbours (one step up and
     down in each parameter) are scored in one batch; a point moves to its best neighbour when that is better,
     else its steps halve (down to ``MIN_STEPS``).  Every evaluation is kept in ``seen_X`` / ``seen_s``."""
     X, scores = X.copy(), scores.copy()
-    steps = np.tile(STEPS, (len(X), 1))
+    steps = np.tile(first, (len(X), 1))
     E = np.vstack([np.eye(6), -np.eye(6)])
-    for _ in range(ROUNDS):
+    for _ in range(rounds):
         live = np.nonzero((steps >= MIN_STEPS - 1e-15).all(axis=1))[0]
         if not len(live):
             break
@@ -259,14 +304,20 @@ def _search(sil: "_Silhouette", X: np.ndarray, scores: np.ndarray, seen_X: list,
 
 
 def _spread(c0: np.ndarray, n0: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.ndarray:
-    """The 5x5 covariance of circles (C, N) as good as (c0, n0): their offsets' second moment about it
-    (centre, the normal's turn about ``plane_basis(n0)``'s u, v; a normal as a line) plus ``FLOOR``^2."""
+    """The 5x5 second moment of circles' (C, N) offsets from (c0, n0) (centre, the normal's turn about
+    ``plane_basis(n0)``'s u, v; a normal as a line)."""
     u0, v0 = plane_basis(n0)
     N = np.where((N @ n0)[:, None] >= 0, N, -N)
     w = cross3(n0[None, :], N)  # the small rotation taking n0 to each normal: a u0 + b v0
     D = np.column_stack([C - c0, w @ u0, w @ v0])
-    out = D.T @ D / max(len(D), 1) + np.diag(FLOOR ** 2)
-    out[:3, :3] += DEPTH_REL ** 2 * np.outer(c0, c0)  # (|c0| ray)(|c0| ray)^T
+    return D.T @ D / max(len(D), 1)
+
+
+def _covariance(center: np.ndarray, spread: np.ndarray) -> np.ndarray:
+    """The pose's covariance: the circles' ``spread`` plus ``FLOOR``^2 and ``DEPTH_REL`` of the distance
+    along the line of sight."""
+    out = spread + np.diag(FLOOR ** 2)
+    out[:3, :3] += DEPTH_REL ** 2 * np.outer(center, center)  # (|c| ray)(|c| ray)^T
     return out
 
 

@@ -47,6 +47,12 @@ RHO_SIGMA = 0.03  # the tube radius's relative uncertainty (the learned width vs
 # grazing limb; set from needle-sim's side views only, which came out 1-3 % narrower, i.e. 1-2 mm farther, than
 # whole arcs show: this renderer's limb shading, not measured on real footage)
 LOOSE = np.array([0.05, 0.05, 0.05, 1.0, 1.0])  # an unobserved direction's sigma without a prior (m, rad)
+# what the pose reports (``EdgeOnFit.stated_covariance``) adds these 1-sigmas (m, rad) of what the edges' count
+# does not average down: the calibration's and the renderer's systematic edge errors, common to every edge point
+# (without them the posterior's tightest direction, the centre across the band plane turned with the normal, was
+# stated at ~2 um; needle-sim seeds 3 / 11: kept poses 0.1-0.8 mm / 0.02-0.8 deg off, none within the stated 95 %
+# ellipsoid, with these most of them; not the guesses 9-11 deg off)
+MODEL_FLOOR = np.array([2e-4, 2e-4, 2e-4, math.radians(0.5), math.radians(0.5)])
 FD = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-5])  # the covariance's finite-difference steps (m, rad)
 
 
@@ -63,6 +69,12 @@ class EdgeOnFit:
     image_covariance: np.ndarray  # the same from the edges alone (no prior; ``LOOSE`` where they say nothing)
     image_pose: CirclePose  # the edges' own estimate (the MAP with the prior's pull taken out): what a filter fuses
     depth_from_image: bool  # the image-only depth sigma is within the prediction's (else the depth is the prior's)
+
+    @property
+    def stated_covariance(self) -> np.ndarray:
+        """The covariance a caller reports: ``covariance`` plus ``MODEL_FLOOR``^2 (the fit's own is the edges'
+        random scatter only; the track fuses ``image_covariance`` as before)."""
+        return self.covariance + np.diag(MODEL_FLOOR ** 2)
 
     @property
     def image_sigma_depth_m(self) -> float:

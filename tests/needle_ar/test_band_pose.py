@@ -79,3 +79,21 @@ def test_the_tracker_poses_an_edge_on_band_without_a_track_as_predicted():
     tk = ev.tracking("ours", "free")
     assert tk["tracked_visible_pct"] == 100.0 and tk["measured_visible_pct"] == 0.0
     assert ev.accuracy("ours", "free")["edge_on"]["frames"] == 2
+
+
+def test_a_band_followed_from_the_last_frame_keeps_its_accuracy_and_its_uncertainty():
+    """The next frame (the needle turned half a degree, spun 2 deg, moved 0.3 mm) from the last band pose: the
+    short search (``followed`` 1) lands as near the truth as the full one and within its stated 99 % ellipsoid,
+    and states at least the uncertainty the full search found (its circles' spread is kept)."""
+    tilt, spin, center, noise = CASES[0]
+    seg = segment(_image(tilt, 3, spin, center, noise), Thresholds())
+    full = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO)
+    moved = (center[0] + 0.0003, center[1], center[2])
+    T = _truth(tilt - 0.5, spin + 2.0, moved)
+    seg = segment(_image(tilt - 0.5, 3, spin + 2.0, moved, noise + 10), Thresholds())
+    followed = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO, near=full)
+    assert full.followed == 0 and followed is not None and followed.followed == 1
+    d, e5, dn = _errors(followed.pose, followed.covariance, T)
+    assert math.degrees(dn) < 3.0 and np.linalg.norm(d) < 0.12 * np.linalg.norm(T[:3, 3])
+    assert float(e5 @ np.linalg.solve(followed.covariance, e5)) < 15.1
+    assert np.trace(followed.spread) >= np.trace(full.spread) - 1e-15
