@@ -284,6 +284,15 @@ class NeedleTracker:
         # frame 48, edge pose 3.4 mm off at 0.18 px on the edges, 6.1 px off the centre line)
         fits = self._edge_rms <= EDGE_RMS_PX if self._edge_rms is not None else \
             fit_rms(pose, fit.points, self.lens.K) < MAX_FIT_RMS_PX
+        if not fits and self._edge_rms is None and edge_costs is None and image is not None:
+            # a whole arc whose centre line lies off its closed form's circle (a thin ellipse: the band's ends fold
+            # the centre line off the wire's axis; needle-sim seed 23: 16 of 20 such arcs 0.0-1.5 mm off on their
+            # edges at 0.17-0.27 px RMS): refined on its edges, width free, and judged by them
+            pose = self._on_edges(pose, fit, seg, learn=False)
+            if self._edge_rms is not None:
+                fits = self._edge_rms <= EDGE_RMS_PX
+                poses = tuple(pose if k == choice.index else p for k, p in enumerate(poses))
+                choice = dataclasses.replace(choice, pose=pose)
         ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
         wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
         restart = self._rejects >= REINIT_AFTER and image is not None
@@ -317,8 +326,8 @@ class NeedleTracker:
                         t2: float, steps: dict, update: bool, stamp: float, cut: str) -> FrameResult:
         """Ours, a nearly edge-on needle posed by ``edge_on.edge_on_pose``: kept when its centre lies in the
         working range and within ``GATE`` of the prediction; reported as the MAP pose with its posterior
-        covariance, ``predicted`` when its depth is the prior's (``EdgeOnFit.depth_from_image`` False).  The
-        needle's track is fed the image-only estimate with the image-only covariance (``edge_on.image_estimate``:
+        covariance (``EdgeOnFit.stated_covariance``), ``predicted`` when its depth is the prior's
+        (``EdgeOnFit.depth_from_image`` False).  The needle's track is fed the image-only estimate with the image-only covariance (``edge_on.image_estimate``:
         the prior the MAP fit used is the track's own prediction, so it is not counted twice)."""
         pose = eo.pose
         choice = dis.Choice(pose, -1, "edge-on")
@@ -326,7 +335,7 @@ class NeedleTracker:
         note = f"{cut}, on its edges" + ("" if eo.depth_from_image else ", depth from the track")
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
-                                predicted=not eo.depth_from_image, covariance=eo.covariance)
+                                predicted=not eo.depth_from_image, covariance=eo.stated_covariance)
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         if not (in_range and pred.cost(pose) < GATE):
             note = "outside the working range" if not in_range else "gate"
@@ -339,7 +348,7 @@ class NeedleTracker:
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
-                            predicted=not eo.depth_from_image, covariance=eo.covariance)
+                            predicted=not eo.depth_from_image, covariance=eo.stated_covariance)
 
     def _band_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
                      update: bool, stamp: float, cut: str, refused: str = "",
