@@ -105,9 +105,10 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
     psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
     sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame)
+    thick = _thickness(theta, psi, float(lens.K[0, 0]))
     found = None if near is None or near.followed >= FOLLOW_MAX else _follow(sil, near, theta, psi, rho)
     if found is None:
-        found = _full(sil, theta, psi, rho)
+        found = _full(sil, theta, psi, rho, thick)
     if found is None:
         return None
     x, best, allX, alls, inherited = found
@@ -117,9 +118,7 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     # the band's thickness where it is thinnest against the pose's wire: a needle only partly seen (the gripper
     # or the border hiding most of it) is short, fitted far off and thin (ratios 1.5-2.0 in needle-sim; right
     # poses 0.85-1.26)
-    width = float(np.median(2 * sil.tube(sil.circles(x)[0])[1]))
-    ratio = _thickness(theta, psi, float(lens.K[0, 0])) / width
-    if not 1 / MAX_WIDTH_RATIO <= ratio <= MAX_WIDTH_RATIO:
+    if not _width_fits(sil, x, thick, MAX_WIDTH_RATIO):
         return None
     alike = allX[alls <= best + MARGIN]
     P, C, N = sil.circles(np.vstack([x, alike]))
@@ -133,16 +132,26 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
                     tilt, spread, followed)
 
 
-def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float):
+def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float) -> bool:
+    """The band's thinnest thickness ``thick`` (px) is within ``limit`` times the wire width (median px) the
+    circle of search point ``x`` (1, 6) predicts."""
+    ratio = thick / float(np.median(2 * sil.tube(sil.circles(x)[0])[1]))
+    return 1 / limit <= ratio <= limit
+
+
+def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, thick: float):
     """The full search: the starts on the turn grid (tilts and offset fitted to the band's profile), the best
     ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every evaluation and
-    its score, None) or None without a start."""
+    its score, None) or None without a start, or when the best start's wire is far from the band's width
+    (beyond 1.25 ``MAX_WIDTH_RATIO``: the search would end refused, at ~50 ms; seed 3's partial views)."""
     lo, hi = np.percentile(theta, [0.5, 99.5])
     X = _starts(lo, hi, sil.radius, sil.arc)
     if not len(X):
         return None
     X = _profile_fit(sil, X, theta, psi, rho)
     scores = sil.score(X)
+    if not _width_fits(sil, X[int(np.argmin(scores))][None], thick, 1.25 * MAX_WIDTH_RATIO):
+        return None
     seen_X, seen_s = [X], [scores]
     order = np.argsort(scores)[:STARTS]
     X, scores = _search(sil, X[order], scores[order], seen_X, seen_s)

@@ -255,6 +255,11 @@ class NeedleTracker:
                 # the centre line is not the wire's axis (a nearly edge-on needle's band wraps round on itself:
                 # refined on it the poses were 15-22 mm off): the prediction refined on the wire's edges instead,
                 # a MAP fit whose weak directions the prior holds (``edge_on``)
+                if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S and \
+                        pred.age_s > stamp - self._band[0] + 1.5 / self.fps:
+                    # the track's last pose is older than the last band pose by two frames or more: its prediction
+                    # only drifts (in a stretch of band poses the edge fits from it failed, ~14 ms each, two tries)
+                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
                 eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                   self.wire_width.value)
                 # coasting: the held pose too (a coasting track's constant velocity ran away: 5 mm a frame; added
