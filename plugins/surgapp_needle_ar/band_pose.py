@@ -10,9 +10,10 @@ area off the mask (the gripper may hide the wire); the best starts are refined (
 the centre's offset from the band plane) by a batched pattern search on that score.  What the image leaves
 open (a near leg against a far one, the tilt's sign, depth against turn) shows as other circles scoring
 nearly as well: the pose's covariance is the spread of every circle evaluated within ``MARGIN`` of the best,
-with a floor (``FLOOR``) and the mask width's own uncertainty along the line of sight (``DEPTH_REL``).  The mask's width is a weak depth cue (its threshold, the narrow depth of field), so
-such a pose is a start and a re-acquisition, reported as leaning on more than the image fixes
-(``predicted``), never as measured.
+with a floor (``FLOOR``) and the mask width's own uncertainty along the line of sight (``DEPTH_REL``).  The
+mask's width is a weak depth cue (its threshold, the narrow depth of field), so such a pose is reported as
+leaning on more than the image fixes (``predicted``), never as measured.  The next frame follows it
+(``_follow``: a short search from it, ~12 ms of CPU against ~70 ms for the full one).
 
 Written by hand: no library fits a projected tube to a silhouette.
 """
@@ -37,12 +38,13 @@ EXTRA = 0.5  # the score's weight on the tube's area off the mask (a gripper may
 PROFILE_BIN_PX = 2.0  # the band's profile across it is taken in bins this long along it
 MAX_TILT = math.radians(20.0)  # the tilts a start's profile fit may reach
 STARTS = 3  # this many of the best starts are refined
+FOLLOW_MARGIN = 0.05  # ... while it scores at most this much worse than the last frame's
 FOLLOW_MAX = 8  # a band pose is followed this many frames at most, then searched in full again
 FOLLOW_ROUNDS = 4  # ... following the last frame's band pose (from half the first steps)
 ROUNDS = 10  # pattern-search rounds (each: every start's 12 neighbours, one batch)
 STEPS = np.array([math.radians(6.0), 1e-3, 2e-3, math.radians(1.0), math.radians(1.0), 2e-4])  # first steps
 MIN_STEPS = STEPS / 8
-MARGIN = 0.05  # circles scoring within this of the best (share of the mask) are as good: their spread is the
+MARGIN = 0.1  # circles scoring within this of the best (share of the mask) are as good: their spread is the
 # pose's uncertainty (0.02 / 0.05 / 0.1: 79 / 91 / 94 % of 34 needle-sim bands of seeds 3, 5, 7, 11 within their
 # stated 99 % ellipsoid, the centre's largest sigma 5.3 / 5.8 / 6.3 mm median)
 TILT_BOUND = math.asin(0.15)  # the tilt from the band plane an edge-on needle may keep (tracking's axis ratio
@@ -88,9 +90,9 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     """The image-only pose of the edge-on needle whose mask is ``pixels`` (raw px (N, 2), within ``box``),
     tube radius ``rho`` (m).  ``near``: the last frame's band pose: followed (its pose refined by a short
     search, ``FOLLOW_ROUNDS``, its circles' spread kept when larger than the short search's) while it still
-    scores within ``MARGIN`` of the last frame's and for ``FOLLOW_MAX`` frames, else the full search.  None when the band is not thin
-    (``MAX_RATIO``), no circle explains the mask within ``MAX_SCORE``, or the band is not as wide as the
-    pose's wire (``MAX_WIDTH_RATIO``)."""
+    scores within ``FOLLOW_MARGIN`` of the last frame's and for ``FOLLOW_MAX`` frames, else the full search.
+    None when the band is not thin (``MAX_RATIO``), no circle explains the mask within ``MAX_SCORE``, or the
+    band is not as wide as the pose's wire (``MAX_WIDTH_RATIO``)."""
     rays = _rays(lens, pixels)
     _, s, Vt = np.linalg.svd(rays, full_matrices=False)
     if s[2] > MAX_RATIO * s[1]:
@@ -166,7 +168,7 @@ def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, th
 def _follow(sil: "_Silhouette", near: BandPose, theta: np.ndarray, psi: np.ndarray, rho: float):
     """The short search from the last frame's band pose (its turn, the centre re-placed on this band's
     extent, tilts and offset fitted to this band's profile): ``_full``'s result with the last pose's circles'
-    spread, or None when the followed pose scores worse than ``MARGIN`` beyond the last one (the band changed:
+    spread, or None when the followed pose scores worse than ``FOLLOW_MARGIN`` beyond the last one (the band changed:
     the full search instead; a slow drift is caught by the full search every ``FOLLOW_MAX`` frames)."""
     last = sil.params(near.pose, near.middle)[0]
     lo, hi = np.percentile(theta, [0.5, 99.5])
@@ -179,7 +181,7 @@ def _follow(sil: "_Silhouette", near: BandPose, theta: np.ndarray, psi: np.ndarr
     seen_X, seen_s = [X], [scores]
     k = int(np.argmin(scores))
     X, scores = _search(sil, X[k:k + 1], scores[k:k + 1], seen_X, seen_s, STEPS / 2, FOLLOW_ROUNDS)
-    if not scores[0] <= near.score + MARGIN:
+    if not scores[0] <= near.score + FOLLOW_MARGIN:
         return None
     return X[:1], float(scores[0]), np.vstack(seen_X), np.concatenate(seen_s), near.spread
 
@@ -383,7 +385,8 @@ class _Silhouette:
         B, S = P.shape[:2]
         across = cross3(np.gradient(P, axis=1), P)
         across *= self.rho / np.linalg.norm(across, axis=2, keepdims=True)
-        q3 = self.lens.project(np.concatenate([P, P + across, P - across], axis=1).reshape(-1, 3)).reshape(B, 3 * S, 2)
+        q3 = self.lens.project(np.concatenate([P, P + across, P - across], axis=1).reshape(-1, 3))
+        q3 = q3.reshape(B, 3 * S, 2)
         return q3[:, :S], 0.5 * np.linalg.norm(q3[:, S:2 * S] - q3[:, 2 * S:], axis=2)
 
     def score(self, X: np.ndarray) -> np.ndarray:
@@ -404,8 +407,8 @@ class _Silhouette:
         both = np.empty_like(canvas)
         # the tube in CHUNKS pieces of one width each (a line a segment cost 4x as much; the width varies < 3 %
         # a piece)
-        chunks = [np.arange(i, min(j + 1, S)) for i, j in zip(range(0, S, -(-S // CHUNKS)),
-                                                              range(-(-S // CHUNKS), S + -(-S // CHUNKS), -(-S // CHUNKS)))]
+        step = -(-S // CHUNKS)
+        chunks = [np.arange(i, min(i + step + 1, S)) for i in range(0, S, step)]  # each to the next's first
         thick = np.maximum(1, np.round(2 * SS * np.column_stack([H[:, k].mean(axis=1) for k in chunks]))).astype(int)
         caps = np.maximum(1, np.round(SS * H[:, [0, S - 1]])).astype(int)
         PTS = np.round((Q + 0.5) * SS - 0.5).astype(np.int32)

@@ -332,8 +332,9 @@ class NeedleTracker:
         """Ours, a nearly edge-on needle posed by ``edge_on.edge_on_pose``: kept when its centre lies in the
         working range and within ``GATE`` of the prediction; reported as the MAP pose with its posterior
         covariance (``EdgeOnFit.stated_covariance``), ``predicted`` when its depth is the prior's
-        (``EdgeOnFit.depth_from_image`` False).  The needle's track is fed the image-only estimate with the image-only covariance (``edge_on.image_estimate``:
-        the prior the MAP fit used is the track's own prediction, so it is not counted twice)."""
+        (``EdgeOnFit.depth_from_image`` False).  The needle's track is fed the image-only estimate with the
+        image-only covariance (``edge_on.image_estimate``: the prior the MAP fit used is the track's own
+        prediction, so it is not counted twice)."""
         pose = eo.pose
         choice = dis.Choice(pose, -1, "edge-on")
         steps["pose"] = (time.perf_counter() - t2) * 1e3
