@@ -14,14 +14,15 @@ along both readings of the ambiguity.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.edges import unwrapped_from
-from surgapp_needle_ar.ellipse import ArcFit, eccentric_anomalies, ellipse_angles, ellipse_point, largest_gap, median
+from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap, unwrapped_from
+from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
 #: over dark background than over the bright organ); measured on two seeds' frames, each cue alone picks the
@@ -130,31 +131,48 @@ def width_scale(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeom
     return float(median(fit.widths) / median(_seen_geometry(fit, pose, K, needle, project)[1]))
 
 
-_SEEN: list[tuple] = []  # ``_seen_geometry``'s last few answers with the objects they were computed for
+_SEEN = threading.local()  # per thread: ``_seen``'s memo, {geometry key: {"X": points, (wire, project): widths}}
+_SEEN_KEEP = 4  # geometry keys remembered (a frame asks about its two candidates and the refined pose)
+
+
+def _seen(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> dict:
+    """The memo entry of the centre line seen on a candidate: keyed by the values it depends on (the centre line's
+    points, the circle, K, as bytes), so an entry can never be stale (a changed array is another key) and no
+    identity is trusted; one memo per thread (trackers in other threads do not share it).  The arrays stored are
+    read-only (a caller writing into one raises instead of corrupting the memo)."""
+    K = np.asarray(K, dtype=float)
+    key = (fit.points.tobytes(), np.asarray(pose.center, dtype=float).tobytes(),
+           np.asarray(pose.normal, dtype=float).tobytes(), float(pose.radius), K.tobytes())
+    memo = getattr(_SEEN, "memo", None)
+    if memo is None:
+        memo = _SEEN.memo = {}
+    entry = memo.get(key)
+    if entry is None:
+        if len(memo) >= _SEEN_KEEP:
+            del memo[next(iter(memo))]  # the oldest
+        X = backproject(fit.points, pose, K)
+        X.flags.writeable = False
+        entry = memo[key] = {"X": X}
+    return entry
 
 
 def _seen_geometry(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The centre line back-projected on a candidate and the wire widths it predicts there (``backproject``,
-    ``predicted_widths``), remembered for the last few (fit, pose) pairs by identity (the objects are held, so
-    an identity is not reused; all are frozen): a frame's chosen candidate is asked again by ``width_scale``."""
-    for f, p, k, nd, pr, X, w in _SEEN:
-        if f is fit and p is pose and k is K and nd is needle and pr == project:
-            return X, w
-    X = backproject(fit.points, pose, K)
-    w = predicted_widths(X, pose, needle, K, project)
-    _SEEN.insert(0, (fit, pose, K, needle, project, X, w))
-    del _SEEN[4:]
-    return X, w
+    ``predicted_widths``), remembered (``_seen``): a frame's chosen candidate is asked again by ``width_scale``."""
+    entry = _seen(fit, pose, K)
+    wkey = (float(needle.wire), project)
+    w = entry.get(wkey)
+    if w is None:
+        w = entry[wkey] = predicted_widths(entry["X"], pose, needle, np.asarray(K, dtype=float), project)
+        w.flags.writeable = False
+    return entry["X"], w
 
 
 def seen_points(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> np.ndarray:
-    """``backproject(fit.points, pose, K)``, the one ``_seen_geometry`` remembered when there is one (the edge
-    refinement of the chosen candidate asks for it again)."""
-    for f, p, k, _, _, X, _ in _SEEN:
-        if f is fit and p is pose and k is K:
-            return X
-    return backproject(fit.points, pose, K)
+    """``backproject(fit.points, pose, K)`` (read-only), remembered (``_seen``): the edge refinement of the chosen
+    candidate asks for the points its image cost back-projected."""
+    return _seen(fit, pose, K)["X"]
 
 
 def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K: np.ndarray, project=None
@@ -210,7 +228,7 @@ def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
     long (the tissue, the gripper or the image border may hide its ends)."""
     a = np.sort(_plane_angles(X, pose))
-    # sorted from the largest gap and unwrapped (np.unwrap's values: ``edges.unwrapped_from``)
+    # sorted from the largest gap and unwrapped (np.unwrap's values: ``arc_angles.unwrapped_from``)
     ang = unwrapped_from(a, largest_gap(a))
     span = float(ang.max() - ang.min())
     over = max(0.0, span - needle.arc) / math.radians(10.0)

@@ -29,7 +29,9 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, norm3, plane_basis
-from surgapp_needle_ar.ellipse import largest_gap, median
+from surgapp_needle_ar.arc_angles import largest_gap, unwrapped_from
+from surgapp_needle_ar.disambiguation import seen_points
+from surgapp_needle_ar.ellipse import median
 from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
@@ -456,28 +458,11 @@ def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.nd
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     """The angles on ``pose`` (its ``plane_basis``) where ``fit``'s centre line saw the wire, ``drop`` bins at
     each end left out (the end caps); None when fewer than 5 remain."""
-    from surgapp_needle_ar.disambiguation import seen_points
     d = seen_points(fit, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
     a = np.sort(np.arctan2(d @ v, d @ u))
     angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap
     return angles if len(angles) >= 5 else None
-
-
-def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
-    """``np.unwrap(np.roll(a, -(g + 1)))`` of sorted angles ``a`` (rad, in [-pi, pi]) whose largest gap follows
-    index ``g``: every other gap is below pi, so the only jump is where the roll wrapped, corrected by unwrap's
-    own arithmetic (the same values; np.unwrap's general machinery cost ~30 us a call)."""
-    out = np.concatenate([a[g + 1:], a[:g + 1]])
-    k = len(a) - g - 1  # the first angle after the wrap
-    if 0 < k < len(a):
-        dd = out[k] - out[k - 1]
-        if abs(dd) >= math.pi:
-            ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
-            if ddmod == -math.pi and dd > 0:
-                ddmod = math.pi
-            out[k:] += ddmod - dd
-    return out
 
 
 class WireWidth:

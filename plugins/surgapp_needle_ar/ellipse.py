@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import Ellipse, fit_ellipse
+from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap
 
 
 class Lens:
@@ -115,16 +116,6 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     return keep
 
 
-def largest_gap(a: np.ndarray) -> int:
-    """The index of the largest cyclic gap after each of the sorted angles ``a`` (rad): the first maximum of
-    ``np.append(a[1:], a[0] + 2 pi) - a``, without building that array."""
-    if len(a) < 2:
-        return 0
-    gaps = a[1:] - a[:-1]
-    g = int(np.argmax(gaps))
-    return len(a) - 1 if float(a[0]) + 2 * math.pi - float(a[-1]) > gaps[g] else g
-
-
 def median(x: np.ndarray) -> float:
     """``np.median`` of a 1-D array (by partition: np.median's own overhead is most of its cost here)."""
     n = len(x)
@@ -132,14 +123,6 @@ def median(x: np.ndarray) -> float:
         return float(np.partition(x, n // 2)[n // 2])
     p = np.partition(x, (n // 2 - 1, n // 2))
     return float(0.5 * (p[n // 2 - 1] + p[n // 2]))
-
-
-def eccentric_anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
-    """``ellipse_angles``' eccentric anomalies alone."""
-    t = math.radians(e.theta_deg)
-    c, s = math.cos(t), math.sin(t)
-    dx, dy = pts[:, 0] - e.cx, pts[:, 1] - e.cy
-    return np.arctan2((c * dy - s * dx) / e.b, (c * dx + s * dy) / e.a)
 
 
 def _residuals(e: Ellipse, points: np.ndarray) -> np.ndarray:

@@ -266,11 +266,11 @@ def test_the_fast_fit_stops_at_the_oracles_minimum(case):
 
 
 def test_the_seen_arcs_unwrap_matches_numpys():
-    """``edges.unwrapped_from`` (the seen angles unwrapped at their one jump) against ``np.unwrap`` of the
+    """``arc_angles.unwrapped_from`` (the seen angles unwrapped at their one jump) against ``np.unwrap`` of the
     rolled angles, the oracle: the same values to the bit on random arcs of every span, wrapping across +-pi
     or not, and on scattered angles (half of the arcs wrap: leaving out the correction, or shifting the other
     side of the jump, fails it)."""
-    from surgapp_needle_ar.edges import unwrapped_from
+    from surgapp_needle_ar.arc_angles import unwrapped_from
 
     rng = np.random.default_rng(5)
     for k in range(2000):

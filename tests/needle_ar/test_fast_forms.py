@@ -11,7 +11,8 @@ import pytest
 
 from surgapp.vision.circle_pose import CirclePose, Ellipse, conic_distances, normal_angle, plane_basis
 from surgapp_needle_ar import disambiguation as dis
-from surgapp_needle_ar.ellipse import ArcFit, _residuals, largest_gap
+from surgapp_needle_ar.arc_angles import largest_gap
+from surgapp_needle_ar.ellipse import ArcFit, _residuals
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -92,3 +93,11 @@ def test_the_span_cost_and_the_remembered_geometry_are_the_plain_forms():
     assert dis.image_cost(fit, pose, K, needle) == first
     for p in (pose, other, CirclePose(pose.center * 0.9, pose.normal, pose.radius)):  # remembered or not
         assert np.array_equal(dis.seen_points(fit, p, K), dis.backproject(px, p, K))
+    # a pose changed in place is another key (never a stale answer), and the remembered arrays are read-only
+    moved = CirclePose(pose.center.copy(), pose.normal.copy(), pose.radius)
+    dis.width_scale(fit, moved, K, needle)
+    moved.center[2] *= 1.2
+    assert dis.width_scale(fit, moved, K, needle) == float(
+        7.0 / np.median(dis.predicted_widths(dis.backproject(px, moved, K), moved, needle, K)))
+    with pytest.raises(ValueError):
+        dis.seen_points(fit, pose, K)[0, 0] = 0.0

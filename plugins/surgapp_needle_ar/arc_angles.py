@@ -1,0 +1,48 @@
+"""Angles along the needle's seen arc, shared by the centre line, the candidates' costs and the edge fit: the largest
+cyclic gap of sorted angles (where the arc starts), the angles unwrapped from it, and points' eccentric anomalies on
+an ellipse.  Written out for speed: numpy's general forms (``np.diff`` + ``np.append``, ``np.unwrap`` + ``np.roll``)
+cost ~10-30 us a call of overhead here, several times a frame; these give the same values
+(tests/needle_ar/test_edges.py, test_fast_forms.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from surgapp.vision.circle_pose import Ellipse
+
+
+def largest_gap(a: np.ndarray) -> int:
+    """The index of the largest cyclic gap after each of the sorted angles ``a`` (rad): the first maximum of
+    ``np.append(a[1:], a[0] + 2 pi) - a``, without building that array."""
+    if len(a) < 2:
+        return 0
+    gaps = a[1:] - a[:-1]
+    g = int(np.argmax(gaps))
+    return len(a) - 1 if float(a[0]) + 2 * math.pi - float(a[-1]) > gaps[g] else g
+
+
+def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
+    """``np.unwrap(np.roll(a, -(g + 1)))`` of sorted angles ``a`` (rad, in [-pi, pi]) whose largest gap follows
+    index ``g``: every other gap is below pi, so the only jump is where the roll wrapped, corrected by unwrap's
+    own arithmetic (the same values; np.unwrap's general machinery cost ~30 us a call)."""
+    out = np.concatenate([a[g + 1:], a[:g + 1]])
+    k = len(a) - g - 1  # the first angle after the wrap
+    if 0 < k < len(a):
+        dd = out[k] - out[k - 1]
+        if abs(dd) >= math.pi:
+            ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
+            if ddmod == -math.pi and dd > 0:
+                ddmod = math.pi
+            out[k:] += ddmod - dd
+    return out
+
+
+def eccentric_anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+    """The eccentric anomalies (rad) of points (N, 2) on ``e`` (``ellipse.ellipse_angles``' angles alone)."""
+    t = math.radians(e.theta_deg)
+    c, s = math.cos(t), math.sin(t)
+    dx, dy = pts[:, 0] - e.cx, pts[:, 1] - e.cy
+    return np.arctan2((c * dy - s * dx) / e.b, (c * dx + s * dy) / e.a)
