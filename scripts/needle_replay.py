@@ -61,8 +61,9 @@ def render(seed: int, out: Path, session: dict) -> None:
         world.close()
 
 
-def replay(frames: Path, session: dict, methods: list[str]):
-    """The plugin's trackers over the stored frames, graded by its ``Evaluation``."""
+def replay(frames: Path, session: dict, methods: list[str], dropped: list | None = None):
+    """The plugin's trackers over the stored frames, graded by its ``Evaluation``; ``dropped`` (a list) gets
+    (sequence, frame, why, centre mm, normal deg off) of each band pose the tracker dropped."""
     from surgapp.vision.calibration import calibration_from_dict
     from surgapp_needle_ar.ellipse import Lens
     from surgapp_needle_ar.evaluation import Evaluation
@@ -77,6 +78,7 @@ def replay(frames: Path, session: dict, methods: list[str]):
     truth = json.loads((frames / "truth.json").read_text())
     fps = 1.0 / float(np.median(np.diff([t["stamp"] for t in truth])))  # the camera's, as the run reads it
     ev = Evaluation()
+    dropped = [] if dropped is None else dropped
     for method in methods:
         for seq in parse_sequences(config["sequences"]):
             tracker = NeedleTracker(method, lens, size, needle_geometry(config), thresholds(config),
@@ -91,6 +93,12 @@ def replay(frames: Path, session: dict, methods: list[str]):
                 result = tracker.process(image, stamp=t["stamp"])
                 gt = SimpleNamespace(T_cam_needle=np.array(t["T"]), visible_fraction=t["visible"])
                 ev.add(sequence=seq.name, frame=t["i"], stamp=t["stamp"], method=method, result=result, truth=gt)
+                c = result.choice
+                if result.pose is None and c is not None and c.reason == "band, dropped":
+                    err = ev.add(sequence="", frame=t["i"], stamp=t["stamp"], method="",
+                                 result=SimpleNamespace(state="", ms=0.0, choice=c, pose=c.pose), truth=gt)
+                    ev.rows.pop()
+                    dropped.append((seq.name, t["i"], result.note, err["center_mm"], err["normal_deg"]))
     return ev, [s.name for s in parse_sequences(config["sequences"])]
 
 
@@ -107,9 +115,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.frames}: exists without truth.json; give a new folder or a rendered one", file=sys.stderr)
             return 2
         render(args.seed, args.frames, session)
-    ev, sequences = replay(args.frames, session, args.methods.split(","))
+    dropped: list = []
+    ev, sequences = replay(args.frames, session, args.methods.split(","), dropped)
     keys = ("tracked_pct", "discarded_pct", "init_pct", "not_visible_pct", "tracked_visible_pct",
-            "measured_visible_pct", "predicted_pct", "edge_on_visible_pct")
+            "tracked_visible_no_band_pct", "measured_visible_pct", "predicted_pct", "edge_on_visible_pct",
+            "band_visible_pct")
     print("| seed | sequence | method | " + " | ".join(keys) + " | median centre mm | median normal deg | wrong % |")
     print("|---" * (len(keys) + 6) + "|")
     for seq in sequences:
@@ -120,9 +130,17 @@ def main(argv: list[str] | None = None) -> int:
     for m in args.methods.split(","):
         a = ev.accuracy(m)
         parts = [f"{k} n={a[k]['frames']} {a[k]['median_center_mm']:.3f} mm {a[k]['median_normal_deg']:.2f} deg"
-                 for k in ("measured", "predicted", "edge_on")]
+                 for k in ("measured", "predicted", "edge_on", "no_band")]
         print(f"{m}: all {a['median_center_mm']:.3f} mm / {a['median_normal_deg']:.2f} deg / "
               f"{a['wrong_normal_pct']:.1f} % wrong; " + "; ".join(parts))
+        b = a["band"]
+        print(f"{m}: band poses n={b['frames']}: centre median / p90 / max {b['median_center_mm']:.2f} / "
+              f"{b['p90_center_mm']:.2f} / {b['max_center_mm']:.2f} mm, normal {b['median_normal_deg']:.2f} / "
+              f"{b['p90_normal_deg']:.2f} / {b['max_normal_deg']:.2f} deg, {b['wrong_normal_pct']:.1f} % wrong")
+    if dropped:
+        print(f"band poses dropped ({len(dropped)}): sequence frame: why (their centre mm / normal deg off)")
+        for seq, i, note, c, n in dropped:
+            print(f"  {seq} {i}: {note} ({c:.1f} mm / {n:.1f} deg)")
     return 0
 
 

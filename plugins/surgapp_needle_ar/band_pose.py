@@ -10,9 +10,11 @@ area off the mask (the gripper may hide the wire); the best starts are refined (
 the centre's offset from the band plane) by a batched pattern search on that score.  What the image leaves
 open (a near leg against a far one, the tilt's sign, depth against turn) shows as other circles scoring
 nearly as well: the pose's covariance is the spread of every circle evaluated within ``MARGIN`` of the best,
-with a floor (``FLOOR``) and the mask width's own uncertainty along the line of sight (``DEPTH_REL``).  The
-mask's width is a weak depth cue (its threshold, the narrow depth of field), so such a pose is reported as
-leaning on more than the image fixes (``predicted``), never as measured.  The next frame follows it
+with a floor (``FLOOR``) and the mask width's own uncertainty along the line of sight (``DEPTH_REL``): an
+empirical spread of the search's own evaluations (it depends on its steps and rounds), not a posterior.  The
+mask's width is a weak depth cue (its threshold, the narrow depth of field), so such a pose is never a
+measurement: the tracker reports it as a band pose (``FrameResult.source`` "band"), with a track only where it
+agrees with it (``prediction_cost``), and starts the edge fit from it (``fused``).  The next frame follows it
 (``_follow``: a short search from it, ~12 ms of CPU against ~70 ms for the full one).
 
 Written by hand: no library fits a projected tube to a silhouette.
@@ -103,7 +105,8 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
         n = -n
     e_m = mean - (mean @ n) * n  # the band's middle ray, in the plane
     e_m = e_m / np.linalg.norm(e_m)
-    frame = np.column_stack([cross3(e_m, n), e_m, n])  # camera <- band plane (x across, z the middle ray)
+    frame = np.column_stack([cross3(e_m, n), e_m, n])  # camera <- band plane (columns: across, the middle ray,
+    # the normal)
     theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
     psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
     sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame)
@@ -125,13 +128,63 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     alike = allX[alls <= best + MARGIN]
     P, C, N = sil.circles(np.vstack([x, alike]))
     pose = CirclePose(C[0], N[0], needle.radius)
-    middle = P[0, SAMPLES // 2] - C[0]
+    middle = 0.5 * (P[0, (SAMPLES - 1) // 2] + P[0, SAMPLES // 2]) - C[0]  # the arc's middle (SAMPLES even)
     spread = _spread(C[0], N[0], C[1:], N[1:])
-    if inherited is not None and np.trace(inherited) > np.trace(spread):
-        spread = inherited  # a short search sees only the minimum it followed; the full one saw the others
+    if inherited is not None:  # each block the larger: a short search sees only the minimum it followed, the
+        # full one saw the others (the blocks apart: a trace over m^2 and rad^2 is the rotation block's alone)
+        keep = (np.trace(inherited[:3, :3]) > np.trace(spread[:3, :3]),
+                np.trace(inherited[3:, 3:]) > np.trace(spread[3:, 3:]))
+        if all(keep):
+            spread = inherited
+        elif any(keep):  # one block from each, without cross terms (block-diagonal: still a covariance)
+            c, r = (inherited if keep[0] else spread), (inherited if keep[1] else spread)
+            spread = np.zeros((5, 5))
+            spread[:3, :3], spread[3:, 3:] = c[:3, :3], r[3:, 3:]
     tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
     return BandPose(pose, _covariance(pose.center, spread), middle / np.linalg.norm(middle), best, len(alike),
                     tilt, spread, followed)
+
+
+def offset(bp: BandPose, pose: CirclePose) -> np.ndarray:
+    """The 5-vector of ``pose`` about the band pose in its covariance's parameters: the centre's offset (m)
+    and the small rotation (rad, about ``plane_basis(bp.pose.normal)``'s u, v) taking its normal to ``pose``'s
+    (normals as lines)."""
+    n0 = bp.pose.normal / np.linalg.norm(bp.pose.normal)
+    u0, v0 = plane_basis(n0)
+    n = pose.normal / np.linalg.norm(pose.normal)
+    n = n if n @ n0 >= 0 else -n
+    w = cross3(n0, n)
+    return np.concatenate([pose.center - bp.pose.center, [w @ u0, w @ v0]])
+
+
+def prediction_cost(bp: BandPose, pred) -> float:
+    """The squared Mahalanobis distance (5 dof) between the band pose and a track's prediction (a continuity
+    ``Prediction``: pose and isotropic 1-sigmas), with both uncertainties added: the band pose agrees with
+    the track when this is within the tracker's gate."""
+    d = offset(bp, pred.pose)
+    S = bp.covariance + np.diag([pred.sigma_m ** 2] * 3 + [pred.sigma_rad ** 2] * 2)
+    return float(d @ np.linalg.solve(S, d))
+
+
+def band_cost(bp: BandPose, other: BandPose) -> float:
+    """The squared Mahalanobis distance (5 dof) between two band poses, both covariances added."""
+    d = offset(bp, other.pose)
+    return float(d @ np.linalg.solve(bp.covariance + other.covariance, d))
+
+
+def fused(bp: BandPose, pred) -> tuple[CirclePose, np.ndarray]:
+    """The band pose and a track's prediction fused (information-weighted, linearised about the band pose):
+    the pose and its 5x5 covariance.  It starts the edge fit where the band fixed what the prediction did not
+    (the band plane, the arc's place along the band) and the prediction what the band did not (the depth)."""
+    P = np.diag([pred.sigma_m ** 2] * 3 + [pred.sigma_rad ** 2] * 2)
+    C = np.linalg.inv(np.linalg.inv(bp.covariance) + np.linalg.inv(P))
+    x = C @ np.linalg.solve(P, offset(bp, pred.pose))
+    n0 = bp.pose.normal / np.linalg.norm(bp.pose.normal)
+    u0, v0 = plane_basis(n0)
+    a, b = x[3], x[4]
+    t = math.hypot(a, b)
+    n = math.cos(t) * n0 + (math.sin(t) / t if t > 1e-12 else 1.0) * (b * u0 - a * v0)
+    return CirclePose(bp.pose.center + x[:3], n, bp.pose.radius), C
 
 
 def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float) -> bool:

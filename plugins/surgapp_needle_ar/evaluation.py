@@ -32,7 +32,7 @@ class Evaluation:
                "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
                "reason": result.choice.reason if result.choice is not None else "", "has_pose": result.pose is not None,
                "note": getattr(result, "note", ""), "predicted": bool(getattr(result, "predicted", False)),
-               "edge_on": bool(getattr(result, "edge_on", False))}
+               "edge_on": bool(getattr(result, "edge_on", False)), "source": getattr(result, "source", "")}
         if truth is not None:
             row["visible"] = truth.visible_fraction
             if result.pose is not None:
@@ -52,7 +52,9 @@ class Evaluation:
         all frames, and ``measured_visible_pct``, tracked among the visible frames without those.  A pose of a
         nearly edge-on needle (``edge_on``: its plane fixed by the image, with a larger uncertainty) is counted
         apart as well, measured or predicted: ``edge_on_pct`` of all frames, ``edge_on_visible_pct`` of the
-        visible ones."""
+        visible ones.  A band pose (``source`` "band": the band's silhouette alone, no measurement) is neither
+        measured nor predicted: ``band_visible_pct`` of the visible frames, and ``tracked_visible_no_band_pct``
+        tracked among the visible frames without them."""
         rows = self.of(method, sequence)
         n = max(len(rows), 1)
         count = {s: sum(r["state"] == s for r in rows) for s in (TRACKED, DISCARDED, INIT, LOST)}
@@ -63,8 +65,11 @@ class Evaluation:
                "truth_visible_frames": len(visible),
                "tracked_visible_pct": 100 * sum(r["has_pose"] for r in visible) / len(visible)
                if visible else math.nan,
+               "tracked_visible_no_band_pct": 100 * sum(r["has_pose"] and not _band(r) for r in visible) / len(visible)
+               if visible else math.nan,
                "predicted_pct": 100 * sum(r["has_pose"] and r["predicted"] for r in rows) / n,
-               "measured_visible_pct": 100 * sum(r["has_pose"] and not r["predicted"] for r in visible) / len(visible)
+               "measured_visible_pct": 100 * sum(_measured(r) for r in visible) / len(visible) if visible else math.nan,
+               "band_visible_pct": 100 * sum(r["has_pose"] and _band(r) for r in visible) / len(visible)
                if visible else math.nan,
                "edge_on_pct": 100 * sum(r["has_pose"] and r["edge_on"] for r in rows) / n,
                "edge_on_visible_pct": 100 * sum(r["has_pose"] and r["edge_on"] for r in visible) / len(visible)
@@ -77,17 +82,30 @@ class Evaluation:
     def accuracy(self, method: str, sequence: str | None = None, *, split: bool = True) -> dict:
         """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share;
         with ``split`` also the same over the ``measured`` poses, over those ``predicted`` (leaning on the
-        track's prediction) and over the ``edge_on`` ones apart."""
+        track's prediction), over the ``edge_on`` ones (edge fits and band poses) and over the ``band`` poses
+        apart, and over all but the band poses (``no_band``)."""
         rows = [r for r in self.of(method, sequence) if not math.isnan(r["center_mm"])]
         out = _accuracy(rows)
         if split:
-            out["measured"] = _accuracy([r for r in rows if not r["predicted"]])
+            out["measured"] = _accuracy([r for r in rows if _measured(r)])
             out["predicted"] = _accuracy([r for r in rows if r["predicted"]])
             out["edge_on"] = _accuracy([r for r in rows if r["edge_on"]])
+            out["band"] = _accuracy([r for r in rows if _band(r)])
+            out["no_band"] = _accuracy([r for r in rows if not _band(r)])
         return out
 
     def timing(self, method: str) -> float:
         return describe([r["ms"] for r in self.of(method)])["median"]
+
+
+def _band(row: dict) -> bool:
+    """The row's pose is a band pose (``FrameResult.source``)."""
+    return row.get("source") == "band"
+
+
+def _measured(row: dict) -> bool:
+    """The row has a pose the image measured: neither leaning on the prediction nor a band pose."""
+    return row["has_pose"] and not row["predicted"] and not _band(row)
 
 
 def _accuracy(rows: list[dict]) -> dict:
@@ -96,7 +114,8 @@ def _accuracy(rows: list[dict]) -> dict:
     a = describe([r["normal_deg"] for r in rows])
     wrong = [r["normal_deg"] > WRONG_NORMAL_DEG for r in rows]
     return {"frames": len(rows), "median_center_mm": c["median"], "p90_center_mm": c["p90"],
-            "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
+            "max_center_mm": c["max"], "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
+            "max_normal_deg": a["max"],
             "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan}
 
 

@@ -21,13 +21,14 @@ class NeedlePanel(QWidget):
         layout.addWidget(self.summary)
 
     def update_scene(self, scene: Any) -> None:
-        """Live: the plugin's ``needle_ar/status`` Status (state, ms, a pose predicted from the track, edge-on
-        plane, stale world pose)."""
+        """Live: the plugin's ``needle_ar/status`` Status (state, ms, a pose predicted from the track, one from
+        the edge-on band alone, edge-on plane, stale world pose)."""
         status = scene.items.get("needle_ar/status")
         if status is None:
             return
         f = status.fields
         flags = [w for w, on in (("predicted from the track", f.get("predicted")),
+                                 ("edge-on, from the band (image only)", f.get("band")),
                                  ("plane edge-on", f.get("degenerate")),
                                  ("world pose STALE", f.get("world_stale"))) if on]
         self.status.setText(f"needle {f.get('state')}, {f.get('ms')} ms" + (f" ({', '.join(flags)})" if flags else ""))

@@ -237,7 +237,11 @@ def _publish(ctx: Any, frame: Any, results: dict, lens: Lens, primary: str) -> n
         if r.pose is None:
             continue
         T = pose_T(r.pose, r.fit, lens)
-        ctx.frames.set(frame.frame, f"needle_{m}", T, stamp=frame.stamp, source=f"needle_ar {m}")
+        meta = {"kind": r.source}  # a band pose: the band's silhouette alone, a guess with its sigma, not measured
+        if r.covariance is not None:  # the centre's largest stated 1-sigma
+            meta["sigma_mm"] = round(1e3 * math.sqrt(max(float(np.linalg.eigvalsh(r.covariance[:3, :3])[-1]), 0.0)), 2)
+        ctx.frames.set(frame.frame, f"needle_{m}", T, stamp=frame.stamp,
+                       source=f"needle_ar {m}" + (" band (image only)" if r.source == "band" else ""), meta=meta)
         if m == primary:
             out = T
     return out
@@ -314,6 +318,7 @@ class _Log:
         rec.set_frame(n)
         rec.set_time(frame.stamp)
         states = " ".join(f"{m} {r.state}{' (predicted)' if r.predicted else ''}"
+                          f"{' (from the band, image only)' if r.source == 'band' else ''}"
                           f"{(' (edge-on)' if r.pose is not None else ' (edge-on, not posed)') if r.edge_on else ''}"
                           for m, r in results.items())
         rec.log_text("needle_ar/state", f"{seq}: {states}", "WARN" if results[self.primary].state == DISCARDED else "INFO")
@@ -325,8 +330,9 @@ class _Log:
             rec.log_image("needle_ar/camera", img, K=frame.K)
         if self.sink is not None:
             r = results[self.primary]
-            level = "ok" if r.state in (TRACKED, INIT) else "warn"
-            status = {"state": r.state, "predicted": bool(r.predicted), "ms": round(r.ms, 2),
+            band = r.source == "band"  # edge-on, posed from the band's silhouette alone: never "ok"
+            level = "ok" if r.state in (TRACKED, INIT) and not band else "warn"
+            status = {"state": r.state, "predicted": bool(r.predicted), "band": band, "ms": round(r.ms, 2),
                       "degenerate": bool(r.pose is not None and cues.degenerate(r.pose) or r.edge_on),
                       "world_stale": bool(world is not None and world.stale)}
             self.sink.replace("needle_ar/", cues.visuals(frame.frame, f"needle_{self.primary}", lens, r, line_cam,

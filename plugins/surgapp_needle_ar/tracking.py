@@ -15,7 +15,8 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
-from surgapp_needle_ar.band_pose import BandPose, band_pose
+from surgapp_needle_ar.band_pose import TILT_BOUND, BandPose, band_cost, band_pose, fused, prediction_cost
+from surgapp_needle_ar.continuity import Prediction
 from surgapp_needle_ar.continuity import TwoHypotheses
 from surgapp_needle_ar.edge_on import EdgeOnFit, edge_on_pose
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -55,6 +56,18 @@ EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of
 # 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
 BAND_NEAR_S = 0.1  # ours: an edge-on band's pose this recent is one more start for the next (s)
+SOURCES = ("measured", "predicted", "edge fit", "band")  # FrameResult.source
+REFUSED_BAND_RATIO = 2 * MIN_AXIS_RATIO  # ours: a refused whole arc is tried as a band only below this axis
+# ratio (the plane within ~17 deg of edge-on; b >= MIN_AXIS_RATIO a is never "edge-on" by ``_cut``, and an ordinary
+# ellipse's refused band search cost ~65 ms), and its band pose kept only within ``band_pose.TILT_BOUND`` of the
+# band plane (the tilt its covariance's floor allows for)
+BAND_TRACK = 0.5  # ours, a band pose with a track: reported only when its centre lies within this share of the
+# needle's radius of the prediction's (and within ``GATE`` of it, both uncertainties added).  The band's depth
+# sigma (~10 % of the distance, 5-7 mm) is too loose for the gate alone: needle-sim seed 3's folded stretch had
+# band poses 10-22 mm from a prediction 1-10 mm off (13-16 mm off the truth) at gate costs 5-12
+BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its centre's largest stated 1-sigma is
+# within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
+# when there is one within ``BAND_NEAR_S``
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 
 
@@ -76,6 +89,9 @@ class FrameResult:
     predicted: bool = False  # ours: the pose leans on the track's prediction (a cut arc refined with it as prior)
     edge_on: bool = False  # ours: the plane is nearly edge-on (the degenerate state): posed by ``edge_on`` or not
     covariance: np.ndarray | None = None  # ours, an edge-on pose's 5x5 covariance (``edge_on.EdgeOnFit``)
+    source: str = ""  # where the pose came from (``SOURCES``; "" without one): "measured" (the image's circle),
+    # "predicted" (leans on the track's prediction), "edge fit" (``edge_on``'s MAP fit), "band" (``band_pose``:
+    # the band's silhouette alone, image only, cm-level at worst: never a measurement, never fed to the tracks)
 
     @property
     def valid(self) -> bool:
@@ -210,7 +226,7 @@ class NeedleTracker:
             elif pred is None and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
         if cut in UNMEASURED and pred is None:  # a nearly edge-on needle and no track: the band's own pose
-            return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
+            return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, None)
         if fit is None or (poses is None and pred is None) or (cut and pred is None) or \
                 fit.span_rad < MIN_SHORT_SPAN:
             # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
@@ -258,8 +274,9 @@ class NeedleTracker:
                 if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S and \
                         pred.age_s > stamp - self._band[0] + 1.5 / self.fps:
                     # the track's last pose is older than the last band pose by two frames or more: its prediction
-                    # only drifts (in a stretch of band poses the edge fits from it failed, ~14 ms each, two tries)
-                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
+                    # only drifts (in a stretch of band poses the edge fits from it failed, ~14 ms each, two tries);
+                    # the edge fit is tried from the band pose instead (``_band_result``)
+                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, pred)
                 eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                   self.wire_width.value)
                 # coasting: the held pose too (a coasting track's constant velocity ran away: 5 mm a frame; added
@@ -269,7 +286,7 @@ class NeedleTracker:
                     eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                       self.wire_width.value)
                 if eo is None:  # the edges did not fix it from the track: the band's own image-only pose
-                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut)
+                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, pred)
                 return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, cut)
             pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
@@ -310,9 +327,10 @@ class NeedleTracker:
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
-            if image is not None and update:  # a whole arc refused: if its image is an edge-on band, the band's pose
-                return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, "", refused=note,
-                                         refused_choice=choice)
+            if image is not None and update and fit.ellipse.b < REFUSED_BAND_RATIO * fit.ellipse.a:
+                # a whole arc refused whose ellipse is thin: if its image is an edge-on band, the band's pose
+                return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, "", pred,
+                                         refused=note, refused_choice=choice)
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
         if image is None:
@@ -328,68 +346,117 @@ class NeedleTracker:
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
-                        t2: float, steps: dict, update: bool, stamp: float, cut: str) -> FrameResult:
+                        t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
+                        ) -> FrameResult:
         """Ours, a nearly edge-on needle posed by ``edge_on.edge_on_pose``: kept when its centre lies in the
         working range and within ``GATE`` of the prediction; reported as the MAP pose with its posterior
         covariance (``EdgeOnFit.stated_covariance``), ``predicted`` when its depth is the prior's
         (``EdgeOnFit.depth_from_image`` False).  The needle's track is fed the image-only estimate with the
         image-only covariance (``edge_on.image_estimate``: the prior the MAP fit used is the track's own
-        prediction, so it is not counted twice)."""
+        prediction, so it is not counted twice); not when ``feed`` is False (an edge fit started from the band:
+        ``_band_result``)."""
         pose = eo.pose
         choice = dis.Choice(pose, -1, "edge-on")
         steps["pose"] = (time.perf_counter() - t2) * 1e3
         note = f"{cut}, on its edges" + ("" if eo.depth_from_image else ", depth from the track")
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
-                                predicted=not eo.depth_from_image, covariance=eo.stated_covariance)
+                                predicted=not eo.depth_from_image, covariance=eo.stated_covariance,
+                                source="edge fit")
         in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         if not (in_range and pred.cost(pose) < GATE):
             note = "outside the working range" if not in_range else "gate"
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, f"{cut}, {note}")
-        self._rejects = 0
-        self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance, eo.covariance)
+        if feed:
+            self._rejects = 0
+            self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance, eo.covariance)
+        else:  # for the tracks a discarded frame, as a band pose's
+            self._miss(stamp)
+            self._rejects += 1
         e = fit.ellipse
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
                                    seg.box)
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
-                            predicted=not eo.depth_from_image, covariance=eo.stated_covariance)
+                            predicted=not eo.depth_from_image, covariance=eo.stated_covariance, source="edge fit")
 
     def _band_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
-                     update: bool, stamp: float, cut: str, refused: str = "",
+                     update: bool, stamp: float, cut: str, pred: Prediction | None = None, refused: str = "",
                      refused_choice: dis.Choice | None = None) -> FrameResult:
         """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
         (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette;
-        the last band pose within ``BAND_NEAR_S`` one more start), reported ``predicted`` (the mask's width fixes
-        the depth only weakly) and edge-on with its covariance.  It does not feed the tracks (the frame counts as
-        a discarded one for them: they coast and the next whole arc restarts them from the image, as before such
-        poses were made)."""
+        the last band pose within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a followed one
+        ~13 ms).  With a track (``pred``) it must agree with the prediction (``band_pose.prediction_cost``, both
+        uncertainties added, within ``GATE``); then the edge fit (``edge_on``) is tried again from the band
+        pose fused with the prediction, and its pose, when it fits and passes the gate, is the frame's (an edge
+        fit: ``_edge_on_result``).  With no track a band pose is kept only when its centre's stated 1-sigma is
+        within ``BAND_SIGMA`` of the needle's radius and it agrees with the last band pose (``band_cost`` within
+        ``GATE``).  A band pose kept is reported as such (``source`` "band", edge-on, with its covariance, not
+        ``predicted``); it does not feed the tracks (the frame counts as a discarded one for them: they coast
+        and the next whole arc restarts them from the image, as before such poses were made)."""
         why = refused or cut
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
         # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
         bp = None if self._touches_border(seg) else \
             band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
-        steps["pose"] = (time.perf_counter() - t2) * 1e3
+        if bp is not None and refused and bp.tilt_rad > TILT_BOUND:
+            bp = None
         pose = None if bp is None else bp.pose
         if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
+            steps["pose"] = (time.perf_counter() - t2) * 1e3
             return self._reject(stamp, update, poses, refused_choice, fit, seg, win, t0, steps,
                                 refused or f"{cut}, not posed")
+        if update:
+            self._band = (stamp, bp)  # the next band's start, kept or not
         self._edge_on = True
+        drop = ""
+        if pred is not None:
+            if prediction_cost(bp, pred) >= GATE:
+                drop = "off the track"
+            else:
+                eo = self._edge_fit_from_band(seg, bp, pred)
+                if eo is not None:  # reported, not fed: fed, seed 3's track (its last pose 0.3 s older) then chose
+                    # the wrong circle for the next 6 whole arcs (24-44 deg off; fed nothing, they restart from the image)
+                    return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, why,
+                                                feed=False)
+                if np.linalg.norm(bp.pose.center - pred.pose.center) > BAND_TRACK * self.needle.radius:
+                    drop = "off the track"
+        elif bp.sigma_m > BAND_SIGMA * self.needle.radius:
+            drop = "too uncertain"
+        elif near is not None and band_cost(bp, near) >= GATE:
+            drop = "off the last band"
+        steps["pose"] = (time.perf_counter() - t2) * 1e3
+        if drop:  # (the dropped pose kept in the choice, for the record)
+            return self._reject(stamp, update, poses, dis.Choice(pose, -1, "band, dropped"), fit, seg, win, t0,
+                                steps, f"{why}, from the band, {drop}")
         choice = dis.Choice(pose, -1, "band")
         note = f"{why}, from the band"
         if not update:
-            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=True,
-                                covariance=bp.covariance)
-        self._band = (stamp, bp)
+            return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
+                                covariance=bp.covariance, source="band")
         self._miss(stamp)
         self._rejects += 1
         e = fit.ellipse
         state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
                                    seg.box)
         self._last = pose
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=True,
-                            covariance=bp.covariance)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, covariance=bp.covariance,
+                            source="band")
+
+    def _edge_fit_from_band(self, seg: Segmentation, bp: BandPose, pred: Prediction) -> EdgeOnFit | None:
+        """``edge_on_pose`` started from the band pose fused with the track's prediction (``band_pose.fused``;
+        the prior's 1-sigmas the fused covariance's largest), kept when it lies within the working range and
+        ``GATE`` of the track's own prediction."""
+        pose, C = fused(bp, pred)
+        prior = Prediction(pose, float(math.sqrt(max(np.linalg.eigvalsh(C[:3, :3])[-1], 1e-12))),
+                           float(math.sqrt(max(np.linalg.eigvalsh(C[3:, 3:])[-1], 1e-12))), pred.age_s)
+        eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, prior,
+                          self.wire_width.value)
+        if eo is None or not self.depth_range[0] <= eo.pose.center[2] <= self.depth_range[1] or \
+                pred.cost(eo.pose) >= GATE:
+            return None
+        return eo
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
                       *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:
@@ -512,12 +579,13 @@ class NeedleTracker:
         return self._result(state, None, poses, choice, fit, seg, win, t0, steps, note)
 
     def _result(self, state, pose, poses, choice, fit, seg, win, t0, steps, note="", *,
-                predicted: bool = False, covariance: np.ndarray | None = None) -> FrameResult:
+                predicted: bool = False, covariance: np.ndarray | None = None, source: str = "") -> FrameResult:
         valid = state in (INIT, TRACKED)
         posed = valid and pose is not None
+        source = (source or ("predicted" if predicted else "measured")) if posed else ""
         return FrameResult(state, pose if valid else None, poses, choice, fit, seg, win,
                            (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed, self._edge_on,
-                           covariance if posed else None)
+                           covariance if posed else None, source)
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:

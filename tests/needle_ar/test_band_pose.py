@@ -3,7 +3,8 @@ truth: the ray-cast 180-degree tube of tests/needle_ar/test_edge_on.py (sphere t
 its plane turned 86-90 degrees from facing the camera (the image a band, no ellipse to speak of).  With no
 track at all the band must give the normal (the plane through the camera and the band) within a few degrees
 and the centre within its stated covariance; the tracker, with no track, must report such frames as posed,
-edge-on, leaning on more than the image fixes (``predicted``), with that covariance."""
+edge-on, as a band pose (``source`` "band": neither measured nor predicted), with that covariance, and feed
+no track; with a track, a band pose that disagrees with it is dropped."""
 
 from __future__ import annotations
 
@@ -13,8 +14,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from surgapp.vision.circle_pose import normal_angle, plane_basis
-from surgapp_needle_ar.band_pose import band_pose
+from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
+from surgapp_needle_ar.band_pose import band_pose, prediction_cost
+from surgapp_needle_ar.continuity import Prediction
 from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.segmentation import Thresholds, segment
 from surgapp_needle_ar.tracking import NeedleTracker
@@ -62,10 +64,11 @@ def test_a_whole_ellipse_is_no_band():
     assert band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO) is None
 
 
-def test_the_tracker_poses_an_edge_on_band_without_a_track_as_predicted():
-    """A fresh tracker (no track) on each edge-on frame: it is posed from the band, flagged edge-on and
-    predicted, with a 5x5 covariance; ``Evaluation`` counts them tracked among the visible frames but not
-    measured, and reports their accuracy apart (``edge_on``)."""
+def test_the_tracker_poses_an_edge_on_band_without_a_track_as_a_band_pose_and_feeds_no_track():
+    """A fresh tracker (no track) on each edge-on frame: it is posed from the band, flagged edge-on, labelled
+    ``source`` "band" (neither measured nor predicted), with a 5x5 covariance; no track starts from it (the next
+    frame has no prediction); ``Evaluation`` counts it tracked among the visible frames, but not without band
+    poses, not measured, and reports its accuracy apart (``band``)."""
     ev = Evaluation()
     for k, (tilt, spin, center, noise) in enumerate(CASES[:2]):
         T = _truth(tilt, spin, center)
@@ -73,12 +76,49 @@ def test_the_tracker_poses_an_edge_on_band_without_a_track_as_predicted():
         r = tracker.process(np.ascontiguousarray(_image(tilt, 3, spin, center, noise)), stamp=float(k))
         ev.add(sequence="free", frame=k, stamp=float(k), method="ours", result=r,
                truth=SimpleNamespace(T_cam_needle=T, visible_fraction=1.0))
-        assert r.pose is not None and r.edge_on and r.predicted, r.note
+        assert r.pose is not None and r.edge_on and r.source == "band" and not r.predicted, r.note
         assert r.covariance is not None and r.covariance.shape == (5, 5)
         assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.12 * np.linalg.norm(T[:3, 3])
+        assert tracker.hypotheses.predict(k + 1 / 30) is None  # the band pose fed no track
     tk = ev.tracking("ours", "free")
-    assert tk["tracked_visible_pct"] == 100.0 and tk["measured_visible_pct"] == 0.0
-    assert ev.accuracy("ours", "free")["edge_on"]["frames"] == 2
+    assert tk["tracked_visible_pct"] == 100.0 and tk["band_visible_pct"] == 100.0
+    assert tk["tracked_visible_no_band_pct"] == 0.0 and tk["measured_visible_pct"] == 0.0
+    acc = ev.accuracy("ours", "free")
+    assert acc["band"]["frames"] == 2 and acc["measured"]["frames"] == 0 and acc["no_band"]["frames"] == 0
+
+
+def test_a_band_pose_off_the_track_is_dropped():
+    """A track from a whole arc (40 deg from facing the camera, measured), then 1/30 s later an edge-on band
+    14 mm and ~50 deg away (CASES[2]): the band pose, right for its own image, disagrees with the track's
+    prediction beyond the gate, so the frame is reported without a pose ("from the band, off the track"), the
+    dropped band pose kept in the choice only."""
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+    r = tracker.process(np.ascontiguousarray(_image(40.0, 3)), stamp=0.0)
+    assert r.pose is not None and r.source == "measured", r.note
+    tilt, spin, center, noise = CASES[2]
+    r = tracker.process(np.ascontiguousarray(_image(tilt, 3, spin, center, noise)), stamp=1 / 30)
+    assert r.pose is None and r.source == "" and "from the band, off the track" in r.note, r.note
+    assert r.choice is not None and r.choice.reason == "band, dropped"
+    T = _truth(tilt, spin, center)
+    assert np.linalg.norm(r.choice.pose.center - T[:3, 3]) < 0.12 * np.linalg.norm(T[:3, 3])
+
+
+def test_the_gate_adds_both_uncertainties():
+    """``prediction_cost`` is the squared Mahalanobis distance with the band's covariance and the prediction's
+    sigmas added: a prediction one combined sigma away along the band's weakest direction costs 1; the same
+    offset costs more against a tighter prediction only through the added part (closed form)."""
+    tilt, spin, center, noise = CASES[0]
+    seg = segment(_image(tilt, 3, spin, center, noise), Thresholds())
+    bp = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO)
+    w, V = np.linalg.eigh(bp.covariance[:3, :3])
+    s_m, s_r = 0.002, math.radians(3.0)
+    C = bp.covariance + np.diag([s_m ** 2] * 3 + [s_r ** 2] * 2)
+    d = np.concatenate([V[:, -1], [0.0, 0.0]])
+    step = 1.0 / math.sqrt(d @ np.linalg.solve(C, d))  # one combined sigma along it
+    pred = Prediction(CirclePose(bp.pose.center + step * V[:, -1], bp.pose.normal, 0.0), s_m, s_r, 0.03)
+    assert prediction_cost(bp, pred) == pytest.approx(1.0, rel=1e-9)
+    far = Prediction(CirclePose(bp.pose.center + 3 * step * V[:, -1], bp.pose.normal, 0.0), s_m, s_r, 0.03)
+    assert prediction_cost(bp, far) == pytest.approx(9.0, rel=1e-9)
 
 
 def test_a_band_followed_from_the_last_frame_keeps_its_accuracy_and_its_uncertainty():
@@ -96,4 +136,5 @@ def test_a_band_followed_from_the_last_frame_keeps_its_accuracy_and_its_uncertai
     d, e5, dn = _errors(followed.pose, followed.covariance, T)
     assert math.degrees(dn) < 3.0 and np.linalg.norm(d) < 0.12 * np.linalg.norm(T[:3, 3])
     assert float(e5 @ np.linalg.solve(followed.covariance, e5)) < 15.1
-    assert np.trace(followed.spread) >= np.trace(full.spread) - 1e-15
+    for block in (np.s_[:3, :3], np.s_[3:, 3:]):  # the centre's (m^2) and the normal's (rad^2) apart
+        assert np.trace(followed.spread[block]) >= np.trace(full.spread[block]) - 1e-15
