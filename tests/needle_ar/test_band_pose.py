@@ -138,3 +138,18 @@ def test_a_band_followed_from_the_last_frame_keeps_its_accuracy_and_its_uncertai
     assert float(e5 @ np.linalg.solve(followed.covariance, e5)) < 15.1
     for block in (np.s_[:3, :3], np.s_[3:, 3:]):  # the centre's (m^2) and the normal's (rad^2) apart
         assert np.trace(followed.spread[block]) >= np.trace(full.spread[block]) - 1e-15
+
+
+def test_a_refused_whole_ellipse_is_not_searched_as_a_band(monkeypatch):
+    """A whole arc 40 deg from facing the camera (b/a 0.77), refused by the gate (1/30 s after a track 15 mm
+    nearer): not tried as a band (the band search of such an ellipse cost ~65 ms before it was refused), the
+    frame discarded with the gate's note."""
+    import surgapp_needle_ar.tracking as tracking
+    calls = []
+    monkeypatch.setattr(tracking, "band_pose", lambda *a, **k: calls.append(1))
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+    r = tracker.process(np.ascontiguousarray(_image(40.0, 3)), stamp=0.0)
+    assert r.pose is not None and r.source == "measured", r.note
+    r = tracker.process(np.ascontiguousarray(_image(40.0, 3, 0.0, (0.002, 0.001, 0.060))), stamp=1 / 30)
+    assert r.pose is None and r.note == "gate" and not r.edge_on, r.note
+    assert not calls
