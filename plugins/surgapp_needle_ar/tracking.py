@@ -18,7 +18,7 @@ from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.band_pose import TILT_BOUND, BandPose, band_cost, band_pose, fused, prediction_cost
 from surgapp_needle_ar.continuity import Prediction
 from surgapp_needle_ar.continuity import TwoHypotheses
-from surgapp_needle_ar.edge_on import EdgeOnFit, edge_on_pose
+from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -353,7 +353,8 @@ class NeedleTracker:
         covariance (``EdgeOnFit.stated_covariance``), ``predicted`` when its depth is the prior's
         (``EdgeOnFit.depth_from_image`` False).  The needle's track is fed the image-only estimate with the
         image-only covariance (``edge_on.image_estimate``: the prior the MAP fit used is the track's own
-        prediction, so it is not counted twice); not when ``feed`` is False (an edge fit started from the band:
+        prediction, so it is not counted twice) plus ``edge_on.MODEL_FLOOR`` (the edges' systematic error, which
+        the stated covariance has too: without it the track fused a ~2 um tightest direction); not when ``feed`` is False (an edge fit started from the band:
         ``_band_result``)."""
         pose = eo.pose
         choice = dis.Choice(pose, -1, "edge-on")
@@ -369,7 +370,8 @@ class NeedleTracker:
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, f"{cut}, {note}")
         if feed:
             self._rejects = 0
-            self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance, eo.covariance)
+            self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance + np.diag(MODEL_FLOOR ** 2),
+                                    eo.stated_covariance)
         else:  # for the tracks a discarded frame, as a band pose's
             self._miss(stamp)
             self._rejects += 1
