@@ -337,10 +337,7 @@ class NeedleTracker:
             hyp.hold(pose, stamp)
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
-        e = fit.ellipse
-        centre_px = self.lens.distort_px(e.center[None])[0]
-        box = seg.box
-        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), centre_px, box)
+        state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
@@ -373,11 +370,8 @@ class NeedleTracker:
             self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance + np.diag(MODEL_FLOOR ** 2),
                                     eo.stated_covariance)
         else:  # for the tracks a discarded frame, as a band pose's
-            self._miss(stamp)
-            self._rejects += 1
-        e = fit.ellipse
-        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
-                                   seg.box)
+            self._unfed(stamp)
+        state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
@@ -437,11 +431,8 @@ class NeedleTracker:
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
                                 covariance=bp.covariance, source="band")
-        self._miss(stamp)
-        self._rejects += 1
-        e = fit.ellipse
-        state = self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
-                                   seg.box)
+        self._unfed(stamp)
+        state = self._follow(fit, seg)
         self._last = pose
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, covariance=bp.covariance,
                             source="band")
@@ -571,6 +562,17 @@ class NeedleTracker:
 
     def _miss(self, stamp: float) -> None:
         self.hypotheses.expire(stamp)
+
+    def _unfed(self, stamp: float) -> None:
+        """A pose reported but not fed to the tracks: for them the frame is a discarded one."""
+        self._miss(stamp)
+        self._rejects += 1
+
+    def _follow(self, fit: ArcFit, seg: Segmentation) -> str:
+        """The search window follows this frame's ellipse and the wire's box; the state it gives."""
+        e = fit.ellipse
+        return self.window.follow(np.array([e.cx, e.cy, e.a, e.b]), self.lens.distort_px(e.center[None])[0],
+                                  seg.box)
 
     def _reject(self, stamp, update, poses, choice, fit, seg, win, t0, steps, note="") -> FrameResult:
         if not update:
