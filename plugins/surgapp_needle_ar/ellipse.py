@@ -83,7 +83,9 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
     lens model predicts them.  (Binning around the last frame's centre line instead, one round a tracked
     frame, was tried: seeds 3 / 7 / 11 suturing 0.27 / 0.30 / 0.18 -> 0.32 / 0.33 / 0.21 mm.)  ``clip``: the
     image size (w, h); bins holding a pixel within 1 px of its border are left out while 8 others remain (the
-    border cuts their band: their centroids lie 2-11 px off the wire's axis)."""
+    border cuts their band: their centroids lie 2-11 px off the wire's axis).  The tracker does not pass it:
+    passed, it gained seeds 11 / 23 and cost seeds 3 / 7 / 13 frames or wrong normals (MEASUREMENTS.md, session 13,
+    border and gates)."""
     at_border = _at_border(pixels_raw, clip)
     raw_e = fit_ellipse(pixels_raw)
     for k in range(iterations):
