@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
+from surgapp_needle_ar.edge_on import largest_sigma
 
 TURNS = np.radians(np.arange(0.0, 360.0, 10.0))  # the arc's turn about the normal, searched
 DEPTHS = np.arange(0.015, 0.1201, 0.002)  # m: the centre's depth along the band's middle ray, searched
@@ -79,12 +80,12 @@ class BandPose:
     @property
     def sigma_m(self) -> float:
         """The centre's largest 1-sigma (m)."""
-        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[:3, :3])[-1], 0.0)))
+        return largest_sigma(self.covariance[:3, :3])
 
     @property
     def sigma_rad(self) -> float:
         """The normal's largest 1-sigma (rad)."""
-        return float(math.sqrt(max(np.linalg.eigvalsh(self.covariance[3:, 3:])[-1], 0.0)))
+        return largest_sigma(self.covariance[3:, 3:])
 
 
 def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose | None" = None

@@ -19,6 +19,7 @@ import cv2
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
 from surgapp.vision.filters import PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
+from surgapp_needle_ar.edge_on import largest_sigma
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
 CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertainty is capped at these
@@ -112,8 +113,8 @@ class PoseTrack:
         elif covariance is not None:
             cov = self._filter_covariance(pose, R, covariance)
             P = covariance if posterior is None else posterior
-            self._sigmas = (max(self.meas_sigma_m, math.sqrt(max(np.linalg.eigvalsh(P[:3, :3])[-1], 0.0))),
-                            max(self.meas_sigma_rad, math.sqrt(max(np.linalg.eigvalsh(P[3:, 3:])[-1], 0.0))))
+            self._sigmas = (max(self.meas_sigma_m, largest_sigma(P[:3, :3])),
+                            max(self.meas_sigma_rad, largest_sigma(P[3:, 3:])))
         else:
             self._strong = float(stamp)
             self._sigmas = (self.meas_sigma_m, self.meas_sigma_rad)

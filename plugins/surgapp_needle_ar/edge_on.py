@@ -132,6 +132,11 @@ def edge_on_pose(green: EdgeImage, pixels: np.ndarray, box, lens, needle, prior,
     return out if out.image_sigma_normal_rad <= MAX_SIGMA_NORMAL else None
 
 
+def largest_sigma(block: np.ndarray, floor: float = 0.0) -> float:
+    """The largest 1-sigma of a covariance block (the root of its largest eigenvalue, at least ``floor``)."""
+    return float(math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), floor)))
+
+
 def depth_sigma(covariance: np.ndarray, center: np.ndarray) -> float:
     """1-sigma (m) of a circle's centre along its line of sight, from its 5x5 covariance."""
     ray = center / np.linalg.norm(center)

@@ -16,9 +16,8 @@ from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
 from surgapp_needle_ar.band_pose import TILT_BOUND, BandPose, band_cost, band_pose, fused, prediction_cost
-from surgapp_needle_ar.continuity import Prediction
-from surgapp_needle_ar.continuity import TwoHypotheses
-from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose
+from surgapp_needle_ar.continuity import Prediction, TwoHypotheses
+from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -442,8 +441,7 @@ class NeedleTracker:
         the prior's 1-sigmas the fused covariance's largest), kept when it lies within the working range and
         ``GATE`` of the track's own prediction."""
         pose, C = fused(bp, pred)
-        prior = Prediction(pose, float(math.sqrt(max(np.linalg.eigvalsh(C[:3, :3])[-1], 1e-12))),
-                           float(math.sqrt(max(np.linalg.eigvalsh(C[3:, 3:])[-1], 1e-12))), pred.age_s)
+        prior = Prediction(pose, largest_sigma(C[:3, :3], 1e-12), largest_sigma(C[3:, 3:], 1e-12), pred.age_s)
         eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, prior,
                           self.wire_width.value)
         if eo is None or not self.depth_range[0] <= eo.pose.center[2] <= self.depth_range[1] or \

@@ -133,7 +133,7 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
     if not (l3 < 0 < l2 <= l1):
         raise ValueError("the conic is not an ellipse seen by this camera (cone eigenvalues have one sign)")
     # l1 >= l2 > 0 > l3
-    e3, e2, e1 = V[:, 0], V[:, 1], V[:, 2]
+    e3, e1 = V[:, 0], V[:, 2]
     g1 = math.sqrt(max(l1 - l2, 0.0) / (l1 - l3))
     g3 = math.sqrt((l2 - l3) / (l1 - l3))
     Qinv = np.linalg.inv(Q)
