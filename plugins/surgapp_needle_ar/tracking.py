@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
+from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
-from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper
+from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
 from surgapp_needle_ar.band_pose import TILT_BOUND, BandPose, band_cost, band_pose, fused, prediction_cost
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
@@ -47,6 +48,7 @@ BORDER_RMS_PX, BORDER_RATIO = 0.45, 0.6  # ours, a border-cut arc on its edges: 
 # and how much better than the other's it must be (seed 3's first frames: right 0.18-0.39 px, wrong 0.70-0.99)
 BORDER_ALONE_PX = 0.35  # ... when the other circle's edges are not found (synthetic: a 4 mm / 22 deg misfit at 0.21)
 BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypotheses' evidence)
+MIRROR = math.radians(20.0)  # ... a border arc's reading this far from the chosen one in normal is the other branch
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
 EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
@@ -124,7 +126,8 @@ class NeedleTracker:
         self._frames = 0
         self._rejects = 0
         self._scratch = Scratch()  # the colour test's planes, reused
-        self._confirm: list[tuple[float, CirclePose]] = []  # ours: border-cut poses agreeing so far (no track)
+        self._confirm: list[tuple[float, CirclePose, bool]] = []  # ours: border-cut poses agreeing so far (no
+        # track, or a stale one), each with whether the image decided it
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
         self._edge_on = False  # ours: this frame's plane is nearly edge-on (UNMEASURED: posed by ``edge_on`` or not)
         self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
@@ -203,6 +206,7 @@ class NeedleTracker:
         hyp = self.hypotheses
         pred = hyp.predict(stamp)
         self._edge_rms = None  # set when the pose is refined on the wire's edges
+        self._readings = []  # set when a border arc was read from the image alone (``arc_fit.readings``)
         try:
             fit = fit_centre_line(self.lens, seg.pixels)
             t2 = time.perf_counter()
@@ -212,25 +216,32 @@ class NeedleTracker:
         steps["ellipse"] = (t2 - t1) * 1e3
         cut = self._cut(fit, seg)
         self._edge_on = cut in UNMEASURED
-        edge_costs, border_rms, note = None, None, cut
+        edge_costs, border_rms, note, by_track = None, None, cut, False
+        stale = pred is not None and pred.age_s > STALE_S  # nothing posed for a while: the track no longer vouches
         # an arc the border cuts, or any cut arc before there is a track: measured on its edges when they decide
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
         border = cut == "cut by the border" or (not cut and fit is not None and self._touches_border(seg))
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
-            found = self._border_poses(fit, seg, poses, stamp, confirm=pred is None and update)
+            # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
+            found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
+                                       pred=None if stale else pred)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
-                poses, edge_costs, border_rms = found
-                cut, note = "", f"{cut or 'cut by the border'}, on its edges"
-            elif pred is None and self._confirm:
+                poses, edge_costs, border_rms, by_track = found
+                cut, note = "", f"{cut or 'cut by the border'}, on its edges" + \
+                    (", branch from the track" if by_track else "")
+            elif (pred is None or stale) and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
         if cut in UNMEASURED and pred is None:  # a nearly edge-on needle and no track: the band's own pose
             return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, None)
-        if fit is None or (poses is None and pred is None) or (cut and pred is None) or \
+        if fit is None or (poses is None and pred is None) or (cut and (pred is None or (border and stale))) or \
                 fit.span_rad < MIN_SHORT_SPAN:
-            # too little of the arc for a well-conditioned ellipse and no track to lean on: no pose
+            # too little of the arc for a well-conditioned ellipse and no track to lean on (a stale one does not
+            # pose an arc cut by the border: the needle re-entering the view is not where it left it, 8-54 mm off
+            # after 0.7-1.4 s): no pose
             note = "no ellipse" if fit is None else "arc < 35 deg" if fit.span_rad < MIN_SHORT_SPAN else \
-                note if note.endswith("confirming") else f"{cut or 'no circle'}, no track"
+                note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
+                ("no track" if pred is None else "stale track")
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
         assignment, image = None, None
         if poses is not None and not cut:
@@ -252,6 +263,16 @@ class NeedleTracker:
                 pred = hyp.tracks[h].predict(stamp)
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
+            if edge_costs is not None and j != 0 and update and not self._agree(poses[0], poses[1]):
+                # a border arc decided (by the image, or its branch by the needle's track) whose other circle (not
+                # the same one: both may refine to it) the continuity takes: the two disagree, and neither is a
+                # measurement to report (needle-sim seed 13:
+                # such poses 2-3 mm / 28-37 deg off, fed to the track); after ``REINIT_AFTER`` such frames the
+                # decided circle restarts the tracks
+                if self._rejects < REINIT_AFTER:
+                    return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps,
+                                        f"{note}, the track takes the other circle")
+                j, reason = 0, "image"
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
             if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
                 rms_j = border_rms[j]
@@ -321,8 +342,10 @@ class NeedleTracker:
         # ... and a pose that leans on the prediction must stay within 3 sigma of it: farther, the refinement slid
         # along the short arc's family of circles (free motion: such poses were 5-19 mm / 12-47 deg off at gate
         # costs 10-25; suturing's predicted poses all below 8)
-        near = pred is None or restart or pred.cost(pose, 1.0 if image is not None else LATERAL) < \
-            (GATE if image is not None else PREDICTED_GATE)
+        # a border arc the image decided (on its edges, confirmed over ``CONFIRM_FRAMES``) is not gated by a stale
+        # prediction: the needle re-entering after ``STALE_S`` out of view is where it is seen, not where it left
+        near = pred is None or restart or (stale and edge_costs is not None) or \
+            pred.cost(pose, 1.0 if image is not None else LATERAL) < (GATE if image is not None else PREDICTED_GATE)
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
@@ -339,7 +362,8 @@ class NeedleTracker:
         state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, predicted=image is None)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
+                            predicted=image is None or by_track)
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
@@ -450,14 +474,24 @@ class NeedleTracker:
         return eo
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
-                      *, confirm: bool) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple] | None:
+                      *, confirm: bool, pred: Prediction | None = None
+                      ) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple, bool] | None:
         """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
-        the closed forms of these arcs were 5-130 mm off).  The pair, the better-fitting first, and image
-        costs favouring it, and both circles' edge RMS (px; inf: edges not found), when the better one's edges
-        fit within ``BORDER_RMS_PX`` and clearly better than the other's; else None.  ``confirm`` (no track yet): only after ``CONFIRM_FRAMES`` decided frames in a
-        row agree (each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one and ``CONFIRM_GAP`` frame
-        intervals; undecided frames between them are skipped), so one misfit starts no track."""
+        the closed forms of these arcs were 5-130 mm off); when that does not decide, the arc's readings from
+        the image alone (``arc_fit.readings``: known radius and wire width, no ellipse, no prediction).  Decided:
+        the better circle's edges fit within ``BORDER_RMS_PX`` and clearly better than the other's
+        (``BORDER_RATIO``), or both refined to the same circle, or (the other not found) within
+        ``BORDER_ALONE_PX``.  Returns the pair, the chosen first, image costs favouring it, both circles' edge
+        RMS (px; inf: not found) and whether the track picked the branch; None when nothing decides.
+
+        Undecided readings that fit (within ``BORDER_RMS_PX``) leave a branch to pick: the track picks it, the
+        reading nearest a fresh prediction ``pred`` (within ``GATE``), or, while confirming, the one agreeing
+        with the last confirmed frame; such a pose is the image's up to the branch, and reported as leaning on
+        the track.  ``confirm`` (no track, or a stale one): only after ``CONFIRM_FRAMES`` frames in a row agree
+        (each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one and ``CONFIRM_GAP`` frame intervals;
+        undecided frames between them are skipped), at least two of them decided by the image, so that one
+        misfit starts no track."""
         green = self._edge_image(seg)
         fits = [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value) for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
@@ -468,20 +502,63 @@ class NeedleTracker:
             same = np.linalg.norm(fits[0].pose.center - fits[1].pose.center) <= CONFIRM_MM / 2e3 and \
                 math.degrees(normal_angle(fits[0].pose.normal, fits[1].pose.normal)) <= CONFIRM_DEG / 2
             decided = rms[j] <= BORDER_RMS_PX and (rms[j] <= BORDER_RATIO * rms[1 - j] or same)
-        if not decided:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
-            return None
-        best = fits[j].pose
-        other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
-        pair, costs, pair_rms = (best, other), np.array([0.0, BORDER_COST]), (float(rms[j]), float(rms[1 - j]))
+        by_track = False
+        if decided:
+            best = fits[j].pose
+            other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
+            pair_rms = (float(rms[j]), float(rms[1 - j]))
+        else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
+            rd = self._readings = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
+                                                   median(fit.widths) if len(fit.widths) else math.nan)
+            decided = bool(rd) and (rd[0].rms_px <= BORDER_ALONE_PX if len(rd) == 1 else
+                                    rd[0].rms_px <= BORDER_RMS_PX and rd[0].rms_px <= BORDER_RATIO * rd[1].rms_px)
+            k = 0 if decided else self._branch([r.pose for r in rd if r.rms_px <= BORDER_RMS_PX], stamp,
+                                               None if confirm else pred)
+            if k is None:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
+                return None
+            by_track = not decided
+            best = rd[k].pose
+            # the other branch for the second track: the best-fitting reading of another plane (the mirror reading
+            # lay 40-90 deg off in needle-sim; a reading a few degrees off is the same branch), else the closed
+            # form farther off
+            mirror = [r for r in rd if normal_angle(r.pose.normal, best.normal) > MIRROR]
+            other = mirror[0].pose if mirror else max(poses, key=lambda p: normal_angle(p.normal, best.normal))
+            pair_rms = (rd[k].rms_px, mirror[0].rms_px if mirror else math.inf)
+        pair, costs = (best, other), np.array([0.0, BORDER_COST])
         if not confirm:
-            return pair, costs, pair_rms
+            return pair, costs, pair_rms, by_track
         if self._confirm:
-            last_stamp, last = self._confirm[-1]
-            if stamp - last_stamp > CONFIRM_GAP / self.fps or np.linalg.norm(best.center - last.center) > CONFIRM_MM / 1e3 \
-                    or math.degrees(normal_angle(best.normal, last.normal)) > CONFIRM_DEG:
+            last_stamp, last, _ = self._confirm[-1]
+            if stamp - last_stamp > CONFIRM_GAP / self.fps or not self._agree(best, last):
                 self._confirm = []
-        self._confirm.append((stamp, best))
-        return (pair, costs, pair_rms) if len(self._confirm) >= CONFIRM_FRAMES else None
+        if by_track and not self._confirm:
+            return None
+        self._confirm.append((stamp, best, not by_track))
+        enough = len(self._confirm) >= CONFIRM_FRAMES and sum(c[2] for c in self._confirm) >= 2
+        return (pair, costs, pair_rms, by_track) if enough else None
+
+    def _branch(self, candidates: list[CirclePose], stamp: float, pred: Prediction | None) -> int | None:
+        """Which of an undecided arc's fitting readings the track picks: the one nearest the fresh prediction
+        ``pred`` (within ``GATE``), else (confirming) the one agreeing with the last confirmed frame within
+        ``CONFIRM_GAP``; None when neither applies.  (The index is into the readings, which are sorted by their
+        edge RMS as ``candidates`` is: the fitting ones come first.)"""
+        if not candidates:
+            return None
+        if pred is not None:
+            costs = [pred.cost(c) for c in candidates]
+            k = int(np.argmin(costs))
+            return k if costs[k] < GATE else None
+        if self._confirm and stamp - self._confirm[-1][0] <= CONFIRM_GAP / self.fps:
+            last = self._confirm[-1][1]
+            near = [k for k, c in enumerate(candidates) if self._agree(c, last)]
+            return near[0] if near else None
+        return None
+
+    @staticmethod
+    def _agree(a: CirclePose, b: CirclePose) -> bool:
+        """Two border poses agree (``CONFIRM_MM``, ``CONFIRM_DEG``)."""
+        return np.linalg.norm(a.center - b.center) <= CONFIRM_MM / 1e3 and \
+            math.degrees(normal_angle(a.normal, b.normal)) <= CONFIRM_DEG
 
     def _edge_image(self, seg: Segmentation) -> EdgeImage:
         """This frame's edge image around the segmented wire, built once for every pose refined on it."""

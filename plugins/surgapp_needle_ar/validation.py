@@ -105,3 +105,9 @@ class WindowTracker:
         by1 = max(box[3], centre_px[1]) + self._motion[1]
         m = self.margin_px
         self._window = clip_window((bx0 - m, by0 - m, bx1 + m, by1 + m), self.size)
+        x0, y0, x1, y1 = self._window
+        if x1 <= x0 or y1 <= y0:
+            # the motion carried the window off the image (a needle leaving it fast, its ellipse's centre outside):
+            # the box where it was last seen, without the motion (an empty window cannot be segmented)
+            self._window = clip_window((min(box[0], centre_px[0]) - m, min(box[1], centre_px[1]) - m,
+                                        max(box[2], centre_px[0]) + m, max(box[3], centre_px[1]) + m), self.size)
