@@ -52,6 +52,7 @@ class PoseKalmanFilter:
         self.kf.measurementMatrix = np.hstack([np.eye(6), np.zeros((6, 6))])
         self._dt: float | None = None  # the dt the transition and process noise matrices were set for
         self._q_set: np.ndarray | None = None  # ... and the q (a caller may change q between frames)
+        self._R_set: tuple[np.ndarray, np.ndarray] | None = None  # the r the measurement noise was built for, and it
         self.anchor: np.ndarray | None = None  # rotation the state's r is relative to
         self.stamp: float | None = None
         self.last_measurement: float | None = None
@@ -110,17 +111,16 @@ class PoseKalmanFilter:
             Q[_POS, _VEL] = Q[_VEL, _POS] = q2 * dt ** 3 / 2
             self.kf.processNoiseCov = Q
             self._dt, self._q_set = dt, self.q.copy()
-        self.kf.predict()
-        # predict() leaves statePost alone; make the prediction the current estimate (dropouts chain)
-        self.kf.statePost = self.kf.statePre.copy()
-        self.kf.errorCovPost = self.kf.errorCovPre.copy()
+        # predict() copies its prediction into statePost and errorCovPost itself (OpenCV's KalmanFilter::predict), so
+        # the prediction is the current estimate (dropouts chain) without setting them again from Python
+        state = self.kf.predict()
         self.stamp = float(stamp)
-        self._reanchor()
+        self._reanchor(state)
 
     def _correct(self, T: np.ndarray, covariance: np.ndarray | None) -> None:
         z = np.zeros((6, 1))
         z[:3, 0] = T[:3, 3]
-        z[3:, 0] = _rotvec(self.anchor.T @ T[:3, :3])
+        z[3:, 0] = _rotvec(np.dot(self.anchor.T, T[:3, :3]))  # (np.dot: ``@``'s BLAS call and bits, cheaper)
         if covariance is not None:
             C = np.asarray(covariance, dtype=float)
             R = np.zeros((6, 6))
@@ -131,18 +131,22 @@ class PoseKalmanFilter:
             rvec = _rotvec(T[:3, :3])
             Ra[3:, 3:] = self.anchor.T @ right_jacobian(rvec).T
             R = Ra @ R @ Ra.T
-        else:
-            R = np.diag(self.r ** 2)
-        self.kf.measurementNoiseCov = R + 1e-15 * np.eye(6)
+            self.kf.measurementNoiseCov = R + 1e-15 * np.eye(6)
+        else:  # the configured noise: the same matrix every step while ``r`` is unchanged
+            if self._R_set is None or not np.array_equal(self._R_set[0], self.r):
+                self._R_set = (self.r.copy(), np.diag(self.r ** 2) + 1e-15 * np.eye(6))
+            self.kf.measurementNoiseCov = self._R_set[1]
+        # correct() starts from statePre and errorCovPre: the re-anchored state (``_reanchor`` changed statePost; a
+        # copy, so that correct() does not write into the buffer it reads); errorCovPre is still the prediction's,
+        # equal to errorCovPost (``_predict`` always runs first)
         self.kf.statePre = self.kf.statePost.copy()
-        self.kf.errorCovPre = self.kf.errorCovPost.copy()
-        self.kf.correct(z)
-        self._reanchor()
+        self._reanchor(self.kf.correct(z))
 
-    def _reanchor(self) -> None:
-        """Fold the state's rotation into the anchor so that the filtered rotation vector stays near zero."""
-        s = self.kf.statePost.copy()
-        self.anchor = self.anchor @ cv2.Rodrigues(s[3:6, 0])[0]
+    def _reanchor(self, state: np.ndarray) -> None:
+        """Fold the state's rotation into the anchor so that the filtered rotation vector stays near zero
+        (``state``: the filter's statePost, as predict() / correct() return it)."""
+        s = np.array(state, dtype=float)  # (a copy: the filter's own buffers are not written into)
+        self.anchor = np.dot(self.anchor, cv2.Rodrigues(s[3:6, 0])[0])
         s[3:6, 0] = 0.0
         self.kf.statePost = s
         T = np.eye(4)
