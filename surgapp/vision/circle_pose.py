@@ -21,6 +21,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+_dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@``, without the matmul ufunc's dispatch
+# (~0.4 us a small product; a stacked product stays ``@``)
+
 
 @dataclass(frozen=True)
 class Ellipse:
@@ -100,7 +103,7 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
 def norm3(v: np.ndarray) -> float:
     """The length of one float 3-vector: ``np.linalg.norm``'s own arithmetic (sqrt of the dot product, the
     same bits) without its ~1.5 us of argument handling (called ~30 times a tracked frame)."""
-    return math.sqrt(v @ v)
+    return math.sqrt(_dot(v, v))
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -123,7 +126,7 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
         raise ValueError(f"circle radius must be positive, got {radius}")
     C = ellipse.conic() if isinstance(ellipse, Ellipse) else np.asarray(ellipse, dtype=float)
     K = np.asarray(K, dtype=float)
-    Q = K.T @ C @ K  # the cone X^T Q X = 0 in camera coordinates
+    Q = _dot(_dot(K.T, C), K)  # the cone X^T Q X = 0 in camera coordinates
     Q = (Q + Q.T) / 2
     w, V = np.linalg.eigh(Q)
     l3, l2, l1 = w.tolist()
@@ -141,12 +144,12 @@ def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) ->
     for s in (1.0, -1.0):
         n = s * g1 * e1 + g3 * e3
         n /= norm3(n)
-        c = Qinv @ n / (n @ Qinv @ n)  # the section's centre at unit plane distance (n . c = 1)
-        scale = radius / math.sqrt(max(-(c @ Q @ c) / l2, 1e-300))
+        c = _dot(Qinv, n) / _dot(_dot(n, Qinv), n)  # the section's centre at unit plane distance (n . c = 1)
+        scale = radius / math.sqrt(max(-_dot(_dot(c, Q), c) / l2, 1e-300))
         c = c * scale
         if c[2] < 0:
             c = -c
-        if n @ c > 0:
+        if _dot(n, c) > 0:
             n = -n
         out.append(CirclePose(c, n, float(radius)))
     return out[0], out[1]
@@ -184,8 +187,8 @@ def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     u /= math.sqrt(float(np.sum(u * u)))
     M = np.empty((3, 3))
     M[:, 0], M[:, 1], M[:, 2] = pose.radius * u, pose.radius * cross3(n, u), pose.center
-    Hi = np.linalg.inv(np.asarray(K, dtype=float) @ M)
-    return Hi.T @ (_CONIC_SIGNS[:, None] * Hi)
+    Hi = np.linalg.inv(_dot(np.asarray(K, dtype=float), M))
+    return _dot(Hi.T, _CONIC_SIGNS[:, None] * Hi)
 
 
 def circle_conics(centers: np.ndarray, normals: np.ndarray, radius: float, K: np.ndarray) -> np.ndarray:
@@ -210,12 +213,13 @@ def conic_distances(C: np.ndarray, points: np.ndarray) -> np.ndarray:
     pts = np.asarray(points, dtype=float)
     h = np.empty((len(pts), 3))
     h[:, :2], h[:, 2] = pts, 1.0
-    T = h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is 2 (C h)[:2])
+    T = _dot(h, C) if C.ndim == 2 else h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is
+    # 2 (C h)[:2])
     q = np.add.reduce(T * h, axis=-1)
     return q / np.maximum(2 * np.hypot(T[..., 0], T[..., 1]), 1e-12)
 
 
 def project_center(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """The pinhole image (px) of the circle's centre."""
-    x = np.asarray(K, dtype=float) @ pose.center
+    x = _dot(np.asarray(K, dtype=float), pose.center)
     return x[:2] / x[2]
