@@ -40,9 +40,12 @@ def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
     return out
 
 
-def eccentric_anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
-    """The eccentric anomalies (rad) of points (N, 2) on ``e`` (``ellipse.ellipse_angles``' angles alone)."""
+def eccentric_anomalies(e: Ellipse, pts: np.ndarray, *, cols: tuple[np.ndarray, np.ndarray] | None = None
+                        ) -> np.ndarray:
+    """The eccentric anomalies (rad) of points (N, 2) on ``e`` (``ellipse.ellipse_angles``' angles alone);
+    ``cols``: the points' x and y columns when the caller has them as contiguous arrays (the same values)."""
     t = math.radians(e.theta_deg)
     c, s = math.cos(t), math.sin(t)
-    dx, dy = pts[:, 0] - e.cx, pts[:, 1] - e.cy
+    x, y = (pts[:, 0], pts[:, 1]) if cols is None else cols
+    dx, dy = x - e.cx, y - e.cy
     return np.arctan2((c * dy - s * dx) / e.b, (c * dx + s * dy) / e.a)

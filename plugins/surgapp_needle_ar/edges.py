@@ -34,6 +34,8 @@ from surgapp_needle_ar.disambiguation import seen_points
 from surgapp_needle_ar.ellipse import median
 from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
+_dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@`` (checked on this module's shapes), without
+# the matmul ufunc's ~0.4-2 us of dispatch a call
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
 _GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
@@ -126,12 +128,12 @@ def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarr
     """``outline`` of one circle as (2N, 3) camera points, side +1 first: written in the circle's frame
     (``_CircleFrame``'s alpha P + beta t +/- gamma (t x P)) on scalars, ~3x cheaper than the batched form."""
     n0 = np.asarray(pose.normal, dtype=float)
-    n0 = n0 / math.sqrt(n0 @ n0)
-    u0 = ref - (ref @ n0) * n0
-    u0 = u0 / math.sqrt(u0 @ u0)
+    n0 = n0 / math.sqrt(_dot(n0, n0))
+    u0 = ref - _dot(ref, n0) * n0
+    u0 = u0 / math.sqrt(_dot(u0, u0))
     W = np.empty((3, 3))
     W[:, 0], W[:, 1], W[:, 2] = u0, cross3(n0, u0), n0
-    cu, cv, cn = (pose.center @ W).tolist()
+    cu, cv, cn = _dot(pose.center, W).tolist()
     r = pose.radius
     n = len(angles)
     c, s = np.cos(angles), np.sin(angles)
@@ -150,7 +152,7 @@ def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarr
     off *= g
     out = np.empty((2 * n, 3))
     out[:n], out[n:] = (base + off).T, (base - off).T
-    return out @ W.T
+    return _dot(out, W.T)
 
 
 def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
@@ -163,7 +165,7 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     q = lens.project(Q)  # (2n, 2): side +1, then side -1
     m = q[:n] - q[n:]
     m /= np.maximum(np.sqrt(np.add.reduce(m * m, axis=1, keepdims=True)), 1e-9)  # from side -1 to side +1
-    h = Q @ np.asarray(lens.K, dtype=float).T
+    h = _dot(Q, np.asarray(lens.K, dtype=float).T)
     mp = h[:n, :2] / h[:n, 2:] - h[n:, :2] / h[n:, 2:]
     mp /= np.maximum(np.sqrt(np.add.reduce(mp * mp, axis=1, keepdims=True)), 1e-12)
     ts = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
@@ -182,8 +184,8 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     last = d.shape[1] - 1
     ok = (j > 0) & (j < last)
     jj = np.minimum(np.maximum(j, 1), last - 1)
-    rows = np.arange(2 * n)
-    y0, y1, y2 = d[rows, jj - 1], d[rows, jj], d[rows, jj + 1]
+    flat = np.arange(0, 2 * n * d.shape[1], d.shape[1]) + jj  # each row's peak in the flat array (``take`` costs a
+    y0, y1, y2 = d.take(flat - 1), d.take(flat), d.take(flat + 1)  # third of the (rows, jj) fancy index)
     ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
     with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
         den = y0 - 2 * y1 + y2
@@ -274,14 +276,14 @@ class _CircleFrame:
 
     def __init__(self, pose: CirclePose, ref: np.ndarray, K: np.ndarray) -> None:
         n0 = np.asarray(pose.normal, dtype=float)
-        n0 = n0 / math.sqrt(n0 @ n0)
-        u0 = ref - (ref @ n0) * n0
-        u0 /= math.sqrt(u0 @ u0)
+        n0 = n0 / math.sqrt(_dot(n0, n0))
+        u0 = ref - _dot(ref, n0) * n0
+        u0 /= math.sqrt(_dot(u0, u0))
         self.W = np.empty((3, 3))  # camera <- circle frame (columns u, v, n)
         self.W[:, 0], self.W[:, 1], self.W[:, 2] = u0, cross3(n0, u0), n0
-        self.KW = K @ self.W
+        self.KW = _dot(K, self.W)
         self.radius = pose.radius
-        self._angles, self._trig = None, None
+        self._angles, self._sign, self._full, self._trig, self._cuvn = None, None, None, None, None
 
     def turn(self, X: np.ndarray) -> np.ndarray:
         """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n).  On Python scalars,
@@ -299,26 +301,36 @@ class _CircleFrame:
 
     def normals(self, R: np.ndarray) -> np.ndarray:
         """Camera-frame unit normals (B, 3) of turned frames."""
-        return R[:, :, 2] @ self.W.T
+        return _dot(R[:, :, 2], self.W.T)
 
     def homogeneous(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
         """K times the outline points (B, M, 3) of the B changes ``X`` (frames ``R``), tube radius ``rho``
-        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1)."""
-        p = np.einsum("bji,bj->bi", R, X[:, :3] @ self.W)  # the centre in each turned frame
-        cu, cv, cn = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1).  The per-angle terms are kept as full
+        (B, M) arrays and the centre's coordinates copied into such arrays: an operation between two full arrays
+        costs half of one that broadcasts a row or a column (the same values: broadcasting changes no
+        arithmetic)."""
+        p = np.einsum("bji,bj->bi", R, _dot(X[:, :3], self.W))  # the centre in each turned frame
         r = self.radius
-        if angles is not self._angles:  # a fit evaluates the same angles many times
-            c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]
-            self._angles, self._trig = angles, (c, s, r * c, r * s)
-        c, s, rc, rs = self._trig
+        full = (len(X), len(angles))
+        if angles is not self._angles or sign is not self._sign or full != self._full:  # a fit's evaluations
+            c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]  # share them
+            self._angles, self._sign, self._full = angles, sign, full
+            self._trig = tuple(np.ascontiguousarray(np.broadcast_to(v, full))
+                               for v in (c, s, r * c, r * s, sign[None, :]))
+            self._cuvn = (np.empty(full), np.empty(full), np.empty(full))
+        c, s, rc, rs, sg = self._trig
+        cu, cv, cn = self._cuvn
+        np.copyto(cu, p[:, 0:1])
+        np.copyto(cv, p[:, 1:2])
+        np.copyto(cn, p[:, 2:3])
         pt = c * cv - s * cu
         cc = c * cu + s * cv
         D2 = np.add.reduce(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
         k2 = rho * rho / D2
         alpha = 1.0 - k2
         beta = k2 * pt
-        gamma = sign[None, :] * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
-        h = np.empty(alpha.shape + (3,))
+        gamma = sg * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
+        h = np.empty(full + (3,))
         h[..., 0] = alpha * (cu + rc) - beta * s + gamma * c * cn
         h[..., 1] = alpha * (cv + rs) + beta * c + gamma * s * cn
         h[..., 2] = alpha * cn - gamma * (cc + r)
@@ -349,7 +361,8 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
         R = frame.turn(X)
         h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
         r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * inv_sigma
-        if not (np.minimum.reduce(X[:, 2]) > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
+        if not (min(X[:, 2].tolist()) > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
+            # (a nan depth makes r nan: caught by the second test)
             r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
         return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
 
@@ -357,7 +370,7 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     x, r, keep, rejected = _least_squares(residuals, x0, np.append(FD_STEP, 1e-5) if free_width else FD_STEP,
                                           iterations, len(data.E), 0.3 / sigma_px if reject else None, moved_below)
     N = frame.normals(frame.turn(x[None]))[0]
-    out = CirclePose(x[:3].copy(), N if N @ x[:3] < 0 else -N, pose.radius)
+    out = CirclePose(x[:3].copy(), N if _dot(N, x[:3]) < 0 else -N, pose.radius)
     return out, r[: len(data.E)] * sigma_px, float(rho * math.exp(x[5]) if free_width else rho), keep, rejected
 
 
@@ -378,24 +391,26 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
     R = residuals(x + D)
     r, J = R[0], (R[1:] - R[0]) * inv_steps
     w = np.ones(len(r))
-    cost = float(r @ r)
+    cost = float(_dot(r, r))
     if not np.isfinite(cost):
         return x, r, w[:n_data] > 0, False
     x0, lam, rejected = x, 1e-3, False
+    weighted = False  # w all ones until outliers are left out (R[0] * w would change nothing; J * w stays: J @ J.T
+    # of one buffer is BLAS's syrk, whose rounding differs from the gemm of two)
     while True:
         for _ in range(iterations):
             Jw = J * w
-            A, g = Jw @ J.T, Jw @ r
+            A, g = _dot(Jw, J.T), _dot(Jw, r)
             damp = A.diagonal() + 1e-12
             improved = small = False
             for _ in range(6):
                 dx = damped_step(A, g, lam, damp)
                 if dx is None:
                     break
-                if -(2 * g @ dx + dx @ A @ dx) < 1e-4 * cost:  # the linear model's gain is below the stop: done
-                    break
+                if -(_dot(2 * g, dx) + _dot(_dot(dx, A), dx)) < 1e-4 * cost:  # the linear model's gain is below
+                    break  # the stop: done
                 R = residuals(x + dx + D)
-                c_new = float((R[0] * w) @ R[0])
+                c_new = float(_dot(R[0] * w, R[0]) if weighted else _dot(R[0], R[0]))
                 if c_new < cost:  # (nan compares False)
                     small = cost - c_new < 1e-4 * cost or bool((np.abs(dx[:5]) < _MIN_STEP).all())
                     x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
@@ -411,10 +426,11 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         keep = a < max(3.0 * 1.4826 * median(a), reject)
         if not 10 <= keep.sum() < n_data:
             return x, r, w[:n_data] > 0, rejected
-        if float(a[~keep] @ a[~keep]) < 0.05 * cost:  # the outliers hardly pull: no further steps (seeds 3, 7, 11:
+        if float(_dot(a[~keep], a[~keep])) < 0.05 * cost:  # the outliers hardly pull: no further steps (seeds 3, 7, 11:
             return x, r, keep, rejected  # every pose within 5 um of going on; ~1 evaluation fewer a whole arc)
         w[:n_data] = keep
-        cost = float((r * w) @ r)
+        weighted = True
+        cost = float(_dot(r * w, r))
 
 
 def region_edge_image(image: np.ndarray, box: tuple[float, float, float, float], margin: int = 12) -> EdgeImage:
@@ -460,7 +476,7 @@ def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     each end left out (the end caps); None when fewer than 5 remain."""
     d = seen_points(fit, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
-    a = np.sort(np.arctan2(d @ v, d @ u))
+    a = np.sort(np.arctan2(_dot(d, v), _dot(d, u)))
     angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap
     return angles if len(angles) >= 5 else None
 

@@ -88,21 +88,26 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
     border and gates)."""
     at_border = _at_border(pixels_raw, clip)
     raw_e = fit_ellipse(pixels_raw)
+    # the pixels' coordinates as contiguous columns, once for both rounds' binning (strided columns cost a copy
+    # in each of their uses)
+    cols = (np.ascontiguousarray(pixels_raw[:, 0]), np.ascontiguousarray(pixels_raw[:, 1]))
     for k in range(iterations):
         last = k + 1 == iterations  # the earlier rounds only bin for the next one: no widths
-        raw_c, widths = _centre_line(raw_e, pixels_raw, bin_px, min_per_bin, widths=last, at_border=at_border)
+        raw_c, widths = _centre_line(raw_e, pixels_raw, bin_px, min_per_bin, widths=last, at_border=at_border,
+                                     cols=cols)
         if len(raw_c) < 8:
             raise ValueError(f"the wire's centre line has {len(raw_c)} bins; at least 8 are needed")
         points = lens.undistort(raw_c)
-        e = fit_ellipse(points)
+        points32 = points.astype(np.float32)  # what each fit of a subset converts its points to (once)
+        e = fit_ellipse(points32)
         inner = _inner(e, points)  # the bins at the wire's ends hold its end caps: off the axis
-        e = fit_ellipse(points[inner])
+        e = fit_ellipse(points32[inner])
         res = _residuals(e, points)
         keep = inner & (res < 3.0 * max(median(res[inner]), 0.05))
         if not last:  # this round only gives the next one its binning reference
             raw_e = fit_ellipse(raw_c[keep])
             continue
-        e = fit_ellipse(points[keep])
+        e = fit_ellipse(points32[keep])
     ends, span = arc_ends(e, points)
     return ArcFit(e, points, widths, ends, span)
 
@@ -177,15 +182,18 @@ def _at_border(pts: np.ndarray, clip: tuple[int, int] | None) -> np.ndarray | No
 
 
 def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *, widths: bool = True,
-                 at_border: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                 at_border: np.ndarray | None = None, cols: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """``centre_line``; the widths only when asked (None otherwise); ``at_border``: the pixels whose bins are
-    left out (``_at_border``)."""
-    psi = eccentric_anomalies(e, pts)
+    left out (``_at_border``); ``cols``: ``pts``' two columns as contiguous arrays (the same values, cheaper)."""
+    xs, ys = (pts[:, 0], pts[:, 1]) if cols is None else cols
+    psi = eccentric_anomalies(e, pts, cols=(xs, ys))
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
-    k = np.floor((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
+    # (psi in [-pi, pi]: the bin position is >= 0, so truncation is its floor)
+    k = ((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
     counts = np.bincount(k, minlength=n_bins)
-    sx = np.bincount(k, weights=pts[:, 0], minlength=n_bins)
-    sy = np.bincount(k, weights=pts[:, 1], minlength=n_bins)
+    sx = np.bincount(k, weights=xs, minlength=n_bins)
+    sy = np.bincount(k, weights=ys, minlength=n_bins)
     ok = counts >= min_per_bin
     if at_border is not None:
         clipped = np.bincount(k[at_border], minlength=n_bins) > 0

@@ -186,7 +186,7 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
     if found is None:
         pixels, bounds = np.zeros((0, 2)), None
     else:
-        pixels = found.reshape(-1, 2).astype(np.float64) + (x0, y0)
+        pixels = (found.reshape(-1, 2) + np.array([x0, y0], np.int32)).astype(np.float64)  # (exact integers)
         rx, ry, rw, rh = cv2.boundingRect(found)
         bounds = (float(x0 + rx), float(y0 + ry), float(x0 + rx + rw - 1), float(y0 + ry + rh - 1))
     if len(big) < n - 1:
