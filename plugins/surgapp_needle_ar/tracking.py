@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
+from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, normal_angle
 from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
@@ -225,7 +225,7 @@ class NeedleTracker:
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
             # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
             found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
-                                       pred=None if stale else pred)
+                                       pred=None if stale else pred, read=border)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
                 poses, edge_costs, border_rms, by_track = found
                 cut, note = "", f"{cut or 'cut by the border'}, on its edges" + \
@@ -474,12 +474,15 @@ class NeedleTracker:
         return eo
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
-                      *, confirm: bool, pred: Prediction | None = None
+                      *, confirm: bool, pred: Prediction | None = None, read: bool = True
                       ) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple, bool] | None:
         """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
-        the closed forms of these arcs were 5-130 mm off); when that does not decide, the arc's readings from
-        the image alone (``arc_fit.readings``: known radius and wire width, no ellipse, no prediction).  Decided:
+        the closed forms of these arcs were 5-130 mm off); when that does not decide and ``read`` (an arc the border
+        cuts), the arc's readings from the image alone (``arc_fit.readings``: known radius and wire width, no
+        ellipse, no prediction; not for an arc the tissue cuts with no track yet, suturing's start: read, needle-sim
+        seed 19's suturing rose 61.7 -> 96.7 % tracked among visible but its median normal 1.28 -> 1.69 deg, 1.1 %
+        wrong, left to the suturing start's own rule).  Decided:
         the better circle's edges fit within ``BORDER_RMS_PX`` and clearly better than the other's
         (``BORDER_RATIO``), or both refined to the same circle, or (the other not found) within
         ``BORDER_ALONE_PX``.  Returns the pair, the chosen first, image costs favouring it, both circles' edge
@@ -507,6 +510,8 @@ class NeedleTracker:
             best = fits[j].pose
             other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
             pair_rms = (float(rms[j]), float(rms[1 - j]))
+        elif not read:
+            return None
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
             rd = self._readings = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
                                                    median(fit.widths) if len(fit.widths) else math.nan)
@@ -519,10 +524,11 @@ class NeedleTracker:
             by_track = not decided
             best = rd[k].pose
             # the other branch for the second track: the best-fitting reading of another plane (the mirror reading
-            # lay 40-90 deg off in needle-sim; a reading a few degrees off is the same branch), else the closed
-            # form farther off
+            # lay 40-90 deg off in needle-sim; a reading a few degrees off is the same branch), else the chosen
+            # circle's own mirror (the other circle of its image's conic; the border arc's closed forms, 5-130 mm
+            # off, had let a junk second track win later: needle-sim seed 5, 67 mm off)
             mirror = [r for r in rd if normal_angle(r.pose.normal, best.normal) > MIRROR]
-            other = mirror[0].pose if mirror else max(poses, key=lambda p: normal_angle(p.normal, best.normal))
+            other = mirror[0].pose if mirror else self._mirror(best)
             pair_rms = (rd[k].rms_px, mirror[0].rms_px if mirror else math.inf)
         pair, costs = (best, other), np.array([0.0, BORDER_COST])
         if not confirm:
@@ -553,6 +559,15 @@ class NeedleTracker:
             near = [k for k, c in enumerate(candidates) if self._agree(c, last)]
             return near[0] if near else None
         return None
+
+    def _mirror(self, pose: CirclePose) -> CirclePose:
+        """The other circle of the needle's radius whose image is ``pose``'s (the two-fold reading's other
+        branch)."""
+        try:
+            pair = circle_poses(circle_conic(pose, self.lens.K), self.lens.K, pose.radius)
+        except ValueError:  # a circle seen exactly edge-on: no ellipse
+            return pose
+        return max(pair, key=lambda p: normal_angle(p.normal, pose.normal))
 
     @staticmethod
     def _agree(a: CirclePose, b: CirclePose) -> bool:
