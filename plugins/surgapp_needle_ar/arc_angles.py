@@ -20,7 +20,7 @@ def largest_gap(a: np.ndarray) -> int:
     if len(a) < 2:
         return 0
     gaps = a[1:] - a[:-1]
-    g = int(np.argmax(gaps))
+    g = int(gaps.argmax())
     return len(a) - 1 if float(a[0]) + 2 * math.pi - float(a[-1]) > gaps[g] else g
 
 

@@ -180,7 +180,7 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     d[:n] *= -1.0 / SAMPLE_PX
     d[n:] *= 1.0 / SAMPLE_PX
     d[np.isnan(d)] = -np.inf  # (a difference of finite samples is finite)
-    j = np.argmax(d, axis=1)
+    j = d.argmax(axis=1)  # (the array methods: np.argmax's, np.nonzero's, np.sort's own work without their wrappers)
     last = d.shape[1] - 1
     ok = (j > 0) & (j < last)
     jj = np.minimum(np.maximum(j, 1), last - 1)
@@ -219,7 +219,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
         measured = int(ok.sum())
         if measured < 10:
             raise ValueError(f"only {measured} wire edge points found")
-        side_idx, ang_idx = np.nonzero(ok)
+        side_idx, ang_idx = ok.nonzero()
         data = _EdgeData(lens.undistort(edges[ok]), 1.0 - 2.0 * side_idx, angles[ang_idx], m[ang_idx])
         final = k == rounds - 1
         its = iterations if final else max(iterations // 2, 1)  # the early rounds only re-centre
@@ -229,7 +229,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
         if done:
             break
     data, res = data.subset(keep), res[keep]
-    return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.mean(res ** 2))), measured,
+    return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.add.reduce(res ** 2) / len(res))), measured,
                    int(keep.sum()), rho_fit, at, ref)
 
 
@@ -468,7 +468,7 @@ def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.nd
     N = np.array([p.normal for p in poses])
     N /= np.sqrt(np.add.reduce(N * N, axis=1, keepdims=True))
     d = conic_distances(circle_conics(C, N, poses[0].radius, K), points)
-    return np.sqrt(np.mean(d * d, axis=1))
+    return np.sqrt(np.add.reduce(d * d, axis=1) / d.shape[1])  # (np.mean's sum and division)
 
 
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
@@ -476,7 +476,8 @@ def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     each end left out (the end caps); None when fewer than 5 remain."""
     d = seen_points(fit, pose, lens.K) - pose.center
     u, v = plane_basis(pose.normal)
-    a = np.sort(np.arctan2(_dot(d, v), _dot(d, u)))
+    a = np.arctan2(_dot(d, v), _dot(d, u))
+    a.sort()
     angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap
     return angles if len(angles) >= 5 else None
 

@@ -115,7 +115,7 @@ def fit_centre_line(lens: Lens, pixels_raw: np.ndarray, *, bin_px: float = 4.0, 
 def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     """All but the ``drop`` points nearest each end of the arc (by position along the ellipse)."""
     psi = eccentric_anomalies(e, points)
-    order = np.argsort(psi)
+    order = psi.argsort()  # (the array methods: np.argsort's, np.partition's, np.sort's own work without their wrappers)
     n = len(order)
     g = largest_gap(psi[order])  # the arc starts after it
     keep = np.ones(n, bool)
@@ -127,8 +127,11 @@ def median(x: np.ndarray) -> float:
     """``np.median`` of a 1-D array (by partition: np.median's own overhead is most of its cost here)."""
     n = len(x)
     if n % 2:
-        return float(np.partition(x, n // 2)[n // 2])
-    p = np.partition(x, (n // 2 - 1, n // 2))
+        p = np.array(x)  # (np.partition's copy and partition, without its wrapper)
+        p.partition(n // 2)
+        return float(p[n // 2])
+    p = np.array(x)
+    p.partition((n // 2 - 1, n // 2))
     return float(0.5 * (p[n // 2 - 1] + p[n // 2]))
 
 
@@ -205,14 +208,15 @@ def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *
     centres[:, 1] = sy[ok] / c
     if not widths:
         return centres, None
-    mid = (np.nonzero(ok)[0] + 0.5) / n_bins * 2 * math.pi - math.pi
+    mid = (ok.nonzero()[0] + 0.5) / n_bins * 2 * math.pi - math.pi
     speed = np.hypot(e.a * np.sin(mid), e.b * np.cos(mid))  # arc length of a bin: |dP/dpsi| dpsi
     return centres, c / (speed * 2 * math.pi / n_bins)
 
 
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
     """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
-    psi = np.sort(eccentric_anomalies(e, pts))  # (``ellipse_angles``' anomalies, the same values, without the radii)
+    psi = eccentric_anomalies(e, pts)  # (``ellipse_angles``' anomalies, the same values, without the radii)
+    psi.sort()
     g = largest_gap(psi)
     n = len(psi)
     start, end = float(psi[(g + 1) % n]), float(psi[g])

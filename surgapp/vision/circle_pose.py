@@ -183,8 +183,8 @@ def circle_conic(pose: CirclePose, K: np.ndarray) -> np.ndarray:
     n = np.asarray(pose.normal, dtype=float)
     n = n / norm3(n)
     ref = _X_AXIS if abs(n[0]) < 0.9 else _Y_AXIS
-    u = ref - float(np.sum(ref * n)) * n
-    u /= math.sqrt(float(np.sum(u * u)))
+    u = ref - float(np.add.reduce(ref * n)) * n  # (np.sum's reduction without its wrapper)
+    u /= math.sqrt(float(np.add.reduce(u * u)))
     M = np.empty((3, 3))
     M[:, 0], M[:, 1], M[:, 2] = pose.radius * u, pose.radius * cross3(n, u), pose.center
     Hi = np.linalg.inv(_dot(np.asarray(K, dtype=float), M))
