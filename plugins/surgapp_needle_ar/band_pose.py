@@ -58,6 +58,13 @@ DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: t
 # depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
 MAX_SCORE = 0.35  # a best score above this (share of the mask unexplained) is no edge-on needle: no pose
 MAX_RATIO = 0.35  # the band's thickness over its length (the rays' 2nd and 3rd singular values) above: not a band
+WIDTH_SCALE = (0.67, 1.5)  # the seen wire width over the one its depth predicts lies within this (tracking's
+# WIDTH_SCALE: right poses 0.75-1.25 in needle-sim, set on whole arcs there)
+HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellipse's axis ratio b / a is at most
+# this many times its points' singular-value ratio (the half cut across the minor axis: var along a^2 (1/2 -
+# 4/pi^2), across b^2 / 2; a wire's width only
+# lowers it), and the half's principal axis turns from the major axis by at most ~b / a rad (both computed for
+# every half of ellipses with b / a 0.05-0.3; tests/needle_ar/test_band_bounds.py checks the first)
 MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
 
 
@@ -144,6 +151,102 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
     return BandPose(pose, _covariance(pose.center, spread), middle / np.linalg.norm(middle), best, len(alike),
                     tilt, spread, followed)
+
+
+@dataclass(frozen=True)
+class BandBounds:
+    """What an edge-on band alone bounds of the needle's circle (``band_bounds``): ``bounds``, each (kind, t,
+    lo, hi) with kind "centre" (t . c in [lo, hi], m) or "normal" (t . n in [lo, hi], lo = -hi), as
+    ``continuity.PoseTrack.partial`` fuses them; ``depth_m`` the centre's distance interval, ``tilt_rad`` the
+    largest tilt of the needle's plane from the band plane, ``normal`` the band plane's."""
+
+    bounds: tuple
+    depth_m: tuple[float, float]
+    tilt_rad: float
+    normal: np.ndarray
+
+
+def band_bounds(pixels: np.ndarray, lens, needle, rho: float) -> BandBounds | None:
+    """The bounds an edge-on band's mask (``pixels``, raw px (N, 2)) puts on the needle's circle, from the
+    geometry alone (no search, no tuned constant; ~1 ms): what a track fuses as a partial measurement
+    (``continuity.PoseTrack.partial``: inside the bounds its prediction is left alone).  With r the needle's
+    radius, rho the tube's, the band plane the plane through the camera centre and the mask's rays (their
+    smallest singular vector n_b), the band's rays' singular-value ratio q:
+    - the needle's plane is tilted from the band plane by at most asin k, k <= ``HALF_ELLIPSE`` q the ellipse's
+      axis ratio: the normal's component toward the line of sight within +-k; along the band within +-k (a half
+      ellipse's principal axis turns from its major axis by at most ~b / a rad);
+    - the centre lies within r k + D x (the band's half thickness, rad) of the band plane (the arc is in the band,
+      the centre r from it in the needle's plane);
+    - a half circle seen edge-on spans between h and 2 h of angle (h = asin(r / D), D the centre's distance: its
+      chord along or across the line of sight), so the band's span w puts D within [r / sin w, r / sin(w / 2)]
+      (the end caps, rho / D each, counted in w for the lower bound, out of it for the upper) and the centre's
+      direction within the band's span; the band's thinnest thickness, the wire's, puts D within
+      ``WIDTH_SCALE`` of 2 rho f / thickness.  D's interval: the width's lower bound to the lower of the upper ones.
+    None when the band is not thin (``MAX_RATIO``), has too few pixels, or is a fragment (its span's lower
+    bound on D beyond the upper one: the bounds above are a whole half circle's)."""
+    if len(pixels) < 20:
+        return None
+    rays = _rays(lens, pixels)
+    _, s, Vt = np.linalg.svd(rays, full_matrices=False)
+    q = float(s[2] / s[1])
+    if q > MAX_RATIO:
+        return None
+    n = Vt[2]
+    mean = rays.mean(axis=0)
+    e_m = mean - (mean @ n) * n
+    e_m = e_m / np.linalg.norm(e_m)
+    e_d = cross3(e_m, n)
+    theta = np.arctan2(rays @ e_d, rays @ e_m)
+    psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
+    lo, hi = (float(v) for v in np.percentile(theta, [0.5, 99.5]))
+    r, w = needle.radius, hi - lo
+    span_lo = r / math.sin(min(w, math.pi / 2))
+    w_arc = max(w - 2 * rho / span_lo, 1e-3)
+    span_hi = r / math.sin(min(w_arc, math.pi) / 2)
+    # the wire's width: where the band is thinnest it is the wire's, seen within WIDTH_SCALE of what its depth
+    # predicts (threshold, blur).  The lower bound is the width's alone (the gripper may hide an end, shortening
+    # the span, which raises the span's); a span whose lower bound lies beyond the width's upper one is not the
+    # needle's whole arc (a fragment: its plane is not the needle's, its thinness no tilt bound): None
+    f = float(lens.K[0, 0])
+    thick = _thickness(theta, psi, f)  # px (undistorted)
+    if not (math.isfinite(thick) and thick > 0):
+        return None
+    d_w = 2 * rho * f / thick
+    d_lo, d_hi = WIDTH_SCALE[0] * d_w, min(span_hi, WIDTH_SCALE[1] * d_w)
+    if span_lo > d_hi or d_hi <= d_lo:
+        return None
+    k = min(HALF_ELLIPSE * q, 1.0)
+    half = 0.5 * float(np.percentile(psi, 99.5) - np.percentile(psi, 0.5))
+    mid = 0.5 * (lo + hi)
+    ray = math.cos(mid) * e_m + math.sin(mid) * e_d
+    side = lambda a: math.cos(a) * e_d - math.sin(a) * e_m  # c . side(a) >= 0: c's angle in the plane >= a
+    off = r * k + d_hi * half
+    bounds = (("centre", ray, d_lo, d_hi), ("centre", side(lo), 0.0, math.inf), ("centre", side(hi), -math.inf, 0.0),
+              ("centre", n, -off, off), ("normal", e_d, -k, k), ("normal", e_m, -k, k))
+    return BandBounds(bounds, (d_lo, d_hi), math.asin(k), n)
+
+
+def explains(pixels: np.ndarray, box, lens, pose: CirclePose, rho: float, share: float = 0.95) -> bool:
+    """Does the circle ``pose`` explain the band's mask (``pixels``, raw px (N, 2), in ``box``)?  ``share`` of
+    the mask pixels lie within the wire's seen half width of its image (the circle drawn whole, through the
+    lens: the arc's place on it is not the circle's), that is ``WIDTH_SCALE``'s upper end times rho f / depth,
+    plus a pixel.  A circle a few mm farther or nearer along the line of sight images longer or shorter than the
+    band, one tilted a few degrees opens into an ellipse round it: the check the band's loose bounds cannot
+    make (needle-sim: tracks fed by whole arcs 8-15 mm off reached an edge-on stretch within every bound)."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    pad = 8
+    h, w = y1 - y0 + 2 * pad + 1, x1 - x0 + 2 * pad + 1
+    q = lens.project(pose.points(np.linspace(0.0, 2 * math.pi, 721)))
+    if not np.isfinite(q).all():
+        return False
+    canvas = np.full((h, w), 255, np.uint8)
+    pts = np.round((q - [x0 - pad, y0 - pad]) * 4).astype(np.int32)
+    cv2.polylines(canvas, [pts], True, 0, 1, cv2.LINE_8, shift=2)
+    dist = cv2.distanceTransform(canvas, cv2.DIST_L2, 3)
+    p = np.asarray(pixels).astype(int)
+    d = dist[p[:, 1] - (y0 - pad), p[:, 0] - (x0 - pad)]
+    half = WIDTH_SCALE[1] * rho * float(lens.K[0, 0]) / float(np.linalg.norm(pose.center))
+    return float(np.mean(d <= half + 1.0)) >= share
 
 
 def offset(bp: BandPose, pose: CirclePose) -> np.ndarray:

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import cv2
+from scipy.special import ndtr
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
-from surgapp.vision.filters import PoseKalmanFilter
+from surgapp.vision.filters import FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
 from surgapp_needle_ar.edge_on import largest_sigma
 
@@ -121,6 +122,107 @@ class PoseTrack:
         self._out = self.kf.step(T, float(stamp), cov)
         self._stamp = float(stamp)
         self.accepted += 1
+
+    def partial(self, bounds, stamp: float, *, gate: float = 5.0, max_sigma_m: float = math.inf,
+                max_sigma_rad: float = math.inf, check=None, commit: bool = True
+                ) -> tuple[CirclePose, np.ndarray] | None:
+        """Fuse what an image bounds but does not measure (an edge-on band's: ``band_pose.BandBounds``):
+        ``bounds`` are (kind, t, lo, hi), the circle's centre ("centre": t . c, m) or normal ("normal": t . n, lo =
+        -hi: a normal is a line) known to lie within [lo, hi] (either may be infinite), and nothing else.
+        Each is a flat likelihood, so the filter's Gaussian (its own prediction, state and covariance, the
+        velocities included) is truncated to it and moment-matched, one bound after the other (a Kalman update
+        along that direction only: inside its interval a prediction is left as it is, its uncertainty
+        growing; Simon and Simon's truncated-density form of the inequality-constrained Kalman filter); a
+        prediction more than 1 sigma beyond a bound is first made that uncertain along it (its miss).  Returns
+        the filtered circle and its 5x5 covariance (the filter's posterior); None, the track unchanged, when a
+        bound lies ``gate`` sigmas or more beyond the prediction (the band is off the track).  Like an edge-on
+        pose it does not renew ``coast_s``; the predictions after it are as uncertain as its posterior.  Nor
+        is the track changed when the posterior's centre or normal is more uncertain than ``max_sigma_m`` /
+        ``max_sigma_rad`` (largest 1-sigma): a track that vague would still decide the next whole arc's ambiguity
+        by continuity (needle-sim seed 3 re-locked on the wrong circle, 24-44 deg off, after such a stretch),
+        where a track left to age restarts from the image.  ``check`` (the filtered circle -> bool): the caller's
+        last word on the result (the image it must explain) before the track is changed.  ``commit`` False: the
+        same answer, the track left as it was (the caller reports the result without feeding it)."""
+        if self._out is None or self.predict(stamp) is None:
+            return None
+        kf = self.kf
+        saved = (kf.kf.statePost.copy(), kf.kf.errorCovPost.copy(), kf.anchor.copy(), kf.stamp, kf.T.copy(),
+                 kf.last_measurement)
+
+        def restore() -> None:
+            kf.kf.statePost, kf.kf.errorCovPost, kf.anchor, kf.stamp, kf.T, kf.last_measurement = saved
+
+        kf.step(None, float(stamp))  # the filter's own prediction (within max_age_s: predict() said so)
+        x, P = kf.kf.statePost[:, 0].copy(), kf.kf.errorCovPost.copy()
+        A = kf.anchor
+        n0 = A[:, 2].copy()
+        for kind, t, lo, hi in bounds:
+            h = np.zeros(12)
+            if kind == "centre":
+                h[:3] = t
+                value = float(t @ x[:3])
+            else:  # t . n with n = A exp([delta]) e_z ~ n0 + (A delta) x n0: d(t . n) / d delta = A^T (n0 x t)
+                h[3:6] = A.T @ cross3(n0, t)
+                value = float(t @ n0) + float(h[3:6] @ x[3:6])
+            s2 = float(h @ P @ h)
+            s = math.sqrt(max(s2, 1e-30))
+            a, b = (lo - value) / s, (hi - value) / s
+            if a >= gate or b <= -gate:
+                restore()
+                return None
+            if a <= 0.0 <= b:  # the prediction within the bound: left alone (truncating it every frame by the same
+                continue  # bound, a constraint and no new measurement, pushed it inward frame after frame: needle-sim
+                # seed 11's depth gained 4 mm/s of velocity a frame and ran 25 mm off in 0.6 s)
+            Ph = P @ h
+            beyond = a if a > 0.0 else -b  # sigmas beyond the bound: a prediction the band shows over-confident
+            if beyond > 1.0:  # is made as uncertain as its miss along h first (a track fed poses that drifted
+                # keeps a tight covariance; truncated as it is, it sat on the bound, its stated 1-sigma a tenth
+                # of its error: ray-cast, 6.4 deg off at 0.7 deg stated)
+                P = P + np.outer(Ph, Ph) * ((beyond * beyond - 1.0) / s2)
+                Ph, s2, s = Ph * beyond * beyond, s2 * beyond * beyond, s * beyond
+                a, b = (lo - value) / s, (hi - value) / s
+            mean, var = _truncated(a, b)
+            x = x + Ph * (mean * s / s2)
+            P = P - np.outer(Ph, Ph) * ((1.0 - var) / s2)
+        P = 0.5 * (P + P.T)
+        if largest_sigma(P[:3, :3]) > max_sigma_m or largest_sigma(P[3:6, 3:6]) > max_sigma_rad:
+            restore()
+            return None
+        anchor = A @ cv2.Rodrigues(np.ascontiguousarray(x[3:6]))[0]  # the rotation folded into the anchor, as the
+        x[3:6] = 0.0  # filter does after each step (its rotation state stays near zero)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = anchor, x[:3]
+        kf.kf.statePost, kf.kf.errorCovPost, kf.anchor, kf.T = x[:, None].copy(), P, anchor, T
+        out = self._circle()
+        ok = check is None or check(out[0])
+        if not (commit and ok):
+            restore()
+            return out if ok else None
+        kf.last_measurement = float(stamp)
+        self._out = FilteredPose(T.copy(), "tracking", 0.0, x[6:].copy())
+        self._stamp = float(stamp)
+        self.accepted += 1
+        self._sigmas = (max(self.meas_sigma_m, largest_sigma(out[1][:3, :3])),
+                        max(self.meas_sigma_rad, largest_sigma(out[1][3:, 3:])))
+        return out
+
+    def _circle(self) -> tuple[CirclePose, np.ndarray]:
+        """The filter's current circle (its rotation's z axis the normal, toward the camera) and 5x5 covariance
+        (centre m; the normal's small rotation about ``plane_basis(normal)``'s u, v): its pose block, the rotation
+        errors taken from the anchor's axes to the camera's."""
+        T, P = self.kf.T, self.kf.kf.errorCovPost
+        c, n = T[:3, 3].copy(), T[:3, 2].copy()
+        if n @ c > 0:
+            n = -n
+        A = T[:3, :3]
+        u, v = plane_basis(n)
+        G = np.column_stack([u, v]).T @ A  # the anchor-frame rotation error's (u, v) components
+        out = np.zeros((5, 5))
+        out[:3, :3] = P[:3, :3]
+        out[3:, 3:] = G @ P[3:6, 3:6] @ G.T
+        out[:3, 3:] = P[:3, 3:6] @ G.T
+        out[3:, :3] = out[:3, 3:].T
+        return CirclePose(c, n, 0.0), out
 
     def expire(self, stamp: float) -> None:
         """A frame without a pose: the track ends once the last pose is ``max_age_s`` old."""
@@ -236,6 +338,26 @@ class TwoHypotheses:
         best = self.best
         self.tracks[best].accept(pose, stamp, covariance=covariance, posterior=posterior)
 
+    def partial(self, bounds, stamp: float, **limits) -> tuple[CirclePose, np.ndarray] | None:
+        """A partial measurement (``PoseTrack.partial``) fused by the needle's track (the other coasts, as for
+        ``measure``): the filtered circle and its covariance, or None when it lies off the track."""
+        return self.tracks[self.best].partial(bounds, stamp, **limits)
+
     def expire(self, stamp: float) -> None:
         for t in self.tracks:
             t.expire(stamp)
+
+
+def _truncated(a: float, b: float) -> tuple[float, float]:
+    """Mean and variance of a standard normal truncated to [a, b] (``a`` may be -inf, ``b`` inf).  Written out:
+    ``scipy.stats.truncnorm.stats`` gives the same to 1e-15 at ~1.3 ms a call (up to six a frame);
+    ``tests/needle_ar/test_band_bounds.py`` checks the two agree."""
+    pa = math.exp(-0.5 * a * a) / math.sqrt(2 * math.pi) if math.isfinite(a) else 0.0
+    pb = math.exp(-0.5 * b * b) / math.sqrt(2 * math.pi) if math.isfinite(b) else 0.0
+    z = float(ndtr(b) - ndtr(a))
+    if z < 1e-12:  # (the caller's gate keeps the bound within reach)
+        return (a if abs(a) < abs(b) else b), 1e-6
+    ta = a * pa if math.isfinite(a) else 0.0
+    tb = b * pb if math.isfinite(b) else 0.0
+    mean = (pa - pb) / z
+    return mean, max(1.0 + (ta - tb) / z - mean * mean, 1e-6)

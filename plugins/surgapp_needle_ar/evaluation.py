@@ -10,15 +10,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
 from surgapp.results.stats import describe
-from surgapp.vision.circle_pose import normal_angle
+from surgapp.vision.circle_pose import CirclePose, normal_angle
+from surgapp_needle_ar.band_pose import offset
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED
 
 WRONG_NORMAL_DEG = 20.0
 VISIBLE_SHARE = 0.3  # a frame counts as "needle visible" with at least this share of the arc seen
+CHI2_5_3SIGMA = 18.2  # the squared Mahalanobis distance (5 dof) of a 3-sigma (99.73 %) region: a pose with a stated
+# covariance whose error lies beyond it is "beyond 3 sigma"
 
 
 @dataclass
@@ -32,12 +36,18 @@ class Evaluation:
                "ms": result.ms, "center_mm": math.nan, "normal_deg": math.nan, "visible": math.nan,
                "reason": result.choice.reason if result.choice is not None else "", "has_pose": result.pose is not None,
                "note": getattr(result, "note", ""), "predicted": bool(getattr(result, "predicted", False)),
-               "edge_on": bool(getattr(result, "edge_on", False)), "source": getattr(result, "source", "")}
+               "edge_on": bool(getattr(result, "edge_on", False)), "source": getattr(result, "source", ""),
+               "d2": math.nan}
         if truth is not None:
             row["visible"] = truth.visible_fraction
             if result.pose is not None:
                 row["center_mm"] = 1e3 * float(np.linalg.norm(result.pose.center - truth.T_cam_needle[:3, 3]))
                 row["normal_deg"] = math.degrees(normal_angle(result.pose.normal, truth.T_cam_needle[:3, 2]))
+                C = getattr(result, "covariance", None)
+                if C is not None:  # the error's squared Mahalanobis distance in the stated covariance (5 dof)
+                    T = truth.T_cam_needle
+                    e = offset(SimpleNamespace(pose=result.pose), CirclePose(T[:3, 3], T[:3, 2], 0.0))
+                    row["d2"] = float(e @ np.linalg.solve(C, e))
         self.rows.append(row)
         return row
 
@@ -81,9 +91,11 @@ class Evaluation:
 
     def accuracy(self, method: str, sequence: str | None = None, *, split: bool = True) -> dict:
         """Median and p90 centre (mm) and normal (deg) errors over the frames with a pose; wrong-normal share;
-        with ``split`` also the same over the ``measured`` poses, over those ``predicted`` (leaning on the
-        track's prediction), over the ``edge_on`` ones (edge fits and band poses) and over the ``band`` poses
-        apart, and over all but the band poses (``no_band``)."""
+        the share of the poses with a stated covariance whose error lies beyond its 3-sigma region
+        (``beyond_3sigma_pct`` of ``with_covariance``); with ``split`` also the same over the ``measured`` poses,
+        over those ``predicted`` (leaning on the track's prediction), over the ``edge_on`` ones (edge fits, band
+        poses, partial ones) and over the ``band`` poses and the ``edge_on_partial`` ones (source "edge-on
+        partial") apart, and over all but the band poses (``no_band``)."""
         rows = [r for r in self.of(method, sequence) if not math.isnan(r["center_mm"])]
         out = _accuracy(rows)
         if split:
@@ -91,6 +103,7 @@ class Evaluation:
             out["predicted"] = _accuracy([r for r in rows if r["predicted"]])
             out["edge_on"] = _accuracy([r for r in rows if r["edge_on"]])
             out["band"] = _accuracy([r for r in rows if _band(r)])
+            out["edge_on_partial"] = _accuracy([r for r in rows if r.get("source") == "edge-on partial"])
             out["no_band"] = _accuracy([r for r in rows if not _band(r)])
         return out
 
@@ -113,10 +126,13 @@ def _accuracy(rows: list[dict]) -> dict:
     c = describe([r["center_mm"] for r in rows])
     a = describe([r["normal_deg"] for r in rows])
     wrong = [r["normal_deg"] > WRONG_NORMAL_DEG for r in rows]
+    d2 = [r["d2"] for r in rows if not math.isnan(r.get("d2", math.nan))]
     return {"frames": len(rows), "median_center_mm": c["median"], "p90_center_mm": c["p90"],
             "max_center_mm": c["max"], "median_normal_deg": a["median"], "p90_normal_deg": a["p90"],
             "max_normal_deg": a["max"],
-            "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan}
+            "wrong_normal_pct": 100 * float(np.mean(wrong)) if rows else math.nan,
+            "with_covariance": len(d2),
+            "beyond_3sigma_pct": 100 * float(np.mean(np.array(d2) > CHI2_5_3SIGMA)) if d2 else math.nan}
 
 
 def lost_by_note(rows: list[dict]) -> dict[str, int]:

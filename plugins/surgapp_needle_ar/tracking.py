@@ -16,7 +16,8 @@ from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, n
 from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
-from surgapp_needle_ar.band_pose import TILT_BOUND, BandPose, band_cost, band_pose, fused, prediction_cost
+from surgapp_needle_ar.band_pose import (TILT_BOUND, BandPose, band_bounds, band_cost, band_pose, explains, fused,
+                                         prediction_cost)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -57,7 +58,7 @@ EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of
 # 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
 BAND_NEAR_S = 0.1  # ours: an edge-on band's pose this recent is one more start for the next (s)
-SOURCES = ("measured", "predicted", "edge fit", "band")  # FrameResult.source
+SOURCES = ("measured", "predicted", "edge fit", "band", "edge-on partial")  # FrameResult.source
 REFUSED_BAND_RATIO = 2 * MIN_AXIS_RATIO  # ours: a refused whole arc is tried as a band only below this axis
 # ratio (the plane within ~17 deg of edge-on; b >= MIN_AXIS_RATIO a is never "edge-on" by ``_cut``, and an ordinary
 # ellipse's refused band search cost ~65 ms), and its band pose kept only within ``band_pose.TILT_BOUND`` of the
@@ -70,6 +71,15 @@ BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its cent
 # within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
+EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a track: "" the band's own pose (as
+# before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
+# same reported but not fed.  Off: on needle-sim (session 14, at 7649ec9) such poses broke their own 3-sigma
+# statement (seeds 11 / 23 / 31: 23-100 % of them beyond it, from tracks that whole arcs 4-15 mm or an edge fit
+# 11 deg off had fed), "fuse" lost free motion on seeds 31 / 43 (79.9 -> 71.2, 96.5 -> 93.0 %) and "report" raised
+# seed 3's wrong normals 0.4 -> 3.0 % (the needle_ar MEASUREMENTS.md, "Session 14, edge-on")
+PARTIAL_SIGMA = 1.0  # ours, an edge-on pose from the band's bounds: reported (and fused) only when its centre's largest
+# stated 1-sigma is within this share of the needle's radius (as a band pose with no track, ``BAND_SIGMA``)
+PARTIAL_NORMAL_DEG = 20.0 / 3  # ... and its normal's within a third of a wrong normal's error (20 deg)
 
 
 @dataclass(frozen=True)
@@ -305,8 +315,12 @@ class NeedleTracker:
                     pred = hyp.predict(stamp, moving=False)
                     eo = edge_on_pose(self._edge_image(seg), seg.pixels, seg.box, self.lens, self.needle, pred,
                                       self.wire_width.value)
-                if eo is None:  # the edges did not fix it from the track: the band's own image-only pose
-                    return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, pred)
+                if eo is None:  # the edges did not fix it from the track: the band's bounds on the track's pose
+                    # (``EDGE_ON_PARTIAL``), else the band's own image-only pose
+                    part = self._partial_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, pred) \
+                        if EDGE_ON_PARTIAL else None
+                    return part if part is not None else \
+                        self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, cut, pred)
                 return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, cut)
             pred = hyp.predict(stamp, moving=False)
             start = dataclasses.replace(pred.pose, radius=self.needle.radius)
@@ -400,6 +414,50 @@ class NeedleTracker:
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
                             predicted=not eo.depth_from_image, covariance=eo.stated_covariance, source="edge fit")
 
+    def _partial_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
+                        update: bool, stamp: float, cut: str, pred: Prediction) -> FrameResult | None:
+        """Ours (``EDGE_ON_PARTIAL``), a nearly edge-on needle the edge fit could not pose, with a track: what the
+        band bounds (``band_pose.band_bounds``: the normal near the band plane's, the centre near that plane, its
+        depth and place along the band within what the band's span and width allow) fused by the needle's track
+        as a partial measurement (``TwoHypotheses.partial``: the filter's own Gaussian truncated to the bounds, its
+        weak directions left to the prediction), kept when the result's circle explains the band
+        (``band_pose.explains``) and its centre's and normal's 1-sigmas are within ``PARTIAL_SIGMA`` of the
+        needle's radius and ``PARTIAL_NORMAL_DEG``.  The frame's pose is the filtered one, leaning on the
+        prediction: reported ``predicted``, source "edge-on partial", with the filter's posterior covariance; fed
+        to the track with "fuse", not with "report" (then for the tracks a discarded frame).  None (the caller
+        falls back on the band's own pose) when the band touches the image border (its span is then not the
+        needle's), is not thin, or none of the above holds."""
+        if self._touches_border(seg):
+            return None
+        bb = band_bounds(seg.pixels, self.lens, self.needle, self.wire_width.value)
+        if bb is None:
+            return None
+        if not update:  # a timing run: the cost of the bounds, the track unchanged
+            steps["pose"] = (time.perf_counter() - t2) * 1e3
+            return self._result(TRACKED, pred.pose, poses, dis.Choice(pred.pose, -1, "edge-on partial"), fit, seg,
+                                win, t0, steps, f"{cut}, partial", predicted=True, source="edge-on partial")
+        rho, fuse = self.wire_width.value, EDGE_ON_PARTIAL == "fuse"
+
+        def check(circle: CirclePose) -> bool:
+            return explains(seg.pixels, seg.box, self.lens, dataclasses.replace(circle, radius=self.needle.radius), rho)
+
+        out = self.hypotheses.partial(bb.bounds, stamp, max_sigma_m=PARTIAL_SIGMA * self.needle.radius,
+                                      max_sigma_rad=math.radians(PARTIAL_NORMAL_DEG), check=check, commit=fuse)
+        steps["pose"] = (time.perf_counter() - t2) * 1e3
+        if out is None:
+            return None
+        pose = dataclasses.replace(out[0], radius=self.needle.radius)
+        self._edge_on = True
+        if fuse:
+            self._rejects = 0
+        else:
+            self._unfed(stamp)
+        state = self._follow(fit, seg)
+        self._last = pose
+        self._confirm = []
+        return self._result(state, pose, poses, dis.Choice(pose, -1, "edge-on partial"), fit, seg, win, t0, steps,
+                            f"{cut}, partial", predicted=True, covariance=out[1], source="edge-on partial")
+
     def _band_result(self, seg: Segmentation, poses, fit: ArcFit, win, t0: float, t2: float, steps: dict,
                      update: bool, stamp: float, cut: str, pred: Prediction | None = None, refused: str = "",
                      refused_choice: dis.Choice | None = None) -> FrameResult:
@@ -419,8 +477,9 @@ class NeedleTracker:
         # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
         bp = None if self._touches_border(seg) else \
             band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
-        if bp is not None and refused and bp.tilt_rad > TILT_BOUND:
-            bp = None
+        if bp is not None and (refused or pred is None) and bp.tilt_rad > TILT_BOUND:
+            bp = None  # (no track: an open ellipse, b / a 0.3-0.5, whose centre line folds, read as a band, was posed
+            # tilted 20 deg from the band plane, 32-59 deg off: the other circle of the ellipse's two)
         pose = None if bp is None else bp.pose
         if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
             steps["pose"] = (time.perf_counter() - t2) * 1e3
