@@ -361,3 +361,60 @@ def _truncated(a: float, b: float) -> tuple[float, float]:
     tb = b * pb if math.isfinite(b) else 0.0
     mean = (pa - pb) / z
     return mean, max(1.0 + (ta - tb) / z - mean * mean, 1e-6)
+
+
+class UndecidedPairs:
+    """Ours, before there is a track: both readings of arcs whose own image does not decide between them,
+    followed over consecutive frames until their image costs do.
+
+    A short arc (the tissue or the border hides the rest) leaves the two circles of the closed form fitting its
+    edges alike (needle-sim seed 19's suturing began with 2.3 s of 60-110 deg arcs, both circles' edge fits at
+    0.15-0.3 px RMS, one 1-7 deg off, the other 12-30 deg), so no single frame decides and, with no track, none
+    was posed.  Each frame's two readings are linked to the two chains by the cheaper pairing (as the tracks'
+    ``TwoHypotheses.assign``), each chain sums its readings' image costs (decaying by ``memory`` per frame, as
+    the tracks' evidence), and a reading is the needle once its chain holds ``frames`` readings in a row, each
+    within ``agree_m`` / ``agree_rad`` of the one before, and its summed cost is below the other chain's by
+    ``margin``: a cue too weak in one frame (the width profile's margin was 0.1-2 on those frames) decides
+    when it points the same way over several.  A gap longer than ``gap_s`` starts the chains again."""
+
+    def __init__(self, *, frames: int, agree_m: float, agree_rad: float, gap_s: float, margin: float,
+                 memory: float = 0.9) -> None:
+        self.frames, self.agree_m, self.agree_rad = frames, agree_m, agree_rad
+        self.gap_s, self.margin, self.memory = gap_s, margin, memory
+        self.reset()
+
+    def reset(self) -> None:
+        self._chains: tuple[list[CirclePose], list[CirclePose]] = ([], [])
+        self._evidence = np.zeros(2)
+        self._stamp: float | None = None
+
+    def add(self, poses: tuple[CirclePose, CirclePose], costs: np.ndarray, stamp: float) -> int | None:
+        """This frame's two readings and their image costs; the index (into ``poses``) of the reading decided
+        to be the needle, or None while undecided."""
+        stamp = float(stamp)
+        if self._stamp is None or not 0 < stamp - self._stamp <= self.gap_s:
+            self.reset()
+        self._stamp = stamp
+        a, b = self._chains
+        if a and b and self._step(a[-1], poses[1]) + self._step(b[-1], poses[0]) < \
+                self._step(a[-1], poses[0]) + self._step(b[-1], poses[1]):
+            order = (1, 0)
+        else:
+            order = (0, 1)
+        for chain, j in zip(self._chains, order):
+            chain.append(poses[j])
+            del chain[:-self.frames]
+        self._evidence = self.memory * self._evidence + np.asarray(costs, dtype=float)[list(order)]
+        k = int(np.argmin(self._evidence))
+        chain = self._chains[k]
+        agree = len(chain) >= self.frames and all(
+            np.linalg.norm(q.center - p.center) <= self.agree_m and normal_angle(q.normal, p.normal) <= self.agree_rad
+            for p, q in zip(chain[:-1], chain[1:]))
+        if agree and self._evidence[1 - k] - self._evidence[k] >= self.margin:
+            return order[k]
+        return None
+
+    def _step(self, last: CirclePose, pose: CirclePose) -> float:
+        """How far a reading lies from a chain's last one, in units of the agreement bounds."""
+        return float(np.linalg.norm(pose.center - last.center)) / self.agree_m + \
+            normal_angle(pose.normal, last.normal) / self.agree_rad

@@ -112,13 +112,13 @@ def _most_consistent(poses: tuple[CirclePose, CirclePose], history: list[np.ndar
 # ---------------------------------------------------------------------------------------------- ours
 
 def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None, *,
-               extra: tuple[tuple[np.ndarray, float], ...] = ()) -> float:
-    """How badly a candidate explains the image: its arc longer than the needle's, the wire's widths not
-    following its projected diameter along the arc (through the lens model ``project`` when given), and the
-    ``extra`` points seen ((undistorted px, fraction of the arc from the tail): the gripper's grasp, a ring)
-    away from where the candidate puts them."""
+               extra: tuple[tuple[np.ndarray, float], ...] = (), whole: bool = True) -> float:
+    """How badly a candidate explains the image: its arc longer than the needle's (and, for a ``whole`` arc,
+    not as long), the wire's widths not following its projected diameter along the arc (through the lens model
+    ``project`` when given), and the ``extra`` points seen ((undistorted px, fraction of the arc from the tail):
+    the gripper's grasp, a ring) away from where the candidate puts them."""
     X, widths = _seen_geometry(fit, pose, K, needle, project)
-    cost = _span_cost(X, pose, needle) + WIDTH_WEIGHT * _width_cost(fit.widths, widths)
+    cost = _span_cost(X, pose, needle, whole) + WIDTH_WEIGHT * _width_cost(fit.widths, widths)
     return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
 
 
@@ -224,15 +224,26 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
     return np.unwrap(np.arctan2(d @ v, d @ u))
 
 
-def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry) -> float:
-    """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and weakly (25 deg) as
-    long (the tissue, the gripper or the image border may hide its ends)."""
+def seen_arc(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> float:
+    """The angle (rad) the seen centre line covers on a candidate's circle (its points back-projected on it)."""
+    return _arc_span(seen_points(fit, pose, K), pose)
+
+
+def _arc_span(X: np.ndarray, pose: CirclePose) -> float:
+    """The angle (rad) points X of a candidate's circle cover about its centre."""
     a = np.sort(_plane_angles(X, pose))
     # sorted from the largest gap and unwrapped (np.unwrap's values: ``arc_angles.unwrapped_from``)
     ang = unwrapped_from(a, largest_gap(a))
-    span = float(ang.max() - ang.min())
+    return float(ang.max() - ang.min())
+
+
+def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, whole: bool = True) -> float:
+    """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and for a ``whole`` arc
+    weakly (25 deg) as long (the tissue, the gripper or the image border may hide its ends); of an arc known to be
+    cut, its length says nothing (it favoured the longer reading, a wrong one in synthetic 100 deg arcs)."""
+    span = _arc_span(X, pose)
     over = max(0.0, span - needle.arc) / math.radians(10.0)
-    return over ** 2 + ((span - needle.arc) / math.radians(25.0)) ** 2
+    return over ** 2 + (((span - needle.arc) / math.radians(25.0)) ** 2 if whole else 0.0)
 
 
 def arc_order(X: np.ndarray, pose: CirclePose) -> np.ndarray:

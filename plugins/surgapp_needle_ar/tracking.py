@@ -18,7 +18,7 @@ from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
 from surgapp_needle_ar.band_pose import (TILT_BOUND, BandPose, band_bounds, band_cost, band_pose, explains, fused,
                                          prediction_cost)
-from surgapp_needle_ar.continuity import Prediction, TwoHypotheses
+from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.refine import fit_rms, refine
@@ -52,6 +52,10 @@ BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypothese
 MIRROR = math.radians(20.0)  # ... a border arc's reading this far from the chosen one in normal is the other branch
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
+PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
+# chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
+PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's
+# edge fit was within 10 deg in 44 of 47 such pairs of needle-sim seeds 5 / 19: the width no longer fixes the tilt)
 EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
 # arc is refined on its edges (see NeedleTracker._whole_on_edges)
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
@@ -70,6 +74,8 @@ BAND_TRACK = 0.5  # ours, a band pose with a track: reported only when its centr
 BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its centre's largest stated 1-sigma is
 # within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
+THIN_RATIO = 2 * MIN_AXIS_RATIO  # ours: a whole arc thinner than this (b/a: the plane within ~17 deg of edge-on) whose
+# closed form the fresh track does not vouch for is posed on its edges with the learned wire width fixed
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a track: "" the band's own pose (as
 # before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
@@ -136,6 +142,9 @@ class NeedleTracker:
         self._frames = 0
         self._rejects = 0
         self._scratch = Scratch()  # the colour test's planes, reused
+        self._pairs = UndecidedPairs(frames=CONFIRM_FRAMES, agree_m=CONFIRM_MM / 1e3,
+                                     agree_rad=math.radians(CONFIRM_DEG), gap_s=CONFIRM_GAP / fps,
+                                     margin=PAIR_MARGIN)  # ours: both readings of undecided cut arcs (no track)
         self._confirm: list[tuple[float, CirclePose, bool]] = []  # ours: border-cut poses agreeing so far (no
         # track, or a stale one), each with whether the image decided it
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
@@ -153,6 +162,7 @@ class NeedleTracker:
         self._last = None
         self._rejects = 0
         self._confirm = []
+        self._pairs.reset()
         self._wholes = 0
         self._band = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
@@ -253,7 +263,7 @@ class NeedleTracker:
                 note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
                 ("no track" if pred is None else "stale track")
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
-        assignment, image = None, None
+        assignment, image, leans = None, None, False  # leans: a thin whole arc's pose fitted from the prediction
         if poses is not None and not cut:
             if edge_costs is not None:
                 image = edge_costs
@@ -287,7 +297,25 @@ class NeedleTracker:
             if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
                 rms_j = border_rms[j]
                 self._edge_rms = rms_j if math.isfinite(rms_j) else None
-            if edge_costs is None and self._whole_on_edges(fit, count=update):
+            on_edges = edge_costs is None and self._whole_on_edges(fit, count=update)  # (a thin arc counts too)
+            if edge_costs is None and assignment is not None and fit.ellipse.b < THIN_RATIO * fit.ellipse.a and \
+                    not self._agree(choice.pose, pred.pose):
+                # a thin whole arc whose closed form the fresh track does not vouch for: the centre line's bins where
+                # the band folds (its ends, the gripper's gap) lie 2-5 px off the wire's axis and the closed form's
+                # depth follows them (needle-sim seed 23: 4-8 mm off at b/a 0.15-0.28, refined with the width free
+                # 1.5-6 mm at the right poses' edge RMS).  Refined on the edges with the learned width fixed (as a cut
+                # arc, no prior), from the closed form and from the prediction; when the two land on different
+                # circles (two minima of the edges) the one fitting the edges better is kept, from the prediction
+                # reported as leaning on it (seed 23: 0.2-1.6 mm)
+                pose = self._on_edges(choice.pose, fit, seg, fixed_width=True)
+                rms, start = self._edge_rms, dataclasses.replace(pred.pose, radius=self.needle.radius)
+                alt = self._on_edges(start, fit, seg, fixed_width=True)
+                if self._edge_rms is not None and (rms is None or self._edge_rms < rms) and not self._agree(alt, pose):
+                    pose, leans = alt, True
+                else:
+                    self._edge_rms = rms
+                poses = tuple(pose if k == j else p for k, p in enumerate(poses))
+            elif on_edges:
                 # a whole arc: its closed form refined on the wire's two edges, width free
                 pose = self._on_edges(choice.pose, fit, seg, learn=update)
                 poses = tuple(pose if k == j else p for k, p in enumerate(poses))
@@ -359,7 +387,8 @@ class NeedleTracker:
         # a border arc the image decided (on its edges, confirmed over ``CONFIRM_FRAMES``) is not gated by a stale
         # prediction: the needle re-entering after ``STALE_S`` out of view is where it is seen, not where it left
         near = pred is None or restart or (stale and edge_costs is not None) or \
-            pred.cost(pose, 1.0 if image is not None else LATERAL) < (GATE if image is not None else PREDICTED_GATE)
+            pred.cost(pose, 1.0 if image is not None else LATERAL) < \
+            (GATE if image is not None and not leans else PREDICTED_GATE)
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
@@ -369,15 +398,16 @@ class NeedleTracker:
                                          refused=note, refused_choice=choice)
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
-        if image is None:
+        if image is None or leans:
             hyp.hold(pose, stamp)
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
         state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
-                            predicted=image is None or by_track)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps,
+                            "thin arc, fitted from the track" if leans else note,
+                            predicted=image is None or by_track or leans)
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
@@ -569,8 +599,13 @@ class NeedleTracker:
             best = fits[j].pose
             other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
             pair_rms = (float(rms[j]), float(rms[1 - j]))
-        elif not read:
-            return None
+        elif not read:  # a cut arc (the tissue hides its ends) with no track: both circles' edge fits followed over
+            # frames until their image costs decide (``_pair_decision``); decided so, the pose is measured at once
+            k = self._pair_decision(fit, seg, fits, rms, stamp) if confirm else None
+            if k is None:
+                return None
+            return (fits[k].pose, fits[1 - k].pose), np.array([0.0, BORDER_COST]), \
+                (float(rms[k]), float(rms[1 - k])), False
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
             rd = self._readings = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
                                                    median(fit.widths) if len(fit.widths) else math.nan)
@@ -601,6 +636,25 @@ class NeedleTracker:
         self._confirm.append((stamp, best, not by_track))
         enough = len(self._confirm) >= CONFIRM_FRAMES and sum(c[2] for c in self._confirm) >= 2
         return (pair, costs, pair_rms, by_track) if enough else None
+
+    def _pair_decision(self, fit: ArcFit, seg: Segmentation, fits: list, rms: np.ndarray, stamp: float) -> int | None:
+        """Ours, a cut arc with no track whose two circles' edge fits (``fits``, their edge ``rms``) both fit
+        (within ``BORDER_RMS_PX``) and cover at least ``PAIR_ARC`` of the needle's arc: fed, with their image costs
+        (the width profile, the extra points; not the arc's length, which the tissue cut), to the two chains of
+        ``UndecidedPairs``; the index of the reading decided to be the needle, or None.  (needle-sim seed 19's
+        suturing began with 2.3 s of such arcs, one circle 1-7 deg off, the other 12-30 deg, at 0.15-0.3 px each.)"""
+        if fits[0] is None or fits[1] is None or float(np.max(rms)) > BORDER_RMS_PX:
+            return None
+        pair = (fits[0].pose, fits[1].pose)
+        if min(dis.seen_arc(fit, p, self.lens.K) for p in pair) < PAIR_ARC * self.needle.arc:
+            return None
+        extra = self._extra_points(fit, seg)
+        costs = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra,
+                                         whole=False) for p in pair])
+        k = self._pairs.add(pair, costs, stamp)
+        if k is not None:
+            self._pairs.reset()
+        return k
 
     def _branch(self, candidates: list[CirclePose], stamp: float, pred: Prediction | None) -> int | None:
         """Which of an undecided arc's fitting readings the track picks: the one nearest the fresh prediction
@@ -653,13 +707,14 @@ class NeedleTracker:
             self._wholes <= EDGE_LEARN or self._wholes % EDGE_EVERY == 0
 
     def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0,
-                  learn: bool = True) -> CirclePose:
+                  learn: bool = True, fixed_width: bool = False) -> CirclePose:
         """Ours: ``pose`` refined on the wire's two outline edges (``edges.edge_pose``): a whole arc's with the
         width free (its ellipse fixes the depth; the width it shows is learned), a cut arc's with the track's
         ``prior`` and that learned width (there the width is what fixes the depth the short arc leaves open);
         ``pose`` itself when too few edges are found.  ``learn``: a whole arc's width is learned (not a timing
-        run's, which would count the frame twice)."""
-        whole = prior is None
+        run's, which would count the frame twice).  ``fixed_width``: a whole arc refined with the learned width and
+        no prior (a thin one's: ``THIN_RATIO``)."""
+        whole = prior is None and not fixed_width
         ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
                        rounds=EDGE_ROUNDS_WHOLE if whole else EDGE_ROUNDS_CUT)
