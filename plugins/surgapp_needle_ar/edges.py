@@ -37,6 +37,7 @@ from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prio
 _dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@`` (checked on this module's shapes), without
 # the matmul ufunc's ~0.4-2 us of dispatch a call
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
+_FD_STEP_WIDTH = np.append(FD_STEP, 1e-5)  # ... the finite-difference steps with the log of the tube radius's scale
 _GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
 MAX_EDGE_RMS_PX = 1.0  # an edge fit whose edge points lie farther off (RMS) is not taken (right fits: 0.2-0.6)
@@ -367,7 +368,7 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
         return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
 
     x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
-    x, r, keep, rejected = _least_squares(residuals, x0, np.append(FD_STEP, 1e-5) if free_width else FD_STEP,
+    x, r, keep, rejected = _least_squares(residuals, x0, _FD_STEP_WIDTH if free_width else FD_STEP,
                                           iterations, len(data.E), 0.3 / sigma_px if reject else None, moved_below)
     N = frame.normals(frame.turn(x[None]))[0]
     out = CirclePose(x[:3].copy(), N if _dot(N, x[:3]) < 0 else -N, pose.radius)
@@ -386,13 +387,14 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
     cost moves by < 1e-4 of itself, or after ``iterations``.  Returns x, its residuals, the data rows kept and
     whether the outliers were looked for."""
     D = np.zeros((len(x) + 1, len(x)))  # a point and its forward-difference neighbours
-    D[1:] = np.diag(steps)
+    D.flat[len(x)::len(x) + 1] = steps  # (D[1:] = np.diag(steps), without np.diag's wrapper)
     inv_steps = (1.0 / steps)[:, None]
     R = residuals(x + D)
     r, J = R[0], (R[1:] - R[0]) * inv_steps
-    w = np.ones(len(r))
+    w = np.empty(len(r))
+    w.fill(1.0)
     cost = float(_dot(r, r))
-    if not np.isfinite(cost):
+    if not math.isfinite(cost):
         return x, r, w[:n_data] > 0, False
     x0, lam, rejected = x, 1e-3, False
     weighted = False  # w all ones until outliers are left out (R[0] * w would change nothing; J * w stays: J @ J.T

@@ -135,7 +135,7 @@ def damped_step(A: np.ndarray, g: np.ndarray, lam: float, damp: np.ndarray) -> n
     """The Levenberg-Marquardt step -(A + lam diag(damp))^-1 g of a small normal-equation system, None when
     it is singular: OpenCV's Cholesky (~5 us; numpy's ``linalg.solve`` costs ~20 us of call overhead on a
     5x5 system, several times a fit), numpy's LU where the damped matrix is not positive definite."""
-    D = np.zeros_like(A)  # (np.diag's construction without its wrapper)
+    D = np.zeros(A.shape)  # (np.diag's construction without its wrapper)
     D.flat[::len(D) + 1] = lam * damp
     M = A + D
     ok, dx = cv2.solve(M, g[:, None], flags=cv2.DECOMP_CHOLESKY)
