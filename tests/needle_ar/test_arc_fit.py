@@ -63,8 +63,10 @@ def test_a_needle_re_entering_after_its_track_went_stale_is_posed_where_it_is_se
     out = []
     for k, centre in enumerate(frames):
         T = needle_pose(np.array(centre), tilt, axis, spin)
-        out.append((tracker.process(draw(T, seed=k), stamp=k / fps), T))
+        image = draw(T, seed=k, ss=1 if centre[0] > 0.1 else 4)  # (out of view: the background alone)
+        out.append((tracker.process(image, stamp=k / fps), T))
     assert all(r.pose is not None for r, _ in out[1:6])  # the track
+    assert all(r.note == "no green" for r, _ in out[6:27])
     reentry = out[27:]
     notes = [r.note for r, _ in reentry]
     posed = [(r, T) for r, T in reentry if r.pose is not None]
