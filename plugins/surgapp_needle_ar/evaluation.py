@@ -47,7 +47,10 @@ class Evaluation:
                 if C is not None:  # the error's squared Mahalanobis distance in the stated covariance (5 dof)
                     T = truth.T_cam_needle
                     e = offset(SimpleNamespace(pose=result.pose), CirclePose(T[:3, 3], T[:3, 2], 0.0))
-                    row["d2"] = float(e @ np.linalg.solve(C, e))
+                    try:
+                        row["d2"] = float(e @ np.linalg.solve(C, e))
+                    except np.linalg.LinAlgError:  # a singular stated covariance states no distance: nan, the
+                        pass  # replay goes on (it raised, ending a whole replay)
         self.rows.append(row)
         return row
 

@@ -306,7 +306,10 @@ class NeedleTracker:
                 # 1.5-6 mm at the right poses' edge RMS).  Refined on the edges with the learned width fixed (as a cut
                 # arc, no prior), from the closed form and from the prediction; when the two land on different
                 # circles (two minima of the edges) the one fitting the edges better is kept, from the prediction
-                # reported as leaning on it (seed 23: 0.2-1.6 mm)
+                # reported as leaning on it (seed 23: 0.2-1.6 mm; a tie keeps the closed form's).  "Vouches": within the
+                # agreement two border readings of one needle must show (``_agree``, 3 mm / 10 deg); seed 23's biased
+                # closed forms lay 4-8 mm from a track 0.1-1 mm off.  Cost: two 3-round edge fits, on such frames only
+                # (none of the bench's 40 frames; 9 of seed 23's 300 free-motion frames)
                 pose = self._on_edges(choice.pose, fit, seg, fixed_width=True)
                 rms, start = self._edge_rms, dataclasses.replace(pred.pose, radius=self.needle.radius)
                 alt = self._on_edges(start, fit, seg, fixed_width=True)
