@@ -213,7 +213,7 @@ def conic_distances(C: np.ndarray, points: np.ndarray) -> np.ndarray:
     pts = np.asarray(points, dtype=float)
     h = np.empty((len(pts), 3))
     h[:, :2], h[:, 2] = pts, 1.0
-    T = _dot(h, C) if C.ndim == 2 else h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is
+    T = _dot(h, C) if np.ndim(C) == 2 else h @ C  # h^T C for each point (C symmetric: the gradient of h^T C h is
     # 2 (C h)[:2])
     q = np.add.reduce(T * h, axis=-1)
     return q / np.maximum(2 * np.hypot(T[..., 0], T[..., 1]), 1e-12)
