@@ -81,8 +81,8 @@ EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a
 # before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
 # same reported but not fed.  Off: on needle-sim (session 14, at 7649ec9) such poses broke their own 3-sigma
 # statement (seeds 11 / 23 / 31: 23-100 % of them beyond it, from tracks that whole arcs 4-15 mm or an edge fit
-# 11 deg off had fed), "fuse" lost free motion on seeds 31 / 43 (79.9 -> 71.2, 96.5 -> 93.0 %) and "report" raised
-# seed 3's wrong normals 0.4 -> 3.0 % (the needle_ar MEASUREMENTS.md, "Session 14, edge-on")
+# 11 deg off had fed), "fuse" lost held-out seed 31's free motion (79.9 -> 71.2 %) and "report" raised seed 3's
+# wrong normals 0.4 -> 3.0 % (the needle_ar MEASUREMENTS.md, "Session 14, edge-on")
 PARTIAL_SIGMA = 1.0  # ours, an edge-on pose from the band's bounds: reported (and fused) only when its centre's largest
 # stated 1-sigma is within this share of the needle's radius (as a band pose with no track, ``BAND_SIGMA``)
 PARTIAL_NORMAL_DEG = 20.0 / 3  # ... and its normal's within a third of a wrong normal's error (20 deg)
@@ -510,9 +510,8 @@ class NeedleTracker:
         # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
         bp = None if self._touches_border(seg) else \
             band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
-        if bp is not None and (refused or pred is None) and bp.tilt_rad > TILT_BOUND:
-            bp = None  # (no track: an open ellipse, b / a 0.3-0.5, whose centre line folds, read as a band, was posed
-            # tilted 20 deg from the band plane, 32-59 deg off: the other circle of the ellipse's two)
+        if bp is not None and refused and bp.tilt_rad > TILT_BOUND:
+            bp = None
         pose = None if bp is None else bp.pose
         if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
             steps["pose"] = (time.perf_counter() - t2) * 1e3

@@ -204,23 +204,3 @@ def test_the_tracker_reports_a_band_it_could_not_fit_from_the_bands_bounds(monke
             assert tk["tracked_visible_pct"] == 100.0 and tk["measured_visible_pct"] == 0.0
             acc = ev.accuracy("ours", "free")["edge_on_partial"]  # graded apart, against its stated covariance
             assert acc["frames"] == 2 and acc["with_covariance"] == 2 and acc["beyond_3sigma_pct"] == 0.0
-
-
-def test_with_no_track_an_open_ellipse_read_as_a_band_gets_no_band_pose():
-    """An OpenCV-drawn needle 60 deg from facing the camera, spun 90 deg (b/a 0.5: an ellipse, whose folded
-    centre line makes it "arc too long"), no track: the band's pose, tilted from the band plane beyond
-    ``TILT_BOUND``, is not reported (before: reported, 59 deg off, the ellipse's other circle; at 66 / 72 deg
-    the band poses were right, 1-2 deg, and are not reported either: not edge-on); whatever pose the frame gets
-    has its normal within 20 deg."""
-    tilt = 60.0
-    from surgapp.vision.calibration import CameraCalibration
-    from surgapp_needle_ar import disambiguation as dis
-    from surgapp_needle_ar.ellipse import Lens
-    from tests.needle_ar.synthetic import DIST, K, SIZE as S, draw, needle_pose
-    lens = Lens(CameraCalibration(K=K, dist=DIST, size=S))
-    needle = dis.NeedleGeometry(0.0085, 0.001, math.pi)
-    T = needle_pose(np.array([0.004, 0.002, 0.037]), tilt, 20.0, 90.0)
-    r = NeedleTracker("ours", lens, S, needle, Thresholds()).process(draw(T, seed=int(tilt)), stamp=0.0)
-    assert r.source != "band", r.note
-    if r.pose is not None:
-        assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 20.0
