@@ -161,6 +161,8 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
     h, w = bgr.shape[:2]
     window = (0, 0, w, h) if window is None else clip_window(window, (w, h))
     x0, y0, x1, y1 = window
+    if x1 <= x0 or y1 <= y0:  # a window off the image (clipped to nothing): nothing in it, an empty mask
+        return Segmentation(window, np.zeros((0, 2)), 0, 0, np.zeros((max(y1 - y0, 0), max(x1 - x0, 0)), np.uint8))
     full = green_mask(bgr[y0:y1, x0:x1], th, scratch)
     # the components are labelled inside the green pixels' bounding box only (a needle is a small part of a
     # frame; labelling and listing the whole window cost ~6 ms of an 800x600 frame)

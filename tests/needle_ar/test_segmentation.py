@@ -41,3 +41,14 @@ def test_small_components_dropped_and_window():
 def test_thresholds_out_of_range(kw):
     with pytest.raises(ConfigError):
         Thresholds(**kw).check()
+
+
+@pytest.mark.parametrize("window", [(700, 10, 640, 100), (10, 10, 10, 10), (900, 700, 1000, 800)])
+def test_an_empty_window_finds_nothing(window):
+    """A window the image clips to nothing (off the frame, or of zero size) is an empty segmentation, not a crash
+    inside OpenCV: a green frame, so anything found would have come from outside the window."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:, :, 1] = 200
+    seg = segment(img, Thresholds(), window)
+    assert not seg.found and seg.pixels.shape == (0, 2) and seg.mask.size == 0
+    assert seg.window[2] >= seg.window[0] and seg.window[3] >= seg.window[1]
