@@ -74,8 +74,6 @@ BAND_TRACK = 0.5  # ours, a band pose with a track: reported only when its centr
 BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its centre's largest stated 1-sigma is
 # within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
-THIN_RATIO = 2 * MIN_AXIS_RATIO  # ours: a whole arc thinner than this (b/a: the plane within ~17 deg of edge-on) whose
-# closed form the fresh track does not vouch for is posed on its edges with the learned wire width fixed
 WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a track: "" the band's own pose (as
 # before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
@@ -263,7 +261,7 @@ class NeedleTracker:
                 note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
                 ("no track" if pred is None else "stale track")
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
-        assignment, image, leans = None, None, False  # leans: a thin whole arc's pose fitted from the prediction
+        assignment, image = None, None
         if poses is not None and not cut:
             if edge_costs is not None:
                 image = edge_costs
@@ -297,28 +295,7 @@ class NeedleTracker:
             if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
                 rms_j = border_rms[j]
                 self._edge_rms = rms_j if math.isfinite(rms_j) else None
-            on_edges = edge_costs is None and self._whole_on_edges(fit, count=update)  # (a thin arc counts too)
-            if edge_costs is None and assignment is not None and fit.ellipse.b < THIN_RATIO * fit.ellipse.a and \
-                    not self._agree(choice.pose, pred.pose):
-                # a thin whole arc whose closed form the fresh track does not vouch for: the centre line's bins where
-                # the band folds (its ends, the gripper's gap) lie 2-5 px off the wire's axis and the closed form's
-                # depth follows them (needle-sim seed 23: 4-8 mm off at b/a 0.15-0.28, refined with the width free
-                # 1.5-6 mm at the right poses' edge RMS).  Refined on the edges with the learned width fixed (as a cut
-                # arc, no prior), from the closed form and from the prediction; when the two land on different
-                # circles (two minima of the edges) the one fitting the edges better is kept, from the prediction
-                # reported as leaning on it (seed 23: 0.2-1.6 mm; a tie keeps the closed form's).  "Vouches": within the
-                # agreement two border readings of one needle must show (``_agree``, 3 mm / 10 deg); seed 23's biased
-                # closed forms lay 4-8 mm from a track 0.1-1 mm off.  Cost: two 3-round edge fits, on such frames only
-                # (none of the bench's 40 frames; 9 of seed 23's 300 free-motion frames)
-                pose = self._on_edges(choice.pose, fit, seg, fixed_width=True)
-                rms, start = self._edge_rms, dataclasses.replace(pred.pose, radius=self.needle.radius)
-                alt = self._on_edges(start, fit, seg, fixed_width=True)
-                if self._edge_rms is not None and (rms is None or self._edge_rms < rms) and not self._agree(alt, pose):
-                    pose, leans = alt, True
-                else:
-                    self._edge_rms = rms
-                poses = tuple(pose if k == j else p for k, p in enumerate(poses))
-            elif on_edges:
+            if edge_costs is None and self._whole_on_edges(fit, count=update):
                 # a whole arc: its closed form refined on the wire's two edges, width free
                 pose = self._on_edges(choice.pose, fit, seg, learn=update)
                 poses = tuple(pose if k == j else p for k, p in enumerate(poses))
@@ -390,8 +367,7 @@ class NeedleTracker:
         # a border arc the image decided (on its edges, confirmed over ``CONFIRM_FRAMES``) is not gated by a stale
         # prediction: the needle re-entering after ``STALE_S`` out of view is where it is seen, not where it left
         near = pred is None or restart or (stale and edge_costs is not None) or \
-            pred.cost(pose, 1.0 if image is not None else LATERAL) < \
-            (GATE if image is not None and not leans else PREDICTED_GATE)
+            pred.cost(pose, 1.0 if image is not None else LATERAL) < (GATE if image is not None else PREDICTED_GATE)
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
@@ -401,16 +377,15 @@ class NeedleTracker:
                                          refused=note, refused_choice=choice)
             return self._reject(stamp, update, poses, choice, fit, seg, win, t0, steps, note)
         self._rejects = 0
-        if image is None or leans:
+        if image is None:
             hyp.hold(pose, stamp)
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
         state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps,
-                            "thin arc, fitted from the track" if leans else note,
-                            predicted=image is None or by_track or leans)
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
+                            predicted=image is None or by_track)
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
@@ -709,14 +684,13 @@ class NeedleTracker:
             self._wholes <= EDGE_LEARN or self._wholes % EDGE_EVERY == 0
 
     def _on_edges(self, pose: CirclePose, fit: ArcFit, seg: Segmentation, prior=None, lateral: float = 1.0,
-                  learn: bool = True, fixed_width: bool = False) -> CirclePose:
+                  learn: bool = True) -> CirclePose:
         """Ours: ``pose`` refined on the wire's two outline edges (``edges.edge_pose``): a whole arc's with the
         width free (its ellipse fixes the depth; the width it shows is learned), a cut arc's with the track's
         ``prior`` and that learned width (there the width is what fixes the depth the short arc leaves open);
         ``pose`` itself when too few edges are found.  ``learn``: a whole arc's width is learned (not a timing
-        run's, which would count the frame twice).  ``fixed_width``: a whole arc refined with the learned width and
-        no prior (a thin one's: ``THIN_RATIO``)."""
-        whole = prior is None and not fixed_width
+        run's, which would count the frame twice)."""
+        whole = prior is None
         ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
                        rounds=EDGE_ROUNDS_WHOLE if whole else EDGE_ROUNDS_CUT)
