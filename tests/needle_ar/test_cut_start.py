@@ -30,8 +30,9 @@ def _cut_arcs(arc_deg, tilt, spin, z, frames=8):
 
 def test_a_cut_arc_with_no_track_whose_circles_both_fit_is_posed_once_its_costs_decide():
     """100 and 120 deg of the arc at 45 / 58 mm, whose two circles' edge fits tie frame after frame (no pose at all
-    before): measured poses after a few frames, the normal within 6 deg (the centre within 10 % of the distance:
-    OpenCV's antialiased wire is 3-7 % wider than the 1 mm the width is fixed at, which becomes depth)."""
+    before): measured poses after a few frames, the normal within 6 deg, the centre within 1 mm across the line of
+    sight and along it nearer by at most 10 % of the distance (OpenCV's antialiased wire is 3-7 % wider than the 1 mm
+    the width is fixed at, so the pose comes nearer: 2.0-4.6 mm here; never farther)."""
     for arc, tilt, z in ((100.0, 40.0, 0.045), (120.0, 60.0, 0.058)):
         out = _cut_arcs(arc, tilt, 270.0, z)
         posed = [(r, T) for r, T in out if r.pose is not None]
@@ -39,7 +40,10 @@ def test_a_cut_arc_with_no_track_whose_circles_both_fit_is_posed_once_its_costs_
         assert not posed[0][0].predicted and "on its edges" in posed[0][0].note, posed[0][0].note
         for r, T in posed:
             assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 6.0, r.note
-            assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.1 * T[2, 3], r.note
+            d = r.pose.center - T[:3, 3]
+            ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+            assert np.linalg.norm(d - (d @ ray) * ray) < 0.001, r.note
+            assert -0.1 * T[2, 3] < d @ ray < 0.0, r.note
 
 
 def test_a_cut_arc_shorter_than_half_the_needle_stays_unposed():
