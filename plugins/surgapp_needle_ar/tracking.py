@@ -263,8 +263,8 @@ class NeedleTracker:
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
         assignment, image = None, None
         if poses is not None and not cut:
-            if edge_costs is not None:
-                image = edge_costs
+            if edge_costs is not None:  # the branch a track picked is no evidence of the image's: no image costs
+                image = np.zeros(2) if by_track else edge_costs
             else:
                 extra = self._extra_points(fit, seg)
                 image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
@@ -281,12 +281,12 @@ class NeedleTracker:
                 pred = hyp.tracks[h].predict(stamp)
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
-            if edge_costs is not None and j != 0 and update and not self._agree(poses[0], poses[1]):
-                # a border arc decided (by the image, or its branch by the needle's track) whose other circle (not
-                # the same one: both may refine to it) the continuity takes: the two disagree, and neither is a
-                # measurement to report (needle-sim seed 13:
+            if edge_costs is not None and not by_track and j != 0 and update and \
+                    not self._agree(poses[0], poses[1]):
+                # a border arc the image decided whose other circle (not the same one: both may refine to it) the
+                # continuity takes: the two disagree, and neither is a measurement to report (needle-sim seed 13:
                 # such poses 2-3 mm / 28-37 deg off, fed to the track); after ``REINIT_AFTER`` such frames the
-                # decided circle restarts the tracks
+                # decided circle restarts the tracks (not a branch a track picked: the image did not decide it)
                 if self._rejects < REINIT_AFTER:
                     return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps,
                                         f"{note}, the track takes the other circle")
