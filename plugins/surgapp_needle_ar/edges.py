@@ -40,6 +40,7 @@ _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), r
 _FD_STEP_WIDTH = np.append(FD_STEP, 1e-5)  # ... the finite-difference steps with the log of the tube radius's scale
 _GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
+MIN_EDGE_STEP = 6.0  # an edge's greenness derivative must reach this (grey levels per px)
 MAX_EDGE_RMS_PX = 1.0  # an edge fit whose edge points lie farther off (RMS) is not taken (right fits: 0.2-0.6)
 MAX_CENTRE_LINE_RISE_PX = 0.5  # ... nor one that moves the seen centre line's RMS up by more than this
 
@@ -117,7 +118,7 @@ def outline(centers: np.ndarray, normals: np.ndarray, radius: float, rho, angles
 
 
 def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
-                  search_px: float = 4.0, min_step: float = 6.0) -> np.ndarray:
+                  search_px: float = 4.0, min_step: float = MIN_EDGE_STEP) -> np.ndarray:
     """The wire's edges seen near the pose's predicted outline at ``angles``: for each angle and side, the
     sub-pixel extremum of the greenness profile's derivative within ``search_px`` of the prediction along its
     normal (leaving the wire on the outward side, entering it on the other).  Returns distorted px (2, N, 2)
@@ -181,20 +182,29 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     d[:n] *= -1.0 / SAMPLE_PX
     d[n:] *= 1.0 / SAMPLE_PX
     d[np.isnan(d)] = -np.inf  # (a difference of finite samples is finite)
-    j = d.argmax(axis=1)  # (the array methods: np.argmax's, np.nonzero's, np.sort's own work without their wrappers)
-    last = d.shape[1] - 1
-    ok = (j > 0) & (j < last)
-    jj = np.minimum(np.maximum(j, 1), last - 1)
-    flat = np.arange(0, 2 * n * d.shape[1], d.shape[1]) + jj  # each row's peak in the flat array (``take`` costs a
-    y0, y1, y2 = d.take(flat - 1), d.take(flat), d.take(flat + 1)  # third of the (rows, jj) fancy index)
-    ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
-    with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
-        den = y0 - 2 * y1 + y2
-        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
+    jj, off, ok = derivative_peaks(d, min_step)
     t_edge = ts[0] + (jj + 0.5 + np.minimum(np.maximum(off, -0.5), 0.5)) * SAMPLE_PX
     out = q + t_edge[:, None] * mm
     out[~ok] = np.nan
     return out.reshape(2, n, 2), mp
+
+
+def derivative_peaks(d: np.ndarray, min_step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each row's maximum of a profile derivative ``d`` (R, T) (-inf where a sample is missing): its index kept
+    one sample off the row's ends (R,), the parabola's sub-sample offset through it and its two neighbours (not
+    clipped; meaningless where not ``ok``), and whether it is an edge (not at the row's end, both neighbours
+    present, at least ``min_step``).  Shared by the edge measurement and ``arc_fit``'s wire profile."""
+    j = d.argmax(axis=1)  # (the array methods: np.argmax's, np.nonzero's, np.sort's own work without their wrappers)
+    last = d.shape[1] - 1
+    ok = (j > 0) & (j < last)
+    jj = np.minimum(np.maximum(j, 1), last - 1)
+    flat = np.arange(0, d.shape[0] * d.shape[1], d.shape[1]) + jj  # each row's peak in the flat array (``take``
+    y0, y1, y2 = d.take(flat - 1), d.take(flat), d.take(flat + 1)  # costs a third of the (rows, jj) fancy index)
+    ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
+    with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
+        den = y0 - 2 * y1 + y2
+        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
+    return jj, off, ok
 
 
 def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, *,
@@ -215,7 +225,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
     cur, rho_fit = pose, rho
     for k in range(rounds):
         at = cur
-        edges, m = _measure(green, lens, cur, rho_fit, angles, ref, max(search_px / 2 ** k, 2.0), 6.0)
+        edges, m = _measure(green, lens, cur, rho_fit, angles, ref, max(search_px / 2 ** k, 2.0), MIN_EDGE_STEP)
         ok = np.isfinite(edges[..., 0])
         measured = int(ok.sum())
         if measured < 10:
