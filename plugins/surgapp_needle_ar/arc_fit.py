@@ -18,8 +18,15 @@ makes the arc well posed up to the two-fold reading of a circle seen obliquely:
   converged circles, merged when they agree, are the arc's readings, ordered by their edge RMS.
 
 Whether the image decides it (one reading clearly better than every other, or the only one) or a track must
-pick the branch is the caller's (``tracking._border_poses``).  Written by hand: no library fits a circle of known
-radius to a perspective arc and a tube's width profile.
+pick the branch is the caller's (``tracking._border_poses``).
+
+Cost (thread CPU, needle-sim seed 3's replay, load 1-5): the wire profile and plane family ~3 ms, each edge fit
+~3 ms (3 rounds; 2 ms in 2).  Bounded by refining at most ``STARTS`` (3) starts in score order, stopping once the
+caller's rule decides, and, while a border stretch continues, by starting from the last frame's readings (in
+``PREVIOUS_ROUNDS``): a reading call median 13 ms, max 19 ms (it was 25 / 39 ms with 6 starts of 3 rounds); a
+frame cut by the border median 15 ms, max 22 ms (27 / 60 ms): still up to ~2/3 of a 30 fps frame.
+
+Written by hand: no library fits a circle of known radius to a perspective arc and a tube's width profile.
 """
 
 from __future__ import annotations
@@ -41,9 +48,10 @@ MIN_STEP = 6.0  # an edge's greenness derivative must reach this (grey levels pe
 WIDTH_SIGMA = 0.08  # the wire's measured width against a plane's prediction: its log ratio's 1-sigma (blur, the
 # mask's threshold; the edges of a whole arc fit within 3-5 % of its learned width)
 CENTRE_SIGMA_PX = 0.5  # the axis points' distances to a plane's circle image: their 1-sigma
-STARTS = 6  # distinct minima of the plane family refined on the edges
+STARTS = 3  # distinct minima of the plane family refined on the edges (in score order: 6 cost 2x for the same shares)
 DISTINCT = math.radians(8.0)  # ... at least this far apart in normal
 SAME_MM, SAME_DEG = 1.5, 5.0  # two refined readings closer than this are one
+PREVIOUS_ROUNDS = 2  # the last frame's readings are refined in this many rounds (they start a few px off)
 
 
 @dataclass(frozen=True)
@@ -58,7 +66,7 @@ class WireProfile:
 @dataclass(frozen=True)
 class ArcReading:
     """One reading of the arc: the circle refined on the wire's edges, its edge RMS (px) and the plane family's
-    score of its start (lower is better)."""
+    score of its start (lower is better; nan: started from the last frame's reading)."""
 
     pose: CirclePose
     rms_px: float
@@ -81,7 +89,8 @@ def wire_profile(green: EdgeImage, lens, fit, mask_width_px: float) -> WireProfi
     t = np.gradient(p, axis=0)
     t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
     n = np.column_stack([-t[:, 1], t[:, 0]])
-    half = PROFILE_PX * max(float(mask_width_px), 3.0)
+    w = float(mask_width_px)
+    half = PROFILE_PX * (max(w, 3.0) if math.isfinite(w) else 3.0)  # (nan: no widths measured)
     ts = np.arange(-half, half + 1e-9, 0.5)
     samples = p[:, None, :] + ts[None, :, None] * n[:, None, :]  # (M, T, 2) undistorted px
     raw = lens.distort_px(samples.reshape(-1, 2)).reshape(len(p), len(ts), 2)
@@ -159,15 +168,36 @@ def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
     return centres, -N, score
 
 
-def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: float) -> list[ArcReading]:
+def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: float, *,
+             previous: tuple[CirclePose, ...] = (), decides=None) -> list[ArcReading]:
     """The arc's readings from the image alone, best edge RMS first (empty when the wire is not measured): the
-    plane family's ``STARTS`` best distinct minima refined on the wire's two edges (tube radius ``rho`` fixed),
-    readings within ``SAME_MM`` / ``SAME_DEG`` merged (the better kept)."""
+    plane family's ``STARTS`` best distinct minima (in score order) refined on the wire's two edges (tube radius
+    ``rho`` fixed), readings within ``SAME_MM`` / ``SAME_DEG`` merged (the better kept).
+
+    Bounded (the cost above): ``previous`` (the last frame's readings, while a border stretch continues) are
+    refined first, in ``PREVIOUS_ROUNDS`` rounds, and when ``decides`` (the caller's rule, called on the readings
+    so far) holds for two or more of them the family is not searched; the family's starts stop as soon as
+    ``decides`` holds for two or more readings."""
+    out: list[ArcReading] = []
+
+    def add(ef, score: float) -> bool:
+        if ef is not None:
+            new = ArcReading(ef.pose, float(ef.rms_px), score)
+            same = [k for k, o in enumerate(out) if _same(o.pose, new.pose)]
+            if not same:
+                out.append(new)
+            elif new.rms_px < out[same[0]].rms_px:
+                out[same[0]] = new
+            out.sort(key=lambda o: o.rms_px)
+        return decides is not None and len(out) >= 2 and bool(decides(out))
+
+    for p in previous:
+        if add(edge_pose(green, fit, p, lens, needle, rho=rho, rounds=PREVIOUS_ROUNDS), math.nan):
+            return out
     profile = wire_profile(green, lens, fit, mask_width_px)
     if profile is None:
-        return []
+        return out
     centres, normals, score = plane_family(profile, lens.K, needle.radius, rho)
-    out: list[ArcReading] = []
     starts: list[int] = []
     for g in np.argsort(score):
         if not np.isfinite(score[g]) or len(starts) >= STARTS:
@@ -176,15 +206,9 @@ def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: flo
             starts.append(int(g))
     for g in starts:
         ef = edge_pose(green, fit, CirclePose(centres[g], normals[g], needle.radius), lens, needle, rho=rho)
-        if ef is None:
-            continue
-        new = ArcReading(ef.pose, float(ef.rms_px), float(score[g]))
-        same = [k for k, o in enumerate(out) if _same(o.pose, new.pose)]
-        if not same:
-            out.append(new)
-        elif new.rms_px < out[same[0]].rms_px:
-            out[same[0]] = new
-    return sorted(out, key=lambda o: o.rms_px)
+        if add(ef, float(score[g])):
+            break
+    return out
 
 
 def _same(p: CirclePose, q: CirclePose) -> bool:

@@ -145,6 +145,8 @@ class NeedleTracker:
                                      margin=PAIR_MARGIN)  # ours: both readings of undecided cut arcs (no track)
         self._confirm: list[tuple[float, CirclePose, bool]] = []  # ours: border-cut poses agreeing so far (no
         # track, or a stale one), each with whether the image decided it
+        self._read: tuple[float, tuple[CirclePose, ...]] | None = None  # ours: the last border arc read from the
+        # image alone (``arc_fit.readings``): its stamp and fitting readings' poses (the next frame's starts)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
         self._edge_on = False  # ours: this frame's plane is nearly edge-on (UNMEASURED: posed by ``edge_on`` or not)
         self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
@@ -160,6 +162,7 @@ class NeedleTracker:
         self._last = None
         self._rejects = 0
         self._confirm = []
+        self._read = None
         self._pairs.reset()
         self._wholes = 0
         self._band = None
@@ -224,7 +227,6 @@ class NeedleTracker:
         hyp = self.hypotheses
         pred = hyp.predict(stamp)
         self._edge_rms = None  # set when the pose is refined on the wire's edges
-        self._readings = []  # set when a border arc was read from the image alone (``arc_fit.readings``)
         try:
             fit = fit_centre_line(self.lens, seg.pixels)
             t2 = time.perf_counter()
@@ -562,7 +564,13 @@ class NeedleTracker:
         undecided frames between them are skipped), at least two of them decided by the image, so that one
         misfit starts no track."""
         green = self._edge_image(seg)
-        fits = [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value) for p in poses]
+        # while a border stretch continues (the last frame's arc read from the image alone) its readings start
+        # this frame's fits (``arc_fit``'s bound); with a track the closed forms (5-130 mm off on such arcs) are
+        # then not refined (while confirming they are: their fits decide a re-entering arc where readings tie)
+        previous = self._read[1] if read and self._read is not None and \
+            0 < stamp - self._read[0] <= 1.5 / self.fps else ()
+        fits = [None, None] if previous and not confirm else \
+            [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value) for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
         j = int(np.argmin(rms))
         if fits[1 - j] is None:  # the other circle's edges were not found: only a tight fit decides alone
@@ -584,10 +592,11 @@ class NeedleTracker:
             return (fits[k].pose, fits[1 - k].pose), np.array([0.0, BORDER_COST]), \
                 (float(rms[k]), float(rms[1 - k])), False
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
-            rd = self._readings = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
-                                                   median(fit.widths) if len(fit.widths) else math.nan)
-            decided = bool(rd) and (rd[0].rms_px <= BORDER_ALONE_PX if len(rd) == 1 else
-                                    rd[0].rms_px <= BORDER_RMS_PX and rd[0].rms_px <= BORDER_RATIO * rd[1].rms_px)
+            rd = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
+                                  median(fit.widths) if len(fit.widths) else math.nan,
+                                  previous=previous, decides=self._read_decided)
+            self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
+            decided = bool(rd) and (rd[0].rms_px <= BORDER_ALONE_PX if len(rd) == 1 else self._read_decided(rd))
             k = 0 if decided else self._branch([r.pose for r in rd if r.rms_px <= BORDER_RMS_PX], stamp,
                                                None if confirm else pred)
             if k is None:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
@@ -613,6 +622,12 @@ class NeedleTracker:
         self._confirm.append((stamp, best, not by_track))
         enough = len(self._confirm) >= CONFIRM_FRAMES and sum(c[2] for c in self._confirm) >= 2
         return (pair, costs, pair_rms, by_track) if enough else None
+
+    @staticmethod
+    def _read_decided(rd: list) -> bool:
+        """Two or more readings of a border arc (best edge RMS first) decide: the best fits within
+        ``BORDER_RMS_PX`` and clearly better than the next (``BORDER_RATIO``)."""
+        return rd[0].rms_px <= BORDER_RMS_PX and rd[0].rms_px <= BORDER_RATIO * rd[1].rms_px
 
     def _pair_decision(self, fit: ArcFit, seg: Segmentation, fits: list, rms: np.ndarray, stamp: float) -> int | None:
         """Ours, a cut arc with no track whose two circles' edge fits (``fits``, their edge ``rms``) both fit
