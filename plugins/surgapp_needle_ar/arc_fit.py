@@ -24,7 +24,8 @@ Cost (thread CPU, needle-sim seed 3's replay, load 1-5): the wire profile and pl
 ~3 ms (3 rounds; 2 ms in 2).  Bounded by refining at most ``STARTS`` (3) starts in score order, stopping once the
 caller's rule decides, and, while a border stretch continues, by starting from the last frame's readings (in
 ``PREVIOUS_ROUNDS``): a reading call median 13 ms, max 19 ms (it was 25 / 39 ms with 6 starts of 3 rounds); a
-frame cut by the border median 15 ms, max 22 ms (27 / 60 ms): still up to ~2/3 of a 30 fps frame.
+frame cut by the border median 15 ms, max 22 ms (27 / 60 ms; 16 / 26 ms with a lone reading's mirror fitted too,
+``tracking._border_poses``): still up to ~3/4 of a 30 fps frame.
 
 Written by hand: no library fits a circle of known radius to a perspective arc and a tube's width profile.
 """
@@ -183,11 +184,11 @@ def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: flo
     def add(ef, score: float) -> bool:
         if ef is not None:
             new = ArcReading(ef.pose, float(ef.rms_px), score)
-            same = [k for k, o in enumerate(out) if _same(o.pose, new.pose)]
-            if not same:
+            dup = [k for k, o in enumerate(out) if same(o.pose, new.pose)]
+            if not dup:
                 out.append(new)
-            elif new.rms_px < out[same[0]].rms_px:
-                out[same[0]] = new
+            elif new.rms_px < out[dup[0]].rms_px:
+                out[dup[0]] = new
             out.sort(key=lambda o: o.rms_px)
         return decides is not None and len(out) >= 2 and bool(decides(out))
 
@@ -211,6 +212,7 @@ def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: flo
     return out
 
 
-def _same(p: CirclePose, q: CirclePose) -> bool:
+def same(p: CirclePose, q: CirclePose) -> bool:
+    """Two readings are one (within ``SAME_MM`` / ``SAME_DEG``)."""
     return np.linalg.norm(p.center - q.center) <= SAME_MM / 1e3 and \
         math.degrees(normal_angle(p.normal, q.normal)) <= SAME_DEG

@@ -596,7 +596,14 @@ class NeedleTracker:
                                   median(fit.widths) if len(fit.widths) else math.nan,
                                   previous=previous, decides=self._read_decided)
             self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
-            decided = bool(rd) and (rd[0].rms_px <= BORDER_ALONE_PX if len(rd) == 1 else self._read_decided(rd))
+            alone = len(rd) == 1 and rd[0].rms_px <= BORDER_ALONE_PX
+            if alone:  # one reading: the other starts did not converge, which does not rule its mirror out (a
+                # 4 mm / 22 deg misfit fitted at 0.21 px): the mirror's own edge fit must be worse by BORDER_RATIO
+                m = edge_pose(green, fit, self._mirror(rd[0].pose), self.lens, self.needle, rho=self.wire_width.value)
+                alone = m is not None and arc_fit.same(m.pose, rd[0].pose)  # both on one circle: no ambiguity
+                if m is not None and not alone:
+                    rd = sorted(rd + [arc_fit.ArcReading(m.pose, float(m.rms_px), math.nan)], key=lambda r: r.rms_px)
+            decided = alone or (len(rd) >= 2 and self._read_decided(rd))
             k = 0 if decided else self._branch([r.pose for r in rd if r.rms_px <= BORDER_RMS_PX], stamp,
                                                None if confirm else pred)
             if k is None:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
