@@ -51,7 +51,8 @@ def test_a_needle_re_entering_after_its_track_went_stale_is_posed_where_it_is_se
     5 cm away as a ~100 deg arc: its stale prediction neither poses it nor gates it.  Once three frames agree
     (two of them decided by the image) the re-entering arc is measured, and the frames after it whose readings
     the image leaves undecided are posed on the branch the new track picks, reported as leaning on the track
-    (note "branch from the track"); every pose within 3 mm / 8 deg of the truth (the OpenCV-drawn wire's width
+    (note "branch from the track") and fed to the tracks without image evidence (the hypotheses' evidence gap
+    only decays there; it grew by ``BORDER_COST`` a frame before review14 #1); every pose within 3 mm / 8 deg of the truth (the OpenCV-drawn wire's width
     through the lens is the mean of two directions' magnification, a few per cent off the tube's at the
     border: the poses' depth errors, 2-2.6 mm here, against 0.6-0.8 mm for the same arc drawn nearer the
     centre)."""
@@ -60,11 +61,13 @@ def test_a_needle_re_entering_after_its_track_went_stale_is_posed_where_it_is_se
     frames = [(0.0, 0.0, 0.039)] * 6 + [(0.2, 0.0, 0.039)] * 21 + [(c[0], c[1] - 0.0001 * k, c[2]) for k in range(8)]
     assert 21 / fps > STALE_S
     tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=fps)
-    out = []
+    out, gaps = [], []  # gaps: the hypotheses' evidence gap before and after each frame
     for k, centre in enumerate(frames):
         T = needle_pose(np.array(centre), tilt, axis, spin)
         image = draw(T, seed=k, ss=1 if centre[0] > 0.1 else 4)  # (out of view: the background alone)
+        before = abs(float(np.diff(tracker.hypotheses.evidence)[0]))
         out.append((tracker.process(image, stamp=k / fps), T))
+        gaps.append((before, abs(float(np.diff(tracker.hypotheses.evidence)[0]))))
     assert all(r.pose is not None for r, _ in out[1:6])  # the track
     assert all(r.note == "no green" for r, _ in out[6:27])
     reentry = out[27:]
@@ -76,3 +79,8 @@ def test_a_needle_re_entering_after_its_track_went_stale_is_posed_where_it_is_se
         assert mm < 3.0 and deg < 8.0, (r.note, mm, deg)
         assert r.predicted == ("branch from the track" in r.note), r.note
     assert not posed[0][0].predicted, notes  # the first pose after the re-entry is the image's
+    # a branch the track picked is no image evidence: the gap between the hypotheses only decays (memory)
+    memory = tracker.hypotheses.memory
+    branch = [g for (r, _), g in zip(reentry, gaps[27:]) if "branch from the track" in r.note]
+    assert branch, notes
+    assert all(after <= memory * before + 1e-9 for before, after in branch), branch
