@@ -258,7 +258,8 @@ class NeedleTracker:
                 fit.span_rad < MIN_SHORT_SPAN:
             # too little of the arc for a well-conditioned ellipse and no track to lean on (a stale one does not
             # pose an arc cut by the border: the needle re-entering the view is not where it left it, 8-54 mm off
-            # after 0.7-1.4 s): no pose
+            # after 0.7-1.4 s; an arc the tissue cuts it still poses: suturing's needle stays where it was held, and
+            # the same rule for every cut arc cost needle-sim seed 3's suturing 40 points in session 13): no pose
             note = "no ellipse" if fit is None else "arc < 35 deg" if fit.span_rad < MIN_SHORT_SPAN else \
                 note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
                 ("no track" if pred is None else "stale track")
