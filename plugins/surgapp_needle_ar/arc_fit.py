@@ -40,12 +40,12 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, normal_angle
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap
-from surgapp_needle_ar.edges import EdgeImage, edge_pose
+from surgapp_needle_ar.edges import MIN_EDGE_STEP, EdgeImage, derivative_peaks, edge_pose
 
 MAX_TILT = math.radians(84.0)  # plane normals searched: within this of the line of sight (b/a >= 0.1)
 NORMALS = 900  # ... this many (a Fibonacci spiral: ~2.4 deg apart)
 PROFILE_PX = 1.2  # the wire profile is searched to this multiple of the mask's median width each side of the axis
-MIN_STEP = 6.0  # an edge's greenness derivative must reach this (grey levels per px), as ``edges``' edges must
+MIN_STEP = MIN_EDGE_STEP  # an edge's greenness derivative must reach this (grey levels per px), as in ``edges``
 WIDTH_SIGMA = 0.08  # the wire's measured width against a plane's prediction: its log ratio's 1-sigma (blur, the
 # mask's threshold; the edges of a whole arc fit within 3-5 % of its learned width)
 CENTRE_SIGMA_PX = 0.5  # the axis points' distances to a plane's circle image: their 1-sigma
@@ -111,15 +111,7 @@ def wire_profile(green: EdgeImage, lens, fit, mask_width_px: float) -> WireProfi
 def _peak(d: np.ndarray, ts: np.ndarray) -> np.ndarray:
     """Per row, the sub-pixel position (in ``ts``) of the derivative's maximum; nan where it is at the row's end,
     below ``MIN_STEP`` or next to a missing sample."""
-    dd = np.where(np.isnan(d), -np.inf, d)
-    j = np.argmax(dd, axis=1)
-    rows = np.arange(len(d))
-    jj = np.clip(j, 1, d.shape[1] - 2)
-    y0, y1, y2 = dd[rows, jj - 1], dd[rows, jj], dd[rows, jj + 1]
-    ok = (j > 0) & (j < d.shape[1] - 1) & (y1 >= MIN_STEP) & np.isfinite(y0) & np.isfinite(y2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        den = y0 - 2 * y1 + y2
-        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
+    jj, off, ok = derivative_peaks(np.where(np.isnan(d), -np.inf, d), MIN_STEP)  # (``edges``' peak)
     out = ts[jj] + np.clip(off, -0.5, 0.5) * (ts[1] - ts[0])
     return np.where(ok, out, np.nan)
 
