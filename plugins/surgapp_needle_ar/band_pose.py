@@ -58,8 +58,8 @@ DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: t
 # depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
 MAX_SCORE = 0.35  # a best score above this (share of the mask unexplained) is no edge-on needle: no pose
 MAX_RATIO = 0.35  # the band's thickness over its length (the rays' 2nd and 3rd singular values) above: not a band
-WIDTH_SCALE = (0.67, 1.5)  # the seen wire width over the one its depth predicts lies within this (tracking's
-# WIDTH_SCALE: right poses 0.75-1.25 in needle-sim, set on whole arcs there)
+WIDTH_SCALE = (0.67, 1.5)  # the seen wire width over the one its depth predicts lies within this (right poses
+# 0.75-1.25 in needle-sim, set on whole arcs there; the tracker's wire-width check uses the same bounds)
 HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellipse's axis ratio b / a is at most
 # this many times its points' singular-value ratio (the half cut across the minor axis: var along a^2 (1/2 -
 # 4/pi^2), across b^2 / 2; a wire's width only

@@ -16,8 +16,8 @@ from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, n
 from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
-from surgapp_needle_ar.band_pose import (TILT_BOUND, BandPose, band_bounds, band_cost, band_pose, explains, fused,
-                                         prediction_cost)
+from surgapp_needle_ar.band_pose import (TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost, band_pose,
+                                         explains, fused, prediction_cost)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -74,7 +74,6 @@ BAND_TRACK = 0.5  # ours, a band pose with a track: reported only when its centr
 BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its centre's largest stated 1-sigma is
 # within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
-WIDTH_SCALE = (0.67, 1.5)  # ours: the seen wire width over the pose's predicted one (right poses: 0.75-1.25)
 EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a track: "" the band's own pose (as
 # before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
 # same reported but not fed.  Off: on needle-sim (session 14, at 7649ec9) such poses broke their own 3-sigma
