@@ -271,7 +271,7 @@ class NeedleTracker:
                 extra = self._extra_points(fit, seg)
                 image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
                                   for p in poses])
-            assignment = hyp.assign(poses, stamp)
+            assignment = hyp.assign(poses, stamp, cap=GATE)  # beyond the gate a candidate is no track's reading
             if assignment is not None and pred is not None and pred.age_s > STALE_S:
                 assignment = None  # the tracks are too old to decide the ambiguity: start again from the image
             if assignment is None:
