@@ -6,7 +6,9 @@ One thread (``cv2.setNumThreads(1)``), 800 x 600 frames rendered by the needle-s
 endoscope, the needle over the organ), every 4th frame of the free-motion sequence.  Per method: the median
 time per frame with the search window (tracking state carried frame to frame) and on the full frame (no
 window), wall clock, the thread's CPU time (what a loaded machine still measures) and each frame's best wall
-time over the repeats (the median of those: near the quiet machine's figure when others load it).  Anchor,
+time over the repeats (the median of those: near the quiet machine's figure when others load it); and each
+windowed frame's least thread CPU over the repeats (the frames the median falls between, p90, the dearest frame:
+a live view's stall; every frame's in the JSON).  Anchor,
 in the same run: what a user writes first with OpenCV alone on the full frame (HSV ``inRange``,
 ``connectedComponentsWithStats``, ``fitEllipseDirect`` on every green pixel).  The navigation aid:
 ``vtkCutter`` plane cut + the ``vtkOBBTree`` visibility filter on a 1,000-face organ mesh (the paper's
@@ -58,10 +60,12 @@ def frames(n: int, step: int = STEP):
         world.close()
 
 
-def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple[float, ...]:
+def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple:
     """Median ms per frame with the search window (in sequence) and on the full frame (wall clock, then the
     thread's CPU time, then each frame's best wall time over the repeats: what a busy machine's quiet moments
-    show); ``steps`` collects the windowed frames' per-step wall times (ms) by step name."""
+    show), and each windowed frame's least thread CPU over the repeats (ms, in frame order: which frames the
+    median falls between, and the dearest frame, a live view's stall); ``steps`` collects the windowed frames'
+    per-step wall times (ms) by step name."""
     from surgapp_needle_ar.disambiguation import NeedleGeometry
     from surgapp_needle_ar.segmentation import Thresholds
     from surgapp_needle_ar.tracking import NeedleTracker
@@ -86,7 +90,8 @@ def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = 
             full.append(time.perf_counter() - t0)
             full_cpu.append(time.thread_time() - c0)
     best = [1e3 * statistics.median(np.min(np.reshape(v, (repeats, len(images))), axis=0)) for v in (windowed, full)]
-    return (*(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu)), *best)
+    each = 1e3 * np.min(np.reshape(windowed_cpu, (repeats, len(images))), axis=0)
+    return (*(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu)), *best, each)
 
 
 def time_anchor(images, repeats: int) -> float:
@@ -148,12 +153,17 @@ def main() -> None:
     print(f"needle_ar, {len(images)} frames 800x600, one thread, load average {load:.2f}")
     for method in ("paper", "ours"):
         steps: dict[str, list[float]] = {}
-        w, f, wc, fc, wb, fb = time_tracking(method, images, lens, args.repeats, steps)
+        w, f, wc, fc, wb, fb, each = time_tracking(method, images, lens, args.repeats, steps)
         out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc,
                        "ms_window_best_of_repeats": wb, "ms_full_best_of_repeats": fb,
+                       "cpu_ms_window_each_frame_least": [float(v) for v in each],
                        "ms_steps_window_median": {k: statistics.median(v) for k, v in steps.items()}}
         print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15); "
               f"thread CPU {wc:.2f} / {fc:.2f} ms; each frame's best of the repeats {wb:.2f} / {fb:.2f} ms")
+        order = np.argsort(each)
+        mid = order[(len(each) - 1) // 2], order[len(each) // 2]
+        print(f"         each frame's least thread CPU with the window: median {np.median(each):.2f} ms (between frames "
+              f"{mid[0]} and {mid[1]}), p90 {np.percentile(each, 90):.2f}, max {each.max():.2f} (frame {int(order[-1])})")
         print("         steps with the window, median wall ms where run: " + ", ".join(
             f"{k} {statistics.median(v):.2f} ({len(v)} frames)" for k, v in steps.items()))
     a = time_anchor(images, args.repeats)
