@@ -67,12 +67,19 @@ REFUSED_BAND_RATIO = 2 * MIN_AXIS_RATIO  # ours: a refused whole arc is tried as
 # ratio (the plane within ~17 deg of edge-on; b >= MIN_AXIS_RATIO a is never "edge-on" by ``_cut``, and an ordinary
 # ellipse's refused band search cost ~65 ms), and its band pose kept only within ``band_pose.TILT_BOUND`` of the
 # band plane (the tilt its covariance's floor allows for)
-BAND_TRACK = 0.5  # ours, a band pose with a track: reported only when its centre lies within this share of the
-# needle's radius of the prediction's (and within ``GATE`` of it, both uncertainties added).  The band's depth
-# sigma (~10 % of the distance, 5-7 mm) is too loose for the gate alone: needle-sim seed 3's folded stretch had
-# band poses 10-22 mm from a prediction 1-10 mm off (13-16 mm off the truth) at gate costs 5-12
-BAND_SIGMA = 1.0  # ours, a band pose with no track: reported only when its centre's largest stated 1-sigma is
-# within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
+BAND_DRIFT = ((0.04, 7.3e-3, 19.4), (0.11, 27.6e-3, 29.6), (0.20, 45.1e-3, 32.0), (0.50, math.inf, 34.0),
+              (0.70, math.inf, 41.0), (1.00, math.inf, 49.4), (math.inf, math.inf, 74.7))
+# ours, a band pose with a track: dropped when its centre (m) or normal (deg) lies farther from the prediction than
+# the track's predictions of that age (s, up to) were from the truth in 99 % of frames: needle-sim's 13 seeds, both
+# sequences, 5,858 predictions (33f1d39; normals as a running maximum; the centre's p99 beyond 0.2 s, 117-630 mm,
+# bounds nothing).  The prediction's own sigma is capped (``continuity.CAP_M`` 3 mm, ``CAP_RAD`` 6 deg): after one
+# frame interval 15 % of these predictions lay beyond its 3 sigma, 41 % at 0.5 s; the 211 band poses dropped before
+# (centre beyond half the needle's radius from the prediction) held their truth within their own 3 sigma but for 9
+# (fragments of a needle beside the gripper and the image border, 5-14 mm / 8-46 deg off; 3 of them still dropped
+# by this), 187 of them nearer the truth than the prediction (median 3.0 against 25.6 mm).  Used on a held
+# prediction too (the edge-on branch's second try; held, the error was smaller beyond 0.3 s: p90 15-31 mm, not 26-136)
+BAND_SIGMA = 1.0  # ours, a band pose no edge fit replaced: reported only when its centre's largest stated 1-sigma
+# is within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
 EDGE_ON_PARTIAL = ""  # ours, an edge-on band the edge fit could not pose with a track: "" the band's own pose (as
 # before), "fuse" the band's bounds fused by the track as a partial measurement (``_partial_result``), "report" the
@@ -474,14 +481,17 @@ class NeedleTracker:
         """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
         (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette;
         the last band pose within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a followed one
-        ~13 ms).  With a track (``pred``) it must agree with the prediction (``band_pose.prediction_cost``, both
-        uncertainties added, within ``GATE``); then the edge fit (``edge_on``) is tried again from the band
-        pose fused with the prediction, and its pose, when it fits and passes the gate, is the frame's (an edge
-        fit: ``_edge_on_result``).  With no track a band pose is kept only when its centre's stated 1-sigma is
-        within ``BAND_SIGMA`` of the needle's radius and it agrees with the last band pose (``band_cost`` within
-        ``GATE``).  A band pose kept is reported as such (``source`` "band", edge-on, with its covariance, not
-        ``predicted``); it does not feed the tracks (the frame counts as a discarded one for them: they coast
-        and the next whole arc restarts them from the image, as before such poses were made)."""
+        ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than predictions of
+        that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped, its error is
+        not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
+        uncertainties added) the edge fit (``edge_on``) is tried again from the band pose fused with the
+        prediction, and its pose, when it fits and passes the gate, is the frame's (an edge fit:
+        ``_edge_on_result``).  Otherwise, with a track or not, a band pose is kept only when its centre's stated
+        1-sigma is within ``BAND_SIGMA`` of the needle's radius and it agrees with the last band pose within
+        ``BAND_NEAR_S`` (``band_cost`` within ``GATE``).  A band pose kept is reported as such (``source`` "band",
+        edge-on, with its covariance, not ``predicted``); it does not feed the tracks (the frame counts as a
+        discarded one for them: they coast and the next whole arc restarts them from the image, as before such
+        poses were made)."""
         why = refused or cut
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
         # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
@@ -498,17 +508,13 @@ class NeedleTracker:
             self._band = (stamp, bp)  # the next band's start, kept or not
         self._edge_on = True
         drop = ""
-        if pred is not None:
-            if prediction_cost(bp, pred) >= GATE:
-                drop = "off the track"
-            else:
-                eo = self._edge_fit_from_band(seg, bp, pred)
-                if eo is not None:  # reported, not fed: fed, seed 3's track (its last pose 0.3 s older) then chose
-                    # the wrong circle for the next 6 whole arcs (24-44 deg off; fed nothing, they restart from the image)
-                    return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, why,
-                                                feed=False)
-                if np.linalg.norm(bp.pose.center - pred.pose.center) > BAND_TRACK * self.needle.radius:
-                    drop = "off the track"
+        if pred is not None and self._off_track(bp, pred):
+            drop = "off the track"
+        elif pred is not None and prediction_cost(bp, pred) < GATE and \
+                (eo := self._edge_fit_from_band(seg, bp, pred)) is not None:
+            # reported, not fed: fed, seed 3's track (its last pose 0.3 s older) then chose the wrong circle for the
+            # next 6 whole arcs (24-44 deg off; fed nothing, they restart from the image)
+            return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, why, feed=False)
         elif bp.sigma_m > BAND_SIGMA * self.needle.radius:
             drop = "too uncertain"
         elif near is not None and band_cost(bp, near) >= GATE:
@@ -527,6 +533,14 @@ class NeedleTracker:
         self._last = pose
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, covariance=bp.covariance,
                             source="band")
+
+    @staticmethod
+    def _off_track(bp: BandPose, pred: Prediction) -> bool:
+        """The band pose lies farther from the track's prediction, in centre or normal, than the prediction's own
+        drift at its age allows (``BAND_DRIFT``): then the track, not the band, is believed."""
+        _, far_m, far_deg = next(b for b in BAND_DRIFT if pred.age_s <= b[0])
+        return float(np.linalg.norm(bp.pose.center - pred.pose.center)) > far_m or \
+            math.degrees(normal_angle(bp.pose.normal, pred.pose.normal)) > far_deg
 
     def _edge_fit_from_band(self, seg: Segmentation, bp: BandPose, pred: Prediction) -> EdgeOnFit | None:
         """``edge_on_pose`` started from the band pose fused with the track's prediction (``band_pose.fused``;
