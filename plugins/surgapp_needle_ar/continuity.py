@@ -34,6 +34,7 @@ class Prediction:
     sigma_m: float
     sigma_rad: float
     age_s: float  # time since the last accepted pose
+    held: bool = False  # the last pose held (``PoseTrack.predict(moving=False)``), not moved by the track's velocity
 
     def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
         """Squared normalised distance of a candidate from the prediction (centre and normal); the centre's
@@ -94,7 +95,7 @@ class PoseTrack:
         m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
         s_m = young * math.hypot(m_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
         s_r = young * math.hypot(m_r, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
-        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt)
+        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving)
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
                covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:
@@ -298,6 +299,15 @@ class TwoHypotheses:
     def predict(self, stamp: float, *, moving: bool = True) -> Prediction | None:
         """The best track's prediction (None without a track)."""
         return self.tracks[self.best].predict(stamp, moving=moving)
+
+    def other_motion(self, pred: Prediction, stamp: float) -> Prediction | None:
+        """The prediction ``pred`` of one of the tracks under its other motion model: held where the needle was
+        last seen for a moving one, moved by its velocity for a held one; None when no track predicted ``pred``."""
+        for track in self.tracks:
+            mine = track.predict(stamp, moving=not pred.held)
+            if mine is not None and np.array_equal(mine.pose.center, pred.pose.center):
+                return track.predict(stamp, moving=pred.held)
+        return None
 
     def assign(self, poses: tuple[CirclePose, CirclePose], stamp: float, *, cap: float = math.inf
                ) -> tuple[int, int] | None:

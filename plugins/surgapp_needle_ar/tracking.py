@@ -376,7 +376,7 @@ class NeedleTracker:
         # a border arc the image decided (on its edges, confirmed over ``CONFIRM_FRAMES``) is not gated by a stale
         # prediction: the needle re-entering after ``STALE_S`` out of view is where it is seen, not where it left
         near = pred is None or restart or (stale and edge_costs is not None) or \
-            pred.cost(pose, 1.0 if image is not None else LATERAL) < (GATE if image is not None else PREDICTED_GATE)
+            self._near(pose, pred, stamp, fit, image is not None)
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
@@ -775,6 +775,23 @@ class NeedleTracker:
         x0, y0, x1, y1 = seg.box
         w, h = self.window.size
         return not (x0 > BORDER_PX and y0 > BORDER_PX and x1 < w - 1 - BORDER_PX and y1 < h - 1 - BORDER_PX)
+
+    def _near(self, pose: CirclePose, pred: Prediction, stamp: float, fit: ArcFit, whole: bool) -> bool:
+        """Ours: the pose lies within the gate of the track's prediction (a ``whole`` arc's: ``GATE``; one leaning
+        on the prediction: ``PREDICTED_GATE``, its centre across the line of sight ``LATERAL`` times looser); a whole
+        arc's also within ``GATE`` of the same track's held pose (``TwoHypotheses.other_motion``): the needle stopped
+        or turned where it was last seen, and the track's velocity is then wrong (needle-sim seed 19's free motion:
+        whole arcs 0.1-2.3 mm off lay 4-8 mm from the moving prediction one frame old, 1-4 mm from the held pose).
+        Not a thin one (b/a < ``REFUSED_BAND_RATIO``): its closed form is biased 4-14 mm in depth and the held pose is
+        the last such measurement (seeds 7 / 31: 10-15 mm off, near the held pose, the moving prediction right); nor a
+        cut arc, whose pose leans on the held pose already."""
+        lateral, gate = (1.0, GATE) if whole else (LATERAL, PREDICTED_GATE)
+        if pred.cost(pose, lateral) < gate:
+            return True
+        if not whole or fit.ellipse.b < REFUSED_BAND_RATIO * fit.ellipse.a:
+            return False
+        held = self.hypotheses.other_motion(pred, stamp)
+        return held is not None and held.cost(pose) < GATE
 
     def _miss(self, stamp: float) -> None:
         self.hypotheses.expire(stamp)
