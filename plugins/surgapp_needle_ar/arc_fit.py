@@ -162,7 +162,8 @@ def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
 
 
 def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: float, *,
-             previous: tuple[CirclePose, ...] = (), decides=None) -> list[ArcReading]:
+             previous: tuple[CirclePose, ...] = (), decides=None, profile: WireProfile | None = None
+             ) -> list[ArcReading]:
     """The arc's readings from the image alone, best edge RMS first (empty when the wire is not measured): the
     plane family's ``STARTS`` best distinct minima (in score order) refined on the wire's two edges (tube radius
     ``rho`` fixed), readings within ``SAME_MM`` / ``SAME_DEG`` merged (the better kept).
@@ -170,7 +171,8 @@ def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: flo
     Bounded (the cost above): ``previous`` (the last frame's readings, while a border stretch continues) are
     refined first, in ``PREVIOUS_ROUNDS`` rounds, and when ``decides`` (the caller's rule, called on the readings
     so far) holds for two or more of them the family is not searched; the family's starts stop as soon as
-    ``decides`` holds for two or more readings."""
+    ``decides`` holds for two or more readings.  ``profile``: the wire's profile (``wire_profile``) when the caller
+    measured it already (measured here otherwise)."""
     out: list[ArcReading] = []
 
     def add(ef, score: float) -> bool:
@@ -187,7 +189,8 @@ def readings(green: EdgeImage, fit, lens, needle, rho: float, mask_width_px: flo
     for p in previous:
         if add(edge_pose(green, fit, p, lens, needle, rho=rho, rounds=PREVIOUS_ROUNDS), math.nan):
             return out
-    profile = wire_profile(green, lens, fit, mask_width_px)
+    if profile is None:
+        profile = wire_profile(green, lens, fit, mask_width_px)
     if profile is None:
         return out
     centres, normals, score = plane_family(profile, lens.K, needle.radius, rho)

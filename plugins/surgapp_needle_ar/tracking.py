@@ -52,6 +52,8 @@ BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypothese
 MIRROR = math.radians(20.0)  # ... a border arc's reading this far from the chosen one in normal is the other branch
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
+CONFIRM_SPEED = 0.05  # ... and over such a gap the centre may have moved this much more a second (m/s: the fastest
+# free motion of 13 needle-sim seeds' truth, 1.76 mm a frame at 30 fps; CONFIRM_MM is one frame's allowance)
 PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
 # chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
 PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's
@@ -149,8 +151,8 @@ class NeedleTracker:
         self._pairs = UndecidedPairs(frames=CONFIRM_FRAMES, agree_m=CONFIRM_MM / 1e3,
                                      agree_rad=math.radians(CONFIRM_DEG), gap_s=CONFIRM_GAP / fps,
                                      margin=PAIR_MARGIN)  # ours: both readings of undecided cut arcs (no track)
-        self._confirm: list[tuple[float, CirclePose, bool]] = []  # ours: border-cut poses agreeing so far (no
-        # track, or a stale one), each with whether the image decided it
+        self._confirm: list[list[tuple[float, CirclePose, bool]]] = []  # ours: chains of border-cut poses agreeing
+        # so far (no track, or a stale one), each pose with its stamp and whether the image decided it
         self._read: tuple[float, tuple[CirclePose, ...]] | None = None  # ours: the last border arc read from the
         # image alone (``arc_fit.readings``): its stamp and fitting readings' poses (the next frame's starts)
         self._edge_rms: float | None = None  # ours: this frame's edge-fit RMS (px) when the pose is edge-refined
@@ -573,18 +575,32 @@ class NeedleTracker:
         Undecided readings that fit (within ``BORDER_RMS_PX``) leave a branch to pick: the track picks it, the
         reading nearest a fresh prediction ``pred`` (within ``GATE``), or, while confirming, the one agreeing
         with the last confirmed frame; such a pose is the image's up to the branch, and reported as leaning on
-        the track.  ``confirm`` (no track, or a stale one): only after ``CONFIRM_FRAMES`` frames in a row agree
-        (each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the previous one and ``CONFIRM_GAP`` frame intervals;
-        undecided frames between them are skipped), at least two of them decided by the image, so that one
-        misfit starts no track."""
+        the track.  ``confirm`` (no track, or a stale one): only after ``CONFIRM_FRAMES`` frames agree in a chain
+        (``_confirmed``: each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the chain's last pose and ``CONFIRM_GAP``
+        frame intervals; undecided frames between them are skipped), at least two of them decided by the image,
+        so that one misfit starts no track.  An arc whose wire the profile does not measure (``arc_fit.wire_profile``
+        None) with no readings of the last frame to start from is undecided at once: no edge fit is tried."""
         green = self._edge_image(seg)
         # while a border stretch continues (the last frame's arc read from the image alone) its readings start
         # this frame's fits (``arc_fit``'s bound); with a track the closed forms (5-130 mm off on such arcs) are
         # then not refined (while confirming they are: their fits decide a re-entering arc where readings tie)
         previous = self._read[1] if read and self._read is not None and \
             0 < stamp - self._read[0] <= 1.5 / self.fps else ()
+        profile = None
+        if read and not previous:
+            # the wire measured across its centre line first (``arc_fit.wire_profile``, ~0.6 ms): where its two
+            # edges are not found at 8 points the arc is undecided without an edge fit (on 79 such frames of 13
+            # needle-sim seeds' free motion the closed forms' fits, 1.3-3.4 ms each, decided none: the same
+            # results; the readings need the profile)
+            profile = arc_fit.wire_profile(green, self.lens, fit, median(fit.widths) if len(fit.widths) else math.nan)
+            if profile is None:
+                self._read = (stamp, ())
+                return None
+        # a closed form outside the working range is not refined (needle-speed-3: on such stubs, 160-173 mm deep, the
+        # edge fits failed or did not decide; 0 of 6,253 frames of 13 needle-sim seeds changed)
         fits = [None, None] if previous and not confirm else \
-            [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value) for p in poses]
+            [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value)
+             if self.depth_range[0] <= p.center[2] <= self.depth_range[1] else None for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
         j = int(np.argmin(rms))
         if fits[1 - j] is None:  # the other circle's edges were not found: only a tight fit decides alone
@@ -608,7 +624,7 @@ class NeedleTracker:
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
             rd = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
                                   median(fit.widths) if len(fit.widths) else math.nan,
-                                  previous=previous, decides=self._read_decided)
+                                  previous=previous, decides=self._read_decided, profile=profile)
             self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
             alone = len(rd) == 1 and rd[0].rms_px <= BORDER_ALONE_PX
             if alone:  # one reading: the other starts did not converge, which does not rule its mirror out (a
@@ -618,6 +634,14 @@ class NeedleTracker:
                 if m is not None and not alone:
                     rd = sorted(rd + [arc_fit.ArcReading(m.pose, float(m.rms_px), math.nan)], key=lambda r: r.rms_px)
             decided = alone or (len(rd) >= 2 and self._read_decided(rd))
+            if not decided and confirm:  # a confirmation's branch is picked among every circle that fits: the
+                # readings and the closed forms' edge fits (needle-sim seed 47's re-entry: no reading, a closed form
+                # fitted 0.4 mm / 8 deg off); with a fresh track an undecided arc keeps the old rules (a whole arc
+                # touching the border is posed as one: its closed form's fit as a branch turned measured whole arcs
+                # of seed 3 into predicted ones)
+                rd = sorted(rd + [arc_fit.ArcReading(f.pose, float(f.rms_px), math.nan) for f in fits
+                                  if f is not None and not any(arc_fit.same(f.pose, r.pose) for r in rd)],
+                            key=lambda r: r.rms_px)
             k = 0 if decided else self._branch([r.pose for r in rd if r.rms_px <= BORDER_RMS_PX], stamp,
                                                None if confirm else pred)
             if k is None:  # an undecided frame between agreeing ones neither confirms nor breaks the agreement
@@ -631,18 +655,36 @@ class NeedleTracker:
             mirror = [r for r in rd if normal_angle(r.pose.normal, best.normal) > MIRROR]
             other = mirror[0].pose if mirror else self._mirror(best)
             pair_rms = (rd[k].rms_px, mirror[0].rms_px if mirror else math.inf)
+            if by_track and not confirm and pred is not None:
+                # the branch a fresh track picks is the pairing's (``TwoHypotheses.assign``, as ``_ours`` pairs the
+                # two circles): when it gives the needle's track the other circle, the tracks do not agree on a
+                # branch (review 14 M2; ``_branch`` asks the needle's track alone)
+                a = self.hypotheses.assign((best, other), stamp, cap=GATE)
+                if a is not None and a[self.hypotheses.best] != 0:
+                    return None
         pair, costs = (best, other), np.array([0.0, BORDER_COST])
         if not confirm:
             return pair, costs, pair_rms, by_track
-        if self._confirm:
-            last_stamp, last, _ = self._confirm[-1]
-            if stamp - last_stamp > CONFIRM_GAP / self.fps or not self._agree(best, last):
-                self._confirm = []
-        if by_track and not self._confirm:
-            return None
-        self._confirm.append((stamp, best, not by_track))
-        enough = len(self._confirm) >= CONFIRM_FRAMES and sum(c[2] for c in self._confirm) >= 2
-        return (pair, costs, pair_rms, by_track) if enough else None
+        return (pair, costs, pair_rms, by_track) if self._confirmed(stamp, best, not by_track) else None
+
+    def _confirmed(self, stamp: float, pose: CirclePose, decided: bool) -> bool:
+        """Ours, a border-cut pose with no track (or a stale one) added to the chains of agreeing poses: each chain
+        whose last pose is at most ``CONFIRM_GAP`` frame intervals old and agrees with it (``_agree``) grows by it;
+        a pose the image ``decided`` that agrees with none starts its own chain and breaks no other (with one
+        chain, a misfit between agreeing frames restarted it: needle-sim seed 29's frame 94, 13 deg off, cost the
+        right chain four frames), a branch the track picked starts none.  Confirmed once a chain it joined has
+        ``CONFIRM_FRAMES`` poses, at least two of them decided by the image, while no other recent chain holds a
+        pose the image decided (the image showed another circle within ``CONFIRM_GAP`` frame intervals: a misfit
+        holds the confirmation up, as it did when it restarted the one chain, but no longer breaks it)."""
+        chains = [c for c in self._confirm if stamp - c[-1][0] <= CONFIRM_GAP / self.fps]
+        grown = [c + [(stamp, pose, decided)] for c in chains if self._joins(pose, stamp, c)]
+        rest = [c for c in chains if not self._joins(pose, stamp, c)]
+        self._confirm = rest + (grown or ([[(stamp, pose, True)]] if decided else []))
+
+        def decided_in(c: list) -> int:
+            return sum(d for _, _, d in c)
+        return any(len(c) >= CONFIRM_FRAMES and decided_in(c) >= 2 for c in grown) and \
+            not any(decided_in(c) for c in rest)
 
     @staticmethod
     def _read_decided(rd: list) -> bool:
@@ -671,8 +713,8 @@ class NeedleTracker:
 
     def _branch(self, candidates: list[CirclePose], stamp: float, pred: Prediction | None) -> int | None:
         """Which of an undecided arc's fitting readings the track picks: the one nearest the fresh prediction
-        ``pred`` (within ``GATE``), else (confirming) the one agreeing with the last confirmed frame within
-        ``CONFIRM_GAP``; None when neither applies.  (The index is into the readings, which are sorted by their
+        ``pred`` (within ``GATE``), else (confirming) the first one joining a recent confirmation chain
+        (``_joins``); None when neither applies.  (The index is into the readings, which are sorted by their
         edge RMS as ``candidates`` is: the fitting ones come first.)"""
         if not candidates:
             return None
@@ -680,11 +722,18 @@ class NeedleTracker:
             costs = [pred.cost(c) for c in candidates]
             k = int(np.argmin(costs))
             return k if costs[k] < GATE else None
-        if self._confirm and stamp - self._confirm[-1][0] <= CONFIRM_GAP / self.fps:
-            last = self._confirm[-1][1]
-            near = [k for k, c in enumerate(candidates) if self._agree(c, last)]
-            return near[0] if near else None
-        return None
+        chains = [c for c in self._confirm if stamp - c[-1][0] <= CONFIRM_GAP / self.fps]
+        near = [k for k, p in enumerate(candidates) if any(self._joins(p, stamp, c) for c in chains)]
+        return near[0] if near else None
+
+    def _joins(self, pose: CirclePose, stamp: float, chain: list) -> bool:
+        """A border pose at ``stamp`` agrees with the last pose of a confirmation ``chain``: within ``CONFIRM_MM``
+        / ``CONFIRM_DEG`` (``_agree``), the centre's allowance grown by ``CONFIRM_SPEED`` over the frame intervals
+        beyond the first (undecided frames between them: the needle moved on)."""
+        last_stamp, last, _ = chain[-1]
+        slack = CONFIRM_SPEED * max(0.0, stamp - last_stamp - 1.0 / self.fps)
+        return np.linalg.norm(pose.center - last.center) <= CONFIRM_MM / 1e3 + slack and \
+            math.degrees(normal_angle(pose.normal, last.normal)) <= CONFIRM_DEG
 
     def _mirror(self, pose: CirclePose) -> CirclePose:
         """The other circle of the needle's radius whose image is ``pose``'s (the two-fold reading's other
