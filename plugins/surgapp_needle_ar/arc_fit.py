@@ -126,6 +126,9 @@ def _spiral(n: int, max_tilt: float) -> np.ndarray:
 
 
 _GRID = _spiral(NORMALS, MAX_TILT)
+_GRID_U = np.cross(_GRID, np.array([0.0, 1.0, 0.0]))  # each grid plane's in-plane axes (the grid is fixed: once, not
+_GRID_U /= np.linalg.norm(_GRID_U, axis=1, keepdims=True)  # every call; row by row the same values)
+_GRID_V = np.cross(_GRID, _GRID_U)
 
 
 def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
@@ -134,7 +137,9 @@ def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
     (G, 3) m, normal (G, 3) toward the camera) the plane's best circle scaled to ``radius`` gives, and its score
     (G,): the axis points' squared distances to the circle (in-plane, as px at each point's depth) over
     ``CENTRE_SIGMA_PX`` plus the widths' squared log ratios to the tube's (2 ``rho`` f / Z) over ``WIDTH_SIGMA``,
-    each averaged over the points."""
+    each averaged over the points.  The algebraic fit's normal equations are summed point by point in the points'
+    order from (M, G) arrays: the bits of the einsum over (G, M, 3) x (G, M, 3) they replace (a sum over a leading
+    axis accumulates in order, as that einsum did), at a third of its cost."""
     Kinv = np.linalg.inv(np.asarray(K, dtype=float))
     f = float(math.sqrt(K[0, 0] * K[1, 1]))
     rays = np.column_stack([profile.points, np.ones(len(profile.points))]) @ Kinv.T  # (M, 3), z = 1
@@ -142,12 +147,20 @@ def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
     front = np.all(rn > 1e-3, axis=0)
     N, rn = _GRID[front], rn[:, front]
     X = rays[None, :, :] / rn.T[:, :, None]  # (G, M, 3) on the planes N . X = 1
-    U = np.cross(N, np.array([0.0, 1.0, 0.0]))
-    U /= np.linalg.norm(U, axis=1, keepdims=True)
-    V = np.cross(N, U)
+    U, V = _GRID_U[front], _GRID_V[front]
     x, y = np.einsum("gmk,gk->gm", X, U), np.einsum("gmk,gk->gm", X, V)
-    A = np.stack([2 * x, 2 * y, np.ones_like(x)], axis=2)
-    sol = np.linalg.solve(np.einsum("gmi,gmj->gij", A, A), np.einsum("gmi,gm->gi", A, x * x + y * y)[..., None])
+    # the rows (2x, 2y, 1) against x^2 + y^2: A^T A and A^T b, each a sum over the points (axis 0 of (M, G) arrays)
+    x2, y2 = np.ascontiguousarray((2 * x).T), np.ascontiguousarray((2 * y).T)
+    q = np.ascontiguousarray((x * x + y * y).T)
+    ata, atb = np.empty((len(N), 3, 3)), np.empty((len(N), 3, 1))
+    ata[:, 0, 0], ata[:, 1, 1] = np.add.reduce(x2 * x2, axis=0), np.add.reduce(y2 * y2, axis=0)
+    ata[:, 0, 1] = ata[:, 1, 0] = np.add.reduce(x2 * y2, axis=0)
+    ata[:, 0, 2] = ata[:, 2, 0] = np.add.reduce(x2, axis=0)
+    ata[:, 1, 2] = ata[:, 2, 1] = np.add.reduce(y2, axis=0)
+    ata[:, 2, 2] = float(x.shape[1])
+    atb[:, 0, 0], atb[:, 1, 0], atb[:, 2, 0] = (np.add.reduce(x2 * q, axis=0), np.add.reduce(y2 * q, axis=0),
+                                                np.add.reduce(q, axis=0))
+    sol = np.linalg.solve(ata, atb)
     a, b, c = sol[:, 0, 0], sol[:, 1, 0], sol[:, 2, 0]
     r2 = c + a * a + b * b
     r = np.sqrt(np.maximum(r2, 1e-30))

@@ -101,3 +101,83 @@ def test_the_span_cost_and_the_remembered_geometry_are_the_plain_forms():
         7.0 / np.median(dis.predicted_widths(dis.backproject(px, moved, K), moved, needle, K)))
     with pytest.raises(ValueError):
         dis.seen_points(fit, pose, K)[0, 0] = 0.0
+
+
+def _plane_family_plain(points, widths, K, radius, rho, in_order=False):
+    """``arc_fit.plane_family`` the plain way (its session-14 form): the axis rays cut each grid plane in 3-D points
+    (G, M, 3), their in-plane coordinates by einsum, and the algebraic circle's normal equations by einsum, or
+    (``in_order``) summed point after point in a Python loop."""
+    from surgapp_needle_ar import arc_fit
+    Kinv = np.linalg.inv(K)
+    f = math.sqrt(K[0, 0] * K[1, 1])
+    rays = np.column_stack([points, np.ones(len(points))]) @ Kinv.T
+    rn = rays @ arc_fit._GRID.T
+    front = np.all(rn > 1e-3, axis=0)
+    N, rn = arc_fit._GRID[front], rn[:, front]
+    X = rays[None, :, :] / rn.T[:, :, None]
+    U = np.cross(N, np.array([0.0, 1.0, 0.0]))
+    U /= np.linalg.norm(U, axis=1, keepdims=True)
+    V = np.cross(N, U)
+    x, y = np.einsum("gmk,gk->gm", X, U), np.einsum("gmk,gk->gm", X, V)
+    A = np.stack([2 * x, 2 * y, np.ones_like(x)], axis=2)
+    q = x * x + y * y
+    if in_order:
+        ata, atb = A[:, 0, :, None] * A[:, 0, None, :], A[:, 0, :] * q[:, 0, None]
+        for m in range(1, A.shape[1]):
+            ata, atb = ata + A[:, m, :, None] * A[:, m, None, :], atb + A[:, m, :] * q[:, m, None]
+    else:
+        ata, atb = np.einsum("gmi,gmj->gij", A, A), np.einsum("gmi,gm->gi", A, q)
+    sol = np.linalg.solve(ata, atb[..., None])
+    a, b, c = sol[:, 0, 0], sol[:, 1, 0], sol[:, 2, 0]
+    r2 = c + a * a + b * b
+    r = np.sqrt(np.maximum(r2, 1e-30))
+    scale = radius / r
+    z = X[:, :, 2] * scale[:, None]
+    shape = (np.hypot(x - a[:, None], y - b[:, None]) - r[:, None]) * scale[:, None] * f / z / arc_fit.CENTRE_SIGMA_PX
+    width = np.log(widths[None, :] * z / (2.0 * rho * f)) / arc_fit.WIDTH_SIGMA
+    score = np.where(r2 > 0, np.mean(shape * shape, axis=1) + np.mean(width * width, axis=1), np.inf)
+    return scale[:, None] * (a[:, None] * U + b[:, None] * V + N), -N, score
+
+
+def test_the_plane_family_is_the_plain_per_plane_circle_fit_and_finds_a_drawn_arc():
+    """The family's normal equations summed point by point from (M, G) arrays and its planes' axes computed once,
+    against the plain form with those sums in a loop, point after point: the same planes, centres and scores to the
+    bit (and to rounding against the plain form's einsums, which numpy 2.4 sums in the same order, so that the
+    tracker's results did not move); and on an arc of a known circle of 80 deg or more (its axis points and wire widths
+    projected exactly) one of the family's three best distinct minima (the starts ``readings`` refines) lies within
+    4 deg of the true plane (the grid's normals are ~2.4 deg apart; shorter arcs leave a family of circles open)."""
+    from surgapp_needle_ar import arc_fit
+    rng = np.random.default_rng(15)
+    for k in range(40):
+        n = rng.normal(size=3)
+        n[2] = -abs(n[2]) - 0.3
+        n /= np.linalg.norm(n)
+        pose = CirclePose(np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.03, 0.08)]),
+                          n, 0.0085)
+        m = int(rng.integers(10, 48))
+        span = rng.uniform(0.9, 2.6)
+        ang = rng.uniform(-math.pi, math.pi) + np.linspace(0, span, m)
+        X = pose.points(ang)
+        px = X @ K.T
+        px = px[:, :2] / px[:, 2:]
+        widths = 2 * 0.0005 * K[0, 0] / X[:, 2]  # the tube's apparent width at each point's depth
+        if k % 2:  # measured: noise on both
+            px = px + rng.normal(scale=0.2, size=px.shape)
+            widths = widths * np.exp(rng.normal(scale=0.03, size=m))
+        prof = arc_fit.WireProfile(px, widths)
+        c0, n0, s0 = _plane_family_plain(px, widths, K, 0.0085, 0.0005, in_order=True)
+        c1, n1, s1 = arc_fit.plane_family(prof, K, 0.0085, 0.0005)
+        assert n0.tobytes() == n1.tobytes() and c0.tobytes() == c1.tobytes() and s0.tobytes() == s1.tobytes()
+        ce, _, se = _plane_family_plain(px, widths, K, 0.0085, 0.0005)
+        fin = np.isfinite(se)
+        assert np.array_equal(fin, np.isfinite(s1))
+        np.testing.assert_allclose(c1, ce, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s1[fin], se[fin], rtol=1e-6)
+        if k % 2 == 0 and span >= math.radians(80):
+            starts = []
+            for g in np.argsort(s1):
+                if len(starts) == arc_fit.STARTS:
+                    break
+                if all(normal_angle(n1[g], n1[j]) > arc_fit.DISTINCT for j in starts):
+                    starts.append(g)
+            assert min(math.degrees(normal_angle(n1[g], pose.normal)) for g in starts) < 4.0
