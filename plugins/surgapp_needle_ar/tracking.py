@@ -573,8 +573,8 @@ class NeedleTracker:
         RMS (px; inf: not found) and whether the track picked the branch; None when nothing decides.
 
         Undecided readings that fit (within ``BORDER_RMS_PX``) leave a branch to pick: the track picks it, the
-        reading nearest a fresh prediction ``pred`` (within ``GATE``), or, while confirming, the one agreeing
-        with the last confirmed frame; such a pose is the image's up to the branch, and reported as leaning on
+        reading nearest a fresh prediction ``pred`` (within ``GATE``), or, while confirming, the first one joining
+        a recent confirmation chain (``_joins``); such a pose is the image's up to the branch, and reported as leaning on
         the track.  ``confirm`` (no track, or a stale one): only after ``CONFIRM_FRAMES`` frames agree in a chain
         (``_confirmed``: each within ``CONFIRM_MM`` / ``CONFIRM_DEG`` of the chain's last pose and ``CONFIRM_GAP``
         frame intervals; undecided frames between them are skipped), at least two of them decided by the image,
@@ -669,7 +669,7 @@ class NeedleTracker:
 
     def _confirmed(self, stamp: float, pose: CirclePose, decided: bool) -> bool:
         """Ours, a border-cut pose with no track (or a stale one) added to the chains of agreeing poses: each chain
-        whose last pose is at most ``CONFIRM_GAP`` frame intervals old and agrees with it (``_agree``) grows by it;
+        whose last pose is at most ``CONFIRM_GAP`` frame intervals old and agrees with it (``_joins``) grows by it;
         a pose the image ``decided`` that agrees with none starts its own chain and breaks no other (with one
         chain, a misfit between agreeing frames restarted it: needle-sim seed 29's frame 94, 13 deg off, cost the
         right chain four frames), a branch the track picked starts none.  Confirmed once a chain it joined has
