@@ -15,11 +15,16 @@ import numpy as np
 
 from surgapp.plugin.visuals import Overlay2D, Polyline, Status, as_points
 from surgapp.vision.circle_pose import CirclePose, plane_basis
+from surgapp_needle_ar.edge_on import largest_sigma
 from surgapp_needle_ar.ellipse import Lens
 
 #: the plane counts as edge-on when its normal is more than this from the line of sight
 DEGENERATE_DEG = 80.0
 _COLOURS = {"paper": (0, 200, 255), "ours": (255, 160, 0)}  # BGR
+#: the plane square's colour (RGB, 0-1) in the AR view by where the pose came from: a band pose (the edge-on band's
+#: silhouette alone, several mm uncertain) must not look like a measured one
+PLANE_RGB = {"band": (1.0, 0.45, 0.0), "predicted": (0.55, 0.75, 1.0)}
+MEASURED_RGB = (0.0, 1.0, 1.0)
 
 
 def plane_square(pose: CirclePose, ref: np.ndarray | None = None) -> np.ndarray:
@@ -57,13 +62,18 @@ def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line
         edge_on = degenerate(r.pose)
         cv2.fillPoly(layer, [np.round(sq).astype(np.int32)], (0, 0, 255) if edge_on else (255, 255, 0), cv2.LINE_AA)
         cv2.addWeighted(layer, 0.3, out, 0.7, 0, dst=out)
-        cv2.polylines(out, [np.round(sq).astype(np.int32)], True, (255, 255, 0), 1, cv2.LINE_AA)
+        band = getattr(r, "source", "") == "band"
+        cv2.polylines(out, [np.round(sq).astype(np.int32)], True, (0, 115, 255) if band else (255, 255, 0),
+                      2 if band else 1, cv2.LINE_AA)
         u, v = plane_basis(r.pose.normal)
         axes = lens.project(np.array([r.pose.center, r.pose.center + 0.006 * u, r.pose.center + 0.006 * v,
                                       r.pose.center + 0.006 * r.pose.normal]))
         for k, c in zip((1, 2, 3), ((0, 0, 255), (0, 255, 0), (255, 0, 0))):
             cv2.line(out, tuple(np.round(axes[0]).astype(int)), tuple(np.round(axes[k]).astype(int)), c, 2,
                      cv2.LINE_AA)
+        if band:
+            cv2.putText(out, f"BAND POSE (image only){_sigma_text(r)}", (10, 76), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (0, 115, 255), 2)
         if edge_on:
             cv2.putText(out, "DEGENERATE: plane edge-on", (10, 50), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 255), 2)
     elif r.edge_on:  # left unposed: nearly edge-on (FrameResult.edge_on)
@@ -77,14 +87,30 @@ def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line
     return out
 
 
+def sigma_mm(result) -> float | None:
+    """The centre's largest stated 1-sigma (mm) of a pose with a covariance (``FrameResult.covariance``)."""
+    C = getattr(result, "covariance", None)
+    if C is None:
+        return None
+    return 1e3 * largest_sigma(np.asarray(C)[:3, :3])
+
+
+def _sigma_text(result) -> str:
+    s = sigma_mm(result)
+    return "" if s is None else f", sigma {s:.1f} mm"
+
+
 def visuals(camera_frame: str, needle_frame: str, lens: Lens, result, line_cam: np.ndarray | None,
             status: dict, level: str) -> list:
-    """The AR view's items: the plane square and cut line (3D, camera frame), the ellipse (2D), a Status."""
+    """The AR view's items: the plane square and cut line (3D, camera frame), the ellipse (2D), a Status.  The
+    square is cyan for a measured pose, light blue for one leaning on the track's prediction and orange for a band
+    pose (``PLANE_RGB``)."""
     items: list = [Status("needle_ar/status", "needle", status, level)]
     if result.pose is not None:
         sq = plane_square(result.pose)
+        kind = "band" if result.source == "band" else "predicted" if result.predicted else ""
         items.append(Polyline("needle_ar/plane", camera_frame, as_points(np.vstack([sq, sq[:1]])),
-                              color=(0.0, 1.0, 1.0)))
+                              color=PLANE_RGB.get(kind, MEASURED_RGB)))
     if result.fit is not None:
         items.append(Overlay2D("needle_ar/ellipse", camera_frame,
                                lines=(as_points(lens.distort_px(result.fit.ellipse.points(48))),),

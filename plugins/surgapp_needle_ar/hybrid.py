@@ -38,12 +38,14 @@ class HybridTracking:
         frames.set(tool, self.camera, np.asarray(T_tool_camera, dtype=float), static=True,
                    source="needle_ar hand-eye")
 
-    def update(self, stamp: float, T_cam_needle: np.ndarray | None) -> WorldPose:
-        """Publish this frame's camera-frame pose (when there is one) and return the world pose at ``stamp``:
-        interpolated between the tool's samples around it, or -- after a dropout -- from the newest sample,
-        marked stale."""
+    def update(self, stamp: float, T_cam_needle: np.ndarray | None, meta: dict | None = None) -> WorldPose:
+        """Publish this frame's camera-frame pose (when there is one, with ``meta``: its kind, e.g. "band", and
+        sigma, so a reader of the registry can tell a band pose from a measured one) and return the world pose at
+        ``stamp``: interpolated between the tool's samples around it, or -- after a dropout -- from the newest
+        sample, marked stale."""
         if T_cam_needle is not None:
-            self.frames.set(self.camera, self.needle_frame, T_cam_needle, stamp=stamp, source="needle_ar")
+            self.frames.set(self.camera, self.needle_frame, T_cam_needle, stamp=stamp, source="needle_ar",
+                            meta=meta)
         age = self.tool_age(stamp)
         if T_cam_needle is None:
             return WorldPose(None, age > self.max_age_s, age)

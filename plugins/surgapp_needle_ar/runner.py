@@ -131,8 +131,8 @@ def run(ctx: Any, config: dict) -> Results:
         if not ever_found and n + 1 >= config["no_green_frames"]:
             _no_green(ctx, frame, trackers[primary].window.window(), n + 1, config)
         r = results[primary]
-        T_cam_needle = _publish(ctx, frame, results, lens, primary)
-        world = hybrid.update(frame.stamp, T_cam_needle) if hybrid is not None else None
+        T_cam_needle, meta = _publish(ctx, frame, results, lens, primary)
+        world = hybrid.update(frame.stamp, T_cam_needle, meta=meta) if hybrid is not None else None
         if world is not None:
             world_rows.append(_world_row(world, truth.T_world_needle if gt is not None else None, frame, seq))
         line_cam, aid_row = _aid_step(aid, hybrid, config, frame, r, lens, gt)
@@ -231,9 +231,10 @@ def _no_green(ctx: Any, frame: Any, window: tuple, frames: int, config: dict) ->
 
 # ---------------------------------------------------------------------------------------------- per frame
 
-def _publish(ctx: Any, frame: Any, results: dict, lens: Lens, primary: str) -> np.ndarray | None:
-    """``T_<camera>_needle_<method>`` for each method's valid pose; returns the primary method's T."""
-    out = None
+def _publish(ctx: Any, frame: Any, results: dict, lens: Lens, primary: str) -> tuple[np.ndarray | None, dict]:
+    """``T_<camera>_needle_<method>`` for each method's valid pose; returns the primary method's T and the meta
+    published with it (its kind, and its sigma when it has a covariance), for the hybrid pose."""
+    out, out_meta = None, {}
     for m, r in results.items():
         if r.pose is None:
             continue
@@ -244,8 +245,8 @@ def _publish(ctx: Any, frame: Any, results: dict, lens: Lens, primary: str) -> n
         ctx.frames.set(frame.frame, f"needle_{m}", T, stamp=frame.stamp,
                        source=f"needle_ar {m}" + (" band (image only)" if r.source == "band" else ""), meta=meta)
         if m == primary:
-            out = T
-    return out
+            out, out_meta = T, meta
+    return out, out_meta
 
 
 def pose_T(pose, fit, lens: Lens) -> np.ndarray:
@@ -273,7 +274,10 @@ def _world_row(world: WorldPose, T_world_true: np.ndarray | None, frame: Any, se
 
 
 def _aid_step(aid: Any, hybrid: Any, config: dict, frame: Any, r: Any, lens: Lens, gt: Any):
-    if aid is None or r.pose is None:
+    """The navigation aid for the primary pose: the plane's cut line and the tip's distance to the organ.  Not for
+    a band pose: its centre is uncertain by several mm (its stated sigma), and a cut line and tip distance drawn
+    from it would look measured."""
+    if aid is None or r.pose is None or r.source == "band":
         return None, None
     T_mesh_cam = _camera_in_mesh(hybrid, config, frame)
     if T_mesh_cam is None:
@@ -333,7 +337,9 @@ class _Log:
             r = results[self.primary]
             band = r.source == "band"  # edge-on, posed from the band's silhouette alone: never "ok"
             level = "ok" if r.state in (TRACKED, INIT) and not band else "warn"
+            sig = cues.sigma_mm(r)
             status = {"state": r.state, "predicted": bool(r.predicted), "band": band, "ms": round(r.ms, 2),
+                      "source": r.source, "sigma_mm": round(sig, 2) if sig is not None else math.nan,
                       "degenerate": bool(r.pose is not None and cues.degenerate(r.pose) or r.edge_on),
                       "world_stale": bool(world is not None and world.stale)}
             self.sink.replace("needle_ar/", cues.visuals(frame.frame, f"needle_{self.primary}", lens, r, line_cam,
