@@ -160,7 +160,10 @@ def plane_family(profile: WireProfile, K: np.ndarray, radius: float, rho: float
     ata[:, 2, 2] = float(x.shape[1])
     atb[:, 0, 0], atb[:, 1, 0], atb[:, 2, 0] = (np.add.reduce(x2 * q, axis=0), np.add.reduce(y2 * q, axis=0),
                                                 np.add.reduce(q, axis=0))
-    sol = np.linalg.solve(ata, atb)
+    try:
+        sol = np.linalg.solve(ata, atb)
+    except np.linalg.LinAlgError:  # coincident or collinear axis points (a straight stub): some planes' systems
+        sol = np.linalg.pinv(ata) @ atb  # are singular; their least-norm circles score as any other (no traceback)
     a, b, c = sol[:, 0, 0], sol[:, 1, 0], sol[:, 2, 0]
     r2 = c + a * a + b * b
     r = np.sqrt(np.maximum(r2, 1e-30))

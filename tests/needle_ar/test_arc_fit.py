@@ -84,3 +84,13 @@ def test_a_needle_re_entering_after_its_track_went_stale_is_posed_where_it_is_se
     branch = [g for (r, _), g in zip(reentry, gaps[27:]) if "branch from the track" in r.note]
     assert branch, notes
     assert all(after <= memory * before + 1e-9 for before, after in branch), branch
+
+
+def test_a_straight_wire_profile_reads_without_an_error():
+    """Collinear axis points (a straight stub at the border) make some planes' normal equations singular: the
+    family is still scored (finite or inf), not a LinAlgError out of a frame."""
+    t = np.linspace(0.0, 1.0, 12)
+    profile = arc_fit.WireProfile(points=np.column_stack([300 + 60 * t, 200 + 30 * t]), widths=np.full(12, 6.0))
+    centres, normals, score = arc_fit.plane_family(profile, K, 0.0085, 0.0005)
+    assert len(centres) == len(normals) == len(score) > 0
+    assert not np.isnan(score).any()
