@@ -312,18 +312,19 @@ class TwoHypotheses:
     def assign(self, poses: tuple[CirclePose, CirclePose], stamp: float, *, cap: float = math.inf
                ) -> tuple[int, int] | None:
         """Which candidate each track takes (candidate index per track); None when no track is active.
-        ``cap``: a candidate's cost from a track's prediction counts at most this much (beyond the gate a candidate
-        is not that track's reading, however far beyond), the uncapped sums breaking a tie; so a track that coasted
-        far off does not push the other onto its worse candidate (needle-sim seed 31: a second track 90 mm / 49 deg
-        off after 1.4 s, its costs 915 / 866, outweighed the needle track's 1.7 / 8.8)."""
+        ``cap``: a track whose costs for both candidates reach it (beyond its gate for both: neither is that track's
+        reading) takes no part, the other taking its nearer candidate; so a track that coasted far off does not push
+        the other onto its worse one (needle-sim seed 31: a second track 90 mm / 49 deg off after 1.4 s, its costs
+        915 / 866, outweighed the needle track's 1.7 / 8.8).  Otherwise (both within reach of a candidate, or both
+        beyond) the cheaper pairing of the costs as they are."""
         preds = [t.predict(stamp) for t in self.tracks]
         if preds[0] is None and preds[1] is None:
             return None
-
-        def c(k: int, j: int) -> float:
-            return preds[k].cost(poses[j]) if preds[k] is not None else 0.0
-        straight, crossed = ((min(x, cap) + min(y, cap), x + y) for x, y in ((c(0, 0), c(1, 1)), (c(0, 1), c(1, 0))))
-        return (0, 1) if straight <= crossed else (1, 0)
+        c = [[preds[k].cost(p) if preds[k] is not None else 0.0 for p in poses] for k in (0, 1)]
+        far = [min(ck) >= cap for ck in c]
+        if far[0] != far[1]:
+            c = [[0.0, 0.0] if far[k] else c[k] for k in (0, 1)]
+        return (0, 1) if c[0][0] + c[1][1] <= c[0][1] + c[1][0] else (1, 0)
 
     def update(self, poses: tuple[CirclePose, CirclePose], image_costs: np.ndarray, stamp: float,
                assignment: tuple[int, int] | None, *, restart: bool = False) -> None:

@@ -454,10 +454,11 @@ def region_edge_image(image: np.ndarray, box: tuple[float, float, float, float],
 
 def edge_pose(green: EdgeImage, fit, pose: CirclePose, lens, needle, *, prior=None,
               lateral: float = 1.0, drop: int = 2, free_width: bool = False, rho: float | None = None,
-              rounds: int = 3) -> EdgeFit | None:
+              rounds: int = 3, max_rise_px: float = MAX_CENTRE_LINE_RISE_PX) -> EdgeFit | None:
     """``pose`` refined on the wire's edges where its centre line was seen (``fit.points`` back-projected on
     ``pose``, ``drop`` bins at each end left out: the end caps), measured in ``green`` (``region_edge_image``);
-    None when too few edges are found (the caller keeps its pose)."""
+    None when too few edges are found (the caller keeps its pose), or the fit raised the seen centre line's RMS by
+    more than ``max_rise_px`` (a caller whose centre line is not the wire's axis, a thin ellipse's, passes inf)."""
     angles = _where_seen(fit, pose, lens, drop)
     if angles is None:
         return None
@@ -471,7 +472,7 @@ def edge_pose(green: EdgeImage, fit, pose: CirclePose, lens, needle, *, prior=No
     if ef.rms_px > MAX_EDGE_RMS_PX or (free_width and not 0.7 <= ef.rho / (needle.wire / 2) <= 1.4):
         return None
     after, before = _centre_line_rms((ef.pose, pose), fit.points, lens.K)
-    return None if after > before + MAX_CENTRE_LINE_RISE_PX else ef
+    return None if after > before + max_rise_px else ef
 
 
 def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -63,6 +63,12 @@ EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5,
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
 # 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
+THIN_RATIO = 0.3  # ours: a whole arc whose ellipse is thinner (b / a; ``REFUSED_BAND_RATIO``'s bound) is posed on its
+# edges (``_thin_on_edges``; needle-sim, 13 seeds: 102 such arcs, their closed forms 0.05-29 mm off; the edges decided
+# 70, all for the right circle)
+THIN_MOVE = 0.03  # ... its circle replaced by the edge fit only when that moved it by more than this share of its
+# depth: the learned width's own uncertainty (3 %, as ``edge_on``'s), which a right closed form's fit may move it by
+# (needle-sim: the right ones, 0.05-0.5 mm off, moved 0.2-0.8 %; the others 2-54 %)
 BAND_NEAR_S = 0.1  # ours: an edge-on band's pose this recent is one more start for the next (s)
 SOURCES = ("measured", "predicted", "edge fit", "band", "edge-on partial")  # FrameResult.source
 REFUSED_BAND_RATIO = 2 * MIN_AXIS_RATIO  # ours: a refused whole arc is tried as a band only below this axis
@@ -272,14 +278,19 @@ class NeedleTracker:
                 note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
                 ("no track" if pred is None else "stale track")
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
-        assignment, image = None, None
+        assignment, image, thin = None, None, None
         if poses is not None and not cut:
             if edge_costs is not None:  # the branch a track picked is no evidence of the image's: no image costs
                 image = np.zeros(2) if by_track else edge_costs
             else:
+                thin = self._thin_on_edges(fit, seg, poses)  # a thin ellipse: both circles on the wire's edges
+                if thin is not None:
+                    poses, thin_rms, moved, decided = thin
                 extra = self._extra_points(fit, seg)
                 image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
                                   for p in poses])
+                if thin is not None and decided is not None:  # the edges' verdict, as a border arc's
+                    image[1 - decided] += BORDER_COST
             assignment = hyp.assign(poses, stamp, cap=GATE)  # beyond the gate a candidate is no track's reading
             if assignment is not None and pred is not None and pred.age_s > STALE_S:
                 assignment = None  # the tracks are too old to decide the ambiguity: start again from the image
@@ -292,21 +303,28 @@ class NeedleTracker:
                 pred = hyp.tracks[h].predict(stamp)
                 j, reason = assignment[h], "continuity"
                 evidence = ev if assignment == (0, 1) else ev[::-1]
-            if edge_costs is not None and not by_track and j != 0 and update and \
-                    not self._agree(poses[0], poses[1]):
-                # a border arc the image decided whose other circle (not the same one: both may refine to it) the
-                # continuity takes: the two disagree, and neither is a measurement to report (needle-sim seed 13:
-                # such poses 2-3 mm / 28-37 deg off, fed to the track); after ``REINIT_AFTER`` such frames the
-                # decided circle restarts the tracks (not a branch a track picked: the image did not decide it)
+            decided_j = 0 if edge_costs is not None and not by_track else \
+                decided if thin is not None and decided is not None else None
+            if decided_j is not None and j != decided_j and update and not self._agree(poses[0], poses[1]):
+                # a border arc (or a thin arc, ``_thin_on_edges``) the image decided whose other circle (not the same
+                # one: both may refine to it) the continuity takes: the two disagree, and neither is a measurement to
+                # report (needle-sim seed 13: such poses 2-3 mm / 28-37 deg off, fed to the track); after
+                # ``REINIT_AFTER`` such frames the decided circle restarts the tracks (not a branch a track picked:
+                # the image did not decide it)
                 if self._rejects < REINIT_AFTER:
                     return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps,
-                                        f"{note}, the track takes the other circle")
-                j, reason = 0, "image"
+                                        f"{note or 'thin arc'}, the track takes the other circle")
+                j, reason = decided_j, "image"
             choice = dis.Choice(poses[j], j, reason, costs=(float(evidence[0]), float(evidence[1])))
             if edge_costs is not None:  # judged by the chosen circle's own edge fit (none: by its centre line)
                 rms_j = border_rms[j]
                 self._edge_rms = rms_j if math.isfinite(rms_j) else None
-            if edge_costs is None and self._whole_on_edges(fit, count=update):
+            if thin is not None and (moved[j] or not math.isfinite(thin_rms[j])):
+                # judged by its edge fit (none found: its edges are on neither circle, the closed form untested)
+                self._whole_on_edges(fit, count=update)  # (counted, not refined again with the width free)
+                self._edge_rms = float(thin_rms[j])
+                pose = choice.pose
+            elif edge_costs is None and self._whole_on_edges(fit, count=update):
                 # a whole arc: its closed form refined on the wire's two edges, width free
                 pose = self._on_edges(choice.pose, fit, seg, learn=update)
                 poses = tuple(pose if k == j else p for k, p in enumerate(poses))
@@ -755,6 +773,37 @@ class NeedleTracker:
         if self._green is None:
             self._green = region_edge_image(self.image, seg.box)
         return self._green
+
+    def _thin_on_edges(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose]
+                       ) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, list[bool], int | None] | None:
+        """Ours, a whole arc whose ellipse is thin (b < ``THIN_RATIO`` a): both closed-form circles refined on the
+        wire's two edges with the learned width fixed (``edges.edge_pose``, ``EDGE_ROUNDS_CUT`` rounds).  The
+        centre line of such an arc folds where its two legs come within a wire's width of each other (the band's
+        turn), its ellipse is then biased (needle-sim: a 10-20 % short, both circles 6-14 mm too deep) and the arc
+        left (one turn and its two legs) hardly fixes a; the wire's width does, as for a cut arc.  A circle is
+        replaced by its edge fit only when the fit moved it by more than ``THIN_MOVE`` of its depth (what the
+        learned width's own bias may move a right closed form); the edges decide the branch as a border arc's
+        (``BORDER_RMS_PX``, ``BORDER_RATIO``, ``BORDER_ALONE_PX``; needle-sim: right in all 70 it decided, the
+        other circle's edges 0.3-1.0 px off or not found).  The centre-line check of ``edges.edge_pose`` is left out:
+        the centre line is not the wire's axis, and the right fit raised its RMS.  Returns both poses, each one's
+        edge RMS (px; inf: no fit), which were replaced, and the branch the edges decided (None: undecided); None
+        for an ordinary ellipse.  Cost: two 3-round edge fits (~4.5 ms each), on thin arcs only."""
+        e = fit.ellipse
+        if e.b >= THIN_RATIO * e.a:
+            return None
+        green = self._edge_image(seg)
+        fits = [edge_pose(green, fit, p, self.lens, self.needle, rho=self.wire_width.value, rounds=EDGE_ROUNDS_CUT,
+                          max_rise_px=math.inf) for p in poses]  # (its centre line is not the wire's axis: no check)
+        rms = np.array([math.inf if f is None else f.rms_px for f in fits])
+        k = int(np.argmin(rms))
+        if math.isfinite(rms[1 - k]):
+            decided = k if rms[k] <= BORDER_RMS_PX and rms[k] <= BORDER_RATIO * rms[1 - k] else None
+        else:
+            decided = k if rms[k] <= BORDER_ALONE_PX else None
+        moved = [f is not None and np.linalg.norm(f.pose.center - p.center) > THIN_MOVE * p.center[2]
+                 for f, p in zip(fits, poses)]
+        out = tuple(f.pose if m else p for f, p, m in zip(fits, poses, moved))
+        return out, rms, moved, decided
 
     def _whole_on_edges(self, fit: ArcFit, *, count: bool = True) -> bool:
         """Ours: is this whole arc's closed form refined on its edges?  Where the closed form is weak: a small

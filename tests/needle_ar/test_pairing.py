@@ -1,6 +1,7 @@
 """Ours' pairing of the two candidate circles with the two tracks (``TwoHypotheses.assign``): a track that coasted far
 off (every candidate beyond its gate) must not push the needle's track onto its worse candidate (needle-sim seed 31:
-the second track 90 mm / 49 deg off after 1.4 s of coasting handed the needle's track the circle 18 deg off)."""
+the second track 90 mm / 49 deg off after 1.4 s of coasting handed the needle's track the circle 18 deg off), while
+tracks within reach of a candidate still pair jointly (held-out seed 61).  Given predictions, closed-form costs."""
 
 import math
 
@@ -68,3 +69,22 @@ def test_near_tracks_pair_as_before():
             continue
         hyp = _hypotheses(*preds)
         assert hyp.assign((other, needle), 0.0, cap=GATE) == hyp.assign((other, needle), 0.0)
+
+
+class _Costs:
+    """A prediction whose cost of each candidate is given (by the candidate's identity)."""
+
+    def __init__(self, costs: dict) -> None:
+        self.costs = costs
+
+    def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
+        return self.costs[id(pose)]
+
+
+def test_a_track_near_one_candidate_still_pairs_jointly():
+    """Both tracks near the same candidate (needle-sim held-out seed 61, a border arc's readings): the one within its
+    gate of a candidate takes part, and the pairing stays the joint one (not each track's nearest: counting each cost
+    at most the gate had handed the needle's track the reading 60 off its prediction, gated out)."""
+    a, b = _candidates()
+    hyp = _hypotheses(_Costs({id(a): 5.0, id(b): 60.0}), _Costs({id(a): 3.0, id(b): 30.0}))
+    assert hyp.assign((a, b), 0.0, cap=GATE) == hyp.assign((a, b), 0.0) == (0, 1)
