@@ -24,6 +24,18 @@ def largest_gap(a: np.ndarray) -> int:
     return len(a) - 1 if float(a[0]) + 2 * math.pi - float(a[-1]) > gaps[g] else g
 
 
+def widest_inner_gap(a: np.ndarray) -> float:
+    """The widest gap (rad) between consecutive sorted angles ``a`` other than their largest cyclic gap (where the
+    seen arc starts and ends): where the seen arc is broken in two pieces; 0 with fewer than 3 angles."""
+    if len(a) < 3:
+        return 0.0
+    gaps = np.empty(len(a))
+    np.subtract(a[1:], a[:-1], out=gaps[:-1])
+    gaps[-1] = float(a[0]) + 2 * math.pi - float(a[-1])
+    gaps[int(gaps.argmax())] = 0.0
+    return float(gaps.max())
+
+
 def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
     """``np.unwrap(np.roll(a, -(g + 1)))`` of sorted angles ``a`` (rad, in [-pi, pi]) whose largest gap follows
     index ``g``: every other gap is below pi, so the only jump is where the roll wrapped, corrected by unwrap's

@@ -15,6 +15,7 @@ import numpy as np
 from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, normal_angle
 from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
 from surgapp_needle_ar.band_pose import (TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost, band_pose,
                                          explains, fused, prediction_cost)
@@ -32,6 +33,18 @@ SHORT_ARC = math.radians(20.0)  # ours: an arc this much shorter than the needle
 # suturing, 20 deg 1.03 mm / 3.3 deg)
 LONG_ARC = math.radians(30.0)  # ours: an arc this much longer than the needle's was misfitted (end caps: <= 23)
 MIN_SHORT_SPAN = math.radians(35.0)  # ... and from a shorter one than this no pose at all
+# ours: a break in the seen arc wider than the gripper's jaws leave (GRASP_HIDES_M of wire along it, the needle
+# driver's jaw width: 17.5 deg of an 8.5 mm needle) plus PIECE_BINS centre-line bins (the spacing between two bins'
+# centroids and a partial bin dropped at each piece's end, each at most bin_px / b of eccentric anomaly) is the
+# tissue's: the wire in it is unseen, and an arc whose pieces together show less than MIN_PIECES of the needle's
+# arc is a cut arc (``_cut``).  From 13 seeds' two-piece whole arcs (MEASUREMENTS.md, session 15): with >= 90 deg
+# seen the closed form was 0.2-0.5 mm (median, suturing, 190 frames: as good as the track's cut-arc poses, 0.51),
+# below it 1.9-6 mm (8 frames); counting the break as unseen against SHORT_ARC instead cost measured two-piece
+# arcs of 0.2-0.5 mm (seeds 7 / 11 / 13 / 37 / 43 suturing)
+GRASP_HIDES_M = 2.6e-3
+PIECE_BINS = 3
+MIN_PIECES = 0.5
+CENTRE_LINE_BIN_PX = fit_centre_line.__kwdefaults__["bin_px"]  # the bins the tracker's centre line is fitted with
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
@@ -853,20 +866,32 @@ class NeedleTracker:
         """Why the arc is not seen well enough for the closed form ("" when it is): shorter than the needle by
         more than ``SHORT_ARC``, because the image border cuts it (the wire touches the border) or not, the
         ellipse nearly a line (the plane edge-on), or its arc longer than the needle's by more than
-        ``LONG_ARC`` (the fit went wrong).  An arc the border cuts by less is posed like a whole one
-        (measured: its closed form within 0.1-3 mm at 150-171 deg of arc)."""
+        ``LONG_ARC`` (the fit went wrong), or in pieces showing together less than ``MIN_PIECES`` of the
+        needle's arc (the span counts the break between them, ``_unseen``).  An arc the border cuts by less is
+        posed like a whole one (measured: its closed form within 0.1-3 mm at 150-171 deg of arc)."""
         if fit is None:
             return "no ellipse"
         e = fit.ellipse
         border = self._touches_border(seg)
         if e.b < MIN_AXIS_RATIO * e.a:
             return "edge-on"
+        if not border and fit.span_rad - self._unseen(fit) < MIN_PIECES * self.needle.arc:
+            return "cut arc"  # in two pieces (the tissue hides the wire between them): the span counts the break
         if fit.span_rad < self.needle.arc - SHORT_ARC or (border and fit.span_rad > self.needle.arc):
             # a border that cuts less leaves a well-posed arc; one showing more than the needle was misfitted
             return "cut by the border" if border else "cut arc"
         if fit.span_rad > self.needle.arc + LONG_ARC:
             return "arc too long"
         return ""
+
+    def _unseen(self, fit: ArcFit) -> float:
+        """The angle (rad, eccentric anomaly) of the widest break inside the seen arc when it is wider than the
+        gripper's jaws can leave (``GRASP_HIDES_M``, ``PIECE_BINS``), else 0: the jaws' break is part of a whole
+        arc (``dis.grasp_gap``), a wider one is wire the tissue hides."""
+        e = fit.ellipse
+        gap = widest_inner_gap(np.sort(eccentric_anomalies(e, fit.points)))
+        grasp = GRASP_HIDES_M / self.needle.radius + PIECE_BINS * CENTRE_LINE_BIN_PX / e.b
+        return gap if gap > grasp else 0.0
 
     def _touches_border(self, seg: Segmentation) -> bool:
         """The wire reaches the image border (within ``BORDER_PX``): the border cuts it."""
