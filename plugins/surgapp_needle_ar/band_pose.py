@@ -23,13 +23,14 @@ Written by hand: no library fits a projected tube to a silhouette.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
 from surgapp_needle_ar.edge_on import largest_sigma
+from surgapp_needle_ar.segmentation import hsi
 
 TURNS = np.radians(np.arange(0.0, 360.0, 10.0))  # the arc's turn about the normal, searched
 DEPTHS = np.arange(0.015, 0.1201, 0.002)  # m: the centre's depth along the band's middle ray, searched
@@ -66,6 +67,12 @@ HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellips
 # lowers it), and the half's principal axis turns from the major axis by at most ~b / a rad (both computed for
 # every half of ellipses with b / a 0.05-0.3; tests/needle_ar/test_band_bounds.py checks the first)
 MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
+COVERED_SHARE = 0.5  # a band whose end meets colourless or off-image pixels over at least this share of the disc
+# beyond it (``covered_end``) may be a piece of the needle: its covariance is widened (``widened``) by
+COVERED_ACROSS_M = 3e-3  # ... this 1-sigma across the line of sight and
+COVERED_NORMAL = math.radians(8.0)  # ... this one about the normal: a third of the 99th percentiles of such band
+# poses' errors (needle-sim, 105 band poses of 8 seeds' free motion, at 64af03d: across 8.3 mm, normal 24 deg; the 112
+# whose ends meet tissue: 1.2 mm, 11.5 deg, within the floors' 3 sigma)
 
 
 @dataclass(frozen=True)
@@ -247,6 +254,58 @@ def explains(pixels: np.ndarray, box, lens, pose: CirclePose, rho: float, share:
     d = dist[p[:, 1] - (y0 - pad), p[:, 0] - (x0 - pad)]
     half = WIDTH_SCALE[1] * rho * float(lens.K[0, 0]) / float(np.linalg.norm(pose.center))
     return float(np.mean(d <= half + 1.0)) >= share
+
+
+def covered_end(image: np.ndarray, pixels: np.ndarray, lens, s_min: float) -> float:
+    """The larger share, over the band's two ends, of a disc just beyond the end (its radius the band's thinnest
+    thickness, the wire's; 2 px past the end pixel, away from the band) that is colourless (saturation below
+    ``s_min``, the segmentation's: neither tissue nor wire, an instrument) or beyond the image.  A band whose end
+    meets such pixels may go on hidden there: it is then maybe only a piece of the needle, and a whole arc fitted
+    to it has neither its plane nor its depth (needle-sim: bands ending at the gripper's jaw, 5-14 mm / 8-49 deg
+    off at 4-10 times their stated variance).  The ends are the mask's extreme pixels along the band (angles in
+    its plane through the camera centre); ``image`` BGR uint8."""
+    rays = _rays(lens, pixels)
+    _, _, Vt = np.linalg.svd(rays, full_matrices=False)
+    n = Vt[2]
+    mean = rays.mean(axis=0)
+    e_m = mean - (mean @ n) * n
+    e_m = e_m / np.linalg.norm(e_m)
+    theta = np.arctan2(rays @ cross3(e_m, n), rays @ e_m)
+    psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
+    radius = max(_thickness(theta, psi, float(lens.K[0, 0])), 2.0) if len(pixels) else 2.0
+    if not math.isfinite(radius):
+        radius = 2.0
+    h, w = image.shape[:2]
+    px = np.asarray(pixels, dtype=float)
+    r = int(math.ceil(radius))
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    disc = xx ** 2 + yy ** 2 <= radius ** 2
+    xx, yy = xx[disc], yy[disc]
+    worst = 0.0
+    for k in (int(np.argmin(theta)), int(np.argmax(theta))):
+        end = px[k]
+        out = end - px[np.linalg.norm(px - end, axis=1) < 12.0].mean(axis=0)  # away from the band
+        out = out / max(float(np.linalg.norm(out)), 1e-9)
+        c = end + out * (radius + 2.0)
+        X, Y = np.round(c[0] + xx).astype(int), np.round(c[1] + yy).astype(int)
+        inside = (X >= 0) & (Y >= 0) & (X < w) & (Y < h)
+        covered = float(np.count_nonzero(~inside))
+        if inside.any():
+            _, sat, _ = hsi(np.ascontiguousarray(image[Y[inside], X[inside]][None]))
+            covered += float(np.count_nonzero(sat < s_min))
+        worst = max(worst, covered / len(X))
+    return worst
+
+
+def widened(bp: BandPose) -> BandPose:
+    """The band pose with its covariance widened for a band that may be a piece of the needle (``covered_end``):
+    ``COVERED_ACROSS_M`` across the line of sight and ``COVERED_NORMAL`` about the normal added (in quadrature).
+    Its pose is the same: only what it states of itself."""
+    ray = bp.pose.center / np.linalg.norm(bp.pose.center)
+    C = bp.covariance.copy()
+    C[:3, :3] += COVERED_ACROSS_M ** 2 * (np.eye(3) - np.outer(ray, ray))
+    C[3:, 3:] += COVERED_NORMAL ** 2 * np.eye(2)
+    return replace(bp, covariance=C)
 
 
 def offset(bp: BandPose, pose: CirclePose) -> np.ndarray:

@@ -17,8 +17,8 @@ from surgapp_needle_ar import arc_fit
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
-from surgapp_needle_ar.band_pose import (TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost, band_pose,
-                                         explains, fused, prediction_cost)
+from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost,
+                                         band_pose, covered_end, explains, fused, prediction_cost, widened)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -558,14 +558,20 @@ class NeedleTracker:
                                 steps, f"{why}, from the band, {drop}")
         choice = dis.Choice(pose, -1, "band")
         note = f"{why}, from the band"
+        # an end at the gripper or the image border: maybe a piece of the needle, stated so (the decisions above
+        # keep the band's own covariance: widened, more edge fits from it passed the gate, and broke theirs)
+        stated = widened(bp) if covered_end(self.image, seg.pixels, self.lens, self.thresholds.s_min) >= \
+            COVERED_SHARE else bp
+        if stated is not bp:
+            note += ", maybe a piece"
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
-                                covariance=bp.covariance, source="band")
+                                covariance=stated.covariance, source="band")
         self._unfed(stamp)
         state = self._follow(fit, seg)
         self._last = pose
-        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note, covariance=bp.covariance,
-                            source="band")
+        return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
+                            covariance=stated.covariance, source="band")
 
     @staticmethod
     def _off_track(bp: BandPose, pred: Prediction) -> bool:
