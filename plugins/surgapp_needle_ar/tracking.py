@@ -272,7 +272,7 @@ class NeedleTracker:
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
             # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
             found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
-                                       pred=None if stale else pred, read=border)
+                                       pred=None if stale else pred, read=border, update=update)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
                 poses, edge_costs, border_rms, by_track = found
                 cut, note = "", f"{cut or 'cut by the border'}, on its edges" + \
@@ -595,7 +595,7 @@ class NeedleTracker:
         return eo
 
     def _border_poses(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
-                      *, confirm: bool, pred: Prediction | None = None, read: bool = True
+                      *, confirm: bool, pred: Prediction | None = None, read: bool = True, update: bool = True
                       ) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple, bool] | None:
         """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
@@ -631,7 +631,8 @@ class NeedleTracker:
             # results; the readings need the profile)
             profile = arc_fit.wire_profile(green, self.lens, fit, median(fit.widths) if len(fit.widths) else math.nan)
             if profile is None:
-                self._read = (stamp, ())
+                if update:
+                    self._read = (stamp, ())
                 return None
         # a closed form outside the working range is not refined (needle-speed-3: on such stubs, 160-173 mm deep, the
         # edge fits failed or did not decide; 0 of 6,253 frames of 13 needle-sim seeds changed)
@@ -662,7 +663,8 @@ class NeedleTracker:
             rd = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
                                   median(fit.widths) if len(fit.widths) else math.nan,
                                   previous=previous, decides=self._read_decided, profile=profile)
-            self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
+            if update:  # (a timing pass, ``update`` False, leaves the next frame's starts as they were)
+                self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
             alone = len(rd) == 1 and rd[0].rms_px <= BORDER_ALONE_PX
             if alone:  # one reading: the other starts did not converge, which does not rule its mirror out (a
                 # 4 mm / 22 deg misfit fitted at 0.21 px): the mirror's own edge fit must be worse by BORDER_RATIO
