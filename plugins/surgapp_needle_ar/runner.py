@@ -22,7 +22,6 @@ from surgapp.results.stats import describe
 from surgapp.vision.calibration import CameraCalibration
 from surgapp_needle_ar import cues
 from surgapp_needle_ar.disambiguation import NeedleGeometry
-from surgapp_needle_ar.edge_on import largest_sigma
 from surgapp_needle_ar.ellipse import Lens
 from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.hybrid import HybridTracking, WorldPose, hand_eye
@@ -240,8 +239,9 @@ def _publish(ctx: Any, frame: Any, results: dict, lens: Lens, primary: str) -> t
             continue
         T = pose_T(r.pose, r.fit, lens)
         meta = {"kind": r.source}  # a band pose: the band's silhouette alone, a guess with its sigma, not measured
-        if r.covariance is not None:  # the centre's largest stated 1-sigma
-            meta["sigma_mm"] = round(1e3 * largest_sigma(r.covariance[:3, :3]), 2)
+        sigma = cues.sigma_mm(r)  # the centre's largest stated 1-sigma, when it states a covariance
+        if sigma is not None:
+            meta["sigma_mm"] = round(sigma, 2)
         ctx.frames.set(frame.frame, f"needle_{m}", T, stamp=frame.stamp,
                        source=f"needle_ar {m}" + (" band (image only)" if r.source == "band" else ""), meta=meta)
         if m == primary:

@@ -76,18 +76,18 @@ EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5,
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
 # 2 x 2^(rounds - 1) px, halved each round; 2 rounds, 4 then 2 px: the same poses)
 EDGE_ROUNDS_CUT = 3  # ... a cut arc's three times (8, 4, 2 px; 2 rounds: seed 3's suturing 0.28 -> 0.32 mm)
-THIN_RATIO = 0.3  # ours: a whole arc whose ellipse is thinner (b / a; ``REFUSED_BAND_RATIO``'s bound) is posed on its
-# edges (``_thin_on_edges``; needle-sim, 13 seeds: 102 such arcs, their closed forms 0.05-29 mm off; the edges decided
-# 70, all for the right circle)
-THIN_MOVE = 0.03  # ... its circle replaced by the edge fit only when that moved it by more than this share of its
-# depth: the learned width's own uncertainty (3 %, as ``edge_on``'s), which a right closed form's fit may move it by
-# (needle-sim: the right ones, 0.05-0.5 mm off, moved 0.2-0.8 %; the others 2-54 %)
 BAND_NEAR_S = 0.1  # ours: an edge-on band's pose this recent is one more start for the next (s)
 SOURCES = ("measured", "predicted", "edge fit", "band", "edge-on partial")  # FrameResult.source
 REFUSED_BAND_RATIO = 2 * MIN_AXIS_RATIO  # ours: a refused whole arc is tried as a band only below this axis
 # ratio (the plane within ~17 deg of edge-on; b >= MIN_AXIS_RATIO a is never "edge-on" by ``_cut``, and an ordinary
 # ellipse's refused band search cost ~65 ms), and its band pose kept only within ``band_pose.TILT_BOUND`` of the
 # band plane (the tilt its covariance's floor allows for)
+THIN_RATIO = REFUSED_BAND_RATIO  # ours: a whole arc whose ellipse is thinner (b / a) is posed on its
+# edges (``_thin_on_edges``; needle-sim, 13 seeds: 102 such arcs, their closed forms 0.05-29 mm off; the edges decided
+# 70, all for the right circle)
+THIN_MOVE = 0.03  # ... its circle replaced by the edge fit only when that moved it by more than this share of its
+# depth: the learned width's own uncertainty (3 %, as ``edge_on``'s), which a right closed form's fit may move it by
+# (needle-sim: the right ones, 0.05-0.5 mm off, moved 0.2-0.8 %; the others 2-54 %)
 BAND_DRIFT = ((0.04, 7.3e-3, 19.4), (0.11, 27.6e-3, 29.6), (0.20, 45.1e-3, 32.0), (0.50, math.inf, 34.0),
               (0.70, math.inf, 41.0), (1.00, math.inf, 49.4), (math.inf, math.inf, 74.7))
 # ours, a band pose with a track: dropped when its centre (m) or normal (deg) lies farther from the prediction than
@@ -623,13 +623,14 @@ class NeedleTracker:
         # then not refined (while confirming they are: their fits decide a re-entering arc where readings tie)
         previous = self._read[1] if read and self._read is not None and \
             0 < stamp - self._read[0] <= 1.5 / self.fps else ()
+        mask_width = median(fit.widths) if len(fit.widths) else math.nan  # the mask's wire width (px; nan: none)
         profile = None
         if read and not previous:
             # the wire measured across its centre line first (``arc_fit.wire_profile``, ~0.6 ms): where its two
             # edges are not found at 8 points the arc is undecided without an edge fit (on 79 such frames of 13
             # needle-sim seeds' free motion the closed forms' fits, 1.3-3.4 ms each, decided none: the same
             # results; the readings need the profile)
-            profile = arc_fit.wire_profile(green, self.lens, fit, median(fit.widths) if len(fit.widths) else math.nan)
+            profile = arc_fit.wire_profile(green, self.lens, fit, mask_width)
             if profile is None:
                 if update:
                     self._read = (stamp, ())
@@ -661,8 +662,7 @@ class NeedleTracker:
                 (float(rms[k]), float(rms[1 - k])), False
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
             rd = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
-                                  median(fit.widths) if len(fit.widths) else math.nan,
-                                  previous=previous, decides=self._read_decided, profile=profile)
+                                  mask_width, previous=previous, decides=self._read_decided, profile=profile)
             if update:  # (a timing pass, ``update`` False, leaves the next frame's starts as they were)
                 self._read = (stamp, tuple(r.pose for r in rd if r.rms_px <= BORDER_RMS_PX)[:2])
             alone = len(rd) == 1 and rd[0].rms_px <= BORDER_ALONE_PX
@@ -913,13 +913,13 @@ class NeedleTracker:
         arc's also within ``GATE`` of the same track's held pose (``TwoHypotheses.other_motion``): the needle stopped
         or turned where it was last seen, and the track's velocity is then wrong (needle-sim seed 19's free motion:
         whole arcs 0.1-2.3 mm off lay 4-8 mm from the moving prediction one frame old, 1-4 mm from the held pose).
-        Not a thin one (b/a < ``REFUSED_BAND_RATIO``): its closed form is biased 4-14 mm in depth and the held pose is
+        Not a thin one (b/a < ``THIN_RATIO``): its closed form is biased 4-14 mm in depth and the held pose is
         the last such measurement (seeds 7 / 31: 10-15 mm off, near the held pose, the moving prediction right); nor a
         cut arc, whose pose leans on the held pose already."""
         lateral, gate = (1.0, GATE) if whole else (LATERAL, PREDICTED_GATE)
         if pred.cost(pose, lateral) < gate:
             return True
-        if not whole or fit.ellipse.b < REFUSED_BAND_RATIO * fit.ellipse.a:
+        if not whole or fit.ellipse.b < THIN_RATIO * fit.ellipse.a:
             return False
         held = self.hypotheses.other_motion(pred, stamp)
         return held is not None and held.cost(pose) < GATE
