@@ -35,6 +35,7 @@ class Prediction:
     sigma_rad: float
     age_s: float  # time since the last accepted pose
     held: bool = False  # the last pose held (``PoseTrack.predict(moving=False)``), not moved by the track's velocity
+    track: int | None = None  # the index of the ``TwoHypotheses`` track that predicted it (None: no such track)
 
     def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
         """Squared normalised distance of a candidate from the prediction (centre and normal); the centre's
@@ -61,6 +62,7 @@ class PoseTrack:
         self.accel_m, self.accel_rad = accel_sigma_m, angular_accel_sigma_rad
         self.max_age_s = max_age_s
         self.coast_s = coast_s  # ... and it ends this long after the last strong (whole-arc) pose
+        self.index: int | None = None  # its place in a ``TwoHypotheses`` (set there), carried by its predictions
         self.reset()
 
     def reset(self) -> None:
@@ -95,7 +97,7 @@ class PoseTrack:
         m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
         s_m = young * math.hypot(m_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
         s_r = young * math.hypot(m_r, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
-        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving)
+        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving, self.index)
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
                covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:
@@ -283,6 +285,8 @@ class TwoHypotheses:
     def __init__(self, *, memory: float = 0.9, **track_args) -> None:
         self.memory = memory
         self.tracks = (PoseTrack(**track_args), PoseTrack(**track_args))
+        for k, track in enumerate(self.tracks):
+            track.index = k
         self.evidence = np.zeros(2)
 
     def reset(self) -> None:
@@ -302,12 +306,12 @@ class TwoHypotheses:
 
     def other_motion(self, pred: Prediction, stamp: float) -> Prediction | None:
         """The prediction ``pred`` of one of the tracks under its other motion model: held where the needle was
-        last seen for a moving one, moved by its velocity for a held one; None when no track predicted ``pred``."""
-        for track in self.tracks:
-            mine = track.predict(stamp, moving=not pred.held)
-            if mine is not None and np.array_equal(mine.pose.center, pred.pose.center):
-                return track.predict(stamp, moving=pred.held)
-        return None
+        last seen for a moving one, moved by its velocity for a held one; None when no track of these predicted
+        ``pred`` (its ``track`` index, which ``dataclasses.replace`` keeps: found by the index, not by comparing
+        predicted centres, which a prediction moved or rebuilt elsewhere no longer matched)."""
+        if pred.track is None or not 0 <= pred.track < len(self.tracks):
+            return None
+        return self.tracks[pred.track].predict(stamp, moving=pred.held)
 
     def assign(self, poses: tuple[CirclePose, CirclePose], stamp: float, *, cap: float = math.inf
                ) -> tuple[int, int] | None:

@@ -38,6 +38,27 @@ def test_the_other_motion_model_of_a_prediction():
     assert hyp.other_motion(type(moving)(foreign, 1e-3, 0.05, 0.1), 8 / 30) is None
 
 
+def test_the_other_motion_of_a_moved_prediction():
+    """A track's prediction moved elsewhere (a prior shifted across its line of sight, its sigma widened:
+    ``dataclasses.replace``) is still that track's: its other model is found by the track it came from (review 15 M1:
+    found by comparing predicted centres, it was None), and a prediction of the second track maps to that one."""
+    import dataclasses
+    hyp = TwoHypotheses()
+    n = np.array([0.0, 0.3, -1.0]) / math.hypot(0.3, 1.0)
+    for k in range(6):
+        c = np.array([0.006 * k, 0.0, 0.045])
+        poses = (CirclePose(c, n, 0.0085), CirclePose(c + [0, 0, 0.01], -n, 0.0085))
+        hyp.update(poses, np.array([0.0, 5.0]), k / 30, hyp.assign(poses, k / 30))
+    for track in (0, 1):
+        moving = hyp.tracks[track].predict(8 / 30)
+        held = hyp.tracks[track].predict(8 / 30, moving=False)
+        shifted = dataclasses.replace(moving, pose=dataclasses.replace(moving.pose, center=moving.pose.center + 1e-3),
+                                      sigma_m=2 * moving.sigma_m)
+        back = hyp.other_motion(shifted, 8 / 30)
+        assert back is not None and back.held and np.array_equal(back.pose.center, held.pose.center)
+        assert np.array_equal(hyp.other_motion(held, 8 / 30).pose.center, moving.pose.center)
+
+
 def test_a_needle_that_stops_is_not_gated():
     tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
     xs = [-0.018 + 0.006 * k for k in range(6)] + [0.012] * 4  # 6 mm a frame (180 mm/s), then still
