@@ -11,7 +11,7 @@ axis to the new normal: the in-plane angle stays continuous and the filter sees 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import cv2
@@ -20,10 +20,24 @@ from scipy.special import ndtr
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
 from surgapp.vision.filters import FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
+from surgapp_needle_ar.band_pose import offset
 from surgapp_needle_ar.edge_on import largest_sigma
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
 CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertainty is capped at these
+# (``sigma_m`` / ``sigma_rad``: the gate's and the priors' scale, not a statement of the error; ``covariance`` is that)
+# The prediction's stated covariance (``Prediction.covariance``): the filter's own posterior carried over the age, the
+# left-out velocity for a held pose, and what the filter does not model (needle-sim, 13 seeds: with these, 99.3-99.7 %
+# of predictions one frame old and all of those older than 0.2 s held their truth within 3 sigma; MEASUREMENTS.md,
+# "Session 16, the gate"):
+MOTION_ACCEL_M, MOTION_ACCEL_RAD = 0.066, 0.25  # the needle's largest acceleration (m/s^2) and the normal's (rad/s^2):
+# needle-sim's free-hand script (surgapp/sim/needle.py ``_free``: the sum of its terms' amplitude x (2 pi f)^2, 0.054 /
+# 0.036 / 0.007 m/s^2 in x / y / z; the normal's, 0.22 rad/s^2 in its truth), white over the age (as the filter's q)
+MOTION_SPEED_M, MOTION_SPEED_RAD = 0.056, 0.38  # ... its largest speed (m/s, the same script; the normal's rad/s in
+# its truth): the velocity a track of fewer than 3 poses does not know (the filter starts it at rest within 10x r)
+FED_FLOOR_M, FED_FLOOR_RAD = 0.75e-3, math.radians(3.3)  # the poses fed to the tracks are this uncertain, not the
+# filter's 0.4 mm / 2 deg: the p99 of 4,417 fed poses' errors (measured and branch-from-the-track, both sequences of
+# 13 needle-sim seeds at 6cc94bc: centre 2.53 mm, normal 9.9 deg) over the 3-D / 2-D chi's p99 (3.37 / 3.03)
 
 
 @dataclass(frozen=True)
@@ -36,6 +50,33 @@ class Prediction:
     age_s: float  # time since the last accepted pose
     held: bool = False  # the last pose held (``PoseTrack.predict(moving=False)``), not moved by the track's velocity
     track: int | None = None  # the index of the ``TwoHypotheses`` track that predicted it (None: no such track)
+    growth_m: float = math.nan  # the 1-sigmas above without their cap (``CAP_M`` / ``CAP_RAD``; nan: not given)
+    growth_rad: float = math.nan
+    motion: "_Motion | None" = field(default=None, compare=False)  # what its stated covariance is computed from
+    # (``PoseTrack.predict``; None: none)
+
+    @property
+    def covariance(self) -> np.ndarray | None:
+        """The prediction's stated 5x5 covariance about ``pose`` (centre m; the normal's small rotation rad about
+        ``plane_basis(pose.normal)``'s u, v: the parameters of ``band_pose.offset`` and ``FrameResult.covariance``), or
+        None for a prediction no track made.  Unlike ``sigma_m`` / ``sigma_rad`` (capped: the gate's scale) it grows
+        with the age as the needle's motion allows, and it is anisotropic (a held pose is uncertain along the track's
+        velocity, a moving one where the filter's velocity is).  Computed when first asked (the tracker's gates do
+        not need it)."""
+        if self.motion is None:
+            return None
+        if self.motion.covariance is None:
+            self.motion.covariance = self.motion.of(self.pose.normal)
+        return self.motion.covariance
+
+    def mahalanobis(self, pose: CirclePose) -> float:
+        """The squared Mahalanobis distance (5 dof) of ``pose`` from the prediction in its stated ``covariance``
+        (nan without one)."""
+        C = self.covariance
+        if C is None:
+            return math.nan
+        e = offset(self, pose)  # (the prediction has the band pose's ``pose``)
+        return float(e @ np.linalg.solve(C, e))
 
     def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
         """Squared normalised distance of a candidate from the prediction (centre and normal); the centre's
@@ -46,6 +87,47 @@ class Prediction:
         across = float(np.linalg.norm(d - along * ray)) / lateral
         dn = normal_angle(pose.normal, self.pose.normal) / self.sigma_rad
         return (along * along + across * across) / self.sigma_m ** 2 + dn * dn
+
+
+@dataclass(eq=False)
+class _Motion:
+    """A track's state behind one prediction: the filter's posterior covariance (12x12, pose then velocity), its
+    rotation anchor, velocity, the age and whether the pose was moved; ``of(normal)`` the stated 5x5."""
+
+    P: np.ndarray
+    anchor: np.ndarray
+    velocity: np.ndarray
+    dt: float
+    moving: bool
+    young: bool  # fewer than 3 poses: the velocity is not known
+    covariance: np.ndarray | None = None
+
+    def of(self, normal: np.ndarray) -> np.ndarray:
+        """The pose block carried over ``dt`` (moving: F P F^T with F the constant-velocity step; held: the pose's own
+        block plus the velocity left out, its uncertainty and itself), the needle's unmodelled acceleration over dt
+        (``MOTION_ACCEL_*``, white: a^2 dt^4 / 4), an unknown velocity for a young track (``MOTION_SPEED_*``), in the
+        5 circle parameters about ``normal``, plus the fed poses' floor (``FED_FLOOR_*``)."""
+        P, dt = self.P, self.dt
+        Pvv = P[6:, 6:].copy()
+        if self.young:
+            Pvv += np.diag([MOTION_SPEED_M ** 2] * 3 + [MOTION_SPEED_RAD ** 2] * 3)
+        cross = P[:6, 6:] + P[6:, :6]
+        S = P[:6, :6] + dt * cross + dt * dt * Pvv
+        if not self.moving:
+            S = S + dt * dt * np.outer(self.velocity, self.velocity)
+        q = dt ** 4 / 4
+        S[:3, :3] += np.eye(3) * (MOTION_ACCEL_M ** 2 * q)
+        S[3:, 3:] += np.eye(3) * (MOTION_ACCEL_RAD ** 2 * q)
+        u, v = plane_basis(normal / np.linalg.norm(normal))
+        G = np.column_stack([u, v]).T @ self.anchor  # the anchor-frame rotation error's (u, v) components
+        out = np.zeros((5, 5))
+        out[:3, :3] = S[:3, :3]
+        out[3:, 3:] = G @ S[3:, 3:] @ G.T
+        out[:3, 3:] = S[:3, 3:] @ G.T
+        out[3:, :3] = out[:3, 3:].T
+        out[:3, :3] += np.eye(3) * FED_FLOOR_M ** 2
+        out[3:, 3:] += np.eye(2) * FED_FLOOR_RAD ** 2
+        return out
 
 
 class PoseTrack:
@@ -95,9 +177,11 @@ class PoseTrack:
         # measurement noise plus the white-acceleration growth over dt (a constant-velocity model's sigma)
         young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
         m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
-        s_m = young * math.hypot(m_m, min(0.5 * self.accel_m * dt * dt + 0.02 * dt, CAP_M))
-        s_r = young * math.hypot(m_r, min(0.5 * self.accel_rad * dt * dt + 0.5 * dt, CAP_RAD))
-        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving, self.index)
+        g_m, g_r = 0.5 * self.accel_m * dt * dt + 0.02 * dt, 0.5 * self.accel_rad * dt * dt + 0.5 * dt
+        s_m, s_r = young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD))
+        motion = _Motion(self.kf.kf.errorCovPost, T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
+        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving, self.index, young * math.hypot(m_m, g_m),
+                          young * math.hypot(m_r, g_r), motion)
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
                covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:
