@@ -14,15 +14,13 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, normal_angle
 from surgapp_needle_ar import arc_fit
-from surgapp_needle_ar import cut_arc
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
 from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost,
                                          band_pose, covered_end, explains, fused, prediction_cost, widened)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
-from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
-from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
+from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
@@ -48,10 +46,6 @@ GRASP_HIDES_M = 2.6e-3
 PIECE_BINS = 3
 MIN_PIECES = 0.5
 CENTRE_LINE_BIN_PX = fit_centre_line.__kwdefaults__["bin_px"]  # the bins the tracker's centre line is fitted with
-END_SIGMA_PX = CENTRE_LINE_BIN_PX / 2  # ours, a cut arc with no track posed from its ends (``_from_ends``): the seen
-# ends' weight (px at the circle's depth): the outermost centre-line bin's centroid lies up to half a bin inside its end
-END_MISS_PX = 8.0  # ... the outer ends are the needle's when the fit leaves them within this of the model's (px)
-ENDS_PRIOR = 3.0  # ... the edge fit's prior: the ends fit at this many of its own 1-sigmas
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
@@ -72,14 +66,8 @@ BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypothese
 MIRROR = math.radians(20.0)  # ... a border arc's reading this far from the chosen one in normal is the other branch
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
-CONFIRM_LEAD = 2  # ... and that chain's decided poses must outnumber any other recent chain's by this many (as many
-# as a chain needs: a rival's misfit is outweighed by the two decided poses a confirmation asks for)
-CONFIRM_SPEED, CONFIRM_TURN = 0.06, 26.0  # ... and over such a gap the centre may have moved this much more a second
-# (m/s) and the normal turned this much more (deg/s): the bounds of needle-sim's free motion as its script states it
-# (``surgapp.sim.needle._free``: the centre at most 2 pi sum(amplitude x frequency) = 56 mm/s, the endoscope's sway
-# and turn add 3.6 mm/s; the normal at most the tilt's 33 deg x 2 pi 0.09 Hz and the tilt axis' 0.05 turns/s x
-# sin 65 deg across it, 24.8 deg/s, the endoscope's 0.5 deg/s; the spin about the normal moves neither).  CONFIRM_MM /
-# CONFIRM_DEG are one frame's allowance (the readings' spread and one frame's motion)
+CONFIRM_SPEED = 0.05  # ... and over such a gap the centre may have moved this much more a second (m/s: the fastest
+# free motion of 13 needle-sim seeds' truth, 1.76 mm a frame at 30 fps; CONFIRM_MM is one frame's allowance)
 PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
 # chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
 PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's
@@ -267,7 +255,6 @@ class NeedleTracker:
         hyp = self.hypotheses
         pred = hyp.predict(stamp)
         self._edge_rms = None  # set when the pose is refined on the wire's edges
-        self._stated = None  # ours: (pose, covariance) of a cut arc posed from its ends (``_from_ends``)
         try:
             fit = fit_centre_line(self.lens, seg.pixels)
             t2 = time.perf_counter()
@@ -275,7 +262,7 @@ class NeedleTracker:
         except ValueError:
             fit, poses, t2 = None, None, time.perf_counter()
         steps["ellipse"] = (t2 - t1) * 1e3
-        cut = self._cut(fit, seg, poses)
+        cut = self._cut(fit, seg)
         self._edge_on = cut in UNMEASURED
         edge_costs, border_rms, note, by_track = None, None, cut, False
         stale = pred is not None and pred.age_s > STALE_S  # nothing posed for a while: the track no longer vouches
@@ -283,20 +270,13 @@ class NeedleTracker:
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
         border = cut == "cut by the border" or (not cut and fit is not None and self._touches_border(seg))
-        ends, found = False, None
-        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and cut == "cut arc" and not stale:
-            # a cut arc whose seen ends are the needle's tail and tip: measured from them (``_from_ends``; with no
-            # track once confirmed), else as before
-            ends, found = self._from_ends(fit, seg, poses, stamp, update, confirm=pred is None and update, pred=pred)
-        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and \
-                (ends or border or (cut == "cut arc" and pred is None)):
+        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
             # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
-            if not ends:
-                found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
-                                           pred=None if stale else pred, read=border, update=update)
+            found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
+                                       pred=None if stale else pred, read=border, update=update)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
                 poses, edge_costs, border_rms, by_track = found
-                cut, note = "", f"{cut or 'cut by the border'}, " + ("from its ends" if ends else "on its edges") + \
+                cut, note = "", f"{cut or 'cut by the border'}, on its edges" + \
                     (", branch from the track" if by_track else "")
             elif (pred is None or stale) and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
@@ -448,7 +428,7 @@ class NeedleTracker:
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
-                            predicted=image is None or by_track, covariance=self._stated_for(pose))
+                            predicted=image is None or by_track)
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
@@ -533,12 +513,11 @@ class NeedleTracker:
                      update: bool, stamp: float, cut: str, pred: Prediction | None = None, refused: str = "",
                      refused_choice: dis.Choice | None = None) -> FrameResult:
         """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
-        (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette,
-        the tube beyond the image unseen when the border cuts the band; the last band pose kept (reported, or
-        replaced by the edge fit from it) within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a
-        followed one ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than
-        predictions of that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped,
-        its error is not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
+        (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette;
+        the last band pose within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a followed one
+        ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than predictions of
+        that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped, its error is
+        not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
         uncertainties added) the edge fit (``edge_on``) is tried again from the band pose fused with the
         prediction, and its pose, when it fits and passes the gate, is the frame's (an edge fit:
         ``_edge_on_result``).  Otherwise, with a track or not, a band pose is kept only when its centre's stated
@@ -549,10 +528,9 @@ class NeedleTracker:
         poses were made)."""
         why = refused or cut
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
-        # a band the image border cuts is not the whole needle's silhouette: fitted with the tube beyond the image
-        # unseen (``band_pose``'s image_size)
-        bp = band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near,
-                       image_size=self.window.size if self._touches_border(seg) else None)
+        # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
+        bp = None if self._touches_border(seg) else \
+            band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
         if bp is not None and refused and bp.tilt_rad > TILT_BOUND:
             bp = None
         pose = None if bp is None else bp.pose
@@ -560,6 +538,8 @@ class NeedleTracker:
             steps["pose"] = (time.perf_counter() - t2) * 1e3
             return self._reject(stamp, update, poses, refused_choice, fit, seg, win, t0, steps,
                                 refused or f"{cut}, not posed")
+        if update:
+            self._band = (stamp, bp)  # the next band's start, kept or not
         self._edge_on = True
         drop = ""
         if pred is not None and self._off_track(bp, pred):
@@ -568,8 +548,6 @@ class NeedleTracker:
                 (eo := self._edge_fit_from_band(seg, bp, pred)) is not None:
             # reported, not fed: fed, seed 3's track (its last pose 0.3 s older) then chose the wrong circle for the
             # next 6 whole arcs (24-44 deg off; fed nothing, they restart from the image)
-            if update:
-                self._band = (stamp, bp)  # the track vouched for it: the next band's start
             return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, why, feed=False)
         elif bp.sigma_m > BAND_SIGMA * self.needle.radius:
             drop = "too uncertain"
@@ -590,10 +568,6 @@ class NeedleTracker:
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
                                 covariance=stated.covariance, source="band")
-        # only a band pose kept starts the next band's search and is the one it must agree with: a dropped one
-        # did (session 15), and a search started from it agreed with it by construction (seed 11's free 58-63,
-        # 8-9 mm off beyond their stated 3 sigma); after a drop the next band is searched in full
-        self._band = (stamp, bp)
         self._unfed(stamp)
         state = self._follow(fit, seg)
         self._last = pose
@@ -696,11 +670,7 @@ class NeedleTracker:
             if alone:  # one reading: the other starts did not converge, which does not rule its mirror out (a
                 # 4 mm / 22 deg misfit fitted at 0.21 px): the mirror's own edge fit must be worse by BORDER_RATIO
                 m = edge_pose(green, fit, self._mirror(rd[0].pose), self.lens, self.needle, rho=self.wire_width.value)
-                # both on one circle: no ambiguity; or, while confirming, the mirror's edges not found at all, as a
-                # closed form whose other circle's edges are not found (a chain still asks for three agreeing frames;
-                # needle-sim seed 7's re-entry 203-208: three such readings 0.4-0.5 mm off had started no
-                # chain; with a fresh track it stays undecided: 1 of 50 such readings was wrong, session 15)
-                alone = arc_fit.same(m.pose, rd[0].pose) if m is not None else confirm
+                alone = m is not None and arc_fit.same(m.pose, rd[0].pose)  # both on one circle: no ambiguity
                 if m is not None and not alone:
                     rd = sorted(rd + [arc_fit.ArcReading(m.pose, float(m.rms_px), math.nan)], key=lambda r: r.rms_px)
             decided = alone or (len(rd) >= 2 and self._read_decided(rd))
@@ -743,13 +713,9 @@ class NeedleTracker:
         a pose the image ``decided`` that agrees with none starts its own chain and breaks no other (with one
         chain, a misfit between agreeing frames restarted it: needle-sim seed 29's frame 94, 13 deg off, cost the
         right chain four frames), a branch the track picked starts none.  Confirmed once a chain it joined has
-        ``CONFIRM_FRAMES`` poses, at least two of them decided by the image, while every other recent chain (the image
-        showed another circle within ``CONFIRM_GAP`` frame intervals) is outgrown: the chain holds ``CONFIRM_LEAD``
-        decided poses more than it, and as many decided since its last decided one.  A misfit no longer breaks the
-        chain, nor holds it up until it is ``CONFIRM_GAP`` intervals old once the image decided the chain's circle twice
-        after it (needle-sim seed 3's frames 292-295: a misfit, then three agreeing poses; seed 29's 93-96: the misfit
-        between the first two); two circles the image shows in turn never confirm (each decided once since the
-        other's last)."""
+        ``CONFIRM_FRAMES`` poses, at least two of them decided by the image, while no other recent chain holds a
+        pose the image decided (the image showed another circle within ``CONFIRM_GAP`` frame intervals: a misfit
+        holds the confirmation up, as it did when it restarted the one chain, but no longer breaks it)."""
         chains = [c for c in self._confirm if stamp - c[-1][0] <= CONFIRM_GAP / self.fps]
         grown = [c + [(stamp, pose, decided)] for c in chains if self._joins(pose, stamp, c)]
         rest = [c for c in chains if not self._joins(pose, stamp, c)]
@@ -757,12 +723,8 @@ class NeedleTracker:
 
         def decided_in(c: list) -> int:
             return sum(d for _, _, d in c)
-        def outgrown(o: list, c: list) -> bool:  # the chain outnumbers the rival, also since its last decided pose
-            last = max(s for s, _, d in o if d)
-            return decided_in(o) <= decided_in(c) - CONFIRM_LEAD and \
-                sum(d for s, _, d in c if s > last) >= CONFIRM_LEAD
-        return any(len(c) >= CONFIRM_FRAMES and decided_in(c) >= 2 and all(outgrown(o, c) for o in rest)
-                   for c in grown)
+        return any(len(c) >= CONFIRM_FRAMES and decided_in(c) >= 2 for c in grown) and \
+            not any(decided_in(c) for c in rest)
 
     @staticmethod
     def _read_decided(rd: list) -> bool:
@@ -806,13 +768,12 @@ class NeedleTracker:
 
     def _joins(self, pose: CirclePose, stamp: float, chain: list) -> bool:
         """A border pose at ``stamp`` agrees with the last pose of a confirmation ``chain``: within ``CONFIRM_MM``
-        / ``CONFIRM_DEG`` (``_agree``), the centre's allowance grown by ``CONFIRM_SPEED`` and the normal's by
-        ``CONFIRM_TURN`` over the frame intervals beyond the first (undecided frames between them: the needle moved
-        and turned on)."""
+        / ``CONFIRM_DEG`` (``_agree``), the centre's allowance grown by ``CONFIRM_SPEED`` over the frame intervals
+        beyond the first (undecided frames between them: the needle moved on)."""
         last_stamp, last, _ = chain[-1]
-        gap = max(0.0, stamp - last_stamp - 1.0 / self.fps)
-        return np.linalg.norm(pose.center - last.center) <= CONFIRM_MM / 1e3 + CONFIRM_SPEED * gap and \
-            math.degrees(normal_angle(pose.normal, last.normal)) <= CONFIRM_DEG + CONFIRM_TURN * gap
+        slack = CONFIRM_SPEED * max(0.0, stamp - last_stamp - 1.0 / self.fps)
+        return np.linalg.norm(pose.center - last.center) <= CONFIRM_MM / 1e3 + slack and \
+            math.degrees(normal_angle(pose.normal, last.normal)) <= CONFIRM_DEG
 
     def _mirror(self, pose: CirclePose) -> CirclePose:
         """The other circle of the needle's radius whose image is ``pose``'s (the two-fold reading's other
@@ -910,77 +871,13 @@ class NeedleTracker:
                 out.append((r, self.needle.ring))
         return tuple(out)
 
-    def _from_ends(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
-                   update: bool, *, confirm: bool, pred: Prediction | None = None) -> tuple[bool, tuple | None]:
-        """Ours, a cut arc (no track, or a fresh one): measured from the needle's own ends where the seen arc's two
-        outer ends are its tail and tip (an arc in two pieces, the tissue hiding the wire between them: needle-sim
-        seed 47's suturing).
-        Each closed-form circle is fitted to the centre line with the two ends as point terms (``cut_arc.ends_fit``,
-        the ends weighted by ``END_SIGMA_PX`` at the circle's depth); the hypothesis holds on exactly one branch when
-        that branch's ends lie within ``END_MISS_PX`` (at its depth) of the needle model's and inside the working
-        range while the other's do not.  Then its pose is refined on the wire's edges (the learned width fixed), with
-        the ends fit as prior at ``ENDS_PRIOR`` times its own 1-sigmas (the outermost bins' centroids lie up to a bin
-        short of the caps, a bias the fit's residuals do not average down), and its covariance is that edge fit's
-        (``edge_on.covariance``: the edges and that prior) plus ``edge_on.MODEL_FLOOR``.  With ``confirm`` (no track)
-        it joins the confirmation chains (``_confirmed``) as a decided border arc does and is measured once they
-        confirm it; with a track (``pred``) it is a measurement at once, paired and gated as a whole arc, when it lies
-        within ``GATE`` of the prediction and nearer it than the other reading (else the arc leans on the track as
-        before): a track a single such pose started held the next cut arcs too loosely (seed 47's slid 2-3 mm /
-        7-12 deg along the family).  Returns
-        whether the hypothesis held (then ``_border_poses`` is not asked this frame: one pose a frame joins the
-        chains) and the pair (the chosen first, image costs favouring it, edge RMS, False) when the pose is measured,
-        else None."""
-        K, z_px = self.lens.K, float(self.lens.K[0, 0])
-        fits = []
-        for p in poses:
-            sigma = END_SIGMA_PX * p.center[2] / z_px if p.center[2] > 0 else math.nan
-            ef = cut_arc.ends_fit(p, fit.points, fit.ends, K, self.needle.radius, self.needle.arc,
-                                  sigma_end_m=sigma) if math.isfinite(sigma) else None
-            holds = ef is not None and self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1] and \
-                ef.end_miss_m <= END_MISS_PX * ef.pose.center[2] / z_px
-            fits.append((ef, holds))
-        if [h for _, h in fits].count(True) != 1:
-            return False, None
-        k = 0 if fits[0][1] else 1
-        ef = fits[k][0]
-        C = ef.covariance
-        prior = Prediction(ef.pose, ENDS_PRIOR * largest_sigma(C[:3, :3], 1e-6),
-                           ENDS_PRIOR * largest_sigma(C[3:, 3:], 1e-6), 0.0)
-        rho = self.wire_width.value
-        eg = edge_pose(self._edge_image(seg), fit, ef.pose, self.lens, self.needle, prior=prior, rho=rho,
-                       rounds=EDGE_ROUNDS_CUT)
-        if eg is None:  # its edges not found: the hypothesis holds, nothing is measured
-            return True, None
-        pose = eg.pose
-        self._stated = (pose, edge_on_covariance(eg, K, rho, eg.ref, prior, max(eg.rms_px, SIGMA_FLOOR_PX))
-                        + np.diag(MODEL_FLOOR ** 2))
-        other = fits[1 - k][0].pose if fits[1 - k][0] is not None else poses[1 - k]
-        if pred is not None and not pred.cost(pose) < min(GATE, pred.cost(other)):
-            # the track vouches for neither this reading nor its branch: the cut arc leans on the track as before (a
-            # piece whose far end is the tissue's can leave the ends near the model's: OpenCV-drawn, 20 deg short)
-            return False, None
-        found = (pose, other), np.array([0.0, BORDER_COST]), (float(eg.rms_px), math.inf), False
-        if not confirm:
-            return True, found
-        return True, (found if self._confirmed(stamp, pose, True) else None)
-
-    def _stated_for(self, pose: CirclePose) -> np.ndarray | None:
-        """The covariance stated for the frame's reported ``pose``: a cut arc's posed from its ends
-        (``_from_ends``), None for any other."""
-        return self._stated[1] if self._stated is not None and self._stated[0] is pose else None
-
-    def _cut(self, fit: ArcFit | None, seg: Segmentation, poses: tuple[CirclePose, CirclePose] | None = None) -> str:
+    def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
         """Why the arc is not seen well enough for the closed form ("" when it is): shorter than the needle by
         more than ``SHORT_ARC``, because the image border cuts it (the wire touches the border) or not, the
         ellipse nearly a line (the plane edge-on), or its arc longer than the needle's by more than
         ``LONG_ARC`` (the fit went wrong), or in pieces showing together less than ``MIN_PIECES`` of the
-        needle's arc (the span counts the break between them, ``_unseen``), or, else whole, (not at the border) both of
-        whose closed-form circles (``poses``) lie outside the working range, its ellipse not thin (b >= ``THIN_RATIO``
-        a; a thin one refused goes to the band's pose): a whole arc's closed form is within 0.1-3 mm,
-        so such an ellipse misfitted a short arc (needle-sim suturing, 13 seeds: 14 such arcs, ellipses of a = 21-32 px
-        where the needle's is ~70, closed forms 130-194 mm deep, the truth 56-60 mm; they were refused as "outside
-        the working range").  An arc the border cuts by less is posed like a whole one (measured: its closed form
-        within 0.1-3 mm at 150-171 deg of arc)."""
+        needle's arc (the span counts the break between them, ``_unseen``).  An arc the border cuts by less is
+        posed like a whole one (measured: its closed form within 0.1-3 mm at 150-171 deg of arc)."""
         if fit is None:
             return "no ellipse"
         e = fit.ellipse
@@ -994,9 +891,6 @@ class NeedleTracker:
             return "cut by the border" if border else "cut arc"
         if fit.span_rad > self.needle.arc + LONG_ARC:
             return "arc too long"
-        if not border and poses is not None and e.b >= THIN_RATIO * e.a and \
-                not any(self.depth_range[0] <= p.center[2] <= self.depth_range[1] for p in poses):
-            return "cut arc"  # a short arc misfitted as a small whole ellipse
         return ""
 
     def _unseen(self, fit: ArcFit) -> float:
