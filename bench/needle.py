@@ -175,7 +175,9 @@ def main() -> None:
           f"{nseg:.0f} segments  (target 5)")
     if args.json:
         from surgapp.results.fileio import atomic_write_json
+        replaced = args.json.exists()  # a re-run's figures replace the last run's: said, not silent
         atomic_write_json(args.json, out, overwrite=True)
+        print(f"  figures written to {args.json}" + (" (replacing the file there)" if replaced else ""))
 
 
 if __name__ == "__main__":

@@ -199,11 +199,32 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) where the rays of undistorted pixels meet the candidate's plane."""
-    h = np.empty((len(points_px), 3))
-    h[:, :2], h[:, 2] = points_px, 1.0
-    rays = h @ k_inverse(K).T
+    rays = _rays(points_px, K)
     t = (pose.normal @ pose.center) / (rays @ pose.normal)
     return rays * t[:, None]
+
+
+_RAYS = threading.local()  # per thread: ``_rays``' memo, {(points, K) as bytes: rays}, the last ``_SEEN_KEEP``
+
+
+def _rays(points_px: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """The rays (N, 3, z = 1) of undistorted pixels, read-only, remembered by value as ``_seen``'s entries are: a frame
+    back-projects its centre line on both candidates and the refined pose, its ends and grasp on both candidates."""
+    pts = np.asarray(points_px, dtype=float)
+    K = np.asarray(K, dtype=float)
+    key = (pts.shape, pts.tobytes(), K.tobytes())
+    memo = getattr(_RAYS, "memo", None)
+    if memo is None:
+        memo = _RAYS.memo = {}
+    rays = memo.get(key)
+    if rays is None:
+        if len(memo) >= _SEEN_KEEP:
+            del memo[next(iter(memo))]  # the oldest
+        h = np.empty((len(pts), 3))
+        h[:, :2], h[:, 2] = pts, 1.0
+        rays = memo[key] = h @ k_inverse(K).T
+        rays.flags.writeable = False
+    return rays
 
 
 def k_inverse(K: np.ndarray) -> np.ndarray:

@@ -203,7 +203,7 @@ def derivative_peaks(d: np.ndarray, min_step: float) -> tuple[np.ndarray, np.nda
     ok &= (y0 > -np.inf) & (y2 > -np.inf) & (y1 >= min_step)
     with np.errstate(invalid="ignore", divide="ignore"):  # no edge (-inf) rows are dropped by ``ok``
         den = y0 - 2 * y1 + y2
-        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / np.where(den == 0, 1, den), 0.0)
+        off = np.where(np.abs(den) > 1e-12, 0.5 * (y0 - y2) / den, 0.0)  # (den 0: the inf / nan not taken)
     return jj, off, ok
 
 
@@ -298,16 +298,21 @@ class _CircleFrame:
 
     def turn(self, X: np.ndarray) -> np.ndarray:
         """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n).  On Python scalars,
-        row by row (the same IEEE operations as numpy's on the rows: ~2x faster on a batch of 7)."""
-        rows = []
+        row by row (the same IEEE operations as numpy's on the rows: ~2x faster on a batch of 7), each distinct
+        rotation once: a point's centre and width neighbours share its rotation (3 of a fit's 7 rows are distinct;
+        equal floats are equal bits here: a batch's rows are a point plus +0.0 or a step, never -0.0)."""
+        rows, done = [], {}
         for a, b in X[:, 3:5].tolist():
-            t2 = a * a + b * b
-            t = math.sqrt(t2)
-            cs = math.cos(t)
-            sc = math.sin(t) / max(t, 1e-12) if t > 1e-12 else 1.0
-            q = (1.0 - cs) / max(t2, 1e-30) if t > 1e-4 else 0.5 - t2 / 24.0
-            qab = q * a * b
-            rows += (cs + q * a * a, qab, sc * b, qab, cs + q * b * b, -sc * a, -sc * b, sc * a, cs)
+            m = done.get((a, b))
+            if m is None:
+                t2 = a * a + b * b
+                t = math.sqrt(t2)
+                cs = math.cos(t)
+                sc = math.sin(t) / max(t, 1e-12) if t > 1e-12 else 1.0
+                q = (1.0 - cs) / max(t2, 1e-30) if t > 1e-4 else 0.5 - t2 / 24.0
+                qab = q * a * b
+                m = done[a, b] = (cs + q * a * a, qab, sc * b, qab, cs + q * b * b, -sc * a, -sc * b, sc * a, cs)
+            rows += m
         return np.array(rows).reshape(-1, 3, 3)
 
     def normals(self, R: np.ndarray) -> np.ndarray:
@@ -326,8 +331,7 @@ class _CircleFrame:
         if angles is not self._angles or sign is not self._sign or full != self._full:  # a fit's evaluations
             c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]  # share them
             self._angles, self._sign, self._full = angles, sign, full
-            self._trig = tuple(np.ascontiguousarray(np.broadcast_to(v, full))
-                               for v in (c, s, r * c, r * s, sign[None, :]))
+            self._trig = tuple(_filled(full, v) for v in (c, s, r * c, r * s, sign[None, :]))
             self._cuvn = (np.empty(full), np.empty(full), np.empty(full))
         c, s, rc, rs, sg = self._trig
         cu, cv, cn = self._cuvn
@@ -351,6 +355,14 @@ class _CircleFrame:
         """Pinhole pixels (B, M, 2) of the outline points of B changes ``X`` (see ``homogeneous``)."""
         h = self.homogeneous(X, self.turn(X), rho, angles, sign)
         return h[..., :2] / h[..., 2:3]
+
+
+def _filled(shape: tuple, row: np.ndarray) -> np.ndarray:
+    """A new C-contiguous array of ``shape`` with ``row`` broadcast into it: ``np.ascontiguousarray(np.broadcast_to(row,
+    shape))``'s values at a third of its cost (~1.7 against ~4.7 us: broadcast_to's Python-level machinery)."""
+    out = np.empty(shape)
+    out[...] = row
+    return out
 
 
 def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.ndarray, iterations: int, prior,

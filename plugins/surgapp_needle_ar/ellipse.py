@@ -192,8 +192,10 @@ def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *
     xs, ys = (pts[:, 0], pts[:, 1]) if cols is None else cols
     psi = eccentric_anomalies(e, pts, cols=(xs, ys))
     n_bins = max(8, int(math.pi * (e.a + e.b) / bin_px))  # the ellipse's circumference in bins
-    # (psi in [-pi, pi]: the bin position is >= 0, so truncation is its floor)
-    k = ((psi + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
+    # (psi in [-pi, pi]: the bin position is in [0, n_bins], so truncation is its floor, and ``% n_bins`` only takes
+    # psi = pi's n_bins to 0: done by a mask, a third of the integer modulo's cost)
+    k = ((psi + math.pi) / (2 * math.pi) * n_bins).astype(int)
+    k[k == n_bins] = 0
     counts = np.bincount(k, minlength=n_bins)
     sx = np.bincount(k, weights=xs, minlength=n_bins)
     sy = np.bincount(k, weights=ys, minlength=n_bins)

@@ -21,6 +21,7 @@ from surgapp.errors import ConfigError
 from surgapp.vision.so3 import right_jacobian
 
 STATUSES = ("tracking", "predicting", "lost", "waiting")
+_EYE4 = np.eye(4)  # copied (np.eye's construction costs twice a copy, twice a filter step)
 _POS, _VEL = np.arange(6), np.arange(6, 12)  # the state's pose and velocity entries (paired)
 
 
@@ -102,7 +103,7 @@ class PoseKalmanFilter:
         dt = max(float(stamp) - self.stamp, 0.0)
         # a steady frame rate repeats dt (to rounding: stamps k / fps): the matrices are set once (~0.1 ms a frame)
         if (self._dt is None or abs(dt - self._dt) > 1e-9 * max(dt, 1e-3)
-                or self._q_set is None or not np.array_equal(self._q_set, self.q)):
+                or self._q_set is None or self._q_set.tobytes() != self.q.tobytes()):
             A = np.eye(12)
             A[_POS, _VEL] = dt
             self.kf.transitionMatrix = A
@@ -133,7 +134,7 @@ class PoseKalmanFilter:
             R = Ra @ R @ Ra.T
             self.kf.measurementNoiseCov = R + 1e-15 * np.eye(6)
         else:  # the configured noise: the same matrix every step while ``r`` is unchanged
-            if self._R_set is None or not np.array_equal(self._R_set[0], self.r):
+            if self._R_set is None or self._R_set[0].tobytes() != self.r.tobytes():
                 self._R_set = (self.r.copy(), np.diag(self.r ** 2) + 1e-15 * np.eye(6))
             self.kf.measurementNoiseCov = self._R_set[1]
         # correct() starts from statePre and errorCovPre: the re-anchored state (``_reanchor`` changed statePost; a
@@ -149,7 +150,7 @@ class PoseKalmanFilter:
         self.anchor = np.dot(self.anchor, cv2.Rodrigues(s[3:6, 0])[0])
         s[3:6, 0] = 0.0
         self.kf.statePost = s
-        T = np.eye(4)
+        T = _EYE4.copy()
         T[:3, :3] = self.anchor
         T[:3, 3] = s[:3, 0]
         self.T = T
