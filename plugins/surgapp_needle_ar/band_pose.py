@@ -17,6 +17,12 @@ measurement: the tracker reports it as a band pose (``FrameResult.source`` "band
 agrees with it (``prediction_cost``), and starts the edge fit from it (``fused``).  The next frame follows it
 (``_follow``: a short search from it, ~12 ms of CPU against ~70 ms for the full one).
 
+A band the image border cuts (``image_size`` given) is posed the same way, but its silhouette is not the whole
+needle's: the tube's area beyond the image is not charged (it is unseen, not absent), and the starts also run
+the arc past the cut end from the band's inner end, at depths near the one the band's thickness gives (the
+arc's extent no longer fixes it).  What the border leaves open (how far the arc runs on out of view) shows as
+circles scoring as well, i.e. in the spread.
+
 Written by hand: no library fits a projected tube to a silhouette.
 """
 
@@ -67,6 +73,10 @@ HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellips
 # lowers it), and the half's principal axis turns from the major axis by at most ~b / a rad (both computed for
 # every half of ellipses with b / a 0.05-0.3; tests/needle_ar/test_band_bounds.py checks the first)
 MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
+CUT_PX = 2  # mask pixels this close to the image border mark the band's end there as cut by it
+CUT_DEPTHS = (0.8, 1.0, 1.25)  # a cut band's starts: at these multiples of the depth its thinnest thickness gives
+# (the wire's width through the lens is 0.8-1.0 of the pinhole's over the sim's image, the mask's 0.75-1.25 of
+# the pose's: ``WIDTH_SCALE``)
 COVERED_SHARE = 0.5  # a band whose end meets colourless or off-image pixels over at least this share of the disc
 # beyond it (``covered_end``) may be a piece of the needle: its covariance is widened (``widened``) by
 COVERED_ACROSS_M = 3e-3  # ... this 1-sigma across the line of sight and
@@ -102,14 +112,15 @@ class BandPose:
         return largest_sigma(self.covariance[3:, 3:])
 
 
-def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose | None" = None
-              ) -> BandPose | None:
+def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose | None" = None,
+              image_size: tuple[int, int] | None = None) -> BandPose | None:
     """The image-only pose of the edge-on needle whose mask is ``pixels`` (raw px (N, 2), within ``box``),
     tube radius ``rho`` (m).  ``near``: the last frame's band pose: followed (its pose refined by a short
     search, ``FOLLOW_ROUNDS``, its circles' spread kept when larger than the short search's) while it still
     scores within ``FOLLOW_MARGIN`` of the last frame's and for ``FOLLOW_MAX`` frames, else the full search.
     None when the band is not thin (``MAX_RATIO``), no circle explains the mask within ``MAX_SCORE``, or the
-    band is not as wide as the pose's wire (``MAX_WIDTH_RATIO``)."""
+    band is not as wide as the pose's wire (``MAX_WIDTH_RATIO``).  ``image_size`` (w, h): the band may be cut by
+    the image border (the module's docstring)."""
     rays = _rays(lens, pixels)
     _, s, Vt = np.linalg.svd(rays, full_matrices=False)
     if s[2] > MAX_RATIO * s[1]:
@@ -124,8 +135,10 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     # the normal)
     theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
     psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
-    sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame)
+    sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame, image_size=image_size)
     thick = _thickness(theta, psi, float(lens.K[0, 0]))
+    if image_size is not None:
+        sil.cut = _cut_ends(pixels, theta, image_size)
     found = None if near is None or near.followed >= FOLLOW_MAX else _follow(sil, near, theta, psi, rho)
     if found is None:
         found = _full(sil, theta, psi, rho, thick)
@@ -364,6 +377,10 @@ def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, th
     (beyond 1.25 ``MAX_WIDTH_RATIO``: the search would end refused, at ~50 ms; seed 3's partial views)."""
     lo, hi = np.percentile(theta, [0.5, 99.5])
     X = _starts(lo, hi, sil.radius, sil.arc)
+    if any(sil.cut):
+        f = float(sil.lens.K[0, 0])
+        depths = [2 * rho * f / max(thick - 1.0, 1.0) * k for k in CUT_DEPTHS]
+        X = np.vstack([X, _cut_starts(lo, hi, sil.cut, depths, sil.radius, sil.arc)])
     if not len(X):
         return None
     X = _profile_fit(sil, X, theta, psi, rho)
@@ -389,6 +406,8 @@ def _follow(sil: "_Silhouette", near: BandPose, theta: np.ndarray, psi: np.ndarr
     last = sil.params(near.pose, near.middle)[0]
     lo, hi = np.percentile(theta, [0.5, 99.5])
     X = _starts(lo, hi, sil.radius, sil.arc, last[0] + np.radians([-4.0, 0.0, 4.0]))  # its turn, on this band
+    if any(sil.cut):  # a cut band's extent is not its arc's: the last pose as it was is a start too
+        X = np.vstack([X, last])
     if not len(X):
         return None
     X[:, 3:6] = last[3:6]
@@ -451,6 +470,41 @@ def _starts(lo: float, hi: float, radius: float, arc: float, turns: np.ndarray =
         f = (w[t, k] - width) / max(w[t, k] - w[t, k + 1], 1e-12)
         out.append([TURNS[t], x[t, k] + f * (x[t, k + 1] - x[t, k]), z[t, k] + f * (z[t, k + 1] - z[t, k]),
                     0.0, 0.0, 0.0])
+    return np.array(out).reshape(-1, 6)
+
+
+def _cut_ends(pixels: np.ndarray, theta: np.ndarray, image_size: tuple[int, int]) -> tuple[bool, bool]:
+    """Which of the band's two ends (low, high ``theta``) the image border cuts: mask pixels within ``CUT_PX`` of
+    the border lying in that end's half of the band's extent."""
+    w, h = image_size
+    p = np.asarray(pixels, dtype=float)
+    at = (p[:, 0] < CUT_PX) | (p[:, 1] < CUT_PX) | (p[:, 0] >= w - CUT_PX) | (p[:, 1] >= h - CUT_PX)
+    if not at.any():
+        return False, False
+    mid = 0.5 * (float(theta.min()) + float(theta.max()))
+    return bool((theta[at] < mid).any()), bool((theta[at] >= mid).any())
+
+
+def _cut_starts(lo: float, hi: float, cut: tuple[bool, bool], depths, radius: float, arc: float,
+                turns: np.ndarray = TURNS) -> np.ndarray:
+    """For a band the border cuts at its low / high end (``cut``): for each of the ``turns`` and ``depths`` (m,
+    along the band's middle ray) the in-plane centre whose arc ends at the band's other (inner) end and runs on
+    past the cut one (kept when it covers the band), no tilt: more starts (B, 6) for ``_full``."""
+    T = np.asarray(turns, dtype=float)
+    P = _arc(T, radius, arc)  # (T, S, 2)
+    out = []
+    for z in depths:
+        for inner, low in ((lo, True), (hi, False)):
+            if not cut[1 if low else 0]:  # the arc runs past the high end when that one is cut (and vice versa)
+                continue
+            x = np.full(len(T), z * math.tan(inner))
+            for _ in range(4):  # the arc's inner extreme onto the band's inner end
+                th = np.arctan2(x[:, None] + P[..., 0], z + P[..., 1])
+                x = x + (inner - (th.min(axis=1) if low else th.max(axis=1))) * np.hypot(x, z)
+            th = np.arctan2(x[:, None] + P[..., 0], z + P[..., 1])
+            covers = th.max(axis=1) >= hi if low else th.min(axis=1) <= lo
+            for t in np.nonzero(covers & (z + P[..., 1] > 0).all(axis=1))[0]:
+                out.append([T[t], x[t], z, 0.0, 0.0, 0.0])
     return np.array(out).reshape(-1, 6)
 
 
@@ -552,7 +606,7 @@ class _Silhouette:
     """The mask over its box and the score of circles in the band plane ``frame`` against it."""
 
     def __init__(self, pixels: np.ndarray, box, lens, rho: float, radius: float, arc: float, frame: np.ndarray,
-                 pad: int = 16) -> None:
+                 pad: int = 16, image_size: tuple[int, int] | None = None) -> None:
         x0, y0, x1, y1 = (int(v) for v in box)
         self.x0, self.y0 = x0 - pad, y0 - pad
         mask = np.zeros((y1 - y0 + 2 * pad + 1, x1 - x0 + 2 * pad + 1), np.float32)
@@ -563,6 +617,14 @@ class _Silhouette:
         self.mask_ss = cv2.resize((mask > 0).astype(np.uint8) * 255, (mask.shape[1] * SS, mask.shape[0] * SS),
                                   interpolation=cv2.INTER_NEAREST)
         self.lens, self.rho, self.radius, self.arc, self.frame = lens, rho, radius, arc, frame
+        self.image_size = image_size  # (w, h): the tube beyond the image is unseen, not charged (a band it cuts)
+        self.cut = (False, False)  # the band's low / high end cut by the image border (``band_pose`` sets it)
+        self.seen_ss = None
+        if image_size is not None:  # the canvas's pixels inside the image
+            X = np.arange(mask.shape[1] * SS) / SS + self.x0
+            Y = np.arange(mask.shape[0] * SS) / SS + self.y0
+            inside = ((Y >= 0) & (Y < image_size[1]))[:, None] & ((X >= 0) & (X < image_size[0]))[None, :]
+            self.seen_ss = inside.astype(np.uint8) * 255
 
     def circles(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The arcs' points (B, SAMPLES, 3), centres (B, 3) and normals (B, 3) of search points X (B, 6) =
@@ -618,6 +680,11 @@ class _Silhouette:
         seg = np.linalg.norm(np.diff(Q, axis=1), axis=2) * (H[:, 1:] + H[:, :-1])  # each segment's area (px)
         h, w = self.mask.shape
         out_of_box = (Q[..., 0] < 0) | (Q[..., 1] < 0) | (Q[..., 0] >= w) | (Q[..., 1] >= h)
+        seen = None
+        if self.image_size is not None:  # a point beyond the image border is unseen: its segment not charged
+            Qi = Q + [self.x0, self.y0]
+            seen = (Qi[..., 0] >= 0) & (Qi[..., 1] >= 0) & (Qi[..., 0] < self.image_size[0]) & \
+                (Qi[..., 1] < self.image_size[1])
         out = np.full(B, math.inf)
         canvas = np.zeros((h * SS, w * SS), np.uint8)
         both = np.empty_like(canvas)
@@ -637,8 +704,10 @@ class _Silhouette:
                 cv2.circle(canvas, (int(pts[k, 0]), int(pts[k, 1])), int(caps[b, c]), 255, -1)
             cv2.bitwise_and(canvas, self.mask_ss, dst=both)
             on = cv2.countNonZero(both) / SS ** 2  # the drawn tube's area on the mask (px)
+            if self.seen_ss is not None:  # only the tube's area inside the image is seen
+                cv2.bitwise_and(canvas, self.seen_ss, dst=canvas)
             extra = cv2.countNonZero(canvas) / SS ** 2 - on
-            o = out_of_box[b]
+            o = out_of_box[b] & seen[b] if seen is not None else out_of_box[b]
             if o.any():  # drawn beyond the box: off the mask
                 extra += float(seg[b][o[1:] | o[:-1]].sum())
             out[b] = ((self.area - on) + EXTRA * extra) / max(self.area, 1.0)

@@ -513,11 +513,12 @@ class NeedleTracker:
                      update: bool, stamp: float, cut: str, pred: Prediction | None = None, refused: str = "",
                      refused_choice: dis.Choice | None = None) -> FrameResult:
         """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
-        (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette;
-        the last band pose within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a followed one
-        ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than predictions of
-        that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped, its error is
-        not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
+        (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette,
+        the tube beyond the image unseen when the border cuts the band; the last band pose kept (reported, or
+        replaced by the edge fit from it) within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a
+        followed one ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than
+        predictions of that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped,
+        its error is not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
         uncertainties added) the edge fit (``edge_on``) is tried again from the band pose fused with the
         prediction, and its pose, when it fits and passes the gate, is the frame's (an edge fit:
         ``_edge_on_result``).  Otherwise, with a track or not, a band pose is kept only when its centre's stated
@@ -528,9 +529,10 @@ class NeedleTracker:
         poses were made)."""
         why = refused or cut
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
-        # a band the image border cuts is not the whole needle's silhouette the band's pose is fitted to
-        bp = None if self._touches_border(seg) else \
-            band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near)
+        # a band the image border cuts is not the whole needle's silhouette: fitted with the tube beyond the image
+        # unseen (``band_pose``'s image_size)
+        bp = band_pose(seg.pixels, seg.box, self.lens, self.needle, self.wire_width.value, near=near,
+                       image_size=self.window.size if self._touches_border(seg) else None)
         if bp is not None and refused and bp.tilt_rad > TILT_BOUND:
             bp = None
         pose = None if bp is None else bp.pose
@@ -538,8 +540,6 @@ class NeedleTracker:
             steps["pose"] = (time.perf_counter() - t2) * 1e3
             return self._reject(stamp, update, poses, refused_choice, fit, seg, win, t0, steps,
                                 refused or f"{cut}, not posed")
-        if update:
-            self._band = (stamp, bp)  # the next band's start, kept or not
         self._edge_on = True
         drop = ""
         if pred is not None and self._off_track(bp, pred):
@@ -548,6 +548,8 @@ class NeedleTracker:
                 (eo := self._edge_fit_from_band(seg, bp, pred)) is not None:
             # reported, not fed: fed, seed 3's track (its last pose 0.3 s older) then chose the wrong circle for the
             # next 6 whole arcs (24-44 deg off; fed nothing, they restart from the image)
+            if update:
+                self._band = (stamp, bp)  # the track vouched for it: the next band's start
             return self._edge_on_result(eo, pred, poses, fit, seg, win, t0, t2, steps, update, stamp, why, feed=False)
         elif bp.sigma_m > BAND_SIGMA * self.needle.radius:
             drop = "too uncertain"
@@ -568,6 +570,10 @@ class NeedleTracker:
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps, note,
                                 covariance=stated.covariance, source="band")
+        # only a band pose kept starts the next band's search and is the one it must agree with: a dropped one
+        # did (session 15), and a search started from it agreed with it by construction (seed 11's free 58-63,
+        # 8-9 mm off beyond their stated 3 sigma); after a drop the next band is searched in full
+        self._band = (stamp, bp)
         self._unfed(stamp)
         state = self._follow(fit, seg)
         self._last = pose
