@@ -17,7 +17,7 @@ import numpy as np
 import cv2
 from scipy.special import ndtr
 
-from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis
+from surgapp.vision.circle_pose import CirclePose, cross3, norm3, normal_angle, plane_basis
 from surgapp.vision.filters import FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
 from surgapp_needle_ar.band_pose import offset
@@ -81,10 +81,16 @@ class Prediction:
     def cost(self, pose: CirclePose, lateral: float = 1.0) -> float:
         """Squared normalised distance of a candidate from the prediction (centre and normal); the centre's
         offset across the line of sight counts ``1 / lateral`` as much."""
-        d = pose.center - self.pose.center
-        ray = self.pose.center / np.linalg.norm(self.pose.center)
-        along = float(d @ ray)
-        across = float(np.linalg.norm(d - along * ray)) / lateral
+        # on Python scalars: the numpy form's IEEE operations (3-vector dot products and norms sum in order; a zero
+        # centre gives nan, as numpy's 0 / 0), at a fifth of its per-call cost (five calls a tracked frame)
+        c0, c1, c2 = np.asarray(self.pose.center, dtype=float).tolist()
+        p0, p1, p2 = np.asarray(pose.center, dtype=float).tolist()
+        d0, d1, d2 = p0 - c0, p1 - c1, p2 - c2
+        k = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) or math.nan
+        r0, r1, r2 = c0 / k, c1 / k, c2 / k
+        along = d0 * r0 + d1 * r1 + d2 * r2
+        e0, e1, e2 = d0 - along * r0, d1 - along * r1, d2 - along * r2
+        across = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) / lateral
         dn = normal_angle(pose.normal, self.pose.normal) / self.sigma_rad
         return (along * along + across * across) / self.sigma_m ** 2 + dn * dn
 
@@ -154,6 +160,7 @@ class PoseTrack:
         self._strong = -math.inf  # the stamp of the last pose from a whole arc
         self.accepted = 0  # poses accepted since the reset
         self._sigmas = (self.meas_sigma_m, self.meas_sigma_rad)  # the last accepted pose's 1-sigma (m, rad)
+        self._predicted: tuple | None = None  # ``predict``'s last answer and what it was computed from
 
     @property
     def active(self) -> bool:
@@ -168,20 +175,39 @@ class PoseTrack:
         dt = float(stamp) - self._stamp
         if dt > self.max_age_s or dt < 0 or float(stamp) - self._strong > self.coast_s:
             return None
+        T = self._out.T
+        # a frame predicts each track several times at its stamp: the circle and sigmas are remembered by what they
+        # are computed from (the filtered pose by identity: every change of the track replaces it; the scalars by
+        # value), their arrays read-only; each call still gets its own Prediction and ``_Motion`` (the covariance
+        # is computed from the filter's covariance as it is when asked, as without the memo)
+        key = (float(stamp), moving, self._stamp, self._strong, self.accepted, self._sigmas, self.accel_m,
+               self.accel_rad)
+        last = self._predicted
+        if last is not None and last[0] is self._out and last[1] == key:
+            c, n, sigmas = last[2]
+        else:
+            c, n, sigmas = self._predicted_circle(dt, moving)
+            self._predicted = (self._out, key, (c, n, sigmas))
+        motion = _Motion(self.kf.kf.errorCovPost, T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
+        return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, sigmas[2],
+                          sigmas[3], motion)
+
+    def _predicted_circle(self, dt: float, moving: bool) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """``predict``'s centre and normal (read-only) ``dt`` after the last pose, and its (capped sigma_m, sigma_rad,
+        uncapped growth_m, growth_rad)."""
         v = self._out.velocity if moving else np.zeros(6)
         T = self._out.T
         c = T[:3, 3] + v[:3] * dt
         n = T[:3, :3] @ cv2.Rodrigues(v[3:] * dt)[0][:, 2]  # cv2: a tenth of scipy's Rotation per call
         if n @ c > 0:
             n = -n
+        c.flags.writeable = n.flags.writeable = False
         # measurement noise plus the white-acceleration growth over dt (a constant-velocity model's sigma)
         young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
         m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
         g_m, g_r = 0.5 * self.accel_m * dt * dt + 0.02 * dt, 0.5 * self.accel_rad * dt * dt + 0.5 * dt
-        s_m, s_r = young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD))
-        motion = _Motion(self.kf.kf.errorCovPost, T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
-        return Prediction(CirclePose(c, n, 0.0), s_m, s_r, dt, not moving, self.index, young * math.hypot(m_m, g_m),
-                          young * math.hypot(m_r, g_r), motion)
+        return c, n, (young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD)),
+                      young * math.hypot(m_m, g_m), young * math.hypot(m_r, g_r))
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
                covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:
@@ -341,7 +367,8 @@ class PoseTrack:
 
     def _rotation(self, normal: np.ndarray) -> np.ndarray:
         """A rotation whose z axis is ``normal``, continuing the previous filtered rotation's in-plane angle."""
-        n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+        n = np.asarray(normal, dtype=float)
+        n = n / norm3(n)  # (``np.linalg.norm``'s arithmetic on a 3-vector, without its argument handling)
         if self._out is None:
             u, v = plane_basis(n)
             return np.column_stack([u, v, n])
@@ -350,7 +377,7 @@ class PoseTrack:
         if z0 @ n < 0:  # a normal is a line: follow the sign the filter has (it flips when the plane is edge-on)
             n = -n
         axis = cross3(z0, n)
-        s = np.linalg.norm(axis)
+        s = norm3(axis)
         if s < 1e-12:
             return R0.copy()
         return cv2.Rodrigues(axis / s * math.atan2(s, float(z0 @ n)))[0] @ R0

@@ -1,16 +1,19 @@
 """Forms made cheaper for the bench's per-frame cost against the forms they replace (written out here as oracles):
 the same values to the bit, on seeded cases built like the tracker's (the edge fit's finite-difference batches, the
-centre line's back-projections, a pose filter whose noise a caller changes)."""
+centre line's back-projections, a pose filter whose noise a caller changes, a track's predictions asked again at one
+stamp)."""
 
 from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose
+from surgapp.vision.circle_pose import CirclePose, normal_angle
 from surgapp.vision.filters import PoseKalmanFilter
 from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.continuity import CAP_M, CAP_RAD, PoseTrack, Prediction, _Motion
 from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _filled, derivative_peaks
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
@@ -130,3 +133,106 @@ def test_a_filters_changed_noise_takes_effect_at_the_next_step():
         want_q[np.arange(6), np.arange(6, 12)] = want_q[np.arange(6, 12), np.arange(6)] = q2 * dt ** 3 / 2
         np.testing.assert_allclose(f.kf.processNoiseCov, want_q, rtol=1e-12, atol=0)
         np.testing.assert_array_equal(f.kf.measurementNoiseCov, np.diag(f.r ** 2) + 1e-15 * np.eye(6))
+
+
+def _cost_plain(pred, pose: CirclePose, lateral: float = 1.0) -> float:
+    """``Prediction.cost`` as it was (numpy on the 3-vectors)."""
+    d = pose.center - pred.pose.center
+    ray = pred.pose.center / np.linalg.norm(pred.pose.center)
+    along = float(d @ ray)
+    across = float(np.linalg.norm(d - along * ray)) / lateral
+    dn = normal_angle(pose.normal, pred.pose.normal) / pred.sigma_rad
+    return (along * along + across * across) / pred.sigma_m ** 2 + dn * dn
+
+
+def test_a_predictions_cost_is_the_numpy_forms():
+    rng = np.random.default_rng(20)
+    for k in range(3000):
+        c = rng.normal(size=3) * 10.0 ** rng.uniform(-4, -1) + [0, 0, 0.05]
+        pred = Prediction(CirclePose(c, _unit(rng), 0.0), 10.0 ** rng.uniform(-4, -2), 10.0 ** rng.uniform(-2, 0), 0.1)
+        pose = CirclePose(c + rng.normal(size=3) * 10.0 ** rng.uniform(-6, -1), _unit(rng), 0.0085)
+        lateral = 1.0 if k % 2 else float(rng.uniform(0.2, 5.0))
+        assert pred.cost(pose, lateral) == _cost_plain(pred, pose, lateral)
+    zero = Prediction(CirclePose(np.zeros(3), _unit(rng), 0.0), 1e-3, 0.1, 0.1)  # no line of sight: nan, as numpy's
+    with np.errstate(invalid="ignore"):
+        assert math.isnan(zero.cost(pose)) and math.isnan(_cost_plain(zero, pose))
+
+
+def _unit(rng) -> np.ndarray:
+    n = rng.normal(size=3)
+    return n / np.linalg.norm(n)
+
+
+def _predict_plain(track: PoseTrack, stamp: float, moving: bool = True):
+    """``PoseTrack.predict`` as it was (computed on every call): (centre, normal, sigma_m, sigma_rad, growth_m,
+    growth_rad) or None."""
+    if track._out is None or track._stamp is None:
+        return None
+    dt = float(stamp) - track._stamp
+    if dt > track.max_age_s or dt < 0 or float(stamp) - track._strong > track.coast_s:
+        return None
+    v = track._out.velocity if moving else np.zeros(6)
+    T = track._out.T
+    c = T[:3, 3] + v[:3] * dt
+    n = T[:3, :3] @ cv2.Rodrigues(v[3:] * dt)[0][:, 2]
+    if n @ c > 0:
+        n = -n
+    young = 1.0 if track.accepted >= 3 else 2.0
+    m_m, m_r = track._sigmas
+    g_m, g_r = 0.5 * track.accel_m * dt * dt + 0.02 * dt, 0.5 * track.accel_rad * dt * dt + 0.5 * dt
+    return (c, n, young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD)),
+            young * math.hypot(m_m, g_m), young * math.hypot(m_r, g_r))
+
+
+def _same_as_plain(track: PoseTrack, stamp: float, moving: bool = True) -> None:
+    """The track's prediction at ``stamp`` equals the plain form's to the bit, its arrays read-only, and its covariance
+    is the one computed from the filter's covariance as it is now."""
+    got, want = track.predict(stamp, moving=moving), _predict_plain(track, stamp, moving)
+    assert (got is None) == (want is None)
+    if got is None:
+        return
+    assert got.pose.center.tobytes() == want[0].tobytes() and got.pose.normal.tobytes() == want[1].tobytes()
+    assert (got.sigma_m, got.sigma_rad, got.growth_m, got.growth_rad) == want[2:]
+    assert not got.pose.center.flags.writeable and not got.pose.normal.flags.writeable
+    motion = _Motion(track.kf.kf.errorCovPost.copy(), track._out.T[:3, :3], track._out.velocity, got.age_s, moving,
+                     track.accepted < 3)
+    assert got.covariance.tobytes() == motion.of(got.pose.normal).tobytes()
+
+
+def test_a_remembered_prediction_is_never_stale():
+    """A prediction asked again at one stamp (remembered) equals the plain form's after every change of the track in
+    between: a pose accepted (whole, weak, with a covariance: another sigma), a partial measurement, the noise
+    changed, a track restarted from another pose at its last stamp; either motion model."""
+    rng = np.random.default_rng(21)
+    track = PoseTrack()
+    c, n = np.array([0.003, -0.002, 0.05]), _unit(rng)
+    cov = np.diag([1e-6, 2e-6, 4e-6, 1e-3, 2e-3])
+    for k in range(400):
+        stamp, ahead = k / 30.0, (k + 1) / 30.0
+        pose = CirclePose(c + rng.normal(size=3) * 1e-3, -np.sign(n[2]) * (n + rng.normal(size=3) * 0.05), 0.0085)
+        moving = k % 4 != 1
+        for _ in range(2):  # asked twice before the change
+            _same_as_plain(track, ahead, moving)
+        step = k % 7
+        if step == 6:  # a whole pose, asked about, then the track restarted from another pose at that stamp (the
+            track.accept(pose, stamp)  # same count of poses, stamps and sigmas: only the filtered pose differs)
+            _same_as_plain(track, ahead, moving)
+            count = track.accepted
+            track.reset()
+            other = CirclePose(pose.center + 1e-3, pose.normal, pose.radius)
+            for _ in range(count):
+                track.accept(other, stamp)
+        elif step == 5:
+            track.accel_m *= 1.5
+            track.accel_rad *= 0.8
+        elif step == 4:
+            track.accept(pose, stamp, covariance=cov * (1 + k % 3), posterior=cov * 2)  # another sigma
+        elif step == 3:
+            track.accept(pose, stamp, weak=True)
+        elif step == 2 and track.active:
+            track.partial([("centre", np.array([0.0, 0.0, 1.0]), 0.04, 0.06)], stamp)
+        else:
+            track.accept(pose, stamp)
+        _same_as_plain(track, ahead, moving)  # the same stamp asked again after the change
+        _same_as_plain(track, ahead, not moving)
+
