@@ -52,6 +52,27 @@ def unwrapped_from(a: np.ndarray, g: int) -> np.ndarray:
     return out
 
 
+def unwrapped_span(a: np.ndarray, g: int) -> float:
+    """``max - min`` of ``unwrapped_from(a, g)`` (sorted angles ``a``, largest gap after ``g``) from its four candidate
+    ends, without building the array: its two runs stay sorted (adding unwrap's one correction to a sorted run keeps
+    its order), so its extremes are the runs' ends, each computed with the same operation as there (the same value;
+    with fewer than 2 angles or a nan, the array's own max and min)."""
+    n = len(a)
+    if n < 2 or math.isnan(a[-1]):  # (a sort puts any nan last)
+        out = unwrapped_from(a, g)
+        return float(out.max() - out.min())
+    k = n - g - 1  # the first angle after the wrap
+    if 0 < k < n:
+        dd = a[0] - a[n - 1]  # (``unwrapped_from``'s out[k] - out[k - 1])
+        if abs(dd) >= math.pi:
+            ddmod = np.mod(dd + math.pi, 2 * math.pi) - math.pi
+            if ddmod == -math.pi and dd > 0:
+                ddmod = math.pi
+            c = ddmod - dd
+            return float(max(a[n - 1], a[g] + c) - min(a[g + 1], a[0] + c))
+    return float(a[n - 1] - a[0])
+
+
 def eccentric_anomalies(e: Ellipse, pts: np.ndarray, *, cols: tuple[np.ndarray, np.ndarray] | None = None
                         ) -> np.ndarray:
     """The eccentric anomalies (rad) of points (N, 2) on ``e`` (``ellipse.ellipse_angles``' angles alone);

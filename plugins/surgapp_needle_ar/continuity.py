@@ -17,8 +17,8 @@ import numpy as np
 import cv2
 from scipy.special import ndtr
 
-from surgapp.vision.circle_pose import CirclePose, cross3, norm3, normal_angle, plane_basis
-from surgapp.vision.filters import FilteredPose, PoseKalmanFilter
+from surgapp.vision.circle_pose import CirclePose, _dot, cross3, norm3, normal_angle, plane_basis
+from surgapp.vision.filters import _EYE4, FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
 from surgapp_needle_ar.band_pose import offset
 from surgapp_needle_ar.edge_on import largest_sigma
@@ -218,7 +218,7 @@ class PoseTrack:
         predictions after it as uncertain as its ``posterior`` (the same 5x5 with the prior it was fitted with)
         at least.  Only a whole arc's pose (neither weak nor with a covariance) renews ``coast_s``."""
         R = self._rotation(pose.normal)
-        T = np.eye(4)
+        T = _EYE4.copy()  # (np.eye's construction costs twice a copy)
         T[:3, :3], T[:3, 3] = R, pose.center
         cov = None
         if weak:
@@ -374,13 +374,14 @@ class PoseTrack:
             return np.column_stack([u, v, n])
         R0 = self._out.T[:3, :3]
         z0 = R0[:, 2]
-        if z0 @ n < 0:  # a normal is a line: follow the sign the filter has (it flips when the plane is edge-on)
-            n = -n
+        cos = float(_dot(z0, n))
+        if cos < 0:  # a normal is a line: follow the sign the filter has (it flips when the plane is edge-on)
+            n, cos = -n, -cos  # (z0 . -n is -(z0 . n) to the bit: each product and the sum change sign)
         axis = cross3(z0, n)
         s = norm3(axis)
         if s < 1e-12:
             return R0.copy()
-        return cv2.Rodrigues(axis / s * math.atan2(s, float(z0 @ n)))[0] @ R0
+        return cv2.Rodrigues(axis / s * math.atan2(s, cos))[0] @ R0
 
 
 class TwoHypotheses:

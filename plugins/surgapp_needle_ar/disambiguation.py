@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap, unwrapped_from
+from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap, unwrapped_span
 from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
@@ -252,10 +252,10 @@ def seen_arc(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> float:
 
 def _arc_span(X: np.ndarray, pose: CirclePose) -> float:
     """The angle (rad) points X of a candidate's circle cover about its centre."""
-    a = np.sort(_plane_angles(X, pose))
-    # sorted from the largest gap and unwrapped (np.unwrap's values: ``arc_angles.unwrapped_from``)
-    ang = unwrapped_from(a, largest_gap(a))
-    return float(ang.max() - ang.min())
+    a = _plane_angles(X, pose)
+    a.sort()  # (in place: the angles are this call's own)
+    # sorted from the largest gap and unwrapped (np.unwrap's values: ``arc_angles.unwrapped_from``): its extent
+    return unwrapped_span(a, largest_gap(a))
 
 
 def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, whole: bool = True) -> float:

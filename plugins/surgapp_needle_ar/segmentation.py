@@ -174,7 +174,7 @@ def segment(bgr: np.ndarray, th: Thresholds, window: tuple[int, int, int, int] |
     # 16-bit labels (~2.7x faster than 32-bit) whenever they cannot overflow: never more components than pixels
     ltype = cv2.CV_16U if cv2.countNonZero(mask) < 65535 else cv2.CV_32S
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=ltype)
-    big = np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px)[0] + 1
+    big = (stats[1:, cv2.CC_STAT_AREA] >= th.min_area_px).nonzero()[0] + 1  # (the array method: no wrapper)
     if touching is not None and len(big):
         tx0, ty0, tx1, ty1 = touching
         sub = labels[max(ty0 - y0, 0):max(ty1 - y0, 0), max(tx0 - x0, 0):max(tx1 - x0, 0)]
@@ -201,8 +201,9 @@ def clip_window(window: tuple[float, float, float, float], size: tuple[int, int]
     """A window (x0, y0, x1, y1) rounded outward and clipped to the image (w, h)."""
     w, h = size
     x0, y0, x1, y1 = window
-    x0, y0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
-    x1, y1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
+    # (math's floor / ceil: the same integers as numpy's on a Python float or int, without a ufunc call each)
+    x0, y0 = max(0, math.floor(x0)), max(0, math.floor(y0))
+    x1, y1 = min(w, math.ceil(x1)), min(h, math.ceil(y1))
     return x0, y0, max(x0, x1), max(y0, y1)
 
 

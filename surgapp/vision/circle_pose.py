@@ -109,7 +109,7 @@ def norm3(v: np.ndarray) -> float:
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross products of 3-vectors: one pair (3,), or row by row (B, 3) with either side broadcast
     (``np.cross`` costs ~15 us of axis handling; one pair is fastest on scalars, rows on index arrays)."""
-    if np.ndim(a) == 1 and np.ndim(b) == 1:  # on Python scalars (the same IEEE products, ~2x faster)
+    if _ndim(a) == 1 and _ndim(b) == 1:  # on Python scalars (the same IEEE products, ~2x faster)
         a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
         b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b
         return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
@@ -117,6 +117,11 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 _NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _ndim(a) -> int:
+    """``np.ndim(a)``, an array's own attribute read without the function's dispatch."""
+    return a.ndim if isinstance(a, np.ndarray) else np.ndim(a)
 
 
 def circle_poses(ellipse: Ellipse | np.ndarray, K: np.ndarray, radius: float) -> tuple[CirclePose, CirclePose]:

@@ -1,7 +1,7 @@
 """Forms made cheaper for the bench's per-frame cost against the forms they replace (written out here as oracles):
 the same values to the bit, on seeded cases built like the tracker's (the edge fit's finite-difference batches, the
 centre line's back-projections, a pose filter whose noise a caller changes, a track's predictions asked again at one
-stamp)."""
+stamp, an arc's extent, the search window's rounding)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,9 @@ from surgapp.vision.circle_pose import CirclePose, normal_angle
 from surgapp.vision.filters import PoseKalmanFilter
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.continuity import CAP_M, CAP_RAD, PoseTrack, Prediction, _Motion
+from surgapp_needle_ar.arc_angles import largest_gap, unwrapped_from, unwrapped_span
 from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _filled, derivative_peaks
+from surgapp_needle_ar.segmentation import clip_window
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -236,3 +238,61 @@ def test_a_remembered_prediction_is_never_stale():
         _same_as_plain(track, ahead, moving)  # the same stamp asked again after the change
         _same_as_plain(track, ahead, not moving)
 
+
+def test_an_arcs_extent_is_the_unwrapped_arrays():
+    """``unwrapped_span`` from the runs' ends equals max - min of ``unwrapped_from``'s array: arcs across the -pi / pi
+    wrap or not, short and long, with repeated angles, a single angle, a nan."""
+    rng = np.random.default_rng(22)
+    for k in range(5000):
+        n = int(rng.integers(1, 120))
+        start, extent = rng.uniform(-math.pi, math.pi), rng.uniform(0.0, 2 * math.pi) * (0.1 if k % 5 == 0 else 1.0)
+        a = np.mod(start + rng.uniform(0.0, extent, n) + math.pi, 2 * math.pi) - math.pi
+        if k % 7 == 0:
+            a[: n // 2] = a[-1]  # repeated angles
+        if k % 50 == 0:
+            a[0] = math.nan
+        a.sort()
+        g = largest_gap(a)
+        out = unwrapped_from(a, g)
+        want = float(out.max() - out.min())
+        got = unwrapped_span(a, g)
+        assert got == want or (math.isnan(got) and math.isnan(want))
+
+
+def test_a_clipped_window_is_numpys_rounding():
+    rng = np.random.default_rng(23)
+    for k in range(3000):
+        win = tuple(rng.uniform(-100, 900, 4)) if k % 3 else tuple(int(v) for v in rng.integers(-100, 900, 4))
+        x0, y0, x1, y1 = win
+        want = (max(0, int(np.floor(x0))), max(0, int(np.floor(y0))), min(800, int(np.ceil(x1))),
+                min(600, int(np.ceil(y1))))
+        want = (*want[:2], max(want[0], want[2]), max(want[1], want[3]))
+        assert clip_window(win, (800, 600)) == want
+
+
+def _rotation_plain(track: PoseTrack, normal: np.ndarray) -> np.ndarray:
+    """``PoseTrack._rotation`` as it was (numpy's norms, the dot product taken again after the sign flip)."""
+    n = np.asarray(normal, dtype=float) / np.linalg.norm(normal)
+    R0 = track._out.T[:3, :3]
+    z0 = R0[:, 2]
+    if z0 @ n < 0:
+        n = -n
+    axis = np.cross(z0, n)
+    s = np.linalg.norm(axis)
+    if s < 1e-12:
+        return R0.copy()
+    return cv2.Rodrigues(axis / s * math.atan2(s, float(z0 @ n)))[0] @ R0
+
+
+def test_a_tracks_rotation_is_the_plain_forms():
+    """The rotation continuing the filtered in-plane angle, for normals on either side of the filter's (the flipped
+    branch), nearly the same (the small-angle test) and far off."""
+    rng = np.random.default_rng(24)
+    track = PoseTrack()
+    track.accept(CirclePose(np.array([0.0, 0.0, 0.05]), _unit(rng), 0.0085), 0.0)
+    for k in range(3000):
+        z0 = track._out.T[:3, 2]
+        n = (z0 + rng.normal(size=3) * 10.0 ** rng.uniform(-14, 0)) * (1.0 if k % 2 else -1.0) * rng.uniform(0.5, 2)
+        assert track._rotation(n).tobytes() == _rotation_plain(track, n).tobytes()
+        if k % 100 == 0:
+            track.accept(CirclePose(np.array([0.0, 0.0, 0.05]), _unit(rng), 0.0085), k / 30.0)
