@@ -66,8 +66,14 @@ BORDER_COST = 20.0  # ... the image cost the worse one is charged (the hypothese
 MIRROR = math.radians(20.0)  # ... a border arc's reading this far from the chosen one in normal is the other branch
 CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: frames that must agree, and how well
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
-CONFIRM_SPEED = 0.05  # ... and over such a gap the centre may have moved this much more a second (m/s: the fastest
-# free motion of 13 needle-sim seeds' truth, 1.76 mm a frame at 30 fps; CONFIRM_MM is one frame's allowance)
+CONFIRM_LEAD = 2  # ... and that chain's decided poses must outnumber any other recent chain's by this many (as many
+# as a chain needs: a rival's misfit is outweighed by the two decided poses a confirmation asks for)
+CONFIRM_SPEED, CONFIRM_TURN = 0.06, 26.0  # ... and over such a gap the centre may have moved this much more a second
+# (m/s) and the normal turned this much more (deg/s): the bounds of needle-sim's free motion as its script states it
+# (``surgapp.sim.needle._free``: the centre at most 2 pi sum(amplitude x frequency) = 56 mm/s, the endoscope's sway
+# and turn add 3.6 mm/s; the normal at most the tilt's 33 deg x 2 pi 0.09 Hz and the tilt axis' 0.05 turns/s x
+# sin 65 deg across it, 24.8 deg/s, the endoscope's 0.5 deg/s; the spin about the normal moves neither).  CONFIRM_MM /
+# CONFIRM_DEG are one frame's allowance (the readings' spread and one frame's motion)
 PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
 # chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
 PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's
@@ -676,7 +682,11 @@ class NeedleTracker:
             if alone:  # one reading: the other starts did not converge, which does not rule its mirror out (a
                 # 4 mm / 22 deg misfit fitted at 0.21 px): the mirror's own edge fit must be worse by BORDER_RATIO
                 m = edge_pose(green, fit, self._mirror(rd[0].pose), self.lens, self.needle, rho=self.wire_width.value)
-                alone = m is not None and arc_fit.same(m.pose, rd[0].pose)  # both on one circle: no ambiguity
+                # both on one circle: no ambiguity; or, while confirming, the mirror's edges not found at all, as a
+                # closed form whose other circle's edges are not found (a chain still asks for three agreeing frames;
+                # needle-sim seed 7's re-entry 203-208: three such readings 0.4-0.5 mm off had started no
+                # chain; with a fresh track it stays undecided: 1 of 50 such readings was wrong, session 15)
+                alone = arc_fit.same(m.pose, rd[0].pose) if m is not None else confirm
                 if m is not None and not alone:
                     rd = sorted(rd + [arc_fit.ArcReading(m.pose, float(m.rms_px), math.nan)], key=lambda r: r.rms_px)
             decided = alone or (len(rd) >= 2 and self._read_decided(rd))
@@ -719,9 +729,13 @@ class NeedleTracker:
         a pose the image ``decided`` that agrees with none starts its own chain and breaks no other (with one
         chain, a misfit between agreeing frames restarted it: needle-sim seed 29's frame 94, 13 deg off, cost the
         right chain four frames), a branch the track picked starts none.  Confirmed once a chain it joined has
-        ``CONFIRM_FRAMES`` poses, at least two of them decided by the image, while no other recent chain holds a
-        pose the image decided (the image showed another circle within ``CONFIRM_GAP`` frame intervals: a misfit
-        holds the confirmation up, as it did when it restarted the one chain, but no longer breaks it)."""
+        ``CONFIRM_FRAMES`` poses, at least two of them decided by the image, while every other recent chain (the image
+        showed another circle within ``CONFIRM_GAP`` frame intervals) is outgrown: the chain holds ``CONFIRM_LEAD``
+        decided poses more than it, and as many decided since its last decided one.  A misfit no longer breaks the
+        chain, nor holds it up until it is ``CONFIRM_GAP`` intervals old once the image decided the chain's circle twice
+        after it (needle-sim seed 3's frames 292-295: a misfit, then three agreeing poses; seed 29's 93-96: the misfit
+        between the first two); two circles the image shows in turn never confirm (each decided once since the
+        other's last)."""
         chains = [c for c in self._confirm if stamp - c[-1][0] <= CONFIRM_GAP / self.fps]
         grown = [c + [(stamp, pose, decided)] for c in chains if self._joins(pose, stamp, c)]
         rest = [c for c in chains if not self._joins(pose, stamp, c)]
@@ -729,8 +743,12 @@ class NeedleTracker:
 
         def decided_in(c: list) -> int:
             return sum(d for _, _, d in c)
-        return any(len(c) >= CONFIRM_FRAMES and decided_in(c) >= 2 for c in grown) and \
-            not any(decided_in(c) for c in rest)
+        def outgrown(o: list, c: list) -> bool:  # the chain outnumbers the rival, also since its last decided pose
+            last = max(s for s, _, d in o if d)
+            return decided_in(o) <= decided_in(c) - CONFIRM_LEAD and \
+                sum(d for s, _, d in c if s > last) >= CONFIRM_LEAD
+        return any(len(c) >= CONFIRM_FRAMES and decided_in(c) >= 2 and all(outgrown(o, c) for o in rest)
+                   for c in grown)
 
     @staticmethod
     def _read_decided(rd: list) -> bool:
@@ -774,12 +792,13 @@ class NeedleTracker:
 
     def _joins(self, pose: CirclePose, stamp: float, chain: list) -> bool:
         """A border pose at ``stamp`` agrees with the last pose of a confirmation ``chain``: within ``CONFIRM_MM``
-        / ``CONFIRM_DEG`` (``_agree``), the centre's allowance grown by ``CONFIRM_SPEED`` over the frame intervals
-        beyond the first (undecided frames between them: the needle moved on)."""
+        / ``CONFIRM_DEG`` (``_agree``), the centre's allowance grown by ``CONFIRM_SPEED`` and the normal's by
+        ``CONFIRM_TURN`` over the frame intervals beyond the first (undecided frames between them: the needle moved
+        and turned on)."""
         last_stamp, last, _ = chain[-1]
-        slack = CONFIRM_SPEED * max(0.0, stamp - last_stamp - 1.0 / self.fps)
-        return np.linalg.norm(pose.center - last.center) <= CONFIRM_MM / 1e3 + slack and \
-            math.degrees(normal_angle(pose.normal, last.normal)) <= CONFIRM_DEG
+        gap = max(0.0, stamp - last_stamp - 1.0 / self.fps)
+        return np.linalg.norm(pose.center - last.center) <= CONFIRM_MM / 1e3 + CONFIRM_SPEED * gap and \
+            math.degrees(normal_angle(pose.normal, last.normal)) <= CONFIRM_DEG + CONFIRM_TURN * gap
 
     def _mirror(self, pose: CirclePose) -> CirclePose:
         """The other circle of the needle's radius whose image is ``pose``'s (the two-fold reading's other
