@@ -618,9 +618,10 @@ class NeedleTracker:
         seed 19's suturing rose 61.7 -> 96.7 % tracked among visible but its median normal 1.28 -> 1.69 deg, 1.1 %
         wrong, left to the suturing start's own rule).  Decided:
         the better circle's edges fit within ``BORDER_RMS_PX`` and clearly better than the other's
-        (``BORDER_RATIO``), or both refined to the same circle, or (the other not found) within
-        ``BORDER_ALONE_PX``.  Returns the pair, the chosen first, image costs favouring it, both circles' edge
-        RMS (px; inf: not found) and whether the track picked the branch; None when nothing decides.
+        (``BORDER_RATIO``), or both refined to the same circle, or (the other not found; with a track, its
+        mirror's fit on the other branch neither) within ``BORDER_ALONE_PX``.  Returns the pair, the chosen first,
+        image costs favouring it, both circles' edge RMS (px; inf: not found) and whether the track picked the
+        branch; None when nothing decides.
 
         Undecided readings that fit (within ``BORDER_RMS_PX``) leave a branch to pick: the track picks it, the
         reading nearest a fresh prediction ``pred`` (within ``GATE``), or, while confirming, the first one joining
@@ -655,6 +656,19 @@ class NeedleTracker:
              if self.depth_range[0] <= p.center[2] <= self.depth_range[1] else None for p in poses]
         rms = np.array([math.inf if f is None else f.rms_px for f in fits])
         j = int(np.argmin(rms))
+        if fits[1 - j] is None and rms[j] <= BORDER_ALONE_PX and not confirm:
+            # with a track, the other closed form's edges not found: it may have started too far off to converge
+            # (these closed forms are 5-130 mm off), which does not rule its circle out, and a decided circle the
+            # track does not take restarts it after ``REINIT_AFTER`` frames: the fitted circle's mirror is fitted
+            # as a lone reading's is (needle-sim seed 29's 52-54: a lone fit 64 deg off at 0.20-0.34 px was
+            # decided, the other closed form 9 mm / 7 deg off had not converged, and the wrong circle restarted the
+            # track); a mirror fit that slid back within ``MIRROR`` of it is the same branch.  While confirming the
+            # chain guards against a lone misfit (seed 47's first frames: a right lone fit's mirror fit 19 deg off
+            # at 0.39 px against 0.28 would have held the chain up five frames)
+            m = edge_pose(green, fit, self._mirror(fits[j].pose), self.lens, self.needle, rho=self.wire_width.value)
+            if m is not None and normal_angle(m.pose.normal, fits[j].pose.normal) > MIRROR:
+                fits[1 - j], rms[1 - j] = m, m.rms_px
+                j = int(np.argmin(rms))
         if fits[1 - j] is None:  # the other circle's edges were not found: only a tight fit decides alone
             decided = rms[j] <= BORDER_ALONE_PX
         else:  # clearly better than the other, or both refined to the same circle (the ambiguity gone)

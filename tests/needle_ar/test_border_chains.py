@@ -1,17 +1,20 @@
 """A border-cut arc with no track, the confirmation's chains (session 16): a lone misfit is outnumbered, not waited
 out; a lone reading whose mirror's edges are not found counts as decided in a chain; the chain's allowances grow
-with the sim's stated motion bounds (poses from a known trajectory; images drawn by OpenCV's projection)."""
+with the sim's stated motion bounds; with a track, a lone closed-form edge fit is checked against its mirror's (poses
+from a known trajectory; images drawn by OpenCV's projection)."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, normal_angle
 from surgapp_needle_ar import arc_fit, tracking
 from surgapp_needle_ar.edges import edge_pose
-from surgapp_needle_ar.segmentation import Thresholds
-from surgapp_needle_ar.tracking import (BORDER_ALONE_PX, CONFIRM_DEG, CONFIRM_FRAMES, CONFIRM_GAP, CONFIRM_SPEED,
-                                        CONFIRM_TURN, NeedleTracker)
+from surgapp_needle_ar.ellipse import fit_centre_line
+from surgapp_needle_ar.segmentation import Thresholds, segment
+from surgapp_needle_ar.tracking import (BORDER_ALONE_PX, BORDER_RATIO, CONFIRM_DEG, CONFIRM_FRAMES, CONFIRM_GAP,
+                                        CONFIRM_SPEED, CONFIRM_TURN, NeedleTracker)
 from tests.needle_ar.synthetic import SIZE, draw, needle_pose
 from tests.needle_ar.test_border_confirm import FPS, LENS, NEEDLE, _misfit, _truth
 
@@ -82,3 +85,37 @@ def test_lone_readings_whose_mirror_is_not_found_confirm_a_border_arc(monkeypatc
     assert r.pose is not None and not r.predicted and "on its edges" in r.note, r.note
     assert 1e3 * np.linalg.norm(r.pose.center - T[:3, 3]) < 1.0
     assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 10.0
+
+
+def test_a_lone_closed_form_fit_is_checked_against_its_mirror_with_a_track(monkeypatch):
+    """A border-cut arc with a track, its closed forms' edge fits: one converges on the wrong circle (the mirror of
+    the truth, 64 deg off, at 0.30 px: needle-sim seed 29's free 52-54 decided such a fit alone at 0.20-0.34 px),
+    the other does not converge (stubbed, as the far closed form there).  The lone fit's own mirror is fitted on the
+    drawn wire's edges (the real edge fit): it lands within 1 mm / 5 deg of the truth and clearly better, so the
+    truth is decided (before: the wrong circle, alone within BORDER_ALONE_PX)."""
+    T = needle_pose(np.array([0.0, -0.027, 0.036]), 50.0, 90.0, 270.0)  # a third of it beyond the top border
+    image = draw(T, seed=1)
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    seg = segment(image, Thresholds(), (0, 0, *SIZE))
+    fit = fit_centre_line(LENS, seg.pixels)
+    tracker.image = image
+    assert tracker._cut(fit, seg) == "cut by the border"
+    n = T[:3, 2] if T[:3, 2] @ T[:3, 3] < 0 else -T[:3, 2]
+    truth = CirclePose(T[:3, 3], n, NEEDLE.radius)
+    wrong = tracker._mirror(truth)
+    far = CirclePose(3.0 * wrong.center, wrong.normal, NEEDLE.radius)
+    assert math.degrees(normal_angle(wrong.normal, truth.normal)) > 60.0
+
+    def closed_form_fits(green, fit_, pose, *a, **k):
+        if np.allclose(pose.center, far.center):
+            return None
+        if np.allclose(pose.center, wrong.center) and np.allclose(pose.normal, wrong.normal):
+            return SimpleNamespace(pose=wrong, rms_px=0.30)
+        return edge_pose(green, fit_, pose, *a, **k)
+    monkeypatch.setattr(tracking, "edge_pose", closed_form_fits)
+    found = tracker._border_poses(fit, seg, (wrong, far), 0.0, confirm=False, pred=None, read=True)
+    assert found is not None
+    (best, _), _, (rms_best, rms_other), by_track = found
+    assert not by_track and rms_other == 0.30 and rms_best <= BORDER_RATIO * rms_other
+    assert 1e3 * np.linalg.norm(best.center - truth.center) < 1.0
+    assert math.degrees(normal_angle(best.normal, truth.normal)) < 5.0
