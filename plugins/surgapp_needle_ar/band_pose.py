@@ -60,6 +60,12 @@ MARGIN = 0.1  # circles scoring within this of the best (share of the mask) are 
 TILT_BOUND = math.asin(0.15)  # the tilt from the band plane an edge-on needle may keep (tracking's axis ratio
 # below which an ellipse is edge-on): ~8.6 deg, uniform within it: sigma = bound / sqrt(3) (a fitted tilt is
 # not better: needle-sim's folded bands 4-10 deg off at fitted tilts of 1-3 deg)
+TILTS = np.radians([-8.0, 0.0, 8.0])  # the full search's starts also at these tilts (both axes, unrefined by the
+# profile): a band whose two legs lie apart (the plane a few degrees off the band plane, the arc's turn under the
+# gripper) draws the profile fit's targets to neither leg (needle-sim seed 3's free 219: fitted 1 deg, the truth 8 /
+# 6 deg; the truth scored 0.12, the search ended at 0.36, beyond MAX_SCORE).  8 deg: just within ``TILT_BOUND``;
+# measured on 174 band frames of 7 seeds (full searches): +-4.3 / 6 / 8 deg posed 1 / 2 / 3 more, 23 / 14 / 8
+# nearer the truth by > 1 mm, 15 / 7 / 1 farther; +-8.6 / 10 deg fewer (the steps' basins are narrow)
 FLOOR = np.array([1e-3, 1e-3, 1e-3, TILT_BOUND / math.sqrt(3), TILT_BOUND / math.sqrt(3)])  # 1-sigma floors (m, rad)
 DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: the mask's width, which fixes the
 # depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
@@ -371,8 +377,8 @@ def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float) -
 
 
 def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, thick: float):
-    """The full search: the starts on the turn grid (tilts and offset fitted to the band's profile), the best
-    ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every evaluation and
+    """The full search: the starts on the turn grid (tilts and offset fitted to the band's profile, and at
+    ``TILTS``), the best ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every evaluation and
     its score, None) or None without a start, or when the best start's wire is far from the band's width
     (beyond 1.25 ``MAX_WIDTH_RATIO``: the search would end refused, at ~50 ms; seed 3's partial views)."""
     lo, hi = np.percentile(theta, [0.5, 99.5])
@@ -383,7 +389,7 @@ def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, th
         X = np.vstack([X, _cut_starts(lo, hi, sil.cut, depths, sil.radius, sil.arc)])
     if not len(X):
         return None
-    X = _profile_fit(sil, X, theta, psi, rho)
+    X = np.vstack([_profile_fit(sil, X, theta, psi, rho), _tilted(X)])
     scores = sil.score(X)
     if not _width_fits(sil, X[int(np.argmin(scores))][None], thick, 1.25 * MAX_WIDTH_RATIO):
         return None
@@ -396,6 +402,14 @@ def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, th
     seen_X.append(probe)
     seen_s.append(sil.score(probe))
     return X[k:k + 1], float(scores[k]), np.vstack(seen_X), np.concatenate(seen_s), None
+
+
+def _tilted(X: np.ndarray) -> np.ndarray:
+    """The starts ``X`` (B, 6) again at each pair of ``TILTS`` but the untilted one (8 B rows)."""
+    pairs = np.array([(a, b) for a in TILTS for b in TILTS if a or b])
+    out = np.repeat(X[None], len(pairs), axis=0)
+    out[..., 3:5] = pairs[:, None, :]
+    return out.reshape(-1, 6)
 
 
 def _follow(sil: "_Silhouette", near: BandPose, theta: np.ndarray, psi: np.ndarray, rho: float):
