@@ -8,6 +8,7 @@ cost ~10-30 us a call of overhead here, several times a frame; these give the sa
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -82,3 +83,21 @@ def eccentric_anomalies(e: Ellipse, pts: np.ndarray, *, cols: tuple[np.ndarray, 
     x, y = (pts[:, 0], pts[:, 1]) if cols is None else cols
     dx, dy = x - e.cx, y - e.cy
     return np.arctan2((c * dy - s * dx) / e.b, (c * dx + s * dy) / e.a)
+
+
+_SORTED = threading.local()  # per thread: ``sorted_anomalies``' last answer and what it was computed from
+
+
+def sorted_anomalies(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+    """``np.sort(eccentric_anomalies(e, pts))``, read-only, the last answer remembered by value (the ellipse's five
+    floats and the points as bytes, dtype and shape: never stale, no identity trusted): a frame's arc ends and its
+    grasp ask it of one fit's ellipse and centre line."""
+    key = (np.array([e.cx, e.cy, e.a, e.b, e.theta_deg]).tobytes(), pts.dtype.str, pts.shape, pts.tobytes())
+    last = getattr(_SORTED, "last", None)
+    if last is not None and last[0] == key:
+        return last[1]
+    psi = eccentric_anomalies(e, pts)
+    psi.sort()
+    psi.flags.writeable = False
+    _SORTED.last = (key, psi)
+    return psi

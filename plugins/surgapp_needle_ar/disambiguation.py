@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, normal_angle, plane_basis, project_center
-from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap, unwrapped_span
+from surgapp_needle_ar.arc_angles import largest_gap, sorted_anomalies, unwrapped_span
 from surgapp_needle_ar.ellipse import ArcFit, ellipse_angles, ellipse_point, median
 
 #: The width profile's weight beside the arc's span: its log-likelihood ratio is overconfident (the mask is wider
@@ -118,7 +118,8 @@ def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeome
     ``project`` when given), and the ``extra`` points seen ((undistorted px, fraction of the arc from the tail):
     the gripper's grasp, a ring) away from where the candidate puts them."""
     X, widths = _seen_geometry(fit, pose, K, needle, project)
-    cost = _span_cost(X, pose, needle, whole) + WIDTH_WEIGHT * _width_cost(fit.widths, widths)
+    cost = _span_cost(X, pose, needle, whole, seen_angles(fit, pose, K)) + \
+        WIDTH_WEIGHT * _width_cost(fit.widths, widths)
     return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
 
 
@@ -227,15 +228,27 @@ def _rays(points_px: np.ndarray, K: np.ndarray) -> np.ndarray:
     return rays
 
 
+_KINV = threading.local()  # per thread: ``k_inverse``'s last answer and the K it inverted (as bytes)
+
+
 def k_inverse(K: np.ndarray) -> np.ndarray:
     """The inverse of a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in closed form (``np.linalg.inv``
-    costs ~40 us a call, and the candidates' costs call it a dozen times a frame); any other 3x3 by inv."""
+    costs ~40 us a call, and the candidates' costs call it a dozen times a frame); any other 3x3 by inv.  Read-only,
+    the last one remembered by K's value (a tracker's K is fixed)."""
     K = np.asarray(K, dtype=float)
+    key = (K.shape, K.tobytes())
+    last = getattr(_KINV, "last", None)
+    if last is not None and last[0] == key:
+        return last[1]
     if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
-        return np.linalg.inv(K)
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    return np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], [0.0, 1 / fy, -cy / fy],
-                     [0.0, 0.0, 1.0]])
+        out = np.linalg.inv(K)
+    else:
+        fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+        out = np.array([[1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy)], [0.0, 1 / fy, -cy / fy],
+                        [0.0, 0.0, 1.0]])
+    out.flags.writeable = False
+    _KINV.last = (key, out)
+    return out
 
 
 def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
@@ -247,22 +260,37 @@ def arc_angles(X: np.ndarray, pose: CirclePose) -> np.ndarray:
 
 def seen_arc(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> float:
     """The angle (rad) the seen centre line covers on a candidate's circle (its points back-projected on it)."""
-    return _arc_span(seen_points(fit, pose, K), pose)
+    return _arc_span(seen_points(fit, pose, K), pose, seen_angles(fit, pose, K))
 
 
-def _arc_span(X: np.ndarray, pose: CirclePose) -> float:
-    """The angle (rad) points X of a candidate's circle cover about its centre."""
-    a = _plane_angles(X, pose)
-    a.sort()  # (in place: the angles are this call's own)
+def seen_angles(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> np.ndarray:
+    """The sorted angles (``_plane_angles``) of the centre line seen on a candidate, read-only, remembered with its
+    points (``_seen``): the candidate's image cost and the edge refinement of the chosen one both ask."""
+    entry = _seen(fit, pose, K)
+    a = entry.get("angles")
+    if a is None:
+        a = entry["angles"] = _plane_angles(entry["X"], pose)
+        a.sort()
+        a.flags.writeable = False
+    return a
+
+
+def _arc_span(X: np.ndarray, pose: CirclePose, angles: np.ndarray | None = None) -> float:
+    """The angle (rad) points X of a candidate's circle cover about its centre (``angles``: their sorted
+    ``_plane_angles`` when the caller has them)."""
+    if angles is None:
+        angles = _plane_angles(X, pose)
+        angles.sort()  # (in place: the angles are this call's own)
     # sorted from the largest gap and unwrapped (np.unwrap's values: ``arc_angles.unwrapped_from``): its extent
-    return unwrapped_span(a, largest_gap(a))
+    return unwrapped_span(angles, largest_gap(angles))
 
 
-def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, whole: bool = True) -> float:
+def _span_cost(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, whole: bool = True,
+               angles: np.ndarray | None = None) -> float:
     """The candidate's arc against the needle's: never longer (a 10 deg soft limit), and for a ``whole`` arc
     weakly (25 deg) as long (the tissue, the gripper or the image border may hide its ends); of an arc known to be
     cut, its length says nothing (it favoured the longer reading, a wrong one in synthetic 100 deg arcs)."""
-    span = _arc_span(X, pose)
+    span = _arc_span(X, pose, angles)
     over = max(0.0, span - needle.arc) / math.radians(10.0)
     return over ** 2 + (((span - needle.arc) / math.radians(25.0)) ** 2 if whole else 0.0)
 
@@ -301,7 +329,7 @@ def grasp_gap(fit: ArcFit, min_gap_px: float = 12.0) -> np.ndarray | None:
     arc (between centre-line points, the ends' gap excluded) when it is at least ``min_gap_px`` long (the
     jaws hide ~2.6 mm of wire, the bins are 4 px); None otherwise."""
     e = fit.ellipse
-    psi = np.sort(eccentric_anomalies(e, fit.points))  # (``ellipse_angles``' anomalies)
+    psi = sorted_anomalies(e, fit.points)  # (``ellipse_angles``' anomalies; the arc ends' sort, remembered)
     if len(psi) < 8:
         return None
     gaps = np.empty(len(psi))

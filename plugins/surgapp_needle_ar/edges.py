@@ -30,7 +30,7 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, norm3, plane_basis
 from surgapp_needle_ar.arc_angles import largest_gap, unwrapped_from
-from surgapp_needle_ar.disambiguation import seen_points
+from surgapp_needle_ar.disambiguation import seen_angles
 from surgapp_needle_ar.ellipse import median
 from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
@@ -499,10 +499,7 @@ def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.nd
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:
     """The angles on ``pose`` (its ``plane_basis``) where ``fit``'s centre line saw the wire, ``drop`` bins at
     each end left out (the end caps); None when fewer than 5 remain."""
-    d = seen_points(fit, pose, lens.K) - pose.center
-    u, v = plane_basis(pose.normal)
-    a = np.arctan2(_dot(d, v), _dot(d, u))
-    a.sort()
+    a = seen_angles(fit, pose, lens.K)  # (the candidate's image cost sorted them: remembered)
     angles = unwrapped_from(a, largest_gap(a))[drop:len(a) - drop]  # the arc starts after its largest gap
     return angles if len(angles) >= 5 else None
 

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import Ellipse, fit_ellipse
-from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap
+from surgapp_needle_ar.arc_angles import eccentric_anomalies, largest_gap, sorted_anomalies
 
 
 class Lens:
@@ -217,8 +217,7 @@ def _centre_line(e: Ellipse, pts: np.ndarray, bin_px: float, min_per_bin: int, *
 
 def arc_ends(e: Ellipse, pts: np.ndarray) -> tuple[np.ndarray, float]:
     """The arc's two end points on ``e`` (the borders of the largest empty angular gap) and the span (rad)."""
-    psi = eccentric_anomalies(e, pts)  # (``ellipse_angles``' anomalies, the same values, without the radii)
-    psi.sort()
+    psi = sorted_anomalies(e, pts)  # (``ellipse_angles``' anomalies, the same values, without the radii; remembered)
     g = largest_gap(psi)
     n = len(psi)
     start, end = float(psi[(g + 1) % n]), float(psi[g])

@@ -45,6 +45,8 @@ MAX_FOCAL_PX = 1e6
 MAX_DIST_COEFF = 1e3
 MAX_SIDE_PX = 65536
 _STD_KEYS = ("fx", "fy", "cx", "cy")
+_ZERO3 = np.zeros((3, 1))  # ``project``'s rotation and translation (read-only: shared by every call)
+_ZERO3.flags.writeable = False
 
 
 class CalibrationError(ConfigError):
@@ -138,10 +140,9 @@ class CameraCalibration:
     def project(self, points_camera: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of points (N, 3) given in the camera frame (z forward), through this lens model."""
         pts = np.asarray(points_camera, dtype=np.float64).reshape(-1, 1, 3)
-        zero = np.zeros((3, 1))
         if self.fisheye:
-            return cv2.fisheye.projectPoints(pts, zero, zero, self.K, self.dist)[0].reshape(-1, 2)
-        return cv2.projectPoints(pts, zero, zero, self.K, self.dist)[0].reshape(-1, 2)
+            return cv2.fisheye.projectPoints(pts, _ZERO3, _ZERO3, self.K, self.dist)[0].reshape(-1, 2)
+        return cv2.projectPoints(pts, _ZERO3, _ZERO3, self.K, self.dist)[0].reshape(-1, 2)
 
     def undistort_points(self, px: np.ndarray) -> np.ndarray:
         """Normalized image coordinates (N, 2) (x/z, y/z in the camera frame) of distorted pixels (N, 2).

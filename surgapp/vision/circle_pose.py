@@ -55,7 +55,9 @@ class Ellipse:
         A = np.array([[c, s, -(c * self.cx + s * self.cy)],
                       [-s, c, -(-s * self.cx + c * self.cy)],
                       [0.0, 0.0, 1.0]])
-        return A.T @ np.diag([1.0 / self.a ** 2, 1.0 / self.b ** 2, -1.0]) @ A
+        D = np.zeros((3, 3))  # (np.diag's matrix without its wrapper; np.dot: ``@``'s BLAS calls and bits)
+        D[0, 0], D[1, 1], D[2, 2] = 1.0 / self.a ** 2, 1.0 / self.b ** 2, -1.0
+        return _dot(_dot(A.T, D), A)
 
     def points(self, n: int = 64) -> np.ndarray:
         """``n`` points on the ellipse (px), (n, 2)."""

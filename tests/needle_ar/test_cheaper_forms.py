@@ -1,7 +1,8 @@
 """Forms made cheaper for the bench's per-frame cost against the forms they replace (written out here as oracles):
 the same values to the bit, on seeded cases built like the tracker's (the edge fit's finite-difference batches, the
 centre line's back-projections, a pose filter whose noise a caller changes, a track's predictions asked again at one
-stamp, an arc's extent, the search window's rounding)."""
+stamp, an arc's extent, the search window's rounding, an arc's sorted anomalies and seen angles, K's inverse, an
+ellipse's conic)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,14 @@ import math
 import cv2
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, normal_angle
+from surgapp.vision.circle_pose import CirclePose, Ellipse, normal_angle, plane_basis
 from surgapp.vision.filters import PoseKalmanFilter
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.continuity import CAP_M, CAP_RAD, PoseTrack, Prediction, _Motion
-from surgapp_needle_ar.arc_angles import largest_gap, unwrapped_from, unwrapped_span
-from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _filled, derivative_peaks
+from surgapp_needle_ar.arc_angles import (eccentric_anomalies, largest_gap, sorted_anomalies, unwrapped_from,
+                                          unwrapped_span)
+from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _filled, _where_seen, derivative_peaks
+from surgapp_needle_ar.ellipse import ArcFit
 from surgapp_needle_ar.segmentation import clip_window
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
@@ -296,3 +299,58 @@ def test_a_tracks_rotation_is_the_plain_forms():
         assert track._rotation(n).tobytes() == _rotation_plain(track, n).tobytes()
         if k % 100 == 0:
             track.accept(CirclePose(np.array([0.0, 0.0, 0.05]), _unit(rng), 0.0085), k / 30.0)
+
+
+def test_the_remembered_sorted_anomalies_and_k_inverse_are_never_stale():
+    """``sorted_anomalies`` and ``k_inverse`` remember their last answer by value: another ellipse (one float, or only
+    the sign of a zero angle), other points (another value, dtype or shape with the same bytes) or another K is
+    another answer, equal to the plain form's; the answers are read-only."""
+    rng = np.random.default_rng(25)
+    pts = rng.uniform(0, 800, size=(60, 2))
+    e = Ellipse(400.0, 300.0, 120.0, 80.0, 0.0)
+    cases = [(e, pts), (Ellipse(400.0, 300.0, 120.0, 80.0, -0.0), pts), (Ellipse(400.0, 300.0, 120.0, 80.5, 0.0), pts),
+             (e, pts + [1.0, 0.0]), (e, pts.astype(np.float32)), (e, pts.reshape(30, 4)[:, :2].copy()), (e, pts)]
+    for ell, p in cases * 2:
+        got = sorted_anomalies(ell, p)
+        assert got.tobytes() == np.sort(eccentric_anomalies(ell, p)).tobytes() and not got.flags.writeable
+        assert got.dtype == eccentric_anomalies(ell, p).dtype
+    for Km in (K, K * [[1.01], [1.0], [1.0]], K, np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 1e-3, 1]])):
+        Kinv = dis.k_inverse(Km)
+        np.testing.assert_allclose(Kinv @ Km, np.eye(3), atol=1e-12)
+        assert not Kinv.flags.writeable
+
+
+def test_an_ellipses_conic_is_the_matmul_forms():
+    rng = np.random.default_rng(26)
+    for _ in range(2000):
+        e = Ellipse(*rng.uniform(0, 800, 2), a := float(rng.uniform(5, 400)), a * float(rng.uniform(0.05, 1)),
+                    float(rng.uniform(0, 180)))
+        t = math.radians(e.theta_deg)
+        c, s = math.cos(t), math.sin(t)
+        A = np.array([[c, s, -(c * e.cx + s * e.cy)], [-s, c, -(-s * e.cx + c * e.cy)], [0.0, 0.0, 1.0]])
+        assert e.conic().tobytes() == (A.T @ np.diag([1.0 / e.a ** 2, 1.0 / e.b ** 2, -1.0]) @ A).tobytes()
+
+
+def test_the_remembered_seen_angles_are_the_plain_forms():
+    """The seen centre line's sorted angles on a candidate (remembered with its points) equal the plain form's, for
+    either candidate asked in any order and after another arc; so do the arc's extent and the edge fit's angles."""
+    rng = np.random.default_rng(27)
+    for k in range(300):
+        n = _unit(rng) * -1.0 if k % 2 else _unit(rng)
+        poses = [CirclePose(rng.normal(size=3) * 0.01 + [0, 0, 0.05], -np.sign(m[2]) * m, 0.0085)
+                 for m in (n, _unit(rng))]
+        pts = rng.uniform(100, 700, size=(int(rng.integers(8, 90)), 2))
+        fit = ArcFit(Ellipse(400.0, 300.0, 100.0, 60.0, 10.0), pts, np.zeros(0), pts[:2], 3.0)
+        for pose in (poses if k % 3 else poses[::-1]) * 2:
+            X = dis.backproject(pts, pose, K)
+            u, v = plane_basis(pose.normal)
+            d = X - pose.center
+            want = np.sort(np.arctan2(d @ v, d @ u))
+            got = dis.seen_angles(fit, pose, K)
+            assert got.tobytes() == want.tobytes() and not got.flags.writeable
+            out = unwrapped_from(want, largest_gap(want))
+            assert dis.seen_arc(fit, pose, K) == float(out.max() - out.min())
+            lens = type("L", (), {"K": K})()
+            seen = _where_seen(fit, pose, lens, 2)
+            if len(want) - 4 >= 5:
+                assert seen.tobytes() == out[2:len(want) - 2].tobytes()
