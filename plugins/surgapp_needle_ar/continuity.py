@@ -178,8 +178,9 @@ class PoseTrack:
         T = self._out.T
         # a frame predicts each track several times at its stamp: the circle and sigmas are remembered by what they
         # are computed from (the filtered pose by identity: every change of the track replaces it; the scalars by
-        # value), their arrays read-only; each call still gets its own Prediction and ``_Motion`` (the covariance
-        # is computed from the filter's covariance as it is when asked, as without the memo)
+        # value), their arrays read-only; each call still gets its own Prediction and ``_Motion``, with a copy of
+        # the filter's covariance: OpenCV's KalmanFilter predicts and corrects into the array it hands out, so a
+        # covariance asked after the track stepped on would otherwise be the stepped one
         key = (float(stamp), moving, self._stamp, self._strong, self.accepted, self._sigmas, self.accel_m,
                self.accel_rad)
         last = self._predicted
@@ -188,7 +189,7 @@ class PoseTrack:
         else:
             c, n, sigmas = self._predicted_circle(dt, moving)
             self._predicted = (self._out, key, (c, n, sigmas))
-        motion = _Motion(self.kf.kf.errorCovPost, T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
+        motion = _Motion(self.kf.kf.errorCovPost.copy(), T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
         return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, sigmas[2],
                           sigmas[3], motion)
 
