@@ -66,7 +66,10 @@ TILTS = np.radians([-8.0, 0.0, 8.0])  # the full search's starts also at these t
 # 6 deg; the truth scored 0.12, the search ended at 0.36, beyond MAX_SCORE).  8 deg: just within ``TILT_BOUND``;
 # measured on 174 band frames of 7 seeds (full searches): +-4.3 / 6 / 8 deg posed 1 / 2 / 3 more, 23 / 14 / 8
 # nearer the truth by > 1 mm, 15 / 7 / 1 farther; +-8.6 / 10 deg fewer (the steps' basins are narrow)
-FLOOR = np.array([1e-3, 1e-3, 1e-3, TILT_BOUND / math.sqrt(3), TILT_BOUND / math.sqrt(3)])  # 1-sigma floors (m, rad)
+FLOOR = np.array([1e-3, 1e-3, 1e-3, TILT_BOUND / math.sqrt(3), TILT_BOUND / math.sqrt(3)])  # 1-sigma floors (m, rad);
+# the normal's from the tilt the band's thickness allows when that is larger (``_tilt_limit``: a band of an arc too
+# long, two legs apart, may be a plane 10-20 deg off the band plane, the search on the other side of it: needle-sim
+# dev seed 71's free 121-124, 28-30 deg off at d2 23-26 against this floor's 5 deg; 4.7-5.6 with the band's bound)
 DEPTH_REL = 0.1  # ... and along the line of sight this share of the distance: the mask's width, which fixes the
 # depth, is 0.75-1.25 of what a whole arc's pose predicts (threshold and blur; disambiguation.width_scale)
 MAX_SCORE = 0.35  # a best score above this (share of the mask unexplained) is no edge-on needle: no pose
@@ -175,7 +178,7 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
             spread = np.zeros((5, 5))
             spread[:3, :3], spread[3:, 3:] = c[:3, :3], r[3:, 3:]
     tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
-    return BandPose(pose, _covariance(pose.center, spread), middle / np.linalg.norm(middle), best, len(alike),
+    return BandPose(pose, _covariance(pose.center, spread, _tilt_limit(float(s[2] / s[1]))), middle / np.linalg.norm(middle), best, len(alike),
                     tilt, spread, followed)
 
 
@@ -346,6 +349,23 @@ def prediction_cost(bp: BandPose, pred) -> float:
     d = offset(bp, pred.pose)
     S = bp.covariance + np.diag([pred.sigma_m ** 2] * 3 + [pred.sigma_rad ** 2] * 2)
     return float(d @ np.linalg.solve(S, d))
+
+
+def track_distance(bp: BandPose, pred) -> float:
+    """The squared Mahalanobis distance (5 dof) between the band pose and a track's prediction (a continuity
+    ``Prediction``) in their stated covariances added: the prediction's ``covariance`` (what the track's motion
+    allows at its age, not the gate's capped sigmas) and the band pose's own (not ``widened``), its rotation block
+    carried into the prediction's parameters (the small rotation about ``plane_basis`` of each one's normal).
+    ValueError for a prediction stating no covariance (one no track made)."""
+    Cp = pred.covariance
+    if Cp is None:
+        raise ValueError("the prediction states no covariance (no track made it)")
+    n0, n1 = (p.normal / np.linalg.norm(p.normal) for p in (bp.pose, pred.pose))
+    (u0, v0), (u1, v1) = plane_basis(n0), plane_basis(n1)
+    J = np.eye(5)
+    J[3:, 3:] = [[u1 @ u0, u1 @ v0], [v1 @ u0, v1 @ v0]]
+    d = offset(pred, bp.pose)
+    return float(d @ np.linalg.solve(Cp + J @ bp.covariance @ J.T, d))
 
 
 def band_cost(bp: BandPose, other: BandPose) -> float:
@@ -608,12 +628,21 @@ def _spread(c0: np.ndarray, n0: np.ndarray, C: np.ndarray, N: np.ndarray) -> np.
     return D.T @ D / max(len(D), 1)
 
 
-def _covariance(center: np.ndarray, spread: np.ndarray) -> np.ndarray:
-    """The pose's covariance: the circles' ``spread`` plus ``FLOOR``^2 and ``DEPTH_REL`` of the distance
-    along the line of sight."""
-    out = spread + np.diag(FLOOR ** 2)
+def _covariance(center: np.ndarray, spread: np.ndarray, tilt: float = TILT_BOUND) -> np.ndarray:
+    """The pose's covariance: the circles' ``spread`` plus ``FLOOR``^2 (the normal's from ``tilt``, uniform within
+    it, when larger than ``TILT_BOUND``) and ``DEPTH_REL`` of the distance along the line of sight."""
+    floor = FLOOR.copy()
+    floor[3:] = max(tilt, TILT_BOUND) / math.sqrt(3)
+    out = spread + np.diag(floor ** 2)
     out[:3, :3] += DEPTH_REL ** 2 * np.outer(center, center)  # (|c| ray)(|c| ray)^T
     return out
+
+
+def _tilt_limit(q: float) -> float:
+    """The largest tilt (rad) of the needle's plane from the band plane that a band whose rays' singular-value ratio
+    is ``q`` allows: its ellipse's axis ratio is at most ``HALF_ELLIPSE`` q (``band_bounds``'s bound), the sine of
+    the tilt."""
+    return math.asin(min(HALF_ELLIPSE * q, 1.0))
 
 
 class _Silhouette:

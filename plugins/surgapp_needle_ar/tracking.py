@@ -18,7 +18,8 @@ from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
 from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost,
-                                         band_pose, covered_end, explains, fused, prediction_cost, widened)
+                                         band_pose, covered_end, explains, fused, prediction_cost, track_distance,
+                                         widened)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -95,17 +96,13 @@ THIN_RATIO = REFUSED_BAND_RATIO  # ours: a whole arc whose ellipse is thinner (b
 THIN_MOVE = 0.03  # ... its circle replaced by the edge fit only when that moved it by more than this share of its
 # depth: the learned width's own uncertainty (3 %, as ``edge_on``'s), which a right closed form's fit may move it by
 # (needle-sim: the right ones, 0.05-0.5 mm off, moved 0.2-0.8 %; the others 2-54 %)
-BAND_DRIFT = ((0.04, 7.3e-3, 19.4), (0.11, 27.6e-3, 29.6), (0.20, 45.1e-3, 32.0), (0.50, math.inf, 34.0),
-              (0.70, math.inf, 41.0), (1.00, math.inf, 49.4), (math.inf, math.inf, 74.7))
-# ours, a band pose with a track: dropped when its centre (m) or normal (deg) lies farther from the prediction than
-# the track's predictions of that age (s, up to) were from the truth in 99 % of frames: needle-sim's 13 seeds, both
-# sequences, 5,858 predictions (33f1d39; normals as a running maximum; the centre's p99 beyond 0.2 s, 117-630 mm,
-# bounds nothing).  The prediction's own sigma is capped (``continuity.CAP_M`` 3 mm, ``CAP_RAD`` 6 deg): after one
-# frame interval 15 % of these predictions lay beyond its 3 sigma, 41 % at 0.5 s; the 211 band poses dropped before
-# (centre beyond half the needle's radius from the prediction) held their truth within their own 3 sigma but for 9
-# (fragments of a needle beside the gripper and the image border, 5-14 mm / 8-46 deg off; 3 of them still dropped
-# by this), 187 of them nearer the truth than the prediction (median 3.0 against 25.6 mm).  Used on a held
-# prediction too (the edge-on branch's second try; held, the error was smaller beyond 0.3 s: p90 15-31 mm, not 26-136)
+BAND_TRACK_D2 = CHI2_5_3SIGMA  # ours, a band pose with a track: dropped when it lies farther from the track's
+# prediction than 3 sigma (5 dof) of both stated covariances added (``band_pose.track_distance``: the prediction's
+# grows with its age as the needle's motion allows, 99.3 % of needle-sim's 13 seeds' predictions within its 3 sigma;
+# the band pose's is the spread of the circles explaining the band as well).  It replaces the drift table of
+# predictions' errors by age (session 14, 13 seeds' 99th percentiles), which ignored what the band pose states of
+# itself: a band pose 2-3 mm from the truth whose track had coasted 2 s (73-80 mm off) was dropped up to 0.5 s
+# (needle-sim seed 19's free 226-231), a fresh prediction's 7 mm bound vetoed bands stated at 5-7 mm
 BAND_SIGMA = 1.0  # ours, a band pose no edge fit replaced: reported only when its centre's largest stated 1-sigma
 # is within this share of the needle's radius, and within ``GATE`` of the last band pose (both covariances added)
 # when there is one within ``BAND_NEAR_S``
@@ -522,9 +519,9 @@ class NeedleTracker:
         (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette,
         the tube beyond the image unseen when the border cuts the band; the last band pose kept (reported, or
         replaced by the edge fit from it) within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a
-        followed one ~13 ms).  With a track (``pred``) it is dropped when it lies farther from the prediction than
-        predictions of that age lay from the truth (``BAND_DRIFT``: a coasting prediction's stated sigma is capped,
-        its error is not); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
+        followed one ~13 ms).  With a track (``pred``) it is dropped when it lies beyond 3 sigma of the prediction, both
+        stated covariances added (``BAND_TRACK_D2``: a coasting prediction's capped sigma is the gate's, not its
+        error's); where it agrees with the prediction within ``GATE`` (``band_pose.prediction_cost``, both
         uncertainties added) the edge fit (``edge_on``) is tried again from the band pose fused with the
         prediction, and its pose, when it fits and passes the gate, is the frame's (an edge fit:
         ``_edge_on_result``).  Otherwise, with a track or not, a band pose is kept only when its centre's stated
@@ -588,11 +585,9 @@ class NeedleTracker:
 
     @staticmethod
     def _off_track(bp: BandPose, pred: Prediction) -> bool:
-        """The band pose lies farther from the track's prediction, in centre or normal, than the prediction's own
-        drift at its age allows (``BAND_DRIFT``): then the track, not the band, is believed."""
-        _, far_m, far_deg = next(b for b in BAND_DRIFT if pred.age_s <= b[0])
-        return float(np.linalg.norm(bp.pose.center - pred.pose.center)) > far_m or \
-            math.degrees(normal_angle(bp.pose.normal, pred.pose.normal)) > far_deg
+        """The band pose and the track's prediction disagree beyond their stated uncertainties
+        (``BAND_TRACK_D2``): then the track, not the band, is believed."""
+        return not track_distance(bp, pred) < BAND_TRACK_D2
 
     def _edge_fit_from_band(self, seg: Segmentation, bp: BandPose, pred: Prediction) -> EdgeOnFit | None:
         """``edge_on_pose`` started from the band pose fused with the track's prediction (``band_pose.fused``;

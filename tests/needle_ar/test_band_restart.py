@@ -12,8 +12,8 @@ import numpy as np
 
 import surgapp_needle_ar.tracking as tracking
 from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
-from tests.needle_ar.test_band_track import BAND, _after_track, _d2
-from tests.needle_ar.test_edge_on import _image, _truth
+from tests.needle_ar.test_band_track import ASIDE, BAND, _after_track, _d2
+from tests.needle_ar.test_edge_on import SIZE, _image, _truth
 
 
 def _starts(monkeypatch) -> list:
@@ -28,14 +28,16 @@ def _starts(monkeypatch) -> list:
 
 
 def test_a_dropped_band_pose_starts_no_search(monkeypatch):
-    """One frame after the whole arc the band pose is dropped (off the track); the next frame's band search starts
-    from nothing (a full search), not from the dropped pose; what it reports holds its truth within 3 sigma."""
+    """One frame after the whole arc 12 mm to the side the band pose is dropped (off the track); the next frame's
+    band search starts from nothing (a full search), not from the dropped pose; what it reports holds its truth
+    within 3 sigma."""
     seen = _starts(monkeypatch)
-    tracker, r = _after_track(1 / 30, monkeypatch)
+    tracker, r = _after_track(1 / 30, monkeypatch, ASIDE)
     assert r.pose is None and "off the track" in r.note, r.note
     tilt, spin, center, noise = BAND
     image = np.ascontiguousarray(_image(tilt, 3, spin, center, noise))
-    r2 = tracker.process(image, stamp=2 / 30)
+    # the whole frame searched: the window the whole arc aside left cuts this band, which no band search is told of
+    r2 = tracker.process(image, stamp=2 / 30, window=(0, 0, *SIZE))
     assert len(seen) == 2 and seen[1] is None
     if r2.pose is not None:
         assert r2.source == "band" and _d2(r2.pose, r2.covariance, _truth(*BAND[:3])) < CHI2_5_3SIGMA, r2.note
