@@ -14,6 +14,7 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conic, circle_poses, normal_angle
 from surgapp_needle_ar import arc_fit
+from surgapp_needle_ar import cut_arc
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
@@ -21,7 +22,8 @@ from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE,
                                          band_pose, covered_end, explains, fused, prediction_cost, track_distance,
                                          widened)
 from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
-from surgapp_needle_ar.edge_on import MODEL_FLOOR, EdgeOnFit, edge_on_pose, largest_sigma
+from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
+from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
 from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
@@ -47,6 +49,10 @@ GRASP_HIDES_M = 2.6e-3
 PIECE_BINS = 3
 MIN_PIECES = 0.5
 CENTRE_LINE_BIN_PX = fit_centre_line.__kwdefaults__["bin_px"]  # the bins the tracker's centre line is fitted with
+END_SIGMA_PX = CENTRE_LINE_BIN_PX / 2  # ours, a cut arc with no track posed from its ends (``_from_ends``): the seen
+# ends' weight (px at the circle's depth): the outermost centre-line bin's centroid lies up to half a bin inside its end
+END_MISS_PX = 8.0  # ... the outer ends are the needle's when the fit leaves them within this of the model's (px)
+ENDS_PRIOR = 3.0  # ... the edge fit's prior: the ends fit at this many of its own 1-sigmas
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
@@ -183,6 +189,7 @@ class NeedleTracker:
         self._green: EdgeImage | None = None  # ours: this frame's edge image (``_edge_image``)
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
         self._band: tuple[float, BandPose] | None = None  # ours: the last edge-on band's image-only pose and stamp
+        self._ends_fed = False  # ours: the last pose fed to the tracks was a cut arc's posed from its ends
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -197,6 +204,7 @@ class NeedleTracker:
         self._pairs.reset()
         self._wholes = 0
         self._band = None
+        self._ends_fed = False
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
@@ -258,6 +266,7 @@ class NeedleTracker:
         hyp = self.hypotheses
         pred = hyp.predict(stamp)
         self._edge_rms = None  # set when the pose is refined on the wire's edges
+        self._stated = None  # ours: (pose, covariance) of a cut arc posed from its ends (``_from_ends``)
         try:
             fit = fit_centre_line(self.lens, seg.pixels)
             t2 = time.perf_counter()
@@ -273,13 +282,21 @@ class NeedleTracker:
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
         border = cut == "cut by the border" or (not cut and fit is not None and self._touches_border(seg))
-        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and (border or (cut == "cut arc" and pred is None)):
+        ends, found = False, None
+        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and cut == "cut arc" and not stale and \
+                (pred is None or self._ends_fed):
+            # a cut arc whose seen ends are the needle's tail and tip: measured from them (``_from_ends``; with no
+            # track once confirmed, with one only while it is fed from the ends), else as before
+            ends, found = self._from_ends(fit, seg, poses, stamp, update, confirm=pred is None and update, pred=pred)
+        if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and \
+                (ends or border or (cut == "cut arc" and pred is None)):
             # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
-            found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
-                                       pred=None if stale else pred, read=border, update=update)
+            if not ends:
+                found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
+                                           pred=None if stale else pred, read=border, update=update)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
                 poses, edge_costs, border_rms, by_track = found
-                cut, note = "", f"{cut or 'cut by the border'}, on its edges" + \
+                cut, note = "", f"{cut or 'cut by the border'}, " + ("from its ends" if ends else "on its edges") + \
                     (", branch from the track" if by_track else "")
             elif (pred is None or stale) and self._confirm:
                 note = f"{cut or 'cut by the border'}, confirming"
@@ -427,11 +444,12 @@ class NeedleTracker:
             hyp.hold(pose, stamp)
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
+            self._ends_fed = ends
         state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
-                            predicted=image is None or by_track)
+                            predicted=image is None or by_track, covariance=self._stated_for(pose))
 
     def _edge_on_result(self, eo: EdgeOnFit, pred, poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                         t2: float, steps: dict, update: bool, stamp: float, cut: str, feed: bool = True
@@ -904,6 +922,67 @@ class NeedleTracker:
             if r is not None:
                 out.append((r, self.needle.ring))
         return tuple(out)
+
+    def _from_ends(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
+                   update: bool, *, confirm: bool, pred: Prediction | None = None) -> tuple[bool, tuple | None]:
+        """Ours, a cut arc (no track, or one whose last fed pose is from the ends): measured from the needle's own ends where the seen arc's two
+        outer ends are its tail and tip (an arc in two pieces, the tissue hiding the wire between them: needle-sim
+        seed 47's suturing).
+        Each closed-form circle is fitted to the centre line with the two ends as point terms (``cut_arc.ends_fit``,
+        the ends weighted by ``END_SIGMA_PX`` at the circle's depth); the hypothesis holds on exactly one branch when
+        that branch's ends lie within ``END_MISS_PX`` (at its depth) of the needle model's and inside the working
+        range while the other's do not.  Then its pose is refined on the wire's edges (the learned width fixed), with
+        the ends fit as prior at ``ENDS_PRIOR`` times its own 1-sigmas (the outermost bins' centroids lie up to a bin
+        short of the caps, a bias the fit's residuals do not average down), and its covariance is that edge fit's
+        (``edge_on.covariance``: the edges and that prior) plus ``edge_on.MODEL_FLOOR``.  With ``confirm`` (no track)
+        it joins the confirmation chains (``_confirmed``) as a decided border arc does and is measured once they
+        confirm it; with a track (``pred``) it is a measurement at once, paired and gated as a whole arc, when it lies
+        within ``GATE`` of the prediction and nearer it than the other reading (else the arc leans on the track as
+        before): a track a single such pose started held the next cut arcs too loosely (seed 47's slid 2-3 mm /
+        7-12 deg along the family).  A track last fed by any other pose (a whole arc's) is not asked (``process``):
+        it predicts its cut arcs better than their ends do (needle-sim seed 43's free motion: ends poses 0.25-1.6 mm /
+        1-10 deg where the track's had been 0.1-1.0 mm / 0.4-9 deg).  Returns
+        whether the hypothesis held (then ``_border_poses`` is not asked this frame: one pose a frame joins the
+        chains) and the pair (the chosen first, image costs favouring it, edge RMS, False) when the pose is measured,
+        else None."""
+        K, z_px = self.lens.K, float(self.lens.K[0, 0])
+        fits = []
+        for p in poses:
+            sigma = END_SIGMA_PX * p.center[2] / z_px if p.center[2] > 0 else math.nan
+            ef = cut_arc.ends_fit(p, fit.points, fit.ends, K, self.needle.radius, self.needle.arc,
+                                  sigma_end_m=sigma) if math.isfinite(sigma) else None
+            holds = ef is not None and self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1] and \
+                ef.end_miss_m <= END_MISS_PX * ef.pose.center[2] / z_px
+            fits.append((ef, holds))
+        if [h for _, h in fits].count(True) != 1:
+            return False, None
+        k = 0 if fits[0][1] else 1
+        ef = fits[k][0]
+        C = ef.covariance
+        prior = Prediction(ef.pose, ENDS_PRIOR * largest_sigma(C[:3, :3], 1e-6),
+                           ENDS_PRIOR * largest_sigma(C[3:, 3:], 1e-6), 0.0)
+        rho = self.wire_width.value
+        eg = edge_pose(self._edge_image(seg), fit, ef.pose, self.lens, self.needle, prior=prior, rho=rho,
+                       rounds=EDGE_ROUNDS_CUT)
+        if eg is None:  # its edges not found: the hypothesis holds, nothing is measured
+            return True, None
+        pose = eg.pose
+        self._stated = (pose, edge_on_covariance(eg, K, rho, eg.ref, prior, max(eg.rms_px, SIGMA_FLOOR_PX))
+                        + np.diag(MODEL_FLOOR ** 2))
+        other = fits[1 - k][0].pose if fits[1 - k][0] is not None else poses[1 - k]
+        if pred is not None and not pred.cost(pose) < min(GATE, pred.cost(other)):
+            # the track vouches for neither this reading nor its branch: the cut arc leans on the track as before (a
+            # piece whose far end is the tissue's can leave the ends near the model's: OpenCV-drawn, 20 deg short)
+            return False, None
+        found = (pose, other), np.array([0.0, BORDER_COST]), (float(eg.rms_px), math.inf), False
+        if not confirm:
+            return True, found
+        return True, (found if self._confirmed(stamp, pose, True) else None)
+
+    def _stated_for(self, pose: CirclePose) -> np.ndarray | None:
+        """The covariance stated for the frame's reported ``pose``: a cut arc's posed from its ends
+        (``_from_ends``), None for any other."""
+        return self._stated[1] if self._stated is not None and self._stated[0] is pose else None
 
     def _cut(self, fit: ArcFit | None, seg: Segmentation) -> str:
         """Why the arc is not seen well enough for the closed form ("" when it is): shorter than the needle by

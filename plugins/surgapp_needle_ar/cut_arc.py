@@ -1,0 +1,124 @@
+"""Ours: a cut arc posed from the needle's own ends (the issue's "the arc's end points" among what a candidate must
+explain; the paper's optional extra points).
+
+A cut arc's centre line leaves a family of circles open: a short arc's ellipse is ill-conditioned, its closed-form
+circles many mm / degrees off though the points fit.  Where the seen arc's two outer ends are the needle's tail and
+tip (an arc in two pieces, the tissue hiding the wire between them; or a whole one) they fix the family's free
+direction: both lie on the circle ``needle.arc`` apart (a diameter for a 180 deg needle).  So the circle (5 dof, the
+radius known) and the needle's turn in its plane (where its tail lies) are fitted to the centre line's Sampson
+distances and to the two ends as point terms (each end back-projected onto the candidate's plane against the needle
+model's end there), both ends' orders tried.  Whether the outer ends are the needle's, or where the tissue cuts the
+wire, is not seen in the image (both end against tissue): the fit tests it, by how far it must leave the ends from
+the model's (``end_miss_m``: the largest end residual).  Written by hand: a 6-parameter least squares on the
+tracker's own Levenberg-Marquardt loop (``refine.levenberg_marquardt``), whose batched evaluations scipy does not take.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, plane_basis
+from surgapp_needle_ar.disambiguation import backproject, k_inverse
+from surgapp_needle_ar.refine import levenberg_marquardt, turned_normals
+
+SIGMA_PX = 0.3  # the centre line's Sampson distances' weight (px; ``refine.refine``'s)
+FD_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6])  # m (centre), rad (normal's turn, the tail's angle)
+ITERATIONS = 30
+
+
+@dataclass(frozen=True)
+class EndsFit:
+    """A circle fitted to a centre line with the needle's tail and tip at its seen ends: the pose, its 5x5
+    covariance (centre m; the normal's small rotation rad about ``plane_basis(pose.normal)``'s u, v: as
+    ``band_pose.offset``), the centre line's RMS Sampson distance (px), the largest end residual (m) and the
+    fit's cost (squared normalised residuals)."""
+
+    pose: CirclePose
+    covariance: np.ndarray
+    centre_rms_px: float
+    end_miss_m: float
+    cost: float
+
+
+def ends_fit(start: CirclePose, points: np.ndarray, ends: np.ndarray, K: np.ndarray, radius: float, arc: float, *,
+             sigma_end_m: float) -> EndsFit | None:
+    """The circle through the centre line ``points`` (undistorted px) whose needle has its tail and tip at the
+    two ``ends`` (undistorted px; either order), from ``start`` (a closed-form candidate); the ends weighted by
+    ``sigma_end_m``.  The better of the two orders; None when neither converges in front of the camera."""
+    best = None
+    for order in ((0.0, arc), (arc, 0.0)):
+        out = _fit(start, points, ends, np.array(order), K, radius, sigma_end_m)
+        if out is not None and (best is None or out.cost < best.cost):
+            best = out
+        if abs(arc - math.pi) < 1e-9:  # a half circle: the two orders are the same constraint
+            break
+    return best
+
+
+def _fit(start: CirclePose, points: np.ndarray, ends: np.ndarray, phis: np.ndarray, K: np.ndarray, radius: float,
+         sigma_end_m: float) -> EndsFit | None:
+    """One order of the ends (``phis``: their angles along the needle from its tail)."""
+    pts = np.asarray(points, dtype=float)
+    K = np.asarray(K, dtype=float)
+    n0 = start.normal / np.linalg.norm(start.normal)
+    residuals, psi0 = _residuals(start.center, n0, pts, ends, phis, K, radius, sigma_end_m)
+    x, _, _ = levenberg_marquardt(residuals, np.concatenate([start.center, [0.0, 0.0, psi0]]), FD_STEP, ITERATIONS)
+    u0, v0 = plane_basis(n0)
+    pose = CirclePose(x[:3].copy(), turned_normals(x[None], n0, u0, v0)[0], radius)
+    if not pose.center[2] > 1e-3:
+        return None
+    if pose.normal @ pose.center > 0:  # (the normal toward the camera, as ``circle_poses`` gives it)
+        pose = CirclePose(pose.center, -pose.normal, radius)
+    # the covariance about the fit itself (the normal's turn in its own plane basis, as the offsets are read)
+    n1 = pose.normal
+    res1, psi1 = _residuals(pose.center, n1, pts, ends, phis, K, radius, sigma_end_m)
+    x1 = np.concatenate([pose.center, [0.0, 0.0, psi1]])
+    R = res1(np.vstack([x1, x1 + np.diag(FD_STEP)]))
+    r, J = R[0], ((R[1:] - R[0]) / FD_STEP[:, None]).T
+    if not np.all(np.isfinite(J)):
+        return None
+    m = len(pts)
+    dof = max(len(r) - 6, 1)
+    scale = max(1.0, float(r @ r) / dof)  # residuals wider than their weights: the covariance grows with them
+    try:
+        C = np.linalg.inv(J.T @ J)[:5, :5] * scale  # the tail's angle marginalised out
+    except np.linalg.LinAlgError:
+        return None
+    cl = r[:m] * SIGMA_PX
+    miss = r[m:].reshape(-1, 3) * sigma_end_m
+    return EndsFit(pose, C, float(np.sqrt(np.mean(cl * cl))), float(np.max(np.linalg.norm(miss, axis=1))),
+                   float(r @ r))
+
+
+def _residuals(center: np.ndarray, n0: np.ndarray, pts: np.ndarray, ends: np.ndarray, phis: np.ndarray,
+               K: np.ndarray, radius: float, sigma_end_m: float):
+    """The residual function over (B, 6) parameter sets (centre; the normal's turn from ``n0``; the tail's angle in
+    ``plane_basis(n0)``) and the tail's angle that puts the first end where ``center`` / ``n0``'s plane sees it."""
+    u0, v0 = plane_basis(n0)
+    h = np.column_stack([ends, np.ones(len(ends))])
+    rays = h @ k_inverse(K).T
+    X0 = backproject(ends[:1], CirclePose(center, n0, radius), K)[0] - center
+    psi0 = math.atan2(float(X0 @ v0), float(X0 @ u0)) - float(phis[0])
+
+    def residuals(X: np.ndarray) -> np.ndarray:
+        C = X[:, :3]
+        N = turned_normals(X, n0, u0, v0)
+        with np.errstate(all="ignore"):
+            r = conic_distances(circle_conics(C, N, radius, K), pts) / SIGMA_PX
+        rows = []
+        for c, n, psi in zip(C, N, X[:, 5]):
+            t = (n @ c) / (rays @ n)
+            seen = rays * t[:, None]
+            # the in-plane basis carried along the normal's turn (the nearest to n0's: the tail's angle stays put)
+            u = u0 - (u0 @ n) * n
+            u /= np.linalg.norm(u)
+            v = np.cross(n, u)
+            model = c + radius * (np.cos(psi + phis)[:, None] * u + np.sin(psi + phis)[:, None] * v)
+            rows.append(((seen - model) / sigma_end_m).ravel())
+        out = np.concatenate([r, np.array(rows)], axis=1)
+        return np.where(np.isfinite(out) & (C[:, 2:3] > 1e-4), out, 1e3)
+
+    return residuals, psi0

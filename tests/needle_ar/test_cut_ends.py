@@ -1,0 +1,115 @@
+"""A cut arc with no track whose two seen ends are the needle's tail and tip, the tissue hiding the wire between
+them (needle-sim seed 47's suturing start), is posed from its ends: they lie on the circle the needle's arc apart,
+which fixes the circle the short arc leaves open and decides its two-fold reading.  Against the simulator's truth:
+the sim's needle (flat end caps, its gripper) held with its middle under the sim's organ surface, rendered 58 mm
+away (the wire enters the textured tissue obliquely, as in the session).  Before the ends were used such a start
+waited for its edge fits to decide (one case here confirmed at its third frame, the other not in four) and no pose
+of it stated a covariance; a piece whose far end is where the tissue cuts the wire is not posed from its ends."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from surgapp.sim import needle as sim_needle
+from surgapp.sim.world import SimWorld, look_at
+from surgapp.vision.calibration import CameraCalibration
+from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
+from surgapp_needle_ar import cut_arc
+from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.band_pose import offset
+from surgapp_needle_ar.ellipse import Lens, fit_centre_line
+from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
+from surgapp_needle_ar.segmentation import Thresholds, segment
+from surgapp_needle_ar.tracking import END_MISS_PX, END_SIGMA_PX, NeedleTracker
+
+K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
+SIZE = (800, 600)
+LENS = Lens(CameraCalibration(K=K, dist=np.zeros(5), size=SIZE))
+NEEDLE = dis.NeedleGeometry(0.0085, 0.001, math.pi, grasp=1 / 3)
+DOWN = np.column_stack([[0, 0, -1.0], [0, 1.0, 0], [1.0, 0, 0]])  # the needle's middle (+x) pointing into the organ
+CASES = ((0.0075, 0.0, 45.0), (0.007, 0.0, 45.0))  # (centre height m, turn in its plane deg, view elevation deg)
+
+
+@pytest.fixture(scope="module")
+def world():
+    table = {"renderer": "auto", "background": [0.25, 0.08, 0.07], "bodies": [
+        {"name": "organ", "kind": "organ", "size": [0.12, 0.1], "relief": 0.003, "grid": 16},
+        {"name": "needle", "kind": "needle", "highlights": 0}]}
+    w = SimWorld.from_config(table, seed=1)
+    yield w
+    w.close()
+
+
+def _frame(world, k: int, height: float, turn_deg: float, elevation_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rendered frame ``k`` (the needle drifting 0.05 mm a frame) and the truth T_cam_needle: the needle's plane
+    upright, its middle ``height`` - 8.5 mm below the organ's base, turned ``turn_deg`` in its plane; the camera
+    58 mm away looking down at ``elevation_deg``."""
+    t = math.radians(turn_deg)
+    T_wn = np.eye(4)
+    T_wn[:3, :3] = DOWN @ np.array([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1.0]])
+    T_wn[:3, 3] = (0.0, 0.00005 * k, height)
+    sim_needle.hold(world, "needle", T_wn)
+    e = math.radians(elevation_deg)
+    T_wc = look_at([0.058 * math.cos(e), 0.004, height + 0.058 * math.sin(e)], [0.0, 0.0, height - 0.002],
+                   up=(0.0, 0.0, 1.0))
+    return world.render(T_wc, K, SIZE), np.linalg.inv(T_wc) @ T_wn
+
+
+def test_the_ends_decide_the_circle_and_its_reading(world):
+    """``cut_arc.ends_fit`` from each closed-form circle of the two pieces' ellipse: the truth's reading within
+    0.8 mm and 5 deg with its ends within 3 px of the model's; the other reading's ends 10 px or more off."""
+    for case in CASES:
+        img, T = _frame(world, 0, *case)
+        fit = fit_centre_line(LENS, segment(img, Thresholds(), (0, 0, *SIZE)).pixels)
+        fits = [cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
+                                 sigma_end_m=2.0 * T[2, 3] / K[0, 0]) for p in circle_poses(fit.ellipse, K, NEEDLE.radius)]
+        right, other = sorted(fits, key=lambda f: normal_angle(f.pose.normal, T[:3, 2]))
+        px = K[0, 0] / T[2, 3]
+        assert np.linalg.norm(right.pose.center - T[:3, 3]) < 0.0008, right.pose.center - T[:3, 3]
+        assert math.degrees(normal_angle(right.pose.normal, T[:3, 2])) < 5.0
+        assert right.end_miss_m * px < 3.0 and other.end_miss_m * px > 10.0
+
+
+def test_a_cut_arc_with_no_track_is_measured_from_its_ends(world):
+    """No track, the tail and the tip seen: measured from its ends once three frames agree, the truth within the
+    stated 3 sigma (squared Mahalanobis distance below the 5-dof 99.73 % bound; d2 2-11) and within 2 mm / 8 deg
+    (0.8-1.6 mm, 2-7 deg); the next frame posed too (before: the first case confirmed on its edges at its third
+    frame, 0.64 mm / 1.9 deg, the second not in four frames; no covariance stated)."""
+    for case in CASES:
+        tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+        out = []
+        for k in range(4):
+            img, T = _frame(world, k, *case)
+            out.append((tracker.process(img, stamp=k / 30), T))
+        measured = [(r, T) for r, T in out if r.note == "cut arc, from its ends"]
+        assert measured, [r.note for r, _ in out]
+        assert out[-1][0].pose is not None, out[-1][0].note
+        for r, T in measured:
+            assert not r.predicted and r.source == "measured" and r.covariance is not None
+            assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.002, r.pose.center - T[:3, 3]
+            assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 8.0
+            e = offset(SimpleNamespace(pose=r.pose), CirclePose(T[:3, 3], T[:3, 2], 0.0))
+            assert float(e @ np.linalg.solve(r.covariance, e)) < CHI2_5_3SIGMA
+
+
+def test_a_piece_whose_far_end_the_tissue_cuts_is_not_posed_from_its_ends(world):
+    """The needle turned 60 deg in its plane either way: one end out of the tissue, the wire entering it ~80 deg
+    along, the other end under it (one piece, one end the needle's).  Fitted with the tail and the tip at its ends,
+    each reading leaves them farther than ``END_MISS_PX`` from the model's (10-18 px) or lies outside the working
+    range (104-120 mm): the hypothesis holds on neither, and the tracker poses no frame from its ends."""
+    for turn in (60.0, -60.0):
+        tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+        for k in range(3):
+            img, _ = _frame(world, k, 0.0075, turn, 45.0)
+            fit = fit_centre_line(LENS, segment(img, Thresholds(), (0, 0, *SIZE)).pixels)
+            for p in circle_poses(fit.ellipse, K, NEEDLE.radius):
+                f = cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
+                                     sigma_end_m=END_SIGMA_PX * p.center[2] / K[0, 0])
+                z = f.pose.center[2]
+                assert f.end_miss_m * K[0, 0] / z > END_MISS_PX or not tracker.depth_range[0] <= z <= tracker.depth_range[1]
+            r = tracker.process(img, stamp=k / 30)
+            assert "from its ends" not in r.note, r.note
