@@ -190,6 +190,7 @@ class NeedleTracker:
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
         self._band: tuple[float, BandPose] | None = None  # ours: the last edge-on band's image-only pose and stamp
         self._ends_fed = False  # ours: the last pose fed to the tracks was a cut arc's posed from its ends
+        self._held_at: float | None = None  # ours: the stamp of the last cut arc posed from the track (``_misfit_short``)
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -205,6 +206,7 @@ class NeedleTracker:
         self._wholes = 0
         self._band = None
         self._ends_fed = False
+        self._held_at = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
@@ -278,6 +280,8 @@ class NeedleTracker:
         self._edge_on = cut in UNMEASURED
         edge_costs, border_rms, note, by_track = None, None, cut, False
         stale = pred is not None and pred.age_s > STALE_S  # nothing posed for a while: the track no longer vouches
+        if not cut and self._misfit_short(seg, poses, stamp):
+            cut = note = "cut arc"
         # an arc the border cuts, or any cut arc before there is a track: measured on its edges when they decide
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
@@ -445,6 +449,7 @@ class NeedleTracker:
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
             self._ends_fed = ends
+        self._held_at = stamp if image is None else None
         state = self._follow(fit, seg)
         self._last = pose
         self._confirm = []
@@ -925,9 +930,9 @@ class NeedleTracker:
 
     def _from_ends(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose], stamp: float,
                    update: bool, *, confirm: bool, pred: Prediction | None = None) -> tuple[bool, tuple | None]:
-        """Ours, a cut arc (no track, or one whose last fed pose is from the ends): measured from the needle's own ends where the seen arc's two
-        outer ends are its tail and tip (an arc in two pieces, the tissue hiding the wire between them: needle-sim
-        seed 47's suturing).
+        """Ours, a cut arc (no track, or one whose last fed pose is from the ends): measured from the needle's own
+        ends where the seen arc's two outer ends are its tail and tip (an arc in two pieces, the tissue hiding the wire
+        between them: needle-sim seed 47's suturing).
         Each closed-form circle is fitted to the centre line with the two ends as point terms (``cut_arc.ends_fit``,
         the ends weighted by ``END_SIGMA_PX`` at the circle's depth); the hypothesis holds on exactly one branch when
         that branch's ends lie within ``END_MISS_PX`` (at its depth) of the needle model's and inside the working
@@ -1005,6 +1010,19 @@ class NeedleTracker:
         if fit.span_rad > self.needle.arc + LONG_ARC:
             return "arc too long"
         return ""
+
+    def _misfit_short(self, seg: Segmentation, poses: tuple[CirclePose, CirclePose] | None, stamp: float) -> bool:
+        """Ours: an arc ``_cut`` takes for whole (its span long enough) right after a cut arc the track posed
+        (within 1.5 frame intervals), the border not cutting it, whose closed-form circles both lie outside the
+        working range: the same cut arc misfitted as a small ellipse, its span in eccentric anomaly inflated
+        (needle-sim seeds 3 / 5 suturing: spans 162-172 deg, closed forms 121-132 mm deep, the truth 58-59 mm, ~35 %
+        of the needle seen, between cut arcs the track posed at 0.2-1.6 mm).  Not after any other frame: free motion's
+        such arcs beside a fresh track were 11-16 mm / 10-25 deg off posed as cut arcs (seed 3, its last pose a border
+        arc's).  Posed from the track, such an arc shares the held pose's error (seed 3's free 280: 15.5 mm after the
+        held 279's 13.9)."""
+        return self._held_at is not None and 0 < stamp - self._held_at <= 1.5 / self.fps and poses is not None \
+            and not self._touches_border(seg) and \
+            not any(self.depth_range[0] <= p.center[2] <= self.depth_range[1] for p in poses)
 
     def _unseen(self, fit: ArcFit) -> float:
         """The angle (rad, eccentric anomaly) of the widest break inside the seen arc when it is wider than the
