@@ -540,7 +540,8 @@ class NeedleTracker:
                      refused_choice: dis.Choice | None = None) -> FrameResult:
         """Ours, a nearly edge-on needle the track could not pose (or no track), or a whole arc ``refused``
         (why) whose image is such a band: the band's image-only pose (``band_pose``, from the mask's silhouette,
-        the tube beyond the image unseen when the border cuts the band; the last band pose kept (reported, or
+        the whole frame's where the search window's edge cuts the band (``_whole_band``), the tube beyond the image
+        unseen when the border cuts the band; the last band pose kept (reported, or
         replaced by the edge fit from it) within ``BAND_NEAR_S`` one more start; a full search ~70 ms of CPU, a
         followed one ~13 ms).  With a track (``pred``) it is dropped when it lies beyond 3 sigma of the prediction, both
         stated covariances added (``BAND_TRACK_D2``: a coasting prediction's capped sigma is the gate's, not its
@@ -554,6 +555,7 @@ class NeedleTracker:
         discarded one for them: they coast and the next whole arc restarts them from the image, as before such
         poses were made)."""
         why = refused or cut
+        seg = self._whole_band(seg)
         near = self._band[1] if self._band is not None and 0 < stamp - self._band[0] <= BAND_NEAR_S else None
         # a band the image border cuts is not the whole needle's silhouette: fitted with the tube beyond the image
         # unseen (``band_pose``'s image_size)
@@ -605,6 +607,34 @@ class NeedleTracker:
         self._last = pose
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
                             covariance=stated.covariance, source="band")
+
+    def _whole_band(self, seg: Segmentation) -> Segmentation:
+        """The band as the whole frame shows it: when the search window's edge (not the image border) cuts the
+        segmented wire, the frame segmented again in full, keeping the components reaching into the wire's box in
+        the window (``segment(touching=)``), the edge image built anew for it.  The band search explains a
+        silhouette as the whole needle's or as one the image border cuts (``band_pose(image_size=)``); a band the
+        window cut was posed as a whole one (a ray-cast band cut to 60 % of its length by the window a whole arc
+        12 mm aside left: 21.6 mm off at d2 22, beyond its stated 3 sigma).  The frame has what the window left
+        out, so it is read rather than left unseen (a seen rectangle would widen the pose's spread for nothing);
+        one full-frame segmentation (a few ms, against a band search's ~70-140) on such frames only; ``seg``
+        itself otherwise."""
+        if not self._touches_window(seg):
+            return seg
+        x0, y0, x1, y1 = (int(v) for v in seg.box)
+        whole = segment(self.image, self.thresholds, touching=(x0, y0, x1 + 1, y1 + 1), scratch=self._scratch)
+        if not whole.found or len(whole.pixels) <= len(seg.pixels):
+            return seg
+        self._green = None  # (the edge image is built around the wire's box)
+        return whole
+
+    def _touches_window(self, seg: Segmentation) -> bool:
+        """The wire reaches (within ``BORDER_PX``) an edge of the search window that lies inside the image: the
+        window, not the image, cuts it."""
+        bx0, by0, bx1, by1 = seg.box
+        wx0, wy0, wx1, wy1 = seg.window
+        w, h = self.window.size
+        return (0 < wx0 and bx0 <= wx0 + BORDER_PX) or (0 < wy0 and by0 <= wy0 + BORDER_PX) or \
+            (wx1 < w and bx1 >= wx1 - 1 - BORDER_PX) or (wy1 < h and by1 >= wy1 - 1 - BORDER_PX)
 
     @staticmethod
     def _off_track(bp: BandPose, pred: Prediction) -> bool:
