@@ -72,6 +72,7 @@ def _fit(start: CirclePose, points: np.ndarray, ends: np.ndarray, phis: np.ndarr
         return None
     if pose.normal @ pose.center > 0:  # (the normal toward the camera, as ``circle_poses`` gives it)
         pose = CirclePose(pose.center, -pose.normal, radius)
+        phis = -phis  # about the flipped normal the needle's angles run the other way
     # the covariance about the fit itself (the normal's turn in its own plane basis, as the offsets are read)
     n1 = pose.normal
     res1, psi1 = _residuals(pose.center, n1, pts, ends, phis, K, radius, sigma_end_m)

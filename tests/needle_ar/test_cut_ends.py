@@ -17,7 +17,7 @@ import pytest
 from surgapp.sim import needle as sim_needle
 from surgapp.sim.world import SimWorld, look_at
 from surgapp.vision.calibration import CameraCalibration
-from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle
+from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle, plane_basis
 from surgapp_needle_ar import cut_arc
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.band_pose import offset
@@ -113,3 +113,25 @@ def test_a_piece_whose_far_end_the_tissue_cuts_is_not_posed_from_its_ends(world)
                 assert f.end_miss_m * K[0, 0] / z > END_MISS_PX or not tracker.depth_range[0] <= z <= tracker.depth_range[1]
             r = tracker.process(img, stamp=k / 30)
             assert "from its ends" not in r.note, r.note
+
+
+@pytest.mark.parametrize("arc_deg", [180.0, 135.0])
+@pytest.mark.parametrize("facing", [1.0, -1.0])
+def test_the_ends_fit_from_either_side_of_the_plane(arc_deg, facing):
+    """Closed form: an exact cut arc of a 180 / 135 deg needle (a 3/8 circle), its seen ends the tail and tip, from a
+    start whose normal faces the camera or away from it (the fit turns it back to face the camera; about the turned
+    normal the needle's angles run the other way, which a 135 deg needle's ends fit must follow)."""
+    arc = math.radians(arc_deg)
+    c = np.array([0.003, -0.002, 0.05])
+    n = np.array([0.2, 0.3, -1.0]) / np.linalg.norm([0.2, 0.3, -1.0])
+    u, v = plane_basis(n)
+    a = np.linspace(0.0, arc, 60)
+    P = c + 0.0085 * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
+    px = P @ K.T
+    px = px[:, :2] / px[:, 2:]
+    fit = cut_arc.ends_fit(CirclePose(c + 1e-4, facing * n, 0.0085), px[5:55], px[[0, -1]], K, 0.0085, arc,
+                           sigma_end_m=END_SIGMA_PX * 0.05 / 477.0)
+    assert fit is not None
+    assert np.linalg.norm(fit.pose.center - c) < 1e-5
+    assert math.degrees(normal_angle(fit.pose.normal, n)) < 0.1
+    assert fit.end_miss_m < 1e-5
