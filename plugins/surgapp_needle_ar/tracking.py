@@ -483,6 +483,7 @@ class NeedleTracker:
             self._rejects = 0
             self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance + np.diag(MODEL_FLOOR ** 2),
                                     eo.stated_covariance)
+            self._ends_fed = False
         else:  # for the tracks a discarded frame, as a band pose's
             self._unfed(stamp)
         state = self._follow(fit, seg)
@@ -527,6 +528,7 @@ class NeedleTracker:
         self._edge_on = True
         if fuse:
             self._rejects = 0
+            self._ends_fed = False
         else:
             self._unfed(stamp)
         state = self._follow(fit, seg)
