@@ -63,9 +63,10 @@ def frames(n: int, step: int = STEP):
 def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = None) -> tuple:
     """Median ms per frame with the search window (in sequence) and on the full frame (wall clock, then the
     thread's CPU time, then each frame's best wall time over the repeats: what a busy machine's quiet moments
-    show), and each windowed frame's least thread CPU over the repeats (ms, in frame order: which frames the
-    median falls between, and the dearest frame, a live view's stall); ``steps`` collects the windowed frames'
-    per-step wall times (ms) by step name."""
+    show), each windowed frame's least thread CPU over the repeats (ms, in frame order: which frames the
+    median falls between, and the dearest frame, a live view's stall), and how many windowed frames got a pose
+    (a tracker still searching its start area costs little and tracks nothing: the times mean little without it);
+    ``steps`` collects the windowed frames' per-step wall times (ms) by step name."""
     from surgapp_needle_ar.disambiguation import NeedleGeometry
     from surgapp_needle_ar.segmentation import Thresholds
     from surgapp_needle_ar.tracking import NeedleTracker
@@ -73,13 +74,15 @@ def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = 
     needle = NeedleGeometry(0.0085, 0.001, math.pi, grasp=1 / 3)  # the plugin's defaults
     size = (images[0].shape[1], images[0].shape[0])
     windowed, full, windowed_cpu, full_cpu = [], [], [], []
-    for _ in range(repeats):
+    posed = 0
+    for k in range(repeats):
         tracker = NeedleTracker(method, lens, size, needle, Thresholds(), fps=30.0 / STEP)
         for img in images:
             t0, c0 = time.perf_counter(), time.thread_time()
             r = tracker.process(img)
             windowed.append(time.perf_counter() - t0)
             windowed_cpu.append(time.thread_time() - c0)
+            posed += k == 0 and r.pose is not None
             if steps is not None:
                 for name, ms in r.ms_steps.items():
                     steps.setdefault(name, []).append(ms)
@@ -91,7 +94,7 @@ def time_tracking(method: str, images, lens, repeats: int, steps: dict | None = 
             full_cpu.append(time.thread_time() - c0)
     best = [1e3 * statistics.median(np.min(np.reshape(v, (repeats, len(images))), axis=0)) for v in (windowed, full)]
     each = 1e3 * np.min(np.reshape(windowed_cpu, (repeats, len(images))), axis=0)
-    return (*(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu)), *best, each)
+    return (*(1e3 * statistics.median(v) for v in (windowed, full, windowed_cpu, full_cpu)), *best, each, posed)
 
 
 def time_anchor(images, repeats: int) -> float:
@@ -153,13 +156,17 @@ def main() -> None:
     print(f"needle_ar, {len(images)} frames 800x600, one thread, load average {load:.2f}")
     for method in ("paper", "ours"):
         steps: dict[str, list[float]] = {}
-        w, f, wc, fc, wb, fb, each = time_tracking(method, images, lens, args.repeats, steps)
+        w, f, wc, fc, wb, fb, each, posed = time_tracking(method, images, lens, args.repeats, steps)
         out[method] = {"ms_window": w, "ms_full": f, "cpu_ms_window": wc, "cpu_ms_full": fc,
                        "ms_window_best_of_repeats": wb, "ms_full_best_of_repeats": fb,
                        "cpu_ms_window_each_frame_least": [float(v) for v in each],
-                       "ms_steps_window_median": {k: statistics.median(v) for k, v in steps.items()}}
+                       "ms_steps_window_median": {k: statistics.median(v) for k, v in steps.items()},
+                       "frames_with_pose_window": int(posed)}
         print(f"  {method:5s}: {w:6.2f} ms with the search window, {f:6.2f} ms full frame  (targets 4 / 15); "
               f"thread CPU {wc:.2f} / {fc:.2f} ms; each frame's best of the repeats {wb:.2f} / {fb:.2f} ms")
+        print(f"         a pose in {posed} of {len(images)} frames with the search window"
+              + (" (the rest waiting for the needle to pass the start area in the image centre: their times are that"
+                 " area's search)" if method == "paper" and 2 * posed < len(images) else ""))
         order = np.argsort(each)
         mid = order[(len(each) - 1) // 2], order[len(each) // 2]
         print(f"         each frame's least thread CPU with the window: median {np.median(each):.2f} ms (between frames "
