@@ -27,9 +27,9 @@ WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's
 CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertainty is capped at these
 # (``sigma_m`` / ``sigma_rad``: the gate's and the priors' scale, not a statement of the error; ``covariance`` is that)
 # The prediction's stated covariance (``Prediction.covariance``): the filter's own posterior carried over the age, the
-# left-out velocity for a held pose, and what the filter does not model (needle-sim, 13 seeds: with these, 99.3-99.7 %
-# of predictions one frame old and all of those older than 0.2 s held their truth within 3 sigma; MEASUREMENTS.md,
-# "Session 16, the gate"):
+# left-out velocity for a held pose, and what the filter does not model (needle-sim, 13 seeds: with these, 99.3 % of
+# 11,262 predictions held their truth within 3 sigma; free motion's one frame old 98.7 / 99.4 % (moving / held), 2-6
+# frames old 90.7-97.6 % (tracks on the wrong circle), older 97.4-100 %; MEASUREMENTS.md, "Session 16, the gate"):
 MOTION_ACCEL_M, MOTION_ACCEL_RAD = 0.066, 0.25  # the needle's largest acceleration (m/s^2) and the normal's (rad/s^2):
 # needle-sim's free-hand script (surgapp/sim/needle.py ``_free``: the sum of its terms' amplitude x (2 pi f)^2, 0.054 /
 # 0.036 / 0.007 m/s^2 in x / y / z; the normal's, 0.22 rad/s^2 in its truth), white over the age (as the filter's q)
