@@ -42,9 +42,10 @@ def test_live_pen_video_in_the_main_window(qtbot, tmp_path):
         assert win.start_run()
     assert sig.args[0].status == "completed", sig.args[0].error
     painted = [p.index for p in win.ar_view.painted]
-    # the camera's frames in order (how many depends on the machine's load: the reader and the view keep only
-    # the newest; that every delivered frame reaches the view is tested in test_live_loop)
-    assert painted == sorted(set(painted)) and len(painted) >= 3, painted
+    # the camera's frames in order, painted while the run went on, not only its last (how many depends on the
+    # machine's load: the reader and the view keep only the newest, and a fresh clone's suite once painted only
+    # frames 0 and 15 of 16; that every delivered frame reaches the view is tested in test_live_loop)
+    assert painted == sorted(set(painted)) and len(painted) >= 2 and painted[0] < N - 1, painted
     overlays = [p for p in win.ar_view.overlays_painted if p.overlay_index is not None]
     assert overlays and all(p.overlay_index <= p.index for p in overlays), [(p.index, p.overlay_index) for p in overlays]
     assert "pen tracking" in win.plugin_panel.status.text(), win.plugin_panel.status.text()
