@@ -49,8 +49,9 @@ def annotate(image: np.ndarray, lens: Lens, *, results: dict, primary: str, line
         x0, y0, x1, y1 = r.window
         cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), colour, 1)
         if method == primary and r.segmentation.found:
-            m = r.segmentation.mask > 0
-            roi = out[y0:y1, x0:x1]
+            m = r.segmentation.mask > 0  # the mask of the segmentation's own window (a band the search window cut
+            sx0, sy0, sx1, sy1 = r.segmentation.window  # is segmented again over the whole frame)
+            roi = out[sy0:sy1, sx0:sx1]
             roi[m] = (0.5 * roi[m] + 0.5 * np.array([255, 0, 255])).astype(np.uint8)
         if r.fit is not None:
             pts = lens.distort_px(r.fit.ellipse.points(72))
