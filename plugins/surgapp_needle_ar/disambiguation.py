@@ -144,17 +144,26 @@ def _seen(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> dict:
     K = np.asarray(K, dtype=float)
     key = (fit.points.tobytes(), np.asarray(pose.center, dtype=float).tobytes(),
            np.asarray(pose.normal, dtype=float).tobytes(), float(pose.radius), K.tobytes())
-    memo = getattr(_SEEN, "memo", None)
+    return _remembered(_SEEN, key, lambda: {"X": _read_only(backproject(fit.points, pose, K))})
+
+
+def _remembered(store: threading.local, key: tuple, make):
+    """What ``make()`` gives for ``key``, made once and kept in this thread's memo ``store`` with the last
+    ``_SEEN_KEEP`` keys (the oldest forgotten first)."""
+    memo = getattr(store, "memo", None)
     if memo is None:
-        memo = _SEEN.memo = {}
-    entry = memo.get(key)
-    if entry is None:
+        memo = store.memo = {}
+    value = memo.get(key)
+    if value is None:
         if len(memo) >= _SEEN_KEEP:
             del memo[next(iter(memo))]  # the oldest
-        X = backproject(fit.points, pose, K)
-        X.flags.writeable = False
-        entry = memo[key] = {"X": X}
-    return entry
+        value = memo[key] = make()
+    return value
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _seen_geometry(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project
@@ -213,19 +222,12 @@ def _rays(points_px: np.ndarray, K: np.ndarray) -> np.ndarray:
     back-projects its centre line on both candidates and the refined pose, its ends and grasp on both candidates."""
     pts = np.asarray(points_px, dtype=float)
     K = np.asarray(K, dtype=float)
-    key = (pts.shape, pts.tobytes(), K.tobytes())
-    memo = getattr(_RAYS, "memo", None)
-    if memo is None:
-        memo = _RAYS.memo = {}
-    rays = memo.get(key)
-    if rays is None:
-        if len(memo) >= _SEEN_KEEP:
-            del memo[next(iter(memo))]  # the oldest
+
+    def make() -> np.ndarray:
         h = np.empty((len(pts), 3))
         h[:, :2], h[:, 2] = pts, 1.0
-        rays = memo[key] = h @ k_inverse(K).T
-        rays.flags.writeable = False
-    return rays
+        return _read_only(h @ k_inverse(K).T)
+    return _remembered(_RAYS, (pts.shape, pts.tobytes(), K.tobytes()), make)
 
 
 _KINV = threading.local()  # per thread: ``k_inverse``'s last answer and the K it inverted (as bytes)
