@@ -50,8 +50,6 @@ class Prediction:
     age_s: float  # time since the last accepted pose
     held: bool = False  # the last pose held (``PoseTrack.predict(moving=False)``), not moved by the track's velocity
     track: int | None = None  # the index of the ``TwoHypotheses`` track that predicted it (None: no such track)
-    growth_m: float = math.nan  # the 1-sigmas above without their cap (``CAP_M`` / ``CAP_RAD``; nan: not given)
-    growth_rad: float = math.nan
     motion: "_Motion | None" = field(default=None, compare=False)  # what its stated covariance is computed from
     # (``PoseTrack.predict``; None: none)
 
@@ -190,12 +188,10 @@ class PoseTrack:
             c, n, sigmas = self._predicted_circle(dt, moving)
             self._predicted = (self._out, key, (c, n, sigmas))
         motion = _Motion(self.kf.kf.errorCovPost.copy(), T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
-        return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, sigmas[2],
-                          sigmas[3], motion)
+        return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, motion)
 
     def _predicted_circle(self, dt: float, moving: bool) -> tuple[np.ndarray, np.ndarray, tuple]:
-        """``predict``'s centre and normal (read-only) ``dt`` after the last pose, and its (capped sigma_m, sigma_rad,
-        uncapped growth_m, growth_rad)."""
+        """``predict``'s centre and normal (read-only) ``dt`` after the last pose, and its (capped) sigma_m, sigma_rad."""
         v = self._out.velocity if moving else np.zeros(6)
         T = self._out.T
         c = T[:3, 3] + v[:3] * dt
@@ -207,8 +203,7 @@ class PoseTrack:
         young = 1.0 if self.accepted >= 3 else 2.0  # a track of one or two poses has no velocity yet
         m_m, m_r = self._sigmas  # the last pose's own uncertainty (an edge-on one's is larger)
         g_m, g_r = 0.5 * self.accel_m * dt * dt + 0.02 * dt, 0.5 * self.accel_rad * dt * dt + 0.5 * dt
-        return c, n, (young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD)),
-                      young * math.hypot(m_m, g_m), young * math.hypot(m_r, g_r))
+        return c, n, (young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD)))
 
     def accept(self, pose: CirclePose, stamp: float, *, weak: bool = False,
                covariance: np.ndarray | None = None, posterior: np.ndarray | None = None) -> None:

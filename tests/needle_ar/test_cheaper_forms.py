@@ -169,8 +169,7 @@ def _unit(rng) -> np.ndarray:
 
 
 def _predict_plain(track: PoseTrack, stamp: float, moving: bool = True):
-    """``PoseTrack.predict`` as it was (computed on every call): (centre, normal, sigma_m, sigma_rad, growth_m,
-    growth_rad) or None."""
+    """``PoseTrack.predict`` as it was (computed on every call): (centre, normal, sigma_m, sigma_rad) or None."""
     if track._out is None or track._stamp is None:
         return None
     dt = float(stamp) - track._stamp
@@ -185,8 +184,7 @@ def _predict_plain(track: PoseTrack, stamp: float, moving: bool = True):
     young = 1.0 if track.accepted >= 3 else 2.0
     m_m, m_r = track._sigmas
     g_m, g_r = 0.5 * track.accel_m * dt * dt + 0.02 * dt, 0.5 * track.accel_rad * dt * dt + 0.5 * dt
-    return (c, n, young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD)),
-            young * math.hypot(m_m, g_m), young * math.hypot(m_r, g_r))
+    return c, n, young * math.hypot(m_m, min(g_m, CAP_M)), young * math.hypot(m_r, min(g_r, CAP_RAD))
 
 
 def _same_as_plain(track: PoseTrack, stamp: float, moving: bool = True) -> None:
@@ -197,7 +195,7 @@ def _same_as_plain(track: PoseTrack, stamp: float, moving: bool = True) -> None:
     if got is None:
         return
     assert got.pose.center.tobytes() == want[0].tobytes() and got.pose.normal.tobytes() == want[1].tobytes()
-    assert (got.sigma_m, got.sigma_rad, got.growth_m, got.growth_rad) == want[2:]
+    assert (got.sigma_m, got.sigma_rad) == want[2:]
     assert not got.pose.center.flags.writeable and not got.pose.normal.flags.writeable
     motion = _Motion(track.kf.kf.errorCovPost.copy(), track._out.T[:3, :3], track._out.velocity, got.age_s, moving,
                      track.accepted < 3)
