@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, plane_basis
+from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
 from surgapp_needle_ar.disambiguation import backproject, k_inverse
 from surgapp_needle_ar.refine import levenberg_marquardt, turned_normals
 
@@ -109,17 +109,21 @@ def _residuals(center: np.ndarray, n0: np.ndarray, pts: np.ndarray, ends: np.nda
         N = turned_normals(X, n0, u0, v0)
         with np.errstate(all="ignore"):
             r = conic_distances(circle_conics(C, N, radius, K), pts) / SIGMA_PX
-        rows = []
-        for c, n, psi in zip(C, N, X[:, 5]):
-            t = (n @ c) / (rays @ n)
-            seen = rays * t[:, None]
-            # the in-plane basis carried along the normal's turn (the nearest to n0's: the tail's angle stays put)
-            u = u0 - (u0 @ n) * n
-            u /= np.linalg.norm(u)
-            v = np.cross(n, u)
-            model = c + radius * (np.cos(psi + phis)[:, None] * u + np.sin(psi + phis)[:, None] * v)
-            rows.append(((seen - model) / sigma_end_m).ravel())
-        out = np.concatenate([r, np.array(rows)], axis=1)
+            out = np.concatenate([r, end_terms(C, N, X[:, 5])], axis=1)
         return np.where(np.isfinite(out) & (C[:, 2:3] > 1e-4), out, 1e3)
+
+    def end_terms(C: np.ndarray, N: np.ndarray, psi: np.ndarray) -> np.ndarray:
+        """(B, 3 E) the ends' misses (/ ``sigma_end_m``): each end's ray cut by each parameter set's plane against
+        the model's end there, all rows at once (a per-row loop was ~90 % of an ends fit)."""
+        t = np.add.reduce(N * C, axis=1, keepdims=True) / np.dot(N, rays.T)  # (B, E) along each end's ray
+        seen = t[:, :, None] * rays[None, :, :]
+        # the in-plane basis carried along the normal's turn (the nearest to n0's: the tail's angle stays put)
+        u = u0 - np.dot(N, u0)[:, None] * N
+        u /= np.sqrt(np.add.reduce(u * u, axis=1, keepdims=True))
+        v = cross3(N, u)
+        ang = psi[:, None] + phis  # (B, E)
+        model = C[:, None, :] + radius * (np.cos(ang)[:, :, None] * u[:, None, :] +
+                                          np.sin(ang)[:, :, None] * v[:, None, :])
+        return ((seen - model) / sigma_end_m).reshape(len(C), -1)
 
     return residuals, psi0

@@ -135,3 +135,54 @@ def test_the_ends_fit_from_either_side_of_the_plane(arc_deg, facing):
     assert np.linalg.norm(fit.pose.center - c) < 1e-5
     assert math.degrees(normal_angle(fit.pose.normal, n)) < 0.1
     assert fit.end_miss_m < 1e-5
+
+
+def _end_terms_loop(X: np.ndarray, n0: np.ndarray, ends: np.ndarray, phis: np.ndarray, radius: float,
+                    sigma_end_m: float) -> np.ndarray:
+    """The ends' residual rows as ``cut_arc._residuals`` wrote them before, one parameter set at a time (the oracle
+    of its batched form)."""
+    from surgapp_needle_ar.refine import turned_normals
+    u0, v0 = plane_basis(n0)
+    rays = np.column_stack([ends, np.ones(len(ends))]) @ np.linalg.inv(K).T
+    rows = []
+    for c, n, psi in zip(X[:, :3], turned_normals(X, n0, u0, v0), X[:, 5]):
+        t = (n @ c) / (rays @ n)
+        seen = rays * t[:, None]
+        u = u0 - (u0 @ n) * n
+        u /= np.linalg.norm(u)
+        v = np.cross(n, u)
+        model = c + radius * (np.cos(psi + phis)[:, None] * u + np.sin(psi + phis)[:, None] * v)
+        rows.append(((seen - model) / sigma_end_m).ravel())
+    return np.array(rows)
+
+
+def test_the_batched_end_terms_are_the_per_row_forms():
+    """``cut_arc._residuals``' end terms, computed for all parameter sets at once, equal the per-row loop they replace
+    to 1e-12 of their size (the summation order differs, so not to the bit), on seeded finite-difference batches about
+    random circles 40-110 mm away; the centre line's terms are the conics' Sampson distances as before."""
+    from surgapp.vision.circle_pose import circle_conics, conic_distances
+    from surgapp_needle_ar.refine import turned_normals
+    rng = np.random.default_rng(5)
+    steps = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6])
+    for _ in range(40):
+        c = np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.04, 0.11)])
+        n0 = rng.normal(size=3)
+        n0 = n0 * -np.sign(n0 @ c) / np.linalg.norm(n0)
+        u, v = plane_basis(n0)
+        arc = math.radians(rng.uniform(120.0, 180.0))
+        a = np.linspace(0.0, arc, 40) + rng.uniform(-math.pi, math.pi)
+        P = c + 0.0085 * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
+        px = P @ K.T
+        px = px[:, :2] / px[:, 2:] + rng.normal(scale=0.3, size=(40, 2))
+        phis = np.array([0.0, arc]) if rng.uniform() < 0.5 else np.array([arc, 0.0])
+        sigma = 2.0 * c[2] / K[0, 0]
+        res, psi0 = cut_arc._residuals(c, n0, px[3:37], px[[0, -1]], phis, K, 0.0085, sigma)
+        x = np.concatenate([c + rng.normal(scale=3e-4, size=3), rng.normal(scale=0.05, size=2), [psi0]])
+        X = np.vstack([x, x + np.diag(steps)])
+        R = res(X)
+        m = 34
+        N = turned_normals(X, n0, u, v)
+        np.testing.assert_array_equal(R[:, :m], conic_distances(circle_conics(X[:, :3], N, 0.0085, K), px[3:37]) /
+                                      cut_arc.SIGMA_PX)
+        old = _end_terms_loop(X, n0, px[[0, -1]], phis, 0.0085, sigma)
+        np.testing.assert_allclose(R[:, m:], old, rtol=0.0, atol=1e-12 * np.abs(old).max())
