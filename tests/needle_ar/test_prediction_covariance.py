@@ -148,7 +148,7 @@ def test_a_held_pose_states_the_motion_it_leaves_out():
     """A needle moving at a constant velocity the script reaches (its velocity at a random moment), the track fed 45
     exact poses: the held prediction (where the needle was last seen) leaves out its motion since, dt times the track's
     velocity, and states it: the truth within 1 sigma (d2 < 1, at 1-30 frames; the held ``v v^T``: without it up to
-    2.5-8.5, and 1.5-2.5 with the velocity's rotation not carried from the filter's anchor to the camera)."""
+    9.1, and 1.9 with the velocity's rotation not carried from the filter's anchor to the camera)."""
     worst = []
     for seed in range(24):
         rng = np.random.default_rng(seed)
