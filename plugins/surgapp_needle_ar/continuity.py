@@ -10,6 +10,7 @@ axis to the new normal: the in-plane angle stays continuous and the filter sees 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -53,19 +54,16 @@ class Prediction:
     motion: "_Motion | None" = field(default=None, compare=False)  # what its stated covariance is computed from
     # (``PoseTrack.predict``; None: none)
 
-    @property
+    @functools.cached_property
     def covariance(self) -> np.ndarray | None:
         """The prediction's stated 5x5 covariance about ``pose`` (centre m; the normal's small rotation rad about
         ``plane_basis(pose.normal)``'s u, v: the parameters of ``band_pose.offset`` and ``FrameResult.covariance``), or
         None for a prediction no track made.  Unlike ``sigma_m`` / ``sigma_rad`` (capped: the gate's scale) it grows
         with the age as the needle's motion allows, and it is anisotropic (a held pose is uncertain along the track's
         velocity, a moving one where the filter's velocity is).  Computed when first asked (the tracker's gates do
-        not need it)."""
-        if self.motion is None:
-            return None
-        if self.motion.covariance is None:
-            self.motion.covariance = self.motion.of(self.pose.normal)
-        return self.motion.covariance
+        not need it) and kept by this prediction (``cached_property``: a copy by ``dataclasses.replace``, another
+        pose or age, computes its own about its own normal and age)."""
+        return None if self.motion is None else self.motion.of(self.pose.normal, self.age_s)
 
     def mahalanobis(self, pose: CirclePose) -> float:
         """The squared Mahalanobis distance (5 dof) of ``pose`` from the prediction in its stated ``covariance``
@@ -93,25 +91,23 @@ class Prediction:
         return (along * along + across * across) / self.sigma_m ** 2 + dn * dn
 
 
-@dataclass(eq=False)
+@dataclass(frozen=True, eq=False)
 class _Motion:
     """A track's state behind one prediction: the filter's posterior covariance (12x12, pose then velocity), its
-    rotation anchor, velocity, the age and whether the pose was moved; ``of(normal)`` the stated 5x5."""
+    rotation anchor, velocity and whether the pose was moved; ``of(normal, dt)`` the stated 5x5."""
 
     P: np.ndarray
     anchor: np.ndarray
     velocity: np.ndarray
-    dt: float
     moving: bool
     young: bool  # fewer than 3 poses: the velocity is not known
-    covariance: np.ndarray | None = None
 
-    def of(self, normal: np.ndarray) -> np.ndarray:
+    def of(self, normal: np.ndarray, dt: float) -> np.ndarray:
         """The pose block carried over ``dt`` (moving: F P F^T with F the constant-velocity step; held: the pose's own
         block plus the velocity left out, its uncertainty and itself), the needle's unmodelled acceleration over dt
         (``MOTION_ACCEL_*``, white: a^2 dt^4 / 4), an unknown velocity for a young track (``MOTION_SPEED_*``), in the
         5 circle parameters about ``normal``, plus the fed poses' floor (``FED_FLOOR_*``)."""
-        P, dt = self.P, self.dt
+        P = self.P
         Pvv = P[6:, 6:].copy()
         if self.young:
             Pvv += np.diag([MOTION_SPEED_M ** 2] * 3 + [MOTION_SPEED_RAD ** 2] * 3)
@@ -187,7 +183,7 @@ class PoseTrack:
         else:
             c, n, sigmas = self._predicted_circle(dt, moving)
             self._predicted = (self._out, key, (c, n, sigmas))
-        motion = _Motion(self.kf.kf.errorCovPost.copy(), T[:3, :3], self._out.velocity, dt, moving, self.accepted < 3)
+        motion = _Motion(self.kf.kf.errorCovPost.copy(), T[:3, :3], self._out.velocity, moving, self.accepted < 3)
         return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, motion)
 
     def _predicted_circle(self, dt: float, moving: bool) -> tuple[np.ndarray, np.ndarray, tuple]:

@@ -197,9 +197,9 @@ def _same_as_plain(track: PoseTrack, stamp: float, moving: bool = True) -> None:
     assert got.pose.center.tobytes() == want[0].tobytes() and got.pose.normal.tobytes() == want[1].tobytes()
     assert (got.sigma_m, got.sigma_rad) == want[2:]
     assert not got.pose.center.flags.writeable and not got.pose.normal.flags.writeable
-    motion = _Motion(track.kf.kf.errorCovPost.copy(), track._out.T[:3, :3], track._out.velocity, got.age_s, moving,
+    motion = _Motion(track.kf.kf.errorCovPost.copy(), track._out.T[:3, :3], track._out.velocity, moving,
                      track.accepted < 3)
-    assert got.covariance.tobytes() == motion.of(got.pose.normal).tobytes()
+    assert got.covariance.tobytes() == motion.of(got.pose.normal, got.age_s).tobytes()
 
 
 def test_a_remembered_prediction_is_never_stale():

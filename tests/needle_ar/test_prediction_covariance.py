@@ -10,6 +10,7 @@ filter's own constant-velocity step over the age with the needle's acceleration 
 circle's parameters by a finite difference of ``offset`` under a rotation of the filter's state (the cross term, the
 acceleration, the anchor)."""
 
+import dataclasses
 import math
 
 import cv2
@@ -232,3 +233,23 @@ def test_the_covariance_is_the_filters_step_in_the_circles_parameters(moving):
         want = M @ S @ M.T + floor
         scale = np.sqrt(np.outer(np.diag(want), np.diag(want)))
         assert np.max(np.abs(pred.covariance - want) / scale) < 5e-3, (age, pred.covariance - want)
+
+
+def test_a_prediction_copied_to_another_pose_states_its_own_covariance():
+    """``dataclasses.replace(pred, pose=...)`` after ``pred.covariance`` was asked: the copy states the covariance about
+    its own normal, as a copy made before anyone asked (the rotation block anisotropic after an edge-on pose, so the
+    normal it is expressed about matters; a cache shared with ``pred`` answered ``pred``'s)."""
+    rng = np.random.default_rng(3)
+    phases = rng.uniform(0, 2 * np.pi, 8)
+    track = PoseTrack()
+    for k in range(45):
+        track.accept(_noisy(_truth(k / FPS, phases), rng), k / FPS)
+    track.accept(_truth(45 / FPS, phases), 45 / FPS, covariance=_edge_on_covariance())
+    stamp = 46 / FPS
+    turned = _truth(60 / FPS, phases)  # the normal 0.5 s on
+    pred = track.predict(stamp)
+    asked = pred.covariance
+    moved = dataclasses.replace(pred, pose=CirclePose(pred.pose.center, turned.normal, 0.0))
+    fresh = dataclasses.replace(track.predict(stamp), pose=moved.pose)
+    assert np.array_equal(moved.covariance, fresh.covariance)
+    assert np.max(np.abs(moved.covariance - asked)) > 1e-3 * np.max(np.abs(asked[3:, 3:]))
