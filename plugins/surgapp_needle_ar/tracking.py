@@ -402,8 +402,7 @@ class NeedleTracker:
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
-            pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
-            pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
+            pose = self._cut_on_edges(start, fit, seg, pred)
             choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
@@ -945,6 +944,24 @@ class NeedleTracker:
         if whole and learn:
             self.wire_width.add(ef.rho)
         return ef.pose
+
+    def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction) -> CirclePose:
+        """Ours, a cut arc leaning on the track: ``start`` (the held pose placed where the image puts it) refined on
+        the centre line and then on the wire's edges, and the held pose itself refined on the edges, both with the
+        held prediction ``pred`` as prior; the fit whose edges lie closer (lower edge RMS) is kept.  A short arc's
+        closed-form centre (which places ``start``) and its centre line (0.1-0.4 px off the wire's axis) are
+        ill-conditioned near face-on: from them the edge fit settled in minima 10-30 deg off (needle-sim seed 83's
+        suturing, a 60-90 deg arc 10-20 deg from face-on: 15-30 deg off at 0.19-0.48 px), while from the held
+        pose the same objective reached 2.4-5 deg at 0.07-0.24 px."""
+        pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+        pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
+        rms = self._edge_rms
+        held = self._on_edges(dataclasses.replace(pred.pose, radius=self.needle.radius), fit, seg, prior=pred,
+                              lateral=LATERAL)
+        if self._edge_rms is not None and (rms is None or self._edge_rms < rms):
+            return held
+        self._edge_rms = rms
+        return pose
 
     def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
         """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
