@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, plane_basis
+from surgapp_needle_ar.circle_params import offset
 from surgapp_needle_ar.edge_on import largest_sigma
 from surgapp_needle_ar.segmentation import hsi
 
@@ -328,18 +329,6 @@ def widened(bp: BandPose) -> BandPose:
     C[:3, :3] += COVERED_ACROSS_M ** 2 * (np.eye(3) - np.outer(ray, ray))
     C[3:, 3:] += COVERED_NORMAL ** 2 * np.eye(2)
     return replace(bp, covariance=C)
-
-
-def offset(bp: BandPose, pose: CirclePose) -> np.ndarray:
-    """The 5-vector of ``pose`` about the band pose in its covariance's parameters: the centre's offset (m)
-    and the small rotation (rad, about ``plane_basis(bp.pose.normal)``'s u, v) taking its normal to ``pose``'s
-    (normals as lines)."""
-    n0 = bp.pose.normal / np.linalg.norm(bp.pose.normal)
-    u0, v0 = plane_basis(n0)
-    n = pose.normal / np.linalg.norm(pose.normal)
-    n = n if n @ n0 >= 0 else -n
-    w = cross3(n0, n)
-    return np.concatenate([pose.center - bp.pose.center, [w @ u0, w @ v0]])
 
 
 def prediction_cost(bp: BandPose, pred) -> float:

@@ -21,7 +21,7 @@ from scipy.special import ndtr
 from surgapp.vision.circle_pose import CirclePose, _dot, cross3, norm3, normal_angle, plane_basis
 from surgapp.vision.filters import _EYE4, FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
-from surgapp_needle_ar.band_pose import offset
+from surgapp_needle_ar.circle_params import offset
 from surgapp_needle_ar.edge_on import largest_sigma
 
 WEAK = 10.0  # a weak pose's measurement noise, in multiples of a whole arc's

@@ -16,13 +16,11 @@ import numpy as np
 
 from surgapp.results.stats import describe
 from surgapp.vision.circle_pose import CirclePose, normal_angle
-from surgapp_needle_ar.band_pose import offset
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA, offset
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED
 
 WRONG_NORMAL_DEG = 20.0
 VISIBLE_SHARE = 0.3  # a frame counts as "needle visible" with at least this share of the arc seen
-CHI2_5_3SIGMA = 18.2  # the squared Mahalanobis distance (5 dof) of a 3-sigma (99.73 %) region: a pose with a stated
-# covariance whose error lies beyond it is "beyond 3 sigma"
 
 
 @dataclass

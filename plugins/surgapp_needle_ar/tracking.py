@@ -25,7 +25,7 @@ from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPai
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
-from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
 from surgapp_needle_ar.validation import DISCARDED, INIT, LOST, TRACKED, WindowTracker

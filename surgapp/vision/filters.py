@@ -21,7 +21,8 @@ from surgapp.errors import ConfigError
 from surgapp.vision.so3 import right_jacobian
 
 STATUSES = ("tracking", "predicting", "lost", "waiting")
-_EYE4 = np.eye(4)  # copied (np.eye's construction costs twice a copy, twice a filter step)
+_EYE4 = np.eye(4)  # copied (np.eye's construction costs twice a copy, twice a filter step); shared, so read-only
+_EYE4.flags.writeable = False
 _POS, _VEL = np.arange(6), np.arange(6, 12)  # the state's pose and velocity entries (paired)
 
 

@@ -19,6 +19,7 @@ from scipy.stats import truncnorm
 from surgapp.vision.circle_pose import CirclePose, normal_angle, plane_basis
 from surgapp_needle_ar import tracking
 from surgapp_needle_ar.band_pose import HALF_ELLIPSE, band_bounds, explains
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.continuity import PoseTrack, _truncated
 from surgapp_needle_ar.evaluation import Evaluation
 from surgapp_needle_ar.segmentation import Thresholds, segment
@@ -28,7 +29,6 @@ from tests.needle_ar.test_edge_on import LENS, NEEDLE, RHO, SIZE, _image, _truth
 # (tilt deg, spin about the normal deg, centre m, noise seed)
 CASES = [(88.0, 0.0, (0.002, 0.001, 0.045), 31), (86.0, 45.0, (-0.003, 0.002, 0.040), 32),
          (90.0, 90.0, (0.004, -0.002, 0.050), 33), (84.0, 135.0, (0.001, 0.003, 0.042), 34)]
-CHI2_5_3SIGMA = 18.2  # the squared Mahalanobis distance (5 dof) a 3-sigma (99.73 %) region reaches
 
 
 def _seg(case):

@@ -14,13 +14,13 @@ import cv2
 import numpy as np
 
 from surgapp_needle_ar.band_pose import COVERED_SHARE, band_pose, covered_end
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.segmentation import Thresholds, segment
 from surgapp_needle_ar.tracking import NeedleTracker
 from tests.needle_ar.test_band_pose import CASES, _errors
 from tests.needle_ar.test_edge_on import K, LENS, NEEDLE, RADIUS, RHO, SIZE, _image, _truth
 
 TILT, SPIN, CENTER, HIDDEN_DEG = 75.0, 90.0, (0.002, 0.001, 0.045), (70.0, 180.0)
-CHI2_5_3SIGMA = 18.2  # the 99.73 % quantile of chi-square with 5 dof (3 sigma)
 
 
 def _jawed() -> tuple[np.ndarray, np.ndarray]:

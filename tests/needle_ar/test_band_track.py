@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from surgapp.vision.circle_pose import plane_basis
-from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.segmentation import Thresholds
 from surgapp_needle_ar.tracking import NeedleTracker
 from tests.needle_ar.test_edge_on import LENS, NEEDLE, SIZE, _image, _truth

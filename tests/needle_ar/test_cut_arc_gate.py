@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from surgapp.vision.calibration import CameraCalibration
 from surgapp.vision.circle_pose import CirclePose
 from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.ellipse import Lens
 from surgapp_needle_ar.segmentation import Thresholds
 from surgapp_needle_ar.tracking import LATERAL, PREDICTED_GATE, NeedleTracker
@@ -58,5 +59,5 @@ def test_not_when_no_circle_agrees_or_beyond_the_stated_reach():
     assert not tracker._near(truth, held, stamp, None, False, far_circles)
     assert not tracker._near(truth, held, stamp, None, False, None)
     wrong = _turned(truth, 40.0, 0.0)  # where the needle cannot have gone since (40 mm across its motion)
-    assert held.mahalanobis(wrong) > 18.2
+    assert held.mahalanobis(wrong) > CHI2_5_3SIGMA
     assert not tracker._near(wrong, held, stamp, None, False, (wrong, _turned(wrong, 0.0, 40.0)))

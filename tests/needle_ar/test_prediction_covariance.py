@@ -20,9 +20,8 @@ import pytest
 from surgapp.sim.needle import _free
 from surgapp.vision.circle_pose import CirclePose
 from surgapp_needle_ar import continuity
-from surgapp_needle_ar.band_pose import offset
+from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA, offset
 from surgapp_needle_ar.continuity import PoseTrack
-from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
 
 FPS = 30.0
 AGES = (1, 3, 6, 15, 30, 60)  # frames since the last fed pose
