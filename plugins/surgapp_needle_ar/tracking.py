@@ -1143,9 +1143,24 @@ class NeedleTracker:
         valid = state in (INIT, TRACKED)
         posed = valid and pose is not None
         source = (source or ("predicted" if predicted else "measured")) if posed else ""
-        return FrameResult(state, pose if valid else None, poses, choice, fit, seg, win,
+        if choice is not None and _read_only(choice.pose):
+            choice = dataclasses.replace(choice, pose=_writable(choice.pose))
+        return FrameResult(state, _writable(pose) if valid else None, poses, choice, fit, seg, win,
                            (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed, self._edge_on,
                            covariance if posed else None, source)
+
+
+def _read_only(pose: CirclePose | None) -> bool:
+    """Whether ``pose`` holds an array its receiver may not write."""
+    return pose is not None and not (pose.center.flags.writeable and pose.normal.flags.writeable)
+
+
+def _writable(pose: CirclePose | None) -> CirclePose | None:
+    """``pose`` with arrays its receiver may write: a pose made from a prediction (``dataclasses.replace`` of its
+    circle, "prediction, not refined") holds the track memo's read-only arrays (``PoseTrack.predict``)."""
+    if not _read_only(pose):
+        return pose
+    return dataclasses.replace(pose, center=np.array(pose.center), normal=np.array(pose.normal))
 
 
 def candidate_gap_deg(poses: tuple[CirclePose, CirclePose]) -> float:

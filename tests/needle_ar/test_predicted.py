@@ -6,6 +6,7 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from surgapp.vision.calibration import CameraCalibration
 from surgapp.vision.circle_pose import CirclePose
@@ -57,3 +58,20 @@ def test_a_cut_arc_after_a_track_is_marked_predicted_and_counted():
     acc = ev.accuracy("ours")
     assert acc["predicted"]["frames"] == n_pred and acc["measured"]["frames"] + n_pred == acc["frames"]
     assert acc["predicted"]["median_center_mm"] < 1.0  # the needle holds still: the prediction is right
+
+
+def test_a_pose_reported_as_the_prediction_itself_is_the_callers_own(monkeypatch):
+    """A cut arc whose refinement returns the held prediction's own circle (as "prediction, not refined" does: here its
+    fits are made to) is reported with arrays its receiver may write, the result's and the choice's: the prediction's
+    come read-only out of the track's memo (``PoseTrack.predict``), and scipy's ``Rotation.apply`` refused them."""
+    monkeypatch.setattr(NeedleTracker, "_cut_on_edges",
+                        lambda self, start, fit, seg, pred: dataclasses.replace(pred.pose, radius=NEEDLE.radius))
+    T = needle_pose(np.array([0.002, 0.001, 0.045]), 30, 40)
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+    results = [tracker.process(draw(T, arc_deg=180.0 if k < 6 else 110.0, seed=k), stamp=k / 30) for k in range(9)]
+    cut = [r for r in results[6:] if r.pose is not None]
+    assert len(cut) == 3 and all(r.predicted for r in cut), [r.note for r in results[6:]]
+    for r in cut:
+        for pose in (r.pose, r.choice.pose):
+            assert pose.center.flags.writeable and pose.normal.flags.writeable
+        Rotation.from_rotvec([0.0, 0.0, 0.1]).apply(r.pose.normal)
