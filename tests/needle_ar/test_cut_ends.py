@@ -66,7 +66,8 @@ def test_the_ends_decide_the_circle_and_its_reading(world):
         img, T = _frame(world, 0, *case)
         fit = fit_centre_line(LENS, segment(img, Thresholds(), (0, 0, *SIZE)).pixels)
         fits = [cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
-                                 sigma_end_m=2.0 * T[2, 3] / K[0, 0]) for p in circle_poses(fit.ellipse, K, NEEDLE.radius)]
+                                 sigma_end_m=END_SIGMA_PX * p.center[2] / K[0, 0])  # the tracker's weight
+                for p in circle_poses(fit.ellipse, K, NEEDLE.radius)]
         right, other = sorted(fits, key=lambda f: normal_angle(f.pose.normal, T[:3, 2]))
         px = K[0, 0] / T[2, 3]
         assert np.linalg.norm(right.pose.center - T[:3, 3]) < 0.0008, right.pose.center - T[:3, 3]
@@ -109,6 +110,8 @@ def test_a_piece_whose_far_end_the_tissue_cuts_is_not_posed_from_its_ends(world)
             for p in circle_poses(fit.ellipse, K, NEEDLE.radius):
                 f = cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
                                      sigma_end_m=END_SIGMA_PX * p.center[2] / K[0, 0])
+                if f is None:  # (no fit in front of the camera: nothing to pose from)
+                    continue
                 z = f.pose.center[2]
                 assert f.end_miss_m * K[0, 0] / z > END_MISS_PX or not tracker.depth_range[0] <= z <= tracker.depth_range[1]
             r = tracker.process(img, stamp=k / 30)
