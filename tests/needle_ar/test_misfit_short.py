@@ -7,6 +7,7 @@ track posed).  Truth: the synthetic needle (OpenCV-drawn, ``tests.needle_ar.synt
 import math
 
 import numpy as np
+import pytest
 
 from surgapp.vision.calibration import CameraCalibration
 from surgapp.vision.circle_pose import circle_poses, normal_angle
@@ -40,7 +41,8 @@ def test_the_misfit_is_far_beyond_the_working_range():
 
 def test_a_misfit_after_a_held_cut_arc_is_posed_from_the_track():
     """After a 100-deg cut arc the track posed, the misfitted piece is a cut arc too: posed within 1 mm / 2 deg of the
-    truth (0.52 mm / 0.6 deg); before, it was refused as outside the working range."""
+    truth (0.52 mm / 0.6 deg); before, it was refused as outside the working range.  (The needle holds still here, so
+    this is the track's held pose as much as the image's: see the moving case below.)"""
     _, out = _run([180.0] * 6 + [110.0, 100.0, MISFIT, 100.0, MISFIT])
     assert out[-2].note == "cut arc" and out[-2].pose is not None
     r = out[-1]
@@ -54,3 +56,21 @@ def test_not_right_after_a_whole_arc():
     the track posed the frame before."""
     _, out = _run([180.0] * 6 + [MISFIT])
     assert out[-1].pose is None and out[-1].note == "outside the working range", out[-1].note
+
+
+@pytest.mark.xfail(strict=True, reason="found in session 18 (review17 L3), not fixed: the misfit's pose is gated out")
+def test_a_misfit_of_a_moving_needle_is_posed_from_the_track():
+    """The same frames with the needle drifting 0.2 mm a frame sideways (6 mm/s) up to frame 10's pose (the misfitted
+    piece's image unchanged): the track's held pose (the last whole arc's, frame 5) lies 1.0 mm behind it; the cut arcs
+    6-9 are posed (0.1-0.5 mm), the misfit at 10 is refused by the gate ("gate"), so the rule holds only while the
+    needle is nearly still."""
+    def truth(k: int) -> np.ndarray:
+        return needle_pose([0.0002 * (k - 10), 0.0, 0.058], 60.0, 0.0)
+
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+    arcs = [180.0] * 6 + [110.0, 100.0, MISFIT, 100.0, MISFIT]
+    out = [tracker.process(draw(truth(k), arc_deg=a, seed=k), stamp=k / 30) for k, a in enumerate(arcs)]
+    assert all(r.note == "cut arc" and r.pose is not None for r in out[6:10]), [r.note for r in out[6:10]]
+    r = out[-1]
+    assert r.note == "cut arc" and r.pose is not None, r.note
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.001
