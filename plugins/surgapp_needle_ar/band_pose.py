@@ -179,8 +179,8 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
             spread = np.zeros((5, 5))
             spread[:3, :3], spread[3:, 3:] = c[:3, :3], r[3:, 3:]
     tilt = math.acos(min(abs(float(N[0] @ n)), 1.0))
-    return BandPose(pose, _covariance(pose.center, spread, _tilt_limit(float(s[2] / s[1]))), middle / np.linalg.norm(middle), best, len(alike),
-                    tilt, spread, followed)
+    C = _covariance(pose.center, spread, _tilt_limit(float(s[2] / s[1])))
+    return BandPose(pose, C, middle / np.linalg.norm(middle), best, len(alike), tilt, spread, followed)
 
 
 @dataclass(frozen=True)
@@ -387,14 +387,14 @@ def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float) -
 
 def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, thick: float):
     """The full search: the starts on the turn grid (tilts and offset fitted to the band's profile, and at
-    ``TILTS``), the best ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every evaluation and
-    its score, None) or None without a start, or when the best start's wire is far from the band's width
+    ``TILTS``), the best ``STARTS`` refined, the best one's tilt sign probed.  (best point (1, 6), its score, every
+    evaluation and its score, None) or None without a start, or when the best start's wire is far from the band's width
     (beyond 1.25 ``MAX_WIDTH_RATIO``: the search would end refused, at ~50 ms; seed 3's partial views)."""
     lo, hi = np.percentile(theta, [0.5, 99.5])
     X = _starts(lo, hi, sil.radius, sil.arc)
     if any(sil.cut):
         f = float(sil.lens.K[0, 0])
-        depths = [2 * rho * f / max(thick - 1.0, 1.0) * k for k in CUT_DEPTHS]
+        depths = [2 * rho * f / max(thick - 1.0, 1.0) * k for k in CUT_DEPTHS]  # (- 1: ``_thickness``'s pixel width)
         X = np.vstack([X, _cut_starts(lo, hi, sil.cut, depths, sil.radius, sil.arc)])
     if not len(X):
         return None

@@ -806,6 +806,7 @@ class NeedleTracker:
 
         def decided_in(c: list) -> int:
             return sum(d for _, _, d in c)
+
         def outgrown(o: list, c: list) -> bool:  # the chain outnumbers the rival, also since its last decided pose
             last = max(s for s, _, d in o if d)
             return decided_in(o) <= decided_in(c) - CONFIRM_LEAD and \

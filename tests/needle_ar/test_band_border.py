@@ -47,7 +47,6 @@ def test_the_tube_beyond_the_border_is_not_charged():
     seg = segment(np.ascontiguousarray(_image(tilt, 3, spin, center, noise)), Thresholds())
     cut = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO, image_size=SIZE)
     blind = band_pose(seg.pixels, seg.box, LENS, NEEDLE, RHO)
-    assert cut is not None
-    if blind is not None:
-        assert cut.score <= blind.score
-        assert np.linalg.norm(cut.pose.center - T[:3, 3]) <= np.linalg.norm(blind.pose.center - T[:3, 3])
+    assert cut is not None and blind is not None  # (both posed: scores 0.078 / 0.093, 3.3 / 19.3 mm off)
+    assert cut.score <= blind.score
+    assert np.linalg.norm(cut.pose.center - T[:3, 3]) <= np.linalg.norm(blind.pose.center - T[:3, 3])
