@@ -18,6 +18,7 @@ import numpy as np
 import cv2
 from scipy.special import ndtr
 
+from surgapp.sim.needle import FREE_BOUNDS
 from surgapp.vision.circle_pose import CirclePose, _dot, cross3, norm3, normal_angle, plane_basis
 from surgapp.vision.filters import _EYE4, FilteredPose, PoseKalmanFilter
 from surgapp.vision.so3 import right_jacobian
@@ -31,11 +32,21 @@ CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertai
 # left-out velocity for a held pose, and what the filter does not model (needle-sim, 13 seeds: with these, 99.3 % of
 # 11,262 predictions held their truth within 3 sigma; free motion's one frame old 98.7 / 99.4 % (moving / held), 2-6
 # frames old 90.7-97.6 % (tracks on the wrong circle), older 97.4-100 %; MEASUREMENTS.md, "Session 16, the gate"):
-MOTION_ACCEL_M, MOTION_ACCEL_RAD = 0.066, 0.25  # the needle's largest acceleration (m/s^2) and the normal's (rad/s^2):
-# needle-sim's free-hand script (surgapp/sim/needle.py ``_free``: the sum of its terms' amplitude x (2 pi f)^2, 0.054 /
-# 0.036 / 0.007 m/s^2 in x / y / z; the normal's, 0.22 rad/s^2 in its truth), white over the age (as the filter's q)
-MOTION_SPEED_M, MOTION_SPEED_RAD = 0.056, 0.38  # ... its largest speed (m/s, the same script; the normal's rad/s in
-# its truth): the velocity a track of fewer than 3 poses does not know (the filter starts it at rest within 10x r)
+# needle-sim's free motion in the camera frame (the one source of these bounds and of tracking's CONFIRM_SPEED /
+# CONFIRM_TURN; needle-sim's, though they gate real video too: README "Ours, beyond the paper"): the script's
+# (``surgapp.sim.needle.FREE_BOUNDS``, from ``_free``'s terms: 56.0 mm/s, 65.4 mm/s^2, the normal 21.5 deg/s, 0.222
+# rad/s^2) plus the endoscope's own motion (sessions/needle-sim.toml: 4 mm at 0.05 Hz along x, 2 deg at 0.04 Hz about
+# its marker; the needle within 0.29 m of the marker: its anchor 0.237 m away plus the script's 56 mm reach)
+SCOPE_SWAY_M, SCOPE_SWAY_HZ, SCOPE_TURN_RAD, SCOPE_TURN_HZ = 0.004, 0.05, math.radians(2.0), 0.04
+SCOPE_REACH_M = 0.29
+_SCOPE_W, _SCOPE_V = 2 * math.pi * SCOPE_SWAY_HZ, 2 * math.pi * SCOPE_TURN_HZ
+MOTION_ACCEL_M = FREE_BOUNDS.accel_m + SCOPE_SWAY_M * _SCOPE_W ** 2 + SCOPE_TURN_RAD * _SCOPE_V ** 2 * SCOPE_REACH_M
+MOTION_ACCEL_RAD = FREE_BOUNDS.turn_accel_rad + SCOPE_TURN_RAD * _SCOPE_V ** 2  # the needle's largest acceleration
+# (m/s^2, 0.0664) and the normal's (rad/s^2, 0.224), white over the age (as the filter's q)
+MOTION_SPEED_M = FREE_BOUNDS.speed_m + SCOPE_SWAY_M * _SCOPE_W + SCOPE_TURN_RAD * _SCOPE_V * SCOPE_REACH_M
+MOTION_SPEED_RAD = FREE_BOUNDS.turn_rad + SCOPE_TURN_RAD * _SCOPE_V  # ... its largest speed (m/s, 0.0598; the
+# normal's rad/s, 0.384): the velocity a track of fewer than 3 poses does not know (the filter starts it at rest
+# within 10x r)
 FED_FLOOR_M, FED_FLOOR_RAD = 0.75e-3, math.radians(3.3)  # the poses fed to the tracks are this uncertain, not the
 # filter's 0.4 mm / 2 deg: the p99 of 4,417 fed poses' errors (measured and branch-from-the-track, both sequences of
 # 13 needle-sim seeds at 6cc94bc: centre 2.53 mm, normal 9.9 deg) over the 3-D / 2-D chi's p99 (3.37 / 3.03)

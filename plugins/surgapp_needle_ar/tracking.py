@@ -21,7 +21,7 @@ from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, 
 from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost,
                                          band_pose, covered_end, explains, fused, prediction_cost, track_distance,
                                          widened)
-from surgapp_needle_ar.continuity import Prediction, TwoHypotheses, UndecidedPairs
+from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -75,12 +75,10 @@ CONFIRM_FRAMES, CONFIRM_MM, CONFIRM_DEG = 3, 3.0, 10.0  # ... with no track: fra
 CONFIRM_GAP = 3.5  # ... at most this many frame intervals apart (undecided frames between them)
 CONFIRM_LEAD = 2  # ... and that chain's decided poses must outnumber any other recent chain's by this many (as many
 # as a chain needs: a rival's misfit is outweighed by the two decided poses a confirmation asks for)
-CONFIRM_SPEED, CONFIRM_TURN = 0.06, 26.0  # ... and over such a gap the centre may have moved this much more a second
-# (m/s) and the normal turned this much more (deg/s): the bounds of needle-sim's free motion as its script states it
-# (``surgapp.sim.needle._free``: the centre at most 2 pi sum(amplitude x frequency) = 56 mm/s, the endoscope's sway
-# and turn add 3.6 mm/s; the normal at most the tilt's 33 deg x 2 pi 0.09 Hz and the tilt axis' 0.05 turns/s x
-# sin 65 deg across it, 24.8 deg/s, the endoscope's 0.5 deg/s; the spin about the normal moves neither).  CONFIRM_MM /
-# CONFIRM_DEG are one frame's allowance (the readings' spread and one frame's motion)
+CONFIRM_SPEED, CONFIRM_TURN = MOTION_SPEED_M, math.degrees(MOTION_SPEED_RAD)  # ... and over such a gap the centre
+# may have moved this much more a second (m/s, 0.0598) and the normal turned this much more (deg/s, 22.0): needle-sim's
+# free motion in the camera frame, the script's and the endoscope's (``continuity.MOTION_SPEED_*``, the prediction's
+# bounds).  CONFIRM_MM / CONFIRM_DEG are one frame's allowance (the readings' spread and one frame's motion)
 PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
 # chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
 PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's

@@ -397,15 +397,65 @@ class Script:
         return T0
 
 
+# the free-hand script's terms (``_free``): the centre's sinusoids per axis (amplitude m, frequency Hz), the plane's
+# tilt (mean deg, amplitude deg, Hz), its tilt axis' turn (turns/s) and the spin about the normal (amplitude deg, Hz)
+_FREE_XYZ = (((0.034, 0.11), (0.018, 0.23)), ((0.012, 0.17), (0.006, 0.31)), ((0.011, 0.13),))
+_FREE_TILT = (32.0, 33.0, 0.09)
+_FREE_AXIS_HZ = 0.05
+_FREE_SPIN = (70.0, 0.07)
+
+
+@dataclass(frozen=True)
+class MotionBounds:
+    """The largest speeds and accelerations of a scripted needle motion about its anchor (the norms: any frame the
+    anchor and camera are turned to): the centre's (m/s, m/s^2) and the normal's turn (rad/s, rad/s^2; the spin
+    about the normal does not move it)."""
+
+    speed_m: float
+    accel_m: float
+    turn_rad: float
+    turn_accel_rad: float
+
+
+def _free_bounds(samples: int = 20001) -> MotionBounds:
+    """``_free``'s bounds from its terms: each axis' sinusoids can peak together (independent random phases), so the
+    centre's are the norms of sum(amplitude 2 pi f) and sum(amplitude (2 pi f)^2) per axis; the normal (tilt theta
+    about an axis turning at phi') turns at sqrt(theta'^2 + sin^2 theta phi'^2) with angular acceleration |n x n''|,
+    their largest over the tilt's phase (sampled; the axis' phase only turns the picture about the anchor's z)."""
+    speed = [2 * math.pi * sum(a * f for a, f in axis) for axis in _FREE_XYZ]
+    accel = [sum(a * (2 * math.pi * f) ** 2 for a, f in axis) for axis in _FREE_XYZ]
+    mean, amp, hz = _FREE_TILT
+    w, phid = 2 * math.pi * hz, 2 * math.pi * _FREE_AXIS_HZ
+    t = np.linspace(0.0, 1.0 / hz, samples)
+    theta = np.radians(mean + amp * np.sin(w * t))
+    dth = np.radians(amp) * w * np.cos(w * t)
+    ddth = -np.radians(amp) * w * w * np.sin(w * t)
+    # in the frame turning with the tilt axis: n = (sin th, 0, cos th) rotated at phi' about z; n x n'' by parts
+    s, c = np.sin(theta), np.cos(theta)
+    n = np.stack([s, np.zeros_like(s), c], axis=1)
+    dn = np.stack([c * dth, s * phid, -s * dth], axis=1)
+    ddn = np.stack([-s * dth ** 2 + c * ddth - s * phid ** 2, 2 * c * dth * phid, -c * dth ** 2 - s * ddth], axis=1)
+    turn = np.linalg.norm(np.cross(n, dn), axis=1)
+    turn_accel = np.linalg.norm(np.cross(n, ddn), axis=1)
+    return MotionBounds(float(math.hypot(*speed)), float(math.hypot(*accel)), float(turn.max()),
+                        float(turn_accel.max()))
+
+
+FREE_BOUNDS = _free_bounds()  # needle-sim's free motion: 56.0 mm/s, 65.4 mm/s^2; the normal 21.5 deg/s, 0.222 rad/s^2
+# (at the script's speed 1, needle-sim's; a segment's ``speed`` s scales them by s and s^2)
+
+
 def _free(t: float, p: np.ndarray) -> np.ndarray:
     """Smooth free-hand motion about the anchor: +-52 mm sideways (out of view at the extremes), +-11 mm in
-    depth, the plane tilted 0-65 degrees about a turning axis, spinning about its normal."""
-    x = 0.034 * math.sin(2 * math.pi * 0.11 * t + p[0]) + 0.018 * math.sin(2 * math.pi * 0.23 * t + p[1])
-    y = 0.012 * math.sin(2 * math.pi * 0.17 * t + p[2]) + 0.006 * math.sin(2 * math.pi * 0.31 * t + p[3])
-    z = 0.011 * math.sin(2 * math.pi * 0.13 * t + p[4])
-    tilt = math.radians(32.0 + 33.0 * math.sin(2 * math.pi * 0.09 * t + p[5]))
-    axis = 2 * math.pi * 0.05 * t + p[6]
-    spin = math.radians(70.0 * math.sin(2 * math.pi * 0.07 * t + p[7]))
+    depth, the plane tilted 0-65 degrees about a turning axis, spinning about its normal (its terms:
+    ``_FREE_XYZ``, ``_FREE_TILT``, ``_FREE_AXIS_HZ``, ``_FREE_SPIN``; its bounds ``FREE_BOUNDS``)."""
+    (ax0, ax1), (ay0, ay1), (az0,) = _FREE_XYZ
+    x = ax0[0] * math.sin(2 * math.pi * ax0[1] * t + p[0]) + ax1[0] * math.sin(2 * math.pi * ax1[1] * t + p[1])
+    y = ay0[0] * math.sin(2 * math.pi * ay0[1] * t + p[2]) + ay1[0] * math.sin(2 * math.pi * ay1[1] * t + p[3])
+    z = az0[0] * math.sin(2 * math.pi * az0[1] * t + p[4])
+    tilt = math.radians(_FREE_TILT[0] + _FREE_TILT[1] * math.sin(2 * math.pi * _FREE_TILT[2] * t + p[5]))
+    axis = 2 * math.pi * _FREE_AXIS_HZ * t + p[6]
+    spin = math.radians(_FREE_SPIN[0] * math.sin(2 * math.pi * _FREE_SPIN[1] * t + p[7]))
     R = (Rotation.from_rotvec(tilt * np.array([math.cos(axis), math.sin(axis), 0.0]))
          * Rotation.from_euler("z", spin))
     T = np.eye(4)

@@ -56,3 +56,25 @@ def test_bad_needle_parameters():
         SimWorld.from_config({"renderer": "tiny", "bodies": [{"name": "n", "kind": "needle",
                                                               "script": [{"kind": "dance", "duration": 1}]}]})
 
+
+
+def test_the_free_motion_bounds_hold_the_script_and_are_reached():
+    """``needle.FREE_BOUNDS`` (computed from ``_free``'s terms) against the script itself, by central differences at
+    random moments and phases: no speed, acceleration, turn or turn acceleration of the centre / normal beyond them, and
+    the largest seen within 3 % of each (the bounds are reached, not loose)."""
+    rng = np.random.default_rng(0)
+    seen = np.zeros(4)
+    h = 1e-3
+    for _ in range(4000):
+        p, t = rng.uniform(0, 2 * np.pi, 8), rng.uniform(0, 30)
+        T = [needle._free(t + k * h, p) for k in (-1, 0, 1)]
+        c, n = [x[:3, 3] for x in T], [x[:3, 2] for x in T]
+        v, a = (c[2] - c[0]) / (2 * h), (c[2] - 2 * c[1] + c[0]) / h ** 2
+        dn, ddn = (n[2] - n[0]) / (2 * h), (n[2] - 2 * n[1] + n[0]) / h ** 2
+        got = [np.linalg.norm(v), np.linalg.norm(a), np.linalg.norm(np.cross(n[1], dn)),
+               np.linalg.norm(np.cross(n[1], ddn))]
+        seen = np.maximum(seen, got)
+    b = needle.FREE_BOUNDS
+    bounds = np.array([b.speed_m, b.accel_m, b.turn_rad, b.turn_accel_rad])
+    assert np.all(seen <= bounds * (1 + 1e-4)), (seen, bounds)
+    assert np.all(seen >= 0.97 * bounds), (seen, bounds)
