@@ -22,11 +22,14 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, circle_conics, conic_distances, cross3, plane_basis
 from surgapp_needle_ar.disambiguation import backproject, k_inverse
+from surgapp_needle_ar import refine as _refine
 from surgapp_needle_ar.refine import levenberg_marquardt, turned_normals
 
-SIGMA_PX = 0.3  # the centre line's Sampson distances' weight (px; ``refine.refine``'s)
-FD_STEP = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6, 1e-6])  # m (centre), rad (normal's turn, the tail's angle)
-ITERATIONS = 30
+SIGMA_PX = _refine.refine.__kwdefaults__["sigma_px"]  # the centre line's Sampson distances' weight (px): refine's
+FD_STEP = np.concatenate([_refine.FD_STEP, [1e-6]])  # refine's steps (m centre, rad the normal's turn), the tail's
+# angle's as the normal's (rad: the same arc length along the needle's 8.5 mm as a turn of the plane)
+ITERATIONS = 30  # Levenberg-Marquardt's cap, not its stop: the ends fits converge (cost moving < 1e-4 of itself) in
+# 3-4 steps on tests/needle_ar/test_cut_ends.py's 24 fits, bench/needle.py's frame 11's two in 8 / 9 evaluations
 
 
 @dataclass(frozen=True)

@@ -51,8 +51,13 @@ MIN_PIECES = 0.5
 CENTRE_LINE_BIN_PX = fit_centre_line.__kwdefaults__["bin_px"]  # the bins the tracker's centre line is fitted with
 END_SIGMA_PX = CENTRE_LINE_BIN_PX / 2  # ours, a cut arc with no track posed from its ends (``_from_ends``): the seen
 # ends' weight (px at the circle's depth): the outermost centre-line bin's centroid lies up to half a bin inside its end
-END_MISS_PX = 8.0  # ... the outer ends are the needle's when the fit leaves them within this of the model's (px)
-ENDS_PRIOR = 3.0  # ... the edge fit's prior: the ends fit at this many of its own 1-sigmas
+END_MISS_PX = END_SIGMA_PX * math.sqrt(-2.0 * math.log(1.0 - math.sqrt(0.9973)))  # ... the outer ends are the
+# needle's when the fit leaves both within this of the model's (px, 7.3): each end's miss 2-D Gaussian at END_SIGMA_PX,
+# the larger of the two within 3 sigma (99.73 %).  Measured (needle-sim, 25 seeds' 266 ends fits in the working range,
+# MEASUREMENTS "Session 18"): the right readings' 1.4-5.7 px but 3 (8.8-23.5: ends not the needle's), the wrong ones'
+# from 4.0 px (seed 83's suturing): the miss alone does not separate them, the one-branch rule and the chains do
+ENDS_PRIOR = 1.0 + CENTRE_LINE_BIN_PX / END_SIGMA_PX  # ... the edge fit's prior: the ends fit at this many (3) of its
+# own 1-sigmas: its noise and the ends' bias its residuals do not average down (up to a bin short of the caps)
 GATE = 25.0  # ours: a pose farther from the prediction (squared normalised distance, 5 dof) is discarded
 PREDICTED_GATE = 9.0  # ... and a pose leaning on the prediction (a cut arc's) farther than 3 sigma
 REINIT_AFTER = 2  # ... unless this many were discarded in a row: then the track restarts from the image
