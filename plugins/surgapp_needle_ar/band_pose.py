@@ -83,7 +83,8 @@ HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellips
 # lowers it), and the half's principal axis turns from the major axis by at most ~b / a rad (both computed for
 # every half of ellipses with b / a 0.05-0.3; tests/needle_ar/test_band_bounds.py checks the first)
 MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
-CUT_PX = 2  # mask pixels this close to the image border mark the band's end there as cut by it
+BORDER_PX = 1  # a wire this close to the image border (px) is cut by it (the tracker's rule too, ``tracking``)
+CUT_PX = BORDER_PX + 1  # ... so mask pixels whose index from an image edge is below this mark the band's end cut
 CUT_DEPTHS = (0.8, 1.0, 1.25)  # a cut band's starts: at these multiples of the depth its thinnest thickness gives
 # (the wire's width through the lens is 0.8-1.0 of the pinhole's over the sim's image, the mask's 0.75-1.25 of
 # the pose's: ``WIDTH_SCALE``)
@@ -145,10 +146,9 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     # the normal)
     theta = np.arctan2(rays @ frame[:, 0], rays @ e_m)
     psi = np.arcsin(np.clip(rays @ n, -1.0, 1.0))
-    sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame, image_size=image_size)
+    cut = _cut_ends(pixels, theta, image_size) if image_size is not None else (False, False)
+    sil = _Silhouette(pixels, box, lens, rho, needle.radius, needle.arc, frame, image_size=image_size, cut=cut)
     thick = _thickness(theta, psi, float(lens.K[0, 0]))
-    if image_size is not None:
-        sil.cut = _cut_ends(pixels, theta, image_size)
     found = None if near is None or near.followed >= FOLLOW_MAX else _follow(sil, near, theta, psi, rho)
     if found is None:
         found = _full(sil, theta, psi, rho, thick)
@@ -638,7 +638,8 @@ class _Silhouette:
     """The mask over its box and the score of circles in the band plane ``frame`` against it."""
 
     def __init__(self, pixels: np.ndarray, box, lens, rho: float, radius: float, arc: float, frame: np.ndarray,
-                 pad: int = 16, image_size: tuple[int, int] | None = None) -> None:
+                 pad: int = 16, image_size: tuple[int, int] | None = None,
+                 cut: tuple[bool, bool] = (False, False)) -> None:
         x0, y0, x1, y1 = (int(v) for v in box)
         self.x0, self.y0 = x0 - pad, y0 - pad
         mask = np.zeros((y1 - y0 + 2 * pad + 1, x1 - x0 + 2 * pad + 1), np.float32)
@@ -650,7 +651,7 @@ class _Silhouette:
                                   interpolation=cv2.INTER_NEAREST)
         self.lens, self.rho, self.radius, self.arc, self.frame = lens, rho, radius, arc, frame
         self.image_size = image_size  # (w, h): the tube beyond the image is unseen, not charged (a band it cuts)
-        self.cut = (False, False)  # the band's low / high end cut by the image border (``band_pose`` sets it)
+        self.cut = cut  # the band's low / high end cut by the image border (``_cut_ends``)
         self.seen_ss = None
         if image_size is not None:  # the canvas's pixels inside the image
             X = np.arange(mask.shape[1] * SS) / SS + self.x0

@@ -18,9 +18,9 @@ from surgapp_needle_ar import cut_arc
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import eccentric_anomalies, widest_inner_gap
 from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, median
-from surgapp_needle_ar.band_pose import (COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds, band_cost,
-                                         band_pose, covered_end, explains, fused, prediction_cost, track_distance,
-                                         widened)
+from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds,
+                                         band_cost, band_pose, covered_end, explains, fused, prediction_cost,
+                                         track_distance, widened)
 from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses, UndecidedPairs
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
@@ -66,7 +66,6 @@ STALE_S = 0.5  # ours: a whole arc this long after the last pose restarts both t
 # frames 20-90 deg off, wrong normals 6.1 % of all poses -> 1.2 %; offline seeds 3 / 7 unchanged, seed 11 0 -> 2.1 %)
 MAX_FIT_RMS_PX = 2.5  # ours: the centre line must lie on the pose's projected circle (RMS, px)
 EDGE_RMS_PX = 1.0  # ours: ... or, for a pose refined on the wire's edges, the edges on its outline (RMS, px)
-BORDER_PX = 1  # ours: a wire this close to the image border is cut by it
 LATERAL = 10.0  # ours: a cut arc's prior holds the centre across the line of sight this much more loosely
 MIN_AXIS_RATIO = 0.15  # ours: a thinner ellipse (the plane nearly edge-on) is not posed (see UNMEASURED)
 UNMEASURED = ("edge-on", "arc too long")  # ours: arcs whose centre line is not the wire's axis: posed from the
