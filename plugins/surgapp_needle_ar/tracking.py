@@ -425,6 +425,22 @@ class NeedleTracker:
                 fits = self._edge_rms <= EDGE_RMS_PX
                 poses = tuple(pose if k == choice.index else p for k, p in enumerate(poses))
                 choice = dataclasses.replace(choice, pose=pose)
+        if fits and border and edge_costs is None and image is not None and (pred is None or stale) and \
+                self._edge_rms is None:
+            # a border arc its edge fits did not decide, posed as a whole arc with no track to gate it and not on its
+            # edges (not refined, or they were not found): its circle must lie on the wire's edges (``BORDER_RMS_PX``,
+            # width fixed, as a border arc's closed forms are tried), not only on the centre line the border cuts, and
+            # is reported as fitted there.  Without the centre-line rise test: the border bends the centre line off
+            # the wire's axis (needle-sim seed 53's free 94: with it no edge fit found the wire and the closed form,
+            # 21 mm / 14 deg off, started the track, which refused the right poses after it; without it 0.68 mm /
+            # 3.0 deg at 0.28 px; seed 59's 216: 0.40 mm / 6.1 deg -> 0.25 mm / 0.6 deg at 0.27 px)
+            ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, rho=self.wire_width.value,
+                           max_rise_px=math.inf)
+            fits = ef is not None and ef.rms_px <= BORDER_RMS_PX
+            if fits:
+                pose, self._edge_rms = ef.pose, float(ef.rms_px)
+                poses = tuple(pose if k == choice.index else p for k, p in enumerate(poses))
+                choice = dataclasses.replace(choice, pose=pose)
         ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
         wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
         restart = self._rejects >= REINIT_AFTER and image is not None

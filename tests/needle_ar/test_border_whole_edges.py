@@ -1,0 +1,47 @@
+"""A border arc long enough to be posed as a whole arc (``NeedleTracker._ours``), with no track and its edge fits
+undecided: its circle must lie on the wire's edges, not only on the centre line the border cuts.  Needle-sim seed
+53's free motion, frame 94: no edge fit of either closed form nor of the whole arc found the wire's edges, the closed
+form (21 mm / 14 deg off) was reported and started the track, which then refused the right poses after it.  The
+image is drawn by OpenCV's projection (tests/needle_ar/synthetic.py) with the needle's far end just beyond the left
+border; the edge fits' failure is stubbed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from surgapp.vision.circle_pose import normal_angle
+from surgapp_needle_ar import tracking
+from surgapp_needle_ar.segmentation import Thresholds
+from surgapp_needle_ar.tracking import NeedleTracker
+from tests.needle_ar.synthetic import SIZE, draw, needle_pose
+from tests.needle_ar.test_border_confirm import FPS, LENS, NEEDLE
+
+T = needle_pose(np.array([-0.044, 0.0, 0.045]), 30.0, 0.0, 0.0)  # its arc 179 deg on the centre line, cut at x = 0
+
+
+def _first_frame() -> tracking.FrameResult:
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    return tracker.process(draw(T), stamp=0.0)
+
+
+def test_a_border_arc_on_its_edges_is_posed_as_a_whole_arc_with_no_track():
+    """The edges found: measured, within 0.5 mm / 1 deg of the truth (the border touched: its note says so)."""
+    r = _first_frame()
+    assert r.segmentation.box[0] <= tracking.BORDER_PX and r.pose is not None and r.source == "measured", r.note
+    assert r.note.startswith("cut by the border")
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 5e-4
+    assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 1.0
+
+
+def test_a_border_arc_off_its_edges_is_not_posed_from_its_closed_form_with_no_track(monkeypatch):
+    """No edge fit finds the wire (stubbed: every ``edges.edge_pose`` the tracker asks fails): the border arc is not
+    reported from its closed form alone (before: measured from it, the centre line the only check), and no track
+    starts from it."""
+    monkeypatch.setattr(tracking, "edge_pose", lambda *a, **k: None)
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    r = tracker.process(draw(T), stamp=0.0)
+    assert r.pose is None, (r.note, r.source)
+    assert r.note == "off the circle"
+    assert tracker.hypotheses.predict(1.0 / FPS) is None
