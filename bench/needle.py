@@ -180,6 +180,9 @@ def main() -> None:
     out["mesh"] = {"ms_cut_visibility": both, "ms_cut_only": cut, "faces": faces, "segments": nseg}
     print(f"  mesh aid: cut + visibility {both:.2f} ms (cut alone {cut:.2f} ms), {faces} faces, "
           f"{nseg:.0f} segments  (target 5)")
+    end = os.getloadavg()[0]  # the load at the end too: others' processes came or went during the run
+    out["load_average_end"] = end
+    print(f"  load average at the end {end:.2f} (at the start {load:.2f}; above ~1 the wall times carry others' work)")
     if args.json:
         from surgapp.results.fileio import atomic_write_json
         replaced = args.json.exists()  # a re-run's figures replace the last run's: said, not silent
