@@ -21,7 +21,7 @@ from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, 
 from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds,
                                          band_cost, band_pose, covered_end, explains, fused, prediction_cost,
                                          track_distance, widened)
-from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses, UndecidedPairs
+from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
 from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
@@ -83,10 +83,6 @@ CONFIRM_SPEED, CONFIRM_TURN = MOTION_SPEED_M, math.degrees(MOTION_SPEED_RAD)  # 
 # may have moved this much more a second (m/s, 0.0598) and the normal turned this much more (deg/s, 22.0): needle-sim's
 # free motion in the camera frame, the script's and the endoscope's (``continuity.MOTION_SPEED_*``, the prediction's
 # bounds).  CONFIRM_MM / CONFIRM_DEG are one frame's allowance (the readings' spread and one frame's motion)
-PAIR_MARGIN = 3.0  # ... a cut arc with no track whose circles both fit its edges: the image cost by which one reading's
-# chain must lead (``continuity.UndecidedPairs``; the width profile's cost, weighted, moved 0.1-2 a frame on such arcs)
-PAIR_ARC = 0.5  # ... over arcs covering at least this share of the needle's on both circles (shorter, neither circle's
-# edge fit was within 10 deg in 44 of 47 such pairs of needle-sim seeds 5 / 19: the width no longer fixes the tilt)
 EDGE_BELOW_PX, EDGE_SHORT, EDGE_LEARN, EDGE_EVERY = 80.0, math.radians(10.0), 5, 8  # ours: when a whole
 # arc is refined on its edges (see NeedleTracker._whole_on_edges)
 EDGE_ROUNDS_WHOLE = 1  # ours: a whole arc's edges measured once, within 2 px of its closed form (edges.edge_pose:
@@ -179,9 +175,6 @@ class NeedleTracker:
         self._frames = 0
         self._rejects = 0
         self._scratch = Scratch()  # the colour test's planes, reused
-        self._pairs = UndecidedPairs(frames=CONFIRM_FRAMES, agree_m=CONFIRM_MM / 1e3,
-                                     agree_rad=math.radians(CONFIRM_DEG), gap_s=CONFIRM_GAP / fps,
-                                     margin=PAIR_MARGIN)  # ours: both readings of undecided cut arcs (no track)
         self._confirm: list[list[tuple[float, CirclePose, bool]]] = []  # ours: chains of border-cut poses agreeing
         # so far (no track, or a stale one), each pose with its stamp and whether the image decided it
         self._read: tuple[float, tuple[CirclePose, ...]] | None = None  # ours: the last border arc read from the
@@ -192,6 +185,7 @@ class NeedleTracker:
         self._wholes = 0  # ours: whole arcs seen (every EDGE_EVERY-th is refined on its edges anyway)
         self._band: tuple[float, BandPose] | None = None  # ours: the last edge-on band's image-only pose and stamp
         self._ends_fed = False  # ours: the last pose fed to the tracks was a cut arc's posed from its ends
+        self._cut_fed = False  # ours: ... a cut arc's posed with no track, not from its ends (``_provisional``)
         self._held_at: float | None = None  # ours: the stamp of the last cut arc posed from the track (``_misfit_short``)
 
     def reset(self) -> None:
@@ -204,10 +198,10 @@ class NeedleTracker:
         self._rejects = 0
         self._confirm = []
         self._read = None
-        self._pairs.reset()
         self._wholes = 0
         self._band = None
         self._ends_fed = False
+        self._cut_fed = False
         self._held_at = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
 
@@ -288,20 +282,27 @@ class NeedleTracker:
         # (a cut arc with a track leans on it: the tissue hides the wire's ends)
         # (also a border-cut arc long enough for the closed form: seed 3's frame 48, 166 deg, was 8 mm off)
         border = cut == "cut by the border" or (not cut and fit is not None and self._touches_border(seg))
-        ends, found = False, None
+        ends, found, read_start = False, None, False
+        provisional = self._provisional(pred, stale)
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and cut == "cut arc" and not stale and \
-                (pred is None or self._ends_fed):
+                (pred is None or self._ends_fed or provisional):
             # a cut arc whose seen ends are the needle's tail and tip: measured from them (``_from_ends``; with no
-            # track once confirmed, with one only while it is fed from the ends), else as before
-            ends, found = self._from_ends(fit, seg, poses, stamp, update, confirm=pred is None and update, pred=pred)
+            # track, or a provisional one, once confirmed; with one only while it is fed from the ends), else as before
+            ends, found = self._from_ends(fit, seg, poses, stamp, update,
+                                          confirm=(pred is None or provisional) and update,
+                                          pred=None if provisional else pred)
         if poses is not None and fit.span_rad >= MIN_SHORT_SPAN and \
                 (ends or border or (cut == "cut arc" and pred is None)):
             # a prediction older than ``STALE_S`` does not vouch for a re-entering arc: confirmed as with no track
             if not ends:
+                # (a cut arc with no track is read as a border arc is, its readings confirmed over frames by the
+                # chains; the track it starts is provisional)
                 found = self._border_poses(fit, seg, poses, stamp, confirm=(pred is None or stale) and update,
-                                           pred=None if stale else pred, read=border, update=update)
+                                           pred=None if stale else pred, read=border or cut == "cut arc",
+                                           update=update)
             if found is not None:  # measured on the wire's edges: the width fixes what the short arc leaves open
                 poses, edge_costs, border_rms, by_track = found
+                read_start = cut == "cut arc" and not ends and pred is None
                 cut, note = "", f"{cut or 'cut by the border'}, " + ("from its ends" if ends else "on its edges") + \
                     (", branch from the track" if by_track else "")
             elif (pred is None or stale) and self._confirm:
@@ -318,7 +319,7 @@ class NeedleTracker:
                 note if note.endswith("confirming") else f"{cut or 'no circle'}, " + \
                 ("no track" if pred is None else "stale track")
             return self._reject(stamp, update, poses, None, fit, seg, win, t0, steps, note)
-        assignment, image, thin = None, None, None
+        assignment, image, thin, anew = None, None, None, False
         if poses is not None and not cut:
             if edge_costs is not None:  # the branch a track picked is no evidence of the image's: no image costs
                 image = np.zeros(2) if by_track else edge_costs
@@ -332,7 +333,8 @@ class NeedleTracker:
                 if thin is not None and decided is not None:  # the edges' verdict, as a border arc's
                     image[1 - decided] += BORDER_COST
             assignment = hyp.assign(poses, stamp, cap=GATE)  # beyond the gate a candidate is no track's reading
-            if assignment is not None and pred is not None and pred.age_s > STALE_S:
+            anew = provisional and ends  # confirmed from its ends: a provisional track vouches for nothing
+            if assignment is not None and pred is not None and (pred.age_s > STALE_S or anew):
                 assignment = None  # the tracks are too old to decide the ambiguity: start again from the image
             if assignment is None:
                 j, reason, evidence = int(np.argmin(image)), "image", image
@@ -443,7 +445,7 @@ class NeedleTracker:
                 choice = dataclasses.replace(choice, pose=pose)
         ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
         wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
-        restart = self._rejects >= REINIT_AFTER and image is not None
+        restart = (self._rejects >= REINIT_AFTER or anew) and image is not None
         # a cut arc's pose is the held prediction refined on the image: it may move across the line of sight
         # ... and a pose that leans on the prediction must stay within 3 sigma of it: farther, the refinement slid
         # along the short arc's family of circles (free motion: such poses were 5-19 mm / 12-47 deg off at gate
@@ -465,11 +467,15 @@ class NeedleTracker:
             hyp.hold(pose, stamp)
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
-            self._ends_fed = ends
+            self._ends_fed, self._cut_fed = ends, read_start
         self._held_at = stamp if image is None else None
         state = self._follow(fit, seg)
+        if self._cut_fed:  # a provisional track searches the whole frame, as with no track (its other piece, the
+            # ends', may lie beyond the window round this one)
+            self.window._window = (0, 0, *self.window.size)
         self._last = pose
-        self._confirm = []
+        if not (provisional and image is None):  # (a provisional track's held cut arcs keep the ends' chains)
+            self._confirm = []
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
                             predicted=image is None or by_track, covariance=self._stated_for(pose))
 
@@ -500,7 +506,7 @@ class NeedleTracker:
             self._rejects = 0
             self.hypotheses.measure(eo.image_pose, stamp, eo.image_covariance + np.diag(MODEL_FLOOR ** 2),
                                     eo.stated_covariance)
-            self._ends_fed = False
+            self._ends_fed = self._cut_fed = False
         else:  # for the tracks a discarded frame, as a band pose's
             self._unfed(stamp)
         state = self._follow(fit, seg)
@@ -545,7 +551,7 @@ class NeedleTracker:
         self._edge_on = True
         if fuse:
             self._rejects = 0
-            self._ends_fed = False
+            self._ends_fed = self._cut_fed = False
         else:
             self._unfed(stamp)
         state = self._follow(fit, seg)
@@ -679,11 +685,10 @@ class NeedleTracker:
                       ) -> tuple[tuple[CirclePose, CirclePose], np.ndarray, tuple, bool] | None:
         """Ours, an arc the image border cuts: both closed-form circles refined on the wire's two edges with
         its width fixed (``edges.edge_pose``: the width fixes the depth the short arc's ellipse leaves open;
-        the closed forms of these arcs were 5-130 mm off); when that does not decide and ``read`` (an arc the border
-        cuts), the arc's readings from the image alone (``arc_fit.readings``: known radius and wire width, no
-        ellipse, no prediction; not for an arc the tissue cuts with no track yet, suturing's start: read, needle-sim
-        seed 19's suturing rose 61.7 -> 96.7 % tracked among visible but its median normal 1.28 -> 1.69 deg, 1.1 %
-        wrong, left to the suturing start's own rule).  Decided:
+        the closed forms of these arcs were 5-130 mm off); when that does not decide and ``read``, the arc's readings
+        from the image alone (``arc_fit.readings``: known radius and wire width, no ellipse, no prediction; also an
+        arc the tissue cuts with no track, suturing's start, whose track is then provisional: ``_provisional``).
+        Decided:
         the better circle's edges fit within ``BORDER_RMS_PX`` and clearly better than the other's
         (``BORDER_RATIO``), or both refined to the same circle, or (the other not found; with a track, its
         mirror's fit on the other branch neither) within ``BORDER_ALONE_PX``.  Returns the pair, the chosen first,
@@ -747,13 +752,8 @@ class NeedleTracker:
             best = fits[j].pose
             other = fits[1 - j].pose if fits[1 - j] is not None else poses[1 - j]
             pair_rms = (float(rms[j]), float(rms[1 - j]))
-        elif not read:  # a cut arc (the tissue hides its ends) with no track: both circles' edge fits followed over
-            # frames until their image costs decide (``_pair_decision``); decided so, the pose is measured at once
-            k = self._pair_decision(fit, seg, fits, rms, stamp) if confirm else None
-            if k is None:
-                return None
-            return (fits[k].pose, fits[1 - k].pose), np.array([0.0, BORDER_COST]), \
-                (float(rms[k]), float(rms[1 - k])), False
+        elif not read:
+            return None
         else:  # the closed forms' edge fits did not decide: the arc's readings from the image alone (``arc_fit``)
             rd = arc_fit.readings(green, fit, self.lens, self.needle, self.wire_width.value,
                                   mask_width, previous=previous, decides=self._read_decided, profile=profile)
@@ -804,6 +804,17 @@ class NeedleTracker:
             return pair, costs, pair_rms, by_track
         return (pair, costs, pair_rms, by_track) if self._confirmed(stamp, best, not by_track) else None
 
+    def _provisional(self, pred: Prediction | None, stale: bool) -> bool:
+        """Ours: the track is provisional, started by a cut arc with no track that was not posed from its ends (its
+        closed forms' edge fits, or its readings from the image alone confirmed over frames by the chains as a border
+        arc's, ``_border_poses``) and fed nothing since (its cut arcs lean on the held pose).  Such a start is right in
+        most frames, but the held pose drifts as the needle turns (needle-sim seed 47's suturing: a start 5.9 deg
+        off, 6-23 deg twenty frames on), so the needle's own ends are still asked and confirmed over frames as with no
+        track (``_from_ends``; confirmed, they restart the tracks), the held cut arcs keep those chains, and the
+        window searches the whole frame as with no track (the ends' second piece lay beyond the window round the
+        first: seed 47's 314-323)."""
+        return pred is not None and not stale and self._cut_fed
+
     def _confirmed(self, stamp: float, pose: CirclePose, decided: bool) -> bool:
         """Ours, a border-cut pose with no track (or a stale one) added to the chains of agreeing poses: each chain
         whose last pose is at most ``CONFIRM_GAP`` frame intervals old and agrees with it (``_joins``) grows by it;
@@ -837,25 +848,6 @@ class NeedleTracker:
         """Two or more readings of a border arc (best edge RMS first) decide: the best fits within
         ``BORDER_RMS_PX`` and clearly better than the next (``BORDER_RATIO``)."""
         return rd[0].rms_px <= BORDER_RMS_PX and rd[0].rms_px <= BORDER_RATIO * rd[1].rms_px
-
-    def _pair_decision(self, fit: ArcFit, seg: Segmentation, fits: list, rms: np.ndarray, stamp: float) -> int | None:
-        """Ours, a cut arc with no track whose two circles' edge fits (``fits``, their edge ``rms``) both fit
-        (within ``BORDER_RMS_PX``) and cover at least ``PAIR_ARC`` of the needle's arc: fed, with their image costs
-        (the width profile, the extra points; not the arc's length, which the tissue cut), to the two chains of
-        ``UndecidedPairs``; the index of the reading decided to be the needle, or None.  (needle-sim seed 19's
-        suturing began with 2.3 s of such arcs, one circle 1-7 deg off, the other 12-30 deg, at 0.15-0.3 px each.)"""
-        if fits[0] is None or fits[1] is None or float(np.max(rms)) > BORDER_RMS_PX:
-            return None
-        pair = (fits[0].pose, fits[1].pose)
-        if min(dis.seen_arc(fit, p, self.lens.K) for p in pair) < PAIR_ARC * self.needle.arc:
-            return None
-        extra = self._extra_points(fit, seg)
-        costs = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra,
-                                         whole=False) for p in pair])
-        k = self._pairs.add(pair, costs, stamp)
-        if k is not None:
-            self._pairs.reset()
-        return k
 
     def _branch(self, candidates: list[CirclePose], stamp: float, pred: Prediction | None) -> int | None:
         """Which of an undecided arc's fitting readings the track picks: the one nearest the fresh prediction
