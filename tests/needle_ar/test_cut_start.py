@@ -1,7 +1,7 @@
 """A needle whose wire the tissue cuts to 100-120 deg of its arc, with no track yet (a suturing sequence's start):
 both circles' edge fits tie frame after frame, and the arc's readings from the image alone, confirmed over frames by
 the chains as a border arc's, decide (``tracking.NeedleTracker._border_poses``; until session 18 the two circles' image
-costs followed over frames, ``continuity.UndecidedPairs``, decided them); shorter arcs stay
+costs followed over frames decided them); shorter arcs stay
 unposed (synthetic images drawn by OpenCV's projection, independent of the tracker's model)."""
 
 import math
