@@ -413,7 +413,6 @@ class NeedleTracker:
         steps["pose"] = (t3 - t2) * 1e3
         if not update:
             return self._result(TRACKED, pose, poses, choice, fit, seg, win, t0, steps)
-        in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]
         # a pose refined on the wire's edges is judged by them (the centre line lies off a cut arc's axis: seed 3's
         # frame 48, edge pose 3.4 mm off at 0.18 px on the edges, 6.1 px off the centre line)
         fits = self._edge_rms <= EDGE_RMS_PX if self._edge_rms is not None else \
@@ -443,6 +442,8 @@ class NeedleTracker:
                 pose, self._edge_rms = ef.pose, float(ef.rms_px)
                 poses = tuple(pose if k == choice.index else p for k, p in enumerate(poses))
                 choice = dataclasses.replace(choice, pose=pose)
+        in_range = self.depth_range[0] <= pose.center[2] <= self.depth_range[1]  # of the pose reported (after the
+        # edge fits above, which may move it)
         ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
         wide = not math.isnan(ws) and not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]  # nan: too few bins to judge
         restart = (self._rejects >= REINIT_AFTER or anew) and image is not None

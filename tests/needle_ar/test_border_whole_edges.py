@@ -7,6 +7,7 @@ border; the edge fits' failure is stubbed."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -45,3 +46,25 @@ def test_a_border_arc_off_its_edges_is_not_posed_from_its_closed_form_with_no_tr
     assert r.pose is None, (r.note, r.source)
     assert r.note == "off the circle"
     assert tracker.hypotheses.predict(1.0 / FPS) is None
+
+
+def test_a_border_arc_moved_by_its_edge_fit_out_of_the_working_range_is_refused(monkeypatch):
+    """The working range is judged on the pose reported, after the edge fit replaced the closed form (before: on the
+    closed form, so an edge fit that moved the circle out of range passed).  Stubbed: the earlier edge fits fail and
+    the border check's fit (the one asked without the centre-line rise test) lands the circle at 5 mm depth."""
+    real = tracking.edge_pose
+
+    def stub(*args, **kwargs):
+        if kwargs.get("max_rise_px") != math.inf:
+            return None
+        ef = real(*args, **kwargs)
+        assert ef is not None  # the case reaches the border check with an edge fit to replace the closed form
+        c = ef.pose.center * (0.005 / ef.pose.center[2])
+        return dataclasses.replace(ef, pose=dataclasses.replace(ef.pose, center=c))
+
+    monkeypatch.setattr(tracking, "edge_pose", stub)
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    assert not tracker.depth_range[0] <= 0.005 <= tracker.depth_range[1]
+    r = tracker.process(draw(T), stamp=0.0)
+    assert r.pose is None, (r.note, r.source)
+    assert r.note == "outside the working range"
