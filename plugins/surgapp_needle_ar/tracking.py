@@ -50,7 +50,7 @@ PIECE_BINS = 3
 MIN_PIECES = 0.5
 CENTRE_LINE_BIN_PX = fit_centre_line.__kwdefaults__["bin_px"]  # the bins the tracker's centre line is fitted with
 END_SIGMA_PX = CENTRE_LINE_BIN_PX / 2  # ours, a cut arc with no track posed from its ends (``_from_ends``): the seen
-# ends' weight (px at the circle's depth): the outermost centre-line bin's centroid lies up to half a bin inside its end
+# ends' weight (px, in the image): the outermost centre-line bin's centroid lies up to half a bin inside its end
 END_MISS_PX = END_SIGMA_PX * math.sqrt(-2.0 * math.log(1.0 - math.sqrt(0.9973)))  # ... the outer ends are the
 # needle's when the fit leaves both within this of the model's (px, 7.3): each end's miss 2-D Gaussian at END_SIGMA_PX,
 # the larger of the two within 3 sigma (99.73 %).  Measured (needle-sim, 25 seeds' 266 ends fits in the working range,
@@ -995,12 +995,14 @@ class NeedleTracker:
         ends where the seen arc's two outer ends are its tail and tip (an arc in two pieces, the tissue hiding the wire
         between them: needle-sim seed 47's suturing).
         Each closed-form circle is fitted to the centre line with the two ends as point terms (``cut_arc.ends_fit``,
-        the ends weighted by ``END_SIGMA_PX`` at the circle's depth); the hypothesis holds on exactly one branch when
-        that branch's ends lie within ``END_MISS_PX`` (at its depth) of the needle model's and inside the working
+        the ends weighted by ``END_SIGMA_PX``, in the image); the hypothesis holds on exactly one branch when
+        that branch's ends lie within ``END_MISS_PX`` of the needle model's projected ends and inside the working
         range while the other's do not.  Then its pose is refined on the wire's edges (the learned width fixed), with
         the ends fit as prior at ``ENDS_PRIOR`` times its own 1-sigmas (the outermost bins' centroids lie up to a bin
         short of the caps, a bias the fit's residuals do not average down), and its covariance is that edge fit's
-        (``edge_on.covariance``: the edges and that prior) plus ``edge_on.MODEL_FLOOR``.  With ``confirm`` (no track)
+        (``edge_on.covariance``: the edges and that prior) plus ``edge_on.MODEL_FLOOR``; where the edges leave the
+        ends' reading beyond ``GATE`` of that prior the hypothesis does not hold (seed 47 suturing's one piece read
+        ~106 mm deep, the needle 58 mm away: its edge pose 6.6 mm / 23 deg off).  With ``confirm`` (no track)
         it joins the confirmation chains (``_confirmed``) as a decided border arc does and is measured once they
         confirm it; with a track (``pred``) it is a measurement at once, paired and gated as a whole arc, when it lies
         within ``GATE`` of the prediction and nearer it than the other reading (else the arc leans on the track as
@@ -1011,14 +1013,13 @@ class NeedleTracker:
         whether the hypothesis held (then ``_border_poses`` is not asked this frame: one pose a frame joins the
         chains) and the pair (the chosen first, image costs favouring it, edge RMS, False) when the pose is measured,
         else None."""
-        K, z_px = self.lens.K, float(self.lens.K[0, 0])
+        K = self.lens.K
         fits = []
         for p in poses:
-            sigma = END_SIGMA_PX * p.center[2] / z_px if p.center[2] > 0 else math.nan
             ef = cut_arc.ends_fit(p, fit.points, fit.ends, K, self.needle.radius, self.needle.arc,
-                                  sigma_end_m=sigma) if math.isfinite(sigma) else None
+                                  sigma_end_px=END_SIGMA_PX) if p.center[2] > 0 else None
             holds = ef is not None and self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1] and \
-                ef.end_miss_m <= END_MISS_PX * ef.pose.center[2] / z_px
+                ef.end_miss_px <= END_MISS_PX
             fits.append((ef, holds))
         if [h for _, h in fits].count(True) != 1:
             return False, None
@@ -1032,6 +1033,8 @@ class NeedleTracker:
                        rounds=EDGE_ROUNDS_CUT)
         if eg is None:  # its edges not found: the hypothesis holds, nothing is measured
             return True, None
+        if not prior.cost(eg.pose) <= GATE:  # the edges left the ends' reading beyond the gate of the prior they were
+            return False, None  # fitted with: they contradict the ends (a piece's, read ~2x too deep: seed 47 suturing)
         pose = eg.pose
         self._stated = (pose, edge_on_covariance(eg, K, rho, eg.ref, prior, max(eg.rms_px, SIGMA_FLOOR_PX))
                         + np.diag(MODEL_FLOOR ** 2))

@@ -66,13 +66,12 @@ def test_the_ends_decide_the_circle_and_its_reading(world):
         img, T = _frame(world, 0, *case)
         fit = fit_centre_line(LENS, segment(img, Thresholds(), (0, 0, *SIZE)).pixels)
         fits = [cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
-                                 sigma_end_m=END_SIGMA_PX * p.center[2] / K[0, 0])  # the tracker's weight
+                                 sigma_end_px=END_SIGMA_PX)  # the tracker's weight
                 for p in circle_poses(fit.ellipse, K, NEEDLE.radius)]
         right, other = sorted(fits, key=lambda f: normal_angle(f.pose.normal, T[:3, 2]))
-        px = K[0, 0] / T[2, 3]
         assert np.linalg.norm(right.pose.center - T[:3, 3]) < 0.0008, right.pose.center - T[:3, 3]
         assert math.degrees(normal_angle(right.pose.normal, T[:3, 2])) < 5.0
-        assert right.end_miss_m * px < 3.0 and other.end_miss_m * px > 10.0
+        assert right.end_miss_px < 3.0 and other.end_miss_px > 10.0
 
 
 def test_a_cut_arc_with_no_track_is_measured_from_its_ends(world):
@@ -109,11 +108,11 @@ def test_a_piece_whose_far_end_the_tissue_cuts_is_not_posed_from_its_ends(world)
             fit = fit_centre_line(LENS, segment(img, Thresholds(), (0, 0, *SIZE)).pixels)
             for p in circle_poses(fit.ellipse, K, NEEDLE.radius):
                 f = cut_arc.ends_fit(p, fit.points, fit.ends, K, NEEDLE.radius, NEEDLE.arc,
-                                     sigma_end_m=END_SIGMA_PX * p.center[2] / K[0, 0])
+                                     sigma_end_px=END_SIGMA_PX)
                 if f is None:  # (no fit in front of the camera: nothing to pose from)
                     continue
                 z = f.pose.center[2]
-                assert f.end_miss_m * K[0, 0] / z > END_MISS_PX or not tracker.depth_range[0] <= z <= tracker.depth_range[1]
+                assert f.end_miss_px > END_MISS_PX or not tracker.depth_range[0] <= z <= tracker.depth_range[1]
             r = tracker.process(img, stamp=k / 30)
             assert "from its ends" not in r.note, r.note
 
@@ -133,29 +132,27 @@ def test_the_ends_fit_from_either_side_of_the_plane(arc_deg, facing):
     px = P @ K.T
     px = px[:, :2] / px[:, 2:]
     fit = cut_arc.ends_fit(CirclePose(c + 1e-4, facing * n, 0.0085), px[5:55], px[[0, -1]], K, 0.0085, arc,
-                           sigma_end_m=END_SIGMA_PX * 0.05 / 477.0)
+                           sigma_end_px=END_SIGMA_PX)
     assert fit is not None
     assert np.linalg.norm(fit.pose.center - c) < 1e-5
     assert math.degrees(normal_angle(fit.pose.normal, n)) < 0.1
-    assert fit.end_miss_m < 1e-5
+    assert fit.end_miss_px < 0.01
 
 
 def _end_terms_loop(X: np.ndarray, n0: np.ndarray, ends: np.ndarray, phis: np.ndarray, radius: float,
-                    sigma_end_m: float) -> np.ndarray:
-    """The ends' residual rows as ``cut_arc._residuals`` wrote them before, one parameter set at a time (the oracle
-    of its batched form)."""
+                    sigma_end_px: float) -> np.ndarray:
+    """The ends' residual rows one parameter set at a time (the oracle of ``cut_arc._residuals``' batched form):
+    each model end projected with ``K`` against the seen end, px / ``sigma_end_px``."""
     from surgapp_needle_ar.refine import turned_normals
     u0, v0 = plane_basis(n0)
-    rays = np.column_stack([ends, np.ones(len(ends))]) @ np.linalg.inv(K).T
     rows = []
     for c, n, psi in zip(X[:, :3], turned_normals(X, n0, u0, v0), X[:, 5]):
-        t = (n @ c) / (rays @ n)
-        seen = rays * t[:, None]
         u = u0 - (u0 @ n) * n
         u /= np.linalg.norm(u)
         v = np.cross(n, u)
         model = c + radius * (np.cos(psi + phis)[:, None] * u + np.sin(psi + phis)[:, None] * v)
-        rows.append(((seen - model) / sigma_end_m).ravel())
+        h = model @ K.T
+        rows.append(((h[:, :2] / h[:, 2:] - ends) / sigma_end_px).ravel())
     return np.array(rows)
 
 
@@ -178,7 +175,7 @@ def test_the_batched_end_terms_are_the_per_row_forms():
         px = P @ K.T
         px = px[:, :2] / px[:, 2:] + rng.normal(scale=0.3, size=(40, 2))
         phis = np.array([0.0, arc]) if rng.uniform() < 0.5 else np.array([arc, 0.0])
-        sigma = 2.0 * c[2] / K[0, 0]
+        sigma = 2.0
         res, psi0 = cut_arc._residuals(c, n0, px[3:37], px[[0, -1]], phis, K, 0.0085, sigma)
         x = np.concatenate([c + rng.normal(scale=3e-4, size=3), rng.normal(scale=0.05, size=2), [psi0]])
         X = np.vstack([x, x + np.diag(steps)])
@@ -189,3 +186,37 @@ def test_the_batched_end_terms_are_the_per_row_forms():
                                       cut_arc.SIGMA_PX)
         old = _end_terms_loop(X, n0, px[[0, -1]], phis, 0.0085, sigma)
         np.testing.assert_allclose(R[:, m:], old, rtol=0.0, atol=1e-12 * np.abs(old).max())
+
+
+def _tilted_two_piece_fits(tilt_deg: float, fits: int, rng: np.random.Generator) -> np.ndarray:
+    """``fits`` ends fits of exact two-piece arcs of a 180 deg needle 58 mm away, its plane ``tilt_deg`` from face-on
+    (a random azimuth and turn in its plane), 40 centre-line points with 0.1 px noise, the two ends with isotropic
+    N(0, ``END_SIGMA_PX``) image noise (the noise ``END_MISS_PX`` is derived for), each started at the truth:
+    their ``end_miss_px``."""
+    c = np.array([0.004, -0.003, 0.058])
+    th = np.concatenate([np.linspace(0.15, 1.0, 20), np.linspace(2.1, math.pi - 0.15, 20)])  # two pieces
+    out = []
+    for _ in range(fits):
+        a, az, psi = math.radians(tilt_deg), rng.uniform(0, 2 * math.pi), rng.uniform(0, 2 * math.pi)
+        n = np.array([math.sin(a) * math.cos(az), math.sin(a) * math.sin(az), -math.cos(a)])
+        u, v = plane_basis(n)
+        ring = np.concatenate([th, [0.0, math.pi]]) + psi
+        h = (c + 0.0085 * (np.cos(ring)[:, None] * u + np.sin(ring)[:, None] * v)) @ K.T
+        px = h[:, :2] / h[:, 2:]
+        pts = px[:40] + rng.normal(0.0, 0.1, (40, 2))
+        ends = px[40:] + rng.normal(0.0, END_SIGMA_PX, (2, 2))
+        f = cut_arc.ends_fit(CirclePose(c, n, 0.0085), pts, ends, K, 0.0085, math.pi, sigma_end_px=END_SIGMA_PX)
+        assert f is not None
+        out.append(f.end_miss_px)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 60.0])
+def test_the_right_ends_miss_by_their_image_error_at_any_tilt(tilt_deg):
+    """``END_MISS_PX`` is the 3-sigma bound of the larger of two 2-D Gaussian image errors at ``END_SIGMA_PX``
+    (0.27 % beyond it): right fits of seeded exact arcs with such end noise leave at most 1 % of 600 beyond it
+    (a count above 6 has 0.1 % probability at 0.27 %, Poisson), face-on as tilted 60 deg.  Measured in the needle's
+    plane (before) the miss of a d px image error was d z / (f cos alpha), the plane alpha from the ray: at 60 deg
+    ~10 % of right fits lay beyond."""
+    miss = _tilted_two_piece_fits(tilt_deg, 600, np.random.default_rng(int(tilt_deg) + 18))
+    assert np.count_nonzero(miss > END_MISS_PX) <= 6, np.sort(miss)[-8:]
