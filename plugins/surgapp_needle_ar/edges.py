@@ -487,6 +487,39 @@ def edge_pose(green: EdgeImage, fit, pose: CirclePose, lens, needle, *, prior=No
     return None if after > before + max_rise_px else ef
 
 
+def shared_edge_costs(fits: tuple[EdgeFit, ...], rho: float, K: np.ndarray, prior=None, lateral: float = 1.0,
+                      sigma_px: float = 0.5, miss_px: float = 2.0) -> np.ndarray:
+    """The objective ``fit_edges`` minimises (the edge points' normal offsets / ``sigma_px``, squared, plus the
+    ``prior``'s terms) for each fit's pose, over the SAME points: all the fits' kept edge points, each scored
+    on every pose at the angle where that pose's plane meets its viewing ray.  Why: a fit's own ``rms_px`` is
+    over the points it kept after its own outlier rejection, at angles back-projected on its own start, without
+    the prior, so two fits' RMS do not compare (one that kept fewer, or cleaner wrong, edges wins).  An offset is
+    capped at ``miss_px`` (the last round's search half-width: a pose would not measure an edge farther off, so
+    such a point is a miss, the same for every pose) -- the fits' robust rejection, in the same units."""
+    E = np.concatenate([f.points for f in fits])
+    sign = np.concatenate([f.sides for f in fits]).astype(float)
+    rays = np.column_stack([E, np.ones(len(E))]) @ np.linalg.inv(np.asarray(K, dtype=float)).T
+    out = np.empty(len(fits))
+    for i, f in enumerate(fits):
+        pose = f.pose
+        ref = plane_basis(pose.normal)[0]
+        frame = _CircleFrame(pose, ref, K)
+        u, v, n = frame.W[:, 0], frame.W[:, 1], frame.W[:, 2]
+        X = rays * (_dot(pose.center, n) / _dot(rays, n))[:, None] - pose.center  # on the plane, from the centre
+        angles, m = np.arctan2(_dot(X, v), _dot(X, u)), len(E)
+        q = frame.pixels(np.append(pose.center, [0.0, 0.0])[None], rho, np.tile(angles, 2),
+                         np.concatenate([sign, -sign]))[0]  # each point's side, then the other side
+        normal = sign[:, None] * (q[:m] - q[m:])  # along which ``fit_edges`` measures the offset
+        normal /= np.maximum(np.sqrt(np.add.reduce(normal * normal, axis=1, keepdims=True)), 1e-12)
+        off = np.minimum(np.abs(np.add.reduce((E - q[:m]) * normal, axis=1)), miss_px) / sigma_px
+        cost = float(_dot(off, off))
+        if prior is not None:
+            terms = prior_terms(prior.pose, n, prior.sigma_m, prior.sigma_rad, lateral)
+            cost += float(np.add.reduce(prior_residuals(pose.center[None], n[None], terms)[0] ** 2))
+        out[i] = cost
+    return out
+
+
 def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """``refine.fit_rms`` of several poses (one batch of conics)."""
     C = np.array([p.center for p in poses])

@@ -24,7 +24,7 @@ from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, W
 from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
-from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image
+from surgapp_needle_ar.edges import EdgeImage, WireWidth, edge_pose, region_edge_image, shared_edge_costs
 from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -960,20 +960,27 @@ class NeedleTracker:
     def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction) -> CirclePose:
         """Ours, a cut arc leaning on the track: ``start`` (the held pose placed where the image puts it) refined on
         the centre line and then on the wire's edges, and the held pose itself refined on the edges, both with the
-        held prediction ``pred`` as prior; the fit whose edges lie closer (lower edge RMS) is kept.  A short arc's
+        held prediction ``pred`` as prior; the fit with the lower objective over the same edge points (both fits'
+        kept points, each pose's prior terms added: ``edges.shared_edge_costs``) is kept.  A short arc's
         closed-form centre (which places ``start``) and its centre line (0.1-0.4 px off the wire's axis) are
         ill-conditioned near face-on: from them the edge fit settled in minima 10-30 deg off (needle-sim seed 83's
         suturing, a 60-90 deg arc 10-20 deg from face-on: 15-30 deg off at 0.19-0.48 px), while from the held
-        pose the same objective reached 2.4-5 deg at 0.07-0.24 px."""
-        pose = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
-        pose = self._on_edges(pose, fit, seg, prior=pred, lateral=LATERAL)
-        rms = self._edge_rms
-        held = self._on_edges(dataclasses.replace(pred.pose, radius=self.needle.radius), fit, seg, prior=pred,
-                              lateral=LATERAL)
-        if self._edge_rms is not None and (rms is None or self._edge_rms < rms):
-            return held
-        self._edge_rms = rms
-        return pose
+        pose the same objective reached 2.4-5 deg at 0.07-0.24 px.  Each fit's own RMS does not compare: it is
+        over the points that fit kept after its own outlier rejection, at angles on its own start, without the prior
+        (chosen by it, on seed 37's suturing the worse fit won 35 of 74 times).  The held fit is not held to the
+        refined start's centre line: that start minimises the centre line's RMS, which a border bends off the wire's
+        axis (seed 79's free 218-232: right held fits 1.1-2.0 px against 0.4-1.0 px, the start 4-22 mm off)."""
+        refined = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+        green, rho = self._edge_image(seg), self.wire_width.value
+        efs = [edge_pose(green, fit, p, self.lens, self.needle, prior=pred, lateral=LATERAL, rho=rho,
+                         rounds=EDGE_ROUNDS_CUT) for p in (refined, dataclasses.replace(pred.pose,
+                                                                                        radius=self.needle.radius))]
+        if efs[0] is not None and efs[1] is not None:
+            costs = shared_edge_costs(tuple(efs), rho, self.lens.K, prior=pred, lateral=LATERAL)
+            efs = [efs[int(costs[1] < costs[0])]]
+        ef = next((e for e in efs if e is not None), None)
+        self._edge_rms = None if ef is None else ef.rms_px
+        return refined if ef is None else ef.pose
 
     def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
         """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
