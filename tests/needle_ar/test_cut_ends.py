@@ -8,6 +8,7 @@ of it stated a covariance; a piece whose far end is where the tissue cuts the wi
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -20,6 +21,7 @@ from surgapp.vision.calibration import CameraCalibration
 from surgapp.vision.circle_pose import CirclePose, circle_poses, normal_angle, plane_basis
 from surgapp_needle_ar import cut_arc
 from surgapp_needle_ar import disambiguation as dis
+from surgapp_needle_ar import tracking
 from surgapp_needle_ar.band_pose import offset
 from surgapp_needle_ar.ellipse import Lens, fit_centre_line
 from surgapp_needle_ar.evaluation import CHI2_5_3SIGMA
@@ -220,3 +222,30 @@ def test_the_right_ends_miss_by_their_image_error_at_any_tilt(tilt_deg):
     ~10 % of right fits lay beyond."""
     miss = _tilted_two_piece_fits(tilt_deg, 600, np.random.default_rng(int(tilt_deg) + 18))
     assert np.count_nonzero(miss > END_MISS_PX) <= 6, np.sort(miss)[-8:]
+
+
+def test_ends_whose_edges_contradict_them_are_not_a_pose(world, monkeypatch):
+    """The ends fit holds on one branch, but the wire's edges, fitted with that reading as prior, settle beyond the
+    gate of it (stubbed: the edge fit asked with the ends' prior, a Prediction of no track and no age, lands 6 mm
+    and 23 deg off it, as needle-sim seed 47's suturing piece read ~2x too deep did): the edges contradict the ends, so
+    no frame is posed from its ends (before: the contradicting edge pose was measured "from its ends" once its chain
+    of equally shifted frames confirmed it)."""
+    real = tracking.edge_pose
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(0.4), -math.sin(0.4)], [0.0, math.sin(0.4), math.cos(0.4)]])
+    asked = []
+
+    def contradicting(*args, **kwargs):
+        ef = real(*args, **kwargs)
+        prior = kwargs.get("prior")
+        if ef is None or prior is None or prior.motion is not None or prior.age_s != 0.0:
+            return ef
+        asked.append(True)
+        pose = CirclePose(ef.pose.center + np.array([0.006, 0.0, 0.0]), turn @ ef.pose.normal, ef.pose.radius)
+        return dataclasses.replace(ef, pose=pose)
+
+    monkeypatch.setattr(tracking, "edge_pose", contradicting)
+    for case in CASES:
+        tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
+        notes = [tracker.process(_frame(world, k, *case)[0], stamp=k / 30).note for k in range(4)]
+        assert "cut arc, from its ends" not in notes, notes
+    assert asked  # the ends' edge fit was asked: the case reaches the check
