@@ -8,10 +8,11 @@ direction: both lie on the circle ``needle.arc`` apart (a diameter for a 180 deg
 radius known) and the needle's turn in its plane (where its tail lies) are fitted to the centre line's Sampson
 distances and to the two ends as point terms (the needle model's end on the candidate circle projected into the
 image against the seen end: px, the seen ends' own error at every tilt of the plane; their misses in the plane
-grow as 1 / cos of its tilt from the ray), both ends' orders tried.  Whether the outer ends are the needle's, or where the tissue cuts the wire, is not seen in
-the image (both end against tissue): the fit tests it, by how far it must leave the ends from the model's
-(``end_miss_px``: the largest end residual).  Written by hand: a 6-parameter least squares on the
-tracker's own Levenberg-Marquardt loop (``refine.levenberg_marquardt``), whose batched evaluations scipy does not take.
+grow as 1 / cos of its tilt from the ray), both ends' orders tried.  Whether the outer ends are the needle's, or
+where the tissue cuts the wire, is not seen in the image (both end against tissue): the fit tests it, by how far it
+must leave the ends from the model's (``end_miss_px``: the largest end residual).  Written by hand: a 6-parameter
+least squares on the tracker's own Levenberg-Marquardt loop (``refine.levenberg_marquardt``), whose batched
+evaluations scipy does not take.
 """
 
 from __future__ import annotations
@@ -51,7 +52,8 @@ def ends_fit(start: CirclePose, points: np.ndarray, ends: np.ndarray, K: np.ndar
              sigma_end_px: float) -> EndsFit | None:
     """The circle through the centre line ``points`` (undistorted px) whose needle has its tail and tip at the
     two ``ends`` (undistorted px; either order), from ``start`` (a closed-form candidate); the ends weighted by
-    ``sigma_end_px`` (their image error).  The better of the two orders; None when neither converges in front of the camera."""
+    ``sigma_end_px`` (their image error).  The better of the two orders; None when neither converges in front of
+    the camera."""
     best = None
     for order in ((0.0, arc), (arc, 0.0)):
         out = _fit(start, points, ends, np.array(order), K, radius, sigma_end_px)

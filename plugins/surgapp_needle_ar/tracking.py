@@ -473,7 +473,7 @@ class NeedleTracker:
         state = self._follow(fit, seg)
         if self._cut_fed:  # a provisional track searches the whole frame, as with no track (its other piece, the
             # ends', may lie beyond the window round this one)
-            self.window._window = (0, 0, *self.window.size)
+            self.window.search_whole_frame()
         self._last = pose
         if not (provisional and image is None):  # (a provisional track's held cut arcs keep the ends' chains)
             self._confirm = []

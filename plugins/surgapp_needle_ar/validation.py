@@ -47,6 +47,11 @@ class WindowTracker:
             self._window = centre_window(self.size, self.search_px)
         return self._window
 
+    def search_whole_frame(self) -> None:
+        """The next frame is segmented over the whole image, whatever the window was (the tracker's choice: a
+        provisional track's other piece may lie beyond the window round the one it follows)."""
+        self._window = (0, 0, *self.size)
+
     def not_found(self) -> str:
         """Nothing green in the window: ``init`` before the first find, else ``lost`` (the window grows)."""
         if not self.initialised:
