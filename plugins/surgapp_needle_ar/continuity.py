@@ -198,7 +198,8 @@ class PoseTrack:
         return Prediction(CirclePose(c, n, 0.0), sigmas[0], sigmas[1], dt, not moving, self.index, motion)
 
     def _predicted_circle(self, dt: float, moving: bool) -> tuple[np.ndarray, np.ndarray, tuple]:
-        """``predict``'s centre and normal (read-only) ``dt`` after the last pose, and its (capped) sigma_m, sigma_rad."""
+        """``predict``'s centre and normal (read-only) ``dt`` after the last pose, and its (capped) sigma_m,
+        sigma_rad."""
         v = self._out.velocity if moving else np.zeros(6)
         T = self._out.T
         c = T[:3, 3] + v[:3] * dt
