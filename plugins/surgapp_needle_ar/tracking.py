@@ -190,8 +190,7 @@ class NeedleTracker:
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
-        self.window.reset()
-        self.window._window = None
+        self.window.restart()
         self.history.clear()
         self.hypotheses.reset()
         self._last = None

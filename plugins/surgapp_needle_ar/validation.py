@@ -100,6 +100,12 @@ class WindowTracker:
         self._motion = np.zeros(2)
         self._window = (0, 0, *self.size) if self.lost_window == "full" else None
 
+    def restart(self) -> None:
+        """A new sequence: back to start-up with the start search area in the image centre (the paper's start), not
+        the whole frame ``reset`` gives a lost track with ``lost_window = "full"``."""
+        self.reset()
+        self._window = None
+
     def _accept(self, params: np.ndarray, centre_px: np.ndarray, box: tuple[float, float, float, float]) -> None:
         if self._ref is not None:
             self._motion = params[:2] - self._ref[:2]

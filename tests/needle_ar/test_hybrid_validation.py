@@ -51,6 +51,17 @@ def test_window_validation_rules():
     assert not v.initialised
 
 
+def test_a_lost_track_searches_the_whole_frame_and_a_new_sequence_starts_in_the_centre():
+    v = WindowTracker((800, 600), search_px=200, margin_px=50, max_change=0.3, reinit_after=3, lost_window="full")
+    box = (380, 280, 460, 340)
+    assert v.check(np.array([420, 310, 80, 50]), np.array([420, 310]), box) == INIT
+    v.reset()  # re-initialisation after discards: the needle may be anywhere
+    assert not v.initialised and v.window() == (0, 0, 800, 600)
+    assert v.check(np.array([420, 310, 80, 50]), np.array([420, 310]), box) == INIT
+    v.restart()  # a new sequence: the paper's start search area again
+    assert not v.initialised and v.window() == (300, 200, 500, 400)
+
+
 def test_hand_eye_from_a_frames_file_and_from_the_sim_mount(tmp_path):
     from surgapp.errors import ConfigError
     from surgapp_needle_ar.hybrid import hand_eye
