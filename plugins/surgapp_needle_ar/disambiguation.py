@@ -117,10 +117,23 @@ def image_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeome
     not as long), the wire's widths not following its projected diameter along the arc (through the lens model
     ``project`` when given), and the ``extra`` points seen ((undistorted px, fraction of the arc from the tail):
     the gripper's grasp, a ring) away from where the candidate puts them."""
-    X, widths = _seen_geometry(fit, pose, K, needle, project)
-    cost = _span_cost(X, pose, needle, whole, seen_angles(fit, pose, K)) + \
-        WIDTH_WEIGHT * _width_cost(fit.widths, widths)
-    return cost + sum(extra_point_cost(fit, pose, K, needle, px, f) for px, f in extra)
+    return float(image_costs(fit, (pose,), K, needle, project, extra=extra, whole=whole)[0])
+
+
+def image_costs(fit: ArcFit, poses: tuple[CirclePose, ...], K: np.ndarray, needle: NeedleGeometry, project=None, *,
+                extra: tuple[tuple[np.ndarray, float], ...] = (), whole: bool = True) -> np.ndarray:
+    """``image_cost`` of each of ``poses`` (a frame's two candidates), the same values: their predicted widths in
+    one batch (one lens projection of all their diameters' ends: the per-call costs, not the points', were most of
+    it) and each extra point's rays once for all of them."""
+    geometry = _seen_geometries(fit, poses, K, needle, project)
+    out = np.empty(len(poses))
+    for i, (pose, (X, widths)) in enumerate(zip(poses, geometry)):
+        out[i] = _span_cost(X, pose, needle, whole, seen_angles(fit, pose, K)) + \
+            WIDTH_WEIGHT * _width_cost(fit.widths, widths)
+    if extra:
+        # (summed as ``cost + sum(...)`` was: the extra points' costs first, from 0)
+        out += sum((extra_point_costs(fit, poses, K, needle, px, f) for px, f in extra), np.zeros(len(poses)))
+    return out
 
 
 def width_scale(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleGeometry, project=None) -> float:
@@ -170,13 +183,22 @@ def _seen_geometry(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: NeedleG
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The centre line back-projected on a candidate and the wire widths it predicts there (``backproject``,
     ``predicted_widths``), remembered (``_seen``): a frame's chosen candidate is asked again by ``width_scale``."""
-    entry = _seen(fit, pose, K)
+    return _seen_geometries(fit, (pose,), K, needle, project)[0]
+
+
+def _seen_geometries(fit: ArcFit, poses: tuple[CirclePose, ...], K: np.ndarray, needle: NeedleGeometry, project
+                     ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``_seen_geometry`` of each of ``poses``, the widths not yet remembered computed in one batch."""
+    entries = [_seen(fit, p, K) for p in poses]
     wkey = (float(needle.wire), project)
-    w = entry.get(wkey)
-    if w is None:
-        w = entry[wkey] = predicted_widths(entry["X"], pose, needle, np.asarray(K, dtype=float), project)
-        w.flags.writeable = False
-    return entry["X"], w
+    todo = [i for i, e in enumerate(entries) if e.get(wkey) is None]
+    if todo:
+        widths = _predicted_widths(np.stack([entries[i]["X"] for i in todo]), [poses[i] for i in todo], needle,
+                                   np.asarray(K, dtype=float), project)
+        for i, w in zip(todo, widths):
+            w.flags.writeable = False
+            entries[i][wkey] = w
+    return [(e["X"], e[wkey]) for e in entries]
 
 
 def seen_points(fit: ArcFit, pose: CirclePose, K: np.ndarray) -> np.ndarray:
@@ -189,22 +211,33 @@ def predicted_widths(X: np.ndarray, pose: CirclePose, needle: NeedleGeometry, K:
                      ) -> np.ndarray:
     """The wire's apparent width (px) at points X of the candidate's circle: the image of its diameter across
     the line of sight and the wire's tangent."""
-    d = X - pose.center
-    tangent = cross3(pose.normal, d)
+    return _predicted_widths(np.asarray(X, dtype=float)[None], [pose], needle, np.asarray(K, dtype=float), project)[0]
+
+
+def _predicted_widths(X: np.ndarray, poses: list[CirclePose], needle: NeedleGeometry, K: np.ndarray, project=None
+                      ) -> np.ndarray:
+    """``predicted_widths`` of B poses at their points X (B, n, 3): (B, n), each row the same values as its pose's
+    alone (the same element-wise operations; the pinhole products, a BLAS call, one pose at a time)."""
+    C = np.array([p.center for p in poses], dtype=float)[:, None, :]
+    N = np.array([p.normal for p in poses], dtype=float)[:, None, :]
+    tangent = cross3(N, X - C)
     across = cross3(tangent, X)
-    across /= np.sqrt(np.add.reduce(across * across, axis=1, keepdims=True))  # (np.linalg.norm's arithmetic)
+    across /= np.sqrt(np.add.reduce(across * across, axis=2, keepdims=True))  # (np.linalg.norm's arithmetic)
     half = 0.5 * needle.wire * across
-    n = len(X)
-    ab = np.empty((2 * n, 3))
-    np.add(X, half, out=ab[:n])
-    np.subtract(X, half, out=ab[n:])
+    b, n = X.shape[:2]
+    ab = np.empty((b, 2, n, 3))  # each pose's diameters' + ends, then its - ends
+    np.add(X, half, out=ab[:, 0])
+    np.subtract(X, half, out=ab[:, 1])
     if project is None:
-        p = ab @ K.T
-        p = p[:, :2] / p[:, 2:]
+        p = np.empty((b, 2 * n, 2))
+        for k, rows in enumerate(ab.reshape(b, 2 * n, 3)):
+            h = rows @ K.T
+            p[k] = h[:, :2] / h[:, 2:]
     else:
-        p = project(ab)
-    g = p[:n] - p[n:]
-    return np.sqrt(np.add.reduce(g * g, axis=1))
+        p = project(ab.reshape(-1, 3))
+    p = p.reshape(b, 2, n, 2)
+    g = p[:, 0] - p[:, 1]
+    return np.sqrt(np.add.reduce(g * g, axis=2))
 
 
 def backproject(points_px: np.ndarray, pose: CirclePose, K: np.ndarray) -> np.ndarray:
@@ -353,12 +386,22 @@ def extra_point_cost(fit: ArcFit, pose: CirclePose, K: np.ndarray, needle: Needl
     the gripper's grasp at 1/3, a coloured ring) seen at ``point_px`` (undistorted): the angles from it to
     the seen arc's two ends must be ``fraction`` and ``1 - fraction`` of the needle's arc (either end may be
     the tail).  Meaningful when both ends are the needle's (a whole arc)."""
-    X = backproject(np.vstack([fit.ends, point_px[None]]), pose, K)
-    u, v = plane_basis(pose.normal)
-    d = X - pose.center
-    a0, a1, a2 = np.arctan2(d @ v, d @ u).tolist()
-    # on Python floats (the same IEEE operations as numpy's on these three angles)
-    t0, t1 = (abs((a - a2 + math.pi) % (2 * math.pi) - math.pi) for a in (a0, a1))
+    return float(extra_point_costs(fit, (pose,), K, needle, point_px, fraction, sigma_deg)[0])
+
+
+def extra_point_costs(fit: ArcFit, poses: tuple[CirclePose, ...], K: np.ndarray, needle: NeedleGeometry,
+                      point_px: np.ndarray, fraction: float, sigma_deg: float = 8.0) -> np.ndarray:
+    """``extra_point_cost`` of each of ``poses``, the same values: the three points' rays found once."""
+    rays = _rays(np.vstack([fit.ends, point_px[None]]), K)
     w0, w1 = fraction * needle.arc, (1.0 - fraction) * needle.arc
-    miss = min((t0 - w0) * (t0 - w0) + (t1 - w1) * (t1 - w1), (t0 - w1) * (t0 - w1) + (t1 - w0) * (t1 - w0))
-    return float(miss / math.radians(sigma_deg) ** 2)
+    out = np.empty(len(poses))
+    for i, pose in enumerate(poses):
+        X = rays * ((pose.normal @ pose.center) / (rays @ pose.normal))[:, None]  # (``backproject``)
+        u, v = plane_basis(pose.normal)
+        d = X - pose.center
+        a0, a1, a2 = np.arctan2(d @ v, d @ u).tolist()
+        # on Python floats (the same IEEE operations as numpy's on these three angles)
+        t0, t1 = (abs((a - a2 + math.pi) % (2 * math.pi) - math.pi) for a in (a0, a1))
+        miss = min((t0 - w0) * (t0 - w0) + (t1 - w1) * (t1 - w1), (t0 - w1) * (t0 - w1) + (t1 - w0) * (t1 - w0))
+        out[i] = miss / math.radians(sigma_deg) ** 2
+    return out

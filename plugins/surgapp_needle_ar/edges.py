@@ -37,6 +37,7 @@ from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prio
 _dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@`` (checked on this module's shapes), without
 # the matmul ufunc's ~0.4-2 us of dispatch a call
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
+_MIN_STEP_L = _MIN_STEP.tolist()  # (compared on Python floats: numpy's abs / less / all cost ~3 calls an accepted step)
 _FD_STEP_WIDTH = np.append(FD_STEP, 1e-5)  # ... the finite-difference steps with the log of the tube radius's scale
 _GREENNESS = np.array([[-0.5, 1.0, -0.5]], np.float32)  # G - (R + B) / 2 of a BGR pixel
 SAMPLE_PX = 0.5  # profile sample spacing along the normal (px)
@@ -436,7 +437,7 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
                 R = residuals(x + dx + D)
                 c_new = float(_dot(R[0] * w, R[0]) if weighted else _dot(R[0], R[0]))
                 if c_new < cost:  # (nan compares False)
-                    small = cost - c_new < 1e-4 * cost or bool((np.abs(dx[:5]) < _MIN_STEP).all())
+                    small = cost - c_new < 1e-4 * cost or all(abs(d) < m for d, m in zip(dx[:5].tolist(), _MIN_STEP_L))
                     x, r, cost, lam, improved = x + dx, R[0], c_new, max(lam / 10, 1e-7), True
                     J = (R[1:] - r) * inv_steps
                     break
@@ -521,12 +522,45 @@ def shared_edge_costs(fits: tuple[EdgeFit, ...], rho: float, K: np.ndarray, prio
 
 
 def _centre_line_rms(poses: tuple[CirclePose, ...], points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """``refine.fit_rms`` of several poses (one batch of conics)."""
-    C = np.array([p.center for p in poses])
-    N = np.array([p.normal for p in poses])
-    N /= np.sqrt(np.add.reduce(N * N, axis=1, keepdims=True))
-    d = conic_distances(circle_conics(C, N, poses[0].radius, K), points)
+    """``refine.fit_rms`` of several poses (one batch of conics, each ``_scaled_conic``: the same distances to
+    rounding; ``edge_pose`` only compares them with a threshold)."""
+    Kl = np.asarray(K, dtype=float).tolist()
+    d = conic_distances(np.array([_scaled_conic(p, Kl) for p in poses]).reshape(-1, 3, 3), points)
     return np.sqrt(np.add.reduce(d * d, axis=1) / d.shape[1])  # (np.mean's sum and division)
+
+
+def _scaled_conic(pose: CirclePose, K: list) -> list[float]:
+    """A positive multiple of a circle's image conic (``circle_conic``'s H^-T diag(1, 1, -1) H^-1, H = K [r u, r v, C]),
+    row by row, on Python scalars: H's adjugate in place of its inverse (its rows are the cross products of H's
+    columns, det(H) H^-1), scaled to a largest entry of 1.  A positive factor moves no Sampson distance
+    (``conic_distances`` divides the conic's value by its gradient's length); ~2x cheaper for the two poses
+    ``edge_pose`` checks than ``circle_conics``' batch with its LAPACK inverse."""
+    n0, n1, n2 = np.asarray(pose.normal, dtype=float).tolist()
+    k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    n0, n1, n2 = n0 / k, n1 / k, n2 / k
+    e0, e1 = (1.0, 0.0) if abs(n0) < 0.9 else (0.0, 1.0)  # (``circle_conic``'s in-plane reference)
+    t = e0 * n0 + e1 * n1
+    u0, u1, u2 = e0 - t * n0, e1 - t * n1, -t * n2
+    m = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / m, u1 / m, u2 / m
+    v0, v1, v2 = n1 * u2 - n2 * u1, n2 * u0 - n0 * u2, n0 * u1 - n1 * u0
+    r = pose.radius
+    h0, h1, h2 = ([row[0] * x + row[1] * y + row[2] * z for row in K]  # H's columns: K r u, K r v, K C
+                  for x, y, z in ((r * u0, r * u1, r * u2), (r * v0, r * v1, r * v2),
+                                  tuple(np.asarray(pose.center, dtype=float).tolist())))
+    rows = [_cross(h1, h2), _cross(h2, h0), _cross(h0, h1)]  # the adjugate's rows
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = rows
+    out = [a0 * a0 + b0 * b0 - c0 * c0, a0 * a1 + b0 * b1 - c0 * c1, a0 * a2 + b0 * b2 - c0 * c2,
+           0.0, a1 * a1 + b1 * b1 - c1 * c1, a1 * a2 + b1 * b2 - c1 * c2,
+           0.0, 0.0, a2 * a2 + b2 * b2 - c2 * c2]
+    out[3], out[6], out[7] = out[1], out[2], out[5]
+    scale = max(abs(v) for v in out) or 1.0
+    return [v / scale for v in out]
+
+
+def _cross(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """a x b of two 3-vectors as Python floats."""
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def _where_seen(fit, pose: CirclePose, lens, drop: int) -> np.ndarray | None:

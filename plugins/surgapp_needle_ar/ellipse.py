@@ -27,6 +27,7 @@ class Lens:
         self.calibration = calibration
         self.K = np.asarray(calibration.K, dtype=float)
         self._K2_inv = np.linalg.inv(self.K[:2, :2])
+        self._radial = _radial_model(calibration, self.K)
 
     def undistort(self, px: np.ndarray) -> np.ndarray:
         """Undistorted pixels (N, 2) of distorted pixels: the fixed-point inversion (``cv2.undistortPoints``),
@@ -42,7 +43,12 @@ class Lens:
         return cv2.undistortPoints(pts, self.K, self.calibration.dist, P=self.K, criteria=criteria).reshape(-1, 2)
 
     def project(self, points_camera: np.ndarray) -> np.ndarray:
-        """Distorted pixels (N, 2) of camera-frame points (N, 3)."""
+        """Distorted pixels (N, 2) of camera-frame points (N, 3): ``cv2.projectPoints``' pixels, from
+        ``PROJECT_NUMPY_FROM`` points on by its own formula in numpy (``_project_radial``)."""
+        if self._radial is not None and len(points_camera) >= PROJECT_NUMPY_FROM:
+            out = _project_radial(np.asarray(points_camera, dtype=np.float64).reshape(-1, 3), self._radial)
+            if out is not None:
+                return out
         return self.calibration.project(points_camera)
 
     def distort_px(self, undistorted_px: np.ndarray) -> np.ndarray:
@@ -51,6 +57,50 @@ class Lens:
         rays = np.ones((len(pts), 3))
         rays[:, :2] = (pts - self.K[:2, 2]) @ self._K2_inv.T
         return self.project(rays)
+
+
+#: ``Lens.project`` by ``_project_radial`` from this many points on: ``cv2.projectPoints`` costs ~0.3-0.4 us a point
+#: (its per-point overhead, distortion or not) and the numpy form ~35 us whatever the count; measured even at ~110
+PROJECT_NUMPY_FROM = 160
+
+
+def _radial_model(calibration, K: np.ndarray) -> tuple[float, ...] | None:
+    """(k1, k2, p1, p2, k3, fx, fy, cx, cy) of a pinhole calibration whose distortion is OpenCV's radial and
+    tangential model alone (at most 5 coefficients, or the rational, thin-prism and tilt ones all zero), else
+    None (``cv2.projectPoints`` then)."""
+    if calibration.fisheye:
+        return None
+    d = np.asarray(calibration.dist, dtype=float).ravel()
+    if len(d) < 4 or not np.isfinite(d).all() or (len(d) > 5 and d[5:].any()):
+        return None
+    k1, k2, p1, p2 = d[:4].tolist()
+    k3 = float(d[4]) if len(d) > 4 else 0.0
+    return k1, k2, p1, p2, k3, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+
+def _project_radial(P: np.ndarray, model: tuple[float, ...]) -> np.ndarray | None:
+    """``cv2.projectPoints(P, 0, 0, K, dist)`` of camera-frame points (N, 3) for the ``_radial_model``: its
+    arithmetic written out in its order (x = X (1 / Z), r2 = x x + y y, cdist = 1 + k1 r2 + k2 r4 + k3 r6, xd = x cdist
+    + p1 (2 x) y + p2 (r2 + (2 x) x), u = xd fx + cx; its rational factor and tilt are then exactly 1 and the
+    identity), so the same pixels to the bit; None for a point at Z = 0 (OpenCV's own convention there)."""
+    k1, k2, p1, p2, k3, fx, fy, cx, cy = model
+    z = P[:, 2]
+    if not z.all():
+        return None
+    xy = P[:, :2].T * (1.0 / z)  # rows x, y
+    r2 = xy[0] * xy[0] + xy[1] * xy[1]
+    r4 = r2 * r2
+    cdist = 1.0 + k1 * r2 + k2 * r4 + k3 * (r4 * r2)
+    t = 2.0 * xy  # rows 2 x, 2 y
+    a1 = t[0] * xy[1]
+    a23 = r2 + t * xy  # rows r2 + (2 x) x, r2 + (2 y) y
+    d = xy * cdist
+    out = np.empty((len(P), 2))
+    np.multiply(d[0] + p1 * a1 + p2 * a23[0], fx, out=out[:, 0])
+    np.multiply(d[1] + p1 * a23[1] + p2 * a1, fy, out=out[:, 1])
+    out[:, 0] += cx
+    out[:, 1] += cy
+    return out
 
 
 @dataclass(frozen=True)

@@ -327,8 +327,7 @@ class NeedleTracker:
                 if thin is not None:
                     poses, thin_rms, moved, decided = thin
                 extra = self._extra_points(fit, seg)
-                image = np.array([dis.image_cost(fit, p, self.lens.K, self.needle, self.lens.project, extra=extra)
-                                  for p in poses])
+                image = dis.image_costs(fit, poses, self.lens.K, self.needle, self.lens.project, extra=extra)
                 if thin is not None and decided is not None:  # the edges' verdict, as a border arc's
                     image[1 - decided] += BORDER_COST
             assignment = hyp.assign(poses, stamp, cap=GATE)  # beyond the gate a candidate is no track's reading

@@ -369,3 +369,111 @@ def test_cross_products_by_take_are_the_fancy_index_forms():
     view = rng.normal(size=(30, 6))[:, ::2]  # a strided (30, 3) view
     assert cross3(view, view[::-1]).tobytes() == (view[..., nxt] * view[::-1][..., prv] -
                                                   view[..., prv] * view[::-1][..., nxt]).tobytes()
+
+
+def _random_circle(rng: np.random.Generator, lateral: float, depth: tuple[float, float]) -> CirclePose:
+    """A needle-sized circle facing the camera, its centre within ``lateral`` (m) of the axis at ``depth`` (m)."""
+    n = rng.normal(size=3)
+    n = -n / np.linalg.norm(n) if n[2] > 0 else n / np.linalg.norm(n)
+    return CirclePose(np.array([rng.uniform(-lateral, lateral), rng.uniform(-lateral, lateral), rng.uniform(*depth)]),
+                      n, 0.0085)
+
+
+def _widths_plain(X: np.ndarray, pose: CirclePose, wire: float, project) -> np.ndarray:
+    """``disambiguation.predicted_widths`` as it was: one pose, both ends' projections in one call."""
+    from surgapp.vision.circle_pose import cross3
+    across = cross3(cross3(pose.normal, X - pose.center), X)
+    across /= np.sqrt(np.add.reduce(across * across, axis=1, keepdims=True))
+    half = 0.5 * wire * across
+    if project is None:
+        p = np.concatenate([X + half, X - half]) @ K.T
+        p = p[:, :2] / p[:, 2:]
+    else:
+        p = project(np.concatenate([X + half, X - half]))
+    g = p[:len(X)] - p[len(X):]
+    return np.sqrt(np.add.reduce(g * g, axis=1))
+
+
+def _extra_plain(fit: ArcFit, pose: CirclePose, arc: float, px: np.ndarray, fraction: float) -> float:
+    """``disambiguation.extra_point_cost`` as it was (its points back-projected on the one pose)."""
+    X = dis.backproject(np.vstack([fit.ends, px[None]]), pose, K)
+    u, v = plane_basis(pose.normal)
+    a0, a1, a2 = np.arctan2((X - pose.center) @ v, (X - pose.center) @ u).tolist()
+    t0, t1 = (abs((a - a2 + math.pi) % (2 * math.pi) - math.pi) for a in (a0, a1))
+    w0, w1 = fraction * arc, (1.0 - fraction) * arc
+    return float(min((t0 - w0) * (t0 - w0) + (t1 - w1) * (t1 - w1), (t0 - w1) * (t0 - w1) + (t1 - w0) * (t1 - w0)) /
+                 math.radians(8.0) ** 2)
+
+
+def test_the_candidates_image_costs_in_one_batch_are_each_ones_alone():
+    """``disambiguation.image_costs`` (both candidates' predicted widths in one lens projection, the extra points'
+    rays once) against each candidate's cost from the forms it replaced, to the bit, through the sim's lens and the
+    pinhole; and the widths it remembers are the ones ``width_scale`` then reads."""
+    from surgapp.vision.calibration import CameraCalibration
+    from surgapp_needle_ar.ellipse import Lens
+    from tests.needle_ar.synthetic import DIST
+    lens = Lens(CameraCalibration(K=K, dist=DIST, size=(800, 600)))
+    needle = dis.NeedleGeometry(0.0085, 0.001, math.pi, grasp=1 / 3)
+    rng = np.random.default_rng(29)
+    for k in range(60):
+        poses = [_random_circle(rng, 0.01, (0.03, 0.1)) for _ in range(2)]
+        X = poses[0].points(rng.uniform(-math.pi, math.pi) + np.sort(rng.uniform(0, 3.0, int(rng.integers(8, 90)))))
+        px = X @ K.T
+        px = px[:, :2] / px[:, 2:]
+        fit = ArcFit(Ellipse(400, 300, 80, 60, 0), px, rng.uniform(4, 9, len(px)), px[[0, -1]], 3.0)
+        extra = ((px[len(px) // 3] + rng.normal(size=2), 1 / 3),) * (k % 3) if k % 3 else ()
+        project = lens.project if k % 2 else None
+        dis._SEEN.memo = {}
+        got = dis.image_costs(fit, tuple(poses), K, needle, project, extra=extra)
+        for i, pose in enumerate(poses):
+            X = dis.backproject(px, pose, K)
+            widths = _widths_plain(X, pose, needle.wire, project)
+            want = dis._span_cost(X, pose, needle, True, dis.seen_angles(fit, pose, K)) + \
+                dis.WIDTH_WEIGHT * dis._width_cost(fit.widths, widths)
+            want += sum(_extra_plain(fit, pose, needle.arc, p, f) for p, f in extra)
+            assert got[i] == want
+            assert dis.image_cost(fit, pose, K, needle, project, extra=extra) == want
+            assert dis.width_scale(fit, pose, K, needle, project) == float(np.median(fit.widths) / np.median(widths))
+
+
+def test_the_lens_projection_in_numpy_is_opencvs():
+    """``ellipse._project_radial`` (``Lens.project`` from ``PROJECT_NUMPY_FROM`` points on) against
+    ``cv2.projectPoints``, to the bit: the sim's lens, a tangential one, the 8-coefficient form with its rational
+    terms zero; a lens with them nonzero, or a point at Z = 0, stays with OpenCV."""
+    from surgapp.vision.calibration import CameraCalibration
+    from surgapp_needle_ar.ellipse import PROJECT_NUMPY_FROM, Lens, _project_radial
+    rng = np.random.default_rng(31)
+    for dist in ([-0.28, 0.08, 0.0, 0.0, 0.0], [-0.2795, 0.0788, -6.4e-5, -3.3e-5, 7.0e-4],
+                 [0.1, -0.3, 1e-3, -2e-3, 0.05, 0.0, 0.0, 0.0], [-0.28, 0.08, 1e-4, 2e-4]):
+        lens = Lens(CameraCalibration(K=K, dist=np.array(dist), size=(800, 600)))
+        assert lens._radial is not None
+        for n in (1, 7, PROJECT_NUMPY_FROM, 500):
+            P = np.column_stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.2, n)])
+            want = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(dist))[0].reshape(-1, 2)
+            assert _project_radial(P, lens._radial).tobytes() == want.tobytes()
+            assert lens.project(P).tobytes() == want.tobytes()
+        P[0, 2] = 0.0
+        assert _project_radial(P, lens._radial) is None
+        assert np.array_equal(lens.project(P), lens.calibration.project(P), equal_nan=True)
+    rational = Lens(CameraCalibration(K=K, dist=np.array([-0.28, 0.08, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0]),
+                                      size=(800, 600)))
+    assert rational._radial is None
+
+
+def test_the_centre_line_rms_by_scaled_conics_is_fit_rms():
+    """``edges._centre_line_rms`` (each pose's conic from its homography's adjugate, a positive multiple of
+    ``circle_conic``) against ``refine.fit_rms`` of each pose, random circles and points."""
+    from surgapp_needle_ar.edges import _centre_line_rms
+    from surgapp_needle_ar.refine import fit_rms
+    rng = np.random.default_rng(37)
+    for _ in range(300):
+        poses = []
+        for _ in range(2):
+            p = _random_circle(rng, 0.02, (0.02, 0.15))
+            if rng.uniform() < 0.2:  # a normal nearly along x: ``circle_conic``'s other in-plane reference
+                p = CirclePose(p.center, np.array([rng.choice([-1.0, 1.0]) * 0.95, 0.0, -math.sqrt(1 - 0.95 ** 2)]),
+                               p.radius)
+            poses.append(CirclePose(p.center, p.normal * rng.uniform(0.5, 2.0), p.radius))  # (not unit: normalised)
+        pts = rng.uniform(50, 750, (int(rng.integers(5, 90)), 2))
+        want = np.array([fit_rms(p, pts, K) for p in poses])
+        np.testing.assert_allclose(_centre_line_rms(tuple(poses), pts, K), want, rtol=1e-12, atol=0)
