@@ -68,3 +68,25 @@ def test_a_border_arc_moved_by_its_edge_fit_out_of_the_working_range_is_refused(
     r = tracker.process(draw(T), stamp=0.0)
     assert r.pose is None, (r.note, r.source)
     assert r.note == "outside the working range"
+
+
+def test_a_border_arc_with_no_track_is_reported_as_its_edges_fit_it(monkeypatch):
+    """The pose reported is the border check's edge fit, not the closed form it checked (review18 M3: the adoption was
+    untested).  Stubbed: both closed-form circles moved 1 mm farther along their rays (the image's ellipse ~2 % larger
+    than the wire's: still on the centre line within ``MAX_FIT_RMS_PX``), and the earlier edge fits fail, so the arc
+    reaches the border check undecided; that check's fit (width fixed, no centre-line rise test) finds the wire's edges
+    and moves the circle back: measured within 0.5 mm / 1 deg of the truth, the closed form it replaced >= 0.8 mm off."""
+    real_poses, real_edges = tracking.circle_poses, tracking.edge_pose
+
+    def farther(*args, **kwargs):
+        return tuple(dataclasses.replace(p, center=p.center * (1.0 + 0.001 / np.linalg.norm(p.center)))
+                     for p in real_poses(*args, **kwargs))
+
+    monkeypatch.setattr(tracking, "circle_poses", farther)
+    monkeypatch.setattr(tracking, "edge_pose",
+                        lambda *a, **k: real_edges(*a, **k) if k.get("max_rise_px") == math.inf else None)
+    r = _first_frame()
+    assert r.pose is not None and r.source == "measured" and r.note.startswith("cut by the border"), r.note
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 5e-4, r.pose.center - T[:3, 3]
+    assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 1.0
+    assert min(np.linalg.norm(p.center - T[:3, 3]) for p in farther(r.fit.ellipse, LENS.K, NEEDLE.radius)) > 8e-4
