@@ -287,12 +287,18 @@ class _CircleFrame:
     an analytic Jacobian, which would be ~3x the operations)."""
 
     def __init__(self, pose: CirclePose, ref: np.ndarray, K: np.ndarray) -> None:
-        n0 = np.asarray(pose.normal, dtype=float)
-        n0 = n0 / math.sqrt(_dot(n0, n0))
-        u0 = ref - _dot(ref, n0) * n0
-        u0 /= math.sqrt(_dot(u0, u0))
-        self.W = np.empty((3, 3))  # camera <- circle frame (columns u, v, n)
-        self.W[:, 0], self.W[:, 1], self.W[:, 2] = u0, cross3(n0, u0), n0
+        # on Python scalars: numpy's operations on these 3-vectors (their dot products sum in order), without ~12 calls
+        n0, n1, n2 = np.asarray(pose.normal, dtype=float).tolist()
+        k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        n0, n1, n2 = n0 / k, n1 / k, n2 / k
+        r0, r1, r2 = np.asarray(ref, dtype=float).tolist()
+        d = r0 * n0 + r1 * n1 + r2 * n2
+        u0, u1, u2 = r0 - d * n0, r1 - d * n1, r2 - d * n2
+        k = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        u0, u1, u2 = u0 / k, u1 / k, u2 / k
+        self.W = np.array([[u0, n1 * u2 - n2 * u1, n0],  # camera <- circle frame (columns u, v = n x u, n)
+                           [u1, n2 * u0 - n0 * u2, n1],
+                           [u2, n0 * u1 - n1 * u0, n2]])
         self.KW = _dot(K, self.W)
         self.radius = pose.radius
         self._angles, self._sign, self._full, self._trig, self._cuvn = None, None, None, None, None

@@ -477,3 +477,21 @@ def test_the_centre_line_rms_by_scaled_conics_is_fit_rms():
         pts = rng.uniform(50, 750, (int(rng.integers(5, 90)), 2))
         want = np.array([fit_rms(p, pts, K) for p in poses])
         np.testing.assert_allclose(_centre_line_rms(tuple(poses), pts, K), want, rtol=1e-12, atol=0)
+
+
+def test_a_circles_frame_on_scalars_is_the_numpy_forms():
+    """``edges._CircleFrame``'s basis W (u along ``ref`` in the circle's plane, v = n x u, n) on Python scalars
+    against the numpy form it replaced, to the bit: random normals of any length, references in the plane or not."""
+    from surgapp.vision.circle_pose import cross3
+    rng = np.random.default_rng(41)
+    for _ in range(2000):
+        n = rng.normal(size=3) * 10.0 ** rng.uniform(-1, 1)
+        ref = plane_basis(n)[0] if rng.uniform() < 0.5 else rng.normal(size=3)
+        n0 = n / math.sqrt(np.dot(n, n))
+        u0 = ref - np.dot(ref, n0) * n0
+        u0 /= math.sqrt(np.dot(u0, u0))
+        want = np.empty((3, 3))
+        want[:, 0], want[:, 1], want[:, 2] = u0, cross3(n0, u0), n0
+        frame = _CircleFrame(CirclePose(rng.normal(size=3), n, 0.0085), ref, K)
+        assert frame.W.tobytes() == want.tobytes()
+        assert frame.KW.tobytes() == np.dot(K, want).tobytes()
