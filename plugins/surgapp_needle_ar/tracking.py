@@ -456,6 +456,11 @@ class NeedleTracker:
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
+            if update and poses is not None and pred is not None and not stale and not restart and in_range:
+                # a fresh track's refusal: the arc's own circles on the wire's edges may still be the needle
+                refit = self._refit_refused(fit, seg, poses, pred, stamp)
+                if refit is not None:
+                    return self._refit_result(refit, poses, fit, seg, win, t0, steps, stamp, note)
             if image is not None and update and fit.ellipse.b < REFUSED_BAND_RATIO * fit.ellipse.a:
                 # a whole arc refused whose ellipse is thin: if its image is an edge-on band, the band's pose
                 return self._band_result(seg, poses, fit, win, t0, t2, steps, update, stamp, "", pred,
@@ -631,6 +636,56 @@ class NeedleTracker:
         self._last = pose
         return self._result(state, pose, poses, choice, fit, seg, win, t0, steps, note,
                             covariance=stated.covariance, source="band")
+
+    def _refit_refused(self, fit: ArcFit, seg: Segmentation, poses: tuple[CirclePose, CirclePose],
+                       pred: Prediction, stamp: float) -> tuple[CirclePose, float] | None:
+        """Ours, an arc about to be refused (the gate, off the circle, the wire's width) while the track is fresh (its
+        prediction at most ``STALE_S`` old): both closed-form circles refined on the wire's two edges with the learned
+        width fixed and without the centre-line rise test (``edges.edge_pose``, 3 rounds, as a border arc's closed
+        forms are tried: the width fixes the depth a thin or short ellipse leaves weak, and a border or a fold bends
+        the centre line off the wire's axis).  A fit counts when its edges lie within ``BORDER_RMS_PX``, in the working
+        range, its wire width within ``WIDTH_SCALE``.  The one nearest the prediction within ``GATE`` (the gate of a
+        pose the image measured: the track only picks the branch) is returned with its edge RMS, unless the other
+        circle's fit counts too and is not worse by ``BORDER_RATIO`` (the image shows both branches alike: a track on
+        the wrong branch would pick its own); else None."""
+        green, rho = self._edge_image(seg), self.wire_width.value
+        fits = []
+        for p in poses:
+            ef = edge_pose(green, fit, p, self.lens, self.needle, rho=rho, max_rise_px=math.inf) \
+                if self.depth_range[0] <= p.center[2] <= self.depth_range[1] else None
+            ok = ef is not None and ef.rms_px <= BORDER_RMS_PX and \
+                self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1]
+            if ok:
+                ws = dis.width_scale(fit, ef.pose, self.lens.K, self.needle, self.lens.project)
+                ok = math.isnan(ws) or WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]
+            fits.append(ef if ok else None)
+        costs = [pred.cost(f.pose) if f is not None else math.inf for f in fits]
+        k = int(np.argmin(costs))
+        if not costs[k] < GATE:
+            return None
+        other = fits[1 - k]
+        if other is not None and fits[k].rms_px > BORDER_RATIO * other.rms_px:
+            return None
+        # the branch is the pairing's (``TwoHypotheses.assign``, as a border arc's branch a fresh track picks): the
+        # needle's track must take this circle, the other track the other branch (its fit, else the circle's mirror)
+        pair = (fits[k].pose, other.pose if other is not None else self._mirror(fits[k].pose))
+        a = self.hypotheses.assign(pair, stamp, cap=GATE)
+        if a is not None and a[self.hypotheses.best] != 0:
+            return None
+        return fits[k].pose, float(fits[k].rms_px)
+
+    def _refit_result(self, refit: tuple[CirclePose, float], poses, fit: ArcFit, seg: Segmentation, win, t0: float,
+                      steps: dict, stamp: float, why: str) -> FrameResult:
+        """Ours, a refused arc's refit (``_refit_refused``) reported as leaning on the track (it picked the branch)
+        and fed to nothing: for the tracks and the search window the frame is the refusal it was (``_reject``), so
+        what follows is what followed without the refit."""
+        pose, rms = refit
+        self._edge_rms = rms
+        self._miss(stamp)
+        self._rejects += 1
+        self.window.reject()
+        return self._result(TRACKED, pose, poses, dis.Choice(pose, -1, "refit"), fit, seg, win, t0, steps,
+                            f"{why}, refit on its edges", predicted=True)
 
     def _whole_band(self, seg: Segmentation) -> Segmentation:
         """The band as the whole frame shows it: when the search window's edge (not the image border) cuts the

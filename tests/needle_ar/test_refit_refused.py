@@ -1,0 +1,71 @@
+"""A whole arc refused while the track is fresh: its closed-form circles refined on the wire's edges with the learned
+width fixed (``NeedleTracker._refit_refused``).  Needle-sim's thin and folded arcs give ellipses whose closed forms sit
+4-18 mm too deep (seed 19's free 239 / 241: 7 mm, gate costs 45-48 against a prediction one frame old and 0.1 mm
+off); the width fixes the depth the ellipse left weak.  The images are drawn by OpenCV's projection
+(tests/needle_ar/synthetic.py), the closed forms' depth bias stubbed on the one frame (7 mm along their lines of sight:
+beyond the gate, and off the seen centre line, so refused as 'off the circle'); the truth is the drawn pose."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from surgapp.vision.circle_pose import circle_poses, normal_angle
+from surgapp_needle_ar import tracking
+from surgapp_needle_ar.segmentation import Thresholds
+from surgapp_needle_ar.tracking import NeedleTracker
+from tests.needle_ar.synthetic import SIZE, draw, needle_pose
+from tests.needle_ar.test_border_confirm import FPS, LENS, NEEDLE
+
+TRACKED = 6  # whole arcs posed before the biased one
+
+
+def _truth(k: int, jump: float = 0.0) -> np.ndarray:
+    """Frame ``k``: a needle 55 mm away moving 0.6 mm and 0.5 deg a frame (``jump``: that much farther away, m)."""
+    return needle_pose(np.array([-0.004 + 0.0006 * k, 0.003, 0.055 + jump]), 35.0 + 0.5 * k, 30.0)
+
+
+def _deeper(dz: float):
+    """``circle_poses`` whose circles lie ``dz`` deeper along their lines of sight (as the folded ellipses')."""
+    def poses(*args, **kwargs):
+        return tuple(dataclasses.replace(p, center=p.center * (1.0 + dz / p.center[2])) for p in circle_poses(*args,
+                                                                                                              **kwargs))
+    return poses
+
+
+def _run(monkeypatch, dz: float, jump: float = 0.0):
+    """The tracker over ``TRACKED`` frames, then the frame with the closed forms ``dz`` too deep; its result, its
+    truth and the needle's prediction before it."""
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    for k in range(TRACKED):
+        r = tracker.process(draw(_truth(k), seed=k), stamp=k / FPS)
+        assert r.pose is not None and r.source == "measured", (k, r.note)
+    pred = tracker.hypotheses.predict(TRACKED / FPS)
+    monkeypatch.setattr(tracking, "circle_poses", _deeper(dz))
+    T = _truth(TRACKED, jump)
+    r = tracker.process(draw(T, seed=TRACKED), stamp=TRACKED / FPS)
+    return tracker, r, T, pred
+
+
+def test_a_refused_whole_arc_is_refit_on_its_edges(monkeypatch):
+    """Closed forms 7 mm too deep (refused before, no pose): the circle fitted on the wire's edges is within 1 mm /
+    2 deg of the drawn truth (0.02 mm), reported as leaning on the track, and the tracks are not fed (the next
+    prediction's last pose is still the frame before)."""
+    tracker, r, T, pred = _run(monkeypatch, 0.007)
+    assert min(pred.cost(c) for c in r.candidates) > tracking.GATE  # the closed forms beyond the gate
+    assert r.pose is not None, r.note
+    assert r.note == "off the circle, refit on its edges" and r.source == "predicted", r.note
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 1e-3
+    assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 2.0
+    after = tracker.hypotheses.predict((TRACKED + 1) / FPS)
+    assert after.age_s == pytest.approx(2.0 / FPS)  # the last pose fed is still the frame before
+
+
+def test_a_refit_beyond_the_gate_is_still_refused(monkeypatch):
+    """The needle jumped 8 mm away from the camera in one frame (the gate's business: 8 of the prediction's sigmas):
+    the edges fit its circle, but that lies beyond the gate of the prediction too, and the arc stays refused."""
+    _, r, T, pred = _run(monkeypatch, 0.007, jump=0.008)
+    assert r.pose is None and r.note == "off the circle", (r.note, r.source)
