@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -169,6 +170,7 @@ class NeedleTracker:
         self._last: CirclePose | None = None  # the last valid pose
         self.hypotheses = TwoHypotheses()  # ours: both readings of the ambiguity, tracked
         self.wire_width = WireWidth(needle.wire / 2)  # ours: the wire's tube radius as its edges show it
+        self.cut_width = _cut_width(needle)  # ... and the one a cut arc leaning on the track is fitted with
         self.fps = fps
         self.ring_hue = ring_hue  # ours: the HSI hue range (deg) of a coloured ring on the needle
         self.image: np.ndarray | None = None  # the frame being processed (the ring is looked for in it)
@@ -203,6 +205,7 @@ class NeedleTracker:
         self._cut_fed = False
         self._held_at = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
+        self.cut_width = _cut_width(self.needle)
 
     def process(self, image: np.ndarray, *, window: tuple[int, int, int, int] | None = None,
                 update: bool = True, stamp: float | None = None) -> FrameResult:
@@ -1008,6 +1011,8 @@ class NeedleTracker:
             return pose
         if whole and learn:
             self.wire_width.add(ef.rho)
+            if fit.span_rad >= self.needle.arc - EDGE_SHORT:  # (``_cut_width``: the cut arcs' from long arcs only)
+                self.cut_width.add(ef.rho)
         return ef.pose
 
     def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction) -> CirclePose:
@@ -1022,9 +1027,10 @@ class NeedleTracker:
         over the points that fit kept after its own outlier rejection, at angles on its own start, without the prior
         (chosen by it, on seed 37's suturing the worse fit won 35 of 74 times).  The held fit is not held to the
         refined start's centre line: that start minimises the centre line's RMS, which a border bends off the wire's
-        axis (seed 79's free 218-232: right held fits 1.1-2.0 px against 0.4-1.0 px, the start 4-22 mm off)."""
+        axis (seed 79's free 218-232: right held fits 1.1-2.0 px against 0.4-1.0 px, the start 4-22 mm off).
+        The wire's width fixed is ``cut_width`` (``_cut_width``): with it fixed the width is what sets the depth."""
         refined = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
-        green, rho = self._edge_image(seg), self.wire_width.value
+        green, rho = self._edge_image(seg), self.cut_width.value
         efs = [edge_pose(green, fit, p, self.lens, self.needle, prior=pred, lateral=LATERAL, rho=rho,
                          rounds=EDGE_ROUNDS_CUT) for p in (refined, dataclasses.replace(pred.pose,
                                                                                         radius=self.needle.radius))]
@@ -1223,6 +1229,22 @@ class NeedleTracker:
         return FrameResult(state, _writable(pose) if valid else None, poses, choice, fit, seg, win,
                            (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed, self._edge_on,
                            covariance if posed else None, source)
+
+
+def _cut_width(needle: dis.NeedleGeometry) -> WireWidth:
+    """Ours: the wire's width a cut arc leaning on the track is fitted with (``NeedleTracker._cut_on_edges``), learned
+    from the whole arcs seen over the needle's arc less ``EDGE_SHORT`` (where the tracker calls a whole arc's closed
+    form strong), all of them since the sequence began.  With the width fixed a cut arc's depth is the width's (1 %
+    of width: 0.58 mm at 58 mm), so the width must not follow a stretch of weaker whole arcs: a whole arc shorter
+    than that (the needle entering the tissue) fits its width and depth together, traded (needle-sim suturing, seeds
+    13 / 37 / 73: such arcs' widths 0.484-0.498 mm, their poses 0.2-0.7 mm too near, the width's error and the depth's
+    correlated 0.8-0.97), and the last 15 whole arcs before a cut stretch are mostly such arcs: the cut arcs after
+    them were 0.7-1.5 mm too near (their depth error correlated 0.89-0.92 with the width's), while the longer whole
+    arcs' widths (0.502-0.506 mm) match the cut arcs' own at the truth (0.503).  All since the start (not the last 15):
+    those longer arcs' widths show no trend with depth (25-60 mm, free motion of seeds 3 / 19 / 37), so more of them
+    only average their scatter down.  The other users of the width (border, thin and edge-on arcs, bands) keep
+    ``wire_width``: given this one too, free motion's border decisions moved (seed 13's wrong normals 2.3 -> 9.8 %)."""
+    return WireWidth(needle.wire / 2, keep=sys.maxsize)
 
 
 def _read_only(pose: CirclePose | None) -> bool:
