@@ -36,13 +36,15 @@ CAP_M, CAP_RAD = 0.003, math.radians(6.0)  # the prediction's growth of uncertai
 # CONFIRM_TURN; needle-sim's, though they gate real video too: README "Ours, beyond the paper"): the script's
 # (``surgapp.sim.needle.FREE_BOUNDS``, from ``_free``'s terms: 56.0 mm/s, 65.4 mm/s^2, the normal 21.5 deg/s, 0.222
 # rad/s^2) plus the endoscope's own motion (sessions/needle-sim.toml: 4 mm at 0.05 Hz along x, 2 deg at 0.04 Hz about
-# its marker; the needle within 0.29 m of the marker: its anchor 0.237 m away plus the script's 56 mm reach)
+# its marker; the needle within 0.294 m of the marker: its anchor 0.2372 m away plus the script's 56.1 mm reach), to
+# first order: the rotating frame's cross terms (Coriolis 2 w_scope x v ~1.0 mm/s^2, w_scope x w_needle ~0.003
+# rad/s^2) are left out, ~1.5 % of each bound
 SCOPE_SWAY_M, SCOPE_SWAY_HZ, SCOPE_TURN_RAD, SCOPE_TURN_HZ = 0.004, 0.05, math.radians(2.0), 0.04
-SCOPE_REACH_M = 0.29
+SCOPE_REACH_M = 0.294  # 0.2933 rounded up (tests/needle_ar/test_scope_bounds.py reads it from the session)
 _SCOPE_W, _SCOPE_V = 2 * math.pi * SCOPE_SWAY_HZ, 2 * math.pi * SCOPE_TURN_HZ
 MOTION_ACCEL_M = FREE_BOUNDS.accel_m + SCOPE_SWAY_M * _SCOPE_W ** 2 + SCOPE_TURN_RAD * _SCOPE_V ** 2 * SCOPE_REACH_M
 MOTION_ACCEL_RAD = FREE_BOUNDS.turn_accel_rad + SCOPE_TURN_RAD * _SCOPE_V ** 2  # the needle's largest acceleration
-# (m/s^2, 0.0664) and the normal's (rad/s^2, 0.224), white over the age (as the filter's q)
+# (m/s^2, 0.0665) and the normal's (rad/s^2, 0.224), white over the age (as the filter's q)
 MOTION_SPEED_M = FREE_BOUNDS.speed_m + SCOPE_SWAY_M * _SCOPE_W + SCOPE_TURN_RAD * _SCOPE_V * SCOPE_REACH_M
 MOTION_SPEED_RAD = FREE_BOUNDS.turn_rad + SCOPE_TURN_RAD * _SCOPE_V  # ... its largest speed (m/s, 0.0598; the
 # normal's rad/s, 0.384): the velocity a track of fewer than 3 poses does not know (the filter starts it at rest
