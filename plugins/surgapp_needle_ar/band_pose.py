@@ -83,6 +83,10 @@ HALF_ELLIPSE = math.sqrt(0.5 / (0.5 - 4 / math.pi ** 2))  # (2.30) a half ellips
 # lowers it), and the half's principal axis turns from the major axis by at most ~b / a rad (both computed for
 # every half of ellipses with b / a 0.05-0.3; tests/needle_ar/test_band_bounds.py checks the first)
 MAX_WIDTH_RATIO = 1.4  # the band's thinnest thickness over the pose's wire width must lie within this factor
+MIN_WIDTH_RATIO = WIDTH_SCALE[0]  # ... above, and at least this share below (not 1 / 1.4): the mask's width over the
+# pose's as low as the tracker's wire-width check allows it (the threshold thins the wire).  Needle-sim, 17 seeds' free
+# motion: the bands refused below 1 / 1.4 measured 0.55-0.71, those at 0.68-0.71 posed 0.9-11 mm / 1-8.5 deg off
+# (seed 79's 37-55); the wrong poses this check is for (fragments fitted far off and thin) lie above, 1.41-2.1
 BORDER_PX = 1  # a wire this close to the image border (px) is cut by it (the tracker's rule too, ``tracking``)
 CUT_PX = BORDER_PX + 1  # ... so mask pixels whose index from an image edge is below this mark the band's end cut
 CUT_DEPTHS = (0.8, 1.0, 1.25)  # a cut band's starts: at these multiples of the depth its thinnest thickness gives
@@ -130,8 +134,8 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     search, ``FOLLOW_ROUNDS``, its circles' spread kept when larger than the short search's) while it still
     scores within ``FOLLOW_MARGIN`` of the last frame's and for ``FOLLOW_MAX`` frames, else the full search.
     None when the band is not thin (``MAX_RATIO``), no circle explains the mask within ``MAX_SCORE``, or the
-    band is not as wide as the pose's wire (``MAX_WIDTH_RATIO``).  ``image_size`` (w, h): the band may be cut by
-    the image border (the module's docstring)."""
+    band is not as wide as the pose's wire (``MAX_WIDTH_RATIO``, ``MIN_WIDTH_RATIO``).  ``image_size`` (w, h):
+    the band may be cut by the image border (the module's docstring)."""
     rays = _rays(lens, pixels)
     _, s, Vt = np.linalg.svd(rays, full_matrices=False)
     if s[2] > MAX_RATIO * s[1]:
@@ -161,7 +165,7 @@ def band_pose(pixels: np.ndarray, box, lens, needle, rho: float, near: "BandPose
     # the band's thickness where it is thinnest against the pose's wire: a needle only partly seen (the gripper
     # or the border hiding most of it) is short, fitted far off and thin (ratios 1.5-2.0 in needle-sim; right
     # poses 0.85-1.26)
-    if not _width_fits(sil, x, thick, MAX_WIDTH_RATIO):
+    if not _width_fits(sil, x, thick, MAX_WIDTH_RATIO, MIN_WIDTH_RATIO):
         return None
     alike = allX[alls <= best + MARGIN]
     P, C, N = sil.circles(np.vstack([x, alike]))
@@ -378,11 +382,11 @@ def fused(bp: BandPose, pred) -> tuple[CirclePose, np.ndarray]:
     return CirclePose(bp.pose.center + x[:3], n, bp.pose.radius), C
 
 
-def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float) -> bool:
+def _width_fits(sil: "_Silhouette", x: np.ndarray, thick: float, limit: float, low: float | None = None) -> bool:
     """The band's thinnest thickness ``thick`` (px) is within ``limit`` times the wire width (median px) the
-    circle of search point ``x`` (1, 6) predicts."""
+    circle of search point ``x`` (1, 6) predicts, and at least ``low`` times it (1 / ``limit`` when None)."""
     ratio = thick / float(np.median(2 * sil.tube(sil.circles(x)[0])[1]))
-    return 1 / limit <= ratio <= limit
+    return (1 / limit if low is None else low) <= ratio <= limit
 
 
 def _full(sil: "_Silhouette", theta: np.ndarray, psi: np.ndarray, rho: float, thick: float):

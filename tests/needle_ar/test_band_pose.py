@@ -153,3 +153,22 @@ def test_a_refused_whole_ellipse_is_not_searched_as_a_band(monkeypatch):
     r = tracker.process(np.ascontiguousarray(_image(40.0, 3, 0.0, (0.002, 0.001, 0.060))), stamp=1 / 30)
     assert r.pose is None and r.note == "gate" and not r.edge_on, r.note
     assert not calls
+
+
+@pytest.mark.parametrize("case, scale", [(CASES[0], 1.4), (CASES[1], 1.5), (CASES[2], 1.5)])
+def test_a_band_thinner_than_the_learned_wire_as_a_mask_may_be_is_still_posed(case, scale):
+    """The learned tube radius ``scale`` times the drawn one (a mask's width is 0.75-1.25 of the pose's predicted one,
+    the threshold thinning the wire): the band's thinnest thickness 0.70-0.71 of the pose's wire, below 1 /
+    ``MAX_WIDTH_RATIO`` (0.714), within ``MIN_WIDTH_RATIO`` (0.67, the tracker's wire-width check's).  Posed (before:
+    refused, needle-sim seed 79's edge-on bands 0.9-5 mm off were), its normal within 3 deg, across the line of sight
+    within 1.5 mm and the error inside the stated 99 % ellipsoid (measured: 0.6-2.0 deg, 0.2-1.0 mm, d2 0.2-2.8)."""
+    tilt, spin, center, noise = case
+    T = _truth(tilt, spin, center)
+    seg = segment(_image(tilt, 3, spin, center, noise), Thresholds())
+    bp = band_pose(seg.pixels, seg.box, LENS, NEEDLE, scale * RHO)
+    assert bp is not None
+    d, e5, dn = _errors(bp.pose, bp.covariance, T)
+    ray = bp.pose.center / np.linalg.norm(bp.pose.center)
+    assert math.degrees(dn) < 3.0, math.degrees(dn)
+    assert np.linalg.norm(d - (d @ ray) * ray) < 1.5e-3, d
+    assert float(e5 @ np.linalg.solve(bp.covariance, e5)) < 15.1
