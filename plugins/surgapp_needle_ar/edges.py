@@ -300,8 +300,9 @@ class _CircleFrame:
                            [u1, n2 * u0 - n0 * u2, n1],
                            [u2, n0 * u1 - n1 * u0, n2]])
         self.KW = _dot(K, self.W)
-        self.radius = pose.radius
-        self._angles, self._sign, self._full, self._trig, self._cuvn = None, None, None, None, None
+        self.radius = r = pose.radius
+        self._radius_terms = np.array(2 * r), np.array(r * r), np.array(r)  # 2 r, r^2, r
+        self._angles, self._sign, self._full, self._trig, self._Q, self._H = None, None, None, None, None, None
 
     def turn(self, X: np.ndarray) -> np.ndarray:
         """The turned frames (B, 3, 3) in the start frame's coordinates (columns u, v, n).  On Python scalars,
@@ -320,7 +321,7 @@ class _CircleFrame:
                 qab = q * a * b
                 m = done[a, b] = (cs + q * a * a, qab, sc * b, qab, cs + q * b * b, -sc * a, -sc * b, sc * a, cs)
             rows += m
-        return np.array(rows).reshape(-1, 3, 3)
+        return np.fromiter(rows, float, len(rows)).reshape(-1, 3, 3)  # (no list's type and shape discovery)
 
     def normals(self, R: np.ndarray) -> np.ndarray:
         """Camera-frame unit normals (B, 3) of turned frames."""
@@ -328,35 +329,40 @@ class _CircleFrame:
 
     def homogeneous(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
         """K times the outline points (B, M, 3) of the B changes ``X`` (frames ``R``), tube radius ``rho``
-        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1).  The per-angle terms are kept as full
-        (B, M) arrays and the centre's coordinates copied into such arrays: an operation between two full arrays
-        costs half of one that broadcasts a row or a column (the same values: broadcasting changes no
-        arithmetic)."""
+        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1): ``image``'s rows as a view."""
+        return np.transpose(self.image(X, R, rho, angles, sign), (1, 2, 0))
+
+    def image(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
+        """``homogeneous``'s three coordinates as rows (3, B, M), each C-contiguous (the edge fit's offsets read
+        them without strides).  Terms alike in two formulas run as one stack (2, B, M): pt and cc, and the two
+        image coordinates x and y (their common factors alpha, beta, gamma broadcast over the stack), the signs
+        folded into the per-angle terms (x - y s is x + y (-s) in IEEE arithmetic: the same bits); the centre's
+        coordinates are copied once into full arrays (``_ROWS``) beside those terms (``_stacks``); constants are
+        0-d arrays.  ~15 numpy calls fewer an evaluation than one array a term (measured in instructions: a
+        stack of every term, alpha .. gamma doubled too, costs more than it saves)."""
         p = np.einsum("bji,bj->bi", R, _dot(X[:, :3], self.W))  # the centre in each turned frame
         r = self.radius
         full = (len(X), len(angles))
         if angles is not self._angles or sign is not self._sign or full != self._full:  # a fit's evaluations
-            c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]  # share them
-            self._angles, self._sign, self._full = angles, sign, full
-            self._trig = tuple(_filled(full, v) for v in (c, s, r * c, r * s, sign[None, :]))
-            self._cuvn = (np.empty(full), np.empty(full), np.empty(full))
-        c, s, rc, rs, sg = self._trig
-        cu, cv, cn = self._cuvn
-        np.copyto(cu, p[:, 0:1])
-        np.copyto(cv, p[:, 1:2])
-        np.copyto(cn, p[:, 2:3])
-        pt = c * cv - s * cu
-        cc = c * cu + s * cv
-        D2 = np.add.reduce(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
+            self._angles, self._sign, self._full = angles, sign, full  # share them
+            self._trig = _stacks(full, angles, sign, r)
+            self._Q, self._H = np.empty((5,) + full), np.empty((2, 3) + full)
+        trig8, rcs, sc, cs, sg = self._trig
+        Q, (H, O) = self._Q, self._H
+        np.copyto(Q, p.T[_ROWS][:, :, None])  # cv, cu, cu, cv, cn
+        prod = trig8 * Q[:4]  # c cv, c cu, -s cu, s cv
+        pt, cc = prod[:2] + prod[2:]  # pt = P . t, cc = c cu + s cv
+        cn = Q[4]
+        r2, rr, r0 = self._radius_terms  # (0-d arrays: a Python float operand costs numpy a conversion each call)
+        D2 = np.add.reduce(p * p, axis=1, keepdims=True) + r2 * cc + rr - pt * pt
         k2 = rho * rho / D2
-        alpha = 1.0 - k2
+        alpha = _ONE - k2
         beta = k2 * pt
-        gamma = sg * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
-        h = np.empty(full + (3,))
-        h[..., 0] = alpha * (cu + rc) - beta * s + gamma * c * cn
-        h[..., 1] = alpha * (cv + rs) + beta * c + gamma * s * cn
-        h[..., 2] = alpha * cn - gamma * (cc + r)
-        return h @ np.transpose(self.KW @ R, (0, 2, 1))
+        gamma = sg * rho * np.sqrt(np.maximum(alpha, _ZERO) / D2)
+        np.add(alpha * (Q[2:4] + rcs) + beta * sc, gamma * cs * cn, out=H[:2])  # x, y
+        np.subtract(alpha * cn, gamma * (cc + r0), out=H[2])
+        np.matmul(self.KW @ R, H.transpose(1, 0, 2), out=O.transpose(1, 0, 2))
+        return O
 
     def pixels(self, X: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
         """Pinhole pixels (B, M, 2) of the outline points of B changes ``X`` (see ``homogeneous``)."""
@@ -372,6 +378,21 @@ def _filled(shape: tuple, row: np.ndarray) -> np.ndarray:
     return out
 
 
+_ONE, _ZERO, _TWO, _TINY = np.array(1.0), np.array(0.0), np.array(2.0), np.array(1e-12)  # (0-d operands: see
+# ``_CircleFrame.image``)
+_ROWS = np.array([1, 0, 0, 1, 2])  # ``_CircleFrame.image``'s stack of the centre's coordinates (cu, cv, cn): cv, cu,
+# cu, cv, cn (each next to the per-angle terms it meets)
+
+
+def _stacks(full: tuple, angles: np.ndarray, sign: np.ndarray, r: float) -> tuple[np.ndarray, ...]:
+    """``_CircleFrame.image``'s per-angle terms as contiguous stacks of ``full`` (B, M) arrays, c = cos(angle),
+    s = sin(angle): (c, c, -s, s), r (c, s), (-s, c), (c, s), and the side (B, M)."""
+    c, s = np.cos(angles), np.sin(angles)
+    out = np.empty((11,) + full)
+    out[...] = np.array([c, c, -s, s, r * c, r * s, -s, c, c, s, sign])[:, None, :]
+    return out[:4], out[4:6], out[6:8], out[8:10], out[10]
+
+
 def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.ndarray, iterations: int, prior,
         sigma_px: float, lateral: float, free_width: bool = False, *, reject: bool = False,
         moved_below: float = math.inf):
@@ -382,19 +403,25 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
     frame = _CircleFrame(pose, ref, K)
     terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad,
                                                    lateral)
-    mx, my = data.m[:, 0], data.m[:, 1]
-    Em = np.add.reduce(data.E * data.m, axis=1)
+    n = len(data.E)
+    B = 7 if free_width else 6  # a point and its forward-difference neighbours
+    # the offsets' fixed terms as full contiguous arrays (see ``_CircleFrame.image``): the outline's normals
+    # (2, B, M) and each point's position along its normal (B, M)
+    m2 = _filled((2, B, n), data.m.T[:, None, :])
+    Em = _filled((B, n), np.add.reduce(data.E * data.m, axis=1))
     angles, sign = data.angles, data.sign
-    inv_sigma = 1.0 / sigma_px
+    inv_sigma = np.array(1.0 / sigma_px)  # (a 0-d array: no conversion each evaluation)
 
     def residuals(X: np.ndarray) -> np.ndarray:
         R = frame.turn(X)
-        h = frame.homogeneous(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
-        r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * inv_sigma
-        if not (min(X[:, 2].tolist()) > 1e-4 and np.isfinite(r).all()):  # a centre behind the camera, or no image
-            # (a nan depth makes r nan: caught by the second test)
+        h = frame.image(X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, angles, sign)
+        xy = h[:2] * m2
+        r = (Em - (xy[0] + xy[1]) / h[2]) * inv_sigma
+        # a centre behind the camera, or no image (a nan depth makes r nan; a sum of finite values is finite but
+        # where it overflows, and there ``where`` keeps every value)
+        if not (min(X[:, 2].tolist()) > 1e-4 and math.isfinite(r.sum())):
             r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
-        return r if terms is None else np.concatenate([r, prior_residuals(X[:, :3], frame.normals(R), terms)], axis=1)
+        return r if terms is None else prior_residuals(X[:, :3], frame.normals(R), terms, head=r)
 
     x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
     x, r, keep, rejected = _least_squares(residuals, x0, _FD_STEP_WIDTH if free_width else FD_STEP,
@@ -432,13 +459,13 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         for _ in range(iterations):
             Jw = J * w
             A, g = _dot(Jw, J.T), _dot(Jw, r)
-            damp = A.diagonal() + 1e-12
+            damp = A.diagonal() + _TINY
             improved = small = False
             for _ in range(6):
                 dx = damped_step(A, g, lam, damp)
                 if dx is None:
                     break
-                if -(_dot(2 * g, dx) + _dot(_dot(dx, A), dx)) < 1e-4 * cost:  # the linear model's gain is below
+                if -(_dot(_TWO * g, dx) + _dot(_dot(dx, A), dx)) < 1e-4 * cost:  # the linear model's gain is below
                     break  # the stop: done
                 R = residuals(x + dx + D)
                 c_new = float(_dot(R[0] * w, R[0]) if weighted else _dot(R[0], R[0]))

@@ -14,6 +14,7 @@ evaluated as one batch of conics, and a handful of iterations reach the same min
 
 from __future__ import annotations
 
+import functools
 import math
 
 import cv2
@@ -75,24 +76,41 @@ def _residuals(X: np.ndarray, pts: np.ndarray, K: np.ndarray, radius: float, n0,
     with np.errstate(all="ignore"):
         r = conic_distances(circle_conics(C_, N, radius, K), pts) / sigma_px
     r = np.where((C_[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
-    return r if terms is None else np.concatenate([r, prior_residuals(C_, N, terms)], axis=1)
+    return r if terms is None else prior_residuals(C_, N, terms, head=r)
 
 
 def prior_terms(prior: CirclePose, n0: np.ndarray, sigma_m: float, sigma_rad: float, lateral: float) -> tuple:
     """What ``prior_residuals`` needs of a prior pose: its centre, its normal on ``n0``'s side, its line of
-    sight and the sigmas."""
+    sight, the sigmas, and the normal's components in ``cross3``'s order for the rows' cross products."""
     pn = prior.normal if prior.normal @ n0 >= 0 else -prior.normal
-    return prior.center, pn, prior.center / norm3(prior.center), sigma_m, sigma_rad, lateral
+    return (prior.center, pn, prior.center / norm3(prior.center), sigma_m, sigma_rad, lateral, pn.take(_NEXT),
+            pn.take(_PREV))
 
 
-def prior_residuals(C: np.ndarray, N: np.ndarray, terms: tuple) -> np.ndarray:
+def prior_residuals(C: np.ndarray, N: np.ndarray, terms: tuple, head: np.ndarray | None = None) -> np.ndarray:
     """(B, 6) prior residuals of centres C (B, 3) and normals N (B, 3): the centre's change along the prior's
-    line of sight (/ sigma_m), across it (/ lateral sigma_m) and the normal's small-angle change (/ sigma_rad)."""
-    pc, pn, ray, s_m, s_rad, lateral = terms
+    line of sight (/ sigma_m), across it (/ lateral sigma_m) and the normal's small-angle change (/ sigma_rad);
+    after the columns of ``head`` (B, H) when given (a caller's data residuals, divided by 1: the same values).
+    One concatenation and one division by a row of the sigmas (the same IEEE divisions as one per term)."""
+    pc, pn, ray, s_m, s_rad, lateral, pn_next, pn_prev = terms
     d = C - pc
     along = d @ ray
     across = (d - along[:, None] * ray)[:, :2] / lateral
-    return np.concatenate([along[:, None] / s_m, across / s_m, cross3(pn, N) / s_rad], axis=1)
+    cross = pn_next * N.take(_PREV, axis=1) - pn_prev * N.take(_NEXT, axis=1)  # ``cross3(pn, N)``
+    if head is None:
+        return np.concatenate([along[:, None], across, cross], axis=1) / _divisor(0, s_m, s_rad)
+    return np.concatenate([head, along[:, None], across, cross], axis=1) / _divisor(head.shape[1], s_m, s_rad)
+
+
+@functools.lru_cache(maxsize=64)
+def _divisor(ones: int, s_m: float, s_rad: float) -> np.ndarray:
+    """``prior_residuals``' row of divisors: ``ones`` ones (a head's columns), s_m three times, s_rad three times."""
+    out = np.concatenate([np.ones(ones), [s_m] * 3, [s_rad] * 3])
+    out.flags.writeable = False
+    return out
+
+
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])  # ``cross3``'s component orders
 
 
 def levenberg_marquardt(residuals, x: np.ndarray, steps: np.ndarray, iterations: int, *,

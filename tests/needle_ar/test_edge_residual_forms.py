@@ -1,0 +1,113 @@
+"""The edge fit's evaluation written with fewer numpy calls against the forms it replaced (written out here as
+oracles): ``_CircleFrame.image`` / ``homogeneous`` (the outline's pinhole image of a batch of pose changes) and
+``refine.prior_residuals`` (the motion prior's terms, after a caller's data residuals), the same values to the bit on
+seeded cases built like the fit's (a point and its forward-difference neighbours, the tube's radius fixed or one a
+row, the frame's stacks reused across evaluations and rebuilt for other angles)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from surgapp.vision.circle_pose import CirclePose, cross3, norm3
+from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame
+from surgapp_needle_ar.refine import prior_residuals, prior_terms
+
+K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
+
+
+def _homogeneous_plain(frame: _CircleFrame, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray,
+                       sign: np.ndarray) -> np.ndarray:
+    """``_CircleFrame.homogeneous`` as it was: one (B, M) array a term, each coordinate on its own."""
+    p = np.einsum("bji,bj->bi", R, np.dot(X[:, :3], frame.W))
+    r = frame.radius
+    full = (len(X), len(angles))
+    c, s = np.cos(angles)[None, :], np.sin(angles)[None, :]
+    c, s, rc, rs, sg = (np.ascontiguousarray(np.broadcast_to(v, full)) for v in (c, s, r * c, r * s, sign[None, :]))
+    cu, cv, cn = (np.ascontiguousarray(np.broadcast_to(p[:, i:i + 1], full)) for i in range(3))
+    pt = c * cv - s * cu
+    cc = c * cu + s * cv
+    D2 = np.add.reduce(p * p, axis=1, keepdims=True) + 2 * r * cc + r * r - pt * pt
+    k2 = rho * rho / D2
+    alpha = 1.0 - k2
+    beta = k2 * pt
+    gamma = sg * rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
+    h = np.empty(full + (3,))
+    h[..., 0] = alpha * (cu + rc) - beta * s + gamma * c * cn
+    h[..., 1] = alpha * (cv + rs) + beta * c + gamma * s * cn
+    h[..., 2] = alpha * cn - gamma * (cc + r)
+    return h @ np.transpose(frame.KW @ R, (0, 2, 1))
+
+
+def _prior_plain(C: np.ndarray, N: np.ndarray, terms: tuple) -> np.ndarray:
+    """``refine.prior_residuals`` as it was: one division a term, then one concatenation."""
+    pc, pn, ray, s_m, s_rad, lateral = terms[:6]
+    d = C - pc
+    along = d @ ray
+    across = (d - along[:, None] * ray)[:, :2] / lateral
+    return np.concatenate([along[:, None] / s_m, across / s_m, cross3(pn, N) / s_rad], axis=1)
+
+
+def _batch(rng: np.random.Generator, pose: CirclePose, free_width: bool) -> np.ndarray:
+    """A point near ``pose`` and its forward-difference neighbours, as ``_least_squares`` evaluates them."""
+    steps = _FD_STEP_WIDTH if free_width else _FD_STEP_WIDTH[:5]
+    x = np.concatenate([pose.center, np.zeros(len(steps) - 3)]) + rng.normal(size=len(steps)) * 10.0 ** rng.uniform(-7, -2)
+    D = np.zeros((len(steps) + 1, len(steps)))
+    D.flat[len(steps)::len(steps) + 1] = steps
+    return x + D
+
+
+def test_the_outlines_image_in_stacks_is_the_plain_form():
+    rng = np.random.default_rng(19)
+    for case in range(300):
+        n = rng.normal(size=3) * [0.4, 0.4, 1.0]
+        pose = CirclePose(rng.normal(size=3) * [0.01, 0.01, 0.004] + [0, 0, rng.uniform(0.03, 0.12)], n / norm3(n),
+                          0.0085)
+        frame = _CircleFrame(pose, np.array([1.0, 0.0, 0.0]), K)
+        free_width = bool(case % 2)
+        for _ in range(2):  # two angle sets a frame: its stacks rebuilt for the second, reused across evaluations
+            m = int(rng.integers(5, 41))
+            angles = np.sort(rng.uniform(-math.pi, math.pi, m))
+            angles, sign = np.tile(angles, 2), np.repeat([1.0, -1.0], m)
+            for _ in range(3):
+                X = _batch(rng, pose, free_width)
+                rho = 0.0005 * np.exp(X[:, 5:6]) if free_width else 0.0005
+                R = frame.turn(X)
+                want = _homogeneous_plain(frame, X, R, rho, angles, sign)
+                assert frame.homogeneous(X, R, rho, angles, sign).tobytes() == np.ascontiguousarray(want).tobytes()
+                rows = frame.image(X, R, rho, angles, sign)
+                assert all(rows[i].flags.c_contiguous for i in range(3))
+                assert np.transpose(rows, (1, 2, 0)).tobytes() == want.tobytes()
+
+
+def test_the_pixels_of_one_pose_are_the_plain_forms():
+    rng = np.random.default_rng(23)
+    for _ in range(200):
+        n = rng.normal(size=3) * [0.5, 0.5, 1.0]
+        pose = CirclePose(np.array([0.0, 0.0, 0.06]) + rng.normal(size=3) * 0.01, n / norm3(n), 0.0085)
+        frame = _CircleFrame(pose, np.array([0.0, 1.0, 0.0]), K)
+        m = int(rng.integers(5, 60))
+        angles, sign = rng.uniform(-math.pi, math.pi, m), np.where(rng.random(m) < 0.5, 1.0, -1.0)
+        X = np.append(pose.center, [0.0, 0.0])[None]
+        h = _homogeneous_plain(frame, X, frame.turn(X), 0.0005, angles, sign)
+        assert frame.pixels(X, 0.0005, angles, sign).tobytes() == (h[..., :2] / h[..., 2:3]).tobytes()
+
+
+def test_the_priors_terms_after_a_head_are_the_plain_forms():
+    rng = np.random.default_rng(29)
+    for _ in range(500):
+        n = rng.normal(size=3)
+        prior = CirclePose(rng.normal(size=3) * 0.01 + [0, 0, 0.06], n / norm3(n), 0.0085)
+        n0 = rng.normal(size=3)
+        terms = prior_terms(prior, n0 / norm3(n0), 10.0 ** rng.uniform(-4, -2), 10.0 ** rng.uniform(-2, -0.5),
+                            float(rng.uniform(0.5, 3.0)))
+        B = int(rng.integers(1, 8))
+        C = rng.normal(size=(B, 3)) * 0.01 + [0, 0, 0.06]
+        N = rng.normal(size=(B, 3))
+        N /= np.linalg.norm(N, axis=1, keepdims=True)
+        head = rng.normal(size=(B, int(rng.integers(1, 90)))) * 10.0 ** rng.uniform(-3, 3)
+        head[0, 0] = 1e3  # (the value an evaluation without an image gets)
+        want = _prior_plain(C, N, terms)
+        assert prior_residuals(C, N, terms).tobytes() == want.tobytes()
+        assert prior_residuals(C, N, terms, head=head).tobytes() == np.concatenate([head, want], axis=1).tobytes()
