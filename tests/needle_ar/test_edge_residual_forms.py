@@ -1,6 +1,7 @@
 """The edge fit's evaluation written with fewer numpy calls against the forms it replaced (written out here as
-oracles): ``_CircleFrame.image`` / ``homogeneous`` (the outline's pinhole image of a batch of pose changes) and
-``refine.prior_residuals`` (the motion prior's terms, after a caller's data residuals), the same values to the bit on
+oracles): ``_CircleFrame.image`` / ``homogeneous`` (the outline's pinhole image of a batch of pose changes),
+``refine.prior_residuals`` (the motion prior's terms, after a caller's data residuals) and ``_lm``'s edge offsets
+(a whole fit against ``_least_squares`` on the old offsets), the same values to the bit on
 seeded cases built like the fit's (a point and its forward-difference neighbours, the tube's radius fixed or one a
 row, the frame's stacks reused across evaluations and rebuilt for other angles)."""
 
@@ -11,8 +12,9 @@ import math
 import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, norm3
-from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame
-from surgapp_needle_ar.refine import prior_residuals, prior_terms
+from surgapp_needle_ar.continuity import Prediction
+from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _EdgeData, _least_squares, _lm
+from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -111,3 +113,48 @@ def test_the_priors_terms_after_a_head_are_the_plain_forms():
         want = _prior_plain(C, N, terms)
         assert prior_residuals(C, N, terms).tobytes() == want.tobytes()
         assert prior_residuals(C, N, terms, head=head).tobytes() == np.concatenate([head, want], axis=1).tobytes()
+
+
+def _lm_plain(pose: CirclePose, data: _EdgeData, rho: float, ref: np.ndarray, prior, free_width: bool) -> tuple:
+    """``edges._lm`` as it was (sigma 0.5 px, lateral 1, 4 iterations, outliers looked for): its offsets from the
+    plain outline, each coordinate on its own, and the prior's terms by the plain form."""
+    frame = _CircleFrame(pose, ref, K)
+    terms = None if prior is None else prior_terms(prior.pose, frame.W[:, 2], prior.sigma_m, prior.sigma_rad, 1.0)
+    mx, my = data.m[:, 0], data.m[:, 1]
+    Em = np.add.reduce(data.E * data.m, axis=1)
+
+    def residuals(X: np.ndarray) -> np.ndarray:
+        R = frame.turn(X)
+        h = _homogeneous_plain(frame, X, R, rho * np.exp(X[:, 5:6]) if free_width else rho, data.angles, data.sign)
+        r = (Em - (h[..., 0] * mx + h[..., 1] * my) / h[..., 2]) * (1.0 / 0.5)
+        if not (min(X[:, 2].tolist()) > 1e-4 and np.isfinite(r).all()):
+            r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
+        return r if terms is None else np.concatenate([r, _prior_plain(X[:, :3], frame.normals(R), terms)], axis=1)
+
+    x0 = np.concatenate([pose.center, [0.0, 0.0, 0.0] if free_width else [0.0, 0.0]])
+    x, r, keep, _ = _least_squares(residuals, x0, _FD_STEP_WIDTH if free_width else FD_STEP, 4, len(data.E), 0.6)
+    return x, r[: len(data.E)] * 0.5, keep
+
+
+def test_an_edge_fit_is_the_fit_on_the_plain_offsets():
+    rng = np.random.default_rng(31)
+    for case in range(60):
+        n = rng.normal(size=3) * [0.3, 0.3, 1.0]
+        n = -n / norm3(n) if n[2] > 0 else n / norm3(n)
+        truth = CirclePose(np.array([0.0, 0.0, rng.uniform(0.04, 0.1)]) + rng.normal(size=3) * 0.005, n, 0.0085)
+        ref = np.array([1.0, 0.0, 0.0])
+        m = int(rng.integers(10, 41))
+        angles = np.sort(rng.uniform(0.0, rng.uniform(1.0, 2 * math.pi), m))
+        angles, sign = np.tile(angles, 2), np.repeat([1.0, -1.0], m)
+        X = np.append(truth.center, [0.0, 0.0])[None]
+        E = _CircleFrame(truth, ref, K).pixels(X, 0.0005, angles, sign)[0] + rng.normal(size=(2 * m, 2)) * 0.3
+        E[rng.random(2 * m) < 0.05] += 4.0  # (outliers, for the rejection)
+        start = CirclePose(truth.center + rng.normal(size=3) * 0.0005, truth.normal, truth.radius)
+        data = _EdgeData(E, sign, angles).with_normals(start, 0.0005, ref, K)
+        free_width = bool(case % 2)
+        prior = None if case % 3 else Prediction(truth, 0.002, math.radians(8.0), 0.1)
+        got = _lm(start, data, K, 0.0005, ref, 4, prior, 0.5, 1.0, free_width, reject=True)
+        x, r, keep = _lm_plain(start, data, 0.0005, ref, prior, free_width)
+        assert got[0].center.tobytes() == x[:3].tobytes()
+        assert got[1].tobytes() == r.tobytes() and got[3].tobytes() == keep.tobytes()
+        assert got[2] == (0.0005 * math.exp(x[5]) if free_width else 0.0005)
