@@ -25,8 +25,8 @@ from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, W
 from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
-from surgapp_needle_ar.edges import (MAX_CENTRE_LINE_RISE_PX, EdgeImage, WireWidth, edge_pose, region_edge_image,
-                                     shared_edge_costs)
+from surgapp_needle_ar.edges import (MAX_CENTRE_LINE_RISE_PX, EdgeFit, EdgeImage, WireWidth, edge_pose,
+                                     region_edge_image, shared_edge_costs)
 from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -467,7 +467,8 @@ class NeedleTracker:
                 "wire width off" if wide else "gate"
             if update and poses is not None and pred is not None and not stale and not restart and in_range:
                 # a fresh track's refusal: the arc's own circles on the wire's edges may still be the needle
-                refit = self._refit_refused(fit, seg, poses, pred, stamp)
+                refit = self._refit_refused(fit, seg, poses, pred, stamp) or \
+                    self._refit_from_track(fit, seg, pred, stamp)
                 if refit is not None:
                     return self._refit_result(refit, poses, fit, seg, win, t0, steps, stamp, note)
             if image is not None and update and fit.ellipse.b < REFUSED_BAND_RATIO * fit.ellipse.a:
@@ -604,6 +605,9 @@ class NeedleTracker:
         pose = None if bp is None else bp.pose
         if pose is None or not self.depth_range[0] <= pose.center[2] <= self.depth_range[1]:
             steps["pose"] = (time.perf_counter() - t2) * 1e3
+            refit = self._band_refit(seg, poses, fit, pred, stamp, update, refused)
+            if refit is not None:
+                return self._refit_result(refit, poses, fit, seg, win, t0, steps, stamp, f"{cut}, not posed")
             return self._reject(stamp, update, poses, refused_choice, fit, seg, win, t0, steps,
                                 refused or f"{cut}, not posed")
         self._edge_on = True
@@ -622,6 +626,9 @@ class NeedleTracker:
         elif near is not None and band_cost(bp, near) >= GATE:
             drop = "off the last band"
         steps["pose"] = (time.perf_counter() - t2) * 1e3
+        refit = self._band_refit(seg, poses, fit, pred, stamp, update, refused) if drop else None
+        if refit is not None:
+            return self._refit_result(refit, poses, fit, seg, win, t0, steps, stamp, f"{why}, from the band, {drop}")
         if drop:  # (the dropped pose kept in the choice, for the record)
             return self._reject(stamp, update, poses, dis.Choice(pose, -1, "band, dropped"), fit, seg, win, t0,
                                 steps, f"{why}, from the band, {drop}")
@@ -657,17 +664,8 @@ class NeedleTracker:
         pose the image measured: the track only picks the branch) is returned with its edge RMS, unless the other
         circle's fit counts too and is not worse by ``BORDER_RATIO`` (the image shows both branches alike: a track on
         the wrong branch would pick its own); else None."""
-        green, rho = self._edge_image(seg), self.wire_width.value
-        fits = []
-        for p in poses:
-            ef = edge_pose(green, fit, p, self.lens, self.needle, rho=rho, max_rise_px=math.inf) \
-                if self.depth_range[0] <= p.center[2] <= self.depth_range[1] else None
-            ok = ef is not None and ef.rms_px <= BORDER_RMS_PX and \
-                self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1]
-            if ok:
-                ws = dis.width_scale(fit, ef.pose, self.lens.K, self.needle, self.lens.project)
-                ok = math.isnan(ws) or WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]
-            fits.append(ef if ok else None)
+        fits = [self._refit_counted(fit, seg, p) if self.depth_range[0] <= p.center[2] <= self.depth_range[1] else None
+                for p in poses]
         costs = [pred.cost(f.pose) if f is not None else math.inf for f in fits]
         k = int(np.argmin(costs))
         if not costs[k] < GATE:
@@ -682,6 +680,55 @@ class NeedleTracker:
         if a is not None and a[self.hypotheses.best] != 0:
             return None
         return fits[k].pose, float(fits[k].rms_px)
+
+    def _refit_counted(self, fit: ArcFit, seg: Segmentation, start: CirclePose) -> EdgeFit | None:
+        """``start`` refined on the wire's edges as a refused arc's refit is (``edges.edge_pose``: the learned width
+        fixed, 3 rounds, no centre-line rise test); the fit when it counts (its edges within ``BORDER_RMS_PX``, in the
+        working range, its wire width within ``WIDTH_SCALE``), else None."""
+        ef = edge_pose(self._edge_image(seg), fit, start, self.lens, self.needle, rho=self.wire_width.value,
+                       max_rise_px=math.inf)
+        if ef is None or ef.rms_px > BORDER_RMS_PX or \
+                not self.depth_range[0] <= ef.pose.center[2] <= self.depth_range[1]:
+            return None
+        ws = dis.width_scale(fit, ef.pose, self.lens.K, self.needle, self.lens.project)
+        return ef if math.isnan(ws) or WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1] else None
+
+    def _refit_from_track(self, fit: ArcFit, seg: Segmentation, pred: Prediction, stamp: float
+                          ) -> tuple[CirclePose, float] | None:
+        """Ours, a refused arc whose closed forms gave no refit (``_refit_refused``: no fit of theirs counted, or the
+        image or the pairing vetoed the nearest): the same refit started from the fresh track's moving prediction and
+        its held pose (the closed forms of a misfit or wrapped ellipse may lie beyond the edge search's reach; the
+        track's pose lies near the wire).  The fit nearest the prediction within ``GATE`` is returned with its edge
+        RMS unless the fit of its mirror (the other circle of its image) lands on the other branch (beyond
+        ``MIRROR``) and fits as well (``BORDER_RATIO``), or the pairing gives it to the other track; else None."""
+        def counted(start: CirclePose) -> EdgeFit | None:
+            return self._refit_counted(fit, seg, dataclasses.replace(start, radius=self.needle.radius))
+        held = self.hypotheses.predict(stamp, moving=False)
+        fits = [f for f in (counted(pred.pose), counted(held.pose) if held is not None else None) if f is not None]
+        fits = [f for f in fits if pred.cost(f.pose) < GATE]
+        if not fits:
+            return None
+        c = min(fits, key=lambda f: pred.cost(f.pose))
+        m = counted(self._mirror(c.pose))
+        if m is not None and normal_angle(m.pose.normal, c.pose.normal) <= MIRROR:
+            m = None  # slid back to the same branch
+        if m is not None and c.rms_px > BORDER_RATIO * m.rms_px:
+            return None
+        a = self.hypotheses.assign((c.pose, m.pose if m is not None else self._mirror(c.pose)), stamp, cap=GATE)
+        if a is not None and a[self.hypotheses.best] != 0:
+            return None
+        return c.pose, float(c.rms_px)
+
+    def _band_refit(self, seg: Segmentation, poses, fit: ArcFit, pred: Prediction | None, stamp: float, update: bool,
+                    refused: str) -> tuple[CirclePose, float] | None:
+        """Ours, an edge-on band or an arc too long that neither the track's edge fit nor the band's own pose posed,
+        with a fresh track: refit on its edges as a refused arc is (``_refit_refused``, then ``_refit_from_track``; a
+        refused whole arc tried them before its band).  The closed forms of such an arc (its ellipse wrapped round the
+        band) are 28-42 mm off, yet their width-fixed edge fits reached the wire (needle-sim seeds 7 / 97 / 73:
+        0.2-0.9 mm)."""
+        if refused or not update or fit is None or poses is None or pred is None or pred.age_s > STALE_S:
+            return None
+        return self._refit_refused(fit, seg, poses, pred, stamp) or self._refit_from_track(fit, seg, pred, stamp)
 
     def _refit_result(self, refit: tuple[CirclePose, float], poses, fit: ArcFit, seg: Segmentation, win, t0: float,
                       steps: dict, stamp: float, why: str) -> FrameResult:

@@ -69,3 +69,34 @@ def test_a_refit_beyond_the_gate_is_still_refused(monkeypatch):
     the edges fit its circle, but that lies beyond the gate of the prediction too, and the arc stays refused."""
     _, r, T, pred = _run(monkeypatch, 0.007, jump=0.008)
     assert r.pose is None and r.note == "off the circle", (r.note, r.source)
+
+
+def test_an_arc_too_long_the_band_does_not_pose_is_refit_on_its_edges(monkeypatch):
+    """An arc too long for the closed form (its centre line wrapped round the band: ``_cut`` stubbed to say so on the
+    one frame) that neither the track's edge-on fit nor the band's own pose posed (both stubbed to fail; needle-sim
+    seed 7's free 142, 97's 116-117: band poses 3-14 mm off stated too uncertain): with a fresh track the closed forms'
+    refit on the wire's edges is the pose, within 1 mm / 2 deg of the drawn truth (before: 'arc too long, not
+    posed')."""
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    for k in range(TRACKED):
+        assert tracker.process(draw(_truth(k), seed=k), stamp=k / FPS).pose is not None
+    monkeypatch.setattr(NeedleTracker, "_cut", lambda self, fit, seg: "arc too long")
+    monkeypatch.setattr(tracking, "edge_on_pose", lambda *a, **k: None)
+    monkeypatch.setattr(tracking, "band_pose", lambda *a, **k: None)
+    T = _truth(TRACKED)
+    r = tracker.process(draw(T, seed=TRACKED), stamp=TRACKED / FPS)
+    assert r.pose is not None, r.note
+    assert r.note == "arc too long, not posed, refit on its edges" and r.source == "predicted", r.note
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 1e-3
+    assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 2.0
+
+
+def test_a_refused_arc_whose_closed_forms_fit_nowhere_is_refit_from_the_track(monkeypatch):
+    """Closed forms 25 mm too deep (a misfit ellipse's, as seed 83's free 250: 3.6 mm / 30 deg for the right circle's
+    branch): no edge fit from them reaches the wire; the refit started from the fresh track's prediction does, within
+    1 mm / 2 deg of the drawn truth, and its mirror's fit on the other branch is worse (before: no pose)."""
+    tracker, r, T, pred = _run(monkeypatch, 0.025)
+    assert r.pose is not None, r.note
+    assert r.note.endswith(", refit on its edges") and r.source == "predicted", r.note
+    assert np.linalg.norm(r.pose.center - T[:3, 3]) < 1e-3
+    assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 2.0
