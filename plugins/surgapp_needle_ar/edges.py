@@ -130,12 +130,7 @@ def measure_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: 
 def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """``outline`` of one circle as (2N, 3) camera points, side +1 first: written in the circle's frame
     (``_CircleFrame``'s alpha P + beta t +/- gamma (t x P)) on scalars, ~3x cheaper than the batched form."""
-    n0 = np.asarray(pose.normal, dtype=float)
-    n0 = n0 / math.sqrt(_dot(n0, n0))
-    u0 = ref - _dot(ref, n0) * n0
-    u0 = u0 / math.sqrt(_dot(u0, u0))
-    W = np.empty((3, 3))
-    W[:, 0], W[:, 1], W[:, 2] = u0, cross3(n0, u0), n0
+    W = _basis(pose.normal, ref)
     cu, cv, cn = _dot(pose.center, W).tolist()
     r = pose.radius
     n = len(angles)
@@ -156,6 +151,23 @@ def _outline_one(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarr
     out = np.empty((2 * n, 3))
     out[:n], out[n:] = (base + off).T, (base - off).T
     return _dot(out, W.T)
+
+
+def _basis(normal: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """A circle's frame W (3, 3), camera <- circle: columns u (``ref`` in the circle's plane, unit), v = n x u, n
+    (``normal`` made unit).  On Python scalars: numpy's operations on these 3-vectors (their dot products sum in
+    order: the same bits), without ~12 numpy calls."""
+    n0, n1, n2 = np.asarray(normal, dtype=float).tolist()
+    k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    n0, n1, n2 = n0 / k, n1 / k, n2 / k
+    r0, r1, r2 = np.asarray(ref, dtype=float).tolist()
+    d = r0 * n0 + r1 * n1 + r2 * n2
+    u0, u1, u2 = r0 - d * n0, r1 - d * n1, r2 - d * n2
+    k = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / k, u1 / k, u2 / k
+    return np.array([[u0, n1 * u2 - n2 * u1, n0],
+                     [u1, n2 * u0 - n0 * u2, n1],
+                     [u2, n0 * u1 - n1 * u0, n2]])
 
 
 def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray,
@@ -287,18 +299,7 @@ class _CircleFrame:
     an analytic Jacobian, which would be ~3x the operations)."""
 
     def __init__(self, pose: CirclePose, ref: np.ndarray, K: np.ndarray) -> None:
-        # on Python scalars: numpy's operations on these 3-vectors (their dot products sum in order), without ~12 calls
-        n0, n1, n2 = np.asarray(pose.normal, dtype=float).tolist()
-        k = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        n0, n1, n2 = n0 / k, n1 / k, n2 / k
-        r0, r1, r2 = np.asarray(ref, dtype=float).tolist()
-        d = r0 * n0 + r1 * n1 + r2 * n2
-        u0, u1, u2 = r0 - d * n0, r1 - d * n1, r2 - d * n2
-        k = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        u0, u1, u2 = u0 / k, u1 / k, u2 / k
-        self.W = np.array([[u0, n1 * u2 - n2 * u1, n0],  # camera <- circle frame (columns u, v = n x u, n)
-                           [u1, n2 * u0 - n0 * u2, n1],
-                           [u2, n0 * u1 - n1 * u0, n2]])
+        self.W = _basis(pose.normal, ref)  # camera <- circle frame (columns u, v = n x u, n)
         self.KW = _dot(K, self.W)
         self.radius = r = pose.radius
         self._radius_terms = np.array(2 * r), np.array(r * r), np.array(r)  # 2 r, r^2, r

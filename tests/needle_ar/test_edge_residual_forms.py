@@ -1,7 +1,8 @@
 """The edge fit's evaluation written with fewer numpy calls against the forms it replaced (written out here as
 oracles): ``_CircleFrame.image`` / ``homogeneous`` (the outline's pinhole image of a batch of pose changes),
 ``refine.prior_residuals`` (the motion prior's terms, after a caller's data residuals) and ``_lm``'s edge offsets
-(a whole fit against ``_least_squares`` on the old offsets), the same values to the bit on
+(a whole fit against ``_least_squares`` on the old offsets) and ``_outline_one`` (its frame on scalars), the same
+values to the bit on
 seeded cases built like the fit's (a point and its forward-difference neighbours, the tube's radius fixed or one a
 row, the frame's stacks reused across evaluations and rebuilt for other angles)."""
 
@@ -13,7 +14,7 @@ import numpy as np
 
 from surgapp.vision.circle_pose import CirclePose, cross3, norm3
 from surgapp_needle_ar.continuity import Prediction
-from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _EdgeData, _least_squares, _lm
+from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _EdgeData, _least_squares, _lm, _outline_one
 from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
@@ -54,7 +55,8 @@ def _prior_plain(C: np.ndarray, N: np.ndarray, terms: tuple) -> np.ndarray:
 def _batch(rng: np.random.Generator, pose: CirclePose, free_width: bool) -> np.ndarray:
     """A point near ``pose`` and its forward-difference neighbours, as ``_least_squares`` evaluates them."""
     steps = _FD_STEP_WIDTH if free_width else _FD_STEP_WIDTH[:5]
-    x = np.concatenate([pose.center, np.zeros(len(steps) - 3)]) + rng.normal(size=len(steps)) * 10.0 ** rng.uniform(-7, -2)
+    x = np.concatenate([pose.center, np.zeros(len(steps) - 3)])
+    x = x + rng.normal(size=len(steps)) * 10.0 ** rng.uniform(-7, -2)
     D = np.zeros((len(steps) + 1, len(steps)))
     D.flat[len(steps)::len(steps) + 1] = steps
     return x + D
@@ -158,3 +160,44 @@ def test_an_edge_fit_is_the_fit_on_the_plain_offsets():
         assert got[0].center.tobytes() == x[:3].tobytes()
         assert got[1].tobytes() == r.tobytes() and got[3].tobytes() == keep.tobytes()
         assert got[2] == (0.0005 * math.exp(x[5]) if free_width else 0.0005)
+
+
+def _outline_one_plain(pose: CirclePose, rho: float, angles: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``edges._outline_one`` as it was: its frame by numpy's operations on the 3-vectors."""
+    n0 = np.asarray(pose.normal, dtype=float)
+    n0 = n0 / math.sqrt(np.dot(n0, n0))
+    u0 = ref - np.dot(ref, n0) * n0
+    u0 = u0 / math.sqrt(np.dot(u0, u0))
+    W = np.empty((3, 3))
+    W[:, 0], W[:, 1], W[:, 2] = u0, cross3(n0, u0), n0
+    cu, cv, cn = np.dot(pose.center, W).tolist()
+    r = pose.radius
+    n = len(angles)
+    c, s = np.cos(angles), np.sin(angles)
+    pt = c * cv - s * cu
+    cc = c * cu + s * cv
+    D2 = (cu * cu + cv * cv + cn * cn + r * r) + 2 * r * cc - pt * pt
+    k2 = rho * rho / D2
+    alpha = 1.0 - k2
+    beta = k2 * pt
+    g = rho * np.sqrt(np.maximum(alpha, 0.0) / D2)
+    base, off = np.empty((3, n)), np.empty((3, n))
+    base[0] = alpha * (cu + r * c) - beta * s
+    base[1] = alpha * (cv + r * s) + beta * c
+    base[2] = alpha * cn
+    off[0], off[1], off[2] = c * cn, s * cn, -(cc + r)
+    off *= g
+    out = np.empty((2 * n, 3))
+    out[:n], out[n:] = (base + off).T, (base - off).T
+    return np.dot(out, W.T)
+
+
+def test_one_circles_outline_is_the_plain_form():
+    rng = np.random.default_rng(37)
+    for _ in range(2000):
+        n = rng.normal(size=3) * 10.0 ** rng.uniform(-1, 1)  # (normals of any length, references in the plane or not)
+        ref = rng.normal(size=3) if rng.uniform() < 0.5 else np.cross(n, rng.normal(size=3))
+        pose = CirclePose(rng.normal(size=3) * 0.01 + [0, 0, rng.uniform(0.03, 0.12)], n, 0.0085)
+        angles = rng.uniform(-math.pi, math.pi, int(rng.integers(5, 41)))
+        want = _outline_one_plain(pose, 0.0005, angles, ref)
+        assert _outline_one(pose, 0.0005, angles, ref).tobytes() == want.tobytes()
