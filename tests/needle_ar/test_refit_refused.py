@@ -15,6 +15,7 @@ import pytest
 
 from surgapp.vision.circle_pose import circle_poses, normal_angle
 from surgapp_needle_ar import tracking
+from surgapp_needle_ar.edges import EdgeFit
 from surgapp_needle_ar.segmentation import Thresholds
 from surgapp_needle_ar.tracking import NeedleTracker
 from tests.needle_ar.synthetic import SIZE, draw, needle_pose
@@ -100,3 +101,46 @@ def test_a_refused_arc_whose_closed_forms_fit_nowhere_is_refit_from_the_track(mo
     assert r.note.endswith(", refit on its edges") and r.source == "predicted", r.note
     assert np.linalg.norm(r.pose.center - T[:3, 3]) < 1e-3
     assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 2.0
+
+
+ALIKE_PX = 0.2  # the edge RMS every refit start's fit is stubbed to: both branches fit the wire alike
+
+
+def test_a_refit_the_other_branch_fits_as_well_is_refused(monkeypatch):
+    """The image showing both branches alike (stubbed: every refit's edge fit counts, at the same ``ALIKE_PX`` RMS;
+    the wrong branch's own closed form fit nowhere, 80 deg off): the track would only pick its own branch, so the
+    refused arc stays refused, by the closed forms' refit (the other circle's fit as good) and by the refit from the
+    track (its mirror's fit, on the other branch, as good).  Without those ties it is posed."""
+    orig = NeedleTracker._refit_counted
+
+    def alike(self, fit, seg, start):
+        ef = orig(self, fit, seg, start)
+        if ef is None:  # the start's own circle, as if its edges had fitted it
+            ef = EdgeFit(pose=dataclasses.replace(start, radius=NEEDLE.radius), points=np.empty((0, 2)),
+                         sides=np.empty(0), angles=np.empty(0), rms_px=ALIKE_PX, measured=0, kept=0)
+        return dataclasses.replace(ef, rms_px=ALIKE_PX)
+
+    monkeypatch.setattr(NeedleTracker, "_refit_counted", alike)
+    _, r, T, pred = _run(monkeypatch, 0.007)
+    assert r.pose is None and r.note == "off the circle", (r.note, r.source)
+
+
+def test_a_refit_the_pairing_gives_the_other_track_is_refused(monkeypatch):
+    """The other track's prediction the nearer to the refit (stubbed: during the refit the pairing,
+    ``TwoHypotheses.assign``, gives the needle's track the other branch): the fit is the other track's reading, not
+    the needle's, and the refused arc stays refused (both refits ask the pairing).  Without that check it is posed."""
+    def swapped(method):
+        def run(self, *args, **kwargs):
+            hyp = self.hypotheses
+            hyp.assign = lambda poses, stamp, cap=math.inf: (1, 0) if hyp.best == 0 else (0, 1)
+            try:
+                return method(self, *args, **kwargs)
+            finally:
+                del hyp.assign  # the pairing of the rest of the frame is the real one
+        return run
+
+    for name in ("_refit_refused", "_refit_from_track"):
+        monkeypatch.setattr(NeedleTracker, name, swapped(getattr(NeedleTracker, name)))
+    _, r, T, pred = _run(monkeypatch, 0.007)
+    assert r.pose is None and r.note == "off the circle", (r.note, r.source)
+
