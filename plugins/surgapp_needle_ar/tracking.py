@@ -465,8 +465,10 @@ class NeedleTracker:
         if not (in_range and fits and near and not wide):
             note = "outside the working range" if not in_range else "off the circle" if not fits else \
                 "wire width off" if wide else "gate"
-            if update and poses is not None and pred is not None and not stale and not restart and in_range:
-                # a fresh track's refusal: the arc's own circles on the wire's edges may still be the needle
+            if update and poses is not None and pred is not None and not stale and not restart and in_range and \
+                    not provisional:
+                # a fresh track's refusal: the arc's own circles on the wire's edges may still be the needle (not a
+                # provisional track's: it vouches for nothing, as in ``_from_ends``)
                 refit = self._refit_refused(fit, seg, poses, pred, stamp) or \
                     self._refit_from_track(fit, seg, pred, stamp)
                 if refit is not None:
@@ -725,8 +727,9 @@ class NeedleTracker:
         with a fresh track: refit on its edges as a refused arc is (``_refit_refused``, then ``_refit_from_track``; a
         refused whole arc tried them before its band).  The closed forms of such an arc (its ellipse wrapped round the
         band) are 28-42 mm off, yet their width-fixed edge fits reached the wire (needle-sim seeds 7 / 97 / 73:
-        0.2-0.9 mm)."""
-        if refused or not update or fit is None or poses is None or pred is None or pred.age_s > STALE_S:
+        0.2-0.9 mm).  Not while the track is provisional (``_provisional``): it vouches for nothing."""
+        if refused or not update or fit is None or poses is None or pred is None or pred.age_s > STALE_S or \
+                self._cut_fed:
             return None
         return self._refit_refused(fit, seg, poses, pred, stamp) or self._refit_from_track(fit, seg, pred, stamp)
 

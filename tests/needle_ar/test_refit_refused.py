@@ -144,3 +144,23 @@ def test_a_refit_the_pairing_gives_the_other_track_is_refused(monkeypatch):
     _, r, T, pred = _run(monkeypatch, 0.007)
     assert r.pose is None and r.note == "off the circle", (r.note, r.source)
 
+
+@pytest.mark.parametrize("path", ["whole arc", "arc too long"])
+def test_a_provisional_track_refits_nothing(monkeypatch, path):
+    """A provisional track (``NeedleTracker._provisional``: started by a cut arc read from the image alone and fed
+    nothing since; here its flag set on the tracker posed on the drawn frames) vouches for nothing, as for a cut arc's
+    ends (``_from_ends``): a refused whole arc (the closed forms 7 mm too deep, refit within 1 mm otherwise) or an arc
+    too long the band did not pose stays unposed (needle-sim seed 83's suturing 329: a provisional track 0.5 s old,
+    its refit 4.6 mm / 30 deg off)."""
+    tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
+    for k in range(TRACKED):
+        assert tracker.process(draw(_truth(k), seed=k), stamp=k / FPS).pose is not None
+    tracker._cut_fed = True
+    if path == "whole arc":
+        monkeypatch.setattr(tracking, "circle_poses", _deeper(0.007))
+    else:
+        monkeypatch.setattr(NeedleTracker, "_cut", lambda self, fit, seg: "arc too long")
+        monkeypatch.setattr(tracking, "edge_on_pose", lambda *a, **k: None)
+        monkeypatch.setattr(tracking, "band_pose", lambda *a, **k: None)
+    r = tracker.process(draw(_truth(TRACKED), seed=TRACKED), stamp=TRACKED / FPS)
+    assert r.pose is None and not r.note.endswith("refit on its edges"), (r.note, r.source)
