@@ -737,7 +737,11 @@ class NeedleTracker:
                       steps: dict, stamp: float, why: str) -> FrameResult:
         """Ours, a refused arc's refit (``_refit_refused``) reported as leaning on the track (it picked the branch)
         and fed to nothing: for the tracks and the search window the frame is the refusal it was (``_reject``), so
-        what follows is what followed without the refit."""
+        what follows is what followed without the refit.  The state ``window.reject()`` returns (DISCARDED, or INIT
+        once the window re-initialised after its discards) is not reported: the frame is reported TRACKED, its pose
+        being the refit, while the window re-initialises (seed 97's free 288 / 289 / 293 were INIT); harmless for what
+        follows, as the next whole arc restarts the tracks from the image (``restart`` skips the refit) as it did
+        without it."""
         pose, rms = refit
         self._edge_rms = rms
         self._miss(stamp)
