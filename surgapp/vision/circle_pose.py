@@ -112,7 +112,7 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross products of 3-vectors: one pair (3,), or row by row (B, 3) with either side broadcast
     (``np.cross`` costs ~15 us of axis handling; one pair is fastest on scalars, rows by ``take`` along the last axis:
     the fancy index ``a[..., _NEXT]``'s elements, C-ordered where the index left the last axis outermost in memory, so
-    the products that follow run on contiguous rows: 1.8 % fewer instructions in a tracked needle frame)."""
+    the products that follow run on contiguous rows: 1.8 % fewer instructions in a frame of bench/needle.py)."""
     if _ndim(a) == 1 and _ndim(b) == 1:  # on Python scalars (the same IEEE products, ~2x faster)
         a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) else a
         b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) else b

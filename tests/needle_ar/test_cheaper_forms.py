@@ -354,23 +354,6 @@ def test_the_remembered_seen_angles_are_the_plain_forms():
                 assert seen.tobytes() == out[2:len(want) - 2].tobytes()
 
 
-def test_cross_products_by_take_are_the_fancy_index_forms():
-    """``circle_pose.cross3`` on rows (``take`` along the last axis) against the fancy-index form it replaced, to the
-    bit: (B, 3) x (B, 3), one side a single vector broadcast, stacked (B, M, 3) rows, a strided view."""
-    from surgapp.vision.circle_pose import cross3
-    nxt, prv = np.array([1, 2, 0]), np.array([2, 0, 1])
-    rng = np.random.default_rng(27)
-    for shape_a, shape_b in (((56, 3), (56, 3)), ((3,), (56, 3)), ((40, 3), (3,)), ((7, 80, 3), (7, 80, 3)),
-                             ((7, 1, 3), (7, 80, 3))):
-        for _ in range(50):
-            a, b = rng.normal(size=shape_a) * 10.0 ** rng.uniform(-4, 2), rng.normal(size=shape_b)
-            want = a[..., nxt] * b[..., prv] - a[..., prv] * b[..., nxt]
-            assert cross3(a, b).tobytes() == want.tobytes()
-    view = rng.normal(size=(30, 6))[:, ::2]  # a strided (30, 3) view
-    assert cross3(view, view[::-1]).tobytes() == (view[..., nxt] * view[::-1][..., prv] -
-                                                  view[..., prv] * view[::-1][..., nxt]).tobytes()
-
-
 def _random_circle(rng: np.random.Generator, lateral: float, depth: tuple[float, float]) -> CirclePose:
     """A needle-sized circle facing the camera, its centre within ``lateral`` (m) of the axis at ``depth`` (m)."""
     n = rng.normal(size=3)

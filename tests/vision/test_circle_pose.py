@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from surgapp.vision.circle_pose import CirclePose, Ellipse, circle_poses, fit_ellipse, normal_angle
+from surgapp.vision.circle_pose import CirclePose, Ellipse, circle_poses, cross3, fit_ellipse, normal_angle
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -69,3 +69,19 @@ def test_circle_conic_and_distances():
     e = fit_ellipse(on)
     off = on + 0.5 * (on - e.center) / np.linalg.norm(on - e.center, axis=1, keepdims=True)  # 0.5 px outward
     assert np.abs(conic_distances(C, off)) == pytest.approx(0.5, abs=0.02)
+
+
+def test_cross_products_by_take_are_the_fancy_index_forms():
+    """``circle_pose.cross3`` on rows (``take`` along the last axis) against the fancy-index form it replaced, to the
+    bit: (B, 3) x (B, 3), one side a single vector broadcast, stacked (B, M, 3) rows, a strided view."""
+    nxt, prv = np.array([1, 2, 0]), np.array([2, 0, 1])
+    rng = np.random.default_rng(27)
+    for shape_a, shape_b in (((56, 3), (56, 3)), ((3,), (56, 3)), ((40, 3), (3,)), ((7, 80, 3), (7, 80, 3)),
+                             ((7, 1, 3), (7, 80, 3))):
+        for _ in range(50):
+            a, b = rng.normal(size=shape_a) * 10.0 ** rng.uniform(-4, 2), rng.normal(size=shape_b)
+            want = a[..., nxt] * b[..., prv] - a[..., prv] * b[..., nxt]
+            assert cross3(a, b).tobytes() == want.tobytes()
+    view = rng.normal(size=(30, 6))[:, ::2]  # a strided (30, 3) view
+    assert cross3(view, view[::-1]).tobytes() == (view[..., nxt] * view[::-1][..., prv] -
+                                                  view[..., prv] * view[::-1][..., nxt]).tobytes()
