@@ -25,8 +25,8 @@ from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, W
 from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
-from surgapp_needle_ar.edges import (MAX_CENTRE_LINE_RISE_PX, EdgeFit, EdgeImage, WireWidth, edge_pose,
-                                     region_edge_image, shared_edge_costs)
+from surgapp_needle_ar.edges import (EdgeFit, EdgeImage, WireWidth, edge_pose, region_edge_image,
+                                     shared_edge_costs)
 from surgapp_needle_ar.circle_params import CHI2_5_3SIGMA
 from surgapp_needle_ar.refine import fit_rms, refine
 from surgapp_needle_ar.segmentation import Scratch, Segmentation, Thresholds, ring_point, segment
@@ -436,14 +436,10 @@ class NeedleTracker:
             # is reported as fitted there.  Without the centre-line rise test: the border bends the centre line off
             # the wire's axis (needle-sim seed 53's free 94: with it no edge fit found the wire and the closed form,
             # 21 mm / 14 deg off, started the track, which refused the right poses after it; without it 0.68 mm /
-            # 3.0 deg at 0.28 px; seed 59's 216: 0.40 mm / 6.1 deg -> 0.25 mm / 0.6 deg at 0.27 px); the rise test is
-            # kept on the centre line away from the border (``_away_from_border``), where it is the wire's axis
+            # 3.0 deg at 0.28 px; seed 59's 216: 0.40 mm / 6.1 deg -> 0.25 mm / 0.6 deg at 0.27 px); nor on the
+            # centre line away from the border (tried: it refused right border poses, 0.3-0.8 mm, and no wrong one)
             ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, rho=self.wire_width.value,
                            max_rise_px=math.inf)
-            away = self._away_from_border(fit)
-            if ef is not None and len(away) >= 5 and \
-                    fit_rms(ef.pose, away, self.lens.K) > fit_rms(pose, away, self.lens.K) + MAX_CENTRE_LINE_RISE_PX:
-                ef = None  # the fit ran off the wire where the border does not bend its centre line
             fits = ef is not None and ef.rms_px <= BORDER_RMS_PX
             if fits:
                 pose, self._edge_rms = ef.pose, float(ef.rms_px)
@@ -1222,16 +1218,6 @@ class NeedleTracker:
         gap = widest_inner_gap(np.sort(eccentric_anomalies(e, fit.points)))
         grasp = GRASP_HIDES_M / self.needle.radius + PIECE_BINS * CENTRE_LINE_BIN_PX / e.b
         return gap if gap > grasp else 0.0
-
-    def _away_from_border(self, fit: ArcFit) -> np.ndarray:
-        """The centre line's points (undistorted px) whose raw place lies farther than a wire width (the bins' median)
-        and a bin (``CENTRE_LINE_BIN_PX``) from the image's edge: there the border has cut no bin, so the centre line is
-        the wire's axis (review18 M3)."""
-        raw = self.lens.distort_px(fit.points)
-        w, h = self.window.size
-        m = (float(np.median(fit.widths)) if len(fit.widths) else 0.0) + CENTRE_LINE_BIN_PX
-        keep = (raw[:, 0] > m) & (raw[:, 1] > m) & (raw[:, 0] < w - 1 - m) & (raw[:, 1] < h - 1 - m)
-        return fit.points[keep]
 
     def _touches_border(self, seg: Segmentation) -> bool:
         """The wire reaches the image border (within ``BORDER_PX``): the border cuts it."""

@@ -63,8 +63,6 @@ def test_a_border_arc_moved_by_its_edge_fit_out_of_the_working_range_is_refused(
         return dataclasses.replace(ef, pose=dataclasses.replace(ef.pose, center=c))
 
     monkeypatch.setattr(tracking, "edge_pose", stub)
-    monkeypatch.setattr(tracking, "MAX_CENTRE_LINE_RISE_PX", math.inf)  # (the centre line away from the border
-    # would refuse the stub first: ``test_a_border_arc_whose_edge_fit_leaves_the_centre_line_away_from_the_border...``)
     tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds(), fps=FPS)
     assert not tracker.depth_range[0] <= 0.005 <= tracker.depth_range[1]
     r = tracker.process(draw(T), stamp=0.0)
@@ -92,26 +90,3 @@ def test_a_border_arc_with_no_track_is_reported_as_its_edges_fit_it(monkeypatch)
     assert np.linalg.norm(r.pose.center - T[:3, 3]) < 5e-4, r.pose.center - T[:3, 3]
     assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 1.0
     assert min(np.linalg.norm(p.center - T[:3, 3]) for p in farther(r.fit.ellipse, LENS.K, NEEDLE.radius)) > 8e-4
-
-
-def test_a_border_arc_whose_edge_fit_leaves_the_centre_line_away_from_the_border_is_not_posed(monkeypatch):
-    """The border check's edge fit is asked without the centre-line rise test (the border bends the centre line off the
-    wire's axis), but away from the border (a wire width and a bin from the image's edge) the centre line is the
-    wire's axis, and a fit that leaves it there ran off the wire (review18 M3: ``max_rise_px=inf`` had dropped that
-    guard for every such arc).  Stubbed: the earlier edge fits fail and the border check's fit lands on a circle turned
-    8 deg about the image's x axis, stated at 0.2 px on the edges: not reported ("off the circle"; before: reported,
-    7.7 deg off).  The truth's own fit passes the same test (``test_a_border_arc_with_no_track_is_reported_...``)."""
-    real = tracking.edge_pose
-
-    def turned(*args, **kwargs):
-        if kwargs.get("max_rise_px") != math.inf:
-            return None
-        ef = real(*args, **kwargs)
-        c, s = math.cos(math.radians(8.0)), math.sin(math.radians(8.0))
-        R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-        return dataclasses.replace(ef, pose=dataclasses.replace(ef.pose, normal=R @ ef.pose.normal), rms_px=0.2)
-
-    monkeypatch.setattr(tracking, "edge_pose", turned)
-    r = _first_frame()
-    assert r.pose is None, (r.note, r.source, math.degrees(normal_angle(r.pose.normal, T[:3, 2])))
-    assert r.note == "off the circle"
