@@ -11,6 +11,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
 from surgapp.vision.circle_pose import normal_angle
 from surgapp_needle_ar import tracking
@@ -90,3 +91,28 @@ def test_a_border_arc_with_no_track_is_reported_as_its_edges_fit_it(monkeypatch)
     assert np.linalg.norm(r.pose.center - T[:3, 3]) < 5e-4, r.pose.center - T[:3, 3]
     assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 1.0
     assert min(np.linalg.norm(p.center - T[:3, 3]) for p in farther(r.fit.ellipse, LENS.K, NEEDLE.radius)) > 8e-4
+
+
+@pytest.mark.xfail(strict=True, reason="a known gap (the rise test away from the border was tried in session 19 and "
+                   "reverted: it refused right border poses on held-back seeds, and none wrong on the 25)")
+def test_a_border_arc_whose_edge_fit_leaves_the_centre_line_away_from_the_border_is_not_posed(monkeypatch):
+    """A known gap, kept as a strict xfail: the border check's edge fit is asked without the centre-line rise test
+    (the border bends the centre line off the wire's axis), so a fit that ran off the wire but keeps a low edge RMS is
+    reported.  Stubbed: the earlier edge fits fail and the border check's fit lands on a circle turned 8 deg about the
+    image's x axis, stated at 0.2 px on the edges: reported 7.7 deg off where it should be "off the circle".  The rise
+    test on the centre line away from the border (a wire width and a bin from the image's edge) passed this test but
+    refused right border poses on held-back seeds (MEASUREMENTS, session 19)."""
+    real = tracking.edge_pose
+
+    def turned(*args, **kwargs):
+        if kwargs.get("max_rise_px") != math.inf:
+            return None
+        ef = real(*args, **kwargs)
+        c, s = math.cos(math.radians(8.0)), math.sin(math.radians(8.0))
+        R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+        return dataclasses.replace(ef, pose=dataclasses.replace(ef.pose, normal=R @ ef.pose.normal), rms_px=0.2)
+
+    monkeypatch.setattr(tracking, "edge_pose", turned)
+    r = _first_frame()
+    assert r.pose is None, (r.note, r.source, math.degrees(normal_angle(r.pose.normal, T[:3, 2])))
+    assert r.note == "off the circle"
