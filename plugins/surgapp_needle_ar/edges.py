@@ -21,6 +21,8 @@ the normals of a predicted contour, fit the model) applied to this model's five 
 
 from __future__ import annotations
 
+import bisect
+import collections
 import functools
 import math
 from dataclasses import dataclass
@@ -614,13 +616,23 @@ class WireWidth:
 
     def __init__(self, nominal: float, keep: int = 15, bounds: tuple[float, float] = (0.7, 1.4)) -> None:
         self.nominal, self.keep, self.bounds = nominal, keep, bounds
-        self._seen: list[float] = []
+        self._order: collections.deque[float] = collections.deque()  # the kept radii, oldest first
+        self._sorted: list[float] = []  # the same, sorted: the median in O(1) however many are kept
 
     @property
     def value(self) -> float:
-        return float(np.median(self._seen)) if self._seen else self.nominal
+        """The median of the kept radii (as ``np.median``: the mean of the middle two for an even count)."""
+        s, n = self._sorted, len(self._sorted)
+        if not n:
+            return self.nominal
+        return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2
 
     def add(self, rho: float) -> None:
-        """One whole arc's fitted radius (ignored outside ``bounds`` x nominal: a failed fit)."""
+        """One whole arc's fitted radius (ignored outside ``bounds`` x nominal: a failed fit).  Kept sorted as it
+        comes (``bisect``): with ``keep`` unbounded a long video's thousands of arcs cost no re-sort per frame."""
         if self.bounds[0] * self.nominal <= rho <= self.bounds[1] * self.nominal:
-            self._seen = (self._seen + [float(rho)])[-self.keep:]
+            r = float(rho)
+            if len(self._order) >= self.keep:
+                del self._sorted[bisect.bisect_left(self._sorted, self._order.popleft())]
+            self._order.append(r)
+            bisect.insort(self._sorted, r)

@@ -306,3 +306,16 @@ def test_the_three_forms_of_the_tube_outline_agree():
         h = Q[0].reshape(-1, 3) @ K.T
         px = frame.pixels(X, rho, np.tile(angles, 2), np.repeat([1.0, -1.0], len(angles)))[0]
         np.testing.assert_allclose(px, h[:, :2] / h[:, 2:], rtol=0, atol=1e-9)
+
+
+def test_wire_width_is_numpys_median_of_the_kept_radii_however_many():
+    """The running median (kept sorted as radii come) against ``np.median`` of the last ``keep`` plausible radii, to
+    the bit, bounded and unbounded (``tracking._cut_width`` keeps every long arc of a sequence)."""
+    rng = np.random.default_rng(19)
+    for keep in (1, 2, 15, 10 ** 9):
+        w, kept = WireWidth(0.0005, keep=keep), []
+        for rho in rng.normal(0.0005, 0.00012, size=400):
+            w.add(rho)
+            if 0.7 * 0.0005 <= rho <= 1.4 * 0.0005:
+                kept = (kept + [float(rho)])[-keep:]
+            assert w.value == (float(np.median(kept)) if kept else 0.0005)
