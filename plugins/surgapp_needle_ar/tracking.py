@@ -671,13 +671,16 @@ class NeedleTracker:
         other = fits[1 - k]
         if other is not None and fits[k].rms_px > BORDER_RATIO * other.rms_px:
             return None
-        # the branch is the pairing's (``TwoHypotheses.assign``, as a border arc's branch a fresh track picks): the
-        # needle's track must take this circle, the other track the other branch (its fit, else the circle's mirror)
-        pair = (fits[k].pose, other.pose if other is not None else self._mirror(fits[k].pose))
-        a = self.hypotheses.assign(pair, stamp, cap=GATE)
-        if a is not None and a[self.hypotheses.best] != 0:
+        if not self._paired_with_track(fits[k].pose, other, stamp):
             return None
         return fits[k].pose, float(fits[k].rms_px)
+
+    def _paired_with_track(self, pose: CirclePose, other: EdgeFit | None, stamp: float) -> bool:
+        """A refit's branch is the pairing's (``TwoHypotheses.assign``, as a border arc's branch a fresh track picks):
+        the needle's track must take ``pose``, the other track the other branch (``other``'s fit, else the mirror)."""
+        pair = (pose, other.pose if other is not None else self._mirror(pose))
+        a = self.hypotheses.assign(pair, stamp, cap=GATE)
+        return a is None or a[self.hypotheses.best] == 0
 
     def _refit_counted(self, fit: ArcFit, seg: Segmentation, start: CirclePose) -> EdgeFit | None:
         """``start`` refined on the wire's edges as a refused arc's refit is (``edges.edge_pose``: the learned width
@@ -712,8 +715,7 @@ class NeedleTracker:
             m = None  # slid back to the same branch
         if m is not None and c.rms_px > BORDER_RATIO * m.rms_px:
             return None
-        a = self.hypotheses.assign((c.pose, m.pose if m is not None else self._mirror(c.pose)), stamp, cap=GATE)
-        if a is not None and a[self.hypotheses.best] != 0:
+        if not self._paired_with_track(c.pose, m, stamp):
             return None
         return c.pose, float(c.rms_px)
 
