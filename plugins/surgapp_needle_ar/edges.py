@@ -36,8 +36,13 @@ from surgapp_needle_ar.disambiguation import seen_angles
 from surgapp_needle_ar.ellipse import median
 from surgapp_needle_ar.refine import FD_STEP, damped_step, prior_residuals, prior_terms
 
-_dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@`` (checked on this module's shapes), without
-# the matmul ufunc's ~0.4-2 us of dispatch a call
+_dot = np.ndarray.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@`` (checked on this module's shapes),
+# without the matmul ufunc's ~0.4-2 us of dispatch a call; the method: ``np.dot``'s C routine without the array-function
+# dispatch's Python-level dispatcher (~0.6 us a call; its first operand an ndarray)
+try:  # what ``np.einsum`` (no ``optimize``) calls, without its Python wrapper and dispatcher (~3 us a call)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # (another numpy's layout: the public function, the same values)
+    _einsum = np.einsum
 _MIN_STEP = np.array([1e-6, 1e-6, 1e-6, 2e-5, 2e-5])  # converged: m (centre), rad (normal)
 _MIN_STEP_L = _MIN_STEP.tolist()  # (compared on Python floats: numpy's abs / less / all cost ~3 calls an accepted step)
 _FD_STEP_WIDTH = np.append(FD_STEP, 1e-5)  # ... the finite-difference steps with the log of the tube radius's scale
@@ -185,7 +190,7 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     h = _dot(Q, np.asarray(lens.K, dtype=float).T)
     mp = h[:n, :2] / h[:n, 2:] - h[n:, :2] / h[n:, 2:]
     mp /= np.maximum(np.sqrt(np.add.reduce(mp * mp, axis=1, keepdims=True)), 1e-12)
-    ts = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
+    ts = _samples(search_px)
     mm = np.concatenate([m, m])  # each row's normal (both sides along +m)
     # the profiles' sample points (2n, T), both sides in one ``cv2.remap``
     mx = (q[:, 0:1] + ts * mm[:, 0:1] - green.x0).astype(np.float32)
@@ -202,6 +207,15 @@ def _measure(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.nd
     out = q + t_edge[:, None] * mm
     out[~ok] = np.nan
     return out.reshape(2, n, 2), mp
+
+
+@functools.lru_cache(maxsize=16)
+def _samples(search_px: float) -> np.ndarray:
+    """The profile's sample offsets along the normal (px), -``search_px`` .. ``search_px`` every ``SAMPLE_PX``
+    (read-only; the same few half-widths every frame)."""
+    out = np.arange(-search_px, search_px + 1e-9, SAMPLE_PX)
+    out.flags.writeable = False
+    return out
 
 
 def derivative_peaks(d: np.ndarray, min_step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -242,7 +256,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
         at = cur
         edges, m = _measure(green, lens, cur, rho_fit, angles, ref, max(search_px / 2 ** k, 2.0), MIN_EDGE_STEP)
         ok = np.isfinite(edges[..., 0])
-        measured = int(ok.sum())
+        measured = int(np.add.reduce(ok, None))  # (``ok.sum()`` without its Python-level wrapper)
         if measured < 10:
             raise ValueError(f"only {measured} wire edge points found")
         side_idx, ang_idx = ok.nonzero()
@@ -256,7 +270,7 @@ def fit_edges(green: EdgeImage, lens, pose: CirclePose, rho: float, angles: np.n
             break
     data, res = data.subset(keep), res[keep]
     return EdgeFit(cur, data.E, data.sign.astype(int), data.angles, float(np.sqrt(np.add.reduce(res ** 2) / len(res))), measured,
-                   int(keep.sum()), rho_fit, at, ref)
+                   int(np.add.reduce(keep, None)), rho_fit, at, ref)
 
 
 @functools.lru_cache(maxsize=256)
@@ -302,7 +316,7 @@ class _CircleFrame:
 
     def __init__(self, pose: CirclePose, ref: np.ndarray, K: np.ndarray) -> None:
         self.W = _basis(pose.normal, ref)  # camera <- circle frame (columns u, v = n x u, n)
-        self.KW = _dot(K, self.W)
+        self.KW = _dot(np.asarray(K, dtype=float), self.W)
         self.radius = r = pose.radius
         self._radius_terms = np.array(2 * r), np.array(r * r), np.array(r)  # 2 r, r^2, r
         self._angles, self._sign, self._full, self._trig, self._Q, self._H = None, None, None, None, None, None
@@ -343,7 +357,7 @@ class _CircleFrame:
         coordinates are copied once into full arrays (``_ROWS``) beside those terms (``_stacks``); constants are
         0-d arrays.  ~15 numpy calls fewer an evaluation than one array a term (measured in instructions: a
         stack of every term, alpha .. gamma doubled too, costs more than it saves)."""
-        p = np.einsum("bji,bj->bi", R, _dot(X[:, :3], self.W))  # the centre in each turned frame
+        p = _einsum("bji,bj->bi", R, _dot(X[:, :3], self.W))  # the centre in each turned frame
         r = self.radius
         full = (len(X), len(angles))
         if angles is not self._angles or sign is not self._sign or full != self._full:  # a fit's evaluations
@@ -352,7 +366,7 @@ class _CircleFrame:
             self._Q, self._H = np.empty((5,) + full), np.empty((2, 3) + full)
         trig8, rcs, sc, cs, sg = self._trig
         Q, (H, O) = self._Q, self._H
-        np.copyto(Q, p.T[_ROWS][:, :, None])  # cv, cu, cu, cv, cn
+        Q[...] = p.T[_ROWS][:, :, None]  # cv, cu, cu, cv, cn (``np.copyto``'s broadcast store without its dispatcher)
         prod = trig8 * Q[:4]  # c cv, c cu, -s cu, s cv
         pt, cc = prod[:2] + prod[2:]  # pt = P . t, cc = c cu + s cv
         cn = Q[4]
@@ -422,7 +436,8 @@ def _lm(pose: CirclePose, data: _EdgeData, K: np.ndarray, rho: float, ref: np.nd
         r = (Em - (xy[0] + xy[1]) / h[2]) * inv_sigma
         # a centre behind the camera, or no image (a nan depth makes r nan; a sum of finite values is finite but
         # where it overflows, and there ``where`` keeps every value)
-        if not (min(X[:, 2].tolist()) > 1e-4 and math.isfinite(r.sum())):
+        if not (min(X[:, 2].tolist()) > 1e-4 and math.isfinite(np.add.reduce(r, None))):  # (``r.sum()``'s reduction
+            # without its Python-level wrapper)
             r = np.where((X[:, 2:3] > 1e-4) & np.isfinite(r), r, 1e3)
         return r if terms is None else prior_residuals(X[:, :3], frame.normals(R), terms, head=r)
 
@@ -485,7 +500,7 @@ def _least_squares(residuals, x: np.ndarray, steps: np.ndarray, iterations: int,
         rejected = True
         a = np.abs(r[:n_data])
         keep = a < max(3.0 * 1.4826 * median(a), reject)
-        if not 10 <= keep.sum() < n_data:
+        if not 10 <= np.add.reduce(keep, None) < n_data:
             return x, r, w[:n_data] > 0, rejected
         if float(_dot(a[~keep], a[~keep])) < 0.05 * cost:  # the outliers hardly pull: no further steps (seeds 3, 7, 11:
             return x, r, keep, rejected  # every pose within 5 um of going on; ~1 evaluation fewer a whole arc)

@@ -54,7 +54,8 @@ class Lens:
     def distort_px(self, undistorted_px: np.ndarray) -> np.ndarray:
         """Distorted pixels of undistorted ones (through their rays at unit depth)."""
         pts = np.asarray(undistorted_px, dtype=float).reshape(-1, 2)
-        rays = np.ones((len(pts), 3))
+        rays = np.empty((len(pts), 3))  # (np.ones' values without its Python-level wrapper)
+        rays.fill(1.0)
         rays[:, :2] = (pts - self.K[:2, 2]) @ self._K2_inv.T
         return self.project(rays)
 
@@ -168,7 +169,8 @@ def _inner(e: Ellipse, points: np.ndarray, drop: int = 2) -> np.ndarray:
     order = psi.argsort()  # (the array methods: np.argsort's, np.partition's, np.sort's own work without their wrappers)
     n = len(order)
     g = largest_gap(psi[order])  # the arc starts after it
-    keep = np.ones(n, bool)
+    keep = np.empty(n, bool)  # (np.ones' values without its Python-level wrapper)
+    keep.fill(True)
     keep[[order[(g + 1 + j) % n] for j in range(-drop, drop)]] = False  # the last ``drop`` and the first ``drop``
     return keep
 

@@ -124,19 +124,19 @@ def levenberg_marquardt(residuals, x: np.ndarray, steps: np.ndarray, iterations:
     D = np.diag(steps)
     R = residuals(np.vstack([x, x + D]))
     r, J = R[0], (R[1:] - R[0]) / steps[:, None]
-    cost = float(np.dot(r, r))  # (np.dot: ``@``'s BLAS call and bits for 1-D / 2-D operands, cheaper dispatch)
+    cost = float(r.dot(r))  # (``ndarray.dot``: ``@``'s BLAS call and bits for 1-D / 2-D operands, cheaper dispatch)
     if not np.isfinite(cost):
         return x, r, False
     lam, moved = 1e-3, False
     for _ in range(iterations):
-        A, g = np.dot(J, J.T), np.dot(J, r)
+        A, g = J.dot(J.T), J.dot(r)
         improved, small = False, False
         for _ in range(6):
             dx = damped_step(A, g, lam, A.diagonal() + 1e-12)
             if dx is None:
                 return x, r, moved
             R = residuals(np.vstack([x + dx, x + dx + D]))
-            c_new = float(np.dot(R[0], R[0]))
+            c_new = float(R[0].dot(R[0]))
             if np.isfinite(c_new) and c_new < cost:
                 small = cost - c_new < 1e-4 * cost or \
                     (min_step is not None and bool((np.abs(dx[:len(min_step)]) < min_step).all()))

@@ -21,8 +21,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-_dot = np.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@``, without the matmul ufunc's dispatch
-# (~0.4 us a small product; a stacked product stays ``@``)
+_dot = np.ndarray.dot  # for 1-D and 2-D operands: the same BLAS call and bits as ``@``, without the matmul ufunc's
+# dispatch (~0.4 us a small product; a stacked product stays ``@``); the method rather than ``np.dot``: the same C routine
+# (``PyArray_MatrixProduct2``) without the array-function dispatch's Python-level dispatcher (~0.6 us a call, ~60 calls a
+# tracked frame); its first operand must be an ndarray
 
 
 @dataclass(frozen=True)
@@ -105,7 +107,7 @@ def plane_basis(normal: np.ndarray, ref: np.ndarray | None = None) -> tuple[np.n
 def norm3(v: np.ndarray) -> float:
     """The length of one float 3-vector: ``np.linalg.norm``'s own arithmetic (sqrt of the dot product, the
     same bits) without its ~1.5 us of argument handling (called ~30 times a tracked frame)."""
-    return math.sqrt(_dot(v, v))
+    return math.sqrt(_dot(v, v) if isinstance(v, np.ndarray) else np.dot(v, v))
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:

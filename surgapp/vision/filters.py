@@ -73,7 +73,7 @@ class PoseKalmanFilter:
             if self.T is None or self.status_at(stamp) == "lost":
                 self.reset(T_measured, stamp)
                 return self._out("tracking", stamp)
-            self._predict(stamp)
+            self._predict(stamp, pose=False)  # (the correction's re-anchored pose is the one kept)
             self._correct(T_measured, measurement_covariance)
             self.last_measurement = stamp
             return self._out("tracking", stamp)
@@ -100,7 +100,9 @@ class PoseKalmanFilter:
 
     # ------------------------------------------------------------------ Kalman steps
 
-    def _predict(self, stamp: float) -> None:
+    def _predict(self, stamp: float, *, pose: bool = True) -> None:
+        """Advance the state to ``stamp``; ``pose``: set ``T`` from it (not when a correction follows at once and sets
+        it again)."""
         dt = max(float(stamp) - self.stamp, 0.0)
         # a steady frame rate repeats dt (to rounding: stamps k / fps): the matrices are set once (~0.1 ms a frame)
         if (self._dt is None or abs(dt - self._dt) > 1e-9 * max(dt, 1e-3)
@@ -117,12 +119,11 @@ class PoseKalmanFilter:
         # the prediction is the current estimate (dropouts chain) without setting them again from Python
         state = self.kf.predict()
         self.stamp = float(stamp)
-        self._reanchor(state)
+        self._reanchor(state, pose=pose)
 
     def _correct(self, T: np.ndarray, covariance: np.ndarray | None) -> None:
-        z = np.zeros((6, 1))
-        z[:3, 0] = T[:3, 3]
-        z[3:, 0] = _rotvec(np.dot(self.anchor.T, T[:3, :3]))  # (np.dot: ``@``'s BLAS call and bits, cheaper)
+        # (``ndarray.dot``: ``@``'s BLAS call and bits, without the matmul ufunc's or ``np.dot``'s dispatch)
+        z = np.concatenate((T[:3, 3], _rotvec(self.anchor.T.dot(T[:3, :3])))).reshape(6, 1)
         if covariance is not None:
             C = np.asarray(covariance, dtype=float)
             R = np.zeros((6, 6))
@@ -144,13 +145,15 @@ class PoseKalmanFilter:
         self.kf.statePre = self.kf.statePost.copy()
         self._reanchor(self.kf.correct(z))
 
-    def _reanchor(self, state: np.ndarray) -> None:
+    def _reanchor(self, state: np.ndarray, *, pose: bool = True) -> None:
         """Fold the state's rotation into the anchor so that the filtered rotation vector stays near zero
-        (``state``: the filter's statePost, as predict() / correct() return it)."""
+        (``state``: the filter's statePost, as predict() / correct() return it); ``pose``: set ``T`` from it."""
         s = np.array(state, dtype=float)  # (a copy: the filter's own buffers are not written into)
-        self.anchor = np.dot(self.anchor, cv2.Rodrigues(s[3:6, 0])[0])
+        self.anchor = self.anchor.dot(cv2.Rodrigues(s[3:6, 0])[0])
         s[3:6, 0] = 0.0
         self.kf.statePost = s
+        if not pose:
+            return
         T = _EYE4.copy()
         T[:3, :3] = self.anchor
         T[:3, 3] = s[:3, 0]
