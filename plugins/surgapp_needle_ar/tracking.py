@@ -1064,6 +1064,8 @@ class NeedleTracker:
         ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, prior=prior, lateral=lateral,
                        free_width=whole, rho=None if whole else self.wire_width.value,
                        rounds=EDGE_ROUNDS_WHOLE if whole else EDGE_ROUNDS_CUT)
+        if ef is None and whole:
+            return self._whole_width_fixed(pose, fit, seg)
         self._edge_rms = None if ef is None else ef.rms_px
         if ef is None:
             return pose
@@ -1071,6 +1073,32 @@ class NeedleTracker:
             self.wire_width.add(ef.rho)
             if fit.span_rad >= self.needle.arc - EDGE_SHORT:  # (``_cut_width``: the cut arcs' from long arcs only)
                 self.cut_width.add(ef.rho)
+        return ef.pose
+
+    def _whole_width_fixed(self, pose: CirclePose, fit: ArcFit, seg: Segmentation) -> CirclePose:
+        """Ours, a whole arc whose edges the width-free fit did not find within its 2 px search of the closed form: the
+        closed form refined on them with the learned width fixed over ``EDGE_ROUNDS_CUT`` rounds (8, 4, 2 px) and
+        without the centre-line rise test, as a border arc's closed form is when it is posed as a whole arc, kept when
+        its edges fit within ``BORDER_RMS_PX`` (then judged by them; else ``pose`` itself, judged by its centre line as
+        before). Such closed forms are weak in depth (needle-sim free motion, 25 seeds: 29 such arcs of 161-209 deg, b/a
+        0.31-0.90, closed forms 0.1-21 mm off, median 2.7; 27 fits within 0.45 px, 0.07-1.95 mm off, median 0.38; seed
+        71's 152, 12.7 mm off, had passed the gate and lost the next two frames): the width fixes the depth. A closed
+        form outside the working range is not refined (as in ``_border_poses``: from such, 90-110 mm off, the fits
+        settled 60-73 mm off, and suturing seed 83's 312 started the track on the other branch, 34 deg off), nor one
+        whose own width check does not pass it (``WIDTH_SCALE``; or too few bins to judge): the fit fixes the width, so
+        the width would no longer check it, and seed 83's suturing 329 (refused by it) was fitted 2.4 mm / 33 deg off
+        and fed the track."""
+        ws = dis.width_scale(fit, pose, self.lens.K, self.needle, self.lens.project)
+        if not self.depth_range[0] <= pose.center[2] <= self.depth_range[1] or \
+                not WIDTH_SCALE[0] <= ws <= WIDTH_SCALE[1]:
+            self._edge_rms = None
+            return pose
+        ef = edge_pose(self._edge_image(seg), fit, pose, self.lens, self.needle, rho=self.wire_width.value,
+                       rounds=EDGE_ROUNDS_CUT, max_rise_px=math.inf)
+        if ef is None or not ef.rms_px <= BORDER_RMS_PX:
+            self._edge_rms = None
+            return pose
+        self._edge_rms = float(ef.rms_px)
         return ef.pose
 
     def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction) -> CirclePose:

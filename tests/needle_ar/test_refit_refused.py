@@ -24,6 +24,18 @@ from tests.needle_ar.test_border_confirm import FPS, LENS, NEEDLE
 TRACKED = 6  # whole arcs posed before the biased one
 
 
+@pytest.fixture(autouse=True)
+def _no_width_fixed_whole_arc(monkeypatch):
+    """The refit is reached: ``NeedleTracker._whole_width_fixed`` (a whole arc's closed form the width-free edge fit
+    missed, refined with the width fixed before the gate; tests/needle_ar/test_whole_width_fixed.py) finds nothing
+    here, as where the wire's edges lie beyond its 8 px search or the closed form's width check refuses it.  Given
+    these frames, it measures the biased closed forms' circles itself (7 mm: 0.02 mm off) before any refusal."""
+    def not_refined(self, pose, fit, seg):
+        self._edge_rms = None
+        return pose
+    monkeypatch.setattr(NeedleTracker, "_whole_width_fixed", not_refined)
+
+
 def _truth(k: int, jump: float = 0.0) -> np.ndarray:
     """Frame ``k``: a needle 55 mm away moving 0.6 mm and 0.5 deg a frame (``jump``: that much farther away, m)."""
     return needle_pose(np.array([-0.004 + 0.0006 * k, 0.003, 0.055 + jump]), 35.0 + 0.5 * k, 30.0)
