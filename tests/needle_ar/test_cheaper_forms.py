@@ -1,5 +1,6 @@
 """Forms made cheaper for the bench's per-frame cost against the forms they replace (written out here as oracles):
-the same values to the bit, on seeded cases built like the tracker's (the edge fit's finite-difference batches, the
+the same values (to the bit on the project's build; within the last bits' rounding on another CPU's kernels:
+``tests/rounding.py``), on seeded cases built like the tracker's (the edge fit's finite-difference batches, the
 centre line's back-projections, a pose filter whose noise a caller changes, a track's predictions asked again at one
 stamp, an arc's extent, the search window's rounding, an arc's sorted anomalies and seen angles, K's inverse, an
 ellipse's conic)."""
@@ -20,6 +21,7 @@ from surgapp_needle_ar.arc_angles import (eccentric_anomalies, largest_gap, sort
 from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _filled, _where_seen, derivative_peaks
 from surgapp_needle_ar.ellipse import ArcFit
 from surgapp_needle_ar.segmentation import clip_window
+from tests.rounding import assert_rounding_equal
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -50,7 +52,7 @@ def test_the_turned_frames_of_a_batch_are_each_rows_own():
             x = x + rng.normal(size=6) * 10.0 ** rng.uniform(-9, -1)
         X = x + D if k % 3 else np.vstack([x + D, rng.normal(size=(2, 6)) * 0.1])  # (and rows shared by none)
         got = frame.turn(X)
-        assert got.tobytes() == _turn_plain(X).tobytes()
+        assert_rounding_equal(got, _turn_plain(X))
         # and against an independent form: Rodrigues' rotation about (a, b, 0) / |(a, b)| by |(a, b)|
         ab = X[:, 3:5]
         t = np.hypot(ab[:, 0], ab[:, 1])[:, None, None]
@@ -93,7 +95,7 @@ def test_the_derivative_peaks_are_the_guarded_forms():
             d[10:20, rng.integers(0, 9)] = -np.inf
             d[20:25] = -np.inf
         for got, want in zip(derivative_peaks(d, 6.0), _peaks_plain(d, 6.0)):
-            assert got.tobytes() == want.tobytes()
+            assert_rounding_equal(got, want)
 
 
 def test_the_remembered_rays_back_project_as_the_plain_form():
@@ -107,13 +109,13 @@ def test_the_remembered_rays_back_project_as_the_plain_form():
         h = np.column_stack([pts, np.ones(len(pts))])
         rays = h @ dis.k_inverse(K).T
         want = rays * ((pose.normal @ pose.center) / (rays @ pose.normal))[:, None]
-        assert dis.backproject(pts, pose, K).tobytes() == want.tobytes()
-        assert dis.backproject(pts, pose, K).tobytes() == want.tobytes()  # (remembered)
+        assert_rounding_equal(dis.backproject(pts, pose, K), want)
+        assert_rounding_equal(dis.backproject(pts, pose, K), want)  # (remembered)
         np.testing.assert_allclose(dis._rays(pts, K), h @ Kinv.T, rtol=1e-12, atol=1e-15)
         moved = pts.copy()
         moved[0, 0] += 1.0  # the same array shape, another value: another entry, never the stale one
         rays2 = np.column_stack([moved, np.ones(len(pts))]) @ dis.k_inverse(K).T
-        assert dis._rays(moved, K).tobytes() == rays2.tobytes()
+        assert_rounding_equal(dis._rays(moved, K), rays2)
     assert not dis._rays(pts, K).flags.writeable
 
 
@@ -194,12 +196,13 @@ def _same_as_plain(track: PoseTrack, stamp: float, moving: bool = True) -> None:
     assert (got is None) == (want is None)
     if got is None:
         return
-    assert got.pose.center.tobytes() == want[0].tobytes() and got.pose.normal.tobytes() == want[1].tobytes()
+    assert_rounding_equal(got.pose.center, want[0])
+    assert_rounding_equal(got.pose.normal, want[1])
     assert (got.sigma_m, got.sigma_rad) == want[2:]
     assert not got.pose.center.flags.writeable and not got.pose.normal.flags.writeable
     motion = _Motion(track.kf.kf.errorCovPost.copy(), track._out.T[:3, :3], track._out.velocity, moving,
                      track.accepted < 3)
-    assert got.covariance.tobytes() == motion.of(got.pose.normal, got.age_s).tobytes()
+    assert_rounding_equal(got.covariance, motion.of(got.pose.normal, got.age_s))
 
 
 def test_a_remembered_prediction_is_never_stale():
@@ -294,7 +297,7 @@ def test_a_tracks_rotation_is_the_plain_forms():
     for k in range(3000):
         z0 = track._out.T[:3, 2]
         n = (z0 + rng.normal(size=3) * 10.0 ** rng.uniform(-14, 0)) * (1.0 if k % 2 else -1.0) * rng.uniform(0.5, 2)
-        assert track._rotation(n).tobytes() == _rotation_plain(track, n).tobytes()
+        assert_rounding_equal(track._rotation(n), _rotation_plain(track, n))
         if k % 100 == 0:
             track.accept(CirclePose(np.array([0.0, 0.0, 0.05]), _unit(rng), 0.0085), k / 30.0)
 
@@ -310,7 +313,8 @@ def test_the_remembered_sorted_anomalies_and_k_inverse_are_never_stale():
              (e, pts + [1.0, 0.0]), (e, pts.astype(np.float32)), (e, pts.reshape(30, 4)[:, :2].copy()), (e, pts)]
     for ell, p in cases * 2:
         got = sorted_anomalies(ell, p)
-        assert got.tobytes() == np.sort(eccentric_anomalies(ell, p)).tobytes() and not got.flags.writeable
+        assert_rounding_equal(got, np.sort(eccentric_anomalies(ell, p)))
+        assert not got.flags.writeable
         assert got.dtype == eccentric_anomalies(ell, p).dtype
     for Km in (K, K * [[1.01], [1.0], [1.0]], K, np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 1e-3, 1]])):
         Kinv = dis.k_inverse(Km)
@@ -326,7 +330,7 @@ def test_an_ellipses_conic_is_the_matmul_forms():
         t = math.radians(e.theta_deg)
         c, s = math.cos(t), math.sin(t)
         A = np.array([[c, s, -(c * e.cx + s * e.cy)], [-s, c, -(-s * e.cx + c * e.cy)], [0.0, 0.0, 1.0]])
-        assert e.conic().tobytes() == (A.T @ np.diag([1.0 / e.a ** 2, 1.0 / e.b ** 2, -1.0]) @ A).tobytes()
+        assert_rounding_equal(e.conic(), (A.T @ np.diag([1.0 / e.a ** 2, 1.0 / e.b ** 2, -1.0]) @ A))
 
 
 def test_the_remembered_seen_angles_are_the_plain_forms():
@@ -345,13 +349,14 @@ def test_the_remembered_seen_angles_are_the_plain_forms():
             d = X - pose.center
             want = np.sort(np.arctan2(d @ v, d @ u))
             got = dis.seen_angles(fit, pose, K)
-            assert got.tobytes() == want.tobytes() and not got.flags.writeable
+            assert_rounding_equal(got, want)
+            assert not got.flags.writeable
             out = unwrapped_from(want, largest_gap(want))
             assert dis.seen_arc(fit, pose, K) == float(out.max() - out.min())
             lens = type("L", (), {"K": K})()
             seen = _where_seen(fit, pose, lens, 2)
             if len(want) - 4 >= 5:
-                assert seen.tobytes() == out[2:len(want) - 2].tobytes()
+                assert_rounding_equal(seen, out[2:len(want) - 2])
 
 
 def _random_circle(rng: np.random.Generator, lateral: float, depth: tuple[float, float]) -> CirclePose:
@@ -433,8 +438,8 @@ def test_the_lens_projection_in_numpy_is_opencvs():
         for n in (1, 7, PROJECT_NUMPY_FROM, 500):
             P = np.column_stack([rng.uniform(-0.06, 0.06, n), rng.uniform(-0.05, 0.05, n), rng.uniform(-0.05, 0.2, n)])
             want = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, np.array(dist))[0].reshape(-1, 2)
-            assert _project_radial(P, lens._radial).tobytes() == want.tobytes()
-            assert lens.project(P).tobytes() == want.tobytes()
+            assert_rounding_equal(_project_radial(P, lens._radial), want)
+            assert_rounding_equal(lens.project(P), want)
         P[0, 2] = 0.0
         assert _project_radial(P, lens._radial) is None
         assert np.array_equal(lens.project(P), lens.calibration.project(P), equal_nan=True)
@@ -476,5 +481,5 @@ def test_a_circles_frame_on_scalars_is_the_numpy_forms():
         want = np.empty((3, 3))
         want[:, 0], want[:, 1], want[:, 2] = u0, cross3(n0, u0), n0
         frame = _CircleFrame(CirclePose(rng.normal(size=3), n, 0.0085), ref, K)
-        assert frame.W.tobytes() == want.tobytes()
-        assert frame.KW.tobytes() == np.dot(K, want).tobytes()
+        assert_rounding_equal(frame.W, want)
+        assert_rounding_equal(frame.KW, np.dot(K, want))

@@ -2,9 +2,9 @@
 oracles): ``_CircleFrame.image`` / ``homogeneous`` (the outline's pinhole image of a batch of pose changes),
 ``refine.prior_residuals`` (the motion prior's terms, after a caller's data residuals) and ``_lm``'s edge offsets
 (a whole fit against ``_least_squares`` on the old offsets) and ``_outline_one`` (its frame on scalars), the same
-values to the bit on
-seeded cases built like the fit's (a point and its forward-difference neighbours, the tube's radius fixed or one a
-row, the frame's stacks reused across evaluations and rebuilt for other angles)."""
+values (to the bit on the project's build; within the last bits' rounding on another CPU's kernels:
+``tests/rounding.py``) on seeded cases built like the fit's (a point and its forward-difference neighbours, the
+tube's radius fixed or one a row, the frame's stacks reused across evaluations and rebuilt for other angles)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from surgapp.vision.circle_pose import CirclePose, cross3, norm3
 from surgapp_needle_ar.continuity import Prediction
 from surgapp_needle_ar.edges import _FD_STEP_WIDTH, _CircleFrame, _EdgeData, _least_squares, _lm, _outline_one
 from surgapp_needle_ar.refine import FD_STEP, prior_residuals, prior_terms
+from tests.rounding import assert_rounding_equal
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -79,7 +80,7 @@ def test_the_outlines_image_in_stacks_is_the_plain_form():
                 rho = 0.0005 * np.exp(X[:, 5:6]) if free_width else 0.0005
                 R = frame.turn(X)
                 want = _homogeneous_plain(frame, X, R, rho, angles, sign)
-                assert frame.homogeneous(X, R, rho, angles, sign).tobytes() == np.ascontiguousarray(want).tobytes()
+                assert_rounding_equal(frame.homogeneous(X, R, rho, angles, sign), np.ascontiguousarray(want))
                 rows = frame.image(X, R, rho, angles, sign)
                 assert all(rows[i].flags.c_contiguous for i in range(3))
                 assert np.transpose(rows, (1, 2, 0)).tobytes() == want.tobytes()
@@ -95,7 +96,7 @@ def test_the_pixels_of_one_pose_are_the_plain_forms():
         angles, sign = rng.uniform(-math.pi, math.pi, m), np.where(rng.random(m) < 0.5, 1.0, -1.0)
         X = np.append(pose.center, [0.0, 0.0])[None]
         h = _homogeneous_plain(frame, X, frame.turn(X), 0.0005, angles, sign)
-        assert frame.pixels(X, 0.0005, angles, sign).tobytes() == (h[..., :2] / h[..., 2:3]).tobytes()
+        assert_rounding_equal(frame.pixels(X, 0.0005, angles, sign), (h[..., :2] / h[..., 2:3]))
 
 
 def test_the_priors_terms_after_a_head_are_the_plain_forms():
@@ -113,8 +114,8 @@ def test_the_priors_terms_after_a_head_are_the_plain_forms():
         head = rng.normal(size=(B, int(rng.integers(1, 90)))) * 10.0 ** rng.uniform(-3, 3)
         head[0, 0] = 1e3  # (the value an evaluation without an image gets)
         want = _prior_plain(C, N, terms)
-        assert prior_residuals(C, N, terms).tobytes() == want.tobytes()
-        assert prior_residuals(C, N, terms, head=head).tobytes() == np.concatenate([head, want], axis=1).tobytes()
+        assert_rounding_equal(prior_residuals(C, N, terms), want)
+        assert_rounding_equal(prior_residuals(C, N, terms, head=head), np.concatenate([head, want], axis=1))
 
 
 def _lm_plain(pose: CirclePose, data: _EdgeData, rho: float, ref: np.ndarray, prior, free_width: bool) -> tuple:
@@ -157,8 +158,9 @@ def test_an_edge_fit_is_the_fit_on_the_plain_offsets():
         prior = None if case % 3 else Prediction(truth, 0.002, math.radians(8.0), 0.1)
         got = _lm(start, data, K, 0.0005, ref, 4, prior, 0.5, 1.0, free_width, reject=True)
         x, r, keep = _lm_plain(start, data, 0.0005, ref, prior, free_width)
-        assert got[0].center.tobytes() == x[:3].tobytes()
-        assert got[1].tobytes() == r.tobytes() and got[3].tobytes() == keep.tobytes()
+        assert_rounding_equal(got[0].center, x[:3])
+        assert_rounding_equal(got[1], r)
+        assert got[3].tobytes() == keep.tobytes()
         assert got[2] == (0.0005 * math.exp(x[5]) if free_width else 0.0005)
 
 
@@ -200,4 +202,4 @@ def test_one_circles_outline_is_the_plain_form():
         pose = CirclePose(rng.normal(size=3) * 0.01 + [0, 0, rng.uniform(0.03, 0.12)], n, 0.0085)
         angles = rng.uniform(-math.pi, math.pi, int(rng.integers(5, 41)))
         want = _outline_one_plain(pose, 0.0005, angles, ref)
-        assert _outline_one(pose, 0.0005, angles, ref).tobytes() == want.tobytes()
+        assert_rounding_equal(_outline_one(pose, 0.0005, angles, ref), want)

@@ -13,6 +13,7 @@ from surgapp.vision.circle_pose import CirclePose, Ellipse, conic_distances, nor
 from surgapp_needle_ar import disambiguation as dis
 from surgapp_needle_ar.arc_angles import largest_gap
 from surgapp_needle_ar.ellipse import ArcFit, _residuals
+from tests.rounding import assert_rounding_equal
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -167,7 +168,9 @@ def test_the_plane_family_is_the_plain_per_plane_circle_fit_and_finds_a_drawn_ar
         prof = arc_fit.WireProfile(px, widths)
         c0, n0, s0 = _plane_family_plain(px, widths, K, 0.0085, 0.0005, in_order=True)
         c1, n1, s1 = arc_fit.plane_family(prof, K, 0.0085, 0.0005)
-        assert n0.tobytes() == n1.tobytes() and c0.tobytes() == c1.tobytes() and s0.tobytes() == s1.tobytes()
+        assert_rounding_equal(n1, n0)
+        assert_rounding_equal(c1, c0)
+        assert_rounding_equal(s1, s0)
         ce, _, se = _plane_family_plain(px, widths, K, 0.0085, 0.0005)
         fin = np.isfinite(se)
         assert np.array_equal(fin, np.isfinite(s1))

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from surgapp.vision.circle_pose import CirclePose, Ellipse, circle_poses, cross3, fit_ellipse, normal_angle
+from tests.rounding import assert_rounding_equal
 
 K = np.array([[477.0, 0, 399.5], [0, 477.0, 299.5], [0, 0, 1]])
 
@@ -81,7 +82,7 @@ def test_cross_products_by_take_are_the_fancy_index_forms():
         for _ in range(50):
             a, b = rng.normal(size=shape_a) * 10.0 ** rng.uniform(-4, 2), rng.normal(size=shape_b)
             want = a[..., nxt] * b[..., prv] - a[..., prv] * b[..., nxt]
-            assert cross3(a, b).tobytes() == want.tobytes()
+            assert_rounding_equal(cross3(a, b), want)
     view = rng.normal(size=(30, 6))[:, ::2]  # a strided (30, 3) view
     assert cross3(view, view[::-1]).tobytes() == (view[..., nxt] * view[::-1][..., prv] -
                                                   view[..., prv] * view[::-1][..., nxt]).tobytes()
