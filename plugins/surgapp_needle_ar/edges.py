@@ -346,17 +346,19 @@ class _CircleFrame:
 
     def homogeneous(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
         """K times the outline points (B, M, 3) of the B changes ``X`` (frames ``R``), tube radius ``rho``
-        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1): ``image``'s rows as a view."""
+        (scalar or (B, 1)), at ``angles`` on the sides ``sign`` (+1 / -1): ``image``'s rows as a view (valid until
+        the frame's next ``image`` / ``homogeneous`` call, which overwrites it)."""
         return np.transpose(self.image(X, R, rho, angles, sign), (1, 2, 0))
 
     def image(self, X: np.ndarray, R: np.ndarray, rho, angles: np.ndarray, sign: np.ndarray) -> np.ndarray:
         """``homogeneous``'s three coordinates as rows (3, B, M), each C-contiguous (the edge fit's offsets read
-        them without strides).  Terms alike in two formulas run as one stack (2, B, M): pt and cc, and the two
-        image coordinates x and y (their common factors alpha, beta, gamma broadcast over the stack), the signs
-        folded into the per-angle terms (x - y s is x + y (-s) in IEEE arithmetic: the same bits); the centre's
-        coordinates are copied once into full arrays (``_ROWS``) beside those terms (``_stacks``); constants are
-        0-d arrays.  ~15 numpy calls fewer an evaluation than one array a term (measured in instructions: a
-        stack of every term, alpha .. gamma doubled too, costs more than it saves)."""
+        them without strides), in a buffer the frame reuses: valid until its next call (copy what must outlive it).
+        Terms alike in two formulas run as one stack (2, B, M): pt and cc, and the two image coordinates x and y
+        (their common factors alpha, beta, gamma broadcast over the stack), the signs folded into the per-angle terms
+        (x - y s is x + y (-s) in IEEE arithmetic: the same bits); the centre's coordinates are copied once into full
+        arrays (``_ROWS``) beside those terms (``_stacks``); constants are 0-d arrays.  ~15 numpy calls fewer an
+        evaluation than one array a term (measured in instructions: a stack of every term, alpha .. gamma doubled
+        too, costs more than it saves)."""
         p = _einsum("bji,bj->bi", R, _dot(X[:, :3], self.W))  # the centre in each turned frame
         r = self.radius
         full = (len(X), len(angles))
