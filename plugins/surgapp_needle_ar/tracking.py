@@ -701,7 +701,10 @@ class NeedleTracker:
         its held pose (the closed forms of a misfit or wrapped ellipse may lie beyond the edge search's reach; the
         track's pose lies near the wire).  The fit nearest the prediction within ``GATE`` is returned with its edge
         RMS unless the fit of its mirror (the other circle of its image) lands on the other branch (beyond
-        ``MIRROR``) and fits as well (``BORDER_RATIO``), or the pairing gives it to the other track; else None."""
+        ``MIRROR``) and fits as well (``BORDER_RATIO``), or the pairing gives it to the other track; else None.
+        (A fit started at the prediction all but passes ``GATE`` by construction: the evidence is the image's, the
+        edge fit counted by ``_refit_counted`` and the mirror's, and the pairing; the gate only drops fits that ran
+        off.)"""
         def counted(start: CirclePose) -> EdgeFit | None:
             return self._refit_counted(fit, seg, dataclasses.replace(start, radius=self.needle.radius))
         held = self.hypotheses.predict(stamp, moving=False)
