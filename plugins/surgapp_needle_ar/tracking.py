@@ -22,7 +22,7 @@ from surgapp_needle_ar.ellipse import ArcFit, Lens, fit_centre_line, fit_paper, 
 from surgapp_needle_ar.band_pose import (BORDER_PX, COVERED_SHARE, TILT_BOUND, WIDTH_SCALE, BandPose, band_bounds,
                                          band_cost, band_pose, covered_end, explains, fused, prediction_cost,
                                          track_distance, widened)
-from surgapp_needle_ar.continuity import MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
+from surgapp_needle_ar.continuity import FED_FLOOR_RAD, MOTION_SPEED_M, MOTION_SPEED_RAD, Prediction, TwoHypotheses
 from surgapp_needle_ar.edge_on import MODEL_FLOOR, SIGMA_FLOOR_PX, EdgeOnFit, edge_on_pose, largest_sigma
 from surgapp_needle_ar.edge_on import covariance as edge_on_covariance
 from surgapp_needle_ar.edges import (EdgeFit, EdgeImage, WireWidth, edge_pose, region_edge_image,
@@ -190,6 +190,7 @@ class NeedleTracker:
         self._ends_fed = False  # ours: the last pose fed to the tracks was a cut arc's posed from its ends
         self._cut_fed = False  # ours: ... a cut arc's posed with no track, not from its ends (``_provisional``)
         self._held_at: float | None = None  # ours: the stamp of the last cut arc posed from the track (``_misfit_short``)
+        self._chain: _CutChain | None = None  # ours: the last cut arc posed leaning on a held pose (``_chained``)
 
     def reset(self) -> None:
         """Forget the track (a new sequence)."""
@@ -205,6 +206,7 @@ class NeedleTracker:
         self._ends_fed = False
         self._cut_fed = False
         self._held_at = None
+        self._chain = None
         self.wire_width = WireWidth(self.needle.wire / 2)  # learned again: another sequence's depth and blur
         self.cut_width = _cut_width(self.needle)
 
@@ -408,7 +410,7 @@ class NeedleTracker:
             if poses is not None:  # where the image puts it, at the predicted depth and tilt
                 c = poses[0].center * (pred.pose.center[2] / poses[0].center[2])
                 start = dataclasses.replace(start, center=c)
-            pose = self._cut_on_edges(start, fit, seg, pred)
+            pose = self._cut_on_edges(start, fit, seg, pred, self._chained(pred, stamp) if cut == "cut arc" else None)
             choice = dis.Choice(pose, -1, "prediction" if pose is not start else "prediction, not refined")
         choice = dataclasses.replace(choice, pose=pose)
         t3 = time.perf_counter()
@@ -477,6 +479,8 @@ class NeedleTracker:
         self._rejects = 0
         if image is None:
             hyp.hold(pose, stamp)
+            self._chain = _CutChain(pred.track, tuple(pred.pose.center.tolist()), tuple(pose.normal.tolist()), stamp) \
+                if cut == "cut arc" else None
         else:
             hyp.update(poses, image, stamp, assignment, restart=restart)
             self._ends_fed, self._cut_fed = ends, read_start
@@ -1104,7 +1108,8 @@ class NeedleTracker:
         self._edge_rms = float(ef.rms_px)
         return ef.pose
 
-    def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction) -> CirclePose:
+    def _cut_on_edges(self, start: CirclePose, fit: ArcFit, seg: Segmentation, pred: Prediction,
+                      prior: Prediction | None = None) -> CirclePose:
         """Ours, a cut arc leaning on the track: ``start`` (the held pose placed where the image puts it) refined on
         the centre line and then on the wire's edges, and the held pose itself refined on the edges, both with the
         held prediction ``pred`` as prior; the fit with the lower objective over the same edge points (both fits'
@@ -1117,18 +1122,45 @@ class NeedleTracker:
         (chosen by it, on seed 37's suturing the worse fit won 35 of 74 times).  The held fit is not held to the
         refined start's centre line: that start minimises the centre line's RMS, which a border bends off the wire's
         axis (seed 79's free 218-232: right held fits 1.1-2.0 px against 0.4-1.0 px, the start 4-22 mm off).
-        The wire's width fixed is ``cut_width`` (``_cut_width``): with it fixed the width is what sets the depth."""
-        refined = refine(start, fit.points, self.lens.K, prior=pred, lateral=LATERAL)
+        The wire's width fixed is ``cut_width`` (``_cut_width``): with it fixed the width is what sets the depth.
+        ``prior``: the fits' prior where it is not ``pred`` (``_chained``); the held pose is a start either way."""
+        prior = pred if prior is None else prior
+        refined = refine(start, fit.points, self.lens.K, prior=prior, lateral=LATERAL)
         green, rho = self._edge_image(seg), self.cut_width.value
-        efs = [edge_pose(green, fit, p, self.lens, self.needle, prior=pred, lateral=LATERAL, rho=rho,
+        efs = [edge_pose(green, fit, p, self.lens, self.needle, prior=prior, lateral=LATERAL, rho=rho,
                          rounds=EDGE_ROUNDS_CUT) for p in (refined, dataclasses.replace(pred.pose,
                                                                                         radius=self.needle.radius))]
         if efs[0] is not None and efs[1] is not None:
-            costs = shared_edge_costs(tuple(efs), rho, self.lens.K, prior=pred, lateral=LATERAL)
+            costs = shared_edge_costs(tuple(efs), rho, self.lens.K, prior=prior, lateral=LATERAL)
             efs = [efs[int(costs[1] < costs[0])]]
         ef = next((e for e in efs if e is not None), None)
         self._edge_rms = None if ef is None else ef.rms_px
         return refined if ef is None else ef.pose
+
+    def _chained(self, pred: Prediction, stamp: float) -> Prediction:
+        """Ours: the prior of a cut arc leaning on the held prediction ``pred``, after a cut arc posed on the same held
+        pose (``_CutChain``; none: ``pred``): its normal is the two normals' product of Gaussians, the held pose's and
+        that arc's, each as uncertain as a fed pose (``FED_FLOOR_RAD``) plus the largest turn the needle's motion
+        allows since it was posed (``MOTION_SPEED_RAD`` times the age), held no looser than ``pred``'s capped
+        ``sigma_rad``; the centre and its sigma are ``pred``'s.  Why: the held pose goes stale as the needle turns
+        through the tissue (needle-sim's suturing: 5-15 deg off after 1-2.5 s), and its 6-deg capped prior pulled
+        the cut arcs' normals with it, while the cut arc one frame back is near the needle; the held pose's term
+        keeps a restoring pull where the short arc leaves a direction open (the arc alone walked 3-5 deg off there).
+        The centre is not chained (chained too, the depth along the line of sight drifted: MEASUREMENTS.md); nor an
+        arc the image border cuts (the needle leaving the view in free motion: chained, one 21 deg off passed the
+        gate).  Only a cut arc's (``_cut``: the tissue hides the rest) prior and chain."""
+        c = self._chain
+        if c is None or c.track != pred.track or c.held != tuple(pred.pose.center.tolist()) or stamp <= c.stamp:
+            return pred
+        w_held = 1.0 / (FED_FLOOR_RAD ** 2 + (MOTION_SPEED_RAD * pred.age_s) ** 2)
+        w_arc = 1.0 / (FED_FLOOR_RAD ** 2 + (MOTION_SPEED_RAD * (stamp - c.stamp)) ** 2)
+        held = pred.pose.normal
+        arc = np.array(c.normal)
+        arc = arc if float(arc @ held) >= 0 else -arc
+        normal = w_held * held + w_arc * arc  # (small angles: the weighted mean of the two unit normals)
+        sigma = min(pred.sigma_rad, 1.0 / math.sqrt(w_held + w_arc))
+        return dataclasses.replace(pred, pose=CirclePose(pred.pose.center, normal / np.linalg.norm(normal),
+                                                         pred.pose.radius), sigma_rad=sigma)
 
     def _extra_points(self, fit: ArcFit, seg: Segmentation) -> tuple:
         """The paper's optional extra points seen in this frame: the gripper's grasp (the gap its jaws cut in
@@ -1318,6 +1350,17 @@ class NeedleTracker:
         return FrameResult(state, _writable(pose) if valid else None, poses, choice, fit, seg, win,
                            (time.perf_counter() - t0) * 1e3, steps, note, predicted and posed, self._edge_on,
                            covariance if posed else None, source)
+
+
+@dataclass(frozen=True)
+class _CutChain:
+    """Ours: the last cut arc posed leaning on a held pose (``NeedleTracker._chained``): the track and the held
+    pose's centre it leaned on (the held pose stays the same while neither track is fed), its normal and stamp."""
+
+    track: int | None
+    held: tuple[float, float, float]
+    normal: tuple[float, float, float]  # (a copy: the reported pose's arrays are its receiver's)
+    stamp: float
 
 
 def _cut_width(needle: dis.NeedleGeometry) -> WireWidth:

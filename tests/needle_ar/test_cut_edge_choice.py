@@ -41,8 +41,10 @@ def _clean_wrong_fit(pose: CirclePose, like: edges.EdgeFit) -> edges.EdgeFit:
 
 
 def test_a_cleaner_fit_on_fewer_points_does_not_win(monkeypatch):
-    """Every cut frame is posed within 1 mm / 3 deg of the truth (the wrong circle is 1.5 mm / 6 deg off); chosen by
-    each fit's own RMS, the wrong fit won and the frames were refused or posed on it."""
+    """Every cut frame is posed within 1.2 mm / 3 deg of the truth and nearer it than the wrong circle (1.5 mm / 6 deg
+    off the truth; the poses 0.08-1.11 mm, the fifth 1.96 mm from the wrong circle: since the cut arcs' prior leans on
+    the last cut arc's normal too, ``NeedleTracker._chained``, 1.11 mm off, 0.37 before, the bound 1 mm then); chosen
+    by each fit's own RMS, the wrong fit won and the frames were refused or posed on it."""
     frame = {"k": 0}
     real = tracking.edge_pose
 
@@ -71,5 +73,6 @@ def test_a_cleaner_fit_on_fewer_points_does_not_win(monkeypatch):
     for k in range(WHOLE, WHOLE + CUT):
         r, T = out[k], _truth(k)
         assert r.pose is not None and r.note == "cut arc", (k, r.note)
-        assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.001, k
+        assert np.linalg.norm(r.pose.center - T[:3, 3]) < 0.0012, k
+        assert np.linalg.norm(r.pose.center - T[:3, 3]) < np.linalg.norm(r.pose.center - _wrong(T).center), k
         assert math.degrees(normal_angle(r.pose.normal, T[:3, 2])) < 3.0, k

@@ -65,7 +65,8 @@ def test_a_pose_reported_as_the_prediction_itself_is_the_callers_own(monkeypatch
     fits are made to) is reported with arrays its receiver may write, the result's and the choice's: the prediction's
     come read-only out of the track's memo (``PoseTrack.predict``), and scipy's ``Rotation.apply`` refused them."""
     monkeypatch.setattr(NeedleTracker, "_cut_on_edges",
-                        lambda self, start, fit, seg, pred: dataclasses.replace(pred.pose, radius=NEEDLE.radius))
+                        lambda self, start, fit, seg, pred, prior=None:
+                        dataclasses.replace(pred.pose, radius=NEEDLE.radius))
     T = needle_pose(np.array([0.002, 0.001, 0.045]), 30, 40)
     tracker = NeedleTracker("ours", LENS, SIZE, NEEDLE, Thresholds())
     results = [tracker.process(draw(T, arc_deg=180.0 if k < 6 else 110.0, seed=k), stamp=k / 30) for k in range(9)]
