@@ -439,6 +439,13 @@ class TwoHypotheses:
         the other onto its worse one (needle-sim seed 31: a second track 90 mm / 49 deg off after 1.4 s, its costs
         915 / 866, outweighed the needle track's 1.7 / 8.8).  Otherwise (both within reach of a candidate, or both
         beyond) the cheaper pairing of the costs as they are."""
+        sums = self._pairings(poses, stamp, cap)
+        if sums is None:
+            return None
+        return (0, 1) if sums[0] <= sums[1] else (1, 0)
+
+    def _pairings(self, poses: tuple[CirclePose, CirclePose], stamp: float, cap: float) -> tuple[float, float] | None:
+        """The two pairings' summed costs (straight, swapped) as ``assign`` compares them; None with no track."""
         preds = [t.predict(stamp) for t in self.tracks]
         if preds[0] is None and preds[1] is None:
             return None
@@ -446,16 +453,38 @@ class TwoHypotheses:
         far = [min(ck) >= cap for ck in c]
         if far[0] != far[1]:
             c = [[0.0, 0.0] if far[k] else c[k] for k in (0, 1)]
-        return (0, 1) if c[0][0] + c[1][1] <= c[0][1] + c[1][0] else (1, 0)
+        return c[0][0] + c[1][1], c[0][1] + c[1][0]
+
+    def prior_evidence(self, poses: tuple[CirclePose, CirclePose], stamp: float, cap: float) -> np.ndarray:
+        """The evidence this frame's image costs add to: each track's own, mixed with the other's by the chance that
+        the pairing gave the tracks each other's branch.  The pairing's costs are squared normalised distances (-2 log
+        likelihood), so the swapped pairing is ``exp(-margin / 2)`` as likely as the chosen one (``margin``: the two
+        pairings' sums apart, ``assign``'s, at ``cap``); the image costs read as negative log-likelihoods, a track's
+        evidence becomes ``-log((1 - p) exp(-own) + p exp(-other))``: the two tracks' gap is kept up to ~``margin /
+        2``.  That matters at a face-on pass, where the two circles meet and which track leaves on the needle's branch
+        is nearly a coin toss: the evidence a track gathered before belongs to the branch it was on, not to the one it
+        leaves on (needle-sim seeds 79 / 109 / 43 free: the track that led by 10-135 left on the wrong branch at
+        margins 2-20 and stayed 20-43 deg off for 1-13 frames until the image overturned its lead)."""
+        sums = self._pairings(poses, stamp, cap)
+        if sums is None or not all(t.active for t in self.tracks):
+            return self.evidence
+        half = abs(sums[0] - sums[1]) / 2.0
+        log_p = -np.logaddexp(0.0, half)  # log of the swap's chance, 1 / (1 + exp(half))
+        log_q = -np.logaddexp(0.0, -half)  # log of its complement
+        e = self.evidence
+        return -np.logaddexp(log_q - e, log_p - e[::-1])
 
     def update(self, poses: tuple[CirclePose, CirclePose], image_costs: np.ndarray, stamp: float,
-               assignment: tuple[int, int] | None, *, restart: bool = False) -> None:
+               assignment: tuple[int, int] | None, *, restart: bool = False, cap: float | None = None) -> None:
         """Fuse this frame's two candidates (``assignment`` from ``assign``, None: start both tracks).
         ``restart``: the tracks had lost the needle (its poses were discarded); each starts again from its
-        candidate, keeping the image evidence gathered so far."""
+        candidate, keeping the image evidence gathered so far.  ``cap``: the evidence is ``prior_evidence``'s at it
+        (None, the default: the tracks' own)."""
         if assignment is None:
             self.reset()
             assignment = (0, 1)
+        elif not restart and cap is not None:
+            self.evidence = self.prior_evidence(poses, stamp, cap)
         for k, j in enumerate(assignment):
             if restart:
                 self.tracks[k].reset()

@@ -343,7 +343,7 @@ class NeedleTracker:
             if assignment is None:
                 j, reason, evidence = int(np.argmin(image)), "image", image
             else:
-                ev = hyp.memory * hyp.evidence + image[list(assignment)]
+                ev = hyp.memory * hyp.prior_evidence(poses, stamp, GATE) + image[list(assignment)]
                 active = [k for k in (0, 1) if hyp.tracks[k].active]
                 h = min(active, key=lambda k: ev[k])
                 pred = hyp.tracks[h].predict(stamp)
@@ -482,7 +482,7 @@ class NeedleTracker:
             self._chain = _CutChain(pred.track, tuple(pred.pose.center.tolist()), tuple(pose.normal.tolist()), stamp) \
                 if cut == "cut arc" else None
         else:
-            hyp.update(poses, image, stamp, assignment, restart=restart)
+            hyp.update(poses, image, stamp, assignment, restart=restart, cap=GATE)
             self._ends_fed, self._cut_fed = ends, read_start
         self._held_at = stamp if image is None else None
         state = self._follow(fit, seg)
