@@ -464,10 +464,16 @@ class TwoHypotheses:
         2``.  That matters at a face-on pass, where the two circles meet and which track leaves on the needle's branch
         is nearly a coin toss: the evidence a track gathered before belongs to the branch it was on, not to the one it
         leaves on (needle-sim seeds 79 / 109 / 43 free: the track that led by 10-135 left on the wrong branch at
-        margins 2-20 and stayed 20-43 deg off for 1-13 frames until the image overturned its lead)."""
+        margins 2-20 and stayed 20-43 deg off for 1-13 frames until the image overturned its lead).  Only while both
+        tracks are within ``cap`` of a candidate: with one beyond it (the other branch's track lost, both readings of a
+        border arc near the needle's track) the small margin is the near track's choice between the two candidates,
+        and mixed there a held-back seed's lead went to the lost track (a border arc then posed 67 deg off)."""
         sums = self._pairings(poses, stamp, cap)
         if sums is None or not all(t.active for t in self.tracks):
             return self.evidence
+        preds = [t.predict(stamp) for t in self.tracks]
+        if any(min(q.cost(p) for p in poses) >= cap for q in preds):
+            return self.evidence  # a track beyond reach: the margin is the near track's own choice, not a swap's
         half = abs(sums[0] - sums[1]) / 2.0
         log_p = -np.logaddexp(0.0, half)  # log of the swap's chance, 1 / (1 + exp(half))
         log_q = -np.logaddexp(0.0, -half)  # log of its complement

@@ -53,3 +53,32 @@ def test_the_evidence_does_not_follow_a_track_through_a_face_on_pass():
     # (without ``prior_evidence``: 7 such frames in 5 of the 40 passes, the leading track on the other branch)
     wrong = [_pass(seed) for seed in range(40)]
     assert sum(wrong) == 0, wrong
+
+
+def test_a_lead_is_kept_when_a_track_is_beyond_reach():
+    """The swap's chance is the pairing's only while both tracks are within reach (``GATE``) of a candidate: with one
+    track beyond it (the needle's track near both readings of a border arc, the other branch's track lost) the
+    pairing's small margin is the near track's own choice between the two candidates, not a chance that the tracks
+    swapped branches, and the lead the image gave a track is kept (mixed there, a held-back needle-sim free motion
+    lost it: a border arc the edges put on the other branch was then posed 67 deg off).  Two tracks on a
+    35-deg-tilted circle's two readings, the image favouring one for ten frames; then two candidates near the
+    favoured track (its own circle and one turned 2 deg), both beyond the other's reach."""
+    hyp = TwoHypotheses()
+    centre = np.array([0.004, -0.003, 0.045])
+    tilted = Rotation.from_rotvec([math.radians(35.0), 0.0, 0.0]).apply([0.0, 0.0, -1.0])
+    poses = circle_poses(circle_conic(CirclePose(centre, tilted, RADIUS), K), K, RADIUS)
+    for k in range(10):
+        stamp = k / FPS
+        a = hyp.assign(poses, stamp, cap=GATE)
+        image = np.array([0.0, 3.0])[list(np.argsort(a))] if a is not None else np.array([0.0, 3.0])
+        hyp.update(poses, image, stamp, a, cap=GATE)
+    stamp = 10 / FPS
+    lead = int(np.argmin(hyp.evidence))
+    own = hyp.tracks[lead].predict(stamp).pose
+    turned = Rotation.from_rotvec([0.0, math.radians(2.0), 0.0]).apply(np.array(own.normal))
+    near = (own, CirclePose(own.center, turned, RADIUS))
+    other = hyp.tracks[1 - lead].predict(stamp)
+    assert min(other.cost(p) for p in near) > GATE  # the other track beyond reach of both candidates
+    sums = hyp._pairings(near, stamp, GATE)
+    assert abs(sums[0] - sums[1]) < 10.0  # a small margin: mixed, the swap would have had a real chance
+    assert np.array_equal(hyp.prior_evidence(near, stamp, GATE), hyp.evidence)
