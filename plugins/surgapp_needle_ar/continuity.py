@@ -472,8 +472,8 @@ class TwoHypotheses:
         if sums is None or not all(t.active for t in self.tracks):
             return self.evidence
         preds = [t.predict(stamp) for t in self.tracks]
-        if any(min(q.cost(p) for p in poses) >= cap for q in preds):
-            return self.evidence  # a track beyond reach: the margin is the near track's own choice, not a swap's
+        if any(q is None or min(q.cost(p) for p in poses) >= cap for q in preds):
+            return self.evidence  # a track beyond reach (or past its coast): the margin is the near track's own choice
         half = abs(sums[0] - sums[1]) / 2.0
         log_p = -np.logaddexp(0.0, half)  # log of the swap's chance, 1 / (1 + exp(half))
         log_q = -np.logaddexp(0.0, -half)  # log of its complement
