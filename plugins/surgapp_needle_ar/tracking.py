@@ -1145,7 +1145,11 @@ class NeedleTracker:
         ``sigma_rad``; the centre and its sigma are ``pred``'s.  Why: the held pose goes stale as the needle turns
         through the tissue (needle-sim's suturing: 5-15 deg off after 1-2.5 s), and its 6-deg capped prior pulled
         the cut arcs' normals with it, while the cut arc one frame back is near the needle; the held pose's term
-        keeps a restoring pull where the short arc leaves a direction open (the arc alone walked 3-5 deg off there).
+        keeps a restoring pull where the short arc leaves a direction open (the arc alone walked 3-5 deg off there),
+        a short-lived one: its share of the weight (the last arc one frame back) is 42 % at an age of 0.1 s, 17 % at
+        0.3 s, 2 % at 1 s.  (The two terms are not independent, the last arc having been fitted with a prior holding
+        the held normal: the fused sigma is optimistic, bounded as each frame's arc term restarts at
+        ``FED_FLOOR_RAD``.)
         The centre is not chained (chained too, the depth along the line of sight drifted: MEASUREMENTS.md); nor an
         arc the image border cuts (the needle leaving the view in free motion: chained, one 21 deg off passed the
         gate).  Only a cut arc's (``_cut``: the tissue hides the rest) prior and chain."""
