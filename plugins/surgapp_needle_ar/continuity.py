@@ -439,17 +439,21 @@ class TwoHypotheses:
         the other onto its worse one (needle-sim seed 31: a second track 90 mm / 49 deg off after 1.4 s, its costs
         915 / 866, outweighed the needle track's 1.7 / 8.8).  Otherwise (both within reach of a candidate, or both
         beyond) the cheaper pairing of the costs as they are."""
-        sums = self._pairings(poses, stamp, cap)
+        sums = self._pairings(self._costs(poses, stamp), cap)
         if sums is None:
             return None
         return (0, 1) if sums[0] <= sums[1] else (1, 0)
 
-    def _pairings(self, poses: tuple[CirclePose, CirclePose], stamp: float, cap: float) -> tuple[float, float] | None:
-        """The two pairings' summed costs (straight, swapped) as ``assign`` compares them; None with no track."""
-        preds = [t.predict(stamp) for t in self.tracks]
-        if preds[0] is None and preds[1] is None:
+    def _costs(self, poses: tuple[CirclePose, CirclePose], stamp: float) -> list[list[float] | None]:
+        """Each track's costs for the two candidates (None: the track predicts nothing)."""
+        return [None if q is None else [q.cost(p) for p in poses] for q in (t.predict(stamp) for t in self.tracks)]
+
+    @staticmethod
+    def _pairings(costs: list[list[float] | None], cap: float) -> tuple[float, float] | None:
+        """The two pairings' summed ``costs`` (straight, swapped) as ``assign`` compares them; None with no track."""
+        if costs[0] is None and costs[1] is None:
             return None
-        c = [[preds[k].cost(p) if preds[k] is not None else 0.0 for p in poses] for k in (0, 1)]
+        c = [ck if ck is not None else [0.0, 0.0] for ck in costs]
         far = [min(ck) >= cap for ck in c]
         if far[0] != far[1]:
             c = [[0.0, 0.0] if far[k] else c[k] for k in (0, 1)]
@@ -468,11 +472,11 @@ class TwoHypotheses:
         tracks are within ``cap`` of a candidate: with one beyond it (the other branch's track lost, both readings of a
         border arc near the needle's track) the small margin is the near track's choice between the two candidates,
         and mixed there a held-back seed's lead went to the lost track (a border arc then posed 67 deg off)."""
-        sums = self._pairings(poses, stamp, cap)
+        costs = self._costs(poses, stamp)
+        sums = self._pairings(costs, cap)
         if sums is None or not all(t.active for t in self.tracks):
             return self.evidence
-        preds = [t.predict(stamp) for t in self.tracks]
-        if any(q is None or min(q.cost(p) for p in poses) >= cap for q in preds):
+        if any(ck is None or min(ck) >= cap for ck in costs):
             return self.evidence  # a track beyond reach (or past its coast): the margin is the near track's own choice
         half = abs(sums[0] - sums[1]) / 2.0
         log_p = -np.logaddexp(0.0, half)  # log of the swap's chance, 1 / (1 + exp(half))

@@ -93,7 +93,7 @@ def test_a_lead_is_kept_when_a_track_is_beyond_reach():
     near = (own, CirclePose(own.center, turned, RADIUS))
     other = hyp.tracks[1 - lead].predict(stamp)
     assert min(other.cost(p) for p in near) > GATE  # the other track beyond reach of both candidates
-    sums = hyp._pairings(near, stamp, GATE)
+    sums = hyp._pairings(hyp._costs(near, stamp), GATE)
     assert abs(sums[0] - sums[1]) < 10.0  # a small margin: mixed, the swap would have had a real chance
     assert np.array_equal(hyp.prior_evidence(near, stamp, GATE), hyp.evidence)
 
